@@ -1,0 +1,377 @@
+"""The kneerig recording format, version 1: topics, schemas, and block encode/decode.
+
+The acquisition stage owns the format; ``recordings/README.md`` documents it for humans and
+``acquisition/kneerig_recording.proto`` is the schema source. This module builds the same
+protobuf descriptor in code (no generated code, no protoc at install time).
+
+Arrays
+------
+``volts``: shape ``(n_samples, n_channels)``, float64, volts; rows are samples in time order.
+Times are integer nanoseconds since the Unix epoch; they are converted to seconds only by the
+reader that hands arrays to the reduction.
+
+Fast path
+---------
+:func:`encode_sample_block` / :func:`decode_sample_block` write and parse the wire bytes
+directly (the packed ``volts`` field is one ``np.frombuffer``); they produce and accept exactly
+what the standard protobuf runtime does (tests compare them with ``SampleBlock`` from
+:func:`message_classes`).
+"""
+
+from __future__ import annotations
+
+import struct
+from dataclasses import dataclass
+from functools import lru_cache
+from typing import Any
+
+import numpy as np
+
+from kneerig.errors import DamagedRecordingError
+
+FORMAT_VERSION = "kneerig.recording.v1"
+PROTO_PACKAGE = "kneerig.recording.v1"
+PROTO_FILE_NAME = "kneerig_recording.proto"
+
+SAMPLE_BLOCK_SCHEMA = f"{PROTO_PACKAGE}.SampleBlock"
+PROTOCOL_EVENT_SCHEMA = f"{PROTO_PACKAGE}.ProtocolEvent"
+
+TOPIC_ISL = "/isl/potentiometers"
+TOPIC_LOADCELL = "/loadcell/bridges"
+TOPIC_EVENTS = "/protocol/events"
+SAMPLE_TOPICS = (TOPIC_ISL, TOPIC_LOADCELL)
+
+# MCAP metadata record names; each record's map holds one key, "json", a JSON document.
+METADATA_SESSION = "session"
+METADATA_CALIBRATION = "calibration"
+METADATA_SIMULATION_TRUTH = "simulation_truth"  # simulator only; the reduction never reads it
+METADATA_JSON_KEY = "json"
+
+# channel metadata keys (MCAP channel.metadata, string -> string)
+CHANNEL_NAMES_KEY = "channel_names"  # comma-separated, one per column
+CHANNEL_UNITS_KEY = "units"  # comma-separated, one per column
+CHANNEL_DEVICE_KEY = "device"  # "isl" | "load_cell" | "protocol"
+
+EVENT_KINDS = (
+    "session_start",
+    "series_start",
+    "series_end",
+    "acl_cut",
+    "load_applied",
+    "load_removed",
+    "session_end",
+)
+SERIES_NAMES = ("intact", "acl_cut")
+END_STATUSES = ("completed", "aborted", "failed")
+
+
+# --------------------------------------------------------------------------------------------
+# descriptors
+# --------------------------------------------------------------------------------------------
+@lru_cache(maxsize=1)
+def file_descriptor_set_bytes() -> bytes:
+    """The serialized ``FileDescriptorSet`` embedded as MCAP schema data for both messages."""
+    from google.protobuf import descriptor_pb2
+
+    fds = descriptor_pb2.FileDescriptorSet()
+    fds.file.append(_file_descriptor_proto())
+    return fds.SerializeToString(deterministic=True)
+
+
+def _file_descriptor_proto() -> Any:
+    from google.protobuf import descriptor_pb2 as d
+
+    F = d.FieldDescriptorProto
+    fdp = d.FileDescriptorProto(name=PROTO_FILE_NAME, package=PROTO_PACKAGE, syntax="proto3")
+
+    def add(msg: Any, name: str, number: int, ftype: int, repeated: bool = False) -> None:
+        label = F.LABEL_REPEATED if repeated else F.LABEL_OPTIONAL
+        msg.field.add(name=name, number=number, type=ftype, label=label, json_name=_camel(name))
+
+    sb = fdp.message_type.add(name="SampleBlock")
+    add(sb, "sequence", 1, F.TYPE_UINT64)
+    add(sb, "t0_ns", 2, F.TYPE_SFIXED64)
+    add(sb, "period_ns", 3, F.TYPE_SFIXED64)
+    add(sb, "n_channels", 4, F.TYPE_UINT32)
+    add(sb, "n_samples", 5, F.TYPE_UINT32)
+    add(sb, "volts", 6, F.TYPE_DOUBLE, repeated=True)
+
+    ev = fdp.message_type.add(name="ProtocolEvent")
+    add(ev, "t_ns", 1, F.TYPE_SFIXED64)
+    add(ev, "kind", 2, F.TYPE_STRING)
+    add(ev, "series", 3, F.TYPE_STRING)
+    add(ev, "load_index", 4, F.TYPE_SINT32)
+    add(ev, "repeat", 5, F.TYPE_SINT32)
+    add(ev, "nominal_wrench", 6, F.TYPE_DOUBLE, repeated=True)
+    add(ev, "status", 7, F.TYPE_STRING)
+    add(ev, "reason", 8, F.TYPE_STRING)
+    return fdp
+
+
+def _camel(name: str) -> str:
+    head, *rest = name.split("_")
+    return head + "".join(part.capitalize() for part in rest)
+
+
+@lru_cache(maxsize=1)
+def message_classes() -> tuple[type, type]:
+    """The standard protobuf classes ``(SampleBlock, ProtocolEvent)`` built from the descriptor."""
+    from google.protobuf import descriptor_pool, message_factory
+
+    pool = descriptor_pool.DescriptorPool()
+    pool.Add(_file_descriptor_proto())
+    sample_block = message_factory.GetMessageClass(pool.FindMessageTypeByName(SAMPLE_BLOCK_SCHEMA))
+    event = message_factory.GetMessageClass(pool.FindMessageTypeByName(PROTOCOL_EVENT_SCHEMA))
+    return sample_block, event
+
+
+# --------------------------------------------------------------------------------------------
+# records
+# --------------------------------------------------------------------------------------------
+@dataclass(frozen=True, slots=True)
+class SampleBlock:
+    """One decoded block: ``volts`` has shape ``(n_samples, n_channels)``, float64, volts."""
+
+    sequence: int
+    t0_ns: int
+    period_ns: int
+    volts: np.ndarray
+
+    def __post_init__(self) -> None:
+        if self.volts.ndim != 2:
+            raise ValueError(f"volts must be (n_samples, n_channels), got shape {self.volts.shape}")
+        if self.period_ns <= 0:
+            raise ValueError(f"period_ns must be positive, got {self.period_ns}")
+        if self.sequence < 0:
+            raise ValueError(f"sequence must be >= 0, got {self.sequence}")
+
+    @property
+    def n_samples(self) -> int:
+        return int(self.volts.shape[0])
+
+    @property
+    def n_channels(self) -> int:
+        return int(self.volts.shape[1])
+
+    def times_ns(self) -> np.ndarray:
+        """Sample times, shape ``(n_samples,)``, int64 ns."""
+        return self.t0_ns + self.period_ns * np.arange(self.n_samples, dtype=np.int64)
+
+
+@dataclass(frozen=True, slots=True)
+class ProtocolEvent:
+    """One protocol event (see ``EVENT_KINDS``)."""
+
+    t_ns: int
+    kind: str
+    series: str = ""
+    load_index: int = -1
+    repeat: int = -1
+    nominal_wrench: tuple[float, ...] = ()
+    status: str = ""
+    reason: str = ""
+
+    def __post_init__(self) -> None:
+        if self.kind not in EVENT_KINDS:
+            raise ValueError(f"unknown event kind {self.kind!r}; expected one of {EVENT_KINDS}")
+        if self.series not in ("", *SERIES_NAMES):
+            raise ValueError(f"unknown series {self.series!r}")
+        if not -1 <= self.load_index <= 5:
+            raise ValueError(f"load_index must be -1..5, got {self.load_index}")
+        if self.nominal_wrench and len(self.nominal_wrench) != 6:
+            raise ValueError(f"nominal_wrench needs 6 values, got {len(self.nominal_wrench)}")
+        if self.status not in ("", *END_STATUSES):
+            raise ValueError(f"unknown session_end status {self.status!r}")
+
+
+# --------------------------------------------------------------------------------------------
+# wire encoding (fast path, byte-identical to the protobuf runtime's serialization)
+# --------------------------------------------------------------------------------------------
+_WT_VARINT, _WT_I64, _WT_LEN, _WT_I32 = 0, 1, 2, 5
+
+
+def _varint(value: int) -> bytes:
+    out = bytearray()
+    while True:
+        byte = value & 0x7F
+        value >>= 7
+        if value:
+            out.append(byte | 0x80)
+        else:
+            out.append(byte)
+            return bytes(out)
+
+
+def _read_varint(data: bytes | memoryview, pos: int) -> tuple[int, int]:
+    result = 0
+    shift = 0
+    end = len(data)
+    while True:
+        if pos >= end:
+            raise DamagedRecordingError("sample block ends inside a varint")
+        byte = data[pos]
+        pos += 1
+        result |= (byte & 0x7F) << shift
+        if not byte & 0x80:
+            return result, pos
+        shift += 7
+        if shift > 63:
+            raise DamagedRecordingError("sample block has a varint longer than 10 bytes")
+
+
+def encode_sample_block(*, sequence: int, t0_ns: int, period_ns: int, volts: np.ndarray) -> bytes:
+    """Serialize one block; ``volts`` shape ``(n_samples, n_channels)``.
+
+    Output equals ``SampleBlock(...).SerializeToString()`` of the standard runtime (proto3 omits
+    fields at their default value, so zeros are not written).
+    """
+    arr = np.ascontiguousarray(volts, dtype="<f8")
+    if arr.ndim != 2:
+        raise ValueError(f"volts must be 2-D (n_samples, n_channels), got shape {arr.shape}")
+    n_samples, n_channels = arr.shape
+    parts: list[bytes] = []
+    if sequence:
+        parts.append(b"\x08" + _varint(sequence))
+    if t0_ns:
+        parts.append(b"\x11" + struct.pack("<q", t0_ns))
+    if period_ns:
+        parts.append(b"\x19" + struct.pack("<q", period_ns))
+    if n_channels:
+        parts.append(b"\x20" + _varint(n_channels))
+    if n_samples:
+        parts.append(b"\x28" + _varint(n_samples))
+    if arr.size:
+        payload = arr.tobytes()
+        parts.append(b"\x32" + _varint(len(payload)) + payload)
+    return b"".join(parts)
+
+
+def decode_sample_block(data: bytes | memoryview) -> SampleBlock:
+    """Parse one serialized ``SampleBlock`` without the protobuf runtime.
+
+    Accepts any valid encoding (fields in any order, unknown fields skipped, ``volts`` packed
+    or not). Raises :class:`DamagedRecordingError` on bytes that are not a valid block.
+    """
+    buf = memoryview(data).cast("B") if not isinstance(data, bytes) else data
+    pos = 0
+    end = len(buf)
+    sequence = t0 = period = 0
+    n_channels = n_samples = 0
+    pieces: list[np.ndarray] = []
+    while pos < end:
+        key, pos = _read_varint(buf, pos)
+        field, wire = key >> 3, key & 7
+        if field == 0:
+            raise DamagedRecordingError("sample block has field number 0")
+        if wire == _WT_VARINT:
+            value, pos = _read_varint(buf, pos)
+            if field == 1:
+                sequence = value
+            elif field == 4:
+                n_channels = value & 0xFFFFFFFF
+            elif field == 5:
+                n_samples = value & 0xFFFFFFFF
+        elif wire == _WT_I64:
+            if pos + 8 > end:
+                raise DamagedRecordingError("sample block ends inside a 64-bit field")
+            if field == 2:
+                (t0,) = struct.unpack_from("<q", buf, pos)
+            elif field == 3:
+                (period,) = struct.unpack_from("<q", buf, pos)
+            elif field == 6:
+                pieces.append(np.frombuffer(buf, dtype="<f8", count=1, offset=pos))
+            pos += 8
+        elif wire == _WT_LEN:
+            length, pos = _read_varint(buf, pos)
+            if pos + length > end:
+                raise DamagedRecordingError(
+                    f"sample block field {field} claims {length} bytes, {end - pos} remain"
+                )
+            if field == 6:
+                if length % 8:
+                    raise DamagedRecordingError(f"packed volts length {length} is not a multiple of 8")
+                pieces.append(np.frombuffer(buf, dtype="<f8", count=length // 8, offset=pos))
+            pos += length
+        elif wire == _WT_I32:
+            pos += 4
+            if pos > end:
+                raise DamagedRecordingError("sample block ends inside a 32-bit field")
+        else:
+            raise DamagedRecordingError(f"sample block has invalid wire type {wire} (field {field})")
+    values = pieces[0] if len(pieces) == 1 else (np.concatenate(pieces) if pieces else np.empty(0))
+    if n_channels == 0 or values.size != n_channels * n_samples:
+        raise DamagedRecordingError(
+            f"sample block holds {values.size} values, header says {n_samples} x {n_channels}"
+        )
+    if period <= 0:
+        raise DamagedRecordingError(f"sample block period_ns {period} is not positive")
+    return SampleBlock(
+        sequence=sequence, t0_ns=t0, period_ns=period, volts=values.reshape(n_samples, n_channels)
+    )
+
+
+def encode_event(event: ProtocolEvent) -> bytes:
+    """Serialize a :class:`ProtocolEvent` with the standard runtime (events are rare)."""
+    _, cls = message_classes()
+    msg = cls(
+        t_ns=event.t_ns,
+        kind=event.kind,
+        series=event.series,
+        load_index=event.load_index,
+        repeat=event.repeat,
+        nominal_wrench=list(event.nominal_wrench),
+        status=event.status,
+        reason=event.reason,
+    )
+    return msg.SerializeToString(deterministic=True)
+
+
+def decode_event(data: bytes) -> ProtocolEvent:
+    """Parse a serialized ``ProtocolEvent``; :class:`DamagedRecordingError` on bad bytes."""
+    from google.protobuf.message import DecodeError
+
+    _, cls = message_classes()
+    msg = cls()
+    try:
+        msg.ParseFromString(bytes(data))
+        return ProtocolEvent(
+            t_ns=msg.t_ns,
+            kind=msg.kind,
+            series=msg.series,
+            load_index=msg.load_index,
+            repeat=msg.repeat,
+            nominal_wrench=tuple(msg.nominal_wrench),
+            status=msg.status,
+            reason=msg.reason,
+        )
+    except (DecodeError, ValueError) as error:
+        raise DamagedRecordingError(f"protocol event cannot be decoded: {error}") from None
+
+
+__all__ = [
+    "FORMAT_VERSION",
+    "SAMPLE_BLOCK_SCHEMA",
+    "PROTOCOL_EVENT_SCHEMA",
+    "TOPIC_ISL",
+    "TOPIC_LOADCELL",
+    "TOPIC_EVENTS",
+    "SAMPLE_TOPICS",
+    "METADATA_SESSION",
+    "METADATA_CALIBRATION",
+    "METADATA_SIMULATION_TRUTH",
+    "METADATA_JSON_KEY",
+    "CHANNEL_NAMES_KEY",
+    "CHANNEL_UNITS_KEY",
+    "CHANNEL_DEVICE_KEY",
+    "EVENT_KINDS",
+    "SERIES_NAMES",
+    "END_STATUSES",
+    "SampleBlock",
+    "ProtocolEvent",
+    "file_descriptor_set_bytes",
+    "message_classes",
+    "encode_sample_block",
+    "decode_sample_block",
+    "encode_event",
+    "decode_event",
+]

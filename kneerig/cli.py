@@ -1,0 +1,79 @@
+"""The ``kneerig`` console script: one subcommand per job.
+
+Each stage registers its own subcommands from its ``cli`` module (kept import-light: numpy,
+mcap and rerun are imported inside the handlers, so ``kneerig --help`` and start-up stay fast).
+
+Exit codes: 0 success; 2 bad input (any :class:`~kneerig.errors.BadInputError`, a bad option);
+1 an acquisition or internal failure reported as one line; 3 ``recover`` lost data;
+130 interrupted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from collections.abc import Callable, Sequence
+
+from kneerig import __version__
+from kneerig.errors import KneerigError
+
+PROG = "kneerig"
+
+
+class OneLineParser(argparse.ArgumentParser):
+    """An ArgumentParser whose errors are one line on stderr and exit code 2."""
+
+    def error(self, message: str) -> "NoReturn":  # type: ignore[name-defined]  # noqa: F821
+        self.exit(2, f"{self.prog}: error: {' '.join(message.split())}\n")
+
+
+Registrar = Callable[[argparse._SubParsersAction], None]
+
+
+def _registrars() -> list[Registrar]:
+    from acquisition import cli as acquisition_cli
+    from knee_model import cli as knee_model_cli
+    from reduction import cli as reduction_cli
+
+    return [acquisition_cli.register, reduction_cli.register, knee_model_cli.register]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = OneLineParser(
+        prog=PROG,
+        description="Cadaveric knee testing: simulate, inspect, identify stiffness, predict.",
+    )
+    parser.add_argument("--version", action="version", version=f"{PROG} {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=OneLineParser)
+    sub.required = True
+    for register in _registrars():
+        register(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    handler = getattr(args, "handler", None)
+    if handler is None:  # a group given without its subcommand
+        parser.parse_args([*(argv if argv is not None else sys.argv[1:]), "--help"])
+        return 2
+    try:
+        code = handler(args)
+    except KneerigError as error:
+        print(f"{PROG}: error: {error}", file=sys.stderr)
+        return error.exit_code
+    except KeyboardInterrupt:
+        print(f"{PROG}: interrupted", file=sys.stderr)
+        return 130
+    except BrokenPipeError:
+        # the reader of our stdout went away (e.g. `| head`): not an error worth a traceback
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        return 1
+    return int(code or 0)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

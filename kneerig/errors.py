@@ -1,0 +1,68 @@
+"""The one exception hierarchy of kneerig.
+
+Every error a user can cause (bad file, bad option, damaged recording, singular data) is a
+:class:`KneerigError`. The console script prints ``str(error)`` as one line on stderr and exits
+with :attr:`KneerigError.exit_code` (2 for bad input). Messages name the offending value.
+
+Stages may subclass these for their own failures; they never raise bare ``ValueError`` at a
+user's input.
+"""
+
+from __future__ import annotations
+
+
+class KneerigError(Exception):
+    """Base class of every error kneerig raises on purpose."""
+
+    exit_code: int = 2
+
+    def __init__(self, message: str) -> None:
+        # one line, always: a message is printed as-is on stderr
+        super().__init__(" ".join(str(message).split()))
+
+
+class BadInputError(KneerigError):
+    """An option, argument or input value is out of its domain."""
+
+
+class BadFileError(BadInputError):
+    """A file cannot be read, parsed, or lacks what it must contain."""
+
+
+class StiffnessError(BadInputError):
+    """A stiffness matrix is not 6x6, not finite, not symmetric or not positive definite."""
+
+
+class SingularDataError(BadInputError):
+    """Measured data do not determine the quantity asked for (e.g. a singular U)."""
+
+
+class RecordingError(BadFileError):
+    """A recording is not a kneerig MCAP file, or is missing a channel, record or event."""
+
+
+class DamagedRecordingError(RecordingError):
+    """A recording is damaged (truncated, bad CRC, garbage); ``recovered`` tells what survived."""
+
+
+class OutputExistsError(BadInputError):
+    """An output path exists and ``--force`` was not given."""
+
+
+class AcquisitionError(KneerigError):
+    """Acquisition had to stop (a lost sink, a failing disk write). Not the user's input."""
+
+    exit_code = 1
+
+
+__all__ = [
+    "KneerigError",
+    "BadInputError",
+    "BadFileError",
+    "StiffnessError",
+    "SingularDataError",
+    "RecordingError",
+    "DamagedRecordingError",
+    "OutputExistsError",
+    "AcquisitionError",
+]
