@@ -1,0 +1,566 @@
+"""The instrumented spatial linkage (ISL): a 6R serial linkage with one potentiometer per joint.
+
+Kinematics (standard Denavit-Hartenberg, as in ``recordings/README.md``)
+------------------------------------------------------------------------
+Link ``j`` (1..6, femur side to tibia side)::
+
+    A_j = Rz(theta_j + theta_offset_j) Tz(d_j) Tx(a_j) Rx(alpha_j)
+    T_femur_tibia = T_femur_base @ A_1 ... A_6 @ T_flange_tibia      (4x4, mm)
+
+Arrays (first axis = time / sample)
+-----------------------------------
+``theta``: joint variables, shape ``(n, 6)``, rad (the DH variable *before* the offset is added).
+``volts``: potentiometer voltages, shape ``(n, 6)``, V.
+``R``: rotation of the tibial frame in the femoral frame, shape ``(n, 3, 3)``.
+``p``: position of the tibial origin in the femoral frame, shape ``(n, 3)``, mm.
+``J``: geometric Jacobian at the tibial origin in femoral axes, shape ``(n, 6, 6)``:
+rows (v_x, v_y, v_z [mm/rad], w_x, w_y, w_z [rad/rad]), columns joints 1..6.
+
+Forward kinematics is written elementwise: each frame is carried as three column arrays of
+shape ``(3, n)`` and every joint costs a dozen vector operations; there is no per-sample Python
+loop and no stacked 4x4 product.
+
+Default ISL and resolution
+--------------------------
+:func:`default_isl` is a linkage with links of 100-250 mm whose posture at the equilibrium has
+a Jacobian condition number of about 2.9 (rotation rows scaled by 150 mm;
+:func:`condition_number`). The potentiometers are single-turn, 340 deg electrical travel on a
+10 V excitation (gain 10 V / 340 deg = 1.685 V/rad, 5 V at theta = 0, a small quadratic term of
+the wiper nonlinearity), read by a 12-bit ADC over 0-10 V (LSB 2.44 mV = 1.45 mrad = 0.083 deg)
+with 0.6 LSB rms noise. :func:`compute_resolution` gives the worst-case pose error when every
+joint is off by half an LSB: about 0.5 mm in translation (the paper's 0.5 mm) and 0.2 deg in
+rotation (rotation is finer than the paper's 0.5 deg: a linkage of 100-250 mm links turns a
+joint angle into a much larger lever-arm displacement, so the translation limit binds).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from kneerig.errors import BadInputError, SingularDataError
+
+N_JOINTS = 6
+ROTATION_SCALE_MM = 150.0
+"""Characteristic length (mm) that scales the Jacobian's rotation rows for its condition number."""
+
+
+# --------------------------------------------------------------------------------------------
+# records
+# --------------------------------------------------------------------------------------------
+def _check_rigid(T: Any, name: str) -> np.ndarray:
+    arr = np.array(T, dtype=float)
+    if arr.shape != (4, 4):
+        raise BadInputError(f"{name} must be 4x4, got shape {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise BadInputError(f"{name} has non-finite entries")
+    R = arr[:3, :3]
+    if not np.allclose(R @ R.T, np.eye(3), atol=1e-9) or np.linalg.det(R) < 0:
+        raise BadInputError(f"{name} rotation part is not a proper rotation")
+    if not np.allclose(arr[3], [0.0, 0.0, 0.0, 1.0]):
+        raise BadInputError(f"{name} last row must be [0, 0, 0, 1], got {arr[3].tolist()}")
+    arr.setflags(write=False)
+    return arr
+
+
+@dataclass(frozen=True, slots=True)
+class DHLink:
+    """One standard DH link: ``Rz(theta + theta_offset_rad) Tz(d_mm) Tx(a_mm) Rx(alpha_rad)``."""
+
+    a_mm: float
+    alpha_rad: float
+    d_mm: float
+    theta_offset_rad: float = 0.0
+
+    def __post_init__(self) -> None:
+        for key in ("a_mm", "alpha_rad", "d_mm", "theta_offset_rad"):
+            value = getattr(self, key)
+            if not isinstance(value, (int, float)) or not math.isfinite(value):
+                raise BadInputError(f"DH parameter {key} must be a finite number, got {value!r}")
+            object.__setattr__(self, key, float(value))
+
+    def to_calibration(self) -> dict[str, float]:
+        """The calibration-record layout (``recordings/README.md``)."""
+        return {
+            "a_mm": self.a_mm,
+            "alpha_rad": self.alpha_rad,
+            "d_mm": self.d_mm,
+            "theta_offset_rad": self.theta_offset_rad,
+        }
+
+
+@dataclass(frozen=True, eq=False)
+class ISLGeometry:
+    """The linkage: six DH links plus the base (femur side) and tool (tibia side) transforms.
+
+    Parameters
+    ----------
+    links
+        Six :class:`DHLink`, joint 1 (femur side) first.
+    T_femur_base
+        Pose of the DH base frame in the femoral frame, 4x4, mm.
+    T_flange_tibia
+        Pose of the tibial frame in the last DH frame (the flange), 4x4, mm.
+    """
+
+    links: tuple[DHLink, ...]
+    T_femur_base: np.ndarray
+    T_flange_tibia: np.ndarray
+    _consts: dict[str, np.ndarray] = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        links = tuple(self.links)
+        if len(links) != N_JOINTS or not all(isinstance(x, DHLink) for x in links):
+            raise BadInputError(f"an ISL needs {N_JOINTS} DH links, got {len(links)}")
+        object.__setattr__(self, "links", links)
+        object.__setattr__(self, "T_femur_base", _check_rigid(self.T_femur_base, "T_femur_base"))
+        object.__setattr__(
+            self, "T_flange_tibia", _check_rigid(self.T_flange_tibia, "T_flange_tibia")
+        )
+        consts = {
+            "a": np.array([x.a_mm for x in links]),
+            "d": np.array([x.d_mm for x in links]),
+            "ca": np.cos([x.alpha_rad for x in links]),
+            "sa": np.sin([x.alpha_rad for x in links]),
+            "off": np.array([x.theta_offset_rad for x in links]),
+        }
+        object.__setattr__(self, "_consts", consts)
+
+    @classmethod
+    def from_calibration(cls, isl: dict[str, Any]) -> "ISLGeometry":
+        """Build from the ``calibration["isl"]`` dict; :class:`BadInputError` if malformed."""
+        try:
+            links = tuple(DHLink(**{k: row[k] for k in ("a_mm", "alpha_rad", "d_mm", "theta_offset_rad")})
+                          for row in isl["dh"])
+            return cls(links=links, T_femur_base=isl["T_femur_base"],
+                       T_flange_tibia=isl["T_flange_tibia"])
+        except (KeyError, TypeError) as error:
+            raise BadInputError(f"ISL calibration is malformed: missing or bad {error}") from None
+
+    def to_calibration(self) -> dict[str, Any]:
+        """The geometry part of ``calibration["isl"]`` (``dh``, ``T_femur_base``, ``T_flange_tibia``)."""
+        return {
+            "dh": [x.to_calibration() for x in self.links],
+            "T_femur_base": self.T_femur_base.tolist(),
+            "T_flange_tibia": self.T_flange_tibia.tolist(),
+        }
+
+
+@dataclass(frozen=True, eq=False)
+class Potentiometers:
+    """The six joint potentiometers: ``V = offset_V + gain_V_per_rad*theta + quadratic_V_per_rad2*theta**2``.
+
+    Arrays have shape ``(6,)``. ``theta_range_rad`` is the electrical travel (symmetric about 0);
+    the model must be monotonic over it (checked), so the inverse is unique.
+    """
+
+    offset_V: np.ndarray
+    gain_V_per_rad: np.ndarray
+    quadratic_V_per_rad2: np.ndarray
+    theta_range_rad: float = math.radians(170.0)
+
+    def __post_init__(self) -> None:
+        for key in ("offset_V", "gain_V_per_rad", "quadratic_V_per_rad2"):
+            arr = np.array(getattr(self, key), dtype=float).reshape(-1)
+            if arr.shape != (N_JOINTS,) or not np.all(np.isfinite(arr)):
+                raise BadInputError(f"potentiometer {key} must be {N_JOINTS} finite numbers")
+            arr.setflags(write=False)
+            object.__setattr__(self, key, arr)
+        g, c = self.gain_V_per_rad, self.quadratic_V_per_rad2
+        if np.any(g <= 0):
+            raise BadInputError(f"potentiometer gains must be positive, got {g.tolist()}")
+        # dV/dtheta = g + 2 c theta > 0 over |theta| <= range
+        if np.any(g - 2 * np.abs(c) * self.theta_range_rad <= 0):
+            raise BadInputError("potentiometer quadratic term makes V(theta) non-monotonic")
+
+    @classmethod
+    def from_calibration(cls, rows: list[dict[str, float]]) -> "Potentiometers":
+        """Build from ``calibration["isl"]["potentiometers"]`` (a list of six dicts)."""
+        try:
+            return cls(
+                offset_V=[r["offset_V"] for r in rows],
+                gain_V_per_rad=[r["gain_V_per_rad"] for r in rows],
+                quadratic_V_per_rad2=[r["quadratic_V_per_rad2"] for r in rows],
+            )
+        except (KeyError, TypeError) as error:
+            raise BadInputError(f"potentiometer calibration is malformed: {error}") from None
+
+    def to_calibration(self) -> list[dict[str, float]]:
+        """``calibration["isl"]["potentiometers"]``."""
+        return [
+            {"offset_V": float(o), "gain_V_per_rad": float(g), "quadratic_V_per_rad2": float(c)}
+            for o, g, c in zip(self.offset_V, self.gain_V_per_rad, self.quadratic_V_per_rad2)
+        ]
+
+    def volts_from_theta(self, theta: np.ndarray) -> np.ndarray:
+        """Ideal voltages, ``theta`` shape ``(n, 6)`` rad -> ``(n, 6)`` V."""
+        theta = np.asarray(theta, dtype=float)
+        return self.offset_V + theta * (self.gain_V_per_rad + self.quadratic_V_per_rad2 * theta)
+
+    def theta_from_volts(self, volts: np.ndarray) -> np.ndarray:
+        """Exact inverse of :meth:`volts_from_theta` (the monotonic root), ``(n, 6)`` V -> rad.
+
+        Uses the cancellation-free root ``theta = 2 dV / (g + sqrt(g**2 + 4 c dV))`` (valid for
+        ``c = 0`` too). Voltages outside the model's range give NaN.
+        """
+        dv = np.asarray(volts, dtype=float) - self.offset_V
+        g, c = self.gain_V_per_rad, self.quadratic_V_per_rad2
+        disc = g * g + 4.0 * c * dv
+        with np.errstate(invalid="ignore"):
+            return 2.0 * dv / (g + np.sqrt(disc))
+
+
+@dataclass(frozen=True, eq=False)
+class ISLCalibration:
+    """Everything that turns potentiometer voltages into the tibial pose (``calibration["isl"]``)."""
+
+    geometry: ISLGeometry
+    potentiometers: Potentiometers
+    channel_names: tuple[str, ...] = tuple(f"pot_{j + 1}" for j in range(N_JOINTS))
+
+    def __post_init__(self) -> None:
+        names = tuple(str(x) for x in self.channel_names)
+        if len(names) != N_JOINTS:
+            raise BadInputError(f"ISL needs {N_JOINTS} channel names, got {len(names)}")
+        object.__setattr__(self, "channel_names", names)
+
+    @classmethod
+    def from_calibration(cls, isl: dict[str, Any]) -> "ISLCalibration":
+        """Build from ``calibration["isl"]`` of a recording (``recordings/README.md``)."""
+        if not isinstance(isl, dict):
+            raise BadInputError("calibration 'isl' must be a JSON object")
+        if "potentiometers" not in isl:
+            raise BadInputError("ISL calibration is malformed: missing 'potentiometers'")
+        return cls(
+            geometry=ISLGeometry.from_calibration(isl),
+            potentiometers=Potentiometers.from_calibration(isl["potentiometers"]),
+            channel_names=tuple(isl.get("channel_names", cls.channel_names)),
+        )
+
+    def to_calibration(self) -> dict[str, Any]:
+        """``calibration["isl"]`` as written into a recording."""
+        return {
+            "channel_names": list(self.channel_names),
+            **self.geometry.to_calibration(),
+            "potentiometers": self.potentiometers.to_calibration(),
+        }
+
+    def pose_from_volts(self, volts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Potentiometer voltages ``(n, 6)`` -> ``(R (n, 3, 3), p (n, 3) mm)`` of the tibia in the femur."""
+        return forward_kinematics(self.geometry, self.potentiometers.theta_from_volts(volts))
+
+
+@dataclass(frozen=True, slots=True)
+class ADC:
+    """An ADC channel model: ``bits`` over ``[v_min, v_max]`` V, Gaussian input noise ``noise_V`` rms."""
+
+    bits: int
+    v_min: float
+    v_max: float
+    noise_V: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not 1 <= int(self.bits) <= 32:
+            raise BadInputError(f"ADC bits must be 1..32, got {self.bits}")
+        if not (math.isfinite(self.v_min) and math.isfinite(self.v_max) and self.v_max > self.v_min):
+            raise BadInputError(f"ADC range must satisfy v_min < v_max, got [{self.v_min}, {self.v_max}]")
+        if not (math.isfinite(self.noise_V) and self.noise_V >= 0):
+            raise BadInputError(f"ADC noise must be >= 0, got {self.noise_V}")
+
+    @property
+    def lsb_V(self) -> float:
+        """One code step, V."""
+        return (self.v_max - self.v_min) / (2 ** int(self.bits) - 1)
+
+    def sample(self, volts: np.ndarray, rng: np.random.Generator | None) -> np.ndarray:
+        """Add noise (if ``rng``), quantize to codes and return the voltages the codes stand for."""
+        v = np.asarray(volts, dtype=float)
+        if rng is not None and self.noise_V > 0:
+            v = v + rng.normal(0.0, self.noise_V, size=v.shape)
+        codes = np.clip(np.rint((v - self.v_min) / self.lsb_V), 0, 2 ** int(self.bits) - 1)
+        return self.v_min + codes * self.lsb_V
+
+    def to_dict(self) -> dict[str, float]:
+        return {"bits": int(self.bits), "v_min": self.v_min, "v_max": self.v_max,
+                "noise_V": self.noise_V, "lsb_V": self.lsb_V}
+
+
+# --------------------------------------------------------------------------------------------
+# kinematics
+# --------------------------------------------------------------------------------------------
+def _chain(geometry: ISLGeometry, theta: np.ndarray, want_jacobian: bool):
+    """Elementwise FK; returns frame columns and (optionally) joint axes/origins, all (3, n)."""
+    theta = np.asarray(theta, dtype=float)
+    if theta.ndim != 2 or theta.shape[1] != N_JOINTS:
+        raise BadInputError(f"theta must have shape (n, {N_JOINTS}), got {theta.shape}")
+    n = theta.shape[0]
+    k = geometry._consts
+    ang = (theta + k["off"]).T  # (6, n)
+    cth, sth = np.cos(ang), np.sin(ang)
+    B = geometry.T_femur_base
+    # frame columns X, Y, Z and origin P, each (3, n) (broadcast from the constant base frame)
+    X = np.broadcast_to(B[:3, 0:1], (3, n))
+    Y = np.broadcast_to(B[:3, 1:2], (3, n))
+    Z = np.broadcast_to(B[:3, 2:3], (3, n))
+    P = np.broadcast_to(B[:3, 3:4], (3, n))
+    axes, origins = [], []
+    for j in range(N_JOINTS):
+        if want_jacobian:
+            axes.append(Z)
+            origins.append(P)
+        c, s = cth[j], sth[j]
+        Xn = X * c + Y * s  # Rz
+        Yn = Y * c - X * s
+        P = P + Xn * k["a"][j] + Z * k["d"][j]  # Tz(d) Tx(a)
+        ca, sa = k["ca"][j], k["sa"][j]
+        Yr = Yn * ca + Z * sa  # Rx(alpha)
+        Z = Z * ca - Yn * sa
+        X, Y = Xn, Yr
+    F = geometry.T_flange_tibia
+    Xt = X * F[0, 0] + Y * F[1, 0] + Z * F[2, 0]
+    Yt = X * F[0, 1] + Y * F[1, 1] + Z * F[2, 1]
+    Zt = X * F[0, 2] + Y * F[1, 2] + Z * F[2, 2]
+    Pt = P + X * F[0, 3] + Y * F[1, 3] + Z * F[2, 3]
+    return Xt, Yt, Zt, Pt, axes, origins
+
+
+def forward_kinematics(geometry: ISLGeometry, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Tibial pose in the femoral frame for joint variables ``theta`` ``(n, 6)`` rad.
+
+    Returns
+    -------
+    R : ndarray, shape (n, 3, 3)
+    p : ndarray, shape (n, 3), mm
+    """
+    X, Y, Z, P, _, _ = _chain(geometry, theta, want_jacobian=False)
+    R = np.stack([X.T, Y.T, Z.T], axis=2)
+    return R, np.ascontiguousarray(P.T)
+
+
+def pose_matrix(R: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """Assemble ``(n, 4, 4)`` transforms from ``R (n, 3, 3)`` and ``p (n, 3)``."""
+    n = R.shape[0]
+    T = np.zeros((n, 4, 4))
+    T[:, :3, :3] = R
+    T[:, :3, 3] = p
+    T[:, 3, 3] = 1.0
+    return T
+
+
+def jacobian(geometry: ISLGeometry, theta: np.ndarray) -> np.ndarray:
+    """Geometric Jacobian at the tibial origin in femoral axes, ``(n, 6, 6)`` (see module doc)."""
+    X, Y, Z, P, axes, origins = _chain(geometry, theta, want_jacobian=True)
+    return _assemble_jacobian(P, axes, origins)
+
+
+def _assemble_jacobian(P: np.ndarray, axes: list, origins: list) -> np.ndarray:
+    n = P.shape[1]
+    J = np.empty((n, 6, N_JOINTS))
+    for j, (z, o) in enumerate(zip(axes, origins)):
+        r = P - o
+        J[:, 0, j] = z[1] * r[2] - z[2] * r[1]
+        J[:, 1, j] = z[2] * r[0] - z[0] * r[2]
+        J[:, 2, j] = z[0] * r[1] - z[1] * r[0]
+        J[:, 3, j] = z[0]
+        J[:, 4, j] = z[1]
+        J[:, 5, j] = z[2]
+    return J
+
+
+def _pose_error(R_t: np.ndarray, p_t: np.ndarray, X, Y, Z, P) -> np.ndarray:
+    """Twist error ``(n, 6)``: position error and vee(skew(R_t R^T)) (femoral axes)."""
+    e = np.empty((p_t.shape[0], 6))
+    e[:, :3] = p_t - P.T
+    # M = R_t R^T = sum_k R_t[:, :, k] outer R[:, :, k]; columns of R are X, Y, Z
+    cols = (X, Y, Z)
+    def m(i: int, j: int) -> np.ndarray:
+        return R_t[:, i, 0] * cols[0][j] + R_t[:, i, 1] * cols[1][j] + R_t[:, i, 2] * cols[2][j]
+    # for small errors vee(skew) ~ rotation vector; exact at the fixed point
+    e[:, 3] = 0.5 * (m(2, 1) - m(1, 2))
+    e[:, 4] = 0.5 * (m(0, 2) - m(2, 0))
+    e[:, 5] = 0.5 * (m(1, 0) - m(0, 1))
+    return e
+
+
+def inverse_kinematics(
+    geometry: ISLGeometry,
+    R: np.ndarray,
+    p: np.ndarray,
+    *,
+    theta_guess: np.ndarray,
+    tol_mm: float = 1e-11,
+    tol_rad: float = 1e-13,
+    max_iter: int = 30,
+) -> np.ndarray:
+    """Joint variables for tibial poses ``R (n, 3, 3)``, ``p (n, 3)``: Newton on all samples at once.
+
+    Each iteration evaluates FK and the elementwise Jacobian of the samples not yet converged and
+    solves their 6x6 systems in one batched call. ``theta_guess`` is ``(6,)`` or ``(n, 6)``
+    (e.g. the equilibrium posture); the posture branch is the one reached from it.
+
+    Raises
+    ------
+    SingularDataError
+        If some sample did not converge (a pose out of reach or a singular posture).
+    """
+    R = np.asarray(R, dtype=float)
+    p = np.asarray(p, dtype=float)
+    n = p.shape[0]
+    theta = np.array(np.broadcast_to(np.asarray(theta_guess, dtype=float), (n, N_JOINTS)))
+    active = np.arange(n)
+    for _ in range(max_iter + 1):
+        if active.size == 0:
+            return theta
+        X, Y, Z, P, axes, origins = _chain(geometry, theta[active], want_jacobian=True)
+        err = _pose_error(R[active], p[active], X, Y, Z, P)
+        done = (np.abs(err[:, :3]).max(axis=1) < tol_mm) & (np.abs(err[:, 3:]).max(axis=1) < tol_rad)
+        keep = ~done
+        if not keep.any():
+            return theta
+        J = _assemble_jacobian(P, axes, origins)[keep]
+        try:
+            step = np.linalg.solve(J, err[keep][:, :, None])[:, :, 0]
+        except np.linalg.LinAlgError:
+            raise SingularDataError("ISL inverse kinematics hit a singular posture") from None
+        active = active[keep]
+        theta[active] += step
+    raise SingularDataError(
+        f"ISL inverse kinematics did not converge for {active.size} of {n} poses "
+        f"(out of reach or near a singular posture)"
+    )
+
+
+def inverse_kinematics_smooth(
+    geometry: ISLGeometry,
+    R: np.ndarray,
+    p: np.ndarray,
+    *,
+    theta_guess: np.ndarray,
+    stride: int = 64,
+) -> np.ndarray:
+    """:func:`inverse_kinematics` for a time series of poses that is smooth almost everywhere.
+
+    Solves every ``stride``-th sample (and the last) from ``theta_guess``, interpolates those
+    solutions linearly as the starting guess of every sample, then runs Newton on all samples
+    (those next to a jump simply take more iterations). Same result and tolerance as
+    :func:`inverse_kinematics`, about twice as fast on a simulator's trajectories.
+    """
+    n = p.shape[0]
+    if n <= 2 * stride:
+        return inverse_kinematics(geometry, R, p, theta_guess=theta_guess)
+    idx = np.unique(np.r_[np.arange(0, n, stride), n - 1])
+    coarse = inverse_kinematics(geometry, R[idx], p[idx], theta_guess=theta_guess)
+    t = np.arange(n)
+    guess = np.empty((n, N_JOINTS))
+    for j in range(N_JOINTS):
+        guess[:, j] = np.interp(t, idx, coarse[:, j])
+    return inverse_kinematics(geometry, R, p, theta_guess=guess)
+
+
+def condition_number(geometry: ISLGeometry, theta: np.ndarray, *,
+                     length_mm: float = ROTATION_SCALE_MM) -> float:
+    """Condition number of the Jacobian at ``theta`` ``(6,)`` with rotation rows scaled by ``length_mm``."""
+    J = jacobian(geometry, np.asarray(theta, dtype=float).reshape(1, N_JOINTS))[0].copy()
+    J[3:] *= length_mm
+    return float(np.linalg.cond(J))
+
+
+def compute_resolution(geometry: ISLGeometry, potentiometers: Potentiometers, adc: ADC,
+                       theta: np.ndarray) -> dict[str, float]:
+    """Worst-case pose error at ``theta`` ``(6,)`` when every joint reading is off by half an LSB.
+
+    Returns ``translation_mm`` (largest over x, y, z of ``sum_j |J_ij| dtheta_j``),
+    ``rotation_deg`` (same over the rotation rows) and ``joint_lsb_deg`` (the finest joint step).
+    """
+    theta = np.asarray(theta, dtype=float).reshape(1, N_JOINTS)
+    J = jacobian(geometry, theta)[0]
+    slope = potentiometers.gain_V_per_rad + 2 * potentiometers.quadratic_V_per_rad2 * theta[0]
+    half_lsb_rad = 0.5 * adc.lsb_V / slope
+    err = np.abs(J) @ half_lsb_rad
+    return {
+        "translation_mm": float(err[:3].max()),
+        "rotation_deg": float(np.degrees(err[3:].max())),
+        "joint_lsb_deg": float(np.degrees(2 * half_lsb_rad.min())),
+    }
+
+
+# --------------------------------------------------------------------------------------------
+# defaults
+# --------------------------------------------------------------------------------------------
+# Chosen by a small search over link lengths 100-250 mm and postures for a well-conditioned
+# Jacobian at the equilibrium (scaled condition number ~2.9): (a_mm, alpha_deg, d_mm).
+_DEFAULT_DH = ((100.0, -90.0, 0.0), (200.0, -90.0, 0.0), (180.0, 90.0, 150.0),
+               (100.0, 90.0, 0.0), (200.0, -90.0, 0.0), (250.0, 0.0, 0.0))
+DEFAULT_THETA_EQ_DEG = (20.0, -50.0, 20.0, -100.0, -60.0, -110.0)
+"""Joint variables (deg) of the default ISL when the tibial frame coincides with the femoral frame."""
+_DEFAULT_FLANGE_TIBIA_MM = (0.0, 0.0, 60.0)
+
+POT_TRAVEL_RAD = math.radians(340.0)
+POT_EXCITATION_V = 10.0
+
+
+def default_isl() -> ISLGeometry:
+    """The default ISL: posture :data:`DEFAULT_THETA_EQ_DEG` puts the tibial frame on the femoral frame."""
+    links = tuple(DHLink(a_mm=a, alpha_rad=math.radians(al), d_mm=d) for a, al, d in _DEFAULT_DH)
+    T_ft = np.eye(4)
+    T_ft[:3, 3] = _DEFAULT_FLANGE_TIBIA_MM
+    probe = ISLGeometry(links=links, T_femur_base=np.eye(4), T_flange_tibia=T_ft)
+    R, p = forward_kinematics(probe, np.radians([DEFAULT_THETA_EQ_DEG]))
+    T_base_tibia = pose_matrix(R, p)[0]
+    # T_femur_base @ T_base_tibia = I  ->  T_femur_base = inv(T_base_tibia)
+    Rb = T_base_tibia[:3, :3].T
+    T_fb = np.eye(4)
+    T_fb[:3, :3] = Rb
+    T_fb[:3, 3] = -Rb @ T_base_tibia[:3, 3]
+    return ISLGeometry(links=links, T_femur_base=T_fb, T_flange_tibia=T_ft)
+
+
+def default_potentiometers(*, ideal: bool = False) -> Potentiometers:
+    """Six identical-model pots: 5 V at 0, 10 V / 340 deg, a small quadratic term (0 if ``ideal``).
+
+    Per-joint offsets and gains differ slightly (as a bench calibration of real pots would find).
+    """
+    gain = POT_EXCITATION_V / POT_TRAVEL_RAD
+    offsets = 5.0 + np.array([0.012, -0.020, 0.007, 0.015, -0.009, 0.004])
+    gains = gain * (1.0 + np.array([0.004, -0.006, 0.002, 0.005, -0.003, 0.001]))
+    quad = np.zeros(6) if ideal else np.array([0.004, -0.003, 0.002, -0.005, 0.003, 0.001])
+    return Potentiometers(offset_V=offsets, gain_V_per_rad=gains, quadratic_V_per_rad2=quad)
+
+
+def default_pot_adc(*, ideal: bool = False) -> ADC:
+    """12-bit ADC over 0-10 V with 0.6 LSB rms noise; ``ideal``: 32-bit-free (no quantization) marker.
+
+    For ``ideal`` the returned ADC has zero noise; callers skip quantization entirely.
+    """
+    lsb = 10.0 / (2**12 - 1)
+    return ADC(bits=12, v_min=0.0, v_max=10.0, noise_V=0.0 if ideal else 0.6 * lsb)
+
+
+def default_calibration(*, ideal: bool = False) -> ISLCalibration:
+    """The default ISL with its potentiometers."""
+    return ISLCalibration(geometry=default_isl(), potentiometers=default_potentiometers(ideal=ideal))
+
+
+__all__ = [
+    "N_JOINTS",
+    "DHLink",
+    "ISLGeometry",
+    "Potentiometers",
+    "ISLCalibration",
+    "ADC",
+    "forward_kinematics",
+    "pose_matrix",
+    "jacobian",
+    "inverse_kinematics",
+    "inverse_kinematics_smooth",
+    "condition_number",
+    "compute_resolution",
+    "default_isl",
+    "default_potentiometers",
+    "default_pot_adc",
+    "default_calibration",
+    "DEFAULT_THETA_EQ_DEG",
+]
