@@ -1,0 +1,184 @@
+"""Calibration: potentiometer volts -> ISL pose, load-cell volts -> wrench, -> q and f per series.
+
+Follows ``recordings/README.md`` ("calibration" record and "Frames, q and f").
+
+Arrays and frames
+-----------------
+``v_isl``: potentiometer volts, shape ``(n_time, 6)`` [time, joint 1..6 femur side to tibia side].
+``v_lc``: load-cell bridge volts, shape ``(n_time, 6)`` [time, bridge 1..6].
+``theta``: DH joint variables (rad), shape ``(n_time, 6)`` [time, joint].
+``T``: poses, shape ``(n_time, 4, 4)``; ``T_femur_tibia`` is the tibial frame in the femoral frame.
+``q``: ``(n_time, 6)`` = (ux, uy, uz [mm], thx, thy, thz [rad]) with
+``T_eq^-1 T_femur_tibia = [[R, u], [0, 1]]``, theta = rotvec(R), in equilibrium-frame axes.
+``f``: ``(n_time, 6)`` = (fx, fy, fz [N], mx, my, mz [N mm]), the load-cell wrench moved to the
+current tibial origin, in equilibrium-frame axes.
+
+The ISL part (potentiometer inverse, elementwise forward kinematics) is
+:class:`acquisition.isl.ISLCalibration`; this module adds the load cell and the q/f definitions.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from acquisition.rigid import invert, move_wrench, q_from_pose
+from acquisition.isl import ISLCalibration
+from kneerig.errors import BadFileError, BadInputError
+
+CALIBRATION_FORMAT = "kneerig.calibration.v1"
+
+
+def _matrix(d: dict[str, Any], key: str, shape: tuple[int, ...], where: str) -> np.ndarray:
+    if key not in d:
+        raise BadFileError(f"calibration {where} lacks {key!r}")
+    try:
+        arr = np.asarray(d[key], dtype=float)
+    except (TypeError, ValueError):
+        raise BadFileError(f"calibration {where}.{key} is not numeric") from None
+    if arr.shape != shape:
+        raise BadFileError(f"calibration {where}.{key} must have shape {shape}, got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise BadFileError(f"calibration {where}.{key} has non-finite values")
+    return arr
+
+
+@dataclass(frozen=True, slots=True)
+class LoadCellCalibration:
+    """Six-axis load cell: ``w_lc = matrix_wrench_per_V @ (V - zero_V)``; pose in the tibia."""
+
+    matrix_wrench_per_V: np.ndarray
+    zero_V: np.ndarray
+    T_tibia_loadcell: np.ndarray
+
+    def __post_init__(self) -> None:
+        if np.shape(self.matrix_wrench_per_V) != (6, 6):
+            raise BadFileError("load-cell calibration matrix_wrench_per_V must be 6x6")
+        if np.shape(self.zero_V) != (6,):
+            raise BadFileError("load-cell calibration zero_V must have 6 values")
+        if np.shape(self.T_tibia_loadcell) != (4, 4):
+            raise BadFileError("load-cell calibration T_tibia_loadcell must be 4x4")
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "LoadCellCalibration":
+        """Build from the ``calibration["load_cell"]`` dictionary of a recording."""
+        if not isinstance(d, dict):
+            raise BadFileError("calibration 'load_cell' is not an object")
+        return cls(
+            matrix_wrench_per_V=_matrix(d, "matrix_wrench_per_V", (6, 6), "load_cell"),
+            zero_V=_matrix(d, "zero_V", (6,), "load_cell"),
+            T_tibia_loadcell=_matrix(d, "T_tibia_loadcell", (4, 4), "load_cell"),
+        )
+
+
+@dataclass(frozen=True, slots=True)
+class Calibration:
+    """Everything needed to turn volts into q and f."""
+
+    isl: ISLCalibration
+    load_cell: LoadCellCalibration
+
+    @classmethod
+    def from_dict(cls, d: Any, *, source: str = "recording") -> "Calibration":
+        """Build from a ``calibration`` document (the recording's record or a ``--calibration`` file)."""
+        if not isinstance(d, dict):
+            raise BadFileError(f"calibration from {source} is not a JSON object")
+        fmt = d.get("format")
+        if fmt is not None and fmt != CALIBRATION_FORMAT:
+            raise BadFileError(f"calibration from {source} has format {fmt!r}, expected {CALIBRATION_FORMAT!r}")
+        for key in ("isl", "load_cell"):
+            if key not in d:
+                raise BadFileError(f"calibration from {source} lacks {key!r}")
+        try:
+            isl = ISLCalibration.from_calibration(d["isl"])
+        except BadInputError as error:
+            raise BadFileError(f"calibration from {source}: {error}") from None
+        return cls(isl=isl, load_cell=LoadCellCalibration.from_dict(d["load_cell"]))
+
+
+def load_calibration_file(path: str | Path) -> Calibration:
+    """Read a calibration JSON file (same layout as the recording's ``calibration`` record)."""
+    p = Path(path)
+    try:
+        doc = json.loads(p.read_text())
+    except FileNotFoundError:
+        raise BadFileError(f"calibration file {str(p)!r} does not exist") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
+        raise BadFileError(f"calibration file {str(p)!r} is not readable JSON: {error}") from None
+    return Calibration.from_dict(doc, source=str(p))
+
+
+# --------------------------------------------------------------------------------------------
+# kinematics (acquisition.isl: exact potentiometer inverse and elementwise forward kinematics)
+# --------------------------------------------------------------------------------------------
+def compute_femur_tibia(v_isl: np.ndarray, isl: ISLCalibration) -> np.ndarray:
+    """Potentiometer volts ``(n_time, 6)`` -> ``T_femur_tibia`` ``(n_time, 4, 4)`` (mm)."""
+    v = np.asarray(v_isl, dtype=float)
+    if v.ndim != 2 or v.shape[1] != 6:
+        raise BadInputError(f"potentiometer volts must be (n_time, 6), got shape {v.shape}")
+    R, p = isl.pose_from_volts(v)
+    T = np.zeros((R.shape[0], 4, 4))
+    T[:, :3, :3] = R
+    T[:, :3, 3] = p
+    T[:, 3, 3] = 1.0
+    return T
+
+
+def compute_loadcell_wrench(v_lc: np.ndarray, lc: LoadCellCalibration) -> np.ndarray:
+    """Bridge volts ``(n_time, 6)`` -> wrench about the tibial origin in tibial axes ``(n_time, 6)``."""
+    w_lc = (np.asarray(v_lc, dtype=float) - lc.zero_V) @ lc.matrix_wrench_per_V.T
+    return move_wrench(w_lc, lc.T_tibia_loadcell)
+
+
+def compute_q_f(
+    v_isl: np.ndarray, v_lc: np.ndarray, calibration: Calibration, T_eq: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Volts -> (q, f) relative to the equilibrium pose ``T_eq`` (4, 4), per recordings/README.md.
+
+    Parameters
+    ----------
+    v_isl, v_lc : numpy.ndarray, shape (n_time, 6)
+    calibration : Calibration
+    T_eq : numpy.ndarray, shape (4, 4)
+        The series' equilibrium tibial pose in the femoral frame.
+
+    Returns
+    -------
+    q, f : numpy.ndarray, shape (n_time, 6)
+    """
+    T = compute_femur_tibia(v_isl, calibration.isl)
+    T_rel = invert(T_eq) @ T
+    q = q_from_pose(T_rel)
+    w_t = compute_loadcell_wrench(v_lc, calibration.load_cell)
+    R = T_rel[:, :3, :3]
+    f = np.concatenate(
+        [np.einsum("nij,nj->ni", R, w_t[:, :3]), np.einsum("nij,nj->ni", R, w_t[:, 3:])], axis=1
+    )
+    return q, f
+
+
+def compute_mean_pose(v_isl: np.ndarray, isl: ISLCalibration) -> np.ndarray:
+    """Mean pose ``(4, 4)`` of samples ``(n_time, 6)``: mean translation, chordal-mean rotation."""
+    from scipy.spatial.transform import Rotation
+
+    T = compute_femur_tibia(v_isl, isl)
+    out = np.eye(4)
+    out[:3, :3] = Rotation.from_matrix(T[:, :3, :3]).mean().as_matrix()
+    out[:3, 3] = T[:, :3, 3].mean(axis=0)
+    return out
+
+
+__all__ = [
+    "CALIBRATION_FORMAT",
+    "LoadCellCalibration",
+    "Calibration",
+    "load_calibration_file",
+    "compute_femur_tibia",
+    "compute_loadcell_wrench",
+    "compute_q_f",
+    "compute_mean_pose",
+]

@@ -1,0 +1,538 @@
+"""Array-level stiffness identification: the paper's method (Loch et al. 1992) and least squares.
+
+Arrays and frames
+-----------------
+``U``: displacement matrix, shape ``(6, 6)`` [dof, load]; column ``j`` is the response q to load
+``j`` (rows ux, uy, uz in mm; thx, thy, thz in rad), in the axes of the series' equilibrium frame.
+``F``: the applied loads, either the diagonal ``(6,)`` (fx, fy, fz [N], mx, my, mz [N mm]) or a
+full ``(6, 6)`` [wrench component, load] matrix of measured wrench columns.
+``K``: stiffness ``(6, 6)`` mapping q to f, blocks ``[[N/mm, N/rad], [N mm/mm, N mm/rad]]``.
+``dq``, ``df``: increments, shape ``(n_obs, 6)`` [observation, dof] for the least-squares fit.
+
+Degrees appear only in :func:`to_report_units` / thresholds given in degrees (labelled ``_deg``).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from kneerig.conventions import DEG_PER_RAD, DOF_NAMES
+from kneerig.errors import BadInputError, SingularDataError
+
+ROTATION_ROWS = slice(3, 6)
+_ROW_SCALE_TO_REPORT = np.array([1.0, 1.0, 1.0, DEG_PER_RAD, DEG_PER_RAD, DEG_PER_RAD])
+
+
+# --------------------------------------------------------------------------------------------
+# unit helpers
+# --------------------------------------------------------------------------------------------
+def to_report_units(U: np.ndarray) -> np.ndarray:
+    """Convert the rows of ``U`` (shape ``(6, ...)``) from mm/rad to mm/deg."""
+    U = np.asarray(U, dtype=float)
+    return U * _ROW_SCALE_TO_REPORT.reshape((6,) + (1,) * (U.ndim - 1))
+
+
+def from_report_units(U_mm_deg: np.ndarray) -> np.ndarray:
+    """Convert the rows of ``U`` (shape ``(6, ...)``) from mm/deg to mm/rad."""
+    U = np.asarray(U_mm_deg, dtype=float)
+    return U / _ROW_SCALE_TO_REPORT.reshape((6,) + (1,) * (U.ndim - 1))
+
+
+def _check_square6(name: str, A: np.ndarray) -> np.ndarray:
+    A = np.asarray(A, dtype=float)
+    if A.shape != (6, 6):
+        raise BadInputError(f"{name} must be 6x6, got shape {A.shape}")
+    if not np.all(np.isfinite(A)):
+        raise BadInputError(f"{name} has non-finite entries")
+    return A
+
+
+def _as_load_matrix(F: np.ndarray) -> np.ndarray:
+    F = np.asarray(F, dtype=float)
+    if F.shape == (6,):
+        F = np.diag(F)
+    return _check_square6("F", F)
+
+
+# --------------------------------------------------------------------------------------------
+# element stiffness matrices (Appendix, eqs A4-A10)
+# --------------------------------------------------------------------------------------------
+def compute_acl_stiffness(
+    *, stiffness_N_per_mm: float, femur_attachment_mm: np.ndarray, tibia_attachment_mm: np.ndarray
+) -> np.ndarray:
+    """K_ACL = k g g^T with g = (e, t x e), e the unit vector from femoral to tibial attachment.
+
+    Parameters
+    ----------
+    stiffness_N_per_mm : float
+        Spring stiffness k (N/mm), >= 0.
+    femur_attachment_mm, tibia_attachment_mm : array_like, shape (3,)
+        Attachment points (mm) in the femoral / tibial frame at equilibrium.
+
+    Returns
+    -------
+    numpy.ndarray, shape (6, 6)
+        Stiffness in N, mm, rad.
+    """
+    a = np.asarray(femur_attachment_mm, dtype=float).reshape(3)
+    t = np.asarray(tibia_attachment_mm, dtype=float).reshape(3)
+    if stiffness_N_per_mm < 0 or not math.isfinite(stiffness_N_per_mm):
+        raise BadInputError(f"ACL stiffness must be finite and >= 0, got {stiffness_N_per_mm}")
+    d = t - a
+    length = float(np.linalg.norm(d))
+    if length == 0.0:
+        raise BadInputError("ACL femoral and tibial attachments coincide")
+    e = d / length
+    g = np.concatenate([e, np.cross(t, e)])
+    return stiffness_N_per_mm * np.outer(g, g)
+
+
+def compute_layer_stiffness(
+    *, stiffness_N_per_mm: float, contact_points_tibia_mm: np.ndarray
+) -> np.ndarray:
+    """K_layer = sum over contact points p of k_c g g^T with g = (n, p x n), n = +z (eq A10).
+
+    Parameters
+    ----------
+    stiffness_N_per_mm : float
+        Cartilage spring stiffness per contact point (N/mm), >= 0.
+    contact_points_tibia_mm : array_like, shape (n_points, 3)
+        Contact points (mm) in the tibial frame.
+
+    Returns
+    -------
+    numpy.ndarray, shape (6, 6)
+    """
+    P = np.asarray(contact_points_tibia_mm, dtype=float).reshape(-1, 3)
+    if stiffness_N_per_mm < 0 or not math.isfinite(stiffness_N_per_mm):
+        raise BadInputError(f"cartilage stiffness must be finite and >= 0, got {stiffness_N_per_mm}")
+    n = np.array([0.0, 0.0, 1.0])
+    G = np.concatenate([np.broadcast_to(n, P.shape), np.cross(P, n)], axis=1)  # (n_points, 6)
+    return stiffness_N_per_mm * G.T @ G
+
+
+# --------------------------------------------------------------------------------------------
+# the paper's method
+# --------------------------------------------------------------------------------------------
+@dataclass(frozen=True, slots=True)
+class PaperSteps:
+    """Every intermediate of the paper's method for one series (U in mm/rad).
+
+    Attributes
+    ----------
+    U_raw, U_thresholded, U_adjusted : numpy.ndarray, shape (6, 6)
+        Measured U, U after thresholding and diagonal assumption, U after eq 14.
+    F : numpy.ndarray, shape (6, 6)
+        The load matrix used (diagonal in the paper).
+    K_joint : numpy.ndarray, shape (6, 6)
+        ``F @ inv(U_adjusted)``, symmetrized (it is symmetric up to rounding by construction).
+    zeroed : list of (int, int)
+        Off-diagonal entries set to zero.
+    assumed : list of int
+        Diagonal entries replaced by the assumed value.
+    warnings : list of str
+    """
+
+    U_raw: np.ndarray
+    U_thresholded: np.ndarray
+    U_adjusted: np.ndarray
+    F: np.ndarray
+    K_joint: np.ndarray
+    zeroed: list[tuple[int, int]] = field(default_factory=list)
+    assumed: list[int] = field(default_factory=list)
+    warnings: list[str] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        for name in ("U_raw", "U_thresholded", "U_adjusted", "F", "K_joint"):
+            _check_square6(name, getattr(self, name))
+
+
+def threshold_displacements(
+    U: np.ndarray,
+    *,
+    threshold_mm: float = 0.5,
+    threshold_deg: float = 0.5,
+    assume_diagonal_mm: float = 0.5,
+    assume_diagonal_deg: float = 0.5,
+) -> tuple[np.ndarray, list[tuple[int, int]], list[int], list[str]]:
+    """Apply the paper's resolution rules to ``U`` (mm/rad, shape ``(6, 6)``).
+
+    Off-diagonal entries with ``|u| < threshold`` (mm for translation rows, deg for rotation rows)
+    become 0; a threshold of 0 disables this. A diagonal entry with ``|u|`` below the resolution
+    (the same thresholds) is set to the assumed value (keeping its sign, + if zero) with a
+    warning; an assumed value of 0 keeps the measured value (still warned).
+
+    Returns
+    -------
+    U_new : numpy.ndarray, shape (6, 6)
+    zeroed : list of (int, int)
+    assumed : list of int
+    warnings : list of str
+    """
+    for name, value in (
+        ("threshold_mm", threshold_mm),
+        ("threshold_deg", threshold_deg),
+        ("assume_diagonal_mm", assume_diagonal_mm),
+        ("assume_diagonal_deg", assume_diagonal_deg),
+    ):
+        if not math.isfinite(value) or value < 0:
+            raise BadInputError(f"{name} must be finite and >= 0, got {value}")
+    U = _check_square6("U", U).copy()
+    U_rep = to_report_units(U)
+    thr = np.array([threshold_mm] * 3 + [threshold_deg] * 3)[:, None] * np.ones((1, 6))
+    off = ~np.eye(6, dtype=bool)
+    zero_mask = off & (np.abs(U_rep) < thr) & (U_rep != 0.0)
+    zeroed = [(int(i), int(j)) for i, j in zip(*np.nonzero(zero_mask))]
+    U[zero_mask] = 0.0
+    assumed: list[int] = []
+    warnings: list[str] = []
+    for j in range(6):
+        is_rot = j >= 3
+        resolution = threshold_deg if is_rot else threshold_mm
+        unit = "deg" if is_rot else "mm"
+        value_rep = U_rep[j, j]
+        if abs(value_rep) < resolution:
+            assume = assume_diagonal_deg if is_rot else assume_diagonal_mm
+            if assume > 0:
+                sign = -1.0 if value_rep < 0 else 1.0
+                new_rep = sign * assume
+                U[j, j] = new_rep / (DEG_PER_RAD if is_rot else 1.0)
+                assumed.append(j)
+                warnings.append(
+                    f"U[{DOF_NAMES[j]},{j + 1}] = {value_rep:.4g} {unit} is below the resolution "
+                    f"{resolution:g} {unit}; assumed {new_rep:g} {unit}"
+                )
+            else:
+                warnings.append(
+                    f"U[{DOF_NAMES[j]},{j + 1}] = {value_rep:.4g} {unit} is below the resolution "
+                    f"{resolution:g} {unit}; kept (no assumed value)"
+                )
+    return U, zeroed, assumed, warnings
+
+
+def adjust_symmetry(U: np.ndarray, F: np.ndarray) -> np.ndarray:
+    """Eq 14: ``U_adj = (U + F^-1 U^T F) / 2`` (U in mm/rad so that U F^-1 is a compliance).
+
+    Parameters
+    ----------
+    U : numpy.ndarray, shape (6, 6)
+    F : numpy.ndarray, shape (6,) or (6, 6)
+        Diagonal loads or a load matrix (must be invertible).
+    """
+    U = _check_square6("U", U)
+    Fm = _as_load_matrix(F)
+    try:
+        F_inv = np.linalg.inv(Fm)
+    except np.linalg.LinAlgError:
+        raise SingularDataError("the load matrix F is singular (a load was not applied?)") from None
+    return 0.5 * (U + F_inv @ U.T @ Fm)
+
+
+def compute_joint_stiffness(U: np.ndarray, F: np.ndarray) -> np.ndarray:
+    """``K_joint = F U^-1`` (eq 11); raises :class:`SingularDataError` for a singular U."""
+    U = _check_square6("U", U)
+    Fm = _as_load_matrix(F)
+    cond = np.linalg.cond(U)
+    if not np.isfinite(cond) or cond > 1e12:
+        bad = [DOF_NAMES[j] for j in range(6) if np.allclose(U[:, j], 0.0)]
+        which = f" (column(s) {', '.join(bad)} all zero)" if bad else ""
+        raise SingularDataError(f"the displacement matrix U is singular, condition {cond:.3g}{which}")
+    return Fm @ np.linalg.inv(U)
+
+
+def identify_paper(
+    U: np.ndarray,
+    F: np.ndarray,
+    *,
+    threshold_mm: float = 0.5,
+    threshold_deg: float = 0.5,
+    assume_diagonal_mm: float = 0.5,
+    assume_diagonal_deg: float = 0.5,
+) -> PaperSteps:
+    """The paper's method exactly: threshold, assume small diagonals, eq 14, ``K = F U_adj^-1``.
+
+    Parameters
+    ----------
+    U : numpy.ndarray, shape (6, 6)
+        Mean measured displacements (mm, rad), column j = response to load j.
+    F : numpy.ndarray, shape (6,)
+        Diagonal loads (N, N mm), as the paper used.
+    """
+    Fm = _as_load_matrix(F)
+    U_raw = _check_square6("U", U)
+    U_thr, zeroed, assumed, warnings = threshold_displacements(
+        U_raw,
+        threshold_mm=threshold_mm,
+        threshold_deg=threshold_deg,
+        assume_diagonal_mm=assume_diagonal_mm,
+        assume_diagonal_deg=assume_diagonal_deg,
+    )
+    U_adj = adjust_symmetry(U_thr, Fm)
+    K = compute_joint_stiffness(U_adj, Fm)
+    return PaperSteps(
+        U_raw=U_raw,
+        U_thresholded=U_thr,
+        U_adjusted=U_adj,
+        F=Fm,
+        K_joint=0.5 * (K + K.T),
+        zeroed=zeroed,
+        assumed=assumed,
+        warnings=warnings,
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# least squares
+# --------------------------------------------------------------------------------------------
+_TRIU = np.triu_indices(6)
+
+
+def _sym_from_params(c: np.ndarray) -> np.ndarray:
+    C = np.zeros((6, 6))
+    C[_TRIU] = c
+    return C + np.triu(C, 1).T
+
+
+def _design_matrix(df: np.ndarray) -> np.ndarray:
+    """Rows for ``dq = C df`` with symmetric C (21 parameters): shape (n_obs*6, 21)."""
+    n = df.shape[0]
+    X = np.zeros((n, 6, 21))
+    for p, (i, j) in enumerate(zip(*_TRIU)):
+        X[:, i, p] += df[:, j]
+        if i != j:
+            X[:, j, p] += df[:, i]
+    return X.reshape(n * 6, 21)
+
+
+@dataclass(frozen=True, slots=True)
+class LsqFit:
+    """Least-squares stiffness of one series.
+
+    Attributes
+    ----------
+    K : numpy.ndarray, shape (6, 6)
+        Symmetric positive-definite stiffness (N, mm, rad).
+    K_se : numpy.ndarray, shape (6, 6)
+        Standard errors of K (delta method from the compliance covariance).
+    C : numpy.ndarray, shape (6, 6)
+        The fitted compliance ``K^-1``.
+    C_cov : numpy.ndarray, shape (21, 21)
+        Covariance of the upper-triangle compliance parameters (row-major ``triu`` order).
+    residual_sd : numpy.ndarray, shape (6,)
+        Residual SD of each q component (mm, rad) at the repeat level.
+    n_obs : int
+        Number of observations (repeats) used.
+    constrained : bool
+        True if the unconstrained fit was not positive definite and the constrained one was used.
+    warnings : list of str
+    """
+
+    K: np.ndarray
+    K_se: np.ndarray
+    C: np.ndarray
+    C_cov: np.ndarray
+    residual_sd: np.ndarray
+    n_obs: int
+    constrained: bool
+    warnings: list[str] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        for name in ("K", "K_se", "C"):
+            _check_square6(name, getattr(self, name))
+        if self.C_cov.shape != (21, 21):
+            raise ValueError(f"C_cov must be 21x21, got {self.C_cov.shape}")
+
+
+def _wls(X: np.ndarray, y: np.ndarray, w: np.ndarray) -> np.ndarray:
+    sw = np.sqrt(w)
+    c, *_ = np.linalg.lstsq(X * sw[:, None], y * sw, rcond=None)
+    return c
+
+
+def _fit_pd(X: np.ndarray, y: np.ndarray, w: np.ndarray, C0: np.ndarray) -> np.ndarray:
+    """Weighted least squares over SPD compliances, parameterized by a Cholesky factor."""
+    from scipy.optimize import least_squares
+
+    lo = np.tril_indices(6)
+    evals, evecs = np.linalg.eigh(0.5 * (C0 + C0.T))
+    floor = max(float(np.max(evals)) * 1e-8, 1e-300)
+    C_start = (evecs * np.maximum(evals, floor)) @ evecs.T
+    L0 = np.linalg.cholesky(C_start)
+    sw = np.sqrt(w)
+
+    def residuals(p: np.ndarray) -> np.ndarray:
+        L = np.zeros((6, 6))
+        L[lo] = p
+        C = L @ L.T
+        return (X @ C[_TRIU] - y) * sw
+
+    sol = least_squares(residuals, L0[lo], method="lm", xtol=1e-14, ftol=1e-14, gtol=1e-14)
+    L = np.zeros((6, 6))
+    L[lo] = sol.x
+    return L @ L.T
+
+
+def identify_lsq(dq: np.ndarray, df: np.ndarray, *, n_iterations: int = 3) -> LsqFit:
+    """Symmetric SPD stiffness from measured increments by weighted least squares.
+
+    The model is ``dq = C df`` (the ISL carries the measurement error, the load cell is precise)
+    with a symmetric compliance ``C`` (21 parameters), fitted to every observation using the
+    measured wrench vectors. Each q component gets its own weight ``1/sigma_k^2`` estimated from
+    the residuals (feasible GLS, ``n_iterations`` rounds). If the fitted C is not positive definite
+    the fit is redone over SPD matrices (Cholesky parameterization, ``scipy.optimize``).
+    ``K = C^-1``; its standard errors follow from the parameter covariance by the delta method
+    ``dK = -K dC K``.
+
+    Parameters
+    ----------
+    dq : numpy.ndarray, shape (n_obs, 6)
+        Displacement increments (mm, rad), one row per observation (e.g. repeat means).
+    df : numpy.ndarray, shape (n_obs, 6)
+        The measured wrench increments (N, N mm) of the same observations.
+    n_iterations : int
+        Rounds of weight re-estimation.
+    """
+    dq = np.asarray(dq, dtype=float)
+    df = np.asarray(df, dtype=float)
+    if dq.ndim != 2 or dq.shape[1] != 6 or df.shape != dq.shape:
+        raise BadInputError(f"dq and df must both be (n_obs, 6), got {dq.shape} and {df.shape}")
+    n_obs = dq.shape[0]
+    if n_obs < 6:
+        raise SingularDataError(f"least squares needs at least 6 load observations, got {n_obs}")
+    if np.linalg.matrix_rank(df) < 6:
+        raise SingularDataError("the measured wrench increments do not span all six directions")
+    X = _design_matrix(df)
+    y = dq.reshape(-1)
+    # initial weights: 1 deg weighs like 1 mm
+    sigma2 = np.array([1.0, 1.0, 1.0, 1.0 / DEG_PER_RAD**2, 1.0 / DEG_PER_RAD**2, 1.0 / DEG_PER_RAD**2])
+    warnings: list[str] = []
+    # effective residual degrees of freedom per q component
+    dof_row = max(n_obs - 21.0 / 6.0, 1.0)
+    for _ in range(max(n_iterations, 1)):
+        w = np.tile(1.0 / sigma2, n_obs)
+        c = _wls(X, y, w)
+        res = (y - X @ c).reshape(n_obs, 6)
+        rss = np.sum(res**2, axis=0)
+        scale = np.sqrt(rss / dof_row)
+        floor = np.array([1e-9] * 3 + [1e-9 / DEG_PER_RAD] * 3)
+        sigma2 = np.maximum(scale, floor) ** 2
+    w = np.tile(1.0 / sigma2, n_obs)
+    c = _wls(X, y, w)
+    C = _sym_from_params(c)
+    constrained = False
+    if np.min(np.linalg.eigvalsh(C)) <= 0:
+        C = _fit_pd(X, y, w, C)
+        c = C[_TRIU]
+        constrained = True
+        warnings.append("the unconstrained least-squares compliance was not positive definite; "
+                        "refitted over positive-definite matrices")
+    res = (y - X @ c).reshape(n_obs, 6)
+    residual_sd = np.sqrt(np.sum(res**2, axis=0) / dof_row)
+    XtWX = (X * w[:, None]).T @ X
+    try:
+        C_cov = np.linalg.inv(XtWX)
+    except np.linalg.LinAlgError:
+        raise SingularDataError("the least-squares normal matrix is singular") from None
+    try:
+        K = np.linalg.inv(C)
+    except np.linalg.LinAlgError:
+        raise SingularDataError("the fitted compliance is singular") from None
+    K = 0.5 * (K + K.T)
+    # delta method: dK = -K dC K; Jacobian of vec(K) w.r.t. the 21 compliance parameters
+    J = np.zeros((36, 21))
+    for p, (i, j) in enumerate(zip(*_TRIU)):
+        E = np.zeros((6, 6))
+        E[i, j] = 1.0
+        E[j, i] = 1.0
+        J[:, p] = (-K @ E @ K).reshape(36)
+    K_var = np.einsum("ap,pq,aq->a", J, C_cov, J).reshape(6, 6)
+    K_se = np.sqrt(np.maximum(K_var, 0.0))
+    return LsqFit(
+        K=K,
+        K_se=K_se,
+        C=C,
+        C_cov=C_cov,
+        residual_sd=residual_sd,
+        n_obs=n_obs,
+        constrained=constrained,
+        warnings=warnings,
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# validation
+# --------------------------------------------------------------------------------------------
+@dataclass(frozen=True, slots=True)
+class Validation:
+    """Measured vs predicted intact U (both mm/rad, shape (6, 6)).
+
+    Attributes
+    ----------
+    U_measured, U_predicted : numpy.ndarray, shape (6, 6)
+    components : list of (int, int)
+        Entries differing by more than the tolerance (1 mm or 1 deg by default).
+    """
+
+    U_measured: np.ndarray
+    U_predicted: np.ndarray
+    components: list[tuple[int, int]]
+
+    def __post_init__(self) -> None:
+        _check_square6("U_measured", self.U_measured)
+        _check_square6("U_predicted", self.U_predicted)
+
+    @property
+    def significant_differences(self) -> int:
+        return len(self.components)
+
+
+def validate_prediction(
+    U_measured: np.ndarray,
+    K_predicted: np.ndarray,
+    F_measured: np.ndarray,
+    *,
+    tolerance_mm: float = 1.0,
+    tolerance_deg: float = 1.0,
+) -> Validation:
+    """Compare measured U with ``K_predicted^-1 F`` (eq 21) component by component.
+
+    Parameters
+    ----------
+    U_measured : numpy.ndarray, shape (6, 6)
+        Measured intact U (mm, rad).
+    K_predicted : numpy.ndarray, shape (6, 6)
+        ``K_knee + K_layer + K_ACL``.
+    F_measured : numpy.ndarray, shape (6,) or (6, 6)
+        The measured intact loads (diagonal, or full measured wrench columns).
+    """
+    U_m = _check_square6("U_measured", U_measured)
+    K = _check_square6("K_predicted", K_predicted)
+    Fm = _as_load_matrix(F_measured)
+    try:
+        U_p = np.linalg.solve(K, Fm)
+    except np.linalg.LinAlgError:
+        raise SingularDataError("the predicted intact stiffness is singular") from None
+    diff = to_report_units(U_m - U_p)
+    tol = np.array([tolerance_mm] * 3 + [tolerance_deg] * 3)[:, None]
+    comps = [(int(i), int(j)) for i, j in zip(*np.nonzero(np.abs(diff) > tol))]
+    return Validation(U_measured=U_m, U_predicted=U_p, components=comps)
+
+
+__all__ = [
+    "to_report_units",
+    "from_report_units",
+    "compute_acl_stiffness",
+    "compute_layer_stiffness",
+    "PaperSteps",
+    "threshold_displacements",
+    "adjust_symmetry",
+    "compute_joint_stiffness",
+    "identify_paper",
+    "LsqFit",
+    "identify_lsq",
+    "Validation",
+    "validate_prediction",
+]
