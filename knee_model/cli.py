@@ -1,9 +1,326 @@
-"""Command-line registration for the knee_model stage."""
+"""``kneerig model cases|predict|sweep``: the linear model from the command line.
+
+Import-light: numpy and the model are imported inside the handlers.
+"""
 
 from __future__ import annotations
 
 import argparse
+import math
+import sys
+from typing import Any
+
+from kneerig.errors import BadInputError
+
+
+def finite_float(text: str) -> float:
+    """argparse type: a finite float (``nan``/``inf`` rejected)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"{text!r} is not a finite number")
+    return value
+
+
+def nonnegative_float(text: str) -> float:
+    value = finite_float(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"{text!r} must be >= 0")
+    return value
+
+
+def positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+    if value < 1 or value > 10_000_000:
+        raise argparse.ArgumentTypeError(f"{text!r} must be between 1 and 10000000")
+    return value
+
+
+def _add_knee_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--stiffness", metavar="FILE",
+                   help="knee JSON (keys K_knee_rad, acl, cartilage; e.g. an `identify --out` "
+                        "result); default: the paper's knee")
+    p.add_argument("--rerun", metavar="OUT.rrd", help="also write a rerun recording of the 3D scene")
+
+
+def _add_load_options(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("load increment (added to the equilibrium)")
+    for name, unit in (("fx", "N"), ("fy", "N"), ("fz", "N"), ("mx", "Nmm"), ("my", "Nmm"), ("mz", "Nmm")):
+        g.add_argument(f"--{name}", type=finite_float, default=0.0, metavar=unit,
+                       help=f"{name} ({unit.replace('Nmm', 'N mm')}) in femoral axes")
+    g.add_argument("--at", nargs=3, type=finite_float, default=[0.0, 0.0, 0.0],
+                   metavar=("X", "Y", "Z"),
+                   help="point of application of the force, mm in the tibial frame (default: origin)")
+
+
+def _add_graft_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--acl-stiffness", type=nonnegative_float, metavar="N_per_mm",
+                   help="graft stiffness (N/mm; 0 = no graft)")
+    p.add_argument("--cartilage-stiffness", type=nonnegative_float, metavar="N_per_mm",
+                   help="cartilage layer stiffness per contact point (N/mm)")
+    slack = p.add_mutually_exclusive_group()
+    slack.add_argument("--graft-slack-mm", type=nonnegative_float, metavar="S",
+                       help="the graft carries load only after elongating S mm")
+    slack.add_argument("--graft-engage-N", type=nonnegative_float, metavar="F",
+                       help="the graft engages when the applied force reaches F N")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    """Add this stage's subcommands to the ``kneerig`` parser."""
+    """Add ``model`` with its subcommands to the ``kneerig`` parser."""
+    model = sub.add_parser("model", help="the linear knee-ACL-cartilage model (Loch et al. 1992)",
+                           description="Predict motion, graft force and contact forces.")
+    msub = model.add_subparsers(dest="model_command", metavar="SUBCOMMAND")
+    msub.required = True
+
+    cases = msub.add_parser("cases", help="the five Table 1 cases",
+                            description="Table 1 of Loch et al. (1992): +55 N anterior drawer "
+                                        "on five knee states.")
+    _add_knee_options(cases)
+    cases.add_argument("--json", action="store_true", help="print JSON")
+    cases.set_defaults(handler=run_cases)
+
+    pred = msub.add_parser("predict", help="one load increment",
+                           description="Solve the model for one load increment.")
+    _add_load_options(pred)
+    _add_graft_options(pred)
+    _add_knee_options(pred)
+    pred.add_argument("--json", action="store_true", help="print JSON")
+    pred.set_defaults(handler=run_predict)
+
+    from knee_model.sweep import SWEEP_PARAMETERS  # import-light: plain dict module-level
+
+    sw = msub.add_parser("sweep", help="sweep one parameter",
+                         description="Sweep one parameter; PARAM is one of: "
+                                     + ", ".join(SWEEP_PARAMETERS) + ". Default load: +55 N fx.")
+    sw.add_argument("param", metavar="PARAM")
+    sw.add_argument("start", type=finite_float, metavar="START")
+    sw.add_argument("stop", type=finite_float, metavar="STOP")
+    sw.add_argument("n", type=positive_int, metavar="N")
+    _add_load_options(sw)
+    _add_graft_options(sw)
+    _add_knee_options(sw)
+    sw.add_argument("--csv", metavar="FILE", help="write the table as CSV")
+    sw.add_argument("--json", action="store_true", help="print JSON records")
+    sw.set_defaults(handler=run_sweep)
+
+
+# ---------------------------------------------------------------------------------------------
+def _knee(args: argparse.Namespace):
+    from knee_model.knee import load_knee
+
+    knee = load_knee(args.stiffness)
+    if getattr(args, "cartilage_stiffness", None) is not None:
+        knee = knee.replace(cartilage=knee.cartilage.replace(stiffness_N_per_mm=args.cartilage_stiffness))
+    k = getattr(args, "acl_stiffness", None)
+    if k is not None:
+        if k == 0:
+            knee = knee.replace(graft=None)
+        elif knee.graft is None:
+            raise BadInputError("the knee file has no graft geometry to give a stiffness to")
+        else:
+            knee = knee.replace(graft=knee.graft.replace(stiffness_N_per_mm=k))
+    return knee
+
+
+def _load(args: argparse.Namespace, *, default_fx: float = 0.0):
+    from knee_model.predict import generalized_force
+
+    fx = args.fx if (args.fx or args.fy or args.fz or args.mx or args.my or args.mz) else default_fx
+    force = [fx, args.fy, args.fz]
+    return force, generalized_force(force_N=force, moment_Nmm=[args.mx, args.my, args.mz],
+                                    point_mm=args.at)
+
+
+def _slack(args: argparse.Namespace, knee, force, f) -> tuple[float | None, float | None]:
+    """(slack_mm, engage_N) from the options; None where not given."""
+    import numpy as np
+
+    from knee_model.predict import slack_for_engagement
+
+    if args.graft_slack_mm is not None:
+        if knee.graft is None:
+            raise BadInputError("--graft-slack-mm needs a graft (the knee has none)")
+        return args.graft_slack_mm, None
+    if args.graft_engage_N is not None:
+        if knee.graft is None:
+            raise BadInputError("--graft-engage-N needs a graft (the knee has none)")
+        magnitude = float(np.linalg.norm(force))
+        if magnitude == 0:
+            raise BadInputError("--graft-engage-N needs an applied force (give --fx/--fy/--fz)")
+        if args.graft_engage_N > magnitude:
+            raise BadInputError(
+                f"--graft-engage-N {args.graft_engage_N:g} exceeds the applied force {magnitude:g} N"
+            )
+        return slack_for_engagement(knee, f, engage_fraction=args.graft_engage_N / magnitude), args.graft_engage_N
+    return None, None
+
+
+def _dump_json(obj: Any) -> None:
+    import json
+
+    json.dump(obj, sys.stdout, indent=2, allow_nan=False)
+    sys.stdout.write("\n")
+
+
+def _engagement(pred, i: int, force_magnitude: float) -> dict[str, Any]:
+    import math as _m
+
+    frac = float(pred.engage_fraction[i])
+    engaged = bool(pred.graft_engaged[i])
+    return {
+        "graft_slack_mm": float(pred.slack_mm[i]),
+        "graft_engaged": engaged,
+        "graft_engages_at_fraction": frac if engaged else None,
+        "graft_engages_at_force_N": frac * force_magnitude if engaged and not _m.isnan(frac) else None,
+    }
+
+
+def run_cases(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from knee_model.cases import table1_cases
+
+    knee = _knee(args)
+    cases = table1_cases(knee)
+    out = []
+    for case in cases:
+        pred = case.predict()
+        row = {"id": case.id, "name": case.name, "description": case.description, **pred.case(0)}
+        if case.slack_mm:
+            row.update(_engagement(pred, 0, float(np.linalg.norm(case.f[:3]))))
+        out.append(row)
+    if args.rerun:
+        from knee_model import scene
+
+        scene.save_cases_scene(args.rerun, cases=cases)
+    if args.json:
+        _dump_json({"knee": knee.source, "load": "fx = 55 N at the tibial origin", "cases": out})
+    else:
+        print(_cases_table(out, source=knee.source))
+    return 0
+
+
+def _fmt(value: float, digits: int) -> str:
+    """Fixed-point text without a negative zero ("-0.000")."""
+    return f"{round(value, digits) + 0.0:.{digits}f}"
+
+
+def _cases_table(rows: list[dict[str, Any]], *, source: str) -> str:
+    lines = [f"Table 1: +55 N anterior drawer at the tibial origin (knee: {source})", ""]
+    lines.append(f"{'':22}" + "".join(f"{'case ' + str(r['id']):>20}" for r in rows))
+    lines.append(f"{'':22}" + "".join(f"{r['name']:>20}" for r in rows))
+    spec = [("ux (mm)", "ux_mm", 3), ("uy (mm)", "uy_mm", 3), ("uz (mm)", "uz_mm", 3),
+            ("thx (deg)", "thx_deg", 3), ("thy (deg)", "thy_deg", 3), ("thz (deg)", "thz_deg", 3),
+            ("graft force (N)", "graft_force_N", 1)]
+    for label, key, d in spec:
+        lines.append(f"{label:22}" + "".join(f"{_fmt(r[key], d):>20}" for r in rows))
+    n_points = len(rows[0]["contact_forces_N"])
+    for j in range(n_points):
+        lines.append(f"{'contact force ' + str(j + 1) + ' (N)':22}"
+                     + "".join(f"{_fmt(r['contact_forces_N'][j], 1):>20}" for r in rows))
+    lines.append("")
+    lines.append("contact force < 0: more compression than at the equilibrium")
+    return "\n".join(lines)
+
+
+def run_predict(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from knee_model.predict import predict
+
+    knee = _knee(args)
+    force, f = _load(args)
+    slack, engage_N = _slack(args, knee, force, f)
+    pred = predict(knee, f, slack_mm=slack)
+    row: dict[str, Any] = {"load": {"force_N": force, "moment_Nmm": [args.mx, args.my, args.mz],
+                                    "at_mm": list(args.at), "f_origin": f.tolist()},
+                           **pred.case(0)}
+    if knee.graft is not None:
+        row.update(_engagement(pred, 0, float(np.linalg.norm(force))))
+        if engage_N is not None:
+            row["graft_engage_N_requested"] = engage_N
+    if args.rerun:
+        from knee_model import scene
+
+        scene.save_prediction_scene(args.rerun, knee=knee, predictions=pred, labels=["predict"])
+    if args.json:
+        _dump_json(row)
+    else:
+        print(_predict_text(row))
+    return 0
+
+
+def _predict_text(row: dict[str, Any]) -> str:
+    f = row["load"]["f_origin"]
+    lines = ["load at the tibial origin: "
+             + ", ".join(f"{n} = {v:.4g} {u}" for n, v, u in
+                         zip(("fx", "fy", "fz", "mx", "my", "mz"), f, ("N",) * 3 + ("N mm",) * 3)), ""]
+    for key, label in (("ux_mm", "ux (mm)"), ("uy_mm", "uy (mm)"), ("uz_mm", "uz (mm)"),
+                       ("thx_deg", "thx (deg)"), ("thy_deg", "thy (deg)"), ("thz_deg", "thz (deg)")):
+        lines.append(f"  {label:22}{_fmt(row[key], 4):>10}")
+    lines.append(f"  {'graft force (N)':22}{_fmt(row['graft_force_N'], 2):>10}")
+    for j, c in enumerate(row["contact_forces_N"]):
+        lines.append(f"  {'contact force ' + str(j + 1) + ' (N)':22}{_fmt(c, 2):>10}")
+    if row.get("graft_slack_mm"):
+        if row["graft_engaged"]:
+            at = row["graft_engages_at_force_N"]
+            where = f"{at:.2f} N of applied force" if at is not None else \
+                f"{100 * row['graft_engages_at_fraction']:.1f}% of the load"
+            lines.append(f"  graft slack {row['graft_slack_mm']:.3f} mm: engages at {where}")
+        else:
+            lines.append(f"  graft slack {row['graft_slack_mm']:.3f} mm: never engages under this load")
+    return "\n".join(lines)
+
+
+def run_sweep(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from knee_model.sweep import normalize_parameter, sweep
+
+    key = normalize_parameter(args.param)
+    knee = _knee(args)
+    force, f = _load(args, default_fx=55.0)
+    slack, _ = _slack(args, knee, force, f)
+    values = np.linspace(args.start, args.stop, args.n)
+    table = sweep(knee, key, values, f, slack_mm=slack)
+    if args.rerun:
+        from knee_model import scene
+        from knee_model.sweep import sweep_predictions
+
+        pred = sweep_predictions(knee, key, values, f, slack_mm=slack)
+        scene.save_prediction_scene(args.rerun, knee=knee, predictions=pred,
+                                    labels=[f"{key}={v:g}" for v in values],
+                                    sweep=(key, values))
+    if args.csv:
+        _write_csv_atomically(table, args.csv)
+        print(f"wrote {len(table)} rows to {args.csv}", file=sys.stderr)
+    if args.json:
+        _dump_json({"parameter": key, "rows": table.to_dict(orient="records")})
+    elif not args.csv:
+        print(table.to_string(index=False, float_format=lambda x: f"{x:.4f}"))
+    return 0
+
+
+def _write_csv_atomically(table, path: str) -> None:
+    import os
+    import tempfile
+
+    directory = os.path.dirname(os.path.abspath(path))
+    if not os.path.isdir(directory):
+        raise BadInputError(f"--csv {path!r}: directory {directory!r} does not exist")
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=".sweep-", suffix=".csv", dir=directory)
+    except OSError as error:
+        raise BadInputError(f"--csv {path!r}: cannot write ({error.strerror})") from None
+    try:
+        with os.fdopen(fd, "w", newline="") as handle:
+            table.to_csv(handle, index=False)
+        os.replace(tmp, path)
+    except OSError as error:
+        os.unlink(tmp)
+        raise BadInputError(f"--csv {path!r}: cannot write ({error.strerror})") from None

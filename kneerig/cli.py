@@ -54,11 +54,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
-    handler = getattr(args, "handler", None)
-    if handler is None:  # a group given without its subcommand
-        parser.parse_args([*(argv if argv is not None else sys.argv[1:]), "--help"])
-        return 2
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as stop:  # --help, --version, or a one-line usage error (code 2)
+        return int(stop.code or 0) if not isinstance(stop.code, str) else 2
+    handler = args.handler
     try:
         code = handler(args)
     except KneerigError as error:

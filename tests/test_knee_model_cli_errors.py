@@ -1,0 +1,131 @@
+"""Every user mistake at `kneerig model ...` ends in one line on stderr and exit code 2."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from kneerig.cli import main
+
+
+def _knee_file(tmp_path, reference, **changes):
+    data = {k: reference[k] for k in ("K_knee_rad", "acl", "cartilage")}
+    data.update(changes)
+    path = tmp_path / "knee.json"
+    path.write_text(json.dumps(data))
+    return str(path)
+
+
+def _assert_one_line_error(capsys, argv, *, fragment: str):
+    code = main(argv)
+    captured = capsys.readouterr()
+    assert code == 2, captured
+    lines = captured.err.strip().splitlines()
+    assert len(lines) == 1, captured.err
+    assert "Traceback" not in captured.err
+    assert fragment.lower() in lines[0].lower(), lines[0]
+
+
+def _singular(reference):
+    K = np.array(reference["K_knee_rad"])
+    K[2, :] = 0
+    K[:, 2] = 0
+    return K.tolist()
+
+
+def _asymmetric(reference):
+    K = np.array(reference["K_knee_rad"])
+    K[0, 3] += 50.0
+    return K.tolist()
+
+
+@pytest.mark.parametrize("command", [["model", "cases"], ["model", "predict", "--fx", "10"],
+                                     ["model", "sweep", "slack_mm", "0", "1", "5"]])
+@pytest.mark.parametrize("kind,fragment", [
+    ("singular", "not positive definite"),
+    ("asymmetric", "not symmetric"),
+    ("nan", "not a finite number"),
+    ("missing", "missing key 'K_knee_rad'"),
+    ("missing_nested", "missing key 'acl.tibia_attachment_mm'"),
+    ("negative", "non-negative"),
+    ("shape", "must be 6x6"),
+    ("notjson", "not valid JSON"),
+    ("absent", "does not exist"),
+])
+def test_bad_stiffness_files(tmp_path, reference, capsys, command, kind, fragment):
+    if kind == "singular":
+        path = _knee_file(tmp_path, reference, K_knee_rad=_singular(reference))
+    elif kind == "asymmetric":
+        path = _knee_file(tmp_path, reference, K_knee_rad=_asymmetric(reference))
+    elif kind == "nan":
+        path = tmp_path / "knee.json"
+        text = json.dumps({k: reference[k] for k in ("K_knee_rad", "acl", "cartilage")})
+        path.write_text(text.replace("23.6119", "NaN", 1))
+        path = str(path)
+    elif kind == "missing":
+        path = tmp_path / "knee.json"
+        path.write_text(json.dumps({"acl": reference["acl"], "cartilage": reference["cartilage"]}))
+        path = str(path)
+    elif kind == "missing_nested":
+        acl = dict(reference["acl"])
+        del acl["tibia_attachment_mm"]
+        path = _knee_file(tmp_path, reference, acl=acl)
+    elif kind == "negative":
+        path = _knee_file(tmp_path, reference, acl={**reference["acl"], "stiffness_N_per_mm": -5})
+    elif kind == "shape":
+        path = _knee_file(tmp_path, reference, K_knee_rad=[[1, 0], [0, 1]])
+    elif kind == "notjson":
+        path = tmp_path / "knee.json"
+        path.write_text("{ this is not json")
+        path = str(path)
+    else:
+        path = str(tmp_path / "nowhere.json")
+    _assert_one_line_error(capsys, [*command, "--stiffness", path], fragment=fragment)
+
+
+@pytest.mark.parametrize("argv,fragment", [
+    (["model", "predict", "--fx", "abc"], "not a number"),
+    (["model", "predict", "--fx", "inf"], "not a finite number"),
+    (["model", "predict", "--acl-stiffness", "-3"], "must be >= 0"),
+    (["model", "predict", "--cartilage-stiffness", "-1"], "must be >= 0"),
+    (["model", "predict", "--fx", "55", "--graft-slack-mm", "1", "--graft-engage-N", "3"],
+     "not allowed with"),
+    (["model", "predict", "--mz", "1000", "--graft-engage-N", "3"], "needs an applied force"),
+    (["model", "predict", "--fx", "10", "--graft-engage-N", "30"], "exceeds the applied force"),
+    (["model", "predict", "--fx", "-55", "--graft-engage-N", "20"], "never engages"),
+    (["model", "predict", "--acl-stiffness", "0", "--graft-slack-mm", "1"], "needs a graft"),
+    (["model", "predict", "--at", "1", "2"], "expected 3 arguments"),
+    (["model", "predict", "--bogus"], "unrecognized arguments"),
+    (["model", "sweep", "bogus", "0", "1", "3"], "unknown sweep parameter"),
+    (["model", "sweep", "slack_mm", "0", "1", "0"], "must be between 1"),
+    (["model", "sweep", "slack_mm", "-1", "1", "3"], "slack must be >= 0"),
+    (["model", "sweep", "acl_stiffness", "-10", "1", "3"], "stiffness must be >= 0"),
+    (["model", "sweep", "slack_mm", "0", "1", "3", "--csv", "/nonexistent/dir/x.csv"],
+     "does not exist"),
+    (["model"], "required"),
+])
+def test_bad_options(capsys, argv, fragment):
+    _assert_one_line_error(capsys, argv, fragment=fragment)
+
+
+def test_bad_input_through_the_console_script(tmp_path, reference):
+    path = _knee_file(tmp_path, reference, K_knee_rad=_singular(reference))
+    out = subprocess.run([sys.executable, "-m", "kneerig.cli", "model", "cases", "--stiffness", path],
+                         capture_output=True, text=True)
+    assert out.returncode == 2
+    assert out.stderr.count("\n") == 1 and "Traceback" not in out.stderr
+    assert out.stdout == ""
+
+
+def test_sweep_csv_written(tmp_path, capsys):
+    path = tmp_path / "sweep.csv"
+    assert main(["model", "sweep", "acl-stiffness", "0", "800", "5", "--csv", str(path)]) == 0
+    import pandas as pd
+
+    table = pd.read_csv(path)
+    assert list(table["acl_stiffness"]) == [0.0, 200.0, 400.0, 600.0, 800.0]
+    assert table["graft_force_N"].iloc[0] == 0.0
