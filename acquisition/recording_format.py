@@ -250,7 +250,8 @@ def decode_sample_block(data: bytes | memoryview) -> SampleBlock:
     """Parse one serialized ``SampleBlock`` without the protobuf runtime.
 
     Accepts any valid encoding (fields in any order, unknown fields skipped, ``volts`` packed
-    or not). Raises :class:`DamagedRecordingError` on bytes that are not a valid block.
+    or not). A block without samples or channels is never written, so it counts as damaged.
+    Raises :class:`DamagedRecordingError` on bytes that are not a valid block.
     """
     buf = memoryview(data).cast("B") if not isinstance(data, bytes) else data
     pos = 0
@@ -299,7 +300,7 @@ def decode_sample_block(data: bytes | memoryview) -> SampleBlock:
         else:
             raise DamagedRecordingError(f"sample block has invalid wire type {wire} (field {field})")
     values = pieces[0] if len(pieces) == 1 else (np.concatenate(pieces) if pieces else np.empty(0))
-    if n_channels == 0 or values.size != n_channels * n_samples:
+    if n_channels == 0 or n_samples == 0 or values.size != n_channels * n_samples:
         raise DamagedRecordingError(
             f"sample block holds {values.size} values, header says {n_samples} x {n_channels}"
         )
