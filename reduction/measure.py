@@ -1,0 +1,744 @@
+"""Read, segment and measure a recording in one streaming pass with bounded memory.
+
+One pass over the file in file order:
+
+* ISL and load-cell blocks are paired by ``sequence``; each pair's block-mean volts are appended
+  to a compact history (12 doubles + time per 0.5 s block: ~7 MB for 10 hours);
+* a short ring buffer of recent full blocks serves the baseline just before a ``load_applied``
+  event; the read window after it is accumulated as blocks arrive (exact sample ranges, sums of
+  volts plus per-block pieces), so no full samples are kept beyond those windows;
+* events are collected (a few hundred at most).
+
+Segmentation comes from the protocol events; if they are missing or damaged, the load steps are
+detected from the load-cell block means (block resolution) and a warning says so.
+
+Measurement: volts are averaged first and calibrated after (forward kinematics of the mean volts
+is exact for constant signals and differs from the mean of per-sample poses only at second order
+in the noise). ``T_eq`` of a series is the pose of the mean volts over the baseline before the
+series' first load. Increment = read-window mean - baseline mean, in q and f.
+
+Arrays
+------
+history ``t_s`` (n_blocks,) block mid times, s; ``v_isl``/``v_lc`` (n_blocks, 6) block-mean volts.
+``dq``/``df`` (6,) increments (mm, rad / N, N mm) in the series' equilibrium frame.
+``pieces_q``/``pieces_f`` (n_pieces, 6): per-block means inside the read window; ``pieces_t``
+(n_pieces,) s.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from acquisition import recording_format as rf
+from kneerig.conventions import DOF_NAMES, NS_PER_S, WRENCH_NAMES
+from kneerig.errors import BadInputError, RecordingError
+
+from reduction.calibration import Calibration, compute_femur_tibia, compute_loadcell_wrench, compute_q_f
+from reduction.source import ScanStatus, iter_recording
+
+LOAD_NAMES = WRENCH_NAMES
+
+
+# --------------------------------------------------------------------------------------------
+# records
+# --------------------------------------------------------------------------------------------
+@dataclass(frozen=True, slots=True)
+class MeasureOptions:
+    """Parameters of segmentation and measurement (all times in s).
+
+    Attributes
+    ----------
+    window_s : (float, float)
+        Read window after the load was applied (paper: 20-30 s).
+    baseline_s : float
+        Length of the baseline just before the load was applied.
+    creep_mm_per_s, creep_deg_per_s : float
+        A read window whose fitted slope exceeds these (any dof) is flagged as still creeping.
+    """
+
+    window_s: tuple[float, float] = (20.0, 30.0)
+    baseline_s: float = 5.0
+    creep_mm_per_s: float = 0.01
+    creep_deg_per_s: float = 0.01
+
+    def __post_init__(self) -> None:
+        w0, w1 = (float(x) for x in self.window_s)
+        if not (math.isfinite(w0) and math.isfinite(w1) and 0 <= w0 < w1):
+            raise BadInputError(f"--window-s must be two numbers 0 <= start < end, got {w0:g} {w1:g}")
+        if not (math.isfinite(self.baseline_s) and self.baseline_s > 0):
+            raise BadInputError(f"baseline_s must be > 0, got {self.baseline_s:g}")
+        for name in ("creep_mm_per_s", "creep_deg_per_s"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise BadInputError(f"{name} must be > 0, got {v:g}")
+        object.__setattr__(self, "window_s", (w0, w1))
+
+
+@dataclass(slots=True)
+class _Accumulator:
+    """Exact mean of volts over ``[t_start_ns, t_end_ns)`` plus per-block pieces."""
+
+    t_start_ns: int
+    t_end_ns: int
+    sum_isl: np.ndarray = field(default_factory=lambda: np.zeros(6))
+    sum_lc: np.ndarray = field(default_factory=lambda: np.zeros(6))
+    n: int = 0
+    expected: int = 0
+    pieces: list[tuple[float, np.ndarray, np.ndarray, int]] = field(default_factory=list)
+    last_seq: int = -1
+
+    def feed(self, seq: int, t0_ns: int, period_ns: int, v_isl: np.ndarray, v_lc: np.ndarray) -> None:
+        if seq <= self.last_seq:
+            return
+        n = v_isl.shape[0]
+        i0 = max(0, -((t0_ns - self.t_start_ns) // period_ns))  # ceil((t_start - t0)/period)
+        i1 = min(n, -((t0_ns - self.t_end_ns) // period_ns))
+        if self.expected == 0:
+            self.expected = max(1, -((self.t_start_ns - self.t_end_ns) // period_ns))
+        if i1 <= i0:
+            return
+        self.last_seq = seq
+        si = v_isl[i0:i1].sum(axis=0)
+        sl = v_lc[i0:i1].sum(axis=0)
+        k = i1 - i0
+        self.sum_isl += si
+        self.sum_lc += sl
+        self.n += k
+        t_mid = (t0_ns + period_ns * (i0 + i1 - 1) / 2.0) / NS_PER_S
+        self.pieces.append((t_mid, si / k, sl / k, k))
+
+    @property
+    def complete(self) -> bool:
+        return self.n > 0 and self.n >= self.expected - 1
+
+    def mean(self) -> tuple[np.ndarray, np.ndarray]:
+        return self.sum_isl / self.n, self.sum_lc / self.n
+
+
+@dataclass(slots=True)
+class Segment:
+    """One load/repeat of one series: where it is and what was measured.
+
+    Attributes
+    ----------
+    series : str
+        ``intact`` or ``acl_cut``.
+    load_index : int
+        0..5 = fx, fy, fz, mx, my, mz.
+    repeat : int
+        0-based repeat.
+    t_applied_s : float
+        When the load was applied (s since the epoch).
+    source : str
+        ``events`` or ``detected``.
+    baseline_s, window_s : (float, float)
+        Absolute intervals (s).
+    t_removed_s : float or None
+    nominal_wrench : tuple of float
+        From the event (empty if detected).
+    dq, df : numpy.ndarray or None, shape (6,)
+        Increments (mm, rad / N, N mm).
+    slope : numpy.ndarray or None, shape (6,)
+        Fitted q slope over the read window (mm/s, rad/s).
+    creeping : bool
+    usable : bool
+        False if the baseline or window is incomplete (e.g. truncated file).
+    note : str
+    """
+
+    series: str
+    load_index: int
+    repeat: int
+    t_applied_s: float
+    source: str
+    baseline_s: tuple[float, float]
+    window_s: tuple[float, float]
+    t_removed_s: float | None = None
+    nominal_wrench: tuple[float, ...] = ()
+    dq: np.ndarray | None = None
+    df: np.ndarray | None = None
+    pieces_t: np.ndarray | None = None
+    pieces_q: np.ndarray | None = None
+    pieces_f: np.ndarray | None = None
+    slope: np.ndarray | None = None
+    creeping: bool = False
+    usable: bool = False
+    note: str = ""
+    _base: _Accumulator | None = None
+    _win: _Accumulator | None = None
+
+    def __post_init__(self) -> None:
+        if self.series not in rf.SERIES_NAMES:
+            raise ValueError(f"unknown series {self.series!r}")
+        if not 0 <= self.load_index <= 5:
+            raise ValueError(f"load_index must be 0..5, got {self.load_index}")
+
+    def to_row(self) -> dict[str, Any]:
+        """A JSON-ready row of the segment table (degrees labelled)."""
+        row: dict[str, Any] = {
+            "series": self.series,
+            "load": LOAD_NAMES[self.load_index],
+            "load_index": self.load_index,
+            "repeat": self.repeat,
+            "source": self.source,
+            "t_applied_s": self.t_applied_s,
+            "baseline_s": list(self.baseline_s),
+            "window_s": list(self.window_s),
+            "t_removed_s": self.t_removed_s,
+            "usable": self.usable,
+            "creeping": self.creeping,
+            "note": self.note,
+        }
+        if self.dq is not None:
+            scale = np.array([1, 1, 1, 180 / math.pi, 180 / math.pi, 180 / math.pi])
+            row["dq_mm_deg"] = (self.dq * scale).tolist()
+            row["df_N_Nmm"] = self.df.tolist()
+            row["slope_mm_deg_per_s"] = (self.slope * scale).tolist()
+        return row
+
+
+@dataclass(slots=True)
+class SeriesMeasurement:
+    """Repeat-averaged U and F of one series (mm, rad; N, N mm).
+
+    Attributes
+    ----------
+    series : str
+    T_eq : numpy.ndarray, shape (4, 4)
+    U : numpy.ndarray, shape (6, 6)
+        Column j = mean dq of load j.
+    U_sd : numpy.ndarray, shape (6, 6)
+        Repeat SD of each entry (ddof 1; NaN for a single repeat).
+    F_full : numpy.ndarray, shape (6, 6)
+        Column j = mean measured wrench increment of load j.
+    n_repeats : numpy.ndarray, shape (6,)
+    segments : list of Segment
+        The usable segments of this series.
+    """
+
+    series: str
+    T_eq: np.ndarray
+    U: np.ndarray
+    U_sd: np.ndarray
+    F_full: np.ndarray
+    n_repeats: np.ndarray
+    segments: list[Segment]
+
+    @property
+    def F_diag(self) -> np.ndarray:
+        return np.diag(self.F_full).copy()
+
+    def observations(self) -> tuple[np.ndarray, np.ndarray]:
+        """Repeat-level ``(dq, df)``, each ``(n_repeats_total, 6)``."""
+        dq = np.array([s.dq for s in self.segments])
+        df = np.array([s.df for s in self.segments])
+        return dq, df
+
+
+@dataclass(slots=True)
+class Measurement:
+    """Everything measured from one recording."""
+
+    session: dict[str, Any] | None
+    calibration: Calibration
+    calibration_source: str
+    status: ScanStatus
+    segments: list[Segment]
+    series: dict[str, SeriesMeasurement]
+    segmentation: str
+    warnings: list[str]
+    ended: str
+    history_t_s: np.ndarray
+    history_v_isl: np.ndarray
+    history_v_lc: np.ndarray
+    specimen_metadata: dict[str, Any] = field(default_factory=dict)
+
+    def segment_table(self) -> list[dict[str, Any]]:
+        """Rows of the window/segment table (for reports and the rerun inspection)."""
+        return [s.to_row() for s in self.segments]
+
+
+# --------------------------------------------------------------------------------------------
+# growing history buffer
+# --------------------------------------------------------------------------------------------
+class _History:
+    """Append-only (n, 13) float64 rows: t_mid_s, v_isl (6), v_lc (6); amortized growth."""
+
+    def __init__(self) -> None:
+        self._buf = np.empty((1024, 13))
+        self._n = 0
+
+    def append(self, row: np.ndarray) -> None:
+        if self._n == self._buf.shape[0]:
+            new = np.empty((self._buf.shape[0] * 2, 13))
+            new[: self._n] = self._buf[: self._n]
+            self._buf = new
+        self._buf[self._n] = row
+        self._n += 1
+
+    def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        b = self._buf[: self._n]
+        return b[:, 0].copy(), b[:, 1:7].copy(), b[:, 7:13].copy()
+
+
+# --------------------------------------------------------------------------------------------
+# the pass
+# --------------------------------------------------------------------------------------------
+def scan_recording(
+    path: str | Path,
+    *,
+    options: MeasureOptions,
+    calibration_override: Calibration | None = None,
+    validate_crcs: bool = False,
+) -> Measurement:
+    """One streaming pass: collect metadata and events, segment, and measure every load/repeat.
+
+    Parameters
+    ----------
+    path : str or Path
+        The recording.
+    options : MeasureOptions
+    calibration_override : Calibration, optional
+        Used instead of the recording's ``calibration`` record.
+    validate_crcs : bool
+        Validate MCAP CRCs while reading.
+
+    Raises
+    ------
+    RecordingError
+        Not an MCAP file, no calibration, a missing sample channel, no samples.
+    """
+    status = ScanStatus()
+    warnings: list[str] = []
+    session: dict[str, Any] | None = None
+    calibration_doc: Any = None
+    specimen_meta: dict[str, Any] = {}
+    events: list[rf.ProtocolEvent] = []
+    history = _History()
+    ring: deque[tuple[int, int, int, np.ndarray, np.ndarray]] = deque()
+    ring_span_ns = int((options.baseline_s + 10.0) * NS_PER_S)
+    pending: dict[int, dict[str, rf.SampleBlock]] = {}
+    active: list[_Accumulator] = []
+    segments: list[Segment] = []
+    seen_keys: set[tuple[str, int, int]] = set()
+    by_key: dict[tuple[str, int, int], Segment] = {}
+    n_unpaired = 0
+    n_blocks = {rf.TOPIC_ISL: 0, rf.TOPIC_LOADCELL: 0}
+    w0_ns = int(options.window_s[0] * NS_PER_S)
+    w1_ns = int(options.window_s[1] * NS_PER_S)
+    base_ns = int(options.baseline_s * NS_PER_S)
+    last_seq = -1
+    gaps = 0
+    ended = ""
+    last_t_ns = 0
+
+    def process_pair(seq: int, b_isl: rf.SampleBlock, b_lc: rf.SampleBlock) -> None:
+        nonlocal last_seq, gaps, last_t_ns
+        if b_isl.n_samples != b_lc.n_samples or b_isl.t0_ns != b_lc.t0_ns:
+            nonlocal n_unpaired
+            n_unpaired += 1
+            return
+        if b_isl.n_channels != 6 or b_lc.n_channels != 6 or b_isl.n_samples == 0:
+            n_unpaired += 1
+            return
+        if last_seq >= 0 and seq != last_seq + 1:
+            gaps += 1
+        last_seq = seq
+        v_isl, v_lc = b_isl.volts, b_lc.volts
+        t0, period, n = b_isl.t0_ns, b_isl.period_ns, b_isl.n_samples
+        row = np.empty(13)
+        row[0] = (t0 + period * (n - 1) / 2.0) / NS_PER_S
+        row[1:7] = v_isl.mean(axis=0)
+        row[7:13] = v_lc.mean(axis=0)
+        history.append(row)
+        t_end = t0 + period * n
+        last_t_ns = t_end
+        ring.append((seq, t0, period, v_isl, v_lc))
+        while ring and ring[0][1] + ring[0][2] * ring[0][3].shape[0] < t_end - ring_span_ns:
+            ring.popleft()
+        if active:
+            still = []
+            for acc in active:
+                acc.feed(seq, t0, period, v_isl, v_lc)
+                if t_end < acc.t_end_ns:
+                    still.append(acc)
+            active[:] = still
+
+    def register(acc: _Accumulator) -> None:
+        for seq, t0, period, v_isl, v_lc in ring:
+            acc.feed(seq, t0, period, v_isl, v_lc)
+        if not ring or ring[-1][1] + ring[-1][2] * ring[-1][3].shape[0] < acc.t_end_ns:
+            active.append(acc)
+
+    def handle_event(ev: rf.ProtocolEvent) -> None:
+        nonlocal ended
+        events.append(ev)
+        if ev.kind == "session_end":
+            ended = ev.status or "completed"
+        if ev.kind == "load_applied":
+            if ev.series not in rf.SERIES_NAMES or not 0 <= ev.load_index <= 5 or ev.repeat < 0:
+                warnings.append(
+                    f"load_applied event at t={ev.t_ns / NS_PER_S:.3f} s has series={ev.series!r}, "
+                    f"load_index={ev.load_index}, repeat={ev.repeat}; ignored"
+                )
+                return
+            key = (ev.series, ev.load_index, ev.repeat)
+            if key in seen_keys:
+                warnings.append(f"duplicate load_applied event for {ev.series} {LOAD_NAMES[ev.load_index]} "
+                                f"repeat {ev.repeat}; the first one is used")
+                return
+            seen_keys.add(key)
+            t = ev.t_ns
+            seg = Segment(
+                series=ev.series,
+                load_index=ev.load_index,
+                repeat=ev.repeat,
+                t_applied_s=t / NS_PER_S,
+                source="events",
+                baseline_s=((t - base_ns) / NS_PER_S, t / NS_PER_S),
+                window_s=((t + w0_ns) / NS_PER_S, (t + w1_ns) / NS_PER_S),
+                nominal_wrench=tuple(ev.nominal_wrench),
+            )
+            seg._base = _Accumulator(t - base_ns, t)
+            seg._win = _Accumulator(t + w0_ns, t + w1_ns)
+            register(seg._base)
+            register(seg._win)
+            segments.append(seg)
+            by_key[key] = seg
+        elif ev.kind == "load_removed":
+            seg = by_key.get((ev.series, ev.load_index, ev.repeat))
+            if seg is not None:
+                seg.t_removed_s = ev.t_ns / NS_PER_S
+
+    for item in iter_recording(path, status, validate_crcs=validate_crcs):
+        kind = item[0]
+        if kind == "block":
+            _, topic, block = item
+            n_blocks[topic] += 1
+            slot = pending.setdefault(block.sequence, {})
+            slot[topic] = block
+            if len(slot) == 2:
+                del pending[block.sequence]
+                process_pair(block.sequence, slot[rf.TOPIC_ISL], slot[rf.TOPIC_LOADCELL])
+            elif len(pending) > 64:
+                oldest = min(pending)
+                del pending[oldest]
+                n_unpaired += 1
+        elif kind == "event":
+            handle_event(item[1])
+        elif kind == "metadata":
+            _, name, doc = item
+            if name == rf.METADATA_SESSION:
+                session = doc if isinstance(doc, dict) else None
+            elif name == rf.METADATA_CALIBRATION:
+                calibration_doc = doc
+            elif name not in (rf.METADATA_SIMULATION_TRUTH,) and isinstance(doc, dict):
+                specimen_meta[name] = doc  # e.g. a specimen record; never simulation_truth
+    n_unpaired += len(pending)
+
+    # ---- what the pass found
+    if calibration_override is not None:
+        calibration = calibration_override
+        calibration_source = "file"
+    else:
+        if calibration_doc is None:
+            raise RecordingError(
+                f"recording {str(path)!r} has no 'calibration' metadata record; give --calibration FILE"
+            )
+        calibration = Calibration.from_dict(calibration_doc, source="the recording")
+        calibration_source = "recording"
+    for topic, count in n_blocks.items():
+        if count == 0:
+            raise RecordingError(f"recording {str(path)!r} has no {topic} sample blocks (missing channel)")
+    t_hist, v_isl_hist, v_lc_hist = history.arrays()
+    if t_hist.size == 0:
+        raise RecordingError(f"recording {str(path)!r} has no paired ISL/load-cell blocks")
+    if status.truncated:
+        warnings.append(
+            f"the recording is truncated or damaged ({status.damage}); reduced what is there "
+            f"(data end at t={last_t_ns / NS_PER_S:.1f} s)"
+        )
+    elif not ended:
+        warnings.append("the recording has no session_end event (cut off?)")
+    elif ended != "completed":
+        reason = next((e.reason for e in events if e.kind == "session_end"), "")
+        warnings.append(f"the session ended with status {ended!r}" + (f": {reason}" if reason else ""))
+    if status.bad_blocks:
+        warnings.append(f"{status.bad_blocks} sample block(s) could not be decoded and were skipped")
+    if status.bad_events:
+        warnings.append(f"{status.bad_events} protocol event(s) could not be decoded and were skipped")
+    if n_unpaired:
+        warnings.append(f"{n_unpaired} sample block(s) had no matching block on the other device; skipped")
+    if gaps:
+        warnings.append(f"{gaps} gap(s) in the block sequence")
+
+    for seg in segments:
+        _finish_event_segment(seg)
+
+    segmentation = "events"
+    complete_from_events = _coverage(segments)
+    if complete_from_events < 12:
+        detected = detect_segments(
+            t_hist, v_lc_hist, calibration=calibration, options=options, session=session,
+            events=events,
+        )
+        for seg in detected:
+            _measure_from_history(seg, t_hist, v_isl_hist, v_lc_hist, options)
+        if _coverage(detected) > complete_from_events:
+            if segments:
+                warnings.append(
+                    f"protocol events are incomplete or damaged ({complete_from_events} of 12 "
+                    "series/load combinations); load steps were detected from the load-cell signal"
+                )
+            else:
+                warnings.append(
+                    "the recording has no usable load events; load steps were detected from the "
+                    "load-cell signal"
+                )
+            segments = detected
+            segmentation = "detected"
+        elif not segments:
+            raise RecordingError(
+                f"recording {str(path)!r} has no load events and no load steps could be detected "
+                "in the load-cell signal"
+            )
+
+    series: dict[str, SeriesMeasurement] = {}
+    for name in rf.SERIES_NAMES:
+        segs = [s for s in segments if s.series == name and s.usable]
+        if not segs:
+            continue
+        series[name] = _measure_series(name, segs, calibration, options, warnings)
+    for seg in segments:
+        if not seg.usable and seg.note:
+            warnings.append(f"{seg.series} {LOAD_NAMES[seg.load_index]} repeat {seg.repeat}: {seg.note}")
+    return Measurement(
+        session=session,
+        calibration=calibration,
+        calibration_source=calibration_source,
+        status=status,
+        segments=segments,
+        series=series,
+        segmentation=segmentation,
+        warnings=warnings,
+        ended=ended,
+        history_t_s=t_hist,
+        history_v_isl=v_isl_hist,
+        history_v_lc=v_lc_hist,
+        specimen_metadata=specimen_meta,
+    )
+
+
+def _coverage(segments: list[Segment]) -> int:
+    return len({(s.series, s.load_index) for s in segments if s.usable})
+
+
+def _finish_event_segment(seg: Segment) -> None:
+    base, win = seg._base, seg._win
+    assert base is not None and win is not None
+    if not base.complete:
+        seg.note = f"baseline incomplete ({base.n} of {base.expected} samples); repeat dropped"
+        return
+    if not win.complete:
+        seg.note = f"read window incomplete ({win.n} of {win.expected} samples); repeat dropped"
+        return
+    if seg.t_removed_s is not None and seg.t_removed_s < seg.window_s[1]:
+        seg.note = (f"load removed at {seg.t_removed_s - seg.t_applied_s:.1f} s, before the read "
+                    f"window ended at {seg.window_s[1] - seg.t_applied_s:.1f} s; repeat dropped")
+        return
+    seg.usable = True
+
+
+def _measure_from_history(
+    seg: Segment, t: np.ndarray, v_isl: np.ndarray, v_lc: np.ndarray, options: MeasureOptions
+) -> None:
+    """Block-resolution baseline and window for a detected segment (blocks whose mid time is inside)."""
+    b = (t >= seg.baseline_s[0]) & (t < seg.baseline_s[1])
+    w = (t >= seg.window_s[0]) & (t < seg.window_s[1])
+    if b.sum() == 0 or w.sum() < 2:
+        seg.note = "baseline or read window has no complete block; repeat dropped"
+        return
+    base = _Accumulator(0, 1)
+    base.sum_isl, base.sum_lc, base.n, base.expected = v_isl[b].sum(0), v_lc[b].sum(0), int(b.sum()), 0
+    win = _Accumulator(0, 1)
+    win.sum_isl, win.sum_lc, win.n, win.expected = v_isl[w].sum(0), v_lc[w].sum(0), int(w.sum()), 0
+    win.pieces = [(float(tt), vi, vl, 1) for tt, vi, vl in zip(t[w], v_isl[w], v_lc[w])]
+    seg._base, seg._win = base, win
+    seg.usable = True
+
+
+def _measure_series(
+    name: str,
+    segs: list[Segment],
+    calibration: Calibration,
+    options: MeasureOptions,
+    warnings: list[str],
+) -> SeriesMeasurement:
+    first = min(segs, key=lambda s: s.t_applied_s)
+    v_eq, _ = first._base.mean()
+    T_eq = compute_femur_tibia(v_eq[None, :], calibration.isl)[0]
+    creep = np.array([options.creep_mm_per_s] * 3 + [math.radians(options.creep_deg_per_s)] * 3)
+    for seg in segs:
+        vb_isl, vb_lc = seg._base.mean()
+        vw_isl, vw_lc = seg._win.mean()
+        pieces = seg._win.pieces
+        p_isl = np.array([p[1] for p in pieces])
+        p_lc = np.array([p[2] for p in pieces])
+        q, f = compute_q_f(np.vstack([vb_isl, vw_isl, p_isl]), np.vstack([vb_lc, vw_lc, p_lc]), calibration, T_eq)
+        if not np.all(np.isfinite(q)):
+            seg.usable = False
+            seg.note = "potentiometer voltage outside the calibrated range; repeat dropped"
+            continue
+        seg.dq = q[1] - q[0]
+        seg.df = f[1] - f[0]
+        seg.pieces_t = np.array([p[0] for p in pieces])
+        seg.pieces_q = q[2:] - q[0]
+        seg.pieces_f = f[2:] - f[0]
+        if len(pieces) >= 2:
+            tt = seg.pieces_t - seg.pieces_t.mean()
+            seg.slope = (tt @ (seg.pieces_q - seg.pieces_q.mean(0))) / max(float(tt @ tt), 1e-300)
+        else:
+            seg.slope = np.zeros(6)
+        bad = np.abs(seg.slope) > creep
+        if np.any(bad):
+            seg.creeping = True
+            names = ", ".join(
+                f"{DOF_NAMES[k]} {seg.slope[k] * (1 if k < 3 else 180 / math.pi):+.3g} "
+                f"{'mm/s' if k < 3 else 'deg/s'}" for k in np.nonzero(bad)[0]
+            )
+            warnings.append(f"{name} {LOAD_NAMES[seg.load_index]} repeat {seg.repeat}: read window still "
+                            f"creeping ({names})")
+    segs = [s for s in segs if s.usable]
+    U = np.full((6, 6), np.nan)
+    U_sd = np.full((6, 6), np.nan)
+    F_full = np.full((6, 6), np.nan)
+    n_rep = np.zeros(6, dtype=int)
+    for j in range(6):
+        col = [s for s in segs if s.load_index == j]
+        n_rep[j] = len(col)
+        if not col:
+            continue
+        dq = np.array([s.dq for s in col])
+        df = np.array([s.df for s in col])
+        U[:, j] = dq.mean(0)
+        F_full[:, j] = df.mean(0)
+        if len(col) > 1:
+            U_sd[:, j] = dq.std(0, ddof=1)
+    return SeriesMeasurement(series=name, T_eq=T_eq, U=U, U_sd=U_sd, F_full=F_full, n_repeats=n_rep,
+                             segments=segs)
+
+
+# --------------------------------------------------------------------------------------------
+# step detection (fallback when events are missing or damaged)
+# --------------------------------------------------------------------------------------------
+def detect_segments(
+    t_s: np.ndarray,
+    v_lc: np.ndarray,
+    *,
+    calibration: Calibration,
+    options: MeasureOptions,
+    session: dict[str, Any] | None = None,
+    events: list[rf.ProtocolEvent] | None = None,
+) -> list[Segment]:
+    """Find load steps in the block-mean load-cell signal.
+
+    A block is loaded when some wrench component departs from its median (the unloaded level) by
+    more than 15% of that component's robust load range (its 99.5th percentile); runs of loaded blocks with the same
+    dominant component, lasting at least the read window's end, are loads. The onset is refined
+    inside the preceding block by linear interpolation of its partial mean. Series are assigned by
+    order: from ``acl_cut``/``series_start`` events if any survive, else the first half of the
+    loads is the intact series and the second half the ACL-cut series (the protocol's order).
+
+    Parameters
+    ----------
+    t_s : numpy.ndarray, shape (n_blocks,)
+        Block mid times (s).
+    v_lc : numpy.ndarray, shape (n_blocks, 6)
+        Block-mean load-cell volts.
+
+    Returns
+    -------
+    list of Segment
+        Not yet measured (``_measure_from_history`` measures them).
+    """
+    if t_s.size < 4:
+        return []
+    w = compute_loadcell_wrench(v_lc, calibration.load_cell)  # (n_blocks, 6) tibial axes
+    ref = np.median(w, axis=0)
+    dev = w - ref
+    # loads are applied in the positive direction of their component (the paper's F > 0)
+    scale = np.percentile(np.maximum(dev, 0.0), 99.5, axis=0)
+    scale = np.where(scale > 0, scale, np.inf)
+    z = dev / scale
+    loaded = z.max(axis=1) > 0.15
+    dominant = np.argmax(z, axis=1)
+    dt = float(np.median(np.diff(t_s))) if t_s.size > 1 else 0.5
+    runs: list[tuple[int, int, int]] = []
+    i = 0
+    n = t_s.size
+    while i < n:
+        if not loaded[i]:
+            i += 1
+            continue
+        k = dominant[i]
+        j = i
+        while j + 1 < n and loaded[j + 1] and dominant[j + 1] == k:
+            j += 1
+        runs.append((i, j, int(k)))
+        i = j + 1
+    w0, w1 = options.window_s
+    segs_raw: list[tuple[float, int]] = []
+    for i0, i1, k in runs:
+        duration = (i1 - i0 + 1) * dt
+        if duration < w1:
+            continue
+        t_on = t_s[i0] - dt / 2.0
+        if i0 > 0:
+            level = np.median(dev[i0 : i1 + 1, k])
+            frac = dev[i0 - 1, k] / level if level != 0 else 0.0
+            if 0.0 < frac < 1.0:
+                t_on -= frac * dt
+        segs_raw.append((float(t_on), k))
+    if not segs_raw:
+        return []
+    # series assignment
+    cut_times = [e.t_ns / NS_PER_S for e in (events or []) if e.kind == "acl_cut"]
+    starts = [e.t_ns / NS_PER_S for e in (events or []) if e.kind == "series_start" and e.series == "acl_cut"]
+    boundary = (cut_times or starts or [None])[0]
+    if boundary is None:
+        boundary = segs_raw[len(segs_raw) // 2][0] - 1e-9 if len(segs_raw) > 1 else math.inf
+    out: list[Segment] = []
+    counts: dict[tuple[str, int], int] = {}
+    for t_on, k in segs_raw:
+        name = "intact" if t_on < boundary else "acl_cut"
+        rep = counts.get((name, k), 0)
+        counts[(name, k)] = rep + 1
+        out.append(
+            Segment(
+                series=name,
+                load_index=k,
+                repeat=rep,
+                t_applied_s=t_on,
+                source="detected",
+                baseline_s=(t_on - options.baseline_s, t_on),
+                window_s=(t_on + w0, t_on + w1),
+            )
+        )
+    return out
+
+
+__all__ = [
+    "LOAD_NAMES",
+    "MeasureOptions",
+    "Segment",
+    "SeriesMeasurement",
+    "Measurement",
+    "scan_recording",
+    "detect_segments",
+]
