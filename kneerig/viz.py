@@ -1,0 +1,326 @@
+"""Rerun output shared by the stages: open a stream, columnar scalars, text logs, blueprints.
+
+Foundation level: imports no stage, and imports ``rerun`` only inside functions (``import
+rerun`` is slow), so modules that import this one stay light.
+
+Outputs (:class:`Target`)
+    ``save``: an ``.rrd`` file written atomically (a temp file in the same directory, moved into
+    place with :func:`os.replace` only when logging finished; a failure leaves nothing behind);
+    ``spawn``: a native viewer started by rerun; ``serve``: a gRPC server bound to 127.0.0.1 only
+    (rerun's own default would listen on all interfaces).
+
+Arrays
+------
+``times_s``: ``(n,)`` float seconds on a duration timeline (e.g. seconds from session start).
+``values``: ``(n,)`` or ``(n, k)``: one or ``k`` scalar series logged on one entity; the
+series are named with ``names`` (which carry their units, e.g. ``"ux (mm)"``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import os
+import sys
+import tempfile
+import time
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from kneerig.errors import BadInputError
+
+APPLICATION_ID = "kneerig"
+SLICE_ROWS = 10_000
+"""Rows per ``send_columns`` call (columnar logging in slices of about 10k rows)."""
+SERVE_BIND_IP = "127.0.0.1"
+DEFAULT_SERVE_PORT = 9876
+
+GREY = (150, 150, 150, 255)
+RED = (220, 30, 30, 255)
+
+
+@dataclass(frozen=True)
+class Target:
+    """Where a recording stream goes: ``mode`` is ``"save"``, ``"spawn"`` or ``"serve"``."""
+
+    mode: str
+    path: str | None = None
+    port: int = DEFAULT_SERVE_PORT
+
+    def __post_init__(self) -> None:
+        if self.mode not in ("save", "spawn", "serve"):
+            raise BadInputError(f"unknown rerun output {self.mode!r}")
+        if self.mode == "save" and not self.path:
+            raise BadInputError("--save needs a path")
+
+
+def add_output_options(parser: argparse.ArgumentParser, *, required: bool = True) -> None:
+    """Add ``--save OUT.rrd | --spawn | --serve`` (one of them) and ``--port`` to ``parser``."""
+    group = parser.add_mutually_exclusive_group(required=required)
+    group.add_argument("--save", metavar="OUT.rrd", help="write a rerun recording (.rrd)")
+    group.add_argument("--spawn", action="store_true", help="open a rerun viewer and stream to it")
+    group.add_argument("--serve", action="store_true",
+                       help=f"serve over gRPC on {SERVE_BIND_IP} (local connections only) "
+                            "until Ctrl-C")
+    parser.add_argument("--port", type=int, default=DEFAULT_SERVE_PORT,
+                        help=f"port for --serve (default {DEFAULT_SERVE_PORT})")
+
+
+def target_from_args(args: argparse.Namespace) -> Target:
+    """The :class:`Target` chosen by :func:`add_output_options`' options."""
+    if getattr(args, "save", None):
+        return Target("save", path=args.save)
+    if getattr(args, "spawn", False):
+        return Target("spawn")
+    if getattr(args, "serve", False):
+        port = int(getattr(args, "port", DEFAULT_SERVE_PORT))
+        if not 0 <= port <= 65535:
+            raise BadInputError(f"--port {port} is not a TCP port (0..65535)")
+        return Target("serve", port=port)
+    raise BadInputError("choose one of --save OUT.rrd, --spawn, --serve")
+
+
+def _check_save_path(path: str) -> str:
+    directory = os.path.dirname(os.path.abspath(path)) or "."
+    if not os.path.isdir(directory):
+        raise BadInputError(f"rerun output {path!r}: directory {directory!r} does not exist")
+    if os.path.isdir(path):
+        raise BadInputError(f"rerun output {path!r} is a directory")
+    return directory
+
+
+@contextlib.contextmanager
+def open_stream(
+    target: Target | str,
+    *,
+    blueprint: Any = None,
+    recording_id: str | None = None,
+    application_id: str = APPLICATION_ID,
+    serve_forever: bool = True,
+) -> Iterator[Any]:
+    """A ``rerun.RecordingStream`` (not the global one) sending to ``target``.
+
+    Parameters
+    ----------
+    target : Target or str
+        A :class:`Target`, or a path (shorthand for ``Target("save", path)``).
+    blueprint : rerun.blueprint.Blueprint or container, optional
+        Embedded as the default blueprint (the layout a first-time viewer sees).
+    recording_id : str, optional
+        Fixed recording id (default: a random one).
+    serve_forever : bool
+        For ``serve``: after the body, keep the server up until Ctrl-C.
+
+    Notes
+    -----
+    ``save`` writes to ``.NAME-XXXX.rrd.part`` in the destination directory and renames it onto
+    the destination when the body completes; if the body raises, the part file is removed.
+    The ``log_time`` timeline is disabled so files depend only on the data.
+    """
+    import rerun as rr
+
+    if isinstance(target, (str, os.PathLike)):
+        target = Target("save", path=os.fspath(target))
+    tmp: str | None = None
+    if target.mode == "save":
+        directory = _check_save_path(target.path)  # type: ignore[arg-type]
+        try:
+            fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(target.path) + "-",
+                                       suffix=".rrd.part", dir=directory)
+        except OSError as error:
+            raise BadInputError(f"rerun output {target.path!r}: cannot write ({error.strerror})") from None
+        os.close(fd)
+    rec = rr.RecordingStream(application_id, recording_id=recording_id, send_properties=False)
+    rec.set_log_time_enabled(False)
+    ok = False
+    try:
+        if target.mode == "save":
+            rec.save(tmp, default_blueprint=blueprint)
+        elif target.mode == "spawn":
+            rec.spawn(default_blueprint=blueprint)
+        else:
+            sink = rr.GrpcServerSink(bind_ip=SERVE_BIND_IP, port=target.port)
+            rec.set_sinks(sink, default_blueprint=blueprint)
+            print(f"serving on {sink.uri} (127.0.0.1 only); connect with `rerun --connect "
+                  f"{sink.uri}`; Ctrl-C to stop", file=sys.stderr)
+        yield rec
+        rec.flush()
+        ok = True
+        if target.mode == "serve" and serve_forever:
+            try:
+                while True:
+                    time.sleep(1.0)
+            except KeyboardInterrupt:
+                pass
+    finally:
+        try:
+            rec.disconnect()
+        finally:
+            if tmp is not None:
+                if ok:
+                    try:
+                        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp made it 0600
+                        os.replace(tmp, target.path)  # type: ignore[arg-type]
+                    except OSError as error:
+                        _unlink(tmp)
+                        raise BadInputError(
+                            f"rerun output {target.path!r}: cannot write ({error.strerror})"
+                        ) from None
+                else:
+                    _unlink(tmp)
+
+
+def _umask() -> int:
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+def _unlink(path: str) -> None:
+    try:
+        os.unlink(path)
+    except OSError:
+        pass
+
+
+# --------------------------------------------------------------------------------------------
+# logging helpers
+# --------------------------------------------------------------------------------------------
+def series_style(rec: Any, entity_path: str, *, names: Sequence[str],
+                 colors: Sequence[Sequence[int]] | None = None, points: bool = False) -> None:
+    """Static series names (with units) and colours of a scalar entity (lines or points)."""
+    import rerun as rr
+
+    kwargs: dict[str, Any] = {"names": list(names)}
+    if colors is not None:
+        kwargs["colors"] = [list(c) for c in colors]
+    rec.log(entity_path, rr.SeriesPoints(**kwargs) if points else rr.SeriesLines(**kwargs),
+            static=True)
+
+
+def send_scalars(
+    rec: Any,
+    entity_path: str,
+    times_s: np.ndarray,
+    values: np.ndarray,
+    *,
+    names: Sequence[str] | None = None,
+    colors: Sequence[Sequence[int]] | None = None,
+    timeline: str = "time",
+    slice_rows: int = SLICE_ROWS,
+    points: bool = False,
+    style: bool = True,
+) -> None:
+    """Columnar scalar logging: ``values`` ``(n,)`` or ``(n, k)`` at ``times_s`` ``(n,)``.
+
+    Sent with ``rec.send_columns`` in slices of ``slice_rows`` rows (never one ``log`` per
+    sample). ``names`` (``k`` of them, units included) are logged once as static series style
+    unless ``style`` is False (e.g. for later slices of a streamed series).
+    """
+    import rerun as rr
+
+    t = np.asarray(times_s, dtype=np.float64).reshape(-1)
+    v = np.asarray(values, dtype=np.float64)
+    if v.shape[0] != t.shape[0]:
+        raise ValueError(f"{entity_path}: {v.shape[0]} values for {t.shape[0]} times")
+    if v.ndim == 2 and v.shape[1] == 1:
+        v = v[:, 0]
+    if style and names is not None:
+        series_style(rec, entity_path, names=names, colors=colors, points=points)
+    step = max(1, int(slice_rows))
+    for start in range(0, t.shape[0], step):
+        stop = start + step
+        rec.send_columns(
+            entity_path,
+            indexes=[rr.TimeColumn(timeline, duration=t[start:stop])],
+            columns=rr.Scalars.columns(scalars=v[start:stop]),
+        )
+
+
+def send_sequence_scalars(rec: Any, entity_path: str, steps: np.ndarray, values: np.ndarray, *,
+                          timeline: str, names: Sequence[str] | None = None) -> None:
+    """Like :func:`send_scalars` on an integer sequence timeline (one row per step)."""
+    import rerun as rr
+
+    s = np.asarray(steps, dtype=np.int64).reshape(-1)
+    v = np.asarray(values, dtype=np.float64)
+    if names is not None:
+        series_style(rec, entity_path, names=names)
+    for start in range(0, s.shape[0], SLICE_ROWS):
+        stop = start + SLICE_ROWS
+        rec.send_columns(entity_path, indexes=[rr.TimeColumn(timeline, sequence=s[start:stop])],
+                         columns=rr.Scalars.columns(scalars=v[start:stop]))
+
+
+def send_text_log(rec: Any, entity_path: str, times_s: np.ndarray, texts: Sequence[str], *,
+                  levels: Sequence[str] | None = None, timeline: str = "time",
+                  sequence: bool = False) -> None:
+    """Text-log rows ``texts`` at ``times_s`` (seconds, or integer steps if ``sequence``)."""
+    import rerun as rr
+
+    if len(texts) == 0:
+        return
+    t = np.asarray(times_s)
+    index = (rr.TimeColumn(timeline, sequence=t.astype(np.int64)) if sequence
+             else rr.TimeColumn(timeline, duration=t.astype(np.float64)))
+    kwargs: dict[str, Any] = {"text": list(texts)}
+    if levels is not None:
+        kwargs["level"] = list(levels)
+    rec.send_columns(entity_path, indexes=[index], columns=rr.TextLog.columns(**kwargs))
+
+
+def lerp_colors(values: np.ndarray, *, vmax: float, low: Sequence[int] = GREY,
+                high: Sequence[int] = RED) -> np.ndarray:
+    """Linear colormap ``low`` (at 0) to ``high`` (at ``vmax``), ``(n,)`` -> ``(n, 4)`` uint8.
+
+    Values are clipped to ``[0, vmax]``; ``vmax <= 0`` maps everything to ``low``.
+    """
+    v = np.asarray(values, dtype=float).reshape(-1)
+    frac = np.zeros_like(v) if vmax <= 0 else np.clip(v / vmax, 0.0, 1.0)
+    lo = np.asarray(low, dtype=float)
+    hi = np.asarray(high, dtype=float)
+    return np.rint(lo + frac[:, None] * (hi - lo)).astype(np.uint8)
+
+
+# --------------------------------------------------------------------------------------------
+# blueprints
+# --------------------------------------------------------------------------------------------
+def scene_blueprint(*, scene_origin: str, plot_origins: Sequence[tuple[str, str]],
+                    log_origin: str | None = None, extra: Sequence[Any] = (),
+                    timeline: str | None = None) -> Any:
+    """3D scene on the left; time series (one view per ``(origin, name)``) and the log on the right."""
+    import rerun.blueprint as rrb
+
+    right: list[Any] = [rrb.TimeSeriesView(origin=o, name=n) for o, n in plot_origins]
+    right.extend(extra)
+    if log_origin is not None:
+        right.append(rrb.TextLogView(origin=log_origin, name="events"))
+    panel = rrb.Horizontal(
+        rrb.Spatial3DView(origin=scene_origin, name="3D scene"),
+        rrb.Vertical(*right),
+        column_shares=[3, 2],
+    )
+    parts: list[Any] = [panel]
+    if timeline is not None:
+        parts.append(rrb.TimePanel(timeline=timeline))
+    return rrb.Blueprint(*parts, collapse_panels=False)
+
+
+__all__ = [
+    "APPLICATION_ID",
+    "SLICE_ROWS",
+    "SERVE_BIND_IP",
+    "Target",
+    "add_output_options",
+    "target_from_args",
+    "open_stream",
+    "series_style",
+    "send_scalars",
+    "send_sequence_scalars",
+    "send_text_log",
+    "lerp_colors",
+    "scene_blueprint",
+]
