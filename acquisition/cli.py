@@ -1,9 +1,211 @@
-"""Command-line registration for the acquisition stage (import-light: heavy imports in handlers)."""
+"""Command-line registration for the acquisition stage (import-light: heavy imports in handlers).
+
+``kneerig simulate --out PATH ...`` and ``kneerig info PATH [--json]``.
+"""
 
 from __future__ import annotations
 
 import argparse
+import os
+import sys
+from typing import Any
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Add this stage's subcommands to the kneerig parser."""
+    p = sub.add_parser("simulate", help="simulate the paper's experiment and write an MCAP recording",
+                       description="Simulate a cadaveric knee test (ISL + six-axis load cell) and "
+                                   "write the raw voltages to an MCAP recording.")
+    p.add_argument("--out", required=True, metavar="PATH", help="output .mcap file")
+    p.add_argument("--specimen", metavar="FILE", help="specimen JSON (keys K_knee_rad, acl, cartilage); "
+                                                       "default: the paper's knee")
+    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--rate", type=float, default=1000.0, metavar="HZ", help="sampling rate (default 1000)")
+    p.add_argument("--noise", choices=("paper", "none"), default="paper",
+                   help="paper: realistic sensors and specimen; none: ideal, for exact checks")
+    p.add_argument("--hold-s", type=float, default=30.0, metavar="S", help="load hold time (default 30)")
+    p.add_argument("--baseline-s", type=float, default=5.0, metavar="S", help="baseline before each load (default 5)")
+    p.add_argument("--recovery-s", type=float, default=10.0, metavar="S", help="recovery after each load (default 10)")
+    p.add_argument("--settle-s", type=float, default=30.0, metavar="S",
+                   help="settling at the start of each series (default 30)")
+    p.add_argument("--repeats", type=int, default=3, help="repeats per load (default 3)")
+    p.add_argument("--series", default="intact,acl_cut", help="series to run (default intact,acl_cut)")
+    p.add_argument("--loads", default="0,1,2,3,4,5", metavar="I,J,..",
+                   help="load indices to apply, in order (0..5 = fx fy fz mx my mz; default all)")
+    p.add_argument("--magnitudes-intact", metavar="6 VALUES", help="comma-separated N, N mm (default: paper)")
+    p.add_argument("--magnitudes-acl-cut", metavar="6 VALUES", help="comma-separated N, N mm (default: paper)")
+    p.add_argument("--nonlinearity", type=float, default=0.0, help="mild stiffening beta (default 0)")
+    p.add_argument("--block-s", type=float, default=0.5, metavar="S", help="sample block length (default 0.5)")
+    p.add_argument("--realtime", action="store_true", help="pace the writing in wall-clock time")
+    p.add_argument("--force", action="store_true", help="overwrite an existing output")
+    p.set_defaults(handler=run_simulate)
+
+    q = sub.add_parser("info", help="describe a recording (complete or cut off)",
+                       description="Session metadata, channels, duration, events, completeness.")
+    q.add_argument("path", metavar="PATH")
+    q.add_argument("--json", action="store_true", help="machine-readable output")
+    q.add_argument("--validate-crcs", action="store_true", help="check chunk and data CRCs")
+    q.set_defaults(handler=run_info)
+
+
+def _floats(text: str | None, what: str) -> tuple[float, ...] | None:
+    from kneerig.errors import BadInputError
+
+    if text is None:
+        return None
+    try:
+        values = tuple(float(x) for x in text.split(","))
+    except ValueError:
+        raise BadInputError(f"{what} must be comma-separated numbers, got {text!r}") from None
+    return values
+
+
+def _check_output(path: str, force: bool) -> None:
+    from kneerig.errors import BadInputError, OutputExistsError
+
+    if os.path.isdir(path):
+        raise BadInputError(f"output {path} is a directory")
+    if os.path.lexists(path) and not force:
+        raise OutputExistsError(f"output {path} exists (use --force to overwrite)")
+    parent = os.path.dirname(os.path.abspath(path))
+    if not os.path.isdir(parent):
+        raise BadInputError(f"output directory {parent} does not exist")
+    if not os.access(parent, os.W_OK) and not (os.path.exists(path) and os.access(path, os.W_OK)):
+        raise BadInputError(f"output directory {parent} is not writable")
+
+
+def run_simulate(args: argparse.Namespace) -> int:
+    import signal
+
+    from acquisition.engine import RunEngine
+    from acquisition.protocol import ProtocolPlan, generate_plan
+    from acquisition.simulate import SimulationOptions, prepare_simulation
+    from acquisition.specimen import SpecimenProperties
+    from acquisition.writer import RecordingWriter
+    from kneerig.errors import BadInputError
+
+    # --- everything that can be wrong with the input is checked before the file exists ---
+    _check_output(args.out, args.force)
+    specimen = SpecimenProperties.from_file(args.specimen) if args.specimen else None
+    series = tuple(s.strip() for s in args.series.split(",") if s.strip())
+    try:
+        loads = tuple(int(x) for x in args.loads.split(","))
+    except ValueError:
+        raise BadInputError(f"--loads must be comma-separated indices 0..5, got {args.loads!r}") from None
+    plan_kw: dict[str, Any] = {}
+    mags = ProtocolPlan().magnitudes
+    for key, text in (("intact", args.magnitudes_intact), ("acl_cut", args.magnitudes_acl_cut)):
+        values = _floats(text, f"--magnitudes-{key.replace('_', '-')}")
+        if values is not None:
+            mags[key] = values
+    plan = ProtocolPlan(series=series, magnitudes=mags, load_order=loads, repeats=args.repeats,
+                        settle_s=args.settle_s, baseline_s=args.baseline_s, hold_s=args.hold_s,
+                        recovery_s=args.recovery_s, **plan_kw)
+    opts = SimulationOptions(seed=args.seed, rate_hz=args.rate, noise=args.noise,
+                             block_s=args.block_s, realtime=args.realtime,
+                             nonlinearity=args.nonlinearity, plan=plan, specimen=specimen)
+    prep = prepare_simulation(opts)
+    rig = prep.rig
+    from acquisition import recording_format as rf
+
+    writer = RecordingWriter(
+        args.out,
+        channels={rf.TOPIC_ISL: ("isl", rig.pot_channel_names, ("V",) * 6),
+                  rf.TOPIC_LOADCELL: ("load_cell", rig.bridge_channel_names, ("V",) * 6)},
+        software=prep.session["software_version"],
+    )
+    stop = {"signal": None}
+
+    def on_signal(signum: int, _frame: Any) -> None:
+        stop["signal"] = signum
+
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    total = int(round(plan.duration_s() * prep.rate_hz))
+    bar = None
+    if sys.stderr.isatty():
+        from tqdm import tqdm
+
+        bar = tqdm(total=total, unit="sample", unit_scale=True, desc="simulate", file=sys.stderr)
+    try:
+        writer.open(session=prep.session, calibration=prep.calibration,
+                    simulation_truth=prep.truth, overwrite=args.force)
+        engine = RunEngine(rig, writer, rate_hz=prep.rate_hz, block_samples=prep.block_samples,
+                           start_ns=prep.start_ns, realtime=args.realtime,
+                           should_stop=lambda: stop["signal"] is not None,
+                           progress=bar.update if bar is not None else None)
+        result = engine.run(generate_plan(plan))
+    finally:
+        if bar is not None:
+            bar.close()
+        for s, h in old.items():
+            signal.signal(s, h)
+    if result.status == "aborted":
+        print(f"kneerig: simulate aborted by signal {stop['signal']}; {args.out} finished cleanly "
+              f"({result.n_samples} samples)", file=sys.stderr)
+        return 130
+    return 0
+
+
+def run_info(args: argparse.Namespace) -> int:
+    import json
+
+    from acquisition import recording_format as rf
+    from acquisition.reader import RecordingReader
+    from kneerig.conventions import NS_PER_S
+
+    reader = RecordingReader(args.path, validate_crcs=args.validate_crcs)
+    counts: dict[str, int] = {}
+    first_event: dict[str, Any] | None = None
+    for item in reader:
+        if isinstance(item, rf.ProtocolEvent):
+            counts[item.kind] = counts.get(item.kind, 0) + 1
+    rep = reader.report
+    session = reader.metadata.get(rf.METADATA_SESSION, {})
+    start_ns = session.get("start_ns")
+    ends = [c.end_t_ns for c in rep.topics.values() if c.end_t_ns is not None]
+    duration = (max(ends) - start_ns) / NS_PER_S if ends and start_ns is not None else 0.0
+    out = {
+        "path": args.path,
+        "complete": rep.complete,
+        "status": ("complete" if rep.complete else "incomplete"),
+        "session": {k: v for k, v in session.items() if k != "protocol"},
+        "channels": {t: {"device": c.device, "channel_names": list(c.channel_names),
+                         "units": list(c.units),
+                         "blocks": rep.topics.get(t).blocks if t in rep.topics else 0,
+                         "samples": rep.topics.get(t).samples if t in rep.topics else 0,
+                         "gaps": rep.topics.get(t).gaps if t in rep.topics else 0}
+                     for t, c in reader.channels.items()},
+        "duration_s": duration,
+        "events": counts,
+        "session_end": rep.to_dict()["session_end"],
+        "metadata_records": rep.metadata_names,
+        "has_footer": rep.has_footer,
+        "has_summary": rep.has_summary,
+        "problem": rep.problem,
+        "readable_bytes": rep.readable_bytes,
+        "file_bytes": rep.file_bytes,
+    }
+    del first_event
+    if args.json:
+        print(json.dumps(out, indent=1))
+        return 0
+    print(f"{args.path}: {'COMPLETE' if rep.complete else 'INCOMPLETE'}")
+    if not rep.complete:
+        why = rep.problem or ("no session_end event" if rep.session_end is None else "no summary")
+        print(f"  cut off / damaged: {why}; recoverable: {rep.readable_bytes} of {rep.file_bytes} bytes, "
+              f"{sum(c.samples for c in rep.topics.values()) // max(len(rep.topics), 1)} samples per topic, "
+              f"{rep.n_events} events")
+    for key in ("specimen_id", "knee_side", "flexion_deg", "operator", "date", "software_version",
+                "sample_rate_Hz", "block_samples"):
+        if key in session:
+            print(f"  {key}: {session[key]}")
+    print(f"  duration: {duration:.3f} s")
+    for t, c in out["channels"].items():
+        print(f"  {t} [{c['device']}]: {c['blocks']} blocks, {c['samples']} samples"
+              + (f", {c['gaps']} gaps" if c["gaps"] else "")
+              + (f"; {', '.join(f'{n} ({u})' for n, u in zip(c['channel_names'], c['units']))}"
+                 if c["channel_names"] else ""))
+    print("  events: " + ", ".join(f"{k} x{v}" for k, v in counts.items()))
+    if rep.session_end is not None:
+        print(f"  session_end: {rep.session_end.status} ({rep.session_end.reason})")
+    return 0

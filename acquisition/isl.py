@@ -26,7 +26,7 @@ Default ISL and resolution
 a Jacobian condition number of about 2.9 (rotation rows scaled by 150 mm;
 :func:`condition_number`). The potentiometers are single-turn, 340 deg electrical travel on a
 10 V excitation (gain 10 V / 340 deg = 1.685 V/rad, 5 V at theta = 0, a small quadratic term of
-the wiper nonlinearity), read by a 12-bit ADC over 0-10 V (LSB 2.44 mV = 1.45 mrad = 0.083 deg)
+the wiper nonlinearity), read by a 12-bit ADC over 0-10 V (LSB 10 V / 4096 = 2.44 mV = 1.45 mrad = 0.083 deg)
 with 0.6 LSB rms noise. :func:`compute_resolution` gives the worst-case pose error when every
 joint is off by half an LSB: about 0.5 mm in translation (the paper's 0.5 mm) and 0.2 deg in
 rotation (rotation is finer than the paper's 0.5 deg: a linkage of 100-250 mm links turns a
@@ -272,8 +272,8 @@ class ADC:
 
     @property
     def lsb_V(self) -> float:
-        """One code step, V."""
-        return (self.v_max - self.v_min) / (2 ** int(self.bits) - 1)
+        """One code step, V: ``(v_max - v_min) / 2**bits`` (codes 0 .. 2**bits - 1)."""
+        return (self.v_max - self.v_min) / 2 ** int(self.bits)
 
     def sample(self, volts: np.ndarray, rng: np.random.Generator | None) -> np.ndarray:
         """Add noise (if ``rng``), quantize to codes and return the voltages the codes stand for."""
@@ -535,7 +535,7 @@ def default_pot_adc(*, ideal: bool = False) -> ADC:
 
     For ``ideal`` the returned ADC has zero noise; callers skip quantization entirely.
     """
-    lsb = 10.0 / (2**12 - 1)
+    lsb = 10.0 / 2**12
     return ADC(bits=12, v_min=0.0, v_max=10.0, noise_V=0.0 if ideal else 0.6 * lsb)
 
 

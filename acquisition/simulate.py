@@ -1,0 +1,303 @@
+"""The simulated rig and the ``simulate`` job: specimen + loading + ISL + load cell -> recording.
+
+:class:`SimulatedRig` implements :class:`~acquisition.devices.Rig`. Per call of
+:meth:`SimulatedRig.acquire` (a whole piece of samples at once, vectorized):
+
+1. the specimen gives ``q (n, 6)`` in the current series' equilibrium frame (creep included);
+2. ``T_femur_tibia = T_eq @ pose(q)`` -> joint angles by Newton IK on the whole piece ->
+   potentiometer voltages -> ADC (noise, quantization);
+3. the applied wrench ``f (6,)`` (preload + the actual, misaligned load) at the current tibial
+   origin in equilibrium axes -> load-cell axes (through the current tibial rotation and
+   ``T_tibia_loadcell``) -> bridge voltages -> ADC.
+
+Noise ``paper``: pot ADC 12 bit with 0.6 LSB noise, bridge ADC 16 bit with 0.5 mV noise, creep
+(10 % at 0.8 s, 5 % at 3 s), load misalignment (1.5 deg, 1 mm, 0.2 % per point force), repeat
+scatter of the compliance (2 % rms per load/repeat). ``none``: all of these off; the specimen is
+linear and static, so ``f - f_baseline = K q`` holds to rounding in every sample.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from acquisition import isl as isl_mod
+from acquisition import recording_format as rf
+from acquisition.devices import (LoadCellModel, Misalignment, compute_applied_wrench,
+                                 default_bridge_adc, nominal_point_forces)
+from acquisition.isl import ADC, ISLCalibration
+from acquisition.protocol import ProtocolPlan
+from acquisition.rigid import pose_from_q, q_from_pose
+from acquisition.specimen import (SERIES_ACL_CUT, SERIES_INTACT, CreepModel, SpecimenProperties,
+                                  ViscoelasticKnee)
+from kneerig.errors import BadInputError
+
+DEFAULT_START = "2024-01-15T09:00:00+00:00"
+"""Fixed session start of simulated sessions (byte-identical files); ``--realtime`` uses the clock."""
+
+ACL_PRETENSION_N = 60.0
+"""Tension in the ACL at the intact equilibrium; cutting it moves the equilibrium (acl_cut series)."""
+
+
+@dataclass(frozen=True)
+class NoiseModel:
+    """All imperfections of the simulation (``paper`` or ``none``)."""
+
+    name: str
+    pot_adc: ADC | None  # None: no quantization, no noise
+    bridge_adc: ADC | None
+    creep: CreepModel
+    misalignment: Misalignment | None
+    compliance_scatter: float
+    nonlinearity: float = 0.0
+
+    @classmethod
+    def paper(cls, *, nonlinearity: float = 0.0) -> "NoiseModel":
+        return cls(name="paper", pot_adc=isl_mod.default_pot_adc(), bridge_adc=default_bridge_adc(),
+                   creep=CreepModel(), misalignment=Misalignment(), compliance_scatter=0.02,
+                   nonlinearity=nonlinearity)
+
+    @classmethod
+    def none(cls) -> "NoiseModel":
+        return cls(name="none", pot_adc=None, bridge_adc=None,
+                   creep=CreepModel(amplitudes=(), time_constants_s=()), misalignment=None,
+                   compliance_scatter=0.0, nonlinearity=0.0)
+
+    def to_dict(self) -> dict[str, Any]:
+        m = self.misalignment
+        return {
+            "name": self.name,
+            "pot_adc": None if self.pot_adc is None else self.pot_adc.to_dict(),
+            "bridge_adc": None if self.bridge_adc is None else self.bridge_adc.to_dict(),
+            "creep": {"amplitudes": list(self.creep.amplitudes),
+                      "time_constants_s": list(self.creep.time_constants_s)},
+            "misalignment": None if m is None else {
+                "direction_rad_rms": m.direction_rad, "point_mm_rms": m.point_mm,
+                "magnitude_rms": m.magnitude},
+            "compliance_scatter_rms": self.compliance_scatter,
+            "nonlinearity": self.nonlinearity,
+        }
+
+
+class SimulatedRig:
+    """A simulated rig (see module docstring). ``rng`` drives every random choice."""
+
+    pot_channel_names = tuple(f"pot_{j + 1}" for j in range(6))
+    bridge_channel_names = tuple(f"bridge_{j + 1}" for j in range(6))
+
+    def __init__(self, *, specimen: SpecimenProperties, isl: ISLCalibration, load_cell: LoadCellModel,
+                 noise: NoiseModel, preload_N: float, rate_hz: float, rng: np.random.Generator,
+                 theta_eq: np.ndarray) -> None:
+        self.specimen = specimen
+        self.isl = isl
+        self.load_cell = load_cell
+        self.noise = noise
+        self.dt = 1.0 / rate_hz
+        self.rng = rng
+        self.theta_last = np.asarray(theta_eq, dtype=float).copy()
+        self.preload = np.array([preload_N, 0, 0, 0, 0, 0], dtype=float)  # femoral axes
+        self.K = {s: specimen.stiffness(s) for s in (SERIES_INTACT, SERIES_ACL_CUT)}
+        # equilibria in the femoral frame: intact = identity (the frames coincide there);
+        # after the cut the ACL's pre-tension is carried by the rest: K_cut dq = T0 * g_acl
+        t = specimen.acl_tibia_attachment_mm
+        e = t - specimen.acl_femur_attachment_mm
+        e = e / np.linalg.norm(e)
+        g = np.concatenate([e, np.cross(t, e)])
+        self.q_cut_shift = np.linalg.solve(self.K[SERIES_ACL_CUT], ACL_PRETENSION_N * g)
+        self.T_eq = {SERIES_INTACT: np.eye(4), SERIES_ACL_CUT: pose_from_q(self.q_cut_shift)}
+        self.series = SERIES_INTACT
+        self.knee = ViscoelasticKnee(creep=noise.creep, nonlinearity=noise.nonlinearity)
+        # session start: the preload has just been hung on the unloaded knee
+        q_unloaded = -np.linalg.solve(self.K[SERIES_INTACT], self.preload)
+        self.knee.reset_frame(q_unloaded)
+        self.load = np.zeros(6)  # actual incremental wrench, equilibrium axes
+        self.f_pre = self.preload.copy()  # preload in the current equilibrium axes
+
+    # ---------------------------------------------------------------------------- actions
+    def begin_series(self, series: str) -> None:
+        if series != self.series:
+            raise BadInputError(f"series {series!r} started before its ACL state was set")
+
+    def cut_acl(self) -> None:
+        if self.series == SERIES_ACL_CUT:
+            return
+        # current pose, re-expressed in the new equilibrium frame
+        T_now = self.T_eq[self.series] @ pose_from_q(self._current_q())
+        T_new = self.T_eq[SERIES_ACL_CUT]
+        q_new = q_from_pose(np.linalg.inv(T_new) @ T_now)
+        self.series = SERIES_ACL_CUT
+        self.knee.reset_frame(q_new)
+        self.f_pre = T_new[:3, :3].T @ self.preload[:3]
+        self.f_pre = np.concatenate([self.f_pre, np.zeros(3)])
+
+    def draw_loads(self, plan: ProtocolPlan, rng: np.random.Generator) -> None:
+        """Draw every load's actual wrench and compliance scale up front (for the truth record)."""
+        self.load_draws: dict[tuple[str, int, int], tuple[np.ndarray, float]] = {}
+        for series in plan.series:
+            for load_index in plan.load_order:
+                magnitude = plan.magnitudes[series][load_index]
+                for repeat in range(plan.repeats):
+                    points = nominal_point_forces(load_index, magnitude)
+                    if self.noise.misalignment is not None:
+                        points = self.noise.misalignment.perturb(points, rng)
+                    scale = 1.0
+                    if self.noise.compliance_scatter:
+                        scale = 1.0 + rng.normal(0.0, self.noise.compliance_scatter)
+                    self.load_draws[(series, load_index, repeat)] = (
+                        compute_applied_wrench(points), scale)
+
+    def loads_to_dict(self) -> list[dict[str, Any]]:
+        return [{"series": s, "load_index": i, "repeat": r, "actual_wrench": w.tolist(),
+                 "compliance_scale": c} for (s, i, r), (w, c) in self.load_draws.items()]
+
+    def apply_load(self, load_index: int, repeat: int, nominal_wrench: np.ndarray) -> None:
+        key = (self.series, int(load_index), int(repeat))
+        if key in getattr(self, "load_draws", {}):
+            actual, scale = self.load_draws[key]
+        else:  # a load outside the drawn plan: nominal
+            actual, scale = compute_applied_wrench(
+                nominal_point_forces(load_index, float(nominal_wrench[load_index]))), 1.0
+        self.load = actual
+        self.knee.set_target(self.knee.static_response(self.K[self.series], actual, scale=scale))
+
+    def remove_load(self) -> None:
+        self.load = np.zeros(6)
+        self.knee.set_target(np.zeros(6))
+
+    def _current_q(self) -> np.ndarray:
+        return self.knee.q_static - self.knee.z.sum(axis=0)
+
+    # ---------------------------------------------------------------------------- sampling
+    def acquire(self, n_samples: int) -> tuple[np.ndarray, np.ndarray]:
+        q = self.knee.advance(n_samples, self.dt)  # (n, 6), equilibrium frame
+        T_rel = pose_from_q(q)
+        T_eq = self.T_eq[self.series]
+        R = np.einsum("ij,njk->nik", T_eq[:3, :3], T_rel[:, :3, :3])
+        p = T_rel[:, :3, 3] @ T_eq[:3, :3].T + T_eq[:3, 3]
+        theta = isl_mod.inverse_kinematics_smooth(self.isl.geometry, R, p,
+                                                  theta_guess=self.theta_last)
+        self.theta_last = theta[-1].copy()
+        pot = self.isl.potentiometers.volts_from_theta(theta)
+        if self.noise.pot_adc is not None:
+            pot = self.noise.pot_adc.sample(pot, self.rng)
+        f = np.broadcast_to(self.f_pre + self.load, (n_samples, 6))
+        w_lc = self.load_cell.loadcell_wrench_from_tibial(T_rel[:, :3, :3], f)
+        bridge = self.load_cell.volts_from_wrench(w_lc)
+        if self.noise.bridge_adc is not None:
+            bridge = self.noise.bridge_adc.sample(bridge, self.rng)
+        return pot, bridge
+
+
+# --------------------------------------------------------------------------------------------
+@dataclass
+class SimulationOptions:
+    """Options of ``kneerig simulate`` (validated by :func:`prepare_simulation`)."""
+
+    seed: int = 0
+    rate_hz: float = 1000.0
+    noise: str = "paper"
+    block_s: float = 0.5
+    realtime: bool = False
+    nonlinearity: float = 0.0
+    plan: ProtocolPlan = field(default_factory=ProtocolPlan)
+    specimen: SpecimenProperties | None = None
+    start: str | None = None  # ISO 8601; default DEFAULT_START (or the clock with realtime)
+    operator: str = "simulator"
+
+
+@dataclass
+class PreparedSimulation:
+    rig: SimulatedRig
+    session: dict[str, Any]
+    calibration: dict[str, Any]
+    truth: dict[str, Any]
+    start_ns: int
+    block_samples: int
+    rate_hz: float
+
+
+def prepare_simulation(opts: SimulationOptions) -> PreparedSimulation:
+    """Validate the options and build the rig and the metadata (nothing is written)."""
+    from kneerig import __version__
+
+    if not (math.isfinite(opts.rate_hz) and 1.0 <= opts.rate_hz <= 1e6):
+        raise BadInputError(f"--rate must be between 1 and 1e6 Hz, got {opts.rate_hz}")
+    period_ns = int(round(1e9 / opts.rate_hz))
+    if abs(period_ns * opts.rate_hz - 1e9) > 1e-6 * 1e9:
+        raise BadInputError(f"--rate {opts.rate_hz} Hz has no integer-ns period")
+    block_samples = int(round(opts.block_s * opts.rate_hz))
+    if block_samples < 1:
+        raise BadInputError(f"block of {opts.block_s} s holds no sample at {opts.rate_hz} Hz")
+    if opts.noise not in ("paper", "none"):
+        raise BadInputError(f"--noise must be paper or none, got {opts.noise!r}")
+    if not (math.isfinite(opts.nonlinearity) and 0 <= opts.nonlinearity <= 1):
+        raise BadInputError(f"--nonlinearity must be in [0, 1], got {opts.nonlinearity}")
+    if opts.seed < 0:
+        raise BadInputError(f"--seed must be >= 0, got {opts.seed}")
+    specimen = opts.specimen or SpecimenProperties.paper()
+    noise = NoiseModel.paper(nonlinearity=opts.nonlinearity) if opts.noise == "paper" else NoiseModel.none()
+    if opts.start is not None:
+        try:
+            start_dt = _dt.datetime.fromisoformat(opts.start)
+        except ValueError:
+            raise BadInputError(f"start time {opts.start!r} is not ISO 8601") from None
+    elif opts.realtime:
+        start_dt = _dt.datetime.now(_dt.timezone.utc).replace(microsecond=0)
+    else:
+        start_dt = _dt.datetime.fromisoformat(DEFAULT_START)
+    if start_dt.tzinfo is None:
+        start_dt = start_dt.replace(tzinfo=_dt.timezone.utc)
+    start_ns = int(start_dt.timestamp()) * 1_000_000_000
+    calibration_isl = isl_mod.default_calibration()
+    load_cell = LoadCellModel.default()
+    theta_eq = np.radians(isl_mod.DEFAULT_THETA_EQ_DEG)
+    noise_seq, load_seq = np.random.SeedSequence(opts.seed).spawn(2)
+    rng = np.random.default_rng(noise_seq)
+    rig = SimulatedRig(specimen=specimen, isl=calibration_isl, load_cell=load_cell, noise=noise,
+                       preload_N=opts.plan.preload_N, rate_hz=opts.rate_hz, rng=rng,
+                       theta_eq=theta_eq)
+    rig.draw_loads(opts.plan, np.random.default_rng(load_seq))
+    session = {
+        "format": rf.FORMAT_VERSION,
+        "specimen_id": specimen.specimen_id,
+        "knee_side": "right",
+        "flexion_deg": 0.0,
+        "operator": opts.operator,
+        "date": start_dt.isoformat(),
+        "start_ns": start_ns,
+        "software_version": f"kneerig {__version__}",
+        "sample_rate_Hz": float(opts.rate_hz),
+        "period_ns": period_ns,
+        "block_samples": block_samples,
+        "simulated": True,
+        "protocol": opts.plan.to_dict(),
+    }
+    calibration = {
+        "format": "kneerig.calibration.v1",
+        "isl": calibration_isl.to_calibration(),
+        "load_cell": load_cell.to_calibration(),
+    }
+    truth = {
+        "format": "kneerig.simulation_truth.v1",
+        "seed": int(opts.seed),
+        "noise": noise.to_dict(),
+        "specimen": specimen.to_dict(),
+        "K_joint_rad": {s: rig.K[s].tolist() for s in (SERIES_INTACT, SERIES_ACL_CUT)},
+        "K_acl_rad": specimen.k_acl().tolist(),
+        "K_layer_rad": specimen.k_layer().tolist(),
+        "T_femur_eq": {s: rig.T_eq[s].tolist() for s in (SERIES_INTACT, SERIES_ACL_CUT)},
+        "acl_pretension_N": ACL_PRETENSION_N,
+        "preload_wrench_femoral": rig.preload.tolist(),
+        "theta_eq_rad": theta_eq.tolist(),
+        "loads": rig.loads_to_dict(),
+    }
+    return PreparedSimulation(rig=rig, session=session, calibration=calibration, truth=truth,
+                              start_ns=start_ns, block_samples=block_samples, rate_hz=opts.rate_hz)
+
+
+__all__ = ["NoiseModel", "SimulatedRig", "SimulationOptions", "PreparedSimulation",
+           "prepare_simulation", "DEFAULT_START", "ACL_PRETENSION_N"]

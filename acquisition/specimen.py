@@ -1,0 +1,289 @@
+"""The simulated specimen: a knee whose incremental stiffness is K_knee + K_layer (+ K_ACL).
+
+Frames, q and f are exactly those of ``recordings/README.md`` ("Frames, q and f"): for a series
+with equilibrium pose ``T_eq`` (femoral frame), ``q = (u, theta)`` with
+``T_eq^-1 @ T_femur_tibia = [[expm([theta]x), u], [0, 1]]`` and ``f`` the applied wrench at the
+current tibial origin in the equilibrium frame's axes; the static response is
+``f - f_baseline = K q``.
+
+Arrays (first axis = time)
+--------------------------
+``q``: ``(n, 6)`` = (ux, uy, uz [mm], thx, thy, thz [rad]); ``w``/``f``: ``(n, 6)`` =
+(fx, fy, fz [N], mx, my, mz [N mm]); ``K``: ``(6, 6)``, blocks [[N/mm, N/rad], [N mm/mm, N mm/rad]].
+
+The element formulas are written here (acquisition must not import ``knee_model``):
+``K_ACL = k g g^T`` with ``g = (e, t x e)``, ``e`` the unit vector from the femoral to the
+tibial attachment and ``t`` the tibial attachment; ``K_layer = sum_p k_c g g^T`` with
+``g = (n, p x n)``, ``n = +z``.
+
+Dynamics: a linear viscoelastic (creep) response. A step of the static target ``dq_s`` is
+followed by ``q = q_s - sum_i z_i`` with ``z_i = a_i dq_s exp(-t / tau_i)``: a fraction
+``1 - sum a_i`` is immediate, the rest creeps in with time constants of seconds.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from dataclasses import dataclass, field
+from importlib import resources
+from typing import Any
+
+import numpy as np
+
+from kneerig.errors import BadFileError, StiffnessError
+
+SERIES_INTACT = "intact"
+SERIES_ACL_CUT = "acl_cut"
+
+
+def _vector(value: Any, n: int, name: str, source: str) -> np.ndarray:
+    try:
+        arr = np.array(value, dtype=float)
+    except (TypeError, ValueError):
+        raise BadFileError(f"{source}: {name} must be {n} numbers") from None
+    if arr.shape != (n,) or not np.all(np.isfinite(arr)):
+        raise BadFileError(f"{source}: {name} must be {n} finite numbers, got {value!r}")
+    return arr
+
+
+def _positive(value: Any, name: str, source: str, *, allow_zero: bool = False) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise BadFileError(f"{source}: {name} must be a finite number, got {value!r}")
+    if value < 0 or (value == 0 and not allow_zero):
+        raise BadFileError(f"{source}: {name} must be positive, got {value!r}")
+    return float(value)
+
+
+def validate_stiffness(K: Any, name: str) -> np.ndarray:
+    """A 6x6, finite, symmetric, positive-definite matrix, or :class:`StiffnessError`."""
+    try:
+        arr = np.array(K, dtype=float)
+    except (TypeError, ValueError):
+        raise StiffnessError(f"{name} is not a 6x6 matrix of numbers") from None
+    if arr.shape != (6, 6):
+        raise StiffnessError(f"{name} must be 6x6, got shape {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise StiffnessError(f"{name} has non-finite entries")
+    scale = np.abs(arr).max()
+    asym = np.abs(arr - arr.T).max()
+    if asym > 1e-9 * max(scale, 1.0):
+        i, j = np.unravel_index(np.argmax(np.abs(arr - arr.T)), arr.shape)
+        raise StiffnessError(
+            f"{name} is not symmetric: K[{i}][{j}] = {arr[i, j]:g} but K[{j}][{i}] = {arr[j, i]:g}")
+    eig = np.linalg.eigvalsh(0.5 * (arr + arr.T))
+    if eig.min() <= 0:
+        raise StiffnessError(
+            f"{name} is not positive definite (smallest eigenvalue {eig.min():.6g})")
+    return 0.5 * (arr + arr.T)
+
+
+def compute_k_acl(*, stiffness_N_per_mm: float, femur_attachment_mm: np.ndarray,
+                  tibia_attachment_mm: np.ndarray) -> np.ndarray:
+    """``K_ACL = k g g^T``, ``g = (e, t x e)`` (6x6)."""
+    t = np.asarray(tibia_attachment_mm, dtype=float)
+    d = t - np.asarray(femur_attachment_mm, dtype=float)
+    e = d / np.linalg.norm(d)
+    g = np.concatenate([e, np.cross(t, e)])
+    return stiffness_N_per_mm * np.outer(g, g)
+
+
+def compute_k_layer(*, stiffness_N_per_mm: float, contact_points_mm: np.ndarray) -> np.ndarray:
+    """``K_layer = sum_p k_c g g^T``, ``g = (n, p x n)``, ``n = +z`` (6x6)."""
+    n = np.array([0.0, 0.0, 1.0])
+    K = np.zeros((6, 6))
+    for p in np.asarray(contact_points_mm, dtype=float).reshape(-1, 3):
+        g = np.concatenate([n, np.cross(p, n)])
+        K += stiffness_N_per_mm * np.outer(g, g)
+    return K
+
+
+@dataclass(frozen=True, eq=False)
+class SpecimenProperties:
+    """A knee: ``K_knee`` (the rest of the joint), the ACL and the cartilage layer."""
+
+    K_knee: np.ndarray
+    acl_stiffness_N_per_mm: float
+    acl_femur_attachment_mm: np.ndarray
+    acl_tibia_attachment_mm: np.ndarray
+    cartilage_stiffness_N_per_mm: float
+    contact_points_mm: np.ndarray
+    specimen_id: str = "loch1992-right-knee"
+    source: str = ""
+
+    def __post_init__(self) -> None:
+        name = self.source or "specimen"
+        object.__setattr__(self, "K_knee", validate_stiffness(self.K_knee, f"{name}: K_knee_rad"))
+        for key in ("acl_femur_attachment_mm", "acl_tibia_attachment_mm"):
+            object.__setattr__(self, key, _vector(getattr(self, key), 3, key, name))
+        pts = np.array(self.contact_points_mm, dtype=float)
+        if pts.ndim != 2 or pts.shape[1] != 3 or pts.shape[0] < 1 or not np.all(np.isfinite(pts)):
+            raise BadFileError(f"{name}: cartilage contact_points_tibia_mm must be a list of 3-vectors")
+        object.__setattr__(self, "contact_points_mm", pts)
+        if np.linalg.norm(self.acl_tibia_attachment_mm - self.acl_femur_attachment_mm) < 1.0:
+            raise BadFileError(f"{name}: ACL attachments are less than 1 mm apart")
+        _positive(self.acl_stiffness_N_per_mm, "acl stiffness_N_per_mm", name, allow_zero=True)
+        _positive(self.cartilage_stiffness_N_per_mm, "cartilage stiffness_N_per_mm", name,
+                  allow_zero=True)
+        for series in (SERIES_INTACT, SERIES_ACL_CUT):
+            validate_stiffness(self.stiffness(series), f"{name}: K_joint ({series})")
+
+    # ----------------------------------------------------------------------------------------
+    @classmethod
+    def from_dict(cls, doc: Any, *, source: str) -> "SpecimenProperties":
+        """From a JSON document with keys ``K_knee_rad``, ``acl``, ``cartilage`` (optional ``specimen_id``)."""
+        if not isinstance(doc, dict):
+            raise BadFileError(f"{source}: specimen file must hold a JSON object")
+        for key in ("K_knee_rad", "acl", "cartilage"):
+            if key not in doc:
+                raise BadFileError(f"{source}: missing key {key!r}")
+        acl, cart = doc["acl"], doc["cartilage"]
+        if not isinstance(acl, dict) or not isinstance(cart, dict):
+            raise BadFileError(f"{source}: 'acl' and 'cartilage' must be JSON objects")
+        try:
+            return cls(
+                K_knee=doc["K_knee_rad"],
+                acl_stiffness_N_per_mm=acl["stiffness_N_per_mm"],
+                acl_femur_attachment_mm=acl["femur_attachment_mm"],
+                acl_tibia_attachment_mm=acl["tibia_attachment_mm"],
+                cartilage_stiffness_N_per_mm=cart["stiffness_N_per_mm"],
+                contact_points_mm=cart["contact_points_tibia_mm"],
+                specimen_id=str(doc.get("specimen_id", os.path.splitext(os.path.basename(source))[0])),
+                source=source,
+            )
+        except KeyError as error:
+            raise BadFileError(f"{source}: missing key {error}") from None
+        except (TypeError, ValueError) as error:
+            raise BadFileError(f"{source}: malformed specimen: {error}") from None
+
+    @classmethod
+    def from_file(cls, path: str | os.PathLike[str]) -> "SpecimenProperties":
+        """Read a specimen JSON file; :class:`BadFileError` / :class:`StiffnessError` on bad input."""
+        try:
+            with open(path, encoding="utf-8") as f:
+                doc = json.load(f)
+        except OSError as error:
+            raise BadFileError(f"cannot read specimen file {path}: {error.strerror}") from None
+        except (json.JSONDecodeError, UnicodeDecodeError) as error:
+            raise BadFileError(f"specimen file {path} is not valid JSON: {error}") from None
+        return cls.from_dict(doc, source=str(path))
+
+    @classmethod
+    def paper(cls) -> "SpecimenProperties":
+        """The paper's knee (``acquisition/data/loch1992.json``, identical to the shared reference)."""
+        text = resources.files("acquisition").joinpath("data/loch1992.json").read_text("utf-8")
+        spec = cls.from_dict(json.loads(text), source="loch1992.json")
+        object.__setattr__(spec, "specimen_id", "loch1992-right-knee")
+        return spec
+
+    # ----------------------------------------------------------------------------------------
+    def k_acl(self) -> np.ndarray:
+        return compute_k_acl(stiffness_N_per_mm=self.acl_stiffness_N_per_mm,
+                             femur_attachment_mm=self.acl_femur_attachment_mm,
+                             tibia_attachment_mm=self.acl_tibia_attachment_mm)
+
+    def k_layer(self) -> np.ndarray:
+        return compute_k_layer(stiffness_N_per_mm=self.cartilage_stiffness_N_per_mm,
+                               contact_points_mm=self.contact_points_mm)
+
+    def stiffness(self, series: str) -> np.ndarray:
+        """True joint stiffness of a series: ``K_knee + K_layer (+ K_ACL if intact)``."""
+        K = self.K_knee + self.k_layer()
+        if series == SERIES_INTACT:
+            return K + self.k_acl()
+        if series == SERIES_ACL_CUT:
+            return K
+        raise ValueError(f"unknown series {series!r}")
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "specimen_id": self.specimen_id,
+            "K_knee_rad": self.K_knee.tolist(),
+            "acl": {"stiffness_N_per_mm": self.acl_stiffness_N_per_mm,
+                    "femur_attachment_mm": self.acl_femur_attachment_mm.tolist(),
+                    "tibia_attachment_mm": self.acl_tibia_attachment_mm.tolist()},
+            "cartilage": {"stiffness_N_per_mm": self.cartilage_stiffness_N_per_mm,
+                          "contact_points_tibia_mm": self.contact_points_mm.tolist()},
+        }
+
+
+@dataclass(frozen=True, slots=True)
+class CreepModel:
+    """Creep amplitudes ``a_i`` (fractions of a step) and time constants ``tau_i`` (s)."""
+
+    amplitudes: tuple[float, ...] = (0.10, 0.05)
+    time_constants_s: tuple[float, ...] = (0.8, 3.0)
+
+    def __post_init__(self) -> None:
+        if len(self.amplitudes) != len(self.time_constants_s):
+            raise ValueError("creep needs one time constant per amplitude")
+        if any(a < 0 for a in self.amplitudes) or sum(self.amplitudes) >= 1:
+            raise ValueError("creep amplitudes must be >= 0 and sum below 1")
+        if any(t <= 0 for t in self.time_constants_s):
+            raise ValueError("creep time constants must be positive")
+
+
+@dataclass
+class ViscoelasticKnee:
+    """State of the specimen during a session, in the current series' equilibrium frame.
+
+    ``q_static`` is the static target (``(6,)``), ``z`` the creep states (``(n_modes, 6)``).
+    ``nonlinearity`` beta: the static response is ``q_lin / (1 + beta * r)`` with ``r`` the norm
+    of ``(u [mm], theta [deg])`` divided by 5 (a mild stiffening; 0 = linear).
+    """
+
+    creep: CreepModel
+    nonlinearity: float = 0.0
+    q_static: np.ndarray = field(default_factory=lambda: np.zeros(6))
+    z: np.ndarray = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.z = np.zeros((len(self.creep.amplitudes), 6))
+
+    def static_response(self, K: np.ndarray, dw: np.ndarray, *, scale: float = 1.0) -> np.ndarray:
+        """Static ``q`` for a wrench increment ``dw`` ``(6,)`` on stiffness ``K`` (times ``scale``)."""
+        q = scale * np.linalg.solve(K, dw)
+        if self.nonlinearity:
+            r = math.sqrt(float(np.sum(q[:3] ** 2) + np.sum(np.degrees(q[3:]) ** 2))) / 5.0
+            q = q / (1.0 + self.nonlinearity * r)
+        return q
+
+    def set_target(self, q_target: np.ndarray) -> None:
+        """Step the static target; the creep share of the step lags behind."""
+        dq = np.asarray(q_target, dtype=float) - self.q_static
+        self.z += np.outer(self.creep.amplitudes, dq)
+        self.q_static = np.array(q_target, dtype=float)
+
+    def reset_frame(self, q_now_in_new_frame: np.ndarray) -> None:
+        """Re-express the state in a new equilibrium frame where the current pose is ``q_now``.
+
+        The static target becomes 0 (the new equilibrium), as a step from ``q_now``: the
+        immediate share ``1 - sum a_i`` of the step happens at once, the rest creeps in.
+        """
+        self.q_static = np.asarray(q_now_in_new_frame, dtype=float).copy()
+        self.z[:] = 0.0
+        self.set_target(np.zeros(6))
+
+    def advance(self, n: int, dt_s: float) -> np.ndarray:
+        """``q`` at the next ``n`` samples ``(n, 6)``; the state moves on by ``n * dt_s``."""
+        k = np.arange(n, dtype=float) * dt_s
+        q = np.broadcast_to(self.q_static, (n, 6)).copy()
+        for i, tau in enumerate(self.creep.time_constants_s):
+            if np.any(self.z[i]):
+                q -= np.exp(-k / tau)[:, None] * self.z[i]
+        decay = np.exp(-n * dt_s / np.asarray(self.creep.time_constants_s))
+        self.z *= decay[:, None]
+        return q
+
+
+__all__ = [
+    "SERIES_INTACT",
+    "SERIES_ACL_CUT",
+    "validate_stiffness",
+    "compute_k_acl",
+    "compute_k_layer",
+    "SpecimenProperties",
+    "CreepModel",
+    "ViscoelasticKnee",
+]
