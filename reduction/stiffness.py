@@ -270,6 +270,7 @@ def identify_paper(
         assume_diagonal_mm=assume_diagonal_mm,
         assume_diagonal_deg=assume_diagonal_deg,
     )
+    compute_joint_stiffness(U_thr, Fm)  # a singular measured U (e.g. a load with no response)
     U_adj = adjust_symmetry(U_thr, Fm)
     K = compute_joint_stiffness(U_adj, Fm)
     return PaperSteps(
@@ -372,7 +373,21 @@ def _fit_pd(X: np.ndarray, y: np.ndarray, w: np.ndarray, C0: np.ndarray) -> np.n
     sol = least_squares(residuals, L0[lo], method="lm", xtol=1e-14, ftol=1e-14, gtol=1e-14)
     L = np.zeros((6, 6))
     L[lo] = sol.x
-    return L @ L.T
+    return _floor_eigenvalues(L @ L.T, relative=PD_FLOOR)
+
+
+PD_FLOOR = 1e-4
+"""Smallest eigenvalue of the diagonally normalized compliance kept by the SPD fit (relative to
+the largest): the SPD optimum may sit on the boundary (a direction of infinite stiffness)."""
+
+
+def _floor_eigenvalues(C: np.ndarray, *, relative: float) -> np.ndarray:
+    d = np.sqrt(np.abs(np.diag(C)))
+    d = np.where(d > 0, d, 1.0)
+    Cn = C / np.outer(d, d)
+    evals, evecs = np.linalg.eigh(0.5 * (Cn + Cn.T))
+    evals = np.maximum(evals, relative * float(np.max(evals)))
+    return ((evecs * evals) @ evecs.T) * np.outer(d, d)
 
 
 def identify_lsq(dq: np.ndarray, df: np.ndarray, *, n_iterations: int = 3) -> LsqFit:
