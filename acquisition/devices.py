@@ -146,6 +146,11 @@ def default_bridge_adc(*, ideal: bool = False) -> ADC:
     return ADC(bits=16, v_min=-10.0, v_max=10.0, noise_V=0.0 if ideal else 0.5e-3)
 
 
+def _rotate_transposed(R: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """``R^T v`` per sample, ``R (n, 3, 3)``, ``v (n, 3)`` (elementwise, no stacked matmul)."""
+    return R[:, 0, :] * v[:, 0:1] + R[:, 1, :] * v[:, 1:2] + R[:, 2, :] * v[:, 2:3]
+
+
 @dataclass(frozen=True, eq=False)
 class LoadCellModel:
     """Six-axis load cell: ``w_lc = matrix_wrench_per_V @ (V - zero_V)``."""
@@ -207,8 +212,8 @@ class LoadCellModel:
 
         ``R_eq_tibia`` ``(n, 3, 3)`` is the tibia's rotation in the equilibrium frame.
         """
-        force_t = np.einsum("nji,nj->ni", R_eq_tibia, f[:, :3])  # R^T f: tibial axes
-        moment_t = np.einsum("nji,nj->ni", R_eq_tibia, f[:, 3:])
+        force_t = _rotate_transposed(R_eq_tibia, f[:, :3])  # R^T f: tibial axes
+        moment_t = _rotate_transposed(R_eq_tibia, f[:, 3:])
         R_tl = self.T_tibia_loadcell[:3, :3]
         p_tl = self.T_tibia_loadcell[:3, 3]
         # about the load-cell origin: m' = m - p x f (tibial axes), then into load-cell axes

@@ -358,16 +358,14 @@ def jacobian(geometry: ISLGeometry, theta: np.ndarray) -> np.ndarray:
 
 def _assemble_jacobian(P: np.ndarray, axes: list, origins: list) -> np.ndarray:
     n = P.shape[1]
-    J = np.empty((n, 6, N_JOINTS))
+    J = np.empty((6, N_JOINTS, n))  # filled contiguously, returned as a (n, 6, 6) view
     for j, (z, o) in enumerate(zip(axes, origins)):
         r = P - o
-        J[:, 0, j] = z[1] * r[2] - z[2] * r[1]
-        J[:, 1, j] = z[2] * r[0] - z[0] * r[2]
-        J[:, 2, j] = z[0] * r[1] - z[1] * r[0]
-        J[:, 3, j] = z[0]
-        J[:, 4, j] = z[1]
-        J[:, 5, j] = z[2]
-    return J
+        J[0, j] = z[1] * r[2] - z[2] * r[1]
+        J[1, j] = z[2] * r[0] - z[0] * r[2]
+        J[2, j] = z[0] * r[1] - z[1] * r[0]
+        J[3:, j] = z
+    return J.transpose(2, 0, 1)
 
 
 def _pose_error(R_t: np.ndarray, p_t: np.ndarray, X, Y, Z, P) -> np.ndarray:
@@ -439,25 +437,67 @@ def inverse_kinematics_smooth(
     p: np.ndarray,
     *,
     theta_guess: np.ndarray,
-    stride: int = 64,
+    stride: int = 32,
+    tol_mm: float = 1e-11,
+    tol_rad: float = 1e-13,
+    max_chord: int = 6,
 ) -> np.ndarray:
     """:func:`inverse_kinematics` for a time series of poses that is smooth almost everywhere.
 
-    Solves every ``stride``-th sample (and the last) from ``theta_guess``, interpolates those
-    solutions linearly as the starting guess of every sample, then runs Newton on all samples
-    (those next to a jump simply take more iterations). Same result and tolerance as
-    :func:`inverse_kinematics`, about twice as fast on a simulator's trajectories.
+    Solves every ``stride``-th sample (and the last) by Newton from ``theta_guess``, then, for
+    every sample, starts from the linear interpolation of those solutions and iterates with the
+    inverse Jacobian of the nearest solved sample (a chord method: no per-sample Jacobian or
+    6x6 solve). Samples not converged after ``max_chord`` steps (next to a jump in the poses)
+    finish with full Newton. Same tolerance as :func:`inverse_kinematics`.
     """
     n = p.shape[0]
-    if n <= 2 * stride:
-        return inverse_kinematics(geometry, R, p, theta_guess=theta_guess)
+    if n <= 4 * stride:
+        return inverse_kinematics(geometry, R, p, theta_guess=theta_guess, tol_mm=tol_mm,
+                                  tol_rad=tol_rad)
     idx = np.unique(np.r_[np.arange(0, n, stride), n - 1])
-    coarse = inverse_kinematics(geometry, R[idx], p[idx], theta_guess=theta_guess)
+    coarse = inverse_kinematics(geometry, R[idx], p[idx], theta_guess=theta_guess,
+                                tol_mm=tol_mm, tol_rad=tol_rad)
+    try:
+        Jinv = np.linalg.inv(jacobian(geometry, coarse))  # (m, 6, 6)
+    except np.linalg.LinAlgError:
+        raise SingularDataError("ISL inverse kinematics hit a singular posture") from None
+    # nearest solved sample of each sample, and a first-order guess from it:
+    # theta = theta_c + Jinv_c @ twist(target pose relative to the solved sample's pose)
     t = np.arange(n)
-    guess = np.empty((n, N_JOINTS))
-    for j in range(N_JOINTS):
-        guess[:, j] = np.interp(t, idx, coarse[:, j])
-    return inverse_kinematics(geometry, R, p, theta_guess=guess)
+    pos = np.searchsorted(idx, t)
+    lo = np.clip(pos - 1, 0, idx.size - 1)
+    hi = np.clip(pos, 0, idx.size - 1)
+    nearest = np.where(np.abs(idx[hi] - t) <= np.abs(t - idx[lo]), hi, lo)
+    src = idx[nearest]
+    Rc = R[src]
+    cols = (Rc[:, :, 0].T, Rc[:, :, 1].T, Rc[:, :, 2].T)
+    dtw = _pose_error(R, p, *cols, p[src].T)
+    Ji = Jinv[nearest]
+    theta = coarse[nearest] + np.einsum("nij,nj->ni", Ji, dtw)
+    active: np.ndarray | None = None  # None: all samples
+    for _ in range(max_chord + 1):
+        if active is None:
+            X, Y, Z, P, _, _ = _chain(geometry, theta, want_jacobian=False)
+            err = _pose_error(R, p, X, Y, Z, P)
+        else:
+            X, Y, Z, P, _, _ = _chain(geometry, theta[active], want_jacobian=False)
+            err = _pose_error(R[active], p[active], X, Y, Z, P)
+        keep = (np.abs(err[:, :3]).max(axis=1) >= tol_mm) | (np.abs(err[:, 3:]).max(axis=1) >= tol_rad)
+        n_keep = int(np.count_nonzero(keep))
+        if n_keep == 0:
+            return theta
+        if active is None and n_keep > n // 2:
+            err[~keep] = 0.0
+            theta += np.einsum("nij,nj->ni", Ji, err)
+            continue
+        sel = np.flatnonzero(keep)
+        active = sel if active is None else active[sel]
+        theta[active] += np.einsum("nij,nj->ni", Jinv[nearest[active]], err[sel])
+    if active is None:
+        active = np.arange(n)
+    theta[active] = inverse_kinematics(geometry, R[active], p[active], theta_guess=theta[active],
+                                       tol_mm=tol_mm, tol_rad=tol_rad)
+    return theta
 
 
 def condition_number(geometry: ISLGeometry, theta: np.ndarray, *,

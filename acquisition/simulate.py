@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from acquisition import isl as isl_mod
 from acquisition import recording_format as rf
@@ -174,10 +175,16 @@ class SimulatedRig:
     # ---------------------------------------------------------------------------- sampling
     def acquire(self, n_samples: int) -> tuple[np.ndarray, np.ndarray]:
         q = self.knee.advance(n_samples, self.dt)  # (n, 6), equilibrium frame
-        T_rel = pose_from_q(q)
+        rot = Rotation.from_rotvec(q[:, 3:])
+        R_rel = rot.as_matrix()
         T_eq = self.T_eq[self.series]
-        R = np.einsum("ij,njk->nik", T_eq[:3, :3], T_rel[:, :3, :3])
-        p = T_rel[:, :3, 3] @ T_eq[:3, :3].T + T_eq[:3, 3]
+        A = T_eq[:3, :3]
+        if np.array_equal(A, np.eye(3)):
+            R = R_rel
+        else:  # A @ R_rel[n], elementwise
+            R = (A[None, :, 0, None] * R_rel[:, None, 0, :] + A[None, :, 1, None] * R_rel[:, None, 1, :]
+                 + A[None, :, 2, None] * R_rel[:, None, 2, :])
+        p = q[:, :3] @ T_eq[:3, :3].T + T_eq[:3, 3]
         theta = isl_mod.inverse_kinematics_smooth(self.isl.geometry, R, p,
                                                   theta_guess=self.theta_last)
         self.theta_last = theta[-1].copy()
@@ -185,7 +192,7 @@ class SimulatedRig:
         if self.noise.pot_adc is not None:
             pot = self.noise.pot_adc.sample(pot, self.rng)
         f = np.broadcast_to(self.f_pre + self.load, (n_samples, 6))
-        w_lc = self.load_cell.loadcell_wrench_from_tibial(T_rel[:, :3, :3], f)
+        w_lc = self.load_cell.loadcell_wrench_from_tibial(R_rel, f)
         bridge = self.load_cell.volts_from_wrench(w_lc)
         if self.noise.bridge_adc is not None:
             bridge = self.noise.bridge_adc.sample(bridge, self.rng)

@@ -9,7 +9,7 @@ and ``os.fsync``s the file; :meth:`RecordingWriter.maybe_flush` does so whenever
 ``flush_interval_s`` of acquisition time have passed since the last flush (2 s by default). After
 each flush one JSON line is appended (and fsynced) to the sidecar ``PATH.flushlog``:
 ``{"flush": k, "t_ns": ..., "bytes": ..., "topics": {topic: [blocks, samples]}, "events": n}``
-— the counts that are on disk. The sidecar is removed when the file is finished cleanly.
+— the counts that are on disk (the log itself is flushed, not fsynced). The sidecar is removed when the file is finished cleanly.
 
 Any ``OSError`` on the sink becomes :class:`~kneerig.errors.AcquisitionError` (a lost sink is
 fatal); the writer then refuses further writes.
@@ -168,8 +168,7 @@ class RecordingWriter:
                 "flush": self._n_flushes, "t_ns": t_ns, "bytes": size,
                 "topics": {t: list(c) for t, c in self._counts.items()},
                 "events": self._n_events}) + "\n")
-            self._log.flush()
-            os.fsync(self._log.fileno())
+            self._log.flush()  # in the page cache: survives a killed process
         except OSError as error:
             raise self._sink_failed(error, "flush log") from None
 
