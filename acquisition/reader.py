@@ -277,7 +277,10 @@ class RecordingReader:
                 rep.has_footer = True
                 tail = f.read(8)
                 if tail != MCAP_MAGIC:
-                    self._fail("footer not followed by the closing magic", truncated=len(tail) < 8)
+                    if len(tail) < 8:
+                        self._fail("cut off inside the closing magic", truncated=True)
+                    else:
+                        self._fail("footer not followed by the closing magic", truncated=False)
                     return
                 rep.readable_bytes = offset + 8
                 rep.finished = True
@@ -323,8 +326,8 @@ class RecordingReader:
             except json.JSONDecodeError as error:
                 raise RecordingError(
                     f"{self.path}: metadata record {meta.name!r} is not JSON: {error}") from None
-            self.metadata[meta.name] = doc
             if meta.name != rf.METADATA_SIMULATION_TRUTH or self.include_simulation_truth:
+                self.metadata[meta.name] = doc
                 yield MetadataRecord(name=meta.name, data=doc)
         elif opcode == _OP_SCHEMA:
             rec = Schema.read(stream)
