@@ -1,0 +1,591 @@
+"""Replay a recording into rerun: raw volts, calibrated q and f, protocol events, the rig in 3D.
+
+One streaming pass with :class:`acquisition.reader.RecordingReader` (bounded memory: blocks are
+held only until their series' reference pose is known, i.e. from a ``series_start`` until the
+series' first load, plus a short ring for the baseline).
+
+Timeline ``time``: seconds from the session start (``session["start_ns"]``), every sample.
+
+Time series (every sample, columnar ``send_columns`` in slices of ~10k rows; nothing decimated)
+    ``timeseries/volts/isl`` and ``timeseries/volts/load_cell``: the 12 raw voltages (V), named
+    from the channel metadata; ``timeseries/q/translation_mm`` (ux, uy, uz, mm) and
+    ``timeseries/q/rotation_deg`` (thx, thy, thz, deg); ``timeseries/wrench/force_N`` and
+    ``timeseries/wrench/moment_Nmm``: the wrench at the tibial origin. q and f are exactly the
+    reduction's (:func:`reduction.calibration.compute_q_f`) relative to ``T_eq`` of the series:
+    the pose of the mean potentiometer volts over the ``baseline_s`` before the series' first
+    ``load_applied`` (as :mod:`reduction.measure`). A sample belongs to the series whose
+    ``series_start`` precedes it (samples before the first series: the first series); a series
+    without any load uses the mean of its first ``baseline_s`` seconds (stated in the log).
+    ``.../load_applied`` and ``.../load_removed`` children of the q and wrench plots are event
+    markers (points at 0); ``timeseries/protocol/active_load`` is the active load (1..6 = fx..mz,
+    0 = none).
+
+Events: ``events`` text log, one row per protocol event, at its time.
+
+3D scene ``rig`` (femoral frame = world, mm), decimated to ``scene_rate_Hz`` (default 20 Hz):
+``rig/femur`` axes and femur holder; ``rig/isl/linkage`` the ISL drawn through its joint
+positions (DH forward kinematics of the calibration); ``rig/tibia`` the tibial frame with the
+tibia holder, the 420 mm rod and the 95 mm loading ring (``acquisition.devices``) and the nominal
+applied point forces at their points of application while a load is on
+(``rig/tibia/applied_load``, 1 mm per N); ``rig/measured_force`` the measured force at the tibial
+origin (1 mm per N). Motion is exaggerated by ``exaggerate`` (default 20): the drawn joint
+variables are ``theta_eq + exaggerate * (theta - theta_eq)``, so the linkage stays a linkage and
+the tibia moves by ``exaggerate * q`` to first order.
+
+Arrays: ``v_isl``, ``v_lc`` ``(n, 6)`` V; ``q``, ``f`` ``(n, 6)`` (mm, rad; N, N mm);
+joint positions ``(m, 8, 3)`` mm (base, joints 1..6 frames, tibial origin).
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from kneerig.conventions import DEG_PER_RAD, NS_PER_S
+from kneerig.errors import BadInputError, RecordingError
+
+DEFAULT_EXAGGERATION = 20.0
+DEFAULT_SCENE_RATE_HZ = 20.0
+BATCH_SAMPLES = 10_000
+FORCE_MM_PER_N = 1.0
+LOAD_NAMES = ("fx", "fy", "fz", "mx", "my", "mz")
+
+_APPLIED = (40, 170, 60, 255)
+_REMOVED = (200, 60, 60, 255)
+
+
+@dataclass
+class ReplaySummary:
+    """What a replay logged."""
+
+    n_samples: int = 0
+    n_events: int = 0
+    duration_s: float = 0.0
+    scene_frames: int = 0
+    scene_unreached: int = 0
+    references: list[str] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)
+
+
+@dataclass
+class _Slot:
+    """The samples referred to one series' equilibrium."""
+
+    name: str
+    start_ns: int | None  # series_start time (None: before any series)
+    first_load_ns: int | None = None
+    v_eq: np.ndarray | None = None
+    T_eq: np.ndarray | None = None
+
+
+def joint_positions(geometry: Any, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """ISL joint positions and the tibial pose for joint variables ``theta`` ``(m, 6)`` rad.
+
+    Standard DH (``recordings/README.md``): ``A_j = Rz(theta_j + off_j) Tz(d_j) Tx(a_j) Rx(alpha_j)``.
+
+    Returns
+    -------
+    points : (m, 8, 3)
+        Base origin, the origins of frames 1..6 (frame 6 = flange), the tibial origin (mm).
+    T_tibia : (m, 4, 4)
+        ``T_femur_base @ A_1 ... A_6 @ T_flange_tibia``.
+    """
+    theta = np.asarray(theta, dtype=float)
+    m = theta.shape[0]
+    T = np.broadcast_to(np.asarray(geometry.T_femur_base, dtype=float), (m, 4, 4)).copy()
+    pts = np.empty((m, 8, 3))
+    pts[:, 0] = T[:, :3, 3]
+    for j, link in enumerate(geometry.links):
+        ang = theta[:, j] + link.theta_offset_rad
+        c, s = np.cos(ang), np.sin(ang)
+        ca, sa = math.cos(link.alpha_rad), math.sin(link.alpha_rad)
+        A = np.zeros((m, 4, 4))
+        A[:, 0, 0], A[:, 0, 1], A[:, 0, 2], A[:, 0, 3] = c, -s * ca, s * sa, link.a_mm * c
+        A[:, 1, 0], A[:, 1, 1], A[:, 1, 2], A[:, 1, 3] = s, c * ca, -c * sa, link.a_mm * s
+        A[:, 2, 1], A[:, 2, 2], A[:, 2, 3] = sa, ca, link.d_mm
+        A[:, 3, 3] = 1.0
+        T = T @ A
+        pts[:, j + 1] = T[:, :3, 3]
+    T = T @ np.asarray(geometry.T_flange_tibia, dtype=float)
+    pts[:, 7] = T[:, :3, 3]
+    return pts, T
+
+
+def _reach(geometry: Any, T: np.ndarray, guess: np.ndarray, *, piece: int = 256
+           ) -> tuple[np.ndarray, np.ndarray]:
+    """ISL joint variables reaching poses ``T`` ``(m, 4, 4)``, Newton from ``guess`` ``(m, 6)``.
+
+    Solved in pieces of ``piece`` poses, a failing piece retried pose by pose. Returns the joint
+    variables ``(m, 6)`` (``guess`` where a pose is out of reach) and ``reached`` ``(m,)`` bool.
+    """
+    from acquisition.isl import inverse_kinematics
+    from kneerig.errors import SingularDataError
+
+    out = np.array(guess, dtype=float)
+    ok = np.ones(T.shape[0], dtype=bool)
+
+    def solve(sl: slice) -> bool:
+        try:
+            out[sl] = inverse_kinematics(geometry, T[sl, :3, :3], T[sl, :3, 3], theta_guess=guess[sl])
+            return True
+        except SingularDataError:
+            return False
+
+    for start in range(0, T.shape[0], piece):
+        sl = slice(start, min(start + piece, T.shape[0]))
+        if not solve(sl):
+            for i in range(sl.start, sl.stop):
+                ok[i] = solve(slice(i, i + 1))
+    return out, ok
+
+
+def _window_mean(blocks: Any, t_start_ns: int, t_end_ns: int) -> tuple[np.ndarray, int]:
+    """Mean ISL volts of the samples with ``t_start <= t < t_end`` in ``blocks`` (exact ranges)."""
+    total = np.zeros(6)
+    n = 0
+    seen: set[int] = set()
+    for seq, t0, period, v_isl, _ in blocks:
+        if seq in seen:
+            continue
+        seen.add(seq)
+        i0 = max(0, -((t0 - t_start_ns) // period))
+        i1 = min(v_isl.shape[0], -((t0 - t_end_ns) // period))
+        if i1 > i0:
+            total += v_isl[i0:i1].sum(axis=0)
+            n += i1 - i0
+    return (total / n if n else total), n
+
+
+class _Replayer:
+    def __init__(self, rec: Any, header: Any, calibration: Any, *, exaggerate: float,
+                 scene_rate_Hz: float, baseline_s: float) -> None:
+        from acquisition import recording_format as rf
+
+        self.rec = rec
+        self.cal = calibration
+        self.start_ns = header.session_start_ns
+        self.exaggerate = exaggerate
+        self.baseline_ns = int(round(baseline_s * NS_PER_S))
+        self.scene_rate_Hz = scene_rate_Hz
+        self.summary = ReplaySummary()
+        self.slots: list[_Slot] = [_Slot(name="(before the first series)", start_ns=None)]
+        self.pending: deque[tuple[int, int, int, np.ndarray, np.ndarray]] = deque()
+        self.ring: deque[tuple[int, int, int, np.ndarray, np.ndarray]] = deque()
+        self.batch: list[tuple[np.ndarray, np.ndarray, np.ndarray, int]] = []
+        self.batch_n = 0
+        self.sample_counter = 0
+        self.scene_step: int | None = None
+        self.last_end_ns = self.start_ns
+        self.active_load = 0
+        self.styled = False
+        self.ik_note = False
+
+        def names(topic: str, fallback: str) -> list[str]:
+            info = header.channels.get(topic)
+            ch = list(info.channel_names) if info is not None and info.channel_names else []
+            units = list(info.units) if info is not None and info.units else []
+            if len(ch) != 6:
+                ch = [f"{fallback}_{j + 1}" for j in range(6)]
+            if len(units) != 6:
+                units = ["V"] * 6
+            return [f"{c} ({u})" for c, u in zip(ch, units)]
+
+        self.isl_names = names(rf.TOPIC_ISL, "pot")
+        self.lc_names = names(rf.TOPIC_LOADCELL, "bridge")
+
+    # ---------------------------------------------------------------------------- reference
+    def slot_index(self, t_ns: np.ndarray) -> np.ndarray:
+        starts = [s.start_ns for s in self.slots[1:]]
+        if not starts:
+            return np.zeros(t_ns.shape, dtype=int)
+        return np.searchsorted(np.asarray(starts, dtype=np.int64), t_ns, side="right")
+
+    def _slot_for(self, k: int) -> _Slot:
+        # samples before the first series_start belong to the first series
+        return self.slots[max(k, 1)] if len(self.slots) > 1 else self.slots[0]
+
+    def resolve(self) -> None:
+        """Compute T_eq of slots whose first load's baseline is now fully read."""
+        from reduction.calibration import compute_femur_tibia
+
+        for slot in self.slots:
+            if slot.T_eq is None and slot.first_load_ns is not None and self.last_end_ns >= slot.first_load_ns:
+                t = slot.first_load_ns
+                v, n = _window_mean(list(self.ring) + list(self.pending), t - self.baseline_ns, t)
+                if n == 0:
+                    continue
+                slot.v_eq = v
+                slot.T_eq = compute_femur_tibia(v[None, :], self.cal.isl)[0]
+                self.summary.references.append(
+                    f"{slot.name}: T_eq from the {self.baseline_ns / NS_PER_S:g} s baseline before its first "
+                    f"load at t = {(t - self.start_ns) / NS_PER_S:.3f} s ({n} samples)")
+
+    def fallback_reference(self, slot: _Slot) -> None:
+        from reduction.calibration import compute_femur_tibia
+
+        t0 = slot.start_ns if slot.start_ns is not None else self.start_ns
+        v, n = _window_mean(self.pending, t0, t0 + self.baseline_ns)
+        if n == 0:
+            v, n = _window_mean(self.pending, -(2**62), 2**62)
+        if n == 0:
+            return
+        slot.v_eq = v
+        slot.T_eq = compute_femur_tibia(v[None, :], self.cal.isl)[0]
+        note = (f"{slot.name}: no load event, so q is relative to the mean pose of its first "
+                f"{self.baseline_ns / NS_PER_S:g} s")
+        self.summary.references.append(note)
+        self.summary.notes.append(note)
+
+    # ---------------------------------------------------------------------------- blocks
+    def add_block(self, item: tuple[int, int, int, np.ndarray, np.ndarray]) -> None:
+        seq, t0, period, v_isl, v_lc = item
+        end = t0 + period * v_isl.shape[0]
+        self.last_end_ns = max(self.last_end_ns, end)
+        if self.scene_step is None:
+            rate = NS_PER_S / period
+            self.scene_step = max(1, int(round(rate / self.scene_rate_Hz)))
+        self.ring.append(item)
+        while self.ring and (self.ring[0][1] + self.ring[0][2] * self.ring[0][3].shape[0]
+                             < end - self.baseline_ns - NS_PER_S):
+            self.ring.popleft()
+        self.pending.append(item)
+        self.resolve()
+        self.drain()
+
+    def drain(self, *, final: bool = False) -> None:
+        """Move pending blocks whose reference is known into the output batch, in time order."""
+        while self.pending:
+            seq, t0, period, v_isl, v_lc = self.pending[0]
+            t = t0 + period * np.arange(v_isl.shape[0], dtype=np.int64)
+            k_ends = self.slot_index(np.array([t[0], t[-1]]))
+            if k_ends[0] == k_ends[1]:  # the usual case: the whole block in one series
+                slot = self._slot_for(int(k_ends[0]))
+                if slot.T_eq is not None:
+                    self.pending.popleft()
+                    self.append(t, v_isl, v_lc, int(k_ends[0]))
+                    continue
+            k = self.slot_index(t)
+            slots = [self._slot_for(int(x)) for x in np.unique(k)]
+            if any(s.T_eq is None for s in slots):
+                if not final:
+                    return
+                for s in slots:
+                    if s.T_eq is None:
+                        self.fallback_reference(s)
+                if any(s.T_eq is None for s in slots):
+                    raise RecordingError("no potentiometer samples to define a reference pose")
+            self.pending.popleft()
+            for kk in np.unique(k):
+                sel = k == kk
+                self.append(t[sel], v_isl[sel], v_lc[sel], int(kk))
+
+    def append(self, t_ns: np.ndarray, v_isl: np.ndarray, v_lc: np.ndarray, k: int) -> None:
+        if self.batch and self.batch[-1][3] != k:
+            self.flush()
+        self.batch.append((t_ns, v_isl, v_lc, k))
+        self.batch_n += t_ns.shape[0]
+        if self.batch_n >= BATCH_SAMPLES:
+            self.flush()
+
+    # ---------------------------------------------------------------------------- output
+    def flush(self) -> None:
+        if not self.batch:
+            return
+        from kneerig import viz
+        from reduction.calibration import compute_q_f
+
+        k = self.batch[0][3]
+        t_ns = np.concatenate([b[0] for b in self.batch])
+        v_isl = np.concatenate([b[1] for b in self.batch])
+        v_lc = np.concatenate([b[2] for b in self.batch])
+        self.batch.clear()
+        self.batch_n = 0
+        slot = self._slot_for(k)
+        t = (t_ns - np.int64(self.start_ns)).astype(np.float64) / NS_PER_S
+        q, f = compute_q_f(v_isl, v_lc, self.cal, slot.T_eq)
+        rot_deg = q[:, 3:] * DEG_PER_RAD
+        style = not self.styled
+        self.styled = True
+        rec = self.rec
+        viz.send_scalars(rec, "timeseries/volts/isl", t, v_isl, names=self.isl_names, style=style)
+        viz.send_scalars(rec, "timeseries/volts/load_cell", t, v_lc, names=self.lc_names, style=style)
+        viz.send_scalars(rec, "timeseries/q/translation_mm", t, q[:, :3],
+                         names=["ux (mm)", "uy (mm)", "uz (mm)"], style=style)
+        viz.send_scalars(rec, "timeseries/q/rotation_deg", t, rot_deg,
+                         names=["thx (deg)", "thy (deg)", "thz (deg)"], style=style)
+        viz.send_scalars(rec, "timeseries/wrench/force_N", t, f[:, :3],
+                         names=["fx (N)", "fy (N)", "fz (N)"], style=style)
+        viz.send_scalars(rec, "timeseries/wrench/moment_Nmm", t, f[:, 3:],
+                         names=["mx (N mm)", "my (N mm)", "mz (N mm)"], style=style)
+        # 3D scene, decimated on the global sample counter
+        n = t.shape[0]
+        idx = np.flatnonzero((self.sample_counter + np.arange(n)) % self.scene_step == 0)
+        self.sample_counter += n
+        self.summary.n_samples += n
+        self.summary.duration_s = max(self.summary.duration_s, float(t[-1]))
+        if idx.size:
+            self.scene(t[idx], v_isl[idx], q[idx], f[idx], slot)
+
+    def scene(self, t: np.ndarray, v_isl: np.ndarray, q: np.ndarray, f: np.ndarray,
+              slot: _Slot) -> None:
+        import rerun as rr
+        from scipy.spatial.transform import Rotation
+
+        from acquisition.isl import inverse_kinematics
+        from acquisition.rigid import pose_from_q
+        from kneerig.errors import SingularDataError
+
+        pots = self.cal.isl.potentiometers
+        geometry = self.cal.isl.geometry
+        # the drawn tibia: exactly T_eq @ pose(exaggerate * q)
+        T = slot.T_eq @ pose_from_q(self.exaggerate * q)
+        # the drawn linkage: the ISL posture that reaches the drawn tibia (IK from the
+        # joint-space exaggeration); if out of reach, the joint-space exaggeration itself
+        theta = pots.theta_from_volts(v_isl)
+        theta_eq = pots.theta_from_volts(slot.v_eq[None, :])
+        guess = theta_eq + self.exaggerate * (theta - theta_eq)
+        shown, reached = _reach(geometry, T, guess)
+        self.summary.scene_unreached += int((~reached).sum())
+        if not reached.all():
+            if not self.ik_note:
+                self.ik_note = True
+                self.summary.notes.append(
+                    f"x{self.exaggerate:g} puts some drawn tibial poses out of the ISL's reach: "
+                    "there the linkage is drawn with its joint variables exaggerated instead "
+                    "(its end then departs from the drawn tibia)")
+        pts, _ = joint_positions(geometry, shown)
+        m = t.shape[0]
+        index = [rr.TimeColumn("time", duration=t)]
+        rec = self.rec
+        quat = Rotation.from_matrix(T[:, :3, :3]).as_quat()
+        rec.send_columns("rig/tibia", indexes=index,
+                         columns=rr.Transform3D.columns(translation=T[:, :3, 3], quaternion=quat))
+        rec.send_columns("rig/isl/linkage", indexes=index,
+                         columns=rr.LineStrips3D.columns(strips=pts.astype(np.float32)).partition([1] * m))
+        rec.send_columns("rig/isl/joints", indexes=index,
+                         columns=rr.Points3D.columns(positions=pts.reshape(-1, 3)).partition([8] * m))
+        # the measured force at the (drawn) tibial origin; f is in the equilibrium axes
+        R_eq = slot.T_eq[:3, :3]
+        vec = (f[:, :3] @ R_eq.T) * FORCE_MM_PER_N
+        rec.send_columns("rig/measured_force", indexes=index,
+                         columns=rr.Arrows3D.columns(origins=T[:, :3, 3], vectors=vec))
+        self.summary.scene_frames += m
+
+    # ---------------------------------------------------------------------------- events
+    def event(self, ev: Any) -> None:
+        import rerun as rr
+
+        from acquisition.devices import nominal_point_forces
+
+        rec = self.rec
+        t = (ev.t_ns - self.start_ns) / NS_PER_S
+        self.summary.n_events += 1
+        rec.set_time("time", duration=t)
+        parts = [ev.kind]
+        if ev.series:
+            parts.append(ev.series)
+        if 0 <= ev.load_index <= 5:
+            parts.append(f"load {LOAD_NAMES[ev.load_index]}")
+        if ev.repeat >= 0:
+            parts.append(f"repeat {ev.repeat + 1}")
+        if ev.nominal_wrench:
+            unit = "N" if ev.load_index < 3 else "N mm"
+            parts.append(f"nominal {ev.nominal_wrench[ev.load_index]:g} {unit}")
+        if ev.status:
+            parts.append(f"status {ev.status}")
+        if ev.reason:
+            parts.append(ev.reason)
+        level = "WARN" if ev.kind == "session_end" and ev.status not in ("", "completed") else "INFO"
+        rec.log("events", rr.TextLog(f"t = {t:.3f} s: " + ", ".join(parts), level=level))
+        if ev.kind == "series_start":
+            self.slots.append(_Slot(name=ev.series or f"series {len(self.slots)}", start_ns=ev.t_ns))
+        if ev.kind == "load_applied":
+            k = int(self.slot_index(np.array([ev.t_ns]))[0])
+            slot = self._slot_for(k)
+            if slot.first_load_ns is None:
+                slot.first_load_ns = ev.t_ns
+            if 0 <= ev.load_index <= 5:
+                magnitude = ev.nominal_wrench[ev.load_index] if ev.nominal_wrench else 0.0
+                points = nominal_point_forces(ev.load_index, magnitude) if magnitude else []
+                if points:
+                    rec.log("rig/tibia/applied_load", rr.Arrows3D(
+                        origins=[p for p, _ in points],
+                        vectors=[fv * FORCE_MM_PER_N for _, fv in points],
+                        colors=[_APPLIED] * len(points),
+                        labels=[f"{np.linalg.norm(fv):.1f} N" for _, fv in points]))
+                self.active_load = ev.load_index + 1
+        if ev.kind == "load_removed":
+            rec.log("rig/tibia/applied_load", rr.Clear(recursive=False))
+            self.active_load = 0
+        if ev.kind in ("load_applied", "load_removed"):
+            color = _APPLIED if ev.kind == "load_applied" else _REMOVED
+            for group in ("q/translation_mm", "q/rotation_deg", "wrench/force_N", "wrench/moment_Nmm"):
+                rec.log(f"timeseries/{group}/{ev.kind}", rr.Scalars(0.0))
+            rec.log("timeseries/protocol/active_load", rr.Scalars(float(self.active_load)))
+        rec.reset_time()
+
+    def static(self) -> None:
+        import rerun as rr
+
+        from acquisition.devices import RING_RADIUS_MM, ROD_LENGTH_MM
+
+        rec = self.rec
+        rec.log("rig", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+        rec.log("rig/femur", rr.TransformAxes3D(40.0), static=True)
+        rec.log("rig/femur/holder", rr.Boxes3D(centers=[[0, 0, 110]], half_sizes=[[30, 30, 80]],
+                                               colors=[(170, 170, 190, 255)],
+                                               labels=["femur holder"]), static=True)
+        rec.log("rig/tibia", rr.TransformAxes3D(40.0), static=True)
+        rec.log("rig/tibia/holder", rr.Boxes3D(centers=[[0, 0, -90]], half_sizes=[[30, 30, 80]],
+                                               colors=[(170, 190, 170, 255)],
+                                               labels=["tibia holder"]), static=True)
+        a = np.linspace(0, 2 * np.pi, 65)
+        ring = np.column_stack([RING_RADIUS_MM * np.cos(a), RING_RADIUS_MM * np.sin(a), np.zeros_like(a)])
+        rec.log("rig/tibia/loading_ring", rr.LineStrips3D([ring], colors=[(120, 120, 120, 255)],
+                                                          labels=[f"loading ring {2 * RING_RADIUS_MM:g} mm"]),
+                static=True)
+        rec.log("rig/tibia/rod", rr.LineStrips3D([[[0, 0, 0], [0, 0, -ROD_LENGTH_MM]]],
+                                                 colors=[(120, 120, 120, 255)], radii=[2.0],
+                                                 labels=[f"rod {ROD_LENGTH_MM:g} mm"]), static=True)
+        rec.log("rig/isl/linkage", rr.LineStrips3D([], colors=[(230, 160, 30, 255)], radii=[3.0]),
+                static=True)
+        for group in ("q/translation_mm", "q/rotation_deg", "wrench/force_N", "wrench/moment_Nmm"):
+            rec.log(f"timeseries/{group}/load_applied",
+                    rr.SeriesPoints(names="load applied", colors=[_APPLIED], markers="up",
+                                    marker_sizes=6.0), static=True)
+            rec.log(f"timeseries/{group}/load_removed",
+                    rr.SeriesPoints(names="load removed", colors=[_REMOVED], markers="down",
+                                    marker_sizes=6.0), static=True)
+        rec.log("timeseries/protocol/active_load",
+                rr.SeriesLines(names="active load (1..6 = fx..mz, 0 = none)"), static=True)
+        rec.set_time("time", duration=0.0)
+        rec.log("events", rr.TextLog(
+            f"3D scene: tibial motion exaggerated x{self.exaggerate:g} (tibia drawn at "
+            f"T_eq pose({self.exaggerate:g} q); ISL linkage by inverse kinematics), decimated to {self.scene_rate_Hz:g} Hz; forces {FORCE_MM_PER_N:g} mm per N. "
+            "Time series: every sample."))
+        rec.reset_time()
+
+
+def replay_blueprint() -> Any:
+    """3D rig beside q, wrench, protocol and (tabbed) raw-voltage plots, and the event log."""
+    import rerun.blueprint as rrb
+
+    plots = rrb.Vertical(
+        rrb.TimeSeriesView(origin="/timeseries/q/translation_mm", name="q: translation (mm)"),
+        rrb.TimeSeriesView(origin="/timeseries/q/rotation_deg", name="q: rotation (deg)"),
+        rrb.Tabs(
+            rrb.TimeSeriesView(origin="/timeseries/wrench/force_N", name="force at tibial origin (N)"),
+            rrb.TimeSeriesView(origin="/timeseries/wrench/moment_Nmm", name="moment (N mm)"),
+            rrb.TimeSeriesView(origin="/timeseries/volts/isl", name="ISL volts (V)"),
+            rrb.TimeSeriesView(origin="/timeseries/volts/load_cell", name="load-cell volts (V)"),
+            rrb.TimeSeriesView(origin="/timeseries/protocol", name="active load"),
+        ),
+        rrb.TextLogView(origin="/events", name="events"),
+    )
+    return rrb.Blueprint(
+        rrb.Horizontal(rrb.Spatial3DView(origin="/rig", name="rig (3D)"), plots, column_shares=[1, 1]),
+        rrb.TimePanel(timeline="time"),
+        collapse_panels=False,
+    )
+
+
+def replay_recording(
+    path: str | Path,
+    target: Any,
+    *,
+    exaggerate: float = DEFAULT_EXAGGERATION,
+    scene_rate_Hz: float = DEFAULT_SCENE_RATE_HZ,
+    baseline_s: float = 5.0,
+    calibration_file: str | None = None,
+) -> ReplaySummary:
+    """Replay ``path`` into ``target`` (a path for ``.rrd`` or a :class:`kneerig.viz.Target`).
+
+    Parameters
+    ----------
+    path : str or Path
+        The MCAP recording.
+    target : str or kneerig.viz.Target
+    exaggerate : float
+        Factor on the drawn motion (joint variables about the equilibrium).
+    scene_rate_Hz : float
+        Rate of the 3D scene (time series are never decimated).
+    baseline_s : float
+        Baseline before a series' first load that defines its ``T_eq`` (the reduction's default 5 s).
+    calibration_file : str, optional
+        Calibration JSON used instead of the recording's.
+
+    Returns
+    -------
+    ReplaySummary
+    """
+    from acquisition import recording_format as rf
+    from acquisition.reader import RecordingReader, read_header
+    from kneerig import viz
+    from reduction.calibration import Calibration, load_calibration_file
+
+    for name, value in (("--exaggerate", exaggerate), ("--scene-rate-hz", scene_rate_Hz),
+                        ("--baseline-s", baseline_s)):
+        if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+            raise BadInputError(f"{name} must be a positive number, got {value!r}")
+    header = read_header(path)
+    if calibration_file is not None:
+        cal = load_calibration_file(calibration_file)
+    else:
+        cal = Calibration.from_dict(header.calibration, source="the recording")
+    with viz.open_stream(target, blueprint=replay_blueprint()) as rec:
+        rp = _Replayer(rec, header, cal, exaggerate=float(exaggerate),
+                       scene_rate_Hz=float(scene_rate_Hz), baseline_s=float(baseline_s))
+        rp.static()
+        waiting: dict[int, dict[str, Any]] = {}
+        reader = RecordingReader(path)
+        for item in reader:
+            if isinstance(item, tuple):
+                topic, block = item
+                slot = waiting.setdefault(block.sequence, {})
+                slot[topic] = block
+                if len(slot) == 2:
+                    del waiting[block.sequence]
+                    b_isl, b_lc = slot[rf.TOPIC_ISL], slot[rf.TOPIC_LOADCELL]
+                    if (b_isl.t0_ns != b_lc.t0_ns or b_isl.n_samples != b_lc.n_samples
+                            or b_isl.n_channels != 6 or b_lc.n_channels != 6):
+                        rp.summary.notes.append(f"block {block.sequence}: devices disagree; skipped")
+                        continue
+                    rp.add_block((block.sequence, b_isl.t0_ns, b_isl.period_ns, b_isl.volts, b_lc.volts))
+            elif isinstance(item, rf.ProtocolEvent):
+                rp.event(item)
+        if waiting:
+            rp.summary.notes.append(f"{len(waiting)} block(s) without a partner on the other device; skipped")
+        rp.resolve()
+        rp.drain(final=True)
+        rp.flush()
+        report = reader.report
+        rec.set_time("time", duration=0.0)
+        if report.problem:
+            rp.summary.notes.append(f"recording: {report.problem}")
+            rec.log("events", rr_text_warn(f"recording: {report.problem}"))
+        if rp.summary.n_samples == 0:
+            raise RecordingError(f"{path}: no paired ISL/load-cell samples to replay")
+        for note in rp.summary.references:
+            rec.log("events", rr_text_info(note))
+    return rp.summary
+
+
+def rr_text_warn(text: str) -> Any:
+    import rerun as rr
+
+    return rr.TextLog(text, level="WARN")
+
+
+def rr_text_info(text: str) -> Any:
+    import rerun as rr
+
+    return rr.TextLog(text, level="INFO")
+
+
+__all__ = ["replay_recording", "replay_blueprint", "joint_positions", "ReplaySummary",
+           "DEFAULT_EXAGGERATION", "DEFAULT_SCENE_RATE_HZ"]

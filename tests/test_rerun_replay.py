@@ -1,0 +1,207 @@
+"""``kneerig replay``: the saved .rrd read back with rerun's own reader (no viewer, no server)."""
+
+from __future__ import annotations
+
+import math
+from collections import defaultdict
+
+import numpy as np
+import pytest
+
+from kneerig.cli import main
+
+NS = 1_000_000_000
+
+
+def read_rrd(path):
+    """entity path -> list of (static, pyarrow.RecordBatch), via ``rerun.chunk.RrdReader``."""
+    from rerun.chunk import RrdReader
+
+    out = defaultdict(list)
+    for chunk in RrdReader(str(path)).stream():
+        out[chunk.entity_path].append((chunk.is_static, chunk.to_record_batch()))
+    return out
+
+
+def timed(entities, entity, name):
+    """(times_s (n,), values list) of ``name`` on ``entity`` over the ``time`` timeline, sorted."""
+    ts, vals = [], []
+    for static, rb in entities[entity]:
+        if static or name not in rb.schema.names or "time" not in rb.schema.names:
+            continue
+        ts.append(np.asarray(rb.column("time").cast("int64").to_numpy(zero_copy_only=False)))
+        vals += rb.column(name).to_pylist()
+    t = np.concatenate(ts) / NS
+    order = np.argsort(t, kind="stable")
+    return t[order], [vals[i] for i in order]
+
+
+@pytest.fixture(scope="module")
+def replayed(tmp_path_factory):
+    d = tmp_path_factory.mktemp("replay")
+    rec = d / "rec.mcap"
+    assert main(["simulate", "--out", str(rec), "--rate", "50", "--noise", "none", "--repeats", "2",
+                 "--settle-s", "10", "--recovery-s", "5"]) == 0
+    out = d / "rec.rrd"
+    assert main(["replay", str(rec), "--save", str(out), "--exaggerate", "15"]) == 0
+    return rec, out, read_rrd(out)
+
+
+def test_entities_and_channel_names(replayed):
+    _, _, ents = replayed
+    for e in ("/timeseries/volts/isl", "/timeseries/volts/load_cell", "/timeseries/q/translation_mm",
+              "/timeseries/q/rotation_deg", "/timeseries/wrench/force_N",
+              "/timeseries/wrench/moment_Nmm", "/events", "/rig/tibia", "/rig/isl/linkage",
+              "/rig/measured_force", "/rig/tibia/loading_ring", "/rig/tibia/applied_load"):
+        assert e in ents, e
+    names = [rb.column("SeriesLines:names").to_pylist()[0]
+             for static, rb in ents["/timeseries/volts/isl"] if static]
+    assert names == [[f"pot_{j} (V)" for j in range(1, 7)]]
+    names = [rb.column("SeriesLines:names").to_pylist()[0]
+             for static, rb in ents["/timeseries/q/rotation_deg"] if static]
+    assert names == [["thx (deg)", "thy (deg)", "thz (deg)"]]
+
+
+def test_every_sample_on_the_session_timeline(replayed):
+    from acquisition.reader import read_all_samples, read_header
+
+    rec, _, ents = replayed
+    t_ns, volts = read_all_samples(rec, "/isl/potentiometers")
+    start = read_header(rec).session_start_ns
+    t, vals = timed(ents, "/timeseries/volts/isl", "Scalars:scalars")
+    assert t.shape[0] == t_ns.shape[0]
+    np.testing.assert_allclose(t, (t_ns - start) / NS, atol=1e-9)
+    np.testing.assert_array_equal(np.array(vals), volts)
+
+
+def test_replayed_q_equals_the_reductions(replayed):
+    """ux (and the rest of q) at given times = the reduction's calibration with the reduction's T_eq."""
+    from acquisition.reader import read_all_samples, read_header
+    from reduction.calibration import compute_q_f
+    from reduction.measure import MeasureOptions, scan_recording
+
+    rec, _, ents = replayed
+    header = read_header(rec)
+    start = header.session_start_ns
+    m = scan_recording(rec, options=MeasureOptions())
+    t_ns, v_isl = read_all_samples(rec, "/isl/potentiometers")
+    _, v_lc = read_all_samples(rec, "/loadcell/bridges")
+    t_rr, q_trans = timed(ents, "/timeseries/q/translation_mm", "Scalars:scalars")
+    _, q_rot = timed(ents, "/timeseries/q/rotation_deg", "Scalars:scalars")
+    q_trans, q_rot = np.array(q_trans), np.array(q_rot)
+    checked = 0
+    for name, series in m.series.items():
+        for seg in series.segments[:4]:
+            # mid read window and mid baseline of this load/repeat, as session times
+            for t_abs in (0.5 * sum(seg.window_s), 0.5 * sum(seg.baseline_s)):
+                i = int(np.argmin(np.abs(t_ns / NS - t_abs)))
+                q, _ = compute_q_f(v_isl[i:i + 1], v_lc[i:i + 1], m.calibration, series.T_eq)
+                j = int(np.argmin(np.abs(t_rr - (t_ns[i] - start) / NS)))
+                assert abs(t_rr[j] - (t_ns[i] - start) / NS) < 1e-9
+                np.testing.assert_allclose(q_trans[j], q[0, :3], atol=1e-9)
+                np.testing.assert_allclose(q_rot[j], np.degrees(q[0, 3:]), atol=1e-9)
+                checked += 1
+            # the window-minus-baseline increment of the replayed ux is the reduction's dq
+            w = (t_rr >= seg.window_s[0] - start / NS) & (t_rr < seg.window_s[1] - start / NS)
+            b = (t_rr >= seg.baseline_s[0] - start / NS) & (t_rr < seg.baseline_s[1] - start / NS)
+            dux = q_trans[w, 0].mean() - q_trans[b, 0].mean()
+            assert dux == pytest.approx(seg.dq[0], abs=2e-4)
+    assert checked >= 8 and set(m.series) == {"intact", "acl_cut"}
+
+
+def test_events_log_and_markers(replayed):
+    from acquisition.reader import scan_recording
+
+    rec, _, ents = replayed
+    _, events = scan_recording(rec)
+    t, rows = timed(ents, "/events", "TextLog:text")
+    texts = [x for row in rows for x in row]
+    kinds = [e.kind for e in events]
+    assert sum("load_applied" in x for x in texts) == kinds.count("load_applied")
+    assert any("acl_cut" in x for x in texts) and any("session_end" in x for x in texts)
+    t_mark, _ = timed(ents, "/timeseries/q/translation_mm/load_applied", "Scalars:scalars")
+    assert t_mark.shape[0] == kinds.count("load_applied")
+    _, active = timed(ents, "/timeseries/protocol/active_load", "Scalars:scalars")
+    assert sorted({int(a[0]) for a in active}) == [0, 1, 2, 3, 4, 5, 6]
+
+
+def test_rig_scene_decimated_and_exaggerated(replayed):
+    from scipy.spatial.transform import Rotation
+
+    from reduction.measure import MeasureOptions, scan_recording
+
+    rec, _, ents = replayed
+    t_q, q_trans = timed(ents, "/timeseries/q/translation_mm", "Scalars:scalars")
+    t3, trans = timed(ents, "/rig/tibia", "Transform3D:translation")
+    _, strips = timed(ents, "/rig/isl/linkage", "LineStrips3D:strips")
+    rate = 1.0 / np.median(np.diff(t3))
+    assert 20.0 <= rate <= 26.0  # 50 Hz / round(50/20) = 25 Hz
+    # the linkage ends at the drawn tibial origin
+    ends = np.array([s[0][-1] for s in strips])
+    trans = np.array(trans).reshape(-1, 3)
+    np.testing.assert_allclose(ends, trans, atol=1e-3)
+    # the tibia is drawn at T_eq @ pose(15 q): its origin at p_eq + 15 R_eq u
+    m = scan_recording(rec, options=MeasureOptions())
+    T_eq = m.series["intact"].T_eq
+    seg = m.series["intact"].segments[0]  # fx: the largest ux
+    from acquisition.reader import read_header
+
+    t_mid = 0.5 * sum(seg.window_s) - read_header(rec).session_start_ns / NS
+    i3 = int(np.argmin(np.abs(t3 - t_mid)))
+    iq = int(np.argmin(np.abs(t_q - t3[i3])))
+    drawn = np.array(trans[i3]) - T_eq[:3, 3]
+    expected = 15.0 * (T_eq[:3, :3] @ np.array(q_trans[iq]))
+    assert np.linalg.norm(expected) > 10.0
+    np.testing.assert_allclose(drawn, expected, rtol=1e-5, atol=1e-3)
+
+
+def test_joint_positions_match_isl_forward_kinematics():
+    from acquisition.isl import DEFAULT_THETA_EQ_DEG, default_isl, forward_kinematics
+    from reduction.replay import joint_positions
+
+    geometry = default_isl()
+    rng = np.random.default_rng(1)
+    theta = np.radians(DEFAULT_THETA_EQ_DEG) + rng.normal(0, 0.05, size=(20, 6))
+    pts, T = joint_positions(geometry, theta)
+    R, p = forward_kinematics(geometry, theta)
+    np.testing.assert_allclose(T[:, :3, :3], R, atol=1e-12)
+    np.testing.assert_allclose(T[:, :3, 3], p, atol=1e-9)
+    np.testing.assert_allclose(pts[:, -1], p, atol=1e-9)
+    # consecutive joints are at least a link apart (no degenerate drawing)
+    assert np.all(np.linalg.norm(np.diff(pts[:, :7], axis=1), axis=2).max(axis=1) > 50)
+
+
+def test_blueprint_embedded(replayed):
+    from rerun.chunk import RrdReader
+
+    _, out, _ = replayed
+    reader = RrdReader(str(out))
+    (bp,) = reader.blueprints()
+    kinds = []
+    for chunk in reader.stream(store=bp):
+        rb = chunk.to_record_batch()
+        if "ViewBlueprint:class_identifier" in rb.schema.names:
+            kinds += [x[0] for x in rb.column("ViewBlueprint:class_identifier").to_pylist()]
+    assert kinds.count("3D") == 1 and "TextLog" in kinds and kinds.count("TimeSeries") >= 4
+
+
+def test_replay_errors_are_one_line(tmp_path, capsys):
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(b"not an mcap file at all")
+    assert main(["replay", str(bad), "--save", str(tmp_path / "x.rrd")]) == 2
+    assert main(["replay", str(tmp_path / "missing.mcap"), "--save", str(tmp_path / "x.rrd")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 2 and all(line.startswith("kneerig: error:") for line in err)
+    assert not (tmp_path / "x.rrd").exists()
+    assert main(["replay", str(bad)]) == 2  # no output chosen: argparse error
+
+
+def test_exaggeration_must_be_positive(replayed, tmp_path):
+    from kneerig.errors import BadInputError
+    from reduction.replay import replay_recording
+
+    rec, _, _ = replayed
+    with pytest.raises(BadInputError):
+        replay_recording(rec, str(tmp_path / "x.rrd"), exaggerate=-1.0)
+    with pytest.raises(BadInputError):
+        replay_recording(rec, str(tmp_path / "x.rrd"), exaggerate=math.nan)
