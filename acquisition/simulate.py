@@ -85,13 +85,14 @@ class NoiseModel:
 
 
 class SimulatedRig:
-    """A simulated rig (see module docstring). ``rng`` drives every random choice."""
+    """A simulated rig (see module docstring). ``rng``: the (pot ADC, bridge ADC) noise streams."""
 
     pot_channel_names = tuple(f"pot_{j + 1}" for j in range(6))
     bridge_channel_names = tuple(f"bridge_{j + 1}" for j in range(6))
 
     def __init__(self, *, specimen: SpecimenProperties, isl: ISLCalibration, load_cell: LoadCellModel,
-                 noise: NoiseModel, preload_N: float, rate_hz: float, rng: np.random.Generator,
+                 noise: NoiseModel, preload_N: float, rate_hz: float,
+                 rng: tuple[np.random.Generator, np.random.Generator],
                  theta_eq: np.ndarray) -> None:
         self.specimen = specimen
         self.isl = isl
@@ -190,12 +191,12 @@ class SimulatedRig:
         self.theta_last = theta[-1].copy()
         pot = self.isl.potentiometers.volts_from_theta(theta)
         if self.noise.pot_adc is not None:
-            pot = self.noise.pot_adc.sample(pot, self.rng)
+            pot = self.noise.pot_adc.sample(pot, self.rng[0])
         f = np.broadcast_to(self.f_pre + self.load, (n_samples, 6))
         w_lc = self.load_cell.loadcell_wrench_from_tibial(R_rel, f)
         bridge = self.load_cell.volts_from_wrench(w_lc)
         if self.noise.bridge_adc is not None:
-            bridge = self.noise.bridge_adc.sample(bridge, self.rng)
+            bridge = self.noise.bridge_adc.sample(bridge, self.rng[1])
         return pot, bridge
 
 
@@ -262,8 +263,9 @@ def prepare_simulation(opts: SimulationOptions) -> PreparedSimulation:
     calibration_isl = isl_mod.default_calibration()
     load_cell = LoadCellModel.default()
     theta_eq = np.radians(isl_mod.DEFAULT_THETA_EQ_DEG)
-    noise_seq, load_seq = np.random.SeedSequence(opts.seed).spawn(2)
-    rng = np.random.default_rng(noise_seq)
+    # independent streams, so the samples do not depend on how the run is cut into pieces
+    pot_seq, bridge_seq, load_seq = np.random.SeedSequence(opts.seed).spawn(3)
+    rng = (np.random.default_rng(pot_seq), np.random.default_rng(bridge_seq))
     rig = SimulatedRig(specimen=specimen, isl=calibration_isl, load_cell=load_cell, noise=noise,
                        preload_N=opts.plan.preload_N, rate_hz=opts.rate_hz, rng=rng,
                        theta_eq=theta_eq)

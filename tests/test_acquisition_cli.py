@@ -1,0 +1,151 @@
+"""The simulate/info command line in subprocesses: signals, crash safety, bad input."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from acquisition import recording_format as rf
+from acquisition.reader import RecordingReader, read_all_samples
+from acquisition.writer import flushlog_path
+
+REPO = Path(__file__).resolve().parents[1]
+REF = REPO.parent / "shared" / "reference" / "loch1992.json"
+# 1 + 2 * (0.5 + 1.5 + 0.5) = 6 s of acquisition
+SHORT = ["--rate", "100", "--settle-s", "1", "--baseline-s", "0.5", "--hold-s", "1.5",
+         "--recovery-s", "0.5", "--repeats", "1", "--loads", "0,5", "--series", "intact"]
+
+
+def kneerig(*args: str, **kw) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "kneerig.cli", *args], capture_output=True,
+                          text=True, cwd=REPO, timeout=120, **kw)
+
+
+def spawn(*args: str) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "kneerig.cli", *args], cwd=REPO,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def wait_for_flushes(path: Path, n: int, proc: subprocess.Popen, timeout: float = 30.0) -> list[dict]:
+    log = flushlog_path(path)
+    t_end = time.monotonic() + timeout
+    while time.monotonic() < t_end:
+        if log.exists():
+            lines = [json.loads(x) for x in log.read_text().splitlines() if x.strip()]
+            if len(lines) >= n:
+                return lines
+        assert proc.poll() is None, proc.stderr.read()
+        time.sleep(0.05)
+    raise AssertionError(f"no {n} flushes within {timeout} s")
+
+
+def test_sigkill_mid_session_recoverable_up_to_last_flush(tmp_path):
+    out = tmp_path / "killed.mcap"
+    proc = spawn("simulate", "--out", str(out), "--realtime", *SHORT)
+    try:
+        wait_for_flushes(out, 2, proc)  # the start flush and the one at 2 s of acquisition
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=10)
+    lines = [json.loads(x) for x in flushlog_path(out).read_text().splitlines() if x.strip()]
+    last = lines[-1]
+    reader = RecordingReader(out)
+    got = {t: [] for t in rf.SAMPLE_TOPICS}
+    for item in reader:
+        if isinstance(item, tuple):
+            got[item[0]].append(item[1].volts)
+    rep = reader.report
+    assert not rep.complete and rep.session_end is None
+    for topic in rf.SAMPLE_TOPICS:
+        n = sum(len(v) for v in got[topic])
+        assert n >= last["topics"][topic][1] > 0
+    # the recovered samples are exactly the start of the same session run to completion
+    full = tmp_path / "full.mcap"
+    assert kneerig("simulate", "--out", str(full), *SHORT).returncode == 0
+    _, ref = read_all_samples(full, rf.TOPIC_ISL)
+    mine = np.concatenate(got[rf.TOPIC_ISL])
+    np.testing.assert_array_equal(mine, ref[: len(mine)])
+    info = kneerig("info", str(out))
+    assert info.returncode == 0
+    assert "INCOMPLETE" in info.stdout
+    js = json.loads(kneerig("info", str(out), "--json").stdout)
+    assert js["complete"] is False and js["channels"][rf.TOPIC_ISL]["samples"] == len(mine)
+
+
+def test_sigterm_finishes_cleanly_with_aborted(tmp_path):
+    out = tmp_path / "term.mcap"
+    proc = spawn("simulate", "--out", str(out), "--realtime", *SHORT)
+    wait_for_flushes(out, 1, proc)
+    time.sleep(0.5)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=30)
+    assert proc.returncode == 130, err
+    reader = RecordingReader(out, validate_crcs=True)
+    events = [i for i in reader if isinstance(i, rf.ProtocolEvent)]
+    assert reader.report.has_footer and reader.report.has_summary
+    assert events[-1].kind == "session_end" and events[-1].status == "aborted"
+    assert not flushlog_path(out).exists()
+    js = json.loads(kneerig("info", str(out), "--json").stdout)
+    assert js["complete"] is True and js["session_end"]["status"] == "aborted"
+
+
+def _one_line_exit2(res: subprocess.CompletedProcess, match: str) -> None:
+    assert res.returncode == 2, res.stderr
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and match in lines[0], res.stderr
+    assert "Traceback" not in res.stderr
+
+
+def test_bad_input_one_line_exit2_nothing_written(tmp_path):
+    out = tmp_path / "x.mcap"
+    _one_line_exit2(kneerig("simulate", "--out", str(out), "--specimen", str(tmp_path / "nope.json")),
+                    "cannot read specimen file")
+    bad = json.loads(REF.read_text())
+    bad["K_knee_rad"] = (-np.eye(6)).tolist()
+    spec = tmp_path / "bad.json"
+    spec.write_text(json.dumps(bad))
+    _one_line_exit2(kneerig("simulate", "--out", str(out), "--specimen", str(spec)),
+                    "not positive definite")
+    _one_line_exit2(kneerig("simulate", "--out", str(tmp_path / "no" / "dir.mcap")), "does not exist")
+    _one_line_exit2(kneerig("simulate", "--out", str(out), "--rate", "-5"), "--rate")
+    assert not out.exists() and not flushlog_path(out).exists()
+    assert list(tmp_path.iterdir()) == [spec]
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    ro.chmod(0o500)
+    try:
+        if not os.access(ro, os.W_OK):  # root can write anyway
+            _one_line_exit2(kneerig("simulate", "--out", str(ro / "x.mcap")), "not writable")
+    finally:
+        ro.chmod(0o700)
+
+
+def test_existing_output_needs_force(tmp_path):
+    out = tmp_path / "exists.mcap"
+    out.write_bytes(b"keep me")
+    _one_line_exit2(kneerig("simulate", "--out", str(out), *SHORT), "exists")
+    assert out.read_bytes() == b"keep me"
+    assert kneerig("simulate", "--out", str(out), "--force", *SHORT).returncode == 0
+    assert RecordingReader(out) is not None and out.read_bytes()[:8] == b"\x89MCAP0\r\n"
+
+
+@pytest.mark.skipif(not os.path.exists("/dev/full"), reason="needs /dev/full")
+def test_failing_disk_is_fatal_one_line():
+    res = kneerig("simulate", "--out", "/dev/full", "--force", *SHORT)
+    assert res.returncode == 1
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and "cannot write /dev/full" in lines[0], res.stderr
+
+
+def test_info_on_garbage_exit2(tmp_path):
+    bad = tmp_path / "g.mcap"
+    bad.write_bytes(b"garbage" * 10)
+    _one_line_exit2(kneerig("info", str(bad)), "not an MCAP file")
