@@ -1,0 +1,122 @@
+"""``save_identification`` (the ``identify --rerun`` output), read back with rerun's own reader."""
+
+from __future__ import annotations
+
+from collections import defaultdict
+
+import numpy as np
+import pytest
+
+from kneerig.cli import main
+
+NS = 1_000_000_000
+
+
+def read_rrd(path):
+    from rerun.chunk import RrdReader
+
+    out = defaultdict(list)
+    for chunk in RrdReader(str(path)).stream():
+        out[chunk.entity_path].append((chunk.is_static, chunk.to_record_batch()))
+    return out
+
+
+def tensor(entities, entity):
+    """The (static) tensor logged on ``entity`` as a numpy array."""
+    for static, rb in entities[entity]:
+        if "Tensor:data" in rb.schema.names:
+            data = rb.column("Tensor:data").to_pylist()[0][0]
+            shape = [d for d in data["shape"]]
+            return np.array(data["buffer"]).reshape(shape)
+    raise KeyError(entity)
+
+
+@pytest.fixture(scope="module")
+def identified(tmp_path_factory):
+    from reduction.identify import IdentifyOptions, identify_recording
+    from reduction.inspect_identify import save_identification
+
+    d = tmp_path_factory.mktemp("ident")
+    rec = d / "rec.mcap"
+    assert main(["simulate", "--out", str(rec), "--rate", "50", "--repeats", "2",
+                 "--settle-s", "10", "--recovery-s", "5", "--seed", "3"]) == 0
+    result = identify_recording(rec, options=IdentifyOptions())
+    out = d / "ident.rrd"
+    save_identification(out, result)
+    return result, out, read_rrd(out)
+
+
+def test_u_and_k_tensors(identified):
+    result, _, ents = identified
+    scale = np.array([1, 1, 1, 180 / np.pi, 180 / np.pi, 180 / np.pi])[:, None]
+    for name, s in result.measurement.series.items():
+        np.testing.assert_allclose(tensor(ents, f"/identify/U/{name}"), s.U * scale, rtol=1e-12)
+        np.testing.assert_allclose(tensor(ents, f"/identify/U_sd/{name}"), s.U_sd * scale, rtol=1e-12)
+    np.testing.assert_allclose(tensor(ents, "/identify/K/K_knee"), result.K_knee, rtol=1e-12)
+    np.testing.assert_allclose(tensor(ents, "/identify/K/K_joint_acl_cut"), result.K_joint_acl_cut,
+                               rtol=1e-12)
+
+
+def test_windows_of_every_repeat_on_the_timeline(identified):
+    result, _, ents = identified
+    m = result.measurement
+    t0 = m.session["start_ns"] / NS
+    assert len(m.segments) == 24
+    for seg in m.segments:
+        base = (f"/identify/series/translation_mm/windows/{seg.series}_"
+                f"{('fx', 'fy', 'fz', 'mx', 'my', 'mz')[seg.load_index]}_r{seg.repeat + 1}")
+        for kind, (a, b) in (("baseline", seg.baseline_s), ("read", seg.window_s)):
+            (rb,) = [rb for static, rb in ents[f"{base}/{kind}"] if not static]
+            t = rb.column("time").cast("int64").to_numpy() / NS
+            np.testing.assert_allclose(t, [a - t0, b - t0], atol=1e-6)
+        (rb,) = [rb for static, rb in ents[f"{base}/read"] if not static]
+        assert rb.column("Scalars:scalars").to_pylist()[0][0] == pytest.approx(seg.dq[0])
+
+
+def test_repeats_average_to_u(identified):
+    result, _, ents = identified
+    s = result.measurement.series["acl_cut"]
+    rows = [rb for static, rb in ents["/identify/repeats/acl_cut/ux_mm"] if not static]
+    loads = np.concatenate([rb.column("load").to_numpy() for rb in rows])
+    vals = np.concatenate([np.ravel(rb.column("Scalars:scalars").to_pylist()) for rb in rows])
+    for j in range(6):
+        assert vals[loads == j].mean() == pytest.approx(s.U[0, j])
+        assert vals[loads == j].std(ddof=1) == pytest.approx(s.U_sd[0, j])
+
+
+def test_warnings_logged(identified):
+    result, _, ents = identified
+    texts = [x for static, rb in ents["/identify/warnings"] if not static
+             for row in rb.column("TextLog:text").to_pylist() for x in row]
+    for w in result.warnings:
+        assert w in texts
+    assert sum("read" in t and "baseline" in t for t in texts) == len(result.measurement.segments)
+
+
+def test_history_series_calibrated_with_t_eq(identified):
+    from reduction.calibration import compute_q_f
+
+    result, _, ents = identified
+    m = result.measurement
+    rows = [rb for static, rb in ents["/identify/series/translation_mm"] if not static]
+    vals = np.concatenate([np.array(rb.column("Scalars:scalars").to_pylist()) for rb in rows])
+    assert vals.shape == (m.history_t_s.size, 3)
+    # a block inside the ACL-cut series' first read window: the ACL-cut T_eq
+    seg = m.series["acl_cut"].segments[0]
+    i = int(np.searchsorted(m.history_t_s, 0.5 * sum(seg.window_s)))
+    q, _ = compute_q_f(m.history_v_isl[i:i + 1], m.history_v_lc[i:i + 1], m.calibration,
+                       m.series["acl_cut"].T_eq)
+    np.testing.assert_allclose(vals[i], q[0, :3], atol=1e-12)
+
+
+def test_blueprint_has_tensor_views(identified):
+    from rerun.chunk import RrdReader
+
+    _, out, _ = identified
+    reader = RrdReader(str(out))
+    kinds = []
+    for chunk in reader.stream(store=reader.blueprints()[0]):
+        rb = chunk.to_record_batch()
+        if "ViewBlueprint:class_identifier" in rb.schema.names:
+            kinds += [x[0] for x in rb.column("ViewBlueprint:class_identifier").to_pylist()]
+    assert kinds.count("Tensor") == 8 and "TimeSeries" in kinds and "TextLog" in kinds
