@@ -59,7 +59,8 @@ class MeasureOptions:
     baseline_s : float
         Length of the baseline just before the load was applied.
     creep_mm_per_s, creep_deg_per_s : float
-        A read window whose fitted slope exceeds these (any dof) is flagged as still creeping.
+        A read window whose fitted slope exceeds these (any dof) and by more than 4 standard errors
+        of the slope (so noise alone does not flag it) is flagged as still creeping.
     """
 
     window_s: tuple[float, float] = (20.0, 30.0)
@@ -600,12 +601,19 @@ def _measure_series(
         seg.pieces_t = np.array([p[0] for p in pieces])
         seg.pieces_q = q[2:] - q[0]
         seg.pieces_f = f[2:] - f[0]
+        slope_se = np.full(6, np.inf)
         if len(pieces) >= 2:
             tt = seg.pieces_t - seg.pieces_t.mean()
-            seg.slope = (tt @ (seg.pieces_q - seg.pieces_q.mean(0))) / max(float(tt @ tt), 1e-300)
+            stt = max(float(tt @ tt), 1e-300)
+            dev = seg.pieces_q - seg.pieces_q.mean(0)
+            seg.slope = (tt @ dev) / stt
+            if len(pieces) >= 4:
+                resid = dev - np.outer(tt, seg.slope)
+                slope_se = np.sqrt(np.sum(resid**2, axis=0) / (len(pieces) - 2) / stt)
         else:
             seg.slope = np.zeros(6)
-        bad = np.abs(seg.slope) > creep
+        # creeping: slope above the threshold and significant against the noise (4 SE)
+        bad = (np.abs(seg.slope) > creep) & (np.abs(seg.slope) > 4.0 * slope_se)
         if np.any(bad):
             seg.creeping = True
             names = ", ".join(

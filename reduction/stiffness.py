@@ -390,7 +390,58 @@ def _floor_eigenvalues(C: np.ndarray, *, relative: float) -> np.ndarray:
     return ((evecs * evals) @ evecs.T) * np.outer(d, d)
 
 
-def identify_lsq(dq: np.ndarray, df: np.ndarray, *, n_iterations: int = 3) -> LsqFit:
+SE_METHODS = ("jackknife", "model", "scatter")
+
+
+def _k_jacobian(K: np.ndarray) -> np.ndarray:
+    J = np.zeros((36, 21))
+    for p, (i, j) in enumerate(zip(*_TRIU)):
+        E = np.zeros((6, 6))
+        E[i, j] = 1.0
+        E[j, i] = 1.0
+        J[:, p] = (-K @ E @ K).reshape(36)
+    return J
+
+
+def _scatter_model_variance(X: np.ndarray, y: np.ndarray, C: np.ndarray, n_obs: int) -> np.ndarray:
+    """Variance of K under e_i ~ N(0, s^2 m_i m_i^T + diag(sigma^2)), m_i = C f_i (the response).
+
+    ``s`` (relative repeat scatter of the response) and ``sigma`` (additive ISL noise per q
+    component) are pooled over all observations by moments of the residuals; the covariance of
+    the ordinary weighted-LS compliance under that error model is the sandwich
+    ``B^-1 (sum X_i^T W Sigma_i W X_i) B^-1`` (B = X^T W X) -- no per-load small-sample variance.
+    """
+    c = C[_TRIU]
+    Xb = X.reshape(n_obs, 6, 21)
+    yb = y.reshape(n_obs, 6)
+    m = np.einsum("ikp,p->ik", Xb, c)
+    r = yb - m
+    # E[r_ik^2] = s^2 m_ik^2 + sigma_k^2 (moments; 7 unknowns); rows scaled per component
+    scale = np.sqrt(np.mean(r**2, axis=0)) + 1e-300
+    A = np.zeros((n_obs * 6, 7))
+    A[:, 0] = (m**2 / scale**2).reshape(-1)
+    for k in range(6):
+        A[k::6, 1 + k] = 1.0 / scale[k] ** 2
+    from scipy.optimize import nnls
+
+    theta, _ = nnls(A, (r**2 / scale**2).reshape(-1))
+    dof_factor = n_obs * 6 / max(n_obs * 6 - 21, 1)
+    s2 = theta[0] * dof_factor
+    sig2 = theta[1:] * dof_factor
+    w = 1.0 / np.maximum(np.mean(r**2, axis=0), 1e-300)  # the same row weights for the sandwich
+    B = np.einsum("ikp,k,ikq->pq", Xb, w, Xb)
+    Binv = np.linalg.inv(B)
+    Sig = s2 * np.einsum("ik,il->ikl", m, m) + np.einsum("k,kl->kl", sig2, np.eye(6))[None]
+    meat = np.einsum("ikp,k,ikl,l,ilq->pq", Xb, w, Sig, w, Xb)
+    cov = Binv @ meat @ Binv
+    K = np.linalg.inv(C)
+    J = _k_jacobian(0.5 * (K + K.T))
+    return np.einsum("ap,pq,aq->a", J, cov, J).reshape(6, 6)
+
+
+def identify_lsq(
+    dq: np.ndarray, df: np.ndarray, *, n_iterations: int = 3, se_method: str = "jackknife"
+) -> LsqFit:
     """Symmetric SPD stiffness from measured increments by weighted least squares.
 
     The model is ``dq = C df`` (the ISL carries the measurement error, the load cell is precise)
@@ -398,8 +449,10 @@ def identify_lsq(dq: np.ndarray, df: np.ndarray, *, n_iterations: int = 3) -> Ls
     measured wrench vectors. Each q component gets its own weight ``1/sigma_k^2`` estimated from
     the residuals (feasible GLS, ``n_iterations`` rounds). If the fitted C is not positive definite
     the fit is redone over SPD matrices (Cholesky parameterization, ``scipy.optimize``).
-    ``K = C^-1``; its standard errors follow from the parameter covariance by the delta method
-    ``dK = -K dC K``.
+    ``K = C^-1``. Standard errors: ``jackknife`` (default) is the delete-one-repeat jackknife of
+    K (honest when the errors scale with the response, e.g. repeat-to-repeat scatter of the
+    specimen's compliance); ``model`` propagates the weighted-LS parameter covariance by the delta
+    method ``dK = -K dC K`` (right for independent additive ISL noise only).
 
     Parameters
     ----------
@@ -409,7 +462,10 @@ def identify_lsq(dq: np.ndarray, df: np.ndarray, *, n_iterations: int = 3) -> Ls
         The measured wrench increments (N, N mm) of the same observations.
     n_iterations : int
         Rounds of weight re-estimation.
+    se_method : {"jackknife", "model"}
     """
+    if se_method not in SE_METHODS:
+        raise BadInputError(f"se_method must be one of {SE_METHODS}, got {se_method!r}")
     dq = np.asarray(dq, dtype=float)
     df = np.asarray(df, dtype=float)
     if dq.ndim != 2 or dq.shape[1] != 6 or df.shape != dq.shape:
@@ -456,14 +512,35 @@ def identify_lsq(dq: np.ndarray, df: np.ndarray, *, n_iterations: int = 3) -> Ls
     except np.linalg.LinAlgError:
         raise SingularDataError("the fitted compliance is singular") from None
     K = 0.5 * (K + K.T)
-    # delta method: dK = -K dC K; Jacobian of vec(K) w.r.t. the 21 compliance parameters
-    J = np.zeros((36, 21))
-    for p, (i, j) in enumerate(zip(*_TRIU)):
-        E = np.zeros((6, 6))
-        E[i, j] = 1.0
-        E[j, i] = 1.0
-        J[:, p] = (-K @ E @ K).reshape(36)
-    K_var = np.einsum("ap,pq,aq->a", J, C_cov, J).reshape(6, 6)
+    if se_method == "model":
+        # delta method: dK = -K dC K; Jacobian of vec(K) w.r.t. the 21 compliance parameters
+        J = np.zeros((36, 21))
+        for p, (i, j) in enumerate(zip(*_TRIU)):
+            E = np.zeros((6, 6))
+            E[i, j] = 1.0
+            E[j, i] = 1.0
+            J[:, p] = (-K @ E @ K).reshape(36)
+        K_var = np.einsum("ap,pq,aq->a", J, C_cov, J).reshape(6, 6)
+    elif se_method == "scatter":
+        K_var = _scatter_model_variance(X, y, C, n_obs)
+        K = 0.5 * (K + K.T)
+    else:
+        # delete-one jackknife over observations (repeats): robust to errors that scale with
+        # the response or correlate across the six q components within a repeat
+        rows = np.arange(n_obs * 6).reshape(n_obs, 6)
+        K_jack = np.empty((n_obs, 6, 6))
+        for i in range(n_obs):
+            keep = np.delete(rows, i, axis=0).reshape(-1)
+            try:
+                Ci = _sym_from_params(_wls(X[keep], y[keep], w[keep]))
+                if np.min(np.linalg.eigvalsh(Ci)) <= 0:
+                    Ci = _fit_pd(X[keep], y[keep], w[keep], Ci)
+                K_jack[i] = np.linalg.inv(Ci)
+            except np.linalg.LinAlgError:
+                raise SingularDataError(
+                    f"the fit without observation {i} is singular (a load with a single repeat?)"
+                ) from None
+        K_var = (n_obs - 1) / n_obs * np.sum((K_jack - K_jack.mean(0)) ** 2, axis=0)
     K_se = np.sqrt(np.maximum(K_var, 0.0))
     return LsqFit(
         K=K,
