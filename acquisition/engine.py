@@ -41,7 +41,7 @@ class RunEngine:
     def __init__(self, rig: Rig, writer: RecordingWriter, *, rate_hz: float, block_samples: int,
                  start_ns: int, realtime: bool = False,
                  should_stop: Callable[[], bool] = lambda: False,
-                 progress: Callable[[int], None] | None = None, max_piece: int = 8192) -> None:
+                 progress: Callable[[int], None] | None = None, max_piece: int = 16384) -> None:
         self.rig = rig
         self.writer = writer
         self.period_ns = int(round(1e9 / rate_hz))
