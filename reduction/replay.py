@@ -144,6 +144,35 @@ def _reach(geometry: Any, T: np.ndarray, guess: np.ndarray, *, piece: int = 256
     return out, ok
 
 
+def _q_f(v_isl: np.ndarray, v_lc: np.ndarray, calibration: Any, T_eq: np.ndarray
+         ) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`reduction.calibration.compute_q_f`, with the rotation vector in closed form.
+
+    Same definitions (``T_eq^-1 T_femur_tibia``, rotvec, wrench moved to the tibial origin and
+    rotated to the equilibrium axes) using the reduction's :func:`compute_femur_tibia` and
+    :func:`compute_loadcell_wrench`; the rotation vector of the (small) relative rotation is
+    ``atan2(s, c) / s * vee(R - R^T) / 2`` (``s = |vee|/2``, ``c = (tr R - 1)/2``), which is
+    about 3x faster than scipy's for the same result to rounding (tests compare the two).
+    """
+    from reduction.calibration import compute_femur_tibia, compute_loadcell_wrench
+
+    T = compute_femur_tibia(v_isl, calibration.isl)
+    Ri = T_eq[:3, :3].T
+    R = np.einsum("ij,njk->nik", Ri, T[:, :3, :3])
+    u = (T[:, :3, 3] - T_eq[:3, 3]) @ Ri.T
+    w = np.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], axis=1) * 0.5
+    s = np.sqrt((w * w).sum(axis=1))
+    c = 0.5 * (R[:, 0, 0] + R[:, 1, 1] + R[:, 2, 2] - 1.0)
+    angle = np.arctan2(s, c)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        factor = np.where(s > 1e-12, angle / np.where(s > 0, s, 1.0), 1.0 + s * s / 6.0)
+    q = np.concatenate([u, w * factor[:, None]], axis=1)
+    w_t = compute_loadcell_wrench(v_lc, calibration.load_cell)
+    f = np.concatenate([np.einsum("nij,nj->ni", R, w_t[:, :3]), np.einsum("nij,nj->ni", R, w_t[:, 3:])],
+                       axis=1)
+    return q, f
+
+
 def _window_mean(blocks: Any, t_start_ns: int, t_end_ns: int) -> tuple[np.ndarray, int]:
     """Mean ISL volts of the samples with ``t_start <= t < t_end`` in ``blocks`` (exact ranges)."""
     total = np.zeros(6)
@@ -297,8 +326,6 @@ class _Replayer:
         if not self.batch:
             return
         from kneerig import viz
-        from reduction.calibration import compute_q_f
-
         k = self.batch[0][3]
         t_ns = np.concatenate([b[0] for b in self.batch])
         v_isl = np.concatenate([b[1] for b in self.batch])
@@ -307,7 +334,7 @@ class _Replayer:
         self.batch_n = 0
         slot = self._slot_for(k)
         t = (t_ns - np.int64(self.start_ns)).astype(np.float64) / NS_PER_S
-        q, f = compute_q_f(v_isl, v_lc, self.cal, slot.T_eq)
+        q, f = _q_f(v_isl, v_lc, self.cal, slot.T_eq)
         rot_deg = q[:, 3:] * DEG_PER_RAD
         style = not self.styled
         self.styled = True
