@@ -1,0 +1,414 @@
+"""``kneerig check``: integrity and soundness findings of a recording, one per line.
+
+One streaming pass with CRC validation on (:func:`acquisition.recover.salvage_walk`: damaged
+chunks are skipped whole and reported, intact chunks after them still read). Findings:
+
+========================  ========  =======================================================
+kind                      severity  what
+========================  ========  =======================================================
+``crc_mismatch``          error     a chunk's CRC does not match (its messages are skipped)
+``damaged``               error     a chunk/record does not decode, or garbage bytes
+``data_crc_mismatch``     error     the data-section CRC does not match
+``truncated``             error     the file ends inside a record or has no footer
+``summary_damaged``       warning   the summary/footer is unreadable (data intact; recover)
+``sequence_gap``          error     a jump in a topic's block ``sequence``
+``non_monotonic_time``    error     a block starting before the previous one ended, or an
+                                    event earlier than the previous event
+``saturated``             error     a run of >= ``min_run`` samples at an ADC rail
+``non_finite``            error     NaN or Inf samples
+``missing_session``       error     no ``session`` metadata record
+``missing_calibration``   error     no ``calibration`` metadata record
+``missing_channel``       error     a sample topic has no blocks
+``cut_off``               error     no ``session_end`` event
+``session_not_completed`` warning   ``session_end`` status ``aborted`` or ``failed``
+``missing_events``        warning   no ``load_applied`` events (the reduction must detect steps)
+========================  ========  =======================================================
+
+Rails: an ADC reports codes ``0 .. 2**bits - 1`` over ``[v_min, v_max]``; a sample is at a rail
+when it is within half an LSB of the lowest or the highest code. The ranges come from the
+calibration record (``isl.adc`` / ``load_cell.adc``: ``bits``, ``v_min``, ``v_max``) when it has
+them, else from the rig's hardware ADCs (:func:`acquisition.isl.default_pot_adc`, 12 bit
+0..10 V; :func:`acquisition.devices.default_bridge_adc`, 16 bit -10..10 V).
+
+Arrays: a block's ``volts`` is ``(n_samples, 6)``; rail/NaN masks are the same shape.
+Times in reports: seconds from the session start (``session.start_ns``, else the first sample).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from kneerig.errors import BadFileError, RecordingError
+
+ERROR, WARNING = "error", "warning"
+SEVERITY = {
+    "crc_mismatch": ERROR, "damaged": ERROR, "data_crc_mismatch": ERROR, "truncated": ERROR,
+    "summary_damaged": WARNING, "sequence_gap": ERROR, "non_monotonic_time": ERROR,
+    "saturated": ERROR, "non_finite": ERROR, "missing_session": ERROR,
+    "missing_calibration": ERROR, "missing_channel": ERROR, "cut_off": ERROR,
+    "session_not_completed": WARNING, "missing_events": WARNING,
+}
+DEFAULT_MIN_RUN = 3
+
+
+@dataclass(frozen=True, slots=True)
+class Rails:
+    """Lowest and highest code voltages of one ADC and the tolerance (half an LSB), V."""
+
+    low_V: float
+    high_V: float
+    tol_V: float
+
+    @classmethod
+    def from_adc(cls, *, bits: int, v_min: float, v_max: float) -> "Rails":
+        lsb = (v_max - v_min) / 2 ** int(bits)
+        return cls(low_V=v_min, high_V=v_min + (2 ** int(bits) - 1) * lsb, tol_V=0.5 * lsb)
+
+    def mask(self, volts: np.ndarray) -> np.ndarray:
+        """Samples at a rail, same shape as ``volts``."""
+        with np.errstate(invalid="ignore"):
+            return (volts <= self.low_V + self.tol_V) | (volts >= self.high_V - self.tol_V)
+
+
+def adc_rails(calibration: dict[str, Any] | None) -> dict[str, Rails]:
+    """Rails per sample topic from the calibration's ``adc`` entries, else the hardware ADCs."""
+    from acquisition import recording_format as rf
+    from acquisition.devices import default_bridge_adc
+    from acquisition.isl import default_pot_adc
+
+    out: dict[str, Rails] = {}
+    for topic, key, default in ((rf.TOPIC_ISL, "isl", default_pot_adc()),
+                                (rf.TOPIC_LOADCELL, "load_cell", default_bridge_adc())):
+        adc = None
+        if isinstance(calibration, dict) and isinstance(calibration.get(key), dict):
+            adc = calibration[key].get("adc")
+        try:
+            out[topic] = Rails.from_adc(bits=int(adc["bits"]), v_min=float(adc["v_min"]),
+                                        v_max=float(adc["v_max"]))
+        except (TypeError, KeyError, ValueError):
+            out[topic] = Rails.from_adc(bits=default.bits, v_min=default.v_min, v_max=default.v_max)
+    return out
+
+
+class RunTracker:
+    """Runs of flagged samples per channel across consecutive blocks (streaming).
+
+    :meth:`feed` takes a block's mask ``(n, c)`` and sample times ``(n,)`` (int ns) and returns
+    the runs that closed; :meth:`close` returns the open ones. A run is
+    ``(channel, t_first_ns, t_last_ns, n_samples)``. A break in time (a gap) closes open runs.
+    """
+
+    def __init__(self, n_channels: int) -> None:
+        self.start: list[int | None] = [None] * n_channels
+        self.last: list[int] = [0] * n_channels
+        self.count: list[int] = [0] * n_channels
+        self._end_ns: int | None = None
+
+    def feed(self, mask: np.ndarray, times_ns: np.ndarray, period_ns: int) -> list[tuple[int, int, int, int]]:
+        closed: list[tuple[int, int, int, int]] = []
+        if self._end_ns is not None and times_ns.size and times_ns[0] != self._end_ns:
+            closed += self.close()
+        n = mask.shape[0]
+        for c in range(min(mask.shape[1], len(self.start))):
+            col = mask[:, c]
+            if not col.any():
+                if self.start[c] is not None:
+                    closed.append(self._end(c))
+                continue
+            edges = np.diff(np.concatenate(([0], col.view(np.int8), [0])))
+            starts = np.nonzero(edges == 1)[0]
+            ends = np.nonzero(edges == -1)[0]  # exclusive
+            if self.start[c] is not None and (starts.size == 0 or starts[0] != 0):
+                closed.append(self._end(c))
+            for s, e in zip(starts, ends):
+                if s == 0 and self.start[c] is not None:
+                    self.count[c] += int(e)
+                else:
+                    self.start[c] = int(times_ns[s])
+                    self.count[c] = int(e - s)
+                self.last[c] = int(times_ns[e - 1])
+                if e < n:
+                    closed.append(self._end(c))
+        self._end_ns = int(times_ns[-1]) + period_ns if times_ns.size else self._end_ns
+        return closed
+
+    def _end(self, c: int) -> tuple[int, int, int, int]:
+        run = (c, int(self.start[c]), self.last[c], self.count[c])
+        self.start[c] = None
+        self.count[c] = 0
+        return run
+
+    def close(self) -> list[tuple[int, int, int, int]]:
+        return [self._end(c) for c in range(len(self.start)) if self.start[c] is not None]
+
+
+@dataclass(slots=True)
+class Finding:
+    """One finding; times in s from the session start (None when unknown)."""
+
+    kind: str
+    detail: str
+    topic: str = ""
+    t_start_s: float | None = None
+    t_end_s: float | None = None
+
+    @property
+    def severity(self) -> str:
+        return SEVERITY[self.kind]
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"kind": self.kind, "severity": self.severity, "topic": self.topic,
+                "t_start_s": self.t_start_s, "t_end_s": self.t_end_s, "detail": self.detail}
+
+    def line(self) -> str:
+        if self.t_start_s is None:
+            span = "t=?"
+        elif self.t_end_s is None or self.t_end_s == self.t_start_s:
+            span = f"t={self.t_start_s:.3f} s"
+        else:
+            span = f"t={self.t_start_s:.3f}..{self.t_end_s:.3f} s"
+        where = f" {self.topic}" if self.topic else ""
+        return f"{self.severity.upper()} {self.kind}{where} {span}: {self.detail}"
+
+
+@dataclass(slots=True)
+class CheckReport:
+    """All findings of one recording."""
+
+    path: str
+    complete: bool
+    findings: list[Finding] = field(default_factory=list)
+    blocks: dict[str, int] = field(default_factory=dict)
+    samples: dict[str, int] = field(default_factory=dict)
+
+    @property
+    def exit_code(self) -> int:
+        return 1 if any(f.severity == ERROR for f in self.findings) else 0
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"file": self.path, "complete": self.complete,
+                "findings": [f.to_dict() for f in self.findings]}
+
+    def lines(self) -> list[str]:
+        n_err = sum(f.severity == ERROR for f in self.findings)
+        head = (f"{self.path}: {'complete' if self.complete else 'INCOMPLETE'}; "
+                + ", ".join(f"{t} {self.blocks.get(t, 0)} blocks {self.samples.get(t, 0)} samples"
+                            for t in self.blocks)
+                + f"; {n_err} error(s), {len(self.findings) - n_err} warning(s)")
+        return [head] + [f.line() for f in self.findings] + (["clean"] if not self.findings else [])
+
+
+def check_recording(path: str | os.PathLike[str], *, min_run: int = DEFAULT_MIN_RUN,
+                    max_findings_per_kind: int = 200) -> CheckReport:
+    """Check one recording (see the module docstring for the findings).
+
+    Parameters
+    ----------
+    path
+        The recording.
+    min_run
+        Consecutive samples at a rail that make a ``saturated`` finding.
+    max_findings_per_kind
+        Further findings of one kind and topic are summarized in one line.
+
+    Raises
+    ------
+    RecordingError
+        The file is not an MCAP file at all, or cannot be opened (exit 2).
+    """
+    from acquisition import recording_format as rf
+    from acquisition.recover import MCAP_MAGIC, WalkState, salvage_walk
+
+    p = Path(path)
+    try:
+        with open(p, "rb") as fh:
+            magic = fh.read(8)
+    except IsADirectoryError:
+        raise BadFileError(f"{p} is a directory, not a recording") from None
+    except FileNotFoundError:
+        raise BadFileError(f"{p} does not exist") from None
+    except OSError as error:
+        raise BadFileError(f"{p} cannot be opened: {error.strerror}") from None
+    if magic != MCAP_MAGIC:
+        raise RecordingError(f"{p} is not an MCAP file (bad magic {magic[:8]!r})")
+
+    state = WalkState()
+    raw: list[tuple[str, str, int | None, int | None, str]] = []  # kind, topic, t0, t1 ns, detail
+    per_kind: dict[tuple[str, str], int] = {}
+
+    def add(kind: str, detail: str, *, topic: str = "", t0: int | None = None, t1: int | None = None) -> None:
+        key = (kind, topic)
+        per_kind[key] = per_kind.get(key, 0) + 1
+        if per_kind[key] <= max_findings_per_kind:
+            raw.append((kind, topic, t0, t1, detail))
+
+    channels: dict[int, str] = {}
+    metadata: dict[str, Any] = {}
+    rails: dict[str, Rails] | None = None
+    trackers: dict[str, tuple[RunTracker, RunTracker]] = {}
+    last: dict[str, tuple[int, int]] = {}  # topic -> (sequence, end_ns)
+    blocks: dict[str, int] = {t: 0 for t in rf.SAMPLE_TOPICS}
+    samples: dict[str, int] = {t: 0 for t in rf.SAMPLE_TOPICS}
+    names: dict[str, list[str]] = {}
+    first_t: int | None = None
+    last_event_t: int | None = None
+    session_end: Any = None
+    n_loads = 0
+    n_events = 0
+
+    def emit_runs(topic: str, kind: str, runs: list[tuple[int, int, int, int]], period: int) -> None:
+        for c, a, b, n in runs:
+            if kind == "saturated" and n < min_run:
+                continue
+            ch = names.get(topic, [])
+            label = ch[c] if c < len(ch) else f"column {c + 1}"
+            what = "at an ADC rail" if kind == "saturated" else "NaN/Inf"
+            add(kind, f"{label}: {n} samples {what}", topic=topic, t0=a, t1=b + period)
+
+    period_of: dict[str, int] = {}
+    for op, rec in salvage_walk(p, state, validate_crcs=True):
+        if op == 0x0C:  # metadata
+            if rec.name in metadata:
+                continue
+            try:
+                metadata[rec.name] = json.loads(rec.metadata.get(rf.METADATA_JSON_KEY, ""))
+            except (json.JSONDecodeError, TypeError):
+                metadata[rec.name] = None
+                add("damaged", f"metadata record {rec.name!r} is not JSON")
+            if rec.name == rf.METADATA_CALIBRATION:
+                rails = adc_rails(metadata[rec.name])
+        elif op == 0x04:  # channel
+            channels.setdefault(rec.id, rec.topic)
+            if rec.topic in rf.SAMPLE_TOPICS:
+                text = dict(rec.metadata).get(rf.CHANNEL_NAMES_KEY, "")
+                names.setdefault(rec.topic, [x.strip() for x in text.split(",")] if text else [])
+        elif op == 0x05:  # message
+            topic = channels.get(rec.channel_id)
+            if topic in rf.SAMPLE_TOPICS:
+                try:
+                    block = rf.decode_sample_block(rec.data)
+                except Exception as error:  # noqa: BLE001
+                    add("damaged", f"sample block does not decode: {error}", topic=topic, t0=rec.log_time)
+                    continue
+                blocks[topic] += 1
+                samples[topic] += block.n_samples
+                t0, per, n = block.t0_ns, block.period_ns, block.n_samples
+                end = t0 + n * per
+                first_t = t0 if first_t is None else min(first_t, t0)
+                if topic in last:
+                    seq0, end0 = last[topic]
+                    if block.sequence > seq0 + 1:
+                        add("sequence_gap", f"blocks {seq0 + 1}..{block.sequence - 1} missing "
+                                            f"({block.sequence - seq0 - 1} blocks)",
+                            topic=topic, t0=end0, t1=t0)
+                    elif block.sequence <= seq0:
+                        add("sequence_gap", f"sequence goes back from {seq0} to {block.sequence}",
+                            topic=topic, t0=t0, t1=end)
+                    if t0 < end0:
+                        add("non_monotonic_time", f"block {block.sequence} starts "
+                                                  f"{(end0 - t0) / 1e9:.6g} s before the previous "
+                                                  "block ended", topic=topic, t0=t0, t1=end0)
+                last[topic] = (block.sequence, end)
+                period_of[topic] = per
+                times = block.times_ns()
+                if topic not in trackers:
+                    trackers[topic] = (RunTracker(block.n_channels), RunTracker(block.n_channels))
+                sat_t, nan_t = trackers[topic]
+                r = (rails or adc_rails(None))[topic]
+                finite = np.isfinite(block.volts)
+                emit_runs(topic, "saturated", sat_t.feed(r.mask(block.volts) & finite, times, per), per)
+                emit_runs(topic, "non_finite", nan_t.feed(~finite, times, per), per)
+            elif topic == rf.TOPIC_EVENTS:
+                try:
+                    ev = rf.decode_event(rec.data)
+                except Exception as error:  # noqa: BLE001
+                    add("damaged", f"protocol event does not decode: {error}", topic=topic,
+                        t0=rec.log_time)
+                    continue
+                n_events += 1
+                if last_event_t is not None and ev.t_ns < last_event_t:
+                    add("non_monotonic_time", f"event {ev.kind} is {(last_event_t - ev.t_ns) / 1e9:.6g} "
+                                              "s earlier than the previous event",
+                        topic=topic, t0=ev.t_ns, t1=last_event_t)
+                last_event_t = ev.t_ns if last_event_t is None else max(last_event_t, ev.t_ns)
+                n_loads += ev.kind == "load_applied"
+                if ev.kind == "session_end":
+                    session_end = ev
+    for topic, (sat_t, nan_t) in trackers.items():
+        per = period_of.get(topic, 0)
+        emit_runs(topic, "saturated", sat_t.close(), per)
+        emit_runs(topic, "non_finite", nan_t.close(), per)
+
+    # ---- file-level findings
+    for d in state.damage:
+        kind = {"crc_mismatch": "crc_mismatch", "truncated": "truncated",
+                "summary_damaged": "summary_damaged"}.get(d.kind, "damaged")
+        if kind == "truncated" and not d.data and state.has_data_end:
+            kind = "summary_damaged"
+        detail = d.detail
+        if d.lost_messages:
+            detail += f"; {sum(d.lost_messages.values())} message(s) skipped"
+        add(kind, detail, t0=d.t_start_ns, t1=d.t_end_ns)
+    if not state.has_footer and not any(d.kind == "truncated" for d in state.damage):
+        add("truncated", f"no footer: the file ends at byte {state.file_bytes} without a summary "
+                         "(cut off at a record boundary)")
+    if (state.data_crc_stored and state.data_crc_computed is not None
+            and state.data_crc_stored != state.data_crc_computed):
+        add("data_crc_mismatch", f"data section CRC stored {state.data_crc_stored:#010x}, "
+                                 f"computed {state.data_crc_computed:#010x}")
+    if rf.METADATA_SESSION not in metadata:
+        add("missing_session", "no 'session' metadata record")
+    if rf.METADATA_CALIBRATION not in metadata:
+        add("missing_calibration", "no 'calibration' metadata record (identify needs --calibration)")
+    for topic in rf.SAMPLE_TOPICS:
+        if blocks[topic] == 0:
+            add("missing_channel", "no sample blocks", topic=topic)
+    end_ns = max((e for _, e in last.values()), default=None)
+    if session_end is None:
+        add("cut_off", "no session_end event: the session was cut off"
+                       + (f" (data end at the time shown)" if end_ns is not None else ""),
+            t0=end_ns, t1=end_ns)
+    elif session_end.status != "completed":
+        add("session_not_completed", f"session_end status {session_end.status!r}: "
+                                     f"{session_end.reason}", topic=rf.TOPIC_EVENTS,
+            t0=session_end.t_ns)
+    if n_loads == 0:
+        add("missing_events", f"no load_applied events ({n_events} events in all)", topic=rf.TOPIC_EVENTS)
+    for (kind, topic), n in per_kind.items():
+        if n > max_findings_per_kind:
+            raw.append((kind, topic, None, None, f"... and {n - max_findings_per_kind} more {kind} findings"))
+
+    session = metadata.get(rf.METADATA_SESSION)
+    start = None
+    if isinstance(session, dict):
+        try:
+            start = int(session["start_ns"])
+        except (KeyError, TypeError, ValueError):
+            start = None
+    if start is None:
+        start = first_t if first_t is not None else 0
+
+    def sec(t: int | None) -> float | None:
+        if t is None:
+            return None
+        v = (int(t) - start) / 1e9
+        return v if math.isfinite(v) else None
+
+    findings = [Finding(kind=k, detail=" ".join(d.split()), topic=t, t_start_s=sec(a), t_end_s=sec(b))
+                for k, t, a, b, d in raw]
+    complete = (state.has_footer and state.summary_ok and session_end is not None
+                and not any(f.severity == ERROR for f in findings)
+                and not any(f.kind == "summary_damaged" for f in findings))
+    return CheckReport(path=str(p), complete=complete, findings=findings, blocks=blocks,
+                       samples=samples)
+
+
+__all__ = ["Rails", "adc_rails", "RunTracker", "Finding", "CheckReport", "check_recording",
+           "SEVERITY", "ERROR", "WARNING"]
