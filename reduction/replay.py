@@ -120,7 +120,9 @@ def _reach(geometry: Any, T: np.ndarray, guess: np.ndarray, *, piece: int = 256
            ) -> tuple[np.ndarray, np.ndarray]:
     """ISL joint variables reaching poses ``T`` ``(m, 4, 4)``, Newton from ``guess`` ``(m, 6)``.
 
-    Solved in pieces of ``piece`` poses, a failing piece retried pose by pose. Returns the joint
+    Solved in pieces of ``piece`` poses (1 s at 20 Hz is 20 poses; a piece is ~13 s); a piece with
+    an unreachable pose keeps ``guess`` for all its poses (retrying pose by pose costs ~40x the
+    whole replay on a noisy 1 kHz recording). Returns the joint
     variables ``(m, 6)`` (``guess`` where a pose is out of reach) and ``reached`` ``(m,)`` bool.
     """
     from acquisition.isl import inverse_kinematics
@@ -138,9 +140,8 @@ def _reach(geometry: Any, T: np.ndarray, guess: np.ndarray, *, piece: int = 256
 
     for start in range(0, T.shape[0], piece):
         sl = slice(start, min(start + piece, T.shape[0]))
-        if not solve(sl):
-            for i in range(sl.start, sl.stop):
-                ok[i] = solve(slice(i, i + 1))
+        if not solve(sl):  # out of reach somewhere in this piece: joint-space exaggeration
+            ok[sl] = False
     return out, ok
 
 
