@@ -5,7 +5,7 @@ Layout written (``recordings/README.md``): header; metadata records ``session``,
 chunks holding the schemas, channels, sample blocks and events; then the summary.
 
 Crash safety: :meth:`RecordingWriter.flush` closes the open chunk, writes it, flushes the stream
-and ``os.fsync``s the file; :meth:`RecordingWriter.maybe_flush` does so whenever
+and ``os.fsync``s the file (on a background thread, overlapping the next acquisition); :meth:`RecordingWriter.maybe_flush` does so whenever
 ``flush_interval_s`` of acquisition time have passed since the last flush (2 s by default). After
 each flush one JSON line is appended (and fsynced) to the sidecar ``PATH.flushlog``:
 ``{"flush": k, "t_ns": ..., "bytes": ..., "topics": {topic: [blocks, samples]}, "events": n}``
@@ -69,6 +69,8 @@ class RecordingWriter:
         self._n_flushes = 0
         self._last_flush_ns: int | None = None
         self._broken: str | None = None
+        self._sync_pool: Any = None
+        self._pending_sync: Any = None
         self.closed = False
 
     # ----------------------------------------------------------------------------------------
@@ -151,32 +153,61 @@ class RecordingWriter:
         return False
 
     def flush(self, t_ns: int | None = None) -> None:
-        """Close the open chunk, write and fsync it, then log the on-disk counts."""
+        """Close the open chunk and write it; fsync it and log the on-disk counts.
+
+        The ``fsync`` and the flush-log line run on one background thread so that acquisition
+        goes on while the disk catches up (fsync releases the GIL). At most one fsync is
+        outstanding: each flush first waits for the previous one, and a failure of that one
+        is raised here, so a lost sink stops acquisition at the next flush at the latest
+        (within one flush interval). A log line is written only after its data are fsynced.
+        """
         self._check()
+        self._wait_for_sync()
         try:
             self._mcap.flush()
-            self._file.flush()
-            os.fsync(self._file.fileno())
+            self._file.flush()  # the chunk is in the page cache now: it survives a killed process
             size = self._file.tell()
         except OSError as error:
             raise self._sink_failed(error, "flush") from None
         if t_ns is not None:
             self._last_flush_ns = t_ns
         self._n_flushes += 1
+        line = json.dumps({
+            "flush": self._n_flushes, "t_ns": t_ns, "bytes": size,
+            "topics": {t: list(c) for t, c in self._counts.items()},
+            "events": self._n_events}) + "\n"
+        if self._sync_pool is None:
+            from concurrent.futures import ThreadPoolExecutor
+
+            self._sync_pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="kneerig-fsync")
+        self._pending_sync = self._sync_pool.submit(self._sync_and_log, line)
+
+    def _sync_and_log(self, line: str) -> None:
         try:
-            self._log.write(json.dumps({
-                "flush": self._n_flushes, "t_ns": t_ns, "bytes": size,
-                "topics": {t: list(c) for t, c in self._counts.items()},
-                "events": self._n_events}) + "\n")
+            os.fsync(self._file.fileno())
+        except OSError as error:
+            raise self._sink_failed(error, "fsync") from None
+        try:
+            self._log.write(line)
             self._log.flush()  # in the page cache: survives a killed process
         except OSError as error:
             raise self._sink_failed(error, "flush log") from None
+
+    def _wait_for_sync(self) -> None:
+        """Wait for the outstanding fsync, re-raising its failure (an AcquisitionError)."""
+        pending, self._pending_sync = self._pending_sync, None
+        if pending is not None:
+            pending.result()
 
     def close(self) -> None:
         """Finish the file (summary, footer), fsync and close; remove the flush log."""
         if self.closed:
             return
         self._check()
+        try:
+            self._wait_for_sync()
+        finally:
+            self._shutdown_sync_pool()
         try:
             self._mcap.finish()
             self._file.flush()
@@ -193,8 +224,18 @@ class RecordingWriter:
                 except OSError:
                     pass
 
+    def _shutdown_sync_pool(self) -> None:
+        if self._sync_pool is not None:
+            self._sync_pool.shutdown(wait=True)
+            self._sync_pool = None
+
     def abandon(self) -> None:
         """Close the file handles without finishing (after a fatal sink error)."""
+        try:
+            self._wait_for_sync()
+        except AcquisitionError:
+            pass
+        self._shutdown_sync_pool()
         for handle in (self._file, self._log):
             try:
                 if handle is not None:
