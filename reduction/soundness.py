@@ -136,11 +136,14 @@ def exclude_unsound(path: str | Path, measurement: Measurement, *, options: Meas
     touched: set[str] = set()
     why: dict[tuple[str, int], list[str]] = {}
     for seg in measurement.segments:
-        if not seg.usable:
-            continue
         for label, (a_s, b_s) in (("baseline", seg.baseline_s), ("read window", seg.window_s)):
             a, b = int(round(a_s * NS_PER_S)), int(round(b_s * NS_PER_S))
             hit = next((s for s in spans if s.t_start_ns < b and s.t_end_ns > a), None)
+            if hit is not None and not seg.usable:  # already dropped (e.g. incomplete): say why
+                measurement.warnings.append(
+                    f"{seg.series} {LOAD_NAMES[seg.load_index]} repeat {seg.repeat}: {label} "
+                    f"overlaps {hit.describe(start_ns)} (dropped: {seg.note or 'unusable'})")
+                break
             if hit is not None:
                 seg.usable = False
                 seg.note = f"{label} overlaps {hit.describe(start_ns)}; repeat dropped"
