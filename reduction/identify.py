@@ -26,6 +26,7 @@ from kneerig.errors import BadFileError, BadInputError, SingularDataError
 
 from reduction.calibration import Calibration, load_calibration_file
 from reduction.measure import LOAD_NAMES, Measurement, MeasureOptions, SeriesMeasurement, scan_recording
+from reduction.soundness import exclude_unsound
 from reduction.stiffness import (
     LsqFit,
     PaperSteps,
@@ -211,6 +212,9 @@ def identify_recording(path: str | Path, *, options: IdentifyOptions) -> Identif
         calibration = load_calibration_file(options.calibration_file)
     measurement = scan_recording(path, options=options.measure_options(),
                                  calibration_override=calibration, validate_crcs=options.validate_crcs)
+    # gaps, saturated and NaN spans: drop the repeats they touch, name them (reduction/soundness.py)
+    exclude_unsound(path, measurement, options=options.measure_options(),
+                    validate_crcs=options.validate_crcs)
     warnings = list(measurement.warnings)
     acl, cartilage, geometry_source = resolve_geometry(measurement, geometry_file=options.geometry_file)
     K_acl, K_layer = _element_matrices(acl, cartilage)
