@@ -1,0 +1,157 @@
+"""Interrupted acquisition in subprocesses: SIGKILL at random moments, and a full disk.
+
+The flush points (cumulative samples per flush) are taken from the chunk table of the same
+session run to completion: the writer closes one chunk per flush, and flushes are triggered by
+acquisition time, so a killed run's flushes are a prefix of them.
+"""
+
+from __future__ import annotations
+
+import json
+import random
+import resource
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from acquisition import recording_format as rf
+from acquisition.recover import recover_file
+from acquisition.writer import flushlog_path
+from kneerig.cli import main
+
+from test_reliability_damage import chunk_table, samples_of  # noqa: E402 (tests dir on sys.path)
+
+REPO = Path(__file__).resolve().parents[1]
+# 1 + 2 * (0.5 + 1.5 + 0.5) = 6 s of acquisition, flushes every 2 s
+KILL_OPTS = ["--rate", "100", "--settle-s", "1", "--baseline-s", "0.5", "--hold-s", "1.5",
+             "--recovery-s", "0.5", "--repeats", "1", "--loads", "0,5", "--series", "intact"]
+DISK_OPTS = ["--rate", "50", "--settle-s", "1", "--baseline-s", "0.5", "--hold-s", "1.5",
+             "--recovery-s", "0.5", "--repeats", "2", "--seed", "7"]
+N_KILLS = 22
+
+
+def _spawn(*args: str, **kw) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "kneerig.cli", *args], cwd=REPO,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kw)
+
+
+def _log_lines(path: Path) -> list[dict]:
+    log = flushlog_path(path)
+    if not log.exists():
+        return []
+    lines = []
+    for text in log.read_text().splitlines():
+        try:
+            lines.append(json.loads(text))
+        except json.JSONDecodeError:  # a line being written at the kill
+            break
+    return lines
+
+
+def flush_points(full: Path) -> list[int]:
+    """Cumulative ISL samples at each flush of the completed session (0 = the start flush)."""
+    pts, total = [0], 0
+    for c in chunk_table(full):
+        total += c.samples[rf.TOPIC_ISL]
+        pts.append(total)
+    return sorted(set(pts))
+
+
+def test_sigkill_at_random_moments_loses_nothing_flushed(tmp_path):
+    full = tmp_path / "full.mcap"
+    assert main(["simulate", "--out", str(full), *KILL_OPTS]) == 0
+    points = flush_points(full)
+    ref = samples_of(full)
+    rng = random.Random(20)
+    delays = [rng.uniform(0.0, 5.9) for _ in range(N_KILLS)]
+    outs = [tmp_path / f"k{i}.mcap" for i in range(N_KILLS)]
+    procs = [_spawn("simulate", "--out", str(o), "--realtime", *KILL_OPTS) for o in outs]
+    ready: dict[int, float] = {}
+    killed: set[int] = set()
+    t_end = time.monotonic() + 90
+    try:
+        while len(killed) < N_KILLS and time.monotonic() < t_end:
+            now = time.monotonic()
+            for i, (p, o) in enumerate(zip(procs, outs)):
+                if i in killed:
+                    continue
+                if i not in ready and _log_lines(o):
+                    ready[i] = now  # the session started: its first flush is logged
+                if i in ready and now >= ready[i] + delays[i]:
+                    p.send_signal(signal.SIGKILL)
+                    killed.add(i)
+            time.sleep(0.01)
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+            p.wait(timeout=30)
+            p.stdout.close()
+            p.stderr.close()
+    assert len(killed) == N_KILLS
+    outcomes = {"equal_to_log": 0, "one_flush_ahead_of_log": 0, "finished": 0}
+    for i, o in enumerate(outs):
+        lines = _log_lines(o)
+        fixed = tmp_path / f"fixed{i}.mcap"
+        res = recover_file(o, fixed)
+        got = {t: res.topics[t].samples if t in res.topics else 0 for t in rf.SAMPLE_TOPICS}
+        if not flushlog_path(o).exists():  # the session had finished before the kill
+            assert got[rf.TOPIC_ISL] == points[-1] and res.session_end
+            outcomes["finished"] += 1
+            continue
+        logged = lines[-1]["topics"] if lines else {t: [0, 0] for t in rf.SAMPLE_TOPICS}
+        n_log = logged[rf.TOPIC_ISL][1]
+        assert logged[rf.TOPIC_LOADCELL][1] == n_log
+        assert got[rf.TOPIC_ISL] == got[rf.TOPIC_LOADCELL]
+        # every flushed sample is recovered; at most the one flush whose fsync/log line was
+        # still pending at the kill is on disk beyond the log (the writer logs after fsync)
+        k = points.index(n_log)
+        if got[rf.TOPIC_ISL] == n_log:
+            outcomes["equal_to_log"] += 1
+        else:
+            assert k + 1 < len(points) and got[rf.TOPIC_ISL] == points[k + 1], (i, got, n_log, points)
+            outcomes["one_flush_ahead_of_log"] += 1
+        assert res.exit_code in (0, 3) and not res.session_end
+        mine = samples_of(fixed)
+        for t in rf.SAMPLE_TOPICS:
+            np.testing.assert_array_equal(mine[t], ref[t][: len(mine[t])])
+    print("sigkill outcomes:", outcomes)
+    assert outcomes["equal_to_log"] + outcomes["one_flush_ahead_of_log"] >= N_KILLS // 2
+
+
+def _limit_fsize(limit: int):
+    def pre() -> None:
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
+    return pre
+
+
+@pytest.mark.parametrize("fraction", [0.35, 0.7])
+def test_disk_full_during_acquisition(tmp_path, fraction):
+    full = tmp_path / "full.mcap"
+    assert main(["simulate", "--out", str(full), *DISK_OPTS]) == 0
+    table = chunk_table(full)
+    limit = int(table[0].start + fraction * (table[-1].end - table[0].start))
+    out = tmp_path / "full_disk.mcap"
+    proc = _spawn("simulate", "--out", str(out), *DISK_OPTS, preexec_fn=_limit_fsize(limit))
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 1, err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in err and "cannot write" in lines[0], err
+    assert "File too large" in lines[0] or "No space" in lines[0], lines[0]
+    size = out.stat().st_size
+    assert size <= limit
+    want = sum(c.samples[rf.TOPIC_ISL] for c in table if c.end <= size)
+    res = recover_file(out, tmp_path / "fixed.mcap")
+    assert res.topics[rf.TOPIC_ISL].samples == want > 0
+    assert res.topics[rf.TOPIC_LOADCELL].samples == want
+    log = _log_lines(out)
+    assert log and log[-1]["topics"][rf.TOPIC_ISL][1] <= want
+    ref = samples_of(full)
+    mine = samples_of(tmp_path / "fixed.mcap")
+    np.testing.assert_array_equal(mine[rf.TOPIC_ISL], ref[rf.TOPIC_ISL][:want])
