@@ -1,13 +1,32 @@
 """Command-line registration for the reduction stage (import-light: heavy imports in handlers).
 
 ``kneerig identify REC [--method paper|lsq] [--window-s 20 30] [--threshold-mm 0.5]
-[--threshold-deg 0.5] [--assume-diagonal-mm 0.5] [--calibration FILE] [--out FILE] [--json]``
+[--threshold-deg 0.5] [--assume-diagonal-mm 0.5] [--calibration FILE] [--out FILE] [--json]
+[--rerun OUT.rrd]``
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 from typing import Any
+
+
+def _finite(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"{text!r} is not a finite number")
+    return value
+
+
+def _nonnegative(text: str) -> float:
+    value = _finite(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"{text!r} must be >= 0")
+    return value
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -21,21 +40,21 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("recording", metavar="REC", help="the MCAP recording")
     p.add_argument("--method", choices=("paper", "lsq"), default="paper",
                    help="paper: threshold + eq 14 + F U^-1 (default); lsq: SPD least squares with SEs")
-    p.add_argument("--window-s", nargs=2, type=float, default=[20.0, 30.0], metavar=("START", "END"),
+    p.add_argument("--window-s", nargs=2, type=_nonnegative, default=[20.0, 30.0], metavar=("START", "END"),
                    help="read window after the load was applied, s (default 20 30)")
-    p.add_argument("--baseline-s", type=float, default=5.0, metavar="S",
+    p.add_argument("--baseline-s", type=_nonnegative, default=5.0, metavar="S",
                    help="baseline length just before each load, s (default 5)")
-    p.add_argument("--threshold-mm", type=float, default=0.5, metavar="MM",
+    p.add_argument("--threshold-mm", type=_nonnegative, default=0.5, metavar="MM",
                    help="off-diagonal |u| below this is set to 0 (0 disables; default 0.5)")
-    p.add_argument("--threshold-deg", type=float, default=0.5, metavar="DEG",
+    p.add_argument("--threshold-deg", type=_nonnegative, default=0.5, metavar="DEG",
                    help="off-diagonal |theta| below this is set to 0 (0 disables; default 0.5)")
-    p.add_argument("--assume-diagonal-mm", type=float, default=0.5, metavar="MM",
+    p.add_argument("--assume-diagonal-mm", type=_nonnegative, default=0.5, metavar="MM",
                    help="a translation diagonal below the resolution is set to this (0: keep; default 0.5)")
-    p.add_argument("--assume-diagonal-deg", type=float, default=0.5, metavar="DEG",
+    p.add_argument("--assume-diagonal-deg", type=_nonnegative, default=0.5, metavar="DEG",
                    help="a rotation diagonal below the resolution is set to this (0: keep; default 0.5)")
-    p.add_argument("--creep-mm-per-s", type=float, default=0.01, metavar="R",
+    p.add_argument("--creep-mm-per-s", type=_nonnegative, default=0.01, metavar="R",
                    help="flag read windows creeping faster than this (default 0.01 mm/s)")
-    p.add_argument("--creep-deg-per-s", type=float, default=0.01, metavar="R",
+    p.add_argument("--creep-deg-per-s", type=_nonnegative, default=0.01, metavar="R",
                    help="flag read windows creeping faster than this (default 0.01 deg/s)")
     p.add_argument("--calibration", metavar="FILE", help="calibration JSON overriding the recording's")
     p.add_argument("--geometry", metavar="FILE",
@@ -44,6 +63,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", metavar="FILE", help="write the result JSON (loadable by `kneerig model`)")
     p.add_argument("--force", action="store_true", help="overwrite --out if it exists")
     p.add_argument("--json", action="store_true", help="print the result as one JSON object")
+    p.add_argument("--rerun", metavar="OUT.rrd",
+                   help="also write a rerun recording of the identification (windows, U, K, warnings)")
     p.set_defaults(handler=run_identify)
 
 
@@ -57,8 +78,16 @@ def run_identify(args: argparse.Namespace) -> int:
     from reduction.identify import IdentifyOptions, identify_recording, result_to_dict
     from reduction.report import format_report
 
-    if args.out and os.path.exists(args.out) and not args.force:
-        raise OutputExistsError(f"--out {args.out!r} exists; give --force to overwrite")
+    from kneerig.errors import BadInputError
+
+    if args.window_s[1] <= args.window_s[0]:
+        raise BadInputError(f"--window-s {args.window_s[0]:g} {args.window_s[1]:g}: the end must be "
+                            "after the start")
+    for name, path in (("--out", args.out), ("--rerun", args.rerun)):
+        if path and os.path.exists(path) and not args.force:
+            raise OutputExistsError(f"{name} {path!r} exists; give --force to overwrite")
+        if path and not os.path.isdir(os.path.dirname(os.path.abspath(path))):
+            raise BadInputError(f"{name} {path!r}: directory does not exist")
     options = IdentifyOptions(
         method=args.method,
         window_s=(float(args.window_s[0]), float(args.window_s[1])),
@@ -77,10 +106,19 @@ def run_identify(args: argparse.Namespace) -> int:
     doc: dict[str, Any] = result_to_dict(result)
     if args.out:
         tmp = f"{args.out}.tmp{os.getpid()}"
-        with open(tmp, "w") as fh:
-            json.dump(doc, fh, indent=1)
-            fh.write("\n")
-        os.replace(tmp, args.out)
+        try:
+            with open(tmp, "w") as fh:
+                json.dump(doc, fh, indent=1)
+                fh.write("\n")
+            os.replace(tmp, args.out)
+        except OSError as error:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+            raise BadInputError(f"--out {args.out!r}: cannot write ({error.strerror or error})") from None
+    if args.rerun:
+        from reduction.inspect_identify import save_identification
+
+        save_identification(args.rerun, result)
     if args.json:
         print(json.dumps(doc))
     else:
