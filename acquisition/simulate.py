@@ -284,6 +284,10 @@ def prepare_simulation(opts: SimulationOptions) -> PreparedSimulation:
         "block_samples": block_samples,
         "simulated": True,
         "protocol": opts.plan.to_dict(),
+        # what the lab measured or assumed about the specimen (not the hidden true stiffness):
+        # the ACL attachment sites and stiffness and the cartilage contact points and stiffness
+        "specimen": {key: value for key, value in specimen.to_dict().items()
+                     if key in ("acl", "cartilage")},
     }
     calibration = {
         "format": "kneerig.calibration.v1",
