@@ -374,7 +374,7 @@ def _walk(mm: Any, size: int, state: WalkState, validate_crcs: bool, ReadDataStr
                 "garbage", pos, nxt if nxt is not None else size,
                 f"unreadable bytes at {pos}" + (f" (opcode 0x{op:02x}, length {length})")
                 + (f"; resynchronized at the intact chunk at byte {nxt}" if nxt is not None else
-                   "; no intact chunk after it")))
+                   "; no intact chunk after it"), data=not in_summary))
             last_chunk_damage = None
             if nxt is None:
                 return
@@ -475,9 +475,17 @@ class RecoveryResult:
     session_start_ns: int | None
     lost_unknown_channel: int
     undecodable_messages: int
+    counts_by_channel: dict[int, int] | None = None  # input channel id -> messages recovered
 
     @property
     def lost(self) -> bool:
+        stats = self.state.statistics if self.state.summary_ok else None
+        if stats is not None and self.counts_by_channel is not None:
+            # a valid summary tells exactly what the file held: compare, record for record
+            held = dict(stats.channel_message_counts)
+            return (any(self.counts_by_channel.get(cid, 0) < n for cid, n in held.items())
+                    or self.n_metadata < stats.metadata_count
+                    or self.lost_unknown_channel > 0 or self.undecodable_messages > 0)
         return (self.state.data_lost or self.lost_unknown_channel > 0 or self.undecodable_messages > 0
                 or any(t.lost_blocks for t in self.topics.values()))
 
@@ -620,6 +628,7 @@ def recover_file(source: str | os.PathLike[str], output: str | os.PathLike[str],
     lost_unknown = 0
     undecodable = 0
     n_items = 0
+    per_channel: dict[int, int] = {}
     writer: Any = None
     try:
         out = open(tmp, "wb")
@@ -713,6 +722,7 @@ def recover_file(source: str | os.PathLike[str], output: str | os.PathLike[str],
                         session_end |= ev.kind == "session_end"
                     writer.add_message(cid, log_time=rec.log_time, data=rec.data,
                                        publish_time=rec.publish_time, sequence=rec.sequence)
+                    per_channel[rec.channel_id] = per_channel.get(rec.channel_id, 0) + 1
             if n_items == 0:
                 raise NothingRecoverableError(
                     f"nothing could be read from {src}"
@@ -733,7 +743,7 @@ def recover_file(source: str | os.PathLike[str], output: str | os.PathLike[str],
                           n_metadata=len(metadata_names), metadata_names=metadata_names,
                           n_events=n_events, session_end=session_end,
                           session_start_ns=session_start_ns, lost_unknown_channel=lost_unknown,
-                          undecodable_messages=undecodable)
+                          undecodable_messages=undecodable, counts_by_channel=per_channel)
 
 
 def _tally_lost(state: WalkState, topics: dict[str, TopicTally], channel_topic: dict[int, str],
