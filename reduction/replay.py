@@ -4,33 +4,51 @@ One streaming pass with :class:`acquisition.reader.RecordingReader` (bounded mem
 held only until their series' reference pose is known, i.e. from a ``series_start`` until the
 series' first load, plus a short ring for the baseline).
 
-Timeline ``time``: seconds from the session start (``session["start_ns"]``), every sample.
+Timeline ``time``: seconds from the session start (``session["start_ns"]``).
 
-Time series (every sample, columnar ``send_columns`` in slices of ~10k rows; nothing decimated)
+Time series (columnar ``send_columns`` in slices of ~10k rows)
     ``timeseries/volts/isl`` and ``timeseries/volts/load_cell``: the 12 raw voltages (V), named
     from the channel metadata; ``timeseries/q/translation_mm`` (ux, uy, uz, mm) and
     ``timeseries/q/rotation_deg`` (thx, thy, thz, deg); ``timeseries/wrench/force_N`` and
-    ``timeseries/wrench/moment_Nmm``: the wrench at the tibial origin. q and f are exactly the
-    reduction's (:func:`reduction.calibration.compute_q_f`) relative to ``T_eq`` of the series:
-    the pose of the mean potentiometer volts over the ``baseline_s`` before the series' first
-    ``load_applied`` (as :mod:`reduction.measure`). A sample belongs to the series whose
-    ``series_start`` precedes it (samples before the first series: the first series); a series
-    without any load uses the mean of its first ``baseline_s`` seconds (stated in the log).
+    ``timeseries/wrench/moment_Nmm``: the wrench at the tibial origin. q and f follow the
+    reduction's definitions (:func:`reduction.calibration.compute_q_f`) relative to ``T_eq`` of
+    the series: the pose of the mean potentiometer volts over the ``baseline_s`` before the
+    series' first ``load_applied`` (as :mod:`reduction.measure`). A sample belongs to the series
+    whose ``series_start`` precedes it (samples before the first series: the first series); a
+    series without any load uses the mean of its first ``baseline_s`` seconds (stated in the log).
+
+    Display rate (``series_rate_Hz``, default 100 Hz; ``None`` = every sample). These 24 series
+    are decimated by anti-aliasing bin means: the session timeline is cut into bins of
+    ``1 / series_rate_Hz`` s (bin ``k`` = ``[start + k/rate, start + (k+1)/rate)``, also split at
+    a ``series_start``), and each bin with samples gives one row at the mean time of its samples
+    holding the mean of each of the 12 voltages; q and f of that row are computed from the
+    bin-mean voltages (the same formulas as at full rate). The load-cell wrench in tibial axes is
+    linear in its volts, so that part is the exact bin mean; the pose is nonlinear in the
+    potentiometer volts, so q of the mean volts (and f, rotated to the equilibrium axes by that
+    pose) equals the bin mean of q (f) exactly for constant signals and differs from it only at
+    second order in the within-bin variation otherwise. On the simulated 1-hour 1 kHz "paper"
+    recording at 100 Hz (within-bin noise SD ~0.23 mm) the difference is at most 0.001 mm,
+    1e-4 deg, 0.001 N and 0.02 N mm. At a rate at or above the sample rate every bin holds one
+    sample and nothing is averaged. Not decimated: events, event markers and ``active_load``.
+
     ``.../load_applied`` and ``.../load_removed`` children of the q and wrench plots are event
     markers (points at 0); ``timeseries/protocol/active_load`` is the active load (1..6 = fx..mz,
     0 = none).
 
-Events: ``events`` text log, one row per protocol event, at its time.
+Events: ``events`` text log, one row per protocol event, at its time; the first row states the
+decimation.
 
-3D scene ``rig`` (femoral frame = world, mm), decimated to ``scene_rate_Hz`` (default 20 Hz):
-``rig/femur`` axes and femur holder; ``rig/isl/linkage`` the ISL drawn through its joint
+3D scene ``rig`` (femoral frame = world, mm), drawn from every ``round(row_rate / scene_rate_Hz)``-th
+logged time-series row (default 20 Hz; so it shows the bin means, and is never faster than the
+series): ``rig/femur`` axes and femur holder; ``rig/isl/linkage`` the ISL drawn through its joint
 positions (DH forward kinematics of the calibration); ``rig/tibia`` the tibial frame with the
 tibia holder, the 420 mm rod and the 95 mm loading ring (``acquisition.devices``) and the nominal
 applied point forces at their points of application while a load is on
 (``rig/tibia/applied_load``, 1 mm per N); ``rig/measured_force`` the measured force at the tibial
-origin (1 mm per N). Motion is exaggerated by ``exaggerate`` (default 20): the drawn joint
-variables are ``theta_eq + exaggerate * (theta - theta_eq)``, so the linkage stays a linkage and
-the tibia moves by ``exaggerate * q`` to first order.
+origin (1 mm per N). Motion is exaggerated by ``exaggerate`` (default 20): the tibia is drawn at
+``T_eq pose(exaggerate * q)`` and the linkage at the ISL posture reaching it (batched Newton
+from ``theta_eq + exaggerate * (theta - theta_eq)``; where that pose is out of reach, that
+joint-space exaggeration itself).
 
 Arrays: ``v_isl``, ``v_lc`` ``(n, 6)`` V; ``q``, ``f`` ``(n, 6)`` (mm, rad; N, N mm);
 joint positions ``(m, 8, 3)`` mm (base, joints 1..6 frames, tibial origin).
@@ -51,7 +69,14 @@ from kneerig.errors import BadInputError, RecordingError
 
 DEFAULT_EXAGGERATION = 20.0
 DEFAULT_SCENE_RATE_HZ = 20.0
-BATCH_SAMPLES = 10_000
+DEFAULT_SERIES_RATE_HZ = 100.0
+"""Display rate of the time series (bin means); ``None`` logs every sample."""
+BATCH_ROWS = 20_000
+"""Output rows per processing batch (raw samples per batch: this times the samples per bin)."""
+MAX_BATCH_SAMPLES = 1_000_000
+IK_TOL_MM = 1e-6
+IK_TOL_RAD = 1e-9
+IK_MAX_ITER = 20
 FORCE_MM_PER_N = 1.0
 LOAD_NAMES = ("fx", "fy", "fz", "mx", "my", "mz")
 
@@ -64,6 +89,9 @@ class ReplaySummary:
     """What a replay logged."""
 
     n_samples: int = 0
+    n_rows: int = 0
+    series_rate_Hz: float | None = None
+    decimation: str = ""
     n_events: int = 0
     duration_s: float = 0.0
     scene_frames: int = 0
@@ -116,62 +144,108 @@ def joint_positions(geometry: Any, theta: np.ndarray) -> tuple[np.ndarray, np.nd
     return pts, T
 
 
-def _reach(geometry: Any, T: np.ndarray, guess: np.ndarray, *, piece: int = 256
-           ) -> tuple[np.ndarray, np.ndarray]:
+def _reach(geometry: Any, T: np.ndarray, guess: np.ndarray, *, tol_mm: float = IK_TOL_MM,
+            tol_rad: float = IK_TOL_RAD, max_iter: int = IK_MAX_ITER) -> tuple[np.ndarray, np.ndarray]:
     """ISL joint variables reaching poses ``T`` ``(m, 4, 4)``, Newton from ``guess`` ``(m, 6)``.
 
-    Solved in pieces of ``piece`` poses (1 s at 20 Hz is 20 poses; a piece is ~13 s); a piece with
-    an unreachable pose keeps ``guess`` for all its poses (retrying pose by pose costs ~40x the
-    whole replay on a noisy 1 kHz recording). Returns the joint
-    variables ``(m, 6)`` (``guess`` where a pose is out of reach) and ``reached`` ``(m,)`` bool.
+    All poses at once (one batched FK + Jacobian + 6x6 solve per iteration over the poses not yet
+    converged: :func:`acquisition.isl.inverse_kinematics`' scheme, with a per-pose outcome instead
+    of one exception). A pose that does not converge within ``max_iter`` iterations (out of reach),
+    becomes non-finite, or meets a singular Jacobian keeps its ``guess``. The drawing tolerance
+    (1e-6 mm, 1e-9 rad by default) is far below anything visible. Returns the joint variables
+    ``(m, 6)`` and ``reached`` ``(m,)`` bool.
     """
-    from acquisition.isl import inverse_kinematics
-    from kneerig.errors import SingularDataError
+    from acquisition.isl import _assemble_jacobian, _chain, _pose_error
 
-    out = np.array(guess, dtype=float)
-    ok = np.ones(T.shape[0], dtype=bool)
-
-    def solve(sl: slice) -> bool:
+    guess = np.asarray(guess, dtype=float)
+    R, p = T[:, :3, :3], T[:, :3, 3]
+    theta = guess.copy()
+    ok = np.zeros(T.shape[0], dtype=bool)
+    active = np.flatnonzero(np.isfinite(theta).all(axis=1) & np.isfinite(p).all(axis=1))
+    for it in range(max_iter + 1):
+        if active.size == 0:
+            break
+        X, Y, Z, P, axes, origins = _chain(geometry, theta[active], want_jacobian=True)
+        err = _pose_error(R[active], p[active], X, Y, Z, P)
+        with np.errstate(invalid="ignore"):
+            done = (np.abs(err[:, :3]).max(axis=1) < tol_mm) & (np.abs(err[:, 3:]).max(axis=1) < tol_rad)
+        ok[active[done]] = True
+        keep = ~done & np.isfinite(err).all(axis=1)
+        if it == max_iter or not keep.any():
+            break
+        J = _assemble_jacobian(P, axes, origins)[keep]
         try:
-            out[sl] = inverse_kinematics(geometry, T[sl, :3, :3], T[sl, :3, 3], theta_guess=guess[sl])
-            return True
-        except SingularDataError:
-            return False
+            step = np.linalg.solve(J, err[keep][:, :, None])[:, :, 0]
+        except np.linalg.LinAlgError:  # a singular posture among them: those left keep the guess
+            break
+        active = active[keep]
+        theta[active] += step
+    theta[~ok] = guess[~ok]
+    return theta, ok
 
-    for start in range(0, T.shape[0], piece):
-        sl = slice(start, min(start + piece, T.shape[0]))
-        if not solve(sl):  # out of reach somewhere in this piece: joint-space exaggeration
-            ok[sl] = False
-    return out, ok
+
+class _Kinematics:
+    """:func:`reduction.calibration.compute_q_f` for one calibration, in a (3, n) layout.
+
+    Same definitions (``T_eq^-1 T_femur_tibia``, rotation vector, wrench moved to the tibial origin
+    and rotated to the equilibrium axes), evaluated without (n, 4, 4) or (n, 3, 3) arrays: the pose
+    from the potentiometers' exact inverse and the ISL's elementwise forward kinematics
+    (:func:`acquisition.isl._chain`, as :func:`reduction.calibration.compute_femur_tibia`), the
+    relative rotation's columns as 3x3 @ (3, n) products, the rotation vector in closed form
+    ``atan2(s, c) / s * vee(R - R^T) / 2`` (``s = |vee|/2``, ``c = (tr R - 1)/2``), and the
+    load-cell wrench as the affine map ``A v + b`` that
+    :func:`reduction.calibration.compute_loadcell_wrench` is (``A``, ``b`` read off it at the zero
+    and unit voltages). Equal to ``compute_q_f`` to rounding (tests compare the two).
+    """
+
+    def __init__(self, calibration: Any) -> None:
+        from reduction.calibration import compute_loadcell_wrench
+
+        self.isl = calibration.isl
+        basis = np.vstack([np.zeros((1, 6)), np.eye(6)])
+        w = compute_loadcell_wrench(basis, calibration.load_cell)
+        self.b = w[0]
+        self.A_T = w[1:] - w[0]  # row j: the wrench per volt on bridge j
+
+    def q_f(self, v_isl: np.ndarray, v_lc: np.ndarray, T_eq: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """q ``(n, 6)`` (mm, rad) and f ``(n, 6)`` (N, N mm) of volts ``(n, 6)``, relative to ``T_eq``."""
+        from acquisition.isl import _chain
+
+        theta = self.isl.potentiometers.theta_from_volts(v_isl)
+        X, Y, Z, P, _, _ = _chain(self.isl.geometry, theta, want_jacobian=False)
+        Ri = np.ascontiguousarray(T_eq[:3, :3].T)
+        cx, cy, cz = Ri @ X, Ri @ Y, Ri @ Z  # the columns of R = R_eq^T R_femur_tibia, (3, n)
+        n = theta.shape[0]
+        q = np.empty((n, 6))
+        q[:, :3] = (Ri @ (P - T_eq[:3, 3:4])).T
+        w = np.empty((3, n))
+        w[0] = 0.5 * (cy[2] - cz[1])
+        w[1] = 0.5 * (cz[0] - cx[2])
+        w[2] = 0.5 * (cx[1] - cy[0])
+        s = np.sqrt(w[0] * w[0] + w[1] * w[1] + w[2] * w[2])
+        c = 0.5 * (cx[0] + cy[1] + cz[2] - 1.0)
+        angle = np.arctan2(s, c)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            factor = np.where(s > 1e-12, angle / np.where(s > 0, s, 1.0), 1.0 + s * s / 6.0)
+        q[:, 3:] = (w * factor).T
+        wt = (np.asarray(v_lc, dtype=float) @ self.A_T + self.b).T  # tibial axes, (6, n)
+        f = np.empty((n, 6))
+        f[:, :3] = (cx * wt[0] + cy * wt[1] + cz * wt[2]).T
+        f[:, 3:] = (cx * wt[3] + cy * wt[4] + cz * wt[5]).T
+        return q, f
 
 
 def _q_f(v_isl: np.ndarray, v_lc: np.ndarray, calibration: Any, T_eq: np.ndarray
          ) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`reduction.calibration.compute_q_f`, with the rotation vector in closed form.
+    """:func:`reduction.calibration.compute_q_f` to rounding (see :class:`_Kinematics`)."""
+    return _Kinematics(calibration).q_f(v_isl, v_lc, T_eq)
 
-    Same definitions (``T_eq^-1 T_femur_tibia``, rotvec, wrench moved to the tibial origin and
-    rotated to the equilibrium axes) using the reduction's :func:`compute_femur_tibia` and
-    :func:`compute_loadcell_wrench`; the rotation vector of the (small) relative rotation is
-    ``atan2(s, c) / s * vee(R - R^T) / 2`` (``s = |vee|/2``, ``c = (tr R - 1)/2``), which is
-    about 3x faster than scipy's for the same result to rounding (tests compare the two).
-    """
-    from reduction.calibration import compute_femur_tibia, compute_loadcell_wrench
 
-    T = compute_femur_tibia(v_isl, calibration.isl)
-    Ri = T_eq[:3, :3].T
-    R = np.einsum("ij,njk->nik", Ri, T[:, :3, :3])
-    u = (T[:, :3, 3] - T_eq[:3, 3]) @ Ri.T
-    w = np.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], axis=1) * 0.5
-    s = np.sqrt((w * w).sum(axis=1))
-    c = 0.5 * (R[:, 0, 0] + R[:, 1, 1] + R[:, 2, 2] - 1.0)
-    angle = np.arctan2(s, c)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        factor = np.where(s > 1e-12, angle / np.where(s > 0, s, 1.0), 1.0 + s * s / 6.0)
-    q = np.concatenate([u, w * factor[:, None]], axis=1)
-    w_t = compute_loadcell_wrench(v_lc, calibration.load_cell)
-    f = np.concatenate([np.einsum("nij,nj->ni", R, w_t[:, :3]), np.einsum("nij,nj->ni", R, w_t[:, 3:])],
-                       axis=1)
-    return q, f
+def _quat_xyzw(R: np.ndarray) -> np.ndarray:
+    """Unit quaternions ``(m, 4)`` (x, y, z, w) of rotation matrices ``(m, 3, 3)``."""
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_matrix(R).as_quat()
 
 
 def _window_mean(blocks: Any, t_start_ns: int, t_end_ns: int) -> tuple[np.ndarray, int]:
@@ -193,22 +267,26 @@ def _window_mean(blocks: Any, t_start_ns: int, t_end_ns: int) -> tuple[np.ndarra
 
 class _Replayer:
     def __init__(self, rec: Any, header: Any, calibration: Any, *, exaggerate: float,
-                 scene_rate_Hz: float, baseline_s: float) -> None:
+                 scene_rate_Hz: float, baseline_s: float, series_rate_Hz: float | None) -> None:
         from acquisition import recording_format as rf
 
         self.rec = rec
         self.cal = calibration
+        self.kin = _Kinematics(calibration)
         self.start_ns = header.session_start_ns
         self.exaggerate = exaggerate
         self.baseline_ns = int(round(baseline_s * NS_PER_S))
         self.scene_rate_Hz = scene_rate_Hz
-        self.summary = ReplaySummary()
+        self.series_rate_Hz = series_rate_Hz
+        self.bin_ns: int | None = None  # None: every sample is a row
+        self.batch_samples = BATCH_ROWS
+        self.summary = ReplaySummary(series_rate_Hz=series_rate_Hz)
         self.slots: list[_Slot] = [_Slot(name="(before the first series)", start_ns=None)]
         self.pending: deque[tuple[int, int, int, np.ndarray, np.ndarray]] = deque()
         self.ring: deque[tuple[int, int, int, np.ndarray, np.ndarray]] = deque()
         self.batch: list[tuple[np.ndarray, np.ndarray, np.ndarray, int]] = []
         self.batch_n = 0
-        self.sample_counter = 0
+        self.row_counter = 0
         self.scene_step: int | None = None
         self.last_end_ns = self.start_ns
         self.active_load = 0
@@ -277,8 +355,7 @@ class _Replayer:
         end = t0 + period * v_isl.shape[0]
         self.last_end_ns = max(self.last_end_ns, end)
         if self.scene_step is None:
-            rate = NS_PER_S / period
-            self.scene_step = max(1, int(round(rate / self.scene_rate_Hz)))
+            self.setup_rates(period)
         self.ring.append(item)
         while self.ring and (self.ring[0][1] + self.ring[0][2] * self.ring[0][3].shape[0]
                              < end - self.baseline_ns - NS_PER_S):
@@ -286,6 +363,44 @@ class _Replayer:
         self.pending.append(item)
         self.resolve()
         self.drain()
+
+    def setup_rates(self, period_ns: int) -> None:
+        """Bin width, batch size and scene step from the first block's sample period."""
+        import rerun as rr
+
+        rate = NS_PER_S / period_ns
+        if self.series_rate_Hz is not None:
+            bin_ns = int(round(NS_PER_S / self.series_rate_Hz))
+            if bin_ns > period_ns:
+                self.bin_ns = bin_ns
+        if self.bin_ns is None:
+            row_rate = rate
+            text = (f"Time series: every sample ({rate:g} Hz; no decimation"
+                    + (f": --series-rate-hz {self.series_rate_Hz:g} is not below the sample rate)"
+                       if self.series_rate_Hz is not None else ")"))
+        else:
+            row_rate = NS_PER_S / self.bin_ns
+            per_bin = self.bin_ns / period_ns
+            self.batch_samples = min(MAX_BATCH_SAMPLES, int(math.ceil(BATCH_ROWS * per_bin)))
+            text = (f"Time series decimated to {row_rate:g} Hz (recording: {rate:g} Hz): each row is "
+                    f"the mean over a {self.bin_ns / 1e6:g} ms bin (~{per_bin:.3g} samples) of the 12 "
+                    "raw voltages, at the mean time of its samples; q and the wrench are computed from "
+                    "those bin-mean voltages (equal to the bin means of q and the wrench for constant "
+                    "signals, off at second order in the within-bin variation otherwise; the "
+                    "load-cell wrench in tibial axes is linear in its volts, so exact). Events, "
+                    "markers and active_load are not decimated. "
+                    "`kneerig replay --full-rate` logs every sample.")
+        self.scene_step = max(1, int(round(row_rate / self.scene_rate_Hz)))
+        scene_hz = row_rate / self.scene_step
+        if scene_hz < 0.75 * self.scene_rate_Hz:
+            self.summary.notes.append(
+                f"3D scene at {scene_hz:g} Hz: it is drawn from the logged time-series rows "
+                f"({row_rate:g} Hz), so it cannot be faster than them")
+        self.summary.decimation = text
+        self.rec.set_time("time", duration=0.0)
+        self.rec.log("events", rr.TextLog(text + f" 3D scene: every {self.scene_step}th row "
+                                                 f"({scene_hz:g} Hz)."))
+        self.rec.reset_time()
 
     def drain(self, *, final: bool = False) -> None:
         """Move pending blocks whose reference is known into the output batch, in time order."""
@@ -316,27 +431,55 @@ class _Replayer:
 
     def append(self, t_ns: np.ndarray, v_isl: np.ndarray, v_lc: np.ndarray, k: int) -> None:
         if self.batch and self.batch[-1][3] != k:
-            self.flush()
+            self.flush(complete=True)  # bins never span a series_start
         self.batch.append((t_ns, v_isl, v_lc, k))
         self.batch_n += t_ns.shape[0]
-        if self.batch_n >= BATCH_SAMPLES:
-            self.flush()
+        if self.batch_n >= self.batch_samples:
+            self.flush(complete=False)
 
     # ---------------------------------------------------------------------------- output
-    def flush(self) -> None:
+    def flush(self, *, complete: bool = True) -> None:
+        """Log the batch; unless ``complete``, keep its last (possibly unfinished) bin for later."""
         if not self.batch:
             return
-        from kneerig import viz
         k = self.batch[0][3]
-        t_ns = np.concatenate([b[0] for b in self.batch])
-        v_isl = np.concatenate([b[1] for b in self.batch])
-        v_lc = np.concatenate([b[2] for b in self.batch])
+        if len(self.batch) == 1:
+            t_ns, v_isl, v_lc, _ = self.batch[0]
+        else:
+            t_ns = np.concatenate([b[0] for b in self.batch])
+            v_isl = np.concatenate([b[1] for b in self.batch])
+            v_lc = np.concatenate([b[2] for b in self.batch])
         self.batch.clear()
         self.batch_n = 0
-        slot = self._slot_for(k)
-        t = (t_ns - np.int64(self.start_ns)).astype(np.float64) / NS_PER_S
-        q, f = _q_f(v_isl, v_lc, self.cal, slot.T_eq)
-        rot_deg = q[:, 3:] * DEG_PER_RAD
+        n_samples = t_ns.shape[0]
+        rel_ns = t_ns - np.int64(self.start_ns)
+        if self.bin_ns is None:
+            t = rel_ns.astype(np.float64) / NS_PER_S
+        else:
+            b = rel_ns // self.bin_ns
+            if not complete:  # the last bin may go on in the next block: keep it for later
+                other = np.flatnonzero(b != b[-1])
+                cut = int(other[-1]) + 1 if other.size else 0
+                self.batch.append((t_ns[cut:], v_isl[cut:], v_lc[cut:], k))
+                self.batch_n = n_samples - cut
+                if cut == 0:
+                    return
+                t_ns, v_isl, v_lc, rel_ns, b = t_ns[:cut], v_isl[:cut], v_lc[:cut], rel_ns[:cut], b[:cut]
+                n_samples = cut
+            starts = np.flatnonzero(np.r_[True, b[1:] != b[:-1]])
+            counts = np.diff(np.r_[starts, n_samples])
+            t = np.add.reduceat(rel_ns, starts).astype(np.float64) / counts / NS_PER_S
+            inv = 1.0 / counts[:, None]
+            v_isl = np.add.reduceat(v_isl, starts, axis=0) * inv
+            v_lc = np.add.reduceat(v_lc, starts, axis=0) * inv
+        self.summary.n_samples += n_samples
+        self.emit(t, v_isl, v_lc, self._slot_for(k))
+
+    def emit(self, t: np.ndarray, v_isl: np.ndarray, v_lc: np.ndarray, slot: _Slot) -> None:
+        """Log rows at ``t`` (s) of (bin-mean or raw) volts: the 24 series and the scene frames."""
+        from kneerig import viz
+
+        q, f = self.kin.q_f(v_isl, v_lc, slot.T_eq)
         style = not self.styled
         self.styled = True
         rec = self.rec
@@ -344,29 +487,27 @@ class _Replayer:
         viz.send_scalars(rec, "timeseries/volts/load_cell", t, v_lc, names=self.lc_names, style=style)
         viz.send_scalars(rec, "timeseries/q/translation_mm", t, q[:, :3],
                          names=["ux (mm)", "uy (mm)", "uz (mm)"], style=style)
-        viz.send_scalars(rec, "timeseries/q/rotation_deg", t, rot_deg,
+        viz.send_scalars(rec, "timeseries/q/rotation_deg", t, q[:, 3:] * DEG_PER_RAD,
                          names=["thx (deg)", "thy (deg)", "thz (deg)"], style=style)
         viz.send_scalars(rec, "timeseries/wrench/force_N", t, f[:, :3],
                          names=["fx (N)", "fy (N)", "fz (N)"], style=style)
         viz.send_scalars(rec, "timeseries/wrench/moment_Nmm", t, f[:, 3:],
                          names=["mx (N mm)", "my (N mm)", "mz (N mm)"], style=style)
-        # 3D scene, decimated on the global sample counter
+        # 3D scene: every scene_step-th row, on the global row counter
         n = t.shape[0]
-        idx = np.flatnonzero((self.sample_counter + np.arange(n)) % self.scene_step == 0)
-        self.sample_counter += n
-        self.summary.n_samples += n
+        first = (-self.row_counter) % self.scene_step
+        self.row_counter += n
+        self.summary.n_rows += n
         self.summary.duration_s = max(self.summary.duration_s, float(t[-1]))
-        if idx.size:
-            self.scene(t[idx], v_isl[idx], q[idx], f[idx], slot)
+        if first < n:
+            sl = slice(first, None, self.scene_step)
+            self.scene(t[sl], v_isl[sl], q[sl], f[sl], slot)
 
     def scene(self, t: np.ndarray, v_isl: np.ndarray, q: np.ndarray, f: np.ndarray,
               slot: _Slot) -> None:
         import rerun as rr
-        from scipy.spatial.transform import Rotation
 
-        from acquisition.isl import inverse_kinematics
         from acquisition.rigid import pose_from_q
-        from kneerig.errors import SingularDataError
 
         pots = self.cal.isl.potentiometers
         geometry = self.cal.isl.geometry
@@ -378,25 +519,27 @@ class _Replayer:
         theta_eq = pots.theta_from_volts(slot.v_eq[None, :])
         guess = theta_eq + self.exaggerate * (theta - theta_eq)
         shown, reached = _reach(geometry, T, guess)
-        self.summary.scene_unreached += int((~reached).sum())
-        if not reached.all():
-            if not self.ik_note:
-                self.ik_note = True
-                self.summary.notes.append(
-                    f"x{self.exaggerate:g} puts some drawn tibial poses out of the ISL's reach: "
-                    "there the linkage is drawn with its joint variables exaggerated instead "
-                    "(its end then departs from the drawn tibia)")
+        n_out = int(reached.size - np.count_nonzero(reached))
+        self.summary.scene_unreached += n_out
+        if n_out and not self.ik_note:
+            self.ik_note = True
+            self.summary.notes.append(
+                f"x{self.exaggerate:g} puts some drawn tibial poses out of the ISL's reach: "
+                "there the linkage is drawn with its joint variables exaggerated instead "
+                "(its end then departs from the drawn tibia)")
         pts, _ = joint_positions(geometry, shown)
         m = t.shape[0]
         index = [rr.TimeColumn("time", duration=t)]
         rec = self.rec
-        quat = Rotation.from_matrix(T[:, :3, :3]).as_quat()
         rec.send_columns("rig/tibia", indexes=index,
-                         columns=rr.Transform3D.columns(translation=T[:, :3, 3], quaternion=quat))
+                         columns=rr.Transform3D.columns(translation=T[:, :3, 3],
+                                                        quaternion=_quat_xyzw(T[:, :3, :3])))
+        pts32 = pts.astype(np.float32)
         rec.send_columns("rig/isl/linkage", indexes=index,
-                         columns=rr.LineStrips3D.columns(strips=pts.astype(np.float32)).partition([1] * m))
+                         columns=rr.LineStrips3D.columns(strips=pts32).partition(np.ones(m, dtype=np.int32)))
         rec.send_columns("rig/isl/joints", indexes=index,
-                         columns=rr.Points3D.columns(positions=pts.reshape(-1, 3)).partition([8] * m))
+                         columns=rr.Points3D.columns(positions=pts32.reshape(-1, 3))
+                         .partition(np.full(m, 8, dtype=np.int32)))
         # the measured force at the (drawn) tibial origin; f is in the equilibrium axes
         R_eq = slot.T_eq[:3, :3]
         vec = (f[:, :3] @ R_eq.T) * FORCE_MM_PER_N
@@ -494,8 +637,8 @@ class _Replayer:
         rec.set_time("time", duration=0.0)
         rec.log("events", rr.TextLog(
             f"3D scene: tibial motion exaggerated x{self.exaggerate:g} (tibia drawn at "
-            f"T_eq pose({self.exaggerate:g} q); ISL linkage by inverse kinematics), decimated to {self.scene_rate_Hz:g} Hz; forces {FORCE_MM_PER_N:g} mm per N. "
-            "Time series: every sample."))
+            f"T_eq pose({self.exaggerate:g} q); ISL linkage by inverse kinematics), at about "
+            f"{self.scene_rate_Hz:g} Hz (from the time-series rows); forces {FORCE_MM_PER_N:g} mm per N."))
         rec.reset_time()
 
 
@@ -530,6 +673,7 @@ def replay_recording(
     scene_rate_Hz: float = DEFAULT_SCENE_RATE_HZ,
     baseline_s: float = 5.0,
     calibration_file: str | None = None,
+    series_rate_Hz: float | None = DEFAULT_SERIES_RATE_HZ,
 ) -> ReplaySummary:
     """Replay ``path`` into ``target`` (a path for ``.rrd`` or a :class:`kneerig.viz.Target`).
 
@@ -541,11 +685,15 @@ def replay_recording(
     exaggerate : float
         Factor on the drawn motion (joint variables about the equilibrium).
     scene_rate_Hz : float
-        Rate of the 3D scene (time series are never decimated).
+        Rate of the 3D scene, drawn from every ``round(row_rate / scene_rate_Hz)``-th time-series
+        row (so at most the series rate).
     baseline_s : float
         Baseline before a series' first load that defines its ``T_eq`` (the reduction's default 5 s).
     calibration_file : str, optional
         Calibration JSON used instead of the recording's.
+    series_rate_Hz : float or None
+        Display rate of the 24 time series: rows are means over bins of ``1 / series_rate_Hz`` s
+        (see the module docstring; default 100 Hz). ``None``: every sample (``--full-rate``).
 
     Returns
     -------
@@ -557,7 +705,8 @@ def replay_recording(
     from reduction.calibration import Calibration, load_calibration_file
 
     for name, value in (("--exaggerate", exaggerate), ("--scene-rate-hz", scene_rate_Hz),
-                        ("--baseline-s", baseline_s)):
+                        ("--baseline-s", baseline_s),
+                        ("--series-rate-hz", 1.0 if series_rate_Hz is None else series_rate_Hz)):
         if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
             raise BadInputError(f"{name} must be a positive number, got {value!r}")
     header = read_header(path)
@@ -567,7 +716,8 @@ def replay_recording(
         cal = Calibration.from_dict(header.calibration, source="the recording")
     with viz.open_stream(target, blueprint=replay_blueprint()) as rec:
         rp = _Replayer(rec, header, cal, exaggerate=float(exaggerate),
-                       scene_rate_Hz=float(scene_rate_Hz), baseline_s=float(baseline_s))
+                       scene_rate_Hz=float(scene_rate_Hz), baseline_s=float(baseline_s),
+                       series_rate_Hz=None if series_rate_Hz is None else float(series_rate_Hz))
         rp.static()
         waiting: dict[int, dict[str, Any]] = {}
         reader = RecordingReader(path)
@@ -616,4 +766,4 @@ def rr_text_info(text: str) -> Any:
 
 
 __all__ = ["replay_recording", "replay_blueprint", "joint_positions", "ReplaySummary",
-           "DEFAULT_EXAGGERATION", "DEFAULT_SCENE_RATE_HZ"]
+           "DEFAULT_EXAGGERATION", "DEFAULT_SCENE_RATE_HZ", "DEFAULT_SERIES_RATE_HZ"]

@@ -1,4 +1,5 @@
-"""``kneerig replay REC [--save OUT.rrd | --spawn | --serve] [--exaggerate X]`` (import-light)."""
+"""``kneerig replay REC [--save OUT.rrd | --spawn | --serve] [--series-rate-hz HZ | --full-rate]``
+``[--exaggerate X]`` (import-light)."""
 
 from __future__ import annotations
 
@@ -14,13 +15,30 @@ def register(sub: argparse._SubParsersAction) -> None:
         "replay", help="replay a recording in rerun (volts, q, wrench, events, the rig in 3D)",
         description="Replay a recording into rerun: the 12 raw voltages, calibrated q (mm, deg) "
                     "and the wrench at the tibial origin on the recording's timeline (s from the "
-                    "session start), protocol events as a log and plot markers, and the rig in 3D.")
+                    "session start), protocol events as a log and plot markers, and the rig in 3D. "
+                    "By default these 24 time series are decimated for display: each logged row is "
+                    "the mean over a 1/HZ s bin of the session timeline (default 100 Hz, i.e. 10 ms "
+                    "= 10 samples at 1 kHz) of the 12 raw voltages, at the mean time of its samples, "
+                    "and q and the wrench are computed from those bin-mean voltages: that equals the "
+                    "bin mean of q and of the wrench exactly for constant signals and differs only at "
+                    "second order in the within-bin variation otherwise (on a simulated 1-hour 1 kHz "
+                    "recording at 100 Hz: <= 0.001 mm, 1e-4 deg, 0.001 N, 0.02 N mm). Events, event markers and the active load are never decimated; the "
+                    "3D scene is drawn from every n-th logged row. --full-rate logs every sample "
+                    "(for a 1-hour 1 kHz recording about 3x the time and 7x the .rrd size). The .rrd's event log "
+                    "states the decimation used.")
     p.add_argument("recording", metavar="REC", help="the MCAP recording")
     add_output_options(p)
     p.add_argument("--exaggerate", type=float, default=20.0, metavar="X",
                    help="exaggeration of the drawn tibial motion (default 20)")
+    rate = p.add_mutually_exclusive_group()
+    rate.add_argument("--series-rate-hz", type=float, default=100.0, metavar="HZ",
+                      help="display rate of the volts, q and wrench series: bin means over 1/HZ s "
+                           "(default 100; a rate at or above the sample rate logs every sample)")
+    rate.add_argument("--full-rate", action="store_true",
+                      help="log every sample of the volts, q and wrench series (no bin means)")
     p.add_argument("--scene-rate-hz", type=float, default=20.0, metavar="HZ",
-                   help="rate of the 3D scene (time series keep every sample; default 20)")
+                   help="rate of the 3D scene, drawn from every n-th logged series row (so at "
+                        "most the series rate; default 20)")
     p.add_argument("--baseline-s", type=float, default=5.0, metavar="S",
                    help="baseline before a series' first load that defines its equilibrium "
                         "(default 5, as identify)")
@@ -36,10 +54,14 @@ def run_replay(args: argparse.Namespace) -> int:
     target = target_from_args(args)
     summary = replay_recording(args.recording, target, exaggerate=args.exaggerate,
                                scene_rate_Hz=args.scene_rate_hz, baseline_s=args.baseline_s,
-                               calibration_file=args.calibration)
+                               calibration_file=args.calibration,
+                               series_rate_Hz=None if args.full_rate else args.series_rate_hz)
     where = args.save if args.save else target.mode
-    print(f"replayed {summary.n_samples} samples ({summary.duration_s:.1f} s), {summary.n_events} "
-          f"events, {summary.scene_frames} 3D frames -> {where}", file=sys.stderr)
+    print(f"replayed {summary.n_samples} samples ({summary.duration_s:.1f} s) as {summary.n_rows} "
+          f"rows, {summary.n_events} events, {summary.scene_frames} 3D frames -> {where}",
+          file=sys.stderr)
+    if summary.decimation:
+        print(f"note: {summary.decimation}", file=sys.stderr)
     for note in summary.notes:
         print(f"note: {note}", file=sys.stderr)
     return 0

@@ -43,8 +43,49 @@ def replayed(tmp_path_factory):
     assert main(["simulate", "--out", str(rec), "--rate", "50", "--noise", "none", "--repeats", "2",
                  "--settle-s", "10", "--recovery-s", "5"]) == 0
     out = d / "rec.rrd"
-    assert main(["replay", str(rec), "--save", str(out), "--exaggerate", "15"]) == 0
+    assert main(["replay", str(rec), "--save", str(out), "--exaggerate", "15", "--full-rate"]) == 0
     return rec, out, read_rrd(out)
+
+
+DECIMATED_HZ = 10.0  # 5 samples per bin on the 50 Hz recording
+
+
+@pytest.fixture(scope="module")
+def decimated(tmp_path_factory):
+    """A noisy ("paper") 50 Hz recording replayed at the display rate DECIMATED_HZ (bin means)."""
+    d = tmp_path_factory.mktemp("replay_dec")
+    rec = d / "noisy.mcap"
+    assert main(["simulate", "--out", str(rec), "--rate", "50", "--noise", "paper", "--repeats", "2",
+                 "--settle-s", "10", "--recovery-s", "5", "--seed", "4"]) == 0
+    out = d / "dec.rrd"
+    assert main(["replay", str(rec), "--save", str(out), "--exaggerate", "15",
+                 "--series-rate-hz", f"{DECIMATED_HZ:g}"]) == 0
+    return rec, out, read_rrd(out)
+
+
+def bin_means(rec, rate_hz):
+    """Independent bin means: (t_s, v_isl, v_lc, series name) per (bin, series) of the raw samples.
+
+    Bin k = [start + k/rate, start + (k+1)/rate) on the session timeline, split at series_start;
+    samples before the first series_start belong to the first series.
+    """
+    from acquisition.reader import read_all_samples, read_header
+    from acquisition.reader import scan_recording as scan_events
+
+    start = read_header(rec).session_start_ns
+    t_ns, v_isl = read_all_samples(rec, "/isl/potentiometers")
+    t_lc, v_lc = read_all_samples(rec, "/loadcell/bridges")
+    np.testing.assert_array_equal(t_ns, t_lc)
+    _, events = scan_events(rec)
+    starts = [(e.t_ns, e.series) for e in events if e.kind == "series_start"]
+    slot = np.maximum(np.searchsorted([t for t, _ in starts], t_ns, side="right"), 1) - 1
+    bins = (t_ns - start) // int(round(NS / rate_hz))
+    rows = []
+    for key in sorted(set(zip(bins.tolist(), slot.tolist()))):
+        sel = (bins == key[0]) & (slot == key[1])
+        rows.append(((t_ns[sel] - start).mean() / NS, v_isl[sel].mean(axis=0), v_lc[sel].mean(axis=0),
+                     starts[key[1]][1]))
+    return rows
 
 
 def test_entities_and_channel_names(replayed):
@@ -205,3 +246,143 @@ def test_exaggeration_must_be_positive(replayed, tmp_path):
         replay_recording(rec, str(tmp_path / "x.rrd"), exaggerate=-1.0)
     with pytest.raises(BadInputError):
         replay_recording(rec, str(tmp_path / "x.rrd"), exaggerate=math.nan)
+
+
+# ------------------------------------------------------------------------------------ decimation
+def test_default_rate_keeps_every_sample_below_100_hz(replayed, tmp_path):
+    """The 50 Hz recording at the default 100 Hz display rate: one sample per bin, nothing averaged."""
+    rec, _, ents = replayed
+    out = tmp_path / "default.rrd"
+    assert main(["replay", str(rec), "--save", str(out)]) == 0
+    default = read_rrd(out)
+    for entity in ("/timeseries/volts/isl", "/timeseries/q/translation_mm", "/timeseries/wrench/force_N"):
+        t_full, v_full = timed(ents, entity, "Scalars:scalars")
+        t_def, v_def = timed(default, entity, "Scalars:scalars")
+        np.testing.assert_array_equal(t_def, t_full)
+        np.testing.assert_array_equal(np.array(v_def), np.array(v_full))
+
+
+def test_decimated_volts_are_bin_means(decimated):
+    rec, _, ents = decimated
+    rows = bin_means(rec, DECIMATED_HZ)
+    for entity, k in (("/timeseries/volts/isl", 1), ("/timeseries/volts/load_cell", 2)):
+        t, vals = timed(ents, entity, "Scalars:scalars")
+        assert t.shape[0] == len(rows)
+        np.testing.assert_allclose(t, [r[0] for r in rows], rtol=0, atol=1e-9)
+        np.testing.assert_allclose(np.array(vals), np.array([r[k] for r in rows]), rtol=1e-13, atol=1e-13)
+    # a 1/10 s bin of a 50 Hz recording holds 5 samples: 5x fewer rows than samples
+    from acquisition.reader import read_all_samples, read_header
+
+    t_ns, v = read_all_samples(rec, "/isl/potentiometers")
+    assert abs(len(rows) - t_ns.shape[0] / 5) <= 4
+    # the noise varies within a bin: the means are not any one sample of it
+    k = (t_ns - read_header(rec).session_start_ns) // (NS // 10)
+    first = v[np.flatnonzero(np.r_[True, k[1:] != k[:-1]])]
+    _, vals = timed(ents, "/timeseries/volts/isl", "Scalars:scalars")
+    assert first.shape == np.array(vals).shape and np.mean(np.abs(first - np.array(vals)) > 1e-6) > 0.5
+
+
+def test_decimated_q_and_wrench_from_bin_mean_volts(decimated):
+    """q and f of each row = compute_q_f of the bin-mean volts with the reduction's T_eq of its series."""
+    from reduction.calibration import compute_q_f
+    from reduction.measure import MeasureOptions, scan_recording
+
+    rec, _, ents = decimated
+    m = scan_recording(rec, options=MeasureOptions())
+    rows = bin_means(rec, DECIMATED_HZ)
+    expected_q, expected_f = [], []
+    for _, vi, vl, name in rows:
+        q, f = compute_q_f(vi[None, :], vl[None, :], m.calibration, m.series[name].T_eq)
+        expected_q.append(q[0])
+        expected_f.append(f[0])
+    expected_q, expected_f = np.array(expected_q), np.array(expected_f)
+    got = {e: np.array(timed(ents, f"/timeseries/{e}", "Scalars:scalars")[1])
+           for e in ("q/translation_mm", "q/rotation_deg", "wrench/force_N", "wrench/moment_Nmm")}
+    assert np.abs(expected_q[:, 0]).max() > 1.0  # the loads move the tibia by millimetres
+    np.testing.assert_allclose(got["q/translation_mm"], expected_q[:, :3], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(got["q/rotation_deg"], np.degrees(expected_q[:, 3:]), rtol=0, atol=1e-9)
+    np.testing.assert_allclose(got["wrench/force_N"], expected_f[:, :3], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(got["wrench/moment_Nmm"], expected_f[:, 3:], rtol=0, atol=1e-7)
+
+
+def test_decimation_stated_in_the_log_and_scene_from_rows(decimated):
+    from acquisition.reader import read_header
+    from reduction.measure import MeasureOptions, scan_recording
+
+    rec, _, ents = decimated
+    _, rows = timed(ents, "/events", "TextLog:text")
+    texts = [x for row in rows for x in row]
+    stated = [x for x in texts if x.startswith("Time series decimated to 10 Hz")]
+    assert len(stated) == 1 and "mean over a 100 ms bin" in stated[0] and "--full-rate" in stated[0]
+    # the scene is drawn from the logged rows (here every row: 10 Hz < the 20 Hz asked for)
+    t_q, q_trans = timed(ents, "/timeseries/q/translation_mm", "Scalars:scalars")
+    t3, trans = timed(ents, "/rig/tibia", "Transform3D:translation")
+    assert t3.shape[0] == t_q.shape[0]
+    np.testing.assert_allclose(t3, t_q, atol=1e-9)
+    m = scan_recording(rec, options=MeasureOptions())
+    T_eq = m.series["intact"].T_eq
+    seg = m.series["intact"].segments[0]
+    t_mid = 0.5 * sum(seg.window_s) - read_header(rec).session_start_ns / NS
+    i = int(np.argmin(np.abs(t3 - t_mid)))
+    drawn = np.array(trans[i]).reshape(3) - T_eq[:3, 3]
+    np.testing.assert_allclose(drawn, 15.0 * (T_eq[:3, :3] @ np.array(q_trans[i])), rtol=1e-5, atol=1e-3)
+
+
+def test_full_rate_log_says_every_sample(replayed):
+    _, _, ents = replayed
+    _, rows = timed(ents, "/events", "TextLog:text")
+    texts = [x for row in rows for x in row]
+    assert any(x.startswith("Time series: every sample (50 Hz") for x in texts)
+    assert not any("decimated to" in x for x in texts)
+
+
+def test_fast_q_f_equals_compute_q_f(replayed):
+    from acquisition.isl import DEFAULT_THETA_EQ_DEG
+    from acquisition.reader import read_header
+    from reduction.calibration import Calibration, compute_femur_tibia, compute_q_f
+    from reduction.replay import _q_f
+
+    cal = Calibration.from_dict(read_header(replayed[0]).calibration)
+    pots = cal.isl.potentiometers
+    rng = np.random.default_rng(7)
+    theta = np.radians(DEFAULT_THETA_EQ_DEG) + rng.normal(0, 0.02, size=(500, 6))
+    v_isl = pots.volts_from_theta(theta)
+    v_lc = cal.load_cell.zero_V + rng.normal(0, 0.5, size=(500, 6))
+    T_eq = compute_femur_tibia(v_isl[:50].mean(axis=0)[None, :], cal.isl)[0]
+    q, f = _q_f(v_isl, v_lc, cal, T_eq)
+    q_ref, f_ref = compute_q_f(v_isl, v_lc, cal, T_eq)
+    assert np.abs(q_ref[:, :3]).max() > 1.0 and np.abs(f_ref).max() > 10.0
+    np.testing.assert_allclose(q, q_ref, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(f, f_ref, rtol=1e-12, atol=1e-9)
+
+
+def test_reach_per_pose_outcome():
+    """Batched IK: reachable poses solved to the drawing tolerance; an unreachable one keeps its guess."""
+    from acquisition.isl import DEFAULT_THETA_EQ_DEG, default_isl
+    from reduction.replay import _reach, joint_positions
+
+    geometry = default_isl()
+    rng = np.random.default_rng(2)
+    truth = np.radians(DEFAULT_THETA_EQ_DEG) + rng.normal(0, 0.05, size=(40, 6))
+    _, T = joint_positions(geometry, truth)
+    T[7, :3, 3] += 5000.0  # 5 m away: out of reach
+    guess = truth + rng.normal(0, 0.02, size=truth.shape)
+    theta, ok = _reach(geometry, T, guess)
+    assert not ok[7] and ok.sum() == 39
+    np.testing.assert_array_equal(theta[7], guess[7])
+    _, T_got = joint_positions(geometry, theta[ok])
+    np.testing.assert_allclose(T_got[:, :3, 3], T[ok, :3, 3], atol=1e-6)
+    np.testing.assert_allclose(T_got[:, :3, :3], T[ok, :3, :3], atol=1e-9)
+
+
+def test_rate_options_errors(replayed, tmp_path, capsys):
+    rec, _, _ = replayed
+    out = tmp_path / "x.rrd"
+    assert main(["replay", str(rec), "--save", str(out), "--series-rate-hz", "0"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("kneerig: error:") and "--series-rate-hz" in err[0]
+    assert not out.exists()
+    # argparse: the two are mutually exclusive
+    assert main(["replay", str(rec), "--save", str(out), "--full-rate", "--series-rate-hz", "50"]) == 2
+    assert "not allowed with argument" in capsys.readouterr().err
+    assert not out.exists()
