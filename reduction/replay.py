@@ -398,7 +398,7 @@ class _Replayer:
                 f"({row_rate:g} Hz), so it cannot be faster than them")
         self.summary.decimation = text
         self.rec.set_time("time", duration=0.0)
-        self.rec.log("events", rr.TextLog(text + f" 3D scene: every {self.scene_step}th row "
+        self.rec.log("events", rr.TextLog(text + f" 3D scene: one row in {self.scene_step} "
                                                  f"({scene_hz:g} Hz)."))
         self.rec.reset_time()
 
@@ -462,13 +462,15 @@ class _Replayer:
                 cut = int(other[-1]) + 1 if other.size else 0
                 self.batch.append((t_ns[cut:], v_isl[cut:], v_lc[cut:], k))
                 self.batch_n = n_samples - cut
-                if cut == 0:
+                if cut == 0:  # one bin longer than the batch (a very low rate): let it grow
+                    self.batch_samples = max(self.batch_samples, 2 * n_samples)
                     return
                 t_ns, v_isl, v_lc, rel_ns, b = t_ns[:cut], v_isl[:cut], v_lc[:cut], rel_ns[:cut], b[:cut]
                 n_samples = cut
             starts = np.flatnonzero(np.r_[True, b[1:] != b[:-1]])
             counts = np.diff(np.r_[starts, n_samples])
-            t = np.add.reduceat(rel_ns, starts).astype(np.float64) / counts / NS_PER_S
+            base = rel_ns[0]  # sums of offsets within the batch stay far inside int64
+            t = (np.add.reduceat(rel_ns - base, starts) / counts + float(base)) / NS_PER_S
             inv = 1.0 / counts[:, None]
             v_isl = np.add.reduceat(v_isl, starts, axis=0) * inv
             v_lc = np.add.reduceat(v_lc, starts, axis=0) * inv

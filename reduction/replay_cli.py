@@ -22,10 +22,11 @@ def register(sub: argparse._SubParsersAction) -> None:
                     "and q and the wrench are computed from those bin-mean voltages: that equals the "
                     "bin mean of q and of the wrench exactly for constant signals and differs only at "
                     "second order in the within-bin variation otherwise (on a simulated 1-hour 1 kHz "
-                    "recording at 100 Hz: <= 0.001 mm, 1e-4 deg, 0.001 N, 0.02 N mm). Events, event markers and the active load are never decimated; the "
-                    "3D scene is drawn from every n-th logged row. --full-rate logs every sample "
-                    "(for a 1-hour 1 kHz recording about 3x the time and 7x the .rrd size). The .rrd's event log "
-                    "states the decimation used.")
+                    "recording at 100 Hz: <= 0.001 mm, 1e-4 deg, 0.001 N, 0.02 N mm). Events, "
+                    "event markers and the active load are never decimated; the 3D scene is drawn "
+                    "from every n-th logged row. --full-rate logs every sample (for a 1-hour 1 kHz "
+                    "recording about 3x the time and 7x the .rrd size). The .rrd's event log states "
+                    "the decimation used.")
     p.add_argument("recording", metavar="REC", help="the MCAP recording")
     add_output_options(p)
     p.add_argument("--exaggerate", type=float, default=20.0, metavar="X",
