@@ -74,6 +74,8 @@ DEFAULT_SERIES_RATE_HZ = 100.0
 BATCH_ROWS = 20_000
 """Output rows per processing batch (raw samples per batch: this times the samples per bin)."""
 MAX_BATCH_SAMPLES = 1_000_000
+MIN_RATE_HZ, MAX_RATE_HZ = 1e-3, 1e9
+"""Accepted ``--series-rate-hz`` / ``--scene-rate-hz`` (a bin or scene step of at most 1000 s)."""
 IK_TOL_MM = 1e-6
 IK_TOL_RAD = 1e-9
 IK_MAX_ITER = 20
@@ -711,6 +713,10 @@ def replay_recording(
                         ("--series-rate-hz", 1.0 if series_rate_Hz is None else series_rate_Hz)):
         if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
             raise BadInputError(f"{name} must be a positive number, got {value!r}")
+    for name, value in (("--scene-rate-hz", scene_rate_Hz), ("--series-rate-hz", series_rate_Hz)):
+        if value is not None and not MIN_RATE_HZ <= value <= MAX_RATE_HZ:
+            raise BadInputError(f"{name} must be between {MIN_RATE_HZ:g} and {MAX_RATE_HZ:g} Hz, "
+                                f"got {value!r}")
     header = read_header(path)
     if calibration_file is not None:
         cal = load_calibration_file(calibration_file)

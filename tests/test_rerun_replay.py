@@ -381,6 +381,11 @@ def test_rate_options_errors(replayed, tmp_path, capsys):
     assert main(["replay", str(rec), "--save", str(out), "--series-rate-hz", "0"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("kneerig: error:") and "--series-rate-hz" in err[0]
+    for option, value in (("--series-rate-hz", "1e-300"), ("--scene-rate-hz", "1e-300"),
+                          ("--series-rate-hz", "inf")):
+        assert main(["replay", str(rec), "--save", str(out), option, value]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("kneerig: error:") and option in err[0]
     assert not out.exists()
     # argparse: the two are mutually exclusive
     assert main(["replay", str(rec), "--save", str(out), "--full-rate", "--series-rate-hz", "50"]) == 2
