@@ -27,13 +27,22 @@ def pose_from_q(q: np.ndarray) -> np.ndarray:
 
 
 def q_from_pose(T: np.ndarray) -> np.ndarray:
-    """Inverse of :func:`pose_from_q`; ``T`` shape ``(..., 4, 4)`` -> ``(..., 6)``."""
+    """Inverse of :func:`pose_from_q`; ``T`` shape ``(..., 4, 4)`` -> ``(..., 6)``.
+
+    A pose with a non-finite rotation (e.g. from NaN/Inf volts) gives NaN rotation entries.
+    """
     T = np.asarray(T, dtype=float)
     lead = T.shape[:-2]
     flat = T.reshape(-1, 4, 4)
     q = np.empty((flat.shape[0], 6))
     q[:, :3] = flat[:, :3, 3]
-    q[:, 3:] = Rotation.from_matrix(flat[:, :3, :3]).as_rotvec()
+    finite = np.isfinite(flat[:, :3, :3]).all(axis=(1, 2))
+    if finite.all():
+        q[:, 3:] = Rotation.from_matrix(flat[:, :3, :3]).as_rotvec()
+    else:  # scipy's SVD does not converge on NaN/Inf
+        q[:, 3:] = np.nan
+        if finite.any():
+            q[finite, 3:] = Rotation.from_matrix(flat[finite, :3, :3]).as_rotvec()
     return q.reshape(*lead, 6)
 
 

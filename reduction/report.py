@@ -52,7 +52,8 @@ def format_report(doc: dict[str, Any]) -> str:
         label = "knee without the ACL" if series == "acl_cut" else "intact knee"
         out.append("")
         out.append(f"== {label} ({series}); repeats per load: {doc['n_repeats'][series]}")
-        out.append("[F] diagonal (N, N mm): " + "  ".join(f"{n}={v:.4g}" for n, v in zip(WRENCH_REPORT_NAMES, doc["F"][series])))
+        out.append("[F] diagonal (N, N mm): " + "  ".join(f"{n}={'-' if v is None else format(v, '.4g')}"
+                                                  for n, v in zip(WRENCH_REPORT_NAMES, doc["F"][series])))
         out.append(format_matrix("[U] measured (mm, deg), column j = response to load j",
                                  doc["U"][series], DOF_REPORT_NAMES, _LOADS))
         out.append(format_matrix("repeat SD of U (mm, deg)", doc["repeat_sd"][series], DOF_REPORT_NAMES, _LOADS))
