@@ -30,6 +30,10 @@ calibration record (``isl.adc`` / ``load_cell.adc``: ``bits``, ``v_min``, ``v_ma
 them, else from the rig's hardware ADCs (:func:`acquisition.isl.default_pot_adc`, 12 bit
 0..10 V; :func:`acquisition.devices.default_bridge_adc`, 16 bit -10..10 V).
 
+The rules for ``sequence_gap`` (forward jumps), ``saturated`` and ``non_finite`` are
+:class:`UnsoundTracker`'s, which the reduction also feeds block by block during its one pass to
+exclude the repeats that touch such spans (``reduction/soundness.py``).
+
 Arrays: a block's ``volts`` is ``(n_samples, 6)``; rail/NaN masks are the same shape.
 Times in reports: seconds from the session start (``session.start_ns``, else the first sample).
 """
@@ -45,6 +49,7 @@ from typing import Any
 
 import numpy as np
 
+from kneerig.conventions import NS_PER_S
 from kneerig.errors import BadFileError, RecordingError
 
 ERROR, WARNING = "error", "warning"
@@ -115,6 +120,9 @@ class RunTracker:
         closed: list[tuple[int, int, int, int]] = []
         if self._end_ns is not None and times_ns.size and times_ns[0] != self._end_ns:
             closed += self.close()
+        if not self._open and not mask.any():  # the common case: nothing flagged, nothing open
+            self._end_ns = int(times_ns[-1]) + period_ns if times_ns.size else self._end_ns
+            return closed
         n = mask.shape[0]
         for c in range(min(mask.shape[1], len(self.start))):
             col = mask[:, c]
@@ -139,6 +147,10 @@ class RunTracker:
         self._end_ns = int(times_ns[-1]) + period_ns if times_ns.size else self._end_ns
         return closed
 
+    @property
+    def _open(self) -> bool:
+        return any(s is not None for s in self.start)
+
     def _end(self, c: int) -> tuple[int, int, int, int]:
         run = (c, int(self.start[c]), self.last[c], self.count[c])
         self.start[c] = None
@@ -147,6 +159,93 @@ class RunTracker:
 
     def close(self) -> list[tuple[int, int, int, int]]:
         return [self._end(c) for c in range(len(self.start)) if self.start[c] is not None]
+
+
+@dataclass(frozen=True, slots=True)
+class UnsoundSpan:
+    """One unsound interval ``[t_start_ns, t_end_ns)`` of one sample topic (int ns since the epoch).
+
+    ``kind`` is ``gap`` (a forward jump in the block ``sequence``: from the end of the last block
+    before it to the start of the first block after it; ``n`` blocks missing, ``channel`` ""),
+    ``saturated`` (``n`` >= ``min_run`` consecutive samples of ``channel`` at an ADC rail) or
+    ``non_finite`` (``n`` consecutive NaN/Inf samples of ``channel``).
+    """
+
+    kind: str
+    topic: str
+    channel: str
+    t_start_ns: int
+    t_end_ns: int
+    n: int
+
+    def describe(self, start_ns: int) -> str:
+        """One phrase, times in s from ``start_ns``."""
+        a = (self.t_start_ns - start_ns) / NS_PER_S
+        b = (self.t_end_ns - start_ns) / NS_PER_S
+        what = {"gap": f"{self.n} block(s) missing",
+                "saturated": f"{self.channel} at an ADC rail for {self.n} samples",
+                "non_finite": f"{self.channel} NaN/Inf for {self.n} samples"}[self.kind]
+        return f"{self.kind} on {self.topic} at t={a:.3f}..{b:.3f} s ({what})"
+
+
+class UnsoundTracker:
+    """Streaming detection of :class:`UnsoundSpan` in the sample blocks of a recording.
+
+    Feed every decoded sample block in file order (:meth:`feed` returns the spans that closed
+    with it, in the order gap, saturated, non_finite), then :meth:`close` for the runs still open.
+    Rails come from the calibration document (:func:`adc_rails`; :meth:`set_calibration` when the
+    ``calibration`` record arrives), else the rig's hardware ADCs. Memory: a few numbers per
+    topic and channel.
+    """
+
+    def __init__(self, *, min_run: int = DEFAULT_MIN_RUN, calibration: dict[str, Any] | None = None) -> None:
+        self.min_run = min_run
+        self.rails = adc_rails(calibration)
+        self._runs: dict[str, tuple[RunTracker, RunTracker]] = {}
+        self._last: dict[str, tuple[int, int]] = {}  # topic -> (sequence, end_ns) of the last block
+        self._period: dict[str, int] = {}
+        self._names: dict[str, Any] = {}
+
+    def set_calibration(self, calibration: dict[str, Any] | None) -> None:
+        self.rails = adc_rails(calibration)
+
+    def feed(self, topic: str, block: Any, channel_names: Any = ()) -> list[UnsoundSpan]:
+        """One ``SampleBlock`` of ``topic``; ``channel_names`` label the columns."""
+        out: list[UnsoundSpan] = []
+        t0, per, n = block.t0_ns, block.period_ns, block.n_samples
+        self._period[topic] = per
+        self._names[topic] = channel_names
+        last = self._last.get(topic)
+        if last is not None and block.sequence > last[0] + 1:
+            out.append(UnsoundSpan("gap", topic, "", last[1], t0, block.sequence - last[0] - 1))
+        self._last[topic] = (block.sequence, t0 + n * per)
+        runs = self._runs.get(topic)
+        if runs is None:
+            runs = self._runs[topic] = (RunTracker(block.n_channels), RunTracker(block.n_channels))
+        volts = block.volts
+        finite = np.isfinite(volts)
+        times = block.times_ns()
+        self._spans(topic, "saturated", runs[0].feed(self.rails[topic].mask(volts) & finite, times, per), out)
+        self._spans(topic, "non_finite", runs[1].feed(~finite, times, per), out)
+        return out
+
+    def close(self) -> list[UnsoundSpan]:
+        """The runs still open at the end of the pass."""
+        out: list[UnsoundSpan] = []
+        for topic, (sat, bad) in self._runs.items():
+            self._spans(topic, "saturated", sat.close(), out)
+            self._spans(topic, "non_finite", bad.close(), out)
+        return out
+
+    def _spans(self, topic: str, kind: str, runs: list[tuple[int, int, int, int]],
+               out: list[UnsoundSpan]) -> None:
+        per = self._period.get(topic, 0)
+        labels = self._names.get(topic) or ()
+        for c, a, b, n in runs:
+            if kind == "saturated" and n < self.min_run:
+                continue
+            label = labels[c] if c < len(labels) else f"column {c + 1}"
+            out.append(UnsoundSpan(kind, topic, label, a, b + per, n))
 
 
 @dataclass(slots=True)
@@ -251,8 +350,7 @@ def check_recording(path: str | os.PathLike[str], *, min_run: int = DEFAULT_MIN_
 
     channels: dict[int, str] = {}
     metadata: dict[str, Any] = {}
-    rails: dict[str, Rails] | None = None
-    trackers: dict[str, tuple[RunTracker, RunTracker]] = {}
+    unsound = UnsoundTracker(min_run=min_run)
     last: dict[str, tuple[int, int]] = {}  # topic -> (sequence, end_ns)
     blocks: dict[str, int] = {t: 0 for t in rf.SAMPLE_TOPICS}
     samples: dict[str, int] = {t: 0 for t in rf.SAMPLE_TOPICS}
@@ -263,16 +361,11 @@ def check_recording(path: str | os.PathLike[str], *, min_run: int = DEFAULT_MIN_
     n_loads = 0
     n_events = 0
 
-    def emit_runs(topic: str, kind: str, runs: list[tuple[int, int, int, int]], period: int) -> None:
-        for c, a, b, n in runs:
-            if kind == "saturated" and n < min_run:
-                continue
-            ch = names.get(topic, [])
-            label = ch[c] if c < len(ch) else f"column {c + 1}"
-            what = "at an ADC rail" if kind == "saturated" else "NaN/Inf"
-            add(kind, f"{label}: {n} samples {what}", topic=topic, t0=a, t1=b + period)
+    def emit_run(span: UnsoundSpan) -> None:
+        what = "at an ADC rail" if span.kind == "saturated" else "NaN/Inf"
+        add(span.kind, f"{span.channel}: {span.n} samples {what}", topic=span.topic,
+            t0=span.t_start_ns, t1=span.t_end_ns)
 
-    period_of: dict[str, int] = {}
     for op, rec in salvage_walk(p, state, validate_crcs=True):
         if op == 0x0C:  # metadata
             if rec.name in metadata:
@@ -283,7 +376,7 @@ def check_recording(path: str | os.PathLike[str], *, min_run: int = DEFAULT_MIN_
                 metadata[rec.name] = None
                 add("damaged", f"metadata record {rec.name!r} is not JSON")
             if rec.name == rf.METADATA_CALIBRATION:
-                rails = adc_rails(metadata[rec.name])
+                unsound.set_calibration(metadata[rec.name])
         elif op == 0x04:  # channel
             channels.setdefault(rec.id, rec.topic)
             if rec.topic in rf.SAMPLE_TOPICS:
@@ -302,13 +395,15 @@ def check_recording(path: str | os.PathLike[str], *, min_run: int = DEFAULT_MIN_
                 t0, per, n = block.t0_ns, block.period_ns, block.n_samples
                 end = t0 + n * per
                 first_t = t0 if first_t is None else min(first_t, t0)
+                found = unsound.feed(topic, block, names.get(topic, ()))
+                for span in found:
+                    if span.kind == "gap":  # forward jump: span.n blocks missing
+                        add("sequence_gap", f"blocks {block.sequence - span.n}..{block.sequence - 1} "
+                                            f"missing ({span.n} blocks)",
+                            topic=topic, t0=span.t_start_ns, t1=span.t_end_ns)
                 if topic in last:
                     seq0, end0 = last[topic]
-                    if block.sequence > seq0 + 1:
-                        add("sequence_gap", f"blocks {seq0 + 1}..{block.sequence - 1} missing "
-                                            f"({block.sequence - seq0 - 1} blocks)",
-                            topic=topic, t0=end0, t1=t0)
-                    elif block.sequence <= seq0:
+                    if block.sequence <= seq0:
                         add("sequence_gap", f"sequence goes back from {seq0} to {block.sequence}",
                             topic=topic, t0=t0, t1=end)
                     if t0 < end0:
@@ -316,15 +411,9 @@ def check_recording(path: str | os.PathLike[str], *, min_run: int = DEFAULT_MIN_
                                                   f"{(end0 - t0) / 1e9:.6g} s before the previous "
                                                   "block ended", topic=topic, t0=t0, t1=end0)
                 last[topic] = (block.sequence, end)
-                period_of[topic] = per
-                times = block.times_ns()
-                if topic not in trackers:
-                    trackers[topic] = (RunTracker(block.n_channels), RunTracker(block.n_channels))
-                sat_t, nan_t = trackers[topic]
-                r = (rails or adc_rails(None))[topic]
-                finite = np.isfinite(block.volts)
-                emit_runs(topic, "saturated", sat_t.feed(r.mask(block.volts) & finite, times, per), per)
-                emit_runs(topic, "non_finite", nan_t.feed(~finite, times, per), per)
+                for span in found:
+                    if span.kind != "gap":
+                        emit_run(span)
             elif topic == rf.TOPIC_EVENTS:
                 try:
                     ev = rf.decode_event(rec.data)
@@ -341,10 +430,8 @@ def check_recording(path: str | os.PathLike[str], *, min_run: int = DEFAULT_MIN_
                 n_loads += ev.kind == "load_applied"
                 if ev.kind == "session_end":
                     session_end = ev
-    for topic, (sat_t, nan_t) in trackers.items():
-        per = period_of.get(topic, 0)
-        emit_runs(topic, "saturated", sat_t.close(), per)
-        emit_runs(topic, "non_finite", nan_t.close(), per)
+    for span in unsound.close():
+        emit_run(span)
 
     # ---- file-level findings
     for d in state.damage:
@@ -410,5 +497,5 @@ def check_recording(path: str | os.PathLike[str], *, min_run: int = DEFAULT_MIN_
                        samples=samples)
 
 
-__all__ = ["Rails", "adc_rails", "RunTracker", "Finding", "CheckReport", "check_recording",
-           "SEVERITY", "ERROR", "WARNING"]
+__all__ = ["Rails", "adc_rails", "RunTracker", "UnsoundSpan", "UnsoundTracker", "DEFAULT_MIN_RUN",
+           "Finding", "CheckReport", "check_recording", "SEVERITY", "ERROR", "WARNING"]

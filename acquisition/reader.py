@@ -13,6 +13,10 @@ session). After (or during) the iteration :attr:`RecordingReader.report` tells w
 whether the file is complete. A damaged file (bad CRC with ``validate_crcs=True``, garbage,
 undecodable message) stops the iteration at the first unreadable point; ``strict=True`` then
 raises :class:`~kneerig.errors.DamagedRecordingError`, otherwise the report says where and why.
+With ``skip_undecodable=True`` (the reduction's choice) a message or metadata record whose
+*content* does not decode -- a sample block, a protocol event, a metadata document that is not
+JSON, a message on an unknown channel -- is skipped and counted in the report instead, and the
+pass goes on; damage to the file's framing (CRC mismatch, garbage, cut off) still stops it.
 Only :class:`~kneerig.errors.RecordingError` and its subclasses escape, with one-line messages
 naming the file.
 
@@ -101,6 +105,11 @@ class ReadReport:
     readable_bytes: int = 0  # offset of the end of the last fully read record
     file_bytes: int = 0
     finished: bool = False  # the pass reached the end (or the first unreadable point)
+    # skipped with skip_undecodable=True (otherwise the first of them stops the pass)
+    bad_blocks: int = 0  # sample blocks that do not decode
+    bad_events: int = 0  # protocol events that do not decode
+    bad_metadata: int = 0  # metadata records without a JSON document
+    unknown_channel_messages: int = 0  # messages on a channel id never declared
 
     @property
     def complete(self) -> bool:
@@ -176,14 +185,20 @@ class RecordingReader:
         quietly (a file merely cut off at its end is also reported this way).
     include_simulation_truth
         Yield the ``simulation_truth`` metadata record too (the reduction leaves this False).
+    skip_undecodable
+        Skip (and count in :attr:`report`: ``bad_blocks``, ``bad_events``, ``bad_metadata``,
+        ``unknown_channel_messages``) messages and metadata records whose content does not
+        decode, instead of stopping there; see the module docstring.
     """
 
     def __init__(self, path: str | os.PathLike[str], *, validate_crcs: bool = False,
-                 strict: bool = False, include_simulation_truth: bool = False) -> None:
+                 strict: bool = False, include_simulation_truth: bool = False,
+                 skip_undecodable: bool = False) -> None:
         self.path = Path(path)
         self.validate_crcs = validate_crcs
         self.strict = strict
         self.include_simulation_truth = include_simulation_truth
+        self.skip_undecodable = skip_undecodable
         self.report = ReadReport(path=str(self.path))
         self.channels: dict[str, ChannelInfo] = {}
         self.metadata: dict[str, dict[str, Any]] = {}
@@ -200,6 +215,10 @@ class RecordingReader:
         self._used = True
         try:
             f = open(self.path, "rb")
+        except FileNotFoundError:
+            raise RecordingError(f"{self.path}: cannot open recording: it does not exist") from None
+        except IsADirectoryError:
+            raise RecordingError(f"{self.path}: cannot open recording: it is a directory") from None
         except OSError as error:
             raise RecordingError(f"{self.path}: cannot open recording: {error.strerror}") from None
         with f:
@@ -319,11 +338,17 @@ class RecordingReader:
                 return
             self.report.metadata_names.append(meta.name)
             if rf.METADATA_JSON_KEY not in meta.metadata:
+                if self.skip_undecodable:
+                    self.report.bad_metadata += 1
+                    return
                 raise RecordingError(
                     f"{self.path}: metadata record {meta.name!r} has no {rf.METADATA_JSON_KEY!r} key")
             try:
                 doc = json.loads(meta.metadata[rf.METADATA_JSON_KEY])
             except json.JSONDecodeError as error:
+                if self.skip_undecodable:
+                    self.report.bad_metadata += 1
+                    return
                 raise RecordingError(
                     f"{self.path}: metadata record {meta.name!r} is not JSON: {error}") from None
             if meta.name != rf.METADATA_SIMULATION_TRUTH or self.include_simulation_truth:
@@ -352,17 +377,32 @@ class RecordingReader:
 
     def _decode_message(self, msg: Any) -> Item | None:
         info = self._by_id.get(msg.channel_id)
-        if info is None:
-            raise RecordingError(f"{self.path}: message on unknown channel id {msg.channel_id}")
         rep = self.report
+        if info is None:
+            if self.skip_undecodable:
+                rep.unknown_channel_messages += 1
+                return None
+            raise RecordingError(f"{self.path}: message on unknown channel id {msg.channel_id}")
         if info.topic == rf.TOPIC_EVENTS:
-            event = rf.decode_event(msg.data)
+            try:
+                event = rf.decode_event(msg.data)
+            except DamagedRecordingError:
+                if not self.skip_undecodable:
+                    raise
+                rep.bad_events += 1
+                return None
             rep.n_events += 1
             if event.kind == "session_end":
                 rep.session_end = event
             return event
         if info.topic in rf.SAMPLE_TOPICS:
-            block = rf.decode_sample_block(msg.data)
+            try:
+                block = rf.decode_sample_block(msg.data)
+            except (DamagedRecordingError, ValueError):
+                if not self.skip_undecodable:
+                    raise
+                rep.bad_blocks += 1
+                return None
             counts = rep.topics.setdefault(info.topic, TopicCounts())
             if block.sequence != counts.last_sequence + 1:
                 counts.gaps += 1
