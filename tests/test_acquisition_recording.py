@@ -293,3 +293,70 @@ def test_paper_noise_load_cell_sees_misalignment(tmp_path):
     np.testing.assert_allclose(dw[:3], actual[:3], atol=0.6)
     np.testing.assert_allclose(dw[3:], actual[3:], atol=30.0)
     assert json.dumps(truth)  # serializable record
+
+
+def _rewrite_with_bad_content(src: Path, dst: Path, *, bad_block: int, bad_event: int) -> None:
+    """Copy ``src`` with mcap's writer; the ``bad_block``-th sample block and the ``bad_event``-th
+    event get bytes that do not decode, one message goes to an undeclared channel and one metadata
+    record is not JSON (the framing and every CRC stay valid)."""
+    from mcap.reader import make_reader
+    from mcap.writer import CompressionType, Writer
+
+    with open(src, "rb") as f, open(dst, "wb") as g:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        w = Writer(g, compression=CompressionType.ZSTD)
+        w.start("kneerig", "")
+        schemas = {sid: w.register_schema(s.name, s.encoding, s.data) for sid, s in summary.schemas.items()}
+        chans = {cid: w.register_channel(c.topic, c.message_encoding, schemas[c.schema_id], dict(c.metadata))
+                 for cid, c in summary.channels.items()}
+        for m in reader.iter_metadata():
+            w.add_metadata(m.name, dict(m.metadata))
+        w.add_metadata("notes", {rf.METADATA_JSON_KEY: "{not json"})
+        n_block = n_event = 0
+        for _, c, m in reader.iter_messages(log_time_order=False):
+            data = m.data
+            if c.topic in rf.SAMPLE_TOPICS:
+                if n_block == bad_block:
+                    data = b"\xff\xff\xff"  # wire type 7: not a SampleBlock
+                n_block += 1
+            elif c.topic == rf.TOPIC_EVENTS:
+                if n_event == bad_event:
+                    data = b"\xff\xff\xff"
+                    w.add_message(max(chans.values()) + 7, m.log_time, m.data, m.publish_time)
+                n_event += 1
+            w.add_message(chans[c.id], m.log_time, data, m.publish_time)
+        w.finish()
+
+
+def test_skip_undecodable_counts_and_goes_on(tmp_path):
+    src = tmp_path / "good.mcap"
+    _write_random(src, n_blocks=12, block=10)
+    bad = tmp_path / "bad.mcap"
+    _rewrite_with_bad_content(src, bad, bad_block=5, bad_event=2)
+    want = {t: sum(1 for item in RecordingReader(src) if isinstance(item, tuple) and item[0] == t)
+            for t in rf.SAMPLE_TOPICS}
+    n_events = sum(1 for item in RecordingReader(src) if isinstance(item, rf.ProtocolEvent))
+    # by default the first undecodable content stops the pass (and strict raises)
+    strict_default = RecordingReader(bad, validate_crcs=True)
+    list(strict_default)
+    assert strict_default.report.problem is not None and not strict_default.report.complete
+    with pytest.raises(DamagedRecordingError):
+        list(RecordingReader(bad, strict=True))
+    # skip_undecodable: everything else is read, each skip is counted, the file is intact
+    reader = RecordingReader(bad, validate_crcs=True, skip_undecodable=True, strict=True)
+    items = list(reader)
+    got = {t: sum(1 for item in items if isinstance(item, tuple) and item[0] == t) for t in rf.SAMPLE_TOPICS}
+    rep = reader.report
+    assert rep.problem is None and rep.complete
+    assert sum(got.values()) == sum(want.values()) - 1 and rep.bad_blocks == 1
+    assert sum(isinstance(item, rf.ProtocolEvent) for item in items) == n_events - 1
+    assert (rep.bad_events, rep.bad_metadata, rep.unknown_channel_messages) == (1, 1, 1)
+    assert [i.name for i in items if isinstance(i, MetadataRecord)] == ["session", "calibration"]
+
+
+def test_missing_file_says_so(tmp_path):
+    with pytest.raises(RecordingError, match="does not exist"):
+        list(RecordingReader(tmp_path / "missing.mcap"))
+    with pytest.raises(RecordingError, match="is a directory"):
+        list(RecordingReader(tmp_path))
