@@ -179,11 +179,11 @@ def _element_matrices(acl: dict[str, Any], cartilage: dict[str, Any]) -> tuple[n
 
 def _require_complete(series: SeriesMeasurement | None, name: str, measurement: Measurement) -> SeriesMeasurement:
     if series is None:
-        extra = " (the recording is truncated)" if measurement.status.truncated else ""
+        extra = " (the recording is truncated)" if measurement.truncated else ""
         raise SingularDataError(f"the recording has no usable {name} series{extra}; K cannot be identified")
     missing = [LOAD_NAMES[j] for j in range(6) if series.n_repeats[j] == 0]
     if missing:
-        extra = " (the recording is truncated)" if measurement.status.truncated else ""
+        extra = " (the recording is truncated)" if measurement.truncated else ""
         raise SingularDataError(
             f"series {name}: load(s) {', '.join(missing)} have no usable repeat{extra}; U is incomplete"
         )
@@ -212,9 +212,8 @@ def identify_recording(path: str | Path, *, options: IdentifyOptions) -> Identif
         calibration = load_calibration_file(options.calibration_file)
     measurement = scan_recording(path, options=options.measure_options(),
                                  calibration_override=calibration, validate_crcs=options.validate_crcs)
-    # gaps, saturated and NaN spans: drop the repeats they touch, name them (reduction/soundness.py)
-    exclude_unsound(path, measurement, options=options.measure_options(),
-                    validate_crcs=options.validate_crcs)
+    # gaps, saturated and NaN spans found during the scan: drop the repeats they touch, name them
+    exclude_unsound(measurement, options=options.measure_options())
     warnings = list(measurement.warnings)
     acl, cartilage, geometry_source = resolve_geometry(measurement, geometry_file=options.geometry_file)
     K_acl, K_layer = _element_matrices(acl, cartilage)
@@ -413,7 +412,7 @@ def result_to_dict(result: Identification) -> dict[str, Any]:
         "software_version": __version__,
         "recording_session": {k: m.session.get(k) for k in ("format", "specimen_id", "knee_side", "date",
                                                             "software_version")} if m.session else None,
-        "recording_truncated": m.status.truncated,
+        "recording_truncated": m.truncated,
         "units": "N, mm, rad (U, repeat_sd in mm and deg by row)",
         "dof": list(DOF_NAMES),
     }

@@ -1,7 +1,13 @@
 """Read, segment and measure a recording in one streaming pass with bounded memory.
 
-One pass over the file in file order:
+One pass over the file in file order, through :class:`acquisition.reader.RecordingReader`
+(``skip_undecodable=True``: undecodable blocks/events are skipped and counted, the pass stops at
+damage to the file's framing and the report says where):
 
+* every sample block is fed to :class:`acquisition.check.UnsoundTracker`, which records the
+  unsound spans (sequence gaps, saturated runs at the ADC rails, NaN/Inf) as blocks stream by;
+  :func:`reduction.soundness.exclude_unsound` later drops the repeats whose baseline or read
+  window touches one, from the per-window data kept here (no second pass);
 * ISL and load-cell blocks are paired by ``sequence``; each pair's block-mean volts are appended
   to a compact history (12 doubles + time per 0.5 s block: ~7 MB for 10 hours);
 * a short ring buffer of recent full blocks serves the baseline just before a ``load_applied``
@@ -36,11 +42,12 @@ from typing import Any
 import numpy as np
 
 from acquisition import recording_format as rf
+from acquisition.check import DEFAULT_MIN_RUN, UnsoundSpan, UnsoundTracker
+from acquisition.reader import ReadReport, RecordingReader
 from kneerig.conventions import DOF_NAMES, NS_PER_S, WRENCH_NAMES
 from kneerig.errors import BadInputError, RecordingError
 
 from reduction.calibration import Calibration, compute_femur_tibia, compute_loadcell_wrench, compute_q_f
-from reduction.source import ScanStatus, iter_recording
 
 LOAD_NAMES = WRENCH_NAMES
 
@@ -244,12 +251,16 @@ class SeriesMeasurement:
 
 @dataclass(slots=True)
 class Measurement:
-    """Everything measured from one recording."""
+    """Everything measured from one recording.
+
+    ``report`` is the reader's account of the pass (damage, skipped blocks, channels);
+    ``unsound_spans`` the gaps, saturated and NaN/Inf spans found during it, in file order.
+    """
 
     session: dict[str, Any] | None
     calibration: Calibration
     calibration_source: str
-    status: ScanStatus
+    report: ReadReport
     segments: list[Segment]
     series: dict[str, SeriesMeasurement]
     segmentation: str
@@ -259,6 +270,12 @@ class Measurement:
     history_v_isl: np.ndarray
     history_v_lc: np.ndarray
     specimen_metadata: dict[str, Any] = field(default_factory=dict)
+    unsound_spans: list[UnsoundSpan] = field(default_factory=list)
+
+    @property
+    def truncated(self) -> bool:
+        """The pass stopped before the end of the file (cut off or damaged)."""
+        return self.report.problem is not None
 
     def segment_table(self) -> list[dict[str, Any]]:
         """Rows of the window/segment table (for reports and the rerun inspection)."""
@@ -297,6 +314,7 @@ def scan_recording(
     options: MeasureOptions,
     calibration_override: Calibration | None = None,
     validate_crcs: bool = False,
+    min_run: int = DEFAULT_MIN_RUN,
 ) -> Measurement:
     """One streaming pass: collect metadata and events, segment, and measure every load/repeat.
 
@@ -309,13 +327,17 @@ def scan_recording(
         Used instead of the recording's ``calibration`` record.
     validate_crcs : bool
         Validate MCAP CRCs while reading.
+    min_run : int
+        Consecutive samples at an ADC rail that make a saturated span.
 
     Raises
     ------
     RecordingError
         Not an MCAP file, no calibration, a missing sample channel, no samples.
     """
-    status = ScanStatus()
+    reader = RecordingReader(path, validate_crcs=validate_crcs, skip_undecodable=True)
+    unsound = UnsoundTracker(min_run=min_run)
+    spans: list[UnsoundSpan] = []
     warnings: list[str] = []
     session: dict[str, Any] | None = None
     calibration_doc: Any = None
@@ -417,10 +439,14 @@ def scan_recording(
             if seg is not None:
                 seg.t_removed_s = ev.t_ns / NS_PER_S
 
-    for item in iter_recording(path, status, validate_crcs=validate_crcs):
-        kind = item[0]
-        if kind == "block":
-            _, topic, block = item
+    channels = reader.channels
+    for item in reader:
+        if type(item) is tuple:
+            topic, block = item
+            info = channels.get(topic)
+            found = unsound.feed(topic, block, info.channel_names if info is not None else ())
+            if found:
+                spans += found
             n_blocks[topic] += 1
             slot = pending.setdefault(block.sequence, {})
             slot[topic] = block
@@ -431,17 +457,20 @@ def scan_recording(
                 oldest = min(pending)
                 del pending[oldest]
                 n_unpaired += 1
-        elif kind == "event":
-            handle_event(item[1])
-        elif kind == "metadata":
-            _, name, doc = item
+        elif isinstance(item, rf.ProtocolEvent):
+            handle_event(item)
+        else:  # MetadataRecord (simulation_truth is never yielded)
+            name, doc = item.name, item.data
             if name == rf.METADATA_SESSION:
                 session = doc if isinstance(doc, dict) else None
             elif name == rf.METADATA_CALIBRATION:
                 calibration_doc = doc
-            elif name not in (rf.METADATA_SIMULATION_TRUTH,) and isinstance(doc, dict):
-                specimen_meta[name] = doc  # e.g. a specimen record; never simulation_truth
+                unsound.set_calibration(doc if isinstance(doc, dict) else None)
+            elif isinstance(doc, dict):
+                specimen_meta[name] = doc  # e.g. a specimen record
+    spans += unsound.close()
     n_unpaired += len(pending)
+    report = reader.report
 
     # ---- what the pass found
     if calibration_override is not None:
@@ -460,9 +489,9 @@ def scan_recording(
     t_hist, v_isl_hist, v_lc_hist = history.arrays()
     if t_hist.size == 0:
         raise RecordingError(f"recording {str(path)!r} has no paired ISL/load-cell blocks")
-    if status.truncated:
+    if report.problem is not None:
         warnings.append(
-            f"the recording is truncated or damaged ({status.damage}); reduced what is there "
+            f"the recording is truncated or damaged ({report.problem}); reduced what is there "
             f"(data end at t={last_t_ns / NS_PER_S:.1f} s)"
         )
     elif not ended:
@@ -470,10 +499,10 @@ def scan_recording(
     elif ended != "completed":
         reason = next((e.reason for e in events if e.kind == "session_end"), "")
         warnings.append(f"the session ended with status {ended!r}" + (f": {reason}" if reason else ""))
-    if status.bad_blocks:
-        warnings.append(f"{status.bad_blocks} sample block(s) could not be decoded and were skipped")
-    if status.bad_events:
-        warnings.append(f"{status.bad_events} protocol event(s) could not be decoded and were skipped")
+    if report.bad_blocks:
+        warnings.append(f"{report.bad_blocks} sample block(s) could not be decoded and were skipped")
+    if report.bad_events:
+        warnings.append(f"{report.bad_events} protocol event(s) could not be decoded and were skipped")
     if n_unpaired:
         warnings.append(f"{n_unpaired} sample block(s) had no matching block on the other device; skipped")
     if gaps:
@@ -523,7 +552,7 @@ def scan_recording(
         session=session,
         calibration=calibration,
         calibration_source=calibration_source,
-        status=status,
+        report=report,
         segments=segments,
         series=series,
         segmentation=segmentation,
@@ -533,6 +562,7 @@ def scan_recording(
         history_v_isl=v_isl_hist,
         history_v_lc=v_lc_hist,
         specimen_metadata=specimen_meta,
+        unsound_spans=spans,
     )
 
 
