@@ -160,6 +160,16 @@ class RunTracker:
     def close(self) -> list[tuple[int, int, int, int]]:
         return [self._end(c) for c in range(len(self.start)) if self.start[c] is not None]
 
+    def feed_clean(self, t0_ns: int, end_ns: int) -> list[tuple[int, int, int, int]]:
+        """:meth:`feed` of a non-empty block with nothing flagged, samples ``t0_ns ..< end_ns``."""
+        closed: list[tuple[int, int, int, int]] = []
+        if self._end_ns is not None and t0_ns != self._end_ns:
+            closed += self.close()
+        if self._open:
+            closed += self.close()
+        self._end_ns = end_ns
+        return closed
+
 
 @dataclass(frozen=True, slots=True)
 class UnsoundSpan:
@@ -223,9 +233,20 @@ class UnsoundTracker:
         if runs is None:
             runs = self._runs[topic] = (RunTracker(block.n_channels), RunTracker(block.n_channels))
         volts = block.volts
+        rails = self.rails[topic]
+        if n and volts.min() > rails.low_V + rails.tol_V and volts.max() < rails.high_V - rails.tol_V:
+            # the common case: every sample finite (NaN fails the comparisons) and off the rails
+            sat, bad = runs
+            end = t0 + n * per
+            if sat._end_ns == t0 and bad._end_ns == t0 and not sat._open and not bad._open:
+                sat._end_ns = bad._end_ns = end  # continuing, nothing open: nothing can close
+                return out
+            self._spans(topic, "saturated", sat.feed_clean(t0, end), out)
+            self._spans(topic, "non_finite", bad.feed_clean(t0, end), out)
+            return out
         finite = np.isfinite(volts)
         times = block.times_ns()
-        self._spans(topic, "saturated", runs[0].feed(self.rails[topic].mask(volts) & finite, times, per), out)
+        self._spans(topic, "saturated", runs[0].feed(rails.mask(volts) & finite, times, per), out)
         self._spans(topic, "non_finite", runs[1].feed(~finite, times, per), out)
         return out
 
