@@ -6,39 +6,11 @@ Import-light: numpy and the model are imported inside the handlers.
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 from typing import Any
 
+from kneerig.argtypes import finite_float, nonnegative_float, positive_int
 from kneerig.errors import BadInputError
-
-
-def finite_float(text: str) -> float:
-    """argparse type: a finite float (``nan``/``inf`` rejected)."""
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not math.isfinite(value):
-        raise argparse.ArgumentTypeError(f"{text!r} is not a finite number")
-    return value
-
-
-def nonnegative_float(text: str) -> float:
-    value = finite_float(text)
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"{text!r} must be >= 0")
-    return value
-
-
-def positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
-    if value < 1 or value > 10_000_000:
-        raise argparse.ArgumentTypeError(f"{text!r} must be between 1 and 10000000")
-    return value
 
 
 def _add_knee_options(p: argparse.ArgumentParser) -> None:

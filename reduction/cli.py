@@ -8,25 +8,9 @@
 from __future__ import annotations
 
 import argparse
-import math
 from typing import Any
 
-
-def _finite(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not math.isfinite(value):
-        raise argparse.ArgumentTypeError(f"{text!r} is not a finite number")
-    return value
-
-
-def _nonnegative(text: str) -> float:
-    value = _finite(text)
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"{text!r} must be >= 0")
-    return value
+from kneerig.argtypes import nonnegative_float as _nonnegative
 
 
 def register(sub: argparse._SubParsersAction) -> None:

@@ -6,6 +6,8 @@ from __future__ import annotations
 import argparse
 import sys
 
+from kneerig.argtypes import positive_float
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Add ``replay`` to the kneerig parser."""
@@ -29,7 +31,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                     "the decimation used.")
     p.add_argument("recording", metavar="REC", help="the MCAP recording")
     add_output_options(p)
-    p.add_argument("--exaggerate", type=float, default=20.0, metavar="X",
+    p.add_argument("--exaggerate", type=positive_float, default=20.0, metavar="X",
                    help="exaggeration of the drawn tibial motion (default 20)")
     rate = p.add_mutually_exclusive_group()
     rate.add_argument("--series-rate-hz", type=float, default=100.0, metavar="HZ",
@@ -40,7 +42,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--scene-rate-hz", type=float, default=20.0, metavar="HZ",
                    help="rate of the 3D scene, drawn from every n-th logged series row (so at "
                         "most the series rate; default 20)")
-    p.add_argument("--baseline-s", type=float, default=5.0, metavar="S",
+    p.add_argument("--baseline-s", type=positive_float, default=5.0, metavar="S",
                    help="baseline before a series' first load that defines its equilibrium "
                         "(default 5, as identify)")
     p.add_argument("--calibration", metavar="FILE", help="calibration JSON overriding the recording's")
