@@ -377,8 +377,9 @@ def scan_recording(
         t0, period, n = b_isl.t0_ns, b_isl.period_ns, b_isl.n_samples
         row = np.empty(13)
         row[0] = (t0 + period * (n - 1) / 2.0) / NS_PER_S
-        row[1:7] = v_isl.mean(axis=0)
-        row[7:13] = v_lc.mean(axis=0)
+        # block means: np.add.reduce / n is what ndarray.mean computes, without its overhead
+        np.divide(np.add.reduce(v_isl, axis=0), n, out=row[1:7])
+        np.divide(np.add.reduce(v_lc, axis=0), n, out=row[7:13])
         history.append(row)
         t_end = t0 + period * n
         last_t_ns = t_end
