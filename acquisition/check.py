@@ -481,7 +481,7 @@ def check_recording(path: str | os.PathLike[str], *, min_run: int = DEFAULT_MIN_
     end_ns = max((e for _, e in last.values()), default=None)
     if session_end is None:
         add("cut_off", "no session_end event: the session was cut off"
-                       + (f" (data end at the time shown)" if end_ns is not None else ""),
+                       + (" (data end at the time shown)" if end_ns is not None else ""),
             t0=end_ns, t1=end_ns)
     elif session_end.status != "completed":
         add("session_not_completed", f"session_end status {session_end.status!r}: "

@@ -11,7 +11,7 @@ Arrays (first axis = time)
 ``q``: ``(n, 6)`` = (ux, uy, uz [mm], thx, thy, thz [rad]); ``w``/``f``: ``(n, 6)`` =
 (fx, fy, fz [N], mx, my, mz [N mm]); ``K``: ``(6, 6)``, blocks [[N/mm, N/rad], [N mm/mm, N mm/rad]].
 
-The element formulas are written here (acquisition must not import ``knee_model``):
+The element formulas are the shared ones of :mod:`kneerig.elements`:
 ``K_ACL = k g g^T`` with ``g = (e, t x e)``, ``e`` the unit vector from the femoral to the
 tibial attachment and ``t`` the tibial attachment; ``K_layer = sum_p k_c g g^T`` with
 ``g = (n, p x n)``, ``n = +z``.
@@ -32,7 +32,8 @@ from typing import Any
 
 import numpy as np
 
-from kneerig.errors import BadFileError, StiffnessError
+from kneerig import elements
+from kneerig.errors import BadFileError
 
 SERIES_INTACT = "intact"
 SERIES_ACL_CUT = "acl_cut"
@@ -58,45 +59,21 @@ def _positive(value: Any, name: str, source: str, *, allow_zero: bool = False) -
 
 def validate_stiffness(K: Any, name: str) -> np.ndarray:
     """A 6x6, finite, symmetric, positive-definite matrix, or :class:`StiffnessError`."""
-    try:
-        arr = np.array(K, dtype=float)
-    except (TypeError, ValueError):
-        raise StiffnessError(f"{name} is not a 6x6 matrix of numbers") from None
-    if arr.shape != (6, 6):
-        raise StiffnessError(f"{name} must be 6x6, got shape {arr.shape}")
-    if not np.all(np.isfinite(arr)):
-        raise StiffnessError(f"{name} has non-finite entries")
-    scale = np.abs(arr).max()
-    asym = np.abs(arr - arr.T).max()
-    if asym > 1e-9 * max(scale, 1.0):
-        i, j = np.unravel_index(np.argmax(np.abs(arr - arr.T)), arr.shape)
-        raise StiffnessError(
-            f"{name} is not symmetric: K[{i}][{j}] = {arr[i, j]:g} but K[{j}][{i}] = {arr[j, i]:g}")
-    eig = np.linalg.eigvalsh(0.5 * (arr + arr.T))
-    if eig.min() <= 0:
-        raise StiffnessError(
-            f"{name} is not positive definite (smallest eigenvalue {eig.min():.6g})")
-    return 0.5 * (arr + arr.T)
+    return elements.validate_stiffness(K, name=name)
 
 
 def compute_k_acl(*, stiffness_N_per_mm: float, femur_attachment_mm: np.ndarray,
                   tibia_attachment_mm: np.ndarray) -> np.ndarray:
     """``K_ACL = k g g^T``, ``g = (e, t x e)`` (6x6)."""
-    t = np.asarray(tibia_attachment_mm, dtype=float)
-    d = t - np.asarray(femur_attachment_mm, dtype=float)
-    e = d / np.linalg.norm(d)
-    g = np.concatenate([e, np.cross(t, e)])
-    return stiffness_N_per_mm * np.outer(g, g)
+    return elements.acl_stiffness(femur_attachment_mm=femur_attachment_mm,
+                                  tibia_attachment_mm=tibia_attachment_mm,
+                                  stiffness_N_per_mm=stiffness_N_per_mm)
 
 
 def compute_k_layer(*, stiffness_N_per_mm: float, contact_points_mm: np.ndarray) -> np.ndarray:
     """``K_layer = sum_p k_c g g^T``, ``g = (n, p x n)``, ``n = +z`` (6x6)."""
-    n = np.array([0.0, 0.0, 1.0])
-    K = np.zeros((6, 6))
-    for p in np.asarray(contact_points_mm, dtype=float).reshape(-1, 3):
-        g = np.concatenate([n, np.cross(p, n)])
-        K += stiffness_N_per_mm * np.outer(g, g)
-    return K
+    points = np.asarray(contact_points_mm, dtype=float).reshape(-1, 3)
+    return elements.layer_stiffness(contact_points_mm=points, stiffness_N_per_mm=stiffness_N_per_mm)
 
 
 @dataclass(frozen=True, eq=False)

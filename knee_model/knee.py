@@ -23,46 +23,9 @@ from typing import Any
 
 import numpy as np
 
-from kneerig.errors import BadFileError, BadInputError, StiffnessError
-from knee_model import elements
-
-SYMMETRY_RTOL = 1e-6
-"""|K - K^T| may be at most this times max|K|; K is then replaced by (K + K^T)/2."""
-
-
-def validate_stiffness(K: Any, *, name: str = "K_knee") -> np.ndarray:
-    """Return ``K`` as a symmetric ``(6, 6)`` float array, or raise :class:`StiffnessError`.
-
-    Checks: shape 6x6, finite, symmetric within ``SYMMETRY_RTOL`` of its largest entry, and
-    positive definite (Cholesky).
-    """
-    try:
-        arr = np.array(K, dtype=float)
-    except (TypeError, ValueError):
-        raise StiffnessError(f"{name} is not a numeric 6x6 matrix") from None
-    if arr.shape != (6, 6):
-        raise StiffnessError(f"{name} must be 6x6, got shape {arr.shape}")
-    bad = np.argwhere(~np.isfinite(arr))
-    if bad.size:
-        i, j = bad[0]
-        raise StiffnessError(f"{name}[{i}][{j}] is {arr[i, j]} (not finite)")
-    scale = float(np.max(np.abs(arr)))
-    asym = np.abs(arr - arr.T)
-    if scale == 0 or asym.max() > SYMMETRY_RTOL * scale:
-        i, j = np.unravel_index(np.argmax(asym), asym.shape)
-        raise StiffnessError(
-            f"{name} is not symmetric: [{i}][{j}] = {arr[i, j]:g} but [{j}][{i}] = {arr[j, i]:g}"
-        )
-    sym = 0.5 * (arr + arr.T)
-    try:
-        np.linalg.cholesky(sym)
-    except np.linalg.LinAlgError:
-        low = float(np.linalg.eigvalsh(sym)[0])
-        raise StiffnessError(
-            f"{name} is not positive definite (smallest eigenvalue {low:.6g})"
-        ) from None
-    return sym
-
+from kneerig import elements
+from kneerig.elements import validate_stiffness
+from kneerig.errors import BadFileError, BadInputError
 
 def _vector(value: Any, *, name: str, size: int = 3) -> np.ndarray:
     try:
@@ -143,7 +106,7 @@ class Cartilage:
         try:
             pts = np.array(self.contact_points_mm, dtype=float)
         except (TypeError, ValueError):
-            raise BadInputError(f"contact points must be (n, 3) numbers in mm") from None
+            raise BadInputError("contact points must be (n, 3) numbers in mm") from None
         if pts.ndim != 2 or pts.shape[1] != 3 or pts.shape[0] < 1 or not np.all(np.isfinite(pts)):
             raise BadInputError(f"contact points must be (n, 3) finite numbers in mm, got shape {pts.shape}")
         object.__setattr__(self, "contact_points_mm", pts)

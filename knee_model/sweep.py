@@ -12,7 +12,7 @@ import numpy as np
 
 from kneerig.conventions import DEG_PER_RAD, DOF_REPORT_NAMES
 from kneerig.errors import BadInputError
-from knee_model import elements
+from kneerig import elements
 from knee_model.knee import Knee
 from knee_model.predict import Predictions, solve
 

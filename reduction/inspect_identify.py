@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from kneerig.conventions import DEG_PER_RAD, DOF_NAMES, NS_PER_S
+from kneerig.conventions import DEG_PER_RAD, NS_PER_S
 
 _ROWS = ("ux_mm", "uy_mm", "uz_mm", "thx_deg", "thy_deg", "thz_deg")
 _LOADS = ("fx", "fy", "fz", "mx", "my", "mz")

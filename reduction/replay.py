@@ -598,7 +598,6 @@ class _Replayer:
             rec.log("rig/tibia/applied_load", rr.Clear(recursive=False))
             self.active_load = 0
         if ev.kind in ("load_applied", "load_removed"):
-            color = _APPLIED if ev.kind == "load_applied" else _REMOVED
             for group in ("q/translation_mm", "q/rotation_deg", "wrench/force_N", "wrench/moment_Nmm"):
                 rec.log(f"timeseries/{group}/{ev.kind}", rr.Scalars(0.0))
             rec.log("timeseries/protocol/active_load", rr.Scalars(float(self.active_load)))

@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from kneerig import elements
 from kneerig.conventions import DEG_PER_RAD, DOF_NAMES
 from kneerig.errors import BadInputError, SingularDataError
 
@@ -63,55 +64,25 @@ def _as_load_matrix(F: np.ndarray) -> np.ndarray:
 def compute_acl_stiffness(
     *, stiffness_N_per_mm: float, femur_attachment_mm: np.ndarray, tibia_attachment_mm: np.ndarray
 ) -> np.ndarray:
-    """K_ACL = k g g^T with g = (e, t x e), e the unit vector from femoral to tibial attachment.
-
-    Parameters
-    ----------
-    stiffness_N_per_mm : float
-        Spring stiffness k (N/mm), >= 0.
-    femur_attachment_mm, tibia_attachment_mm : array_like, shape (3,)
-        Attachment points (mm) in the femoral / tibial frame at equilibrium.
-
-    Returns
-    -------
-    numpy.ndarray, shape (6, 6)
-        Stiffness in N, mm, rad.
-    """
-    a = np.asarray(femur_attachment_mm, dtype=float).reshape(3)
-    t = np.asarray(tibia_attachment_mm, dtype=float).reshape(3)
-    if stiffness_N_per_mm < 0 or not math.isfinite(stiffness_N_per_mm):
-        raise BadInputError(f"ACL stiffness must be finite and >= 0, got {stiffness_N_per_mm}")
-    d = t - a
-    length = float(np.linalg.norm(d))
-    if length == 0.0:
-        raise BadInputError("ACL femoral and tibial attachments coincide")
-    e = d / length
-    g = np.concatenate([e, np.cross(t, e)])
-    return stiffness_N_per_mm * np.outer(g, g)
+    """K_ACL = k g g^T with g = (e, t x e) (eq A5, A6): :func:`kneerig.elements.acl_stiffness`."""
+    _check_element_stiffness(stiffness_N_per_mm, "ACL")
+    return elements.acl_stiffness(femur_attachment_mm=femur_attachment_mm,
+                                  tibia_attachment_mm=tibia_attachment_mm,
+                                  stiffness_N_per_mm=stiffness_N_per_mm)
 
 
 def compute_layer_stiffness(
     *, stiffness_N_per_mm: float, contact_points_tibia_mm: np.ndarray
 ) -> np.ndarray:
-    """K_layer = sum over contact points p of k_c g g^T with g = (n, p x n), n = +z (eq A10).
+    """K_layer = sum_p k_c g g^T, g = (n, p x n), n = +z (eq A10): :func:`kneerig.elements.layer_stiffness`."""
+    _check_element_stiffness(stiffness_N_per_mm, "cartilage")
+    points = np.asarray(contact_points_tibia_mm, dtype=float).reshape(-1, 3)
+    return elements.layer_stiffness(contact_points_mm=points, stiffness_N_per_mm=stiffness_N_per_mm)
 
-    Parameters
-    ----------
-    stiffness_N_per_mm : float
-        Cartilage spring stiffness per contact point (N/mm), >= 0.
-    contact_points_tibia_mm : array_like, shape (n_points, 3)
-        Contact points (mm) in the tibial frame.
 
-    Returns
-    -------
-    numpy.ndarray, shape (6, 6)
-    """
-    P = np.asarray(contact_points_tibia_mm, dtype=float).reshape(-1, 3)
-    if stiffness_N_per_mm < 0 or not math.isfinite(stiffness_N_per_mm):
-        raise BadInputError(f"cartilage stiffness must be finite and >= 0, got {stiffness_N_per_mm}")
-    n = np.array([0.0, 0.0, 1.0])
-    G = np.concatenate([np.broadcast_to(n, P.shape), np.cross(P, n)], axis=1)  # (n_points, 6)
-    return stiffness_N_per_mm * G.T @ G
+def _check_element_stiffness(value: float, what: str) -> None:
+    if not math.isfinite(value) or value < 0:
+        raise BadInputError(f"{what} stiffness must be finite and >= 0, got {value}")
 
 
 # --------------------------------------------------------------------------------------------

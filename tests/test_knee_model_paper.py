@@ -15,7 +15,7 @@ import pytest
 
 from kneerig.cli import main
 from knee_model.cases import table1_cases
-from knee_model.elements import acl_stiffness, layer_stiffness
+from kneerig.elements import acl_stiffness, layer_stiffness
 from knee_model.knee import load_knee
 from knee_model.predict import generalized_force, predict
 from tests.conftest import REFERENCE_PATH

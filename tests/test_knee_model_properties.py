@@ -8,7 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.linalg import expm
 
-from knee_model.elements import acl_stiffness, layer_stiffness
+from kneerig.elements import acl_stiffness, layer_stiffness
 from knee_model.knee import Cartilage, Graft, Knee, load_knee
 from knee_model.predict import generalized_force, predict, solve
 from knee_model.sweep import sweep
@@ -220,11 +220,11 @@ def test_batched_solver_broadcasts_stiffness_stacks():
 def test_doctests_of_knee_model():
     import doctest
 
-    import knee_model.elements
+    import kneerig.elements
     import knee_model.knee
     import knee_model.predict
     import knee_model.sweep
 
-    for module in (knee_model.elements, knee_model.knee, knee_model.predict, knee_model.sweep):
+    for module in (kneerig.elements, knee_model.knee, knee_model.predict, knee_model.sweep):
         result = doctest.testmod(module, optionflags=doctest.NORMALIZE_WHITESPACE)
         assert result.attempted > 0 and result.failed == 0, module.__name__

@@ -167,7 +167,6 @@ def test_events_log_and_markers(replayed):
 
 
 def test_rig_scene_decimated_and_exaggerated(replayed):
-    from scipy.spatial.transform import Rotation
 
     from reduction.measure import MeasureOptions, scan_recording
 

@@ -1,6 +1,8 @@
-"""Stiffness of the model's discrete elements: the ACL (graft) spring and the cartilage layer.
+"""Stiffness of the discrete elements (ACL or graft spring, cartilage layer) and stiffness checks.
 
-Both are linearized about the equilibrium with no initial tension (Loch et al. 1992, eq A4-A10).
+Shared by every stage: the simulated specimen (acquisition), the identification (reduction,
+``K_knee = K_joint - K_layer``) and the model (knee_model) all use these formulas, so there is
+one copy of them. Both elements are linearized about the equilibrium with no initial tension (Loch et al. 1992, eq A4-A10).
 An element whose length (or thickness) changes by ``delta = g . q`` for a small motion ``q``
 contributes ``k g g^T`` to the joint stiffness, where ``g`` (shape ``(6,)``) is its
 *generalized direction*: for a line of action through a tibial point ``p`` with unit direction
@@ -16,7 +18,44 @@ from __future__ import annotations
 
 import numpy as np
 
-from kneerig.errors import BadInputError
+from kneerig.errors import BadInputError, StiffnessError
+
+SYMMETRY_RTOL = 1e-6
+"""|K - K^T| may be at most this times max|K|; K is then replaced by (K + K^T)/2."""
+
+
+def validate_stiffness(K: object, *, name: str = "K_knee") -> np.ndarray:
+    """Return ``K`` as a symmetric ``(6, 6)`` float array, or raise :class:`StiffnessError`.
+
+    Checks: shape 6x6, finite, symmetric within ``SYMMETRY_RTOL`` of its largest entry, and
+    positive definite (Cholesky). Messages name ``name`` and the offending entry.
+    """
+    try:
+        arr = np.array(K, dtype=float)
+    except (TypeError, ValueError):
+        raise StiffnessError(f"{name} is not a numeric 6x6 matrix") from None
+    if arr.shape != (6, 6):
+        raise StiffnessError(f"{name} must be 6x6, got shape {arr.shape}")
+    bad = np.argwhere(~np.isfinite(arr))
+    if bad.size:
+        i, j = bad[0]
+        raise StiffnessError(f"{name}[{i}][{j}] is {arr[i, j]} (a non-finite entry)")
+    scale = float(np.max(np.abs(arr)))
+    asym = np.abs(arr - arr.T)
+    if scale == 0 or asym.max() > SYMMETRY_RTOL * scale:
+        i, j = np.unravel_index(np.argmax(asym), asym.shape)
+        raise StiffnessError(
+            f"{name} is not symmetric: [{i}][{j}] = {arr[i, j]:g} but [{j}][{i}] = {arr[j, i]:g}"
+        )
+    sym = 0.5 * (arr + arr.T)
+    try:
+        np.linalg.cholesky(sym)
+    except np.linalg.LinAlgError:
+        low = float(np.linalg.eigvalsh(sym)[0])
+        raise StiffnessError(
+            f"{name} is not positive definite (smallest eigenvalue {low:.6g})"
+        ) from None
+    return sym
 
 
 def generalized_direction(point_mm: np.ndarray, direction: np.ndarray) -> np.ndarray:
