@@ -69,8 +69,7 @@ class RecordingWriter:
         self._n_flushes = 0
         self._last_flush_ns: int | None = None
         self._broken: str | None = None
-        self._sync_pool: Any = None
-        self._pending_sync: Any = None
+        self._syncer: _Syncer | None = None
         self.closed = False
 
     # ----------------------------------------------------------------------------------------
@@ -155,14 +154,17 @@ class RecordingWriter:
     def flush(self, t_ns: int | None = None) -> None:
         """Close the open chunk and write it; fsync it and log the on-disk counts.
 
-        The ``fsync`` and the flush-log line run on one background thread so that acquisition
-        goes on while the disk catches up (fsync releases the GIL). At most one fsync is
-        outstanding: each flush first waits for the previous one, and a failure of that one
-        is raised here, so a lost sink stops acquisition at the next flush at the latest
-        (within one flush interval). A log line is written only after its data are fsynced.
+        The ``fsync`` and the flush-log line run on one background thread (:class:`_Syncer`) so
+        that acquisition goes on while the disk catches up (fsync releases the GIL); requests
+        that arrive while an fsync runs are covered by the next one, and a log line is written
+        only after an fsync that began after its data were written. A failed fsync is raised
+        at the next flush or at close, so a lost sink stops acquisition within one flush
+        interval.
         """
         self._check()
-        self._wait_for_sync()
+        if self._syncer is None:
+            self._syncer = _Syncer(self._file, self._log)
+        self._raise_sync_failure()
         try:
             self._mcap.flush()
             self._file.flush()  # the chunk is in the page cache now: it survives a killed process
@@ -172,42 +174,30 @@ class RecordingWriter:
         if t_ns is not None:
             self._last_flush_ns = t_ns
         self._n_flushes += 1
-        line = json.dumps({
+        self._syncer.request(json.dumps({
             "flush": self._n_flushes, "t_ns": t_ns, "bytes": size,
             "topics": {t: list(c) for t, c in self._counts.items()},
-            "events": self._n_events}) + "\n"
-        if self._sync_pool is None:
-            from concurrent.futures import ThreadPoolExecutor
+            "events": self._n_events}) + "\n")
 
-            self._sync_pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="kneerig-fsync")
-        self._pending_sync = self._sync_pool.submit(self._sync_and_log, line)
+    def _raise_sync_failure(self) -> None:
+        failure = self._syncer.failure if self._syncer is not None else None
+        if failure is not None:
+            error, doing = failure
+            raise self._sink_failed(error, doing)
 
-    def _sync_and_log(self, line: str) -> None:
-        try:
-            os.fsync(self._file.fileno())
-        except OSError as error:
-            raise self._sink_failed(error, "fsync") from None
-        try:
-            self._log.write(line)
-            self._log.flush()  # in the page cache: survives a killed process
-        except OSError as error:
-            raise self._sink_failed(error, "flush log") from None
-
-    def _wait_for_sync(self) -> None:
-        """Wait for the outstanding fsync, re-raising its failure (an AcquisitionError)."""
-        pending, self._pending_sync = self._pending_sync, None
-        if pending is not None:
-            pending.result()
+    def _stop_syncer(self) -> None:
+        """Wait for every requested fsync and log line; stop the thread; raise a failure."""
+        if self._syncer is not None:
+            self._syncer.stop()
+            self._raise_sync_failure()
+            self._syncer = None
 
     def close(self) -> None:
         """Finish the file (summary, footer), fsync and close; remove the flush log."""
         if self.closed:
             return
         self._check()
-        try:
-            self._wait_for_sync()
-        finally:
-            self._shutdown_sync_pool()
+        self._stop_syncer()
         try:
             self._mcap.finish()
             self._file.flush()
@@ -224,18 +214,12 @@ class RecordingWriter:
                 except OSError:
                     pass
 
-    def _shutdown_sync_pool(self) -> None:
-        if self._sync_pool is not None:
-            self._sync_pool.shutdown(wait=True)
-            self._sync_pool = None
-
     def abandon(self) -> None:
         """Close the file handles without finishing (after a fatal sink error)."""
         try:
-            self._wait_for_sync()
+            self._stop_syncer()
         except AcquisitionError:
             pass
-        self._shutdown_sync_pool()
         for handle in (self._file, self._log):
             try:
                 if handle is not None:
@@ -248,6 +232,59 @@ class RecordingWriter:
     def counts(self) -> dict[str, tuple[int, int]]:
         """Blocks and samples written so far per sample topic."""
         return {t: (c[0], c[1]) for t, c in self._counts.items()}
+
+
+class _Syncer:
+    """One background thread that fsyncs the recording and then appends flush-log lines.
+
+    :meth:`request` never blocks on the disk: lines queued while an fsync runs are written after
+    the next fsync, which covers their data (it starts after they were queued). The first
+    ``OSError`` stops the thread and is kept in :attr:`failure` as ``(error, doing)``.
+    """
+
+    def __init__(self, data_file: Any, log_file: Any) -> None:
+        import threading
+
+        self._data = data_file
+        self._log = log_file
+        self._cond = threading.Condition()
+        self._lines: list[str] = []
+        self._stopping = False
+        self.failure: tuple[OSError, str] | None = None
+        self._thread = threading.Thread(target=self._run, name="kneerig-fsync", daemon=True)
+        self._thread.start()
+
+    def request(self, line: str) -> None:
+        with self._cond:
+            self._lines.append(line)
+            self._cond.notify()
+
+    def stop(self) -> None:
+        """Finish every queued request, then end the thread."""
+        with self._cond:
+            self._stopping = True
+            self._cond.notify()
+        self._thread.join()
+
+    def _run(self) -> None:
+        while True:
+            with self._cond:
+                while not self._lines and not self._stopping:
+                    self._cond.wait()
+                if not self._lines:
+                    return
+                lines, self._lines = self._lines, []
+            doing = "fsync"
+            try:
+                os.fsync(self._data.fileno())
+                doing = "flush log"
+                self._log.write("".join(lines))
+                self._log.flush()  # in the page cache: survives a killed process
+            except OSError as error:
+                with self._cond:
+                    self.failure = (error, doing)
+                    self._lines.clear()
+                return
 
 
 __all__ = ["RecordingWriter", "flushlog_path", "MCAP_PROFILE"]

@@ -46,11 +46,16 @@ def main() -> None:
     parser.add_argument("--hold-s", type=float, default=30.0)
     parser.add_argument("--rate", type=float, default=1000.0)
     parser.add_argument("--out", default=None, help="keep the recording here")
+    parser.add_argument("--repeat", type=int, default=3, help="runs (the median is reported)")
     args = parser.parse_args()
-    r = run_bench(hold_s=args.hold_s, rate=args.rate, out=args.out)
-    print(f"recorded {r['recorded_s']:.0f} s at {args.rate:g} Hz in {r['wall_s']:.2f} s wall: "
-          f"{r['ratio']:.0f}x real time; file {r['file_MB']:.1f} MB = {r['MB_per_hour']:.0f} MB "
-          f"per recorded hour")
+    runs = [run_bench(hold_s=args.hold_s, rate=args.rate, out=args.out) for _ in range(args.repeat)]
+    for r in runs:
+        print(f"recorded {r['recorded_s']:.0f} s at {args.rate:g} Hz in {r['wall_s']:.2f} s wall: "
+              f"{r['ratio']:.0f}x real time; file {r['file_MB']:.1f} MB = {r['MB_per_hour']:.0f} MB "
+              f"per recorded hour")
+    ratios = sorted(r["ratio"] for r in runs)
+    print(f"median {ratios[len(ratios) // 2]:.0f}x real time over {len(runs)} runs "
+          f"(min {ratios[0]:.0f}x, max {ratios[-1]:.0f}x; goal >= 200x)")
 
 
 if __name__ == "__main__":
