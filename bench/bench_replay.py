@@ -12,7 +12,7 @@ not timed). Then, in this one process, ``--repeat`` times (default 3) and in thi
 2. ``kneerig replay REC --save OUT.rrd`` (``reduction.replay.replay_recording``) with its
    defaults: the 24 time series (12 raw voltages, q, wrench) decimated for display to 100 Hz
    bin means (10-sample means at 1 kHz; q and the wrench computed from the bin-mean volts),
-   events undecimated, the 3D scene (with its inverse kinematics) at 20 Hz from those rows.
+   events undecimated, the 3D scene (with its inverse kinematics) at 10 Hz from those rows.
    ``--series-rate-hz`` / ``--full-rate`` time another rate / every sample instead.
 
 and prints both wall-clock times and the ratio replay / identify of each round (target <= 2)

@@ -39,7 +39,7 @@ Events: ``events`` text log, one row per protocol event, at its time; the first 
 decimation.
 
 3D scene ``rig`` (femoral frame = world, mm), drawn from every ``round(row_rate / scene_rate_Hz)``-th
-logged time-series row (default 20 Hz; so it shows the bin means, and is never faster than the
+logged time-series row (default 10 Hz; so it shows the bin means, and is never faster than the
 series): ``rig/femur`` axes and femur holder; ``rig/isl/linkage`` the ISL drawn through its joint
 positions (DH forward kinematics of the calibration); ``rig/tibia`` the tibial frame with the
 tibia holder, the 420 mm rod and the 95 mm loading ring (``acquisition.devices``) and the nominal
@@ -68,7 +68,7 @@ from kneerig.conventions import DEG_PER_RAD, NS_PER_S
 from kneerig.errors import BadInputError, RecordingError
 
 DEFAULT_EXAGGERATION = 20.0
-DEFAULT_SCENE_RATE_HZ = 20.0
+DEFAULT_SCENE_RATE_HZ = 10.0
 DEFAULT_SERIES_RATE_HZ = 100.0
 """Display rate of the time series (bin means); ``None`` logs every sample."""
 BATCH_ROWS = 20_000
@@ -76,8 +76,8 @@ BATCH_ROWS = 20_000
 MAX_BATCH_SAMPLES = 1_000_000
 MIN_RATE_HZ, MAX_RATE_HZ = 1e-3, 1e9
 """Accepted ``--series-rate-hz`` / ``--scene-rate-hz`` (a bin or scene step of at most 1000 s)."""
-IK_TOL_MM = 1e-6
-IK_TOL_RAD = 1e-9
+IK_TOL_MM = 1e-4
+IK_TOL_RAD = 1e-7
 IK_MAX_ITER = 20
 FORCE_MM_PER_N = 1.0
 LOAD_NAMES = ("fx", "fy", "fz", "mx", "my", "mz")
@@ -154,7 +154,7 @@ def _reach(geometry: Any, T: np.ndarray, guess: np.ndarray, *, tol_mm: float = I
     converged: :func:`acquisition.isl.inverse_kinematics`' scheme, with a per-pose outcome instead
     of one exception). A pose that does not converge within ``max_iter`` iterations (out of reach),
     becomes non-finite, or meets a singular Jacobian keeps its ``guess``. The drawing tolerance
-    (1e-6 mm, 1e-9 rad by default) is far below anything visible. Returns the joint variables
+    (1e-4 mm, 1e-7 rad by default) is far below anything visible. Returns the joint variables
     ``(m, 6)`` and ``reached`` ``(m,)`` bool.
     """
     from acquisition.isl import _assemble_jacobian, _chain, _pose_error

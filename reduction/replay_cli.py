@@ -39,9 +39,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                            "(default 100; a rate at or above the sample rate logs every sample)")
     rate.add_argument("--full-rate", action="store_true",
                       help="log every sample of the volts, q and wrench series (no bin means)")
-    p.add_argument("--scene-rate-hz", type=float, default=20.0, metavar="HZ",
+    p.add_argument("--scene-rate-hz", type=float, default=10.0, metavar="HZ",
                    help="rate of the 3D scene, drawn from every n-th logged series row (so at "
-                        "most the series rate; default 20)")
+                        "most the series rate; default 10)")
     p.add_argument("--baseline-s", type=positive_float, default=5.0, metavar="S",
                    help="baseline before a series' first load that defines its equilibrium "
                         "(default 5, as identify)")

@@ -175,7 +175,7 @@ def test_rig_scene_decimated_and_exaggerated(replayed):
     t3, trans = timed(ents, "/rig/tibia", "Transform3D:translation")
     _, strips = timed(ents, "/rig/isl/linkage", "LineStrips3D:strips")
     rate = 1.0 / np.median(np.diff(t3))
-    assert 20.0 <= rate <= 26.0  # 50 Hz / round(50/20) = 25 Hz
+    assert 9.5 <= rate <= 10.5  # the default 10 Hz: 50 Hz rows / round(50/10)
     # the linkage ends at the drawn tibial origin
     ends = np.array([s[0][-1] for s in strips])
     trans = np.array(trans).reshape(-1, 3)
@@ -366,7 +366,7 @@ def test_reach_per_pose_outcome():
     _, T = joint_positions(geometry, truth)
     T[7, :3, 3] += 5000.0  # 5 m away: out of reach
     guess = truth + rng.normal(0, 0.02, size=truth.shape)
-    theta, ok = _reach(geometry, T, guess)
+    theta, ok = _reach(geometry, T, guess, tol_mm=1e-6, tol_rad=1e-9)
     assert not ok[7] and ok.sum() == 39
     np.testing.assert_array_equal(theta[7], guess[7])
     _, T_got = joint_positions(geometry, theta[ok])
