@@ -68,6 +68,8 @@ def _check_output(path: str, force: bool) -> None:
     if os.path.lexists(path) and not force:
         raise OutputExistsError(f"output {path} exists (use --force to overwrite)")
     parent = os.path.dirname(os.path.abspath(path))
+    if os.path.exists(parent) and not os.path.isdir(parent):
+        raise BadInputError(f"output directory {parent} is not a directory")
     if not os.path.isdir(parent):
         raise BadInputError(f"output directory {parent} does not exist")
     if not os.access(parent, os.W_OK) and not (os.path.exists(path) and os.access(path, os.W_OK)):

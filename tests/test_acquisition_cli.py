@@ -118,6 +118,13 @@ def test_bad_input_one_line_exit2_nothing_written(tmp_path):
     _one_line_exit2(kneerig("simulate", "--out", str(out), "--rate", "-5"), "--rate")
     assert not out.exists() and not flushlog_path(out).exists()
     assert list(tmp_path.iterdir()) == [spec]
+    # unwritable output paths that stay unwritable for root: a file as the parent, a directory
+    # as the output, a read-only file system
+    _one_line_exit2(kneerig("simulate", "--out", str(spec / "x.mcap")), "is not a directory")
+    _one_line_exit2(kneerig("simulate", "--out", str(tmp_path), "--force"), "is a directory")
+    if os.path.isdir("/proc/sys"):
+        _one_line_exit2(kneerig("simulate", "--out", "/proc/sys/x.mcap"), "not writable")
+    assert list(tmp_path.iterdir()) == [spec]
     ro = tmp_path / "ro"
     ro.mkdir()
     ro.chmod(0o500)
