@@ -50,7 +50,7 @@ from typing import Any
 import numpy as np
 
 from kneerig.conventions import NS_PER_S
-from kneerig.errors import BadFileError, RecordingError
+from kneerig.errors import RecordingError
 
 ERROR, WARNING = "error", "warning"
 SEVERITY = {
@@ -346,16 +346,11 @@ def check_recording(path: str | os.PathLike[str], *, min_run: int = DEFAULT_MIN_
     from acquisition import recording_format as rf
     from acquisition.recover import MCAP_MAGIC, WalkState, salvage_walk
 
+    from acquisition.reader import open_recording_file
+
     p = Path(path)
-    try:
-        with open(p, "rb") as fh:
-            magic = fh.read(8)
-    except IsADirectoryError:
-        raise BadFileError(f"{p} is a directory, not a recording") from None
-    except FileNotFoundError:
-        raise BadFileError(f"{p} does not exist") from None
-    except OSError as error:
-        raise BadFileError(f"{p} cannot be opened: {error.strerror}") from None
+    with open_recording_file(p) as fh:
+        magic = fh.read(8)
     if magic != MCAP_MAGIC:
         raise RecordingError(f"{p} is not an MCAP file (bad magic {magic[:8]!r})")
 

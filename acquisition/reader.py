@@ -171,6 +171,22 @@ def _parse_channel_metadata(ch: Any, schema_name: str) -> ChannelInfo:
     )
 
 
+def open_recording_file(path: str | os.PathLike[str]) -> Any:
+    """Open a recording for binary reading; one-line :class:`RecordingError` if it cannot be.
+
+    The one place that turns a missing file, a directory or an OS error into the message every
+    command (``info``, ``check``, ``recover``, ``identify``, ``replay``) prints.
+    """
+    try:
+        return open(path, "rb")
+    except FileNotFoundError:
+        raise RecordingError(f"{os.fspath(path)}: cannot open recording: it does not exist") from None
+    except IsADirectoryError:
+        raise RecordingError(f"{os.fspath(path)}: cannot open recording: it is a directory") from None
+    except OSError as error:
+        raise RecordingError(f"{os.fspath(path)}: cannot open recording: {error.strerror}") from None
+
+
 class RecordingReader:
     """A single streaming pass over one recording (iterate it once).
 
@@ -213,14 +229,7 @@ class RecordingReader:
         if self._used:
             raise RecordingError(f"{self.path}: a RecordingReader can be iterated only once")
         self._used = True
-        try:
-            f = open(self.path, "rb")
-        except FileNotFoundError:
-            raise RecordingError(f"{self.path}: cannot open recording: it does not exist") from None
-        except IsADirectoryError:
-            raise RecordingError(f"{self.path}: cannot open recording: it is a directory") from None
-        except OSError as error:
-            raise RecordingError(f"{self.path}: cannot open recording: {error.strerror}") from None
+        f = open_recording_file(self.path)
         with f:
             try:
                 self.report.file_bytes = os.fstat(f.fileno()).st_size

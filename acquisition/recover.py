@@ -303,15 +303,10 @@ def salvage_walk(path: str | os.PathLike[str], state: WalkState, *, validate_crc
 
     import io
 
+    from acquisition.reader import open_recording_file
+
     p = Path(path)
-    try:
-        fh = open(p, "rb")
-    except IsADirectoryError:
-        raise BadFileError(f"{p} is a directory, not a recording") from None
-    except FileNotFoundError:
-        raise BadFileError(f"{p} does not exist") from None
-    except OSError as error:
-        raise BadFileError(f"{p} cannot be opened: {error.strerror}") from None
+    fh = open_recording_file(p)
     with fh:
         size = os.fstat(fh.fileno()).st_size
         state.file_bytes = size
