@@ -22,3 +22,15 @@ def load_reference() -> dict:
 @pytest.fixture(scope="session")
 def reference() -> dict:
     return load_reference()
+
+
+# Hypothesis: randomized examples on developers' machines (new inputs every run, so the fuzz
+# tests keep finding things), a fixed, reproducible sequence in CI (CI=true), so a submission's
+# CI result does not depend on the luck of the draw.
+import os as _os
+
+from hypothesis import settings as _settings
+
+_settings.register_profile("ci", derandomize=True, print_blob=True)
+if _os.environ.get("CI"):
+    _settings.load_profile("ci")
