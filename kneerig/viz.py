@@ -26,11 +26,12 @@ import tempfile
 import time
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
-from typing import Any
-
-import numpy as np
+from typing import TYPE_CHECKING, Any
 
 from kneerig.errors import BadInputError
+
+if TYPE_CHECKING:  # numpy is imported inside the functions: `kneerig --help` stays light
+    import numpy as np
 
 APPLICATION_ID = "kneerig"
 SLICE_ROWS = 10_000
@@ -220,6 +221,7 @@ def send_scalars(
     sample). ``names`` (``k`` of them, units included) are logged once as static series style
     unless ``style`` is False (e.g. for later slices of a streamed series).
     """
+    import numpy as np
     import rerun as rr
 
     t = np.asarray(times_s, dtype=np.float64).reshape(-1)
@@ -243,6 +245,7 @@ def send_scalars(
 def send_sequence_scalars(rec: Any, entity_path: str, steps: np.ndarray, values: np.ndarray, *,
                           timeline: str, names: Sequence[str] | None = None) -> None:
     """Like :func:`send_scalars` on an integer sequence timeline (one row per step)."""
+    import numpy as np
     import rerun as rr
 
     s = np.asarray(steps, dtype=np.int64).reshape(-1)
@@ -259,6 +262,7 @@ def send_text_log(rec: Any, entity_path: str, times_s: np.ndarray, texts: Sequen
                   levels: Sequence[str] | None = None, timeline: str = "time",
                   sequence: bool = False) -> None:
     """Text-log rows ``texts`` at ``times_s`` (seconds, or integer steps if ``sequence``)."""
+    import numpy as np
     import rerun as rr
 
     if len(texts) == 0:
@@ -278,6 +282,7 @@ def lerp_colors(values: np.ndarray, *, vmax: float, low: Sequence[int] = GREY,
 
     Values are clipped to ``[0, vmax]``; ``vmax <= 0`` maps everything to ``low``.
     """
+    import numpy as np
     v = np.asarray(values, dtype=float).reshape(-1)
     frac = np.zeros_like(v) if vmax <= 0 else np.clip(v / vmax, 0.0, 1.0)
     lo = np.asarray(low, dtype=float)
