@@ -64,7 +64,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     pred.add_argument("--json", action="store_true", help="print JSON")
     pred.set_defaults(handler=run_predict)
 
-    from knee_model.sweep import SWEEP_PARAMETERS  # import-light: plain dict module-level
+    from knee_model.sweep_parameters import SWEEP_PARAMETERS  # a plain dict: no numpy at start-up
 
     sw = msub.add_parser("sweep", help="sweep one parameter",
                          description="Sweep one parameter; PARAM is one of: "
