@@ -22,8 +22,8 @@ def _fmt(x: Any, width: int = 11) -> str:
         s = f"{x:,.0f}"
     elif ax >= 100:
         s = f"{x:.1f}"
-    else:
-        s = f"{x:.4g}" if ax < 0.01 else f"{x:.3f}"
+    else:  # three decimals, as the paper prints U (the JSON keeps full precision)
+        s = f"{round(x, 3) + 0.0:.3f}"
     return s.rjust(width)
 
 
