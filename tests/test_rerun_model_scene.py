@@ -6,23 +6,15 @@ No viewer and no server: everything goes to ``.rrd`` files in ``tmp_path``.
 from __future__ import annotations
 
 import os
-from collections import defaultdict
 
 import numpy as np
 import pytest
 
 from kneerig.cli import main
+from tests.rrd import read_rrd
 from kneerig.errors import BadInputError
 
 
-def read_rrd(path):
-    """entity path -> list of (static, pyarrow.RecordBatch), via ``rerun.chunk.RrdReader``."""
-    from rerun.chunk import RrdReader
-
-    out = defaultdict(list)
-    for chunk in RrdReader(str(path)).stream():
-        out[chunk.entity_path].append((chunk.is_static, chunk.to_record_batch()))
-    return out
 
 
 def column(entities, entity, name, *, index=None):

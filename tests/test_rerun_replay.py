@@ -3,24 +3,16 @@
 from __future__ import annotations
 
 import math
-from collections import defaultdict
 
 import numpy as np
 import pytest
 
 from kneerig.cli import main
+from tests.rrd import read_rrd
 
 NS = 1_000_000_000
 
 
-def read_rrd(path):
-    """entity path -> list of (static, pyarrow.RecordBatch), via ``rerun.chunk.RrdReader``."""
-    from rerun.chunk import RrdReader
-
-    out = defaultdict(list)
-    for chunk in RrdReader(str(path)).stream():
-        out[chunk.entity_path].append((chunk.is_static, chunk.to_record_batch()))
-    return out
 
 
 def timed(entities, entity, name):
