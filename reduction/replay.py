@@ -288,6 +288,10 @@ class _Replayer:
         self.ring: deque[tuple[int, int, int, np.ndarray, np.ndarray]] = deque()
         self.batch: list[tuple[np.ndarray, np.ndarray, np.ndarray, int]] = []
         self.batch_n = 0
+        # fast path: bin means of whole, bin-aligned blocks, computed as the blocks arrive
+        self.binned: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+        self.binned_rows = 0
+        self.binned_slot = -1
         self.row_counter = 0
         self.scene_step: int | None = None
         self.last_end_ns = self.start_ns
@@ -432,16 +436,57 @@ class _Replayer:
                 self.append(t[sel], v_isl[sel], v_lc[sel], int(kk))
 
     def append(self, t_ns: np.ndarray, v_isl: np.ndarray, v_lc: np.ndarray, k: int) -> None:
-        if self.batch and self.batch[-1][3] != k:
+        if (self.batch and self.batch[-1][3] != k) or (self.binned and self.binned_slot != k):
             self.flush(complete=True)  # bins never span a series_start
+        if not self.batch and self._append_binned(t_ns, v_isl, v_lc, k):
+            return
+        self._flush_binned()
         self.batch.append((t_ns, v_isl, v_lc, k))
         self.batch_n += t_ns.shape[0]
         if self.batch_n >= self.batch_samples:
             self.flush(complete=False)
 
+    def _append_binned(self, t_ns: np.ndarray, v_isl: np.ndarray, v_lc: np.ndarray, k: int) -> bool:
+        """Bin a block whose samples fill whole bins starting on a bin edge; False if it does not.
+
+        The usual case (0.5 s blocks, 10 ms bins): the block's bin means are a reshape-sum, and
+        the mean time of a bin's samples is its first sample plus half the samples' span. Same
+        rows as the general path of :meth:`flush` (to rounding), without concatenating samples.
+        """
+        n = t_ns.shape[0]
+        if self.bin_ns is None or n < 2:
+            return False
+        period = int(t_ns[1] - t_ns[0])
+        rel0 = int(t_ns[0]) - int(self.start_ns)
+        if period <= 0 or self.bin_ns % period or rel0 % self.bin_ns:
+            return False
+        per = self.bin_ns // period
+        if n % per or int(t_ns[-1] - t_ns[0]) != period * (n - 1):
+            return False
+        m = n // per
+        inv = 1.0 / per
+        t = (rel0 + period * (per - 1) / 2 + self.bin_ns * np.arange(m, dtype=np.float64)) / NS_PER_S
+        self.binned.append((t, v_isl.reshape(m, per, -1).sum(axis=1) * inv,
+                            v_lc.reshape(m, per, -1).sum(axis=1) * inv))
+        self.binned_rows += m
+        self.binned_slot = k
+        self.summary.n_samples += n
+        if self.binned_rows >= BATCH_ROWS:
+            self._flush_binned()
+        return True
+
+    def _flush_binned(self) -> None:
+        if not self.binned:
+            return
+        parts, self.binned = self.binned, []
+        self.binned_rows = 0
+        t, v_isl, v_lc = (np.concatenate([p[i] for p in parts]) for i in range(3))
+        self.emit(t, v_isl, v_lc, self._slot_for(self.binned_slot))
+
     # ---------------------------------------------------------------------------- output
     def flush(self, *, complete: bool = True) -> None:
         """Log the batch; unless ``complete``, keep its last (possibly unfinished) bin for later."""
+        self._flush_binned()
         if not self.batch:
             return
         k = self.batch[0][3]

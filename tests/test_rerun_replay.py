@@ -382,3 +382,19 @@ def test_rate_options_errors(replayed, tmp_path, capsys):
     assert main(["replay", str(rec), "--save", str(out), "--full-rate", "--series-rate-hz", "50"]) == 2
     assert "not allowed with argument" in capsys.readouterr().err
     assert not out.exists()
+
+
+@pytest.mark.parametrize("rate_hz", [3.0, 7.0])
+def test_bins_across_block_boundaries_are_bin_means(decimated, tmp_path, rate_hz):
+    """Display rates whose bins do not fill whole 0.5 s blocks (the general binning path, not
+    the whole-block fast path) give the same independent bin means."""
+    rec, _, _ = decimated
+    out = tmp_path / f"dec{rate_hz:g}.rrd"
+    assert main(["replay", str(rec), "--save", str(out), "--series-rate-hz", f"{rate_hz:g}"]) == 0
+    ents = read_rrd(out)
+    rows = bin_means(rec, rate_hz)
+    for entity, k in (("/timeseries/volts/isl", 1), ("/timeseries/volts/load_cell", 2)):
+        t, vals = timed(ents, entity, "Scalars:scalars")
+        assert t.shape[0] == len(rows)
+        np.testing.assert_allclose(t, [r[0] for r in rows], rtol=0, atol=1e-9)
+        np.testing.assert_allclose(np.array(vals), np.array([r[k] for r in rows]), rtol=1e-13, atol=1e-13)
