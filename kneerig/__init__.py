@@ -1,7 +1,10 @@
 """kneerig: cadaveric knee-testing pipeline (acquisition -> recordings -> reduction -> knee_model).
 
-The distribution holds four top-level packages; this one only carries what every stage shares
-(the exception hierarchy, the q/f conventions) and the ``kneerig`` console script.
+The distribution holds four top-level packages; this one carries what every stage shares (the
+exception hierarchy, the q/f conventions), the ``kneerig`` console script, and the Python API
+(:mod:`kneerig.api`): ``kneerig.open_recording``, ``kneerig.identify``, ``kneerig.load_knee``,
+``kneerig.predict``, ``kneerig.cases``, ``kneerig.sweep``. The API is loaded on first use, so
+``import kneerig`` imports neither numpy, pandas nor rerun.
 """
 
 from importlib import metadata as _metadata
@@ -11,4 +14,21 @@ try:
 except _metadata.PackageNotFoundError:  # running from a source tree without install
     __version__ = "0.0.0+unknown"
 
-__all__ = ["__version__"]
+_API = ("open_recording", "Recording", "identify", "IdentifyResult", "load_knee", "predict",
+        "cases", "sweep", "generalized_force")
+
+__all__ = ["__version__", *_API]
+
+
+def __getattr__(name: str):  # PEP 562: the API module is imported on first use
+    if name in _API:
+        from kneerig import api
+
+        value = getattr(api, name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'kneerig' has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_API))

@@ -113,6 +113,11 @@ class Identification:
     input_path: str
     extra: dict[str, Any] = field(default_factory=dict)
 
+    def __repr__(self) -> str:  # the generated one prints every array (~1 MB)
+        return (f"Identification(method={self.options.method!r}, input_path={self.input_path!r}, "
+                f"K_knee diagonal={[float(f'{x:.4g}') for x in self.K_knee.diagonal()]}, "
+                f"{len(self.warnings)} warning(s))")
+
 
 # --------------------------------------------------------------------------------------------
 def _packaged_reference_path() -> Path:
