@@ -184,6 +184,34 @@ def test_model_wrappers(result):
     assert len(kneerig.sweep(None, "acl_stiffness", [0.0, 100.0], f)) == 2
 
 
+def test_format_document_claims_hold_on_the_reference_recording(result):
+    """recordings/README.md: events channel metadata, event times, -1 fields, session keys, times."""
+    from acquisition import recording_format as rf
+    from acquisition.reader import RecordingReader, read_header
+
+    header = read_header(REC, include_simulation_truth=True)
+    assert header.channels[rf.TOPIC_EVENTS].metadata == {"device": "protocol"}
+    assert set(header.session) == {
+        "format", "specimen_id", "knee_side", "flexion_deg", "operator", "date", "start_ns",
+        "software_version", "sample_rate_Hz", "period_ns", "block_samples", "simulated",
+        "protocol", "specimen"}
+    assert all(set(x) == {"series", "load_index", "repeat", "actual_wrench", "compliance_scale"}
+               for x in header.simulation_truth["loads"])
+    reader = RecordingReader(REC)
+    evs = [x for x in reader if isinstance(x, rf.ProtocolEvent)]
+    end = reader.report.topics[rf.TOPIC_ISL].end_t_ns
+    assert [(e.kind, e.t_ns) for e in evs[-2:]] == [("series_end", end), ("session_end", end)]
+    assert [e.series for e in evs if e.kind == "acl_cut"] == ["acl_cut"]
+    for e in evs:
+        has_load = e.kind in ("load_applied", "load_removed")
+        assert (e.load_index >= 0 and e.repeat >= 0) if has_load else (e.load_index == e.repeat == -1)
+    # identify's JSON segment times are epoch seconds (t_ns / 1e9), not session seconds
+    first = next(e for e in evs if e.kind == "load_applied")
+    seg = result.to_dict()["segments"][0]
+    assert seg["t_applied_s"] == first.t_ns / 1e9
+    assert seg["baseline_s"] == [(first.t_ns - 5_000_000_000) / 1e9, first.t_ns / 1e9]
+
+
 def _readme_section() -> str:
     text = (REPO / "README.md").read_text()
     m = re.search(r"^## Python API\n(.*?)(?=^## |\Z)", text, flags=re.S | re.M)
