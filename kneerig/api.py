@@ -157,6 +157,18 @@ class Recording:
 
         return RecordingReader(self.path, skip_undecodable=True)
 
+    def _warn_if_damaged(self, reader: Any) -> None:
+        """A Python warning when a pass stopped early or skipped undecodable content."""
+        import warnings
+
+        rep = reader.report
+        skipped = rep.bad_blocks + rep.bad_events + rep.bad_metadata + rep.unknown_channel_messages
+        if rep.problem and rep.finished:
+            warnings.warn(f"{self.path}: {rep.problem}; read up to there", stacklevel=3)
+        if skipped:
+            warnings.warn(f"{self.path}: {skipped} undecodable message(s) or record(s) skipped",
+                          stacklevel=3)
+
     def _scan(self, baseline_s: float | None = None) -> _Scan:
         """One pass: events, series starts, and each series' reference volts (cached)."""
         import numpy as np
@@ -230,6 +242,7 @@ class Recording:
                              + references[name].split(" (")[0])
         if reader.report.problem:
             notes.append(f"{self.path}: {reader.report.problem}; read up to there")
+        self._warn_if_damaged(reader)
         scan = _Scan(events=events, report=reader.report, series_starts=starts,
                      v_eq={k: np.asarray(v, dtype=float) for k, v in v_eq.items()},
                      references=references, notes=notes)
@@ -301,7 +314,8 @@ class Recording:
         lo = None if start_s is None else start + int(round(float(start_s) * NS_PER_S))
         hi = None if stop_s is None else start + int(round(float(stop_s) * NS_PER_S))
         times, volts = [], []
-        it = iter(self._reader())
+        reader = self._reader()
+        it = iter(reader)
         try:
             for item in it:
                 if type(item) is not tuple or item[0] != topic:
@@ -322,6 +336,7 @@ class Recording:
             close = getattr(it, "close", None)
             if close is not None:
                 close()
+        self._warn_if_damaged(reader)
         info = self.channels[topic]
         names = list(info.channel_names)
         width = volts[0].shape[1] if volts else len(names) or 6
@@ -457,7 +472,8 @@ class Recording:
                 carry[:] = [keys[last], sums[last].copy(), counts[last]]
 
         pending: dict[int, dict[str, Any]] = {}
-        for item in self._reader():
+        reader = self._reader()
+        for item in reader:
             if type(item) is not tuple:
                 continue
             topic, block = item
@@ -487,6 +503,7 @@ class Recording:
             if batch_n >= _BATCH_SAMPLES:
                 process(final=False)
         process(final=True)
+        self._warn_if_damaged(reader)
         cols = list(DOF_REPORT_NAMES) + list(WRENCH_REPORT_NAMES)
         t_all = np.concatenate(out_t) if out_t else np.empty(0)
         v_all = np.concatenate(out_v) if out_v else np.empty((0, 12))
