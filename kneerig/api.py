@@ -13,6 +13,12 @@ series' equilibrium frame, ``recordings/README.md``). Matrices (``K_knee``, ...)
 
 Every pass over a recording streams its blocks with :class:`acquisition.reader.RecordingReader`
 (bounded memory for any file length); only the rows asked for are kept.
+
+Arrays
+------
+Working batches: ``v_isl``, ``v_lc`` ``(n, 6)`` V; ``q`` ``(n, 6)`` mm, rad and ``f`` ``(n, 6)``
+N, N mm from :func:`reduction.calibration.compute_q_f`; rows of ``(n, 13)`` = time, q (mm, deg),
+f. Reference volts ``v_eq`` ``(6,)`` V per series; ``T_eq`` ``(4, 4)`` mm.
 """
 
 from __future__ import annotations
@@ -258,8 +264,8 @@ class Recording:
     def events(self) -> Any:
         """The protocol events as a DataFrame: ``time_s, kind, series, load, repeat``.
 
-        ``series`` and ``load`` (``fx`` .. ``mz``) are ``None`` and ``repeat`` (0-based, nullable
-        ``Int64``) is ``<NA>`` on events that have none (``-1`` in the file). Event times may lie
+        ``series`` and ``load`` (``fx`` .. ``mz``) are missing (NaN) and ``repeat`` (0-based,
+        nullable ``Int64``) is ``<NA>`` on events that have none (``-1`` in the file). Event times may lie
         one sample period after the last sample (``series_end``, ``session_end``).
         """
         import pandas as pd
