@@ -16,7 +16,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("simulate", help="simulate the paper's experiment and write an MCAP recording",
                        description="Simulate a cadaveric knee test (ISL + six-axis load cell) and "
                                    "write the raw voltages to an MCAP recording.")
-    p.add_argument("--out", required=True, metavar="PATH", help="output .mcap file")
+    p.add_argument("--out", required=True, metavar="PATH",
+                   help="output .mcap file. A new path is written in place (a crash leaves a "
+                        "readable partial recording there); with --force over an existing "
+                        "recording the session is recorded into PATH.partial.mcap (X.mcap -> "
+                        "X.partial.mcap) and replaces PATH only when it completed: after a crash "
+                        "or Ctrl-C the old recording is kept and the new one is left beside it")
     p.add_argument("--specimen", metavar="FILE", help="specimen JSON (keys K_knee_rad, acl, cartilage); "
                                                        "default: the paper's knee")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
@@ -37,7 +42,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--nonlinearity", type=float, default=0.0, help="mild stiffening beta (default 0)")
     p.add_argument("--block-s", type=float, default=0.5, metavar="S", help="sample block length (default 0.5)")
     p.add_argument("--realtime", action="store_true", help="pace the writing in wall-clock time")
-    p.add_argument("--force", action="store_true", help="overwrite an existing output")
+    p.add_argument("--force", action="store_true",
+                   help="replace an existing output when the session completed")
     p.set_defaults(handler=run_simulate)
 
     q = sub.add_parser("info", help="describe a recording (complete or cut off)",
@@ -86,8 +92,12 @@ def run_simulate(args: argparse.Namespace) -> int:
     from acquisition.writer import RecordingWriter
     from kneerig.errors import BadInputError
 
+    from kneerig.outputs import OutputTransaction, partial_path
+
     # --- everything that can be wrong with the input is checked before the file exists ---
     _check_output(args.out, args.force)
+    tx = OutputTransaction(inputs=[("--specimen", args.specimen)], force=args.force)
+    tx.check("--out", args.out)  # not the specimen, not a device, FIFO or link
     specimen = SpecimenProperties.from_file(args.specimen) if args.specimen else None
     series = tuple(s.strip() for s in args.series.split(",") if s.strip())
     try:
@@ -110,8 +120,17 @@ def run_simulate(args: argparse.Namespace) -> int:
     rig = prep.rig
     from acquisition import recording_format as rf
 
+    # lock --out; over an existing recording, record beside it (kneerig.outputs.partial_path)
+    write_path = args.out
+    try:
+        if tx.claim("--out", args.out):
+            write_path = partial_path(args.out)
+            tx.claim("--out (new recording)", write_path, new_only=True)
+    except BaseException:
+        tx.close()
+        raise
     writer = RecordingWriter(
-        args.out,
+        write_path,
         channels={rf.TOPIC_ISL: ("isl", rig.pot_channel_names, ("V",) * 6),
                   rf.TOPIC_LOADCELL: ("load_cell", rig.bridge_channel_names, ("V",) * 6)},
         software=prep.session["software_version"],
@@ -130,20 +149,29 @@ def run_simulate(args: argparse.Namespace) -> int:
         bar = tqdm(total=total, unit="sample", unit_scale=True, desc="simulate", file=sys.stderr)
     try:
         writer.open(session=prep.session, calibration=prep.calibration,
-                    simulation_truth=prep.truth, overwrite=args.force)
+                    simulation_truth=prep.truth, overwrite=False)
         engine = RunEngine(rig, writer, rate_hz=prep.rate_hz, block_samples=prep.block_samples,
                            start_ns=prep.start_ns, realtime=args.realtime,
                            should_stop=lambda: stop["signal"] is not None,
                            progress=bar.update if bar is not None else None)
         result = engine.run(generate_plan(plan))
+        if result.status == "completed" and write_path != args.out:
+            tx.adopt("--out", write_path)  # the new recording replaces the old one now
+        tx.commit()
     finally:
         if bar is not None:
             bar.close()
         for s, h in old.items():
             signal.signal(s, h)
+        tx.close()
     if result.status == "aborted":
-        print(f"kneerig: simulate aborted by signal {stop['signal']}; {args.out} finished cleanly "
-              f"({result.n_samples} samples)", file=sys.stderr)
+        if write_path != args.out:
+            print(f"kneerig: simulate aborted by signal {stop['signal']}; {args.out} was kept "
+                  f"unchanged; the new recording ({result.n_samples} samples, finished cleanly) "
+                  f"is {write_path}", file=sys.stderr)
+        else:
+            print(f"kneerig: simulate aborted by signal {stop['signal']}; {args.out} finished "
+                  f"cleanly ({result.n_samples} samples)", file=sys.stderr)
         return 130
     return 0
 

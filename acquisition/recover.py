@@ -553,25 +553,20 @@ class RecoveryResult:
         return out
 
 
-def _check_paths(src: Path, dst: Path, force: bool) -> None:
+def _check_paths(src: Path, dst: Path, force: bool) -> tuple[Any, Path]:
+    """Check the input; check, lock and stage ``--out`` (:mod:`kneerig.outputs`): (tx, tmp)."""
+    from kneerig.outputs import OutputTransaction
+
     if not src.exists():
         raise BadFileError(f"{src} does not exist")
     if src.is_dir():
         raise BadFileError(f"{src} is a directory, not a recording")
-    if dst.is_dir():
-        raise BadInputError(f"--out {dst} is a directory")
-    if dst.exists() or dst.is_symlink():
-        try:
-            same = os.path.samefile(src, dst)
-        except OSError:
-            same = False
-        if same:
-            raise BadInputError(f"--out {dst} is the input; recover never overwrites its input")
-        if not force:
-            raise OutputExistsError(f"--out {dst} exists (use --force to overwrite)")
-    parent = dst.resolve().parent
-    if not parent.is_dir():
-        raise BadInputError(f"output directory {parent} does not exist")
+    tx = OutputTransaction(inputs=[("DAMAGED", str(src))], force=force)
+    try:
+        return tx, Path(tx.path("--out", dst))
+    except BaseException:
+        tx.close()
+        raise
 
 
 def recover_file(source: str | os.PathLike[str], output: str | os.PathLike[str], *,
@@ -606,9 +601,8 @@ def recover_file(source: str | os.PathLike[str], output: str | os.PathLike[str],
     from acquisition.writer import DEFAULT_CHUNK_BYTES
 
     src, dst = Path(source), Path(output)
-    _check_paths(src, dst, force)
+    tx, tmp = _check_paths(src, dst, force)
     state = WalkState()
-    tmp = dst.resolve().parent / f".{dst.name}.recover-{os.getpid()}.tmp"
     topics: dict[str, TopicTally] = {}
     schemas_src: dict[int, Any] = {}
     channels_src: dict[int, Any] = {}
@@ -628,6 +622,7 @@ def recover_file(source: str | os.PathLike[str], output: str | os.PathLike[str],
     try:
         out = open(tmp, "wb")
     except OSError as error:
+        tx.close()
         raise BadInputError(f"cannot write {tmp}: {error.strerror}") from None
 
     def start_writer(profile: str, library: str) -> None:
@@ -730,10 +725,15 @@ def recover_file(source: str | os.PathLike[str], output: str | os.PathLike[str],
             out.flush()
             os.fsync(out.fileno())
         _tally_lost(state, topics, channel_topic, channels_src, block_samples)
-        os.replace(tmp, dst)
+        tx.commit()
+    except OSError as error:
+        from kneerig.outputs import OUTPUT_ERRNOS, write_error
+
+        if error.errno in OUTPUT_ERRNOS:  # the output's disk, not the input
+            raise write_error("--out", str(dst), error) from None
+        raise
     finally:
-        if tmp.exists():
-            tmp.unlink()
+        tx.close()  # removes the temporary file unless committed
     return RecoveryResult(source=str(src), output=str(dst), state=state, topics=topics,
                           n_metadata=len(metadata_names), metadata_names=metadata_names,
                           n_events=n_events, session_end=session_end,

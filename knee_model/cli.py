@@ -18,6 +18,7 @@ def _add_knee_options(p: argparse.ArgumentParser) -> None:
                    help="knee JSON (keys K_knee_rad, acl, cartilage; e.g. an `identify --out` "
                         "result); default: the paper's knee")
     p.add_argument("--rerun", metavar="OUT.rrd", help="also write a rerun recording of the 3D scene")
+    p.add_argument("--force", action="store_true", help="overwrite existing output files")
 
 
 def _add_load_options(p: argparse.ArgumentParser) -> None:
@@ -132,6 +133,14 @@ def _slack(args: argparse.Namespace, knee, force, f) -> tuple[float | None, floa
     return None, None
 
 
+def _outputs(args: argparse.Namespace):
+    """The command's :class:`kneerig.outputs.OutputTransaction` (input: ``--stiffness``)."""
+    from kneerig.outputs import OutputTransaction
+
+    return OutputTransaction(inputs=[("--stiffness", getattr(args, "stiffness", None))],
+                             force=getattr(args, "force", False))
+
+
 def _dump_json(obj: Any) -> None:
     import json
 
@@ -166,10 +175,11 @@ def run_cases(args: argparse.Namespace) -> int:
         if case.slack_mm:
             row.update(_engagement(pred, 0, float(np.linalg.norm(case.f[:3]))))
         out.append(row)
-    if args.rerun:
-        from knee_model import scene
+    with _outputs(args) as tx:
+        if args.rerun:
+            from knee_model import scene
 
-        scene.save_cases_scene(args.rerun, cases=cases)
+            scene.save_cases_scene(tx.path("--rerun", args.rerun), cases=cases)
     if args.json:
         _dump_json({"knee": knee.source, "load": "fx = 55 N at the tibial origin", "cases": out})
     else:
@@ -216,10 +226,12 @@ def run_predict(args: argparse.Namespace) -> int:
         row.update(_engagement(pred, 0, float(np.linalg.norm(force))))
         if engage_N is not None:
             row["graft_engage_N_requested"] = engage_N
-    if args.rerun:
-        from knee_model import scene
+    with _outputs(args) as tx:
+        if args.rerun:
+            from knee_model import scene
 
-        scene.save_prediction_scene(args.rerun, knee=knee, predictions=pred, labels=["predict"])
+            scene.save_prediction_scene(tx.path("--rerun", args.rerun), knee=knee,
+                                        predictions=pred, labels=["predict"])
     if args.json:
         _dump_json(row)
     else:
@@ -260,39 +272,25 @@ def run_sweep(args: argparse.Namespace) -> int:
     slack, _ = _slack(args, knee, force, f)
     values = np.linspace(args.start, args.stop, args.n)
     table = sweep(knee, key, values, f, slack_mm=slack)
-    if args.rerun:
-        from knee_model import scene
-        from knee_model.sweep import sweep_predictions
+    with _outputs(args) as tx:  # both outputs or neither
+        if args.csv:
+            tx.path("--csv", args.csv)
+        if args.rerun:
+            from knee_model import scene
+            from knee_model.sweep import sweep_predictions
 
-        pred = sweep_predictions(knee, key, values, f, slack_mm=slack)
-        scene.save_prediction_scene(args.rerun, knee=knee, predictions=pred,
-                                    labels=[f"{key}={v:g}" for v in values],
-                                    sweep=(key, values))
+            rerun_tmp = tx.path("--rerun", args.rerun)
+            pred = sweep_predictions(knee, key, values, f, slack_mm=slack)
+            scene.save_prediction_scene(rerun_tmp, knee=knee, predictions=pred,
+                                        labels=[f"{key}={v:g}" for v in values],
+                                        sweep=(key, values))
+        if args.csv:
+            tx.write_text("--csv", args.csv, table.to_csv(index=False, lineterminator="\n"),
+                          newline="")
     if args.csv:
-        _write_csv_atomically(table, args.csv)
         print(f"wrote {len(table)} rows to {args.csv}", file=sys.stderr)
     if args.json:
         _dump_json({"parameter": key, "rows": table.to_dict(orient="records")})
     elif not args.csv:
         print(table.to_string(index=False, float_format=lambda x: f"{x:.4f}"))
     return 0
-
-
-def _write_csv_atomically(table, path: str) -> None:
-    import os
-    import tempfile
-
-    directory = os.path.dirname(os.path.abspath(path))
-    if not os.path.isdir(directory):
-        raise BadInputError(f"--csv {path!r}: directory {directory!r} does not exist")
-    try:
-        fd, tmp = tempfile.mkstemp(prefix=".sweep-", suffix=".csv", dir=directory)
-    except OSError as error:
-        raise BadInputError(f"--csv {path!r}: cannot write ({error.strerror})") from None
-    try:
-        with os.fdopen(fd, "w", newline="") as handle:
-            table.to_csv(handle, index=False)
-        os.replace(tmp, path)
-    except OSError as error:
-        os.unlink(tmp)
-        raise BadInputError(f"--csv {path!r}: cannot write ({error.strerror})") from None

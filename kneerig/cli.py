@@ -5,7 +5,9 @@ mcap and rerun are imported inside the handlers, so ``kneerig --help`` and start
 
 Exit codes: 0 success; 2 bad input (any :class:`~kneerig.errors.BadInputError`, a bad option);
 1 an acquisition or internal failure reported as one line; 3 ``recover`` lost data;
-130 interrupted.
+130 interrupted (SIGINT); 143 terminated (SIGTERM). Both signals unwind the handler as an
+exception (:class:`Terminated` is a ``KeyboardInterrupt``), so every ``finally`` runs and no
+temporary output survives them (``simulate`` installs its own handlers: it ends the recording).
 """
 
 from __future__ import annotations
@@ -26,6 +28,20 @@ class OneLineParser(argparse.ArgumentParser):
 
     def error(self, message: str) -> "NoReturn":  # type: ignore[name-defined]  # noqa: F821
         self.exit(2, f"{self.prog}: error: {' '.join(message.split())}\n")
+
+
+class Terminated(KeyboardInterrupt):
+    """Raised in the main thread by SIGTERM (exit 143); a ``KeyboardInterrupt`` so that
+    ``except Exception`` blocks never swallow it and ``finally`` blocks clean up."""
+
+    exit_code = 143
+
+
+def _on_sigterm(signum: int, _frame: object) -> None:
+    import signal
+
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)  # a second SIGTERM must not cut the cleanup
+    raise Terminated(signum)
 
 
 Registrar = Callable[[argparse._SubParsersAction], None]
@@ -62,11 +78,20 @@ def main(argv: Sequence[str] | None = None) -> int:
     except SystemExit as stop:  # --help, --version, or a one-line usage error (code 2)
         return int(stop.code or 0) if not isinstance(stop.code, str) else 2
     handler = args.handler
+    import signal
+
+    try:
+        old_term = signal.signal(signal.SIGTERM, _on_sigterm)
+    except ValueError:  # not the main thread (an embedding application): leave SIGTERM alone
+        old_term = None
     try:
         code = handler(args)
     except KneerigError as error:
         print(f"{PROG}: error: {error}", file=sys.stderr)
         return error.exit_code
+    except Terminated:
+        print(f"{PROG}: terminated", file=sys.stderr)
+        return Terminated.exit_code
     except KeyboardInterrupt:
         print(f"{PROG}: interrupted", file=sys.stderr)
         return 130
@@ -75,6 +100,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         devnull = os.open(os.devnull, os.O_WRONLY)
         os.dup2(devnull, sys.stdout.fileno())
         return 1
+    finally:
+        if old_term is not None:
+            signal.signal(signal.SIGTERM, old_term)
     return int(code or 0)
 
 

@@ -4,8 +4,8 @@ Foundation level: imports no stage, and imports ``rerun`` only inside functions 
 rerun`` is slow), so modules that import this one stay light.
 
 Outputs (:class:`Target`)
-    ``save``: an ``.rrd`` file written atomically (a temp file in the same directory, moved into
-    place with :func:`os.replace` only when logging finished; a failure leaves nothing behind);
+    ``save``: an ``.rrd`` file written through :mod:`kneerig.outputs` (a temp file in the same
+    directory, moved into place only when logging finished; a failure leaves nothing behind);
     ``spawn``: a native viewer started by rerun; ``serve``: a gRPC server bound to 127.0.0.1 only
     (rerun's own default would listen on all interfaces).
 
@@ -22,7 +22,6 @@ import argparse
 import contextlib
 import os
 import sys
-import tempfile
 import time
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
@@ -84,13 +83,23 @@ def target_from_args(args: argparse.Namespace) -> Target:
     raise BadInputError("choose one of --save OUT.rrd, --spawn, --serve")
 
 
-def _check_save_path(path: str) -> str:
-    directory = os.path.dirname(os.path.abspath(path)) or "."
-    if not os.path.isdir(directory):
-        raise BadInputError(f"rerun output {path!r}: directory {directory!r} does not exist")
-    if os.path.isdir(path):
-        raise BadInputError(f"rerun output {path!r} is a directory")
-    return directory
+FLUSH_TIMEOUT_S = 120.0
+"""Longest wait for rerun's file sink to take the logged data (a dead sink never hangs us)."""
+
+
+def _save_failure(where: str, path: str, why: str) -> BadInputError:
+    from kneerig.outputs import OutputError
+
+    return OutputError(f"{where} {path}: cannot write ({why}); nothing was replaced")
+
+
+def _sink_failed(directory: str) -> str:
+    from kneerig.outputs import MIN_FREE_BYTES, free_bytes
+
+    free = free_bytes(directory)
+    if free is not None and free < MIN_FREE_BYTES:
+        return "no space left on device"
+    return "rerun's file sink stopped"
 
 
 @contextlib.contextmanager
@@ -117,23 +126,34 @@ def open_stream(
 
     Notes
     -----
-    ``save`` writes to ``.NAME-XXXX.rrd.part`` in the destination directory and renames it onto
-    the destination when the body completes; if the body raises, the part file is removed.
+    ``save`` to a temporary file staged by a command's :class:`kneerig.outputs.OutputTransaction`
+    writes that file (the command commits it); to any other path it stages its own (replacing
+    an existing file, as the API always did) and commits it when the body completes. The
+    stream is flushed with a timeout (:data:`FLUSH_TIMEOUT_S`); a sink that failed (disk full,
+    unwritable) raises :class:`kneerig.outputs.OutputError` and nothing is replaced.
     The ``log_time`` timeline is disabled so files depend only on the data.
     """
     import rerun as rr
 
+    from kneerig import outputs
+
     if isinstance(target, (str, os.PathLike)):
         target = Target("save", path=os.fspath(target))
     tmp: str | None = None
+    tx: outputs.OutputTransaction | None = None
+    where, shown = "rerun output", str(target.path)
     if target.mode == "save":
-        directory = _check_save_path(target.path)  # type: ignore[arg-type]
-        try:
-            fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(target.path) + "-",
-                                       suffix=".rrd.part", dir=directory)
-        except OSError as error:
-            raise BadInputError(f"rerun output {target.path!r}: cannot write ({error.strerror})") from None
-        os.close(fd)
+        staged = outputs.staged_target(target.path)  # type: ignore[arg-type]
+        if staged is not None:
+            tmp = os.path.abspath(target.path)  # type: ignore[arg-type]
+            where, shown = staged
+        else:
+            tx = outputs.OutputTransaction(force=True)
+            try:
+                tmp = tx.path(where, target.path)  # type: ignore[arg-type]
+            except BaseException:
+                tx.close()
+                raise
     rec = rr.RecordingStream(application_id, recording_id=recording_id, send_properties=False)
     rec.set_log_time_enabled(False)
     ok = False
@@ -148,7 +168,13 @@ def open_stream(
             print(f"serving on {sink.uri} (127.0.0.1 only); connect with `rerun --connect "
                   f"{sink.uri}`; Ctrl-C to stop", file=sys.stderr)
         yield rec
-        rec.flush()
+        if target.mode == "save":
+            try:
+                rec.flush(timeout_sec=FLUSH_TIMEOUT_S)
+            except RuntimeError:  # "File-writer thread shut down prematurely", or the timeout
+                raise _save_failure(where, shown, _sink_failed(os.path.dirname(tmp))) from None
+        else:
+            rec.flush()
         ok = True
         if target.mode == "serve" and serve_forever:
             try:
@@ -160,31 +186,21 @@ def open_stream(
         try:
             rec.disconnect()
         finally:
-            if tmp is not None:
+            if target.mode == "save" and ok:
+                # the footer is written at disconnect, and a failing sink only logs: a full
+                # disk after it means the file may be cut short
+                directory = os.path.dirname(tmp)  # type: ignore[arg-type]
+                why = _sink_failed(directory)
+                if why == "no space left on device" or not os.path.getsize(tmp):  # type: ignore[arg-type]
+                    ok = False
+                    if tx is not None:
+                        tx.close()
+                    raise _save_failure(where, shown, why)
+            if tx is not None:
                 if ok:
-                    try:
-                        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp made it 0600
-                        os.replace(tmp, target.path)  # type: ignore[arg-type]
-                    except OSError as error:
-                        _unlink(tmp)
-                        raise BadInputError(
-                            f"rerun output {target.path!r}: cannot write ({error.strerror})"
-                        ) from None
+                    tx.commit()
                 else:
-                    _unlink(tmp)
-
-
-def _umask() -> int:
-    mask = os.umask(0o022)
-    os.umask(mask)
-    return mask
-
-
-def _unlink(path: str) -> None:
-    try:
-        os.unlink(path)
-    except OSError:
-        pass
+                    tx.close()
 
 
 # --------------------------------------------------------------------------------------------

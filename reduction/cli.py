@@ -45,7 +45,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="JSON with 'acl' and 'cartilage' (reference-file layout) overriding the recording's")
     p.add_argument("--validate-crcs", action="store_true", help="check MCAP CRCs while reading")
     p.add_argument("--out", metavar="FILE", help="write the result JSON (loadable by `kneerig model`)")
-    p.add_argument("--force", action="store_true", help="overwrite --out if it exists")
+    p.add_argument("--force", action="store_true", help="overwrite existing --out and --rerun files")
     p.add_argument("--json", action="store_true", help="print the result as one JSON object")
     p.add_argument("--rerun", metavar="OUT.rrd",
                    help="also write a rerun recording of the identification (windows, U, K, warnings)")
@@ -55,10 +55,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run_identify(args: argparse.Namespace) -> int:
     """Handler of ``kneerig identify``."""
     import json
-    import os
 
-    from kneerig.errors import OutputExistsError
-
+    from kneerig.outputs import OutputTransaction
     from reduction.identify import IdentifyOptions, identify_recording, result_to_dict
     from reduction.report import format_report
 
@@ -67,11 +65,6 @@ def run_identify(args: argparse.Namespace) -> int:
     if args.window_s[1] <= args.window_s[0]:
         raise BadInputError(f"--window-s {args.window_s[0]:g} {args.window_s[1]:g}: the end must be "
                             "after the start")
-    for name, path in (("--out", args.out), ("--rerun", args.rerun)):
-        if path and os.path.exists(path) and not args.force:
-            raise OutputExistsError(f"{name} {path!r} exists; give --force to overwrite")
-        if path and not os.path.isdir(os.path.dirname(os.path.abspath(path))):
-            raise BadInputError(f"{name} {path!r}: directory does not exist")
     options = IdentifyOptions(
         method=args.method,
         window_s=(float(args.window_s[0]), float(args.window_s[1])),
@@ -86,23 +79,21 @@ def run_identify(args: argparse.Namespace) -> int:
         geometry_file=args.geometry,
         validate_crcs=args.validate_crcs,
     )
-    result = identify_recording(args.recording, options=options)
-    doc: dict[str, Any] = result_to_dict(result)
-    if args.out:
-        tmp = f"{args.out}.tmp{os.getpid()}"
-        try:
-            with open(tmp, "w") as fh:
-                json.dump(doc, fh, indent=1)
-                fh.write("\n")
-            os.replace(tmp, args.out)
-        except OSError as error:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-            raise BadInputError(f"--out {args.out!r}: cannot write ({error.strerror or error})") from None
-    if args.rerun:
-        from reduction.inspect_identify import save_identification
+    # every output is checked and locked before the work and moved into place only when all
+    # of them were written (kneerig.outputs): a failing --rerun leaves an existing --out intact
+    with OutputTransaction(inputs=[("REC", args.recording), ("--calibration", args.calibration),
+                                   ("--geometry", args.geometry)], force=args.force) as tx:
+        if args.out:
+            tx.path("--out", args.out)
+        rerun_tmp = tx.path("--rerun", args.rerun) if args.rerun else None
+        result = identify_recording(args.recording, options=options)
+        doc: dict[str, Any] = result_to_dict(result)
+        if args.out:
+            tx.write_text("--out", args.out, json.dumps(doc, indent=1) + "\n")
+        if rerun_tmp is not None:
+            from reduction.inspect_identify import save_identification
 
-        save_identification(args.rerun, result)
+            save_identification(rerun_tmp, result)
     if args.json:
         print(json.dumps(doc))
     else:

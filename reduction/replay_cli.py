@@ -1,5 +1,5 @@
 """``kneerig replay REC [--save OUT.rrd | --spawn | --serve] [--series-rate-hz HZ | --full-rate]``
-``[--exaggerate X]`` (import-light)."""
+``[--exaggerate X] [--force]`` (import-light)."""
 
 from __future__ import annotations
 
@@ -46,6 +46,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="baseline before a series' first load that defines its equilibrium "
                         "(default 5, as identify)")
     p.add_argument("--calibration", metavar="FILE", help="calibration JSON overriding the recording's")
+    p.add_argument("--force", action="store_true", help="overwrite an existing --save file")
     p.set_defaults(handler=run_replay)
 
 
@@ -54,11 +55,18 @@ def run_replay(args: argparse.Namespace) -> int:
     from kneerig.viz import target_from_args
     from reduction.replay import replay_recording
 
+    from kneerig.outputs import OutputTransaction
+    from kneerig.viz import Target
+
     target = target_from_args(args)
-    summary = replay_recording(args.recording, target, exaggerate=args.exaggerate,
-                               scene_rate_Hz=args.scene_rate_hz, baseline_s=args.baseline_s,
-                               calibration_file=args.calibration,
-                               series_rate_Hz=None if args.full_rate else args.series_rate_hz)
+    with OutputTransaction(inputs=[("REC", args.recording), ("--calibration", args.calibration)],
+                           force=args.force) as tx:
+        if target.mode == "save":  # staged: moved onto --save only when the replay finished
+            target = Target("save", path=tx.path("--save", args.save))
+        summary = replay_recording(args.recording, target, exaggerate=args.exaggerate,
+                                   scene_rate_Hz=args.scene_rate_hz, baseline_s=args.baseline_s,
+                                   calibration_file=args.calibration,
+                                   series_rate_Hz=None if args.full_rate else args.series_rate_hz)
     where = args.save if args.save else target.mode
     print(f"replayed {summary.n_samples} samples ({summary.duration_s:.1f} s) as {summary.n_rows} "
           f"rows, {summary.n_events} events, {summary.scene_frames} 3D frames -> {where}",

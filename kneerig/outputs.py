@@ -1,0 +1,418 @@
+"""The one output layer: every file a kneerig command writes goes through :class:`OutputTransaction`.
+
+Foundation level (imports no stage). Rules, the same for every command and option:
+
+- an existing output is refused without ``--force`` (:class:`~kneerig.errors.OutputExistsError`);
+- an output is never one of the command's inputs: same ``(st_dev, st_ino)``, so also through
+  symbolic and hard links;
+- an output must be a new path or an existing regular file: directories, device nodes, FIFOs
+  and sockets are refused; a **symbolic link as the output itself is refused** (write to the
+  real path; a symlinked *directory* on the way is fine);
+- each output is written to a hidden temporary file ``.NAME.XXXX.part`` in the target's
+  directory and moved into place with :func:`os.replace` only when the whole command succeeded
+  (:meth:`OutputTransaction.commit`); on any failure, SIGINT or SIGTERM every temporary file is
+  removed and every pre-existing output is untouched;
+- a target is locked (``fcntl.flock``, non-blocking) for the whole command through the sidecar
+  ``.NAME.lock`` (a new target has no inode to lock yet), removed at the end; a second writer
+  fails at once with "... is being written by another kneerig process" (exit 2);
+- every output gets the mode ``0o666 & ~umask`` (0644 by default).
+
+Typical use::
+
+    with OutputTransaction(inputs=[("REC", rec), ("--calibration", cal)], force=force) as tx:
+        tx.write_text("--out", out_path, text)      # staged
+        save_rrd(tx.path("--rerun", rrd_path))       # staged: write the returned temp path
+    # both are in place here, or neither (and the old files are untouched)
+"""
+
+from __future__ import annotations
+
+import errno
+import os
+import stat
+import tempfile
+from collections.abc import Iterable
+from dataclasses import dataclass
+
+from kneerig.errors import BadInputError, KneerigError, OutputExistsError
+
+LOCK_SUFFIX = ".lock"
+PART_SUFFIX = ".part"
+OUTPUT_ERRNOS = (errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EROFS)
+"""``OSError`` numbers that mean "the output cannot be written" (disk full, file too large)."""
+MIN_FREE_BYTES = 64 * 1024
+"""Free space below which a target file system counts as full (pre-check and rerun's sink)."""
+
+_STAGED: dict[str, tuple[str, str]] = {}
+"""Temporary files staged by an open transaction of this process: ``{tmp: (option, path)}``."""
+
+
+class OutputError(KneerigError):
+    """An output cannot be written (unwritable, disk full, vanished directory)."""
+
+
+class OutputBusyError(OutputError):
+    """Another kneerig process is writing the same output."""
+
+
+def file_mode() -> int:
+    """The mode of every output: ``0o666 & ~umask``."""
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return 0o666 & ~mask
+
+
+def _kind(mode: int) -> str:
+    for test, name in ((stat.S_ISDIR, "a directory"), (stat.S_ISCHR, "a character device"),
+                       (stat.S_ISBLK, "a block device"), (stat.S_ISFIFO, "a FIFO"),
+                       (stat.S_ISSOCK, "a socket"), (stat.S_ISLNK, "a symbolic link")):
+        if test(mode):
+            return name
+    return "not a regular file"
+
+
+def write_error(option: str, path: str, error: OSError) -> OutputError:
+    """The one-line error of a failed write of ``option``'s ``path``."""
+    why = error.strerror or str(error)
+    if error.errno in (errno.EACCES, errno.EPERM, errno.EROFS):
+        return OutputError(f"{option} {path}: not writable ({why})")
+    if error.errno in (errno.ENOSPC, errno.EDQUOT):  # EDQUOT: the user's share is full
+        why = "no space left on device"
+    return OutputError(f"{option} {path}: cannot write ({why}); nothing was replaced")
+
+
+def free_bytes(directory: str) -> int | None:
+    """Bytes available to this user on ``directory``'s file system (None if unknown)."""
+    try:
+        st = os.statvfs(directory)
+    except OSError:
+        return None
+    return st.f_bavail * st.f_frsize
+
+
+@dataclass
+class _Input:
+    option: str
+    path: str
+    key: tuple[int, int]
+
+
+@dataclass
+class _Output:
+    option: str
+    path: str          # as given (for messages)
+    target: str        # absolute path
+    tmp: str | None    # staged temp file (None: claimed for direct writing)
+    existed: bool
+    lock_fd: int
+    lock_path: str
+    adopted: bool = False  # ``tmp`` is a finished file the caller made (not removed on failure)
+
+
+class OutputTransaction:
+    """All outputs of one command: checked and locked at once, committed together.
+
+    Parameters
+    ----------
+    inputs : iterable of (option, path)
+        Every file the command reads (``None`` paths are skipped). No output may be one of them.
+    force : bool
+        Replace existing outputs (``--force``).
+
+    Notes
+    -----
+    Use as a context manager (commit on normal exit, abort on an exception) or call
+    :meth:`commit` / :meth:`close` explicitly. Multi-file commits are not atomic as a whole:
+    every target is re-checked before the first :func:`os.replace`, then all are moved.
+    """
+
+    def __init__(self, *, inputs: Iterable[tuple[str, str | os.PathLike[str] | None]] = (),
+                 force: bool = False) -> None:
+        self.force = bool(force)
+        self.inputs: list[_Input] = []
+        for option, path in inputs:
+            if path is None:
+                continue
+            try:
+                st = os.stat(path)
+            except OSError:
+                continue  # a missing input is its reader's error to report
+            self.inputs.append(_Input(option, os.fspath(path), (st.st_dev, st.st_ino)))
+        self.outputs: list[_Output] = []
+        self.committed = False
+        self.closed = False
+
+    # ----------------------------------------------------------------------------------------
+    def __enter__(self) -> "OutputTransaction":
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:  # noqa: ANN001
+        if exc_type is None:
+            self.commit()
+        else:
+            self.close()
+
+    # ----------------------------------------------------------------------------------------
+    def _check(self, option: str, path: str, *, new_only: bool = False) -> tuple[str, bool]:
+        """Validate ``path`` as ``option``'s output: (absolute target, existed)."""
+        if not path:
+            raise BadInputError(f"{option} needs a path")
+        target = os.path.abspath(path)
+        directory = os.path.dirname(target)
+        if not os.path.isdir(directory):
+            raise BadInputError(f"{option} {path}: directory {directory} does not exist")
+        for other in self.outputs:
+            if other.target == target:
+                raise BadInputError(f"{option} {path} is also the output of {other.option}")
+        try:
+            st = os.lstat(target)
+        except FileNotFoundError:
+            return target, False
+        except OSError as error:
+            raise write_error(option, path, error) from None
+        if stat.S_ISLNK(st.st_mode):
+            try:
+                real = os.stat(target)
+            except OSError:
+                real = None
+            for inp in self.inputs:
+                if real is not None and (real.st_dev, real.st_ino) == inp.key:
+                    raise BadInputError(f"{option} {path} is the input {inp.option} {inp.path} "
+                                        "(through a symbolic link); kneerig never writes over "
+                                        "its input")
+            raise BadInputError(f"{option} {path} is a symbolic link; give the real path "
+                                "(kneerig does not write through or replace links)")
+        for inp in self.inputs:
+            if (st.st_dev, st.st_ino) == inp.key:
+                raise BadInputError(f"{option} {path} is the input {inp.option} {inp.path}; "
+                                    "kneerig never writes over its input")
+        if not stat.S_ISREG(st.st_mode):
+            raise BadInputError(f"{option} {path} is {_kind(st.st_mode)}, not a regular file")
+        if new_only:
+            raise OutputExistsError(f"{option} {path} exists (a previous session's partial "
+                                    "recording?); move it away first")
+        if not self.force:
+            raise OutputExistsError(f"{option} {path} exists (use --force to overwrite)")
+        return target, True
+
+    def _lock(self, option: str, path: str, target: str) -> tuple[int, str]:
+        import fcntl
+
+        directory, name = os.path.split(target)
+        lock_path = os.path.join(directory, f".{name}{LOCK_SUFFIX}")
+        for _attempt in range(5):
+            try:
+                fd = os.open(lock_path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_CLOEXEC,
+                             file_mode())
+            except OSError as error:
+                raise write_error(option, path, error) from None
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                os.close(fd)
+                raise OutputBusyError(f"{option} {path} is being written by another kneerig "
+                                      "process") from None
+            except OSError as error:
+                os.close(fd)
+                raise write_error(option, path, error) from None
+            # the lock file may have been removed (and recreated) by its last holder meanwhile
+            try:
+                same = os.path.samestat(os.fstat(fd), os.lstat(lock_path))
+            except OSError:
+                same = False
+            if same:
+                return fd, lock_path
+            os.close(fd)
+        raise OutputBusyError(f"{option} {path} is being written by another kneerig process")
+
+    def _register(self, option: str, path: str, *, stage: bool, new_only: bool = False) -> _Output:
+        path = os.fspath(path)
+        target, existed = self._check(option, path, new_only=new_only)
+        fd, lock_path = self._lock(option, path, target)
+        # re-check under the lock: another writer may have finished between check and lock
+        try:
+            target, existed = self._check(option, path, new_only=new_only)
+        except BaseException:
+            _release(fd, lock_path)
+            raise
+        out = _Output(option, path, target, None, existed, fd, lock_path)
+        self.outputs.append(out)
+        if stage:
+            directory, name = os.path.split(target)
+            free = free_bytes(directory)
+            if free is not None and free < MIN_FREE_BYTES:
+                raise OutputError(f"{option} {path}: cannot write (no space left on device); "
+                                  "nothing was replaced")
+            try:
+                tfd, tmp = tempfile.mkstemp(prefix=f".{name}.", suffix=PART_SUFFIX, dir=directory)
+            except OSError as error:
+                raise write_error(option, path, error) from None
+            out.tmp = tmp
+            _STAGED[tmp] = (option, path)
+            try:
+                os.fchmod(tfd, file_mode())
+            finally:
+                os.close(tfd)
+        return out
+
+    # ----------------------------------------------------------------------------------------
+    def check(self, option: str, path: str | os.PathLike[str]) -> bool:
+        """Check ``path`` as ``option``'s output without locking it; True if it exists."""
+        return self._check(option, os.fspath(path))[1]
+
+    def path(self, option: str, path: str | os.PathLike[str]) -> str:
+        """Check and lock ``option``'s output ``path``; the temporary file to write instead.
+
+        The temporary file exists (empty, mode :func:`file_mode`); write it by path (truncate
+        or replace it). It is moved onto ``path`` by :meth:`commit`.
+        """
+        out = self._register(option, path, stage=True)
+        return out.tmp  # type: ignore[return-value]
+
+    def claim(self, option: str, path: str | os.PathLike[str], *, new_only: bool = False) -> bool:
+        """Check and lock ``path`` for direct writing (no temporary file); True if it exists.
+
+        ``new_only``: refuse an existing file even with ``--force``. The caller writes the path
+        itself and keeps whatever it wrote on failure (e.g. a crash-safe partial recording).
+        """
+        return self._register(option, path, stage=False, new_only=new_only).existed
+
+    def adopt(self, option: str, finished: str | os.PathLike[str]) -> None:
+        """At commit, move the finished file ``finished`` onto ``option``'s claimed target."""
+        for out in self.outputs:
+            if out.option == option and out.tmp is None:
+                out.tmp = os.path.abspath(os.fspath(finished))
+                out.adopted = True
+                return
+        raise KeyError(option)
+
+    def write_text(self, option: str, path: str | os.PathLike[str], text: str, *,
+                   newline: str | None = None) -> None:
+        """Stage ``text`` as ``option``'s output ``path`` (UTF-8; checked now unless
+        :meth:`path` already staged it)."""
+        target = os.path.abspath(os.fspath(path))
+        staged = [o.tmp for o in self.outputs if o.option == option and o.target == target
+                  and o.tmp is not None and not o.adopted]
+        tmp = staged[0] if staged else self.path(option, path)
+        try:
+            with open(tmp, "w", encoding="utf-8", newline=newline) as handle:
+                handle.write(text)
+                handle.flush()
+                os.fsync(handle.fileno())
+        except OSError as error:
+            raise write_error(option, os.fspath(path), error) from None
+
+    # ----------------------------------------------------------------------------------------
+    def commit(self) -> None:
+        """Move every staged file into place, release the locks."""
+        if self.closed:
+            return
+        try:
+            for out in self.outputs:  # every target still what it was when checked
+                if out.tmp is None:
+                    continue
+                try:
+                    st = os.lstat(out.target)
+                except FileNotFoundError:
+                    st = None
+                except OSError as error:
+                    raise write_error(out.option, out.path, error) from None
+                if st is not None and not stat.S_ISREG(st.st_mode):
+                    raise OutputError(f"{out.option} {out.path} became {_kind(st.st_mode)} while "
+                                      "kneerig ran; nothing was replaced")
+                if not out.adopted:
+                    try:
+                        fd = os.open(out.tmp, os.O_RDONLY)
+                        try:
+                            os.fsync(fd)
+                        finally:
+                            os.close(fd)
+                    except OSError as error:
+                        raise write_error(out.option, out.path, error) from None
+            for out in self.outputs:
+                if out.tmp is None:
+                    continue
+                try:
+                    os.replace(out.tmp, out.target)
+                except OSError as error:
+                    raise write_error(out.option, out.path, error) from None
+                _STAGED.pop(out.tmp, None)
+                if not out.adopted:
+                    out.tmp = None
+            for directory in {os.path.dirname(o.target) for o in self.outputs}:
+                _fsync_dir(directory)
+            self.committed = True
+        finally:
+            self.close()
+
+    def close(self) -> None:
+        """Abort what is not committed: remove staged files, release the locks. Idempotent."""
+        if self.closed:
+            return
+        self.closed = True
+        for out in self.outputs:
+            if out.tmp is not None and not out.adopted and not self.committed:
+                _unlink(out.tmp)
+                _STAGED.pop(out.tmp, None)
+            _release(out.lock_fd, out.lock_path)
+
+    abort = close
+
+
+def staged_target(path: str | os.PathLike[str]) -> tuple[str, str] | None:
+    """``(option, path)`` if ``path`` is a temporary file staged by an open transaction of this
+    process (write it directly: the transaction commits it), else None."""
+    return _STAGED.get(os.path.abspath(os.fspath(path)))
+
+
+def partial_path(path: str | os.PathLike[str]) -> str:
+    """Where ``simulate --force`` records before replacing ``path``: ``X.partial.mcap``."""
+    p = os.fspath(path)
+    stem = p[:-len(".mcap")] if p.endswith(".mcap") else p
+    return stem + ".partial.mcap"
+
+
+def _release(fd: int, lock_path: str) -> None:
+    try:
+        if os.path.samestat(os.fstat(fd), os.lstat(lock_path)):
+            os.unlink(lock_path)  # still holding the lock: nobody else owns this file
+    except OSError:
+        pass
+    try:
+        os.close(fd)
+    except OSError:
+        pass
+
+
+def _unlink(path: str) -> None:
+    try:
+        os.unlink(path)
+    except OSError:
+        pass
+
+
+def _fsync_dir(directory: str) -> None:
+    try:
+        fd = os.open(directory, os.O_RDONLY | os.O_DIRECTORY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+__all__ = [
+    "OutputTransaction",
+    "OutputError",
+    "OutputBusyError",
+    "file_mode",
+    "free_bytes",
+    "write_error",
+    "staged_target",
+    "partial_path",
+    "MIN_FREE_BYTES",
+    "OUTPUT_ERRNOS",
+]
