@@ -21,6 +21,7 @@ from kneerig import __version__
 from kneerig.errors import KneerigError
 
 PROG = "kneerig"
+RUST_LOG_DEFAULT = "warn,re_log_encoding::rrd=off,re_sdk::recording_stream=off"
 
 
 class OneLineParser(argparse.ArgumentParser):
@@ -79,6 +80,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         return int(stop.code or 0) if not isinstance(stop.code, str) else 2
     handler = args.handler
     import signal
+
+    # rerun's file sink logs its own failure (disk full) as several lines on stderr; kneerig
+    # reports it as one line (kneerig.viz.open_stream), so those two loggers are silenced
+    # unless the user chose RUST_LOG (rerun's default level otherwise: warn)
+    os.environ.setdefault("RUST_LOG", RUST_LOG_DEFAULT)
 
     try:
         old_term = signal.signal(signal.SIGTERM, _on_sigterm)

@@ -144,12 +144,25 @@ def test_existing_output_needs_force(tmp_path):
     assert RecordingReader(out) is not None and out.read_bytes()[:8] == b"\x89MCAP0\r\n"
 
 
-@pytest.mark.skipif(not os.path.exists("/dev/full"), reason="needs /dev/full")
-def test_failing_disk_is_fatal_one_line():
-    res = kneerig("simulate", "--out", "/dev/full", "--force", *SHORT)
+def _file_size_limit(limit: int):
+    def pre() -> None:  # writes beyond ``limit`` fail with EFBIG (a full disk, for one process)
+        import resource
+
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
+    return pre
+
+
+def test_failing_disk_is_fatal_one_line(tmp_path):
+    out = tmp_path / "full.mcap"
+    res = kneerig("simulate", "--out", str(out), *SHORT, preexec_fn=_file_size_limit(20_000))
     assert res.returncode == 1
     lines = res.stderr.strip().splitlines()
-    assert len(lines) == 1 and "cannot write /dev/full" in lines[0], res.stderr
+    assert len(lines) == 1 and f"cannot write {out}" in lines[0], res.stderr
+    # a device node is refused before anything is written (it would be replaced as root)
+    if os.path.exists("/dev/full"):
+        _one_line_exit2(kneerig("simulate", "--out", "/dev/full", "--force", *SHORT),
+                        "is a character device, not a regular file")
 
 
 def test_info_on_garbage_exit2(tmp_path):
