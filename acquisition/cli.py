@@ -70,9 +70,9 @@ def _check_output(path: str, force: bool) -> None:
     from kneerig.errors import BadInputError, OutputExistsError
 
     if os.path.isdir(path):
-        raise BadInputError(f"output {path} is a directory")
+        raise BadInputError(f"--out {path} is a directory")
     if os.path.lexists(path) and not force:
-        raise OutputExistsError(f"output {path} exists (use --force to overwrite)")
+        raise OutputExistsError(f"--out {path} exists (use --force to overwrite)")
     parent = os.path.dirname(os.path.abspath(path))
     if os.path.exists(parent) and not os.path.isdir(parent):
         raise BadInputError(f"output directory {parent} is not a directory")
