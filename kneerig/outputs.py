@@ -160,7 +160,8 @@ class OutputTransaction:
         target = os.path.abspath(path)
         directory = os.path.dirname(target)
         if not os.path.isdir(directory):
-            raise BadInputError(f"{option} {path}: directory {directory} does not exist")
+            what = "is not a directory" if os.path.exists(directory) else "does not exist"
+            raise BadInputError(f"{option} {path}: {directory} {what}")
         for other in self.outputs:
             if other.target == target:
                 raise BadInputError(f"{option} {path} is also the output of {other.option}")
@@ -329,13 +330,20 @@ class OutputTransaction:
                             os.close(fd)
                     except OSError as error:
                         raise write_error(out.option, out.path, error) from None
+            done: list[str] = []
             for out in self.outputs:
                 if out.tmp is None:
                     continue
                 try:
-                    os.replace(out.tmp, out.target)
+                    _move(out.tmp, out.target, clobber=self.force or out.existed)
+                except FileExistsError:
+                    raise OutputExistsError(f"{out.option} {out.path} was created by another "
+                                            "program while kneerig ran; it was kept"
+                                            + _replaced(done)) from None
                 except OSError as error:
-                    raise write_error(out.option, out.path, error) from None
+                    raise OutputError(str(write_error(out.option, out.path, error))
+                                      .replace("; nothing was replaced", "") + _replaced(done)) from None
+                done.append(f"{out.option} {out.path}")
                 _STAGED.pop(out.tmp, None)
                 if not out.adopted:
                     out.tmp = None
@@ -370,6 +378,27 @@ def partial_path(path: str | os.PathLike[str]) -> str:
     p = os.fspath(path)
     stem = p[:-len(".mcap")] if p.endswith(".mcap") else p
     return stem + ".partial.mcap"
+
+
+def _replaced(done: list[str]) -> str:
+    return f" (already in place: {', '.join(done)})" if done else "; nothing was replaced"
+
+
+def _move(tmp: str, target: str, *, clobber: bool) -> None:
+    """``os.replace``; without ``clobber`` a file that appeared meanwhile is never replaced
+    (``os.link`` fails on an existing name; file systems without hard links fall back)."""
+    if not clobber:
+        try:
+            os.link(tmp, target)
+        except FileExistsError:
+            raise
+        except OSError as error:
+            if error.errno not in (errno.EPERM, errno.EOPNOTSUPP, errno.EMLINK, errno.EXDEV):
+                raise
+        else:
+            os.unlink(tmp)
+            return
+    os.replace(tmp, target)
 
 
 def _release(fd: int, lock_path: str) -> None:

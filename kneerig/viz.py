@@ -191,7 +191,11 @@ def open_stream(
                 # disk after it means the file may be cut short
                 directory = os.path.dirname(tmp)  # type: ignore[arg-type]
                 why = _sink_failed(directory)
-                if why == "no space left on device" or not os.path.getsize(tmp):  # type: ignore[arg-type]
+                try:
+                    size = os.path.getsize(tmp)  # type: ignore[arg-type]
+                except OSError:
+                    size, why = 0, "the temporary file vanished"
+                if why == "no space left on device" or not size:
                     ok = False
                     if tx is not None:
                         tx.close()

@@ -369,3 +369,15 @@ def test_outputs_commit_together_or_not_at_all(tmp_path):
         tx.write_text("--a", a, "new a")
         tx.write_text("--b", b, "new b")
     assert (a.read_text(), b.read_text()) == ("new a", "new b") and listing(tmp_path) == {"a", "b"}
+
+
+def test_file_created_meanwhile_is_kept_without_force(tmp_path):
+    from kneerig.errors import OutputExistsError
+
+    out = tmp_path / "new.json"
+    tx = OutputTransaction(force=False)
+    tx.write_text("--out", out, "kneerig's")
+    out.write_text("another program's")  # appears between the check and the move
+    with pytest.raises(OutputExistsError, match="created by another program"):
+        tx.commit()
+    assert out.read_text() == "another program's" and listing(tmp_path) == {"new.json"}
