@@ -159,7 +159,12 @@ def open_stream(
     ok = False
     try:
         if target.mode == "save":
-            rec.save(tmp, default_blueprint=blueprint)
+            try:
+                rec.save(tmp, default_blueprint=blueprint)
+            except RuntimeError as error:  # e.g. "Failed to encode LogMsg: ... No space left"
+                raise _save_failure(where, shown, _sink_failed(os.path.dirname(tmp))
+                                    if "space" not in str(error) else "no space left on device"
+                                    ) from None
         elif target.mode == "spawn":
             rec.spawn(default_blueprint=blueprint)
         else:
