@@ -57,6 +57,13 @@ class OutputBusyError(OutputError):
 
 def file_mode() -> int:
     """The mode of every output: ``0o666 & ~umask``."""
+    try:  # read without setting it (os.umask is process-wide: rerun's threads create files)
+        with open("/proc/self/status", encoding="ascii") as status:
+            for line in status:
+                if line.startswith("Umask:"):
+                    return 0o666 & ~int(line.split()[1], 8)
+    except (OSError, ValueError):
+        pass
     mask = os.umask(0o022)
     os.umask(mask)
     return 0o666 & ~mask
