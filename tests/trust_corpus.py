@@ -173,7 +173,7 @@ def judge(case: Case, res: Result, work: Path, before: dict[Path, str | None]) -
     if case.report is not None:
         if not re.search(case.report, res.out, re.IGNORECASE):
             problems.append(f"report does not match {case.report!r}: {res.out[:300]!r}")
-    elif res.code not in (0, -999):
+    elif res.code not in (0, -999, -9):  # -9: killed by the test (SIGKILL prints nothing)
         if len(err_lines) != 1:
             problems.append(f"{len(err_lines)} lines on stderr, expected one: {res.err[:400]!r}")
         if case.line and not re.search(case.line, line, re.IGNORECASE):
@@ -191,6 +191,8 @@ def judge(case: Case, res: Result, work: Path, before: dict[Path, str | None]) -
             problems.append(f"pre-existing output {p.name} changed or lost")
             lost += 1
     left = temp_leftovers(work)
+    if res.code == -9:  # SIGKILL cannot clean up; a stale lock sidecar is harmless and reused
+        left = [n for n in left if not n.endswith(".lock")]
     if left:
         problems.append(f"temporary files left: {left}")
     if case.damaged_input is not None and res.code == 0:
