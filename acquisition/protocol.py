@@ -23,11 +23,9 @@ the loaded pose 20-30 s after it (``read_window_s``).
 
 from __future__ import annotations
 
-import json
 import math
 from collections.abc import Iterator
 from dataclasses import asdict, dataclass, field
-from importlib import resources
 from typing import Any
 
 from kneerig.errors import BadInputError
@@ -36,7 +34,9 @@ LOAD_NAMES = ("fx", "fy", "fz", "mx", "my", "mz")
 
 
 def _paper_magnitudes() -> dict[str, tuple[float, ...]]:
-    doc = json.loads(resources.files("acquisition").joinpath("data/loch1992.json").read_text("utf-8"))
+    from kneerig.knee import paper_reference  # the one packaged copy
+
+    doc = paper_reference()
     return {
         "intact": tuple(float(x) for x in doc["intact_series"]["F_diag_inferred"]),
         "acl_cut": tuple(float(x) for x in doc["acl_cut_series"]["F_diag"]),
@@ -44,7 +44,9 @@ def _paper_magnitudes() -> dict[str, tuple[float, ...]]:
 
 
 def paper_preload_N() -> float:
-    doc = json.loads(resources.files("acquisition").joinpath("data/loch1992.json").read_text("utf-8"))
+    from kneerig.knee import paper_reference  # the one packaged copy
+
+    doc = paper_reference()
     return float(doc["experiment"]["preload_N"])
 
 

@@ -11,7 +11,8 @@ Arrays (first axis = time)
 ``q``: ``(n, 6)`` = (ux, uy, uz [mm], thx, thy, thz [rad]); ``w``/``f``: ``(n, 6)`` =
 (fx, fy, fz [N], mx, my, mz [N mm]); ``K``: ``(6, 6)``, blocks [[N/mm, N/rad], [N mm/mm, N mm/rad]].
 
-The element formulas are the shared ones of :mod:`kneerig.elements`:
+The knee is the one description of :mod:`kneerig.knee`; the element formulas are the shared
+ones of :mod:`kneerig.elements`:
 ``K_ACL = k g g^T`` with ``g = (e, t x e)``, ``e`` the unit vector from the femoral to the
 tibial attachment and ``t`` the tibial attachment; ``K_layer = sum_p k_c g g^T`` with
 ``g = (n, p x n)``, ``n = +z``.
@@ -23,38 +24,20 @@ followed by ``q = q_s - sum_i z_i`` with ``z_i = a_i dq_s exp(-t / tau_i)``: a f
 
 from __future__ import annotations
 
-import json
 import math
 import os
 from dataclasses import dataclass, field
-from importlib import resources
 from typing import Any
 
 import numpy as np
 
 from kneerig import elements
 from kneerig.errors import BadFileError
+from kneerig.jsonio import load_json_file
+from kneerig.knee import Cartilage, Graft, Knee, knee_from_dict, paper_reference
 
 SERIES_INTACT = "intact"
 SERIES_ACL_CUT = "acl_cut"
-
-
-def _vector(value: Any, n: int, name: str, source: str) -> np.ndarray:
-    try:
-        arr = np.array(value, dtype=float)
-    except (TypeError, ValueError):
-        raise BadFileError(f"{source}: {name} must be {n} numbers") from None
-    if arr.shape != (n,) or not np.all(np.isfinite(arr)):
-        raise BadFileError(f"{source}: {name} must be {n} finite numbers, got {value!r}")
-    return arr
-
-
-def _positive(value: Any, name: str, source: str, *, allow_zero: bool = False) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-        raise BadFileError(f"{source}: {name} must be a finite number, got {value!r}")
-    if value < 0 or (value == 0 and not allow_zero):
-        raise BadFileError(f"{source}: {name} must be positive, got {value!r}")
-    return float(value)
 
 
 def validate_stiffness(K: Any, name: str) -> np.ndarray:
@@ -65,121 +48,99 @@ def validate_stiffness(K: Any, name: str) -> np.ndarray:
 def compute_k_acl(*, stiffness_N_per_mm: float, femur_attachment_mm: np.ndarray,
                   tibia_attachment_mm: np.ndarray) -> np.ndarray:
     """``K_ACL = k g g^T``, ``g = (e, t x e)`` (6x6)."""
-    return elements.acl_stiffness(femur_attachment_mm=femur_attachment_mm,
-                                  tibia_attachment_mm=tibia_attachment_mm,
-                                  stiffness_N_per_mm=stiffness_N_per_mm)
+    return Graft(femur_attachment_mm=femur_attachment_mm, tibia_attachment_mm=tibia_attachment_mm,
+                 stiffness_N_per_mm=stiffness_N_per_mm).stiffness()
 
 
 def compute_k_layer(*, stiffness_N_per_mm: float, contact_points_mm: np.ndarray) -> np.ndarray:
     """``K_layer = sum_p k_c g g^T``, ``g = (n, p x n)``, ``n = +z`` (6x6)."""
-    points = np.asarray(contact_points_mm, dtype=float).reshape(-1, 3)
-    return elements.layer_stiffness(contact_points_mm=points, stiffness_N_per_mm=stiffness_N_per_mm)
+    return Cartilage(contact_points_mm=contact_points_mm, stiffness_N_per_mm=stiffness_N_per_mm).stiffness()
 
 
 @dataclass(frozen=True, eq=False)
 class SpecimenProperties:
-    """A knee: ``K_knee`` (the rest of the joint), the ACL and the cartilage layer."""
+    """A simulated specimen: a :class:`kneerig.knee.Knee` with an ACL, and its id.
 
-    K_knee: np.ndarray
-    acl_stiffness_N_per_mm: float
-    acl_femur_attachment_mm: np.ndarray
-    acl_tibia_attachment_mm: np.ndarray
-    cartilage_stiffness_N_per_mm: float
-    contact_points_mm: np.ndarray
+    The knee (``K_knee``, graft, cartilage) is the one description shared with the reduction and
+    the model, validated when built; the attributes below are read-only views of it.
+    """
+
+    knee: Knee
     specimen_id: str = "loch1992-right-knee"
     source: str = ""
 
     def __post_init__(self) -> None:
-        name = self.source or "specimen"
-        object.__setattr__(self, "K_knee", validate_stiffness(self.K_knee, f"{name}: K_knee_rad"))
-        for key in ("acl_femur_attachment_mm", "acl_tibia_attachment_mm"):
-            object.__setattr__(self, key, _vector(getattr(self, key), 3, key, name))
-        pts = np.array(self.contact_points_mm, dtype=float)
-        if pts.ndim != 2 or pts.shape[1] != 3 or pts.shape[0] < 1 or not np.all(np.isfinite(pts)):
-            raise BadFileError(f"{name}: cartilage contact_points_tibia_mm must be a list of 3-vectors")
-        object.__setattr__(self, "contact_points_mm", pts)
-        if np.linalg.norm(self.acl_tibia_attachment_mm - self.acl_femur_attachment_mm) < 1.0:
-            raise BadFileError(f"{name}: ACL attachments are less than 1 mm apart")
-        _positive(self.acl_stiffness_N_per_mm, "acl stiffness_N_per_mm", name, allow_zero=True)
-        _positive(self.cartilage_stiffness_N_per_mm, "cartilage stiffness_N_per_mm", name,
-                  allow_zero=True)
-        for series in (SERIES_INTACT, SERIES_ACL_CUT):
-            validate_stiffness(self.stiffness(series), f"{name}: K_joint ({series})")
+        if not isinstance(self.knee, Knee) or self.knee.graft is None:
+            raise BadFileError(f"{self.source or 'specimen'}: a specimen needs a knee with an ACL ('acl')")
+
+    # views used by the simulator (shapes (6, 6), (3,), (n, 3))
+    @property
+    def K_knee(self) -> np.ndarray:
+        return self.knee.K_knee
+
+    @property
+    def acl_stiffness_N_per_mm(self) -> float:
+        return self.knee.graft.stiffness_N_per_mm
+
+    @property
+    def acl_femur_attachment_mm(self) -> np.ndarray:
+        return self.knee.graft.femur_attachment_mm
+
+    @property
+    def acl_tibia_attachment_mm(self) -> np.ndarray:
+        return self.knee.graft.tibia_attachment_mm
+
+    @property
+    def cartilage_stiffness_N_per_mm(self) -> float:
+        return self.knee.cartilage.stiffness_N_per_mm
+
+    @property
+    def contact_points_mm(self) -> np.ndarray:
+        return self.knee.cartilage.contact_points_mm
 
     # ----------------------------------------------------------------------------------------
     @classmethod
     def from_dict(cls, doc: Any, *, source: str) -> "SpecimenProperties":
         """From a JSON document with keys ``K_knee_rad``, ``acl``, ``cartilage`` (optional ``specimen_id``)."""
-        if not isinstance(doc, dict):
-            raise BadFileError(f"{source}: specimen file must hold a JSON object")
-        for key in ("K_knee_rad", "acl", "cartilage"):
-            if key not in doc:
-                raise BadFileError(f"{source}: missing key {key!r}")
-        acl, cart = doc["acl"], doc["cartilage"]
-        if not isinstance(acl, dict) or not isinstance(cart, dict):
-            raise BadFileError(f"{source}: 'acl' and 'cartilage' must be JSON objects")
-        try:
-            return cls(
-                K_knee=doc["K_knee_rad"],
-                acl_stiffness_N_per_mm=acl["stiffness_N_per_mm"],
-                acl_femur_attachment_mm=acl["femur_attachment_mm"],
-                acl_tibia_attachment_mm=acl["tibia_attachment_mm"],
-                cartilage_stiffness_N_per_mm=cart["stiffness_N_per_mm"],
-                contact_points_mm=cart["contact_points_tibia_mm"],
-                specimen_id=str(doc.get("specimen_id", os.path.splitext(os.path.basename(source))[0])),
-                source=source,
-            )
-        except KeyError as error:
-            raise BadFileError(f"{source}: missing key {error}") from None
-        except (TypeError, ValueError) as error:
-            raise BadFileError(f"{source}: malformed specimen: {error}") from None
+        knee = knee_from_dict(doc, source=source)
+        default_id = os.path.splitext(os.path.basename(source))[0]
+        return cls(knee=knee, specimen_id=str(doc.get("specimen_id", default_id)), source=source)
 
     @classmethod
-    def from_file(cls, path: str | os.PathLike[str]) -> "SpecimenProperties":
+    def from_file(cls, path: str | os.PathLike[str], *, what: str = "--specimen") -> "SpecimenProperties":
         """Read a specimen JSON file; :class:`BadFileError` / :class:`StiffnessError` on bad input."""
-        try:
-            with open(path, encoding="utf-8") as f:
-                doc = json.load(f)
-        except OSError as error:
-            raise BadFileError(f"cannot read specimen file {path}: {error.strerror}") from None
-        except (json.JSONDecodeError, UnicodeDecodeError) as error:
-            raise BadFileError(f"specimen file {path} is not valid JSON: {error}") from None
-        return cls.from_dict(doc, source=str(path))
+        doc = load_json_file(path, what=what)
+        spec = cls.from_dict(doc, source=f"{what} {str(path)!r}")
+        if "specimen_id" not in doc:
+            object.__setattr__(spec, "specimen_id", os.path.splitext(os.path.basename(path))[0])
+        return spec
 
     @classmethod
     def paper(cls) -> "SpecimenProperties":
-        """The paper's knee (``acquisition/data/loch1992.json``, identical to the shared reference)."""
-        text = resources.files("acquisition").joinpath("data/loch1992.json").read_text("utf-8")
-        spec = cls.from_dict(json.loads(text), source="loch1992.json")
-        object.__setattr__(spec, "specimen_id", "loch1992-right-knee")
-        return spec
+        """The paper's knee (``kneerig/data/loch1992.json``, identical to the shared reference)."""
+        return cls(knee=knee_from_dict(paper_reference(), source="loch1992.json"),
+                   specimen_id="loch1992-right-knee", source="loch1992.json")
 
     # ----------------------------------------------------------------------------------------
     def k_acl(self) -> np.ndarray:
-        return compute_k_acl(stiffness_N_per_mm=self.acl_stiffness_N_per_mm,
-                             femur_attachment_mm=self.acl_femur_attachment_mm,
-                             tibia_attachment_mm=self.acl_tibia_attachment_mm)
+        return self.knee.graft.stiffness()
 
     def k_layer(self) -> np.ndarray:
-        return compute_k_layer(stiffness_N_per_mm=self.cartilage_stiffness_N_per_mm,
-                               contact_points_mm=self.contact_points_mm)
+        return self.knee.cartilage.stiffness()
 
     def stiffness(self, series: str) -> np.ndarray:
         """True joint stiffness of a series: ``K_knee + K_layer (+ K_ACL if intact)``."""
-        K = self.K_knee + self.k_layer()
         if series == SERIES_INTACT:
-            return K + self.k_acl()
+            return self.knee.K_joint()
         if series == SERIES_ACL_CUT:
-            return K
+            return self.knee.K_without_graft()
         raise ValueError(f"unknown series {series!r}")
 
     def to_dict(self) -> dict[str, Any]:
         return {
             "specimen_id": self.specimen_id,
             "K_knee_rad": self.K_knee.tolist(),
-            "acl": {"stiffness_N_per_mm": self.acl_stiffness_N_per_mm,
-                    "femur_attachment_mm": self.acl_femur_attachment_mm.tolist(),
-                    "tibia_attachment_mm": self.acl_tibia_attachment_mm.tolist()},
+            "acl": self.knee.graft.to_json_dict(),
             "cartilage": {"stiffness_N_per_mm": self.cartilage_stiffness_N_per_mm,
                           "contact_points_tibia_mm": self.contact_points_mm.tolist()},
         }

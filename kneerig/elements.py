@@ -16,6 +16,8 @@ g: shape ``(..., 6)``; ``K``: shape ``(..., 6, 6)``, units as in :mod:`kneerig.c
 
 from __future__ import annotations
 
+import numbers
+
 import numpy as np
 
 from kneerig.errors import BadInputError, StiffnessError
@@ -30,10 +32,23 @@ def validate_stiffness(K: object, *, name: str = "K_knee") -> np.ndarray:
     Checks: shape 6x6, finite, symmetric within ``SYMMETRY_RTOL`` of its largest entry, and
     positive definite (Cholesky). Messages name ``name`` and the offending entry.
     """
+    if isinstance(K, np.ndarray):
+        if K.dtype.kind not in "iuf":
+            raise StiffnessError(f"{name} is not a numeric 6x6 matrix")
+    elif isinstance(K, (list, tuple)):
+        # JSON true is not 1 and "23.4" is not a number: entries are checked before conversion
+        for i, row in enumerate(K):
+            if not isinstance(row, (list, tuple)):
+                raise StiffnessError(f"{name} must be 6x6 (a list of 6 rows), row {i} is {row!r}")
+            for j, v in enumerate(row):
+                if isinstance(v, bool) or not isinstance(v, numbers.Real):
+                    raise StiffnessError(f"{name}[{i}][{j}] is {v!r}, not a number")
+    else:
+        raise StiffnessError(f"{name} is not a numeric 6x6 matrix, got {type(K).__name__}")
     try:
         arr = np.array(K, dtype=float)
     except (TypeError, ValueError):
-        raise StiffnessError(f"{name} is not a numeric 6x6 matrix") from None
+        raise StiffnessError(f"{name} must be 6x6 (rows of different lengths)") from None
     if arr.shape != (6, 6):
         raise StiffnessError(f"{name} must be 6x6, got shape {arr.shape}")
     bad = np.argwhere(~np.isfinite(arr))

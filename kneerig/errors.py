@@ -25,6 +25,11 @@ class BadInputError(KneerigError):
     """An option, argument or input value is out of its domain."""
 
 
+class BadValueError(BadInputError):
+    """A value (number, vector, point list) is not what it must be: a bool or a string where a
+    number belongs, non-finite, negative, the wrong length (:mod:`kneerig.validate`)."""
+
+
 class BadFileError(BadInputError):
     """A file cannot be read, parsed, or lacks what it must contain."""
 
@@ -58,6 +63,7 @@ class AcquisitionError(KneerigError):
 __all__ = [
     "KneerigError",
     "BadInputError",
+    "BadValueError",
     "BadFileError",
     "StiffnessError",
     "SingularDataError",

@@ -19,7 +19,6 @@ The ISL part (potentiometer inverse, elementwise forward kinematics) is
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -102,14 +101,9 @@ class Calibration:
 
 def load_calibration_file(path: str | Path) -> Calibration:
     """Read a calibration JSON file (same layout as the recording's ``calibration`` record)."""
-    p = Path(path)
-    try:
-        doc = json.loads(p.read_text())
-    except FileNotFoundError:
-        raise BadFileError(f"calibration file {str(p)!r} does not exist") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
-        raise BadFileError(f"calibration file {str(p)!r} is not readable JSON: {error}") from None
-    return Calibration.from_dict(doc, source=str(p))
+    from kneerig.jsonio import load_json_file
+
+    return Calibration.from_dict(load_json_file(path, what="--calibration"), source=f"--calibration {str(path)!r}")
 
 
 # --------------------------------------------------------------------------------------------

@@ -12,8 +12,6 @@ Matrices are (6, 6) in N, mm, rad; U in the JSON is in mm and degrees (rows), as
 from __future__ import annotations
 
 import hashlib
-import importlib.util
-import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -23,6 +21,8 @@ import numpy as np
 
 from kneerig.conventions import DEG_PER_RAD, DOF_NAMES
 from kneerig.errors import BadFileError, BadInputError, SingularDataError
+from kneerig.jsonio import load_json_file
+from kneerig.knee import cartilage_from_dict, graft_from_dict, paper_reference
 
 from reduction.calibration import Calibration, load_calibration_file
 from reduction.measure import LOAD_NAMES, Measurement, MeasureOptions, SeriesMeasurement, scan_recording
@@ -31,8 +31,6 @@ from reduction.stiffness import (
     LsqFit,
     PaperSteps,
     Validation,
-    compute_acl_stiffness,
-    compute_layer_stiffness,
     identify_lsq,
     identify_paper,
     to_report_units,
@@ -115,13 +113,6 @@ class Identification:
 
 
 # --------------------------------------------------------------------------------------------
-def _packaged_reference_path() -> Path:
-    spec = importlib.util.find_spec("knee_model")  # locates the package without importing it
-    if spec is None or not spec.submodule_search_locations:
-        raise BadFileError("the packaged reference knee_model/data/loch1992.json cannot be found")
-    return Path(list(spec.submodule_search_locations)[0]) / "data" / "loch1992.json"
-
-
 def _geometry_from(doc: Any) -> tuple[dict[str, Any], dict[str, Any]] | None:
     if isinstance(doc, dict) and isinstance(doc.get("acl"), dict) and isinstance(doc.get("cartilage"), dict):
         return doc["acl"], doc["cartilage"]
@@ -132,18 +123,17 @@ def resolve_geometry(
     measurement: Measurement, *, geometry_file: str | None
 ) -> tuple[dict[str, Any], dict[str, Any], str]:
     """ACL and cartilage geometry: ``--geometry`` file, else the recording's session/specimen
-    metadata, else the packaged reference copy (plain JSON, no knee_model import)."""
+    metadata, else the paper's knee (``kneerig/data/loch1992.json``, the foundation's one copy).
+
+    The objects are returned as found (they are written to the result); :func:`_element_matrices`
+    validates them through :mod:`kneerig.knee`, as the model does.
+    """
     if geometry_file is not None:
-        try:
-            doc = json.loads(Path(geometry_file).read_text())
-        except FileNotFoundError:
-            raise BadFileError(f"geometry file {geometry_file!r} does not exist") from None
-        except (OSError, json.JSONDecodeError) as error:
-            raise BadFileError(f"geometry file {geometry_file!r} is not readable JSON: {error}") from None
+        doc = load_json_file(geometry_file, what="--geometry")
         found = _geometry_from(doc)
         if found is None:
-            raise BadFileError(f"geometry file {geometry_file!r} lacks 'acl' and 'cartilage' objects")
-        return found[0], found[1], f"file {geometry_file}"
+            raise BadFileError(f"--geometry {geometry_file!r} lacks 'acl' and 'cartilage' objects")
+        return found[0], found[1], f"--geometry {geometry_file!r}"
     candidates: list[tuple[str, Any]] = []
     if measurement.session is not None:
         candidates.append(("session metadata", measurement.session))
@@ -156,25 +146,16 @@ def resolve_geometry(
         found = _geometry_from(doc)
         if found is not None:
             return found[0], found[1], where
-    path = _packaged_reference_path()
-    doc = json.loads(path.read_text())
-    return doc["acl"], doc["cartilage"], "packaged reference knee_model/data/loch1992.json"
+    doc = paper_reference()
+    return doc["acl"], doc["cartilage"], "packaged reference kneerig/data/loch1992.json"
 
 
-def _element_matrices(acl: dict[str, Any], cartilage: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
-    try:
-        K_acl = compute_acl_stiffness(
-            stiffness_N_per_mm=float(acl["stiffness_N_per_mm"]),
-            femur_attachment_mm=np.asarray(acl["femur_attachment_mm"], dtype=float),
-            tibia_attachment_mm=np.asarray(acl["tibia_attachment_mm"], dtype=float),
-        )
-        K_layer = compute_layer_stiffness(
-            stiffness_N_per_mm=float(cartilage["stiffness_N_per_mm"]),
-            contact_points_tibia_mm=np.asarray(cartilage["contact_points_tibia_mm"], dtype=float),
-        )
-    except (KeyError, TypeError, ValueError) as error:
-        raise BadFileError(f"ACL/cartilage geometry is malformed: {error}") from None
-    return K_acl, K_layer
+def _element_matrices(acl: dict[str, Any], cartilage: dict[str, Any], *,
+                      source: str = "") -> tuple[np.ndarray, np.ndarray]:
+    """K_ACL and K_layer of the validated graft and cartilage (:mod:`kneerig.knee`, as the model)."""
+    graft = graft_from_dict(acl, source=source)
+    layer = cartilage_from_dict(cartilage, source=source)
+    return graft.stiffness(), layer.stiffness()
 
 
 def _require_complete(series: SeriesMeasurement | None, name: str, measurement: Measurement) -> SeriesMeasurement:
@@ -216,7 +197,7 @@ def identify_recording(path: str | Path, *, options: IdentifyOptions) -> Identif
     exclude_unsound(measurement, options=options.measure_options())
     warnings = list(measurement.warnings)
     acl, cartilage, geometry_source = resolve_geometry(measurement, geometry_file=options.geometry_file)
-    K_acl, K_layer = _element_matrices(acl, cartilage)
+    K_acl, K_layer = _element_matrices(acl, cartilage, source=geometry_source)
     cut = _require_complete(measurement.series.get("acl_cut"), "acl_cut", measurement)
     thr = dict(threshold_mm=options.threshold_mm, threshold_deg=options.threshold_deg,
                assume_diagonal_mm=options.assume_diagonal_mm, assume_diagonal_deg=options.assume_diagonal_deg)

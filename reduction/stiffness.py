@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from kneerig import elements
+from kneerig.knee import Cartilage, Graft
 from kneerig.conventions import DEG_PER_RAD, DOF_NAMES
 from kneerig.errors import BadInputError, SingularDataError
 
@@ -64,25 +64,16 @@ def _as_load_matrix(F: np.ndarray) -> np.ndarray:
 def compute_acl_stiffness(
     *, stiffness_N_per_mm: float, femur_attachment_mm: np.ndarray, tibia_attachment_mm: np.ndarray
 ) -> np.ndarray:
-    """K_ACL = k g g^T with g = (e, t x e) (eq A5, A6): :func:`kneerig.elements.acl_stiffness`."""
-    _check_element_stiffness(stiffness_N_per_mm, "ACL")
-    return elements.acl_stiffness(femur_attachment_mm=femur_attachment_mm,
-                                  tibia_attachment_mm=tibia_attachment_mm,
-                                  stiffness_N_per_mm=stiffness_N_per_mm)
+    """K_ACL = k g g^T with g = (e, t x e) (eq A5, A6), of a validated :class:`kneerig.knee.Graft`."""
+    return Graft(femur_attachment_mm=femur_attachment_mm, tibia_attachment_mm=tibia_attachment_mm,
+                 stiffness_N_per_mm=stiffness_N_per_mm).stiffness()
 
 
 def compute_layer_stiffness(
     *, stiffness_N_per_mm: float, contact_points_tibia_mm: np.ndarray
 ) -> np.ndarray:
-    """K_layer = sum_p k_c g g^T, g = (n, p x n), n = +z (eq A10): :func:`kneerig.elements.layer_stiffness`."""
-    _check_element_stiffness(stiffness_N_per_mm, "cartilage")
-    points = np.asarray(contact_points_tibia_mm, dtype=float).reshape(-1, 3)
-    return elements.layer_stiffness(contact_points_mm=points, stiffness_N_per_mm=stiffness_N_per_mm)
-
-
-def _check_element_stiffness(value: float, what: str) -> None:
-    if not math.isfinite(value) or value < 0:
-        raise BadInputError(f"{what} stiffness must be finite and >= 0, got {value}")
+    """K_layer = sum_p k_c g g^T, g = (n, p x n), n = +z (eq A10), of a validated :class:`kneerig.knee.Cartilage`."""
+    return Cartilage(contact_points_mm=contact_points_tibia_mm, stiffness_N_per_mm=stiffness_N_per_mm).stiffness()
 
 
 # --------------------------------------------------------------------------------------------

@@ -107,7 +107,7 @@ def _one_line_exit2(res: subprocess.CompletedProcess, match: str) -> None:
 def test_bad_input_one_line_exit2_nothing_written(tmp_path):
     out = tmp_path / "x.mcap"
     _one_line_exit2(kneerig("simulate", "--out", str(out), "--specimen", str(tmp_path / "nope.json")),
-                    "cannot read specimen file")
+                    "--specimen")
     bad = json.loads(REF.read_text())
     bad["K_knee_rad"] = (-np.eye(6)).tolist()
     spec = tmp_path / "bad.json"

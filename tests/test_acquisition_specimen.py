@@ -10,7 +10,7 @@ import pytest
 
 from acquisition.specimen import (CreepModel, SpecimenProperties, ViscoelasticKnee,
                                   validate_stiffness)
-from kneerig.errors import BadFileError, StiffnessError
+from kneerig.errors import BadFileError, BadValueError, StiffnessError
 
 REPO = Path(__file__).resolve().parents[1]
 REF_PATH = REPO.parent / "shared" / "reference" / "loch1992.json"
@@ -18,7 +18,7 @@ REF = json.loads(REF_PATH.read_text())
 
 
 def test_shipped_copy_equals_shared_reference():
-    shipped = json.loads((REPO / "acquisition" / "data" / "loch1992.json").read_text())
+    shipped = json.loads((REPO / "kneerig" / "data" / "loch1992.json").read_text())
     assert shipped == REF
 
 
@@ -62,7 +62,7 @@ def test_specimen_file_round_trip(tmp_path):
     (lambda d: d.__setitem__("K_knee_rad", [[1.0] * 6] * 5), StiffnessError, "6x6"),
     (lambda d: d["K_knee_rad"][0].__setitem__(1, 5.0), StiffnessError, "not symmetric"),
     (lambda d: d.__setitem__("K_knee_rad", (-np.eye(6)).tolist()), StiffnessError, "positive definite"),
-    (lambda d: d["acl"].__setitem__("stiffness_N_per_mm", "stiff"), BadFileError, "finite number"),
+    (lambda d: d["acl"].__setitem__("stiffness_N_per_mm", "stiff"), BadValueError, "finite number"),
 ])
 def test_bad_specimen_one_line_error(tmp_path, mutate, error, match):
     doc = json.loads(json.dumps({k: REF[k] for k in ("K_knee_rad", "acl", "cartilage")}))
@@ -73,7 +73,7 @@ def test_bad_specimen_one_line_error(tmp_path, mutate, error, match):
 
 
 def test_unreadable_specimen(tmp_path):
-    with pytest.raises(BadFileError, match="cannot read specimen file"):
+    with pytest.raises(BadFileError, match="does not exist"):
         SpecimenProperties.from_file(tmp_path / "missing.json")
     bad = tmp_path / "bad.json"
     bad.write_text("{not json")

@@ -43,7 +43,7 @@ def _assert_table1(rows: list[list[float]], reference: dict, *, against: str,
 def test_packaged_reference_is_the_shared_file():
     from importlib import resources
 
-    packaged = resources.files("knee_model").joinpath("data/loch1992.json").read_bytes()
+    packaged = resources.files("kneerig").joinpath("data/loch1992.json").read_bytes()
     assert packaged == REFERENCE_PATH.read_bytes()
 
 

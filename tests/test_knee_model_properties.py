@@ -225,6 +225,6 @@ def test_doctests_of_knee_model():
     import knee_model.predict
     import knee_model.sweep
 
-    for module in (kneerig.elements, knee_model.knee, knee_model.predict, knee_model.sweep):
+    for module in (kneerig.elements, kneerig.knee, knee_model.predict, knee_model.sweep):
         result = doctest.testmod(module, optionflags=doctest.NORMALIZE_WHITESPACE)
         assert result.attempted > 0 and result.failed == 0, module.__name__
