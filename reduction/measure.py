@@ -44,7 +44,7 @@ import numpy as np
 from acquisition import recording_format as rf
 from acquisition.check import DEFAULT_MIN_RUN, UnsoundSpan, UnsoundTracker
 from acquisition.reader import ReadReport, RecordingReader
-from kneerig.conventions import DOF_NAMES, NS_PER_S, WRENCH_NAMES
+from kneerig.conventions import DEG_PER_RAD, DOF_NAMES, NS_PER_S, WRENCH_NAMES
 from kneerig.errors import BadInputError, RecordingError
 
 from reduction.calibration import Calibration, compute_femur_tibia, compute_loadcell_wrench, compute_q_f
@@ -66,8 +66,9 @@ class MeasureOptions:
     baseline_s : float
         Length of the baseline just before the load was applied.
     creep_mm_per_s, creep_deg_per_s : float
-        A read window whose fitted slope exceeds these (any dof) and by more than 4 standard errors
-        of the slope (so noise alone does not flag it) is flagged as still creeping.
+        A read window whose fitted slope exceeds these (any dof) and whose drift over the window
+        exceeds the repeat scatter (and 4 standard errors, when they can be estimated) is flagged
+        as still creeping (:func:`_flag_creep`).
     """
 
     window_s: tuple[float, float] = (20.0, 30.0)
@@ -80,11 +81,11 @@ class MeasureOptions:
         if not (math.isfinite(w0) and math.isfinite(w1) and 0 <= w0 < w1):
             raise BadInputError(f"--window-s must be two numbers 0 <= start < end, got {w0:g} {w1:g}")
         if not (math.isfinite(self.baseline_s) and self.baseline_s > 0):
-            raise BadInputError(f"baseline_s must be > 0, got {self.baseline_s:g}")
+            raise BadInputError(f"--baseline-s must be > 0, got {self.baseline_s:g}")
         for name in ("creep_mm_per_s", "creep_deg_per_s"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
-                raise BadInputError(f"{name} must be > 0, got {v:g}")
+                raise BadInputError(f"--{name.replace('_', '-')} must be > 0, got {v:g}")
         object.__setattr__(self, "window_s", (w0, w1))
 
 
@@ -402,6 +403,7 @@ def scan_recording(
 
     def handle_event(ev: rf.ProtocolEvent) -> None:
         nonlocal ended
+        check_load_windows(ev, events, options=options, session=session)
         events.append(ev)
         if ev.kind == "session_end":
             ended = ev.status or "completed"
@@ -567,6 +569,108 @@ def scan_recording(
     )
 
 
+# --------------------------------------------------------------------------------------------
+# baselines and read windows that cannot mislead
+# --------------------------------------------------------------------------------------------
+_ACTIONS = {
+    "session_start": "the session started",
+    "series_start": "the {series} series started",
+    "series_end": "the {series} series ended",
+    "acl_cut": "the ACL was cut",
+    "load_applied": "{what} was applied",
+    "load_removed": "{what} was removed",
+    "session_end": "the session ended",
+}
+
+
+def _valid_load_event(ev: rf.ProtocolEvent) -> bool:
+    return ev.series in rf.SERIES_NAMES and 0 <= ev.load_index <= 5 and ev.repeat >= 0
+
+
+def _describe_action(ev: rf.ProtocolEvent, *, own: rf.ProtocolEvent) -> str:
+    if ev.kind in ("load_applied", "load_removed"):
+        same = (ev.series, ev.load_index, ev.repeat) == (own.series, own.load_index, own.repeat)
+        what = "the load" if same else f"the load of {ev.series} {LOAD_NAMES[ev.load_index]} repeat {ev.repeat}"
+    else:
+        what = ""
+    return _ACTIONS.get(ev.kind, ev.kind).format(series=ev.series, what=what)
+
+
+def check_load_windows(
+    ev: rf.ProtocolEvent,
+    earlier: list[rf.ProtocolEvent],
+    *,
+    options: MeasureOptions,
+    session: dict[str, Any] | None,
+) -> None:
+    """Refuse a baseline or read window that spans another protocol action; call per event, in order.
+
+    A load's baseline ``[t - baseline_s, t)`` (``t`` its ``load_applied``) must hold no other action
+    (a load applied or removed, a series start or end, the ACL cut, the session start) and start
+    at or after the session start; its read window ``[t + start, t + end)`` must end at or before
+    the load's ``load_removed`` (the hold) and hold no other action. ``ev`` is checked against the
+    ``earlier`` events (file order = time order), so the pass stops at the first overlap, before
+    anything is measured from it.
+
+    Raises
+    ------
+    BadInputError
+        One line naming the option and the overlap, e.g. ``--baseline-s 16: the baseline of intact
+        fx repeat 1 starts 1.0 s before the load of intact fx repeat 0 was removed (at 65.0 s)``.
+    """
+    if ev.kind not in _ACTIONS:
+        return
+    t0_ns = None
+    if isinstance(session, dict) and isinstance(session.get("start_ns"), int):
+        t0_ns = session["start_ns"]
+    elif earlier:
+        t0_ns = earlier[0].t_ns
+
+    def at(t_ns: int) -> str:
+        return f"{(t_ns - t0_ns) / NS_PER_S:.1f} s" if t0_ns is not None else f"t={t_ns / NS_PER_S:.3f} s"
+
+    w0, w1 = options.window_s
+    w1_ns = int(round(w1 * NS_PER_S))
+    window_opt = f"--window-s {w0:g} {w1:g}"
+    # a read window of an earlier load still open when this action happened
+    for prev in reversed(earlier):
+        if prev.kind != "load_applied" or not _valid_load_event(prev):
+            continue
+        if prev.t_ns + w1_ns <= ev.t_ns:
+            break
+        if prev.t_ns < ev.t_ns:
+            name = f"{prev.series} {LOAD_NAMES[prev.load_index]} repeat {prev.repeat}"
+            late = (prev.t_ns + w1_ns - ev.t_ns) / NS_PER_S
+            own = ev.kind == "load_removed" and (ev.series, ev.load_index, ev.repeat) == (
+                prev.series, prev.load_index, prev.repeat)
+            held = f", after a {(ev.t_ns - prev.t_ns) / NS_PER_S:.1f} s hold" if own else ""
+            raise BadInputError(
+                f"{window_opt}: the read window of {name} ends {late:.1f} s after "
+                f"{_describe_action(ev, own=prev)} (at {at(ev.t_ns)}{held}); the window must end "
+                "before the load is removed"
+            )
+    if ev.kind != "load_applied" or not _valid_load_event(ev):
+        return
+    # this load's baseline
+    b_ns = int(round(options.baseline_s * NS_PER_S))
+    start = ev.t_ns - b_ns
+    name = f"{ev.series} {LOAD_NAMES[ev.load_index]} repeat {ev.repeat}"
+    for prev in reversed(earlier):
+        if prev.t_ns <= start:
+            break
+        if prev.kind in _ACTIONS and prev.t_ns < ev.t_ns:
+            raise BadInputError(
+                f"--baseline-s {options.baseline_s:g}: the baseline of {name} starts "
+                f"{(prev.t_ns - start) / NS_PER_S:.1f} s before {_describe_action(prev, own=ev)} "
+                f"(at {at(prev.t_ns)}); the baseline must hold no other action"
+            )
+    if t0_ns is not None and start < t0_ns:
+        raise BadInputError(
+            f"--baseline-s {options.baseline_s:g}: the baseline of {name} starts "
+            f"{(t0_ns - start) / NS_PER_S:.1f} s before the recording starts"
+        )
+
+
 def _coverage(segments: list[Segment]) -> int:
     return len({(s.series, s.load_index) for s in segments if s.usable})
 
@@ -615,45 +719,28 @@ def _measure_series(
     first = min(segs, key=lambda s: s.t_applied_s)
     v_eq, _ = first._base.mean()
     T_eq = compute_femur_tibia(v_eq[None, :], calibration.isl)[0]
-    creep = np.array([options.creep_mm_per_s] * 3 + [math.radians(options.creep_deg_per_s)] * 3)
+    noise: dict[int, tuple[np.ndarray, int] | None] = {}
     for seg in segs:
         vb_isl, vb_lc = seg._base.mean()
         vw_isl, vw_lc = seg._win.mean()
         pieces = seg._win.pieces
-        p_isl = np.array([p[1] for p in pieces])
-        p_lc = np.array([p[2] for p in pieces])
-        q, f = compute_q_f(np.vstack([vb_isl, vw_isl, p_isl]), np.vstack([vb_lc, vw_lc, p_lc]), calibration, T_eq)
-        if not np.all(np.isfinite(q)):
+        n_w = len(pieces)
+        base_pieces = seg._base.pieces  # per-block baseline means: the noise the creep test needs
+        rows_isl = [vb_isl[None], vw_isl[None]] + [np.array([p[1] for p in x]) for x in (pieces, base_pieces) if x]
+        rows_lc = [vb_lc[None], vw_lc[None]] + [np.array([p[2] for p in x]) for x in (pieces, base_pieces) if x]
+        q, f = compute_q_f(np.vstack(rows_isl), np.vstack(rows_lc), calibration, T_eq)
+        if not np.all(np.isfinite(q[: 2 + n_w])):
             seg.usable = False
             seg.note = "potentiometer voltage outside the calibrated range; repeat dropped"
             continue
         seg.dq = q[1] - q[0]
         seg.df = f[1] - f[0]
         seg.pieces_t = np.array([p[0] for p in pieces])
-        seg.pieces_q = q[2:] - q[0]
-        seg.pieces_f = f[2:] - f[0]
-        slope_se = np.full(6, np.inf)
-        if len(pieces) >= 2:
-            tt = seg.pieces_t - seg.pieces_t.mean()
-            stt = max(float(tt @ tt), 1e-300)
-            dev = seg.pieces_q - seg.pieces_q.mean(0)
-            seg.slope = (tt @ dev) / stt
-            if len(pieces) >= 4:
-                resid = dev - np.outer(tt, seg.slope)
-                slope_se = np.sqrt(np.sum(resid**2, axis=0) / (len(pieces) - 2) / stt)
-        else:
-            seg.slope = np.zeros(6)
-        # creeping: slope above the threshold and significant against the noise (4 SE)
-        bad = (np.abs(seg.slope) > creep) & (np.abs(seg.slope) > 4.0 * slope_se)
-        if np.any(bad):
-            seg.creeping = True
-            names = ", ".join(
-                f"{DOF_NAMES[k]} {seg.slope[k] * (1 if k < 3 else 180 / math.pi):+.3g} "
-                f"{'mm/s' if k < 3 else 'deg/s'}" for k in np.nonzero(bad)[0]
-            )
-            warnings.append(f"{name} {LOAD_NAMES[seg.load_index]} repeat {seg.repeat}: read window still "
-                            f"creeping ({names})")
+        seg.pieces_q = q[2 : 2 + n_w] - q[0]
+        seg.pieces_f = f[2 : 2 + n_w] - f[0]
+        noise[id(seg)] = _piece_noise(base_pieces, q[2 + n_w :])
     segs = [s for s in segs if s.usable]
+    _flag_creep(name, segs, options, warnings, noise)
     U = np.full((6, 6), np.nan)
     U_sd = np.full((6, 6), np.nan)
     F_full = np.full((6, 6), np.nan)
@@ -671,6 +758,122 @@ def _measure_series(
             U_sd[:, j] = dq.std(0, ddof=1)
     return SeriesMeasurement(series=name, T_eq=T_eq, U=U, U_sd=U_sd, F_full=F_full, n_repeats=n_rep,
                              segments=segs)
+
+
+# --------------------------------------------------------------------------------------------
+# creep: a read window still moving
+# --------------------------------------------------------------------------------------------
+CREEP_NOISE_SE = 4.0
+"""A drift must exceed this many standard errors of the fitted drift (when they can be estimated)."""
+
+CREEP_MIN_SHARE = 0.01
+"""A series' windows are called creeping when the loaded dof moves, on average, more than this
+share of its increment over the window (and by ``CREEP_NOISE_SE`` standard errors)."""
+
+
+def _piece_noise(pieces: list[tuple[float, np.ndarray, np.ndarray, int]],
+                 q: np.ndarray) -> tuple[np.ndarray, int] | None:
+    """Per-sample q noise SD ``(6,)`` from the baseline's per-block means ``q`` (detrended), and its dof.
+
+    A block mean of ``k`` samples has variance ``sd**2 / k``; the linear trend (recovery from the
+    previous load) is removed first. ``None`` if fewer than 4 blocks or not finite.
+    """
+    n = len(pieces)
+    if n < 4 or q.shape[0] != n or not np.all(np.isfinite(q)):
+        return None
+    t = np.array([p[0] for p in pieces])
+    k = np.array([p[3] for p in pieces], dtype=float)
+    tt = t - t.mean()
+    stt = float(tt @ tt)
+    if stt <= 0:
+        return None
+    dev = q - q.mean(0)
+    resid = dev - np.outer(tt, (tt @ dev) / stt)
+    var_sample = np.sum(resid**2 * k[:, None], axis=0) / (n - 2)
+    return np.sqrt(var_sample), n - 2
+
+
+def _flag_creep(name: str, segs: list[Segment], options: MeasureOptions, warnings: list[str],
+                base_noise: dict[int, tuple[np.ndarray, int] | None] | None = None) -> None:
+    """Set ``slope``/``creeping`` of each segment; warn, by name, about windows still creeping.
+
+    The drift of dof k over the read window is ``slope_k * (end - start)`` (least-squares slope of
+    the per-block means inside the window). A window is still creeping in dof k when
+
+    * ``|slope_k|`` exceeds the rate threshold (``creep_mm_per_s`` / ``creep_deg_per_s``), and
+    * ``|drift_k|`` exceeds the tolerance: the larger of the repeat scatter of ``dq_k`` for that
+      load (SD over its repeats, ddof 1: creep that moves the reading by less than the repeats
+      scatter does not change what the repeats can tell) and ``CREEP_NOISE_SE`` standard errors
+      of the drift (from the window's residuals, when it has >= 4 blocks).
+
+    Neither test needs a long window: a 1 s window (two 0.5 s blocks) is judged by its slope
+    against the repeat scatter. A window inside one block cannot show a slope; that is said.
+    """
+    rate = np.array([options.creep_mm_per_s] * 3 + [math.radians(options.creep_deg_per_s)] * 3)
+    length_s = options.window_s[1] - options.window_s[0]
+    scatter: dict[int, np.ndarray] = {}
+    for j in range(6):
+        dq = np.array([s.dq for s in segs if s.load_index == j])
+        scatter[j] = dq.std(0, ddof=1) if dq.shape[0] > 1 else np.zeros(6)
+    single_block: list[str] = []
+    pooled: list[tuple[float, float]] = []  # (drift / increment, its SE) of each window's loaded dof
+    for seg in segs:
+        n = 0 if seg.pieces_t is None else seg.pieces_t.size
+        slope_se = np.full(6, np.inf)
+        if n >= 2:
+            tt = seg.pieces_t - seg.pieces_t.mean()
+            stt = max(float(tt @ tt), 1e-300)
+            dev = seg.pieces_q - seg.pieces_q.mean(0)
+            seg.slope = (tt @ dev) / stt
+            if n >= 4:
+                resid = dev - np.outer(tt, seg.slope)
+                slope_se = np.sqrt(np.sum(resid**2, axis=0) / (n - 2) / stt)
+            base = (base_noise or {}).get(id(seg))
+            if base is not None:
+                # the same noise seen in the baseline: var(slope) = sum tt_i^2 sd^2 / k_i / stt^2
+                k = np.array([p[3] for p in seg._win.pieces], dtype=float)
+                se_base = base[0] * math.sqrt(float(np.sum(tt**2 / k))) / stt
+                slope_se = se_base if n < 4 else np.maximum(slope_se, se_base)
+        else:
+            seg.slope = np.zeros(6)
+            single_block.append(f"{LOAD_NAMES[seg.load_index]} repeat {seg.repeat}")
+            continue
+        drift = seg.slope * length_s
+        j = seg.load_index
+        if np.isfinite(slope_se[j]) and seg.dq[j] != 0:
+            pooled.append((drift[j] / seg.dq[j], slope_se[j] * length_s / abs(seg.dq[j])))
+        noise = np.where(np.isfinite(slope_se), CREEP_NOISE_SE * slope_se * length_s, 0.0)
+        tolerance = np.maximum(noise, scatter[seg.load_index])
+        bad = (np.abs(seg.slope) > rate) & (np.abs(drift) > tolerance)
+        if not np.any(bad):
+            continue
+        seg.creeping = True
+        # the loaded dof first (its drift is the one the increment's accuracy rests on)
+        flagged = sorted(np.nonzero(bad)[0], key=lambda k: (k != seg.load_index,
+                                                             -abs(drift[k]) / max(tolerance[k], 1e-300)))
+        parts = []
+        for k in flagged[:3]:
+            unit, scale = ("mm", 1.0) if k < 3 else ("deg", DEG_PER_RAD)
+            share = f"{100 * abs(drift[k] / seg.dq[k]):.2g}%" if seg.dq[k] != 0 else "all"
+            parts.append(f"{DOF_NAMES[k]} moved {drift[k] * scale:+.2g} {unit} ({share} of the increment; "
+                         f"repeats scatter {scatter[seg.load_index][k] * scale:.2g} {unit})")
+        more = f" and {len(flagged) - 3} more dof" if len(flagged) > 3 else ""
+        warnings.append(f"{name} {LOAD_NAMES[seg.load_index]} repeat {seg.repeat}: read window "
+                        f"{options.window_s[0]:g}-{options.window_s[1]:g} s still creeping: "
+                        + ", ".join(parts) + more)
+    if pooled:
+        # creep is systematic: windows too noisy one by one still show it together
+        r = np.array([p[0] for p in pooled])
+        w = 1.0 / np.maximum(np.array([p[1] for p in pooled]), 1e-300) ** 2
+        mean = float(np.sum(w * r) / np.sum(w))
+        se = float(1.0 / math.sqrt(np.sum(w)))
+        if abs(mean) > CREEP_MIN_SHARE and abs(mean) > CREEP_NOISE_SE * se:
+            warnings.append(f"{name}: read windows {options.window_s[0]:g}-{options.window_s[1]:g} s are still "
+                            f"creeping: over the window the loaded dof moved {100 * mean:+.2g}% of its "
+                            f"increment on average ({len(pooled)} windows, standard error {100 * se:.2g}%)")
+    if single_block:
+        warnings.append(f"{name}: the read window holds a single sample block for "
+                        f"{', '.join(single_block)}; creep could not be checked")
 
 
 # --------------------------------------------------------------------------------------------
@@ -779,5 +982,6 @@ __all__ = [
     "SeriesMeasurement",
     "Measurement",
     "scan_recording",
+    "check_load_windows",
     "detect_segments",
 ]
