@@ -36,7 +36,7 @@ def parse_json_text(text: str | bytes, *, what: str) -> dict[str, Any]:
         raise BadFileError(f"{what} is not valid JSON ({error.msg} at line {error.lineno} "
                            f"column {error.colno})") from None
     except RecursionError:
-        raise BadFileError(f"{what} is not valid JSON for kneerig (nested too deeply)") from None
+        raise BadFileError(f"{what} is nested too deeply to be read as JSON") from None
     except ValueError as error:  # NaN / Infinity
         raise BadFileError(f"{what}: {error}") from None
     if not isinstance(doc, dict):

@@ -103,7 +103,8 @@ def points(value: Any, *, name: str, min_count: int = 1) -> Any:
     if arr.shape[1:] != (3,):
         raise BadValueError(f"{name} must be a list of 3-vectors (mm), got shape {arr.shape}")
     if arr.shape[0] < min_count:
-        raise BadValueError(f"{name} must hold at least {min_count} point(s), got {arr.shape[0]}")
+        need = "one point" if min_count == 1 else f"{min_count} points"
+        raise BadValueError(f"{name} must hold at least {need}, got {arr.shape[0]}")
     return arr
 
 

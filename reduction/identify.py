@@ -119,6 +119,17 @@ def _geometry_from(doc: Any) -> tuple[dict[str, Any], dict[str, Any]] | None:
     return None
 
 
+def load_geometry_file(path: str) -> tuple[dict[str, Any], dict[str, Any], str]:
+    """``--geometry``: the file's ``acl`` and ``cartilage`` objects, validated (one line on error)."""
+    doc = load_json_file(path, what="--geometry")
+    found = _geometry_from(doc)
+    if found is None:
+        raise BadFileError(f"--geometry {path!r} lacks 'acl' and 'cartilage' objects")
+    source = f"--geometry {path!r}"
+    _element_matrices(found[0], found[1], source=source)
+    return found[0], found[1], source
+
+
 def resolve_geometry(
     measurement: Measurement, *, geometry_file: str | None
 ) -> tuple[dict[str, Any], dict[str, Any], str]:
@@ -129,11 +140,7 @@ def resolve_geometry(
     validates them through :mod:`kneerig.knee`, as the model does.
     """
     if geometry_file is not None:
-        doc = load_json_file(geometry_file, what="--geometry")
-        found = _geometry_from(doc)
-        if found is None:
-            raise BadFileError(f"--geometry {geometry_file!r} lacks 'acl' and 'cartilage' objects")
-        return found[0], found[1], f"--geometry {geometry_file!r}"
+        return load_geometry_file(geometry_file)
     candidates: list[tuple[str, Any]] = []
     if measurement.session is not None:
         candidates.append(("session metadata", measurement.session))
@@ -191,12 +198,14 @@ def identify_recording(path: str | Path, *, options: IdentifyOptions) -> Identif
     calibration: Calibration | None = None
     if options.calibration_file is not None:
         calibration = load_calibration_file(options.calibration_file)
+    # a bad --geometry is refused before the recording is read
+    geometry = load_geometry_file(options.geometry_file) if options.geometry_file is not None else None
     measurement = scan_recording(path, options=options.measure_options(),
                                  calibration_override=calibration, validate_crcs=options.validate_crcs)
     # gaps, saturated and NaN spans found during the scan: drop the repeats they touch, name them
     exclude_unsound(measurement, options=options.measure_options())
     warnings = list(measurement.warnings)
-    acl, cartilage, geometry_source = resolve_geometry(measurement, geometry_file=options.geometry_file)
+    acl, cartilage, geometry_source = geometry or resolve_geometry(measurement, geometry_file=None)
     K_acl, K_layer = _element_matrices(acl, cartilage, source=geometry_source)
     cut = _require_complete(measurement.series.get("acl_cut"), "acl_cut", measurement)
     thr = dict(threshold_mm=options.threshold_mm, threshold_deg=options.threshold_deg,
@@ -406,6 +415,7 @@ __all__ = [
     "IdentifyOptions",
     "Identification",
     "identify_recording",
+    "load_geometry_file",
     "resolve_geometry",
     "result_to_dict",
     "sha256_file",
