@@ -11,6 +11,7 @@ import argparse
 from typing import Any
 
 from kneerig.argtypes import nonnegative_float as _nonnegative
+from kneerig.argtypes import positive_float as _positive
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -25,9 +26,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--method", choices=("paper", "lsq"), default="paper",
                    help="paper: threshold + eq 14 + F U^-1 (default); lsq: SPD least squares with SEs")
     p.add_argument("--window-s", nargs=2, type=_nonnegative, default=[20.0, 30.0], metavar=("START", "END"),
-                   help="read window after the load was applied, s (default 20 30)")
-    p.add_argument("--baseline-s", type=_nonnegative, default=5.0, metavar="S",
-                   help="baseline length just before each load, s (default 5)")
+                   help="read window after the load was applied, s (default 20 30); it must end before "
+                   "the load is removed")
+    p.add_argument("--baseline-s", type=_positive, default=5.0, metavar="S",
+                   help="baseline length just before each load, s (default 5); it must hold no other "
+                   "load's application or removal")
     p.add_argument("--threshold-mm", type=_nonnegative, default=0.5, metavar="MM",
                    help="off-diagonal |u| below this is set to 0 (0 disables; default 0.5)")
     p.add_argument("--threshold-deg", type=_nonnegative, default=0.5, metavar="DEG",
@@ -36,10 +39,12 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="a translation diagonal below the resolution is set to this (0: keep; default 0.5)")
     p.add_argument("--assume-diagonal-deg", type=_nonnegative, default=0.5, metavar="DEG",
                    help="a rotation diagonal below the resolution is set to this (0: keep; default 0.5)")
-    p.add_argument("--creep-mm-per-s", type=_nonnegative, default=0.01, metavar="R",
-                   help="flag read windows creeping faster than this (default 0.01 mm/s)")
-    p.add_argument("--creep-deg-per-s", type=_nonnegative, default=0.01, metavar="R",
-                   help="flag read windows creeping faster than this (default 0.01 deg/s)")
+    p.add_argument("--creep-mm-per-s", type=_positive, default=0.01, metavar="R",
+                   help="a read window is still creeping when its slope exceeds this and its drift exceeds "
+                   "the repeat scatter and the noise (default 0.01 mm/s)")
+    p.add_argument("--creep-deg-per-s", type=_positive, default=0.01, metavar="R",
+                   help="a read window is still creeping when its slope exceeds this and its drift exceeds "
+                   "the repeat scatter and the noise (default 0.01 deg/s)")
     p.add_argument("--calibration", metavar="FILE", help="calibration JSON overriding the recording's")
     p.add_argument("--geometry", metavar="FILE",
                    help="JSON with 'acl' and 'cartilage' (reference-file layout) overriding the recording's")

@@ -864,7 +864,7 @@ def _flag_creep(name: str, segs: list[Segment], options: MeasureOptions, warning
     if pooled:
         # creep is systematic: windows too noisy one by one still show it together
         r = np.array([p[0] for p in pooled])
-        w = 1.0 / np.maximum(np.array([p[1] for p in pooled]), 1e-300) ** 2
+        w = 1.0 / np.maximum(np.array([p[1] for p in pooled]), 1e-12) ** 2  # shares: 1e-12 is noise-free
         mean = float(np.sum(w * r) / np.sum(w))
         se = float(1.0 / math.sqrt(np.sum(w)))
         if abs(mean) > CREEP_MIN_SHARE and abs(mean) > CREEP_NOISE_SE * se:
