@@ -11,14 +11,21 @@ Arrays (first axis = time / sample)
 -----------------------------------
 ``theta``: joint variables, shape ``(n, 6)``, rad (the DH variable *before* the offset is added).
 ``volts``: potentiometer voltages, shape ``(n, 6)``, V.
-``R``: rotation of the tibial frame in the femoral frame, shape ``(n, 3, 3)``.
-``p``: position of the tibial origin in the femoral frame, shape ``(n, 3)``, mm.
+``T``: pose of the tibial frame in the femoral frame, shape ``(n, 4, 4)``, mm.
 ``J``: geometric Jacobian at the tibial origin in femoral axes, shape ``(n, 6, 6)``:
 rows (v_x, v_y, v_z [mm/rad], w_x, w_y, w_z [rad/rad]), columns joints 1..6.
 
-Forward kinematics is written elementwise: each frame is carried as three column arrays of
-shape ``(3, n)`` and every joint costs a dozen vector operations; there is no per-sample Python
-loop and no stacked 4x4 product.
+Kinematics (the only implementation in kneerig)
+-----------------------------------------------
+:func:`forward_kinematics` ``(geometry, theta (n, 6)) -> T (n, 4, 4)``;
+:func:`forward_kinematics_columns` ``-> X, Y, Z, P`` each ``(3, n)`` (the same numbers in the
+layout they are computed in: each frame is carried as three column arrays and every joint
+costs a dozen vector operations, no per-sample loop and no stacked 4x4 product);
+:func:`joint_positions` ``-> points (n, 8, 3)`` (base, frames 1..6, tibial origin);
+:func:`jacobian` ``-> J (n, 6, 6)``;
+:func:`inverse_kinematics` ``(geometry, T (n, 4, 4), *, guess (6,) or (n, 6)) -> theta (n, 6)``
+(batched Newton, raises if a pose is not reached), :func:`reach` (the same with a per-pose
+outcome) and :func:`inverse_kinematics_smooth` (for smooth time series).
 
 Default ISL and resolution
 --------------------------
@@ -248,8 +255,8 @@ class ISLCalibration:
             "potentiometers": self.potentiometers.to_calibration(),
         }
 
-    def pose_from_volts(self, volts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Potentiometer voltages ``(n, 6)`` -> ``(R (n, 3, 3), p (n, 3) mm)`` of the tibia in the femur."""
+    def pose_from_volts(self, volts: np.ndarray) -> np.ndarray:
+        """Potentiometer voltages ``(n, 6)`` -> tibial pose in the femoral frame ``T (n, 4, 4)`` (mm)."""
         return forward_kinematics(self.geometry, self.potentiometers.theta_from_volts(volts))
 
 
@@ -292,7 +299,8 @@ class ADC:
 # kinematics
 # --------------------------------------------------------------------------------------------
 def _chain(geometry: ISLGeometry, theta: np.ndarray, want_jacobian: bool):
-    """Elementwise FK; returns frame columns and (optionally) joint axes/origins, all (3, n)."""
+    """Elementwise FK: tibial frame columns X, Y, Z, origin P, flange origin, and (if
+    ``want_jacobian``) the joint axes and the origins of frames 0..5, all (3, n)."""
     theta = np.asarray(theta, dtype=float)
     if theta.ndim != 2 or theta.shape[1] != N_JOINTS:
         raise BadInputError(f"theta must have shape (n, {N_JOINTS}), got {theta.shape}")
@@ -324,20 +332,78 @@ def _chain(geometry: ISLGeometry, theta: np.ndarray, want_jacobian: bool):
     Yt = X * F[0, 1] + Y * F[1, 1] + Z * F[2, 1]
     Zt = X * F[0, 2] + Y * F[1, 2] + Z * F[2, 2]
     Pt = P + X * F[0, 3] + Y * F[1, 3] + Z * F[2, 3]
-    return Xt, Yt, Zt, Pt, axes, origins
+    return Xt, Yt, Zt, Pt, P, axes, origins
 
 
-def forward_kinematics(geometry: ISLGeometry, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Tibial pose in the femoral frame for joint variables ``theta`` ``(n, 6)`` rad.
+def forward_kinematics_columns(
+    geometry: ISLGeometry, theta: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Forward kinematics in the layout it is computed in: four ``(3, n)`` arrays.
+
+    Parameters
+    ----------
+    geometry : ISLGeometry
+    theta : ndarray, shape (n, 6)
+        Joint variables, rad.
 
     Returns
     -------
-    R : ndarray, shape (n, 3, 3)
-    p : ndarray, shape (n, 3), mm
+    X, Y, Z : ndarray, shape (3, n)
+        The tibial frame's axes in the femoral frame (the columns of ``R``).
+    P : ndarray, shape (3, n)
+        The tibial origin in the femoral frame, mm.
     """
-    X, Y, Z, P, _, _ = _chain(geometry, theta, want_jacobian=False)
-    R = np.stack([X.T, Y.T, Z.T], axis=2)
-    return R, np.ascontiguousarray(P.T)
+    X, Y, Z, P, _, _, _ = _chain(geometry, theta, want_jacobian=False)
+    return X, Y, Z, P
+
+
+def forward_kinematics(geometry: ISLGeometry, theta: np.ndarray) -> np.ndarray:
+    """Tibial pose in the femoral frame, ``T_femur_base @ A_1 ... A_6 @ T_flange_tibia``.
+
+    Parameters
+    ----------
+    geometry : ISLGeometry
+    theta : ndarray, shape (n, 6)
+        Joint variables, rad.
+
+    Returns
+    -------
+    T : ndarray, shape (n, 4, 4)
+        Rotation ``T[:, :3, :3]``, tibial origin ``T[:, :3, 3]`` (mm).
+    """
+    X, Y, Z, P, _, _, _ = _chain(geometry, theta, want_jacobian=False)
+    return _pose_from_columns(X, Y, Z, P)
+
+
+def _pose_from_columns(X: np.ndarray, Y: np.ndarray, Z: np.ndarray, P: np.ndarray) -> np.ndarray:
+    n = P.shape[1]
+    T = np.empty((n, 4, 4))
+    T[:, :3, 0] = X.T
+    T[:, :3, 1] = Y.T
+    T[:, :3, 2] = Z.T
+    T[:, :3, 3] = P.T
+    T[:, 3, :3] = 0.0
+    T[:, 3, 3] = 1.0
+    return T
+
+
+def joint_positions(geometry: ISLGeometry, theta: np.ndarray) -> np.ndarray:
+    """The linkage's points for drawing it: ``(n, 8, 3)`` mm in the femoral frame.
+
+    Parameters
+    ----------
+    geometry : ISLGeometry
+    theta : ndarray, shape (n, 6)
+        Joint variables, rad.
+
+    Returns
+    -------
+    points : ndarray, shape (n, 8, 3)
+        The DH base origin, the origins of frames 1..6 (frame 6 = the flange) and the tibial
+        origin (the last one is ``forward_kinematics(geometry, theta)[:, :3, 3]``).
+    """
+    _, _, _, Pt, P6, _, origins = _chain(geometry, theta, want_jacobian=True)
+    return np.stack([*origins, P6, Pt], axis=0).transpose(2, 0, 1)
 
 
 def pose_matrix(R: np.ndarray, p: np.ndarray) -> np.ndarray:
@@ -352,7 +418,7 @@ def pose_matrix(R: np.ndarray, p: np.ndarray) -> np.ndarray:
 
 def jacobian(geometry: ISLGeometry, theta: np.ndarray) -> np.ndarray:
     """Geometric Jacobian at the tibial origin in femoral axes, ``(n, 6, 6)`` (see module doc)."""
-    X, Y, Z, P, axes, origins = _chain(geometry, theta, want_jacobian=True)
+    X, Y, Z, P, _, axes, origins = _chain(geometry, theta, want_jacobian=True)
     return _assemble_jacobian(P, axes, origins)
 
 
@@ -383,80 +449,129 @@ def _pose_error(R_t: np.ndarray, p_t: np.ndarray, X, Y, Z, P) -> np.ndarray:
     return e
 
 
+def _check_poses(T: np.ndarray) -> np.ndarray:
+    T = np.asarray(T, dtype=float)
+    if T.ndim != 3 or T.shape[1:] != (4, 4):
+        raise BadInputError(f"poses must have shape (n, 4, 4), got {T.shape}")
+    return T
+
+
+def reach(
+    geometry: ISLGeometry,
+    T: np.ndarray,
+    *,
+    guess: np.ndarray,
+    tol_mm: float = 1e-11,
+    tol_rad: float = 1e-13,
+    max_iter: int = 30,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Joint variables reaching tibial poses ``T``, with a per-pose outcome instead of an exception.
+
+    Newton on all poses at once: each iteration evaluates FK and the elementwise Jacobian of the
+    poses not yet converged and solves their 6x6 systems in one batched call. A pose converges
+    when its position error is below ``tol_mm`` and its rotation error (vee of the skew part of
+    ``R_target R^T``) below ``tol_rad``.
+
+    Parameters
+    ----------
+    geometry : ISLGeometry
+    T : ndarray, shape (n, 4, 4)
+        Target poses of the tibia in the femoral frame (mm).
+    guess : ndarray, shape (6,) or (n, 6)
+        Start of Newton (e.g. the equilibrium posture), rad; the posture branch is the one
+        reached from it.
+    tol_mm, tol_rad : float
+        Convergence tolerances.
+    max_iter : int
+        Newton steps at most.
+
+    Returns
+    -------
+    theta : ndarray, shape (n, 6)
+        Joint variables, rad; a pose not reached (out of reach within ``max_iter`` steps,
+        non-finite, or a singular Jacobian on the way) keeps its ``guess``.
+    reached : ndarray, shape (n,), bool
+    """
+    T = _check_poses(T)
+    R, p = T[:, :3, :3], T[:, :3, 3]
+    n = T.shape[0]
+    guess = np.array(np.broadcast_to(np.asarray(guess, dtype=float), (n, N_JOINTS)))
+    theta = guess.copy()
+    ok = np.zeros(n, dtype=bool)
+    active = np.flatnonzero(np.isfinite(theta).all(axis=1) & np.isfinite(T).all(axis=(1, 2)))
+    for it in range(max_iter + 1):
+        if active.size == 0:
+            break
+        X, Y, Z, P, _, axes, origins = _chain(geometry, theta[active], want_jacobian=True)
+        err = _pose_error(R[active], p[active], X, Y, Z, P)
+        with np.errstate(invalid="ignore"):
+            done = (np.abs(err[:, :3]).max(axis=1) < tol_mm) & (np.abs(err[:, 3:]).max(axis=1) < tol_rad)
+        ok[active[done]] = True
+        keep = ~done & np.isfinite(err).all(axis=1)
+        if it == max_iter or not keep.any():
+            break
+        J = _assemble_jacobian(P, axes, origins)[keep]
+        try:
+            step = np.linalg.solve(J, err[keep][:, :, None])[:, :, 0]
+        except np.linalg.LinAlgError:  # a singular posture among them: those left keep the guess
+            break
+        active = active[keep]
+        theta[active] += step
+    theta[~ok] = guess[~ok]
+    return theta, ok
+
+
 def inverse_kinematics(
     geometry: ISLGeometry,
-    R: np.ndarray,
-    p: np.ndarray,
+    T: np.ndarray,
     *,
-    theta_guess: np.ndarray,
+    guess: np.ndarray,
     tol_mm: float = 1e-11,
     tol_rad: float = 1e-13,
     max_iter: int = 30,
 ) -> np.ndarray:
-    """Joint variables for tibial poses ``R (n, 3, 3)``, ``p (n, 3)``: Newton on all samples at once.
+    """Joint variables ``(n, 6)`` rad for tibial poses ``T`` ``(n, 4, 4)``: :func:`reach`, all or none.
 
-    Each iteration evaluates FK and the elementwise Jacobian of the samples not yet converged and
-    solves their 6x6 systems in one batched call. ``theta_guess`` is ``(6,)`` or ``(n, 6)``
-    (e.g. the equilibrium posture); the posture branch is the one reached from it.
+    Parameters as :func:`reach` (``guess`` ``(6,)`` or ``(n, 6)``, e.g. the equilibrium posture).
 
     Raises
     ------
     SingularDataError
-        If some sample did not converge (a pose out of reach or a singular posture).
+        If some pose was not reached (out of reach, non-finite, or a singular posture).
     """
-    R = np.asarray(R, dtype=float)
-    p = np.asarray(p, dtype=float)
-    n = p.shape[0]
-    theta = np.array(np.broadcast_to(np.asarray(theta_guess, dtype=float), (n, N_JOINTS)))
-    active = np.arange(n)
-    for _ in range(max_iter + 1):
-        if active.size == 0:
-            return theta
-        X, Y, Z, P, axes, origins = _chain(geometry, theta[active], want_jacobian=True)
-        err = _pose_error(R[active], p[active], X, Y, Z, P)
-        done = (np.abs(err[:, :3]).max(axis=1) < tol_mm) & (np.abs(err[:, 3:]).max(axis=1) < tol_rad)
-        keep = ~done
-        if not keep.any():
-            return theta
-        J = _assemble_jacobian(P, axes, origins)[keep]
-        try:
-            step = np.linalg.solve(J, err[keep][:, :, None])[:, :, 0]
-        except np.linalg.LinAlgError:
-            raise SingularDataError("ISL inverse kinematics hit a singular posture") from None
-        active = active[keep]
-        theta[active] += step
-    raise SingularDataError(
-        f"ISL inverse kinematics did not converge for {active.size} of {n} poses "
-        f"(out of reach or near a singular posture)"
-    )
+    theta, ok = reach(geometry, T, guess=guess, tol_mm=tol_mm, tol_rad=tol_rad, max_iter=max_iter)
+    if not ok.all():
+        raise SingularDataError(
+            f"ISL inverse kinematics did not converge for {ok.size - int(ok.sum())} of {ok.size} "
+            f"poses (out of reach or near a singular posture)")
+    return theta
 
 
 def inverse_kinematics_smooth(
     geometry: ISLGeometry,
-    R: np.ndarray,
-    p: np.ndarray,
+    T: np.ndarray,
     *,
-    theta_guess: np.ndarray,
+    guess: np.ndarray,
     stride: int = 32,
     tol_mm: float = 1e-11,
     tol_rad: float = 1e-13,
     max_chord: int = 6,
 ) -> np.ndarray:
-    """:func:`inverse_kinematics` for a time series of poses that is smooth almost everywhere.
+    """:func:`inverse_kinematics` for a time series of poses ``T`` ``(n, 4, 4)`` smooth almost everywhere.
 
-    Solves every ``stride``-th sample (and the last) by Newton from ``theta_guess``, then, for
+    Solves every ``stride``-th sample (and the last) by Newton from ``guess``, then, for
     every sample, starts from the linear interpolation of those solutions and iterates with the
     inverse Jacobian of the nearest solved sample (a chord method: no per-sample Jacobian or
     6x6 solve). Samples not converged after ``max_chord`` steps (next to a jump in the poses)
-    finish with full Newton. Same tolerance as :func:`inverse_kinematics`.
+    finish with full Newton. Same tolerance and result ``(n, 6)`` as :func:`inverse_kinematics`.
     """
+    T = _check_poses(T)
+    R, p = T[:, :3, :3], T[:, :3, 3]
     n = p.shape[0]
     if n <= 4 * stride:
-        return inverse_kinematics(geometry, R, p, theta_guess=theta_guess, tol_mm=tol_mm,
-                                  tol_rad=tol_rad)
+        return inverse_kinematics(geometry, T, guess=guess, tol_mm=tol_mm, tol_rad=tol_rad)
     idx = np.unique(np.r_[np.arange(0, n, stride), n - 1])
-    coarse = inverse_kinematics(geometry, R[idx], p[idx], theta_guess=theta_guess,
-                                tol_mm=tol_mm, tol_rad=tol_rad)
+    coarse = inverse_kinematics(geometry, T[idx], guess=guess, tol_mm=tol_mm, tol_rad=tol_rad)
     try:
         Jinv = np.linalg.inv(jacobian(geometry, coarse))  # (m, 6, 6)
     except np.linalg.LinAlgError:
@@ -477,10 +592,10 @@ def inverse_kinematics_smooth(
     active: np.ndarray | None = None  # None: all samples
     for _ in range(max_chord + 1):
         if active is None:
-            X, Y, Z, P, _, _ = _chain(geometry, theta, want_jacobian=False)
+            X, Y, Z, P, _, _, _ = _chain(geometry, theta, want_jacobian=False)
             err = _pose_error(R, p, X, Y, Z, P)
         else:
-            X, Y, Z, P, _, _ = _chain(geometry, theta[active], want_jacobian=False)
+            X, Y, Z, P, _, _, _ = _chain(geometry, theta[active], want_jacobian=False)
             err = _pose_error(R[active], p[active], X, Y, Z, P)
         keep = (np.abs(err[:, :3]).max(axis=1) >= tol_mm) | (np.abs(err[:, 3:]).max(axis=1) >= tol_rad)
         n_keep = int(np.count_nonzero(keep))
@@ -495,7 +610,7 @@ def inverse_kinematics_smooth(
         theta[active] += np.einsum("nij,nj->ni", Jinv[nearest[active]], err[sel])
     if active is None:
         active = np.arange(n)
-    theta[active] = inverse_kinematics(geometry, R[active], p[active], theta_guess=theta[active],
+    theta[active] = inverse_kinematics(geometry, T[active], guess=theta[active],
                                        tol_mm=tol_mm, tol_rad=tol_rad)
     return theta
 
@@ -548,8 +663,7 @@ def default_isl() -> ISLGeometry:
     T_ft = np.eye(4)
     T_ft[:3, 3] = _DEFAULT_FLANGE_TIBIA_MM
     probe = ISLGeometry(links=links, T_femur_base=np.eye(4), T_flange_tibia=T_ft)
-    R, p = forward_kinematics(probe, np.radians([DEFAULT_THETA_EQ_DEG]))
-    T_base_tibia = pose_matrix(R, p)[0]
+    T_base_tibia = forward_kinematics(probe, np.radians([DEFAULT_THETA_EQ_DEG]))[0]
     # T_femur_base @ T_base_tibia = I  ->  T_femur_base = inv(T_base_tibia)
     Rb = T_base_tibia[:3, :3].T
     T_fb = np.eye(4)
@@ -592,8 +706,11 @@ __all__ = [
     "ISLCalibration",
     "ADC",
     "forward_kinematics",
+    "forward_kinematics_columns",
+    "joint_positions",
     "pose_matrix",
     "jacobian",
+    "reach",
     "inverse_kinematics",
     "inverse_kinematics_smooth",
     "condition_number",

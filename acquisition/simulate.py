@@ -186,8 +186,8 @@ class SimulatedRig:
             R = (A[None, :, 0, None] * R_rel[:, None, 0, :] + A[None, :, 1, None] * R_rel[:, None, 1, :]
                  + A[None, :, 2, None] * R_rel[:, None, 2, :])
         p = q[:, :3] @ T_eq[:3, :3].T + T_eq[:3, 3]
-        theta = isl_mod.inverse_kinematics_smooth(self.isl.geometry, R, p,
-                                                  theta_guess=self.theta_last)
+        theta = isl_mod.inverse_kinematics_smooth(self.isl.geometry, isl_mod.pose_matrix(R, p),
+                                                  guess=self.theta_last)
         self.theta_last = theta[-1].copy()
         pot = self.isl.potentiometers.volts_from_theta(theta)
         if self.noise.pot_adc is not None:

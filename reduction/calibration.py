@@ -26,8 +26,8 @@ from typing import Any
 
 import numpy as np
 
-from acquisition.rigid import invert, move_wrench, q_from_pose
-from acquisition.isl import ISLCalibration
+from acquisition.isl import ISLCalibration, forward_kinematics_columns
+from acquisition.rigid import move_wrench, rotvec_from_columns
 from kneerig.errors import BadFileError, BadInputError
 
 CALIBRATION_FORMAT = "kneerig.calibration.v1"
@@ -115,29 +115,40 @@ def load_calibration_file(path: str | Path) -> Calibration:
 # --------------------------------------------------------------------------------------------
 # kinematics (acquisition.isl: exact potentiometer inverse and elementwise forward kinematics)
 # --------------------------------------------------------------------------------------------
+def _check_volts(v: np.ndarray, what: str) -> np.ndarray:
+    v = np.asarray(v, dtype=float)
+    if v.ndim != 2 or v.shape[1] != 6:
+        raise BadInputError(f"{what} volts must be (n_time, 6), got shape {v.shape}")
+    return v
+
+
 def compute_femur_tibia(v_isl: np.ndarray, isl: ISLCalibration) -> np.ndarray:
     """Potentiometer volts ``(n_time, 6)`` -> ``T_femur_tibia`` ``(n_time, 4, 4)`` (mm)."""
-    v = np.asarray(v_isl, dtype=float)
-    if v.ndim != 2 or v.shape[1] != 6:
-        raise BadInputError(f"potentiometer volts must be (n_time, 6), got shape {v.shape}")
-    R, p = isl.pose_from_volts(v)
-    T = np.zeros((R.shape[0], 4, 4))
-    T[:, :3, :3] = R
-    T[:, :3, 3] = p
-    T[:, 3, 3] = 1.0
-    return T
+    return isl.pose_from_volts(_check_volts(v_isl, "potentiometer"))
 
 
 def compute_loadcell_wrench(v_lc: np.ndarray, lc: LoadCellCalibration) -> np.ndarray:
-    """Bridge volts ``(n_time, 6)`` -> wrench about the tibial origin in tibial axes ``(n_time, 6)``."""
-    w_lc = (np.asarray(v_lc, dtype=float) - lc.zero_V) @ lc.matrix_wrench_per_V.T
-    return move_wrench(w_lc, lc.T_tibia_loadcell)
+    """Bridge volts ``(n_time, 6)`` -> wrench about the tibial origin in tibial axes ``(n_time, 6)``.
+
+    ``w = A (V - zero_V)``: the load cell's wrench ``matrix_wrench_per_V @ (V - zero_V)`` moved
+    to the tibial origin (:func:`acquisition.rigid.move_wrench`, linear in the wrench), as one
+    6x6 map whose column ``j`` is column ``j`` of ``matrix_wrench_per_V`` moved.
+    """
+    A = move_wrench(lc.matrix_wrench_per_V.T, lc.T_tibia_loadcell).T
+    return (np.asarray(v_lc, dtype=float) - lc.zero_V) @ A.T
 
 
 def compute_q_f(
     v_isl: np.ndarray, v_lc: np.ndarray, calibration: Calibration, T_eq: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
     """Volts -> (q, f) relative to the equilibrium pose ``T_eq`` (4, 4), per recordings/README.md.
+
+    ``[[R, u], [0, 1]] = T_eq^-1 T_femur_tibia``, ``q = (u, rotvec(R))``; ``f`` is the load-cell
+    wrench at the tibial origin (:func:`compute_loadcell_wrench`) rotated by ``R`` to the
+    equilibrium axes. Evaluated in the (3, n) layout of
+    :func:`acquisition.isl.forward_kinematics_columns`, without (n, 4, 4) arrays: ``R``'s columns
+    are ``R_eq^T`` times the tibial axes, ``u = R_eq^T (p - p_eq)``, and the rotation vector is
+    the closed form :func:`acquisition.rigid.rotvec_from_columns`.
 
     Parameters
     ----------
@@ -150,14 +161,20 @@ def compute_q_f(
     -------
     q, f : numpy.ndarray, shape (n_time, 6)
     """
-    T = compute_femur_tibia(v_isl, calibration.isl)
-    T_rel = invert(T_eq) @ T
-    q = q_from_pose(T_rel)
-    w_t = compute_loadcell_wrench(v_lc, calibration.load_cell)
-    R = T_rel[:, :3, :3]
-    f = np.concatenate(
-        [np.einsum("nij,nj->ni", R, w_t[:, :3]), np.einsum("nij,nj->ni", R, w_t[:, 3:])], axis=1
-    )
+    v = _check_volts(v_isl, "potentiometer")
+    isl = calibration.isl
+    X, Y, Z, P = forward_kinematics_columns(isl.geometry, isl.potentiometers.theta_from_volts(v))
+    T_eq = np.asarray(T_eq, dtype=float)
+    Ri = np.ascontiguousarray(T_eq[:3, :3].T)
+    cx, cy, cz = Ri @ X, Ri @ Y, Ri @ Z  # the columns of R, (3, n)
+    n = v.shape[0]
+    q = np.empty((n, 6))
+    q[:, :3] = (Ri @ (P - T_eq[:3, 3:4])).T
+    q[:, 3:] = rotvec_from_columns(cx, cy, cz).T
+    wt = compute_loadcell_wrench(v_lc, calibration.load_cell).T  # tibial axes, (6, n)
+    f = np.empty((n, 6))
+    f[:, :3] = (cx * wt[0] + cy * wt[1] + cz * wt[2]).T
+    f[:, 3:] = (cx * wt[3] + cy * wt[4] + cz * wt[5]).T
     return q, f
 
 

@@ -41,13 +41,13 @@ decimation.
 3D scene ``rig`` (femoral frame = world, mm), drawn from every ``round(row_rate / scene_rate_Hz)``-th
 logged time-series row (default 10 Hz; so it shows the bin means, and is never faster than the
 series): ``rig/femur`` axes and femur holder; ``rig/isl/linkage`` the ISL drawn through its joint
-positions (DH forward kinematics of the calibration); ``rig/tibia`` the tibial frame with the
+positions (:func:`acquisition.isl.joint_positions` of the calibration); ``rig/tibia`` the tibial frame with the
 tibia holder, the 420 mm rod and the 95 mm loading ring (``acquisition.devices``) and the nominal
 applied point forces at their points of application while a load is on
 (``rig/tibia/applied_load``, 1 mm per N); ``rig/measured_force`` the measured force at the tibial
 origin (1 mm per N). Motion is exaggerated by ``exaggerate`` (default 20): the tibia is drawn at
-``T_eq pose(exaggerate * q)`` and the linkage at the ISL posture reaching it (batched Newton
-from ``theta_eq + exaggerate * (theta - theta_eq)``; where that pose is out of reach, that
+``T_eq pose(exaggerate * q)`` and the linkage at the ISL posture reaching it
+(:func:`acquisition.isl.reach`, batched Newton from ``theta_eq + exaggerate * (theta - theta_eq)``; where that pose is out of reach, that
 joint-space exaggeration itself).
 
 Arrays: ``v_isl``, ``v_lc`` ``(n, 6)`` V; ``q``, ``f`` ``(n, 6)`` (mm, rad; N, N mm);
@@ -79,6 +79,8 @@ MIN_RATE_HZ, MAX_RATE_HZ = 1e-3, 1e9
 IK_TOL_MM = 1e-4
 IK_TOL_RAD = 1e-7
 IK_MAX_ITER = 20
+"""The drawing's inverse kinematics (:func:`acquisition.isl.reach`): far below anything visible;
+a pose not reached within ``IK_MAX_ITER`` steps keeps its guess."""
 FORCE_MM_PER_N = 1.0
 LOAD_NAMES = ("fx", "fy", "fz", "mx", "my", "mz")
 
@@ -113,136 +115,6 @@ class _Slot:
     T_eq: np.ndarray | None = None
 
 
-def joint_positions(geometry: Any, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """ISL joint positions and the tibial pose for joint variables ``theta`` ``(m, 6)`` rad.
-
-    Standard DH (``recordings/README.md``): ``A_j = Rz(theta_j + off_j) Tz(d_j) Tx(a_j) Rx(alpha_j)``.
-
-    Returns
-    -------
-    points : (m, 8, 3)
-        Base origin, the origins of frames 1..6 (frame 6 = flange), the tibial origin (mm).
-    T_tibia : (m, 4, 4)
-        ``T_femur_base @ A_1 ... A_6 @ T_flange_tibia``.
-    """
-    theta = np.asarray(theta, dtype=float)
-    m = theta.shape[0]
-    T = np.broadcast_to(np.asarray(geometry.T_femur_base, dtype=float), (m, 4, 4)).copy()
-    pts = np.empty((m, 8, 3))
-    pts[:, 0] = T[:, :3, 3]
-    for j, link in enumerate(geometry.links):
-        ang = theta[:, j] + link.theta_offset_rad
-        c, s = np.cos(ang), np.sin(ang)
-        ca, sa = math.cos(link.alpha_rad), math.sin(link.alpha_rad)
-        A = np.zeros((m, 4, 4))
-        A[:, 0, 0], A[:, 0, 1], A[:, 0, 2], A[:, 0, 3] = c, -s * ca, s * sa, link.a_mm * c
-        A[:, 1, 0], A[:, 1, 1], A[:, 1, 2], A[:, 1, 3] = s, c * ca, -c * sa, link.a_mm * s
-        A[:, 2, 1], A[:, 2, 2], A[:, 2, 3] = sa, ca, link.d_mm
-        A[:, 3, 3] = 1.0
-        T = T @ A
-        pts[:, j + 1] = T[:, :3, 3]
-    T = T @ np.asarray(geometry.T_flange_tibia, dtype=float)
-    pts[:, 7] = T[:, :3, 3]
-    return pts, T
-
-
-def _reach(geometry: Any, T: np.ndarray, guess: np.ndarray, *, tol_mm: float = IK_TOL_MM,
-            tol_rad: float = IK_TOL_RAD, max_iter: int = IK_MAX_ITER) -> tuple[np.ndarray, np.ndarray]:
-    """ISL joint variables reaching poses ``T`` ``(m, 4, 4)``, Newton from ``guess`` ``(m, 6)``.
-
-    All poses at once (one batched FK + Jacobian + 6x6 solve per iteration over the poses not yet
-    converged: :func:`acquisition.isl.inverse_kinematics`' scheme, with a per-pose outcome instead
-    of one exception). A pose that does not converge within ``max_iter`` iterations (out of reach),
-    becomes non-finite, or meets a singular Jacobian keeps its ``guess``. The drawing tolerance
-    (1e-4 mm, 1e-7 rad by default) is far below anything visible. Returns the joint variables
-    ``(m, 6)`` and ``reached`` ``(m,)`` bool.
-    """
-    from acquisition.isl import _assemble_jacobian, _chain, _pose_error
-
-    guess = np.asarray(guess, dtype=float)
-    R, p = T[:, :3, :3], T[:, :3, 3]
-    theta = guess.copy()
-    ok = np.zeros(T.shape[0], dtype=bool)
-    active = np.flatnonzero(np.isfinite(theta).all(axis=1) & np.isfinite(p).all(axis=1))
-    for it in range(max_iter + 1):
-        if active.size == 0:
-            break
-        X, Y, Z, P, axes, origins = _chain(geometry, theta[active], want_jacobian=True)
-        err = _pose_error(R[active], p[active], X, Y, Z, P)
-        with np.errstate(invalid="ignore"):
-            done = (np.abs(err[:, :3]).max(axis=1) < tol_mm) & (np.abs(err[:, 3:]).max(axis=1) < tol_rad)
-        ok[active[done]] = True
-        keep = ~done & np.isfinite(err).all(axis=1)
-        if it == max_iter or not keep.any():
-            break
-        J = _assemble_jacobian(P, axes, origins)[keep]
-        try:
-            step = np.linalg.solve(J, err[keep][:, :, None])[:, :, 0]
-        except np.linalg.LinAlgError:  # a singular posture among them: those left keep the guess
-            break
-        active = active[keep]
-        theta[active] += step
-    theta[~ok] = guess[~ok]
-    return theta, ok
-
-
-class _Kinematics:
-    """:func:`reduction.calibration.compute_q_f` for one calibration, in a (3, n) layout.
-
-    Same definitions (``T_eq^-1 T_femur_tibia``, rotation vector, wrench moved to the tibial origin
-    and rotated to the equilibrium axes), evaluated without (n, 4, 4) or (n, 3, 3) arrays: the pose
-    from the potentiometers' exact inverse and the ISL's elementwise forward kinematics
-    (:func:`acquisition.isl._chain`, as :func:`reduction.calibration.compute_femur_tibia`), the
-    relative rotation's columns as 3x3 @ (3, n) products, the rotation vector in closed form
-    ``atan2(s, c) / s * vee(R - R^T) / 2`` (``s = |vee|/2``, ``c = (tr R - 1)/2``), and the
-    load-cell wrench as the affine map ``A v + b`` that
-    :func:`reduction.calibration.compute_loadcell_wrench` is (``A``, ``b`` read off it at the zero
-    and unit voltages). Equal to ``compute_q_f`` to rounding (tests compare the two).
-    """
-
-    def __init__(self, calibration: Any) -> None:
-        from reduction.calibration import compute_loadcell_wrench
-
-        self.isl = calibration.isl
-        basis = np.vstack([np.zeros((1, 6)), np.eye(6)])
-        w = compute_loadcell_wrench(basis, calibration.load_cell)
-        self.b = w[0]
-        self.A_T = w[1:] - w[0]  # row j: the wrench per volt on bridge j
-
-    def q_f(self, v_isl: np.ndarray, v_lc: np.ndarray, T_eq: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """q ``(n, 6)`` (mm, rad) and f ``(n, 6)`` (N, N mm) of volts ``(n, 6)``, relative to ``T_eq``."""
-        from acquisition.isl import _chain
-
-        theta = self.isl.potentiometers.theta_from_volts(v_isl)
-        X, Y, Z, P, _, _ = _chain(self.isl.geometry, theta, want_jacobian=False)
-        Ri = np.ascontiguousarray(T_eq[:3, :3].T)
-        cx, cy, cz = Ri @ X, Ri @ Y, Ri @ Z  # the columns of R = R_eq^T R_femur_tibia, (3, n)
-        n = theta.shape[0]
-        q = np.empty((n, 6))
-        q[:, :3] = (Ri @ (P - T_eq[:3, 3:4])).T
-        w = np.empty((3, n))
-        w[0] = 0.5 * (cy[2] - cz[1])
-        w[1] = 0.5 * (cz[0] - cx[2])
-        w[2] = 0.5 * (cx[1] - cy[0])
-        s = np.sqrt(w[0] * w[0] + w[1] * w[1] + w[2] * w[2])
-        c = 0.5 * (cx[0] + cy[1] + cz[2] - 1.0)
-        angle = np.arctan2(s, c)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            factor = np.where(s > 1e-12, angle / np.where(s > 0, s, 1.0), 1.0 + s * s / 6.0)
-        q[:, 3:] = (w * factor).T
-        wt = (np.asarray(v_lc, dtype=float) @ self.A_T + self.b).T  # tibial axes, (6, n)
-        f = np.empty((n, 6))
-        f[:, :3] = (cx * wt[0] + cy * wt[1] + cz * wt[2]).T
-        f[:, 3:] = (cx * wt[3] + cy * wt[4] + cz * wt[5]).T
-        return q, f
-
-
-def _q_f(v_isl: np.ndarray, v_lc: np.ndarray, calibration: Any, T_eq: np.ndarray
-         ) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`reduction.calibration.compute_q_f` to rounding (see :class:`_Kinematics`)."""
-    return _Kinematics(calibration).q_f(v_isl, v_lc, T_eq)
-
-
 def _quat_xyzw(R: np.ndarray) -> np.ndarray:
     """Unit quaternions ``(m, 4)`` (x, y, z, w) of rotation matrices ``(m, 3, 3)``."""
     from scipy.spatial.transform import Rotation
@@ -274,7 +146,6 @@ class _Replayer:
 
         self.rec = rec
         self.cal = calibration
-        self.kin = _Kinematics(calibration)
         self.start_ns = header.session_start_ns
         self.exaggerate = exaggerate
         self.baseline_ns = int(round(baseline_s * NS_PER_S))
@@ -527,8 +398,9 @@ class _Replayer:
     def emit(self, t: np.ndarray, v_isl: np.ndarray, v_lc: np.ndarray, slot: _Slot) -> None:
         """Log rows at ``t`` (s) of (bin-mean or raw) volts: the 24 series and the scene frames."""
         from kneerig import viz
+        from reduction.calibration import compute_q_f
 
-        q, f = self.kin.q_f(v_isl, v_lc, slot.T_eq)
+        q, f = compute_q_f(v_isl, v_lc, self.cal, slot.T_eq)
         style = not self.styled
         self.styled = True
         rec = self.rec
@@ -556,6 +428,7 @@ class _Replayer:
               slot: _Slot) -> None:
         import rerun as rr
 
+        from acquisition.isl import joint_positions, reach
         from acquisition.rigid import pose_from_q
 
         pots = self.cal.isl.potentiometers
@@ -567,7 +440,8 @@ class _Replayer:
         theta = pots.theta_from_volts(v_isl)
         theta_eq = pots.theta_from_volts(slot.v_eq[None, :])
         guess = theta_eq + self.exaggerate * (theta - theta_eq)
-        shown, reached = _reach(geometry, T, guess)
+        shown, reached = reach(geometry, T, guess=guess, tol_mm=IK_TOL_MM, tol_rad=IK_TOL_RAD,
+                               max_iter=IK_MAX_ITER)
         n_out = int(reached.size - np.count_nonzero(reached))
         self.summary.scene_unreached += n_out
         if n_out and not self.ik_note:
@@ -576,7 +450,7 @@ class _Replayer:
                 f"x{self.exaggerate:g} puts some drawn tibial poses out of the ISL's reach: "
                 "there the linkage is drawn with its joint variables exaggerated instead "
                 "(its end then departs from the drawn tibia)")
-        pts, _ = joint_positions(geometry, shown)
+        pts = joint_positions(geometry, shown)
         m = t.shape[0]
         index = [rr.TimeColumn("time", duration=t)]
         rec = self.rec
@@ -817,5 +691,5 @@ def rr_text_info(text: str) -> Any:
     return rr.TextLog(text, level="INFO")
 
 
-__all__ = ["replay_recording", "replay_blueprint", "joint_positions", "ReplaySummary",
+__all__ = ["replay_recording", "replay_blueprint", "ReplaySummary",
            "DEFAULT_EXAGGERATION", "DEFAULT_SCENE_RATE_HZ", "DEFAULT_SERIES_RATE_HZ"]

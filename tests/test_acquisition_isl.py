@@ -15,12 +15,16 @@ from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
 from acquisition import isl
-from kneerig.errors import BadInputError
+from kneerig.errors import BadInputError, SingularDataError
 
 
-def naive_fk(calib: dict, theta: np.ndarray) -> np.ndarray:
-    """T_femur_tibia from a calibration['isl'] dict, by explicit 4x4 products."""
+def naive_fk(calib: dict, theta: np.ndarray, points: list | None = None) -> np.ndarray:
+    """T_femur_tibia from a calibration['isl'] dict, by explicit 4x4 products.
+
+    ``points``, if given, collects the origins of the base, frames 1..6 and the tibia."""
     T = np.array(calib["T_femur_base"], dtype=float)
+    if points is not None:
+        points.append(T[:3, 3].copy())
     for row, th in zip(calib["dh"], theta):
         ang = th + row["theta_offset_rad"]
         Rz = np.eye(4)
@@ -33,7 +37,12 @@ def naive_fk(calib: dict, theta: np.ndarray) -> np.ndarray:
         ca, sa = math.cos(row["alpha_rad"]), math.sin(row["alpha_rad"])
         Rx[1:3, 1:3] = [[ca, -sa], [sa, ca]]
         T = T @ Rz @ Tz @ Tx @ Rx
-    return T @ np.array(calib["T_flange_tibia"], dtype=float)
+        if points is not None:
+            points.append(T[:3, 3].copy())
+    T = T @ np.array(calib["T_flange_tibia"], dtype=float)
+    if points is not None:
+        points.append(T[:3, 3].copy())
+    return T
 
 
 GEOM = isl.default_isl()
@@ -42,14 +51,25 @@ THETA_EQ = np.radians(isl.DEFAULT_THETA_EQ_DEG)
 
 
 def test_fk_matches_naive_dh_product():
+    """forward_kinematics, its (3, n) columns and joint_positions against the literal DH product."""
     rng = np.random.default_rng(1)
     theta = THETA_EQ + rng.normal(0, 0.3, (50, 6))
-    R, p = isl.forward_kinematics(GEOM, theta)
+    T = isl.forward_kinematics(GEOM, theta)
+    X, Y, Z, P = isl.forward_kinematics_columns(GEOM, theta)
+    pts = isl.joint_positions(GEOM, theta)
+    assert T.shape == (50, 4, 4) and X.shape == P.shape == (3, 50) and pts.shape == (50, 8, 3)
     calib = CAL.to_calibration()
     for k in range(50):
-        T = naive_fk(calib, theta[k])
-        np.testing.assert_allclose(R[k], T[:3, :3], atol=1e-13)
-        np.testing.assert_allclose(p[k], T[:3, 3], atol=1e-10)
+        naive_pts: list = []
+        ref = naive_fk(calib, theta[k], naive_pts)
+        np.testing.assert_allclose(T[k, :3, :3], ref[:3, :3], atol=1e-13)
+        np.testing.assert_allclose(T[k, :3, 3], ref[:3, 3], atol=1e-10)
+        np.testing.assert_array_equal(T[k, 3], [0.0, 0.0, 0.0, 1.0])
+        np.testing.assert_allclose(np.c_[X[:, k], Y[:, k], Z[:, k]], ref[:3, :3], atol=1e-13)
+        np.testing.assert_allclose(P[:, k], ref[:3, 3], atol=1e-10)
+        np.testing.assert_allclose(pts[k], np.array(naive_pts), atol=1e-10)
+    with pytest.raises(BadInputError, match=r"theta must have shape \(n, 6\)"):
+        isl.forward_kinematics(GEOM, THETA_EQ)
 
 
 def test_default_posture_puts_tibia_on_femur_frame():
@@ -103,7 +123,7 @@ def test_fk_ik_round_trip(rows, scale):
     q = np.c_[x[:, :3] * scale, np.radians(x[:, 3:] * scale)]
     R = Rotation.from_rotvec(q[:, 3:]).as_matrix()
     p = q[:, :3]
-    theta = isl.inverse_kinematics(GEOM, R, p, theta_guess=THETA_EQ)
+    theta = isl.inverse_kinematics(GEOM, isl.pose_matrix(R, p), guess=THETA_EQ)
     calib = CAL.to_calibration()
     for k in range(len(q)):
         T = naive_fk(calib, theta[k])
@@ -119,13 +139,38 @@ def test_smooth_ik_round_trip_with_jumps():
     q[1200:] *= -0.5  # a load step
     q[2500:] = 0.0
     R = Rotation.from_rotvec(q[:, 3:]).as_matrix()
-    theta = isl.inverse_kinematics_smooth(GEOM, R, q[:, :3], theta_guess=THETA_EQ)
-    R2, p2 = isl.forward_kinematics(GEOM, theta)
-    assert np.abs(p2 - q[:, :3]).max() < 1e-9
-    assert np.abs(R2 - R).max() < 1e-12
+    theta = isl.inverse_kinematics_smooth(GEOM, isl.pose_matrix(R, q[:, :3]), guess=THETA_EQ)
+    T2 = isl.forward_kinematics(GEOM, theta)
+    assert np.abs(T2[:, :3, 3] - q[:, :3]).max() < 1e-9
+    assert np.abs(T2[:, :3, :3] - R).max() < 1e-12
     calib = CAL.to_calibration()
     for k in (0, 1199, 1200, 1201, 2999):
         np.testing.assert_allclose(naive_fk(calib, theta[k])[:3, 3], q[k, :3], atol=1e-9)
+
+
+def test_reach_per_pose_outcome_and_ik_raises():
+    """Batched IK: reachable poses solved (checked by the naive FK); an unreachable or non-finite
+    pose keeps its guess in reach() and makes inverse_kinematics() raise."""
+    rng = np.random.default_rng(2)
+    truth = THETA_EQ + rng.normal(0, 0.05, size=(40, 6))
+    calib = CAL.to_calibration()
+    T = np.array([naive_fk(calib, th) for th in truth])
+    T[7, :3, 3] += 5000.0  # 5 m away: out of reach
+    T[11, 0, 0] = np.nan
+    guess = truth + rng.normal(0, 0.02, size=truth.shape)
+    theta, ok = isl.reach(GEOM, T, guess=guess, tol_mm=1e-6, tol_rad=1e-9)
+    assert not ok[7] and not ok[11] and ok.sum() == 38
+    np.testing.assert_array_equal(theta[[7, 11]], guess[[7, 11]])
+    for k in np.flatnonzero(ok):
+        got = naive_fk(calib, theta[k])
+        np.testing.assert_allclose(got[:3, 3], T[k, :3, 3], atol=1e-6)
+        np.testing.assert_allclose(got[:3, :3], T[k, :3, :3], atol=1e-9)
+    with pytest.raises(SingularDataError, match="2 of 40 poses"):
+        isl.inverse_kinematics(GEOM, T, guess=guess)
+    theta_ok = isl.inverse_kinematics(GEOM, T[ok], guess=guess[ok])
+    np.testing.assert_allclose(theta_ok, truth[ok], atol=1e-9)  # the branch reached from the guess
+    with pytest.raises(BadInputError, match=r"\(n, 4, 4\)"):
+        isl.inverse_kinematics(GEOM, T[0], guess=THETA_EQ)
 
 
 @settings(max_examples=50, deadline=None)

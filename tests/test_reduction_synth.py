@@ -132,7 +132,7 @@ def write_recording(
     f = np.array(fs)
     T_eq_arr = np.array(T_eqs)
     T = T_eq_arr @ pose_from_q(q)
-    theta = isl_mod.inverse_kinematics(geometry, T[:, :3, :3], T[:, :3, 3], theta_guess=theta_eq)
+    theta = isl_mod.inverse_kinematics(geometry, T, guess=theta_eq)
     v_isl = pots.volts_from_theta(theta)
     R = pose_from_q(q)[:, :3, :3]
     Rt = np.swapaxes(R, 1, 2)

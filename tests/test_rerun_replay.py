@@ -187,22 +187,6 @@ def test_rig_scene_decimated_and_exaggerated(replayed):
     np.testing.assert_allclose(drawn, expected, rtol=1e-5, atol=1e-3)
 
 
-def test_joint_positions_match_isl_forward_kinematics():
-    from acquisition.isl import DEFAULT_THETA_EQ_DEG, default_isl, forward_kinematics
-    from reduction.replay import joint_positions
-
-    geometry = default_isl()
-    rng = np.random.default_rng(1)
-    theta = np.radians(DEFAULT_THETA_EQ_DEG) + rng.normal(0, 0.05, size=(20, 6))
-    pts, T = joint_positions(geometry, theta)
-    R, p = forward_kinematics(geometry, theta)
-    np.testing.assert_allclose(T[:, :3, :3], R, atol=1e-12)
-    np.testing.assert_allclose(T[:, :3, 3], p, atol=1e-9)
-    np.testing.assert_allclose(pts[:, -1], p, atol=1e-9)
-    # consecutive joints are at least a link apart (no degenerate drawing)
-    assert np.all(np.linalg.norm(np.diff(pts[:, :7], axis=1), axis=2).max(axis=1) > 50)
-
-
 def test_blueprint_embedded(replayed):
     from rerun.chunk import RrdReader
 
@@ -325,45 +309,6 @@ def test_full_rate_log_says_every_sample(replayed):
     texts = [x for row in rows for x in row]
     assert any(x.startswith("Time series: every sample (50 Hz") for x in texts)
     assert not any("decimated to" in x for x in texts)
-
-
-def test_fast_q_f_equals_compute_q_f(replayed):
-    from acquisition.isl import DEFAULT_THETA_EQ_DEG
-    from acquisition.reader import read_header
-    from reduction.calibration import Calibration, compute_femur_tibia, compute_q_f
-    from reduction.replay import _q_f
-
-    cal = Calibration.from_dict(read_header(replayed[0]).calibration)
-    pots = cal.isl.potentiometers
-    rng = np.random.default_rng(7)
-    theta = np.radians(DEFAULT_THETA_EQ_DEG) + rng.normal(0, 0.02, size=(500, 6))
-    v_isl = pots.volts_from_theta(theta)
-    v_lc = cal.load_cell.zero_V + rng.normal(0, 0.5, size=(500, 6))
-    T_eq = compute_femur_tibia(v_isl[:50].mean(axis=0)[None, :], cal.isl)[0]
-    q, f = _q_f(v_isl, v_lc, cal, T_eq)
-    q_ref, f_ref = compute_q_f(v_isl, v_lc, cal, T_eq)
-    assert np.abs(q_ref[:, :3]).max() > 1.0 and np.abs(f_ref).max() > 10.0
-    np.testing.assert_allclose(q, q_ref, rtol=0, atol=1e-12)
-    np.testing.assert_allclose(f, f_ref, rtol=1e-12, atol=1e-9)
-
-
-def test_reach_per_pose_outcome():
-    """Batched IK: reachable poses solved to the drawing tolerance; an unreachable one keeps its guess."""
-    from acquisition.isl import DEFAULT_THETA_EQ_DEG, default_isl
-    from reduction.replay import _reach, joint_positions
-
-    geometry = default_isl()
-    rng = np.random.default_rng(2)
-    truth = np.radians(DEFAULT_THETA_EQ_DEG) + rng.normal(0, 0.05, size=(40, 6))
-    _, T = joint_positions(geometry, truth)
-    T[7, :3, 3] += 5000.0  # 5 m away: out of reach
-    guess = truth + rng.normal(0, 0.02, size=truth.shape)
-    theta, ok = _reach(geometry, T, guess, tol_mm=1e-6, tol_rad=1e-9)
-    assert not ok[7] and ok.sum() == 39
-    np.testing.assert_array_equal(theta[7], guess[7])
-    _, T_got = joint_positions(geometry, theta[ok])
-    np.testing.assert_allclose(T_got[:, :3, 3], T[ok, :3, 3], atol=1e-6)
-    np.testing.assert_allclose(T_got[:, :3, :3], T[ok, :3, :3], atol=1e-9)
 
 
 def test_rate_options_errors(replayed, tmp_path, capsys):
