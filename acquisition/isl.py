@@ -53,6 +53,10 @@ from kneerig.errors import BadInputError, SingularDataError
 N_JOINTS = 6
 ROTATION_SCALE_MM = 150.0
 """Characteristic length (mm) that scales the Jacobian's rotation rows for its condition number."""
+IK_TOL_MM = 1e-11
+IK_TOL_RAD = 1e-13
+IK_MAX_ITER = 30
+"""Inverse kinematics' default tolerances (position mm, rotation rad) and Newton steps at most."""
 
 
 # --------------------------------------------------------------------------------------------
@@ -461,9 +465,9 @@ def reach(
     T: np.ndarray,
     *,
     guess: np.ndarray,
-    tol_mm: float = 1e-11,
-    tol_rad: float = 1e-13,
-    max_iter: int = 30,
+    tol_mm: float = IK_TOL_MM,
+    tol_rad: float = IK_TOL_RAD,
+    max_iter: int = IK_MAX_ITER,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Joint variables reaching tibial poses ``T``, with a per-pose outcome instead of an exception.
 
@@ -526,9 +530,9 @@ def inverse_kinematics(
     T: np.ndarray,
     *,
     guess: np.ndarray,
-    tol_mm: float = 1e-11,
-    tol_rad: float = 1e-13,
-    max_iter: int = 30,
+    tol_mm: float = IK_TOL_MM,
+    tol_rad: float = IK_TOL_RAD,
+    max_iter: int = IK_MAX_ITER,
 ) -> np.ndarray:
     """Joint variables ``(n, 6)`` rad for tibial poses ``T`` ``(n, 4, 4)``: :func:`reach`, all or none.
 
@@ -553,8 +557,8 @@ def inverse_kinematics_smooth(
     *,
     guess: np.ndarray,
     stride: int = 32,
-    tol_mm: float = 1e-11,
-    tol_rad: float = 1e-13,
+    tol_mm: float = IK_TOL_MM,
+    tol_rad: float = IK_TOL_RAD,
     max_chord: int = 6,
 ) -> np.ndarray:
     """:func:`inverse_kinematics` for a time series of poses ``T`` ``(n, 4, 4)`` smooth almost everywhere.
@@ -700,6 +704,9 @@ def default_calibration(*, ideal: bool = False) -> ISLCalibration:
 
 __all__ = [
     "N_JOINTS",
+    "IK_TOL_MM",
+    "IK_TOL_RAD",
+    "IK_MAX_ITER",
     "DHLink",
     "ISLGeometry",
     "Potentiometers",
