@@ -497,7 +497,7 @@ def reach(
     reached : ndarray, shape (n,), bool
     """
     T = _check_poses(T)
-    R, p = T[:, :3, :3], T[:, :3, 3]
+    R, p = np.ascontiguousarray(T[:, :3, :3]), np.ascontiguousarray(T[:, :3, 3])
     n = T.shape[0]
     guess = np.array(np.broadcast_to(np.asarray(guess, dtype=float), (n, N_JOINTS)))
     theta = guess.copy()
@@ -508,10 +508,10 @@ def reach(
             break
         X, Y, Z, P, _, axes, origins = _chain(geometry, theta[active], want_jacobian=True)
         err = _pose_error(R[active], p[active], X, Y, Z, P)
-        with np.errstate(invalid="ignore"):
-            done = (np.abs(err[:, :3]).max(axis=1) < tol_mm) & (np.abs(err[:, 3:]).max(axis=1) < tol_rad)
+        e_mm, e_rad = np.abs(err[:, :3]).max(axis=1), np.abs(err[:, 3:]).max(axis=1)
+        done = (e_mm < tol_mm) & (e_rad < tol_rad)
+        keep = ~done & np.isfinite(e_mm + e_rad)  # a non-finite error is dropped (keeps its guess)
         ok[active[done]] = True
-        keep = ~done & np.isfinite(err).all(axis=1)
         if it == max_iter or not keep.any():
             break
         J = _assemble_jacobian(P, axes, origins)[keep]
