@@ -56,6 +56,10 @@ def test_rotvec_closed_form_matches_scipy_at_every_angle():
     np.testing.assert_array_equal(q[..., :3], T[..., :3, 3])
     np.testing.assert_allclose(q.reshape(6, 6)[:5, 3:], ref[:5], rtol=0, atol=4e-15)
     assert np.isnan(q[1, 2, 3:]).all()
+    single = np.eye(4)
+    single[:3, :3] = R[2500]  # one pose (4, 4), beyond 90 deg
+    assert np.linalg.norm(ref[2500]) > math.pi / 2
+    np.testing.assert_allclose(q_from_pose(single)[3:], ref[2500], rtol=0, atol=4e-15)
 
 
 def test_compute_q_f_against_naive_pose_scipy_rotvec_and_hand_moved_wrench():
