@@ -1,0 +1,191 @@
+"""Grood–Suntay joint coordinate system (JCS) of the knee from kneerig's femoral/tibial frames.
+
+Foundation level, numpy only.
+
+Arrays and frames
+-----------------
+``T``: the tibial frame in the femoral frame (``T_femur_tibia``), shape ``(..., 4, 4)``, mm;
+both frames right-handed, x anterior, z superior, y = z × x (medial for a right knee, lateral for
+a left knee). ``q``: kneerig's ``(..., 6)`` = (ux, uy, uz [mm], thx, thy, thz [rad], rotation
+vector), ``T = [[expm([theta]x), u], [0, 1]]``.
+``jcs``: shape ``(..., 6)`` in :data:`JCS_NAMES` order = (medial, posterior, superior [mm],
+flexion, valgus, internal_rotation [rad]), each positive in the sense of the simVITRO channel
+name (``Knee JCS Medial`` ... ``Knee JCS Internal Rotation``): the tibia moved / rotated that way
+relative to the femur.
+
+Right knee (Grood & Suntay 1983, in kneerig axes)
+-------------------------------------------------
+- ``e1`` = femoral flexion axis = femoral +y (medial); ``e3`` = tibial long axis = tibial +Z;
+  ``e2 = e3 × e1 / |e3 × e1|``, the floating axis (posterior at the neutral pose).
+- ``R = Ry(flexion) · Rx(-valgus) · Rz(internal_rotation)`` (intrinsic y–x'–z''):
+  flexion about ``e1`` (+ = distal tibia posterior), varus about the floating axis (+x rotation
+  moves the distal tibia medially, so valgus = −that angle), internal rotation about ``e3``
+  (+ = tibial anterior axis turns medially).
+- The tibial origin's position ``H`` (femoral origin to tibial origin) in the non-orthogonal
+  basis: ``H = medial·e1 + posterior·e2 + superior·e3``.
+- At small motion: medial ≈ uy, posterior ≈ −ux, superior ≈ uz, flexion ≈ thy, valgus ≈ −thx,
+  internal_rotation ≈ thz (:func:`q_signs`).
+
+Left knee (mirror)
+------------------
+A left knee is the mirror image of a right knee in the sagittal plane: with
+``M = diag(1, −1, 1)`` the pose ``M T M`` is a right-knee pose, and the left knee's JCS is the
+right-knee JCS of it. So medial ≈ −uy, valgus ≈ +thx, internal_rotation ≈ −thz; flexion,
+posterior, superior keep their signs.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+JCS_NAMES: tuple[str, ...] = ("medial", "posterior", "superior", "flexion", "valgus",
+                              "internal_rotation")
+"""The six joint coordinates, in simVITRO's channel order."""
+
+JCS_UNITS_INTERNAL: tuple[str, ...] = ("mm", "mm", "mm", "rad", "rad", "rad")
+JCS_REPORT_NAMES: tuple[str, ...] = ("medial_mm", "posterior_mm", "superior_mm", "flexion_deg",
+                                     "valgus_deg", "internal_rotation_deg")
+
+SIDES: tuple[str, ...] = ("right", "left")
+
+_MIRROR = np.diag([1.0, -1.0, 1.0, 1.0])
+
+_Q_SIGNS = {
+    # jcs component -> (index into q, sign) at small motion
+    "right": ((1, 1.0), (0, -1.0), (2, 1.0), (4, 1.0), (3, -1.0), (5, 1.0)),
+    "left": ((1, -1.0), (0, -1.0), (2, 1.0), (4, 1.0), (3, 1.0), (5, -1.0)),
+}
+
+
+def _check_side(side: str) -> str:
+    if side not in SIDES:
+        from kneerig.errors import BadInputError
+
+        raise BadInputError(f"knee side must be 'right' or 'left', got {side!r}")
+    return side
+
+
+def mirror_pose(T: np.ndarray) -> np.ndarray:
+    """``M T M`` with ``M = diag(1, -1, 1, 1)``: the sagittal mirror image of poses ``(..., 4, 4)``."""
+    T = np.asarray(T, dtype=float)
+    return _MIRROR @ T @ _MIRROR
+
+
+def jcs_from_pose(T: np.ndarray, *, side: str = "right") -> np.ndarray:
+    """Grood–Suntay joint coordinates of tibial poses.
+
+    Parameters
+    ----------
+    T : numpy.ndarray, shape (..., 4, 4)
+        The tibial frame in the femoral frame (mm).
+    side : {"right", "left"}
+
+    Returns
+    -------
+    numpy.ndarray, shape (..., 6)
+        (medial, posterior, superior [mm], flexion, valgus, internal_rotation [rad]).
+    """
+    T = np.asarray(T, dtype=float)
+    if _check_side(side) == "left":
+        T = mirror_pose(T)
+    R = T[..., :3, :3]
+    H = T[..., :3, 3]
+    flexion = np.arctan2(R[..., 0, 2], R[..., 2, 2])
+    varus = np.arctan2(-R[..., 1, 2], np.hypot(R[..., 0, 2], R[..., 2, 2]))
+    internal = np.arctan2(R[..., 1, 0], R[..., 1, 1])
+    # basis: e1 = (0, 1, 0), e3 = R[:, 2], e2 = (-cos flexion, 0, sin flexion)
+    e3 = R[..., :, 2]
+    e2 = np.stack([-np.cos(flexion), np.zeros_like(flexion), np.sin(flexion)], axis=-1)
+    posterior = np.einsum("...i,...i->...", H, e2)
+    h1 = H[..., 1]
+    h3 = np.einsum("...i,...i->...", H, e3)
+    c = e3[..., 1]  # e1 . e3 = -sin(varus)
+    det = 1.0 - c * c
+    medial = (h1 - c * h3) / det
+    superior = (h3 - c * h1) / det
+    return np.stack([medial, posterior, superior, flexion, -varus, internal], axis=-1)
+
+
+def _rot(axis: int, angle: np.ndarray) -> np.ndarray:
+    c, s = np.cos(angle), np.sin(angle)
+    R = np.zeros(np.shape(angle) + (3, 3))
+    i, j = [(1, 2), (2, 0), (0, 1)][axis]
+    R[..., axis, axis] = 1.0
+    R[..., i, i] = c
+    R[..., j, j] = c
+    R[..., i, j] = -s
+    R[..., j, i] = s
+    return R
+
+
+def pose_from_jcs(jcs: np.ndarray, *, side: str = "right") -> np.ndarray:
+    """Inverse of :func:`jcs_from_pose`: joint coordinates ``(..., 6)`` -> poses ``(..., 4, 4)``."""
+    j = np.asarray(jcs, dtype=float)
+    medial, posterior, superior, flexion, valgus, internal = np.moveaxis(j, -1, 0)
+    R = _rot(1, flexion) @ _rot(0, -valgus) @ _rot(2, internal)
+    e1 = np.zeros(R.shape[:-1])
+    e1[..., 1] = 1.0
+    e2 = np.stack([-np.cos(flexion), np.zeros_like(flexion), np.sin(flexion)], axis=-1)
+    e3 = R[..., :, 2]
+    H = medial[..., None] * e1 + posterior[..., None] * e2 + superior[..., None] * e3
+    T = np.zeros(j.shape[:-1] + (4, 4))
+    T[..., :3, :3] = R
+    T[..., :3, 3] = H
+    T[..., 3, 3] = 1.0
+    if _check_side(side) == "left":
+        T = mirror_pose(T)
+    return T
+
+
+def _rotation_from_rotvec(theta: np.ndarray) -> np.ndarray:
+    """Rodrigues' formula, ``theta`` shape ``(..., 3)`` -> ``(..., 3, 3)``."""
+    theta = np.asarray(theta, dtype=float)
+    angle = np.linalg.norm(theta, axis=-1)
+    small = angle < 1e-8
+    safe = np.where(small, 1.0, angle)
+    a = np.where(small, 1.0 - angle**2 / 6.0, np.sin(safe) / safe)
+    b = np.where(small, 0.5 - angle**2 / 24.0, (1.0 - np.cos(safe)) / safe**2)
+    x, y, z = np.moveaxis(theta, -1, 0)
+    zero = np.zeros_like(x)
+    W = np.stack([np.stack([zero, -z, y], -1), np.stack([z, zero, -x], -1),
+                  np.stack([-y, x, zero], -1)], -2)
+    eye = np.broadcast_to(np.eye(3), W.shape)
+    return eye + a[..., None, None] * W + b[..., None, None] * (W @ W)
+
+
+def jcs_from_q(q: np.ndarray, *, side: str = "right") -> np.ndarray:
+    """Joint coordinates of kneerig's ``q`` ``(..., 6)`` (rotation vector), via its pose."""
+    q = np.asarray(q, dtype=float)
+    T = np.zeros(q.shape[:-1] + (4, 4))
+    T[..., :3, :3] = _rotation_from_rotvec(q[..., 3:])
+    T[..., :3, 3] = q[..., :3]
+    T[..., 3, 3] = 1.0
+    return jcs_from_pose(T, side=side)
+
+
+def q_signs(side: str = "right") -> tuple[tuple[int, float], ...]:
+    """For each JCS component, ``(index into q, sign)`` such that ``jcs ≈ sign · q[index]`` at small motion."""
+    return _Q_SIGNS[_check_side(side)]
+
+
+def jcs_to_report(jcs: np.ndarray) -> np.ndarray:
+    """Joint coordinates ``(..., 6)`` in mm/rad -> mm/deg (the edge; columns :data:`JCS_REPORT_NAMES`)."""
+    from kneerig.conventions import DEG_PER_RAD
+
+    out = np.array(jcs, dtype=float, copy=True)
+    out[..., 3:] *= DEG_PER_RAD
+    return out
+
+
+__all__ = [
+    "JCS_NAMES",
+    "JCS_UNITS_INTERNAL",
+    "JCS_REPORT_NAMES",
+    "SIDES",
+    "mirror_pose",
+    "jcs_from_pose",
+    "pose_from_jcs",
+    "jcs_from_q",
+    "q_signs",
+    "jcs_to_report",
+]
