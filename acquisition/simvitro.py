@@ -1,0 +1,690 @@
+"""simVITRO / Open Knee(s) trials (TDMS + State.cfg/Setup.cfg) -> a validated trial record.
+
+A trial folder holds ``Data/<trial>_main_processed.tdms`` and ``Configuration/Project.sVprj`` (a
+zip holding ``State.cfg`` and ``Setup.cfg``); a bare TDMS file needs an explicit ``State.cfg``
+(or ``.sVprj``). TDMS groups/channels read (each channel's ``unit_string`` is checked):
+
+============================  ==========================================================  =====
+group                         channels                                                    unit
+============================  ==========================================================  =====
+``State.Knee JCS``            Knee JCS Medial / Posterior / Superior                      mm
+                              Knee JCS Flexion / Valgus / Internal Rotation               deg
+``State.JCS Load``            JCS Load Lateral Drawer / Anterior Drawer / Distraction     N
+                              JCS Load Extension / Varus / External Rotation Torque       N m
+``Kinetics.JCS.Desired``      the ``State.JCS Load`` names (commanded; optional group)
+``Kinematics.JCS.Actual``     Flexion Angle (taken as written: the trial's flexion)       deg
+``Timing.Control Loop         Actual dt (time = running sum)                              ms
+Actual dt``
+============================  ==========================================================  =====
+
+``State.cfg`` ``[Knee JCS] Position Offset (m,rad)`` is added back: absolute = relative +
+offset (m -> mm; the TDMS degrees -> rad). ``Setup.cfg`` ``RecordSpecimenInfo.Specimen_Side``
+gives the side.
+
+Arrays (``n`` samples)
+----------------------
+``time_s`` ``(n,)``; ``jcs`` ``(n, 6)`` absolute joint coordinates in :data:`kneerig.jcs.JCS_NAMES`
+order (mm, rad); ``loads`` ``(n, 6)`` the raw load channels in :data:`LOAD_CHANNELS` order
+(N, N mm, channel senses); ``q_gen`` / ``f_gen`` ``(n, 6)`` the generalized coordinates and
+forces in ``JCS_NAMES`` order and senses after the sign convention (:data:`DEFAULT_CONVENTION`):
+by default ``f_gen = -loads`` (a Lateral Drawer load is a negative medial force, and so on),
+``q_gen = jcs``. :data:`LAXITY_DOFS` are the five force-controlled ones.
+"""
+
+from __future__ import annotations
+
+import configparser
+import copy
+import hashlib
+import io
+import json
+import math
+import re
+import struct
+import zipfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from kneerig.conventions import RAD_PER_DEG
+from kneerig.errors import BadFileError, BadInputError
+from kneerig.jcs import JCS_NAMES, SIDES, pose_from_jcs
+
+
+class SimVitroError(BadFileError):
+    """A simVITRO trial (TDMS, State.cfg, Setup.cfg, project zip, convention) is unusable."""
+
+
+GROUP_KINEMATICS = "State.Knee JCS"
+GROUP_LOADS = "State.JCS Load"
+GROUP_DESIRED = "Kinetics.JCS.Desired"
+GROUP_FLEXION = "Kinematics.JCS.Actual"
+GROUP_TIMING = "Timing.Control Loop Actual dt"
+CHANNEL_FLEXION = "Flexion Angle"
+CHANNEL_DT = "Actual dt"
+
+KINEMATIC_CHANNELS: tuple[str, ...] = (
+    "Knee JCS Medial", "Knee JCS Posterior", "Knee JCS Superior",
+    "Knee JCS Flexion", "Knee JCS Valgus", "Knee JCS Internal Rotation")
+KINEMATIC_UNITS: tuple[str, ...] = ("mm", "mm", "mm", "deg", "deg", "deg")
+LOAD_CHANNELS: tuple[str, ...] = (
+    "JCS Load Lateral Drawer", "JCS Load Anterior Drawer", "JCS Load Distraction",
+    "JCS Load Extension Torque", "JCS Load Varus Torque", "JCS Load External Rotation Torque")
+LOAD_UNITS: tuple[str, ...] = ("N", "N", "N", "Nm", "Nm", "Nm")
+
+LAXITY_DOFS: tuple[str, ...] = ("medial", "posterior", "superior", "valgus", "internal_rotation")
+"""The five force-controlled degrees of freedom (flexion is position-controlled)."""
+
+CONVENTION_FORMAT = "kneerig.simvitro_convention.v1"
+DEFAULT_CONVENTION: dict[str, Any] = {
+    "format": CONVENTION_FORMAT,
+    "doc": ("generalized coordinate/force -> [simVITRO channel, sign]; value = sign * channel. "
+            "Coordinates are positive as the JCS channel names read (tibia relative to femur); "
+            "loads are the force/moment on the tibia, so the generalized force in the sense of "
+            "each coordinate is minus the oppositely named load channel."),
+    "coordinates": {
+        "medial": ["Knee JCS Medial", 1], "posterior": ["Knee JCS Posterior", 1],
+        "superior": ["Knee JCS Superior", 1], "flexion": ["Knee JCS Flexion", 1],
+        "valgus": ["Knee JCS Valgus", 1], "internal_rotation": ["Knee JCS Internal Rotation", 1]},
+    "loads": {
+        "medial": ["JCS Load Lateral Drawer", -1], "posterior": ["JCS Load Anterior Drawer", -1],
+        "superior": ["JCS Load Distraction", -1], "flexion": ["JCS Load Extension Torque", -1],
+        "valgus": ["JCS Load Varus Torque", -1],
+        "internal_rotation": ["JCS Load External Rotation Torque", -1]},
+}
+"""The sign convention (override with a JSON file of the same layout, ``--convention FILE``)."""
+
+DEFAULT_MIN_HOLD_S = 0.5
+DEFAULT_END_WINDOW_S = 0.5
+M_TO_MM = 1000.0
+NM_TO_NMM = 1000.0
+MS_TO_S = 1e-3
+
+_UNIT_ALIASES = {
+    "mm": {"mm", "millimeter", "millimeters", "millimetre", "millimetres"},
+    "deg": {"deg", "degree", "degrees", "°"},
+    "N": {"n", "newton", "newtons"},
+    "Nm": {"nm", "n·m", "n*m", "n-m", "n.m", "newtonmeter", "newtonmeters", "newtonmetre"},
+    "ms": {"ms", "msec", "millisecond", "milliseconds"},
+}
+
+
+# --------------------------------------------------------------------------------------------
+# convention
+# --------------------------------------------------------------------------------------------
+@dataclass(frozen=True, slots=True)
+class Convention:
+    """Validated sign convention: for each of :data:`JCS_NAMES`, a channel index and sign."""
+
+    coordinate_channels: tuple[int, ...]
+    coordinate_signs: tuple[float, ...]
+    load_channels: tuple[int, ...]
+    load_signs: tuple[float, ...]
+    document: dict[str, Any]
+
+    @classmethod
+    def from_dict(cls, d: Any, *, source: str = "convention") -> "Convention":
+        if not isinstance(d, dict):
+            raise SimVitroError(f"{source}: a convention must be a JSON object")
+        if d.get("format", CONVENTION_FORMAT) != CONVENTION_FORMAT:
+            raise SimVitroError(f"{source}: format {d.get('format')!r}, expected {CONVENTION_FORMAT!r}")
+        out: dict[str, tuple[tuple[int, ...], tuple[float, ...]]] = {}
+        for key, channels in (("coordinates", KINEMATIC_CHANNELS), ("loads", LOAD_CHANNELS)):
+            table = d.get(key)
+            if not isinstance(table, dict) or set(table) != set(JCS_NAMES):
+                raise SimVitroError(f"{source}: {key!r} must map each of {', '.join(JCS_NAMES)}")
+            idx, signs = [], []
+            for name in JCS_NAMES:
+                entry = table[name]
+                if (not isinstance(entry, (list, tuple)) or len(entry) != 2
+                        or entry[0] not in channels or entry[1] not in (1, -1)):
+                    raise SimVitroError(f"{source}: {key}.{name} must be [one of the {key} channels, "
+                                        f"1 or -1], got {entry!r}")
+                idx.append(channels.index(entry[0]))
+                signs.append(float(entry[1]))
+            if len(set(idx)) != 6:
+                raise SimVitroError(f"{source}: {key} uses a channel twice")
+            out[key] = (tuple(idx), tuple(signs))
+        return cls(coordinate_channels=out["coordinates"][0], coordinate_signs=out["coordinates"][1],
+                   load_channels=out["loads"][0], load_signs=out["loads"][1],
+                   document=copy.deepcopy(d))
+
+    def coordinates(self, jcs_channels: np.ndarray) -> np.ndarray:
+        """Channel-order kinematics ``(n, 6)`` -> generalized coordinates ``(n, 6)``."""
+        return jcs_channels[:, list(self.coordinate_channels)] * np.array(self.coordinate_signs)
+
+    def forces(self, load_channels: np.ndarray) -> np.ndarray:
+        """Channel-order loads ``(n, 6)`` -> generalized forces ``(n, 6)``."""
+        return load_channels[:, list(self.load_channels)] * np.array(self.load_signs)
+
+
+def load_convention(path: str | Path | None) -> Convention:
+    """The default convention (``path`` None) or a JSON file of :data:`DEFAULT_CONVENTION`'s layout."""
+    if path is None:
+        return Convention.from_dict(DEFAULT_CONVENTION, source="default convention")
+    p = Path(path)
+    try:
+        doc = json.loads(p.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise SimVitroError(f"convention file {str(p)!r} does not exist") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
+        raise SimVitroError(f"convention file {str(p)!r} is not readable JSON: {error}") from None
+    return Convention.from_dict(doc, source=str(p))
+
+
+# --------------------------------------------------------------------------------------------
+# records
+# --------------------------------------------------------------------------------------------
+@dataclass(frozen=True, slots=True)
+class Hold:
+    """One load hold: samples ``[i0, i1)``; the end-of-hold window is ``[window_i0, i1)``."""
+
+    index: int
+    i0: int
+    i1: int
+    window_i0: int
+    start_s: float
+    end_s: float
+    source: str  # "commanded" | "measured"
+
+    def __post_init__(self) -> None:
+        if not (0 <= self.i0 <= self.window_i0 < self.i1):
+            raise ValueError(f"hold {self.index}: bad sample range {self.i0}, {self.window_i0}, {self.i1}")
+        if self.source not in ("commanded", "measured"):
+            raise ValueError(f"hold source must be 'commanded' or 'measured', got {self.source!r}")
+
+
+@dataclass(frozen=True, slots=True)
+class SimVitroTrial:
+    """One imported simVITRO trial (internal units N, mm, rad, s; see the module docstring).
+
+    Attributes
+    ----------
+    name : str
+    side : {"right", "left"}
+    time_s : numpy.ndarray, shape (n,)
+    jcs : numpy.ndarray, shape (n, 6)
+        Absolute joint coordinates (relative channels + Position Offset), channel order.
+    jcs_relative : numpy.ndarray, shape (n, 6)
+        As in the TDMS, converted to mm, rad.
+    offset : numpy.ndarray, shape (6,)
+        The Position Offset in mm, rad (``offset_m_rad`` as written).
+    loads : numpy.ndarray, shape (n, 6)
+        Measured load channels, N and N mm, channel senses.
+    commanded : numpy.ndarray or None, shape (n, 6)
+        Commanded load channels (``Kinetics.JCS.Desired``), N and N mm, or None.
+    q_gen, f_gen : numpy.ndarray, shape (n, 6)
+        Generalized coordinates and forces (convention applied), :data:`JCS_NAMES` order.
+    f_gen_commanded : numpy.ndarray or None, shape (n, 6)
+    flexion_angle : numpy.ndarray, shape (n,)
+        ``Kinematics.JCS.Actual/Flexion Angle`` in rad.
+    flexion_deg : float
+        The trial's flexion angle (median of ``flexion_angle``), degrees (a label).
+    holds : tuple of Hold
+    ramps : tuple of (float, float)
+        Start and end time (s) between consecutive holds.
+    sources : dict
+        ``{path: sha256}`` of every file read (a zip member as ``zip!member``).
+    convention : dict
+    warnings : list of str
+    """
+
+    name: str
+    side: str
+    time_s: np.ndarray
+    jcs: np.ndarray
+    jcs_relative: np.ndarray
+    offset: np.ndarray
+    offset_m_rad: np.ndarray
+    loads: np.ndarray
+    commanded: np.ndarray | None
+    q_gen: np.ndarray
+    f_gen: np.ndarray
+    f_gen_commanded: np.ndarray | None
+    flexion_angle: np.ndarray
+    flexion_deg: float
+    holds: tuple[Hold, ...]
+    ramps: tuple[tuple[float, float], ...]
+    sources: dict[str, str]
+    convention: dict[str, Any]
+    warnings: list[str] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        if self.side not in SIDES:
+            raise ValueError(f"side must be one of {SIDES}, got {self.side!r}")
+        n = self.time_s.shape[0]
+        for name in ("jcs", "jcs_relative", "loads", "q_gen", "f_gen"):
+            if getattr(self, name).shape != (n, 6):
+                raise ValueError(f"{name} must be ({n}, 6), got {getattr(self, name).shape}")
+        for name in ("commanded", "f_gen_commanded"):
+            value = getattr(self, name)
+            if value is not None and value.shape != (n, 6):
+                raise ValueError(f"{name} must be ({n}, 6), got {value.shape}")
+        if self.flexion_angle.shape != (n,):
+            raise ValueError(f"flexion_angle must be ({n},)")
+        if self.offset.shape != (6,) or self.offset_m_rad.shape != (6,):
+            raise ValueError("offsets must have 6 values")
+
+    @property
+    def n_samples(self) -> int:
+        return int(self.time_s.shape[0])
+
+    def poses(self) -> np.ndarray:
+        """Tibial poses in the femoral frame ``(n, 4, 4)`` (kneerig axes, mirrored for a left knee)."""
+        return pose_from_jcs(self.jcs, side=self.side)
+
+    def hold_means(self, hold: Hold) -> dict[str, np.ndarray]:
+        """End-of-hold means and SDs of ``q_gen``, ``f_gen`` (and ``f_gen_commanded``), each ``(6,)``."""
+        sl = slice(hold.window_i0, hold.i1)
+        out = {"q_mean": self.q_gen[sl].mean(axis=0), "q_sd": self.q_gen[sl].std(axis=0, ddof=1)
+               if hold.i1 - hold.window_i0 > 1 else np.zeros(6),
+               "f_mean": self.f_gen[sl].mean(axis=0), "f_sd": self.f_gen[sl].std(axis=0, ddof=1)
+               if hold.i1 - hold.window_i0 > 1 else np.zeros(6)}
+        if self.f_gen_commanded is not None:
+            out["f_commanded"] = self.f_gen_commanded[sl].mean(axis=0)
+        return out
+
+
+# --------------------------------------------------------------------------------------------
+# files
+# --------------------------------------------------------------------------------------------
+def _sha256(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+def _read_bytes(path: Path) -> bytes:
+    try:
+        return path.read_bytes()
+    except FileNotFoundError:
+        raise SimVitroError(f"{path}: no such file") from None
+    except IsADirectoryError:
+        raise SimVitroError(f"{path}: is a directory, expected a file") from None
+    except OSError as error:
+        raise SimVitroError(f"{path}: cannot be read ({error.strerror or error})") from None
+
+
+def check_tdms_segments(data: bytes, where: str) -> int:
+    """Walk the TDMS segment lead-ins; raise :class:`SimVitroError` if the file is cut off.
+
+    npTDMS reads a truncated last segment with only a logged warning; a trial must be complete.
+    Returns the number of segments.
+    """
+    pos, size, n = 0, len(data), 0
+    if size == 0:
+        raise SimVitroError(f"{where}: empty file, not a TDMS file")
+    while pos < size:
+        if size - pos < 28:
+            raise SimVitroError(f"{where}: truncated TDMS file (cut off in the lead-in of segment "
+                                f"{n + 1} at byte {pos})")
+        tag = data[pos:pos + 4]
+        if tag != b"TDSm":
+            raise SimVitroError(f"{where}: not a TDMS file (no segment tag at byte {pos})")
+        toc = struct.unpack_from("<I", data, pos + 4)[0]
+        fmt = ">QQ" if toc & (1 << 6) else "<QQ"
+        next_offset, _raw = struct.unpack_from(fmt, data, pos + 12)
+        if next_offset == 0xFFFF_FFFF_FFFF_FFFF:
+            raise SimVitroError(f"{where}: truncated TDMS file (segment {n + 1} at byte {pos} was "
+                                "never completed)")
+        end = pos + 28 + next_offset
+        if end > size:
+            raise SimVitroError(f"{where}: truncated TDMS file (segment {n + 1} at byte {pos} needs "
+                                f"{end - size} more bytes)")
+        pos = end
+        n += 1
+    return n
+
+
+def _parse_cfg(text: str, where: str) -> configparser.ConfigParser:
+    cfg = configparser.ConfigParser(interpolation=None, strict=False)
+    try:
+        cfg.read_string(text, source=where)
+    except configparser.Error as error:
+        first = str(error).splitlines()[0] if str(error) else type(error).__name__
+        raise SimVitroError(f"{where}: malformed configuration file ({first})") from None
+    return cfg
+
+
+def _unquote(value: str) -> str:
+    v = value.strip()
+    if len(v) >= 2 and v[0] == v[-1] == '"':
+        v = v[1:-1]
+    return v.strip()
+
+
+_ARRAY_RE = re.compile(r"^<size\(s\)=\s*(\d+)\s*>\s*(.*)$", re.S)
+
+
+def parse_position_offset(cfg: configparser.ConfigParser, where: str) -> np.ndarray:
+    """``[Knee JCS] Position Offset (m,rad)`` -> ``(6,)`` (m, m, m, rad, rad, rad) as written."""
+    if not cfg.has_section("Knee JCS"):
+        raise SimVitroError(f"{where}: no [Knee JCS] section")
+    key = "Position Offset (m,rad)"
+    if not cfg.has_option("Knee JCS", key):
+        raise SimVitroError(f"{where}: [Knee JCS] has no {key!r}")
+    raw = _unquote(cfg.get("Knee JCS", key))
+    m = _ARRAY_RE.match(raw)
+    if not m:
+        raise SimVitroError(f"{where}: [Knee JCS] {key} is not '<size(s)=6> m1 m2 m3 r1 r2 r3': {raw[:60]!r}")
+    try:
+        values = np.array([float(tok) for tok in m.group(2).split()], dtype=float)
+    except ValueError:
+        raise SimVitroError(f"{where}: [Knee JCS] {key} has a non-numeric value: {raw[:60]!r}") from None
+    if int(m.group(1)) != 6 or values.shape != (6,):
+        raise SimVitroError(f"{where}: [Knee JCS] {key} must hold 6 values (size {m.group(1)}, "
+                            f"{values.size} given)")
+    if not np.all(np.isfinite(values)):
+        raise SimVitroError(f"{where}: [Knee JCS] {key} has non-finite values")
+    return values
+
+
+def parse_specimen_side(cfg: configparser.ConfigParser, where: str) -> str | None:
+    """``RecordSpecimenInfo.Specimen_Side`` from a Setup.cfg (any section), or None if absent."""
+    value = None
+    for section in cfg.sections():
+        for key, v in cfg.items(section, raw=True):
+            if key.lower() == "recordspecimeninfo.specimen_side" or (
+                    section.lower() == "recordspecimeninfo" and key.lower() == "specimen_side"):
+                value = v
+    if value is None:
+        return None
+    side = _unquote(value).lower()
+    if side in ("right", "r"):
+        return "right"
+    if side in ("left", "l"):
+        return "left"
+    raise SimVitroError(f"{where}: RecordSpecimenInfo.Specimen_Side is {value!r}, expected Left or Right")
+
+
+def _read_project(path: Path) -> tuple[str, str | None, dict[str, str]]:
+    """State.cfg text, Setup.cfg text (or None) and hashes from a Project.sVprj zip."""
+    data = _read_bytes(path)
+    try:
+        with zipfile.ZipFile(io.BytesIO(data)) as z:
+            names = z.namelist()
+            state = [n for n in names if n.replace("\\", "/").rsplit("/", 1)[-1].lower() == "state.cfg"]
+            setup = [n for n in names if n.replace("\\", "/").rsplit("/", 1)[-1].lower() == "setup.cfg"]
+            if not state:
+                raise SimVitroError(f"{path}: the project zip holds no State.cfg")
+            if len(state) > 1:
+                raise SimVitroError(f"{path}: the project zip holds {len(state)} State.cfg files")
+            state_bytes = z.read(state[0])
+            setup_bytes = z.read(setup[0]) if setup else None
+    except zipfile.BadZipFile as error:
+        raise SimVitroError(f"{path}: not a readable zip ({error})") from None
+    hashes = {str(path): _sha256(data)}
+    return (state_bytes.decode("latin-1"), None if setup_bytes is None else setup_bytes.decode("latin-1"),
+            hashes)
+
+
+def _norm_unit(unit: str) -> str:
+    return "".join(str(unit).split()).lower()
+
+
+def _channel(tdms: Any, group: str, name: str, unit: str, where: str) -> np.ndarray:
+    try:
+        g = tdms[group]
+    except KeyError:
+        raise SimVitroError(f"{where}: no group {group!r}") from None
+    try:
+        ch = g[name]
+    except KeyError:
+        raise SimVitroError(f"{where}: group {group!r} has no channel {name!r}") from None
+    found = ch.properties.get("unit_string")
+    if found is None:
+        raise SimVitroError(f"{where}: {group}/{name} has no unit_string (expected {unit!r})")
+    if _norm_unit(found) not in _UNIT_ALIASES[unit] and _norm_unit(found) != unit.lower():
+        raise SimVitroError(f"{where}: {group}/{name} has unit {found!r}, expected {unit!r}")
+    try:
+        data = np.asarray(ch[:], dtype=float)
+    except (TypeError, ValueError):
+        raise SimVitroError(f"{where}: {group}/{name} is not numeric") from None
+    return data
+
+
+def _resolve_trial_paths(path: Path, state_cfg: Path | None) -> tuple[Path, Path | None, Path | None]:
+    """-> (tdms, project zip or None, State.cfg or None)."""
+    if path.is_dir():
+        data_dir = path / "Data"
+        found = sorted(data_dir.glob("*_main_processed.tdms")) if data_dir.is_dir() else []
+        if not found:
+            raise SimVitroError(f"{path}: no Data/<trial>_main_processed.tdms in the trial folder")
+        if len(found) > 1:
+            raise SimVitroError(f"{path}: {len(found)} *_main_processed.tdms files in Data/")
+        project = path / "Configuration" / "Project.sVprj"
+        if state_cfg is not None:
+            return found[0], None, state_cfg
+        if not project.is_file():
+            raise SimVitroError(f"{path}: no Configuration/Project.sVprj (give --state-cfg FILE)")
+        return found[0], project, None
+    if not path.exists():
+        raise SimVitroError(f"{path}: no such file or folder")
+    if state_cfg is None:
+        raise SimVitroError(f"{path}: a TDMS file needs its State.cfg (--state-cfg FILE)")
+    return path, None, state_cfg
+
+
+def read_trial(
+    path: str | Path,
+    *,
+    state_cfg: str | Path | None = None,
+    setup_cfg: str | Path | None = None,
+    side: str | None = None,
+    convention: Convention | None = None,
+    min_hold_s: float = DEFAULT_MIN_HOLD_S,
+    end_window_s: float = DEFAULT_END_WINDOW_S,
+) -> SimVitroTrial:
+    """Read one simVITRO trial (folder, or TDMS file with ``state_cfg``).
+
+    Parameters
+    ----------
+    path : str or Path
+        A trial folder (``Data/*_main_processed.tdms`` + ``Configuration/Project.sVprj``) or a
+        ``.tdms`` file.
+    state_cfg : str or Path, optional
+        A ``State.cfg`` or a ``Project.sVprj`` zip; required for a bare TDMS file.
+    setup_cfg : str or Path, optional
+        A ``Setup.cfg`` (the project zip's is used otherwise).
+    side : {"right", "left"}, optional
+        Overrides ``Setup.cfg`` (with a warning if they disagree); required if neither has it.
+    convention : Convention, optional
+        Sign convention; :data:`DEFAULT_CONVENTION` if None.
+    min_hold_s, end_window_s : float
+        Shortest hold kept; length of the end-of-hold window.
+
+    Raises
+    ------
+    SimVitroError
+        Missing file/group/channel, wrong unit, malformed cfg, truncated TDMS, zip without State.cfg.
+    """
+    from nptdms import TdmsFile
+
+    if side is not None and side not in SIDES:
+        raise BadInputError(f"--side must be 'right' or 'left', got {side!r}")
+    for name, value in (("min_hold_s", min_hold_s), ("end_window_s", end_window_s)):
+        if not math.isfinite(value) or value <= 0:
+            raise BadInputError(f"{name} must be finite and > 0, got {value}")
+    conv = convention if convention is not None else load_convention(None)
+    path = Path(path)
+    tdms_path, project, state_path = _resolve_trial_paths(path, None if state_cfg is None else Path(state_cfg))
+    sources: dict[str, str] = {}
+    warnings: list[str] = []
+    setup_text: str | None = None
+    if state_path is not None and zipfile.is_zipfile(state_path):
+        project, state_path = state_path, None
+    if project is not None:
+        state_text, setup_text, hashes = _read_project(project)
+        sources.update(hashes)
+        state_where = f"{project}!State.cfg"
+        setup_where = f"{project}!Setup.cfg"
+    else:
+        assert state_path is not None
+        data = _read_bytes(state_path)
+        sources[str(state_path)] = _sha256(data)
+        state_text = data.decode("latin-1")
+        state_where = str(state_path)
+        setup_where = ""
+    if setup_cfg is not None:
+        data = _read_bytes(Path(setup_cfg))
+        sources[str(setup_cfg)] = _sha256(data)
+        setup_text, setup_where = data.decode("latin-1"), str(setup_cfg)
+    offset_m_rad = parse_position_offset(_parse_cfg(state_text, state_where), state_where)
+    file_side = None
+    if setup_text is not None:
+        file_side = parse_specimen_side(_parse_cfg(setup_text, setup_where), setup_where)
+    if side is None:
+        if file_side is None:
+            raise BadInputError(f"{path}: the specimen side is not recorded (no Setup.cfg "
+                                "RecordSpecimenInfo.Specimen_Side); give --side left|right")
+        side = file_side
+    elif file_side is not None and file_side != side:
+        warnings.append(f"side {side!r} given overrides Setup.cfg's {file_side!r}")
+
+    raw = _read_bytes(tdms_path)
+    sources[str(tdms_path)] = _sha256(raw)
+    where = str(tdms_path)
+    check_tdms_segments(raw, where)
+    try:
+        tdms = TdmsFile.read(io.BytesIO(raw))
+    except Exception as error:  # npTDMS raises many kinds on garbage
+        raise SimVitroError(f"{where}: not a readable TDMS file ({type(error).__name__}: {error})") from None
+
+    _same_lengths(tdms, GROUP_KINEMATICS, KINEMATIC_CHANNELS, where)
+    kin = np.column_stack([_channel(tdms, GROUP_KINEMATICS, c, u, where)
+                           for c, u in zip(KINEMATIC_CHANNELS, KINEMATIC_UNITS)])
+    _same_lengths(tdms, GROUP_LOADS, LOAD_CHANNELS, where)
+    loads = np.column_stack([_channel(tdms, GROUP_LOADS, c, u, where)
+                             for c, u in zip(LOAD_CHANNELS, LOAD_UNITS)])
+    commanded = None
+    if GROUP_DESIRED in [g.name for g in tdms.groups()]:
+        _same_lengths(tdms, GROUP_DESIRED, LOAD_CHANNELS, where)
+        commanded = np.column_stack([_channel(tdms, GROUP_DESIRED, c, u, where)
+                                     for c, u in zip(LOAD_CHANNELS, LOAD_UNITS)])
+    flexion_deg_ch = _channel(tdms, GROUP_FLEXION, CHANNEL_FLEXION, "deg", where)
+    dt_ms = _channel(tdms, GROUP_TIMING, CHANNEL_DT, "ms", where)
+    n = kin.shape[0]
+    for label, arr in (("State.JCS Load", loads), ("Kinetics.JCS.Desired", commanded),
+                       ("Flexion Angle", flexion_deg_ch), ("Actual dt", dt_ms)):
+        if arr is not None and arr.shape[0] != n:
+            raise SimVitroError(f"{where}: {label} has {arr.shape[0]} samples, State.Knee JCS {n}")
+    if n < 2:
+        raise SimVitroError(f"{where}: only {n} sample(s)")
+    if not np.all(np.isfinite(dt_ms)) or np.any(dt_ms <= 0):
+        raise SimVitroError(f"{where}: {GROUP_TIMING}/{CHANNEL_DT} has non-positive or non-finite values")
+
+    time_s = np.cumsum(dt_ms) * MS_TO_S
+    unit_scale = np.array([1.0, 1.0, 1.0, RAD_PER_DEG, RAD_PER_DEG, RAD_PER_DEG])
+    offset = offset_m_rad * np.array([M_TO_MM] * 3 + [1.0] * 3)
+    jcs_relative = kin * unit_scale
+    jcs_abs = jcs_relative + offset
+    load_scale = np.array([1.0, 1.0, 1.0, NM_TO_NMM, NM_TO_NMM, NM_TO_NMM])
+    loads_i = loads * load_scale
+    commanded_i = None if commanded is None else commanded * load_scale
+    flexion_angle = flexion_deg_ch * RAD_PER_DEG
+    flex_label = float(np.median(flexion_deg_ch))
+    jcs_flex_deg = float(np.median(jcs_abs[:, 3])) / RAD_PER_DEG
+    if abs(jcs_flex_deg - flex_label) > 1.0:
+        warnings.append(f"{where}: Flexion Angle {flex_label:.2f} deg differs from the JCS flexion "
+                        f"+ offset {jcs_flex_deg:.2f} deg")
+    f_gen = conv.forces(loads_i)
+    f_cmd = None if commanded_i is None else conv.forces(commanded_i)
+    holds, ramps = detect_holds(time_s, f_cmd if f_cmd is not None else f_gen,
+                                commanded=f_cmd is not None, min_hold_s=min_hold_s,
+                                end_window_s=end_window_s)
+    if not holds:
+        warnings.append(f"{where}: no load holds found")
+    name = path.name if path.is_dir() else tdms_path.stem.removesuffix("_main_processed")
+    return SimVitroTrial(
+        name=name, side=side, time_s=time_s, jcs=jcs_abs, jcs_relative=jcs_relative,
+        offset=offset, offset_m_rad=offset_m_rad, loads=loads_i, commanded=commanded_i,
+        q_gen=conv.coordinates(jcs_abs), f_gen=f_gen, f_gen_commanded=f_cmd,
+        flexion_angle=flexion_angle, flexion_deg=flex_label, holds=tuple(holds),
+        ramps=tuple(ramps), sources=sources, convention=conv.document, warnings=warnings)
+
+
+def _same_lengths(tdms: Any, group: str, names: tuple[str, ...], where: str) -> None:
+    try:
+        g = tdms[group]
+    except KeyError:
+        raise SimVitroError(f"{where}: no group {group!r}") from None
+    lengths = set()
+    for name in names:
+        try:
+            lengths.add(len(g[name]))
+        except KeyError:
+            raise SimVitroError(f"{where}: group {group!r} has no channel {name!r}") from None
+    if len(lengths) != 1:
+        raise SimVitroError(f"{where}: the channels of {group!r} have different lengths {sorted(lengths)}")
+
+
+# --------------------------------------------------------------------------------------------
+# holds
+# --------------------------------------------------------------------------------------------
+HOLD_SCALES = np.array([55.0, 55.0, 55.0, 3000.0, 3000.0, 3000.0])
+"""Load scales (N, N mm) that make the six generalized forces comparable (the paper's magnitudes)."""
+
+
+def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
+    """Half-open ``[start, stop)`` runs of True."""
+    m = np.concatenate([[False], mask, [False]]).astype(np.int8)
+    d = np.diff(m)
+    return list(zip(np.nonzero(d == 1)[0].tolist(), np.nonzero(d == -1)[0].tolist()))
+
+
+def detect_holds(
+    time_s: np.ndarray,
+    f: np.ndarray,
+    *,
+    commanded: bool,
+    min_hold_s: float = DEFAULT_MIN_HOLD_S,
+    end_window_s: float = DEFAULT_END_WINDOW_S,
+    smooth_s: float = 0.2,
+) -> tuple[list[Hold], list[tuple[float, float]]]:
+    """Holds (constant load) and the ramps between them.
+
+    ``commanded``: ``f`` ``(n, 6)`` is the commanded load, a hold is a run of samples where it
+    does not change (to 1e-6 of its range). Otherwise ``f`` is the measured load: it is smoothed
+    by a ``smooth_s`` moving mean and a sample is steady when every component's slope (in units of
+    :data:`HOLD_SCALES` per second) is below a tenth of the 99th-percentile slope; the steady
+    runs, less ``smooth_s/2`` at each end, are the holds. Runs shorter than ``min_hold_s`` are
+    dropped. The end-of-hold window is the last ``end_window_s`` (at most half the hold).
+    """
+    t = np.asarray(time_s, dtype=float)
+    f = np.asarray(f, dtype=float) / HOLD_SCALES
+    dt = float(np.median(np.diff(t)))
+    if commanded:
+        rng = np.ptp(f, axis=0)
+        tol = 1e-6 * np.maximum(rng, 1e-12)
+        still = np.all(np.abs(np.diff(f, axis=0)) <= tol, axis=1)  # step i -> i+1
+        runs = [(a, b + 1) for a, b in _runs(still)]  # samples a..b are equal
+    else:
+        w = max(int(round(smooth_s / dt)), 1)
+        kernel = np.ones(w) / w
+        sm = np.column_stack([np.convolve(f[:, k], kernel, mode="same") for k in range(6)])
+        slope = np.abs(np.gradient(sm, t, axis=0))
+        ref = np.percentile(slope, 99, axis=0)
+        thr = 0.1 * np.max(ref)
+        steady = np.all(slope <= max(thr, 1e-12), axis=1)
+        trim = w // 2 + 1
+        runs = [(a + trim, b - trim) for a, b in _runs(steady) if b - a > 2 * trim]
+    min_n = max(int(math.ceil(min_hold_s / dt)), 2)
+    runs = [(a, b) for a, b in runs if b - a >= min_n]
+    holds = []
+    win = max(int(round(end_window_s / dt)), 1)
+    for k, (a, b) in enumerate(runs):
+        w0 = max(b - min(win, (b - a) // 2 if (b - a) >= 2 else 1), a)
+        holds.append(Hold(index=k, i0=a, i1=b, window_i0=w0, start_s=float(t[a]),
+                          end_s=float(t[b - 1]), source="commanded" if commanded else "measured"))
+    ramps = [(holds[k].end_s, holds[k + 1].start_s) for k in range(len(holds) - 1)]
+    return holds, ramps
+
+
+__all__ = [
+    "SimVitroError",
+    "GROUP_KINEMATICS", "GROUP_LOADS", "GROUP_DESIRED", "GROUP_FLEXION", "GROUP_TIMING",
+    "CHANNEL_FLEXION", "CHANNEL_DT", "KINEMATIC_CHANNELS", "KINEMATIC_UNITS", "LOAD_CHANNELS",
+    "LOAD_UNITS", "LAXITY_DOFS", "CONVENTION_FORMAT", "DEFAULT_CONVENTION", "Convention",
+    "load_convention", "Hold", "SimVitroTrial", "check_tdms_segments", "parse_position_offset",
+    "parse_specimen_side", "read_trial", "detect_holds", "HOLD_SCALES",
+]

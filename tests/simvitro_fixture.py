@@ -1,0 +1,212 @@
+"""Test helper: WRITE simVITRO trial folders (npTDMS) from a known knee, in the Open Knee(s) layout.
+
+``<root>/<trial>/Data/<trial>_main_processed.tdms`` and ``<root>/<trial>/Configuration/Project.sVprj``
+(a zip with ``State.cfg`` and ``Setup.cfg``). The knee's five force-controlled degrees of freedom
+(medial, posterior, superior, valgus, internal_rotation; N, mm, rad) have a stiffness that
+depends on flexion; a trial holds one flexion angle and ramps/holds one degree of freedom's load.
+Everything here is written from the truth with its own arithmetic (it imports nothing from the
+code under test but channel names that the issue fixes).
+"""
+
+from __future__ import annotations
+
+import io
+import math
+import zipfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from nptdms import ChannelObject, TdmsWriter
+
+DOFS = ("medial", "posterior", "superior", "valgus", "internal_rotation")
+KIN = ("Knee JCS Medial", "Knee JCS Posterior", "Knee JCS Superior", "Knee JCS Flexion",
+       "Knee JCS Valgus", "Knee JCS Internal Rotation")
+LOADS = ("JCS Load Lateral Drawer", "JCS Load Anterior Drawer", "JCS Load Distraction",
+         "JCS Load Extension Torque", "JCS Load Varus Torque", "JCS Load External Rotation Torque")
+# generalized force in the sense of each coordinate = -(oppositely named load channel)
+_LOAD_INDEX = {"medial": 0, "posterior": 1, "superior": 2, "valgus": 4, "internal_rotation": 5}
+_KIN_INDEX = {"medial": 0, "posterior": 1, "superior": 2, "valgus": 4, "internal_rotation": 5}
+
+PROTOCOL = {  # loaded dof -> hold levels (N or N mm); +-90 N / +-6, 5 N m lie outside 55 N / 3 N m
+    "AP": ("posterior", (25.0, 50.0, -25.0, -50.0, 90.0, -90.0)),
+    "VV": ("valgus", (1500.0, 3000.0, -1500.0, -3000.0, 6000.0, -6000.0)),
+    "IE": ("internal_rotation", (1500.0, 3000.0, -1500.0, -3000.0, 5000.0, -5000.0)),
+}
+FLEXIONS_DEG = (0.0, 30.0, 60.0, 90.0)
+
+
+@dataclass
+class FixtureKnee:
+    """The known knee. ``stiffness(flexion_deg)`` is the 5x5 K over :data:`DOFS` (N, mm, rad)."""
+
+    offset_m_rad: tuple[float, ...] = (0.0021, -0.0034, 0.0105, 0.052, 0.011, -0.023)
+    nonlinearity: float = 0.0
+    coupling: dict = field(default_factory=lambda: {
+        ("posterior", "internal_rotation"): 0.30, ("medial", "valgus"): -0.25,
+        ("superior", "posterior"): 0.10, ("valgus", "internal_rotation"): 0.15,
+        ("medial", "posterior"): 0.10})
+
+    def stiffness(self, flexion_deg: float) -> np.ndarray:
+        s = math.sin(math.radians(flexion_deg))
+        s2 = math.sin(math.radians(2 * flexion_deg))
+        k = np.array([60.0, 30.0 * (1 - 0.35 * s2), 400.0, 150000.0 * (1 - 0.3 * s),
+                      20000.0 * (1 + 0.5 * s)])
+        R = np.eye(5)
+        for (a, b), r in self.coupling.items():
+            i, j = DOFS.index(a), DOFS.index(b)
+            R[i, j] = R[j, i] = r * (1 + 0.2 * s)
+        d = np.sqrt(k)
+        return R * np.outer(d, d)
+
+    def neutral(self, flexion_deg: float) -> np.ndarray:
+        """Absolute JCS at zero load (mm, rad), simVITRO channel order."""
+        f = math.radians(flexion_deg)
+        return np.array([0.4 * math.sin(f), -2.5 * math.sin(f), -0.3 * (1 - math.cos(f)), f,
+                         math.radians(1.5) * math.sin(f), math.radians(12.0) * math.sin(f)])
+
+    def response(self, flexion_deg: float, f5: np.ndarray) -> np.ndarray:
+        """Displacements ``(n, 5)`` for generalized loads ``(n, 5)``: ``C f`` (plus cubic if nonlinear)."""
+        C = np.linalg.inv(self.stiffness(flexion_deg))
+        d = f5 @ C.T
+        if self.nonlinearity:
+            ref = np.array([2.0, 2.0, 0.5, math.radians(3), math.radians(8)])
+            d = d * (1 + self.nonlinearity * (d / ref) ** 2)
+        return d
+
+
+def load_profile(levels, *, rate_hz: float, hold_s: float, ramp_s: float) -> np.ndarray:
+    """0, L1, 0, L2, ..., 0 with linear ramps: the commanded load ``(n,)``."""
+    pts = [0.0]
+    for lv in levels:
+        pts += [lv, 0.0]
+    n_hold = int(round(hold_s * rate_hz))
+    n_ramp = int(round(ramp_s * rate_hz))
+    out = [np.full(n_hold, pts[0])]
+    for a, b in zip(pts[:-1], pts[1:]):
+        out.append(a + (b - a) * np.arange(1, n_ramp + 1) / n_ramp)
+        out.append(np.full(n_hold, b))
+    return np.concatenate(out)
+
+
+def state_cfg_text(offset_m_rad) -> str:
+    vals = " ".join(repr(float(v)) for v in offset_m_rad)
+    return (
+        "[Knee JCS]\n"
+        'Channel Names 0 = "Medial"\nChannel Names 1 = "Posterior"\nChannel Names 2 = "Superior"\n'
+        'Channel Names 3 = "Flexion"\nChannel Names 4 = "Valgus"\nChannel Names 5 = "Internal Rotation"\n'
+        f'Position Offset (m,rad) = "<size(s)=6> {vals}"\n'
+        'T_Sensor1_RB1 = "<size(s)=4 4> 1 0 0 0 0 1 0 0 0 0 1 0 0 0 0 1"\n'
+        'T_Sensor2_RB2 = "<size(s)=4 4> 1 0 0 0 0 1 0 0 0 0 1 0.01 0 0 0 1"\n'
+        "\n[Knee PTFJ]\n"
+        'Position Offset (m,rad) = "<size(s)=6> 0 0 0 0 0 0"\n'
+    )
+
+
+def setup_cfg_text(side: str) -> str:
+    return ("[Setup]\nRecordSpecimenInfo.Specimen_ID = \"oks-fixture\"\n"
+            f"RecordSpecimenInfo.Specimen_Side = \"{side.capitalize()}\"\n")
+
+
+def write_project(path: Path, *, state: str | None, setup: str | None) -> None:
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w") as z:
+        z.writestr("Project.xml", "<Project/>")
+        if state is not None:
+            z.writestr("State.cfg", state.encode("latin-1"))
+        if setup is not None:
+            z.writestr("Setup.cfg", setup.encode("latin-1"))
+    path.write_bytes(buf.getvalue())
+
+
+def trial_arrays(knee: FixtureKnee, flexion_deg: float, dof: str, levels, *, rate_hz: float = 100.0,
+                 hold_s: float = 1.5, ramp_s: float = 0.5, noise: bool = False,
+                 rng: np.random.Generator | None = None) -> dict:
+    """The true and measured series of one trial (channel units: mm, deg, N, N m, ms)."""
+    rng = rng or np.random.default_rng(0)
+    cmd_1 = load_profile(levels, rate_hz=rate_hz, hold_s=hold_s, ramp_s=ramp_s)
+    n = cmd_1.size
+    f5 = np.zeros((n, 5))
+    f5[:, DOFS.index(dof)] = cmd_1
+    d5 = knee.response(flexion_deg, f5)
+    jcs_abs = np.tile(knee.neutral(flexion_deg), (n, 1))  # mm, rad
+    for k, name in enumerate(DOFS):
+        jcs_abs[:, _KIN_INDEX[name]] += d5[:, k]
+    # channels
+    cmd_channels = np.zeros((n, 6))  # N, N m
+    for k, name in enumerate(DOFS):
+        scale = 1.0 if k < 3 else 1e-3
+        cmd_channels[:, _LOAD_INDEX[name]] = -f5[:, k] * scale
+    meas = cmd_channels.copy()
+    meas[:, 3] = 0.4  # extension torque while flexion is held (N m)
+    if noise:
+        meas += rng.normal(size=(n, 6)) * np.array([0.5, 0.5, 0.5, 0.03, 0.03, 0.03])
+        jcs_abs = jcs_abs + rng.normal(size=(n, 6)) * np.array(
+            [0.03, 0.03, 0.03, math.radians(0.03), math.radians(0.03), math.radians(0.03)])
+    off = np.asarray(knee.offset_m_rad, dtype=float)
+    rel = jcs_abs - np.concatenate([off[:3] * 1000.0, off[3:]])
+    rel_ch = rel.copy()
+    rel_ch[:, 3:] = np.degrees(rel[:, 3:])
+    return {"n": n, "f5": f5, "d5": d5, "jcs_abs": jcs_abs, "kin_channels": rel_ch,
+            "load_channels": meas, "cmd_channels": cmd_channels,
+            "flexion_angle_deg": np.degrees(jcs_abs[:, 3]), "dt_ms": np.full(n, 1000.0 / rate_hz)}
+
+
+def write_tdms(path: Path, arrays: dict, *, commanded: bool = True, segments: int = 2,
+               drop: tuple[str, str] | None = None, units: dict | None = None) -> None:
+    units = dict(units or {})
+    spec = [("State.Knee JCS", KIN, arrays["kin_channels"], ("mm",) * 3 + ("deg",) * 3),
+            ("State.JCS Load", LOADS, arrays["load_channels"], ("N",) * 3 + ("Nm",) * 3)]
+    if commanded:
+        spec.append(("Kinetics.JCS.Desired", LOADS, arrays["cmd_channels"], ("N",) * 3 + ("Nm",) * 3))
+    spec.append(("Kinematics.JCS.Actual", ("Flexion Angle",), arrays["flexion_angle_deg"][:, None], ("deg",)))
+    spec.append(("Timing.Control Loop Actual dt", ("Actual dt",), arrays["dt_ms"][:, None], ("ms",)))
+    n = arrays["n"]
+    bounds = np.linspace(0, n, segments + 1).astype(int)
+    with TdmsWriter(str(path)) as w:
+        for s in range(segments):
+            objs = []
+            for group, names, data, unit in spec:
+                for c, name in enumerate(names):
+                    if drop == (group, name):
+                        continue
+                    props = {"unit_string": units.get((group, name), unit[c])}
+                    objs.append(ChannelObject(group, name, data[bounds[s]:bounds[s + 1], c].copy(),
+                                              properties=props))
+            w.write_segment(objs)
+
+
+def write_trial(root: Path, name: str, knee: FixtureKnee, flexion_deg: float, protocol: str, *,
+                side: str = "right", noise: bool = False, seed: int = 0, commanded: bool = True,
+                rate_hz: float = 100.0, hold_s: float = 1.5, ramp_s: float = 0.5,
+                drop: tuple[str, str] | None = None, units: dict | None = None,
+                state: str | None = "default", setup: str | None = "default") -> tuple[Path, dict]:
+    """Write one trial folder; returns (folder, arrays)."""
+    dof, levels = PROTOCOL[protocol]
+    rng = np.random.default_rng(seed)
+    arrays = trial_arrays(knee, flexion_deg, dof, levels, rate_hz=rate_hz, hold_s=hold_s,
+                          ramp_s=ramp_s, noise=noise, rng=rng)
+    folder = root / name
+    (folder / "Data").mkdir(parents=True, exist_ok=True)
+    (folder / "Configuration").mkdir(parents=True, exist_ok=True)
+    write_tdms(folder / "Data" / f"{name}_main_processed.tdms", arrays, commanded=commanded,
+               drop=drop, units=units)
+    write_project(folder / "Configuration" / "Project.sVprj",
+                  state=state_cfg_text(knee.offset_m_rad) if state == "default" else state,
+                  setup=setup_cfg_text(side) if setup == "default" else setup)
+    return folder, arrays
+
+
+def write_trial_set(root: Path, knee: FixtureKnee, *, side: str = "right", noise: bool = False,
+                    seed: int = 0, commanded: bool = True, **kw) -> list[Path]:
+    """The Open Knee(s) laxity set: AP, VV, IE at 0, 30, 60, 90 degrees (12 trial folders)."""
+    folders = []
+    k = 0
+    for flex in FLEXIONS_DEG:
+        for protocol in PROTOCOL:
+            k += 1
+            name = f"{k:03d}_{protocol} laxity_{int(flex)}degrees"
+            folder, _ = write_trial(root, name, knee, flex, protocol, side=side, noise=noise,
+                                    seed=seed * 1000 + k, commanded=commanded, **kw)
+            folders.append(folder)
+    return folders

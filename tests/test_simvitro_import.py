@@ -1,0 +1,195 @@
+"""acquisition.simvitro: trials written by tests/simvitro_fixture.py (npTDMS), read back."""
+
+from __future__ import annotations
+
+import configparser
+import hashlib
+import io
+import json
+import math
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+from nptdms import TdmsFile
+
+import simvitro_fixture as fx
+from acquisition import simvitro as sv
+from kneerig.errors import BadFileError
+
+
+@pytest.fixture(scope="module")
+def trial(tmp_path_factory):
+    root = tmp_path_factory.mktemp("sv")
+    folder, arrays = fx.write_trial(root, "017_AP laxity_30degrees", fx.FixtureKnee(), 30.0, "AP",
+                                    noise=True, seed=4)
+    return folder, arrays
+
+
+def _independent_offset(project: Path) -> np.ndarray:
+    with zipfile.ZipFile(project) as z:
+        text = z.read("State.cfg").decode("latin-1")
+    cfg = configparser.RawConfigParser()
+    cfg.read_string(text)
+    raw = cfg.get("Knee JCS", "Position Offset (m,rad)").strip('"')
+    return np.array(raw.split(">", 1)[1].split(), dtype=float)
+
+
+def test_offsets_restored_units_converted_provenance(trial):
+    folder, arrays = trial
+    tdms_path = folder / "Data" / f"{folder.name}_main_processed.tdms"
+    project = folder / "Configuration" / "Project.sVprj"
+    rec = sv.read_trial(folder)
+    off = _independent_offset(project)
+    assert not np.allclose(off, 0)
+    f = TdmsFile.read(str(tdms_path))
+    kin = np.column_stack([f["State.Knee JCS"][c][:] for c in fx.KIN])
+    loads = np.column_stack([f["State.JCS Load"][c][:] for c in fx.LOADS])
+    # absolute = relative + offset; m -> mm exactly, deg -> rad
+    np.testing.assert_array_equal(rec.jcs[:, :3], kin[:, :3] + off[:3] * 1000.0)
+    np.testing.assert_allclose(rec.jcs[:, 3:], kin[:, 3:] * math.pi / 180.0 + off[3:], rtol=0, atol=1e-14)
+    np.testing.assert_allclose(rec.jcs, arrays["jcs_abs"], rtol=0, atol=1e-9)  # the truth
+    np.testing.assert_array_equal(rec.offset[:3], off[:3] * 1000.0)
+    np.testing.assert_array_equal(rec.offset[3:], off[3:])
+    # loads: N and N m -> N mm; generalized force = minus the oppositely named channel
+    np.testing.assert_allclose(rec.loads[:, :3], loads[:, :3], rtol=0, atol=0)
+    np.testing.assert_allclose(rec.loads[:, 3:], loads[:, 3:] * 1000.0, rtol=1e-15)
+    np.testing.assert_allclose(rec.f_gen[:, 1], -loads[:, 1], rtol=0, atol=0)  # posterior = -anterior drawer
+    np.testing.assert_allclose(rec.f_gen[:, 5], -loads[:, 5] * 1000.0, rtol=1e-15)  # internal = -external
+    # the commanded posterior load is the truth profile
+    np.testing.assert_allclose(rec.f_gen_commanded[:, 1], arrays["f5"][:, 1], rtol=0, atol=1e-12)
+    # time = running sum of dt (ms)
+    np.testing.assert_allclose(rec.time_s, np.cumsum(arrays["dt_ms"]) / 1000.0, rtol=1e-15)
+    assert rec.flexion_deg == pytest.approx(30.0, abs=0.01)
+    assert rec.side == "right" and not rec.warnings
+    assert rec.sources == {str(project): hashlib.sha256(project.read_bytes()).hexdigest(),
+                           str(tdms_path): hashlib.sha256(tdms_path.read_bytes()).hexdigest()}
+
+
+def test_bare_tdms_with_state_cfg_reads_the_same(trial, tmp_path):
+    folder, _ = trial
+    tdms_path = folder / "Data" / f"{folder.name}_main_processed.tdms"
+    state = tmp_path / "State.cfg"
+    with zipfile.ZipFile(folder / "Configuration" / "Project.sVprj") as z:
+        state.write_bytes(z.read("State.cfg"))
+    a = sv.read_trial(folder)
+    b = sv.read_trial(tdms_path, state_cfg=state, side="right")
+    np.testing.assert_array_equal(a.jcs, b.jcs)
+    assert b.name == folder.name
+    assert str(state) in b.sources
+    with pytest.raises(BadFileError, match="State.cfg"):
+        sv.read_trial(tdms_path)
+
+
+def test_holds_from_commanded_and_from_measured(tmp_path):
+    knee = fx.FixtureKnee()
+    folder, _ = fx.write_trial(tmp_path, "t_cmd", knee, 60.0, "IE", noise=True, seed=2)
+    folder2, _ = fx.write_trial(tmp_path, "t_meas", knee, 60.0, "IE", noise=True, seed=2,
+                                commanded=False)
+    period = 1.5 + 0.5
+    n_levels = len(fx.PROTOCOL["IE"][1])
+    true = [(k * period, k * period + 1.5) for k in range(2 * n_levels + 1)]
+    for rec, source in ((sv.read_trial(folder), "commanded"), (sv.read_trial(folder2), "measured")):
+        assert [h.source for h in rec.holds] == [source] * len(true)
+        assert len(rec.ramps) == len(true) - 1
+        for h, (a, b) in zip(rec.holds, true):
+            t_win = rec.time_s[h.window_i0:h.i1]
+            # the end-of-hold window lies inside the true hold (times are the dt running sum)
+            assert a - 1e-9 <= t_win[0] - 0.01 and t_win[-1] - 0.01 <= b + 1e-9, (h, a, b)
+            assert t_win[-1] - t_win[0] >= 0.3
+    assert sv.read_trial(folder2).commanded is None
+
+
+def test_left_knee_mirrors(tmp_path):
+    knee = fx.FixtureKnee()
+    right, _ = fx.write_trial(tmp_path, "r", knee, 30.0, "IE", side="right")
+    left, _ = fx.write_trial(tmp_path, "l", knee, 30.0, "IE", side="left")
+    r, l = sv.read_trial(right), sv.read_trial(left)
+    assert (r.side, l.side) == ("right", "left")
+    # clinical coordinates of the mirror-image knee are the same channels ...
+    np.testing.assert_array_equal(l.q_gen, r.q_gen)
+    # ... and the pose in kneerig's right-handed axes is the sagittal mirror image
+    M = np.diag([1.0, -1.0, 1.0, 1.0])
+    np.testing.assert_allclose(l.poses(), M @ r.poses() @ M, rtol=0, atol=1e-12)
+    from acquisition.rigid import q_from_pose
+
+    ql, qr = q_from_pose(l.poses()), q_from_pose(r.poses())
+    np.testing.assert_allclose(ql, qr * np.array([1, -1, 1, -1, 1, -1]), rtol=0, atol=1e-12)
+    # --side overrides Setup.cfg, with a warning
+    o = sv.read_trial(left, side="right")
+    assert o.side == "right" and any("overrides" in w for w in o.warnings)
+
+
+def test_convention_override(trial, tmp_path):
+    folder, _ = trial
+    doc = json.loads(json.dumps(sv.DEFAULT_CONVENTION))
+    doc["coordinates"]["posterior"] = ["Knee JCS Posterior", -1]
+    doc["loads"]["posterior"] = ["JCS Load Anterior Drawer", 1]
+    path = tmp_path / "conv.json"
+    path.write_text(json.dumps(doc))
+    a = sv.read_trial(folder)
+    b = sv.read_trial(folder, convention=sv.load_convention(path))
+    np.testing.assert_array_equal(b.q_gen[:, 1], -a.q_gen[:, 1])
+    np.testing.assert_array_equal(b.f_gen[:, 1], -a.f_gen[:, 1])
+    np.testing.assert_array_equal(b.q_gen[:, 0], a.q_gen[:, 0])
+    doc["loads"]["medial"] = ["JCS Load Anterior Drawer", 1]  # a channel used twice
+    path.write_text(json.dumps(doc))
+    with pytest.raises(BadFileError, match="twice"):
+        sv.load_convention(path)
+
+
+def _truncate(folder: Path) -> None:
+    p = folder / "Data" / f"{folder.name}_main_processed.tdms"
+    data = p.read_bytes()
+    p.write_bytes(data[: int(len(data) * 0.8)])  # inside the second of two segments
+
+
+def _write_not_zip(folder: Path) -> None:
+    (folder / "Configuration" / "Project.sVprj").write_bytes(b"this is not a zip")
+
+
+BAD = {
+    "missing channel": (dict(drop=("State.JCS Load", "JCS Load Varus Torque")), None,
+                        "no channel 'JCS Load Varus Torque'"),
+    "missing group": (dict(drop=("Timing.Control Loop Actual dt", "Actual dt")), None,
+                      "no group 'Timing.Control Loop Actual dt'"),
+    "wrong unit": (dict(units={("State.Knee JCS", "Knee JCS Medial"): "cm"}), None,
+                   "unit 'cm', expected 'mm'"),
+    "wrong moment unit": (dict(units={("State.JCS Load", "JCS Load Varus Torque"): "N"}), None,
+                          "expected 'Nm'"),
+    "malformed State.cfg": (dict(state="[Knee JCS\nPosition Offset = 1\n"), None,
+                            "malformed configuration"),
+    "offset not six values": (dict(state='[Knee JCS]\nPosition Offset (m,rad) = "<size(s)=5> 1 2 3 4 5"\n'),
+                              None, "6 values"),
+    "offset not numeric": (dict(state='[Knee JCS]\nPosition Offset (m,rad) = "<size(s)=6> 1 2 x 4 5 6"\n'),
+                           None, "non-numeric"),
+    "no Knee JCS section": (dict(state="[Knee PTFJ]\nx = 1\n"), None, r"no \[Knee JCS\]"),
+    "zip without State.cfg": (dict(state=None), None, "no State.cfg"),
+    "project not a zip": ({}, _write_not_zip, "not a readable zip"),
+    "truncated TDMS": ({}, _truncate, "truncated TDMS"),
+    "bad side": (dict(setup='[Setup]\nRecordSpecimenInfo.Specimen_Side = "Middle"\n'), None,
+                 "Specimen_Side"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD))
+def test_bad_input_is_one_line(case, tmp_path):
+    kwargs, damage, pattern = BAD[case]
+    folder, _ = fx.write_trial(tmp_path, "bad", fx.FixtureKnee(), 0.0, "AP", hold_s=0.6,
+                               ramp_s=0.2, **kwargs)
+    if damage:
+        damage(folder)
+    with pytest.raises(sv.SimVitroError, match=pattern) as info:
+        sv.read_trial(folder)
+    msg = str(info.value)
+    assert "\n" not in msg and str(folder) in msg
+    assert isinstance(info.value, BadFileError)
+
+
+def test_tdms_lead_in_walk_counts_segments(trial):
+    folder, _ = trial
+    data = (folder / "Data" / f"{folder.name}_main_processed.tdms").read_bytes()
+    assert sv.check_tdms_segments(data, "x") == 2
+    with pytest.raises(sv.SimVitroError, match="lead-in"):
+        sv.check_tdms_segments(data + data[:10], "x")
