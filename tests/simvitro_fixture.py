@@ -34,6 +34,8 @@ PROTOCOL = {  # loaded dof -> hold levels (N or N mm); +-90 N / +-6, 5 N m lie o
     "IE": ("internal_rotation", (1500.0, 3000.0, -1500.0, -3000.0, 5000.0, -5000.0)),
 }
 FLEXIONS_DEG = (0.0, 30.0, 60.0, 90.0)
+HOLD_SCATTER = np.array([0.05, 0.08, 0.03, math.radians(0.05), math.radians(0.15)])
+"""SD of the hold-to-hold scatter of the displacements (mm, rad) with noise on."""
 
 
 @dataclass
@@ -140,6 +142,12 @@ def trial_arrays(knee: FixtureKnee, flexion_deg: float, dof: str, levels, *, rat
     meas = cmd_channels.copy()
     meas[:, 3] = 0.4  # extension torque while flexion is held (N m)
     if noise:
+        # hold-to-hold scatter (creep, hysteresis): one random offset per hold/ramp segment
+        n_hold, n_ramp = int(round(hold_s * rate_hz)), int(round(ramp_s * rate_hz))
+        seg = np.minimum(np.arange(n) // (n_hold + n_ramp), 2 * len(levels))
+        scatter = rng.normal(size=(2 * len(levels) + 1, 5)) * HOLD_SCATTER
+        for k, name in enumerate(DOFS):
+            jcs_abs[:, _KIN_INDEX[name]] += scatter[seg, k]
         meas += rng.normal(size=(n, 6)) * np.array([0.5, 0.5, 0.5, 0.03, 0.03, 0.03])
         jcs_abs = jcs_abs + rng.normal(size=(n, 6)) * np.array(
             [0.03, 0.03, 0.03, math.radians(0.03), math.radians(0.03), math.radians(0.03)])

@@ -1,0 +1,159 @@
+"""reduction.laxity on simVITRO trial sets written by tests/simvitro_fixture.py from a known knee."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+import simvitro_fixture as fx
+from acquisition import simvitro as sv
+from kneerig import jcs
+from reduction import laxity
+
+LOADED = ("posterior", "valgus", "internal_rotation")  # Open Knee(s): AP, VV, IE
+
+
+def scale_balanced_error(K: np.ndarray, K_true: np.ndarray) -> float:
+    """Relative Frobenius error after scaling each DOF to unit true diagonal stiffness:
+    ``||D (K - K_true) D||_F / ||D K_true D||_F`` with ``D = diag(K_true)^(-1/2)``, so that
+    N/mm and N mm/rad entries weigh alike."""
+    d = 1.0 / np.sqrt(np.diag(K_true))
+    return float(np.linalg.norm(d[:, None] * (K - K_true) * d) / np.linalg.norm(d[:, None] * K_true * d))
+
+
+def truth(knee: fx.FixtureKnee, flexion_deg: float, loaded=LOADED):
+    """Stiffness over the loaded DOFs with the others load-free, and the coupled motion per load."""
+    C = np.linalg.inv(knee.stiffness(flexion_deg))
+    li = [fx.DOFS.index(d) for d in loaded]
+    ui = [i for i in range(5) if i not in li]
+    return np.linalg.inv(C[np.ix_(li, li)]), C[np.ix_(ui, li)]
+
+
+def _read_set(root, knee, **kw):
+    return [sv.read_trial(f) for f in fx.write_trial_set(root, knee, **kw)]
+
+
+@pytest.fixture(scope="module")
+def ideal(tmp_path_factory):
+    knee = fx.FixtureKnee()
+    return knee, _read_set(tmp_path_factory.mktemp("ideal"), knee)
+
+
+def test_noise_off_tangent_stiffness_within_1_percent(ideal):
+    knee, trials = ideal
+    res = laxity.identify_laxity(trials)
+    assert [f.flexion_deg for f in res.flexion] == pytest.approx(list(fx.FLEXIONS_DEG), abs=0.01)
+    for fs in res.flexion:
+        K_true, G_true = truth(knee, fs.flexion_deg)
+        assert fs.loaded_dofs == LOADED
+        assert fs.coupled_dofs == ("medial", "superior")
+        assert fs.n_holds == 3 * 11  # 7 neutral + 4 within 55 N / 3 N m per trial; +-90 N etc. excluded
+        assert scale_balanced_error(fs.K, K_true) < 0.01
+        np.testing.assert_allclose(fs.K, fs.K.T, rtol=0, atol=0)
+        assert np.min(np.linalg.eigvalsh(fs.K)) > 0
+        np.testing.assert_allclose(fs.coupling, G_true, rtol=1e-6, atol=1e-12)
+    # the stiffness does depend on flexion (the test can tell angles apart)
+    K0, K30 = truth(knee, 0.0)[0], truth(knee, 30.0)[0]
+    assert scale_balanced_error(K30, K0) > 0.05
+    doc = json.loads(json.dumps(res.to_dict()))
+    first = doc["flexion"][0]
+    assert set(first) >= {"flexion_deg", "loaded_dofs", "K", "K_se", "n_holds"}
+    assert np.array(first["K"]).shape == (3, 3) and first["loaded_dofs"] == list(LOADED)
+
+
+def test_hold_table_points(ideal):
+    knee, trials = ideal
+    table = laxity.hold_table(trials)
+    assert len(table) == 12 * 13
+    ap30 = table[(table["trial"] == "004_AP laxity_30degrees") & (table["loaded_dof"] == "posterior")]
+    levels = fx.PROTOCOL["AP"][1]
+    np.testing.assert_allclose(ap30["load"], levels, rtol=0, atol=1e-9)
+    f5 = np.zeros((len(levels), 5))
+    f5[:, 1] = levels
+    d5 = knee.response(30.0, f5) + knee.neutral(30.0)[[0, 1, 2, 4, 5]]
+    cols = ["d_medial_mm", "d_posterior_mm", "d_superior_mm", "d_valgus_rad", "d_internal_rotation_rad"]
+    np.testing.assert_allclose(ap30[cols].to_numpy(), d5, rtol=0, atol=1e-9)
+    assert list(ap30["in_range"]) == [True, True, True, True, False, False]
+    assert (ap30["d_posterior_sd"] < 1e-9).all()
+
+
+def test_measured_loads_only_gives_the_same_stiffness(tmp_path):
+    knee = fx.FixtureKnee()
+    trials = _read_set(tmp_path, knee, commanded=False)
+    assert all(t.commanded is None for t in trials)
+    res = laxity.identify_laxity(trials)
+    assert len(res.flexion) == 4
+    for fs in res.flexion:
+        assert scale_balanced_error(fs.K, truth(knee, fs.flexion_deg)[0]) < 0.01
+
+
+def test_noise_within_10_percent_and_standard_errors_cover(tmp_path):
+    knee = fx.FixtureKnee()
+    z, worst = [], 0.0
+    for seed in range(5):
+        trials = _read_set(tmp_path / str(seed), knee, noise=True, seed=seed, hold_s=1.0, ramp_s=0.3)
+        for fs in laxity.identify_laxity(trials).flexion:
+            K_true = truth(knee, fs.flexion_deg)[0]
+            worst = max(worst, scale_balanced_error(fs.K, K_true))
+            assert np.all(fs.K_se > 0)
+            z.extend(((fs.K - K_true) / fs.K_se)[np.triu_indices(3)])
+    assert worst < 0.10
+    assert worst > 1e-4  # the noise is really there
+    coverage = np.mean(np.abs(np.array(z)) < 1.96)  # 5 seeds x 4 angles x 6 entries
+    assert 0.85 <= coverage <= 0.995, coverage
+
+
+def test_left_knee_identifies_the_mirrored_stiffness(tmp_path):
+    knee = fx.FixtureKnee()
+    right = laxity.identify_laxity(_read_set(tmp_path / "r", knee, side="right"))
+    left = laxity.identify_laxity(_read_set(tmp_path / "l", knee, side="left"))
+    for fr, fl in zip(right.flexion, left.flexion):
+        assert fl.side == "left"
+        np.testing.assert_allclose(fl.K, fr.K, rtol=1e-12)  # clinical coordinates: the same knee
+    # in kneerig's q axes (x anterior, y to the subject's left, z superior) the left knee is the
+    # mirror image: derive the small-motion map from the JCS functions by finite differences
+    for fs in (right.flexion[0], left.flexion[0]):
+        h = 1e-7
+        J = np.column_stack([(jcs.jcs_from_q(np.eye(6)[k] * h, side=fs.side)
+                              - jcs.jcs_from_q(-np.eye(6)[k] * h, side=fs.side)) / (2 * h)
+                             for k in range(6)])  # d jcs / d q
+        li = [jcs.JCS_NAMES.index(d) for d in fs.loaded_dofs]
+        qi = [int(np.argmax(np.abs(J[i]))) for i in li]
+        Jl = J[np.ix_(li, qi)]
+        K_q = Jl.T @ fs.K @ Jl
+        names, got = fs.q_axes()
+        assert names == ("ux", "thx", "thz")
+        np.testing.assert_allclose(got, K_q, rtol=1e-6)
+    _, Kr = right.flexion[0].q_axes()
+    _, Kl = left.flexion[0].q_axes()
+    # mirror y -> -y: ux keeps its sign, thx and thz (axial vectors about x, z) flip
+    S = np.diag([1.0, -1.0, -1.0])
+    np.testing.assert_allclose(Kl, S @ Kr @ S, rtol=1e-12)
+    assert abs(Kr[0, 2]) > 0.01 * np.sqrt(Kr[0, 0] * Kr[2, 2])  # a coupling that the mirror flips
+
+
+def test_small_load_range_selects_the_tangent(tmp_path):
+    """With a mild nonlinearity the 55 N / 3 N m holds give the tangent better than all holds."""
+    knee = fx.FixtureKnee(nonlinearity=0.3)
+    trials = _read_set(tmp_path, knee)
+    small = laxity.identify_laxity(trials)
+    wide = laxity.identify_laxity(trials, max_force_N=100.0, max_moment_Nmm=7000.0)
+    for fs, fw in zip(small.flexion, wide.flexion):
+        K_true = truth(knee, fs.flexion_deg)[0]
+        assert fw.n_holds > fs.n_holds
+        assert scale_balanced_error(fs.K, K_true) < scale_balanced_error(fw.K, K_true)
+
+
+def test_bad_options_and_unidentifiable_data(ideal):
+    _, trials = ideal
+    from kneerig.errors import BadInputError, SingularDataError
+
+    with pytest.raises(BadInputError, match="max_force_N"):
+        laxity.identify_laxity(trials, max_force_N=0.0)
+    with pytest.raises(BadInputError, match="no trials"):
+        laxity.identify_laxity([])
+    # one neutral hold per trial only: the compliance is not determined
+    res = laxity.identify_laxity(trials[:1], max_force_N=1.0, max_moment_Nmm=1.0)
+    assert res.flexion == () and res.warnings
