@@ -381,7 +381,7 @@ def identify_laxity(
         if fit["constrained"]:
             fw.append("the unconstrained compliance was not positive definite; refitted over SPD matrices")
         out.append(FlexionStiffness(
-            flexion_deg=round(flex, 3), loaded_dofs=loaded, K=fit["K"], K_se=fit["K_se"],
+            flexion_deg=round(flex, 3) + 0.0, loaded_dofs=loaded, K=fit["K"], K_se=fit["K_se"],
             C=fit["C"], coupled_dofs=unloaded, coupling=fit["G"], coupling_se=fit["G_se"],
             residual_sd=fit["residual_sd"], n_holds=int(len(sel)),
             n_trials=int(trial_of.max()) + 1, constrained=fit["constrained"], side=side,

@@ -218,3 +218,40 @@ def write_trial_set(root: Path, knee: FixtureKnee, *, side: str = "right", noise
                                     seed=seed * 1000 + k, commanded=commanded, **kw)
             folders.append(folder)
     return folders
+
+
+# --------------------------------------------------------------------------------------------
+# bad trials: case -> (write_trial keyword arguments, damage applied to the folder after, message)
+# --------------------------------------------------------------------------------------------
+def _truncate(folder: Path) -> None:
+    p = folder / "Data" / f"{folder.name}_main_processed.tdms"
+    data = p.read_bytes()
+    p.write_bytes(data[: int(len(data) * 0.8)])  # inside the second of two segments
+
+
+def _write_not_zip(folder: Path) -> None:
+    (folder / "Configuration" / "Project.sVprj").write_bytes(b"this is not a zip")
+
+
+BAD_TRIALS = {
+    "missing channel": (dict(drop=("State.JCS Load", "JCS Load Varus Torque")), None,
+                        "no channel 'JCS Load Varus Torque'"),
+    "missing group": (dict(drop=("Timing.Control Loop Actual dt", "Actual dt")), None,
+                      "no group 'Timing.Control Loop Actual dt'"),
+    "wrong unit": (dict(units={("State.Knee JCS", "Knee JCS Medial"): "cm"}), None,
+                   "unit 'cm', expected 'mm'"),
+    "wrong moment unit": (dict(units={("State.JCS Load", "JCS Load Varus Torque"): "N"}), None,
+                          "expected 'Nm'"),
+    "malformed State.cfg": (dict(state="[Knee JCS\nPosition Offset = 1\n"), None,
+                            "malformed configuration"),
+    "offset not six values": (dict(state='[Knee JCS]\nPosition Offset (m,rad) = "<size(s)=5> 1 2 3 4 5"\n'),
+                              None, "6 values"),
+    "offset not numeric": (dict(state='[Knee JCS]\nPosition Offset (m,rad) = "<size(s)=6> 1 2 x 4 5 6"\n'),
+                           None, "non-numeric"),
+    "no Knee JCS section": (dict(state="[Knee PTFJ]\nx = 1\n"), None, r"no \[Knee JCS\]"),
+    "zip without State.cfg": (dict(state=None), None, "no State.cfg"),
+    "project not a zip": ({}, _write_not_zip, "not a readable zip"),
+    "truncated TDMS": ({}, _truncate, "truncated TDMS"),
+    "bad side": (dict(setup='[Setup]\nRecordSpecimenInfo.Specimen_Side = "Middle"\n'), None,
+                 "Specimen_Side"),
+}

@@ -1,0 +1,232 @@
+"""``kneerig import simvitro PATH... --out REC.mcap``: simVITRO trials -> one kneerig recording.
+
+The layout written is documented in ``recordings/SIMVITRO.md``. It uses only the public API of
+:class:`acquisition.writer.RecordingWriter`, so the two sample topics keep their names and carry
+the imported streams, told apart by their channel ``device`` metadata (``simvitro_jcs``,
+``simvitro_loads``) and a ``calibration`` record of its own format (so the volts reduction refuses
+it with one line instead of computing from joint coordinates as if they were volts).
+
+Arrays: ``/isl/potentiometers`` blocks ``(n, 7)`` = absolute JCS (mm, rad; ``kneerig.jcs.JCS_NAMES``)
++ ``Flexion Angle`` (rad); ``/loadcell/bridges`` blocks ``(n, 6)`` or ``(n, 12)`` = measured load
+channels (N, N mm, channel senses) [+ commanded]. Times int ns, one session start.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from pathlib import Path
+from typing import Any, Sequence
+
+IMPORT_FORMAT = "kneerig.simvitro_import.v1"
+CALIBRATION_FORMAT = "kneerig.simvitro_calibration.v1"
+DEVICE_JCS = "simvitro_jcs"
+DEVICE_LOADS = "simvitro_loads"
+START_NS = 946_684_800 * 1_000_000_000  # 2000-01-01T00:00:00Z: a fixed start, reproducible files
+TRIAL_GAP_NS = 1_000_000_000  # trials follow one another 1 s apart on the recording's timeline
+DEFAULT_BLOCK_SAMPLES = 500
+TIME_TOLERANCE_NS = 1_000  # a block's uniform times t0 + i*period match the dt running sum to 1 us
+_WIDE_ADC = {"bits": 52, "v_min": -1e12, "v_max": 1e12}  # no rails: these are not ADC volts
+
+JCS_COLUMNS = ("medial_mm", "posterior_mm", "superior_mm", "flexion_rad", "valgus_rad",
+               "internal_rotation_rad", "flexion_angle_rad")
+JCS_UNITS = ("mm", "mm", "mm", "rad", "rad", "rad", "rad")
+LOAD_COLUMNS = ("lateral_drawer_N", "anterior_drawer_N", "distraction_N", "extension_torque_Nmm",
+                "varus_torque_Nmm", "external_rotation_torque_Nmm")
+LOAD_UNITS = ("N", "N", "N", "N mm", "N mm", "N mm")
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add ``kneerig import simvitro``."""
+    p = sub.add_parser("import", help="import another lab's sessions into a kneerig recording",
+                       description="Import sessions recorded by other systems.")
+    fmt = p.add_subparsers(dest="format", metavar="FORMAT", parser_class=type(p))
+    fmt.required = True
+    s = fmt.add_parser("simvitro", help="simVITRO / Open Knee(s) TDMS trials",
+                       description="Trial folders (Data/*_main_processed.tdms + "
+                                   "Configuration/Project.sVprj) or TDMS files with --state-cfg "
+                                   "become one recording: absolute JCS kinematics, loads, "
+                                   "commanded loads, flexion angle, holds, side, provenance.")
+    s.add_argument("paths", nargs="+", metavar="PATH", help="trial folders or .tdms files")
+    s.add_argument("--out", required=True, metavar="REC.mcap", help="output recording")
+    s.add_argument("--side", choices=("left", "right"), help="knee side (overrides Setup.cfg)")
+    s.add_argument("--state-cfg", metavar="FILE", help="State.cfg (or Project.sVprj) for TDMS files")
+    s.add_argument("--setup-cfg", metavar="FILE", help="Setup.cfg (specimen side)")
+    s.add_argument("--convention", metavar="FILE",
+                   help="sign-convention JSON (layout of acquisition.simvitro.DEFAULT_CONVENTION)")
+    s.add_argument("--force", action="store_true", help="overwrite an existing output")
+    s.add_argument("--json", action="store_true", help="print the summary as JSON")
+    s.set_defaults(handler=run_import_simvitro)
+
+
+def _uniform_blocks(t_ns: Any, max_samples: int) -> list[tuple[int, int, int]]:
+    """Split sample times ``(n,)`` int ns into ``(i0, i1, period_ns)`` runs of uniform spacing."""
+    import numpy as np
+
+    n = int(t_ns.shape[0])
+    out = []
+    i = 0
+    while i < n:
+        if i == n - 1:
+            period = out[-1][2] if out else 1_000_000
+            out.append((i, n, period))
+            break
+        period = int(t_ns[i + 1] - t_ns[i])
+        stop = min(n, i + max_samples)
+        k = np.arange(stop - i, dtype=np.int64)
+        dev = np.abs(t_ns[i:stop] - (t_ns[i] + k * period))
+        bad = np.nonzero(dev > TIME_TOLERANCE_NS)[0]
+        j = i + (int(bad[0]) if bad.size else stop - i)
+        out.append((i, j, period))
+        i = j
+    return out
+
+
+def write_simvitro_recording(trials: Sequence[Any], path: str | os.PathLike[str], *, overwrite: bool,
+                             block_samples: int = DEFAULT_BLOCK_SAMPLES) -> dict[str, Any]:
+    """Write imported trials to one recording (atomically: a temporary file renamed into place).
+
+    Returns a summary ``{"path", "trials", "samples", "holds", "warnings"}``.
+    """
+    import numpy as np
+
+    from acquisition import recording_format as rf
+    from acquisition.simvitro import HOLD_SCALES
+    from acquisition.writer import RecordingWriter
+    from kneerig import __version__
+    from kneerig.jcs import JCS_NAMES, q_signs
+    from kneerig.errors import BadInputError
+
+    if not trials:
+        raise BadInputError("no trials to import")
+    sides = {t.side for t in trials}
+    if len(sides) > 1:
+        raise BadInputError(f"trials of both sides ({', '.join(sorted(sides))}): one specimen per recording")
+    side = sides.pop()
+    warnings = [w for t in trials for w in t.warnings]
+    with_commanded = all(t.commanded is not None for t in trials)
+    if not with_commanded and any(t.commanded is not None for t in trials):
+        warnings.append("some trials lack Kinetics.JCS.Desired: commanded loads not written for any")
+    load_cols = LOAD_COLUMNS + (tuple(f"commanded_{c}" for c in LOAD_COLUMNS) if with_commanded else ())
+    load_units = LOAD_UNITS * (2 if with_commanded else 1)
+    # timeline: trial k starts TRIAL_GAP_NS after the previous one's last sample
+    plans = []
+    t_next = START_NS
+    for tr in trials:
+        rel = np.rint((tr.time_s - tr.time_s[0]) * 1e9).astype(np.int64)
+        t_ns = t_next + rel
+        plans.append(t_ns)
+        t_next = int(t_ns[-1]) + TRIAL_GAP_NS
+    period_ns = int(np.median(np.diff(plans[0]))) if plans[0].size > 1 else 1_000_000
+    signs = q_signs(side)
+    trial_docs = []
+    for tr, t_ns in zip(trials, plans):
+        trial_docs.append({
+            "name": tr.name, "side": tr.side, "flexion_deg": tr.flexion_deg,
+            "start_ns": int(t_ns[0]), "n_samples": tr.n_samples, "t_first_s": float(tr.time_s[0]),
+            "offset_m_rad": tr.offset_m_rad.tolist(), "offset_mm_rad": tr.offset.tolist(),
+            "sources": dict(tr.sources), "warnings": list(tr.warnings),
+            "commanded": tr.commanded is not None,
+            "holds": [{"index": h.index, "i0": h.i0, "i1": h.i1, "window_i0": h.window_i0,
+                       "source": h.source} for h in tr.holds],
+        })
+    session = {
+        "format": rf.FORMAT_VERSION, "specimen_id": trials[0].name, "knee_side": side,
+        "flexion_deg": None, "operator": "", "date": "2000-01-01T00:00:00+00:00",
+        "software_version": f"kneerig {__version__}", "sample_rate_Hz": 1e9 / period_ns,
+        "block_samples": block_samples, "start_ns": START_NS, "period_ns": period_ns,
+        "simulated": False, "source": "simvitro",
+        "simvitro": {"format": IMPORT_FORMAT, "convention": trials[0].convention,
+                     "jcs_columns": list(JCS_COLUMNS), "load_columns": list(load_cols),
+                     "trials": trial_docs},
+    }
+    calibration = {"format": CALIBRATION_FORMAT,
+                   "note": "imported simVITRO joint coordinates and loads, not volts",
+                   "isl": {"adc": dict(_WIDE_ADC)}, "load_cell": {"adc": dict(_WIDE_ADC)}}
+    out = Path(path)
+    tmp = out.with_name(f".{out.name}.importing")
+    writer = RecordingWriter(tmp, channels={
+        rf.TOPIC_ISL: (DEVICE_JCS, JCS_COLUMNS, JCS_UNITS),
+        rf.TOPIC_LOADCELL: (DEVICE_LOADS, load_cols, load_units)},
+        software=f"kneerig {__version__}")
+    n_holds = 0
+    try:
+        writer.open(session=session, calibration=calibration, simulation_truth=None, overwrite=True)
+        writer.write_event(rf.ProtocolEvent(t_ns=START_NS, kind="session_start"))
+        seq = 0
+        for tr, t_ns in zip(trials, plans):
+            jcs_block = np.column_stack([tr.jcs, tr.flexion_angle])
+            load_block = tr.loads if not with_commanded else np.column_stack([tr.loads, tr.commanded])
+            events = [rf.ProtocolEvent(t_ns=int(t_ns[0]), kind="series_start")]
+            for h in tr.holds:
+                means = tr.hold_means(h)
+                f = means.get("f_commanded", means["f_mean"])
+                ratio = np.abs(f) / HOLD_SCALES
+                ratio[JCS_NAMES.index("flexion")] = 0.0  # position-controlled
+                k = int(np.argmax(ratio))
+                load_index = signs[k][0] if ratio[k] >= 0.05 else -1  # -1: a neutral hold
+                events.append(rf.ProtocolEvent(t_ns=int(t_ns[h.i0]), kind="load_applied",
+                                               load_index=load_index, repeat=h.index))
+                events.append(rf.ProtocolEvent(t_ns=int(t_ns[h.i1 - 1]), kind="load_removed",
+                                               load_index=load_index, repeat=h.index))
+                n_holds += 1
+            events.append(rf.ProtocolEvent(t_ns=int(t_ns[-1]), kind="series_end"))
+            events.sort(key=lambda e: e.t_ns)
+            ei = 0
+            for i0, i1, per in _uniform_blocks(t_ns, block_samples):
+                while ei < len(events) and events[ei].t_ns < int(t_ns[i0]):
+                    writer.write_event(events[ei])
+                    ei += 1
+                writer.write_block(rf.TOPIC_ISL, sequence=seq, t0_ns=int(t_ns[i0]), period_ns=per,
+                                   volts=np.ascontiguousarray(jcs_block[i0:i1]))
+                writer.write_block(rf.TOPIC_LOADCELL, sequence=seq, t0_ns=int(t_ns[i0]), period_ns=per,
+                                   volts=np.ascontiguousarray(load_block[i0:i1]))
+                seq += 1
+            for e in events[ei:]:
+                writer.write_event(e)
+        writer.write_event(rf.ProtocolEvent(t_ns=int(plans[-1][-1]), kind="session_end",
+                                            status="completed", reason="imported"))
+        writer.close()
+    except BaseException:
+        writer.abandon()
+        for p in (tmp, Path(f"{tmp}.flushlog")):
+            try:
+                p.unlink()
+            except OSError:
+                pass
+        raise
+    if out.exists() and not overwrite:  # appeared meanwhile
+        tmp.unlink()
+        from kneerig.errors import OutputExistsError
+
+        raise OutputExistsError(f"output {out} exists (use --force to overwrite)")
+    os.replace(tmp, out)
+    return {"path": str(out), "trials": len(trials), "samples": int(sum(t.n_samples for t in trials)),
+            "holds": n_holds, "side": side, "warnings": warnings}
+
+
+def run_import_simvitro(args: argparse.Namespace) -> int:
+    import json
+
+    from acquisition.cli import _check_output
+    from acquisition.simvitro import load_convention, read_trial
+
+    _check_output(args.out, args.force)
+    convention = load_convention(args.convention)
+    # every trial is read and checked before anything is written
+    trials = [read_trial(p, state_cfg=args.state_cfg, setup_cfg=args.setup_cfg, side=args.side,
+                         convention=convention) for p in args.paths]
+    summary = write_simvitro_recording(trials, args.out, overwrite=args.force)
+    for w in summary["warnings"]:
+        print(f"kneerig: warning: {w}", file=sys.stderr)
+    if args.json:
+        print(json.dumps(summary, indent=1))
+    else:
+        print(f"wrote {summary['path']}: {summary['trials']} trial(s), {summary['samples']} samples, "
+              f"{summary['holds']} holds, {summary['side']} knee")
+    return 0
+
+
+__all__ = ["register", "write_simvitro_recording", "run_import_simvitro", "IMPORT_FORMAT",
+           "CALIBRATION_FORMAT", "DEVICE_JCS", "DEVICE_LOADS", "JCS_COLUMNS", "LOAD_COLUMNS"]

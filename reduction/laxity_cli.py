@@ -1,0 +1,167 @@
+"""``kneerig laxity REC [--json] [--csv FILE]`` on a recording written by ``kneerig import simvitro``.
+
+:func:`register` also registers ``kneerig import`` (``acquisition.import_cli``), so the console
+script needs one registrar for both. :func:`read_simvitro_recording` turns the recording back into
+:class:`acquisition.simvitro.SimVitroTrial` records (layout: ``recordings/SIMVITRO.md``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from pathlib import Path
+from typing import Any
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add ``kneerig laxity`` (and ``kneerig import``)."""
+    from acquisition import import_cli
+
+    import_cli.register(sub)
+    p = sub.add_parser("laxity", help="laxity curves and tangent stiffness per flexion angle "
+                                      "(imported simVITRO recordings)",
+                       description="End-of-hold load-displacement points of every hold and the "
+                                   "tangent stiffness of the loaded degrees of freedom at each "
+                                   "flexion angle (SPD least squares, standard errors).")
+    p.add_argument("recording", metavar="REC", help="a recording from `kneerig import simvitro`")
+    p.add_argument("--max-force-N", type=float, default=55.0, metavar="N",
+                   help="small-load range for forces (default 55 N, the paper's)")
+    p.add_argument("--max-moment-Nm", type=float, default=3.0, metavar="NM",
+                   help="small-load range for moments (default 3 N m, the paper's)")
+    p.add_argument("--flexion-tolerance-deg", type=float, default=5.0, metavar="DEG",
+                   help="trials within this of each other are one flexion angle (default 5)")
+    p.add_argument("--json", action="store_true", help="print one JSON object (N, mm, rad)")
+    p.add_argument("--csv", metavar="FILE", help="write the hold table (one row per hold)")
+    p.add_argument("--force", action="store_true", help="overwrite an existing --csv file")
+    p.set_defaults(handler=run_laxity)
+
+
+def read_simvitro_recording(path: str | os.PathLike[str]) -> list[Any]:
+    """The trials of an imported recording, as :class:`acquisition.simvitro.SimVitroTrial`.
+
+    Raises
+    ------
+    RecordingError
+        Not a recording written by ``kneerig import simvitro``, or inconsistent.
+    """
+    import numpy as np
+
+    from acquisition import recording_format as rf
+    from acquisition.import_cli import DEVICE_JCS, DEVICE_LOADS, IMPORT_FORMAT
+    from acquisition.reader import RecordingReader
+    from acquisition.simvitro import Convention, Hold, SimVitroTrial
+    from kneerig.errors import RecordingError
+
+    reader = RecordingReader(path)
+    times: dict[str, list[Any]] = {rf.TOPIC_ISL: [], rf.TOPIC_LOADCELL: []}
+    values: dict[str, list[Any]] = {rf.TOPIC_ISL: [], rf.TOPIC_LOADCELL: []}
+    for item in reader:
+        if isinstance(item, tuple) and item[0] in times:
+            times[item[0]].append(item[1].times_ns())
+            values[item[0]].append(item[1].volts)
+    session = reader.metadata.get(rf.METADATA_SESSION) or {}
+    doc = session.get("simvitro")
+    if not isinstance(doc, dict) or doc.get("format") != IMPORT_FORMAT:
+        raise RecordingError(f"{path}: not a recording written by `kneerig import simvitro` "
+                             f"(no session.simvitro of format {IMPORT_FORMAT!r})")
+    devices = {t: reader.channels[t].device for t in times if t in reader.channels}
+    if devices != {rf.TOPIC_ISL: DEVICE_JCS, rf.TOPIC_LOADCELL: DEVICE_LOADS}:
+        raise RecordingError(f"{path}: sample channels are {devices}, expected the simVITRO devices")
+    if not times[rf.TOPIC_ISL]:
+        raise RecordingError(f"{path}: no samples")
+    t_jcs = np.concatenate(times[rf.TOPIC_ISL])
+    t_load = np.concatenate(times[rf.TOPIC_LOADCELL])
+    jcs7 = np.concatenate(values[rf.TOPIC_ISL])
+    loads = np.concatenate(values[rf.TOPIC_LOADCELL])
+    if t_jcs.shape != t_load.shape or not np.array_equal(t_jcs, t_load):
+        raise RecordingError(f"{path}: the JCS and load streams are not sample-aligned "
+                             f"({t_jcs.size} vs {t_load.size} samples)")
+    if jcs7.shape[1] != 7 or loads.shape[1] not in (6, 12):
+        raise RecordingError(f"{path}: unexpected column counts {jcs7.shape[1]} and {loads.shape[1]}")
+    convention = Convention.from_dict(doc.get("convention"), source=f"{path} session.simvitro")
+    trials = []
+    i = 0
+    for td in doc.get("trials", []):
+        n = int(td["n_samples"])
+        if i + n > t_jcs.size or int(t_jcs[i]) != int(td["start_ns"]):
+            raise RecordingError(f"{path}: trial {td.get('name')!r} samples are missing "
+                                 "(a damaged recording? try `kneerig check`)")
+        sl = slice(i, i + n)
+        time_s = float(td["t_first_s"]) + (t_jcs[sl] - t_jcs[i]).astype(np.float64) / 1e9
+        jcs = jcs7[sl, :6]
+        offset = np.asarray(td["offset_mm_rad"], dtype=float)
+        ld = loads[sl, :6]
+        cmd = loads[sl, 6:] if (loads.shape[1] == 12 and td.get("commanded")) else None
+        holds = tuple(Hold(index=int(h["index"]), i0=int(h["i0"]), i1=int(h["i1"]),
+                           window_i0=int(h["window_i0"]), start_s=float(time_s[int(h["i0"])]),
+                           end_s=float(time_s[int(h["i1"]) - 1]), source=str(h["source"]))
+                      for h in td["holds"])
+        trials.append(SimVitroTrial(
+            name=str(td["name"]), side=str(td["side"]), time_s=time_s, jcs=jcs,
+            jcs_relative=jcs - offset, offset=offset,
+            offset_m_rad=np.asarray(td["offset_m_rad"], dtype=float), loads=ld, commanded=cmd,
+            q_gen=convention.coordinates(jcs), f_gen=convention.forces(ld),
+            f_gen_commanded=None if cmd is None else convention.forces(cmd),
+            flexion_angle=jcs7[sl, 6], flexion_deg=float(td["flexion_deg"]), holds=holds,
+            ramps=tuple((holds[k].end_s, holds[k + 1].start_s) for k in range(len(holds) - 1)),
+            sources=dict(td["sources"]), convention=convention.document,
+            warnings=list(td.get("warnings", []))))
+        i += n
+    if i != t_jcs.size:
+        raise RecordingError(f"{path}: {t_jcs.size - i} samples belong to no trial")
+    return trials
+
+
+def _report(result: Any) -> str:
+    import numpy as np
+
+    lines = []
+    for fs in result.flexion:
+        lines.append(f"flexion {fs.flexion_deg:.1f} deg: {fs.n_holds} holds in {fs.n_trials} trial(s), "
+                     f"loaded {', '.join(fs.loaded_dofs)}"
+                     + (" (constrained SPD fit)" if fs.constrained else ""))
+        units = {"medial": "mm", "posterior": "mm", "superior": "mm", "valgus": "rad",
+                 "internal_rotation": "rad"}
+        lines.append("  K (N, mm, rad) +- SE:")
+        for i, a in enumerate(fs.loaded_dofs):
+            cells = "  ".join(f"{fs.K[i, j]:>11.4g} +- {fs.K_se[i, j]:<9.2g}" for j in range(len(fs.loaded_dofs)))
+            lines.append(f"    {a:>17} [{units[a]}]  {cells}")
+        for u, row in zip(fs.coupled_dofs, np.atleast_2d(fs.coupling)):
+            lines.append(f"  coupled {u} per unit load: "
+                         + ", ".join(f"{l}: {v:.4g}" for l, v in zip(fs.loaded_dofs, row)))
+    for w in result.warnings:
+        lines.append(f"warning: {w}")
+    return "\n".join(lines)
+
+
+def run_laxity(args: argparse.Namespace) -> int:
+    import json
+
+    from kneerig.errors import BadInputError, OutputExistsError
+    from reduction.laxity import identify_laxity
+
+    if args.csv is not None:
+        if os.path.isdir(args.csv):
+            raise BadInputError(f"--csv {args.csv} is a directory")
+        if os.path.lexists(args.csv) and not args.force:
+            raise OutputExistsError(f"output {args.csv} exists (use --force to overwrite)")
+    trials = read_simvitro_recording(args.recording)
+    result = identify_laxity(trials, max_force_N=args.max_force_N,
+                             max_moment_Nmm=args.max_moment_Nm * 1000.0,
+                             flexion_tolerance_deg=args.flexion_tolerance_deg)
+    if args.csv is not None:
+        out = Path(args.csv)
+        tmp = out.with_name(f".{out.name}.tmp")
+        result.table.to_csv(tmp, index=False)
+        os.replace(tmp, out)
+    if args.json:
+        print(json.dumps(result.to_dict(), indent=1))
+    else:
+        print(_report(result))
+        for w in result.warnings:
+            print(f"kneerig: warning: {w}", file=sys.stderr)
+    return 0
+
+
+__all__ = ["register", "read_simvitro_recording", "run_laxity"]

@@ -1,0 +1,124 @@
+"""`kneerig import simvitro` and `kneerig laxity` (in-process through kneerig.cli.main)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+import simvitro_fixture as fx
+from acquisition import simvitro as sv
+from kneerig.cli import main
+from reduction import laxity
+from reduction.laxity_cli import read_simvitro_recording
+
+REPO = __import__("pathlib").Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def imported(tmp_path_factory):
+    root = tmp_path_factory.mktemp("svcli")
+    folders = fx.write_trial_set(root / "trials", fx.FixtureKnee(), noise=True, seed=7,
+                                 hold_s=1.0, ramp_s=0.3)
+    out = root / "knee.mcap"
+    assert main(["import", "simvitro", *map(str, folders), "--out", str(out)]) == 0
+    return folders, out
+
+
+def test_round_trip_through_the_recording(imported):
+    folders, out = imported
+    direct = [sv.read_trial(f) for f in folders]
+    back = read_simvitro_recording(out)
+    assert [t.name for t in back] == [t.name for t in direct]
+    for a, b in zip(direct, back):
+        np.testing.assert_array_equal(b.jcs, a.jcs)
+        np.testing.assert_array_equal(b.loads, a.loads)
+        np.testing.assert_array_equal(b.commanded, a.commanded)
+        np.testing.assert_array_equal(b.flexion_angle, a.flexion_angle)
+        np.testing.assert_allclose(b.time_s, a.time_s, rtol=0, atol=1e-9)
+        assert [(h.i0, h.i1, h.window_i0) for h in b.holds] == [(h.i0, h.i1, h.window_i0) for h in a.holds]
+        assert b.sources == a.sources and b.side == a.side
+        np.testing.assert_array_equal(b.offset_m_rad, a.offset_m_rad)
+
+
+def test_laxity_json_equals_the_direct_identification(imported, capsys):
+    folders, out = imported
+    capsys.readouterr()
+    assert main(["laxity", str(out), "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    want = laxity.identify_laxity([sv.read_trial(f) for f in folders])
+    assert [e["flexion_deg"] for e in doc["flexion"]] == [f.flexion_deg for f in want.flexion]
+    for e, f in zip(doc["flexion"], want.flexion):
+        assert e["loaded_dofs"] == list(f.loaded_dofs) and e["n_holds"] == f.n_holds
+        np.testing.assert_allclose(e["K"], f.K, rtol=1e-9)
+        np.testing.assert_allclose(e["K_se"], f.K_se, rtol=1e-9)
+
+
+def test_csv_text_report_and_existing_output(imported, tmp_path, capsys):
+    _, out = imported
+    csv = tmp_path / "holds.csv"
+    assert main(["laxity", str(out), "--csv", str(csv)]) == 0
+    text = capsys.readouterr().out
+    assert "flexion 30.0 deg" in text and "posterior" in text
+    import pandas as pd
+
+    table = pd.read_csv(csv)
+    assert len(table) == 12 * 13 and "d_posterior_mm" in table.columns
+    assert main(["laxity", str(out), "--csv", str(csv)]) == 2  # exists, no --force
+    assert "exists" in capsys.readouterr().err
+
+
+def test_imported_recording_checks_clean_and_identify_refuses(imported, capsys):
+    _, out = imported
+    assert main(["check", str(out)]) == 0
+    capsys.readouterr()
+    assert main(["info", str(out), "--json"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["complete"] and info["session"]["knee_side"] == "right"
+    assert info["channels"]["/isl/potentiometers"]["device"] == "simvitro_jcs"
+    assert info["events"]["load_applied"] == 12 * 13
+    assert main(["identify", str(out)]) == 2  # not volts: one line, no wrong stiffness
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "calibration" in err[0]
+
+
+def test_same_input_gives_a_byte_identical_recording(imported, tmp_path):
+    folders, out = imported
+    again = tmp_path / "again.mcap"
+    assert main(["import", "simvitro", *map(str, folders), "--out", str(again)]) == 0
+    assert again.read_bytes() == out.read_bytes()
+
+
+@pytest.mark.parametrize("case", ["missing channel", "truncated TDMS", "zip without State.cfg"])
+def test_bad_input_exit_2_one_line_nothing_written(case, tmp_path, capsys):
+    kwargs, damage, _ = fx.BAD_TRIALS[case]
+    good, _ = fx.write_trial(tmp_path, "good", fx.FixtureKnee(), 0.0, "AP", hold_s=0.6, ramp_s=0.2)
+    bad, _ = fx.write_trial(tmp_path, "bad", fx.FixtureKnee(), 0.0, "AP", hold_s=0.6, ramp_s=0.2, **kwargs)
+    if damage:
+        damage(bad)
+    out = tmp_path / "out.mcap"
+    argv = ["import", "simvitro", str(good), str(bad), "--out", str(out)]
+    if case == "missing channel":  # once as a process: exit status and no traceback
+        r = subprocess.run([sys.executable, "-m", "kneerig.cli", *argv], cwd=REPO,
+                           capture_output=True, text=True)
+        code, err = r.returncode, r.stderr
+    else:
+        capsys.readouterr()
+        code, err = main(argv), capsys.readouterr().err
+    assert code == 2
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and "bad" in lines[0], err
+    assert not out.exists() and list(tmp_path.glob("*.mcap*")) == [] and list(tmp_path.glob(".*")) == []
+
+
+def test_existing_output_is_kept_without_force(imported, tmp_path, capsys):
+    folders, _ = imported
+    out = tmp_path / "x.mcap"
+    out.write_bytes(b"precious")
+    assert main(["import", "simvitro", str(folders[0]), "--out", str(out)]) == 2
+    assert out.read_bytes() == b"precious"
+    assert main(["import", "simvitro", str(folders[0]), "--out", str(out), "--force"]) == 0
+    assert read_simvitro_recording(out)[0].name == folders[0].name
