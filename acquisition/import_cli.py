@@ -55,6 +55,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--setup-cfg", metavar="FILE", help="Setup.cfg (specimen side)")
     s.add_argument("--convention", metavar="FILE",
                    help="sign-convention JSON (layout of acquisition.simvitro.DEFAULT_CONVENTION)")
+    s.add_argument("--shift-ms", type=float, default=0.0, metavar="MS",
+                   help="move the kinematics this much earlier, to undo a lag behind the loads "
+                        "(the import estimates the lag of every trial and warns above 10 ms)")
     s.add_argument("--force", action="store_true", help="overwrite an existing output")
     s.add_argument("--json", action="store_true", help="print the summary as JSON")
     s.set_defaults(handler=run_import_simvitro)
@@ -127,7 +130,7 @@ def write_simvitro_recording(trials: Sequence[Any], path: str | os.PathLike[str]
             "start_ns": int(t_ns[0]), "n_samples": tr.n_samples, "t_first_s": float(tr.time_s[0]),
             "offset_m_rad": tr.offset_m_rad.tolist(), "offset_mm_rad": tr.offset.tolist(),
             "sources": dict(tr.sources), "warnings": list(tr.warnings),
-            "commanded": tr.commanded is not None,
+            "commanded": tr.commanded is not None, "lag_ms": tr.lag_ms, "shift_ms": tr.shift_ms,
             "holds": [{"index": h.index, "i0": h.i0, "i1": h.i1, "window_i0": h.window_i0,
                        "source": h.source} for h in tr.holds],
         })
@@ -203,7 +206,8 @@ def write_simvitro_recording(trials: Sequence[Any], path: str | os.PathLike[str]
         raise OutputExistsError(f"output {out} exists (use --force to overwrite)")
     os.replace(tmp, out)
     return {"path": str(out), "trials": len(trials), "samples": int(sum(t.n_samples for t in trials)),
-            "holds": n_holds, "side": side, "warnings": warnings}
+            "holds": n_holds, "side": side, "warnings": warnings,
+            "lag_ms": {t.name: t.lag_ms for t in trials}}
 
 
 def run_import_simvitro(args: argparse.Namespace) -> int:
@@ -216,7 +220,7 @@ def run_import_simvitro(args: argparse.Namespace) -> int:
     convention = load_convention(args.convention)
     # every trial is read and checked before anything is written
     trials = [read_trial(p, state_cfg=args.state_cfg, setup_cfg=args.setup_cfg, side=args.side,
-                         convention=convention) for p in args.paths]
+                         convention=convention, shift_ms=args.shift_ms) for p in args.paths]
     summary = write_simvitro_recording(trials, args.out, overwrite=args.force)
     for w in summary["warnings"]:
         print(f"kneerig: warning: {w}", file=sys.stderr)
@@ -225,6 +229,10 @@ def run_import_simvitro(args: argparse.Namespace) -> int:
     else:
         print(f"wrote {summary['path']}: {summary['trials']} trial(s), {summary['samples']} samples, "
               f"{summary['holds']} holds, {summary['side']} knee")
+        lags = [v for v in summary["lag_ms"].values() if v is not None]
+        if lags:
+            print(f"  load/motion lag (kinematics behind loads, after --shift-ms {args.shift_ms:g}): "
+                  f"{min(lags):.1f} .. {max(lags):.1f} ms over {len(lags)} trial(s)")
     return 0
 
 

@@ -97,6 +97,8 @@ DEFAULT_CONVENTION: dict[str, Any] = {
 """The sign convention (override with a JSON file of the same layout, ``--convention FILE``)."""
 
 DEFAULT_MIN_HOLD_S = 0.5
+DEFAULT_LAG_WARN_MS = 10.0
+DEFAULT_MAX_LAG_MS = 200.0
 DEFAULT_END_WINDOW_S = 0.5
 M_TO_MM = 1000.0
 NM_TO_NMM = 1000.0
@@ -226,9 +228,14 @@ class SimVitroTrial:
     ramps : tuple of (float, float)
         Start and end time (s) between consecutive holds.
     sources : dict
-        ``{path: sha256}`` of every file read (a zip member as ``zip!member``).
+        ``{path: sha256}`` of every file read.
     convention : dict
     warnings : list of str
+    lag_ms : float or None
+        Estimated lag of the kinematics behind the loads (ms; after ``shift_ms`` was applied),
+        None if the loads do not vary.
+    shift_ms : float
+        The correction applied: kinematics moved this much earlier (``--shift-ms``).
     """
 
     name: str
@@ -250,6 +257,8 @@ class SimVitroTrial:
     sources: dict[str, str]
     convention: dict[str, Any]
     warnings: list[str] = field(default_factory=list)
+    lag_ms: float | None = None
+    shift_ms: float = 0.0
 
     def __post_init__(self) -> None:
         if self.side not in SIDES:
@@ -474,6 +483,8 @@ def read_trial(
     convention: Convention | None = None,
     min_hold_s: float = DEFAULT_MIN_HOLD_S,
     end_window_s: float = DEFAULT_END_WINDOW_S,
+    shift_ms: float = 0.0,
+    lag_warn_ms: float = DEFAULT_LAG_WARN_MS,
 ) -> SimVitroTrial:
     """Read one simVITRO trial (folder, or TDMS file with ``state_cfg``).
 
@@ -492,6 +503,11 @@ def read_trial(
         Sign convention; :data:`DEFAULT_CONVENTION` if None.
     min_hold_s, end_window_s : float
         Shortest hold kept; length of the end-of-hold window.
+    shift_ms : float
+        Move the kinematic channels this much earlier (linear interpolation in time; the ends
+        hold their last value), to undo a lag of the kinematics behind the loads.
+    lag_warn_ms : float
+        Warn when the estimated lag (:func:`estimate_lag_ms`) exceeds this.
 
     Raises
     ------
@@ -502,9 +518,12 @@ def read_trial(
 
     if side is not None and side not in SIDES:
         raise BadInputError(f"--side must be 'right' or 'left', got {side!r}")
-    for name, value in (("min_hold_s", min_hold_s), ("end_window_s", end_window_s)):
+    for name, value in (("min_hold_s", min_hold_s), ("end_window_s", end_window_s),
+                        ("lag_warn_ms", lag_warn_ms)):
         if not math.isfinite(value) or value <= 0:
             raise BadInputError(f"{name} must be finite and > 0, got {value}")
+    if not math.isfinite(shift_ms):
+        raise BadInputError(f"--shift-ms must be finite, got {shift_ms}")
     conv = convention if convention is not None else load_convention(None)
     path = Path(path)
     tdms_path, project, state_path = _resolve_trial_paths(path, None if state_cfg is None else Path(state_cfg))
@@ -577,11 +596,14 @@ def read_trial(
     unit_scale = np.array([1.0, 1.0, 1.0, RAD_PER_DEG, RAD_PER_DEG, RAD_PER_DEG])
     offset = offset_m_rad * np.array([M_TO_MM] * 3 + [1.0] * 3)
     jcs_relative = kin * unit_scale
+    flexion_angle = flexion_deg_ch * RAD_PER_DEG
+    if shift_ms:
+        jcs_relative = shift_series(time_s, jcs_relative, shift_ms)
+        flexion_angle = shift_series(time_s, flexion_angle[:, None], shift_ms)[:, 0]
     jcs_abs = jcs_relative + offset
     load_scale = np.array([1.0, 1.0, 1.0, NM_TO_NMM, NM_TO_NMM, NM_TO_NMM])
     loads_i = loads * load_scale
     commanded_i = None if commanded is None else commanded * load_scale
-    flexion_angle = flexion_deg_ch * RAD_PER_DEG
     flex_label = float(np.median(flexion_deg_ch))
     jcs_flex_deg = float(np.median(jcs_abs[:, 3])) / RAD_PER_DEG
     if abs(jcs_flex_deg - flex_label) > 1.0:
@@ -594,13 +616,71 @@ def read_trial(
                                 end_window_s=end_window_s)
     if not holds:
         warnings.append(f"{where}: no load holds found")
+    q_gen = conv.coordinates(jcs_abs)
+    lag = estimate_lag_ms(time_s, f_gen, q_gen)
+    if lag is not None and abs(lag) > lag_warn_ms:
+        warnings.append(f"{where}: the kinematics lag the loads by {lag:.1f} ms (estimated; "
+                        f"above {lag_warn_ms:g} ms): correct with --shift-ms {shift_ms + lag:.0f}")
     name = path.name if path.is_dir() else tdms_path.stem.removesuffix("_main_processed")
     return SimVitroTrial(
         name=name, side=side, time_s=time_s, jcs=jcs_abs, jcs_relative=jcs_relative,
         offset=offset, offset_m_rad=offset_m_rad, loads=loads_i, commanded=commanded_i,
-        q_gen=conv.coordinates(jcs_abs), f_gen=f_gen, f_gen_commanded=f_cmd,
+        q_gen=q_gen, f_gen=f_gen, f_gen_commanded=f_cmd,
         flexion_angle=flexion_angle, flexion_deg=flex_label, holds=tuple(holds),
-        ramps=tuple(ramps), sources=sources, convention=conv.document, warnings=warnings)
+        ramps=tuple(ramps), sources=sources, convention=conv.document, warnings=warnings,
+        lag_ms=lag, shift_ms=float(shift_ms))
+
+
+# --------------------------------------------------------------------------------------------
+# load/motion synchronisation
+# --------------------------------------------------------------------------------------------
+def shift_series(time_s: np.ndarray, x: np.ndarray, shift_ms: float) -> np.ndarray:
+    """``x(t + shift)`` for columns ``x`` ``(n, c)`` by linear interpolation (ends clamped)."""
+    t = np.asarray(time_s, dtype=float)
+    tq = t + shift_ms * 1e-3
+    return np.column_stack([np.interp(tq, t, x[:, k]) for k in range(x.shape[1])])
+
+
+def estimate_lag_ms(time_s: np.ndarray, f_gen: np.ndarray, q_gen: np.ndarray, *,
+                    max_lag_ms: float = DEFAULT_MAX_LAG_MS, smooth_s: float = 0.05) -> float | None:
+    """Lag of the kinematics behind the loads (ms; positive: motion follows load), or None.
+
+    The force-controlled DOF with the largest load range (per :data:`HOLD_SCALES`) is used:
+    the rates of its smoothed (``smooth_s`` moving mean) load and displacement are
+    cross-correlated (FFT) over lags up to ``max_lag_ms``; the peak of the larger sign is refined
+    by a parabola through its neighbours. Assumes near-uniform sampling (the median dt).
+    """
+    from scipy import signal
+
+    t = np.asarray(time_s, dtype=float)
+    if t.size < 8:
+        return None
+    dt = float(np.median(np.diff(t)))
+    ratio = np.ptp(f_gen, axis=0) / HOLD_SCALES
+    ratio[JCS_NAMES.index("flexion")] = 0.0
+    k = int(np.argmax(ratio))
+    if not np.isfinite(ratio[k]) or ratio[k] < 0.05:
+        return None
+    w = max(int(round(smooth_s / dt)), 1)
+    kernel = np.ones(w) / w
+    x = np.gradient(np.convolve(f_gen[:, k], kernel, mode="same"))
+    y = np.gradient(np.convolve(q_gen[:, k], kernel, mode="same"))
+    x = (x - x.mean()) / (np.std(x) + 1e-300)
+    y = (y - y.mean()) / (np.std(y) + 1e-300)
+    c = signal.correlate(y, x, mode="full", method="fft")
+    lags = signal.correlation_lags(y.size, x.size, mode="full")
+    m = int(round(max_lag_ms * 1e-3 / dt))
+    keep = np.abs(lags) <= m
+    c, lags = c[keep], lags[keep]
+    if np.max(c) < -np.min(c):
+        c = -c  # a negative compliance sign under the lab's convention
+    i = int(np.argmax(c))
+    frac = 0.0
+    if 0 < i < c.size - 1:
+        den = c[i - 1] - 2 * c[i] + c[i + 1]
+        if den < 0:
+            frac = 0.5 * (c[i - 1] - c[i + 1]) / den
+    return float((lags[i] + frac) * dt * 1e3)
 
 
 def _same_lengths(tdms: Any, group: str, names: tuple[str, ...], where: str) -> None:
@@ -686,5 +766,6 @@ __all__ = [
     "CHANNEL_FLEXION", "CHANNEL_DT", "KINEMATIC_CHANNELS", "KINEMATIC_UNITS", "LOAD_CHANNELS",
     "LOAD_UNITS", "LAXITY_DOFS", "CONVENTION_FORMAT", "DEFAULT_CONVENTION", "Convention",
     "load_convention", "Hold", "SimVitroTrial", "check_tdms_segments", "parse_position_offset",
-    "parse_specimen_side", "read_trial", "detect_holds", "HOLD_SCALES",
+    "parse_specimen_side", "read_trial", "detect_holds", "HOLD_SCALES", "shift_series",
+    "estimate_lag_ms", "DEFAULT_LAG_WARN_MS",
 ]

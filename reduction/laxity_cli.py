@@ -106,7 +106,8 @@ def read_simvitro_recording(path: str | os.PathLike[str]) -> list[Any]:
             flexion_angle=jcs7[sl, 6], flexion_deg=float(td["flexion_deg"]), holds=holds,
             ramps=tuple((holds[k].end_s, holds[k + 1].start_s) for k in range(len(holds) - 1)),
             sources=dict(td["sources"]), convention=convention.document,
-            warnings=list(td.get("warnings", []))))
+            warnings=list(td.get("warnings", [])), lag_ms=td.get("lag_ms"),
+            shift_ms=float(td.get("shift_ms", 0.0))))
         i += n
     if i != t_jcs.size:
         raise RecordingError(f"{path}: {t_jcs.size - i} samples belong to no trial")

@@ -123,7 +123,7 @@ def write_project(path: Path, *, state: str | None, setup: str | None) -> None:
 
 def trial_arrays(knee: FixtureKnee, flexion_deg: float, dof: str, levels, *, rate_hz: float = 100.0,
                  hold_s: float = 1.5, ramp_s: float = 0.5, noise: bool = False,
-                 rng: np.random.Generator | None = None) -> dict:
+                 rng: np.random.Generator | None = None, lag_ms: float = 0.0) -> dict:
     """The true and measured series of one trial (channel units: mm, deg, N, N m, ms)."""
     rng = rng or np.random.default_rng(0)
     cmd_1 = load_profile(levels, rate_hz=rate_hz, hold_s=hold_s, ramp_s=ramp_s)
@@ -142,15 +142,22 @@ def trial_arrays(knee: FixtureKnee, flexion_deg: float, dof: str, levels, *, rat
     meas = cmd_channels.copy()
     meas[:, 3] = 0.4  # extension torque while flexion is held (N m)
     if noise:
-        # hold-to-hold scatter (creep, hysteresis): one random offset per hold/ramp segment
+        # hold-to-hold scatter (hysteresis): a random offset per hold, taken up during the ramp
+        # into it (no step: it moves with the load)
         n_hold, n_ramp = int(round(hold_s * rate_hz)), int(round(ramp_s * rate_hz))
-        seg = np.minimum(np.arange(n) // (n_hold + n_ramp), 2 * len(levels))
         scatter = rng.normal(size=(2 * len(levels) + 1, 5)) * HOLD_SCATTER
+        knots = [0.0]
+        for h in range(1, 2 * len(levels) + 1):
+            knots += [h * (n_hold + n_ramp) - n_ramp - 1, h * (n_hold + n_ramp) - 1]
+        values = np.vstack([scatter[0]] + [scatter[(j + 1) // 2] for j in range(len(knots) - 1)])
         for k, name in enumerate(DOFS):
-            jcs_abs[:, _KIN_INDEX[name]] += scatter[seg, k]
+            jcs_abs[:, _KIN_INDEX[name]] += np.interp(np.arange(n), knots, values[:, k])
         meas += rng.normal(size=(n, 6)) * np.array([0.5, 0.5, 0.5, 0.03, 0.03, 0.03])
         jcs_abs = jcs_abs + rng.normal(size=(n, 6)) * np.array(
             [0.03, 0.03, 0.03, math.radians(0.03), math.radians(0.03), math.radians(0.03)])
+    if lag_ms:  # the kinematic channels lag the loads: x_written(t) = x(t - lag)
+        t = np.arange(n) / rate_hz
+        jcs_abs = np.column_stack([np.interp(t - lag_ms * 1e-3, t, jcs_abs[:, c]) for c in range(6)])
     off = np.asarray(knee.offset_m_rad, dtype=float)
     rel = jcs_abs - np.concatenate([off[:3] * 1000.0, off[3:]])
     rel_ch = rel.copy()
@@ -186,14 +193,14 @@ def write_tdms(path: Path, arrays: dict, *, commanded: bool = True, segments: in
 
 def write_trial(root: Path, name: str, knee: FixtureKnee, flexion_deg: float, protocol: str, *,
                 side: str = "right", noise: bool = False, seed: int = 0, commanded: bool = True,
-                rate_hz: float = 100.0, hold_s: float = 1.5, ramp_s: float = 0.5,
+                rate_hz: float = 100.0, hold_s: float = 1.5, ramp_s: float = 0.5, lag_ms: float = 0.0,
                 drop: tuple[str, str] | None = None, units: dict | None = None,
                 state: str | None = "default", setup: str | None = "default") -> tuple[Path, dict]:
     """Write one trial folder; returns (folder, arrays)."""
     dof, levels = PROTOCOL[protocol]
     rng = np.random.default_rng(seed)
     arrays = trial_arrays(knee, flexion_deg, dof, levels, rate_hz=rate_hz, hold_s=hold_s,
-                          ramp_s=ramp_s, noise=noise, rng=rng)
+                          ramp_s=ramp_s, noise=noise, rng=rng, lag_ms=lag_ms)
     folder = root / name
     (folder / "Data").mkdir(parents=True, exist_ok=True)
     (folder / "Configuration").mkdir(parents=True, exist_ok=True)

@@ -122,3 +122,18 @@ def test_existing_output_is_kept_without_force(imported, tmp_path, capsys):
     assert out.read_bytes() == b"precious"
     assert main(["import", "simvitro", str(folders[0]), "--out", str(out), "--force"]) == 0
     assert read_simvitro_recording(out)[0].name == folders[0].name
+
+
+def test_shift_ms_on_import(tmp_path, capsys):
+    folder, _ = fx.write_trial(tmp_path, "lagged", fx.FixtureKnee(), 60.0, "AP", noise=True, seed=1,
+                               lag_ms=40.0, hold_s=1.0, ramp_s=0.3)
+    out = tmp_path / "a.mcap"
+    assert main(["import", "simvitro", str(folder), "--out", str(out)]) == 0
+    assert "--shift-ms" in capsys.readouterr().err  # the lag is reported
+    assert main(["import", "simvitro", str(folder), "--out", str(out), "--force", "--shift-ms", "40",
+                 "--json"]) == 0
+    captured = capsys.readouterr()
+    assert json.loads(captured.out)["lag_ms"]["lagged"] == pytest.approx(0.0, abs=5.0)
+    assert "--shift-ms" not in captured.err
+    (trial,) = read_simvitro_recording(out)
+    assert trial.shift_ms == 40.0 and trial.lag_ms == pytest.approx(0.0, abs=5.0)

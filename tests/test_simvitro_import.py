@@ -162,3 +162,33 @@ def test_tdms_lead_in_walk_counts_segments(trial):
     assert sv.check_tdms_segments(data, "x") == 2
     with pytest.raises(sv.SimVitroError, match="lead-in"):
         sv.check_tdms_segments(data + data[:10], "x")
+
+
+def test_load_motion_lag_found_and_corrected(tmp_path):
+    """An injected 40 ms lag of the kinematics is found within 5 ms; --shift-ms removes it."""
+    from reduction import laxity
+
+    knee = fx.FixtureKnee()
+    lagged, clean = [], []
+    for k, protocol in enumerate(fx.PROTOCOL):
+        a, _ = fx.write_trial(tmp_path, f"lag_{protocol}", knee, 30.0, protocol, noise=True, seed=k, lag_ms=40.0)
+        b, _ = fx.write_trial(tmp_path, f"clean_{protocol}", knee, 30.0, protocol, noise=True, seed=k)
+        lagged.append(a)
+        clean.append(b)
+    for folder in lagged:
+        rec = sv.read_trial(folder)
+        assert rec.lag_ms == pytest.approx(40.0, abs=5.0)
+        assert any("--shift-ms" in w for w in rec.warnings)
+        fixed = sv.read_trial(folder, shift_ms=40.0)
+        assert fixed.lag_ms == pytest.approx(0.0, abs=5.0) and not fixed.warnings
+        assert fixed.shift_ms == 40.0
+        np.testing.assert_allclose(fixed.jcs - fixed.jcs_relative, np.tile(fixed.offset, (fixed.n_samples, 1)),
+                                   rtol=0, atol=1e-12)
+    for folder in clean:
+        rec = sv.read_trial(folder)
+        assert rec.lag_ms == pytest.approx(0.0, abs=5.0) and not rec.warnings
+    K_clean = laxity.identify_laxity([sv.read_trial(f) for f in clean]).flexion[0].K
+    K_fixed = laxity.identify_laxity([sv.read_trial(f, shift_ms=40.0) for f in lagged]).flexion[0].K
+    d = 1 / np.sqrt(np.diag(K_clean))
+    err = np.linalg.norm(d[:, None] * (K_fixed - K_clean) * d) / np.linalg.norm(d[:, None] * K_clean * d)
+    assert err < 0.01
