@@ -155,11 +155,11 @@ class Convention:
 
     def coordinates(self, jcs_channels: np.ndarray) -> np.ndarray:
         """Channel-order kinematics ``(n, 6)`` -> generalized coordinates ``(n, 6)``."""
-        return jcs_channels[:, list(self.coordinate_channels)] * np.array(self.coordinate_signs)
+        return np.take(jcs_channels, self.coordinate_channels, axis=1) * np.array(self.coordinate_signs)
 
     def forces(self, load_channels: np.ndarray) -> np.ndarray:
         """Channel-order loads ``(n, 6)`` -> generalized forces ``(n, 6)``."""
-        return load_channels[:, list(self.load_channels)] * np.array(self.load_signs)
+        return np.take(load_channels, self.load_channels, axis=1) * np.array(self.load_signs)
 
 
 def load_convention(path: str | Path | None) -> Convention:
@@ -662,9 +662,8 @@ def estimate_lag_ms(time_s: np.ndarray, f_gen: np.ndarray, q_gen: np.ndarray, *,
     if not np.isfinite(ratio[k]) or ratio[k] < 0.05:
         return None
     w = max(int(round(smooth_s / dt)), 1)
-    kernel = np.ones(w) / w
-    x = np.gradient(np.convolve(f_gen[:, k], kernel, mode="same"))
-    y = np.gradient(np.convolve(q_gen[:, k], kernel, mode="same"))
+    x = np.gradient(_moving_mean(f_gen[:, k], w))
+    y = np.gradient(_moving_mean(q_gen[:, k], w))
     x = (x - x.mean()) / (np.std(x) + 1e-300)
     y = (y - y.mean()) / (np.std(y) + 1e-300)
     c = signal.correlate(y, x, mode="full", method="fft")
@@ -705,6 +704,19 @@ HOLD_SCALES = np.array([55.0, 55.0, 55.0, 3000.0, 3000.0, 3000.0])
 """Load scales (N, N mm) that make the six generalized forces comparable (the paper's magnitudes)."""
 
 
+def _moving_mean(x: np.ndarray, w: int) -> np.ndarray:
+    """Centred moving mean over ``w`` samples (``np.convolve(x, ones(w)/w, "same")``, by cumsum)."""
+    if w <= 1:
+        return np.asarray(x, dtype=float).copy()
+    c = np.concatenate([[0.0], np.cumsum(x, dtype=float)])
+    n = x.shape[0]
+    # "same" keeps full-convolution index i + (w - 1) // 2: samples i - w//2 .. i + (w-1)//2
+    i = np.arange(n)
+    start = np.clip(i - w // 2, 0, n)
+    stop = np.clip(i + (w - 1) // 2 + 1, 0, n)
+    return (c[stop] - c[start]) / w
+
+
 def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
     """Half-open ``[start, stop)`` runs of True."""
     m = np.concatenate([[False], mask, [False]]).astype(np.int8)
@@ -740,8 +752,7 @@ def detect_holds(
         runs = [(a, b + 1) for a, b in _runs(still)]  # samples a..b are equal
     else:
         w = max(int(round(smooth_s / dt)), 1)
-        kernel = np.ones(w) / w
-        sm = np.column_stack([np.convolve(f[:, k], kernel, mode="same") for k in range(6)])
+        sm = np.column_stack([_moving_mean(f[:, k], w) for k in range(6)])
         slope = np.abs(np.gradient(sm, t, axis=0))
         ref = np.percentile(slope, 99, axis=0)
         thr = 0.1 * np.max(ref)
