@@ -589,6 +589,10 @@ def read_trial(
             raise SimVitroError(f"{where}: {label} has {arr.shape[0]} samples, State.Knee JCS {n}")
     if n < 2:
         raise SimVitroError(f"{where}: only {n} sample(s)")
+    for label, arr in ((GROUP_KINEMATICS, kin), (GROUP_LOADS, loads), (GROUP_DESIRED, commanded),
+                       (f"{GROUP_FLEXION}/{CHANNEL_FLEXION}", flexion_deg_ch)):
+        if arr is not None and not np.all(np.isfinite(arr)):
+            raise SimVitroError(f"{where}: {label} has {int(np.sum(~np.isfinite(arr)))} non-finite value(s)")
     if not np.all(np.isfinite(dt_ms)) or np.any(dt_ms <= 0):
         raise SimVitroError(f"{where}: {GROUP_TIMING}/{CHANNEL_DT} has non-positive or non-finite values")
 
@@ -735,7 +739,8 @@ def detect_holds(
 ) -> tuple[list[Hold], list[tuple[float, float]]]:
     """Holds (constant load) and the ramps between them.
 
-    ``commanded``: ``f`` ``(n, 6)`` is the commanded load, a hold is a run of samples where it
+    ``f`` ``(n, 6)``: generalized loads in ``JCS_NAMES`` order; the flexion moment is ignored
+    (flexion is position-controlled). ``commanded``: ``f`` is the commanded load, a hold is a run of samples where it
     does not change (to 1e-6 of its range). Otherwise ``f`` is the measured load: it is smoothed
     by a ``smooth_s`` moving mean and a sample is steady when every component's slope (in units of
     :data:`HOLD_SCALES` per second) is below a tenth of the 99th-percentile slope; the steady
@@ -743,7 +748,8 @@ def detect_holds(
     dropped. The end-of-hold window is the last ``end_window_s`` (at most half the hold).
     """
     t = np.asarray(time_s, dtype=float)
-    f = np.asarray(f, dtype=float) / HOLD_SCALES
+    force_controlled = [k for k in range(6) if JCS_NAMES[k] != "flexion"]
+    f = np.asarray(f, dtype=float)[:, force_controlled] / HOLD_SCALES[force_controlled]
     dt = float(np.median(np.diff(t)))
     if commanded:
         rng = np.ptp(f, axis=0)
@@ -752,7 +758,7 @@ def detect_holds(
         runs = [(a, b + 1) for a, b in _runs(still)]  # samples a..b are equal
     else:
         w = max(int(round(smooth_s / dt)), 1)
-        sm = np.column_stack([_moving_mean(f[:, k], w) for k in range(6)])
+        sm = np.column_stack([_moving_mean(f[:, k], w) for k in range(f.shape[1])])
         slope = np.abs(np.gradient(sm, t, axis=0))
         ref = np.percentile(slope, 99, axis=0)
         thr = 0.1 * np.max(ref)

@@ -236,6 +236,21 @@ def _truncate(folder: Path) -> None:
     p.write_bytes(data[: int(len(data) * 0.8)])  # inside the second of two segments
 
 
+def _nan_load(folder: Path) -> None:
+    from nptdms import TdmsFile
+
+    p = folder / "Data" / f"{folder.name}_main_processed.tdms"
+    f = TdmsFile.read(str(p))
+    arrays = {"n": len(f["State.Knee JCS"]["Knee JCS Medial"])}
+    arrays["kin_channels"] = np.column_stack([f["State.Knee JCS"][c][:] for c in KIN])
+    arrays["load_channels"] = np.column_stack([f["State.JCS Load"][c][:] for c in LOADS])
+    arrays["cmd_channels"] = np.column_stack([f["Kinetics.JCS.Desired"][c][:] for c in LOADS])
+    arrays["flexion_angle_deg"] = f["Kinematics.JCS.Actual"]["Flexion Angle"][:]
+    arrays["dt_ms"] = f["Timing.Control Loop Actual dt"]["Actual dt"][:]
+    arrays["load_channels"][7, 1] = np.nan
+    write_tdms(p, arrays)
+
+
 def _write_not_zip(folder: Path) -> None:
     (folder / "Configuration" / "Project.sVprj").write_bytes(b"this is not a zip")
 
@@ -259,6 +274,7 @@ BAD_TRIALS = {
     "zip without State.cfg": (dict(state=None), None, "no State.cfg"),
     "project not a zip": ({}, _write_not_zip, "not a readable zip"),
     "truncated TDMS": ({}, _truncate, "truncated TDMS"),
+    "NaN in a load channel": ({}, lambda folder: _nan_load(folder), "non-finite"),
     "bad side": (dict(setup='[Setup]\nRecordSpecimenInfo.Specimen_Side = "Middle"\n'), None,
                  "Specimen_Side"),
 }

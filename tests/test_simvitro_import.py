@@ -192,3 +192,17 @@ def test_load_motion_lag_found_and_corrected(tmp_path):
     d = 1 / np.sqrt(np.diag(K_clean))
     err = np.linalg.norm(d[:, None] * (K_fixed - K_clean) * d) / np.linalg.norm(d[:, None] * K_clean * d)
     assert err < 0.01
+
+
+def test_holds_ignore_the_position_controlled_flexion_moment():
+    """Flexion is held by position: its moment may vary at will without breaking a hold."""
+    rate = 100.0
+    load = fx.load_profile((25.0, -25.0), rate_hz=rate, hold_s=1.0, ramp_s=0.3)
+    n = load.size
+    t = (np.arange(n) + 1) / rate
+    f = np.zeros((n, 6))
+    f[:, 1] = load
+    f[:, 3] = 500.0 * np.sin(2 * np.pi * t / 0.7)  # a wildly varying flexion moment (N mm)
+    for commanded in (True, False):
+        holds, ramps = sv.detect_holds(t, f, commanded=commanded)
+        assert len(holds) == 5 and len(ramps) == 4, commanded
