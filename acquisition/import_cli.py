@@ -87,7 +87,8 @@ def _uniform_blocks(t_ns: Any, max_samples: int) -> list[tuple[int, int, int]]:
 
 
 def write_simvitro_recording(trials: Sequence[Any], path: str | os.PathLike[str], *, overwrite: bool,
-                             block_samples: int = DEFAULT_BLOCK_SAMPLES) -> dict[str, Any]:
+                             block_samples: int = DEFAULT_BLOCK_SAMPLES,
+                             chunk_bytes: int | None = None) -> dict[str, Any]:
     """Write imported trials to one recording (atomically: a temporary file renamed into place).
 
     Returns a summary ``{"path", "trials", "samples", "holds", "warnings"}``.
@@ -152,7 +153,8 @@ def write_simvitro_recording(trials: Sequence[Any], path: str | os.PathLike[str]
     writer = RecordingWriter(tmp, channels={
         rf.TOPIC_ISL: (DEVICE_JCS, JCS_COLUMNS, JCS_UNITS),
         rf.TOPIC_LOADCELL: (DEVICE_LOADS, load_cols, load_units)},
-        software=f"kneerig {__version__}")
+        software=f"kneerig {__version__}",
+        **({} if chunk_bytes is None else {"chunk_bytes": chunk_bytes}))
     n_holds = 0
     try:
         writer.open(session=session, calibration=calibration, simulation_truth=None, overwrite=True)

@@ -37,13 +37,20 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(handler=run_laxity)
 
 
-def read_simvitro_recording(path: str | os.PathLike[str]) -> list[Any]:
+def read_simvitro_recording(path: str | os.PathLike[str], *,
+                            skipped: list[str] | None = None) -> list[Any]:
     """The trials of an imported recording, as :class:`acquisition.simvitro.SimVitroTrial`.
+
+    Parameters
+    ----------
+    skipped : list, optional
+        If given, a trial whose samples are not all in the file (a cut-off or recovered
+        recording) is left out and its name appended here; otherwise it is an error.
 
     Raises
     ------
     RecordingError
-        Not a recording written by ``kneerig import simvitro``, or inconsistent.
+        Not a recording written by ``kneerig import simvitro``, inconsistent, or no trial left.
     """
     import numpy as np
 
@@ -66,27 +73,38 @@ def read_simvitro_recording(path: str | os.PathLike[str]) -> list[Any]:
         raise RecordingError(f"{path}: not a recording written by `kneerig import simvitro` "
                              f"(no session.simvitro of format {IMPORT_FORMAT!r})")
     devices = {t: reader.channels[t].device for t in times if t in reader.channels}
+    if not devices or not times[rf.TOPIC_ISL]:
+        raise RecordingError(f"{path}: no samples (a damaged or cut-off recording? see `kneerig check` "
+                             "and `kneerig recover`)")
     if devices != {rf.TOPIC_ISL: DEVICE_JCS, rf.TOPIC_LOADCELL: DEVICE_LOADS}:
         raise RecordingError(f"{path}: sample channels are {devices}, expected the simVITRO devices")
-    if not times[rf.TOPIC_ISL]:
-        raise RecordingError(f"{path}: no samples")
     t_jcs = np.concatenate(times[rf.TOPIC_ISL])
     t_load = np.concatenate(times[rf.TOPIC_LOADCELL])
     jcs7 = np.concatenate(values[rf.TOPIC_ISL])
     loads = np.concatenate(values[rf.TOPIC_LOADCELL])
-    if t_jcs.shape != t_load.shape or not np.array_equal(t_jcs, t_load):
+    m = min(t_jcs.size, t_load.size)  # a cut-off file may end between the blocks of one sequence
+    t_jcs, t_load, jcs7, loads = t_jcs[:m], t_load[:m], jcs7[:m], loads[:m]
+    if not np.array_equal(t_jcs, t_load):
         raise RecordingError(f"{path}: the JCS and load streams are not sample-aligned "
                              f"({t_jcs.size} vs {t_load.size} samples)")
     if jcs7.shape[1] != 7 or loads.shape[1] not in (6, 12):
         raise RecordingError(f"{path}: unexpected column counts {jcs7.shape[1]} and {loads.shape[1]}")
     convention = Convention.from_dict(doc.get("convention"), source=f"{path} session.simvitro")
     trials = []
-    i = 0
-    for td in doc.get("trials", []):
+    docs = list(doc.get("trials", []))
+    starts = [int(td["start_ns"]) for td in docs] + [np.iinfo(np.int64).max]
+    used = 0
+    for k, td in enumerate(docs):
         n = int(td["n_samples"])
-        if i + n > t_jcs.size or int(t_jcs[i]) != int(td["start_ns"]):
-            raise RecordingError(f"{path}: trial {td.get('name')!r} samples are missing "
-                                 "(a damaged recording? try `kneerig check`)")
+        i = int(np.searchsorted(t_jcs, starts[k]))
+        found = int(np.searchsorted(t_jcs, starts[k + 1])) - i
+        if found != n or i >= t_jcs.size or t_jcs[i] != starts[k]:
+            if skipped is None:
+                raise RecordingError(f"{path}: trial {td.get('name')!r} has {found} of its {n} samples "
+                                     "(a damaged recording? see `kneerig check`)")
+            skipped.append(str(td.get("name")))
+            continue
+        used += n
         sl = slice(i, i + n)
         time_s = float(td["t_first_s"]) + (t_jcs[sl] - t_jcs[i]).astype(np.float64) / 1e9
         jcs = jcs7[sl, :6]
@@ -108,9 +126,10 @@ def read_simvitro_recording(path: str | os.PathLike[str]) -> list[Any]:
             sources=dict(td["sources"]), convention=convention.document,
             warnings=list(td.get("warnings", [])), lag_ms=td.get("lag_ms"),
             shift_ms=float(td.get("shift_ms", 0.0))))
-        i += n
-    if i != t_jcs.size:
-        raise RecordingError(f"{path}: {t_jcs.size - i} samples belong to no trial")
+    if used != t_jcs.size and skipped is None:
+        raise RecordingError(f"{path}: {t_jcs.size - used} samples belong to no trial")
+    if not trials:
+        raise RecordingError(f"{path}: no complete trial")
     return trials
 
 
@@ -119,7 +138,7 @@ def _report(result: Any) -> str:
 
     lines = []
     for fs in result.flexion:
-        lines.append(f"flexion {fs.flexion_deg:.1f} deg: {fs.n_holds} holds in {fs.n_trials} trial(s), "
+        lines.append(f"flexion {round(fs.flexion_deg, 1) + 0.0:.1f} deg: {fs.n_holds} holds in {fs.n_trials} trial(s), "
                      f"loaded {', '.join(fs.loaded_dofs)}"
                      + (" (constrained SPD fit)" if fs.constrained else ""))
         units = {"medial": "mm", "posterior": "mm", "superior": "mm", "valgus": "rad",
@@ -147,7 +166,11 @@ def run_laxity(args: argparse.Namespace) -> int:
             raise BadInputError(f"--csv {args.csv} is a directory")
         if os.path.lexists(args.csv) and not args.force:
             raise OutputExistsError(f"output {args.csv} exists (use --force to overwrite)")
-    trials = read_simvitro_recording(args.recording)
+    skipped: list[str] = []
+    trials = read_simvitro_recording(args.recording, skipped=skipped)
+    for name in skipped:
+        print(f"kneerig: warning: trial {name!r} is incomplete in {args.recording}; left out",
+              file=sys.stderr)
     result = identify_laxity(trials, max_force_N=args.max_force_N,
                              max_moment_Nmm=args.max_moment_Nm * 1000.0,
                              flexion_tolerance_deg=args.flexion_tolerance_deg)

@@ -137,3 +137,29 @@ def test_shift_ms_on_import(tmp_path, capsys):
     assert "--shift-ms" not in captured.err
     (trial,) = read_simvitro_recording(out)
     assert trial.shift_ms == 40.0 and trial.lag_ms == pytest.approx(0.0, abs=5.0)
+
+
+def test_cut_off_recording_gives_back_the_complete_trials(imported, tmp_path, capsys):
+    from acquisition.import_cli import write_simvitro_recording
+    from kneerig.errors import RecordingError
+
+    folders, _ = imported
+    trials = [sv.read_trial(f) for f in folders]
+    full = tmp_path / "full.mcap"
+    write_simvitro_recording(trials, full, overwrite=False, chunk_bytes=32 * 1024)
+    data = full.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: int(len(data) * 0.6)])
+    with pytest.raises(RecordingError, match="samples"):
+        read_simvitro_recording(cut)
+    skipped: list[str] = []
+    back = read_simvitro_recording(cut, skipped=skipped)
+    assert back and skipped and len(back) + len(skipped) == len(trials)
+    assert [t.name for t in back] == [t.name for t in trials[: len(back)]]
+    for a, b in zip(trials, back):
+        np.testing.assert_array_equal(b.jcs, a.jcs)
+    capsys.readouterr()
+    assert main(["laxity", str(cut), "--json"]) == 0
+    captured = capsys.readouterr()
+    assert f"{skipped[0]!r} is incomplete" in captured.err
+    assert 1 <= len(json.loads(captured.out)["flexion"]) < 4
