@@ -99,6 +99,7 @@ DEFAULT_CONVENTION: dict[str, Any] = {
 DEFAULT_MIN_HOLD_S = 0.5
 DEFAULT_LAG_WARN_MS = 10.0
 DEFAULT_MAX_LAG_MS = 200.0
+DECIMATE_TO_S = 0.002  # the lag estimate works on the smoothed signals at >= 2 ms spacing
 DEFAULT_END_WINDOW_S = 0.5
 M_TO_MM = 1000.0
 NM_TO_NMM = 1000.0
@@ -599,15 +600,19 @@ def read_trial(
     time_s = np.cumsum(dt_ms) * MS_TO_S
     unit_scale = np.array([1.0, 1.0, 1.0, RAD_PER_DEG, RAD_PER_DEG, RAD_PER_DEG])
     offset = offset_m_rad * np.array([M_TO_MM] * 3 + [1.0] * 3)
-    jcs_relative = kin * unit_scale
+    jcs_relative = kin
+    jcs_relative *= unit_scale  # in place: kin is a fresh array (long trials: fewer passes)
     flexion_angle = flexion_deg_ch * RAD_PER_DEG
     if shift_ms:
         jcs_relative = shift_series(time_s, jcs_relative, shift_ms)
         flexion_angle = shift_series(time_s, flexion_angle[:, None], shift_ms)[:, 0]
     jcs_abs = jcs_relative + offset
     load_scale = np.array([1.0, 1.0, 1.0, NM_TO_NMM, NM_TO_NMM, NM_TO_NMM])
-    loads_i = loads * load_scale
-    commanded_i = None if commanded is None else commanded * load_scale
+    loads_i = loads
+    loads_i *= load_scale
+    commanded_i = commanded
+    if commanded_i is not None:
+        commanded_i *= load_scale
     flex_label = float(np.median(flexion_deg_ch))
     jcs_flex_deg = float(np.median(jcs_abs[:, 3])) / RAD_PER_DEG
     if abs(jcs_flex_deg - flex_label) > 1.0:
@@ -666,8 +671,10 @@ def estimate_lag_ms(time_s: np.ndarray, f_gen: np.ndarray, q_gen: np.ndarray, *,
     if not np.isfinite(ratio[k]) or ratio[k] < 0.05:
         return None
     w = max(int(round(smooth_s / dt)), 1)
-    x = np.gradient(_moving_mean(f_gen[:, k], w))
-    y = np.gradient(_moving_mean(q_gen[:, k], w))
+    step = max(int(DECIMATE_TO_S / dt), 1)  # the smoothed rates carry nothing faster
+    x = np.gradient(_moving_mean(f_gen[:, k], w)[::step])
+    y = np.gradient(_moving_mean(q_gen[:, k], w)[::step])
+    dt *= step
     x = (x - x.mean()) / (np.std(x) + 1e-300)
     y = (y - y.mean()) / (np.std(y) + 1e-300)
     c = signal.correlate(y, x, mode="full", method="fft")
