@@ -63,15 +63,24 @@ def read_simvitro_recording(path: str | os.PathLike[str], *,
     reader = RecordingReader(path)
     times: dict[str, list[Any]] = {rf.TOPIC_ISL: [], rf.TOPIC_LOADCELL: []}
     values: dict[str, list[Any]] = {rf.TOPIC_ISL: [], rf.TOPIC_LOADCELL: []}
+    doc: Any = None
+
+    def check_session() -> Any:
+        session = reader.metadata.get(rf.METADATA_SESSION) or {}
+        d = session.get("simvitro") if isinstance(session, dict) else None
+        if not isinstance(d, dict) or d.get("format") != IMPORT_FORMAT:
+            raise RecordingError(f"{path}: not a recording written by `kneerig import simvitro` "
+                                 f"(no session.simvitro of format {IMPORT_FORMAT!r})")
+        return d
+
     for item in reader:
+        if doc is None and rf.METADATA_SESSION in reader.metadata:
+            doc = check_session()  # the session record comes first: refuse other files early
         if isinstance(item, tuple) and item[0] in times:
             times[item[0]].append(item[1].times_ns())
             values[item[0]].append(item[1].volts)
-    session = reader.metadata.get(rf.METADATA_SESSION) or {}
-    doc = session.get("simvitro")
-    if not isinstance(doc, dict) or doc.get("format") != IMPORT_FORMAT:
-        raise RecordingError(f"{path}: not a recording written by `kneerig import simvitro` "
-                             f"(no session.simvitro of format {IMPORT_FORMAT!r})")
+    if doc is None:
+        doc = check_session()
     devices = {t: reader.channels[t].device for t in times if t in reader.channels}
     if not devices or not times[rf.TOPIC_ISL]:
         raise RecordingError(f"{path}: no samples (a damaged or cut-off recording? see `kneerig check` "

@@ -163,3 +163,10 @@ def test_cut_off_recording_gives_back_the_complete_trials(imported, tmp_path, ca
     captured = capsys.readouterr()
     assert f"{skipped[0]!r} is incomplete" in captured.err
     assert 1 <= len(json.loads(captured.out)["flexion"]) < 4
+
+
+def test_laxity_refuses_a_recording_that_was_not_imported(capsys):
+    capsys.readouterr()
+    assert main(["laxity", str(REPO / "recordings" / "loch1992_reference.mcap")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "kneerig import simvitro" in err[0]
