@@ -154,6 +154,10 @@ def test_bad_options_and_unidentifiable_data(ideal):
         laxity.identify_laxity(trials, max_force_N=0.0)
     with pytest.raises(BadInputError, match="no trials"):
         laxity.identify_laxity([])
-    # one neutral hold per trial only: the compliance is not determined
+    # a range that keeps only the neutral holds: no loaded DOF, the angle is skipped with a warning
     res = laxity.identify_laxity(trials[:1], max_force_N=1.0, max_moment_Nmm=1.0)
     assert res.flexion == () and res.warnings
+    # loads along one direction only cannot determine a 2x2 compliance
+    f = np.column_stack([np.linspace(-50, 50, 9), 2.0 * np.linspace(-50, 50, 9)])
+    with pytest.raises(SingularDataError, match="do not determine"):
+        laxity.fit_flexion(f, f * 0.1, np.zeros((9, 0)), np.zeros(9, dtype=int))

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import configparser
 import hashlib
-import io
 import json
 import math
 import zipfile
