@@ -39,8 +39,8 @@ def _registrars() -> list[Registrar]:
     from reduction import replay_cli
 
     return [acquisition_cli.register, reduction_cli.register, replay_cli.register,
-            knee_model_cli.register, integrity_cli.register,
-            __import__("reduction.laxity_cli", fromlist=["register"]).register]  # import simvitro, laxity
+            __import__("reduction.laxity_cli", fromlist=["register"]).register,  # import, laxity
+            knee_model_cli.register, integrity_cli.register]
 
 
 def build_parser() -> argparse.ArgumentParser:
