@@ -56,6 +56,7 @@ def _registrars() -> list[Registrar]:
     from reduction import replay_cli
 
     return [acquisition_cli.register, reduction_cli.register, replay_cli.register,
+            __import__("reduction.laxity_cli", fromlist=["register"]).register,  # import, laxity
             knee_model_cli.register, integrity_cli.register]
 
 
