@@ -1,7 +1,10 @@
 """``kneerig check``: integrity and soundness findings of a recording, one per line.
 
-One streaming pass with CRC validation on (:func:`acquisition.recover.salvage_walk`: damaged
-chunks are skipped whole and reported, intact chunks after them still read). Findings:
+One streaming pass with CRC validation on (:func:`acquisition.walker.walk_records`, policy
+``skip``: damaged chunks are skipped whole and reported, intact chunks after them still read).
+The head line gives the file's status (:func:`acquisition.walker.classify`, the one
+classification ``info`` and ``identify`` use too); a valid MCAP file without kneerig's session
+metadata and topics is reported as "not a kneerig recording" (exit 2). Findings:
 
 ========================  ========  =======================================================
 kind                      severity  what
@@ -211,8 +214,11 @@ class UnsoundTracker:
     def __init__(self, *, min_run: int = DEFAULT_MIN_RUN, calibration: dict[str, Any] | None = None) -> None:
         self.min_run = min_run
         self.rails = adc_rails(calibration)
+        from acquisition.walker import SequenceTracker
+
         self._runs: dict[str, tuple[RunTracker, RunTracker]] = {}
-        self._last: dict[str, tuple[int, int]] = {}  # topic -> (sequence, end_ns) of the last block
+        self.sequences = SequenceTracker()  # the one block-sequence tracker (gaps, order)
+        self.last_jump: Any = None  # the SequenceJump of the last block fed (None: in order)
         self._period: dict[str, int] = {}
         self._names: dict[str, Any] = {}
 
@@ -225,10 +231,9 @@ class UnsoundTracker:
         t0, per, n = block.t0_ns, block.period_ns, block.n_samples
         self._period[topic] = per
         self._names[topic] = channel_names
-        last = self._last.get(topic)
-        if last is not None and block.sequence > last[0] + 1:
-            out.append(UnsoundSpan("gap", topic, "", last[1], t0, block.sequence - last[0] - 1))
-        self._last[topic] = (block.sequence, t0 + n * per)
+        jump = self.last_jump = self.sequences.feed(topic, block.sequence, t0, n, per)
+        if jump is not None and jump.kind == "gap":
+            out.append(UnsoundSpan("gap", topic, "", jump.t_from_ns, t0, jump.n))
         runs = self._runs.get(topic)
         if runs is None:
             runs = self._runs[topic] = (RunTracker(block.n_channels), RunTracker(block.n_channels))
@@ -307,18 +312,26 @@ class CheckReport:
     findings: list[Finding] = field(default_factory=list)
     blocks: dict[str, int] = field(default_factory=dict)
     samples: dict[str, int] = field(default_factory=dict)
+    status: str = ""  # acquisition.walker.classify: complete, cut_off, damaged, not_kneerig
+    not_kneerig_reason: str = ""
 
     @property
     def exit_code(self) -> int:
+        if self.status == "not_kneerig":
+            return 2
         return 1 if any(f.severity == ERROR for f in self.findings) else 0
 
     def to_dict(self) -> dict[str, Any]:
-        return {"file": self.path, "complete": self.complete,
+        return {"file": self.path, "status": self.status, "complete": self.complete,
                 "findings": [f.to_dict() for f in self.findings]}
 
     def lines(self) -> list[str]:
+        if self.status == "not_kneerig":
+            return [f"{self.path}: not a kneerig recording ({self.not_kneerig_reason})"]
         n_err = sum(f.severity == ERROR for f in self.findings)
-        head = (f"{self.path}: {'complete' if self.complete else 'INCOMPLETE'}; "
+        label = {"complete": "complete", "cut_off": "INCOMPLETE (cut off)",
+                 "damaged": "INCOMPLETE (damaged)"}.get(self.status, "INCOMPLETE")
+        head = (f"{self.path}: {label}; "
                 + ", ".join(f"{t} {self.blocks.get(t, 0)} blocks {self.samples.get(t, 0)} samples"
                             for t in self.blocks)
                 + f"; {n_err} error(s), {len(self.findings) - n_err} warning(s)")
@@ -343,10 +356,11 @@ def check_recording(path: str | os.PathLike[str], *, min_run: int = DEFAULT_MIN_
     RecordingError
         The file is not an MCAP file at all, or cannot be opened (exit 2).
     """
-    from acquisition import recording_format as rf
-    from acquisition.recover import MCAP_MAGIC, WalkState, salvage_walk
+    from mcap.opcode import Opcode
 
-    from acquisition.reader import open_recording_file
+    from acquisition import recording_format as rf
+    from acquisition.reader import KNEERIG_TOPICS, open_recording_file
+    from acquisition.walker import MCAP_MAGIC, WalkState, classify, walk_records
 
     p = Path(path)
     with open_recording_file(p) as fh:
@@ -367,7 +381,7 @@ def check_recording(path: str | os.PathLike[str], *, min_run: int = DEFAULT_MIN_
     channels: dict[int, str] = {}
     metadata: dict[str, Any] = {}
     unsound = UnsoundTracker(min_run=min_run)
-    last: dict[str, tuple[int, int]] = {}  # topic -> (sequence, end_ns)
+    seq = unsound.sequences
     blocks: dict[str, int] = {t: 0 for t in rf.SAMPLE_TOPICS}
     samples: dict[str, int] = {t: 0 for t in rf.SAMPLE_TOPICS}
     names: dict[str, list[str]] = {}
@@ -382,8 +396,8 @@ def check_recording(path: str | os.PathLike[str], *, min_run: int = DEFAULT_MIN_
         add(span.kind, f"{span.channel}: {span.n} samples {what}", topic=span.topic,
             t0=span.t_start_ns, t1=span.t_end_ns)
 
-    for op, rec in salvage_walk(p, state, validate_crcs=True):
-        if op == 0x0C:  # metadata
+    for op, rec in walk_records(p, state, validate_crcs=True, policy="skip"):
+        if op == Opcode.METADATA:
             if rec.name in metadata:
                 continue
             try:
@@ -393,12 +407,12 @@ def check_recording(path: str | os.PathLike[str], *, min_run: int = DEFAULT_MIN_
                 add("damaged", f"metadata record {rec.name!r} is not JSON")
             if rec.name == rf.METADATA_CALIBRATION:
                 unsound.set_calibration(metadata[rec.name])
-        elif op == 0x04:  # channel
+        elif op == Opcode.CHANNEL:
             channels.setdefault(rec.id, rec.topic)
             if rec.topic in rf.SAMPLE_TOPICS:
                 text = dict(rec.metadata).get(rf.CHANNEL_NAMES_KEY, "")
                 names.setdefault(rec.topic, [x.strip() for x in text.split(",")] if text else [])
-        elif op == 0x05:  # message
+        elif op == Opcode.MESSAGE:
             topic = channels.get(rec.channel_id)
             if topic in rf.SAMPLE_TOPICS:
                 try:
@@ -417,16 +431,15 @@ def check_recording(path: str | os.PathLike[str], *, min_run: int = DEFAULT_MIN_
                         add("sequence_gap", f"blocks {block.sequence - span.n}..{block.sequence - 1} "
                                             f"missing ({span.n} blocks)",
                             topic=topic, t0=span.t_start_ns, t1=span.t_end_ns)
-                if topic in last:
-                    seq0, end0 = last[topic]
-                    if block.sequence <= seq0:
-                        add("sequence_gap", f"sequence goes back from {seq0} to {block.sequence}",
-                            topic=topic, t0=t0, t1=end)
-                    if t0 < end0:
-                        add("non_monotonic_time", f"block {block.sequence} starts "
-                                                  f"{(end0 - t0) / 1e9:.6g} s before the previous "
-                                                  "block ended", topic=topic, t0=t0, t1=end0)
-                last[topic] = (block.sequence, end)
+                jump = unsound.last_jump
+                if jump is not None and jump.kind == "backward":
+                    add("sequence_gap", f"sequence goes back from {jump.n} to {block.sequence}",
+                        topic=topic, t0=t0, t1=end)
+                overlap = seq.topics[topic].overlap_ns
+                if overlap > 0:
+                    add("non_monotonic_time", f"block {block.sequence} starts "
+                                              f"{overlap / 1e9:.6g} s before the previous "
+                                              "block ended", topic=topic, t0=t0, t1=t0 + overlap)
                 for span in found:
                     if span.kind != "gap":
                         emit_run(span)
@@ -452,7 +465,8 @@ def check_recording(path: str | os.PathLike[str], *, min_run: int = DEFAULT_MIN_
     # ---- file-level findings
     for d in state.damage:
         kind = {"crc_mismatch": "crc_mismatch", "truncated": "truncated",
-                "summary_damaged": "summary_damaged"}.get(d.kind, "damaged")
+                "summary_damaged": "summary_damaged", "index_damaged": "summary_damaged",
+                "data_crc_mismatch": "data_crc_mismatch"}.get(d.kind, "damaged")
         if kind == "truncated" and not d.data and state.has_data_end:
             kind = "summary_damaged"
         detail = d.detail
@@ -462,10 +476,6 @@ def check_recording(path: str | os.PathLike[str], *, min_run: int = DEFAULT_MIN_
     if not state.has_footer and not any(d.kind == "truncated" for d in state.damage):
         add("truncated", f"no footer: the file ends at byte {state.file_bytes} without a summary "
                          "(cut off at a record boundary)")
-    if (state.data_crc_stored and state.data_crc_computed is not None
-            and state.data_crc_stored != state.data_crc_computed):
-        add("data_crc_mismatch", f"data section CRC stored {state.data_crc_stored:#010x}, "
-                                 f"computed {state.data_crc_computed:#010x}")
     if rf.METADATA_SESSION not in metadata:
         add("missing_session", "no 'session' metadata record")
     if rf.METADATA_CALIBRATION not in metadata:
@@ -473,7 +483,7 @@ def check_recording(path: str | os.PathLike[str], *, min_run: int = DEFAULT_MIN_
     for topic in rf.SAMPLE_TOPICS:
         if blocks[topic] == 0:
             add("missing_channel", "no sample blocks", topic=topic)
-    end_ns = max((e for _, e in last.values()), default=None)
+    end_ns = max((c.end_t_ns for c in seq.topics.values() if c.end_t_ns is not None), default=None)
     if session_end is None:
         add("cut_off", "no session_end event: the session was cut off"
                        + (" (data end at the time shown)" if end_ns is not None else ""),
@@ -506,11 +516,16 @@ def check_recording(path: str | os.PathLike[str], *, min_run: int = DEFAULT_MIN_
 
     findings = [Finding(kind=k, detail=" ".join(d.split()), topic=t, t_start_s=sec(a), t_end_s=sec(b))
                 for k, t, a, b, d in raw]
-    complete = (state.has_footer and state.summary_ok and session_end is not None
-                and not any(f.severity == ERROR for f in findings)
-                and not any(f.kind == "summary_damaged" for f in findings))
-    return CheckReport(path=str(p), complete=complete, findings=findings, blocks=blocks,
-                       samples=samples)
+    kneerig = rf.METADATA_SESSION in metadata or any(t in KNEERIG_TOPICS for t in channels.values())
+    status = classify(state, kneerig=kneerig, session_end=session_end is not None,
+                      bad_content=any(f.kind == "damaged" for f in findings))
+    why = ""
+    if status == "not_kneerig":
+        topics = ", ".join(sorted(set(channels.values()))[:5]) or "none"
+        why = (f"a valid MCAP file without kneerig's 'session' metadata record and topics "
+               f"{', '.join(KNEERIG_TOPICS)}; its topics: {topics}")
+    return CheckReport(path=str(p), complete=status == "complete", findings=findings, blocks=blocks,
+                       samples=samples, status=status, not_kneerig_reason=why)
 
 
 __all__ = ["Rails", "adc_rails", "RunTracker", "UnsoundSpan", "UnsoundTracker", "DEFAULT_MIN_RUN",

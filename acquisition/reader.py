@@ -8,15 +8,17 @@ most one chunk in memory, and yields decoded items:
 - ``(topic, SampleBlock)`` tuples from the sample topics (``SampleBlock.volts`` shape
   ``(n_samples, n_channels)``, V; decoded by the fast path ``decode_sample_block``).
 
-It works on complete files and on files cut off without footer/summary (a live rig killed mid
-session). After (or during) the iteration :attr:`RecordingReader.report` tells what was read and
-whether the file is complete. A damaged file (bad CRC with ``validate_crcs=True``, garbage,
-undecodable message) stops the iteration at the first unreadable point; ``strict=True`` then
-raises :class:`~kneerig.errors.DamagedRecordingError`, otherwise the report says where and why.
-With ``skip_undecodable=True`` (the reduction's choice) a message or metadata record whose
-*content* does not decode -- a sample block, a protocol event, a metadata document that is not
-JSON, a message on an unknown channel -- is skipped and counted in the report instead, and the
-pass goes on; damage to the file's framing (CRC mismatch, garbage, cut off) still stops it.
+It sits on the one record walker (:func:`acquisition.walker.walk_records`) and works on
+complete files and on files cut off without footer/summary (a live rig killed mid session).
+CRCs are validated by default. Damage to the framing (a chunk failing its CRC, not
+decompressing or not parsing; garbage) follows the ``damage`` policy: by default the chunk is
+skipped whole, reported in :attr:`RecordingReader.report` (``damage``, ``problem``) and the pass
+resumes after it -- the reading ``check`` and ``recover`` make; ``strict=True`` raises
+:class:`~kneerig.errors.DamagedRecordingError` instead. :attr:`ReadReport.status` classifies the
+file (complete, cut off, damaged, not a kneerig recording). Content that does not decode inside
+an intact chunk (a sample block, a protocol event, a metadata document that is not JSON, a
+message on an unknown channel) stops the pass, unless ``skip_undecodable=True`` (the
+reduction's choice) skips and counts it.
 Only :class:`~kneerig.errors.RecordingError` and its subclasses escape, with one-line messages
 naming the file.
 
@@ -26,11 +28,8 @@ seconds relative to the session start, for the reduction to call.
 
 from __future__ import annotations
 
-import io
 import json
 import os
-import struct
-import zlib
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -38,17 +37,14 @@ from typing import Any, Union
 
 import numpy as np
 
+from mcap.opcode import Opcode
+
 from acquisition import recording_format as rf
+from acquisition.walker import (DAMAGE_POLICIES, Damage, SequenceTracker, TopicSequence, WalkState,
+                                classify, walk_records)
 from kneerig.errors import DamagedRecordingError, RecordingError
 
-MCAP_MAGIC = b"\x89MCAP0\r\n"
-_RECORD_HEAD = struct.Struct("<BQ")
-_MAX_RECORD_BYTES = 1 << 30
-
-# MCAP opcodes (mcap.opcode.Opcode values)
-_OP_HEADER, _OP_FOOTER, _OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE = 0x01, 0x02, 0x03, 0x04, 0x05
-_OP_CHUNK, _OP_METADATA, _OP_DATA_END = 0x06, 0x0C, 0x0F
-_SUMMARY_OPS = {0x07, 0x08, 0x0A, 0x0B, 0x0D, 0x0E}  # indexes, statistics, summary offsets
+KNEERIG_TOPICS = (rf.TOPIC_ISL, rf.TOPIC_LOADCELL, rf.TOPIC_EVENTS)
 
 
 @dataclass(frozen=True, slots=True)
@@ -76,21 +72,17 @@ class ChannelInfo:
 Item = Union[MetadataRecord, rf.ProtocolEvent, tuple[str, rf.SampleBlock]]
 
 
-@dataclass(slots=True)
-class TopicCounts:
-    """Running counts of one sample topic."""
-
-    blocks: int = 0
-    samples: int = 0
-    gaps: int = 0
-    first_t_ns: int | None = None
-    end_t_ns: int | None = None  # time just after the last sample (t0 + n*period)
-    last_sequence: int = -1
+TopicCounts = TopicSequence  # per-topic counts (blocks, samples, gaps, first/end times)
 
 
 @dataclass(slots=True)
 class ReadReport:
-    """What a pass over a recording found. Filled as the iteration proceeds."""
+    """What a pass over a recording found. Filled as the iteration proceeds.
+
+    ``damage`` lists every unreadable region (:class:`~acquisition.walker.Damage`: byte range,
+    time range from the chunk header when readable); :attr:`status` is the one classification
+    (:func:`acquisition.walker.classify`) that ``info``, ``check`` and ``identify`` report.
+    """
 
     path: str
     has_footer: bool = False
@@ -98,34 +90,64 @@ class ReadReport:
     has_data_end: bool = False
     session_end: rf.ProtocolEvent | None = None
     n_events: int = 0
-    topics: dict[str, TopicCounts] = field(default_factory=dict)
+    topics: dict[str, TopicSequence] = field(default_factory=dict)
     metadata_names: list[str] = field(default_factory=list)
     truncated: bool = False
-    problem: str | None = None  # first unreadable point (damage or truncation), one line
+    problem: str | None = None  # the first damage or the cut-off point, one line
     readable_bytes: int = 0  # offset of the end of the last fully read record
     file_bytes: int = 0
-    finished: bool = False  # the pass reached the end (or the first unreadable point)
+    finished: bool = False  # the pass reached the end of the file (or a stopping point)
     # skipped with skip_undecodable=True (otherwise the first of them stops the pass)
     bad_blocks: int = 0  # sample blocks that do not decode
     bad_events: int = 0  # protocol events that do not decode
     bad_metadata: int = 0  # metadata records without a JSON document
     unknown_channel_messages: int = 0  # messages on a channel id never declared
+    damage: list[Damage] = field(default_factory=list)
+    walk: WalkState | None = None
+    channel_topics: list[str] = field(default_factory=list)
+    has_session: bool = False
 
     @property
     def complete(self) -> bool:
         """Footer and summary present, a ``session_end`` event seen, nothing damaged."""
-        return (self.finished and self.has_footer and self.has_summary
-                and self.session_end is not None and self.problem is None)
+        return self.finished and self.status == "complete"
+
+    @property
+    def kneerig(self) -> bool:
+        """A ``session`` record or one of kneerig's topics was seen."""
+        return self.has_session or any(t in KNEERIG_TOPICS for t in self.channel_topics)
+
+    @property
+    def status(self) -> str:
+        """``complete``, ``cut_off``, ``damaged`` or ``not_kneerig`` (one function for all)."""
+        state = self.walk if self.walk is not None else WalkState()
+        return classify(state, kneerig=self.kneerig, session_end=self.session_end is not None,
+                        bad_content=bool(self.bad_blocks or self.bad_events or self.bad_metadata
+                                         or self.unknown_channel_messages))
+
+    def not_kneerig_reason(self) -> str:
+        """Why the file is not a kneerig recording, for the one-line message."""
+        topics = ", ".join(self.channel_topics[:5]) or "none"
+        return (f"a valid MCAP file without kneerig's 'session' metadata record and topics "
+                f"{', '.join(KNEERIG_TOPICS)}; its topics: {topics}")
+
+    def data_damage(self) -> list[Damage]:
+        """The damage that may have lost or changed data (not index/summary only)."""
+        return [d for d in self.damage if d.data]
 
     def to_dict(self) -> dict[str, Any]:
         """A JSON-ready summary (for ``kneerig info --json``)."""
         return {
             "path": self.path,
+            "status": self.status,
             "complete": self.complete,
             "has_footer": self.has_footer,
             "has_summary": self.has_summary,
             "truncated": self.truncated,
             "problem": self.problem,
+            "damage": [{"kind": d.kind, "offset": d.offset, "end": d.end, "detail": d.detail,
+                        "t_start_ns": d.t_start_ns, "t_end_ns": d.t_end_ns, "data": d.data}
+                       for d in self.damage],
             "readable_bytes": self.readable_bytes,
             "file_bytes": self.file_bytes,
             "n_events": self.n_events,
@@ -195,33 +217,47 @@ class RecordingReader:
     path
         The ``.mcap`` file.
     validate_crcs
-        Check chunk CRCs and the data-section CRC (a mismatch is damage).
+        Check chunk CRCs, the data-section CRC and the indexes (on by default; a mismatch is
+        damage). False only for speed on files known to be intact.
     strict
-        Raise :class:`DamagedRecordingError` at the first unreadable point instead of stopping
-        quietly (a file merely cut off at its end is also reported this way).
+        Raise :class:`DamagedRecordingError` at the first damage instead of skipping it (a file
+        merely cut off at its end is also reported this way). Same as ``damage="strict"``.
+    damage
+        The walker's damage policy (:mod:`acquisition.walker`): ``skip`` (default: a damaged
+        chunk is skipped whole and reported in :attr:`report` ``.damage``, reading resumes after
+        it, as ``check`` and ``recover`` read), ``stop`` (the pass ends at the first damage) or
+        ``strict``.
     include_simulation_truth
         Yield the ``simulation_truth`` metadata record too (the reduction leaves this False).
     skip_undecodable
         Skip (and count in :attr:`report`: ``bad_blocks``, ``bad_events``, ``bad_metadata``,
         ``unknown_channel_messages``) messages and metadata records whose content does not
-        decode, instead of stopping there; see the module docstring.
+        decode inside intact chunks, instead of stopping there.
     """
 
-    def __init__(self, path: str | os.PathLike[str], *, validate_crcs: bool = False,
-                 strict: bool = False, include_simulation_truth: bool = False,
+    def __init__(self, path: str | os.PathLike[str], *, validate_crcs: bool = True,
+                 strict: bool = False, damage: str = "skip", include_simulation_truth: bool = False,
                  skip_undecodable: bool = False) -> None:
+        if damage not in DAMAGE_POLICIES:
+            raise ValueError(f"damage must be one of {DAMAGE_POLICIES}, got {damage!r}")
         self.path = Path(path)
         self.validate_crcs = validate_crcs
-        self.strict = strict
+        self.strict = strict or damage == "strict"
+        self.damage_policy = "strict" if self.strict else damage
         self.include_simulation_truth = include_simulation_truth
         self.skip_undecodable = skip_undecodable
         self.report = ReadReport(path=str(self.path))
+        self.walk = WalkState()
+        self.report.walk = self.walk
+        self.report.damage = self.walk.damage
         self.channels: dict[str, ChannelInfo] = {}
         self.metadata: dict[str, dict[str, Any]] = {}
         self.library = ""
         self.profile = ""
         self._schemas: dict[int, str] = {}
         self._by_id: dict[int, ChannelInfo] = {}
+        self._seq = SequenceTracker()
+        self.report.topics = self._seq.topics
         self._used = False
 
     # ----------------------------------------------------------------------------------------
@@ -229,127 +265,71 @@ class RecordingReader:
         if self._used:
             raise RecordingError(f"{self.path}: a RecordingReader can be iterated only once")
         self._used = True
-        f = open_recording_file(self.path)
-        with f:
-            try:
-                self.report.file_bytes = os.fstat(f.fileno()).st_size
-            except OSError:  # pragma: no cover
-                pass
-            yield from self._walk(f)
+        state = self.walk
+        gen = walk_records(self.path, state, validate_crcs=self.validate_crcs,
+                           policy=self.damage_policy, require_magic=True)
+        try:
+            for opcode, rec in gen:
+                try:
+                    items = self._decode_record(opcode, rec)
+                except RecordingError as error:  # content that does not decode: stop there
+                    msg = str(error)
+                    if msg.startswith(f"{self.path}: "):
+                        msg = msg[len(str(self.path)) + 2:]
+                    self._content_failed(f"damaged record: {msg}")
+                    return
+                except Exception as error:  # noqa: BLE001 - any decode failure is damage, one line
+                    self._content_failed(f"damaged record (opcode 0x{opcode:02x}): "
+                                         f"{type(error).__name__}: {error}")
+                    return
+                if items is not None:
+                    yield items
+        finally:
+            gen.close()
+            self._sync()
+        self.report.finished = True
+        if self.strict and self.report.truncated:
+            raise DamagedRecordingError(f"{self.path}: {self.report.problem}")
 
-    def _fail(self, problem: str, *, truncated: bool) -> None:
+    def _content_failed(self, problem: str) -> None:
+        self._sync()
         self.report.problem = problem
-        self.report.truncated = truncated
         self.report.finished = True
         if self.strict:
             raise DamagedRecordingError(f"{self.path}: {problem}")
 
-    def _walk(self, f: io.BufferedReader) -> Iterator[Item]:
-        rep = self.report
-        crc = 0
-        magic = f.read(8)
-        if magic != MCAP_MAGIC:
-            raise RecordingError(f"{self.path}: not an MCAP file (bad magic)")
-        if self.validate_crcs:
-            crc = zlib.crc32(magic)
-        offset = 8
-        rep.readable_bytes = offset
-        while True:
-            head = f.read(9)
-            if not head:
-                self._fail(f"cut off after {offset} bytes (no footer)", truncated=True)
-                return
-            if len(head) < 9:
-                self._fail(f"cut off inside a record header at byte {offset}", truncated=True)
-                return
-            opcode, length = _RECORD_HEAD.unpack(head)
-            if length > _MAX_RECORD_BYTES or offset + 9 + length > rep.file_bytes > 0:
-                beyond = offset + 9 + length > rep.file_bytes
-                if beyond and length <= _MAX_RECORD_BYTES:
-                    self._fail(f"cut off inside a record (opcode 0x{opcode:02x}) at byte {offset}",
-                               truncated=True)
-                else:
-                    self._fail(f"garbage at byte {offset}: record length {length}", truncated=False)
-                return
-            body = f.read(length)
-            if len(body) < length:
-                self._fail(f"cut off inside a record (opcode 0x{opcode:02x}) at byte {offset}",
-                           truncated=True)
-                return
-            if opcode == _OP_DATA_END:
-                rep.has_data_end = True
-                if self.validate_crcs and len(body) >= 4:
-                    (stored,) = struct.unpack_from("<I", body)
-                    if stored and stored != crc:
-                        self._fail(f"data section CRC mismatch (stored {stored:#010x}, "
-                                   f"computed {crc:#010x})", truncated=False)
-                        return
-            elif self.validate_crcs and not rep.has_data_end:
-                crc = zlib.crc32(body, zlib.crc32(head, crc))
-            try:
-                items = list(self._decode_record(opcode, body))
-            except RecordingError as error:
-                msg = str(error)
-                if msg.startswith(f"{self.path}: "):
-                    msg = msg[len(str(self.path)) + 2:]
-                self._fail(f"damaged record at byte {offset}: {msg}", truncated=False)
-                return
-            except Exception as error:  # noqa: BLE001 - any decode failure is damage, one line
-                self._fail(f"damaged record (opcode 0x{opcode:02x}) at byte {offset}: "
-                           f"{type(error).__name__}: {error}", truncated=False)
-                return
-            offset += 9 + length
-            rep.readable_bytes = offset
-            yield from items
-            if opcode == _OP_FOOTER:
-                rep.has_footer = True
-                tail = f.read(8)
-                if tail != MCAP_MAGIC:
-                    if len(tail) < 8:
-                        self._fail("cut off inside the closing magic", truncated=True)
-                    else:
-                        self._fail("footer not followed by the closing magic", truncated=False)
-                    return
-                rep.readable_bytes = offset + 8
-                rep.finished = True
-                return
+    def _sync(self) -> None:
+        """Copy the walk's account into the report."""
+        state, rep = self.walk, self.report
+        rep.file_bytes = state.file_bytes
+        rep.has_footer = state.has_footer
+        rep.has_summary = state.summary_ok
+        rep.has_data_end = state.has_data_end
+        rep.truncated = state.cut_off_at is not None
+        if rep.problem is None:
+            if state.damage:
+                rep.problem = state.damage[0].detail
+            elif state.cut_off_at is not None:
+                rep.problem = f"cut off after {state.file_bytes} bytes (no footer)"
+        lost = sum(d.end - d.offset for d in state.damage if d.data)
+        rep.readable_bytes = max(0, (state.cut_off_at if state.cut_off_at is not None
+                                     else state.file_bytes) - lost)
 
     # ----------------------------------------------------------------------------------------
-    def _decode_record(self, opcode: int, body: bytes) -> Iterator[Item]:
-        from mcap.data_stream import ReadDataStream
-        from mcap.records import Channel, Chunk, Header, Message, Metadata, Schema
-        from mcap.stream_reader import CRCValidationError, breakup_chunk
-
-        stream = ReadDataStream(io.BytesIO(body))
-        if opcode == _OP_CHUNK:
-            chunk = Chunk.read(stream)
-            try:
-                records = breakup_chunk(chunk, validate_crc=self.validate_crcs)
-            except CRCValidationError as error:
-                raise RecordingError(f"{self.path}: chunk {error}") from None
-            for rec in records:
-                if isinstance(rec, Message):
-                    item = self._decode_message(rec)
-                    if item is not None:
-                        yield item
-                elif isinstance(rec, Channel):
-                    self._add_channel(rec)
-                elif isinstance(rec, Schema):
-                    self._schemas[rec.id] = rec.name
-        elif opcode == _OP_MESSAGE:
-            rec = Message.read(stream, len(body))
-            item = self._decode_message(rec)
-            if item is not None:
-                yield item
-        elif opcode == _OP_METADATA:
-            meta = Metadata.read(stream)
+    def _decode_record(self, opcode: int, rec: Any) -> Item | None:
+        if opcode == Opcode.MESSAGE:
+            return self._decode_message(rec)
+        if opcode == Opcode.METADATA:
+            meta = rec
             if meta.name in self.report.metadata_names:
-                return
+                return None
             self.report.metadata_names.append(meta.name)
+            if meta.name == rf.METADATA_SESSION:
+                self.report.has_session = True
             if rf.METADATA_JSON_KEY not in meta.metadata:
                 if self.skip_undecodable:
                     self.report.bad_metadata += 1
-                    return
+                    return None
                 raise RecordingError(
                     f"{self.path}: metadata record {meta.name!r} has no {rf.METADATA_JSON_KEY!r} key")
             try:
@@ -357,36 +337,38 @@ class RecordingReader:
             except json.JSONDecodeError as error:
                 if self.skip_undecodable:
                     self.report.bad_metadata += 1
-                    return
+                    return None
                 raise RecordingError(
                     f"{self.path}: metadata record {meta.name!r} is not JSON: {error}") from None
             if meta.name != rf.METADATA_SIMULATION_TRUTH or self.include_simulation_truth:
                 self.metadata[meta.name] = doc
-                yield MetadataRecord(name=meta.name, data=doc)
-        elif opcode == _OP_SCHEMA:
-            rec = Schema.read(stream)
+                return MetadataRecord(name=meta.name, data=doc)
+            return None
+        if opcode == Opcode.SCHEMA:
             self._schemas[rec.id] = rec.name
-            self.report.has_summary |= self.report.has_data_end
-        elif opcode == _OP_CHANNEL:
-            self._add_channel(Channel.read(stream))
-            self.report.has_summary |= self.report.has_data_end
-        elif opcode == _OP_HEADER:
-            hdr = Header.read(stream)
-            self.library, self.profile = hdr.library, hdr.profile
-        elif opcode in _SUMMARY_OPS:
-            if self.report.has_data_end:
-                self.report.has_summary = True
+        elif opcode == Opcode.CHANNEL:
+            self._add_channel(rec)
+        elif opcode == Opcode.HEADER:
+            self.library, self.profile = rec.library, rec.profile
+        return None
 
     def _add_channel(self, ch: Any) -> None:
         if ch.id in self._by_id:
             return
-        info = _parse_channel_metadata(ch, self._schemas.get(ch.schema_id, ""))
+        schema = self._schemas.get(ch.schema_id)
+        if schema is None and ch.schema_id in self.walk.summary_schemas:
+            schema = self.walk.summary_schemas[ch.schema_id].name
+        info = _parse_channel_metadata(ch, schema or "")
         self._by_id[ch.id] = info
         self.channels[info.topic] = info
+        self.report.channel_topics.append(info.topic)
 
     def _decode_message(self, msg: Any) -> Item | None:
         info = self._by_id.get(msg.channel_id)
         rep = self.report
+        if info is None and msg.channel_id in self.walk.summary_channels:
+            self._add_channel(self.walk.summary_channels[msg.channel_id])  # its record was lost
+            info = self._by_id.get(msg.channel_id)
         if info is None:
             if self.skip_undecodable:
                 rep.unknown_channel_messages += 1
@@ -412,15 +394,7 @@ class RecordingReader:
                     raise
                 rep.bad_blocks += 1
                 return None
-            counts = rep.topics.setdefault(info.topic, TopicCounts())
-            if block.sequence != counts.last_sequence + 1:
-                counts.gaps += 1
-            counts.last_sequence = block.sequence
-            counts.blocks += 1
-            counts.samples += block.n_samples
-            if counts.first_t_ns is None:
-                counts.first_t_ns = block.t0_ns
-            counts.end_t_ns = block.t0_ns + block.n_samples * block.period_ns
+            self._seq.feed(info.topic, block.sequence, block.t0_ns, block.n_samples, block.period_ns)
             return (info.topic, block)
         return None  # a topic this version does not know: skipped
 
@@ -445,6 +419,8 @@ def read_header(path: str | os.PathLike[str], *, include_simulation_truth: bool 
                 and (not include_simulation_truth
                      or rf.METADATA_SIMULATION_TRUTH in reader.metadata)):
             break
+    if rf.METADATA_SESSION not in reader.metadata and reader.report.finished and not reader.report.kneerig:
+        raise RecordingError(f"{path}: not a kneerig recording ({reader.report.not_kneerig_reason()})")
     for name in (rf.METADATA_SESSION, rf.METADATA_CALIBRATION):
         if name not in reader.metadata:
             raise RecordingError(f"{path}: no {name!r} metadata record at the start of the file")
@@ -463,7 +439,7 @@ def read_header(path: str | os.PathLike[str], *, include_simulation_truth: bool 
     )
 
 
-def scan_recording(path: str | os.PathLike[str], *, validate_crcs: bool = False
+def scan_recording(path: str | os.PathLike[str], *, validate_crcs: bool = True
                    ) -> tuple[ReadReport, list[rf.ProtocolEvent]]:
     """One full pass: the :class:`ReadReport` and all protocol events (samples are not kept)."""
     reader = RecordingReader(path, validate_crcs=validate_crcs)
@@ -502,6 +478,7 @@ __all__ = [
     "ChannelInfo",
     "ReadReport",
     "TopicCounts",
+    "KNEERIG_TOPICS",
     "RecordingHeader",
     "RecordingReader",
     "read_header",

@@ -1,14 +1,11 @@
-"""Salvage a damaged or cut-off recording: a tolerant MCAP walker and ``kneerig recover``.
+"""Salvage a damaged or cut-off recording: ``kneerig recover``.
 
-:func:`salvage_walk` reads an MCAP file's top-level records in file order with bounded memory
-(the file is memory-mapped; one chunk is decompressed at a time) and never stops at damage: a
-chunk whose CRC does not match, that does not decompress, or whose records do not parse is
-skipped *whole* (none of its messages are trusted) and reported as a :class:`Damage`; after
-garbage (a record header that cannot be right) it resynchronizes on the next chunk whose
-uncompressed CRC is present and matches, so an intact chunk after a damaged region is kept only
-when its integrity is proven. The summary section is read from the footer when the file has
-one (its schemas and channels serve messages whose channel record was lost; its statistics give
-exact lost counts).
+:func:`salvage_walk` is the one record walker (:func:`acquisition.walker.walk_records`) with the
+skip-and-report policy: it never stops at damage; a chunk whose CRC does not match, that does not
+decompress, or whose records do not parse is skipped *whole* and reported as a :class:`Damage`;
+after garbage it resynchronizes on the next chunk whose CRC is present and matches. The summary
+section is read from the footer when the file has one (its schemas and channels serve messages
+whose channel record was lost; its statistics give exact lost counts).
 
 :func:`recover_file` rewrites everything readable -- header, metadata records, schemas, channels,
 every message of every intact chunk -- into a complete, indexed MCAP (zstd chunks, summary,
@@ -24,31 +21,18 @@ Times are integer ns (MCAP ``log_time``); reports give seconds from the session 
 
 from __future__ import annotations
 
-import mmap
 import os
-import struct
-import zlib
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from mcap.opcode import Opcode
+
 from kneerig.errors import BadFileError, BadInputError, DamagedRecordingError, OutputExistsError
 
-MCAP_MAGIC = b"\x89MCAP0\r\n"
-_HEAD = struct.Struct("<BQ")
-_U64 = struct.Struct("<Q")
-_MAX_CHUNK_UNCOMPRESSED = 1 << 30  # refuse to inflate a chunk claiming more (damage)
-
-OP_HEADER, OP_FOOTER, OP_SCHEMA, OP_CHANNEL, OP_MESSAGE, OP_CHUNK = 0x01, 0x02, 0x03, 0x04, 0x05, 0x06
-OP_MESSAGE_INDEX, OP_CHUNK_INDEX, OP_ATTACHMENT, OP_ATTACHMENT_INDEX = 0x07, 0x08, 0x09, 0x0A
-OP_STATISTICS, OP_METADATA, OP_METADATA_INDEX, OP_SUMMARY_OFFSET, OP_DATA_END = 0x0B, 0x0C, 0x0D, 0x0E, 0x0F
-KNOWN_OPS = frozenset(range(0x01, 0x10))
-DATA_OPS = frozenset({OP_SCHEMA, OP_CHANNEL, OP_MESSAGE, OP_CHUNK, OP_METADATA, OP_ATTACHMENT})
-
-# a zstd / lz4 chunk record: opcode, length, 3 x u64 + u32 of header, then the compression string
-_CHUNK_SIGNATURES = (b"\x04\x00\x00\x00zstd", b"\x03\x00\x00\x00lz4")
-_SIG_OFFSET = 9 + 8 + 8 + 8 + 4
+from acquisition.walker import (DATA_OPS, KNOWN_OPS, MCAP_MAGIC, Damage, WalkState,  # noqa: F401
+                                walk_records)
 
 
 class NothingRecoverableError(DamagedRecordingError):
@@ -57,385 +41,19 @@ class NothingRecoverableError(DamagedRecordingError):
     exit_code = 1
 
 
-@dataclass(slots=True)
-class Damage:
-    """One unreadable region of the file.
-
-    Attributes
-    ----------
-    kind : str
-        ``crc_mismatch``, ``chunk_undecodable``, ``record_undecodable``, ``garbage``,
-        ``truncated`` (cut off inside a record), ``summary_damaged``.
-    offset : int
-        Byte offset where the region starts.
-    end : int
-        Byte offset where reading resumed (or the file size).
-    detail : str
-        One line.
-    t_start_ns, t_end_ns : int or None
-        Time range of the messages lost (from the chunk header, when it is readable).
-    lost_messages : dict
-        Channel id -> messages lost, when countable (message index records after the chunk).
-    data : bool
-        True if data (messages, metadata, schemas, channels) may be lost; False for index or
-        summary records only.
-    """
-
-    kind: str
-    offset: int
-    end: int
-    detail: str
-    t_start_ns: int | None = None
-    t_end_ns: int | None = None
-    lost_messages: dict[int, int] = field(default_factory=dict)
-    data: bool = True
-
-
-@dataclass(slots=True)
-class WalkState:
-    """What :func:`salvage_walk` found besides the items it yields."""
-
-    file_bytes: int = 0
-    magic_ok: bool = False
-    header: Any = None
-    has_data_end: bool = False
-    has_footer: bool = False
-    summary_ok: bool = False
-    data_crc_stored: int | None = None
-    data_crc_computed: int | None = None
-    statistics: Any = None  # mcap Statistics from a valid summary
-    summary_schemas: dict[int, Any] = field(default_factory=dict)
-    summary_channels: dict[int, Any] = field(default_factory=dict)
-    chunks_ok: int = 0
-    chunks_bad: int = 0
-    damage: list[Damage] = field(default_factory=list)
-    cut_off_at: int | None = None  # the file ends inside a record at this offset
-
-    @property
-    def data_lost(self) -> bool:
-        return any(d.data for d in self.damage)
-
-
-def _parse_chunk(body: bytes | memoryview, *, validate_crc: bool = True
-                 ) -> tuple[list[tuple[int, Any]], dict[str, int]]:
-    """Decompress and parse one chunk body; ``ValueError`` (one line) on any damage.
-
-    Returns the chunk's records ``[(opcode, record)]`` (schemas, channels, messages) and its
-    header fields (``start``, ``end``, ``crc``).
-    """
-    from mcap.data_stream import ReadDataStream
-    from mcap.records import Channel, Message, Schema
-
-    import io
-
-    if len(body) < 8 + 8 + 8 + 4 + 4:
-        raise ValueError("chunk header is incomplete")
-    start, end, usize = struct.unpack_from("<QQQ", body, 0)
-    (crc,) = struct.unpack_from("<I", body, 24)
-    (clen,) = struct.unpack_from("<I", body, 28)
-    pos = 32
-    if clen > 16 or pos + clen + 8 > len(body):
-        raise ValueError(f"chunk compression name length {clen} is impossible")
-    compression = bytes(body[pos:pos + clen]).decode("ascii", errors="replace")
-    pos += clen
-    (rlen,) = _U64.unpack_from(body, pos)
-    pos += 8
-    if pos + rlen != len(body):
-        raise ValueError(f"chunk records length {rlen} does not match the record ({len(body) - pos})")
-    head = {"start": start, "end": end, "crc": crc}
-    if usize > _MAX_CHUNK_UNCOMPRESSED:
-        raise ValueError(f"chunk claims {usize} uncompressed bytes")
-    raw = bytes(body[pos:pos + rlen])
-    try:
-        if compression == "zstd":
-            import zstandard
-
-            data = zstandard.ZstdDecompressor().decompress(raw, max_output_size=max(int(usize), 1))
-        elif compression == "lz4":
-            import lz4.frame
-
-            data = lz4.frame.decompress(raw)
-        elif compression == "":
-            data = raw
-        else:
-            raise ValueError(f"unknown chunk compression {compression!r}")
-    except ValueError:
-        raise
-    except Exception as error:  # noqa: BLE001 - any decompression failure is damage
-        raise ValueError(f"chunk does not decompress ({type(error).__name__})") from None
-    if len(data) != usize:
-        raise ValueError(f"chunk inflates to {len(data)} bytes, header says {usize}")
-    if validate_crc and crc != 0:
-        got = zlib.crc32(data)
-        if got != crc:
-            raise _CRCError(f"chunk CRC mismatch (stored {crc:#010x}, computed {got:#010x})")
-    records: list[tuple[int, Any]] = []
-    p = 0
-    n = len(data)
-    while p < n:
-        if p + 9 > n:
-            raise ValueError("chunk ends inside a record header")
-        op, length = _HEAD.unpack_from(data, p)
-        p += 9
-        if p + length > n:
-            raise ValueError(f"chunk record (opcode 0x{op:02x}) overruns the chunk")
-        rec_body = data[p:p + length]
-        p += length
-        try:
-            stream = ReadDataStream(io.BytesIO(rec_body))
-            if op == OP_MESSAGE:
-                records.append((op, Message.read(stream, length)))
-            elif op == OP_SCHEMA:
-                records.append((op, Schema.read(stream)))
-            elif op == OP_CHANNEL:
-                records.append((op, Channel.read(stream)))
-            # other opcodes inside a chunk are not defined by MCAP v0: skipped
-        except Exception as error:  # noqa: BLE001
-            raise ValueError(f"chunk record (opcode 0x{op:02x}) does not parse "
-                             f"({type(error).__name__})") from None
-    return records, head
-
-
-class _CRCError(ValueError):
-    pass
-
-
-def _read_summary(mm: Any, size: int, state: WalkState) -> None:
-    """Read the summary section through the footer, if there is one and its CRC matches."""
-    from mcap.data_stream import ReadDataStream
-    from mcap.records import Channel, Schema, Statistics
-
-    import io
-
-    foot_len = 9 + 20
-    if size < 8 + foot_len + 8 or bytes(mm[size - 8:size]) != MCAP_MAGIC:
-        return
-    fpos = size - 8 - foot_len
-    op, length = _HEAD.unpack_from(mm, fpos)
-    if op != OP_FOOTER or length != 20:
-        return
-    summary_start, _offsets_start, summary_crc = struct.unpack_from("<QQI", mm, fpos + 9)
-    if summary_start == 0:
-        return
-    if not 8 <= summary_start <= fpos:
-        state.damage.append(Damage("summary_damaged", fpos, size,
-                                   f"footer points to summary at byte {summary_start}, outside the file",
-                                   data=False))
-        return
-    if summary_crc:
-        got = zlib.crc32(mm[summary_start:fpos + 9 + 16])
-        if got != summary_crc:
-            state.damage.append(Damage("summary_damaged", summary_start, fpos,
-                                       f"summary CRC mismatch (stored {summary_crc:#010x}, "
-                                       f"computed {got:#010x})", data=False))
-            return
-    p = summary_start
-    schemas: dict[int, Any] = {}
-    channels: dict[int, Any] = {}
-    stats = None
-    try:
-        while p < fpos:
-            op, length = _HEAD.unpack_from(mm, p)
-            if p + 9 + length > fpos:
-                raise ValueError("summary record overruns the footer")
-            stream = ReadDataStream(io.BytesIO(bytes(mm[p + 9:p + 9 + length])))
-            if op == OP_SCHEMA:
-                rec = Schema.read(stream)
-                schemas[rec.id] = rec
-            elif op == OP_CHANNEL:
-                rec = Channel.read(stream)
-                channels[rec.id] = rec
-            elif op == OP_STATISTICS:
-                stats = Statistics.read(stream)
-            p += 9 + length
-    except Exception as error:  # noqa: BLE001
-        state.damage.append(Damage("summary_damaged", p, fpos,
-                                   f"summary record at byte {p} does not parse ({type(error).__name__})",
-                                   data=False))
-        return
-    state.summary_ok = True
-    state.summary_schemas, state.summary_channels, state.statistics = schemas, channels, stats
-
-
-def _resync(mm: Any, start: int, size: int) -> int | None:
-    """Offset of the next chunk record at or after ``start`` whose CRC is present and matches."""
-    best: list[int] = []
-    for sig in _CHUNK_SIGNATURES:
-        p = start + _SIG_OFFSET
-        while True:
-            hit = mm.find(sig, p)
-            if hit < 0:
-                break
-            cand = hit - _SIG_OFFSET
-            p = hit + 1
-            if cand < start or mm[cand] != OP_CHUNK:
-                continue
-            (length,) = _U64.unpack_from(mm, cand + 1)
-            if cand + 9 + length > size:
-                continue
-            (crc,) = struct.unpack_from("<I", mm, cand + 9 + 24)
-            if crc == 0:
-                continue  # integrity cannot be proven: not a safe resync point
-            try:
-                _parse_chunk(memoryview(mm)[cand + 9:cand + 9 + length])
-            except ValueError:
-                continue
-            best.append(cand)
-            break
-    return min(best) if best else None
-
-
 def salvage_walk(path: str | os.PathLike[str], state: WalkState, *, validate_crcs: bool = True
                  ) -> Iterator[tuple[int, Any]]:
-    """Yield ``(opcode, record)`` for every readable data record, in file order.
+    """:func:`acquisition.walker.walk_records` with the skip-and-report policy (what recover reads).
 
-    Records yielded: ``OP_HEADER`` (Header), ``OP_METADATA`` (Metadata), ``OP_SCHEMA``,
-    ``OP_CHANNEL`` and ``OP_MESSAGE`` (from intact chunks, or top-level), ``OP_ATTACHMENT`` is
-    skipped. Damage is appended to ``state.damage``; nothing raises for bad bytes.
+    Yields ``(opcode, record)`` for every readable data record, in file order; damage is
+    appended to ``state.damage``; nothing raises for bad bytes.
 
     Raises
     ------
     BadFileError
         The path cannot be opened (missing, a directory, unreadable).
     """
-    from mcap.data_stream import ReadDataStream
-    from mcap.records import Channel, Header, Message, Metadata, MessageIndex, Schema
-
-    import io
-
-    from acquisition.reader import open_recording_file
-
-    p = Path(path)
-    fh = open_recording_file(p)
-    with fh:
-        size = os.fstat(fh.fileno()).st_size
-        state.file_bytes = size
-        if size == 0:
-            return
-        mm = mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ)
-        try:
-            yield from _walk(mm, size, state, validate_crcs, ReadDataStream, io,
-                             (Channel, Header, Message, Metadata, MessageIndex, Schema))
-        finally:
-            try:
-                mm.close()
-            except BufferError:  # pragma: no cover - a caller still holds a view; GC closes it
-                pass
-
-
-def _walk(mm: Any, size: int, state: WalkState, validate_crcs: bool, ReadDataStream: Any, io: Any,
-          classes: tuple) -> Iterator[tuple[int, Any]]:
-    Channel, Header, Message, Metadata, MessageIndex, Schema = classes
-    _read_summary(mm, size, state)
-    state.magic_ok = bytes(mm[:8]) == MCAP_MAGIC
-    pos = 8
-    crc = zlib.crc32(mm[:8])
-    if not state.magic_ok:
-        nxt = _resync(mm, 0, size)
-        state.damage.append(Damage("garbage", 0, nxt if nxt is not None else size,
-                                   "the file does not start with the MCAP magic"))
-        if nxt is None:
-            return
-        pos = nxt
-        crc = None
-    last_chunk_damage: Damage | None = None
-    in_summary = False
-    while pos < size:
-        if size - pos < 9:
-            state.cut_off_at = pos
-            op = mm[pos]
-            state.damage.append(Damage("truncated", pos, size,
-                                       f"cut off inside a record header at byte {pos}",
-                                       data=op in DATA_OPS and not in_summary))
-            return
-        op, length = _HEAD.unpack_from(mm, pos)
-        end = pos + 9 + length
-        if op not in KNOWN_OPS or end > size:
-            plausible_cut = op in KNOWN_OPS and length < (1 << 40)
-            if plausible_cut and op == OP_CHUNK and size - pos >= 9 + 24:
-                t0, t1 = struct.unpack_from("<QQ", mm, pos + 9)
-            else:
-                t0 = t1 = None
-            nxt = _resync(mm, pos + 1, size)
-            if nxt is None and plausible_cut:
-                state.cut_off_at = pos
-                state.damage.append(Damage(
-                    "truncated", pos, size,
-                    f"cut off inside a record (opcode 0x{op:02x}, {length} bytes) at byte {pos}; "
-                    f"{size - pos} bytes remain", t_start_ns=t0, t_end_ns=t1,
-                    data=op in DATA_OPS and not in_summary))
-                return
-            state.damage.append(Damage(
-                "garbage", pos, nxt if nxt is not None else size,
-                f"unreadable bytes at {pos}" + (f" (opcode 0x{op:02x}, length {length})")
-                + (f"; resynchronized at the intact chunk at byte {nxt}" if nxt is not None else
-                   "; no intact chunk after it"), data=not in_summary))
-            last_chunk_damage = None
-            if nxt is None:
-                return
-            pos = nxt
-            crc = None  # the data CRC cannot be checked across garbage
-            continue
-        body = memoryview(mm)[pos + 9:end]
-        if crc is not None and not state.has_data_end and op != OP_DATA_END:
-            crc = zlib.crc32(body, zlib.crc32(mm[pos:pos + 9], crc))
-        try:
-            if op == OP_CHUNK:
-                last_chunk_damage = None
-                try:
-                    records, _head = _parse_chunk(body, validate_crc=validate_crcs)
-                except ValueError as error:
-                    t0 = t1 = None
-                    if len(body) >= 16:
-                        t0, t1 = struct.unpack_from("<QQ", body, 0)
-                    kind = "crc_mismatch" if isinstance(error, _CRCError) else "chunk_undecodable"
-                    last_chunk_damage = Damage(kind, pos, end, f"chunk at byte {pos}: {error}",
-                                               t_start_ns=t0, t_end_ns=t1)
-                    state.damage.append(last_chunk_damage)
-                    state.chunks_bad += 1
-                else:
-                    state.chunks_ok += 1
-                    yield from records
-            elif op == OP_MESSAGE_INDEX:
-                if last_chunk_damage is not None:
-                    idx = MessageIndex.read(ReadDataStream(io.BytesIO(bytes(body))))
-                    lost = last_chunk_damage.lost_messages
-                    lost[idx.channel_id] = lost.get(idx.channel_id, 0) + len(idx.records)
-            elif op == OP_DATA_END:
-                state.has_data_end = True
-                in_summary = True
-                if len(body) >= 4:
-                    (state.data_crc_stored,) = struct.unpack_from("<I", body, 0)
-                state.data_crc_computed = crc
-            elif op == OP_FOOTER:
-                state.has_footer = True
-                if end + 8 > size or bytes(mm[end:end + 8]) != MCAP_MAGIC:
-                    state.damage.append(Damage("truncated", end, size,
-                                               "footer not followed by the closing magic", data=False))
-                return
-            elif in_summary:
-                pass  # summary records were read through the footer (when it is valid)
-            elif op == OP_HEADER:
-                state.header = Header.read(ReadDataStream(io.BytesIO(bytes(body))))
-                yield (op, state.header)
-            elif op == OP_METADATA:
-                yield (op, Metadata.read(ReadDataStream(io.BytesIO(bytes(body)))))
-            elif op == OP_SCHEMA:
-                yield (op, Schema.read(ReadDataStream(io.BytesIO(bytes(body)))))
-            elif op == OP_CHANNEL:
-                yield (op, Channel.read(ReadDataStream(io.BytesIO(bytes(body)))))
-            elif op == OP_MESSAGE:
-                yield (op, Message.read(ReadDataStream(io.BytesIO(bytes(body))), length))
-        except Exception as error:  # noqa: BLE001 - a record that does not parse is damage
-            if isinstance(error, GeneratorExit):  # pragma: no cover
-                raise
-            state.damage.append(Damage("record_undecodable", pos, end,
-                                       f"record (opcode 0x{op:02x}) at byte {pos} does not parse "
-                                       f"({type(error).__name__})",
-                                       data=op in DATA_OPS and not in_summary))
-        pos = end
-    if not state.has_footer and state.cut_off_at is None:
-        state.cut_off_at = size  # ends at a record boundary: cut off, nothing partial
+    return walk_records(path, state, validate_crcs=validate_crcs, policy="skip")
 
 
 # --------------------------------------------------------------------------------------------
@@ -658,14 +276,14 @@ def recover_file(source: str | os.PathLike[str], output: str | os.PathLike[str],
         with out:
             for op, rec in salvage_walk(src, state):
                 if writer is None:
-                    if op == OP_HEADER:
+                    if op == Opcode.HEADER:
                         start_writer(rec.profile, rec.library)
                         continue
                     start_writer("kneerig", "kneerig recover")
-                if op == OP_HEADER:
+                if op == Opcode.HEADER:
                     continue
                 n_items += 1
-                if op == OP_METADATA:
+                if op == Opcode.METADATA:
                     if rec.name in metadata_names:
                         continue
                     metadata_names.append(rec.name)
@@ -679,12 +297,12 @@ def recover_file(source: str | os.PathLike[str], output: str | os.PathLike[str],
                             block_samples = int(doc["block_samples"])
                         except Exception:  # noqa: BLE001 - a session without these is still copied
                             pass
-                elif op == OP_SCHEMA:
+                elif op == Opcode.SCHEMA:
                     schemas_src.setdefault(rec.id, rec)
-                elif op == OP_CHANNEL:
+                elif op == Opcode.CHANNEL:
                     channels_src.setdefault(rec.id, rec)
                     out_channel(rec.id)  # keep the input's channel order
-                elif op == OP_MESSAGE:
+                elif op == Opcode.MESSAGE:
                     cid = out_channel(rec.channel_id)
                     if cid is None:
                         lost_unknown += 1

@@ -348,7 +348,9 @@ def test_skip_undecodable_counts_and_goes_on(tmp_path):
     items = list(reader)
     got = {t: sum(1 for item in items if isinstance(item, tuple) and item[0] == t) for t in rf.SAMPLE_TOPICS}
     rep = reader.report
-    assert rep.problem is None and rep.complete
+    # the framing is intact (no problem), but content that does not decode makes the file
+    # 'damaged', as `check` calls it (one classification for info/check/identify)
+    assert rep.problem is None and rep.status == "damaged" and not rep.complete
     assert sum(got.values()) == sum(want.values()) - 1 and rep.bad_blocks == 1
     assert sum(isinstance(item, rf.ProtocolEvent) for item in items) == n_events - 1
     assert (rep.bad_events, rep.bad_metadata, rep.unknown_channel_messages) == (1, 1, 1)

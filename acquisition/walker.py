@@ -1,0 +1,682 @@
+"""The one MCAP record walker under every reader (info, check, recover, identify, replay).
+
+:func:`walk_records` reads a file's top-level records in file order with bounded memory (the
+file is memory-mapped; one chunk is decompressed at a time) and yields ``(opcode, record)``
+(``mcap.opcode.Opcode`` values, ``mcap.records`` objects) for every readable data record:
+``HEADER``, ``METADATA``, ``SCHEMA``, ``CHANNEL``, ``MESSAGE`` (from intact chunks or top level).
+What it finds besides the records goes into a :class:`WalkState`. Damage policy ``policy``:
+
+* ``"skip"`` (skip and report; the default): a chunk whose CRC does not match, that does not
+  decompress or whose records do not parse is skipped *whole* and reported as a :class:`Damage`
+  with its byte range and (from the chunk header, when readable) its time range; after garbage
+  it resynchronizes on the next chunk whose CRC is present and matches;
+* ``"stop"``: the first damage to data is reported and the walk ends there;
+* ``"strict"``: the first damage of any kind raises :class:`~kneerig.errors.DamagedRecordingError`.
+
+With ``validate_crcs`` the chunk CRCs and the data-section CRC are checked, and the message
+index records and chunk-header times are checked against the chunk they describe, so that a
+data-section CRC mismatch that no damaged chunk or index explains (a flipped bit in a metadata
+record, e.g. the calibration) is reported as data damage (``Damage.kind == "data_crc_mismatch"``,
+``data=True``).
+
+:func:`classify` is the one classification of a file (``complete``, ``cut_off``, ``damaged``,
+``not_kneerig``) that ``info``, ``check``, ``identify`` and ``replay`` report.
+:class:`SequenceTracker` is the one per-topic block-sequence/gap tracker and
+:class:`BlockPairer` the one ISL/load-cell block pairer (bounded memory).
+
+Times are integer ns (MCAP ``log_time``).
+"""
+
+from __future__ import annotations
+
+import io
+import mmap
+import os
+import struct
+import zlib
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from mcap.opcode import Opcode
+
+from kneerig.errors import DamagedRecordingError, RecordingError
+
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+_HEAD = struct.Struct("<BQ")
+_U64 = struct.Struct("<Q")
+_MSG_HEAD = struct.Struct("<HIQQ")  # channel_id, sequence, log_time, publish_time
+_MAX_CHUNK_UNCOMPRESSED = 1 << 30  # refuse to inflate a chunk claiming more (damage)
+
+KNOWN_OPS = frozenset(int(o) for o in Opcode)
+DATA_OPS = frozenset({Opcode.SCHEMA, Opcode.CHANNEL, Opcode.MESSAGE, Opcode.CHUNK, Opcode.METADATA,
+                      Opcode.ATTACHMENT})
+DAMAGE_POLICIES = ("skip", "stop", "strict")
+
+# a zstd / lz4 chunk record: opcode, length, 3 x u64 + u32 of header, then the compression string
+_CHUNK_SIGNATURES = (b"\x04\x00\x00\x00zstd", b"\x03\x00\x00\x00lz4")
+_SIG_OFFSET = 9 + 8 + 8 + 8 + 4
+
+STATUSES = ("complete", "cut_off", "damaged", "not_kneerig")
+
+
+@dataclass(slots=True)
+class Damage:
+    """One unreadable region of the file.
+
+    Attributes
+    ----------
+    kind : str
+        ``crc_mismatch``, ``chunk_undecodable``, ``record_undecodable``, ``garbage``,
+        ``truncated`` (cut off inside a record), ``summary_damaged``, ``index_damaged`` (a message
+        index or chunk-header time that does not match its intact chunk), ``data_crc_mismatch``.
+    offset : int
+        Byte offset where the region starts.
+    end : int
+        Byte offset where reading resumed (or the file size).
+    detail : str
+        One line.
+    t_start_ns, t_end_ns : int or None
+        Time range (``log_time``) of the messages lost, from the chunk header when readable.
+    lost_messages : dict
+        Channel id -> messages lost, when countable (message index records after the chunk).
+    data : bool
+        True if data (messages, metadata, schemas, channels) may be lost or wrong; False for
+        index or summary records only.
+    """
+
+    kind: str
+    offset: int
+    end: int
+    detail: str
+    t_start_ns: int | None = None
+    t_end_ns: int | None = None
+    lost_messages: dict[int, int] = field(default_factory=dict)
+    data: bool = True
+
+
+@dataclass(slots=True)
+class WalkState:
+    """What :func:`walk_records` found besides the records it yields."""
+
+    file_bytes: int = 0
+    magic_ok: bool = False
+    header: Any = None
+    has_data_end: bool = False
+    has_footer: bool = False
+    summary_ok: bool = False
+    data_crc_stored: int | None = None
+    data_crc_computed: int | None = None
+    statistics: Any = None  # mcap Statistics from a valid summary
+    summary_schemas: dict[int, Any] = field(default_factory=dict)
+    summary_channels: dict[int, Any] = field(default_factory=dict)
+    chunks_ok: int = 0
+    chunks_bad: int = 0
+    damage: list[Damage] = field(default_factory=list)
+    cut_off_at: int | None = None  # the file ends inside a record (or without a footer) here
+    stopped: bool = False  # policy "stop" ended the walk at damage
+
+    @property
+    def data_lost(self) -> bool:
+        return any(d.data for d in self.damage)
+
+    @property
+    def cut_off(self) -> bool:
+        """No footer: the file ends at (or inside) a record before its end."""
+        return self.cut_off_at is not None or not self.has_footer
+
+
+def classify(state: WalkState, *, kneerig: bool, session_end: bool, bad_content: bool = False) -> str:
+    """The one classification of a recording: one of :data:`STATUSES`.
+
+    Parameters
+    ----------
+    state
+        The walk's account.
+    kneerig
+        A ``session`` metadata record or one of kneerig's topics was seen.
+    session_end
+        A ``session_end`` event was read.
+    bad_content
+        A message or metadata record inside intact framing did not decode.
+
+    Returns
+    -------
+    str
+        ``not_kneerig`` (a readable MCAP without kneerig's session metadata and topics),
+        ``damaged`` (CRC mismatch, garbage, undecodable chunk/record/content, damaged summary or
+        index), ``cut_off`` (no footer/summary, ends inside a record, or no ``session_end``),
+        else ``complete``.
+    """
+    damaged = bad_content or any(d.kind != "truncated" for d in state.damage)
+    if not kneerig and not damaged:
+        return "not_kneerig"
+    if damaged:
+        return "damaged"
+    if state.cut_off or not state.summary_ok or not session_end or state.damage:
+        return "cut_off"
+    return "complete"
+
+
+class _CRCError(ValueError):
+    pass
+
+
+def parse_chunk(body: bytes | memoryview, *, validate_crc: bool = True, want_index: bool = False
+                ) -> tuple[list[tuple[int, Any]], dict[str, Any]]:
+    """Decompress and parse one chunk body; ``ValueError`` (one line) on any damage.
+
+    Returns the chunk's records ``[(opcode, record)]`` (schemas, channels, messages) and its
+    header fields (``start``, ``end``, ``crc``; with ``want_index`` also ``index``: channel id ->
+    ``[(log_time, offset), ...]`` as the writer's message index records list them, and
+    ``t_min``/``t_max`` of the messages).
+    """
+    from mcap.data_stream import ReadDataStream
+    from mcap.records import Channel, Message, Schema
+
+    if len(body) < 8 + 8 + 8 + 4 + 4:
+        raise ValueError("chunk header is incomplete")
+    start, end, usize = struct.unpack_from("<QQQ", body, 0)
+    (crc,) = struct.unpack_from("<I", body, 24)
+    (clen,) = struct.unpack_from("<I", body, 28)
+    pos = 32
+    if clen > 16 or pos + clen + 8 > len(body):
+        raise ValueError(f"chunk compression name length {clen} is impossible")
+    compression = bytes(body[pos:pos + clen]).decode("ascii", errors="replace")
+    pos += clen
+    (rlen,) = _U64.unpack_from(body, pos)
+    pos += 8
+    if pos + rlen != len(body):
+        raise ValueError(f"chunk records length {rlen} does not match the record ({len(body) - pos})")
+    head: dict[str, Any] = {"start": start, "end": end, "crc": crc}
+    if usize > _MAX_CHUNK_UNCOMPRESSED:
+        raise ValueError(f"chunk claims {usize} uncompressed bytes")
+    raw = body[pos:pos + rlen]
+    try:
+        if compression == "zstd":
+            import zstandard
+
+            data = zstandard.ZstdDecompressor().decompress(raw, max_output_size=max(int(usize), 1))
+        elif compression == "lz4":
+            import lz4.frame
+
+            data = lz4.frame.decompress(bytes(raw))
+        elif compression == "":
+            data = bytes(raw)
+        else:
+            raise ValueError(f"unknown chunk compression {compression!r}")
+    except ValueError:
+        raise
+    except Exception as error:  # noqa: BLE001 - any decompression failure is damage
+        raise ValueError(f"chunk does not decompress ({type(error).__name__})") from None
+    if len(data) != usize:
+        raise ValueError(f"chunk inflates to {len(data)} bytes, header says {usize}")
+    if validate_crc and crc != 0:
+        got = zlib.crc32(data)
+        if got != crc:
+            raise _CRCError(f"chunk CRC mismatch (stored {crc:#010x}, computed {got:#010x})")
+    records: list[tuple[int, Any]] = []
+    index: dict[int, list[tuple[int, int]]] = {}
+    t_min = t_max = None
+    p = 0
+    n = len(data)
+    unpack_head, unpack_msg = _HEAD.unpack_from, _MSG_HEAD.unpack_from
+    while p < n:
+        if p + 9 > n:
+            raise ValueError("chunk ends inside a record header")
+        op, length = unpack_head(data, p)
+        rec_at = p
+        p += 9
+        if p + length > n:
+            raise ValueError(f"chunk record (opcode 0x{op:02x}) overruns the chunk")
+        try:
+            if op == Opcode.MESSAGE:
+                if length < 22:
+                    raise ValueError("message record shorter than its header")
+                cid, seq, log_time, pub = unpack_msg(data, p)
+                records.append((op, Message(channel_id=cid, log_time=log_time,
+                                            data=data[p + 22:p + length], publish_time=pub,
+                                            sequence=seq)))
+                if want_index:
+                    index.setdefault(cid, []).append((log_time, rec_at))
+                    t_min = log_time if t_min is None else min(t_min, log_time)
+                    t_max = log_time if t_max is None else max(t_max, log_time)
+            elif op == Opcode.SCHEMA:
+                records.append((op, Schema.read(ReadDataStream(io.BytesIO(data[p:p + length])))))
+            elif op == Opcode.CHANNEL:
+                records.append((op, Channel.read(ReadDataStream(io.BytesIO(data[p:p + length])))))
+            # other opcodes inside a chunk are not defined by MCAP v0: skipped
+        except Exception as error:  # noqa: BLE001
+            raise ValueError(f"chunk record (opcode 0x{op:02x}) does not parse "
+                             f"({type(error).__name__})") from None
+        p += length
+    if want_index:
+        head["index"], head["t_min"], head["t_max"] = index, t_min, t_max
+    return records, head
+
+
+def _read_summary(mm: Any, size: int, state: WalkState) -> None:
+    """Read the summary section through the footer, if there is one and its CRC matches."""
+    from mcap.data_stream import ReadDataStream
+    from mcap.records import Channel, Schema, Statistics
+
+    foot_len = 9 + 20
+    if size < 8 + foot_len + 8 or bytes(mm[size - 8:size]) != MCAP_MAGIC:
+        return
+    fpos = size - 8 - foot_len
+    op, length = _HEAD.unpack_from(mm, fpos)
+    if op != Opcode.FOOTER or length != 20:
+        return
+    summary_start, _offsets_start, summary_crc = struct.unpack_from("<QQI", mm, fpos + 9)
+    if summary_start == 0:
+        return
+    if not 8 <= summary_start <= fpos:
+        state.damage.append(Damage("summary_damaged", fpos, size,
+                                   f"footer points to summary at byte {summary_start}, outside the file",
+                                   data=False))
+        return
+    if summary_crc:
+        got = zlib.crc32(mm[summary_start:fpos + 9 + 16])
+        if got != summary_crc:
+            state.damage.append(Damage("summary_damaged", summary_start, fpos,
+                                       f"summary CRC mismatch (stored {summary_crc:#010x}, "
+                                       f"computed {got:#010x})", data=False))
+            return
+    p = summary_start
+    schemas: dict[int, Any] = {}
+    channels: dict[int, Any] = {}
+    stats = None
+    try:
+        while p < fpos:
+            op, length = _HEAD.unpack_from(mm, p)
+            if p + 9 + length > fpos:
+                raise ValueError("summary record overruns the footer")
+            stream = ReadDataStream(io.BytesIO(bytes(mm[p + 9:p + 9 + length])))
+            if op == Opcode.SCHEMA:
+                rec = Schema.read(stream)
+                schemas[rec.id] = rec
+            elif op == Opcode.CHANNEL:
+                rec = Channel.read(stream)
+                channels[rec.id] = rec
+            elif op == Opcode.STATISTICS:
+                stats = Statistics.read(stream)
+            p += 9 + length
+    except Exception as error:  # noqa: BLE001
+        state.damage.append(Damage("summary_damaged", p, fpos,
+                                   f"summary record at byte {p} does not parse ({type(error).__name__})",
+                                   data=False))
+        return
+    state.summary_ok = True
+    state.summary_schemas, state.summary_channels, state.statistics = schemas, channels, stats
+
+
+def _resync(mm: Any, start: int, size: int) -> int | None:
+    """Offset of the next chunk record at or after ``start`` whose CRC is present and matches."""
+    best: list[int] = []
+    for sig in _CHUNK_SIGNATURES:
+        p = start + _SIG_OFFSET
+        while True:
+            hit = mm.find(sig, p)
+            if hit < 0:
+                break
+            cand = hit - _SIG_OFFSET
+            p = hit + 1
+            if cand < start or mm[cand] != Opcode.CHUNK:
+                continue
+            (length,) = _U64.unpack_from(mm, cand + 1)
+            if cand + 9 + length > size:
+                continue
+            (crc,) = struct.unpack_from("<I", mm, cand + 9 + 24)
+            if crc == 0:
+                continue  # integrity cannot be proven: not a safe resync point
+            try:
+                parse_chunk(memoryview(mm)[cand + 9:cand + 9 + length])
+            except ValueError:
+                continue
+            best.append(cand)
+            break
+    return min(best) if best else None
+
+
+def walk_records(path: str | os.PathLike[str], state: WalkState, *, validate_crcs: bool = True,
+                 policy: str = "skip", require_magic: bool = False) -> Iterator[tuple[int, Any]]:
+    """Yield ``(opcode, record)`` for every readable data record, in file order.
+
+    Parameters
+    ----------
+    path
+        The MCAP file.
+    state
+        Filled with what the walk found (damage, footer, summary, CRCs).
+    validate_crcs
+        Check chunk CRCs, the data-section CRC, message indexes and chunk-header times.
+    policy
+        ``skip``, ``stop`` or ``strict`` (module docstring).
+    require_magic
+        Raise :class:`RecordingError` ("not an MCAP file") when the file does not start with
+        the MCAP magic, instead of searching it for intact chunks (what ``recover`` does).
+
+    Raises
+    ------
+    RecordingError
+        The path cannot be opened, or (``require_magic``) it is not an MCAP file.
+    DamagedRecordingError
+        ``policy="strict"`` and the file is damaged (one line naming the file).
+    """
+    if policy not in DAMAGE_POLICIES:
+        raise ValueError(f"policy must be one of {DAMAGE_POLICIES}, got {policy!r}")
+    from acquisition.reader import open_recording_file
+
+    p = Path(path)
+    fh = open_recording_file(p)
+    with fh:
+        size = os.fstat(fh.fileno()).st_size
+        state.file_bytes = size
+        if size < 8 and require_magic:
+            raise RecordingError(f"{p}: not an MCAP file (bad magic)")
+        if size == 0:
+            return
+        mm = mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ)
+        try:
+            if require_magic and bytes(mm[:8]) != MCAP_MAGIC:
+                raise RecordingError(f"{p}: not an MCAP file (bad magic)")
+            for item in _walk(mm, size, state, validate_crcs, policy):
+                if policy == "strict" and state.damage:
+                    break
+                yield item
+            _police(p, state, policy)
+        finally:
+            try:
+                mm.close()
+            except BufferError:  # pragma: no cover - a caller still holds a view; GC closes it
+                pass
+
+
+def _police(path: Path, state: WalkState, policy: str) -> None:
+    if policy == "strict" and state.damage:
+        raise DamagedRecordingError(f"{path}: {state.damage[0].detail}")
+
+
+def _walk(mm: Any, size: int, state: WalkState, validate_crcs: bool, policy: str
+          ) -> Iterator[tuple[int, Any]]:
+    from mcap.data_stream import ReadDataStream
+    from mcap.records import Channel, Header, Message, Metadata, MessageIndex, Schema
+
+    def stop_here() -> bool:
+        if policy == "skip":
+            return False
+        state.stopped = True
+        return True
+
+    _read_summary(mm, size, state)
+    if state.damage and policy == "strict":
+        return
+    state.magic_ok = bytes(mm[:8]) == MCAP_MAGIC
+    pos = 8
+    crc: int | None = zlib.crc32(mm[:8])
+    if not state.magic_ok:
+        nxt = _resync(mm, 0, size)
+        state.damage.append(Damage("garbage", 0, nxt if nxt is not None else size,
+                                   "the file does not start with the MCAP magic"))
+        if nxt is None or stop_here():
+            return
+        pos = nxt
+        crc = None
+    last_chunk_damage: Damage | None = None
+    last_index: dict[int, list[tuple[int, int]]] | None = None  # of the last intact chunk
+    data_damage_in_section = False
+    in_summary = False
+    while pos < size:
+        if size - pos < 9:
+            state.cut_off_at = pos
+            op = mm[pos]
+            state.damage.append(Damage("truncated", pos, size,
+                                       f"cut off inside a record header at byte {pos}",
+                                       data=op in DATA_OPS and not in_summary))
+            return
+        op, length = _HEAD.unpack_from(mm, pos)
+        end = pos + 9 + length
+        if op not in KNOWN_OPS or end > size:
+            plausible_cut = op in KNOWN_OPS and length < (1 << 40)
+            if plausible_cut and op == Opcode.CHUNK and size - pos >= 9 + 24:
+                t0, t1 = struct.unpack_from("<QQ", mm, pos + 9)
+            else:
+                t0 = t1 = None
+            nxt = _resync(mm, pos + 1, size)
+            if nxt is None and plausible_cut:
+                state.cut_off_at = pos
+                state.damage.append(Damage(
+                    "truncated", pos, size,
+                    f"cut off inside a record (opcode 0x{op:02x}, {length} bytes) at byte {pos}; "
+                    f"{size - pos} bytes remain", t_start_ns=t0, t_end_ns=t1,
+                    data=op in DATA_OPS and not in_summary))
+                return
+            state.damage.append(Damage(
+                "garbage", pos, nxt if nxt is not None else size,
+                f"unreadable bytes at {pos}" + (f" (opcode 0x{op:02x}, length {length})")
+                + (f"; resynchronized at the intact chunk at byte {nxt}" if nxt is not None else
+                   "; no intact chunk after it"), data=not in_summary))
+            last_chunk_damage = None
+            last_index = None
+            data_damage_in_section = True
+            if nxt is None or stop_here():
+                return
+            pos = nxt
+            crc = None  # the data CRC cannot be checked across garbage
+            continue
+        body = memoryview(mm)[pos + 9:end]
+        if crc is not None and not state.has_data_end and op != Opcode.DATA_END:
+            crc = zlib.crc32(body, zlib.crc32(mm[pos:pos + 9], crc))
+        try:
+            if op == Opcode.CHUNK:
+                last_chunk_damage = None
+                last_index = None
+                try:
+                    records, head = parse_chunk(body, validate_crc=validate_crcs,
+                                                want_index=validate_crcs)
+                except ValueError as error:
+                    t0 = t1 = None
+                    if len(body) >= 16:
+                        t0, t1 = struct.unpack_from("<QQ", body, 0)
+                    kind = "crc_mismatch" if isinstance(error, _CRCError) else "chunk_undecodable"
+                    last_chunk_damage = Damage(kind, pos, end, f"chunk at byte {pos}: {error}",
+                                               t_start_ns=t0, t_end_ns=t1)
+                    state.damage.append(last_chunk_damage)
+                    state.chunks_bad += 1
+                    data_damage_in_section = True
+                    if stop_here():
+                        return
+                else:
+                    state.chunks_ok += 1
+                    if validate_crcs:
+                        last_index = head["index"]
+                        if head["t_min"] is not None and (head["start"], head["end"]) != (
+                                head["t_min"], head["t_max"]):
+                            data_damage_in_section = True
+                            state.damage.append(Damage(
+                                "index_damaged", pos, end,
+                                f"chunk at byte {pos}: header times {head['start']}..{head['end']} "
+                                f"do not match its messages ({head['t_min']}..{head['t_max']}); "
+                                "the messages are intact", data=False))
+                    yield from records
+            elif op == Opcode.MESSAGE_INDEX:
+                if last_chunk_damage is not None:
+                    idx = MessageIndex.read(ReadDataStream(io.BytesIO(bytes(body))))
+                    lost = last_chunk_damage.lost_messages
+                    lost[idx.channel_id] = lost.get(idx.channel_id, 0) + len(idx.records)
+                elif last_index is not None and not _index_matches(body, last_index):
+                    data_damage_in_section = True
+                    state.damage.append(Damage(
+                        "index_damaged", pos, end,
+                        f"message index at byte {pos} does not match its chunk (the chunk is intact)",
+                        data=False))
+            elif op == Opcode.DATA_END:
+                state.has_data_end = True
+                in_summary = True
+                if len(body) >= 4:
+                    (state.data_crc_stored,) = struct.unpack_from("<I", body, 0)
+                state.data_crc_computed = crc
+                if (validate_crcs and state.data_crc_stored and crc is not None
+                        and crc != state.data_crc_stored):
+                    explained = data_damage_in_section
+                    state.damage.append(Damage(
+                        "data_crc_mismatch", 8, pos,
+                        f"data section CRC mismatch (stored {state.data_crc_stored:#010x}, computed "
+                        f"{crc:#010x})" + ("; explained by the damage above" if explained else
+                                           "; every chunk and index is intact, so a record outside "
+                                           "the chunks (header, metadata such as the calibration) "
+                                           "is damaged"), data=not explained))
+                    if not explained and stop_here():
+                        return
+            elif op == Opcode.FOOTER:
+                state.has_footer = True
+                if end + 8 > size:
+                    state.cut_off_at = end
+                    state.damage.append(Damage("truncated", end, size,
+                                               "cut off inside the closing magic", data=False))
+                elif bytes(mm[end:end + 8]) != MCAP_MAGIC:
+                    state.damage.append(Damage("truncated", end, size,
+                                               "footer not followed by the closing magic", data=False))
+                return
+            elif in_summary:
+                pass  # summary records were read through the footer (when it is valid)
+            elif op == Opcode.HEADER:
+                state.header = Header.read(ReadDataStream(io.BytesIO(bytes(body))))
+                yield (op, state.header)
+            elif op == Opcode.METADATA:
+                yield (op, Metadata.read(ReadDataStream(io.BytesIO(bytes(body)))))
+            elif op == Opcode.SCHEMA:
+                yield (op, Schema.read(ReadDataStream(io.BytesIO(bytes(body)))))
+            elif op == Opcode.CHANNEL:
+                yield (op, Channel.read(ReadDataStream(io.BytesIO(bytes(body)))))
+            elif op == Opcode.MESSAGE:
+                yield (op, Message.read(ReadDataStream(io.BytesIO(bytes(body))), length))
+        except Exception as error:  # noqa: BLE001 - a record that does not parse is damage
+            if isinstance(error, GeneratorExit):  # pragma: no cover
+                raise
+            data_damage_in_section = True
+            state.damage.append(Damage("record_undecodable", pos, end,
+                                       f"record (opcode 0x{op:02x}) at byte {pos} does not parse "
+                                       f"({type(error).__name__})",
+                                       data=op in DATA_OPS and not in_summary))
+            if stop_here():
+                return
+        pos = end
+    if not state.has_footer and state.cut_off_at is None:
+        state.cut_off_at = size  # ends at a record boundary: cut off, nothing partial
+
+
+def _index_matches(body: memoryview, index: dict[int, list[tuple[int, int]]]) -> bool:
+    """A message index record equals what the intact chunk before it implies."""
+    if len(body) < 6:
+        return False
+    cid, n_bytes = struct.unpack_from("<HI", body, 0)
+    want = index.get(cid)
+    if want is None or n_bytes != 16 * len(want) or len(body) != 6 + n_bytes:
+        return False
+    return bytes(body[6:]) == b"".join(struct.pack("<QQ", t, o) for t, o in want)
+
+
+# --------------------------------------------------------------------------------------------
+# block sequences and pairing (the one tracker and the one pairer)
+# --------------------------------------------------------------------------------------------
+@dataclass(frozen=True, slots=True)
+class SequenceJump:
+    """A block whose ``sequence`` does not follow the previous block of its topic.
+
+    ``kind`` ``gap`` (forward jump; ``n`` blocks missing, ``t_from_ns`` the end of the block
+    before, ``t_to_ns`` the start of this one) or ``backward`` (``n`` = previous sequence).
+    """
+
+    kind: str
+    topic: str
+    n: int
+    t_from_ns: int
+    t_to_ns: int
+    sequence: int
+
+
+@dataclass(slots=True)
+class TopicSequence:
+    """Running account of one topic's blocks."""
+
+    blocks: int = 0
+    samples: int = 0
+    gaps: int = 0
+    missing: int = 0
+    first_t_ns: int | None = None
+    end_t_ns: int | None = None  # time just after the last sample (t0 + n*period)
+    last_sequence: int = -1
+    overlap_ns: int = 0  # > 0 when the last block started before the previous one ended
+
+
+class SequenceTracker:
+    """Per-topic block sequence: counts, gaps (forward jumps), backward jumps (streaming)."""
+
+    def __init__(self) -> None:
+        self.topics: dict[str, TopicSequence] = {}
+
+    def feed(self, topic: str, sequence: int, t0_ns: int, n_samples: int, period_ns: int
+             ) -> SequenceJump | None:
+        """Account one block; the jump it makes, if any."""
+        c = self.topics.get(topic)
+        if c is None:
+            c = self.topics[topic] = TopicSequence()
+        jump = None
+        if c.blocks:
+            if sequence > c.last_sequence + 1:
+                n = sequence - c.last_sequence - 1
+                c.gaps += 1
+                c.missing += n
+                jump = SequenceJump("gap", topic, n, c.end_t_ns or t0_ns, t0_ns, sequence)
+            elif sequence <= c.last_sequence:
+                jump = SequenceJump("backward", topic, c.last_sequence, t0_ns, t0_ns, sequence)
+            c.overlap_ns = max(0, (c.end_t_ns or t0_ns) - t0_ns)
+        else:
+            c.first_t_ns = t0_ns
+        c.last_sequence = sequence
+        c.blocks += 1
+        c.samples += n_samples
+        c.end_t_ns = t0_ns + n_samples * period_ns
+        return jump
+
+
+class BlockPairer:
+    """Pairs the blocks of two topics by ``sequence`` with bounded memory.
+
+    :meth:`feed` returns ``(sequence, block_a, block_b)`` when both blocks of a sequence have
+    arrived (``a``/``b`` in the order of ``topics``), else None. At most ``max_pending``
+    sequences wait; the oldest is then dropped and counted in :attr:`unpaired`.
+    """
+
+    def __init__(self, topics: tuple[str, str], *, max_pending: int = 64) -> None:
+        self.topics = topics
+        self.max_pending = max_pending
+        self.pending: dict[int, dict[str, Any]] = {}
+        self.unpaired = 0
+
+    def feed(self, topic: str, block: Any) -> tuple[int, Any, Any] | None:
+        seq = block.sequence
+        slot = self.pending.get(seq)
+        if slot is None:
+            slot = self.pending[seq] = {}
+        slot[topic] = block
+        if len(slot) == 2:
+            del self.pending[seq]
+            return seq, slot[self.topics[0]], slot[self.topics[1]]
+        if len(self.pending) > self.max_pending:
+            del self.pending[min(self.pending)]
+            self.unpaired += 1
+        return None
+
+    def close(self) -> int:
+        """Count the blocks still waiting as unpaired; the total unpaired."""
+        self.unpaired += len(self.pending)
+        self.pending.clear()
+        return self.unpaired
+
+
+__all__ = ["Damage", "WalkState", "walk_records", "parse_chunk", "classify", "STATUSES",
+           "DAMAGE_POLICIES", "SequenceJump", "SequenceTracker", "TopicSequence", "BlockPairer",
+           "MCAP_MAGIC", "KNOWN_OPS", "DATA_OPS"]
