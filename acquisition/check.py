@@ -181,7 +181,9 @@ class UnsoundSpan:
     ``kind`` is ``gap`` (a forward jump in the block ``sequence``: from the end of the last block
     before it to the start of the first block after it; ``n`` blocks missing, ``channel`` ""),
     ``saturated`` (``n`` >= ``min_run`` consecutive samples of ``channel`` at an ADC rail) or
-    ``non_finite`` (``n`` consecutive NaN/Inf samples of ``channel``).
+    ``non_finite`` (``n`` consecutive NaN/Inf samples of ``channel``) or ``damaged`` (data the
+    record walker skipped: a chunk failing its CRC, garbage; ``topic`` "", ``channel`` the
+    byte range and what was wrong).
     """
 
     kind: str
@@ -195,6 +197,8 @@ class UnsoundSpan:
         """One phrase, times in s from ``start_ns``."""
         a = (self.t_start_ns - start_ns) / NS_PER_S
         b = (self.t_end_ns - start_ns) / NS_PER_S
+        if self.kind == "damaged":
+            return f"damaged data skipped at t={a:.3f}..{b:.3f} s ({self.channel})"
         what = {"gap": f"{self.n} block(s) missing",
                 "saturated": f"{self.channel} at an ADC rail for {self.n} samples",
                 "non_finite": f"{self.channel} NaN/Inf for {self.n} samples"}[self.kind]

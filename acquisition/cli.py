@@ -44,7 +44,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                        description="Session metadata, channels, duration, events, completeness.")
     q.add_argument("path", metavar="PATH")
     q.add_argument("--json", action="store_true", help="machine-readable output")
-    q.add_argument("--validate-crcs", action="store_true", help="check chunk and data CRCs")
+    q.add_argument("--validate-crcs", dest="validate_crcs", action="store_true", default=True,
+                   help="check chunk and data CRCs (the default; kept for old scripts)")
+    q.add_argument("--no-validate-crcs", dest="validate_crcs", action="store_false",
+                   help="skip the CRC checks (faster; damage inside a chunk may go unnoticed)")
     q.set_defaults(handler=run_info)
 
 
@@ -162,6 +165,11 @@ def run_info(args: argparse.Namespace) -> int:
         if isinstance(item, rf.ProtocolEvent):
             counts[item.kind] = counts.get(item.kind, 0) + 1
     rep = reader.report
+    status = rep.status
+    if status == "not_kneerig":
+        from kneerig.errors import RecordingError
+
+        raise RecordingError(f"{args.path}: not a kneerig recording ({rep.not_kneerig_reason()})")
     session = reader.metadata.get(rf.METADATA_SESSION, {})
     start_ns = session.get("start_ns")
     ends = [c.end_t_ns for c in rep.topics.values() if c.end_t_ns is not None]
@@ -169,7 +177,8 @@ def run_info(args: argparse.Namespace) -> int:
     out = {
         "path": args.path,
         "complete": rep.complete,
-        "status": ("complete" if rep.complete else "incomplete"),
+        "status": status,
+        "damage": rep.to_dict()["damage"],
         "session": {k: v for k, v in session.items() if k != "protocol"},
         "channels": {t: {"device": c.device, "channel_names": list(c.channel_names),
                          "units": list(c.units),
@@ -191,12 +200,21 @@ def run_info(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(out, indent=1))
         return 0
-    print(f"{args.path}: {'COMPLETE' if rep.complete else 'INCOMPLETE'}")
+    label = {"complete": "COMPLETE", "cut_off": "INCOMPLETE (cut off)",
+             "damaged": "INCOMPLETE (damaged)"}[status]
+    print(f"{args.path}: {label}")
     if not rep.complete:
         why = rep.problem or ("no session_end event" if rep.session_end is None else "no summary")
-        print(f"  cut off / damaged: {why}; recoverable: {rep.readable_bytes} of {rep.file_bytes} bytes, "
+        print(f"  {'damaged' if status == 'damaged' else 'cut off'}: {why}; readable: "
+              f"{rep.readable_bytes} of {rep.file_bytes} bytes, "
               f"{sum(c.samples for c in rep.topics.values()) // max(len(rep.topics), 1)} samples per topic, "
               f"{rep.n_events} events")
+        start = session.get("start_ns")
+        for d in rep.damage:
+            rng = ""
+            if d.t_start_ns is not None and isinstance(start, int):
+                rng = f" t={(d.t_start_ns - start) / NS_PER_S:.3f}..{(d.t_end_ns - start) / NS_PER_S:.3f} s"
+            print(f"  {'LOST' if d.data else 'skipped'} {d.kind} bytes {d.offset}..{d.end}{rng}: {d.detail}")
     for key in ("specimen_id", "knee_side", "flexion_deg", "operator", "date", "software_version",
                 "sample_rate_Hz", "block_samples"):
         if key in session:

@@ -43,7 +43,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--calibration", metavar="FILE", help="calibration JSON overriding the recording's")
     p.add_argument("--geometry", metavar="FILE",
                    help="JSON with 'acl' and 'cartilage' (reference-file layout) overriding the recording's")
-    p.add_argument("--validate-crcs", action="store_true", help="check MCAP CRCs while reading")
+    p.add_argument("--validate-crcs", dest="validate_crcs", action="store_true", default=True,
+                   help="check MCAP CRCs while reading (the default; kept for old scripts)")
+    p.add_argument("--no-validate-crcs", dest="validate_crcs", action="store_false",
+                   help="skip the CRC checks (faster; a flipped bit inside a chunk may go unnoticed)")
     p.add_argument("--out", metavar="FILE", help="write the result JSON (loadable by `kneerig model`)")
     p.add_argument("--force", action="store_true", help="overwrite --out if it exists")
     p.add_argument("--json", action="store_true", help="print the result as one JSON object")

@@ -58,7 +58,7 @@ class IdentifyOptions:
     creep_deg_per_s: float = 0.01
     calibration_file: str | None = None
     geometry_file: str | None = None
-    validate_crcs: bool = False
+    validate_crcs: bool = True
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:

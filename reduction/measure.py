@@ -44,8 +44,9 @@ import numpy as np
 from acquisition import recording_format as rf
 from acquisition.check import DEFAULT_MIN_RUN, UnsoundSpan, UnsoundTracker
 from acquisition.reader import ReadReport, RecordingReader
+from acquisition.walker import BlockPairer
 from kneerig.conventions import DOF_NAMES, NS_PER_S, WRENCH_NAMES
-from kneerig.errors import BadInputError, RecordingError
+from kneerig.errors import BadInputError, DamagedRecordingError, RecordingError
 
 from reduction.calibration import Calibration, compute_femur_tibia, compute_loadcell_wrench, compute_q_f
 
@@ -271,15 +272,32 @@ class Measurement:
     history_v_lc: np.ndarray
     specimen_metadata: dict[str, Any] = field(default_factory=dict)
     unsound_spans: list[UnsoundSpan] = field(default_factory=list)
+    exclusions: list[Any] = field(default_factory=list)  # reduction.soundness.Exclusion
 
     @property
     def truncated(self) -> bool:
-        """The pass stopped before the end of the file (cut off or damaged)."""
-        return self.report.problem is not None
+        """The file is cut off (no footer, or it ends inside a record)."""
+        return self.report.truncated
+
+    @property
+    def damaged(self) -> bool:
+        """Damage was skipped (CRC mismatch, garbage, undecodable chunk): see ``report.damage``."""
+        return bool(self.report.data_damage())
+
+    def session_start_ns(self) -> int:
+        """Session start (``session["start_ns"]``, else the first block's mid time), int ns."""
+        return _session_start_ns(self.session, self.history_t_s)
 
     def segment_table(self) -> list[dict[str, Any]]:
         """Rows of the window/segment table (for reports and the rerun inspection)."""
         return [s.to_row() for s in self.segments]
+
+
+def _session_start_ns(session: dict[str, Any] | None, history_t_s: np.ndarray) -> int:
+    try:
+        return int((session or {})["start_ns"])
+    except (KeyError, TypeError, ValueError):
+        return int(history_t_s[0] * NS_PER_S) if history_t_s.size else 0
 
 
 # --------------------------------------------------------------------------------------------
@@ -313,7 +331,7 @@ def scan_recording(
     *,
     options: MeasureOptions,
     calibration_override: Calibration | None = None,
-    validate_crcs: bool = False,
+    validate_crcs: bool = True,
     min_run: int = DEFAULT_MIN_RUN,
 ) -> Measurement:
     """One streaming pass: collect metadata and events, segment, and measure every load/repeat.
@@ -326,15 +344,22 @@ def scan_recording(
     calibration_override : Calibration, optional
         Used instead of the recording's ``calibration`` record.
     validate_crcs : bool
-        Validate MCAP CRCs while reading.
+        Validate MCAP CRCs while reading (default; a chunk failing its CRC is skipped and
+        becomes an unsound ``damaged`` span, like a gap).
     min_run : int
         Consecutive samples at an ADC rail that make a saturated span.
 
     Raises
     ------
     RecordingError
-        Not an MCAP file, no calibration, a missing sample channel, no samples.
+        Not an MCAP file, not a kneerig recording, no calibration, a missing sample channel,
+        no samples.
+    DamagedRecordingError
+        The data-section CRC does not match although every chunk and index does: a record
+        outside the chunks (e.g. the calibration metadata) is damaged and cannot be trusted.
     """
+    from reduction.soundness import select_sound
+
     reader = RecordingReader(path, validate_crcs=validate_crcs, skip_undecodable=True)
     unsound = UnsoundTracker(min_run=min_run)
     spans: list[UnsoundSpan] = []
@@ -346,7 +371,7 @@ def scan_recording(
     history = _History()
     ring: deque[tuple[int, int, int, np.ndarray, np.ndarray]] = deque()
     ring_span_ns = int((options.baseline_s + 10.0) * NS_PER_S)
-    pending: dict[int, dict[str, rf.SampleBlock]] = {}
+    pairer = BlockPairer((rf.TOPIC_ISL, rf.TOPIC_LOADCELL))
     active: list[_Accumulator] = []
     segments: list[Segment] = []
     seen_keys: set[tuple[str, int, int]] = set()
@@ -441,23 +466,33 @@ def scan_recording(
                 seg.t_removed_s = ev.t_ns / NS_PER_S
 
     channels = reader.channels
+    damage = reader.report.damage
+    n_damage = 0
+    data_end_ns = 0  # end of the last sample block read so far
+    open_damage: list[tuple[Any, int]] = []  # (Damage, data end before it): awaiting the next block
+    damage_spans: list[tuple[Any, int, int]] = []  # (Damage, t_before_ns, t_after_ns)
+    max_block_ns = 0
     for item in reader:
+        if len(damage) != n_damage:  # the walker skipped something just before this item
+            open_damage += [(d, data_end_ns) for d in damage[n_damage:] if d.data]
+            n_damage = len(damage)
         if type(item) is tuple:
             topic, block = item
+            if open_damage:
+                damage_spans += [(d, before, block.t0_ns) for d, before in open_damage]
+                open_damage = []
             info = channels.get(topic)
             found = unsound.feed(topic, block, info.channel_names if info is not None else ())
             if found:
                 spans += found
             n_blocks[topic] += 1
-            slot = pending.setdefault(block.sequence, {})
-            slot[topic] = block
-            if len(slot) == 2:
-                del pending[block.sequence]
-                process_pair(block.sequence, slot[rf.TOPIC_ISL], slot[rf.TOPIC_LOADCELL])
-            elif len(pending) > 64:
-                oldest = min(pending)
-                del pending[oldest]
-                n_unpaired += 1
+            b_ns = block.n_samples * block.period_ns
+            if block.t0_ns + b_ns > data_end_ns:
+                data_end_ns = block.t0_ns + b_ns
+                max_block_ns = max(max_block_ns, b_ns)
+            pair = pairer.feed(topic, block)
+            if pair is not None:
+                process_pair(*pair)
         elif isinstance(item, rf.ProtocolEvent):
             handle_event(item)
         else:  # MetadataRecord (simulation_truth is never yielded)
@@ -470,8 +505,18 @@ def scan_recording(
             elif isinstance(doc, dict):
                 specimen_meta[name] = doc  # e.g. a specimen record
     spans += unsound.close()
-    n_unpaired += len(pending)
+    n_unpaired += pairer.close()
     report = reader.report
+    open_damage += [(d, data_end_ns) for d in damage[n_damage:] if d.data]
+    damage_spans += [(d, before, data_end_ns) for d, before in open_damage]
+    if report.status == "not_kneerig":
+        raise RecordingError(f"{path}: not a kneerig recording ({report.not_kneerig_reason()})")
+    unexplained = [d for d in damage if d.kind == "data_crc_mismatch" and d.data]
+    if unexplained:
+        raise DamagedRecordingError(
+            f"{path}: {unexplained[0].detail}; identify cannot vouch for the session and calibration "
+            "records (kneerig check lists the damage; --no-validate-crcs reduces anyway)")
+    spans += _damage_spans(damage_spans, max_block_ns)
 
     # ---- what the pass found
     if calibration_override is not None:
@@ -490,11 +535,22 @@ def scan_recording(
     t_hist, v_isl_hist, v_lc_hist = history.arrays()
     if t_hist.size == 0:
         raise RecordingError(f"recording {str(path)!r} has no paired ISL/load-cell blocks")
-    if report.problem is not None:
+    cut = next((d for d in damage if d.kind == "truncated"), None)
+    if report.truncated:
+        why = cut.detail if cut is not None else report.problem
         warnings.append(
-            f"the recording is truncated or damaged ({report.problem}); reduced what is there "
+            f"the recording is truncated ({why}); reduced what is there "
             f"(data end at t={last_t_ns / NS_PER_S:.1f} s)"
         )
+    elif cut is not None:
+        warnings.append(f"the recording's end is damaged ({cut.detail}); the data are intact")
+    index_only = [d for d in damage if not d.data and d.kind not in ("truncated", "data_crc_mismatch")]
+    if index_only:
+        warnings.append(f"the recording's index/summary is damaged ({index_only[0].detail}"
+                        + (f"; and {len(index_only) - 1} more" if len(index_only) > 1 else "")
+                        + "); the data are intact")
+    if report.truncated:
+        pass  # the truncation warning above says it
     elif not ended:
         warnings.append("the recording has no session_end event (cut off?)")
     elif ended != "completed":
@@ -540,6 +596,18 @@ def scan_recording(
                 "in the load-cell signal"
             )
 
+    # soundness decides which repeats count, before anything is measured (each warning once)
+    start_ns = _session_start_ns(session, t_hist)
+    exclusions, sound_warnings = select_sound(segments, spans, start_ns)
+    warnings += sound_warnings
+    for ex in exclusions:
+        seg = ex.segment
+        if ex.already_unusable:
+            seg.note = f"{seg.note or 'unusable'}; its {ex.reason(start_ns)}"
+        else:
+            seg.usable = False
+            seg.note = f"{ex.reason(start_ns)}; repeat dropped"
+
     series: dict[str, SeriesMeasurement] = {}
     for name in rf.SERIES_NAMES:
         segs = [s for s in segments if s.series == name and s.usable]
@@ -564,7 +632,25 @@ def scan_recording(
         history_v_lc=v_lc_hist,
         specimen_metadata=specimen_meta,
         unsound_spans=spans,
+        exclusions=exclusions,
     )
+
+
+def _damage_spans(found: list[tuple[Any, int, int]], block_ns: int) -> list[UnsoundSpan]:
+    """Unsound ``damaged`` spans of the skipped damage: from the end of the last block read before
+    it to the start of the first block after it, widened to the chunk header's time range (its
+    last message's block included)."""
+    out: list[UnsoundSpan] = []
+    for d, before, after in found:
+        a, b = before, after
+        if d.t_start_ns is not None and d.t_end_ns is not None and d.t_start_ns <= d.t_end_ns:
+            a = min(a, d.t_start_ns) if a else d.t_start_ns
+            b = max(b, d.t_end_ns + block_ns)
+        if b <= a:
+            b = a + max(block_ns, 1)
+        what = d.detail.split(": ", 1)[-1] if d.detail.startswith("chunk at byte") else d.detail
+        out.append(UnsoundSpan("damaged", "", f"bytes {d.offset}..{d.end}: {what}", a, b, 1))
+    return out
 
 
 def _coverage(segments: list[Segment]) -> int:
