@@ -8,7 +8,8 @@ Usage::
 1. Simulates a ~1-hour recording (``kneerig simulate --hold-s 90``: 3840 s at ``--rate``).
 2. Speed: wall time of ``kneerig identify REC --json`` in a fresh process (start-up included) vs a
    fresh ``python -c`` that only iterates every message with ``mcap.reader.make_reader``; best of
-   ``--repeats`` each, run side by side (alternating). Goal: ratio <= 3.
+   ``--repeats`` each, run side by side (alternating). Goal: ratio <= 3. Also identify with CRC
+   validation (the default) against ``--no-validate-crcs``, alternating. Goal: ratio <= 1.15.
 3. Memory: peak RSS (``resource.getrusage(RUSAGE_CHILDREN)`` of one child process) of identify
    on the 1-hour recording and on a ~10-hour one (``--hold-s 1050``: 38460 s). Goal: ratio <= 1.2.
 
@@ -78,12 +79,14 @@ def main() -> int:
     rate_tag = f"{int(args.rate)}hz"
     one = work / f"one_hour_{rate_tag}.mcap"
     sim_1h = simulate(one, hold_s=90, rate=args.rate)
-    identify = kneerig_cmd("identify", str(one), "--json")
+    identify = kneerig_cmd("identify", str(one), "--json")  # CRCs validated (the default)
+    identify_fast = kneerig_cmd("identify", str(one), "--json", "--no-validate-crcs")
     iterate = [sys.executable, "-c", ITERATE, str(one)]
-    t_iter, t_ident = [], []
+    t_iter, t_ident, t_fast = [], [], []
     for _ in range(args.repeats):
         t_iter.append(wall(iterate))
         t_ident.append(wall(identify))
+        t_fast.append(wall(identify_fast))
     result: dict[str, object] = {
         "rate_Hz": args.rate,
         "one_hour_file": str(one),
@@ -93,6 +96,9 @@ def main() -> int:
         "identify_s": round(min(t_ident), 3),
         "ratio_identify_over_iterate": round(min(t_ident) / min(t_iter), 2),
         "goal_ratio": 3.0,
+        "identify_no_crc_s": round(min(t_fast), 3),
+        "ratio_crc_over_no_crc": round(min(t_ident) / min(t_fast), 3),
+        "goal_crc_ratio": 1.15,
     }
     if not args.skip_memory:
         ten = work / f"ten_hours_{rate_tag}.mcap"

@@ -749,6 +749,7 @@ def replay_recording(
     """
     from acquisition import recording_format as rf
     from acquisition.reader import RecordingReader, read_header
+    from acquisition.walker import BlockPairer
     from kneerig import viz
     from reduction.calibration import Calibration, load_calibration_file
 
@@ -771,25 +772,23 @@ def replay_recording(
                        scene_rate_Hz=float(scene_rate_Hz), baseline_s=float(baseline_s),
                        series_rate_Hz=None if series_rate_Hz is None else float(series_rate_Hz))
         rp.static()
-        waiting: dict[int, dict[str, Any]] = {}
-        reader = RecordingReader(path)
+        pairer = BlockPairer((rf.TOPIC_ISL, rf.TOPIC_LOADCELL))  # bounded: 64 sequences wait
+        reader = RecordingReader(path)  # CRCs checked; damaged chunks skipped and reported
         for item in reader:
             if isinstance(item, tuple):
-                topic, block = item
-                slot = waiting.setdefault(block.sequence, {})
-                slot[topic] = block
-                if len(slot) == 2:
-                    del waiting[block.sequence]
-                    b_isl, b_lc = slot[rf.TOPIC_ISL], slot[rf.TOPIC_LOADCELL]
+                pair = pairer.feed(*item)
+                if pair is not None:
+                    seq, b_isl, b_lc = pair
                     if (b_isl.t0_ns != b_lc.t0_ns or b_isl.n_samples != b_lc.n_samples
                             or b_isl.n_channels != 6 or b_lc.n_channels != 6):
-                        rp.summary.notes.append(f"block {block.sequence}: devices disagree; skipped")
+                        rp.summary.notes.append(f"block {seq}: devices disagree; skipped")
                         continue
-                    rp.add_block((block.sequence, b_isl.t0_ns, b_isl.period_ns, b_isl.volts, b_lc.volts))
+                    rp.add_block((seq, b_isl.t0_ns, b_isl.period_ns, b_isl.volts, b_lc.volts))
             elif isinstance(item, rf.ProtocolEvent):
                 rp.event(item)
-        if waiting:
-            rp.summary.notes.append(f"{len(waiting)} block(s) without a partner on the other device; skipped")
+        if pairer.close():
+            rp.summary.notes.append(f"{pairer.unpaired} block(s) without a partner on the other device; "
+                                    "skipped")
         rp.resolve()
         rp.drain(final=True)
         rp.flush()

@@ -1,0 +1,233 @@
+"""One reading of a recording: CRC-checked by default, resuming after damage, the same everywhere.
+
+In-process ``identify``/``info``/``check`` on the 100 Hz reference recording (~2.6 MB) only.
+Independent references: ``identify`` on the undamaged file, and ``identify`` on ``recover``'s
+rewrite of a damaged file (a different reading path: the recovered file has no damage left).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+REFERENCE = Path(__file__).resolve().parents[1] / "recordings" / "loch1992_reference.mcap"
+
+FLIP_BYTE, FLIP_BIT = 1784129, 0x04  # issue 9: K_knee[fz,uz] 50.606 -> 52.562 without CRCs
+RANGE = re.compile(r"damaged data skipped at t=(-?\d+\.\d+)\.\.(-?\d+\.\d+) s")
+
+
+def run(*argv: str) -> tuple[int, str, str]:
+    from kneerig.cli import main
+
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        code = main(list(argv))
+    return code, out.getvalue(), err.getvalue()
+
+
+def identify(path: Path) -> tuple[int, dict | None, str]:
+    code, out, err = run("identify", str(path), "--json")
+    return code, (json.loads(out) if code == 0 else None), err
+
+
+def flipped(tmp: Path, data: bytes, byte: int, bit: int, name: str = "flip.mcap") -> Path:
+    buf = bytearray(data)
+    buf[byte] ^= bit
+    path = tmp / name
+    path.write_bytes(bytes(buf))
+    return path
+
+
+@pytest.fixture(scope="module")
+def ref_bytes() -> bytes:
+    return REFERENCE.read_bytes()
+
+
+@pytest.fixture(scope="module")
+def undamaged() -> dict:
+    code, doc, err = identify(REFERENCE)
+    assert code == 0, err
+    return doc
+
+
+@pytest.fixture(scope="module")
+def issue_flip(tmp_path_factory, ref_bytes) -> Path:
+    return flipped(tmp_path_factory.mktemp("flip"), ref_bytes, FLIP_BYTE, FLIP_BIT)
+
+
+def test_issue_flip_is_caught_and_named(issue_flip, undamaged):
+    code, doc, err = identify(issue_flip)
+    assert code == 0, err
+    # the flipped chunk (t = 1170.0 .. 1172.0 s, inside an ACL-cut fz read window) is skipped
+    # and named: K is not the undamaged K, so the warning must say why
+    K, K0 = np.array(doc["K_knee"]), np.array(undamaged["K_knee"])
+    assert not np.array_equal(K, K0)
+    hits = [RANGE.search(w) for w in doc["warnings"]]
+    ranges = [(float(m[1]), float(m[2])) for m in hits if m]
+    assert ranges == [(1170.0, 1172.0)], doc["warnings"]
+    assert any("acl_cut fz repeat 0" in w and "1170.000..1172.000" in w for w in doc["warnings"])
+    # without CRC checks the flip is read as data (the issue's silent change), for contrast
+    code, out, _ = run("identify", str(issue_flip), "--json", "--no-validate-crcs")
+    assert code == 0 and abs(json.loads(out)["K_knee"][2][2] - 52.562) < 1e-3
+
+
+def test_info_check_identify_agree_damaged(issue_flip):
+    from reduction.measure import MeasureOptions, scan_recording
+
+    code, out, _ = run("info", str(issue_flip), "--json")
+    assert code == 0 and json.loads(out)["status"] == "damaged"
+    code, out, _ = run("info", str(issue_flip))
+    assert "INCOMPLETE (damaged)" in out and "t=1170.000..1171.500 s" in out
+    code, out, _ = run("check", str(issue_flip), "--json")
+    assert code == 1 and json.loads(out)["status"] == "damaged"
+    assert scan_recording(issue_flip, options=MeasureOptions()).report.status == "damaged"
+    code, out, _ = run("info", str(REFERENCE), "--json")
+    assert json.loads(out)["status"] == "complete"
+
+
+def test_identify_reads_past_damage_as_recover_does(issue_flip, tmp_path):
+    from acquisition.recover import recover_file
+
+    fixed = tmp_path / "fixed.mcap"
+    result = recover_file(issue_flip, fixed)
+    assert result.exit_code == 3  # the damaged chunk is lost
+    code, doc, err = identify(issue_flip)
+    code_r, doc_r, err_r = identify(fixed)
+    assert code == code_r == 0, (err, err_r)
+    np.testing.assert_array_equal(np.array(doc["K_knee"]), np.array(doc_r["K_knee"]))
+    assert not any("truncated" in w or "session_end" in w for w in doc["warnings"])
+    # everything after the damage was read: the last repeat of the last load counts
+    rows = [r for r in doc["segments"] if r["series"] == "acl_cut" and r["load"] == "mz"]
+    assert rows and all(r["usable"] for r in rows)
+
+
+def _foreign_mcap(path: Path) -> Path:
+    from mcap.writer import Writer
+
+    with open(path, "wb") as f:
+        w = Writer(f)
+        w.start(profile="", library="someone else")
+        sid = w.register_schema("Odom", "jsonschema", b"{}")
+        cid = w.register_channel("/robot/odom", "json", sid)
+        for i in range(5):
+            w.add_message(cid, log_time=i * 1000, data=b'{"x": 1}', publish_time=i * 1000)
+        w.finish()
+    return path
+
+
+def test_not_a_kneerig_recording_everywhere(tmp_path):
+    from acquisition.reader import read_header
+    from kneerig.errors import RecordingError
+
+    path = _foreign_mcap(tmp_path / "odom.mcap")
+    for cmd in ("info", "identify"):
+        code, out, err = run(cmd, str(path))
+        assert code == 2 and "not a kneerig recording" in err and "/robot/odom" in err, (cmd, err)
+        assert len(err.strip().splitlines()) == 1
+    code, out, err = run("check", str(path))
+    assert code == 2 and out.strip().splitlines() == [out.strip()] and "not a kneerig recording" in out
+    with pytest.raises(RecordingError, match="not a kneerig recording"):
+        read_header(path)  # what replay reads first
+
+
+def _gap_file(src: Path, dst: Path, drop: set[int]) -> Path:
+    """Rewrite ``src`` (mcap's reader and writer) without the blocks whose sequence is in ``drop``."""
+    from mcap.reader import make_reader
+    from mcap.writer import CompressionType, Writer
+
+    from acquisition import recording_format as rf
+
+    with open(src, "rb") as f_in, open(dst, "wb") as f_out:
+        reader = make_reader(f_in)
+        w = Writer(f_out, compression=CompressionType.ZSTD)
+        w.start(profile="kneerig", library="test")
+        for rec in reader.iter_metadata():
+            w.add_metadata(rec.name, dict(rec.metadata))
+        ids: dict[int, int] = {}
+        schemas: dict[int, int] = {}
+        for schema, channel, msg in reader.iter_messages(log_time_order=False):
+            if schema.id not in schemas:
+                schemas[schema.id] = w.register_schema(schema.name, schema.encoding, schema.data)
+            if channel.id not in ids:
+                ids[channel.id] = w.register_channel(channel.topic, channel.message_encoding,
+                                                     schemas[schema.id], dict(channel.metadata))
+            if channel.topic in rf.SAMPLE_TOPICS and msg.sequence in drop:
+                continue
+            w.add_message(ids[channel.id], msg.log_time, msg.data, msg.publish_time, msg.sequence)
+        w.finish()
+    return dst
+
+
+@pytest.fixture(scope="module")
+def gap_corpus(tmp_path_factory, ref_bytes, issue_flip) -> list[Path]:
+    tmp = tmp_path_factory.mktemp("corpus")
+    gap = _gap_file(REFERENCE, tmp / "gap.mcap", {2341})  # inside the ACL-cut fz window
+    two = _gap_file(REFERENCE, tmp / "gaps.mcap", {400, 2341, 3000})
+    garbage = bytearray(ref_bytes)
+    garbage[1781476:1781476 + 64] = b"\xee" * 64  # a chunk's record header: resynchronize
+    g = tmp / "garbage.mcap"
+    g.write_bytes(bytes(garbage))
+    return [gap, two, g, issue_flip]
+
+
+def test_warnings_unique_on_gap_and_damage_corpus(gap_corpus):
+    for path in gap_corpus:
+        code, doc, err = identify(path)
+        if code != 0:
+            assert code == 2 and len(err.strip().splitlines()) == 1, err
+            continue
+        assert len(doc["warnings"]) == len(set(doc["warnings"])), (path.name, doc["warnings"])
+        assert any("unsound data excluded" in w for w in doc["warnings"]), path.name
+
+
+def test_regression_soundness_measures_once(gap_corpus, monkeypatch):
+    """Issue 10: exclude_unsound re-ran _measure_series and appended its warnings again."""
+    import reduction.measure as measure
+    from reduction.measure import MeasureOptions, scan_recording
+    from reduction.soundness import exclude_unsound
+
+    calls: list[str] = []
+    real = measure._measure_series
+
+    def counting(name, *a, **k):
+        calls.append(name)
+        return real(name, *a, **k)
+
+    monkeypatch.setattr(measure, "_measure_series", counting)
+    opts = MeasureOptions()
+    m = scan_recording(gap_corpus[0], options=opts)
+    assert sorted(calls) == ["acl_cut", "intact"]  # each series measured once
+    assert any(s.kind == "gap" for s in m.unsound_spans) and m.exclusions
+    before = list(m.warnings)
+    n_rep = {k: v.n_repeats.copy() for k, v in m.series.items()}
+    exclude_unsound(m, options=opts)
+    exclude_unsound(m, options=opts)
+    assert m.warnings == before and sorted(calls) == ["acl_cut", "intact"]
+    assert all(np.array_equal(n_rep[k], v.n_repeats) for k, v in m.series.items())
+    assert len(before) == len(set(before))
+    excluded = [ex.segment for ex in m.exclusions]
+    assert all(not s.usable for s in excluded)
+    assert all(s not in m.series["acl_cut"].segments for s in excluded)
+
+
+def test_random_single_bit_flips_never_change_K_silently(ref_bytes, undamaged, tmp_path):
+    from bench.bitflips import classify_flip
+
+    rng = np.random.default_rng(20260915)
+    K0 = np.array(undamaged["K_knee"])
+    seen = {}
+    for i in range(25):
+        byte = int(rng.integers(0, len(ref_bytes)))
+        bit = 1 << int(rng.integers(0, 8))
+        path = flipped(tmp_path, ref_bytes, byte, bit, name=f"f{i}.mcap")
+        outcome = classify_flip(path, K0)
+        assert outcome != "silent", (byte, bit)
+        seen[outcome] = seen.get(outcome, 0) + 1
+        path.unlink()
+    assert sum(seen.values()) == 25
