@@ -18,7 +18,8 @@ CHECK_EPILOG = """exit codes:
   0  no finding of severity error (warnings may be printed)
   1  at least one finding of severity error (CRC mismatch, damage, truncation, sequence gap,
      non-monotonic time, saturation, NaN/Inf, missing session/calibration record, cut off)
-  2  the input is not an MCAP file at all (or cannot be opened), or a bad option"""
+  2  the input is not an MCAP file at all (or cannot be opened), a valid MCAP file that is
+     not a kneerig recording (no session metadata, none of kneerig's topics), or a bad option"""
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -69,6 +70,10 @@ def run_check(args: argparse.Namespace) -> int:
     from acquisition.check import check_recording
 
     report = check_recording(args.path)
+    if report.status == "not_kneerig":  # one line on stderr and exit 2, as info and identify
+        from kneerig.errors import RecordingError
+
+        raise RecordingError(report.lines()[0])
     if args.json:
         print(json.dumps(report.to_dict()))
     else:

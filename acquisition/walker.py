@@ -13,8 +13,10 @@ What it finds besides the records goes into a :class:`WalkState`. Damage policy 
 * ``"stop"``: the first damage to data is reported and the walk ends there;
 * ``"strict"``: the first damage of any kind raises :class:`~kneerig.errors.DamagedRecordingError`.
 
-With ``validate_crcs`` the chunk CRCs and the data-section CRC are checked, and the message
-index records and chunk-header times are checked against the chunk they describe, so that a
+With ``validate_crcs`` the data-section CRC is checked first (through the footer): when it
+matches, every chunk is proven intact by it. Otherwise (a cut-off file, a mismatch) every
+chunk's CRC is checked, and the message index records and chunk-header times are checked
+against the chunk they describe, so that a
 data-section CRC mismatch that no damaged chunk or index explains (a flipped bit in a metadata
 record, e.g. the calibration) is reported as data damage (``Damage.kind == "data_crc_mismatch"``,
 ``data=True``).
@@ -144,14 +146,15 @@ def classify(state: WalkState, *, kneerig: bool, session_end: bool, bad_content:
     Returns
     -------
     str
-        ``not_kneerig`` (a readable MCAP without kneerig's session metadata and topics),
+        ``not_kneerig`` (a complete, valid MCAP without kneerig's session metadata and topics;
+        a file cut off before them is ``cut_off``),
         ``damaged`` (CRC mismatch, garbage, undecodable chunk/record/content, damaged summary or
         index), ``cut_off`` (no footer/summary, ends inside a record, or no ``session_end``),
         else ``complete``.
     """
     damaged = bad_content or any(d.kind != "truncated" for d in state.damage)
-    if not kneerig and not damaged:
-        return "not_kneerig"
+    if not kneerig and not damaged and not state.cut_off:
+        return "not_kneerig"  # a complete, valid MCAP file of somebody else's
     if damaged:
         return "damaged"
     if state.cut_off or not state.summary_ok or not session_end or state.damage:
@@ -169,7 +172,7 @@ def parse_chunk(body: bytes | memoryview, *, validate_crc: bool = True, want_ind
 
     Returns the chunk's records ``[(opcode, record)]`` (schemas, channels, messages) and its
     header fields (``start``, ``end``, ``crc``; with ``want_index`` also ``index``: channel id ->
-    ``[(log_time, offset), ...]`` as the writer's message index records list them, and
+    ``[log_time, offset, log_time, offset, ...]`` as the writer's message index records list them, and
     ``t_min``/``t_max`` of the messages).
     """
     from mcap.data_stream import ReadDataStream
@@ -217,7 +220,7 @@ def parse_chunk(body: bytes | memoryview, *, validate_crc: bool = True, want_ind
         if got != crc:
             raise _CRCError(f"chunk CRC mismatch (stored {crc:#010x}, computed {got:#010x})")
     records: list[tuple[int, Any]] = []
-    index: dict[int, list[tuple[int, int]]] = {}
+    index: dict[int, list[int]] = {}
     t_min = t_max = None
     p = 0
     n = len(data)
@@ -239,7 +242,10 @@ def parse_chunk(body: bytes | memoryview, *, validate_crc: bool = True, want_ind
                                             data=data[p + 22:p + length], publish_time=pub,
                                             sequence=seq)))
                 if want_index:
-                    index.setdefault(cid, []).append((log_time, rec_at))
+                    flat = index.get(cid)
+                    if flat is None:
+                        flat = index[cid] = []
+                    flat += (log_time, rec_at)
                     t_min = log_time if t_min is None else min(t_min, log_time)
                     t_max = log_time if t_max is None else max(t_max, log_time)
             elif op == Opcode.SCHEMA:
@@ -414,7 +420,7 @@ def _walk(mm: Any, size: int, state: WalkState, validate_crcs: bool, policy: str
         return
     state.magic_ok = bytes(mm[:8]) == MCAP_MAGIC
     pos = 8
-    crc: int | None = zlib.crc32(mm[:8])
+    crc_ok = True  # the data section can be checked (no garbage skipped)
     if not state.magic_ok:
         nxt = _resync(mm, 0, size)
         state.damage.append(Damage("garbage", 0, nxt if nxt is not None else size,
@@ -422,9 +428,19 @@ def _walk(mm: Any, size: int, state: WalkState, validate_crcs: bool, policy: str
         if nxt is None or stop_here():
             return
         pos = nxt
-        crc = None
+        crc_ok = False
+    # A complete file's data-section CRC covers every byte of every chunk: when it matches, each
+    # chunk is proven intact by one CRC over the (compressed) file instead of one per chunk over
+    # the uncompressed data (8x more bytes). Otherwise every chunk's own CRC is checked.
+    pre_at = _data_end_offset(mm, size) if validate_crcs and crc_ok else None
+    pre_crc = None
+    if pre_at is not None:
+        (stored,) = struct.unpack_from("<I", mm, pre_at + 9)
+        if stored:
+            pre_crc = zlib.crc32(memoryview(mm)[:pre_at])
+    per_chunk = validate_crcs and not (pre_crc is not None and pre_crc == stored)
     last_chunk_damage: Damage | None = None
-    last_index: dict[int, list[tuple[int, int]]] | None = None  # of the last intact chunk
+    last_index: dict[int, list[int]] | None = None  # of the last intact chunk
     data_damage_in_section = False
     in_summary = False
     while pos < size:
@@ -463,18 +479,15 @@ def _walk(mm: Any, size: int, state: WalkState, validate_crcs: bool, policy: str
             if nxt is None or stop_here():
                 return
             pos = nxt
-            crc = None  # the data CRC cannot be checked across garbage
+            crc_ok = False  # the data CRC cannot be checked across garbage
             continue
         body = memoryview(mm)[pos + 9:end]
-        if crc is not None and not state.has_data_end and op != Opcode.DATA_END:
-            crc = zlib.crc32(body, zlib.crc32(mm[pos:pos + 9], crc))
         try:
             if op == Opcode.CHUNK:
                 last_chunk_damage = None
                 last_index = None
                 try:
-                    records, head = parse_chunk(body, validate_crc=validate_crcs,
-                                                want_index=validate_crcs)
+                    records, head = parse_chunk(body, validate_crc=per_chunk, want_index=per_chunk)
                 except ValueError as error:
                     t0 = t1 = None
                     if len(body) >= 16:
@@ -489,7 +502,7 @@ def _walk(mm: Any, size: int, state: WalkState, validate_crcs: bool, policy: str
                         return
                 else:
                     state.chunks_ok += 1
-                    if validate_crcs:
+                    if per_chunk:
                         last_index = head["index"]
                         if head["t_min"] is not None and (head["start"], head["end"]) != (
                                 head["t_min"], head["t_max"]):
@@ -516,6 +529,9 @@ def _walk(mm: Any, size: int, state: WalkState, validate_crcs: bool, policy: str
                 in_summary = True
                 if len(body) >= 4:
                     (state.data_crc_stored,) = struct.unpack_from("<I", body, 0)
+                crc = None
+                if crc_ok and validate_crcs:
+                    crc = pre_crc if pos == pre_at else zlib.crc32(memoryview(mm)[:pos])
                 state.data_crc_computed = crc
                 if (validate_crcs and state.data_crc_stored and crc is not None
                         and crc != state.data_crc_stored):
@@ -567,15 +583,31 @@ def _walk(mm: Any, size: int, state: WalkState, validate_crcs: bool, policy: str
         state.cut_off_at = size  # ends at a record boundary: cut off, nothing partial
 
 
-def _index_matches(body: memoryview, index: dict[int, list[tuple[int, int]]]) -> bool:
+def _data_end_offset(mm: Any, size: int) -> int | None:
+    """Offset of the DataEnd record, found through the footer (None if it cannot be)."""
+    foot = size - 8 - 29
+    if foot < 8 or bytes(mm[size - 8:size]) != MCAP_MAGIC:
+        return None
+    op, length = _HEAD.unpack_from(mm, foot)
+    if op != Opcode.FOOTER or length != 20:
+        return None
+    (summary_start,) = _U64.unpack_from(mm, foot + 9)
+    at = (summary_start or foot) - 13
+    if not 8 <= at <= foot - 13:
+        return None
+    op, length = _HEAD.unpack_from(mm, at)
+    return at if op == Opcode.DATA_END and length == 4 else None
+
+
+def _index_matches(body: memoryview, index: dict[int, list[int]]) -> bool:
     """A message index record equals what the intact chunk before it implies."""
     if len(body) < 6:
         return False
     cid, n_bytes = struct.unpack_from("<HI", body, 0)
     want = index.get(cid)
-    if want is None or n_bytes != 16 * len(want) or len(body) != 6 + n_bytes:
+    if want is None or n_bytes != 8 * len(want) or len(body) != 6 + n_bytes:
         return False
-    return bytes(body[6:]) == b"".join(struct.pack("<QQ", t, o) for t, o in want)
+    return body[6:] == struct.pack(f"<{len(want)}Q", *want)
 
 
 # --------------------------------------------------------------------------------------------

@@ -126,12 +126,15 @@ def test_not_a_kneerig_recording_everywhere(tmp_path):
     from kneerig.errors import RecordingError
 
     path = _foreign_mcap(tmp_path / "odom.mcap")
-    for cmd in ("info", "identify"):
+    for cmd in ("info", "identify", "check"):
         code, out, err = run(cmd, str(path))
         assert code == 2 and "not a kneerig recording" in err and "/robot/odom" in err, (cmd, err)
-        assert len(err.strip().splitlines()) == 1
-    code, out, err = run("check", str(path))
-    assert code == 2 and out.strip().splitlines() == [out.strip()] and "not a kneerig recording" in out
+        assert len(err.strip().splitlines()) == 1 and not out
+    # the same file cut off before its end is "cut off", not "not kneerig" (it may be ours)
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(path.read_bytes()[:-40])
+    code, out, _ = run("info", str(cut), "--json")
+    assert code == 0 and json.loads(out)["status"] == "cut_off"
     with pytest.raises(RecordingError, match="not a kneerig recording"):
         read_header(path)  # what replay reads first
 
