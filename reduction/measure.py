@@ -1,14 +1,16 @@
 """Read, segment and measure a recording in one streaming pass with bounded memory.
 
 One pass over the file in file order, through :class:`acquisition.reader.RecordingReader`
-(``skip_undecodable=True``: undecodable blocks/events are skipped and counted, the pass stops at
-damage to the file's framing and the report says where):
+(CRCs validated; ``skip_undecodable=True``: undecodable blocks/events are skipped and counted;
+a chunk failing its CRC, not decompressing or not parsing is skipped whole by the record walker,
+reported, and becomes an unsound ``damaged`` span; the rest of the file is still read):
 
 * every sample block is fed to :class:`acquisition.check.UnsoundTracker`, which records the
   unsound spans (sequence gaps, saturated runs at the ADC rails, NaN/Inf) as blocks stream by;
-  :func:`reduction.soundness.exclude_unsound` later drops the repeats whose baseline or read
-  window touches one, from the per-window data kept here (no second pass);
-* ISL and load-cell blocks are paired by ``sequence``; each pair's block-mean volts are appended
+  :func:`reduction.soundness.select_sound` decides, before the series are measured (once),
+  which repeats' baseline or read window touches one; those are excluded (no second pass);
+* ISL and load-cell blocks are paired by ``sequence`` (:class:`acquisition.walker.BlockPairer`,
+  bounded); each pair's block-mean volts are appended
   to a compact history (12 doubles + time per 0.5 s block: ~7 MB for 10 hours);
 * a short ring buffer of recent full blocks serves the baseline just before a ``load_applied``
   event; the read window after it is accumulated as blocks arrive (exact sample ranges, sums of
@@ -44,7 +46,7 @@ import numpy as np
 from acquisition import recording_format as rf
 from acquisition.check import DEFAULT_MIN_RUN, UnsoundSpan, UnsoundTracker
 from acquisition.reader import ReadReport, RecordingReader
-from acquisition.walker import BlockPairer
+from acquisition.walker import BlockPairer, SequenceTracker
 from kneerig.conventions import DOF_NAMES, NS_PER_S, WRENCH_NAMES
 from kneerig.errors import BadInputError, DamagedRecordingError, RecordingError
 
@@ -381,13 +383,13 @@ def scan_recording(
     w0_ns = int(options.window_s[0] * NS_PER_S)
     w1_ns = int(options.window_s[1] * NS_PER_S)
     base_ns = int(options.baseline_s * NS_PER_S)
-    last_seq = -1
+    pair_seq = SequenceTracker()  # the paired block sequence (the one tracker)
     gaps = 0
     ended = ""
     last_t_ns = 0
 
     def process_pair(seq: int, b_isl: rf.SampleBlock, b_lc: rf.SampleBlock) -> None:
-        nonlocal last_seq, gaps, last_t_ns
+        nonlocal gaps, last_t_ns
         if b_isl.n_samples != b_lc.n_samples or b_isl.t0_ns != b_lc.t0_ns:
             nonlocal n_unpaired
             n_unpaired += 1
@@ -395,11 +397,10 @@ def scan_recording(
         if b_isl.n_channels != 6 or b_lc.n_channels != 6 or b_isl.n_samples == 0:
             n_unpaired += 1
             return
-        if last_seq >= 0 and seq != last_seq + 1:
-            gaps += 1
-        last_seq = seq
         v_isl, v_lc = b_isl.volts, b_lc.volts
         t0, period, n = b_isl.t0_ns, b_isl.period_ns, b_isl.n_samples
+        if pair_seq.feed("pairs", seq, t0, n, period) is not None:
+            gaps += 1
         row = np.empty(13)
         row[0] = (t0 + period * (n - 1) / 2.0) / NS_PER_S
         # block means: np.add.reduce / n is what ndarray.mean computes, without its overhead
