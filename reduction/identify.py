@@ -177,13 +177,19 @@ def _element_matrices(acl: dict[str, Any], cartilage: dict[str, Any]) -> tuple[n
     return K_acl, K_layer
 
 
+def _damage_note(measurement: Measurement) -> str:
+    if measurement.truncated:
+        return " (the recording is truncated)"
+    return " (the recording is damaged: see the warnings)" if measurement.damaged else ""
+
+
 def _require_complete(series: SeriesMeasurement | None, name: str, measurement: Measurement) -> SeriesMeasurement:
     if series is None:
-        extra = " (the recording is truncated)" if measurement.truncated else ""
+        extra = _damage_note(measurement)
         raise SingularDataError(f"the recording has no usable {name} series{extra}; K cannot be identified")
     missing = [LOAD_NAMES[j] for j in range(6) if series.n_repeats[j] == 0]
     if missing:
-        extra = " (the recording is truncated)" if measurement.truncated else ""
+        extra = _damage_note(measurement)
         raise SingularDataError(
             f"series {name}: load(s) {', '.join(missing)} have no usable repeat{extra}; U is incomplete"
         )
@@ -413,6 +419,7 @@ def result_to_dict(result: Identification) -> dict[str, Any]:
         "recording_session": {k: m.session.get(k) for k in ("format", "specimen_id", "knee_side", "date",
                                                             "software_version")} if m.session else None,
         "recording_truncated": m.truncated,
+        "recording_status": m.report.status,  # complete, cut_off, damaged (as info and check say)
         "units": "N, mm, rad (U, repeat_sd in mm and deg by row)",
         "dof": list(DOF_NAMES),
     }

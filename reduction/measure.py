@@ -475,7 +475,7 @@ def scan_recording(
     max_block_ns = 0
     for item in reader:
         if len(damage) != n_damage:  # the walker skipped something just before this item
-            open_damage += [(d, data_end_ns) for d in damage[n_damage:] if d.data]
+            open_damage += [(d, data_end_ns) for d in damage[n_damage:] if _skipped(d)]
             n_damage = len(damage)
         if type(item) is tuple:
             topic, block = item
@@ -508,7 +508,7 @@ def scan_recording(
     spans += unsound.close()
     n_unpaired += pairer.close()
     report = reader.report
-    open_damage += [(d, data_end_ns) for d in damage[n_damage:] if d.data]
+    open_damage += [(d, data_end_ns) for d in damage[n_damage:] if _skipped(d)]
     damage_spans += [(d, before, data_end_ns) for d, before in open_damage]
     if report.status == "not_kneerig":
         raise RecordingError(f"{path}: not a kneerig recording ({report.not_kneerig_reason()})")
@@ -635,6 +635,11 @@ def scan_recording(
         unsound_spans=spans,
         exclusions=exclusions,
     )
+
+
+def _skipped(d: Any) -> bool:
+    """Damage that skipped data inside the file (a cut-off end is the truncation warning's)."""
+    return d.data and d.kind not in ("truncated", "data_crc_mismatch")
 
 
 def _damage_spans(found: list[tuple[Any, int, int]], block_ns: int) -> list[UnsoundSpan]:

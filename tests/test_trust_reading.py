@@ -87,6 +87,8 @@ def test_info_check_identify_agree_damaged(issue_flip):
     code, out, _ = run("check", str(issue_flip), "--json")
     assert code == 1 and json.loads(out)["status"] == "damaged"
     assert scan_recording(issue_flip, options=MeasureOptions()).report.status == "damaged"
+    code, doc, _ = identify(issue_flip)
+    assert code == 0 and doc["provenance"]["recording_status"] == "damaged"
     code, out, _ = run("info", str(REFERENCE), "--json")
     assert json.loads(out)["status"] == "complete"
 
