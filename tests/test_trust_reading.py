@@ -236,3 +236,31 @@ def test_random_single_bit_flips_never_change_K_silently(ref_bytes, undamaged, t
         seen[outcome] = seen.get(outcome, 0) + 1
         path.unlink()
     assert sum(seen.values()) == 25
+
+
+def _records(data: bytes, opcode: int) -> list[tuple[int, int]]:
+    """(offset, length) of the top-level records with ``opcode`` (plain struct walk, MCAP spec)."""
+    import struct
+
+    out, p = [], 8
+    while p < len(data) - 8:
+        op, length = struct.unpack_from("<BQ", data, p)
+        if op == opcode:
+            out.append((p, length))
+        if op == 0x02:
+            break
+        p += 9 + length
+    return out
+
+
+def test_flips_outside_the_chunks(ref_bytes, undamaged, tmp_path):
+    """Bits no chunk CRC covers: a metadata record is refused (exit 2), an index is harmless."""
+    calibration = _records(ref_bytes, 0x0C)[1]  # session, calibration, simulation_truth
+    path = flipped(tmp_path, ref_bytes, calibration[0] + 9 + 40, 0x10, name="meta.mcap")
+    code, _, err = identify(path)
+    assert code == 2 and "data section CRC mismatch" in err and len(err.strip().splitlines()) == 1
+    index = _records(ref_bytes, 0x07)[2]
+    path = flipped(tmp_path, ref_bytes, index[0] + 9 + 8, 0x10, name="index.mcap")
+    code, doc, err = identify(path)
+    assert code == 0 and doc["K_knee"] == undamaged["K_knee"], err
+    assert any("index/summary is damaged" in w for w in doc["warnings"])
