@@ -106,6 +106,7 @@ class ReadReport:
     walk: WalkState | None = None
     channel_topics: list[str] = field(default_factory=list)
     has_session: bool = False
+    content_damaged: bool = False  # the pass stopped at content that does not decode
 
     @property
     def complete(self) -> bool:
@@ -123,7 +124,7 @@ class ReadReport:
         state = self.walk if self.walk is not None else WalkState()
         return classify(state, kneerig=self.kneerig, session_end=self.session_end is not None,
                         bad_content=bool(self.bad_blocks or self.bad_events or self.bad_metadata
-                                         or self.unknown_channel_messages))
+                                         or self.unknown_channel_messages or self.content_damaged))
 
     def not_kneerig_reason(self) -> str:
         """Why the file is not a kneerig recording, for the one-line message."""
@@ -294,6 +295,7 @@ class RecordingReader:
     def _content_failed(self, problem: str) -> None:
         self._sync()
         self.report.problem = problem
+        self.report.content_damaged = True
         self.report.finished = True
         if self.strict:
             raise DamagedRecordingError(f"{self.path}: {problem}")

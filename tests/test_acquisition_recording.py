@@ -341,6 +341,7 @@ def test_skip_undecodable_counts_and_goes_on(tmp_path):
     strict_default = RecordingReader(bad, validate_crcs=True)
     list(strict_default)
     assert strict_default.report.problem is not None and not strict_default.report.complete
+    assert strict_default.report.status == "damaged"
     with pytest.raises(DamagedRecordingError):
         list(RecordingReader(bad, strict=True))
     # skip_undecodable: everything else is read, each skip is counted, the file is intact
