@@ -34,6 +34,10 @@ from kneerig.errors import BadFileError, BadInputError, DamagedRecordingError, O
 from acquisition.walker import (DATA_OPS, KNOWN_OPS, MCAP_MAGIC, Damage, WalkState,  # noqa: F401
                                 walk_records)
 
+# mcap's opcodes under the names recover_file uses (no table of our own)
+OP_HEADER, OP_METADATA, OP_SCHEMA = Opcode.HEADER, Opcode.METADATA, Opcode.SCHEMA
+OP_CHANNEL, OP_MESSAGE = Opcode.CHANNEL, Opcode.MESSAGE
+
 
 class NothingRecoverableError(DamagedRecordingError):
     """Nothing at all could be read from the input (``kneerig recover`` exit 1)."""
@@ -276,14 +280,14 @@ def recover_file(source: str | os.PathLike[str], output: str | os.PathLike[str],
         with out:
             for op, rec in salvage_walk(src, state):
                 if writer is None:
-                    if op == Opcode.HEADER:
+                    if op == OP_HEADER:
                         start_writer(rec.profile, rec.library)
                         continue
                     start_writer("kneerig", "kneerig recover")
-                if op == Opcode.HEADER:
+                if op == OP_HEADER:
                     continue
                 n_items += 1
-                if op == Opcode.METADATA:
+                if op == OP_METADATA:
                     if rec.name in metadata_names:
                         continue
                     metadata_names.append(rec.name)
@@ -297,12 +301,12 @@ def recover_file(source: str | os.PathLike[str], output: str | os.PathLike[str],
                             block_samples = int(doc["block_samples"])
                         except Exception:  # noqa: BLE001 - a session without these is still copied
                             pass
-                elif op == Opcode.SCHEMA:
+                elif op == OP_SCHEMA:
                     schemas_src.setdefault(rec.id, rec)
-                elif op == Opcode.CHANNEL:
+                elif op == OP_CHANNEL:
                     channels_src.setdefault(rec.id, rec)
                     out_channel(rec.id)  # keep the input's channel order
-                elif op == Opcode.MESSAGE:
+                elif op == OP_MESSAGE:
                     cid = out_channel(rec.channel_id)
                     if cid is None:
                         lost_unknown += 1
