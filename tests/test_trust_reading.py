@@ -264,3 +264,20 @@ def test_flips_outside_the_chunks(ref_bytes, undamaged, tmp_path):
     code, doc, err = identify(path)
     assert code == 0 and doc["K_knee"] == undamaged["K_knee"], err
     assert any("index/summary is damaged" in w for w in doc["warnings"])
+
+
+def test_damage_policies(issue_flip):
+    from acquisition.reader import RecordingReader
+    from kneerig.errors import DamagedRecordingError
+
+    def blocks(reader):
+        return sum(1 for item in reader if isinstance(item, tuple))
+
+    skip, stop = RecordingReader(issue_flip), RecordingReader(issue_flip, damage="stop")
+    n_skip, n_stop = blocks(skip), blocks(stop)
+    ref = RecordingReader(REFERENCE)
+    assert blocks(ref) - n_skip == 8  # the damaged chunk's 4 + 4 blocks, nothing else
+    assert stop.walk.stopped and 0 < n_stop < n_skip and stop.report.status == "damaged"
+    assert skip.report.session_end is not None and skip.report.status == "damaged"
+    with pytest.raises(DamagedRecordingError, match="CRC mismatch"):
+        blocks(RecordingReader(issue_flip, strict=True))
