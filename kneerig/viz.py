@@ -6,8 +6,9 @@ rerun`` is slow), so modules that import this one stay light.
 Outputs (:class:`Target`)
     ``save``: an ``.rrd`` file written atomically (a temp file in the same directory, moved into
     place with :func:`os.replace` only when logging finished; a failure leaves nothing behind);
-    ``spawn``: a native viewer started by rerun; ``serve``: a gRPC server bound to 127.0.0.1 only
-    (rerun's own default would listen on all interfaces).
+    ``spawn``: a native viewer bound to 127.0.0.1 (:mod:`kneerig.viewer`; refused in one line
+    without a display); ``serve``: a gRPC server bound to 127.0.0.1 only (rerun's own default
+    would listen on all interfaces), until Ctrl-C (exit 130).
 
 Arrays
 ------
@@ -75,13 +76,27 @@ def target_from_args(args: argparse.Namespace) -> Target:
     if getattr(args, "save", None):
         return Target("save", path=args.save)
     if getattr(args, "spawn", False):
+        from kneerig.viewer import check_can_spawn
+
+        check_can_spawn()  # no display or no viewer executable: one line, before any work
+        _quiet_rerun_log()
         return Target("spawn")
     if getattr(args, "serve", False):
         port = int(getattr(args, "port", DEFAULT_SERVE_PORT))
         if not 0 <= port <= 65535:
             raise BadInputError(f"--port {port} is not a TCP port (0..65535)")
+        _quiet_rerun_log()
         return Target("serve", port=port)
     raise BadInputError("choose one of --save OUT.rrd, --spawn, --serve")
+
+
+def _quiet_rerun_log() -> None:
+    """Silence the rerun SDK's own log lines (a lost viewer is reported by kneerig in one line).
+
+    Read by the SDK when ``rerun`` is first imported, so this must run before that; an explicit
+    ``RUST_LOG`` is kept.
+    """
+    os.environ.setdefault("RUST_LOG", "off")
 
 
 def _check_save_path(path: str) -> str:
@@ -134,6 +149,11 @@ def open_stream(
         except OSError as error:
             raise BadInputError(f"rerun output {target.path!r}: cannot write ({error.strerror})") from None
         os.close(fd)
+    viewer = None
+    if target.mode == "spawn":  # refuses (no display, no executable) before anything starts
+        from kneerig.viewer import spawn_viewer
+
+        viewer = spawn_viewer()
     rec = rr.RecordingStream(application_id, recording_id=recording_id, send_properties=False)
     rec.set_log_time_enabled(False)
     ok = False
@@ -141,24 +161,38 @@ def open_stream(
         if target.mode == "save":
             rec.save(tmp, default_blueprint=blueprint)
         elif target.mode == "spawn":
-            rec.spawn(default_blueprint=blueprint)
+            # not rec.spawn(): its viewer listens on 0.0.0.0 and its flush can hang (kneerig.viewer)
+            rec.set_sinks(rr.GrpcSink(viewer.url), default_blueprint=blueprint)
+            viewer.start_watchdog()
+            print(f"streaming to a rerun viewer on {viewer.url} (127.0.0.1 only)", file=sys.stderr)
         else:
             sink = rr.GrpcServerSink(bind_ip=SERVE_BIND_IP, port=target.port)
             rec.set_sinks(sink, default_blueprint=blueprint)
             print(f"serving on {sink.uri} (127.0.0.1 only); connect with `rerun --connect "
                   f"{sink.uri}`; Ctrl-C to stop", file=sys.stderr)
-        yield rec
-        rec.flush()
+        try:
+            yield rec
+            if viewer is not None:
+                viewer.flush(rec)  # in short slices: Ctrl-C and a closed viewer are noticed
+            else:
+                rec.flush()
+        except KeyboardInterrupt:
+            if viewer is not None and viewer.closed_early:
+                raise viewer.closed_error() from None
+            raise
+        finally:
+            if viewer is not None:
+                viewer.stop_watchdog()
         ok = True
         if target.mode == "serve" and serve_forever:
-            try:
-                while True:
-                    time.sleep(1.0)
-            except KeyboardInterrupt:
-                pass
+            while True:  # until Ctrl-C: KeyboardInterrupt ends the command (exit 130)
+                time.sleep(0.5)
     finally:
         try:
-            rec.disconnect()
+            if viewer is not None:
+                viewer.disconnect(rec, sent=ok)  # bounded: a lost viewer cannot hang the command
+            else:
+                rec.disconnect()
         finally:
             if tmp is not None:
                 if ok:

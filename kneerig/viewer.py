@@ -1,0 +1,252 @@
+"""A native rerun viewer started by kneerig, bound to 127.0.0.1, that never hangs a command.
+
+``rr.spawn()`` is not used: its viewer listens on all interfaces (0.0.0.0) and, with no display,
+the SDK waits forever for a viewer that already died (and does not answer Ctrl-C while it waits).
+Here the viewer is started as ``rerun --bind 127.0.0.1 --port PORT --expect-data-soon`` (rerun-sdk
+0.46's flags) on a free port, after refusing in one line when no display is available (Linux:
+neither ``DISPLAY`` nor ``WAYLAND_DISPLAY``) or no ``rerun`` executable is found. The stream is
+then sent with ``rr.GrpcSink("rerun+http://127.0.0.1:PORT/proxy")``. A watchdog ends the command
+with one line if the viewer exits before everything was sent; every wait is in short slices, so
+Ctrl-C always works. Foundation level: imports no stage; ``rerun`` only inside functions.
+"""
+
+from __future__ import annotations
+
+import _thread
+import os
+import shutil
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+from kneerig.errors import BadInputError, KneerigError
+
+VIEWER_BIND_IP = "127.0.0.1"
+STARTUP_TIMEOUT_S = 10.0
+"""Longest wait for a started viewer to listen on its port."""
+FLUSH_SLICE_S = 0.5
+"""Flushes wait in slices of this length so that Ctrl-C and a closed viewer are noticed."""
+
+
+class ViewerError(KneerigError):
+    """The rerun viewer could not be started, or closed before the stream was sent."""
+
+    exit_code = 1
+
+
+def display_problem(environ: dict[str, str] | None = None, platform: str | None = None) -> str | None:
+    """Why no native window can open here (``None`` if one can, as far as can be told)."""
+    env = os.environ if environ is None else environ
+    plat = sys.platform if platform is None else platform
+    if plat.startswith("linux") or "bsd" in plat:
+        if not env.get("DISPLAY") and not env.get("WAYLAND_DISPLAY"):
+            return "no display (neither DISPLAY nor WAYLAND_DISPLAY is set)"
+    return None
+
+
+def find_viewer_executable() -> str | None:
+    """The rerun viewer: ``rerun`` on PATH, else the binary bundled with rerun-sdk (``None``)."""
+    on_path = shutil.which("rerun")
+    if on_path is not None:
+        return on_path
+    try:
+        import rerun_cli  # the package rerun-sdk installs its viewer binary in
+    except ImportError:
+        return None
+    bundled = os.path.join(os.path.dirname(rerun_cli.__file__),
+                           "rerun.exe" if sys.platform.startswith("win") else "rerun")
+    return bundled if os.path.isfile(bundled) and os.access(bundled, os.X_OK) else None
+
+
+def viewer_command(executable: str, port: int, *, memory_limit: str = "75%") -> list[str]:
+    """The command line of a native viewer listening on ``127.0.0.1:port`` only."""
+    return [executable, "--bind", VIEWER_BIND_IP, "--port", str(int(port)),
+            "--memory-limit", memory_limit, "--expect-data-soon"]
+
+
+def viewer_url(port: int) -> str:
+    """The gRPC URL an SDK sink connects to."""
+    return f"rerun+http://{VIEWER_BIND_IP}:{int(port)}/proxy"
+
+
+def free_port() -> int:
+    """A TCP port that is free on 127.0.0.1 right now."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind((VIEWER_BIND_IP, 0))
+        return int(s.getsockname()[1])
+
+
+def _listening(port: int) -> bool:
+    try:
+        with socket.create_connection((VIEWER_BIND_IP, port), timeout=0.2):
+            return True
+    except OSError:
+        return False
+
+
+@dataclass
+class Viewer:
+    """A started viewer process and the URL to stream to."""
+
+    process: subprocess.Popen
+    port: int
+    log: Any  # the viewer's stderr (an unlinked temporary file)
+    _closed_early: threading.Event = field(default_factory=threading.Event)
+    _watching: threading.Event = field(default_factory=threading.Event)
+
+    @property
+    def url(self) -> str:
+        return viewer_url(self.port)
+
+    def last_words(self) -> str:
+        """The viewer's last error line (what it said before it exited)."""
+        try:
+            self.log.seek(0)
+            text = self.log.read().decode("utf-8", "replace")
+        except (OSError, ValueError):
+            return ""
+        lines = [ln.strip() for ln in text.splitlines() if ln.strip()]
+        errors = [ln for ln in lines if "error" in ln.lower()]
+        return (errors or lines or [""])[-1][:300]
+
+    def closed_error(self) -> ViewerError:
+        code = self.process.poll()
+        said = self.last_words()
+        return ViewerError(f"the rerun viewer closed (exit code {code}) before everything was sent"
+                           + (f": {said}" if said else ""))
+
+    # ------------------------------------------------------------------ watchdog
+    def start_watchdog(self) -> None:
+        """Interrupt the main thread if the viewer exits while the stream is being sent."""
+        self._watching.set()
+
+        def watch() -> None:
+            while self._watching.is_set():
+                if self.process.poll() is not None:
+                    if self._watching.is_set():
+                        self._closed_early.set()
+                        _thread.interrupt_main()
+                    return
+                time.sleep(0.2)
+
+        threading.Thread(target=watch, name="kneerig-viewer-watchdog", daemon=True).start()
+
+    def stop_watchdog(self) -> None:
+        self._watching.clear()
+
+    @property
+    def closed_early(self) -> bool:
+        return self._closed_early.is_set() or self.process.poll() is not None
+
+    def flush(self, rec: Any) -> None:
+        """Wait until ``rec`` has sent everything; Ctrl-C works and a closed viewer raises
+        :class:`ViewerError`. (The SDK's flush can block in native code regardless of its
+        timeout, so it runs on a daemon thread and is waited for in short slices.)"""
+        done = _in_background(lambda: rec.flush(timeout_sec=1e9), "kneerig-viewer-flush")
+        while not done.wait(FLUSH_SLICE_S):
+            if self.process.poll() is not None:
+                raise self.closed_error()
+        if self.process.poll() is not None and not self._watching.is_set():
+            return
+
+    def disconnect(self, rec: Any, *, sent: bool, timeout_s: float = 2.0) -> None:
+        """``rec.disconnect()``, waited for at most ``timeout_s`` (it can block on a lost viewer).
+
+        If not everything was ``sent`` (Ctrl-C, a closed viewer), rerun's at-exit flush is
+        unregistered too: it would wait for the lost viewer and keep the process from exiting.
+        """
+        finished = _in_background(rec.disconnect, "kneerig-viewer-disconnect").wait(timeout_s)
+        if not (sent and finished):
+            import rerun as rr
+
+            rr.unregister_shutdown()
+
+
+def _in_background(call: Any, name: str) -> threading.Event:
+    """Run ``call()`` on a daemon thread; the event is set when it returns (or raises)."""
+    done = threading.Event()
+
+    def run() -> None:
+        try:
+            call()
+        except Exception:  # noqa: BLE001 - a failing flush is judged by the viewer's state
+            pass
+        finally:
+            done.set()
+
+    threading.Thread(target=run, name=name, daemon=True).start()
+    return done
+
+
+def check_can_spawn(environ: dict[str, str] | None = None) -> str:
+    """The viewer executable, or :class:`BadInputError` (one line) if no viewer can open here."""
+    problem = display_problem(environ)
+    if problem is not None:
+        raise BadInputError(f"--spawn needs a display to open the rerun viewer: {problem}; "
+                            "use --save OUT.rrd or --serve instead")
+    exe = find_viewer_executable()
+    if exe is None:
+        raise BadInputError("--spawn: no rerun viewer executable (`rerun` is not on PATH and "
+                            "rerun-sdk's bundled viewer is missing); use --save OUT.rrd or --serve")
+    return exe
+
+
+def spawn_viewer(*, port: int | None = None, environ: dict[str, str] | None = None) -> Viewer:
+    """Start a native viewer on ``127.0.0.1:port`` (a free port by default) and wait for it.
+
+    Raises
+    ------
+    BadInputError
+        No display, or no rerun executable (before anything is started).
+    ViewerError
+        The viewer exited or did not listen within :data:`STARTUP_TIMEOUT_S`.
+    """
+    exe = check_can_spawn(environ)
+    port = free_port() if port is None else int(port)
+    if _listening(port):
+        raise BadInputError(f"--spawn: port {port} on {VIEWER_BIND_IP} is already in use")
+    log = tempfile.TemporaryFile()
+    env = dict(os.environ if environ is None else environ)
+    env.setdefault("RERUN_ANALYTICS", "false")  # no telemetry (best effort)
+    try:
+        process = subprocess.Popen(viewer_command(exe, port), stdin=subprocess.DEVNULL,
+                                   stdout=subprocess.DEVNULL, stderr=log, env=env,
+                                   start_new_session=True)  # the viewer outlives the command
+    except OSError as error:
+        log.close()
+        raise ViewerError(f"--spawn: cannot start {exe}: {error.strerror}") from None
+    viewer = Viewer(process=process, port=port, log=log)
+    deadline = time.monotonic() + STARTUP_TIMEOUT_S
+    try:
+        while not _listening(port):
+            if process.poll() is not None:
+                raise ViewerError("the rerun viewer exited at start (exit code "
+                                  f"{process.returncode})" + (f": {viewer.last_words()}"
+                                                              if viewer.last_words() else ""))
+            if time.monotonic() > deadline:
+                _terminate(process)
+                raise ViewerError(f"the rerun viewer did not listen on {VIEWER_BIND_IP}:{port} "
+                                  f"within {STARTUP_TIMEOUT_S:g} s")
+            time.sleep(0.1)
+    except KeyboardInterrupt:
+        _terminate(process)
+        raise
+    return viewer
+
+
+def _terminate(process: subprocess.Popen) -> None:
+    if process.poll() is None:
+        process.terminate()
+        try:
+            process.wait(timeout=2.0)
+        except subprocess.TimeoutExpired:
+            process.kill()
+
+
+__all__ = ["VIEWER_BIND_IP", "ViewerError", "Viewer", "display_problem", "find_viewer_executable",
+           "viewer_command", "viewer_url", "free_port", "check_can_spawn", "spawn_viewer"]
