@@ -13,29 +13,42 @@ from typing import Any
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Add this stage's subcommands to the kneerig parser."""
+    from kneerig.argtypes import bounded_float, bounded_int
+
+    # plain numbers, so no numpy at start-up; the same values as acquisition.simulate's bounds
+    MAX_SEED, MAX_RATE_HZ, MAX_PHASE_S, MAX_BLOCK_S = 2**63 - 1, 1e6, 86_400.0, 2.0
     p = sub.add_parser("simulate", help="simulate the paper's experiment and write an MCAP recording",
                        description="Simulate a cadaveric knee test (ISL + six-axis load cell) and "
                                    "write the raw voltages to an MCAP recording.")
     p.add_argument("--out", required=True, metavar="PATH", help="output .mcap file")
     p.add_argument("--specimen", metavar="FILE", help="specimen JSON (keys K_knee_rad, acl, cartilage); "
                                                        "default: the paper's knee")
-    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    p.add_argument("--rate", type=float, default=1000.0, metavar="HZ", help="sampling rate (default 1000)")
+    p.add_argument("--seed", type=bounded_int(0, MAX_SEED), default=0,
+                   help=f"random seed, 0 to {MAX_SEED} (default 0)")
+    p.add_argument("--rate", type=bounded_float(1.0, MAX_RATE_HZ, unit="Hz"), default=1000.0,
+                   metavar="HZ", help="sampling rate, 1 Hz to 1 MHz with a whole-ns period (default 1000)")
     p.add_argument("--noise", choices=("paper", "none"), default="paper",
                    help="paper: realistic sensors and specimen; none: ideal, for exact checks")
-    p.add_argument("--hold-s", type=float, default=30.0, metavar="S", help="load hold time (default 30)")
-    p.add_argument("--baseline-s", type=float, default=5.0, metavar="S", help="baseline before each load (default 5)")
-    p.add_argument("--recovery-s", type=float, default=10.0, metavar="S", help="recovery after each load (default 10)")
-    p.add_argument("--settle-s", type=float, default=30.0, metavar="S",
+    phase = bounded_float(0.0, MAX_PHASE_S, unit="s", lo_open=True)
+    p.add_argument("--hold-s", type=phase, default=30.0, metavar="S", help="load hold time (default 30)")
+    p.add_argument("--baseline-s", type=phase, default=5.0, metavar="S", help="baseline before each load (default 5)")
+    p.add_argument("--recovery-s", type=phase, default=10.0, metavar="S", help="recovery after each load (default 10)")
+    p.add_argument("--settle-s", type=phase, default=30.0, metavar="S",
                    help="settling at the start of each series (default 30)")
-    p.add_argument("--repeats", type=int, default=3, help="repeats per load (default 3)")
+    p.add_argument("--repeats", type=bounded_int(1, 10**9), default=3,
+                   help="repeats per load (default 3; the planned loads must fit in a quarter of "
+                        "the available memory, about 4 kB each)")
     p.add_argument("--series", default="intact,acl_cut", help="series to run (default intact,acl_cut)")
     p.add_argument("--loads", default="0,1,2,3,4,5", metavar="I,J,..",
                    help="load indices to apply, in order (0..5 = fx fy fz mx my mz; default all)")
     p.add_argument("--magnitudes-intact", metavar="6 VALUES", help="comma-separated N, N mm (default: paper)")
     p.add_argument("--magnitudes-acl-cut", metavar="6 VALUES", help="comma-separated N, N mm (default: paper)")
-    p.add_argument("--nonlinearity", type=float, default=0.0, help="mild stiffening beta (default 0)")
-    p.add_argument("--block-s", type=float, default=0.5, metavar="S", help="sample block length (default 0.5)")
+    p.add_argument("--nonlinearity", type=bounded_float(0.0, 1.0), default=0.0,
+                   help="mild stiffening beta, 0 to 1 (default 0)")
+    p.add_argument("--block-s", type=bounded_float(0.0, MAX_BLOCK_S, unit="s", lo_open=True),
+                   default=0.5, metavar="S",
+                   help=f"sample block length, one sample to {MAX_BLOCK_S:g} s (the file is flushed at "
+                        f"least every {MAX_BLOCK_S:g} s; default 0.5)")
     p.add_argument("--realtime", action="store_true", help="pace the writing in wall-clock time")
     p.add_argument("--force", action="store_true", help="overwrite an existing output")
     p.set_defaults(handler=run_simulate)
@@ -58,6 +71,15 @@ def _floats(text: str | None, what: str) -> tuple[float, ...] | None:
     except ValueError:
         raise BadInputError(f"{what} must be comma-separated numbers, got {text!r}") from None
     return values
+
+
+def check_simulate_bounds(opts: Any, out_path: str) -> None:
+    """Sizes derived from simulate's options, checked before any work (one line, exit 2):
+    rate, phases, block length, loads against memory, projected size against free disk space."""
+    from acquisition.simulate import check_bounds, check_disk_space
+
+    check_bounds(opts)
+    check_disk_space(opts, out_path)
 
 
 def _check_output(path: str, force: bool) -> None:
@@ -106,6 +128,7 @@ def run_simulate(args: argparse.Namespace) -> int:
     opts = SimulationOptions(seed=args.seed, rate_hz=args.rate, noise=args.noise,
                              block_s=args.block_s, realtime=args.realtime,
                              nonlinearity=args.nonlinearity, plan=plan, specimen=specimen)
+    check_simulate_bounds(opts, args.out)
     prep = prepare_simulation(opts)
     rig = prep.rig
     from acquisition import recording_format as rf

@@ -217,6 +217,147 @@ class SimulationOptions:
     operator: str = "simulator"
 
 
+# --------------------------------------------------------------------------------------------
+# bounds: checked before any work (one line each: what was asked, what is allowed)
+MAX_BLOCK_S = 2.0
+"""Longest sample block: the writer flushes at least every 2 s of acquisition (its default
+``flush_interval_s``), which a longer block would defeat."""
+MAX_PHASE_S = 86_400.0
+"""Longest settle, baseline, hold or recovery phase (one day)."""
+MAX_SESSION_S = 7 * 86_400.0
+"""Longest session (a week; a specimen does not last that long)."""
+MAX_RATE_HZ = 1e6
+MAX_SEED = 2**63 - 1
+BYTES_PER_SAMPLE = 16.0
+"""On-disk bytes per sample time (12 channels, zstd): measured 12.2 at 1 kHz and 15.2 at
+100 Hz with the paper's noise (README: 44 MB per recorded hour at 1 kHz); rounded up."""
+BYTES_PER_BLOCK = 64.0
+"""On-disk overhead per block (both topics): measured 53 B."""
+BYTES_PER_LOAD_FILE = 512.0
+"""On-disk bytes per applied load (its events and its record in the truth metadata)."""
+BYTES_FIXED_FILE = 64_000.0
+"""Fixed on-disk overhead (schemas, session, calibration, summary): measured about 10 kB."""
+BYTES_PER_LOAD_MEMORY = 4096.0
+"""Memory per applied load while preparing (its drawn wrench, the truth and session records):
+measured 1.4 kB at 12,000 loads; rounded up."""
+MEMORY_FRACTION = 0.25
+"""The planned loads may use at most this fraction of the available memory."""
+DISK_FRACTION = 0.9
+"""The projected recording may use at most this fraction of the free disk space."""
+
+
+def n_applied_loads(plan: ProtocolPlan) -> int:
+    """How many loads the plan applies (series x loads x repeats)."""
+    return len(plan.series) * len(plan.load_order) * int(plan.repeats)
+
+
+def projected_recording_bytes(plan: ProtocolPlan, *, rate_hz: float, block_s: float) -> float:
+    """Projected size (bytes) of the recording of ``plan`` (an upper estimate, see the constants)."""
+    n_samples = plan.duration_s() * rate_hz
+    n_blocks = n_samples / max(1.0, round(block_s * rate_hz))
+    return (n_samples * BYTES_PER_SAMPLE + n_blocks * BYTES_PER_BLOCK
+            + n_applied_loads(plan) * BYTES_PER_LOAD_FILE + BYTES_FIXED_FILE)
+
+
+def check_bounds(opts: "SimulationOptions") -> None:
+    """Refuse (one line, :class:`BadInputError`) options whose sizes cannot work, before any work.
+
+    Sample rate 1 Hz..1 MHz; each phase at least one sample and at most :data:`MAX_PHASE_S`;
+    the session at most :data:`MAX_SESSION_S`; ``--block-s`` from one sample to
+    :data:`MAX_BLOCK_S`; the planned loads within :data:`MEMORY_FRACTION` of the available memory.
+    """
+    from kneerig.argtypes import available_memory_bytes, human_bytes
+
+    rate = opts.rate_hz
+    if not (isinstance(rate, (int, float)) and math.isfinite(rate) and 1.0 <= rate <= MAX_RATE_HZ):
+        raise BadInputError(f"--rate {rate!r} Hz: allowed 1 to {MAX_RATE_HZ:g} Hz")
+    block = opts.block_s
+    if not (isinstance(block, (int, float)) and math.isfinite(block)):
+        raise BadInputError(f"--block-s {block!r}: not a finite number of seconds")
+    if round(block * rate) < 1 or block > MAX_BLOCK_S:
+        raise BadInputError(
+            f"--block-s {block:g} s: allowed from one sample ({1.0 / rate:g} s at {rate:g} Hz) to "
+            f"{MAX_BLOCK_S:g} s (the file is flushed at least every {MAX_BLOCK_S:g} s)")
+    if not (isinstance(opts.seed, int) and 0 <= opts.seed <= MAX_SEED):
+        raise BadInputError(f"--seed {opts.seed!r}: allowed 0 to {MAX_SEED}")
+    plan = opts.plan
+    for key in ("settle_s", "baseline_s", "hold_s", "recovery_s"):
+        value = float(getattr(plan, key))
+        option = "--" + key.replace("_", "-")
+        if value * rate < 1.0 or value > MAX_PHASE_S:
+            raise BadInputError(f"{option} {value:g} s: allowed from one sample ({1.0 / rate:g} s at "
+                                f"{rate:g} Hz) to {MAX_PHASE_S:g} s")
+    duration = plan.duration_s()
+    if duration > MAX_SESSION_S:
+        raise BadInputError(f"the planned session lasts {duration:.4g} s: allowed at most "
+                            f"{MAX_SESSION_S:g} s (a week); fewer --repeats or shorter phases")
+    n_loads = n_applied_loads(plan)
+    need = n_loads * BYTES_PER_LOAD_MEMORY
+    allowed = MEMORY_FRACTION * available_memory_bytes()
+    if need > allowed:
+        raise BadInputError(
+            f"--repeats {plan.repeats}: {n_loads} loads would need about {human_bytes(need)} of "
+            f"memory; allowed {human_bytes(allowed)} ({MEMORY_FRACTION:.0%} of the available "
+            f"memory, at most {int(allowed // (BYTES_PER_LOAD_MEMORY * len(plan.series) * len(plan.load_order)))}"
+            " repeats)")
+
+
+def check_disk_space(opts: "SimulationOptions", out_path: str) -> None:
+    """Refuse (one line) a recording whose projected size exceeds the free space where it goes."""
+    import os
+    import shutil
+
+    from kneerig.argtypes import human_bytes
+
+    directory = os.path.dirname(os.path.abspath(out_path)) or "."
+    try:
+        free = shutil.disk_usage(directory).free
+    except OSError:
+        return  # the output checks name a missing directory
+    need = projected_recording_bytes(opts.plan, rate_hz=opts.rate_hz, block_s=opts.block_s)
+    allowed = DISK_FRACTION * free
+    if need > allowed:
+        raise BadInputError(
+            f"the recording would take about {human_bytes(need)} ({opts.plan.duration_s():.4g} s at "
+            f"{opts.rate_hz:g} Hz, about {BYTES_PER_SAMPLE:g} bytes per sample); allowed "
+            f"{human_bytes(allowed)} ({DISK_FRACTION:.0%} of the {human_bytes(free)} free in "
+            f"{directory})")
+
+
+def _check_reach(rig: "SimulatedRig", plan: ProtocolPlan) -> None:
+    """Refuse loads that would move the knee out of the ISL's reach (before anything is written)."""
+    from kneerig.errors import KneerigError
+
+    for series in plan.series:
+        keys = [k for k in rig.load_draws if k[0] == series]
+        if not keys:
+            continue
+        K, T_eq = rig.K[series], rig.T_eq[series]
+        with np.errstate(all="ignore"):
+            q = np.array([rig.knee.static_response(K, rig.load_draws[k][0],
+                                                   scale=rig.load_draws[k][1]) for k in keys])
+        bad = ~np.all(np.isfinite(q), axis=1)
+        if not bad.any():
+            R = T_eq[:3, :3] @ Rotation.from_rotvec(q[:, 3:]).as_matrix()
+            p = q[:, :3] @ T_eq[:3, :3].T + T_eq[:3, 3]
+            try:
+                isl_mod.inverse_kinematics(rig.isl.geometry, R, p, theta_guess=rig.theta_last)
+                continue
+            except (KneerigError, np.linalg.LinAlgError, FloatingPointError):
+                bad[:] = True
+        names = sorted({plan_load_name(k[1]) for k, b in zip(keys, bad) if b})
+        option = "--magnitudes-" + series.replace("_", "-")
+        raise BadInputError(
+            f"{option}: load(s) {', '.join(names)} of {list(plan.magnitudes[series])} move the knee "
+            "out of the ISL's reach (its inverse kinematics fails); use smaller magnitudes")
+
+
+def plan_load_name(index: int) -> str:
+    from acquisition.protocol import LOAD_NAMES
+
+    return LOAD_NAMES[int(index)]
+
+
 @dataclass
 class PreparedSimulation:
     rig: SimulatedRig
@@ -232,14 +373,11 @@ def prepare_simulation(opts: SimulationOptions) -> PreparedSimulation:
     """Validate the options and build the rig and the metadata (nothing is written)."""
     from kneerig import __version__
 
-    if not (math.isfinite(opts.rate_hz) and 1.0 <= opts.rate_hz <= 1e6):
-        raise BadInputError(f"--rate must be between 1 and 1e6 Hz, got {opts.rate_hz}")
+    check_bounds(opts)
     period_ns = int(round(1e9 / opts.rate_hz))
     if abs(period_ns * opts.rate_hz - 1e9) > 1e-6 * 1e9:
         raise BadInputError(f"--rate {opts.rate_hz} Hz has no integer-ns period")
     block_samples = int(round(opts.block_s * opts.rate_hz))
-    if block_samples < 1:
-        raise BadInputError(f"block of {opts.block_s} s holds no sample at {opts.rate_hz} Hz")
     if opts.noise not in ("paper", "none"):
         raise BadInputError(f"--noise must be paper or none, got {opts.noise!r}")
     if not (math.isfinite(opts.nonlinearity) and 0 <= opts.nonlinearity <= 1):
@@ -270,6 +408,7 @@ def prepare_simulation(opts: SimulationOptions) -> PreparedSimulation:
                        preload_N=opts.plan.preload_N, rate_hz=opts.rate_hz, rng=rng,
                        theta_eq=theta_eq)
     rig.draw_loads(opts.plan, np.random.default_rng(load_seq))
+    _check_reach(rig, opts.plan)
     session = {
         "format": rf.FORMAT_VERSION,
         "specimen_id": specimen.specimen_id,
@@ -313,4 +452,5 @@ def prepare_simulation(opts: SimulationOptions) -> PreparedSimulation:
 
 
 __all__ = ["NoiseModel", "SimulatedRig", "SimulationOptions", "PreparedSimulation",
-           "prepare_simulation", "DEFAULT_START", "ACL_PRETENSION_N"]
+           "prepare_simulation", "check_bounds", "check_disk_space", "projected_recording_bytes",
+           "n_applied_loads", "MAX_BLOCK_S", "MAX_PHASE_S", "MAX_SESSION_S", "DEFAULT_START", "ACL_PRETENSION_N"]

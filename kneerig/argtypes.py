@@ -42,3 +42,57 @@ def positive_int(text: str, *, maximum: int = 10_000_000) -> int:
     if value < 1 or value > maximum:
         raise argparse.ArgumentTypeError(f"{text!r} must be between 1 and {maximum}")
     return value
+
+
+def bounded_float(lo: float, hi: float, *, unit: str = "", lo_open: bool = False):
+    """An argparse type: a finite float in ``[lo, hi]`` (``(lo, hi]`` if ``lo_open``)."""
+    u = f" {unit}" if unit else ""
+
+    def parse(text: str) -> float:
+        value = finite_float(text)
+        if (value <= lo if lo_open else value < lo) or value > hi:
+            raise argparse.ArgumentTypeError(
+                f"{text!r} is out of range: allowed {'>' if lo_open else '>='} {lo:g}{u} and "
+                f"<= {hi:g}{u}")
+        return value
+
+    parse.__name__ = "number"
+    return parse
+
+
+def bounded_int(lo: int, hi: int):
+    """An argparse type: a whole number from ``lo`` to ``hi``."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text.strip())
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text[:40]!r} is not a whole number") from None
+        if not lo <= value <= hi:
+            shown = text if len(text) <= 24 else text[:20] + "..."
+            raise argparse.ArgumentTypeError(f"{shown} is out of range: allowed {lo} to {hi}")
+        return value
+
+    parse.__name__ = "whole number"
+    return parse
+
+
+def available_memory_bytes(default: int = 2 * 1024**3) -> int:
+    """``MemAvailable`` from ``/proc/meminfo`` (bytes); ``default`` where that cannot be read."""
+    try:
+        with open("/proc/meminfo", encoding="ascii") as handle:
+            for line in handle:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    return default
+
+
+def human_bytes(n: float) -> str:
+    """``1.2 GB``-style size (powers of 1000)."""
+    for unit in ("B", "kB", "MB", "GB", "TB", "PB"):
+        if abs(n) < 1000 or unit == "PB":
+            return f"{n:.3g} {unit}" if unit != "B" else f"{int(n)} B"
+        n /= 1000.0
+    return f"{n:.3g} PB"  # pragma: no cover
