@@ -9,8 +9,21 @@ import argparse
 import sys
 from typing import Any
 
-from kneerig.argtypes import finite_float, nonnegative_float, positive_int
+from kneerig.argtypes import bounded_float, bounded_int, finite_float, nonnegative_float
 from kneerig.errors import BadInputError
+from knee_model.sweep_parameters import MAX_SLACK_MM, MAX_STIFFNESS_N_PER_MM
+
+MAX_SWEEP_POINTS = 1_000_000
+"""Most values one ``model sweep`` takes (10 M used 6.9 GB and wrote 2.1 GB)."""
+BYTES_PER_SWEEP_POINT = 4_000
+"""Peak memory per swept value: measured about 1 kB (the table and its JSON records) at
+200,000 values and 5 kB at 10,000; rounded up."""
+CSV_BYTES_PER_POINT = 256
+"""CSV bytes per swept value: measured 218."""
+RRD_BYTES_PER_POINT = 512
+"""``--rerun`` bytes per swept value: measured 360 at 20,000 values."""
+MEMORY_FRACTION = 0.25
+DISK_FRACTION = 0.9
 
 
 def _add_knee_options(p: argparse.ArgumentParser) -> None:
@@ -31,13 +44,16 @@ def _add_load_options(p: argparse.ArgumentParser) -> None:
 
 
 def _add_graft_options(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--acl-stiffness", type=nonnegative_float, metavar="N_per_mm",
-                   help="graft stiffness (N/mm; 0 = no graft)")
-    p.add_argument("--cartilage-stiffness", type=nonnegative_float, metavar="N_per_mm",
-                   help="cartilage layer stiffness per contact point (N/mm)")
+    stiffness = bounded_float(0.0, MAX_STIFFNESS_N_PER_MM, unit="N/mm")
+    p.add_argument("--acl-stiffness", type=stiffness, metavar="N_per_mm",
+                   help=f"graft stiffness (N/mm, 0 to {MAX_STIFFNESS_N_PER_MM:g}; 0 = no graft)")
+    p.add_argument("--cartilage-stiffness", type=stiffness, metavar="N_per_mm",
+                   help=f"cartilage layer stiffness per contact point (N/mm, 0 to "
+                        f"{MAX_STIFFNESS_N_PER_MM:g})")
     slack = p.add_mutually_exclusive_group()
-    slack.add_argument("--graft-slack-mm", type=nonnegative_float, metavar="S",
-                       help="the graft carries load only after elongating S mm")
+    slack.add_argument("--graft-slack-mm", type=bounded_float(0.0, MAX_SLACK_MM, unit="mm"),
+                       metavar="S", help="the graft carries load only after elongating S mm "
+                                         f"(0 to {MAX_SLACK_MM:g})")
     slack.add_argument("--graft-engage-N", type=nonnegative_float, metavar="F",
                        help="the graft engages when the applied force reaches F N")
 
@@ -64,15 +80,21 @@ def register(sub: argparse._SubParsersAction) -> None:
     pred.add_argument("--json", action="store_true", help="print JSON")
     pred.set_defaults(handler=run_predict)
 
-    from knee_model.sweep_parameters import SWEEP_PARAMETERS  # a plain dict: no numpy at start-up
+    from knee_model.sweep_parameters import SWEEP_LIMITS, SWEEP_PARAMETERS  # plain dicts: no numpy
 
     sw = msub.add_parser("sweep", help="sweep one parameter",
                          description="Sweep one parameter; PARAM is one of: "
-                                     + ", ".join(SWEEP_PARAMETERS) + ". Default load: +55 N fx.")
+                                     + ", ".join(f"{k} ({lo:g} to {hi:g})"
+                                                 for k, (lo, hi) in SWEEP_LIMITS.items())
+                                     + ". Default load: +55 N fx.")
     sw.add_argument("param", metavar="PARAM")
     sw.add_argument("start", type=finite_float, metavar="START")
     sw.add_argument("stop", type=finite_float, metavar="STOP")
-    sw.add_argument("n", type=positive_int, metavar="N")
+    sw.add_argument("n", type=bounded_int(1, MAX_SWEEP_POINTS), metavar="N",
+                    help=f"number of values, 1 to {MAX_SWEEP_POINTS:,}; also N x "
+                         f"{BYTES_PER_SWEEP_POINT // 1000} kB must fit in {MEMORY_FRACTION * 100:.0f}%% of "
+                         "the available memory (/proc/meminfo MemAvailable), and the --csv/--rerun "
+                         "outputs (about 256 and 512 bytes per value) in the free disk space")
     _add_load_options(sw)
     _add_graft_options(sw)
     _add_knee_options(sw)
@@ -121,7 +143,7 @@ def _slack(args: argparse.Namespace, knee, force, f) -> tuple[float | None, floa
     if args.graft_engage_N is not None:
         if knee.graft is None:
             raise BadInputError("--graft-engage-N needs a graft (the knee has none)")
-        magnitude = float(np.linalg.norm(force))
+        magnitude = _magnitude(force)
         if magnitude == 0:
             raise BadInputError("--graft-engage-N needs an applied force (give --fx/--fy/--fz)")
         if args.graft_engage_N > magnitude:
@@ -130,6 +152,18 @@ def _slack(args: argparse.Namespace, knee, force, f) -> tuple[float | None, floa
             )
         return slack_for_engagement(knee, f, engage_fraction=args.graft_engage_N / magnitude), args.graft_engage_N
     return None, None
+
+
+def _magnitude(force) -> float:
+    """|force| (N), or the one-line overflow error."""
+    import math
+
+    from knee_model.predict import too_large
+
+    magnitude = math.hypot(*(float(x) for x in force))  # no overflow in the squares
+    if not math.isfinite(magnitude):
+        raise too_large("the magnitude of the force overflows")
+    return magnitude
 
 
 def _dump_json(obj: Any) -> None:
@@ -213,7 +247,7 @@ def run_predict(args: argparse.Namespace) -> int:
                                     "at_mm": list(args.at), "f_origin": f.tolist()},
                            **pred.case(0)}
     if knee.graft is not None:
-        row.update(_engagement(pred, 0, float(np.linalg.norm(force))))
+        row.update(_engagement(pred, 0, _magnitude(force)))
         if engage_N is not None:
             row["graft_engage_N_requested"] = engage_N
     if args.rerun:
@@ -249,11 +283,49 @@ def _predict_text(row: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def check_sweep_bounds(args: argparse.Namespace) -> None:
+    """N against memory and the outputs against free disk space (one line, before any work)."""
+    import os
+    import shutil
+
+    from kneerig.argtypes import available_memory_bytes, human_bytes
+
+    from knee_model.sweep import normalize_parameter
+    from knee_model.sweep_parameters import SWEEP_LIMITS
+
+    key = normalize_parameter(args.param)
+    lo, hi = SWEEP_LIMITS[key]
+    for name, value in (("START", args.start), ("STOP", args.stop)):
+        if not lo <= value <= hi:
+            raise BadInputError(f"{key} {name} {value:g}: allowed {lo:g} to {hi:g}")
+    n = int(args.n)
+    need = n * BYTES_PER_SWEEP_POINT
+    allowed = MEMORY_FRACTION * available_memory_bytes()
+    if need > allowed:
+        raise BadInputError(f"sweep of {n} values would need about {human_bytes(need)} of memory; "
+                            f"allowed {human_bytes(allowed)} ({MEMORY_FRACTION:.0%} of the available "
+                            f"memory: at most {int(allowed // BYTES_PER_SWEEP_POINT)} values)")
+    for option, path, per_point in (("--csv", getattr(args, "csv", None), CSV_BYTES_PER_POINT),
+                                    ("--rerun", getattr(args, "rerun", None), RRD_BYTES_PER_POINT)):
+        if not path:
+            continue
+        try:
+            free = shutil.disk_usage(os.path.dirname(os.path.abspath(path)) or ".").free
+        except OSError:
+            continue  # the output's own checks name a missing directory
+        need = n * per_point
+        if need > DISK_FRACTION * free:
+            raise BadInputError(f"{option} {path!r}: {n} values would take about {human_bytes(need)}; "
+                                f"allowed {human_bytes(DISK_FRACTION * free)} ({DISK_FRACTION:.0%} of "
+                                "the free disk space)")
+
+
 def run_sweep(args: argparse.Namespace) -> int:
     import numpy as np
 
     from knee_model.sweep import normalize_parameter, sweep
 
+    check_sweep_bounds(args)
     key = normalize_parameter(args.param)
     knee = _knee(args)
     force, f = _load(args, default_fx=55.0)

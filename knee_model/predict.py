@@ -17,14 +17,21 @@ Batched inputs broadcast over the leading ``n_cases`` axis.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from kneerig.conventions import DEG_PER_RAD, DOF_REPORT_NAMES
-from kneerig.errors import BadInputError, SingularDataError
+from kneerig.errors import BadInputError, SingularDataError, StiffnessError
 from knee_model.knee import Knee
+
+
+MAX_LINEAR_MOTION_MM = 1000.0
+"""Largest predicted translation (mm) reported: beyond, the load is too large for a linear model."""
+MAX_LINEAR_ROTATION_RAD = math.pi
+"""Largest predicted rotation (rad, 180 deg) reported."""
 
 
 def generalized_force(
@@ -47,7 +54,17 @@ def generalized_force(
         if v.shape[-1:] != (3,) or not np.all(np.isfinite(v)):
             raise BadInputError(f"{name} must be 3 finite numbers, got {v.tolist()}")
     F, M, P = np.broadcast_arrays(F, M, P)
-    return np.concatenate([F, M + np.cross(P, F)], axis=-1)
+    with np.errstate(over="ignore", invalid="ignore"):
+        f = np.concatenate([F, M + np.cross(P, F)], axis=-1)
+    if not np.all(np.isfinite(f)):
+        raise too_large("the moment of the force about the tibial origin (point x force) "
+                        "overflows")
+    return f
+
+
+def too_large(what: str) -> BadInputError:
+    """The error for a numeric overflow caused by the size of a load."""
+    return BadInputError(f"load too large for a linear model: {what}")
 
 
 @dataclass(frozen=True)
@@ -114,7 +131,18 @@ def solve(
     cartilage_stiffness_N_per_mm : scalar or (n,)
         Only used to report contact forces (K0 must already include the layer).
     """
+    with np.errstate(all="ignore"):  # overflow is detected below and reported in one line
+        return _solve_batch(K0=K0, f=f, graft_direction=graft_direction,
+                            graft_stiffness_N_per_mm=graft_stiffness_N_per_mm, slack_mm=slack_mm,
+                            contact_directions=contact_directions,
+                            cartilage_stiffness_N_per_mm=cartilage_stiffness_N_per_mm)
+
+
+def _solve_batch(*, K0, f, graft_direction, graft_stiffness_N_per_mm, slack_mm,
+                 contact_directions, cartilage_stiffness_N_per_mm) -> Predictions:
     f = np.atleast_2d(np.asarray(f, dtype=float))
+    if not np.all(np.isfinite(f)):
+        raise too_large("the load is not finite")
     K0 = np.asarray(K0, dtype=float)
     K0b = K0 if K0.ndim == 3 else K0[None]
     n = max(f.shape[0], K0b.shape[0])
@@ -152,6 +180,17 @@ def solve(
         G = np.broadcast_to(G if G.ndim == 3 else G[None], (n, *G.shape[-2:]))
         kc = np.broadcast_to(np.asarray(cartilage_stiffness_N_per_mm, dtype=float), (n,))
         contact = -kc[:, None] * np.einsum("npi,ni->np", G, q)
+    for name, value in (("motion", q), ("graft force", graft_force), ("graft elongation", elong),
+                        ("contact forces", contact)):
+        if not np.all(np.isfinite(value)):
+            raise too_large(f"the {name} overflow(s) (largest |load| {np.max(np.abs(f)):.3g})")
+    worst_mm = float(np.max(np.abs(q[:, :3]))) if n else 0.0
+    worst_rad = float(np.max(np.abs(q[:, 3:]))) if n else 0.0
+    if worst_mm > MAX_LINEAR_MOTION_MM or worst_rad > MAX_LINEAR_ROTATION_RAD:
+        raise too_large(
+            f"it moves the tibia {worst_mm:.3g} mm and {math.degrees(worst_rad):.3g} deg; a linear "
+            f"model holds for small motions (allowed up to {MAX_LINEAR_MOTION_MM:g} mm and "
+            f"{math.degrees(MAX_LINEAR_ROTATION_RAD):g} deg)")
     return Predictions(
         q=q,
         f=np.array(f),
@@ -165,20 +204,33 @@ def solve(
 
 
 def _solve(K: np.ndarray, f: np.ndarray) -> np.ndarray:
-    try:
-        q = np.linalg.solve(K, f[..., None])[..., 0]
-    except np.linalg.LinAlgError:
-        raise SingularDataError("the joint stiffness matrix is singular for this case") from None
-    if not np.all(np.isfinite(q)):
-        raise SingularDataError("the joint stiffness matrix is singular or ill-conditioned")
-    return q
+    """``K q = f`` batched; overflow is told apart from a singular ``K`` (one line each)."""
+    with np.errstate(all="ignore"):
+        if not np.all(np.isfinite(K)):
+            raise StiffnessError("stiffness too large for a linear model: the joint stiffness "
+                                 "matrix overflows")
+        try:
+            q = np.linalg.solve(K, f[..., None])[..., 0]
+        except np.linalg.LinAlgError:
+            raise SingularDataError("the joint stiffness matrix is singular for this case") from None
+        if np.all(np.isfinite(q)):
+            return q
+        # a finite solution for the unit load means the load's size overflowed, not K
+        scale = np.max(np.abs(f), axis=-1, keepdims=True)
+        unit = np.linalg.solve(K, np.where(scale > 0, f / np.where(scale > 0, scale, 1), 0)[..., None])
+        if np.all(np.isfinite(unit)):
+            raise too_large(f"the motion K^-1 f overflows (largest |load| {np.max(scale):.3g}; "
+                            "a linear model holds for small motions)")
+    raise SingularDataError("the joint stiffness matrix is singular or ill-conditioned")
 
 
 def predict(knee: Knee, f: np.ndarray, *, slack_mm: float | None = None) -> Predictions:
     """Solve ``knee`` for load increment(s) ``f`` ((6,) or (n, 6)); ``slack_mm`` overrides the graft's."""
     graft = knee.graft
+    with np.errstate(all="ignore"):  # an overflowing stiffness is reported by solve
+        K0 = knee.K_without_graft()
     return solve(
-        K0=knee.K_without_graft(),
+        K0=K0,
         f=f,
         graft_direction=None if graft is None else graft.direction,
         graft_stiffness_N_per_mm=0.0 if graft is None else graft.stiffness_N_per_mm,
@@ -198,8 +250,13 @@ def slack_for_engagement(knee: Knee, f: np.ndarray, *, engage_fraction: float) -
         raise BadInputError("the knee has no graft to engage")
     if not (0.0 <= engage_fraction):
         raise BadInputError(f"engagement load must be >= 0, got fraction {engage_fraction}")
-    q0 = _solve(knee.K_without_graft()[None], np.atleast_2d(np.asarray(f, dtype=float))[:1])[0]
-    elong = float(knee.graft.direction @ q0)
+    with np.errstate(all="ignore"):
+        K0 = knee.K_without_graft()
+    q0 = _solve(K0[None], np.atleast_2d(np.asarray(f, dtype=float))[:1])[0]
+    with np.errstate(all="ignore"):
+        elong = float(knee.graft.direction @ q0)
+    if not math.isfinite(elong):
+        raise too_large("the graft elongation overflows")
     if elong <= 0:
         raise BadInputError("this load shortens the graft: it never engages; give --graft-slack-mm")
     return engage_fraction * elong

@@ -16,7 +16,7 @@ from kneerig import elements
 from knee_model.knee import Knee
 from knee_model.predict import Predictions, solve
 
-from knee_model.sweep_parameters import SWEEP_PARAMETERS
+from knee_model.sweep_parameters import SWEEP_LIMITS, SWEEP_PARAMETERS
 
 
 def normalize_parameter(name: str) -> str:
@@ -37,6 +37,9 @@ def sweep_predictions(knee: Knee, parameter: str, values: np.ndarray, f: np.ndar
     v = np.asarray(values, dtype=float)
     if v.ndim != 1 or not np.all(np.isfinite(v)):
         raise BadInputError("sweep values must be finite numbers")
+    lo, hi = SWEEP_LIMITS[key]
+    if v.size and (v.min() < lo or v.max() > hi):
+        raise BadInputError(f"{key} values from {v.min():g} to {v.max():g}: allowed {lo:g} to {hi:g}")
     graft = knee.graft
     if graft is None and key not in ("cartilage_stiffness",):
         raise BadInputError(f"the knee has no graft, so {key!r} cannot be swept")
