@@ -67,7 +67,9 @@ def add_output_options(parser: argparse.ArgumentParser, *, required: bool = True
     group.add_argument("--serve", action="store_true",
                        help=f"serve over gRPC on {SERVE_BIND_IP} (local connections only) "
                             "until Ctrl-C")
-    parser.add_argument("--port", type=int, default=DEFAULT_SERVE_PORT,
+    from kneerig.argtypes import bounded_int
+
+    parser.add_argument("--port", type=bounded_int(0, 65535), default=DEFAULT_SERVE_PORT,
                         help=f"port for --serve (default {DEFAULT_SERVE_PORT})")
 
 
