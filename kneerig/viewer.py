@@ -151,8 +151,9 @@ class Viewer:
         while not done.wait(FLUSH_SLICE_S):
             if self.process.poll() is not None:
                 raise self.closed_error()
-        if self.process.poll() is not None and not self._watching.is_set():
-            return
+        time.sleep(0.3)  # a flush also "completes" when the connection drops: did the viewer go?
+        if self._closed_early.is_set() or self.process.poll() is not None:
+            raise self.closed_error()
 
     def disconnect(self, rec: Any, *, sent: bool, timeout_s: float = 2.0) -> None:
         """``rec.disconnect()``, waited for at most ``timeout_s`` (it can block on a lost viewer).
