@@ -13,15 +13,15 @@ from typing import Any
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Add this stage's subcommands to the kneerig parser."""
-    from kneerig.argtypes import bounded_float, bounded_int
+    from kneerig.argtypes import bounded_float, bounded_int, path_text
 
     # plain numbers, so no numpy at start-up; the same values as acquisition.simulate's bounds
     MAX_SEED, MAX_RATE_HZ, MAX_PHASE_S, MAX_BLOCK_S = 2**63 - 1, 1e6, 86_400.0, 2.0
     p = sub.add_parser("simulate", help="simulate the paper's experiment and write an MCAP recording",
                        description="Simulate a cadaveric knee test (ISL + six-axis load cell) and "
                                    "write the raw voltages to an MCAP recording.")
-    p.add_argument("--out", required=True, metavar="PATH", help="output .mcap file")
-    p.add_argument("--specimen", metavar="FILE", help="specimen JSON (keys K_knee_rad, acl, cartilage); "
+    p.add_argument("--out", required=True, type=path_text, metavar="PATH", help="output .mcap file")
+    p.add_argument("--specimen", type=path_text, metavar="FILE", help="specimen JSON (keys K_knee_rad, acl, cartilage); "
                                                        "default: the paper's knee")
     p.add_argument("--seed", type=bounded_int(0, MAX_SEED), default=0,
                    help=f"random seed, 0 to {MAX_SEED} (default 0)")
@@ -55,7 +55,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     q = sub.add_parser("info", help="describe a recording (complete or cut off)",
                        description="Session metadata, channels, duration, events, completeness.")
-    q.add_argument("path", metavar="PATH")
+    q.add_argument("path", type=path_text, metavar="PATH")
     q.add_argument("--json", action="store_true", help="machine-readable output")
     q.add_argument("--validate-crcs", action="store_true", help="check chunk and data CRCs")
     q.set_defaults(handler=run_info)

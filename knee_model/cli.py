@@ -9,7 +9,7 @@ import argparse
 import sys
 from typing import Any
 
-from kneerig.argtypes import bounded_float, bounded_int, finite_float, nonnegative_float
+from kneerig.argtypes import bounded_float, bounded_int, finite_float, nonnegative_float, path_text
 from kneerig.errors import BadInputError
 from knee_model.sweep_parameters import MAX_SLACK_MM, MAX_STIFFNESS_N_PER_MM
 
@@ -27,10 +27,11 @@ DISK_FRACTION = 0.9
 
 
 def _add_knee_options(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--stiffness", metavar="FILE",
+    p.add_argument("--stiffness", type=path_text, metavar="FILE",
                    help="knee JSON (keys K_knee_rad, acl, cartilage; e.g. an `identify --out` "
                         "result); default: the paper's knee")
-    p.add_argument("--rerun", metavar="OUT.rrd", help="also write a rerun recording of the 3D scene")
+    p.add_argument("--rerun", type=path_text, metavar="OUT.rrd",
+                   help="also write a rerun recording of the 3D scene")
 
 
 def _add_load_options(p: argparse.ArgumentParser) -> None:
@@ -98,7 +99,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     _add_load_options(sw)
     _add_graft_options(sw)
     _add_knee_options(sw)
-    sw.add_argument("--csv", metavar="FILE", help="write the table as CSV")
+    sw.add_argument("--csv", type=path_text, metavar="FILE", help="write the table as CSV")
     sw.add_argument("--json", action="store_true", help="print JSON records")
     sw.set_defaults(handler=run_sweep)
 

@@ -96,3 +96,12 @@ def human_bytes(n: float) -> str:
             return f"{n:.3g} {unit}" if unit != "B" else f"{int(n)} B"
         n /= 1000.0
     return f"{n:.3g} PB"  # pragma: no cover
+
+
+def path_text(text: str) -> str:
+    """A file path option: not empty (an empty path would silently mean "no output"/"default")."""
+    if not text.strip():
+        raise argparse.ArgumentTypeError("an empty path is not a file")
+    if "\x00" in text:
+        raise argparse.ArgumentTypeError("a path cannot contain a NUL character")
+    return text

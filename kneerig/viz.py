@@ -62,7 +62,10 @@ class Target:
 def add_output_options(parser: argparse.ArgumentParser, *, required: bool = True) -> None:
     """Add ``--save OUT.rrd | --spawn | --serve`` (one of them) and ``--port`` to ``parser``."""
     group = parser.add_mutually_exclusive_group(required=required)
-    group.add_argument("--save", metavar="OUT.rrd", help="write a rerun recording (.rrd)")
+    from kneerig.argtypes import path_text
+
+    group.add_argument("--save", type=path_text, metavar="OUT.rrd",
+                       help="write a rerun recording (.rrd)")
     group.add_argument("--spawn", action="store_true", help="open a rerun viewer and stream to it")
     group.add_argument("--serve", action="store_true",
                        help=f"serve over gRPC on {SERVE_BIND_IP} (local connections only) "

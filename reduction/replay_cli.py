@@ -6,7 +6,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from kneerig.argtypes import bounded_float, positive_float
+from kneerig.argtypes import bounded_float, path_text, positive_float
 
 MAX_EXAGGERATION = 1000.0
 MAX_BASELINE_S = 86_400.0
@@ -32,7 +32,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                     "from every n-th logged row. --full-rate logs every sample (for a 1-hour 1 kHz "
                     "recording about 3x the time and 7x the .rrd size). The .rrd's event log states "
                     "the decimation used.")
-    p.add_argument("recording", metavar="REC", help="the MCAP recording")
+    p.add_argument("recording", type=path_text, metavar="REC", help="the MCAP recording")
     add_output_options(p)
     p.add_argument("--exaggerate", type=bounded_float(0.0, MAX_EXAGGERATION, lo_open=True),
                    default=20.0, metavar="X",
@@ -51,7 +51,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    default=5.0, metavar="S",
                    help="baseline before a series' first load that defines its equilibrium "
                         f"(> 0 to {MAX_BASELINE_S:g} s; default 5, as identify)")
-    p.add_argument("--calibration", metavar="FILE", help="calibration JSON overriding the recording's")
+    p.add_argument("--calibration", type=path_text, metavar="FILE",
+                   help="calibration JSON overriding the recording's")
     p.set_defaults(handler=run_replay)
 
 
