@@ -371,12 +371,14 @@ def test_rate_options_errors(replayed, tmp_path, capsys):
     out = tmp_path / "x.rrd"
     assert main(["replay", str(rec), "--save", str(out), "--series-rate-hz", "0"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and err[0].startswith("kneerig: error:") and "--series-rate-hz" in err[0]
+    assert len(err) == 1 and err[0].startswith("kneerig replay: error:") and "--series-rate-hz" in err[0]
     for option, value in (("--series-rate-hz", "1e-300"), ("--scene-rate-hz", "1e-300"),
                           ("--series-rate-hz", "inf")):
         assert main(["replay", str(rec), "--save", str(out), option, value]) == 2
         err = capsys.readouterr().err.strip().splitlines()
-        assert len(err) == 1 and err[0].startswith("kneerig: error:") and option in err[0]
+        # out of range: refused by replay; not finite or not > 0: by the option's type
+        assert len(err) == 1 and err[0].startswith(("kneerig: error:", "kneerig replay: error:"))
+        assert option in err[0]
     assert not out.exists()
     # argparse: the two are mutually exclusive
     assert main(["replay", str(rec), "--save", str(out), "--full-rate", "--series-rate-hz", "50"]) == 2
