@@ -409,3 +409,22 @@ def test_real_viewer_under_xvfb_binds_localhost(small_recording):  # pragma: no 
                           cwd=REPO, capture_output=True, text=True, timeout=60)
     assert proc.returncode == 0, proc.stderr
     del spawn_viewer
+
+
+def test_real_viewer_that_cannot_open_a_window_is_one_line(small_recording):
+    """The installed rerun viewer, started with our flags, on a display that does not exist:
+    it exits at once, and so does the command (one line; it used to hang > 10 minutes)."""
+    from kneerig.viewer import find_viewer_executable
+
+    if find_viewer_executable() is None:
+        pytest.skip("no rerun executable")
+    env = dict(os.environ, DISPLAY=":987")
+    env.pop("WAYLAND_DISPLAY", None)
+    proc = subprocess.run(_cli("replay", str(small_recording), "--spawn"), cwd=REPO, env=env,
+                          capture_output=True, text=True, timeout=60)  # hang guard
+    lines = proc.stderr.strip().splitlines()
+    assert proc.returncode == 1, proc.stderr
+    # it may die before or just after it listens: "exited at start" or "closed ... before"
+    assert len(lines) == 1 and lines[0].startswith("kneerig: error: the rerun viewer "), lines
+    assert "X server" in lines[0] or "display" in lines[0].lower()
+    assert "unexpected argument" not in lines[0]  # --bind/--port were accepted
