@@ -400,15 +400,19 @@ def _peek(proc: subprocess.Popen) -> str:
 
 
 @pytest.mark.skipif(shutil.which("xvfb-run") is None, reason="xvfb-run not installed")
-def test_real_viewer_under_xvfb_binds_localhost(small_recording):  # pragma: no cover - optional
-    from kneerig.viewer import spawn_viewer
-
-    proc = subprocess.run(["xvfb-run", "-a", sys.executable, "-c",
-                           "from kneerig.viewer import spawn_viewer, _listening; v = spawn_viewer();"
-                           "print(v.port); v.process.terminate()"],
-                          cwd=REPO, capture_output=True, text=True, timeout=60)
+def test_real_viewer_under_xvfb_binds_localhost():  # pragma: no cover - needs Xvfb
+    script = ("from kneerig.viewer import spawn_viewer, _terminate\n"
+              "v = spawn_viewer()\n"
+              "print(v.port, flush=True)\n"
+              "import time; time.sleep(1)\n"
+              "from tests.test_trust_bounds import _listeners\n"
+              "print(','.join(_listeners(v.port)), flush=True)\n"
+              "_terminate(v.process)\n")
+    proc = subprocess.run(["xvfb-run", "-a", sys.executable, "-c", script], cwd=REPO,
+                          capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
-    del spawn_viewer
+    port, listeners = proc.stdout.split()[:2]
+    assert listeners.split(",") == ["0100007F"], (port, listeners)
 
 
 def test_real_viewer_that_cannot_open_a_window_is_one_line(small_recording):
