@@ -13,10 +13,8 @@ from typing import Any
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Add this stage's subcommands to the kneerig parser."""
+    from acquisition.protocol import MAX_BLOCK_S, MAX_PHASE_S, MAX_RATE_HZ, MAX_SEED
     from kneerig.argtypes import bounded_float, bounded_int, path_text
-
-    # plain numbers, so no numpy at start-up; the same values as acquisition.simulate's bounds
-    MAX_SEED, MAX_RATE_HZ, MAX_PHASE_S, MAX_BLOCK_S = 2**63 - 1, 1e6, 86_400.0, 2.0
     p = sub.add_parser("simulate", help="simulate the paper's experiment and write an MCAP recording",
                        description="Simulate a cadaveric knee test (ISL + six-axis load cell) and "
                                    "write the raw voltages to an MCAP recording.")

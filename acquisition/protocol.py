@@ -34,6 +34,19 @@ from kneerig.errors import BadInputError
 
 LOAD_NAMES = ("fx", "fy", "fz", "mx", "my", "mz")
 
+# bounds of simulate's options (plain numbers: the command line imports them at start-up)
+MAX_BLOCK_S = 2.0
+"""Longest sample block: the writer flushes at least every 2 s of acquisition (its default
+``flush_interval_s``), which a longer block would defeat."""
+MAX_PHASE_S = 86_400.0
+"""Longest settle, baseline, hold or recovery phase (one day)."""
+MAX_SESSION_S = 7 * 86_400.0
+"""Longest session (a week; a specimen does not last that long)."""
+MAX_RATE_HZ = 1e6
+"""Highest sampling rate (Hz); the lowest is 1 Hz."""
+MAX_SEED = 2**63 - 1
+"""Largest random seed."""
+
 
 def _paper_magnitudes() -> dict[str, tuple[float, ...]]:
     doc = json.loads(resources.files("acquisition").joinpath("data/loch1992.json").read_text("utf-8"))
@@ -88,8 +101,10 @@ class ProtocolPlan:
             raise BadInputError(f"repeats must be >= 1, got {self.repeats}")
         for key in ("settle_s", "baseline_s", "hold_s", "recovery_s"):
             value = getattr(self, key)
-            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
-                raise BadInputError(f"{key} must be a positive number of seconds, got {value!r}")
+            if not (isinstance(value, (int, float)) and math.isfinite(value)
+                    and 0 < value <= MAX_PHASE_S):
+                raise BadInputError(f"{key} must be a positive number of seconds up to "
+                                    f"{MAX_PHASE_S:g}, got {value!r}")
         if not (math.isfinite(self.preload_N) and self.preload_N >= 0):
             raise BadInputError(f"preload must be >= 0 N, got {self.preload_N}")
 
@@ -146,4 +161,5 @@ def generate_plan(plan: ProtocolPlan) -> Iterator[Msg]:
         yield Msg("series_end", {"series": series})
 
 
-__all__ = ["LOAD_NAMES", "ProtocolPlan", "Msg", "generate_plan", "paper_preload_N"]
+__all__ = ["LOAD_NAMES", "MAX_BLOCK_S", "MAX_PHASE_S", "MAX_SESSION_S", "MAX_RATE_HZ", "MAX_SEED",
+           "ProtocolPlan", "Msg", "generate_plan", "paper_preload_N"]

@@ -31,7 +31,8 @@ from acquisition import recording_format as rf
 from acquisition.devices import (LoadCellModel, Misalignment, compute_applied_wrench,
                                  default_bridge_adc, nominal_point_forces)
 from acquisition.isl import ADC, ISLCalibration
-from acquisition.protocol import ProtocolPlan
+from acquisition.protocol import (MAX_BLOCK_S, MAX_PHASE_S, MAX_RATE_HZ, MAX_SEED, MAX_SESSION_S,
+                                  ProtocolPlan)
 from acquisition.rigid import pose_from_q, q_from_pose
 from acquisition.specimen import (SERIES_ACL_CUT, SERIES_INTACT, CreepModel, SpecimenProperties,
                                   ViscoelasticKnee)
@@ -219,15 +220,6 @@ class SimulationOptions:
 
 # --------------------------------------------------------------------------------------------
 # bounds: checked before any work (one line each: what was asked, what is allowed)
-MAX_BLOCK_S = 2.0
-"""Longest sample block: the writer flushes at least every 2 s of acquisition (its default
-``flush_interval_s``), which a longer block would defeat."""
-MAX_PHASE_S = 86_400.0
-"""Longest settle, baseline, hold or recovery phase (one day)."""
-MAX_SESSION_S = 7 * 86_400.0
-"""Longest session (a week; a specimen does not last that long)."""
-MAX_RATE_HZ = 1e6
-MAX_SEED = 2**63 - 1
 BYTES_PER_SAMPLE = 16.0
 """On-disk bytes per sample time (12 channels, zstd): measured 12.2 at 1 kHz and 15.2 at
 100 Hz with the paper's noise (README: 44 MB per recorded hour at 1 kHz); rounded up."""

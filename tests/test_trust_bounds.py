@@ -362,10 +362,7 @@ def test_serve_listens_on_localhost_only_and_ctrl_c_exits_130(small_recording):
 
 
 def test_ctrl_c_while_waiting_on_a_silent_viewer_exits_130(fake_viewer, small_recording):
-    env, pids = fake_viewer
-    from kneerig.viewer import free_port
-
-    # the port is picked by kneerig; watch the fake viewer's pid file for it instead
+    env, _ = fake_viewer
     proc = subprocess.Popen(_cli("replay", str(small_recording), "--spawn"), cwd=REPO, env=env,
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:
@@ -382,7 +379,6 @@ def test_ctrl_c_while_waiting_on_a_silent_viewer_exits_130(fake_viewer, small_re
     err = getattr(proc, "_peeked", "") + err
     assert proc.returncode == 130, err
     assert err.strip().splitlines()[-1] == "kneerig: interrupted"
-    del free_port
 
 
 def _peek(proc: subprocess.Popen) -> str:
