@@ -29,7 +29,7 @@ from typing import Any
 
 from mcap.opcode import Opcode
 
-from kneerig.errors import BadFileError, BadInputError, DamagedRecordingError, OutputExistsError
+from kneerig.errors import BadFileError, BadInputError, DamagedRecordingError
 
 from acquisition.walker import (DATA_OPS, KNOWN_OPS, MCAP_MAGIC, Damage, WalkState,  # noqa: F401
                                 walk_records)

@@ -6,8 +6,9 @@ rerun`` is slow), so modules that import this one stay light.
 Outputs (:class:`Target`)
     ``save``: an ``.rrd`` file written through :mod:`kneerig.outputs` (a temp file in the same
     directory, moved into place only when logging finished; a failure leaves nothing behind);
-    ``spawn``: a native viewer started by rerun; ``serve``: a gRPC server bound to 127.0.0.1 only
-    (rerun's own default would listen on all interfaces).
+    ``spawn``: a native viewer bound to 127.0.0.1 (:mod:`kneerig.viewer`; refused in one line
+    without a display); ``serve``: a gRPC server bound to 127.0.0.1 only (rerun's own default
+    would listen on all interfaces), until Ctrl-C (exit 130).
 
 Arrays
 ------
@@ -36,6 +37,8 @@ APPLICATION_ID = "kneerig"
 SLICE_ROWS = 10_000
 """Rows per ``send_columns`` call (columnar logging in slices of about 10k rows)."""
 SERVE_BIND_IP = "127.0.0.1"
+RUST_LOG_DEFAULT = "off"
+"""rerun's log level unless ``RUST_LOG`` is set: kneerig reports rerun's failures in one line."""
 DEFAULT_SERVE_PORT = 9876
 
 GREY = (150, 150, 150, 255)
@@ -60,12 +63,17 @@ class Target:
 def add_output_options(parser: argparse.ArgumentParser, *, required: bool = True) -> None:
     """Add ``--save OUT.rrd | --spawn | --serve`` (one of them) and ``--port`` to ``parser``."""
     group = parser.add_mutually_exclusive_group(required=required)
-    group.add_argument("--save", metavar="OUT.rrd", help="write a rerun recording (.rrd)")
+    from kneerig.argtypes import path_text
+
+    group.add_argument("--save", type=path_text, metavar="OUT.rrd",
+                       help="write a rerun recording (.rrd)")
     group.add_argument("--spawn", action="store_true", help="open a rerun viewer and stream to it")
     group.add_argument("--serve", action="store_true",
                        help=f"serve over gRPC on {SERVE_BIND_IP} (local connections only) "
                             "until Ctrl-C")
-    parser.add_argument("--port", type=int, default=DEFAULT_SERVE_PORT,
+    from kneerig.argtypes import bounded_int
+
+    parser.add_argument("--port", type=bounded_int(0, 65535), default=DEFAULT_SERVE_PORT,
                         help=f"port for --serve (default {DEFAULT_SERVE_PORT})")
 
 
@@ -74,11 +82,16 @@ def target_from_args(args: argparse.Namespace) -> Target:
     if getattr(args, "save", None):
         return Target("save", path=args.save)
     if getattr(args, "spawn", False):
+        from kneerig.viewer import check_can_spawn
+
+        check_can_spawn()  # no display or no viewer executable: one line, before any work
+        quiet_rerun_log()
         return Target("spawn")
     if getattr(args, "serve", False):
         port = int(getattr(args, "port", DEFAULT_SERVE_PORT))
         if not 0 <= port <= 65535:
             raise BadInputError(f"--port {port} is not a TCP port (0..65535)")
+        quiet_rerun_log()
         return Target("serve", port=port)
     raise BadInputError("choose one of --save OUT.rrd, --spawn, --serve")
 
@@ -100,6 +113,15 @@ def _sink_failed(directory: str) -> str:
     if free is not None and free < MIN_FREE_BYTES:
         return "no space left on device"
     return "rerun's file sink stopped"
+
+
+def quiet_rerun_log() -> None:
+    """Silence the rerun SDK's own log lines (a lost viewer is reported by kneerig in one line).
+
+    Read by the SDK when ``rerun`` is first imported, so this must run before that; an explicit
+    ``RUST_LOG`` is kept.
+    """
+    os.environ.setdefault("RUST_LOG", RUST_LOG_DEFAULT)
 
 
 @contextlib.contextmanager
@@ -154,6 +176,11 @@ def open_stream(
             except BaseException:
                 tx.close()
                 raise
+    viewer = None
+    if target.mode == "spawn":  # refuses (no display, no executable) before anything starts
+        from kneerig.viewer import spawn_viewer
+
+        viewer = spawn_viewer()
     rec = rr.RecordingStream(application_id, recording_id=recording_id, send_properties=False)
     rec.set_log_time_enabled(False)
     ok = False
@@ -166,30 +193,43 @@ def open_stream(
                                     if "space" not in str(error) else "no space left on device"
                                     ) from None
         elif target.mode == "spawn":
-            rec.spawn(default_blueprint=blueprint)
+            # not rec.spawn(): its viewer listens on 0.0.0.0 and its flush can hang (kneerig.viewer)
+            rec.set_sinks(rr.GrpcSink(viewer.url), default_blueprint=blueprint)
+            viewer.start_watchdog()
+            print(f"streaming to a rerun viewer on {viewer.url} (127.0.0.1 only)", file=sys.stderr)
         else:
             sink = rr.GrpcServerSink(bind_ip=SERVE_BIND_IP, port=target.port)
             rec.set_sinks(sink, default_blueprint=blueprint)
             print(f"serving on {sink.uri} (127.0.0.1 only); connect with `rerun --connect "
                   f"{sink.uri}`; Ctrl-C to stop", file=sys.stderr)
-        yield rec
-        if target.mode == "save":
-            try:
-                rec.flush(timeout_sec=FLUSH_TIMEOUT_S)
-            except RuntimeError:  # "File-writer thread shut down prematurely", or the timeout
-                raise _save_failure(where, shown, _sink_failed(os.path.dirname(tmp))) from None
-        else:
-            rec.flush()
+        try:
+            yield rec
+            if target.mode == "save":
+                try:
+                    rec.flush(timeout_sec=FLUSH_TIMEOUT_S)
+                except RuntimeError:  # "File-writer thread shut down prematurely", or the timeout
+                    raise _save_failure(where, shown, _sink_failed(os.path.dirname(tmp))) from None
+            elif viewer is not None:
+                viewer.flush(rec)  # in short slices: Ctrl-C and a closed viewer are noticed
+            else:
+                rec.flush()
+        except KeyboardInterrupt:
+            if viewer is not None and viewer.closed_early:
+                raise viewer.closed_error() from None
+            raise
+        finally:
+            if viewer is not None:
+                viewer.stop_watchdog()
         ok = True
         if target.mode == "serve" and serve_forever:
-            try:
-                while True:
-                    time.sleep(1.0)
-            except KeyboardInterrupt:
-                pass
+            while True:  # until Ctrl-C: KeyboardInterrupt ends the command (exit 130)
+                time.sleep(0.5)
     finally:
         try:
-            rec.disconnect()
+            if viewer is not None:
+                viewer.disconnect(rec, sent=ok)  # bounded: a lost viewer cannot hang the command
+            else:
+                rec.disconnect()
         finally:
             if target.mode == "save" and ok:
                 # the footer is written at disconnect, and a failing sink only logs: a full
