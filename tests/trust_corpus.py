@@ -456,10 +456,18 @@ def _spawn(argv: list[str], env: dict[str, str] | None = None) -> subprocess.Pop
                             stderr=subprocess.PIPE, text=True, stdin=subprocess.DEVNULL)
 
 
-def _signal_after(sig: int, delay_s: float) -> Callable[[Case], Result]:
+def _signal_after(sig: int, delay_s: float, *, ready: tuple[Path, str] | None = None
+                  ) -> Callable[[Case], Result]:
+    """Send ``sig`` ``delay_s`` after the command is under way: after a file matching ``ready``
+    (directory, glob) appears -- e.g. its output's lock or temporary file -- or after start."""
     def run(case: Case) -> Result:
         t = time.perf_counter()
         proc = _spawn(case.argv)
+        if ready is not None:
+            directory, pattern = ready
+            t_end = time.monotonic() + 30
+            while not list(directory.glob(pattern)) and proc.poll() is None and time.monotonic() < t_end:
+                time.sleep(0.01)
         time.sleep(delay_s)
         proc.send_signal(sig)
         try:
@@ -479,7 +487,8 @@ def b_sigterm_replay(ws: Workspace) -> Case:
         if res.code != 0:
             assert not out.exists(), "an interrupted replay left a partial output in place"
     return Case(["replay", ws.rec, "--save", out, "--full-rate"], {0, 143, 130, 2, 1},
-                line=r"terminat|interrupt|signal", inputs=[ws.rec], run=_signal_after(signal.SIGTERM, 1.5),
+                line=r"terminat|interrupt|signal", inputs=[ws.rec],
+                run=_signal_after(signal.SIGTERM, 0.5, ready=(ws.dir, ".replay.rrd*")),
                 check=check)
 
 
@@ -487,7 +496,7 @@ def b_sigint_identify(ws: Workspace) -> Case:
     out = ws.file("old.json", "{\"old\": true}\n")
     return Case(["identify", ws.rec, "--out", out, "--force", "--rerun", ws.dir / "id.rrd"],
                 {0, 130}, line=r"interrupt", inputs=[ws.rec], existing=[out],
-                run=_signal_after(signal.SIGINT, 0.8))
+                run=_signal_after(signal.SIGINT, 0.3, ready=(ws.dir, ".old.json*")))
 
 
 def b_sigkill_simulate_force(ws: Workspace) -> Case:
