@@ -11,7 +11,9 @@ acquisition at random moments (a shorter session, 6 s); a full disk (RLIMIT_FSIZ
 sizes. "lost beyond the fault" counts samples that reached the disk intact (complete, CRC-valid
 chunks; for SIGKILL: flushed per the flush log) but were not recovered -- it must be 0. "lost to
 the fault" counts the samples inside the damaged chunk or after the cut (the bound of the loss
-window). Prints a markdown table.
+window). Prints a markdown table; then a second one for the commands a lab runs (issue 9): random
+single-bit flips of the reference recording through ``identify`` (``bench/bitflips.py``) and the
+user-mistakes and damage corpus of ``tests/trust_corpus.py`` (``bench/trust_tally.py``).
 """
 
 from __future__ import annotations
@@ -67,6 +69,11 @@ def main_() -> None:
     ap.add_argument("--random-cuts", type=int, default=50)
     ap.add_argument("--flips", type=int, default=50)
     ap.add_argument("--seed", type=int, default=6)
+    ap.add_argument("--flips-identify", type=int, default=200,
+                    help="random single-bit flips of the reference recording through identify "
+                         "(0: skip; default 200)")
+    ap.add_argument("--no-corpus", action="store_true",
+                    help="skip the user-mistakes and damage corpus (tests/trust_corpus.py)")
     a = ap.parse_args()
     rng = random.Random(a.seed)
     work = Path(tempfile.mkdtemp(prefix="kneerig-tally-"))
@@ -192,7 +199,31 @@ def main_() -> None:
         codes = ", ".join(f"{k}: {v}" for k, v in sorted(r.exit_codes.items()))
         print(f"| {r.kind} | {r.tried} | {r.detected} | {r.recovered_all} | {r.lost_beyond} | "
               f"{r.lost_fault} | {codes} |")
+    if a.flips_identify or not a.no_corpus:
+        print("\nThe commands a lab runs, on damage and on user mistakes (issue 9): \"detected\" = "
+              "refused in one line or warned by name; \"lost beyond the fault\" = inputs or "
+              "pre-existing outputs changed or lost, or (bit flips) a K changed without a warning.\n")
+        _command_faults(a, work)
     print(json.dumps({"work_dir": str(work)}), file=sys.stderr)
+
+
+def _command_faults(a: argparse.Namespace, work: Path) -> None:
+    """Random bit flips through identify, and the corpus of tests/trust_corpus.py, as one table."""
+    sys.path.insert(0, str(REPO / "bench"))
+    from bitflips import tally as flip_tally
+    from trust_tally import corpus_table, run_corpus
+
+    table = corpus_table(run_corpus(work / "corpus")) if not a.no_corpus else ""
+    lines = table.splitlines() or ["| fault or mistake | tried | detected | lost beyond the fault "
+                                   "| passed the corpus rules | exit codes |", "|---|---|---|---|---|---|"]
+    if a.flips_identify:
+        res = flip_tally(a.flips_identify, a.seed, work / "flips")
+        c = res["counts"]
+        lines.insert(2, f"| random single-bit flip of the reference recording, through identify "
+                        f"(same K: {c['same']}) | {res['flips']} | {c['warned'] + c['exit2']} | "
+                        f"{c['silent']} | {res['flips'] - c['silent'] - c['crash']} | "
+                        f"0: {c['same'] + c['warned']}, 2: {c['exit2']}, crash: {c['crash']} |")
+    print("\n".join(lines))
 
 
 if __name__ == "__main__":

@@ -222,6 +222,9 @@ def judge(case: Case, res: Result, work: Path, before: dict[Path, str | None]) -
             problems.append(f"check: {error}")
     detected = res.code != 0 or bool(case.warning and re.search(case.warning, res.out + res.err,
                                                                 re.IGNORECASE | re.DOTALL))
+    if res.code == 0 and case.warning:  # show the warning that named the problem
+        said = [str(w) for w in _warnings(res.out)] + res.err.splitlines() + res.out.splitlines()
+        line = next((w for w in said if re.search(case.warning, w, re.IGNORECASE)), line)
     return Verdict(not problems, problems, res.code, line, detected, lost)
 
 
@@ -265,7 +268,8 @@ def b_issue_flip_info(ws: Workspace) -> Case:
     def check(case: Case, res: Result) -> None:
         assert "COMPLETE" not in res.out.split("\n", 1)[0].upper().replace("INCOMPLETE", ""), \
             f"info calls a damaged file complete: {res.out.splitlines()[:1]}"
-    return Case(["info", bad], {0, 1, 2}, line=r"damaged|CRC", inputs=[bad], check=check)
+    return Case(["info", bad], {0, 1, 2}, line=r"damaged|CRC", inputs=[bad], check=check,
+                warning=r"damaged")
 
 
 def b_issue_flip_check(ws: Workspace) -> Case:
