@@ -10,8 +10,17 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-from kneerig.argtypes import nonnegative_float as _nonnegative
-from kneerig.argtypes import positive_float as _positive
+from acquisition.protocol import MAX_PHASE_S
+from kneerig.argtypes import bounded_float, path_text
+
+# ranges of the numeric options: a window or baseline up to a day (a protocol phase's limit),
+# thresholds and assumed diagonals up to what an ISL can move (100 mm, 90 deg), creep rates
+# up to 1000 per s; outside them a value cannot be meant and is refused in one line
+_seconds = bounded_float(0.0, MAX_PHASE_S, unit="s")
+_positive_seconds = bounded_float(0.0, MAX_PHASE_S, unit="s", lo_open=True)
+_mm = bounded_float(0.0, 100.0, unit="mm")
+_deg = bounded_float(0.0, 90.0, unit="deg")
+_rate = bounded_float(0.0, 1000.0, lo_open=True)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -22,40 +31,40 @@ def register(sub: argparse._SubParsersAction) -> None:
         description="Read a recording, calibrate, segment by load and repeat, measure increments, "
         "and identify K_joint (ACL cut), K_knee = K_joint - K_layer, and validate on the intact series.",
     )
-    p.add_argument("recording", metavar="REC", help="the MCAP recording")
+    p.add_argument("recording", type=path_text, metavar="REC", help="the MCAP recording")
     p.add_argument("--method", choices=("paper", "lsq"), default="paper",
                    help="paper: threshold + eq 14 + F U^-1 (default); lsq: SPD least squares with SEs")
-    p.add_argument("--window-s", nargs=2, type=_nonnegative, default=[20.0, 30.0], metavar=("START", "END"),
+    p.add_argument("--window-s", nargs=2, type=_seconds, default=[20.0, 30.0], metavar=("START", "END"),
                    help="read window after the load was applied, s (default 20 30); it must end before "
                    "the load is removed")
-    p.add_argument("--baseline-s", type=_positive, default=5.0, metavar="S",
+    p.add_argument("--baseline-s", type=_positive_seconds, default=5.0, metavar="S",
                    help="baseline length just before each load, s (default 5); it must hold no other "
                    "load's application or removal")
-    p.add_argument("--threshold-mm", type=_nonnegative, default=0.5, metavar="MM",
+    p.add_argument("--threshold-mm", type=_mm, default=0.5, metavar="MM",
                    help="off-diagonal |u| below this is set to 0 (0 disables; default 0.5)")
-    p.add_argument("--threshold-deg", type=_nonnegative, default=0.5, metavar="DEG",
+    p.add_argument("--threshold-deg", type=_deg, default=0.5, metavar="DEG",
                    help="off-diagonal |theta| below this is set to 0 (0 disables; default 0.5)")
-    p.add_argument("--assume-diagonal-mm", type=_nonnegative, default=0.5, metavar="MM",
+    p.add_argument("--assume-diagonal-mm", type=_mm, default=0.5, metavar="MM",
                    help="a translation diagonal below the resolution is set to this (0: keep; default 0.5)")
-    p.add_argument("--assume-diagonal-deg", type=_nonnegative, default=0.5, metavar="DEG",
+    p.add_argument("--assume-diagonal-deg", type=_deg, default=0.5, metavar="DEG",
                    help="a rotation diagonal below the resolution is set to this (0: keep; default 0.5)")
-    p.add_argument("--creep-mm-per-s", type=_positive, default=0.01, metavar="R",
+    p.add_argument("--creep-mm-per-s", type=_rate, default=0.01, metavar="R",
                    help="a read window is still creeping when its slope exceeds this and its drift exceeds "
                    "the repeat scatter and the noise (default 0.01 mm/s)")
-    p.add_argument("--creep-deg-per-s", type=_positive, default=0.01, metavar="R",
+    p.add_argument("--creep-deg-per-s", type=_rate, default=0.01, metavar="R",
                    help="a read window is still creeping when its slope exceeds this and its drift exceeds "
                    "the repeat scatter and the noise (default 0.01 deg/s)")
-    p.add_argument("--calibration", metavar="FILE", help="calibration JSON overriding the recording's")
-    p.add_argument("--geometry", metavar="FILE",
+    p.add_argument("--calibration", type=path_text, metavar="FILE", help="calibration JSON overriding the recording's")
+    p.add_argument("--geometry", type=path_text, metavar="FILE",
                    help="JSON with 'acl' and 'cartilage' (reference-file layout) overriding the recording's")
     p.add_argument("--validate-crcs", dest="validate_crcs", action="store_true", default=True,
                    help="check MCAP CRCs while reading (the default; kept for old scripts)")
     p.add_argument("--no-validate-crcs", dest="validate_crcs", action="store_false",
                    help="skip the CRC checks (faster; a flipped bit inside a chunk may go unnoticed)")
-    p.add_argument("--out", metavar="FILE", help="write the result JSON (loadable by `kneerig model`)")
+    p.add_argument("--out", type=path_text, metavar="FILE", help="write the result JSON (loadable by `kneerig model`)")
     p.add_argument("--force", action="store_true", help="overwrite existing --out and --rerun files")
     p.add_argument("--json", action="store_true", help="print the result as one JSON object")
-    p.add_argument("--rerun", metavar="OUT.rrd",
+    p.add_argument("--rerun", type=path_text, metavar="OUT.rrd",
                    help="also write a rerun recording of the identification (windows, U, K, warnings)")
     p.set_defaults(handler=run_identify)
 
