@@ -197,6 +197,36 @@ def check_can_spawn(environ: dict[str, str] | None = None) -> str:
     return exe
 
 
+def no_telemetry_env(environ: Any) -> dict[str, str]:
+    """``environ`` for a rerun executable, with rerun's usage analytics off.
+
+    The viewer reads its analytics switch from ``$XDG_CONFIG_HOME/rerun/analytics.json`` (what
+    ``rerun analytics disable`` writes); kneerig points ``XDG_CONFIG_HOME`` and ``XDG_DATA_HOME``
+    at a directory of its own (``<tmp>/kneerig-rerun-<uid>``, kept: the viewer outlives the
+    command) holding that file with analytics disabled, so no telemetry is collected or sent and
+    the user's own rerun settings are left alone.
+    """
+    import json
+    import uuid
+
+    env = dict(environ)
+    base = os.path.join(tempfile.gettempdir(), f"kneerig-rerun-{os.getuid()}")
+    config = os.path.join(base, "config", "rerun", "analytics.json")
+    try:
+        os.makedirs(os.path.dirname(config), exist_ok=True)
+        os.makedirs(os.path.join(base, "data"), exist_ok=True)
+        with open(config, "w") as fh:
+            json.dump({"analytics_enabled": False, "analytics_id": uuid.uuid4().hex,
+                       "metadata": {}, "config_file_path": config,
+                       "data_dir_path": os.path.join(base, "data", "rerun", "analytics")}, fh)
+    except OSError as error:
+        raise ViewerError(f"--spawn: cannot prepare the viewer's settings in {base}: "
+                          f"{error.strerror}") from None
+    env["XDG_CONFIG_HOME"] = os.path.join(base, "config")
+    env["XDG_DATA_HOME"] = os.path.join(base, "data")
+    return env
+
+
 def spawn_viewer(*, port: int | None = None, environ: dict[str, str] | None = None) -> Viewer:
     """Start a native viewer on ``127.0.0.1:port`` (a free port by default) and wait for it.
 
@@ -212,8 +242,7 @@ def spawn_viewer(*, port: int | None = None, environ: dict[str, str] | None = No
     if _listening(port):
         raise BadInputError(f"--spawn: port {port} on {VIEWER_BIND_IP} is already in use")
     log = tempfile.TemporaryFile()
-    env = dict(os.environ if environ is None else environ)
-    env.setdefault("RERUN_ANALYTICS", "false")  # no telemetry (best effort)
+    env = no_telemetry_env(os.environ if environ is None else environ)
     try:
         process = subprocess.Popen(viewer_command(exe, port), stdin=subprocess.DEVNULL,
                                    stdout=subprocess.DEVNULL, stderr=log, env=env,

@@ -428,3 +428,26 @@ def test_real_viewer_that_cannot_open_a_window_is_one_line(small_recording):
     assert len(lines) == 1 and lines[0].startswith("kneerig: error: the rerun viewer "), lines
     assert "X server" in lines[0] or "display" in lines[0].lower()
     assert "unexpected argument" not in lines[0]  # --bind/--port were accepted
+
+
+def test_spawned_viewer_runs_with_rerun_analytics_off(tmp_path):
+    """No telemetry: the environment kneerig gives the viewer has rerun's analytics disabled, as
+    the rerun executable itself reports it (`rerun analytics config`), and leaves the user's own
+    rerun settings alone."""
+    import json
+    import shutil
+    import subprocess
+
+    from kneerig.viewer import no_telemetry_env
+
+    exe = shutil.which("rerun")
+    if exe is None:
+        pytest.skip("no rerun executable")
+    home_cfg = tmp_path / "user-config"
+    env = no_telemetry_env({**os.environ, "XDG_CONFIG_HOME": str(home_cfg)})
+    assert env["XDG_CONFIG_HOME"] != str(home_cfg)
+    out = subprocess.run([exe, "analytics", "config"], env=env, capture_output=True, text=True,
+                         timeout=60, stdin=subprocess.DEVNULL)
+    doc = json.loads(out.stdout[out.stdout.index("{"):out.stdout.rindex("}") + 1])
+    assert doc["analytics_enabled"] is False, out.stdout
+    assert not home_cfg.exists()
