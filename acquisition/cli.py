@@ -73,10 +73,15 @@ def _floats(text: str | None, what: str) -> tuple[float, ...] | None:
 
     if text is None:
         return None
+    import math
+
     try:
         values = tuple(float(x) for x in text.split(","))
     except ValueError:
-        raise BadInputError(f"{what} must be comma-separated numbers, got {text!r}") from None
+        raise BadInputError(f"{what} must be comma-separated numbers, got {text[:80]!r}") from None
+    if len(values) != 6 or not all(math.isfinite(v) and v > 0 for v in values):
+        raise BadInputError(f"{what} must be 6 finite positive numbers (N, N mm: fx fy fz mx my mz), "
+                            f"got {text[:80]!r}")
     return values
 
 

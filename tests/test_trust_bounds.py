@@ -72,6 +72,9 @@ def small_recording(tmp_path_factory) -> Path:
     (["--magnitudes-intact", "1e300,1,1,1,1,1"], ["--magnitudes-intact", "out of the ISL's reach"]),
     (["--magnitudes-intact", "nan,1,1,1,1,1"], ["magnitudes", "positive"]),
     (["--magnitudes-intact", ""], ["--magnitudes-intact", "numbers"]),
+    # a series that is not simulated still has its option checked (it was accepted silently)
+    (["--series", "acl_cut", "--magnitudes-intact", "nan"], ["--magnitudes-intact", "6 finite positive"]),
+    (["--magnitudes-acl-cut", "1,2,3"], ["--magnitudes-acl-cut", "6 finite positive"]),
 ])
 def test_simulate_option_refused_before_any_file(capsys, tmp_path, extra, fragments):
     out = tmp_path / "x.mcap"
