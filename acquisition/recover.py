@@ -31,8 +31,8 @@ from mcap.opcode import Opcode
 
 from kneerig.errors import BadFileError, BadInputError, DamagedRecordingError
 
-from acquisition.walker import (DATA_OPS, KNOWN_OPS, MCAP_MAGIC, Damage, WalkState,  # noqa: F401
-                                walk_records)
+from acquisition.walker import (DATA_OPS, KNOWN_OPS, MCAP_MAGIC, Damage, SequenceTracker,  # noqa: F401
+                                WalkState, walk_records)
 
 # mcap's opcodes under the names recover_file uses (no table of our own)
 OP_HEADER, OP_METADATA, OP_SCHEMA = Opcode.HEADER, Opcode.METADATA, Opcode.SCHEMA
@@ -226,6 +226,7 @@ def recover_file(source: str | os.PathLike[str], output: str | os.PathLike[str],
     tx, tmp = _check_paths(src, dst, force)
     state = WalkState()
     topics: dict[str, TopicTally] = {}
+    sequences = SequenceTracker()  # the one gap tracker (acquisition.walker)
     schemas_src: dict[int, Any] = {}
     channels_src: dict[int, Any] = {}
     schema_map: dict[int, int] = {}
@@ -314,16 +315,14 @@ def recover_file(source: str | os.PathLike[str], output: str | os.PathLike[str],
                             undecodable += 1
                             continue
                         c = topics.setdefault(topic, TopicTally())
-                        if c.last_sequence >= 0 and block.sequence > c.last_sequence + 1:
-                            missing = block.sequence - c.last_sequence - 1
-                            c.lost_blocks += missing
-                            c.gap_ranges.append((c.end_t_ns or block.t0_ns, block.t0_ns, missing))
-                        c.last_sequence = max(c.last_sequence, block.sequence)
-                        c.blocks += 1
-                        c.samples += block.n_samples
-                        if c.first_t_ns is None:
-                            c.first_t_ns = block.t0_ns
-                        c.end_t_ns = block.t0_ns + block.n_samples * block.period_ns
+                        jump = sequences.feed(topic, block.sequence, block.t0_ns, block.n_samples,
+                                              block.period_ns)
+                        if jump is not None and jump.kind == "gap":
+                            c.lost_blocks += jump.n
+                            c.gap_ranges.append((jump.t_from_ns, jump.t_to_ns, jump.n))
+                        seen = sequences.topics[topic]
+                        c.last_sequence, c.blocks, c.samples = seen.last_sequence, seen.blocks, seen.samples
+                        c.first_t_ns, c.end_t_ns = seen.first_t_ns, seen.end_t_ns
                     elif topic == rf.TOPIC_EVENTS:
                         try:
                             ev = rf.decode_event(rec.data)
