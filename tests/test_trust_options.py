@@ -124,8 +124,13 @@ def test_baseline_reaching_into_the_previous_load_is_refused(capsys, meta):
 
 
 def test_baseline_before_the_series_start_is_refused_not_switched_to_detection(capsys):
-    line = _one_line_exit2(capsys, ["identify", REC, "--baseline-s", "1e9"], "--baseline-s 1e+09",
+    # a baseline within the option's range (a day) that still reaches before the series start
+    line = _one_line_exit2(capsys, ["identify", REC, "--baseline-s", "80000"], "--baseline-s 80000",
                            "the intact series started (at 0.0 s)")
+    assert "detected" not in line and "damaged" not in line
+    # beyond the range it is refused at the option, before the recording is read
+    line = _one_line_exit2(capsys, ["identify", REC, "--baseline-s", "1e9"], "--baseline-s",
+                           "<= 86400 s")
     assert "detected" not in line and "damaged" not in line
 
 
