@@ -23,6 +23,17 @@ def register(sub: argparse._SubParsersAction) -> None:
         "and identify K_joint (ACL cut), K_knee = K_joint - K_layer, and validate on the intact series.",
     )
     p.add_argument("recording", metavar="REC", help="the MCAP recording")
+    add_identify_options(p)
+    p.add_argument("--out", metavar="FILE", help="write the result JSON (loadable by `kneerig model`)")
+    p.add_argument("--force", action="store_true", help="overwrite existing --out and --rerun files")
+    p.add_argument("--json", action="store_true", help="print the result as one JSON object")
+    p.add_argument("--rerun", metavar="OUT.rrd",
+                   help="also write a rerun recording of the identification (windows, U, K, warnings)")
+    p.set_defaults(handler=run_identify)
+
+
+def add_identify_options(p: argparse.ArgumentParser) -> None:
+    """The identification options (shared by ``identify`` and ``batch identify``)."""
     p.add_argument("--method", choices=("paper", "lsq"), default="paper",
                    help="paper: threshold + eq 14 + F U^-1 (default); lsq: SPD least squares with SEs")
     p.add_argument("--window-s", nargs=2, type=_nonnegative, default=[20.0, 30.0], metavar=("START", "END"),
@@ -49,28 +60,17 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--geometry", metavar="FILE",
                    help="JSON with 'acl' and 'cartilage' (reference-file layout) overriding the recording's")
     p.add_argument("--validate-crcs", action="store_true", help="check MCAP CRCs while reading")
-    p.add_argument("--out", metavar="FILE", help="write the result JSON (loadable by `kneerig model`)")
-    p.add_argument("--force", action="store_true", help="overwrite existing --out and --rerun files")
-    p.add_argument("--json", action="store_true", help="print the result as one JSON object")
-    p.add_argument("--rerun", metavar="OUT.rrd",
-                   help="also write a rerun recording of the identification (windows, U, K, warnings)")
-    p.set_defaults(handler=run_identify)
 
 
-def run_identify(args: argparse.Namespace) -> int:
-    """Handler of ``kneerig identify``."""
-    import json
-
-    from kneerig.outputs import OutputTransaction
-    from reduction.identify import IdentifyOptions, identify_recording, result_to_dict
-    from reduction.report import format_report
-
+def identify_options(args: argparse.Namespace) -> Any:
+    """The :class:`~reduction.identify.IdentifyOptions` of parsed :func:`add_identify_options`."""
     from kneerig.errors import BadInputError
+    from reduction.identify import IdentifyOptions
 
     if args.window_s[1] <= args.window_s[0]:
         raise BadInputError(f"--window-s {args.window_s[0]:g} {args.window_s[1]:g}: the end must be "
                             "after the start")
-    options = IdentifyOptions(
+    return IdentifyOptions(
         method=args.method,
         window_s=(float(args.window_s[0]), float(args.window_s[1])),
         baseline_s=args.baseline_s,
@@ -84,6 +84,17 @@ def run_identify(args: argparse.Namespace) -> int:
         geometry_file=args.geometry,
         validate_crcs=args.validate_crcs,
     )
+
+
+def run_identify(args: argparse.Namespace) -> int:
+    """Handler of ``kneerig identify``."""
+    import json
+
+    from kneerig.outputs import OutputTransaction
+    from reduction.identify import identify_recording, result_to_dict
+    from reduction.report import format_report
+
+    options = identify_options(args)
     # every output is checked and locked before the work and moved into place only when all
     # of them were written (kneerig.outputs): a failing --rerun leaves an existing --out intact
     with OutputTransaction(inputs=[("REC", args.recording), ("--calibration", args.calibration),

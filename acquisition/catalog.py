@@ -1,0 +1,291 @@
+"""A catalog of recordings: one row per MCAP file, from its summary and metadata records only.
+
+No chunk is read (so no sample and no event is decoded): a complete file's footer, summary
+section and ``session`` metadata record are read by seeking (``mcap.reader.SeekingReader``:
+``get_summary()``, then the metadata index); a file without a summary (cut off) is read from
+its start up to the first record that is not a header or a metadata record (the writer puts
+the metadata first, ``recordings/README.md``), of which only the 9-byte opcode/length prefix
+is read. The SHA-256 of the whole file is the one exception that reads every byte (the batch
+cache keys on it); ``sha256=False`` skips it.
+
+Completeness without reading events: a file is ``complete`` when its summary is present and the
+``/protocol/events`` channel holds exactly the number of events the session's protocol plans
+(``session_start`` ... ``session_end``), since ``session_end`` is the last event written and a
+session that ended early (aborted, failed) wrote fewer. ``end_state`` is ``complete``,
+``ended early`` (summary, fewer events than planned) or ``cut off`` (no summary: the events of
+such a file are in its chunks, which the catalog does not read; ``check=True`` reads them).
+The ``check`` column says what the summary shows (``summary ok``, or what disagrees with the
+plan); with ``check=True`` it is :func:`acquisition.check.check_recording`'s verdict
+(``ok``, ``warning: kinds``, ``error: kinds``; this reads every chunk).
+
+Row keys (:data:`COLUMNS`): times in s, angles in degrees (``flexion_deg``), sizes in bytes.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import struct
+from collections.abc import Iterable, Iterator
+from pathlib import Path
+from typing import Any
+
+from acquisition import recording_format as rf
+from kneerig.errors import BadInputError, RecordingError
+
+COLUMNS = ("path", "stem", "size_bytes", "sha256", "specimen_id", "knee_side", "condition",
+           "series", "flexion_deg", "date", "operator", "simulated", "sample_rate_Hz",
+           "duration_s", "planned_duration_s", "complete", "end_state", "n_events",
+           "n_events_planned", "isl_blocks", "loadcell_blocks", "n_chunks", "check", "error")
+"""The catalog's columns, in order."""
+
+_MAGIC = b"\x89MCAP0\r\n"
+_HEAD = struct.Struct("<BQ")
+_OP_HEADER, _OP_METADATA = 0x01, 0x0C
+_MAX_METADATA_BYTES = 64 * 1024 * 1024
+
+
+def find_recordings(paths: Iterable[str | os.PathLike[str]]) -> list[str]:
+    """Every ``*.mcap`` under the given directories (recursively, sorted) and the given files.
+
+    Raises
+    ------
+    BadInputError
+        A path does not exist.
+    """
+    found: list[str] = []
+    for p in paths:
+        path = Path(p)
+        if path.is_dir():
+            found += sorted(str(f) for f in path.rglob("*.mcap") if f.is_file()
+                            and not f.name.startswith("."))
+        elif path.is_file():
+            found.append(str(path))
+        else:
+            raise BadInputError(f"{os.fspath(p)}: no such file or directory")
+    return found
+
+
+def planned_event_count(protocol: dict[str, Any]) -> int | None:
+    """Events the protocol writes: session_start, per series series_start/[acl_cut]/series_end
+    and 2 per load and repeat, session_end (``recordings/README.md``); None if not stated."""
+    try:
+        series = list(protocol["series"])
+        per_series = 2 * len(protocol["load_order"]) * int(protocol["repeats"])
+    except (KeyError, TypeError, ValueError):
+        return None
+    return 2 + sum(2 + (s == "acl_cut") + per_series for s in series)
+
+
+def _read_exact(fh: Any, n: int) -> bytes:
+    data = fh.read(n)
+    if len(data) != n:
+        raise EOFError
+    return data
+
+
+def _parse_metadata(content: bytes) -> tuple[str, dict[str, str]]:
+    """An MCAP Metadata record's content: name (string) and metadata (map<string, string>)."""
+    (n,) = struct.unpack_from("<I", content, 0)
+    name = content[4:4 + n].decode("utf-8")
+    pos = 4 + n
+    (map_len,) = struct.unpack_from("<I", content, pos)
+    pos += 4
+    end = pos + map_len
+    out: dict[str, str] = {}
+    while pos < end:
+        (kl,) = struct.unpack_from("<I", content, pos)
+        key = content[pos + 4:pos + 4 + kl].decode("utf-8")
+        pos += 4 + kl
+        (vl,) = struct.unpack_from("<I", content, pos)
+        out[key] = content[pos + 4:pos + 4 + vl].decode("utf-8")
+        pos += 4 + vl
+    return name, out
+
+
+def head_metadata(fh: Any) -> Iterator[tuple[str, dict[str, str]]]:
+    """The metadata records at the start of an MCAP stream (stops at the first other record,
+    having read only its opcode and length)."""
+    fh.seek(0)
+    if _read_exact(fh, len(_MAGIC)) != _MAGIC:
+        raise RecordingError("not an MCAP file (bad magic)")
+    while True:
+        try:
+            op, length = _HEAD.unpack(_read_exact(fh, _HEAD.size))
+        except EOFError:
+            return
+        if op == _OP_HEADER:
+            fh.seek(length, os.SEEK_CUR)
+        elif op == _OP_METADATA and length <= _MAX_METADATA_BYTES:
+            try:
+                yield _parse_metadata(_read_exact(fh, length))
+            except (EOFError, struct.error, UnicodeDecodeError):
+                return
+        else:
+            return
+
+
+def _session_doc(records: Iterable[tuple[str, dict[str, str]]]) -> dict[str, Any] | None:
+    for name, meta in records:
+        if name == rf.METADATA_SESSION:
+            try:
+                doc = json.loads(meta.get(rf.METADATA_JSON_KEY, ""))
+            except ValueError:
+                return None
+            return doc if isinstance(doc, dict) else None
+    return None
+
+
+def _summary(fh: Any) -> tuple[Any, dict[str, Any] | None] | None:
+    """(summary, session) of a file with a readable summary, else None (seeks only)."""
+    from mcap.reader import make_reader
+
+    try:
+        reader = make_reader(fh)
+        summary = reader.get_summary()
+        if summary is None or summary.statistics is None:
+            return None
+        # iter_metadata seeks to each indexed metadata record (no linear fallback: summary set)
+        session = _session_doc((m.name, m.metadata) for m in reader.iter_metadata()
+                               if m.name == rf.METADATA_SESSION)
+    except Exception:  # noqa: BLE001 - any damage to footer/summary: read the head instead
+        return None
+    return summary, session
+
+
+def catalog_recording(path: str | os.PathLike[str], *, sha256: bool = True,
+                      check: bool = False, opener: Any = None) -> dict[str, Any]:
+    """One catalog row (:data:`COLUMNS`) of the recording ``path``; see the module docstring.
+
+    Parameters
+    ----------
+    path
+        The MCAP file.
+    sha256
+        Hash the whole file (reads every byte; the only read outside summary and metadata).
+    check
+        Run :func:`acquisition.check.check_recording` for the ``check`` column (reads chunks).
+    opener
+        ``opener(path)`` returns the binary file object to read (tests count its reads);
+        default :func:`open`.
+
+    Notes
+    -----
+    A file that cannot be opened or is not MCAP gives a row with ``error`` set (never raises).
+    """
+    p = os.fspath(path)
+    row: dict[str, Any] = dict.fromkeys(COLUMNS)
+    row.update(path=p, stem=Path(p).stem, complete=False)
+    try:
+        row["size_bytes"] = os.path.getsize(p)
+        with (opener or open)(p, "rb") as fh:
+            found = _summary(fh)
+            if found is None:
+                summary, session = None, _session_doc(head_metadata(fh))
+            else:
+                summary, session = found
+    except (OSError, RecordingError) as error:
+        row.update(end_state="unreadable", check="unreadable",
+                   error=" ".join(str(getattr(error, "strerror", None) or error).split()))
+        return row
+    session = session or {}
+    protocol = session.get("protocol") if isinstance(session.get("protocol"), dict) else {}
+    series = protocol.get("series")
+    row.update(
+        specimen_id=session.get("specimen_id"), knee_side=session.get("knee_side"),
+        condition=session.get("condition", protocol.get("condition")),
+        series=",".join(map(str, series)) if isinstance(series, list) else None,
+        flexion_deg=_float(session.get("flexion_deg")), date=session.get("date"),
+        operator=session.get("operator"), simulated=session.get("simulated"),
+        sample_rate_Hz=_float(session.get("sample_rate_Hz")),
+        planned_duration_s=_float(protocol.get("duration_s")),
+        n_events_planned=planned_event_count(protocol),
+    )
+    problems: list[str] = [] if session else ["no session record"]
+    if summary is None:
+        row.update(end_state="cut off")
+        problems.append("cut off (no summary)")
+    else:
+        st = summary.statistics
+        counts = {summary.channels[cid].topic: n for cid, n in st.channel_message_counts.items()
+                  if cid in summary.channels}
+        row.update(n_chunks=st.chunk_count, n_events=counts.get(rf.TOPIC_EVENTS, 0),
+                   isl_blocks=counts.get(rf.TOPIC_ISL, 0),
+                   loadcell_blocks=counts.get(rf.TOPIC_LOADCELL, 0))
+        if st.message_count:
+            row["duration_s"] = (st.message_end_time - st.message_start_time) / 1_000_000_000
+        planned = row["n_events_planned"]
+        if planned is not None and row["n_events"] == planned:
+            row.update(complete=True, end_state="complete")
+        else:
+            row.update(end_state="ended early" if planned is not None else "unknown")
+            problems.append(f"{row['n_events']} events of {planned if planned is not None else '?'} planned")
+        for topic in rf.SAMPLE_TOPICS:
+            if counts.get(topic, 0) == 0:
+                problems.append(f"no blocks on {topic}")
+        if row["isl_blocks"] != row["loadcell_blocks"]:
+            problems.append(f"{row['isl_blocks']} ISL vs {row['loadcell_blocks']} load-cell blocks")
+    row["check"] = "summary: " + "; ".join(problems) if problems else "summary ok"
+    if sha256:
+        try:
+            row["sha256"] = sha256_file(p)
+        except OSError as error:
+            row["error"] = f"cannot hash: {error.strerror or error}"
+    if check:
+        row.update(_full_check(p))
+    return row
+
+
+def sha256_file(path: str | os.PathLike[str]) -> str:
+    """SHA-256 hex digest of a file, streamed (the same digest as ``reduction.identify``'s)."""
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def catalog(paths: Iterable[str | os.PathLike[str]], *, sha256: bool = True,
+            check: bool = False) -> list[dict[str, Any]]:
+    """Rows of every recording under ``paths`` (:func:`find_recordings`)."""
+    return [catalog_recording(p, sha256=sha256, check=check) for p in find_recordings(paths)]
+
+
+def catalog_frame(rows: list[dict[str, Any]]) -> Any:
+    """The rows as a pandas DataFrame with the columns :data:`COLUMNS`, typed for Parquet."""
+    import pandas as pd
+
+    frame = pd.DataFrame(rows, columns=list(COLUMNS))
+    for name in ("size_bytes", "n_events", "n_events_planned", "isl_blocks", "loadcell_blocks",
+                 "n_chunks"):
+        frame[name] = frame[name].astype("Int64")
+    for name in ("flexion_deg", "sample_rate_Hz", "duration_s", "planned_duration_s"):
+        frame[name] = frame[name].astype("float64")
+    frame["complete"] = frame["complete"].astype(bool)
+    frame["simulated"] = frame["simulated"].astype("boolean")
+    for name in ("path", "stem", "sha256", "specimen_id", "knee_side", "condition", "series",
+                 "date", "operator", "end_state", "check", "error"):
+        frame[name] = frame[name].astype("string")
+    return frame
+
+
+def _float(x: Any) -> float | None:
+    return float(x) if isinstance(x, (int, float)) and not isinstance(x, bool) else None
+
+
+def _full_check(path: str) -> dict[str, Any]:
+    from acquisition.check import check_recording
+
+    try:
+        report = check_recording(path)
+    except RecordingError as error:
+        return {"check": f"error: {error}"}
+    kinds = sorted({f.kind for f in report.findings if f.severity == "error"})
+    warns = sorted({f.kind for f in report.findings if f.severity != "error"})
+    verdict = (f"error: {', '.join(kinds)}" if kinds else f"warning: {', '.join(warns)}" if warns
+               else "ok")
+    out: dict[str, Any] = {"check": verdict, "complete": bool(report.complete)}
+    if report.complete:
+        out["end_state"] = "complete"
+    return out
