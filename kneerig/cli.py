@@ -54,9 +54,10 @@ def _registrars() -> list[Registrar]:
     from knee_model import cli as knee_model_cli
     from reduction import cli as reduction_cli
     from reduction import replay_cli
+    from reduction import study_cli
 
     return [acquisition_cli.register, reduction_cli.register, replay_cli.register,
-            knee_model_cli.register, integrity_cli.register]
+            knee_model_cli.register, integrity_cli.register, study_cli.register]
 
 
 def build_parser() -> argparse.ArgumentParser:

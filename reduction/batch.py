@@ -1,0 +1,348 @@
+"""Batch identification: every recording reduced by the CLI's own function, on a swappable executor.
+
+One pure function per recording, :func:`identify_text` (``identify_recording`` +
+``result_to_dict``, serialized exactly as ``kneerig identify --out`` writes it), run by
+``serial``, ``processes`` (``concurrent.futures.ProcessPoolExecutor``, forkserver/spawn context)
+or ``dask`` (``distributed``: an existing scheduler, or a ``LocalCluster`` on 127.0.0.1 with the
+dashboard off). Workers only compute; the calling process writes every file, one
+:class:`~kneerig.outputs.OutputTransaction` per result, as results arrive (Ctrl-C keeps the
+finished ones).
+
+Outputs in ``DIR``: ``<stem>.json`` (the ``identify --json`` document), ``<stem>.error`` (one
+line) for a recording that failed (removed when it later succeeds), and the sidecar
+``.cache.json``: ``{"format", "recordings": {stem: {"key", "input", "input_sha256",
+"result_sha256", "session"}}}``. ``key`` is the SHA-256 of the input's SHA-256, its path (the
+document records it), the options, the contents of ``--calibration``/``--geometry`` and the
+kneerig version; a result whose key is unchanged and whose file still has ``result_sha256`` is
+not recomputed. ``session`` (specimen, side, flexion, condition, series, date, operator: the
+catalog's columns) is what ``kneerig study`` groups by.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import sys
+import time
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from kneerig.errors import BadInputError, KneerigError
+
+EXECUTORS = ("serial", "processes", "dask")
+CACHE_NAME = ".cache.json"
+CACHE_FORMAT = "kneerig.batch_cache.v1"
+SESSION_KEYS = ("specimen_id", "knee_side", "flexion_deg", "condition", "series", "date", "operator")
+_CACHE_SAVE_INTERVAL_S = 2.0
+
+
+# --------------------------------------------------------------------------------------------
+# the pure function (runs in the workers)
+# --------------------------------------------------------------------------------------------
+def identify_text(path: str, options: Any) -> str:
+    """The result document of ``kneerig identify --out`` for ``path``, as text."""
+    from reduction.identify import identify_recording, result_to_dict
+
+    doc = result_to_dict(identify_recording(path, options=options))
+    return json.dumps(doc, indent=1) + "\n"
+
+
+def run_one(path: str, options: Any) -> tuple[str, str | None, str | None]:
+    """``(path, text, None)`` or ``(path, None, one-line error)``; never raises an Exception."""
+    try:
+        return path, identify_text(path, options), None
+    except KneerigError as error:
+        return path, None, str(error)
+    except Exception as error:  # noqa: BLE001 - one failed recording must not stop the batch
+        return path, None, " ".join(f"{type(error).__name__}: {error}".split())
+
+
+# --------------------------------------------------------------------------------------------
+# inputs, cache
+# --------------------------------------------------------------------------------------------
+def resolve_inputs(items: Iterable[str]) -> list[str]:
+    """Recording paths from catalogs (``.parquet``/``.csv`` with a ``path`` column), directories
+    (every ``*.mcap`` below) and files, in order, without duplicates."""
+    from acquisition.catalog import find_recordings
+
+    paths: list[str] = []
+    for item in items:
+        if item.endswith((".parquet", ".csv")) and os.path.isfile(item):
+            import pandas as pd
+
+            try:
+                frame = pd.read_parquet(item) if item.endswith(".parquet") else pd.read_csv(item)
+            except Exception as error:  # noqa: BLE001 - pyarrow/pandas raise many kinds
+                raise BadInputError(f"catalog {item}: cannot be read ({error})") from None
+            if "path" not in frame.columns:
+                raise BadInputError(f"catalog {item} has no 'path' column")
+            paths += [str(p) for p in frame["path"].dropna()]
+        else:
+            paths += find_recordings([item])
+    seen: set[str] = set()
+    return [p for p in paths if not (p in seen or seen.add(p))]
+
+
+def _file_sha(path: str | None) -> str | None:
+    if path is None:
+        return None
+    from acquisition.catalog import sha256_file
+
+    try:
+        return sha256_file(path)
+    except OSError:
+        return None
+
+
+def cache_key(path: str, input_sha256: str, options: Any) -> str:
+    """The key of a result: input hash and path, options, option files' contents, version."""
+    from kneerig import __version__
+
+    doc = {"input": path, "input_sha256": input_sha256, "options": options.to_dict(),
+           "calibration_sha256": _file_sha(options.calibration_file),
+           "geometry_sha256": _file_sha(options.geometry_file), "kneerig": __version__}
+    return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()
+
+
+def load_cache(out_dir: str | os.PathLike[str]) -> dict[str, dict[str, Any]]:
+    """The sidecar's ``recordings`` map (empty if missing or unreadable: then all recompute)."""
+    try:
+        with open(Path(out_dir) / CACHE_NAME, encoding="utf-8") as fh:
+            doc = json.load(fh)
+    except (OSError, ValueError):
+        return {}
+    recs = doc.get("recordings") if isinstance(doc, dict) else None
+    return {k: v for k, v in recs.items() if isinstance(v, dict)} if isinstance(recs, dict) else {}
+
+
+def _save_cache(out_dir: str, cache: dict[str, dict[str, Any]]) -> None:
+    from kneerig.outputs import OutputTransaction
+
+    text = json.dumps({"format": CACHE_FORMAT, "recordings": dict(sorted(cache.items()))},
+                      indent=1) + "\n"
+    with OutputTransaction(force=True) as tx:
+        tx.write_text("cache", os.path.join(out_dir, CACHE_NAME), text)
+
+
+def _text_sha(text: str) -> str:
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()
+
+
+# --------------------------------------------------------------------------------------------
+# executors: each yields run_one's tuples as they complete
+# --------------------------------------------------------------------------------------------
+def _serial(paths: list[str], options: Any, workers: int, scheduler: str | None) -> Iterator[tuple]:
+    for p in paths:
+        yield run_one(p, options)
+
+
+def _processes(paths: list[str], options: Any, workers: int, scheduler: str | None) -> Iterator[tuple]:
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    method = "forkserver" if "forkserver" in multiprocessing.get_all_start_methods() else "spawn"
+    pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context(method))
+    try:
+        futures = [pool.submit(run_one, p, options) for p in paths]
+        for fut in as_completed(futures):
+            yield fut.result()
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _dask(paths: list[str], options: Any, workers: int, scheduler: str | None) -> Iterator[tuple]:
+    try:
+        from distributed import Client, LocalCluster, as_completed
+    except ImportError:
+        raise BadInputError("--executor dask needs the optional 'distributed' package "
+                            "(pip install 'kneerig[cluster]')") from None
+    import logging
+
+    cluster = None
+    try:
+        if scheduler:
+            try:
+                client = Client(scheduler, timeout="10s")
+            except OSError as error:
+                raise BadInputError(f"--scheduler {scheduler}: cannot connect ({error})") from None
+        else:
+            cluster = LocalCluster(n_workers=workers, threads_per_worker=1, host="127.0.0.1",
+                                   dashboard_address=None, processes=True,
+                                   silence_logs=logging.ERROR)
+            client = Client(cluster)
+        try:
+            futures = [client.submit(run_one, p, options, pure=False) for p in paths]
+            for fut in as_completed(futures):
+                yield fut.result()
+        finally:
+            client.close()
+    finally:
+        if cluster is not None:
+            cluster.close()
+
+
+_EXECUTORS = {"serial": _serial, "processes": _processes, "dask": _dask}
+
+
+# --------------------------------------------------------------------------------------------
+@dataclass
+class BatchReport:
+    """What a batch did; ``results`` holds one entry per recording, in input order."""
+
+    computed: int = 0
+    cached: int = 0
+    failed: int = 0
+    results: list[dict[str, Any]] = field(default_factory=list)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"computed": self.computed, "cached": self.cached, "failed": self.failed,
+                "results": self.results}
+
+
+def _session_of(path: str) -> dict[str, Any]:
+    from acquisition.catalog import catalog_recording
+
+    row = catalog_recording(path, sha256=False)
+    return {k: row.get(k) for k in SESSION_KEYS}
+
+
+def batch_identify(inputs: Iterable[str], out_dir: str | os.PathLike[str], *, options: Any,
+                   executor: str = "processes", workers: int | None = None,
+                   scheduler: str | None = None, progress: bool = True) -> BatchReport:
+    """Identify every recording of ``inputs`` into ``out_dir`` (see the module docstring).
+
+    Parameters
+    ----------
+    inputs
+        Catalog files, directories or recordings (:func:`resolve_inputs`).
+    out_dir
+        Result directory (created if missing).
+    options : reduction.identify.IdentifyOptions
+        The identification options (the same for every recording).
+    executor
+        ``serial``, ``processes`` or ``dask`` (``scheduler`` given: that cluster; else a
+        ``LocalCluster`` of ``workers`` processes on 127.0.0.1).
+    workers
+        Worker processes (default: the CPUs available, at most one per recording).
+    progress
+        Show a tqdm bar on stderr.
+
+    Raises
+    ------
+    BadInputError
+        An unknown executor, no recording, two recordings with the same stem, a bad out_dir.
+    """
+    if executor not in EXECUTORS:
+        raise BadInputError(f"--executor must be one of {', '.join(EXECUTORS)}, got {executor!r}")
+    if scheduler and executor != "dask":
+        raise BadInputError("--scheduler needs --executor dask")
+    if workers is not None and workers < 1:
+        raise BadInputError(f"--workers must be >= 1, got {workers}")
+    paths = resolve_inputs(list(inputs))
+    if not paths:
+        raise BadInputError("no recording (*.mcap) found in the inputs")
+    stems: dict[str, str] = {}
+    for p in paths:
+        stem = Path(p).stem
+        if stem in stems:
+            raise BadInputError(f"{p} and {stems[stem]} have the same stem {stem!r}; their results "
+                                "would share one file")
+        stems[stem] = p
+    out = os.fspath(out_dir)
+    try:
+        os.makedirs(out, exist_ok=True)
+    except OSError as error:
+        raise BadInputError(f"--out {out}: cannot create the directory ({error.strerror})") from None
+    if not os.path.isdir(out):
+        raise BadInputError(f"--out {out} is not a directory")
+
+    cache = load_cache(out)
+    report = BatchReport()
+    entries: dict[str, dict[str, Any]] = {}
+    todo: list[str] = []
+    keys: dict[str, tuple[str, str]] = {}
+    from acquisition.catalog import sha256_file
+
+    for p in paths:
+        stem = Path(p).stem
+        entry: dict[str, Any] = {"recording": p, "stem": stem}
+        entries[p] = entry
+        try:
+            sha = sha256_file(p)
+        except OSError as error:
+            _fail(out, p, f"{p}: cannot read ({error.strerror or error})", entry, report)
+            continue
+        key = cache_key(p, sha, options)
+        keys[p] = (key, sha)
+        result = os.path.join(out, f"{stem}.json")
+        old = cache.get(stem, {})
+        if old.get("key") == key and _file_sha(result) == old.get("result_sha256"):
+            entry.update(status="cached", result=result)
+            report.cached += 1
+        else:
+            todo.append(p)
+
+    run = _EXECUTORS[executor]
+    n_workers = workers or max(1, min(len(todo), len(os.sched_getaffinity(0))))
+    last_save = time.monotonic()
+    bar = None
+    try:
+        if todo:
+            from tqdm import tqdm
+
+            bar = tqdm(total=len(todo), desc=f"identify ({executor})", unit="rec",
+                       file=sys.stderr, disable=not progress)
+            for p, text, error in run(todo, options, n_workers, scheduler):
+                stem = Path(p).stem
+                entry = entries[p]
+                if error is not None:
+                    _fail(out, p, error, entry, report)
+                    cache.pop(stem, None)
+                else:
+                    result = os.path.join(out, f"{stem}.json")
+                    _write(out, p, f"{stem}.json", text, option="result")
+                    _remove(os.path.join(out, f"{stem}.error"))
+                    key, sha = keys[p]
+                    cache[stem] = {"key": key, "input": p, "input_sha256": sha,
+                                   "result_sha256": _text_sha(text), "session": _session_of(p)}
+                    entry.update(status="computed", result=result)
+                    report.computed += 1
+                bar.update(1)
+                if time.monotonic() - last_save > _CACHE_SAVE_INTERVAL_S:
+                    _save_cache(out, cache)
+                    last_save = time.monotonic()
+    finally:
+        if bar is not None:
+            bar.close()
+        _save_cache(out, cache)
+    report.results = [entries[p] for p in paths]
+    return report
+
+
+def _write(out: str, recording: str, name: str, text: str, *, option: str) -> None:
+    from kneerig.outputs import OutputTransaction
+
+    with OutputTransaction(inputs=[("REC", recording)], force=True) as tx:
+        tx.write_text(option, os.path.join(out, name), text)
+
+
+def _fail(out: str, path: str, error: str, entry: dict[str, Any], report: BatchReport) -> None:
+    line = " ".join(error.split())
+    stem = Path(path).stem
+    _write(out, path, f"{stem}.error", line + "\n", option="error")
+    entry.update(status="failed", error=line, error_file=os.path.join(out, f"{stem}.error"))
+    report.failed += 1
+
+
+def _remove(path: str) -> None:
+    try:
+        os.unlink(path)
+    except FileNotFoundError:
+        pass
+
+
+__all__ = ["EXECUTORS", "CACHE_NAME", "BatchReport", "batch_identify", "cache_key", "identify_text",
+           "load_cache", "resolve_inputs", "run_one"]

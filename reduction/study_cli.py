@@ -1,0 +1,168 @@
+"""Command-line registration of the study commands (import-light: heavy imports in handlers).
+
+``kneerig catalog DIR... [--out catalog.parquet] [--csv FILE] [--json] [--check] [--no-sha256]``
+``kneerig batch identify CATALOG_OR_FILES... --out DIR [identify options] [--executor
+serial|processes|dask] [--workers N] [--scheduler tcp://HOST:PORT] [--json]``
+``kneerig study DIR [--by specimen,series,flexion] [--pair A,B] [--csv FILE | --parquet FILE]
+[--json]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from kneerig.argtypes import positive_int as _positive_int
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add ``catalog``, ``batch`` and ``study`` to the kneerig parser."""
+    from reduction.cli import add_identify_options
+
+    p = sub.add_parser(
+        "catalog", help="list recordings (specimen, series, duration, complete?) from their summaries",
+        description="One row per *.mcap file found (recursively): read from the MCAP summary and "
+        "metadata records only (no chunk is read, except with --check); SHA-256 of each file.")
+    p.add_argument("paths", nargs="+", metavar="DIR", help="directories (searched recursively) or files")
+    p.add_argument("--out", metavar="FILE.parquet", help="write the catalog as Parquet")
+    p.add_argument("--csv", metavar="FILE", help="write the catalog as CSV")
+    p.add_argument("--json", action="store_true", help="print the rows as one JSON array")
+    p.add_argument("--check", action="store_true",
+                   help="run `kneerig check` on each file for the check column (reads every chunk)")
+    p.add_argument("--no-sha256", action="store_true",
+                   help="skip hashing (hashing is the one step that reads every byte of a file)")
+    p.add_argument("--force", action="store_true", help="overwrite existing --out / --csv files")
+    p.set_defaults(handler=run_catalog)
+
+    b = sub.add_parser("batch", help="run a reduction over many recordings (batch identify)")
+    bsub = b.add_subparsers(dest="batch_command", metavar="JOB", parser_class=type(b))
+    bsub.required = True
+    bi = bsub.add_parser(
+        "identify", help="identify every recording; one DIR/<stem>.json each (cached by content hash)",
+        description="Identify every recording of the catalogs, directories or files given, in "
+        "parallel, with the options of `kneerig identify`. One DIR/<stem>.json per recording "
+        "(the `identify --json` document), DIR/<stem>.error for a failure; unchanged inputs "
+        "with unchanged options are not recomputed (DIR/.cache.json).")
+    bi.add_argument("inputs", nargs="+", metavar="CATALOG_OR_FILES",
+                    help="catalog .parquet/.csv files, directories, or .mcap files")
+    bi.add_argument("--out", required=True, metavar="DIR", help="result directory (created)")
+    add_identify_options(bi)
+    bi.add_argument("--executor", choices=("serial", "processes", "dask"), default=None,
+                    help="serial, local worker processes (default), or dask (default with --scheduler)")
+    bi.add_argument("--workers", type=_positive_int, metavar="N",
+                    help="worker processes (default: the CPUs available)")
+    bi.add_argument("--scheduler", metavar="tcp://HOST:PORT",
+                    help="a running Dask scheduler (implies --executor dask)")
+    bi.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    bi.add_argument("--json", action="store_true",
+                    help='print {"computed", "cached", "failed", "results": [...]}')
+    bi.set_defaults(handler=run_batch_identify)
+
+    s = sub.add_parser(
+        "study", help="study tables: identified terms per recording, mean, SD, 95%% CI, paired differences",
+        description="Read a batch result directory; per recording every K_knee entry, the U entries "
+        "and K_joint of each series and the validation counts; their mean, SD and t-based 95%% "
+        "confidence interval across specimens per group; paired differences between two series "
+        "of the same specimen.")
+    s.add_argument("directory", metavar="DIR", help="a `kneerig batch identify` result directory")
+    s.add_argument("--by", default="series,flexion", metavar="KEYS",
+                   help="group keys among specimen, side, condition, series, flexion, method "
+                   "(default series,flexion: statistics across specimens)")
+    s.add_argument("--pair", default="intact,acl_cut", metavar="A,B",
+                   help="paired difference A - B between two series of each specimen "
+                   "(default intact,acl_cut)")
+    out = s.add_mutually_exclusive_group()
+    out.add_argument("--csv", metavar="FILE", help="write the statistics table (summary + paired) as CSV")
+    out.add_argument("--parquet", metavar="FILE", help="write the statistics table as Parquet")
+    s.add_argument("--force", action="store_true", help="overwrite an existing output file")
+    s.add_argument("--json", action="store_true",
+                   help='print {"recordings": [...], "summary": [...], "paired": [...]}')
+    s.set_defaults(handler=run_study)
+
+
+def _frame_bytes(frame, kind: str) -> bytes:  # noqa: ANN001
+    import io
+
+    buf = io.BytesIO()
+    if kind == "parquet":
+        frame.to_parquet(buf, index=False)
+    else:
+        buf.write(frame.to_csv(index=False).encode("utf-8"))
+    return buf.getvalue()
+
+
+def _write_tables(outputs: list[tuple[str, str, bytes]], *, force: bool, inputs=()) -> None:  # noqa: ANN001
+    from kneerig.outputs import OutputTransaction
+
+    with OutputTransaction(inputs=inputs, force=force) as tx:
+        for option, path, data in outputs:
+            tmp = tx.path(option, path)
+            with open(tmp, "wb") as fh:
+                fh.write(data)
+
+
+def run_catalog(args: argparse.Namespace) -> int:
+    """Handler of ``kneerig catalog``."""
+    import json
+
+    from acquisition.catalog import catalog, catalog_frame
+
+    rows = catalog(args.paths, sha256=not args.no_sha256, check=args.check)
+    frame = catalog_frame(rows)
+    outputs = []
+    if args.out:
+        outputs.append(("--out", args.out, _frame_bytes(frame, "parquet")))
+    if args.csv:
+        outputs.append(("--csv", args.csv, _frame_bytes(frame, "csv")))
+    if outputs:
+        _write_tables(outputs, force=args.force)
+    if args.json:
+        print(json.dumps(rows))
+    else:
+        n_complete = sum(bool(r["complete"]) for r in rows)
+        for r in rows:
+            what = r["error"] or (f"{r['specimen_id']} {r['series']} {r['flexion_deg']} deg "
+                                  f"{r['duration_s'] if r['duration_s'] is not None else '?'} s")
+            print(f"{r['path']}: {r['end_state']}; {what}; {r['check']}")
+        print(f"{len(rows)} recording(s), {n_complete} complete", file=sys.stderr)
+    return 0
+
+
+def run_batch_identify(args: argparse.Namespace) -> int:
+    """Handler of ``kneerig batch identify``."""
+    import json
+
+    from reduction.batch import batch_identify
+    from reduction.cli import identify_options
+
+    executor = args.executor or ("dask" if args.scheduler else "processes")
+    report = batch_identify(args.inputs, args.out, options=identify_options(args), executor=executor,
+                            workers=args.workers, scheduler=args.scheduler,
+                            progress=not args.no_progress)
+    if args.json:
+        print(json.dumps(report.to_dict()))
+    else:
+        for r in report.results:
+            print(f"{r['recording']}: {r['status']}" + (f": {r['error']}" if r.get("error") else ""))
+        print(f"{report.computed} computed, {report.cached} cached, {report.failed} failed",
+              file=sys.stderr)
+    return 1 if report.failed else 0
+
+
+def run_study(args: argparse.Namespace) -> int:
+    """Handler of ``kneerig study``."""
+    import json
+
+    from reduction.study import parse_by, parse_pair, study_tables
+
+    tables = study_tables(args.directory, by=parse_by(args.by), pair=parse_pair(args.pair))
+    stats = tables.statistics()
+    if args.csv or args.parquet:
+        kind = "parquet" if args.parquet else "csv"
+        path = args.parquet or args.csv
+        _write_tables([(f"--{kind}", path, _frame_bytes(stats, kind))], force=args.force)
+    if args.json:
+        print(json.dumps(tables.to_dict()))
+    else:
+        print(tables.format())
+    return 0
