@@ -108,7 +108,7 @@ def head_metadata(fh: Any) -> Iterator[tuple[str, dict[str, str]]]:
     """The metadata records at the start of an MCAP stream (stops at the first other record,
     having read only its opcode and length)."""
     fh.seek(0)
-    if _read_exact(fh, len(_MAGIC)) != _MAGIC:
+    if fh.read(len(_MAGIC)) != _MAGIC:
         raise RecordingError("not an MCAP file (bad magic)")
     while True:
         try:

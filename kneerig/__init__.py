@@ -15,7 +15,8 @@ except _metadata.PackageNotFoundError:  # running from a source tree without ins
     __version__ = "0.0.0+unknown"
 
 _API = ("open_recording", "Recording", "identify", "IdentifyResult", "load_knee", "predict",
-        "cases", "sweep", "generalized_force")
+        "cases", "sweep", "generalized_force",
+        "catalog", "batch_identify", "study_recordings", "study_summary", "study_paired")
 
 __all__ = ["__version__", *_API]
 

@@ -729,8 +729,16 @@ def identify(recording: Any, method: str | None = None, **options: Any) -> Ident
     -------
     IdentifyResult
     """
+    from reduction.identify import identify_recording
+
+    path = recording.path if isinstance(recording, Recording) else os.fspath(recording)
+    return IdentifyResult(identify_recording(path, options=_identify_options(method, options)))
+
+
+def _identify_options(method: str | None, options: dict[str, Any]) -> Any:
+    """:class:`reduction.identify.IdentifyOptions` from keyword options (as :func:`identify`)."""
     from kneerig.errors import BadInputError
-    from reduction.identify import IdentifyOptions, identify_recording
+    from reduction.identify import IdentifyOptions
 
     names = [f.name for f in dataclasses.fields(IdentifyOptions)]
     unknown = sorted(set(options) - set(names)) + (["method"] if "method" in options else [])
@@ -744,8 +752,58 @@ def identify(recording: Any, method: str | None = None, **options: Any) -> Ident
             options["window_s"] = tuple(float(x) for x in options["window_s"])
         except (TypeError, ValueError):
             raise BadInputError(f"window_s must be two numbers, got {options['window_s']!r}") from None
-    path = recording.path if isinstance(recording, Recording) else os.fspath(recording)
-    return IdentifyResult(identify_recording(path, options=IdentifyOptions(**options)))
+    return IdentifyOptions(**options)
+
+
+# --------------------------------------------------------------------------------------------
+# studies: catalog, batch identification, study tables
+# --------------------------------------------------------------------------------------------
+def catalog(*paths: str | os.PathLike[str], sha256: bool = True, check: bool = False) -> Any:
+    """The catalog of every ``*.mcap`` under ``paths`` as a DataFrame (``kneerig catalog``;
+    columns :data:`acquisition.catalog.COLUMNS`; summary and metadata records only unless
+    ``check``)."""
+    from acquisition.catalog import catalog as _catalog
+    from acquisition.catalog import catalog_frame
+
+    return catalog_frame(_catalog(paths, sha256=sha256, check=check))
+
+
+def batch_identify(inputs: Any, out: str | os.PathLike[str], *, executor: str = "processes",
+                   workers: int | None = None, scheduler: str | None = None,
+                   progress: bool = False, method: str | None = None, **options: Any) -> dict[str, Any]:
+    """``kneerig batch identify`` as a function: ``{"computed", "cached", "failed", "results"}``.
+
+    ``inputs``: a path or a list of catalogs, directories and recordings; ``method`` and
+    ``**options`` as :func:`identify`; see :func:`reduction.batch.batch_identify`.
+    """
+    from reduction.batch import batch_identify as _batch
+
+    items = [os.fspath(inputs)] if isinstance(inputs, (str, os.PathLike)) else [os.fspath(i) for i in inputs]
+    return _batch(items, out, options=_identify_options(method, options), executor=executor,
+                  workers=workers, scheduler=scheduler, progress=progress).to_dict()
+
+
+def study_recordings(directory: str | os.PathLike[str]) -> Any:
+    """Every identified term of every recording of a batch directory (tidy DataFrame:
+    ``stem, specimen, side, condition, flexion_deg, method, series, term, value``)."""
+    from reduction.study import load_study
+
+    return load_study(directory)[0]
+
+
+def study_summary(directory: str | os.PathLike[str], *, by: Any = ("series", "flexion")) -> Any:
+    """Mean, SD and t-based 95% CI of every term per group, across specimens (``kneerig study``)."""
+    from reduction.study import study_tables
+
+    return study_tables(directory, by=by).summary
+
+
+def study_paired(directory: str | os.PathLike[str], *, by: Any = ("series", "flexion"),
+                 pair: Any = ("intact", "acl_cut")) -> Any:
+    """Statistics of the per-specimen differences ``pair[0] - pair[1]`` of every term."""
+    from reduction.study import study_tables
+
+    return study_tables(directory, by=by, pair=pair).paired
 
 
 # --------------------------------------------------------------------------------------------
@@ -804,3 +862,4 @@ def generalized_force(**kwargs: Any) -> Any:
 
 __all__ = ["Recording", "open_recording", "IdentifyResult", "identify", "load_knee", "predict",
            "cases", "sweep", "generalized_force"]
+__all__ += ["catalog", "batch_identify", "study_recordings", "study_summary", "study_paired"]

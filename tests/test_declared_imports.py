@@ -42,7 +42,9 @@ def imported_top_levels() -> dict[str, str]:
 
 def test_third_party_imports_are_declared():
     project = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]
-    declared = {_canonical(re.split(r"[<>=!~;\[ ]", dep, maxsplit=1)[0]) for dep in project["dependencies"]}
+    # the optional extra "cluster" (distributed) counts: it is imported only inside the dask executor
+    deps = [*project["dependencies"], *project.get("optional-dependencies", {}).get("cluster", [])]
+    declared = {_canonical(re.split(r"[<>=!~;\[ ]", dep, maxsplit=1)[0]) for dep in deps}
     distributions = metadata.packages_distributions()
     imports = imported_top_levels()
     assert {"numpy", "scipy", "mcap"} <= set(imports)  # the walk sees what it must
