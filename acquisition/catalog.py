@@ -1,8 +1,8 @@
 """A catalog of recordings: one row per MCAP file, from its summary and metadata records only.
 
-No chunk is read (so no sample and no event is decoded): a complete file's footer, summary
-section and ``session`` metadata record are read by seeking (``mcap.reader.SeekingReader``:
-``get_summary()``, then the metadata index); a file without a summary (cut off) is read from
+No chunk is read (so no sample and no event is decoded): a complete file's footer and summary
+section are read by seeking (``mcap.reader.make_reader(f).get_summary()``), then only the
+``session`` metadata record, where the summary's metadata index points; a file without a summary (cut off) is read from
 its start up to the first record that is not a header or a metadata record (the writer puts
 the metadata first, ``recordings/README.md``), of which only the 9-byte opcode/length prefix
 is read. The SHA-256 of the whole file is the one exception that reads every byte (the batch
@@ -137,6 +137,16 @@ def _session_doc(records: Iterable[tuple[str, dict[str, str]]]) -> dict[str, Any
     return None
 
 
+def _indexed_metadata(fh: Any, summary: Any, name: str) -> Iterator[tuple[str, dict[str, str]]]:
+    for index in summary.metadata_indexes:
+        if index.name != name:
+            continue
+        fh.seek(index.offset)
+        op, length = _HEAD.unpack(_read_exact(fh, _HEAD.size))
+        if op == _OP_METADATA and length <= _MAX_METADATA_BYTES:
+            yield _parse_metadata(_read_exact(fh, length))
+
+
 def _summary(fh: Any) -> tuple[Any, dict[str, Any] | None] | None:
     """(summary, session) of a file with a readable summary, else None (seeks only)."""
     from mcap.reader import make_reader
@@ -146,9 +156,8 @@ def _summary(fh: Any) -> tuple[Any, dict[str, Any] | None] | None:
         summary = reader.get_summary()
         if summary is None or summary.statistics is None:
             return None
-        # iter_metadata seeks to each indexed metadata record (no linear fallback: summary set)
-        session = _session_doc((m.name, m.metadata) for m in reader.iter_metadata()
-                               if m.name == rf.METADATA_SESSION)
+        # the metadata index says where the session record is: seek there, read that one only
+        session = _session_doc(_indexed_metadata(fh, summary, rf.METADATA_SESSION))
     except Exception:  # noqa: BLE001 - any damage to footer/summary: read the head instead
         return None
     return summary, session

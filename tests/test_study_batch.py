@@ -1,0 +1,295 @@
+"""Studies: catalog (summary + metadata only), batch identify on three executors, study tables.
+
+A cohort of 4 specimens (the paper's knee scaled) x 2 seeds of tiny recordings (20 Hz, 3 s
+holds) plus one damaged (truncated) recording. Expected values come from independent sources:
+hashlib, the simulator's options, the result documents read with json, numpy and scipy.stats.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import shutil
+import struct
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+from scipy import stats
+
+from kneerig.cli import main as kneerig_main
+from kneerig.knee import paper_reference
+
+REPO = Path(__file__).resolve().parents[1]
+SIM = ["--rate", "20", "--settle-s", "1", "--baseline-s", "1", "--hold-s", "3", "--recovery-s", "1",
+       "--repeats", "2"]
+PLANNED_S = 2 * (1 + 6 * 2 * (1 + 3 + 1))  # two series: settle, then 6 loads x 2 repeats
+IDENTIFY = ["--window-s", "1", "2.5", "--baseline-s", "1"]
+SCALES = {"S1": 0.8, "S2": 0.95, "S3": 1.1, "S4": 1.25}
+
+
+def _cli(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "kneerig.cli", *args], cwd=REPO, capture_output=True,
+                          text=True, timeout=300)
+
+
+@pytest.fixture(scope="module")
+def cohort(tmp_path_factory) -> dict:
+    base = tmp_path_factory.mktemp("cohort")
+    rec_dir = base / "recordings"
+    (rec_dir / "nested").mkdir(parents=True)
+    ref = paper_reference()
+    specimen_of = {}
+    for sid, scale in SCALES.items():
+        spec = base / f"{sid}.json"
+        spec.write_text(json.dumps({"specimen_id": sid, "acl": ref["acl"], "cartilage": ref["cartilage"],
+                                    "K_knee_rad": (scale * np.array(ref["K_knee_rad"])).tolist()}))
+        for seed in (1, 2):
+            sub = rec_dir / "nested" if seed == 2 else rec_dir  # found recursively
+            out = sub / f"{sid}_s{seed}.mcap"
+            assert kneerig_main(["simulate", "--out", str(out), "--specimen", str(spec),
+                                 "--seed", str(seed), *SIM]) == 0
+            specimen_of[out.stem] = sid
+    good = sorted(rec_dir.rglob("*.mcap"))
+    damaged = rec_dir / "damaged.mcap"
+    data = good[0].read_bytes()
+    damaged.write_bytes(data[: len(data) // 5])  # cut off in the intact series
+    return {"base": base, "dir": rec_dir, "good": good, "damaged": damaged, "specimen_of": specimen_of}
+
+
+@pytest.fixture(scope="module")
+def serial_run(cohort) -> dict:
+    out = cohort["base"] / "serial"
+    proc = _cli("batch", "identify", str(cohort["dir"]), "--out", str(out), *IDENTIFY,
+                "--executor", "serial", "--json")
+    assert proc.returncode == 1, proc.stderr  # one recording failed
+    return {"out": out, "report": json.loads(proc.stdout)}
+
+
+def _files(directory: Path) -> dict[str, bytes]:
+    return {p.name: p.read_bytes() for p in sorted(directory.iterdir())
+            if p.suffix in (".json", ".error") and not p.name.startswith(".")}
+
+
+# --------------------------------------------------------------------------------------------
+# batch
+# --------------------------------------------------------------------------------------------
+def test_batch_identical_across_executors_cached_rerun_and_damaged_file(cohort, serial_run, tmp_path):
+    from kneerig.api import batch_identify
+
+    rep = serial_run["report"]
+    n = len(cohort["good"])
+    assert n >= 8 and (rep["computed"], rep["cached"], rep["failed"]) == (n, 0, 1)
+    serial = _files(serial_run["out"])
+    assert sorted(serial) == sorted([f"{p.stem}.json" for p in cohort["good"]] + ["damaged.error"])
+    error_text = serial["damaged.error"].decode()
+    assert error_text.count("\n") == 1 and "truncated" in error_text
+    # the same document as `kneerig identify --out` (the CLI's own command, in-process)
+    one = cohort["good"][0]
+    alone = tmp_path / "alone.json"
+    assert kneerig_main(["identify", str(one), *IDENTIFY, "--out", str(alone)]) == 0
+    assert serial[f"{one.stem}.json"] == alone.read_bytes()
+
+    opts = dict(window_s=(1.0, 2.5), baseline_s=1.0)
+    for executor in ("processes", "dask"):
+        out = tmp_path / executor
+        got = batch_identify(str(cohort["dir"]), out, executor=executor, workers=2, **opts)
+        assert (got["computed"], got["cached"], got["failed"]) == (n, 0, 1), executor
+        assert _files(out) == serial, executor  # byte-identical JSON (and error line)
+
+    # a second run recomputes nothing (the failed one is retried and fails again)
+    again = batch_identify(str(cohort["dir"]), serial_run["out"], executor="serial", **opts)
+    assert (again["computed"], again["cached"], again["failed"]) == (0, n, 1)
+    assert _files(serial_run["out"]) == serial
+    # a changed option recomputes (its key differs)
+    changed = batch_identify([str(p) for p in cohort["good"][:2]], tmp_path / "dask", executor="serial",
+                             window_s=(1.0, 2.0), baseline_s=1.0)
+    assert changed["computed"] == 2
+
+
+def test_batch_input_change_recomputes_only_that_recording(cohort, tmp_path):
+    from kneerig.api import batch_identify
+
+    recs = tmp_path / "recs"
+    recs.mkdir()
+    for p in cohort["good"][:2]:
+        shutil.copy(p, recs / p.name)
+    out = tmp_path / "out"
+    opts = dict(window_s=(1.0, 2.5), baseline_s=1.0, executor="serial")
+    assert batch_identify(str(recs), out, **opts)["computed"] == 2
+    shutil.copy(cohort["good"][3], recs / cohort["good"][0].name)  # new content, same name
+    got = batch_identify(str(recs), out, **opts)
+    assert (got["computed"], got["cached"]) == (1, 1)
+    doc = json.loads((out / f"{cohort['good'][0].stem}.json").read_text())
+    assert doc["provenance"]["input_sha256"] == hashlib.sha256(cohort["good"][3].read_bytes()).hexdigest()
+
+
+# --------------------------------------------------------------------------------------------
+# catalog
+# --------------------------------------------------------------------------------------------
+def test_catalog_columns_parquet_and_cut_off_row(cohort, tmp_path):
+    parquet, csv = tmp_path / "cat.parquet", tmp_path / "cat.csv"
+    proc = _cli("catalog", str(cohort["dir"]), "--out", str(parquet), "--csv", str(csv), "--json")
+    assert proc.returncode == 0, proc.stderr
+    rows = {r["stem"]: r for r in json.loads(proc.stdout)}
+    frame = pd.read_parquet(parquet)
+    assert len(frame) == len(rows) == len(cohort["good"]) + 1
+    assert list(pd.read_csv(csv)["stem"]) == list(frame["stem"])
+    for p in cohort["good"]:
+        r = rows[p.stem]
+        assert r["sha256"] == hashlib.sha256(p.read_bytes()).hexdigest()
+        assert r["specimen_id"] == cohort["specimen_of"][p.stem]
+        assert (r["knee_side"], r["series"], r["flexion_deg"]) == ("right", "intact,acl_cut", 0.0)
+        assert r["duration_s"] == PLANNED_S and r["sample_rate_Hz"] == 20.0
+        assert (r["complete"], r["end_state"], r["check"]) == (True, "complete", "summary ok")
+        assert r["n_events"] == r["n_events_planned"] == 1 + 2 * 2 + 1 + 2 * 6 * 2 * 2 + 1
+        assert r["isl_blocks"] == r["loadcell_blocks"] == PLANNED_S * 20 // 10
+        pr = frame[frame["stem"] == p.stem].iloc[0]
+        assert pr["sha256"] == r["sha256"] and pr["duration_s"] == r["duration_s"] and bool(pr["complete"])
+    cut = rows["damaged"]
+    assert (cut["complete"], cut["end_state"], cut["duration_s"]) == (False, "cut off", None)
+    assert cut["specimen_id"] == cohort["specimen_of"][cohort["good"][0].stem]  # from the head
+    assert cut["check"].startswith("summary:") and "cut off" in cut["check"]
+    # --check runs `kneerig check`'s function
+    from acquisition.catalog import catalog_recording
+
+    assert catalog_recording(cohort["damaged"], check=True)["check"].startswith("error:")
+    assert catalog_recording(cohort["good"][0], check=True)["check"] == "ok"
+
+
+def _chunk_record_ranges(path: Path) -> list[tuple[int, int]]:
+    """(start, end) byte ranges of every chunk's compressed records (MCAP spec, Chunk record)."""
+    from mcap.reader import make_reader
+
+    with open(path, "rb") as fh:
+        summary = make_reader(fh).get_summary()
+        ranges = []
+        for ci in summary.chunk_indexes:
+            fh.seek(ci.chunk_start_offset)
+            op, _length = struct.unpack("<BQ", fh.read(9))
+            assert op == 0x06
+            fixed = fh.read(8 + 8 + 8 + 4)
+            (n,) = struct.unpack("<I", fh.read(4))
+            compression = fh.read(n).decode()
+            (records_len,) = struct.unpack("<Q", fh.read(8))
+            assert records_len == ci.compressed_size and fixed
+            start = fh.tell()
+            ranges.append((start, start + records_len))
+    return ranges
+
+
+class _CountingFile(io.FileIO):
+    reads: list[tuple[int, int]] = []
+
+    def read(self, size=-1):  # noqa: ANN001
+        start = self.tell()
+        data = super().read(size)
+        type(self).reads.append((start, start + len(data)))
+        return data
+
+    def readinto(self, b):  # noqa: ANN001
+        start = self.tell()
+        n = super().readinto(b)
+        type(self).reads.append((start, start + (n or 0)))
+        return n
+
+
+def _counting_open(path, mode):  # noqa: ANN001
+    # a 1-byte buffer: the raw reads counted are what the catalog asks for (no read-ahead)
+    return io.BufferedReader(_CountingFile(path, "r"), buffer_size=1)
+
+
+def test_catalog_reads_no_chunk_data(cohort, tmp_path):
+    from acquisition.catalog import catalog_recording
+
+    src = cohort["good"][0]
+    ranges = _chunk_record_ranges(src)
+    assert len(ranges) > 10
+    # 1. every read of the catalog (without hashing) misses every chunk's records
+    _CountingFile.reads = []
+    row = catalog_recording(src, sha256=False, opener=_counting_open)
+    assert row["complete"] and _CountingFile.reads
+    touched = [(a, b) for a, b in _CountingFile.reads for c, d in ranges if a < d and c < b]
+    assert not touched
+    total = sum(b - a for a, b in _CountingFile.reads)
+    assert total < 0.2 * src.stat().st_size
+    # the cut-off file: the head only (metadata records, then one record prefix)
+    _CountingFile.reads = []
+    catalog_recording(cohort["damaged"], sha256=False, opener=_counting_open)
+    assert not [(a, b) for a, b in _CountingFile.reads for c, d in ranges if a < d and c < b]
+    # 2. zero every chunk's compressed records (framing kept): the same row but for the hash
+    zeroed = tmp_path / "zeroed.mcap"
+    data = bytearray(src.read_bytes())
+    for a, b in ranges:
+        data[a:b] = bytes(b - a)
+    zeroed.write_bytes(bytes(data))
+    from acquisition.check import check_recording
+
+    assert check_recording(zeroed).exit_code == 1  # the zeroing did destroy the data
+    before = catalog_recording(src)
+    after = catalog_recording(zeroed)
+    for key in ("path", "stem", "sha256"):
+        before.pop(key), after.pop(key)
+    assert after == before
+
+
+# --------------------------------------------------------------------------------------------
+# study tables
+# --------------------------------------------------------------------------------------------
+def _expected(docs: dict[str, dict], specimen_of: dict[str, str], value) -> dict:  # noqa: ANN001
+    per: dict[str, list[float]] = {}
+    for stem, doc in docs.items():
+        per.setdefault(specimen_of[stem], []).append(value(doc))
+    x = np.array([np.mean(v) for v in per.values()])
+    n = x.size
+    lo, hi = stats.t.interval(0.95, n - 1, loc=x.mean(), scale=x.std(ddof=1) / np.sqrt(n))
+    return {"n": n, "mean": x.mean(), "sd": x.std(ddof=1), "ci_low": lo, "ci_high": hi}
+
+
+def test_study_mean_ci_and_paired_differences(cohort, serial_run, tmp_path):
+    from kneerig.api import study_paired, study_recordings, study_summary
+
+    out = serial_run["out"]
+    docs = {p.stem: json.loads(p.read_text()) for p in out.glob("*.json") if not p.name.startswith(".")}
+    assert len(docs) == len(cohort["good"])
+    summary = study_summary(out)
+    paired = study_paired(out)
+    checks = [
+        (summary, "acl_cut", "K_knee[ux,ux]", lambda d: d["K_knee"][0][0]),
+        (summary, "acl_cut", "K_knee[ux,thy]", lambda d: d["K_knee"][0][4]),
+        (summary, "intact", "K_joint[uz,uz]", lambda d: d["K_joint_intact_measured"][2][2]),
+        (summary, "intact", "U[thy_deg,my]", lambda d: d["U"]["intact"][4][4]),
+        (paired, None, "U[ux_mm,fx]", lambda d: d["U"]["intact"][0][0] - d["U"]["acl_cut"][0][0]),
+        (paired, None, "K_joint[uy,uy]",
+         lambda d: d["K_joint_intact_measured"][1][1] - d["K_joint_acl_cut"][1][1]),
+    ]
+    for table, series, term, value in checks:
+        sel = table["term"] == term
+        if series is not None:
+            sel &= table["series"] == series
+        (row,) = table[sel].to_dict("records")
+        exp = _expected(docs, cohort["specimen_of"], value)
+        assert row["n"] == exp["n"] == len(SCALES)
+        for k in ("mean", "sd", "ci_low", "ci_high"):
+            assert row[k] == pytest.approx(exp[k], rel=1e-12, abs=1e-12), (term, k)
+    # anterior laxity: larger with the ACL cut, in every specimen, so the interval excludes 0
+    (lax,) = paired[paired["term"] == "U[ux_mm,fx]"].to_dict("records")
+    assert lax["ci_high"] < 0
+    # the knee's stiffness follows the specimens' scale: the per-recording table is tidy
+    rec = study_recordings(out)
+    kxx = rec[rec["term"] == "K_knee[ux,ux]"].groupby("specimen")["value"].mean()
+    assert list(kxx.sort_values().index) == sorted(SCALES, key=SCALES.get)
+    # the CLI writes the same statistics (summary + paired) as Parquet
+    pq = tmp_path / "study.parquet"
+    proc = _cli("study", str(out), "--parquet", str(pq), "--json")
+    assert proc.returncode == 0, proc.stderr
+    written = pd.read_parquet(pq)
+    assert len(written) == len(summary) + len(paired)
+    got = written[(written["table"] == "summary") & (written["term"] == "K_knee[ux,ux]")]
+    assert got["mean"].iloc[0] == summary[summary["term"] == "K_knee[ux,ux]"]["mean"].iloc[0]
+    doc = json.loads(proc.stdout)
+    assert {"recordings", "summary", "paired"} <= set(doc) and len(doc["summary"]) == len(summary)
