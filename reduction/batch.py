@@ -286,7 +286,8 @@ def batch_identify(inputs: Iterable[str], out_dir: str | os.PathLike[str], *, op
             todo.append(p)
 
     run = _EXECUTORS[executor]
-    n_workers = workers or max(1, min(len(todo), len(os.sched_getaffinity(0))))
+    cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    n_workers = workers or max(1, min(len(todo), cpus))
     last_save = time.monotonic()
     bar = None
     try:

@@ -42,7 +42,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         description="Identify every recording of the catalogs, directories or files given, in "
         "parallel, with the options of `kneerig identify`. One DIR/<stem>.json per recording "
         "(the `identify --json` document), DIR/<stem>.error for a failure; unchanged inputs "
-        "with unchanged options are not recomputed (DIR/.cache.json).")
+        "with unchanged options are not recomputed (DIR/.cache.json). Exit 1 when a recording "
+        "failed (the others are complete).")
     bi.add_argument("inputs", nargs="+", metavar="CATALOG_OR_FILES",
                     help="catalog .parquet/.csv files, directories, or .mcap files")
     bi.add_argument("--out", required=True, metavar="DIR", help="result directory (created)")
