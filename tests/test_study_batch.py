@@ -131,7 +131,33 @@ def test_batch_input_change_recomputes_only_that_recording(cohort, tmp_path):
 # --------------------------------------------------------------------------------------------
 # catalog
 # --------------------------------------------------------------------------------------------
-def test_catalog_columns_parquet_and_cut_off_row(cohort, tmp_path):
+def test_batch_interrupted_keeps_finished_results(cohort, tmp_path, monkeypatch):
+    from reduction import batch
+
+    real = batch._EXECUTORS["serial"]
+
+    def interrupted(paths, options, workers, scheduler):  # noqa: ANN001 - Ctrl-C after 2 results
+        for i, item in enumerate(real(paths, options, workers, scheduler)):
+            if i == 2:
+                raise KeyboardInterrupt
+            yield item
+
+    monkeypatch.setitem(batch._EXECUTORS, "serial", interrupted)
+    from kneerig.api import batch_identify
+
+    out = tmp_path / "out"
+    opts = dict(window_s=(1.0, 2.5), baseline_s=1.0, executor="serial")
+    recs = [str(p) for p in cohort["good"][:4]]
+    with pytest.raises(KeyboardInterrupt):
+        batch_identify(recs, out, **opts)
+    assert sorted(p.name for p in out.iterdir()) == sorted(
+        [".cache.json"] + [f"{Path(p).stem}.json" for p in recs[:2]])  # no temporary file left
+    monkeypatch.setitem(batch._EXECUTORS, "serial", real)
+    got = batch_identify(recs, out, **opts)
+    assert (got["computed"], got["cached"]) == (2, 2)
+
+
+def test_catalog_columns_parquet_and_cut_off_row(cohort, serial_run, tmp_path):
     parquet, csv = tmp_path / "cat.parquet", tmp_path / "cat.csv"
     proc = _cli("catalog", str(cohort["dir"]), "--out", str(parquet), "--csv", str(csv), "--json")
     assert proc.returncode == 0, proc.stderr
@@ -154,6 +180,12 @@ def test_catalog_columns_parquet_and_cut_off_row(cohort, tmp_path):
     assert (cut["complete"], cut["end_state"], cut["duration_s"]) == (False, "cut off", None)
     assert cut["specimen_id"] == cohort["specimen_of"][cohort["good"][0].stem]  # from the head
     assert cut["check"].startswith("summary:") and "cut off" in cut["check"]
+    # a catalog is an input of batch identify: every recording there is cached
+    from kneerig.api import batch_identify
+
+    got = batch_identify(str(parquet), serial_run["out"], executor="serial", window_s=(1.0, 2.5),
+                         baseline_s=1.0)
+    assert (got["computed"], got["cached"], got["failed"]) == (0, len(cohort["good"]), 1)
     # --check runs `kneerig check`'s function
     from acquisition.catalog import catalog_recording
 
