@@ -14,7 +14,8 @@ line) for a recording that failed (removed when it later succeeds), and the side
 "result_sha256", "session"}}}``. ``key`` is the SHA-256 of the input's SHA-256, its path (the
 document records it), the options, the contents of ``--calibration``/``--geometry`` and the
 kneerig version; a result whose key is unchanged and whose file still has ``result_sha256`` is
-not recomputed. ``session`` (specimen, side, flexion, condition, series, date, operator: the
+not recomputed. With ``--scheduler`` the cluster's workers (and scheduler) need the same
+kneerig installed and the recordings at the same paths. ``session`` (specimen, side, flexion, condition, series, date, operator: the
 catalog's columns) is what ``kneerig study`` groups by.
 """
 
@@ -146,9 +147,9 @@ def _processes(paths: list[str], options: Any, workers: int, scheduler: str | No
     method = "forkserver" if "forkserver" in multiprocessing.get_all_start_methods() else "spawn"
     pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context(method))
     try:
-        futures = [pool.submit(run_one, p, options) for p in paths]
+        futures = {pool.submit(run_one, p, options): p for p in paths}
         for fut in as_completed(futures):
-            yield fut.result()
+            yield _outcome(fut, futures[fut], "worker process")
     finally:
         pool.shutdown(wait=True, cancel_futures=True)
 
@@ -174,14 +175,23 @@ def _dask(paths: list[str], options: Any, workers: int, scheduler: str | None) -
                                    silence_logs=logging.ERROR)
             client = Client(cluster)
         try:
-            futures = [client.submit(run_one, p, options, pure=False) for p in paths]
+            futures = {client.submit(run_one, p, options, pure=False): p for p in paths}
             for fut in as_completed(futures):
-                yield fut.result()
+                yield _outcome(fut, futures[fut], "dask")
         finally:
             client.close()
     finally:
         if cluster is not None:
             cluster.close()
+
+
+def _outcome(fut: Any, path: str, where: str) -> tuple[str, str | None, str | None]:
+    """run_one's tuple, or the executor's own failure (a crashed worker, a cluster whose
+    environment lacks kneerig) as that recording's one-line error."""
+    try:
+        return fut.result()
+    except Exception as error:  # noqa: BLE001 - KeyboardInterrupt (Ctrl-C) propagates
+        return path, None, " ".join(f"{where}: {type(error).__name__}: {error}".split())
 
 
 _EXECUTORS = {"serial": _serial, "processes": _processes, "dask": _dask}
