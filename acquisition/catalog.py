@@ -294,7 +294,10 @@ def _full_check(path: str) -> dict[str, Any]:
     warns = sorted({f.kind for f in report.findings if f.severity != "error"})
     verdict = (f"error: {', '.join(kinds)}" if kinds else f"warning: {', '.join(warns)}" if warns
                else "ok")
-    out: dict[str, Any] = {"check": verdict, "complete": bool(report.complete)}
+    # check's "complete" is the file's (footer, summary, session_end); the catalog's is the
+    # session's: an aborted or failed session_end "ended early"
+    early = any(f.kind == "session_not_completed" for f in report.findings)
+    out: dict[str, Any] = {"check": verdict, "complete": bool(report.complete) and not early}
     if report.complete:
-        out["end_state"] = "complete"
+        out["end_state"] = "ended early" if early else "complete"
     return out
