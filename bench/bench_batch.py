@@ -54,8 +54,8 @@ def main() -> None:
     recs.mkdir(parents=True, exist_ok=True)
     t = time.perf_counter()
     generated = 0
-    for i in range(args.n):
-        out = recs / f"rec_{i:02d}.mcap"
+    files = [recs / f"rec_{i:02d}.mcap" for i in range(args.n)]
+    for i, out in enumerate(files):
         if not out.exists():
             proc = kneerig("simulate", "--out", str(out), "--seed", str(i), "--rate", args.rate,
                            "--hold-s", args.hold_s)
@@ -63,14 +63,14 @@ def main() -> None:
             generated += 1
     gen_s = time.perf_counter() - t
     results: dict = {"n_recordings": args.n, "rate_Hz": float(args.rate),
-                     "bytes_total": sum(p.stat().st_size for p in recs.glob("*.mcap")),
+                     "bytes_total": sum(p.stat().st_size for p in files),
                      "generated": generated, "generate_s": round(gen_s, 1),
                      "cpus": len(os.sched_getaffinity(0)), "loadavg_before": os.getloadavg()}
     outputs = {}
     for executor in args.executors.split(","):
         out = work / f"out_{executor}"
         shutil.rmtree(out, ignore_errors=True)
-        cmd = ["batch", "identify", str(recs), "--out", str(out), "--executor", executor,
+        cmd = ["batch", "identify", *map(str, files), "--out", str(out), "--executor", executor,
                "--no-progress", "--json"]
         if executor != "serial":
             cmd += ["--workers", args.workers]
