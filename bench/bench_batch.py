@@ -13,8 +13,7 @@ Usage::
    127.0.0.1, dashboard off). Goal: each parallel run >= 1.7x the serial one on 2 cores.
 3. Checks that the three result directories are byte-identical.
 
-Prints one JSON object with the numbers: wall time per run, the CPU seconds of the run's whole
-process tree (``*_cpu_s``: the same work on every executor), the load average. On a shared
+Prints one JSON object with the numbers: wall time per run, speedups, the load average. On a shared
 machine with ``kernel.sched_autogroup_enabled`` (all of one session's processes share one
 fair-scheduling slot) two workers get no more CPU than one while others keep the cores busy:
 then the speedup says more about the load than about the executors.
@@ -25,7 +24,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import resource
 import shutil
 import subprocess
 import sys
@@ -75,11 +73,8 @@ def main() -> None:
         if executor != "serial":
             cmd += ["--workers", args.workers]
         t = time.perf_counter()
-        ru = resource.getrusage(resource.RUSAGE_CHILDREN)
         proc = kneerig(*cmd)
         wall = time.perf_counter() - t
-        ru2 = resource.getrusage(resource.RUSAGE_CHILDREN)
-        results[f"{executor}_cpu_s"] = round(ru2.ru_utime + ru2.ru_stime - ru.ru_utime - ru.ru_stime, 2)
         assert proc.returncode == 0, proc.stderr
         doc = json.loads(proc.stdout)
         assert doc["computed"] == args.n, doc
