@@ -21,7 +21,6 @@ from kneerig import __version__
 from kneerig.errors import KneerigError
 
 PROG = "kneerig"
-RUST_LOG_DEFAULT = "warn,re_log_encoding::rrd=off,re_sdk::recording_stream=off"
 
 
 class OneLineParser(argparse.ArgumentParser):
@@ -54,10 +53,11 @@ def _registrars() -> list[Registrar]:
     from knee_model import cli as knee_model_cli
     from reduction import cli as reduction_cli
     from reduction import replay_cli
-    from reduction import study_cli
 
     return [acquisition_cli.register, reduction_cli.register, replay_cli.register,
-            knee_model_cli.register, integrity_cli.register, study_cli.register]
+            __import__("reduction.laxity_cli", fromlist=["register"]).register,  # import, laxity
+            __import__("reduction.study_cli", fromlist=["register"]).register,  # catalog, batch, study
+            knee_model_cli.register, integrity_cli.register]
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -82,10 +82,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     handler = args.handler
     import signal
 
-    # rerun's file sink logs its own failure (disk full) as several lines on stderr; kneerig
-    # reports it as one line (kneerig.viz.open_stream), so those two loggers are silenced
-    # unless the user chose RUST_LOG (rerun's default level otherwise: warn)
-    os.environ.setdefault("RUST_LOG", RUST_LOG_DEFAULT)
+    # rerun logs its own failures (a full disk, a closed viewer) as several lines on stderr;
+    # kneerig reports them as one line (kneerig.viz.open_stream), so rerun's log is off unless
+    # the user chose RUST_LOG
+    from kneerig.viz import quiet_rerun_log
+
+    quiet_rerun_log()
 
     try:
         old_term = signal.signal(signal.SIGTERM, _on_sigterm)

@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import sys
 
+from kneerig.argtypes import path_text
 from kneerig.argtypes import positive_int as _positive_int
 
 
@@ -23,9 +24,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         "catalog", help="list recordings (specimen, series, duration, complete?) from their summaries",
         description="One row per *.mcap file found (recursively): read from the MCAP summary and "
         "metadata records only (no chunk is read, except with --check); SHA-256 of each file.")
-    p.add_argument("paths", nargs="+", metavar="DIR", help="directories (searched recursively) or files")
-    p.add_argument("--out", metavar="FILE.parquet", help="write the catalog as Parquet")
-    p.add_argument("--csv", metavar="FILE", help="write the catalog as CSV")
+    p.add_argument("paths", nargs="+", type=path_text, metavar="DIR", help="directories (searched recursively) or files")
+    p.add_argument("--out", type=path_text, metavar="FILE.parquet", help="write the catalog as Parquet")
+    p.add_argument("--csv", type=path_text, metavar="FILE", help="write the catalog as CSV")
     p.add_argument("--json", action="store_true", help="print the rows as one JSON array")
     p.add_argument("--check", action="store_true",
                    help="run `kneerig check` on each file for the check column (reads every chunk)")
@@ -44,9 +45,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         "(the `identify --json` document), DIR/<stem>.error for a failure; unchanged inputs "
         "with unchanged options are not recomputed (DIR/.cache.json). Exit 1 when a recording "
         "failed (the others are complete).")
-    bi.add_argument("inputs", nargs="+", metavar="CATALOG_OR_FILES",
+    bi.add_argument("inputs", nargs="+", type=path_text, metavar="CATALOG_OR_FILES",
                     help="catalog .parquet/.csv files, directories, or .mcap files")
-    bi.add_argument("--out", required=True, metavar="DIR", help="result directory (created)")
+    bi.add_argument("--out", required=True, type=path_text, metavar="DIR", help="result directory (created)")
     add_identify_options(bi)
     bi.add_argument("--executor", choices=("serial", "processes", "dask"), default=None,
                     help="serial, local worker processes (default), or dask (default with --scheduler)")
@@ -65,7 +66,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         "and K_joint of each series and the validation counts; their mean, SD and t-based 95%% "
         "confidence interval across specimens per group; paired differences between two series "
         "of the same specimen.")
-    s.add_argument("directory", metavar="DIR", help="a `kneerig batch identify` result directory")
+    s.add_argument("directory", type=path_text, metavar="DIR", help="a `kneerig batch identify` result directory")
     s.add_argument("--by", default="series,flexion", metavar="KEYS",
                    help="group keys among specimen, side, condition, series, flexion, method "
                    "(default series,flexion: statistics across specimens)")
@@ -73,8 +74,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="paired difference A - B between two series of each specimen "
                    "(default intact,acl_cut)")
     out = s.add_mutually_exclusive_group()
-    out.add_argument("--csv", metavar="FILE", help="write the statistics table (summary + paired) as CSV")
-    out.add_argument("--parquet", metavar="FILE", help="write the statistics table as Parquet")
+    out.add_argument("--csv", type=path_text, metavar="FILE", help="write the statistics table (summary + paired) as CSV")
+    out.add_argument("--parquet", type=path_text, metavar="FILE", help="write the statistics table as Parquet")
     s.add_argument("--force", action="store_true", help="overwrite an existing output file")
     s.add_argument("--json", action="store_true",
                    help='print {"recordings": [...], "summary": [...], "paired": [...]}')

@@ -11,7 +11,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-import pytest
 
 from acquisition import recording_format as rf
 from acquisition.reader import RecordingReader, read_all_samples
