@@ -18,7 +18,9 @@ The ``check`` column says what the summary shows (``summary ok``, or what disagr
 plan); with ``check=True`` it is :func:`acquisition.check.check_recording`'s verdict
 (``ok``, ``warning: kinds``, ``error: kinds``; this reads every chunk).
 
-Row keys (:data:`COLUMNS`): times in s, angles in degrees (``flexion_deg``), sizes in bytes.
+Row keys (:data:`COLUMNS`): times in s, angles in degrees (``flexion_deg``; ``flexion_angles_deg``
+the distinct angles of the session, or of an imported session's trials, comma-separated), sizes
+in bytes; ``source`` is the session's (``simvitro`` for imports), else ``simulator``/``kneerig``.
 """
 
 from __future__ import annotations
@@ -34,8 +36,8 @@ from typing import Any
 from acquisition import recording_format as rf
 from kneerig.errors import BadInputError, RecordingError
 
-COLUMNS = ("path", "stem", "size_bytes", "sha256", "specimen_id", "knee_side", "condition",
-           "series", "flexion_deg", "date", "operator", "simulated", "sample_rate_Hz",
+COLUMNS = ("path", "stem", "size_bytes", "sha256", "source", "specimen_id", "knee_side", "condition",
+           "series", "flexion_deg", "flexion_angles_deg", "date", "operator", "simulated", "sample_rate_Hz",
            "duration_s", "planned_duration_s", "complete", "end_state", "n_events",
            "n_events_planned", "isl_blocks", "loadcell_blocks", "n_chunks", "check", "error")
 """The catalog's columns, in order."""
@@ -67,15 +69,44 @@ def find_recordings(paths: Iterable[str | os.PathLike[str]]) -> list[str]:
     return found
 
 
-def planned_event_count(protocol: dict[str, Any]) -> int | None:
+def planned_event_count(protocol: dict[str, Any], session: dict[str, Any] | None = None) -> int | None:
     """Events the protocol writes: session_start, per series series_start/[acl_cut]/series_end
-    and 2 per load and repeat, session_end (``recordings/README.md``); None if not stated."""
+    and 2 per load and repeat, session_end (``recordings/README.md``); for an imported simVITRO
+    session (no protocol) session_start, per trial series_start, 2 per hold, series_end,
+    session_end (``recordings/SIMVITRO.md``). None if not stated."""
+    trials = _trials(session)
+    if not protocol and trials is not None:
+        try:
+            return 2 + sum(2 + 2 * len(t["holds"]) for t in trials)
+        except (KeyError, TypeError):
+            return None
     try:
         series = list(protocol["series"])
         per_series = 2 * len(protocol["load_order"]) * int(protocol["repeats"])
     except (KeyError, TypeError, ValueError):
         return None
     return 2 + sum(2 + (s == "acl_cut") + per_series for s in series)
+
+
+def _trials(session: dict[str, Any] | None) -> list[dict[str, Any]] | None:
+    """The trials of an imported (simVITRO) session, else None."""
+    sv = (session or {}).get("simvitro")
+    trials = sv.get("trials") if isinstance(sv, dict) else None
+    return [t for t in trials if isinstance(t, dict)] if isinstance(trials, list) else None
+
+
+def _flexion_angles(session: dict[str, Any]) -> str | None:
+    """Distinct flexion angles (deg, 0.1 deg), in order: the session's, or its trials'."""
+    trials = _trials(session)
+    values = ([t.get("flexion_deg") for t in trials] if trials is not None
+              else [session.get("flexion_deg")])
+    out: list[str] = []
+    for v in values:
+        if isinstance(v, (int, float)) and not isinstance(v, bool):
+            text = f"{round(float(v), 1) + 0.0:g}"  # + 0.0: no "-0"
+            if text not in out:
+                out.append(text)
+    return ",".join(out) or None
 
 
 def _read_exact(fh: Any, n: int) -> bytes:
@@ -202,6 +233,9 @@ def catalog_recording(path: str | os.PathLike[str], *, sha256: bool = True,
     protocol = session.get("protocol") if isinstance(session.get("protocol"), dict) else {}
     series = protocol.get("series")
     row.update(
+        source=session.get("source", "simulator" if session.get("simulated") else "kneerig")
+        if session else None,
+        flexion_angles_deg=_flexion_angles(session),
         specimen_id=session.get("specimen_id"), knee_side=session.get("knee_side"),
         condition=session.get("condition", protocol.get("condition")),
         series=",".join(map(str, series)) if isinstance(series, list) else None,
@@ -209,7 +243,7 @@ def catalog_recording(path: str | os.PathLike[str], *, sha256: bool = True,
         operator=session.get("operator"), simulated=session.get("simulated"),
         sample_rate_Hz=_float(session.get("sample_rate_Hz")),
         planned_duration_s=_float(protocol.get("duration_s")),
-        n_events_planned=planned_event_count(protocol),
+        n_events_planned=planned_event_count(protocol, session),
     )
     problems: list[str] = [] if session else ["no session record"]
     if summary is None:
@@ -273,7 +307,8 @@ def catalog_frame(rows: list[dict[str, Any]]) -> Any:
         frame[name] = frame[name].astype("float64")
     frame["complete"] = frame["complete"].astype(bool)
     frame["simulated"] = frame["simulated"].astype("boolean")
-    for name in ("path", "stem", "sha256", "specimen_id", "knee_side", "condition", "series",
+    for name in ("path", "stem", "sha256", "source", "specimen_id", "knee_side", "condition",
+                 "series", "flexion_angles_deg",
                  "date", "operator", "end_state", "check", "error"):
         frame[name] = frame[name].astype("string")
     return frame

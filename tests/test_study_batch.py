@@ -325,3 +325,24 @@ def test_study_mean_ci_and_paired_differences(cohort, serial_run, tmp_path):
     assert got["mean"].iloc[0] == summary[summary["term"] == "K_knee[ux,ux]"]["mean"].iloc[0]
     doc = json.loads(proc.stdout)
     assert {"recordings", "summary", "paired"} <= set(doc) and len(doc["summary"]) == len(summary)
+
+
+def test_catalog_of_an_imported_simvitro_session(tmp_path):
+    sys.path.insert(0, str(REPO / "tests"))
+    import simvitro_fixture as fx
+    from mcap.reader import make_reader
+
+    from acquisition.catalog import catalog_recording
+    from acquisition.recording_format import message_classes
+
+    folders = fx.write_trial_set(tmp_path / "trials", fx.FixtureKnee(), seed=3)
+    chosen = [folders[0], folders[3]]  # 0 and 30 degrees
+    rec = tmp_path / "imported.mcap"
+    assert kneerig_main(["import", "simvitro", *map(str, chosen), "--out", str(rec)]) == 0
+    row = catalog_recording(rec)
+    _, Event = message_classes()
+    with open(rec, "rb") as fh:  # the events, decoded by the standard protobuf runtime
+        kinds = [Event.FromString(m.data).kind for _s, _c, m in make_reader(fh).iter_messages(
+            topics=["/protocol/events"])]
+    assert kinds[-1] == "session_end" and row["n_events"] == row["n_events_planned"] == len(kinds)
+    assert (row["source"], row["flexion_angles_deg"], row["complete"]) == ("simvitro", "0,30", True)
