@@ -208,7 +208,7 @@ def _chunk_record_ranges(path: Path) -> list[tuple[int, int]]:
             (n,) = struct.unpack("<I", fh.read(4))
             compression = fh.read(n).decode()
             (records_len,) = struct.unpack("<Q", fh.read(8))
-            assert records_len == ci.compressed_size and fixed
+            assert records_len == ci.compressed_size and len(fixed) == 28 and compression == "zstd"
             start = fh.tell()
             ranges.append((start, start + records_len))
     return ranges
