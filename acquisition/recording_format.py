@@ -260,14 +260,17 @@ def decode_sample_block(data: bytes | memoryview) -> SampleBlock:
     n_channels = n_samples = 0
     pieces: list[np.ndarray] = []
     while pos < end:
+        key_at = pos
         key, pos = _read_varint(buf, pos)
+        if key > 0xFFFFFFFF or pos - key_at > 5:  # as the runtime: a key is a 32-bit varint
+            raise DamagedRecordingError("sample block has a field key longer than 32 bits")
         field, wire = key >> 3, key & 7
         if field == 0:
             raise DamagedRecordingError("sample block has field number 0")
         if wire == _WT_VARINT:
             value, pos = _read_varint(buf, pos)
             if field == 1:
-                sequence = value
+                sequence = value & 0xFFFFFFFFFFFFFFFF  # uint64, as the runtime truncates
             elif field == 4:
                 n_channels = value & 0xFFFFFFFF
             elif field == 5:
