@@ -35,8 +35,7 @@ from acquisition.check import check_recording  # noqa: E402
 from acquisition.recover import recover_file  # noqa: E402
 from acquisition.writer import flushlog_path  # noqa: E402
 from kneerig.cli import main  # noqa: E402
-from test_reliability_damage import SHORT, chunk_table  # noqa: E402
-from test_reliability_acquisition import KILL_OPTS, DISK_OPTS, flush_points, _log_lines  # noqa: E402
+from helpers import DISK_OPTS, KILL_OPTS, SHORT, chunk_table, flush_points, log_lines as _log_lines  # noqa: E402
 
 ISL = rf.TOPIC_ISL
 

@@ -8,17 +8,15 @@ from __future__ import annotations
 
 import json
 import math
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from acquisition import recording_format as rf
+from tests.helpers import REFERENCE_PATH, cli, one_line_error, random_spd, read_truth
 
-REPO = Path(__file__).resolve().parents[1]
-REF = json.loads((REPO / ".." / "shared" / "reference" / "loch1992.json").read_text())
+REF = json.loads(REFERENCE_PATH.read_text())
 CUT = REF["acl_cut_series"]
 K19 = np.array(CUT["K_joint_noacl_from_F_U_rad"])
 F_CUT = np.array(CUT["F_diag"])
@@ -26,31 +24,16 @@ ROW_DEG = np.array([1, 1, 1, 180 / math.pi, 180 / math.pi, 180 / math.pi])[:, No
 OFF = ("--threshold-mm", "0", "--threshold-deg", "0", "--assume-diagonal-mm", "0")
 
 
-def kneerig(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "kneerig.cli", *map(str, args)], capture_output=True, text=True,
-                          cwd=REPO, timeout=300)
-
-
 def simulate(out: Path, *args: str) -> Path:
-    res = kneerig("simulate", "--out", out, "--force", *args)
-    assert res.returncode == 0, res.stderr
+    code, _, err = cli("simulate", "--out", out, "--force", *args)
+    assert code == 0, err
     return out
 
 
 def identify(path: Path, *args: str) -> dict:
-    res = kneerig("identify", path, "--json", *args)
-    assert res.returncode == 0, res.stderr
-    return json.loads(res.stdout)
-
-
-def read_truth(path: Path) -> dict:
-    from mcap.reader import make_reader
-
-    with open(path, "rb") as fh:
-        for m in make_reader(fh).iter_metadata():
-            if m.name == rf.METADATA_SIMULATION_TRUTH:
-                return json.loads(m.metadata["json"])
-    raise AssertionError("no simulation_truth record")
+    code, out, err = cli("identify", path, "--json", *args)
+    assert code == 0, err
+    return json.loads(out)
 
 
 def g_acl(acl: dict) -> np.ndarray:
@@ -132,9 +115,6 @@ def test_paper_knee_default_thresholds_are_the_papers_steps(paper_none: Path) ->
 
 
 def test_random_spd_specimens_recovered(tmp_path: Path) -> None:
-    sys.path.insert(0, str(Path(__file__).parent))
-    from test_reduction_synth import random_spd
-
     G = g_contacts(REF["cartilage"])
     K_layer = 25.0 * G.T @ G
     for seed in (21, 22, 23):
@@ -159,15 +139,8 @@ def test_paper_noise_lsq_vs_paper_and_coverage(tmp_path: Path) -> None:
     seeds = list(range(20))
     paths = [tmp_path / f"n{s}.mcap" for s in seeds]
     common = ["--noise", "paper", "--rate", "20", "--series", "acl_cut", "--settle-s", "10"]
-    procs: list[subprocess.Popen] = []
-    for s, p in zip(seeds, paths):
-        procs.append(subprocess.Popen([sys.executable, "-m", "kneerig.cli", "simulate", "--out", str(p), "--force",
-                                       "--seed", str(s), *common], cwd=REPO, stdout=subprocess.DEVNULL,
-                                      stderr=subprocess.PIPE))
-        if len(procs) >= 2:
-            assert procs.pop(0).wait(timeout=300) == 0
-    for pr in procs:
-        assert pr.wait(timeout=300) == 0
+    for s, p in zip(seeds, paths):  # in-process: no interpreter start-up per recording
+        simulate(p, "--seed", str(s), *common)
     err_paper, err_lsq, z = [], [], []
     for p in paths:
         truth = np.array(read_truth(p)["K_joint_rad"]["acl_cut"])
@@ -213,6 +186,6 @@ def test_truncated_simulated_recording(paper_none: Path, tmp_path: Path) -> None
     data = paper_none.read_bytes()
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(data[: int(len(data) * 0.7)])  # inside the ACL-cut series
-    res = kneerig("identify", cut)
-    assert res.returncode == 2 and "Traceback" not in res.stderr
-    assert "acl_cut" in res.stderr and "truncated" in res.stderr
+    code, _, err = cli("identify", cut)
+    line = one_line_error(err)
+    assert code == 2 and "acl_cut" in line and "truncated" in line

@@ -7,14 +7,10 @@ acquisition time, so a killed run's flushes are a prefix of them.
 
 from __future__ import annotations
 
-import json
 import random
 import resource
 import signal
-import subprocess
-import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -23,43 +19,10 @@ from acquisition import recording_format as rf
 from acquisition.recover import recover_file
 from acquisition.writer import flushlog_path
 from kneerig.cli import main
+from tests.helpers import (DISK_OPTS, KILL_OPTS, chunk_table, flush_points, log_lines, samples_of,
+                           spawn)
 
-from test_reliability_damage import chunk_table, samples_of  # noqa: E402 (tests dir on sys.path)
-
-REPO = Path(__file__).resolve().parents[1]
-# 1 + 2 * (0.5 + 1.5 + 0.5) = 6 s of acquisition, flushes every 2 s
-KILL_OPTS = ["--rate", "100", "--settle-s", "1", "--baseline-s", "0.5", "--hold-s", "1.5",
-             "--recovery-s", "0.5", "--repeats", "1", "--loads", "0,5", "--series", "intact"]
-DISK_OPTS = ["--rate", "50", "--settle-s", "1", "--baseline-s", "0.5", "--hold-s", "1.5",
-             "--recovery-s", "0.5", "--repeats", "2", "--seed", "7"]
 N_KILLS = 22
-
-
-def _spawn(*args: str, **kw) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "kneerig.cli", *args], cwd=REPO,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kw)
-
-
-def _log_lines(path: Path) -> list[dict]:
-    log = flushlog_path(path)
-    if not log.exists():
-        return []
-    lines = []
-    for text in log.read_text().splitlines():
-        try:
-            lines.append(json.loads(text))
-        except json.JSONDecodeError:  # a line being written at the kill
-            break
-    return lines
-
-
-def flush_points(full: Path) -> list[int]:
-    """Cumulative ISL samples at each flush of the completed session (0 = the start flush)."""
-    pts, total = [0], 0
-    for c in chunk_table(full):
-        total += c.samples[rf.TOPIC_ISL]
-        pts.append(total)
-    return sorted(set(pts))
 
 
 def test_sigkill_at_random_moments_loses_nothing_flushed(tmp_path):
@@ -70,7 +33,7 @@ def test_sigkill_at_random_moments_loses_nothing_flushed(tmp_path):
     rng = random.Random(20)
     delays = [rng.uniform(0.0, 5.9) for _ in range(N_KILLS)]
     outs = [tmp_path / f"k{i}.mcap" for i in range(N_KILLS)]
-    procs = [_spawn("simulate", "--out", str(o), "--realtime", *KILL_OPTS) for o in outs]
+    procs = [spawn("simulate", "--out", str(o), "--realtime", *KILL_OPTS) for o in outs]
     ready: dict[int, float] = {}
     killed: set[int] = set()
     t_end = time.monotonic() + 90
@@ -80,7 +43,7 @@ def test_sigkill_at_random_moments_loses_nothing_flushed(tmp_path):
             for i, (p, o) in enumerate(zip(procs, outs)):
                 if i in killed:
                     continue
-                if i not in ready and _log_lines(o):
+                if i not in ready and log_lines(o):
                     ready[i] = now  # the session started: its first flush is logged
                 if i in ready and now >= ready[i] + delays[i]:
                     p.send_signal(signal.SIGKILL)
@@ -96,7 +59,7 @@ def test_sigkill_at_random_moments_loses_nothing_flushed(tmp_path):
     assert len(killed) == N_KILLS
     outcomes = {"equal_to_log": 0, "one_flush_ahead_of_log": 0, "finished": 0}
     for i, o in enumerate(outs):
-        lines = _log_lines(o)
+        lines = log_lines(o)
         fixed = tmp_path / f"fixed{i}.mcap"
         res = recover_file(o, fixed)
         got = {t: res.topics[t].samples if t in res.topics else 0 for t in rf.SAMPLE_TOPICS}
@@ -138,7 +101,7 @@ def test_disk_full_during_acquisition(tmp_path, fraction):
     table = chunk_table(full)
     limit = int(table[0].start + fraction * (table[-1].end - table[0].start))
     out = tmp_path / "full_disk.mcap"
-    proc = _spawn("simulate", "--out", str(out), *DISK_OPTS, preexec_fn=_limit_fsize(limit))
+    proc = spawn("simulate", "--out", str(out), *DISK_OPTS, preexec_fn=_limit_fsize(limit))
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 1, err
     lines = err.strip().splitlines()
@@ -150,7 +113,7 @@ def test_disk_full_during_acquisition(tmp_path, fraction):
     res = recover_file(out, tmp_path / "fixed.mcap")
     assert res.topics[rf.TOPIC_ISL].samples == want > 0
     assert res.topics[rf.TOPIC_LOADCELL].samples == want
-    log = _log_lines(out)
+    log = log_lines(out)
     assert log and log[-1]["topics"][rf.TOPIC_ISL][1] <= want
     ref = samples_of(full)
     mine = samples_of(tmp_path / "fixed.mcap")

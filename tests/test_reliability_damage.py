@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import json
 import random
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -20,71 +19,8 @@ from acquisition.check import check_recording
 from acquisition.reader import RecordingReader, read_header
 from acquisition.recover import NothingRecoverableError, recover_file
 from kneerig.cli import main
-
-SHORT = ["--rate", "50", "--settle-s", "1", "--baseline-s", "0.5", "--hold-s", "1.5",
-         "--recovery-s", "0.5", "--repeats", "2", "--seed", "7"]
-IDENTIFY = ["--window-s", "0.5", "1.5", "--baseline-s", "0.5"]
-
-
-@dataclass
-class ChunkInfo:
-    start: int  # offset of the chunk record
-    end: int  # offset just after it
-    t0_ns: int
-    t1_ns: int
-    blocks: dict[str, int]
-    samples: dict[str, int]
-
-
-def chunk_table(path: Path) -> list[ChunkInfo]:
-    """Per chunk of a complete file: offsets and sample/block counts, via the mcap library."""
-    from mcap.data_stream import ReadDataStream
-    from mcap.reader import make_reader
-    from mcap.records import Channel, Chunk, Message
-    from mcap.stream_reader import breakup_chunk
-    import io
-
-    sample_block, _ = rf.message_classes()
-    data = path.read_bytes()
-    summary = make_reader(io.BytesIO(data)).get_summary()
-    topics = {cid: ch.topic for cid, ch in summary.channels.items()}
-    out = []
-    for ci in summary.chunk_indexes:
-        body = data[ci.chunk_start_offset + 9: ci.chunk_start_offset + ci.chunk_length]
-        chunk = Chunk.read(ReadDataStream(io.BytesIO(body)))
-        blocks = {t: 0 for t in rf.SAMPLE_TOPICS}
-        samples = {t: 0 for t in rf.SAMPLE_TOPICS}
-        for rec in breakup_chunk(chunk, validate_crc=True):
-            if isinstance(rec, Channel):
-                topics[rec.id] = rec.topic
-            if isinstance(rec, Message) and topics[rec.channel_id] in rf.SAMPLE_TOPICS:
-                msg = sample_block()
-                msg.ParseFromString(rec.data)
-                blocks[topics[rec.channel_id]] += 1
-                samples[topics[rec.channel_id]] += msg.n_samples
-        out.append(ChunkInfo(ci.chunk_start_offset, ci.chunk_start_offset + ci.chunk_length,
-                             ci.message_start_time, ci.message_end_time, blocks, samples))
-    return out
-
-
-def samples_of(path: Path) -> dict[str, np.ndarray]:
-    got: dict[str, list] = {t: [] for t in rf.SAMPLE_TOPICS}
-    for item in RecordingReader(path):
-        if isinstance(item, tuple):
-            got[item[0]].append(item[1].volts)
-    return {t: (np.concatenate(v) if v else np.empty((0, 6))) for t, v in got.items()}
-
-
-def run(capsys, *argv: str) -> tuple[int, str, str]:
-    code = main(list(argv))
-    cap = capsys.readouterr()
-    return code, cap.out, cap.err
-
-
-def one_line_error(err: str) -> str:
-    lines = err.strip().splitlines()
-    assert len(lines) == 1 and "Traceback" not in err, err
-    return lines[0]
+from tests.helpers import (IDENTIFY, SHORT, ChunkInfo, chunk_table, one_line_error, run,
+                           samples_of, write_modified)
 
 
 @pytest.fixture(scope="module")
@@ -99,29 +35,6 @@ def table(rec) -> list[ChunkInfo]:
     t = chunk_table(rec)
     assert len(t) > 20 and sum(c.samples[rf.TOPIC_ISL] for c in t) > 0
     return t
-
-
-def write_modified(src: Path, dst: Path, *, edit=None, drop=lambda topic, block: False) -> None:
-    """Rewrite ``src`` through kneerig's writer, editing block volts or dropping blocks."""
-    from acquisition.writer import RecordingWriter
-
-    hdr = read_header(src, include_simulation_truth=True)
-    spec = {t: (hdr.channels[t].device, hdr.channels[t].channel_names, hdr.channels[t].units)
-            for t in rf.SAMPLE_TOPICS}
-    w = RecordingWriter(dst, channels=spec)
-    w.open(session=hdr.session, calibration=hdr.calibration, simulation_truth=hdr.simulation_truth,
-           overwrite=True)
-    for item in RecordingReader(src):
-        if isinstance(item, rf.ProtocolEvent):
-            w.write_event(item)
-        elif isinstance(item, tuple):
-            topic, b = item
-            if drop(topic, b):
-                continue
-            v = b.volts if edit is None else edit(topic, b)
-            w.write_block(topic, sequence=b.sequence, t0_ns=b.t0_ns, period_ns=b.period_ns, volts=v)
-            w.maybe_flush(b.t0_ns)
-    w.close()
 
 
 # --------------------------------------------------------------------------------------------

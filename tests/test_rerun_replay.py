@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from kneerig.cli import main
-from tests.rrd import read_rrd
+from tests.helpers import read_rrd
 
 NS = 1_000_000_000
 
