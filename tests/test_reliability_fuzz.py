@@ -102,7 +102,7 @@ def mutate(data: bytes, m) -> bytes:
     return bytes(b)
 
 
-@settings(max_examples=150, deadline=None, derandomize=True,
+@settings(max_examples=150, deadline=None,
           suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
 @given(ms=st.lists(mutation, min_size=1, max_size=3))
 def test_mutated_recordings(base, tmp_path, capsys, ms):
@@ -112,7 +112,7 @@ def test_mutated_recordings(base, tmp_path, capsys, ms):
     exercise(data, tmp_path, capsys)
 
 
-@settings(max_examples=60, deadline=None, derandomize=True,
+@settings(max_examples=60, deadline=None,
           suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
 @given(data=st.one_of(st.binary(max_size=2048),
                       st.binary(max_size=2048).map(lambda x: b"\x89MCAP0\r\n" + x)))
