@@ -137,8 +137,10 @@ def read_truth(path: Path) -> dict:
     raise AssertionError("no simulation_truth record")
 
 
-def write_modified(src: Path, dst: Path, *, edit=None, drop=lambda topic, block: False) -> None:
-    """Rewrite ``src`` through kneerig's writer, editing block volts or dropping blocks."""
+def write_modified(src: Path, dst: Path, *, edit=None, drop=lambda topic, block: False,
+                   sequence=lambda topic, block: block.sequence) -> None:
+    """Rewrite ``src`` through kneerig's writer, editing block volts or sequence numbers, or
+    dropping blocks (``edit``, ``drop``, ``sequence``: functions of (topic, block))."""
     from acquisition.writer import RecordingWriter
 
     hdr = read_header(src, include_simulation_truth=True)
@@ -155,7 +157,7 @@ def write_modified(src: Path, dst: Path, *, edit=None, drop=lambda topic, block:
             if drop(topic, b):
                 continue
             v = b.volts if edit is None else edit(topic, b)
-            w.write_block(topic, sequence=b.sequence, t0_ns=b.t0_ns, period_ns=b.period_ns, volts=v)
+            w.write_block(topic, sequence=sequence(topic, b), t0_ns=b.t0_ns, period_ns=b.period_ns, volts=v)
             w.maybe_flush(b.t0_ns)
     w.close()
 
