@@ -13,8 +13,6 @@ from tests.helpers import read_rrd
 NS = 1_000_000_000
 
 
-
-
 def timed(entities, entity, name):
     """(times_s (n,), values list) of ``name`` on ``entity`` over the ``time`` timeline, sorted."""
     ts, vals = [], []
@@ -72,11 +70,15 @@ def bin_means(rec, rate_hz):
     starts = [(e.t_ns, e.series) for e in events if e.kind == "series_start"]
     slot = np.maximum(np.searchsorted([t for t, _ in starts], t_ns, side="right"), 1) - 1
     bins = (t_ns - start) // int(round(NS / rate_hz))
+    # (bin, series) keys grow with time: each key's samples are one contiguous run
+    key = np.stack([bins, slot], axis=1)
+    assert np.all(np.diff(bins) >= 0) and np.all(np.diff(slot) >= 0)
+    first = np.flatnonzero(np.r_[True, np.any(key[1:] != key[:-1], axis=1)])
+    edges = np.r_[first, t_ns.shape[0]]
     rows = []
-    for key in sorted(set(zip(bins.tolist(), slot.tolist()))):
-        sel = (bins == key[0]) & (slot == key[1])
-        rows.append(((t_ns[sel] - start).mean() / NS, v_isl[sel].mean(axis=0), v_lc[sel].mean(axis=0),
-                     starts[key[1]][1]))
+    for a, b in zip(edges[:-1], edges[1:]):
+        rows.append(((t_ns[a:b] - start).mean() / NS, v_isl[a:b].mean(axis=0), v_lc[a:b].mean(axis=0),
+                     starts[slot[a]][1]))
     return rows
 
 
@@ -265,12 +267,12 @@ def test_decimated_q_and_wrench_from_bin_mean_volts(decimated):
     rec, _, ents = decimated
     m = scan_recording(rec, options=MeasureOptions())
     rows = bin_means(rec, DECIMATED_HZ)
-    expected_q, expected_f = [], []
-    for _, vi, vl, name in rows:
-        q, f = compute_q_f(vi[None, :], vl[None, :], m.calibration, m.series[name].T_eq)
-        expected_q.append(q[0])
-        expected_f.append(f[0])
-    expected_q, expected_f = np.array(expected_q), np.array(expected_f)
+    names = np.array([r[3] for r in rows])
+    vi, vl = np.array([r[1] for r in rows]), np.array([r[2] for r in rows])
+    expected_q, expected_f = np.empty((len(rows), 6)), np.empty((len(rows), 6))
+    for name in set(names):  # each row with the T_eq of its own series
+        sel = names == name
+        expected_q[sel], expected_f[sel] = compute_q_f(vi[sel], vl[sel], m.calibration, m.series[name].T_eq)
     got = {e: np.array(timed(ents, f"/timeseries/{e}", "Scalars:scalars")[1])
            for e in ("q/translation_mm", "q/rotation_deg", "wrench/force_N", "wrench/moment_Nmm")}
     assert np.abs(expected_q[:, 0]).max() > 1.0  # the loads move the tibia by millimetres
