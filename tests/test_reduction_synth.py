@@ -11,7 +11,6 @@ from __future__ import annotations
 import io
 import json
 import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -20,9 +19,9 @@ import pytest
 from acquisition import isl as isl_mod
 from acquisition import recording_format as rf
 from acquisition.rigid import invert, move_wrench, pose_from_q
+from tests.helpers import REFERENCE_PATH, cli, random_spd
 
-REPO = Path(__file__).resolve().parents[1]
-REFERENCE = json.loads((REPO / ".." / "shared" / "reference" / "loch1992.json").read_text())
+REFERENCE = json.loads(REFERENCE_PATH.read_text())
 
 
 # --------------------------------------------------------------------------------------------
@@ -34,15 +33,6 @@ def _loadcell_calibration() -> dict:
     T = pose_from_q(np.array([3.0, -2.0, -40.0, 0.05, -0.03, 0.4]))
     return {"channel_names": [f"bridge_{i + 1}" for i in range(6)], "matrix_wrench_per_V": M.tolist(),
             "zero_V": (0.01 * np.arange(6)).tolist(), "T_tibia_loadcell": T.tolist()}
-
-
-def random_spd(seed: int) -> np.ndarray:
-    """A random knee-like SPD stiffness in N, mm, rad (diagonal scales like the paper's)."""
-    rng = np.random.default_rng(seed)
-    scale = np.array([25.0, 35.0, 100.0, 4e5, 5e4, 4e4]) ** 0.5
-    A = rng.standard_normal((6, 6)) * 0.35 + np.eye(6)
-    S = A @ A.T + 0.3 * np.eye(6)
-    return S * np.outer(scale, scale)
 
 
 def loads_for(K: np.ndarray) -> np.ndarray:
@@ -181,8 +171,9 @@ def write_recording(
 
 
 def run_cli(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "kneerig.cli", *map(str, args)], capture_output=True, text=True,
-                          cwd=REPO, timeout=120)
+    """The command line in-process (the console script in a subprocess is tested elsewhere)."""
+    code, out, err = cli(*args)
+    return subprocess.CompletedProcess(list(args), code, out, err)
 
 
 def identify_json(path: Path, *extra: str) -> dict:
