@@ -1,4 +1,4 @@
-"""The simulate/info command line in subprocesses: signals, crash safety, bad input."""
+"""The simulate/info command line: signals and crash safety in subprocesses, bad input in-process."""
 
 from __future__ import annotations
 
@@ -6,7 +6,6 @@ import json
 import os
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -16,22 +15,17 @@ import pytest
 from acquisition import recording_format as rf
 from acquisition.reader import RecordingReader, read_all_samples
 from acquisition.writer import flushlog_path
+from tests.helpers import KILL_OPTS, REFERENCE_PATH, cli, kneerig, spawn
 
-REPO = Path(__file__).resolve().parents[1]
-REF = REPO.parent / "shared" / "reference" / "loch1992.json"
+REF = REFERENCE_PATH
 # 1 + 2 * (0.5 + 1.5 + 0.5) = 6 s of acquisition
-SHORT = ["--rate", "100", "--settle-s", "1", "--baseline-s", "0.5", "--hold-s", "1.5",
-         "--recovery-s", "0.5", "--repeats", "1", "--loads", "0,5", "--series", "intact"]
+SHORT = KILL_OPTS
 
 
-def kneerig(*args: str, **kw) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "kneerig.cli", *args], capture_output=True,
-                          text=True, cwd=REPO, timeout=120, **kw)
-
-
-def spawn(*args: str) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "kneerig.cli", *args], cwd=REPO,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+def inproc(*args: str) -> subprocess.CompletedProcess:
+    """The command line in-process, where no signal, rlimit or process boundary is under test."""
+    code, out, err = cli(*args)
+    return subprocess.CompletedProcess(list(args), code, out, err)
 
 
 def wait_for_flushes(path: Path, n: int, proc: subprocess.Popen, timeout: float = 30.0) -> list[dict]:
@@ -69,14 +63,14 @@ def test_sigkill_mid_session_recoverable_up_to_last_flush(tmp_path):
         assert n >= last["topics"][topic][1] > 0
     # the recovered samples are exactly the start of the same session run to completion
     full = tmp_path / "full.mcap"
-    assert kneerig("simulate", "--out", str(full), *SHORT).returncode == 0
+    assert inproc("simulate", "--out", str(full), *SHORT).returncode == 0
     _, ref = read_all_samples(full, rf.TOPIC_ISL)
     mine = np.concatenate(got[rf.TOPIC_ISL])
     np.testing.assert_array_equal(mine, ref[: len(mine)])
-    info = kneerig("info", str(out))
+    info = inproc("info", str(out))
     assert info.returncode == 0
     assert "INCOMPLETE" in info.stdout
-    js = json.loads(kneerig("info", str(out), "--json").stdout)
+    js = json.loads(inproc("info", str(out), "--json").stdout)
     assert js["complete"] is False and js["channels"][rf.TOPIC_ISL]["samples"] == len(mine)
 
 
@@ -93,7 +87,7 @@ def test_sigterm_finishes_cleanly_with_aborted(tmp_path):
     assert reader.report.has_footer and reader.report.has_summary
     assert events[-1].kind == "session_end" and events[-1].status == "aborted"
     assert not flushlog_path(out).exists()
-    js = json.loads(kneerig("info", str(out), "--json").stdout)
+    js = json.loads(inproc("info", str(out), "--json").stdout)
     assert js["complete"] is True and js["session_end"]["status"] == "aborted"
 
 
@@ -106,31 +100,31 @@ def _one_line_exit2(res: subprocess.CompletedProcess, match: str) -> None:
 
 def test_bad_input_one_line_exit2_nothing_written(tmp_path):
     out = tmp_path / "x.mcap"
-    _one_line_exit2(kneerig("simulate", "--out", str(out), "--specimen", str(tmp_path / "nope.json")),
+    _one_line_exit2(inproc("simulate", "--out", str(out), "--specimen", str(tmp_path / "nope.json")),
                     "--specimen")
     bad = json.loads(REF.read_text())
     bad["K_knee_rad"] = (-np.eye(6)).tolist()
     spec = tmp_path / "bad.json"
     spec.write_text(json.dumps(bad))
-    _one_line_exit2(kneerig("simulate", "--out", str(out), "--specimen", str(spec)),
+    _one_line_exit2(inproc("simulate", "--out", str(out), "--specimen", str(spec)),
                     "not positive definite")
-    _one_line_exit2(kneerig("simulate", "--out", str(tmp_path / "no" / "dir.mcap")), "does not exist")
-    _one_line_exit2(kneerig("simulate", "--out", str(out), "--rate", "-5"), "--rate")
+    _one_line_exit2(inproc("simulate", "--out", str(tmp_path / "no" / "dir.mcap")), "does not exist")
+    _one_line_exit2(inproc("simulate", "--out", str(out), "--rate", "-5"), "--rate")
     assert not out.exists() and not flushlog_path(out).exists()
     assert list(tmp_path.iterdir()) == [spec]
     # unwritable output paths that stay unwritable for root: a file as the parent, a directory
     # as the output, a read-only file system
-    _one_line_exit2(kneerig("simulate", "--out", str(spec / "x.mcap")), "is not a directory")
-    _one_line_exit2(kneerig("simulate", "--out", str(tmp_path), "--force"), "is a directory")
+    _one_line_exit2(inproc("simulate", "--out", str(spec / "x.mcap")), "is not a directory")
+    _one_line_exit2(inproc("simulate", "--out", str(tmp_path), "--force"), "is a directory")
     if os.path.isdir("/proc/sys"):
-        _one_line_exit2(kneerig("simulate", "--out", "/proc/sys/x.mcap"), "not writable")
+        _one_line_exit2(inproc("simulate", "--out", "/proc/sys/x.mcap"), "not writable")
     assert list(tmp_path.iterdir()) == [spec]
     ro = tmp_path / "ro"
     ro.mkdir()
     ro.chmod(0o500)
     try:
         if not os.access(ro, os.W_OK):  # root can write anyway
-            _one_line_exit2(kneerig("simulate", "--out", str(ro / "x.mcap")), "not writable")
+            _one_line_exit2(inproc("simulate", "--out", str(ro / "x.mcap")), "not writable")
     finally:
         ro.chmod(0o700)
 
@@ -138,9 +132,9 @@ def test_bad_input_one_line_exit2_nothing_written(tmp_path):
 def test_existing_output_needs_force(tmp_path):
     out = tmp_path / "exists.mcap"
     out.write_bytes(b"keep me")
-    _one_line_exit2(kneerig("simulate", "--out", str(out), *SHORT), "exists")
+    _one_line_exit2(inproc("simulate", "--out", str(out), *SHORT), "exists")
     assert out.read_bytes() == b"keep me"
-    assert kneerig("simulate", "--out", str(out), "--force", *SHORT).returncode == 0
+    assert inproc("simulate", "--out", str(out), "--force", *SHORT).returncode == 0
     assert RecordingReader(out) is not None and out.read_bytes()[:8] == b"\x89MCAP0\r\n"
 
 
@@ -161,11 +155,11 @@ def test_failing_disk_is_fatal_one_line(tmp_path):
     assert len(lines) == 1 and f"cannot write {out}" in lines[0], res.stderr
     # a device node is refused before anything is written (it would be replaced as root)
     if os.path.exists("/dev/full"):
-        _one_line_exit2(kneerig("simulate", "--out", "/dev/full", "--force", *SHORT),
+        _one_line_exit2(inproc("simulate", "--out", "/dev/full", "--force", *SHORT),
                         "is a character device, not a regular file")
 
 
 def test_info_on_garbage_exit2(tmp_path):
     bad = tmp_path / "g.mcap"
     bad.write_bytes(b"garbage" * 10)
-    _one_line_exit2(kneerig("info", str(bad)), "not an MCAP file")
+    _one_line_exit2(inproc("info", str(bad)), "not an MCAP file")

@@ -3,13 +3,12 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
 
 from kneerig.cli import main
+from tests.helpers import kneerig
 
 
 def _knee_file(tmp_path, reference, **changes):
@@ -114,8 +113,7 @@ def test_bad_options(capsys, argv, fragment):
 
 def test_bad_input_through_the_console_script(tmp_path, reference):
     path = _knee_file(tmp_path, reference, K_knee_rad=_singular(reference))
-    out = subprocess.run([sys.executable, "-m", "kneerig.cli", "model", "cases", "--stiffness", path],
-                         capture_output=True, text=True)
+    out = kneerig("model", "cases", "--stiffness", path)
     assert out.returncode == 2
     assert out.stderr.count("\n") == 1 and "Traceback" not in out.stderr
     assert out.stdout == ""

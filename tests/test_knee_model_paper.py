@@ -7,8 +7,6 @@ test and then compared with itself.
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -18,7 +16,7 @@ from knee_model.cases import table1_cases
 from kneerig.elements import acl_stiffness, layer_stiffness
 from knee_model.knee import load_knee
 from knee_model.predict import generalized_force, predict
-from tests.conftest import REFERENCE_PATH
+from tests.helpers import REFERENCE_PATH, kneerig
 
 CASE_KEYS = ["1_intact", "2_acl_removed", "3_graft_4x_stiff", "4_cartilage_4x_stiff", "5_slack_graft"]
 
@@ -70,8 +68,8 @@ def test_table1_case_parameters_follow_the_reference(reference):
 
 
 def test_table1_through_the_console_script(reference):
-    out = subprocess.run([sys.executable, "-m", "kneerig.cli", "model", "cases", "--json"],
-                         capture_output=True, text=True, check=True)
+    out = kneerig("model", "cases", "--json")
+    assert out.returncode == 0, out.stderr
     cases = json.loads(out.stdout)["cases"]
     assert [c["id"] for c in cases] == [1, 2, 3, 4, 5]
     for c in cases:
