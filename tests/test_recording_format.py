@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import event, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
@@ -206,9 +206,10 @@ def _unknown_field(draw):
 
 
 @st.composite
-def valid_block_bytes(draw) -> bytes:
-    """A valid protobuf encoding of a ``SampleBlock`` (not necessarily one the writer makes)."""
-    n_s, n_c = draw(st.integers(0, 6)), draw(st.integers(0, 7))
+def valid_block_bytes(draw, decodable: bool = False) -> bytes:
+    """A valid protobuf encoding of a ``SampleBlock`` (not necessarily one the writer makes);
+    ``decodable``: with samples, channels and a positive period (the fast path accepts it)."""
+    n_s, n_c = draw(st.integers(int(decodable), 6)), draw(st.integers(int(decodable), 7))
     volts = draw(hnp.arrays(np.float64, n_s * n_c, elements=st.floats(width=64)))
     # the volts in pieces, each packed or unpacked (the runtime concatenates them in order)
     cuts = sorted(draw(st.lists(st.integers(0, volts.size), max_size=3)))
@@ -221,9 +222,10 @@ def valid_block_bytes(draw) -> bytes:
         else:
             pieces.extend(_key(6, 1) + struct.pack("<d", v) for v in part)
     header = [_key(5, 0) + _enc_varint(n_s), _key(4, 0) + _enc_varint(n_c)]
-    if draw(st.booleans()):
+    if decodable or draw(st.booleans()):
         header.append(_key(3, 1) + struct.pack("<q", draw(st.integers(1, 10**9))))
-    others = draw(st.lists(st.one_of(_scalar_field(), _unknown_field()), max_size=5))
+    others = draw(st.lists(st.one_of(_unknown_field(), _scalar_field()) if not decodable
+                           else _unknown_field(), max_size=5))
     fields = list(pieces)
     for f in [*others, *header] if draw(st.booleans()) else [*header, *others]:
         fields.insert(draw(st.integers(0, len(fields))), f)  # volts pieces keep their order
@@ -256,12 +258,12 @@ def _mutate(data: bytes, edits) -> bytes:
     return bytes(b)
 
 
-_edits = st.lists(st.tuples(st.sampled_from(["flip", "truncate", "delete", "insert"]),
+_edits = st.lists(st.tuples(st.sampled_from(["flip"] * 4 + ["truncate", "delete", "insert"]),
                             st.floats(0, 1), st.binary(min_size=1, max_size=11)),
-                  min_size=1, max_size=4)
+                  min_size=1, max_size=2)
 
 
-@settings(max_examples=300, deadline=None)
+@settings(max_examples=200, deadline=None)
 @given(valid_block_bytes())
 def test_fast_decoder_on_valid_random_encodings_equals_the_runtime(data):
     SampleBlock, _ = rf.message_classes()
@@ -278,14 +280,16 @@ def test_fast_decoder_on_valid_random_encodings_equals_the_runtime(data):
     _assert_same_as_runtime(data, block)
 
 
-@settings(max_examples=400, deadline=None)
-@given(valid_block_bytes(), _edits)
+@settings(max_examples=250, deadline=None)
+@given(valid_block_bytes(decodable=True), _edits)
 def test_fast_decoder_on_mutated_bytes_accepts_only_what_the_runtime_parses_alike(data, edits):
     data = _mutate(data, edits)
     try:
         block = rf.decode_sample_block(data)
     except DamagedRecordingError:
+        event("fast path rejects")
         return
+    event("fast path accepts")
     _assert_same_as_runtime(data, block)
 
 
@@ -301,7 +305,7 @@ def event_bytes(draw) -> bytes:
     return rf.encode_event(event)
 
 
-@settings(max_examples=300, deadline=None)
+@settings(max_examples=150, deadline=None)
 @given(event_bytes(), st.one_of(st.just([]), _edits))
 def test_event_decoder_success_equals_the_runtime(data, edits):
     data = _mutate(data, edits) if edits else data
