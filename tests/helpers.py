@@ -74,6 +74,30 @@ def spawn(*args, **kw) -> subprocess.Popen:
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kw)
 
 
+def _cli_exit(argv: list[str]) -> None:
+    """Body of a :func:`fork_cli` child: the command line, output discarded, its exit code."""
+    import os
+
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, 1)
+    os.dup2(devnull, 2)
+    sys.exit(main(argv))
+
+
+def fork_cli(*args):
+    """``kneerig ARGS`` in a new process forked from a server that has kneerig imported
+    (``multiprocessing`` forkserver: no interpreter start-up per process, and no fork of the
+    multithreaded test process). A real process: ``.kill()`` sends SIGKILL; output discarded.
+    """
+    import multiprocessing
+
+    ctx = multiprocessing.get_context("forkserver")
+    ctx.set_forkserver_preload(["tests.helpers"])
+    proc = ctx.Process(target=_cli_exit, args=([str(a) for a in args],), daemon=True)
+    proc.start()
+    return proc
+
+
 # --------------------------------------------------------------------------------------------
 # recordings, read with the mcap library and kneerig's reader
 # --------------------------------------------------------------------------------------------

@@ -19,8 +19,8 @@ from acquisition import recording_format as rf
 from acquisition.recover import recover_file
 from acquisition.writer import flushlog_path
 from kneerig.cli import main
-from tests.helpers import (DISK_OPTS, KILL_OPTS, chunk_table, flush_points, log_lines, samples_of,
-                           spawn)
+from tests.helpers import (DISK_OPTS, KILL_OPTS, chunk_table, flush_points, fork_cli, log_lines,
+                           samples_of, spawn)
 
 N_KILLS = 22
 
@@ -33,7 +33,8 @@ def test_sigkill_at_random_moments_loses_nothing_flushed(tmp_path):
     rng = random.Random(20)
     delays = [rng.uniform(0.0, 5.9) for _ in range(N_KILLS)]
     outs = [tmp_path / f"k{i}.mcap" for i in range(N_KILLS)]
-    procs = [spawn("simulate", "--out", str(o), "--realtime", *KILL_OPTS) for o in outs]
+    # forked from a server with kneerig imported: 22 interpreter start-ups saved
+    procs = [fork_cli("simulate", "--out", o, "--realtime", *KILL_OPTS) for o in outs]
     ready: dict[int, float] = {}
     killed: set[int] = set()
     t_end = time.monotonic() + 90
@@ -46,16 +47,15 @@ def test_sigkill_at_random_moments_loses_nothing_flushed(tmp_path):
                 if i not in ready and log_lines(o):
                     ready[i] = now  # the session started: its first flush is logged
                 if i in ready and now >= ready[i] + delays[i]:
-                    p.send_signal(signal.SIGKILL)
+                    p.kill()  # SIGKILL
                     killed.add(i)
             time.sleep(0.01)
     finally:
         for p in procs:
-            if p.poll() is None:
+            if p.is_alive():
                 p.kill()
-            p.wait(timeout=30)
-            p.stdout.close()
-            p.stderr.close()
+            p.join(timeout=30)
+    assert all(p.exitcode in (0, -signal.SIGKILL) for p in procs), [p.exitcode for p in procs]
     assert len(killed) == N_KILLS
     outcomes = {"equal_to_log": 0, "one_flush_ahead_of_log": 0, "finished": 0}
     for i, o in enumerate(outs):
