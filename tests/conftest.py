@@ -3,12 +3,10 @@
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import pytest
 
-REPO = Path(__file__).resolve().parents[1]
-REFERENCE_PATH = REPO.parent / "shared" / "reference" / "loch1992.json"
+from tests.helpers import REFERENCE_PATH, REPO  # noqa: F401 (REPO: for files that import it from here)
 
 
 def load_reference() -> dict:

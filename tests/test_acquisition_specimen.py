@@ -11,10 +11,10 @@ import pytest
 from acquisition.specimen import (CreepModel, SpecimenProperties, ViscoelasticKnee,
                                   validate_stiffness)
 from kneerig.errors import BadFileError, BadValueError, StiffnessError
+from tests.helpers import REFERENCE_PATH
 
 REPO = Path(__file__).resolve().parents[1]
-REF_PATH = REPO.parent / "shared" / "reference" / "loch1992.json"
-REF = json.loads(REF_PATH.read_text())
+REF = json.loads(REFERENCE_PATH.read_text())
 
 
 def test_shipped_copy_equals_shared_reference():

@@ -8,15 +8,14 @@ from __future__ import annotations
 
 import json
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from reduction import stiffness as st
+from tests.helpers import REFERENCE_PATH
 
-REPO = Path(__file__).resolve().parents[1]
-REF = json.loads((REPO / ".." / "shared" / "reference" / "loch1992.json").read_text())
+REF = json.loads(REFERENCE_PATH.read_text())
 CUT = REF["acl_cut_series"]
 F_CUT = np.array(CUT["F_diag"])
 K19 = np.array(CUT["K_joint_noacl_from_F_U_rad"])
