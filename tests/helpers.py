@@ -55,6 +55,12 @@ def cli(*argv) -> tuple[int, str, str]:
     return code, out.getvalue(), err.getvalue()
 
 
+def cli_result(*argv) -> subprocess.CompletedProcess:
+    """:func:`cli` shaped like :func:`kneerig`'s result (``returncode``, ``stdout``, ``stderr``)."""
+    code, out, err = cli(*argv)
+    return subprocess.CompletedProcess([str(a) for a in argv], code, out, err)
+
+
 def one_line_error(err: str) -> str:
     """The single line of ``err`` (fails on a traceback or more than one line)."""
     lines = err.strip().splitlines()

@@ -15,17 +15,12 @@ import pytest
 from acquisition import recording_format as rf
 from acquisition.reader import RecordingReader, read_all_samples
 from acquisition.writer import flushlog_path
-from tests.helpers import KILL_OPTS, REFERENCE_PATH, cli, kneerig, spawn
+from tests.helpers import KILL_OPTS, REFERENCE_PATH, kneerig, spawn
+from tests.helpers import cli_result as inproc  # in-process: no signal, rlimit or process boundary
 
 REF = REFERENCE_PATH
 # 1 + 2 * (0.5 + 1.5 + 0.5) = 6 s of acquisition
 SHORT = KILL_OPTS
-
-
-def inproc(*args: str) -> subprocess.CompletedProcess:
-    """The command line in-process, where no signal, rlimit or process boundary is under test."""
-    code, out, err = cli(*args)
-    return subprocess.CompletedProcess(list(args), code, out, err)
 
 
 def wait_for_flushes(path: Path, n: int, proc: subprocess.Popen, timeout: float = 30.0) -> list[dict]:

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import io
 import json
-import subprocess
 from pathlib import Path
 
 import numpy as np
@@ -19,7 +18,8 @@ import pytest
 from acquisition import isl as isl_mod
 from acquisition import recording_format as rf
 from acquisition.rigid import invert, move_wrench, pose_from_q
-from tests.helpers import REFERENCE_PATH, cli, random_spd
+from tests.helpers import REFERENCE_PATH, random_spd
+from tests.helpers import cli_result as run_cli  # in-process (the console script: test_acquisition_cli)
 
 REFERENCE = json.loads(REFERENCE_PATH.read_text())
 
@@ -168,12 +168,6 @@ def write_recording(
         data = data[: int(len(data) * truncate_fraction)]
     path.write_bytes(data)
     return path
-
-
-def run_cli(*args: str) -> subprocess.CompletedProcess:
-    """The command line in-process (the console script in a subprocess is tested elsewhere)."""
-    code, out, err = cli(*args)
-    return subprocess.CompletedProcess(list(args), code, out, err)
 
 
 def identify_json(path: Path, *extra: str) -> dict:
