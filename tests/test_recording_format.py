@@ -84,7 +84,7 @@ def test_fast_decoder_on_garbage_raises_only_damaged_recording(data):
         block = rf.decode_sample_block(data)
     except DamagedRecordingError:
         return
-    assert block.volts.size == block.n_samples * block.n_channels
+    _assert_same_as_runtime(data, block)  # defined below: what the standard runtime parses
 
 
 def test_truncated_block_is_damaged():
