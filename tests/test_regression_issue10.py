@@ -51,14 +51,14 @@ def skipped_sequence(rec: Path, out: Path) -> None:
     write_modified(rec, out, sequence=lambda topic, b: b.sequence + (b.t0_ns >= at))
 
 
-DUPLICATE_CAUSE = ("soundness.exclude_unsound re-runs _measure_series, which appends the creep "
-                   "warnings again (issue 10, 'Duplicated warnings'; being fixed on another branch)")
+# the defect: soundness.exclude_unsound re-ran _measure_series, which appended the creep warnings
+# again (issue 10, 'Duplicated warnings'); fixed by soundness.select_sound deciding first
 
 
 @pytest.mark.parametrize("method", ["paper", "lsq"])
 @pytest.mark.parametrize("inject", [
     dropped_block,
-    pytest.param(skipped_sequence, marks=pytest.mark.xfail(strict=True, reason=DUPLICATE_CAUSE)),
+    skipped_sequence,  # the defect's case: 41 warnings, 31 distinct, before soundness.select_sound
 ])
 def test_one_injected_gap_gives_each_warning_once(small, tmp_path, capsys, inject, method):
     gap = tmp_path / "gap.mcap"
