@@ -503,6 +503,33 @@ def b_sigint_identify(ws: Workspace) -> Case:
                 run=_signal_after(signal.SIGINT, 0.3, ready=(ws.dir, ".old.json*")))
 
 
+def b_sigterm_recover(ws: Workspace) -> Case:
+    out = ws.dir / "fixed.mcap"
+
+    def check(case: Case, res: Result) -> None:
+        if res.code != 0:
+            assert not out.exists(), "an interrupted recover left a partial output in place"
+    return Case(["recover", ws.rec, "--out", out], {0, 143}, line=r"terminat", inputs=[ws.rec],
+                run=_signal_after(signal.SIGTERM, 0.05, ready=(ws.dir, ".fixed.mcap*")), check=check)
+
+
+def b_output_modes(ws: Workspace) -> Case:
+    """Every output of a command gets the same mode (0666 & ~umask; --csv was 0600)."""
+    csv, rrd = ws.dir / "s.csv", ws.dir / "s.rrd"
+
+    def check(case: Case, res: Result) -> None:
+        import stat
+
+        mask = os.umask(0o022)
+        os.umask(mask)
+        want = 0o666 & ~mask
+        for p in (csv, rrd):
+            got = stat.S_IMODE(os.stat(p).st_mode)
+            assert got == want, f"{p.name} has mode {got:o}, expected {want:o}"
+    return Case(["model", "sweep", "slack_mm", "0", "1", "5", "--csv", csv, "--rerun", rrd], {0},
+                check=check)
+
+
 def b_sigkill_simulate_force(ws: Workspace) -> Case:
     old = ws.dir / "old.mcap"
     shutil.copyfile(ws.rec, old)
@@ -673,6 +700,8 @@ CORPUS: list[Entry] = [
     # signals and concurrency
     Entry("SIGTERM mid replay --save", "signal", b_sigterm_replay),
     Entry("SIGINT mid identify --out --force", "signal", b_sigint_identify),
+    Entry("SIGTERM mid recover --out", "signal", b_sigterm_recover),
+    Entry("--csv and --rerun get the same file mode", "mistake", b_output_modes),
     Entry("SIGKILL mid simulate --out existing --force", "signal", b_sigkill_simulate_force),
     Entry("two simulate --out same.mcap at once", "concurrency", b_two_simulates),
     Entry("two identify --out same.json at once", "concurrency", b_two_identifies),
