@@ -54,6 +54,20 @@ class OutputExistsError(BadInputError):
     """An output path exists and ``--force`` was not given."""
 
 
+class OutputError(KneerigError):
+    """An output cannot be written (unwritable, disk full, vanished directory)."""
+
+
+class OutputBusyError(OutputError):
+    """Another kneerig process is writing the same output."""
+
+
+class ViewerError(KneerigError):
+    """The rerun viewer could not be started, or closed before the stream was sent."""
+
+    exit_code = 1
+
+
 class AcquisitionError(KneerigError):
     """Acquisition had to stop (a lost sink, a failing disk write). Not the user's input."""
 
@@ -70,5 +84,8 @@ __all__ = [
     "RecordingError",
     "DamagedRecordingError",
     "OutputExistsError",
+    "OutputError",
+    "OutputBusyError",
+    "ViewerError",
     "AcquisitionError",
 ]

@@ -34,7 +34,8 @@ import tempfile
 from collections.abc import Iterable
 from dataclasses import dataclass
 
-from kneerig.errors import BadInputError, KneerigError, OutputExistsError
+from kneerig.errors import (BadInputError, KneerigError, OutputBusyError, OutputError,  # noqa: F401
+                            OutputExistsError)
 
 LOCK_SUFFIX = ".lock"
 PART_SUFFIX = ".part"
@@ -45,14 +46,6 @@ MIN_FREE_BYTES = 64 * 1024
 
 _STAGED: dict[str, tuple[str, str]] = {}
 """Temporary files staged by an open transaction of this process: ``{tmp: (option, path)}``."""
-
-
-class OutputError(KneerigError):
-    """An output cannot be written (unwritable, disk full, vanished directory)."""
-
-
-class OutputBusyError(OutputError):
-    """Another kneerig process is writing the same output."""
 
 
 def file_mode() -> int:

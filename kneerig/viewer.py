@@ -24,19 +24,13 @@ import time
 from dataclasses import dataclass, field
 from typing import Any
 
-from kneerig.errors import BadInputError, KneerigError
+from kneerig.errors import BadInputError, KneerigError, ViewerError  # noqa: F401
 
 VIEWER_BIND_IP = "127.0.0.1"
 STARTUP_TIMEOUT_S = 10.0
 """Longest wait for a started viewer to listen on its port."""
 FLUSH_SLICE_S = 0.5
 """Flushes wait in slices of this length so that Ctrl-C and a closed viewer are noticed."""
-
-
-class ViewerError(KneerigError):
-    """The rerun viewer could not be started, or closed before the stream was sent."""
-
-    exit_code = 1
 
 
 def display_problem(environ: dict[str, str] | None = None, platform: str | None = None) -> str | None:
