@@ -557,8 +557,17 @@ def b_sigkill_simulate_force(ws: Workspace) -> Case:
 
 
 def _two_at_once(case: Case) -> Result:
+    """Start the command twice; the second once the first holds its output (its lock file
+    exists), so that the two really overlap however loaded the machine is."""
     t = time.perf_counter()
-    procs = [_spawn(case.argv) for _ in range(2)]
+    procs = [_spawn(case.argv)]
+    ready = case.__dict__.get("_ready")
+    if ready is not None:
+        directory, pattern = ready
+        t_end = time.monotonic() + 30
+        while not list(directory.glob(pattern)) and procs[0].poll() is None and time.monotonic() < t_end:
+            time.sleep(0.005)
+    procs.append(_spawn(case.argv))
     outs = [p.communicate(timeout=case.timeout) for p in procs]
     codes = [p.returncode for p in procs]
     # report the loser (or the second) as the result; the winner's exit is checked in `check`
@@ -575,8 +584,12 @@ def b_two_simulates(ws: Workspace) -> Case:
         assert code == 0, f"neither writer succeeded: {e[:300]}"
         r = run_subprocess(Case(["check", out], {0}))
         assert r.code == 0, f"the surviving file does not check clean: {r.out[-300:]}"
-    return Case(["simulate", "--out", out, "--force", *SMALL_SIM], {2}, line=r"another|lock|busy|in use",
-                run=_two_at_once, check=check, timeout=120)
+    # a realtime session of ~8 s: the second writer starts while the first holds the file
+    case = Case(["simulate", "--out", out, "--force", "--realtime", *SMALL_SIM, "--settle-s", "5",
+                 "--series", "acl_cut", "--loads", "0", "--repeats", "1"], {2},
+                line=r"another|lock|busy|in use", run=_two_at_once, check=check, timeout=120)
+    case.__dict__["_ready"] = (ws.dir, ".same.mcap.lock")
+    return case
 
 
 def b_two_identifies(ws: Workspace) -> Case:
@@ -586,8 +599,12 @@ def b_two_identifies(ws: Workspace) -> Case:
         code, (o, e) = case.__dict__["_winner"]
         assert code == 0, f"neither identify succeeded: {e[:300]}"
         json.loads(out.read_text())
-    return Case(["identify", ws.rec, "--out", out, "--force"], {2, 0}, line=r"another|lock|busy|in use",
+    # identify is quick: the second may start after the first finished (then both succeed, one
+    # after the other, and the file is whole); when they overlap the second fails in one line
+    case = Case(["identify", ws.rec, "--out", out, "--force"], {2, 0}, line=r"another|lock|busy|in use",
                 inputs=[ws.rec], run=_two_at_once, check=check, timeout=120)
+    case.__dict__["_ready"] = (ws.dir, ".same.json.lock")
+    return case
 
 
 def _tmpfs(directory: Path, size: str) -> bool:
