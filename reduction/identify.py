@@ -223,8 +223,10 @@ def identify_recording(path: str | Path, *, options: IdentifyOptions) -> Identif
     if options.method == "paper":
         K_cut = paper_cut.K_joint
     else:
-        dq, df = cut.observations()
-        lsq_cut = identify_lsq(dq, df)
+        from reduction.observations import series_observations
+
+        obs = series_observations(cut, measurement.calibration, baseline="segment")
+        lsq_cut = identify_lsq(obs.dq, obs.df, noise_cov=obs.noise_cov, groups=obs.load)
         warnings += [f"acl_cut lsq: {w}" for w in lsq_cut.warnings]
         K_cut = lsq_cut.K
         comparison = _compare(lsq_cut, paper_cut.K_joint)
@@ -250,8 +252,13 @@ def identify_recording(path: str | Path, *, options: IdentifyOptions) -> Identif
                 warnings += [f"intact: {w}" for w in steps.warnings]
                 K_intact = steps.K_joint
             else:
-                dq, df = intact.observations()
-                K_intact = identify_lsq(dq, df).K
+                # the intact knee moves ~0.5 mm: baseline noise matters, so the unloaded pose
+                # is fitted over all of the series' baselines (reduction.observations)
+                from reduction.observations import series_observations
+
+                obs = series_observations(intact, measurement.calibration, baseline="series")
+                warnings += obs.warnings
+                K_intact = identify_lsq(obs.dq, obs.df, noise_cov=obs.noise_cov, groups=obs.load).K
         except SingularDataError as error:
             warnings.append(f"intact stiffness not identified: {error}")
         validation = validate_prediction(intact.U, K_pred, intact.F_full)
@@ -333,7 +340,8 @@ def result_to_dict(result: Identification) -> dict[str, Any]:
     ``U_adjusted`` {series: 6x6 mm/deg, paper method}; ``F`` {series: [6] measured diagonal};
     ``F_measured`` {series: 6x6 measured wrench columns}; ``repeat_sd`` {series: 6x6 mm/deg};
     ``n_repeats``; ``validation``; ``warnings``; ``segments`` (the segment table);
-    lsq: ``K_knee_se``, ``lsq`` {residual_sd_mm_deg, constrained, comparison}; ``provenance``.
+    lsq: ``K_knee_se``, ``K_knee_cov`` (21x21, upper-triangle order), ``K_knee_ci95_halfwidth``
+    (t-based), ``lsq`` {se_dof, t975, residual_sd_mm_deg, constrained, comparison}; ``provenance``.
     """
     m = result.measurement
     out: dict[str, Any] = {
@@ -385,7 +393,13 @@ def result_to_dict(result: Identification) -> dict[str, Any]:
     if result.lsq_acl_cut is not None:
         fit = result.lsq_acl_cut
         out["K_knee_se"] = fit.K_se.tolist()
+        # K_knee = K_joint(acl_cut) - K_layer (K_layer known): the same covariance
+        out["K_knee_cov"] = fit.K_cov.tolist()
+        out["K_knee_cov_order"] = "upper triangle of K, row-major: (0,0), (0,1), .., (0,5), (1,1), .., (5,5)"
+        out["K_knee_ci95_halfwidth"] = fit.K_ci95_halfwidth.tolist()
         out["lsq"] = {
+            "se_dof": fit.dof,
+            "t975": fit.t975,
             "n_observations": fit.n_obs,
             "residual_sd_mm_deg": (fit.residual_sd * np.array([1, 1, 1, DEG_PER_RAD, DEG_PER_RAD, DEG_PER_RAD])).tolist(),
             "constrained_positive_definite": fit.constrained,

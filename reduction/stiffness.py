@@ -288,6 +288,12 @@ class LsqFit:
         Residual SD of each q component (mm, rad) at the repeat level.
     n_obs : int
         Number of observations (repeats) used.
+    K_cov : numpy.ndarray, shape (21, 21)
+        Covariance of the upper-triangle K parameters (row-major ``triu`` order, as ``C_cov``);
+        ``K_se`` is the square root of its diagonal, placed symmetrically.
+    dof : float
+        Degrees of freedom of the standard errors: repeats minus loads (the replication units
+        left after each load's mean response). Intervals use Student's t with these.
     constrained : bool
         True if the unconstrained fit was not positive definite and the constrained one was used.
     warnings : list of str
@@ -301,12 +307,27 @@ class LsqFit:
     n_obs: int
     constrained: bool
     warnings: list[str] = field(default_factory=list)
+    K_cov: np.ndarray = field(default_factory=lambda: np.zeros((21, 21)))
+    dof: float = math.inf
 
     def __post_init__(self) -> None:
         for name in ("K", "K_se", "C"):
             _check_square6(name, getattr(self, name))
-        if self.C_cov.shape != (21, 21):
-            raise ValueError(f"C_cov must be 21x21, got {self.C_cov.shape}")
+        for name in ("C_cov", "K_cov"):
+            if getattr(self, name).shape != (21, 21):
+                raise ValueError(f"{name} must be 21x21, got {getattr(self, name).shape}")
+        if not self.dof > 0:
+            raise ValueError(f"dof must be > 0, got {self.dof}")
+
+    @property
+    def t975(self) -> float:
+        """Two-sided 95% Student-t quantile for :attr:`dof`."""
+        return t_quantile_975(self.dof)
+
+    @property
+    def K_ci95_halfwidth(self) -> np.ndarray:
+        """Half-width (6, 6) of the nominal 95% interval of each K entry: ``t975 * K_se``."""
+        return self.t975 * self.K_se
 
 
 def _wls(X: np.ndarray, y: np.ndarray, w: np.ndarray) -> np.ndarray:
@@ -365,49 +386,86 @@ def _k_jacobian(K: np.ndarray) -> np.ndarray:
     return J
 
 
-def _scatter_model_variance(X: np.ndarray, y: np.ndarray, C: np.ndarray, n_obs: int) -> np.ndarray:
-    """Variance of K under e_i ~ N(0, s^2 m_i m_i^T + diag(sigma^2)), m_i = C f_i (the response).
+def _scatter_model_variance(X: np.ndarray, y: np.ndarray, C: np.ndarray, n_obs: int,
+                            noise_cov: np.ndarray | None = None, w: np.ndarray | None = None) -> np.ndarray:
+    """Covariance (21, 21) of the upper-triangle K parameters under the error model
+    ``e_i ~ N(0, s^2 m_i m_i^T + Sigma_i)``, ``m_i = C f_i`` (the response).
 
-    ``s`` (relative repeat scatter of the response) and ``sigma`` (additive ISL noise per q
-    component) are pooled over all observations by moments of the residuals; the covariance of
-    the ordinary weighted-LS compliance under that error model is the sandwich
-    ``B^-1 (sum X_i^T W Sigma_i W X_i) B^-1`` (B = X^T W X) -- no per-load small-sample variance.
+    ``s`` is the relative repeat scatter of the response (pooled over all observations) and
+    ``Sigma_i`` the additive ISL noise of observation ``i``. With ``noise_cov`` (the ISL noise
+    *measured* from the samples of each read window and baseline, :mod:`reduction.observations`)
+    only ``s^2`` is estimated from the residuals, by moments of HC2 leverage-corrected residuals
+    (``r / sqrt(1 - h)``: unbiased for the residual variance) weighted by their model variance;
+    without it ``s^2`` and a diagonal ``Sigma`` (one variance per q component) are both estimated
+    by moments of HC3-corrected residuals (the older, optimistic path). The covariance of the
+    weighted-LS compliance under that model is the sandwich ``B^-1 (sum X_i^T W Sigma_i W X_i) B^-1``
+    (``B = X^T W X``), mapped to K by ``dK = -K dC K``.
     """
     c = C[_TRIU]
     Xb = X.reshape(n_obs, 6, 21)
     yb = y.reshape(n_obs, 6)
     m = np.einsum("ikp,p->ik", Xb, c)
     r = yb - m
-    # leverage correction (HC3-style): residuals of high-leverage rows are shrunk by the fit
     w0 = 1.0 / np.maximum(np.mean(r**2, axis=0), 1e-300)
     Xw = X * np.sqrt(np.tile(w0, n_obs))[:, None]
     Q, _ = np.linalg.qr(Xw)
     h = np.minimum(np.sum(Q**2, axis=1), 0.99).reshape(n_obs, 6)
-    r = r / (1.0 - h)
-    # E[r_ik^2] = s^2 m_ik^2 + sigma_k^2 (moments; 7 unknowns); rows scaled per component
-    scale = np.sqrt(np.mean(r**2, axis=0)) + 1e-300
-    A = np.zeros((n_obs * 6, 7))
-    A[:, 0] = (m**2 / scale**2).reshape(-1)
-    for k in range(6):
-        A[k::6, 1 + k] = 1.0 / scale[k] ** 2
-    from scipy.optimize import nnls
+    if noise_cov is not None:
+        r2 = r**2 / (1.0 - h)
+        eta = np.einsum("ikk->ik", noise_cov)
+        s2 = 0.02**2  # starting value only (iterated to the weighted moment estimate)
+        for _ in range(6):
+            v = s2 * m**2 + eta
+            a = (m**2 / v).reshape(-1)
+            b = ((r2 - eta) / v).reshape(-1)
+            s2 = max(float(a @ b / (a @ a)), 0.0)
+        Sig = s2 * np.einsum("ik,il->ikl", m, m) + noise_cov
+    else:
+        # leverage correction (HC3-style): residuals of high-leverage rows are shrunk by the fit
+        r = r / (1.0 - h)
+        # E[r_ik^2] = s^2 m_ik^2 + sigma_k^2 (moments; 7 unknowns); rows scaled per component
+        scale = np.sqrt(np.mean(r**2, axis=0)) + 1e-300
+        A = np.zeros((n_obs * 6, 7))
+        A[:, 0] = (m**2 / scale**2).reshape(-1)
+        for k in range(6):
+            A[k::6, 1 + k] = 1.0 / scale[k] ** 2
+        from scipy.optimize import nnls
 
-    theta, _ = nnls(A, (r**2 / scale**2).reshape(-1))
-    s2 = theta[0]
-    sig2 = theta[1:]
-    w = 1.0 / np.maximum(np.mean(r**2, axis=0), 1e-300)  # the same row weights for the sandwich
+        theta, _ = nnls(A, (r**2 / scale**2).reshape(-1))
+        Sig = theta[0] * np.einsum("ik,il->ikl", m, m) + np.einsum("k,kl->kl", theta[1:], np.eye(6))[None]
+    if w is None:
+        w = 1.0 / np.maximum(np.mean((yb - m) ** 2, axis=0), 1e-300)
+    else:
+        w = np.asarray(w, dtype=float)[:6]  # the row weights of the fit (one per q component)
     B = np.einsum("ikp,k,ikq->pq", Xb, w, Xb)
     Binv = np.linalg.inv(B)
-    Sig = s2 * np.einsum("ik,il->ikl", m, m) + np.einsum("k,kl->kl", sig2, np.eye(6))[None]
     meat = np.einsum("ikp,k,ikl,l,ilq->pq", Xb, w, Sig, w, Xb)
     cov = Binv @ meat @ Binv
     K = np.linalg.inv(C)
-    J = _k_jacobian(0.5 * (K + K.T))
-    return np.einsum("ap,pq,aq->a", J, cov, J).reshape(6, 6)
+    J = _k_jacobian(0.5 * (K + K.T))[_TRIU_FLAT]
+    return J @ cov @ J.T
+
+
+_TRIU_FLAT = _TRIU[0] * 6 + _TRIU[1]
+
+
+def k_cov_to_var(K_cov: np.ndarray) -> np.ndarray:
+    """Variances (6, 6) of every K entry from the (21, 21) covariance of its ``triu`` parameters."""
+    v = np.zeros((6, 6))
+    v[_TRIU] = np.diag(K_cov)
+    return v + np.triu(v, 1).T
+
+
+def t_quantile_975(dof: float) -> float:
+    """Two-sided 95% Student-t quantile (1.96 for infinite dof)."""
+    from scipy.stats import t
+
+    return float(t.ppf(0.975, dof)) if math.isfinite(dof) else 1.959963984540054
 
 
 def identify_lsq(
-    dq: np.ndarray, df: np.ndarray, *, n_iterations: int = 3, se_method: str = "scatter"
+    dq: np.ndarray, df: np.ndarray, *, n_iterations: int = 3, se_method: str = "scatter",
+    noise_cov: np.ndarray | None = None, groups: np.ndarray | None = None,
 ) -> LsqFit:
     """Symmetric SPD stiffness from measured increments by weighted least squares.
 
@@ -418,8 +476,11 @@ def identify_lsq(
     the fit is redone over SPD matrices (Cholesky parameterization, ``scipy.optimize``).
     ``K = C^-1``. Standard errors: ``scatter`` (default) is a sandwich under the error model
     "relative repeat scatter of the response + additive ISL noise per component", both pooled
-    over all repeats from leverage-corrected residuals (nominal 95% intervals cover ~92% in
-    array-level trials and ~87% on simulated paper-noise recordings); ``jackknife`` is the
+    over all repeats from leverage-corrected residuals; given ``noise_cov`` (the ISL noise measured
+    from each window's samples) only the scatter is estimated (HC2), and the nominal 95% intervals
+    ``+-t975(dof) K_se`` cover the truth at 94-97% per diagonal element over 120 paper-noise seeds of a
+    held-out knee (``bench/se_coverage.py``; without ``noise_cov`` and with z = 1.96: 86-95%, the old
+    behaviour); ``jackknife`` is the
     delete-one-repeat jackknife of K; ``model`` propagates the weighted-LS parameter covariance by the delta
     method ``dK = -K dC K`` (right for independent additive ISL noise only).
 
@@ -431,7 +492,11 @@ def identify_lsq(
         The measured wrench increments (N, N mm) of the same observations.
     n_iterations : int
         Rounds of weight re-estimation.
-    se_method : {"jackknife", "model"}
+    se_method : {"scatter", "jackknife", "model"}
+    noise_cov : numpy.ndarray, shape (n_obs, 6, 6), optional
+        Measured covariance of each observation's additive ISL noise (mm, rad).
+    groups : numpy.ndarray, shape (n_obs,), optional
+        The load of each observation; ``dof = n_obs - n_groups`` (default ``n_obs - 6``).
     """
     if se_method not in SE_METHODS:
         raise BadInputError(f"se_method must be one of {SE_METHODS}, got {se_method!r}")
@@ -444,6 +509,12 @@ def identify_lsq(
         raise SingularDataError(f"least squares needs at least 6 load observations, got {n_obs}")
     if np.linalg.matrix_rank(df) < 6:
         raise SingularDataError("the measured wrench increments do not span all six directions")
+    if noise_cov is not None:
+        noise_cov = np.asarray(noise_cov, dtype=float)
+        if noise_cov.shape != (n_obs, 6, 6) or not np.all(np.isfinite(noise_cov)):
+            raise BadInputError(f"noise_cov must be finite ({n_obs}, 6, 6), got {noise_cov.shape}")
+    n_groups = 6 if groups is None else len(set(np.asarray(groups).tolist()))
+    dof_se = float(max(n_obs - n_groups, 1))
     X = _design_matrix(df)
     y = dq.reshape(-1)
     # initial weights: 1 deg weighs like 1 mm
@@ -489,10 +560,10 @@ def identify_lsq(
             E[i, j] = 1.0
             E[j, i] = 1.0
             J[:, p] = (-K @ E @ K).reshape(36)
-        K_var = np.einsum("ap,pq,aq->a", J, C_cov, J).reshape(6, 6)
+        J = J[_TRIU_FLAT]
+        K_cov = J @ C_cov @ J.T
     elif se_method == "scatter":
-        K_var = _scatter_model_variance(X, y, C, n_obs)
-        K = 0.5 * (K + K.T)
+        K_cov = _scatter_model_variance(X, y, C, n_obs, noise_cov, w)
     else:
         # delete-one jackknife over observations (repeats): robust to errors that scale with
         # the response or correlate across the six q components within a repeat
@@ -509,8 +580,11 @@ def identify_lsq(
                 raise SingularDataError(
                     f"the fit without observation {i} is singular (a load with a single repeat?)"
                 ) from None
-        K_var = (n_obs - 1) / n_obs * np.sum((K_jack - K_jack.mean(0)) ** 2, axis=0)
-    K_se = np.sqrt(np.maximum(K_var, 0.0))
+        Kt = K_jack.reshape(n_obs, 36)[:, _TRIU_FLAT]
+        Kt = Kt - Kt.mean(0)
+        K_cov = (n_obs - 1) / n_obs * (Kt.T @ Kt)
+    K_cov = 0.5 * (K_cov + K_cov.T)
+    K_se = np.sqrt(np.maximum(k_cov_to_var(K_cov), 0.0))
     return LsqFit(
         K=K,
         K_se=K_se,
@@ -520,6 +594,8 @@ def identify_lsq(
         n_obs=n_obs,
         constrained=constrained,
         warnings=warnings,
+        K_cov=K_cov,
+        dof=dof_se,
     )
 
 
@@ -594,6 +670,8 @@ __all__ = [
     "identify_paper",
     "LsqFit",
     "identify_lsq",
+    "k_cov_to_var",
+    "t_quantile_975",
     "Validation",
     "validate_prediction",
 ]

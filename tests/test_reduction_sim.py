@@ -153,8 +153,10 @@ def test_random_spd_specimens_recovered(tmp_path: Path) -> None:
 
 def test_paper_noise_lsq_vs_paper_and_coverage(tmp_path: Path) -> None:
     """>= 20 seeds of paper-level noise: lsq at least as accurate as the paper method on the
-    diagonal, and its nominal 95% intervals (+-1.96 SE) cover the truth at about that rate."""
+    diagonal, and its nominal 95% intervals (+-t975(dof) SE, ISL noise measured from the window
+    samples) cover the truth at about that rate (bench/se_coverage.py: >= 100 seeds)."""
     from reduction.identify import IdentifyOptions, identify_recording
+    from scipy.stats import t as student_t
 
     seeds = list(range(20))
     paths = [tmp_path / f"n{s}.mcap" for s in seeds]
@@ -169,26 +171,35 @@ def test_paper_noise_lsq_vs_paper_and_coverage(tmp_path: Path) -> None:
     for pr in procs:
         assert pr.wait(timeout=300) == 0
     err_paper, err_lsq, z = [], [], []
+    t975 = float(student_t.ppf(0.975, 18 - 6))  # 18 repeats, 6 loads: the replication dof
     for p in paths:
         truth = np.array(read_truth(p)["K_joint_rad"]["acl_cut"])
         r = identify_recording(p, options=IdentifyOptions(method="lsq"))
         K_paper = r.paper_acl_cut.K_joint
         K_lsq = r.K_joint_acl_cut
-        se = r.lsq_acl_cut.K_se
+        fit = r.lsq_acl_cut
+        assert fit.dof == 12 and fit.t975 == pytest.approx(t975, rel=1e-12)
+        # the covariance's diagonal is the squared SE (upper-triangle order)
+        iu = np.triu_indices(6)
+        assert np.allclose(np.sqrt(np.diag(fit.K_cov)), fit.K_se[iu], rtol=1e-12)
         d = np.diag(truth)
         err_paper.append(np.diag(K_paper) / d - 1)
         err_lsq.append(np.diag(K_lsq) / d - 1)
-        z.append((np.diag(K_lsq) - d) / np.diag(se))
+        z.append((np.diag(K_lsq) - d) / np.diag(fit.K_ci95_halfwidth))
     rms_paper = np.sqrt(np.mean(np.square(err_paper), axis=0))
     rms_lsq = np.sqrt(np.mean(np.square(err_lsq), axis=0))
     # at least as accurate on every diagonal element (10% slack for seed-to-seed chance), and
     # clearly better overall
     assert np.all(rms_lsq <= 1.1 * rms_paper), (rms_lsq, rms_paper)
     assert rms_lsq.mean() < 0.6 * rms_paper.mean()
-    coverage = float(np.mean(np.abs(np.array(z)) < 1.96))
-    print(f"rms rel error diag paper {rms_paper.round(4)} lsq {rms_lsq.round(4)}; coverage {coverage:.3f}")
-    # measured: ~0.87 for nominal 0.95 (the SEs are somewhat optimistic with 3 repeats per load)
-    assert 0.80 <= coverage <= 1.0, coverage
+    inside = np.abs(np.array(z)) < 1.0
+    coverage = float(np.mean(inside))
+    print(f"rms rel error diag paper {rms_paper.round(4)} lsq {rms_lsq.round(4)}; coverage {coverage:.3f} "
+          f"per element {inside.mean(axis=0).round(2)}")
+    # 120 seeds (bench/se_coverage.py): 0.93-0.98 per element, ~0.96 overall; 120 intervals here,
+    # so +-0.04 is about two binomial SDs
+    assert 0.90 <= coverage <= 1.0, coverage
+    assert np.all(inside.mean(axis=0) >= 0.80), inside.mean(axis=0)
 
 
 def test_block_decode_fast_path_matches_protobuf(paper_none: Path) -> None:
