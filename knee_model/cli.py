@@ -43,6 +43,40 @@ def _add_graft_options(p: argparse.ArgumentParser) -> None:
                        help="the graft engages when the applied force reaches F N")
 
 
+def _nonnegative_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"{text!r} must be >= 0")
+    return value
+
+
+def _add_draw_options(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("uncertainty (Monte Carlo over K_knee; knee_model/draws.py)")
+    g.add_argument("--draws", type=positive_int, metavar="N",
+                   help="propagate the knee file's K_knee_cov (identify --method lsq) and/or "
+                        "K_knee_spread_cov through the model with N draws (SPD by a Cholesky "
+                        "parametrization): mean, SD, 2.5/97.5 percentiles of every quantity")
+    g.add_argument("--seed", type=_nonnegative_int, default=0, metavar="S", help="seed of the draws (default 0)")
+
+
+def _draws_info(args: argparse.Namespace) -> dict[str, Any]:
+    return {"n": args.draws, "seed": args.seed, "source": args.stiffness,
+            "spd": "K = (L + dL)(L + dL)^T, L = cholesky(K_knee), dL Gaussian (first-order covariance "
+                   "= K_knee_cov [+ K_knee_spread_cov])"}
+
+
+def _k_draws(args: argparse.Namespace, knee, *, n_values: int = 1):
+    """The (n, 6, 6) draws of K_knee for ``--draws`` (checked before any output)."""
+    from knee_model import draws
+
+    draws.check_draws(args.draws, n_values=n_values)
+    cov = draws.load_covariance(args.stiffness)
+    return draws.draw_stiffness(knee.K_knee, cov, args.draws, seed=args.seed)
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     """Add ``model`` with its subcommands to the ``kneerig`` parser."""
     model = sub.add_parser("model", help="the linear knee-ACL-cartilage model (Loch et al. 1992)",
@@ -54,6 +88,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                             description="Table 1 of Loch et al. (1992): +55 N anterior drawer "
                                         "on five knee states.")
     _add_knee_options(cases)
+    _add_draw_options(cases)
     cases.add_argument("--json", action="store_true", help="print JSON")
     cases.set_defaults(handler=run_cases)
 
@@ -62,6 +97,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     _add_load_options(pred)
     _add_graft_options(pred)
     _add_knee_options(pred)
+    _add_draw_options(pred)
     pred.add_argument("--json", action="store_true", help="print JSON")
     pred.set_defaults(handler=run_predict)
 
@@ -77,6 +113,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     _add_load_options(sw)
     _add_graft_options(sw)
     _add_knee_options(sw)
+    _add_draw_options(sw)
     sw.add_argument("--csv", metavar="FILE", help="write the table as CSV")
     sw.add_argument("--json", action="store_true", help="print JSON records")
     sw.set_defaults(handler=run_sweep)
@@ -175,15 +212,28 @@ def run_cases(args: argparse.Namespace) -> int:
         if case.slack_mm:
             row.update(_engagement(pred, 0, float(np.linalg.norm(case.f[:3]))))
         out.append(row)
+    if args.draws:
+        from knee_model.draws import case_draws
+
+        for row, summary in zip(out, case_draws(cases, _k_draws(args, knee))):
+            row["draws"] = summary
     with _outputs(args) as tx:
         if args.rerun:
             from knee_model import scene
 
             scene.save_cases_scene(tx.path("--rerun", args.rerun), cases=cases)
     if args.json:
-        _dump_json({"knee": knee.source, "load": "fx = 55 N at the tibial origin", "cases": out})
+        doc = {"knee": knee.source, "load": "fx = 55 N at the tibial origin", "cases": out}
+        if args.draws:
+            doc["draws"] = _draws_info(args)
+        _dump_json(doc)
     else:
         print(_cases_table(out, source=knee.source))
+        if args.draws:
+            from knee_model.draws import stats_text
+
+            for row in out:
+                print(f"\ncase {row['id']} {row['name']}\n" + stats_text(row["draws"], n=args.draws))
     return 0
 
 
@@ -226,6 +276,11 @@ def run_predict(args: argparse.Namespace) -> int:
         row.update(_engagement(pred, 0, float(np.linalg.norm(force))))
         if engage_N is not None:
             row["graft_engage_N_requested"] = engage_N
+    if args.draws:
+        from knee_model.draws import predict_draws, summarize
+
+        row["draws"] = summarize(predict_draws(knee, _k_draws(args, knee), f, slack_mm=slack))
+        row["draws_info"] = _draws_info(args)
     with _outputs(args) as tx:
         if args.rerun:
             from knee_model import scene
@@ -236,6 +291,10 @@ def run_predict(args: argparse.Namespace) -> int:
         _dump_json(row)
     else:
         print(_predict_text(row))
+        if args.draws:
+            from knee_model.draws import stats_text
+
+            print(stats_text(row["draws"], n=args.draws))
     return 0
 
 
@@ -272,6 +331,16 @@ def run_sweep(args: argparse.Namespace) -> int:
     slack, _ = _slack(args, knee, force, f)
     values = np.linspace(args.start, args.stop, args.n)
     table = sweep(knee, key, values, f, slack_mm=slack)
+    draw_rows = None
+    if args.draws:
+        from knee_model.draws import knee_with_parameter, predict_draws, summarize
+
+        K_draws = _k_draws(args, knee, n_values=len(values))
+        draw_rows = []
+        for v in values:
+            knee_v, slack_v = knee_with_parameter(knee, key, float(v))
+            draw_rows.append(summarize(predict_draws(knee_v, K_draws, f,
+                                                     slack_mm=slack if slack_v is None else slack_v)))
     with _outputs(args) as tx:  # both outputs or neither
         if args.csv:
             tx.path("--csv", args.csv)
@@ -290,7 +359,20 @@ def run_sweep(args: argparse.Namespace) -> int:
     if args.csv:
         print(f"wrote {len(table)} rows to {args.csv}", file=sys.stderr)
     if args.json:
-        _dump_json({"parameter": key, "rows": table.to_dict(orient="records")})
+        records = table.to_dict(orient="records")
+        doc: dict[str, Any] = {"parameter": key, "rows": records}
+        if draw_rows is not None:
+            for rec, summary in zip(records, draw_rows):
+                rec["draws"] = summary
+            doc["draws"] = _draws_info(args)
+        _dump_json(doc)
     elif not args.csv:
         print(table.to_string(index=False, float_format=lambda x: f"{x:.4f}"))
+    if draw_rows is not None and not args.json:
+        print(f"over {args.draws} draws of K_knee (mean, SD, [2.5%, 97.5%]):")
+        for v, summary in zip(values, draw_rows):
+            ux, gf = summary["ux_mm"], summary["graft_force_N"]
+            print(f"  {key} = {v:g}: ux_mm {ux['mean']:.4f} +- {ux['sd']:.4f} [{ux['p2_5']:.4f}, "
+                  f"{ux['p97_5']:.4f}]; graft_force_N {gf['mean']:.3f} +- {gf['sd']:.3f} "
+                  f"[{gf['p2_5']:.3f}, {gf['p97_5']:.3f}]")
     return 0
