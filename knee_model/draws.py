@@ -88,6 +88,17 @@ def load_covariance(path: str | None) -> np.ndarray:
     return cov
 
 
+def spread_covariance(K_knees: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A study's specimens ``(n, 6, 6)`` -> (mean K_knee (6, 6), specimen-to-specimen covariance
+    (21, 21) of the upper triangle, ddof 1): the ``K_knee_rad`` and ``K_knee_spread_cov`` of a
+    "typical specimen" knee file for ``--draws``."""
+    K = np.asarray(K_knees, dtype=float)
+    if K.ndim != 3 or K.shape[1:] != (6, 6) or K.shape[0] < 2:
+        raise BadInputError(f"a spread needs at least two 6x6 stiffness matrices, got shape {K.shape}")
+    X = K[:, _TRIU[0], _TRIU[1]]
+    return K.mean(axis=0), np.atleast_2d(np.cov(X, rowvar=False))
+
+
 def _cholesky_jacobian(L: np.ndarray) -> np.ndarray:
     """J (21, 21): triu params of ``dL L^T + L dL^T`` per tril param of ``dL``."""
     J = np.zeros((21, 21))
@@ -281,5 +292,5 @@ def stats_text(summary: dict[str, Any], *, n: int) -> str:
 
 
 __all__ = ["MAX_DRAWS", "MAX_SWEEP_DRAW_SOLVES", "COV_KEYS", "check_draws", "covariance_from_doc",
-           "load_covariance", "draw_stiffness", "predict_draws", "case_predictions", "knee_with_parameter", "quantities", "summarize", "case_draws",
+           "load_covariance", "spread_covariance", "draw_stiffness", "predict_draws", "case_predictions", "knee_with_parameter", "quantities", "summarize", "case_draws",
            "stats_text"]

@@ -142,3 +142,21 @@ def test_cli_draws_need_a_covariance_and_are_bounded(tmp_path: Path, capsys) -> 
     assert len(rows) == 3 and all("draws" in r for r in rows)
     for r in rows:
         assert r["draws"]["graft_force_N"]["p2_5"] < r["graft_force_N"] < r["draws"]["graft_force_N"]["p97_5"]
+
+
+def test_a_cohort_spread_drawn_back_reproduces_the_cohort() -> None:
+    """K_knee_spread_cov of a simulated cohort's true K: draws spread like the cohort (per term SD)."""
+    from acquisition.cohort import draw_cohort
+
+    K = np.array([d["K_knee_rad"] for d in draw_cohort(400, seed=9)])
+    mean, cov = draws.spread_covariance(K)
+    assert np.allclose(mean, K.mean(axis=0))
+    X = K[:, IU[0], IU[1]]
+    assert np.allclose(np.sqrt(np.diag(cov)), X.std(axis=0, ddof=1), rtol=1e-10)
+    D = draws.draw_stiffness(mean, cov, 50_000, seed=4)
+    assert np.min(np.linalg.eigvalsh(D)) > 0
+    # first-order covariance: the cohort's 20% spread is large, so allow the second-order terms
+    sd_draws, sd_cohort = D[:, IU[0], IU[1]].std(axis=0), X.std(axis=0, ddof=1)
+    live = sd_cohort > 0  # the paper's exact zeros stay zero in a congruence cohort
+    assert np.allclose(sd_draws[live], sd_cohort[live], rtol=0.15)
+    assert np.all(sd_draws[~live] < 1e-9 * sd_cohort.max())
