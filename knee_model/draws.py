@@ -120,8 +120,9 @@ def draw_stiffness(K: np.ndarray, cov: np.ndarray, n: int, *, seed: int = 0) -> 
     ev, V = np.linalg.eigh(0.5 * (cov_L + cov_L.T))
     A = V * np.sqrt(np.maximum(ev, 0.0))  # cov_L = A A^T
     z = np.random.default_rng(seed).standard_normal((n, 21))
-    M = np.zeros((n, 6, 6))
-    M[:, _TRIL[0], _TRIL[1]] = z @ A.T
+    place = np.zeros((21, 36))  # lower-triangle parameters -> flat 6x6 (a BLAS product, not a scatter)
+    place[np.arange(21), _TRIL[0] * 6 + _TRIL[1]] = 1.0
+    M = (z @ (A.T @ place)).reshape(n, 6, 6)
     M += L[None]  # L + dL
     LLt = L[None] @ L.T[None]  # the same batched product as M M^T: identical bits when dL = 0
     return K[None] + (M @ np.swapaxes(M, 1, 2) - LLt)
