@@ -12,8 +12,8 @@ known K_layer, so its coverage is the same):
 * ``scatter_z``: the old default (error model with both variances from residuals, +-1.96 SE);
 * ``scatter_t``: the same SEs with Student-t (dof = repeats - loads = 12);
 * ``jackknife_t``: delete-one-repeat jackknife, t(12);
-* ``measured_z``: ISL noise measured from the window samples, repeat scatter from HC2
-  residuals, +-1.96 SE;
+* ``measured_z``: ISL noise measured from the window samples (a floor: a factor >= 1 on it is
+  estimated with the repeat scatter from HC2 residuals), +-1.96 SE;
 * ``measured_t``: the same with t(12) -- the new default of ``identify --method lsq``.
 
 Intact: median over seeds of |relative error| of each diagonal element of

@@ -33,6 +33,9 @@ from reduction.calibration import Calibration, compute_q_f
 from reduction.measure import SeriesMeasurement
 
 BASELINES = ("segment", "series")
+DRIFT_NOISE_FLOOR = np.array([1e-6] * 3 + [1e-8] * 3)
+"""Per-sample SD (mm, rad) below which a measured ISL noise is taken as this floor in the drift
+test (noise-free data: the baselines then agree to rounding, far below it)."""
 DRIFT_CHI2_LIMIT = 3.0
 """Mean squared baseline residual about the drift line, in units of its expected noise variance,
 above which the series baseline is refused (the equilibrium moved more than a straight line)."""
@@ -111,7 +114,8 @@ def series_observations(series: SeriesMeasurement, calibration: Calibration, *,
         sw = np.sqrt(wb)[:, None]
         c, *_ = np.linalg.lstsq(A * sw, qb * sw, rcond=None)
         resid = qb - A @ c
-        chi2 = np.sum(resid**2 * n_b[:, None], axis=0) / np.diag(S) / (len(segs) - 2)
+        var = np.maximum(np.diag(S), DRIFT_NOISE_FLOOR**2)
+        chi2 = np.sum(resid**2 * n_b[:, None], axis=0) / var / (len(segs) - 2)
         if np.all(chi2 < DRIFT_CHI2_LIMIT):
             q_line = A @ c
             dq = dq + (qb - q_line)  # dq_i = q_window_i - line(t_i)
@@ -127,4 +131,4 @@ def series_observations(series: SeriesMeasurement, calibration: Calibration, *,
     return SeriesObservations(dq=dq, df=df, load=load, noise_cov=noise_cov, baseline=used, warnings=warnings)
 
 
-__all__ = ["BASELINES", "DRIFT_CHI2_LIMIT", "SeriesObservations", "sample_noise_cov", "series_observations"]
+__all__ = ["BASELINES", "DRIFT_CHI2_LIMIT", "DRIFT_NOISE_FLOOR", "SeriesObservations", "sample_noise_cov", "series_observations"]

@@ -394,7 +394,9 @@ def _scatter_model_variance(X: np.ndarray, y: np.ndarray, C: np.ndarray, n_obs: 
     ``s`` is the relative repeat scatter of the response (pooled over all observations) and
     ``Sigma_i`` the additive ISL noise of observation ``i``. With ``noise_cov`` (the ISL noise
     *measured* from the samples of each read window and baseline, :mod:`reduction.observations`)
-    only ``s^2`` is estimated from the residuals, by moments of HC2 leverage-corrected residuals
+    ``s^2`` and a factor ``lambda >= 1`` on that noise (the measured noise is a floor: residuals
+    from sources the window samples do not show, e.g. rounding in noise-free data or slow drift,
+    may only raise it) are estimated by moments of HC2 leverage-corrected residuals
     (``r / sqrt(1 - h)``: unbiased for the residual variance) weighted by their model variance;
     without it ``s^2`` and a diagonal ``Sigma`` (one variance per q component) are both estimated
     by moments of HC3-corrected residuals (the older, optimistic path). The covariance of the
@@ -413,13 +415,26 @@ def _scatter_model_variance(X: np.ndarray, y: np.ndarray, C: np.ndarray, n_obs: 
     if noise_cov is not None:
         r2 = r**2 / (1.0 - h)
         eta = np.einsum("ikk->ik", noise_cov)
-        s2 = 0.02**2  # starting value only (iterated to the weighted moment estimate)
+        tiny = 1e-300
+        from scipy.optimize import nnls
+
+        def moments(weight: np.ndarray) -> tuple[float, float]:
+            """E[r2] = s2 m^2 + lam eta by nonnegative least squares, rows scaled by ``weight``."""
+            A = np.stack([(m**2 * weight).reshape(-1), (eta * weight).reshape(-1)], axis=1)
+            col = np.maximum(np.abs(A).max(axis=0), tiny)  # column scaling: s2 and lam differ by decades
+            theta, _ = nnls(A / col, (r2 * weight).reshape(-1))
+            s2_, lam_ = theta / col
+            if lam_ < 1.0:  # the measured noise is a floor: residuals may only raise it
+                lam_ = 1.0
+                a = A[:, 0]
+                s2_ = max(float(a @ ((r2 - eta) * weight).reshape(-1)) / max(float(a @ a), tiny), 0.0)
+            return float(s2_), float(lam_)
+
+        # start: rows scaled per q component by its residual level; then weights 1 / model variance
+        s2, lam = moments(np.broadcast_to(1.0 / np.maximum(np.mean(r2, axis=0), tiny), r2.shape))
         for _ in range(6):
-            v = s2 * m**2 + eta
-            a = (m**2 / v).reshape(-1)
-            b = ((r2 - eta) / v).reshape(-1)
-            s2 = max(float(a @ b / (a @ a)), 0.0)
-        Sig = s2 * np.einsum("ik,il->ikl", m, m) + noise_cov
+            s2, lam = moments(1.0 / np.maximum(s2 * m**2 + lam * eta, tiny))
+        Sig = s2 * np.einsum("ik,il->ikl", m, m) + lam * noise_cov
     else:
         # leverage correction (HC3-style): residuals of high-leverage rows are shrunk by the fit
         r = r / (1.0 - h)
@@ -478,8 +493,8 @@ def identify_lsq(
     "relative repeat scatter of the response + additive ISL noise per component", both pooled
     over all repeats from leverage-corrected residuals; given ``noise_cov`` (the ISL noise measured
     from each window's samples) only the scatter is estimated (HC2), and the nominal 95% intervals
-    ``+-t975(dof) K_se`` cover the truth at 94-97% per diagonal element over 120 paper-noise seeds of a
-    held-out knee (``bench/se_coverage.py``; without ``noise_cov`` and with z = 1.96: 86-95%, the old
+    ``+-t975(dof) K_se`` cover the truth at 94-97.5% per diagonal element (96.5% overall) over
+    120 paper-noise seeds of a held-out knee (``bench/se_coverage.py``; without ``noise_cov`` and with z = 1.96: 86-95%, the old
     behaviour); ``jackknife`` is the
     delete-one-repeat jackknife of K; ``model`` propagates the weighted-LS parameter covariance by the delta
     method ``dK = -K dC K`` (right for independent additive ISL noise only).

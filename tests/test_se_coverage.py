@@ -128,3 +128,17 @@ def test_intact_lsq_is_more_accurate_with_the_series_baseline(recordings: list[P
     print("intact |rel err| mean per element, series baseline", new.mean(0).round(3), "per-load", old.mean(0).round(3))
     assert new.mean() < 0.85 * old.mean()
     assert np.median(new) < 0.05
+
+
+def test_noise_free_recording_gives_exact_k_tiny_errors_and_no_drift_warning(tmp_path: Path) -> None:
+    """Noise-free data: residuals are rounding, far above the (zero) measured noise; the noise
+    floor factor absorbs that instead of inflating the scatter, and the baselines agree."""
+    path = tmp_path / "none.mcap"
+    assert main(["simulate", "--out", str(path), "--noise", "none", "--rate", "10", "--settle-s", "5"]) == 0
+    r = identify_recording(path, options=IdentifyOptions(method="lsq"))
+    truth = _truth(path)["K_joint_rad"]
+    assert np.allclose(r.K_joint_acl_cut, truth["acl_cut"], rtol=1e-9, atol=1e-9 * np.abs(truth["acl_cut"]).max())
+    assert np.allclose(r.K_joint_intact_measured, truth["intact"], rtol=1e-9,
+                       atol=1e-9 * np.abs(truth["intact"]).max())
+    assert np.all(np.diag(r.lsq_acl_cut.K_se) < 1e-9 * np.abs(np.diag(r.K_joint_acl_cut)))
+    assert not any("drift" in w for w in r.warnings), r.warnings
