@@ -490,13 +490,14 @@ def identify_lsq(
     the residuals (feasible GLS, ``n_iterations`` rounds). If the fitted C is not positive definite
     the fit is redone over SPD matrices (Cholesky parameterization, ``scipy.optimize``).
     ``K = C^-1``. Standard errors: ``scatter`` (default) is a sandwich under the error model
-    "relative repeat scatter of the response + additive ISL noise per component", both pooled
-    over all repeats from leverage-corrected residuals; given ``noise_cov`` (the ISL noise measured
-    from each window's samples) only the scatter is estimated (HC2), and the nominal 95% intervals
-    ``+-t975(dof) K_se`` cover the truth at 94-97.5% per diagonal element (96.5% overall) over
-    120 paper-noise seeds of a held-out knee (``bench/se_coverage.py``; without ``noise_cov`` and with z = 1.96: 86-95%, the old
-    behaviour); ``jackknife`` is the
-    delete-one-repeat jackknife of K; ``model`` propagates the weighted-LS parameter covariance by the delta
+    "relative repeat scatter of the response + additive ISL noise", pooled over all repeats from
+    leverage-corrected residuals. Given ``noise_cov`` (the ISL noise measured from each window's
+    samples, :mod:`reduction.observations`) that noise is a floor and only the scatter and a
+    factor >= 1 on the noise are estimated (HC2); the nominal 95% intervals ``+-t975(dof) K_se``
+    then cover the truth at 94-97.5% per diagonal element (96.5% overall) over 120 paper-noise
+    seeds of a held-out knee (``bench/se_coverage.py``; the old residual-only model with z = 1.96:
+    85-96%, 92.6%). ``jackknife`` is the delete-one-repeat jackknife of K; ``model`` propagates
+    the weighted-LS parameter covariance by the delta
     method ``dK = -K dC K`` (right for independent additive ISL noise only).
 
     Parameters
