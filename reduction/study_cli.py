@@ -63,7 +63,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     s = sub.add_parser(
         "study", help="study tables: identified terms per recording, mean, SD, 95%% CI, paired differences",
         description="Read a batch result directory; per recording every K_knee entry, the U entries "
-        "and K_joint of each series and the validation counts; their mean, SD and t-based 95%% "
+        "and K_joint of each series and the validation counts; their mean, SD and t-based 95% "
         "confidence interval across specimens per group; paired differences between two series "
         "of the same specimen.")
     s.add_argument("directory", type=path_text, metavar="DIR", help="a `kneerig batch identify` result directory")
