@@ -655,18 +655,14 @@ class IdentifyResult:
         import pandas as pd
 
         from kneerig.conventions import DOF_REPORT_NAMES, WRENCH_REPORT_NAMES
-        from reduction.inspect_identify import _session_start_s
 
-        m = self.identification.measurement
-        t0 = _session_start_s(m)
         rows = []
-        for seg in m.segments:
-            r = seg.to_row()
+        for r in self.identification.measurement.segment_table():  # times: s from the session start
             row = {k: r[k] for k in ("series", "load", "repeat", "source", "usable", "creeping")}
-            row["t_applied_s"] = r["t_applied_s"] - t0
-            row["t_removed_s"] = np.nan if r["t_removed_s"] is None else r["t_removed_s"] - t0
-            row["baseline_start_s"], row["baseline_stop_s"] = (x - t0 for x in r["baseline_s"])
-            row["window_start_s"], row["window_stop_s"] = (x - t0 for x in r["window_s"])
+            row["t_applied_s"] = r["t_applied_s"]
+            row["t_removed_s"] = np.nan if r["t_removed_s"] is None else r["t_removed_s"]
+            row["baseline_start_s"], row["baseline_stop_s"] = r["baseline_s"]
+            row["window_start_s"], row["window_stop_s"] = r["window_s"]
             dq = r.get("dq_mm_deg") or [np.nan] * 6
             df = r.get("df_N_Nmm") or [np.nan] * 6
             row.update(zip(DOF_REPORT_NAMES, dq))

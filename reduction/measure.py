@@ -146,7 +146,7 @@ class Segment:
     repeat : int
         0-based repeat.
     t_applied_s : float
-        When the load was applied (s since the epoch).
+        When the load was applied (s since the epoch; :meth:`to_row` gives session seconds).
     source : str
         ``events`` or ``detected``.
     baseline_s, window_s : (float, float)
@@ -191,18 +191,26 @@ class Segment:
         if not 0 <= self.load_index <= 5:
             raise ValueError(f"load_index must be 0..5, got {self.load_index}")
 
-    def to_row(self) -> dict[str, Any]:
-        """A JSON-ready row of the segment table (degrees labelled)."""
+    def to_row(self, *, start_ns: int) -> dict[str, Any]:
+        """A JSON-ready row of the segment table (degrees labelled).
+
+        Times are seconds from ``start_ns`` (the session start), to the microsecond.
+        """
+        start_s = start_ns / NS_PER_S
+
+        def rel(t_s: float) -> float:
+            return round(t_s - start_s, 6) + 0.0
+
         row: dict[str, Any] = {
             "series": self.series,
             "load": LOAD_NAMES[self.load_index],
             "load_index": self.load_index,
             "repeat": self.repeat,
             "source": self.source,
-            "t_applied_s": self.t_applied_s,
-            "baseline_s": list(self.baseline_s),
-            "window_s": list(self.window_s),
-            "t_removed_s": self.t_removed_s,
+            "t_applied_s": rel(self.t_applied_s),
+            "baseline_s": [rel(t) for t in self.baseline_s],
+            "window_s": [rel(t) for t in self.window_s],
+            "t_removed_s": None if self.t_removed_s is None else rel(self.t_removed_s),
             "usable": self.usable,
             "creeping": self.creeping,
             "note": self.note,
@@ -292,8 +300,9 @@ class Measurement:
         return _session_start_ns(self.session, self.history_t_s)
 
     def segment_table(self) -> list[dict[str, Any]]:
-        """Rows of the window/segment table (for reports and the rerun inspection)."""
-        return [s.to_row() for s in self.segments]
+        """Rows of the window/segment table (times in s from the session start)."""
+        start_ns = self.session_start_ns()
+        return [s.to_row(start_ns=start_ns) for s in self.segments]
 
 
 def _session_start_ns(session: dict[str, Any] | None, history_t_s: np.ndarray) -> int:
@@ -367,6 +376,7 @@ def scan_recording(
     unsound = UnsoundTracker(min_run=min_run)
     spans: list[UnsoundSpan] = []
     warnings: list[str] = []
+    timed_warnings: list[tuple[int, int, str, str]] = []  # (index in warnings, t_ns, before, after)
     session: dict[str, Any] | None = None
     calibration_doc: Any = None
     specimen_meta: dict[str, Any] = {}
@@ -435,10 +445,11 @@ def scan_recording(
             ended = ev.status or "completed"
         if ev.kind == "load_applied":
             if ev.series not in rf.SERIES_NAMES or not 0 <= ev.load_index <= 5 or ev.repeat < 0:
-                warnings.append(
-                    f"load_applied event at t={ev.t_ns / NS_PER_S:.3f} s has series={ev.series!r}, "
-                    f"load_index={ev.load_index}, repeat={ev.repeat}; ignored"
-                )
+                # its time is named from the session start, known only after the pass
+                timed_warnings.append((len(warnings), ev.t_ns, "load_applied event at t=",
+                                       f" s has series={ev.series!r}, load_index={ev.load_index}, "
+                                       f"repeat={ev.repeat}; ignored"))
+                warnings.append("")
                 return
             key = (ev.series, ev.load_index, ev.repeat)
             if key in seen_keys:
@@ -538,12 +549,16 @@ def scan_recording(
     t_hist, v_isl_hist, v_lc_hist = history.arrays()
     if t_hist.size == 0:
         raise RecordingError(f"recording {str(path)!r} has no paired ISL/load-cell blocks")
+    # every time a warning names is in s from the session start (start_ns, else the first block)
+    start_ns = _session_start_ns(session, t_hist)
+    for i, t_ns, before, after in timed_warnings:
+        warnings[i] = f"{before}{(t_ns - start_ns) / NS_PER_S:.3f}{after}"
     cut = next((d for d in damage if d.kind == "truncated"), None)
     if report.truncated:
         why = cut.detail if cut is not None else report.problem
         warnings.append(
             f"the recording is truncated ({why}); reduced what is there "
-            f"(data end at t={last_t_ns / NS_PER_S:.1f} s)"
+            f"(data end at t={(last_t_ns - start_ns) / NS_PER_S:.1f} s)"
         )
     elif cut is not None:
         warnings.append(f"the recording's end is damaged ({cut.detail}); the data are intact")
@@ -600,7 +615,6 @@ def scan_recording(
             )
 
     # soundness decides which repeats count, before anything is measured (each warning once)
-    start_ns = _session_start_ns(session, t_hist)
     exclusions, sound_warnings = select_sound(segments, spans, start_ns)
     warnings += sound_warnings
     for ex in exclusions:

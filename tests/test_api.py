@@ -147,8 +147,7 @@ def test_result_accessors_and_short_repr(rec, result):
     assert result.warnings == doc["warnings"]
     frames = result.frames()
     assert len(frames) == 36 and frames["usable"].all()
-    start = int(rec.session["start_ns"]) / 1e9
-    np.testing.assert_allclose(frames["t_applied_s"], [r["t_applied_s"] - start for r in doc["segments"]])
+    np.testing.assert_allclose(frames["t_applied_s"], [r["t_applied_s"] for r in doc["segments"]])
     np.testing.assert_allclose(frames["ux_mm"], [r["dq_mm_deg"][0] for r in doc["segments"]])
     # the frames' read windows are the events' times + 20 s
     applied = rec.events.query("kind == 'load_applied'")["time_s"].to_numpy()
@@ -205,11 +204,22 @@ def test_format_document_claims_hold_on_the_reference_recording(result):
     for e in evs:
         has_load = e.kind in ("load_applied", "load_removed")
         assert (e.load_index >= 0 and e.repeat >= 0) if has_load else (e.load_index == e.repeat == -1)
-    # identify's JSON segment times are epoch seconds (t_ns / 1e9), not session seconds
-    first = next(e for e in evs if e.kind == "load_applied")
-    seg = result.to_dict()["segments"][0]
-    assert seg["t_applied_s"] == first.t_ns / 1e9
-    assert seg["baseline_s"] == [(first.t_ns - 5_000_000_000) / 1e9, first.t_ns / 1e9]
+    # identify's JSON segment times are seconds from the session start, as the events' ns say
+    start_ns = int(header.session["start_ns"])
+    applied = {(e.series, e.load_index, e.repeat): e.t_ns - start_ns for e in evs if e.kind == "load_applied"}
+    removed = {(e.series, e.load_index, e.repeat): e.t_ns - start_ns for e in evs if e.kind == "load_removed"}
+    segs = result.to_dict()["segments"]
+    assert len(segs) == len(applied) == 36
+    for seg in segs:
+        key = (seg["series"], seg["load_index"], seg["repeat"])
+        t, t_off = applied[key], removed[key]
+        assert seg["t_applied_s"] == pytest.approx(t / 1e9, abs=1e-6)
+        assert seg["t_removed_s"] == pytest.approx(t_off / 1e9, abs=1e-6)
+        assert seg["baseline_s"] == pytest.approx([(t - 5_000_000_000) / 1e9, t / 1e9], abs=1e-6)
+        assert seg["window_s"] == pytest.approx([(t + 20_000_000_000) / 1e9, (t + 30_000_000_000) / 1e9],
+                                                abs=1e-6)
+    assert min(s["baseline_s"][0] for s in segs) > 0  # session seconds, not epoch seconds
+    assert max(s["t_removed_s"] for s in segs) <= (end - start_ns) / 1e9
 
 
 def _readme_section() -> str:
