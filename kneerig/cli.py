@@ -14,8 +14,10 @@ from __future__ import annotations
 
 import argparse
 import os
+import re
 import sys
 from collections.abc import Callable, Sequence
+from typing import Any
 
 from kneerig import __version__
 from kneerig.errors import KneerigError
@@ -23,11 +25,42 @@ from kneerig.errors import KneerigError
 PROG = "kneerig"
 
 
+# a negative number, also in exponent form (-5.5e1, -1E-3, -.5): a value, never an option
+# (argparse's own matcher accepts only -5 and -5.5, so `--fx -5.5e1` was "expected one argument")
+_NEGATIVE_NUMBER = re.compile(r"^-(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?$")
+
+
 class OneLineParser(argparse.ArgumentParser):
-    """An ArgumentParser whose errors are one line on stderr and exit code 2."""
+    """An ArgumentParser whose errors are one line on stderr and exit code 2.
+
+    A missing (sub)command prints the usage and the list of commands before that line;
+    negative numbers in exponent form are values (``--fx -5.5e1``).
+    """
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self._negative_number_matcher = _NEGATIVE_NUMBER
 
     def error(self, message: str) -> "NoReturn":  # type: ignore[name-defined]  # noqa: F821
+        missing = self._missing_command(message)
+        if missing is not None:
+            self.exit(2, missing)
         self.exit(2, f"{self.prog}: error: {' '.join(message.split())}\n")
+
+    def _missing_command(self, message: str) -> str | None:
+        """Usage, the commands and one error line, when the required (sub)command is missing."""
+        if not message.startswith("the following arguments are required"):
+            return None
+        for action in self._actions:
+            if isinstance(action, argparse._SubParsersAction) and action.metavar and \
+                    action.metavar in message.split(":", 1)[1].replace(",", " ").split():
+                width = max((len(c.dest) for c in action._choices_actions), default=0)
+                lines = [self.format_usage().rstrip(), "", f"{action.metavar.lower()}s:"]
+                lines += [f"  {c.dest.ljust(width)}  {c.help or ''}".rstrip() for c in action._choices_actions]
+                lines += ["", f"{self.prog}: error: give a {action.metavar} ({self.prog} {action.metavar} "
+                          "--help shows its options)"]
+                return "\n".join(lines) + "\n"
+        return None
 
 
 class Terminated(KeyboardInterrupt):
