@@ -202,6 +202,10 @@ def run_simulate(args: argparse.Namespace) -> int:
             print(f"kneerig: simulate aborted by signal {stop['signal']}; {args.out} finished "
                   f"cleanly ({result.n_samples} samples)", file=sys.stderr)
         return 130
+    # one line on success: what was written (stdout stays free for pipelines)
+    size_mb = os.path.getsize(args.out) / 1e6
+    print(f"wrote {args.out}: {result.n_samples / prep.rate_hz:.1f} s, {size_mb:.1f} MB, "
+          f"{result.n_samples} samples per stream, {writer._n_events} events", file=sys.stderr)
     return 0
 
 
