@@ -223,17 +223,20 @@ def identify_recording(path: str | Path, *, options: IdentifyOptions) -> Identif
                assume_diagonal_mm=options.assume_diagonal_mm, assume_diagonal_deg=options.assume_diagonal_deg)
     _check_loads(cut, warnings)
     paper_cut = identify_paper(cut.U, cut.F_diag, **thr)
-    warnings += [f"acl_cut: {w}" for w in paper_cut.warnings]
     lsq_cut: LsqFit | None = None
     comparison: dict[str, Any] | None = None
     if options.method == "paper":
+        warnings += [f"acl_cut: {w}" for w in paper_cut.warnings]
         K_cut = paper_cut.K_joint
     else:
         dq, df = cut.observations()
         lsq_cut = identify_lsq(dq, df)
         warnings += [f"acl_cut lsq: {w}" for w in lsq_cut.warnings]
         K_cut = lsq_cut.K
+        # the paper's steps (thresholds, assumed diagonals) only serve the comparison: their
+        # warnings are the comparison's, not the lsq result's
         comparison = _compare(lsq_cut, paper_cut.K_joint)
+        comparison["paper_warnings"] = [f"acl_cut: {w}" for w in paper_cut.warnings]
     K_knee = K_cut - K_layer
     K_knee = 0.5 * (K_knee + K_knee.T)
     if np.min(np.linalg.eigvalsh(K_knee)) <= 0:

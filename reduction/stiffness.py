@@ -158,21 +158,27 @@ def threshold_displacements(
         value_rep = U_rep[j, j]
         if abs(value_rep) < resolution:
             assume = assume_diagonal_deg if is_rot else assume_diagonal_mm
+            below = (f"U[{DOF_NAMES[j]},{j + 1}] = {_below_text(value_rep, resolution)} {unit} is below "
+                     f"the resolution {float(resolution)!r} {unit}")
             if assume > 0:
                 sign = -1.0 if value_rep < 0 else 1.0
                 new_rep = sign * assume
                 U[j, j] = new_rep / (DEG_PER_RAD if is_rot else 1.0)
                 assumed.append(j)
-                warnings.append(
-                    f"U[{DOF_NAMES[j]},{j + 1}] = {value_rep:.4g} {unit} is below the resolution "
-                    f"{resolution:g} {unit}; assumed {new_rep:g} {unit}"
-                )
+                warnings.append(f"{below}; assumed {new_rep:g} {unit}")
             else:
-                warnings.append(
-                    f"U[{DOF_NAMES[j]},{j + 1}] = {value_rep:.4g} {unit} is below the resolution "
-                    f"{resolution:g} {unit}; kept (no assumed value)"
-                )
+                warnings.append(f"{below}; kept (no assumed value)")
     return U, zeroed, assumed, warnings
+
+
+def _below_text(value: float, bound: float) -> str:
+    """``value`` (``|value| < bound``) with 4 significant digits, more when fewer would read as
+    ``bound`` (0.49999999999986 is not printed as 0.5)."""
+    for digits in range(4, 18):
+        text = f"{value:.{digits}g}"
+        if abs(float(text)) < bound:
+            return text
+    return repr(float(value))
 
 
 def adjust_symmetry(U: np.ndarray, F: np.ndarray) -> np.ndarray:
