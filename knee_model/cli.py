@@ -45,13 +45,34 @@ def _add_load_options(p: argparse.ArgumentParser) -> None:
                    help="point of application of the force, mm in the tibial frame (default: origin)")
 
 
+class _HelpWithPaperDefault(str):
+    """A help text that states the paper's value of ``knee_key.stiffness_N_per_mm`` (the one
+    definition: the packaged reference data), read only when the help is shown (start-up stays
+    numpy-free)."""
+
+    knee_key: str
+
+    def __new__(cls, text: str, knee_key: str) -> "_HelpWithPaperDefault":
+        obj = super().__new__(cls, text)
+        obj.knee_key = knee_key
+        return obj
+
+    def __mod__(self, params: Any) -> str:
+        from kneerig.knee import paper_reference
+
+        value = paper_reference()[self.knee_key]["stiffness_N_per_mm"]
+        return str.__mod__(str(self), params) + (f"; default: the knee's own (--stiffness FILE; "
+                                                 f"the paper's knee: {value:g} N/mm)")
+
+
 def _add_graft_options(p: argparse.ArgumentParser) -> None:
     stiffness = bounded_float(0.0, MAX_STIFFNESS_N_PER_MM, unit="N/mm")
     p.add_argument("--acl-stiffness", type=stiffness, metavar="N_per_mm",
-                   help=f"graft stiffness (N/mm, 0 to {MAX_STIFFNESS_N_PER_MM:g}; 0 = no graft)")
+                   help=_HelpWithPaperDefault(f"graft stiffness (N/mm, 0 to {MAX_STIFFNESS_N_PER_MM:g}; "
+                                              "0 = no graft)", "acl"))
     p.add_argument("--cartilage-stiffness", type=stiffness, metavar="N_per_mm",
-                   help=f"cartilage layer stiffness per contact point (N/mm, 0 to "
-                        f"{MAX_STIFFNESS_N_PER_MM:g})")
+                   help=_HelpWithPaperDefault(f"cartilage layer stiffness per contact point (N/mm, 0 to "
+                                              f"{MAX_STIFFNESS_N_PER_MM:g})", "cartilage"))
     slack = p.add_mutually_exclusive_group()
     slack.add_argument("--graft-slack-mm", type=bounded_float(0.0, MAX_SLACK_MM, unit="mm"),
                        metavar="S", help="the graft carries load only after elongating S mm "
@@ -82,18 +103,23 @@ def register(sub: argparse._SubParsersAction) -> None:
     pred.add_argument("--json", action="store_true", help="print JSON")
     pred.set_defaults(handler=run_predict)
 
-    from knee_model.sweep_parameters import SWEEP_LIMITS  # plain dicts: no numpy
+    from knee_model.sweep_parameters import SWEEP_LIMITS, SWEEP_PARAMETERS  # plain dicts: no numpy
 
     sw = msub.add_parser("sweep", help="sweep one parameter",
-                         description="Sweep one parameter; PARAM is one of: "
-                                     + ", ".join(f"{k} ({lo:g} to {hi:g})"
-                                                 for k, (lo, hi) in SWEEP_LIMITS.items())
-                                     + ". Default load: +55 N fx.")
-    sw.add_argument("param", metavar="PARAM")
-    sw.add_argument("start", type=finite_float, metavar="START")
-    sw.add_argument("stop", type=finite_float, metavar="STOP")
+                         description="Sweep one parameter from START to STOP in N evenly spaced "
+                                     "values (the ends included) and print one row per value. "
+                                     "Default load: +55 N fx.")
+    sw.add_argument("param", metavar="PARAM",
+                    help="the parameter (unit, allowed START/STOP range): "
+                         + "; ".join(f"{k}: {SWEEP_PARAMETERS[k]}, {lo:g} to {hi:g}"
+                                     for k, (lo, hi) in SWEEP_LIMITS.items()))
+    sw.add_argument("start", type=finite_float, metavar="START",
+                    help="the first value, in PARAM's unit")
+    sw.add_argument("stop", type=finite_float, metavar="STOP",
+                    help="the last value, in PARAM's unit (may be below START)")
     sw.add_argument("n", type=bounded_int(1, MAX_SWEEP_POINTS), metavar="N",
-                    help=f"number of values, 1 to {MAX_SWEEP_POINTS:,}; also N x "
+                    help=f"number of values from START to STOP (both included; N = 1: START "
+                         f"only), 1 to {MAX_SWEEP_POINTS}; also N x "
                          f"{BYTES_PER_SWEEP_POINT // 1000} kB must fit in {MEMORY_FRACTION * 100:.0f}%% of "
                          "the available memory (/proc/meminfo MemAvailable), and the --csv/--rerun "
                          "outputs (about 256 and 512 bytes per value) in the free disk space")
@@ -272,11 +298,15 @@ def run_predict(args: argparse.Namespace) -> int:
     return 0
 
 
+def _load_text(f: Any) -> str:
+    """``fx = 55 N, ..., mz = 0 N mm`` (the generalized force at the tibial origin)."""
+    return ", ".join(f"{n} = {float(v) + 0.0:.4g} {u}" for n, v, u in
+                     zip(("fx", "fy", "fz", "mx", "my", "mz"), f, ("N",) * 3 + ("N mm",) * 3))
+
+
 def _predict_text(row: dict[str, Any]) -> str:
     f = row["load"]["f_origin"]
-    lines = ["load at the tibial origin: "
-             + ", ".join(f"{n} = {v:.4g} {u}" for n, v, u in
-                         zip(("fx", "fy", "fz", "mx", "my", "mz"), f, ("N",) * 3 + ("N mm",) * 3)), ""]
+    lines = ["load at the tibial origin: " + _load_text(f), ""]
     for key, label in (("ux_mm", "ux (mm)"), ("uy_mm", "uy (mm)"), ("uz_mm", "uz (mm)"),
                        ("thx_deg", "thx (deg)"), ("thy_deg", "thy (deg)"), ("thz_deg", "thz (deg)")):
         lines.append(f"  {label:22}{_fmt(row[key], 4):>10}")
@@ -335,6 +365,7 @@ def run_sweep(args: argparse.Namespace) -> int:
     import numpy as np
 
     from knee_model.sweep import normalize_parameter, sweep
+    from knee_model.sweep_parameters import SWEEP_PARAMETERS
 
     check_sweep_bounds(args)
     key = normalize_parameter(args.param)
@@ -358,10 +389,14 @@ def run_sweep(args: argparse.Namespace) -> int:
         if args.csv:
             tx.write_text("--csv", args.csv, table.to_csv(index=False, lineterminator="\n"),
                           newline="")
+    header = (f"sweep of {key} ({SWEEP_PARAMETERS[key]}), load at the tibial origin: {_load_text(f)}; "
+              f"knee: {knee.source}")
     if args.csv:
-        print(f"wrote {len(table)} rows to {args.csv}", file=sys.stderr)
+        print(f"wrote {len(table)} rows to {args.csv} ({header})", file=sys.stderr)
     if args.json:
-        _dump_json({"parameter": key, "rows": table.to_dict(orient="records")})
+        _dump_json({"parameter": key, "knee": knee.source, "load_f_origin": [float(x) for x in f],
+                    "rows": table.to_dict(orient="records")})
     elif not args.csv:
-        print(table.to_string(index=False, float_format=lambda x: f"{x:.4f}"))
+        print(header)
+        print(table.to_string(index=False, float_format=lambda x: _fmt(x, 4)))
     return 0

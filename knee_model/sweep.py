@@ -97,12 +97,13 @@ def sweep(knee: Knee, parameter: str, values: np.ndarray, f: np.ndarray,
 
     key = normalize_parameter(parameter)
     p = sweep_predictions(knee, key, values, f, slack_mm=slack_mm)
-    data: dict[str, np.ndarray] = {key: np.asarray(values, dtype=float)}
+    # "+ 0.0" turns a negative zero (e.g. -0.0 * 57.3) into 0.0 and changes no other value
+    data: dict[str, np.ndarray] = {key: np.asarray(values, dtype=float) + 0.0}
     for i, name in enumerate(DOF_REPORT_NAMES):
-        data[name] = p.q[:, i] * (DEG_PER_RAD if i >= 3 else 1.0)
-    data["graft_force_N"] = p.graft_force_N
-    data["graft_elongation_mm"] = p.graft_elongation_mm
+        data[name] = p.q[:, i] * (DEG_PER_RAD if i >= 3 else 1.0) + 0.0
+    data["graft_force_N"] = p.graft_force_N + 0.0
+    data["graft_elongation_mm"] = p.graft_elongation_mm + 0.0
     data["graft_engaged"] = p.graft_engaged
     for j in range(p.contact_forces_N.shape[1]):
-        data[f"contact_force_{j + 1}_N"] = p.contact_forces_N[:, j]
+        data[f"contact_force_{j + 1}_N"] = p.contact_forces_N[:, j] + 0.0
     return pd.DataFrame(data)
