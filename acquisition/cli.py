@@ -132,6 +132,8 @@ def run_simulate(args: argparse.Namespace) -> int:
         loads = tuple(int(x) for x in args.loads.split(","))
     except ValueError:
         raise BadInputError(f"--loads must be comma-separated indices 0..5, got {args.loads!r}") from None
+    if not loads or len(set(loads)) != len(loads) or any(not 0 <= i <= 5 for i in loads):
+        raise BadInputError(f"--loads must be distinct indices 0..5, got {args.loads!r}")
     plan_kw: dict[str, Any] = {}
     mags = ProtocolPlan().magnitudes
     for key, text in (("intact", args.magnitudes_intact), ("acl_cut", args.magnitudes_acl_cut)):

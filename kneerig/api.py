@@ -28,6 +28,7 @@ import dataclasses
 import json
 import math
 import os
+import re
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -725,10 +726,29 @@ def identify(recording: Any, method: str | None = None, **options: Any) -> Ident
     -------
     IdentifyResult
     """
+    from kneerig.errors import BadInputError
     from reduction.identify import identify_recording
 
     path = recording.path if isinstance(recording, Recording) else os.fspath(recording)
-    return IdentifyResult(identify_recording(path, options=_identify_options(method, options)))
+    try:
+        return IdentifyResult(identify_recording(path, options=_identify_options(method, options)))
+    except BadInputError as error:  # the code serves the CLI too: name the keyword, not the flag
+        text = str(error)
+        for flag, keyword in _IDENTIFY_KEYWORDS.items():
+            text = re.sub(rf"(?<![\w-]){re.escape(flag)}(?![\w-])", keyword, text)
+        error.args = (text,)
+        raise
+
+
+# identify's flags -> identify()'s keywords (the options' messages name the flags)
+_IDENTIFY_KEYWORDS = {
+    "--method": "method", "--window-s": "window_s", "--baseline-s": "baseline_s",
+    "--threshold-mm": "threshold_mm", "--threshold-deg": "threshold_deg",
+    "--assume-diagonal-mm": "assume_diagonal_mm", "--assume-diagonal-deg": "assume_diagonal_deg",
+    "--creep-mm-per-s": "creep_mm_per_s", "--creep-deg-per-s": "creep_deg_per_s",
+    "--calibration": "calibration_file", "--geometry": "geometry_file",
+    "--no-validate-crcs": "validate_crcs=False",
+}
 
 
 def _identify_options(method: str | None, options: dict[str, Any]) -> Any:

@@ -106,6 +106,22 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _flag_names(message: str, parser: argparse.ArgumentParser, args: argparse.Namespace) -> str:
+    """``max_force_N must be ...`` -> ``--max-force-N must be ...``: a keyword of the library code
+    the command called is named as the command's flag with that destination."""
+    p = parser
+    while True:  # the subcommand that ran
+        sub = next((a for a in p._actions if isinstance(a, argparse._SubParsersAction)), None)
+        if sub is None or getattr(args, sub.dest, None) not in sub.choices:
+            break
+        p = sub.choices[getattr(args, sub.dest)]
+    for action in p._actions:
+        flags = [o for o in action.option_strings if o.startswith("--")]
+        if flags and action.dest != "help":
+            message = re.sub(rf"(?<![\w-]){re.escape(action.dest)} must be", f"{flags[0]} must be", message)
+    return message
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     try:
@@ -129,7 +145,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         code = handler(args)
     except KneerigError as error:
-        print(f"{PROG}: error: {error}", file=sys.stderr)
+        print(f"{PROG}: error: {_flag_names(str(error), parser, args)}", file=sys.stderr)
         return error.exit_code
     except Terminated:
         print(f"{PROG}: terminated", file=sys.stderr)

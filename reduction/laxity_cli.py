@@ -166,6 +166,7 @@ def _report(result: Any) -> str:
 
 def run_laxity(args: argparse.Namespace) -> int:
     import json
+    import math
 
     from kneerig.errors import BadInputError, OutputExistsError
     from reduction.laxity import identify_laxity
@@ -175,6 +176,8 @@ def run_laxity(args: argparse.Namespace) -> int:
             raise BadInputError(f"--csv {args.csv} is a directory")
         if os.path.lexists(args.csv) and not args.force:
             raise OutputExistsError(f"output {args.csv} exists (use --force to overwrite)")
+    if not (math.isfinite(args.max_moment_Nm) and args.max_moment_Nm > 0):  # named in N m, as given
+        raise BadInputError(f"--max-moment-Nm must be finite and > 0, got {args.max_moment_Nm:g}")
     skipped: list[str] = []
     trials = read_simvitro_recording(args.recording, skipped=skipped)
     for name in skipped:
