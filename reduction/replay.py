@@ -168,7 +168,6 @@ class _Replayer:
         self.last_end_ns = self.start_ns
         self.active_load = 0
         self.styled = False
-        self.ik_note = False
 
         def names(topic: str, fallback: str) -> list[str]:
             info = header.channels.get(topic)
@@ -271,9 +270,12 @@ class _Replayer:
         scene_hz = row_rate / self.scene_step
         if scene_hz < 0.75 * self.scene_rate_Hz:
             self.summary.notes.append(
-                f"3D scene at {scene_hz:g} Hz: it is drawn from the logged time-series rows "
-                f"({row_rate:g} Hz), so it cannot be faster than them")
-        self.summary.decimation = text
+                f"3D scene at {scene_hz:g} Hz, not {self.scene_rate_Hz:g}: it is drawn from the "
+                f"{row_rate:g} Hz time-series rows (raise --series-rate-hz)")
+        # the console gets one short line (the full statement goes to the .rrd's event log)
+        self.summary.decimation = "" if self.bin_ns is None else (
+            f"time series shown as {row_rate:g} Hz bin means of the {rate:g} Hz recording "
+            "(--full-rate logs every sample)")
         self.rec.set_time("time", duration=0.0)
         self.rec.log("events", rr.TextLog(text + f" 3D scene: one row in {self.scene_step} "
                                                  f"({scene_hz:g} Hz)."))
@@ -444,12 +446,7 @@ class _Replayer:
                                max_iter=IK_MAX_ITER)
         n_out = int(reached.size - np.count_nonzero(reached))
         self.summary.scene_unreached += n_out
-        if n_out and not self.ik_note:
-            self.ik_note = True
-            self.summary.notes.append(
-                f"x{self.exaggerate:g} puts some drawn tibial poses out of the ISL's reach: "
-                "there the linkage is drawn with its joint variables exaggerated instead "
-                "(its end then departs from the drawn tibia)")
+        # the note (how many, what to do) is written once the scene is complete
         pts = joint_positions(geometry, shown)
         m = t.shape[0]
         index = [rr.TimeColumn("time", duration=t)]
@@ -673,6 +670,11 @@ def replay_recording(
             rec.log("events", rr_text_warn(f"recording: {report.problem}"))
         if rp.summary.n_samples == 0:
             raise RecordingError(f"{path}: no paired ISL/load-cell samples to replay")
+        if rp.summary.scene_unreached:
+            share = 100.0 * rp.summary.scene_unreached / max(rp.summary.scene_frames, 1)
+            rp.summary.notes.append(
+                f"at x{rp.exaggerate:g}, {share:.2g}% of the drawn poses are beyond the ISL's reach; "
+                f"the linkage there does not meet the tibia (try --exaggerate {max(rp.exaggerate / 2, 1):g})")
         for note in rp.summary.references:
             rec.log("events", rr_text_info(note))
     return rp.summary

@@ -37,7 +37,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--exaggerate", type=bounded_float(0.0, MAX_EXAGGERATION, lo_open=True),
                    default=20.0, metavar="X",
                    help=f"exaggeration of the drawn tibial motion (> 0 to {MAX_EXAGGERATION:g}; "
-                        "default 20)")
+                        "default 20): the tibia is drawn at T_eq pose(X q) and the ISL linkage at "
+                        "the posture that reaches it (inverse kinematics from the joint angles "
+                        "exaggerated X times). Where an exaggerated pose is beyond the ISL's reach, "
+                        "the linkage is drawn at those exaggerated joint angles instead, so its end "
+                        "does not meet the drawn tibia; replay says for how many poses (a smaller X "
+                        "reaches more)")
     rate = p.add_mutually_exclusive_group()
     rate.add_argument("--series-rate-hz", type=positive_float, default=100.0, metavar="HZ",
                       help="display rate of the volts, q and wrench series: bin means over 1/HZ s "
