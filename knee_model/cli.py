@@ -52,7 +52,7 @@ class _HelpWithPaperDefault(str):
 
     knee_key: str
 
-    def __new__(cls, text: str, knee_key: str) -> "_HelpWithPaperDefault":
+    def __new__(cls, text: str, knee_key: str) -> _HelpWithPaperDefault:  # noqa: PYI034
         obj = super().__new__(cls, text)
         obj.knee_key = knee_key
         return obj

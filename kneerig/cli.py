@@ -57,8 +57,8 @@ class OneLineParser(argparse.ArgumentParser):
                 width = max((len(c.dest) for c in action._choices_actions), default=0)
                 lines = [self.format_usage().rstrip(), "", f"{action.metavar.lower()}s:"]
                 lines += [f"  {c.dest.ljust(width)}  {c.help or ''}".rstrip() for c in action._choices_actions]
-                lines += ["", f"{self.prog}: error: give a {action.metavar} ({self.prog} {action.metavar} "
-                          "--help shows its options)"]
+                lines += ["", (f"{self.prog}: error: give a {action.metavar} ({self.prog} {action.metavar} "
+                               "--help shows its options)")]
                 return "\n".join(lines) + "\n"
         return None
 

@@ -446,9 +446,8 @@ def scan_recording(
         if ev.kind == "load_applied":
             if ev.series not in rf.SERIES_NAMES or not 0 <= ev.load_index <= 5 or ev.repeat < 0:
                 # its time is named from the session start, known only after the pass
-                timed_warnings.append((len(warnings), ev.t_ns, "load_applied event at t=",
-                                       f" s has series={ev.series!r}, load_index={ev.load_index}, "
-                                       f"repeat={ev.repeat}; ignored"))
+                after = f" s has series={ev.series!r}, load_index={ev.load_index}, repeat={ev.repeat}; ignored"
+                timed_warnings.append((len(warnings), ev.t_ns, "load_applied event at t=", after))
                 warnings.append("")
                 return
             key = (ev.series, ev.load_index, ev.repeat)

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import json
 import re
-import shutil
 from pathlib import Path
 
 import numpy as np
@@ -235,7 +234,7 @@ def test_stiffness_options_state_their_defaults(capsys, reference):
         text = " ".join(_help(["model", sub], capsys).split())
         for option, key in (("--acl-stiffness", "acl"), ("--cartilage-stiffness", "cartilage")):
             own = text.split(f"{option} N_per_mm ", 1)[1].split(" --", 1)[0]
-            assert f"default: the knee's own" in own
+            assert "default: the knee's own" in own
             assert f"the paper's knee: {reference[key]['stiffness_N_per_mm']:g} N/mm" in own, own
 
 
