@@ -33,7 +33,7 @@ _NEGATIVE_NUMBER = re.compile(r"^-(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?$")
 class OneLineParser(argparse.ArgumentParser):
     """An ArgumentParser whose errors are one line on stderr and exit code 2.
 
-    A missing (sub)command prints the usage and the list of commands before that line;
+    A missing command prints the usage and the list of commands before that line;
     negative numbers in exponent form are values (``--fx -5.5e1``).
     """
 
@@ -48,8 +48,9 @@ class OneLineParser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {' '.join(message.split())}\n")
 
     def _missing_command(self, message: str) -> str | None:
-        """Usage, the commands and one error line, when the required (sub)command is missing."""
-        if not message.startswith("the following arguments are required"):
+        """Usage, the commands and one error line, when ``kneerig`` is given no command (a
+        subcommand's missing SUBCOMMAND stays one line)."""
+        if self.prog != PROG or not message.startswith("the following arguments are required"):
             return None
         for action in self._actions:
             if isinstance(action, argparse._SubParsersAction) and action.metavar and \

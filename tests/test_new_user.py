@@ -64,20 +64,19 @@ def test_simulate_says_what_it_wrote(tmp_path, capsys):
 
 
 # ------------------------------------------------------------------------------- usage
-@pytest.mark.parametrize("argv,listed", [([], "commands:"), (["model"], "subcommands:")])
-def test_a_missing_command_prints_the_usage_and_the_commands(capsys, argv, listed):
-    assert main(argv) == 2
+def test_a_missing_command_prints_the_usage_and_the_commands(capsys):
+    assert main([]) == 2
     err = capsys.readouterr().err
     lines = err.strip().splitlines()
-    assert lines[0].startswith("usage: kneerig") and listed in lines
-    parser = build_parser()
-    if argv:
-        parser = next(a for a in parser._actions if a.dest == "command").choices["model"]
-    names = next(a for a in parser._actions if a.__class__.__name__ == "_SubParsersAction").choices
+    assert lines[0].startswith("usage: kneerig") and "commands:" in lines
+    names = next(a for a in build_parser()._actions if a.dest == "command").choices
     for name in names:
         assert any(line.split()[:1] == [name] for line in lines), (name, err)
     assert sum("error" in line for line in lines) == 1 and "error" in lines[-1]
     assert "Traceback" not in err
+    # a subcommand's missing SUBCOMMAND stays the one line it was
+    assert main(["model"]) == 2
+    assert len(capsys.readouterr().err.strip().splitlines()) == 1
 
 
 def test_negative_numbers_in_exponent_form_are_values(capsys):
