@@ -341,8 +341,10 @@ def result_to_dict(result: Identification) -> dict[str, Any]:
     ``K_layer``, ``K_acl`` (N, mm, rad); ``U`` {series: 6x6 mm/deg, measured repeat means};
     ``U_adjusted`` {series: 6x6 mm/deg, paper method}; ``F`` {series: [6] measured diagonal};
     ``F_measured`` {series: 6x6 measured wrench columns}; ``repeat_sd`` {series: 6x6 mm/deg};
-    ``n_repeats``; ``validation``; ``warnings``; ``segments`` (the segment table);
-    lsq: ``K_knee_se``, ``lsq`` {residual_sd_mm_deg, constrained, comparison}; ``provenance``.
+    ``n_repeats``; ``validation``; ``warnings``; ``segments`` (the segment table; its times and
+    every time a warning names are s from the session start); lsq: ``K_knee_se``, ``lsq``
+    {residual_sd_mm_deg, constrained, comparison (with the paper's method's ``paper_warnings``)};
+    ``provenance``.
     """
     m = result.measurement
     out: dict[str, Any] = {
