@@ -132,6 +132,8 @@ def run_simulate(args: argparse.Namespace) -> int:
         loads = tuple(int(x) for x in args.loads.split(","))
     except ValueError:
         raise BadInputError(f"--loads must be comma-separated indices 0..5, got {args.loads!r}") from None
+    if not loads or len(set(loads)) != len(loads) or any(not 0 <= i <= 5 for i in loads):
+        raise BadInputError(f"--loads must be distinct indices 0..5, got {args.loads!r}")
     plan_kw: dict[str, Any] = {}
     mags = ProtocolPlan().magnitudes
     for key, text in (("intact", args.magnitudes_intact), ("acl_cut", args.magnitudes_acl_cut)):
@@ -202,6 +204,10 @@ def run_simulate(args: argparse.Namespace) -> int:
             print(f"kneerig: simulate aborted by signal {stop['signal']}; {args.out} finished "
                   f"cleanly ({result.n_samples} samples)", file=sys.stderr)
         return 130
+    # one line on success: what was written (stdout stays free for pipelines)
+    size_mb = os.path.getsize(args.out) / 1e6
+    print(f"wrote {args.out}: {result.n_samples / prep.rate_hz:.1f} s, {size_mb:.1f} MB, "
+          f"{result.n_samples} samples per stream, {writer._n_events} events", file=sys.stderr)
     return 0
 
 

@@ -223,10 +223,10 @@ def identify_recording(path: str | Path, *, options: IdentifyOptions) -> Identif
                assume_diagonal_mm=options.assume_diagonal_mm, assume_diagonal_deg=options.assume_diagonal_deg)
     _check_loads(cut, warnings)
     paper_cut = identify_paper(cut.U, cut.F_diag, **thr)
-    warnings += [f"acl_cut: {w}" for w in paper_cut.warnings]
     lsq_cut: LsqFit | None = None
     comparison: dict[str, Any] | None = None
     if options.method == "paper":
+        warnings += [f"acl_cut: {w}" for w in paper_cut.warnings]
         K_cut = paper_cut.K_joint
     else:
         from reduction.observations import series_observations
@@ -235,7 +235,10 @@ def identify_recording(path: str | Path, *, options: IdentifyOptions) -> Identif
         lsq_cut = identify_lsq(obs.dq, obs.df, noise_cov=obs.noise_cov, groups=obs.load)
         warnings += [f"acl_cut lsq: {w}" for w in lsq_cut.warnings]
         K_cut = lsq_cut.K
+        # the paper's steps (thresholds, assumed diagonals) only serve the comparison: their
+        # warnings are the comparison's, not the lsq result's
         comparison = _compare(lsq_cut, paper_cut.K_joint)
+        comparison["paper_warnings"] = [f"acl_cut: {w}" for w in paper_cut.warnings]
     K_knee = K_cut - K_layer
     K_knee = 0.5 * (K_knee + K_knee.T)
     if np.min(np.linalg.eigvalsh(K_knee)) <= 0:
@@ -345,9 +348,11 @@ def result_to_dict(result: Identification) -> dict[str, Any]:
     ``K_layer``, ``K_acl`` (N, mm, rad); ``U`` {series: 6x6 mm/deg, measured repeat means};
     ``U_adjusted`` {series: 6x6 mm/deg, paper method}; ``F`` {series: [6] measured diagonal};
     ``F_measured`` {series: 6x6 measured wrench columns}; ``repeat_sd`` {series: 6x6 mm/deg};
-    ``n_repeats``; ``validation``; ``warnings``; ``segments`` (the segment table);
-    lsq: ``K_knee_se``, ``K_knee_cov`` (21x21, upper-triangle order), ``K_knee_ci95_halfwidth``
-    (t-based), ``lsq`` {se_dof, t975, residual_sd_mm_deg, constrained, comparison}; ``provenance``.
+    ``n_repeats``; ``validation``; ``warnings``; ``segments`` (the segment table; its times and
+    every time a warning names are s from the session start); lsq: ``K_knee_se``, ``K_knee_cov``
+    (21x21, upper-triangle order), ``K_knee_ci95_halfwidth`` (t-based), ``lsq`` {se_dof, t975,
+    residual_sd_mm_deg, constrained, comparison (with the paper's method's ``paper_warnings``)};
+    ``provenance``.
     """
     m = result.measurement
     out: dict[str, Any] = {
