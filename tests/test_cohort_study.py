@@ -1,0 +1,77 @@
+"""Issue 12's end-to-end claim on a simulated cohort of 12 specimens: ``simulate-cohort`` ->
+``batch identify`` -> ``study``.
+
+The truth is read from each recording's ``simulation_truth`` record (the drawn knee and the
+actual, misaligned wrench and compliance scale of every applied load), never from kneerig's
+identification: the study's 95% interval of each mean K_knee diagonal term must cover the
+cohort's true mean, and the paired intact - ACL-cut difference in anterior laxity (ux under the
+anterior force fx) must be negative (the ACL restrains anterior drawer) and its interval must
+cover the true mean difference.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from helpers import read_truth
+from kneerig.cli import main
+from kneerig.conventions import DOF_NAMES
+
+N = 12
+
+
+@pytest.fixture(scope="module")
+def study(tmp_path_factory):
+    from reduction.study import study_tables
+
+    root = tmp_path_factory.mktemp("cohort")
+    cohort, results = root / "cohort", root / "results"
+    assert main(["simulate-cohort", "--n", str(N), "--out", str(cohort), "--seed", "11",
+                 "--rate", "10", "--settle-s", "10"]) == 0
+    assert main(["batch", "identify", str(cohort), "--out", str(results), "--method", "lsq",
+                 "--executor", "serial", "--no-progress"]) == 0
+    truths = [read_truth(p) for p in sorted(cohort.glob("specimen_*.mcap"))]
+    assert len(truths) == N
+    return study_tables(results), truths
+
+
+def _row(frame, term, **where):
+    sel = frame["term"] == term
+    for k, v in where.items():
+        sel &= frame[k] == v
+    rows = frame[sel]
+    assert len(rows) == 1, (term, where, len(rows))
+    return rows.iloc[0]
+
+
+def test_mean_K_diagonal_interval_covers_the_cohort_true_mean(study):
+    tables, truths = study
+    for i, name in enumerate(DOF_NAMES):
+        true_mean = np.mean([t["specimen"]["K_knee_rad"][i][i] for t in truths])
+        r = _row(tables.summary, f"K_knee[{name},{name}]", series="acl_cut")
+        assert r["n"] == N
+        assert r["ci_low"] <= true_mean <= r["ci_high"], (name, true_mean, r["ci_low"], r["ci_high"])
+
+
+def _true_anterior_laxity_mm(truth: dict, series: str) -> float:
+    """Mean over the repeats of ux under the fx load: compliance scale x C_series @ actual wrench."""
+    C = np.linalg.inv(np.array(truth["K_joint_rad"][series]))
+    ux = [load["compliance_scale"] * (C @ np.array(load["actual_wrench"]))[0]
+          for load in truth["loads"] if load["series"] == series and load["load_index"] == 0]
+    assert ux
+    return float(np.mean(ux))
+
+
+def test_paired_intact_minus_acl_cut_anterior_laxity(study):
+    tables, truths = study
+    diffs = [_true_anterior_laxity_mm(t, "intact") - _true_anterior_laxity_mm(t, "acl_cut")
+             for t in truths]
+    true_mean = float(np.mean(diffs))
+    assert true_mean < 0  # the truth itself: cutting the ACL increases anterior laxity
+    r = _row(tables.paired, "U[ux_mm,fx]")
+    assert r["n"] == N
+    assert r["mean"] < 0 and r["ci_high"] < 0, r.to_dict()  # the right sign, resolved
+    assert r["ci_low"] <= true_mean <= r["ci_high"], (true_mean, r["ci_low"], r["ci_high"])
+    # and the right magnitude: within 10% of the true mean difference
+    assert abs(r["mean"] - true_mean) <= 0.1 * abs(true_mean), (r["mean"], true_mean)
