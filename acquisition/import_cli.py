@@ -25,7 +25,7 @@ DEVICE_JCS = "simvitro_jcs"
 DEVICE_LOADS = "simvitro_loads"
 START_NS = 946_684_800 * 1_000_000_000  # 2000-01-01T00:00:00Z: a fixed start, reproducible files
 TRIAL_GAP_NS = 1_000_000_000  # trials follow one another 1 s apart on the recording's timeline
-DEFAULT_BLOCK_SAMPLES = 500
+DEFAULT_BLOCK_SAMPLES = 2000  # 2 s at 1 kHz: large blocks, little per-message cost
 TIME_TOLERANCE_NS = 1_000  # a block's uniform times t0 + i*period match the dt running sum to 1 us
 _WIDE_ADC = {"bits": 52, "v_min": -1e12, "v_max": 1e12}  # no rails: these are not ADC volts
 
@@ -68,6 +68,11 @@ def _uniform_blocks(t_ns: Any, max_samples: int) -> list[tuple[int, int, int]]:
     import numpy as np
 
     n = int(t_ns.shape[0])
+    if n >= 2:  # the common case, checked at once: one period fits every sample time
+        period = int(t_ns[1] - t_ns[0])
+        dev = np.abs(t_ns - (t_ns[0] + np.arange(n, dtype=np.int64) * period))
+        if period > 0 and int(dev.max()) <= TIME_TOLERANCE_NS:
+            return [(i, min(i + max_samples, n), period) for i in range(0, n, max_samples)]
     out = []
     i = 0
     while i < n:
@@ -161,8 +166,7 @@ def write_simvitro_recording(trials: Sequence[Any], path: str | os.PathLike[str]
         writer.write_event(rf.ProtocolEvent(t_ns=START_NS, kind="session_start"))
         seq = 0
         for tr, t_ns in zip(trials, plans):
-            jcs_block = np.column_stack([tr.jcs, tr.flexion_angle])
-            load_block = tr.loads if not with_commanded else np.column_stack([tr.loads, tr.commanded])
+            jcs_block, load_block = _record_blocks(tr, with_commanded)
             events = [rf.ProtocolEvent(t_ns=int(t_ns[0]), kind="series_start")]
             for h in tr.holds:
                 means = tr.hold_means(h)
@@ -183,10 +187,11 @@ def write_simvitro_recording(trials: Sequence[Any], path: str | os.PathLike[str]
                 while ei < len(events) and events[ei].t_ns < int(t_ns[i0]):
                     writer.write_event(events[ei])
                     ei += 1
-                writer.write_block(rf.TOPIC_ISL, sequence=seq, t0_ns=int(t_ns[i0]), period_ns=per,
-                                   volts=np.ascontiguousarray(jcs_block[i0:i1]))
-                writer.write_block(rf.TOPIC_LOADCELL, sequence=seq, t0_ns=int(t_ns[i0]), period_ns=per,
-                                   volts=np.ascontiguousarray(load_block[i0:i1]))
+                t0 = int(t_ns[i0])
+                writer.write_block(rf.TOPIC_ISL, sequence=seq, t0_ns=t0, period_ns=per,
+                                   volts=jcs_block[i0:i1])
+                writer.write_block(rf.TOPIC_LOADCELL, sequence=seq, t0_ns=t0, period_ns=per,
+                                   volts=load_block[i0:i1])
                 seq += 1
             for e in events[ei:]:
                 writer.write_event(e)
@@ -212,18 +217,62 @@ def write_simvitro_recording(trials: Sequence[Any], path: str | os.PathLike[str]
             "lag_ms": {t.name: t.lag_ms for t in trials}}
 
 
+def _record_blocks(tr: Any, with_commanded: bool) -> tuple[Any, Any]:
+    """The trial's ``(n, 7)`` JCS and ``(n, 6|12)`` load block arrays (C-contiguous rows)."""
+    import numpy as np
+
+    blocks = getattr(tr, "record_blocks", None)
+    if blocks is not None:
+        jcs7, lb = blocks
+        if (jcs7.shape == (tr.n_samples, 7) and np.shares_memory(jcs7, tr.jcs)
+                and np.shares_memory(lb, tr.loads)):
+            if lb.shape[1] == (12 if with_commanded else 6):
+                return jcs7, lb
+            return jcs7, np.ascontiguousarray(lb[:, :6])
+    jcs7 = np.column_stack([tr.jcs, tr.flexion_angle])
+    lb = tr.loads if not with_commanded else np.column_stack([tr.loads, tr.commanded])
+    return jcs7, np.ascontiguousarray(lb)
+
+
+def read_trials(paths: Sequence[str], *, workers: int | None = None, **kw: Any) -> list[Any]:
+    """:func:`acquisition.simvitro.read_trial` of every path, in order, on up to ``workers``
+    threads (default: the CPUs, at most 4; file reads, SHA-256 and most numpy work release the
+    GIL). The first failing path (in order) raises."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from acquisition.simvitro import read_trial
+
+    n = min(len(paths), workers or min(os.cpu_count() or 1, 4))
+    if n <= 1:
+        return [read_trial(p, **kw) for p in paths]
+    with ThreadPoolExecutor(max_workers=n, thread_name_prefix="kneerig-import") as pool:
+        futures = [pool.submit(read_trial, p, **kw) for p in paths]
+        try:
+            return [f.result() for f in futures]
+        except BaseException:
+            for f in futures:
+                f.cancel()
+            raise
+
+
 def run_import_simvitro(args: argparse.Namespace) -> int:
     import json
 
-    from acquisition.cli import _check_output
-    from acquisition.simvitro import load_convention, read_trial
+    from acquisition.simvitro import load_convention
+    from kneerig.outputs import OutputTransaction
 
-    _check_output(args.out, args.force)
+    inputs = [("PATH", p) for p in args.paths] + [
+        ("--state-cfg", args.state_cfg), ("--setup-cfg", args.setup_cfg), ("--convention", args.convention)]
+    OutputTransaction(inputs=inputs, force=args.force).check("--out", args.out)  # before any reading
     convention = load_convention(args.convention)
     # every trial is read and checked before anything is written
-    trials = [read_trial(p, state_cfg=args.state_cfg, setup_cfg=args.setup_cfg, side=args.side,
-                         convention=convention, shift_ms=args.shift_ms) for p in args.paths]
-    summary = write_simvitro_recording(trials, args.out, overwrite=args.force)
+    trials = read_trials(args.paths, state_cfg=args.state_cfg, setup_cfg=args.setup_cfg,
+                         side=args.side, convention=convention, shift_ms=args.shift_ms)
+    inputs += [("PATH", src) for tr in trials for src in tr.sources]
+    with OutputTransaction(inputs=inputs, force=args.force) as tx:
+        staged = tx.path("--out", args.out)
+        summary = write_simvitro_recording(trials, staged, overwrite=True)
+    summary["path"] = str(args.out)
     for w in summary["warnings"]:
         print(f"kneerig: warning: {w}", file=sys.stderr)
     if args.json:
@@ -238,5 +287,5 @@ def run_import_simvitro(args: argparse.Namespace) -> int:
     return 0
 
 
-__all__ = ["register", "write_simvitro_recording", "run_import_simvitro", "IMPORT_FORMAT",
+__all__ = ["register", "write_simvitro_recording", "read_trials", "run_import_simvitro", "IMPORT_FORMAT",
            "CALIBRATION_FORMAT", "DEVICE_JCS", "DEVICE_LOADS", "JCS_COLUMNS", "LOAD_COLUMNS"]

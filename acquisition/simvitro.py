@@ -155,12 +155,24 @@ class Convention:
                    document=copy.deepcopy(d))
 
     def coordinates(self, jcs_channels: np.ndarray) -> np.ndarray:
-        """Channel-order kinematics ``(n, 6)`` -> generalized coordinates ``(n, 6)``."""
-        return np.take(jcs_channels, self.coordinate_channels, axis=1) * np.array(self.coordinate_signs)
+        """Channel-order kinematics ``(n, 6)`` -> generalized coordinates ``(n, 6)``.
+
+        The identity (the default) returns ``jcs_channels`` itself (read-only use)."""
+        return _signed_columns(jcs_channels, self.coordinate_channels, self.coordinate_signs)
 
     def forces(self, load_channels: np.ndarray) -> np.ndarray:
         """Channel-order loads ``(n, 6)`` -> generalized forces ``(n, 6)``."""
-        return np.take(load_channels, self.load_channels, axis=1) * np.array(self.load_signs)
+        return _signed_columns(load_channels, self.load_channels, self.load_signs)
+
+
+def _signed_columns(x: np.ndarray, idx: tuple[int, ...], signs: tuple[float, ...]) -> np.ndarray:
+    """``sign[k] * x[:, idx[k]]``, without a copy for the identity and one pass for a negation."""
+    if idx == tuple(range(6)):
+        if all(s == 1.0 for s in signs):
+            return x
+        if all(s == -1.0 for s in signs):
+            return np.negative(x)
+    return np.take(x, idx, axis=1) * np.array(signs)
 
 
 def load_convention(path: str | Path | None) -> Convention:
@@ -211,7 +223,7 @@ class SimVitroTrial:
     jcs : numpy.ndarray, shape (n, 6)
         Absolute joint coordinates (relative channels + Position Offset), channel order.
     jcs_relative : numpy.ndarray, shape (n, 6)
-        As in the TDMS, converted to mm, rad.
+        (property) As in the TDMS, converted to mm, rad: ``jcs - offset``.
     offset : numpy.ndarray, shape (6,)
         The Position Offset in mm, rad (``offset_m_rad`` as written).
     loads : numpy.ndarray, shape (n, 6)
@@ -243,7 +255,6 @@ class SimVitroTrial:
     side: str
     time_s: np.ndarray
     jcs: np.ndarray
-    jcs_relative: np.ndarray
     offset: np.ndarray
     offset_m_rad: np.ndarray
     loads: np.ndarray
@@ -260,12 +271,15 @@ class SimVitroTrial:
     warnings: list[str] = field(default_factory=list)
     lag_ms: float | None = None
     shift_ms: float = 0.0
+    record_blocks: tuple[np.ndarray, np.ndarray] | None = field(default=None, repr=False, compare=False)
+    """``(jcs7 (n, 7), loads (n, 6 or 12))``: the arrays the trial's are views of (the recording's
+    sample-block columns), or None."""
 
     def __post_init__(self) -> None:
         if self.side not in SIDES:
             raise ValueError(f"side must be one of {SIDES}, got {self.side!r}")
         n = self.time_s.shape[0]
-        for name in ("jcs", "jcs_relative", "loads", "q_gen", "f_gen"):
+        for name in ("jcs", "loads", "q_gen", "f_gen"):
             if getattr(self, name).shape != (n, 6):
                 raise ValueError(f"{name} must be ({n}, 6), got {getattr(self, name).shape}")
         for name in ("commanded", "f_gen_commanded"):
@@ -276,6 +290,11 @@ class SimVitroTrial:
             raise ValueError(f"flexion_angle must be ({n},)")
         if self.offset.shape != (6,) or self.offset_m_rad.shape != (6,):
             raise ValueError("offsets must have 6 values")
+
+    @property
+    def jcs_relative(self) -> np.ndarray:
+        """The joint coordinates as in the TDMS (offset not applied), mm, rad, ``(n, 6)``."""
+        return self.jcs - self.offset
 
     @property
     def n_samples(self) -> int:
@@ -570,49 +589,59 @@ def read_trial(
     except Exception as error:  # npTDMS raises many kinds on garbage
         raise SimVitroError(f"{where}: not a readable TDMS file ({type(error).__name__}: {error})") from None
 
+    # every channel checked (group, name, unit, length) before any array is built
     _same_lengths(tdms, GROUP_KINEMATICS, KINEMATIC_CHANNELS, where)
-    kin = np.column_stack([_channel(tdms, GROUP_KINEMATICS, c, u, where)
-                           for c, u in zip(KINEMATIC_CHANNELS, KINEMATIC_UNITS)])
+    kin = [_channel(tdms, GROUP_KINEMATICS, c, u, where) for c, u in zip(KINEMATIC_CHANNELS, KINEMATIC_UNITS)]
     _same_lengths(tdms, GROUP_LOADS, LOAD_CHANNELS, where)
-    loads = np.column_stack([_channel(tdms, GROUP_LOADS, c, u, where)
-                             for c, u in zip(LOAD_CHANNELS, LOAD_UNITS)])
+    loads = [_channel(tdms, GROUP_LOADS, c, u, where) for c, u in zip(LOAD_CHANNELS, LOAD_UNITS)]
     commanded = None
     if GROUP_DESIRED in [g.name for g in tdms.groups()]:
         _same_lengths(tdms, GROUP_DESIRED, LOAD_CHANNELS, where)
-        commanded = np.column_stack([_channel(tdms, GROUP_DESIRED, c, u, where)
-                                     for c, u in zip(LOAD_CHANNELS, LOAD_UNITS)])
+        commanded = [_channel(tdms, GROUP_DESIRED, c, u, where) for c, u in zip(LOAD_CHANNELS, LOAD_UNITS)]
     flexion_deg_ch = _channel(tdms, GROUP_FLEXION, CHANNEL_FLEXION, "deg", where)
     dt_ms = _channel(tdms, GROUP_TIMING, CHANNEL_DT, "ms", where)
-    n = kin.shape[0]
-    for label, arr in (("State.JCS Load", loads), ("Kinetics.JCS.Desired", commanded),
+    n = kin[0].shape[0]
+    for label, arr in (("State.JCS Load", loads[0]), ("Kinetics.JCS.Desired", commanded and commanded[0]),
                        ("Flexion Angle", flexion_deg_ch), ("Actual dt", dt_ms)):
         if arr is not None and arr.shape[0] != n:
             raise SimVitroError(f"{where}: {label} has {arr.shape[0]} samples, State.Knee JCS {n}")
     if n < 2:
         raise SimVitroError(f"{where}: only {n} sample(s)")
-    for label, arr in ((GROUP_KINEMATICS, kin), (GROUP_LOADS, loads), (GROUP_DESIRED, commanded),
-                       (f"{GROUP_FLEXION}/{CHANNEL_FLEXION}", flexion_deg_ch)):
-        if arr is not None and not np.all(np.isfinite(arr)):
-            raise SimVitroError(f"{where}: {label} has {int(np.sum(~np.isfinite(arr)))} non-finite value(s)")
     if not np.all(np.isfinite(dt_ms)) or np.any(dt_ms <= 0):
         raise SimVitroError(f"{where}: {GROUP_TIMING}/{CHANNEL_DT} has non-positive or non-finite values")
 
     time_s = np.cumsum(dt_ms) * MS_TO_S
-    unit_scale = np.array([1.0, 1.0, 1.0, RAD_PER_DEG, RAD_PER_DEG, RAD_PER_DEG])
     offset = offset_m_rad * np.array([M_TO_MM] * 3 + [1.0] * 3)
-    jcs_relative = kin
-    jcs_relative *= unit_scale  # in place: kin is a fresh array (long trials: fewer passes)
-    flexion_angle = flexion_deg_ch * RAD_PER_DEG
-    if shift_ms:
-        jcs_relative = shift_series(time_s, jcs_relative, shift_ms)
-        flexion_angle = shift_series(time_s, flexion_angle[:, None], shift_ms)[:, 0]
-    jcs_abs = jcs_relative + offset
-    load_scale = np.array([1.0, 1.0, 1.0, NM_TO_NMM, NM_TO_NMM, NM_TO_NMM])
-    loads_i = loads
-    loads_i *= load_scale
-    commanded_i = commanded
-    if commanded_i is not None:
-        commanded_i *= load_scale
+    # The recording's blocks are built here, once, column by column from the TDMS arrays (no
+    # intermediate (n, 6) copies): jcs7 = absolute JCS (mm, rad) + Flexion Angle (rad);
+    # load_block = measured loads (N, N mm) [+ commanded]. The trial's arrays are views of them.
+    jcs7 = np.empty((n, 7))
+    for c, ch in enumerate(kin + [flexion_deg_ch]):
+        x = ch * RAD_PER_DEG if c >= 3 else ch
+        if shift_ms:
+            x = np.interp(time_s + shift_ms * 1e-3, time_s, x)
+        if c < 6:
+            np.add(x, offset[c], out=jcs7[:, c])
+        else:
+            jcs7[:, c] = x
+    load_block = np.empty((n, 6 if commanded is None else 12))
+    for c, ch in enumerate(loads + (commanded or [])):
+        if c % 6 >= 3:
+            np.multiply(ch, NM_TO_NMM, out=load_block[:, c])
+        else:
+            load_block[:, c] = ch
+    for label, block, cols in ((GROUP_KINEMATICS, jcs7, slice(0, 6)), (GROUP_LOADS, load_block, slice(0, 6)),
+                               (GROUP_DESIRED, load_block, slice(6, 12)),
+                               (f"{GROUP_FLEXION}/{CHANNEL_FLEXION}", jcs7, slice(6, 7))):
+        part = block[:, cols]
+        if part.size and not np.isfinite(part.sum()):  # one pass; the count only on failure
+            bad = int(np.sum(~np.isfinite(part)))
+            if bad:
+                raise SimVitroError(f"{where}: {label} has {bad} non-finite value(s)")
+    jcs_abs = jcs7[:, :6]
+    flexion_angle = jcs7[:, 6]
+    loads_i = load_block[:, :6]
+    commanded_i = None if commanded is None else load_block[:, 6:]
     flex_label = float(np.median(flexion_deg_ch))
     jcs_flex_deg = float(np.median(jcs_abs[:, 3])) / RAD_PER_DEG
     if abs(jcs_flex_deg - flex_label) > 1.0:
@@ -632,12 +661,11 @@ def read_trial(
                         f"above {lag_warn_ms:g} ms): correct with --shift-ms {shift_ms + lag:.0f}")
     name = path.name if path.is_dir() else tdms_path.stem.removesuffix("_main_processed")
     return SimVitroTrial(
-        name=name, side=side, time_s=time_s, jcs=jcs_abs, jcs_relative=jcs_relative,
-        offset=offset, offset_m_rad=offset_m_rad, loads=loads_i, commanded=commanded_i,
+        name=name, side=side, time_s=time_s, jcs=jcs_abs, offset=offset, offset_m_rad=offset_m_rad, loads=loads_i, commanded=commanded_i,
         q_gen=q_gen, f_gen=f_gen, f_gen_commanded=f_cmd,
         flexion_angle=flexion_angle, flexion_deg=flex_label, holds=tuple(holds),
         ramps=tuple(ramps), sources=sources, convention=conv.document, warnings=warnings,
-        lag_ms=lag, shift_ms=float(shift_ms))
+        lag_ms=lag, shift_ms=float(shift_ms), record_blocks=(jcs7, load_block))
 
 
 # --------------------------------------------------------------------------------------------
@@ -659,8 +687,6 @@ def estimate_lag_ms(time_s: np.ndarray, f_gen: np.ndarray, q_gen: np.ndarray, *,
     cross-correlated (FFT) over lags up to ``max_lag_ms``; the peak of the larger sign is refined
     by a parabola through its neighbours. Assumes near-uniform sampling (the median dt).
     """
-    from scipy import signal
-
     t = np.asarray(time_s, dtype=float)
     if t.size < 8:
         return None
@@ -677,11 +703,12 @@ def estimate_lag_ms(time_s: np.ndarray, f_gen: np.ndarray, q_gen: np.ndarray, *,
     dt *= step
     x = (x - x.mean()) / (np.std(x) + 1e-300)
     y = (y - y.mean()) / (np.std(y) + 1e-300)
-    c = signal.correlate(y, x, mode="full", method="fft")
-    lags = signal.correlation_lags(y.size, x.size, mode="full")
-    m = int(round(max_lag_ms * 1e-3 / dt))
-    keep = np.abs(lags) <= m
-    c, lags = c[keep], lags[keep]
+    # c[L] = sum_l y[l] x[l - L] for |L| <= m (scipy.signal.correlate(y, x), by a real FFT)
+    m = min(int(round(max_lag_ms * 1e-3 / dt)), y.size - 1)
+    nfft = 1 << int(y.size + m - 1).bit_length()  # >= n + m: no wrap-around within |L| <= m
+    r = np.fft.irfft(np.fft.rfft(y, nfft) * np.conj(np.fft.rfft(x, nfft)), nfft)
+    lags = np.arange(-m, m + 1)
+    c = r[lags % nfft]
     if np.max(c) < -np.min(c):
         c = -c  # a negative compliance sign under the lab's convention
     i = int(np.argmax(c))

@@ -126,7 +126,7 @@ def read_simvitro_recording(path: str | os.PathLike[str], *,
                       for h in td["holds"])
         trials.append(SimVitroTrial(
             name=str(td["name"]), side=str(td["side"]), time_s=time_s, jcs=jcs,
-            jcs_relative=jcs - offset, offset=offset,
+            offset=offset,
             offset_m_rad=np.asarray(td["offset_m_rad"], dtype=float), loads=ld, commanded=cmd,
             q_gen=convention.coordinates(jcs), f_gen=convention.forces(ld),
             f_gen_commanded=None if cmd is None else convention.forces(cmd),
