@@ -61,6 +61,11 @@ def run_identify(args: argparse.Namespace) -> int:
     """Handler of ``kneerig identify``."""
     import json
 
+    from reduction.laxity_cli import identify_imported
+
+    if (code := identify_imported(args)) is not None:  # an imported simVITRO recording: laxity
+        return code
+
     from kneerig.outputs import OutputTransaction
     from reduction.identify import IdentifyOptions, identify_recording, result_to_dict
     from reduction.report import format_report

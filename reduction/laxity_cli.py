@@ -10,7 +10,6 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-from pathlib import Path
 from typing import Any
 
 
@@ -164,30 +163,104 @@ def _report(result: Any) -> str:
     return "\n".join(lines)
 
 
+IDENTIFY_NOTE = "imported simVITRO recording: tangent stiffness per flexion angle (laxity)"
+"""What ``kneerig identify`` says (stderr, and ``note`` in its JSON) on an imported recording."""
+
+_IDENTIFY_DEFAULTS = {"method": "paper", "window_s": [20.0, 30.0], "baseline_s": 5.0,
+                      "threshold_mm": 0.5, "threshold_deg": 0.5, "assume_diagonal_mm": 0.5,
+                      "assume_diagonal_deg": 0.5, "creep_mm_per_s": 0.01, "creep_deg_per_s": 0.01,
+                      "geometry": None}
+"""``kneerig identify`` options of the volts reduction (``reduction/cli.py``'s defaults): set to
+anything else on an imported recording they are ignored with a warning naming them."""
+
+
+def is_imported_recording(path: str | os.PathLike[str]) -> bool:
+    """True if ``path`` is a recording written by ``kneerig import simvitro`` (its session
+    record: ``source == "simvitro"`` and ``simvitro.format``); False for anything else,
+    including unreadable files (their reader reports those)."""
+    from acquisition.import_cli import IMPORT_FORMAT
+    from acquisition.reader import read_header
+    from kneerig.errors import KneerigError
+
+    try:
+        session = read_header(path).session
+    except (KneerigError, OSError, ValueError):
+        return False
+    sv = session.get("simvitro")
+    return (session.get("source") == "simvitro" and isinstance(sv, dict)
+            and sv.get("format") == IMPORT_FORMAT)
+
+
+def identify_imported(args: argparse.Namespace) -> int | None:
+    """``kneerig identify`` on an imported recording: the laxity reduction, said on stderr.
+
+    Returns None (not imported: the volts reduction goes on) or the exit code. ``--json``
+    prints the laxity document (``kneerig laxity --json``) with ``"reduction": "laxity"`` and
+    ``"note"``; ``--out`` writes it. ``--calibration`` and ``--rerun`` are refused (one line);
+    other volts-only options are ignored with a warning.
+    """
+    import json
+
+    from kneerig.errors import BadInputError
+    from kneerig.outputs import OutputTransaction
+    from reduction.laxity import identify_laxity
+
+    if not is_imported_recording(args.recording):
+        return None
+    for option, value in (("--calibration", getattr(args, "calibration", None)),
+                          ("--rerun", getattr(args, "rerun", None))):
+        if value:
+            raise BadInputError(f"{option} does not apply to an imported simVITRO recording (its "
+                                "joint coordinates are not volts); use `kneerig laxity` / `kneerig "
+                                "replay`")
+    print(f"kneerig: note: {IDENTIFY_NOTE}", file=sys.stderr)
+    ignored = [f"--{k.replace('_', '-')}" for k, v in _IDENTIFY_DEFAULTS.items()
+               if hasattr(args, k) and _as_plain(getattr(args, k)) != v]
+    if ignored:
+        print(f"kneerig: warning: {', '.join(ignored)} ignored: they set the volts reduction, not "
+              "the laxity one (see `kneerig laxity --help`)", file=sys.stderr)
+    with OutputTransaction(inputs=[("REC", args.recording)], force=getattr(args, "force", False)) as tx:
+        if getattr(args, "out", None):
+            tx.path("--out", args.out)
+        skipped: list[str] = []
+        trials = read_simvitro_recording(args.recording, skipped=skipped)
+        result = identify_laxity(trials)
+        doc = {"reduction": "laxity", "note": IDENTIFY_NOTE, **result.to_dict()}
+        if skipped:
+            doc["warnings"] = [f"trial {n!r} is incomplete; left out" for n in skipped] + doc["warnings"]
+        if getattr(args, "out", None):
+            tx.write_text("--out", args.out, json.dumps(doc, indent=1) + "\n")
+    if getattr(args, "json", False):
+        print(json.dumps(doc))
+    else:
+        print(_report(result))
+    for w in doc["warnings"]:
+        print(f"kneerig: warning: {w}", file=sys.stderr)
+    return 0
+
+
+def _as_plain(value: Any) -> Any:
+    return [float(v) for v in value] if isinstance(value, (list, tuple)) else value
+
+
 def run_laxity(args: argparse.Namespace) -> int:
     import json
 
-    from kneerig.errors import BadInputError, OutputExistsError
+    from kneerig.outputs import OutputTransaction
     from reduction.laxity import identify_laxity
 
-    if args.csv is not None:
-        if os.path.isdir(args.csv):
-            raise BadInputError(f"--csv {args.csv} is a directory")
-        if os.path.lexists(args.csv) and not args.force:
-            raise OutputExistsError(f"output {args.csv} exists (use --force to overwrite)")
-    skipped: list[str] = []
-    trials = read_simvitro_recording(args.recording, skipped=skipped)
-    for name in skipped:
-        print(f"kneerig: warning: trial {name!r} is incomplete in {args.recording}; left out",
-              file=sys.stderr)
-    result = identify_laxity(trials, max_force_N=args.max_force_N,
-                             max_moment_Nmm=args.max_moment_Nm * 1000.0,
-                             flexion_tolerance_deg=args.flexion_tolerance_deg)
-    if args.csv is not None:
-        out = Path(args.csv)
-        tmp = out.with_name(f".{out.name}.tmp")
-        result.table.to_csv(tmp, index=False)
-        os.replace(tmp, out)
+    with OutputTransaction(inputs=[("REC", args.recording)], force=args.force) as tx:
+        csv_tmp = tx.path("--csv", args.csv) if args.csv is not None else None
+        skipped: list[str] = []
+        trials = read_simvitro_recording(args.recording, skipped=skipped)
+        for name in skipped:
+            print(f"kneerig: warning: trial {name!r} is incomplete in {args.recording}; left out",
+                  file=sys.stderr)
+        result = identify_laxity(trials, max_force_N=args.max_force_N,
+                                 max_moment_Nmm=args.max_moment_Nm * 1000.0,
+                                 flexion_tolerance_deg=args.flexion_tolerance_deg)
+        if csv_tmp is not None:
+            tx.write_text("--csv", args.csv, result.table.to_csv(index=False))
     if args.json:
         print(json.dumps(result.to_dict(), indent=1))
     else:
@@ -197,4 +270,5 @@ def run_laxity(args: argparse.Namespace) -> int:
     return 0
 
 
-__all__ = ["register", "read_simvitro_recording", "run_laxity"]
+__all__ = ["register", "read_simvitro_recording", "run_laxity", "identify_imported",
+           "is_imported_recording", "IDENTIFY_NOTE"]

@@ -71,7 +71,7 @@ def test_csv_text_report_and_existing_output(imported, tmp_path, capsys):
     assert "exists" in capsys.readouterr().err
 
 
-def test_imported_recording_checks_clean_and_identify_refuses(imported, capsys):
+def test_imported_recording_checks_clean_and_identify_does_laxity(imported, capsys):
     _, out = imported
     assert main(["check", str(out)]) == 0
     capsys.readouterr()
@@ -80,9 +80,36 @@ def test_imported_recording_checks_clean_and_identify_refuses(imported, capsys):
     assert info["complete"] and info["session"]["knee_side"] == "right"
     assert info["channels"]["/isl/potentiometers"]["device"] == "simvitro_jcs"
     assert info["events"]["load_applied"] == 12 * 13
-    assert main(["identify", str(out)]) == 2  # not volts: one line, no wrong stiffness
+    # identify recognises the import and does the laxity reduction, and says so
+    assert main(["laxity", str(out), "--json"]) == 0
+    want = json.loads(capsys.readouterr().out)
+    assert main(["identify", str(out), "--json"]) == 0
+    cap = capsys.readouterr()
+    got = json.loads(cap.out)
+    assert got["reduction"] == "laxity" and "laxity" in got["note"]
+    assert {k: v for k, v in got.items() if k not in ("reduction", "note")} == want
+    assert "imported simVITRO recording: tangent stiffness per flexion angle (laxity)" in cap.err
+    assert main(["identify", str(out)]) == 0  # text report: the laxity table
+    cap = capsys.readouterr()
+    assert "flexion 30.0 deg" in cap.out and "K (N, mm, rad)" in cap.out and "laxity" in cap.err
+    # volts-only options: --calibration/--rerun refused in one line, others ignored with a warning
+    assert main(["identify", str(out), "--rerun", str(out) + ".rrd"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "calibration" in err[0]
+    assert len(err) == 1 and "--rerun" in err[0] and not (out.parent / (out.name + ".rrd")).exists()
+    assert main(["identify", str(out), "--json", "--method", "lsq"]) == 0
+    cap = capsys.readouterr()
+    assert json.loads(cap.out)["flexion"] == want["flexion"] and "--method ignored" in cap.err
+
+
+def test_identify_out_writes_the_laxity_document(imported, tmp_path, capsys):
+    _, out = imported
+    dest = tmp_path / "lax.json"
+    assert main(["identify", str(out), "--out", str(dest)]) == 0
+    doc = json.loads(dest.read_text())
+    assert doc["reduction"] == "laxity" and len(doc["flexion"]) == 4
+    capsys.readouterr()
+    assert main(["identify", str(out), "--out", str(dest)]) == 2  # exists, no --force
+    assert "exists" in capsys.readouterr().err
 
 
 def test_same_input_gives_a_byte_identical_recording(imported, tmp_path):
