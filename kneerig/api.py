@@ -520,6 +520,45 @@ class Recording:
         df.attrs["rate_hz"] = rate_hz
         return df
 
+    def jcs(self, rate_hz: float | None = None, series: str | None = None) -> Any:
+        """Grood–Suntay joint coordinates of every sample (or bin means at ``rate_hz``).
+
+        Absolute: the tibia relative to the femur (:mod:`kneerig.jcs`; a left knee mirrored),
+        from the calibrated pose of our recordings or as imported (``kneerig import simvitro``).
+        :meth:`motion`'s small-angle q stays the internal form.
+
+        Parameters
+        ----------
+        rate_hz : float, optional
+            Bin means over ``[k/rate, (k+1)/rate)`` s; None: every sample.
+        series : str, optional
+            Only this series (an imported recording: this trial).
+
+        Returns
+        -------
+        pandas.DataFrame
+            Index ``time_s``; columns ``medial_mm posterior_mm superior_mm flexion_deg
+            valgus_deg internal_rotation_deg`` and ``series``. ``attrs["equilibrium"]``
+            (our recordings): each series' ``T_eq`` in the same columns.
+        """
+        from kneerig.errors import BadInputError
+        from reduction.jcs_series import equilibrium_jcs, is_imported_session, recording_jcs
+
+        if rate_hz is not None and not (isinstance(rate_hz, (int, float)) and math.isfinite(rate_hz)
+                                        and rate_hz > 0):
+            raise BadInputError(f"rate_hz must be a positive number, got {rate_hz!r}")
+        imported = is_imported_session(self.session)
+        scan = None if imported else self._scan()
+        reader = self._reader()
+        df = recording_jcs(reader, session=self.session, calibration=self.calibration,
+                           start_ns=self.start_ns, rate_hz=rate_hz, series=series,
+                           series_starts=[] if scan is None else scan.series_starts)
+        self._warn_if_damaged(reader)
+        if scan is not None:
+            df.attrs["equilibrium"] = equilibrium_jcs(scan.v_eq, self.calibration,
+                                                      side=df.attrs["side"])
+        return df
+
 
 def open_recording(path: str | os.PathLike[str]) -> Recording:
     """Open a kneerig recording (reads only its start; the data are streamed on demand).
