@@ -31,6 +31,12 @@ Time series (columnar ``send_columns`` in slices of ~10k rows)
     1e-4 deg, 0.001 N and 0.02 N mm. At a rate at or above the sample rate every bin holds one
     sample and nothing is averaged. Not decimated: events, event markers and ``active_load``.
 
+    ``timeseries/jcs/translation_mm`` (medial, posterior, superior, mm) and
+    ``timeseries/jcs/rotation_deg`` (flexion, valgus, internal rotation, deg): the absolute
+    Grood–Suntay coordinates (:mod:`kneerig.jcs`, the session's ``knee_side``) of each row's pose
+    ``T_eq pose(q)``. An imported simVITRO recording is replayed by
+    :mod:`reduction.replay_simvitro` instead (JCS, measured vs commanded loads, holds, laxity).
+
     ``.../load_applied`` and ``.../load_removed`` children of the q and wrench plots are event
     markers (points at 0); ``timeseries/protocol/active_load`` is the active load (1..6 = fx..mz,
     0 = none).
@@ -180,6 +186,7 @@ class _Replayer:
                 units = ["V"] * 6
             return [f"{c} ({u})" for c, u in zip(ch, units)]
 
+        self.side = str(header.session.get("knee_side") or "right")  # for the JCS plots
         self.isl_names = names(rf.TOPIC_ISL, "pot")
         self.lc_names = names(rf.TOPIC_LOADCELL, "bridge")
 
@@ -414,6 +421,7 @@ class _Replayer:
                          names=["fx (N)", "fy (N)", "fz (N)"], style=style)
         viz.send_scalars(rec, "timeseries/wrench/moment_Nmm", t, f[:, 3:],
                          names=["mx (N mm)", "my (N mm)", "mz (N mm)"], style=style)
+        self.emit_jcs(t, q, slot, style=style)
         # 3D scene: every scene_step-th row, on the global row counter
         n = t.shape[0]
         first = (-self.row_counter) % self.scene_step
@@ -423,6 +431,19 @@ class _Replayer:
         if first < n:
             sl = slice(first, None, self.scene_step)
             self.scene(t[sl], v_isl[sl], q[sl], f[sl], slot)
+
+    def emit_jcs(self, t: np.ndarray, q: np.ndarray, slot: _Slot, *, style: bool) -> None:
+        """``timeseries/jcs/*``: Grood–Suntay coordinates of the rows' pose ``T_eq pose(q)``."""
+        from acquisition.rigid import pose_from_q
+        from kneerig import viz
+        from kneerig.jcs import jcs_from_pose
+
+        j = jcs_from_pose(slot.T_eq @ pose_from_q(q), side=self.side)
+        viz.send_scalars(self.rec, "timeseries/jcs/translation_mm", t, j[:, :3],
+                         names=["medial (mm)", "posterior (mm)", "superior (mm)"], style=style)
+        viz.send_scalars(self.rec, "timeseries/jcs/rotation_deg", t, j[:, 3:] * DEG_PER_RAD,
+                         names=["flexion (deg)", "valgus (deg)", "internal rotation (deg)"],
+                         style=style)
 
     def scene(self, t: np.ndarray, v_isl: np.ndarray, q: np.ndarray, f: np.ndarray,
               slot: _Slot) -> None:
@@ -577,6 +598,8 @@ def replay_blueprint() -> Any:
             rrb.TimeSeriesView(origin="/timeseries/volts/isl", name="ISL volts (V)"),
             rrb.TimeSeriesView(origin="/timeseries/volts/load_cell", name="load-cell volts (V)"),
             rrb.TimeSeriesView(origin="/timeseries/protocol", name="active load"),
+            rrb.TimeSeriesView(origin="/timeseries/jcs/translation_mm", name="JCS translation (mm)"),
+            rrb.TimeSeriesView(origin="/timeseries/jcs/rotation_deg", name="JCS rotation (deg)"),
         ),
         rrb.TextLogView(origin="/events", name="events"),
     )
@@ -636,6 +659,14 @@ def replay_recording(
             raise BadInputError(f"{name} must be between {MIN_RATE_HZ:g} and {MAX_RATE_HZ:g} Hz, "
                                 f"got {value!r}")
     header = read_header(path)
+    from reduction.jcs_series import is_imported_session
+
+    if is_imported_session(header.session):  # kneerig import simvitro: JCS, loads, holds, laxity
+        if calibration_file is not None:
+            raise BadInputError("--calibration does not apply to an imported simVITRO recording")
+        from reduction.replay_simvitro import replay_imported
+
+        return replay_imported(path, target, header=header, series_rate_Hz=series_rate_Hz)
     if calibration_file is not None:
         cal = load_calibration_file(calibration_file)
     else:
