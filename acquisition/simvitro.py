@@ -99,7 +99,7 @@ DEFAULT_CONVENTION: dict[str, Any] = {
 DEFAULT_MIN_HOLD_S = 0.5
 DEFAULT_LAG_WARN_MS = 10.0
 DEFAULT_MAX_LAG_MS = 200.0
-DECIMATE_TO_S = 0.002  # the lag estimate works on the smoothed signals at >= 2 ms spacing
+DECIMATE_TO_S = 0.005  # the lag estimate works on the 50 ms-smoothed signals at >= 5 ms spacing
 DEFAULT_END_WINDOW_S = 0.5
 M_TO_MM = 1000.0
 NM_TO_NMM = 1000.0
@@ -615,29 +615,20 @@ def read_trial(
     # The recording's blocks are built here, once, column by column from the TDMS arrays (no
     # intermediate (n, 6) copies): jcs7 = absolute JCS (mm, rad) + Flexion Angle (rad);
     # load_block = measured loads (N, N mm) [+ commanded]. The trial's arrays are views of them.
-    jcs7 = np.empty((n, 7))
-    for c, ch in enumerate(kin + [flexion_deg_ch]):
-        x = ch * RAD_PER_DEG if c >= 3 else ch
-        if shift_ms:
-            x = np.interp(time_s + shift_ms * 1e-3, time_s, x)
-        if c < 6:
-            np.add(x, offset[c], out=jcs7[:, c])
-        else:
-            jcs7[:, c] = x
-    load_block = np.empty((n, 6 if commanded is None else 12))
-    for c, ch in enumerate(loads + (commanded or [])):
-        if c % 6 >= 3:
-            np.multiply(ch, NM_TO_NMM, out=load_block[:, c])
-        else:
-            load_block[:, c] = ch
-    for label, block, cols in ((GROUP_KINEMATICS, jcs7, slice(0, 6)), (GROUP_LOADS, load_block, slice(0, 6)),
-                               (GROUP_DESIRED, load_block, slice(6, 12)),
-                               (f"{GROUP_FLEXION}/{CHANNEL_FLEXION}", jcs7, slice(6, 7))):
-        part = block[:, cols]
-        if part.size and not np.isfinite(part.sum()):  # one pass; the count only on failure
-            bad = int(np.sum(~np.isfinite(part)))
+    labels = [(GROUP_KINEMATICS, c) for c in KINEMATIC_CHANNELS] + [(GROUP_FLEXION, CHANNEL_FLEXION)]
+    labels += [(GROUP_LOADS, c) for c in LOAD_CHANNELS] + [(GROUP_DESIRED, c) for c in LOAD_CHANNELS]
+    for (group, name), ch in zip(labels, kin + [flexion_deg_ch] + loads + (commanded or [])):
+        if not math.isfinite(float(np.add.reduce(ch))):  # one contiguous pass; count on failure
+            bad = int(np.sum(~np.isfinite(ch)))
             if bad:
-                raise SimVitroError(f"{where}: {label} has {bad} non-finite value(s)")
+                raise SimVitroError(f"{where}: {group}/{name} has {bad} non-finite value(s)")
+    kin_cols = kin + [flexion_deg_ch]
+    if shift_ms:
+        kin_cols = [np.interp(time_s + shift_ms * 1e-3, time_s, x) for x in kin_cols]
+    jcs7 = _fill_columns(kin_cols, scale=[1.0] * 3 + [RAD_PER_DEG] * 4, add=list(offset) + [0.0])
+    load_cols = loads + (commanded or [])
+    load_block = _fill_columns(load_cols, scale=([1.0] * 3 + [NM_TO_NMM] * 3) * (len(load_cols) // 6),
+                               add=[0.0] * len(load_cols))
     jcs_abs = jcs7[:, :6]
     flexion_angle = jcs7[:, 6]
     loads_i = load_block[:, :6]
@@ -698,8 +689,8 @@ def estimate_lag_ms(time_s: np.ndarray, f_gen: np.ndarray, q_gen: np.ndarray, *,
         return None
     w = max(int(round(smooth_s / dt)), 1)
     step = max(int(DECIMATE_TO_S / dt), 1)  # the smoothed rates carry nothing faster
-    x = np.gradient(_moving_mean(f_gen[:, k], w)[::step])
-    y = np.gradient(_moving_mean(q_gen[:, k], w)[::step])
+    x = np.gradient(_moving_mean(f_gen[:, k], w, step=step))
+    y = np.gradient(_moving_mean(q_gen[:, k], w, step=step))
     dt *= step
     x = (x - x.mean()) / (np.std(x) + 1e-300)
     y = (y - y.mean()) / (np.std(y) + 1e-300)
@@ -718,6 +709,31 @@ def estimate_lag_ms(time_s: np.ndarray, f_gen: np.ndarray, q_gen: np.ndarray, *,
         if den < 0:
             frac = 0.5 * (c[i - 1] - c[i + 1]) / den
     return float((lags[i] + frac) * dt * 1e3)
+
+
+_FILL_ROWS = 8192  # rows per cache-sized block when interleaving channels into sample rows
+
+
+def _fill_columns(columns: list[np.ndarray], *, scale: list[float], add: list[float]) -> np.ndarray:
+    """``out[:, c] = columns[c] * scale[c] + add[c]`` as one C-contiguous ``(n, len(columns))``
+    array, written in row blocks of :data:`_FILL_ROWS` (cache-friendly; a column at a time over
+    the whole array would stream it from memory once per column)."""
+    n, m = columns[0].shape[0], len(columns)
+    out = np.empty((n, m))
+    for r0 in range(0, n, _FILL_ROWS):
+        r1 = min(n, r0 + _FILL_ROWS)
+        block = out[r0:r1]
+        for c in range(m):
+            x = columns[c][r0:r1]
+            if scale[c] != 1.0:
+                np.multiply(x, scale[c], out=block[:, c])
+                if add[c]:
+                    block[:, c] += add[c]
+            elif add[c]:
+                np.add(x, add[c], out=block[:, c])
+            else:
+                block[:, c] = x
+    return out
 
 
 def _same_lengths(tdms: Any, group: str, names: tuple[str, ...], where: str) -> None:
@@ -742,14 +758,15 @@ HOLD_SCALES = np.array([55.0, 55.0, 55.0, 3000.0, 3000.0, 3000.0])
 """Load scales (N, N mm) that make the six generalized forces comparable (the paper's magnitudes)."""
 
 
-def _moving_mean(x: np.ndarray, w: int) -> np.ndarray:
-    """Centred moving mean over ``w`` samples (``np.convolve(x, ones(w)/w, "same")``, by cumsum)."""
+def _moving_mean(x: np.ndarray, w: int, *, step: int = 1) -> np.ndarray:
+    """Centred moving mean over ``w`` samples (``np.convolve(x, ones(w)/w, "same")``, by cumsum),
+    at every ``step``-th sample (``[::step]`` of it)."""
     if w <= 1:
-        return np.asarray(x, dtype=float).copy()
+        return np.asarray(x, dtype=float)[::step].copy()
     c = np.concatenate([[0.0], np.cumsum(x, dtype=float)])
     n = x.shape[0]
     # "same" keeps full-convolution index i + (w - 1) // 2: samples i - w//2 .. i + (w-1)//2
-    i = np.arange(n)
+    i = np.arange(0, n, step)
     start = np.clip(i - w // 2, 0, n)
     stop = np.clip(i + (w - 1) // 2 + 1, 0, n)
     return (c[stop] - c[start]) / w

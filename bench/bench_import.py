@@ -15,8 +15,10 @@ Then, in this one process and interleaved, ``--repeat`` times (default 3), it ti
 2. the import: ``kneerig import simvitro FOLDER... --out OUT.mcap --force`` run in-process
    (``kneerig.cli.main``): reading, checks, holds, lag estimate, writing the recording,
 
-and prints the best of each and the ratio import / npTDMS (the issue's target: <= 2). The
-machine may be shared: compare the ratio of one run, not times across runs.
+and prints the best of each and the ratio import / npTDMS (the issue's target: <= 2), the same
+ratio in CPU seconds (all threads; steadier on a shared machine), and one more import timed in
+its two phases (reading + checking; writing the recording). The machine may be shared: compare
+the ratios of one run, not times across runs.
 """
 
 from __future__ import annotations
@@ -102,6 +104,21 @@ def time_import(folders: list[Path], out: Path) -> tuple[float, float]:
     return dt, dc
 
 
+def time_phases(folders: list[Path], out: Path) -> dict[str, tuple[float, float]]:
+    """One more import, in its two phases (wall, CPU s): reading + checking every trial
+    (``acquisition.import_cli.read_trials``), and writing the recording
+    (``write_simvitro_recording``: MCAP zstd chunks with CRCs)."""
+    from acquisition.import_cli import read_trials, write_simvitro_recording
+
+    t, c = time.perf_counter(), time.process_time()
+    trials = read_trials([str(f) for f in folders])
+    read = (time.perf_counter() - t, time.process_time() - c)
+    t, c = time.perf_counter(), time.process_time()
+    write_simvitro_recording(trials, out, overwrite=True)
+    write = (time.perf_counter() - t, time.process_time() - c)
+    return {"read + check (threads)": read, "write recording": write}
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--cache", metavar="DIR", help="where the TDMS trial set is kept")
@@ -136,6 +153,7 @@ def main(argv: list[str] | None = None) -> int:
                   f"{imports[-1]:.3f} s (CPU {import_cpu[-1]:.3f} s), ratio {imports[-1] / reads[-1]:.2f}",
                   file=sys.stderr)
         out_size = out.stat().st_size
+        phases = time_phases(folders, Path(tmp) / "phases.mcap")
     best_read, best_import = min(reads), min(imports)
     print(f"{len(files)} TDMS files, {size / 1e6:.1f} MB, {n} samples "
           f"({n / RATE_HZ / 60:.1f} min at {RATE_HZ:g} Hz); recording {out_size / 1e6:.1f} MB")
@@ -144,6 +162,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"ratio import / npTDMS: {best_import / best_read:.2f} (target <= 2); CPU seconds (all "
           f"threads, best): {min(import_cpu):.3f} / {min(read_cpu):.3f} = "
           f"{min(import_cpu) / min(read_cpu):.2f}")
+    for name, (wall, cpu) in phases.items():
+        print(f"  phase {name}: {wall:.3f} s wall, {cpu:.3f} s CPU")
     return 0
 
 

@@ -82,3 +82,10 @@ def test_fft_lag_correlation_finds_a_known_delay():
         q[:, 1] = np.interp(t - lag_ms * 1e-3, t, load) / 30.0
         got = sv.estimate_lag_ms(t, f, q)
         assert abs(got - lag_ms) <= 5.0, (lag_ms, got)  # the tolerance
+
+
+@pytest.mark.parametrize("w, step", [(1, 1), (5, 1), (6, 3), (50, 5)])
+def test_moving_mean_is_the_same_mode_convolution(w, step):
+    x = np.random.default_rng(3).normal(size=1003)
+    want = np.convolve(x, np.ones(w) / w, mode="same")[::step]
+    np.testing.assert_allclose(sv._moving_mean(x, w, step=step), want, rtol=0, atol=1e-12)
