@@ -33,8 +33,9 @@ Time series (columnar ``send_columns`` in slices of ~10k rows)
 
     ``timeseries/jcs/translation_mm`` (medial, posterior, superior, mm) and
     ``timeseries/jcs/rotation_deg`` (flexion, valgus, internal rotation, deg): the absolute
-    Grood–Suntay coordinates (:mod:`kneerig.jcs`, the session's ``knee_side``) of each row's pose
-    ``T_eq pose(q)``. An imported simVITRO recording is replayed by
+    Grood–Suntay coordinates (:mod:`kneerig.jcs`, the session's ``knee_side``) of the pose
+    ``T_eq pose(q)`` of the rows the 3D scene is drawn from (``--scene-rate-hz``, default 10 Hz:
+    six more series at the full row rate would cost replay ~10% more). An imported simVITRO recording is replayed by
     :mod:`reduction.replay_simvitro` instead (JCS, measured vs commanded loads, holds, laxity).
 
     ``.../load_applied`` and ``.../load_removed`` children of the q and wrench plots are event
@@ -187,6 +188,7 @@ class _Replayer:
             return [f"{c} ({u})" for c, u in zip(ch, units)]
 
         self.side = str(header.session.get("knee_side") or "right")  # for the JCS plots
+        self.jcs_styled = False
         self.isl_names = names(rf.TOPIC_ISL, "pot")
         self.lc_names = names(rf.TOPIC_LOADCELL, "bridge")
 
@@ -421,7 +423,6 @@ class _Replayer:
                          names=["fx (N)", "fy (N)", "fz (N)"], style=style)
         viz.send_scalars(rec, "timeseries/wrench/moment_Nmm", t, f[:, 3:],
                          names=["mx (N mm)", "my (N mm)", "mz (N mm)"], style=style)
-        self.emit_jcs(t, q, slot, style=style)
         # 3D scene: every scene_step-th row, on the global row counter
         n = t.shape[0]
         first = (-self.row_counter) % self.scene_step
@@ -430,14 +431,17 @@ class _Replayer:
         self.summary.duration_s = max(self.summary.duration_s, float(t[-1]))
         if first < n:
             sl = slice(first, None, self.scene_step)
+            self.emit_jcs(t[sl], q[sl], slot)  # at the scene's rows: cheap beside the 24 series
             self.scene(t[sl], v_isl[sl], q[sl], f[sl], slot)
 
-    def emit_jcs(self, t: np.ndarray, q: np.ndarray, slot: _Slot, *, style: bool) -> None:
+    def emit_jcs(self, t: np.ndarray, q: np.ndarray, slot: _Slot) -> None:
         """``timeseries/jcs/*``: Grood–Suntay coordinates of the rows' pose ``T_eq pose(q)``."""
         from acquisition.rigid import pose_from_q
         from kneerig import viz
         from kneerig.jcs import jcs_from_pose
 
+        style = not self.jcs_styled
+        self.jcs_styled = True
         j = jcs_from_pose(slot.T_eq @ pose_from_q(q), side=self.side)
         viz.send_scalars(self.rec, "timeseries/jcs/translation_mm", t, j[:, :3],
                          names=["medial (mm)", "posterior (mm)", "superior (mm)"], style=style)

@@ -127,7 +127,11 @@ def test_our_replay_has_jcs_plots_equal_to_the_api(tmp_path):
     t, tr = timed(ents, "/timeseries/jcs/translation_mm")
     _, rot = timed(ents, "/timeseries/jcs/rotation_deg")
     want = kneerig.open_recording(str(rec)).jcs()
-    np.testing.assert_allclose(t, want.index.to_numpy(), rtol=0, atol=1e-9)
-    np.testing.assert_allclose(tr, want.iloc[:, :3].to_numpy(), rtol=0, atol=1e-7)
-    np.testing.assert_allclose(rot, want.iloc[:, 3:6].to_numpy(), rtol=0, atol=1e-7)
+    # at the 3D scene's rows (10 Hz of the 20 Hz rows: every 2nd sample), at their times
+    t_all = want.index.to_numpy()
+    idx = np.searchsorted(t_all, t)
+    np.testing.assert_allclose(t_all[idx], t, rtol=0, atol=1e-9)
+    assert len(t) == len(range(0, len(t_all), 2)) and np.allclose(np.diff(idx), 2)
+    np.testing.assert_allclose(tr, want.iloc[idx, :3].to_numpy(), rtol=0, atol=1e-7)
+    np.testing.assert_allclose(rot, want.iloc[idx, 3:6].to_numpy(), rtol=0, atol=1e-7)
     assert np.ptp(tr[:, 1]) > 0.01 and math.isfinite(float(rot.sum()))  # it moves under load
