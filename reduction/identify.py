@@ -333,7 +333,8 @@ def result_to_dict(result: Identification) -> dict[str, Any]:
     ``U_adjusted`` {series: 6x6 mm/deg, paper method}; ``F`` {series: [6] measured diagonal};
     ``F_measured`` {series: 6x6 measured wrench columns}; ``repeat_sd`` {series: 6x6 mm/deg};
     ``n_repeats``; ``validation``; ``warnings``; ``segments`` (the segment table);
-    lsq: ``K_knee_se``, ``lsq`` {residual_sd_mm_deg, constrained, comparison}; ``provenance``.
+    lsq: ``K_knee_se``, ``lsq`` {residual_sd_mm_deg, constrained, comparison}; ``provenance``;
+    ``jcs`` (:func:`reduction.jcs_series.identification_jcs`: T_eq and each load's response in JCS).
     """
     m = result.measurement
     out: dict[str, Any] = {
@@ -364,6 +365,9 @@ def result_to_dict(result: Identification) -> dict[str, Any]:
         out["repeat_sd"][name] = to_report_units(s.U_sd).tolist()
         out["n_repeats"][name] = s.n_repeats.tolist()
         out["T_eq"][name] = s.T_eq.tolist()
+    from reduction.jcs_series import identification_jcs  # the same motion in Grood-Suntay JCS
+
+    out["jcs"] = identification_jcs(m.series, side=str((m.session or {}).get("knee_side") or "right"))
     if result.paper_acl_cut is not None:
         out["U_adjusted"]["acl_cut"] = to_report_units(result.paper_acl_cut.U_adjusted).tolist()
         out["paper_steps"] = {

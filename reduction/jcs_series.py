@@ -9,6 +9,7 @@ simVITRO recordings already hold the absolute JCS in ``/isl/potentiometers`` col
 
 from __future__ import annotations
 
+import math
 from typing import Any, Iterable
 
 import numpy as np
@@ -174,5 +175,27 @@ def equilibrium_jcs(v_eq: dict[str, np.ndarray], calibration: dict[str, Any], *,
     return out
 
 
-__all__ = ["recording_jcs", "jcs_from_isl_volts", "equilibrium_jcs", "is_imported_session",
+def identification_jcs(series: dict[str, Any], *, side: str) -> dict[str, Any]:
+    """The ``jcs`` block of ``kneerig identify --json``: per series, the equilibrium ``T_eq`` in
+    JCS and the JCS change of each load's mean response (``T_eq pose(U[:, j])``, U from the
+    reduction), mm/deg. ``series``: ``{name: reduction.measure.SeriesMeasurement}``."""
+    from acquisition.rigid import pose_from_q
+    from kneerig.conventions import WRENCH_NAMES
+
+    def plain(a: np.ndarray) -> list[Any]:
+        return [float(x) if math.isfinite(x) else None for x in np.asarray(a, dtype=float).ravel()]
+
+    out: dict[str, Any] = {
+        "frame": "absolute Grood-Suntay JCS of the tibia relative to the femur (kneerig.jcs)",
+        "side": side, "columns": list(JCS_REPORT_NAMES), "loads": list(WRENCH_NAMES), "series": {}}
+    for name, s in series.items():
+        eq = jcs_to_report(jcs_from_pose(np.asarray(s.T_eq, dtype=float), side=side))
+        resp = jcs_to_report(jcs_from_pose(s.T_eq @ pose_from_q(np.asarray(s.U, dtype=float).T),
+                                           side=side)) - eq
+        out["series"][name] = {"equilibrium": plain(eq),
+                               "load_response": [plain(row) for row in resp]}
+    return out
+
+
+__all__ = ["recording_jcs", "identification_jcs", "jcs_from_isl_volts", "equilibrium_jcs", "is_imported_session",
            "BATCH_SAMPLES"]

@@ -93,3 +93,28 @@ def test_imported_recording_gives_the_absolute_jcs_as_written(tmp_path, side):
         want[:, 3:] *= 180.0 / math.pi
         np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-9)
     assert df.attrs["imported"] and df.attrs["side"] == side
+
+
+def test_identify_json_has_the_jcs_of_t_eq_and_of_each_load_response():
+    """``jcs`` of ``identify --json``: JCS of T_eq and of T_eq pose(U[:, j]), rebuilt here from
+    the document's own T_eq and U with scipy's rotation vector and the independent construction."""
+    import kneerig
+    from scipy.spatial.transform import Rotation
+
+    doc = kneerig.identify(kneerig.open_recording(REPO_REC)).to_dict()
+    block = doc["jcs"]
+    assert block["side"] == "right" and block["loads"] == ["fx", "fy", "fz", "mx", "my", "mz"]
+    for name, entry in block["series"].items():
+        T_eq = np.array(doc["T_eq"][name])
+        eq = _independent_right(T_eq[None])[0]
+        eq_rep = np.r_[eq[:3], np.degrees(eq[3:])]
+        np.testing.assert_allclose(entry["equilibrium"], eq_rep, rtol=0, atol=1e-9)
+        U = np.array(doc["U"][name])  # mm / deg, column j = load j
+        for j in range(6):
+            d = U[:, j]
+            P = np.eye(4)
+            P[:3, :3] = Rotation.from_rotvec(np.radians(d[3:])).as_matrix()
+            P[:3, 3] = d[:3]
+            got = _independent_right((T_eq @ P)[None])[0]
+            want = np.r_[got[:3], np.degrees(got[3:])] - eq_rep
+            np.testing.assert_allclose(entry["load_response"][j], want, rtol=0, atol=1e-8)
