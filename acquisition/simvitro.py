@@ -99,7 +99,7 @@ DEFAULT_CONVENTION: dict[str, Any] = {
 DEFAULT_MIN_HOLD_S = 0.5
 DEFAULT_LAG_WARN_MS = 10.0
 DEFAULT_MAX_LAG_MS = 200.0
-DECIMATE_TO_S = 0.002  # the lag estimate works on the smoothed signals at >= 2 ms spacing
+DECIMATE_TO_S = 0.005  # the lag estimate works on the 50 ms-smoothed signals at >= 5 ms spacing
 DEFAULT_END_WINDOW_S = 0.5
 M_TO_MM = 1000.0
 NM_TO_NMM = 1000.0
@@ -155,12 +155,24 @@ class Convention:
                    document=copy.deepcopy(d))
 
     def coordinates(self, jcs_channels: np.ndarray) -> np.ndarray:
-        """Channel-order kinematics ``(n, 6)`` -> generalized coordinates ``(n, 6)``."""
-        return np.take(jcs_channels, self.coordinate_channels, axis=1) * np.array(self.coordinate_signs)
+        """Channel-order kinematics ``(n, 6)`` -> generalized coordinates ``(n, 6)``.
+
+        The identity (the default) returns ``jcs_channels`` itself (read-only use)."""
+        return _signed_columns(jcs_channels, self.coordinate_channels, self.coordinate_signs)
 
     def forces(self, load_channels: np.ndarray) -> np.ndarray:
         """Channel-order loads ``(n, 6)`` -> generalized forces ``(n, 6)``."""
-        return np.take(load_channels, self.load_channels, axis=1) * np.array(self.load_signs)
+        return _signed_columns(load_channels, self.load_channels, self.load_signs)
+
+
+def _signed_columns(x: np.ndarray, idx: tuple[int, ...], signs: tuple[float, ...]) -> np.ndarray:
+    """``sign[k] * x[:, idx[k]]``, without a copy for the identity and one pass for a negation."""
+    if idx == tuple(range(6)):
+        if all(s == 1.0 for s in signs):
+            return x
+        if all(s == -1.0 for s in signs):
+            return np.negative(x)
+    return np.take(x, idx, axis=1) * np.array(signs)
 
 
 def load_convention(path: str | Path | None) -> Convention:
@@ -211,7 +223,7 @@ class SimVitroTrial:
     jcs : numpy.ndarray, shape (n, 6)
         Absolute joint coordinates (relative channels + Position Offset), channel order.
     jcs_relative : numpy.ndarray, shape (n, 6)
-        As in the TDMS, converted to mm, rad.
+        (property) As in the TDMS, converted to mm, rad: ``jcs - offset``.
     offset : numpy.ndarray, shape (6,)
         The Position Offset in mm, rad (``offset_m_rad`` as written).
     loads : numpy.ndarray, shape (n, 6)
@@ -243,7 +255,6 @@ class SimVitroTrial:
     side: str
     time_s: np.ndarray
     jcs: np.ndarray
-    jcs_relative: np.ndarray
     offset: np.ndarray
     offset_m_rad: np.ndarray
     loads: np.ndarray
@@ -260,12 +271,15 @@ class SimVitroTrial:
     warnings: list[str] = field(default_factory=list)
     lag_ms: float | None = None
     shift_ms: float = 0.0
+    record_blocks: tuple[np.ndarray, np.ndarray] | None = field(default=None, repr=False, compare=False)
+    """``(jcs7 (n, 7), loads (n, 6 or 12))``: the arrays the trial's are views of (the recording's
+    sample-block columns), or None."""
 
     def __post_init__(self) -> None:
         if self.side not in SIDES:
             raise ValueError(f"side must be one of {SIDES}, got {self.side!r}")
         n = self.time_s.shape[0]
-        for name in ("jcs", "jcs_relative", "loads", "q_gen", "f_gen"):
+        for name in ("jcs", "loads", "q_gen", "f_gen"):
             if getattr(self, name).shape != (n, 6):
                 raise ValueError(f"{name} must be ({n}, 6), got {getattr(self, name).shape}")
         for name in ("commanded", "f_gen_commanded"):
@@ -276,6 +290,11 @@ class SimVitroTrial:
             raise ValueError(f"flexion_angle must be ({n},)")
         if self.offset.shape != (6,) or self.offset_m_rad.shape != (6,):
             raise ValueError("offsets must have 6 values")
+
+    @property
+    def jcs_relative(self) -> np.ndarray:
+        """The joint coordinates as in the TDMS (offset not applied), mm, rad, ``(n, 6)``."""
+        return self.jcs - self.offset
 
     @property
     def n_samples(self) -> int:
@@ -570,49 +589,50 @@ def read_trial(
     except Exception as error:  # npTDMS raises many kinds on garbage
         raise SimVitroError(f"{where}: not a readable TDMS file ({type(error).__name__}: {error})") from None
 
+    # every channel checked (group, name, unit, length) before any array is built
     _same_lengths(tdms, GROUP_KINEMATICS, KINEMATIC_CHANNELS, where)
-    kin = np.column_stack([_channel(tdms, GROUP_KINEMATICS, c, u, where)
-                           for c, u in zip(KINEMATIC_CHANNELS, KINEMATIC_UNITS)])
+    kin = [_channel(tdms, GROUP_KINEMATICS, c, u, where) for c, u in zip(KINEMATIC_CHANNELS, KINEMATIC_UNITS)]
     _same_lengths(tdms, GROUP_LOADS, LOAD_CHANNELS, where)
-    loads = np.column_stack([_channel(tdms, GROUP_LOADS, c, u, where)
-                             for c, u in zip(LOAD_CHANNELS, LOAD_UNITS)])
+    loads = [_channel(tdms, GROUP_LOADS, c, u, where) for c, u in zip(LOAD_CHANNELS, LOAD_UNITS)]
     commanded = None
     if GROUP_DESIRED in [g.name for g in tdms.groups()]:
         _same_lengths(tdms, GROUP_DESIRED, LOAD_CHANNELS, where)
-        commanded = np.column_stack([_channel(tdms, GROUP_DESIRED, c, u, where)
-                                     for c, u in zip(LOAD_CHANNELS, LOAD_UNITS)])
+        commanded = [_channel(tdms, GROUP_DESIRED, c, u, where) for c, u in zip(LOAD_CHANNELS, LOAD_UNITS)]
     flexion_deg_ch = _channel(tdms, GROUP_FLEXION, CHANNEL_FLEXION, "deg", where)
     dt_ms = _channel(tdms, GROUP_TIMING, CHANNEL_DT, "ms", where)
-    n = kin.shape[0]
-    for label, arr in (("State.JCS Load", loads), ("Kinetics.JCS.Desired", commanded),
+    n = kin[0].shape[0]
+    for label, arr in (("State.JCS Load", loads[0]), ("Kinetics.JCS.Desired", commanded and commanded[0]),
                        ("Flexion Angle", flexion_deg_ch), ("Actual dt", dt_ms)):
         if arr is not None and arr.shape[0] != n:
             raise SimVitroError(f"{where}: {label} has {arr.shape[0]} samples, State.Knee JCS {n}")
     if n < 2:
         raise SimVitroError(f"{where}: only {n} sample(s)")
-    for label, arr in ((GROUP_KINEMATICS, kin), (GROUP_LOADS, loads), (GROUP_DESIRED, commanded),
-                       (f"{GROUP_FLEXION}/{CHANNEL_FLEXION}", flexion_deg_ch)):
-        if arr is not None and not np.all(np.isfinite(arr)):
-            raise SimVitroError(f"{where}: {label} has {int(np.sum(~np.isfinite(arr)))} non-finite value(s)")
     if not np.all(np.isfinite(dt_ms)) or np.any(dt_ms <= 0):
         raise SimVitroError(f"{where}: {GROUP_TIMING}/{CHANNEL_DT} has non-positive or non-finite values")
 
     time_s = np.cumsum(dt_ms) * MS_TO_S
-    unit_scale = np.array([1.0, 1.0, 1.0, RAD_PER_DEG, RAD_PER_DEG, RAD_PER_DEG])
     offset = offset_m_rad * np.array([M_TO_MM] * 3 + [1.0] * 3)
-    jcs_relative = kin
-    jcs_relative *= unit_scale  # in place: kin is a fresh array (long trials: fewer passes)
-    flexion_angle = flexion_deg_ch * RAD_PER_DEG
+    # The recording's blocks are built here, once, column by column from the TDMS arrays (no
+    # intermediate (n, 6) copies): jcs7 = absolute JCS (mm, rad) + Flexion Angle (rad);
+    # load_block = measured loads (N, N mm) [+ commanded]. The trial's arrays are views of them.
+    labels = [(GROUP_KINEMATICS, c) for c in KINEMATIC_CHANNELS] + [(GROUP_FLEXION, CHANNEL_FLEXION)]
+    labels += [(GROUP_LOADS, c) for c in LOAD_CHANNELS] + [(GROUP_DESIRED, c) for c in LOAD_CHANNELS]
+    for (group, name), ch in zip(labels, kin + [flexion_deg_ch] + loads + (commanded or [])):
+        if not math.isfinite(float(np.add.reduce(ch))):  # one contiguous pass; count on failure
+            bad = int(np.sum(~np.isfinite(ch)))
+            if bad:
+                raise SimVitroError(f"{where}: {group}/{name} has {bad} non-finite value(s)")
+    kin_cols = kin + [flexion_deg_ch]
     if shift_ms:
-        jcs_relative = shift_series(time_s, jcs_relative, shift_ms)
-        flexion_angle = shift_series(time_s, flexion_angle[:, None], shift_ms)[:, 0]
-    jcs_abs = jcs_relative + offset
-    load_scale = np.array([1.0, 1.0, 1.0, NM_TO_NMM, NM_TO_NMM, NM_TO_NMM])
-    loads_i = loads
-    loads_i *= load_scale
-    commanded_i = commanded
-    if commanded_i is not None:
-        commanded_i *= load_scale
+        kin_cols = [np.interp(time_s + shift_ms * 1e-3, time_s, x) for x in kin_cols]
+    jcs7 = _fill_columns(kin_cols, scale=[1.0] * 3 + [RAD_PER_DEG] * 4, add=list(offset) + [0.0])
+    load_cols = loads + (commanded or [])
+    load_block = _fill_columns(load_cols, scale=([1.0] * 3 + [NM_TO_NMM] * 3) * (len(load_cols) // 6),
+                               add=[0.0] * len(load_cols))
+    jcs_abs = jcs7[:, :6]
+    flexion_angle = jcs7[:, 6]
+    loads_i = load_block[:, :6]
+    commanded_i = None if commanded is None else load_block[:, 6:]
     flex_label = float(np.median(flexion_deg_ch))
     jcs_flex_deg = float(np.median(jcs_abs[:, 3])) / RAD_PER_DEG
     if abs(jcs_flex_deg - flex_label) > 1.0:
@@ -632,12 +652,11 @@ def read_trial(
                         f"above {lag_warn_ms:g} ms): correct with --shift-ms {shift_ms + lag:.0f}")
     name = path.name if path.is_dir() else tdms_path.stem.removesuffix("_main_processed")
     return SimVitroTrial(
-        name=name, side=side, time_s=time_s, jcs=jcs_abs, jcs_relative=jcs_relative,
-        offset=offset, offset_m_rad=offset_m_rad, loads=loads_i, commanded=commanded_i,
+        name=name, side=side, time_s=time_s, jcs=jcs_abs, offset=offset, offset_m_rad=offset_m_rad, loads=loads_i, commanded=commanded_i,
         q_gen=q_gen, f_gen=f_gen, f_gen_commanded=f_cmd,
         flexion_angle=flexion_angle, flexion_deg=flex_label, holds=tuple(holds),
         ramps=tuple(ramps), sources=sources, convention=conv.document, warnings=warnings,
-        lag_ms=lag, shift_ms=float(shift_ms))
+        lag_ms=lag, shift_ms=float(shift_ms), record_blocks=(jcs7, load_block))
 
 
 # --------------------------------------------------------------------------------------------
@@ -659,8 +678,6 @@ def estimate_lag_ms(time_s: np.ndarray, f_gen: np.ndarray, q_gen: np.ndarray, *,
     cross-correlated (FFT) over lags up to ``max_lag_ms``; the peak of the larger sign is refined
     by a parabola through its neighbours. Assumes near-uniform sampling (the median dt).
     """
-    from scipy import signal
-
     t = np.asarray(time_s, dtype=float)
     if t.size < 8:
         return None
@@ -672,16 +689,17 @@ def estimate_lag_ms(time_s: np.ndarray, f_gen: np.ndarray, q_gen: np.ndarray, *,
         return None
     w = max(int(round(smooth_s / dt)), 1)
     step = max(int(DECIMATE_TO_S / dt), 1)  # the smoothed rates carry nothing faster
-    x = np.gradient(_moving_mean(f_gen[:, k], w)[::step])
-    y = np.gradient(_moving_mean(q_gen[:, k], w)[::step])
+    x = np.gradient(_moving_mean(f_gen[:, k], w, step=step))
+    y = np.gradient(_moving_mean(q_gen[:, k], w, step=step))
     dt *= step
     x = (x - x.mean()) / (np.std(x) + 1e-300)
     y = (y - y.mean()) / (np.std(y) + 1e-300)
-    c = signal.correlate(y, x, mode="full", method="fft")
-    lags = signal.correlation_lags(y.size, x.size, mode="full")
-    m = int(round(max_lag_ms * 1e-3 / dt))
-    keep = np.abs(lags) <= m
-    c, lags = c[keep], lags[keep]
+    # c[L] = sum_l y[l] x[l - L] for |L| <= m (scipy.signal.correlate(y, x), by a real FFT)
+    m = min(int(round(max_lag_ms * 1e-3 / dt)), y.size - 1)
+    nfft = 1 << int(y.size + m - 1).bit_length()  # >= n + m: no wrap-around within |L| <= m
+    r = np.fft.irfft(np.fft.rfft(y, nfft) * np.conj(np.fft.rfft(x, nfft)), nfft)
+    lags = np.arange(-m, m + 1)
+    c = r[lags % nfft]
     if np.max(c) < -np.min(c):
         c = -c  # a negative compliance sign under the lab's convention
     i = int(np.argmax(c))
@@ -691,6 +709,31 @@ def estimate_lag_ms(time_s: np.ndarray, f_gen: np.ndarray, q_gen: np.ndarray, *,
         if den < 0:
             frac = 0.5 * (c[i - 1] - c[i + 1]) / den
     return float((lags[i] + frac) * dt * 1e3)
+
+
+_FILL_ROWS = 8192  # rows per cache-sized block when interleaving channels into sample rows
+
+
+def _fill_columns(columns: list[np.ndarray], *, scale: list[float], add: list[float]) -> np.ndarray:
+    """``out[:, c] = columns[c] * scale[c] + add[c]`` as one C-contiguous ``(n, len(columns))``
+    array, written in row blocks of :data:`_FILL_ROWS` (cache-friendly; a column at a time over
+    the whole array would stream it from memory once per column)."""
+    n, m = columns[0].shape[0], len(columns)
+    out = np.empty((n, m))
+    for r0 in range(0, n, _FILL_ROWS):
+        r1 = min(n, r0 + _FILL_ROWS)
+        block = out[r0:r1]
+        for c in range(m):
+            x = columns[c][r0:r1]
+            if scale[c] != 1.0:
+                np.multiply(x, scale[c], out=block[:, c])
+                if add[c]:
+                    block[:, c] += add[c]
+            elif add[c]:
+                np.add(x, add[c], out=block[:, c])
+            else:
+                block[:, c] = x
+    return out
 
 
 def _same_lengths(tdms: Any, group: str, names: tuple[str, ...], where: str) -> None:
@@ -715,14 +758,15 @@ HOLD_SCALES = np.array([55.0, 55.0, 55.0, 3000.0, 3000.0, 3000.0])
 """Load scales (N, N mm) that make the six generalized forces comparable (the paper's magnitudes)."""
 
 
-def _moving_mean(x: np.ndarray, w: int) -> np.ndarray:
-    """Centred moving mean over ``w`` samples (``np.convolve(x, ones(w)/w, "same")``, by cumsum)."""
+def _moving_mean(x: np.ndarray, w: int, *, step: int = 1) -> np.ndarray:
+    """Centred moving mean over ``w`` samples (``np.convolve(x, ones(w)/w, "same")``, by cumsum),
+    at every ``step``-th sample (``[::step]`` of it)."""
     if w <= 1:
-        return np.asarray(x, dtype=float).copy()
+        return np.asarray(x, dtype=float)[::step].copy()
     c = np.concatenate([[0.0], np.cumsum(x, dtype=float)])
     n = x.shape[0]
     # "same" keeps full-convolution index i + (w - 1) // 2: samples i - w//2 .. i + (w-1)//2
-    i = np.arange(n)
+    i = np.arange(0, n, step)
     start = np.clip(i - w // 2, 0, n)
     stop = np.clip(i + (w - 1) // 2 + 1, 0, n)
     return (c[stop] - c[start]) / w

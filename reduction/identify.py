@@ -352,7 +352,8 @@ def result_to_dict(result: Identification) -> dict[str, Any]:
     every time a warning names are s from the session start); lsq: ``K_knee_se``, ``K_knee_cov``
     (21x21, upper-triangle order), ``K_knee_ci95_halfwidth`` (t-based), ``lsq`` {se_dof, t975,
     residual_sd_mm_deg, constrained, comparison (with the paper's method's ``paper_warnings``)};
-    ``provenance``.
+    ``provenance``; ``jcs`` (:func:`reduction.jcs_series.identification_jcs`: T_eq and each
+    load's response in JCS).
     """
     m = result.measurement
     out: dict[str, Any] = {
@@ -383,6 +384,9 @@ def result_to_dict(result: Identification) -> dict[str, Any]:
         out["repeat_sd"][name] = to_report_units(s.U_sd).tolist()
         out["n_repeats"][name] = s.n_repeats.tolist()
         out["T_eq"][name] = s.T_eq.tolist()
+    from reduction.jcs_series import identification_jcs  # the same motion in Grood-Suntay JCS
+
+    out["jcs"] = identification_jcs(m.series, side=str((m.session or {}).get("knee_side") or "right"))
     if result.paper_acl_cut is not None:
         out["U_adjusted"]["acl_cut"] = to_report_units(result.paper_acl_cut.U_adjusted).tolist()
         out["paper_steps"] = {
