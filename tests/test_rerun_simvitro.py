@@ -1,5 +1,5 @@
 """rerun replay of imported simVITRO recordings (JCS, loads, holds, laxity curves) and the JCS
-plots of our own recordings' replay, read back with rerun's own reader (tests/rrd.py)."""
+plots of our own recordings' replay, read back with rerun's own reader (tests/helpers.py read_rrd)."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import pytest
 
 import simvitro_fixture as fx
 from kneerig.cli import main
-from tests.rrd import read_rrd
+from helpers import read_rrd
 
 NS = 1_000_000_000
 
