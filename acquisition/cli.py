@@ -13,8 +13,9 @@ from typing import Any
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Add this stage's subcommands to the kneerig parser."""
-    from acquisition.protocol import MAX_BLOCK_S, MAX_PHASE_S, MAX_RATE_HZ, MAX_SEED
+    from acquisition.protocol import MAX_BLOCK_S, MAX_RATE_HZ, MAX_SEED, ProtocolPlan
     from kneerig.argtypes import bounded_float, bounded_int, path_text
+    from kneerig.options import add_options
     p = sub.add_parser("simulate", help="simulate the paper's experiment and write an MCAP recording",
                        description="Simulate a cadaveric knee test (ISL + six-axis load cell) and "
                                    "write the raw voltages to an MCAP recording.")
@@ -32,15 +33,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    metavar="HZ", help="sampling rate, 1 Hz to 1 MHz with a whole-ns period (default 1000)")
     p.add_argument("--noise", choices=("paper", "none"), default="paper",
                    help="paper: realistic sensors and specimen; none: ideal, for exact checks")
-    phase = bounded_float(0.0, MAX_PHASE_S, unit="s", lo_open=True)
-    p.add_argument("--hold-s", type=phase, default=30.0, metavar="S", help="load hold time (default 30)")
-    p.add_argument("--baseline-s", type=phase, default=5.0, metavar="S", help="baseline before each load (default 5)")
-    p.add_argument("--recovery-s", type=phase, default=10.0, metavar="S", help="recovery after each load (default 10)")
-    p.add_argument("--settle-s", type=phase, default=30.0, metavar="S",
-                   help="settling at the start of each series (default 30)")
-    p.add_argument("--repeats", type=bounded_int(1, 10**9), default=3,
-                   help="repeats per load (default 3; the planned loads must fit in a quarter of "
-                        "the available memory, about 4 kB each)")
+    # the protocol's timing and repeats: flags, bounds, defaults and help from ProtocolPlan's fields
+    add_options(p, ProtocolPlan, ("hold_s", "baseline_s", "recovery_s", "settle_s", "repeats"))
     p.add_argument("--series", default="intact,acl_cut", help="series to run (default intact,acl_cut)")
     p.add_argument("--loads", default="0,1,2,3,4,5", metavar="I,J,..",
                    help="load indices to apply, in order (0..5 = fx fy fz mx my mz; default all)")

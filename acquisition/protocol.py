@@ -28,7 +28,9 @@ from collections.abc import Iterator
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
+from kneerig.argtypes import bounded_float, bounded_int
 from kneerig.errors import BadInputError
+from kneerig.options import option
 
 LOAD_NAMES = ("fx", "fy", "fz", "mx", "my", "mz")
 
@@ -44,6 +46,7 @@ MAX_RATE_HZ = 1e6
 """Highest sampling rate (Hz); the lowest is 1 Hz."""
 MAX_SEED = 2**63 - 1
 """Largest random seed."""
+_phase = bounded_float(0.0, MAX_PHASE_S, unit="s", lo_open=True)
 
 
 def _paper_magnitudes() -> dict[str, tuple[float, ...]]:
@@ -70,12 +73,17 @@ class ProtocolPlan:
     series: tuple[str, ...] = ("intact", "acl_cut")
     magnitudes: dict[str, tuple[float, ...]] = field(default_factory=_paper_magnitudes)
     load_order: tuple[int, ...] = (0, 1, 2, 3, 4, 5)
-    repeats: int = 3
+    repeats: int = option(3, flag="--repeats", type=bounded_int(1, 10**9),
+                          help="repeats per load (default: {default}; the planned loads must fit in a "
+                               "quarter of the available memory, about 4 kB each)")
     preload_N: float = field(default_factory=paper_preload_N)
-    settle_s: float = 30.0
-    baseline_s: float = 5.0
-    hold_s: float = 30.0
-    recovery_s: float = 10.0
+    settle_s: float = option(30.0, flag="--settle-s", type=_phase, metavar="S",
+                             help="settling at the start of each series")
+    baseline_s: float = option(5.0, flag="--baseline-s", type=_phase, metavar="S",
+                               help="baseline before each load")
+    hold_s: float = option(30.0, flag="--hold-s", type=_phase, metavar="S", help="load hold time")
+    recovery_s: float = option(10.0, flag="--recovery-s", type=_phase, metavar="S",
+                               help="recovery after each load")
     read_window_s: tuple[float, float] = (20.0, 30.0)
 
     def __post_init__(self) -> None:

@@ -10,17 +10,39 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-from acquisition.protocol import MAX_PHASE_S
-from kneerig.argtypes import bounded_float, path_text
+from kneerig.argtypes import path_text
+from kneerig.options import add_options, options_from_args
+from reduction.options import IdentifyOptions
 
-# ranges of the numeric options: a window or baseline up to a day (a protocol phase's limit),
-# thresholds and assumed diagonals up to what an ISL can move (100 mm, 90 deg), creep rates
-# up to 1000 per s; outside them a value cannot be meant and is refused in one line
-_seconds = bounded_float(0.0, MAX_PHASE_S, unit="s")
-_positive_seconds = bounded_float(0.0, MAX_PHASE_S, unit="s", lo_open=True)
-_mm = bounded_float(0.0, 100.0, unit="mm")
-_deg = bounded_float(0.0, 90.0, unit="deg")
-_rate = bounded_float(0.0, 1000.0, lo_open=True)
+
+def add_identify_options(parser: argparse.ArgumentParser) -> None:
+    """Add the options that make an :class:`~reduction.options.IdentifyOptions` to ``parser``.
+
+    The numeric options and ``--method`` come from the dataclass's fields (flag, bounds, default,
+    help); then ``--calibration``, ``--geometry`` and ``--[no-]validate-crcs``. Read them back with
+    :func:`identify_options_from_args`. Reused by every command that identifies (e.g. a batch).
+    """
+    add_options(parser, IdentifyOptions)
+    parser.add_argument("--calibration", type=path_text, metavar="FILE",
+                        help="calibration JSON overriding the recording's")
+    parser.add_argument("--geometry", type=path_text, metavar="FILE",
+                        help="JSON with 'acl' and 'cartilage' (reference-file layout) overriding the "
+                             "recording's")
+    parser.add_argument("--validate-crcs", dest="validate_crcs", action="store_true", default=True,
+                        help="check MCAP CRCs while reading (the default; kept for old scripts)")
+    parser.add_argument("--no-validate-crcs", dest="validate_crcs", action="store_false",
+                        help="skip the CRC checks (faster; a flipped bit inside a chunk may go unnoticed)")
+
+
+def identify_options_from_args(args: argparse.Namespace) -> IdentifyOptions:
+    """The :class:`~reduction.options.IdentifyOptions` of options added by :func:`add_identify_options`."""
+    from kneerig.errors import BadInputError
+
+    if args.window_s[1] <= args.window_s[0]:
+        raise BadInputError(f"--window-s {args.window_s[0]:g} {args.window_s[1]:g}: the end must be "
+                            "after the start")
+    return options_from_args(IdentifyOptions, args, calibration_file=args.calibration,
+                             geometry_file=args.geometry, validate_crcs=args.validate_crcs)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -32,35 +54,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         "and identify K_joint (ACL cut), K_knee = K_joint - K_layer, and validate on the intact series.",
     )
     p.add_argument("recording", type=path_text, metavar="REC", help="the MCAP recording")
-    p.add_argument("--method", choices=("paper", "lsq"), default="paper",
-                   help="paper: threshold + eq 14 + F U^-1 (default); lsq: SPD least squares with SEs")
-    p.add_argument("--window-s", nargs=2, type=_seconds, default=[20.0, 30.0], metavar=("START", "END"),
-                   help="read window after the load was applied, s (default 20 30); it must end before "
-                   "the load is removed")
-    p.add_argument("--baseline-s", type=_positive_seconds, default=5.0, metavar="S",
-                   help="baseline length just before each load, s (default 5); it must hold no other "
-                   "load's application or removal")
-    p.add_argument("--threshold-mm", type=_mm, default=0.5, metavar="MM",
-                   help="off-diagonal |u| below this is set to 0 (0 disables; default 0.5)")
-    p.add_argument("--threshold-deg", type=_deg, default=0.5, metavar="DEG",
-                   help="off-diagonal |theta| below this is set to 0 (0 disables; default 0.5)")
-    p.add_argument("--assume-diagonal-mm", type=_mm, default=0.5, metavar="MM",
-                   help="a translation diagonal below the resolution is set to this (0: keep; default 0.5)")
-    p.add_argument("--assume-diagonal-deg", type=_deg, default=0.5, metavar="DEG",
-                   help="a rotation diagonal below the resolution is set to this (0: keep; default 0.5)")
-    p.add_argument("--creep-mm-per-s", type=_rate, default=0.01, metavar="R",
-                   help="a read window is still creeping when its slope exceeds this and its drift exceeds "
-                   "the repeat scatter and the noise (default 0.01 mm/s)")
-    p.add_argument("--creep-deg-per-s", type=_rate, default=0.01, metavar="R",
-                   help="a read window is still creeping when its slope exceeds this and its drift exceeds "
-                   "the repeat scatter and the noise (default 0.01 deg/s)")
-    p.add_argument("--calibration", type=path_text, metavar="FILE", help="calibration JSON overriding the recording's")
-    p.add_argument("--geometry", type=path_text, metavar="FILE",
-                   help="JSON with 'acl' and 'cartilage' (reference-file layout) overriding the recording's")
-    p.add_argument("--validate-crcs", dest="validate_crcs", action="store_true", default=True,
-                   help="check MCAP CRCs while reading (the default; kept for old scripts)")
-    p.add_argument("--no-validate-crcs", dest="validate_crcs", action="store_false",
-                   help="skip the CRC checks (faster; a flipped bit inside a chunk may go unnoticed)")
+    add_identify_options(p)
     p.add_argument("--out", type=path_text, metavar="FILE", help="write the result JSON (loadable by `kneerig model`)")
     p.add_argument("--force", action="store_true", help="overwrite existing --out and --rerun files")
     p.add_argument("--json", action="store_true", help="print the result as one JSON object")
@@ -74,28 +68,10 @@ def run_identify(args: argparse.Namespace) -> int:
     import json
 
     from kneerig.outputs import OutputTransaction
-    from reduction.identify import IdentifyOptions, identify_recording, result_to_dict
+    from reduction.identify import identify_recording, result_to_dict
     from reduction.report import format_report
 
-    from kneerig.errors import BadInputError
-
-    if args.window_s[1] <= args.window_s[0]:
-        raise BadInputError(f"--window-s {args.window_s[0]:g} {args.window_s[1]:g}: the end must be "
-                            "after the start")
-    options = IdentifyOptions(
-        method=args.method,
-        window_s=(float(args.window_s[0]), float(args.window_s[1])),
-        baseline_s=args.baseline_s,
-        threshold_mm=args.threshold_mm,
-        threshold_deg=args.threshold_deg,
-        assume_diagonal_mm=args.assume_diagonal_mm,
-        assume_diagonal_deg=args.assume_diagonal_deg,
-        creep_mm_per_s=args.creep_mm_per_s,
-        creep_deg_per_s=args.creep_deg_per_s,
-        calibration_file=args.calibration,
-        geometry_file=args.geometry,
-        validate_crcs=args.validate_crcs,
-    )
+    options = identify_options_from_args(args)
     # every output is checked and locked before the work and moved into place only when all
     # of them were written (kneerig.outputs): a failing --rerun leaves an existing --out intact
     with OutputTransaction(inputs=[("REC", args.recording), ("--calibration", args.calibration),

@@ -26,6 +26,7 @@ from kneerig.knee import cartilage_from_dict, graft_from_dict, paper_reference
 
 from reduction.calibration import Calibration, load_calibration_file
 from reduction.measure import LOAD_NAMES, Measurement, MeasureOptions, SeriesMeasurement, scan_recording
+from reduction.options import METHODS, IdentifyOptions  # noqa: F401  (re-exported: defined once there)
 from reduction.soundness import exclude_unsound
 from reduction.stiffness import (
     LsqFit,
@@ -38,53 +39,6 @@ from reduction.stiffness import (
 )
 
 RESULT_FORMAT = "kneerig.stiffness_result.v1"
-METHODS = ("paper", "lsq")
-
-
-@dataclass(frozen=True, slots=True)
-class IdentifyOptions:
-    """Every parameter of an identification (recorded in the result's provenance)."""
-
-    method: str = "paper"
-    window_s: tuple[float, float] = (20.0, 30.0)
-    baseline_s: float = 5.0
-    threshold_mm: float = 0.5
-    threshold_deg: float = 0.5
-    assume_diagonal_mm: float = 0.5
-    assume_diagonal_deg: float = 0.5
-    creep_mm_per_s: float = 0.01
-    creep_deg_per_s: float = 0.01
-    calibration_file: str | None = None
-    geometry_file: str | None = None
-    validate_crcs: bool = True
-
-    def __post_init__(self) -> None:
-        if self.method not in METHODS:
-            raise BadInputError(f"--method must be one of {', '.join(METHODS)}, got {self.method!r}")
-        for name in ("threshold_mm", "threshold_deg", "assume_diagonal_mm", "assume_diagonal_deg"):
-            v = getattr(self, name)
-            if not math.isfinite(v) or v < 0:
-                raise BadInputError(f"--{name.replace('_', '-')} must be >= 0, got {v:g}")
-
-    def measure_options(self) -> MeasureOptions:
-        return MeasureOptions(window_s=self.window_s, baseline_s=self.baseline_s,
-                              creep_mm_per_s=self.creep_mm_per_s, creep_deg_per_s=self.creep_deg_per_s)
-
-    def to_dict(self) -> dict[str, Any]:
-        return {
-            "method": self.method,
-            "window_s": list(self.window_s),
-            "baseline_s": self.baseline_s,
-            "threshold_mm": self.threshold_mm,
-            "threshold_deg": self.threshold_deg,
-            "assume_diagonal_mm": self.assume_diagonal_mm,
-            "assume_diagonal_deg": self.assume_diagonal_deg,
-            "creep_mm_per_s": self.creep_mm_per_s,
-            "creep_deg_per_s": self.creep_deg_per_s,
-            "calibration_file": self.calibration_file,
-            "geometry_file": self.geometry_file,
-            "validate_crcs": self.validate_crcs,
-        }
 
 
 @dataclass(slots=True)

@@ -51,6 +51,7 @@ from kneerig.conventions import DEG_PER_RAD, DOF_NAMES, NS_PER_S, WRENCH_NAMES
 from kneerig.errors import BadInputError, DamagedRecordingError, RecordingError
 
 from reduction.calibration import Calibration, compute_femur_tibia, compute_loadcell_wrench, compute_q_f
+from reduction.options import MeasureOptions  # noqa: F401  (re-exported: defined once there)
 
 LOAD_NAMES = WRENCH_NAMES
 
@@ -58,40 +59,6 @@ LOAD_NAMES = WRENCH_NAMES
 # --------------------------------------------------------------------------------------------
 # records
 # --------------------------------------------------------------------------------------------
-@dataclass(frozen=True, slots=True)
-class MeasureOptions:
-    """Parameters of segmentation and measurement (all times in s).
-
-    Attributes
-    ----------
-    window_s : (float, float)
-        Read window after the load was applied (paper: 20-30 s).
-    baseline_s : float
-        Length of the baseline just before the load was applied.
-    creep_mm_per_s, creep_deg_per_s : float
-        A read window whose fitted slope exceeds these (any dof) and whose drift over the window
-        exceeds the repeat scatter (and 4 standard errors, when they can be estimated) is flagged
-        as still creeping (:func:`_flag_creep`).
-    """
-
-    window_s: tuple[float, float] = (20.0, 30.0)
-    baseline_s: float = 5.0
-    creep_mm_per_s: float = 0.01
-    creep_deg_per_s: float = 0.01
-
-    def __post_init__(self) -> None:
-        w0, w1 = (float(x) for x in self.window_s)
-        if not (math.isfinite(w0) and math.isfinite(w1) and 0 <= w0 < w1):
-            raise BadInputError(f"--window-s must be two numbers 0 <= start < end, got {w0:g} {w1:g}")
-        if not (math.isfinite(self.baseline_s) and self.baseline_s > 0):
-            raise BadInputError(f"--baseline-s must be > 0, got {self.baseline_s:g}")
-        for name in ("creep_mm_per_s", "creep_deg_per_s"):
-            v = getattr(self, name)
-            if not (math.isfinite(v) and v > 0):
-                raise BadInputError(f"--{name.replace('_', '-')} must be > 0, got {v:g}")
-        object.__setattr__(self, "window_s", (w0, w1))
-
-
 @dataclass(slots=True)
 class _Accumulator:
     """Exact mean of volts over ``[t_start_ns, t_end_ns)`` plus per-block pieces."""

@@ -66,10 +66,13 @@ import numpy as np
 
 from kneerig.conventions import DEG_PER_RAD, NS_PER_S
 from kneerig.errors import BadInputError, RecordingError
+from kneerig.options import default_of
+from reduction.options import ReplayOptions
 
-DEFAULT_EXAGGERATION = 20.0
-DEFAULT_SCENE_RATE_HZ = 10.0
-DEFAULT_SERIES_RATE_HZ = 100.0
+DEFAULT_EXAGGERATION = default_of(ReplayOptions, "exaggerate")
+DEFAULT_SCENE_RATE_HZ = default_of(ReplayOptions, "scene_rate_hz")
+DEFAULT_SERIES_RATE_HZ = default_of(ReplayOptions, "series_rate_hz")
+DEFAULT_BASELINE_S = default_of(ReplayOptions, "baseline_s")
 """Display rate of the time series (bin means); ``None`` logs every sample."""
 BATCH_ROWS = 20_000
 """Output rows per processing batch (raw samples per batch: this times the samples per bin)."""
@@ -593,7 +596,7 @@ def replay_recording(
     *,
     exaggerate: float = DEFAULT_EXAGGERATION,
     scene_rate_Hz: float = DEFAULT_SCENE_RATE_HZ,
-    baseline_s: float = 5.0,
+    baseline_s: float = DEFAULT_BASELINE_S,
     calibration_file: str | None = None,
     series_rate_Hz: float | None = DEFAULT_SERIES_RATE_HZ,
 ) -> ReplaySummary:

@@ -6,10 +6,9 @@ from __future__ import annotations
 import argparse
 import sys
 
-from kneerig.argtypes import bounded_float, path_text, positive_float
-
-MAX_EXAGGERATION = 1000.0
-MAX_BASELINE_S = 86_400.0
+from kneerig.argtypes import path_text
+from kneerig.options import add_options
+from reduction.options import MAX_EXAGGERATION, ReplayOptions  # noqa: F401  (bounds and defaults)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -34,23 +33,12 @@ def register(sub: argparse._SubParsersAction) -> None:
                     "the decimation used.")
     p.add_argument("recording", type=path_text, metavar="REC", help="the MCAP recording")
     add_output_options(p)
-    p.add_argument("--exaggerate", type=bounded_float(0.0, MAX_EXAGGERATION, lo_open=True),
-                   default=20.0, metavar="X",
-                   help=f"exaggeration of the drawn tibial motion (> 0 to {MAX_EXAGGERATION:g}; "
-                        "default 20)")
+    add_options(p, ReplayOptions, ("exaggerate",))
     rate = p.add_mutually_exclusive_group()
-    rate.add_argument("--series-rate-hz", type=positive_float, default=100.0, metavar="HZ",
-                      help="display rate of the volts, q and wrench series: bin means over 1/HZ s "
-                           "(default 100; a rate at or above the sample rate logs every sample)")
+    add_options(rate, ReplayOptions, ("series_rate_hz",))
     rate.add_argument("--full-rate", action="store_true",
                       help="log every sample of the volts, q and wrench series (no bin means)")
-    p.add_argument("--scene-rate-hz", type=positive_float, default=10.0, metavar="HZ",
-                   help="rate of the 3D scene, drawn from every n-th logged series row (so at "
-                        "most the series rate; default 10)")
-    p.add_argument("--baseline-s", type=bounded_float(0.0, MAX_BASELINE_S, unit="s", lo_open=True),
-                   default=5.0, metavar="S",
-                   help="baseline before a series' first load that defines its equilibrium "
-                        f"(> 0 to {MAX_BASELINE_S:g} s; default 5, as identify)")
+    add_options(p, ReplayOptions, ("scene_rate_hz", "baseline_s"))
     p.add_argument("--calibration", type=path_text, metavar="FILE",
                    help="calibration JSON overriding the recording's")
     p.add_argument("--force", action="store_true", help="overwrite an existing --save file")
