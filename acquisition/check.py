@@ -503,14 +503,7 @@ def check_recording(path: str | os.PathLike[str], *, min_run: int = DEFAULT_MIN_
             raw.append((kind, topic, None, None, f"... and {n - max_findings_per_kind} more {kind} findings"))
 
     session = metadata.get(rf.METADATA_SESSION)
-    start = None
-    if isinstance(session, dict):
-        try:
-            start = int(session["start_ns"])
-        except (KeyError, TypeError, ValueError):
-            start = None
-    if start is None:
-        start = first_t if first_t is not None else 0
+    start = rf.session_start_ns(session, first_t if first_t is not None else 0)
 
     def sec(t: int | None) -> float | None:
         if t is None:

@@ -214,7 +214,7 @@ def run_info(args: argparse.Namespace) -> int:
 
         raise RecordingError(f"{args.path}: not a kneerig recording ({rep.not_kneerig_reason()})")
     session = reader.metadata.get(rf.METADATA_SESSION, {})
-    start_ns = session.get("start_ns")
+    start_ns = rf.session_start_ns(session)
     ends = [c.end_t_ns for c in rep.topics.values() if c.end_t_ns is not None]
     duration = (max(ends) - start_ns) / NS_PER_S if ends and start_ns is not None else 0.0
     out = {
@@ -252,7 +252,7 @@ def run_info(args: argparse.Namespace) -> int:
               f"{rep.readable_bytes} of {rep.file_bytes} bytes, "
               f"{sum(c.samples for c in rep.topics.values()) // max(len(rep.topics), 1)} samples per topic, "
               f"{rep.n_events} events")
-        start = session.get("start_ns")
+        start = rf.session_start_ns(session)
         for d in rep.damage:
             rng = ""
             if d.t_start_ns is not None and isinstance(start, int):

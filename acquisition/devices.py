@@ -21,7 +21,6 @@ direction yields the off-axis components the load cell then measures.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import Any, Protocol, runtime_checkable
 
@@ -29,6 +28,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from acquisition.isl import ADC
+from kneerig.conventions import to_rad
 from kneerig.errors import BadInputError
 
 RING_RADIUS_MM = 47.5
@@ -105,7 +105,7 @@ def compute_applied_wrench(points: list[tuple[np.ndarray, np.ndarray]]) -> np.nd
 class Misalignment:
     """Scatter of each applied point force: direction (rad rms per axis), point (mm rms), magnitude (fraction rms)."""
 
-    direction_rad: float = math.radians(1.5)
+    direction_rad: float = to_rad(1.5)
     point_mm: float = 1.0
     magnitude: float = 0.002
 

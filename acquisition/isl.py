@@ -48,6 +48,7 @@ from typing import Any
 
 import numpy as np
 
+from kneerig.conventions import to_deg, to_rad
 from kneerig.errors import BadInputError, SingularDataError
 
 N_JOINTS = 6
@@ -171,7 +172,7 @@ class Potentiometers:
     offset_V: np.ndarray
     gain_V_per_rad: np.ndarray
     quadratic_V_per_rad2: np.ndarray
-    theta_range_rad: float = math.radians(170.0)
+    theta_range_rad: float = to_rad(170.0)
 
     def __post_init__(self) -> None:
         for key in ("offset_V", "gain_V_per_rad", "quadratic_V_per_rad2"):
@@ -641,8 +642,8 @@ def compute_resolution(geometry: ISLGeometry, potentiometers: Potentiometers, ad
     err = np.abs(J) @ half_lsb_rad
     return {
         "translation_mm": float(err[:3].max()),
-        "rotation_deg": float(np.degrees(err[3:].max())),
-        "joint_lsb_deg": float(np.degrees(2 * half_lsb_rad.min())),
+        "rotation_deg": float(to_deg(err[3:].max())),
+        "joint_lsb_deg": float(to_deg(2 * half_lsb_rad.min())),
     }
 
 
@@ -657,17 +658,17 @@ DEFAULT_THETA_EQ_DEG = (20.0, -50.0, 20.0, -100.0, -60.0, -110.0)
 """Joint variables (deg) of the default ISL when the tibial frame coincides with the femoral frame."""
 _DEFAULT_FLANGE_TIBIA_MM = (0.0, 0.0, 60.0)
 
-POT_TRAVEL_RAD = math.radians(340.0)
+POT_TRAVEL_RAD = to_rad(340.0)
 POT_EXCITATION_V = 10.0
 
 
 def default_isl() -> ISLGeometry:
     """The default ISL: posture :data:`DEFAULT_THETA_EQ_DEG` puts the tibial frame on the femoral frame."""
-    links = tuple(DHLink(a_mm=a, alpha_rad=math.radians(al), d_mm=d) for a, al, d in _DEFAULT_DH)
+    links = tuple(DHLink(a_mm=a, alpha_rad=to_rad(al), d_mm=d) for a, al, d in _DEFAULT_DH)
     T_ft = np.eye(4)
     T_ft[:3, 3] = _DEFAULT_FLANGE_TIBIA_MM
     probe = ISLGeometry(links=links, T_femur_base=np.eye(4), T_flange_tibia=T_ft)
-    T_base_tibia = forward_kinematics(probe, np.radians([DEFAULT_THETA_EQ_DEG]))[0]
+    T_base_tibia = forward_kinematics(probe, to_rad(np.asarray([DEFAULT_THETA_EQ_DEG])))[0]
     # T_femur_base @ T_base_tibia = I  ->  T_femur_base = inv(T_base_tibia)
     Rb = T_base_tibia[:3, :3].T
     T_fb = np.eye(4)

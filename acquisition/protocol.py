@@ -29,10 +29,11 @@ from dataclasses import asdict, dataclass, field
 from typing import Any
 
 from kneerig.argtypes import bounded_float, bounded_int
+from kneerig.conventions import WRENCH_NAMES
 from kneerig.errors import BadInputError
 from kneerig.options import option
 
-LOAD_NAMES = ("fx", "fy", "fz", "mx", "my", "mz")
+LOAD_NAMES = WRENCH_NAMES  # the one list (kneerig.conventions)
 
 # bounds of simulate's options (plain numbers: the command line imports them at start-up)
 MAX_BLOCK_S = 2.0

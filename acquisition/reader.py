@@ -175,8 +175,11 @@ class RecordingHeader:
 
     @property
     def session_start_ns(self) -> int:
-        """Session start (``session["start_ns"]``), int ns since the epoch."""
-        return int(self.session["start_ns"])
+        """Session start (``session["start_ns"]``), int ns since the epoch (KeyError without one)."""
+        start = rf.session_start_ns(self.session)
+        if start is None:
+            raise KeyError("start_ns")
+        return start
 
 
 def _parse_channel_metadata(ch: Any, schema_name: str) -> ChannelInfo:

@@ -219,6 +219,21 @@ def _read_varint(data: bytes | memoryview, pos: int) -> tuple[int, int]:
             raise DamagedRecordingError("sample block has a varint longer than 10 bytes")
 
 
+def session_start_ns(session: Any, first_sample_ns: int | None = None) -> int | None:
+    """The session start, int ns since the epoch: the session record's ``start_ns``, else
+    ``first_sample_ns`` (the time of the first sample, or None when it is not known either).
+
+    The one rule for every reader (check, info, measure, replay, the API, the rerun inspection):
+    a ``start_ns`` that is missing, or is not a whole number, falls back to ``first_sample_ns``.
+    """
+    if isinstance(session, dict):
+        try:
+            return int(session["start_ns"])
+        except (KeyError, TypeError, ValueError, OverflowError):
+            pass
+    return None if first_sample_ns is None else int(first_sample_ns)
+
+
 def encode_sample_block(*, sequence: int, t0_ns: int, period_ns: int, volts: np.ndarray) -> bytes:
     """Serialize one block; ``volts`` shape ``(n_samples, n_channels)``.
 
@@ -350,6 +365,7 @@ def decode_event(data: bytes) -> ProtocolEvent:
 
 
 __all__ = [
+    "session_start_ns",
     "FORMAT_VERSION",
     "SAMPLE_BLOCK_SCHEMA",
     "PROTOCOL_EVENT_SCHEMA",

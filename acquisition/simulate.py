@@ -36,6 +36,7 @@ from acquisition.protocol import (MAX_BLOCK_S, MAX_PHASE_S, MAX_RATE_HZ, MAX_SEE
 from acquisition.rigid import pose_from_q, q_from_pose
 from acquisition.specimen import (SERIES_ACL_CUT, SERIES_INTACT, CreepModel, SpecimenProperties,
                                   ViscoelasticKnee)
+from kneerig.conventions import to_rad
 from kneerig.errors import BadInputError
 
 DEFAULT_START = "2024-01-15T09:00:00+00:00"
@@ -392,7 +393,7 @@ def prepare_simulation(opts: SimulationOptions) -> PreparedSimulation:
     start_ns = int(start_dt.timestamp()) * 1_000_000_000
     calibration_isl = isl_mod.default_calibration()
     load_cell = LoadCellModel.default()
-    theta_eq = np.radians(isl_mod.DEFAULT_THETA_EQ_DEG)
+    theta_eq = to_rad(np.asarray(isl_mod.DEFAULT_THETA_EQ_DEG))
     # independent streams, so the samples do not depend on how the run is cut into pieces
     pot_seq, bridge_seq, load_seq = np.random.SeedSequence(opts.seed).spawn(3)
     rng = (np.random.default_rng(pot_seq), np.random.default_rng(bridge_seq))

@@ -32,6 +32,7 @@ from typing import Any
 import numpy as np
 
 from kneerig import elements
+from kneerig.conventions import to_deg
 from kneerig.errors import BadFileError
 from kneerig.jsonio import load_json_file
 from kneerig.knee import Cartilage, Graft, Knee, knee_from_dict, paper_reference
@@ -183,7 +184,7 @@ class ViscoelasticKnee:
         """Static ``q`` for a wrench increment ``dw`` ``(6,)`` on stiffness ``K`` (times ``scale``)."""
         q = scale * np.linalg.solve(K, dw)
         if self.nonlinearity:
-            r = math.sqrt(float(np.sum(q[:3] ** 2) + np.sum(np.degrees(q[3:]) ** 2))) / 5.0
+            r = math.sqrt(float(np.sum(q[:3] ** 2) + np.sum(to_deg(q[3:]) ** 2))) / 5.0
             q = q / (1.0 + self.nonlinearity * r)
         return q
 

@@ -10,6 +10,7 @@ import sys
 from typing import Any
 
 from kneerig.argtypes import bounded_float, bounded_int, finite_float, nonnegative_float, path_text
+from kneerig.conventions import WRENCH_NAMES, WRENCH_UNITS
 from kneerig.errors import BadInputError
 from knee_model.sweep_parameters import MAX_SLACK_MM, MAX_STIFFNESS_N_PER_MM
 
@@ -276,7 +277,7 @@ def _predict_text(row: dict[str, Any]) -> str:
     f = row["load"]["f_origin"]
     lines = ["load at the tibial origin: "
              + ", ".join(f"{n} = {v:.4g} {u}" for n, v, u in
-                         zip(("fx", "fy", "fz", "mx", "my", "mz"), f, ("N",) * 3 + ("N mm",) * 3)), ""]
+                         zip(WRENCH_NAMES, f, WRENCH_UNITS)), ""]
     for key, label in (("ux_mm", "ux (mm)"), ("uy_mm", "uy (mm)"), ("uz_mm", "uz (mm)"),
                        ("thx_deg", "thx (deg)"), ("thy_deg", "thy (deg)"), ("thz_deg", "thz (deg)")):
         lines.append(f"  {label:22}{_fmt(row[key], 4):>10}")

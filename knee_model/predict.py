@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from kneerig.conventions import DEG_PER_RAD, DOF_REPORT_NAMES
+from kneerig.conventions import DEG_PER_RAD, DOF_REPORT_NAMES, to_deg
 from kneerig.errors import BadInputError, SingularDataError, StiffnessError
 from knee_model.knee import Knee
 
@@ -188,9 +188,9 @@ def _solve_batch(*, K0, f, graft_direction, graft_stiffness_N_per_mm, slack_mm,
     worst_rad = float(np.max(np.abs(q[:, 3:]))) if n else 0.0
     if worst_mm > MAX_LINEAR_MOTION_MM or worst_rad > MAX_LINEAR_ROTATION_RAD:
         raise too_large(
-            f"it moves the tibia {worst_mm:.3g} mm and {math.degrees(worst_rad):.3g} deg; a linear "
+            f"it moves the tibia {worst_mm:.3g} mm and {to_deg(worst_rad):.3g} deg; a linear "
             f"model holds for small motions (allowed up to {MAX_LINEAR_MOTION_MM:g} mm and "
-            f"{math.degrees(MAX_LINEAR_ROTATION_RAD):g} deg)")
+            f"{to_deg(MAX_LINEAR_ROTATION_RAD):g} deg)")
     return Predictions(
         q=q,
         f=np.array(f),

@@ -40,3 +40,15 @@ DEG_PER_RAD: float = 180.0 / math.pi
 RAD_PER_DEG: float = math.pi / 180.0
 
 NS_PER_S: int = 1_000_000_000
+
+
+def to_deg(x):
+    """Radians to degrees: ``x * DEG_PER_RAD`` (a float or a numpy array; the one conversion,
+    bit-identical to ``numpy.degrees`` and ``math.degrees``)."""
+    return x * DEG_PER_RAD
+
+
+def to_rad(x):
+    """Degrees to radians: ``x * RAD_PER_DEG`` (a float or a numpy array; the one conversion,
+    bit-identical to ``numpy.radians`` and ``math.radians``)."""
+    return x * RAD_PER_DEG

@@ -20,12 +20,12 @@ from typing import Any
 import numpy as np
 
 from kneerig.conventions import DEG_PER_RAD, DOF_NAMES
-from kneerig.errors import BadFileError, BadInputError, SingularDataError
+from kneerig.errors import BadFileError, SingularDataError
 from kneerig.jsonio import load_json_file
 from kneerig.knee import cartilage_from_dict, graft_from_dict, paper_reference
 
 from reduction.calibration import Calibration, load_calibration_file
-from reduction.measure import LOAD_NAMES, Measurement, MeasureOptions, SeriesMeasurement, scan_recording
+from reduction.measure import LOAD_NAMES, Measurement, SeriesMeasurement, scan_recording
 from reduction.options import METHODS, IdentifyOptions  # noqa: F401  (re-exported: defined once there)
 from reduction.soundness import exclude_unsound
 from reduction.stiffness import (

@@ -31,18 +31,15 @@ from typing import Any
 
 import numpy as np
 
-from kneerig.conventions import DEG_PER_RAD, NS_PER_S
+from kneerig.conventions import DEG_PER_RAD, DOF_REPORT_NAMES, NS_PER_S, WRENCH_NAMES
 
-_ROWS = ("ux_mm", "uy_mm", "uz_mm", "thx_deg", "thy_deg", "thz_deg")
-_LOADS = ("fx", "fy", "fz", "mx", "my", "mz")
+_ROWS = DOF_REPORT_NAMES
+_LOADS = WRENCH_NAMES
 _SCALE = np.array([1.0, 1.0, 1.0, DEG_PER_RAD, DEG_PER_RAD, DEG_PER_RAD])
 
 
 def _session_start_s(measurement: Any) -> float:
-    session = measurement.session or {}
-    if "start_ns" in session:
-        return int(session["start_ns"]) / NS_PER_S
-    return float(measurement.history_t_s[0]) if measurement.history_t_s.size else 0.0
+    return measurement.session_start_ns() / NS_PER_S  # acquisition.recording_format.session_start_ns
 
 
 def identify_blueprint() -> Any:

@@ -47,7 +47,7 @@ from acquisition import recording_format as rf
 from acquisition.check import DEFAULT_MIN_RUN, UnsoundSpan, UnsoundTracker
 from acquisition.reader import ReadReport, RecordingReader
 from acquisition.walker import BlockPairer, SequenceTracker
-from kneerig.conventions import DEG_PER_RAD, DOF_NAMES, NS_PER_S, WRENCH_NAMES
+from kneerig.conventions import DEG_PER_RAD, DOF_NAMES, NS_PER_S, WRENCH_NAMES, to_rad
 from kneerig.errors import BadInputError, DamagedRecordingError, RecordingError
 
 from reduction.calibration import Calibration, compute_femur_tibia, compute_loadcell_wrench, compute_q_f
@@ -175,7 +175,7 @@ class Segment:
             "note": self.note,
         }
         if self.dq is not None:
-            scale = np.array([1, 1, 1, 180 / math.pi, 180 / math.pi, 180 / math.pi])
+            scale = np.array([1, 1, 1, DEG_PER_RAD, DEG_PER_RAD, DEG_PER_RAD])
             row["dq_mm_deg"] = (self.dq * scale).tolist()
             row["df_N_Nmm"] = self.df.tolist()
             row["slope_mm_deg_per_s"] = (self.slope * scale).tolist()
@@ -264,10 +264,7 @@ class Measurement:
 
 
 def _session_start_ns(session: dict[str, Any] | None, history_t_s: np.ndarray) -> int:
-    try:
-        return int((session or {})["start_ns"])
-    except (KeyError, TypeError, ValueError):
-        return int(history_t_s[0] * NS_PER_S) if history_t_s.size else 0
+    return rf.session_start_ns(session, int(history_t_s[0] * NS_PER_S) if history_t_s.size else 0)
 
 
 # --------------------------------------------------------------------------------------------
@@ -657,11 +654,7 @@ def check_load_windows(
     """
     if ev.kind not in _ACTIONS:
         return
-    t0_ns = None
-    if isinstance(session, dict) and isinstance(session.get("start_ns"), int):
-        t0_ns = session["start_ns"]
-    elif earlier:
-        t0_ns = earlier[0].t_ns
+    t0_ns = rf.session_start_ns(session, earlier[0].t_ns if earlier else None)
 
     def at(t_ns: int) -> str:
         return f"{(t_ns - t0_ns) / NS_PER_S:.1f} s" if t0_ns is not None else f"t={t_ns / NS_PER_S:.3f} s"
@@ -868,7 +861,7 @@ def _flag_creep(name: str, segs: list[Segment], options: MeasureOptions, warning
     Neither test needs a long window: a 1 s window (two 0.5 s blocks) is judged by its slope
     against the repeat scatter. A window inside one block cannot show a slope; that is said.
     """
-    rate = np.array([options.creep_mm_per_s] * 3 + [math.radians(options.creep_deg_per_s)] * 3)
+    rate = np.array([options.creep_mm_per_s] * 3 + [to_rad(options.creep_deg_per_s)] * 3)
     length_s = options.window_s[1] - options.window_s[0]
     scatter: dict[int, np.ndarray] = {}
     for j in range(6):

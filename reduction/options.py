@@ -32,8 +32,6 @@ _rate = bounded_float(0.0, 1000.0, lo_open=True)
 
 _CREEP_HELP = ("a read window is still creeping when its slope exceeds this and its drift exceeds "
                "the repeat scatter and the noise (default: {default} UNIT)")
-_RESOLUTION = 0.5  # the paper's threshold and assumed diagonal (mm and deg)
-_CREEP_RATE = 0.01  # mm/s and deg/s
 
 
 @dataclass(frozen=True, slots=True)
@@ -62,9 +60,9 @@ class MeasureOptions:
         metavar="S",
         help="baseline length just before each load, s (default: {default}); it must hold no other "
              "load's application or removal")
-    creep_mm_per_s: float = option(_CREEP_RATE, flag="--creep-mm-per-s", type=_rate, metavar="R",
+    creep_mm_per_s: float = option(0.01, flag="--creep-mm-per-s", type=_rate, metavar="R",
                                    help=_CREEP_HELP.replace("UNIT", "mm/s"))
-    creep_deg_per_s: float = option(_CREEP_RATE, flag="--creep-deg-per-s", type=_rate, metavar="R",
+    creep_deg_per_s: float = option(0.01, flag="--creep-deg-per-s", type=_rate, metavar="R",
                                     help=_CREEP_HELP.replace("UNIT", "deg/s"))
 
     def __post_init__(self) -> None:
@@ -88,15 +86,15 @@ class IdentifyOptions:
                          help="paper: threshold + eq 14 + F U^-1; lsq: SPD least squares with SEs")
     window_s: tuple[float, float] = same_option(MeasureOptions, "window_s")
     baseline_s: float = same_option(MeasureOptions, "baseline_s")
-    threshold_mm: float = option(_RESOLUTION, flag="--threshold-mm", type=_mm, metavar="MM",
+    threshold_mm: float = option(0.5, flag="--threshold-mm", type=_mm, metavar="MM",
                                  help="off-diagonal |u| below this is set to 0 (0 disables; default: {default})")
-    threshold_deg: float = option(_RESOLUTION, flag="--threshold-deg", type=_deg, metavar="DEG",
+    threshold_deg: float = option(0.5, flag="--threshold-deg", type=_deg, metavar="DEG",
                                   help="off-diagonal |theta| below this is set to 0 (0 disables; default: {default})")
     assume_diagonal_mm: float = option(
-        _RESOLUTION, flag="--assume-diagonal-mm", type=_mm, metavar="MM",
+        0.5, flag="--assume-diagonal-mm", type=_mm, metavar="MM",
         help="a translation diagonal below the resolution is set to this (0: keep; default: {default})")
     assume_diagonal_deg: float = option(
-        _RESOLUTION, flag="--assume-diagonal-deg", type=_deg, metavar="DEG",
+        0.5, flag="--assume-diagonal-deg", type=_deg, metavar="DEG",
         help="a rotation diagonal below the resolution is set to this (0: keep; default: {default})")
     creep_mm_per_s: float = same_option(MeasureOptions, "creep_mm_per_s")
     creep_deg_per_s: float = same_option(MeasureOptions, "creep_deg_per_s")

@@ -64,7 +64,7 @@ from typing import Any
 
 import numpy as np
 
-from kneerig.conventions import DEG_PER_RAD, NS_PER_S
+from kneerig.conventions import DEG_PER_RAD, NS_PER_S, WRENCH_NAMES
 from kneerig.errors import BadInputError, RecordingError
 from kneerig.options import default_of
 from reduction.options import ReplayOptions
@@ -85,7 +85,7 @@ IK_MAX_ITER = 20
 """The drawing's inverse kinematics (:func:`acquisition.isl.reach`): far below anything visible;
 a pose not reached within ``IK_MAX_ITER`` steps keeps its guess."""
 FORCE_MM_PER_N = 1.0
-LOAD_NAMES = ("fx", "fy", "fz", "mx", "my", "mz")
+LOAD_NAMES = WRENCH_NAMES
 
 _APPLIED = (40, 170, 60, 255)
 _REMOVED = (200, 60, 60, 255)

@@ -22,6 +22,11 @@ import numpy as np
 from kneerig.knee import Cartilage, Graft
 from kneerig.conventions import DEG_PER_RAD, DOF_NAMES
 from kneerig.errors import BadInputError, SingularDataError
+from kneerig.options import default_of
+from reduction.options import IdentifyOptions
+
+_DEFAULT = {name: default_of(IdentifyOptions, name)  # the one definition (reduction/options.py)
+            for name in ("threshold_mm", "threshold_deg", "assume_diagonal_mm", "assume_diagonal_deg")}
 
 ROTATION_ROWS = slice(3, 6)
 _ROW_SCALE_TO_REPORT = np.array([1.0, 1.0, 1.0, DEG_PER_RAD, DEG_PER_RAD, DEG_PER_RAD])
@@ -115,10 +120,10 @@ class PaperSteps:
 def threshold_displacements(
     U: np.ndarray,
     *,
-    threshold_mm: float = 0.5,
-    threshold_deg: float = 0.5,
-    assume_diagonal_mm: float = 0.5,
-    assume_diagonal_deg: float = 0.5,
+    threshold_mm: float = _DEFAULT["threshold_mm"],
+    threshold_deg: float = _DEFAULT["threshold_deg"],
+    assume_diagonal_mm: float = _DEFAULT["assume_diagonal_mm"],
+    assume_diagonal_deg: float = _DEFAULT["assume_diagonal_deg"],
 ) -> tuple[np.ndarray, list[tuple[int, int]], list[int], list[str]]:
     """Apply the paper's resolution rules to ``U`` (mm/rad, shape ``(6, 6)``).
 
@@ -209,10 +214,10 @@ def identify_paper(
     U: np.ndarray,
     F: np.ndarray,
     *,
-    threshold_mm: float = 0.5,
-    threshold_deg: float = 0.5,
-    assume_diagonal_mm: float = 0.5,
-    assume_diagonal_deg: float = 0.5,
+    threshold_mm: float = _DEFAULT["threshold_mm"],
+    threshold_deg: float = _DEFAULT["threshold_deg"],
+    assume_diagonal_mm: float = _DEFAULT["assume_diagonal_mm"],
+    assume_diagonal_deg: float = _DEFAULT["assume_diagonal_deg"],
 ) -> PaperSteps:
     """The paper's method exactly: threshold, assume small diagonals, eq 14, ``K = F U_adj^-1``.
 
