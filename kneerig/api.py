@@ -38,10 +38,11 @@ _RING_EXTRA_NS = 1_000_000_000
 
 
 def _identify_default(name: str) -> Any:
-    """The default of one :class:`reduction.identify.IdentifyOptions` field (the one definition)."""
-    from reduction.identify import IdentifyOptions
+    """The default of one :class:`reduction.options.IdentifyOptions` field (the one definition)."""
+    from kneerig.options import default_of
+    from reduction.options import IdentifyOptions
 
-    return {f.name: f for f in dataclasses.fields(IdentifyOptions)}[name].default
+    return default_of(IdentifyOptions, name)
 
 
 # --------------------------------------------------------------------------------------------
