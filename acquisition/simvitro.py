@@ -48,7 +48,7 @@ from typing import Any
 
 import numpy as np
 
-from kneerig.conventions import RAD_PER_DEG
+from kneerig.conventions import RAD_PER_DEG, to_deg
 from kneerig.errors import BadFileError, BadInputError
 from kneerig.jcs import JCS_NAMES, SIDES, pose_from_jcs
 
@@ -614,7 +614,7 @@ def read_trial(
     if commanded_i is not None:
         commanded_i *= load_scale
     flex_label = float(np.median(flexion_deg_ch))
-    jcs_flex_deg = float(np.median(jcs_abs[:, 3])) / RAD_PER_DEG
+    jcs_flex_deg = to_deg(float(np.median(jcs_abs[:, 3])))
     if abs(jcs_flex_deg - flex_label) > 1.0:
         warnings.append(f"{where}: Flexion Angle {flex_label:.2f} deg differs from the JCS flexion "
                         f"+ offset {jcs_flex_deg:.2f} deg")
