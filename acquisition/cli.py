@@ -13,8 +13,9 @@ from typing import Any
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Add this stage's subcommands to the kneerig parser."""
-    from acquisition.protocol import MAX_BLOCK_S, MAX_RATE_HZ, MAX_SEED, ProtocolPlan
-    from kneerig.argtypes import bounded_float, bounded_int, path_text
+    from acquisition.options import SimulationOptions
+    from acquisition.protocol import ProtocolPlan
+    from kneerig.argtypes import path_text
     from kneerig.options import add_options
     p = sub.add_parser("simulate", help="simulate the paper's experiment and write an MCAP recording",
                        description="Simulate a cadaveric knee test (ISL + six-axis load cell) and "
@@ -27,12 +28,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "or Ctrl-C the old recording is kept and the new one is left beside it")
     p.add_argument("--specimen", type=path_text, metavar="FILE", help="specimen JSON (keys K_knee_rad, acl, cartilage); "
                                                        "default: the paper's knee")
-    p.add_argument("--seed", type=bounded_int(0, MAX_SEED), default=0,
-                   help=f"random seed, 0 to {MAX_SEED} (default 0)")
-    p.add_argument("--rate", type=bounded_float(1.0, MAX_RATE_HZ, unit="Hz"), default=1000.0,
-                   metavar="HZ", help="sampling rate, 1 Hz to 1 MHz with a whole-ns period (default 1000)")
-    p.add_argument("--noise", choices=("paper", "none"), default="paper",
-                   help="paper: realistic sensors and specimen; none: ideal, for exact checks")
+    add_options(p, SimulationOptions, ("seed", "rate_hz", "noise"))
     # the protocol's timing and repeats: flags, bounds, defaults and help from ProtocolPlan's fields
     add_options(p, ProtocolPlan, ("hold_s", "baseline_s", "recovery_s", "settle_s", "repeats"))
     p.add_argument("--series", default="intact,acl_cut", help="series to run (default intact,acl_cut)")
@@ -40,12 +36,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="load indices to apply, in order (0..5 = fx fy fz mx my mz; default all)")
     p.add_argument("--magnitudes-intact", metavar="6 VALUES", help="comma-separated N, N mm (default: paper)")
     p.add_argument("--magnitudes-acl-cut", metavar="6 VALUES", help="comma-separated N, N mm (default: paper)")
-    p.add_argument("--nonlinearity", type=bounded_float(0.0, 1.0), default=0.0,
-                   help="mild stiffening beta, 0 to 1 (default 0)")
-    p.add_argument("--block-s", type=bounded_float(0.0, MAX_BLOCK_S, unit="s", lo_open=True),
-                   default=0.5, metavar="S",
-                   help=f"sample block length, one sample to {MAX_BLOCK_S:g} s (the file is flushed at "
-                        f"least every {MAX_BLOCK_S:g} s; default 0.5)")
+    add_options(p, SimulationOptions, ("nonlinearity", "block_s"))
     p.add_argument("--realtime", action="store_true", help="pace the writing in wall-clock time")
     p.add_argument("--force", action="store_true",
                    help="replace an existing output when the session completed")
@@ -104,7 +95,9 @@ def run_simulate(args: argparse.Namespace) -> int:
 
     from acquisition.engine import RunEngine
     from acquisition.protocol import ProtocolPlan, generate_plan
-    from acquisition.simulate import SimulationOptions, prepare_simulation
+    from acquisition.options import SimulationOptions
+    from acquisition.simulate import prepare_simulation
+    from kneerig.options import options_from_args
     from acquisition.specimen import SpecimenProperties
     from acquisition.writer import RecordingWriter
     from kneerig.errors import BadInputError
@@ -130,9 +123,8 @@ def run_simulate(args: argparse.Namespace) -> int:
     plan = ProtocolPlan(series=series, magnitudes=mags, load_order=loads, repeats=args.repeats,
                         settle_s=args.settle_s, baseline_s=args.baseline_s, hold_s=args.hold_s,
                         recovery_s=args.recovery_s, **plan_kw)
-    opts = SimulationOptions(seed=args.seed, rate_hz=args.rate, noise=args.noise,
-                             block_s=args.block_s, realtime=args.realtime,
-                             nonlinearity=args.nonlinearity, plan=plan, specimen=specimen)
+    opts = options_from_args(SimulationOptions, args, realtime=args.realtime, plan=plan,
+                             specimen=specimen)
     check_simulate_bounds(opts, args.out)
     prep = prepare_simulation(opts)
     rig = prep.rig

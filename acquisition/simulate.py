@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import datetime as _dt
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -36,6 +36,7 @@ from acquisition.protocol import (MAX_BLOCK_S, MAX_PHASE_S, MAX_RATE_HZ, MAX_SEE
 from acquisition.rigid import pose_from_q, q_from_pose
 from acquisition.specimen import (SERIES_ACL_CUT, SERIES_INTACT, CreepModel, SpecimenProperties,
                                   ViscoelasticKnee)
+from acquisition.options import SimulationOptions  # noqa: F401  (re-exported: defined once there)
 from kneerig.conventions import to_rad
 from kneerig.errors import BadInputError
 
@@ -203,22 +204,6 @@ class SimulatedRig:
 
 
 # --------------------------------------------------------------------------------------------
-@dataclass
-class SimulationOptions:
-    """Options of ``kneerig simulate`` (validated by :func:`prepare_simulation`)."""
-
-    seed: int = 0
-    rate_hz: float = 1000.0
-    noise: str = "paper"
-    block_s: float = 0.5
-    realtime: bool = False
-    nonlinearity: float = 0.0
-    plan: ProtocolPlan = field(default_factory=ProtocolPlan)
-    specimen: SpecimenProperties | None = None
-    start: str | None = None  # ISO 8601; default DEFAULT_START (or the clock with realtime)
-    operator: str = "simulator"
-
-
 # --------------------------------------------------------------------------------------------
 # bounds: checked before any work (one line each: what was asked, what is allowed)
 BYTES_PER_SAMPLE = 16.0

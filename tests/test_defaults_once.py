@@ -38,7 +38,7 @@ DEFAULTS = {
     "threshold_mm": 0.5, "threshold_deg": 0.5, "assume_diagonal_mm": 0.5, "assume_diagonal_deg": 0.5,
     "creep_mm_per_s": 0.01, "creep_deg_per_s": 0.01,
     "exaggerate": 20.0, "series_rate_hz": 100.0, "scene_rate_hz": 10.0,
-    "settle_s": 30.0, "hold_s": 30.0, "recovery_s": 10.0,
+    "settle_s": 30.0, "hold_s": 30.0, "recovery_s": 10.0, "rate_hz": 1000.0, "block_s": 0.5,
 }
 
 
@@ -121,7 +121,8 @@ def test_each_option_default_is_defined_once():
     for key in expected_once:
         places = found.get(key, [])
         assert len(places) == 1, f"{key} = {DEFAULTS[key]} is defined {len(places)} times: {places}"
-        assert places[0].split(":")[0] in ("reduction/options.py", "acquisition/protocol.py"), places
+        assert places[0].split(":")[0] in ("reduction/options.py", "acquisition/protocol.py",
+                                           "acquisition/options.py"), places
     assert "window_s" not in found, found["window_s"]
 
 
@@ -250,19 +251,21 @@ def _subparser(name: str) -> argparse.ArgumentParser:
 
 
 def _cases():
+    from acquisition.options import SimulationOptions
     from acquisition.protocol import ProtocolPlan
     from reduction.options import IdentifyOptions, ReplayOptions
 
     return [("identify", IdentifyOptions, ["REC"]), ("replay", ReplayOptions, ["REC", "--save", "x.rrd"]),
-            ("simulate", ProtocolPlan, ["--out", "x.mcap"])]
+            ("simulate", ProtocolPlan, ["--out", "x.mcap"]),
+            ("simulate/run", SimulationOptions, ["--out", "x.mcap"])]
 
 
-@pytest.mark.parametrize("command", ["identify", "replay", "simulate"])
+@pytest.mark.parametrize("command", ["identify", "replay", "simulate", "simulate/run"])
 def test_help_shows_each_default_from_the_dataclass(command):
     from kneerig.options import option_fields, show_default
 
     cls, argv = {c: (k, a) for c, k, a in _cases()}[command]
-    p = _subparser(command)
+    p = _subparser(command.split("/")[0])
     text = " ".join(p.format_help().split())
     fields = option_fields(cls)
     assert len(fields) >= 4
@@ -293,7 +296,8 @@ def test_identify_help_lists_todays_defaults():
     ("identify", "--assume-diagonal-deg", "90", "-0.1"), ("identify", "--creep-mm-per-s", "1000", "0"),
     ("replay", "--baseline-s", "86400", "0"), ("replay", "--exaggerate", "1000", "1001"),
     ("replay", "--series-rate-hz", "1e-3", "0"), ("simulate", "--hold-s", "86400", "86401"),
-    ("simulate", "--repeats", "1", "0"),
+    ("simulate", "--repeats", "1", "0"), ("simulate", "--rate", "1e6", "0.5"),
+    ("simulate", "--block-s", "2", "0"), ("simulate", "--seed", str(2**63 - 1), "-1"),
 ])
 def test_bounds_kept(command, flag, good, bad, capsys):
     cls, argv = {c: (k, a) for c, k, a in _cases()}[command]
