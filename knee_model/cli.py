@@ -11,6 +11,7 @@ from typing import Any
 
 from kneerig.argtypes import (bounded_float, bounded_int, finite_float, nonnegative_float, path_text,
                               positive_int)
+from kneerig.conventions import WRENCH_NAMES, WRENCH_UNITS
 from kneerig.errors import BadInputError
 from knee_model.sweep_parameters import MAX_SLACK_MM, MAX_STIFFNESS_N_PER_MM
 
@@ -360,8 +361,7 @@ def run_predict(args: argparse.Namespace) -> int:
 
 def _load_text(f: Any) -> str:
     """``fx = 55 N, ..., mz = 0 N mm`` (the generalized force at the tibial origin)."""
-    return ", ".join(f"{n} = {float(v) + 0.0:.4g} {u}" for n, v, u in
-                     zip(("fx", "fy", "fz", "mx", "my", "mz"), f, ("N",) * 3 + ("N mm",) * 3))
+    return ", ".join(f"{n} = {float(v) + 0.0:.4g} {u}" for n, v, u in zip(WRENCH_NAMES, f, WRENCH_UNITS))
 
 
 def _predict_text(row: dict[str, Any]) -> str:

@@ -71,12 +71,15 @@ from typing import Any
 
 import numpy as np
 
-from kneerig.conventions import DEG_PER_RAD, NS_PER_S
+from kneerig.conventions import DEG_PER_RAD, NS_PER_S, WRENCH_NAMES
 from kneerig.errors import BadInputError, RecordingError
+from kneerig.options import default_of
+from reduction.options import ReplayOptions
 
-DEFAULT_EXAGGERATION = 20.0
-DEFAULT_SCENE_RATE_HZ = 10.0
-DEFAULT_SERIES_RATE_HZ = 100.0
+DEFAULT_EXAGGERATION = default_of(ReplayOptions, "exaggerate")
+DEFAULT_SCENE_RATE_HZ = default_of(ReplayOptions, "scene_rate_hz")
+DEFAULT_SERIES_RATE_HZ = default_of(ReplayOptions, "series_rate_hz")
+DEFAULT_BASELINE_S = default_of(ReplayOptions, "baseline_s")
 """Display rate of the time series (bin means); ``None`` logs every sample."""
 BATCH_ROWS = 20_000
 """Output rows per processing batch (raw samples per batch: this times the samples per bin)."""
@@ -89,7 +92,7 @@ IK_MAX_ITER = 20
 """The drawing's inverse kinematics (:func:`acquisition.isl.reach`): far below anything visible;
 a pose not reached within ``IK_MAX_ITER`` steps keeps its guess."""
 FORCE_MM_PER_N = 1.0
-LOAD_NAMES = ("fx", "fy", "fz", "mx", "my", "mz")
+LOAD_NAMES = WRENCH_NAMES
 
 _APPLIED = (40, 170, 60, 255)
 _REMOVED = (200, 60, 60, 255)
@@ -617,7 +620,7 @@ def replay_recording(
     *,
     exaggerate: float = DEFAULT_EXAGGERATION,
     scene_rate_Hz: float = DEFAULT_SCENE_RATE_HZ,
-    baseline_s: float = 5.0,
+    baseline_s: float = DEFAULT_BASELINE_S,
     calibration_file: str | None = None,
     series_rate_Hz: float | None = DEFAULT_SERIES_RATE_HZ,
 ) -> ReplaySummary:

@@ -135,10 +135,10 @@ def run_batch_identify(args: argparse.Namespace) -> int:
     import json
 
     from reduction.batch import batch_identify
-    from reduction.cli import identify_options
+    from reduction.cli import identify_options_from_args
 
     executor = args.executor or ("dask" if args.scheduler else "processes")
-    report = batch_identify(args.inputs, args.out, options=identify_options(args), executor=executor,
+    report = batch_identify(args.inputs, args.out, options=identify_options_from_args(args), executor=executor,
                             workers=args.workers, scheduler=args.scheduler,
                             progress=not args.no_progress)
     if args.json:
