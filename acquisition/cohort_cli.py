@@ -18,13 +18,18 @@ def register(sub: argparse._SubParsersAction) -> None:
                        description="Draw N specimens around the paper's knee (K_knee = D K D, D = "
                                    "diag(exp(0.1 z)) per dof; ACL and cartilage stiffness log-normal, "
                                    "log-SD 0.15) and write one recording each, DIR/specimen_NNN.mcap.")
-    p.add_argument("--n", type=int, required=True, metavar="N", help="number of specimens")
-    p.add_argument("--out", required=True, metavar="DIR", help="output directory (created if missing)")
-    p.add_argument("--seed", type=int, default=0, help="cohort seed (default 0)")
-    p.add_argument("--rate", type=float, default=1000.0, metavar="HZ", help="sampling rate (default 1000)")
-    p.add_argument("--noise", choices=("paper", "none"), default="paper", help="sensor/specimen noise")
-    p.add_argument("--settle-s", type=float, default=30.0, metavar="S",
-                   help="settling at the start of each series (default 30)")
+    from acquisition.options import SimulationOptions
+    from acquisition.protocol import ProtocolPlan
+    from kneerig.argtypes import bounded_int, path_text
+    from kneerig.options import add_options
+
+    p.add_argument("--n", type=bounded_int(1, 10_000), required=True, metavar="N",
+                   help="number of specimens (1 to 10000)")
+    p.add_argument("--out", type=path_text, required=True, metavar="DIR",
+                   help="output directory (created if missing)")
+    # the cohort seed and the per-recording options: simulate's own definitions (one default each)
+    add_options(p, SimulationOptions, ("seed", "rate_hz", "noise"))
+    add_options(p, ProtocolPlan, ("settle_s",))
     p.add_argument("--force", action="store_true", help="replace existing specimen files")
     p.set_defaults(handler=run_simulate_cohort)
 
@@ -58,7 +63,7 @@ def run_simulate_cohort(args: argparse.Namespace) -> int:
             with open(spec, "w") as fh:
                 json.dump(doc, fh)
             argv = ["simulate", "--out", path, "--specimen", spec, "--seed", str(recording_seed(args.seed, i)),
-                    "--rate", repr(float(args.rate)), "--noise", args.noise, "--settle-s", repr(float(args.settle_s))]
+                    "--rate", repr(float(args.rate_hz)), "--noise", args.noise, "--settle-s", repr(float(args.settle_s))]
             if args.force:
                 argv.append("--force")
             sim_args = parser.parse_args(argv)

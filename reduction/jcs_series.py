@@ -104,7 +104,9 @@ def recording_jcs(reader: Iterable[Any], *, session: dict[str, Any], calibration
     imported = is_imported_session(session)
     if imported:
         trials = session["simvitro"].get("trials", [])
-        bounds = np.array([int(t["start_ns"]) for t in trials], dtype=np.int64)
+        from reduction.laxity_cli import trial_start_ns
+
+        bounds = np.array([trial_start_ns(t) for t in trials], dtype=np.int64)
         names = [str(t["name"]) for t in trials]
         cal = None
     else:

@@ -36,6 +36,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(handler=run_laxity)
 
 
+def trial_start_ns(trial_doc: dict[str, Any]) -> int:
+    """Where an imported trial starts, int ns (its document in ``session.simvitro.trials``; a
+    trial's start, not the session's: that is :func:`acquisition.recording_format.session_start_ns`)."""
+    return int(trial_doc["start_ns"])
+
+
 def read_simvitro_recording(path: str | os.PathLike[str], *,
                             skipped: list[str] | None = None) -> list[Any]:
     """The trials of an imported recording, as :class:`acquisition.simvitro.SimVitroTrial`.
@@ -100,7 +106,7 @@ def read_simvitro_recording(path: str | os.PathLike[str], *,
     convention = Convention.from_dict(doc.get("convention"), source=f"{path} session.simvitro")
     trials = []
     docs = list(doc.get("trials", []))
-    starts = [int(td["start_ns"]) for td in docs] + [np.iinfo(np.int64).max]
+    starts = [trial_start_ns(td) for td in docs] + [np.iinfo(np.int64).max]
     used = 0
     for k, td in enumerate(docs):
         n = int(td["n_samples"])

@@ -73,7 +73,7 @@ def _flex_key(flexion_deg: float) -> str:
 
 
 def replay_imported(path: str | Path, target: Any, *, header: Any,
-                    series_rate_Hz: float | None = 100.0) -> Any:
+                    series_rate_Hz: float | None) -> Any:
     """Replay an imported recording into ``target`` (path or :class:`kneerig.viz.Target`).
 
     Returns a :class:`reduction.replay.ReplaySummary`.
@@ -85,14 +85,15 @@ def replay_imported(path: str | Path, target: Any, *, header: Any,
     from kneerig.errors import KneerigError
     from reduction.jcs_series import _BinMeans
     from reduction.laxity import identify_laxity
-    from reduction.laxity_cli import read_simvitro_recording
+    from acquisition import recording_format as rf
+    from reduction.laxity_cli import read_simvitro_recording, trial_start_ns
     from reduction.replay import ReplaySummary
 
     skipped: list[str] = []
     trials = read_simvitro_recording(path, skipped=skipped)
     report, events = scan_recording(path)
     session = header.session
-    start_ns = int(session["start_ns"])
+    start_ns = rf.session_start_ns(session)
     docs = {str(d["name"]): d for d in session["simvitro"]["trials"]}
     summary = ReplaySummary(series_rate_Hz=series_rate_Hz)
     notes = [f"trial {n!r} is incomplete in the recording; left out" for n in skipped]
@@ -110,7 +111,7 @@ def replay_imported(path: str | Path, target: Any, *, header: Any,
         with_cmd = all(t.commanded is not None for t in trials)
         styled = False
         for k, tr in enumerate(trials):
-            t_ns = int(docs[tr.name]["start_ns"]) + np.rint((tr.time_s - tr.time_s[0]) * 1e9).astype(np.int64)
+            t_ns = trial_start_ns(docs[tr.name]) + np.rint((tr.time_s - tr.time_s[0]) * 1e9).astype(np.int64)
             cols = [tr.jcs, tr.flexion_angle[:, None], tr.loads]
             if with_cmd:
                 cols.append(tr.commanded)
