@@ -55,9 +55,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--setup-cfg", metavar="FILE", help="Setup.cfg (specimen side)")
     s.add_argument("--convention", metavar="FILE",
                    help="sign-convention JSON (layout of acquisition.simvitro.DEFAULT_CONVENTION)")
-    s.add_argument("--shift-ms", type=float, default=0.0, metavar="MS",
+    from kneerig.argtypes import bounded_float
+
+    s.add_argument("--shift-ms", type=bounded_float(-10_000.0, 10_000.0, unit="ms"), default=0.0,
+                   metavar="MS",
                    help="move the kinematics this much earlier, to undo a lag behind the loads "
-                        "(the import estimates the lag of every trial and warns above 10 ms)")
+                        "(-10000 to 10000 ms; the import estimates the lag of every trial and "
+                        "warns above 10 ms)")
     s.add_argument("--force", action="store_true", help="overwrite an existing output")
     s.add_argument("--json", action="store_true", help="print the summary as JSON")
     s.set_defaults(handler=run_import_simvitro)

@@ -36,10 +36,12 @@ from acquisition.simvitro import LAXITY_DOFS, SimVitroTrial
 from kneerig.conventions import RAD_PER_DEG
 from kneerig.errors import BadInputError, SingularDataError
 from kneerig.jcs import JCS_NAMES, q_signs
+from kneerig.options import default_of
+from reduction.options import LaxityOptions
 
-DEFAULT_MAX_FORCE_N = 55.0
-DEFAULT_MAX_MOMENT_NMM = 3000.0
-DEFAULT_FLEXION_TOLERANCE_DEG = 5.0
+DEFAULT_MAX_FORCE_N = default_of(LaxityOptions, "max_force_N")
+DEFAULT_MAX_MOMENT_NMM = default_of(LaxityOptions, "max_moment_Nm") * 1000.0  # N m -> N mm
+DEFAULT_FLEXION_TOLERANCE_DEG = default_of(LaxityOptions, "flexion_tolerance_deg")
 LOAD_RANGE_SLACK = 0.02
 """A hold's load may exceed the range by this fraction (measured loads scatter around commanded)."""
 NEUTRAL_FRACTION = 0.05

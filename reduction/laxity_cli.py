@@ -24,12 +24,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                                    "tangent stiffness of the loaded degrees of freedom at each "
                                    "flexion angle (SPD least squares, standard errors).")
     p.add_argument("recording", metavar="REC", help="a recording from `kneerig import simvitro`")
-    p.add_argument("--max-force-N", type=float, default=55.0, metavar="N",
-                   help="small-load range for forces (default 55 N, the paper's)")
-    p.add_argument("--max-moment-Nm", type=float, default=3.0, metavar="NM",
-                   help="small-load range for moments (default 3 N m, the paper's)")
-    p.add_argument("--flexion-tolerance-deg", type=float, default=5.0, metavar="DEG",
-                   help="trials within this of each other are one flexion angle (default 5)")
+    from kneerig.options import add_options
+    from reduction.options import LaxityOptions
+
+    add_options(p, LaxityOptions)
     p.add_argument("--json", action="store_true", help="print one JSON object (N, mm, rad)")
     p.add_argument("--csv", metavar="FILE", help="write the hold table (one row per hold)")
     p.add_argument("--force", action="store_true", help="overwrite an existing --csv file")

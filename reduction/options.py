@@ -159,3 +159,21 @@ class ReplayOptions:
         MeasureOptions, "baseline_s",
         help="baseline before a series' first load that defines its equilibrium "
              f"(> 0 to {MAX_PHASE_S:g} s; default: {{default}}, as identify)")
+
+
+@dataclass(frozen=True, slots=True)
+class LaxityOptions:
+    """``kneerig laxity``: the small-load range of the tangent stiffness (the paper's magnitudes,
+    55 N and 3 N m) and the flexion grouping; the one definition of their defaults."""
+
+    max_force_N: float = option(
+        55.0, flag="--max-force-N", type=bounded_float(0.0, 1e6, unit="N", lo_open=True),
+        metavar="N", help="small-load range for forces (the paper's; default: {default} N)")
+    max_moment_Nm: float = option(
+        3.0, flag="--max-moment-Nm", type=bounded_float(0.0, 1e4, unit="N m", lo_open=True),
+        metavar="NM", help="small-load range for moments (the paper's; default: {default} N m)")
+    flexion_tolerance_deg: float = option(
+        5.0, flag="--flexion-tolerance-deg", type=bounded_float(0.0, 90.0, unit="deg", lo_open=True),
+        metavar="DEG", help="trials within this of each other are one flexion angle "
+                            "(default: {default})")
+

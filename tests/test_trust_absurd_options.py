@@ -22,6 +22,9 @@ BASE = {
     ("recover",): ["r.mcap", "--out", "o.mcap"], ("identify",): ["r.mcap"],
     ("replay",): ["r.mcap", "--save", "o.rrd"], ("model", "cases"): [],
     ("model", "predict"): [], ("model", "sweep"): ["slack_mm", "0", "1", "3"],
+    ("laxity",): ["r.mcap"], ("import", "simvitro"): ["trial", "--out", "o.mcap"],
+    ("batch", "identify"): ["r.mcap", "--out", "res"], ("study",): ["res"], ("catalog",): ["dir"],
+    ("simulate-cohort",): ["--n", "2", "--out", "cohort"],
 }
 
 
@@ -69,4 +72,4 @@ def test_nan_and_inf_refused_at_the_option(command, action, value):
         build_parser().parse_args(argv)
     lines = err.getvalue().strip().splitlines()
     assert stop.value.code == 2 and len(lines) == 1, (argv, err.getvalue())
-    assert action.option_strings[-1] in lines[0] or "argument" in lines[0], lines[0]
+    assert action.option_strings[-1] in lines[0], lines[0]  # refused by name, not for a missing argument
