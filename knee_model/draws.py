@@ -27,7 +27,7 @@ import numpy as np
 from kneerig.conventions import DEG_PER_RAD, DOF_REPORT_NAMES
 from kneerig.errors import BadFileError, BadInputError
 from knee_model.knee import Knee
-from knee_model.predict import Predictions, solve
+from knee_model.predict import Predictions, predict
 
 MAX_DRAWS = 250_000
 """Most draws per command: ~1.2 kB of working memory per draw (K, its factor and one case's
@@ -131,16 +131,7 @@ def draw_stiffness(K: np.ndarray, cov: np.ndarray, n: int, *, seed: int = 0) -> 
 def predict_draws(knee: Knee, K_knee_draws: np.ndarray, f: np.ndarray, *,
                   slack_mm: float | None = None) -> Predictions:
     """:func:`knee_model.predict.predict` of ``knee`` with each draw of ``K_knee`` (batched)."""
-    graft = knee.graft
-    return solve(
-        K0=K_knee_draws + knee.cartilage.stiffness()[None],
-        f=f,
-        graft_direction=None if graft is None else graft.direction,
-        graft_stiffness_N_per_mm=0.0 if graft is None else graft.stiffness_N_per_mm,
-        slack_mm=(graft.slack_mm if graft is not None else 0.0) if slack_mm is None else slack_mm,
-        contact_directions=knee.cartilage.directions,
-        cartilage_stiffness_N_per_mm=knee.cartilage.stiffness_N_per_mm,
-    )
+    return predict(knee, f, slack_mm=slack_mm, K0=K_knee_draws + knee.cartilage.stiffness()[None])
 
 
 def percentiles(X: np.ndarray, pct: tuple[float, ...]) -> list[np.ndarray]:

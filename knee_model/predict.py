@@ -224,11 +224,17 @@ def _solve(K: np.ndarray, f: np.ndarray) -> np.ndarray:
     raise SingularDataError("the joint stiffness matrix is singular or ill-conditioned")
 
 
-def predict(knee: Knee, f: np.ndarray, *, slack_mm: float | None = None) -> Predictions:
-    """Solve ``knee`` for load increment(s) ``f`` ((6,) or (n, 6)); ``slack_mm`` overrides the graft's."""
+def predict(knee: Knee, f: np.ndarray, *, slack_mm: float | None = None,
+            K0: np.ndarray | None = None) -> Predictions:
+    """Solve ``knee`` for load increment(s) ``f`` ((6,) or (n, 6)); ``slack_mm`` overrides the graft's.
+
+    ``K0`` (6, 6) or (n, 6, 6) replaces ``knee.K_without_graft()`` (e.g. draws of K_knee plus
+    the cartilage layer, :mod:`knee_model.draws`); the graft and the contacts stay the knee's.
+    """
     graft = knee.graft
-    with np.errstate(all="ignore"):  # an overflowing stiffness is reported by solve
-        K0 = knee.K_without_graft()
+    if K0 is None:
+        with np.errstate(all="ignore"):  # an overflowing stiffness is reported by solve
+            K0 = knee.K_without_graft()
     return solve(
         K0=K0,
         f=f,
