@@ -376,8 +376,7 @@ def forward_kinematics(geometry: ISLGeometry, theta: np.ndarray) -> np.ndarray:
     T : ndarray, shape (n, 4, 4)
         Rotation ``T[:, :3, :3]``, tibial origin ``T[:, :3, 3]`` (mm).
     """
-    X, Y, Z, P, _, _, _ = _chain(geometry, theta, want_jacobian=False)
-    return _pose_from_columns(X, Y, Z, P)
+    return _pose_from_columns(*forward_kinematics_columns(geometry, theta))
 
 
 def _pose_from_columns(X: np.ndarray, Y: np.ndarray, Z: np.ndarray, P: np.ndarray) -> np.ndarray:

@@ -227,6 +227,22 @@ def random_spd(seed: int) -> np.ndarray:
     return S * np.outer(scale, scale)
 
 
+def rrd_timed(entities, entity, name="Scalars:scalars"):
+    """(times_s (n,), values list) of component ``name`` on ``entity`` of a :func:`read_rrd`
+    result, over the ``time`` timeline, sorted by time (static rows skipped)."""
+    import numpy as np
+
+    ts, vals = [], []
+    for static, rb in entities[entity]:
+        if static or name not in rb.schema.names or "time" not in rb.schema.names:
+            continue
+        ts.append(np.asarray(rb.column("time").cast("int64").to_numpy(zero_copy_only=False)))
+        vals += rb.column(name).to_pylist()
+    t = np.concatenate(ts) / 1e9
+    order = np.argsort(t, kind="stable")
+    return t[order], [vals[i] for i in order]
+
+
 def read_rrd(path):
     """entity path -> list of (static, pyarrow.RecordBatch), via ``rerun.chunk.RrdReader``."""
     from rerun.chunk import RrdReader

@@ -8,22 +8,9 @@ import numpy as np
 import pytest
 
 from kneerig.cli import main
-from tests.helpers import read_rrd
+from tests.helpers import read_rrd, rrd_timed
 
 NS = 1_000_000_000
-
-
-def timed(entities, entity, name):
-    """(times_s (n,), values list) of ``name`` on ``entity`` over the ``time`` timeline, sorted."""
-    ts, vals = [], []
-    for static, rb in entities[entity]:
-        if static or name not in rb.schema.names or "time" not in rb.schema.names:
-            continue
-        ts.append(np.asarray(rb.column("time").cast("int64").to_numpy(zero_copy_only=False)))
-        vals += rb.column(name).to_pylist()
-    t = np.concatenate(ts) / NS
-    order = np.argsort(t, kind="stable")
-    return t[order], [vals[i] for i in order]
 
 
 @pytest.fixture(scope="module")
@@ -103,7 +90,7 @@ def test_every_sample_on_the_session_timeline(replayed):
     rec, _, ents = replayed
     t_ns, volts = read_all_samples(rec, "/isl/potentiometers")
     start = read_header(rec).session_start_ns
-    t, vals = timed(ents, "/timeseries/volts/isl", "Scalars:scalars")
+    t, vals = rrd_timed(ents, "/timeseries/volts/isl", "Scalars:scalars")
     assert t.shape[0] == t_ns.shape[0]
     np.testing.assert_allclose(t, (t_ns - start) / NS, atol=1e-9)
     np.testing.assert_array_equal(np.array(vals), volts)
@@ -121,8 +108,8 @@ def test_replayed_q_equals_the_reductions(replayed):
     m = scan_recording(rec, options=MeasureOptions())
     t_ns, v_isl = read_all_samples(rec, "/isl/potentiometers")
     _, v_lc = read_all_samples(rec, "/loadcell/bridges")
-    t_rr, q_trans = timed(ents, "/timeseries/q/translation_mm", "Scalars:scalars")
-    _, q_rot = timed(ents, "/timeseries/q/rotation_deg", "Scalars:scalars")
+    t_rr, q_trans = rrd_timed(ents, "/timeseries/q/translation_mm", "Scalars:scalars")
+    _, q_rot = rrd_timed(ents, "/timeseries/q/rotation_deg", "Scalars:scalars")
     q_trans, q_rot = np.array(q_trans), np.array(q_rot)
     checked = 0
     for name, series in m.series.items():
@@ -149,14 +136,14 @@ def test_events_log_and_markers(replayed):
 
     rec, _, ents = replayed
     _, events = scan_recording(rec)
-    t, rows = timed(ents, "/events", "TextLog:text")
+    t, rows = rrd_timed(ents, "/events", "TextLog:text")
     texts = [x for row in rows for x in row]
     kinds = [e.kind for e in events]
     assert sum("load_applied" in x for x in texts) == kinds.count("load_applied")
     assert any("acl_cut" in x for x in texts) and any("session_end" in x for x in texts)
-    t_mark, _ = timed(ents, "/timeseries/q/translation_mm/load_applied", "Scalars:scalars")
+    t_mark, _ = rrd_timed(ents, "/timeseries/q/translation_mm/load_applied", "Scalars:scalars")
     assert t_mark.shape[0] == kinds.count("load_applied")
-    _, active = timed(ents, "/timeseries/protocol/active_load", "Scalars:scalars")
+    _, active = rrd_timed(ents, "/timeseries/protocol/active_load", "Scalars:scalars")
     assert sorted({int(a[0]) for a in active}) == [0, 1, 2, 3, 4, 5, 6]
 
 
@@ -165,9 +152,9 @@ def test_rig_scene_decimated_and_exaggerated(replayed):
     from reduction.measure import MeasureOptions, scan_recording
 
     rec, _, ents = replayed
-    t_q, q_trans = timed(ents, "/timeseries/q/translation_mm", "Scalars:scalars")
-    t3, trans = timed(ents, "/rig/tibia", "Transform3D:translation")
-    _, strips = timed(ents, "/rig/isl/linkage", "LineStrips3D:strips")
+    t_q, q_trans = rrd_timed(ents, "/timeseries/q/translation_mm", "Scalars:scalars")
+    t3, trans = rrd_timed(ents, "/rig/tibia", "Transform3D:translation")
+    _, strips = rrd_timed(ents, "/rig/isl/linkage", "LineStrips3D:strips")
     rate = 1.0 / np.median(np.diff(t3))
     assert 9.5 <= rate <= 10.5  # the default 10 Hz: 50 Hz rows / round(50/10)
     # the linkage ends at the drawn tibial origin
@@ -233,8 +220,8 @@ def test_default_rate_keeps_every_sample_below_100_hz(replayed, tmp_path):
     assert main(["replay", str(rec), "--save", str(out)]) == 0
     default = read_rrd(out)
     for entity in ("/timeseries/volts/isl", "/timeseries/q/translation_mm", "/timeseries/wrench/force_N"):
-        t_full, v_full = timed(ents, entity, "Scalars:scalars")
-        t_def, v_def = timed(default, entity, "Scalars:scalars")
+        t_full, v_full = rrd_timed(ents, entity, "Scalars:scalars")
+        t_def, v_def = rrd_timed(default, entity, "Scalars:scalars")
         np.testing.assert_array_equal(t_def, t_full)
         np.testing.assert_array_equal(np.array(v_def), np.array(v_full))
 
@@ -243,7 +230,7 @@ def test_decimated_volts_are_bin_means(decimated):
     rec, _, ents = decimated
     rows = bin_means(rec, DECIMATED_HZ)
     for entity, k in (("/timeseries/volts/isl", 1), ("/timeseries/volts/load_cell", 2)):
-        t, vals = timed(ents, entity, "Scalars:scalars")
+        t, vals = rrd_timed(ents, entity, "Scalars:scalars")
         assert t.shape[0] == len(rows)
         np.testing.assert_allclose(t, [r[0] for r in rows], rtol=0, atol=1e-9)
         np.testing.assert_allclose(np.array(vals), np.array([r[k] for r in rows]), rtol=1e-13, atol=1e-13)
@@ -255,7 +242,7 @@ def test_decimated_volts_are_bin_means(decimated):
     # the noise varies within a bin: the means are not any one sample of it
     k = (t_ns - read_header(rec).session_start_ns) // (NS // 10)
     first = v[np.flatnonzero(np.r_[True, k[1:] != k[:-1]])]
-    _, vals = timed(ents, "/timeseries/volts/isl", "Scalars:scalars")
+    _, vals = rrd_timed(ents, "/timeseries/volts/isl", "Scalars:scalars")
     assert first.shape == np.array(vals).shape and np.mean(np.abs(first - np.array(vals)) > 1e-6) > 0.5
 
 
@@ -273,7 +260,7 @@ def test_decimated_q_and_wrench_from_bin_mean_volts(decimated):
     for name in set(names):  # each row with the T_eq of its own series
         sel = names == name
         expected_q[sel], expected_f[sel] = compute_q_f(vi[sel], vl[sel], m.calibration, m.series[name].T_eq)
-    got = {e: np.array(timed(ents, f"/timeseries/{e}", "Scalars:scalars")[1])
+    got = {e: np.array(rrd_timed(ents, f"/timeseries/{e}", "Scalars:scalars")[1])
            for e in ("q/translation_mm", "q/rotation_deg", "wrench/force_N", "wrench/moment_Nmm")}
     assert np.abs(expected_q[:, 0]).max() > 1.0  # the loads move the tibia by millimetres
     np.testing.assert_allclose(got["q/translation_mm"], expected_q[:, :3], rtol=0, atol=1e-9)
@@ -287,13 +274,13 @@ def test_decimation_stated_in_the_log_and_scene_from_rows(decimated):
     from reduction.measure import MeasureOptions, scan_recording
 
     rec, _, ents = decimated
-    _, rows = timed(ents, "/events", "TextLog:text")
+    _, rows = rrd_timed(ents, "/events", "TextLog:text")
     texts = [x for row in rows for x in row]
     stated = [x for x in texts if x.startswith("Time series decimated to 10 Hz")]
     assert len(stated) == 1 and "mean over a 100 ms bin" in stated[0] and "--full-rate" in stated[0]
     # the scene is drawn from the logged rows (here every row: 10 Hz < the 20 Hz asked for)
-    t_q, q_trans = timed(ents, "/timeseries/q/translation_mm", "Scalars:scalars")
-    t3, trans = timed(ents, "/rig/tibia", "Transform3D:translation")
+    t_q, q_trans = rrd_timed(ents, "/timeseries/q/translation_mm", "Scalars:scalars")
+    t3, trans = rrd_timed(ents, "/rig/tibia", "Transform3D:translation")
     assert t3.shape[0] == t_q.shape[0]
     np.testing.assert_allclose(t3, t_q, atol=1e-9)
     m = scan_recording(rec, options=MeasureOptions())
@@ -307,7 +294,7 @@ def test_decimation_stated_in_the_log_and_scene_from_rows(decimated):
 
 def test_full_rate_log_says_every_sample(replayed):
     _, _, ents = replayed
-    _, rows = timed(ents, "/events", "TextLog:text")
+    _, rows = rrd_timed(ents, "/events", "TextLog:text")
     texts = [x for row in rows for x in row]
     assert any(x.startswith("Time series: every sample (50 Hz") for x in texts)
     assert not any("decimated to" in x for x in texts)
@@ -343,7 +330,7 @@ def test_bins_across_block_boundaries_are_bin_means(decimated, tmp_path, rate_hz
     ents = read_rrd(out)
     rows = bin_means(rec, rate_hz)
     for entity, k in (("/timeseries/volts/isl", 1), ("/timeseries/volts/load_cell", 2)):
-        t, vals = timed(ents, entity, "Scalars:scalars")
+        t, vals = rrd_timed(ents, entity, "Scalars:scalars")
         assert t.shape[0] == len(rows)
         np.testing.assert_allclose(t, [r[0] for r in rows], rtol=0, atol=1e-9)
         np.testing.assert_allclose(np.array(vals), np.array([r[k] for r in rows]), rtol=1e-13, atol=1e-13)

@@ -10,21 +10,14 @@ import pytest
 
 import simvitro_fixture as fx
 from kneerig.cli import main
-from helpers import read_rrd
+from helpers import read_rrd, rrd_timed
 
 NS = 1_000_000_000
 
 
 def timed(entities, entity, name="Scalars:scalars"):
-    ts, vals = [], []
-    for static, rb in entities[entity]:
-        if static or name not in rb.schema.names or "time" not in rb.schema.names:
-            continue
-        ts.append(np.asarray(rb.column("time").cast("int64").to_numpy(zero_copy_only=False)))
-        vals += rb.column(name).to_pylist()
-    t = np.concatenate(ts) / NS
-    order = np.argsort(t, kind="stable")
-    return t[order], np.array([vals[i] for i in order], dtype=float)
+    t, vals = rrd_timed(entities, entity, name)
+    return t, np.array(vals, dtype=float)
 
 
 def static_points(entities, entity, name):
