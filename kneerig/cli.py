@@ -165,5 +165,28 @@ def main(argv: Sequence[str] | None = None) -> int:
     return int(code or 0)
 
 
+def run() -> None:
+    """The ``kneerig`` console script and ``python -m kneerig.cli``: :func:`main`, then exit.
+
+    An interrupted command exits 130 without going through the interpreter's own exit: CPython
+    3.11 keeps a stale "unhandled KeyboardInterrupt" flag when Ctrl-C lands inside a nested
+    ``PyRun_*`` call of an extension module's import, and ``python -m`` then kills itself with
+    SIGINT (returncode -2) after main has already caught the interrupt and returned 130 (one run
+    in three of ``tests/test_outputs.py``'s SIGINT case). ``atexit`` handlers still run.
+    """
+    code = main()
+    if code == 130:
+        import atexit
+
+        atexit._run_exitfuncs()
+        for stream in (sys.stdout, sys.stderr):
+            try:
+                stream.flush()
+            except (OSError, ValueError):
+                pass
+        os._exit(code)
+    sys.exit(code)
+
+
 if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())
+    run()

@@ -247,12 +247,38 @@ def _stop_when_staged(proc: subprocess.Popen, directory: Path, timeout: float = 
 @pytest.mark.parametrize("sig, code, line", [(signal.SIGTERM, 143, "kneerig: terminated"),
                                               (signal.SIGINT, 130, "kneerig: interrupted")])
 def test_signal_mid_write_leaves_no_temporary_file(tmp_path, sig, code, line):
+    _signal_mid_write(tmp_path, sig, code, line)
+
+
+# registered first, so the last exit handler to run: the flag is set whatever ran before it
+_STALE_FLAG = """import atexit, ctypes
+atexit.register(lambda: setattr(
+    ctypes.c_int.in_dll(ctypes.pythonapi, "_Py_UnhandledKeyboardInterrupt"), "value", 1))
+"""
+
+
+@pytest.mark.skipif(not hasattr(__import__("ctypes").pythonapi, "_Py_UnhandledKeyboardInterrupt"),
+                    reason="CPython without the 3.11 unhandled-KeyboardInterrupt flag")
+def test_sigint_exit_code_survives_cpythons_stale_interrupt_flag(tmp_path):
+    """CI saw `replay` exit by SIGINT (-2) after printing "interrupted": Ctrl-C inside a nested
+    PyRun_* call of an import leaves CPython's flag set, and ``python -m`` then kills itself. Here
+    a sitecustomize sets the flag at exit, so the old ``sys.exit(main())`` failed every time."""
+    site = tmp_path / "site"
+    site.mkdir()
+    (site / "sitecustomize.py").write_text(_STALE_FLAG)
+    work = tmp_path / "work"
+    work.mkdir()
+    _signal_mid_write(work, signal.SIGINT, 130, "kneerig: interrupted",
+                      env={**os.environ, "PYTHONPATH": str(site)})
+
+
+def _signal_mid_write(tmp_path, sig, code, line, **kw):
     rec = tmp_path / "ref.mcap"
     shutil.copyfile(REFERENCE_REC, rec)
     old = tmp_path / "old.rrd"
     old.write_bytes(b"old replay\n")
     hashes = {p: sha(p) for p in (rec, old)}
-    proc = spawn("replay", rec, "--save", old, "--force")
+    proc = spawn("replay", rec, "--save", old, "--force", **kw)
     _stop_when_staged(proc, tmp_path)
     assert any(n.endswith(".lock") for n in listing(tmp_path))
     proc.send_signal(sig)
