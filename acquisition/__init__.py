@@ -1,3 +1,3 @@
 """acquisition: simulated devices (6R ISL with potentiometers, six-axis load cell), a simulated
-specimen and the paper's test protocol, written to MCAP. This stage owns the recording format
-(:mod:`acquisition.recording_format`, documented in ``recordings/README.md``)."""
+specimen, the paper's test protocol and the run engine that hands the records to a sink. The
+recordings stage (:mod:`recordings`) writes them to MCAP (``kneerig simulate``)."""

@@ -1,14 +1,15 @@
-"""The run engine: executes a protocol plan against a rig and writes the recording.
+"""The run engine: executes a protocol plan against a rig and hands the records to a sink.
 
 The engine owns the sample clock (sample ``k`` at ``start_ns + k * period_ns``), cuts the
 continuous sample stream into blocks of ``block_samples`` (blocks run across events), stamps
-each event with the time of the first sample taken after it, flushes the writer at least every
+each event with the time of the first sample taken after it, flushes the sink at least every
 ``flush_interval_s`` of acquisition time, and ALWAYS ends the file with a ``session_end`` event
 (``completed``, ``aborted`` when ``should_stop()`` turns true, e.g. on SIGINT/SIGTERM, or
 ``failed`` with the reason when the rig or the plan raises). A failing sink is fatal: the
 :class:`~kneerig.errors.AcquisitionError` propagates after a best-effort ``session_end``.
 
-Arrays: the rig returns ``(n, 6)`` pot and bridge voltages; the pending buffer is ``(m, 6)``
+The sink is a :class:`Sink` (the recordings stage's MCAP writer in ``kneerig simulate``; the
+engine imports no later stage). Arrays: the rig returns ``(n, 6)`` pot and bridge voltages; the pending buffer is ``(m, 6)``
 each, ``m < block_samples`` between calls.
 """
 
@@ -17,14 +18,38 @@ from __future__ import annotations
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 
-from acquisition import recording_format as rf
 from acquisition.devices import Rig
 from acquisition.protocol import Msg
-from acquisition.writer import RecordingWriter
+from kneerig import records
 from kneerig.errors import AcquisitionError, KneerigError
+
+
+class Sink(Protocol):
+    """Where the engine's records go (:class:`recordings.writer.RecordingWriter` is one).
+
+    ``write_block(topic, ...)`` takes ``volts`` of shape ``(n_samples, 6)``; a sink that fails
+    raises :class:`~kneerig.errors.AcquisitionError` and sets ``broken``; ``abandon()`` gives up
+    without finishing the file, ``close()`` finishes it.
+    """
+
+    broken: bool
+
+    def write_block(self, topic: str, *, sequence: int, t0_ns: int, period_ns: int,
+                    volts: np.ndarray) -> None: ...
+
+    def write_event(self, event: records.ProtocolEvent) -> None: ...
+
+    def flush(self, t_ns: int) -> None: ...
+
+    def maybe_flush(self, t_ns: int) -> None: ...
+
+    def close(self) -> None: ...
+
+    def abandon(self) -> None: ...
 
 
 @dataclass
@@ -38,7 +63,7 @@ class RunResult:
 class RunEngine:
     """Runs one session. ``max_piece`` bounds the samples simulated per rig call (memory)."""
 
-    def __init__(self, rig: Rig, writer: RecordingWriter, *, rate_hz: float, block_samples: int,
+    def __init__(self, rig: Rig, writer: Sink, *, rate_hz: float, block_samples: int,
                  start_ns: int, realtime: bool = False,
                  should_stop: Callable[[], bool] = lambda: False,
                  progress: Callable[[int], None] | None = None, max_piece: int = 16384) -> None:
@@ -65,7 +90,7 @@ class RunEngine:
         return self.start_ns + self.k * self.period_ns
 
     def _event(self, kind: str, **kw: object) -> None:
-        self.writer.write_event(rf.ProtocolEvent(t_ns=self.now_ns(), kind=kind, **kw))  # type: ignore[arg-type]
+        self.writer.write_event(records.ProtocolEvent(t_ns=self.now_ns(), kind=kind, **kw))  # type: ignore[arg-type]
 
     def _emit_blocks(self, *, final: bool = False) -> None:
         if self._n_pending < self.block_samples and not (final and self._n_pending):
@@ -80,9 +105,9 @@ class RunEngine:
             t0 = self.start_ns + (first + s) * self.period_ns
             if self.realtime:
                 self._pace(first + e)
-            self.writer.write_block(rf.TOPIC_ISL, sequence=self.sequence, t0_ns=t0,
+            self.writer.write_block(records.TOPIC_ISL, sequence=self.sequence, t0_ns=t0,
                                     period_ns=self.period_ns, volts=pot[s:e])
-            self.writer.write_block(rf.TOPIC_LOADCELL, sequence=self.sequence, t0_ns=t0,
+            self.writer.write_block(records.TOPIC_LOADCELL, sequence=self.sequence, t0_ns=t0,
                                     period_ns=self.period_ns, volts=bri[s:e])
             self.sequence += 1
             self.writer.maybe_flush(self.start_ns + (first + e) * self.period_ns)
@@ -142,14 +167,14 @@ class RunEngine:
             error = exc
             status, reason = "failed", f"{type(exc).__name__}: {exc}"
         try:
-            if not self.writer._broken:
+            if not self.writer.broken:
                 self._emit_blocks(final=True)
                 self._event("session_end", status=status, reason=reason)
                 self.writer.close()
         except AcquisitionError as exc:
             self.writer.abandon()
             raise exc from None
-        if self.writer._broken:
+        if self.writer.broken:
             self.writer.abandon()
         if error is not None:
             raise error
@@ -183,4 +208,4 @@ class RunEngine:
         return True
 
 
-__all__ = ["RunEngine", "RunResult"]
+__all__ = ["RunEngine", "RunResult", "Sink"]

@@ -27,7 +27,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from acquisition import isl as isl_mod
-from acquisition import recording_format as rf
+from kneerig import records
 from acquisition.devices import (LoadCellModel, Misalignment, compute_applied_wrench,
                                  default_bridge_adc, nominal_point_forces)
 from acquisition.isl import ADC, ISLCalibration
@@ -388,7 +388,7 @@ def prepare_simulation(opts: SimulationOptions) -> PreparedSimulation:
     rig.draw_loads(opts.plan, np.random.default_rng(load_seq))
     _check_reach(rig, opts.plan)
     session = {
-        "format": rf.FORMAT_VERSION,
+        "format": records.FORMAT_VERSION,
         "specimen_id": specimen.specimen_id,
         "knee_side": "right",
         "flexion_deg": 0.0,
@@ -407,12 +407,12 @@ def prepare_simulation(opts: SimulationOptions) -> PreparedSimulation:
                      if key in ("acl", "cartilage")},
     }
     calibration = {
-        "format": "kneerig.calibration.v1",
+        "format": records.CALIBRATION_FORMAT,
         "isl": calibration_isl.to_calibration(),
         "load_cell": load_cell.to_calibration(),
     }
     truth = {
-        "format": "kneerig.simulation_truth.v1",
+        "format": records.TRUTH_FORMAT,
         "seed": int(opts.seed),
         "noise": noise.to_dict(),
         "specimen": specimen.to_dict(),

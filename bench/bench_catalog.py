@@ -71,7 +71,7 @@ def main() -> None:
 
     from mcap.reader import make_reader
 
-    from acquisition.catalog import catalog
+    from recordings.catalog import catalog
 
     rows: list = []
 

@@ -106,9 +106,9 @@ def time_import(folders: list[Path], out: Path) -> tuple[float, float]:
 
 def time_phases(folders: list[Path], out: Path) -> dict[str, tuple[float, float]]:
     """One more import, in its two phases (wall, CPU s): reading + checking every trial
-    (``acquisition.import_cli.read_trials``), and writing the recording
+    (``recordings.import_cli.read_trials``), and writing the recording
     (``write_simvitro_recording``: MCAP zstd chunks with CRCs)."""
-    from acquisition.import_cli import read_trials, write_simvitro_recording
+    from recordings.import_cli import read_trials, write_simvitro_recording
 
     t, c = time.perf_counter(), time.process_time()
     trials = read_trials([str(f) for f in folders])

@@ -15,7 +15,7 @@ import os
 import tempfile
 import time
 
-from acquisition.reader import scan_recording
+from recordings.reader import scan_recording
 from kneerig.cli import main as kneerig_main
 
 

@@ -32,10 +32,10 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "tests"))
 
-from acquisition import recording_format as rf  # noqa: E402
-from acquisition.check import check_recording  # noqa: E402
-from acquisition.recover import recover_file  # noqa: E402
-from acquisition.writer import flushlog_path  # noqa: E402
+from recordings import recording_format as rf  # noqa: E402
+from recordings.check import check_recording  # noqa: E402
+from recordings.recover import recover_file  # noqa: E402
+from recordings.writer import flushlog_path  # noqa: E402
 from kneerig.cli import main  # noqa: E402
 from helpers import DISK_OPTS, KILL_OPTS, SHORT, chunk_table, flush_points, log_lines as _log_lines  # noqa: E402
 

@@ -11,7 +11,7 @@ q and f carry their units in their names (``kneerig.conventions.DOF_REPORT_NAMES
 series' equilibrium frame, ``recordings/README.md``). Matrices (``K_knee``, ...) are numpy
 ``(6, 6)`` arrays in N, mm, rad, as the model takes them.
 
-Every pass over a recording streams its blocks with :class:`acquisition.reader.RecordingReader`
+Every pass over a recording streams its blocks with :class:`recordings.reader.RecordingReader`
 (bounded memory for any file length); only the rows asked for are kept.
 
 Arrays
@@ -96,11 +96,11 @@ class Recording:
     session, calibration : dict
         The recording's ``session`` and ``calibration`` metadata records.
     channels : dict
-        ``{topic: acquisition.reader.ChannelInfo}``.
+        ``{topic: recordings.reader.ChannelInfo}``.
     """
 
     def __init__(self, path: str | os.PathLike[str]) -> None:
-        from acquisition.reader import read_header
+        from recordings.reader import read_header
 
         self.path = os.fspath(path)
         self._header = read_header(self.path)
@@ -131,7 +131,7 @@ class Recording:
 
     @property
     def report(self) -> Any:
-        """The reader's account of the last full pass (:class:`acquisition.reader.ReadReport`)."""
+        """The reader's account of the last full pass (:class:`recordings.reader.ReadReport`)."""
         return self._scan().report
 
     def __repr__(self) -> str:
@@ -161,7 +161,7 @@ class Recording:
 
     # ---------------------------------------------------------------- the events pass
     def _reader(self) -> Any:
-        from acquisition.reader import RecordingReader
+        from recordings.reader import RecordingReader
 
         return RecordingReader(self.path, skip_undecodable=True)
 
@@ -182,7 +182,7 @@ class Recording:
         import numpy as np
         from collections import deque
 
-        from acquisition import recording_format as rf
+        from recordings import recording_format as rf
         from kneerig.conventions import NS_PER_S
 
         if baseline_s is None:
@@ -392,7 +392,7 @@ class Recording:
         import numpy as np
         import pandas as pd
 
-        from acquisition import recording_format as rf
+        from recordings import recording_format as rf
         from kneerig.conventions import DEG_PER_RAD, DOF_REPORT_NAMES, NS_PER_S, WRENCH_REPORT_NAMES
         from kneerig.errors import BadInputError, RecordingError
         from reduction.calibration import Calibration, compute_femur_tibia, compute_q_f
@@ -816,10 +816,10 @@ def _identify_options(method: str | None, options: dict[str, Any]) -> Any:
 # --------------------------------------------------------------------------------------------
 def catalog(*paths: str | os.PathLike[str], sha256: bool = True, check: bool = False) -> Any:
     """The catalog of every ``*.mcap`` under ``paths`` as a DataFrame (``kneerig catalog``;
-    columns :data:`acquisition.catalog.COLUMNS`; summary and metadata records only unless
+    columns :data:`recordings.catalog.COLUMNS`; summary and metadata records only unless
     ``check``)."""
-    from acquisition.catalog import catalog as _catalog
-    from acquisition.catalog import catalog_frame
+    from recordings.catalog import catalog as _catalog
+    from recordings.catalog import catalog_frame
 
     return catalog_frame(_catalog(paths, sha256=sha256, check=check))
 

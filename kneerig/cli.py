@@ -82,13 +82,13 @@ Registrar = Callable[[argparse._SubParsersAction], None]
 
 
 def _registrars() -> list[Registrar]:
-    from acquisition import cli as acquisition_cli
-    from acquisition import cohort_cli, integrity_cli
+    from recordings import cli as recordings_cli
+    from recordings import cohort_cli, integrity_cli
     from knee_model import cli as knee_model_cli
     from reduction import cli as reduction_cli
     from reduction import replay_cli
 
-    return [acquisition_cli.register, reduction_cli.register, replay_cli.register,
+    return [recordings_cli.register, reduction_cli.register, replay_cli.register,
             __import__("reduction.laxity_cli", fromlist=["register"]).register,  # import, laxity
             __import__("reduction.study_cli", fromlist=["register"]).register,  # catalog, batch, study
             knee_model_cli.register, integrity_cli.register, cohort_cli.register]

@@ -67,7 +67,7 @@ def run_one(path: str, options: Any) -> tuple[str, str | None, str | None]:
 def resolve_inputs(items: Iterable[str]) -> list[str]:
     """Recording paths from catalogs (``.parquet``/``.csv`` with a ``path`` column), directories
     (every ``*.mcap`` below) and files, in order, without duplicates."""
-    from acquisition.catalog import find_recordings
+    from recordings.catalog import find_recordings
 
     paths: list[str] = []
     for item in items:
@@ -90,7 +90,7 @@ def resolve_inputs(items: Iterable[str]) -> list[str]:
 def _file_sha(path: str | None) -> str | None:
     if path is None:
         return None
-    from acquisition.catalog import sha256_file
+    from recordings.catalog import sha256_file
 
     try:
         return sha256_file(path)
@@ -213,7 +213,7 @@ class BatchReport:
 
 
 def _session_of(path: str) -> dict[str, Any]:
-    from acquisition.catalog import catalog_recording
+    from recordings.catalog import catalog_recording
 
     row = catalog_recording(path, sha256=False)
     return {k: row.get(k) for k in SESSION_KEYS}
@@ -274,7 +274,7 @@ def batch_identify(inputs: Iterable[str], out_dir: str | os.PathLike[str], *, op
     entries: dict[str, dict[str, Any]] = {}
     todo: list[str] = []
     keys: dict[str, tuple[str, str]] = {}
-    from acquisition.catalog import sha256_file
+    from recordings.catalog import sha256_file
 
     for p in paths:
         stem = Path(p).stem

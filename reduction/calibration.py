@@ -28,8 +28,8 @@ import numpy as np
 from acquisition.isl import ISLCalibration, forward_kinematics_columns
 from acquisition.rigid import move_wrench, rotvec_from_columns
 from kneerig.errors import BadFileError, BadInputError
+from kneerig.records import CALIBRATION_FORMAT  # noqa: F401  (re-exported)
 
-CALIBRATION_FORMAT = "kneerig.calibration.v1"
 
 
 def _matrix(d: dict[str, Any], key: str, shape: tuple[int, ...], where: str) -> np.ndarray:

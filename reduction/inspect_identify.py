@@ -39,7 +39,7 @@ _SCALE = np.array([1.0, 1.0, 1.0, DEG_PER_RAD, DEG_PER_RAD, DEG_PER_RAD])
 
 
 def _session_start_s(measurement: Any) -> float:
-    return measurement.session_start_ns() / NS_PER_S  # acquisition.recording_format.session_start_ns
+    return measurement.session_start_ns() / NS_PER_S  # recordings.recording_format.session_start_ns
 
 
 def identify_blueprint() -> Any:

@@ -79,7 +79,7 @@ def recording_jcs(reader: Iterable[Any], *, session: dict[str, Any], calibration
     Parameters
     ----------
     reader : iterable
-        A :class:`acquisition.reader.RecordingReader` (items ``(topic, SampleBlock)``).
+        A :class:`recordings.reader.RecordingReader` (items ``(topic, SampleBlock)``).
     session, calibration : dict
         The recording's metadata records.
     series_starts : list of (t_ns, name)
@@ -98,7 +98,7 @@ def recording_jcs(reader: Iterable[Any], *, session: dict[str, Any], calibration
     """
     import pandas as pd
 
-    from acquisition import recording_format as rf
+    from recordings import recording_format as rf
     from kneerig.errors import BadInputError, RecordingError
 
     imported = is_imported_session(session)

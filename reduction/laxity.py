@@ -1,10 +1,10 @@
 """Laxity: end-of-hold load–displacement points and the tangent stiffness at each flexion angle.
 
-Input: :class:`acquisition.simvitro.SimVitroTrial` records (holds already detected).
+Input: :class:`recordings.simvitro.SimVitroTrial` records (holds already detected).
 
 Arrays and units
 ----------------
-Degrees of freedom :data:`acquisition.simvitro.LAXITY_DOFS` = (medial, posterior, superior,
+Degrees of freedom :data:`recordings.simvitro.LAXITY_DOFS` = (medial, posterior, superior,
 valgus, internal_rotation): displacements ``d`` in mm (translations) and rad (rotations),
 generalized forces ``f`` in N and N mm, in the same senses (the trial's sign convention).
 For the ``m`` loaded DOFs ``L`` of one flexion angle: ``K``, ``K_se``, ``C`` are ``(m, m)``
@@ -32,7 +32,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from acquisition.simvitro import LAXITY_DOFS, SimVitroTrial
+from recordings.simvitro import LAXITY_DOFS, SimVitroTrial
 from kneerig.conventions import RAD_PER_DEG
 from kneerig.errors import BadInputError, SingularDataError
 from kneerig.jcs import JCS_NAMES, q_signs

@@ -1,8 +1,8 @@
 """``kneerig laxity REC [--json] [--csv FILE]`` on a recording written by ``kneerig import simvitro``.
 
-:func:`register` also registers ``kneerig import`` (``acquisition.import_cli``), so the console
+:func:`register` also registers ``kneerig import`` (``recordings.import_cli``), so the console
 script needs one registrar for both. :func:`read_simvitro_recording` turns the recording back into
-:class:`acquisition.simvitro.SimVitroTrial` records (layout: ``recordings/SIMVITRO.md``).
+:class:`recordings.simvitro.SimVitroTrial` records (layout: ``recordings/SIMVITRO.md``).
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ from typing import Any
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Add ``kneerig laxity`` (and ``kneerig import``)."""
-    from acquisition import import_cli
+    from recordings import import_cli
 
     import_cli.register(sub)
     p = sub.add_parser("laxity", help="laxity curves and tangent stiffness per flexion angle "
@@ -36,13 +36,13 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def trial_start_ns(trial_doc: dict[str, Any]) -> int:
     """Where an imported trial starts, int ns (its document in ``session.simvitro.trials``; a
-    trial's start, not the session's: that is :func:`acquisition.recording_format.session_start_ns`)."""
+    trial's start, not the session's: that is :func:`recordings.recording_format.session_start_ns`)."""
     return int(trial_doc["start_ns"])
 
 
 def read_simvitro_recording(path: str | os.PathLike[str], *,
                             skipped: list[str] | None = None) -> list[Any]:
-    """The trials of an imported recording, as :class:`acquisition.simvitro.SimVitroTrial`.
+    """The trials of an imported recording, as :class:`recordings.simvitro.SimVitroTrial`.
 
     Parameters
     ----------
@@ -57,10 +57,10 @@ def read_simvitro_recording(path: str | os.PathLike[str], *,
     """
     import numpy as np
 
-    from acquisition import recording_format as rf
-    from acquisition.import_cli import DEVICE_JCS, DEVICE_LOADS, IMPORT_FORMAT
-    from acquisition.reader import RecordingReader
-    from acquisition.simvitro import Convention, Hold, SimVitroTrial
+    from recordings import recording_format as rf
+    from recordings.import_cli import DEVICE_JCS, DEVICE_LOADS, IMPORT_FORMAT
+    from recordings.reader import RecordingReader
+    from recordings.simvitro import Convention, Hold, SimVitroTrial
     from kneerig.errors import RecordingError
 
     reader = RecordingReader(path)
@@ -188,8 +188,8 @@ def is_imported_recording(path: str | os.PathLike[str]) -> bool:
     """True if ``path`` is a recording written by ``kneerig import simvitro`` (its session
     record: ``source == "simvitro"`` and ``simvitro.format``); False for anything else,
     including unreadable files (their reader reports those)."""
-    from acquisition.import_cli import IMPORT_FORMAT
-    from acquisition.reader import read_header
+    from recordings.import_cli import IMPORT_FORMAT
+    from recordings.reader import read_header
     from kneerig.errors import KneerigError
 
     try:

@@ -1,15 +1,15 @@
 """Read, segment and measure a recording in one streaming pass with bounded memory.
 
-One pass over the file in file order, through :class:`acquisition.reader.RecordingReader`
+One pass over the file in file order, through :class:`recordings.reader.RecordingReader`
 (CRCs validated; ``skip_undecodable=True``: undecodable blocks/events are skipped and counted;
 a chunk failing its CRC, not decompressing or not parsing is skipped whole by the record walker,
 reported, and becomes an unsound ``damaged`` span; the rest of the file is still read):
 
-* every sample block is fed to :class:`acquisition.check.UnsoundTracker`, which records the
+* every sample block is fed to :class:`recordings.check.UnsoundTracker`, which records the
   unsound spans (sequence gaps, saturated runs at the ADC rails, NaN/Inf) as blocks stream by;
   :func:`reduction.soundness.select_sound` decides, before the series are measured (once),
   which repeats' baseline or read window touches one; those are excluded (no second pass);
-* ISL and load-cell blocks are paired by ``sequence`` (:class:`acquisition.walker.BlockPairer`,
+* ISL and load-cell blocks are paired by ``sequence`` (:class:`recordings.walker.BlockPairer`,
   bounded); each pair's block-mean volts are appended
   to a compact history (12 doubles + time per 0.5 s block: ~7 MB for 10 hours);
 * a short ring buffer of recent full blocks serves the baseline just before a ``load_applied``
@@ -43,10 +43,10 @@ from typing import Any
 
 import numpy as np
 
-from acquisition import recording_format as rf
-from acquisition.check import DEFAULT_MIN_RUN, UnsoundSpan, UnsoundTracker
-from acquisition.reader import ReadReport, RecordingReader
-from acquisition.walker import BlockPairer, SequenceTracker
+from recordings import recording_format as rf
+from recordings.check import DEFAULT_MIN_RUN, UnsoundSpan, UnsoundTracker
+from recordings.reader import ReadReport, RecordingReader
+from recordings.walker import BlockPairer, SequenceTracker
 from kneerig.conventions import DEG_PER_RAD, DOF_NAMES, NS_PER_S, WRENCH_NAMES, to_rad
 from kneerig.errors import BadInputError, DamagedRecordingError, RecordingError
 

@@ -1,6 +1,6 @@
 """Replay a recording into rerun: raw volts, calibrated q and f, protocol events, the rig in 3D.
 
-One streaming pass with :class:`acquisition.reader.RecordingReader` (bounded memory: blocks are
+One streaming pass with :class:`recordings.reader.RecordingReader` (bounded memory: blocks are
 held only until their series' reference pose is known, i.e. from a ``series_start`` until the
 series' first load, plus a short ring for the baseline).
 
@@ -152,7 +152,7 @@ def _window_mean(blocks: Any, t_start_ns: int, t_end_ns: int) -> tuple[np.ndarra
 class _Replayer:
     def __init__(self, rec: Any, header: Any, calibration: Any, *, exaggerate: float,
                  scene_rate_Hz: float, baseline_s: float, series_rate_Hz: float | None) -> None:
-        from acquisition import recording_format as rf
+        from recordings import recording_format as rf
 
         self.rec = rec
         self.cal = calibration
@@ -648,9 +648,9 @@ def replay_recording(
     -------
     ReplaySummary
     """
-    from acquisition import recording_format as rf
-    from acquisition.reader import RecordingReader, read_header
-    from acquisition.walker import BlockPairer
+    from recordings import recording_format as rf
+    from recordings.reader import RecordingReader, read_header
+    from recordings.walker import BlockPairer
     from kneerig import viz
     from reduction.calibration import Calibration, load_calibration_file
 

@@ -80,12 +80,12 @@ def replay_imported(path: str | Path, target: Any, *, header: Any,
     """
     import rerun as rr
 
-    from acquisition.reader import scan_recording
+    from recordings.reader import scan_recording
     from kneerig import viz
     from kneerig.errors import KneerigError
     from reduction.jcs_series import _BinMeans
     from reduction.laxity import identify_laxity
-    from acquisition import recording_format as rf
+    from recordings import recording_format as rf
     from reduction.laxity_cli import read_simvitro_recording, trial_start_ns
     from reduction.replay import ReplaySummary
 
@@ -195,7 +195,7 @@ def _log_laxity(rec: Any, result: Any) -> None:
 
     from reduction.laxity import _d_columns, _f_columns
 
-    from acquisition.simvitro import LAXITY_DOFS
+    from recordings.simvitro import LAXITY_DOFS
 
     table = result.table
     fcols, dcols = _f_columns(), _d_columns()

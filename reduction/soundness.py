@@ -1,13 +1,13 @@
 """Use only sound data: decide which repeats count before anything is measured.
 
 Unsound spans are recorded during the one streaming pass of :func:`reduction.measure.scan_recording`
-(``Measurement.unsound_spans``, by :class:`acquisition.check.UnsoundTracker`, the rules of
+(``Measurement.unsound_spans``, by :class:`recordings.check.UnsoundTracker`, the rules of
 ``kneerig check``, plus the damage the record walker skipped):
 
 * ``gap``: a jump in a sample topic's block ``sequence`` (blocks lost), from the end of the last
   block before it to the start of the first block after it;
 * ``saturated``: a run of >= ``min_run`` samples of one channel at an ADC rail
-  (:func:`acquisition.check.adc_rails`: the calibration's ``adc`` entries, else the rig's
+  (:func:`recordings.check.adc_rails`: the calibration's ``adc`` entries, else the rig's
   hardware ADC ranges);
 * ``non_finite``: NaN/Inf samples;
 * ``damaged``: a chunk skipped because it failed its CRC, did not decompress or did not parse,
@@ -30,7 +30,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
-from acquisition.check import UnsoundSpan
+from recordings.check import UnsoundSpan
 from kneerig.conventions import NS_PER_S, WRENCH_NAMES
 from kneerig.errors import SingularDataError
 

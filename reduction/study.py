@@ -99,7 +99,7 @@ def _session(stem: str, doc: dict[str, Any], cache: dict[str, Any]) -> dict[str,
         return entry["session"]
     path = prov.get("input_file")
     if path and os.path.isfile(path):
-        from acquisition.catalog import catalog_recording
+        from recordings.catalog import catalog_recording
 
         return catalog_recording(path, sha256=False)
     return dict(prov.get("recording_session") or {})

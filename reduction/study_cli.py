@@ -107,7 +107,7 @@ def run_catalog(args: argparse.Namespace) -> int:
     """Handler of ``kneerig catalog``."""
     import json
 
-    from acquisition.catalog import catalog, catalog_frame
+    from recordings.catalog import catalog, catalog_frame
 
     rows = catalog(args.paths, sha256=not args.no_sha256, check=args.check)
     frame = catalog_frame(rows)

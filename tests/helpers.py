@@ -19,9 +19,9 @@ from pathlib import Path
 
 import numpy as np
 
-from acquisition import recording_format as rf
-from acquisition.reader import RecordingReader, read_header
-from acquisition.writer import flushlog_path
+from recordings import recording_format as rf
+from recordings.reader import RecordingReader, read_header
+from recordings.writer import flushlog_path
 from kneerig.cli import main
 
 REPO = Path(__file__).resolve().parents[1]
@@ -171,7 +171,7 @@ def write_modified(src: Path, dst: Path, *, edit=None, drop=lambda topic, block:
                    sequence=lambda topic, block: block.sequence) -> None:
     """Rewrite ``src`` through kneerig's writer, editing block volts or sequence numbers, or
     dropping blocks (``edit``, ``drop``, ``sequence``: functions of (topic, block))."""
-    from acquisition.writer import RecordingWriter
+    from recordings.writer import RecordingWriter
 
     hdr = read_header(src, include_simulation_truth=True)
     spec = {t: (hdr.channels[t].device, hdr.channels[t].channel_names, hdr.channels[t].units)

@@ -11,9 +11,9 @@ from pathlib import Path
 
 import numpy as np
 
-from acquisition import recording_format as rf
-from acquisition.reader import RecordingReader, read_all_samples
-from acquisition.writer import flushlog_path
+from recordings import recording_format as rf
+from recordings.reader import RecordingReader, read_all_samples
+from recordings.writer import flushlog_path
 from tests.helpers import KILL_OPTS, REFERENCE_PATH, kneerig, spawn
 from tests.helpers import cli_result as inproc  # in-process: no signal, rlimit or process boundary
 

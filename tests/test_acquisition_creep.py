@@ -14,7 +14,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from acquisition import recording_format as rf
+from recordings import recording_format as rf
 from acquisition.engine import RunEngine
 from acquisition.protocol import ProtocolPlan, generate_plan
 from acquisition.simulate import SimulationOptions, prepare_simulation
@@ -86,7 +86,7 @@ def test_creep_in_random_pieces_equals_the_closed_form(amplitudes, taus, pieces,
 class _Sink:
     """Stands in for the recording writer: keeps the blocks the engine writes, in memory."""
 
-    _broken = False
+    broken = False
 
     def __init__(self) -> None:
         self.volts: dict[str, list[np.ndarray]] = {t: [] for t in rf.SAMPLE_TOPICS}

@@ -11,11 +11,11 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from acquisition import recording_format as rf
-from acquisition.reader import (MetadataRecord, RecordingReader, read_all_samples, read_header,
+from recordings import recording_format as rf
+from recordings.reader import (MetadataRecord, RecordingReader, read_all_samples, read_header,
                                 scan_recording, times_s)
 from acquisition.rigid import invert, move_wrench, pose_from_q, q_from_pose
-from acquisition.writer import RecordingWriter, flushlog_path
+from recordings.writer import RecordingWriter, flushlog_path
 from kneerig.cli import main
 from kneerig.errors import DamagedRecordingError, RecordingError
 

@@ -6,7 +6,7 @@ import re
 import shlex
 from pathlib import Path
 
-from acquisition.reader import scan_recording
+from recordings.reader import scan_recording
 from kneerig.cli import main
 
 REPO = Path(__file__).resolve().parents[1]

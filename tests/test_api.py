@@ -49,8 +49,8 @@ def test_import_kneerig_is_light():
 def test_events_match_the_reader(rec):
     import pandas as pd
 
-    from acquisition import recording_format as rf
-    from acquisition.reader import RecordingReader
+    from recordings import recording_format as rf
+    from recordings.reader import RecordingReader
 
     evs = [x for x in RecordingReader(REC) if isinstance(x, rf.ProtocolEvent)]
     start = int(rec.session["start_ns"])
@@ -67,7 +67,7 @@ def test_events_match_the_reader(rec):
 
 
 def test_samples_index_and_columns(rec):
-    from acquisition.reader import read_all_samples
+    from recordings.reader import read_all_samples
 
     t_ns, volts = read_all_samples(REC, "/loadcell/bridges")
     start = int(rec.session["start_ns"])
@@ -185,8 +185,8 @@ def test_model_wrappers(result):
 
 def test_format_document_claims_hold_on_the_reference_recording(result):
     """recordings/README.md: events channel metadata, event times, -1 fields, session keys, times."""
-    from acquisition import recording_format as rf
-    from acquisition.reader import RecordingReader, read_header
+    from recordings import recording_format as rf
+    from recordings.reader import RecordingReader, read_header
 
     header = read_header(REC, include_simulation_truth=True)
     assert header.channels[rf.TOPIC_EVENTS].metadata == {"device": "protocol"}

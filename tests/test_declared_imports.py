@@ -16,7 +16,7 @@ from importlib import metadata
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-PACKAGES = ("acquisition", "reduction", "knee_model", "kneerig")
+PACKAGES = ("acquisition", "recordings", "reduction", "knee_model", "kneerig")
 
 
 def _canonical(name: str) -> str:

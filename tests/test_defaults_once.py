@@ -17,7 +17,7 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
-PACKAGES = ("acquisition", "reduction", "knee_model", "kneerig")
+PACKAGES = ("acquisition", "recordings", "reduction", "knee_model", "kneerig")
 CONVENTIONS = "kneerig/conventions.py"
 
 
@@ -210,9 +210,9 @@ def test_one_list_of_load_names():
 
 
 def test_session_start_rule_is_written_once():
-    """``session["start_ns"]`` is read only by acquisition.recording_format.session_start_ns
+    """``session["start_ns"]`` is read only by kneerig.records.session_start_ns
     (recover copies the record, laxity reads its own per-trial documents)."""
-    allowed = {"acquisition/recording_format.py", "acquisition/recover.py", "reduction/laxity_cli.py"}
+    allowed = {"kneerig/records.py", "recordings/recover.py", "reduction/laxity_cli.py"}
     readers = []
     for rel, tree in SOURCES:
         for node in ast.walk(tree):
@@ -227,7 +227,7 @@ def test_session_start_rule_is_written_once():
 
 
 def test_session_start_ns():
-    from acquisition.recording_format import session_start_ns
+    from recordings.recording_format import session_start_ns
 
     assert session_start_ns({"start_ns": 1_700_000_000_000_000_000}, 5) == 1_700_000_000_000_000_000
     assert session_start_ns({}, 7) == 7

@@ -135,8 +135,8 @@ def test_jcs_from_q_matches_rotvec_pose():
 
 
 def test_reference_recording_poses_match_independent_construction():
-    from acquisition import reader
-    from acquisition import recording_format as rf
+    from recordings import reader
+    from recordings import recording_format as rf
     from reduction.calibration import Calibration, compute_femur_tibia
 
     header = reader.read_header(REPO_REC)

@@ -21,8 +21,8 @@ def ref():
 
 
 def test_every_sample_matches_the_independent_construction(ref):
-    from acquisition import reader
-    from acquisition import recording_format as rf
+    from recordings import reader
+    from recordings import recording_format as rf
     from reduction.calibration import Calibration, compute_femur_tibia
 
     rec, df = ref

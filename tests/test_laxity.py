@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import simvitro_fixture as fx
-from acquisition import simvitro as sv
+from recordings import simvitro as sv
 from kneerig import jcs
 from reduction import laxity
 

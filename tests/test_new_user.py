@@ -51,8 +51,8 @@ def test_simulate_says_what_it_wrote(tmp_path, capsys):
     assert m.group(1) == str(out)
     assert float(m.group(3)) == pytest.approx(out.stat().st_size / 1e6, abs=0.05)
     # the file as mcap's own reader sees it
-    from acquisition import recording_format as rf
-    from acquisition.reader import read_all_samples
+    from recordings import recording_format as rf
+    from recordings.reader import read_all_samples
 
     with open(out, "rb") as fh:
         n_events = sum(1 for _, ch, _ in make_reader(fh).iter_messages() if ch.topic == rf.TOPIC_EVENTS)
@@ -172,8 +172,8 @@ def test_below_the_resolution_means_below_and_says_by_how_much():
 
 # ------------------------------------------------------------------------------- identify times
 def test_truncation_warning_time_is_from_the_session_start(tmp_path):
-    from acquisition import recording_format as rf
-    from acquisition.reader import RecordingReader, read_header
+    from recordings import recording_format as rf
+    from recordings.reader import RecordingReader, read_header
     from reduction.measure import MeasureOptions, scan_recording
 
     cut = tmp_path / "cut.mcap"
@@ -199,8 +199,8 @@ def test_ignored_event_warning_time_is_from_the_session_start(tmp_path):
     from mcap.reader import make_reader
     from mcap.writer import CompressionType, Writer
 
-    from acquisition import recording_format as rf
-    from acquisition.reader import read_header
+    from recordings import recording_format as rf
+    from recordings.reader import read_header
     from reduction.measure import MeasureOptions, scan_recording
 
     bad = tmp_path / "bad_event.mcap"

@@ -317,7 +317,7 @@ def _wait_for(path: Path, proc: subprocess.Popen, *, lines: int = 1, timeout: fl
 
 
 def test_simulate_force_sigkill_keeps_old_and_partial_readable(tmp_path, tiny):
-    from acquisition.reader import RecordingReader
+    from recordings.reader import RecordingReader
 
     out = tmp_path / "session.mcap"
     shutil.copyfile(tiny, out)
@@ -345,7 +345,7 @@ def test_simulate_force_sigkill_keeps_old_and_partial_readable(tmp_path, tiny):
 def test_simulate_force_concurrent_and_aborted(tmp_path, tiny):
     """Two `simulate --out same.mcap --force`: the second fails at once with one line; the first,
     stopped by SIGTERM, keeps the old recording and leaves the new one (aborted) beside it."""
-    from acquisition.reader import RecordingReader
+    from recordings.reader import RecordingReader
 
     out = tmp_path / "same.mcap"
     shutil.copyfile(tiny, out)

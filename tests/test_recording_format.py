@@ -13,7 +13,7 @@ from hypothesis import event, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
-from acquisition import recording_format as rf
+from recordings import recording_format as rf
 from kneerig.errors import DamagedRecordingError
 
 PROTO = Path(rf.__file__).with_name("kneerig_recording.proto")

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from acquisition import recording_format as rf
+from recordings import recording_format as rf
 from tests.helpers import REFERENCE_PATH, cli, one_line_error, random_spd, read_truth
 
 REF = json.loads(REFERENCE_PATH.read_text())

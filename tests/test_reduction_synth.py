@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from acquisition import isl as isl_mod
-from acquisition import recording_format as rf
+from recordings import recording_format as rf
 from acquisition.rigid import invert, move_wrench, pose_from_q
 from tests.helpers import REFERENCE_PATH, random_spd
 from tests.helpers import cli_result as run_cli  # in-process (the console script: test_acquisition_cli)

@@ -14,9 +14,9 @@ from pathlib import Path
 
 import pytest
 
-from acquisition import recording_format as rf
-from acquisition.check import check_recording
-from acquisition.reader import RecordingReader
+from recordings import recording_format as rf
+from recordings.check import check_recording
+from recordings.reader import RecordingReader
 from tests.helpers import IDENTIFY, SHORT, cli, one_line_error, run, write_modified
 
 

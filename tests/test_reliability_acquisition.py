@@ -15,9 +15,9 @@ import time
 import numpy as np
 import pytest
 
-from acquisition import recording_format as rf
-from acquisition.recover import recover_file
-from acquisition.writer import flushlog_path
+from recordings import recording_format as rf
+from recordings.recover import recover_file
+from recordings.writer import flushlog_path
 from kneerig.cli import main
 from tests.helpers import (DISK_OPTS, KILL_OPTS, chunk_table, flush_points, fork_cli, log_lines,
                            samples_of, spawn)

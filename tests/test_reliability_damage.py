@@ -14,10 +14,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from acquisition import recording_format as rf
-from acquisition.check import check_recording
-from acquisition.reader import RecordingReader, read_header
-from acquisition.recover import NothingRecoverableError, recover_file
+from recordings import recording_format as rf
+from recordings.check import check_recording
+from recordings.reader import RecordingReader, read_header
+from recordings.recover import NothingRecoverableError, recover_file
 from kneerig.cli import main
 from tests.helpers import (IDENTIFY, SHORT, ChunkInfo, chunk_table, one_line_error, run,
                            samples_of, write_modified)

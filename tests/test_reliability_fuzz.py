@@ -14,7 +14,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from acquisition.reader import RecordingReader
+from recordings.reader import RecordingReader
 from kneerig.cli import main
 from kneerig.errors import KneerigError
 

@@ -46,8 +46,8 @@ def bin_means(rec, rate_hz):
     Bin k = [start + k/rate, start + (k+1)/rate) on the session timeline, split at series_start;
     samples before the first series_start belong to the first series.
     """
-    from acquisition.reader import read_all_samples, read_header
-    from acquisition.reader import scan_recording as scan_events
+    from recordings.reader import read_all_samples, read_header
+    from recordings.reader import scan_recording as scan_events
 
     start = read_header(rec).session_start_ns
     t_ns, v_isl = read_all_samples(rec, "/isl/potentiometers")
@@ -85,7 +85,7 @@ def test_entities_and_channel_names(replayed):
 
 
 def test_every_sample_on_the_session_timeline(replayed):
-    from acquisition.reader import read_all_samples, read_header
+    from recordings.reader import read_all_samples, read_header
 
     rec, _, ents = replayed
     t_ns, volts = read_all_samples(rec, "/isl/potentiometers")
@@ -98,7 +98,7 @@ def test_every_sample_on_the_session_timeline(replayed):
 
 def test_replayed_q_equals_the_reductions(replayed):
     """ux (and the rest of q) at given times = the reduction's calibration with the reduction's T_eq."""
-    from acquisition.reader import read_all_samples, read_header
+    from recordings.reader import read_all_samples, read_header
     from reduction.calibration import compute_q_f
     from reduction.measure import MeasureOptions, scan_recording
 
@@ -132,7 +132,7 @@ def test_replayed_q_equals_the_reductions(replayed):
 
 
 def test_events_log_and_markers(replayed):
-    from acquisition.reader import scan_recording
+    from recordings.reader import scan_recording
 
     rec, _, ents = replayed
     _, events = scan_recording(rec)
@@ -165,7 +165,7 @@ def test_rig_scene_decimated_and_exaggerated(replayed):
     m = scan_recording(rec, options=MeasureOptions())
     T_eq = m.series["intact"].T_eq
     seg = m.series["intact"].segments[0]  # fx: the largest ux
-    from acquisition.reader import read_header
+    from recordings.reader import read_header
 
     t_mid = 0.5 * sum(seg.window_s) - read_header(rec).session_start_ns / NS
     i3 = int(np.argmin(np.abs(t3 - t_mid)))
@@ -235,7 +235,7 @@ def test_decimated_volts_are_bin_means(decimated):
         np.testing.assert_allclose(t, [r[0] for r in rows], rtol=0, atol=1e-9)
         np.testing.assert_allclose(np.array(vals), np.array([r[k] for r in rows]), rtol=1e-13, atol=1e-13)
     # a 1/10 s bin of a 50 Hz recording holds 5 samples: 5x fewer rows than samples
-    from acquisition.reader import read_all_samples, read_header
+    from recordings.reader import read_all_samples, read_header
 
     t_ns, v = read_all_samples(rec, "/isl/potentiometers")
     assert abs(len(rows) - t_ns.shape[0] / 5) <= 4
@@ -270,7 +270,7 @@ def test_decimated_q_and_wrench_from_bin_mean_volts(decimated):
 
 
 def test_decimation_stated_in_the_log_and_scene_from_rows(decimated):
-    from acquisition.reader import read_header
+    from recordings.reader import read_header
     from reduction.measure import MeasureOptions, scan_recording
 
     rec, _, ents = decimated

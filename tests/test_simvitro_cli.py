@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import simvitro_fixture as fx
-from acquisition import simvitro as sv
+from recordings import simvitro as sv
 from kneerig.cli import main
 from reduction import laxity
 from reduction.laxity_cli import read_simvitro_recording
@@ -167,7 +167,7 @@ def test_shift_ms_on_import(tmp_path, capsys):
 
 
 def test_cut_off_recording_gives_back_the_complete_trials(imported, tmp_path, capsys):
-    from acquisition.import_cli import write_simvitro_recording
+    from recordings.import_cli import write_simvitro_recording
     from kneerig.errors import RecordingError
 
     folders, _ = imported

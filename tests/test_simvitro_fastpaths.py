@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 import simvitro_fixture as fx
-from acquisition import simvitro as sv
-from acquisition.import_cli import TIME_TOLERANCE_NS, _uniform_blocks, read_trials
+from recordings import simvitro as sv
+from recordings.import_cli import TIME_TOLERANCE_NS, _uniform_blocks, read_trials
 
 
 def _blocks_by_definition(t_ns, max_samples):

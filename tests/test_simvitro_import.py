@@ -1,4 +1,4 @@
-"""acquisition.simvitro: trials written by tests/simvitro_fixture.py (npTDMS), read back."""
+"""recordings.simvitro: trials written by tests/simvitro_fixture.py (npTDMS), read back."""
 
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ import pytest
 from nptdms import TdmsFile
 
 import simvitro_fixture as fx
-from acquisition import simvitro as sv
+from recordings import simvitro as sv
 from kneerig.errors import BadFileError
 
 

@@ -187,7 +187,7 @@ def test_catalog_columns_parquet_and_cut_off_row(cohort, serial_run, tmp_path):
                          baseline_s=1.0)
     assert (got["computed"], got["cached"], got["failed"]) == (0, len(cohort["good"]), 1)
     # --check runs `kneerig check`'s function
-    from acquisition.catalog import catalog_recording
+    from recordings.catalog import catalog_recording
 
     assert catalog_recording(cohort["damaged"], check=True)["check"].startswith("error:")
     assert catalog_recording(cohort["good"][0], check=True)["check"] == "ok"
@@ -236,7 +236,7 @@ def _counting_open(path, mode):  # noqa: ANN001
 
 
 def test_catalog_reads_no_chunk_data(cohort, tmp_path):
-    from acquisition.catalog import catalog_recording
+    from recordings.catalog import catalog_recording
 
     src = cohort["good"][0]
     ranges = _chunk_record_ranges(src)
@@ -259,7 +259,7 @@ def test_catalog_reads_no_chunk_data(cohort, tmp_path):
     for a, b in ranges:
         data[a:b] = bytes(b - a)
     zeroed.write_bytes(bytes(data))
-    from acquisition.check import check_recording
+    from recordings.check import check_recording
 
     assert check_recording(zeroed).exit_code == 1  # the zeroing did destroy the data
     before = catalog_recording(src)
@@ -332,8 +332,8 @@ def test_catalog_of_an_imported_simvitro_session(tmp_path):
     import simvitro_fixture as fx
     from mcap.reader import make_reader
 
-    from acquisition.catalog import catalog_recording
-    from acquisition.recording_format import message_classes
+    from recordings.catalog import catalog_recording
+    from recordings.recording_format import message_classes
 
     folders = fx.write_trial_set(tmp_path / "trials", fx.FixtureKnee(), seed=3)
     chosen = [folders[0], folders[3]]  # 0 and 30 degrees

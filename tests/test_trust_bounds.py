@@ -135,7 +135,7 @@ def test_projection_bounds_a_real_recording(small_recording, tmp_path):
 
 def test_block_bound_is_the_writers_flush_interval():
     from acquisition import simulate
-    from acquisition.writer import RecordingWriter
+    from recordings.writer import RecordingWriter
 
     flush = inspect.signature(RecordingWriter.__init__).parameters["flush_interval_s"].default
     assert simulate.MAX_BLOCK_S == flush == 2.0

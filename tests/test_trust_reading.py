@@ -94,7 +94,7 @@ def test_info_check_identify_agree_damaged(issue_flip):
 
 
 def test_identify_reads_past_damage_as_recover_does(issue_flip, tmp_path):
-    from acquisition.recover import recover_file
+    from recordings.recover import recover_file
 
     fixed = tmp_path / "fixed.mcap"
     result = recover_file(issue_flip, fixed)
@@ -124,7 +124,7 @@ def _foreign_mcap(path: Path) -> Path:
 
 
 def test_not_a_kneerig_recording_everywhere(tmp_path):
-    from acquisition.reader import read_header
+    from recordings.reader import read_header
     from kneerig.errors import RecordingError
 
     path = _foreign_mcap(tmp_path / "odom.mcap")
@@ -146,7 +146,7 @@ def _gap_file(src: Path, dst: Path, drop: set[int]) -> Path:
     from mcap.reader import make_reader
     from mcap.writer import CompressionType, Writer
 
-    from acquisition import recording_format as rf
+    from recordings import recording_format as rf
 
     with open(src, "rb") as f_in, open(dst, "wb") as f_out:
         reader = make_reader(f_in)
@@ -267,7 +267,7 @@ def test_flips_outside_the_chunks(ref_bytes, undamaged, tmp_path):
 
 
 def test_damage_policies(issue_flip):
-    from acquisition.reader import RecordingReader
+    from recordings.reader import RecordingReader
     from kneerig.errors import DamagedRecordingError
 
     def blocks(reader):

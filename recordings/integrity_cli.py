@@ -53,7 +53,7 @@ def run_recover(args: argparse.Namespace) -> int:
     """Handler of ``kneerig recover``: 0 nothing lost, 3 something lost (1 via an error)."""
     import json
 
-    from acquisition.recover import recover_file
+    from recordings.recover import recover_file
 
     result = recover_file(args.path, args.out, force=args.force)
     if args.json:
@@ -67,7 +67,7 @@ def run_check(args: argparse.Namespace) -> int:
     """Handler of ``kneerig check``: 0 clean (no errors), 1 errors found."""
     import json
 
-    from acquisition.check import check_recording
+    from recordings.check import check_recording
 
     report = check_recording(args.path)
     if report.status == "not_kneerig":  # one line on stderr and exit 2, as info and identify

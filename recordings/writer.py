@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from acquisition import recording_format as rf
+from recordings import recording_format as rf
 from kneerig.errors import AcquisitionError
 
 MCAP_PROFILE = "kneerig"
@@ -71,6 +71,11 @@ class RecordingWriter:
         self._broken: str | None = None
         self._syncer: _Syncer | None = None
         self.closed = False
+
+    @property
+    def broken(self) -> bool:
+        """True once a write has failed (every later write raises)."""
+        return self._broken is not None
 
     # ----------------------------------------------------------------------------------------
     def _sink_failed(self, error: OSError, doing: str) -> AcquisitionError:

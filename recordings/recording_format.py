@@ -1,7 +1,8 @@
 """The kneerig recording format, version 1: topics, schemas, and block encode/decode.
 
-The acquisition stage owns the format; ``recordings/README.md`` documents it for humans and
-``acquisition/kneerig_recording.proto`` is the schema source. This module builds the same
+The records themselves (topics, metadata names, :class:`SampleBlock`, :class:`ProtocolEvent`) are
+the shared vocabulary in :mod:`kneerig.records`, re-exported here; ``recordings/README.md``
+documents the format for humans and ``recordings/kneerig_recording.proto`` is the schema source. This module builds the same
 protobuf descriptor in code (no generated code, no protoc at install time).
 
 Arrays
@@ -21,48 +22,23 @@ what the standard protobuf runtime does (tests compare them with ``SampleBlock``
 from __future__ import annotations
 
 import struct
-from dataclasses import dataclass
 from functools import lru_cache
 from typing import Any
 
 import numpy as np
 
 from kneerig.errors import DamagedRecordingError
+from kneerig.records import (CHANNEL_DEVICE_KEY, CHANNEL_NAMES_KEY, CHANNEL_UNITS_KEY,  # noqa: F401
+                             END_STATUSES, EVENT_KINDS, FORMAT_VERSION, METADATA_CALIBRATION,
+                             METADATA_JSON_KEY, METADATA_SESSION, METADATA_SIMULATION_TRUTH,
+                             SAMPLE_TOPICS, SERIES_NAMES, TOPIC_EVENTS, TOPIC_ISL, TOPIC_LOADCELL,
+                             ProtocolEvent, SampleBlock, session_start_ns)
 
-FORMAT_VERSION = "kneerig.recording.v1"
-PROTO_PACKAGE = "kneerig.recording.v1"
+PROTO_PACKAGE = FORMAT_VERSION
 PROTO_FILE_NAME = "kneerig_recording.proto"
 
 SAMPLE_BLOCK_SCHEMA = f"{PROTO_PACKAGE}.SampleBlock"
 PROTOCOL_EVENT_SCHEMA = f"{PROTO_PACKAGE}.ProtocolEvent"
-
-TOPIC_ISL = "/isl/potentiometers"
-TOPIC_LOADCELL = "/loadcell/bridges"
-TOPIC_EVENTS = "/protocol/events"
-SAMPLE_TOPICS = (TOPIC_ISL, TOPIC_LOADCELL)
-
-# MCAP metadata record names; each record's map holds one key, "json", a JSON document.
-METADATA_SESSION = "session"
-METADATA_CALIBRATION = "calibration"
-METADATA_SIMULATION_TRUTH = "simulation_truth"  # simulator only; the reduction never reads it
-METADATA_JSON_KEY = "json"
-
-# channel metadata keys (MCAP channel.metadata, string -> string)
-CHANNEL_NAMES_KEY = "channel_names"  # comma-separated, one per column
-CHANNEL_UNITS_KEY = "units"  # comma-separated, one per column
-CHANNEL_DEVICE_KEY = "device"  # "isl" | "load_cell" | "protocol"
-
-EVENT_KINDS = (
-    "session_start",
-    "series_start",
-    "series_end",
-    "acl_cut",
-    "load_applied",
-    "load_removed",
-    "session_end",
-)
-SERIES_NAMES = ("intact", "acl_cut")
-END_STATUSES = ("completed", "aborted", "failed")
 
 
 # --------------------------------------------------------------------------------------------
@@ -126,65 +102,6 @@ def message_classes() -> tuple[type, type]:
 
 
 # --------------------------------------------------------------------------------------------
-# records
-# --------------------------------------------------------------------------------------------
-@dataclass(frozen=True, slots=True)
-class SampleBlock:
-    """One decoded block: ``volts`` has shape ``(n_samples, n_channels)``, float64, volts."""
-
-    sequence: int
-    t0_ns: int
-    period_ns: int
-    volts: np.ndarray
-
-    def __post_init__(self) -> None:
-        if self.volts.ndim != 2:
-            raise ValueError(f"volts must be (n_samples, n_channels), got shape {self.volts.shape}")
-        if self.period_ns <= 0:
-            raise ValueError(f"period_ns must be positive, got {self.period_ns}")
-        if self.sequence < 0:
-            raise ValueError(f"sequence must be >= 0, got {self.sequence}")
-
-    @property
-    def n_samples(self) -> int:
-        return int(self.volts.shape[0])
-
-    @property
-    def n_channels(self) -> int:
-        return int(self.volts.shape[1])
-
-    def times_ns(self) -> np.ndarray:
-        """Sample times, shape ``(n_samples,)``, int64 ns."""
-        return self.t0_ns + self.period_ns * np.arange(self.n_samples, dtype=np.int64)
-
-
-@dataclass(frozen=True, slots=True)
-class ProtocolEvent:
-    """One protocol event (see ``EVENT_KINDS``)."""
-
-    t_ns: int
-    kind: str
-    series: str = ""
-    load_index: int = -1
-    repeat: int = -1
-    nominal_wrench: tuple[float, ...] = ()
-    status: str = ""
-    reason: str = ""
-
-    def __post_init__(self) -> None:
-        if self.kind not in EVENT_KINDS:
-            raise ValueError(f"unknown event kind {self.kind!r}; expected one of {EVENT_KINDS}")
-        if self.series not in ("", *SERIES_NAMES):
-            raise ValueError(f"unknown series {self.series!r}")
-        if not -1 <= self.load_index <= 5:
-            raise ValueError(f"load_index must be -1..5, got {self.load_index}")
-        if self.nominal_wrench and len(self.nominal_wrench) != 6:
-            raise ValueError(f"nominal_wrench needs 6 values, got {len(self.nominal_wrench)}")
-        if self.status not in ("", *END_STATUSES):
-            raise ValueError(f"unknown session_end status {self.status!r}")
-
-
-# --------------------------------------------------------------------------------------------
 # wire encoding (fast path, byte-identical to the protobuf runtime's serialization)
 # --------------------------------------------------------------------------------------------
 _WT_VARINT, _WT_I64, _WT_LEN, _WT_I32 = 0, 1, 2, 5
@@ -217,21 +134,6 @@ def _read_varint(data: bytes | memoryview, pos: int) -> tuple[int, int]:
         shift += 7
         if shift > 63:
             raise DamagedRecordingError("sample block has a varint longer than 10 bytes")
-
-
-def session_start_ns(session: Any, first_sample_ns: int | None = None) -> int | None:
-    """The session start, int ns since the epoch: the session record's ``start_ns``, else
-    ``first_sample_ns`` (the time of the first sample, or None when it is not known either).
-
-    The one rule for every reader (check, info, measure, replay, the API, the rerun inspection):
-    a ``start_ns`` that is missing, or is not a whole number, falls back to ``first_sample_ns``.
-    """
-    if isinstance(session, dict):
-        try:
-            return int(session["start_ns"])
-        except (KeyError, TypeError, ValueError, OverflowError):
-            pass
-    return None if first_sample_ns is None else int(first_sample_ns)
 
 
 def encode_sample_block(*, sequence: int, t0_ns: int, period_ns: int, volts: np.ndarray) -> bytes:

@@ -1,6 +1,7 @@
-"""Command-line registration for the acquisition stage (import-light: heavy imports in handlers).
+"""Command-line registration of the commands that make and describe recordings (import-light).
 
-``kneerig simulate --out PATH ...`` and ``kneerig info PATH [--json]``.
+``kneerig simulate --out PATH ...`` (the acquisition stage's run engine writing through
+:class:`recordings.writer.RecordingWriter`) and ``kneerig info PATH [--json]``.
 """
 
 from __future__ import annotations
@@ -104,7 +105,7 @@ def run_simulate(args: argparse.Namespace) -> int:
     from acquisition.simulate import prepare_simulation
     from kneerig.options import options_from_args
     from acquisition.specimen import SpecimenProperties
-    from acquisition.writer import RecordingWriter
+    from recordings.writer import RecordingWriter
     from kneerig.errors import BadInputError
 
     from kneerig.outputs import OutputTransaction, partial_path
@@ -135,7 +136,7 @@ def run_simulate(args: argparse.Namespace) -> int:
     check_simulate_bounds(opts, args.out)
     prep = prepare_simulation(opts)
     rig = prep.rig
-    from acquisition import recording_format as rf
+    from recordings import recording_format as rf
 
     # lock --out; over an existing recording, record beside it (kneerig.outputs.partial_path)
     write_path = args.out
@@ -200,8 +201,8 @@ def run_simulate(args: argparse.Namespace) -> int:
 def run_info(args: argparse.Namespace) -> int:
     import json
 
-    from acquisition import recording_format as rf
-    from acquisition.reader import RecordingReader
+    from recordings import recording_format as rf
+    from recordings.reader import RecordingReader
     from kneerig.conventions import NS_PER_S
 
     reader = RecordingReader(args.path, validate_crcs=args.validate_crcs)

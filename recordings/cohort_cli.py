@@ -1,7 +1,7 @@
 """``kneerig simulate-cohort --n N --out DIR --seed S [--rate HZ]`` (import-light registration).
 
 Each specimen (:mod:`acquisition.cohort`) is recorded by the ``simulate`` command's own handler
-(:func:`acquisition.cli.run_simulate`: its checks, lock and :class:`kneerig.outputs.OutputTransaction`),
+(:func:`recordings.cli.run_simulate`: its checks, lock and :class:`kneerig.outputs.OutputTransaction`),
 to ``DIR/specimen_NNN.mcap``; the drawn stiffness is only in each file's ``simulation_truth``.
 """
 
@@ -38,7 +38,7 @@ def run_simulate_cohort(args: argparse.Namespace) -> int:
     import json
     import tempfile
 
-    from acquisition import cli as acquisition_cli
+    from recordings import cli as recordings_cli
     from acquisition.cohort import draw_cohort, recording_seed
     from kneerig.errors import BadInputError, OutputExistsError
 
@@ -56,7 +56,7 @@ def run_simulate_cohort(args: argparse.Namespace) -> int:
     except OSError as error:
         raise BadInputError(f"--out {out}: cannot create the directory ({error.strerror})") from None
     parser = argparse.ArgumentParser(add_help=False)
-    acquisition_cli.register(parser.add_subparsers())
+    recordings_cli.register(parser.add_subparsers())
     with tempfile.TemporaryDirectory(prefix="kneerig-cohort-") as tmp:
         for i, (doc, path) in enumerate(zip(docs, paths)):
             spec = os.path.join(tmp, f"specimen_{i:03d}.json")  # never beside the recordings
@@ -67,7 +67,7 @@ def run_simulate_cohort(args: argparse.Namespace) -> int:
             if args.force:
                 argv.append("--force")
             sim_args = parser.parse_args(argv)
-            code = acquisition_cli.run_simulate(sim_args)
+            code = recordings_cli.run_simulate(sim_args)
             if code:
                 print(f"kneerig: simulate-cohort stopped at {path} ({i} of {len(docs)} written)", file=sys.stderr)
                 return code

@@ -1,8 +1,8 @@
 """``kneerig check``: integrity and soundness findings of a recording, one per line.
 
-One streaming pass with CRC validation on (:func:`acquisition.walker.walk_records`, policy
+One streaming pass with CRC validation on (:func:`recordings.walker.walk_records`, policy
 ``skip``: damaged chunks are skipped whole and reported, intact chunks after them still read).
-The head line gives the file's status (:func:`acquisition.walker.classify`, the one
+The head line gives the file's status (:func:`recordings.walker.classify`, the one
 classification ``info`` and ``identify`` use too); a valid MCAP file without kneerig's session
 metadata and topics is reported as "not a kneerig recording" (exit 2). Findings:
 
@@ -87,7 +87,7 @@ class Rails:
 
 def adc_rails(calibration: dict[str, Any] | None) -> dict[str, Rails]:
     """Rails per sample topic from the calibration's ``adc`` entries, else the hardware ADCs."""
-    from acquisition import recording_format as rf
+    from recordings import recording_format as rf
     from acquisition.devices import default_bridge_adc
     from acquisition.isl import default_pot_adc
 
@@ -218,7 +218,7 @@ class UnsoundTracker:
     def __init__(self, *, min_run: int = DEFAULT_MIN_RUN, calibration: dict[str, Any] | None = None) -> None:
         self.min_run = min_run
         self.rails = adc_rails(calibration)
-        from acquisition.walker import SequenceTracker
+        from recordings.walker import SequenceTracker
 
         self._runs: dict[str, tuple[RunTracker, RunTracker]] = {}
         self.sequences = SequenceTracker()  # the one block-sequence tracker (gaps, order)
@@ -316,7 +316,7 @@ class CheckReport:
     findings: list[Finding] = field(default_factory=list)
     blocks: dict[str, int] = field(default_factory=dict)
     samples: dict[str, int] = field(default_factory=dict)
-    status: str = ""  # acquisition.walker.classify: complete, cut_off, damaged, not_kneerig
+    status: str = ""  # recordings.walker.classify: complete, cut_off, damaged, not_kneerig
     not_kneerig_reason: str = ""
 
     @property
@@ -362,9 +362,9 @@ def check_recording(path: str | os.PathLike[str], *, min_run: int = DEFAULT_MIN_
     """
     from mcap.opcode import Opcode
 
-    from acquisition import recording_format as rf
-    from acquisition.reader import KNEERIG_TOPICS, open_recording_file
-    from acquisition.walker import MCAP_MAGIC, WalkState, classify, walk_records
+    from recordings import recording_format as rf
+    from recordings.reader import KNEERIG_TOPICS, open_recording_file
+    from recordings.walker import MCAP_MAGIC, WalkState, classify, walk_records
 
     p = Path(path)
     with open_recording_file(p) as fh:

@@ -4,11 +4,11 @@
 most one chunk in memory, and yields decoded items:
 
 - :class:`MetadataRecord` (``name``, ``data``: the record's JSON document as a dict);
-- :class:`~acquisition.recording_format.ProtocolEvent` from ``/protocol/events``;
+- :class:`~recordings.recording_format.ProtocolEvent` from ``/protocol/events``;
 - ``(topic, SampleBlock)`` tuples from the sample topics (``SampleBlock.volts`` shape
   ``(n_samples, n_channels)``, V; decoded by the fast path ``decode_sample_block``).
 
-It sits on the one record walker (:func:`acquisition.walker.walk_records`) and works on
+It sits on the one record walker (:func:`recordings.walker.walk_records`) and works on
 complete files and on files cut off without footer/summary (a live rig killed mid session).
 CRCs are validated by default. Damage to the framing (a chunk failing its CRC, not
 decompressing or not parsing; garbage) follows the ``damage`` policy: by default the chunk is
@@ -39,8 +39,8 @@ import numpy as np
 
 from mcap.opcode import Opcode
 
-from acquisition import recording_format as rf
-from acquisition.walker import (DAMAGE_POLICIES, Damage, SequenceTracker, TopicSequence, WalkState,
+from recordings import recording_format as rf
+from recordings.walker import (DAMAGE_POLICIES, Damage, SequenceTracker, TopicSequence, WalkState,
                                 classify, walk_records)
 from kneerig.errors import DamagedRecordingError, RecordingError
 
@@ -79,9 +79,9 @@ TopicCounts = TopicSequence  # per-topic counts (blocks, samples, gaps, first/en
 class ReadReport:
     """What a pass over a recording found. Filled as the iteration proceeds.
 
-    ``damage`` lists every unreadable region (:class:`~acquisition.walker.Damage`: byte range,
+    ``damage`` lists every unreadable region (:class:`~recordings.walker.Damage`: byte range,
     time range from the chunk header when readable); :attr:`status` is the one classification
-    (:func:`acquisition.walker.classify`) that ``info``, ``check`` and ``identify`` report.
+    (:func:`recordings.walker.classify`) that ``info``, ``check`` and ``identify`` report.
     """
 
     path: str
@@ -227,7 +227,7 @@ class RecordingReader:
         Raise :class:`DamagedRecordingError` at the first damage instead of skipping it (a file
         merely cut off at its end is also reported this way). Same as ``damage="strict"``.
     damage
-        The walker's damage policy (:mod:`acquisition.walker`): ``skip`` (default: a damaged
+        The walker's damage policy (:mod:`recordings.walker`): ``skip`` (default: a damaged
         chunk is skipped whole and reported in :attr:`report` ``.damage``, reading resumes after
         it, as ``check`` and ``recover`` read), ``stop`` (the pass ends at the first damage) or
         ``strict``.

@@ -372,7 +372,7 @@ def walk_records(path: str | os.PathLike[str], state: WalkState, *, validate_crc
     """
     if policy not in DAMAGE_POLICIES:
         raise ValueError(f"policy must be one of {DAMAGE_POLICIES}, got {policy!r}")
-    from acquisition.reader import open_recording_file
+    from recordings.reader import open_recording_file
 
     p = Path(path)
     fh = open_recording_file(p)

@@ -15,7 +15,7 @@ session that ended early (aborted, failed) wrote fewer. ``end_state`` is ``compl
 ``ended early`` (summary, fewer events than planned) or ``cut off`` (no summary: the events of
 such a file are in its chunks, which the catalog does not read; ``check=True`` reads them).
 The ``check`` column says what the summary shows (``summary ok``, or what disagrees with the
-plan); with ``check=True`` it is :func:`acquisition.check.check_recording`'s verdict
+plan); with ``check=True`` it is :func:`recordings.check.check_recording`'s verdict
 (``ok``, ``warning: kinds``, ``error: kinds``; this reads every chunk).
 
 Row keys (:data:`COLUMNS`): times in s, angles in degrees (``flexion_deg``; ``flexion_angles_deg``
@@ -33,7 +33,7 @@ from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import Any
 
-from acquisition import recording_format as rf
+from recordings import recording_format as rf
 from kneerig.errors import BadInputError, RecordingError
 
 COLUMNS = ("path", "stem", "size_bytes", "sha256", "source", "specimen_id", "knee_side", "condition",
@@ -205,7 +205,7 @@ def catalog_recording(path: str | os.PathLike[str], *, sha256: bool = True,
     sha256
         Hash the whole file (reads every byte; the only read outside summary and metadata).
     check
-        Run :func:`acquisition.check.check_recording` for the ``check`` column (reads chunks).
+        Run :func:`recordings.check.check_recording` for the ``check`` column (reads chunks).
     opener
         ``opener(path)`` returns the binary file object to read (tests count its reads);
         default :func:`open`.
@@ -319,7 +319,7 @@ def _float(x: Any) -> float | None:
 
 
 def _full_check(path: str) -> dict[str, Any]:
-    from acquisition.check import check_recording
+    from recordings.check import check_recording
 
     try:
         report = check_recording(path)

@@ -1,6 +1,6 @@
 """Salvage a damaged or cut-off recording: ``kneerig recover``.
 
-:func:`salvage_walk` is the one record walker (:func:`acquisition.walker.walk_records`) with the
+:func:`salvage_walk` is the one record walker (:func:`recordings.walker.walk_records`) with the
 skip-and-report policy: it never stops at damage; a chunk whose CRC does not match, that does not
 decompress, or whose records do not parse is skipped *whole* and reported as a :class:`Damage`;
 after garbage it resynchronizes on the next chunk whose CRC is present and matches. The summary
@@ -31,7 +31,7 @@ from mcap.opcode import Opcode
 
 from kneerig.errors import BadFileError, BadInputError, DamagedRecordingError
 
-from acquisition.walker import (DATA_OPS, KNOWN_OPS, MCAP_MAGIC, Damage, SequenceTracker,  # noqa: F401
+from recordings.walker import (DATA_OPS, KNOWN_OPS, MCAP_MAGIC, Damage, SequenceTracker,  # noqa: F401
                                 WalkState, walk_records)
 
 # mcap's opcodes under the names recover_file uses (no table of our own)
@@ -47,7 +47,7 @@ class NothingRecoverableError(DamagedRecordingError):
 
 def salvage_walk(path: str | os.PathLike[str], state: WalkState, *, validate_crcs: bool = True
                  ) -> Iterator[tuple[int, Any]]:
-    """:func:`acquisition.walker.walk_records` with the skip-and-report policy (what recover reads).
+    """:func:`recordings.walker.walk_records` with the skip-and-report policy (what recover reads).
 
     Yields ``(opcode, record)`` for every readable data record, in file order; damage is
     appended to ``state.damage``; nothing raises for bad bytes.
@@ -219,14 +219,14 @@ def recover_file(source: str | os.PathLike[str], output: str | os.PathLike[str],
     """
     from mcap.writer import CompressionType, Writer
 
-    from acquisition import recording_format as rf
-    from acquisition.writer import DEFAULT_CHUNK_BYTES
+    from recordings import recording_format as rf
+    from recordings.writer import DEFAULT_CHUNK_BYTES
 
     src, dst = Path(source), Path(output)
     tx, tmp = _check_paths(src, dst, force)
     state = WalkState()
     topics: dict[str, TopicTally] = {}
-    sequences = SequenceTracker()  # the one gap tracker (acquisition.walker)
+    sequences = SequenceTracker()  # the one gap tracker (recordings.walker)
     schemas_src: dict[int, Any] = {}
     channels_src: dict[int, Any] = {}
     schema_map: dict[int, int] = {}

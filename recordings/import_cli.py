@@ -1,7 +1,7 @@
 """``kneerig import simvitro PATH... --out REC.mcap``: simVITRO trials -> one kneerig recording.
 
 The layout written is documented in ``recordings/SIMVITRO.md``. It uses only the public API of
-:class:`acquisition.writer.RecordingWriter`, so the two sample topics keep their names and carry
+:class:`recordings.writer.RecordingWriter`, so the two sample topics keep their names and carry
 the imported streams, told apart by their channel ``device`` metadata (``simvitro_jcs``,
 ``simvitro_loads``) and a ``calibration`` record of its own format (so the volts reduction refuses
 it with one line instead of computing from joint coordinates as if they were volts).
@@ -54,7 +54,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--state-cfg", metavar="FILE", help="State.cfg (or Project.sVprj) for TDMS files")
     s.add_argument("--setup-cfg", metavar="FILE", help="Setup.cfg (specimen side)")
     s.add_argument("--convention", metavar="FILE",
-                   help="sign-convention JSON (layout of acquisition.simvitro.DEFAULT_CONVENTION)")
+                   help="sign-convention JSON (layout of recordings.simvitro.DEFAULT_CONVENTION)")
     from kneerig.argtypes import bounded_float
 
     s.add_argument("--shift-ms", type=bounded_float(-10_000.0, 10_000.0, unit="ms"), default=0.0,
@@ -104,9 +104,9 @@ def write_simvitro_recording(trials: Sequence[Any], path: str | os.PathLike[str]
     """
     import numpy as np
 
-    from acquisition import recording_format as rf
-    from acquisition.simvitro import HOLD_SCALES
-    from acquisition.writer import RecordingWriter
+    from recordings import recording_format as rf
+    from recordings.simvitro import HOLD_SCALES
+    from recordings.writer import RecordingWriter
     from kneerig import __version__
     from kneerig.jcs import JCS_NAMES, q_signs
     from kneerig.errors import BadInputError
@@ -239,12 +239,12 @@ def _record_blocks(tr: Any, with_commanded: bool) -> tuple[Any, Any]:
 
 
 def read_trials(paths: Sequence[str], *, workers: int | None = None, **kw: Any) -> list[Any]:
-    """:func:`acquisition.simvitro.read_trial` of every path, in order, on up to ``workers``
+    """:func:`recordings.simvitro.read_trial` of every path, in order, on up to ``workers``
     threads (default: the CPUs, at most 4; file reads, SHA-256 and most numpy work release the
     GIL). The first failing path (in order) raises."""
     from concurrent.futures import ThreadPoolExecutor
 
-    from acquisition.simvitro import read_trial
+    from recordings.simvitro import read_trial
 
     n = min(len(paths), workers or min(os.cpu_count() or 1, 4))
     if n <= 1:
@@ -262,7 +262,7 @@ def read_trials(paths: Sequence[str], *, workers: int | None = None, **kw: Any) 
 def run_import_simvitro(args: argparse.Namespace) -> int:
     import json
 
-    from acquisition.simvitro import load_convention
+    from recordings.simvitro import load_convention
     from kneerig.outputs import OutputTransaction
 
     inputs = [("PATH", p) for p in args.paths] + [
