@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import json
 import os
-import stat
 from typing import Any
 
 from kneerig.errors import BadFileError
@@ -52,25 +51,18 @@ def load_json_file(path: str | os.PathLike[str], *, what: str) -> dict[str, Any]
     BadFileError
         One line: ``"<what> '<path>': <what is wrong>"``.
     """
+    from kneerig.inputs import open_input
+
     label = f"{what} {os.fspath(path)!r}"
-    try:
-        mode = os.stat(path).st_mode
-        if stat.S_ISDIR(mode):
-            raise IsADirectoryError
-        if not stat.S_ISREG(mode):  # a FIFO or device would block or never end
-            raise BadFileError(f"{label} is not a regular file")
-        with open(path, "rb") as fh:
-            st = os.fstat(fh.fileno())
-            if st.st_size > MAX_JSON_BYTES:
-                raise BadFileError(f"{label} is {st.st_size} bytes; a JSON input may be at most "
-                                   f"{MAX_JSON_BYTES // (1024 * 1024)} MiB")
+    with open_input(path, label=label, error=BadFileError) as fh:
+        st = os.fstat(fh.fileno())
+        if st.st_size > MAX_JSON_BYTES:
+            raise BadFileError(f"{label} is {st.st_size} bytes; a JSON input may be at most "
+                               f"{MAX_JSON_BYTES // (1024 * 1024)} MiB")
+        try:
             data = fh.read(MAX_JSON_BYTES + 1)
-    except FileNotFoundError:
-        raise BadFileError(f"{label} does not exist") from None
-    except IsADirectoryError:
-        raise BadFileError(f"{label} is a directory, not a JSON file") from None
-    except OSError as error:
-        raise BadFileError(f"{label} cannot be read ({error.strerror or error})") from None
+        except OSError as error:
+            raise BadFileError(f"{label}: it cannot be read ({error.strerror or error})") from None
     if len(data) > MAX_JSON_BYTES:
         raise BadFileError(f"{label} is larger than {MAX_JSON_BYTES // (1024 * 1024)} MiB")
     return parse_json_text(data, what=label)

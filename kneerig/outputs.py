@@ -36,6 +36,7 @@ from dataclasses import dataclass
 
 from kneerig.errors import (BadInputError, KneerigError, OutputBusyError, OutputError,  # noqa: F401
                             OutputExistsError)
+from kneerig.inputs import file_kind
 
 LOCK_SUFFIX = ".lock"
 PART_SUFFIX = ".part"
@@ -60,15 +61,6 @@ def file_mode() -> int:
     mask = os.umask(0o022)
     os.umask(mask)
     return 0o666 & ~mask
-
-
-def _kind(mode: int) -> str:
-    for test, name in ((stat.S_ISDIR, "a directory"), (stat.S_ISCHR, "a character device"),
-                       (stat.S_ISBLK, "a block device"), (stat.S_ISFIFO, "a FIFO"),
-                       (stat.S_ISSOCK, "a socket"), (stat.S_ISLNK, "a symbolic link")):
-        if test(mode):
-            return name
-    return "not a regular file"
 
 
 def write_error(option: str, path: str, error: OSError) -> OutputError:
@@ -188,7 +180,7 @@ class OutputTransaction:
                 raise BadInputError(f"{option} {path} is the input {inp.option} {inp.path}; "
                                     "kneerig never writes over its input")
         if not stat.S_ISREG(st.st_mode):
-            raise BadInputError(f"{option} {path} is {_kind(st.st_mode)}, not a regular file")
+            raise BadInputError(f"{option} {path} is {file_kind(st.st_mode)}, not a regular file")
         if new_only:
             raise OutputExistsError(f"{option} {path} exists (a previous session's partial "
                                     "recording?); move it away first")
@@ -319,7 +311,7 @@ class OutputTransaction:
                 except OSError as error:
                     raise write_error(out.option, out.path, error) from None
                 if st is not None and not stat.S_ISREG(st.st_mode):
-                    raise OutputError(f"{out.option} {out.path} became {_kind(st.st_mode)} while "
+                    raise OutputError(f"{out.option} {out.path} became {file_kind(st.st_mode)} while "
                                       "kneerig ran; nothing was replaced")
                 if not out.adopted:
                     try:

@@ -25,7 +25,6 @@ in bytes; ``source`` is the session's (``simvitro`` for imports), else ``simulat
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import struct
@@ -35,6 +34,7 @@ from typing import Any
 
 from recordings import recording_format as rf
 from kneerig.errors import BadInputError, RecordingError
+from kneerig.inputs import sha256_file
 
 COLUMNS = ("path", "stem", "size_bytes", "sha256", "source", "specimen_id", "knee_side", "condition",
            "series", "flexion_deg", "flexion_angles_deg", "date", "operator", "simulated", "sample_rate_Hz",
@@ -278,15 +278,6 @@ def catalog_recording(path: str | os.PathLike[str], *, sha256: bool = True,
     if check:
         row.update(_full_check(p))
     return row
-
-
-def sha256_file(path: str | os.PathLike[str]) -> str:
-    """SHA-256 hex digest of a file, streamed (the same digest as ``reduction.identify``'s)."""
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def catalog(paths: Iterable[str | os.PathLike[str]], *, sha256: bool = True,

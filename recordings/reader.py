@@ -200,17 +200,12 @@ def _parse_channel_metadata(ch: Any, schema_name: str) -> ChannelInfo:
 def open_recording_file(path: str | os.PathLike[str]) -> Any:
     """Open a recording for binary reading; one-line :class:`RecordingError` if it cannot be.
 
-    The one place that turns a missing file, a directory or an OS error into the message every
-    command (``info``, ``check``, ``recover``, ``identify``, ``replay``) prints.
+    Every command (``info``, ``check``, ``recover``, ``identify``, ``replay``) opens its recording
+    here, through :func:`kneerig.inputs.open_input` (a FIFO or device is refused, not read).
     """
-    try:
-        return open(path, "rb")
-    except FileNotFoundError:
-        raise RecordingError(f"{os.fspath(path)}: cannot open recording: it does not exist") from None
-    except IsADirectoryError:
-        raise RecordingError(f"{os.fspath(path)}: cannot open recording: it is a directory") from None
-    except OSError as error:
-        raise RecordingError(f"{os.fspath(path)}: cannot open recording: {error.strerror}") from None
+    from kneerig.inputs import open_input
+
+    return open_input(path, label=f"{os.fspath(path)}: cannot open recording", error=RecordingError)
 
 
 class RecordingReader:

@@ -324,14 +324,13 @@ def _sha256(data: bytes) -> str:
 
 
 def _read_bytes(path: Path) -> bytes:
-    try:
-        return path.read_bytes()
-    except FileNotFoundError:
-        raise SimVitroError(f"{path}: no such file") from None
-    except IsADirectoryError:
-        raise SimVitroError(f"{path}: is a directory, expected a file") from None
-    except OSError as error:
-        raise SimVitroError(f"{path}: cannot be read ({error.strerror or error})") from None
+    from kneerig.inputs import open_input
+
+    with open_input(path, label=str(path), error=SimVitroError) as fh:
+        try:
+            return fh.read()
+        except OSError as error:
+            raise SimVitroError(f"{path}: it cannot be read ({error.strerror or error})") from None
 
 
 def check_tdms_segments(data: bytes, where: str) -> int:

@@ -90,7 +90,7 @@ def resolve_inputs(items: Iterable[str]) -> list[str]:
 def _file_sha(path: str | None) -> str | None:
     if path is None:
         return None
-    from recordings.catalog import sha256_file
+    from kneerig.inputs import sha256_file
 
     try:
         return sha256_file(path)
@@ -274,7 +274,7 @@ def batch_identify(inputs: Iterable[str], out_dir: str | os.PathLike[str], *, op
     entries: dict[str, dict[str, Any]] = {}
     todo: list[str] = []
     keys: dict[str, tuple[str, str]] = {}
-    from recordings.catalog import sha256_file
+    from kneerig.inputs import sha256_file
 
     for p in paths:
         stem = Path(p).stem

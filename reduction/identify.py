@@ -11,7 +11,6 @@ Matrices are (6, 6) in N, mm, rad; U in the JSON is in mm and degrees (rows), as
 
 from __future__ import annotations
 
-import hashlib
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -22,6 +21,7 @@ import numpy as np
 from kneerig.conventions import DEG_PER_RAD, DOF_NAMES
 from kneerig.errors import BadFileError, SingularDataError
 from kneerig.jsonio import load_json_file
+from kneerig.inputs import sha256_file  # noqa: F401  (re-exported in __all__)
 from kneerig.knee import cartilage_from_dict, graft_from_dict, paper_reference
 
 from reduction.calibration import Calibration, load_calibration_file
@@ -141,15 +141,6 @@ def _require_complete(series: SeriesMeasurement | None, name: str, measurement: 
             f"series {name}: load(s) {', '.join(missing)} have no usable repeat{extra}; U is incomplete"
         )
     return series
-
-
-def sha256_file(path: str | Path) -> str:
-    """SHA-256 hex digest of a file (streamed)."""
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for chunk in iter(lambda: fh.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def identify_recording(path: str | Path, *, options: IdentifyOptions) -> Identification:
