@@ -36,6 +36,8 @@ posterior, superior keep their signs.
 
 from __future__ import annotations
 
+from collections.abc import Iterable
+
 import numpy as np
 
 JCS_NAMES: tuple[str, ...] = ("medial", "posterior", "superior", "flexion", "valgus",
@@ -63,6 +65,23 @@ def _check_side(side: str) -> str:
 
         raise BadInputError(f"knee side must be 'right' or 'left', got {side!r}")
     return side
+
+
+def one_side(sides: "Iterable[str]", *, purpose: str) -> str:
+    """The one knee side of a set of trials; one-line ``BadInputError`` naming ``purpose`` if
+    they hold both (one specimen at a time) or none.
+
+    >>> one_side(["left", "left"], purpose="one specimen per recording")
+    'left'
+    """
+    from kneerig.errors import BadInputError
+
+    found = set(sides)
+    if len(found) > 1:
+        raise BadInputError(f"trials of both sides given ({', '.join(sorted(found))}): {purpose}")
+    if not found:
+        raise BadInputError("no trials given")
+    return _check_side(found.pop())
 
 
 def mirror_pose(T: np.ndarray) -> np.ndarray:
@@ -178,6 +197,7 @@ def jcs_to_report(jcs: np.ndarray) -> np.ndarray:
 
 
 __all__ = [
+    "one_side",
     "JCS_NAMES",
     "JCS_UNITS_INTERNAL",
     "JCS_REPORT_NAMES",

@@ -110,13 +110,11 @@ def write_simvitro_recording(trials: Sequence[Any], path: str | os.PathLike[str]
     from kneerig import __version__
     from kneerig.jcs import JCS_NAMES, q_signs
     from kneerig.errors import BadInputError
+    from kneerig.jcs import one_side
 
     if not trials:
         raise BadInputError("no trials to import")
-    sides = {t.side for t in trials}
-    if len(sides) > 1:
-        raise BadInputError(f"trials of both sides ({', '.join(sorted(sides))}): one specimen per recording")
-    side = sides.pop()
+    side = one_side((t.side for t in trials), purpose="one specimen per recording")
     warnings = [w for t in trials for w in t.warnings]
     with_commanded = all(t.commanded is not None for t in trials)
     if not with_commanded and any(t.commanded is not None for t in trials):

@@ -31,8 +31,9 @@ from mcap.opcode import Opcode
 
 from kneerig.errors import BadFileError, BadInputError, DamagedRecordingError
 
+from recordings import recording_format as rf
 from recordings.walker import (DATA_OPS, KNOWN_OPS, MCAP_MAGIC, Damage, SequenceTracker,  # noqa: F401
-                                WalkState, walk_records)
+                               TopicSequence, WalkState, walk_records)
 
 # mcap's opcodes under the names recover_file uses (no table of our own)
 OP_HEADER, OP_METADATA, OP_SCHEMA = Opcode.HEADER, Opcode.METADATA, Opcode.SCHEMA
@@ -65,16 +66,29 @@ def salvage_walk(path: str | os.PathLike[str], state: WalkState, *, validate_crc
 # --------------------------------------------------------------------------------------------
 @dataclass(slots=True)
 class TopicTally:
-    """Per-topic counts of a recovery (blocks = messages)."""
+    """Per-topic account of a recovery: what was read (``seen``, the walker's sequence tracker's
+    own record, not a copy of its counters) and what was lost."""
 
-    blocks: int = 0
-    samples: int = 0
+    seen: TopicSequence = field(default_factory=TopicSequence)
     lost_blocks: int = 0
     lost_samples: int = 0
-    first_t_ns: int | None = None
-    end_t_ns: int | None = None
-    last_sequence: int = -1
     gap_ranges: list[tuple[int, int, int]] = field(default_factory=list)  # (t_from, t_to, blocks)
+
+    @property
+    def blocks(self) -> int:
+        return self.seen.blocks
+
+    @property
+    def samples(self) -> int:
+        return self.seen.samples
+
+    @property
+    def first_t_ns(self) -> int | None:
+        return self.seen.first_t_ns
+
+    @property
+    def end_t_ns(self) -> int | None:
+        return self.seen.end_t_ns
 
 
 @dataclass(slots=True)
@@ -219,7 +233,6 @@ def recover_file(source: str | os.PathLike[str], output: str | os.PathLike[str],
     """
     from mcap.writer import CompressionType, Writer
 
-    from recordings import recording_format as rf
     from recordings.writer import DEFAULT_CHUNK_BYTES
 
     src, dst = Path(source), Path(output)
@@ -320,9 +333,7 @@ def recover_file(source: str | os.PathLike[str], output: str | os.PathLike[str],
                         if jump is not None and jump.kind == "gap":
                             c.lost_blocks += jump.n
                             c.gap_ranges.append((jump.t_from_ns, jump.t_to_ns, jump.n))
-                        seen = sequences.topics[topic]
-                        c.last_sequence, c.blocks, c.samples = seen.last_sequence, seen.blocks, seen.samples
-                        c.first_t_ns, c.end_t_ns = seen.first_t_ns, seen.end_t_ns
+                        c.seen = sequences.topics[topic]
                     elif topic == rf.TOPIC_EVENTS:
                         try:
                             ev = rf.decode_event(rec.data)
@@ -375,7 +386,7 @@ def _tally_lost(state: WalkState, topics: dict[str, TopicTally], channel_topic: 
                 from_index[names[cid]] = from_index.get(names[cid], 0) + n
     stats = state.statistics if state.summary_ok else None
     for topic in set(from_index) | set(topics):
-        if topic not in topics and topic not in ("/isl/potentiometers", "/loadcell/bridges"):
+        if topic not in topics and topic not in rf.SAMPLE_TOPICS:
             continue
         c = topics.setdefault(topic, TopicTally())
         if stats is not None:

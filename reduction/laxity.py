@@ -35,7 +35,7 @@ import numpy as np
 from recordings.simvitro import LAXITY_DOFS, SimVitroTrial
 from kneerig.conventions import RAD_PER_DEG
 from kneerig.errors import BadInputError, SingularDataError
-from kneerig.jcs import JCS_NAMES, q_signs
+from kneerig.jcs import JCS_NAMES, one_side, q_signs
 from kneerig.options import default_of
 from reduction.options import LaxityOptions
 
@@ -352,10 +352,7 @@ def identify_laxity(
             raise BadInputError(f"{name} must be finite and > 0, got {value}")
     if not trials:
         raise BadInputError("no trials given")
-    sides = {t.side for t in trials}
-    if len(sides) > 1:
-        raise BadInputError(f"trials of both sides given ({', '.join(sorted(sides))}): one specimen at a time")
-    side = sides.pop()
+    side = one_side((t.side for t in trials), purpose="one specimen at a time")
     table = hold_table(trials, max_force_N=max_force_N, max_moment_Nmm=max_moment_Nmm)
     warnings: list[str] = []
     out = []

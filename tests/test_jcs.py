@@ -151,3 +151,27 @@ def test_reference_recording_poses_match_independent_construction():
 
     q = q_from_pose(T)
     np.testing.assert_allclose(jcs.jcs_from_q(q), got, rtol=0, atol=1e-9)
+
+
+def test_trials_of_both_sides_are_refused_by_import_and_laxity(tmp_path):
+    """One rule (kneerig.jcs.one_side) for the importer and the laxity reduction: a left and a right
+    trial are two specimens; each refuses them in one line before anything is written."""
+    from types import SimpleNamespace
+
+    import pytest
+
+    from kneerig.errors import BadInputError
+    from kneerig.jcs import one_side
+    from recordings.import_cli import write_simvitro_recording
+    from reduction.laxity import identify_laxity
+
+    trials = [SimpleNamespace(side="right", warnings=[]), SimpleNamespace(side="left", warnings=[])]
+    out = tmp_path / "x.mcap"
+    with pytest.raises(BadInputError, match=r"both sides given \(left, right\): one specimen per recording"):
+        write_simvitro_recording(trials, out, overwrite=False)
+    with pytest.raises(BadInputError, match=r"both sides given \(left, right\): one specimen at a time"):
+        identify_laxity(trials)
+    assert not out.exists()
+    assert one_side(["left"] * 3, purpose="x") == "left"
+    with pytest.raises(BadInputError, match="knee side must be 'right' or 'left'"):
+        one_side(["sinister"], purpose="x")
