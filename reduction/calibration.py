@@ -33,16 +33,20 @@ from kneerig.records import CALIBRATION_FORMAT  # noqa: F401  (re-exported)
 
 
 def _matrix(d: dict[str, Any], key: str, shape: tuple[int, ...], where: str) -> np.ndarray:
+    """``d[key]`` as finite numbers of ``shape`` (the one validator, :func:`kneerig.validate.numeric_array`:
+    no bools, no strings); a recording's bad calibration record is a :class:`BadFileError`."""
+    from kneerig.errors import BadValueError
+    from kneerig.validate import numeric_array
+
+    name = f"calibration {where}.{key}"
     if key not in d:
         raise BadFileError(f"calibration {where} lacks {key!r}")
     try:
-        arr = np.asarray(d[key], dtype=float)
-    except (TypeError, ValueError):
-        raise BadFileError(f"calibration {where}.{key} is not numeric") from None
+        arr = numeric_array(d[key], name=name, ndim=len(shape))
+    except BadValueError as error:
+        raise BadFileError(str(error)) from None
     if arr.shape != shape:
-        raise BadFileError(f"calibration {where}.{key} must have shape {shape}, got {arr.shape}")
-    if not np.all(np.isfinite(arr)):
-        raise BadFileError(f"calibration {where}.{key} has non-finite values")
+        raise BadFileError(f"{name} must have shape {shape}, got {arr.shape}")
     return arr
 
 

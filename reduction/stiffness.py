@@ -581,13 +581,7 @@ def identify_lsq(
     K = 0.5 * (K + K.T)
     if se_method == "model":
         # delta method: dK = -K dC K; Jacobian of vec(K) w.r.t. the 21 compliance parameters
-        J = np.zeros((36, 21))
-        for p, (i, j) in enumerate(zip(*_TRIU)):
-            E = np.zeros((6, 6))
-            E[i, j] = 1.0
-            E[j, i] = 1.0
-            J[:, p] = (-K @ E @ K).reshape(36)
-        J = J[_TRIU_FLAT]
+        J = _k_jacobian(K)[_TRIU_FLAT]
         K_cov = J @ C_cov @ J.T
     elif se_method == "scatter":
         K_cov = _scatter_model_variance(X, y, C, n_obs, noise_cov, w)

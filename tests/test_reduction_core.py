@@ -245,3 +245,20 @@ def test_calibration_against_readme_definitions() -> None:
         moment_t = R_lc @ w_lc[3:] + np.cross(p_lc, force_t)
         R = T_rel[:3, :3]
         assert np.allclose(f[k, :3], R @ force_t) and np.allclose(f[k, 3:], R @ moment_t)
+
+
+@pytest.mark.parametrize("bad, why", [("1.5", "finite number, got '1.5'"), (True, "finite number, got True"),
+                                      (float("nan"), "finite"), ([1.0], "finite number, got [1.0]")])
+def test_a_calibration_entry_that_is_not_a_number_is_refused(bad, why):
+    """The calibration record's arrays go through the one validator (kneerig.validate): a string
+    such as "1.5" or a bool used to be read as a number by np.asarray(dtype=float)."""
+    from acquisition.devices import LoadCellModel
+    from kneerig.errors import BadFileError
+    from reduction.calibration import LoadCellCalibration
+
+    good = LoadCellModel.default().to_calibration()
+    assert np.array_equal(LoadCellCalibration.from_dict(good).zero_V, np.asarray(good["zero_V"]))
+    d = {**good, "zero_V": [bad] + good["zero_V"][1:]}
+    with pytest.raises(BadFileError, match=r"calibration load_cell\.zero_V") as info:
+        LoadCellCalibration.from_dict(d)
+    assert why in str(info.value) and "\n" not in str(info.value)
