@@ -135,54 +135,93 @@ def _text_sha(text: str) -> str:
 # --------------------------------------------------------------------------------------------
 # executors: each yields run_one's tuples as they complete
 # --------------------------------------------------------------------------------------------
-def _serial(paths: list[str], options: Any, workers: int, scheduler: str | None) -> Iterator[tuple]:
-    for p in paths:
-        yield run_one(p, options)
+def _warm() -> int:
+    """Run once in each worker before the first recording: the imports a reduction needs (what a
+    fresh interpreter spends its first second on), paid while the caller still hashes inputs."""
+    import reduction.identify  # noqa: F401
+    import recordings.reader  # noqa: F401
+
+    return os.getpid()
 
 
-def _processes(paths: list[str], options: Any, workers: int, scheduler: str | None) -> Iterator[tuple]:
-    import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor, as_completed
+class _Executor:
+    """``serial``: runs in the calling process. Subclasses start their workers in :meth:`start`
+    (called in a background thread, so that start-up overlaps the input hashing) and
+    :meth:`close` them."""
 
-    method = "forkserver" if "forkserver" in multiprocessing.get_all_start_methods() else "spawn"
-    pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context(method))
-    try:
-        futures = {pool.submit(run_one, p, options): p for p in paths}
+    def __init__(self, workers: int, scheduler: str | None) -> None:
+        self.workers, self.scheduler = workers, scheduler
+
+    def start(self) -> None:
+        pass
+
+    def run(self, paths: list[str], options: Any) -> Iterator[tuple]:
+        for p in paths:
+            yield run_one(p, options)
+
+    def close(self) -> None:
+        pass
+
+
+class _Processes(_Executor):
+    def start(self) -> None:
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor, wait
+
+        method = "forkserver" if "forkserver" in multiprocessing.get_all_start_methods() else "spawn"
+        self.pool = ProcessPoolExecutor(max_workers=self.workers,
+                                        mp_context=multiprocessing.get_context(method))
+        wait([self.pool.submit(_warm) for _ in range(self.workers)])
+
+    def run(self, paths: list[str], options: Any) -> Iterator[tuple]:
+        from concurrent.futures import as_completed
+
+        futures = {self.pool.submit(run_one, p, options): p for p in paths}
         for fut in as_completed(futures):
             yield _outcome(fut, futures[fut], "worker process")
-    finally:
-        pool.shutdown(wait=True, cancel_futures=True)
+
+    def close(self) -> None:
+        pool = getattr(self, "pool", None)
+        if pool is not None:
+            pool.shutdown(wait=True, cancel_futures=True)
 
 
-def _dask(paths: list[str], options: Any, workers: int, scheduler: str | None) -> Iterator[tuple]:
-    try:
-        from distributed import Client, LocalCluster, as_completed
-    except ImportError:
-        raise BadInputError("--executor dask needs the optional 'distributed' package "
-                            "(pip install 'kneerig[cluster]')") from None
-    import logging
+class _Dask(_Executor):
+    client: Any = None
+    cluster: Any = None
 
-    cluster = None
-    try:
-        if scheduler:
-            try:
-                client = Client(scheduler, timeout="10s")
-            except OSError as error:
-                raise BadInputError(f"--scheduler {scheduler}: cannot connect ({error})") from None
-        else:
-            cluster = LocalCluster(n_workers=workers, threads_per_worker=1, host="127.0.0.1",
-                                   dashboard_address=None, processes=True,
-                                   silence_logs=logging.ERROR)
-            client = Client(cluster)
+    def start(self) -> None:
         try:
-            futures = {client.submit(run_one, p, options, pure=False): p for p in paths}
-            for fut in as_completed(futures):
-                yield _outcome(fut, futures[fut], "dask")
-        finally:
-            client.close()
-    finally:
-        if cluster is not None:
-            cluster.close()
+            from distributed import Client, LocalCluster
+        except ImportError:
+            raise BadInputError("--executor dask needs the optional 'distributed' package "
+                                "(pip install 'kneerig[cluster]')") from None
+        import logging
+
+        if self.scheduler:
+            try:
+                self.client = Client(self.scheduler, timeout="10s")
+            except OSError as error:
+                raise BadInputError(f"--scheduler {self.scheduler}: cannot connect ({error})") from None
+            return
+        self.cluster = LocalCluster(n_workers=self.workers, threads_per_worker=1, host="127.0.0.1",
+                                    dashboard_address=None, processes=True,
+                                    silence_logs=logging.ERROR)
+        self.client = Client(self.cluster)
+        self.client.run(_warm)
+
+    def run(self, paths: list[str], options: Any) -> Iterator[tuple]:
+        from distributed import as_completed
+
+        futures = {self.client.submit(run_one, p, options, pure=False): p for p in paths}
+        for fut in as_completed(futures):
+            yield _outcome(fut, futures[fut], "dask")
+
+    def close(self) -> None:
+        if self.client is not None:
+            self.client.close()
+        if self.cluster is not None:
+            self.cluster.close()
 
 
 def _outcome(fut: Any, path: str, where: str) -> tuple[str, str | None, str | None]:
@@ -194,7 +233,7 @@ def _outcome(fut: Any, path: str, where: str) -> tuple[str, str | None, str | No
         return path, None, " ".join(f"{where}: {type(error).__name__}: {error}".split())
 
 
-_EXECUTORS = {"serial": _serial, "processes": _processes, "dask": _dask}
+_EXECUTORS: dict[str, type[_Executor]] = {"serial": _Executor, "processes": _Processes, "dask": _Dask}
 
 
 # --------------------------------------------------------------------------------------------
@@ -269,6 +308,26 @@ def batch_identify(inputs: Iterable[str], out_dir: str | os.PathLike[str], *, op
     if not os.path.isdir(out):
         raise BadInputError(f"--out {out} is not a directory")
 
+    cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    engine = _EXECUTORS[executor](workers or max(1, min(len(paths), cpus)), scheduler)
+    from concurrent.futures import ThreadPoolExecutor
+
+    starter = ThreadPoolExecutor(max_workers=1, thread_name_prefix="kneerig-batch-start")
+    started = starter.submit(engine.start)  # workers start while the inputs are hashed
+    try:
+        return _batch(paths, out, options=options, executor=executor, engine=engine,
+                      started=started, progress=progress)
+    finally:
+        try:
+            started.result()
+        except BaseException:  # noqa: BLE001 - a start that failed has nothing to close
+            pass
+        starter.shutdown(wait=True)
+        engine.close()
+
+
+def _batch(paths: list[str], out: str, *, options: Any, executor: str, engine: _Executor,
+           started: Any, progress: bool) -> BatchReport:
     cache = load_cache(out)
     report = BatchReport()
     entries: dict[str, dict[str, Any]] = {}
@@ -295,9 +354,6 @@ def batch_identify(inputs: Iterable[str], out_dir: str | os.PathLike[str], *, op
         else:
             todo.append(p)
 
-    run = _EXECUTORS[executor]
-    cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    n_workers = workers or max(1, min(len(todo), cpus))
     last_save = time.monotonic()
     bar = None
     try:
@@ -306,7 +362,8 @@ def batch_identify(inputs: Iterable[str], out_dir: str | os.PathLike[str], *, op
 
             bar = tqdm(total=len(todo), desc=f"identify ({executor})", unit="rec",
                        file=sys.stderr, disable=not progress)
-            for p, text, error in run(todo, options, n_workers, scheduler):
+            started.result()  # the executor's start-up error (no 'distributed', no scheduler)
+            for p, text, error in engine.run(todo, options):
                 stem = Path(p).stem
                 entry = entries[p]
                 if error is not None:

@@ -136,13 +136,14 @@ def test_batch_interrupted_keeps_finished_results(cohort, tmp_path, monkeypatch)
 
     real = batch._EXECUTORS["serial"]
 
-    def interrupted(paths, options, workers, scheduler):  # noqa: ANN001 - Ctrl-C after 2 results
-        for i, item in enumerate(real(paths, options, workers, scheduler)):
-            if i == 2:
-                raise KeyboardInterrupt
-            yield item
+    class Interrupted(real):  # Ctrl-C after 2 results
+        def run(self, paths, options):  # noqa: ANN001
+            for i, item in enumerate(super().run(paths, options)):
+                if i == 2:
+                    raise KeyboardInterrupt
+                yield item
 
-    monkeypatch.setitem(batch._EXECUTORS, "serial", interrupted)
+    monkeypatch.setitem(batch._EXECUTORS, "serial", Interrupted)
     from kneerig.api import batch_identify
 
     out = tmp_path / "out"
