@@ -50,6 +50,15 @@ class DamagedRecordingError(RecordingError):
     """A recording is damaged (truncated, bad CRC, garbage); ``recovered`` tells what survived."""
 
 
+class CalibrationError(BadFileError):
+    """An ISL calibration session or calibration file cannot be used (too few poses, a pose
+    outside the workspace, a saturated potentiometer, a malformed file)."""
+
+
+class LinkageMismatchError(CalibrationError):
+    """A calibration file is for another linkage (serial or drawing hash differ)."""
+
+
 class OutputExistsError(BadInputError):
     """An output path exists and ``--force`` was not given."""
 
@@ -83,6 +92,8 @@ __all__ = [
     "SingularDataError",
     "RecordingError",
     "DamagedRecordingError",
+    "CalibrationError",
+    "LinkageMismatchError",
     "OutputExistsError",
     "OutputError",
     "OutputBusyError",
