@@ -33,13 +33,13 @@ from scipy.spatial.transform import Rotation
 
 from acquisition.isl import (DEFAULT_THETA_EQ_DEG, N_JOINTS, DHLink, ISLCalibration, ISLGeometry,
                              Potentiometers, default_calibration, reach)
+from acquisition.calibration_options import FIXTURE_STATIONS
+from acquisition.protocol import MAX_SEED as MAX_ISL_SEED
 from kneerig.conventions import to_rad
 from kneerig.errors import BadInputError
 
-MAX_ISL_SEED = 2**31 - 1
 SERIAL_PREFIX = "SIM-ISL-"
 FIXTURE_NAME = "kneerig ISL calibration jig, 200 CMM-certified docking stations"
-FIXTURE_STATIONS = 200
 FIXTURE_SPAN_MM = 20.0
 FIXTURE_SPAN_DEG = 20.0
 _FIXTURE_SEED = 1992_13  # the jig's stations (a fixed list, like the load cell's sheet)
@@ -218,3 +218,27 @@ __all__ = ["PARAMETERS", "PARAMETER_NAMES", "N_PARAMETERS", "Parameter", "TOLERA
            "MAX_ISL_SEED", "FIXTURE_NAME", "FIXTURE_STATIONS", "parameter_index", "tolerance_scale",
            "apply_deltas", "draw_deltas", "nominal_calibration", "true_calibration",
            "drawing_sha256", "linkage_identity", "fixture_poses", "station_angles", "N_JOINTS"]
+
+
+def truth_record(isl_seed: int) -> dict:
+    """``simulation_truth["isl"]``: the physical linkage ``isl_seed`` and its deviations."""
+    nominal = nominal_calibration()
+    delta = draw_deltas(nominal, isl_seed)
+    return {"isl_seed": int(isl_seed), "linkage": linkage_identity(isl_seed),
+            "tolerances_sd": dict(TOLERANCES),
+            "deviations": {name: float(x) for name, x in zip(PARAMETER_NAMES, delta)},
+            "calibration": apply_deltas(nominal, delta).to_calibration()}
+
+
+def believed_isl_record(isl_seed: int | None, calibration_file: object = None) -> dict:
+    """What the lab writes into ``calibration["isl"]`` for linkage ``isl_seed``: the drawing with
+    the linkage's identity, or the calibration file's linkage (refused for another linkage)."""
+    from acquisition.isl_calibration_file import calibration_isl_record, check_linkage
+
+    linkage = linkage_identity(isl_seed)
+    if calibration_file is None:
+        return {**nominal_calibration().to_calibration(), "linkage": linkage}
+    where = (f"the simulated linkage {linkage['serial']} (--isl-seed {isl_seed})" if linkage
+             else "the simulated linkage (no --isl-seed: built exactly to the drawing)")
+    check_linkage(calibration_file, linkage, where=where)
+    return calibration_isl_record(calibration_file)

@@ -6,7 +6,7 @@ start-up). Each field is the source of its default, CLI flag, bounds and help
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from acquisition.protocol import MAX_BLOCK_S, MAX_RATE_HZ, MAX_SEED, ProtocolPlan
 from kneerig.argtypes import bounded_float, bounded_int
@@ -34,7 +34,14 @@ class SimulationOptions:
     realtime: bool = False
     nonlinearity: float = option(0.0, flag="--nonlinearity", type=bounded_float(0.0, 1.0),
                                  metavar="NONLINEARITY", help="mild stiffening beta, 0 to 1")
+    isl_seed: int | None = option(
+        None, flag="--isl-seed", type=bounded_int(0, MAX_SEED), metavar="S",
+        help="the physical ISL: linkage S (serial SIM-ISL-S), off its drawing by the drawing's "
+             "tolerances (the same S in simulate-calibration is the same linkage; the recording's "
+             "calibration record keeps the drawing, or --calibration, never the truth); default: "
+             "none, a linkage built exactly to the drawing (today's recordings, byte for byte)")
     plan: ProtocolPlan = field(default_factory=ProtocolPlan)
+    isl_calibration: Any = None  # a loaded acquisition.isl_calibration_file.ISLCalibrationFile
     specimen: SpecimenProperties | None = None
     start: str | None = None  # ISO 8601; default DEFAULT_START (or the clock with realtime)
     operator: str = "simulator"

@@ -347,6 +347,16 @@ class PreparedSimulation:
     rate_hz: float
 
 
+def _linkage(opts: SimulationOptions) -> tuple[ISLCalibration | None, dict[str, Any] | None]:
+    """The physical linkage (None: the drawing) and the lab's ``calibration["isl"]`` (None: the
+    drawing, without a linkage record, as before issue 13)."""
+    if opts.isl_seed is None and opts.isl_calibration is None:
+        return None, None
+    from acquisition.isl_tolerance import believed_isl_record, true_calibration
+
+    return true_calibration(opts.isl_seed), believed_isl_record(opts.isl_seed, opts.isl_calibration)
+
+
 def prepare_simulation(opts: SimulationOptions) -> PreparedSimulation:
     """Validate the options and build the rig and the metadata (nothing is written)."""
     from kneerig import __version__
@@ -377,12 +387,13 @@ def prepare_simulation(opts: SimulationOptions) -> PreparedSimulation:
         start_dt = start_dt.replace(tzinfo=_dt.timezone.utc)
     start_ns = int(start_dt.timestamp()) * 1_000_000_000
     calibration_isl = isl_mod.default_calibration()
+    true_isl, believed_isl = _linkage(opts)
     load_cell = LoadCellModel.default()
     theta_eq = to_rad(np.asarray(isl_mod.DEFAULT_THETA_EQ_DEG))
     # independent streams, so the samples do not depend on how the run is cut into pieces
     pot_seq, bridge_seq, load_seq = np.random.SeedSequence(opts.seed).spawn(3)
     rng = (np.random.default_rng(pot_seq), np.random.default_rng(bridge_seq))
-    rig = SimulatedRig(specimen=specimen, isl=calibration_isl, load_cell=load_cell, noise=noise,
+    rig = SimulatedRig(specimen=specimen, isl=true_isl or calibration_isl, load_cell=load_cell, noise=noise,
                        preload_N=opts.plan.preload_N, rate_hz=opts.rate_hz, rng=rng,
                        theta_eq=theta_eq)
     rig.draw_loads(opts.plan, np.random.default_rng(load_seq))
@@ -408,7 +419,7 @@ def prepare_simulation(opts: SimulationOptions) -> PreparedSimulation:
     }
     calibration = {
         "format": records.CALIBRATION_FORMAT,
-        "isl": calibration_isl.to_calibration(),
+        "isl": believed_isl or calibration_isl.to_calibration(),
         "load_cell": load_cell.to_calibration(),
     }
     truth = {
@@ -425,6 +436,10 @@ def prepare_simulation(opts: SimulationOptions) -> PreparedSimulation:
         "theta_eq_rad": theta_eq.tolist(),
         "loads": rig.loads_to_dict(),
     }
+    if opts.isl_seed is not None:  # the physical linkage (absent: built exactly to the drawing)
+        from acquisition.isl_tolerance import truth_record
+
+        truth["isl"] = truth_record(opts.isl_seed)
     return PreparedSimulation(rig=rig, session=session, calibration=calibration, truth=truth,
                               start_ns=start_ns, block_samples=block_samples, rate_hz=opts.rate_hz)
 

@@ -91,7 +91,9 @@ def _registrars() -> list[Registrar]:
     return [recordings_cli.register, reduction_cli.register, replay_cli.register,
             __import__("reduction.laxity_cli", fromlist=["register"]).register,  # import, laxity
             __import__("reduction.study_cli", fromlist=["register"]).register,  # catalog, batch, study
-            knee_model_cli.register, integrity_cli.register, cohort_cli.register]
+            knee_model_cli.register, integrity_cli.register, cohort_cli.register,
+            __import__("acquisition.calibration_cli", fromlist=["register"]).register,  # issue 13
+            __import__("reduction.isl_calibration_cli", fromlist=["register"]).register]
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -37,7 +37,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="load indices to apply, in order (0..5 = fx fy fz mx my mz; default all)")
     p.add_argument("--magnitudes-intact", metavar="6 VALUES", help="comma-separated N, N mm (default: paper)")
     p.add_argument("--magnitudes-acl-cut", metavar="6 VALUES", help="comma-separated N, N mm (default: paper)")
-    add_options(p, SimulationOptions, ("nonlinearity", "block_s"))
+    add_options(p, SimulationOptions, ("nonlinearity", "block_s", "isl_seed"))
+    p.add_argument("--calibration", type=path_text, metavar="FILE",
+                   help="an ISL calibration file (kneerig calibrate) written into the recording's "
+                        "calibration record, as a lab would; refused for another linkage")
     p.add_argument("--realtime", action="store_true", help="pace the writing in wall-clock time")
     p.add_argument("--force", action="store_true",
                    help="replace an existing output when the session completed")
@@ -112,7 +115,8 @@ def run_simulate(args: argparse.Namespace) -> int:
 
     # --- everything that can be wrong with the input is checked before the file exists ---
     _check_output(args.out, args.force)
-    tx = OutputTransaction(inputs=[("--specimen", args.specimen)], force=args.force)
+    tx = OutputTransaction(inputs=[("--specimen", args.specimen),
+                                   ("--calibration", args.calibration)], force=args.force)
     tx.check("--out", args.out)  # not the specimen, not a device, FIFO or link
     specimen = SpecimenProperties.from_file(args.specimen) if args.specimen else None
     series = tuple(s.strip() for s in args.series.split(",") if s.strip())
@@ -131,8 +135,13 @@ def run_simulate(args: argparse.Namespace) -> int:
     plan = ProtocolPlan(series=series, magnitudes=mags, load_order=loads, repeats=args.repeats,
                         settle_s=args.settle_s, baseline_s=args.baseline_s, hold_s=args.hold_s,
                         recovery_s=args.recovery_s, **plan_kw)
+    isl_calibration = None
+    if args.calibration:
+        from acquisition.isl_calibration_file import load_isl_calibration_file
+
+        isl_calibration = load_isl_calibration_file(args.calibration)
     opts = options_from_args(SimulationOptions, args, realtime=args.realtime, plan=plan,
-                             specimen=specimen)
+                             specimen=specimen, isl_calibration=isl_calibration)
     check_simulate_bounds(opts, args.out)
     prep = prepare_simulation(opts)
     rig = prep.rig

@@ -29,7 +29,10 @@ from typing import Any
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from acquisition.isl import ADC, ISLCalibration, compute_resolution, default_pot_adc, jacobian
+from acquisition.calibration_options import (HOLDOUT_EVERY, MIN_FIT_POSES, MIN_HOLDOUT_POSES,
+                                             MIN_POSES)
+from acquisition.isl import (ADC, DEFAULT_THETA_EQ_DEG, ISLCalibration, compute_resolution,
+                             default_pot_adc, jacobian)
 from acquisition.isl_tolerance import (N_PARAMETERS, PARAMETER_NAMES, PARAMETERS, apply_deltas,
                                        parameter_index, station_angles, tolerance_scale)
 from kneerig.conventions import to_deg, to_rad
@@ -41,13 +44,6 @@ WEAK_TOL = 1e-2
 """A kept column keeping less than this is reported as weakly identifiable (large SE)."""
 SIGMA_FLOOR_V = 1e-7
 """Floor of a station's volts standard error (V): noise-free data weigh every joint alike."""
-HOLDOUT_EVERY = 5
-"""Every 5th station (the 5th, 10th, ...) is held out of the fit to validate it."""
-MIN_FIT_POSES = 12
-"""Fewest stations in the fit: 72 equations for at most 36 identifiable parameters (2x)."""
-MIN_HOLDOUT_POSES = 3
-MIN_POSES = MIN_FIT_POSES + MIN_HOLDOUT_POSES
-"""Fewest stations of a calibration session (the fit needs 6 poses at the very least)."""
 MISMATCH_MM = 60.0
 MISMATCH_DEG = 30.0
 """A station read by the nominal linkage this far from its fixture pose is a wrong station."""
@@ -352,7 +348,7 @@ def fit_isl(stations: Stations, nominal: ISLCalibration, *, parameters: list[str
             "nominal": pose_error_summary(pose_residuals(nominal, st.volts, st.T_fixture)),
             "calibrated": pose_error_summary(pose_residuals(calibrated, st.volts, st.T_fixture))}
     adc = adc or default_pot_adc()
-    theta_eq = to_rad(np.asarray(_theta_eq_deg()))
+    theta_eq = to_rad(np.asarray(DEFAULT_THETA_EQ_DEG))
     resolution = compute_resolution(calibrated.geometry, calibrated.potentiometers, adc, theta_eq)
     accuracy = _predicted_accuracy(nominal, delta, free, scale, cov_x, theta_eq)
     accuracy.update({f"held_out_{k}": v for k, v in errors["held_out"]["calibrated"].items() if k != "n"})
@@ -361,12 +357,6 @@ def fit_isl(stations: Stations, nominal: ISLCalibration, *, parameters: list[str
                   n_fit=st_fit.n, n_held_out=st_held.n,
                   fit_index=[int(i) for i in st_fit.index],
                   held_out_index=[int(i) for i in st_held.index], iterations=int(sol.nfev))
-
-
-def _theta_eq_deg() -> tuple[float, ...]:
-    from acquisition.isl import DEFAULT_THETA_EQ_DEG
-
-    return DEFAULT_THETA_EQ_DEG
 
 
 def _predicted_accuracy(nominal: ISLCalibration, delta: np.ndarray, free: np.ndarray,
@@ -393,3 +383,229 @@ def _predicted_accuracy(nominal: ISLCalibration, delta: np.ndarray, free: np.nda
 __all__ = ["Stations", "ISLFit", "Identifiability", "fit_isl", "check_stations", "pose_residuals",
            "pose_error_summary", "analyse_identifiability", "split_stations", "DEPENDENCE_TOL",
            "MIN_POSES", "MIN_FIT_POSES", "HOLDOUT_EVERY"]
+
+
+# --------------------------------------------------------------------------------------------
+# a calibration session (recording) -> stations; the fit -> the calibration file
+# --------------------------------------------------------------------------------------------
+@dataclass
+class CalibrationSession:
+    """What :func:`read_calibration_session` found in a calibration session."""
+
+    path: str
+    session: dict[str, Any]
+    calibration_doc: dict[str, Any]
+    nominal: ISLCalibration
+    stations: Stations
+    linkage: dict[str, str] | None
+    fixture_name: str
+    sha256: str
+
+
+def _fixture_stations(session: dict[str, Any], where: str) -> tuple[str, np.ndarray, np.ndarray, np.ndarray]:
+    from acquisition.calibration_session import FIXTURE_KEY, SESSION_KIND
+    from acquisition.isl_calibration_file import fixture_from_doc
+
+    if session.get("kind") != SESSION_KIND or not isinstance(session.get(FIXTURE_KEY), dict):
+        raise CalibrationError(f"{where} is not an ISL calibration session (no session kind "
+                               f"{SESSION_KIND!r} with an {FIXTURE_KEY!r} record): record one with "
+                               "kneerig simulate-calibration")
+    fx = session[FIXTURE_KEY]
+    rows = fx.get("stations")
+    if not isinstance(rows, list) or not rows:
+        raise CalibrationError(f"{where}: the fixture record lists no stations")
+    try:
+        name, T = fixture_from_doc({"format": fx.get("format"), "name": fx.get("name", ""),
+                                    "poses": [r["T_femur_tibia"] for r in rows]}, source=where)
+        index = np.array([int(r["station"]) for r in rows])
+        t0 = np.array([int(r["t_start_ns"]) for r in rows], dtype=np.int64)
+        t1 = np.array([int(r["t_end_ns"]) for r in rows], dtype=np.int64)
+    except (KeyError, TypeError, ValueError):
+        raise CalibrationError(f"{where}: a fixture station lacks station, T_femur_tibia, "
+                               "t_start_ns or t_end_ns") from None
+    if np.any(t1 <= t0) or np.any(t0[1:] < t1[:-1]):
+        raise CalibrationError(f"{where}: the fixture stations' windows are empty or overlap")
+    return name, index, T, np.stack([t0, t1], axis=1)
+
+
+def read_calibration_session(path: str, *, validate_crcs: bool = True) -> CalibrationSession:
+    """Stream a calibration session: the mean volts, their standard errors and the samples at an
+    ADC rail of every docked window. One-line errors: not a calibration session, a station
+    without samples, a saturated potentiometer."""
+    import hashlib
+
+    from acquisition import recording_format as rf
+    from acquisition.check import adc_rails
+    from acquisition.isl_calibration_file import recording_linkage
+    from acquisition.reader import MetadataRecord, RecordingReader
+    from kneerig.errors import BadInputError, RecordingError
+
+    where = f"calibration session {str(path)!r}"
+    reader = RecordingReader(path, validate_crcs=validate_crcs)
+    session: dict[str, Any] | None = None
+    cal_doc: Any = None
+    acc: dict[str, Any] = {}
+
+    def setup() -> None:
+        name, index, T, win = _fixture_stations(session or {}, where)
+        rails = adc_rails(cal_doc if isinstance(cal_doc, dict) else None)[rf.TOPIC_ISL]
+        n = index.size
+        acc.update(name=name, index=index, T=T, win=win, rails=rails, s1=np.zeros((n, 6)),
+                   s2=np.zeros((n, 6)), ref=None, count=np.zeros(n, dtype=np.int64),
+                   rail=np.zeros((n, 6), dtype=np.int64))
+
+    for item in reader:
+        if isinstance(item, MetadataRecord):
+            if item.name == rf.METADATA_SESSION:
+                session = item.data
+            elif item.name == rf.METADATA_CALIBRATION:
+                cal_doc = item.data
+            continue
+        if not isinstance(item, tuple) or item[0] != rf.TOPIC_ISL:
+            continue
+        if not acc:
+            setup()
+        block = item[1]
+        t = block.times_ns()
+        k = np.searchsorted(acc["win"][:, 0], t, side="right") - 1
+        inside = (k >= 0) & (t < acc["win"][np.maximum(k, 0), 1])
+        if not inside.any():
+            continue
+        k, v = k[inside], block.volts[inside]
+        if acc["ref"] is None:
+            acc["ref"] = v[0].copy()  # shift: sums of squares without cancellation
+        dv = v - acc["ref"]
+        for j in range(6):
+            acc["s1"][:, j] += np.bincount(k, weights=dv[:, j], minlength=acc["s1"].shape[0])
+            acc["s2"][:, j] += np.bincount(k, weights=dv[:, j] ** 2, minlength=acc["s1"].shape[0])
+            acc["rail"][:, j] += np.bincount(k, weights=acc["rails"].mask(v[:, j:j + 1])[:, 0],
+                                             minlength=acc["s1"].shape[0]).astype(np.int64)
+        acc["count"] += np.bincount(k, minlength=acc["count"].size)
+    if reader.report.status == "not_kneerig":
+        raise RecordingError(f"{path}: not a kneerig recording ({reader.report.not_kneerig_reason()})")
+    if session is None:
+        raise CalibrationError(f"{where} has no session record")
+    if not acc:
+        setup()
+    if not isinstance(cal_doc, dict) or not isinstance(cal_doc.get("isl"), dict):
+        raise CalibrationError(f"{where} has no calibration record with an 'isl' part (the nominal "
+                               "linkage the fit starts from)")
+    try:
+        nominal = ISLCalibration.from_calibration(cal_doc["isl"])
+    except BadInputError as error:
+        raise CalibrationError(f"{where}: {error}") from None
+    count = acc["count"]
+    if np.any(count < 2):
+        i = int(np.flatnonzero(count < 2)[0])
+        raise CalibrationError(f"{where}: fixture station {int(acc['index'][i])} has {int(count[i])} "
+                               "samples in its docked window (cut off or damaged session?)")
+    rail = acc["rail"]
+    if rail.any():
+        i, j = (int(x) for x in np.argwhere(rail > 0)[0])
+        raise CalibrationError(
+            f"{where}: fixture station {int(acc['index'][i])}: potentiometer {nominal.channel_names[j]} "
+            f"is saturated (at its ADC rail in {int(rail[i, j])} of {int(count[i])} samples): its "
+            "reading is clipped; check the pot's wiring and travel, or leave that station out")
+    n = count[:, None].astype(float)
+    mean_dv = acc["s1"] / n
+    var = np.maximum(acc["s2"] / n - mean_dv**2, 0.0) * n / (n - 1)
+    stations = Stations(index=acc["index"], T_fixture=acc["T"], volts=acc["ref"] + mean_dv,
+                        volts_se=np.sqrt(var / n), n_samples=count)
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return CalibrationSession(path=str(path), session=session, calibration_doc=cal_doc,
+                              nominal=nominal, stations=stations, linkage=recording_linkage(cal_doc),
+                              fixture_name=acc["name"], sha256=h.hexdigest())
+
+
+def calibrate_session(path: str, *, parameters: list[str] | None = None,
+                      validate_crcs: bool = True) -> tuple[ISLFit, CalibrationSession]:
+    """Read a calibration session and fit it (:func:`read_calibration_session`, :func:`fit_isl`)."""
+    from acquisition.isl import ADC as _ADC
+
+    cs = read_calibration_session(path, validate_crcs=validate_crcs)
+    if cs.linkage is None:
+        raise CalibrationError(
+            f"calibration session {str(path)!r} names no linkage (its calibration record has no "
+            "isl.linkage serial): a calibration must say which linkage it is for (simulate-"
+            "calibration --isl-seed S records linkage SIM-ISL-S)")
+    adc_doc = cs.calibration_doc["isl"].get("adc")
+    adc = None
+    if isinstance(adc_doc, dict):
+        try:
+            adc = _ADC(bits=int(adc_doc["bits"]), v_min=float(adc_doc["v_min"]),
+                       v_max=float(adc_doc["v_max"]))
+        except (KeyError, TypeError, ValueError):
+            adc = None
+    return fit_isl(cs.stations, cs.nominal, parameters=parameters, adc=adc), cs
+
+
+def calibration_document(fit: ISLFit, cs: CalibrationSession) -> dict[str, Any]:
+    """The ISL calibration file (``kneerig.isl_calibration.v1``, ``recordings/CALIBRATION.md``)."""
+    import os
+
+    from acquisition.isl_calibration_file import ISL_CALIBRATION_FORMAT
+    from kneerig import __version__
+
+    ident = fit.identifiability
+    return {
+        "format": ISL_CALIBRATION_FORMAT,
+        "linkage": dict(cs.linkage or {}),
+        "created": {"software": f"kneerig {__version__}", "session": os.path.basename(cs.path),
+                    "session_sha256": cs.sha256, "session_date": cs.session.get("date"),
+                    "fixture": cs.fixture_name, "n_stations": cs.stations.n},
+        "isl": fit.calibrated.to_calibration(),
+        "fit": {
+            "method": "weighted least squares (scipy least_squares, Levenberg-Marquardt); pose "
+                      "residuals whitened by each station's joint noise",
+            "parameters": fit.parameter_table(),
+            "not_identifiable": [{"name": d["name"], "reason": d["reason"],
+                                  "dependent_on": d["dependent_on"]} for d in ident.dropped],
+            "weakly_identifiable": ident.weak,
+            "identifiability": {
+                "candidates": len(ident.candidates), "kept": len(ident.kept), "rank": ident.rank,
+                "condition_number_candidates": ident.condition_number_candidates,
+                "condition_number_kept": ident.condition_number_kept,
+                "dependence_tol": DEPENDENCE_TOL},
+            "chi2": fit.chi2, "dof": fit.dof, "reduced_chi2": fit.chi2 / fit.dof,
+            "stations": {"fit": fit.fit_index, "held_out": fit.held_out_index},
+            "pose_error": fit.errors,
+            "resolution": fit.resolution,
+            "accuracy": fit.accuracy,
+        },
+    }
+
+
+def format_report(doc: dict[str, Any]) -> str:
+    """A human-readable summary of a calibration document."""
+    f = doc["fit"]
+    ident = f["identifiability"]
+    lines = [f"ISL calibration of linkage {doc['linkage'].get('serial')} from {doc['created']['session']} "
+             f"({doc['created']['n_stations']} stations: {len(f['stations']['fit'])} fitted, "
+             f"{len(f['stations']['held_out'])} held out)",
+             f"  identifiable: {ident['kept']} of {ident['candidates']} parameters (rank {ident['rank']}; "
+             f"condition number of the column-scaled Jacobian {ident['condition_number_kept']:.3g}, "
+             f"{ident['condition_number_candidates']:.3g} with all candidates)",
+             f"  reduced chi^2 {f['reduced_chi2']:.3g} ({f['dof']} dof)",
+             "  parameter                  nominal       estimate      SE"]
+    for r in f["parameters"]:
+        lines.append(f"  {r['name']:<24} {r['nominal']:>12.6g} {r['estimate']:>14.8g} {r['se']:>10.2g} {r['unit']}")
+    lines.append("  not identifiable (left at nominal):")
+    for d in f["not_identifiable"]:
+        lines.append(f"    {d['name']}: {d['reason']}")
+    for key in ("fit", "held_out"):
+        e = f["pose_error"][key]
+        for which in ("nominal", "calibrated"):
+            s = e[which]
+            if s.get("n"):
+                lines.append(f"  {key.replace('_', '-')} poses, {which:<10}: RMS {s['rms_mm']:.4g} mm "
+                             f"{s['rms_deg']:.4g} deg, worst {s['max_mm']:.4g} mm {s['max_deg']:.4g} deg")
+    res, acc = f["resolution"], f["accuracy"]
+    lines.append(f"  resolution (half an ADC LSB per joint, worst case): {res['translation_mm']:.3g} mm, "
+                 f"{res['rotation_deg']:.3g} deg")
+    lines.append(f"  accuracy: held-out RMS {acc.get('held_out_rms_mm', float('nan')):.3g} mm "
+                 f"{acc.get('held_out_rms_deg', float('nan')):.3g} deg; predicted 1 sd at the neutral "
+                 f"pose {acc['predicted_sd_mm']:.2g} mm {acc['predicted_sd_deg']:.2g} deg")
+    return "\n".join(lines)

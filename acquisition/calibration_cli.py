@@ -1,0 +1,57 @@
+"""``kneerig simulate-calibration --out CAL.mcap [--poses N] [--seed S] [--isl-seed S] ...``
+(import-light: numpy and the writer are imported by the handler)."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add ``simulate-calibration`` to the kneerig parser."""
+    from acquisition.calibration_options import CalibrationSessionOptions
+    from kneerig.argtypes import path_text
+    from kneerig.options import add_options
+
+    p = sub.add_parser(
+        "simulate-calibration",
+        help="simulate an ISL calibration session (the linkage docked at known fixture poses)",
+        description="Move the ISL's tibial end to the known stations of a calibration fixture (a "
+                    "jig of CMM-certified docking stations: full 6-dof poses) and record the "
+                    "potentiometer volts as an MCAP recording, with the same ADC noise as "
+                    "simulate. `kneerig calibrate` fits the linkage to it.")
+    p.add_argument("--out", required=True, type=path_text, metavar="CAL.mcap",
+                   help="output recording (moved into place when finished)")
+    add_options(p, CalibrationSessionOptions,
+                ("poses", "seed", "isl_seed", "rate_hz", "noise", "station_s", "move_s", "block_s"))
+    p.add_argument("--fixture", type=path_text, metavar="FILE",
+                   help="a fixture file (kneerig.isl_fixture.v1: name, poses as 4x4 mm) instead "
+                        "of the standard jig; --poses is ignored")
+    p.add_argument("--force", action="store_true", help="replace an existing --out")
+    p.set_defaults(handler=run_simulate_calibration)
+
+
+def run_simulate_calibration(args: argparse.Namespace) -> int:
+    from acquisition.calibration_options import CalibrationSessionOptions
+    from acquisition.calibration_session import write_calibration_session
+    from kneerig.errors import AcquisitionError
+    from kneerig.options import options_from_args
+    from kneerig.outputs import OutputTransaction
+
+    extra = {}
+    if args.fixture:
+        from acquisition.isl_calibration_file import load_fixture_file
+
+        name, poses = load_fixture_file(args.fixture)
+        extra = {"fixture_name": name, "fixture": poses}
+    opts = options_from_args(CalibrationSessionOptions, args, **extra)
+    with OutputTransaction(inputs=[("--fixture", args.fixture)], force=args.force) as tx:
+        tmp = tx.path("--out", args.out)
+        result = write_calibration_session(tmp, opts, overwrite=True)
+        if result.status != "completed":
+            raise AcquisitionError(f"simulate-calibration {result.status}: {result.reason}")
+    n = len(opts.fixture) if opts.fixture is not None else opts.poses
+    print(f"wrote {args.out}: {n} fixture stations, {result.n_samples} samples per stream, "
+          f"{os.path.getsize(args.out) / 1e6:.2f} MB", file=sys.stderr)
+    return 0
