@@ -103,11 +103,33 @@ class Calibration:
         return cls(isl=isl, load_cell=LoadCellCalibration.from_dict(d["load_cell"]))
 
 
-def load_calibration_file(path: str | Path) -> Calibration:
-    """Read a calibration JSON file (same layout as the recording's ``calibration`` record)."""
+def load_calibration_file(path: str | Path) -> Any:
+    """Read a ``--calibration`` file: a whole calibration document (same layout as the
+    recording's ``calibration`` record) -> :class:`Calibration`; an ISL calibration file
+    (``kneerig calibrate``) -> :class:`acquisition.isl_calibration_file.ISLCalibrationFile`,
+    applied to a recording by :func:`resolve_calibration`."""
+    from acquisition.isl_calibration_file import is_isl_calibration_doc, load_isl_calibration_file
     from kneerig.jsonio import load_json_file
 
-    return Calibration.from_dict(load_json_file(path, what="--calibration"), source=f"--calibration {str(path)!r}")
+    doc = load_json_file(path, what="--calibration")
+    if is_isl_calibration_doc(doc):
+        return load_isl_calibration_file(path)
+    return Calibration.from_dict(doc, source=f"--calibration {str(path)!r}")
+
+
+def resolve_calibration(override: Any, calibration_doc: Any, *, where: str) -> Calibration:
+    """The calibration a recording is reduced with: a whole ``--calibration`` document as it is;
+    an ISL calibration file replaces the ISL part of the recording's record after checking that
+    it is for the recording's linkage (:class:`~kneerig.errors.LinkageMismatchError` if not)."""
+    if isinstance(override, Calibration):
+        return override
+    from acquisition.isl_calibration_file import check_linkage, recording_linkage
+
+    check_linkage(override, recording_linkage(calibration_doc), where=where)
+    if calibration_doc is None:
+        raise BadFileError(f"{where} has no 'calibration' record for the load cell")
+    base = Calibration.from_dict(calibration_doc, source=where)
+    return Calibration(isl=override.isl, load_cell=base.load_cell)
 
 
 # --------------------------------------------------------------------------------------------
@@ -192,6 +214,7 @@ __all__ = [
     "LoadCellCalibration",
     "Calibration",
     "load_calibration_file",
+    "resolve_calibration",
     "compute_femur_tibia",
     "compute_loadcell_wrench",
     "compute_q_f",

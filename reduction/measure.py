@@ -479,6 +479,12 @@ def scan_recording(
             elif name == rf.METADATA_CALIBRATION:
                 calibration_doc = doc
                 unsound.set_calibration(doc if isinstance(doc, dict) else None)
+                if calibration_override is not None and not isinstance(calibration_override, Calibration):
+                    from acquisition.isl_calibration_file import check_linkage, recording_linkage
+
+                    # an ISL calibration file for another linkage: refused before the pass
+                    check_linkage(calibration_override, recording_linkage(doc),
+                                  where=f"recording {str(path)!r}")
             elif isinstance(doc, dict):
                 specimen_meta[name] = doc  # e.g. a specimen record
     spans += unsound.close()
@@ -497,7 +503,10 @@ def scan_recording(
 
     # ---- what the pass found
     if calibration_override is not None:
-        calibration = calibration_override
+        from reduction.calibration import resolve_calibration
+
+        calibration = resolve_calibration(calibration_override, calibration_doc,
+                                          where=f"recording {str(path)!r}")
         calibration_source = "file"
     else:
         if calibration_doc is None:

@@ -673,7 +673,10 @@ def replay_recording(
 
         return replay_imported(path, target, header=header, series_rate_Hz=series_rate_Hz)
     if calibration_file is not None:
-        cal = load_calibration_file(calibration_file)
+        from reduction.calibration import resolve_calibration
+
+        cal = resolve_calibration(load_calibration_file(calibration_file), header.calibration,
+                                  where=f"recording {str(path)!r}")
     else:
         cal = Calibration.from_dict(header.calibration, source="the recording")
     with viz.open_stream(target, blueprint=replay_blueprint()) as rec:

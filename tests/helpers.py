@@ -218,6 +218,14 @@ def flush_points(full: Path) -> list[int]:
 # --------------------------------------------------------------------------------------------
 # knees and rerun files
 # --------------------------------------------------------------------------------------------
+def scale_balanced_error(K: np.ndarray, K_true: np.ndarray) -> float:
+    """Relative Frobenius error after scaling each DOF to unit true diagonal stiffness:
+    ``||D (K - K_true) D||_F / ||D K_true D||_F`` with ``D = diag(K_true)^(-1/2)``, so that
+    N/mm and N mm/rad entries weigh alike."""
+    d = 1.0 / np.sqrt(np.diag(K_true))
+    return float(np.linalg.norm(d[:, None] * (K - K_true) * d) / np.linalg.norm(d[:, None] * K_true * d))
+
+
 def random_spd(seed: int) -> np.ndarray:
     """A random knee-like SPD stiffness in N, mm, rad (diagonal scales like the paper's)."""
     rng = np.random.default_rng(seed)

@@ -8,19 +8,12 @@ import numpy as np
 import pytest
 
 import simvitro_fixture as fx
+from helpers import scale_balanced_error
 from recordings import simvitro as sv
 from kneerig import jcs
 from reduction import laxity
 
 LOADED = ("posterior", "valgus", "internal_rotation")  # Open Knee(s): AP, VV, IE
-
-
-def scale_balanced_error(K: np.ndarray, K_true: np.ndarray) -> float:
-    """Relative Frobenius error after scaling each DOF to unit true diagonal stiffness:
-    ``||D (K - K_true) D||_F / ||D K_true D||_F`` with ``D = diag(K_true)^(-1/2)``, so that
-    N/mm and N mm/rad entries weigh alike."""
-    d = 1.0 / np.sqrt(np.diag(K_true))
-    return float(np.linalg.norm(d[:, None] * (K - K_true) * d) / np.linalg.norm(d[:, None] * K_true * d))
 
 
 def truth(knee: fx.FixtureKnee, flexion_deg: float, loaded=LOADED):

@@ -25,6 +25,7 @@ BASE = {
     ("laxity",): ["r.mcap"], ("import", "simvitro"): ["trial", "--out", "o.mcap"],
     ("batch", "identify"): ["r.mcap", "--out", "res"], ("study",): ["res"], ("catalog",): ["dir"],
     ("simulate-cohort",): ["--n", "2", "--out", "cohort"],
+    ("simulate-calibration",): ["--out", "c.mcap"], ("calibrate",): ["c.mcap"],
 }
 
 
@@ -56,7 +57,10 @@ OPTIONS = _numeric_options()
 def test_the_sweep_sees_the_numeric_options():
     names = {(" ".join(c), a.option_strings[-1]) for c, a in OPTIONS}
     for must in [("simulate", "--block-s"), ("identify", "--baseline-s"), ("replay", "--exaggerate"),
-                 ("model predict", "--fx"), ("identify", "--window-s")]:
+                 ("model predict", "--fx"), ("identify", "--window-s"),
+                 ("simulate", "--isl-seed"), ("simulate-calibration", "--poses"),
+                 ("simulate-calibration", "--station-s"), ("simulate-calibration", "--move-s"),
+                 ("simulate-calibration", "--isl-seed")]:
         assert must in names, must
     assert len(names) >= 30
 
