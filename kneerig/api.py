@@ -761,6 +761,8 @@ def identify(recording: Any, method: str | None = None, **options: Any) -> Ident
         ``baseline_s``, ``threshold_mm``, ``threshold_deg``, ``assume_diagonal_mm``,
         ``assume_diagonal_deg``, ``creep_mm_per_s``, ``creep_deg_per_s``, ``calibration_file``,
         ``geometry_file``, ``validate_crcs``); omitted ones keep their defaults.
+        ``calibration`` (a path) is ``calibration_file``: a whole calibration document, or an
+        ISL calibration file of ``kneerig calibrate`` (checked against the recording's linkage).
 
     Returns
     -------
@@ -770,6 +772,11 @@ def identify(recording: Any, method: str | None = None, **options: Any) -> Ident
     from reduction.identify import identify_recording
 
     path = recording.path if isinstance(recording, Recording) else os.fspath(recording)
+    if "calibration" in options:  # the ISL calibration's keyword (issue 13)
+        if "calibration_file" in options:
+            raise BadInputError("identify(): give calibration or calibration_file, not both")
+        cal = options.pop("calibration")
+        options["calibration_file"] = None if cal is None else os.fspath(cal)
     try:
         return IdentifyResult(identify_recording(path, options=_identify_options(method, options)))
     except BadInputError as error:  # the code serves the CLI too: name the keyword, not the flag
