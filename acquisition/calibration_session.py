@@ -1,6 +1,7 @@
 """The simulated ISL calibration session: the linkage's end docked at known fixture stations.
 
-A calibration session is an ordinary kneerig recording (``recordings/CALIBRATION.md``): the same
+A calibration session (written by :func:`recordings.calibration_cli.write_calibration_session`)
+is an ordinary kneerig recording (``recordings/CALIBRATION.md``): the same
 topics (potentiometers; the unloaded load cell), ``session_start``/``session_end`` events, the
 ``calibration`` record (what the lab believes: the drawing) and ``simulation_truth`` (the
 physical linkage). New: ``session["kind"] = "isl_calibration"`` and ``session["isl_fixture"]``,
@@ -22,13 +23,13 @@ from typing import Any
 import numpy as np
 
 from acquisition import isl as isl_mod
-from acquisition import recording_format as rf
 from acquisition.calibration_options import CalibrationSessionOptions
 from acquisition.devices import LoadCellModel, default_bridge_adc
 from acquisition.isl import ADC, ISLCalibration
 from acquisition.isl_calibration_file import FIXTURE_FORMAT
 from acquisition.protocol import MAX_RATE_HZ, MAX_SEED, Msg
 from acquisition.simulate import DEFAULT_START
+from kneerig import records as rf
 from kneerig.conventions import to_rad
 from kneerig.errors import BadInputError, CalibrationError
 
@@ -195,9 +196,9 @@ def prepare_calibration_session(opts: CalibrationSessionOptions, *,
     }
     isl_record = (believed_isl_record(opts.isl_seed) if opts.isl_seed is not None
                   else isl_mod.default_calibration().to_calibration())
-    calibration = {"format": "kneerig.calibration.v1", "isl": isl_record,
+    calibration = {"format": rf.CALIBRATION_FORMAT, "isl": isl_record,
                    "load_cell": load_cell.to_calibration()}
-    truth: dict[str, Any] = {"format": "kneerig.simulation_truth.v1", "seed": int(opts.seed),
+    truth: dict[str, Any] = {"format": rf.TRUTH_FORMAT, "seed": int(opts.seed),
                              "noise": {"name": opts.noise,
                                        "pot_adc": rig.pot_adc.to_dict() if noisy else None},
                              "theta_stations_rad": theta.tolist()}
@@ -209,24 +210,5 @@ def prepare_calibration_session(opts: CalibrationSessionOptions, *,
                                       start_ns=start_ns, block_samples=block_samples, rate_hz=rate)
 
 
-def write_calibration_session(path: str, opts: CalibrationSessionOptions, *,
-                              true_isl: ISLCalibration | None = None, overwrite: bool = False) -> Any:
-    """Simulate the session of ``opts`` into ``path`` (in place); returns the engine's result."""
-    from acquisition.engine import RunEngine
-    from acquisition.writer import RecordingWriter
-
-    prep = prepare_calibration_session(opts, true_isl=true_isl)
-    rig = prep.rig
-    writer = RecordingWriter(path, channels={
-        rf.TOPIC_ISL: ("isl", rig.pot_channel_names, ("V",) * 6),
-        rf.TOPIC_LOADCELL: ("load_cell", rig.bridge_channel_names, ("V",) * 6)},
-        software=prep.session["software_version"])
-    writer.open(session=prep.session, calibration=prep.calibration, simulation_truth=prep.truth,
-                overwrite=overwrite)
-    engine = RunEngine(rig, writer, rate_hz=prep.rate_hz, block_samples=prep.block_samples,
-                       start_ns=prep.start_ns)
-    return engine.run(prep.plan())
-
-
 __all__ = ["CalibrationRig", "PreparedCalibrationSession", "prepare_calibration_session",
-           "write_calibration_session", "SESSION_KIND", "FIXTURE_KEY"]
+           "SESSION_KIND", "FIXTURE_KEY"]

@@ -92,7 +92,7 @@ def _registrars() -> list[Registrar]:
             __import__("reduction.laxity_cli", fromlist=["register"]).register,  # import, laxity
             __import__("reduction.study_cli", fromlist=["register"]).register,  # catalog, batch, study
             knee_model_cli.register, integrity_cli.register, cohort_cli.register,
-            __import__("acquisition.calibration_cli", fromlist=["register"]).register,  # issue 13
+            __import__("recordings.calibration_cli", fromlist=["register"]).register,  # issue 13
             __import__("reduction.isl_calibration_cli", fromlist=["register"]).register]
 
 

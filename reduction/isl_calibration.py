@@ -434,10 +434,10 @@ def read_calibration_session(path: str, *, validate_crcs: bool = True) -> Calibr
     without samples, a saturated potentiometer."""
     import hashlib
 
-    from acquisition import recording_format as rf
-    from acquisition.check import adc_rails
+    from kneerig import records as rf
+    from recordings.check import adc_rails
     from acquisition.isl_calibration_file import recording_linkage
-    from acquisition.reader import MetadataRecord, RecordingReader
+    from recordings.reader import MetadataRecord, RecordingReader
     from kneerig.errors import BadInputError, RecordingError
 
     where = f"calibration session {str(path)!r}"

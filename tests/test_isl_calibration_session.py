@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from acquisition.calibration_options import CalibrationSessionOptions
-from acquisition.calibration_session import write_calibration_session
+from recordings.calibration_cli import write_calibration_session
 from acquisition.isl import ISLCalibration, Potentiometers
 from acquisition.isl_tolerance import nominal_calibration, true_calibration
 from helpers import cli, one_line_error, read_truth, run, scale_balanced_error
@@ -72,7 +72,7 @@ def knee_recordings(calibrated, tmp_path_factory):
 def test_the_recording_holds_the_lab_s_belief_and_the_truth_apart(calibrated):
     _, cal, _, _, _ = calibrated
     truth = read_truth(cal)
-    from acquisition.reader import read_header
+    from recordings.reader import read_header
 
     isl = dict(read_header(cal).calibration["isl"])
     assert isl.pop("linkage") == truth["isl"]["linkage"] == {
@@ -149,7 +149,7 @@ def test_end_to_end_k_knee_with_the_calibration(knee_recordings, calibrated):
 
 def test_calibration_record_written_by_simulate(knee_recordings, calibrated):
     _, with_cal, _, _, _ = knee_recordings
-    from acquisition.reader import read_header
+    from recordings.reader import read_header
 
     isl = read_header(with_cal).calibration["isl"]
     doc = calibrated[3]

@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+from typing import Any
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -34,7 +35,6 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run_simulate_calibration(args: argparse.Namespace) -> int:
     from acquisition.calibration_options import CalibrationSessionOptions
-    from acquisition.calibration_session import write_calibration_session
     from kneerig.errors import AcquisitionError
     from kneerig.options import options_from_args
     from kneerig.outputs import OutputTransaction
@@ -55,3 +55,24 @@ def run_simulate_calibration(args: argparse.Namespace) -> int:
     print(f"wrote {args.out}: {n} fixture stations, {result.n_samples} samples per stream, "
           f"{os.path.getsize(args.out) / 1e6:.2f} MB", file=sys.stderr)
     return 0
+
+
+def write_calibration_session(path: str, opts: Any, *, true_isl: Any = None,
+                              overwrite: bool = False) -> Any:
+    """Simulate the session of ``opts`` into ``path`` (in place); returns the engine's result."""
+    from acquisition.calibration_session import prepare_calibration_session
+    from acquisition.engine import RunEngine
+    from kneerig import records as rf
+    from recordings.writer import RecordingWriter
+
+    prep = prepare_calibration_session(opts, true_isl=true_isl)
+    rig = prep.rig
+    writer = RecordingWriter(path, channels={
+        rf.TOPIC_ISL: ("isl", rig.pot_channel_names, ("V",) * 6),
+        rf.TOPIC_LOADCELL: ("load_cell", rig.bridge_channel_names, ("V",) * 6)},
+        software=prep.session["software_version"])
+    writer.open(session=prep.session, calibration=prep.calibration, simulation_truth=prep.truth,
+                overwrite=overwrite)
+    engine = RunEngine(rig, writer, rate_hz=prep.rate_hz, block_samples=prep.block_samples,
+                       start_ns=prep.start_ns)
+    return engine.run(prep.plan())
