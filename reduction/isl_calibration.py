@@ -47,6 +47,8 @@ SIGMA_FLOOR_V = 1e-7
 MISMATCH_MM = 60.0
 MISMATCH_DEG = 30.0
 """A station read by the nominal linkage this far from its fixture pose is a wrong station."""
+CHI2_WARN = 4.0
+"""A reduced chi^2 above this is warned about (the residuals are not the readings' noise)."""
 FD_STEP = 1e-6
 """Central-difference step of the Jacobian, in tolerance units."""
 
@@ -172,6 +174,7 @@ class ISLFit:
     fit_index: list[int] = field(default_factory=list)
     held_out_index: list[int] = field(default_factory=list)
     iterations: int = 0
+    warnings: list[str] = field(default_factory=list)
 
     def parameter_table(self) -> list[dict[str, Any]]:
         kept = set(self.identifiability.kept)
@@ -352,11 +355,22 @@ def fit_isl(stations: Stations, nominal: ISLCalibration, *, parameters: list[str
     resolution = compute_resolution(calibrated.geometry, calibrated.potentiometers, adc, theta_eq)
     accuracy = _predicted_accuracy(nominal, delta, free, scale, cov_x, theta_eq)
     accuracy.update({f"held_out_{k}": v for k, v in errors["held_out"]["calibrated"].items() if k != "n"})
+    warnings = []
+    if chi2 / dof > CHI2_WARN:
+        worst = int(np.argmax(np.linalg.norm(r.reshape(-1, 6), axis=1)))
+        warnings.append(
+            f"reduced chi^2 {chi2 / dof:.3g} > {CHI2_WARN:g}: the residuals exceed the readings' noise "
+            f"(worst: fixture station {int(st_fit.index[worst])}); a wrong station, a loose mount "
+            "or an error the model lacks")
+    for w in ident.weak:
+        warnings.append(f"{w['name']} is weakly identifiable (its scaled column keeps "
+                        f"{w['residual_fraction']:.1e} of its norm outside the others'): large SE")
     return ISLFit(nominal=nominal, calibrated=calibrated, delta=delta, se=se, identifiability=ident,
                   chi2=chi2, dof=dof, errors=errors, resolution=resolution, accuracy=accuracy,
                   n_fit=st_fit.n, n_held_out=st_held.n,
                   fit_index=[int(i) for i in st_fit.index],
-                  held_out_index=[int(i) for i in st_held.index], iterations=int(sol.nfev))
+                  held_out_index=[int(i) for i in st_held.index], iterations=int(sol.nfev),
+                  warnings=warnings)
 
 
 def _predicted_accuracy(nominal: ISLCalibration, delta: np.ndarray, free: np.ndarray,
@@ -574,6 +588,7 @@ def calibration_document(fit: ISLFit, cs: CalibrationSession) -> dict[str, Any]:
             "pose_error": fit.errors,
             "resolution": fit.resolution,
             "accuracy": fit.accuracy,
+            "warnings": list(fit.warnings),
         },
     }
 
@@ -608,4 +623,5 @@ def format_report(doc: dict[str, Any]) -> str:
     lines.append(f"  accuracy: held-out RMS {acc.get('held_out_rms_mm', float('nan')):.3g} mm "
                  f"{acc.get('held_out_rms_deg', float('nan')):.3g} deg; predicted 1 sd at the neutral "
                  f"pose {acc['predicted_sd_mm']:.2g} mm {acc['predicted_sd_deg']:.2g} deg")
+    lines += [f"  warning: {w}" for w in f.get("warnings", [])]
     return "\n".join(lines)

@@ -476,6 +476,9 @@ def scan_recording(
             name, doc = item.name, item.data
             if name == rf.METADATA_SESSION:
                 session = doc if isinstance(doc, dict) else None
+                if session is not None and session.get("kind") == "isl_calibration":
+                    raise RecordingError(f"{path} is an ISL calibration session (no knee, no "
+                                         "loads): kneerig calibrate fits the linkage to it")
             elif name == rf.METADATA_CALIBRATION:
                 calibration_doc = doc
                 unsound.set_calibration(doc if isinstance(doc, dict) else None)

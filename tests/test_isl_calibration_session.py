@@ -239,3 +239,46 @@ def test_a_bad_calibration_file(calibrated, knee_recordings, tmp_path, capsys, e
     bad.write_text(json.dumps(edit(calibrated[3])))
     code, _, err = run(capsys, "identify", knee_recordings[0], "--calibration", bad, *IDENTIFY)
     assert code == 2 and expect in one_line_error(err)
+
+
+def test_an_isl_calibration_file_replaces_only_the_isl_part(calibrated, knee_recordings):
+    """replay/identify's resolution: the file's linkage, the recording's load cell."""
+    from reduction.calibration import Calibration, load_calibration_file, resolve_calibration
+
+    plain, _, _, calib, _ = knee_recordings
+    cal = resolve_calibration(load_calibration_file(calibrated[2]), calib, where="the recording")
+    assert cal.isl.to_calibration() == calibrated[3]["isl"]
+    rec = Calibration.from_dict(calib)
+    np.testing.assert_array_equal(cal.load_cell.matrix_wrench_per_V, rec.load_cell.matrix_wrench_per_V)
+
+
+def test_identify_and_calibrate_refuse_each_other_s_recordings(calibrated, knee_recordings, capsys):
+    code, _, err = run(capsys, "identify", calibrated[1])
+    assert code == 2 and "is an ISL calibration session" in one_line_error(err)
+    code, _, err = run(capsys, "calibrate", knee_recordings[0])
+    assert code == 2 and "is not an ISL calibration session" in one_line_error(err)
+    code, _, err = run(capsys, "calibrate", calibrated[1], "--parameters", "link7.a_mm")
+    assert code == 2 and "unknown ISL parameter(s) link7.a_mm" in one_line_error(err)
+
+
+def test_a_wrong_station_is_refused_and_a_loose_one_warned_about():
+    """Station 2 read where station 3 is: refused (one line). Station 2 docked 2 mm off its
+    certified pose: the fit cannot make the residuals the readings' noise, and says so."""
+    from acquisition.isl_tolerance import fixture_poses, station_angles
+    from reduction.isl_calibration import fit_isl
+
+    true_isl = true_calibration(7)
+    T = fixture_poses(20)
+    theta, _ = station_angles(true_isl, T)
+    v = true_isl.potentiometers.volts_from_theta(theta)
+    se = np.full_like(v, 1e-4)
+    swapped = v.copy()
+    swapped[2] = v[3]
+    st = Stations(index=np.arange(20), T_fixture=T, volts=swapped, volts_se=se, n_samples=np.full(20, 100))
+    with pytest.raises(CalibrationError, match="fixture station 2: the linkage reads"):
+        check_stations(st, nominal_calibration())
+    loose = T.copy()
+    loose[2, :3, 3] += [2.0, 0.0, 0.0]
+    st = Stations(index=np.arange(20), T_fixture=loose, volts=v, volts_se=se, n_samples=np.full(20, 100))
+    fit = fit_isl(st, nominal_calibration())
+    assert any("fixture station 2" in w and "reduced chi^2" in w for w in fit.warnings), fit.warnings
