@@ -39,7 +39,8 @@ class CalibrationSessionOptions:
     isl_seed: int | None = same_option(
         SimulationOptions, "isl_seed",
         help="the physical ISL being calibrated: linkage S (the same S as simulate --isl-seed); "
-             "default: none, a linkage built exactly to the drawing")
+             "default: {default}: a linkage built exactly to the drawing, whose session "
+             "calibrate refuses (it names no linkage)")
     rate_hz: float = same_option(SimulationOptions, "rate_hz")
     noise: str = same_option(SimulationOptions, "noise",
                              help="paper: simulate's potentiometer ADC (12 bit, 0.6 LSB noise); "

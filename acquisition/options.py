@@ -38,8 +38,9 @@ class SimulationOptions:
         None, flag="--isl-seed", type=bounded_int(0, MAX_SEED), metavar="S",
         help="the physical ISL: linkage S (serial SIM-ISL-S), off its drawing by the drawing's "
              "tolerances (the same S in simulate-calibration is the same linkage; the recording's "
-             "calibration record keeps the drawing, or --calibration, never the truth); default: "
-             "none, a linkage built exactly to the drawing (today's recordings, byte for byte)")
+             "calibration record keeps the drawing, or --calibration, never the truth; with "
+             "--noise none: ideal sensors on linkage S); default: {default}: a linkage built exactly "
+             "to the drawing, a perfect instrument (recordings as before issue 13, byte for byte)")
     plan: ProtocolPlan = field(default_factory=ProtocolPlan)
     isl_calibration: Any = None  # a loaded acquisition.isl_calibration_file.ISLCalibrationFile
     specimen: SpecimenProperties | None = None
