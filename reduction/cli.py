@@ -24,7 +24,9 @@ def add_identify_options(parser: argparse.ArgumentParser) -> None:
     """
     add_options(parser, IdentifyOptions)
     parser.add_argument("--calibration", type=path_text, metavar="FILE",
-                        help="calibration JSON overriding the recording's")
+                        help="calibration JSON overriding the recording's: a whole calibration document, "
+                        "or an ISL calibration file of kneerig calibrate (replaces the ISL part; "
+                        "refused for another linkage)")
     parser.add_argument("--geometry", type=path_text, metavar="FILE",
                         help="JSON with 'acl' and 'cartilage' (reference-file layout) overriding the "
                              "recording's")

@@ -40,7 +40,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                       help="log every sample of the volts, q and wrench series (no bin means)")
     add_options(p, ReplayOptions, ("scene_rate_hz", "baseline_s"))
     p.add_argument("--calibration", type=path_text, metavar="FILE",
-                   help="calibration JSON overriding the recording's")
+                   help="calibration JSON overriding the recording's: a whole calibration document, "
+                   "or an ISL calibration file of kneerig calibrate (replaces the ISL part; "
+                   "refused for another linkage)")
     p.add_argument("--force", action="store_true", help="overwrite an existing --save file")
     p.set_defaults(handler=run_replay)
 

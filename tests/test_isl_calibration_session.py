@@ -282,3 +282,19 @@ def test_a_wrong_station_is_refused_and_a_loose_one_warned_about():
     st = Stations(index=np.arange(20), T_fixture=loose, volts=v, volts_se=se, n_samples=np.full(20, 100))
     fit = fit_isl(st, nominal_calibration())
     assert any("fixture station 2" in w and "reduced chi^2" in w for w in fit.warnings), fit.warnings
+
+
+def test_noise_free_session_through_the_recording(tmp_path, capsys):
+    """simulate-calibration --noise none, read back from the MCAP: the calibrated linkage reads
+    the held-out stations as the true one does (the session's volts are the exact ones)."""
+    cal, out = tmp_path / "exact.mcap", tmp_path / "exact.json"
+    assert run(capsys, "simulate-calibration", "--out", cal, "--noise", "none", "--isl-seed", "9",
+               "--poses", "20", "--rate", "10", "--station-s", "0.3", "--move-s", "0.2")[0] == 0
+    assert run(capsys, "calibrate", cal, "--out", out)[0] == 0
+    doc = json.loads(out.read_text())
+    held = doc["fit"]["pose_error"]["held_out"]
+    assert held["calibrated"]["max_mm"] < 1e-8 and held["calibrated"]["max_deg"] < 1e-8
+    assert held["nominal"]["rms_mm"] > 1.0
+    true_isl = ISLCalibration.from_calibration(read_truth(cal)["isl"]["calibration"])
+    for j in range(5):  # a1..a5: no mount absorbs them, so they are the true linkage's
+        assert doc["isl"]["dh"][j]["a_mm"] == pytest.approx(true_isl.geometry.links[j].a_mm, abs=1e-8)
