@@ -169,6 +169,13 @@ def test_too_few_poses(tmp_path, capsys):
     assert code == 2 and "10 fixture poses" in one_line_error(err) and "at least 15" in err
 
 
+def test_a_session_that_names_no_linkage(tmp_path, capsys):
+    cal = tmp_path / "nominal.mcap"
+    assert run(capsys, "simulate-calibration", "--out", cal, "--poses", "15", "--rate", "10")[0] == 0
+    code, _, err = run(capsys, "calibrate", cal)
+    assert code == 2 and "names no linkage" in one_line_error(err)
+
+
 def test_a_pose_outside_the_workspace(tmp_path, capsys):
     from acquisition.isl_tolerance import fixture_poses
 
