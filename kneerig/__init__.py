@@ -14,7 +14,7 @@ try:
 except _metadata.PackageNotFoundError:  # running from a source tree without install
     __version__ = "0.0.0+unknown"
 
-_API = ("open_recording", "Recording", "identify", "IdentifyResult", "load_knee", "predict",
+_API = ("open_recording", "Recording", "identify", "IdentifyResult", "calibrate_isl", "load_knee", "predict",
         "cases", "sweep", "generalized_force",
         "catalog", "batch_identify", "study_recordings", "study_summary", "study_paired")
 

@@ -787,6 +787,40 @@ def identify(recording: Any, method: str | None = None, **options: Any) -> Ident
         raise
 
 
+def calibrate_isl(session: str | os.PathLike[str], *, parameters: list[str] | None = None,
+                  out: str | os.PathLike[str] | None = None, force: bool = False) -> dict[str, Any]:
+    """``kneerig calibrate`` as a function: the ISL calibration document of a calibration session.
+
+    Parameters
+    ----------
+    session : str or os.PathLike
+        A calibration session (``kneerig simulate-calibration``).
+    parameters : list of str, optional
+        Candidate parameters in priority order (default: all 48; names in
+        ``recordings/CALIBRATION.md``).
+    out : str or os.PathLike, optional
+        Also write the file there (``identify(..., calibration=out)`` takes it); an existing file
+        only with ``force``.
+
+    Returns
+    -------
+    dict
+        The ``kneerig.isl_calibration.v1`` document (estimates, SEs, what was left out and why,
+        pose errors, resolution, accuracy).
+    """
+    from acquisition.isl_calibration_file import dumps
+    from kneerig.outputs import OutputTransaction
+    from reduction.isl_calibration import calibrate_session, calibration_document
+
+    with OutputTransaction(inputs=[("session", session)], force=force) as tx:
+        if out is not None:
+            tx.path("out", out)
+        doc = calibration_document(*calibrate_session(os.fspath(session), parameters=parameters))
+        if out is not None:
+            tx.write_text("out", out, dumps(doc))
+    return doc
+
+
 # identify's flags -> identify()'s keywords (the options' messages name the flags)
 _IDENTIFY_KEYWORDS = {
     "--method": "method", "--window-s": "window_s", "--baseline-s": "baseline_s",
@@ -923,6 +957,6 @@ def generalized_force(**kwargs: Any) -> Any:
     return _generalized_force(**kwargs)
 
 
-__all__ = ["Recording", "open_recording", "IdentifyResult", "identify", "load_knee", "predict",
+__all__ = ["Recording", "open_recording", "IdentifyResult", "identify", "calibrate_isl", "load_knee", "predict",
            "cases", "sweep", "generalized_force"]
 __all__ += ["catalog", "batch_identify", "study_recordings", "study_summary", "study_paired"]

@@ -303,5 +303,9 @@ def test_noise_free_session_through_the_recording(tmp_path, capsys):
     assert held["calibrated"]["max_mm"] < 1e-8 and held["calibrated"]["max_deg"] < 1e-8
     assert held["nominal"]["rms_mm"] > 1.0
     true_isl = ISLCalibration.from_calibration(read_truth(cal)["isl"]["calibration"])
+    import kneerig
+
+    api_doc = kneerig.calibrate_isl(cal)  # the API's fit is the command's
+    assert api_doc["isl"] == doc["isl"] and api_doc["linkage"] == doc["linkage"]
     for j in range(5):  # a1..a5: no mount absorbs them, so they are the true linkage's
         assert doc["isl"]["dh"][j]["a_mm"] == pytest.approx(true_isl.geometry.links[j].a_mm, abs=1e-8)
