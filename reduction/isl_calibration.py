@@ -580,8 +580,9 @@ def calibration_document(fit: ISLFit, cs: CalibrationSession) -> dict[str, Any]:
             "weakly_identifiable": ident.weak,
             "identifiability": {
                 "candidates": len(ident.candidates), "kept": len(ident.kept), "rank": ident.rank,
-                "condition_number_candidates": ident.condition_number_candidates,
-                "condition_number_kept": ident.condition_number_kept,
+                # None: infinite (an exactly singular set; JSON has no infinity)
+                "condition_number_candidates": _finite(ident.condition_number_candidates),
+                "condition_number_kept": _finite(ident.condition_number_kept),
                 "dependence_tol": DEPENDENCE_TOL},
             "chi2": fit.chi2, "dof": fit.dof, "reduced_chi2": fit.chi2 / fit.dof,
             "stations": {"fit": fit.fit_index, "held_out": fit.held_out_index},
@@ -593,6 +594,14 @@ def calibration_document(fit: ISLFit, cs: CalibrationSession) -> dict[str, Any]:
     }
 
 
+def _cond(x: float | None) -> str:
+    return "infinite" if x is None else f"{x:.3g}"
+
+
+def _finite(x: float) -> float | None:
+    return float(x) if np.isfinite(x) else None
+
+
 def format_report(doc: dict[str, Any]) -> str:
     """A human-readable summary of a calibration document."""
     f = doc["fit"]
@@ -601,8 +610,8 @@ def format_report(doc: dict[str, Any]) -> str:
              f"({doc['created']['n_stations']} stations: {len(f['stations']['fit'])} fitted, "
              f"{len(f['stations']['held_out'])} held out)",
              f"  identifiable: {ident['kept']} of {ident['candidates']} parameters (rank {ident['rank']}; "
-             f"condition number of the column-scaled Jacobian {ident['condition_number_kept']:.3g}, "
-             f"{ident['condition_number_candidates']:.3g} with all candidates)",
+             f"condition number of the column-scaled Jacobian {_cond(ident['condition_number_kept'])}, "
+             f"{_cond(ident['condition_number_candidates'])} with all candidates)",
              f"  reduced chi^2 {f['reduced_chi2']:.3g} ({f['dof']} dof)",
              "  parameter                  nominal       estimate      SE"]
     for r in f["parameters"]:
