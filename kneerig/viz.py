@@ -181,75 +181,82 @@ def open_stream(
         from kneerig.viewer import spawn_viewer
 
         viewer = spawn_viewer()
-    rec = rr.RecordingStream(application_id, recording_id=recording_id, send_properties=False)
-    rec.set_log_time_enabled(False)
-    ok = False
     try:
-        if target.mode == "save":
-            try:
-                rec.save(tmp, default_blueprint=blueprint)
-            except RuntimeError as error:  # e.g. "Failed to encode LogMsg: ... No space left"
-                raise _save_failure(where, shown, _sink_failed(os.path.dirname(tmp))
-                                    if "space" not in str(error) else "no space left on device"
-                                    ) from None
-        elif target.mode == "spawn":
-            # not rec.spawn(): its viewer listens on 0.0.0.0 and its flush can hang (kneerig.viewer)
-            rec.set_sinks(rr.GrpcSink(viewer.url), default_blueprint=blueprint)
-            viewer.start_watchdog()
-            print(f"streaming to a rerun viewer on {viewer.url} (127.0.0.1 only)", file=sys.stderr)
-        else:
-            sink = rr.GrpcServerSink(bind_ip=SERVE_BIND_IP, port=target.port)
-            rec.set_sinks(sink, default_blueprint=blueprint)
-            print(f"serving on {sink.uri} (127.0.0.1 only); connect with `rerun --connect "
-                  f"{sink.uri}`; Ctrl-C to stop", file=sys.stderr)
+        rec = rr.RecordingStream(application_id, recording_id=recording_id, send_properties=False)
+        rec.set_log_time_enabled(False)
+        ok = False
         try:
-            yield rec
             if target.mode == "save":
                 try:
-                    rec.flush(timeout_sec=FLUSH_TIMEOUT_S)
-                except RuntimeError:  # "File-writer thread shut down prematurely", or the timeout
-                    raise _save_failure(where, shown, _sink_failed(os.path.dirname(tmp))) from None
-            elif viewer is not None:
-                viewer.flush(rec)  # in short slices: Ctrl-C and a closed viewer are noticed
+                    rec.save(tmp, default_blueprint=blueprint)
+                except RuntimeError as error:  # e.g. "Failed to encode LogMsg: ... No space left"
+                    raise _save_failure(where, shown, _sink_failed(os.path.dirname(tmp))
+                                        if "space" not in str(error) else "no space left on device"
+                                        ) from None
+            elif target.mode == "spawn":
+                # not rec.spawn(): its viewer listens on 0.0.0.0 and its flush can hang (kneerig.viewer)
+                rec.set_sinks(rr.GrpcSink(viewer.url), default_blueprint=blueprint)
+                viewer.start_watchdog()
+                print(f"streaming to a rerun viewer on {viewer.url} (127.0.0.1 only)", file=sys.stderr)
             else:
-                rec.flush()
-        except KeyboardInterrupt:
-            if viewer is not None and viewer.closed_early:
-                raise viewer.closed_error() from None
-            raise
-        finally:
-            if viewer is not None:
-                viewer.stop_watchdog()
-        ok = True
-        if target.mode == "serve" and serve_forever:
-            while True:  # until Ctrl-C: KeyboardInterrupt ends the command (exit 130)
-                time.sleep(0.5)
-    finally:
-        try:
-            if viewer is not None:
-                viewer.disconnect(rec, sent=ok)  # bounded: a lost viewer cannot hang the command
-            else:
-                rec.disconnect()
-        finally:
-            if target.mode == "save" and ok:
-                # the footer is written at disconnect, and a failing sink only logs: a full
-                # disk after it means the file may be cut short
-                directory = os.path.dirname(tmp)  # type: ignore[arg-type]
-                why = _sink_failed(directory)
-                try:
-                    size = os.path.getsize(tmp)  # type: ignore[arg-type]
-                except OSError:
-                    size, why = 0, "the temporary file vanished"
-                if why == "no space left on device" or not size:
-                    ok = False
-                    if tx is not None:
-                        tx.close()
-                    raise _save_failure(where, shown, why)
-            if tx is not None:
-                if ok:
-                    tx.commit()
+                sink = rr.GrpcServerSink(bind_ip=SERVE_BIND_IP, port=target.port)
+                rec.set_sinks(sink, default_blueprint=blueprint)
+                print(f"serving on {sink.uri} (127.0.0.1 only); connect with `rerun --connect "
+                      f"{sink.uri}`; Ctrl-C to stop", file=sys.stderr)
+            try:
+                yield rec
+                if target.mode == "save":
+                    try:
+                        rec.flush(timeout_sec=FLUSH_TIMEOUT_S)
+                    except RuntimeError:  # "File-writer thread shut down prematurely", or the timeout
+                        raise _save_failure(where, shown, _sink_failed(os.path.dirname(tmp))) from None
+                elif viewer is not None:
+                    viewer.flush(rec)  # in short slices: Ctrl-C and a closed viewer are noticed
                 else:
-                    tx.close()
+                    rec.flush()
+            except KeyboardInterrupt:
+                if viewer is not None and viewer.closed_early:
+                    raise viewer.closed_error() from None
+                raise
+            finally:
+                if viewer is not None:
+                    viewer.stop_watchdog()
+            ok = True
+            if target.mode == "serve" and serve_forever:
+                while True:  # until Ctrl-C: KeyboardInterrupt ends the command (exit 130)
+                    time.sleep(0.5)
+        finally:
+            try:
+                if viewer is not None:
+                    viewer.disconnect(rec, sent=ok)  # bounded: a lost viewer cannot hang the command
+                else:
+                    rec.disconnect()
+            finally:
+                if target.mode == "save" and ok:
+                    # the footer is written at disconnect, and a failing sink only logs: a full
+                    # disk after it means the file may be cut short
+                    directory = os.path.dirname(tmp)  # type: ignore[arg-type]
+                    why = _sink_failed(directory)
+                    try:
+                        size = os.path.getsize(tmp)  # type: ignore[arg-type]
+                    except OSError:
+                        size, why = 0, "the temporary file vanished"
+                    if why == "no space left on device" or not size:
+                        ok = False
+                        if tx is not None:
+                            tx.close()
+                        raise _save_failure(where, shown, why)
+                if tx is not None:
+                    if ok:
+                        tx.commit()
+                    else:
+                        tx.close()
+    except KeyboardInterrupt:
+        # the watchdog's interrupt can land anywhere from start_watchdog() to the
+        # disconnect (one printed line, a finally block): a viewer that closed is its error
+        if viewer is not None and viewer.watchdog_fired:
+            raise viewer.closed_error() from None
+        raise
 
 
 # --------------------------------------------------------------------------------------------

@@ -454,3 +454,46 @@ def test_spawned_viewer_runs_with_rerun_analytics_off(tmp_path):
     doc = json.loads(out.stdout[out.stdout.index("{"):out.stdout.rindex("}") + 1])
     assert doc["analytics_enabled"] is False, out.stdout
     assert not home_cfg.exists()
+
+
+def test_viewer_closing_before_the_stream_starts_is_its_error_not_an_interrupt(monkeypatch, tmp_path):
+    """CI saw `replay --spawn` on a dead display print "kneerig: interrupted" (exit 130): the
+    watchdog's interrupt landed on the status line printed between start_watchdog() and the
+    body. Here the watchdog fires inside start_watchdog(), the earliest point it can."""
+    import _thread
+
+    import kneerig.viewer as viewer_mod
+    from kneerig.errors import ViewerError
+    from kneerig.viz import Target, open_stream
+
+    class Fired:
+        url = "rerun+http://127.0.0.1:9/proxy"  # nothing listens (discard port)
+        watchdog_fired = False
+
+        def start_watchdog(self):
+            self.watchdog_fired = True
+            _thread.interrupt_main()
+
+        closed_early = property(lambda self: self.watchdog_fired)
+
+        def closed_error(self):
+            return ViewerError("the rerun viewer closed (exit code 1) before everything was sent")
+
+        def stop_watchdog(self):
+            pass
+
+        def disconnect(self, rec, sent):
+            rec.disconnect()
+
+    import rerun as rr
+
+    monkeypatch.setattr(viewer_mod, "spawn_viewer", lambda: Fired())
+    # the stream goes to a file instead of the (absent) viewer's gRPC port: no connection wait
+    monkeypatch.setattr(rr, "GrpcSink", lambda url: rr.FileSink(str(tmp_path / "x.rrd")))
+    try:
+        with pytest.raises(ViewerError, match="viewer closed"):
+            with open_stream(Target("spawn")):
+                for _ in range(10**6):  # the body would run here; the interrupt comes first
+                    pass
+    except KeyboardInterrupt:
+        pytest.fail("the watchdog's interrupt escaped as Ctrl-C")
