@@ -312,8 +312,8 @@ def test_closed_viewer_ends_the_command_in_one_line(fake_viewer, small_recording
                           capture_output=True, text=True, timeout=60)  # hang guard
     lines = proc.stderr.strip().splitlines()
     assert proc.returncode == 1, proc.stderr
-    assert lines[-1].startswith("kneerig: error: the rerun viewer closed (exit code 3)")
-    assert "Traceback" not in proc.stderr and "ERROR" not in proc.stderr  # no rerun log lines
+    assert lines[-1].startswith("kneerig: error: the rerun viewer closed (exit code 3)"), proc.stderr
+    assert "Traceback" not in proc.stderr and "ERROR" not in proc.stderr, proc.stderr  # no rerun log
     assert pids.read_text().split()[1] == "127.0.0.1"  # the viewer was told to bind localhost
 
 
