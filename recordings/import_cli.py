@@ -95,10 +95,289 @@ def _uniform_blocks(t_ns: Any, max_samples: int) -> list[tuple[int, int, int]]:
     return out
 
 
+IMPORT_ZSTD_LEVEL = 1
+"""zstd level of the import's chunks: level 1 compresses imported channels to the same size as
+the writer's default 3 (measured 0.627 vs 0.624 of the raw bytes) at about twice the speed."""
+
+
+def _zstd_level(level: int) -> Any:
+    """A thread-safe ``bytes -> zstd frame`` at ``level`` (one compressor per thread; the frame
+    records the content size, like ``zstandard.compress``)."""
+    import threading
+
+    import zstandard
+
+    local = threading.local()
+
+    def compress(data: bytes) -> bytes:
+        c = getattr(local, "c", None)
+        if c is None:
+            c = local.c = zstandard.ZstdCompressor(level=level)
+        return c.compress(data)
+
+    return compress
+
+
+class ParallelChunkWriter:
+    """What :class:`recordings.writer.RecordingWriter` writes (the same MCAP records in the same
+    order; byte-identical for the same compressor, which a test checks), for a recording written
+    in one go: each closed chunk is joined, CRC'd and compressed on a thread pool (zlib and zstd
+    release the GIL) while the next ones are built, and the chunks are written in order. The
+    chunk and data-section CRCs are kept. No flush log (the import writes a temporary file and
+    renames it into place); ``close`` fsyncs.
+
+    ``compress``: ``bytes -> bytes`` zstd frames (default: level :data:`IMPORT_ZSTD_LEVEL`).
+    """
+
+    def __init__(self, path: str | os.PathLike[str], *,
+                 channels: dict[str, tuple[str, tuple[str, ...], tuple[str, ...]]], software: str,
+                 chunk_bytes: int | None = None, compress: Any = None,
+                 workers: int | None = None) -> None:
+        from recordings.writer import DEFAULT_CHUNK_BYTES
+
+        self.path = Path(path)
+        self.channels_spec = channels
+        self.software = software
+        self.chunk_bytes = DEFAULT_CHUNK_BYTES if chunk_bytes is None else int(chunk_bytes)
+        self._compress = compress if compress is not None else _zstd_level(IMPORT_ZSTD_LEVEL)
+        self._workers = max(1, workers or min(os.cpu_count() or 1, 4))
+        self._file: Any = None
+        self._pool: Any = None
+        self._pos = 0
+        self._crc = 0
+        self._channel_ids: dict[str, int] = {}
+        self._schemas: list[Any] = []
+        self._channels: list[Any] = []
+        self._metadata_indexes: list[Any] = []
+        self._chunk_indexes: list[Any] = []
+        self._pending: Any = None
+        self._counts: dict[int, int] = {}
+        self._n_messages = 0
+        self._t_min = self._t_max = 0
+        self._n_events = 0
+        self._n_chunks = 0
+        self._new_chunk()
+
+    # -- records --------------------------------------------------------------------------
+    @staticmethod
+    def _record_bytes(*records: Any) -> bytes:
+        from mcap.data_stream import RecordBuilder
+
+        rb = RecordBuilder()
+        for r in records:
+            r.write(rb)
+        return rb.end()
+
+    def _write(self, data: bytes | memoryview) -> None:
+        import zlib
+
+        self._file.write(data)
+        self._crc = zlib.crc32(data, self._crc)
+        self._pos += len(data)
+
+    def _new_chunk(self) -> None:
+        self._pieces: list[Any] = []
+        self._size = 0
+        self._chunk_messages = 0
+        self._chunk_t0 = self._chunk_t1 = 0
+        self._indexes: dict[int, Any] = {}
+
+    def _add_record(self, data: Any) -> None:
+        self._pieces.append(data)
+        self._size += len(data)
+
+    def _add_message(self, channel_id: int, t_ns: int, sequence: int, head: bytes, data: Any) -> None:
+        import struct
+
+        from mcap.records import MessageIndex
+
+        if self._n_messages == 0:
+            self._t_min = t_ns
+        else:
+            self._t_min = min(t_ns, self._t_min)
+        self._t_max = max(t_ns, self._t_max)
+        self._counts[channel_id] = self._counts.get(channel_id, 0) + 1
+        self._n_messages += 1
+        if self._chunk_messages == 0:
+            self._chunk_t0 = t_ns
+        else:
+            self._chunk_t0 = min(self._chunk_t0, t_ns)
+        self._chunk_t1 = max(self._chunk_t1, t_ns)
+        index = self._indexes.get(channel_id)
+        if index is None:
+            index = self._indexes[channel_id] = MessageIndex(channel_id=channel_id, records=[])
+        index.records.append((t_ns, self._size))
+        self._chunk_messages += 1
+        n = len(head) + len(data)
+        self._add_record(struct.pack("<BQHIQQ", 0x05, 22 + n, channel_id, sequence, t_ns, t_ns))
+        if head:
+            self._add_record(head)
+        self._add_record(data)
+        if self._size > self.chunk_bytes:
+            self._close_chunk()
+
+    def _close_chunk(self) -> None:
+        if self._chunk_messages == 0:
+            return
+        pieces = self._pieces
+        meta = (self._chunk_t0, self._chunk_t1, self._size, list(self._indexes.values()))
+        self._n_chunks += 1
+        self._pending.append((self._pool.submit(self._pack, pieces), meta))
+        self._new_chunk()
+        while len(self._pending) > 2 * self._workers:
+            self._write_chunk(*self._pending.popleft())
+
+    def _pack(self, pieces: list[Any]) -> tuple[bytes, int]:
+        import zlib
+
+        data = b"".join(pieces)
+        return self._compress(data), zlib.crc32(data)
+
+    def _write_chunk(self, future: Any, meta: tuple[int, int, int, list[Any]]) -> None:
+        import struct
+
+        from mcap.records import ChunkIndex
+
+        t0, t1, size, indexes = meta
+        compressed, crc = future.result()
+        start = self._pos
+        head = struct.pack("<BQQQQIi4sQ", 0x06, 8 + 8 + 8 + 4 + 4 + 4 + 8 + len(compressed),
+                           t0, t1, size, crc, 4, b"zstd", len(compressed))
+        self._write(head)
+        self._write(compressed)
+        chunk_length = self._pos - start
+        index_start = self._pos
+        offsets, parts, at = {}, [], 0
+        for index in indexes:
+            offsets[index.channel_id] = index_start + at
+            b = self._record_bytes(index)
+            parts.append(b)
+            at += len(b)
+        self._write(b"".join(parts))
+        self._chunk_indexes.append(ChunkIndex(
+            message_start_time=t0, message_end_time=t1, chunk_start_offset=start,
+            chunk_length=chunk_length, message_index_offsets=offsets, message_index_length=at,
+            compression="zstd", compressed_size=len(compressed), uncompressed_size=size))
+
+    # -- RecordingWriter's interface -------------------------------------------------------
+    def open(self, *, session: dict[str, Any], calibration: dict[str, Any],
+             simulation_truth: dict[str, Any] | None, overwrite: bool) -> None:
+        """Create the file; header, metadata, schemas and channels as RecordingWriter does."""
+        import json
+        from collections import deque
+        from concurrent.futures import ThreadPoolExecutor
+
+        from mcap.records import Channel, Header, Metadata, MetadataIndex, Schema
+        from mcap.writer import MCAP0_MAGIC
+
+        from recordings import recording_format as rf
+        from recordings.writer import MCAP_PROFILE
+
+        self._file = open(self.path, "wb" if overwrite else "xb")
+        self._pool = ThreadPoolExecutor(max_workers=self._workers, thread_name_prefix="kneerig-chunk")
+        self._pending = deque()
+        self._write(MCAP0_MAGIC)
+        self._write(self._record_bytes(Header(MCAP_PROFILE, self.software)))
+        for name, doc in ((rf.METADATA_SESSION, session), (rf.METADATA_CALIBRATION, calibration),
+                          (rf.METADATA_SIMULATION_TRUTH, simulation_truth)):
+            if doc is not None:
+                b = self._record_bytes(Metadata(name=name, metadata={rf.METADATA_JSON_KEY: json.dumps(doc)}))
+                self._metadata_indexes.append(MetadataIndex(offset=self._pos, length=len(b), name=name))
+                self._write(b)
+        data = rf.file_descriptor_set_bytes()
+        for name in (rf.SAMPLE_BLOCK_SCHEMA, rf.PROTOCOL_EVENT_SCHEMA):
+            schema = Schema(id=len(self._schemas) + 1, data=data, encoding="protobuf", name=name)
+            self._schemas.append(schema)
+            self._add_record(self._record_bytes(schema))
+        for topic in rf.SAMPLE_TOPICS:
+            device, names, units = self.channels_spec[topic]
+            self._add_channel(topic, 1, {rf.CHANNEL_DEVICE_KEY: device, rf.CHANNEL_NAMES_KEY: ",".join(names),
+                                         rf.CHANNEL_UNITS_KEY: ",".join(units)})
+        self._add_channel(rf.TOPIC_EVENTS, 2, {rf.CHANNEL_DEVICE_KEY: "protocol"})
+
+    def _add_channel(self, topic: str, schema_id: int, metadata: dict[str, str]) -> None:
+        from mcap.records import Channel
+
+        channel = Channel(id=len(self._channels) + 1, topic=topic, message_encoding="protobuf",
+                          schema_id=schema_id, metadata=metadata)
+        self._channels.append(channel)
+        self._channel_ids[topic] = channel.id
+        self._add_record(self._record_bytes(channel))
+
+    def write_block(self, topic: str, *, sequence: int, t0_ns: int, period_ns: int, volts: Any) -> None:
+        """One sample block (``volts`` ``(n, c)``), encoded as RecordingWriter.write_block does."""
+        from recordings import recording_format as rf
+
+        data = rf.encode_sample_block(sequence=sequence, t0_ns=t0_ns, period_ns=period_ns, volts=volts)
+        self._add_message(self._channel_ids[topic], t0_ns, sequence, b"", data)
+
+    def write_event(self, event: Any) -> None:
+        from recordings import recording_format as rf
+
+        self._add_message(self._channel_ids[rf.TOPIC_EVENTS], event.t_ns, self._n_events, b"",
+                          rf.encode_event(event))
+        self._n_events += 1
+
+    def close(self) -> None:
+        """The last chunk, data end, summary and footer (as mcap's ``Writer.finish``); fsync."""
+        import struct
+        import zlib
+
+        from mcap.opcode import Opcode
+        from mcap.records import DataEnd, Footer, Statistics, SummaryOffset
+        from mcap.writer import MCAP0_MAGIC
+
+        self._close_chunk()
+        while self._pending:
+            self._write_chunk(*self._pending.popleft())
+        self._pool.shutdown()
+        self._write(self._record_bytes(DataEnd(self._crc)))
+        summary_start = self._pos
+        parts: list[bytes] = []
+        offsets = []
+        at = 0
+        stats = Statistics(message_count=self._n_messages, schema_count=len(self._schemas),
+                           channel_count=len(self._channels), attachment_count=0,
+                           metadata_count=len(self._metadata_indexes), chunk_count=self._n_chunks,
+                           message_start_time=self._t_min, message_end_time=self._t_max,
+                           channel_message_counts=dict(self._counts))
+        for opcode, records in ((Opcode.SCHEMA, self._schemas), (Opcode.CHANNEL, self._channels),
+                                (Opcode.STATISTICS, [stats]), (Opcode.CHUNK_INDEX, self._chunk_indexes),
+                                (Opcode.ATTACHMENT_INDEX, []), (Opcode.METADATA_INDEX, self._metadata_indexes)):
+            b = self._record_bytes(*records)
+            offsets.append(SummaryOffset(group_opcode=opcode, group_start=summary_start + at,
+                                         group_length=len(b)))
+            parts.append(b)
+            at += len(b)
+        summary_offset_start = summary_start + at
+        parts.append(self._record_bytes(*offsets))
+        summary = b"".join(parts)
+        crc = zlib.crc32(summary)
+        crc = zlib.crc32(struct.pack("<BQQQ", Opcode.FOOTER, 20, summary_start, summary_offset_start), crc)
+        self._write(summary)
+        self._write(self._record_bytes(Footer(summary_start=summary_start,
+                                              summary_offset_start=summary_offset_start, summary_crc=crc)))
+        self._write(MCAP0_MAGIC)
+        self._file.flush()
+        os.fsync(self._file.fileno())
+        self._file.close()
+
+    def abandon(self) -> None:
+        """Stop the pool and close the file without finishing it."""
+        if self._pool is not None:
+            for future, _ in self._pending or ():
+                future.cancel()
+            self._pool.shutdown()
+        if self._file is not None:
+            self._file.close()
+
+
 def write_simvitro_recording(trials: Sequence[Any], path: str | os.PathLike[str], *, overwrite: bool,
                              block_samples: int = DEFAULT_BLOCK_SAMPLES,
-                             chunk_bytes: int | None = None) -> dict[str, Any]:
-    """Write imported trials to one recording (atomically: a temporary file renamed into place).
+                             chunk_bytes: int | None = None, compress: Any = None,
+                             workers: int | None = None) -> dict[str, Any]:
+    """Write imported trials to one recording (atomically: a temporary file renamed into place)
+    with :class:`ParallelChunkWriter` (``compress``, ``workers``: its options).
 
     Returns a summary ``{"path", "trials", "samples", "holds", "warnings"}``.
     """
@@ -106,7 +385,6 @@ def write_simvitro_recording(trials: Sequence[Any], path: str | os.PathLike[str]
 
     from recordings import recording_format as rf
     from recordings.simvitro import HOLD_SCALES
-    from recordings.writer import RecordingWriter
     from kneerig import __version__
     from kneerig.jcs import JCS_NAMES, q_signs
     from kneerig.errors import BadInputError
@@ -157,11 +435,11 @@ def write_simvitro_recording(trials: Sequence[Any], path: str | os.PathLike[str]
                    "isl": {"adc": dict(_WIDE_ADC)}, "load_cell": {"adc": dict(_WIDE_ADC)}}
     out = Path(path)
     tmp = out.with_name(f".{out.name}.importing")
-    writer = RecordingWriter(tmp, channels={
+    writer = ParallelChunkWriter(tmp, channels={
         rf.TOPIC_ISL: (DEVICE_JCS, JCS_COLUMNS, JCS_UNITS),
         rf.TOPIC_LOADCELL: (DEVICE_LOADS, load_cols, load_units)},
-        software=f"kneerig {__version__}",
-        **({} if chunk_bytes is None else {"chunk_bytes": chunk_bytes}))
+        software=f"kneerig {__version__}", chunk_bytes=chunk_bytes, compress=compress,
+        workers=workers)
     n_holds = 0
     try:
         writer.open(session=session, calibration=calibration, simulation_truth=None, overwrite=True)
@@ -239,16 +517,25 @@ def _record_blocks(tr: Any, with_commanded: bool) -> tuple[Any, Any]:
 def read_trials(paths: Sequence[str], *, workers: int | None = None, **kw: Any) -> list[Any]:
     """:func:`recordings.simvitro.read_trial` of every path, in order, on up to ``workers``
     threads (default: the CPUs, at most 4; file reads, SHA-256 and most numpy work release the
-    GIL). The first failing path (in order) raises."""
+    GIL), each reading into one reused buffer. The first failing path (in order) raises."""
+    import threading
     from concurrent.futures import ThreadPoolExecutor
 
-    from recordings.simvitro import read_trial
+    from recordings.simvitro import ReadBuffer, read_trial
 
     n = min(len(paths), workers or min(os.cpu_count() or 1, 4))
     if n <= 1:
-        return [read_trial(p, **kw) for p in paths]
+        scratch = ReadBuffer()
+        return [read_trial(p, scratch=scratch, **kw) for p in paths]
+    local = threading.local()
+
+    def one(p: str) -> Any:
+        if not hasattr(local, "scratch"):
+            local.scratch = ReadBuffer()
+        return read_trial(p, scratch=local.scratch, **kw)
+
     with ThreadPoolExecutor(max_workers=n, thread_name_prefix="kneerig-import") as pool:
-        futures = [pool.submit(read_trial, p, **kw) for p in paths]
+        futures = [pool.submit(one, p) for p in paths]
         try:
             return [f.result() for f in futures]
         except BaseException:

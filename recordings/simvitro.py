@@ -39,6 +39,7 @@ import hashlib
 import io
 import json
 import math
+import os
 import re
 import struct
 import zipfile
@@ -333,7 +334,67 @@ def _read_bytes(path: Path) -> bytes:
             raise SimVitroError(f"{path}: it cannot be read ({error.strerror or error})") from None
 
 
-def check_tdms_segments(data: bytes, where: str) -> int:
+class ReadBuffer:
+    """A reusable byte buffer for :func:`read_trial` (grown as needed), so that reading many
+    TDMS files does not pay for fresh memory each time (one per thread: not thread-safe)."""
+
+    def __init__(self) -> None:
+        self._buf = np.empty(0, dtype=np.uint8)
+
+    def read(self, path: Path) -> memoryview:
+        """The bytes of ``path`` (valid until the next call): read once, into the buffer."""
+        from kneerig.inputs import open_input
+
+        with open_input(path, label=str(path), error=SimVitroError) as fh:
+            try:
+                n = os.fstat(fh.fileno()).st_size
+                if self._buf.size < n:
+                    self._buf = np.empty(n, dtype=np.uint8)
+                mv = memoryview(self._buf)[:n]
+                got = 0
+                while got < n:
+                    k = fh.readinto(mv[got:])
+                    if not k:
+                        break
+                    got += k
+                rest = fh.read()  # grown meanwhile: keep every byte read (rare)
+            except OSError as error:
+                raise SimVitroError(f"{path}: it cannot be read ({error.strerror or error})") from None
+        if rest:
+            return memoryview(bytes(mv[:got]) + rest)
+        return mv[:got]
+
+
+class _BufferFile:
+    """A read-only binary file over a buffer, without copying it (what npTDMS needs)."""
+
+    def __init__(self, data: memoryview) -> None:
+        self._mv = data
+        self._pos = 0
+
+    def read(self, n: int = -1) -> bytes:
+        end = len(self._mv) if n is None or n < 0 else min(len(self._mv), self._pos + n)
+        out = bytes(self._mv[self._pos:end])
+        self._pos = max(self._pos, end)
+        return out
+
+    def readinto(self, b: Any) -> int:
+        dst = memoryview(b).cast("B")
+        k = max(0, min(len(dst), len(self._mv) - self._pos))
+        dst[:k] = self._mv[self._pos:self._pos + k]
+        self._pos += k
+        return k
+
+    def seek(self, offset: int, whence: int = os.SEEK_SET) -> int:
+        base = {os.SEEK_SET: 0, os.SEEK_CUR: self._pos, os.SEEK_END: len(self._mv)}[whence]
+        self._pos = max(0, base + offset)
+        return self._pos
+
+    def tell(self) -> int:
+        return self._pos
+
+
+def check_tdms_segments(data: bytes | memoryview, where: str) -> int:
     """Walk the TDMS segment lead-ins; raise :class:`SimVitroError` if the file is cut off.
 
     npTDMS reads a truncated last segment with only a logged warning; a trial must be complete.
@@ -504,6 +565,7 @@ def read_trial(
     end_window_s: float = DEFAULT_END_WINDOW_S,
     shift_ms: float = 0.0,
     lag_warn_ms: float = DEFAULT_LAG_WARN_MS,
+    scratch: ReadBuffer | None = None,
 ) -> SimVitroTrial:
     """Read one simVITRO trial (folder, or TDMS file with ``state_cfg``).
 
@@ -527,6 +589,8 @@ def read_trial(
         hold their last value), to undo a lag of the kinematics behind the loads.
     lag_warn_ms : float
         Warn when the estimated lag (:func:`estimate_lag_ms`) exceeds this.
+    scratch : ReadBuffer, optional
+        A buffer to read the TDMS file into (reused across calls on one thread).
 
     Raises
     ------
@@ -579,12 +643,13 @@ def read_trial(
     elif file_side is not None and file_side != side:
         warnings.append(f"side {side!r} given overrides Setup.cfg's {file_side!r}")
 
-    raw = _read_bytes(tdms_path)
+    # the TDMS bytes are read once: hashed, checked and parsed from the same buffer
+    raw = (scratch if scratch is not None else ReadBuffer()).read(tdms_path)
     sources[str(tdms_path)] = _sha256(raw)
     where = str(tdms_path)
     check_tdms_segments(raw, where)
     try:
-        tdms = TdmsFile.read(io.BytesIO(raw))
+        tdms = TdmsFile.read(_BufferFile(raw))
     except Exception as error:  # npTDMS raises many kinds on garbage
         raise SimVitroError(f"{where}: not a readable TDMS file ({type(error).__name__}: {error})") from None
 
@@ -616,18 +681,33 @@ def read_trial(
     # load_block = measured loads (N, N mm) [+ commanded]. The trial's arrays are views of them.
     labels = [(GROUP_KINEMATICS, c) for c in KINEMATIC_CHANNELS] + [(GROUP_FLEXION, CHANNEL_FLEXION)]
     labels += [(GROUP_LOADS, c) for c in LOAD_CHANNELS] + [(GROUP_DESIRED, c) for c in LOAD_CHANNELS]
-    for (group, name), ch in zip(labels, kin + [flexion_deg_ch] + loads + (commanded or [])):
-        if not math.isfinite(float(np.add.reduce(ch))):  # one contiguous pass; count on failure
+    raw_cols = kin + [flexion_deg_ch] + loads + (commanded or [])
+
+    def check_finite() -> None:  # the channel and count of the first non-finite input
+        for (group, name), ch in zip(labels, raw_cols):
             bad = int(np.sum(~np.isfinite(ch)))
             if bad:
                 raise SimVitroError(f"{where}: {group}/{name} has {bad} non-finite value(s)")
+
     kin_cols = kin + [flexion_deg_ch]
     if shift_ms:
+        check_finite()  # before the interpolation, which may skip a value
         kin_cols = [np.interp(time_s + shift_ms * 1e-3, time_s, x) for x in kin_cols]
-    jcs7 = _fill_columns(kin_cols, scale=[1.0] * 3 + [RAD_PER_DEG] * 4, add=list(offset) + [0.0])
     load_cols = loads + (commanded or [])
-    load_block = _fill_columns(load_cols, scale=([1.0] * 3 + [NM_TO_NMM] * 3) * (len(load_cols) // 6),
-                               add=[0.0] * len(load_cols))
+    load_scale = [1.0] * 3 + [NM_TO_NMM] * 3
+    # generalized force k = sign_k * (channel idx_k scaled): sign * scale is exact for sign = +-1
+    force_spec = ([load_cols[i] for i in conv.load_channels],
+                  [sgn * load_scale[i] for i, sgn in zip(conv.load_channels, conv.load_signs)])
+    targets = [(kin_cols, [1.0] * 3 + [RAD_PER_DEG] * 4, list(offset) + [0.0]),
+               (load_cols, load_scale * (len(load_cols) // 6), [0.0] * len(load_cols)),
+               (force_spec[0], force_spec[1], [0.0] * 6)]
+    if commanded is not None:
+        targets.append(([commanded[i] for i in conv.load_channels], force_spec[1], [0.0] * 6))
+    outs, finite = _fill_columns(targets, check=2)
+    if not finite:
+        check_finite()  # else a sum overflowed: every value is finite
+    jcs7, load_block, f_gen = outs[0], outs[1], outs[2]
+    f_cmd = outs[3] if commanded is not None else None
     jcs_abs = jcs7[:, :6]
     flexion_angle = jcs7[:, 6]
     loads_i = load_block[:, :6]
@@ -637,8 +717,6 @@ def read_trial(
     if abs(jcs_flex_deg - flex_label) > 1.0:
         warnings.append(f"{where}: Flexion Angle {flex_label:.2f} deg differs from the JCS flexion "
                         f"+ offset {jcs_flex_deg:.2f} deg")
-    f_gen = conv.forces(loads_i)
-    f_cmd = None if commanded_i is None else conv.forces(commanded_i)
     holds, ramps = detect_holds(time_s, f_cmd if f_cmd is not None else f_gen,
                                 commanded=f_cmd is not None, min_hold_s=min_hold_s,
                                 end_window_s=end_window_s)
@@ -710,29 +788,36 @@ def estimate_lag_ms(time_s: np.ndarray, f_gen: np.ndarray, q_gen: np.ndarray, *,
     return float((lags[i] + frac) * dt * 1e3)
 
 
-_FILL_ROWS = 8192  # rows per cache-sized block when interleaving channels into sample rows
+_FILL_ROWS = 4096  # rows per cache-sized block when interleaving channels into sample rows
 
 
-def _fill_columns(columns: list[np.ndarray], *, scale: list[float], add: list[float]) -> np.ndarray:
-    """``out[:, c] = columns[c] * scale[c] + add[c]`` as one C-contiguous ``(n, len(columns))``
-    array, written in row blocks of :data:`_FILL_ROWS` (cache-friendly; a column at a time over
-    the whole array would stream it from memory once per column)."""
-    n, m = columns[0].shape[0], len(columns)
-    out = np.empty((n, m))
+def _fill_columns(targets: list[tuple[list[np.ndarray], list[float], list[float]]], *,
+                  check: int = 0) -> tuple[list[np.ndarray], bool]:
+    """For each target ``(columns, scale, add)``: ``out[:, c] = columns[c] * scale[c] + add[c]``
+    as one C-contiguous ``(n, len(columns))`` array. All targets are written together in row
+    blocks of :data:`_FILL_ROWS` (the input columns are read from memory once and the blocks
+    stay in cache). Returns the arrays and whether the sum of the first ``check`` of them is
+    finite (False if any value is not, or a sum overflowed)."""
+    n = targets[0][0][0].shape[0]
+    outs = [np.empty((n, len(cols))) for cols, _, _ in targets]
+    total = 0.0
     for r0 in range(0, n, _FILL_ROWS):
         r1 = min(n, r0 + _FILL_ROWS)
-        block = out[r0:r1]
-        for c in range(m):
-            x = columns[c][r0:r1]
-            if scale[c] != 1.0:
-                np.multiply(x, scale[c], out=block[:, c])
-                if add[c]:
-                    block[:, c] += add[c]
-            elif add[c]:
-                np.add(x, add[c], out=block[:, c])
-            else:
-                block[:, c] = x
-    return out
+        for t, (columns, scale, add) in enumerate(targets):
+            block = outs[t][r0:r1]
+            for c in range(len(columns)):
+                x = columns[c][r0:r1]
+                if scale[c] != 1.0:
+                    np.multiply(x, scale[c], out=block[:, c])
+                    if add[c]:
+                        block[:, c] += add[c]
+                elif add[c]:
+                    np.add(x, add[c], out=block[:, c])
+                else:
+                    block[:, c] = x
+            if t < check:
+                total += float(np.add.reduce(block, axis=None))
+    return outs, math.isfinite(total)
 
 
 def _same_lengths(tdms: Any, group: str, names: tuple[str, ...], where: str) -> None:
@@ -799,14 +884,24 @@ def detect_holds(
     """
     t = np.asarray(time_s, dtype=float)
     force_controlled = [k for k in range(6) if JCS_NAMES[k] != "flexion"]
-    f = np.asarray(f, dtype=float)[:, force_controlled] / HOLD_SCALES[force_controlled]
+    f = np.asarray(f, dtype=float)
     dt = float(np.median(np.diff(t)))
     if commanded:
-        rng = np.ptp(f, axis=0)
-        tol = 1e-6 * np.maximum(rng, 1e-12)
-        still = np.all(np.abs(np.diff(f, axis=0)) <= tol, axis=1)  # step i -> i+1
+        # one force-controlled component at a time (contiguous, in cache): step i -> i+1 is
+        # still when every |diff| of f / HOLD_SCALES is within 1e-6 of that component's range
+        still = np.ones(f.shape[0] - 1, dtype=bool)
+        step = np.empty(f.shape[0] - 1)
+        ok = np.empty(f.shape[0] - 1, dtype=bool)
+        for k in force_controlled:
+            x = f[:, k] / HOLD_SCALES[k]
+            tol = 1e-6 * max(float(np.ptp(x)), 1e-12)
+            np.subtract(x[1:], x[:-1], out=step)
+            np.abs(step, out=step)
+            np.less_equal(step, tol, out=ok)
+            still &= ok
         runs = [(a, b + 1) for a, b in _runs(still)]  # samples a..b are equal
     else:
+        f = f[:, force_controlled] / HOLD_SCALES[force_controlled]
         w = max(int(round(smooth_s / dt)), 1)
         sm = np.column_stack([_moving_mean(f[:, k], w) for k in range(f.shape[1])])
         slope = np.abs(np.gradient(sm, t, axis=0))
