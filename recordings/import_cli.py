@@ -267,7 +267,7 @@ class ParallelChunkWriter:
         from collections import deque
         from concurrent.futures import ThreadPoolExecutor
 
-        from mcap.records import Channel, Header, Metadata, MetadataIndex, Schema
+        from mcap.records import Header, Metadata, MetadataIndex, Schema
         from mcap.writer import MCAP0_MAGIC
 
         from recordings import recording_format as rf
@@ -305,11 +305,13 @@ class ParallelChunkWriter:
         self._add_record(self._record_bytes(channel))
 
     def write_block(self, topic: str, *, sequence: int, t0_ns: int, period_ns: int, volts: Any) -> None:
-        """One sample block (``volts`` ``(n, c)``), encoded as RecordingWriter.write_block does."""
+        """One sample block (``volts`` ``(n, c)``), encoded as RecordingWriter.write_block does;
+        the samples are copied once, by the worker that joins the chunk."""
         from recordings import recording_format as rf
 
-        data = rf.encode_sample_block(sequence=sequence, t0_ns=t0_ns, period_ns=period_ns, volts=volts)
-        self._add_message(self._channel_ids[topic], t0_ns, sequence, b"", data)
+        head, samples = rf.encode_sample_block_parts(sequence=sequence, t0_ns=t0_ns,
+                                                     period_ns=period_ns, volts=volts)
+        self._add_message(self._channel_ids[topic], t0_ns, sequence, head, samples)
 
     def write_event(self, event: Any) -> None:
         from recordings import recording_format as rf

@@ -142,6 +142,16 @@ def encode_sample_block(*, sequence: int, t0_ns: int, period_ns: int, volts: np.
     Output equals ``SampleBlock(...).SerializeToString()`` of the standard runtime (proto3 omits
     fields at their default value, so zeros are not written).
     """
+    head, samples = encode_sample_block_parts(sequence=sequence, t0_ns=t0_ns, period_ns=period_ns,
+                                              volts=volts)
+    return head + samples
+
+
+def encode_sample_block_parts(*, sequence: int, t0_ns: int, period_ns: int,
+                              volts: np.ndarray) -> tuple[bytes, memoryview]:
+    """:func:`encode_sample_block` in two parts whose concatenation is the block: the fields
+    up to the ``volts`` length prefix, and the samples' bytes (a view of ``volts`` when it is
+    C-contiguous little-endian float64: not copied)."""
     arr = np.ascontiguousarray(volts, dtype="<f8")
     if arr.ndim != 2:
         raise ValueError(f"volts must be 2-D (n_samples, n_channels), got shape {arr.shape}")
@@ -158,9 +168,9 @@ def encode_sample_block(*, sequence: int, t0_ns: int, period_ns: int, volts: np.
     if n_samples:
         parts.append(b"\x28" + _varint(n_samples))
     if arr.size:
-        payload = arr.tobytes()
-        parts.append(b"\x32" + _varint(len(payload)) + payload)
-    return b"".join(parts)
+        parts.append(b"\x32" + _varint(arr.nbytes))
+        return b"".join(parts), memoryview(arr).cast("B")
+    return b"".join(parts), memoryview(b"")
 
 
 def decode_sample_block(data: bytes | memoryview) -> SampleBlock:
@@ -293,6 +303,7 @@ __all__ = [
     "file_descriptor_set_bytes",
     "message_classes",
     "encode_sample_block",
+    "encode_sample_block_parts",
     "decode_sample_block",
     "encode_event",
     "decode_event",

@@ -372,16 +372,17 @@ class _BufferFile:
         self._mv = data
         self._pos = 0
 
-    def read(self, n: int = -1) -> bytes:
-        end = len(self._mv) if n is None or n < 0 else min(len(self._mv), self._pos + n)
-        out = bytes(self._mv[self._pos:end])
-        self._pos = max(self._pos, end)
-        return out
+    def read(self, n: int | None = -1) -> bytes:
+        pos = self._pos
+        out = self._mv[pos:] if n is None or n < 0 else self._mv[pos:pos + n]
+        self._pos = pos + len(out)
+        return out.tobytes()
 
     def readinto(self, b: Any) -> int:
         dst = memoryview(b).cast("B")
-        k = max(0, min(len(dst), len(self._mv) - self._pos))
-        dst[:k] = self._mv[self._pos:self._pos + k]
+        src = self._mv[self._pos:self._pos + len(dst)]
+        k = len(src)
+        dst[:k] = src
         self._pos += k
         return k
 

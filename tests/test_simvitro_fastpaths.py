@@ -89,3 +89,122 @@ def test_moving_mean_is_the_same_mode_convolution(w, step):
     x = np.random.default_rng(3).normal(size=1003)
     want = np.convolve(x, np.ones(w) / w, mode="same")[::step]
     np.testing.assert_allclose(sv._moving_mean(x, w, step=step), want, rtol=0, atol=1e-12)
+
+
+# --------------------------------------------------------------------------------------------
+# the import's writer and reader fast paths
+# --------------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def three_trials(tmp_path_factory):
+    root = tmp_path_factory.mktemp("fastwrite")
+    knee = fx.FixtureKnee()
+    folders = [fx.write_trial(root, f"t{k}", knee, flex, "AP", hold_s=0.8, ramp_s=0.2)[0]
+               for k, flex in enumerate((0.0, 30.0, 60.0))]
+    return read_trials([str(f) for f in folders], workers=1)
+
+
+def _chunks(path):
+    from mcap.records import Chunk
+    from mcap.stream_reader import StreamReader
+
+    with open(path, "rb") as f:
+        return [r for r in StreamReader(f, emit_chunks=True).records if isinstance(r, Chunk)]
+
+
+def test_parallel_chunk_writer_writes_the_recording_writers_bytes(three_trials, tmp_path, monkeypatch):
+    """With RecordingWriter's compressor (zstandard.compress) ParallelChunkWriter writes the same
+    bytes as RecordingWriter given the same records: several chunks, two workers."""
+    import zstandard
+
+    from recordings import import_cli
+    from recordings.writer import RecordingWriter
+
+    kw = dict(overwrite=True, chunk_bytes=4096, block_samples=40)
+    fast = tmp_path / "fast.mcap"
+    import_cli.write_simvitro_recording(three_trials, fast, compress=zstandard.compress, workers=2, **kw)
+
+    def recording_writer(path, *, channels, software, chunk_bytes, compress, workers):
+        return RecordingWriter(path, channels=channels, software=software, chunk_bytes=chunk_bytes)
+
+    ref = tmp_path / "ref.mcap"
+    with monkeypatch.context() as m:
+        m.setattr(import_cli, "ParallelChunkWriter", recording_writer)
+        import_cli.write_simvitro_recording(three_trials, ref, **kw)
+    assert len(_chunks(ref)) > 5
+    assert fast.read_bytes() == ref.read_bytes()
+
+
+def test_default_compression_changes_only_the_compressed_bytes(three_trials, tmp_path):
+    """The import's default zstd level: every chunk decompresses (zstandard) to the bytes of the
+    level-3 chunk and matches its CRC (zlib); the summary's counts are the same."""
+    import zlib
+
+    import zstandard
+    from mcap.reader import make_reader
+
+    from recordings.import_cli import write_simvitro_recording
+
+    a, b = tmp_path / "default.mcap", tmp_path / "level3.mcap"
+    write_simvitro_recording(three_trials, a, overwrite=True, chunk_bytes=8192, workers=2)
+    write_simvitro_recording(three_trials, b, overwrite=True, chunk_bytes=8192,
+                             compress=zstandard.compress, workers=1)
+    assert a.read_bytes() != b.read_bytes()
+    ca, cb = _chunks(a), _chunks(b)
+    assert len(ca) == len(cb) > 2
+    d = zstandard.ZstdDecompressor()
+    for x, y in zip(ca, cb):
+        assert x.compression == y.compression == "zstd"
+        raw = d.decompress(x.data, max_output_size=x.uncompressed_size)
+        assert raw == d.decompress(y.data, max_output_size=y.uncompressed_size)
+        assert zlib.crc32(raw) == x.uncompressed_crc == y.uncompressed_crc
+    sa, sb = (make_reader(open(p, "rb")).get_summary() for p in (a, b))
+    assert sa.statistics == sb.statistics
+
+
+def test_read_buffer_and_buffer_file(tmp_path):
+    """ReadBuffer gives each file's bytes (growing, then reused for a smaller file);
+    _BufferFile reads, reads into, seeks and tells as io.BytesIO does."""
+    import io
+
+    rng = np.random.default_rng(4)
+    big, small = tmp_path / "big.bin", tmp_path / "small.bin"
+    big.write_bytes(rng.bytes(100_000))
+    small.write_bytes(rng.bytes(1234))
+    buf = sv.ReadBuffer()
+    for p in (small, big, small):
+        assert bytes(buf.read(p)) == p.read_bytes()
+    with pytest.raises(sv.SimVitroError, match="missing.bin: it does not exist"):
+        buf.read(tmp_path / "missing.bin")
+    data = rng.bytes(3000)
+    a, b = sv._BufferFile(memoryview(data)), io.BytesIO(data)
+    for _ in range(500):
+        op = int(rng.integers(0, 3))
+        if op == 0:
+            n = int(rng.integers(-1, 400))
+            assert a.read(n) == b.read(n)
+        elif op == 1:
+            n = int(rng.integers(0, 400))
+            x, y = np.zeros(n, np.uint8), bytearray(n)
+            assert a.readinto(x) == b.readinto(y) and x.tobytes() == bytes(y)
+        else:
+            offset, whence = int(rng.integers(0, 3200)), int(rng.integers(0, 3))
+            offset -= {0: 0, 1: min(b.tell(), 1500), 2: 1500}[whence]
+            assert a.seek(offset, whence) == b.seek(offset, whence)
+        assert a.tell() == b.tell()
+
+
+@pytest.mark.parametrize("shift_ms", [0.0, 30.0])
+def test_a_non_finite_kinematic_sample_is_refused_with_or_without_shift(tmp_path, shift_ms):
+    """A NaN in the first sample of a kinematic channel: the one-pass check (no shift) and the
+    check before the interpolation (which never reads that sample when shifted) both refuse it."""
+    from nptdms import TdmsFile
+
+    folder, arrays = fx.write_trial(tmp_path, "nan", fx.FixtureKnee(), 0.0, "AP", hold_s=0.6, ramp_s=0.2)
+    p = folder / "Data" / "nan_main_processed.tdms"
+    arrays = dict(arrays)
+    arrays["kin_channels"] = arrays["kin_channels"].copy()
+    arrays["kin_channels"][0, 1] = np.nan
+    fx.write_tdms(p, arrays)
+    assert np.isnan(TdmsFile.read(str(p))["State.Knee JCS"]["Knee JCS Posterior"][0])
+    with pytest.raises(sv.SimVitroError, match="Knee JCS Posterior has 1 non-finite"):
+        sv.read_trial(folder, shift_ms=shift_ms)
