@@ -100,7 +100,7 @@ IMPORT_ZSTD_LEVEL = 1
 the writer's default 3 (measured 0.627 vs 0.624 of the raw bytes) at about twice the speed."""
 
 
-def _zstd_level(level: int) -> Any:
+def zstd_compressor(level: int) -> Any:
     """A thread-safe ``bytes -> zstd frame`` at ``level`` (one compressor per thread; the frame
     records the content size, like ``zstandard.compress``)."""
     import threading
@@ -139,7 +139,7 @@ class ParallelChunkWriter:
         self.channels_spec = channels
         self.software = software
         self.chunk_bytes = DEFAULT_CHUNK_BYTES if chunk_bytes is None else int(chunk_bytes)
-        self._compress = compress if compress is not None else _zstd_level(IMPORT_ZSTD_LEVEL)
+        self._compress = compress if compress is not None else zstd_compressor(IMPORT_ZSTD_LEVEL)
         self._workers = max(1, workers or min(os.cpu_count() or 1, 4))
         self._file: Any = None
         self._pool: Any = None
@@ -168,10 +168,18 @@ class ParallelChunkWriter:
             r.write(rb)
         return rb.end()
 
+    def _failed(self, error: OSError) -> Exception:
+        from kneerig.outputs import write_error
+
+        return write_error("recording", str(self.path), error)
+
     def _write(self, data: bytes | memoryview) -> None:
         import zlib
 
-        self._file.write(data)
+        try:
+            self._file.write(data)
+        except OSError as error:
+            raise self._failed(error) from None
         self._crc = zlib.crc32(data, self._crc)
         self._pos += len(data)
 
@@ -273,7 +281,10 @@ class ParallelChunkWriter:
         from recordings import recording_format as rf
         from recordings.writer import MCAP_PROFILE
 
-        self._file = open(self.path, "wb" if overwrite else "xb")
+        try:
+            self._file = open(self.path, "wb" if overwrite else "xb")
+        except OSError as error:
+            raise self._failed(error) from None
         self._pool = ThreadPoolExecutor(max_workers=self._workers, thread_name_prefix="kneerig-chunk")
         self._pending = deque()
         self._write(MCAP0_MAGIC)
@@ -360,9 +371,12 @@ class ParallelChunkWriter:
         self._write(self._record_bytes(Footer(summary_start=summary_start,
                                               summary_offset_start=summary_offset_start, summary_crc=crc)))
         self._write(MCAP0_MAGIC)
-        self._file.flush()
-        os.fsync(self._file.fileno())
-        self._file.close()
+        try:
+            self._file.flush()
+            os.fsync(self._file.fileno())
+            self._file.close()
+        except OSError as error:
+            raise self._failed(error) from None
 
     def abandon(self) -> None:
         """Stop the pool and close the file without finishing it."""
@@ -371,7 +385,10 @@ class ParallelChunkWriter:
                 future.cancel()
             self._pool.shutdown()
         if self._file is not None:
-            self._file.close()
+            try:
+                self._file.close()
+            except OSError:
+                pass
 
 
 def write_simvitro_recording(trials: Sequence[Any], path: str | os.PathLike[str], *, overwrite: bool,
@@ -578,5 +595,6 @@ def run_import_simvitro(args: argparse.Namespace) -> int:
     return 0
 
 
-__all__ = ["register", "write_simvitro_recording", "read_trials", "run_import_simvitro", "IMPORT_FORMAT",
+__all__ = ["register", "write_simvitro_recording", "read_trials", "ParallelChunkWriter", "zstd_compressor",
+           "IMPORT_ZSTD_LEVEL", "run_import_simvitro", "IMPORT_FORMAT",
            "CALIBRATION_FORMAT", "DEVICE_JCS", "DEVICE_LOADS", "JCS_COLUMNS", "LOAD_COLUMNS"]

@@ -760,7 +760,8 @@ def estimate_lag_ms(time_s: np.ndarray, f_gen: np.ndarray, q_gen: np.ndarray, *,
     if t.size < 8:
         return None
     dt = float(np.median(np.diff(t)))
-    ratio = np.ptp(f_gen, axis=0) / HOLD_SCALES
+    # the range of each column (a column at a time: faster than a reduction along axis 0)
+    ratio = np.array([np.ptp(f_gen[:, j]) for j in range(f_gen.shape[1])]) / HOLD_SCALES
     ratio[JCS_NAMES.index("flexion")] = 0.0
     k = int(np.argmax(ratio))
     if not np.isfinite(ratio[k]) or ratio[k] < 0.05:

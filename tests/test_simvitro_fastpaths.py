@@ -208,3 +208,37 @@ def test_a_non_finite_kinematic_sample_is_refused_with_or_without_shift(tmp_path
     assert np.isnan(TdmsFile.read(str(p))["State.Knee JCS"]["Knee JCS Posterior"][0])
     with pytest.raises(sv.SimVitroError, match="Knee JCS Posterior has 1 non-finite"):
         sv.read_trial(folder, shift_ms=shift_ms)
+
+
+def test_a_failed_write_is_one_line_and_leaves_nothing(tmp_path, monkeypatch, capsys):
+    """The disk fills while the recording is written: one line naming the cause, no output and
+    no temporary file left behind."""
+    import errno
+    import os
+
+    from kneerig.cli import main
+    from recordings import import_cli
+
+    folder, _ = fx.write_trial(tmp_path, "t", fx.FixtureKnee(), 0.0, "AP", hold_s=0.6, ramp_s=0.2)
+    out_dir = tmp_path / "out"
+    out_dir.mkdir()
+
+    class FillsUp:  # a file that takes the magic, header and metadata, then is full
+        def __init__(self, f):
+            self.f, self.n = f, 0
+
+        def write(self, data):
+            self.n += 1
+            if self.n > 4:
+                raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+            return self.f.write(data)
+
+        def __getattr__(self, name):
+            return getattr(self.f, name)
+
+    monkeypatch.setattr(import_cli, "open", lambda path, mode: FillsUp(open(path, mode)), raising=False)
+    capsys.readouterr()
+    code = main(["import", "simvitro", str(folder), "--out", str(out_dir / "x.mcap")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code not in (0, None) and len(err) == 1 and "no space left on device" in err[0], err
+    assert os.listdir(out_dir) == []
