@@ -234,6 +234,9 @@ class SimVitroTrial:
     q_gen, f_gen : numpy.ndarray, shape (n, 6)
         Generalized coordinates and forces (convention applied), :data:`JCS_NAMES` order.
     f_gen_commanded : numpy.ndarray or None, shape (n, 6)
+        Given :data:`DERIVED`, ``f_gen`` (``f_gen_commanded``) is computed from ``loads``
+        (``commanded``) and ``convention`` when first used (:func:`read_trial` does this: an
+        import never needs the full arrays, and they are a third of a trial's memory).
     flexion_angle : numpy.ndarray, shape (n,)
         ``Kinematics.JCS.Actual/Flexion Angle`` in rad.
     flexion_deg : float
@@ -280,17 +283,46 @@ class SimVitroTrial:
         if self.side not in SIDES:
             raise ValueError(f"side must be one of {SIDES}, got {self.side!r}")
         n = self.time_s.shape[0]
+        for name, source in _DERIVABLE.items():
+            if self._stored(name) is DERIVED:
+                if getattr(self, source) is None:
+                    raise ValueError(f"{name} cannot be derived: {source} is None")
+                object.__delattr__(self, name)  # computed on first use (__getattr__)
         for name in ("jcs", "loads", "q_gen", "f_gen"):
-            if getattr(self, name).shape != (n, 6):
-                raise ValueError(f"{name} must be ({n}, 6), got {getattr(self, name).shape}")
+            value = self._stored(name)
+            if value is not DERIVED and value.shape != (n, 6):
+                raise ValueError(f"{name} must be ({n}, 6), got {value.shape}")
         for name in ("commanded", "f_gen_commanded"):
-            value = getattr(self, name)
-            if value is not None and value.shape != (n, 6):
+            value = self._stored(name)
+            if value is not None and value is not DERIVED and value.shape != (n, 6):
                 raise ValueError(f"{name} must be ({n}, 6), got {value.shape}")
         if self.flexion_angle.shape != (n,):
             raise ValueError(f"flexion_angle must be ({n},)")
         if self.offset.shape != (6,) or self.offset_m_rad.shape != (6,):
             raise ValueError("offsets must have 6 values")
+
+    def _stored(self, name: str) -> Any:
+        """A field's value as stored, or :data:`DERIVED` while a derivable one is not computed."""
+        try:
+            return object.__getattribute__(self, name)
+        except AttributeError:
+            return DERIVED
+
+    def _derive(self, name: str, rows: slice) -> np.ndarray:
+        """Rows of ``f_gen`` / ``f_gen_commanded`` from their load channels and the convention."""
+        conv = Convention.from_dict(self.convention, source=f"trial {self.name!r} convention")
+        return conv.forces(getattr(self, _DERIVABLE[name])[rows])
+
+    def __getattr__(self, name: str) -> Any:  # only called for an empty slot
+        if name in _DERIVABLE:
+            value = self._derive(name, slice(None))
+            object.__setattr__(self, name, value)
+            return value
+        raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
+
+    def _forces(self, name: str, rows: slice) -> np.ndarray:
+        value = self._stored(name)
+        return self._derive(name, rows) if value is DERIVED else value[rows]
 
     @property
     def jcs_relative(self) -> np.ndarray:
@@ -308,13 +340,19 @@ class SimVitroTrial:
     def hold_means(self, hold: Hold) -> dict[str, np.ndarray]:
         """End-of-hold means and SDs of ``q_gen``, ``f_gen`` (and ``f_gen_commanded``), each ``(6,)``."""
         sl = slice(hold.window_i0, hold.i1)
+        f = self._forces("f_gen", sl)  # the window only (the same values as f_gen[sl])
         out = {"q_mean": self.q_gen[sl].mean(axis=0), "q_sd": self.q_gen[sl].std(axis=0, ddof=1)
                if hold.i1 - hold.window_i0 > 1 else np.zeros(6),
-               "f_mean": self.f_gen[sl].mean(axis=0), "f_sd": self.f_gen[sl].std(axis=0, ddof=1)
+               "f_mean": f.mean(axis=0), "f_sd": f.std(axis=0, ddof=1)
                if hold.i1 - hold.window_i0 > 1 else np.zeros(6)}
-        if self.f_gen_commanded is not None:
-            out["f_commanded"] = self.f_gen_commanded[sl].mean(axis=0)
+        if self._stored("f_gen_commanded") is not None:
+            out["f_commanded"] = self._forces("f_gen_commanded", sl).mean(axis=0)
         return out
+
+
+DERIVED: Any = type("Derived", (), {"__repr__": lambda self: "DERIVED", "__slots__": ()})()
+"""Pass as :class:`SimVitroTrial`'s ``f_gen`` / ``f_gen_commanded``: computed when first used."""
+_DERIVABLE = {"f_gen": "loads", "f_gen_commanded": "commanded"}
 
 
 # --------------------------------------------------------------------------------------------
@@ -680,6 +718,8 @@ def read_trial(
     # The recording's blocks are built here, once, column by column from the TDMS arrays (no
     # intermediate (n, 6) copies): jcs7 = absolute JCS (mm, rad) + Flexion Angle (rad);
     # load_block = measured loads (N, N mm) [+ commanded]. The trial's arrays are views of them.
+    # The generalized forces, in the same pass, only for the holds and the lag: the trial
+    # derives its own when they are used.
     labels = [(GROUP_KINEMATICS, c) for c in KINEMATIC_CHANNELS] + [(GROUP_FLEXION, CHANNEL_FLEXION)]
     labels += [(GROUP_LOADS, c) for c in LOAD_CHANNELS] + [(GROUP_DESIRED, c) for c in LOAD_CHANNELS]
     raw_cols = kin + [flexion_deg_ch] + loads + (commanded or [])
@@ -731,7 +771,7 @@ def read_trial(
     name = path.name if path.is_dir() else tdms_path.stem.removesuffix("_main_processed")
     return SimVitroTrial(
         name=name, side=side, time_s=time_s, jcs=jcs_abs, offset=offset, offset_m_rad=offset_m_rad, loads=loads_i, commanded=commanded_i,
-        q_gen=q_gen, f_gen=f_gen, f_gen_commanded=f_cmd,
+        q_gen=q_gen, f_gen=DERIVED, f_gen_commanded=None if f_cmd is None else DERIVED,
         flexion_angle=flexion_angle, flexion_deg=flex_label, holds=tuple(holds),
         ramps=tuple(ramps), sources=sources, convention=conv.document, warnings=warnings,
         lag_ms=lag, shift_ms=float(shift_ms), record_blocks=(jcs7, load_block))
@@ -929,7 +969,7 @@ __all__ = [
     "GROUP_KINEMATICS", "GROUP_LOADS", "GROUP_DESIRED", "GROUP_FLEXION", "GROUP_TIMING",
     "CHANNEL_FLEXION", "CHANNEL_DT", "KINEMATIC_CHANNELS", "KINEMATIC_UNITS", "LOAD_CHANNELS",
     "LOAD_UNITS", "LAXITY_DOFS", "CONVENTION_FORMAT", "DEFAULT_CONVENTION", "Convention",
-    "load_convention", "Hold", "SimVitroTrial", "check_tdms_segments", "parse_position_offset",
+    "load_convention", "Hold", "SimVitroTrial", "DERIVED", "ReadBuffer", "check_tdms_segments", "parse_position_offset",
     "parse_specimen_side", "read_trial", "detect_holds", "HOLD_SCALES", "shift_series",
     "estimate_lag_ms", "DEFAULT_LAG_WARN_MS",
 ]

@@ -242,3 +242,25 @@ def test_a_failed_write_is_one_line_and_leaves_nothing(tmp_path, monkeypatch, ca
     err = capsys.readouterr().err.strip().splitlines()
     assert code not in (0, None) and len(err) == 1 and "no space left on device" in err[0], err
     assert os.listdir(out_dir) == []
+
+
+def test_derived_forces_equal_the_stored_ones(tmp_path):
+    """read_trial leaves f_gen / f_gen_commanded to be derived when used: they then equal the
+    convention applied to the load channels, and hold_means (which uses only the window before
+    they exist) gives bit for bit what a trial holding the full arrays gives."""
+    import dataclasses
+
+    folder, _ = fx.write_trial(tmp_path, "t", fx.FixtureKnee(), 30.0, "IE", hold_s=0.8, ramp_s=0.2)
+    tr = sv.read_trial(folder)
+    assert tr._stored("f_gen") is sv.DERIVED and tr._stored("f_gen_commanded") is sv.DERIVED
+    means = [tr.hold_means(h) for h in tr.holds]
+    assert tr._stored("f_gen") is sv.DERIVED  # not built by hold_means
+    explicit = dataclasses.replace(tr, f_gen=-tr.loads, f_gen_commanded=-tr.commanded)
+    assert explicit._stored("f_gen") is not sv.DERIVED
+    np.testing.assert_array_equal(tr.f_gen, -tr.loads)
+    np.testing.assert_array_equal(tr.f_gen_commanded, -tr.commanded)
+    for h, m in zip(tr.holds, means):
+        for key, value in explicit.hold_means(h).items():
+            assert np.array_equal(m[key], value), key
+    with pytest.raises(ValueError, match="cannot be derived"):
+        dataclasses.replace(tr, commanded=None, f_gen_commanded=sv.DERIVED)
