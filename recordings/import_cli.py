@@ -1,7 +1,8 @@
 """``kneerig import simvitro PATH... --out REC.mcap``: simVITRO trials -> one kneerig recording.
 
-The layout written is documented in ``recordings/SIMVITRO.md``. It uses only the public API of
-:class:`recordings.writer.RecordingWriter`, so the two sample topics keep their names and carry
+The layout written is documented in ``recordings/SIMVITRO.md``. It is the layout of
+:class:`recordings.writer.RecordingWriter` (written by :class:`ParallelChunkWriter`, which
+compresses chunks on threads), so the two sample topics keep their names and carry
 the imported streams, told apart by their channel ``device`` metadata (``simvitro_jcs``,
 ``simvitro_loads``) and a ``calibration`` record of its own format (so the volts reduction refuses
 it with one line instead of computing from joint coordinates as if they were volts).
