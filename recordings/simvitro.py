@@ -403,18 +403,19 @@ class ReadBuffer:
         return mv[:got]
 
 
-class _BufferFile:
-    """A read-only binary file over a buffer, without copying it (what npTDMS needs)."""
+class _RawBuffer(io.RawIOBase):
+    """A read-only raw binary file over a buffer, without copying it."""
 
     def __init__(self, data: memoryview) -> None:
+        super().__init__()
         self._mv = data
         self._pos = 0
 
-    def read(self, n: int | None = -1) -> bytes:
-        pos = self._pos
-        out = self._mv[pos:] if n is None or n < 0 else self._mv[pos:pos + n]
-        self._pos = pos + len(out)
-        return out.tobytes()
+    def readable(self) -> bool:
+        return True
+
+    def seekable(self) -> bool:
+        return True
 
     def readinto(self, b: Any) -> int:
         dst = memoryview(b).cast("B")
@@ -431,6 +432,12 @@ class _BufferFile:
 
     def tell(self) -> int:
         return self._pos
+
+
+def _buffer_file(data: memoryview) -> io.BufferedReader:
+    """A binary file over ``data`` for npTDMS: its many small metadata reads are served by the
+    C buffered reader, its channel data go straight into npTDMS's arrays."""
+    return io.BufferedReader(_RawBuffer(data), buffer_size=1 << 16)
 
 
 def check_tdms_segments(data: bytes | memoryview, where: str) -> int:
@@ -688,7 +695,7 @@ def read_trial(
     where = str(tdms_path)
     check_tdms_segments(raw, where)
     try:
-        tdms = TdmsFile.read(_BufferFile(raw))
+        tdms = TdmsFile.read(_buffer_file(raw))
     except Exception as error:  # npTDMS raises many kinds on garbage
         raise SimVitroError(f"{where}: not a readable TDMS file ({type(error).__name__}: {error})") from None
 

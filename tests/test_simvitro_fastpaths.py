@@ -161,9 +161,9 @@ def test_default_compression_changes_only_the_compressed_bytes(three_trials, tmp
     assert sa.statistics == sb.statistics
 
 
-def test_read_buffer_and_buffer_file(tmp_path):
+def test_read_buffer_and_the_file_over_it(tmp_path):
     """ReadBuffer gives each file's bytes (growing, then reused for a smaller file);
-    _BufferFile reads, reads into, seeks and tells as io.BytesIO does."""
+    the file npTDMS reads from it reads, reads into, seeks and tells as io.BytesIO does."""
     import io
 
     rng = np.random.default_rng(4)
@@ -176,7 +176,7 @@ def test_read_buffer_and_buffer_file(tmp_path):
     with pytest.raises(sv.SimVitroError, match="missing.bin: it does not exist"):
         buf.read(tmp_path / "missing.bin")
     data = rng.bytes(3000)
-    a, b = sv._BufferFile(memoryview(data)), io.BytesIO(data)
+    a, b = sv._buffer_file(memoryview(data)), io.BytesIO(data)
     for _ in range(500):
         op = int(rng.integers(0, 3))
         if op == 0:
