@@ -161,7 +161,7 @@ def test_default_compression_changes_only_the_compressed_bytes(three_trials, tmp
     assert sa.statistics == sb.statistics
 
 
-def test_read_buffer_and_the_file_over_it(tmp_path):
+def test_read_buffer_and_the_file_over_it(tmp_path, monkeypatch):
     """ReadBuffer gives each file's bytes (growing, then reused for a smaller file);
     the file npTDMS reads from it reads, reads into, seeks and tells as io.BytesIO does."""
     import io
@@ -175,6 +175,15 @@ def test_read_buffer_and_the_file_over_it(tmp_path):
         assert bytes(buf.read(p)) == p.read_bytes()
     with pytest.raises(sv.SimVitroError, match="missing.bin: it does not exist"):
         buf.read(tmp_path / "missing.bin")
+    real_fstat = sv.os.fstat
+
+    class Shorter:  # the file grew after its size was taken: every byte is still read
+        def __init__(self, st):
+            self.st_size, self.st_mode = st.st_size - 1000, st.st_mode
+
+    with monkeypatch.context() as m:
+        m.setattr(sv.os, "fstat", lambda fd: Shorter(real_fstat(fd)))
+        assert bytes(sv.ReadBuffer().read(big)) == big.read_bytes()
     data = rng.bytes(3000)
     a, b = sv._buffer_file(memoryview(data)), io.BytesIO(data)
     for _ in range(500):
