@@ -30,14 +30,14 @@ import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO / "tests"))
+sys.path.insert(0, str(REPO))
 
 from recordings import recording_format as rf  # noqa: E402
 from recordings.check import check_recording  # noqa: E402
 from recordings.recover import recover_file  # noqa: E402
 from recordings.writer import flushlog_path  # noqa: E402
 from kneerig.cli import main  # noqa: E402
-from helpers import DISK_OPTS, KILL_OPTS, SHORT, chunk_table, flush_points, log_lines as _log_lines  # noqa: E402
+from tests.helpers import DISK_OPTS, KILL_OPTS, SHORT, chunk_table, flush_points, log_lines as _log_lines  # noqa: E402
 
 ISL = rf.TOPIC_ISL
 

@@ -19,9 +19,9 @@ import tempfile
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO / "tests"))
+sys.path.insert(0, str(REPO))
 
-from trust_corpus import CORPUS, run_entry  # noqa: E402
+from tests.trust_corpus import CORPUS, run_entry  # noqa: E402
 
 KIND_TITLES = {
     "damage": "damaged recording (flipped bit, garbage chunk, bad length, truncation, foreign MCAP)",

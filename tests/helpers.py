@@ -1,7 +1,9 @@
 """Helpers shared by the test files and ``bench/reliability_tally.py`` (one copy of each).
 
-Test files import them as ``from tests.helpers import ...``; the bench script puts ``tests/`` on
-``sys.path`` and imports ``helpers``. Expected values still come from independent sources (the
+Test files and the bench scripts import them one way only, ``from tests.helpers import ...``
+(and ``tests.simvitro_fixture``, ``tests.trust_corpus`` likewise): pytest's ``pythonpath = ["."]``
+puts the repository root on ``sys.path`` (``.ci/run`` runs pytest there too); a bench script puts
+the root on ``sys.path`` itself. Expected values still come from independent sources (the
 mcap library, the protobuf runtime, rerun's reader): these are readers and runners, never oracles
 of kneerig's own numbers.
 """
@@ -80,28 +82,173 @@ def spawn(*args, **kw) -> subprocess.Popen:
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kw)
 
 
-def _cli_exit(argv: list[str]) -> None:
-    """Body of a :func:`fork_cli` child: the command line, output discarded, its exit code."""
-    import os
-
-    devnull = os.open(os.devnull, os.O_WRONLY)
-    os.dup2(devnull, 1)
-    os.dup2(devnull, 2)
-    sys.exit(main(argv))
+# modules a forked command finds imported (numpy, scipy, mcap, protobuf and kneerig's stages up to
+# the reduction); rerun and pandas are left to the command (they start threads, rerun reads its
+# log settings when it starts)
+FORK_PRELOAD = ["tests.helpers", "recordings.check", "recordings.recover", "reduction.identify",
+                "reduction.cli", "knee_model.cli"]
 
 
-def fork_cli(*args):
-    """``kneerig ARGS`` in a new process forked from a server that has kneerig imported
-    (``multiprocessing`` forkserver: no interpreter start-up per process, and no fork of the
-    multithreaded test process). A real process: ``.kill()`` sends SIGKILL; output discarded.
-    """
+def _forkserver():
     import multiprocessing
 
     ctx = multiprocessing.get_context("forkserver")
-    ctx.set_forkserver_preload(["tests.helpers"])
-    proc = ctx.Process(target=_cli_exit, args=([str(a) for a in args],), daemon=True)
-    proc.start()
-    return proc
+    ctx.set_forkserver_preload(FORK_PRELOAD)
+    return ctx
+
+
+def _console_child(argv: list[str], out_path: str | None, err_path: str | None,
+                   env: dict[str, str] | None, cwd: str) -> None:
+    """Body of a :class:`Forked` child: what ``python -m kneerig.cli ARGV`` does after its
+    imports -- ``kneerig.cli.run()`` with ``sys.argv``, stdin from /dev/null, stdout/stderr to
+    files, the interpreter's exit (threads joined, ``atexit`` handlers, streams flushed; an
+    uncaught exception prints its traceback and exits 1)."""
+    import atexit
+    import os
+    import threading
+    import traceback
+
+    os.chdir(cwd)
+    if env is not None:
+        os.environ.clear()
+        os.environ.update(env)
+    fd = os.open(os.devnull, os.O_RDONLY)
+    os.dup2(fd, 0)
+    os.close(fd)
+    for num, path in ((1, out_path), (2, err_path)):
+        fd = os.open(path or os.devnull, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+        os.dup2(fd, num)
+        os.close(fd)
+    enc = sys.stdout.encoding if sys.stdout else "utf-8"
+    sys.stdin = open(0, encoding=enc, closefd=False)
+    sys.stdout = open(1, "w", encoding=enc, closefd=False)
+    sys.stderr = open(2, "w", encoding=enc, errors="backslashreplace", closefd=False,
+                      buffering=1)
+    sys.argv = [str(REPO / "kneerig" / "cli.py"), *argv]
+    from kneerig import cli as _cli
+
+    try:
+        _cli.run()
+        code = 0
+    except SystemExit as stop:
+        if stop.code is None or isinstance(stop.code, int):
+            code = stop.code or 0
+        else:
+            print(stop.code, file=sys.stderr)
+            code = 1
+    except BaseException:  # noqa: BLE001 -- what the interpreter does with an uncaught exception
+        traceback.print_exc()
+        code = 1
+    try:
+        threading._shutdown()  # type: ignore[attr-defined]
+    except Exception:  # noqa: BLE001
+        pass
+    atexit._run_exitfuncs()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):
+            pass
+    os._exit(code & 0xFF)
+
+
+class Forked:
+    """``python -m kneerig.cli ARGS`` as a real process forked from a ``multiprocessing``
+    forkserver that has numpy, scipy, mcap and kneerig imported: the interpreter start-up and
+    imports are paid once per test worker, not per command, and the test process (threads,
+    pytest's state) is never forked. Shaped like :class:`subprocess.Popen` with text pipes:
+    ``pid``, ``poll``, ``wait``, ``send_signal``, ``kill``, ``communicate``, ``returncode``
+    (negative: killed by that signal). stdin is /dev/null; ``env`` is the child's whole
+    environment (default: this process's); ``capture=False`` discards the output.
+    """
+
+    def __init__(self, *args, env: dict[str, str] | None = None, capture: bool = True) -> None:
+        import os
+        import tempfile
+
+        self.args = [str(a) for a in args]
+        self._dir = tempfile.mkdtemp(prefix="kneerig-forked-") if capture else None
+        out = os.path.join(self._dir, "out") if capture else None
+        err = os.path.join(self._dir, "err") if capture else None
+        self._paths = (out, err)
+        self._proc = _forkserver().Process(
+            target=_console_child,
+            args=(self.args, out, err, dict(os.environ) if env is None else dict(env), str(REPO)),
+            daemon=True)
+        self._proc.start()
+        self.pid = self._proc.pid
+        self.returncode: int | None = None
+
+    def poll(self) -> int | None:
+        if self.returncode is None and not self._proc.is_alive():
+            self._proc.join()
+            self.returncode = self._proc.exitcode
+        return self.returncode
+
+    def wait(self, timeout: float | None = None) -> int:
+        self._proc.join(timeout)
+        if self.poll() is None:
+            raise subprocess.TimeoutExpired(self.args, timeout)
+        return self.returncode
+
+    def send_signal(self, sig: int) -> None:
+        import os
+
+        if self.poll() is None:
+            os.kill(self.pid, sig)
+
+    def terminate(self) -> None:
+        import signal
+
+        self.send_signal(signal.SIGTERM)
+
+    def kill(self) -> None:
+        import signal
+
+        self.send_signal(signal.SIGKILL)
+
+    def is_alive(self) -> bool:
+        return self.poll() is None
+
+    def communicate(self, timeout: float | None = None) -> tuple[str, str]:
+        """Wait (``subprocess.TimeoutExpired`` after ``timeout``, the process left running), then
+        (stdout, stderr) as text ("" when not captured)."""
+        import shutil
+
+        self.wait(timeout)
+        if self._dir is None:
+            return "", ""
+        out, err = (Path(p).read_text(errors="replace") for p in self._paths)
+        shutil.rmtree(self._dir, ignore_errors=True)
+        self._dir = None
+        return out, err
+
+    def __del__(self) -> None:
+        import shutil
+
+        if getattr(self, "_dir", None):
+            shutil.rmtree(self._dir, ignore_errors=True)
+
+
+def fork_run(*args, timeout: float = 300, env: dict[str, str] | None = None
+             ) -> subprocess.CompletedProcess:
+    """:class:`Forked` run to the end, shaped like :func:`kneerig`'s result (``returncode``,
+    ``stdout``, ``stderr``); ``subprocess.TimeoutExpired`` (the child killed) after ``timeout``."""
+    proc = Forked(*args, env=env)
+    try:
+        out, err = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.communicate()
+        raise
+    return subprocess.CompletedProcess(proc.args, proc.returncode, out, err)
+
+
+def fork_cli(*args):
+    """``kneerig ARGS`` in a :class:`Forked` process, output discarded: its
+    ``multiprocessing.Process`` (``.kill()`` sends SIGKILL, ``.is_alive()``, ``.join()``,
+    ``.exitcode``)."""
+    return Forked(*args, capture=False)._proc
 
 
 # --------------------------------------------------------------------------------------------

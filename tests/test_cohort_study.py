@@ -14,7 +14,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from helpers import read_truth
+from tests.helpers import read_truth
 from kneerig.cli import main
 from kneerig.conventions import DOF_NAMES
 

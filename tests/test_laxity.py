@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-import simvitro_fixture as fx
+from tests import simvitro_fixture as fx
 from recordings import simvitro as sv
 from kneerig import jcs
 from reduction import laxity

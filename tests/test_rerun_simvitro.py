@@ -8,9 +8,9 @@ import math
 import numpy as np
 import pytest
 
-import simvitro_fixture as fx
+from tests import simvitro_fixture as fx
 from kneerig.cli import main
-from helpers import read_rrd, rrd_timed
+from tests.helpers import read_rrd, rrd_timed
 
 NS = 1_000_000_000
 

@@ -9,7 +9,7 @@ import sys
 import numpy as np
 import pytest
 
-import simvitro_fixture as fx
+from tests import simvitro_fixture as fx
 from recordings import simvitro as sv
 from kneerig.cli import main
 from reduction import laxity

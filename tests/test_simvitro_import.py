@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from nptdms import TdmsFile
 
-import simvitro_fixture as fx
+from tests import simvitro_fixture as fx
 from recordings import simvitro as sv
 from kneerig.errors import BadFileError
 

@@ -328,9 +328,9 @@ def test_study_mean_ci_and_paired_differences(cohort, serial_run, tmp_path):
 
 
 def test_catalog_of_an_imported_simvitro_session(tmp_path):
-    sys.path.insert(0, str(REPO / "tests"))
-    import simvitro_fixture as fx
     from mcap.reader import make_reader
+
+    from tests import simvitro_fixture as fx
 
     from recordings.catalog import catalog_recording
     from recordings.recording_format import message_classes

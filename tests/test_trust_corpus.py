@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import pytest
 
-from trust_corpus import CORPUS, run_entry
+from tests.trust_corpus import CORPUS, run_entry
 
 
 @pytest.mark.parametrize("entry", CORPUS, ids=[e.name for e in CORPUS])

@@ -26,11 +26,12 @@ import re
 import shutil
 import signal
 import subprocess
-import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+
+from tests.helpers import Forked
 
 REPO = Path(__file__).resolve().parents[1]
 REFERENCE = REPO / "recordings" / "loch1992_reference.mcap"
@@ -105,24 +106,27 @@ class Entry:
     build: Callable[[Workspace], Case]
 
 
-def kneerig_cmd(*argv: str) -> list[str]:
-    return [sys.executable, "-m", "kneerig.cli", *map(str, argv)]
-
-
-def run_subprocess(case: Case) -> Result:
+def _environment(extra: dict[str, str] | None = None) -> dict[str, str]:
+    """The commands' environment: this process's, without a display, plus ``extra``."""
     env = dict(os.environ)
     env.pop("DISPLAY", None)
     env.pop("WAYLAND_DISPLAY", None)
-    if case.env:
-        env.update(case.env)
+    env.update(extra or {})
+    return env
+
+
+def run_subprocess(case: Case) -> Result:
+    """The command in its own process (:class:`tests.helpers.Forked`: ``python -m kneerig.cli``
+    forked after its imports, stdin /dev/null, no display)."""
     t = time.perf_counter()
+    proc = Forked(*case.argv, env=_environment(case.env))
     try:
-        proc = subprocess.run(kneerig_cmd(*case.argv), capture_output=True, text=True, cwd=REPO,
-                              env=env, timeout=case.timeout, stdin=subprocess.DEVNULL)
-    except subprocess.TimeoutExpired as error:
-        return Result(-999, error.stdout or "", f"HANG: no answer within {case.timeout} s",
-                      time.perf_counter() - t)
-    return Result(proc.returncode, proc.stdout, proc.stderr, time.perf_counter() - t)
+        out, err = proc.communicate(timeout=case.timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        out, _ = proc.communicate()
+        return Result(-999, out, f"HANG: no answer within {case.timeout} s", time.perf_counter() - t)
+    return Result(proc.returncode, out, err, time.perf_counter() - t)
 
 
 def temp_leftovers(directory: Path) -> list[str]:
@@ -198,8 +202,7 @@ def judge(case: Case, res: Result, work: Path, before: dict[Path, str | None]) -
     if case.damaged_input is not None and res.code == 0:
         got = K_of(res.out)
         fixed = work / "recovered-for-judge.mcap"
-        subprocess.run(kneerig_cmd("recover", case.damaged_input, "--out", fixed, "--force"),
-                       cwd=REPO, capture_output=True)
+        run_subprocess(Case(["recover", case.damaged_input, "--out", fixed, "--force"], {0, 1, 2}))
         code_r, K_r, _ = identify_K(fixed)
         fixed.unlink(missing_ok=True)
         if got is not None:
@@ -451,13 +454,10 @@ def b_deep_stiffness(ws: Workspace) -> Case:
 
 
 # --- signals, concurrency, disk ---------------------------------------------------------------
-def _spawn(argv: list[str], env: dict[str, str] | None = None) -> subprocess.Popen:
-    e = dict(os.environ)
-    e.pop("DISPLAY", None)
-    if env:
-        e.update(env)
-    return subprocess.Popen(kneerig_cmd(*argv), cwd=REPO, env=e, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, stdin=subprocess.DEVNULL)
+def _spawn(argv: list[str], env: dict[str, str] | None = None) -> Forked:
+    """The command started in its own process (Popen-like; signals reach it as they would reach
+    ``python -m kneerig.cli``: it is one, forked after its imports)."""
+    return Forked(*argv, env=_environment(env))
 
 
 def _signal_after(sig: int, delay_s: float, *, ready: tuple[Path, str] | None = None
