@@ -10,10 +10,15 @@ of kneerig's own numbers.
 
 from __future__ import annotations
 
+import contextlib
 import io
 import json
+import os
+import shutil
+import signal
 import subprocess
 import sys
+import tempfile
 from collections import defaultdict
 from contextlib import redirect_stderr, redirect_stdout
 from dataclasses import dataclass
@@ -97,17 +102,19 @@ def _forkserver():
     return ctx
 
 
-def _console_child(argv: list[str], out_path: str | None, err_path: str | None,
-                   env: dict[str, str] | None, cwd: str) -> None:
+def _console_child(argv: list[str], out_path: str, err_path: str, env: dict[str, str] | None,
+                   cwd: str, rlimits: dict[int, tuple[int, int]]) -> None:
     """Body of a :class:`Forked` child: what ``python -m kneerig.cli ARGV`` does after its
     imports -- ``kneerig.cli.run()`` with ``sys.argv``, stdin from /dev/null, stdout/stderr to
     files, the interpreter's exit (threads joined, ``atexit`` handlers, streams flushed; an
     uncaught exception prints its traceback and exits 1)."""
     import atexit
-    import os
+    import resource
     import threading
     import traceback
 
+    for which, limits in rlimits.items():
+        resource.setrlimit(which, limits)
     os.chdir(cwd)
     if env is not None:
         os.environ.clear()
@@ -116,13 +123,14 @@ def _console_child(argv: list[str], out_path: str | None, err_path: str | None,
     os.dup2(fd, 0)
     os.close(fd)
     for num, path in ((1, out_path), (2, err_path)):
-        fd = os.open(path or os.devnull, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+        fd = os.open(path, os.O_WRONLY | os.O_APPEND)
         os.dup2(fd, num)
         os.close(fd)
     enc = sys.stdout.encoding if sys.stdout else "utf-8"
-    sys.stdin = open(0, encoding=enc, closefd=False)
-    sys.stdout = open(1, "w", encoding=enc, closefd=False)
-    sys.stderr = open(2, "w", encoding=enc, errors="backslashreplace", closefd=False,
+    # the interpreter's own streams, on the new fds (live until the child exits)
+    sys.stdin = open(0, encoding=enc, closefd=False)  # noqa: SIM115
+    sys.stdout = open(1, "w", encoding=enc, closefd=False)  # noqa: SIM115
+    sys.stderr = open(2, "w", encoding=enc, errors="backslashreplace", closefd=False,  # noqa: SIM115
                       buffering=1)
     sys.argv = [str(REPO / "kneerig" / "cli.py"), *argv]
     from kneerig import cli as _cli
@@ -139,10 +147,8 @@ def _console_child(argv: list[str], out_path: str | None, err_path: str | None,
     except BaseException:  # noqa: BLE001 -- what the interpreter does with an uncaught exception
         traceback.print_exc()
         code = 1
-    try:
-        threading._shutdown()  # type: ignore[attr-defined]
-    except Exception:  # noqa: BLE001
-        pass
+    with contextlib.suppress(Exception):
+        threading._shutdown()  # type: ignore[attr-defined]  # join non-daemon threads
     atexit._run_exitfuncs()
     for stream in (sys.stdout, sys.stderr):
         try:
@@ -156,28 +162,43 @@ class Forked:
     """``python -m kneerig.cli ARGS`` as a real process forked from a ``multiprocessing``
     forkserver that has numpy, scipy, mcap and kneerig imported: the interpreter start-up and
     imports are paid once per test worker, not per command, and the test process (threads,
-    pytest's state) is never forked. Shaped like :class:`subprocess.Popen` with text pipes:
-    ``pid``, ``poll``, ``wait``, ``send_signal``, ``kill``, ``communicate``, ``returncode``
-    (negative: killed by that signal). stdin is /dev/null; ``env`` is the child's whole
-    environment (default: this process's); ``capture=False`` discards the output.
+    pytest's state) is never forked. Shaped like :class:`subprocess.Popen` with text output:
+    ``pid``, ``poll``, ``wait``, ``send_signal``, ``terminate``, ``kill``, ``communicate``,
+    ``returncode`` (negative: killed by that signal), and ``stdout``/``stderr`` readable while it
+    runs (files, not pipes: a full pipe never blocks the child). stdin is /dev/null; ``env`` is
+    the child's whole environment (default: this process's); ``rlimits`` maps a
+    ``resource.RLIMIT_*`` to the (soft, hard) limits the child sets before it runs (they apply
+    to its captured output too); ``capture=False`` sends the output to /dev/null.
     """
 
-    def __init__(self, *args, env: dict[str, str] | None = None, capture: bool = True) -> None:
-        import os
-        import tempfile
-
+    def __init__(self, *args, env: dict[str, str] | None = None,
+                 rlimits: dict[int, tuple[int, int]] | None = None, capture: bool = True) -> None:
         self.args = [str(a) for a in args]
         self._dir = tempfile.mkdtemp(prefix="kneerig-forked-") if capture else None
-        out = os.path.join(self._dir, "out") if capture else None
-        err = os.path.join(self._dir, "err") if capture else None
-        self._paths = (out, err)
+        if capture:
+            out, err = os.path.join(self._dir, "out"), os.path.join(self._dir, "err")
+            for path in (out, err):
+                open(path, "wb").close()
+            # read while the child runs, closed by communicate()
+            self.stdout = open(out, encoding="utf-8", errors="replace")  # noqa: SIM115
+            self.stderr = open(err, encoding="utf-8", errors="replace")  # noqa: SIM115
+        else:
+            out = err = os.devnull
+            self.stdout, self.stderr = io.StringIO(), io.StringIO()
         self._proc = _forkserver().Process(
             target=_console_child,
-            args=(self.args, out, err, dict(os.environ) if env is None else dict(env), str(REPO)),
+            args=(self.args, out, err, dict(os.environ) if env is None else dict(env), str(REPO),
+                  dict(rlimits or {})),
             daemon=True)
         self._proc.start()
         self.pid = self._proc.pid
         self.returncode: int | None = None
+
+    @property
+    def process(self):
+        """The ``multiprocessing.Process`` (``.kill()``, ``.is_alive()``, ``.join()``,
+        ``.exitcode``)."""
+        return self._proc
 
     def poll(self) -> int | None:
         if self.returncode is None and not self._proc.is_alive():
@@ -192,49 +213,40 @@ class Forked:
         return self.returncode
 
     def send_signal(self, sig: int) -> None:
-        import os
-
         if self.poll() is None:
             os.kill(self.pid, sig)
 
     def terminate(self) -> None:
-        import signal
-
         self.send_signal(signal.SIGTERM)
 
     def kill(self) -> None:
-        import signal
-
         self.send_signal(signal.SIGKILL)
-
-    def is_alive(self) -> bool:
-        return self.poll() is None
 
     def communicate(self, timeout: float | None = None) -> tuple[str, str]:
         """Wait (``subprocess.TimeoutExpired`` after ``timeout``, the process left running), then
-        (stdout, stderr) as text ("" when not captured)."""
-        import shutil
-
+        the (stdout, stderr) text not read yet."""
         self.wait(timeout)
-        if self._dir is None:
-            return "", ""
-        out, err = (Path(p).read_text(errors="replace") for p in self._paths)
-        shutil.rmtree(self._dir, ignore_errors=True)
-        self._dir = None
-        return out, err
+        texts = tuple(f.read() for f in (self.stdout, self.stderr))
+        self._cleanup()
+        return texts
 
-    def __del__(self) -> None:
-        import shutil
-
+    def _cleanup(self) -> None:
+        for f in (getattr(self, "stdout", None), getattr(self, "stderr", None)):
+            if f is not None:
+                f.close()
         if getattr(self, "_dir", None):
             shutil.rmtree(self._dir, ignore_errors=True)
+            self._dir = None
+
+    def __del__(self) -> None:
+        self._cleanup()
 
 
-def fork_run(*args, timeout: float = 300, env: dict[str, str] | None = None
-             ) -> subprocess.CompletedProcess:
+def fork_run(*args, timeout: float = 300, env: dict[str, str] | None = None,
+             rlimits: dict[int, tuple[int, int]] | None = None) -> subprocess.CompletedProcess:
     """:class:`Forked` run to the end, shaped like :func:`kneerig`'s result (``returncode``,
     ``stdout``, ``stderr``); ``subprocess.TimeoutExpired`` (the child killed) after ``timeout``."""
-    proc = Forked(*args, env=env)
+    proc = Forked(*args, env=env, rlimits=rlimits)
     try:
         out, err = proc.communicate(timeout=timeout)
     except subprocess.TimeoutExpired:
@@ -248,7 +260,7 @@ def fork_cli(*args):
     """``kneerig ARGS`` in a :class:`Forked` process, output discarded: its
     ``multiprocessing.Process`` (``.kill()`` sends SIGKILL, ``.is_alive()``, ``.join()``,
     ``.exitcode``)."""
-    return Forked(*args, capture=False)._proc
+    return Forked(*args, capture=False).process
 
 
 # --------------------------------------------------------------------------------------------

@@ -140,7 +140,10 @@ def test_paper_noise_lsq_vs_paper_and_coverage(tmp_path: Path) -> None:
 
     seeds = list(range(20))
     paths = [tmp_path / f"n{s}.mcap" for s in seeds]
-    common = ["--noise", "paper", "--rate", "20", "--series", "acl_cut", "--settle-s", "10"]
+    # 2 s blocks: the same samples as the default 0.5 s blocks (the block is the file's
+    # packaging), a quarter of the messages to write and read
+    common = ["--noise", "paper", "--rate", "20", "--series", "acl_cut", "--settle-s", "10",
+              "--block-s", "2"]
     for s, p in zip(seeds, paths):  # in-process: no interpreter start-up per recording
         simulate(p, "--seed", str(s), *common)
     err_paper, err_lsq, z = [], [], []
