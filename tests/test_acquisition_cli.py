@@ -1,4 +1,5 @@
-"""The simulate/info command line: signals and crash safety in subprocesses, bad input in-process."""
+"""The simulate/info command line: signals and crash safety in their own processes (forked after
+kneerig's imports: ``tests.helpers.Forked``), bad input in-process."""
 
 from __future__ import annotations
 
@@ -14,7 +15,7 @@ import numpy as np
 from recordings import recording_format as rf
 from recordings.reader import RecordingReader, read_all_samples
 from recordings.writer import flushlog_path
-from tests.helpers import KILL_OPTS, REFERENCE_PATH, kneerig, spawn
+from tests.helpers import KILL_OPTS, REFERENCE_PATH, Forked, fork_run
 from tests.helpers import cli_result as inproc  # in-process: no signal, rlimit or process boundary
 
 REF = REFERENCE_PATH
@@ -37,7 +38,7 @@ def wait_for_flushes(path: Path, n: int, proc: subprocess.Popen, timeout: float 
 
 def test_sigkill_mid_session_recoverable_up_to_last_flush(tmp_path):
     out = tmp_path / "killed.mcap"
-    proc = spawn("simulate", "--out", str(out), "--realtime", *SHORT)
+    proc = Forked("simulate", "--out", str(out), "--realtime", *SHORT)
     try:
         wait_for_flushes(out, 2, proc)  # the start flush and the one at 2 s of acquisition
     finally:
@@ -70,7 +71,7 @@ def test_sigkill_mid_session_recoverable_up_to_last_flush(tmp_path):
 
 def test_sigterm_finishes_cleanly_with_aborted(tmp_path):
     out = tmp_path / "term.mcap"
-    proc = spawn("simulate", "--out", str(out), "--realtime", *SHORT)
+    proc = Forked("simulate", "--out", str(out), "--realtime", *SHORT)
     wait_for_flushes(out, 1, proc)
     time.sleep(0.5)
     proc.send_signal(signal.SIGTERM)
@@ -133,17 +134,16 @@ def test_existing_output_needs_force(tmp_path):
 
 
 def _file_size_limit(limit: int):
-    def pre() -> None:  # writes beyond ``limit`` fail with EFBIG (a full disk, for one process)
-        import resource
+    """Writes beyond ``limit`` fail with EFBIG (a full disk, for one process; Python ignores
+    SIGXFSZ)."""
+    import resource
 
-        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
-        resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
-    return pre
+    return {resource.RLIMIT_FSIZE: (limit, limit)}
 
 
 def test_failing_disk_is_fatal_one_line(tmp_path):
     out = tmp_path / "full.mcap"
-    res = kneerig("simulate", "--out", str(out), *SHORT, preexec_fn=_file_size_limit(20_000))
+    res = fork_run("simulate", "--out", str(out), *SHORT, rlimits=_file_size_limit(20_000))
     assert res.returncode == 1
     lines = res.stderr.strip().splitlines()
     assert len(lines) == 1 and f"cannot write {out}" in lines[0], res.stderr

@@ -16,6 +16,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from tests.helpers import fork_run
+
 REPO = Path(__file__).resolve().parents[1]
 REC = REPO / "recordings" / "loch1992_reference.mcap"
 
@@ -120,8 +122,7 @@ def test_motion_series_filter_and_bad_input(rec):
 
 def test_identify_to_dict_is_the_cli_json_and_save_is_out(result, tmp_path):
     out = tmp_path / "cli.json"
-    cli = subprocess.run([sys.executable, "-m", "kneerig.cli", "identify", str(REC), "--json",
-                          "--out", str(out)], capture_output=True, text=True, cwd=REPO, timeout=120)
+    cli = fork_run("identify", REC, "--json", "--out", out, timeout=120)  # its own process
     assert cli.returncode == 0, cli.stderr
     assert json.loads(json.dumps(result.to_dict())) == json.loads(cli.stdout)
     mine = result.save(tmp_path / "api.json")

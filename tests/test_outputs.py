@@ -2,8 +2,10 @@
 ever written over; failing, interrupted and killed commands leave every old file as it was.
 
 Every case checks the exit code, the one stderr line, and the SHA-256 of every input and
-pre-existing output. Refusals run in-process (``kneerig.cli.main``); signals, kills and file-size
-limits in small subprocesses.
+pre-existing output. Refusals run in-process (``kneerig.cli.main``); signals, kills, concurrent
+writers and file-size limits in processes of their own: forked after kneerig's imports
+(``tests.helpers.Forked``), or a fresh ``python -m kneerig.cli`` where the interpreter's own exit
+is the point (the stale-interrupt-flag case).
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ import pytest
 
 from kneerig.cli import main
 from kneerig.outputs import OutputTransaction, partial_path
+from tests.helpers import Forked, fork_run
 
 REPO = Path(__file__).resolve().parents[1]
 REFERENCE_REC = REPO / "recordings" / "loch1992_reference.mcap"
@@ -48,6 +51,7 @@ def refused(capsys, args, match: str, code: int = 2) -> None:
 
 
 def spawn(*args: str, **kw) -> subprocess.Popen:
+    """A fresh ``python -m kneerig.cli`` (interpreter start-up included)."""
     return subprocess.Popen([sys.executable, "-m", "kneerig.cli", *map(str, args)], cwd=REPO,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kw)
 
@@ -205,13 +209,11 @@ def test_modes_follow_umask_for_every_output(capsys, work, tmp_path):
     assert stat.S_IMODE((outs / "w.csv").stat().st_mode) == 0o644
 
 
-def _fsize_limit(limit: int):
-    def pre() -> None:
-        import resource
+def _fsize_limit(limit: int) -> dict[int, tuple[int, int]]:
+    """The child's file-size limit (writes beyond it fail with EFBIG; Python ignores SIGXFSZ)."""
+    import resource
 
-        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
-        resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
-    return pre
+    return {resource.RLIMIT_FSIZE: (limit, limit)}
 
 
 def test_failing_second_output_leaves_first_untouched(tmp_path):
@@ -222,8 +224,8 @@ def test_failing_second_output_leaves_first_untouched(tmp_path):
     exist = tmp_path / "exist.json"
     exist.write_text('{"kept": true}\n')
     hashes = {p: sha(p) for p in (rec, exist)}
-    proc = spawn("identify", rec, "--out", exist, "--force", "--rerun", tmp_path / "x.rrd",
-                 preexec_fn=_fsize_limit(200_000))
+    proc = Forked("identify", rec, "--out", exist, "--force", "--rerun", tmp_path / "x.rrd",
+                  rlimits=_fsize_limit(200_000))
     _out, err = proc.communicate(timeout=120)
     lines = err.strip().splitlines()
     assert proc.returncode == 2 and len(lines) == 1, err
@@ -247,7 +249,7 @@ def _stop_when_staged(proc: subprocess.Popen, directory: Path, timeout: float = 
 @pytest.mark.parametrize("sig, code, line", [(signal.SIGTERM, 143, "kneerig: terminated"),
                                               (signal.SIGINT, 130, "kneerig: interrupted")])
 def test_signal_mid_write_leaves_no_temporary_file(tmp_path, sig, code, line):
-    _signal_mid_write(tmp_path, sig, code, line)
+    _signal_mid_write(tmp_path, sig, code, line, start=Forked)
 
 
 # registered first, so the last exit handler to run: the flag is set whatever ran before it
@@ -268,17 +270,17 @@ def test_sigint_exit_code_survives_cpythons_stale_interrupt_flag(tmp_path):
     (site / "sitecustomize.py").write_text(_STALE_FLAG)
     work = tmp_path / "work"
     work.mkdir()
-    _signal_mid_write(work, signal.SIGINT, 130, "kneerig: interrupted",
+    _signal_mid_write(work, signal.SIGINT, 130, "kneerig: interrupted", start=spawn,
                       env={**os.environ, "PYTHONPATH": str(site)})
 
 
-def _signal_mid_write(tmp_path, sig, code, line, **kw):
+def _signal_mid_write(tmp_path, sig, code, line, *, start, **kw):
     rec = tmp_path / "ref.mcap"
     shutil.copyfile(REFERENCE_REC, rec)
     old = tmp_path / "old.rrd"
     old.write_bytes(b"old replay\n")
     hashes = {p: sha(p) for p in (rec, old)}
-    proc = spawn("replay", rec, "--save", old, "--force", **kw)
+    proc = start("replay", rec, "--save", old, "--force", **kw)
     _stop_when_staged(proc, tmp_path)
     assert any(n.endswith(".lock") for n in listing(tmp_path))
     proc.send_signal(sig)
@@ -295,7 +297,7 @@ def test_sigterm_mid_recover_and_identify_leaves_nothing(tmp_path):
     before = sha(rec)
     for args in (["recover", rec, "--out", tmp_path / "fixed.mcap"],
                  ["identify", rec, "--out", tmp_path / "k.json", "--rerun", tmp_path / "k.rrd"]):
-        proc = spawn(*args)
+        proc = Forked(*args)
         _stop_when_staged(proc, tmp_path)
         proc.send_signal(signal.SIGTERM)
         proc.send_signal(signal.SIGCONT)
@@ -324,7 +326,7 @@ def test_simulate_force_sigkill_keeps_old_and_partial_readable(tmp_path, tiny):
     before = sha(out)
     partial = Path(partial_path(out))
     assert partial.name == "session.partial.mcap"
-    proc = spawn("simulate", "--out", out, "--force", "--realtime", *TINY)
+    proc = Forked("simulate", "--out", out, "--force", "--realtime", *TINY)
     try:
         _wait_for(partial, proc, lines=2)
     finally:
@@ -335,8 +337,7 @@ def test_simulate_force_sigkill_keeps_old_and_partial_readable(tmp_path, tiny):
     n = sum(1 for _ in reader)
     assert n > 0 and not reader.report.complete
     # the partial recording is never written over, not even with --force
-    rc = subprocess.run([sys.executable, "-m", "kneerig.cli", "simulate", "--out", str(out),
-                         "--force", *TINY], cwd=REPO, capture_output=True, text=True, timeout=60)
+    rc = fork_run("simulate", "--out", out, "--force", *TINY, timeout=60)
     lines = rc.stderr.strip().splitlines()
     assert rc.returncode == 2 and len(lines) == 1 and f"{partial} exists" in lines[0], rc.stderr
     assert sha(out) == before
@@ -351,12 +352,10 @@ def test_simulate_force_concurrent_and_aborted(tmp_path, tiny):
     shutil.copyfile(tiny, out)
     before = sha(out)
     partial = Path(partial_path(out))
-    first = spawn("simulate", "--out", out, "--force", "--realtime", *TINY)
+    first = Forked("simulate", "--out", out, "--force", "--realtime", *TINY)
     try:
         _wait_for(partial, first)
-        second = subprocess.run([sys.executable, "-m", "kneerig.cli", "simulate", "--out",
-                                 str(out), "--force", *TINY], cwd=REPO, capture_output=True,
-                                text=True, timeout=60)
+        second = fork_run("simulate", "--out", out, "--force", *TINY, timeout=60)
         assert second.returncode == 2
         assert second.stderr.strip().splitlines() == [
             f"kneerig: error: --out {out} is being written by another kneerig process"]

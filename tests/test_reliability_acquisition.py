@@ -1,4 +1,5 @@
-"""Interrupted acquisition in subprocesses: SIGKILL at random moments, and a full disk.
+"""Interrupted acquisition in separate processes (forked after kneerig's imports:
+``tests.helpers.Forked``): SIGKILL at random moments, and a full disk.
 
 The flush points (cumulative samples per flush) are taken from the chunk table of the same
 session run to completion: the writer closes one chunk per flush, and flushes are triggered by
@@ -19,8 +20,8 @@ from recordings import recording_format as rf
 from recordings.recover import recover_file
 from recordings.writer import flushlog_path
 from kneerig.cli import main
-from tests.helpers import (DISK_OPTS, KILL_OPTS, chunk_table, flush_points, fork_cli, log_lines,
-                           samples_of, spawn)
+from tests.helpers import (DISK_OPTS, KILL_OPTS, Forked, chunk_table, flush_points, fork_cli,
+                           log_lines, samples_of)
 
 N_KILLS = 22
 
@@ -87,11 +88,9 @@ def test_sigkill_at_random_moments_loses_nothing_flushed(tmp_path):
     assert outcomes["equal_to_log"] + outcomes["one_flush_ahead_of_log"] >= N_KILLS // 2
 
 
-def _limit_fsize(limit: int):
-    def pre() -> None:
-        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
-        resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
-    return pre
+def _limit_fsize(limit: int) -> dict[int, tuple[int, int]]:
+    """The child's file-size limit (writes beyond it fail with EFBIG; Python ignores SIGXFSZ)."""
+    return {resource.RLIMIT_FSIZE: (limit, limit)}
 
 
 @pytest.mark.parametrize("fraction", [0.35, 0.7])
@@ -101,7 +100,7 @@ def test_disk_full_during_acquisition(tmp_path, fraction):
     table = chunk_table(full)
     limit = int(table[0].start + fraction * (table[-1].end - table[0].start))
     out = tmp_path / "full_disk.mcap"
-    proc = spawn("simulate", "--out", str(out), *DISK_OPTS, preexec_fn=_limit_fsize(limit))
+    proc = Forked("simulate", "--out", str(out), *DISK_OPTS, rlimits=_limit_fsize(limit))
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 1, err
     lines = err.strip().splitlines()

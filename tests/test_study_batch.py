@@ -13,7 +13,6 @@ import json
 import shutil
 import struct
 import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -23,6 +22,7 @@ from scipy import stats
 
 from kneerig.cli import main as kneerig_main
 from kneerig.knee import paper_reference
+from tests.helpers import fork_run
 
 REPO = Path(__file__).resolve().parents[1]
 SIM = ["--rate", "20", "--settle-s", "1", "--baseline-s", "1", "--hold-s", "3", "--recovery-s", "1",
@@ -33,8 +33,8 @@ SCALES = {"S1": 0.8, "S2": 0.95, "S3": 1.1, "S4": 1.25}
 
 
 def _cli(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "kneerig.cli", *args], cwd=REPO, capture_output=True,
-                          text=True, timeout=300)
+    """The command line in its own process (forked after kneerig's imports: tests.helpers.Forked)."""
+    return fork_run(*args, timeout=300)
 
 
 @pytest.fixture(scope="module")
@@ -330,10 +330,9 @@ def test_study_mean_ci_and_paired_differences(cohort, serial_run, tmp_path):
 def test_catalog_of_an_imported_simvitro_session(tmp_path):
     from mcap.reader import make_reader
 
-    from tests import simvitro_fixture as fx
-
     from recordings.catalog import catalog_recording
     from recordings.recording_format import message_classes
+    from tests import simvitro_fixture as fx
 
     folders = fx.write_trial_set(tmp_path / "trials", fx.FixtureKnee(), seed=3)
     chosen = [folders[0], folders[3]]  # 0 and 30 degrees
