@@ -2,7 +2,9 @@
 
 Most checks run ``kneerig.cli.main`` in-process (fast: they are refused before any work). The
 viewer tests run the CLI in a subprocess with a timeout as a hang guard (not a benchmark); a fake
-``rerun`` executable on PATH stands in for a viewer that closes or never answers.
+``rerun`` executable on PATH stands in for a viewer that closes or never answers. (The CLI's
+processes are forked after kneerig's imports, ``tests.helpers.Forked``: a process of its own with
+its own environment, signals and exit code; rerun is imported in it, not before the fork.)
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ from pathlib import Path
 import pytest
 
 from kneerig.cli import main
+from tests.helpers import Forked, fork_run
 
 REPO = Path(__file__).resolve().parents[1]
 SHORT = ["--rate", "100", "--series", "intact", "--loads", "0", "--repeats", "1", "--settle-s", "1",
@@ -260,14 +263,9 @@ def fake_viewer(tmp_path):
                 pass
 
 
-def _cli(*args: str) -> list[str]:
-    return [sys.executable, "-m", "kneerig.cli", *args]
-
-
 def test_spawn_without_display_is_one_line_within_seconds(small_recording):
     env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
-    proc = subprocess.run(_cli("replay", str(small_recording), "--spawn"), cwd=REPO, env=env,
-                          capture_output=True, text=True, timeout=30)  # hang guard
+    proc = fork_run("replay", small_recording, "--spawn", env=env, timeout=30)  # hang guard
     lines = proc.stderr.strip().splitlines()
     assert proc.returncode == 2, proc.stderr
     assert len(lines) == 1 and "needs a display" in lines[0] and "DISPLAY" in lines[0]
@@ -308,8 +306,7 @@ def test_viewer_command_binds_localhost_with_flags_of_the_installed_rerun():
 def test_closed_viewer_ends_the_command_in_one_line(fake_viewer, small_recording):
     env, pids = fake_viewer
     env = dict(env, FAKE_VIEWER_LIFE_S="1.5")
-    proc = subprocess.run(_cli("replay", str(small_recording), "--spawn"), cwd=REPO, env=env,
-                          capture_output=True, text=True, timeout=60)  # hang guard
+    proc = fork_run("replay", small_recording, "--spawn", env=env, timeout=60)  # hang guard
     lines = proc.stderr.strip().splitlines()
     assert proc.returncode == 1, proc.stderr
     assert lines[-1].startswith("kneerig: error: the rerun viewer closed (exit code 3)")
@@ -333,8 +330,7 @@ def _listeners(port: int) -> list[str]:
 
 
 def _interrupt_when_listening(argv: list[str], port: int, env: dict[str, str]):
-    proc = subprocess.Popen(argv, cwd=REPO, env=env, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.PIPE, text=True)
+    proc = Forked(*argv, env=env)
     try:
         deadline = time.monotonic() + 60
         while not _listeners(port) and proc.poll() is None and time.monotonic() < deadline:
@@ -357,7 +353,7 @@ def test_serve_listens_on_localhost_only_and_ctrl_c_exits_130(small_recording):
 
     port = free_port()
     code, err, listeners, _ = _interrupt_when_listening(
-        _cli("replay", str(small_recording), "--serve", "--port", str(port)), port, dict(os.environ))
+        ["replay", str(small_recording), "--serve", "--port", str(port)], port, dict(os.environ))
     assert listeners == ["0100007F"], listeners  # 127.0.0.1, and nothing on 0.0.0.0 or ::
     assert code == 130, err
     assert err.strip().splitlines()[-1] == "kneerig: interrupted"
@@ -366,8 +362,7 @@ def test_serve_listens_on_localhost_only_and_ctrl_c_exits_130(small_recording):
 
 def test_ctrl_c_while_waiting_on_a_silent_viewer_exits_130(fake_viewer, small_recording):
     env, _ = fake_viewer
-    proc = subprocess.Popen(_cli("replay", str(small_recording), "--spawn"), cwd=REPO, env=env,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    proc = Forked("replay", small_recording, "--spawn", env=env)
     try:
         deadline = time.monotonic() + 60
         while "streaming" not in _peek(proc) and proc.poll() is None and time.monotonic() < deadline:
@@ -384,7 +379,7 @@ def test_ctrl_c_while_waiting_on_a_silent_viewer_exits_130(fake_viewer, small_re
     assert err.strip().splitlines()[-1] == "kneerig: interrupted"
 
 
-def _peek(proc: subprocess.Popen) -> str:
+def _peek(proc: Forked) -> str:
     """Non-blocking read of what the process wrote to stderr so far."""
     import select
 
@@ -423,8 +418,7 @@ def test_real_viewer_that_cannot_open_a_window_is_one_line(small_recording):
         pytest.skip("no rerun executable")
     env = dict(os.environ, DISPLAY=":987")
     env.pop("WAYLAND_DISPLAY", None)
-    proc = subprocess.run(_cli("replay", str(small_recording), "--spawn"), cwd=REPO, env=env,
-                          capture_output=True, text=True, timeout=60)  # hang guard
+    proc = fork_run("replay", small_recording, "--spawn", env=env, timeout=60)  # hang guard
     lines = proc.stderr.strip().splitlines()
     assert proc.returncode == 1, proc.stderr
     # it may die before or just after it listens: "exited at start" or "closed ... before"
