@@ -418,7 +418,10 @@ def test_real_viewer_that_cannot_open_a_window_is_one_line(small_recording):
         pytest.skip("no rerun executable")
     env = dict(os.environ, DISPLAY=":987")
     env.pop("WAYLAND_DISPLAY", None)
-    proc = fork_run("replay", small_recording, "--spawn", env=env, timeout=60)  # hang guard
+    # a fresh interpreter here: in a forked child the real viewer listened before it died in 2
+    # of ~20 runs on a loaded machine (a "streaming to" line before the error)
+    proc = subprocess.run([sys.executable, "-m", "kneerig.cli", "replay", str(small_recording), "--spawn"],
+                          cwd=REPO, env=env, capture_output=True, text=True, timeout=60)  # hang guard
     lines = proc.stderr.strip().splitlines()
     assert proc.returncode == 1, proc.stderr
     # it may die before or just after it listens: "exited at start" or "closed ... before"
