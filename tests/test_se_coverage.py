@@ -74,7 +74,9 @@ def recordings(tmp_path_factory: pytest.TempPathFactory) -> list[Path]:
     d = tmp_path_factory.mktemp("se")
     for seed in (11, 12, 13):
         path = d / f"s{seed}.mcap"
-        assert main(["simulate", "--out", str(path), "--seed", str(seed), "--rate", "20", "--settle-s", "10"]) == 0
+        # 2 s blocks: the samples, events and truth of the default 0.5 s blocks, fewer messages
+        assert main(["simulate", "--out", str(path), "--seed", str(seed), "--rate", "20", "--settle-s", "10",
+                     "--block-s", "2"]) == 0
         out.append(path)
     return out
 
