@@ -34,6 +34,33 @@ class Base:
         return f"Base({len(self.data)} bytes)"
 
 
+def _commands(f: Path, work: Path) -> list[tuple[str, list[str]]]:
+    return [("info", ["info", str(f)]), ("check", ["check", str(f)]),
+            ("recover", ["recover", str(f), "--out", str(work / "r.mcap"), "--force"]),
+            ("identify", ["identify", str(f), "--window-s", "0.5", "1.5", "--baseline-s", "0.5"])]
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_parser(tmp_path_factory):
+    """``main``'s argument parser built once for this module's ~900 in-process commands (6 ms
+    each to build, half of the fuzz's time; what is fuzzed is the reading of the bytes). It
+    parses the four commands as a fresh parser does, before and after the examples."""
+    from kneerig import cli
+
+    parser = cli.build_parser()
+    work = tmp_path_factory.mktemp("parser")
+
+    def same_as_fresh() -> None:
+        for _, argv in _commands(work / "m.mcap", work):
+            assert vars(parser.parse_args(argv)) == vars(cli.build_parser().parse_args(argv)), argv
+
+    same_as_fresh()
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(cli, "build_parser", lambda: parser)
+        yield
+    same_as_fresh()
+
+
 @pytest.fixture(scope="module")
 def base(tmp_path_factory) -> Base:
     path = tmp_path_factory.mktemp("fuzz") / "base.mcap"
@@ -60,10 +87,7 @@ def exercise(data: bytes, work: Path, capsys) -> None:
                 pass
         except KneerigError as error:
             assert "\n" not in str(error)
-        for cmd, argv in (("info", ["info", str(f)]), ("check", ["check", str(f)]),
-                          ("recover", ["recover", str(f), "--out", str(work / "r.mcap"), "--force"]),
-                          ("identify", ["identify", str(f), "--window-s", "0.5", "1.5",
-                                        "--baseline-s", "0.5"])):
+        for cmd, argv in _commands(f, work):
             code = main(argv)
             err = capsys.readouterr().err
             assert code in ALLOWED[cmd], (cmd, code, err)
