@@ -87,11 +87,10 @@ def spawn(*args, **kw) -> subprocess.Popen:
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kw)
 
 
-# modules a forked command finds imported (numpy, scipy, mcap, protobuf and kneerig's stages up to
-# the reduction); rerun and pandas are left to the command (they start threads, rerun reads its
-# log settings when it starts)
-FORK_PRELOAD = ["tests.helpers", "recordings.check", "recordings.recover", "reduction.identify",
-                "reduction.cli", "knee_model.cli"]
+# what a forked command finds imported: numpy, scipy, mcap, protobuf and kneerig's stages and
+# command registrars (tests/forkserver_warm.py; rerun and pandas are left to the commands: they
+# start threads, and rerun reads its log settings when it starts)
+FORK_PRELOAD = ["tests.forkserver_warm"]
 
 
 def _forkserver():
