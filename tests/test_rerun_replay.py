@@ -17,8 +17,10 @@ NS = 1_000_000_000
 def replayed(tmp_path_factory):
     d = tmp_path_factory.mktemp("replay")
     rec = d / "rec.mcap"
+    # 2 s blocks (the samples of 0.5 s blocks, fewer messages); the block-boundary binning is
+    # checked on the decimated fixture's 0.5 s blocks
     assert main(["simulate", "--out", str(rec), "--rate", "50", "--noise", "none", "--repeats", "2",
-                 "--settle-s", "10", "--recovery-s", "5"]) == 0
+                 "--settle-s", "10", "--recovery-s", "5", "--block-s", "2"]) == 0
     out = d / "rec.rrd"
     assert main(["replay", str(rec), "--save", str(out), "--exaggerate", "15", "--full-rate"]) == 0
     return rec, out, read_rrd(out)
