@@ -1,7 +1,8 @@
 """Issue 9's user-mistakes and damage corpus, one test per entry (see ``tests/trust_corpus.py``).
 
-Each entry runs the real console script in a subprocess (no display, stdin closed) on a private
-copy of the reference recording and is judged by :func:`trust_corpus.judge`: the exit code and
+Each entry runs the console script's ``run()`` in a process of its own (forked after kneerig's
+imports, ``tests.helpers.Forked``; no display, stdin /dev/null) on a private copy of the
+reference recording and is judged by :func:`trust_corpus.judge`: the exit code and
 the one stderr line, every input's SHA-256 unchanged, every pre-existing output unchanged unless
 the command succeeded with ``--force``, no temporary file left behind, and for damaged
 recordings a K equal to ``identify`` on ``recover``'s output (or a refusal).
