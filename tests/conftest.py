@@ -32,3 +32,30 @@ from hypothesis import settings as _settings
 _settings.register_profile("ci", derandomize=True, print_blob=True)
 if _os.environ.get("CI"):
     _settings.load_profile("ci")
+
+
+# xdist (`-n 2`): whole test files per worker (a module's fixtures are built once, on one worker),
+# handed out slowest first so that the quick files fill in at the end. The order is a measurement
+# (per-file seconds of `-n 2` on 2 cores, December 2026), not a requirement: files not listed run
+# after these in collection order; an explicit --dist other than the default is left alone.
+SLOWEST_FIRST = (
+    "test_trust_corpus.py", "test_trust_reading.py", "test_trust_bounds.py", "test_study_batch.py",
+    "test_api.py", "test_reduction_sim.py", "test_outputs.py", "test_cohort_study.py",
+    "test_reduction_synth.py", "test_reliability_acquisition.py", "test_reliability_fuzz.py",
+    "test_rerun_replay.py", "test_reliability_damage.py", "test_acquisition_cli.py",
+)
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: i for i, name in enumerate(SLOWEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: files stay whole
+
+
+@pytest.hookimpl(optionalhook=True)
+def pytest_xdist_make_scheduler(config, log):
+    if config.getoption("dist") != "load":  # the default of -n; any other choice is the user's
+        return None
+    from xdist.scheduler import LoadFileScheduling
+
+    config.option.loadscopereorder = False  # keep SLOWEST_FIRST's order
+    return LoadFileScheduling(config, log)
