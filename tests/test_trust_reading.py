@@ -61,8 +61,20 @@ def issue_flip(tmp_path_factory, ref_bytes) -> Path:
     return flipped(tmp_path_factory.mktemp("flip"), ref_bytes, FLIP_BYTE, FLIP_BIT)
 
 
-def test_issue_flip_is_caught_and_named(issue_flip, undamaged):
-    code, doc, err = identify(issue_flip)
+@pytest.fixture(scope="module")
+def issue_flip_identified(issue_flip) -> tuple[int, str, str]:
+    """``identify --json`` on the issue's flip, run once for this module's four tests that read
+    it (exit code, stdout text, stderr): each test parses its own copy of the document."""
+    return run("identify", str(issue_flip), "--json")
+
+
+def parsed(identified: tuple[int, str, str]) -> tuple[int, dict | None, str]:
+    code, out, err = identified
+    return code, (json.loads(out) if code == 0 else None), err
+
+
+def test_issue_flip_is_caught_and_named(issue_flip, issue_flip_identified, undamaged):
+    code, doc, err = parsed(issue_flip_identified)
     assert code == 0, err
     # the flipped chunk (t = 1170.0 .. 1172.0 s, inside an ACL-cut fz read window) is skipped
     # and named: K is not the undamaged K, so the warning must say why
@@ -77,7 +89,7 @@ def test_issue_flip_is_caught_and_named(issue_flip, undamaged):
     assert code == 0 and abs(json.loads(out)["K_knee"][2][2] - 52.562) < 1e-3
 
 
-def test_info_check_identify_agree_damaged(issue_flip):
+def test_info_check_identify_agree_damaged(issue_flip, issue_flip_identified):
     from reduction.measure import MeasureOptions, scan_recording
 
     code, out, _ = run("info", str(issue_flip), "--json")
@@ -87,19 +99,19 @@ def test_info_check_identify_agree_damaged(issue_flip):
     code, out, _ = run("check", str(issue_flip), "--json")
     assert code == 1 and json.loads(out)["status"] == "damaged"
     assert scan_recording(issue_flip, options=MeasureOptions()).report.status == "damaged"
-    code, doc, _ = identify(issue_flip)
+    code, doc, _ = parsed(issue_flip_identified)
     assert code == 0 and doc["provenance"]["recording_status"] == "damaged"
     code, out, _ = run("info", str(REFERENCE), "--json")
     assert json.loads(out)["status"] == "complete"
 
 
-def test_identify_reads_past_damage_as_recover_does(issue_flip, tmp_path):
+def test_identify_reads_past_damage_as_recover_does(issue_flip, issue_flip_identified, tmp_path):
     from recordings.recover import recover_file
 
     fixed = tmp_path / "fixed.mcap"
     result = recover_file(issue_flip, fixed)
     assert result.exit_code == 3  # the damaged chunk is lost
-    code, doc, err = identify(issue_flip)
+    code, doc, err = parsed(issue_flip_identified)
     code_r, doc_r, err_r = identify(fixed)
     assert code == code_r == 0, (err, err_r)
     np.testing.assert_array_equal(np.array(doc["K_knee"]), np.array(doc_r["K_knee"]))

@@ -584,9 +584,9 @@ def b_two_simulates(ws: Workspace) -> Case:
         assert code == 0, f"neither writer succeeded: {e[:300]}"
         r = run_subprocess(Case(["check", out], {0}))
         assert r.code == 0, f"the surviving file does not check clean: {r.out[-300:]}"
-    # a realtime session of ~4.5 s: the second writer (forked, at once) starts while the first
+    # a realtime session of ~3.5 s: the second writer (forked, at once) starts while the first
     # holds the file (its lock exists)
-    case = Case(["simulate", "--out", out, "--force", "--realtime", *SMALL_SIM, "--settle-s", "2",
+    case = Case(["simulate", "--out", out, "--force", "--realtime", *SMALL_SIM,
                  "--series", "acl_cut", "--loads", "0", "--repeats", "1"], {2},
                 line=r"another|lock|busy|in use", run=_two_at_once, check=check, timeout=120)
     case.__dict__["_ready"] = (ws.dir, ".same.mcap.lock")
