@@ -1,17 +1,24 @@
 """Helpers shared by the test files and ``bench/reliability_tally.py`` (one copy of each).
 
-Test files import them as ``from tests.helpers import ...``; the bench script puts ``tests/`` on
-``sys.path`` and imports ``helpers``. Expected values still come from independent sources (the
+Test files and the bench scripts import them one way only, ``from tests.helpers import ...``
+(and ``tests.simvitro_fixture``, ``tests.trust_corpus`` likewise): pytest's ``pythonpath = ["."]``
+puts the repository root on ``sys.path`` (``.ci/run`` runs pytest there too); a bench script puts
+the root on ``sys.path`` itself. Expected values still come from independent sources (the
 mcap library, the protobuf runtime, rerun's reader): these are readers and runners, never oracles
 of kneerig's own numbers.
 """
 
 from __future__ import annotations
 
+import contextlib
 import io
 import json
+import os
+import shutil
+import signal
 import subprocess
 import sys
+import tempfile
 from collections import defaultdict
 from contextlib import redirect_stderr, redirect_stdout
 from dataclasses import dataclass
@@ -80,28 +87,179 @@ def spawn(*args, **kw) -> subprocess.Popen:
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kw)
 
 
-def _cli_exit(argv: list[str]) -> None:
-    """Body of a :func:`fork_cli` child: the command line, output discarded, its exit code."""
-    import os
-
-    devnull = os.open(os.devnull, os.O_WRONLY)
-    os.dup2(devnull, 1)
-    os.dup2(devnull, 2)
-    sys.exit(main(argv))
+# what a forked command finds imported: numpy, scipy, mcap, protobuf and kneerig's stages and
+# command registrars (tests/forkserver_warm.py; rerun and pandas are left to the commands: they
+# start threads, and rerun reads its log settings when it starts)
+FORK_PRELOAD = ["tests.forkserver_warm"]
 
 
-def fork_cli(*args):
-    """``kneerig ARGS`` in a new process forked from a server that has kneerig imported
-    (``multiprocessing`` forkserver: no interpreter start-up per process, and no fork of the
-    multithreaded test process). A real process: ``.kill()`` sends SIGKILL; output discarded.
-    """
+def _forkserver():
     import multiprocessing
 
     ctx = multiprocessing.get_context("forkserver")
-    ctx.set_forkserver_preload(["tests.helpers"])
-    proc = ctx.Process(target=_cli_exit, args=([str(a) for a in args],), daemon=True)
-    proc.start()
-    return proc
+    ctx.set_forkserver_preload(FORK_PRELOAD)
+    return ctx
+
+
+def _console_child(argv: list[str], out_path: str, err_path: str, env: dict[str, str] | None,
+                   cwd: str, rlimits: dict[int, tuple[int, int]]) -> None:
+    """Body of a :class:`Forked` child: what ``python -m kneerig.cli ARGV`` does after its
+    imports -- ``kneerig.cli.run()`` with ``sys.argv``, stdin from /dev/null, stdout/stderr to
+    files, the interpreter's exit (threads joined, ``atexit`` handlers, streams flushed; an
+    uncaught exception prints its traceback and exits 1)."""
+    import atexit
+    import resource
+    import threading
+    import traceback
+
+    for which, limits in rlimits.items():
+        resource.setrlimit(which, limits)
+    os.chdir(cwd)
+    if env is not None:
+        os.environ.clear()
+        os.environ.update(env)
+    fd = os.open(os.devnull, os.O_RDONLY)
+    os.dup2(fd, 0)
+    os.close(fd)
+    for num, path in ((1, out_path), (2, err_path)):
+        fd = os.open(path, os.O_WRONLY | os.O_APPEND)
+        os.dup2(fd, num)
+        os.close(fd)
+    enc = sys.stdout.encoding if sys.stdout else "utf-8"
+    # the interpreter's own streams, on the new fds (live until the child exits)
+    sys.stdin = open(0, encoding=enc, closefd=False)  # noqa: SIM115
+    sys.stdout = open(1, "w", encoding=enc, closefd=False)  # noqa: SIM115
+    sys.stderr = open(2, "w", encoding=enc, errors="backslashreplace", closefd=False,  # noqa: SIM115
+                      buffering=1)
+    sys.argv = [str(REPO / "kneerig" / "cli.py"), *argv]
+    from kneerig import cli as _cli
+
+    try:
+        _cli.run()
+        code = 0
+    except SystemExit as stop:
+        if stop.code is None or isinstance(stop.code, int):
+            code = stop.code or 0
+        else:
+            print(stop.code, file=sys.stderr)
+            code = 1
+    except BaseException:  # noqa: BLE001 -- what the interpreter does with an uncaught exception
+        traceback.print_exc()
+        code = 1
+    with contextlib.suppress(Exception):
+        threading._shutdown()  # type: ignore[attr-defined]  # join non-daemon threads
+    atexit._run_exitfuncs()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):
+            pass
+    os._exit(code & 0xFF)
+
+
+class Forked:
+    """``python -m kneerig.cli ARGS`` as a real process forked from a ``multiprocessing``
+    forkserver that has numpy, scipy, mcap and kneerig imported: the interpreter start-up and
+    imports are paid once per test worker, not per command, and the test process (threads,
+    pytest's state) is never forked. Shaped like :class:`subprocess.Popen` with text output:
+    ``pid``, ``poll``, ``wait``, ``send_signal``, ``terminate``, ``kill``, ``communicate``,
+    ``returncode`` (negative: killed by that signal), and ``stdout``/``stderr`` readable while it
+    runs (files, not pipes: a full pipe never blocks the child). stdin is /dev/null; ``env`` is
+    the child's whole environment (default: this process's); ``rlimits`` maps a
+    ``resource.RLIMIT_*`` to the (soft, hard) limits the child sets before it runs (they apply
+    to its captured output too); ``capture=False`` sends the output to /dev/null.
+    """
+
+    def __init__(self, *args, env: dict[str, str] | None = None,
+                 rlimits: dict[int, tuple[int, int]] | None = None, capture: bool = True) -> None:
+        self.args = [str(a) for a in args]
+        self._dir = tempfile.mkdtemp(prefix="kneerig-forked-") if capture else None
+        if capture:
+            out, err = os.path.join(self._dir, "out"), os.path.join(self._dir, "err")
+            for path in (out, err):
+                open(path, "wb").close()
+            # read while the child runs, closed by communicate()
+            self.stdout = open(out, encoding="utf-8", errors="replace")  # noqa: SIM115
+            self.stderr = open(err, encoding="utf-8", errors="replace")  # noqa: SIM115
+        else:
+            out = err = os.devnull
+            self.stdout, self.stderr = io.StringIO(), io.StringIO()
+        self._proc = _forkserver().Process(
+            target=_console_child,
+            args=(self.args, out, err, dict(os.environ) if env is None else dict(env), str(REPO),
+                  dict(rlimits or {})),
+            daemon=True)
+        self._proc.start()
+        self.pid = self._proc.pid
+        self.returncode: int | None = None
+
+    @property
+    def process(self):
+        """The ``multiprocessing.Process`` (``.kill()``, ``.is_alive()``, ``.join()``,
+        ``.exitcode``)."""
+        return self._proc
+
+    def poll(self) -> int | None:
+        if self.returncode is None and not self._proc.is_alive():
+            self._proc.join()
+            self.returncode = self._proc.exitcode
+        return self.returncode
+
+    def wait(self, timeout: float | None = None) -> int:
+        self._proc.join(timeout)
+        if self.poll() is None:
+            raise subprocess.TimeoutExpired(self.args, timeout)
+        return self.returncode
+
+    def send_signal(self, sig: int) -> None:
+        if self.poll() is None:
+            os.kill(self.pid, sig)
+
+    def terminate(self) -> None:
+        self.send_signal(signal.SIGTERM)
+
+    def kill(self) -> None:
+        self.send_signal(signal.SIGKILL)
+
+    def communicate(self, timeout: float | None = None) -> tuple[str, str]:
+        """Wait (``subprocess.TimeoutExpired`` after ``timeout``, the process left running), then
+        the (stdout, stderr) text not read yet."""
+        self.wait(timeout)
+        texts = tuple(f.read() for f in (self.stdout, self.stderr))
+        self._cleanup()
+        return texts
+
+    def _cleanup(self) -> None:
+        for f in (getattr(self, "stdout", None), getattr(self, "stderr", None)):
+            if f is not None:
+                f.close()
+        if getattr(self, "_dir", None):
+            shutil.rmtree(self._dir, ignore_errors=True)
+            self._dir = None
+
+    def __del__(self) -> None:
+        self._cleanup()
+
+
+def fork_run(*args, timeout: float = 300, env: dict[str, str] | None = None,
+             rlimits: dict[int, tuple[int, int]] | None = None) -> subprocess.CompletedProcess:
+    """:class:`Forked` run to the end, shaped like :func:`kneerig`'s result (``returncode``,
+    ``stdout``, ``stderr``); ``subprocess.TimeoutExpired`` (the child killed) after ``timeout``."""
+    proc = Forked(*args, env=env, rlimits=rlimits)
+    try:
+        out, err = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.communicate()
+        raise
+    return subprocess.CompletedProcess(proc.args, proc.returncode, out, err)
+
+
+def fork_cli(*args):
+    """``kneerig ARGS`` in a :class:`Forked` process, output discarded: its
+    ``multiprocessing.Process`` (``.kill()`` sends SIGKILL, ``.is_alive()``, ``.join()``,
+    ``.exitcode``)."""
+    return Forked(*args, capture=False).process
 
 
 # --------------------------------------------------------------------------------------------

@@ -7,8 +7,8 @@ import json
 import numpy as np
 import pytest
 
-import simvitro_fixture as fx
-from helpers import scale_balanced_error
+from tests import simvitro_fixture as fx
+from tests.helpers import scale_balanced_error
 from recordings import simvitro as sv
 from kneerig import jcs
 from reduction import laxity
