@@ -16,7 +16,7 @@ from acquisition.calibration_options import CalibrationSessionOptions
 from recordings.calibration_cli import write_calibration_session
 from acquisition.isl import ISLCalibration, Potentiometers
 from acquisition.isl_tolerance import nominal_calibration, true_calibration
-from helpers import cli, one_line_error, read_truth, run, scale_balanced_error
+from tests.helpers import cli, one_line_error, read_truth, run, scale_balanced_error
 from kneerig.errors import CalibrationError
 from reduction.isl_calibration import (Stations, check_stations, pose_error_summary, pose_residuals,
                                        read_calibration_session, split_stations)
