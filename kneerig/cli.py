@@ -88,7 +88,9 @@ def _registrars() -> list[Registrar]:
     from reduction import cli as reduction_cli
     from reduction import replay_cli
 
-    return [recordings_cli.register, reduction_cli.register, replay_cli.register,
+    return [recordings_cli.register,
+            __import__("reduction.live_cli", fromlist=["register"]).register,  # --live, follow
+            reduction_cli.register, replay_cli.register,
             __import__("reduction.laxity_cli", fromlist=["register"]).register,  # import, laxity
             __import__("reduction.study_cli", fromlist=["register"]).register,  # catalog, batch, study
             knee_model_cli.register, integrity_cli.register, cohort_cli.register]

@@ -39,6 +39,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--magnitudes-acl-cut", metavar="6 VALUES", help="comma-separated N, N mm (default: paper)")
     add_options(p, SimulationOptions, ("nonlinearity", "block_s"))
     p.add_argument("--realtime", action="store_true", help="pace the writing in wall-clock time")
+    p.add_argument("--start", metavar="ISO8601",
+                   help="session start time (default: a fixed date, or the clock with --realtime)")
     p.add_argument("--force", action="store_true",
                    help="replace an existing output when the session completed")
     p.set_defaults(handler=run_simulate)
@@ -132,7 +134,7 @@ def run_simulate(args: argparse.Namespace) -> int:
                         settle_s=args.settle_s, baseline_s=args.baseline_s, hold_s=args.hold_s,
                         recovery_s=args.recovery_s, **plan_kw)
     opts = options_from_args(SimulationOptions, args, realtime=args.realtime, plan=plan,
-                             specimen=specimen)
+                             specimen=specimen, start=getattr(args, "start", None))
     check_simulate_bounds(opts, args.out)
     prep = prepare_simulation(opts)
     rig = prep.rig
@@ -165,10 +167,14 @@ def run_simulate(args: argparse.Namespace) -> int:
         from tqdm import tqdm
 
         bar = tqdm(total=total, unit="sample", unit_scale=True, desc="simulate", file=sys.stderr)
+    sink: Any = writer
+    wrap = getattr(args, "wrap_sink", None)  # a later stage's tee (reduction.live_cli: --live)
     try:
+        if wrap is not None:
+            sink = wrap(writer, session=prep.session, calibration=prep.calibration)
         writer.open(session=prep.session, calibration=prep.calibration,
                     simulation_truth=prep.truth, overwrite=False)
-        engine = RunEngine(rig, writer, rate_hz=prep.rate_hz, block_samples=prep.block_samples,
+        engine = RunEngine(rig, sink, rate_hz=prep.rate_hz, block_samples=prep.block_samples,
                            start_ns=prep.start_ns, realtime=args.realtime,
                            should_stop=lambda: stop["signal"] is not None,
                            progress=bar.update if bar is not None else None)
@@ -177,6 +183,8 @@ def run_simulate(args: argparse.Namespace) -> int:
             tx.adopt("--out", write_path)  # the new recording replaces the old one now
         tx.commit()
     finally:
+        if sink is not writer:
+            sink.end()  # idempotent: the display is done (or given up) when the engine is
         if bar is not None:
             bar.close()
         for s, h in old.items():

@@ -346,7 +346,8 @@ def _resync(mm: Any, start: int, size: int) -> int | None:
 
 
 def walk_records(path: str | os.PathLike[str], state: WalkState, *, validate_crcs: bool = True,
-                 policy: str = "skip", require_magic: bool = False) -> Iterator[tuple[int, Any]]:
+                 policy: str = "skip", require_magic: bool = False,
+                 start: int = 8) -> Iterator[tuple[int, Any]]:
     """Yield ``(opcode, record)`` for every readable data record, in file order.
 
     Parameters
@@ -362,6 +363,9 @@ def walk_records(path: str | os.PathLike[str], state: WalkState, *, validate_crc
     require_magic
         Raise :class:`RecordingError` ("not an MCAP file") when the file does not start with
         the MCAP magic, instead of searching it for intact chunks (what ``recover`` does).
+    start
+        Byte offset of the first record to read (a record boundary found by an earlier walk,
+        e.g. its ``cut_off_at``: ``kneerig follow`` re-walks a growing file from there).
 
     Raises
     ------
@@ -387,7 +391,7 @@ def walk_records(path: str | os.PathLike[str], state: WalkState, *, validate_crc
         try:
             if require_magic and bytes(mm[:8]) != MCAP_MAGIC:
                 raise RecordingError(f"{p}: not an MCAP file (bad magic)")
-            for item in _walk(mm, size, state, validate_crcs, policy):
+            for item in _walk(mm, size, state, validate_crcs, policy, start):
                 if policy == "strict" and state.damage:
                     break
                 yield item
@@ -404,8 +408,8 @@ def _police(path: Path, state: WalkState, policy: str) -> None:
         raise DamagedRecordingError(f"{path}: {state.damage[0].detail}")
 
 
-def _walk(mm: Any, size: int, state: WalkState, validate_crcs: bool, policy: str
-          ) -> Iterator[tuple[int, Any]]:
+def _walk(mm: Any, size: int, state: WalkState, validate_crcs: bool, policy: str,
+          start: int = 8) -> Iterator[tuple[int, Any]]:
     from mcap.data_stream import ReadDataStream
     from mcap.records import Channel, Header, Message, Metadata, MessageIndex, Schema
 
@@ -419,7 +423,7 @@ def _walk(mm: Any, size: int, state: WalkState, validate_crcs: bool, policy: str
     if state.damage and policy == "strict":
         return
     state.magic_ok = bytes(mm[:8]) == MCAP_MAGIC
-    pos = 8
+    pos = max(8, int(start)) if state.magic_ok else 8
     crc_ok = True  # the data section can be checked (no garbage skipped)
     if not state.magic_ok:
         nxt = _resync(mm, 0, size)

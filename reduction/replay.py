@@ -438,6 +438,11 @@ class _Replayer:
             sl = slice(first, None, self.scene_step)
             self.emit_jcs(t[sl], q[sl], slot)  # at the scene's rows: cheap beside the 24 series
             self.scene(t[sl], v_isl[sl], q[sl], f[sl], slot)
+        self.rows_logged(t, q, slot)
+
+    def rows_logged(self, t: np.ndarray, q: np.ndarray, slot: _Slot) -> None:
+        """Called with every batch of logged rows (``t`` s, ``q`` ``(n, 6)``); the live view's
+        operator cues (:mod:`reduction.live`) listen here; replay does nothing."""
 
     def emit_jcs(self, t: np.ndarray, q: np.ndarray, slot: _Slot) -> None:
         """``timeseries/jcs/*``: Grood–Suntay coordinates of the rows' pose ``T_eq pose(q)``."""
@@ -589,8 +594,9 @@ class _Replayer:
         rec.reset_time()
 
 
-def replay_blueprint() -> Any:
-    """3D rig beside q, wrench, protocol and (tabbed) raw-voltage plots, and the event log."""
+def replay_blueprint(*, extra: tuple[Any, ...] = ()) -> Any:
+    """3D rig beside q, wrench, protocol and (tabbed) raw-voltage plots, and the event log
+    (``extra`` views go below the log: the live view's operator cues)."""
     import rerun.blueprint as rrb
 
     plots = rrb.Vertical(
@@ -606,6 +612,7 @@ def replay_blueprint() -> Any:
             rrb.TimeSeriesView(origin="/timeseries/jcs/rotation_deg", name="JCS rotation (deg)"),
         ),
         rrb.TextLogView(origin="/events", name="events"),
+        *extra,
     )
     return rrb.Blueprint(
         rrb.Horizontal(rrb.Spatial3DView(origin="/rig", name="rig (3D)"), plots, column_shares=[1, 1]),

@@ -1,0 +1,662 @@
+"""The live view: replay's rerun scene fed block by block while a session records, plus cues.
+
+:class:`LiveScene` is :mod:`reduction.replay`'s scene (same entity paths, blueprint, decimation)
+fed one sample block at a time and flushed after each block. Until a series' reference pose is
+known (the baseline before its first load, as replay) q is shown relative to the series' first
+block (stated in the event log); from the first load on it is replay's q.
+
+:class:`OperatorCues` (per applied load, dof ``d`` = the load's index): the current creep rate of
+``q[d]`` (mm/s or deg/s: slope at the newest row of a quadratic fitted to the last
+:data:`CREEP_WINDOW_S` s of rows since the load), a "settled" marker at the first row where it is
+below the reduction's creep threshold (:class:`reduction.options.MeasureOptions`), the time left
+until the read window, and the read-window mean +- SD of this repeat against the earlier repeats
+of the same load. Text panel ``live/cues`` and plot series/markers under ``timeseries/cues``.
+
+:class:`LiveTee` is an :class:`acquisition.engine.Sink`: every call goes to the MCAP writer first;
+display work goes on a bounded queue served by one thread (blocks are dropped when it is full,
+said once on stderr); a failing or closed viewer ends only the display.
+
+Arrays: sample blocks ``v_isl``, ``v_lc`` ``(n, 6)`` V; rows ``t`` ``(m,)`` s from the session
+start, ``q`` ``(m, 6)`` (mm, rad).
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from types import SimpleNamespace
+from typing import Any, Callable
+
+import numpy as np
+
+from kneerig.conventions import DEG_PER_RAD, NS_PER_S, WRENCH_NAMES
+from kneerig.errors import BadInputError
+from kneerig.options import default_of
+from reduction.options import MeasureOptions, ReplayOptions
+from reduction.replay import _Replayer, _Slot, replay_blueprint
+
+CREEP_WINDOW_S = 3.0
+"""Rows (after the load) the creep rate is fitted to: the last this many seconds."""
+CREEP_MIN_SPAN_S = 1.0
+"""No rate (and no settled marker) before the fitted rows span this long."""
+QUEUE_BLOCKS = 256
+"""Display queue: sample-block pairs waiting for the display thread (events are never dropped)."""
+END_WAIT_S = 10.0
+"""At the session's end, the longest wait for the display to show what is queued and close."""
+LIVE_MODES = ("spawn", "serve", "connect", "save")
+DEFAULT_CONNECT_URL = "rerun+http://127.0.0.1:9876/proxy"
+
+
+def note(text: str) -> None:
+    print(f"kneerig: note: {text}", file=sys.stderr, flush=True)
+
+
+# ---------------------------------------------------------------------------------------------
+# the scene
+# ---------------------------------------------------------------------------------------------
+class LiveScene(_Replayer):
+    """Replay's scene fed incrementally: :meth:`add_block` logs the block's rows at once."""
+
+    def __init__(self, rec: Any, header: Any, calibration: Any, *, cues: "OperatorCues | None",
+                 **kw: Any) -> None:
+        super().__init__(rec, header, calibration, **kw)
+        self.cues = cues
+        self.provisional: set[int] = set()
+
+    def add_block(self, item: tuple[int, int, int, np.ndarray, np.ndarray]) -> None:
+        _seq, t0, period, v_isl, _v_lc = item
+        n = v_isl.shape[0]
+        t = t0 + period * np.arange(n, dtype=np.int64)
+        k = self.slot_index(t)
+        for kk in np.unique(k):
+            slot = self._slot_for(int(kk))
+            if slot.T_eq is None:  # provisional: the pose of the series' first block shown
+                from reduction.calibration import compute_femur_tibia
+
+                slot.v_eq = v_isl[k == kk].mean(axis=0)
+                slot.T_eq = compute_femur_tibia(slot.v_eq[None, :], self.cal.isl)[0]
+                self.provisional.add(id(slot))
+                self._say(float((t[0] - self.start_ns) / NS_PER_S),
+                          f"live: q of {slot.name} is relative to its first block until its first "
+                          "load's baseline is read (then as replay)")
+        super().add_block(item)
+        self.flush(complete=False)  # at once (replay batches 20k rows)
+
+    def resolve(self) -> None:
+        waiting = [s for s in self.slots if id(s) in self.provisional and s.first_load_ns is not None
+                   and self.last_end_ns >= s.first_load_ns]
+        saved = {id(s): (s.v_eq, s.T_eq) for s in waiting}
+        for s in waiting:
+            s.v_eq = s.T_eq = None
+        super().resolve()
+        for s in waiting:
+            if s.T_eq is None:
+                s.v_eq, s.T_eq = saved[id(s)]
+            else:
+                self.provisional.discard(id(s))
+
+    def event(self, ev: Any) -> None:
+        super().event(ev)
+        if self.cues is not None:
+            self.cues.event(ev, (ev.t_ns - self.start_ns) / NS_PER_S)
+
+    def rows_logged(self, t: np.ndarray, q: np.ndarray, slot: _Slot) -> None:
+        if self.cues is not None:
+            self.cues.rows(t, q)
+
+    def finish(self) -> None:
+        """Everything still held (a series never loaded) is shown with replay's fallback."""
+        self.resolve()
+        self.drain(final=True)
+        self.flush()
+        if self.cues is not None:
+            self.cues.publish(force=True)
+
+    def _say(self, t_s: float, text: str) -> None:
+        import rerun as rr
+
+        self.rec.set_time("time", duration=t_s)
+        self.rec.log("events", rr.TextLog(text, level="INFO"))
+        self.rec.reset_time()
+
+
+def live_blueprint() -> Any:
+    """Replay's layout with the operator cues (text panel and creep-rate plot) added."""
+    import rerun.blueprint as rrb
+
+    return replay_blueprint(extra=(
+        rrb.Horizontal(rrb.TextDocumentView(origin="/live/cues", name="operator cues"),
+                       rrb.TimeSeriesView(origin="/timeseries/cues", name="creep rate")),))
+
+
+# ---------------------------------------------------------------------------------------------
+# operator cues
+# ---------------------------------------------------------------------------------------------
+@dataclass
+class _Load:
+    series: str
+    index: int
+    repeat: int
+    t_load: float
+    t: list[np.ndarray] = field(default_factory=list)
+    x: list[np.ndarray] = field(default_factory=list)
+    rate: float | None = None
+    settled_at: float | None = None
+    window_mean: float | None = None
+    window_sd: float | None = None
+    window_n: int = 0
+    removed: bool = False
+
+
+def creep_rate(t: np.ndarray, x: np.ndarray) -> float:
+    """Slope at ``t[-1]`` of the least-squares quadratic through ``(t, x)`` (units of x per s)."""
+    tau = t - t[-1]
+    A = np.column_stack([np.ones_like(tau), tau, tau * tau])
+    coef, *_ = np.linalg.lstsq(A, x, rcond=None)
+    return float(coef[1])
+
+
+class OperatorCues:
+    """Per applied load: creep rate, settled marker, time to the read window, repeat statistics.
+
+    Parameters
+    ----------
+    rec : rerun.RecordingStream
+    read_window_s : (float, float)
+        The protocol's read window after a load (s).
+    creep_mm_per_s, creep_deg_per_s : float
+        The reduction's creep thresholds (settled = the rate's magnitude below them).
+    """
+
+    def __init__(self, rec: Any, *, read_window_s: tuple[float, float],
+                 creep_mm_per_s: float = default_of(MeasureOptions, "creep_mm_per_s"),
+                 creep_deg_per_s: float = default_of(MeasureOptions, "creep_deg_per_s"),
+                 window_s: float = CREEP_WINDOW_S) -> None:
+        self.rec = rec
+        self.read_window = (float(read_window_s[0]), float(read_window_s[1]))
+        self.thr = (float(creep_mm_per_s), float(creep_deg_per_s))
+        self.window_s = float(window_s)
+        self.load: _Load | None = None
+        self.done: dict[tuple[str, int], list[_Load]] = {}
+        self.now = 0.0
+        self.settled: list[tuple[str, int, int, float]] = []  # (series, load, repeat, t)
+        self._styled = False
+        self._last_text = ""
+
+    @staticmethod
+    def unit(index: int) -> str:
+        return "mm" if index < 3 else "deg"
+
+    def _dof(self, q: np.ndarray, index: int) -> np.ndarray:
+        return q[:, index] * (DEG_PER_RAD if index >= 3 else 1.0)
+
+    def event(self, ev: Any, t: float) -> None:
+        if ev.kind == "load_applied" and 0 <= ev.load_index <= 5:
+            self.load = _Load(series=ev.series, index=ev.load_index, repeat=ev.repeat, t_load=t)
+            self.now = t
+            self.publish(force=True)
+        elif ev.kind == "load_removed" and self.load is not None:
+            self.load.removed = True
+            self.done.setdefault((self.load.series, self.load.index), []).append(self.load)
+            self.now = t
+            self.publish(force=True)
+            self.load = None
+
+    def rows(self, t: np.ndarray, q: np.ndarray) -> None:
+        import rerun as rr
+
+        if t.size:
+            self.now = max(self.now, float(t[-1]))
+        ld = self.load
+        if ld is None or not t.size:
+            self.publish()
+            return
+        sel = t > ld.t_load
+        if not np.any(sel):
+            return
+        tt, xx = t[sel], self._dof(q[sel], ld.index)
+        ld.t.append(tt)
+        ld.x.append(xx)
+        t_all = np.concatenate(ld.t)
+        x_all = np.concatenate(ld.x)
+        ld.t, ld.x = [t_all], [x_all]
+        w0, w1 = (ld.t_load + self.read_window[0], ld.t_load + self.read_window[1])
+        inw = (t_all >= w0) & (t_all <= w1)
+        ld.window_n = int(np.count_nonzero(inw))
+        if ld.window_n:
+            ld.window_mean = float(np.mean(x_all[inw]))
+            ld.window_sd = float(np.std(x_all[inw], ddof=1)) if ld.window_n > 1 else 0.0
+        recent = t_all >= t_all[-1] - self.window_s
+        tr, xr = t_all[recent], x_all[recent]
+        if tr.size >= 5 and tr[-1] - tr[0] >= min(CREEP_MIN_SPAN_S, self.window_s):
+            ld.rate = creep_rate(tr, xr)
+            thr = self.thr[0 if ld.index < 3 else 1]
+            style = not self._styled
+            self._styled = True
+            from kneerig import viz
+
+            viz.send_scalars(self.rec, "timeseries/cues/creep_rate", np.array([tr[-1]]),
+                             np.array([abs(ld.rate)]), names=["|creep rate| (mm/s or deg/s)"],
+                             style=style)
+            viz.send_scalars(self.rec, "timeseries/cues/threshold", np.array([tr[-1]]),
+                             np.array([thr]), names=["creep threshold"], style=style)
+            if ld.settled_at is None and abs(ld.rate) < thr:
+                ld.settled_at = float(tr[-1])
+                self.settled.append((ld.series, ld.index, ld.repeat, ld.settled_at))
+                group = "q/translation_mm" if ld.index < 3 else "q/rotation_deg"
+                self.rec.set_time("time", duration=ld.settled_at)
+                self.rec.log(f"timeseries/{group}/settled", rr.Scalars(float(xr[-1])))
+                self.rec.log("timeseries/cues/settled", rr.Scalars(thr))
+                self.rec.log("events", rr.TextLog(
+                    f"t = {ld.settled_at:.3f} s: settled ({ld.series}, load {WRENCH_NAMES[ld.index]}, "
+                    f"repeat {ld.repeat + 1}): creep rate {abs(ld.rate):.4g} {self.unit(ld.index)}/s "
+                    f"< {thr:g}", level="INFO"))
+                self.rec.reset_time()
+        self.publish()
+
+    def text(self) -> str:
+        """The text panel (markdown)."""
+        ld = self.load
+        lines = ["# Operator cues", ""]
+        if ld is None:
+            lines.append(f"t = {self.now:.1f} s: no load applied")
+            return "\n".join(lines)
+        u = self.unit(ld.index)
+        thr = self.thr[0 if ld.index < 3 else 1]
+        elapsed = self.now - ld.t_load
+        lines.append(f"**{ld.series}, load {WRENCH_NAMES[ld.index]}, repeat {ld.repeat + 1}** "
+                     f"(t = {self.now:.1f} s, {elapsed:.1f} s after the load)")
+        if ld.rate is None:
+            lines.append(f"- creep rate: (measuring; {CREEP_MIN_SPAN_S:g} s of rows needed)")
+        else:
+            state = (f"SETTLED since {ld.settled_at - ld.t_load:.1f} s" if ld.settled_at is not None
+                     else "creeping")
+            lines.append(f"- creep rate: {abs(ld.rate):.4f} {u}/s (threshold {thr:g}): {state}")
+        w0, w1 = self.read_window
+        if elapsed < w0:
+            lines.append(f"- read window in {w0 - elapsed:.1f} s ({w0:g}-{w1:g} s after the load)")
+        elif elapsed <= w1:
+            lines.append(f"- reading: window {w0:g}-{w1:g} s, {w1 - elapsed:.1f} s left")
+        else:
+            lines.append(f"- read window ({w0:g}-{w1:g} s) passed")
+        cur = "-" if ld.window_mean is None else f"{ld.window_mean:.4f} +- {ld.window_sd:.4f} {u} (n = {ld.window_n})"
+        lines.append(f"- this repeat, read-window mean +- SD: {cur}")
+        prev = [p for p in self.done.get((ld.series, ld.index), []) if p.window_mean is not None]
+        if prev:
+            means = np.array([p.window_mean for p in prev])
+            sd = float(np.std(means, ddof=1)) if means.size > 1 else 0.0
+            lines.append(f"- earlier repeats ({means.size}): mean {float(np.mean(means)):.4f} +- "
+                         f"{sd:.4f} {u}; " + ", ".join(f"{m:.4f}" for m in means))
+        else:
+            lines.append("- earlier repeats: none")
+        return "\n".join(lines)
+
+    def publish(self, *, force: bool = False) -> None:
+        import rerun as rr
+
+        text = self.text()
+        if text == self._last_text and not force:
+            return
+        self._last_text = text
+        self.rec.set_time("time", duration=self.now)
+        self.rec.log("live/cues", rr.TextDocument(text, media_type=rr.MediaType.MARKDOWN))
+        self.rec.reset_time()
+
+    def static(self) -> None:
+        import rerun as rr
+
+        for group in ("q/translation_mm", "q/rotation_deg"):
+            self.rec.log(f"timeseries/{group}/settled",
+                         rr.SeriesPoints(names="settled", colors=[(30, 120, 230, 255)],
+                                         markers="diamond", marker_sizes=7.0), static=True)
+        self.rec.log("timeseries/cues/settled",
+                     rr.SeriesPoints(names="settled", colors=[(30, 120, 230, 255)],
+                                     markers="diamond", marker_sizes=7.0), static=True)
+
+
+# ---------------------------------------------------------------------------------------------
+# building a scene from a session's records
+# ---------------------------------------------------------------------------------------------
+def header_from_session(session: dict[str, Any], channels: dict[str, tuple[str, tuple[str, ...],
+                                                                          tuple[str, ...]]]) -> Any:
+    """What :class:`LiveScene` reads of a recording header, from the writer's own inputs."""
+    from kneerig import records
+
+    chans = {topic: SimpleNamespace(channel_names=tuple(names), units=tuple(units))
+             for topic, (_device, names, units) in channels.items()}
+    return SimpleNamespace(session=session, channels=chans,
+                           session_start_ns=records.session_start_ns(session))
+
+
+def make_scene(rec: Any, header: Any, calibration: dict[str, Any], *,
+               series_rate_Hz: float | None = default_of(ReplayOptions, "series_rate_hz"),
+               scene_rate_Hz: float = default_of(ReplayOptions, "scene_rate_hz"),
+               exaggerate: float = default_of(ReplayOptions, "exaggerate"),
+               baseline_s: float = default_of(ReplayOptions, "baseline_s"),
+               cues: bool = True) -> LiveScene:
+    """A :class:`LiveScene` with its static parts and (``cues``) the operator cues logged."""
+    from reduction.calibration import Calibration
+
+    protocol = header.session.get("protocol") or {}
+    window = tuple(protocol.get("read_window_s", default_of(MeasureOptions, "window_s")))
+    cal = Calibration.from_dict(calibration, source="the session")
+    oc = OperatorCues(rec, read_window_s=window) if cues else None  # type: ignore[arg-type]
+    scene = LiveScene(rec, header, cal, cues=oc, exaggerate=float(exaggerate),
+                      scene_rate_Hz=float(scene_rate_Hz), baseline_s=float(baseline_s),
+                      series_rate_Hz=None if series_rate_Hz is None else float(series_rate_Hz))
+    scene.static()
+    if oc is not None:
+        oc.static()
+        oc.publish(force=True)
+    return scene
+
+
+# ---------------------------------------------------------------------------------------------
+# where the live stream goes
+# ---------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class LiveTarget:
+    """``mode``: spawn | serve | connect (``url``) | save (``path``, staged by the caller)."""
+
+    mode: str
+    url: str = DEFAULT_CONNECT_URL
+    path: str | None = None
+    bind: str = "127.0.0.1"
+    port: int = 9876
+
+
+def parse_live(text: str) -> LiveTarget:
+    """``spawn``, ``serve``, ``connect``, ``connect=ADDR`` or ``save=OUT.rrd`` (one line if bad)."""
+    mode, _, value = text.partition("=")
+    if mode not in LIVE_MODES:
+        raise BadInputError(f"--live must be spawn, serve, connect[=ADDR] or save=OUT.rrd, got {text!r}")
+    if mode == "connect":
+        if not value:
+            return LiveTarget("connect")
+        if "://" not in value:
+            host, _, port = value.rpartition(":")
+            if not host or not port.isdigit() or not 0 < int(port) < 65536:
+                raise BadInputError(f"--live connect=ADDR: ADDR must be HOST:PORT or a rerun URL, "
+                                    f"got {value!r}")
+            value = f"rerun+http://{host}:{int(port)}/proxy"
+        return LiveTarget("connect", url=value)
+    if mode == "save":
+        if not value:
+            raise BadInputError("--live save=OUT.rrd needs a path")
+        return LiveTarget("save", path=value)
+    if value:
+        raise BadInputError(f"--live {mode} takes no value, got {text!r}")
+    return LiveTarget(mode)
+
+
+class LiveStream:
+    """A ``rerun.RecordingStream`` to a :class:`LiveTarget` that never stops a recording:
+    :meth:`close` is bounded; a spawned viewer that exits is noticed (:attr:`viewer_gone`)."""
+
+    def __init__(self, target: LiveTarget, *, blueprint: Any, rec: Any = None) -> None:
+        import rerun as rr
+
+        from kneerig.viz import APPLICATION_ID
+
+        self.target = target
+        self.viewer = None
+        if rec is None and target.mode == "spawn":
+            from kneerig.viewer import spawn_viewer
+
+            self.viewer = spawn_viewer()
+        if rec is None:
+            rec = rr.RecordingStream(APPLICATION_ID, send_properties=False,
+                                     batcher_config=rr.ChunkBatcherConfig(
+                                         flush_tick=0.02, flush_num_bytes=1 << 20))
+            rec.set_log_time_enabled(False)
+            if target.mode == "save":
+                rec.save(target.path, default_blueprint=blueprint)
+            elif target.mode == "spawn":
+                rec.set_sinks(rr.GrpcSink(self.viewer.url), default_blueprint=blueprint)
+                note(f"live view: streaming to a rerun viewer on {self.viewer.url}")
+            elif target.mode == "serve":
+                sink = rr.GrpcServerSink(bind_ip=target.bind, port=target.port)
+                rec.set_sinks(sink, default_blueprint=blueprint)
+                note(f"live view: serving on {sink.uri} (bound to {target.bind}); connect with "
+                     f"`rerun --connect {sink.uri}`")
+            else:
+                rec.set_sinks(rr.GrpcSink(target.url), default_blueprint=blueprint)
+                note(f"live view: streaming to {target.url}")
+        self.rec = rec
+
+    @property
+    def viewer_gone(self) -> bool:
+        return self.viewer is not None and self.viewer.process.poll() is not None
+
+    def close(self, *, timeout_s: float = 5.0) -> bool:
+        """Flush and disconnect within ``timeout_s``; False if that did not finish."""
+        from kneerig.viewer import _in_background
+
+        def finish() -> None:
+            self.rec.flush(timeout_sec=timeout_s)
+            self.rec.disconnect()
+
+        done = _in_background(finish, "kneerig-live-close").wait(timeout_s + 1.0)
+        if not done:
+            import rerun as rr
+
+            rr.unregister_shutdown()  # rerun's at-exit flush would wait for the lost viewer
+        return done
+
+
+# ---------------------------------------------------------------------------------------------
+# the tee sink
+# ---------------------------------------------------------------------------------------------
+class LiveDisplay:
+    """One thread showing queued records on a :class:`LiveScene` (never blocks the caller).
+
+    ``offer_*`` never wait: blocks beyond :data:`QUEUE_BLOCKS` are dropped (said once), events
+    are always kept. Any failure of the display ends the display only (said once).
+    """
+
+    def __init__(self, make: Callable[[], tuple[LiveStream, LiveScene]], *,
+                 queue_blocks: int = QUEUE_BLOCKS,
+                 arrival: Callable[[int, int], None] | None = None) -> None:
+        self._make = make
+        self.queue: deque[tuple[str, Any]] = deque()
+        self.cond = threading.Condition()
+        self.queue_blocks = int(queue_blocks)
+        self.n_blocks_queued = 0
+        self.dropped = 0
+        self.shown = 0
+        self.dead: str | None = None
+        self.ending = False
+        self.stream: LiveStream | None = None
+        self.scene: LiveScene | None = None
+        self.arrival = arrival  # bench hook: (t0_ns, n) after a block was handed to rerun
+        self.thread = threading.Thread(target=self._run, name="kneerig-live", daemon=True)
+        self.thread.start()
+
+    def offer_block(self, item: tuple[int, int, int, np.ndarray, np.ndarray]) -> None:
+        with self.cond:
+            if self.dead is not None or self.ending:
+                return
+            if self.n_blocks_queued >= self.queue_blocks:
+                if not self.dropped:
+                    note("the live view fell behind; dropping display frames (the recording is "
+                         "unaffected)")
+                self.dropped += 1
+                return
+            self.queue.append(("block", item))
+            self.n_blocks_queued += 1
+            self.cond.notify()
+
+    def offer_event(self, ev: Any) -> None:
+        with self.cond:
+            if self.dead is not None or self.ending:
+                return
+            self.queue.append(("event", ev))
+            self.cond.notify()
+
+    def _die(self, why: str) -> None:
+        with self.cond:
+            if self.dead is None:
+                self.dead = why
+                note(f"the live view stopped ({why}); the recording goes on")
+            self.queue.clear()
+            self.n_blocks_queued = 0
+
+    def _run(self) -> None:
+        try:
+            self.stream, self.scene = self._make()
+        except Exception as error:  # noqa: BLE001 - the display never fails the recording
+            self._die(f"{type(error).__name__}: {error}")
+            return
+        while True:
+            with self.cond:
+                while not self.queue and not self.ending:
+                    self.cond.wait(0.5)
+                    if self.stream.viewer_gone:
+                        break
+                if self.stream.viewer_gone:
+                    self._die("the viewer was closed")
+                    return
+                if not self.queue and self.ending:
+                    break
+                kind, item = self.queue.popleft()
+                if kind == "block":
+                    self.n_blocks_queued -= 1
+            try:
+                if kind == "block":
+                    self.scene.add_block(item)
+                    self.shown += 1
+                    if self.arrival is not None:
+                        self.arrival(item[1], item[3].shape[0])
+                else:
+                    self.scene.event(item)
+            except Exception as error:  # noqa: BLE001
+                self._die(f"{type(error).__name__}: {error}")
+                return
+        try:
+            self.scene.finish()
+        except Exception as error:  # noqa: BLE001
+            self._die(f"{type(error).__name__}: {error}")
+
+    def end(self, *, timeout_s: float = END_WAIT_S) -> bool:
+        """Show what is queued (at most ``timeout_s``), then close the stream; True if clean."""
+        with self.cond:
+            self.ending = True
+            self.cond.notify()
+        self.thread.join(timeout_s)
+        if self.thread.is_alive():
+            self._die(f"it did not finish within {timeout_s:g} s")
+            return False
+        if self.stream is None:
+            return False
+        ok = self.stream.close()
+        if not ok and self.dead is None:
+            note("the live view could not send everything before closing")
+        return ok and self.dead is None
+
+
+class LiveTee:
+    """An :class:`acquisition.engine.Sink` writing to ``writer`` and showing on ``display``.
+
+    Every call reaches the writer first and unchanged; the display gets ISL/load-cell block
+    pairs (paired by sequence) and events through :class:`LiveDisplay`'s bounded queue.
+    ``on_end`` runs once when the display is done (e.g. commit a saved .rrd).
+    """
+
+    def __init__(self, writer: Any, display: LiveDisplay, *,
+                 on_end: Callable[[bool], None] | None = None) -> None:
+        from kneerig import records
+
+        self.writer = writer
+        self.display = display
+        self.on_end = on_end
+        self._isl = records.TOPIC_ISL
+        self._half: dict[int, tuple[int, int, np.ndarray]] = {}
+        self._ended = False
+
+    @property
+    def broken(self) -> bool:
+        return self.writer.broken
+
+    def write_block(self, topic: str, *, sequence: int, t0_ns: int, period_ns: int,
+                    volts: np.ndarray) -> None:
+        self.writer.write_block(topic, sequence=sequence, t0_ns=t0_ns, period_ns=period_ns,
+                                volts=volts)
+        try:
+            if topic == self._isl:
+                self._half[sequence] = (t0_ns, period_ns, volts)
+            else:
+                first = self._half.pop(sequence, None)
+                if first is not None and first[0] == t0_ns and first[2].shape == volts.shape:
+                    self.display.offer_block((sequence, t0_ns, period_ns, first[2], volts))
+                if len(self._half) > 64:
+                    self._half.clear()
+        except Exception:  # noqa: BLE001 - the display never fails the recording
+            pass
+
+    def write_event(self, event: Any) -> None:
+        self.writer.write_event(event)
+        try:
+            self.display.offer_event(event)
+        except Exception:  # noqa: BLE001
+            pass
+
+    def flush(self, t_ns: int) -> None:
+        self.writer.flush(t_ns)
+
+    def maybe_flush(self, t_ns: int) -> Any:
+        return self.writer.maybe_flush(t_ns)
+
+    def close(self) -> None:
+        try:
+            self.writer.close()
+        finally:
+            self.end()
+
+    def abandon(self) -> None:
+        try:
+            self.writer.abandon()
+        finally:
+            self.end()
+
+    def end(self) -> None:
+        """Finish the display (bounded; idempotent)."""
+        if self._ended:
+            return
+        self._ended = True
+        ok = False
+        try:
+            ok = self.display.end()
+        except Exception as error:  # noqa: BLE001
+            note(f"the live view did not close cleanly ({type(error).__name__}: {error})")
+        d = self.display
+        note(f"live view: {d.shown} blocks shown" + (f", {d.dropped} dropped (it fell behind)"
+                                                       if d.dropped else ""))
+        if self.on_end is not None:
+            self.on_end(ok)
+
+
+def make_live_tee(writer: Any, *, session: dict[str, Any], calibration: dict[str, Any],
+                  target: LiveTarget, on_end: Callable[[bool], None] | None = None,
+                  rec: Any = None, arrival: Callable[[int, int], None] | None = None,
+                  series_rate_Hz: float | None = 100.0) -> LiveTee:
+    """A :class:`LiveTee` over ``writer`` (a :class:`recordings.writer.RecordingWriter`).
+
+    The stream is opened here (a viewer that cannot start refuses in one line, before the
+    recording exists); the scene is built on the display thread.
+    """
+    stream = LiveStream(target, blueprint=live_blueprint(), rec=rec)
+    header = header_from_session(session, writer.channels_spec)
+
+    def make() -> tuple[LiveStream, LiveScene]:
+        return stream, make_scene(stream.rec, header, calibration, series_rate_Hz=series_rate_Hz)
+
+    return LiveTee(writer, LiveDisplay(make, arrival=arrival), on_end=on_end)
+
+
+__all__ = ["LiveScene", "OperatorCues", "LiveTee", "LiveDisplay", "LiveStream", "LiveTarget",
+           "parse_live", "make_scene", "make_live_tee", "live_blueprint", "creep_rate",
+           "header_from_session", "CREEP_WINDOW_S"]
