@@ -6,8 +6,8 @@ known (the baseline before its first load, as replay) q is shown relative to the
 block (stated in the event log); from the first load on it is replay's q.
 
 :class:`OperatorCues` (per applied load, dof ``d`` = the load's index): the current creep rate of
-``q[d]`` (mm/s or deg/s: slope at the newest row of a quadratic fitted to the last
-:data:`CREEP_WINDOW_S` s of rows since the load), a "settled" marker at the first row where it is
+``q[d]`` (mm/s or deg/s: the slope at the newest row of a two-exponential creep fit with free
+time constants to every row since the load, :class:`CreepFit`), a "settled" marker at the first row where it is
 below the reduction's creep threshold (:class:`reduction.options.MeasureOptions`), the time left
 until the read window, and the read-window mean +- SD of this repeat against the earlier repeats
 of the same load. Text panel ``live/cues`` and plot series/markers under ``timeseries/cues``.
@@ -39,8 +39,6 @@ from kneerig.options import default_of
 from reduction.options import MeasureOptions, ReplayOptions
 from reduction.replay import _Replayer, _Slot, replay_blueprint
 
-CREEP_WINDOW_S = 3.0
-"""Rows (after the load) the creep rate is fitted to: the last this many seconds."""
 CREEP_MIN_SPAN_S = 1.0
 """No rate (and no settled marker) before the fitted rows span this long."""
 QUEUE_BLOCKS = 256
@@ -136,28 +134,120 @@ def live_blueprint() -> Any:
 # ---------------------------------------------------------------------------------------------
 # operator cues
 # ---------------------------------------------------------------------------------------------
+CREEP_TAUS_S = tuple(float(x) for x in np.geomspace(0.2, 30.0, 24))
+"""Grid of the creep fit's time constants (s); a pair is at least two grid steps apart."""
+CREEP_SKIP_S = 0.02
+"""Rows this soon after a load are left out of the fit (a bin may hold samples from before)."""
+
+
+class CreepFit:
+    """The creep rate of one dof after a load step: a two-exponential fit with free time constants.
+
+    ``x(t) = c + b1 exp(-t / tau_a) + b2 exp(-t / tau_b)`` (``t`` s since the load) is fitted by
+    least squares to every row so far, over the pairs ``tau_a < tau_b`` of
+    :data:`CREEP_TAUS_S`; the rate is the best pair's ``dx/dt`` at the newest row. The sums the
+    normal equations need are kept per time constant, so each :meth:`add` costs O(rows x grid^2)
+    and each :meth:`rate` 276 3x3 solves, however long the hold.
+    """
+
+    def __init__(self, taus: tuple[float, ...] = CREEP_TAUS_S) -> None:
+        self.inv = 1.0 / np.asarray(taus, dtype=float)
+        m = self.inv.size
+        self.n = 0
+        self.t_last = 0.0
+        self.t_first: float | None = None
+        self.x0 = 0.0
+        self.sx = 0.0
+        self.sxx = 0.0
+        self.se = np.zeros(m)
+        self.sex = np.zeros(m)
+        self.see = np.zeros((m, m))
+        ia, ib = np.triu_indices(m, k=2)
+        self.pairs = (ia, ib)
+
+    def add(self, t: np.ndarray, x: np.ndarray) -> None:
+        """Rows ``t`` (s since the load, ``(n,)``) and values ``x`` ``(n,)``."""
+        if not t.size:
+            return
+        if self.t_first is None:
+            self.x0 = float(x[0])  # centred: the sums of squares keep their digits
+        x = x - self.x0
+        E = np.exp(-t[:, None] * self.inv[None, :])
+        self.n += t.size
+        self.sx += float(x.sum())
+        self.sxx += float(x @ x)
+        self.se += E.sum(axis=0)
+        self.sex += E.T @ x
+        self.see += E.T @ E
+        self.t_last = float(t[-1])
+        if self.t_first is None:
+            self.t_first = float(t[0])
+
+    @property
+    def span_s(self) -> float:
+        return 0.0 if self.t_first is None else self.t_last - self.t_first
+
+    def _solve(self) -> tuple[np.ndarray, np.ndarray]:
+        """Coefficients ``(pairs, 3)`` and residual sums of squares ``(pairs,)`` of every pair."""
+        ia, ib = self.pairs
+        k = ia.size
+        G = np.empty((k, 3, 3))
+        G[:, 0, 0] = self.n
+        G[:, 0, 1] = G[:, 1, 0] = self.se[ia]
+        G[:, 0, 2] = G[:, 2, 0] = self.se[ib]
+        G[:, 1, 1] = self.see[ia, ia]
+        G[:, 2, 2] = self.see[ib, ib]
+        G[:, 1, 2] = G[:, 2, 1] = self.see[ia, ib]
+        r = np.stack([np.full(k, self.sx), self.sex[ia], self.sex[ib]], axis=1)
+        with np.errstate(all="ignore"):
+            try:
+                c = np.linalg.solve(G, r[:, :, None])[:, :, 0]
+            except np.linalg.LinAlgError:
+                c = np.stack([np.linalg.lstsq(g, v, rcond=None)[0] for g, v in zip(G, r)])
+            rss = self.sxx - np.einsum("ij,ij->i", c, r)
+        rss[~np.isfinite(rss)] = np.inf
+        return c, np.maximum(rss, 1e-300)
+
+    def evidence(self) -> np.ndarray | None:
+        """``n log(RSS)`` per pair (the profile log-likelihood, up to constants), or None."""
+        if self.n < 10:
+            return None
+        return self.n * np.log(self._solve()[1])
+
+    def rate(self, prior: np.ndarray | None = None) -> float | None:
+        """``dx/dt`` (units of x per s) at the newest row, or None with fewer than 10 rows.
+
+        ``prior``: the :meth:`evidence` of earlier loads of the same specimen, summed (a linear
+        viscoelastic specimen creeps with the same time constants under every load), added to
+        this load's when the pair of time constants is chosen.
+        """
+        if self.n < 10:
+            return None
+        ia, ib = self.pairs
+        c, rss = self._solve()
+        score = self.n * np.log(rss) + (0.0 if prior is None else prior)
+        j = int(np.argmin(score))
+        t = self.t_last
+        a, b = self.inv[ia[j]], self.inv[ib[j]]
+        return float(-c[j, 1] * a * math.exp(-t * a) - c[j, 2] * b * math.exp(-t * b))
+
+
 @dataclass
 class _Load:
     series: str
     index: int
     repeat: int
     t_load: float
-    t: list[np.ndarray] = field(default_factory=list)
-    x: list[np.ndarray] = field(default_factory=list)
+    fit: CreepFit = field(default_factory=CreepFit)
     rate: float | None = None
     settled_at: float | None = None
     window_mean: float | None = None
     window_sd: float | None = None
     window_n: int = 0
+    w_n: int = 0
+    w_s: float = 0.0
+    w_ss: float = 0.0
     removed: bool = False
-
-
-def creep_rate(t: np.ndarray, x: np.ndarray) -> float:
-    """Slope at ``t[-1]`` of the least-squares quadratic through ``(t, x)`` (units of x per s)."""
-    tau = t - t[-1]
-    A = np.column_stack([np.ones_like(tau), tau, tau * tau])
-    coef, *_ = np.linalg.lstsq(A, x, rcond=None)
-    return float(coef[1])
 
 
 class OperatorCues:
@@ -174,16 +264,15 @@ class OperatorCues:
 
     def __init__(self, rec: Any, *, read_window_s: tuple[float, float],
                  creep_mm_per_s: float = default_of(MeasureOptions, "creep_mm_per_s"),
-                 creep_deg_per_s: float = default_of(MeasureOptions, "creep_deg_per_s"),
-                 window_s: float = CREEP_WINDOW_S) -> None:
+                 creep_deg_per_s: float = default_of(MeasureOptions, "creep_deg_per_s")) -> None:
         self.rec = rec
         self.read_window = (float(read_window_s[0]), float(read_window_s[1]))
         self.thr = (float(creep_mm_per_s), float(creep_deg_per_s))
-        self.window_s = float(window_s)
         self.load: _Load | None = None
         self.done: dict[tuple[str, int], list[_Load]] = {}
         self.now = 0.0
         self.settled: list[tuple[str, int, int, float]] = []  # (series, load, repeat, t)
+        self.evidence: np.ndarray | None = None  # of the finished loads' creep fits
         self._styled = False
         self._last_text = ""
 
@@ -201,6 +290,9 @@ class OperatorCues:
             self.publish(force=True)
         elif ev.kind == "load_removed" and self.load is not None:
             self.load.removed = True
+            ev_load = self.load.fit.evidence()
+            if ev_load is not None:
+                self.evidence = ev_load if self.evidence is None else self.evidence + ev_load
             self.done.setdefault((self.load.series, self.load.index), []).append(self.load)
             self.now = t
             self.publish(force=True)
@@ -215,25 +307,28 @@ class OperatorCues:
         if ld is None or not t.size:
             self.publish()
             return
-        sel = t > ld.t_load
+        sel = t > ld.t_load + CREEP_SKIP_S
         if not np.any(sel):
             return
         tt, xx = t[sel], self._dof(q[sel], ld.index)
-        ld.t.append(tt)
-        ld.x.append(xx)
-        t_all = np.concatenate(ld.t)
-        x_all = np.concatenate(ld.x)
-        ld.t, ld.x = [t_all], [x_all]
         w0, w1 = (ld.t_load + self.read_window[0], ld.t_load + self.read_window[1])
-        inw = (t_all >= w0) & (t_all <= w1)
-        ld.window_n = int(np.count_nonzero(inw))
-        if ld.window_n:
-            ld.window_mean = float(np.mean(x_all[inw]))
-            ld.window_sd = float(np.std(x_all[inw], ddof=1)) if ld.window_n > 1 else 0.0
-        recent = t_all >= t_all[-1] - self.window_s
-        tr, xr = t_all[recent], x_all[recent]
-        if tr.size >= 5 and tr[-1] - tr[0] >= min(CREEP_MIN_SPAN_S, self.window_s):
-            ld.rate = creep_rate(tr, xr)
+        inw = (tt >= w0) & (tt <= w1)
+        if np.any(inw):  # running read-window statistics (Welford-free: sums)
+            ld.w_n += int(np.count_nonzero(inw))
+            ld.w_s += float(xx[inw].sum())
+            ld.w_ss += float((xx[inw] ** 2).sum())
+            ld.window_n = ld.w_n
+            ld.window_mean = ld.w_s / ld.w_n
+            var = (ld.w_ss - ld.w_n * ld.window_mean ** 2) / (ld.w_n - 1) if ld.w_n > 1 else 0.0
+            ld.window_sd = math.sqrt(max(var, 0.0))
+        if tt[-1] > w1:  # the read window is over: the rate is no longer needed
+            self.publish()
+            return
+        ld.fit.add(tt - ld.t_load, xx)
+        if ld.fit.span_s >= CREEP_MIN_SPAN_S:
+            ld.rate = ld.fit.rate(self.evidence)
+        if ld.rate is not None:
+            tr, xr = tt, xx
             thr = self.thr[0 if ld.index < 3 else 1]
             style = not self._styled
             self._styled = True
@@ -658,5 +753,5 @@ def make_live_tee(writer: Any, *, session: dict[str, Any], calibration: dict[str
 
 
 __all__ = ["LiveScene", "OperatorCues", "LiveTee", "LiveDisplay", "LiveStream", "LiveTarget",
-           "parse_live", "make_scene", "make_live_tee", "live_blueprint", "creep_rate",
-           "header_from_session", "CREEP_WINDOW_S"]
+           "parse_live", "make_scene", "make_live_tee", "live_blueprint",
+           "header_from_session", "CreepFit"]

@@ -137,3 +137,158 @@ def test_live_spawn_without_display_refused_before_recording(tmp_path, monkeypat
 def test_bad_live_mode_one_line(tmp_path, bad):
     code, _o, err = cli("simulate", "--out", tmp_path / "x.mcap", *TINY, "--live", bad)
     assert code == 2 and "--live" in one_line_error(err)
+
+
+# ---------------------------------------------------------------------------------------------
+# follow
+# ---------------------------------------------------------------------------------------------
+def _wait_for_file(path: Path, timeout: float = 30.0) -> None:
+    deadline = time.monotonic() + timeout
+    while not (path.exists() and path.stat().st_size > 0):
+        assert time.monotonic() < deadline, f"{path} never appeared"
+        time.sleep(0.05)
+
+
+@pytest.fixture(scope="session")
+def follow_runs(tmp_path_factory):
+    """Realtime sessions followed while they are written: one to its end, one whose writer is
+    killed (SIGKILL) mid-session, one whose follow is interrupted (SIGINT), and a --live session
+    stopped by SIGTERM. All at once (they mostly sleep)."""
+    d = tmp_path_factory.mktemp("follow")
+    sims = {k: _popen("simulate", "--out", d / f"{k}.mcap", "--realtime", *TINY, *extra)
+            for k, extra in (("grow", []), ("kill", []), ("sigint", []),
+                             ("live_term", ["--live", f"save={d / 'live_term.rrd'}"]))}
+    fols = {}
+    for k in ("grow", "kill", "sigint"):
+        _wait_for_file(d / f"{k}.mcap")
+        fols[k] = _popen("follow", d / f"{k}.mcap", "--save", d / f"{k}.rrd", "--full-rate")
+    time.sleep(3.0)
+    sims["kill"].kill()
+    fols["sigint"].send_signal(signal.SIGINT)
+    sims["live_term"].send_signal(signal.SIGTERM)
+    res = {f"sim_{k}": p.communicate(timeout=120) + (p.returncode,) for k, p in sims.items()}
+    res.update({f"follow_{k}": p.communicate(timeout=120) + (p.returncode,) for k, p in fols.items()})
+    return d, res
+
+
+def _rows(rrd: Path, entity: str = "/timeseries/volts/isl") -> tuple[np.ndarray, np.ndarray]:
+    t, v = rrd_timed(read_rrd(rrd), entity)
+    return t, np.array(v)
+
+
+def test_follow_on_a_growing_file_ends_with_exactly_the_finished_files_samples(follow_runs):
+    d, res = follow_runs
+    _o, err, code = res["follow_grow"]
+    assert code == 0 and "ended by session_end (completed)" in err, err
+    assert res["sim_grow"][2] == 0
+    from mcap.reader import make_reader
+
+    from recordings import recording_format as rf
+
+    t_ns, volts = [], []
+    with open(d / "grow.mcap", "rb") as fh:  # the mcap library's reader: independent decoding
+        for _s, ch, msg in make_reader(fh).iter_messages(topics=[rf.TOPIC_ISL]):
+            b = rf.decode_sample_block(msg.data)
+            t_ns.append(b.t0_ns + b.period_ns * np.arange(b.n_samples))
+            volts.append(b.volts)
+        start = json.loads(make_reader(open(d / "grow.mcap", "rb")).get_summary() and
+                           next(m for m in make_reader(open(d / "grow.mcap", "rb")).iter_metadata()
+                                if m.name == rf.METADATA_SESSION).metadata[rf.METADATA_JSON_KEY]
+                           )["start_ns"]
+    expect_t = (np.concatenate(t_ns) - start) / 1e9
+    t, v = _rows(d / "grow.rrd")
+    assert t.size == expect_t.size == 600
+    np.testing.assert_allclose(t, expect_t, atol=1e-9)
+    np.testing.assert_array_equal(v, np.concatenate(volts))
+
+
+def test_follow_on_a_killed_acquisition_shows_every_sample_the_flush_log_says_is_on_disk(follow_runs):
+    d, res = follow_runs
+    assert res["sim_kill"][2] == -signal.SIGKILL
+    _o, err, code = res["follow_kill"]
+    assert code == 0 and "cut off" in err, err
+    lines = (d / "kill.mcap.flushlog").read_text().splitlines()
+    on_disk = json.loads(lines[-1])["topics"]
+    t, _v = _rows(d / "kill.rrd")
+    assert 0 < min(n for _b, n in on_disk.values()) <= t.size < 600
+    np.testing.assert_allclose(t, np.arange(t.size) * 0.01, atol=1e-9)  # no gap, no repeat
+    _t, texts = rrd_timed(read_rrd(d / "kill.rrd"), "/events", "TextLog:text")
+    assert "cut off" in str(texts[-1])
+
+
+def test_sigint_during_follow_and_sigterm_during_live_one_line_recording_intact(follow_runs):
+    from recordings.reader import RecordingReader
+
+    d, res = follow_runs
+    _o, err, code = res["follow_sigint"]
+    assert code == 130 and "interrupted" in one_line_error(err), err
+    assert res["sim_sigint"][2] == 0  # the writer did not notice
+    _o, err, code = res["sim_live_term"]
+    assert code in (130, 143), err
+    assert "Traceback" not in err
+    for k in ("sigint", "live_term"):
+        reader = RecordingReader(d / f"{k}.mcap")
+        for _ in reader:
+            pass
+        assert reader.report.complete, (k, reader.report.problem)
+    assert (d / "live_term.rrd").exists()  # the view of what was recorded is kept
+    t, _v = _rows(d / "sigint.rrd")
+    assert 0 < t.size < 600
+
+
+# ---------------------------------------------------------------------------------------------
+# operator cues
+# ---------------------------------------------------------------------------------------------
+def test_settled_marker_within_one_block_of_the_true_creep_crossing(tmp_path):
+    """The true creep rate of the loaded dof from simulation_truth (the creep model's steps:
+    preload, each load and removal; K^-1 of the actual wrench times the compliance scale),
+    against the settled markers of follow --save. Rotation loads at 3x the paper's magnitudes,
+    1 kHz, so that the rate is measurable above the noise at the 0.01 deg/s threshold."""
+    from kneerig.conventions import DEG_PER_RAD
+    from recordings.reader import read_header, scan_recording
+
+    out, rrd = tmp_path / "c.mcap", tmp_path / "c.rrd"
+    code, _o, err = cli("simulate", "--out", out, "--rate", "1000", "--settle-s", "5",
+                        "--baseline-s", "1", "--hold-s", "14", "--recovery-s", "2", "--repeats",
+                        "1", "--series", "intact", "--loads", "4,5", "--seed", "7",
+                        "--magnitudes-intact", "164,161,151,12165,10413,13713")
+    assert code == 0, err
+    code, _o, err = cli("follow", out, "--save", rrd)
+    assert code == 0, err
+    h = read_header(out, include_simulation_truth=True)
+    tr, start = h.simulation_truth, h.session_start_ns
+    _rep, events = scan_recording(out)
+    K = np.array(tr["K_joint_rad"]["intact"])
+    a = np.array(tr["noise"]["creep"]["amplitudes"])
+    tau = np.array(tr["noise"]["creep"]["time_constants_s"])
+    draws = {(x["series"], x["load_index"], x["repeat"]): x for x in tr["loads"]}
+    steps = [(0.0, np.linalg.solve(K, np.array(tr["preload_wrench_femoral"])))]  # from q_unloaded to 0
+    target = np.zeros(6)
+    loads = []
+    for ev in events:
+        t = (ev.t_ns - start) / 1e9
+        if ev.kind == "load_applied":
+            x = draws[(ev.series, ev.load_index, ev.repeat)]
+            new = x["compliance_scale"] * np.linalg.solve(K, np.array(x["actual_wrench"]))
+            steps.append((t, new - target))
+            target = new
+            loads.append((t, ev.load_index))
+        elif ev.kind == "load_removed":
+            steps.append((t, -target))
+            target = np.zeros(6)
+
+    def true_rate(t: np.ndarray, d: int) -> np.ndarray:
+        r = np.zeros_like(t)
+        for ts, dq in steps:
+            on = t >= ts
+            r[on] += sum(a[i] * dq[d] / tau[i] * np.exp(-(t[on] - ts) / tau[i]) for i in range(a.size))
+        return r * DEG_PER_RAD
+
+    marks, _v = rrd_timed(read_rrd(rrd), "/timeseries/q/rotation_deg/settled")
+    assert marks.size == len(loads) == 2
+    block_s = 0.5
+    for (t0, d), m in zip(loads, marks):
+        grid = np.arange(t0, t0 + 14, 1e-3)
+        crossing = grid[np.flatnonzero(np.abs(true_rate(grid, d)) < 0.01)[0]]
+        assert crossing - t0 > 5  # a real wait, not an instant
+        assert abs(m - crossing) <= block_s, (d, m - t0, crossing - t0)
