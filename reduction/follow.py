@@ -114,7 +114,7 @@ class FollowSummary:
 
 
 def follow_recording(path: str | os.PathLike[str], rec: Any, *, poll_s: float = POLL_S,
-                     series_rate_Hz: float | None = 100.0, cues: bool = True,
+                     series_rate_Hz: float | None = None, cues: bool = True,
                      should_stop: Callable[[], bool] = lambda: False,
                      arrival: Callable[[int, int], None] | None = None,
                      viewer_gone: Callable[[], bool] = lambda: False) -> FollowSummary:
@@ -128,7 +128,8 @@ def follow_recording(path: str | os.PathLike[str], rec: Any, *, poll_s: float = 
     poll_s : float
         Seconds between looks at the file.
     series_rate_Hz : float or None
-        Display rate of the time series (as replay; ``None``: every sample).
+        Display rate of the time series (``None``: replay's default; ``math.inf``: every
+        sample).
     cues : bool
         Log the operator cues.
     should_stop, viewer_gone : callable
@@ -144,6 +145,15 @@ def follow_recording(path: str | os.PathLike[str], rec: Any, *, poll_s: float = 
     from recordings.walker import BlockPairer
     from reduction.live import header_from_session, make_scene
 
+    import math
+
+    from kneerig.options import default_of
+    from reduction.options import ReplayOptions
+
+    if series_rate_Hz is None:
+        series_rate_Hz = default_of(ReplayOptions, "series_rate_hz")
+    elif math.isinf(series_rate_Hz):
+        series_rate_Hz = None
     summary = FollowSummary()
     deadline = time.monotonic() + WAIT_FOR_FILE_S
     while not os.path.exists(path):

@@ -46,7 +46,7 @@ QUEUE_BLOCKS = 256
 END_WAIT_S = 10.0
 """At the session's end, the longest wait for the display to show what is queued and close."""
 LIVE_MODES = ("spawn", "serve", "connect", "save")
-DEFAULT_CONNECT_URL = "rerun+http://127.0.0.1:9876/proxy"
+DEFAULT_CONNECT_URL = "rerun+http://127.0.0.1:9876/proxy"  # rerun's own default viewer port
 
 
 def note(text: str) -> None:
@@ -136,6 +136,10 @@ def live_blueprint() -> Any:
 # ---------------------------------------------------------------------------------------------
 CREEP_TAUS_S = tuple(float(x) for x in np.geomspace(0.2, 30.0, 24))
 """Grid of the creep fit's time constants (s); a pair is at least two grid steps apart."""
+SETTLED_MARGIN_SE = 0.0
+"""Settled: the rate's magnitude plus this many of its standard errors is below the threshold.
+0: the estimate itself (``bench/bench_live.py --cues-seeds``: 1 SE made 39% instead of 54% of
+the markers land within a block of the true crossing, fewer early but many more late)."""
 CREEP_SKIP_S = 0.02
 """Rows this soon after a load are left out of the fit (a bin may hold samples from before)."""
 
@@ -157,6 +161,7 @@ class CreepFit:
         self.t_last = 0.0
         self.t_first: float | None = None
         self.x0 = 0.0
+        self.last_se = 0.0
         self.sx = 0.0
         self.sxx = 0.0
         self.se = np.zeros(m)
@@ -229,7 +234,24 @@ class CreepFit:
         j = int(np.argmin(score))
         t = self.t_last
         a, b = self.inv[ia[j]], self.inv[ib[j]]
-        return float(-c[j, 1] * a * math.exp(-t * a) - c[j, 2] * b * math.exp(-t * b))
+        g = np.array([0.0, -a * math.exp(-t * a), -b * math.exp(-t * b)])
+        self.last_se = 0.0
+        if self.n > 3:  # the rate's standard error for this pair (time constants held fixed)
+            G = self._gram(j)
+            with np.errstate(all="ignore"):
+                try:
+                    var = float(rss[j] / (self.n - 3) * g @ np.linalg.solve(G, g))
+                except np.linalg.LinAlgError:
+                    var = float("inf")
+            self.last_se = math.sqrt(var) if math.isfinite(var) and var > 0 else 0.0
+        return float(g @ c[j])
+
+    def _gram(self, j: int) -> np.ndarray:
+        ia, ib = self.pairs
+        i, k = ia[j], ib[j]
+        return np.array([[self.n, self.se[i], self.se[k]],
+                         [self.se[i], self.see[i, i], self.see[i, k]],
+                         [self.se[k], self.see[i, k], self.see[k, k]]])
 
 
 @dataclass
@@ -339,7 +361,7 @@ class OperatorCues:
                              style=style)
             viz.send_scalars(self.rec, "timeseries/cues/threshold", np.array([tr[-1]]),
                              np.array([thr]), names=["creep threshold"], style=style)
-            if ld.settled_at is None and abs(ld.rate) < thr:
+            if ld.settled_at is None and abs(ld.rate) + SETTLED_MARGIN_SE * ld.fit.last_se < thr:
                 ld.settled_at = float(tr[-1])
                 self.settled.append((ld.series, ld.index, ld.repeat, ld.settled_at))
                 group = "q/translation_mm" if ld.index < 3 else "q/rotation_deg"
@@ -370,7 +392,8 @@ class OperatorCues:
         else:
             state = (f"SETTLED since {ld.settled_at - ld.t_load:.1f} s" if ld.settled_at is not None
                      else "creeping")
-            lines.append(f"- creep rate: {abs(ld.rate):.4f} {u}/s (threshold {thr:g}): {state}")
+            lines.append(f"- creep rate: {abs(ld.rate):.4f} +- {ld.fit.last_se:.4f} {u}/s "
+                         f"(threshold {thr:g}): {state}")
         w0, w1 = self.read_window
         if elapsed < w0:
             lines.append(f"- read window in {w0 - elapsed:.1f} s ({w0:g}-{w1:g} s after the load)")
@@ -728,8 +751,9 @@ class LiveTee:
         except Exception as error:  # noqa: BLE001
             note(f"the live view did not close cleanly ({type(error).__name__}: {error})")
         d = self.display
-        note(f"live view: {d.shown} blocks shown" + (f", {d.dropped} dropped (it fell behind)"
-                                                       if d.dropped else ""))
+        if d.dropped:
+            note(f"live view: {d.shown} blocks shown, {d.dropped} not shown (the display fell "
+                 "behind)")
         if self.on_end is not None:
             self.on_end(ok)
 
@@ -737,7 +761,8 @@ class LiveTee:
 def make_live_tee(writer: Any, *, session: dict[str, Any], calibration: dict[str, Any],
                   target: LiveTarget, on_end: Callable[[bool], None] | None = None,
                   rec: Any = None, arrival: Callable[[int, int], None] | None = None,
-                  series_rate_Hz: float | None = 100.0) -> LiveTee:
+                  series_rate_Hz: float | None = default_of(ReplayOptions, "series_rate_hz")
+                  ) -> LiveTee:
     """A :class:`LiveTee` over ``writer`` (a :class:`recordings.writer.RecordingWriter`).
 
     The stream is opened here (a viewer that cannot start refuses in one line, before the

@@ -13,9 +13,13 @@ import sys
 from typing import Any
 
 from kneerig.argtypes import bounded_float, bounded_int, path_text
-
-DEFAULT_BIND = "127.0.0.1"
-DEFAULT_PORT = 9876
+from kneerig.options import add_options
+from kneerig.viz import DEFAULT_SERVE_PORT as DEFAULT_PORT
+from kneerig.viz import SERVE_BIND_IP as DEFAULT_BIND
+from reduction.follow import POLL_S
+from reduction.options import ReplayOptions
+LOW_LATENCY_BLOCK_S = 0.1
+"""Above this block length ``--live`` says how much latency the blocks themselves add."""
 
 
 def _live_type(text: str) -> Any:
@@ -68,11 +72,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--port", type=bounded_int(0, 65535), default=DEFAULT_PORT,
                    help=f"port for --serve (default {DEFAULT_PORT})")
     rate = p.add_mutually_exclusive_group()
-    rate.add_argument("--series-rate-hz", type=bounded_float(1e-3, 1e9, unit="Hz"), default=100.0,
-                      metavar="HZ", help="display rate of the series (bin means; default 100)")
+    add_options(rate, ReplayOptions, ("series_rate_hz",))
     rate.add_argument("--full-rate", action="store_true", help="show every sample")
-    p.add_argument("--poll-s", type=bounded_float(0.01, 10.0, unit="s"), default=0.2, metavar="S",
-                   help="seconds between looks at the file (default 0.2)")
+    p.add_argument("--poll-s", type=bounded_float(0.01, 10.0, unit="s"), default=POLL_S, metavar="S",
+                   help=f"seconds between looks at the file (default {POLL_S:g})")
     p.add_argument("--force", action="store_true", help="overwrite an existing --save file")
     p.set_defaults(handler=run_follow)
 
@@ -141,6 +144,10 @@ def _wrap(args: argparse.Namespace, writer: Any, *, session: dict[str, Any],
     if not args.realtime:
         note("--live without --realtime: the session runs faster than the display, which will "
              "drop frames")
+    elif getattr(args, "block_s", 0.0) > LOW_LATENCY_BLOCK_S:
+        note(f"--live: a sample reaches the view only with its block (--block-s {args.block_s:g}: "
+             f"about {1e3 * args.block_s / 2:.0f} ms on average); --block-s 0.05 shows it within "
+             "tens of ms")
     return tee
 
 
@@ -173,7 +180,8 @@ def run_follow(args: argparse.Namespace) -> int:
         old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
         try:
             summary = follow_recording(args.recording, stream.rec, poll_s=args.poll_s,
-                                       series_rate_Hz=None if args.full_rate else args.series_rate_hz,
+                                       series_rate_Hz=(float("inf") if args.full_rate
+                                                       else args.series_rate_hz),
                                        should_stop=lambda: stop["signal"] is not None,
                                        viewer_gone=lambda: stream.viewer_gone)
             if stop["signal"] is None and args.serve:

@@ -162,7 +162,12 @@ def follow_runs(tmp_path_factory):
     for k in ("grow", "kill", "sigint"):
         _wait_for_file(d / f"{k}.mcap")
         fols[k] = _popen("follow", d / f"{k}.mcap", "--save", d / f"{k}.rrd", "--full-rate")
-    time.sleep(3.0)
+    t_start = time.monotonic()
+    deadline = t_start + 60
+    while not any(p.name.startswith(".sigint.rrd") and p.stat().st_size > 0 for p in d.iterdir()):
+        assert time.monotonic() < deadline and fols["sigint"].poll() is None  # follow is writing
+        time.sleep(0.05)
+    time.sleep(max(1.0, 4.5 - (time.monotonic() - t_start)))  # two flushes on disk, read
     sims["kill"].kill()
     fols["sigint"].send_signal(signal.SIGINT)
     sims["live_term"].send_signal(signal.SIGTERM)
@@ -221,7 +226,7 @@ def test_sigint_during_follow_and_sigterm_during_live_one_line_recording_intact(
 
     d, res = follow_runs
     _o, err, code = res["follow_sigint"]
-    assert code == 130 and "interrupted" in one_line_error(err), err
+    assert code == 130 and "follow interrupted" in one_line_error(err), err
     assert res["sim_sigint"][2] == 0  # the writer did not notice
     _o, err, code = res["sim_live_term"]
     assert code in (130, 143), err
@@ -292,3 +297,136 @@ def test_settled_marker_within_one_block_of_the_true_creep_crossing(tmp_path):
         crossing = grid[np.flatnonzero(np.abs(true_rate(grid, d)) < 0.01)[0]]
         assert crossing - t0 > 5  # a real wait, not an instant
         assert abs(m - crossing) <= block_s, (d, m - t0, crossing - t0)
+
+
+# ---------------------------------------------------------------------------------------------
+# the tee: the recording never waits for, nor fails with, the display
+# ---------------------------------------------------------------------------------------------
+class _CountingWriter:
+    broken = False
+
+    def __init__(self):
+        self.blocks, self.events, self.closed = [], [], False
+
+    def write_block(self, topic, *, sequence, t0_ns, period_ns, volts):
+        self.blocks.append((topic, sequence))
+
+    def write_event(self, event):
+        self.events.append(event)
+
+    def flush(self, t_ns):
+        pass
+
+    def maybe_flush(self, t_ns):
+        return False
+
+    def close(self):
+        self.closed = True
+
+    def abandon(self):
+        self.closed = True
+
+
+class _Stream:
+    viewer_gone = False
+
+    def close(self):
+        return True
+
+
+class _Scene:
+    def __init__(self, delay=0.0, fail_at=None):
+        self.delay, self.fail_at, self.n = delay, fail_at, 0
+
+    def add_block(self, item):
+        self.n += 1
+        if self.fail_at is not None and self.n >= self.fail_at:
+            raise RuntimeError("viewer went away")
+        time.sleep(self.delay)
+
+    def event(self, ev):
+        pass
+
+    def finish(self):
+        pass
+
+
+def _feed(tee, n):
+    from kneerig import records
+
+    worst = 0.0
+    for seq in range(n):
+        t0 = time.perf_counter()
+        for topic in (records.TOPIC_ISL, records.TOPIC_LOADCELL):
+            tee.write_block(topic, sequence=seq, t0_ns=seq * 10, period_ns=1,
+                            volts=np.zeros((10, 6)))
+        tee.write_event(records.ProtocolEvent(t_ns=seq * 10, kind="series_end", series="intact"))
+        worst = max(worst, time.perf_counter() - t0)
+    return worst
+
+
+def test_a_slow_display_drops_frames_says_so_once_and_never_blocks(capsys):
+    from reduction.live import LiveDisplay, LiveTee
+
+    writer = _CountingWriter()
+    scene = _Scene(delay=0.05)
+    tee = LiveTee(writer, LiveDisplay(lambda: (_Stream(), scene), queue_blocks=2))
+    worst = _feed(tee, 40)
+    tee.close()
+    assert len(writer.blocks) == 80 and len(writer.events) == 40 and writer.closed
+    assert worst < 0.04  # never waited for a 50 ms display step
+    d = tee.display
+    assert d.dropped > 0 and d.shown + d.dropped == 40 and d.shown == scene.n
+    err = capsys.readouterr().err
+    assert err.count("dropping display frames") == 1, err
+
+
+def test_a_failing_display_ends_only_the_display(capsys):
+    from reduction.live import LiveDisplay, LiveTee
+
+    writer = _CountingWriter()
+    tee = LiveTee(writer, LiveDisplay(lambda: (_Stream(), _Scene(fail_at=3))))
+    _feed(tee, 20)
+    time.sleep(0.2)
+    _feed(tee, 5)
+    tee.close()
+    assert len(writer.blocks) == 50 and writer.closed
+    err = capsys.readouterr().err
+    assert err.count("live view stopped") == 1 and "recording goes on" in err, err
+
+
+def test_cue_panel_counts_down_and_compares_the_repeat_with_the_earlier_ones(tmp_path):
+    """Two repeats of one load, held past the paper's 20-30 s read window: the panel's countdown
+    and its read-window mean +- SD (this repeat; the earlier repeat's mean) equal numpy's over
+    the q rows the .rrd shows in that window."""
+    import re
+
+    out, rrd = tmp_path / "w.mcap", tmp_path / "w.rrd"
+    code, _o, err = cli("simulate", "--out", out, "--rate", "100", "--settle-s", "1",
+                        "--baseline-s", "0.5", "--hold-s", "31", "--recovery-s", "0.5",
+                        "--repeats", "2", "--loads", "1", "--series", "intact", "--seed", "2")
+    assert code == 0, err
+    code, _o, err = cli("follow", out, "--save", rrd)
+    assert code == 0, err
+    e = read_rrd(rrd)
+    tq, q = rrd_timed(e, "/timeseries/q/translation_mm")
+    uy = np.array(q)[:, 1]
+    tt, texts = rrd_timed(e, "/live/cues", "TextDocument:text")
+    texts = [str(x[0]) if isinstance(x, list) else str(x) for x in texts]
+    loads = [1.5, 1.5 + 32.0]  # settle + baseline; then + hold + recovery + baseline
+    means = []
+    for r, t0 in enumerate(loads):
+        w = (tq >= t0 + 20) & (tq <= t0 + 30) & (tq > t0 + 0.02)
+        means.append((uy[w].mean(), uy[w].std(ddof=1), int(w.sum())))
+    # countdown 10 s after the second load
+    i = int(np.flatnonzero((tt >= loads[1] + 10) & (tt < loads[1] + 11))[0])
+    left = float(re.search(r"read window in ([\d.]+) s", texts[i]).group(1))
+    assert abs(left - (20 - (tt[i] - loads[1]))) <= 0.051
+    # the last panel of the second repeat (before its removal)
+    i = int(np.flatnonzero(tt < loads[1] + 31)[-1])
+    m = re.search(r"this repeat, read-window mean \+- SD: (-?[\d.]+) \+- ([\d.]+) mm \(n = (\d+)\)", texts[i])
+    assert m, texts[i]
+    assert abs(float(m.group(1)) - means[1][0]) < 1e-4 and abs(float(m.group(2)) - means[1][1]) < 1e-4
+    assert int(m.group(3)) == means[1][2]
+    prev = re.search(r"earlier repeats \(1\): mean (-?[\d.]+)", texts[i])
+    assert prev and abs(float(prev.group(1)) - means[0][0]) < 1e-4, texts[i]

@@ -24,7 +24,7 @@ BASE = {
     ("model", "predict"): [], ("model", "sweep"): ["slack_mm", "0", "1", "3"],
     ("laxity",): ["r.mcap"], ("import", "simvitro"): ["trial", "--out", "o.mcap"],
     ("batch", "identify"): ["r.mcap", "--out", "res"], ("study",): ["res"], ("catalog",): ["dir"],
-    ("simulate-cohort",): ["--n", "2", "--out", "cohort"],
+    ("simulate-cohort",): ["--n", "2", "--out", "cohort"], ("follow",): ["r.mcap", "--save", "o.rrd"],
 }
 
 
@@ -56,7 +56,8 @@ OPTIONS = _numeric_options()
 def test_the_sweep_sees_the_numeric_options():
     names = {(" ".join(c), a.option_strings[-1]) for c, a in OPTIONS}
     for must in [("simulate", "--block-s"), ("identify", "--baseline-s"), ("replay", "--exaggerate"),
-                 ("model predict", "--fx"), ("identify", "--window-s")]:
+                 ("model predict", "--fx"), ("identify", "--window-s"), ("follow", "--poll-s"),
+                 ("follow", "--series-rate-hz"), ("simulate", "--live-port")]:
         assert must in names, must
     assert len(names) >= 30
 
