@@ -53,7 +53,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         sim.add_argument("--bind", default=DEFAULT_BIND, metavar="IP",
                          help=f"address --live serve / follow --serve listens on (default "
                               f"{DEFAULT_BIND}: this machine only)")
-        sim.add_argument("--live-port", type=bounded_int(0, 65535), default=DEFAULT_PORT,
+        sim.add_argument("--live-port", type=bounded_int(1, 65535), default=DEFAULT_PORT,
                          metavar="PORT", help=f"port of --live serve (default {DEFAULT_PORT})")
         sim.set_defaults(wrap_sink=None, live=None)
 
@@ -115,7 +115,7 @@ def _wrap(args: argparse.Namespace, writer: Any, *, session: dict[str, Any],
         tx = OutputTransaction(inputs=[("--specimen", args.specimen), ("--out", args.out)],
                                force=args.force)
         try:
-            target = dataclasses.replace(target, path=tx.path("--live save=", target.path))
+            target = dataclasses.replace(target, path=tx.path("--live save", target.path))
         except BaseException:
             tx.close()
             raise

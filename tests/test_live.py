@@ -430,3 +430,48 @@ def test_cue_panel_counts_down_and_compares_the_repeat_with_the_earlier_ones(tmp
     assert int(m.group(3)) == means[1][2]
     prev = re.search(r"earlier repeats \(1\): mean (-?[\d.]+)", texts[i])
     assert prev and abs(float(prev.group(1)) - means[0][0]) < 1e-4, texts[i]
+
+
+def test_tail_reads_only_what_each_flush_added(tmp_path, monkeypatch):
+    """Tail re-walks from where the last walk stopped (never from the start again): each poll
+    yields exactly the blocks flushed since the previous one, and the walk starts there."""
+    import recordings.walker as walker
+    from kneerig import records
+    from recordings import recording_format as rf
+    from recordings.writer import RecordingWriter
+    from reduction.follow import Tail
+
+    path = tmp_path / "t.mcap"
+    w = RecordingWriter(path, channels={rf.TOPIC_ISL: ("isl", ("a",) * 6, ("V",) * 6),
+                                        rf.TOPIC_LOADCELL: ("lc", ("b",) * 6, ("V",) * 6)})
+    w.open(session={"format": rf.FORMAT_VERSION, "start_ns": 0}, calibration={},
+           simulation_truth=None, overwrite=False)
+    starts = []
+    real = walker.walk_records
+
+    def spy(*a, **kw):
+        starts.append(kw.get("start", 8))
+        return real(*a, **kw)
+
+    monkeypatch.setattr(walker, "walk_records", spy)
+    tail = Tail(path)
+    seq = 0
+    seen = []
+    for n_new in (3, 0, 5, 2):
+        for _ in range(n_new):
+            for topic in rf.SAMPLE_TOPICS:
+                w.write_block(topic, sequence=seq, t0_ns=seq * 100, period_ns=10,
+                              volts=np.full((10, 6), float(seq)))
+            seq += 1
+        w.flush(seq * 100)
+        items = [i for i in tail.poll() if isinstance(i, tuple) and i[0] == rf.TOPIC_ISL]
+        seen.append([b.sequence for _t, b in items])
+    w.write_event(records.ProtocolEvent(t_ns=seq * 100, kind="session_end", status="completed"))
+    w.close()
+    last = tail.poll()
+    assert seen == [[0, 1, 2], [], [3, 4, 5, 6, 7], [8, 9]]
+    assert any(isinstance(i, records.ProtocolEvent) and i.kind == "session_end" for i in last)
+    assert tail.complete
+    assert starts[0] == 8
+    for i, got in enumerate(seen):  # the next walk starts after what this one read
+        assert starts[i + 1] > starts[i] if got else starts[i + 1] >= starts[i], starts
