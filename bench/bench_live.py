@@ -36,7 +36,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import numpy as np  # noqa: E402
+import numpy as np
 
 
 def _plan(seconds: float):
@@ -109,7 +109,7 @@ def bench_live(seconds: float, rate: float, block_s: float, tmp: str) -> dict[st
                        start_ns=prep.start_ns, realtime=True)
     result = engine.run(generate_plan(_plan(seconds)))
     tee.end()
-    period_ns = int(round(1e9 / prep.rate_hz))
+    period_ns = round(1e9 / prep.rate_hz)
     lat = _latencies(arrivals, engine._wall0, prep.start_ns, period_ns)
     # the baseline: how long each sample waited for its block to fill
     wait = []
@@ -158,7 +158,7 @@ def bench_follow(seconds: float, rate: float, block_s: float, tmp: str) -> dict[
 
     summary = follow_recording(path, rec, arrival=arrival)
     th.join()
-    period_ns = int(round(1e9 / prep.rate_hz))
+    period_ns = round(1e9 / prep.rate_hz)
     lag = _latencies(arrivals, engine._wall0, prep.start_ns, period_ns)
     return {"samples": float(summary.n_samples), "median_s": float(np.median(lag)),
             "max_s": float(np.max(lag))}
@@ -166,8 +166,8 @@ def bench_follow(seconds: float, rate: float, block_s: float, tmp: str) -> dict[
 
 def cue_errors(seeds: int, tmp: str) -> list[tuple[int, int, float, float]]:
     """(seed, load, marker - true crossing, true crossing after the load) over ``seeds`` runs."""
-    from kneerig.conventions import DEG_PER_RAD
     from kneerig.cli import main
+    from kneerig.conventions import DEG_PER_RAD
     from recordings.reader import read_header, scan_recording
     from tests.helpers import read_rrd, rrd_timed
 
@@ -233,11 +233,11 @@ def main(argv: list[str] | None = None) -> int:
             r = bench_live(args.seconds, args.rate, b, tmp)
             print(f"  --block-s {b:<5g} latency median {r['median_ms']:7.1f} ms, p95 {r['p95_ms']:7.1f} ms"
                   f" | baseline (waiting for the block to fill) {r['block_wait_ms']:6.1f} ms"
-                  f" -> display {r['display_ms']:5.1f} ms | {int(r['shown'])}/{int(r['samples'])}"
-                  f" samples shown, {int(r['dropped'])} blocks dropped")
+                  f" -> display {r['display_ms']:5.1f} ms | {r['shown']:.0f}/{r['samples']:.0f}"
+                  f" samples shown, {r['dropped']:.0f} blocks dropped")
         r = bench_follow(args.seconds, args.rate, 0.5, tmp)
         print(f"(b) follow (--block-s 0.5, writer flushes every 2 s): lag median {r['median_s']:.2f} s, "
-              f"max {r['max_s']:.2f} s over {int(r['samples'])} samples (target < 3 s)")
+              f"max {r['max_s']:.2f} s over {r['samples']:.0f} samples (target < 3 s)")
         if args.cues_seeds:
             rows = cue_errors(args.cues_seeds, tmp)
             err = np.array([x[2] for x in rows])

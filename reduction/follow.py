@@ -141,13 +141,12 @@ def follow_recording(path: str | os.PathLike[str], rec: Any, *, poll_s: float = 
     -------
     FollowSummary
     """
-    from recordings import recording_format as rf
-    from recordings.walker import BlockPairer
-    from reduction.live import header_from_session, make_scene
-
     import math
 
     from kneerig.options import default_of
+    from recordings import recording_format as rf
+    from recordings.walker import BlockPairer
+    from reduction.live import header_from_session, make_scene
     from reduction.options import ReplayOptions
 
     if series_rate_Hz is None:
@@ -247,4 +246,4 @@ def _split(text: str) -> list[str]:
     return [x.strip() for x in text.split(",")] if text else []
 
 
-__all__ = ["Tail", "follow_recording", "FollowSummary", "writer_alive", "POLL_S"]
+__all__ = ["POLL_S", "FollowSummary", "Tail", "follow_recording", "writer_alive"]

@@ -25,11 +25,11 @@ from __future__ import annotations
 import math
 import sys
 import threading
-import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from types import SimpleNamespace
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
@@ -59,7 +59,7 @@ def note(text: str) -> None:
 class LiveScene(_Replayer):
     """Replay's scene fed incrementally: :meth:`add_block` logs the block's rows at once."""
 
-    def __init__(self, rec: Any, header: Any, calibration: Any, *, cues: "OperatorCues | None",
+    def __init__(self, rec: Any, header: Any, calibration: Any, *, cues: OperatorCues | None,
                  **kw: Any) -> None:
         super().__init__(rec, header, calibration, **kw)
         self.cues = cues
@@ -712,14 +712,14 @@ class LiveTee:
                     self.display.offer_block((sequence, t0_ns, period_ns, first[2], volts))
                 if len(self._half) > 64:
                     self._half.clear()
-        except Exception:  # noqa: BLE001 - the display never fails the recording
+        except Exception:  # noqa: BLE001, S110 - the display never fails the recording
             pass
 
     def write_event(self, event: Any) -> None:
         self.writer.write_event(event)
         try:
             self.display.offer_event(event)
-        except Exception:  # noqa: BLE001
+        except Exception:  # noqa: BLE001, S110 - nor does an event it cannot show
             pass
 
     def flush(self, t_ns: int) -> None:
@@ -777,6 +777,17 @@ def make_live_tee(writer: Any, *, session: dict[str, Any], calibration: dict[str
     return LiveTee(writer, LiveDisplay(make, arrival=arrival), on_end=on_end)
 
 
-__all__ = ["LiveScene", "OperatorCues", "LiveTee", "LiveDisplay", "LiveStream", "LiveTarget",
-           "parse_live", "make_scene", "make_live_tee", "live_blueprint",
-           "header_from_session", "CreepFit"]
+__all__ = [
+    "CreepFit",
+    "LiveDisplay",
+    "LiveScene",
+    "LiveStream",
+    "LiveTarget",
+    "LiveTee",
+    "OperatorCues",
+    "header_from_session",
+    "live_blueprint",
+    "make_live_tee",
+    "make_scene",
+    "parse_live",
+]

@@ -18,6 +18,7 @@ from kneerig.viz import DEFAULT_SERVE_PORT as DEFAULT_PORT
 from kneerig.viz import SERVE_BIND_IP as DEFAULT_BIND
 from reduction.follow import POLL_S
 from reduction.options import ReplayOptions
+
 LOW_LATENCY_BLOCK_S = 0.1
 """Above this block length ``--live`` says how much latency the blocks themselves add."""
 

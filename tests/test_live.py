@@ -105,7 +105,7 @@ def test_live_mcap_is_identical_to_the_recording_without_live(live_runs):
 def test_live_save_shows_replays_scene(live_runs, tmp_path):
     """Same entity paths as replay; the volts rows are replay's; q is replay's from the first
     load on (before it, live shows q relative to the series' first block, and says so)."""
-    d, results = live_runs
+    d, _results = live_runs
     code, _out, err = cli("replay", d / "plain.mcap", "--save", tmp_path / "replay.rrd")
     assert code == 0, err
     live, rep = read_rrd(d / "live.rrd"), read_rrd(tmp_path / "replay.rrd")
@@ -192,14 +192,13 @@ def test_follow_on_a_growing_file_ends_with_exactly_the_finished_files_samples(f
 
     t_ns, volts = [], []
     with open(d / "grow.mcap", "rb") as fh:  # the mcap library's reader: independent decoding
-        for _s, ch, msg in make_reader(fh).iter_messages(topics=[rf.TOPIC_ISL]):
+        reader = make_reader(fh)
+        for _s, _ch, msg in reader.iter_messages(topics=[rf.TOPIC_ISL]):
             b = rf.decode_sample_block(msg.data)
             t_ns.append(b.t0_ns + b.period_ns * np.arange(b.n_samples))
             volts.append(b.volts)
-        start = json.loads(make_reader(open(d / "grow.mcap", "rb")).get_summary() and
-                           next(m for m in make_reader(open(d / "grow.mcap", "rb")).iter_metadata()
-                                if m.name == rf.METADATA_SESSION).metadata[rf.METADATA_JSON_KEY]
-                           )["start_ns"]
+        session = next(m for m in reader.iter_metadata() if m.name == rf.METADATA_SESSION)
+    start = json.loads(session.metadata[rf.METADATA_JSON_KEY])["start_ns"]
     expect_t = (np.concatenate(t_ns) - start) / 1e9
     t, v = _rows(d / "grow.rrd")
     assert t.size == expect_t.size == 600
@@ -435,9 +434,9 @@ def test_cue_panel_counts_down_and_compares_the_repeat_with_the_earlier_ones(tmp
 def test_tail_reads_only_what_each_flush_added(tmp_path, monkeypatch):
     """Tail re-walks from where the last walk stopped (never from the start again): each poll
     yields exactly the blocks flushed since the previous one, and the walk starts there."""
-    import recordings.walker as walker
     from kneerig import records
     from recordings import recording_format as rf
+    from recordings import walker
     from recordings.writer import RecordingWriter
     from reduction.follow import Tail
 
