@@ -9,7 +9,10 @@ each event with the time of the first sample taken after it, flushes the sink at
 :class:`~kneerig.errors.AcquisitionError` propagates after a best-effort ``session_end``.
 
 The sink is a :class:`Sink` (the recordings stage's MCAP writer in ``kneerig simulate``; the
-engine imports no later stage). Arrays: the rig returns ``(n, 6)`` pot and bridge voltages; the pending buffer is ``(m, 6)``
+engine imports no later stage). With ``realtime``, a sink that also has
+``preview(t0_ns=, period_ns=, pot=, bridge=)`` (the live view's tee) gets each block's samples in
+pieces of about :data:`PREVIEW_S` as their sample times pass, before the block is written whole
+(what is written does not change). Arrays: the rig returns ``(n, 6)`` pot and bridge voltages; the pending buffer is ``(m, 6)``
 each, ``m < block_samples`` between calls.
 """
 
@@ -26,6 +29,10 @@ from acquisition.devices import Rig
 from acquisition.protocol import Msg
 from kneerig import records
 from kneerig.errors import AcquisitionError, KneerigError
+
+
+PREVIEW_S = 0.02
+"""With ``realtime``, a previewing sink gets samples in pieces of this length (s)."""
 
 
 class Sink(Protocol):
@@ -104,7 +111,7 @@ class RunEngine:
             e = min(s + self.block_samples, cut)
             t0 = self.start_ns + (first + s) * self.period_ns
             if self.realtime:
-                self._pace(first + e)
+                self._pace_previewing(first + s, first + e, t0, pot[s:e], bri[s:e])
             self.writer.write_block(records.TOPIC_ISL, sequence=self.sequence, t0_ns=t0,
                                     period_ns=self.period_ns, volts=pot[s:e])
             self.writer.write_block(records.TOPIC_LOADCELL, sequence=self.sequence, t0_ns=t0,
@@ -117,6 +124,20 @@ class RunEngine:
         self._pending_pot = [pot[cut:]] if rest else []
         self._pending_bridge = [bri[cut:]] if rest else []
         self._n_pending = rest
+
+    def _pace_previewing(self, k0: int, k1: int, t0_ns: int, pot: np.ndarray,
+                         bri: np.ndarray) -> None:
+        """Wait until sample ``k1`` is due; a previewing sink gets the samples as they fall due."""
+        preview = getattr(self.writer, "preview", None)
+        if preview is None:
+            self._pace(k1)
+            return
+        step = max(1, int(round(PREVIEW_S * 1e9 / self.period_ns)))
+        for i in range(0, k1 - k0, step):
+            j = min(i + step, k1 - k0)
+            self._pace(k0 + j)
+            preview(t0_ns=t0_ns + i * self.period_ns, period_ns=self.period_ns, pot=pot[i:j],
+                    bridge=bri[i:j])
 
     def _pace(self, sample_end: int) -> None:
         due = self._wall0 + sample_end * self.period_ns / 1e9
@@ -208,4 +229,4 @@ class RunEngine:
         return True
 
 
-__all__ = ["RunEngine", "RunResult", "Sink"]
+__all__ = ["RunEngine", "RunResult", "Sink", "PREVIEW_S"]

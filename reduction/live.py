@@ -140,6 +140,8 @@ SETTLED_MARGIN_SE = 0.0
 """Settled: the rate's magnitude plus this many of its standard errors is below the threshold.
 0: the estimate itself (``bench/bench_live.py --cues-seeds``: 1 SE made 39% instead of 54% of
 the markers land within a block of the true crossing, fewer early but many more late)."""
+CUE_UPDATE_S = 0.1
+"""The rate is refitted (and the panel redrawn) at most this often (s of data)."""
 CREEP_SKIP_S = 0.02
 """Rows this soon after a load are left out of the fit (a bin may hold samples from before)."""
 
@@ -266,6 +268,7 @@ class _Load:
     window_mean: float | None = None
     window_sd: float | None = None
     window_n: int = 0
+    next_fit: float = 0.0
     w_n: int = 0
     w_s: float = 0.0
     w_ss: float = 0.0
@@ -297,6 +300,7 @@ class OperatorCues:
         self.evidence: np.ndarray | None = None  # of the finished loads' creep fits
         self._styled = False
         self._last_text = ""
+        self._last_pub = -math.inf
 
     @staticmethod
     def unit(index: int) -> str:
@@ -347,9 +351,11 @@ class OperatorCues:
             self.publish()
             return
         ld.fit.add(tt - ld.t_load, xx)
-        if ld.fit.span_s >= CREEP_MIN_SPAN_S:
+        due = tt[-1] >= ld.next_fit
+        if due and ld.fit.span_s >= CREEP_MIN_SPAN_S:
             ld.rate = ld.fit.rate(self.evidence)
-        if ld.rate is not None:
+            ld.next_fit = float(tt[-1]) + CUE_UPDATE_S
+        if ld.rate is not None and due:
             tr, xr = tt, xx
             thr = self.thr[0 if ld.index < 3 else 1]
             style = not self._styled
@@ -416,10 +422,13 @@ class OperatorCues:
     def publish(self, *, force: bool = False) -> None:
         import rerun as rr
 
+        if not force and self.now - self._last_pub < CUE_UPDATE_S:
+            return
         text = self.text()
         if text == self._last_text and not force:
             return
         self._last_text = text
+        self._last_pub = self.now
         self.rec.set_time("time", duration=self.now)
         self.rec.log("live/cues", rr.TextDocument(text, media_type=rr.MediaType.MARKDOWN))
         self.rec.reset_time()
@@ -694,6 +703,7 @@ class LiveTee:
         self._isl = records.TOPIC_ISL
         self._half: dict[int, tuple[int, int, np.ndarray]] = {}
         self._ended = False
+        self._previews = 0  # pieces shown before their block is written (realtime engine)
 
     @property
     def broken(self) -> bool:
@@ -703,6 +713,8 @@ class LiveTee:
                     volts: np.ndarray) -> None:
         self.writer.write_block(topic, sequence=sequence, t0_ns=t0_ns, period_ns=period_ns,
                                 volts=volts)
+        if self._previews:
+            return  # shown already, piece by piece
         try:
             if topic == self._isl:
                 self._half[sequence] = (t0_ns, period_ns, volts)
@@ -712,6 +724,15 @@ class LiveTee:
                     self.display.offer_block((sequence, t0_ns, period_ns, first[2], volts))
                 if len(self._half) > 64:
                     self._half.clear()
+        except Exception:  # noqa: BLE001, S110 - the display never fails the recording
+            pass
+
+    def preview(self, *, t0_ns: int, period_ns: int, pot: np.ndarray, bridge: np.ndarray) -> None:
+        """Samples whose time has passed, before their block is written (``acquisition.engine``
+        calls this with ``realtime``): shown at once; the writer is not involved."""
+        try:
+            self._previews += 1
+            self.display.offer_block((-self._previews, t0_ns, period_ns, pot, bridge))
         except Exception:  # noqa: BLE001, S110 - the display never fails the recording
             pass
 

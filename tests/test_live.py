@@ -174,13 +174,21 @@ def follow_runs(tmp_path_factory):
     def following() -> bool:  # follow --save staged its .rrd: its signal handlers are in place
         return any(p.name.startswith(".sigint.rrd") and p.stat().st_size > 0 for p in d.iterdir())
 
-    while flushed("kill") < 200 or flushed("sigint") < 200 or not following():
-        assert time.monotonic() < deadline and fols["sigint"].poll() is None
+    todo = {"kill", "live_term", "sigint"}  # each stopped once a data flush is on disk
+    while todo:
+        assert time.monotonic() < deadline
+        if "kill" in todo and flushed("kill") >= 200:
+            time.sleep(0.3)
+            sims["kill"].kill()
+            todo.discard("kill")
+        if "live_term" in todo and flushed("live_term") >= 200:
+            sims["live_term"].send_signal(signal.SIGTERM)
+            todo.discard("live_term")
+        if "sigint" in todo and flushed("sigint") >= 200 and following():
+            time.sleep(1.0)  # the follower has had five looks at it
+            fols["sigint"].send_signal(signal.SIGINT)
+            todo.discard("sigint")
         time.sleep(0.05)
-    time.sleep(1.0)  # the followers have had five looks at it
-    sims["kill"].kill()
-    fols["sigint"].send_signal(signal.SIGINT)
-    sims["live_term"].send_signal(signal.SIGTERM)
     res = {f"sim_{k}": p.communicate(timeout=120) + (p.returncode,) for k, p in sims.items()}
     res.update({f"follow_{k}": p.communicate(timeout=120) + (p.returncode,) for k, p in fols.items()})
     return d, res
