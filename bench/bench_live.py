@@ -10,8 +10,9 @@ in-process rerun sink (``rerun.binary_stream``). After each block is logged the 
 reads the sink with ``flush=True``: the moment that returns, the block's rows are in the sink.
 A sample's latency is that moment minus its acquisition time (the engine's clock: sample ``j``
 is acquired at ``wall0 + (j + 1) / rate``). Printed: the median and 95th percentile over all
-samples, beside the baseline of the same run: the wait for the block to fill (a sample cannot
-leave the rig before its block; median block/2), so "display" = latency - that wait.
+samples, beside the baseline of the same run: the wait for the engine to hand the sample over
+(it gives a previewing sink the samples in ``acquisition.engine.PREVIEW_S`` = 20 ms pieces as
+they fall due, whatever ``--block-s``; median 10 ms), so "display" = latency - that wait.
 
 (b) ``follow``: a realtime writer (engine + RecordingWriter, holding the output lock as
 ``simulate`` does) on a thread, and ``follow_recording`` in the main thread into another
@@ -111,7 +112,7 @@ def bench_live(seconds: float, rate: float, block_s: float, tmp: str) -> dict[st
     tee.end()
     period_ns = round(1e9 / prep.rate_hz)
     lat = _latencies(arrivals, engine._wall0, prep.start_ns, period_ns)
-    # the baseline: how long each sample waited for its block to fill
+    # the baseline: how long each sample waited for the piece it was handed over in
     wait = []
     for t0_ns, n, _at in arrivals:
         wait.append((n - 1 - np.arange(n)) * period_ns / 1e9)
@@ -232,7 +233,7 @@ def main(argv: list[str] | None = None) -> int:
         for b in args.block_s:
             r = bench_live(args.seconds, args.rate, b, tmp)
             print(f"  --block-s {b:<5g} latency median {r['median_ms']:7.1f} ms, p95 {r['p95_ms']:7.1f} ms"
-                  f" | baseline (waiting for the block to fill) {r['block_wait_ms']:6.1f} ms"
+                  f" | baseline (waiting for the engine's 20 ms piece) {r['block_wait_ms']:5.1f} ms"
                   f" -> display {r['display_ms']:5.1f} ms | {r['shown']:.0f}/{r['samples']:.0f}"
                   f" samples shown, {r['dropped']:.0f} blocks dropped")
         r = bench_follow(args.seconds, args.rate, 0.5, tmp)

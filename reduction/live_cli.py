@@ -19,9 +19,6 @@ from kneerig.viz import SERVE_BIND_IP as DEFAULT_BIND
 from reduction.follow import POLL_S
 from reduction.options import ReplayOptions
 
-LOW_LATENCY_BLOCK_S = 0.1
-"""Above this block length ``--live`` says how much latency the blocks themselves add."""
-
 
 def _live_type(text: str) -> Any:
     from kneerig.errors import BadInputError
@@ -145,10 +142,6 @@ def _wrap(args: argparse.Namespace, writer: Any, *, session: dict[str, Any],
     if not args.realtime:
         note("--live without --realtime: the session runs faster than the display, which will "
              "drop frames")
-    elif getattr(args, "block_s", 0.0) > LOW_LATENCY_BLOCK_S:
-        note(f"--live: a sample reaches the view only with its block (--block-s {args.block_s:g}: "
-             f"about {1e3 * args.block_s / 2:.0f} ms on average); --block-s 0.05 shows it within "
-             "tens of ms")
     return tee
 
 
