@@ -83,6 +83,7 @@ def commands(w: dict[str, Path]) -> list[tuple[str, list[str], Path]]:
         ("identify --out", ["identify", rec, "--out", "{OUT}"], rec),
         ("identify --rerun", ["identify", rec, "--rerun", "{OUT}"], rec),
         ("replay --save", ["replay", rec, "--save", "{OUT}"], rec),
+        ("follow --save", ["follow", rec, "--save", "{OUT}"], rec),
         ("recover --out", ["recover", rec, "--out", "{OUT}"], rec),
         ("simulate --out", ["simulate", "--specimen", knee, *TINY, "--out", "{OUT}"], knee),
         ("model sweep --csv", ["model", "sweep", "acl_stiffness", "0", "10", "3",
