@@ -133,6 +133,12 @@ def test_live_spawn_without_display_refused_before_recording(tmp_path, monkeypat
     assert not out.exists() and os.listdir(tmp_path) == []
 
 
+def test_bad_start_one_line(tmp_path):
+    code, _o, err = cli("simulate", "--out", tmp_path / "x.mcap", *TINY[:-2], "--start", "noon")
+    assert code == 2 and "ISO 8601" in one_line_error(err)
+    assert not (tmp_path / "x.mcap").exists()
+
+
 @pytest.mark.parametrize("bad", ["viewer", "connect=nohost", "save=", "spawn=1"])
 def test_bad_live_mode_one_line(tmp_path, bad):
     code, _o, err = cli("simulate", "--out", tmp_path / "x.mcap", *TINY, "--live", bad)
