@@ -165,6 +165,7 @@ def follow_recording(path: str | os.PathLike[str], rec: Any, *, poll_s: float = 
     pairer = BlockPairer((rf.TOPIC_ISL, rf.TOPIC_LOADCELL))
     ended = False
     quiet_since: float | None = None
+    arrived: list[tuple[int, int]] = []
 
     def header_ready() -> bool:
         return (rf.METADATA_SESSION in tail.metadata and rf.METADATA_CALIBRATION in tail.metadata
@@ -189,8 +190,7 @@ def follow_recording(path: str | os.PathLike[str], rec: Any, *, poll_s: float = 
             scene.add_block((seq, b_isl.t0_ns, b_isl.period_ns, b_isl.volts, b_lc.volts))
             summary.n_blocks += 1
             summary.n_samples += b_isl.n_samples
-            if arrival is not None:
-                arrival(b_isl.t0_ns, b_isl.n_samples)
+            arrived.append((b_isl.t0_ns, b_isl.n_samples))
 
     while True:
         items = [i for i in tail.poll() if not (isinstance(i, tuple) and i[0] == "meta")]
@@ -205,9 +205,16 @@ def follow_recording(path: str | os.PathLike[str], rec: Any, *, poll_s: float = 
                 scene = make_scene(rec, header_from_session(session, chans),
                                    tail.metadata[rf.METADATA_CALIBRATION],
                                    series_rate_Hz=series_rate_Hz, cues=cues)
+                scene.eager = False  # one batch per look (a backlog is shown at replay's pace)
                 items, waiting = waiting, []
         for item in items:
             feed(item)
+        if scene is not None and items:
+            scene.flush(complete=False)
+            if arrival is not None:
+                for t0_ns, n in arrived:
+                    arrival(t0_ns, n)
+            arrived.clear()
         if ended or tail.complete:
             summary.ended_by = summary.ended_by or "the file's footer"
             break
@@ -238,7 +245,7 @@ def follow_recording(path: str | os.PathLike[str], rec: Any, *, poll_s: float = 
     pairer.close()
     scene.finish()
     if summary.ended_by == "cut off" and scene is not None:
-        scene._say(scene.summary.duration_s, summary.notes[-1])
+        scene.say(scene.summary.duration_s, summary.notes[-1])
     return summary
 
 

@@ -64,6 +64,7 @@ class LiveScene(_Replayer):
         super().__init__(rec, header, calibration, **kw)
         self.cues = cues
         self.provisional: set[int] = set()
+        self.eager = True  # log each block's rows at once (False: the caller calls flush())
 
     def add_block(self, item: tuple[int, int, int, np.ndarray, np.ndarray]) -> None:
         _seq, t0, period, v_isl, _v_lc = item
@@ -78,11 +79,12 @@ class LiveScene(_Replayer):
                 slot.v_eq = v_isl[k == kk].mean(axis=0)
                 slot.T_eq = compute_femur_tibia(slot.v_eq[None, :], self.cal.isl)[0]
                 self.provisional.add(id(slot))
-                self._say(float((t[0] - self.start_ns) / NS_PER_S),
+                self.say(float((t[0] - self.start_ns) / NS_PER_S),
                           f"live: q of {slot.name} is relative to its first block until its first "
                           "load's baseline is read (then as replay)")
         super().add_block(item)
-        self.flush(complete=False)  # at once (replay batches 20k rows)
+        if self.eager:
+            self.flush(complete=False)  # at once (replay batches 20k rows)
 
     def resolve(self) -> None:
         waiting = [s for s in self.slots if id(s) in self.provisional and s.first_load_ns is not None
@@ -98,6 +100,8 @@ class LiveScene(_Replayer):
                 self.provisional.discard(id(s))
 
     def event(self, ev: Any) -> None:
+        if not self.eager:
+            self.flush(complete=False)  # the rows before the event first (the cues' order)
         super().event(ev)
         if self.cues is not None:
             self.cues.event(ev, (ev.t_ns - self.start_ns) / NS_PER_S)
@@ -114,7 +118,8 @@ class LiveScene(_Replayer):
         if self.cues is not None:
             self.cues.publish(force=True)
 
-    def _say(self, t_s: float, text: str) -> None:
+    def say(self, t_s: float, text: str) -> None:
+        """One INFO line in the event log at ``t_s``."""
         import rerun as rr
 
         self.rec.set_time("time", duration=t_s)
@@ -141,7 +146,9 @@ SETTLED_MARGIN_SE = 0.0
 0: the estimate itself (``bench/bench_live.py --cues-seeds``: 1 SE made 39% instead of 54% of
 the markers land within a block of the true crossing, fewer early but many more late)."""
 CUE_UPDATE_S = 0.1
-"""The rate is refitted (and the panel redrawn) at most this often (s of data)."""
+"""The rate is refitted at most this often (s of data)."""
+CUE_TEXT_S = 0.5
+"""The text panel is redrawn at most this often (s of data), and at every load event."""
 CREEP_SKIP_S = 0.02
 """Rows this soon after a load are left out of the fit (a bin may hold samples from before)."""
 
@@ -272,6 +279,9 @@ class _Load:
     w_n: int = 0
     w_s: float = 0.0
     w_ss: float = 0.0
+    w_n_done: int = 0
+    w_s_done: float = 0.0
+    w_ss_done: float = 0.0
     removed: bool = False
 
 
@@ -301,6 +311,7 @@ class OperatorCues:
         self._styled = False
         self._last_text = ""
         self._last_pub = -math.inf
+        self._rates: list[tuple[float, float, float]] = []
 
     @staticmethod
     def unit(index: int) -> str:
@@ -325,12 +336,12 @@ class OperatorCues:
             self.load = None
 
     def rows(self, t: np.ndarray, q: np.ndarray) -> None:
-        import rerun as rr
-
-        if t.size:
-            self.now = max(self.now, float(t[-1]))
+        """Rows ``t`` (s) and ``q`` ``(n, 6)`` just logged: update the cues as the data go, in
+        steps of :data:`CUE_UPDATE_S` (so a backlog gives the same cues as live arrival)."""
         ld = self.load
         if ld is None or not t.size:
+            if t.size:
+                self.now = max(self.now, float(t[-1]))
             self.publish()
             return
         sel = t > ld.t_load + CREEP_SKIP_S
@@ -339,47 +350,83 @@ class OperatorCues:
         tt, xx = t[sel], self._dof(q[sel], ld.index)
         w0, w1 = (ld.t_load + self.read_window[0], ld.t_load + self.read_window[1])
         inw = (tt >= w0) & (tt <= w1)
-        if np.any(inw):  # running read-window statistics (Welford-free: sums)
+        if np.any(inw):  # running read-window statistics (sums)
             ld.w_n += int(np.count_nonzero(inw))
             ld.w_s += float(xx[inw].sum())
             ld.w_ss += float((xx[inw] ** 2).sum())
-            ld.window_n = ld.w_n
-            ld.window_mean = ld.w_s / ld.w_n
-            var = (ld.w_ss - ld.w_n * ld.window_mean ** 2) / (ld.w_n - 1) if ld.w_n > 1 else 0.0
-            ld.window_sd = math.sqrt(max(var, 0.0))
-        if tt[-1] > w1:  # the read window is over: the rate is no longer needed
+        i, n = 0, tt.size
+        while i < n:
+            k = max(int(np.searchsorted(tt, ld.next_fit, side="left")), i)
+            if k >= n:  # no update due in the rest
+                if tt[-1] <= w1:
+                    ld.fit.add(tt[i:] - ld.t_load, xx[i:])
+                break
+            if tt[k] <= w1:  # after the read window the rate is no longer needed
+                ld.fit.add(tt[i:k + 1] - ld.t_load, xx[i:k + 1])
+            i = k + 1
+            ld.next_fit = float(tt[k]) + CUE_UPDATE_S
+            self.now = max(self.now, float(tt[k]))
+            upto = tt[:k + 1]
+            m = int(np.count_nonzero((upto >= w0) & (upto <= w1)))
+            self._window_stats(ld, xx[:k + 1][(upto >= w0) & (upto <= w1)] if m else None)
+            if tt[k] <= w1 and ld.fit.span_s >= CREEP_MIN_SPAN_S:
+                ld.rate = ld.fit.rate(self.evidence)
+                if ld.rate is not None:
+                    self._rate_logged(ld, float(tt[k]), float(xx[k]))
             self.publish()
-            return
-        ld.fit.add(tt - ld.t_load, xx)
-        due = tt[-1] >= ld.next_fit
-        if due and ld.fit.span_s >= CREEP_MIN_SPAN_S:
-            ld.rate = ld.fit.rate(self.evidence)
-            ld.next_fit = float(tt[-1]) + CUE_UPDATE_S
-        if ld.rate is not None and due:
-            tr, xr = tt, xx
-            thr = self.thr[0 if ld.index < 3 else 1]
-            style = not self._styled
-            self._styled = True
-            from kneerig import viz
-
-            viz.send_scalars(self.rec, "timeseries/cues/creep_rate", np.array([tr[-1]]),
-                             np.array([abs(ld.rate)]), names=["|creep rate| (mm/s or deg/s)"],
-                             style=style)
-            viz.send_scalars(self.rec, "timeseries/cues/threshold", np.array([tr[-1]]),
-                             np.array([thr]), names=["creep threshold"], style=style)
-            if ld.settled_at is None and abs(ld.rate) + SETTLED_MARGIN_SE * ld.fit.last_se < thr:
-                ld.settled_at = float(tr[-1])
-                self.settled.append((ld.series, ld.index, ld.repeat, ld.settled_at))
-                group = "q/translation_mm" if ld.index < 3 else "q/rotation_deg"
-                self.rec.set_time("time", duration=ld.settled_at)
-                self.rec.log(f"timeseries/{group}/settled", rr.Scalars(float(xr[-1])))
-                self.rec.log("timeseries/cues/settled", rr.Scalars(thr))
-                self.rec.log("events", rr.TextLog(
-                    f"t = {ld.settled_at:.3f} s: settled ({ld.series}, load {WRENCH_NAMES[ld.index]}, "
-                    f"repeat {ld.repeat + 1}): creep rate {abs(ld.rate):.4g} {self.unit(ld.index)}/s "
-                    f"< {thr:g}", level="INFO"))
-                self.rec.reset_time()
+        self.now = max(self.now, float(t[-1]))
+        self._window_stats(ld, None, final=True)
+        self._send_rates()
         self.publish()
+
+    def _send_rates(self) -> None:
+        from kneerig import viz
+
+        if not self._rates:
+            return
+        arr = np.array(self._rates)
+        self._rates.clear()
+        style = not self._styled
+        self._styled = True
+        viz.send_scalars(self.rec, "timeseries/cues/creep_rate", arr[:, 0], arr[:, 1],
+                         names=["|creep rate| (mm/s or deg/s)"], style=style)
+        viz.send_scalars(self.rec, "timeseries/cues/threshold", arr[:, 0], arr[:, 2],
+                         names=["creep threshold"], style=style)
+
+    def _window_stats(self, ld: _Load, batch: np.ndarray | None, *, final: bool = False) -> None:
+        """Mean +- SD of the read-window rows so far (``final``: every row of this batch)."""
+        if final:
+            n, s1, s2 = ld.w_n, ld.w_s, ld.w_ss
+        else:  # the rows up to an update inside a batch: the earlier batches' sums plus these
+            n, s1, s2 = ld.w_n_done, ld.w_s_done, ld.w_ss_done
+            if batch is not None:
+                n, s1, s2 = n + batch.size, s1 + float(batch.sum()), s2 + float((batch ** 2).sum())
+        if final:
+            ld.w_n_done, ld.w_s_done, ld.w_ss_done = n, s1, s2
+        if n:
+            ld.window_n = n
+            ld.window_mean = s1 / n
+            var = (s2 - n * ld.window_mean ** 2) / (n - 1) if n > 1 else 0.0
+            ld.window_sd = math.sqrt(max(var, 0.0))
+
+    def _rate_logged(self, ld: _Load, t: float, x: float) -> None:
+        """Log the rate at ``t``; the settled marker the first time it is below the threshold."""
+        import rerun as rr
+
+        thr = self.thr[0 if ld.index < 3 else 1]
+        self._rates.append((t, abs(ld.rate), thr))  # sent by rows() in one batch
+        if ld.settled_at is None and abs(ld.rate) + SETTLED_MARGIN_SE * ld.fit.last_se < thr:
+            ld.settled_at = t
+            self.settled.append((ld.series, ld.index, ld.repeat, t))
+            group = "q/translation_mm" if ld.index < 3 else "q/rotation_deg"
+            self.rec.set_time("time", duration=t)
+            self.rec.log(f"timeseries/{group}/settled", rr.Scalars(x))
+            self.rec.log("timeseries/cues/settled", rr.Scalars(thr))
+            self.rec.log("events", rr.TextLog(
+                f"t = {t:.3f} s: settled ({ld.series}, load {WRENCH_NAMES[ld.index]}, "
+                f"repeat {ld.repeat + 1}): creep rate {abs(ld.rate):.4g} {self.unit(ld.index)}/s "
+                f"< {thr:g}", level="INFO"))
+            self.rec.reset_time()
 
     def text(self) -> str:
         """The text panel (markdown)."""
@@ -422,7 +469,7 @@ class OperatorCues:
     def publish(self, *, force: bool = False) -> None:
         import rerun as rr
 
-        if not force and self.now - self._last_pub < CUE_UPDATE_S:
+        if not force and self.now - self._last_pub < CUE_TEXT_S:
             return
         text = self.text()
         if text == self._last_text and not force:
