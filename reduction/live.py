@@ -145,8 +145,9 @@ SETTLED_MARGIN_SE = 0.0
 """Settled: the rate's magnitude plus this many of its standard errors is below the threshold.
 0: the estimate itself (``bench/bench_live.py --cues-seeds``: 1 SE made 39% instead of 54% of
 the markers land within a block of the true crossing, fewer early but many more late)."""
-CUE_UPDATE_S = 0.1
-"""The rate is refitted at most this often (s of data)."""
+CUE_UPDATE_S = 0.5
+"""The rate is refitted this often (s of data; a finer step gave more early markers from noise
+dips: 46% instead of 54% within 0.5 s of the true crossing, ``bench/bench_live.py --cues-seeds 4``)."""
 CUE_TEXT_S = 0.5
 """The text panel is redrawn at most this often (s of data), and at every load event."""
 CREEP_SKIP_S = 0.02
