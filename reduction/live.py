@@ -41,8 +41,9 @@ from reduction.replay import _Replayer, _Slot, replay_blueprint
 
 CREEP_MIN_SPAN_S = 1.0
 """No rate (and no settled marker) before the fitted rows span this long."""
-QUEUE_BLOCKS = 256
-"""Display queue: sample-block pairs waiting for the display thread (events are never dropped)."""
+QUEUE_BLOCKS = 512
+"""Display queue: sample pieces (the engine's 20 ms previews, or whole block pairs) waiting
+for the display thread, about 10 s of previews (events are never dropped)."""
 END_WAIT_S = 10.0
 """At the session's end, the longest wait for the display to show what is queued and close."""
 LIVE_MODES = ("spawn", "serve", "connect", "save")
@@ -568,17 +569,28 @@ def parse_live(text: str) -> LiveTarget:
     return LiveTarget(mode)
 
 
+_ABANDONED: list[Any] = []
+"""Streams whose disconnect did not finish in time (never dropped: see :meth:`LiveStream.close`)."""
+
+
 class LiveStream:
     """A ``rerun.RecordingStream`` to a :class:`LiveTarget` that never stops a recording:
-    :meth:`close` is bounded; a spawned viewer that exits is noticed (:attr:`viewer_gone`)."""
+    :meth:`close` is bounded; a spawned viewer that exits is noticed (:attr:`viewer_gone`).
 
-    def __init__(self, target: LiveTarget, *, blueprint: Any, rec: Any = None) -> None:
+    ``connect`` attaches its sink in :meth:`attach` (rerun's gRPC client waits ~5 s for an
+    address where nothing listens: the live view calls it on its own thread); a viewer is
+    spawned, a file opened and a server bound at once, so that they refuse before recording.
+    """
+
+    def __init__(self, target: LiveTarget, *, blueprint: Any, rec: Any = None,
+                 attach: bool = True) -> None:
         import rerun as rr
 
         from kneerig.viz import APPLICATION_ID
 
         self.target = target
         self.viewer = None
+        self._pending: Any = None
         if rec is None and target.mode == "spawn":
             from kneerig.viewer import spawn_viewer
 
@@ -599,27 +611,48 @@ class LiveStream:
                 note(f"live view: serving on {sink.uri} (bound to {target.bind}); connect with "
                      f"`rerun --connect {sink.uri}`")
             else:
-                rec.set_sinks(rr.GrpcSink(target.url), default_blueprint=blueprint)
-                note(f"live view: streaming to {target.url}")
+                self._pending = blueprint
         self.rec = rec
+        if attach:
+            self.attach()
+
+    def attach(self) -> None:
+        """Connect a ``connect`` target's sink (may wait for a while; idempotent)."""
+        import rerun as rr
+
+        if self._pending is None:
+            return
+        blueprint, self._pending = self._pending, None
+        self.rec.set_sinks(rr.GrpcSink(self.target.url), default_blueprint=blueprint)
+        note(f"live view: streaming to {self.target.url}")
 
     @property
     def viewer_gone(self) -> bool:
         return self.viewer is not None and self.viewer.process.poll() is not None
 
-    def close(self, *, timeout_s: float = 5.0) -> bool:
-        """Flush and disconnect within ``timeout_s``; False if that did not finish."""
+    def close(self, *, timeout_s: float | None = None) -> bool:
+        """Flush and disconnect within ``timeout_s`` (default: 10 s for a file, 1 s for a viewer
+        or server, which may be gone); False if that did not finish."""
+        if timeout_s is None:
+            timeout_s = 10.0 if self.target.mode == "save" else 1.0
         from kneerig.viewer import _in_background
 
         def finish() -> None:
-            self.rec.flush(timeout_sec=timeout_s)
-            self.rec.disconnect()
+            try:
+                self.rec.flush(timeout_sec=timeout_s)
+            finally:  # a flush that timed out still disconnects
+                self.rec.disconnect()
 
         done = _in_background(finish, "kneerig-live-close").wait(timeout_s + 1.0)
         if not done:
+            # dropping a stream whose gRPC client still retries blocks for seconds (rerun's
+            # __del__): it is kept until the process ends and its disconnect finishes alone
+            _ABANDONED.append(self.rec)
+        if not done or self.target.mode != "save":
             import rerun as rr
 
-            rr.unregister_shutdown()  # rerun's at-exit flush would wait for the lost viewer
+            # rerun's at-exit flush would wait (~5 s) for a viewer that is gone or never was
+            rr.unregister_shutdown()
         return done
 
 
@@ -837,10 +870,11 @@ def make_live_tee(writer: Any, *, session: dict[str, Any], calibration: dict[str
     The stream is opened here (a viewer that cannot start refuses in one line, before the
     recording exists); the scene is built on the display thread.
     """
-    stream = LiveStream(target, blueprint=live_blueprint(), rec=rec)
+    stream = LiveStream(target, blueprint=live_blueprint(), rec=rec, attach=False)
     header = header_from_session(session, writer.channels_spec)
 
     def make() -> tuple[LiveStream, LiveScene]:
+        stream.attach()  # on the display thread: the recording starts at once
         return stream, make_scene(stream.rec, header, calibration, series_rate_Hz=series_rate_Hz)
 
     return LiveTee(writer, LiveDisplay(make, arrival=arrival), on_end=on_end)
