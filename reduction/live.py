@@ -1,22 +1,24 @@
-"""The live view: replay's rerun scene fed block by block while a session records, plus cues.
+"""The live view: replay's rerun scene fed piece by piece while a session records, plus cues.
 
 :class:`LiveScene` is :mod:`reduction.replay`'s scene (same entity paths, blueprint, decimation)
-fed one sample block at a time and flushed after each block. Until a series' reference pose is
-known (the baseline before its first load, as replay) q is shown relative to the series' first
-block (stated in the event log); from the first load on it is replay's q.
+fed as the samples arrive (the realtime engine's 20 ms previews, or ``follow``'s blocks) and
+flushed at once. Until a series' reference pose is known (the baseline before its first load,
+as replay) q is shown relative to the series' first block (stated in the event log); from the
+first load on it is replay's q.
 
-:class:`OperatorCues` (per applied load, dof ``d`` = the load's index): the current creep rate of
-``q[d]`` (mm/s or deg/s: the slope at the newest row of a two-exponential creep fit with free
-time constants to every row since the load, :class:`CreepFit`), a "settled" marker at the first row where it is
-below the reduction's creep threshold (:class:`reduction.options.MeasureOptions`), the time left
-until the read window, and the read-window mean +- SD of this repeat against the earlier repeats
-of the same load. Text panel ``live/cues`` and plot series/markers under ``timeseries/cues``.
+:class:`OperatorCues` (per applied load, dof ``d`` = the load's index): the current creep rate
+of ``q[d]`` (mm/s or deg/s: the slope at the newest row of a two-exponential creep fit with
+free time constants to every row since the load, :class:`CreepFit`), a "settled" marker at the
+first update where it is below the reduction's creep threshold
+(:class:`reduction.options.MeasureOptions`), the time left until the read window, and the
+read-window mean +- SD of this repeat against the earlier repeats of the same load. Text panel
+``live/cues``; plot series and markers under ``timeseries/cues`` and ``timeseries/q/*/settled``.
 
-:class:`LiveTee` is an :class:`acquisition.engine.Sink`: every call goes to the MCAP writer first;
-display work goes on a bounded queue served by one thread (blocks are dropped when it is full,
-said once on stderr); a failing or closed viewer ends only the display.
+:class:`LiveTee` is an :class:`acquisition.engine.Sink`: every call goes to the MCAP writer
+first; display work goes on a bounded queue served by one thread (pieces are dropped when it
+is full, said once on stderr); a failing or closed viewer ends only the display.
 
-Arrays: sample blocks ``v_isl``, ``v_lc`` ``(n, 6)`` V; rows ``t`` ``(m,)`` s from the session
+Arrays: sample pieces ``v_isl``, ``v_lc`` ``(n, 6)`` V; rows ``t`` ``(m,)`` s from the session
 start, ``q`` ``(m, 6)`` (mm, rad).
 """
 
@@ -88,8 +90,8 @@ class LiveScene(_Replayer):
             self.flush(complete=False)  # at once (replay batches 20k rows)
 
     def resolve(self) -> None:
-        waiting = [s for s in self.slots if id(s) in self.provisional and s.first_load_ns is not None
-                   and self.last_end_ns >= s.first_load_ns]
+        waiting = [s for s in self.slots if id(s) in self.provisional
+                   and s.first_load_ns is not None and self.last_end_ns >= s.first_load_ns]
         saved = {id(s): (s.v_eq, s.T_eq) for s in waiting}
         for s in waiting:
             s.v_eq = s.T_eq = None
@@ -148,7 +150,8 @@ SETTLED_MARGIN_SE = 0.0
 the markers land within a block of the true crossing, fewer early but many more late)."""
 CUE_UPDATE_S = 0.5
 """The rate is refitted this often (s of data; a finer step gave more early markers from noise
-dips: 46% instead of 54% within 0.5 s of the true crossing, ``bench/bench_live.py --cues-seeds 4``)."""
+dips: 46% instead of 54% within 0.5 s of the true crossing, ``bench/bench_live.py
+--cues-seeds 4``)."""
 CUE_TEXT_S = 0.5
 """The text panel is redrawn at most this often (s of data), and at every load event."""
 CREEP_SKIP_S = 0.02
@@ -162,7 +165,7 @@ class CreepFit:
     least squares to every row so far, over the pairs ``tau_a < tau_b`` of
     :data:`CREEP_TAUS_S`; the rate is the best pair's ``dx/dt`` at the newest row. The sums the
     normal equations need are kept per time constant, so each :meth:`add` costs O(rows x grid^2)
-    and each :meth:`rate` 276 3x3 solves, however long the hold.
+    and each :meth:`rate` 253 3x3 solves, however long the hold.
     """
 
     def __init__(self, taus: tuple[float, ...] = CREEP_TAUS_S) -> None:
@@ -456,7 +459,8 @@ class OperatorCues:
             lines.append(f"- reading: window {w0:g}-{w1:g} s, {w1 - elapsed:.1f} s left")
         else:
             lines.append(f"- read window ({w0:g}-{w1:g} s) passed")
-        cur = "-" if ld.window_mean is None else f"{ld.window_mean:.4f} +- {ld.window_sd:.4f} {u} (n = {ld.window_n})"
+        cur = ("-" if ld.window_mean is None else
+               f"{ld.window_mean:.4f} +- {ld.window_sd:.4f} {u} (n = {ld.window_n})")
         lines.append(f"- this repeat, read-window mean +- SD: {cur}")
         prev = [p for p in self.done.get((ld.series, ld.index), []) if p.window_mean is not None]
         if prev:
@@ -549,7 +553,8 @@ def parse_live(text: str) -> LiveTarget:
     """``spawn``, ``serve``, ``connect``, ``connect=ADDR`` or ``save=OUT.rrd`` (one line if bad)."""
     mode, _, value = text.partition("=")
     if mode not in LIVE_MODES:
-        raise BadInputError(f"--live must be spawn, serve, connect[=ADDR] or save=OUT.rrd, got {text!r}")
+        raise BadInputError(f"--live must be spawn, serve, connect[=ADDR] or save=OUT.rrd, "
+                            f"got {text!r}")
     if mode == "connect":
         if not value:
             return LiveTarget("connect")

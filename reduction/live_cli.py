@@ -72,7 +72,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     rate = p.add_mutually_exclusive_group()
     add_options(rate, ReplayOptions, ("series_rate_hz",))
     rate.add_argument("--full-rate", action="store_true", help="show every sample")
-    p.add_argument("--poll-s", type=bounded_float(0.01, 10.0, unit="s"), default=POLL_S, metavar="S",
+    p.add_argument("--poll-s", type=bounded_float(0.01, 10.0, unit="s"), default=POLL_S,
+                   metavar="S",
                    help=f"seconds between looks at the file (default {POLL_S:g})")
     p.add_argument("--force", action="store_true", help="overwrite an existing --save file")
     p.set_defaults(handler=run_follow)
