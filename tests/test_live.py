@@ -497,3 +497,55 @@ def test_tail_reads_only_what_each_flush_added(tmp_path, monkeypatch):
     assert starts[0] == 8
     for i, got in enumerate(seen):  # the next walk starts after what this one read
         assert starts[i + 1] > starts[i] if got else starts[i + 1] >= starts[i], starts
+
+
+def test_realtime_engine_previews_samples_only_once_due_and_writes_the_same_blocks():
+    """A previewing sink gets every sample exactly once, in order, never before its sample time
+    (the engine's clock), and the blocks written are those of a sink without preview."""
+    from acquisition.engine import RunEngine
+    from acquisition.options import SimulationOptions
+    from acquisition.protocol import ProtocolPlan, generate_plan
+    from acquisition.simulate import prepare_simulation
+
+    plan = ProtocolPlan(series=("intact",), load_order=(0,), repeats=1, settle_s=0.3,
+                        baseline_s=0.2, hold_s=0.3, recovery_s=0.2)
+
+    class Plain(_CountingWriter):
+        def __init__(self):
+            super().__init__()
+            self.volts = []
+
+        def write_block(self, topic, *, sequence, t0_ns, period_ns, volts):
+            self.volts.append((topic, t0_ns, volts.copy()))
+
+    class Previewing(Plain):
+        def __init__(self):
+            super().__init__()
+            self.pieces = []
+
+        def preview(self, *, t0_ns, period_ns, pot, bridge):
+            self.pieces.append((time.monotonic(), t0_ns, pot.shape[0], pot.copy()))
+
+    runs = {}
+    for kind in (Plain, Previewing):
+        prep = prepare_simulation(SimulationOptions(rate_hz=100.0, block_s=0.5, realtime=True,
+                                                    plan=plan, seed=4, start="2026-01-01T00:00:00"))
+        sink = kind()
+        engine = RunEngine(prep.rig, sink, rate_hz=100.0, block_samples=prep.block_samples,
+                           start_ns=prep.start_ns, realtime=True)
+        engine.run(generate_plan(plan))
+        runs[kind.__name__] = (sink, engine, prep)
+    plain, previewing = runs["Plain"][0], runs["Previewing"][0]
+    assert [(t, t0) for t, t0, _v in plain.volts] == [(t, t0) for t, t0, _v in previewing.volts]
+    for (_t, _t0, a), (_u, _u0, b) in zip(plain.volts, previewing.volts):
+        np.testing.assert_array_equal(a, b)
+    _s, engine, prep = runs["Previewing"]
+    period = 10_000_000
+    k = [(t0 - prep.start_ns) // period for _at, t0, _n, _v in previewing.pieces]
+    n = [p[2] for p in previewing.pieces]
+    assert k == list(np.cumsum([0, *n[:-1]])) and sum(n) == 100  # each sample once, in order
+    late = [at - (engine._wall0 + (kk + nn) * period / 1e9)
+            for (at, _t0, nn, _v), kk in zip(previewing.pieces, k)]
+    assert min(late) >= 0  # no sample shown before its time
+    isl = np.concatenate([v for topic, _t0, v in previewing.volts if "isl" in topic])
+    np.testing.assert_array_equal(np.concatenate([p[3] for p in previewing.pieces]), isl)
