@@ -42,6 +42,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="an ISL calibration file (kneerig calibrate) written into the recording's "
                         "calibration record, as a lab would; refused for another linkage")
     p.add_argument("--realtime", action="store_true", help="pace the writing in wall-clock time")
+    p.add_argument("--start", metavar="ISO8601",
+                   help="session start time (default: a fixed date, or the clock with --realtime)")
     p.add_argument("--force", action="store_true",
                    help="replace an existing output when the session completed")
     p.set_defaults(handler=run_simulate)
@@ -141,7 +143,8 @@ def run_simulate(args: argparse.Namespace) -> int:
 
         isl_calibration = load_isl_calibration_file(args.calibration)
     opts = options_from_args(SimulationOptions, args, realtime=args.realtime, plan=plan,
-                             specimen=specimen, isl_calibration=isl_calibration)
+                             specimen=specimen, isl_calibration=isl_calibration,
+                             start=getattr(args, "start", None))
     check_simulate_bounds(opts, args.out)
     prep = prepare_simulation(opts)
     rig = prep.rig
@@ -174,10 +177,14 @@ def run_simulate(args: argparse.Namespace) -> int:
         from tqdm import tqdm
 
         bar = tqdm(total=total, unit="sample", unit_scale=True, desc="simulate", file=sys.stderr)
+    sink: Any = writer
+    wrap = getattr(args, "wrap_sink", None)  # a later stage's tee (reduction.live_cli: --live)
     try:
+        if wrap is not None:
+            sink = wrap(writer, session=prep.session, calibration=prep.calibration)
         writer.open(session=prep.session, calibration=prep.calibration,
                     simulation_truth=prep.truth, overwrite=False)
-        engine = RunEngine(rig, writer, rate_hz=prep.rate_hz, block_samples=prep.block_samples,
+        engine = RunEngine(rig, sink, rate_hz=prep.rate_hz, block_samples=prep.block_samples,
                            start_ns=prep.start_ns, realtime=args.realtime,
                            should_stop=lambda: stop["signal"] is not None,
                            progress=bar.update if bar is not None else None)
@@ -186,6 +193,8 @@ def run_simulate(args: argparse.Namespace) -> int:
             tx.adopt("--out", write_path)  # the new recording replaces the old one now
         tx.commit()
     finally:
+        if sink is not writer:
+            sink.end()  # idempotent: the display is done (or given up) when the engine is
         if bar is not None:
             bar.close()
         for s, h in old.items():

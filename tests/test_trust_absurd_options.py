@@ -26,6 +26,7 @@ BASE = {
     ("batch", "identify"): ["r.mcap", "--out", "res"], ("study",): ["res"], ("catalog",): ["dir"],
     ("simulate-cohort",): ["--n", "2", "--out", "cohort"],
     ("simulate-calibration",): ["--out", "c.mcap"], ("calibrate",): ["c.mcap"],
+    ("follow",): ["r.mcap", "--save", "o.rrd"],
 }
 
 
@@ -60,7 +61,8 @@ def test_the_sweep_sees_the_numeric_options():
                  ("model predict", "--fx"), ("identify", "--window-s"),
                  ("simulate", "--isl-seed"), ("simulate-calibration", "--poses"),
                  ("simulate-calibration", "--station-s"), ("simulate-calibration", "--move-s"),
-                 ("simulate-calibration", "--isl-seed")]:
+                 ("simulate-calibration", "--isl-seed"), ("follow", "--poll-s"),
+                 ("follow", "--series-rate-hz"), ("simulate", "--live-port")]:
         assert must in names, must
     assert len(names) >= 30
 
