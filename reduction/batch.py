@@ -38,6 +38,21 @@ CACHE_NAME = ".cache.json"
 CACHE_FORMAT = "kneerig.batch_cache.v1"
 SESSION_KEYS = ("specimen_id", "knee_side", "flexion_deg", "condition", "series", "date", "operator")
 _CACHE_SAVE_INTERVAL_S = 2.0
+# The LocalCluster kneerig starts itself (an existing --scheduler's workers keep their own
+# configuration; bench/bench_batch.py measures the effect):
+# - its Nannies start workers with MALLOC_TRIM_THRESHOLD_=65536; setting it at all turns off
+#   glibc's dynamic mmap threshold, so every large array is mmapped and faulted in afresh: one
+#   recording took 1.15 s instead of 1.01 s of CPU (the same in a process pool with the variable
+#   set). The single-thread BLAS settings stay;
+# - the event loop's statistical profiler (a stack sample every 10 ms) and its 20 ms tick take
+#   the GIL from the reduction's thread that many times a second: off / slowed.
+LOCAL_CLUSTER_CONFIG = {
+    "distributed.nanny.pre-spawn-environ": {"OMP_NUM_THREADS": 1, "MKL_NUM_THREADS": 1,
+                                            "OPENBLAS_NUM_THREADS": 1},
+    "distributed.worker.profile.enabled": False,
+    "distributed.admin.tick.interval": "500ms",
+    "distributed.worker.memory.monitor-interval": "500ms",
+}
 
 
 # --------------------------------------------------------------------------------------------
@@ -204,9 +219,12 @@ class _Dask(_Executor):
             except OSError as error:
                 raise BadInputError(f"--scheduler {self.scheduler}: cannot connect ({error})") from None
             return
-        self.cluster = LocalCluster(n_workers=self.workers, threads_per_worker=1, host="127.0.0.1",
-                                    dashboard_address=None, processes=True,
-                                    silence_logs=logging.ERROR)
+        import dask
+
+        with dask.config.set(LOCAL_CLUSTER_CONFIG):  # the Nannies hand it to their workers
+            self.cluster = LocalCluster(n_workers=self.workers, threads_per_worker=1,
+                                        host="127.0.0.1", dashboard_address=None, processes=True,
+                                        silence_logs=logging.ERROR)
         self.client = Client(self.cluster)
         self.client.run(_warm)
 

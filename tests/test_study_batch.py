@@ -346,3 +346,25 @@ def test_catalog_of_an_imported_simvitro_session(tmp_path):
             topics=["/protocol/events"])]
     assert kinds[-1] == "session_end" and row["n_events"] == row["n_events_planned"] == len(kinds)
     assert (row["source"], row["flexion_angles_deg"], row["complete"]) == ("simvitro", "0,30", True)
+
+
+def _worker_environment() -> tuple:
+    import os
+
+    return os.environ.get("MALLOC_TRIM_THRESHOLD_"), os.environ.get("OMP_NUM_THREADS")
+
+
+def test_dask_workers_start_without_the_malloc_trim_setting():
+    """distributed's Nannies set MALLOC_TRIM_THRESHOLD_=65536, which turns off glibc's dynamic
+    mmap threshold and made every recording cost 13-17% more CPU in a Dask worker than in a
+    process pool (bench/bench_batch.py); the cluster batch starts leaves it unset."""
+    pytest.importorskip("distributed")
+    from reduction.batch import _Dask
+
+    dask_exec = _Dask(1, None)
+    try:
+        dask_exec.start()
+        (env,) = dask_exec.client.run(_worker_environment).values()
+    finally:
+        dask_exec.close()
+    assert env == (None, "1")
