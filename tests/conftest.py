@@ -39,7 +39,8 @@ if _os.environ.get("CI"):
 # (per-file seconds of `-n 2` on 2 cores, December 2026), not a requirement: files not listed run
 # after these in collection order; an explicit --dist other than the default is left alone.
 SLOWEST_FIRST = (
-    "test_trust_corpus.py", "test_trust_reading.py", "test_trust_bounds.py", "test_study_batch.py",
+    "test_live.py", "test_trust_corpus.py", "test_trust_reading.py", "test_trust_bounds.py",
+    "test_study_batch.py", "test_isl_calibration_session.py",
     "test_api.py", "test_reduction_sim.py", "test_outputs.py", "test_cohort_study.py",
     "test_reduction_synth.py", "test_reliability_acquisition.py", "test_reliability_fuzz.py",
     "test_rerun_replay.py", "test_reliability_damage.py", "test_acquisition_cli.py",

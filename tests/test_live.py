@@ -59,9 +59,10 @@ def _mcap_samples(path: Path) -> dict[str, np.ndarray]:
 
 
 @pytest.fixture(scope="session")
-def live_runs(tmp_path_factory):
+def live_runs(tmp_path_factory, request):
     """The same seeded realtime session four times, at once: without --live, with --live
-    save=, with --live connect= to nothing, and to a headless rerun server killed mid-session."""
+    save=, with --live connect= to nothing, and to a headless rerun server killed mid-session.
+    The follow sessions (:func:`follow_runs`) run while these do (both mostly sleep)."""
     from kneerig.viewer import find_viewer_executable
 
     d = tmp_path_factory.mktemp("live")
@@ -86,6 +87,7 @@ def live_runs(tmp_path_factory):
         time.sleep(3.0)  # mid-session
         server.kill()
         server.wait()
+    request.getfixturevalue("follow_runs")  # its sessions run while these finish
     results = {k: p.communicate(timeout=120) + (p.returncode,) for k, p in procs.items()}
     return d, results
 
