@@ -835,7 +835,7 @@ _IDENTIFY_KEYWORDS = {
 def _identify_options(method: str | None, options: dict[str, Any]) -> Any:
     """:class:`reduction.identify.IdentifyOptions` from keyword options (as :func:`identify`)."""
     from kneerig.errors import BadInputError
-    from reduction.identify import IdentifyOptions
+    from reduction.options import IdentifyOptions
 
     names = [f.name for f in dataclasses.fields(IdentifyOptions)]
     unknown = sorted(set(options) - set(names)) + (["method"] if "method" in options else [])

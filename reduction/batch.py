@@ -123,6 +123,20 @@ def cache_key(path: str, input_sha256: str, options: Any) -> str:
     return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()
 
 
+def _key_of_result(path: str, text: str, options: Any) -> tuple[str, str]:
+    """(cache key, input SHA-256) of a computed result: the hash identify recorded in the
+    document's provenance (taken of the bytes it reduced), else the file's own."""
+    try:
+        sha = json.loads(text)["provenance"]["input_sha256"]
+    except (ValueError, KeyError, TypeError):
+        sha = None
+    if not (isinstance(sha, str) and len(sha) == 64):
+        from kneerig.inputs import sha256_file
+
+        sha = sha256_file(path)
+    return cache_key(path, sha, options), sha
+
+
 def load_cache(out_dir: str | os.PathLike[str]) -> dict[str, dict[str, Any]]:
     """The sidecar's ``recordings`` map (empty if missing or unreadable: then all recompute)."""
     try:
@@ -350,15 +364,24 @@ def _batch(paths: list[str], out: str, *, options: Any, executor: str, engine: _
     report = BatchReport()
     entries: dict[str, dict[str, Any]] = {}
     todo: list[str] = []
-    keys: dict[str, tuple[str, str]] = {}
+    keys: dict[str, tuple[str, str] | None] = {}
     from kneerig.inputs import sha256_file
 
     for p in paths:
         stem = Path(p).stem
         entry: dict[str, Any] = {"recording": p, "stem": stem}
         entries[p] = entry
+        if stem not in cache:
+            # no result to validate: computed, and keyed by the SHA-256 that identify itself
+            # takes of the file it reads (one hash per file, of exactly what was reduced)
+            keys[p] = None
+            todo.append(p)
+            continue
         try:
             sha = sha256_file(p)
+        except KneerigError as error:  # missing, a directory, a FIFO: that recording's error
+            _fail(out, p, str(error), entry, report)
+            continue
         except OSError as error:
             _fail(out, p, f"{p}: cannot read ({error.strerror or error})", entry, report)
             continue
@@ -391,7 +414,7 @@ def _batch(paths: list[str], out: str, *, options: Any, executor: str, engine: _
                     result = os.path.join(out, f"{stem}.json")
                     _write(out, p, f"{stem}.json", text, option="result")
                     _remove(os.path.join(out, f"{stem}.error"))
-                    key, sha = keys[p]
+                    key, sha = keys[p] or _key_of_result(p, text, options)
                     cache[stem] = {"key": key, "input": p, "input_sha256": sha,
                                    "result_sha256": _text_sha(text), "session": _session_of(p)}
                     entry.update(status="computed", result=result)

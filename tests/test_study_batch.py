@@ -368,3 +368,35 @@ def test_dask_workers_start_without_the_malloc_trim_setting():
     finally:
         dask_exec.close()
     assert env == (None, "1")
+
+
+def test_batch_keys_results_by_the_hash_identify_took_and_reports_a_missing_input(cohort, tmp_path):
+    """A fresh batch hashes each recording once (identify's own provenance hash keys the cache);
+    the sidecar's input_sha256 is the file's SHA-256 (hashlib on its bytes), a rerun finds every
+    result cached, and a catalog row whose file is gone is that row's one-line error."""
+    from kneerig.api import batch_identify
+
+    good = [Path(p) for p in cohort["good"][:2]]
+    missing = tmp_path / "gone.mcap"
+    cat = tmp_path / "cat.csv"
+    cat.write_text("path\n" + "".join(f"{p}\n" for p in [*good, missing]))
+    out = tmp_path / "out"
+    opts = dict(window_s=(1.0, 2.5), baseline_s=1.0, executor="serial")
+    first = batch_identify(str(cat), out, **opts)
+    assert (first["computed"], first["cached"], first["failed"]) == (2, 0, 1)
+    sidecar = json.loads((out / ".cache.json").read_text())["recordings"]
+    for p in good:
+        assert sidecar[p.stem]["input_sha256"] == hashlib.sha256(p.read_bytes()).hexdigest()
+    error = (out / "gone.error").read_text()
+    assert error.count("\n") == 1 and str(missing) in error and "does not exist" in error
+    again = batch_identify(str(cat), out, **opts)  # the cached rows are hashed and validated now
+    assert (again["computed"], again["cached"], again["failed"]) == (0, 2, 1)
+    # a cached row whose file has since gone: its error, not the whole batch's
+    copy = tmp_path / "copy.mcap"
+    shutil.copy(good[0], copy)
+    cat.write_text(f"path\n{copy}\n{good[1]}\n")
+    assert batch_identify(str(cat), out, **opts)["computed"] == 1
+    copy.unlink()
+    gone = batch_identify(str(cat), out, **opts)
+    assert (gone["computed"], gone["cached"], gone["failed"]) == (0, 1, 1)
+    assert "does not exist" in (out / "copy.error").read_text()
