@@ -33,7 +33,7 @@ from pathlib import Path
 from typing import Any
 
 from recordings import recording_format as rf
-from kneerig.errors import BadInputError, RecordingError
+from kneerig.errors import BadInputError, KneerigError, RecordingError
 from kneerig.inputs import sha256_file
 
 COLUMNS = ("path", "stem", "size_bytes", "sha256", "source", "specimen_id", "knee_side", "condition",
@@ -273,6 +273,8 @@ def catalog_recording(path: str | os.PathLike[str], *, sha256: bool = True,
     if sha256:
         try:
             row["sha256"] = sha256_file(p)
+        except KneerigError as error:  # gone or replaced by a FIFO since it was read
+            row["error"] = f"cannot hash: {error}"
         except OSError as error:
             row["error"] = f"cannot hash: {error.strerror or error}"
     if check:

@@ -109,7 +109,7 @@ def _file_sha(path: str | None) -> str | None:
 
     try:
         return sha256_file(path)
-    except OSError:
+    except (OSError, KneerigError):  # a result file or option file that is gone: no match
         return None
 
 
