@@ -400,3 +400,6 @@ def test_batch_keys_results_by_the_hash_identify_took_and_reports_a_missing_inpu
     gone = batch_identify(str(cat), out, **opts)
     assert (gone["computed"], gone["cached"], gone["failed"]) == (0, 1, 1)
     assert "does not exist" in (out / "copy.error").read_text()
+    (out / f"{good[1].stem}.json").unlink()  # a deleted result is recomputed, not an error
+    redo = batch_identify(str(cat), out, **opts)
+    assert (redo["computed"], redo["cached"], redo["failed"]) == (1, 0, 1)
