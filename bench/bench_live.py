@@ -3,6 +3,7 @@
 Usage::
 
     python bench/bench_live.py [--seconds S] [--rate HZ] [--block-s S ...] [--cues-seeds N]
+                               [--cues-only]
 
 (a) ``simulate --realtime --live``: a realtime session (the run engine, the MCAP writer and the
 tee of :mod:`reduction.live`, as ``kneerig simulate`` builds them) whose live stream goes to an
@@ -20,7 +21,10 @@ in-process sink; lag = the moment a block is in the sink minus its samples' acqu
 (median and maximum). The writer flushes at least every 2 s of acquisition; the target is < 3 s.
 
 (c) With ``--cues-seeds N``: the settled marker's error against ``simulation_truth``'s creep
-rate over N seeded recordings (not timed; 1 kHz, the paper's magnitudes, all six loads).
+rate over N seeded recordings (not timed; 1 kHz, the paper's magnitudes, all six loads):
+median, 90th percentile and fraction within one 0.5 s block of |error|, early (marker before
+the true crossing by more than a block) and late counts, over all loads and per dof.
+``--cues-only`` skips (a) and (b).
 
 The machine may be shared: the latencies are wall-clock and include its load.
 """
@@ -220,32 +224,45 @@ def cue_errors(seeds: int, tmp: str) -> list[tuple[int, int, float, float]]:
     return rows
 
 
+def _cue_stats(err: np.ndarray, label: str) -> str:
+    """One line: median, p90, within one block, early/late counts of marker - true crossing."""
+    a = np.abs(err)
+    return (f"{label:>7}: n {err.size:2d}, median |err| {np.nanmedian(a):.2f} s, p90 "
+            f"{np.nanpercentile(a, 90):.2f} s, within 0.5 s {np.mean(a <= 0.5):4.0%}, early "
+            f"{int(np.sum(err < -0.5))}, late {int(np.sum(err > 0.5))}, no marker "
+            f"{int(np.sum(np.isnan(err)))}, range {np.nanmin(err):+.2f}..{np.nanmax(err):+.2f} s")
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=14.0, help="session length (s)")
     parser.add_argument("--rate", type=float, default=1000.0, help="sample rate (Hz)")
     parser.add_argument("--block-s", type=float, nargs="+", default=[0.5, 0.1, 0.02])
     parser.add_argument("--cues-seeds", type=int, default=0)
+    parser.add_argument("--cues-only", action="store_true", help="only (c)")
     args = parser.parse_args(argv)
     os.environ.setdefault("RUST_LOG", "off")
     with tempfile.TemporaryDirectory() as tmp:
-        print(f"(a) simulate --realtime --live: {args.seconds:g} s at {args.rate:g} Hz, in-process sink")
-        for b in args.block_s:
-            r = bench_live(args.seconds, args.rate, b, tmp)
-            print(f"  --block-s {b:<5g} latency median {r['median_ms']:7.1f} ms, p95 {r['p95_ms']:7.1f} ms"
-                  f" | baseline (waiting for the engine's 20 ms piece) {r['block_wait_ms']:5.1f} ms"
-                  f" -> display {r['display_ms']:5.1f} ms | {r['shown']:.0f}/{r['samples']:.0f}"
-                  f" samples shown, {r['dropped']:.0f} blocks dropped")
-        r = bench_follow(args.seconds, args.rate, 0.5, tmp)
-        print(f"(b) follow (--block-s 0.5, writer flushes every 2 s): lag median {r['median_s']:.2f} s, "
-              f"max {r['max_s']:.2f} s over {r['samples']:.0f} samples (target < 3 s)")
+        if not args.cues_only:
+            print(f"(a) simulate --realtime --live: {args.seconds:g} s at {args.rate:g} Hz, in-process sink")
+            for b in args.block_s:
+                r = bench_live(args.seconds, args.rate, b, tmp)
+                print(f"  --block-s {b:<5g} latency median {r['median_ms']:7.1f} ms, p95 {r['p95_ms']:7.1f} ms"
+                      f" | baseline (waiting for the engine's 20 ms piece) {r['block_wait_ms']:5.1f} ms"
+                      f" -> display {r['display_ms']:5.1f} ms | {r['shown']:.0f}/{r['samples']:.0f}"
+                      f" samples shown, {r['dropped']:.0f} blocks dropped")
+            r = bench_follow(args.seconds, args.rate, 0.5, tmp)
+            print(f"(b) follow (--block-s 0.5, writer flushes every 2 s): lag median {r['median_s']:.2f} s, "
+                  f"max {r['max_s']:.2f} s over {r['samples']:.0f} samples (target < 3 s)")
         if args.cues_seeds:
             rows = cue_errors(args.cues_seeds, tmp)
             err = np.array([x[2] for x in rows])
+            dof = np.array([x[1] for x in rows])
             print(f"(c) settled marker - true crossing over {len(rows)} loads ({args.cues_seeds} seeds, "
-                  f"1 kHz, paper magnitudes): median |err| {np.nanmedian(np.abs(err)):.2f} s, "
-                  f"within 0.5 s (one block): {np.mean(np.abs(err) <= 0.5):.0%}, max "
-                  f"|err| {np.nanmax(np.abs(err)):.2f} s")
+                  "1 kHz, paper magnitudes; early/late = off by more than one 0.5 s block):")
+            print("    " + _cue_stats(err, "all"))
+            for k in range(6):
+                print("    " + _cue_stats(err[dof == k], f"load {k}"))
             for seed, d, e, c in rows:
                 print(f"    seed {seed} load {d}: true crossing {c:5.2f} s after the load, marker "
                       f"{e:+.2f} s")
