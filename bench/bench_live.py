@@ -24,7 +24,9 @@ in-process sink; lag = the moment a block is in the sink minus its samples' acqu
 rate over N seeded recordings (not timed; 1 kHz, the paper's magnitudes, all six loads):
 median, 90th percentile and fraction within one 0.5 s block of |error|, early (marker before
 the true crossing by more than a block) and late counts, over all loads and per dof.
-``--cues-only`` skips (a) and (b).
+The noise floor: the standard error of the crossing time that a fit with the TRUE time
+constants to the rows up to the true crossing gives (the displayed 100 Hz q; no estimator using
+only this load's rows does better on average). ``--cues-only`` skips (a) and (b).
 
 The machine may be shared: the latencies are wall-clock and include its load.
 """
@@ -32,6 +34,7 @@ The machine may be shared: the latencies are wall-clock and include its load.
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import sys
 import tempfile
@@ -169,8 +172,25 @@ def bench_follow(seconds: float, rate: float, block_s: float, tmp: str) -> dict[
             "max_s": float(np.max(lag))}
 
 
-def cue_errors(seeds: int, tmp: str) -> list[tuple[int, int, float, float]]:
-    """(seed, load, marker - true crossing, true crossing after the load) over ``seeds`` runs."""
+def _crossing_time_se(t: np.ndarray, x: np.ndarray, tau: np.ndarray, tc: float) -> float:
+    """The noise floor of any estimate of the crossing time from this load's rows alone: the
+    standard error (s) of the time at which the fitted rate crosses, at the true crossing
+    ``tc`` (s since the load), of a least-squares fit ``c + sum_i b_i exp(-t / tau_i)`` with
+    the TRUE time constants ``tau`` held fixed, to the rows ``t <= tc`` (rate SE / |d rate/dt|;
+    the noise from the residuals)."""
+    m = t <= tc
+    A = np.column_stack([np.ones(int(m.sum()))] + [np.exp(-t[m] / k) for k in tau])
+    coef, *_ = np.linalg.lstsq(A, x[m], rcond=None)
+    sig2 = float(np.sum((x[m] - A @ coef) ** 2)) / (int(m.sum()) - A.shape[1])
+    g = np.array([0.0] + [-math.exp(-tc / k) / k for k in tau])
+    h = np.array([0.0] + [math.exp(-tc / k) / k ** 2 for k in tau])
+    se_rate = math.sqrt(sig2 * float(g @ np.linalg.solve(A.T @ A, g)))
+    return se_rate / abs(float(h @ coef))
+
+
+def cue_errors(seeds: int, tmp: str) -> list[tuple[int, int, float, float, float]]:
+    """(seed, load, marker - true crossing, true crossing after the load, the crossing time's
+    noise floor from :func:`_crossing_time_se`) over ``seeds`` runs."""
     from kneerig.cli import main
     from kneerig.conventions import DEG_PER_RAD
     from recordings.reader import read_header, scan_recording
@@ -204,6 +224,8 @@ def cue_errors(seeds: int, tmp: str) -> list[tuple[int, int, float, float]]:
                 steps.append((t, -target))
                 target = np.zeros(6)
         e = read_rrd(rrd)
+        qt, qv = rrd_timed(e, "/timeseries/q/translation_mm")
+        rt, rv = rrd_timed(e, "/timeseries/q/rotation_deg")
         marks = []
         for g in ("/timeseries/q/translation_mm/settled", "/timeseries/q/rotation_deg/settled"):
             try:
@@ -220,7 +242,11 @@ def cue_errors(seeds: int, tmp: str) -> list[tuple[int, int, float, float]]:
             r *= DEG_PER_RAD if d >= 3 else 1.0
             crossing = grid[np.flatnonzero(np.abs(r) < 0.01)[0]]
             m = [x for x in marks if t0 < x < t0 + 14]
-            rows.append((seed, d, (m[0] - crossing) if m else float("nan"), crossing - t0))
+            tq, vq = (qt, qv) if d < 3 else (rt, rv)
+            sel = (tq > t0 + 0.02) & (tq < t0 + 14)
+            xq = np.array([vq[i][d % 3] for i in np.flatnonzero(sel)])
+            floor = _crossing_time_se(tq[sel] - t0, xq, tau, crossing - t0)
+            rows.append((seed, d, (m[0] - crossing) if m else float("nan"), crossing - t0, floor))
     return rows
 
 
@@ -262,10 +288,12 @@ def main(argv: list[str] | None = None) -> int:
                   "1 kHz, paper magnitudes; early/late = off by more than one 0.5 s block):")
             print("    " + _cue_stats(err, "all"))
             for k in range(6):
-                print("    " + _cue_stats(err[dof == k], f"load {k}"))
-            for seed, d, e, c in rows:
+                floor = np.median([x[4] for x in rows if x[1] == k])
+                print("    " + _cue_stats(err[dof == k], f"load {k}")
+                      + f"; noise floor (median) {floor:.2f} s")
+            for seed, d, e, c, f in rows:
                 print(f"    seed {seed} load {d}: true crossing {c:5.2f} s after the load, marker "
-                      f"{e:+.2f} s")
+                      f"{e:+.2f} s (noise floor: SE {f:.2f} s)")
     return 0
 
 
