@@ -9,7 +9,8 @@ first load on it is replay's q.
 :class:`OperatorCues` (per applied load, dof ``d`` = the load's index): the current creep rate
 of ``q[d]`` (mm/s or deg/s: the slope at the newest row of a two-exponential creep fit with
 free time constants to every row since the load, :class:`CreepFit`), a "settled" marker at the
-first update where it is below the reduction's creep threshold
+first update where it is below the reduction's creep threshold for every pair of time constants
+the data do not rule out
 (:class:`reduction.options.MeasureOptions`), the time left until the read window, and the
 read-window mean +- SD of this repeat against the earlier repeats of the same load. Text panel
 ``live/cues``; plot series and markers under ``timeseries/cues`` and ``timeseries/q/*/settled``.
@@ -146,8 +147,17 @@ CREEP_TAUS_S = tuple(float(x) for x in np.geomspace(0.2, 30.0, 24))
 """Grid of the creep fit's time constants (s); a pair is at least two grid steps apart."""
 SETTLED_MARGIN_SE = 0.0
 """Settled: the rate's magnitude plus this many of its standard errors is below the threshold.
-0: the estimate itself (``bench/bench_live.py --cues-seeds``: 1 SE made 39% instead of 54% of
-the markers land within a block of the true crossing, fewer early but many more late)."""
+0: the estimate itself (``bench/bench_live.py --cues-seeds``, before
+:data:`SETTLED_PROFILE_DELTA`: 1 SE made 39% instead of 54% of the markers land within a block
+of the true crossing, fewer early but many more late)."""
+SETTLED_PROFILE_DELTA = 4.0
+"""Settled only when the rate is below the threshold for every pair of time constants the data
+do not rule out: the pairs whose score (``n log RSS`` plus the earlier loads' evidence, i.e.
+-2 log likelihood up to a constant) is within this of the best (4: a 2-sigma profile interval).
+The rate's SE holds the time constants fixed, and a pair of short ones fitted to the first
+seconds can make a creeping dof look settled: with 0 (the best pair only) 14 of 72 markers fired
+more than a block before the true crossing (by up to 2.5 s), with 4 none (``bench/bench_live.py
+--cues-seeds 12 --cues-only``)."""
 CUE_UPDATE_S = 0.5
 """The rate is refitted this often (s of data; a finer step gave more early markers from noise
 dips: 46% instead of 54% within 0.5 s of the true crossing, ``bench/bench_live.py
@@ -176,6 +186,7 @@ class CreepFit:
         self.t_first: float | None = None
         self.x0 = 0.0
         self.last_se = 0.0
+        self.last_hi = 0.0
         self.sx = 0.0
         self.sxx = 0.0
         self.se = np.zeros(m)
@@ -236,6 +247,9 @@ class CreepFit:
     def rate(self, prior: np.ndarray | None = None) -> float | None:
         """``dx/dt`` (units of x per s) at the newest row, or None with fewer than 10 rows.
 
+        Also sets ``last_se`` (its SE, time constants fixed) and ``last_hi`` (the largest
+        ``|dx/dt|`` over the pairs within :data:`SETTLED_PROFILE_DELTA` of the best score).
+
         ``prior``: the :meth:`evidence` of earlier loads of the same specimen, summed (a linear
         viscoelastic specimen creeps with the same time constants under every load), added to
         this load's when the pair of time constants is chosen.
@@ -247,6 +261,10 @@ class CreepFit:
         score = self.n * np.log(rss) + (0.0 if prior is None else prior)
         j = int(np.argmin(score))
         t = self.t_last
+        with np.errstate(all="ignore"):
+            A, B = self.inv[ia], self.inv[ib]
+            every = np.abs(A * np.exp(-t * A) * c[:, 1] + B * np.exp(-t * B) * c[:, 2])
+            near = (score <= score[j] + SETTLED_PROFILE_DELTA) & np.isfinite(every)
         a, b = self.inv[ia[j]], self.inv[ib[j]]
         g = np.array([0.0, -a * math.exp(-t * a), -b * math.exp(-t * b)])
         self.last_se = 0.0
@@ -258,7 +276,9 @@ class CreepFit:
                 except np.linalg.LinAlgError:
                     var = float("inf")
             self.last_se = math.sqrt(var) if math.isfinite(var) and var > 0 else 0.0
-        return float(g @ c[j])
+        rate = float(g @ c[j])
+        self.last_hi = max(abs(rate), float(np.max(every[near], initial=0.0)))
+        return rate
 
     def _gram(self, j: int) -> np.ndarray:
         ia, ib = self.pairs
@@ -420,7 +440,7 @@ class OperatorCues:
 
         thr = self.thr[0 if ld.index < 3 else 1]
         self._rates.append((t, abs(ld.rate), thr))  # sent by rows() in one batch
-        if ld.settled_at is None and abs(ld.rate) + SETTLED_MARGIN_SE * ld.fit.last_se < thr:
+        if ld.settled_at is None and ld.fit.last_hi + SETTLED_MARGIN_SE * ld.fit.last_se < thr:
             ld.settled_at = t
             self.settled.append((ld.series, ld.index, ld.repeat, t))
             group = "q/translation_mm" if ld.index < 3 else "q/rotation_deg"
