@@ -9,9 +9,9 @@ first load on it is replay's q.
 :class:`OperatorCues` (per applied load, dof ``d`` = the load's index): the current creep rate
 of ``q[d]`` (mm/s or deg/s: the slope at the newest row of a two-exponential creep fit with
 free time constants to every row since the load, :class:`CreepFit`), a "settled" marker at the
-first update where it is below the reduction's creep threshold for every pair of time constants
-the data do not rule out
-(:class:`reduction.options.MeasureOptions`), the time left until the read window, and the
+first update where it is below the reduction's creep threshold
+(:class:`reduction.options.MeasureOptions`) for every pair of time constants the data do not
+rule out (all six dofs' rows weigh in on the shared time constants), the time left until the read window, and the
 read-window mean +- SD of this repeat against the earlier repeats of the same load. Text panel
 ``live/cues``; plot series and markers under ``timeseries/cues`` and ``timeseries/q/*/settled``.
 
@@ -152,12 +152,13 @@ SETTLED_MARGIN_SE = 0.0
 of the true crossing, fewer early but many more late)."""
 SETTLED_PROFILE_DELTA = 4.0
 """Settled only when the rate is below the threshold for every pair of time constants the data
-do not rule out: the pairs whose score (``n log RSS`` plus the earlier loads' evidence, i.e.
--2 log likelihood up to a constant) is within this of the best (4: a 2-sigma profile interval).
-The rate's SE holds the time constants fixed, and a pair of short ones fitted to the first
-seconds can make a creeping dof look settled: with 0 (the best pair only) 14 of 72 markers fired
-more than a block before the true crossing (by up to 2.5 s), with 4 none (``bench/bench_live.py
---cues-seeds 12 --cues-only``)."""
+do not rule out: the pairs whose score (``n log RSS`` plus the other evidence, i.e. -2 log
+likelihood up to a constant) is within this of the best (4: a 2-sigma profile interval). The
+rate's SE holds the time constants fixed, and a pair of short ones fitted to the first seconds
+can make a creeping dof look settled. ``bench/bench_live.py --cues-seeds 12 --cues-only``
+(72 loads, paper noise): best pair only, 14 markers more than a block before the true crossing
+(by up to 2.5 s), 53% within a block; with this and the other dofs' evidence
+(:meth:`OperatorCues._prior`), 1 (by 0.59 s), 42% within a block, the rest late."""
 CUE_UPDATE_S = 0.5
 """The rate is refitted this often (s of data; a finer step gave more early markers from noise
 dips: 46% instead of 54% within 0.5 s of the true crossing, ``bench/bench_live.py
@@ -295,6 +296,9 @@ class _Load:
     repeat: int
     t_load: float
     fit: CreepFit = field(default_factory=CreepFit)
+    others: list[CreepFit] = field(default_factory=lambda: [CreepFit() for _ in range(6)])
+    """Fits of every dof of this load (the loaded dof's unused): their evidence of the shared
+    time constants is added to the loaded dof's (:meth:`OperatorCues._prior`)."""
     rate: float | None = None
     settled_at: float | None = None
     window_mean: float | None = None
@@ -373,6 +377,7 @@ class OperatorCues:
         if not np.any(sel):
             return
         tt, xx = t[sel], self._dof(q[sel], ld.index)
+        qq = q[sel]
         w0, w1 = (ld.t_load + self.read_window[0], ld.t_load + self.read_window[1])
         inw = (tt >= w0) & (tt <= w1)
         if np.any(inw):  # running read-window statistics (sums)
@@ -385,9 +390,11 @@ class OperatorCues:
             if k >= n:  # no update due in the rest
                 if tt[-1] <= w1:
                     ld.fit.add(tt[i:] - ld.t_load, xx[i:])
+                    self._add_others(ld, tt[i:] - ld.t_load, qq[i:])
                 break
             if tt[k] <= w1:  # after the read window the rate is no longer needed
                 ld.fit.add(tt[i:k + 1] - ld.t_load, xx[i:k + 1])
+                self._add_others(ld, tt[i:k + 1] - ld.t_load, qq[i:k + 1])
             i = k + 1
             ld.next_fit = float(tt[k]) + CUE_UPDATE_S
             self.now = max(self.now, float(tt[k]))
@@ -395,7 +402,7 @@ class OperatorCues:
             m = int(np.count_nonzero((upto >= w0) & (upto <= w1)))
             self._window_stats(ld, xx[:k + 1][(upto >= w0) & (upto <= w1)] if m else None)
             if tt[k] <= w1 and ld.fit.span_s >= CREEP_MIN_SPAN_S:
-                ld.rate = ld.fit.rate(self.evidence)
+                ld.rate = ld.fit.rate(self._prior(ld))
                 if ld.rate is not None:
                     self._rate_logged(ld, float(tt[k]), float(xx[k]))
             self.publish()
@@ -403,6 +410,25 @@ class OperatorCues:
         self._window_stats(ld, None, final=True)
         self._send_rates()
         self.publish()
+
+    def _add_others(self, ld: _Load, t: np.ndarray, q: np.ndarray) -> None:
+        for d in range(6):
+            if d != ld.index:
+                ld.others[d].add(t, self._dof(q, d))
+
+    def _prior(self, ld: _Load) -> np.ndarray | None:
+        """The evidence of the time constants besides the loaded dof's own: the earlier loads'
+        (loaded dof only) plus this load's other five dofs' (a linear viscoelastic specimen
+        creeps with the same time constants in every dof). The other dofs of earlier loads are
+        left out: summed over loads they made the choice overconfident (5 of 72 markers more
+        than a block early instead of 1, ``bench/bench_live.py --cues-seeds 12 --cues-only``)."""
+        out = self.evidence
+        for d in range(6):
+            if d != ld.index:
+                ev = ld.others[d].evidence()
+                if ev is not None:
+                    out = ev if out is None else out + ev
+        return out
 
     def _send_rates(self) -> None:
         from kneerig import viz
