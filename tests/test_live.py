@@ -268,19 +268,18 @@ def test_sigint_during_follow_and_sigterm_during_live_one_line_recording_intact(
 # ---------------------------------------------------------------------------------------------
 # operator cues
 # ---------------------------------------------------------------------------------------------
-def test_settled_marker_within_one_block_of_the_true_creep_crossing(tmp_path):
-    """The true creep rate of the loaded dof from simulation_truth (the creep model's steps:
-    preload, each load and removal; K^-1 of the actual wrench times the compliance scale),
-    against the settled markers of follow --save. Rotation loads at 3x the paper's magnitudes,
-    1 kHz, so that the rate is measurable above the noise at the 0.01 deg/s threshold."""
+def _settled_vs_truth(tmp_path, loads: str, seed: int, *extra: str):
+    """Simulate at 1 kHz (14 s holds), follow --save, and pair each load's settled marker with
+    the true crossing of the threshold (0.01 mm/s or deg/s) by the loaded dof's creep rate from
+    simulation_truth (the creep model's steps: preload, each load and removal; K^-1 of the
+    actual wrench times the compliance scale). Returns [(dof, t_load, marker, crossing)]."""
     from kneerig.conventions import DEG_PER_RAD
     from recordings.reader import read_header, scan_recording
 
     out, rrd = tmp_path / "c.mcap", tmp_path / "c.rrd"
     code, _o, err = cli("simulate", "--out", out, "--rate", "1000", "--settle-s", "5",
                         "--baseline-s", "1", "--hold-s", "14", "--recovery-s", "2", "--repeats",
-                        "1", "--series", "intact", "--loads", "4,5", "--seed", "7",
-                        "--magnitudes-intact", "164,161,151,12165,10413,13713")
+                        "1", "--series", "intact", "--loads", loads, "--seed", str(seed), *extra)
     assert code == 0, err
     code, _o, err = cli("follow", out, "--save", rrd)
     assert code == 0, err
@@ -293,7 +292,7 @@ def test_settled_marker_within_one_block_of_the_true_creep_crossing(tmp_path):
     draws = {(x["series"], x["load_index"], x["repeat"]): x for x in tr["loads"]}
     steps = [(0.0, np.linalg.solve(K, np.array(tr["preload_wrench_femoral"])))]  # from q_unloaded to 0
     target = np.zeros(6)
-    loads = []
+    applied = []
     for ev in events:
         t = (ev.t_ns - start) / 1e9
         if ev.kind == "load_applied":
@@ -301,7 +300,7 @@ def test_settled_marker_within_one_block_of_the_true_creep_crossing(tmp_path):
             new = x["compliance_scale"] * np.linalg.solve(K, np.array(x["actual_wrench"]))
             steps.append((t, new - target))
             target = new
-            loads.append((t, ev.load_index))
+            applied.append((t, ev.load_index))
         elif ev.kind == "load_removed":
             steps.append((t, -target))
             target = np.zeros(6)
@@ -311,16 +310,45 @@ def test_settled_marker_within_one_block_of_the_true_creep_crossing(tmp_path):
         for ts, dq in steps:
             on = t >= ts
             r[on] += sum(a[i] * dq[d] / tau[i] * np.exp(-(t[on] - ts) / tau[i]) for i in range(a.size))
-        return r * DEG_PER_RAD
+        return r * (DEG_PER_RAD if d >= 3 else 1.0)
 
-    marks, _v = rrd_timed(read_rrd(rrd), "/timeseries/q/rotation_deg/settled")
-    assert marks.size == len(loads) == 2
-    block_s = 0.5
-    for (t0, d), m in zip(loads, marks):
+    e = read_rrd(rrd)
+    marks = []
+    for g in ("/timeseries/q/translation_mm/settled", "/timeseries/q/rotation_deg/settled"):
+        if any(not static for static, _rb in e.get(g, [])):
+            marks += list(rrd_timed(e, g)[0])
+    rows = []
+    for t0, d in applied:
         grid = np.arange(t0, t0 + 14, 1e-3)
         crossing = grid[np.flatnonzero(np.abs(true_rate(grid, d)) < 0.01)[0]]
+        m = [x for x in marks if t0 < x < t0 + 14]
+        assert len(m) == 1, (d, m)
+        rows.append((d, t0, m[0], crossing))
+    return rows
+
+
+def test_settled_marker_within_one_block_of_the_true_creep_crossing(tmp_path):
+    """Rotation loads at 3x the paper's magnitudes, 1 kHz, so that the rate is measurable above
+    the noise at the 0.01 deg/s threshold: the marker within one 0.5 s block of the truth."""
+    rows = _settled_vs_truth(tmp_path, "4,5", 7, "--magnitudes-intact",
+                             "164,161,151,12165,10413,13713")
+    assert len(rows) == 2
+    for d, t0, m, crossing in rows:
         assert crossing - t0 > 5  # a real wait, not an instant
-        assert abs(m - crossing) <= block_s, (d, m - t0, crossing - t0)
+        assert abs(m - crossing) <= 0.5, (d, m - t0, crossing - t0)
+
+
+def test_settled_marker_is_not_early_for_translation_loads_at_paper_magnitudes(tmp_path):
+    """Translation loads at the paper's magnitudes and noise (the rate is hard to measure against
+    0.01 mm/s: the crossing time's noise floor is about 1 s, ``bench/bench_live.py``): the marker
+    may be late but never more than one block before the true crossing. Seed 10: the best-fit
+    time constants alone put load 1's marker 1.97 s early (a short pair fitted to the first
+    seconds); the profile over the plausible pairs waits."""
+    rows = _settled_vs_truth(tmp_path, "0,1", 10)
+    assert [r[0] for r in rows] == [0, 1]
+    for d, t0, m, crossing in rows:
+        assert crossing - t0 > 2  # a real wait
+        assert m >= crossing - 0.5, (d, m - t0, crossing - t0)
 
 
 # ---------------------------------------------------------------------------------------------
