@@ -147,6 +147,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         old_term = signal.signal(signal.SIGTERM, _on_sigterm)
     except ValueError:  # not the main thread (an embedding application): leave SIGTERM alone
         old_term = None
+    from kneerig import outputs
+
+    open_before = outputs.open_transactions()
     try:
         code = handler(args)
     except KneerigError as error:
@@ -164,6 +167,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         os.dup2(devnull, sys.stdout.fileno())
         return 1
     finally:
+        # a signal can land between a temporary file's staging and the code that would remove
+        # it: whatever this command left open is closed here (uncommitted files removed)
+        outputs.close_transactions(keep=open_before)
         if old_term is not None:
             signal.signal(signal.SIGTERM, old_term)
     return int(code or 0)

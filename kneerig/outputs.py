@@ -46,6 +46,9 @@ MIN_FREE_BYTES = 64 * 1024
 """Free space below which a target file system counts as full (pre-check and rerun's sink)."""
 
 _STAGED: dict[str, tuple[str, str]] = {}
+# every transaction not yet closed, so that the command line can abort what a signal left open
+# (a SIGTERM landing between the staging of a temporary file and the caller's try/finally)
+_OPEN: set["OutputTransaction"] = set()
 """Temporary files staged by an open transaction of this process: ``{tmp: (option, path)}``."""
 
 
@@ -133,6 +136,7 @@ class OutputTransaction:
         self.outputs: list[_Output] = []
         self.committed = False
         self.closed = False
+        _OPEN.add(self)
 
     # ----------------------------------------------------------------------------------------
     def __enter__(self) -> "OutputTransaction":
@@ -350,6 +354,7 @@ class OutputTransaction:
         if self.closed:
             return
         self.closed = True
+        _OPEN.discard(self)
         for out in self.outputs:
             if out.tmp is not None and not out.adopted and not self.committed:
                 _unlink(out.tmp)
@@ -357,6 +362,18 @@ class OutputTransaction:
             _release(out.lock_fd, out.lock_path)
 
     abort = close
+
+
+def open_transactions() -> set["OutputTransaction"]:
+    """The transactions of this process that are not closed yet (a copy)."""
+    return set(_OPEN)
+
+
+def close_transactions(keep: set["OutputTransaction"] = frozenset()) -> None:  # type: ignore[assignment]
+    """Close every open transaction except ``keep``: what is not committed is removed."""
+    for tx in list(_OPEN):
+        if tx not in keep:
+            tx.close()
 
 
 def staged_target(path: str | os.PathLike[str]) -> tuple[str, str] | None:

@@ -407,3 +407,23 @@ def test_file_created_meanwhile_is_kept_without_force(tmp_path):
     with pytest.raises(OutputExistsError, match="created by another program"):
         tx.commit()
     assert out.read_text() == "another program's" and listing(tmp_path) == {"new.json"}
+
+
+def test_an_interrupt_between_staging_and_cleanup_leaves_nothing(tmp_path, monkeypatch, capsys):
+    """CI saw SIGTERM mid-recover leave .fixed.mcap.XXXX.part and its .lock: the signal landed
+    after the temporary file was staged and before recover's try/finally. Here the interrupt is
+    raised at exactly that point (the first thing recover builds after staging); the command
+    line closes what the command left open."""
+    import recordings.recover as recover_mod
+
+    rec = tmp_path / "ref.mcap"
+    shutil.copyfile(REFERENCE_REC, rec)
+
+    def interrupted():
+        assert any(n.endswith(".part") for n in listing(tmp_path))  # staged already
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(recover_mod, "WalkState", interrupted)
+    assert main(["recover", str(rec), "--out", str(tmp_path / "fixed.mcap")]) == 130
+    assert capsys.readouterr().err.strip().splitlines() == ["kneerig: interrupted"]
+    assert listing(tmp_path) == {"ref.mcap"}
