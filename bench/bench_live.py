@@ -192,9 +192,8 @@ def cue_errors(seeds: int, tmp: str) -> list[tuple[int, int, float, float, float
     """(seed, load, marker - true crossing, true crossing after the load, the crossing time's
     noise floor from :func:`_crossing_time_se`) over ``seeds`` runs."""
     from kneerig.cli import main
-    from kneerig.conventions import DEG_PER_RAD
-    from recordings.reader import read_header, scan_recording
-    from tests.helpers import read_rrd, rrd_timed
+    from recordings.reader import read_header
+    from tests.helpers import read_rrd, rrd_timed, true_creep_crossings
 
     rows = []
     for seed in range(1, seeds + 1):
@@ -203,26 +202,8 @@ def cue_errors(seeds: int, tmp: str) -> list[tuple[int, int, float, float, float
                      "1", "--hold-s", "14", "--recovery-s", "2", "--repeats", "1", "--series",
                      "intact", "--seed", str(seed)]) == 0
         assert main(["follow", out, "--save", rrd]) == 0
-        h = read_header(out, include_simulation_truth=True)
-        tr, start = h.simulation_truth, h.session_start_ns
-        _r, events = scan_recording(out)
-        K = np.array(tr["K_joint_rad"]["intact"])
-        a = np.array(tr["noise"]["creep"]["amplitudes"])
-        tau = np.array(tr["noise"]["creep"]["time_constants_s"])
-        draws = {(x["series"], x["load_index"], x["repeat"]): x for x in tr["loads"]}
-        steps = [(0.0, np.linalg.solve(K, np.array(tr["preload_wrench_femoral"])))]
-        target, loads = np.zeros(6), []
-        for ev in events:
-            t = (ev.t_ns - start) / 1e9
-            if ev.kind == "load_applied":
-                x = draws[(ev.series, ev.load_index, ev.repeat)]
-                new = x["compliance_scale"] * np.linalg.solve(K, np.array(x["actual_wrench"]))
-                steps.append((t, new - target))
-                target = new
-                loads.append((t, ev.load_index))
-            elif ev.kind == "load_removed":
-                steps.append((t, -target))
-                target = np.zeros(6)
+        truth = read_header(out, include_simulation_truth=True).simulation_truth
+        tau = np.array(truth["noise"]["creep"]["time_constants_s"])
         e = read_rrd(rrd)
         qt, qv = rrd_timed(e, "/timeseries/q/translation_mm")
         rt, rv = rrd_timed(e, "/timeseries/q/rotation_deg")
@@ -232,15 +213,7 @@ def cue_errors(seeds: int, tmp: str) -> list[tuple[int, int, float, float, float
                 marks += list(rrd_timed(e, g)[0])
             except ValueError:
                 pass
-        for t0, d in loads:
-            grid = np.arange(t0, t0 + 14, 1e-3)
-            r = np.zeros_like(grid)
-            for ts, dq in steps:
-                on = grid >= ts
-                r[on] += sum(a[i] * dq[d] / tau[i] * np.exp(-(grid[on] - ts) / tau[i])
-                             for i in range(a.size))
-            r *= DEG_PER_RAD if d >= 3 else 1.0
-            crossing = grid[np.flatnonzero(np.abs(r) < 0.01)[0]]
+        for t0, d, crossing in true_creep_crossings(Path(out), window_s=14):
             m = [x for x in marks if t0 < x < t0 + 14]
             tq, vq = (qt, qv) if d < 3 else (rt, rv)
             sel = (tq > t0 + 0.02) & (tq < t0 + 14)

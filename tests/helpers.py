@@ -376,6 +376,49 @@ def flush_points(full: Path) -> list[int]:
 # --------------------------------------------------------------------------------------------
 # knees and rerun files
 # --------------------------------------------------------------------------------------------
+def true_creep_crossings(path: Path, *, window_s: float, threshold: float = 0.01,
+                         series: str = "intact") -> list[tuple[float, int, float]]:
+    """``(t_load, dof, t_crossing)`` (s from the session start) for every applied load of
+    ``series``: when the loaded dof's TRUE creep rate first falls below ``threshold`` (mm/s or
+    deg/s) within ``window_s`` of the load. The rate comes from ``simulation_truth`` alone (the
+    creep model's steps: preload, each load and removal, K^-1 of the actual wrench times its
+    compliance scale), the oracle of the live view's settled marker."""
+    from kneerig.conventions import DEG_PER_RAD
+    from recordings.reader import scan_recording
+
+    h = read_header(path, include_simulation_truth=True)
+    tr, start = h.simulation_truth, h.session_start_ns
+    _rep, events = scan_recording(path)
+    K = np.array(tr["K_joint_rad"][series])
+    a = np.array(tr["noise"]["creep"]["amplitudes"])
+    tau = np.array(tr["noise"]["creep"]["time_constants_s"])
+    draws = {(x["series"], x["load_index"], x["repeat"]): x for x in tr["loads"]}
+    steps = [(0.0, np.linalg.solve(K, np.array(tr["preload_wrench_femoral"])))]  # q_unloaded -> 0
+    target, applied = np.zeros(6), []
+    for ev in events:
+        t = (ev.t_ns - start) / 1e9
+        if ev.kind == "load_applied" and ev.series == series:
+            x = draws[(ev.series, ev.load_index, ev.repeat)]
+            new = x["compliance_scale"] * np.linalg.solve(K, np.array(x["actual_wrench"]))
+            steps.append((t, new - target))
+            target = new
+            applied.append((t, ev.load_index))
+        elif ev.kind == "load_removed" and ev.series == series:
+            steps.append((t, -target))
+            target = np.zeros(6)
+    out = []
+    for t0, d in applied:
+        grid = np.arange(t0, t0 + window_s, 1e-3)
+        rate = np.zeros_like(grid)
+        for ts, dq in steps:
+            on = grid >= ts
+            rate[on] += sum(a[i] * dq[d] / tau[i] * np.exp(-(grid[on] - ts) / tau[i])
+                            for i in range(a.size))
+        rate *= DEG_PER_RAD if d >= 3 else 1.0
+        out.append((t0, d, float(grid[np.flatnonzero(np.abs(rate) < threshold)[0]])))
+    return out
+
+
 def scale_balanced_error(K: np.ndarray, K_true: np.ndarray) -> float:
     """Relative Frobenius error after scaling each DOF to unit true diagonal stiffness:
     ``||D (K - K_true) D||_F / ||D K_true D||_F`` with ``D = diag(K_true)^(-1/2)``, so that

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tests.helpers import REPO, cli, one_line_error, read_rrd, rrd_timed
+from tests.helpers import REPO, cli, one_line_error, read_rrd, rrd_timed, true_creep_crossings
 
 TINY = ["--rate", "100", "--settle-s", "1", "--baseline-s", "0.5", "--hold-s", "1.5",
         "--recovery-s", "0.5", "--repeats", "1", "--loads", "0,5", "--series", "intact",
@@ -271,11 +271,8 @@ def test_sigint_during_follow_and_sigterm_during_live_one_line_recording_intact(
 def _settled_vs_truth(tmp_path, loads: str, seed: int, *extra: str):
     """Simulate at 1 kHz (14 s holds), follow --save, and pair each load's settled marker with
     the true crossing of the threshold (0.01 mm/s or deg/s) by the loaded dof's creep rate from
-    simulation_truth (the creep model's steps: preload, each load and removal; K^-1 of the
-    actual wrench times the compliance scale). Returns [(dof, t_load, marker, crossing)]."""
-    from kneerig.conventions import DEG_PER_RAD
-    from recordings.reader import read_header, scan_recording
-
+    simulation_truth (:func:`tests.helpers.true_creep_crossings`). Returns
+    [(dof, t_load, marker, crossing)]."""
     out, rrd = tmp_path / "c.mcap", tmp_path / "c.rrd"
     code, _o, err = cli("simulate", "--out", out, "--rate", "1000", "--settle-s", "5",
                         "--baseline-s", "1", "--hold-s", "14", "--recovery-s", "2", "--repeats",
@@ -283,44 +280,13 @@ def _settled_vs_truth(tmp_path, loads: str, seed: int, *extra: str):
     assert code == 0, err
     code, _o, err = cli("follow", out, "--save", rrd)
     assert code == 0, err
-    h = read_header(out, include_simulation_truth=True)
-    tr, start = h.simulation_truth, h.session_start_ns
-    _rep, events = scan_recording(out)
-    K = np.array(tr["K_joint_rad"]["intact"])
-    a = np.array(tr["noise"]["creep"]["amplitudes"])
-    tau = np.array(tr["noise"]["creep"]["time_constants_s"])
-    draws = {(x["series"], x["load_index"], x["repeat"]): x for x in tr["loads"]}
-    steps = [(0.0, np.linalg.solve(K, np.array(tr["preload_wrench_femoral"])))]  # from q_unloaded to 0
-    target = np.zeros(6)
-    applied = []
-    for ev in events:
-        t = (ev.t_ns - start) / 1e9
-        if ev.kind == "load_applied":
-            x = draws[(ev.series, ev.load_index, ev.repeat)]
-            new = x["compliance_scale"] * np.linalg.solve(K, np.array(x["actual_wrench"]))
-            steps.append((t, new - target))
-            target = new
-            applied.append((t, ev.load_index))
-        elif ev.kind == "load_removed":
-            steps.append((t, -target))
-            target = np.zeros(6)
-
-    def true_rate(t: np.ndarray, d: int) -> np.ndarray:
-        r = np.zeros_like(t)
-        for ts, dq in steps:
-            on = t >= ts
-            r[on] += sum(a[i] * dq[d] / tau[i] * np.exp(-(t[on] - ts) / tau[i]) for i in range(a.size))
-        return r * (DEG_PER_RAD if d >= 3 else 1.0)
-
     e = read_rrd(rrd)
     marks = []
     for g in ("/timeseries/q/translation_mm/settled", "/timeseries/q/rotation_deg/settled"):
         if any(not static for static, _rb in e.get(g, [])):
             marks += list(rrd_timed(e, g)[0])
     rows = []
-    for t0, d in applied:
-        grid = np.arange(t0, t0 + 14, 1e-3)
-        crossing = grid[np.flatnonzero(np.abs(true_rate(grid, d)) < 0.01)[0]]
+    for t0, d, crossing in true_creep_crossings(out, window_s=14):
         m = [x for x in marks if t0 < x < t0 + 14]
         assert len(m) == 1, (d, m)
         rows.append((d, t0, m[0], crossing))
