@@ -24,7 +24,7 @@ import numpy as np
 
 from acquisition import isl as isl_mod
 from acquisition.calibration_options import CalibrationSessionOptions
-from acquisition.devices import LoadCellModel, default_bridge_adc
+from acquisition.devices import BRIDGE_CHANNEL_NAMES, POT_CHANNEL_NAMES, LoadCellModel, default_bridge_adc
 from acquisition.isl import ADC, ISLCalibration
 from acquisition.isl_calibration_file import FIXTURE_FORMAT
 from acquisition.protocol import MAX_RATE_HZ, MAX_SEED, Msg
@@ -40,8 +40,8 @@ FIXTURE_KEY = "isl_fixture"
 class CalibrationRig:
     """A rig whose ISL end visits fixture stations (implements the engine's ``acquire``)."""
 
-    pot_channel_names = tuple(f"pot_{j + 1}" for j in range(6))
-    bridge_channel_names = tuple(f"bridge_{j + 1}" for j in range(6))
+    pot_channel_names = POT_CHANNEL_NAMES
+    bridge_channel_names = BRIDGE_CHANNEL_NAMES
 
     def __init__(self, *, isl: ISLCalibration, theta_stations: np.ndarray, theta_start: np.ndarray,
                  move_n: int, hold_n: int, pot_adc: ADC | None, bridge_adc: ADC | None,

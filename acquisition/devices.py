@@ -35,6 +35,11 @@ RING_RADIUS_MM = 47.5
 ROD_LENGTH_MM = 420.0
 
 
+# the sample streams' column names of every rig kneerig simulates
+POT_CHANNEL_NAMES = tuple(f"pot_{j + 1}" for j in range(6))
+BRIDGE_CHANNEL_NAMES = tuple(f"bridge_{j + 1}" for j in range(6))
+
+
 @runtime_checkable
 class Rig(Protocol):
     """What the engine needs from a rig (simulated or real)."""

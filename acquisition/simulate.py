@@ -28,7 +28,7 @@ from scipy.spatial.transform import Rotation
 
 from acquisition import isl as isl_mod
 from kneerig import records
-from acquisition.devices import (LoadCellModel, Misalignment, compute_applied_wrench,
+from acquisition.devices import (BRIDGE_CHANNEL_NAMES, POT_CHANNEL_NAMES, LoadCellModel, Misalignment, compute_applied_wrench,
                                  default_bridge_adc, nominal_point_forces)
 from acquisition.isl import ADC, ISLCalibration
 from acquisition.protocol import (MAX_BLOCK_S, MAX_PHASE_S, MAX_RATE_HZ, MAX_SEED, MAX_SESSION_S,
@@ -90,8 +90,8 @@ class NoiseModel:
 class SimulatedRig:
     """A simulated rig (see module docstring). ``rng``: the (pot ADC, bridge ADC) noise streams."""
 
-    pot_channel_names = tuple(f"pot_{j + 1}" for j in range(6))
-    bridge_channel_names = tuple(f"bridge_{j + 1}" for j in range(6))
+    pot_channel_names = POT_CHANNEL_NAMES
+    bridge_channel_names = BRIDGE_CHANNEL_NAMES
 
     def __init__(self, *, specimen: SpecimenProperties, isl: ISLCalibration, load_cell: LoadCellModel,
                  noise: NoiseModel, preload_N: float, rate_hz: float,

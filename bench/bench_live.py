@@ -66,13 +66,9 @@ def _prepare(seconds: float, rate: float, block_s: float):
 
 
 def _writer(path: str, prep):
-    from recordings import recording_format as rf
-    from recordings.writer import RecordingWriter
+    from recordings.writer import RecordingWriter, rig_channels
 
-    rig = prep.rig
-    return RecordingWriter(path, channels={
-        rf.TOPIC_ISL: ("isl", rig.pot_channel_names, ("V",) * 6),
-        rf.TOPIC_LOADCELL: ("load_cell", rig.bridge_channel_names, ("V",) * 6)})
+    return RecordingWriter(path, channels=rig_channels(prep.rig))
 
 
 def _sink_rec():

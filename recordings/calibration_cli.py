@@ -62,15 +62,12 @@ def write_calibration_session(path: str, opts: Any, *, true_isl: Any = None,
     """Simulate the session of ``opts`` into ``path`` (in place); returns the engine's result."""
     from acquisition.calibration_session import prepare_calibration_session
     from acquisition.engine import RunEngine
-    from kneerig import records as rf
-    from recordings.writer import RecordingWriter
+    from recordings.writer import RecordingWriter, rig_channels
 
     prep = prepare_calibration_session(opts, true_isl=true_isl)
     rig = prep.rig
-    writer = RecordingWriter(path, channels={
-        rf.TOPIC_ISL: ("isl", rig.pot_channel_names, ("V",) * 6),
-        rf.TOPIC_LOADCELL: ("load_cell", rig.bridge_channel_names, ("V",) * 6)},
-        software=prep.session["software_version"])
+    writer = RecordingWriter(path, channels=rig_channels(rig),
+                             software=prep.session["software_version"])
     writer.open(session=prep.session, calibration=prep.calibration, simulation_truth=prep.truth,
                 overwrite=overwrite)
     engine = RunEngine(rig, writer, rate_hz=prep.rate_hz, block_samples=prep.block_samples,

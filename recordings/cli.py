@@ -110,7 +110,7 @@ def run_simulate(args: argparse.Namespace) -> int:
     from acquisition.simulate import prepare_simulation
     from kneerig.options import options_from_args
     from acquisition.specimen import SpecimenProperties
-    from recordings.writer import RecordingWriter
+    from recordings.writer import RecordingWriter, rig_channels
     from kneerig.errors import BadInputError
 
     from kneerig.outputs import OutputTransaction, partial_path
@@ -148,7 +148,6 @@ def run_simulate(args: argparse.Namespace) -> int:
     check_simulate_bounds(opts, args.out)
     prep = prepare_simulation(opts)
     rig = prep.rig
-    from recordings import recording_format as rf
 
     # lock --out; over an existing recording, record beside it (kneerig.outputs.partial_path)
     write_path = args.out
@@ -161,8 +160,7 @@ def run_simulate(args: argparse.Namespace) -> int:
         raise
     writer = RecordingWriter(
         write_path,
-        channels={rf.TOPIC_ISL: ("isl", rig.pot_channel_names, ("V",) * 6),
-                  rf.TOPIC_LOADCELL: ("load_cell", rig.bridge_channel_names, ("V",) * 6)},
+        channels=rig_channels(rig),
         software=prep.session["software_version"],
     )
     stop = {"signal": None}

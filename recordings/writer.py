@@ -36,6 +36,12 @@ def flushlog_path(path: str | os.PathLike[str]) -> Path:
     return Path(f"{os.fspath(path)}.flushlog")
 
 
+def rig_channels(rig: Any) -> dict[str, tuple[str, tuple[str, ...], tuple[str, ...]]]:
+    """The ``channels`` of :class:`RecordingWriter` for a rig's two sample streams (volts)."""
+    return {rf.TOPIC_ISL: ("isl", tuple(rig.pot_channel_names), ("V",) * 6),
+            rf.TOPIC_LOADCELL: ("load_cell", tuple(rig.bridge_channel_names), ("V",) * 6)}
+
+
 class RecordingWriter:
     """Writes one recording. Use :meth:`open`, ``write_*``, then :meth:`close`.
 
@@ -292,4 +298,4 @@ class _Syncer:
                 return
 
 
-__all__ = ["RecordingWriter", "flushlog_path", "MCAP_PROFILE"]
+__all__ = ["RecordingWriter", "flushlog_path", "rig_channels", "MCAP_PROFILE"]
