@@ -33,6 +33,28 @@ from kneerig.cli import main
 
 REPO = Path(__file__).resolve().parents[1]
 REFERENCE_PATH = REPO.parent / "shared" / "reference" / "loch1992.json"  # the paper's numbers
+# the project's packages, in the order data flows (the foundation last)
+STAGES = ("acquisition", "recordings", "reduction", "knee_model")
+SOURCE_PACKAGES = (*STAGES, "kneerig")
+
+
+def imports_in(path: Path) -> list[tuple[str, int, bool]]:
+    """``(top-level package, line, at module level)`` of every absolute import in ``path``, read
+    with ``ast`` (imports inside functions included)."""
+    import ast
+
+    tree = ast.parse(Path(path).read_text(), filename=str(path))
+    module_level = {id(node) for node in tree.body}
+    found = []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            names = [alias.name for alias in node.names]
+        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+            names = [node.module]
+        else:
+            continue
+        found += [(name.split(".")[0], node.lineno, id(node) in module_level) for name in names]
+    return found
 
 # a small session for the damage tests: 2 series x 6 loads x 2 repeats at 50 Hz
 SHORT = ["--rate", "50", "--settle-s", "1", "--baseline-s", "0.5", "--hold-s", "1.5",

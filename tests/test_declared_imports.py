@@ -8,15 +8,12 @@ metadata (``importlib.metadata.packages_distributions``).
 
 from __future__ import annotations
 
-import ast
 import re
 import sys
 import tomllib
 from importlib import metadata
-from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
-PACKAGES = ("acquisition", "recordings", "reduction", "knee_model", "kneerig")
+from tests.helpers import REPO, SOURCE_PACKAGES as PACKAGES, imports_in
 
 
 def _canonical(name: str) -> str:
@@ -28,15 +25,8 @@ def imported_top_levels() -> dict[str, str]:
     found: dict[str, str] = {}
     for package in PACKAGES:
         for path in sorted((REPO / package).rglob("*.py")):
-            for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
-                if isinstance(node, ast.Import):
-                    names = [alias.name for alias in node.names]
-                elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
-                    names = [node.module]
-                else:
-                    continue
-                for name in names:
-                    found.setdefault(name.split(".")[0], str(path.relative_to(REPO)))
+            for name, _line, _top in imports_in(path):
+                found.setdefault(name, str(path.relative_to(REPO)))
     return found
 
 

@@ -16,8 +16,9 @@ from pathlib import Path
 
 import pytest
 
+from tests.helpers import SOURCE_PACKAGES as PACKAGES
+
 REPO = Path(__file__).resolve().parents[1]
-PACKAGES = ("acquisition", "recordings", "reduction", "knee_model", "kneerig")
 CONVENTIONS = "kneerig/conventions.py"
 
 

@@ -6,34 +6,14 @@ ones included, so a lazy import cannot hide a backwards dependency."""
 
 from __future__ import annotations
 
-import ast
-from pathlib import Path
-
 import pytest
 
-REPO = Path(__file__).resolve().parents[1]
-STAGES = ("acquisition", "recordings", "reduction", "knee_model")
+from tests.helpers import REPO, STAGES, imports_in
+
 FRONT_DOOR = {"kneerig/cli.py", "kneerig/api.py", "kneerig/viewer.py"}
 
 
-def _imports(path: Path) -> list[tuple[str, int, bool]]:
-    """(top-level package imported, line, at module level) for every import in ``path``."""
-    tree = ast.parse(path.read_text(), filename=str(path))
-    module_level = {id(node) for node in tree.body}
-    found = []
-    for node in ast.walk(tree):
-        if isinstance(node, ast.Import):
-            names = [alias.name for alias in node.names]
-        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
-            names = [node.module]
-        else:
-            continue
-        for name in names:
-            found.append((name.split(".")[0], node.lineno, id(node) in module_level))
-    return found
-
-
-def _modules(package: str) -> list[Path]:
+def _modules(package: str) -> list:
     return sorted((REPO / package).glob("*.py"))
 
 
@@ -42,7 +22,7 @@ def test_a_stage_imports_only_earlier_stages(stage):
     allowed = {"kneerig", *STAGES[:STAGES.index(stage) + 1]}
     later = set(STAGES) - allowed
     bad = [f"{p.relative_to(REPO)}:{line} imports {name}"
-           for p in _modules(stage) for name, line, _top in _imports(p) if name in later]
+           for p in _modules(stage) for name, line, _top in imports_in(p) if name in later]
     assert not bad, bad
 
 
@@ -50,7 +30,7 @@ def test_the_foundation_imports_no_stage_except_lazily_at_the_front_door():
     bad = []
     for p in _modules("kneerig"):
         rel = str(p.relative_to(REPO))
-        for name, line, top in _imports(p):
+        for name, line, top in imports_in(p):
             if name in STAGES and (top or rel not in FRONT_DOOR):
                 bad.append(f"{rel}:{line} imports {name}")
     assert not bad, bad
@@ -60,4 +40,4 @@ def test_the_checker_sees_a_lazy_backwards_import(tmp_path):
     """The walker above finds an import inside a function (the form a backwards dependency hides in)."""
     src = tmp_path / "m.py"
     src.write_text("import os\n\ndef f():\n    from reduction.identify import x\n    return x\n")
-    assert ("reduction", 4, False) in _imports(src) and ("os", 1, True) in _imports(src)
+    assert ("reduction", 4, False) in imports_in(src) and ("os", 1, True) in imports_in(src)
