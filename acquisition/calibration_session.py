@@ -28,7 +28,7 @@ from acquisition.devices import BRIDGE_CHANNEL_NAMES, POT_CHANNEL_NAMES, LoadCel
 from acquisition.isl import ADC, ISLCalibration
 from acquisition.isl_calibration_file import FIXTURE_FORMAT
 from acquisition.protocol import MAX_RATE_HZ, MAX_SEED, Msg
-from acquisition.simulate import DEFAULT_START
+from acquisition.simulate import DEFAULT_START, PreparedSimulation
 from kneerig import records as rf
 from kneerig.conventions import to_rad
 from kneerig.errors import BadInputError, CalibrationError
@@ -96,14 +96,8 @@ class CalibrationRig:
 
 
 @dataclass
-class PreparedCalibrationSession:
-    rig: CalibrationRig
-    session: dict[str, Any]
-    calibration: dict[str, Any]
-    truth: dict[str, Any]
-    start_ns: int
-    block_samples: int
-    rate_hz: float
+class PreparedCalibrationSession(PreparedSimulation):
+    """A prepared simulation whose rig is a :class:`CalibrationRig`, with its own plan."""
 
     def plan(self) -> list[Msg]:
         period_ns = int(round(1e9 / self.rate_hz))

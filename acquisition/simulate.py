@@ -338,7 +338,10 @@ def plan_load_name(index: int) -> str:
 
 @dataclass
 class PreparedSimulation:
-    rig: SimulatedRig
+    """A session ready to run: the rig (a :class:`SimulatedRig`, or a calibration session's rig)
+    and the three metadata records, the start and the block size."""
+
+    rig: Any
     session: dict[str, Any]
     calibration: dict[str, Any]
     truth: dict[str, Any]
