@@ -341,26 +341,51 @@ def batch_identify(inputs: Iterable[str], out_dir: str | os.PathLike[str], *, op
         raise BadInputError(f"--out {out} is not a directory")
 
     cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    engine = _EXECUTORS[executor](workers or max(1, min(len(paths), cpus)), scheduler)
-    from concurrent.futures import ThreadPoolExecutor
-
-    starter = ThreadPoolExecutor(max_workers=1, thread_name_prefix="kneerig-batch-start")
-    started = starter.submit(engine.start)  # workers start while the inputs are hashed
-    try:
-        return _batch(paths, out, options=options, executor=executor, engine=engine,
-                      started=started, progress=progress)
-    finally:
-        try:
-            started.result()
-        except BaseException:  # noqa: BLE001 - a start that failed has nothing to close
-            pass
-        starter.shutdown(wait=True)
-        engine.close()
-
-
-def _batch(paths: list[str], out: str, *, options: Any, executor: str, engine: _Executor,
-           started: Any, progress: bool) -> BatchReport:
+    start = _Start(_EXECUTORS[executor](workers or max(1, min(len(paths), cpus)), scheduler))
     cache = load_cache(out)
+    if any(Path(p).stem not in cache for p in paths):
+        start.begin()  # certain work: the workers start while the cached inputs are hashed
+    try:
+        return _batch(paths, out, options=options, executor=executor, start=start, cache=cache,
+                      progress=progress)
+    finally:
+        start.close()
+
+
+class _Start:
+    """An executor's start-up in a background thread, begun at most once (:meth:`begin` early
+    when work is certain, else by :meth:`wait` when the first recording needs it)."""
+
+    def __init__(self, engine: _Executor) -> None:
+        self.engine = engine
+        self._pool: Any = None
+        self._future: Any = None
+
+    def begin(self) -> None:
+        if self._future is None:
+            from concurrent.futures import ThreadPoolExecutor
+
+            self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="kneerig-batch-start")
+            self._future = self._pool.submit(self.engine.start)
+
+    def wait(self) -> _Executor:
+        """The started executor (its start-up error, e.g. no 'distributed', raised here)."""
+        self.begin()
+        self._future.result()
+        return self.engine
+
+    def close(self) -> None:
+        if self._future is not None:
+            try:
+                self._future.result()
+            except BaseException:  # noqa: BLE001 - a start that failed has nothing more to close
+                pass
+            self._pool.shutdown(wait=True)
+        self.engine.close()
+
+
+def _batch(paths: list[str], out: str, *, options: Any, executor: str, start: _Start,
+           cache: dict[str, Any], progress: bool) -> BatchReport:
     report = BatchReport()
     entries: dict[str, dict[str, Any]] = {}
     todo: list[str] = []
@@ -403,8 +428,7 @@ def _batch(paths: list[str], out: str, *, options: Any, executor: str, engine: _
 
             bar = tqdm(total=len(todo), desc=f"identify ({executor})", unit="rec",
                        file=sys.stderr, disable=not progress)
-            started.result()  # the executor's start-up error (no 'distributed', no scheduler)
-            for p, text, error in engine.run(todo, options):
+            for p, text, error in start.wait().run(todo, options):
                 stem = Path(p).stem
                 entry = entries[p]
                 if error is not None:

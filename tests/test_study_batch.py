@@ -403,3 +403,32 @@ def test_batch_keys_results_by_the_hash_identify_took_and_reports_a_missing_inpu
     (out / f"{good[1].stem}.json").unlink()  # a deleted result is recomputed, not an error
     redo = batch_identify(str(cat), out, **opts)
     assert (redo["computed"], redo["cached"], redo["failed"]) == (1, 0, 1)
+
+
+def test_a_fully_cached_batch_starts_no_executor(cohort, tmp_path, monkeypatch):
+    """Workers are started early only when work is certain (a recording without a cached result);
+    a rerun where every result is cached starts none, and one whose cached input changed starts
+    them when that recording needs them."""
+    from kneerig.api import batch_identify
+    from reduction import batch
+
+    starts = []
+    real = batch._EXECUTORS["processes"]
+
+    class Counted(real):
+        def start(self):
+            starts.append(self.workers)
+            super().start()
+
+    monkeypatch.setitem(batch._EXECUTORS, "processes", Counted)
+    recs = tmp_path / "recs"
+    recs.mkdir()
+    for p in cohort["good"][:2]:
+        shutil.copy(p, recs / p.name)
+    out = tmp_path / "out"
+    opts = dict(window_s=(1.0, 2.5), baseline_s=1.0, executor="processes", workers=1)
+    assert batch_identify(str(recs), out, **opts)["computed"] == 2 and len(starts) == 1
+    assert batch_identify(str(recs), out, **opts)["cached"] == 2 and len(starts) == 1
+    shutil.copy(cohort["good"][3], recs / cohort["good"][0].name)  # a cached input changes
+    got = batch_identify(str(recs), out, **opts)
+    assert (got["computed"], got["cached"]) == (1, 1) and len(starts) == 2
