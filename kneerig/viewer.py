@@ -134,11 +134,6 @@ class Viewer:
         self._watching.clear()
 
     @property
-    def watchdog_fired(self) -> bool:
-        """The watchdog saw the viewer exit and interrupted the main thread."""
-        return self._closed_early.is_set()
-
-    @property
     def closed_early(self) -> bool:
         return self._closed_early.is_set() or self.process.poll() is not None
 

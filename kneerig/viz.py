@@ -214,10 +214,6 @@ def open_stream(
                     viewer.flush(rec)  # in short slices: Ctrl-C and a closed viewer are noticed
                 else:
                     rec.flush()
-            except KeyboardInterrupt:
-                if viewer is not None and viewer.closed_early:
-                    raise viewer.closed_error() from None
-                raise
             finally:
                 if viewer is not None:
                     viewer.stop_watchdog()
@@ -252,9 +248,9 @@ def open_stream(
                     else:
                         tx.close()
     except KeyboardInterrupt:
-        # the watchdog's interrupt can land anywhere from start_watchdog() to the
-        # disconnect (one printed line, a finally block): a viewer that closed is its error
-        if viewer is not None and viewer.watchdog_fired:
+        # the watchdog's interrupt (a viewer that exited) can land anywhere from
+        # start_watchdog() to the disconnect: the body, one printed line, a finally block
+        if viewer is not None and viewer.closed_early:
             raise viewer.closed_error() from None
         raise
 
