@@ -11,7 +11,9 @@ Foundation level (imports no stage). Rules, the same for every command and optio
 - each output is written to a hidden temporary file ``.NAME.XXXX.part`` in the target's
   directory and moved into place with :func:`os.replace` only when the whole command succeeded
   (:meth:`OutputTransaction.commit`); on any failure, SIGINT or SIGTERM every temporary file is
-  removed and every pre-existing output is untouched;
+  removed and every pre-existing output is untouched; a temporary file that a SIGKILL left
+  behind (the same name pattern, no kneerig process holding the lock) is removed by the next
+  writer of that target once it holds the lock;
 - a target is locked (``fcntl.flock``, non-blocking) for the whole command through the sidecar
   ``.NAME.lock`` (a new target has no inode to lock yet), removed at the end; a second writer
   fails at once with "... is being written by another kneerig process" (exit 2);
@@ -234,6 +236,7 @@ class OutputTransaction:
             raise
         out = _Output(option, path, target, None, existed, fd, lock_path)
         self.outputs.append(out)
+        _remove_abandoned_parts(target)
         if stage:
             directory, name = os.path.split(target)
             free = free_bytes(directory)
@@ -374,6 +377,28 @@ def close_transactions(keep: set["OutputTransaction"] = frozenset()) -> None:  #
     for tx in list(_OPEN):
         if tx not in keep:
             tx.close()
+
+
+def _remove_abandoned_parts(target: str) -> None:
+    """Remove ``.NAME.XXXXXXXX.part`` files of ``target`` (``tempfile.mkstemp``'s names) that no
+    transaction of this process staged: the caller holds the target's lock, so no kneerig
+    process is writing them (a SIGKILLed command left them)."""
+    import re
+
+    directory, name = os.path.split(target)
+    pattern = re.compile(rf"^\.{re.escape(name)}\.[A-Za-z0-9_]{{8}}{re.escape(PART_SUFFIX)}$")
+    try:
+        names = os.listdir(directory or ".")
+    except OSError:
+        return
+    for entry in names:
+        full = os.path.join(directory, entry)
+        if pattern.match(entry) and full not in _STAGED:
+            try:
+                if stat.S_ISREG(os.lstat(full).st_mode):
+                    os.unlink(full)
+            except OSError:
+                pass
 
 
 def staged_target(path: str | os.PathLike[str]) -> tuple[str, str] | None:

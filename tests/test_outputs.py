@@ -427,3 +427,23 @@ def test_an_interrupt_between_staging_and_cleanup_leaves_nothing(tmp_path, monke
     assert main(["recover", str(rec), "--out", str(tmp_path / "fixed.mcap")]) == 130
     assert capsys.readouterr().err.strip().splitlines() == ["kneerig: interrupted"]
     assert listing(tmp_path) == {"ref.mcap"}
+
+
+def test_a_temporary_file_left_by_sigkill_is_removed_by_the_next_writer(tmp_path, capsys):
+    """SIGKILL leaves .NAME.XXXXXXXX.part (nothing can remove it then); the next command that
+    holds NAME's lock removes it. Files that only look similar are left alone, and so is
+    another target's temporary file."""
+    out = tmp_path / "w.csv"
+    victim = Forked("model", "sweep", "acl_stiffness", "0", "10", "200000", "--csv", out)
+    _stop_when_staged(victim, tmp_path)
+    victim.kill()
+    victim.communicate(timeout=60)
+    left = sorted(n for n in listing(tmp_path) if n.endswith(".part"))
+    assert len(left) == 1 and left[0].startswith(".w.csv.")
+    keep = [tmp_path / ".w.csv.notes.part", tmp_path / ".other.csv.abcd1234.part"]
+    for p in keep:
+        p.write_text("mine\n")
+    assert cli(capsys, "model", "sweep", "acl_stiffness", "0", "10", "3", "--csv", out)[0] == 0
+    names = listing(tmp_path)
+    assert left[0] not in names and all(p.name in names for p in keep), names
+    assert out.exists() and {n for n in names if n.endswith(".part")} == {p.name for p in keep}
