@@ -2,11 +2,20 @@
 
 from __future__ import annotations
 
+import gc
 import json
 
 import pytest
 
-from tests.helpers import REFERENCE_PATH, REPO  # noqa: F401 (REPO: for files that import it from here)
+# Collection imports numpy, scipy, pandas, hypothesis, rerun and every test module: ~400,000
+# objects that all live to the end. With the default thresholds the collector ran ~2,000 times
+# while they were built (1-2.6 CPU s per xdist worker, of a 4 s collection); it waits here until
+# collection is over (pytest_collection_finish restores the default and freezes what was built).
+_COLLECTION_GC_THRESHOLD = (100_000, 50, 1000)
+_default_gc_threshold = gc.get_threshold()
+gc.set_threshold(*_COLLECTION_GC_THRESHOLD)
+
+from tests.helpers import REFERENCE_PATH, REPO  # noqa: E402, F401 (REPO: for files that import it from here)
 
 
 def load_reference() -> dict:
@@ -76,6 +85,5 @@ def pytest_collection_finish(session):
     """What collection imported (numpy, scipy, pandas, hypothesis, rerun, every test module)
     lives to the end of the session: :func:`gc.freeze` keeps the collector from walking it again
     on each of the session's ~30 full collections (5.5 of 7 CPU seconds of GC in a `-n 2` run)."""
-    import gc
-
+    gc.set_threshold(*_default_gc_threshold)
     gc.freeze()
