@@ -54,6 +54,7 @@ def test_truncation_at_every_chunk_boundary_and_random_offsets(rec, table, tmp_p
     cuts = sorted({c.start for c in table} | {c.end for c in table}
                   | {rng.randrange(table[0].start, len(data)) for _ in range(25)})
     total = {t: sum(c.samples[t] for c in table) for t in rf.SAMPLE_TOPICS}
+    orig = samples_of(rec)  # the original's samples: read once, compared after every cut
     for k, cut in enumerate(cuts):
         cut_file = tmp_path / f"cut{k}.mcap"
         cut_file.write_bytes(data[:cut])
@@ -65,21 +66,24 @@ def test_truncation_at_every_chunk_boundary_and_random_offsets(rec, table, tmp_p
         got = {t: res.topics.get(t).samples if t in res.topics else 0 for t in rf.SAMPLE_TOPICS}
         assert got == want, (cut, got, want)
         assert res.exit_code == (3 if inside_chunk(table, cut) else 0), (cut, res.lines())
-        # the output is a complete, indexed, CRC-valid file holding exactly those samples
+        # the output is a complete, indexed, CRC-valid file holding exactly those samples (one
+        # reading of it: the counts, the report and the volts ``samples_of`` would read again)
         r = RecordingReader(out, validate_crcs=True)
         n = {t: 0 for t in rf.SAMPLE_TOPICS}
+        volts: dict[str, list] = {t: [] for t in rf.SAMPLE_TOPICS}
         for item in r:
             if isinstance(item, tuple):
                 n[item[0]] += item[1].n_samples
+                volts[item[0]].append(item[1].volts)
         assert n == want and r.report.has_footer and r.report.has_summary and r.report.problem is None
         assert (r.report.session_end is None) == (cut < table[-1].end)  # never invented
         if r.report.session_end is None:
             assert "session was cut off" in "\n".join(res.lines())
         # the samples are the original's first samples, bit for bit
-        orig = samples_of(rec)
-        mine = samples_of(out)
         for t in rf.SAMPLE_TOPICS:
-            np.testing.assert_array_equal(mine[t], orig[t][: len(mine[t])])
+            mine = np.concatenate(volts[t]) if volts[t] else np.empty((0, 6))
+            assert len(mine) == n[t]
+            np.testing.assert_array_equal(mine, orig[t][: len(mine)])
 
 
 def test_identify_on_truncated_file_reports_what_is_missing(rec, table, tmp_path, capsys):
