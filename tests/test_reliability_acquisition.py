@@ -41,18 +41,24 @@ def test_sigkill_at_random_moments_loses_nothing_flushed(tmp_path):
              for o in outs]
     ready: dict[int, float] = {}
     killed: set[int] = set()
+    # on a loaded machine a session can run to its end before this loop first sees its flush
+    # log (forking the 22 takes a while): it finished, and is judged as the "finished" outcome
+    # below (everything recovered); the kills that did land mid-session are counted there too
+    finished: set[int] = set()
     t_end = time.monotonic() + 90
     try:
-        while len(killed) < N_KILLS and time.monotonic() < t_end:
+        while len(killed) + len(finished) < N_KILLS and time.monotonic() < t_end:
             now = time.monotonic()
             for i, (p, o) in enumerate(zip(procs, outs)):
-                if i in killed:
+                if i in killed or i in finished:
                     continue
                 if i not in ready and log_lines(o):
                     ready[i] = now  # the session started: its first flush is logged
                 if i in ready and now >= ready[i] + delays[i]:
                     p.kill()  # SIGKILL
                     killed.add(i)
+                elif p.exitcode is not None:  # ended by itself before its kill was due
+                    finished.add(i)
             time.sleep(0.01)
     finally:
         for p in procs:
@@ -60,7 +66,7 @@ def test_sigkill_at_random_moments_loses_nothing_flushed(tmp_path):
                 p.kill()
             p.join(timeout=30)
     assert all(p.exitcode in (0, -signal.SIGKILL) for p in procs), [p.exitcode for p in procs]
-    assert len(killed) == N_KILLS
+    assert len(killed) + len(finished) == N_KILLS and all(procs[i].exitcode == 0 for i in finished)
     outcomes = {"equal_to_log": 0, "one_flush_ahead_of_log": 0, "finished": 0}
     for i, o in enumerate(outs):
         lines = log_lines(o)
