@@ -3,13 +3,12 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
 
 from tests import simvitro_fixture as fx
+from tests.helpers import fork_run
 from recordings import simvitro as sv
 from kneerig.cli import main
 from reduction import laxity
@@ -129,8 +128,9 @@ def test_bad_input_exit_2_one_line_nothing_written(case, tmp_path, capsys):
     out = tmp_path / "out.mcap"
     argv = ["import", "simvitro", str(good), str(bad), "--out", str(out)]
     if case == "missing channel":  # once as a process: exit status and no traceback
-        r = subprocess.run([sys.executable, "-m", "kneerig.cli", *argv], cwd=REPO,
-                           capture_output=True, text=True)
+        # forked after kneerig's imports (tests.helpers.Forked: the console script's run() and
+        # the interpreter's exit), not a fresh interpreter's ~0.8 CPU s of imports
+        r = fork_run(*argv, timeout=120)
         code, err = r.returncode, r.stderr
     else:
         capsys.readouterr()
