@@ -37,15 +37,17 @@ def result(rec):
 
 
 def test_import_kneerig_is_light():
+    # one fresh interpreter: what `import kneerig` loaded is printed before anything else is
+    # touched, then the API is reached from it (its first attribute access imports the rest)
     code = ("import sys, kneerig; assert callable(kneerig.__getattr__); "
-            "print(sorted(m for m in ('numpy', 'pandas', 'rerun', 'mcap', 'scipy') if m in sys.modules))")
+            "print(sorted(m for m in ('numpy', 'pandas', 'rerun', 'mcap', 'scipy') if m in sys.modules)); "
+            "print(kneerig.open_recording.__module__)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO,
                          timeout=60, check=True)
-    assert out.stdout.strip() == "[]"
+    light, module = out.stdout.strip().splitlines()
+    assert light == "[]"
     # and the API is reachable from it
-    probe = subprocess.run([sys.executable, "-c", "import kneerig; print(kneerig.open_recording.__module__)"],
-                           capture_output=True, text=True, cwd=REPO, timeout=60, check=True)
-    assert probe.stdout.strip() == "kneerig.api"
+    assert module == "kneerig.api"
 
 
 def test_events_match_the_reader(rec):
