@@ -55,6 +55,10 @@ import numpy as np
 from kneerig.conventions import NS_PER_S
 from kneerig.errors import RecordingError
 
+# ndarray.min()/max() without the Python wrapper around the same ufunc reductions (the same
+# values, NaN propagated alike): asked of every sample block read (~3 us of ~5 saved per call)
+_MIN_OF, _MAX_OF = np.minimum.reduce, np.maximum.reduce
+
 ERROR, WARNING = "error", "warning"
 SEVERITY = {
     "crc_mismatch": ERROR, "damaged": ERROR, "data_crc_mismatch": ERROR, "truncated": ERROR,
@@ -243,7 +247,8 @@ class UnsoundTracker:
             runs = self._runs[topic] = (RunTracker(block.n_channels), RunTracker(block.n_channels))
         volts = block.volts
         rails = self.rails[topic]
-        if n and volts.min() > rails.low_V + rails.tol_V and volts.max() < rails.high_V - rails.tol_V:
+        if n and (_MIN_OF(volts, None) > rails.low_V + rails.tol_V
+                  and _MAX_OF(volts, None) < rails.high_V - rails.tol_V):
             # the common case: every sample finite (NaN fails the comparisons) and off the rails
             sat, bad = runs
             end = t0 + n * per
