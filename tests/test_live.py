@@ -1,7 +1,8 @@
 """The live view (issue 14): ``simulate --realtime --live``, ``follow``, the operator cues.
 
 Every session here is a few seconds of realtime acquisition at 100 Hz (TINY: 6 s, 1 series,
-2 loads), run as subprocesses in parallel where they are independent; nothing opens a GUI
+2 loads), run as processes of their own in parallel where they are independent (two of them,
+that no signal or kill is about, in-process: see :func:`sessions`); nothing opens a GUI
 (``--live save=``/``--live connect=``, ``follow --save``). Expected values come from the mcap
 library (samples), ``replay``'s .rrd (the scene) and ``simulation_truth`` (creep).
 """
@@ -14,6 +15,7 @@ import os
 import signal
 import socket
 import subprocess
+import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -140,13 +142,17 @@ def _wait_for_file(path: Path, timeout: float = 30.0) -> None:
 
 @pytest.fixture(scope="session")
 def sessions(tmp_path_factory):
-    """Every realtime session of this file, each its own process, all running together (they
-    mostly sleep). The sessions followed while they are written (:func:`follow_runs`): ``grow``
+    """Every realtime session of this file, all running together (they mostly sleep). The sessions followed while they are written (:func:`follow_runs`): ``grow``
     followed to its end, ``sigint`` whose follow is interrupted (SIGINT), ``kill`` whose writer
     is killed (SIGKILL) mid-session, and a --live session ``live_term`` stopped by SIGTERM; once
-    their follows run, ``save``, ``absent`` and ``killed`` (:func:`live_runs`; the headless
-    server ``killed`` streams to is killed once 2 s of it are on disk). Returns the directory
-    and ``sim_NAME`` / ``follow_NAME`` -> (stdout, stderr, exit code)."""
+    their follows run, ``absent`` and ``killed`` (:func:`live_runs`; the headless server
+    ``killed`` streams to is killed once 2 s of it are on disk), then ``save``.
+
+    ``grow``'s follow and the ``save`` session run in-process (:func:`tests.helpers.cli`, on
+    the main thread: both install signal handlers) while the stopping runs on a thread: no
+    signal is sent to either, and a process of its own would import rerun and pandas again
+    (~1 CPU s each; the test process has them). Returns the directory and ``sim_NAME`` /
+    ``follow_NAME`` -> (stdout, stderr, exit code)."""
     from kneerig.viewer import find_viewer_executable
 
     d = tmp_path_factory.mktemp("live")
@@ -162,8 +168,8 @@ def sessions(tmp_path_factory):
                 # 11 s: still written when its follow, set up under load, is interrupted
                 "sigint": ["--hold-s", "4"]}
     # paced at 2x: what the live view shows does not depend on the pace
-    live = {"save": ["--live", f"save={d / 'live.rrd'}", "--speed", "2"],
-            "absent": ["--live", f"connect=127.0.0.1:{nowhere}", "--speed", "2"]}
+    save = ["--live", f"save={d / 'live.rrd'}", "--speed", "2"]
+    live = {"absent": ["--live", f"connect=127.0.0.1:{nowhere}", "--speed", "2"]}
     if server is not None:
         live["killed"] = ["--live", f"connect=127.0.0.1:{port}", "--speed", "2"]
 
@@ -171,12 +177,21 @@ def sessions(tmp_path_factory):
         sims.update({k: _popen("simulate", "--out", d / f"{k}.mcap", "--realtime", *TINY, *extra)
                      for k, extra in runs.items()})
 
-    sims, fols = {}, {}
+    def in_process(*args) -> tuple[str, str, int]:
+        code, out, err = cli(*args)
+        return out, err, code
+
+    sims, fols, done = {}, {}, {}
+    todo: set[str] = set()
     try:
-        start(followed)
-        for k in ("grow", "kill", "sigint"):
+        # sigint's follow first: the one with a deadline (set up, i.e. rerun imported, before
+        # its writer's 11 s end), the others start while it imports
+        for k in ("sigint", "kill"):
+            start({k: followed[k]})
             _wait_for_file(d / f"{k}.mcap")
             fols[k] = _popen("follow", d / f"{k}.mcap", "--save", d / f"{k}.rrd", "--full-rate")
+        start({k: followed[k] for k in ("grow", "live_term")})
+        _wait_for_file(d / "grow.mcap")
         deadline = time.monotonic() + 60
 
         def flushed(k: str) -> int:  # samples the flush log says are on disk
@@ -190,12 +205,30 @@ def sessions(tmp_path_factory):
             return any(p.name.startswith(".sigint.rrd") and p.stat().st_size > 0
                        for p in d.iterdir())
 
-        todo = {"kill", "live_term", "sigint", "live"}  # each stopped once a flush is on disk
+        todo.update({"kill", "live_term", "sigint", "live"})  # each stopped once flushed
         if server is not None:
             todo.add("server")
-        _stop_each_once_flushed(sims, fols, server, todo, flushed, following, deadline,
-                                start_live=lambda: start(live))
+        failed: list[BaseException] = []
+
+        def stop_each() -> None:
+            try:
+                _stop_each_once_flushed(sims, fols, server, todo, flushed, following, deadline,
+                                        start_live=lambda: start(live))
+            except BaseException as error:  # noqa: BLE001 - raised on the main thread
+                failed.append(error)
+
+        stopper = threading.Thread(target=stop_each, name="live-sessions-stopper", daemon=True)
+        stopper.start()
+        done["follow_grow"] = in_process("follow", d / "grow.mcap", "--save", d / "grow.rrd",
+                                         "--full-rate")
+        stopper.join(max(0.0, deadline - time.monotonic()) + 5)
+        assert not stopper.is_alive(), f"not stopped in time: {sorted(todo)}"
+        if failed:
+            raise failed[0]
+        done["sim_save"] = in_process("simulate", "--out", d / "save.mcap", "--realtime", *TINY,
+                                      *save)
     except BaseException:
+        todo.clear()  # the stopper thread ends at its next look
         for p in (*sims.values(), *fols.values()):  # none outlives a failed fixture
             p.kill()
         if server is not None and server.poll() is None:
@@ -203,6 +236,7 @@ def sessions(tmp_path_factory):
         raise
     res = _Ended({**{f"sim_{k}": p for k, p in sims.items()},
                   **{f"follow_{k}": p for k, p in fols.items()}})
+    res.update(done)
     yield d, res
     res.wait_all()
 
