@@ -282,12 +282,16 @@ def send_scalars(
     slice_rows: int = SLICE_ROWS,
     points: bool = False,
     style: bool = True,
+    time_columns: Sequence[Any] | None = None,
 ) -> None:
     """Columnar scalar logging: ``values`` ``(n,)`` or ``(n, k)`` at ``times_s`` ``(n,)``.
 
     Sent with ``rec.send_columns`` in slices of ``slice_rows`` rows (never one ``log`` per
     sample). ``names`` (``k`` of them, units included) are logged once as static series style
-    unless ``style`` is False (e.g. for later slices of a streamed series).
+    unless ``style`` is False (e.g. for later slices of a streamed series). ``time_columns``:
+    :func:`time_columns` of these ``times_s``, ``timeline`` and ``slice_rows``, made once for
+    several entities logged at the same times (the same columns; building one costs about as
+    much as sending a small slice).
     """
     import numpy as np
     import rerun as rr
@@ -301,13 +305,31 @@ def send_scalars(
     if style and names is not None:
         series_style(rec, entity_path, names=names, colors=colors, points=points)
     step = max(1, int(slice_rows))
-    for start in range(0, t.shape[0], step):
-        stop = start + step
+    starts = range(0, t.shape[0], step)
+    if time_columns is None:
+        time_columns = [rr.TimeColumn(timeline, duration=t[start:start + step])
+                        for start in starts]
+    elif len(time_columns) != len(starts):
+        raise ValueError(f"{entity_path}: {len(time_columns)} time columns for "
+                         f"{len(starts)} slices")
+    for start, index in zip(starts, time_columns):
         rec.send_columns(
             entity_path,
-            indexes=[rr.TimeColumn(timeline, duration=t[start:stop])],
-            columns=rr.Scalars.columns(scalars=v[start:stop]),
+            indexes=[index],
+            columns=rr.Scalars.columns(scalars=v[start:start + step]),
         )
+
+
+def time_columns(times_s: np.ndarray, *, timeline: str = "time",
+                 slice_rows: int = SLICE_ROWS) -> list[Any]:
+    """The ``rr.TimeColumn`` of each slice :func:`send_scalars` sends ``times_s`` (s) in."""
+    import numpy as np
+    import rerun as rr
+
+    t = np.asarray(times_s, dtype=np.float64).reshape(-1)
+    step = max(1, int(slice_rows))
+    return [rr.TimeColumn(timeline, duration=t[start:start + step])
+            for start in range(0, t.shape[0], step)]
 
 
 def send_sequence_scalars(rec: Any, entity_path: str, steps: np.ndarray, values: np.ndarray, *,
@@ -394,6 +416,7 @@ __all__ = [
     "send_scalars",
     "send_sequence_scalars",
     "send_text_log",
+    "time_columns",
     "lerp_colors",
     "scene_blueprint",
 ]

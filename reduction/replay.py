@@ -418,16 +418,22 @@ class _Replayer:
         style = not self.styled
         self.styled = True
         rec = self.rec
-        viz.send_scalars(rec, "timeseries/volts/isl", t, v_isl, names=self.isl_names, style=style)
-        viz.send_scalars(rec, "timeseries/volts/load_cell", t, v_lc, names=self.lc_names, style=style)
+        tc = viz.time_columns(t)  # the six entities' time column, built once (the live view
+        # logs a 20 ms piece at a time: building it was a third of each piece's rerun calls)
+        viz.send_scalars(rec, "timeseries/volts/isl", t, v_isl, names=self.isl_names, style=style,
+                         time_columns=tc)
+        viz.send_scalars(rec, "timeseries/volts/load_cell", t, v_lc, names=self.lc_names,
+                         style=style, time_columns=tc)
         viz.send_scalars(rec, "timeseries/q/translation_mm", t, q[:, :3],
-                         names=["ux (mm)", "uy (mm)", "uz (mm)"], style=style)
+                         names=["ux (mm)", "uy (mm)", "uz (mm)"], style=style, time_columns=tc)
         viz.send_scalars(rec, "timeseries/q/rotation_deg", t, q[:, 3:] * DEG_PER_RAD,
-                         names=["thx (deg)", "thy (deg)", "thz (deg)"], style=style)
+                         names=["thx (deg)", "thy (deg)", "thz (deg)"], style=style,
+                         time_columns=tc)
         viz.send_scalars(rec, "timeseries/wrench/force_N", t, f[:, :3],
-                         names=["fx (N)", "fy (N)", "fz (N)"], style=style)
+                         names=["fx (N)", "fy (N)", "fz (N)"], style=style, time_columns=tc)
         viz.send_scalars(rec, "timeseries/wrench/moment_Nmm", t, f[:, 3:],
-                         names=["mx (N mm)", "my (N mm)", "mz (N mm)"], style=style)
+                         names=["mx (N mm)", "my (N mm)", "mz (N mm)"], style=style,
+                         time_columns=tc)
         # 3D scene: every scene_step-th row, on the global row counter
         n = t.shape[0]
         first = (-self.row_counter) % self.scene_step
@@ -453,11 +459,13 @@ class _Replayer:
         style = not self.jcs_styled
         self.jcs_styled = True
         j = jcs_from_pose(slot.T_eq @ pose_from_q(q), side=self.side)
+        tc = viz.time_columns(t)
         viz.send_scalars(self.rec, "timeseries/jcs/translation_mm", t, j[:, :3],
-                         names=["medial (mm)", "posterior (mm)", "superior (mm)"], style=style)
+                         names=["medial (mm)", "posterior (mm)", "superior (mm)"], style=style,
+                         time_columns=tc)
         viz.send_scalars(self.rec, "timeseries/jcs/rotation_deg", t, j[:, 3:] * DEG_PER_RAD,
                          names=["flexion (deg)", "valgus (deg)", "internal rotation (deg)"],
-                         style=style)
+                         style=style, time_columns=tc)
 
     def scene(self, t: np.ndarray, v_isl: np.ndarray, q: np.ndarray, f: np.ndarray,
               slot: _Slot) -> None:
