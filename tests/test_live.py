@@ -142,10 +142,11 @@ def _wait_for_file(path: Path, timeout: float = 30.0) -> None:
 
 @pytest.fixture(scope="session")
 def sessions(tmp_path_factory):
-    """Every realtime session of this file, all running together (they mostly sleep). The sessions followed while they are written (:func:`follow_runs`): ``grow``
-    followed to its end, ``sigint`` whose follow is interrupted (SIGINT), ``kill`` whose writer
-    is killed (SIGKILL) mid-session, and a --live session ``live_term`` stopped by SIGTERM; once
-    their follows run, ``absent`` and ``killed`` (:func:`live_runs`; the headless server
+    """Every realtime session of this file, all running together (they mostly sleep). The
+    sessions followed while they are written (:func:`follow_runs`): ``grow`` followed to its
+    end, ``sigint`` whose follow is interrupted (SIGINT), ``kill`` whose writer is killed
+    (SIGKILL) mid-session, and a --live session ``live_term`` stopped by SIGTERM; once their
+    follows run, ``absent`` and ``killed`` (:func:`live_runs`; the headless server
     ``killed`` streams to is killed once 2 s of it are on disk), then ``save``.
 
     ``grow``'s follow and the ``save`` session run in-process (:func:`tests.helpers.cli`, on
