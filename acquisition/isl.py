@@ -121,7 +121,7 @@ class ISLGeometry:
     links: tuple[DHLink, ...]
     T_femur_base: np.ndarray
     T_flange_tibia: np.ndarray
-    _consts: dict[str, np.ndarray] = field(init=False, repr=False)
+    _consts: dict[str, Any] = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         links = tuple(self.links)
@@ -139,6 +139,12 @@ class ISLGeometry:
             "sa": np.sin([x.alpha_rad for x in links]),
             "off": np.array([x.theta_offset_rad for x in links]),
         }
+        # the same numbers as scalars, unpacked once here rather than indexed out of the
+        # arrays per joint and per call (_chain runs on a few samples at a time in Newton)
+        consts["joints"] = tuple(
+            (consts["a"][j], consts["d"][j], consts["ca"][j], consts["sa"][j]) for j in range(N_JOINTS))
+        F = self.T_flange_tibia
+        consts["flange"] = tuple(F[i, j] for j in range(4) for i in range(3))
         object.__setattr__(self, "_consts", consts)
 
     @classmethod
@@ -311,30 +317,35 @@ def _chain(geometry: ISLGeometry, theta: np.ndarray, want_jacobian: bool):
         raise BadInputError(f"theta must have shape (n, {N_JOINTS}), got {theta.shape}")
     k = geometry._consts
     ang = (theta + k["off"]).T  # (6, n)
-    cth, sth = np.cos(ang), np.sin(ang)
+    # cos and sin of each joint repeated over the three coordinates, (6, 3, n): the products
+    # below are then same-shape ones (numpy's fast path; a (3, n) x (n,) broadcast costs about
+    # twice as much at the few samples Newton works on), the same numbers
+    cs = np.empty((2, N_JOINTS, 3, ang.shape[1]))
+    cs[0] = np.cos(ang)[:, None, :]
+    cs[1] = np.sin(ang)[:, None, :]
+    cth, sth = cs
     B = geometry.T_femur_base
     # frame columns X, Y, Z and origin P: the constant base frame's, (3, 1), which the first
     # joint's products broadcast to (3, n) (the same products as on (3, n) copies); the first
     # axis and origin in ``axes``/``origins`` stay (3, 1)
     X, Y, Z, P = B[:3, 0:1], B[:3, 1:2], B[:3, 2:3], B[:3, 3:4]
     axes, origins = [], []
-    for j in range(N_JOINTS):
+    for j, (a, d, ca, sa) in enumerate(k["joints"]):
         if want_jacobian:
             axes.append(Z)
             origins.append(P)
         c, s = cth[j], sth[j]
         Xn = X * c + Y * s  # Rz
         Yn = Y * c - X * s
-        P = P + Xn * k["a"][j] + Z * k["d"][j]  # Tz(d) Tx(a)
-        ca, sa = k["ca"][j], k["sa"][j]
+        P = P + Xn * a + Z * d  # Tz(d) Tx(a)
         Yr = Yn * ca + Z * sa  # Rx(alpha)
         Z = Z * ca - Yn * sa
         X, Y = Xn, Yr
-    F = geometry.T_flange_tibia
-    Xt = X * F[0, 0] + Y * F[1, 0] + Z * F[2, 0]
-    Yt = X * F[0, 1] + Y * F[1, 1] + Z * F[2, 1]
-    Zt = X * F[0, 2] + Y * F[1, 2] + Z * F[2, 2]
-    Pt = P + X * F[0, 3] + Y * F[1, 3] + Z * F[2, 3]
+    f00, f10, f20, f01, f11, f21, f02, f12, f22, f03, f13, f23 = k["flange"]  # T_flange_tibia[i, j]
+    Xt = X * f00 + Y * f10 + Z * f20
+    Yt = X * f01 + Y * f11 + Z * f21
+    Zt = X * f02 + Y * f12 + Z * f22
+    Pt = P + X * f03 + Y * f13 + Z * f23
     return Xt, Yt, Zt, Pt, P, axes, origins
 
 
