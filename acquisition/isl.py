@@ -63,16 +63,28 @@ IK_MAX_ITER = 30
 # --------------------------------------------------------------------------------------------
 # records
 # --------------------------------------------------------------------------------------------
+_EYE3 = np.eye(3)
+_ORTHONORMAL_TOL = 1e-9 + 1e-05 * np.abs(_EYE3)
+_LAST_ROW = np.array([0.0, 0.0, 0.0, 1.0])
+_LAST_ROW_TOL = 1e-08 + 1e-05 * np.abs(_LAST_ROW)
+
+
 def _check_rigid(T: Any, name: str) -> np.ndarray:
     arr = np.array(T, dtype=float)
     if arr.shape != (4, 4):
         raise BadInputError(f"{name} must be 4x4, got shape {arr.shape}")
-    if not np.all(np.isfinite(arr)):
+    if not np.isfinite(arr).all():
         raise BadInputError(f"{name} has non-finite entries")
     R = arr[:3, :3]
-    if not np.allclose(R @ R.T, np.eye(3), atol=1e-9) or np.linalg.det(R) < 0:
+    # np.allclose(R @ R.T, I, atol=1e-9) and np.allclose(arr[3], [0, 0, 0, 1]) spelled out: the
+    # same test (|x - y| <= atol + rtol |y|, numpy's rtol 1e-5; y is finite, so isclose's other
+    # terms change nothing) at a fraction of allclose's cost (a geometry is built per residual
+    # evaluation of the ISL calibration fit)
+    with np.errstate(invalid="ignore"):
+        orthonormal = bool((np.abs(R @ R.T - _EYE3) <= _ORTHONORMAL_TOL).all())
+    if not orthonormal or np.linalg.det(R) < 0:
         raise BadInputError(f"{name} rotation part is not a proper rotation")
-    if not np.allclose(arr[3], [0.0, 0.0, 0.0, 1.0]):
+    if not bool((np.abs(arr[3] - _LAST_ROW) <= _LAST_ROW_TOL).all()):
         raise BadInputError(f"{name} last row must be [0, 0, 0, 1], got {arr[3].tolist()}")
     arr.setflags(write=False)
     return arr
@@ -141,10 +153,8 @@ class ISLGeometry:
         }
         # the same numbers as scalars, unpacked once here rather than indexed out of the
         # arrays per joint and per call (_chain runs on a few samples at a time in Newton)
-        consts["joints"] = tuple(
-            (consts["a"][j], consts["d"][j], consts["ca"][j], consts["sa"][j]) for j in range(N_JOINTS))
-        F = self.T_flange_tibia
-        consts["flange"] = tuple(F[i, j] for j in range(4) for i in range(3))
+        consts["joints"] = tuple(zip(consts["a"], consts["d"], consts["ca"], consts["sa"]))
+        consts["flange"] = tuple(self.T_flange_tibia[:3].T.ravel())  # F[0, 0], F[1, 0], F[2, 0], F[0, 1], ...
         object.__setattr__(self, "_consts", consts)
 
     @classmethod
@@ -183,15 +193,15 @@ class Potentiometers:
     def __post_init__(self) -> None:
         for key in ("offset_V", "gain_V_per_rad", "quadratic_V_per_rad2"):
             arr = np.array(getattr(self, key), dtype=float).reshape(-1)
-            if arr.shape != (N_JOINTS,) or not np.all(np.isfinite(arr)):
+            if arr.shape != (N_JOINTS,) or not np.isfinite(arr).all():
                 raise BadInputError(f"potentiometer {key} must be {N_JOINTS} finite numbers")
             arr.setflags(write=False)
             object.__setattr__(self, key, arr)
         g, c = self.gain_V_per_rad, self.quadratic_V_per_rad2
-        if np.any(g <= 0):
+        if (g <= 0).any():
             raise BadInputError(f"potentiometer gains must be positive, got {g.tolist()}")
         # dV/dtheta = g + 2 c theta > 0 over |theta| <= range
-        if np.any(g - 2 * np.abs(c) * self.theta_range_rad <= 0):
+        if (g - 2 * np.abs(c) * self.theta_range_rad <= 0).any():
             raise BadInputError("potentiometer quadratic term makes V(theta) non-monotonic")
 
     @classmethod
