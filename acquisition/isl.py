@@ -78,11 +78,9 @@ def _check_rigid(T: Any, name: str) -> np.ndarray:
     R = arr[:3, :3]
     # np.allclose(R @ R.T, I, atol=1e-9) and np.allclose(arr[3], [0, 0, 0, 1]) spelled out: the
     # same test (|x - y| <= atol + rtol |y|, numpy's rtol 1e-5; y is finite, so isclose's other
-    # terms change nothing) at a fraction of allclose's cost (a geometry is built per residual
-    # evaluation of the ISL calibration fit)
-    with np.errstate(invalid="ignore"):
-        orthonormal = bool((np.abs(R @ R.T - _EYE3) <= _ORTHONORMAL_TOL).all())
-    if not orthonormal or np.linalg.det(R) < 0:
+    # terms change nothing; a NaN compares False without a warning, as in isclose) at a fraction
+    # of allclose's cost (a geometry is built per residual evaluation of the ISL calibration fit)
+    if not bool((np.abs(R @ R.T - _EYE3) <= _ORTHONORMAL_TOL).all()) or np.linalg.det(R) < 0:
         raise BadInputError(f"{name} rotation part is not a proper rotation")
     if not bool((np.abs(arr[3] - _LAST_ROW) <= _LAST_ROW_TOL).all()):
         raise BadInputError(f"{name} last row must be [0, 0, 0, 1], got {arr[3].tolist()}")
