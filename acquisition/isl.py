@@ -63,16 +63,26 @@ IK_MAX_ITER = 30
 # --------------------------------------------------------------------------------------------
 # records
 # --------------------------------------------------------------------------------------------
+_EYE3 = np.eye(3)
+_ORTHONORMAL_TOL = 1e-9 + 1e-05 * np.abs(_EYE3)
+_LAST_ROW = np.array([0.0, 0.0, 0.0, 1.0])
+_LAST_ROW_TOL = 1e-08 + 1e-05 * np.abs(_LAST_ROW)
+
+
 def _check_rigid(T: Any, name: str) -> np.ndarray:
     arr = np.array(T, dtype=float)
     if arr.shape != (4, 4):
         raise BadInputError(f"{name} must be 4x4, got shape {arr.shape}")
-    if not np.all(np.isfinite(arr)):
+    if not np.isfinite(arr).all():
         raise BadInputError(f"{name} has non-finite entries")
     R = arr[:3, :3]
-    if not np.allclose(R @ R.T, np.eye(3), atol=1e-9) or np.linalg.det(R) < 0:
+    # np.allclose(R @ R.T, I, atol=1e-9) and np.allclose(arr[3], [0, 0, 0, 1]) spelled out: the
+    # same test (|x - y| <= atol + rtol |y|, numpy's rtol 1e-5; y is finite, so isclose's other
+    # terms change nothing; a NaN compares False without a warning, as in isclose) at a fraction
+    # of allclose's cost (a geometry is built per residual evaluation of the ISL calibration fit)
+    if not bool((np.abs(R @ R.T - _EYE3) <= _ORTHONORMAL_TOL).all()) or np.linalg.det(R) < 0:
         raise BadInputError(f"{name} rotation part is not a proper rotation")
-    if not np.allclose(arr[3], [0.0, 0.0, 0.0, 1.0]):
+    if not bool((np.abs(arr[3] - _LAST_ROW) <= _LAST_ROW_TOL).all()):
         raise BadInputError(f"{name} last row must be [0, 0, 0, 1], got {arr[3].tolist()}")
     arr.setflags(write=False)
     return arr
@@ -121,7 +131,7 @@ class ISLGeometry:
     links: tuple[DHLink, ...]
     T_femur_base: np.ndarray
     T_flange_tibia: np.ndarray
-    _consts: dict[str, np.ndarray] = field(init=False, repr=False)
+    _consts: dict[str, Any] = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         links = tuple(self.links)
@@ -139,6 +149,10 @@ class ISLGeometry:
             "sa": np.sin([x.alpha_rad for x in links]),
             "off": np.array([x.theta_offset_rad for x in links]),
         }
+        # the same numbers as scalars, unpacked once here rather than indexed out of the
+        # arrays per joint and per call (_chain runs on a few samples at a time in Newton)
+        consts["joints"] = tuple(zip(consts["a"], consts["d"], consts["ca"], consts["sa"]))
+        consts["flange"] = tuple(self.T_flange_tibia[:3].T.ravel())  # F[0, 0], F[1, 0], F[2, 0], F[0, 1], ...
         object.__setattr__(self, "_consts", consts)
 
     @classmethod
@@ -177,15 +191,15 @@ class Potentiometers:
     def __post_init__(self) -> None:
         for key in ("offset_V", "gain_V_per_rad", "quadratic_V_per_rad2"):
             arr = np.array(getattr(self, key), dtype=float).reshape(-1)
-            if arr.shape != (N_JOINTS,) or not np.all(np.isfinite(arr)):
+            if arr.shape != (N_JOINTS,) or not np.isfinite(arr).all():
                 raise BadInputError(f"potentiometer {key} must be {N_JOINTS} finite numbers")
             arr.setflags(write=False)
             object.__setattr__(self, key, arr)
         g, c = self.gain_V_per_rad, self.quadratic_V_per_rad2
-        if np.any(g <= 0):
+        if (g <= 0).any():
             raise BadInputError(f"potentiometer gains must be positive, got {g.tolist()}")
         # dV/dtheta = g + 2 c theta > 0 over |theta| <= range
-        if np.any(g - 2 * np.abs(c) * self.theta_range_rad <= 0):
+        if (g - 2 * np.abs(c) * self.theta_range_rad <= 0).any():
             raise BadInputError("potentiometer quadratic term makes V(theta) non-monotonic")
 
     @classmethod
@@ -311,30 +325,35 @@ def _chain(geometry: ISLGeometry, theta: np.ndarray, want_jacobian: bool):
         raise BadInputError(f"theta must have shape (n, {N_JOINTS}), got {theta.shape}")
     k = geometry._consts
     ang = (theta + k["off"]).T  # (6, n)
-    cth, sth = np.cos(ang), np.sin(ang)
+    # cos and sin of each joint repeated over the three coordinates, (6, 3, n): the products
+    # below are then same-shape ones (numpy's fast path; a (3, n) x (n,) broadcast costs about
+    # twice as much at the few samples Newton works on), the same numbers
+    cs = np.empty((2, N_JOINTS, 3, ang.shape[1]))
+    cs[0] = np.cos(ang)[:, None, :]
+    cs[1] = np.sin(ang)[:, None, :]
+    cth, sth = cs
     B = geometry.T_femur_base
     # frame columns X, Y, Z and origin P: the constant base frame's, (3, 1), which the first
     # joint's products broadcast to (3, n) (the same products as on (3, n) copies); the first
     # axis and origin in ``axes``/``origins`` stay (3, 1)
     X, Y, Z, P = B[:3, 0:1], B[:3, 1:2], B[:3, 2:3], B[:3, 3:4]
     axes, origins = [], []
-    for j in range(N_JOINTS):
+    for j, (a, d, ca, sa) in enumerate(k["joints"]):
         if want_jacobian:
             axes.append(Z)
             origins.append(P)
         c, s = cth[j], sth[j]
         Xn = X * c + Y * s  # Rz
         Yn = Y * c - X * s
-        P = P + Xn * k["a"][j] + Z * k["d"][j]  # Tz(d) Tx(a)
-        ca, sa = k["ca"][j], k["sa"][j]
+        P = P + Xn * a + Z * d  # Tz(d) Tx(a)
         Yr = Yn * ca + Z * sa  # Rx(alpha)
         Z = Z * ca - Yn * sa
         X, Y = Xn, Yr
-    F = geometry.T_flange_tibia
-    Xt = X * F[0, 0] + Y * F[1, 0] + Z * F[2, 0]
-    Yt = X * F[0, 1] + Y * F[1, 1] + Z * F[2, 1]
-    Zt = X * F[0, 2] + Y * F[1, 2] + Z * F[2, 2]
-    Pt = P + X * F[0, 3] + Y * F[1, 3] + Z * F[2, 3]
+    f00, f10, f20, f01, f11, f21, f02, f12, f22, f03, f13, f23 = k["flange"]  # T_flange_tibia[i, j]
+    Xt = X * f00 + Y * f10 + Z * f20
+    Yt = X * f01 + Y * f11 + Z * f21
+    Zt = X * f02 + Y * f12 + Z * f22
+    Pt = P + X * f03 + Y * f13 + Z * f23
     return Xt, Yt, Zt, Pt, P, axes, origins
 
 
