@@ -418,13 +418,15 @@ def test_real_viewer_that_cannot_open_a_window_is_one_line(small_recording):
         pytest.skip("no rerun executable")
     env = dict(os.environ, DISPLAY=":987")
     env.pop("WAYLAND_DISPLAY", None)
-    # a fresh interpreter here: in a forked child the real viewer listened before it died in 2
-    # of ~20 runs on a loaded machine (a "streaming to" line before the error)
     proc = subprocess.run([sys.executable, "-m", "kneerig.cli", "replay", str(small_recording), "--spawn"],
                           cwd=REPO, env=env, capture_output=True, text=True, timeout=60)  # hang guard
     lines = proc.stderr.strip().splitlines()
     assert proc.returncode == 1, proc.stderr
-    # it may die before or just after it listens: "exited at start" or "closed ... before"
+    # it may die before or just after it listens: "exited at start", or (it listened first: seen
+    # under load, then the command said so, truthfully) "streaming to ..." and "closed ... before"
+    if len(lines) == 2:
+        assert lines[0].startswith("streaming to a rerun viewer on rerun+http://127.0.0.1:"), lines
+        lines = lines[1:]
     assert len(lines) == 1 and lines[0].startswith("kneerig: error: the rerun viewer "), lines
     assert "X server" in lines[0] or "display" in lines[0].lower()
     assert "unexpected argument" not in lines[0]  # --bind/--port were accepted
