@@ -196,8 +196,10 @@ def open_stream(
             elif target.mode == "spawn":
                 # not rec.spawn(): its viewer listens on 0.0.0.0 and its flush can hang (kneerig.viewer)
                 rec.set_sinks(rr.GrpcSink(viewer.url), default_blueprint=blueprint)
-                viewer.start_watchdog()
+                # the note before the watchdog: its interrupt (a viewer that died) landing between
+                # print's two writes ran the note and the error into one line (seen under load)
                 print(f"streaming to a rerun viewer on {viewer.url} (127.0.0.1 only)", file=sys.stderr)
+                viewer.start_watchdog()
             else:
                 sink = rr.GrpcServerSink(bind_ip=SERVE_BIND_IP, port=target.port)
                 rec.set_sinks(sink, default_blueprint=blueprint)
@@ -249,7 +251,7 @@ def open_stream(
                         tx.close()
     except KeyboardInterrupt:
         # the watchdog's interrupt (a viewer that exited) can land anywhere from
-        # start_watchdog() to the disconnect: the body, one printed line, a finally block
+        # start_watchdog() to the disconnect: the body, a finally block
         if viewer is not None and viewer.closed_early:
             raise viewer.closed_error() from None
         raise
