@@ -308,9 +308,8 @@ def send_scalars(
         series_style(rec, entity_path, names=names, colors=colors, points=points)
     step = max(1, int(slice_rows))
     starts = range(0, t.shape[0], step)
-    if time_columns is None:
-        time_columns = [rr.TimeColumn(timeline, duration=t[start:start + step])
-                        for start in starts]
+    if time_columns is None:  # (the parameter hides the module's function of that name)
+        time_columns = _slice_time_columns(t, timeline, step)
     elif len(time_columns) != len(starts):
         raise ValueError(f"{entity_path}: {len(time_columns)} time columns for "
                          f"{len(starts)} slices")
@@ -326,10 +325,15 @@ def time_columns(times_s: np.ndarray, *, timeline: str = "time",
                  slice_rows: int = SLICE_ROWS) -> list[Any]:
     """The ``rr.TimeColumn`` of each slice :func:`send_scalars` sends ``times_s`` (s) in."""
     import numpy as np
+
+    return _slice_time_columns(np.asarray(times_s, dtype=np.float64).reshape(-1), timeline,
+                               max(1, int(slice_rows)))
+
+
+def _slice_time_columns(t: np.ndarray, timeline: str, step: int) -> list[Any]:
+    """One ``rr.TimeColumn`` per ``step`` rows of ``t`` (s, float64, flat)."""
     import rerun as rr
 
-    t = np.asarray(times_s, dtype=np.float64).reshape(-1)
-    step = max(1, int(slice_rows))
     return [rr.TimeColumn(timeline, duration=t[start:start + step])
             for start in range(0, t.shape[0], step)]
 
