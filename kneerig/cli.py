@@ -13,6 +13,7 @@ temporary output survives them (``simulate`` installs its own handlers: it ends 
 from __future__ import annotations
 
 import argparse
+import functools
 import os
 import re
 import sys
@@ -127,12 +128,24 @@ def _flag_names(message: str, parser: argparse.ArgumentParser, args: argparse.Na
     return message
 
 
+@functools.cache
+def shared_parser() -> argparse.ArgumentParser:
+    """:func:`build_parser`, built once per process for :func:`main` (11 ms, most of it
+    argparse's own gettext look-ups: a notebook or a test suite calls ``main`` hundreds of times).
+    Parsing reads the parser and never changes it; every default that depends on the machine
+    (memory, disk, cores) is looked up when the command runs, not when the parser is built."""
+    return build_parser()
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = build_parser()
+    parser = shared_parser()
     try:
         args = parser.parse_args(argv)
     except SystemExit as stop:  # --help, --version, or a one-line usage error (code 2)
         return int(stop.code or 0) if not isinstance(stop.code, str) else 2
+    for key, value in vars(args).items():  # a list default is the parser's own object: a copy
+        if isinstance(value, list):
+            setattr(args, key, list(value))
     handler = args.handler
     import signal
 

@@ -343,3 +343,32 @@ def test_parser_builds_without_numpy():
     proc = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True,
                           timeout=60)
     assert proc.returncode == 0, proc.stdout + proc.stderr
+
+
+def test_main_parses_with_one_parser_whose_defaults_no_command_can_change(monkeypatch, capsys):
+    """``main`` reuses one parser per process (``shared_parser``): a command that edits the list
+    it was given (``--at``'s default, ``--window-s``'s) edits its own copy, never the parser's
+    default that the next command starts from."""
+    from kneerig import cli
+
+    parser = cli.shared_parser()
+    assert cli.shared_parser() is parser
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    seen = []
+
+    def editing_handler(args):
+        seen.append(list(args.at))
+        args.at.append(99.0)
+        args.at[0] = 5.0
+        return 0
+
+    monkeypatch.setitem(sub.choices["model"]._subparsers._group_actions[0].choices["predict"]._defaults,
+                        "handler", editing_handler)
+    assert cli.main(["model", "predict"]) == 0
+    assert cli.main(["model", "predict"]) == 0
+    assert seen == [[0.0, 0.0, 0.0], [0.0, 0.0, 0.0]]
+    for name in ("identify", "model"):
+        fresh = cli.build_parser()
+        argv = {"identify": ["identify", "x.mcap"], "model": ["model", "predict"]}[name]
+        assert {k: v for k, v in vars(parser.parse_args(argv)).items() if k != "handler"} == \
+            {k: v for k, v in vars(fresh.parse_args(argv)).items() if k != "handler"}

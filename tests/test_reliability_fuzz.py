@@ -42,12 +42,12 @@ def _commands(f: Path, work: Path) -> list[tuple[str, list[str]]]:
 
 @pytest.fixture(scope="module", autouse=True)
 def one_parser(tmp_path_factory):
-    """``main``'s argument parser built once for this module's ~900 in-process commands (6 ms
-    each to build, half of the fuzz's time; what is fuzzed is the reading of the bytes). It
-    parses the four commands as a fresh parser does, before and after the examples."""
+    """``main`` parses with one parser per process (:func:`kneerig.cli.shared_parser`): after
+    this module's ~900 in-process commands it still parses the four commands as a fresh parser
+    does (what a command does with its arguments never reaches the parser)."""
     from kneerig import cli
 
-    parser = cli.build_parser()
+    parser = cli.shared_parser()
     work = tmp_path_factory.mktemp("parser")
 
     def same_as_fresh() -> None:
@@ -55,9 +55,8 @@ def one_parser(tmp_path_factory):
             assert vars(parser.parse_args(argv)) == vars(cli.build_parser().parse_args(argv)), argv
 
     same_as_fresh()
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(cli, "build_parser", lambda: parser)
-        yield
+    yield
+    assert cli.shared_parser() is parser
     same_as_fresh()
 
 
