@@ -3,24 +3,61 @@ modules a command would import on its own (its stage, the CLI registrars, mcap's
 compressors, the protobuf runtime), so that each forked command starts with them loaded.
 
 Only modules that start no thread on import (numpy's BLAS pool excepted, which handles fork):
-rerun and pandas/pyarrow stay with the commands that need them.
+rerun stays with the commands that need it (its runtime's threads start on import). pandas and
+pyarrow are here (rerun's first string column imports pandas through pyarrow: 0.2-0.4 s in every
+command that opens a rerun stream) with pyarrow's jemalloc told to start no background thread;
+the last lines check that no thread but the BLAS pool's was started.
 """
 
 from __future__ import annotations
 
-import lz4.frame  # noqa: F401
-import mcap.writer  # noqa: F401
-import zstandard  # noqa: F401
+import os
 
-import acquisition.simulate  # noqa: F401
-import kneerig.outputs  # noqa: F401
-import recordings.check  # noqa: F401
-import recordings.recover  # noqa: F401
-import reduction.identify  # noqa: F401
-import reduction.report  # noqa: F401
-import tests.helpers  # noqa: F401
-from kneerig.cli import build_parser
-from recordings.recording_format import message_classes
+_ARROW_CONF = "JE_ARROW_MALLOC_CONF"
+_conf_before = os.environ.get(_ARROW_CONF)
+os.environ[_ARROW_CONF] = "background_thread:false"  # read once, when pyarrow loads jemalloc
+import pandas  # noqa: E402, F401
+import pyarrow  # noqa: E402, F401
+
+if _conf_before is None:
+    del os.environ[_ARROW_CONF]
+else:
+    os.environ[_ARROW_CONF] = _conf_before
+
+import lz4.frame  # noqa: E402, F401
+import mcap.writer  # noqa: E402, F401
+import zstandard  # noqa: E402, F401
+
+import acquisition.simulate  # noqa: E402, F401
+import kneerig.outputs  # noqa: E402, F401
+import recordings.check  # noqa: E402, F401
+import recordings.recover  # noqa: E402, F401
+import reduction.identify  # noqa: E402, F401
+import reduction.report  # noqa: E402, F401
+import tests.helpers  # noqa: E402, F401
+from kneerig.cli import build_parser  # noqa: E402
+from recordings.recording_format import message_classes  # noqa: E402
 
 build_parser()  # imports every command's registrar module
 message_classes()  # the protobuf runtime and kneerig's message classes
+
+
+def _thread_names() -> list[str]:
+    names = []
+    for task in os.listdir("/proc/self/task"):
+        try:
+            with open(f"/proc/self/task/{task}/comm") as f:
+                names.append(f.read().strip())
+        except OSError:  # gone meanwhile
+            pass
+    return names
+
+
+if os.path.isdir("/proc/self/task"):
+    # the main thread and the BLAS pool's workers carry the interpreter's name; anything else
+    # (jemalloc_bg_thd, a tokio-rt-worker) would be missing in every forked command
+    with open("/proc/self/comm") as _f:
+        _main_name = _f.read().strip()
+    _others = [n for n in _thread_names() if n != _main_name]
+    if _others:
+        raise RuntimeError(f"the test forkserver must start no thread before it forks: {_others}")
