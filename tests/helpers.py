@@ -269,16 +269,37 @@ def mount_tmpfs(directory: Path, size: str) -> bool:
 
 def stop_when(proc, ready: Callable[[], bool], *, timeout: float = 30.0,
               what: str = "the command never reached the point to stop it at") -> None:
-    """Poll ``ready()`` and freeze ``proc`` (SIGSTOP) the first time it is true; the process
-    ending first fails with its output, ``timeout`` seconds without it fails with ``what``."""
+    """Poll ``ready()`` and freeze ``proc`` (SIGSTOP) the first time it is true, returning once
+    the process is stopped (or gone); the process ending first fails with its output,
+    ``timeout`` seconds without it fails with ``what``."""
     t_end = time.monotonic() + timeout
     while time.monotonic() < t_end:
         if ready():
             proc.send_signal(signal.SIGSTOP)
+            wait_stopped(proc.pid)
             return
         assert proc.poll() is None, proc.communicate(timeout=30)
         time.sleep(0.002)
     raise AssertionError(what)
+
+
+def process_state(pid: int) -> str | None:
+    """The kernel's one-letter state of ``pid`` (``R``, ``S``, ``T`` stopped, ``Z`` ...), None
+    once it is gone."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0]
+    except (OSError, IndexError):
+        return None
+
+
+def wait_stopped(pid: int, *, timeout: float = 30.0) -> None:
+    """Wait until a SIGSTOP sent to ``pid`` has taken effect (a signal is delivered when the
+    process next runs: on a loaded machine some milliseconds later) or the process is gone."""
+    t_end = time.monotonic() + timeout
+    while process_state(pid) not in ("T", "t", "Z", "X", None):
+        assert time.monotonic() < t_end, f"process {pid} did not stop"
+        time.sleep(0.001)
 
 
 def fork_run(*args, timeout: float = 300, env: dict[str, str] | None = None,

@@ -223,16 +223,17 @@ def _cpu_ticks(pid: int) -> int:
     return int(fields[11]) + int(fields[12])
 
 
-def _caught(argv, ready, reset=lambda: None, attempts: int = 5) -> Forked:
-    """``kneerig ARGV`` started and stopped (SIGSTOP) once ``ready()``, and ``ready()`` still
-    true with the process alive after the stop. The write phase of a small import is short:
-    under load the look and the stop can straddle its end; such a round is thrown away
-    (``reset()`` restores the starting state) and tried again, so no test depends on the race."""
+def _caught(argv, ready, reset=lambda: None, attempts: int = 5, confirm=None) -> Forked:
+    """``kneerig ARGV`` started and stopped (SIGSTOP) once ``ready()``, and ``ready()`` (and
+    ``confirm()``, a look that is safe only while the process is stopped) still true with the
+    process alive after the stop. The write phase of a small import is short: under load the
+    look and the stop can straddle its end; such a round is thrown away (``reset()`` restores
+    the starting state) and tried again, so no test depends on the race."""
     for _ in range(attempts):
         proc = Forked(*argv)
         try:
             stop_when(proc, ready)
-            if proc.poll() is None and ready():
+            if proc.poll() is None and ready() and (confirm is None or confirm()):
                 return proc
         except AssertionError:
             pass
@@ -328,13 +329,29 @@ def test_two_imports_to_one_out_one_wins(long_trials, tmp_path, capsys):
     """The first import holds the output's lock only while it writes (after reading every
     trial); it is stopped (SIGSTOP) inside that window, and the second import, run meanwhile,
     is refused in one line. Under load the window can pass between the look and the stop: then
-    the round is tried again (:func:`_caught`), so the test never depends on the race."""
+    the round is tried again (:func:`_caught`), so the test never depends on the race. The lock
+    file exists a moment before it is locked (created, then flock'ed): stopped in that moment,
+    the first import held nothing and the second one won (seen once, two suites at once), so a
+    round counts only when the stopped import holds the lock."""
     def locked() -> bool:
         return any(n.endswith(".lock") for n in leftovers(tmp_path))
 
+    def held() -> bool:  # only while the first import is stopped: a probe that got it lets go
+        import fcntl
+
+        for path in tmp_path.rglob(".*.lock"):
+            fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                return True
+            finally:
+                os.close(fd)
+        return False
+
     out = tmp_path / "o.mcap"
     first = _caught(("import", "simvitro", *long_trials, "--out", out, "--force"), locked,
-                    reset=_fresh(out))
+                    reset=_fresh(out), confirm=held)
     try:
         code, err = run(capsys, "import", "simvitro", long_trials[0], "--out", out, "--force")
     finally:
