@@ -13,8 +13,10 @@ import io
 import json
 import multiprocessing
 import shutil
+import socket
 import struct
 import subprocess
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -100,15 +102,28 @@ def executor_runs(cohort, tmp_path_factory) -> dict:
         def start(self):
             super().start()
             runs["dask_worker_env"] = list(self.client.run(worker_environment).values())
+            scheduler = self.cluster.scheduler
+            runs["dask_http"] = (scheduler.http_server.address, scheduler.http_server.port)
 
     base = tmp_path_factory.mktemp("executors")
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setitem(batch._EXECUTORS, "dask", EnvDask)
-        for executor in ("processes", "dask"):
-            out = base / executor
-            report = batch_identify(str(cohort["dir"]), out, executor=executor, workers=2,
-                                    window_s=(1.0, 2.5), baseline_s=1.0)
-            runs[executor] = {"out": out, "report": report}
+    # another cluster's dashboard on dask's default port, 8787, while ours starts (taken here
+    # unless something already has it)
+    taken = socket.socket()
+    with contextlib.suppress(OSError):
+        taken.bind(("127.0.0.1", 8787))
+        taken.listen()
+    try:
+        with pytest.MonkeyPatch.context() as mp, warnings.catch_warnings(record=True) as seen:
+            warnings.simplefilter("always")
+            mp.setitem(batch._EXECUTORS, "dask", EnvDask)
+            for executor in ("processes", "dask"):
+                out = base / executor
+                report = batch_identify(str(cohort["dir"]), out, executor=executor, workers=2,
+                                        window_s=(1.0, 2.5), baseline_s=1.0)
+                runs[executor] = {"out": out, "report": report}
+    finally:
+        taken.close()
+    runs["warnings"] = [str(w.message) for w in seen]
     return runs
 
 
@@ -396,6 +411,16 @@ def test_dask_workers_start_without_the_malloc_trim_setting(executor_runs):
     process pool (bench/bench_batch.py); the cluster batch starts leaves it unset (read in the
     workers of the LocalCluster that batch_identify started for the cohort, not a second one)."""
     assert executor_runs["dask_worker_env"] == [(None, "1")] * 2
+
+
+def test_dask_scheduler_http_server_is_local_on_a_free_port_and_silent(executor_runs):
+    """The scheduler of that cluster starts an HTTP server (health and metrics; no dashboard)
+    even with the dashboard off: on this machine only, on a free port, not on dask's 8787
+    (held by "another cluster" while it started), and without distributed's 4-line warning
+    that 8787 was taken."""
+    address, port = executor_runs["dask_http"]
+    assert address == "127.0.0.1" and port not in (0, 8787), executor_runs["dask_http"]
+    assert not any("already in use" in w for w in executor_runs["warnings"]), executor_runs["warnings"]
 
 
 def test_batch_keys_results_by_the_hash_identify_took_and_reports_a_missing_input(cohort, tmp_path):
