@@ -283,14 +283,26 @@ def stop_when(proc, ready: Callable[[], bool], *, timeout: float = 30.0,
     raise AssertionError(what)
 
 
-def process_state(pid: int) -> str | None:
-    """The kernel's one-letter state of ``pid`` (``R``, ``S``, ``T`` stopped, ``Z`` ...), None
-    once it is gone."""
+def _stat_fields(pid: int) -> list[str] | None:
+    """The fields of ``/proc/PID/stat`` after the command name (None once the process is gone)."""
     try:
         with open(f"/proc/{pid}/stat") as f:
-            return f.read().rsplit(")", 1)[1].split()[0]
+            return f.read().rsplit(")", 1)[1].split()
     except (OSError, IndexError):
         return None
+
+
+def process_state(pid: int) -> str | None:
+    """The kernel's one-letter state of ``pid`` (``R``, ``S`` waiting, ``T`` stopped, ``Z``
+    ...), None once it is gone."""
+    fields = _stat_fields(pid)
+    return fields[0] if fields else None
+
+
+def cpu_ticks(pid: int) -> int:
+    """User + system CPU time of ``pid`` (all its threads) in clock ticks (0 once it is gone)."""
+    fields = _stat_fields(pid)
+    return int(fields[11]) + int(fields[12]) if fields else 0
 
 
 def wait_stopped(pid: int, *, timeout: float = 30.0) -> None:
@@ -300,6 +312,24 @@ def wait_stopped(pid: int, *, timeout: float = 30.0) -> None:
     while process_state(pid) not in ("T", "t", "Z", "X", None):
         assert time.monotonic() < t_end, f"process {pid} did not stop"
         time.sleep(0.001)
+
+
+def wait_idle(pid: int, *, quiet_s: float = 0.3, timeout: float = 10.0) -> bool:
+    """Wait until ``pid`` waits: its main thread asleep (``S``) and no CPU used by any of its
+    threads for ``quiet_s`` seconds. False if that was not seen within ``timeout`` (or the
+    process ended): the caller goes on as after a fixed sleep."""
+    t_end = time.monotonic() + timeout
+    last, since = cpu_ticks(pid), time.monotonic()
+    while time.monotonic() < t_end:
+        time.sleep(0.05)
+        state, ticks = process_state(pid), cpu_ticks(pid)
+        if state is None or state in ("Z", "X"):
+            return False
+        if ticks != last or state != "S":
+            last, since = ticks, time.monotonic()
+        elif time.monotonic() - since >= quiet_s:
+            return True
+    return False
 
 
 def fork_run(*args, timeout: float = 300, env: dict[str, str] | None = None,

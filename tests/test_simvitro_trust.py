@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 
 from tests import simvitro_fixture as fx
-from tests.helpers import Forked, mount_tmpfs, stop_when
+from tests.helpers import Forked, cpu_ticks, mount_tmpfs, stop_when
 from kneerig.cli import main
 
 SMALL = dict(hold_s=0.6, ramp_s=0.2)
@@ -214,15 +214,6 @@ def test_one_flipped_bit_in_a_tdms_short_lines(tmp_path, capsys, damage, codes):
 
 
 # -- signals, two at once, a full disk (real processes) --------------------------------------
-def _cpu_ticks(pid: int) -> int:
-    """User + system CPU time of ``pid`` in clock ticks (0 once it is gone)."""
-    try:
-        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    except OSError:
-        return 0
-    return int(fields[11]) + int(fields[12])
-
-
 def _caught(argv, ready, reset=lambda: None, attempts: int = 5, confirm=None) -> Forked:
     """``kneerig ARGV`` started and stopped (SIGSTOP) once ``ready()``, and ``ready()`` (and
     ``confirm()``, a look that is safe only while the process is stopped) still true with the
@@ -267,7 +258,7 @@ def test_signal_mid_import_one_line_nothing_left(long_trials, tmp_path, sig, cod
     argv = ("import", "simvitro", *long_trials, "--out", out, "--force")
     if when == "reading":  # some CPU spent, nothing staged: reading (chunk threads running)
         proc = Forked(*argv)
-        stop_when(proc, lambda: _cpu_ticks(proc.pid) >= 5)
+        stop_when(proc, lambda: cpu_ticks(proc.pid) >= 5)
         assert leftovers(tmp_path) == []
     else:
         proc = _caught(argv, lambda: any(n.endswith(".part") for n in leftovers(tmp_path)),

@@ -22,7 +22,7 @@ from pathlib import Path
 import pytest
 
 from kneerig.cli import main
-from tests.helpers import Forked, fork_run
+from tests.helpers import Forked, fork_run, wait_idle
 
 REPO = Path(__file__).resolve().parents[1]
 SHORT = ["--rate", "100", "--series", "intact", "--loads", "0", "--repeats", "1", "--settle-s", "1",
@@ -336,7 +336,8 @@ def _interrupt_when_listening(argv: list[str], port: int, env: dict[str, str]):
         while not _listeners(port) and proc.poll() is None and time.monotonic() < deadline:
             time.sleep(0.1)
         listeners = _listeners(port)
-        time.sleep(1.0)  # let it reach its wait (streamed, or serving until Ctrl-C)
+        # let it reach its wait (streamed, serving until Ctrl-C: asleep, no CPU)
+        assert wait_idle(proc.pid), "the command never settled into its wait"
         proc.send_signal(signal.SIGINT)
         t0 = time.monotonic()
         _, err = proc.communicate(timeout=20)  # hang guard
@@ -367,7 +368,8 @@ def test_ctrl_c_while_waiting_on_a_silent_viewer_exits_130(fake_viewer, small_re
         deadline = time.monotonic() + 60
         while "streaming" not in _peek(proc) and proc.poll() is None and time.monotonic() < deadline:
             time.sleep(0.2)
-        time.sleep(1.5)
+        # waiting on the viewer that never answers (asleep, no CPU), as a user who gives up sees it
+        assert wait_idle(proc.pid), "the command never settled into its wait"
         proc.send_signal(signal.SIGINT)
         _, err = proc.communicate(timeout=20)  # hang guard: it used to ignore SIGINT
     finally:
