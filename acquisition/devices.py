@@ -25,7 +25,6 @@ from dataclasses import dataclass
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from acquisition.isl import ADC
 from kneerig.conventions import to_rad
@@ -116,6 +115,8 @@ class Misalignment:
 
     def perturb(self, points: list[tuple[np.ndarray, np.ndarray]], rng: np.random.Generator
                 ) -> list[tuple[np.ndarray, np.ndarray]]:
+        from scipy.spatial.transform import Rotation  # scipy.spatial: ~0.3 s to import
+
         out = []
         for p, f in points:
             rot = Rotation.from_rotvec(rng.normal(0.0, self.direction_rad, 3))
@@ -140,6 +141,8 @@ def default_loadcell_matrix() -> np.ndarray:
 
 def default_T_tibia_loadcell() -> np.ndarray:
     """Load-cell pose in the tibial frame: 60 mm below the tibial origin on the rod, turned 30 deg about z."""
+    from scipy.spatial.transform import Rotation
+
     T = np.eye(4)
     T[:3, :3] = Rotation.from_euler("z", 30.0, degrees=True).as_matrix()
     T[:3, 3] = [0.0, 0.0, -60.0]

@@ -11,19 +11,8 @@ the rotation part a rotation vector (see :mod:`kneerig.conventions`).
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
-
-def pose_from_q(q: np.ndarray) -> np.ndarray:
-    """Transform ``[[R, u], [0, 1]]`` with ``R = expm([theta]x)``; ``q`` shape ``(..., 6)``."""
-    q = np.asarray(q, dtype=float)
-    lead = q.shape[:-1]
-    flat = q.reshape(-1, 6)
-    T = np.zeros((flat.shape[0], 4, 4))
-    T[:, :3, :3] = Rotation.from_rotvec(flat[:, 3:]).as_matrix()
-    T[:, :3, 3] = flat[:, :3]
-    T[:, 3, 3] = 1.0
-    return T.reshape(*lead, 4, 4)
+from kneerig.jcs import pose_from_q  # noqa: F401 (the one conversion q -> T, for the stages)
 
 
 def rotvec_from_columns(x: np.ndarray, y: np.ndarray, z: np.ndarray) -> np.ndarray:

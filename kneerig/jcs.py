@@ -1,6 +1,6 @@
 """Grood–Suntay joint coordinate system (JCS) of the knee from kneerig's femoral/tibial frames.
 
-Foundation level, numpy only.
+Foundation level: numpy (and scipy's ``Rotation`` inside :func:`pose_from_q`, imported when it runs).
 
 Arrays and frames
 -----------------
@@ -156,30 +156,27 @@ def pose_from_jcs(jcs: np.ndarray, *, side: str = "right") -> np.ndarray:
     return T
 
 
-def _rotation_from_rotvec(theta: np.ndarray) -> np.ndarray:
-    """Rodrigues' formula, ``theta`` shape ``(..., 3)`` -> ``(..., 3, 3)``."""
-    theta = np.asarray(theta, dtype=float)
-    angle = np.linalg.norm(theta, axis=-1)
-    small = angle < 1e-8
-    safe = np.where(small, 1.0, angle)
-    a = np.where(small, 1.0 - angle**2 / 6.0, np.sin(safe) / safe)
-    b = np.where(small, 0.5 - angle**2 / 24.0, (1.0 - np.cos(safe)) / safe**2)
-    x, y, z = np.moveaxis(theta, -1, 0)
-    zero = np.zeros_like(x)
-    W = np.stack([np.stack([zero, -z, y], -1), np.stack([z, zero, -x], -1),
-                  np.stack([-y, x, zero], -1)], -2)
-    eye = np.broadcast_to(np.eye(3), W.shape)
-    return eye + a[..., None, None] * W + b[..., None, None] * (W @ W)
+def pose_from_q(q: np.ndarray) -> np.ndarray:
+    """The pose ``T = [[expm([theta]x), u], [0, 1]]`` ``(..., 4, 4)`` of kneerig's ``q``
+    ``(..., 6)`` (mm, rotation vector in rad): the one conversion of every stage (the simulator
+    through :mod:`acquisition.rigid`). The rotation is scipy's ``Rotation.from_rotvec``, imported
+    here only (scipy.spatial takes ~0.3 s to import); the committed recordings were made with it
+    and are byte-identical only with it."""
+    from scipy.spatial.transform import Rotation
+
+    q = np.asarray(q, dtype=float)
+    lead = q.shape[:-1]
+    flat = q.reshape(-1, 6)
+    T = np.zeros((flat.shape[0], 4, 4))
+    T[:, :3, :3] = Rotation.from_rotvec(flat[:, 3:]).as_matrix()
+    T[:, :3, 3] = flat[:, :3]
+    T[:, 3, 3] = 1.0
+    return T.reshape(*lead, 4, 4)
 
 
 def jcs_from_q(q: np.ndarray, *, side: str = "right") -> np.ndarray:
     """Joint coordinates of kneerig's ``q`` ``(..., 6)`` (rotation vector), via its pose."""
-    q = np.asarray(q, dtype=float)
-    T = np.zeros(q.shape[:-1] + (4, 4))
-    T[..., :3, :3] = _rotation_from_rotvec(q[..., 3:])
-    T[..., :3, 3] = q[..., :3]
-    T[..., 3, 3] = 1.0
-    return jcs_from_pose(T, side=side)
+    return jcs_from_pose(pose_from_q(q), side=side)
 
 
 def q_signs(side: str = "right") -> tuple[tuple[int, float], ...]:
@@ -206,6 +203,7 @@ __all__ = [
     "jcs_from_pose",
     "pose_from_jcs",
     "jcs_from_q",
+    "pose_from_q",
     "q_signs",
     "jcs_to_report",
 ]
