@@ -73,7 +73,10 @@ def test_sigkill_at_random_moments_loses_nothing_flushed(tmp_path):
         fixed = tmp_path / f"fixed{i}.mcap"
         res = recover_file(o, fixed)
         got = {t: res.topics[t].samples if t in res.topics else 0 for t in rf.SAMPLE_TOPICS}
-        if not flushlog_path(o).exists():  # the session had finished before the kill
+        # the session had finished before the kill; or the kill landed in the moment between
+        # the finished file's fsync and the removal of its flush log (seen once under load: a
+        # complete file, session_end and every sample, beside a flush log)
+        if not flushlog_path(o).exists() or res.session_end:
             assert got[rf.TOPIC_ISL] == points[-1] and res.session_end
             outcomes["finished"] += 1
             continue
