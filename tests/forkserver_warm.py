@@ -35,10 +35,10 @@ import recordings.recover  # noqa: E402, F401
 import reduction.identify  # noqa: E402, F401
 import reduction.report  # noqa: E402, F401
 import tests.helpers  # noqa: E402, F401
-from kneerig.cli import build_parser  # noqa: E402
+from kneerig.cli import shared_parser  # noqa: E402
 from recordings.recording_format import message_classes  # noqa: E402
 
-build_parser()  # imports every command's registrar module
+shared_parser()  # imports every command's registrar module; main's parser, built once here
 message_classes()  # the protobuf runtime and kneerig's message classes
 
 
