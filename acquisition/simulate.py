@@ -24,7 +24,6 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from acquisition import isl as isl_mod
 from kneerig import records
@@ -179,8 +178,7 @@ class SimulatedRig:
     # ---------------------------------------------------------------------------- sampling
     def acquire(self, n_samples: int) -> tuple[np.ndarray, np.ndarray]:
         q = self.knee.advance(n_samples, self.dt)  # (n, 6), equilibrium frame
-        rot = Rotation.from_rotvec(q[:, 3:])
-        R_rel = rot.as_matrix()
+        R_rel = pose_from_q(q)[:, :3, :3]
         T_eq = self.T_eq[self.series]
         A = T_eq[:3, :3]
         if np.array_equal(A, np.eye(3)):
@@ -316,7 +314,7 @@ def _check_reach(rig: "SimulatedRig", plan: ProtocolPlan) -> None:
                                                    scale=rig.load_draws[k][1]) for k in keys])
         bad = ~np.all(np.isfinite(q), axis=1)
         if not bad.any():
-            R = T_eq[:3, :3] @ Rotation.from_rotvec(q[:, 3:]).as_matrix()
+            R = T_eq[:3, :3] @ pose_from_q(q)[:, :3, :3]
             p = q[:, :3] @ T_eq[:3, :3].T + T_eq[:3, 3]
             try:
                 isl_mod.inverse_kinematics(rig.isl.geometry, isl_mod.pose_matrix(R, p), guess=rig.theta_last)

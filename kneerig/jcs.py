@@ -158,10 +158,11 @@ def pose_from_jcs(jcs: np.ndarray, *, side: str = "right") -> np.ndarray:
 
 def pose_from_q(q: np.ndarray) -> np.ndarray:
     """The pose ``T = [[expm([theta]x), u], [0, 1]]`` ``(..., 4, 4)`` of kneerig's ``q``
-    ``(..., 6)`` (mm, rotation vector in rad): the one conversion of every stage (the simulator
-    through :mod:`acquisition.rigid`). The rotation is scipy's ``Rotation.from_rotvec``, imported
-    here only (scipy.spatial takes ~0.3 s to import); the committed recordings were made with it
-    and are byte-identical only with it."""
+    ``(..., 6)`` (mm, rotation vector in rad): the one conversion of every stage (the simulator,
+    the model's scene and the reduction's reports; :mod:`acquisition.rigid` re-exports it, and
+    :func:`acquisition.rigid.q_from_pose` is its inverse). The rotation is scipy's
+    ``Rotation.from_rotvec``, imported when this runs (scipy.spatial takes ~0.3 s to import); the
+    committed recordings were made with it and are byte-identical only with it."""
     from scipy.spatial.transform import Rotation
 
     q = np.asarray(q, dtype=float)

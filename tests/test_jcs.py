@@ -124,13 +124,20 @@ def test_left_knee_mirror_senses_and_construction():
 
 
 def test_jcs_from_q_matches_rotvec_pose():
+    """q's pose is ``[[expm([theta]x), u], [0, 1]]``: built here with the matrix exponential of
+    the skew matrix (scipy.linalg.expm), not with the rotation-vector code under test."""
+    from scipy.linalg import expm
+
     rng = np.random.default_rng(8)
     q = np.column_stack([rng.normal(scale=5, size=(100, 3)), rng.normal(scale=0.4, size=(100, 3))])
     q[0, 3:] = 0.0
+    q[1, 3:] = [0.0, 0.0, 3.1]  # near a half turn
     T = np.zeros((100, 4, 4))
-    T[:, :3, :3] = Rotation.from_rotvec(q[:, 3:]).as_matrix()
+    for i, (x, y, z) in enumerate(q[:, 3:]):
+        T[i, :3, :3] = expm(np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]]))
     T[:, :3, 3] = q[:, :3]
     T[:, 3, 3] = 1
+    np.testing.assert_allclose(jcs.pose_from_q(q), T, rtol=0, atol=1e-12)
     np.testing.assert_allclose(jcs.jcs_from_q(q), _independent_right(T), rtol=0, atol=1e-9)
 
 
