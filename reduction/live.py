@@ -39,6 +39,8 @@ import numpy as np
 from kneerig.conventions import DEG_PER_RAD, NS_PER_S, WRENCH_NAMES
 from kneerig.errors import BadInputError
 from kneerig.options import default_of
+from kneerig.viewer import viewer_url
+from kneerig.viz import DEFAULT_SERVE_PORT, SERVE_BIND_IP
 from reduction.options import MeasureOptions, ReplayOptions
 from reduction.replay import _Replayer, _Slot, replay_blueprint
 
@@ -50,7 +52,7 @@ for the display thread, about 10 s of previews (events are never dropped)."""
 END_WAIT_S = 10.0
 """At the session's end, the longest wait for the display to show what is queued and close."""
 LIVE_MODES = ("spawn", "serve", "connect", "save")
-DEFAULT_CONNECT_URL = "rerun+http://127.0.0.1:9876/proxy"  # rerun's own default viewer port
+DEFAULT_CONNECT_URL = viewer_url(DEFAULT_SERVE_PORT)  # rerun's own default viewer port
 
 
 def note(text: str) -> None:
@@ -135,11 +137,10 @@ class LiveScene(_Replayer):
 
 def _pose_q(T_old: np.ndarray, T_new: np.ndarray) -> np.ndarray:
     """q (mm, deg) of the pose ``T_new`` relative to ``T_old`` (4 x 4 each)."""
-    from scipy.spatial.transform import Rotation
+    from acquisition.rigid import invert, q_from_pose
 
-    R = T_old[:3, :3]
-    u = R.T @ (T_new[:3, 3] - T_old[:3, 3])
-    return np.concatenate([u, Rotation.from_matrix(R.T @ T_new[:3, :3]).as_rotvec() * DEG_PER_RAD])
+    q = q_from_pose(invert(T_old) @ T_new)
+    return np.concatenate([q[:3], q[3:] * DEG_PER_RAD])
 
 
 def live_blueprint() -> Any:
@@ -796,8 +797,8 @@ class LiveTarget:
     mode: str
     url: str = DEFAULT_CONNECT_URL
     path: str | None = None
-    bind: str = "127.0.0.1"
-    port: int = 9876
+    bind: str = SERVE_BIND_IP
+    port: int = DEFAULT_SERVE_PORT
 
 
 def parse_live(text: str) -> LiveTarget:
