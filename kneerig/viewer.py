@@ -25,8 +25,8 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from kneerig.errors import BadInputError, KneerigError, ViewerError  # noqa: F401
+from kneerig.viz import SERVE_BIND_IP as VIEWER_BIND_IP
 
-VIEWER_BIND_IP = "127.0.0.1"
 STARTUP_TIMEOUT_S = 10.0
 """Longest wait for a started viewer to listen on its port."""
 FLUSH_SLICE_S = 0.5

@@ -235,13 +235,15 @@ class _Dask(_Executor):
             return
         import dask
 
+        from kneerig.viz import SERVE_BIND_IP
+
         with dask.config.set(LOCAL_CLUSTER_CONFIG):  # the Nannies hand it to their workers
-            # no dashboard; the scheduler's HTTP server (health and metrics routes, started even
-            # then) on a free port: by default it takes 8787, and with another cluster's dashboard
+            # no dashboard; the scheduler's HTTP server (its health, metrics and info routes,
+            # started even then) on a free port: by default it takes 8787, and with another cluster's dashboard
             # there it printed a 4-line "Port 8787 is already in use" warning
             self.cluster = LocalCluster(n_workers=self.workers, threads_per_worker=1,
-                                        host="127.0.0.1", dashboard_address=None, processes=True,
-                                        scheduler_kwargs={"dashboard_address": "127.0.0.1:0"},
+                                        host=SERVE_BIND_IP, dashboard_address=None, processes=True,
+                                        scheduler_kwargs={"dashboard_address": f"{SERVE_BIND_IP}:0"},
                                         silence_logs=logging.ERROR)
         self.client = Client(self.cluster)
         self.client.run(_warm)
