@@ -67,18 +67,24 @@ def test_sigkill_at_random_moments_loses_nothing_flushed(tmp_path):
             p.join(timeout=30)
     assert all(p.exitcode in (0, -signal.SIGKILL) for p in procs), [p.exitcode for p in procs]
     assert len(killed) + len(finished) == N_KILLS and all(procs[i].exitcode == 0 for i in finished)
-    outcomes = {"equal_to_log": 0, "one_flush_ahead_of_log": 0, "finished": 0}
+    outcomes = {"equal_to_log": 0, "one_flush_ahead_of_log": 0, "finished": 0, "killed_in_close": 0}
     for i, o in enumerate(outs):
         lines = log_lines(o)
         fixed = tmp_path / f"fixed{i}.mcap"
         res = recover_file(o, fixed)
         got = {t: res.topics[t].samples if t in res.topics else 0 for t in rf.SAMPLE_TOPICS}
-        # the session had finished before the kill; or the kill landed in the moment between
-        # the finished file's fsync and the removal of its flush log (seen once under load: a
-        # complete file, session_end and every sample, beside a flush log)
-        if not flushlog_path(o).exists() or res.session_end:
+        mine = samples_of(fixed)
+        for t in rf.SAMPLE_TOPICS:  # whatever is recovered is the session's first samples
+            np.testing.assert_array_equal(mine[t], ref[t][: len(mine[t])])
+        if not flushlog_path(o).exists():  # the session had finished before the kill
             assert got[rf.TOPIC_ISL] == points[-1] and res.session_end
             outcomes["finished"] += 1
+            continue
+        if res.session_end:
+            # killed while closing (seen once under load): session_end is written by the
+            # writer's finish, after the last sample; its flush log was not removed yet
+            assert got[rf.TOPIC_ISL] == got[rf.TOPIC_LOADCELL] == points[-1], (i, got, points)
+            outcomes["killed_in_close"] += 1
             continue
         logged = lines[-1]["topics"] if lines else {t: [0, 0] for t in rf.SAMPLE_TOPICS}
         n_log = logged[rf.TOPIC_ISL][1]
@@ -92,10 +98,7 @@ def test_sigkill_at_random_moments_loses_nothing_flushed(tmp_path):
         else:
             assert k + 1 < len(points) and got[rf.TOPIC_ISL] == points[k + 1], (i, got, n_log, points)
             outcomes["one_flush_ahead_of_log"] += 1
-        assert res.exit_code in (0, 3) and not res.session_end
-        mine = samples_of(fixed)
-        for t in rf.SAMPLE_TOPICS:
-            np.testing.assert_array_equal(mine[t], ref[t][: len(mine[t])])
+        assert res.exit_code in (0, 3)
     print("sigkill outcomes:", outcomes)
     assert outcomes["equal_to_log"] + outcomes["one_flush_ahead_of_log"] >= N_KILLS // 2
 
