@@ -15,7 +15,9 @@ import os
 
 _ARROW_CONF = "JE_ARROW_MALLOC_CONF"
 _conf_before = os.environ.get(_ARROW_CONF)
-os.environ[_ARROW_CONF] = "background_thread:false"  # read once, when pyarrow loads jemalloc
+# read once, when pyarrow loads jemalloc; the user's own settings kept (the last value of an
+# option wins)
+os.environ[_ARROW_CONF] = ",".join(filter(None, (_conf_before, "background_thread:false")))
 import pandas  # noqa: E402, F401
 import pyarrow  # noqa: E402, F401
 
@@ -53,11 +55,18 @@ def _thread_names() -> list[str]:
     return names
 
 
+import threading  # noqa: E402
+
+if threading.active_count() != 1:  # a Python thread started by an import
+    raise RuntimeError("the test forkserver must start no thread before it forks: "
+                       f"{[t.name for t in threading.enumerate()]}")
 if os.path.isdir("/proc/self/task"):
-    # the main thread and the BLAS pool's workers carry the interpreter's name; anything else
+    # native threads: the BLAS pool's workers carry the interpreter's name, and numpy's pool
+    # (OPENBLAS_NUM_THREADS, at most one per core) is the only one allowed; a named one
     # (jemalloc_bg_thd, a tokio-rt-worker) would be missing in every forked command
     with open("/proc/self/comm") as _f:
         _main_name = _f.read().strip()
-    _others = [n for n in _thread_names() if n != _main_name]
-    if _others:
-        raise RuntimeError(f"the test forkserver must start no thread before it forks: {_others}")
+    _names = _thread_names()
+    _others = [n for n in _names if n != _main_name]
+    if _others or len(_names) > (os.cpu_count() or 1):
+        raise RuntimeError(f"the test forkserver must start no thread before it forks: {_names}")

@@ -111,9 +111,9 @@ def spawn(*args, **kw) -> subprocess.Popen:
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kw)
 
 
-# what a forked command finds imported: numpy, scipy, mcap, protobuf and kneerig's stages and
-# command registrars (tests/forkserver_warm.py; rerun and pandas are left to the commands: they
-# start threads, and rerun reads its log settings when it starts)
+# what a forked command finds imported: numpy, scipy, pandas, pyarrow, mcap, protobuf, kneerig's
+# stages and main's parser (tests/forkserver_warm.py; rerun is left to the commands: it starts
+# threads on import, and reads its log settings when it starts)
 FORK_PRELOAD = ["tests.forkserver_warm"]
 
 
@@ -305,19 +305,36 @@ def cpu_ticks(pid: int) -> int:
     return int(fields[11]) + int(fields[12]) if fields else 0
 
 
+def _thread_states(pid: int) -> list[str]:
+    """The state of each thread of ``pid`` (empty once it is gone)."""
+    states = []
+    try:
+        tasks = os.listdir(f"/proc/{pid}/task")
+    except OSError:
+        return states
+    for task in tasks:
+        try:
+            with open(f"/proc/{pid}/task/{task}/stat") as f:
+                states.append(f.read().rsplit(")", 1)[1].split()[0])
+        except (OSError, IndexError):  # the thread ended meanwhile
+            pass
+    return states
+
+
 def wait_stopped(pid: int, *, timeout: float = 30.0) -> None:
-    """Wait until a SIGSTOP sent to ``pid`` has taken effect (a signal is delivered when the
-    process next runs: on a loaded machine some milliseconds later) or the process is gone."""
+    """Wait until a SIGSTOP sent to ``pid`` has taken effect in every thread (a signal is
+    delivered when a thread next runs: on a loaded machine some milliseconds later) or the
+    process is gone."""
     t_end = time.monotonic() + timeout
-    while process_state(pid) not in ("T", "t", "Z", "X", None):
+    while any(s not in ("T", "t", "Z", "X") for s in _thread_states(pid)):
         assert time.monotonic() < t_end, f"process {pid} did not stop"
         time.sleep(0.001)
 
 
 def wait_idle(pid: int, *, quiet_s: float = 0.3, timeout: float = 10.0) -> bool:
     """Wait until ``pid`` waits: its main thread asleep (``S``) and no CPU used by any of its
-    threads for ``quiet_s`` seconds. False if that was not seen within ``timeout`` (or the
-    process ended): the caller goes on as after a fixed sleep."""
+    threads for ``quiet_s`` seconds. False if that was not seen within ``timeout`` or the
+    process ended first."""
     t_end = time.monotonic() + timeout
     last, since = cpu_ticks(pid), time.monotonic()
     while time.monotonic() < t_end:

@@ -357,16 +357,22 @@ def test_main_parses_with_one_parser_whose_defaults_no_command_can_change(monkey
     seen = []
 
     def editing_handler(args):
-        seen.append(list(args.at))
-        args.at.append(99.0)
-        args.at[0] = 5.0
+        name = "at" if hasattr(args, "at") else "window_s"
+        seen.append(list(getattr(args, name)))
+        getattr(args, name).append(99.0)
+        getattr(args, name)[0] = 5.0
         return 0
 
     monkeypatch.setitem(sub.choices["model"]._subparsers._group_actions[0].choices["predict"]._defaults,
                         "handler", editing_handler)
-    assert cli.main(["model", "predict"]) == 0
-    assert cli.main(["model", "predict"]) == 0
-    assert seen == [[0.0, 0.0, 0.0], [0.0, 0.0, 0.0]]
+    monkeypatch.setitem(sub.choices["identify"]._defaults, "handler", editing_handler)
+    expected = []
+    for argv in (["model", "predict"], ["identify", "x.mcap"]):
+        fresh = vars(cli.build_parser().parse_args(argv))
+        expected += [list(fresh["at" if "at" in fresh else "window_s"])] * 2
+        assert cli.main(argv) == 0
+        assert cli.main(argv) == 0
+    assert seen == expected and len(expected[0]) == 3 and len(expected[2]) == 2
     for name in ("identify", "model"):
         fresh = cli.build_parser()
         argv = {"identify": ["identify", "x.mcap"], "model": ["model", "predict"]}[name]

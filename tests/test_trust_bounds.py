@@ -337,7 +337,7 @@ def _interrupt_when_listening(argv: list[str], port: int, env: dict[str, str]):
             time.sleep(0.1)
         listeners = _listeners(port)
         # let it reach its wait (streamed, serving until Ctrl-C: asleep, no CPU)
-        assert wait_idle(proc.pid), "the command never settled into its wait"
+        assert wait_idle(proc.pid), ("the command never settled into its wait", _peek(proc))
         proc.send_signal(signal.SIGINT)
         t0 = time.monotonic()
         _, err = proc.communicate(timeout=20)  # hang guard
@@ -369,7 +369,7 @@ def test_ctrl_c_while_waiting_on_a_silent_viewer_exits_130(fake_viewer, small_re
         while "streaming" not in _peek(proc) and proc.poll() is None and time.monotonic() < deadline:
             time.sleep(0.2)
         # waiting on the viewer that never answers (asleep, no CPU), as a user who gives up sees it
-        assert wait_idle(proc.pid), "the command never settled into its wait"
+        assert wait_idle(proc.pid), ("the command never settled into its wait", _peek(proc))
         proc.send_signal(signal.SIGINT)
         _, err = proc.communicate(timeout=20)  # hang guard: it used to ignore SIGINT
     finally:
