@@ -38,6 +38,7 @@ from acquisition.specimen import (SERIES_ACL_CUT, SERIES_INTACT, CreepModel, Spe
 from acquisition.options import SimulationOptions  # noqa: F401  (re-exported: defined once there)
 from kneerig.conventions import to_rad
 from kneerig.errors import BadInputError
+from kneerig.jcs import rotation_from_rotvec
 
 DEFAULT_START = "2024-01-15T09:00:00+00:00"
 """Fixed session start of simulated sessions (byte-identical files); ``--realtime`` uses the clock."""
@@ -178,7 +179,7 @@ class SimulatedRig:
     # ---------------------------------------------------------------------------- sampling
     def acquire(self, n_samples: int) -> tuple[np.ndarray, np.ndarray]:
         q = self.knee.advance(n_samples, self.dt)  # (n, 6), equilibrium frame
-        R_rel = pose_from_q(q)[:, :3, :3]
+        R_rel = rotation_from_rotvec(q[:, 3:])
         T_eq = self.T_eq[self.series]
         A = T_eq[:3, :3]
         if np.array_equal(A, np.eye(3)):
@@ -314,7 +315,7 @@ def _check_reach(rig: "SimulatedRig", plan: ProtocolPlan) -> None:
                                                    scale=rig.load_draws[k][1]) for k in keys])
         bad = ~np.all(np.isfinite(q), axis=1)
         if not bad.any():
-            R = T_eq[:3, :3] @ pose_from_q(q)[:, :3, :3]
+            R = T_eq[:3, :3] @ rotation_from_rotvec(q[:, 3:])
             p = q[:, :3] @ T_eq[:3, :3].T + T_eq[:3, 3]
             try:
                 isl_mod.inverse_kinematics(rig.isl.geometry, isl_mod.pose_matrix(R, p), guess=rig.theta_last)

@@ -106,10 +106,10 @@ def _dashed(a: np.ndarray, b: np.ndarray, n: int = DASHES) -> list[np.ndarray]:
 
 def _pose(q: np.ndarray, exaggerate: float) -> tuple[np.ndarray, np.ndarray]:
     """Displayed tibial poses ``(R (n,3,3), t (n,3))`` for ``exaggerate * q``."""
-    from kneerig.jcs import pose_from_q
+    from kneerig.jcs import rotation_from_rotvec
 
     qe = np.asarray(q, dtype=float) * exaggerate
-    return pose_from_q(qe)[:, :3, :3], qe[:, :3]
+    return rotation_from_rotvec(qe[:, 3:]), qe[:, :3]
 
 
 def _log_scene(rec: Any, data: _Steps, *, timeline: str, exaggerate: float,

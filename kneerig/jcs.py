@@ -1,6 +1,7 @@
 """Grood–Suntay joint coordinate system (JCS) of the knee from kneerig's femoral/tibial frames.
 
-Foundation level: numpy (and scipy's ``Rotation`` inside :func:`pose_from_q`, imported when it runs).
+Foundation level: numpy (and scipy's ``Rotation`` inside :func:`rotation_from_rotvec`, imported
+when it runs).
 
 Arrays and frames
 -----------------
@@ -156,20 +157,28 @@ def pose_from_jcs(jcs: np.ndarray, *, side: str = "right") -> np.ndarray:
     return T
 
 
-def pose_from_q(q: np.ndarray) -> np.ndarray:
-    """The pose ``T = [[expm([theta]x), u], [0, 1]]`` ``(..., 4, 4)`` of kneerig's ``q``
-    ``(..., 6)`` (mm, rotation vector in rad): the one conversion of every stage (the simulator,
-    the model's scene and the reduction's reports; :mod:`acquisition.rigid` re-exports it, and
-    :func:`acquisition.rigid.q_from_pose` is its inverse). The rotation is scipy's
+def rotation_from_rotvec(theta: np.ndarray) -> np.ndarray:
+    """``expm([theta]x)`` ``(..., 3, 3)`` of rotation vectors ``theta`` ``(..., 3)`` rad: the
+    rotation part of :func:`pose_from_q`, for callers that need only it. scipy's
     ``Rotation.from_rotvec``, imported when this runs (scipy.spatial takes ~0.3 s to import); the
     committed recordings were made with it and are byte-identical only with it."""
     from scipy.spatial.transform import Rotation
 
+    theta = np.asarray(theta, dtype=float)
+    return Rotation.from_rotvec(theta.reshape(-1, 3)).as_matrix().reshape(*theta.shape[:-1], 3, 3)
+
+
+def pose_from_q(q: np.ndarray) -> np.ndarray:
+    """The pose ``T = [[expm([theta]x), u], [0, 1]]`` ``(..., 4, 4)`` of kneerig's ``q``
+    ``(..., 6)`` (mm, rotation vector in rad): the one conversion of every stage (the simulator,
+    the model's scene and the reduction's reports; :mod:`acquisition.rigid` re-exports it, and
+    :func:`acquisition.rigid.q_from_pose` is its inverse); the rotation is
+    :func:`rotation_from_rotvec`."""
     q = np.asarray(q, dtype=float)
     lead = q.shape[:-1]
     flat = q.reshape(-1, 6)
     T = np.zeros((flat.shape[0], 4, 4))
-    T[:, :3, :3] = Rotation.from_rotvec(flat[:, 3:]).as_matrix()
+    T[:, :3, :3] = rotation_from_rotvec(flat[:, 3:])
     T[:, :3, 3] = flat[:, :3]
     T[:, 3, 3] = 1.0
     return T.reshape(*lead, 4, 4)
@@ -205,6 +214,7 @@ __all__ = [
     "pose_from_jcs",
     "jcs_from_q",
     "pose_from_q",
+    "rotation_from_rotvec",
     "q_signs",
     "jcs_to_report",
 ]
