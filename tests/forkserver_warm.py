@@ -36,7 +36,6 @@ import recordings.check  # noqa: E402, F401
 import recordings.recover  # noqa: E402, F401
 import reduction.identify  # noqa: E402, F401
 import reduction.report  # noqa: E402, F401
-import tests.helpers  # noqa: E402, F401
 from kneerig.cli import shared_parser  # noqa: E402
 from recordings.recording_format import message_classes  # noqa: E402
 
@@ -44,18 +43,9 @@ shared_parser()  # imports every command's registrar module; main's parser, buil
 message_classes()  # the protobuf runtime and kneerig's message classes
 
 
-def _thread_names() -> list[str]:
-    names = []
-    for task in os.listdir("/proc/self/task"):
-        try:
-            with open(f"/proc/self/task/{task}/comm") as f:
-                names.append(f.read().strip())
-        except OSError:  # gone meanwhile
-            pass
-    return names
-
-
 import threading  # noqa: E402
+
+from tests.helpers import threads_of  # noqa: E402
 
 if threading.active_count() != 1:  # a Python thread started by an import
     raise RuntimeError("the test forkserver must start no thread before it forks: "
@@ -66,7 +56,7 @@ if os.path.isdir("/proc/self/task"):
     # (jemalloc_bg_thd, a tokio-rt-worker) would be missing in every forked command
     with open("/proc/self/comm") as _f:
         _main_name = _f.read().strip()
-    _names = _thread_names()
+    _names = [name for name, _state in threads_of("self")]
     _others = [n for n in _names if n != _main_name]
     if _others or len(_names) > (os.cpu_count() or 1):
         raise RuntimeError(f"the test forkserver must start no thread before it forks: {_names}")

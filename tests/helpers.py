@@ -305,20 +305,23 @@ def cpu_ticks(pid: int) -> int:
     return int(fields[11]) + int(fields[12]) if fields else 0
 
 
-def _thread_states(pid: int) -> list[str]:
-    """The state of each thread of ``pid`` (empty once it is gone)."""
-    states = []
+def threads_of(pid: int | str) -> list[tuple[str, str]]:
+    """(name, one-letter state) of each thread of ``pid`` (or ``"self"``), from
+    ``/proc/PID/task/TID/stat``; empty once the process is gone."""
+    threads = []
     try:
         tasks = os.listdir(f"/proc/{pid}/task")
     except OSError:
-        return states
+        return threads
     for task in tasks:
         try:
             with open(f"/proc/{pid}/task/{task}/stat") as f:
-                states.append(f.read().rsplit(")", 1)[1].split()[0])
-        except (OSError, IndexError):  # the thread ended meanwhile
+                text = f.read()
+            name, rest = text[text.index("(") + 1:].rsplit(")", 1)
+            threads.append((name, rest.split()[0]))
+        except (OSError, ValueError, IndexError):  # the thread ended meanwhile
             pass
-    return states
+    return threads
 
 
 def wait_stopped(pid: int, *, timeout: float = 30.0) -> None:
@@ -326,7 +329,7 @@ def wait_stopped(pid: int, *, timeout: float = 30.0) -> None:
     delivered when a thread next runs: on a loaded machine some milliseconds later) or the
     process is gone."""
     t_end = time.monotonic() + timeout
-    while any(s not in ("T", "t", "Z", "X") for s in _thread_states(pid)):
+    while any(state not in ("T", "t", "Z", "X") for _name, state in threads_of(pid)):
         assert time.monotonic() < t_end, f"process {pid} did not stop"
         time.sleep(0.001)
 
