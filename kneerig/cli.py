@@ -130,7 +130,7 @@ def _flag_names(message: str, parser: argparse.ArgumentParser, args: argparse.Na
 
 @functools.cache
 def shared_parser() -> argparse.ArgumentParser:
-    """:func:`build_parser`, built once per process for :func:`main` (11 ms, most of it
+    """:func:`build_parser`, built once per process for :func:`main` (6-11 ms, most of it
     argparse's own gettext look-ups: a notebook or a test suite calls ``main`` hundreds of times).
     Parsing reads the parser and never changes it; every default that depends on the machine
     (memory, disk, cores) is looked up when the command runs, not when the parser is built."""

@@ -199,7 +199,7 @@ def open_stream(
                 rec.set_sinks(rr.GrpcSink(viewer.url), default_blueprint=blueprint)
                 # the note before the watchdog: its interrupt (a viewer that died) landing between
                 # print's two writes ran the note and the error into one line (seen under load)
-                print(f"streaming to a rerun viewer on {viewer.url} (127.0.0.1 only)", file=sys.stderr)
+                print(f"streaming to a rerun viewer on {viewer.url} ({SERVE_BIND_IP} only)", file=sys.stderr)
                 viewer.start_watchdog()
             else:
                 sink = rr.GrpcServerSink(bind_ip=SERVE_BIND_IP, port=target.port)

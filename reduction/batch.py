@@ -239,8 +239,8 @@ class _Dask(_Executor):
 
         with dask.config.set(LOCAL_CLUSTER_CONFIG):  # the Nannies hand it to their workers
             # no dashboard; the scheduler's HTTP server (its health, metrics and info routes,
-            # started even then) on a free port: by default it takes 8787, and with another cluster's dashboard
-            # there it printed a 4-line "Port 8787 is already in use" warning
+            # started even then) on a free port: by default it takes 8787, and with another
+            # cluster's dashboard there it printed a 4-line "Port 8787 is already in use" warning
             self.cluster = LocalCluster(n_workers=self.workers, threads_per_worker=1,
                                         host=SERVE_BIND_IP, dashboard_address=None, processes=True,
                                         scheduler_kwargs={"dashboard_address": f"{SERVE_BIND_IP}:0"},
