@@ -38,6 +38,9 @@ CACHE_NAME = ".cache.json"
 CACHE_FORMAT = "kneerig.batch_cache.v1"
 SESSION_KEYS = ("specimen_id", "knee_side", "flexion_deg", "condition", "series", "date", "operator")
 _CACHE_SAVE_INTERVAL_S = 2.0
+MAX_WORKERS_PER_CPU = 4
+"""``--workers`` for a pool or cluster kneerig starts itself: at most this many per CPU available
+(more processes only compete for the CPUs; 100,000 would start that many processes)."""
 # The LocalCluster kneerig starts itself (an existing --scheduler's workers keep their own
 # configuration; bench/bench_batch.py measures the effect):
 # - its Nannies start workers with MALLOC_TRIM_THRESHOLD_=65536; setting it at all turns off
@@ -313,14 +316,16 @@ def batch_identify(inputs: Iterable[str], out_dir: str | os.PathLike[str], *, op
         ``serial``, ``processes`` or ``dask`` (``scheduler`` given: that cluster; else a
         ``LocalCluster`` of ``workers`` processes on 127.0.0.1).
     workers
-        Worker processes (default: the CPUs available, at most one per recording).
+        Worker processes (default: the CPUs available, at most one per recording; at most
+        :data:`MAX_WORKERS_PER_CPU` per CPU available, unless ``scheduler`` is given).
     progress
         Show a tqdm bar on stderr.
 
     Raises
     ------
     BadInputError
-        An unknown executor, no recording, two recordings with the same stem, a bad out_dir.
+        An unknown executor, too many workers, no recording, two recordings with the same stem,
+        a bad out_dir.
     """
     if executor not in EXECUTORS:
         raise BadInputError(f"--executor must be one of {', '.join(EXECUTORS)}, got {executor!r}")
@@ -328,6 +333,10 @@ def batch_identify(inputs: Iterable[str], out_dir: str | os.PathLike[str], *, op
         raise BadInputError("--scheduler needs --executor dask")
     if workers is not None and workers < 1:
         raise BadInputError(f"--workers must be >= 1, got {workers}")
+    cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    if workers is not None and not scheduler and workers > MAX_WORKERS_PER_CPU * cpus:
+        raise BadInputError(f"--workers {workers}: at most {MAX_WORKERS_PER_CPU * cpus} worker "
+                            f"processes here ({MAX_WORKERS_PER_CPU} per CPU, {cpus} CPUs available)")
     paths = resolve_inputs(list(inputs))
     if not paths:
         raise BadInputError("no recording (*.mcap) found in the inputs")
@@ -346,7 +355,6 @@ def batch_identify(inputs: Iterable[str], out_dir: str | os.PathLike[str], *, op
     if not os.path.isdir(out):
         raise BadInputError(f"--out {out} is not a directory")
 
-    cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
     start = _Start(_EXECUTORS[executor](workers or max(1, min(len(paths), cpus)), scheduler))
     cache = load_cache(out)
     if any(Path(p).stem not in cache for p in paths):

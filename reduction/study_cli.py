@@ -14,6 +14,7 @@ import sys
 
 from kneerig.argtypes import path_text
 from kneerig.argtypes import positive_int as _positive_int
+from reduction.batch import MAX_WORKERS_PER_CPU
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -52,7 +53,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     bi.add_argument("--executor", choices=("serial", "processes", "dask"), default=None,
                     help="serial, local worker processes (default), or dask (default with --scheduler)")
     bi.add_argument("--workers", type=_positive_int, metavar="N",
-                    help="worker processes (default: the CPUs available)")
+                    help="worker processes (default: the CPUs available; at most "
+                         f"{MAX_WORKERS_PER_CPU} per CPU available, unless --scheduler)")
     bi.add_argument("--scheduler", metavar="tcp://HOST:PORT",
                     help="a running Dask scheduler (implies --executor dask)")
     bi.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")

@@ -12,6 +12,7 @@ import hashlib
 import io
 import json
 import multiprocessing
+import os
 import shutil
 import socket
 import struct
@@ -485,3 +486,37 @@ def test_a_fully_cached_batch_starts_no_executor(cohort, tmp_path, monkeypatch):
     shutil.copy(cohort["good"][3], recs / cohort["good"][0].name)  # a cached input changes
     got = batch_identify(str(recs), out, **opts)
     assert (got["computed"], got["cached"]) == (1, 1) and len(starts) == 2
+
+
+@pytest.mark.parametrize("executor", ["processes", "dask"])
+def test_absurd_worker_counts_are_refused_before_any_process_starts(cohort, tmp_path, capsys,
+                                                                    monkeypatch, executor):
+    """``--workers 100000`` started that many worker processes (it ran for minutes before it
+    was killed): a pool or cluster kneerig starts itself takes at most MAX_WORKERS_PER_CPU per
+    CPU available, refused in one line, exit 2, before the output directory or any process."""
+    from reduction import batch
+
+    cpus = len(os.sched_getaffinity(0))
+    limit = batch.MAX_WORKERS_PER_CPU * cpus
+    started = []
+
+    class Counted(batch._Executor):  # starts nothing, runs in this process, counts
+        def start(self):
+            started.append(self.workers)
+
+    monkeypatch.setitem(batch._EXECUTORS, executor, Counted)
+    out = tmp_path / "out"
+    for workers in (limit + 1, 100_000):
+        code = kneerig_main(["batch", "identify", str(cohort["good"][0]), "--out", str(out),
+                             *IDENTIFY, "--executor", executor, "--workers", str(workers),
+                             "--no-progress"])
+        err = capsys.readouterr().err.strip().splitlines()
+        assert code == 2 and len(err) == 1, (code, err)
+        assert f"--workers {workers}: at most {limit} worker processes" in err[0], err
+    assert not out.exists() and started == []
+    # the limit itself is allowed (the executor is stubbed: no process is started here)
+    code = kneerig_main(["batch", "identify", str(cohort["good"][0]), "--out", str(out),
+                         *IDENTIFY, "--executor", executor, "--workers", str(limit),
+                         "--no-progress"])
+    capsys.readouterr()
+    assert code == 0 and started == [limit]
