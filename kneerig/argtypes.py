@@ -105,3 +105,90 @@ def path_text(text: str) -> str:
     if "\x00" in text:
         raise argparse.ArgumentTypeError("a path cannot contain a NUL character")
     return text
+
+
+# --------------------------------------------------------------------------------------------
+# declared inputs and outputs: every path a command reads or writes is declared with its option
+# --------------------------------------------------------------------------------------------
+PATH_ROLE = "kneerig_path"
+"""The attribute of an argparse action that carries its :class:`PathRole`."""
+
+INPUT_CONTENTS = ("recording", "imported", "calibration_session", "specimen", "isl_calibration",
+                  "geometry", "fixture", "stiffness", "result", "simvitro", "simvitro_state",
+                  "simvitro_setup", "convention", "recordings", "batch_inputs", "batch_results")
+"""What a declared input holds (the test suite makes one of each to run every command)."""
+
+
+class PathRole:
+    """What a path option is: an ``input`` or an ``output``, of ``kind`` ``file`` or
+    ``directory`` (inputs also ``path``: a file or a directory), with
+
+    - ``reads``: the glob patterns of the files read inside a directory input (``**`` any depth);
+    - ``content``: what an input holds (one of :data:`INPUT_CONTENTS`);
+    - ``path_of``: the path in the option's parsed value (default: the value itself; ``None``
+      when the value names no file);
+    - ``template``: how a path is written as the option's text (default ``"{}"``).
+    """
+
+    __slots__ = ("role", "kind", "reads", "content", "path_of", "template")
+
+    def __init__(self, role: str, kind: str, *, reads: tuple[str, ...] = (),
+                 content: str | None = None, path_of=None, template: str = "{}") -> None:  # noqa: ANN001
+        if role not in ("input", "output"):
+            raise ValueError(f"role must be 'input' or 'output', got {role!r}")
+        if kind not in (("file", "directory", "path") if role == "input" else ("file", "directory")):
+            raise ValueError(f"an {role} cannot be of kind {kind!r}")
+        if role == "input" and content not in INPUT_CONTENTS:
+            raise ValueError(f"an input's content must be one of {INPUT_CONTENTS}, got {content!r}")
+        self.role, self.kind, self.reads, self.content = role, kind, tuple(reads), content
+        self.path_of, self.template = path_of, template
+
+    def paths(self, value) -> list[str]:  # noqa: ANN001
+        """The paths named by a parsed value of the option (a list for ``nargs`` options)."""
+        values = value if isinstance(value, list) else [value]
+        out = []
+        for v in values:
+            p = self.path_of(v) if self.path_of is not None and v is not None else v
+            if p is not None:
+                out.append(str(p))
+        return out
+
+
+def input_path(parser, *flags: str, content: str, kind: str = "file", reads=(), **kw):  # noqa: ANN001
+    """Add a path option (or positional) that the command reads; see :class:`PathRole`."""
+    kw.setdefault("type", path_text)
+    action = parser.add_argument(*flags, **kw)
+    setattr(action, PATH_ROLE, PathRole("input", kind, reads=tuple(reads), content=content))
+    return action
+
+
+def output_path(parser, *flags: str, kind: str = "file", path_of=None, template: str = "{}",  # noqa: ANN001
+                **kw):
+    """Add a path option that the command writes (claimed, locked and checked against every
+    input before the command runs: :func:`kneerig.cli.main`); see :class:`PathRole`."""
+    kw.setdefault("type", path_text)
+    action = parser.add_argument(*flags, **kw)
+    setattr(action, PATH_ROLE, PathRole("output", kind, path_of=path_of, template=template))
+    return action
+
+
+def path_role(action) -> PathRole | None:  # noqa: ANN001
+    """The declared role of an argparse action (None: not a declared path)."""
+    return getattr(action, PATH_ROLE, None)
+
+
+EXAMPLE = "kneerig_example"
+"""The attribute of a command's parser that holds :func:`example`'s arguments."""
+
+
+def example(parser, *argv: str) -> None:  # noqa: ANN001
+    """Record the arguments a quick run of the command needs besides its declared paths (a
+    required number, a small protocol): the test suite runs every command of the parser with
+    them, on small inputs of each declared content, to hold every output to the rules."""
+    setattr(parser, EXAMPLE, [str(a) for a in argv])
+
+
+def example_of(parser) -> list[str] | None:  # noqa: ANN001
+    """:func:`example`'s arguments of a command's parser (None: none recorded)."""
+    value = getattr(parser, EXAMPLE, None)
+    return list(value) if value is not None else None

@@ -112,20 +112,60 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def command_parser(parser: argparse.ArgumentParser, args: argparse.Namespace) -> argparse.ArgumentParser:
+    """The (sub)parser of the command that ``args`` runs."""
+    p = parser
+    while True:
+        sub = next((a for a in p._actions if isinstance(a, argparse._SubParsersAction)), None)
+        if sub is None or getattr(args, sub.dest, None) not in sub.choices:
+            return p
+        p = sub.choices[getattr(args, sub.dest)]
+
+
 def _flag_names(message: str, parser: argparse.ArgumentParser, args: argparse.Namespace) -> str:
     """``max_force_N must be ...`` -> ``--max-force-N must be ...``: a keyword of the library code
     the command called is named as the command's flag with that destination."""
-    p = parser
-    while True:  # the subcommand that ran
-        sub = next((a for a in p._actions if isinstance(a, argparse._SubParsersAction)), None)
-        if sub is None or getattr(args, sub.dest, None) not in sub.choices:
-            break
-        p = sub.choices[getattr(args, sub.dest)]
-    for action in p._actions:
+    for action in command_parser(parser, args)._actions:
         flags = [o for o in action.option_strings if o.startswith("--")]
         if flags and action.dest != "help":
             message = re.sub(rf"(?<![\w-]){re.escape(action.dest)} must be", f"{flags[0]} must be", message)
     return message
+
+
+def declared_transaction(parser: argparse.ArgumentParser, args: argparse.Namespace) -> Any:
+    """The command's :class:`kneerig.outputs.OutputTransaction`, from its declared paths
+    (:func:`kneerig.argtypes.input_path` / ``output_path``): every input given, every output
+    given claimed (checked against every input, locked; a directory created) before the command
+    runs. ``--force`` is the command's own flag, if it has one."""
+    from kneerig.argtypes import path_role
+    from kneerig.outputs import OutputTransaction
+
+    tx = OutputTransaction(force=bool(getattr(args, "force", False)))
+    try:
+        actions = [(a, path_role(a)) for a in command_parser(parser, args)._actions]
+        for action, role in actions:
+            if role is not None and role.role == "input":
+                for path in role.paths(getattr(args, action.dest, None)):
+                    tx.add_input(_shown(action), path, reads=role.reads)
+        for action, role in actions:
+            if role is not None and role.role == "output":
+                for path in role.paths(getattr(args, action.dest, None)):
+                    tx.claim(_shown(action), path, kind=role.kind)
+    except BaseException:
+        tx.close()
+        raise
+    return tx
+
+
+def _shown(action: argparse.Action) -> str:
+    """How a message names an option: its long flag, or a positional's metavar."""
+    longs = [o for o in action.option_strings if o.startswith("--")]
+    if longs:
+        return longs[0]
+    if action.option_strings:
+        return action.option_strings[0]
+    return str(action.metavar or action.dest).upper() if not isinstance(action.metavar, tuple) \
+        else action.dest.upper()
 
 
 @functools.cache
@@ -164,7 +204,10 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     open_before = outputs.open_transactions()
     try:
-        code = handler(args)
+        tx = declared_transaction(parser, args)
+        with outputs.running(tx):
+            code = handler(args)
+        tx.commit()
     except KneerigError as error:
         print(f"{PROG}: error: {_flag_names(str(error), parser, args)}", file=sys.stderr)
         return error.exit_code

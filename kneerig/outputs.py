@@ -17,7 +17,21 @@ Foundation level (imports no stage). Rules, the same for every command and optio
 - a target is locked (``fcntl.flock``, non-blocking) for the whole command through the sidecar
   ``.NAME.lock`` (a new target has no inode to lock yet), removed at the end; a second writer
   fails at once with "... is being written by another kneerig process" (exit 2);
-- every output gets the mode ``0o666 & ~umask`` (0644 by default).
+- every output gets the mode ``0o666 & ~umask`` (0644 by default);
+- a **directory output** (``batch identify --out DIR``, ``simulate-cohort --out DIR``) is claimed
+  as a whole: created if missing (and removed again if the command leaves nothing in it), locked
+  through ``DIR/.kneerig.lock`` for the whole command, and written one member at a time
+  (:meth:`OutputTransaction.member`): each member is a staged temporary file moved into place by
+  :meth:`OutputTransaction.commit` (all at the end, or the members named, as results arrive);
+  every member obeys the rules above (never an input, never a link, device or FIFO).
+
+Inputs are declared with the outputs: a file, or a directory with the patterns of what the
+command reads in it (:meth:`OutputTransaction.add_input`), so that no output may replace any of
+them; an input added after an output was claimed is checked against it at once. The command
+line declares both with the options themselves (:mod:`kneerig.argtypes`: ``input_path`` and
+``output_path``) and :func:`kneerig.cli.main` claims every declared output before the command
+runs; library code joins that transaction through :func:`transaction`, which makes a new one
+when none is open (the API).
 
 Typical use::
 
@@ -35,7 +49,8 @@ import os
 import stat
 import tempfile
 from collections.abc import Iterable, Iterator
-from dataclasses import dataclass
+from contextvars import ContextVar
+from dataclasses import dataclass, field
 
 from kneerig.errors import (BadInputError, KneerigError, OutputBusyError, OutputError,  # noqa: F401
                             OutputExistsError)
@@ -43,6 +58,8 @@ from kneerig.inputs import file_kind
 
 LOCK_SUFFIX = ".lock"
 PART_SUFFIX = ".part"
+DIRECTORY_LOCK = ".kneerig.lock"
+"""The lock file inside a directory output (hidden: no reader of a result directory lists it)."""
 OUTPUT_ERRNOS = (errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EROFS)
 """``OSError`` numbers that mean "the output cannot be written" (disk full, file too large)."""
 MIN_FREE_BYTES = 64 * 1024
@@ -102,9 +119,13 @@ class _Output:
     target: str        # absolute path
     tmp: str | None    # staged temp file (None: claimed for direct writing)
     existed: bool
-    lock_fd: int
+    lock_fd: int       # -1: no lock of its own (a member of a claimed directory)
     lock_path: str
     adopted: bool = False  # ``tmp`` is a finished file the caller made (not removed on failure)
+    kind: str = "file"     # "file", "directory" or "member"
+    replace: bool = False  # a member that may replace an existing file without --force
+    created: list[str] = field(default_factory=list)  # directories this claim created
+    done: bool = False     # committed (a member committed early)
 
 
 class OutputTransaction:
@@ -114,6 +135,7 @@ class OutputTransaction:
     ----------
     inputs : iterable of (option, path)
         Every file the command reads (``None`` paths are skipped). No output may be one of them.
+        Directories whose files are read: :meth:`add_input` with ``reads``.
     force : bool
         Replace existing outputs (``--force``).
 
@@ -128,18 +150,12 @@ class OutputTransaction:
                  force: bool = False) -> None:
         self.force = bool(force)
         self.inputs: list[_Input] = []
-        for option, path in inputs:
-            if path is None:
-                continue
-            try:
-                st = os.stat(path)
-            except OSError:
-                continue  # a missing input is its reader's error to report
-            self.inputs.append(_Input(option, os.fspath(path), (st.st_dev, st.st_ino)))
         self.outputs: list[_Output] = []
         self.committed = False
         self.closed = False
         _OPEN.add(self)
+        for option, path in inputs:
+            self.add_input(option, path)
 
     # ----------------------------------------------------------------------------------------
     def __enter__(self) -> "OutputTransaction":
@@ -152,8 +168,50 @@ class OutputTransaction:
             self.close()
 
     # ----------------------------------------------------------------------------------------
-    def _check(self, option: str, path: str, *, new_only: bool = False) -> tuple[str, bool]:
-        """Validate ``path`` as ``option``'s output: (absolute target, existed)."""
+    def add_input(self, option: str, path: str | os.PathLike[str] | None, *,
+                  reads: Iterable[str] = ()) -> None:
+        """Declare ``path`` as one of the command's inputs (no output may replace it).
+
+        A directory with ``reads`` (glob patterns relative to it, ``**`` for any depth) declares
+        every file matching them; a directory without is declared as itself. A missing input is
+        its reader's error to report (nothing to protect). An output already claimed that is
+        this input is refused now (:class:`~kneerig.errors.BadInputError`).
+        """
+        if path is None:
+            return
+        p = os.fspath(path)
+        try:
+            st = os.stat(p)
+        except OSError:
+            return
+        found = [(p, st)]
+        if stat.S_ISDIR(st.st_mode) and reads:
+            import glob
+
+            found = []
+            for pattern in reads:
+                for name in glob.glob(os.path.join(glob.escape(p), pattern), recursive=True,
+                                      include_hidden=True):
+                    try:
+                        found.append((name, os.stat(name)))
+                    except OSError:
+                        continue
+        known = {i.key for i in self.inputs}
+        for name, s in found:
+            key = (s.st_dev, s.st_ino)
+            if key in known:
+                continue
+            known.add(key)
+            inp = _Input(option, name, key)
+            self.inputs.append(inp)
+            for out in self.outputs:
+                if out.kind != "directory" and _same_file(out.target, key):
+                    raise BadInputError(f"{out.option} {out.path} is the input {option} {name}; "
+                                        "kneerig never writes over its input")
+
+    def _check(self, option: str, path: str, *, new_only: bool = False,
+               replace: bool = False) -> tuple[str, bool]:
+        """Validate ``path`` as ``option``'s output file: (absolute target, existed)."""
         if not path:
             raise BadInputError(f"{option} needs a path")
         target = os.path.abspath(path)
@@ -162,7 +220,7 @@ class OutputTransaction:
             what = "is not a directory" if os.path.exists(directory) else "does not exist"
             raise BadInputError(f"{option} {path}: {directory} {what}")
         for other in self.outputs:
-            if other.target == target:
+            if other.target == target and other.option != option:
                 raise BadInputError(f"{option} {path} is also the output of {other.option}")
         try:
             st = os.lstat(target)
@@ -191,15 +249,13 @@ class OutputTransaction:
         if new_only:
             raise OutputExistsError(f"{option} {path} exists (a previous session's partial "
                                     "recording?); move it away first")
-        if not self.force:
+        if not (self.force or replace):
             raise OutputExistsError(f"{option} {path} exists (use --force to overwrite)")
         return target, True
 
-    def _lock(self, option: str, path: str, target: str) -> tuple[int, str]:
+    def _lock(self, option: str, path: str, lock_path: str) -> int:
         import fcntl
 
-        directory, name = os.path.split(target)
-        lock_path = os.path.join(directory, f".{name}{LOCK_SUFFIX}")
         for _attempt in range(5):
             try:
                 fd = os.open(lock_path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_CLOEXEC,
@@ -221,9 +277,15 @@ class OutputTransaction:
             except OSError:
                 same = False
             if same:
-                return fd, lock_path
+                return fd
             os.close(fd)
         raise OutputBusyError(f"{option} {path} is being written by another kneerig process")
+
+    def _find(self, option: str, target: str) -> _Output | None:
+        for out in self.outputs:
+            if out.option == option and out.target == target and not out.done:
+                return out
+        return None
 
     def _register(self, option: str, path: str, *, stage: bool, new_only: bool = False) -> _Output:
         # the lock file and the temporary file are created first and recorded next: a signal in
@@ -233,61 +295,189 @@ class OutputTransaction:
 
     def _register_now(self, option: str, path: str, *, stage: bool, new_only: bool) -> _Output:
         path = os.fspath(path)
-        target, existed = self._check(option, path, new_only=new_only)
-        fd, lock_path = self._lock(option, path, target)
-        # re-check under the lock: another writer may have finished between check and lock
-        try:
+        out = self._find(option, os.path.abspath(path))
+        if out is None:
             target, existed = self._check(option, path, new_only=new_only)
-        except BaseException:
-            _release(fd, lock_path)
-            raise
-        out = _Output(option, path, target, None, existed, fd, lock_path)
-        self.outputs.append(out)
-        _remove_abandoned_parts(target)
-        if stage:
             directory, name = os.path.split(target)
-            free = free_bytes(directory)
-            if free is not None and free < MIN_FREE_BYTES:
-                raise OutputError(f"{option} {path}: cannot write (no space left on device); "
-                                  "nothing was replaced")
+            lock_path = os.path.join(directory, f".{name}{LOCK_SUFFIX}")
+            fd = self._lock(option, path, lock_path)
+            # re-check under the lock: another writer may have finished between check and lock
             try:
-                tfd, tmp = tempfile.mkstemp(prefix=f".{name}.", suffix=PART_SUFFIX, dir=directory)
-            except OSError as error:
-                raise write_error(option, path, error) from None
-            out.tmp = tmp
-            _STAGED[tmp] = (option, path)
-            try:
-                os.fchmod(tfd, file_mode())
-            finally:
-                os.close(tfd)
+                target, existed = self._check(option, path, new_only=new_only)
+            except BaseException:
+                _release(fd, lock_path)
+                raise
+            out = _Output(option, path, target, None, existed, fd, lock_path)
+            self.outputs.append(out)
+            _remove_abandoned_parts(target)
+        if stage and out.tmp is None:
+            self._stage(out)
         return out
+
+    def _stage(self, out: _Output) -> None:
+        directory, name = os.path.split(out.target)
+        free = free_bytes(directory)
+        if free is not None and free < MIN_FREE_BYTES:
+            raise OutputError(f"{out.option} {out.path}: cannot write (no space left on device); "
+                              "nothing was replaced")
+        try:
+            tfd, tmp = tempfile.mkstemp(prefix=f".{name}.", suffix=PART_SUFFIX, dir=directory)
+        except OSError as error:
+            raise write_error(out.option, out.path, error) from None
+        out.tmp = tmp
+        _STAGED[tmp] = (out.option, out.path)
+        try:
+            os.fchmod(tfd, file_mode())
+        finally:
+            os.close(tfd)
 
     # ----------------------------------------------------------------------------------------
     def check(self, option: str, path: str | os.PathLike[str]) -> bool:
         """Check ``path`` as ``option``'s output without locking it; True if it exists."""
+        if self._find(option, os.path.abspath(os.fspath(path))) is not None:
+            return self._find(option, os.path.abspath(os.fspath(path))).existed  # type: ignore[union-attr]
         return self._check(option, os.fspath(path))[1]
 
     def path(self, option: str, path: str | os.PathLike[str]) -> str:
         """Check and lock ``option``'s output ``path``; the temporary file to write instead.
 
         The temporary file exists (empty, mode :func:`file_mode`); write it by path (truncate
-        or replace it). It is moved onto ``path`` by :meth:`commit`.
+        or replace it). It is moved onto ``path`` by :meth:`commit`. Calling it again for the
+        same option and path returns the same temporary file.
         """
         out = self._register(option, path, stage=True)
         return out.tmp  # type: ignore[return-value]
 
-    def claim(self, option: str, path: str | os.PathLike[str], *, new_only: bool = False) -> bool:
+    def claim(self, option: str, path: str | os.PathLike[str], *, new_only: bool = False,
+              kind: str = "file") -> bool:
         """Check and lock ``path`` for direct writing (no temporary file); True if it exists.
 
         ``new_only``: refuse an existing file even with ``--force``. The caller writes the path
         itself and keeps whatever it wrote on failure (e.g. a crash-safe partial recording).
+        ``kind="directory"``: claim a directory output (see :meth:`directory`).
         """
+        if kind == "directory":
+            return self.directory(option, path)
+        if kind != "file":
+            raise ValueError(f"kind must be 'file' or 'directory', got {kind!r}")
         return self._register(option, path, stage=False, new_only=new_only).existed
+
+    def directory(self, option: str, path: str | os.PathLike[str]) -> bool:
+        """Claim the directory output ``path``: create it (and missing parents) if need be and
+        lock it for the whole command; True if it existed. Its files are :meth:`member` s.
+
+        On :meth:`close` without a commit of any member, directories this claim created are
+        removed again if nothing but the lock is in them.
+        """
+        with signals_deferred():
+            return self._directory_now(option, os.fspath(path))
+
+    def _directory_now(self, option: str, path: str) -> bool:
+        if not path:
+            raise BadInputError(f"{option} needs a path")
+        target = os.path.abspath(path)
+        for out in self.outputs:
+            if out.kind == "directory" and out.target == target:
+                return out.existed
+        try:
+            st = os.lstat(target)
+        except FileNotFoundError:
+            st = None
+        except OSError as error:
+            raise write_error(option, path, error) from None
+        if st is not None and stat.S_ISLNK(st.st_mode):
+            raise BadInputError(f"{option} {path} is a symbolic link; give the real path "
+                                "(kneerig does not write through or replace links)")
+        if st is not None and not stat.S_ISDIR(st.st_mode):
+            what = "a file" if stat.S_ISREG(st.st_mode) else file_kind(st.st_mode)
+            raise BadInputError(f"{option} {path} exists and is {what}, not a directory")
+        created: list[str] = []
+        if st is None:
+            missing = []
+            here = target
+            while not os.path.exists(here):
+                missing.append(here)
+                parent = os.path.dirname(here)
+                if parent == here:
+                    break
+                here = parent
+            if not os.path.isdir(here):
+                raise BadInputError(f"{option} {path}: {here} is not a directory")
+            for d in reversed(missing):
+                try:
+                    os.mkdir(d)
+                except FileExistsError:
+                    if not os.path.isdir(d):
+                        raise BadInputError(f"{option} {path}: {d} is not a directory") from None
+                    continue
+                except OSError as error:
+                    _remove_empty(created)
+                    raise OutputError(f"{option} {path}: cannot create the directory "
+                                      f"({error.strerror or error})") from None
+                created.append(d)
+        lock_path = os.path.join(target, DIRECTORY_LOCK)
+        try:
+            fd = self._lock(option, path, lock_path)
+        except BaseException:
+            _remove_empty(created)
+            raise
+        self.outputs.append(_Output(option, path, target, None, st is not None, fd, lock_path,
+                                    kind="directory", created=created))
+        return st is not None
+
+    def member(self, option: str, name: str, *, replace: bool | None = None) -> str:
+        """The temporary file to write for ``name`` inside ``option``'s claimed directory.
+
+        The member obeys every rule of a file output; an existing file is replaced only with
+        ``--force``, or when ``replace`` (the command's own earlier result: a cache, a result it
+        recomputes). Moved into place by :meth:`commit` (all, or this member: ``commit(path)``).
+        """
+        with signals_deferred():
+            owner = next((o for o in self.outputs if o.kind == "directory" and o.option == option),
+                         None)
+            if owner is None:
+                raise KeyError(f"{option} is not a claimed directory output")
+            if not name or os.sep in name or name in (".", "..") or name == DIRECTORY_LOCK:
+                raise BadInputError(f"{option}: {name!r} cannot name a file in it")
+            full = os.path.join(owner.target, name)
+            shown = os.path.join(owner.path, name)
+            for other in self.outputs:
+                if other.target == full and not other.done and other.tmp is not None:
+                    return other.tmp
+            target, existed = self._check(option, shown, replace=bool(replace))
+            out = _Output(option, shown, target, None, existed, -1, "", kind="member",
+                          replace=bool(replace))
+            self.outputs.append(out)
+            _remove_abandoned_parts(target)
+            self._stage(out)
+            return out.tmp  # type: ignore[return-value]
+
+    def adopt_member(self, option: str, name: str, finished: str | os.PathLike[str], *,
+                     replace: bool | None = None) -> None:
+        """At commit, move the finished file ``finished`` (made by the caller on the same file
+        system) onto ``name`` inside ``option``'s claimed directory; checked like :meth:`member`."""
+        tmp = self.member(option, name, replace=replace)
+        for out in self.outputs:
+            if out.tmp == tmp:
+                _unlink(tmp)
+                _STAGED.pop(tmp, None)
+                out.tmp = os.path.abspath(os.fspath(finished))
+                out.adopted = True
+                return
+
+    def discard(self, tmp: str) -> None:
+        """Remove the staged temporary file ``tmp`` (a member the command will not write)."""
+        for out in self.outputs:
+            if out.tmp == tmp and not out.adopted and not out.done:
+                _unlink(tmp)
+                _STAGED.pop(tmp, None)
+                out.tmp = None
+                out.done = True
 
     def adopt(self, option: str, finished: str | os.PathLike[str]) -> None:
         """At commit, move the finished file ``finished`` onto ``option``'s claimed target."""
         for out in self.outputs:
-            if out.option == option and out.tmp is None:
+            if out.option == option and out.tmp is None and out.kind == "file":
                 out.tmp = os.path.abspath(os.fspath(finished))
                 out.adopted = True
                 return
@@ -299,65 +489,75 @@ class OutputTransaction:
         :meth:`path` already staged it)."""
         target = os.path.abspath(os.fspath(path))
         staged = [o.tmp for o in self.outputs if o.option == option and o.target == target
-                  and o.tmp is not None and not o.adopted]
+                  and o.tmp is not None and not o.adopted and not o.done]
         tmp = staged[0] if staged else self.path(option, path)
-        try:
-            with open(tmp, "w", encoding="utf-8", newline=newline) as handle:
-                handle.write(text)
-                handle.flush()
-                os.fsync(handle.fileno())
-        except OSError as error:
-            raise write_error(option, os.fspath(path), error) from None
+        write_file(tmp, text, option=option, path=os.fspath(path), newline=newline)
 
     # ----------------------------------------------------------------------------------------
-    def commit(self) -> None:
-        """Move every staged file into place, release the locks."""
+    def commit(self, *only: str) -> None:
+        """Move staged files into place. With no argument: every one, then release the locks
+        (the transaction is over). With temporary paths or targets: just those, now (a member
+        committed as its result arrives); the transaction stays open."""
         if self.closed:
             return
+        if only:
+            wanted = {os.path.abspath(os.fspath(p)) for p in only}
+            chosen = [o for o in self.outputs if o.tmp is not None and not o.done
+                      and (o.tmp in wanted or o.target in wanted)]
+            self._move_into_place(chosen)
+            return
         try:
-            for out in self.outputs:  # every target still what it was when checked
-                if out.tmp is None:
-                    continue
-                try:
-                    st = os.lstat(out.target)
-                except FileNotFoundError:
-                    st = None
-                except OSError as error:
-                    raise write_error(out.option, out.path, error) from None
-                if st is not None and not stat.S_ISREG(st.st_mode):
-                    raise OutputError(f"{out.option} {out.path} became {file_kind(st.st_mode)} while "
-                                      "kneerig ran; nothing was replaced")
-                if not out.adopted:
-                    try:
-                        fd = os.open(out.tmp, os.O_RDONLY)
-                        try:
-                            os.fsync(fd)
-                        finally:
-                            os.close(fd)
-                    except OSError as error:
-                        raise write_error(out.option, out.path, error) from None
-            done: list[str] = []
-            for out in self.outputs:
-                if out.tmp is None:
-                    continue
-                try:
-                    _move(out.tmp, out.target, clobber=self.force or out.existed)
-                except FileExistsError:
-                    raise OutputExistsError(f"{out.option} {out.path} was created by another "
-                                            "program while kneerig ran; it was kept"
-                                            + _replaced(done)) from None
-                except OSError as error:
-                    raise OutputError(str(write_error(out.option, out.path, error))
-                                      .replace("; nothing was replaced", "") + _replaced(done)) from None
-                done.append(f"{out.option} {out.path}")
-                _STAGED.pop(out.tmp, None)
-                if not out.adopted:
-                    out.tmp = None
-            for directory in {os.path.dirname(o.target) for o in self.outputs}:
-                _fsync_dir(directory)
+            self._move_into_place([o for o in self.outputs if o.tmp is not None and not o.done])
             self.committed = True
         finally:
             self.close()
+
+    def _move_into_place(self, chosen: list[_Output]) -> None:
+        for out in chosen:  # every target still what it was when checked, and not an input
+            try:
+                st = os.lstat(out.target)
+            except FileNotFoundError:
+                st = None
+            except OSError as error:
+                raise write_error(out.option, out.path, error) from None
+            if st is not None and not stat.S_ISREG(st.st_mode):
+                raise OutputError(f"{out.option} {out.path} became {file_kind(st.st_mode)} while "
+                                  "kneerig ran; nothing was replaced")
+            if st is not None:
+                for inp in self.inputs:
+                    if (st.st_dev, st.st_ino) == inp.key:
+                        raise BadInputError(f"{out.option} {out.path} is the input {inp.option} "
+                                            f"{inp.path}; kneerig never writes over its input")
+            if not out.adopted:
+                try:
+                    fd = os.open(out.tmp, os.O_RDONLY)  # type: ignore[arg-type]
+                    try:
+                        os.fsync(fd)
+                    finally:
+                        os.close(fd)
+                except OSError as error:
+                    raise write_error(out.option, out.path, error) from None
+        done: list[str] = []
+        for out in chosen:
+            try:
+                _move(out.tmp, out.target, clobber=self.force or out.existed or out.replace)  # type: ignore[arg-type]
+            except FileExistsError:
+                raise OutputExistsError(f"{out.option} {out.path} was created by another "
+                                        "program while kneerig ran; it was kept"
+                                        + _replaced(done)) from None
+            except OSError as error:
+                raise OutputError(str(write_error(out.option, out.path, error))
+                                  .replace("; nothing was replaced", "") + _replaced(done)) from None
+            done.append(f"{out.option} {out.path}")
+            _STAGED.pop(out.tmp, None)  # type: ignore[arg-type]
+            if not out.adopted:
+                out.tmp = None
+            out.done = True
+            for owner in self.outputs:  # a directory with a result in it is kept
+                if owner.kind == "directory" and out.target.startswith(owner.target + os.sep):
+                    owner.created.clear()
+        for directory in {os.path.dirname(o.target) for o in chosen}:
+            _fsync_dir(directory)
 
     def close(self) -> None:
         """Abort what is not committed: remove staged files, release the locks. Idempotent."""
@@ -370,10 +570,14 @@ class OutputTransaction:
         self.closed = True
         _OPEN.discard(self)
         for out in self.outputs:
-            if out.tmp is not None and not out.adopted and not self.committed:
+            if out.tmp is not None and not out.adopted and not out.done:
                 _unlink(out.tmp)
                 _STAGED.pop(out.tmp, None)
-            _release(out.lock_fd, out.lock_path)
+        for out in self.outputs:
+            if out.lock_fd >= 0:
+                _release(out.lock_fd, out.lock_path)
+            if out.kind == "directory" and out.created:
+                _remove_empty(out.created)
 
     abort = close
 
@@ -426,6 +630,86 @@ def signals_deferred() -> Iterator[None]:
             signal.signal(signum, handler)  # type: ignore[arg-type]
         for signum, frame in held:
             deliver(signum, frame)
+
+
+_CURRENT: ContextVar["OutputTransaction | None"] = ContextVar("kneerig_output_transaction",
+                                                               default=None)
+
+
+def current() -> "OutputTransaction | None":
+    """The transaction of the command running in this context (:func:`kneerig.cli.main`'s), if
+    one is open."""
+    tx = _CURRENT.get()
+    return tx if tx is not None and not tx.closed else None
+
+
+@contextlib.contextmanager
+def transaction(*, inputs: Iterable[tuple[str, str | os.PathLike[str] | None]] = (),
+                force: bool = False) -> Iterator["OutputTransaction"]:
+    """The output transaction of library code: the command's own when one is open (``inputs``
+    are added to it; the files staged in the block are moved into place when it ends normally,
+    the locks held until the command ends), else a new one, current for the block, committed
+    when the block ends normally and aborted on an exception (the API)."""
+    tx = current()
+    if tx is not None:
+        for option, path in inputs:
+            tx.add_input(option, path)
+        before = {id(o): o.tmp for o in tx.outputs}
+        yield tx
+        # the files staged in the block are moved into place as it ends (as with a transaction
+        # of its own: the code after it may read them); on an exception, the command aborts
+        staged = [o.tmp for o in tx.outputs if o.tmp is not None and not o.done
+                  and before.get(id(o), None) != o.tmp]
+        if staged:
+            tx.commit(*staged)
+        return
+    with OutputTransaction(inputs=inputs, force=force) as tx:
+        token = _CURRENT.set(tx)
+        try:
+            yield tx
+        finally:
+            _CURRENT.reset(token)
+
+
+def begin(*, inputs: Iterable[tuple[str, str | os.PathLike[str] | None]] = (),
+          force: bool = False) -> "OutputTransaction":
+    """The command's transaction when one is open (``inputs`` added), else a new one, for code
+    that commits and closes it explicitly (a recording that is replaced only if it completed)."""
+    tx = current()
+    if tx is None:
+        return OutputTransaction(inputs=inputs, force=force)
+    for option, path in inputs:
+        tx.add_input(option, path)
+    return tx
+
+
+@contextlib.contextmanager
+def running(tx: "OutputTransaction") -> Iterator["OutputTransaction"]:
+    """Make ``tx`` the current transaction for the block (the command line's, for a handler)."""
+    token = _CURRENT.set(tx)
+    try:
+        yield tx
+    finally:
+        _CURRENT.reset(token)
+
+
+def write_file(tmp: str, data: str | bytes, *, option: str, path: str,
+               newline: str | None = None) -> None:
+    """Write ``data`` (text as UTF-8, or bytes) to the staged file ``tmp`` and fsync it; a
+    failure is :func:`write_error`'s one line about ``option``'s ``path``."""
+    try:
+        if isinstance(data, bytes):
+            with open(tmp, "wb") as handle:
+                handle.write(data)
+                handle.flush()
+                os.fsync(handle.fileno())
+        else:
+            with open(tmp, "w", encoding="utf-8", newline=newline) as handle:
+                handle.write(data)
+                handle.flush()
+                os.fsync(handle.fileno())
+    except OSError as error:
+        raise write_error(option, path, error) from None
 
 
 def open_transactions() -> set["OutputTransaction"]:
@@ -508,6 +792,31 @@ def _release(fd: int, lock_path: str) -> None:
         pass
 
 
+def _same_file(path: str, key: tuple[int, int]) -> bool:
+    try:
+        st = os.stat(path)
+    except OSError:
+        return False
+    return (st.st_dev, st.st_ino) == key
+
+
+def _remove_empty(created: list[str]) -> None:
+    """Remove the directories a claim created (deepest first) if they hold nothing but a lock
+    (a failed command leaves no empty output directory behind)."""
+    for d in sorted(created, key=len, reverse=True):
+        try:
+            names = os.listdir(d)
+        except OSError:
+            continue
+        if set(names) <= {DIRECTORY_LOCK}:
+            for n in names:
+                _unlink(os.path.join(d, n))
+            try:
+                os.rmdir(d)
+            except OSError:
+                pass
+
+
 def _unlink(path: str) -> None:
     try:
         os.unlink(path)
@@ -530,6 +839,11 @@ def _fsync_dir(directory: str) -> None:
 
 __all__ = [
     "OutputTransaction",
+    "current",
+    "transaction",
+    "begin",
+    "running",
+    "write_file",
     "OutputError",
     "OutputBusyError",
     "file_mode",

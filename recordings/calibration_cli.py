@@ -12,7 +12,7 @@ from typing import Any
 def register(sub: argparse._SubParsersAction) -> None:
     """Add ``simulate-calibration`` to the kneerig parser."""
     from acquisition.calibration_options import CalibrationSessionOptions
-    from kneerig.argtypes import path_text
+    from kneerig.argtypes import example, input_path, output_path
     from kneerig.options import add_options
 
     p = sub.add_parser(
@@ -22,22 +22,23 @@ def register(sub: argparse._SubParsersAction) -> None:
                     "jig of CMM-certified docking stations: full 6-dof poses) and record the "
                     "potentiometer volts as an MCAP recording, with the same ADC noise as "
                     "simulate. `kneerig calibrate` fits the linkage to it.")
-    p.add_argument("--out", required=True, type=path_text, metavar="CAL.mcap",
-                   help="output recording (moved into place when finished)")
+    output_path(p, "--out", required=True, metavar="CAL.mcap",
+                help="output recording (moved into place when finished)")
     add_options(p, CalibrationSessionOptions,
                 ("poses", "seed", "isl_seed", "rate_hz", "noise", "station_s", "move_s", "block_s"))
-    p.add_argument("--fixture", type=path_text, metavar="FILE",
-                   help="a fixture file (kneerig.isl_fixture.v1: name, poses as 4x4 mm) instead "
+    input_path(p, "--fixture", content="fixture", metavar="FILE",
+               help="a fixture file (kneerig.isl_fixture.v1: name, poses as 4x4 mm) instead "
                         "of the standard jig; --poses is ignored")
     p.add_argument("--force", action="store_true", help="replace an existing --out")
     p.set_defaults(handler=run_simulate_calibration)
+    example(p, "--rate", "20", "--station-s", "0.5", "--move-s", "0.2", "--isl-seed", "7")
 
 
 def run_simulate_calibration(args: argparse.Namespace) -> int:
     from acquisition.calibration_options import CalibrationSessionOptions
     from kneerig.errors import AcquisitionError
     from kneerig.options import options_from_args
-    from kneerig.outputs import OutputTransaction
+    from kneerig.outputs import transaction
 
     extra = {}
     if args.fixture:
@@ -46,7 +47,7 @@ def run_simulate_calibration(args: argparse.Namespace) -> int:
         name, poses = load_fixture_file(args.fixture)
         extra = {"fixture_name": name, "fixture": poses}
     opts = options_from_args(CalibrationSessionOptions, args, **extra)
-    with OutputTransaction(inputs=[("--fixture", args.fixture)], force=args.force) as tx:
+    with transaction(inputs=[("--fixture", args.fixture)], force=args.force) as tx:
         tmp = tx.path("--out", args.out)
         result = write_calibration_session(tmp, opts, overwrite=True)
         if result.status != "completed":

@@ -49,13 +49,18 @@ def register(sub: argparse._SubParsersAction) -> None:
                                    "Configuration/Project.sVprj) or TDMS files with --state-cfg "
                                    "become one recording: absolute JCS kinematics, loads, "
                                    "commanded loads, flexion angle, holds, side, provenance.")
-    s.add_argument("paths", nargs="+", metavar="PATH", help="trial folders or .tdms files")
-    s.add_argument("--out", required=True, metavar="REC.mcap", help="output recording")
+    from kneerig.argtypes import input_path, output_path
+
+    input_path(s, "paths", content="simvitro", kind="path", reads=("**/*",), nargs="+",
+               metavar="PATH", help="trial folders or .tdms files")
+    output_path(s, "--out", required=True, metavar="REC.mcap", help="output recording")
     s.add_argument("--side", choices=("left", "right"), help="knee side (overrides Setup.cfg)")
-    s.add_argument("--state-cfg", metavar="FILE", help="State.cfg (or Project.sVprj) for TDMS files")
-    s.add_argument("--setup-cfg", metavar="FILE", help="Setup.cfg (specimen side)")
-    s.add_argument("--convention", metavar="FILE",
-                   help="sign-convention JSON (layout of recordings.simvitro.DEFAULT_CONVENTION)")
+    input_path(s, "--state-cfg", content="simvitro_state", metavar="FILE",
+               help="State.cfg (or Project.sVprj) for TDMS files")
+    input_path(s, "--setup-cfg", content="simvitro_setup", metavar="FILE",
+               help="Setup.cfg (specimen side)")
+    input_path(s, "--convention", content="convention", metavar="FILE",
+               help="sign-convention JSON (layout of recordings.simvitro.DEFAULT_CONVENTION)")
     from kneerig.argtypes import bounded_float
 
     s.add_argument("--shift-ms", type=bounded_float(-10_000.0, 10_000.0, unit="ms"), default=0.0,
@@ -867,11 +872,10 @@ def run_import_simvitro(args: argparse.Namespace) -> int:
     import json
 
     from recordings.simvitro import ReadAhead, load_convention, read_trial
-    from kneerig.outputs import OutputTransaction
+    from kneerig.outputs import transaction
 
     inputs = [("PATH", p) for p in args.paths] + [
         ("--state-cfg", args.state_cfg), ("--setup-cfg", args.setup_cfg), ("--convention", args.convention)]
-    OutputTransaction(inputs=inputs, force=args.force).check("--out", args.out)  # before any reading
     _refuse_a_trial_given_twice(args.paths)
     convention = load_convention(args.convention)
     kw = dict(state_cfg=args.state_cfg, setup_cfg=args.setup_cfg, side=args.side,
@@ -897,7 +901,7 @@ def run_import_simvitro(args: argparse.Namespace) -> int:
     sources = build.sources if trials is None else [s for tr in trials for s in tr.sources]
     inputs += [("PATH", src) for src in sources]
     try:
-        with OutputTransaction(inputs=inputs, force=args.force) as tx:
+        with transaction(inputs=inputs, force=args.force) as tx:
             staged = tx.path("--out", args.out)
             if trials is None:
                 summary = build.finish(staged, overwrite=True)

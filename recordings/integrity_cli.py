@@ -24,6 +24,8 @@ CHECK_EPILOG = """exit codes:
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Add ``recover`` and ``check`` to the kneerig parser."""
+    from kneerig.argtypes import input_path, output_path
+
     p = sub.add_parser(
         "recover", help="rewrite everything readable of a damaged or cut-off recording",
         description="Rewrite every readable record of a damaged or cut-off MCAP recording "
@@ -31,8 +33,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                     "complete, indexed MCAP file, written atomically. A missing session_end event "
                     "is reported, never invented.",
         epilog=RECOVER_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("path", metavar="DAMAGED", help="the damaged recording (never modified)")
-    p.add_argument("--out", required=True, metavar="FIXED", help="the recovered .mcap file")
+    input_path(p, "path", content="recording", metavar="DAMAGED",
+               help="the damaged recording (never modified)")
+    output_path(p, "--out", required=True, metavar="FIXED", help="the recovered .mcap file")
     p.add_argument("--force", action="store_true", help="overwrite --out if it exists")
     p.add_argument("--json", action="store_true", help="print the account as one JSON object")
     p.set_defaults(handler=run_recover)
@@ -42,7 +45,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         description="Read a recording with CRC validation on and list every finding, one line "
                     "each with its time range (s from the session start) and severity.",
         epilog=CHECK_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
-    q.add_argument("path", metavar="REC", help="the recording")
+    input_path(q, "path", content="recording", metavar="REC", help="the recording")
     q.add_argument("--json", action="store_true",
                    help='print {"file", "complete", "findings": [{"kind", "severity", "topic", '
                         '"t_start_s", "t_end_s", "detail"}]}')

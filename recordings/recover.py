@@ -191,13 +191,13 @@ class RecoveryResult:
 
 def _check_paths(src: Path, dst: Path, force: bool) -> tuple[Any, Path]:
     """Check the input; check, lock and stage ``--out`` (:mod:`kneerig.outputs`): (tx, tmp)."""
-    from kneerig.outputs import OutputTransaction
+    from kneerig.outputs import begin
 
     if not src.exists():
         raise BadFileError(f"{src} does not exist")
     if src.is_dir():
         raise BadFileError(f"{src} is a directory, not a recording")
-    tx = OutputTransaction(inputs=[("DAMAGED", str(src))], force=force)
+    tx = begin(inputs=[("DAMAGED", str(src))], force=force)
     try:
         return tx, Path(tx.path("--out", dst))
     except BaseException:

@@ -10,7 +10,7 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-from kneerig.argtypes import path_text
+from kneerig.argtypes import input_path, output_path
 from kneerig.options import add_options, options_from_args
 from reduction.options import IdentifyOptions
 
@@ -23,13 +23,13 @@ def add_identify_options(parser: argparse.ArgumentParser) -> None:
     :func:`identify_options_from_args`. Reused by every command that identifies (e.g. a batch).
     """
     add_options(parser, IdentifyOptions)
-    parser.add_argument("--calibration", type=path_text, metavar="FILE",
-                        help="calibration JSON overriding the recording's: a whole calibration document, "
+    input_path(parser, "--calibration", content="isl_calibration", metavar="FILE",
+               help="calibration JSON overriding the recording's: a whole calibration document, "
                         "or an ISL calibration file of kneerig calibrate (replaces the ISL part; "
                         "refused for another linkage)")
-    parser.add_argument("--geometry", type=path_text, metavar="FILE",
-                        help="JSON with 'acl' and 'cartilage' (reference-file layout) overriding the "
-                             "recording's")
+    input_path(parser, "--geometry", content="geometry", metavar="FILE",
+               help="JSON with 'acl' and 'cartilage' (reference-file layout) overriding the "
+                    "recording's")
     parser.add_argument("--validate-crcs", dest="validate_crcs", action="store_true", default=True,
                         help="check MCAP CRCs while reading (the default; kept for old scripts)")
     parser.add_argument("--no-validate-crcs", dest="validate_crcs", action="store_false",
@@ -55,13 +55,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         description="Read a recording, calibrate, segment by load and repeat, measure increments, "
         "and identify K_joint (ACL cut), K_knee = K_joint - K_layer, and validate on the intact series.",
     )
-    p.add_argument("recording", type=path_text, metavar="REC", help="the MCAP recording")
+    input_path(p, "recording", content="recording", metavar="REC", help="the MCAP recording")
     add_identify_options(p)
-    p.add_argument("--out", type=path_text, metavar="FILE", help="write the result JSON (loadable by `kneerig model`)")
+    output_path(p, "--out", metavar="FILE", help="write the result JSON (loadable by `kneerig model`)")
     p.add_argument("--force", action="store_true", help="overwrite existing --out and --rerun files")
     p.add_argument("--json", action="store_true", help="print the result as one JSON object")
-    p.add_argument("--rerun", type=path_text, metavar="OUT.rrd",
-                   help="also write a rerun recording of the identification (windows, U, K, warnings)")
+    output_path(p, "--rerun", metavar="OUT.rrd",
+                help="also write a rerun recording of the identification (windows, U, K, warnings)")
     p.set_defaults(handler=run_identify)
 
 
@@ -74,15 +74,15 @@ def run_identify(args: argparse.Namespace) -> int:
     if (code := identify_imported(args)) is not None:  # an imported simVITRO recording: laxity
         return code
 
-    from kneerig.outputs import OutputTransaction
+    from kneerig.outputs import transaction
     from reduction.identify import identify_recording, result_to_dict
     from reduction.report import format_report
 
     options = identify_options_from_args(args)
     # every output is checked and locked before the work and moved into place only when all
     # of them were written (kneerig.outputs): a failing --rerun leaves an existing --out intact
-    with OutputTransaction(inputs=[("REC", args.recording), ("--calibration", args.calibration),
-                                   ("--geometry", args.geometry)], force=args.force) as tx:
+    with transaction(inputs=[("REC", args.recording), ("--calibration", args.calibration),
+                             ("--geometry", args.geometry)], force=args.force) as tx:
         if args.out:
             tx.path("--out", args.out)
         rerun_tmp = tx.path("--rerun", args.rerun) if args.rerun else None

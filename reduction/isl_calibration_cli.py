@@ -8,7 +8,7 @@ import argparse
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Add ``calibrate`` to the kneerig parser."""
-    from kneerig.argtypes import path_text
+    from kneerig.argtypes import input_path, output_path
 
     p = sub.add_parser(
         "calibrate", help="fit the ISL's parameters to a calibration session (weighted least squares)",
@@ -19,8 +19,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                     "linkage's resolution and accuracy. --out writes the calibration file "
                     "(recordings/CALIBRATION.md) that identify, replay and simulate take as "
                     "--calibration.")
-    p.add_argument("session", type=path_text, metavar="CAL.mcap", help="the calibration session")
-    p.add_argument("--out", type=path_text, metavar="FILE", help="write the ISL calibration file")
+    input_path(p, "session", content="calibration_session", metavar="CAL.mcap",
+               help="the calibration session")
+    output_path(p, "--out", metavar="FILE", help="write the ISL calibration file")
     p.add_argument("--json", action="store_true", help="print the calibration file's JSON")
     p.add_argument("--parameters", metavar="NAMES",
                    help="comma-separated candidate parameters, in priority order (default: all "
@@ -34,7 +35,7 @@ def run_calibrate(args: argparse.Namespace) -> int:
 
     from acquisition.isl_calibration_file import dumps
     from kneerig.errors import BadInputError
-    from kneerig.outputs import OutputTransaction
+    from kneerig.outputs import transaction
     from reduction.isl_calibration import calibrate_session, calibration_document, format_report
 
     names = None
@@ -42,7 +43,7 @@ def run_calibrate(args: argparse.Namespace) -> int:
         names = [x.strip() for x in args.parameters.split(",") if x.strip()]
         if not names:
             raise BadInputError("--parameters names no parameter")
-    with OutputTransaction(inputs=[("CAL.mcap", args.session)], force=args.force) as tx:
+    with transaction(inputs=[("CAL.mcap", args.session)], force=args.force) as tx:
         if args.out:
             tx.path("--out", args.out)
         fit, cs = calibrate_session(args.session, parameters=names)

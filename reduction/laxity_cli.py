@@ -23,13 +23,16 @@ def register(sub: argparse._SubParsersAction) -> None:
                        description="End-of-hold load-displacement points of every hold and the "
                                    "tangent stiffness of the loaded degrees of freedom at each "
                                    "flexion angle (SPD least squares, standard errors).")
-    p.add_argument("recording", metavar="REC", help="a recording from `kneerig import simvitro`")
+    from kneerig.argtypes import input_path, output_path
+
+    input_path(p, "recording", content="imported", metavar="REC",
+               help="a recording from `kneerig import simvitro`")
     from kneerig.options import add_options
     from reduction.options import LaxityOptions
 
     add_options(p, LaxityOptions)
     p.add_argument("--json", action="store_true", help="print one JSON object (N, mm, rad)")
-    p.add_argument("--csv", metavar="FILE", help="write the hold table (one row per hold)")
+    output_path(p, "--csv", metavar="FILE", help="write the hold table (one row per hold)")
     p.add_argument("--force", action="store_true", help="overwrite an existing --csv file")
     p.set_defaults(handler=run_laxity)
 
@@ -216,7 +219,7 @@ def identify_imported(args: argparse.Namespace) -> int | None:
     import json
 
     from kneerig.errors import BadInputError
-    from kneerig.outputs import OutputTransaction
+    from kneerig.outputs import transaction
     from reduction.laxity import identify_laxity
 
     if not is_imported_recording(args.recording):
@@ -233,7 +236,7 @@ def identify_imported(args: argparse.Namespace) -> int | None:
     if ignored:
         print(f"kneerig: warning: {', '.join(ignored)} ignored: they set the volts reduction, not "
               "the laxity one (see `kneerig laxity --help`)", file=sys.stderr)
-    with OutputTransaction(inputs=[("REC", args.recording)], force=getattr(args, "force", False)) as tx:
+    with transaction(inputs=[("REC", args.recording)], force=getattr(args, "force", False)) as tx:
         if getattr(args, "out", None):
             tx.path("--out", args.out)
         skipped: list[str] = []
@@ -262,12 +265,12 @@ def run_laxity(args: argparse.Namespace) -> int:
     import math
 
     from kneerig.errors import BadInputError
-    from kneerig.outputs import OutputTransaction
+    from kneerig.outputs import transaction
     from reduction.laxity import identify_laxity
 
     if not (math.isfinite(args.max_moment_Nm) and args.max_moment_Nm > 0):  # named in N m, as given
         raise BadInputError(f"--max-moment-Nm must be finite and > 0, got {args.max_moment_Nm:g}")
-    with OutputTransaction(inputs=[("REC", args.recording)], force=args.force) as tx:
+    with transaction(inputs=[("REC", args.recording)], force=args.force) as tx:
         csv_tmp = tx.path("--csv", args.csv) if args.csv is not None else None
         skipped: list[str] = []
         trials = read_simvitro_recording(args.recording, skipped=skipped)

@@ -6,7 +6,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from kneerig.argtypes import path_text
+from kneerig.argtypes import input_path
 from kneerig.options import add_options
 from reduction.options import MAX_EXAGGERATION, ReplayOptions  # noqa: F401  (bounds and defaults)
 
@@ -31,7 +31,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                     "from every n-th logged row. --full-rate logs every sample (for a 1-hour 1 kHz "
                     "recording about 3x the time and 7x the .rrd size). The .rrd's event log states "
                     "the decimation used.")
-    p.add_argument("recording", type=path_text, metavar="REC", help="the MCAP recording")
+    input_path(p, "recording", content="recording", metavar="REC", help="the MCAP recording")
     add_output_options(p)
     add_options(p, ReplayOptions, ("exaggerate",))
     rate = p.add_mutually_exclusive_group()
@@ -39,8 +39,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     rate.add_argument("--full-rate", action="store_true",
                       help="log every sample of the volts, q and wrench series (no bin means)")
     add_options(p, ReplayOptions, ("scene_rate_hz", "baseline_s"))
-    p.add_argument("--calibration", type=path_text, metavar="FILE",
-                   help="calibration JSON overriding the recording's: a whole calibration document, "
+    input_path(p, "--calibration", content="isl_calibration", metavar="FILE",
+               help="calibration JSON overriding the recording's: a whole calibration document, "
                    "or an ISL calibration file of kneerig calibrate (replaces the ISL part; "
                    "refused for another linkage)")
     p.add_argument("--force", action="store_true", help="overwrite an existing --save file")
@@ -52,12 +52,12 @@ def run_replay(args: argparse.Namespace) -> int:
     from kneerig.viz import target_from_args
     from reduction.replay import replay_recording
 
-    from kneerig.outputs import OutputTransaction
+    from kneerig.outputs import transaction
     from kneerig.viz import Target
 
     target = target_from_args(args)
-    with OutputTransaction(inputs=[("REC", args.recording), ("--calibration", args.calibration)],
-                           force=args.force) as tx:
+    with transaction(inputs=[("REC", args.recording), ("--calibration", args.calibration)],
+                     force=args.force) as tx:
         if target.mode == "save":  # staged: moved onto --save only when the replay finished
             target = Target("save", path=tx.path("--save", args.save))
         summary = replay_recording(args.recording, target, exaggerate=args.exaggerate,

@@ -158,11 +158,13 @@ def test_bad_input_one_line_exit2_nothing_written(tmp_path):
     assert not out.exists() and not flushlog_path(out).exists()
     assert list(tmp_path.iterdir()) == [spec]
     # unwritable output paths that stay unwritable for root: a file as the parent, a directory
-    # as the output, a read-only file system
+    # as the output, a FIFO as the output (made here: no test aims a write at a system path)
     _one_line_exit2(inproc("simulate", "--out", str(spec / "x.mcap")), "is not a directory")
     _one_line_exit2(inproc("simulate", "--out", str(tmp_path), "--force"), "is a directory")
-    if os.path.isdir("/proc/sys"):
-        _one_line_exit2(inproc("simulate", "--out", "/proc/sys/x.mcap"), "not writable")
+    fifo = tmp_path / "fifo.mcap"
+    os.mkfifo(fifo)
+    _one_line_exit2(inproc("simulate", "--out", str(fifo), "--force"), "is a FIFO")
+    fifo.unlink()
     assert list(tmp_path.iterdir()) == [spec]
     ro = tmp_path / "ro"
     ro.mkdir()

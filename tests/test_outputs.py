@@ -140,15 +140,22 @@ def test_not_a_regular_file_refused(capsys, work, tmp_path):
     directory.mkdir()
     dangling = tmp_path / "dangling.out"
     dangling.symlink_to(tmp_path / "nowhere")
+    # a character device like /dev/null, made here: no test aims a write at a system path
+    device = tmp_path / "null"
+    try:
+        os.mknod(device, 0o600 | stat.S_IFCHR, os.makedev(1, 3))
+    except PermissionError:
+        device = None  # not root: the FIFO stands for every file that is not regular
     hashes = {k: sha(p) for k, p in work.items()}
     for name, args, _inp in commands(work):
         refused(capsys, with_out(args, fifo, "--force"), "is a FIFO, not a regular file")
         refused(capsys, with_out(args, directory, "--force"), "is a directory")
         refused(capsys, with_out(args, dangling, "--force"), "is a symbolic link")
-        refused(capsys, with_out(args, "/dev/null", "--force"),
-                "/dev/null is a character device, not a regular file")
+        if device is not None:
+            refused(capsys, with_out(args, device, "--force"),
+                    f"{device} is a character device, not a regular file")
     assert stat.S_ISFIFO(os.lstat(fifo).st_mode) and list(directory.iterdir()) == []
-    assert stat.S_ISCHR(os.stat("/dev/null").st_mode)
+    assert device is None or stat.S_ISCHR(os.lstat(device).st_mode)
     assert os.path.islink(dangling) and not (tmp_path / "nowhere").exists()
     assert {k: sha(p) for k, p in work.items()} == hashes
 

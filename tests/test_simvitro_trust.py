@@ -259,7 +259,8 @@ def test_signal_mid_import_one_line_nothing_left(long_trials, tmp_path, sig, cod
     if when == "reading":  # some CPU spent, nothing staged: reading (chunk threads running)
         proc = Forked(*argv)
         stop_when(proc, lambda: cpu_ticks(proc.pid) >= 5)
-        assert leftovers(tmp_path) == []
+        # only the lock of --out, claimed before the command reads anything
+        assert leftovers(tmp_path) == [".o.mcap.lock"]
     else:
         proc = _caught(argv, lambda: any(n.endswith(".part") for n in leftovers(tmp_path)),
                        reset=_fresh(out, b"old"))
