@@ -20,7 +20,10 @@ plan); with ``check=True`` it is :func:`recordings.check.check_recording`'s verd
 
 Row keys (:data:`COLUMNS`): times in s, angles in degrees (``flexion_deg``; ``flexion_angles_deg``
 the distinct angles of the session, or of an imported session's trials, comma-separated), sizes
-in bytes; ``source`` is the session's (``simvitro`` for imports), else ``simulator``/``kneerig``.
+in bytes; ``source`` is the session's (``simvitro`` for imports), else ``simulator``/``kneerig``;
+``specimen_sha256`` (:func:`specimen_sha256`) tells specimens apart that share an id.
+A catalog file (:func:`write_catalog`) names each recording by its path relative to the catalog
+file's folder and by its SHA-256; its format is its extension (``.parquet`` or ``.csv``).
 """
 
 from __future__ import annotations
@@ -36,7 +39,8 @@ from recordings import recording_format as rf
 from kneerig.errors import BadInputError, KneerigError, RecordingError
 from kneerig.inputs import sha256_file
 
-COLUMNS = ("path", "stem", "size_bytes", "sha256", "source", "specimen_id", "knee_side", "condition",
+COLUMNS = ("path", "stem", "size_bytes", "sha256", "source", "specimen_id", "specimen_sha256",
+           "knee_side", "condition",
            "series", "flexion_deg", "flexion_angles_deg", "date", "operator", "simulated", "sample_rate_Hz",
            "duration_s", "planned_duration_s", "complete", "end_state", "n_events",
            "n_events_planned", "isl_blocks", "loadcell_blocks", "n_chunks", "check", "error")
@@ -49,24 +53,84 @@ _MAX_METADATA_BYTES = 64 * 1024 * 1024
 
 
 def find_recordings(paths: Iterable[str | os.PathLike[str]]) -> list[str]:
-    """Every ``*.mcap`` under the given directories (recursively, sorted) and the given files.
+    """Every ``*.mcap`` under the given directories (recursively, sorted; hidden names skipped)
+    and the given files.
 
     Raises
     ------
     BadInputError
-        A path does not exist.
+        A path does not exist, or is neither a directory nor a regular file (a FIFO, a device).
     """
+    import stat
+
+    from kneerig.inputs import file_kind
+
     found: list[str] = []
     for p in paths:
         path = Path(p)
-        if path.is_dir():
+        try:
+            mode = path.stat().st_mode
+        except FileNotFoundError:
+            raise BadInputError(f"{os.fspath(p)}: no such file or directory") from None
+        except OSError as error:
+            raise BadInputError(f"{os.fspath(p)}: cannot be read ({error.strerror or error})") from None
+        if stat.S_ISDIR(mode):
             found += sorted(str(f) for f in path.rglob("*.mcap") if f.is_file()
                             and not f.name.startswith("."))
-        elif path.is_file():
+        elif stat.S_ISREG(mode):
             found.append(str(path))
         else:
-            raise BadInputError(f"{os.fspath(p)}: no such file or directory")
+            raise BadInputError(f"{os.fspath(p)} is {file_kind(mode)}, not a recording or a "
+                                "directory of recordings")
     return found
+
+
+CATALOG_FORMATS = {".parquet": "parquet", ".csv": "csv"}
+"""A catalog file's format, by its extension (what ``batch identify`` reads it by)."""
+
+
+def catalog_format(path: str | os.PathLike[str], *, option: str = "--out",
+                   allowed: tuple[str, ...] = ("parquet", "csv")) -> str:
+    """``"parquet"`` or ``"csv"``: the format of a catalog file named ``path`` (its extension),
+    or a one-line :class:`BadInputError` (another extension would be read by none)."""
+    ext = os.path.splitext(os.fspath(path))[1].lower()
+    fmt = CATALOG_FORMATS.get(ext)
+    if fmt not in allowed:
+        names = " or ".join(e for e, f in CATALOG_FORMATS.items() if f in allowed)
+        raise BadInputError(f"{option} {os.fspath(path)}: a catalog file ends in {names} "
+                            "(`batch identify` reads a catalog by its extension)")
+    return fmt  # type: ignore[return-value]
+
+
+def catalog_bytes(frame: Any, path: str | os.PathLike[str], *, fmt: str) -> bytes:
+    """The catalog ``frame`` as the file ``path`` holds it: ``fmt`` (``parquet``/``csv``), each
+    ``path`` relative to the folder of ``path`` (so the catalog and its recordings move together,
+    and ``batch identify`` finds them from any working directory)."""
+    import io
+
+    base = os.path.dirname(os.path.abspath(os.fspath(path)))
+    frame = frame.copy()
+    frame["path"] = [None if p is None or p != p else os.path.relpath(os.path.abspath(str(p)), base)
+                     for p in frame["path"]]
+    frame["path"] = frame["path"].astype("string")
+    buf = io.BytesIO()
+    if fmt == "parquet":
+        frame.to_parquet(buf, index=False)
+    else:
+        buf.write(frame.to_csv(index=False).encode("utf-8"))
+    return buf.getvalue()
+
+
+def write_catalog(frame: Any, path: str | os.PathLike[str], *, option: str = "--out",
+                  fmt: str | None = None, force: bool = False) -> None:
+    """Write the catalog ``frame`` to ``path`` (format by extension unless ``fmt``) through the
+    output layer: the command's transaction when one is open, else its own (``force``)."""
+    from kneerig import outputs
+
+    fmt = fmt or catalog_format(path, option=option)
+    data = catalog_bytes(frame, path, fmt=fmt)
+    with outputs.transaction(force=force) as tx:
+        outputs.write_file(tx.path(option, path), data, option=option, path=os.fspath(path))
 
 
 def planned_event_count(protocol: dict[str, Any], session: dict[str, Any] | None = None) -> int | None:
@@ -236,7 +300,8 @@ def catalog_recording(path: str | os.PathLike[str], *, sha256: bool = True,
         source=session.get("source", "simulator" if session.get("simulated") else "kneerig")
         if session else None,
         flexion_angles_deg=_flexion_angles(session),
-        specimen_id=session.get("specimen_id"), knee_side=session.get("knee_side"),
+        specimen_id=session.get("specimen_id"), specimen_sha256=specimen_sha256(session),
+        knee_side=session.get("knee_side"),
         condition=session.get("condition", protocol.get("condition")),
         series=",".join(map(str, series)) if isinstance(series, list) else None,
         flexion_deg=_float(session.get("flexion_deg")), date=session.get("date"),
@@ -282,6 +347,19 @@ def catalog_recording(path: str | os.PathLike[str], *, sha256: bool = True,
     return row
 
 
+def specimen_sha256(session: dict[str, Any] | None) -> str | None:
+    """SHA-256 of what the session records about its specimen (the ``specimen`` record: ACL
+    and cartilage as the lab measured them), canonical JSON; None when it records nothing. Two
+    recordings with one ``specimen_id`` but different values are different specimens."""
+    import hashlib
+
+    spec = (session or {}).get("specimen")
+    if not isinstance(spec, dict) or not spec:
+        return None
+    text = json.dumps(spec, sort_keys=True, separators=(",", ":"), allow_nan=True)
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()
+
+
 def catalog(paths: Iterable[str | os.PathLike[str]], *, sha256: bool = True,
             check: bool = False) -> list[dict[str, Any]]:
     """Rows of every recording under ``paths`` (:func:`find_recordings`)."""
@@ -300,7 +378,8 @@ def catalog_frame(rows: list[dict[str, Any]]) -> Any:
         frame[name] = frame[name].astype("float64")
     frame["complete"] = frame["complete"].astype(bool)
     frame["simulated"] = frame["simulated"].astype("boolean")
-    for name in ("path", "stem", "sha256", "source", "specimen_id", "knee_side", "condition",
+    for name in ("path", "stem", "sha256", "source", "specimen_id", "specimen_sha256", "knee_side",
+                 "condition",
                  "series", "flexion_angles_deg",
                  "date", "operator", "end_state", "check", "error"):
         frame[name] = frame[name].astype("string")

@@ -36,7 +36,7 @@ from kneerig.errors import BadInputError, KneerigError
 EXECUTORS = ("serial", "processes", "dask")
 CACHE_NAME = ".cache.json"
 CACHE_FORMAT = "kneerig.batch_cache.v1"
-SESSION_KEYS = ("specimen_id", "knee_side", "flexion_deg", "condition", "series", "date", "operator")
+SESSION_KEYS = ("specimen_id", "specimen_sha256", "knee_side", "flexion_deg", "condition", "series", "date", "operator")
 _CACHE_SAVE_INTERVAL_S = 2.0
 MAX_WORKERS_PER_CPU = 4
 """``--workers`` for a pool or cluster kneerig starts itself: at most this many per CPU available
@@ -61,6 +61,21 @@ LOCAL_CLUSTER_CONFIG = {
 # --------------------------------------------------------------------------------------------
 # the pure function (runs in the workers)
 # --------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class BatchInput:
+    """One recording of a batch: its path (absolute, as the workers open it), the name it was
+    given by (a catalog row's path, a file found in a directory) and the SHA-256 the client
+    expects it to have (a catalog's ``sha256`` column; None: no expectation)."""
+
+    path: str
+    given: str
+    expected_sha256: str | None = None
+
+    @property
+    def stem(self) -> str:
+        return Path(self.path).stem
+
+
 def identify_text(path: str, options: Any) -> str:
     """The result document of ``kneerig identify --out`` for ``path``, as text."""
     from reduction.identify import identify_recording, result_to_dict
@@ -69,40 +84,93 @@ def identify_text(path: str, options: Any) -> str:
     return json.dumps(doc, indent=1) + "\n"
 
 
-def run_one(path: str, options: Any) -> tuple[str, str | None, str | None]:
-    """``(path, text, None)`` or ``(path, None, one-line error)``; never raises an Exception."""
+def _where() -> str:
+    """``worker ADDRESS`` on a Dask worker, ``host HOSTNAME`` in any other process."""
     try:
-        return path, identify_text(path, options), None
+        from distributed import get_worker
+
+        return f"worker {get_worker().address}"
+    except (ImportError, ValueError):
+        import socket
+
+        return f"host {socket.gethostname()}"
+
+
+def run_one(path: str, options: Any, expected_sha256: str | None = None,
+            remote: bool = False) -> tuple[str, str | None, str | None, dict[str, Any] | None]:
+    """``(path, text, None, session)`` or ``(path, None, one-line error, None)``; never raises
+    an Exception. The file's SHA-256 (identify's provenance: the hash of the bytes it reduced)
+    must equal ``expected_sha256`` when one is given; ``remote`` (a cluster of other machines):
+    an error names the worker that met it."""
+    try:
+        text = identify_text(path, options)
+        if expected_sha256 is not None:
+            got = json.loads(text)["provenance"]["input_sha256"]
+            if got != expected_sha256:
+                raise BadInputError(f"{path}: its SHA-256 is {got}, the catalog's is "
+                                    f"{expected_sha256} (the file changed since it was "
+                                    "cataloged, or another file has its name)")
+        return path, text, None, _session_of(path)
     except KneerigError as error:
-        return path, None, str(error)
+        line = str(error)
     except Exception as error:  # noqa: BLE001 - one failed recording must not stop the batch
-        return path, None, " ".join(f"{type(error).__name__}: {error}".split())
+        line = " ".join(f"{type(error).__name__}: {error}".split())
+    return path, None, (f"{_where()}: {line}" if remote else line), None
 
 
 # --------------------------------------------------------------------------------------------
 # inputs, cache
 # --------------------------------------------------------------------------------------------
-def resolve_inputs(items: Iterable[str]) -> list[str]:
-    """Recording paths from catalogs (``.parquet``/``.csv`` with a ``path`` column), directories
-    (every ``*.mcap`` below) and files, in order, without duplicates."""
+def _catalog_rows(item: str) -> list[BatchInput]:
+    """The recordings a catalog file lists: relative paths against the catalog's folder."""
+    import pandas as pd
+
+    from kneerig.inputs import open_input
+
+    try:
+        with open_input(item, label=f"catalog {item}: cannot be read") as fh:
+            frame = pd.read_parquet(fh) if item.endswith(".parquet") else pd.read_csv(fh)
+    except KneerigError:
+        raise
+    except Exception as error:  # noqa: BLE001 - pyarrow/pandas raise many kinds
+        raise BadInputError(f"catalog {item}: cannot be read "
+                            f"({' '.join(str(error).split())[:200]})") from None
+    if "path" not in frame.columns:
+        raise BadInputError(f"catalog {item} has no 'path' column")
+    base = os.path.dirname(os.path.abspath(item))
+    shas = frame["sha256"] if "sha256" in frame.columns else [None] * len(frame)
+    out = []
+    for given, sha in zip(frame["path"], shas):
+        if not isinstance(given, str) or not given:
+            continue
+        sha = sha if isinstance(sha, str) and len(sha) == 64 else None
+        out.append(BatchInput(os.path.normpath(os.path.join(base, given)), given, sha))
+    return out
+
+
+def resolve_inputs(items: Iterable[Any]) -> list[BatchInput]:
+    """The recordings of catalogs (``.parquet``/``.csv`` files with a ``path`` column, paths
+    relative to the catalog's folder, and ``sha256`` when hashed; or a catalog DataFrame: its
+    paths as they are), directories (every ``*.mcap`` below) and files, in order, once each."""
     from recordings.catalog import find_recordings
 
-    paths: list[str] = []
+    found: list[BatchInput] = []
     for item in items:
+        if hasattr(item, "columns"):  # a catalog DataFrame (kneerig.catalog(...))
+            if "path" not in item.columns:
+                raise BadInputError("the catalog DataFrame has no 'path' column")
+            shas = item["sha256"] if "sha256" in item.columns else [None] * len(item)
+            found += [BatchInput(os.path.abspath(str(p)), str(p),
+                                 s if isinstance(s, str) and len(s) == 64 else None)
+                      for p, s in zip(item["path"], shas) if isinstance(p, str) and p]
+            continue
+        item = os.fspath(item)
         if item.endswith((".parquet", ".csv")) and os.path.isfile(item):
-            import pandas as pd
-
-            try:
-                frame = pd.read_parquet(item) if item.endswith(".parquet") else pd.read_csv(item)
-            except Exception as error:  # noqa: BLE001 - pyarrow/pandas raise many kinds
-                raise BadInputError(f"catalog {item}: cannot be read ({error})") from None
-            if "path" not in frame.columns:
-                raise BadInputError(f"catalog {item} has no 'path' column")
-            paths += [str(p) for p in frame["path"].dropna()]
+            found += _catalog_rows(item)
         else:
-            paths += find_recordings([item])
+            found += [BatchInput(os.path.abspath(p), p) for p in find_recordings([item])]
     seen: set[str] = set()
-    return [p for p in paths if not (p in seen or seen.add(p))]
+    return [b for b in found if not (b.path in seen or seen.add(b.path))]
 
 
 def _file_sha(path: str | None) -> str | None:
@@ -128,40 +196,49 @@ def cache_key(path: str, input_sha256: str, options: Any) -> str:
 
 def _key_of_result(path: str, text: str, options: Any) -> tuple[str, str]:
     """(cache key, input SHA-256) of a computed result: the hash identify recorded in the
-    document's provenance (taken of the bytes it reduced), else the file's own."""
-    try:
-        sha = json.loads(text)["provenance"]["input_sha256"]
-    except (ValueError, KeyError, TypeError):
-        sha = None
-    if not (isinstance(sha, str) and len(sha) == 64):
-        from kneerig.inputs import sha256_file
-
-        sha = sha256_file(path)
+    document's provenance (taken of the bytes it reduced)."""
+    sha = json.loads(text)["provenance"]["input_sha256"]
     return cache_key(path, sha, options), sha
 
 
 def load_cache(out_dir: str | os.PathLike[str]) -> dict[str, dict[str, Any]]:
     """The sidecar's ``recordings`` map (empty if missing or unreadable: then all recompute)."""
+    from kneerig.jsonio import load_json_file
+
     try:
-        with open(Path(out_dir) / CACHE_NAME, encoding="utf-8") as fh:
-            doc = json.load(fh)
-    except (OSError, ValueError):
+        doc = load_json_file(Path(out_dir) / CACHE_NAME, what="the batch cache")
+    except KneerigError:
         return {}
     recs = doc.get("recordings") if isinstance(doc, dict) else None
     return {k: v for k, v in recs.items() if isinstance(v, dict)} if isinstance(recs, dict) else {}
 
 
-def _save_cache(out_dir: str, cache: dict[str, dict[str, Any]]) -> None:
-    from kneerig.outputs import OutputTransaction
-
-    text = json.dumps({"format": CACHE_FORMAT, "recordings": dict(sorted(cache.items()))},
-                      indent=1) + "\n"
-    with OutputTransaction(force=True) as tx:
-        tx.write_text("cache", os.path.join(out_dir, CACHE_NAME), text)
-
-
 def _text_sha(text: str) -> str:
     return hashlib.sha256(text.encode("utf-8")).hexdigest()
+
+
+def _result_owner(out: str, stem: str,
+                  cache: dict[str, Any]) -> tuple[str | None, str | None, bool]:
+    """(input path, input SHA-256, exists) of the file ``out/stem.json``: the recording whose
+    result it is, from the cache, else from the result's own provenance; (None, None, True) for
+    a file that is not a kneerig result; exists False when there is no such file."""
+    path = os.path.join(out, f"{stem}.json")
+    if not os.path.lexists(path):
+        return None, None, False
+    entry = cache.get(stem)
+    if isinstance(entry, dict) and isinstance(entry.get("input_sha256"), str):
+        return entry.get("input"), entry["input_sha256"], True
+    try:
+        from kneerig.jsonio import load_json_file
+
+        prov = load_json_file(path, what="a result").get("provenance") or {}
+    except (KneerigError, AttributeError):
+        return None, None, True
+    sha = prov.get("input_sha256")
+    where = prov.get("input_file")
+    if not isinstance(sha, str):
+        return None, None, True
+    return (where if isinstance(where, str) else ""), sha, True
 
 
 # --------------------------------------------------------------------------------------------
@@ -181,15 +258,17 @@ class _Executor:
     (called in a background thread, so that start-up overlaps the input hashing) and
     :meth:`close` them."""
 
+    remote = False  # workers that may run on other machines (their errors name them)
+
     def __init__(self, workers: int, scheduler: str | None) -> None:
         self.workers, self.scheduler = workers, scheduler
 
     def start(self) -> None:
         pass
 
-    def run(self, paths: list[str], options: Any) -> Iterator[tuple]:
-        for p in paths:
-            yield run_one(p, options)
+    def run(self, items: list[BatchInput], options: Any) -> Iterator[tuple]:
+        for b in items:
+            yield run_one(b.path, options, b.expected_sha256)
 
     def close(self) -> None:
         pass
@@ -205,10 +284,11 @@ class _Processes(_Executor):
                                         mp_context=multiprocessing.get_context(method))
         wait([self.pool.submit(_warm) for _ in range(self.workers)])
 
-    def run(self, paths: list[str], options: Any) -> Iterator[tuple]:
+    def run(self, items: list[BatchInput], options: Any) -> Iterator[tuple]:
         from concurrent.futures import as_completed
 
-        futures = {self.pool.submit(run_one, p, options): p for p in paths}
+        futures = {self.pool.submit(run_one, b.path, options, b.expected_sha256): b.path
+                   for b in items}
         for fut in as_completed(futures):
             yield _outcome(fut, futures[fut], "worker process")
 
@@ -216,6 +296,19 @@ class _Processes(_Executor):
         pool = getattr(self, "pool", None)
         if pool is not None:
             pool.shutdown(wait=True, cancel_futures=True)
+
+
+def check_scheduler(address: str) -> str:
+    """``tcp://HOST:PORT`` (or ``HOST:PORT``, or ``tls://HOST:PORT``) of a Dask scheduler, or a
+    one-line :class:`BadInputError` naming what is wrong; returns the address with its scheme."""
+    import re
+
+    text = address.strip()
+    m = re.fullmatch(r"(?:(tcp|tls)://)?(\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9._-]+):(\d{1,5})", text)
+    if m is None or not 1 <= int(m.group(3)) <= 65535:
+        raise BadInputError(f"--scheduler {address!r}: give a Dask scheduler's address as "
+                            "tcp://HOST:PORT (port 1 to 65535)")
+    return f"{m.group(1) or 'tcp'}://{m.group(2)}:{int(m.group(3))}"
 
 
 class _Dask(_Executor):
@@ -231,10 +324,12 @@ class _Dask(_Executor):
         import logging
 
         if self.scheduler:
+            self.remote = True
             try:
                 self.client = Client(self.scheduler, timeout="10s")
-            except OSError as error:
-                raise BadInputError(f"--scheduler {self.scheduler}: cannot connect ({error})") from None
+            except (OSError, TimeoutError, ValueError) as error:
+                why = " ".join(str(error).split())[:200] or type(error).__name__
+                raise BadInputError(f"--scheduler {self.scheduler}: cannot connect ({why})") from None
             return
         import dask
 
@@ -251,10 +346,11 @@ class _Dask(_Executor):
         self.client = Client(self.cluster)
         self.client.run(_warm)
 
-    def run(self, paths: list[str], options: Any) -> Iterator[tuple]:
+    def run(self, items: list[BatchInput], options: Any) -> Iterator[tuple]:
         from distributed import as_completed
 
-        futures = {self.client.submit(run_one, p, options, pure=False): p for p in paths}
+        futures = {self.client.submit(run_one, b.path, options, b.expected_sha256, self.remote,
+                                      pure=False): b.path for b in items}
         for fut in as_completed(futures):
             yield _outcome(fut, futures[fut], "dask")
 
@@ -265,13 +361,13 @@ class _Dask(_Executor):
             self.cluster.close()
 
 
-def _outcome(fut: Any, path: str, where: str) -> tuple[str, str | None, str | None]:
+def _outcome(fut: Any, path: str, where: str) -> tuple:
     """run_one's tuple, or the executor's own failure (a crashed worker, a cluster whose
     environment lacks kneerig) as that recording's one-line error."""
     try:
         return fut.result()
     except Exception as error:  # noqa: BLE001 - KeyboardInterrupt (Ctrl-C) propagates
-        return path, None, " ".join(f"{where}: {type(error).__name__}: {error}".split())
+        return path, None, " ".join(f"{where}: {type(error).__name__}: {error}".split()), None
 
 
 _EXECUTORS: dict[str, type[_Executor]] = {"serial": _Executor, "processes": _Processes, "dask": _Dask}
@@ -299,17 +395,18 @@ def _session_of(path: str) -> dict[str, Any]:
     return {k: row.get(k) for k in SESSION_KEYS}
 
 
-def batch_identify(inputs: Iterable[str], out_dir: str | os.PathLike[str], *, options: Any,
+def batch_identify(inputs: Iterable[Any], out_dir: str | os.PathLike[str], *, options: Any,
                    executor: str = "processes", workers: int | None = None,
-                   scheduler: str | None = None, progress: bool = True) -> BatchReport:
+                   scheduler: str | None = None, progress: bool = True,
+                   force: bool = False) -> BatchReport:
     """Identify every recording of ``inputs`` into ``out_dir`` (see the module docstring).
 
     Parameters
     ----------
     inputs
-        Catalog files, directories or recordings (:func:`resolve_inputs`).
+        Catalog files or DataFrames, directories or recordings (:func:`resolve_inputs`).
     out_dir
-        Result directory (created if missing).
+        Result directory (created if missing; locked while the batch writes it).
     options : reduction.identify.IdentifyOptions
         The identification options (the same for every recording).
     executor
@@ -320,50 +417,58 @@ def batch_identify(inputs: Iterable[str], out_dir: str | os.PathLike[str], *, op
         :data:`MAX_WORKERS_PER_CPU` per CPU available, unless ``scheduler`` is given).
     progress
         Show a tqdm bar on stderr.
+    force
+        Replace the result of another recording that has the same name (stem) in ``out_dir``;
+        without it such a batch is refused before anything is computed.
 
     Raises
     ------
     BadInputError
-        An unknown executor, too many workers, no recording, two recordings with the same stem,
+        An unknown executor, a bad scheduler address, too many workers, no recording, two
+        recordings with the same stem, a hidden name, a result of another recording in the way,
         a bad out_dir.
     """
+    from kneerig import outputs
+
     if executor not in EXECUTORS:
         raise BadInputError(f"--executor must be one of {', '.join(EXECUTORS)}, got {executor!r}")
     if scheduler and executor != "dask":
         raise BadInputError("--scheduler needs --executor dask")
+    if scheduler:
+        scheduler = check_scheduler(scheduler)
     if workers is not None and workers < 1:
         raise BadInputError(f"--workers must be >= 1, got {workers}")
     cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
     if workers is not None and not scheduler and workers > MAX_WORKERS_PER_CPU * cpus:
         raise BadInputError(f"--workers {workers}: at most {MAX_WORKERS_PER_CPU * cpus} worker "
                             f"processes here ({MAX_WORKERS_PER_CPU} per CPU, {cpus} CPUs available)")
-    paths = resolve_inputs(list(inputs))
-    if not paths:
+    items = resolve_inputs(list(inputs))
+    if not items:
         raise BadInputError("no recording (*.mcap) found in the inputs")
     stems: dict[str, str] = {}
-    for p in paths:
-        stem = Path(p).stem
-        if stem in stems:
-            raise BadInputError(f"{p} and {stems[stem]} have the same stem {stem!r}; their results "
-                                "would share one file")
-        stems[stem] = p
+    for b in items:
+        if b.stem.startswith("."):
+            raise BadInputError(f"{b.given}: a name starting with '.' cannot name a result (the "
+                                f"result directory's hidden files, such as {CACHE_NAME}, are "
+                                "its own); rename the recording")
+        if b.stem in stems:
+            raise BadInputError(f"{b.given} and {stems[b.stem]} have the same stem {b.stem!r}; "
+                                "their results would share one file")
+        stems[b.stem] = b.given
     out = os.fspath(out_dir)
-    try:
-        os.makedirs(out, exist_ok=True)
-    except OSError as error:
-        raise BadInputError(f"--out {out}: cannot create the directory ({error.strerror})") from None
-    if not os.path.isdir(out):
-        raise BadInputError(f"--out {out} is not a directory")
-
-    start = _Start(_EXECUTORS[executor](workers or max(1, min(len(paths), cpus)), scheduler))
-    cache = load_cache(out)
-    if any(Path(p).stem not in cache for p in paths):
-        start.begin()  # certain work: the workers start while the cached inputs are hashed
-    try:
-        return _batch(paths, out, options=options, executor=executor, start=start, cache=cache,
-                      progress=progress)
-    finally:
-        start.close()
+    with outputs.transaction(inputs=[("CATALOG_OR_FILES", b.path) for b in items],
+                             force=force) as tx:
+        tx.directory("--out", out)
+        start = _Start(_EXECUTORS[executor](workers or max(1, min(len(items), cpus)), scheduler))
+        try:
+            cache = load_cache(out)
+            plan = _plan(items, out, options=options, cache=cache, force=force or tx.force)
+            if plan.todo:
+                start.begin()  # certain work: the workers start while the cached inputs are hashed
+            return _batch(items, out, tx=tx, plan=plan, options=options, executor=executor,
+                          start=start, cache=cache, progress=progress)
+        finally:
+            start.close()
 
 
 class _Start:
@@ -398,89 +503,172 @@ class _Start:
         self.engine.close()
 
 
-def _batch(paths: list[str], out: str, *, options: Any, executor: str, start: _Start,
-           cache: dict[str, Any], progress: bool) -> BatchReport:
-    report = BatchReport()
-    entries: dict[str, dict[str, Any]] = {}
-    todo: list[str] = []
-    keys: dict[str, tuple[str, str] | None] = {}
+@dataclass
+class _Plan:
+    """What a batch will do, decided before anything is computed: each recording's report
+    entry, the ones to compute (with their cache key and SHA-256 when already hashed), and the
+    ones that failed before computing (a file that cannot be read, a hash unlike the catalog's)."""
+
+    entries: dict[str, dict[str, Any]]
+    todo: list[BatchInput]
+    keys: dict[str, tuple[str, str] | None]
+    failed: list[tuple[BatchInput, str]]
+
+
+def _sha_or_error(b: BatchInput) -> tuple[str | None, str | None]:
     from kneerig.inputs import sha256_file
 
-    for p in paths:
-        stem = Path(p).stem
-        entry: dict[str, Any] = {"recording": p, "stem": stem}
-        entries[p] = entry
-        if stem not in cache:
+    try:
+        return sha256_file(b.path), None
+    except KneerigError as error:  # missing, a directory, a FIFO: that recording's error
+        return None, str(error)
+    except OSError as error:
+        return None, f"{b.path}: cannot read ({error.strerror or error})"
+
+
+def _plan(items: list[BatchInput], out: str, *, options: Any, cache: dict[str, Any],
+          force: bool) -> _Plan:
+    """Hash what the cache or an existing result needs, and refuse up front (unless ``force``)
+    a batch that would replace the result of a different recording: an existing
+    ``<stem>.json`` whose input was another file (another path and another SHA-256), or a file
+    of that name that is not a kneerig result."""
+    entries: dict[str, dict[str, Any]] = {}
+    todo: list[BatchInput] = []
+    keys: dict[str, tuple[str, str] | None] = {}
+    failed: list[tuple[BatchInput, str]] = []
+    for b in items:
+        entries[b.path] = {"recording": b.path, "stem": b.stem}
+        owner_path, owner_sha, exists = _result_owner(out, b.stem, cache)
+        sha = error = None
+        if b.stem in cache or exists:
+            sha, error = _sha_or_error(b)
+        if exists and not force:
+            same_path = bool(owner_path) and _same_path(owner_path, b.path)
+            if owner_sha is None and owner_path is None:
+                raise BadInputError(f"--out {os.path.join(out, b.stem + '.json')} exists and is "
+                                    f"not a kneerig result; the result of {b.given} would "
+                                    "replace it (use --force, or another --out)")
+            if not same_path and (sha is None or sha != owner_sha):
+                raise BadInputError(
+                    f"--out {os.path.join(out, b.stem + '.json')} is the result of another "
+                    f"recording ({owner_path}, SHA-256 {owner_sha}); {b.given} has the same name "
+                    "(use another --out, rename the recording, or --force to replace it)")
+        if error is not None:
+            failed.append((b, error))
+            continue
+        if sha is not None and b.expected_sha256 is not None and sha != b.expected_sha256:
+            failed.append((b, _hash_mismatch(b.path, sha, b.expected_sha256)))
+            continue
+        if sha is None:
             # no result to validate: computed, and keyed by the SHA-256 that identify itself
             # takes of the file it reads (one hash per file, of exactly what was reduced)
-            keys[p] = None
-            todo.append(p)
+            keys[b.path] = None
+            todo.append(b)
             continue
-        try:
-            sha = sha256_file(p)
-        except KneerigError as error:  # missing, a directory, a FIFO: that recording's error
-            _fail(out, p, str(error), entry, report)
-            continue
-        except OSError as error:
-            _fail(out, p, f"{p}: cannot read ({error.strerror or error})", entry, report)
-            continue
-        key = cache_key(p, sha, options)
-        keys[p] = (key, sha)
-        result = os.path.join(out, f"{stem}.json")
-        old = cache.get(stem, {})
+        key = cache_key(b.path, sha, options)
+        keys[b.path] = (key, sha)
+        result = os.path.join(out, f"{b.stem}.json")
+        old = cache.get(b.stem, {})
         if old.get("key") == key and _file_sha(result) == old.get("result_sha256"):
-            entry.update(status="cached", result=result)
-            report.cached += 1
+            entries[b.path].update(status="cached", result=result)
         else:
-            todo.append(p)
+            todo.append(b)
+    return _Plan(entries, todo, keys, failed)
 
-    last_save = time.monotonic()
+
+def _same_path(a: str, b: str) -> bool:
+    return os.path.realpath(a) == os.path.realpath(b)
+
+
+def _hash_mismatch(path: str, got: str, expected: str) -> str:
+    return (f"{path}: its SHA-256 is {got}, the catalog's is {expected} (the file changed since "
+            "it was cataloged, or another file has its name)")
+
+
+class _Writer:
+    """The result directory's files, each a member of the batch's one directory output: staged,
+    then moved into place as its result arrives (Ctrl-C keeps the finished ones); the cache
+    saved atomically at most every :data:`_CACHE_SAVE_INTERVAL_S` and at the end."""
+
+    def __init__(self, tx: Any, out: str, cache: dict[str, Any]) -> None:
+        self.tx, self.out, self.cache = tx, out, cache
+        self.last_save = time.monotonic()
+        self.dirty = False  # the cache changed since it was read or saved
+
+    def file(self, name: str, text: str) -> str:
+        from kneerig.outputs import write_file
+
+        tmp = self.tx.member("--out", name, replace=True)
+        try:
+            write_file(tmp, text, option="--out", path=os.path.join(self.out, name))
+        except BaseException:
+            self.tx.discard(tmp)
+            raise
+        self.tx.commit(tmp)
+        return os.path.join(self.out, name)
+
+    def result(self, b: BatchInput, text: str, key_sha: tuple[str, str],
+               session: dict[str, Any] | None) -> str:
+        path = self.file(f"{b.stem}.json", text)
+        _remove(os.path.join(self.out, f"{b.stem}.error"))
+        key, sha = key_sha
+        self.dirty = True
+        self.cache[b.stem] = {"key": key, "input": b.path, "input_sha256": sha,
+                              "result_sha256": _text_sha(text), "session": session}
+        return path
+
+    def error(self, b: BatchInput, line: str) -> str:
+        self.dirty = self.dirty or self.cache.pop(b.stem, None) is not None
+        return self.file(f"{b.stem}.error", line + "\n")
+
+    def save_cache(self, *, now: bool = False) -> None:
+        if not self.dirty:
+            return
+        if now or time.monotonic() - self.last_save > _CACHE_SAVE_INTERVAL_S:
+            self.dirty = False
+            doc = {"format": CACHE_FORMAT, "recordings": self.cache}
+            self.file(CACHE_NAME, json.dumps(doc, indent=1, sort_keys=True) + "\n")
+            self.last_save = time.monotonic()
+
+
+def _batch(items: list[BatchInput], out: str, *, tx: Any, plan: _Plan, options: Any,
+           executor: str, start: _Start, cache: dict[str, Any], progress: bool) -> BatchReport:
+    report = BatchReport()
+    writer = _Writer(tx, out, cache)
+    for b, error in plan.failed:
+        _fail(writer, b, error, plan.entries[b.path], report)
+    report.cached = sum(1 for e in plan.entries.values() if e.get("status") == "cached")
+    by_path = {b.path: b for b in plan.todo}
     bar = None
     try:
-        if todo:
+        if plan.todo:
             from tqdm import tqdm
 
-            bar = tqdm(total=len(todo), desc=f"identify ({executor})", unit="rec",
+            bar = tqdm(total=len(plan.todo), desc=f"identify ({executor})", unit="rec",
                        file=sys.stderr, disable=not progress)
-            for p, text, error in start.wait().run(todo, options):
-                stem = Path(p).stem
-                entry = entries[p]
+            for path, text, error, session in start.wait().run(plan.todo, options):
+                b = by_path[path]
+                entry = plan.entries[path]
                 if error is not None:
-                    _fail(out, p, error, entry, report)
-                    cache.pop(stem, None)
+                    _fail(writer, b, error, entry, report)
                 else:
-                    result = os.path.join(out, f"{stem}.json")
-                    _write(out, p, f"{stem}.json", text, option="result")
-                    _remove(os.path.join(out, f"{stem}.error"))
-                    key, sha = keys[p] or _key_of_result(p, text, options)
-                    cache[stem] = {"key": key, "input": p, "input_sha256": sha,
-                                   "result_sha256": _text_sha(text), "session": _session_of(p)}
-                    entry.update(status="computed", result=result)
+                    key_sha = plan.keys[path] or _key_of_result(path, text, options)
+                    entry.update(status="computed", result=writer.result(b, text, key_sha, session))
                     report.computed += 1
                 bar.update(1)
-                if time.monotonic() - last_save > _CACHE_SAVE_INTERVAL_S:
-                    _save_cache(out, cache)
-                    last_save = time.monotonic()
+                writer.save_cache()
     finally:
         if bar is not None:
             bar.close()
-        _save_cache(out, cache)
-    report.results = [entries[p] for p in paths]
+        writer.save_cache(now=True)
+    report.results = [plan.entries[b.path] for b in items]
     return report
 
 
-def _write(out: str, recording: str, name: str, text: str, *, option: str) -> None:
-    from kneerig.outputs import OutputTransaction
-
-    with OutputTransaction(inputs=[("REC", recording)], force=True) as tx:
-        tx.write_text(option, os.path.join(out, name), text)
-
-
-def _fail(out: str, path: str, error: str, entry: dict[str, Any], report: BatchReport) -> None:
+def _fail(writer: _Writer, b: BatchInput, error: str, entry: dict[str, Any],
+          report: BatchReport) -> None:
     line = " ".join(error.split())
-    stem = Path(path).stem
-    _write(out, path, f"{stem}.error", line + "\n", option="error")
-    entry.update(status="failed", error=line, error_file=os.path.join(out, f"{stem}.error"))
+    entry.update(status="failed", error=line, error_file=writer.error(b, line))
     report.failed += 1
 
 

@@ -102,7 +102,27 @@ def _session(stem: str, doc: dict[str, Any], cache: dict[str, Any]) -> dict[str,
         from recordings.catalog import catalog_recording
 
         return catalog_recording(path, sha256=False)
-    return dict(prov.get("recording_session") or {})
+    from recordings.catalog import specimen_sha256
+
+    session = dict(prov.get("recording_session") or {})
+    return {**session, "specimen_sha256": specimen_sha256(session)}
+
+
+def _check_specimens(seen: dict[str, list[tuple[str, Any, Any]]]) -> None:
+    """Refuse recordings that carry one specimen id but are different specimens (another knee
+    side, or other recorded specimen properties: e.g. two simulated cohorts' ``specimen_000``):
+    averaged as one specimen they would make a knee that does not exist."""
+    for specimen, recs in seen.items():
+        sides = {side for _stem, side, _sha in recs if side is not None}
+        shas = {sha for _stem, _side, sha in recs if sha is not None}
+        if len(sides) > 1 or len(shas) > 1:
+            what = "knee sides " + "/".join(sorted(map(str, sides))) if len(sides) > 1 else \
+                "specimen properties"
+            a, b = recs[0][0], next(stem for stem, side, sha in recs
+                                   if (side, sha) != (recs[0][1], recs[0][2]))
+            raise BadInputError(f"specimen {specimen!r}: {a} and {b} carry this id but are different "
+                                f"specimens (different {what}); study them in separate result "
+                                "directories, or give the specimens distinct ids")
 
 
 @dataclass
@@ -172,6 +192,7 @@ def load_study(directory: str | os.PathLike[str]) -> tuple[Any, list[str]]:
     cache = load_cache(d)
     warnings: list[str] = []
     rows: list[dict[str, Any]] = []
+    seen: dict[str, list[tuple[str, Any, Any]]] = {}
     for path in sorted(d.glob("*.json")):
         if path.name.startswith("."):
             continue
@@ -188,6 +209,8 @@ def load_study(directory: str | os.PathLike[str]) -> tuple[Any, list[str]]:
             warnings.append(f"{path.name}: skipped (not an identify result)")
             continue
         s = _session(stem, doc, cache)
+        seen.setdefault(str(s.get("specimen_id")), []).append(
+            (stem, s.get("knee_side"), s.get("specimen_sha256")))
         ident = {"stem": stem, "specimen": s.get("specimen_id"), "side": s.get("knee_side"),
                  "condition": s.get("condition"), "flexion_deg": s.get("flexion_deg"),
                  "method": doc.get("method")}
@@ -197,6 +220,7 @@ def load_study(directory: str | os.PathLike[str]) -> tuple[Any, list[str]]:
                              "value": float("nan") if value is None else float(value)})
     if not rows:
         raise BadInputError(f"{os.fspath(directory)}: no identify result (*.json) to study")
+    _check_specimens(seen)
     frame = pd.DataFrame(rows, columns=[*_ID_COLUMNS, "series", "term", "value"])
     frame["flexion_deg"] = frame["flexion_deg"].astype("float64")
     return frame, warnings
@@ -258,10 +282,22 @@ def paired_table(recordings: Any, *, by: tuple[str, ...] = DEFAULT_BY,
 
 
 def study_tables(directory: str | os.PathLike[str], *, by: tuple[str, ...] = DEFAULT_BY,
-                 pair: tuple[str, str] = DEFAULT_PAIR) -> StudyTables:
-    """The study of a batch result directory (``kneerig study``)."""
-    by, pair = parse_by(by), parse_pair(pair)
+                 pair: tuple[str, str] | None = None) -> StudyTables:
+    """The study of a batch result directory (``kneerig study``).
+
+    ``pair``: the two series of the paired table; a series that no result holds is refused
+    (one line). None: :data:`DEFAULT_PAIR`, with a warning instead when a series is absent.
+    """
+    given = pair is not None
+    by, pair = parse_by(by), parse_pair(pair if given else DEFAULT_PAIR)
     recordings, warnings = load_study(directory)
+    found = sorted(set(recordings["series"].dropna()))
+    missing = [s for s in pair if s not in found]
+    if missing and not given:
+        warnings.append(f"no paired table: no result of series {', '.join(missing)}")
+    elif missing:
+        raise BadInputError(f"--pair {','.join(pair)}: no result of series {', '.join(missing)} "
+                            f"in {os.fspath(directory)} (its series: {', '.join(found)})")
     return StudyTables(recordings=recordings, summary=summary_table(recordings, by=by),
                        paired=paired_table(recordings, by=by, pair=pair), by=by, pair=pair,
                        warnings=warnings)

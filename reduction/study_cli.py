@@ -12,7 +12,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from kneerig.argtypes import path_text
+from kneerig.argtypes import input_path, output_path
 from kneerig.argtypes import positive_int as _positive_int
 from reduction.batch import MAX_WORKERS_PER_CPU
 
@@ -24,10 +24,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "catalog", help="list recordings (specimen, series, duration, complete?) from their summaries",
         description="One row per *.mcap file found (recursively): read from the MCAP summary and "
-        "metadata records only (no chunk is read, except with --check); SHA-256 of each file.")
-    p.add_argument("paths", nargs="+", type=path_text, metavar="DIR", help="directories (searched recursively) or files")
-    p.add_argument("--out", type=path_text, metavar="FILE.parquet", help="write the catalog as Parquet")
-    p.add_argument("--csv", type=path_text, metavar="FILE", help="write the catalog as CSV")
+        "metadata records only (no chunk is read, except with --check); SHA-256 of each file. "
+        "A catalog file names each recording by its path relative to the catalog file's folder.")
+    input_path(p, "paths", nargs="+", kind="path", content="recordings", reads=("**/*.mcap",),
+               metavar="DIR", help="directories (searched recursively) or files")
+    output_path(p, "--out", metavar="FILE.parquet",
+                help="write the catalog (Parquet for .parquet, CSV for .csv)")
+    output_path(p, "--csv", metavar="FILE.csv", help="write the catalog as CSV")
     p.add_argument("--json", action="store_true", help="print the rows as one JSON array")
     p.add_argument("--check", action="store_true",
                    help="run `kneerig check` on each file for the check column (reads every chunk)")
@@ -46,9 +49,11 @@ def register(sub: argparse._SubParsersAction) -> None:
         "(the `identify --json` document), DIR/<stem>.error for a failure; unchanged inputs "
         "with unchanged options are not recomputed (DIR/.cache.json). Exit 1 when a recording "
         "failed (the others are complete).")
-    bi.add_argument("inputs", nargs="+", type=path_text, metavar="CATALOG_OR_FILES",
-                    help="catalog .parquet/.csv files, directories, or .mcap files")
-    bi.add_argument("--out", required=True, type=path_text, metavar="DIR", help="result directory (created)")
+    input_path(bi, "inputs", nargs="+", kind="path", content="batch_inputs",
+               reads=("**/*.mcap",), metavar="CATALOG_OR_FILES",
+               help="catalog .parquet/.csv files, directories, or .mcap files")
+    output_path(bi, "--out", kind="directory", required=True, metavar="DIR",
+                help="result directory (created; locked while the batch writes it)")
     add_identify_options(bi)
     bi.add_argument("--executor", choices=("serial", "processes", "dask"), default=None,
                     help="serial, local worker processes (default), or dask (default with --scheduler)")
@@ -60,6 +65,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     bi.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     bi.add_argument("--json", action="store_true",
                     help='print {"computed", "cached", "failed", "results": [...]}')
+    bi.add_argument("--force", action="store_true",
+                    help="replace the result of another recording that has the same name in DIR "
+                         "(without it such a batch is refused before anything is computed)")
     bi.set_defaults(handler=run_batch_identify)
 
     s = sub.add_parser(
@@ -68,58 +76,52 @@ def register(sub: argparse._SubParsersAction) -> None:
         "and K_joint of each series and the validation counts; their mean, SD and t-based 95% "
         "confidence interval across specimens per group; paired differences between two series "
         "of the same specimen.")
-    s.add_argument("directory", type=path_text, metavar="DIR", help="a `kneerig batch identify` result directory")
+    input_path(s, "directory", kind="directory", content="batch_results",
+               reads=("*.json", "*.error", ".cache.json"), metavar="DIR",
+               help="a `kneerig batch identify` result directory")
     s.add_argument("--by", default="series,flexion", metavar="KEYS",
                    help="group keys among specimen, side, condition, series, flexion, method "
                    "(default series,flexion: statistics across specimens)")
-    s.add_argument("--pair", default="intact,acl_cut", metavar="A,B",
+    s.add_argument("--pair", default=None, metavar="A,B",
                    help="paired difference A - B between two series of each specimen "
                    "(default intact,acl_cut)")
     out = s.add_mutually_exclusive_group()
-    out.add_argument("--csv", type=path_text, metavar="FILE", help="write the statistics table (summary + paired) as CSV")
-    out.add_argument("--parquet", type=path_text, metavar="FILE", help="write the statistics table as Parquet")
+    output_path(out, "--csv", metavar="FILE", help="write the statistics table (summary + paired) as CSV")
+    output_path(out, "--parquet", metavar="FILE", help="write the statistics table as Parquet")
     s.add_argument("--force", action="store_true", help="overwrite an existing output file")
     s.add_argument("--json", action="store_true",
                    help='print {"recordings": [...], "summary": [...], "paired": [...]}')
     s.set_defaults(handler=run_study)
 
 
-def _frame_bytes(frame, kind: str) -> bytes:  # noqa: ANN001
+def _write_frame(option: str, path: str, frame, kind: str) -> None:  # noqa: ANN001
+    """Write ``frame`` to the command's declared output ``option`` (claimed before it ran)."""
     import io
+
+    from kneerig import outputs
 
     buf = io.BytesIO()
     if kind == "parquet":
         frame.to_parquet(buf, index=False)
     else:
         buf.write(frame.to_csv(index=False).encode("utf-8"))
-    return buf.getvalue()
-
-
-def _write_tables(outputs: list[tuple[str, str, bytes]], *, force: bool, inputs=()) -> None:  # noqa: ANN001
-    from kneerig.outputs import OutputTransaction
-
-    with OutputTransaction(inputs=inputs, force=force) as tx:
-        for option, path, data in outputs:
-            tmp = tx.path(option, path)
-            with open(tmp, "wb") as fh:
-                fh.write(data)
+    with outputs.transaction() as tx:
+        outputs.write_file(tx.path(option, path), buf.getvalue(), option=option, path=path)
 
 
 def run_catalog(args: argparse.Namespace) -> int:
     """Handler of ``kneerig catalog``."""
     import json
 
-    from recordings.catalog import catalog, catalog_frame
+    from recordings.catalog import catalog, catalog_format, catalog_frame, write_catalog
 
+    files = [(option, path, catalog_format(path, option=option, allowed=allowed))
+             for option, path, allowed in (("--out", args.out, ("parquet", "csv")),
+                                           ("--csv", args.csv, ("csv",))) if path]
     rows = catalog(args.paths, sha256=not args.no_sha256, check=args.check)
     frame = catalog_frame(rows)
-    outputs = []
-    if args.out:
-        outputs.append(("--out", args.out, _frame_bytes(frame, "parquet")))
-    if args.csv:
-        outputs.append(("--csv", args.csv, _frame_bytes(frame, "csv")))
-    if outputs:
-        _write_tables(outputs, force=args.force)
+    for option, path, fmt in files:
+        write_catalog(frame, path, option=option, fmt=fmt)
     if args.json:
         print(json.dumps(rows))
     else:
@@ -142,7 +144,7 @@ def run_batch_identify(args: argparse.Namespace) -> int:
     executor = args.executor or ("dask" if args.scheduler else "processes")
     report = batch_identify(args.inputs, args.out, options=identify_options_from_args(args), executor=executor,
                             workers=args.workers, scheduler=args.scheduler,
-                            progress=not args.no_progress)
+                            progress=not args.no_progress, force=args.force)
     if args.json:
         print(json.dumps(report.to_dict()))
     else:
@@ -159,12 +161,13 @@ def run_study(args: argparse.Namespace) -> int:
 
     from reduction.study import parse_by, parse_pair, study_tables
 
-    tables = study_tables(args.directory, by=parse_by(args.by), pair=parse_pair(args.pair))
+    tables = study_tables(args.directory, by=parse_by(args.by),
+                          pair=parse_pair(args.pair) if args.pair is not None else None)
     stats = tables.statistics()
     if args.csv or args.parquet:
         kind = "parquet" if args.parquet else "csv"
         path = args.parquet or args.csv
-        _write_tables([(f"--{kind}", path, _frame_bytes(stats, kind))], force=args.force)
+        _write_frame(f"--{kind}", path, stats, kind)
     if args.json:
         print(json.dumps(tables.to_dict()))
     else:
