@@ -81,8 +81,15 @@ def draw_cohort(n: int, *, seed: int, spread: CohortSpread | None = None) -> lis
         raise BadInputError(f"--seed must be >= 0, got {seed}")
     spread = spread or CohortSpread()
     seqs = np.random.SeedSequence(seed).spawn(n)
-    return [draw_specimen_doc(np.random.default_rng(s), spread=spread, specimen_id=f"specimen_{i:03d}")
+    return [draw_specimen_doc(np.random.default_rng(s), spread=spread,
+                              specimen_id=cohort_specimen_id(seed, i))
             for i, s in enumerate(seqs)]
+
+
+def cohort_specimen_id(seed: int, index: int) -> str:
+    """The id (and file stem) of specimen ``index`` of the cohort drawn from ``seed``: unique
+    across cohorts, so that two cohorts' recordings in one study stay different specimens."""
+    return f"seed{int(seed)}_specimen_{int(index):03d}"
 
 
 def specimen_from_doc(doc: dict[str, Any]) -> SpecimenProperties:

@@ -236,6 +236,48 @@ def projected_recording_bytes(plan: ProtocolPlan, *, rate_hz: float, block_s: fl
             + n_applied_loads(plan) * BYTES_PER_LOAD_FILE + BYTES_FIXED_FILE)
 
 
+MCAP_CLOCK_MAX_NS = 2**64 - 1
+"""MCAP log times are unsigned 64-bit nanoseconds since 1970-01-01 UTC (to 2554-07-21)."""
+
+
+def session_start(opts: "SimulationOptions") -> "_dt.datetime":
+    """The session's start time (UTC when ``--start`` names no zone), checked: ISO 8601, and the
+    whole session (start + planned duration) on the MCAP clock (1970-01-01 to 2554-07-21 UTC);
+    one line, :class:`BadInputError`, otherwise."""
+    if opts.start is not None:
+        try:
+            start_dt = _dt.datetime.fromisoformat(opts.start)
+        except (TypeError, ValueError):
+            raise BadInputError(f"--start {opts.start!r} is not an ISO 8601 time") from None
+    elif opts.realtime:
+        start_dt = _dt.datetime.now(_dt.timezone.utc).replace(microsecond=0)
+    else:
+        start_dt = _dt.datetime.fromisoformat(DEFAULT_START)
+    if start_dt.tzinfo is None:
+        start_dt = start_dt.replace(tzinfo=_dt.timezone.utc)
+    try:
+        start_s = int(start_dt.timestamp())
+    except (OverflowError, OSError, ValueError):
+        start_s = -1
+    end_ns = (start_s + math.ceil(opts.plan.duration_s()) + 1) * 1_000_000_000
+    if start_s < 0 or end_ns > MCAP_CLOCK_MAX_NS:
+        raise BadInputError(f"--start {start_dt.isoformat()}: the session must lie on the MCAP "
+                            "clock (nanoseconds since 1970-01-01 UTC, up to 2554-07-21)")
+    return start_dt
+
+
+def option_warnings(opts: "SimulationOptions") -> list[str]:
+    """Options that are valid but change nothing: each named, so that no number differs from
+    what was asked without a word."""
+    from acquisition.options import SimulationOptions
+
+    out = []
+    if opts.noise == "none" and opts.nonlinearity != SimulationOptions().nonlinearity:
+        out.append(f"--nonlinearity {opts.nonlinearity:g} has no effect with --noise none (the "
+                   "noise-free linkage is linear); use --noise paper to simulate it")
+    return out
+
+
 def check_bounds(opts: "SimulationOptions") -> None:
     """Refuse (one line, :class:`BadInputError`) options whose sizes cannot work, before any work.
 
@@ -257,6 +299,7 @@ def check_bounds(opts: "SimulationOptions") -> None:
             f"{MAX_BLOCK_S:g} s (the file is flushed at least every {MAX_BLOCK_S:g} s)")
     if not (isinstance(opts.seed, int) and 0 <= opts.seed <= MAX_SEED):
         raise BadInputError(f"--seed {opts.seed!r}: allowed 0 to {MAX_SEED}")
+    session_start(opts)
     plan = opts.plan
     for key in ("settle_s", "baseline_s", "hold_s", "recovery_s"):
         value = float(getattr(plan, key))
@@ -279,8 +322,10 @@ def check_bounds(opts: "SimulationOptions") -> None:
             " repeats)")
 
 
-def check_disk_space(opts: "SimulationOptions", out_path: str) -> None:
-    """Refuse (one line) a recording whose projected size exceeds the free space where it goes."""
+def check_disk_space(opts: "SimulationOptions", out_path: str, *, need_bytes: float | None = None,
+                     what: str = "the recording") -> None:
+    """Refuse (one line) a recording whose projected size (or ``need_bytes``: a cohort's)
+    exceeds the free space where it goes."""
     import os
     import shutil
 
@@ -291,11 +336,12 @@ def check_disk_space(opts: "SimulationOptions", out_path: str) -> None:
         free = shutil.disk_usage(directory).free
     except OSError:
         return  # the output checks name a missing directory
-    need = projected_recording_bytes(opts.plan, rate_hz=opts.rate_hz, block_s=opts.block_s)
+    need = need_bytes if need_bytes is not None else \
+        projected_recording_bytes(opts.plan, rate_hz=opts.rate_hz, block_s=opts.block_s)
     allowed = DISK_FRACTION * free
     if need > allowed:
         raise BadInputError(
-            f"the recording would take about {human_bytes(need)} ({opts.plan.duration_s():.4g} s at "
+            f"{what} would take about {human_bytes(need)} ({opts.plan.duration_s():.4g} s at "
             f"{opts.rate_hz:g} Hz, about {BYTES_PER_SAMPLE:g} bytes per sample); allowed "
             f"{human_bytes(allowed)} ({DISK_FRACTION:.0%} of the {human_bytes(free)} free in "
             f"{directory})")
@@ -376,17 +422,7 @@ def prepare_simulation(opts: SimulationOptions) -> PreparedSimulation:
         raise BadInputError(f"--seed must be >= 0, got {opts.seed}")
     specimen = opts.specimen or SpecimenProperties.paper()
     noise = NoiseModel.paper(nonlinearity=opts.nonlinearity) if opts.noise == "paper" else NoiseModel.none()
-    if opts.start is not None:
-        try:
-            start_dt = _dt.datetime.fromisoformat(opts.start)
-        except ValueError:
-            raise BadInputError(f"start time {opts.start!r} is not ISO 8601") from None
-    elif opts.realtime:
-        start_dt = _dt.datetime.now(_dt.timezone.utc).replace(microsecond=0)
-    else:
-        start_dt = _dt.datetime.fromisoformat(DEFAULT_START)
-    if start_dt.tzinfo is None:
-        start_dt = start_dt.replace(tzinfo=_dt.timezone.utc)
+    start_dt = session_start(opts)
     start_ns = int(start_dt.timestamp()) * 1_000_000_000
     calibration_isl = isl_mod.default_calibration()
     true_isl, believed_isl = _linkage(opts)

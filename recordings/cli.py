@@ -16,19 +16,19 @@ def register(sub: argparse._SubParsersAction) -> None:
     """Add this stage's subcommands to the kneerig parser."""
     from acquisition.options import SimulationOptions
     from acquisition.protocol import ProtocolPlan
-    from kneerig.argtypes import path_text
+    from kneerig.argtypes import example, input_path, output_path
     from kneerig.options import add_options
     p = sub.add_parser("simulate", help="simulate the paper's experiment and write an MCAP recording",
                        description="Simulate a cadaveric knee test (ISL + six-axis load cell) and "
                                    "write the raw voltages to an MCAP recording.")
-    p.add_argument("--out", required=True, type=path_text, metavar="PATH",
-                   help="output .mcap file. A new path is written in place (a crash leaves a "
+    output_path(p, "--out", required=True, metavar="PATH",
+                help="output .mcap file. A new path is written in place (a crash leaves a "
                         "readable partial recording there); with --force over an existing "
                         "recording the session is recorded into PATH.partial.mcap (X.mcap -> "
                         "X.partial.mcap) and replaces PATH only when it completed: after a crash "
                         "or Ctrl-C the old recording is kept and the new one is left beside it")
-    p.add_argument("--specimen", type=path_text, metavar="FILE", help="specimen JSON (keys K_knee_rad, acl, cartilage); "
-                                                       "default: the paper's knee")
+    input_path(p, "--specimen", content="specimen", metavar="FILE",
+               help="specimen JSON (keys K_knee_rad, acl, cartilage); default: the paper's knee")
     add_options(p, SimulationOptions, ("seed", "rate_hz", "noise"))
     # the protocol's timing and repeats: flags, bounds, defaults and help from ProtocolPlan's fields
     add_options(p, ProtocolPlan, ("hold_s", "baseline_s", "recovery_s", "settle_s", "repeats"))
@@ -38,9 +38,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--magnitudes-intact", metavar="6 VALUES", help="comma-separated N, N mm (default: paper)")
     p.add_argument("--magnitudes-acl-cut", metavar="6 VALUES", help="comma-separated N, N mm (default: paper)")
     add_options(p, SimulationOptions, ("nonlinearity", "block_s", "isl_seed"))
-    p.add_argument("--calibration", type=path_text, metavar="FILE",
-                   help="an ISL calibration file (kneerig calibrate) written into the recording's "
-                        "calibration record, as a lab would; refused for another linkage")
+    input_path(p, "--calibration", content="isl_calibration", metavar="FILE",
+               help="an ISL calibration file (kneerig calibrate) written into the recording's "
+                    "calibration record, as a lab would; refused for another linkage")
     p.add_argument("--realtime", action="store_true", help="pace the writing in wall-clock time")
     add_options(p, SimulationOptions, ("speed",))
     p.add_argument("--start", metavar="ISO8601",
@@ -48,10 +48,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--force", action="store_true",
                    help="replace an existing output when the session completed")
     p.set_defaults(handler=run_simulate)
+    example(p, "--rate", "20", "--settle-s", "1", "--baseline-s", "0.5", "--hold-s", "1",
+            "--recovery-s", "0.5", "--repeats", "1", "--loads", "0", "--series", "intact")
 
     q = sub.add_parser("info", help="describe a recording (complete or cut off)",
                        description="Session metadata, channels, duration, events, completeness.")
-    q.add_argument("path", type=path_text, metavar="PATH")
+    input_path(q, "path", content="recording", metavar="PATH")
     q.add_argument("--json", action="store_true", help="machine-readable output")
     q.add_argument("--validate-crcs", dest="validate_crcs", action="store_true", default=True,
                    help="check chunk and data CRCs (the default; kept for old scripts)")
@@ -114,12 +116,12 @@ def run_simulate(args: argparse.Namespace) -> int:
     from recordings.writer import RecordingWriter, rig_channels
     from kneerig.errors import BadInputError
 
-    from kneerig.outputs import OutputTransaction, partial_path
+    from kneerig.outputs import begin, partial_path
 
     # --- everything that can be wrong with the input is checked before the file exists ---
     _check_output(args.out, args.force)
-    tx = OutputTransaction(inputs=[("--specimen", args.specimen),
-                                   ("--calibration", args.calibration)], force=args.force)
+    tx = begin(inputs=[("--specimen", args.specimen), ("--calibration", args.calibration)],
+               force=args.force)
     tx.check("--out", args.out)  # not the specimen, not a device, FIFO or link
     specimen = SpecimenProperties.from_file(args.specimen) if args.specimen else None
     series = tuple(s.strip() for s in args.series.split(",") if s.strip())
@@ -147,6 +149,10 @@ def run_simulate(args: argparse.Namespace) -> int:
                              specimen=specimen, isl_calibration=isl_calibration,
                              start=getattr(args, "start", None))
     check_simulate_bounds(opts, args.out)
+    from acquisition.simulate import option_warnings
+
+    for line in option_warnings(opts):
+        print(f"kneerig: warning: {line}", file=sys.stderr)
     if opts.speed != 1.0 and not opts.realtime:
         raise BadInputError(f"--speed {opts.speed:g} paces a --realtime session; without "
                             "--realtime the session is written as fast as it is computed")
@@ -194,6 +200,10 @@ def run_simulate(args: argparse.Namespace) -> int:
         if result.status == "completed" and write_path != args.out:
             tx.adopt("--out", write_path)  # the new recording replaces the old one now
         tx.commit()
+    except Exception:
+        if write_path != args.out:  # a failed replacement: the old recording stays, and the
+            _discard_partial(write_path)  # new one (reproducible from its seed) goes
+        raise
     finally:
         if sink is not writer:
             sink.end()  # idempotent: the display is done (or given up) when the engine is
@@ -211,11 +221,25 @@ def run_simulate(args: argparse.Namespace) -> int:
             print(f"kneerig: simulate aborted by signal {stop['signal']}; {args.out} finished "
                   f"cleanly ({result.n_samples} samples)", file=sys.stderr)
         return 130
+    if not getattr(args, "announce", True):  # a cohort's member: the cohort says what it wrote
+        return 0
     # one line on success: what was written (stdout stays free for pipelines)
     size_mb = os.path.getsize(args.out) / 1e6
     print(f"wrote {args.out}: {result.n_samples / prep.rate_hz:.1f} s, {size_mb:.1f} MB, "
           f"{result.n_samples} samples per stream, {writer._n_events} events", file=sys.stderr)
     return 0
+
+
+def _discard_partial(path: str) -> None:
+    """Remove the recording that was to replace ``--out`` (and its flush log) after a failure,
+    so that it does not block the next ``--force`` (a recording cut off by SIGKILL stays)."""
+    from recordings.writer import flushlog_path
+
+    for p in (path, flushlog_path(path)):
+        try:
+            os.unlink(p)
+        except FileNotFoundError:
+            pass
 
 
 def run_info(args: argparse.Namespace) -> int:

@@ -45,14 +45,14 @@ def test_simulate_cohort_writes_one_recording_each_truth_hidden(tmp_path: Path) 
     res = fork_run(*cmd, timeout=300)  # its own process, forked after kneerig's imports
     assert res.returncode == 0, res.stderr
     files = sorted(p.name for p in out.iterdir())
-    assert files == ["specimen_000.mcap", "specimen_001.mcap"]
+    assert files == ["seed3_specimen_000.mcap", "seed3_specimen_001.mcap"]
     docs = draw_cohort(2, seed=3)
     for i, doc in enumerate(docs):
         md = _metadata(out / files[i])
         truth = md["simulation_truth"]
         assert np.array_equal(truth["specimen"]["K_knee_rad"], doc["K_knee_rad"])
         assert truth["seed"] == recording_seed(3, i)
-        assert md["session"]["specimen_id"] == f"specimen_{i:03d}"
+        assert md["session"]["specimen_id"] == f"seed3_specimen_{i:03d}"
         for name, rec in md.items():  # the drawn stiffness appears nowhere but the truth record
             if name != "simulation_truth":
                 assert "K_knee_rad" not in json.dumps(rec), name

@@ -64,7 +64,7 @@ def _cohort_study(root: Path):
                  "--rate", "10", "--settle-s", "10", "--block-s", "2"]) == 0
     assert main(["batch", "identify", str(cohort), "--out", str(results), "--method", "lsq",
                  "--executor", "serial", "--no-progress"]) == 0
-    files = sorted(cohort.glob("specimen_*.mcap"))
+    files = sorted(cohort.glob("*_specimen_*.mcap"))
     truths = [read_truth(p) for p in files]
     assert len(truths) == N
     assert {_session(p)["block_samples"] for p in files} == {20}  # --block-s reached simulate
