@@ -9,8 +9,8 @@ import argparse
 import sys
 from typing import Any
 
-from kneerig.argtypes import (bounded_float, bounded_int, finite_float, nonnegative_float, path_text,
-                              positive_int)
+from kneerig.argtypes import (bounded_float, bounded_int, example, finite_float, input_path,
+                              nonnegative_float, output_path, positive_int)
 from kneerig.conventions import WRENCH_NAMES, WRENCH_UNITS
 from kneerig.errors import BadInputError
 from knee_model.sweep_parameters import MAX_SLACK_MM, MAX_STIFFNESS_N_PER_MM
@@ -29,11 +29,10 @@ DISK_FRACTION = 0.9
 
 
 def _add_knee_options(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--stiffness", type=path_text, metavar="FILE",
-                   help="knee JSON (keys K_knee_rad, acl, cartilage; e.g. an `identify --out` "
-                        "result); default: the paper's knee")
-    p.add_argument("--rerun", type=path_text, metavar="OUT.rrd",
-                   help="also write a rerun recording of the 3D scene")
+    input_path(p, "--stiffness", content="stiffness", metavar="FILE",
+               help="knee JSON (keys K_knee_rad, acl, cartilage; e.g. an `identify --out` "
+                    "result); default: the paper's knee")
+    output_path(p, "--rerun", metavar="OUT.rrd", help="also write a rerun recording of the 3D scene")
     p.add_argument("--force", action="store_true", help="overwrite existing output files")
 
 
@@ -114,6 +113,8 @@ def _k_draws(args: argparse.Namespace, knee, *, n_values: int = 1):
 
     draws.check_draws(args.draws, n_values=n_values)
     cov = draws.load_covariance(args.stiffness)
+    for line in draws.covariance_warnings(knee.K_knee, cov):
+        print(f"kneerig: warning: {line}", file=sys.stderr)
     return draws.draw_stiffness(knee.K_knee, cov, args.draws, seed=args.seed)
 
 
@@ -140,6 +141,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     _add_draw_options(pred)
     pred.add_argument("--json", action="store_true", help="print JSON")
     pred.set_defaults(handler=run_predict)
+    example(pred, "--fx", "10")
 
     from knee_model.sweep_parameters import SWEEP_LIMITS, SWEEP_PARAMETERS  # plain dicts: no numpy
 
@@ -165,9 +167,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     _add_graft_options(sw)
     _add_knee_options(sw)
     _add_draw_options(sw)
-    sw.add_argument("--csv", type=path_text, metavar="FILE", help="write the table as CSV")
+    output_path(sw, "--csv", metavar="FILE", help="write the table as CSV")
     sw.add_argument("--json", action="store_true", help="print JSON records")
     sw.set_defaults(handler=run_sweep)
+    example(sw, "acl_stiffness", "0", "10", "3")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -222,10 +225,10 @@ def _slack(args: argparse.Namespace, knee, force, f) -> tuple[float | None, floa
 
 def _outputs(args: argparse.Namespace):
     """The command's :class:`kneerig.outputs.OutputTransaction` (input: ``--stiffness``)."""
-    from kneerig.outputs import OutputTransaction
+    from kneerig.outputs import transaction
 
-    return OutputTransaction(inputs=[("--stiffness", getattr(args, "stiffness", None))],
-                             force=getattr(args, "force", False))
+    return transaction(inputs=[("--stiffness", getattr(args, "stiffness", None))],
+                       force=getattr(args, "force", False))
 
 
 def _magnitude(force) -> float:

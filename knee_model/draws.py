@@ -39,10 +39,18 @@ _TRIU = np.triu_indices(6)
 _TRIL = np.tril_indices(6)
 
 
+MIN_DRAWS = 2
+"""Fewest draws: a standard deviation and a 95% interval need two draws or more."""
+MAX_RELATIVE_SE = 1.0
+"""Above this ratio of a K_knee entry's standard error to the size of the matrix's entries on its
+row and column, the draws say more about the covariance than about the knee: warned."""
+
+
 def check_draws(n: int, *, n_values: int = 1) -> int:
     """``--draws`` bounds (one clear line)."""
-    if n < 1 or n > MAX_DRAWS:
-        raise BadInputError(f"--draws must be between 1 and {MAX_DRAWS}, got {n}")
+    if n < MIN_DRAWS or n > MAX_DRAWS:
+        raise BadInputError(f"--draws must be between {MIN_DRAWS} and {MAX_DRAWS}, got {n} (an SD "
+                            "and a 95% interval need two draws or more)")
     if n * n_values > MAX_SWEEP_DRAW_SOLVES:
         raise BadInputError(f"--draws {n} x {n_values} sweep values exceeds {MAX_SWEEP_DRAW_SOLVES} solves; "
                             "use fewer draws or points")
@@ -86,6 +94,23 @@ def load_covariance(path: str | None) -> np.ndarray:
         raise BadInputError(f"--draws: --stiffness {path!r} has no K_knee_cov or K_knee_spread_cov "
                             "(identify with --method lsq writes K_knee_cov)")
     return cov
+
+
+def covariance_warnings(K: np.ndarray, cov: np.ndarray) -> list[str]:
+    """Warnings about a covariance too wide for its ``K_knee`` (see :data:`MAX_RELATIVE_SE`):
+    the first-order draws then stiffen the knee far beyond it, and predictions collapse."""
+    K = np.asarray(K, dtype=float)
+    se = np.sqrt(np.maximum(np.diag(np.asarray(cov, dtype=float)), 0.0))
+    d = np.sqrt(np.abs(np.diag(K)))
+    scale = np.outer(d, d)[_TRIU]  # sqrt(K_ii K_jj): the size of entry ij (any units)
+    rel = se / np.maximum(scale, np.finfo(float).tiny)
+    worst = int(np.argmax(rel))
+    if not np.isfinite(rel[worst]) or rel[worst] > MAX_RELATIVE_SE:
+        i, j = _TRIU[0][worst], _TRIU[1][worst]
+        return [f"the covariance's standard error of K_knee[{DOF_REPORT_NAMES[i]},"
+                f"{DOF_REPORT_NAMES[j]}] is {rel[worst]:.3g} times the size of that entry: the "
+                "draws reflect the covariance, not the knee (check its units and values)"]
+    return []
 
 
 def spread_covariance(K_knees: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

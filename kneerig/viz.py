@@ -64,10 +64,9 @@ class Target:
 def add_output_options(parser: argparse.ArgumentParser, *, required: bool = True) -> None:
     """Add ``--save OUT.rrd | --spawn | --serve`` (one of them) and ``--port`` to ``parser``."""
     group = parser.add_mutually_exclusive_group(required=required)
-    from kneerig.argtypes import path_text
+    from kneerig.argtypes import output_path
 
-    group.add_argument("--save", type=path_text, metavar="OUT.rrd",
-                       help="write a rerun recording (.rrd)")
+    output_path(group, "--save", metavar="OUT.rrd", help="write a rerun recording (.rrd)")
     group.add_argument("--spawn", action="store_true", help="open a rerun viewer and stream to it")
     group.add_argument("--serve", action="store_true",
                        help=f"serve over gRPC on {SERVE_BIND_IP} (local connections only) "
@@ -76,6 +75,46 @@ def add_output_options(parser: argparse.ArgumentParser, *, required: bool = True
 
     parser.add_argument("--port", type=bounded_int(0, 65535), default=DEFAULT_SERVE_PORT,
                         help=f"port for --serve (default {DEFAULT_SERVE_PORT})")
+
+
+def check_serve_address(bind: str, port: int, *, port_option: str = "--port",
+                        bind_option: str = "--bind") -> None:
+    """Refuse (one line, :class:`BadInputError`) a server address that cannot be bound now: a
+    port in use, a port this user may not bind, an address that is not this machine's. Checked
+    before anything is written (rerun's own error is a traceback from its server thread)."""
+    import errno
+    import socket
+
+    if port == 0:
+        return  # the system picks a free port
+    family = socket.AF_INET6 if ":" in bind else socket.AF_INET
+    try:
+        with socket.socket(family, socket.SOCK_STREAM) as probe:
+            probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            probe.bind((bind, port))
+    except OSError as error:
+        if error.errno == errno.EADDRINUSE:
+            raise BadInputError(f"{port_option} {port}: the port is in use on {bind} (another "
+                                f"viewer or server?); choose another {port_option}") from None
+        if error.errno == errno.EADDRNOTAVAIL:
+            raise BadInputError(f"{bind_option} {bind}: not an address of this machine") from None
+        if error.errno == errno.EACCES:
+            raise BadInputError(f"{port_option} {port}: not allowed for this user (ports below "
+                                "1024 need privileges)") from None
+        raise BadInputError(f"{port_option} {port} on {bind}: cannot serve "
+                            f"({error.strerror or error})") from None
+
+
+def grpc_server_sink(bind: str, port: int, *, port_option: str = "--port") -> Any:
+    """rerun's gRPC server sink on ``bind``:``port``, or one line naming the port."""
+    import rerun as rr
+
+    check_serve_address(bind, port, port_option=port_option)
+    try:
+        return rr.GrpcServerSink(bind_ip=bind, port=port)
+    except (RuntimeError, OSError) as error:
+        raise BadInputError(f"{port_option} {port} on {bind}: cannot serve "
+                            f"({' '.join(str(error).split())[:160]})") from None
 
 
 def target_from_args(args: argparse.Namespace) -> Target:
@@ -92,6 +131,7 @@ def target_from_args(args: argparse.Namespace) -> Target:
         port = int(getattr(args, "port", DEFAULT_SERVE_PORT))
         if not 0 <= port <= 65535:
             raise BadInputError(f"--port {port} is not a TCP port (0..65535)")
+        check_serve_address(SERVE_BIND_IP, port)
         quiet_rerun_log()
         return Target("serve", port=port)
     raise BadInputError("choose one of --save OUT.rrd, --spawn, --serve")
@@ -202,7 +242,7 @@ def open_stream(
                 print(f"streaming to a rerun viewer on {viewer.url} ({SERVE_BIND_IP} only)", file=sys.stderr)
                 viewer.start_watchdog()
             else:
-                sink = rr.GrpcServerSink(bind_ip=SERVE_BIND_IP, port=target.port)
+                sink = grpc_server_sink(SERVE_BIND_IP, target.port)
                 rec.set_sinks(sink, default_blueprint=blueprint)
                 print(f"serving on {sink.uri} (127.0.0.1 only); connect with `rerun --connect "
                       f"{sink.uri}`; Ctrl-C to stop", file=sys.stderr)

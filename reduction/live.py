@@ -799,6 +799,7 @@ class LiveTarget:
     path: str | None = None
     bind: str = SERVE_BIND_IP
     port: int = DEFAULT_SERVE_PORT
+    port_option: str = "--port"  # how the port's option is spelled in a message
 
 
 def parse_live(text: str) -> LiveTarget:
@@ -863,7 +864,9 @@ class LiveStream:
                 rec.set_sinks(rr.GrpcSink(self.viewer.url), default_blueprint=blueprint)
                 note(f"live view: streaming to a rerun viewer on {self.viewer.url}")
             elif target.mode == "serve":
-                sink = rr.GrpcServerSink(bind_ip=target.bind, port=target.port)
+                from kneerig.viz import grpc_server_sink
+
+                sink = grpc_server_sink(target.bind, target.port, port_option=target.port_option)
                 rec.set_sinks(sink, default_blueprint=blueprint)
                 note(f"live view: serving on {sink.uri} (bound to {target.bind}); connect with "
                      f"`rerun --connect {sink.uri}`")

@@ -12,7 +12,7 @@ import argparse
 import sys
 from typing import Any
 
-from kneerig.argtypes import bounded_float, bounded_int, path_text
+from kneerig.argtypes import bounded_float, bounded_int, input_path, output_path
 from kneerig.options import add_options
 from kneerig.viz import DEFAULT_SERVE_PORT as DEFAULT_PORT
 from kneerig.viz import SERVE_BIND_IP as DEFAULT_BIND
@@ -43,8 +43,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     """Extend ``simulate`` with the live view; add ``follow``."""
     sim = sub.choices.get("simulate")
     if sim is not None:
-        sim.add_argument("--live", type=_live_type, action=_LiveAction, metavar="MODE",
-                         help="while recording, stream to rerun: spawn (a viewer), serve (a gRPC "
+        output_path(sim, "--live", type=_live_type, action=_LiveAction, metavar="MODE",
+                    path_of=lambda target: target.path if target.mode == "save" else None,
+                    template="save={}",
+                    help="while recording, stream to rerun: spawn (a viewer), serve (a gRPC "
                               "server on --bind), connect[=HOST:PORT|URL] (a running viewer; "
                               f"default {DEFAULT_BIND}:{DEFAULT_PORT}) or save=OUT.rrd. The "
                               "recording never waits for the display (use with --realtime)")
@@ -60,9 +62,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                                    "every 2 s): show everything so far in rerun (as replay, plus "
                                    "the operator cues), then keep up until session_end or Ctrl-C. "
                                    "A cut-off file is shown as far as it goes.")
-    p.add_argument("recording", type=path_text, metavar="REC")
+    input_path(p, "recording", content="recording", metavar="REC")
     out = p.add_mutually_exclusive_group(required=True)
-    out.add_argument("--save", type=path_text, metavar="OUT.rrd", help="write a rerun recording")
+    output_path(out, "--save", metavar="OUT.rrd", help="write a rerun recording")
     out.add_argument("--spawn", action="store_true", help="open a rerun viewer")
     out.add_argument("--serve", action="store_true", help="serve over gRPC on --bind")
     p.add_argument("--bind", default=DEFAULT_BIND, metavar="IP",
@@ -79,15 +81,18 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(handler=run_follow)
 
 
-def _check_bind(bind: str) -> str:
+def _check_bind(bind: str, port: int, *, port_option: str = "--port") -> str:
+    """The server address ``--bind``, checked with its port (one line unless both can be bound)."""
     import ipaddress
 
     from kneerig.errors import BadInputError
+    from kneerig.viz import check_serve_address
 
     try:
         ip = ipaddress.ip_address(bind)
     except ValueError:
         raise BadInputError(f"--bind must be an IP address, got {bind!r}") from None
+    check_serve_address(str(ip), port, port_option=port_option)
     if not ip.is_loopback:
         print(f"kneerig: note: serving on {bind}: other machines can connect", file=sys.stderr)
     return str(ip)
@@ -100,32 +105,39 @@ def _wrap(args: argparse.Namespace, writer: Any, *, session: dict[str, Any],
     import os
 
     from kneerig.errors import BadInputError
-    from kneerig.outputs import OutputTransaction, partial_path
+    from kneerig import outputs
+    from kneerig.outputs import partial_path
     from reduction.live import make_live_tee, note
 
     target = args.live
     if target.mode == "serve":
-        target = dataclasses.replace(target, bind=_check_bind(args.bind), port=args.live_port)
-    tx = None
+        target = dataclasses.replace(target, port=args.live_port, port_option="--live-port",
+                                     bind=_check_bind(args.bind, args.live_port,
+                                                      port_option="--live-port"))
+    tx = tmp = None
     if target.mode == "save":
         here = os.path.realpath(target.path)
         if here in (os.path.realpath(args.out), os.path.realpath(partial_path(args.out))):
             raise BadInputError(f"--live save={target.path} is the recording --out {args.out}")
-        tx = OutputTransaction(inputs=[("--specimen", args.specimen), ("--out", args.out)],
-                               force=args.force)
+        # the command's transaction (it claimed --live's file): the view's file is moved into
+        # place when the view ends, whatever becomes of the recording
+        tx = outputs.begin(inputs=[("--specimen", args.specimen)], force=args.force)
+        own = tx is not outputs.current()
         try:
-            target = dataclasses.replace(target, path=tx.path("--live save", target.path))
+            tmp = tx.path("--live", target.path)
         except BaseException:
-            tx.close()
+            if own:
+                tx.close()
             raise
+        target = dataclasses.replace(target, path=tmp)
 
     def on_end(ok: bool) -> None:
         if tx is None:
             return
         if ok:
-            tx.commit()
+            tx.commit() if own else tx.commit(tmp)
         else:
-            tx.close()
+            tx.close() if own else tx.discard(tmp)
             note(f"--live save={args.live.path} was not written (the live view failed)")
 
     try:
@@ -152,7 +164,7 @@ def run_follow(args: argparse.Namespace) -> int:
     import time
 
     from kneerig.errors import ViewerError
-    from kneerig.outputs import OutputTransaction
+    from kneerig.outputs import transaction
     from reduction.follow import follow_recording
     from reduction.live import LiveStream, LiveTarget, live_blueprint
 
@@ -160,8 +172,8 @@ def run_follow(args: argparse.Namespace) -> int:
         from kneerig.viewer import check_can_spawn
 
         check_can_spawn()
-    bind = _check_bind(args.bind) if args.serve else DEFAULT_BIND
-    with OutputTransaction(inputs=[("REC", args.recording)], force=args.force) as tx:
+    bind = _check_bind(args.bind, args.port) if args.serve else DEFAULT_BIND
+    with transaction(inputs=[("REC", args.recording)], force=args.force) as tx:
         if args.save:
             target = LiveTarget("save", path=tx.path("--save", args.save))
         else:
