@@ -45,7 +45,7 @@ import struct
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Sequence
 
 import numpy as np
 
@@ -102,6 +102,17 @@ DEFAULT_LAG_WARN_MS = 10.0
 DEFAULT_MAX_LAG_MS = 200.0
 DECIMATE_TO_S = 0.005  # the lag estimate works on the 50 ms-smoothed signals at >= 5 ms spacing
 DEFAULT_END_WINDOW_S = 0.5
+MAX_DT_MS = 3_600_000.0
+"""Largest ``Actual dt`` accepted (one hour): a larger step is not a control loop's."""
+GAP_WARN_FACTOR = 100.0
+"""A step of ``Actual dt`` this many times its median (and above 1 s) is a gap: warned about."""
+MAX_ABS_TRANSLATION_MM = 1e4
+MAX_ABS_ROTATION_RAD = 1e4 * RAD_PER_DEG
+MAX_ABS_FORCE_N = 1e6
+MAX_ABS_MOMENT_NMM = 1e9
+"""Bounds on every absolute joint coordinate (offset applied) and load (10 m, 10^4 deg, 1 MN,
+1 MN m): beyond them a channel is not a knee's motion or load (a wrong scale, garbage), and
+its squares would overflow the fits."""
 M_TO_MM = 1000.0
 NM_TO_NMM = 1000.0
 MS_TO_S = 1e-3
@@ -255,6 +266,8 @@ class SimVitroTrial:
         None if the loads do not vary.
     shift_ms : float
         The correction applied: kinematics moved this much earlier (``--shift-ms``).
+    lag_se_ms : float or None
+        The lag's standard error (:func:`estimate_lag`), None if not estimated.
     """
 
     name: str
@@ -277,6 +290,10 @@ class SimVitroTrial:
     warnings: list[str] = field(default_factory=list)
     lag_ms: float | None = None
     shift_ms: float = 0.0
+    lag_se_ms: float | None = None
+    tdms_source: str = ""
+    """The key of ``sources`` that is the trial's TDMS file ("" if unknown): its SHA-256 is the
+    trial's content (:attr:`content_sha256`)."""
     record_blocks: tuple[np.ndarray, np.ndarray] | None = field(default=None, repr=False, compare=False)
     """``(jcs7 (n, 7), loads (n, 6 or 12))``: the arrays the trial's are views of (the recording's
     sample-block columns), or None."""
@@ -334,6 +351,13 @@ class SimVitroTrial:
     @property
     def n_samples(self) -> int:
         return int(self.time_s.shape[0])
+
+    @property
+    def content_sha256(self) -> str | None:
+        """The SHA-256 of the trial's TDMS file (its content), or None if not recorded."""
+        if not self.tdms_source:
+            return None
+        return self.sources.get(self.tdms_source) or None
 
     def poses(self) -> np.ndarray:
         """Tibial poses in the femoral frame ``(n, 4, 4)`` (kneerig axes, mirrored for a left knee)."""
@@ -580,26 +604,39 @@ def _unquote(value: str) -> str:
 _ARRAY_RE = re.compile(r"^<size\(s\)=\s*(\d+)\s*>\s*(.*)$", re.S)
 
 
-def parse_position_offset(cfg: configparser.ConfigParser, where: str) -> np.ndarray:
-    """``[Knee JCS] Position Offset (m,rad)`` -> ``(6,)`` (m, m, m, rad, rad, rad) as written."""
-    if not cfg.has_section("Knee JCS"):
-        raise SimVitroError(f"{where}: no [Knee JCS] section")
+OFFSET_SECTIONS = ("Knee JCS", "JCS")
+"""Sections that may hold the Position Offset: simVITRO's ``[Knee JCS]``, else ``[JCS]`` (the
+spelling of KneeHub's calibration documents; accepted with a warning)."""
+
+
+def parse_position_offset(cfg: configparser.ConfigParser, where: str, *,
+                          warnings: list[str] | None = None) -> np.ndarray:
+    """``[Knee JCS] Position Offset (m,rad)`` -> ``(6,)`` (m, m, m, rad, rad, rad) as written.
+
+    Without a ``[Knee JCS]`` section, ``[JCS]``'s is read and a warning saying so is appended to
+    ``warnings`` (if given)."""
     key = "Position Offset (m,rad)"
-    if not cfg.has_option("Knee JCS", key):
-        raise SimVitroError(f"{where}: [Knee JCS] has no {key!r}")
-    raw = _unquote(cfg.get("Knee JCS", key))
+    section = next((s for s in OFFSET_SECTIONS if cfg.has_section(s)), None)
+    if section is None:
+        raise SimVitroError(f"{where}: no [Knee JCS] section (nor [JCS])")
+    if not cfg.has_option(section, key):
+        raise SimVitroError(f"{where}: [{section}] has no {key!r}")
+    if section != "Knee JCS" and warnings is not None:
+        warnings.append(f"{where}: the Position Offset read from [{section}] (no [Knee JCS] "
+                        "section; KneeHub's spelling)")
+    raw = _unquote(cfg.get(section, key))
     m = _ARRAY_RE.match(raw)
     if not m:
-        raise SimVitroError(f"{where}: [Knee JCS] {key} is not '<size(s)=6> m1 m2 m3 r1 r2 r3': {raw[:60]!r}")
+        raise SimVitroError(f"{where}: [{section}] {key} is not '<size(s)=6> m1 m2 m3 r1 r2 r3': {raw[:60]!r}")
     try:
         values = np.array([float(tok) for tok in m.group(2).split()], dtype=float)
     except ValueError:
-        raise SimVitroError(f"{where}: [Knee JCS] {key} has a non-numeric value: {raw[:60]!r}") from None
+        raise SimVitroError(f"{where}: [{section}] {key} has a non-numeric value: {raw[:60]!r}") from None
     if int(m.group(1)) != 6 or values.shape != (6,):
-        raise SimVitroError(f"{where}: [Knee JCS] {key} must hold 6 values (size {m.group(1)}, "
+        raise SimVitroError(f"{where}: [{section}] {key} must hold 6 values (size {m.group(1)}, "
                             f"{values.size} given)")
     if not np.all(np.isfinite(values)):
-        raise SimVitroError(f"{where}: [Knee JCS] {key} has non-finite values")
+        raise SimVitroError(f"{where}: [{section}] {key} has non-finite values")
     return values
 
 
@@ -646,7 +683,20 @@ def _norm_unit(unit: str) -> str:
     return "".join(str(unit).split()).lower()
 
 
-def _channel(tdms: Any, group: str, name: str, unit: str, where: str) -> np.ndarray:
+UNIT_PROPERTIES = ("unit_string", "NI_UnitDescription")
+"""Channel properties that carry a unit: npTDMS/DIAdem's ``unit_string``, else
+``NI_UnitDescription`` (what the public Open Knee(s) processing code reads; accepted with a
+warning). When both are present, both must match."""
+
+
+def _unit_matches(found: Any, unit: str) -> bool:
+    return _norm_unit(found) in _UNIT_ALIASES[unit] or _norm_unit(found) == unit.lower()
+
+
+def _channel(tdms: Any, group: str, name: str, unit: str, where: str,
+             from_description: list[str] | None = None) -> np.ndarray:
+    """The channel's values, its unit checked; ``from_description`` collects the channels whose
+    unit came from ``NI_UnitDescription`` alone."""
     try:
         g = tdms[group]
     except KeyError:
@@ -655,11 +705,16 @@ def _channel(tdms: Any, group: str, name: str, unit: str, where: str) -> np.ndar
         ch = g[name]
     except KeyError:
         raise SimVitroError(f"{where}: group {group!r} has no channel {name!r}") from None
-    found = ch.properties.get("unit_string")
-    if found is None:
-        raise SimVitroError(f"{where}: {group}/{name} has no unit_string (expected {unit!r})")
-    if _norm_unit(found) not in _UNIT_ALIASES[unit] and _norm_unit(found) != unit.lower():
-        raise SimVitroError(f"{where}: {group}/{name} has unit {found!r}, expected {unit!r}")
+    given = [(prop, ch.properties[prop]) for prop in UNIT_PROPERTIES if prop in ch.properties]
+    if not given:
+        raise SimVitroError(f"{where}: {group}/{name} has no unit_string (nor NI_UnitDescription; "
+                            f"expected {unit!r})")
+    for prop, found in given:
+        if not _unit_matches(found, unit):
+            shown = "unit" if prop == "unit_string" else prop
+            raise SimVitroError(f"{where}: {group}/{name} has {shown} {found!r}, expected {unit!r}")
+    if given[0][0] != "unit_string" and from_description is not None:
+        from_description.append(f"{group}/{name}")
     try:
         data = np.asarray(ch[:], dtype=float)
     except (TypeError, ValueError):
@@ -774,7 +829,8 @@ def read_trial(
         data = _read_bytes(Path(setup_cfg))
         sources[str(setup_cfg)] = _sha256(data)
         setup_text, setup_where = data.decode("latin-1"), str(setup_cfg)
-    offset_m_rad = parse_position_offset(_parse_cfg(state_text, state_where), state_where)
+    offset_m_rad = parse_position_offset(_parse_cfg(state_text, state_where), state_where,
+                                         warnings=warnings)
     file_side = None
     if setup_text is not None:
         file_side = parse_specimen_side(_parse_cfg(setup_text, setup_where), setup_where)
@@ -871,16 +927,22 @@ def _parse_trial(raw: memoryview, tdms_path: Path, path: Path, *, conv: Conventi
         warnings.append(f"{where}: npTDMS: {note}")
 
     # every channel checked (group, name, unit, length) before any array is built
-    _same_lengths(tdms, GROUP_KINEMATICS, KINEMATIC_CHANNELS, where)
-    kin = [_channel(tdms, GROUP_KINEMATICS, c, u, where) for c, u in zip(KINEMATIC_CHANNELS, KINEMATIC_UNITS)]
-    _same_lengths(tdms, GROUP_LOADS, LOAD_CHANNELS, where)
-    loads = [_channel(tdms, GROUP_LOADS, c, u, where) for c, u in zip(LOAD_CHANNELS, LOAD_UNITS)]
+    from_description: list[str] = []
+
+    def channels(group: str, names: tuple[str, ...], units: tuple[str, ...]) -> list[np.ndarray]:
+        _same_lengths(tdms, group, names, where)
+        return [_channel(tdms, group, c, u, where, from_description) for c, u in zip(names, units)]
+
+    kin = channels(GROUP_KINEMATICS, KINEMATIC_CHANNELS, KINEMATIC_UNITS)
+    loads = channels(GROUP_LOADS, LOAD_CHANNELS, LOAD_UNITS)
     commanded = None
     if GROUP_DESIRED in [g.name for g in tdms.groups()]:
-        _same_lengths(tdms, GROUP_DESIRED, LOAD_CHANNELS, where)
-        commanded = [_channel(tdms, GROUP_DESIRED, c, u, where) for c, u in zip(LOAD_CHANNELS, LOAD_UNITS)]
-    flexion_deg_ch = _channel(tdms, GROUP_FLEXION, CHANNEL_FLEXION, "deg", where)
-    dt_ms = _channel(tdms, GROUP_TIMING, CHANNEL_DT, "ms", where)
+        commanded = channels(GROUP_DESIRED, LOAD_CHANNELS, LOAD_UNITS)
+    flexion_deg_ch = _channel(tdms, GROUP_FLEXION, CHANNEL_FLEXION, "deg", where, from_description)
+    dt_ms = _channel(tdms, GROUP_TIMING, CHANNEL_DT, "ms", where, from_description)
+    if from_description:
+        warnings.append(f"{where}: the units of {len(from_description)} channel(s) read from "
+                        f"NI_UnitDescription (no unit_string), e.g. {from_description[0]}")
     n = kin[0].shape[0]
     for label, arr in (("State.JCS Load", loads[0]), ("Kinetics.JCS.Desired", commanded and commanded[0]),
                        ("Flexion Angle", flexion_deg_ch), ("Actual dt", dt_ms)):
@@ -888,11 +950,17 @@ def _parse_trial(raw: memoryview, tdms_path: Path, path: Path, *, conv: Conventi
             raise SimVitroError(f"{where}: {label} has {arr.shape[0]} samples, State.Knee JCS {n}")
     if n < 2:
         raise SimVitroError(f"{where}: only {n} sample(s)")
-    if not np.all(np.isfinite(dt_ms)) or np.any(dt_ms <= 0):
-        raise SimVitroError(f"{where}: {GROUP_TIMING}/{CHANNEL_DT} has non-positive or non-finite values")
+    _check_dt(dt_ms, where, warnings)
+    cmd_start = 0  # the first sample with every commanded load (the controller running)
+    if commanded is not None:
+        commanded, cmd_start = _fill_leading_nan(commanded, where, warnings)
 
     time_s = np.cumsum(dt_ms) * MS_TO_S
     offset = offset_m_rad * np.array([M_TO_MM] * 3 + [1.0] * 3)
+    duration_s = float(time_s[-1] - time_s[0])
+    if shift_ms and abs(shift_ms) * MS_TO_S >= duration_s:
+        raise SimVitroError(f"{where}: --shift-ms {shift_ms:g} is not shorter than the trial "
+                            f"({duration_s:.3g} s): every kinematic sample would be its edge value")
     # The recording's blocks are built here, once, column by column from the TDMS arrays (no
     # intermediate (n, 6) copies): jcs7 = absolute JCS (mm, rad) + Flexion Angle (rad);
     # load_block = measured loads (N, N mm) [+ commanded]. The trial's arrays are views of them.
@@ -906,7 +974,9 @@ def _parse_trial(raw: memoryview, tdms_path: Path, path: Path, *, conv: Conventi
         for (group, name), ch in zip(labels, raw_cols):
             bad = int(np.sum(~np.isfinite(ch)))
             if bad:
-                raise SimVitroError(f"{where}: {group}/{name} has {bad} non-finite value(s)")
+                extra = (" (NaN is accepted only in its first samples, before the controller "
+                         "runs)") if group == GROUP_DESIRED else ""
+                raise SimVitroError(f"{where}: {group}/{name} has {bad} non-finite value(s){extra}")
 
     kin_cols = kin + [flexion_deg_ch]
     if shift_ms:
@@ -922,6 +992,7 @@ def _parse_trial(raw: memoryview, tdms_path: Path, path: Path, *, conv: Conventi
     (jcs7, load_block), finite = _fill_columns(targets, check=2)
     if not finite:
         check_finite()  # else a sum overflowed: every value is finite
+    _check_magnitudes(jcs7, load_block, labels, where)
     # the generalized forces column by column (contiguous columns: the holds and the lag read
     # them one at a time; the same products as row blocks would hold)
     # (in reused memory: they do not outlive this call, and fresh pages cost more than the
@@ -945,23 +1016,127 @@ def _parse_trial(raw: memoryview, tdms_path: Path, path: Path, *, conv: Conventi
         raise SimVitroError(f"{where}: the sample times (running sum of {GROUP_TIMING}/{CHANNEL_DT}) "
                             f"do not increase (largest dt {float(dt_ms.max()):g} ms)")
     dt_s = float(np.median(steps))  # once, for the holds and the lag
-    holds, ramps = detect_holds(time_s, f_cmd if f_cmd is not None else f_gen,
-                                commanded=f_cmd is not None, min_hold_s=min_hold_s,
-                                end_window_s=end_window_s, dt_s=dt_s)
+    if f_cmd is not None:  # holds only where the controller runs (cmd_start: see above)
+        holds, ramps = detect_holds(time_s[cmd_start:], f_cmd[cmd_start:], commanded=True,
+                                    min_hold_s=min_hold_s, end_window_s=end_window_s, dt_s=dt_s)
+        if cmd_start:
+            holds = [_offset_hold(h, cmd_start) for h in holds]
+    else:
+        holds, ramps = detect_holds(time_s, f_gen, commanded=False, min_hold_s=min_hold_s,
+                                    end_window_s=end_window_s, dt_s=dt_s)
     if not holds:
         warnings.append(f"{where}: no load holds found")
+    if shift_ms:
+        _warn_shifted_edge(time_s, holds, shift_ms, where, warnings)
     q_gen = conv.coordinates(jcs_abs)
-    lag = estimate_lag_ms(time_s, f_gen, q_gen, dt_s=dt_s)
-    if lag is not None and abs(lag) > lag_warn_ms:
-        warnings.append(f"{where}: the kinematics lag the loads by {lag:.1f} ms (estimated; "
-                        f"above {lag_warn_ms:g} ms): correct with --shift-ms {shift_ms + lag:.0f}")
+    lag = estimate_lag(time_s, f_gen, q_gen, holds=holds, dt_s=dt_s)
+    if lag is not None and lag.significant(min_ms=lag_warn_ms):
+        se = "" if lag.se_ms is None else f" +- {lag.se_ms:.1f}"
+        why = (f"{abs(lag.lag_ms) / lag.se_ms:.0f} standard errors" if lag.se_ms
+               else "no standard error: too few ramps")
+        warnings.append(f"{where}: the kinematics lag the loads by {lag.lag_ms:.1f}{se} ms "
+                        f"(estimated; above {lag_warn_ms:g} ms, {why}): correct with "
+                        f"--shift-ms {shift_ms + lag.lag_ms:.0f}")
     name = path.name if path.is_dir() else tdms_path.stem.removesuffix("_main_processed")
     return SimVitroTrial(
         name=name, side=side, time_s=time_s, jcs=jcs_abs, offset=offset, offset_m_rad=offset_m_rad, loads=loads_i, commanded=commanded_i,
         q_gen=q_gen, f_gen=DERIVED, f_gen_commanded=None if f_cmd is None else DERIVED,
         flexion_angle=flexion_angle, flexion_deg=flex_label, holds=tuple(holds),
         ramps=tuple(ramps), sources=sources, convention=conv.document, warnings=warnings,
-        lag_ms=lag, shift_ms=float(shift_ms), record_blocks=(jcs7, load_block))
+        lag_ms=None if lag is None else lag.lag_ms, shift_ms=float(shift_ms),
+        lag_se_ms=None if lag is None else lag.se_ms, tdms_source=str(tdms_path),
+        record_blocks=(jcs7, load_block))
+
+
+def _check_dt(dt_ms: np.ndarray, where: str, warnings: list[str]) -> None:
+    """``Actual dt``: finite, positive (a first step of 0 accepted with a warning: the time
+    starts at the first sample), at most :data:`MAX_DT_MS`; a gap is warned about."""
+    label = f"{GROUP_TIMING}/{CHANNEL_DT}"
+    if not np.all(np.isfinite(dt_ms)) or np.any(dt_ms[1:] <= 0) or dt_ms[0] < 0:
+        raise SimVitroError(f"{where}: {label} has non-positive or non-finite values")
+    if dt_ms[0] == 0:
+        warnings.append(f"{where}: the first {CHANNEL_DT} is 0 (the trial's time starts at its "
+                        "first sample)")
+    i = int(np.argmax(dt_ms))
+    big = float(dt_ms[i])
+    if big > MAX_DT_MS:
+        raise SimVitroError(f"{where}: {label} is {big:g} ms at sample {i}, above {MAX_DT_MS:g} ms "
+                            "(one hour): not a control loop's step")
+    median = float(np.median(dt_ms))
+    if big > 1000.0 and big > GAP_WARN_FACTOR * median:
+        warnings.append(f"{where}: {label} jumps to {big:g} ms at sample {i} (median {median:g} ms): "
+                        "a gap in the recording")
+
+
+def _fill_leading_nan(commanded: list[np.ndarray], where: str,
+                      warnings: list[str]) -> tuple[list[np.ndarray], int]:
+    """``Kinetics.JCS.Desired`` before the controller runs: NaN in the first samples of a channel
+    is accepted (with a warning); they are recorded as the first command, and no hold starts
+    before every channel has one. Returns the channels and that first sample. NaN anywhere
+    else is left for the finiteness check, which refuses it."""
+    first = 0
+    for ch in commanded:
+        if not math.isnan(ch[0]):
+            continue
+        ok = ~np.isnan(ch)
+        if not ok.any():
+            return commanded, 0  # no command at all: refused by the finiteness check
+        first = max(first, int(np.argmax(ok)))
+    if first == 0:
+        return commanded, 0
+    out = []
+    for ch in commanded:
+        if np.isnan(ch[:first]).any():
+            ch = ch.copy()
+            ch[:first] = ch[first]
+        out.append(ch)
+    warnings.append(f"{where}: the first {first} sample(s) of {GROUP_DESIRED} are NaN (before the "
+                    "controller runs): recorded as its first command; no hold starts before them")
+    return out, first
+
+
+def _offset_hold(h: Hold, k: int) -> Hold:
+    return Hold(index=h.index, i0=h.i0 + k, i1=h.i1 + k, window_i0=h.window_i0 + k,
+                start_s=h.start_s, end_s=h.end_s, source=h.source)
+
+
+def _check_magnitudes(jcs7: np.ndarray, load_block: np.ndarray, labels: list[tuple[str, str]],
+                      where: str) -> None:
+    """Refuse a joint coordinate or load beyond the bounds of :data:`MAX_ABS_TRANSLATION_MM`."""
+    units = ["mm"] * 3 + ["rad"] * 4 + (["N"] * 3 + ["N mm"] * 3) * 2
+    limits = {"mm": MAX_ABS_TRANSLATION_MM, "rad": MAX_ABS_ROTATION_RAD, "N": MAX_ABS_FORCE_N,
+              "N mm": MAX_ABS_MOMENT_NMM}
+    peak = np.concatenate([np.max(np.abs(jcs7), axis=0), np.max(np.abs(load_block), axis=0)])
+    for c, value in enumerate(peak):
+        unit = units[c]
+        limit = limits[unit]
+        if value <= limit:
+            continue
+        group, name = labels[c]
+        if unit == "rad":
+            value, limit, unit = to_deg(value), to_deg(limit), "deg"
+        absolute = " (offset applied)" if group == GROUP_KINEMATICS else ""
+        raise SimVitroError(f"{where}: {group}/{name} reaches {value:.3g} {unit}{absolute}, beyond "
+                            f"{limit:.3g} {unit}: not a knee's motion or load (a wrong scale?)")
+
+
+def _warn_shifted_edge(time_s: np.ndarray, holds: Sequence[Hold], shift_ms: float, where: str,
+                       warnings: list[str]) -> None:
+    """After ``--shift-ms``, the last (first, for a negative shift) ``|shift|`` of the kinematics
+    repeat the edge sample: a warning if half or more of an end-of-hold window lies there (a
+    sliver at a trial's end is harmless: its last hold is held still)."""
+    if shift_ms > 0:
+        edge = time_s[-1] - shift_ms * MS_TO_S
+        inside = [int(np.sum(time_s[h.window_i0:h.i1] > edge)) for h in holds]
+    else:
+        edge = time_s[0] - shift_ms * MS_TO_S
+        inside = [int(np.sum(time_s[h.window_i0:h.i1] < edge)) for h in holds]
+    hit = [h for h, k in zip(holds, inside) if 2 * k >= h.i1 - h.window_i0]
+    if hit:
+        side = "last" if shift_ms > 0 else "first"
+        warnings.append(f"{where}: --shift-ms {shift_ms:g}: the {side} {abs(shift_ms) * MS_TO_S:.3g} s "
+                        f"of kinematics repeat the trial's {side} sample (nothing was recorded "
+                        f"beyond it); {len(hit)} of {len(holds)} end-of-hold windows lie mostly there")
 
 
 # --------------------------------------------------------------------------------------------
@@ -974,16 +1149,50 @@ def shift_series(time_s: np.ndarray, x: np.ndarray, shift_ms: float) -> np.ndarr
     return np.column_stack([np.interp(tq, t, x[:, k]) for k in range(x.shape[1])])
 
 
-def estimate_lag_ms(time_s: np.ndarray, f_gen: np.ndarray, q_gen: np.ndarray, *,
-                    max_lag_ms: float = DEFAULT_MAX_LAG_MS, smooth_s: float = 0.05,
-                    dt_s: float | None = None) -> float | None:
-    """Lag of the kinematics behind the loads (ms; positive: motion follows load), or None.
+LAG_SIGNIFICANCE_SE = 3.0
+"""A lag is reported (a warning) only beyond this many standard errors (and above
+:data:`DEFAULT_LAG_WARN_MS`)."""
+MIN_LAG_SEGMENTS = 3
+"""Fewest ramps (segments between hold midpoints) that give the lag a standard error."""
 
-    The force-controlled DOF with the largest load range (per :data:`HOLD_SCALES`) is used:
-    the rates of its smoothed (``smooth_s`` moving mean) load and displacement are
-    cross-correlated (FFT) over lags up to ``max_lag_ms``; the peak of the larger sign is refined
-    by a parabola through its neighbours. Assumes near-uniform sampling (the median dt;
-    ``dt_s``: that median when the caller has it).
+
+@dataclass(frozen=True, slots=True)
+class LagEstimate:
+    """The lag of the kinematics behind the loads (ms; positive: motion follows load).
+
+    ``se_ms``: its block-jackknife standard error over the ramps (None with fewer than
+    :data:`MIN_LAG_SEGMENTS` of them); ``n_segments``: the ramps used; ``dof``: the
+    generalized coordinate it was measured on (:data:`kneerig.jcs.JCS_NAMES`)."""
+
+    lag_ms: float
+    se_ms: float | None
+    n_segments: int
+    dof: str
+
+    def significant(self, *, min_ms: float = DEFAULT_LAG_WARN_MS,
+                    n_se: float = LAG_SIGNIFICANCE_SE) -> bool:
+        """Above ``min_ms`` and beyond ``n_se`` standard errors (only the first without one)."""
+        if not abs(self.lag_ms) > min_ms:
+            return False
+        return self.se_ms is None or abs(self.lag_ms) > n_se * self.se_ms
+
+
+def estimate_lag(time_s: np.ndarray, f_gen: np.ndarray, q_gen: np.ndarray, *,
+                 holds: Sequence[Hold] | None = None, max_lag_ms: float = DEFAULT_MAX_LAG_MS,
+                 smooth_s: float = 0.05, dt_s: float | None = None) -> LagEstimate | None:
+    """Lag of the kinematics behind the loads, with its standard error, or None.
+
+    On the force-controlled DOF with the largest load range (per :data:`HOLD_SCALES`), the
+    ``smooth_s`` moving means of its load ``x`` and displacement ``y`` (at >= 5 ms spacing)
+    are cut into segments from the middle of one hold to the middle of the next (each holds
+    one ramp; ``holds``: the trial's, else detected from the loads). In every segment ``y = a
+    + g x(t - lag)`` with its own ``a`` and ``g`` (hysteresis and creep change a ramp's
+    offset and gain, not its timing); the lag minimises the total residual sum of squares over
+    whole-sample shifts up to ``max_lag_ms``, refined by a parabola through its neighbours.
+    The standard error is the delete-one-segment jackknife of that estimate (the segments'
+    sums of squares add, so each is left out exactly), which keeps noise that is correlated
+    within a ramp. Assumes near-uniform sampling (the median dt; ``dt_s``: that median when the
+    caller has it). None when the loads do not vary or the motion is constant.
     """
     t = np.asarray(time_s, dtype=float)
     if t.size < 8:
@@ -995,28 +1204,73 @@ def estimate_lag_ms(time_s: np.ndarray, f_gen: np.ndarray, q_gen: np.ndarray, *,
     k = int(np.argmax(ratio))
     if not np.isfinite(ratio[k]) or ratio[k] < 0.05:
         return None
+    if holds is None:
+        holds = detect_holds(t, f_gen, commanded=False, dt_s=dt)[0]
     w = max(int(round(smooth_s / dt)), 1)
-    step = max(int(DECIMATE_TO_S / dt), 1)  # the smoothed rates carry nothing faster
-    x = np.gradient(_moving_mean(f_gen[:, k], w, step=step))
-    y = np.gradient(_moving_mean(q_gen[:, k], w, step=step))
+    step = max(int(DECIMATE_TO_S / dt), 1)  # the smoothed signals carry nothing faster
+    x = _moving_mean(f_gen[:, k], w, step=step)
+    y = _moving_mean(q_gen[:, k], w, step=step)
+    if not (np.all(np.isfinite(y)) and np.ptp(y) > 0):
+        return None
     dt *= step
-    x = (x - x.mean()) / (np.std(x) + 1e-300)
-    y = (y - y.mean()) / (np.std(y) + 1e-300)
-    # c[L] = sum_l y[l] x[l - L] for |L| <= m (scipy.signal.correlate(y, x), by a real FFT)
-    m = min(int(round(max_lag_ms * 1e-3 / dt)), y.size - 1)
-    nfft = 1 << int(y.size + m - 1).bit_length()  # >= n + m: no wrap-around within |L| <= m
-    r = np.fft.irfft(np.fft.rfft(y, nfft) * np.conj(np.fft.rfft(x, nfft)), nfft)
-    lags = np.arange(-m, m + 1)
-    c = r[lags % nfft]
-    if np.max(c) < -np.min(c):
-        c = -c  # a negative compliance sign under the lab's convention
-    i = int(np.argmax(c))
-    frac = 0.0
-    if 0 < i < c.size - 1:
-        den = c[i - 1] - 2 * c[i] + c[i + 1]
-        if den < 0:
-            frac = 0.5 * (c[i - 1] - c[i + 1]) / den
-    return float((lags[i] + frac) * dt * 1e3)
+    n = x.size
+    m = max(min(int(round(max_lag_ms * 1e-3 / dt)), n // 4), 1)
+    mids = sorted({min(((h.i0 + h.i1) // 2) // step, n) for h in holds})
+    bounds = [(a, b) for a, b in zip(mids[:-1], mids[1:]) if b - a >= 3]
+    if not bounds:
+        bounds = [(0, n)]
+    # x shifted by L samples (x[i - L]) for |L| <= m: the edges repeat the end values
+    xp = np.concatenate([np.full(m, x[0]), x, np.full(m, x[-1])])
+    cx = np.concatenate([[0.0], np.cumsum(xp)])
+    cxx = np.concatenate([[0.0], np.cumsum(xp * xp)])
+    shifts = np.arange(-m, m + 1)
+    xrange = float(np.ptp(x))
+    rss = []
+    for a, b in bounds:
+        if np.ptp(x[a:b]) <= 1e-6 * xrange:
+            continue  # no load change in it: no timing
+        ys = y[a:b]
+        ln = b - a
+        lo = a + m - shifts  # padded index of x[a - L]
+        sx = cx[lo + ln] - cx[lo]
+        sxx = cxx[lo + ln] - cxx[lo]
+        sxy = np.correlate(xp[a:b + 2 * m], ys, mode="valid")[::-1]  # index L + m
+        sy, syy = float(ys.sum()), float(ys @ ys)
+        vxx = sxx - sx * sx / ln
+        vxy = sxy - sx * sy / ln
+        vyy = syy - sy * sy / ln
+        with np.errstate(divide="ignore", invalid="ignore"):
+            r = np.where(vxx > 0, vyy - vxy * vxy / vxx, vyy)
+        rss.append(r)
+    if not rss:
+        return None
+    R = np.array(rss)
+    total = R.sum(axis=0)
+
+    def argmin_ms(curve: np.ndarray) -> float:
+        i = int(np.argmin(curve))
+        frac = 0.0
+        if 0 < i < curve.size - 1:
+            den = curve[i - 1] - 2 * curve[i] + curve[i + 1]
+            if den > 0:
+                frac = 0.5 * (curve[i - 1] - curve[i + 1]) / den
+        return float((shifts[i] + frac) * dt * 1e3)
+
+    lag = argmin_ms(total)
+    K = R.shape[0]
+    se = None
+    if K >= MIN_LAG_SEGMENTS:
+        loo = np.array([argmin_ms(total - R[s]) for s in range(K)])
+        se = float(np.sqrt((K - 1) / K * np.sum((loo - loo.mean()) ** 2)))
+    return LagEstimate(lag_ms=lag, se_ms=se, n_segments=K, dof=JCS_NAMES[k])
+
+
+def estimate_lag_ms(time_s: np.ndarray, f_gen: np.ndarray, q_gen: np.ndarray, *,
+                    max_lag_ms: float = DEFAULT_MAX_LAG_MS, smooth_s: float = 0.05,
+                    dt_s: float | None = None) -> float | None:
+    """The lag of :func:`estimate_lag` alone (ms), or None."""
+    est = estimate_lag(time_s, f_gen, q_gen, max_lag_ms=max_lag_ms, smooth_s=smooth_s, dt_s=dt_s)
+    return None if est is None else est.lag_ms
 
 
 _FILL_ROWS = 4096  # rows per cache-sized block when interleaving channels into sample rows
