@@ -520,7 +520,8 @@ def _trial_doc(tr: Any, t_ns: Any) -> dict[str, Any]:
         "start_ns": int(t_ns[0]), "n_samples": tr.n_samples, "t_first_s": float(tr.time_s[0]),
         "offset_m_rad": tr.offset_m_rad.tolist(), "offset_mm_rad": tr.offset.tolist(),
         "sources": dict(tr.sources), "warnings": list(tr.warnings),
-        "commanded": tr.commanded is not None, "lag_ms": tr.lag_ms, "shift_ms": tr.shift_ms,
+        "commanded": tr.commanded is not None, "lag_ms": tr.lag_ms,
+        "lag_se_ms": getattr(tr, "lag_se_ms", None), "shift_ms": tr.shift_ms,
         "holds": [{"index": h.index, "i0": h.i0, "i1": h.i1, "window_i0": h.window_i0,
                    "source": h.source} for h in tr.holds],
     }
@@ -863,6 +864,29 @@ def _refuse_a_trial_given_twice(paths: Sequence[str]) -> None:
         seen[key] = p
 
 
+class _ContentSeen:
+    """The trials already read, by the SHA-256 of their TDMS file: the same bytes under another
+    name (a copied folder) are imported once, with a warning naming both paths."""
+
+    def __init__(self) -> None:
+        self._first: dict[str, str] = {}
+        self.warnings: list[str] = []
+        self.sources: list[str] = []
+        """The files of the trials left out (still inputs: never an output)."""
+
+    def first_time(self, tr: Any, path: str) -> bool:
+        digest = tr.content_sha256
+        if digest is None:
+            return True
+        if digest in self._first:
+            self.warnings.append(f"PATH {path} has the same content as {self._first[digest]} "
+                                 f"(SHA-256 {digest[:16]}...): imported once")
+            self.sources.extend(tr.sources)
+            return False
+        self._first[digest] = path
+        return True
+
+
 def run_import_simvitro(args: argparse.Namespace) -> int:
     import json
 
@@ -880,14 +904,20 @@ def run_import_simvitro(args: argparse.Namespace) -> int:
     # (and compressed on threads while the next one is read) as it comes
     build = SimVitroImport()
     trials = None
+    seen = _ContentSeen()
     ahead = ReadAhead()  # the next trial's file is read and hashed meanwhile
     try:
         for i, p in enumerate(args.paths):
             if i + 1 < len(args.paths):
                 ahead.prefetch(args.paths[i + 1], state_cfg=args.state_cfg)
-            if not build.add(read_trial(p, scratch=ahead, **kw)):
+            tr = read_trial(p, scratch=ahead, **kw)
+            if not seen.first_time(tr, p):
+                continue
+            if not build.add(tr):
                 build.abandon()  # commanded loads in some trials only: the set as a whole
-                trials = read_trials(args.paths, **kw)
+                seen = _ContentSeen()
+                trials = [t for t, q in zip(read_trials(args.paths, **kw), args.paths)
+                          if seen.first_time(t, q)]
                 break
     except BaseException:
         build.abandon()
@@ -895,6 +925,7 @@ def run_import_simvitro(args: argparse.Namespace) -> int:
     finally:
         ahead.close()
     sources = build.sources if trials is None else [s for tr in trials for s in tr.sources]
+    sources += seen.sources
     inputs += [("PATH", src) for src in sources]
     try:
         with OutputTransaction(inputs=inputs, force=args.force) as tx:
@@ -906,6 +937,7 @@ def run_import_simvitro(args: argparse.Namespace) -> int:
     finally:
         build.abandon()
     summary["path"] = str(args.out)
+    summary["warnings"] = seen.warnings + summary["warnings"]
     for w in summary["warnings"]:
         print(f"kneerig: warning: {w}", file=sys.stderr)
     if args.json:

@@ -123,13 +123,24 @@ def write_project(path: Path, *, state: str | None, setup: str | None) -> None:
 
 def trial_arrays(knee: FixtureKnee, flexion_deg: float, dof: str, levels, *, rate_hz: float = 100.0,
                  hold_s: float = 1.5, ramp_s: float = 0.5, noise: bool = False,
-                 rng: np.random.Generator | None = None, lag_ms: float = 0.0) -> dict:
-    """The true and measured series of one trial (channel units: mm, deg, N, N m, ms)."""
+                 rng: np.random.Generator | None = None, lag_ms: float = 0.0,
+                 preload: dict | None = None, combined: dict | None = None,
+                 scatter: float = 1.0) -> dict:
+    """The true and measured series of one trial (channel units: mm, deg, N, N m, ms).
+
+    ``preload``: ``{dof: load}`` held constant through the trial (N, N mm; the commanded load
+    includes it); ``combined``: ``{dof: factor}`` loads commanded together with ``dof``'s, at
+    ``factor`` times its profile (N mm per N, ...); ``scatter``: the hold-to-hold scatter in
+    units of :data:`HOLD_SCATTER` (with ``noise``)."""
     rng = rng or np.random.default_rng(0)
     cmd_1 = load_profile(levels, rate_hz=rate_hz, hold_s=hold_s, ramp_s=ramp_s)
     n = cmd_1.size
     f5 = np.zeros((n, 5))
     f5[:, DOFS.index(dof)] = cmd_1
+    for other, factor in (combined or {}).items():
+        f5[:, DOFS.index(other)] += factor * cmd_1
+    for other, value in (preload or {}).items():
+        f5[:, DOFS.index(other)] += value
     d5 = knee.response(flexion_deg, f5)
     jcs_abs = np.tile(knee.neutral(flexion_deg), (n, 1))  # mm, rad
     for k, name in enumerate(DOFS):
@@ -145,7 +156,7 @@ def trial_arrays(knee: FixtureKnee, flexion_deg: float, dof: str, levels, *, rat
         # hold-to-hold scatter (hysteresis): a random offset per hold, taken up during the ramp
         # into it (no step: it moves with the load)
         n_hold, n_ramp = int(round(hold_s * rate_hz)), int(round(ramp_s * rate_hz))
-        scatter = rng.normal(size=(2 * len(levels) + 1, 5)) * HOLD_SCATTER
+        scatter = rng.normal(size=(2 * len(levels) + 1, 5)) * HOLD_SCATTER * scatter
         knots = [0.0]
         for h in range(1, 2 * len(levels) + 1):
             knots += [h * (n_hold + n_ramp) - n_ramp - 1, h * (n_hold + n_ramp) - 1]
@@ -168,7 +179,10 @@ def trial_arrays(knee: FixtureKnee, flexion_deg: float, dof: str, levels, *, rat
 
 
 def write_tdms(path: Path, arrays: dict, *, commanded: bool = True, segments: int = 2,
-               drop: tuple[str, str] | None = None, units: dict | None = None) -> None:
+               drop: tuple[str, str] | None = None, units: dict | None = None,
+               unit_property: str = "unit_string") -> None:
+    """``unit_property``: the channel property that carries the unit (``NI_UnitDescription``:
+    what the public Open Knee(s) processing code reads)."""
     units = dict(units or {})
     spec = [("State.Knee JCS", KIN, arrays["kin_channels"], ("mm",) * 3 + ("deg",) * 3),
             ("State.JCS Load", LOADS, arrays["load_channels"], ("N",) * 3 + ("Nm",) * 3)]
@@ -185,7 +199,7 @@ def write_tdms(path: Path, arrays: dict, *, commanded: bool = True, segments: in
                 for c, name in enumerate(names):
                     if drop == (group, name):
                         continue
-                    props = {"unit_string": units.get((group, name), unit[c])}
+                    props = {unit_property: units.get((group, name), unit[c])}
                     objs.append(ChannelObject(group, name, data[bounds[s]:bounds[s + 1], c].copy(),
                                               properties=props))
             w.write_segment(objs)
@@ -195,17 +209,23 @@ def write_trial(root: Path, name: str, knee: FixtureKnee, flexion_deg: float, pr
                 side: str = "right", noise: bool = False, seed: int = 0, commanded: bool = True,
                 rate_hz: float = 100.0, hold_s: float = 1.5, ramp_s: float = 0.5, lag_ms: float = 0.0,
                 drop: tuple[str, str] | None = None, units: dict | None = None,
-                state: str | None = "default", setup: str | None = "default") -> tuple[Path, dict]:
-    """Write one trial folder; returns (folder, arrays)."""
+                state: str | None = "default", setup: str | None = "default",
+                preload: dict | None = None, combined: dict | None = None,
+                unit_property: str = "unit_string", edit=None, scatter: float = 1.0) -> tuple[Path, dict]:
+    """Write one trial folder; returns (folder, arrays). ``edit(arrays)``: changes the channel
+    arrays before they are written (a dead sensor, a first dt of 0, ...)."""
     dof, levels = PROTOCOL[protocol]
     rng = np.random.default_rng(seed)
     arrays = trial_arrays(knee, flexion_deg, dof, levels, rate_hz=rate_hz, hold_s=hold_s,
-                          ramp_s=ramp_s, noise=noise, rng=rng, lag_ms=lag_ms)
+                          ramp_s=ramp_s, noise=noise, rng=rng, lag_ms=lag_ms, preload=preload,
+                          combined=combined, scatter=scatter)
+    if edit is not None:
+        edit(arrays)
     folder = root / name
     (folder / "Data").mkdir(parents=True, exist_ok=True)
     (folder / "Configuration").mkdir(parents=True, exist_ok=True)
     write_tdms(folder / "Data" / f"{name}_main_processed.tdms", arrays, commanded=commanded,
-               drop=drop, units=units)
+               drop=drop, units=units, unit_property=unit_property)
     write_project(folder / "Configuration" / "Project.sVprj",
                   state=state_cfg_text(knee.offset_m_rad) if state == "default" else state,
                   setup=setup_cfg_text(side) if setup == "default" else setup)

@@ -197,3 +197,50 @@ def test_laxity_refuses_a_recording_that_was_not_imported(capsys):
     assert main(["laxity", str(REPO / "recordings" / "loch1992_reference.mcap")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "kneerig import simvitro" in err[0]
+
+
+def test_the_same_trial_content_twice_is_imported_once(tmp_path, capsys):
+    """The same TDMS bytes under a second folder name (a copy): imported once, a warning naming
+    both paths; its holds do not count twice."""
+    import shutil
+
+    knee = fx.FixtureKnee()
+    folders = [fx.write_trial(tmp_path, f"{k}_{p}", knee, 0.0, p, hold_s=1.0, ramp_s=0.3, noise=True,
+                              seed=k)[0] for k, p in enumerate(fx.PROTOCOL)]
+    copy = tmp_path / "copy_of_AP"
+    shutil.copytree(folders[0], copy)
+    (copy / "Data" / f"{folders[0].name}_main_processed.tdms").rename(
+        copy / "Data" / "copy_of_AP_main_processed.tdms")
+    once, twice = tmp_path / "once.mcap", tmp_path / "twice.mcap"
+    assert main(["import", "simvitro", *map(str, folders), "--out", str(once)]) == 0
+    capsys.readouterr()
+    assert main(["import", "simvitro", *map(str, folders), str(copy), "--out", str(twice), "--json"]) == 0
+    captured = capsys.readouterr()
+    warned = [w for w in json.loads(captured.out)["warnings"] if "same content" in w]
+    assert len(warned) == 1 and str(copy) in warned[0] and str(folders[0]) in warned[0]
+    assert str(copy) in captured.err
+    a, b = read_simvitro_recording(once), read_simvitro_recording(twice)
+    assert [t.name for t in b] == [t.name for t in a]
+    ka, kb = (laxity.identify_laxity(x).flexion[0] for x in (a, b))
+    assert kb.n_holds == ka.n_holds
+    np.testing.assert_allclose(kb.K_se, ka.K_se, rtol=1e-12)
+
+
+@pytest.mark.parametrize("case", ["dt 1e12 ms", "kinematics x 1e300"])
+def test_absurd_channel_values_one_line_exit_2(case, tmp_path, capsys):
+    def edit(a):
+        if case == "dt 1e12 ms":
+            a["dt_ms"] = a["dt_ms"].copy()
+            a["dt_ms"][30] = 1e12
+        else:
+            a["kin_channels"] = a["kin_channels"] * 1e300
+
+    good, _ = fx.write_trial(tmp_path, "good", fx.FixtureKnee(), 0.0, "AP", hold_s=0.6, ramp_s=0.2)
+    bad, _ = fx.write_trial(tmp_path, "bad", fx.FixtureKnee(), 0.0, "VV", hold_s=0.6, ramp_s=0.2, edit=edit)
+    out = tmp_path / "out.mcap"
+    capsys.readouterr()
+    assert main(["import", "simvitro", str(good), str(bad), "--out", str(out)]) == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and "bad" in lines[0]
+    assert ("Actual dt" if case == "dt 1e12 ms" else "Knee JCS Medial reaches") in lines[0]
+    assert not out.exists()

@@ -198,8 +198,9 @@ def test_commanded_loads_in_some_trials_only(tmp_path, capsys, first_commanded):
     from recordings.import_cli import write_simvitro_recording
 
     knee = fx.FixtureKnee()
-    folders = [fx.write_trial(tmp_path, f"t{k}", knee, 0.0, "AP", hold_s=0.6, ramp_s=0.2,
+    folders = [fx.write_trial(tmp_path, f"t{k}", knee, 10.0 * k, "AP", hold_s=0.6, ramp_s=0.2,
                               commanded=(k == 0) == first_commanded)[0] for k in range(3)]
+    # (three angles: the same content twice would be imported once)
     out, ref = tmp_path / "cli.mcap", tmp_path / "ref.mcap"
     capsys.readouterr()
     assert main(["import", "simvitro", *map(str, folders), "--out", str(out)]) == 0

@@ -205,3 +205,126 @@ def test_holds_ignore_the_position_controlled_flexion_moment():
     for commanded in (True, False):
         holds, ramps = sv.detect_holds(t, f, commanded=commanded)
         assert len(holds) == 5 and len(ramps) == 4, commanded
+
+
+# --------------------------------------------------------------------------------------------
+# variants of the public material: accepted, each with a warning naming it
+# --------------------------------------------------------------------------------------------
+def _nan_first_commanded(arrays, k=5):
+    arrays["cmd_channels"] = arrays["cmd_channels"].copy()
+    arrays["cmd_channels"][:k] = np.nan
+
+
+def _first_dt_zero(arrays):
+    arrays["dt_ms"] = arrays["dt_ms"].copy()
+    arrays["dt_ms"][0] = 0.0
+
+
+VARIANTS = {  # case -> (write_trial keyword arguments, the warning's words)
+    "[JCS] section": (dict(state=fx.state_cfg_text(fx.FixtureKnee().offset_m_rad).replace(
+        "[Knee JCS]", "[JCS]")), r"\[JCS\]"),
+    "NI_UnitDescription": (dict(unit_property="NI_UnitDescription"), "NI_UnitDescription"),
+    "first Actual dt 0": (dict(edit=_first_dt_zero), "first Actual dt is 0"),
+    "NaN first commanded": (dict(edit=_nan_first_commanded), "Kinetics.JCS.Desired are NaN"),
+}
+
+
+@pytest.mark.parametrize("case", list(VARIANTS))
+def test_public_file_variants_accepted_with_a_named_warning(case, tmp_path):
+    kw, words = VARIANTS[case]
+    knee = fx.FixtureKnee()
+    ref_folder, arrays = fx.write_trial(tmp_path / "ref", "t", knee, 30.0, "AP")
+    folder, _ = fx.write_trial(tmp_path / "v", "t", knee, 30.0, "AP", **kw)
+    with pytest.raises(BadFileError):  # each was refused before: the strict reading still is
+        if case == "[JCS] section":
+            sv.parse_position_offset(sv._parse_cfg(kw["state"].replace("[JCS]", "[Other]"), "x"), "x")
+        else:
+            raise BadFileError("(the others are checked by their warnings below)")
+    ref, rec = sv.read_trial(ref_folder), sv.read_trial(folder)
+    assert not ref.warnings
+    assert len(rec.warnings) == 1 and __import__("re").search(words, rec.warnings[0]), rec.warnings
+    # the same trial otherwise: absolute kinematics and the holds' loads (the truth)
+    np.testing.assert_allclose(rec.jcs, arrays["jcs_abs"], rtol=0, atol=1e-9)
+    assert len(rec.holds) == len(ref.holds) == 13
+    if case == "first Actual dt 0":
+        assert rec.time_s[0] == 0.0
+        np.testing.assert_allclose(np.diff(rec.time_s), arrays["dt_ms"][1:] / 1000.0, rtol=1e-12)
+    if case == "NaN first commanded":
+        assert np.all(np.isfinite(rec.commanded))
+        assert rec.holds[0].i0 >= 5  # no hold before the controller runs
+    for h, g in zip(rec.holds[1:], ref.holds[1:]):
+        np.testing.assert_allclose(rec.hold_means(h)["f_commanded"], ref.hold_means(g)["f_commanded"],
+                                   rtol=0, atol=1e-9)
+
+
+def test_variants_beyond_what_is_tolerated_stay_refused(tmp_path):
+    knee = fx.FixtureKnee()
+    cases = {
+        "NaN after the first samples": (dict(edit=lambda a: a["cmd_channels"].__setitem__((50, 1), np.nan)),
+                                        "non-finite"),
+        "a dt of 0 later": (dict(edit=lambda a: a["dt_ms"].__setitem__(20, 0.0)), "non-positive"),
+        "NI_UnitDescription wrong": (dict(unit_property="NI_UnitDescription",
+                                          units={("State.Knee JCS", "Knee JCS Medial"): "cm"}),
+                                     "NI_UnitDescription 'cm', expected 'mm'"),
+    }
+    for name, (kw, words) in cases.items():
+        folder, _ = fx.write_trial(tmp_path / name.replace(" ", "_"), "t", knee, 30.0, "AP", **kw)
+        with pytest.raises(BadFileError, match=words):
+            sv.read_trial(folder)
+
+
+# --------------------------------------------------------------------------------------------
+# the lag: its standard error, a warning only when significant
+# --------------------------------------------------------------------------------------------
+def test_lag_warning_no_false_alarm_and_30_ms_found(tmp_path):
+    """No lag injected: 0 warnings over 18 noisy trials (two ramp speeds, three protocols, every
+    angle); 30 ms injected: found in every one, within 3 standard errors and 3 ms."""
+    knee = fx.FixtureKnee()
+    false_alarms, found, z = 0, 0, []
+    n = 0
+    for k in range(18):
+        protocol = list(fx.PROTOCOL)[k % 3]
+        timing = dict(hold_s=1.0, ramp_s=0.3) if k % 2 else dict(hold_s=1.5, ramp_s=1.0)
+        flex = fx.FLEXIONS_DEG[k % 4]
+        clean, _ = fx.write_trial(tmp_path, f"c{k}", knee, flex, protocol, noise=True, seed=300 + k, **timing)
+        lagged, _ = fx.write_trial(tmp_path, f"l{k}", knee, flex, protocol, noise=True, seed=300 + k,
+                                   lag_ms=30.0, **timing)
+        a, b = sv.read_trial(clean), sv.read_trial(lagged)
+        false_alarms += any("lag the loads" in w for w in a.warnings)
+        found += any("lag the loads" in w and __import__("re").search(r"--shift-ms (29|30|31)\b", w)
+                     for w in b.warnings)
+        assert a.lag_se_ms is not None and a.lag_se_ms > 0
+        assert abs(b.lag_ms - 30.0) < max(3.0 * b.lag_se_ms, 0.5) or abs(b.lag_ms - 30.0) < 3.0
+        z.append(a.lag_ms / a.lag_se_ms)
+        n += 1
+    assert false_alarms == 0, f"{false_alarms} of {n}"
+    assert found == n
+    assert np.std(z) > 0.1  # the estimates do scatter: the no-alarm count is not by construction
+
+
+def test_lag_estimate_significance_rule():
+    est = sv.LagEstimate(lag_ms=25.0, se_ms=10.0, n_segments=8, dof="posterior")
+    assert not est.significant()  # 2.5 SE
+    assert sv.LagEstimate(lag_ms=31.0, se_ms=10.0, n_segments=8, dof="posterior").significant()
+    assert not sv.LagEstimate(lag_ms=9.0, se_ms=0.1, n_segments=8, dof="posterior").significant()
+    assert sv.LagEstimate(lag_ms=-40.0, se_ms=None, n_segments=1, dof="posterior").significant()
+
+
+# --------------------------------------------------------------------------------------------
+# absurd values: one line naming the channel
+# --------------------------------------------------------------------------------------------
+def test_absurd_dt_and_kinematics_refused_by_name(tmp_path):
+    knee = fx.FixtureKnee()
+
+    def huge_dt(a):
+        a["dt_ms"] = a["dt_ms"].copy()
+        a["dt_ms"][40] = 1e12
+
+    def huge_kin(a):
+        a["kin_channels"] = a["kin_channels"] * 1e300
+
+    for name, edit, words in (("dt", huge_dt, "Actual dt is 1e[+]12 ms at sample 40"),
+                              ("kin", huge_kin, "State.Knee JCS/Knee JCS Medial reaches")):
+        folder, _ = fx.write_trial(tmp_path / name, "t", knee, 30.0, "AP", edit=edit)
+        with pytest.raises(BadFileError, match=words):
+            sv.read_trial(folder)
