@@ -154,3 +154,163 @@ def test_bad_options_and_unidentifiable_data(ideal):
     f = np.column_stack([np.linspace(-50, 50, 9), 2.0 * np.linspace(-50, 50, 9)])
     with pytest.raises(SingularDataError, match="do not determine"):
         laxity.fit_flexion(f, f * 0.1, np.zeros((9, 0)), np.zeros(9, dtype=int))
+
+
+# --------------------------------------------------------------------------------------------
+# loaded DOFs relative to each trial's neutral level: a preload, combined loading
+# --------------------------------------------------------------------------------------------
+PRELOAD = {"superior": -20.0}  # 20 N compression held on the superior DOF through every trial
+
+
+def test_preload_noise_free_exact(tmp_path):
+    knee = fx.FixtureKnee()
+    res = laxity.identify_laxity(_read_set(tmp_path, knee, preload=PRELOAD, hold_s=1.0, ramp_s=0.3))
+    assert len(res.flexion) == 4 and not res.warnings
+    for fs in res.flexion:
+        assert fs.loaded_dofs == LOADED  # the preloaded superior DOF is not loaded
+        assert fs.preload == pytest.approx(PRELOAD, abs=1e-9)
+        K_true, G_true = truth(knee, fs.flexion_deg)
+        assert scale_balanced_error(fs.K, K_true) < 1e-9
+        np.testing.assert_allclose(fs.coupling, G_true, rtol=1e-6, atol=1e-12)
+    doc = json.loads(json.dumps(res.to_dict()))
+    assert doc["flexion"][0]["preload"] == pytest.approx(PRELOAD)
+
+
+@pytest.mark.parametrize("commanded", [True, False])
+def test_preload_noisy_within_3_percent(tmp_path, commanded):
+    """Measurement and tracking noise (0.5 N on every load channel, the preloaded one too) and a
+    third of the fixture's hold-to-hold scatter: each loaded DOF's stiffness within 3%."""
+    knee = fx.FixtureKnee()
+    worst = 0.0
+    for seed in range(3):
+        trials = _read_set(tmp_path / str(seed), knee, preload=PRELOAD, noise=True, seed=seed,
+                           commanded=commanded, scatter=0.3)
+        for fs in laxity.identify_laxity(trials).flexion:
+            assert fs.loaded_dofs == LOADED
+            assert fs.preload["superior"] == pytest.approx(-20.0, abs=0.5)
+            K_true = truth(knee, fs.flexion_deg)[0]
+            worst = max(worst, float(np.max(np.abs(np.diag(fs.K) / np.diag(K_true) - 1))))
+    assert 1e-4 < worst < 0.03, worst
+
+
+def test_combined_loading_is_fitted_and_named(tmp_path):
+    """AP trials with an internal torque commanded with the drawer (60 N mm per N) beside the
+    plain VV and IE trials: the fit takes the combined holds as they are; the levels table
+    leaves them out with a warning naming the DOFs."""
+    knee = fx.FixtureKnee()
+    trials = []
+    for k, protocol in enumerate(fx.PROTOCOL):
+        combined = {"internal_rotation": 60.0} if protocol == "AP" else None
+        folder, _ = fx.write_trial(tmp_path, f"{k}_{protocol}", knee, 30.0, protocol,
+                                   combined=combined, hold_s=1.0, ramp_s=0.3)
+        trials.append(sv.read_trial(folder))
+    table = laxity.hold_table(trials)
+    assert set(table["loaded_dof"]) == {"none", "posterior+internal_rotation", "valgus",
+                                        "internal_rotation"}
+    (fs,) = laxity.identify_laxity(trials).flexion
+    assert fs.loaded_dofs == LOADED
+    assert scale_balanced_error(fs.K, truth(knee, 30.0)[0]) < 1e-9
+    assert any("combined loading (posterior+internal_rotation)" in w for w in fs.warnings)
+    assert {e["dof"] for e in fs.levels} == {"valgus", "internal_rotation"}
+
+
+# --------------------------------------------------------------------------------------------
+# the levels table
+# --------------------------------------------------------------------------------------------
+def test_levels_table_is_C_times_f_of_the_known_knee(tmp_path):
+    """Every level of the protocol (within the small-load range or not), both directions: the
+    displacement of every DOF from the trial's neutral holds is C f (the fixture's compliance
+    times the commanded load), with a preload held; total laxity = C_jj (L - (-L))."""
+    knee = fx.FixtureKnee()
+    res = laxity.identify_laxity(_read_set(tmp_path, knee, preload=PRELOAD, hold_s=1.0, ramp_s=0.3))
+    for fs in res.flexion:
+        C = np.linalg.inv(knee.stiffness(fs.flexion_deg))
+        seen = set()
+        for protocol, (dof, levels) in fx.PROTOCOL.items():
+            j = fx.DOFS.index(dof)
+            for level in levels:
+                (e,) = [e for e in fs.levels if e["dof"] == dof and abs(e["load"] - level) < 1e-9]
+                assert e["n_holds"] == 1
+                np.testing.assert_allclose([e["displacement"][d] for d in fx.DOFS], C[:, j] * level,
+                                           rtol=1e-9, atol=1e-12)
+                assert all(v is None for v in e["displacement_sd"].values())  # one hold
+                seen.add((dof, level))
+            for level in sorted({abs(v) for v in levels}):
+                (t,) = [t for t in fs.total_laxity if t["dof"] == dof and abs(t["load"] - level) < 1e-9]
+                assert t["total"] == pytest.approx(2 * level * C[j, j], rel=1e-9)
+        assert len(fs.levels) == len(seen) == 18
+    frame = res.levels_frame()
+    assert len(frame) == 4 * 18 and list(frame["dof"].unique()) == list(LOADED)
+    row = frame[(frame["flexion_deg"].round() == 60) & (frame["dof"] == "valgus") & (frame["load"] == -3000.0)]
+    C60 = np.linalg.inv(knee.stiffness(60.0))
+    assert row["d_internal_rotation_rad"].item() == pytest.approx(-3000.0 * C60[4, 3], rel=1e-9)
+    assert row["total_laxity"].item() == pytest.approx(6000.0 * C60[3, 3], rel=1e-9)
+
+
+def test_levels_pooled_over_repeats_mean_and_sd(tmp_path):
+    """Two noisy AP trials at one angle: a level's mean and SD are over both trials' holds, each
+    measured from its own trial's neutral holds (an independent recomputation from the hold
+    table's columns)."""
+    knee = fx.FixtureKnee()
+    trials = [sv.read_trial(fx.write_trial(tmp_path, f"ap{k}", knee, 30.0, "AP", noise=True, seed=k,
+                                           hold_s=1.0, ramp_s=0.3)[0]) for k in range(2)]
+    (fs,) = laxity.identify_laxity(trials, max_force_N=100.0).flexion
+    table = laxity.hold_table(trials)
+    col = "d_posterior_mm"
+    want = []
+    for t in ("ap0", "ap1"):
+        rows = table[table["trial"] == t]
+        zero = rows[rows["loaded_dof"] == "none"][col].mean()
+        want.append(rows[(rows["loaded_dof"] == "posterior") & (rows["level"].round() == 50)][col].item() - zero)
+    (e,) = [e for e in fs.levels if e["load"] == pytest.approx(50.0)]
+    assert e["n_holds"] == 2
+    assert e["displacement"]["posterior"] == pytest.approx(np.mean(want), rel=1e-12)
+    assert e["displacement_sd"]["posterior"] == pytest.approx(np.std(want, ddof=1), rel=1e-9)
+    assert e["displacement"]["posterior"] == pytest.approx(50.0 * np.linalg.inv(knee.stiffness(30.0))[1, 1],
+                                                           rel=0.1)
+
+
+# --------------------------------------------------------------------------------------------
+# degenerate data refused by name
+# --------------------------------------------------------------------------------------------
+def test_kinematics_that_do_not_move_refused_by_name(tmp_path):
+    from kneerig.errors import SingularDataError
+
+    knee = fx.FixtureKnee()
+
+    def dead_posterior(a):  # a dead sensor: the channel reads a constant
+        a["kin_channels"] = a["kin_channels"].copy()
+        a["kin_channels"][:, 1] = 1.25
+
+    trials = [sv.read_trial(fx.write_trial(tmp_path, f"{k}_{p}", knee, 30.0, p, edit=dead_posterior,
+                                           hold_s=1.0, ramp_s=0.3)[0])
+              for k, p in enumerate(fx.PROTOCOL)]
+    with pytest.raises(SingularDataError, match="posterior did not move"):
+        laxity.identify_laxity(trials)
+
+    def all_dead(a):
+        a["kin_channels"] = np.zeros_like(a["kin_channels"]) + 0.5
+
+    trials = [sv.read_trial(fx.write_trial(tmp_path / "all", f"{k}_{p}", knee, 30.0, p, edit=all_dead,
+                                           hold_s=1.0, ramp_s=0.3)[0])
+              for k, p in enumerate(fx.PROTOCOL)]
+    with pytest.raises(SingularDataError, match="did not move"):
+        laxity.identify_laxity(trials)
+
+
+def test_document_has_its_format(ideal):
+    _, trials = ideal
+    doc = laxity.identify_laxity(trials).to_dict()
+    assert doc["format"] == "kneerig.laxity.v1"
+
+
+def test_a_trial_with_the_same_content_twice_counts_once(ideal):
+    import dataclasses
+
+    _, trials = ideal
+    copy = dataclasses.replace(trials[0], name="copy_of_" + trials[0].name)
+    assert copy.content_sha256 == trials[0].content_sha256 is not None
+    once = laxity.identify_laxity(trials)
+    twice = laxity.identify_laxity(list(trials) + [copy])
+    assert twice.flexion[0].n_holds == once.flexion[0].n_holds
+    assert any("same content" in w and "copy_of_" in w for w in twice.warnings)
