@@ -565,15 +565,20 @@ def _emit_trial(writer: Any, tr: Any, t_ns: Any, *, seq: int, signs: Any, with_c
     from recordings.simvitro import HOLD_SCALES
     from kneerig.jcs import JCS_NAMES
 
+    from recordings.simvitro import NEUTRAL_FRACTION, neutral_level
+
     jcs_block, load_block = _record_blocks(tr, with_commanded)
     events = [rf.ProtocolEvent(t_ns=int(t_ns[0]), kind="series_start")]
-    for h in tr.holds:
-        means = tr.hold_means(h)
-        f = means.get("f_commanded", means["f_mean"])
-        ratio = np.abs(f) / HOLD_SCALES
+    means = [tr.hold_means(h) for h in tr.holds]
+    fs = np.array([m.get("f_commanded", m["f_mean"]) for m in means]).reshape(-1, 6)
+    # a hold loads the DOF whose load differs most from the trial's neutral level (a preload
+    # held through the trial loads nothing)
+    neutral = [neutral_level(fs[:, j], NEUTRAL_FRACTION * HOLD_SCALES[j]) for j in range(6)] if len(fs) else 0.0
+    for h, f in zip(tr.holds, fs):
+        ratio = np.abs(f - neutral) / HOLD_SCALES
         ratio[JCS_NAMES.index("flexion")] = 0.0  # position-controlled
         k = int(np.argmax(ratio))
-        load_index = signs[k][0] if ratio[k] >= 0.05 else -1  # -1: a neutral hold
+        load_index = signs[k][0] if ratio[k] > NEUTRAL_FRACTION else -1  # -1: a neutral hold
         events.append(rf.ProtocolEvent(t_ns=int(t_ns[h.i0]), kind="load_applied",
                                        load_index=load_index, repeat=h.index))
         events.append(rf.ProtocolEvent(t_ns=int(t_ns[h.i1 - 1]), kind="load_removed",

@@ -1030,7 +1030,12 @@ def _parse_trial(raw: memoryview, tdms_path: Path, path: Path, *, conv: Conventi
         _warn_shifted_edge(time_s, holds, shift_ms, where, warnings)
     q_gen = conv.coordinates(jcs_abs)
     lag = estimate_lag(time_s, f_gen, q_gen, holds=holds, dt_s=dt_s)
-    if lag is not None and lag.significant(min_ms=lag_warn_ms):
+    if lag is not None and abs(lag.lag_ms) >= 0.99 * DEFAULT_MAX_LAG_MS:
+        warnings.append(f"{where}: the kinematics and the loads are out of step by "
+                        f"{DEFAULT_MAX_LAG_MS:g} ms or more (the lag estimate is at the edge of "
+                        f"its search{f', after --shift-ms {shift_ms:g}' if shift_ms else ''}): "
+                        "a stiffness from them means nothing")
+    elif lag is not None and lag.significant(min_ms=lag_warn_ms):
         se = "" if lag.se_ms is None else f" +- {lag.se_ms:.1f}"
         why = (f"{abs(lag.lag_ms) / lag.se_ms:.0f} standard errors" if lag.se_ms
                else "no standard error: too few ramps")
@@ -1334,6 +1339,33 @@ def _same_lengths(tdms: Any, group: str, names: tuple[str, ...], where: str) -> 
 # --------------------------------------------------------------------------------------------
 # holds
 # --------------------------------------------------------------------------------------------
+def neutral_level(values: np.ndarray, tol: float) -> float:
+    """A trial's neutral level of one DOF: the load most of its holds share (``values``
+    ``(n_holds,)``, N or N mm): the mean of the largest cluster of :func:`load_clusters` (ties:
+    the cluster of the first hold, where a protocol starts). A hold loads a DOF when its load
+    differs from this level; a level other than zero is a preload."""
+    clusters = load_clusters(values, tol)
+    best = max(clusters, key=lambda c: (len(c), 0 in c))
+    return float(np.mean(values[best]))
+
+
+def load_clusters(values: np.ndarray, tol: float) -> list[list[int]]:
+    """Indices of ``values`` grouped where sorted neighbours are at most ``tol`` apart (one
+    load level)."""
+    order = np.argsort(values, kind="stable")
+    out: list[list[int]] = []
+    for i in order:
+        if out and values[i] - values[out[-1][-1]] <= tol:
+            out[-1].append(int(i))
+        else:
+            out.append([int(i)])
+    return out
+
+
+NEUTRAL_FRACTION = 0.05
+"""A hold's load within this fraction of the load range (:data:`HOLD_SCALES` for the events,
+laxity's small-load range there) of its trial's neutral level does not load that DOF."""
+
 HOLD_SCALES = np.array([55.0, 55.0, 55.0, 3000.0, 3000.0, 3000.0])
 """Load scales (N, N mm) that make the six generalized forces comparable (the paper's magnitudes)."""
 

@@ -50,7 +50,8 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from recordings.simvitro import LAXITY_DOFS, SimVitroTrial
+from recordings import simvitro as _sv
+from recordings.simvitro import LAXITY_DOFS, SimVitroTrial, load_clusters, neutral_level
 from kneerig.conditioning import balance, require_below_ceiling, require_well_conditioned
 from kneerig.conventions import RAD_PER_DEG
 from kneerig.errors import BadInputError, SingularDataError
@@ -63,7 +64,7 @@ DEFAULT_MAX_MOMENT_NMM = default_of(LaxityOptions, "max_moment_Nm") * 1000.0  # 
 DEFAULT_FLEXION_TOLERANCE_DEG = default_of(LaxityOptions, "flexion_tolerance_deg")
 LOAD_RANGE_SLACK = 0.02
 """A hold's load may exceed the range by this fraction (measured loads scatter around commanded)."""
-NEUTRAL_FRACTION = 0.05
+NEUTRAL_FRACTION = _sv.NEUTRAL_FRACTION
 """A hold's load within this fraction of the range of its trial's neutral level does not load
 that DOF; load levels closer than this are one level."""
 LAXITY_FORMAT = "kneerig.laxity.v1"
@@ -111,7 +112,7 @@ def hold_table(trials: Sequence[SimVitroTrial], *, max_force_N: float = DEFAULT_
             continue
         sel_all = np.array([(m["f_commanded"] if "f_commanded" in m else m["f_mean"])[_GEN]
                             for m in means])
-        neutral = np.array([_neutral_level(sel_all[:, j], tol[j]) for j in range(len(LAXITY_DOFS))])
+        neutral = np.array([neutral_level(sel_all[:, j], tol[j]) for j in range(len(LAXITY_DOFS))])
         for h, m, f_sel in zip(tr.holds, means, sel_all):
             f = m["f_mean"][_GEN]
             dev = f_sel - neutral
@@ -135,27 +136,6 @@ def hold_table(trials: Sequence[SimVitroTrial], *, max_force_N: float = DEFAULT_
                 row[f"d_{dof}_sd"] = float(m["q_sd"][_GEN][j])
             rows.append(row)
     return pd.DataFrame(rows)
-
-
-def _neutral_level(values: np.ndarray, tol: float) -> float:
-    """The load most of a trial's holds share (``values`` ``(n_holds,)``): the mean of the
-    largest cluster of values within ``tol`` of their neighbours (ties: the cluster of the
-    first hold, where a protocol starts)."""
-    clusters = _clusters(values, tol)
-    best = max(clusters, key=lambda c: (len(c), 0 in c))
-    return float(np.mean(values[best]))
-
-
-def _clusters(values: np.ndarray, tol: float) -> list[list[int]]:
-    """Indices of ``values`` grouped where sorted neighbours are at most ``tol`` apart."""
-    order = np.argsort(values, kind="stable")
-    out: list[list[int]] = []
-    for i in order:
-        if out and values[i] - values[out[-1][-1]] <= tol:
-            out[-1].append(int(i))
-        else:
-            out.append([int(i)])
-    return out
 
 
 def _f_columns() -> list[str]:
@@ -614,7 +594,7 @@ def _levels(holds: Any, limits: np.ndarray) -> tuple[list[dict[str, Any]], list[
             continue
         tol = NEUTRAL_FRACTION * limits[j]
         entries = []
-        for c in _clusters(level[mine], tol):
+        for c in load_clusters(level[mine], tol):
             rows = mine[c]
             mean = rel[rows].mean(axis=0)
             sd = rel[rows].std(axis=0, ddof=1) if rows.size > 1 else [None] * len(LAXITY_DOFS)

@@ -30,6 +30,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_options(p, LaxityOptions)
     p.add_argument("--json", action="store_true", help="print one JSON object (N, mm, rad)")
     p.add_argument("--csv", metavar="FILE", help="write the hold table (one row per hold)")
+    p.add_argument("--levels-csv", metavar="FILE",
+                   help="write the levels table (per angle, loaded DOF and load level: the mean "
+                        "displacements from the neutral holds, N, N mm, mm, rad; total laxity)")
     p.add_argument("--force", action="store_true", help="overwrite an existing --csv file")
     p.set_defaults(handler=run_laxity)
 
@@ -138,6 +141,7 @@ def read_simvitro_recording(path: str | os.PathLike[str], *,
                 ramps=tuple((holds[k].end_s, holds[k + 1].start_s) for k in range(len(holds) - 1)),
                 sources=dict(td["sources"]), convention=convention.document,
                 warnings=list(td.get("warnings", [])), lag_ms=td.get("lag_ms"),
+                lag_se_ms=td.get("lag_se_ms"), tdms_source=_tdms_source(td["sources"]),
                 shift_ms=float(td.get("shift_ms", 0.0))))
     except (KeyError, TypeError, ValueError, IndexError, AttributeError) as error:
         raise RecordingError(f"{path}: damaged session.simvitro trial metadata "
@@ -147,6 +151,11 @@ def read_simvitro_recording(path: str | os.PathLike[str], *,
     if not trials:
         raise RecordingError(f"{path}: no complete trial")
     return trials
+
+
+def _tdms_source(sources: dict[str, str]) -> str:
+    """The key of a trial's ``sources`` that is its TDMS file ("" if none is)."""
+    return next((k for k in sources if str(k).lower().endswith(".tdms")), "")
 
 
 def _report(result: Any) -> str:
@@ -166,9 +175,58 @@ def _report(result: Any) -> str:
         for u, row in zip(fs.coupled_dofs, np.atleast_2d(fs.coupling)):
             lines.append(f"  coupled {u} per unit load: "
                          + ", ".join(f"{l}: {v:.4g}" for l, v in zip(fs.loaded_dofs, row)))
+        lines += _levels_report(fs)
     for w in result.warnings:
         lines.append(f"warning: {w}")
     return "\n".join(lines)
+
+
+_ROTATIONS = ("valgus", "internal_rotation")
+_SHORT = {"medial": "medial", "posterior": "posterior", "superior": "superior", "valgus": "valgus",
+          "internal_rotation": "int_rot"}
+
+
+def _load_text(dof: str, value: float) -> str:
+    """A generalized load for the report: N, or N m for a moment (held internally in N mm)."""
+    return f"{value / 1000.0:+.3g} N m" if dof in _ROTATIONS else f"{value:+.4g} N"
+
+
+def _disp_text(dof: str, value: float | None) -> str:
+    """A displacement for the report: mm, or degrees for a rotation (held internally in rad)."""
+    from kneerig.conventions import to_deg
+
+    if value is None:
+        return "-"
+    return f"{to_deg(value):.3f}" if dof in _ROTATIONS else f"{value:.3f}"
+
+
+def _levels_report(fs: Any) -> list[str]:
+    """The preload, levels table and total laxity of one angle, in mm and degrees."""
+    from recordings.simvitro import LAXITY_DOFS
+
+    lines = []
+    if fs.preload:
+        lines.append("  preload (held at rest; K is the tangent about it): "
+                     + ", ".join(f"{d} {_load_text(d, v)}" for d, v in fs.preload.items()))
+    if not fs.levels:
+        return lines
+    head = "".join(f"{_SHORT[d] + (' deg' if d in _ROTATIONS else ' mm'):>15}" for d in LAXITY_DOFS)
+    lines.append("  levels: mean displacement from the neutral holds (SD over n holds)")
+    lines.append(f"    {'loaded':>17} {'load':>11} {'n':>3}{head}")
+    for e in fs.levels:
+        cells = "".join(f"{_disp_text(d, e['displacement'][d]):>15}" for d in LAXITY_DOFS)
+        lines.append(f"    {e['dof']:>17} {_load_text(e['dof'], e['load']):>11} {e['n_holds']:>3}{cells}")
+        if e["n_holds"] > 1:
+            sds = "".join(f"{'(' + _disp_text(d, e['displacement_sd'][d]) + ')':>15}" for d in LAXITY_DOFS)
+            lines.append(f"    {'':>17} {'':>11} {'':>3}{sds}")
+    if fs.total_laxity:
+        lines.append("  total laxity (displacement at +load minus at -load):")
+        for dof in dict.fromkeys(t["dof"] for t in fs.total_laxity):
+            unit = "deg" if dof in _ROTATIONS else "mm"
+            lines.append(f"    {dof:>17}: " + ", ".join(
+                f"{_disp_text(dof, t['total'])} {unit} at {_load_text(dof, t['load']).lstrip('+')}"
+                for t in fs.total_laxity if t["dof"] == dof))
+    return lines
 
 
 IDENTIFY_NOTE = "imported simVITRO recording: tangent stiffness per flexion angle (laxity)"
@@ -269,6 +327,9 @@ def run_laxity(args: argparse.Namespace) -> int:
         raise BadInputError(f"--max-moment-Nm must be finite and > 0, got {args.max_moment_Nm:g}")
     with OutputTransaction(inputs=[("REC", args.recording)], force=args.force) as tx:
         csv_tmp = tx.path("--csv", args.csv) if args.csv is not None else None
+        levels_csv = getattr(args, "levels_csv", None)
+        if levels_csv is not None:
+            tx.path("--levels-csv", levels_csv)
         skipped: list[str] = []
         trials = read_simvitro_recording(args.recording, skipped=skipped)
         for name in skipped:
@@ -279,6 +340,8 @@ def run_laxity(args: argparse.Namespace) -> int:
                                  flexion_tolerance_deg=args.flexion_tolerance_deg)
         if csv_tmp is not None:
             tx.write_text("--csv", args.csv, result.table.to_csv(index=False))
+        if levels_csv is not None:
+            tx.write_text("--levels-csv", levels_csv, result.levels_frame().to_csv(index=False))
     if args.json:
         print(json.dumps(result.to_dict(), indent=1))
     else:

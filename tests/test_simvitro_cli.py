@@ -244,3 +244,83 @@ def test_absurd_channel_values_one_line_exit_2(case, tmp_path, capsys):
     assert len(lines) == 1 and "bad" in lines[0]
     assert ("Actual dt" if case == "dt 1e12 ms" else "Knee JCS Medial reaches") in lines[0]
     assert not out.exists()
+
+
+def test_dead_kinematics_and_a_wild_shift_refused_or_warned_by_name(tmp_path, capsys):
+    """Kinematic channels that do not move: `laxity` refuses in one line naming the DOF (it
+    printed K = 5e23 with exit 0). `import --shift-ms 9000` of good trials: the import warns that
+    motion and loads are out of step; `laxity` refuses naming the shift."""
+    knee = fx.FixtureKnee()
+
+    def dead(a):
+        a["kin_channels"] = np.zeros_like(a["kin_channels"]) + 0.5
+
+    folders = [fx.write_trial(tmp_path / "dead", f"{k}_{p}", knee, 30.0, p, edit=dead, hold_s=1.0,
+                              ramp_s=0.3)[0] for k, p in enumerate(fx.PROTOCOL)]
+    rec = tmp_path / "dead.mcap"
+    assert main(["import", "simvitro", *map(str, folders), "--out", str(rec)]) == 0
+    capsys.readouterr()
+    assert main(["laxity", str(rec), "--json"]) == 2
+    captured = capsys.readouterr()
+    lines = captured.err.strip().splitlines()
+    assert captured.out == "" and len(lines) == 1 and "did not move" in lines[0], captured.err
+
+    good = [fx.write_trial(tmp_path / "good", f"{k}_{p}", knee, 30.0, p, noise=True, seed=k)[0]
+            for k, p in enumerate(fx.PROTOCOL)]
+    rec = tmp_path / "shifted.mcap"
+    assert main(["import", "simvitro", *map(str, good), "--out", str(rec), "--shift-ms", "9000"]) == 0
+    err = capsys.readouterr().err
+    assert err.count("out of step") == 3, err
+    assert main(["laxity", str(rec)]) == 2
+    captured = capsys.readouterr()
+    lines = captured.err.strip().splitlines()
+    assert captured.out == "" and len(lines) == 1 and "--shift-ms 9000" in lines[0], captured.err
+
+
+def test_laxity_levels_in_report_json_and_csv(tmp_path, capsys):
+    """A preloaded set through the recording: --json has format, preload, levels (N, N mm, mm,
+    rad) and total laxity; the report the same in mm and degrees; --levels-csv the same rows."""
+    import math
+
+    import pandas as pd
+
+    knee = fx.FixtureKnee()
+    folders = [fx.write_trial(tmp_path, f"{k}_{p}", knee, 60.0, p, preload={"superior": -20.0},
+                              hold_s=1.0, ramp_s=0.3)[0] for k, p in enumerate(fx.PROTOCOL)]
+    rec = tmp_path / "knee.mcap"
+    assert main(["import", "simvitro", *map(str, folders), "--out", str(rec)]) == 0
+    capsys.readouterr()
+    assert main(["laxity", str(rec), "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["format"] == "kneerig.laxity.v1"
+    (angle,) = doc["flexion"]
+    assert angle["preload"] == pytest.approx({"superior": -20.0})
+    C = np.linalg.inv(knee.stiffness(60.0))
+    (ie,) = [e for e in angle["levels"] if e["dof"] == "internal_rotation" and e["load"] == pytest.approx(-3000.0)]
+    assert set(ie) == {"dof", "load", "n_holds", "displacement", "displacement_sd"}
+    assert ie["displacement"]["posterior"] == pytest.approx(-3000.0 * C[1, 4], rel=1e-9)
+    (tot,) = [t for t in angle["total_laxity"] if t["dof"] == "valgus" and t["load"] == pytest.approx(6000.0)]
+    assert tot["total"] == pytest.approx(12000.0 * C[3, 3], rel=1e-9)
+
+    csv = tmp_path / "levels.csv"
+    assert main(["laxity", str(rec), "--levels-csv", str(csv)]) == 0
+    report = capsys.readouterr().out
+    assert "preload (held at rest; K is the tangent about it): superior -20 N" in report
+    row = next(line for line in report.splitlines() if "internal_rotation" in line and "-3 N m" in line)
+    cells = row.split()
+    assert float(cells[-1]) == pytest.approx(math.degrees(-3000.0 * C[4, 4]), abs=1e-3)  # degrees
+    assert float(cells[-4]) == pytest.approx(-3000.0 * C[1, 4], abs=1e-3)  # posterior, mm
+    assert f"{math.degrees(12000.0 * C[3, 3]):.3f} deg at 6 N m" in report
+    frame = pd.read_csv(csv)
+    assert len(frame) == len(angle["levels"]) == 18
+    got = frame[(frame["dof"] == "internal_rotation") & (frame["load"] == -3000.0)]
+    assert got["d_posterior_mm"].item() == pytest.approx(ie["displacement"]["posterior"], rel=1e-12)
+    assert main(["laxity", str(rec), "--levels-csv", str(csv)]) == 2  # exists, no --force
+    # the recording's events: the preload loads nothing (a neutral hold is load_index -1); the
+    # loaded holds name their DOF's q component (ux for posterior at small motion, right knee)
+    from recordings.reader import scan_recording
+
+    _, events = scan_recording(rec)
+    applied = [e.load_index for e in events if e.kind == "load_applied"]
+    assert len(applied) == 3 * 13 and applied.count(-1) == 3 * 7
+    assert sorted(set(applied)) == [-1, 0, 3, 5]
