@@ -153,6 +153,25 @@ def read_simvitro_recording(path: str | os.PathLike[str], *,
     return trials
 
 
+def laxity_recording(path: str | os.PathLike[str], *, max_force_N: float | None = None,
+                     max_moment_Nmm: float | None = None,
+                     flexion_tolerance_deg: float | None = None) -> Any:
+    """The laxity of an imported recording (``kneerig laxity REC`` as a function): the
+    :class:`reduction.laxity.LaxityResult` of its complete trials (``.table`` the holds,
+    ``.levels_frame()`` the levels table as a DataFrame, ``.to_dict()`` the ``--json``
+    document). Options left None keep their defaults. A trial cut off in the file is left out,
+    with a warning in the result's ``warnings`` naming it."""
+    from reduction import laxity
+
+    skipped: list[str] = []
+    trials = read_simvitro_recording(path, skipped=skipped)
+    options = {k: v for k, v in (("max_force_N", max_force_N), ("max_moment_Nmm", max_moment_Nmm),
+                                 ("flexion_tolerance_deg", flexion_tolerance_deg)) if v is not None}
+    result = laxity.identify_laxity(trials, **options)
+    result.warnings[:0] = [f"trial {n!r} is incomplete in {path}; left out" for n in skipped]
+    return result
+
+
 def _tdms_source(sources: dict[str, str]) -> str:
     """The key of a trial's ``sources`` that is its TDMS file ("" if none is)."""
     return next((k for k in sources if str(k).lower().endswith(".tdms")), "")
@@ -275,7 +294,6 @@ def identify_imported(args: argparse.Namespace) -> int | None:
 
     from kneerig.errors import BadInputError
     from kneerig.outputs import OutputTransaction
-    from reduction.laxity import identify_laxity
 
     if not is_imported_recording(args.recording):
         return None
@@ -294,12 +312,8 @@ def identify_imported(args: argparse.Namespace) -> int | None:
     with OutputTransaction(inputs=[("REC", args.recording)], force=getattr(args, "force", False)) as tx:
         if getattr(args, "out", None):
             tx.path("--out", args.out)
-        skipped: list[str] = []
-        trials = read_simvitro_recording(args.recording, skipped=skipped)
-        result = identify_laxity(trials)
+        result = laxity_recording(args.recording)
         doc = {"reduction": "laxity", "note": IDENTIFY_NOTE, **result.to_dict()}
-        if skipped:
-            doc["warnings"] = [f"trial {n!r} is incomplete; left out" for n in skipped] + doc["warnings"]
         if getattr(args, "out", None):
             tx.write_text("--out", args.out, json.dumps(doc, indent=1) + "\n")
     if getattr(args, "json", False):
@@ -321,8 +335,6 @@ def run_laxity(args: argparse.Namespace) -> int:
 
     from kneerig.errors import BadInputError
     from kneerig.outputs import OutputTransaction
-    from reduction.laxity import identify_laxity
-
     if not (math.isfinite(args.max_moment_Nm) and args.max_moment_Nm > 0):  # named in N m, as given
         raise BadInputError(f"--max-moment-Nm must be finite and > 0, got {args.max_moment_Nm:g}")
     with OutputTransaction(inputs=[("REC", args.recording)], force=args.force) as tx:
@@ -330,14 +342,9 @@ def run_laxity(args: argparse.Namespace) -> int:
         levels_csv = getattr(args, "levels_csv", None)
         if levels_csv is not None:
             tx.path("--levels-csv", levels_csv)
-        skipped: list[str] = []
-        trials = read_simvitro_recording(args.recording, skipped=skipped)
-        for name in skipped:
-            print(f"kneerig: warning: trial {name!r} is incomplete in {args.recording}; left out",
-                  file=sys.stderr)
-        result = identify_laxity(trials, max_force_N=args.max_force_N,
-                                 max_moment_Nmm=args.max_moment_Nm * 1000.0,
-                                 flexion_tolerance_deg=args.flexion_tolerance_deg)
+        result = laxity_recording(args.recording, max_force_N=args.max_force_N,
+                                  max_moment_Nmm=args.max_moment_Nm * 1000.0,
+                                  flexion_tolerance_deg=args.flexion_tolerance_deg)
         if csv_tmp is not None:
             tx.write_text("--csv", args.csv, result.table.to_csv(index=False))
         if levels_csv is not None:
@@ -346,10 +353,10 @@ def run_laxity(args: argparse.Namespace) -> int:
         print(json.dumps(result.to_dict(), indent=1))
     else:
         print(_report(result))
-        for w in result.warnings:
-            print(f"kneerig: warning: {w}", file=sys.stderr)
+    for w in result.warnings:
+        print(f"kneerig: warning: {w}", file=sys.stderr)
     return 0
 
 
-__all__ = ["register", "read_simvitro_recording", "run_laxity", "identify_imported",
+__all__ = ["register", "read_simvitro_recording", "laxity_recording", "run_laxity", "identify_imported",
            "is_imported_recording", "IDENTIFY_NOTE"]

@@ -324,3 +324,20 @@ def test_laxity_levels_in_report_json_and_csv(tmp_path, capsys):
     applied = [e.load_index for e in events if e.kind == "load_applied"]
     assert len(applied) == 3 * 13 and applied.count(-1) == 3 * 7
     assert sorted(set(applied)) == [-1, 0, 3, 5]
+
+
+def test_laxity_recording_is_the_api_door(imported):
+    """reduction.laxity_cli.laxity_recording: the result `kneerig laxity` prints, its levels
+    table as a DataFrame (the JSON's levels, row for row)."""
+    from reduction.laxity_cli import laxity_recording
+
+    _, out = imported
+    res = laxity_recording(out)
+    frame = res.levels_frame()
+    doc = res.to_dict()
+    want = [(f["flexion_deg"], e["dof"], e["load"], e["n_holds"], e["displacement"]["posterior"])
+            for f in doc["flexion"] for e in f["levels"]]
+    got = list(frame[["flexion_deg", "dof", "load", "n_holds", "d_posterior_mm"]].itertuples(index=False, name=None))
+    assert len(got) == len(want) == 4 * 18
+    for g, w in zip(got, want):
+        assert g[:4] == w[:4] and g[4] == pytest.approx(w[4], rel=1e-12)
