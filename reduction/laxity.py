@@ -13,8 +13,9 @@ For the ``m`` loaded DOFs ``L`` of one flexion angle: ``K``, ``K_se``, ``C`` are
 
 Model
 -----
-Over the holds within the small-load range (every ``|f|`` at most ``max_force_N`` /
-``max_moment_Nmm``, by the commanded load when recorded), ``d_L = a_trial + C f_L`` with a
+Over the holds within the small-load range (every load within ``max_force_N`` /
+``max_moment_Nmm`` of its trial's neutral level, by the commanded load when recorded),
+``d_L = a_trial + C f_L`` with a
 symmetric positive-definite compliance ``C`` and one intercept per trial and DOF, fitted by
 weighted least squares (weights per DOF from the residuals, feasible GLS; over SPD matrices by a
 Cholesky factor if the plain fit is not positive definite). ``K = C^-1`` is the stiffness over
