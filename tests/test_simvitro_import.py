@@ -235,11 +235,6 @@ def test_public_file_variants_accepted_with_a_named_warning(case, tmp_path):
     knee = fx.FixtureKnee()
     ref_folder, arrays = fx.write_trial(tmp_path / "ref", "t", knee, 30.0, "AP")
     folder, _ = fx.write_trial(tmp_path / "v", "t", knee, 30.0, "AP", **kw)
-    with pytest.raises(BadFileError):  # each was refused before: the strict reading still is
-        if case == "[JCS] section":
-            sv.parse_position_offset(sv._parse_cfg(kw["state"].replace("[JCS]", "[Other]"), "x"), "x")
-        else:
-            raise BadFileError("(the others are checked by their warnings below)")
     ref, rec = sv.read_trial(ref_folder), sv.read_trial(folder)
     assert not ref.warnings
     assert len(rec.warnings) == 1 and __import__("re").search(words, rec.warnings[0]), rec.warnings
@@ -266,6 +261,8 @@ def test_variants_beyond_what_is_tolerated_stay_refused(tmp_path):
         "NI_UnitDescription wrong": (dict(unit_property="NI_UnitDescription",
                                           units={("State.Knee JCS", "Knee JCS Medial"): "cm"}),
                                      "NI_UnitDescription 'cm', expected 'mm'"),
+        "offset in neither section": (dict(state="[Other]\nPosition Offset (m,rad) = \"<size(s)=6> 0 0 0 0 0 0\"\n"),
+                                      r"no \[Knee JCS\] section \(nor \[JCS\]\)"),
     }
     for name, (kw, words) in cases.items():
         folder, _ = fx.write_trial(tmp_path / name.replace(" ", "_"), "t", knee, 30.0, "AP", **kw)
