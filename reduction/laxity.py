@@ -108,7 +108,8 @@ def hold_table(trials: Sequence[SimVitroTrial], *, max_force_N: float = DEFAULT_
     tol = NEUTRAL_FRACTION * limits
     rows = []
     for ti, tr in enumerate(trials):
-        means = [tr.hold_means(h) for h in tr.holds]
+        with np.errstate(over="ignore", invalid="ignore"):  # absurd values: _require_plausible
+            means = [tr.hold_means(h) for h in tr.holds]
         if not means:
             continue
         sel_all = np.array([(m["f_commanded"] if "f_commanded" in m else m["f_mean"])[_GEN]
@@ -388,8 +389,13 @@ def fit_flexion(f_L: np.ndarray, d_L: np.ndarray, d_U: np.ndarray, trial_of: np.
     res = (y - D @ p).reshape(n, m)
     residual_sd = np.sqrt(np.sum(res**2, axis=0) / dof)
     w = np.tile(1.0 / np.maximum(residual_sd**2, (1e-12 * scale) ** 2), n)
-    cov = np.linalg.inv((D * w[:, None]).T @ D)[:nc, :nc]
     labels = tuple(names) if names is not None else tuple(f"dof {i}" for i in range(m))
+    try:
+        with np.errstate(over="ignore", invalid="ignore"):
+            cov = np.linalg.inv((D * w[:, None]).T @ D)[:nc, :nc]
+    except np.linalg.LinAlgError:
+        raise SingularDataError(f"the residuals of {', '.join(labels)} do not give the fit's "
+                                "covariance (not finite: displacements or loads of absurd size?)") from None
     try:
         with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
             K = np.linalg.inv(C)
@@ -452,6 +458,7 @@ def identify_laxity(
     warnings: list[str] = []
     trials = _each_content_once(trials, warnings)
     table = hold_table(trials, max_force_N=max_force_N, max_moment_Nmm=max_moment_Nmm)
+    _require_plausible(table)
     if table.empty:
         raise BadInputError("no load holds in any trial (too short, or no load steps): "
                             "nothing to identify")
@@ -499,6 +506,27 @@ def identify_laxity(
             warnings=fw, preload=preload, levels=tuple(levels), total_laxity=tuple(totals)))
     return LaxityResult(table=table, flexion=tuple(out), max_force_N=max_force_N,
                         max_moment_Nmm=max_moment_Nmm, warnings=warnings)
+
+
+def _require_plausible(table: Any) -> None:
+    """Refuse hold means beyond the import's bounds on a knee's motion and load
+    (:data:`recordings.simvitro.MAX_ABS_TRANSLATION_MM` ...): a recording imported without
+    them may hold a wrong scale, whose squares overflow the fit."""
+    bounds = []
+    for d in LAXITY_DOFS:
+        rot = d in ("valgus", "internal_rotation")
+        bounds.append((f"d_{d}_{_disp_unit(d)}", _sv.MAX_ABS_ROTATION_RAD if rot else _sv.MAX_ABS_TRANSLATION_MM))
+        bounds.append((f"f_{d}_{_force_unit(d)}", _sv.MAX_ABS_MOMENT_NMM if rot else _sv.MAX_ABS_FORCE_N))
+    for col, bound in bounds:
+        if col not in table:
+            continue
+        v = table[col].to_numpy(dtype=float)
+        bad = ~np.isfinite(v) | (np.abs(v) > bound)
+        if np.any(bad):
+            i = int(np.argmax(bad))
+            raise SingularDataError(f"trial {table['trial'].iloc[i]!r} hold {table['hold'].iloc[i]}: "
+                                    f"{col} is {v[i]:.3g}, beyond {bound:.3g}: not a knee's motion "
+                                    "or load (a wrong scale?)")
 
 
 def _each_content_once(trials: Sequence[SimVitroTrial], warnings: list[str]) -> list[SimVitroTrial]:

@@ -314,3 +314,17 @@ def test_a_trial_with_the_same_content_twice_counts_once(ideal):
     twice = laxity.identify_laxity(list(trials) + [copy])
     assert twice.flexion[0].n_holds == once.flexion[0].n_holds
     assert any("same content" in w and "copy_of_" in w for w in twice.warnings)
+
+
+def test_absurd_displacements_refused_by_name_without_overflow(ideal, recwarn):
+    """Trials scaled by 1e300 (read by an importer without bounds): one error naming the trial
+    and column, no LinAlgError and no numpy overflow warning."""
+    import dataclasses
+
+    from kneerig.errors import SingularDataError
+
+    _, trials = ideal
+    huge = [dataclasses.replace(t, q_gen=t.q_gen * 1e300) for t in trials]
+    with pytest.raises(SingularDataError, match=r"d_medial_mm is .*e\+(298|299|300), beyond 1e\+04"):
+        laxity.identify_laxity(huge)
+    assert not [w for w in recwarn if issubclass(w.category, RuntimeWarning)]
