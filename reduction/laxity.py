@@ -560,9 +560,10 @@ def _require_determined(f_L: np.ndarray, d_L: np.ndarray, trial_of: np.ndarray,
         return x
 
     holds = [f"hold {i}" for i in range(len(trial_of))]
-    require_well_conditioned(balance(centred(f_L).T, row_rotational=rot, rows="load", cols="none"),
-                             what=f"{where}: the loads of {len(trial_of)} holds", row_names=loaded,
-                             col_names=holds, rows="loads")
+    F = balance(centred(f_L), col_rotational=rot, rows="none", cols="load")  # (holds, loaded)
+    F = F[np.any(F != 0, axis=1)]  # a hold at its trial's mean load adds nothing
+    require_well_conditioned(F, what=f"{where}: the loads of {len(trial_of)} holds",
+                             row_names=holds[:len(F)], col_names=loaded, rows="loads")
     D = centred(d_L).T
     scale = np.max(np.abs(balance(D, row_rotational=rot, rows="displacement", cols="none")))
     # a channel that moves by less than a millionth of the largest motion is a channel that

@@ -328,3 +328,17 @@ def test_absurd_displacements_refused_by_name_without_overflow(ideal, recwarn):
     with pytest.raises(SingularDataError, match=r"d_medial_mm is .*e\+(298|299|300), beyond 1e\+04"):
         laxity.identify_laxity(huge)
     assert not [w for w in recwarn if issubclass(w.category, RuntimeWarning)]
+
+
+def test_loads_that_do_not_span_refused_by_name(tmp_path):
+    """The drawer always with an internal torque (60 N mm per N) and no IE trial: the posterior
+    and internal-rotation loads are one direction; refused naming a load, before any fit."""
+    from kneerig.errors import SingularDataError
+
+    knee = fx.FixtureKnee()
+    trials = [sv.read_trial(fx.write_trial(tmp_path, f"{k}_{p}", knee, 30.0, p, hold_s=1.0, ramp_s=0.3,
+                                           combined={"internal_rotation": 60.0} if p == "AP" else None)[0])
+              for k, p in enumerate(("AP", "VV"))]
+    with pytest.raises(SingularDataError,
+                       match=r"loads of \d+ holds is degenerate.*load (posterior|internal_rotation) is not independent"):
+        laxity.identify_laxity(trials)
