@@ -562,7 +562,7 @@ def _require_determined(f_L: np.ndarray, d_L: np.ndarray, trial_of: np.ndarray,
     holds = [f"hold {i}" for i in range(len(trial_of))]
     F = balance(centred(f_L), col_rotational=rot, rows="none", cols="load")  # (holds, loaded)
     F = F[np.any(F != 0, axis=1)]  # a hold at its trial's mean load adds nothing
-    require_well_conditioned(F, what=f"{where}: the loads of {len(trial_of)} holds",
+    require_well_conditioned(F, what=f"{where}: the load matrix of {len(trial_of)} holds",
                              row_names=holds[:len(F)], col_names=loaded, rows="loads")
     D = centred(d_L).T
     scale = np.max(np.abs(balance(D, row_rotational=rot, rows="displacement", cols="none")))
@@ -570,7 +570,7 @@ def _require_determined(f_L: np.ndarray, d_L: np.ndarray, trial_of: np.ndarray,
     # does not move (its rounding is not motion)
     D[np.abs(balance(D, row_rotational=rot, rows="displacement", cols="none")) <= 1e-9 * scale] = 0.0
     require_well_conditioned(balance(D, row_rotational=rot, rows="displacement", cols="none"),
-                             what=f"{where}: the displacements of {len(trial_of)} holds",
+                             what=f"{where}: the displacement matrix of {len(trial_of)} holds",
                              row_names=loaded, col_names=holds, rows="motion")
 
 

@@ -340,5 +340,5 @@ def test_loads_that_do_not_span_refused_by_name(tmp_path):
                                            combined={"internal_rotation": 60.0} if p == "AP" else None)[0])
               for k, p in enumerate(("AP", "VV"))]
     with pytest.raises(SingularDataError,
-                       match=r"loads of \d+ holds is degenerate.*load (posterior|internal_rotation) is not independent"):
+                       match=r"load matrix of \d+ holds is degenerate.*load (posterior|internal_rotation) is not independent"):
         laxity.identify_laxity(trials)
