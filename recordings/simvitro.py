@@ -104,6 +104,9 @@ DECIMATE_TO_S = 0.005  # the lag estimate works on the 50 ms-smoothed signals at
 DEFAULT_END_WINDOW_S = 0.5
 MAX_DT_MS = 3_600_000.0
 """Largest ``Actual dt`` accepted (one hour): a larger step is not a control loop's."""
+MAX_TRIAL_MS = 30 * 86_400_000.0
+"""Longest trial accepted (30 days of ``Actual dt``): the recording's int64 nanosecond clock
+holds centuries, so many such trials still fit; a longer sum is not a session's."""
 GAP_WARN_FACTOR = 100.0
 """A step of ``Actual dt`` this many times its median (and above 1 s) is a gap: warned about."""
 MAX_ABS_TRANSLATION_MM = 1e4
@@ -1067,6 +1070,10 @@ def _check_dt(dt_ms: np.ndarray, where: str, warnings: list[str]) -> None:
     if big > MAX_DT_MS:
         raise SimVitroError(f"{where}: {label} is {big:g} ms at sample {i}, above {MAX_DT_MS:g} ms "
                             "(one hour): not a control loop's step")
+    total = float(np.sum(dt_ms))
+    if total > MAX_TRIAL_MS:
+        raise SimVitroError(f"{where}: {label} sums to {total / 86_400_000.0:.3g} days, above "
+                            f"{MAX_TRIAL_MS / 86_400_000.0:g}: not a session's length")
     median = float(np.median(dt_ms))
     if big > 1000.0 and big > GAP_WARN_FACTOR * median:
         warnings.append(f"{where}: {label} jumps to {big:g} ms at sample {i} (median {median:g} ms): "

@@ -320,8 +320,13 @@ def test_absurd_dt_and_kinematics_refused_by_name(tmp_path):
     def huge_kin(a):
         a["kin_channels"] = a["kin_channels"] * 1e300
 
-    for name, edit, words in (("dt", huge_dt, "Actual dt is 1e[+]12 ms at sample 40"),
+    def long_dt(a):  # every step under an hour, but 50 minutes each: beyond 30 days in all
+        a["dt_ms"] = np.full_like(a["dt_ms"], 3_000_000.0)
+
+    for name, edit, words in (("dt", huge_dt, "Actual dt is 1e+12 ms at sample 40"),
+                              ("long", long_dt, "Actual dt sums to {:.3g} days, above 30"),
                               ("kin", huge_kin, "State.Knee JCS/Knee JCS Medial reaches")):
-        folder, _ = fx.write_trial(tmp_path / name, "t", knee, 30.0, "AP", edit=edit)
-        with pytest.raises(BadFileError, match=words):
+        folder, arrays = fx.write_trial(tmp_path / name, "t", knee, 30.0, "AP", edit=edit)
+        days = arrays["dt_ms"].sum() / 86_400_000.0  # (the samples' count sets the sum)
+        with pytest.raises(BadFileError, match=words.format(days).replace("+", "[+]")):
             sv.read_trial(folder)
