@@ -790,7 +790,7 @@ def read_trial(
         Move the kinematic channels this much earlier (linear interpolation in time; the ends
         hold their last value), to undo a lag of the kinematics behind the loads.
     lag_warn_ms : float
-        Warn when the estimated lag (:func:`estimate_lag_ms`) exceeds this.
+        Warn when the estimated lag (:func:`estimate_lag`) exceeds this and 3 standard errors.
     scratch : ReadBuffer, optional
         A buffer to read the TDMS file into (reused across calls on one thread).
 
@@ -1466,5 +1466,5 @@ __all__ = [
     "LOAD_UNITS", "LAXITY_DOFS", "CONVENTION_FORMAT", "DEFAULT_CONVENTION", "Convention",
     "load_convention", "Hold", "SimVitroTrial", "DERIVED", "ReadBuffer", "ReadAhead", "check_tdms_segments", "parse_position_offset",
     "parse_specimen_side", "read_trial", "detect_holds", "HOLD_SCALES", "shift_series",
-    "estimate_lag_ms", "DEFAULT_LAG_WARN_MS",
+    "estimate_lag", "estimate_lag_ms", "LagEstimate", "neutral_level", "load_clusters", "DEFAULT_LAG_WARN_MS",
 ]
