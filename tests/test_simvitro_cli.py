@@ -197,3 +197,147 @@ def test_laxity_refuses_a_recording_that_was_not_imported(capsys):
     assert main(["laxity", str(REPO / "recordings" / "loch1992_reference.mcap")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "kneerig import simvitro" in err[0]
+
+
+def test_the_same_trial_content_twice_is_imported_once(tmp_path, capsys):
+    """The same TDMS bytes under a second folder name (a copy): imported once, a warning naming
+    both paths; its holds do not count twice."""
+    import shutil
+
+    knee = fx.FixtureKnee()
+    folders = [fx.write_trial(tmp_path, f"{k}_{p}", knee, 0.0, p, hold_s=1.0, ramp_s=0.3, noise=True,
+                              seed=k)[0] for k, p in enumerate(fx.PROTOCOL)]
+    copy = tmp_path / "copy_of_AP"
+    shutil.copytree(folders[0], copy)
+    (copy / "Data" / f"{folders[0].name}_main_processed.tdms").rename(
+        copy / "Data" / "copy_of_AP_main_processed.tdms")
+    once, twice = tmp_path / "once.mcap", tmp_path / "twice.mcap"
+    assert main(["import", "simvitro", *map(str, folders), "--out", str(once)]) == 0
+    capsys.readouterr()
+    assert main(["import", "simvitro", *map(str, folders), str(copy), "--out", str(twice), "--json"]) == 0
+    captured = capsys.readouterr()
+    warned = [w for w in json.loads(captured.out)["warnings"] if "same content" in w]
+    assert len(warned) == 1 and str(copy) in warned[0] and str(folders[0]) in warned[0]
+    assert str(copy) in captured.err
+    a, b = read_simvitro_recording(once), read_simvitro_recording(twice)
+    assert [t.name for t in b] == [t.name for t in a]
+    ka, kb = (laxity.identify_laxity(x).flexion[0] for x in (a, b))
+    assert kb.n_holds == ka.n_holds
+    np.testing.assert_allclose(kb.K_se, ka.K_se, rtol=1e-12)
+
+
+@pytest.mark.parametrize("case", ["dt 1e12 ms", "kinematics x 1e300"])
+def test_absurd_channel_values_one_line_exit_2(case, tmp_path, capsys):
+    def edit(a):
+        if case == "dt 1e12 ms":
+            a["dt_ms"] = a["dt_ms"].copy()
+            a["dt_ms"][30] = 1e12
+        else:
+            a["kin_channels"] = a["kin_channels"] * 1e300
+
+    good, _ = fx.write_trial(tmp_path, "good", fx.FixtureKnee(), 0.0, "AP", hold_s=0.6, ramp_s=0.2)
+    bad, _ = fx.write_trial(tmp_path, "bad", fx.FixtureKnee(), 0.0, "VV", hold_s=0.6, ramp_s=0.2, edit=edit)
+    out = tmp_path / "out.mcap"
+    capsys.readouterr()
+    assert main(["import", "simvitro", str(good), str(bad), "--out", str(out)]) == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and "bad" in lines[0]
+    assert ("Actual dt" if case == "dt 1e12 ms" else "Knee JCS Medial reaches") in lines[0]
+    assert not out.exists()
+
+
+def test_dead_kinematics_and_a_wild_shift_refused_or_warned_by_name(tmp_path, capsys):
+    """Kinematic channels that do not move: `laxity` refuses in one line naming the DOF (it
+    printed K = 5e23 with exit 0). `import --shift-ms 9000` of good trials: the import warns that
+    motion and loads are out of step; `laxity` refuses naming the shift."""
+    knee = fx.FixtureKnee()
+
+    def dead(a):
+        a["kin_channels"] = np.zeros_like(a["kin_channels"]) + 0.5
+
+    folders = [fx.write_trial(tmp_path / "dead", f"{k}_{p}", knee, 30.0, p, edit=dead, hold_s=1.0,
+                              ramp_s=0.3)[0] for k, p in enumerate(fx.PROTOCOL)]
+    rec = tmp_path / "dead.mcap"
+    assert main(["import", "simvitro", *map(str, folders), "--out", str(rec)]) == 0
+    capsys.readouterr()
+    assert main(["laxity", str(rec), "--json"]) == 2
+    captured = capsys.readouterr()
+    lines = captured.err.strip().splitlines()
+    assert captured.out == "" and len(lines) == 1 and "did not move" in lines[0], captured.err
+
+    good = [fx.write_trial(tmp_path / "good", f"{k}_{p}", knee, 30.0, p, noise=True, seed=k)[0]
+            for k, p in enumerate(fx.PROTOCOL)]
+    rec = tmp_path / "shifted.mcap"
+    assert main(["import", "simvitro", *map(str, good), "--out", str(rec), "--shift-ms", "9000"]) == 0
+    err = capsys.readouterr().err
+    assert err.count("out of step") == 3, err
+    assert main(["laxity", str(rec)]) == 2
+    captured = capsys.readouterr()
+    lines = captured.err.strip().splitlines()
+    assert captured.out == "" and len(lines) == 1 and "--shift-ms 9000" in lines[0], captured.err
+
+
+def test_laxity_levels_in_report_json_and_csv(tmp_path, capsys):
+    """A preloaded set through the recording: --json has format, preload, levels (N, N mm, mm,
+    rad) and total laxity; the report the same in mm and degrees; --levels-csv the same rows."""
+    import math
+
+    import pandas as pd
+
+    knee = fx.FixtureKnee()
+    folders = [fx.write_trial(tmp_path, f"{k}_{p}", knee, 60.0, p, preload={"superior": -20.0},
+                              hold_s=1.0, ramp_s=0.3)[0] for k, p in enumerate(fx.PROTOCOL)]
+    rec = tmp_path / "knee.mcap"
+    assert main(["import", "simvitro", *map(str, folders), "--out", str(rec)]) == 0
+    capsys.readouterr()
+    assert main(["laxity", str(rec), "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["format"] == "kneerig.laxity.v1"
+    (angle,) = doc["flexion"]
+    assert angle["preload"] == pytest.approx({"superior": -20.0})
+    C = np.linalg.inv(knee.stiffness(60.0))
+    (ie,) = [e for e in angle["levels"] if e["dof"] == "internal_rotation" and e["load"] == pytest.approx(-3000.0)]
+    assert set(ie) == {"dof", "load", "n_holds", "displacement", "displacement_sd"}
+    assert ie["displacement"]["posterior"] == pytest.approx(-3000.0 * C[1, 4], rel=1e-9)
+    (tot,) = [t for t in angle["total_laxity"] if t["dof"] == "valgus" and t["load"] == pytest.approx(6000.0)]
+    assert tot["total"] == pytest.approx(12000.0 * C[3, 3], rel=1e-9)
+
+    csv = tmp_path / "levels.csv"
+    assert main(["laxity", str(rec), "--levels-csv", str(csv)]) == 0
+    report = capsys.readouterr().out
+    assert "preload (held at rest; K is the tangent about it): superior -20 N" in report
+    row = next(line for line in report.splitlines() if "internal_rotation" in line and "-3 N m" in line)
+    cells = row.split()
+    assert float(cells[-1]) == pytest.approx(math.degrees(-3000.0 * C[4, 4]), abs=1e-3)  # degrees
+    assert float(cells[-4]) == pytest.approx(-3000.0 * C[1, 4], abs=1e-3)  # posterior, mm
+    assert f"{math.degrees(12000.0 * C[3, 3]):.3f} deg at 6 N m" in report
+    frame = pd.read_csv(csv)
+    assert len(frame) == len(angle["levels"]) == 18
+    got = frame[(frame["dof"] == "internal_rotation") & (frame["load"] == -3000.0)]
+    assert got["d_posterior_mm"].item() == pytest.approx(ie["displacement"]["posterior"], rel=1e-12)
+    assert main(["laxity", str(rec), "--levels-csv", str(csv)]) == 2  # exists, no --force
+    # the recording's events: the preload loads nothing (a neutral hold is load_index -1); the
+    # loaded holds name their DOF's q component (ux for posterior at small motion, right knee)
+    from recordings.reader import scan_recording
+
+    _, events = scan_recording(rec)
+    applied = [e.load_index for e in events if e.kind == "load_applied"]
+    assert len(applied) == 3 * 13 and applied.count(-1) == 3 * 7
+    assert sorted(set(applied)) == [-1, 0, 3, 5]
+
+
+def test_laxity_recording_is_the_api_door(imported):
+    """reduction.laxity_cli.laxity_recording: the result `kneerig laxity` prints, its levels
+    table as a DataFrame (the JSON's levels, row for row)."""
+    from reduction.laxity_cli import laxity_recording
+
+    _, out = imported
+    res = laxity_recording(out)
+    frame = res.levels_frame()
+    doc = res.to_dict()
+    want = [(f["flexion_deg"], e["dof"], e["load"], e["n_holds"], e["displacement"]["posterior"])
+            for f in doc["flexion"] for e in f["levels"]]
+    got = list(frame[["flexion_deg", "dof", "load", "n_holds", "d_posterior_mm"]].itertuples(index=False, name=None))
+    assert len(got) == len(want) == 4 * 18
+    for g, w in zip(got, want):
+        assert g[:4] == w[:4] and g[4] == pytest.approx(w[4], rel=1e-12)
