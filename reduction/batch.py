@@ -38,6 +38,8 @@ CACHE_NAME = ".cache.json"
 CACHE_FORMAT = "kneerig.batch_cache.v1"
 SESSION_KEYS = ("specimen_id", "specimen_sha256", "knee_side", "flexion_deg", "condition", "series", "date", "operator")
 _CACHE_SAVE_INTERVAL_S = 2.0
+CONNECT_TIMEOUT = "10s"
+"""How long ``--scheduler`` is tried before the batch gives up (one line, exit 2)."""
 MAX_WORKERS_PER_CPU = 4
 """``--workers`` for a pool or cluster kneerig starts itself: at most this many per CPU available
 (more processes only compete for the CPUs; 100,000 would start that many processes)."""
@@ -103,19 +105,29 @@ def run_one(path: str, options: Any, expected_sha256: str | None = None,
     must equal ``expected_sha256`` when one is given; ``remote`` (a cluster of other machines):
     an error names the worker that met it."""
     try:
-        text = identify_text(path, options)
-        if expected_sha256 is not None:
-            got = json.loads(text)["provenance"]["input_sha256"]
-            if got != expected_sha256:
-                raise BadInputError(f"{path}: its SHA-256 is {got}, the catalog's is "
-                                    f"{expected_sha256} (the file changed since it was "
-                                    "cataloged, or another file has its name)")
+        try:
+            text = identify_text(path, options)
+        except KneerigError:
+            _check_sha(path, expected_sha256)  # another file than the catalog's: say that
+            raise
+        got = json.loads(text)["provenance"]["input_sha256"]
+        if expected_sha256 is not None and got != expected_sha256:
+            raise BadInputError(_hash_mismatch(path, got, expected_sha256))
         return path, text, None, _session_of(path)
     except KneerigError as error:
         line = str(error)
     except Exception as error:  # noqa: BLE001 - one failed recording must not stop the batch
         line = " ".join(f"{type(error).__name__}: {error}".split())
     return path, None, (f"{_where()}: {line}" if remote else line), None
+
+
+def _check_sha(path: str, expected: str | None) -> None:
+    """Raise the hash mismatch when ``path`` exists with another SHA-256 than ``expected``."""
+    if expected is None:
+        return
+    got = _file_sha(path)
+    if got is not None and got != expected:
+        raise BadInputError(_hash_mismatch(path, got, expected))
 
 
 # --------------------------------------------------------------------------------------------
@@ -326,7 +338,7 @@ class _Dask(_Executor):
         if self.scheduler:
             self.remote = True
             try:
-                self.client = Client(self.scheduler, timeout="10s")
+                self.client = Client(self.scheduler, timeout=CONNECT_TIMEOUT)
             except (OSError, TimeoutError, ValueError) as error:
                 why = " ".join(str(error).split())[:200] or type(error).__name__
                 raise BadInputError(f"--scheduler {self.scheduler}: cannot connect ({why})") from None
