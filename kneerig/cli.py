@@ -83,20 +83,36 @@ Registrar = Callable[[argparse._SubParsersAction], None]
 
 
 def _registrars() -> list[Registrar]:
-    from recordings import cli as recordings_cli
-    from recordings import cohort_cli, integrity_cli
+    """Each stage's registrar, in the order of ``kneerig --help``; a command's file is its
+    registrar's module (``COMMAND_MODULES``)."""
     from knee_model import cli as knee_model_cli
+    from recordings import (calibration_cli, catalog_cli, cohort_cli, import_cli, integrity_cli)
+    from recordings import cli as recordings_cli
     from reduction import cli as reduction_cli
-    from reduction import replay_cli
+    from reduction import (isl_calibration_cli, laxity_cli, live_cli, replay_cli, study_cli)
 
-    return [recordings_cli.register,
-            __import__("reduction.live_cli", fromlist=["register"]).register,  # --live, follow
-            reduction_cli.register, replay_cli.register,
-            __import__("reduction.laxity_cli", fromlist=["register"]).register,  # import, laxity
-            __import__("reduction.study_cli", fromlist=["register"]).register,  # catalog, batch, study
-            knee_model_cli.register, integrity_cli.register, cohort_cli.register,
-            __import__("recordings.calibration_cli", fromlist=["register"]).register,  # issue 13
-            __import__("reduction.isl_calibration_cli", fromlist=["register"]).register]
+    return [recordings_cli.register, live_cli.register, reduction_cli.register,
+            replay_cli.register, import_cli.register, laxity_cli.register, catalog_cli.register,
+            study_cli.register, knee_model_cli.register, integrity_cli.register,
+            cohort_cli.register, calibration_cli.register, isl_calibration_cli.register]
+
+
+COMMAND_MODULES = {
+    "simulate, info": "recordings/cli.py (simulate --live: reduction/live_cli.py)",
+    "follow": "reduction/live_cli.py",
+    "identify": "reduction/cli.py",
+    "replay": "reduction/replay_cli.py",
+    "import simvitro": "recordings/import_cli.py",
+    "laxity": "reduction/laxity_cli.py",
+    "catalog": "recordings/catalog_cli.py",
+    "batch identify, study": "reduction/study_cli.py",
+    "model cases|predict|sweep": "knee_model/cli.py",
+    "recover, check": "recordings/integrity_cli.py",
+    "simulate-cohort": "recordings/cohort_cli.py",
+    "simulate-calibration": "recordings/calibration_cli.py",
+    "calibrate": "reduction/isl_calibration_cli.py",
+}
+"""Where each command is defined (its registration and handler), for a newcomer."""
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -14,10 +14,7 @@ from typing import Any
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    """Add ``kneerig laxity`` (and ``kneerig import``)."""
-    from recordings import import_cli
-
-    import_cli.register(sub)
+    """Add ``kneerig laxity``."""
     p = sub.add_parser("laxity", help="laxity curves and tangent stiffness per flexion angle "
                                       "(imported simVITRO recordings)",
                        description="End-of-hold load-displacement points of every hold and the "
