@@ -30,7 +30,7 @@ from typing import Any
 
 from kneerig.argtypes import bounded_float, bounded_int
 from kneerig.conventions import WRENCH_NAMES
-from kneerig.errors import BadInputError
+from kneerig.errors import BadInputError, OptionError
 from kneerig.options import option
 
 LOAD_NAMES = WRENCH_NAMES  # the one list (kneerig.conventions)
@@ -90,7 +90,7 @@ class ProtocolPlan:
     def __post_init__(self) -> None:
         series = tuple(self.series)
         if not series or len(set(series)) != len(series):
-            raise BadInputError(f"series must be distinct names, got {list(series)}")
+            raise OptionError("series", f"must be distinct names, got {list(series)}")
         for s in series:
             if s not in ("intact", "acl_cut"):
                 raise BadInputError(f"unknown series {s!r}; expected intact and/or acl_cut")
@@ -106,18 +106,18 @@ class ProtocolPlan:
         object.__setattr__(self, "magnitudes", mags)
         order = tuple(int(i) for i in self.load_order)
         if not order or any(i not in range(6) for i in order) or len(set(order)) != len(order):
-            raise BadInputError(f"load_order must be distinct indices 0..5, got {list(order)}")
+            raise OptionError("load_order", f"must be distinct indices 0..5, got {list(order)}")
         object.__setattr__(self, "load_order", order)
         if int(self.repeats) < 1:
-            raise BadInputError(f"repeats must be >= 1, got {self.repeats}")
+            raise OptionError("repeats", f"must be >= 1, got {self.repeats}")
         for key in ("settle_s", "baseline_s", "hold_s", "recovery_s"):
             value = getattr(self, key)
             if not (isinstance(value, (int, float)) and math.isfinite(value)
                     and 0 < value <= MAX_PHASE_S):
-                raise BadInputError(f"{key} must be a positive number of seconds up to "
+                raise OptionError(key, "must be a positive number of seconds up to "
                                     f"{MAX_PHASE_S:g}, got {value!r}")
         if not (math.isfinite(self.preload_N) and self.preload_N >= 0):
-            raise BadInputError(f"preload must be >= 0 N, got {self.preload_N}")
+            raise OptionError("preload_N", f"must be >= 0 N, got {self.preload_N}")
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)

@@ -21,7 +21,7 @@ from collections.abc import Callable, Sequence
 from typing import Any
 
 from kneerig import __version__
-from kneerig.errors import KneerigError
+from kneerig.errors import KneerigError, OptionError
 
 PROG = "kneerig"
 
@@ -138,14 +138,14 @@ def command_parser(parser: argparse.ArgumentParser, args: argparse.Namespace) ->
         p = sub.choices[getattr(args, sub.dest)]
 
 
-def _flag_names(message: str, parser: argparse.ArgumentParser, args: argparse.Namespace) -> str:
-    """``max_force_N must be ...`` -> ``--max-force-N must be ...``: a keyword of the library code
-    the command called is named as the command's flag with that destination."""
+def _flag_of(field: str, parser: argparse.ArgumentParser, args: argparse.Namespace) -> str:
+    """The command's flag for the option field ``field`` (its ``dest``); the field itself if the
+    command has no such option. The one place that maps a library's field name to a flag."""
     for action in command_parser(parser, args)._actions:
-        flags = [o for o in action.option_strings if o.startswith("--")]
-        if flags and action.dest != "help":
-            message = re.sub(rf"(?<![\w-]){re.escape(action.dest)} must be", f"{flags[0]} must be", message)
-    return message
+        if action.dest == field and action.option_strings:
+            return next((o for o in action.option_strings if o.startswith("--")),
+                        action.option_strings[0])
+    return field
 
 
 def declared_transaction(parser: argparse.ArgumentParser, args: argparse.Namespace) -> Any:
@@ -225,7 +225,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             code = handler(args)
         tx.commit()
     except KneerigError as error:
-        print(f"{PROG}: error: {_flag_names(str(error), parser, args)}", file=sys.stderr)
+        text = error.shown(_flag_of(error.field, parser, args)) if isinstance(error, OptionError) \
+            else str(error)
+        print(f"{PROG}: error: {text}", file=sys.stderr)
         return error.exit_code
     except KeyboardInterrupt as stop:  # Ctrl-C, or SIGTERM (Terminated)
         return _stopped(stop)

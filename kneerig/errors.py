@@ -25,6 +25,20 @@ class BadInputError(KneerigError):
     """An option, argument or input value is out of its domain."""
 
 
+class OptionError(BadInputError):
+    """An option's value is out of its domain. The message names the option by its field name
+    (``window_s must be ...``: the API's keyword); the command line names it by its flag
+    (:meth:`shown`, with the flag of the field's ``dest``): the one mapping of field to flag."""
+
+    def __init__(self, field: str, problem: str) -> None:
+        self.field, self.problem = field, " ".join(str(problem).split())
+        super().__init__(f"{field} {self.problem}")
+
+    def shown(self, name: str) -> str:
+        """The message with the option named ``name`` (e.g. its flag)."""
+        return f"{name} {self.problem}"
+
+
 class BadValueError(BadInputError):
     """A value (number, vector, point list) is not what it must be: a bool or a string where a
     number belongs, non-finite, negative, the wrong length (:mod:`kneerig.validate`)."""

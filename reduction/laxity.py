@@ -55,7 +55,7 @@ from recordings import simvitro as _sv
 from recordings.simvitro import LAXITY_DOFS, SimVitroTrial, load_clusters, neutral_level
 from kneerig.conditioning import balance, require_below_ceiling, require_well_conditioned
 from kneerig.conventions import RAD_PER_DEG
-from kneerig.errors import BadInputError, SingularDataError
+from kneerig.errors import BadInputError, SingularDataError, OptionError
 from kneerig.jcs import JCS_NAMES, one_side, q_signs
 from kneerig.options import default_of
 from reduction.options import LaxityOptions
@@ -451,7 +451,7 @@ def identify_laxity(
     for name, value in (("max_force_N", max_force_N), ("max_moment_Nmm", max_moment_Nmm),
                         ("flexion_tolerance_deg", flexion_tolerance_deg)):
         if not math.isfinite(value) or value <= 0:
-            raise BadInputError(f"{name} must be finite and > 0, got {value}")
+            raise OptionError(name, f"must be finite and > 0, got {value}")
     if not trials:
         raise BadInputError("no trials given")
     side = one_side((t.side for t in trials), purpose="one specimen at a time")

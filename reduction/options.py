@@ -16,7 +16,7 @@ from typing import Any
 
 from acquisition.protocol import MAX_PHASE_S, ProtocolPlan
 from kneerig.argtypes import bounded_float, positive_float
-from kneerig.errors import BadInputError
+from kneerig.errors import BadInputError, OptionError
 from kneerig.options import default_of, option, same_option
 
 METHODS = ("paper", "lsq")
@@ -68,13 +68,13 @@ class MeasureOptions:
     def __post_init__(self) -> None:
         w0, w1 = (float(x) for x in self.window_s)
         if not (math.isfinite(w0) and math.isfinite(w1) and 0 <= w0 < w1):
-            raise BadInputError(f"--window-s must be two numbers 0 <= start < end, got {w0:g} {w1:g}")
+            raise OptionError("window_s", f"must be two numbers 0 <= start < end, got {w0:g} {w1:g}")
         if not (math.isfinite(self.baseline_s) and self.baseline_s > 0):
-            raise BadInputError(f"--baseline-s must be > 0, got {self.baseline_s:g}")
+            raise OptionError("baseline_s", f"must be > 0, got {self.baseline_s:g}")
         for name in ("creep_mm_per_s", "creep_deg_per_s"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
-                raise BadInputError(f"--{name.replace('_', '-')} must be > 0, got {v:g}")
+                raise OptionError(name, f"must be > 0, got {v:g}")
         object.__setattr__(self, "window_s", (w0, w1))
 
 
@@ -104,11 +104,11 @@ class IdentifyOptions:
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
-            raise BadInputError(f"--method must be one of {', '.join(METHODS)}, got {self.method!r}")
+            raise OptionError("method", f"must be one of {', '.join(METHODS)}, got {self.method!r}")
         for name in ("threshold_mm", "threshold_deg", "assume_diagonal_mm", "assume_diagonal_deg"):
             v = getattr(self, name)
             if not math.isfinite(v) or v < 0:
-                raise BadInputError(f"--{name.replace('_', '-')} must be >= 0, got {v:g}")
+                raise OptionError(name, f"must be >= 0, got {v:g}")
 
     def measure_options(self) -> MeasureOptions:
         return MeasureOptions(window_s=self.window_s, baseline_s=self.baseline_s,

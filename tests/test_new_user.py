@@ -294,16 +294,18 @@ def test_simulate_messages_name_the_flag(tmp_path, capsys, argv, flag):
 
 
 def test_library_keywords_are_named_as_the_commands_flags():
-    from kneerig.cli import _flag_names
+    """A library error names the option field (the API's keyword); the command line shows the
+    command's flag for it, through the one field -> flag mapping (no text rewriting)."""
+    from kneerig.cli import _flag_of
+    from kneerig.errors import OptionError
 
     parser = build_parser()
     args = parser.parse_args(["laxity", "r.mcap"])
-    assert _flag_names("max_force_N must be finite and > 0, got 0.0", parser, args) == \
-        "--max-force-N must be finite and > 0, got 0.0"
-    assert _flag_names("flexion_tolerance_deg must be finite", parser, args) == \
-        "--flexion-tolerance-deg must be finite"
-    # only a "NAME must be": other words stay
-    assert _flag_names("the knee has no max_force_N here", parser, args) == "the knee has no max_force_N here"
+    error = OptionError("max_force_N", "must be finite and > 0, got 0.0")
+    assert str(error) == "max_force_N must be finite and > 0, got 0.0"
+    assert error.shown(_flag_of(error.field, parser, args)) == "--max-force-N must be finite and > 0, got 0.0"
+    assert _flag_of("flexion_tolerance_deg", parser, args) == "--flexion-tolerance-deg"
+    assert _flag_of("no_such_field", parser, args) == "no_such_field"  # not an option here
 
 
 def test_the_python_api_names_its_keywords():
