@@ -37,7 +37,7 @@ from acquisition.specimen import (SERIES_ACL_CUT, SERIES_INTACT, CreepModel, Spe
                                   ViscoelasticKnee)
 from acquisition.options import SimulationOptions  # noqa: F401  (re-exported: defined once there)
 from kneerig.conventions import to_rad
-from kneerig.errors import BadInputError
+from kneerig.errors import BadInputError, OptionError
 from kneerig.jcs import rotation_from_rotvec
 
 DEFAULT_START = "2024-01-15T09:00:00+00:00"
@@ -248,7 +248,7 @@ def session_start(opts: "SimulationOptions") -> "_dt.datetime":
         try:
             start_dt = _dt.datetime.fromisoformat(opts.start)
         except (TypeError, ValueError):
-            raise BadInputError(f"--start {opts.start!r} is not an ISO 8601 time") from None
+            raise OptionError("start", f"{opts.start!r} is not an ISO 8601 time") from None
     elif opts.realtime:
         start_dt = _dt.datetime.now(_dt.timezone.utc).replace(microsecond=0)
     else:
@@ -261,8 +261,8 @@ def session_start(opts: "SimulationOptions") -> "_dt.datetime":
         start_s = -1
     end_ns = (start_s + math.ceil(opts.plan.duration_s()) + 1) * 1_000_000_000
     if start_s < 0 or end_ns > MCAP_CLOCK_MAX_NS:
-        raise BadInputError(f"--start {start_dt.isoformat()}: the session must lie on the MCAP "
-                            "clock (nanoseconds since 1970-01-01 UTC, up to 2554-07-21)")
+        raise OptionError("start", f"{start_dt.isoformat()}: the session must lie on the MCAP "
+                          "clock (nanoseconds since 1970-01-01 UTC, up to 2554-07-21)")
     return start_dt
 
 
@@ -289,24 +289,23 @@ def check_bounds(opts: "SimulationOptions") -> None:
 
     rate = opts.rate_hz
     if not (isinstance(rate, (int, float)) and math.isfinite(rate) and 1.0 <= rate <= MAX_RATE_HZ):
-        raise BadInputError(f"--rate {rate!r} Hz: allowed 1 to {MAX_RATE_HZ:g} Hz")
+        raise OptionError("rate_hz", f"{rate!r} Hz: allowed 1 to {MAX_RATE_HZ:g} Hz")
     block = opts.block_s
     if not (isinstance(block, (int, float)) and math.isfinite(block)):
-        raise BadInputError(f"--block-s {block!r}: not a finite number of seconds")
+        raise OptionError("block_s", f"{block!r}: not a finite number of seconds")
     if round(block * rate) < 1 or block > MAX_BLOCK_S:
-        raise BadInputError(
-            f"--block-s {block:g} s: allowed from one sample ({1.0 / rate:g} s at {rate:g} Hz) to "
+        raise OptionError(
+            "block_s", f"{block:g} s: allowed from one sample ({1.0 / rate:g} s at {rate:g} Hz) to "
             f"{MAX_BLOCK_S:g} s (the file is flushed at least every {MAX_BLOCK_S:g} s)")
     if not (isinstance(opts.seed, int) and 0 <= opts.seed <= MAX_SEED):
-        raise BadInputError(f"--seed {opts.seed!r}: allowed 0 to {MAX_SEED}")
+        raise OptionError("seed", f"{opts.seed!r}: allowed 0 to {MAX_SEED}")
     session_start(opts)
     plan = opts.plan
     for key in ("settle_s", "baseline_s", "hold_s", "recovery_s"):
         value = float(getattr(plan, key))
-        option = "--" + key.replace("_", "-")
         if value * rate < 1.0 or value > MAX_PHASE_S:
-            raise BadInputError(f"{option} {value:g} s: allowed from one sample ({1.0 / rate:g} s at "
-                                f"{rate:g} Hz) to {MAX_PHASE_S:g} s")
+            raise OptionError(key, f"{value:g} s: allowed from one sample ({1.0 / rate:g} s at "
+                                   f"{rate:g} Hz) to {MAX_PHASE_S:g} s")
     duration = plan.duration_s()
     if duration > MAX_SESSION_S:
         raise BadInputError(f"the planned session lasts {duration:.4g} s: allowed at most "
@@ -315,8 +314,8 @@ def check_bounds(opts: "SimulationOptions") -> None:
     need = n_loads * BYTES_PER_LOAD_MEMORY
     allowed = MEMORY_FRACTION * available_memory_bytes()
     if need > allowed:
-        raise BadInputError(
-            f"--repeats {plan.repeats}: {n_loads} loads would need about {human_bytes(need)} of "
+        raise OptionError(
+            "repeats", f"{plan.repeats}: {n_loads} loads would need about {human_bytes(need)} of "
             f"memory; allowed {human_bytes(allowed)} ({MEMORY_FRACTION:.0%} of the available "
             f"memory, at most {int(allowed // (BYTES_PER_LOAD_MEMORY * len(plan.series) * len(plan.load_order)))}"
             " repeats)")
