@@ -63,10 +63,9 @@ LOCAL_CLUSTER_CONFIG = {
 # --------------------------------------------------------------------------------------------
 def identify_text(path: str, options: Any) -> str:
     """The result document of ``kneerig identify --out`` for ``path``, as text."""
-    from reduction.identify import identify_recording, result_to_dict
+    from reduction.entry import identify_any
 
-    doc = result_to_dict(identify_recording(path, options=options))
-    return json.dumps(doc, indent=1) + "\n"
+    return json.dumps(identify_any(path, options=options).document, indent=1) + "\n"
 
 
 def run_one(path: str, options: Any) -> tuple[str, str | None, str | None]:

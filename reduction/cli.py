@@ -47,6 +47,10 @@ def identify_options_from_args(args: argparse.Namespace) -> IdentifyOptions:
                              geometry_file=args.geometry, validate_crcs=args.validate_crcs)
 
 
+FIELD_FLAGS = {"calibration_file": "--calibration", "geometry_file": "--geometry"}
+"""The flags of the :class:`IdentifyOptions` fields whose flag is not the field's name."""
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     """Add this stage's subcommands to the kneerig parser."""
     p = sub.add_parser(
@@ -66,17 +70,13 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run_identify(args: argparse.Namespace) -> int:
-    """Handler of ``kneerig identify``."""
+    """Handler of ``kneerig identify``: :func:`reduction.entry.identify_any`, printed and written."""
     import json
+    import sys
 
-    from reduction.laxity_cli import identify_imported
-
-    if (code := identify_imported(args)) is not None:  # an imported simVITRO recording: laxity
-        return code
-
+    from kneerig.errors import BadInputError
     from kneerig.outputs import OutputTransaction
-    from reduction.identify import identify_recording, result_to_dict
-    from reduction.report import format_report
+    from reduction.entry import identify_any
 
     options = identify_options_from_args(args)
     # every output is checked and locked before the work and moved into place only when all
@@ -86,16 +86,31 @@ def run_identify(args: argparse.Namespace) -> int:
         if args.out:
             tx.path("--out", args.out)
         rerun_tmp = tx.path("--rerun", args.rerun) if args.rerun else None
-        result = identify_recording(args.recording, options=options)
-        doc: dict[str, Any] = result_to_dict(result)
+        reduction = identify_any(args.recording, options=options)
+        if rerun_tmp is not None and reduction.kind != "stiffness":
+            raise BadInputError("--rerun does not apply to an imported simVITRO recording (its joint "
+                                "coordinates are not volts); use `kneerig laxity` / `kneerig replay`")
+        doc: dict[str, Any] = reduction.document
         if args.out:
             tx.write_text("--out", args.out, json.dumps(doc, indent=1) + "\n")
         if rerun_tmp is not None:
             from reduction.inspect_identify import save_identification
 
-            save_identification(rerun_tmp, result)
-    if args.json:
-        print(json.dumps(doc))
-    else:
-        print(format_report(doc))
+            save_identification(rerun_tmp, reduction.identification)
+    if reduction.note:
+        print(f"kneerig: note: {reduction.note}", file=sys.stderr)
+    if reduction.ignored:
+        flags = ", ".join(FIELD_FLAGS.get(name, "--" + name.replace("_", "-")) for name in reduction.ignored)
+        print(f"kneerig: warning: {flags} ignored: they set the volts reduction, not the laxity one "
+              "(see `kneerig laxity --help`)", file=sys.stderr)
+    if reduction.kind == "laxity":
+        from reduction.laxity_cli import format_laxity_report
+
+        print(json.dumps(doc) if args.json else format_laxity_report(reduction.laxity))
+        for w in doc["warnings"]:
+            print(f"kneerig: warning: {w}", file=sys.stderr)
+        return 0
+    from reduction.report import format_report
+
+    print(json.dumps(doc) if args.json else format_report(doc))
     return 0

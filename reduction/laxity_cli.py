@@ -149,7 +149,8 @@ def read_simvitro_recording(path: str | os.PathLike[str], *,
     return trials
 
 
-def _report(result: Any) -> str:
+def format_laxity_report(result: Any) -> str:
+    """The text report of a :class:`reduction.laxity.LaxityResult` (``kneerig laxity``)."""
     import numpy as np
 
     lines = []
@@ -173,88 +174,6 @@ def _report(result: Any) -> str:
 
 IDENTIFY_NOTE = "imported simVITRO recording: tangent stiffness per flexion angle (laxity)"
 """What ``kneerig identify`` says (stderr, and ``note`` in its JSON) on an imported recording."""
-
-def _identify_defaults() -> dict[str, Any]:
-    """``kneerig identify``'s volts-reduction options and their defaults, from its own parser
-    (the one definition): set to anything else on an imported recording they are ignored with a
-    warning naming them."""
-    from reduction.cli import add_identify_options
-
-    parser = argparse.ArgumentParser(add_help=False)
-    add_identify_options(parser)
-    defaults = vars(parser.parse_args([]))
-    for key in ("calibration", "validate_crcs"):  # --calibration is refused; CRCs always checked
-        defaults.pop(key, None)
-    return defaults
-
-
-def is_imported_recording(path: str | os.PathLike[str]) -> bool:
-    """True if ``path`` is a recording written by ``kneerig import simvitro`` (its session
-    record: ``source == "simvitro"`` and ``simvitro.format``); False for anything else,
-    including unreadable files (their reader reports those)."""
-    from recordings.import_cli import IMPORT_FORMAT
-    from recordings.reader import read_header
-    from kneerig.errors import KneerigError
-
-    try:
-        session = read_header(path).session
-    except (KneerigError, OSError, ValueError):
-        return False
-    sv = session.get("simvitro")
-    return (session.get("source") == "simvitro" and isinstance(sv, dict)
-            and sv.get("format") == IMPORT_FORMAT)
-
-
-def identify_imported(args: argparse.Namespace) -> int | None:
-    """``kneerig identify`` on an imported recording: the laxity reduction, said on stderr.
-
-    Returns None (not imported: the volts reduction goes on) or the exit code. ``--json``
-    prints the laxity document (``kneerig laxity --json``) with ``"reduction": "laxity"`` and
-    ``"note"``; ``--out`` writes it. ``--calibration`` and ``--rerun`` are refused (one line);
-    other volts-only options are ignored with a warning.
-    """
-    import json
-
-    from kneerig.errors import BadInputError
-    from kneerig.outputs import OutputTransaction
-    from reduction.laxity import identify_laxity
-
-    if not is_imported_recording(args.recording):
-        return None
-    for option, value in (("--calibration", getattr(args, "calibration", None)),
-                          ("--rerun", getattr(args, "rerun", None))):
-        if value:
-            raise BadInputError(f"{option} does not apply to an imported simVITRO recording (its "
-                                "joint coordinates are not volts); use `kneerig laxity` / `kneerig "
-                                "replay`")
-    print(f"kneerig: note: {IDENTIFY_NOTE}", file=sys.stderr)
-    ignored = [f"--{k.replace('_', '-')}" for k, v in _identify_defaults().items()
-               if hasattr(args, k) and _as_plain(getattr(args, k)) != _as_plain(v)]
-    if ignored:
-        print(f"kneerig: warning: {', '.join(ignored)} ignored: they set the volts reduction, not "
-              "the laxity one (see `kneerig laxity --help`)", file=sys.stderr)
-    with OutputTransaction(inputs=[("REC", args.recording)], force=getattr(args, "force", False)) as tx:
-        if getattr(args, "out", None):
-            tx.path("--out", args.out)
-        skipped: list[str] = []
-        trials = read_simvitro_recording(args.recording, skipped=skipped)
-        result = identify_laxity(trials)
-        doc = {"reduction": "laxity", "note": IDENTIFY_NOTE, **result.to_dict()}
-        if skipped:
-            doc["warnings"] = [f"trial {n!r} is incomplete; left out" for n in skipped] + doc["warnings"]
-        if getattr(args, "out", None):
-            tx.write_text("--out", args.out, json.dumps(doc, indent=1) + "\n")
-    if getattr(args, "json", False):
-        print(json.dumps(doc))
-    else:
-        print(_report(result))
-    for w in doc["warnings"]:
-        print(f"kneerig: warning: {w}", file=sys.stderr)
-    return 0
-
-
-def _as_plain(value: Any) -> Any:
-    return [float(v) for v in value] if isinstance(value, (list, tuple)) else value
 
 
 def run_laxity(args: argparse.Namespace) -> int:
@@ -282,11 +201,10 @@ def run_laxity(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(result.to_dict(), indent=1))
     else:
-        print(_report(result))
+        print(format_laxity_report(result))
         for w in result.warnings:
             print(f"kneerig: warning: {w}", file=sys.stderr)
     return 0
 
 
-__all__ = ["register", "read_simvitro_recording", "run_laxity", "identify_imported",
-           "is_imported_recording", "IDENTIFY_NOTE"]
+__all__ = ["register", "read_simvitro_recording", "run_laxity", "format_laxity_report", "IDENTIFY_NOTE"]

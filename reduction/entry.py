@@ -1,0 +1,149 @@
+"""The one library entry that identifies whatever recording it is given.
+
+``kneerig identify``, :func:`kneerig.identify` and ``kneerig batch identify`` all call
+:func:`identify_any`; they differ only in how they print or write its :class:`Reduction`.
+
+What is done follows the recording's declared kind (:func:`recording_kind`, from its ``session``
+record): a voltage session is reduced to a stiffness (:func:`reduction.identify.identify_recording`);
+a recording written by ``kneerig import simvitro`` (``session.simvitro.format`` is
+:data:`recordings.import_cli.IMPORT_FORMAT`) to the tangent stiffness per flexion angle
+(:func:`reduction.laxity.identify_laxity`). Damaged or cut-off files meet the same warnings and
+refusals whichever door they came through, since the doors share this code.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+from kneerig.errors import BadInputError
+from reduction.options import IdentifyOptions
+
+Kind = Literal["stiffness", "laxity"]
+KINDS: tuple[str, ...] = ("stiffness", "laxity")
+
+VOLTS_ONLY_FIELDS: tuple[str, ...] = tuple(
+    f.name for f in dataclasses.fields(IdentifyOptions) if f.name not in ("calibration_file", "validate_crcs"))
+""":class:`IdentifyOptions` fields that set the volts reduction: ignored (and named) on an imported
+recording. ``calibration_file`` is refused instead; CRCs are always checked there."""
+
+
+@dataclass
+class Reduction:
+    """What :func:`identify_any` found.
+
+    Attributes
+    ----------
+    kind : {"stiffness", "laxity"}
+    document : dict
+        The result document (what ``kneerig identify --json`` prints and ``--out`` writes).
+    identification : reduction.identify.Identification or None
+        The stiffness reduction's full record (``kind == "stiffness"``).
+    laxity : reduction.laxity.LaxityResult or None
+        The laxity reduction's result (``kind == "laxity"``).
+    note : str or None
+        What to tell the user about the choice made (an imported recording).
+    ignored : list of str
+        :class:`IdentifyOptions` fields set away from their defaults that this kind ignores.
+    """
+
+    kind: str
+    document: dict[str, Any]
+    identification: Any = None
+    laxity: Any = None
+    note: str | None = None
+    ignored: list[str] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        if self.kind not in KINDS:
+            raise ValueError(f"kind must be one of {KINDS}, got {self.kind!r}")
+        if (self.kind == "stiffness") != (self.identification is not None):
+            raise ValueError("a stiffness reduction carries its identification, and only it")
+        if (self.kind == "laxity") != (self.laxity is not None):
+            raise ValueError("a laxity reduction carries its laxity result, and only it")
+
+    @property
+    def warnings(self) -> list[str]:
+        return list(self.document.get("warnings", []))
+
+
+def kind_of_session(session: Any) -> Kind:
+    """The reduction a recording's ``session`` record declares: ``laxity`` for one written by
+    ``kneerig import simvitro`` (its ``simvitro.format``), else ``stiffness``."""
+    from recordings.import_cli import IMPORT_FORMAT
+
+    sv = session.get("simvitro") if isinstance(session, dict) else None
+    if isinstance(sv, dict) and sv.get("format") == IMPORT_FORMAT:
+        return "laxity"
+    return "stiffness"
+
+
+def recording_kind(path: str | os.PathLike[str]) -> Kind:
+    """:func:`kind_of_session` of the recording at ``path``. A file whose header cannot be read
+    is a ``stiffness`` one: its reader then refuses it with the reader's own message."""
+    from kneerig.errors import KneerigError
+    from recordings.reader import read_header
+
+    try:
+        session = read_header(os.fspath(path)).session
+    except (KneerigError, OSError, ValueError):
+        return "stiffness"
+    return kind_of_session(session)
+
+
+def identify_any(path: str | os.PathLike[str], *, options: IdentifyOptions | None = None) -> Reduction:
+    """Identify the recording at ``path`` by the reduction its kind declares.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+    options : IdentifyOptions, optional
+        Default: every field at its default. On an imported recording ``calibration_file`` is
+        refused and the other volts-reduction fields are ignored (listed in ``Reduction.ignored``).
+
+    Returns
+    -------
+    Reduction
+
+    Raises
+    ------
+    kneerig.errors.KneerigError
+        A user-caused failure (bad or damaged file, missing data, a singular U), one line.
+    """
+    path = os.fspath(path)
+    if options is None:
+        options = IdentifyOptions()
+    if recording_kind(path) == "laxity":
+        return _identify_imported(path, options)
+    from reduction.identify import identify_recording, result_to_dict
+
+    identification = identify_recording(path, options=options)
+    return Reduction(kind="stiffness", document=result_to_dict(identification),
+                     identification=identification)
+
+
+def _identify_imported(path: str, options: IdentifyOptions) -> Reduction:
+    from reduction.laxity import identify_laxity
+    from reduction.laxity_cli import IDENTIFY_NOTE, read_simvitro_recording
+
+    if options.calibration_file is not None:
+        raise BadInputError("a calibration file does not apply to an imported simVITRO recording (its "
+                            "joint coordinates are not volts); use `kneerig laxity` / `kneerig replay`")
+    default = IdentifyOptions()
+    ignored = [name for name in VOLTS_ONLY_FIELDS
+               if _plain(getattr(options, name)) != _plain(getattr(default, name))]
+    skipped: list[str] = []
+    result = identify_laxity(read_simvitro_recording(path, skipped=skipped))
+    doc = {"reduction": "laxity", "note": IDENTIFY_NOTE, **result.to_dict()}
+    if skipped:
+        doc["warnings"] = [f"trial {n!r} is incomplete; left out" for n in skipped] + doc["warnings"]
+    return Reduction(kind="laxity", document=doc, laxity=result, note=IDENTIFY_NOTE, ignored=ignored)
+
+
+def _plain(value: Any) -> Any:
+    return [float(v) for v in value] if isinstance(value, (list, tuple)) else value
+
+
+__all__ = ["identify_any", "Reduction", "recording_kind", "kind_of_session", "KINDS", "VOLTS_ONLY_FIELDS"]
