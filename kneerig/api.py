@@ -29,13 +29,21 @@ import json
 import math
 import os
 import re
-from dataclasses import dataclass, field
-from typing import Any
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
 
-_BATCH_SAMPLES = 20_000
-"""Samples calibrated per batch by :meth:`Recording.motion` (bounds its working memory)."""
-_RING_EXTRA_NS = 1_000_000_000
-"""Extra history (ns) kept beyond the baseline for a reference window that opens in the past."""
+if TYPE_CHECKING:  # annotations only: the API stays import-light
+    import numpy as np
+    import pandas as pd
+
+    from knee_model.knee import Knee
+    from knee_model.predict import Predictions
+    from recordings.reader import ChannelInfo, ReadReport
+    from reduction.entry import Reduction
+    from reduction.frames import ReferenceScan
+    from reduction.identify import Identification
+    from reduction.laxity import LaxityResult
+    from reduction.options import IdentifyOptions
 
 
 def _identify_default(name: str) -> Any:
@@ -49,46 +57,38 @@ def _identify_default(name: str) -> Any:
 # --------------------------------------------------------------------------------------------
 # recordings
 # --------------------------------------------------------------------------------------------
-@dataclass
-class _Window:
-    """Running sum of ISL volts over the samples with ``t_start_ns <= t < t_end_ns``."""
+@dataclass(frozen=True)
+class Hold:
+    """One hold of a recording (:meth:`Recording.hold`): from its ``load_applied`` to its
+    ``load_removed``.
 
-    t_start_ns: int
-    t_end_ns: int
-    total: Any = None  # (6,) V
-    n: int = 0
-    last_seq: int = -1
+    Attributes
+    ----------
+    series, load : str
+    repeat : int
+        From 1.
+    start_s, stop_s : float
+        The half-open span, s from the session start.
+    samples : pandas.DataFrame
+        The ISL's and the load cell's volts side by side (:meth:`Recording.samples`' columns).
+    motion : pandas.DataFrame
+        :meth:`Recording.motion` over the span.
+    """
 
-    def feed(self, seq: int, t0_ns: int, period_ns: int, volts: Any) -> None:
-        if seq <= self.last_seq:
-            return
-        i0 = max(0, -((t0_ns - self.t_start_ns) // period_ns))  # ceil
-        i1 = min(volts.shape[0], -((t0_ns - self.t_end_ns) // period_ns))
-        if i1 <= i0:
-            return
-        self.last_seq = seq
-        part = volts[i0:i1].sum(axis=0)
-        self.total = part if self.total is None else self.total + part
-        self.n += i1 - i0
-
-    def mean(self) -> Any:
-        return None if self.n == 0 else self.total / self.n
-
-
-@dataclass
-class _Scan:
-    """What one pass over a recording found: events, series boundaries, reference volts."""
-
-    events: list[Any]
-    report: Any
-    series_starts: list[tuple[int, str]]  # (t_ns, series) of each series_start, in file order
-    v_eq: dict[str, Any]  # series -> (6,) mean potentiometer volts defining T_eq
-    references: dict[str, str]  # series -> how its T_eq was found
-    notes: list[str] = field(default_factory=list)
+    series: str
+    load: str
+    repeat: int
+    start_s: float
+    stop_s: float
+    samples: pd.DataFrame
+    motion: pd.DataFrame
 
 
 class Recording:
     """One kneerig recording (``.mcap``), read lazily; see :func:`open_recording`.
+
+    A context manager: ``with kneerig.open_recording(path) as rec:`` drops the cached passes at
+    the end (the file itself is opened only while a pass runs).
 
     Attributes
     ----------
@@ -97,6 +97,17 @@ class Recording:
         The recording's ``session`` and ``calibration`` metadata records.
     channels : dict
         ``{topic: recordings.reader.ChannelInfo}``.
+
+    Examples
+    --------
+    >>> import kneerig
+    >>> with kneerig.open_recording("recordings/loch1992_reference.mcap") as rec:
+    ...     ev = rec.events
+    ...     hold = rec.hold("acl_cut", "fx", 1)
+    >>> str(ev.kind.dtype), int(ev.repeat.min())
+    ('category', 1)
+    >>> hold.repeat, round(hold.stop_s - hold.start_s, 1) > 0
+    (1, True)
     """
 
     def __init__(self, path: str | os.PathLike[str]) -> None:
@@ -104,7 +115,19 @@ class Recording:
 
         self.path = os.fspath(path)
         self._header = read_header(self.path)
-        self._scans: dict[int, _Scan] = {}
+        self._scans: dict[float, ReferenceScan] = {}
+        self._truth: dict[str, Any] | None | bool = False  # False: not read yet
+
+    def __enter__(self) -> Recording:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        """Drop the cached passes (events, reference volts, truth)."""
+        self._scans.clear()
+        self._truth = False
 
     # ---------------------------------------------------------------- header
     @property
@@ -116,8 +139,15 @@ class Recording:
         return self._header.calibration
 
     @property
-    def channels(self) -> dict[str, Any]:
+    def channels(self) -> dict[str, ChannelInfo]:
         return self._header.channels
+
+    @property
+    def kind(self) -> str:
+        """The reduction :func:`identify` does on it: ``stiffness`` or ``laxity`` (imported)."""
+        from reduction.entry import kind_of_session
+
+        return kind_of_session(self.session)
 
     @property
     def start_ns(self) -> int:
@@ -130,7 +160,17 @@ class Recording:
             raise RecordingError(f"{self.path}: the session record has no start_ns") from None
 
     @property
-    def report(self) -> Any:
+    def truth(self) -> dict[str, Any] | None:
+        """The simulator's truth (the knee and loads it drew; ``simulation_truth`` record), or
+        None for an imported or a real recording."""
+        if self._truth is False:
+            from reduction.frames import read_simulation_truth
+
+            self._truth = None if self.kind == "laxity" else read_simulation_truth(self.path)
+        return copy.deepcopy(self._truth)  # type: ignore[arg-type]
+
+    @property
+    def report(self) -> ReadReport:
         """The reader's account of the last full pass (:class:`recordings.reader.ReadReport`)."""
         return self._scan().report
 
@@ -160,102 +200,17 @@ class Recording:
                 f"<td style='text-align:left'>{topics}</td></tr></table>")
 
     # ---------------------------------------------------------------- the events pass
-    def _reader(self) -> Any:
-        from recordings.reader import RecordingReader
-
-        return RecordingReader(self.path, skip_undecodable=True)
-
-    def _warn_if_damaged(self, reader: Any) -> None:
-        """A Python warning when a pass stopped early or skipped undecodable content."""
-        import warnings
-
-        rep = reader.report
-        skipped = rep.bad_blocks + rep.bad_events + rep.bad_metadata + rep.unknown_channel_messages
-        if rep.problem and rep.finished:
-            warnings.warn(f"{self.path}: {rep.problem}; read up to there", stacklevel=3)
-        if skipped:
-            warnings.warn(f"{self.path}: {skipped} undecodable message(s) or record(s) skipped",
-                          stacklevel=3)
-
-    def _scan(self, baseline_s: float | None = None) -> _Scan:
-        """One pass: events, series starts, and each series' reference volts (cached)."""
-        import numpy as np
-        from collections import deque
-
-        from recordings import recording_format as rf
-        from kneerig.conventions import NS_PER_S
+    def _scan(self, baseline_s: float | None = None) -> ReferenceScan:
+        from reduction.frames import scan_references, warn_damage
 
         if baseline_s is None:
             baseline_s = _identify_default("baseline_s")
-        if not (isinstance(baseline_s, (int, float)) and math.isfinite(baseline_s) and baseline_s > 0):
-            from kneerig.errors import BadInputError
-
-            raise BadInputError(f"baseline must be a positive number of seconds, got {baseline_s!r}")
-        base_ns = int(round(baseline_s * NS_PER_S))
-        if base_ns in self._scans:
-            return self._scans[base_ns]
-        reader = self._reader()
-        events: list[Any] = []
-        starts: list[tuple[int, str]] = []
-        ring: deque[tuple[int, int, int, Any]] = deque()
-        open_windows: list[_Window] = []
-        first_load: dict[str, _Window] = {}
-        first_span: dict[str, _Window] = {}
-
-        def register(window: _Window) -> None:
-            for seq, t0, period, volts in ring:
-                window.feed(seq, t0, period, volts)
-            open_windows.append(window)
-
-        for item in reader:
-            if type(item) is tuple:
-                topic, block = item
-                if topic != rf.TOPIC_ISL or block.n_channels != 6:
-                    continue
-                t0, period, volts = block.t0_ns, block.period_ns, block.volts
-                end = t0 + period * block.n_samples
-                ring.append((block.sequence, t0, period, volts))
-                while ring and ring[0][1] + ring[0][2] * ring[0][3].shape[0] < end - base_ns - _RING_EXTRA_NS:
-                    ring.popleft()
-                if open_windows:
-                    for w in open_windows:
-                        w.feed(block.sequence, t0, period, volts)
-                    open_windows[:] = [w for w in open_windows if end < w.t_end_ns]
-            elif isinstance(item, rf.ProtocolEvent):
-                events.append(item)
-                if item.kind == "series_start" and item.series:
-                    starts.append((item.t_ns, item.series))
-                    if item.series not in first_span:
-                        first_span[item.series] = _Window(item.t_ns, item.t_ns + base_ns)
-                        register(first_span[item.series])
-                elif item.kind == "load_applied" and item.series and item.series not in first_load:
-                    first_load[item.series] = _Window(item.t_ns - base_ns, item.t_ns)
-                    register(first_load[item.series])
-        v_eq: dict[str, Any] = {}
-        references: dict[str, str] = {}
-        notes: list[str] = []
-        for name in dict.fromkeys([s for _, s in starts] + list(first_load)):
-            w = first_load.get(name)
-            if w is not None and w.n:
-                v_eq[name] = w.mean()
-                references[name] = (f"the pose at the mean potentiometer volts of the {baseline_s:g} s "
-                                    f"before its first load ({w.n} samples)")
-                continue
-            w = first_span.get(name)
-            if w is not None and w.n:
-                v_eq[name] = w.mean()
-                references[name] = (f"the pose at the mean potentiometer volts of its first "
-                                    f"{baseline_s:g} s ({w.n} samples): it has no load event")
-                notes.append(f"series {name} has no usable load event; q is relative to "
-                             + references[name].split(" (")[0])
-        if reader.report.problem:
-            notes.append(f"{self.path}: {reader.report.problem}; read up to there")
-        self._warn_if_damaged(reader)
-        scan = _Scan(events=events, report=reader.report, series_starts=starts,
-                     v_eq={k: np.asarray(v, dtype=float) for k, v in v_eq.items()},
-                     references=references, notes=notes)
-        self._scans[base_ns] = scan
-        return scan
+        key = baseline_s if isinstance(baseline_s, (int, float)) else id(baseline_s)
+        if key not in self._scans:
+            scan = scan_references(self.path, baseline_s=baseline_s)
+            warn_damage(scan.report, self.path, stacklevel=4)
+            self._scans[key] = scan
+        return self._scans[key]
 
     @property
     def notes(self) -> list[str]:
@@ -263,26 +218,18 @@ class Recording:
         return list(self._scan().notes)
 
     @property
-    def events(self) -> Any:
-        """The protocol events as a DataFrame: ``time_s, kind, series, load, repeat``.
+    def events(self) -> pd.DataFrame:
+        """The protocol events as a DataFrame.
 
-        ``series`` and ``load`` (``fx`` .. ``mz``) are missing (NaN) and ``repeat`` (0-based,
-        nullable ``Int64``) is ``<NA>`` on events that have none (``-1`` in the file). Event times may lie
-        one sample period after the last sample (``series_end``, ``session_end``).
+        Columns ``time_s, kind, series, load, repeat, status`` and the nominal wrench
+        ``nominal_fx_N .. nominal_mz_Nmm``. ``kind`` is categorical (every event kind of the
+        format); ``repeat`` counts from 1 (nullable ``Int64``); ``series``, ``load``, ``status``
+        and the nominal wrench are missing on events that have none. Event times may lie one
+        sample period after the last sample (``series_end``, ``session_end``).
         """
-        import pandas as pd
+        from reduction.frames import events_frame
 
-        from kneerig.conventions import NS_PER_S, WRENCH_NAMES
-
-        start = self.start_ns
-        evs = self._scan().events
-        return pd.DataFrame({
-            "time_s": [(e.t_ns - start) / NS_PER_S for e in evs],
-            "kind": [e.kind for e in evs],
-            "series": [e.series or None for e in evs],
-            "load": [WRENCH_NAMES[e.load_index] if 0 <= e.load_index <= 5 else None for e in evs],
-            "repeat": pd.array([e.repeat if e.repeat >= 0 else None for e in evs], dtype="Int64"),
-        })
+        return events_frame(self._scan().events, start_ns=self.start_ns)
 
     # ---------------------------------------------------------------- samples
     def _topic(self, topic: str) -> str:
@@ -294,7 +241,8 @@ class Recording:
         choices = [f"{t} ({i.device})" for t, i in self.channels.items() if t != "/protocol/events"]
         raise BadInputError(f"unknown sample topic {topic!r}; choose from {', '.join(choices)}")
 
-    def samples(self, topic: str, start_s: float | None = None, stop_s: float | None = None) -> Any:
+    def samples(self, topic: str, start_s: float | None = None, stop_s: float | None = None, *,
+                dtype: str | type = "float64") -> pd.DataFrame:
         """Raw voltages of one sample topic over ``[start_s, stop_s)`` as a DataFrame.
 
         Parameters
@@ -303,7 +251,10 @@ class Recording:
             ``/isl/potentiometers`` or ``/loadcell/bridges``, or their device names ``isl``,
             ``load_cell``.
         start_s, stop_s : float, optional
-            Half-open range in seconds from the session start (default: the whole recording).
+            Half-open range in seconds from the session start (default: the whole recording);
+            finite, the stop after the start.
+        dtype : {"float64", "float32"}
+            The volts' type (float32 halves the frame).
 
         Returns
         -------
@@ -311,57 +262,25 @@ class Recording:
             Index ``time_s`` (s from the session start); one column per channel, named from the
             channel metadata (``pot_1`` ..., ``bridge_1`` ...), in volts
             (``df.attrs["units"]`` maps each column to its unit).
-        """
-        import numpy as np
-        import pandas as pd
 
-        from kneerig.conventions import NS_PER_S
+        Examples
+        --------
+        >>> import kneerig
+        >>> rec = kneerig.open_recording("recordings/loch1992_reference.mcap")
+        >>> df = rec.samples("isl", start_s=100.0, stop_s=101.0, dtype="float32")
+        >>> df.shape, str(df.dtypes.iloc[0])
+        ((100, 6), 'float32')
+        """
+        from reduction.frames import samples_frame
 
         topic = self._topic(topic)
-        start = self.start_ns
-        lo = None if start_s is None else start + int(round(float(start_s) * NS_PER_S))
-        hi = None if stop_s is None else start + int(round(float(stop_s) * NS_PER_S))
-        times, volts = [], []
-        reader = self._reader()
-        it = iter(reader)
-        try:
-            for item in it:
-                if type(item) is not tuple or item[0] != topic:
-                    continue
-                block = item[1]
-                if hi is not None and block.t0_ns >= hi:
-                    break  # blocks of a topic are in time order
-                t = block.times_ns()
-                keep = np.ones(t.shape, dtype=bool)
-                if lo is not None:
-                    keep &= t >= lo
-                if hi is not None:
-                    keep &= t < hi
-                if keep.any():
-                    times.append(t[keep] - np.int64(start))
-                    volts.append(block.volts[keep])
-        finally:
-            close = getattr(it, "close", None)
-            if close is not None:
-                close()
-        self._warn_if_damaged(reader)
-        info = self.channels[topic]
-        names = list(info.channel_names)
-        width = volts[0].shape[1] if volts else len(names) or 6
-        if len(names) != width:
-            names = [f"{info.device or 'channel'}_{j + 1}" for j in range(width)]
-        units = list(info.units) if len(info.units) == width else ["V"] * width
-        rel = np.concatenate(times) if times else np.empty(0, dtype=np.int64)
-        data = np.concatenate(volts) if volts else np.empty((0, width))
-        df = pd.DataFrame(data, columns=names,
-                          index=pd.Index(rel.astype(np.float64) / NS_PER_S, name="time_s"))
-        df.attrs["units"] = dict(zip(names, units))
-        df.attrs["topic"] = topic
-        return df
+        return samples_frame(self.path, topic, self.channels[topic], start_ns=self.start_ns,
+                             start_s=start_s, stop_s=stop_s, dtype=_float_dtype(dtype))
 
     # ---------------------------------------------------------------- motion
     def motion(self, rate_hz: float | None = None, series: str | None = None, *,
-               baseline_s: float | None = None) -> Any:
+               baseline_s: float | None = None, start_s: float | None = None,
+               stop_s: float | None = None, dtype: str | type = "float64") -> pd.DataFrame:
         """q and f of every sample (or their bin means at ``rate_hz``) as a DataFrame.
 
         q is relative to each series' equilibrium ``T_eq`` -- the pose at the mean potentiometer
@@ -382,147 +301,62 @@ class Recording:
             ``intact`` or ``acl_cut``: only that series' samples.
         baseline_s : float, optional
             Length of the reference baseline (default: the reduction's, ``IdentifyOptions``).
+        start_s, stop_s : float, optional
+            Only the samples in ``[start_s, stop_s)`` s from the session start.
+        dtype : {"float64", "float32"}
+            The type of q and f (float32 halves the frame).
 
         Returns
         -------
         pandas.DataFrame
             Index ``time_s``; columns ``ux_mm uy_mm uz_mm thx_deg thy_deg thz_deg fx_N fy_N fz_N
-            mx_Nmm my_Nmm mz_Nmm`` and ``series``.
+            mx_Nmm my_Nmm mz_Nmm`` and ``series`` (categorical).
+
+        Examples
+        --------
+        >>> import kneerig
+        >>> rec = kneerig.open_recording("recordings/loch1992_reference.mcap")
+        >>> m = rec.motion(rate_hz=1, series="acl_cut")
+        >>> list(m.columns[:3]), m.series.unique().tolist()
+        (['ux_mm', 'uy_mm', 'uz_mm'], ['acl_cut'])
         """
-        import numpy as np
+        from reduction.frames import motion_frame
+
+        return motion_frame(self.path, self.calibration, self._scan(baseline_s), start_ns=self.start_ns,
+                            rate_hz=rate_hz, series=series, lo_s=start_s, hi_s=stop_s,
+                            dtype=_float_dtype(dtype))
+
+    def hold(self, series: str, load: str, repeat: int) -> Hold:
+        """One hold's samples and motion, from its ``load_applied`` to its ``load_removed``.
+
+        Parameters
+        ----------
+        series : str
+            ``intact`` or ``acl_cut``.
+        load : str
+            ``fx`` .. ``mz``.
+        repeat : int
+            From 1, as :attr:`events` and the reports count.
+
+        Returns
+        -------
+        Hold
+        """
         import pandas as pd
 
+        from kneerig.conventions import NS_PER_S
         from recordings import recording_format as rf
-        from kneerig.conventions import DEG_PER_RAD, DOF_REPORT_NAMES, NS_PER_S, WRENCH_REPORT_NAMES
-        from kneerig.errors import BadInputError, RecordingError
-        from reduction.calibration import Calibration, compute_femur_tibia, compute_q_f
+        from reduction.frames import hold_span
 
-        bin_ns: int | None = None
-        if rate_hz is not None:
-            if not (isinstance(rate_hz, (int, float)) and math.isfinite(rate_hz) and rate_hz > 0):
-                raise BadInputError(f"rate_hz must be a positive number, got {rate_hz!r}")
-            bin_ns = max(1, int(round(NS_PER_S / float(rate_hz))))
-        scan = self._scan(baseline_s)
-        names = [s for _, s in scan.series_starts]
-        if not names:
-            raise RecordingError(f"{self.path}: no series_start events, so no series to refer q to")
-        if series is not None and series not in names:
-            raise BadInputError(f"series {series!r} is not in this recording; it has {', '.join(dict.fromkeys(names))}")
-        cal = Calibration.from_dict(self.calibration, source="the recording")
-        T_eq = {}
-        for name in dict.fromkeys(names):
-            if name not in scan.v_eq:
-                raise RecordingError(f"{self.path}: series {name} has no potentiometer samples to "
-                                     "define its reference pose")
-            T_eq[name] = compute_femur_tibia(scan.v_eq[name][None, :], cal.isl)[0]
-        bounds = np.array([t for t, _ in scan.series_starts], dtype=np.int64)
-        start = self.start_ns
-        scale = np.array([1.0, 1.0, 1.0, DEG_PER_RAD, DEG_PER_RAD, DEG_PER_RAD])
-        out_t: list[Any] = []
-        out_v: list[Any] = []
-        out_k: list[Any] = []
-        carry: list[Any] = []  # [key (k, bin), sums (13,), n] of a bin that may go on
-        batch: list[tuple[Any, Any, Any, Any]] = []
-        batch_n = 0
+        t0, t1 = hold_span(self._scan().events, series=series, load=load, repeat=repeat)
+        start_s, stop_s = (t0 - self.start_ns) / NS_PER_S, (t1 - self.start_ns) / NS_PER_S
+        parts = [self.samples(t, start_s, stop_s) for t in (rf.TOPIC_ISL, rf.TOPIC_LOADCELL)]
+        samples = pd.concat(parts, axis=1)
+        samples.attrs["units"] = {**parts[0].attrs["units"], **parts[1].attrs["units"]}
+        return Hold(series=series, load=load, repeat=int(repeat), start_s=start_s, stop_s=stop_s,
+                    samples=samples, motion=self.motion(series=series, start_s=start_s, stop_s=stop_s))
 
-        def emit_carry() -> None:
-            if carry:
-                (k, _), sums, n = carry
-                out_t.append(np.array([sums[0] / n]))
-                out_v.append(sums[None, 1:] / n)
-                out_k.append(np.array([k]))
-                carry.clear()
-
-        def process(final: bool) -> None:
-            nonlocal batch_n
-            if not batch:
-                if final:
-                    emit_carry()
-                return
-            t_ns = np.concatenate([b[0] for b in batch])
-            v_isl = np.concatenate([b[1] for b in batch])
-            v_lc = np.concatenate([b[2] for b in batch])
-            k = np.concatenate([b[3] for b in batch])
-            batch.clear()
-            batch_n = 0
-            rows = np.empty((t_ns.shape[0], 13))
-            rows[:, 0] = (t_ns - np.int64(start)).astype(np.float64) / NS_PER_S
-            cuts = np.flatnonzero(np.diff(k)) + 1
-            for a, b in zip(np.r_[0, cuts], np.r_[cuts, k.shape[0]]):
-                q, f = compute_q_f(v_isl[a:b], v_lc[a:b], cal, T_eq[names[k[a]]])
-                rows[a:b, 1:7] = q * scale
-                rows[a:b, 7:13] = f
-            if bin_ns is None:
-                out_t.append(rows[:, 0])
-                out_v.append(rows[:, 1:])
-                out_k.append(k)
-                return
-            b_id = (t_ns - np.int64(start)) // bin_ns
-            edges = np.flatnonzero((np.diff(b_id) != 0) | (np.diff(k) != 0)) + 1
-            first = np.r_[0, edges]
-            sums = np.add.reduceat(rows, first, axis=0)
-            counts = np.diff(np.r_[first, rows.shape[0]]).astype(float)
-            keys = list(zip(k[first].tolist(), b_id[first].tolist()))
-            if carry:
-                if carry[0] == keys[0]:
-                    sums[0] += carry[1]
-                    counts[0] += carry[2]
-                    carry.clear()
-                else:
-                    emit_carry()
-            last = len(keys) - 1
-            m = last if not final else last + 1
-            if m:
-                out_t.append(sums[:m, 0] / counts[:m])
-                out_v.append(sums[:m, 1:] / counts[:m, None])
-                out_k.append(k[first[:m]])
-            if not final:
-                carry[:] = [keys[last], sums[last].copy(), counts[last]]
-
-        pending: dict[int, dict[str, Any]] = {}
-        reader = self._reader()
-        for item in reader:
-            if type(item) is not tuple:
-                continue
-            topic, block = item
-            if topic not in rf.SAMPLE_TOPICS:
-                continue
-            slot = pending.setdefault(block.sequence, {})
-            slot[topic] = block
-            if len(slot) < 2:
-                if len(pending) > 64:
-                    del pending[min(pending)]
-                continue
-            del pending[block.sequence]
-            b_isl, b_lc = slot[rf.TOPIC_ISL], slot[rf.TOPIC_LOADCELL]
-            if (b_isl.t0_ns != b_lc.t0_ns or b_isl.n_samples != b_lc.n_samples
-                    or b_isl.n_channels != 6 or b_lc.n_channels != 6):
-                continue
-            t = b_isl.times_ns()
-            kk = np.maximum(np.searchsorted(bounds, t, side="right") - 1, 0)
-            v_isl, v_lc = b_isl.volts, b_lc.volts
-            if series is not None:
-                sel = np.array([names[x] == series for x in range(len(names))])[kk]
-                if not sel.any():
-                    continue
-                t, kk, v_isl, v_lc = t[sel], kk[sel], v_isl[sel], v_lc[sel]
-            batch.append((t, v_isl, v_lc, kk))
-            batch_n += t.shape[0]
-            if batch_n >= _BATCH_SAMPLES:
-                process(final=False)
-        process(final=True)
-        self._warn_if_damaged(reader)
-        cols = list(DOF_REPORT_NAMES) + list(WRENCH_REPORT_NAMES)
-        t_all = np.concatenate(out_t) if out_t else np.empty(0)
-        v_all = np.concatenate(out_v) if out_v else np.empty((0, 12))
-        k_all = np.concatenate(out_k).astype(int) if out_k else np.empty(0, dtype=int)
-        df = pd.DataFrame(v_all, columns=cols, index=pd.Index(t_all, name="time_s"))
-        df["series"] = np.array(names, dtype=object)[k_all] if k_all.size else np.empty(0, dtype=object)
-        df.attrs["references"] = {n: scan.references[n] for n in T_eq}
-        df.attrs["rate_hz"] = rate_hz
-        return df
-
-    def jcs(self, rate_hz: float | None = None, series: str | None = None) -> Any:
+    def jcs(self, rate_hz: float | None = None, series: str | None = None) -> pd.DataFrame:
         """Grood–Suntay joint coordinates of every sample (or bin means at ``rate_hz``).
 
         Absolute: the tibia relative to the femur (:mod:`kneerig.jcs`; a left knee mirrored),
@@ -543,23 +377,40 @@ class Recording:
             valgus_deg internal_rotation_deg`` and ``series``. ``attrs["equilibrium"]``
             (our recordings): each series' ``T_eq`` in the same columns.
         """
-        from kneerig.errors import BadInputError
-        from reduction.jcs_series import equilibrium_jcs, is_imported_session, recording_jcs
+        from recordings.reader import RecordingReader
+        from reduction.frames import warn_damage
+        from reduction.jcs_series import equilibrium_jcs, recording_jcs
 
         if rate_hz is not None and not (isinstance(rate_hz, (int, float)) and math.isfinite(rate_hz)
                                         and rate_hz > 0):
+            from kneerig.errors import BadInputError
+
             raise BadInputError(f"rate_hz must be a positive number, got {rate_hz!r}")
-        imported = is_imported_session(self.session)
-        scan = None if imported else self._scan()
-        reader = self._reader()
+        scan = None if self.kind == "laxity" else self._scan()
+        reader = RecordingReader(self.path, skip_undecodable=True)
         df = recording_jcs(reader, session=self.session, calibration=self.calibration,
                            start_ns=self.start_ns, rate_hz=rate_hz, series=series,
                            series_starts=[] if scan is None else scan.series_starts)
-        self._warn_if_damaged(reader)
+        warn_damage(reader.report, self.path)
         if scan is not None:
             df.attrs["equilibrium"] = equilibrium_jcs(scan.v_eq, self.calibration,
                                                       side=df.attrs["side"])
         return df
+
+
+def _float_dtype(dtype: Any) -> Any:
+    """``float64`` or ``float32`` as a numpy dtype; anything else refused in one line."""
+    import numpy as np
+
+    from kneerig.errors import BadInputError
+
+    try:
+        d = np.dtype(dtype)
+    except TypeError:
+        d = None
+    if d not in (np.dtype(np.float64), np.dtype(np.float32)):
+        raise BadInputError(f"dtype must be float64 or float32, got {dtype!r}")
+    return d
 
 
 def open_recording(path: str | os.PathLike[str]) -> Recording:
@@ -567,8 +418,10 @@ def open_recording(path: str | os.PathLike[str]) -> Recording:
 
     Examples
     --------
-    >>> rec = open_recording("recordings/loch1992_reference.mcap")  # doctest: +SKIP
-    >>> rec.motion(rate_hz=1, series="acl_cut")  # doctest: +SKIP
+    >>> import kneerig
+    >>> rec = kneerig.open_recording("recordings/loch1992_reference.mcap")
+    >>> rec.kind, rec.truth is not None
+    ('stiffness', True)
     """
     return Recording(path)
 
@@ -700,6 +553,7 @@ class IdentifyResult:
         rows = []
         for r in self.identification.measurement.segment_table():  # times: s from the session start
             row = {k: r[k] for k in ("series", "load", "repeat", "source", "usable", "creeping")}
+            row["repeat"] = r["repeat"] + 1  # from 1, as the events and the reports count
             row["t_applied_s"] = r["t_applied_s"]
             row["t_removed_s"] = np.nan if r["t_removed_s"] is None else r["t_removed_s"]
             row["baseline_start_s"], row["baseline_stop_s"] = r["baseline_s"]

@@ -474,6 +474,131 @@ def read_all_samples(path: str | os.PathLike[str], topic: str
     return np.concatenate(times), np.concatenate(volts)
 
 
+# --------------------------------------------------------------------------------------------
+# filling preallocated arrays (bounded peak memory for whole-recording frames)
+# --------------------------------------------------------------------------------------------
+def sample_message_counts(path: str | os.PathLike[str]) -> tuple[dict[str, int], int, int] | None:
+    """``({topic: messages}, first log time ns, last log time ns)`` from the file's summary
+    (one seek to the footer), or None when the file has no valid summary (cut off, damaged):
+    callers then grow their arrays as they go."""
+    from mcap.reader import make_reader
+
+    try:
+        with open(path, "rb") as fh:
+            summary = make_reader(fh).get_summary()
+        if summary is None or summary.statistics is None:
+            return None
+        stats = summary.statistics
+        counts = {summary.channels[cid].topic: int(n) for cid, n in stats.channel_message_counts.items()
+                  if cid in summary.channels}
+        return counts, int(stats.message_start_time), int(stats.message_end_time)
+    except Exception:  # noqa: BLE001 - any summary that does not parse: no estimate
+        return None
+
+
+class SampleBuffer:
+    """Rows appended into preallocated arrays: ``time_s`` ``(n,)`` float64 s, ``values``
+    ``(n, width)`` of ``dtype`` and, if ``codes``, an int8 ``(n,)`` label per row.
+
+    ``capacity`` is an estimate (:func:`sample_capacity`); when it is too small the arrays grow
+    by half, when much too large :meth:`arrays` trims them (one copy), so the returned arrays
+    are the only large allocation in the common case of an exact estimate.
+    """
+
+    def __init__(self, capacity: int, width: int, *, dtype: Any = np.float64, codes: bool = False) -> None:
+        capacity = max(int(capacity), 1)
+        self.time_s = np.empty(capacity, dtype=np.float64)
+        self.values = np.empty((capacity, width), dtype=dtype)
+        self.codes = np.empty(capacity, dtype=np.int8) if codes else None
+        self.n = 0
+
+    def reserve(self, k: int) -> slice:
+        """The slice of the next ``k`` rows (grown if needed); they count as filled."""
+        need = self.n + k
+        if need > self.time_s.shape[0]:
+            cap = max(need, self.time_s.shape[0] + self.time_s.shape[0] // 2)
+            self.time_s = np.resize(self.time_s, cap)
+            self.values = np.resize(self.values, (cap, self.values.shape[1]))
+            if self.codes is not None:
+                self.codes = np.resize(self.codes, cap)
+        sl = slice(self.n, need)
+        self.n = need
+        return sl
+
+    def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        n = self.n
+        trim = n < 0.9 * self.time_s.shape[0]
+
+        def cut(a: np.ndarray | None) -> np.ndarray | None:
+            if a is None:
+                return None
+            return a[:n].copy() if trim else a[:n]
+
+        return cut(self.time_s), cut(self.values), cut(self.codes)
+
+
+def sample_capacity(counts: tuple[dict[str, int], int, int] | None, topic: str, *, block_samples: int,
+                    period_ns: int, lo_ns: int | None = None, hi_ns: int | None = None) -> int:
+    """Samples of ``topic`` at most in ``[lo_ns, hi_ns)``, from the summary's message count
+    (:func:`sample_message_counts`) and, for a range, its length at ``period_ns``."""
+    total = None
+    if counts is not None and topic in counts[0]:
+        total = counts[0][topic] * block_samples
+    if lo_ns is not None or hi_ns is not None:
+        first = counts[1] if counts is not None else None
+        last = counts[2] + block_samples * period_ns if counts is not None else None
+        a = lo_ns if first is None else max(lo_ns if lo_ns is not None else first, first)
+        b = hi_ns if last is None else min(hi_ns if hi_ns is not None else last, last)
+        if a is not None and b is not None:
+            span = max(0, -((a - b) // period_ns)) + 1
+            total = span if total is None else min(total, span)
+    return total if total is not None else 1 << 16
+
+
+def read_samples(path: str | os.PathLike[str], topic: str, *, start_ns: int, lo_ns: int | None = None,
+                 hi_ns: int | None = None, dtype: Any = np.float64, validate_crcs: bool = True
+                 ) -> tuple[np.ndarray, np.ndarray, ReadReport]:
+    """Every sample of ``topic`` with ``lo_ns <= t < hi_ns``: ``(time_s (n,), volts (n, c), report)``.
+
+    ``time_s`` is float64 s from ``start_ns`` (the integer difference formed first); volts are
+    stored as ``dtype`` in arrays filled in place (:class:`SampleBuffer`), so the peak memory is
+    about the result's. Undecodable content is skipped and counted in ``report``.
+    """
+    counts = sample_message_counts(path)
+    reader = RecordingReader(path, validate_crcs=validate_crcs, skip_undecodable=True)
+    buf: SampleBuffer | None = None
+    it = iter(reader)
+    try:
+        for item in it:
+            if type(item) is not tuple or item[0] != topic:
+                continue
+            block = item[1]
+            if hi_ns is not None and block.t0_ns >= hi_ns:
+                break  # the blocks of a topic are in time order
+            t = block.times_ns()
+            i0 = 0 if lo_ns is None else int(np.searchsorted(t, lo_ns, side="left"))
+            i1 = t.shape[0] if hi_ns is None else int(np.searchsorted(t, hi_ns, side="left"))
+            if buf is None:
+                buf = SampleBuffer(sample_capacity(counts, topic, block_samples=block.n_samples,
+                                                   period_ns=max(1, block.period_ns), lo_ns=lo_ns,
+                                                   hi_ns=hi_ns), block.volts.shape[1], dtype=dtype)
+            if i1 <= i0:
+                continue
+            sl = buf.reserve(i1 - i0)
+            np.subtract(t[i0:i1], np.int64(start_ns), out=t[i0:i1])
+            np.divide(t[i0:i1], 1e9, out=buf.time_s[sl])
+            buf.values[sl] = block.volts[i0:i1]
+    finally:
+        close = getattr(it, "close", None)
+        if close is not None:
+            close()
+    if buf is None:
+        width = len(reader.channels[topic].channel_names) if topic in reader.channels else 0
+        return np.empty(0), np.empty((0, width or 6), dtype=dtype), reader.report
+    t_s, values, _ = buf.arrays()
+    return t_s, values, reader.report
+
+
 __all__ = [
     "MetadataRecord",
     "ChannelInfo",
@@ -486,4 +611,8 @@ __all__ = [
     "scan_recording",
     "times_s",
     "read_all_samples",
+    "read_samples",
+    "sample_message_counts",
+    "sample_capacity",
+    "SampleBuffer",
 ]

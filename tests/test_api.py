@@ -59,7 +59,10 @@ def test_events_match_the_reader(rec):
     evs = [x for x in RecordingReader(REC) if isinstance(x, rf.ProtocolEvent)]
     start = int(rec.session["start_ns"])
     df = rec.events
-    assert list(df.columns) == ["time_s", "kind", "series", "load", "repeat"]
+    assert list(df.columns) == ["time_s", "kind", "series", "load", "repeat", "status",
+                                "nominal_fx_N", "nominal_fy_N", "nominal_fz_N",
+                                "nominal_mx_Nmm", "nominal_my_Nmm", "nominal_mz_Nmm"]
+    assert isinstance(df["kind"].dtype, pd.CategoricalDtype)
     assert len(df) == len(evs) == 79
     assert df["time_s"].tolist() == [(e.t_ns - start) / 1e9 for e in evs]
     assert df["kind"].tolist() == [e.kind for e in evs]
@@ -67,7 +70,15 @@ def test_events_match_the_reader(rec):
         assert (row.series if isinstance(row.series, str) else "") == e.series
         assert (row.load if isinstance(row.load, str) else -1) == (
             ("fx", "fy", "fz", "mx", "my", "mz")[e.load_index] if e.load_index >= 0 else -1)
-        assert (-1 if pd.isna(row.repeat) else int(row.repeat)) == e.repeat
+        # repeats count from 1 in the API (the file stores them from 0, -1: none)
+        assert (-1 if pd.isna(row.repeat) else int(row.repeat) - 1) == e.repeat
+        assert (row.status if isinstance(row.status, str) else "") == e.status
+        nominal = [getattr(row, f"nominal_{n}") for n in ("fx_N", "fy_N", "fz_N", "mx_Nmm", "my_Nmm", "mz_Nmm")]
+        if e.nominal_wrench:
+            assert nominal == list(e.nominal_wrench)
+        else:
+            assert all(np.isnan(nominal))
+    assert df["status"].dropna().tolist() == [e.status for e in evs if e.status]
 
 
 def test_samples_index_and_columns(rec):
