@@ -94,6 +94,20 @@ class Predictions:
     def __len__(self) -> int:
         return int(self.q.shape[0])
 
+    def __repr__(self) -> str:
+        n = len(self)
+        lines = [f"<Predictions: {n} case{'s' if n != 1 else ''} (q in mm and deg; forces in N)"]
+        head = "  ".join(f"{name:>9}" for name in DOF_REPORT_NAMES)
+        lines.append(f"      {head}  graft_force_N  contact_forces_N")
+        for i in range(min(n, 10)):
+            c = self.case(i)
+            cells = "  ".join(f"{c[name]:9.4g}" for name in DOF_REPORT_NAMES)
+            contacts = ", ".join(f"{x:.3g}" for x in c["contact_forces_N"])
+            lines.append(f"  {i:>3} {cells}  {c['graft_force_N']:13.4g}  [{contacts}]")
+        if n > 10:
+            lines.append(f"  ... {n - 10} more (.case(i), .q in mm and rad)")
+        return "\n".join(lines) + ">"
+
     def case(self, i: int) -> dict[str, Any]:
         """Case ``i`` as the report dict (mm, degrees, N) used by the CLI's JSON."""
         q = self.q[i]
@@ -231,6 +245,7 @@ def predict(knee: Knee, f: np.ndarray, *, slack_mm: float | None = None,
     ``K0`` (6, 6) or (n, 6, 6) replaces ``knee.K_without_graft()`` (e.g. draws of K_knee plus
     the cartilage layer, :mod:`knee_model.draws`); the graft and the contacts stay the knee's.
     """
+    f = _load_increments(f)
     graft = knee.graft
     if K0 is None:
         with np.errstate(all="ignore"):  # an overflowing stiffness is reported by solve
@@ -244,6 +259,21 @@ def predict(knee: Knee, f: np.ndarray, *, slack_mm: float | None = None,
         contact_directions=knee.cartilage.directions,
         cartilage_stiffness_N_per_mm=knee.cartilage.stiffness_N_per_mm,
     )
+
+
+def _load_increments(f: Any) -> np.ndarray:
+    """``f`` as a float array of shape ``(6,)`` or ``(n, 6)``; anything else refused in one line."""
+    try:
+        arr = np.asarray(f, dtype=float)
+    except (TypeError, ValueError):
+        raise BadInputError(f"f must be 6 numbers (fx, fy, fz N; mx, my, mz N mm) or rows of 6, "
+                            f"got {f!r}") from None
+    if arr.ndim not in (1, 2) or arr.shape[-1] != 6 or arr.size == 0:
+        raise BadInputError(f"f must have shape (6,) or (n, 6) (fx, fy, fz N; mx, my, mz N mm), "
+                            f"got shape {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise BadInputError("f must be finite")
+    return arr
 
 
 def slack_for_engagement(knee: Knee, f: np.ndarray, *, engage_fraction: float) -> float:

@@ -14,8 +14,9 @@ try:
 except _metadata.PackageNotFoundError:  # running from a source tree without install
     __version__ = "0.0.0+unknown"
 
-_API = ("open_recording", "Recording", "identify", "IdentifyResult", "calibrate_isl", "load_knee", "predict",
-        "cases", "sweep", "generalized_force",
+_API = ("open_recording", "Recording", "Hold", "identify", "IdentifyResult", "LaxityIdentifyResult",
+        "calibrate_isl", "load_knee", "predict", "cases", "table1", "sweep", "generalized_force",
+        "simulate", "simulate_cohort",
         "catalog", "batch_identify", "study_recordings", "study_summary", "study_paired")
 
 __all__ = ["__version__", *_API]

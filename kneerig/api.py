@@ -36,6 +36,7 @@ if TYPE_CHECKING:  # annotations only: the API stays import-light
     import numpy as np
     import pandas as pd
 
+    from knee_model.cases import Case
     from knee_model.knee import Knee
     from knee_model.predict import Predictions
     from recordings.reader import ChannelInfo, ReadReport
@@ -398,7 +399,7 @@ class Recording:
         return df
 
 
-def _float_dtype(dtype: Any) -> Any:
+def _float_dtype(dtype: Any) -> np.dtype[Any]:
     """``float64`` or ``float32`` as a numpy dtype; anything else refused in one line."""
     import numpy as np
 
@@ -430,7 +431,7 @@ def open_recording(path: str | os.PathLike[str]) -> Recording:
 # identification
 # --------------------------------------------------------------------------------------------
 class IdentifyResult:
-    """An identification (:func:`identify`): matrices, measured U and F, warnings, the document.
+    """A stiffness identification (:func:`identify`): matrices, measured U and F, warnings, the document.
 
     Attributes
     ----------
@@ -444,34 +445,46 @@ class IdentifyResult:
     warnings : list of str
     identification : reduction.identify.Identification
         Everything the reduction computed.
+
+    Examples
+    --------
+    >>> import kneerig
+    >>> res = kneerig.identify("recordings/loch1992_reference.mcap", method="lsq")
+    >>> se = res.matrix("K_knee_se")          # labelled, with units, as to_dict() holds it
+    >>> list(se.index[:2]), list(se.columns[3:5])
+    (['fx_N', 'fy_N'], ['thx_rad', 'thy_rad'])
+    >>> bool((se.to_numpy() == res.to_dict()["K_knee_se"]).all())
+    True
     """
 
-    def __init__(self, identification: Any) -> None:
+    kind = "stiffness"
+
+    def __init__(self, identification: Identification, document: dict[str, Any] | None = None) -> None:
         self.identification = identification
-        self._doc: dict[str, Any] | None = None
+        self._doc = document
 
     @property
     def method(self) -> str:
         return self.identification.options.method
 
     @property
-    def options(self) -> Any:
+    def options(self) -> IdentifyOptions:
         return self.identification.options
 
     @property
-    def K_knee(self) -> Any:
+    def K_knee(self) -> np.ndarray:
         return self.identification.K_knee
 
     @property
-    def K_joint_acl_cut(self) -> Any:
+    def K_joint_acl_cut(self) -> np.ndarray:
         return self.identification.K_joint_acl_cut
 
     @property
-    def K_layer(self) -> Any:
+    def K_layer(self) -> np.ndarray:
         return self.identification.K_layer
 
     @property
-    def K_acl(self) -> Any:
+    def K_acl(self) -> np.ndarray:
         return self.identification.K_acl
 
     @property
@@ -479,7 +492,7 @@ class IdentifyResult:
         return list(self.identification.warnings)
 
     @property
-    def U(self) -> dict[str, Any]:
+    def U(self) -> dict[str, pd.DataFrame]:
         import pandas as pd
 
         from kneerig.conventions import DOF_REPORT_NAMES, WRENCH_NAMES
@@ -490,7 +503,7 @@ class IdentifyResult:
                 for name, s in self.identification.measurement.series.items()}
 
     @property
-    def F(self) -> dict[str, Any]:
+    def F(self) -> dict[str, pd.Series]:
         import pandas as pd
 
         from kneerig.conventions import WRENCH_REPORT_NAMES
@@ -500,11 +513,29 @@ class IdentifyResult:
 
     def to_dict(self) -> dict[str, Any]:
         """The result document: exactly what ``kneerig identify --json`` prints (a copy)."""
+        return copy.deepcopy(self._document())
+
+    def matrix_names(self) -> list[str]:
+        """The names :meth:`matrix` takes (the matrices this result holds)."""
+        from reduction.result_frames import matrix_names
+
+        return matrix_names(self.to_dict())
+
+    def matrix(self, name: str) -> pd.DataFrame:
+        """One matrix of :meth:`to_dict` as a labelled DataFrame (rows and columns named with
+        units; ``attrs["units"]``), its values those of the document; see
+        :mod:`reduction.result_frames` for the names (``K_knee``, ``K_knee_se``, ``K_knee_cov``,
+        ``U_acl_cut``, ...)."""
+        from reduction.result_frames import matrix_frame
+
+        return matrix_frame(self._document(), name)
+
+    def _document(self) -> dict[str, Any]:
         from reduction.identify import result_to_dict
 
         if self._doc is None:
             self._doc = result_to_dict(self.identification)
-        return copy.deepcopy(self._doc)
+        return self._doc
 
     def save(self, path: str | os.PathLike[str], *, force: bool = False) -> str:
         """Write :meth:`to_dict` as JSON, as ``identify --out`` does (loadable by the model).
@@ -517,27 +548,11 @@ class IdentifyResult:
         str
             The path written.
         """
-        from kneerig.errors import BadInputError, OutputExistsError
+        from kneerig.outputs import OutputTransaction
 
-        p = os.fspath(path)
-        if os.path.exists(p) and not force:
-            raise OutputExistsError(f"{p!r} exists; give force=True to overwrite")
-        if not os.path.isdir(os.path.dirname(os.path.abspath(p))):
-            raise BadInputError(f"{p!r}: directory does not exist")
-        doc = self.to_dict()
-        tmp = f"{p}.tmp{os.getpid()}"
-        try:
-            with open(tmp, "w") as fh:
-                json.dump(doc, fh, indent=1)
-                fh.write("\n")
-            os.replace(tmp, p)
-        except OSError as error:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-            raise BadInputError(f"{p!r}: cannot write ({error.strerror or error})") from None
-        return p
+        return _save_document(self.to_dict(), path, force=force)
 
-    def frames(self) -> Any:
+    def frames(self) -> pd.DataFrame:
         """One row per series/load/repeat: where it was read and what was measured.
 
         Columns: ``series, load, repeat, source, usable, creeping, t_applied_s, t_removed_s,
@@ -566,13 +581,13 @@ class IdentifyResult:
             rows.append(row)
         return pd.DataFrame(rows)
 
-    def knee(self) -> Any:
+    def knee(self) -> Knee:
         """The identified knee as a :class:`knee_model.knee.Knee` (what ``--stiffness`` loads)."""
         from knee_model.knee import knee_from_dict
 
         return knee_from_dict(self.to_dict(), source=f"identification of {self.identification.input_path}")
 
-    def _diag(self, K: Any) -> str:
+    def _diag(self, K: np.ndarray) -> str:
         d = [float(x) for x in K.diagonal()]
         return ("[" + ", ".join(f"{x:.4g}" for x in d[:3]) + "] N/mm, ["
                 + ", ".join(f"{x:.4g}" for x in d[3:]) + "] N mm/rad")
@@ -602,8 +617,68 @@ class IdentifyResult:
                 f"{len(self.identification.warnings)} warning(s)<ul>{warns}</ul>")
 
 
-def identify(recording: Any, method: str | None = None, **options: Any) -> IdentifyResult:
-    """Identify the knee stiffness from a recording (``kneerig identify`` as a function).
+def _save_document(doc: dict[str, Any], path: str | os.PathLike[str], *, force: bool) -> str:
+    """``doc`` as JSON at ``path`` through the output layer (what ``--out`` does)."""
+    from kneerig.outputs import OutputTransaction
+
+    p = os.fspath(path)
+    with OutputTransaction(force=force) as tx:
+        tx.path("path", p)
+        tx.write_text("path", p, json.dumps(doc, indent=1) + "\n")
+    return p
+
+
+class LaxityIdentifyResult:
+    """A laxity identification (:func:`identify` of a recording written by ``kneerig import
+    simvitro``): the tangent stiffness per flexion angle.
+
+    Attributes
+    ----------
+    laxity : reduction.laxity.LaxityResult
+        Everything the laxity reduction computed (``.flexion``, ``.table``).
+    warnings : list of str
+    """
+
+    kind = "laxity"
+
+    def __init__(self, reduction: Reduction) -> None:
+        self._reduction = reduction
+        self.laxity: LaxityResult = reduction.laxity
+
+    @property
+    def warnings(self) -> list[str]:
+        return self._reduction.warnings
+
+    @property
+    def table(self) -> pd.DataFrame:
+        """One row per hold: the end-of-hold loads and displacements (``kneerig laxity --csv``)."""
+        return self.laxity.table
+
+    def to_dict(self) -> dict[str, Any]:
+        """The result document: exactly what ``kneerig identify --json`` prints (a copy)."""
+        return copy.deepcopy(self._reduction.document)
+
+    def save(self, path: str | os.PathLike[str], *, force: bool = False) -> str:
+        """Write :meth:`to_dict` as JSON, as ``identify --out`` does; refuses an existing
+        ``path`` unless ``force``. Returns the path written."""
+        return _save_document(self.to_dict(), path, force=force)
+
+    def __repr__(self) -> str:
+        flex = ", ".join(f"{fs.flexion_deg:.0f}" for fs in self.laxity.flexion)
+        n = len(self.warnings)
+        return (f"<kneerig LaxityIdentifyResult: tangent stiffness at flexion {flex} deg; "
+                f"{n} warning{'s' if n != 1 else ''} (.warnings); .to_dict(), .save(path), .table>")
+
+
+def identify(recording: str | os.PathLike[str] | Recording, method: str | None = None,
+             **options: Any) -> IdentifyResult | LaxityIdentifyResult:
+    """Identify whatever recording it is given (``kneerig identify`` as a function).
+
+    A voltage session gives the stiffness (:class:`IdentifyResult`); a recording written by
+    ``kneerig import simvitro`` the tangent stiffness per flexion angle
+    (:class:`LaxityIdentifyResult`), where the volts-reduction options are ignored with a
+    warning naming them. Both come from :func:`reduction.entry.identify_any`, as the command's
+    and ``batch identify``'s do.
 
     Parameters
     ----------
@@ -620,25 +695,40 @@ def identify(recording: Any, method: str | None = None, **options: Any) -> Ident
 
     Returns
     -------
-    IdentifyResult
+    IdentifyResult or LaxityIdentifyResult
+
+    Examples
+    --------
+    >>> import kneerig
+    >>> res = kneerig.identify("recordings/loch1992_reference.mcap")
+    >>> res.kind, res.to_dict()["format"]
+    ('stiffness', 'kneerig.stiffness_result.v1')
     """
+    import warnings
+
     from kneerig.errors import BadInputError
-    from reduction.identify import identify_recording
+    from reduction.entry import identify_any
 
     path = recording.path if isinstance(recording, Recording) else os.fspath(recording)
-    if "calibration" in options:  # the ISL calibration's keyword (issue 13)
+    if "calibration" in options:  # the ISL calibration's keyword
         if "calibration_file" in options:
             raise BadInputError("identify(): give calibration or calibration_file, not both")
         cal = options.pop("calibration")
         options["calibration_file"] = None if cal is None else os.fspath(cal)
     try:
-        return IdentifyResult(identify_recording(path, options=_identify_options(method, options)))
+        reduction = identify_any(path, options=_identify_options(method, options))
     except BadInputError as error:  # the code serves the CLI too: name the keyword, not the flag
         text = str(error)
         for flag, keyword in _IDENTIFY_KEYWORDS.items():
             text = re.sub(rf"(?<![\w-]){re.escape(flag)}(?![\w-])", keyword, text)
         error.args = (text,)
         raise
+    if reduction.ignored:
+        warnings.warn(f"{', '.join(reduction.ignored)} ignored: they set the volts reduction, not the "
+                      "laxity one", stacklevel=2)
+    if reduction.kind == "laxity":
+        return LaxityIdentifyResult(reduction)
+    return IdentifyResult(reduction.identification, reduction.document)
 
 
 def calibrate_isl(session: str | os.PathLike[str], *, parameters: list[str] | None = None,
@@ -686,7 +776,7 @@ _IDENTIFY_KEYWORDS = {
 }
 
 
-def _identify_options(method: str | None, options: dict[str, Any]) -> Any:
+def _identify_options(method: str | None, options: dict[str, Any]) -> IdentifyOptions:
     """:class:`reduction.identify.IdentifyOptions` from keyword options (as :func:`identify`)."""
     from kneerig.errors import BadInputError
     from reduction.options import IdentifyOptions
@@ -707,9 +797,103 @@ def _identify_options(method: str | None, options: dict[str, Any]) -> Any:
 
 
 # --------------------------------------------------------------------------------------------
+# simulation
+# --------------------------------------------------------------------------------------------
+def simulate(out: str | os.PathLike[str], **options: Any) -> Recording:
+    """``kneerig simulate`` as a function: simulate the paper's experiment into ``out``.
+
+    Parameters
+    ----------
+    out : str or os.PathLike
+        The recording to write (an existing one only with ``force=True``; it is replaced only
+        when the new session completed, as the command does).
+    **options
+        The command's options by their names (``kneerig simulate --help``): ``seed``,
+        ``rate_hz``, ``noise``, ``hold_s``, ``baseline_s``, ``recovery_s``, ``settle_s``,
+        ``repeats``, ``series`` (``"intact,acl_cut"`` or a list), ``loads`` (``[0, 1, ...]``),
+        ``magnitudes_intact``, ``magnitudes_acl_cut`` (6 numbers), ``nonlinearity``,
+        ``block_s``, ``isl_seed``, ``specimen`` and ``calibration`` (paths), ``start``,
+        ``force``; checked by the command's own bounds.
+
+    Returns
+    -------
+    Recording
+        The written recording (its :attr:`Recording.truth` is the simulation's truth).
+
+    Examples
+    --------
+    >>> import os, tempfile, kneerig
+    >>> out = os.path.join(tempfile.mkdtemp(), "sim.mcap")
+    >>> rec = kneerig.simulate(out, rate_hz=20, noise="none", loads=[0], repeats=1, hold_s=2,
+    ...                        settle_s=1, recovery_s=1, baseline_s=1)
+    >>> sorted(rec.truth)[:3], rec.events.kind.value_counts()["load_applied"]
+    (['K_acl_rad', 'K_joint_rad', 'K_layer_rad'], np.int64(2))
+    """
+    from kneerig.errors import KneerigError
+    from kneerig.keywords import command_parser, namespace_from_keywords
+    from recordings import cli as recordings_cli
+
+    parser = command_parser(recordings_cli.register, "simulate")
+    args = namespace_from_keywords(parser, ["--out", os.fspath(out)],
+                                   {k: os.fspath(v) if isinstance(v, os.PathLike) else v
+                                    for k, v in options.items()},
+                                   exclude=("out", "realtime", "speed"), what="simulate")
+    code = recordings_cli.run_simulate(args)
+    if code:
+        raise KneerigError(f"simulate stopped (exit status {code}); {os.fspath(out)} is as the command left it")
+    return Recording(out)
+
+
+def simulate_cohort(out_dir: str | os.PathLike[str], *, n: int, seed: int | None = None,
+                    rate_hz: float | None = None, **options: Any) -> list[str]:
+    """``kneerig simulate-cohort`` as a function: ``n`` specimens drawn around the paper's knee,
+    one recording each, ``out_dir/specimen_NNN.mcap``.
+
+    Parameters
+    ----------
+    out_dir : str or os.PathLike
+        Created if missing; existing specimen files only with ``force=True``.
+    n : int
+        Number of specimens.
+    seed : int, optional
+        The cohort's seed (each recording's seed derives from it; default: the command's).
+    rate_hz : float, optional
+        Sampling rate (default: the command's).
+    **options
+        The command's other options by their names: ``noise``, ``block_s``, ``settle_s``,
+        ``force``.
+
+    Returns
+    -------
+    list of str
+        The recordings written, in specimen order (``catalog(out_dir)`` describes them).
+
+    Examples
+    --------
+    >>> import tempfile, kneerig
+    >>> paths = kneerig.simulate_cohort(tempfile.mkdtemp(), n=2, seed=1, rate_hz=10, settle_s=1)
+    >>> [p.rsplit("/", 1)[1] for p in paths]
+    ['specimen_000.mcap', 'specimen_001.mcap']
+    """
+    from kneerig.errors import KneerigError
+    from kneerig.keywords import command_parser, namespace_from_keywords
+    from recordings import cohort_cli
+
+    parser = command_parser(cohort_cli.register, "simulate-cohort")
+    given = {"n": n, **({} if seed is None else {"seed": seed}),
+             **({} if rate_hz is None else {"rate_hz": rate_hz}), **options}
+    args = namespace_from_keywords(parser, ["--n", "1", "--out", os.fspath(out_dir)], given,
+                                   exclude=("out",), what="simulate_cohort")
+    code = cohort_cli.run_simulate_cohort(args)
+    if code:
+        raise KneerigError(f"simulate_cohort stopped (exit status {code})")
+    return [os.path.join(os.fspath(out_dir), f"specimen_{i:03d}.mcap") for i in range(args.n)]
+
+
+# --------------------------------------------------------------------------------------------
 # studies: catalog, batch identification, study tables
 # --------------------------------------------------------------------------------------------
-def catalog(*paths: str | os.PathLike[str], sha256: bool = True, check: bool = False) -> Any:
+def catalog(*paths: str | os.PathLike[str], sha256: bool = True, check: bool = False) -> pd.DataFrame:
     """The catalog of every ``*.mcap`` under ``paths`` as a DataFrame (``kneerig catalog``;
     columns :data:`recordings.catalog.COLUMNS`; summary and metadata records only unless
     ``check``)."""
@@ -719,22 +903,29 @@ def catalog(*paths: str | os.PathLike[str], sha256: bool = True, check: bool = F
     return catalog_frame(_catalog(paths, sha256=sha256, check=check))
 
 
-def batch_identify(inputs: Any, out: str | os.PathLike[str], *, executor: str = "processes",
+def batch_identify(inputs: str | os.PathLike[str] | pd.DataFrame | list[str | os.PathLike[str]],
+                   out: str | os.PathLike[str], *, executor: str = "processes",
                    workers: int | None = None, scheduler: str | None = None,
                    progress: bool = False, method: str | None = None, **options: Any) -> dict[str, Any]:
     """``kneerig batch identify`` as a function: ``{"computed", "cached", "failed", "results"}``.
 
-    ``inputs``: a path or a list of catalogs, directories and recordings; ``method`` and
-    ``**options`` as :func:`identify`; see :func:`reduction.batch.batch_identify`.
+    ``inputs``: a path, a list of catalogs, directories and recordings, or a catalog DataFrame
+    (:func:`catalog`: its ``path`` column), handed to :func:`reduction.batch.batch_identify`
+    as given; ``method`` and ``**options`` as :func:`identify`.
     """
     from reduction.batch import batch_identify as _batch
 
-    items = [os.fspath(inputs)] if isinstance(inputs, (str, os.PathLike)) else [os.fspath(i) for i in inputs]
+    if isinstance(inputs, (str, os.PathLike)):
+        items: Any = [os.fspath(inputs)]
+    elif isinstance(inputs, (list, tuple)):
+        items = [os.fspath(i) for i in inputs]
+    else:
+        items = inputs  # a catalog DataFrame: the batch resolves its path column
     return _batch(items, out, options=_identify_options(method, options), executor=executor,
                   workers=workers, scheduler=scheduler, progress=progress).to_dict()
 
 
-def study_recordings(directory: str | os.PathLike[str]) -> Any:
+def study_recordings(directory: str | os.PathLike[str]) -> pd.DataFrame:
     """Every identified term of every recording of a batch directory (tidy DataFrame:
     ``stem, specimen, side, condition, flexion_deg, method, series, term, value``)."""
     from reduction.study import load_study
@@ -742,15 +933,16 @@ def study_recordings(directory: str | os.PathLike[str]) -> Any:
     return load_study(directory)[0]
 
 
-def study_summary(directory: str | os.PathLike[str], *, by: Any = ("series", "flexion")) -> Any:
+def study_summary(directory: str | os.PathLike[str], *,
+                  by: tuple[str, ...] | list[str] = ("series", "flexion")) -> pd.DataFrame:
     """Mean, SD and t-based 95% CI of every term per group, across specimens (``kneerig study``)."""
     from reduction.study import study_tables
 
     return study_tables(directory, by=by).summary
 
 
-def study_paired(directory: str | os.PathLike[str], *, by: Any = ("series", "flexion"),
-                 pair: Any = ("intact", "acl_cut")) -> Any:
+def study_paired(directory: str | os.PathLike[str], *, by: tuple[str, ...] | list[str] = ("series", "flexion"),
+                 pair: tuple[str, str] = ("intact", "acl_cut")) -> pd.DataFrame:
     """Statistics of the per-specimen differences ``pair[0] - pair[1]`` of every term."""
     from reduction.study import study_tables
 
@@ -760,7 +952,12 @@ def study_paired(directory: str | os.PathLike[str], *, by: Any = ("series", "fle
 # --------------------------------------------------------------------------------------------
 # the model
 # --------------------------------------------------------------------------------------------
-def load_knee(path: str | os.PathLike[str] | None = None) -> Any:
+KneeLike = Any
+"""What the model functions take as ``knee``: a :class:`knee_model.knee.Knee`, an
+:class:`IdentifyResult`, a JSON path, or None (the paper's knee)."""
+
+
+def load_knee(path: str | os.PathLike[str] | None = None) -> Knee:
     """A :class:`knee_model.knee.Knee` from JSON (``None``: the paper's knee); see
     :func:`knee_model.knee.load_knee`."""
     from knee_model.knee import load_knee as _load_knee
@@ -768,7 +965,7 @@ def load_knee(path: str | os.PathLike[str] | None = None) -> Any:
     return _load_knee(path)
 
 
-def _as_knee(knee: Any) -> Any:
+def _as_knee(knee: KneeLike) -> Knee:
     from knee_model.knee import Knee
 
     if isinstance(knee, Knee):
@@ -778,32 +975,78 @@ def _as_knee(knee: Any) -> Any:
     return load_knee(knee)
 
 
-def predict(knee: Any, f: Any, *, slack_mm: float | None = None) -> Any:
+def _covariance(knee: KneeLike) -> np.ndarray | None:
+    """The K_knee covariance ``knee`` carries (an lsq identification, a knee file), or None."""
+    from knee_model.draws import covariance_from_doc
+
+    if isinstance(knee, IdentifyResult):
+        return covariance_from_doc(knee.to_dict(), source="the identification")
+    if isinstance(knee, (str, os.PathLike)):
+        from kneerig.jsonio import load_json_file
+
+        path = os.fspath(knee)
+        return covariance_from_doc(load_json_file(path, what="knee"), source=path)
+    return None
+
+
+def predict(knee: KneeLike, f: Any, *, slack_mm: float | None = None) -> Predictions:
     """The model's response to load increment(s) ``f`` (``(6,)`` or ``(n, 6)``, N and N mm).
 
     ``knee`` is a Knee, an :class:`IdentifyResult`, a JSON path, or ``None`` (the paper's knee).
     Returns :class:`knee_model.predict.Predictions` (``q`` in mm, rad; ``.case(i)`` in mm, deg).
+
+    Examples
+    --------
+    >>> import kneerig
+    >>> p = kneerig.predict(None, [55, 0, 0, 0, 0, 0])
+    >>> round(p.case(0)["ux_mm"], 3), round(p.case(0)["graft_force_N"], 1)
+    (2.036, 36.7)
     """
     from knee_model.predict import predict as _predict
 
     return _predict(_as_knee(knee), f, slack_mm=slack_mm)
 
 
-def cases(knee: Any = None) -> list[Any]:
+def cases(knee: KneeLike = None) -> list[Case]:
     """The five Table 1 cases for ``knee`` (as :func:`predict`); see :func:`knee_model.cases.table1_cases`."""
     from knee_model.cases import table1_cases
 
     return table1_cases(_as_knee(knee))
 
 
-def sweep(knee: Any, parameter: str, values: Any, f: Any, *, slack_mm: float | None = None) -> Any:
+def table1(knee: KneeLike = None, *, draws: int = 0, seed: int | None = None) -> pd.DataFrame:
+    """Table 1 as a DataFrame: one row per case (index ``case`` 1..5), columns ``name``, the
+    motion ``ux_mm .. thz_deg``, ``graft_force_N`` and ``contact_force_1_N`` ..; with
+    ``draws > 0`` also ``X_sd``, ``X_p2_5``, ``X_p97_5`` of each over Monte Carlo draws of
+    K_knee from the knee's covariance (an lsq :class:`IdentifyResult` or a knee file with
+    ``K_knee_cov``); see :func:`knee_model.tables.table1_frame`.
+
+    Examples
+    --------
+    >>> import kneerig
+    >>> t = kneerig.table1()
+    >>> t.loc[1, "name"], round(float(t.loc[1, "ux_mm"]), 3), round(float(t.loc[1, "graft_force_N"]), 1)
+    ('intact', 2.036, 36.7)
+    >>> res = kneerig.identify("recordings/loch1992_reference.mcap", method="lsq")
+    >>> spread = kneerig.table1(res, draws=200, seed=1)
+    >>> bool((spread["ux_mm_sd"] > 0).all()), "graft_force_N_p97_5" in spread
+    (True, True)
+    """
+    from knee_model.tables import table1_frame
+
+    cov = _covariance(knee) if draws else None
+    return table1_frame(_as_knee(knee), cov=cov, draws=draws, seed=seed)
+
+
+def sweep(knee: KneeLike, parameter: str, values: Any, f: Any, *,
+          slack_mm: float | None = None) -> pd.DataFrame:
     """A one-parameter sweep as a DataFrame; see :func:`knee_model.sweep.sweep`."""
     from knee_model.sweep import sweep as _sweep
 
     return _sweep(_as_knee(knee), parameter, values, f, slack_mm=slack_mm)
 
 
-def generalized_force(**kwargs: Any) -> Any:
+def generalized_force(**kwargs: Any) -> np.ndarray:
     """eq 6: a force at a tibial point plus a moment -> f at the tibial origin; see
     :func:`knee_model.predict.generalized_force`."""
     from knee_model.predict import generalized_force as _generalized_force
@@ -811,6 +1054,7 @@ def generalized_force(**kwargs: Any) -> Any:
     return _generalized_force(**kwargs)
 
 
-__all__ = ["Recording", "open_recording", "IdentifyResult", "identify", "calibrate_isl", "load_knee", "predict",
-           "cases", "sweep", "generalized_force"]
+__all__ = ["Recording", "Hold", "open_recording", "IdentifyResult", "LaxityIdentifyResult", "identify",
+           "calibrate_isl", "load_knee", "predict", "cases", "table1", "sweep", "generalized_force",
+           "simulate", "simulate_cohort"]
 __all__ += ["catalog", "batch_identify", "study_recordings", "study_summary", "study_paired"]
