@@ -81,16 +81,27 @@ def kind_of_session(session: Any) -> Kind:
 
 
 def recording_kind(path: str | os.PathLike[str]) -> Kind:
-    """:func:`kind_of_session` of the recording at ``path``. A file whose header cannot be read
-    is a ``stiffness`` one: its reader then refuses it with the reader's own message."""
+    """:func:`kind_of_session` of the recording at ``path``, from its ``session`` record alone
+    (the first record of every kneerig recording; a cut-off file whose channels were never
+    written is still known by it). A file without a readable session record is a
+    ``stiffness`` one: its reader then refuses it with the reader's own message."""
     from kneerig.errors import KneerigError
-    from recordings.reader import read_header
+    from recordings import recording_format as rf
+    from recordings.reader import RecordingReader
 
+    reader = RecordingReader(os.fspath(path), skip_undecodable=True)
+    it = iter(reader)
     try:
-        session = read_header(os.fspath(path)).session
+        for item in it:
+            if rf.METADATA_SESSION in reader.metadata or type(item) is tuple:
+                break
     except (KneerigError, OSError, ValueError):
         return "stiffness"
-    return kind_of_session(session)
+    finally:
+        close = getattr(it, "close", None)
+        if close is not None:
+            close()
+    return kind_of_session(reader.metadata.get(rf.METADATA_SESSION))
 
 
 def identify_any(path: str | os.PathLike[str], *, options: IdentifyOptions | None = None) -> Reduction:

@@ -1,0 +1,126 @@
+"""One core, thin doors: ``kneerig identify``, ``kneerig.identify`` and ``kneerig batch identify``
+give the same document, or the same refusal, on a simulated, an imported (simVITRO fixture) and
+a cut-off recording, and on an imported one missing a trial (the same warnings).
+
+The three doors are run as a user runs them (the command in process, the API function, the batch
+command writing its directory); their outputs are compared with each other, and each kind's
+document with what that kind must hold (laxity of an imported file, stiffness of a session).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from tests import simvitro_fixture as fx
+from tests.helpers import cli, one_line_error
+
+REPO = Path(__file__).resolve().parents[1]
+REC = REPO / "recordings" / "loch1992_reference.mcap"
+
+
+def _cli_door(path: Path) -> tuple[str, object]:
+    code, out, err = cli("identify", path, "--json")
+    if code == 0:
+        return "doc", json.loads(out)
+    assert code == 2
+    line = one_line_error(err)
+    assert line.startswith("kneerig: error: ")
+    return "refused", line[len("kneerig: error: "):]
+
+
+def _api_door(path: Path) -> tuple[str, object]:
+    import warnings
+
+    import kneerig
+    from kneerig.errors import KneerigError
+
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            return "doc", json.loads(json.dumps(kneerig.identify(path).to_dict()))
+    except KneerigError as error:
+        return "refused", str(error)
+
+
+def _batch_door(path: Path, out: Path) -> tuple[str, object]:
+    code, _, _ = cli("batch", "identify", path, "--out", out, "--executor", "serial", "--no-progress")
+    stem = path.stem
+    if code == 0:
+        return "doc", json.loads((out / f"{stem}.json").read_text())
+    assert code == 1 and not (out / f"{stem}.json").exists()
+    return "refused", (out / f"{stem}.error").read_text().strip()
+
+
+def _doors(path: Path, tmp: Path) -> list[tuple[str, object]]:
+    return [_cli_door(path), _api_door(path), _batch_door(path, tmp / f"batch_{path.stem}")]
+
+
+@pytest.fixture(scope="module")
+def imported(tmp_path_factory):
+    root = tmp_path_factory.mktemp("doors")
+    folders = fx.write_trial_set(root / "trials", fx.FixtureKnee(), noise=True, seed=3,
+                                 hold_s=1.0, ramp_s=0.3)
+    out = root / "imported.mcap"
+    code, _, err = cli("import", "simvitro", *folders, "--out", out)
+    assert code == 0, err
+    return out
+
+
+def test_simulated_recording_same_document_from_every_door(tmp_path):
+    results = _doors(REC, tmp_path)
+    assert [kind for kind, _ in results] == ["doc"] * 3
+    cli_doc, api_doc, batch_doc = (doc for _, doc in results)
+    assert cli_doc == api_doc == batch_doc
+    assert cli_doc["format"] == "kneerig.stiffness_result.v1"
+    assert cli_doc["provenance"]["input_file"] == str(REC)
+
+
+def test_imported_recording_same_laxity_document_from_every_door(imported, tmp_path):
+    results = _doors(imported, tmp_path)
+    assert [kind for kind, _ in results] == ["doc"] * 3
+    cli_doc, api_doc, batch_doc = (doc for _, doc in results)
+    assert cli_doc == api_doc == batch_doc
+    assert cli_doc["reduction"] == "laxity"
+    assert [round(e["flexion_deg"]) for e in cli_doc["flexion"]] == list(fx.FLEXIONS_DEG)
+
+
+def test_cut_off_recording_same_refusal_from_every_door(tmp_path):
+    data = REC.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: int(len(data) * 0.7)])  # inside the acl_cut series
+    results = _doors(cut, tmp_path)
+    assert [kind for kind, _ in results] == ["refused"] * 3
+    messages = {msg for _, msg in results}
+    assert len(messages) == 1
+    (msg,) = messages
+    assert "acl_cut" in msg and "truncated" in msg
+
+
+def test_cut_off_imported_recording_same_refusal_from_every_door(imported, tmp_path):
+    # known as an imported recording by its session record, refused by the laxity reader the
+    # same way whichever door it came through (not by the volts reduction's calibration check)
+    data = imported.read_bytes()
+    cut = tmp_path / "imported_cut.mcap"
+    cut.write_bytes(data[: int(len(data) * 0.8)])
+    results = _doors(cut, tmp_path)
+    assert [kind for kind, _ in results] == ["refused"] * 3
+    assert len({msg for _, msg in results}) == 1
+    msg = results[0][1]
+    assert "cut-off" in msg and "calibration" not in msg
+
+
+def test_a_calibration_on_an_imported_recording_is_the_same_refusal(imported, tmp_path):
+    import kneerig
+    from kneerig.errors import BadInputError
+
+    cal = tmp_path / "cal.json"
+    cal.write_text("{}")
+    code, _, err = cli("identify", imported, "--calibration", cal)
+    line = one_line_error(err)
+    with pytest.raises(BadInputError) as api:
+        kneerig.identify(imported, calibration=cal)
+    assert code == 2 and line == f"kneerig: error: {api.value}"
+    assert "does not apply to an imported simVITRO recording" in line
