@@ -423,7 +423,7 @@ def scan_recording(
             key = (ev.series, ev.load_index, ev.repeat)
             if key in seen_keys:
                 warnings.append(f"duplicate load_applied event for {ev.series} {LOAD_NAMES[ev.load_index]} "
-                                f"repeat {ev.repeat}; the first one is used")
+                                f"repeat {ev.repeat + 1}; the first one is used")
                 return
             seen_keys.add(key)
             t = ev.t_ns
@@ -614,7 +614,7 @@ def scan_recording(
         series[name] = _measure_series(name, segs, calibration, options, warnings)
     for seg in segments:
         if not seg.usable and seg.note:
-            warnings.append(f"{seg.series} {LOAD_NAMES[seg.load_index]} repeat {seg.repeat}: {seg.note}")
+            warnings.append(f"{seg.series} {LOAD_NAMES[seg.load_index]} repeat {seg.repeat + 1}: {seg.note}")
     return Measurement(
         session=session,
         calibration=calibration,
@@ -655,7 +655,7 @@ def _valid_load_event(ev: rf.ProtocolEvent) -> bool:
 def _describe_action(ev: rf.ProtocolEvent, *, own: rf.ProtocolEvent) -> str:
     if ev.kind in ("load_applied", "load_removed"):
         same = (ev.series, ev.load_index, ev.repeat) == (own.series, own.load_index, own.repeat)
-        what = "the load" if same else f"the load of {ev.series} {LOAD_NAMES[ev.load_index]} repeat {ev.repeat}"
+        what = "the load" if same else f"the load of {ev.series} {LOAD_NAMES[ev.load_index]} repeat {ev.repeat + 1}"
     else:
         what = ""
     return _ACTIONS.get(ev.kind, ev.kind).format(series=ev.series, what=what)
@@ -700,7 +700,7 @@ def check_load_windows(
         if prev.t_ns + w1_ns <= ev.t_ns:
             break
         if prev.t_ns < ev.t_ns:
-            name = f"{prev.series} {LOAD_NAMES[prev.load_index]} repeat {prev.repeat}"
+            name = f"{prev.series} {LOAD_NAMES[prev.load_index]} repeat {prev.repeat + 1}"
             late = (prev.t_ns + w1_ns - ev.t_ns) / NS_PER_S
             own = ev.kind == "load_removed" and (ev.series, ev.load_index, ev.repeat) == (
                 prev.series, prev.load_index, prev.repeat)
@@ -715,7 +715,7 @@ def check_load_windows(
     # this load's baseline
     b_ns = int(round(options.baseline_s * NS_PER_S))
     start = ev.t_ns - b_ns
-    name = f"{ev.series} {LOAD_NAMES[ev.load_index]} repeat {ev.repeat}"
+    name = f"{ev.series} {LOAD_NAMES[ev.load_index]} repeat {ev.repeat + 1}"
     for prev in reversed(earlier):
         if prev.t_ns <= start:
             break
@@ -919,7 +919,7 @@ def _flag_creep(name: str, segs: list[Segment], options: MeasureOptions, warning
                 slope_se = se_base if n < 4 else np.maximum(slope_se, se_base)
         else:
             seg.slope = np.zeros(6)
-            single_block.append(f"{LOAD_NAMES[seg.load_index]} repeat {seg.repeat}")
+            single_block.append(f"{LOAD_NAMES[seg.load_index]} repeat {seg.repeat + 1}")
             continue
         drift = seg.slope * length_s
         j = seg.load_index
@@ -941,7 +941,7 @@ def _flag_creep(name: str, segs: list[Segment], options: MeasureOptions, warning
             parts.append(f"{DOF_NAMES[k]} moved {drift[k] * scale:+.2g} {unit} ({share} of the increment; "
                          f"repeats scatter {scatter[seg.load_index][k] * scale:.2g} {unit})")
         more = f" and {len(flagged) - 3} more dof" if len(flagged) > 3 else ""
-        warnings.append(f"{name} {LOAD_NAMES[seg.load_index]} repeat {seg.repeat}: read window "
+        warnings.append(f"{name} {LOAD_NAMES[seg.load_index]} repeat {seg.repeat + 1}: read window "
                         f"{options.window_s[0]:g}-{options.window_s[1]:g} s still creeping: "
                         + ", ".join(parts) + more)
     if pooled:

@@ -117,7 +117,7 @@ def exclude_unsound(measurement: "Measurement", *, options: "MeasureOptions | No
     for ex in measurement.exclusions:
         seg = ex.segment
         if seg.series == "acl_cut" and not ex.already_unusable:
-            why.setdefault(seg.load_index, []).append(f"repeat {seg.repeat}: {ex.reason(start_ns)}")
+            why.setdefault(seg.load_index, []).append(f"repeat {seg.repeat + 1}: {ex.reason(start_ns)}")
     lost = [j for j in sorted(why) if cut is None or cut.n_repeats[j] == 0]
     if lost:
         parts = "; ".join(f"{WRENCH_NAMES[j]} " + ", ".join(why[j]) for j in lost)

@@ -235,7 +235,7 @@ def test_saturated_repeat_excluded_and_named(rec, tmp_path, capsys):
     assert code == 0, err
     doc = json.loads(out)
     assert doc["n_repeats"]["acl_cut"][0] == 1 and doc["n_repeats"]["acl_cut"][1] == 2
-    assert any("saturated" in x and "acl_cut fx repeat 0" in x for x in doc["warnings"]), doc["warnings"]
+    assert any("saturated" in x and "acl_cut fx repeat 1" in x for x in doc["warnings"]), doc["warnings"]
     # both repeats saturated: no quiet K, a clear one-line failure
     both = tmp_path / "sat2.mcap"
     write_modified(rec, both, edit=_saturate([w, _window_ns(rec, "acl_cut", 0, 1)]))
@@ -267,7 +267,7 @@ def test_gap_and_nan_found_and_excluded(rec, tmp_path, capsys):
     doc = json.loads(out)
     assert doc["n_repeats"]["acl_cut"][3] == 1
     assert doc["n_repeats"]["intact"][1] == 1
-    assert any("acl_cut mx repeat 1" in x and "gap" in x for x in doc["warnings"]), doc["warnings"]
+    assert any("acl_cut mx repeat 2" in x and "gap" in x for x in doc["warnings"]), doc["warnings"]
     assert any("non_finite" in x for x in doc["warnings"])
     assert all(np.isfinite(np.array(doc["K_knee_rad"], dtype=float)).ravel())
 

@@ -119,8 +119,8 @@ def test_baseline_reaching_into_the_previous_load_is_refused(capsys, meta):
     for baseline in (16, 20):
         before = baseline - (applied_next - removed)
         _one_line_exit2(capsys, ["identify", REC, "--baseline-s", baseline],
-                        f"--baseline-s {baseline}: the baseline of intact fx repeat 1 starts "
-                        f"{before:.1f} s before the load of intact fx repeat 0 was removed (at {removed:.1f} s)")
+                        f"--baseline-s {baseline}: the baseline of intact fx repeat 2 starts "
+                        f"{before:.1f} s before the load of intact fx repeat 1 was removed (at {removed:.1f} s)")
 
 
 def test_baseline_before_the_series_start_is_refused_not_switched_to_detection(capsys):
@@ -138,7 +138,7 @@ def test_read_window_past_the_hold_is_refused(capsys, meta):
     plan = meta["session"]["protocol"]
     hold = plan["hold_s"]
     _one_line_exit2(capsys, ["identify", REC, "--window-s", "20", hold + 1],
-                    f"--window-s 20 {hold + 1:g}: the read window of intact fx repeat 0 ends 1.0 s after "
+                    f"--window-s 20 {hold + 1:g}: the read window of intact fx repeat 1 ends 1.0 s after "
                     f"the load was removed (at {plan['settle_s'] + plan['baseline_s'] + hold:.1f} s, "
                     f"after a {hold:.1f} s hold)")
 

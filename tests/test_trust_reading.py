@@ -83,7 +83,7 @@ def test_issue_flip_is_caught_and_named(issue_flip, issue_flip_identified, undam
     hits = [RANGE.search(w) for w in doc["warnings"]]
     ranges = [(float(m[1]), float(m[2])) for m in hits if m]
     assert ranges == [(1170.0, 1172.0)], doc["warnings"]
-    assert any("acl_cut fz repeat 0" in w and "1170.000..1172.000" in w for w in doc["warnings"])
+    assert any("acl_cut fz repeat 1" in w and "1170.000..1172.000" in w for w in doc["warnings"])
     # without CRC checks the flip is read as data (the issue's silent change), for contrast
     code, out, _ = run("identify", str(issue_flip), "--json", "--no-validate-crcs")
     assert code == 0 and abs(json.loads(out)["K_knee"][2][2] - 52.562) < 1e-3
