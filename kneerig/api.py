@@ -1,24 +1,22 @@
-"""The Python API: recordings as DataFrames, identification results, the model's functions.
+"""The Python API: a typed facade over the stages' functions (it computes nothing itself).
 
 Everything here is reachable as ``kneerig.<name>`` (``kneerig/__init__.py`` loads this module on
 first use). Only the standard library is imported at module level; numpy, pandas, mcap and the
 stages are imported by the functions that need them, so ``import kneerig`` stays light.
+
+Where the work is done: recordings as DataFrames in :mod:`reduction.frames` (events, samples,
+motion, holds, truth); identification in :func:`reduction.entry.identify_any` (the command's and
+the batch's entry too); result tables in :mod:`reduction.result_frames`; the model's in
+:mod:`knee_model` (:mod:`knee_model.tables` for Table 1); simulation by the commands' own
+handlers, given their options as keywords (:mod:`kneerig.keywords`).
 
 Times in every DataFrame are float seconds from the session start (``session["start_ns"]``).
 q and f carry their units in their names (``kneerig.conventions.DOF_REPORT_NAMES``,
 ``WRENCH_REPORT_NAMES``): ``ux_mm uy_mm uz_mm thx_deg thy_deg thz_deg`` and
 ``fx_N fy_N fz_N mx_Nmm my_Nmm mz_Nmm`` (the wrench at the tibial origin, in the axes of the
 series' equilibrium frame, ``recordings/README.md``). Matrices (``K_knee``, ...) are numpy
-``(6, 6)`` arrays in N, mm, rad, as the model takes them.
-
-Every pass over a recording streams its blocks with :class:`recordings.reader.RecordingReader`
-(bounded memory for any file length); only the rows asked for are kept.
-
-Arrays
-------
-Working batches: ``v_isl``, ``v_lc`` ``(n, 6)`` V; ``q`` ``(n, 6)`` mm, rad and ``f`` ``(n, 6)``
-N, N mm from :func:`reduction.calibration.compute_q_f`; rows of ``(n, 13)`` = time, q (mm, deg),
-f. Reference volts ``v_eq`` ``(6,)`` V per series; ``T_eq`` ``(4, 4)`` mm.
+``(6, 6)`` arrays in N, mm, rad, as the model takes them; :meth:`IdentifyResult.matrix` labels
+them. Repeats count from 1.
 """
 
 from __future__ import annotations
@@ -378,25 +376,11 @@ class Recording:
             valgus_deg internal_rotation_deg`` and ``series``. ``attrs["equilibrium"]``
             (our recordings): each series' ``T_eq`` in the same columns.
         """
-        from recordings.reader import RecordingReader
-        from reduction.frames import warn_damage
-        from reduction.jcs_series import equilibrium_jcs, recording_jcs
+        from reduction.frames import jcs_frame
 
-        if rate_hz is not None and not (isinstance(rate_hz, (int, float)) and math.isfinite(rate_hz)
-                                        and rate_hz > 0):
-            from kneerig.errors import BadInputError
-
-            raise BadInputError(f"rate_hz must be a positive number, got {rate_hz!r}")
         scan = None if self.kind == "laxity" else self._scan()
-        reader = RecordingReader(self.path, skip_undecodable=True)
-        df = recording_jcs(reader, session=self.session, calibration=self.calibration,
-                           start_ns=self.start_ns, rate_hz=rate_hz, series=series,
-                           series_starts=[] if scan is None else scan.series_starts)
-        warn_damage(reader.report, self.path)
-        if scan is not None:
-            df.attrs["equilibrium"] = equilibrium_jcs(scan.v_eq, self.calibration,
-                                                      side=df.attrs["side"])
-        return df
+        return jcs_frame(self.path, session=self.session, calibration=self.calibration,
+                         start_ns=self.start_ns, scan=scan, rate_hz=rate_hz, series=series)
 
 
 def _float_dtype(dtype: Any) -> np.dtype[Any]:
@@ -493,23 +477,15 @@ class IdentifyResult:
 
     @property
     def U(self) -> dict[str, pd.DataFrame]:
-        import pandas as pd
+        from reduction.result_frames import series_U
 
-        from kneerig.conventions import DOF_REPORT_NAMES, WRENCH_NAMES
-        from reduction.stiffness import to_report_units
-
-        return {name: pd.DataFrame(to_report_units(s.U), index=list(DOF_REPORT_NAMES),
-                                   columns=list(WRENCH_NAMES))
-                for name, s in self.identification.measurement.series.items()}
+        return series_U(self.identification.measurement)
 
     @property
     def F(self) -> dict[str, pd.Series]:
-        import pandas as pd
+        from reduction.result_frames import series_F
 
-        from kneerig.conventions import WRENCH_REPORT_NAMES
-
-        return {name: pd.Series(s.F_diag, index=list(WRENCH_REPORT_NAMES), name=name)
-                for name, s in self.identification.measurement.series.items()}
+        return series_F(self.identification.measurement)
 
     def to_dict(self) -> dict[str, Any]:
         """The result document: exactly what ``kneerig identify --json`` prints (a copy)."""
@@ -560,26 +536,9 @@ class IdentifyResult:
         start; windows half-open), the increments ``ux_mm .. thz_deg``, ``fx_N .. mz_Nmm`` and
         ``note``. Unusable repeats have NaN increments and say why in ``note``.
         """
-        import numpy as np
-        import pandas as pd
+        from reduction.result_frames import segment_frame
 
-        from kneerig.conventions import DOF_REPORT_NAMES, WRENCH_REPORT_NAMES
-
-        rows = []
-        for r in self.identification.measurement.segment_table():  # times: s from the session start
-            row = {k: r[k] for k in ("series", "load", "repeat", "source", "usable", "creeping")}
-            row["repeat"] = r["repeat"] + 1  # from 1, as the events and the reports count
-            row["t_applied_s"] = r["t_applied_s"]
-            row["t_removed_s"] = np.nan if r["t_removed_s"] is None else r["t_removed_s"]
-            row["baseline_start_s"], row["baseline_stop_s"] = r["baseline_s"]
-            row["window_start_s"], row["window_stop_s"] = r["window_s"]
-            dq = r.get("dq_mm_deg") or [np.nan] * 6
-            df = r.get("df_N_Nmm") or [np.nan] * 6
-            row.update(zip(DOF_REPORT_NAMES, dq))
-            row.update(zip(WRENCH_REPORT_NAMES, df))
-            row["note"] = r["note"]
-            rows.append(row)
-        return pd.DataFrame(rows)
+        return segment_frame(self.identification.measurement)
 
     def knee(self) -> Knee:
         """The identified knee as a :class:`knee_model.knee.Knee` (what ``--stiffness`` loads)."""

@@ -411,6 +411,26 @@ def motion_frame(path: str, calibration_doc: dict[str, Any], scan: ReferenceScan
     return df
 
 
+def jcs_frame(path: str, *, session: dict[str, Any], calibration: dict[str, Any], start_ns: int,
+              scan: ReferenceScan | None, rate_hz: float | None = None, series: str | None = None) -> Any:
+    """Grood-Suntay joint coordinates of every sample (or bin means at ``rate_hz``), with each
+    series' equilibrium pose in ``attrs["equilibrium"]`` when ``scan`` is given (our recordings;
+    None for an imported one); see :meth:`kneerig.api.Recording.jcs`."""
+    from reduction.jcs_series import equilibrium_jcs, recording_jcs
+
+    if rate_hz is not None and not (isinstance(rate_hz, (int, float)) and not isinstance(rate_hz, bool)
+                                    and math.isfinite(rate_hz) and rate_hz > 0):
+        raise BadInputError(f"rate_hz must be a positive number, got {rate_hz!r}")
+    reader = RecordingReader(path, skip_undecodable=True)
+    df = recording_jcs(reader, session=session, calibration=calibration, start_ns=start_ns,
+                       rate_hz=rate_hz, series=series,
+                       series_starts=[] if scan is None else scan.series_starts)
+    warn_damage(reader.report, path, stacklevel=4)
+    if scan is not None:
+        df.attrs["equilibrium"] = equilibrium_jcs(scan.v_eq, calibration, side=df.attrs["side"])
+    return df
+
+
 def read_simulation_truth(path: str) -> dict[str, Any] | None:
     """The ``simulation_truth`` record of a simulated recording, or None (a real recording).
 
@@ -454,4 +474,4 @@ def hold_span(events: list[rf.ProtocolEvent], *, series: str, load: str, repeat:
 
 
 __all__ = ["ReferenceScan", "scan_references", "events_frame", "samples_frame", "motion_frame",
-           "hold_span", "read_simulation_truth", "time_range", "damage_warnings", "warn_damage", "MOTION_COLUMNS", "NOMINAL_COLUMNS", "BATCH_SAMPLES"]
+           "hold_span", "jcs_frame", "read_simulation_truth", "time_range", "damage_warnings", "warn_damage", "MOTION_COLUMNS", "NOMINAL_COLUMNS", "BATCH_SAMPLES"]

@@ -74,4 +74,49 @@ def matrix_frame(doc: dict[str, Any], name: str) -> Any:
     return df
 
 
-__all__ = ["matrix_names", "matrix_frame", "DOF_MODEL_NAMES", "COV_NAMES", "STIFFNESS_KEYS"]
+def series_U(measurement: Any) -> dict[str, Any]:
+    """``{series: U}`` of a :class:`reduction.measure.Measurement`: measured repeat means, rows
+    ``ux_mm .. thz_deg``, columns the loads ``fx .. mz`` (as the paper prints U)."""
+    import pandas as pd
+
+    from reduction.stiffness import to_report_units
+
+    return {name: pd.DataFrame(to_report_units(s.U), index=list(DOF_REPORT_NAMES), columns=list(WRENCH_NAMES))
+            for name, s in measurement.series.items()}
+
+
+def series_F(measurement: Any) -> dict[str, Any]:
+    """``{series: measured diagonal loads}`` (index ``fx_N .. mz_Nmm``)."""
+    import pandas as pd
+
+    return {name: pd.Series(s.F_diag, index=list(WRENCH_REPORT_NAMES), name=name)
+            for name, s in measurement.series.items()}
+
+
+def segment_frame(measurement: Any) -> Any:
+    """One row per series/load/repeat of a :class:`reduction.measure.Measurement`: where it was
+    read and what was measured.
+
+    Columns: ``series, load, repeat`` (from 1), ``source, usable, creeping, t_applied_s,
+    t_removed_s, baseline_start_s, baseline_stop_s, window_start_s, window_stop_s`` (s from the
+    session start; windows half-open), the increments ``ux_mm .. thz_deg``, ``fx_N .. mz_Nmm``
+    and ``note``. Unusable repeats have NaN increments and say why in ``note``.
+    """
+    import pandas as pd
+
+    rows = []
+    for r in measurement.segment_table():  # times: s from the session start
+        row = {k: r[k] for k in ("series", "load", "repeat", "source", "usable", "creeping")}
+        row["repeat"] = r["repeat"] + 1
+        row["t_applied_s"] = r["t_applied_s"]
+        row["t_removed_s"] = np.nan if r["t_removed_s"] is None else r["t_removed_s"]
+        row["baseline_start_s"], row["baseline_stop_s"] = r["baseline_s"]
+        row["window_start_s"], row["window_stop_s"] = r["window_s"]
+        row.update(zip(DOF_REPORT_NAMES, r.get("dq_mm_deg") or [np.nan] * 6))
+        row.update(zip(WRENCH_REPORT_NAMES, r.get("df_N_Nmm") or [np.nan] * 6))
+        row["note"] = r["note"]
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
+__all__ = ["series_U", "series_F", "segment_frame", "matrix_names", "matrix_frame", "DOF_MODEL_NAMES", "COV_NAMES", "STIFFNESS_KEYS"]
