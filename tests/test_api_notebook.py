@@ -279,3 +279,39 @@ def test_imported_recording_has_no_truth_and_laxity_kind(tmp_path):
         res = kneerig.identify(rec, threshold_mm=1.0)
     assert res.kind == "laxity" and res.to_dict()["reduction"] == "laxity"
     assert "flexion" in repr(res)
+
+
+def test_samples_and_motion_of_a_file_without_summary_grow_their_arrays(tmp_path):
+    """A cut-off file has no summary to size the arrays from: they grow, and hold the same rows."""
+    import warnings
+
+    import kneerig
+    from recordings.reader import RecordingReader, sample_message_counts
+
+    data = REC.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: int(len(data) * 0.6)])
+    assert sample_message_counts(cut) is None and sample_message_counts(REC) is not None
+    want = [b.volts for item in RecordingReader(cut, skip_undecodable=True)
+            if isinstance(item, tuple) and item[0] == "/isl/potentiometers" for b in [item[1]]]
+    want = np.concatenate(want)
+    rec = kneerig.open_recording(cut)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        df = rec.samples("isl")
+        m = rec.motion()
+    np.testing.assert_array_equal(df.to_numpy(), want)
+    assert len(m) <= len(df) and len(m) > 0.9 * len(df)  # pairs of both devices' blocks only
+    full = kneerig.open_recording(REC).motion()
+    np.testing.assert_allclose(m.iloc[:, :12].to_numpy(), full.iloc[: len(m), :12].to_numpy(), rtol=0, atol=1e-12)
+
+
+def test_whole_recording_arrays_are_sized_from_the_summary(rec):
+    from recordings.reader import sample_capacity, sample_message_counts
+
+    counts = sample_message_counts(REC)
+    n = len(rec.samples("isl"))
+    assert sample_capacity(counts, "/isl/potentiometers", block_samples=50, period_ns=10_000_000) == n
+    # a range: its length at the sample period, plus the one sample on its boundary
+    assert sample_capacity(counts, "/isl/potentiometers", block_samples=50, period_ns=10_000_000,
+                           lo_ns=rec.start_ns + 10**10, hi_ns=rec.start_ns + 2 * 10**10) == 1001
