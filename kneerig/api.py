@@ -24,7 +24,6 @@ from __future__ import annotations
 import copy
 import dataclasses
 import json
-import math
 import os
 import re
 from dataclasses import dataclass
@@ -516,16 +515,14 @@ class IdentifyResult:
     def save(self, path: str | os.PathLike[str], *, force: bool = False) -> str:
         """Write :meth:`to_dict` as JSON, as ``identify --out`` does (loadable by the model).
 
-        Written to a temporary file beside ``path`` and renamed, so an existing file is never
-        half overwritten. Refuses an existing ``path`` unless ``force``.
+        Written through the output layer (:class:`kneerig.outputs.OutputTransaction`), so an
+        existing file is never half overwritten. Refuses an existing ``path`` unless ``force``.
 
         Returns
         -------
         str
             The path written.
         """
-        from kneerig.outputs import OutputTransaction
-
         return _save_document(self.to_dict(), path, force=force)
 
     def frames(self) -> pd.DataFrame:
