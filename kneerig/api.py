@@ -515,7 +515,7 @@ class IdentifyResult:
     def save(self, path: str | os.PathLike[str], *, force: bool = False) -> str:
         """Write :meth:`to_dict` as JSON, as ``identify --out`` does (loadable by the model).
 
-        Written through the output layer (:class:`kneerig.outputs.OutputTransaction`), so an
+        Written through the output layer (:func:`kneerig.outputs.transaction`), so an
         existing file is never half overwritten. Refuses an existing ``path`` unless ``force``.
 
         Returns
@@ -575,10 +575,10 @@ class IdentifyResult:
 
 def _save_document(doc: dict[str, Any], path: str | os.PathLike[str], *, force: bool) -> str:
     """``doc`` as JSON at ``path`` through the output layer (what ``--out`` does)."""
-    from kneerig.outputs import OutputTransaction
+    from kneerig.outputs import transaction
 
     p = os.fspath(path)
-    with OutputTransaction(force=force) as tx:
+    with transaction(force=force) as tx:
         tx.path("path", p)
         tx.write_text("path", p, json.dumps(doc, indent=1) + "\n")
     return p
@@ -709,10 +709,10 @@ def calibrate_isl(session: str | os.PathLike[str], *, parameters: list[str] | No
         pose errors, resolution, accuracy).
     """
     from acquisition.isl_calibration_file import dumps
-    from kneerig.outputs import OutputTransaction
+    from kneerig.outputs import transaction
     from reduction.isl_calibration import calibrate_session, calibration_document
 
-    with OutputTransaction(inputs=[("session", session)], force=force) as tx:
+    with transaction(inputs=[("session", session)], force=force) as tx:
         if out is not None:
             tx.path("out", out)
         doc = calibration_document(*calibrate_session(os.fspath(session), parameters=parameters))
@@ -803,7 +803,8 @@ def simulate(out: str | os.PathLike[str], **options: Any) -> Recording:
 def simulate_cohort(out_dir: str | os.PathLike[str], *, n: int, seed: int | None = None,
                     rate_hz: float | None = None, **options: Any) -> list[str]:
     """``kneerig simulate-cohort`` as a function: ``n`` specimens drawn around the paper's knee,
-    one recording each, ``out_dir/specimen_NNN.mcap``.
+    one recording each, ``out_dir/seedS_specimen_NNN.mcap``, all or none (the command's library
+    entry, :func:`recordings.cohort.simulate_cohort`).
 
     Parameters
     ----------
@@ -829,21 +830,20 @@ def simulate_cohort(out_dir: str | os.PathLike[str], *, n: int, seed: int | None
     >>> import tempfile, kneerig
     >>> paths = kneerig.simulate_cohort(tempfile.mkdtemp(), n=2, seed=1, rate_hz=10, settle_s=1)
     >>> [p.rsplit("/", 1)[1] for p in paths]
-    ['specimen_000.mcap', 'specimen_001.mcap']
+    ['seed1_specimen_000.mcap', 'seed1_specimen_001.mcap']
     """
-    from kneerig.errors import KneerigError
     from kneerig.keywords import command_parser, namespace_from_keywords
     from recordings import cohort_cli
+    from recordings.cohort import simulate_cohort as _simulate_cohort
 
+    # the command's options (defaults and bounds) by their names, then the command's library entry
     parser = command_parser(cohort_cli.register, "simulate-cohort")
     given = {"n": n, **({} if seed is None else {"seed": seed}),
              **({} if rate_hz is None else {"rate_hz": rate_hz}), **options}
     args = namespace_from_keywords(parser, ["--n", "1", "--out", os.fspath(out_dir)], given,
                                    exclude=("out",), what="simulate_cohort")
-    code = cohort_cli.run_simulate_cohort(args)
-    if code:
-        raise KneerigError(f"simulate_cohort stopped (exit status {code})")
-    return [os.path.join(os.fspath(out_dir), f"specimen_{i:03d}.mcap") for i in range(args.n)]
+    return list(_simulate_cohort(args.out, n=args.n, seed=args.seed, rate_hz=args.rate_hz, noise=args.noise,
+                                 block_s=args.block_s, settle_s=args.settle_s, force=args.force))
 
 
 # --------------------------------------------------------------------------------------------
@@ -859,24 +859,34 @@ def catalog(*paths: str | os.PathLike[str], sha256: bool = True, check: bool = F
     return catalog_frame(_catalog(paths, sha256=sha256, check=check))
 
 
-def batch_identify(inputs: str | os.PathLike[str] | pd.DataFrame | list[str | os.PathLike[str]],
+def batch_identify(inputs: str | os.PathLike[str] | pd.DataFrame | list[str | os.PathLike[str] | pd.DataFrame],
                    out: str | os.PathLike[str], *, executor: str = "processes",
                    workers: int | None = None, scheduler: str | None = None,
                    progress: bool = False, method: str | None = None, **options: Any) -> dict[str, Any]:
     """``kneerig batch identify`` as a function: ``{"computed", "cached", "failed", "results"}``.
 
-    ``inputs``: a path, a list of catalogs, directories and recordings, or a catalog DataFrame
-    (:func:`catalog`: its ``path`` column), handed to :func:`reduction.batch.batch_identify`
-    as given; ``method`` and ``**options`` as :func:`identify`.
+    ``inputs``: a path, a catalog DataFrame (:func:`catalog`: its ``path`` column), or a list
+    of catalogs (files or DataFrames), directories and recordings, handed to
+    :func:`reduction.batch.batch_identify`; ``method`` and ``**options`` as :func:`identify`.
+
+    Examples
+    --------
+    >>> import tempfile, kneerig
+    >>> study = tempfile.mkdtemp()
+    >>> paths = kneerig.simulate_cohort(study + "/recs", n=2, seed=2, rate_hz=10, settle_s=1)
+    >>> report = kneerig.batch_identify(kneerig.catalog(study + "/recs"), study + "/out",
+    ...                                 executor="serial")
+    >>> report["computed"], report["failed"]
+    (2, 0)
+    >>> len(kneerig.study_recordings(study + "/out")) > 0
+    True
     """
     from reduction.batch import batch_identify as _batch
 
-    if isinstance(inputs, (str, os.PathLike)):
-        items: Any = [os.fspath(inputs)]
-    elif isinstance(inputs, (list, tuple)):
-        items = [os.fspath(i) for i in inputs]
-    else:
-        items = inputs  # a catalog DataFrame: the batch resolves its path column
+    if isinstance(inputs, (list, tuple)):
+        items = [i if hasattr(i, "columns") else os.fspath(i) for i in inputs]
+    else:  # one path, or one catalog DataFrame (the batch resolves its path column)
+        items = [inputs if hasattr(inputs, "columns") else os.fspath(inputs)]
     return _batch(items, out, options=_identify_options(method, options), executor=executor,
                   workers=workers, scheduler=scheduler, progress=progress).to_dict()
 

@@ -136,8 +136,9 @@ def identify_any(path: str | os.PathLike[str], *, options: IdentifyOptions | Non
 
 
 def _identify_imported(path: str, options: IdentifyOptions) -> Reduction:
-    from reduction.laxity import identify_laxity
-    from reduction.laxity_cli import IDENTIFY_NOTE, read_simvitro_recording
+    from kneerig import __version__
+    from kneerig.inputs import sha256_file
+    from reduction.laxity_cli import IDENTIFY_NOTE, laxity_recording
 
     if options.calibration_file is not None:
         raise BadInputError("a calibration file does not apply to an imported simVITRO recording (its "
@@ -145,11 +146,11 @@ def _identify_imported(path: str, options: IdentifyOptions) -> Reduction:
     default = IdentifyOptions()
     ignored = [name for name in VOLTS_ONLY_FIELDS
                if _plain(getattr(options, name)) != _plain(getattr(default, name))]
-    skipped: list[str] = []
-    result = identify_laxity(read_simvitro_recording(path, skipped=skipped))
+    result = laxity_recording(path)  # a trial cut off in the file: left out, named in its warnings
     doc = {"reduction": "laxity", "note": IDENTIFY_NOTE, **result.to_dict()}
-    if skipped:
-        doc["warnings"] = [f"trial {n!r} is incomplete; left out" for n in skipped] + doc["warnings"]
+    # what the stiffness document's provenance records too (a batch keys its cache on the hash)
+    doc["provenance"] = {"input_file": path, "input_sha256": sha256_file(path), "reduction": "laxity",
+                         "software": "kneerig", "software_version": __version__}
     return Reduction(kind="laxity", document=doc, laxity=result, note=IDENTIFY_NOTE, ignored=ignored)
 
 

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import doctest
 import inspect
+import json
 from pathlib import Path
 
 import numpy as np
@@ -247,22 +248,22 @@ def test_simulate_cohort_truths_are_the_specimens_drawn(tmp_path):
         np.testing.assert_allclose(truth["specimen"]["K_knee_rad"], doc["K_knee_rad"], rtol=1e-12)
 
 
-def test_batch_identify_hands_a_catalog_frame_to_the_batch(monkeypatch, tmp_path):
-    import pandas as pd
+def test_batch_identify_takes_the_catalog_frame(tmp_path):
+    import shutil
 
     import kneerig
-    from reduction import batch
 
-    frame = pd.DataFrame({"path": [str(REC)]})
-    seen = {}
-
-    def fake(items, out, **kw):
-        seen["items"] = items
-        return batch.BatchReport()
-
-    monkeypatch.setattr(batch, "batch_identify", fake)
-    assert kneerig.batch_identify(frame, tmp_path / "b")["computed"] == 0
-    assert seen["items"] is frame
+    recs = tmp_path / "recs"
+    recs.mkdir()
+    shutil.copy(REC, recs / "a.mcap")
+    frame = kneerig.catalog(recs)
+    report = kneerig.batch_identify(frame, tmp_path / "out", executor="serial")
+    assert (report["computed"], report["failed"]) == (1, 0)
+    doc = json.loads((tmp_path / "out" / "a.json").read_text())
+    assert doc == json.loads(json.dumps(kneerig.identify(recs / "a.mcap").to_dict()))
+    # a list may mix a frame and paths; each recording once
+    again = kneerig.batch_identify([frame, recs / "a.mcap"], tmp_path / "out", executor="serial")
+    assert again["cached"] == 1 and again["computed"] == 0
 
 
 def test_imported_recording_has_no_truth_and_laxity_kind(tmp_path):
