@@ -1,24 +1,22 @@
-"""The Python API: recordings as DataFrames, identification results, the model's functions.
+"""The Python API: a typed facade over the stages' functions (it computes nothing itself).
 
 Everything here is reachable as ``kneerig.<name>`` (``kneerig/__init__.py`` loads this module on
 first use). Only the standard library is imported at module level; numpy, pandas, mcap and the
 stages are imported by the functions that need them, so ``import kneerig`` stays light.
+
+Where the work is done: recordings as DataFrames in :mod:`reduction.frames` (events, samples,
+motion, holds, truth); identification in :func:`reduction.entry.identify_any` (the command's and
+the batch's entry too); result tables in :mod:`reduction.result_frames`; the model's in
+:mod:`knee_model` (:mod:`knee_model.tables` for Table 1); simulation by the commands' own
+handlers, given their options as keywords (:mod:`kneerig.keywords`).
 
 Times in every DataFrame are float seconds from the session start (``session["start_ns"]``).
 q and f carry their units in their names (``kneerig.conventions.DOF_REPORT_NAMES``,
 ``WRENCH_REPORT_NAMES``): ``ux_mm uy_mm uz_mm thx_deg thy_deg thz_deg`` and
 ``fx_N fy_N fz_N mx_Nmm my_Nmm mz_Nmm`` (the wrench at the tibial origin, in the axes of the
 series' equilibrium frame, ``recordings/README.md``). Matrices (``K_knee``, ...) are numpy
-``(6, 6)`` arrays in N, mm, rad, as the model takes them.
-
-Every pass over a recording streams its blocks with :class:`recordings.reader.RecordingReader`
-(bounded memory for any file length); only the rows asked for are kept.
-
-Arrays
-------
-Working batches: ``v_isl``, ``v_lc`` ``(n, 6)`` V; ``q`` ``(n, 6)`` mm, rad and ``f`` ``(n, 6)``
-N, N mm from :func:`reduction.calibration.compute_q_f`; rows of ``(n, 13)`` = time, q (mm, deg),
-f. Reference volts ``v_eq`` ``(6,)`` V per series; ``T_eq`` ``(4, 4)`` mm.
+``(6, 6)`` arrays in N, mm, rad, as the model takes them; :meth:`IdentifyResult.matrix` labels
+them. Repeats count from 1.
 """
 
 from __future__ import annotations
@@ -26,16 +24,24 @@ from __future__ import annotations
 import copy
 import dataclasses
 import json
-import math
 import os
 import re
-from dataclasses import dataclass, field
-from typing import Any
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
 
-_BATCH_SAMPLES = 20_000
-"""Samples calibrated per batch by :meth:`Recording.motion` (bounds its working memory)."""
-_RING_EXTRA_NS = 1_000_000_000
-"""Extra history (ns) kept beyond the baseline for a reference window that opens in the past."""
+if TYPE_CHECKING:  # annotations only: the API stays import-light
+    import numpy as np
+    import pandas as pd
+
+    from knee_model.cases import Case
+    from knee_model.knee import Knee
+    from knee_model.predict import Predictions
+    from recordings.reader import ChannelInfo, ReadReport
+    from reduction.entry import Reduction
+    from reduction.frames import ReferenceScan
+    from reduction.identify import Identification
+    from reduction.laxity import LaxityResult
+    from reduction.options import IdentifyOptions
 
 
 def _identify_default(name: str) -> Any:
@@ -49,46 +55,38 @@ def _identify_default(name: str) -> Any:
 # --------------------------------------------------------------------------------------------
 # recordings
 # --------------------------------------------------------------------------------------------
-@dataclass
-class _Window:
-    """Running sum of ISL volts over the samples with ``t_start_ns <= t < t_end_ns``."""
+@dataclass(frozen=True)
+class Hold:
+    """One hold of a recording (:meth:`Recording.hold`): from its ``load_applied`` to its
+    ``load_removed``.
 
-    t_start_ns: int
-    t_end_ns: int
-    total: Any = None  # (6,) V
-    n: int = 0
-    last_seq: int = -1
+    Attributes
+    ----------
+    series, load : str
+    repeat : int
+        From 1.
+    start_s, stop_s : float
+        The half-open span, s from the session start.
+    samples : pandas.DataFrame
+        The ISL's and the load cell's volts side by side (:meth:`Recording.samples`' columns).
+    motion : pandas.DataFrame
+        :meth:`Recording.motion` over the span.
+    """
 
-    def feed(self, seq: int, t0_ns: int, period_ns: int, volts: Any) -> None:
-        if seq <= self.last_seq:
-            return
-        i0 = max(0, -((t0_ns - self.t_start_ns) // period_ns))  # ceil
-        i1 = min(volts.shape[0], -((t0_ns - self.t_end_ns) // period_ns))
-        if i1 <= i0:
-            return
-        self.last_seq = seq
-        part = volts[i0:i1].sum(axis=0)
-        self.total = part if self.total is None else self.total + part
-        self.n += i1 - i0
-
-    def mean(self) -> Any:
-        return None if self.n == 0 else self.total / self.n
-
-
-@dataclass
-class _Scan:
-    """What one pass over a recording found: events, series boundaries, reference volts."""
-
-    events: list[Any]
-    report: Any
-    series_starts: list[tuple[int, str]]  # (t_ns, series) of each series_start, in file order
-    v_eq: dict[str, Any]  # series -> (6,) mean potentiometer volts defining T_eq
-    references: dict[str, str]  # series -> how its T_eq was found
-    notes: list[str] = field(default_factory=list)
+    series: str
+    load: str
+    repeat: int
+    start_s: float
+    stop_s: float
+    samples: pd.DataFrame
+    motion: pd.DataFrame
 
 
 class Recording:
     """One kneerig recording (``.mcap``), read lazily; see :func:`open_recording`.
+
+    A context manager: ``with kneerig.open_recording(path) as rec:`` drops the cached passes at
+    the end (the file itself is opened only while a pass runs).
 
     Attributes
     ----------
@@ -97,6 +95,17 @@ class Recording:
         The recording's ``session`` and ``calibration`` metadata records.
     channels : dict
         ``{topic: recordings.reader.ChannelInfo}``.
+
+    Examples
+    --------
+    >>> import kneerig
+    >>> with kneerig.open_recording("recordings/loch1992_reference.mcap") as rec:
+    ...     ev = rec.events
+    ...     hold = rec.hold("acl_cut", "fx", 1)
+    >>> str(ev.kind.dtype), int(ev.repeat.min())
+    ('category', 1)
+    >>> hold.repeat, round(hold.stop_s - hold.start_s, 1) > 0
+    (1, True)
     """
 
     def __init__(self, path: str | os.PathLike[str]) -> None:
@@ -104,7 +113,19 @@ class Recording:
 
         self.path = os.fspath(path)
         self._header = read_header(self.path)
-        self._scans: dict[int, _Scan] = {}
+        self._scans: dict[float, ReferenceScan] = {}
+        self._truth: dict[str, Any] | None | bool = False  # False: not read yet
+
+    def __enter__(self) -> Recording:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        """Drop the cached passes (events, reference volts, truth)."""
+        self._scans.clear()
+        self._truth = False
 
     # ---------------------------------------------------------------- header
     @property
@@ -116,8 +137,15 @@ class Recording:
         return self._header.calibration
 
     @property
-    def channels(self) -> dict[str, Any]:
+    def channels(self) -> dict[str, ChannelInfo]:
         return self._header.channels
+
+    @property
+    def kind(self) -> str:
+        """The reduction :func:`identify` does on it: ``stiffness`` or ``laxity`` (imported)."""
+        from reduction.entry import kind_of_session
+
+        return kind_of_session(self.session)
 
     @property
     def start_ns(self) -> int:
@@ -130,7 +158,17 @@ class Recording:
             raise RecordingError(f"{self.path}: the session record has no start_ns") from None
 
     @property
-    def report(self) -> Any:
+    def truth(self) -> dict[str, Any] | None:
+        """The simulator's truth (the knee and loads it drew; ``simulation_truth`` record), or
+        None for an imported or a real recording."""
+        if self._truth is False:
+            from reduction.frames import read_simulation_truth
+
+            self._truth = None if self.kind == "laxity" else read_simulation_truth(self.path)
+        return copy.deepcopy(self._truth)  # type: ignore[arg-type]
+
+    @property
+    def report(self) -> ReadReport:
         """The reader's account of the last full pass (:class:`recordings.reader.ReadReport`)."""
         return self._scan().report
 
@@ -160,102 +198,17 @@ class Recording:
                 f"<td style='text-align:left'>{topics}</td></tr></table>")
 
     # ---------------------------------------------------------------- the events pass
-    def _reader(self) -> Any:
-        from recordings.reader import RecordingReader
-
-        return RecordingReader(self.path, skip_undecodable=True)
-
-    def _warn_if_damaged(self, reader: Any) -> None:
-        """A Python warning when a pass stopped early or skipped undecodable content."""
-        import warnings
-
-        rep = reader.report
-        skipped = rep.bad_blocks + rep.bad_events + rep.bad_metadata + rep.unknown_channel_messages
-        if rep.problem and rep.finished:
-            warnings.warn(f"{self.path}: {rep.problem}; read up to there", stacklevel=3)
-        if skipped:
-            warnings.warn(f"{self.path}: {skipped} undecodable message(s) or record(s) skipped",
-                          stacklevel=3)
-
-    def _scan(self, baseline_s: float | None = None) -> _Scan:
-        """One pass: events, series starts, and each series' reference volts (cached)."""
-        import numpy as np
-        from collections import deque
-
-        from recordings import recording_format as rf
-        from kneerig.conventions import NS_PER_S
+    def _scan(self, baseline_s: float | None = None) -> ReferenceScan:
+        from reduction.frames import scan_references, warn_damage
 
         if baseline_s is None:
             baseline_s = _identify_default("baseline_s")
-        if not (isinstance(baseline_s, (int, float)) and math.isfinite(baseline_s) and baseline_s > 0):
-            from kneerig.errors import BadInputError
-
-            raise BadInputError(f"baseline must be a positive number of seconds, got {baseline_s!r}")
-        base_ns = int(round(baseline_s * NS_PER_S))
-        if base_ns in self._scans:
-            return self._scans[base_ns]
-        reader = self._reader()
-        events: list[Any] = []
-        starts: list[tuple[int, str]] = []
-        ring: deque[tuple[int, int, int, Any]] = deque()
-        open_windows: list[_Window] = []
-        first_load: dict[str, _Window] = {}
-        first_span: dict[str, _Window] = {}
-
-        def register(window: _Window) -> None:
-            for seq, t0, period, volts in ring:
-                window.feed(seq, t0, period, volts)
-            open_windows.append(window)
-
-        for item in reader:
-            if type(item) is tuple:
-                topic, block = item
-                if topic != rf.TOPIC_ISL or block.n_channels != 6:
-                    continue
-                t0, period, volts = block.t0_ns, block.period_ns, block.volts
-                end = t0 + period * block.n_samples
-                ring.append((block.sequence, t0, period, volts))
-                while ring and ring[0][1] + ring[0][2] * ring[0][3].shape[0] < end - base_ns - _RING_EXTRA_NS:
-                    ring.popleft()
-                if open_windows:
-                    for w in open_windows:
-                        w.feed(block.sequence, t0, period, volts)
-                    open_windows[:] = [w for w in open_windows if end < w.t_end_ns]
-            elif isinstance(item, rf.ProtocolEvent):
-                events.append(item)
-                if item.kind == "series_start" and item.series:
-                    starts.append((item.t_ns, item.series))
-                    if item.series not in first_span:
-                        first_span[item.series] = _Window(item.t_ns, item.t_ns + base_ns)
-                        register(first_span[item.series])
-                elif item.kind == "load_applied" and item.series and item.series not in first_load:
-                    first_load[item.series] = _Window(item.t_ns - base_ns, item.t_ns)
-                    register(first_load[item.series])
-        v_eq: dict[str, Any] = {}
-        references: dict[str, str] = {}
-        notes: list[str] = []
-        for name in dict.fromkeys([s for _, s in starts] + list(first_load)):
-            w = first_load.get(name)
-            if w is not None and w.n:
-                v_eq[name] = w.mean()
-                references[name] = (f"the pose at the mean potentiometer volts of the {baseline_s:g} s "
-                                    f"before its first load ({w.n} samples)")
-                continue
-            w = first_span.get(name)
-            if w is not None and w.n:
-                v_eq[name] = w.mean()
-                references[name] = (f"the pose at the mean potentiometer volts of its first "
-                                    f"{baseline_s:g} s ({w.n} samples): it has no load event")
-                notes.append(f"series {name} has no usable load event; q is relative to "
-                             + references[name].split(" (")[0])
-        if reader.report.problem:
-            notes.append(f"{self.path}: {reader.report.problem}; read up to there")
-        self._warn_if_damaged(reader)
-        scan = _Scan(events=events, report=reader.report, series_starts=starts,
-                     v_eq={k: np.asarray(v, dtype=float) for k, v in v_eq.items()},
-                     references=references, notes=notes)
-        self._scans[base_ns] = scan
-        return scan
+        key = baseline_s if isinstance(baseline_s, (int, float)) else id(baseline_s)
+        if key not in self._scans:
+            scan = scan_references(self.path, baseline_s=baseline_s)
+            warn_damage(scan.report, self.path, stacklevel=4)
+            self._scans[key] = scan
+        return self._scans[key]
 
     @property
     def notes(self) -> list[str]:
@@ -263,26 +216,18 @@ class Recording:
         return list(self._scan().notes)
 
     @property
-    def events(self) -> Any:
-        """The protocol events as a DataFrame: ``time_s, kind, series, load, repeat``.
+    def events(self) -> pd.DataFrame:
+        """The protocol events as a DataFrame.
 
-        ``series`` and ``load`` (``fx`` .. ``mz``) are missing (NaN) and ``repeat`` (0-based,
-        nullable ``Int64``) is ``<NA>`` on events that have none (``-1`` in the file). Event times may lie
-        one sample period after the last sample (``series_end``, ``session_end``).
+        Columns ``time_s, kind, series, load, repeat, status`` and the nominal wrench
+        ``nominal_fx_N .. nominal_mz_Nmm``. ``kind`` is categorical (every event kind of the
+        format); ``repeat`` counts from 1 (nullable ``Int64``); ``series``, ``load``, ``status``
+        and the nominal wrench are missing on events that have none. Event times may lie one
+        sample period after the last sample (``series_end``, ``session_end``).
         """
-        import pandas as pd
+        from reduction.frames import events_frame
 
-        from kneerig.conventions import NS_PER_S, WRENCH_NAMES
-
-        start = self.start_ns
-        evs = self._scan().events
-        return pd.DataFrame({
-            "time_s": [(e.t_ns - start) / NS_PER_S for e in evs],
-            "kind": [e.kind for e in evs],
-            "series": [e.series or None for e in evs],
-            "load": [WRENCH_NAMES[e.load_index] if 0 <= e.load_index <= 5 else None for e in evs],
-            "repeat": pd.array([e.repeat if e.repeat >= 0 else None for e in evs], dtype="Int64"),
-        })
+        return events_frame(self._scan().events, start_ns=self.start_ns)
 
     # ---------------------------------------------------------------- samples
     def _topic(self, topic: str) -> str:
@@ -294,7 +239,8 @@ class Recording:
         choices = [f"{t} ({i.device})" for t, i in self.channels.items() if t != "/protocol/events"]
         raise BadInputError(f"unknown sample topic {topic!r}; choose from {', '.join(choices)}")
 
-    def samples(self, topic: str, start_s: float | None = None, stop_s: float | None = None) -> Any:
+    def samples(self, topic: str, start_s: float | None = None, stop_s: float | None = None, *,
+                dtype: str | type = "float64") -> pd.DataFrame:
         """Raw voltages of one sample topic over ``[start_s, stop_s)`` as a DataFrame.
 
         Parameters
@@ -303,7 +249,10 @@ class Recording:
             ``/isl/potentiometers`` or ``/loadcell/bridges``, or their device names ``isl``,
             ``load_cell``.
         start_s, stop_s : float, optional
-            Half-open range in seconds from the session start (default: the whole recording).
+            Half-open range in seconds from the session start (default: the whole recording);
+            finite, the stop after the start.
+        dtype : {"float64", "float32"}
+            The volts' type (float32 halves the frame).
 
         Returns
         -------
@@ -311,57 +260,25 @@ class Recording:
             Index ``time_s`` (s from the session start); one column per channel, named from the
             channel metadata (``pot_1`` ..., ``bridge_1`` ...), in volts
             (``df.attrs["units"]`` maps each column to its unit).
-        """
-        import numpy as np
-        import pandas as pd
 
-        from kneerig.conventions import NS_PER_S
+        Examples
+        --------
+        >>> import kneerig
+        >>> rec = kneerig.open_recording("recordings/loch1992_reference.mcap")
+        >>> df = rec.samples("isl", start_s=100.0, stop_s=101.0, dtype="float32")
+        >>> df.shape, str(df.dtypes.iloc[0])
+        ((100, 6), 'float32')
+        """
+        from reduction.frames import samples_frame
 
         topic = self._topic(topic)
-        start = self.start_ns
-        lo = None if start_s is None else start + int(round(float(start_s) * NS_PER_S))
-        hi = None if stop_s is None else start + int(round(float(stop_s) * NS_PER_S))
-        times, volts = [], []
-        reader = self._reader()
-        it = iter(reader)
-        try:
-            for item in it:
-                if type(item) is not tuple or item[0] != topic:
-                    continue
-                block = item[1]
-                if hi is not None and block.t0_ns >= hi:
-                    break  # blocks of a topic are in time order
-                t = block.times_ns()
-                keep = np.ones(t.shape, dtype=bool)
-                if lo is not None:
-                    keep &= t >= lo
-                if hi is not None:
-                    keep &= t < hi
-                if keep.any():
-                    times.append(t[keep] - np.int64(start))
-                    volts.append(block.volts[keep])
-        finally:
-            close = getattr(it, "close", None)
-            if close is not None:
-                close()
-        self._warn_if_damaged(reader)
-        info = self.channels[topic]
-        names = list(info.channel_names)
-        width = volts[0].shape[1] if volts else len(names) or 6
-        if len(names) != width:
-            names = [f"{info.device or 'channel'}_{j + 1}" for j in range(width)]
-        units = list(info.units) if len(info.units) == width else ["V"] * width
-        rel = np.concatenate(times) if times else np.empty(0, dtype=np.int64)
-        data = np.concatenate(volts) if volts else np.empty((0, width))
-        df = pd.DataFrame(data, columns=names,
-                          index=pd.Index(rel.astype(np.float64) / NS_PER_S, name="time_s"))
-        df.attrs["units"] = dict(zip(names, units))
-        df.attrs["topic"] = topic
-        return df
+        return samples_frame(self.path, topic, self.channels[topic], start_ns=self.start_ns,
+                             start_s=start_s, stop_s=stop_s, dtype=_float_dtype(dtype))
 
     # ---------------------------------------------------------------- motion
     def motion(self, rate_hz: float | None = None, series: str | None = None, *,
-               baseline_s: float | None = None) -> Any:
+               baseline_s: float | None = None, start_s: float | None = None,
+               stop_s: float | None = None, dtype: str | type = "float64") -> pd.DataFrame:
         """q and f of every sample (or their bin means at ``rate_hz``) as a DataFrame.
 
         q is relative to each series' equilibrium ``T_eq`` -- the pose at the mean potentiometer
@@ -382,147 +299,62 @@ class Recording:
             ``intact`` or ``acl_cut``: only that series' samples.
         baseline_s : float, optional
             Length of the reference baseline (default: the reduction's, ``IdentifyOptions``).
+        start_s, stop_s : float, optional
+            Only the samples in ``[start_s, stop_s)`` s from the session start.
+        dtype : {"float64", "float32"}
+            The type of q and f (float32 halves the frame).
 
         Returns
         -------
         pandas.DataFrame
             Index ``time_s``; columns ``ux_mm uy_mm uz_mm thx_deg thy_deg thz_deg fx_N fy_N fz_N
-            mx_Nmm my_Nmm mz_Nmm`` and ``series``.
+            mx_Nmm my_Nmm mz_Nmm`` and ``series`` (categorical).
+
+        Examples
+        --------
+        >>> import kneerig
+        >>> rec = kneerig.open_recording("recordings/loch1992_reference.mcap")
+        >>> m = rec.motion(rate_hz=1, series="acl_cut")
+        >>> list(m.columns[:3]), m.series.unique().tolist()
+        (['ux_mm', 'uy_mm', 'uz_mm'], ['acl_cut'])
         """
-        import numpy as np
+        from reduction.frames import motion_frame
+
+        return motion_frame(self.path, self.calibration, self._scan(baseline_s), start_ns=self.start_ns,
+                            rate_hz=rate_hz, series=series, lo_s=start_s, hi_s=stop_s,
+                            dtype=_float_dtype(dtype))
+
+    def hold(self, series: str, load: str, repeat: int) -> Hold:
+        """One hold's samples and motion, from its ``load_applied`` to its ``load_removed``.
+
+        Parameters
+        ----------
+        series : str
+            ``intact`` or ``acl_cut``.
+        load : str
+            ``fx`` .. ``mz``.
+        repeat : int
+            From 1, as :attr:`events` and the reports count.
+
+        Returns
+        -------
+        Hold
+        """
         import pandas as pd
 
+        from kneerig.conventions import NS_PER_S
         from recordings import recording_format as rf
-        from kneerig.conventions import DEG_PER_RAD, DOF_REPORT_NAMES, NS_PER_S, WRENCH_REPORT_NAMES
-        from kneerig.errors import BadInputError, RecordingError
-        from reduction.calibration import Calibration, compute_femur_tibia, compute_q_f
+        from reduction.frames import hold_span
 
-        bin_ns: int | None = None
-        if rate_hz is not None:
-            if not (isinstance(rate_hz, (int, float)) and math.isfinite(rate_hz) and rate_hz > 0):
-                raise BadInputError(f"rate_hz must be a positive number, got {rate_hz!r}")
-            bin_ns = max(1, int(round(NS_PER_S / float(rate_hz))))
-        scan = self._scan(baseline_s)
-        names = [s for _, s in scan.series_starts]
-        if not names:
-            raise RecordingError(f"{self.path}: no series_start events, so no series to refer q to")
-        if series is not None and series not in names:
-            raise BadInputError(f"series {series!r} is not in this recording; it has {', '.join(dict.fromkeys(names))}")
-        cal = Calibration.from_dict(self.calibration, source="the recording")
-        T_eq = {}
-        for name in dict.fromkeys(names):
-            if name not in scan.v_eq:
-                raise RecordingError(f"{self.path}: series {name} has no potentiometer samples to "
-                                     "define its reference pose")
-            T_eq[name] = compute_femur_tibia(scan.v_eq[name][None, :], cal.isl)[0]
-        bounds = np.array([t for t, _ in scan.series_starts], dtype=np.int64)
-        start = self.start_ns
-        scale = np.array([1.0, 1.0, 1.0, DEG_PER_RAD, DEG_PER_RAD, DEG_PER_RAD])
-        out_t: list[Any] = []
-        out_v: list[Any] = []
-        out_k: list[Any] = []
-        carry: list[Any] = []  # [key (k, bin), sums (13,), n] of a bin that may go on
-        batch: list[tuple[Any, Any, Any, Any]] = []
-        batch_n = 0
+        t0, t1 = hold_span(self._scan().events, series=series, load=load, repeat=repeat)
+        start_s, stop_s = (t0 - self.start_ns) / NS_PER_S, (t1 - self.start_ns) / NS_PER_S
+        parts = [self.samples(t, start_s, stop_s) for t in (rf.TOPIC_ISL, rf.TOPIC_LOADCELL)]
+        samples = pd.concat(parts, axis=1)
+        samples.attrs["units"] = {**parts[0].attrs["units"], **parts[1].attrs["units"]}
+        return Hold(series=series, load=load, repeat=int(repeat), start_s=start_s, stop_s=stop_s,
+                    samples=samples, motion=self.motion(series=series, start_s=start_s, stop_s=stop_s))
 
-        def emit_carry() -> None:
-            if carry:
-                (k, _), sums, n = carry
-                out_t.append(np.array([sums[0] / n]))
-                out_v.append(sums[None, 1:] / n)
-                out_k.append(np.array([k]))
-                carry.clear()
-
-        def process(final: bool) -> None:
-            nonlocal batch_n
-            if not batch:
-                if final:
-                    emit_carry()
-                return
-            t_ns = np.concatenate([b[0] for b in batch])
-            v_isl = np.concatenate([b[1] for b in batch])
-            v_lc = np.concatenate([b[2] for b in batch])
-            k = np.concatenate([b[3] for b in batch])
-            batch.clear()
-            batch_n = 0
-            rows = np.empty((t_ns.shape[0], 13))
-            rows[:, 0] = (t_ns - np.int64(start)).astype(np.float64) / NS_PER_S
-            cuts = np.flatnonzero(np.diff(k)) + 1
-            for a, b in zip(np.r_[0, cuts], np.r_[cuts, k.shape[0]]):
-                q, f = compute_q_f(v_isl[a:b], v_lc[a:b], cal, T_eq[names[k[a]]])
-                rows[a:b, 1:7] = q * scale
-                rows[a:b, 7:13] = f
-            if bin_ns is None:
-                out_t.append(rows[:, 0])
-                out_v.append(rows[:, 1:])
-                out_k.append(k)
-                return
-            b_id = (t_ns - np.int64(start)) // bin_ns
-            edges = np.flatnonzero((np.diff(b_id) != 0) | (np.diff(k) != 0)) + 1
-            first = np.r_[0, edges]
-            sums = np.add.reduceat(rows, first, axis=0)
-            counts = np.diff(np.r_[first, rows.shape[0]]).astype(float)
-            keys = list(zip(k[first].tolist(), b_id[first].tolist()))
-            if carry:
-                if carry[0] == keys[0]:
-                    sums[0] += carry[1]
-                    counts[0] += carry[2]
-                    carry.clear()
-                else:
-                    emit_carry()
-            last = len(keys) - 1
-            m = last if not final else last + 1
-            if m:
-                out_t.append(sums[:m, 0] / counts[:m])
-                out_v.append(sums[:m, 1:] / counts[:m, None])
-                out_k.append(k[first[:m]])
-            if not final:
-                carry[:] = [keys[last], sums[last].copy(), counts[last]]
-
-        pending: dict[int, dict[str, Any]] = {}
-        reader = self._reader()
-        for item in reader:
-            if type(item) is not tuple:
-                continue
-            topic, block = item
-            if topic not in rf.SAMPLE_TOPICS:
-                continue
-            slot = pending.setdefault(block.sequence, {})
-            slot[topic] = block
-            if len(slot) < 2:
-                if len(pending) > 64:
-                    del pending[min(pending)]
-                continue
-            del pending[block.sequence]
-            b_isl, b_lc = slot[rf.TOPIC_ISL], slot[rf.TOPIC_LOADCELL]
-            if (b_isl.t0_ns != b_lc.t0_ns or b_isl.n_samples != b_lc.n_samples
-                    or b_isl.n_channels != 6 or b_lc.n_channels != 6):
-                continue
-            t = b_isl.times_ns()
-            kk = np.maximum(np.searchsorted(bounds, t, side="right") - 1, 0)
-            v_isl, v_lc = b_isl.volts, b_lc.volts
-            if series is not None:
-                sel = np.array([names[x] == series for x in range(len(names))])[kk]
-                if not sel.any():
-                    continue
-                t, kk, v_isl, v_lc = t[sel], kk[sel], v_isl[sel], v_lc[sel]
-            batch.append((t, v_isl, v_lc, kk))
-            batch_n += t.shape[0]
-            if batch_n >= _BATCH_SAMPLES:
-                process(final=False)
-        process(final=True)
-        self._warn_if_damaged(reader)
-        cols = list(DOF_REPORT_NAMES) + list(WRENCH_REPORT_NAMES)
-        t_all = np.concatenate(out_t) if out_t else np.empty(0)
-        v_all = np.concatenate(out_v) if out_v else np.empty((0, 12))
-        k_all = np.concatenate(out_k).astype(int) if out_k else np.empty(0, dtype=int)
-        df = pd.DataFrame(v_all, columns=cols, index=pd.Index(t_all, name="time_s"))
-        df["series"] = np.array(names, dtype=object)[k_all] if k_all.size else np.empty(0, dtype=object)
-        df.attrs["references"] = {n: scan.references[n] for n in T_eq}
-        df.attrs["rate_hz"] = rate_hz
-        return df
-
-    def jcs(self, rate_hz: float | None = None, series: str | None = None) -> Any:
+    def jcs(self, rate_hz: float | None = None, series: str | None = None) -> pd.DataFrame:
         """Grood–Suntay joint coordinates of every sample (or bin means at ``rate_hz``).
 
         Absolute: the tibia relative to the femur (:mod:`kneerig.jcs`; a left knee mirrored),
@@ -543,23 +375,26 @@ class Recording:
             valgus_deg internal_rotation_deg`` and ``series``. ``attrs["equilibrium"]``
             (our recordings): each series' ``T_eq`` in the same columns.
         """
-        from kneerig.errors import BadInputError
-        from reduction.jcs_series import equilibrium_jcs, is_imported_session, recording_jcs
+        from reduction.frames import jcs_frame
 
-        if rate_hz is not None and not (isinstance(rate_hz, (int, float)) and math.isfinite(rate_hz)
-                                        and rate_hz > 0):
-            raise BadInputError(f"rate_hz must be a positive number, got {rate_hz!r}")
-        imported = is_imported_session(self.session)
-        scan = None if imported else self._scan()
-        reader = self._reader()
-        df = recording_jcs(reader, session=self.session, calibration=self.calibration,
-                           start_ns=self.start_ns, rate_hz=rate_hz, series=series,
-                           series_starts=[] if scan is None else scan.series_starts)
-        self._warn_if_damaged(reader)
-        if scan is not None:
-            df.attrs["equilibrium"] = equilibrium_jcs(scan.v_eq, self.calibration,
-                                                      side=df.attrs["side"])
-        return df
+        scan = None if self.kind == "laxity" else self._scan()
+        return jcs_frame(self.path, session=self.session, calibration=self.calibration,
+                         start_ns=self.start_ns, scan=scan, rate_hz=rate_hz, series=series)
+
+
+def _float_dtype(dtype: Any) -> np.dtype[Any]:
+    """``float64`` or ``float32`` as a numpy dtype; anything else refused in one line."""
+    import numpy as np
+
+    from kneerig.errors import BadInputError
+
+    try:
+        d = np.dtype(dtype)
+    except TypeError:
+        d = None
+    if d not in (np.dtype(np.float64), np.dtype(np.float32)):
+        raise BadInputError(f"dtype must be float64 or float32, got {dtype!r}")
+    return d
 
 
 def open_recording(path: str | os.PathLike[str]) -> Recording:
@@ -567,8 +402,10 @@ def open_recording(path: str | os.PathLike[str]) -> Recording:
 
     Examples
     --------
-    >>> rec = open_recording("recordings/loch1992_reference.mcap")  # doctest: +SKIP
-    >>> rec.motion(rate_hz=1, series="acl_cut")  # doctest: +SKIP
+    >>> import kneerig
+    >>> rec = kneerig.open_recording("recordings/loch1992_reference.mcap")
+    >>> rec.kind, rec.truth is not None
+    ('stiffness', True)
     """
     return Recording(path)
 
@@ -577,7 +414,7 @@ def open_recording(path: str | os.PathLike[str]) -> Recording:
 # identification
 # --------------------------------------------------------------------------------------------
 class IdentifyResult:
-    """An identification (:func:`identify`): matrices, measured U and F, warnings, the document.
+    """A stiffness identification (:func:`identify`): matrices, measured U and F, warnings, the document.
 
     Attributes
     ----------
@@ -591,34 +428,46 @@ class IdentifyResult:
     warnings : list of str
     identification : reduction.identify.Identification
         Everything the reduction computed.
+
+    Examples
+    --------
+    >>> import kneerig
+    >>> res = kneerig.identify("recordings/loch1992_reference.mcap", method="lsq")
+    >>> se = res.matrix("K_knee_se")          # labelled, with units, as to_dict() holds it
+    >>> list(se.index[:2]), list(se.columns[3:5])
+    (['fx_N', 'fy_N'], ['thx_rad', 'thy_rad'])
+    >>> bool((se.to_numpy() == res.to_dict()["K_knee_se"]).all())
+    True
     """
 
-    def __init__(self, identification: Any) -> None:
+    kind = "stiffness"
+
+    def __init__(self, identification: Identification, document: dict[str, Any] | None = None) -> None:
         self.identification = identification
-        self._doc: dict[str, Any] | None = None
+        self._doc = document
 
     @property
     def method(self) -> str:
         return self.identification.options.method
 
     @property
-    def options(self) -> Any:
+    def options(self) -> IdentifyOptions:
         return self.identification.options
 
     @property
-    def K_knee(self) -> Any:
+    def K_knee(self) -> np.ndarray:
         return self.identification.K_knee
 
     @property
-    def K_joint_acl_cut(self) -> Any:
+    def K_joint_acl_cut(self) -> np.ndarray:
         return self.identification.K_joint_acl_cut
 
     @property
-    def K_layer(self) -> Any:
+    def K_layer(self) -> np.ndarray:
         return self.identification.K_layer
 
     @property
-    def K_acl(self) -> Any:
+    def K_acl(self) -> np.ndarray:
         return self.identification.K_acl
 
     @property
@@ -626,65 +475,57 @@ class IdentifyResult:
         return list(self.identification.warnings)
 
     @property
-    def U(self) -> dict[str, Any]:
-        import pandas as pd
+    def U(self) -> dict[str, pd.DataFrame]:
+        from reduction.result_frames import series_U
 
-        from kneerig.conventions import DOF_REPORT_NAMES, WRENCH_NAMES
-        from reduction.stiffness import to_report_units
-
-        return {name: pd.DataFrame(to_report_units(s.U), index=list(DOF_REPORT_NAMES),
-                                   columns=list(WRENCH_NAMES))
-                for name, s in self.identification.measurement.series.items()}
+        return series_U(self.identification.measurement)
 
     @property
-    def F(self) -> dict[str, Any]:
-        import pandas as pd
+    def F(self) -> dict[str, pd.Series]:
+        from reduction.result_frames import series_F
 
-        from kneerig.conventions import WRENCH_REPORT_NAMES
-
-        return {name: pd.Series(s.F_diag, index=list(WRENCH_REPORT_NAMES), name=name)
-                for name, s in self.identification.measurement.series.items()}
+        return series_F(self.identification.measurement)
 
     def to_dict(self) -> dict[str, Any]:
         """The result document: exactly what ``kneerig identify --json`` prints (a copy)."""
+        return copy.deepcopy(self._document())
+
+    def matrix_names(self) -> list[str]:
+        """The names :meth:`matrix` takes (the matrices this result holds)."""
+        from reduction.result_frames import matrix_names
+
+        return matrix_names(self.to_dict())
+
+    def matrix(self, name: str) -> pd.DataFrame:
+        """One matrix of :meth:`to_dict` as a labelled DataFrame (rows and columns named with
+        units; ``attrs["units"]``), its values those of the document; see
+        :mod:`reduction.result_frames` for the names (``K_knee``, ``K_knee_se``, ``K_knee_cov``,
+        ``U_acl_cut``, ...)."""
+        from reduction.result_frames import matrix_frame
+
+        return matrix_frame(self._document(), name)
+
+    def _document(self) -> dict[str, Any]:
         from reduction.identify import result_to_dict
 
         if self._doc is None:
             self._doc = result_to_dict(self.identification)
-        return copy.deepcopy(self._doc)
+        return self._doc
 
     def save(self, path: str | os.PathLike[str], *, force: bool = False) -> str:
         """Write :meth:`to_dict` as JSON, as ``identify --out`` does (loadable by the model).
 
-        Written to a temporary file beside ``path`` and renamed, so an existing file is never
-        half overwritten. Refuses an existing ``path`` unless ``force``.
+        Written through the output layer (:func:`kneerig.outputs.transaction`), so an
+        existing file is never half overwritten. Refuses an existing ``path`` unless ``force``.
 
         Returns
         -------
         str
             The path written.
         """
-        from kneerig.errors import BadInputError, OutputExistsError
+        return _save_document(self.to_dict(), path, force=force)
 
-        p = os.fspath(path)
-        if os.path.exists(p) and not force:
-            raise OutputExistsError(f"{p!r} exists; give force=True to overwrite")
-        if not os.path.isdir(os.path.dirname(os.path.abspath(p))):
-            raise BadInputError(f"{p!r}: directory does not exist")
-        doc = self.to_dict()
-        tmp = f"{p}.tmp{os.getpid()}"
-        try:
-            with open(tmp, "w") as fh:
-                json.dump(doc, fh, indent=1)
-                fh.write("\n")
-            os.replace(tmp, p)
-        except OSError as error:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-            raise BadInputError(f"{p!r}: cannot write ({error.strerror or error})") from None
-        return p
-
-    def frames(self) -> Any:
+    def frames(self) -> pd.DataFrame:
         """One row per series/load/repeat: where it was read and what was measured.
 
         Columns: ``series, load, repeat, source, usable, creeping, t_applied_s, t_removed_s,
@@ -692,33 +533,17 @@ class IdentifyResult:
         start; windows half-open), the increments ``ux_mm .. thz_deg``, ``fx_N .. mz_Nmm`` and
         ``note``. Unusable repeats have NaN increments and say why in ``note``.
         """
-        import numpy as np
-        import pandas as pd
+        from reduction.result_frames import segment_frame
 
-        from kneerig.conventions import DOF_REPORT_NAMES, WRENCH_REPORT_NAMES
+        return segment_frame(self.identification.measurement)
 
-        rows = []
-        for r in self.identification.measurement.segment_table():  # times: s from the session start
-            row = {k: r[k] for k in ("series", "load", "repeat", "source", "usable", "creeping")}
-            row["t_applied_s"] = r["t_applied_s"]
-            row["t_removed_s"] = np.nan if r["t_removed_s"] is None else r["t_removed_s"]
-            row["baseline_start_s"], row["baseline_stop_s"] = r["baseline_s"]
-            row["window_start_s"], row["window_stop_s"] = r["window_s"]
-            dq = r.get("dq_mm_deg") or [np.nan] * 6
-            df = r.get("df_N_Nmm") or [np.nan] * 6
-            row.update(zip(DOF_REPORT_NAMES, dq))
-            row.update(zip(WRENCH_REPORT_NAMES, df))
-            row["note"] = r["note"]
-            rows.append(row)
-        return pd.DataFrame(rows)
-
-    def knee(self) -> Any:
+    def knee(self) -> Knee:
         """The identified knee as a :class:`knee_model.knee.Knee` (what ``--stiffness`` loads)."""
         from knee_model.knee import knee_from_dict
 
         return knee_from_dict(self.to_dict(), source=f"identification of {self.identification.input_path}")
 
-    def _diag(self, K: Any) -> str:
+    def _diag(self, K: np.ndarray) -> str:
         d = [float(x) for x in K.diagonal()]
         return ("[" + ", ".join(f"{x:.4g}" for x in d[:3]) + "] N/mm, ["
                 + ", ".join(f"{x:.4g}" for x in d[3:]) + "] N mm/rad")
@@ -748,8 +573,68 @@ class IdentifyResult:
                 f"{len(self.identification.warnings)} warning(s)<ul>{warns}</ul>")
 
 
-def identify(recording: Any, method: str | None = None, **options: Any) -> IdentifyResult:
-    """Identify the knee stiffness from a recording (``kneerig identify`` as a function).
+def _save_document(doc: dict[str, Any], path: str | os.PathLike[str], *, force: bool) -> str:
+    """``doc`` as JSON at ``path`` through the output layer (what ``--out`` does)."""
+    from kneerig.outputs import transaction
+
+    p = os.fspath(path)
+    with transaction(force=force) as tx:
+        tx.path("path", p)
+        tx.write_text("path", p, json.dumps(doc, indent=1) + "\n")
+    return p
+
+
+class LaxityIdentifyResult:
+    """A laxity identification (:func:`identify` of a recording written by ``kneerig import
+    simvitro``): the tangent stiffness per flexion angle.
+
+    Attributes
+    ----------
+    laxity : reduction.laxity.LaxityResult
+        Everything the laxity reduction computed (``.flexion``, ``.table``).
+    warnings : list of str
+    """
+
+    kind = "laxity"
+
+    def __init__(self, reduction: Reduction) -> None:
+        self._reduction = reduction
+        self.laxity: LaxityResult = reduction.laxity
+
+    @property
+    def warnings(self) -> list[str]:
+        return self._reduction.warnings
+
+    @property
+    def table(self) -> pd.DataFrame:
+        """One row per hold: the end-of-hold loads and displacements (``kneerig laxity --csv``)."""
+        return self.laxity.table
+
+    def to_dict(self) -> dict[str, Any]:
+        """The result document: exactly what ``kneerig identify --json`` prints (a copy)."""
+        return copy.deepcopy(self._reduction.document)
+
+    def save(self, path: str | os.PathLike[str], *, force: bool = False) -> str:
+        """Write :meth:`to_dict` as JSON, as ``identify --out`` does; refuses an existing
+        ``path`` unless ``force``. Returns the path written."""
+        return _save_document(self.to_dict(), path, force=force)
+
+    def __repr__(self) -> str:
+        flex = ", ".join(f"{fs.flexion_deg:.0f}" for fs in self.laxity.flexion)
+        n = len(self.warnings)
+        return (f"<kneerig LaxityIdentifyResult: tangent stiffness at flexion {flex} deg; "
+                f"{n} warning{'s' if n != 1 else ''} (.warnings); .to_dict(), .save(path), .table>")
+
+
+def identify(recording: str | os.PathLike[str] | Recording, method: str | None = None,
+             **options: Any) -> IdentifyResult | LaxityIdentifyResult:
+    """Identify whatever recording it is given (``kneerig identify`` as a function).
+
+    A voltage session gives the stiffness (:class:`IdentifyResult`); a recording written by
+    ``kneerig import simvitro`` the tangent stiffness per flexion angle
+    (:class:`LaxityIdentifyResult`), where the volts-reduction options are ignored with a
+    warning naming them. Both come from :func:`reduction.entry.identify_any`, as the command's
+    and ``batch identify``'s do.
 
     Parameters
     ----------
@@ -766,25 +651,40 @@ def identify(recording: Any, method: str | None = None, **options: Any) -> Ident
 
     Returns
     -------
-    IdentifyResult
+    IdentifyResult or LaxityIdentifyResult
+
+    Examples
+    --------
+    >>> import kneerig
+    >>> res = kneerig.identify("recordings/loch1992_reference.mcap")
+    >>> res.kind, res.to_dict()["format"]
+    ('stiffness', 'kneerig.stiffness_result.v1')
     """
+    import warnings
+
     from kneerig.errors import BadInputError
-    from reduction.identify import identify_recording
+    from reduction.entry import identify_any
 
     path = recording.path if isinstance(recording, Recording) else os.fspath(recording)
-    if "calibration" in options:  # the ISL calibration's keyword (issue 13)
+    if "calibration" in options:  # the ISL calibration's keyword
         if "calibration_file" in options:
             raise BadInputError("identify(): give calibration or calibration_file, not both")
         cal = options.pop("calibration")
         options["calibration_file"] = None if cal is None else os.fspath(cal)
     try:
-        return IdentifyResult(identify_recording(path, options=_identify_options(method, options)))
+        reduction = identify_any(path, options=_identify_options(method, options))
     except BadInputError as error:  # the code serves the CLI too: name the keyword, not the flag
         text = str(error)
         for flag, keyword in _IDENTIFY_KEYWORDS.items():
             text = re.sub(rf"(?<![\w-]){re.escape(flag)}(?![\w-])", keyword, text)
         error.args = (text,)
         raise
+    if reduction.ignored:
+        warnings.warn(f"{', '.join(reduction.ignored)} ignored: they set the volts reduction, not the "
+                      "laxity one", stacklevel=2)
+    if reduction.kind == "laxity":
+        return LaxityIdentifyResult(reduction)
+    return IdentifyResult(reduction.identification, reduction.document)
 
 
 def calibrate_isl(session: str | os.PathLike[str], *, parameters: list[str] | None = None,
@@ -809,10 +709,10 @@ def calibrate_isl(session: str | os.PathLike[str], *, parameters: list[str] | No
         pose errors, resolution, accuracy).
     """
     from acquisition.isl_calibration_file import dumps
-    from kneerig.outputs import OutputTransaction
+    from kneerig.outputs import transaction
     from reduction.isl_calibration import calibrate_session, calibration_document
 
-    with OutputTransaction(inputs=[("session", session)], force=force) as tx:
+    with transaction(inputs=[("session", session)], force=force) as tx:
         if out is not None:
             tx.path("out", out)
         doc = calibration_document(*calibrate_session(os.fspath(session), parameters=parameters))
@@ -832,7 +732,7 @@ _IDENTIFY_KEYWORDS = {
 }
 
 
-def _identify_options(method: str | None, options: dict[str, Any]) -> Any:
+def _identify_options(method: str | None, options: dict[str, Any]) -> IdentifyOptions:
     """:class:`reduction.identify.IdentifyOptions` from keyword options (as :func:`identify`)."""
     from kneerig.errors import BadInputError
     from reduction.options import IdentifyOptions
@@ -853,9 +753,103 @@ def _identify_options(method: str | None, options: dict[str, Any]) -> Any:
 
 
 # --------------------------------------------------------------------------------------------
+# simulation
+# --------------------------------------------------------------------------------------------
+def simulate(out: str | os.PathLike[str], **options: Any) -> Recording:
+    """``kneerig simulate`` as a function: simulate the paper's experiment into ``out``.
+
+    Parameters
+    ----------
+    out : str or os.PathLike
+        The recording to write (an existing one only with ``force=True``; it is replaced only
+        when the new session completed, as the command does).
+    **options
+        The command's options by their names (``kneerig simulate --help``): ``seed``,
+        ``rate_hz``, ``noise``, ``hold_s``, ``baseline_s``, ``recovery_s``, ``settle_s``,
+        ``repeats``, ``series`` (``"intact,acl_cut"`` or a list), ``loads`` (``[0, 1, ...]``),
+        ``magnitudes_intact``, ``magnitudes_acl_cut`` (6 numbers), ``nonlinearity``,
+        ``block_s``, ``isl_seed``, ``specimen`` and ``calibration`` (paths), ``start``,
+        ``force``; checked by the command's own bounds.
+
+    Returns
+    -------
+    Recording
+        The written recording (its :attr:`Recording.truth` is the simulation's truth).
+
+    Examples
+    --------
+    >>> import os, tempfile, kneerig
+    >>> out = os.path.join(tempfile.mkdtemp(), "sim.mcap")
+    >>> rec = kneerig.simulate(out, rate_hz=20, noise="none", loads=[0], repeats=1, hold_s=2,
+    ...                        settle_s=1, recovery_s=1, baseline_s=1)
+    >>> sorted(rec.truth)[:3], rec.events.kind.value_counts()["load_applied"]
+    (['K_acl_rad', 'K_joint_rad', 'K_layer_rad'], np.int64(2))
+    """
+    from kneerig.errors import KneerigError
+    from kneerig.keywords import command_parser, namespace_from_keywords
+    from recordings import cli as recordings_cli
+
+    parser = command_parser(recordings_cli.register, "simulate")
+    args = namespace_from_keywords(parser, ["--out", os.fspath(out)],
+                                   {k: os.fspath(v) if isinstance(v, os.PathLike) else v
+                                    for k, v in options.items()},
+                                   exclude=("out", "realtime", "speed"), what="simulate")
+    code = recordings_cli.run_simulate(args)
+    if code:
+        raise KneerigError(f"simulate stopped (exit status {code}); {os.fspath(out)} is as the command left it")
+    return Recording(out)
+
+
+def simulate_cohort(out_dir: str | os.PathLike[str], *, n: int, seed: int | None = None,
+                    rate_hz: float | None = None, **options: Any) -> list[str]:
+    """``kneerig simulate-cohort`` as a function: ``n`` specimens drawn around the paper's knee,
+    one recording each, ``out_dir/seedS_specimen_NNN.mcap``, all or none (the command's library
+    entry, :func:`recordings.cohort.simulate_cohort`).
+
+    Parameters
+    ----------
+    out_dir : str or os.PathLike
+        Created if missing; existing specimen files only with ``force=True``.
+    n : int
+        Number of specimens.
+    seed : int, optional
+        The cohort's seed (each recording's seed derives from it; default: the command's).
+    rate_hz : float, optional
+        Sampling rate (default: the command's).
+    **options
+        The command's other options by their names: ``noise``, ``block_s``, ``settle_s``,
+        ``force``.
+
+    Returns
+    -------
+    list of str
+        The recordings written, in specimen order (``catalog(out_dir)`` describes them).
+
+    Examples
+    --------
+    >>> import tempfile, kneerig
+    >>> paths = kneerig.simulate_cohort(tempfile.mkdtemp(), n=2, seed=1, rate_hz=10, settle_s=1)
+    >>> [p.rsplit("/", 1)[1] for p in paths]
+    ['seed1_specimen_000.mcap', 'seed1_specimen_001.mcap']
+    """
+    from kneerig.keywords import command_parser, namespace_from_keywords
+    from recordings import cohort_cli
+    from recordings.cohort import simulate_cohort as _simulate_cohort
+
+    # the command's options (defaults and bounds) by their names, then the command's library entry
+    parser = command_parser(cohort_cli.register, "simulate-cohort")
+    given = {"n": n, **({} if seed is None else {"seed": seed}),
+             **({} if rate_hz is None else {"rate_hz": rate_hz}), **options}
+    args = namespace_from_keywords(parser, ["--n", "1", "--out", os.fspath(out_dir)], given,
+                                   exclude=("out",), what="simulate_cohort")
+    return list(_simulate_cohort(args.out, n=args.n, seed=args.seed, rate_hz=args.rate_hz, noise=args.noise,
+                                 block_s=args.block_s, settle_s=args.settle_s, force=args.force))
+
+
+# --------------------------------------------------------------------------------------------
 # studies: catalog, batch identification, study tables
 # --------------------------------------------------------------------------------------------
-def catalog(*paths: str | os.PathLike[str], sha256: bool = True, check: bool = False) -> Any:
+def catalog(*paths: str | os.PathLike[str], sha256: bool = True, check: bool = False) -> pd.DataFrame:
     """The catalog of every ``*.mcap`` under ``paths`` as a DataFrame (``kneerig catalog``;
     columns :data:`recordings.catalog.COLUMNS`; summary and metadata records only unless
     ``check``)."""
@@ -865,22 +859,39 @@ def catalog(*paths: str | os.PathLike[str], sha256: bool = True, check: bool = F
     return catalog_frame(_catalog(paths, sha256=sha256, check=check))
 
 
-def batch_identify(inputs: Any, out: str | os.PathLike[str], *, executor: str = "processes",
+def batch_identify(inputs: str | os.PathLike[str] | pd.DataFrame | list[str | os.PathLike[str] | pd.DataFrame],
+                   out: str | os.PathLike[str], *, executor: str = "processes",
                    workers: int | None = None, scheduler: str | None = None,
                    progress: bool = False, method: str | None = None, **options: Any) -> dict[str, Any]:
     """``kneerig batch identify`` as a function: ``{"computed", "cached", "failed", "results"}``.
 
-    ``inputs``: a path or a list of catalogs, directories and recordings; ``method`` and
-    ``**options`` as :func:`identify`; see :func:`reduction.batch.batch_identify`.
+    ``inputs``: a path, a catalog DataFrame (:func:`catalog`: its ``path`` column), or a list
+    of catalogs (files or DataFrames), directories and recordings, handed to
+    :func:`reduction.batch.batch_identify`; ``method`` and ``**options`` as :func:`identify`.
+
+    Examples
+    --------
+    >>> import tempfile, kneerig
+    >>> study = tempfile.mkdtemp()
+    >>> paths = kneerig.simulate_cohort(study + "/recs", n=2, seed=2, rate_hz=10, settle_s=1)
+    >>> report = kneerig.batch_identify(kneerig.catalog(study + "/recs"), study + "/out",
+    ...                                 executor="serial")
+    >>> report["computed"], report["failed"]
+    (2, 0)
+    >>> len(kneerig.study_recordings(study + "/out")) > 0
+    True
     """
     from reduction.batch import batch_identify as _batch
 
-    items = [os.fspath(inputs)] if isinstance(inputs, (str, os.PathLike)) else [os.fspath(i) for i in inputs]
+    if isinstance(inputs, (list, tuple)):
+        items = [i if hasattr(i, "columns") else os.fspath(i) for i in inputs]
+    else:  # one path, or one catalog DataFrame (the batch resolves its path column)
+        items = [inputs if hasattr(inputs, "columns") else os.fspath(inputs)]
     return _batch(items, out, options=_identify_options(method, options), executor=executor,
                   workers=workers, scheduler=scheduler, progress=progress).to_dict()
 
 
-def study_recordings(directory: str | os.PathLike[str]) -> Any:
+def study_recordings(directory: str | os.PathLike[str]) -> pd.DataFrame:
     """Every identified term of every recording of a batch directory (tidy DataFrame:
     ``stem, specimen, side, condition, flexion_deg, method, series, term, value``)."""
     from reduction.study import load_study
@@ -888,15 +899,16 @@ def study_recordings(directory: str | os.PathLike[str]) -> Any:
     return load_study(directory)[0]
 
 
-def study_summary(directory: str | os.PathLike[str], *, by: Any = ("series", "flexion")) -> Any:
+def study_summary(directory: str | os.PathLike[str], *,
+                  by: tuple[str, ...] | list[str] = ("series", "flexion")) -> pd.DataFrame:
     """Mean, SD and t-based 95% CI of every term per group, across specimens (``kneerig study``)."""
     from reduction.study import study_tables
 
     return study_tables(directory, by=by).summary
 
 
-def study_paired(directory: str | os.PathLike[str], *, by: Any = ("series", "flexion"),
-                 pair: Any = ("intact", "acl_cut")) -> Any:
+def study_paired(directory: str | os.PathLike[str], *, by: tuple[str, ...] | list[str] = ("series", "flexion"),
+                 pair: tuple[str, str] = ("intact", "acl_cut")) -> pd.DataFrame:
     """Statistics of the per-specimen differences ``pair[0] - pair[1]`` of every term."""
     from reduction.study import study_tables
 
@@ -906,7 +918,12 @@ def study_paired(directory: str | os.PathLike[str], *, by: Any = ("series", "fle
 # --------------------------------------------------------------------------------------------
 # the model
 # --------------------------------------------------------------------------------------------
-def load_knee(path: str | os.PathLike[str] | None = None) -> Any:
+KneeLike = Any
+"""What the model functions take as ``knee``: a :class:`knee_model.knee.Knee`, an
+:class:`IdentifyResult`, a JSON path, or None (the paper's knee)."""
+
+
+def load_knee(path: str | os.PathLike[str] | None = None) -> Knee:
     """A :class:`knee_model.knee.Knee` from JSON (``None``: the paper's knee); see
     :func:`knee_model.knee.load_knee`."""
     from knee_model.knee import load_knee as _load_knee
@@ -914,7 +931,7 @@ def load_knee(path: str | os.PathLike[str] | None = None) -> Any:
     return _load_knee(path)
 
 
-def _as_knee(knee: Any) -> Any:
+def _as_knee(knee: KneeLike) -> Knee:
     from knee_model.knee import Knee
 
     if isinstance(knee, Knee):
@@ -924,32 +941,78 @@ def _as_knee(knee: Any) -> Any:
     return load_knee(knee)
 
 
-def predict(knee: Any, f: Any, *, slack_mm: float | None = None) -> Any:
+def _covariance(knee: KneeLike) -> np.ndarray | None:
+    """The K_knee covariance ``knee`` carries (an lsq identification, a knee file), or None."""
+    from knee_model.draws import covariance_from_doc
+
+    if isinstance(knee, IdentifyResult):
+        return covariance_from_doc(knee.to_dict(), source="the identification")
+    if isinstance(knee, (str, os.PathLike)):
+        from kneerig.jsonio import load_json_file
+
+        path = os.fspath(knee)
+        return covariance_from_doc(load_json_file(path, what="knee"), source=path)
+    return None
+
+
+def predict(knee: KneeLike, f: Any, *, slack_mm: float | None = None) -> Predictions:
     """The model's response to load increment(s) ``f`` (``(6,)`` or ``(n, 6)``, N and N mm).
 
     ``knee`` is a Knee, an :class:`IdentifyResult`, a JSON path, or ``None`` (the paper's knee).
     Returns :class:`knee_model.predict.Predictions` (``q`` in mm, rad; ``.case(i)`` in mm, deg).
+
+    Examples
+    --------
+    >>> import kneerig
+    >>> p = kneerig.predict(None, [55, 0, 0, 0, 0, 0])
+    >>> round(p.case(0)["ux_mm"], 3), round(p.case(0)["graft_force_N"], 1)
+    (2.036, 36.7)
     """
     from knee_model.predict import predict as _predict
 
     return _predict(_as_knee(knee), f, slack_mm=slack_mm)
 
 
-def cases(knee: Any = None) -> list[Any]:
+def cases(knee: KneeLike = None) -> list[Case]:
     """The five Table 1 cases for ``knee`` (as :func:`predict`); see :func:`knee_model.cases.table1_cases`."""
     from knee_model.cases import table1_cases
 
     return table1_cases(_as_knee(knee))
 
 
-def sweep(knee: Any, parameter: str, values: Any, f: Any, *, slack_mm: float | None = None) -> Any:
+def table1(knee: KneeLike = None, *, draws: int = 0, seed: int | None = None) -> pd.DataFrame:
+    """Table 1 as a DataFrame: one row per case (index ``case`` 1..5), columns ``name``, the
+    motion ``ux_mm .. thz_deg``, ``graft_force_N`` and ``contact_force_1_N`` ..; with
+    ``draws > 0`` also ``X_sd``, ``X_p2_5``, ``X_p97_5`` of each over Monte Carlo draws of
+    K_knee from the knee's covariance (an lsq :class:`IdentifyResult` or a knee file with
+    ``K_knee_cov``); see :func:`knee_model.tables.table1_frame`.
+
+    Examples
+    --------
+    >>> import kneerig
+    >>> t = kneerig.table1()
+    >>> t.loc[1, "name"], round(float(t.loc[1, "ux_mm"]), 3), round(float(t.loc[1, "graft_force_N"]), 1)
+    ('intact', 2.036, 36.7)
+    >>> res = kneerig.identify("recordings/loch1992_reference.mcap", method="lsq")
+    >>> spread = kneerig.table1(res, draws=200, seed=1)
+    >>> bool((spread["ux_mm_sd"] > 0).all()), "graft_force_N_p97_5" in spread
+    (True, True)
+    """
+    from knee_model.tables import table1_frame
+
+    cov = _covariance(knee) if draws else None
+    return table1_frame(_as_knee(knee), cov=cov, draws=draws, seed=seed)
+
+
+def sweep(knee: KneeLike, parameter: str, values: Any, f: Any, *,
+          slack_mm: float | None = None) -> pd.DataFrame:
     """A one-parameter sweep as a DataFrame; see :func:`knee_model.sweep.sweep`."""
     from knee_model.sweep import sweep as _sweep
 
     return _sweep(_as_knee(knee), parameter, values, f, slack_mm=slack_mm)
 
 
-def generalized_force(**kwargs: Any) -> Any:
+def generalized_force(**kwargs: Any) -> np.ndarray:
     """eq 6: a force at a tibial point plus a moment -> f at the tibial origin; see
     :func:`knee_model.predict.generalized_force`."""
     from knee_model.predict import generalized_force as _generalized_force
@@ -957,6 +1020,7 @@ def generalized_force(**kwargs: Any) -> Any:
     return _generalized_force(**kwargs)
 
 
-__all__ = ["Recording", "open_recording", "IdentifyResult", "identify", "calibrate_isl", "load_knee", "predict",
-           "cases", "sweep", "generalized_force"]
+__all__ = ["Recording", "Hold", "open_recording", "IdentifyResult", "LaxityIdentifyResult", "identify",
+           "calibrate_isl", "load_knee", "predict", "cases", "table1", "sweep", "generalized_force",
+           "simulate", "simulate_cohort"]
 __all__ += ["catalog", "batch_identify", "study_recordings", "study_summary", "study_paired"]

@@ -86,7 +86,10 @@ def test_imported_recording_checks_clean_and_identify_does_laxity(imported, caps
     cap = capsys.readouterr()
     got = json.loads(cap.out)
     assert got["reduction"] == "laxity" and "laxity" in got["note"]
-    assert {k: v for k, v in got.items() if k not in ("reduction", "note")} == want
+    assert {k: v for k, v in got.items() if k not in ("reduction", "note", "provenance")} == want
+    import hashlib
+
+    assert got["provenance"]["input_sha256"] == hashlib.sha256(out.read_bytes()).hexdigest()
     assert "imported simVITRO recording: tangent stiffness per flexion angle (laxity)" in cap.err
     assert main(["identify", str(out)]) == 0  # text report: the laxity table
     cap = capsys.readouterr()
