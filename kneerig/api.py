@@ -25,7 +25,6 @@ import copy
 import dataclasses
 import json
 import os
-import re
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -671,14 +670,8 @@ def identify(recording: str | os.PathLike[str] | Recording, method: str | None =
             raise BadInputError("identify(): give calibration or calibration_file, not both")
         cal = options.pop("calibration")
         options["calibration_file"] = None if cal is None else os.fspath(cal)
-    try:
-        reduction = identify_any(path, options=_identify_options(method, options))
-    except BadInputError as error:  # the code serves the CLI too: name the keyword, not the flag
-        text = str(error)
-        for flag, keyword in _IDENTIFY_KEYWORDS.items():
-            text = re.sub(rf"(?<![\w-]){re.escape(flag)}(?![\w-])", keyword, text)
-        error.args = (text,)
-        raise
+    # the options' errors name their fields: the keywords (kneerig.errors.OptionError)
+    reduction = identify_any(path, options=_identify_options(method, options))
     if reduction.ignored:
         warnings.warn(f"{', '.join(reduction.ignored)} ignored: they set the volts reduction, not the "
                       "laxity one", stacklevel=2)
@@ -719,17 +712,6 @@ def calibrate_isl(session: str | os.PathLike[str], *, parameters: list[str] | No
         if out is not None:
             tx.write_text("out", out, dumps(doc))
     return doc
-
-
-# identify's flags -> identify()'s keywords (the options' messages name the flags)
-_IDENTIFY_KEYWORDS = {
-    "--method": "method", "--window-s": "window_s", "--baseline-s": "baseline_s",
-    "--threshold-mm": "threshold_mm", "--threshold-deg": "threshold_deg",
-    "--assume-diagonal-mm": "assume_diagonal_mm", "--assume-diagonal-deg": "assume_diagonal_deg",
-    "--creep-mm-per-s": "creep_mm_per_s", "--creep-deg-per-s": "creep_deg_per_s",
-    "--calibration": "calibration_file", "--geometry": "geometry_file",
-    "--no-validate-crcs": "validate_crcs=False",
-}
 
 
 def _identify_options(method: str | None, options: dict[str, Any]) -> IdentifyOptions:
