@@ -20,7 +20,8 @@ What is drawn (entity paths under ``/knee``; femoral frame = world, mm)
   (:data:`LOAD_MM_PER_N` mm per N) and, if non-zero, the moment vector
   (:data:`MOMENT_MM_PER_NMM` mm per N mm).
 - ``plots/...``: the true (not exaggerated) motion (mm, deg), graft and contact forces (N) and,
-  for a sweep, the swept value, as scalars on the same timeline; ``log``: one text line per step.
+  for a sweep, the swept value, as scalars on the same timeline: the discrete Table 1 cases
+  (and a single prediction) as points, a sweep as lines; ``log``: one text line per step.
 
 Timelines: ``case`` (sequence = Table 1 case number, or 1 for a single prediction) or
 ``sweep_step`` (0 .. n_values-1).
@@ -222,16 +223,19 @@ def _log_scene(rec: Any, data: _Steps, *, timeline: str, exaggerate: float,
                      columns=rr.Arrows3D.columns(origins=np.array(a_orig), vectors=np.array(a_vec),
                                                  colors=a_col, labels=a_lab).partition(a_len))
 
-    # ---- plots (true values) -----------------------------------------------------------------
+    # ---- plots (true values): discrete cases as unjoined points, a sweep as lines -----------
+    points = sweep is None
     viz.send_sequence_scalars(rec, "plots/motion/translation_mm", data.steps, data.q[:, :3],
-                              timeline=timeline, names=["ux (mm)", "uy (mm)", "uz (mm)"])
+                              timeline=timeline, names=["ux (mm)", "uy (mm)", "uz (mm)"],
+                              points=points)
     viz.send_sequence_scalars(rec, "plots/motion/rotation_deg", data.steps,
                               data.q[:, 3:] * DEG_PER_RAD, timeline=timeline,
-                              names=["thx (deg)", "thy (deg)", "thz (deg)"])
+                              names=["thx (deg)", "thy (deg)", "thz (deg)"], points=points)
     forces = np.column_stack([data.graft_force, data.contact_forces])
     viz.send_sequence_scalars(rec, "plots/forces_N", data.steps, forces, timeline=timeline,
                               names=["graft force (N)"]
-                              + [f"contact force {j + 1} (N)" for j in range(n_pts)])
+                              + [f"contact force {j + 1} (N)" for j in range(n_pts)],
+                              points=points)
     if sweep is not None:
         key, values = sweep
         viz.send_sequence_scalars(rec, f"plots/sweep/{key}", data.steps,
@@ -271,11 +275,11 @@ def _check_exaggeration(exaggerate: float) -> float:
 
 
 def _write(path: Any, data: _Steps, *, timeline: str, exaggerate: float,
-           sweep: tuple[str, np.ndarray] | None) -> None:
+           sweep: tuple[str, np.ndarray] | None, name: str) -> None:
     from kneerig import viz
 
     exaggerate = _check_exaggeration(exaggerate)
-    with viz.open_stream(path, blueprint=_blueprint(timeline, sweep is not None)) as rec:
+    with viz.open_stream(path, blueprint=_blueprint(timeline, sweep is not None), name=name) as rec:
         _log_scene(rec, data, timeline=timeline, exaggerate=exaggerate, sweep=sweep)
 
 
@@ -333,7 +337,8 @@ def save_cases_scene(path: Any, *, cases: Sequence[Any],
         normals=cart.normals,
         contact_forces=np.concatenate([p.contact_forces_N for p in preds]),
     )
-    _write(path, data, timeline="case", exaggerate=exaggerate, sweep=None)
+    _write(path, data, timeline="case", exaggerate=exaggerate, sweep=None,
+           name=f"model: Table 1 cases ({getattr(ref, 'source', '') or 'knee'})")
 
 
 def save_prediction_scene(path: Any, *, knee: Any, predictions: Any, labels: Sequence[str],
@@ -378,7 +383,8 @@ def save_prediction_scene(path: Any, *, knee: Any, predictions: Any, labels: Seq
         normals=knee.cartilage.normals, contact_forces=predictions.contact_forces_N,
     )
     _write(path, data, timeline="sweep_step" if sweep is not None else "case",
-           exaggerate=exaggerate, sweep=sweep)
+           exaggerate=exaggerate, sweep=sweep,
+           name=f"model: sweep of {sweep[0]}" if sweep is not None else "model: prediction")
 
 
 __all__ = ["save_cases_scene", "save_prediction_scene", "graft_colors", "CONDYLE_RADIUS_MM",

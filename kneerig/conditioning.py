@@ -50,7 +50,8 @@ def balance(A: np.ndarray, *, row_rotational: Sequence[bool] | None = None,
     of kind ``"load"`` with moments in N m; other kinds are left as they are.
 
     ``A[i, j]`` is in (row unit) per (column unit) when ``cols`` is ``"per_load"``: then the column
-    scale is inverted (a compliance's column per N mm becomes per N m).
+    scale is inverted (a compliance's column per N mm becomes per N m); likewise
+    ``"per_displacement"`` (a stiffness's column per rad becomes per degree).
     """
     B = np.array(A, dtype=float, copy=True)
     if B.ndim != 2:
@@ -66,6 +67,8 @@ def balance(A: np.ndarray, *, row_rotational: Sequence[bool] | None = None,
             return np.where(rot, 1.0 / _PER_NMM_AS_NM, 1.0)
         if kind == "per_load":
             return np.where(rot, _PER_NMM_AS_NM, 1.0)
+        if kind == "per_displacement":
+            return np.where(rot, 1.0 / DEG_PER_RAD, 1.0)
         return np.ones(n)
 
     B *= scale(rows, row_rotational, B.shape[0])[:, None]

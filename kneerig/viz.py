@@ -133,6 +133,7 @@ def open_stream(
     recording_id: str | None = None,
     application_id: str = APPLICATION_ID,
     serve_forever: bool = True,
+    name: str | None = None,
 ) -> Iterator[Any]:
     """A ``rerun.RecordingStream`` (not the global one) sending to ``target``.
 
@@ -146,6 +147,9 @@ def open_stream(
         Fixed recording id (default: a random one).
     serve_forever : bool
         For ``serve``: after the body, keep the server up until Ctrl-C.
+    name : str, optional
+        The recording's name in the viewer's source list (:func:`name_recording`; default:
+        the application id).
 
     Notes
     -----
@@ -185,6 +189,8 @@ def open_stream(
     try:
         rec = rr.RecordingStream(application_id, recording_id=recording_id, send_properties=False)
         rec.set_log_time_enabled(False)
+        if name is None:  # (a saved file's own name may be a staged temporary one)
+            name = application_id
         ok = False
         try:
             if target.mode == "save":
@@ -206,6 +212,7 @@ def open_stream(
                 rec.set_sinks(sink, default_blueprint=blueprint)
                 print(f"serving on {sink.uri} (127.0.0.1 only); connect with `rerun --connect "
                       f"{sink.uri}`; Ctrl-C to stop", file=sys.stderr)
+            name_recording(rec, name)  # after the sink: the viewer lists it by this name
             try:
                 yield rec
                 if target.mode == "save":
@@ -261,6 +268,17 @@ def open_stream(
 # --------------------------------------------------------------------------------------------
 # logging helpers
 # --------------------------------------------------------------------------------------------
+def name_recording(rec: Any, name: str) -> None:
+    """Give ``rec`` the name the viewer lists it under (rerun's recording property ``name``;
+    without it every kneerig recording is listed as "<unknown>")."""
+    rec.send_recording_name(str(name))
+
+
+def recording_label(path: Any) -> str:
+    """The file name of a recording ``path`` (what a view's name says it shows)."""
+    return os.path.basename(os.fspath(path))
+
+
 def series_style(rec: Any, entity_path: str, *, names: Sequence[str],
                  colors: Sequence[Sequence[int]] | None = None, points: bool = False) -> None:
     """Static series names (with units) and colours of a scalar entity (lines or points)."""
@@ -340,15 +358,17 @@ def _slice_time_columns(t: np.ndarray, timeline: str, step: int) -> list[Any]:
 
 
 def send_sequence_scalars(rec: Any, entity_path: str, steps: np.ndarray, values: np.ndarray, *,
-                          timeline: str, names: Sequence[str] | None = None) -> None:
-    """Like :func:`send_scalars` on an integer sequence timeline (one row per step)."""
+                          timeline: str, names: Sequence[str] | None = None,
+                          points: bool = False) -> None:
+    """Like :func:`send_scalars` on an integer sequence timeline (one row per step);
+    ``points``: drawn as unjoined points (discrete cases), not lines."""
     import numpy as np
     import rerun as rr
 
     s = np.asarray(steps, dtype=np.int64).reshape(-1)
     v = np.asarray(values, dtype=np.float64)
     if names is not None:
-        series_style(rec, entity_path, names=names)
+        series_style(rec, entity_path, names=names, points=points)
     for start in range(0, s.shape[0], SLICE_ROWS):
         stop = start + SLICE_ROWS
         rec.send_columns(entity_path, indexes=[rr.TimeColumn(timeline, sequence=s[start:stop])],
@@ -390,13 +410,30 @@ def lerp_colors(values: np.ndarray, *, vmax: float, low: Sequence[int] = GREY,
 # --------------------------------------------------------------------------------------------
 # blueprints
 # --------------------------------------------------------------------------------------------
+def whole_range_axis() -> Any:
+    """A time axis that spans the whole recording (``rrb.TimeAxis`` with both ends infinite):
+    a plot opens on the whole session, not on a window at its end."""
+    import rerun.blueprint as rrb
+
+    return rrb.TimeAxis(view_range=rrb.TimeRange(start=rrb.TimeRangeBoundary.infinite(),
+                                                 end=rrb.TimeRangeBoundary.infinite()))
+
+
+def series_view(origin: str, name: str, **kwargs: Any) -> Any:
+    """A ``TimeSeriesView`` of ``origin`` that opens on the whole recording
+    (:func:`whole_range_axis`)."""
+    import rerun.blueprint as rrb
+
+    return rrb.TimeSeriesView(origin=origin, name=name, axis_x=whole_range_axis(), **kwargs)
+
+
 def scene_blueprint(*, scene_origin: str, plot_origins: Sequence[tuple[str, str]],
                     log_origin: str | None = None, extra: Sequence[Any] = (),
                     timeline: str | None = None) -> Any:
     """3D scene on the left; time series (one view per ``(origin, name)``) and the log on the right."""
     import rerun.blueprint as rrb
 
-    right: list[Any] = [rrb.TimeSeriesView(origin=o, name=n) for o, n in plot_origins]
+    right: list[Any] = [series_view(o, n) for o, n in plot_origins]
     right.extend(extra)
     if log_origin is not None:
         right.append(rrb.TextLogView(origin=log_origin, name="events"))
@@ -426,4 +463,8 @@ __all__ = [
     "time_columns",
     "lerp_colors",
     "scene_blueprint",
+    "series_view",
+    "whole_range_axis",
+    "name_recording",
+    "recording_label",
 ]

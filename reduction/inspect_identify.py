@@ -11,11 +11,17 @@ What is written (timeline ``time`` = seconds from the session start, as ``kneeri
   the window (baseline at 0, read window at the measured increment dux), plus a text row with
   the window times and the increment dq (mm, deg) in ``identify/warnings``;
 - ``identify/U/<series>`` (mm/deg rows, loads as columns) and ``identify/U_sd/<series>``:
-  repeat averages and their SD as tensors (heat maps), with ``identify/repeats/<series>/<dof>``
-  scalars of each repeat's increment and ``identify/repeat_mean/<series>/<dof>`` their mean, on a
-  sequence timeline ``load`` (0..5 = fx..mz), to show the scatter about the average;
+  repeat averages and their SD as tensors (the numbers, for a reader of the file);
+- ``identify/repeats/{translation_mm,rotation_deg}/<series>``: each repeat's increment (points,
+  ``ux..uz`` in mm, ``thx..thz`` in deg) at the middle of its read window, on ``time`` like
+  every other plot, and ``identify/repeats/.../mean/<series>_<load>``: the repeats' mean (the
+  entry of U) as a flat line across that load's repeats, to show the scatter about the average;
 - ``identify/K/...``: ``K_joint_acl_cut``, ``K_knee``, ``K_joint_intact_predicted`` (and the
   measured intact K when identified) as tensors, in N, mm, rad blocks;
+- ``identify/heatmaps/{U,U_sd,K}/...``: the same matrices as labelled heat-map images
+  (:mod:`kneerig.figures`: DOF and load names with units, every value, a colour bar; K
+  unit-balanced on a signed log scale, so that its translational block is visible), which the
+  blueprint shows;
 - ``identify/warnings``: every warning of the identification as a WARN text row.
 
 Arrays
@@ -31,9 +37,10 @@ from typing import Any
 
 import numpy as np
 
-from kneerig.conventions import DEG_PER_RAD, DOF_REPORT_NAMES, NS_PER_S, WRENCH_NAMES
+from kneerig.conventions import DEG_PER_RAD, DOF_NAMES, DOF_REPORT_NAMES, NS_PER_S, WRENCH_NAMES
 
 _ROWS = DOF_REPORT_NAMES
+_DOFS = DOF_NAMES
 _LOADS = WRENCH_NAMES
 _SCALE = np.array([1.0, 1.0, 1.0, DEG_PER_RAD, DEG_PER_RAD, DEG_PER_RAD])
 
@@ -42,37 +49,59 @@ def _session_start_s(measurement: Any) -> float:
     return measurement.session_start_ns() / NS_PER_S  # recordings.recording_format.session_start_ns
 
 
+REPEATS_TIMELINE = "time"
+"""The timeline of the repeats plots: the one the blueprint's time panel shows."""
+_U_VIEWS = (("acl_cut", "U acl_cut (mm, deg)"), ("acl_cut_sd", "U SD acl_cut"),
+            ("intact", "U intact (mm, deg)"), ("intact_sd", "U SD intact"))
+_K_VIEWS = (("K_knee", "K_knee"), ("K_joint_acl_cut", "K_joint (acl_cut)"),
+            ("K_joint_intact_predicted", "K_joint intact predicted"),
+            ("K_joint_intact_measured", "K_joint intact measured"))
+
+
+def _heatmap_path(kind: str, name: str) -> str:
+    return f"identify/heatmaps/{kind}/{name}"
+
+
 def identify_blueprint() -> Any:
-    """Time series with windows beside U/K heat maps and the warnings."""
+    """Time series with windows beside U/K heat maps, the repeats and the warnings; every plot
+    opens on the whole session."""
     import rerun.blueprint as rrb
 
+    from kneerig.viz import series_view
+
+    def image(path: str, title: str) -> Any:
+        return rrb.Spatial2DView(origin="/" + path, name=title)
+
+    u_views = [image(_heatmap_path("U", n), t) for n, t in _U_VIEWS]
+    k_views = [image(_heatmap_path("K", n), t) for n, t in _K_VIEWS]
     return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Vertical(
-                rrb.TimeSeriesView(origin="/identify/series/translation_mm", name="q: translation (mm)"),
-                rrb.TimeSeriesView(origin="/identify/series/rotation_deg", name="q: rotation (deg)"),
-                rrb.TimeSeriesView(origin="/identify/series/force_N", name="force (N)"),
+                series_view("/identify/series/translation_mm", "q: translation (mm)"),
+                series_view("/identify/series/rotation_deg", "q: rotation (deg)"),
+                series_view("/identify/series/force_N", "force (N)"),
+                rrb.Tabs(
+                    series_view("/identify/repeats/translation_mm",
+                                "repeats per load: translation (mm)"),
+                    series_view("/identify/repeats/rotation_deg", "repeats per load: rotation (deg)"),
+                ),
                 rrb.TextLogView(origin="/identify/warnings", name="warnings and windows"),
+                row_shares=[2, 2, 2, 3, 2],
             ),
-            rrb.Vertical(
-                rrb.Tabs(*[rrb.TensorView(origin=o, name=n) for o, n in (
-                    ("/identify/U/acl_cut", "U acl_cut (mm, deg)"),
-                    ("/identify/U_sd/acl_cut", "U SD acl_cut"),
-                    ("/identify/U/intact", "U intact (mm, deg)"),
-                    ("/identify/U_sd/intact", "U SD intact"),
-                )]),
-                rrb.Tabs(*[rrb.TensorView(origin=o, name=n) for o, n in (
-                    ("/identify/K/K_joint_acl_cut", "K_joint (acl_cut)"),
-                    ("/identify/K/K_knee", "K_knee"),
-                    ("/identify/K/K_joint_intact_predicted", "K_joint intact predicted"),
-                    ("/identify/K/K_joint_intact_measured", "K_joint intact measured"),
-                )]),
-                rrb.TimeSeriesView(origin="/identify/repeats", name="repeats per load"),
-            ),
+            rrb.Vertical(rrb.Tabs(*u_views), rrb.Tabs(*k_views)),
+            column_shares=[1, 1],
         ),
         rrb.TimePanel(timeline="time"),
         collapse_panels=False,
     )
+
+
+def _log_heatmap(rec: Any, path: str, fig: Any) -> None:
+    import rerun as rr
+
+    from kneerig.figures import png_bytes
+
+    rec.log(path, rr.EncodedImage(contents=png_bytes(fig), media_type="image/png"), static=True)
 
 
 def save_identification(
@@ -103,7 +132,9 @@ def save_identification(
 
     m = result.measurement
     t0 = _session_start_s(m)
-    with viz.open_stream(path, blueprint=identify_blueprint()) as rec:
+    source = getattr(result, "input_path", "")
+    label = f"identification {viz.recording_label(source)}" if source else "identification"
+    with viz.open_stream(path, blueprint=identify_blueprint(), name=label) as rec:
         # ---- series: block-mean history calibrated with each series' T_eq ------------------
         t_h = m.history_t_s
         if times_s is not None and q is not None:
@@ -164,20 +195,38 @@ def save_identification(
                               levels=["INFO" if s.usable else "WARN" for s in m.segments])
 
         # ---- U, SD, repeats ------------------------------------------------------------------
+        from kneerig import figures
+
         for name, s in m.series.items():
-            rec.log(f"identify/U/{name}", rr.Tensor(s.U * _SCALE[:, None], dim_names=["dof", "load"]),
-                    static=True)
-            rec.log(f"identify/U_sd/{name}", rr.Tensor(np.nan_to_num(s.U_sd * _SCALE[:, None]),
-                                                      dim_names=["dof", "load"]), static=True)
-            for i, dof in enumerate(_ROWS):
-                loads = np.array([seg.load_index for seg in s.segments], dtype=np.int64)
-                values = np.array([seg.dq[i] * _SCALE[i] for seg in s.segments])
-                order = np.argsort(loads, kind="stable")
-                viz.send_sequence_scalars(rec, f"identify/repeats/{name}/{dof}", loads[order],
-                                          values[order], timeline="load", names=[f"{name} {dof}"])
-                viz.send_sequence_scalars(rec, f"identify/repeat_mean/{name}/{dof}",
-                                          np.arange(6), s.U[i] * _SCALE[i], timeline="load",
-                                          names=[f"{name} {dof} mean"])
+            U = s.U * _SCALE[:, None]
+            U_sd = np.nan_to_num(s.U_sd * _SCALE[:, None])
+            rec.log(f"identify/U/{name}", rr.Tensor(U, dim_names=["dof", "load"]), static=True)
+            rec.log(f"identify/U_sd/{name}", rr.Tensor(U_sd, dim_names=["dof", "load"]), static=True)
+            _log_heatmap(rec, _heatmap_path("U", name),
+                         figures.displacement_figure(U, title=f"U {name}: mean increment per load"))
+            _log_heatmap(rec, _heatmap_path("U", f"{name}_sd"),
+                         figures.displacement_figure(U_sd, title=f"U {name}: repeat SD"))
+            segs = [seg for seg in s.segments if seg.dq is not None]
+            if not segs:
+                continue
+            t_read = np.array([0.5 * (seg.window_s[0] + seg.window_s[1]) - t0 for seg in segs])
+            order = np.argsort(t_read, kind="stable")
+            segs = [segs[k] for k in order]
+            t_read = t_read[order]
+            dq = np.array([seg.dq * _SCALE for seg in segs])
+            for group, cols, unit in (("translation_mm", slice(0, 3), "mm"),
+                                      ("rotation_deg", slice(3, 6), "deg")):
+                dofs = _DOFS[cols]
+                viz.send_scalars(rec, f"identify/repeats/{group}/{name}", t_read, dq[:, cols],
+                                 names=[f"{name} {d} repeat ({unit})" for d in dofs],
+                                 timeline=REPEATS_TIMELINE, points=True)
+                for j in sorted({seg.load_index for seg in segs}):
+                    tj = t_read[[seg.load_index == j for seg in segs]]
+                    mean = U[cols, j]
+                    viz.send_scalars(rec, f"identify/repeats/{group}/mean/{name}_{_LOADS[j]}",
+                                     np.array([tj[0], tj[-1]]), np.vstack([mean, mean]),
+                                     names=[f"{name} {d} mean, load {_LOADS[j]} ({unit})" for d in dofs],
+                                     timeline=REPEATS_TIMELINE)
         # ---- stiffness matrices --------------------------------------------------------------
         mats = {"K_joint_acl_cut": result.K_joint_acl_cut, "K_knee": result.K_knee,
                 "K_joint_intact_predicted": result.K_joint_intact_predicted,
@@ -187,10 +236,13 @@ def save_identification(
         for key, K in mats.items():
             rec.log(f"identify/K/{key}", rr.Tensor(np.asarray(K, dtype=float), dim_names=["f", "q"]),
                     static=True)
+            if key in dict(_K_VIEWS):
+                _log_heatmap(rec, _heatmap_path("K", key),
+                             figures.stiffness_figure(K, title=f"{dict(_K_VIEWS)[key]}"))
         # ---- warnings --------------------------------------------------------------------------
         if result.warnings:
             viz.send_text_log(rec, "identify/warnings", np.zeros(len(result.warnings)),
                               list(result.warnings), levels=["WARN"] * len(result.warnings))
 
 
-__all__ = ["save_identification", "identify_blueprint"]
+__all__ = ["save_identification", "identify_blueprint", "REPEATS_TIMELINE"]

@@ -869,6 +869,9 @@ class LiveStream:
                      f"`rerun --connect {sink.uri}`")
             else:
                 self._pending = blueprint
+            from kneerig.viz import name_recording
+
+            name_recording(rec, "live view")  # the viewer's source list (a connect sink: buffered)
         self.rec = rec
         if attach:
             self.attach()

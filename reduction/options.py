@@ -139,7 +139,7 @@ class ReplayOptions:
     """``kneerig replay``'s numeric options (the drawing and display rates, the baseline)."""
 
     exaggerate: float = option(
-        20.0, flag="--exaggerate", type=bounded_float(0.0, MAX_EXAGGERATION, lo_open=True),
+        10.0, flag="--exaggerate", type=bounded_float(0.0, MAX_EXAGGERATION, lo_open=True),
         metavar="X",
         help=f"exaggeration of the drawn tibial motion (> 0 to {MAX_EXAGGERATION:g}; "
              "default: {default}): the tibia is drawn at T_eq pose(X q) and the ISL linkage at "

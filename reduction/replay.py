@@ -52,7 +52,7 @@ positions (:func:`acquisition.isl.joint_positions` of the calibration); ``rig/ti
 tibia holder, the 420 mm rod and the 95 mm loading ring (``acquisition.devices``) and the nominal
 applied point forces at their points of application while a load is on
 (``rig/tibia/applied_load``, 1 mm per N); ``rig/measured_force`` the measured force at the tibial
-origin (1 mm per N). Motion is exaggerated by ``exaggerate`` (default 20): the tibia is drawn at
+origin (1 mm per N). Motion is exaggerated by ``exaggerate`` (default 10): the tibia is drawn at
 ``T_eq pose(exaggerate * q)`` and the linkage at the ISL posture reaching it
 (:func:`acquisition.isl.reach`, batched Newton from ``theta_eq + exaggerate * (theta - theta_eq)``; where that pose is out of reach, that
 joint-space exaggeration itself).
@@ -604,20 +604,23 @@ class _Replayer:
 
 def replay_blueprint(*, extra: tuple[Any, ...] = ()) -> Any:
     """3D rig beside q, wrench, protocol and (tabbed) raw-voltage plots, and the event log
-    (``extra`` views go below the log: the live view's operator cues)."""
+    (``extra`` views go below the log: the live view's operator cues). Every plot opens on the
+    whole session (:func:`kneerig.viz.series_view`)."""
     import rerun.blueprint as rrb
 
+    from kneerig.viz import series_view
+
     plots = rrb.Vertical(
-        rrb.TimeSeriesView(origin="/timeseries/q/translation_mm", name="q: translation (mm)"),
-        rrb.TimeSeriesView(origin="/timeseries/q/rotation_deg", name="q: rotation (deg)"),
+        series_view("/timeseries/q/translation_mm", "q: translation (mm)"),
+        series_view("/timeseries/q/rotation_deg", "q: rotation (deg)"),
         rrb.Tabs(
-            rrb.TimeSeriesView(origin="/timeseries/wrench/force_N", name="force at tibial origin (N)"),
-            rrb.TimeSeriesView(origin="/timeseries/wrench/moment_Nmm", name="moment (N mm)"),
-            rrb.TimeSeriesView(origin="/timeseries/volts/isl", name="ISL volts (V)"),
-            rrb.TimeSeriesView(origin="/timeseries/volts/load_cell", name="load-cell volts (V)"),
-            rrb.TimeSeriesView(origin="/timeseries/protocol", name="active load"),
-            rrb.TimeSeriesView(origin="/timeseries/jcs/translation_mm", name="JCS translation (mm)"),
-            rrb.TimeSeriesView(origin="/timeseries/jcs/rotation_deg", name="JCS rotation (deg)"),
+            series_view("/timeseries/wrench/force_N", "force at tibial origin (N)"),
+            series_view("/timeseries/wrench/moment_Nmm", "moment (N mm)"),
+            series_view("/timeseries/volts/isl", "ISL volts (V)"),
+            series_view("/timeseries/volts/load_cell", "load-cell volts (V)"),
+            series_view("/timeseries/protocol", "active load"),
+            series_view("/timeseries/jcs/translation_mm", "JCS translation (mm)"),
+            series_view("/timeseries/jcs/rotation_deg", "JCS rotation (deg)"),
         ),
         rrb.TextLogView(origin="/events", name="events"),
         *extra,
@@ -694,7 +697,8 @@ def replay_recording(
                                   where=f"recording {str(path)!r}")
     else:
         cal = Calibration.from_dict(header.calibration, source="the recording")
-    with viz.open_stream(target, blueprint=replay_blueprint()) as rec:
+    with viz.open_stream(target, blueprint=replay_blueprint(),
+                         name=f"replay {viz.recording_label(path)}") as rec:
         rp = _Replayer(rec, header, cal, exaggerate=float(exaggerate),
                        scene_rate_Hz=float(scene_rate_Hz), baseline_s=float(baseline_s),
                        series_rate_Hz=None if series_rate_Hz is None else float(series_rate_Hz))

@@ -42,14 +42,16 @@ def replay_blueprint_imported(flexion_dofs: list[tuple[str, str]]) -> Any:
     """JCS, loads and holds plots beside the laxity curves (one 2D view per flexion and DOF)."""
     import rerun.blueprint as rrb
 
+    from kneerig.viz import series_view
+
     plots = rrb.Vertical(
-        rrb.TimeSeriesView(origin="/timeseries/jcs/translation_mm", name="JCS translation (mm)"),
-        rrb.TimeSeriesView(origin="/timeseries/jcs/rotation_deg", name="JCS rotation (deg)"),
+        series_view("/timeseries/jcs/translation_mm", "JCS translation (mm)"),
+        series_view("/timeseries/jcs/rotation_deg", "JCS rotation (deg)"),
         rrb.Tabs(
-            rrb.TimeSeriesView(origin="/timeseries/loads/force_N", name="force: measured vs commanded (N)"),
-            rrb.TimeSeriesView(origin="/timeseries/loads/moment_Nm", name="moment: measured vs commanded (N m)"),
-            rrb.TimeSeriesView(origin="/timeseries/holds", name="holds (1 hold, 2 end window)"),
-            rrb.TimeSeriesView(origin="/timeseries/flexion_angle_deg", name="Flexion Angle (deg)"),
+            series_view("/timeseries/loads/force_N", "force: measured vs commanded (N)"),
+            series_view("/timeseries/loads/moment_Nm", "moment: measured vs commanded (N m)"),
+            series_view("/timeseries/holds", "holds (1 hold, 2 end window)"),
+            series_view("/timeseries/flexion_angle_deg", "Flexion Angle (deg)"),
         ),
         rrb.TextLogView(origin="/events", name="events"),
     )
@@ -105,7 +107,8 @@ def replay_imported(path: str | Path, target: Any, *, header: Any,
         notes.append(f"no laxity curves: {error}")
     views = _laxity_views(result) if result is not None else []
     bin_ns = None if series_rate_Hz is None else max(1, int(round(NS_PER_S / series_rate_Hz)))
-    with viz.open_stream(target, blueprint=replay_blueprint_imported(views)) as rec:
+    with viz.open_stream(target, blueprint=replay_blueprint_imported(views),
+                         name=f"replay (simVITRO import) {viz.recording_label(path)}") as rec:
         rec.log("laxity", rr.ViewCoordinates.RIGHT_HAND_Y_UP, static=True)
         # ---- time series, one trial at a time (bins never span two trials)
         with_cmd = all(t.commanded is not None for t in trials)

@@ -33,12 +33,13 @@ def _sources() -> list[tuple[str, ast.AST]]:
 
 SOURCES = _sources()
 
-# option name -> today's default (the values the command lines have always had)
+# option name -> today's default (the values the command lines have always had; replay's
+# exaggeration 10, not 20: at 20 4% of the bundled recording's drawn poses were out of reach)
 DEFAULTS = {
     "window_s": (20.0, 30.0), "read_window_s": (20.0, 30.0), "baseline_s": 5.0,
     "threshold_mm": 0.5, "threshold_deg": 0.5, "assume_diagonal_mm": 0.5, "assume_diagonal_deg": 0.5,
     "creep_mm_per_s": 0.01, "creep_deg_per_s": 0.01,
-    "exaggerate": 20.0, "series_rate_hz": 100.0, "scene_rate_hz": 10.0,
+    "exaggerate": 10.0, "series_rate_hz": 100.0, "scene_rate_hz": 10.0,
     "settle_s": 30.0, "hold_s": 30.0, "recovery_s": 10.0, "rate_hz": 1000.0, "block_s": 0.5,
 }
 

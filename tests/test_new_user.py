@@ -320,7 +320,8 @@ def test_the_python_api_names_its_keywords():
 # ------------------------------------------------------------------------------- replay
 def test_replay_notes_are_one_short_line_each(tmp_path, capsys):
     out = tmp_path / "r.rrd"
-    assert main(["replay", str(REC), "--save", str(out), "--series-rate-hz", "10"]) == 0
+    assert main(["replay", str(REC), "--save", str(out), "--series-rate-hz", "10",
+                 "--exaggerate", "20"]) == 0
     lines = capsys.readouterr().err.strip().splitlines()
     notes = [x for x in lines if x.startswith("note: ")]
     assert any("10 Hz bin means of the 100 Hz recording" in n and "--full-rate" in n for n in notes), lines

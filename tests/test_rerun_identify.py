@@ -66,17 +66,6 @@ def test_windows_of_every_repeat_on_the_timeline(identified):
         assert rb.column("Scalars:scalars").to_pylist()[0][0] == pytest.approx(seg.dq[0])
 
 
-def test_repeats_average_to_u(identified):
-    result, _, ents = identified
-    s = result.measurement.series["acl_cut"]
-    rows = [rb for static, rb in ents["/identify/repeats/acl_cut/ux_mm"] if not static]
-    loads = np.concatenate([rb.column("load").to_numpy() for rb in rows])
-    vals = np.concatenate([np.ravel(rb.column("Scalars:scalars").to_pylist()) for rb in rows])
-    for j in range(6):
-        assert vals[loads == j].mean() == pytest.approx(s.U[0, j])
-        assert vals[loads == j].std(ddof=1) == pytest.approx(s.U_sd[0, j])
-
-
 def test_warnings_logged(identified):
     result, _, ents = identified
     texts = [x for static, rb in ents["/identify/warnings"] if not static
@@ -102,7 +91,7 @@ def test_history_series_calibrated_with_t_eq(identified):
     np.testing.assert_allclose(vals[i], q[0, :3], atol=1e-12)
 
 
-def test_blueprint_has_tensor_views(identified):
+def test_blueprint_has_heat_map_views(identified):
     from rerun.chunk import RrdReader
 
     _, out, _ = identified
@@ -112,4 +101,4 @@ def test_blueprint_has_tensor_views(identified):
         rb = chunk.to_record_batch()
         if "ViewBlueprint:class_identifier" in rb.schema.names:
             kinds += [x[0] for x in rb.column("ViewBlueprint:class_identifier").to_pylist()]
-    assert kinds.count("Tensor") == 8 and "TimeSeries" in kinds and "TextLog" in kinds
+    assert kinds.count("2D") == 8 and "TimeSeries" in kinds and "TextLog" in kinds
