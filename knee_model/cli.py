@@ -168,6 +168,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     sw.add_argument("--csv", type=path_text, metavar="FILE", help="write the table as CSV")
     sw.add_argument("--json", action="store_true", help="print JSON records")
     sw.set_defaults(handler=run_sweep)
+    __import__("knee_model.report_cli", fromlist=["register"]).register(sub)  # kneerig report
 
 
 # ---------------------------------------------------------------------------------------------

@@ -104,6 +104,36 @@ def _log_heatmap(rec: Any, path: str, fig: Any) -> None:
     rec.log(path, rr.EncodedImage(contents=png_bytes(fig), media_type="image/png"), static=True)
 
 
+def history_q_f(m: Any) -> tuple[np.ndarray | None, np.ndarray | None, np.ndarray | None]:
+    """The measurement's block-mean history as ``(t_s (n,), q (n, 6), f (n, 6))``: seconds from
+    the session start, q (mm, rad) and f calibrated with each series' ``T_eq`` (the values the
+    reduction works with); ``(None, None, None)`` without a history.
+
+    A block belongs to the last series whose first baseline started before it (blocks before
+    the first series: the first series).
+    """
+    from reduction.calibration import compute_q_f
+
+    t_h = m.history_t_s
+    if not (t_h.size and m.series):
+        return None, None, None
+    firsts = sorted((min(seg.baseline_s[0] for seg in sm.segments), name)
+                    for name, sm in m.series.items() if sm.segments)
+    if not firsts:
+        return None, None, None
+    starts = np.array([t for t, _ in firsts])
+    k = np.clip(np.searchsorted(starts, t_h, side="right") - 1, 0, len(firsts) - 1)
+    q_plot = np.full((t_h.size, 6), np.nan)
+    f_plot = np.full((t_h.size, 6), np.nan)
+    for j, (_, name) in enumerate(firsts):
+        sel = k == j
+        if sel.any():
+            qq, ff = compute_q_f(m.history_v_isl[sel], m.history_v_lc[sel], m.calibration,
+                                 m.series[name].T_eq)
+            q_plot[sel], f_plot[sel] = qq, ff
+    return t_h - _session_start_s(m), q_plot, f_plot
+
+
 def save_identification(
     path: str | Path | Any,
     result: Any,
@@ -128,7 +158,6 @@ def save_identification(
     import rerun as rr
 
     from kneerig import viz
-    from reduction.calibration import compute_q_f
 
     m = result.measurement
     t0 = _session_start_s(m)
@@ -136,29 +165,12 @@ def save_identification(
     label = f"identification {viz.recording_label(source)}" if source else "identification"
     with viz.open_stream(path, blueprint=identify_blueprint(), name=label) as rec:
         # ---- series: block-mean history calibrated with each series' T_eq ------------------
-        t_h = m.history_t_s
         if times_s is not None and q is not None:
             t_plot = np.asarray(times_s, dtype=float)
             q_plot = np.asarray(q, dtype=float)
             f_plot = np.asarray(f, dtype=float) if f is not None else None
-        elif t_h.size and m.series:
-            # a block belongs to the last series whose first baseline started before it
-            # (blocks before the first series: the first series)
-            firsts = sorted((min(seg.baseline_s[0] for seg in sm.segments), name)
-                            for name, sm in m.series.items() if sm.segments)
-            starts = np.array([t for t, _ in firsts])
-            k = np.clip(np.searchsorted(starts, t_h, side="right") - 1, 0, len(firsts) - 1)
-            q_plot = np.full((t_h.size, 6), np.nan)
-            f_plot = np.full((t_h.size, 6), np.nan)
-            for j, (_, name) in enumerate(firsts):
-                sel = k == j
-                if sel.any():
-                    qq, ff = compute_q_f(m.history_v_isl[sel], m.history_v_lc[sel], m.calibration,
-                                         m.series[name].T_eq)
-                    q_plot[sel], f_plot[sel] = qq, ff
-            t_plot = t_h - t0
         else:
-            t_plot = q_plot = f_plot = None
+            t_plot, q_plot, f_plot = history_q_f(m)
         if t_plot is not None:
             viz.send_scalars(rec, "identify/series/translation_mm", t_plot, q_plot[:, :3],
                              names=["ux (mm)", "uy (mm)", "uz (mm)"])
@@ -245,4 +257,4 @@ def save_identification(
                               list(result.warnings), levels=["WARN"] * len(result.warnings))
 
 
-__all__ = ["save_identification", "identify_blueprint", "REPEATS_TIMELINE"]
+__all__ = ["save_identification", "identify_blueprint", "history_q_f", "REPEATS_TIMELINE"]
