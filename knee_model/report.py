@@ -46,6 +46,9 @@ import numpy as np
 
 from kneerig.conventions import DEG_PER_RAD, DOF_NAMES, WRENCH_NAMES
 from kneerig.errors import BadFileError, BadInputError
+from reduction.inspect_laxity import angle_text as _angle
+from reduction.inspect_laxity import is_rotation as _rot
+from reduction.inspect_laxity import laxity_figure, stiffness_unit
 
 DRAWS = 2000
 """Monte Carlo draws of K_knee for the spread of the Table 1 predictions."""
@@ -415,64 +418,6 @@ def identification_html(doc: dict[str, Any], *, measurement: Any = None, holds_n
 # --------------------------------------------------------------------------------------------
 # sections: laxity (imported simVITRO recordings)
 # --------------------------------------------------------------------------------------------
-def _angle(deg: float) -> str:
-    """A flexion angle to 0.1 deg, never ``-0.0``."""
-    return f"{round(float(deg), 1) + 0.0:.1f}"
-
-
-def _rot(dof: str) -> bool:
-    return dof in ("valgus", "internal_rotation")
-
-
-def laxity_figure(result: Any, g: int) -> Any:
-    """Load-displacement curves of flexion angle ``g``: one panel per loaded DOF (holds as
-    points, the tangent line over the small-load range); N or N m against mm or deg."""
-    from matplotlib.figure import Figure
-
-    from recordings.simvitro import LAXITY_DOFS
-    from reduction.laxity import _d_columns, _f_columns
-
-    table = result.table
-    fs = result.flexion[g]
-    centres = np.array([f.flexion_deg for f in result.flexion])
-    group = np.argmin(np.abs(table["flexion_deg"].to_numpy(dtype=float)[:, None] - centres[None, :]),
-                      axis=1)
-    near = group == g
-    fcols, dcols = _f_columns(), _d_columns()
-    m = len(fs.loaded_dofs)
-    fig = Figure(figsize=(3.8 * max(m, 1), 3.2), dpi=100)
-    axes = np.atleast_1d(fig.subplots(1, max(m, 1)))
-    for i, dof in enumerate(fs.loaded_dofs):
-        ax = axes[i]
-        j = LAXITY_DOFS.index(dof)
-        rows = table[near & table["loaded_dof"].isin([dof, "none"])]
-        f_scale = 1e-3 if _rot(dof) else 1.0
-        d_scale = DEG_PER_RAD if _rot(dof) else 1.0
-        f = rows[fcols[j]].to_numpy(dtype=float)
-        d = rows[dcols[j]].to_numpy(dtype=float)
-        inr = rows["in_range"].to_numpy(dtype=bool)
-        ax.plot(f[~inr] * f_scale, d[~inr] * d_scale, "o", color="#999", ms=3, label="hold (outside range)")
-        ax.plot(f[inr] * f_scale, d[inr] * d_scale, "o", color="#1b9e77", ms=3, label="hold (in range)")
-        c = float(fs.C[i, i])
-        if inr.any() and math.isfinite(c):
-            d0 = float(np.mean(d[inr] - c * f[inr]))
-            lim = float(np.max(np.abs(f[inr]))) or 1.0
-            xs = np.array([-lim, lim])
-            ax.plot(xs * f_scale, (d0 + c * xs) * d_scale, "-", color="#c33",
-                    label=f"tangent, K {number(fs.K[i, i])}")
-        ax.set_xlabel(f"{dof} load ({'N m' if _rot(dof) else 'N'})", fontsize=8)
-        ax.set_ylabel(f"{dof} ({'deg' if _rot(dof) else 'mm'})", fontsize=8)
-        ax.set_title(f"{dof} at {_angle(fs.flexion_deg)} deg flexion", fontsize=9)
-        ax.tick_params(labelsize=7)
-        ax.legend(fontsize=6)
-    fig.subplots_adjust(left=0.08, right=0.98, top=0.88, bottom=0.17, wspace=0.35)
-    return fig
-
-
-def _k_unit(a: str, b: str) -> str:
-    num = "N mm" if _rot(a) else "N"
-    den = "rad" if _rot(b) else "mm"
-    return f"{num}/{den}"
 
 
 def laxity_html(result: Any, *, source: str, sha256: str) -> str:
@@ -496,7 +441,7 @@ def laxity_html(result: Any, *, source: str, sha256: str) -> str:
         cols = tuple(f"per {b} ({'rad' if _rot(b) else 'mm'})" for b in names)
         body.append(matrix_table(f"flexion.{g}.K", fs.K, units, cols, se=fs.K_se,
                                  caption="tangent stiffness K with SE (" + ", ".join(
-                                     sorted({_k_unit(a, b) for a in names for b in names})) + ")"))
+                                     sorted({stiffness_unit(a, b) for a in names for b in names})) + ")"))
         if levels is not None and len(levels):
             rows = levels[np.isclose(levels["flexion_deg"].to_numpy(dtype=float), fs.flexion_deg)]
             if len(rows):
@@ -586,5 +531,5 @@ def report_html(path: str | os.PathLike[str], *, method: str | None = None) -> s
     return identification_html(doc, measurement=measurement, holds_note=note, source=path)
 
 
-__all__ = ["report_html", "identification_html", "laxity_html", "holds_figure", "laxity_figure",
+__all__ = ["report_html", "identification_html", "laxity_html", "holds_figure",
            "matrix_table", "number", "DRAWS", "SEED"]

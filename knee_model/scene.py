@@ -257,14 +257,24 @@ def _log_scene(rec: Any, data: _Steps, *, timeline: str, exaggerate: float,
     viz.send_text_log(rec, "log", data.steps, texts, timeline=timeline, sequence=True)
 
 
-def _blueprint(timeline: str, sweep: bool) -> Any:
+def _blueprint(timeline: str, sweep: bool, steps: np.ndarray) -> Any:
+    """The scene beside the plots; discrete cases get one empty step of margin on each side
+    (their points are not cut by the plot's edges)."""
+    import rerun.blueprint as rrb
+
     from kneerig import viz
+
+    axis = None
+    if not sweep and steps.size:
+        axis = rrb.TimeAxis(view_range=rrb.TimeRange(
+            start=rrb.TimeRangeBoundary.absolute(seq=int(steps.min()) - 1),
+            end=rrb.TimeRangeBoundary.absolute(seq=int(steps.max()) + 1)))
 
     plots = [("/plots/motion", "motion (true, mm / deg)"), ("/plots/forces_N", "forces (N)")]
     if sweep:
         plots.append(("/plots/sweep", "swept value"))
     return viz.scene_blueprint(scene_origin="/knee", plot_origins=plots, log_origin="/log",
-                               timeline=timeline)
+                               timeline=timeline, time_axis=axis)
 
 
 def _check_exaggeration(exaggerate: float) -> float:
@@ -279,7 +289,8 @@ def _write(path: Any, data: _Steps, *, timeline: str, exaggerate: float,
     from kneerig import viz
 
     exaggerate = _check_exaggeration(exaggerate)
-    with viz.open_stream(path, blueprint=_blueprint(timeline, sweep is not None), name=name) as rec:
+    with viz.open_stream(path, blueprint=_blueprint(timeline, sweep is not None, data.steps),
+                         name=name) as rec:
         _log_scene(rec, data, timeline=timeline, exaggerate=exaggerate, sweep=sweep)
 
 

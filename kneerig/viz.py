@@ -419,21 +419,23 @@ def whole_range_axis() -> Any:
                                                  end=rrb.TimeRangeBoundary.infinite()))
 
 
-def series_view(origin: str, name: str, **kwargs: Any) -> Any:
+def series_view(origin: str, name: str, *, axis_x: Any = None, **kwargs: Any) -> Any:
     """A ``TimeSeriesView`` of ``origin`` that opens on the whole recording
-    (:func:`whole_range_axis`)."""
+    (:func:`whole_range_axis`, unless ``axis_x`` is given)."""
     import rerun.blueprint as rrb
 
-    return rrb.TimeSeriesView(origin=origin, name=name, axis_x=whole_range_axis(), **kwargs)
+    return rrb.TimeSeriesView(origin=origin, name=name,
+                              axis_x=whole_range_axis() if axis_x is None else axis_x, **kwargs)
 
 
 def scene_blueprint(*, scene_origin: str, plot_origins: Sequence[tuple[str, str]],
                     log_origin: str | None = None, extra: Sequence[Any] = (),
-                    timeline: str | None = None) -> Any:
-    """3D scene on the left; time series (one view per ``(origin, name)``) and the log on the right."""
+                    timeline: str | None = None, time_axis: Any = None) -> Any:
+    """3D scene on the left; time series (one view per ``(origin, name)``; ``time_axis``: their
+    ``rrb.TimeAxis``, default the whole recording) and the log on the right."""
     import rerun.blueprint as rrb
 
-    right: list[Any] = [series_view(o, n) for o, n in plot_origins]
+    right: list[Any] = [series_view(o, n, axis_x=time_axis) for o, n in plot_origins]
     right.extend(extra)
     if log_origin is not None:
         right.append(rrb.TextLogView(origin=log_origin, name="events"))

@@ -15,8 +15,11 @@ Laxity curves: per flexion angle (``reduction.laxity.identify_laxity``'s groups)
 DOF, ``laxity/flexion_<F>deg/<dof>/holds``: 2D points (x = the DOF's generalized force, N or
 N m; y = its displacement, mm or deg; label: trial and hold) of every hold loading that DOF,
 and ``.../tangent``: the tangent line ``d = d0 + C_ii f`` over the small-load range through
-the in-range holds' mean of ``d - C_ii f``. Events: the ``events`` text log (every protocol
-event, each trial's name, flexion and lag estimate).
+the in-range holds' mean of ``d - C_ii f`` (the numbers, for a reader of the file); and
+``laxity/figures/flexion_<F>deg``: the same curves as one image per flexion angle
+(:func:`reduction.inspect_laxity.laxity_figure`: own axes per DOF, labelled with units), which
+the blueprint shows. Events: the ``events`` text log (every protocol event, each trial's name,
+flexion and lag estimate).
 """
 
 from __future__ import annotations
@@ -57,17 +60,22 @@ def replay_blueprint_imported(flexion_dofs: list[tuple[str, str]]) -> Any:
     )
     views = [rrb.Spatial2DView(origin=origin, name=name) for origin, name in flexion_dofs]
     laxity = rrb.Tabs(*views) if views else rrb.TextLogView(origin="/events", name="no laxity curves")
+
     return rrb.Blueprint(rrb.Horizontal(plots, laxity, column_shares=[3, 2]),
                          rrb.TimePanel(timeline="time"), collapse_panels=False)
 
 
 def _laxity_views(result: Any) -> list[tuple[str, str]]:
-    out = []
-    for fs in result.flexion:
-        for dof in fs.loaded_dofs:
-            out.append((f"/laxity/{_flex_key(fs.flexion_deg)}/{dof}",
-                        f"{dof} at {fs.flexion_deg:.0f} deg: load vs displacement"))
-    return out
+    """One view per flexion angle: its figure (:func:`reduction.inspect_laxity.laxity_figure`)."""
+    from reduction.inspect_laxity import angle_text
+
+    return [(f"/{_figure_path(fs.flexion_deg)}",
+             f"laxity at {angle_text(fs.flexion_deg)} deg: load vs displacement")
+            for fs in result.flexion]
+
+
+def _figure_path(flexion_deg: float) -> str:
+    return f"laxity/figures/{_flex_key(flexion_deg)}"
 
 
 def _flex_key(flexion_deg: float) -> str:
@@ -204,7 +212,13 @@ def _log_laxity(rec: Any, result: Any) -> None:
     fcols, dcols = _f_columns(), _d_columns()
     centres = np.array([fs.flexion_deg for fs in result.flexion])
     group = np.argmin(np.abs(table["flexion_deg"].to_numpy(dtype=float)[:, None] - centres[None, :]), axis=1)
+    from kneerig.figures import png_bytes
+    from reduction.inspect_laxity import laxity_figure
+
     for g, fs in enumerate(result.flexion):
+        rec.log(_figure_path(fs.flexion_deg),
+                rr.EncodedImage(contents=png_bytes(laxity_figure(result, g)), media_type="image/png"),
+                static=True)
         near = group == g  # each trial's holds go to the nearest flexion angle
         for i, dof in enumerate(fs.loaded_dofs):
             j = LAXITY_DOFS.index(dof)

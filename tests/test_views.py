@@ -221,3 +221,37 @@ def test_model_sweep_stays_lines(tmp_path):
     static = [rb.schema.names for st, rb in ents["/plots/forces_N"] if st]
     assert any(any(n.startswith("SeriesLines:") for n in names) for names in static)
     assert recording_name(ents) == "model: sweep of slack_mm"
+
+
+def test_model_cases_plots_have_a_step_of_margin(tmp_path):
+    out = tmp_path / "cases.rrd"
+    assert main(["model", "cases", "--rerun", str(out)]) == 0
+    bp = blueprint(out)
+    for entity, _, origin, _ in views(bp, "TimeSeries"):
+        (rng,) = bp[f"{entity}/TimeAxis"]["TimeAxis:view_range"]
+        assert rng == {"start": 0, "end": 6}, origin  # case 1 - 1 to case 5 + 1
+
+
+# ------------------------------------------------------------------------- simVITRO replay
+def test_imported_replay_shows_one_laxity_figure_per_angle(tmp_path):
+    from tests import simvitro_fixture as fx
+
+    knee = fx.FixtureKnee()
+    folders = [fx.write_trial(tmp_path / "trials", f"{k:03d}_{prot}_{int(flex)}", knee, flex, prot,
+                              hold_s=0.8, ramp_s=0.2)[0]
+               for k, (flex, prot) in enumerate(((30.0, "AP"), (60.0, "AP")))]
+    rec = tmp_path / "imp.mcap"
+    assert main(["import", "simvitro", *map(str, folders), "--out", str(rec)]) == 0
+    out = tmp_path / "imp.rrd"
+    assert main(["replay", str(rec), "--save", str(out)]) == 0
+    ents = read_rrd(out)
+    assert recording_name(ents) == "replay (simVITRO import) imp.mcap"
+    shown = sorted(v[2] for v in views(blueprint(out), "2D"))
+    assert shown == ["/laxity/figures/flexion_30deg", "/laxity/figures/flexion_60deg"]
+    for origin in shown:
+        (rb,) = [rb for static, rb in ents[origin] if static and "EncodedImage:blob" in rb.schema.names]
+        blob = bytes(np.asarray(rb.column("EncodedImage:blob").to_pylist()[0][0], dtype=np.uint8))
+        assert blob[:8] == b"\x89PNG\r\n\x1a\n"
+    bp = blueprint(out)
+    for entity, _, origin, _ in views(bp, "TimeSeries"):
+        assert bp[f"{entity}/TimeAxis"]["TimeAxis:view_range"] == [{"start": None, "end": None}]
