@@ -70,7 +70,7 @@ h1{font-size:22px}h2{font-size:18px;border-bottom:1px solid #ccc;padding-bottom:
 h3{font-size:15px;margin-bottom:4px}
 table{border-collapse:collapse;margin:6px 0 12px 0;font-size:12px}
 th,td{border:1px solid #ccc;padding:2px 6px;text-align:right}th{background:#f2f2f2}
-td.l,th.l{text-align:left}.note{color:#555;font-size:12px}.warn{color:#a33}
+td.l,th.l{text-align:left}td.l{max-width:900px;word-break:break-word}.note{color:#555;font-size:12px}.warn{color:#a33}
 .figs{display:flex;flex-wrap:wrap;gap:8px}.figs svg{max-width:100%;height:auto}
 span.se,span.ci{display:block;color:#555;font-size:10px}
 """
@@ -190,7 +190,7 @@ def _summary(doc: dict[str, Any]) -> str:
              ("geometry", prov.get("geometry_source")),
              ("software", f"{prov.get('software', 'kneerig')} {prov.get('software_version', '')}")]
     params = prov.get("parameters") or {}
-    pairs += [(f"parameter {k}", json.dumps(v)) for k, v in params.items()]
+    pairs.append(("parameters", ", ".join(f"{k} {json.dumps(v)}" for k, v in params.items())))
     return "<h2>Summary</h2>" + _kv_table("summary", pairs)
 
 
@@ -408,9 +408,9 @@ def identification_html(doc: dict[str, Any], *, measurement: Any = None, holds_n
                            f"{doc.get('format')!r}; expected {IDENTIFY_FORMAT!r} with K_knee)")
     prov = doc.get("provenance") or {}
     title = f"kneerig identification report: {os.path.basename(str(prov.get('input_file', source)))}"
-    body = [f"<h1>{_esc(title)}</h1>", _summary(doc), _stiffness_section(doc), _u_f_section(doc),
-            _validation_section(doc), _warnings_section(list(doc.get("warnings") or [])),
-            _holds_section(measurement, holds_note), _heat_maps(doc),
+    body = [f"<h1>{_esc(title)}</h1>", _summary(doc), _stiffness_section(doc), _heat_maps(doc),
+            _warnings_section(list(doc.get("warnings") or [])), _validation_section(doc),
+            _holds_section(measurement, holds_note), _u_f_section(doc),
             _table1_section(doc, source)]
     return _page(title, body)
 

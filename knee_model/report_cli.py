@@ -16,7 +16,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         description="Write one self-contained HTML page (figures inline as SVG, nothing fetched "
                     "from a network): for an identification (an `identify --out` result, or a "
                     "recording identified here) the summary with the recording's SHA-256, K_knee "
-                    "with SEs and 95%% intervals (lsq), U and F, the validation and warnings, each "
+                    "with SEs and 95% intervals (lsq), U and F, the validation and warnings, each "
                     "load's holds with their read windows and creep, U and K as heat maps, and the "
                     "model's Table 1 predictions (with their spread when the result has a "
                     "covariance); for an imported simVITRO recording the laxity per flexion angle "

@@ -38,9 +38,10 @@ def stiffness_unit(a: str, b: str) -> str:
     return f"{'N mm' if is_rotation(a) else 'N'}/{'rad' if is_rotation(b) else 'mm'}"
 
 
-def laxity_figure(result: Any, g: int) -> Any:
+def laxity_figure(result: Any, g: int, *, vertical: bool = False) -> Any:
     """Load-displacement curves of flexion angle ``g``: one panel per loaded DOF (holds as
-    points, the tangent line over the small-load range); N or N m against mm or deg."""
+    points, the tangent line over the small-load range); N or N m against mm or deg. Panels
+    side by side (a page), or one above the other when ``vertical`` (a narrow viewer panel)."""
     from matplotlib.figure import Figure
 
     from recordings.simvitro import LAXITY_DOFS
@@ -54,8 +55,9 @@ def laxity_figure(result: Any, g: int) -> Any:
     near = group == g
     fcols, dcols = _f_columns(), _d_columns()
     m = len(fs.loaded_dofs)
-    fig = Figure(figsize=(3.8 * max(m, 1), 3.2), dpi=100)
-    axes = np.atleast_1d(fig.subplots(1, max(m, 1)))
+    n = max(m, 1)
+    fig = Figure(figsize=(4.6, 3.0 * n) if vertical else (3.8 * n, 3.2), dpi=100)
+    axes = np.atleast_1d(fig.subplots(n, 1) if vertical else fig.subplots(1, n))
     for i, dof in enumerate(fs.loaded_dofs):
         ax = axes[i]
         j = LAXITY_DOFS.index(dof)
@@ -79,7 +81,11 @@ def laxity_figure(result: Any, g: int) -> Any:
         ax.set_title(f"{dof} at {angle_text(fs.flexion_deg)} deg flexion", fontsize=9)
         ax.tick_params(labelsize=7)
         ax.legend(fontsize=6)
-    fig.subplots_adjust(left=0.08, right=0.98, top=0.88, bottom=0.17, wspace=0.35)
+    if vertical:
+        fig.subplots_adjust(left=0.16, right=0.97, top=1 - 0.3 / (3.0 * n),
+                            bottom=0.5 / (3.0 * n), hspace=0.45)
+    else:
+        fig.subplots_adjust(left=0.08, right=0.98, top=0.88, bottom=0.17, wspace=0.35)
     return fig
 
 

@@ -149,7 +149,8 @@ def live_blueprint() -> Any:
 
     return replay_blueprint(extra=(
         rrb.Horizontal(rrb.TextDocumentView(origin="/live/cues", name="operator cues"),
-                       rrb.TimeSeriesView(origin="/timeseries/cues", name="creep rate")),))
+                       rrb.TimeSeriesView(origin="/timeseries/cues", name="creep rate")),),
+        whole_session=False)
 
 
 # ---------------------------------------------------------------------------------------------

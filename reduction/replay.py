@@ -602,13 +602,19 @@ class _Replayer:
         rec.reset_time()
 
 
-def replay_blueprint(*, extra: tuple[Any, ...] = ()) -> Any:
+def replay_blueprint(*, extra: tuple[Any, ...] = (), whole_session: bool = True) -> Any:
     """3D rig beside q, wrench, protocol and (tabbed) raw-voltage plots, and the event log
-    (``extra`` views go below the log: the live view's operator cues). Every plot opens on the
-    whole session (:func:`kneerig.viz.series_view`)."""
+    (``extra`` views go below the log: the live view's operator cues). ``whole_session``: every
+    plot opens on the whole recording (:func:`kneerig.viz.series_view`); else rerun's own
+    default range (the live view, where the session is still growing)."""
     import rerun.blueprint as rrb
 
-    from kneerig.viz import series_view
+    from kneerig import viz
+
+    def series_view(origin: str, name: str) -> Any:
+        if whole_session:
+            return viz.series_view(origin, name)
+        return rrb.TimeSeriesView(origin=origin, name=name)
 
     plots = rrb.Vertical(
         series_view("/timeseries/q/translation_mm", "q: translation (mm)"),

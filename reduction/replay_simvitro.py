@@ -61,7 +61,7 @@ def replay_blueprint_imported(flexion_dofs: list[tuple[str, str]]) -> Any:
     views = [rrb.Spatial2DView(origin=origin, name=name) for origin, name in flexion_dofs]
     laxity = rrb.Tabs(*views) if views else rrb.TextLogView(origin="/events", name="no laxity curves")
 
-    return rrb.Blueprint(rrb.Horizontal(plots, laxity, column_shares=[3, 2]),
+    return rrb.Blueprint(rrb.Horizontal(plots, laxity, column_shares=[1, 1]),
                          rrb.TimePanel(timeline="time"), collapse_panels=False)
 
 
@@ -217,7 +217,8 @@ def _log_laxity(rec: Any, result: Any) -> None:
 
     for g, fs in enumerate(result.flexion):
         rec.log(_figure_path(fs.flexion_deg),
-                rr.EncodedImage(contents=png_bytes(laxity_figure(result, g)), media_type="image/png"),
+                rr.EncodedImage(contents=png_bytes(laxity_figure(result, g, vertical=True)),
+                                media_type="image/png"),
                 static=True)
         near = group == g  # each trial's holds go to the nearest flexion angle
         for i, dof in enumerate(fs.loaded_dofs):
