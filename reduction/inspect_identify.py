@@ -14,8 +14,9 @@ What is written (timeline ``time`` = seconds from the session start, as ``kneeri
   repeat averages and their SD as tensors (the numbers, for a reader of the file);
 - ``identify/repeats/{translation_mm,rotation_deg}/<series>``: each repeat's increment (points,
   ``ux..uz`` in mm, ``thx..thz`` in deg) at the middle of its read window, on ``time`` like
-  every other plot, and ``identify/repeats/.../mean/<series>_<load>``: the repeats' mean (the
-  entry of U) as a flat line across that load's repeats, to show the scatter about the average;
+  every other plot, and ``identify/repeats/.../mean/<series>``: the repeats' mean (the entries
+  of U; crosses) at the mean time of that load's read windows, to show the scatter about the
+  average;
 - ``identify/K/...``: ``K_joint_acl_cut``, ``K_knee``, ``K_joint_intact_predicted`` (and the
   measured intact K when identified) as tensors, in N, mm, rad blocks;
 - ``identify/heatmaps/{U,U_sd,K}/...``: the same matrices as labelled heat-map images
@@ -232,13 +233,15 @@ def save_identification(
                 viz.send_scalars(rec, f"identify/repeats/{group}/{name}", t_read, dq[:, cols],
                                  names=[f"{name} {d} repeat ({unit})" for d in dofs],
                                  timeline=REPEATS_TIMELINE, points=True)
-                for j in sorted({seg.load_index for seg in segs}):
-                    tj = t_read[[seg.load_index == j for seg in segs]]
-                    mean = U[cols, j]
-                    viz.send_scalars(rec, f"identify/repeats/{group}/mean/{name}_{_LOADS[j]}",
-                                     np.array([tj[0], tj[-1]]), np.vstack([mean, mean]),
-                                     names=[f"{name} {d} mean, load {_LOADS[j]} ({unit})" for d in dofs],
-                                     timeline=REPEATS_TIMELINE)
+                loads = sorted({seg.load_index for seg in segs})
+                t_mean = np.array([t_read[[seg.load_index == j for seg in segs]].mean()
+                                   for j in loads])
+                path = f"identify/repeats/{group}/mean/{name}"
+                rec.log(path, rr.SeriesPoints(names=[f"{name} {d} mean ({unit})" for d in dofs],
+                                              markers=["cross"] * 3, marker_sizes=[7.0] * 3),
+                        static=True)
+                viz.send_scalars(rec, path, t_mean, U[cols][:, loads].T, timeline=REPEATS_TIMELINE,
+                                 style=False)
         # ---- stiffness matrices --------------------------------------------------------------
         mats = {"K_joint_acl_cut": result.K_joint_acl_cut, "K_knee": result.K_knee,
                 "K_joint_intact_predicted": result.K_joint_intact_predicted,

@@ -102,13 +102,15 @@ def test_repeats_average_to_u_and_sit_in_their_read_windows(identified):
             vals = np.concatenate([np.array(rb.column("Scalars:scalars").to_pylist()) for rb in rows])
             assert vals.shape == (len(segs), 3)
             loads = np.array([mids[round(x, 6)].load_index for x in t])  # each at a read window
+            (mean_rows,) = [rb for static, rb in ents[f"/identify/repeats/{group}/mean/{name}"]
+                            if not static]
+            t_mean = mean_rows.column("time").cast("int64").to_numpy() / NS
+            mv = np.array(mean_rows.column("Scalars:scalars").to_pylist())
             for j in range(6):
                 np.testing.assert_allclose(vals[loads == j].mean(axis=0), s.U[cols, j] * scale,
                                            rtol=1e-12, atol=1e-12)
-                mean_rows = [rb for static, rb in
-                             ents[f"/identify/repeats/{group}/mean/{name}_{LOADS[j]}"] if not static]
-                mv = np.array(mean_rows[0].column("Scalars:scalars").to_pylist())
-                np.testing.assert_allclose(mv, np.vstack([s.U[cols, j]] * 2) * scale, rtol=1e-12)
+                np.testing.assert_allclose(mv[j], s.U[cols, j] * scale, rtol=1e-12, atol=1e-12)
+                assert t_mean[j] == pytest.approx(t[loads == j].mean(), abs=1e-6)
 
 
 def test_heat_maps_are_images_the_blueprint_shows(identified):
