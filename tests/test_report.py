@@ -203,3 +203,19 @@ def test_laxity_report_of_an_imported_recording(tmp_path):
     assert len(levels) == len(result.levels_frame())
     assert sum(t == "svg" for t, _ in page.tags) == 1
     assert hashlib.sha256(rec.read_bytes()).hexdigest() in " ".join(page.text)
+
+
+def test_result_without_its_recording_still_reports_and_says_why(lsq_report, tmp_path):
+    _, result, doc, _, _ = lsq_report
+    moved = dict(doc, provenance=dict(doc["provenance"], input_file=str(tmp_path / "gone.mcap")))
+    path = tmp_path / "knee.json"
+    path.write_text(json.dumps(moved))
+    out = tmp_path / "r.html"
+    assert main(["report", str(path), "--out", str(out)]) == 0
+    page = parse(out)
+    assert "is not at hand" in " ".join(page.text)
+    close(grid(page, "K_knee"), doc["K_knee"])
+    # another file under the recording's name: its SHA-256 differs, no holds are drawn from it
+    (tmp_path / "gone.mcap").write_bytes(b"\x89MCAP0\r\nnot that recording")
+    assert main(["report", str(path), "--out", str(out), "--force"]) == 0
+    assert "SHA-256 differs" in " ".join(parse(out).text)
