@@ -104,6 +104,9 @@ DECIMATE_TO_S = 0.005  # the lag estimate works on the 50 ms-smoothed signals at
 DEFAULT_END_WINDOW_S = 0.5
 MAX_DT_MS = 3_600_000.0
 """Largest ``Actual dt`` accepted (one hour): a larger step is not a control loop's."""
+MAX_TRIAL_MS = 30 * 86_400_000.0
+"""Longest trial accepted (30 days of ``Actual dt``): the recording's int64 nanosecond clock
+holds centuries, so many such trials still fit; a longer sum is not a session's."""
 GAP_WARN_FACTOR = 100.0
 """A step of ``Actual dt`` this many times its median (and above 1 s) is a gap: warned about."""
 MAX_ABS_TRANSLATION_MM = 1e4
@@ -787,7 +790,7 @@ def read_trial(
         Move the kinematic channels this much earlier (linear interpolation in time; the ends
         hold their last value), to undo a lag of the kinematics behind the loads.
     lag_warn_ms : float
-        Warn when the estimated lag (:func:`estimate_lag_ms`) exceeds this.
+        Warn when the estimated lag (:func:`estimate_lag`) exceeds this and 3 standard errors.
     scratch : ReadBuffer, optional
         A buffer to read the TDMS file into (reused across calls on one thread).
 
@@ -1067,6 +1070,10 @@ def _check_dt(dt_ms: np.ndarray, where: str, warnings: list[str]) -> None:
     if big > MAX_DT_MS:
         raise SimVitroError(f"{where}: {label} is {big:g} ms at sample {i}, above {MAX_DT_MS:g} ms "
                             "(one hour): not a control loop's step")
+    total = float(np.sum(dt_ms))
+    if total > MAX_TRIAL_MS:
+        raise SimVitroError(f"{where}: {label} sums to {total / 86_400_000.0:.3g} days, above "
+                            f"{MAX_TRIAL_MS / 86_400_000.0:g}: not a session's length")
     median = float(np.median(dt_ms))
     if big > 1000.0 and big > GAP_WARN_FACTOR * median:
         warnings.append(f"{where}: {label} jumps to {big:g} ms at sample {i} (median {median:g} ms): "
@@ -1459,5 +1466,5 @@ __all__ = [
     "LOAD_UNITS", "LAXITY_DOFS", "CONVENTION_FORMAT", "DEFAULT_CONVENTION", "Convention",
     "load_convention", "Hold", "SimVitroTrial", "DERIVED", "ReadBuffer", "ReadAhead", "check_tdms_segments", "parse_position_offset",
     "parse_specimen_side", "read_trial", "detect_holds", "HOLD_SCALES", "shift_series",
-    "estimate_lag_ms", "DEFAULT_LAG_WARN_MS",
+    "estimate_lag", "estimate_lag_ms", "LagEstimate", "neutral_level", "load_clusters", "DEFAULT_LAG_WARN_MS",
 ]
