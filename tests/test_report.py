@@ -200,7 +200,13 @@ def test_laxity_report_of_an_imported_recording(tmp_path):
     close(grid(page, "flexion.0.K"), fs.K)
     close(grid(page, "flexion.0.K", "sev"), fs.K_se)
     levels = page.tables["flexion.0.levels"]
-    assert len(levels) == len(result.levels_frame())
+    frame = result.levels_frame()
+    assert len(levels) == len(frame)
+    disp = [c for c in frame.columns if c.startswith("d_") and not c.endswith("_sd")]
+    for row, (_, expected) in zip(levels, frame.iterrows()):
+        assert row[0]["text"] == expected["dof"]
+        close([float(row[1]["text"])], [expected["load"]])
+        close([float(c["v"]) for c in row[3:3 + len(disp)]], expected[disp].to_numpy(dtype=float))
     assert sum(t == "svg" for t, _ in page.tags) == 1
     assert hashlib.sha256(rec.read_bytes()).hexdigest() in " ".join(page.text)
 
