@@ -6,10 +6,12 @@ What is written (timeline ``time`` = seconds from the session start, as ``kneeri
   the reduction's block-mean history (one point per 0.5 s block, calibrated with the series'
   ``T_eq``: these are the values the reduction works with), and optionally the full-rate series
   ``q_s``/``q``/``f`` the caller passes;
-- ``identify/series/translation_mm/windows/<series>_<load>_r<repeat>/{baseline,read}``: for every
-  load/repeat, its baseline and read window drawn on the ux plot as a flat two-point line across
-  the window (baseline at 0, read window at the measured increment dux), plus a text row with
-  the window times and the increment dq (mm, deg) in ``identify/warnings``;
+- ``identify/series/translation_mm/windows/<series>/{baseline,read}``: every load/repeat's
+  baseline and read window drawn on the ux plot as a flat line across the window (baseline at
+  0, read window at the measured increment dux), in time order, one line per window (a NaN row
+  :data:`WINDOW_GAP_S` after each window's end breaks it from the next: four legend entries,
+  not one per window), plus a text row with the window times and the increment dq (mm, deg)
+  in ``identify/warnings``;
 - ``identify/U/<series>`` (mm/deg rows, loads as columns) and ``identify/U_sd/<series>``:
   repeat averages and their SD as tensors (the numbers, for a reader of the file);
 - ``identify/repeats/{translation_mm,rotation_deg}/<series>``: each repeat's increment (points,
@@ -50,6 +52,8 @@ def _session_start_s(measurement: Any) -> float:
     return measurement.session_start_ns() / NS_PER_S  # recordings.recording_format.session_start_ns
 
 
+WINDOW_GAP_S = 1e-3
+"""Where the NaN that ends a window's line sits after the window (s)."""
 REPEATS_TIMELINE = "time"
 """The timeline of the repeats plots: the one the blueprint's time panel shows."""
 _U_VIEWS = (("acl_cut", "U acl_cut (mm, deg)"), ("acl_cut_sd", "U SD acl_cut"),
@@ -183,17 +187,13 @@ def save_identification(
 
         # ---- windows of every load/repeat --------------------------------------------------
         texts, t_text = [], []
+        lines: dict[tuple[str, str], list[tuple[float, float]]] = {}
         for seg in m.segments:
-            base = f"identify/series/translation_mm/windows/{seg.series}_{_LOADS[seg.load_index]}_r{seg.repeat + 1}"
             for kind, (a, b) in (("baseline", seg.baseline_s), ("read", seg.window_s)):
                 level = 0.0
                 if seg.dq is not None and kind == "read":
                     level = float(seg.dq[0])
-                viz.send_scalars(rec, f"{base}/{kind}", np.array([a - t0, b - t0]),
-                                 np.array([level, level]),
-                                 names=[f"{kind} window {seg.series} {_LOADS[seg.load_index]} "
-                                        f"r{seg.repeat + 1}"],
-                                 colors=[(60, 140, 220, 255) if kind == "baseline" else (230, 120, 30, 255)])
+                lines.setdefault((seg.series, kind), []).append((a - t0, b - t0, level))
             msg = (f"{seg.series} {_LOADS[seg.load_index]} repeat {seg.repeat + 1} ({seg.source}): "
                    f"baseline {seg.baseline_s[0] - t0:.2f}-{seg.baseline_s[1] - t0:.2f} s, read "
                    f"{seg.window_s[0] - t0:.2f}-{seg.window_s[1] - t0:.2f} s")
@@ -203,6 +203,13 @@ def save_identification(
                 msg += f"; dropped: {seg.note}"
             texts.append(msg)
             t_text.append(seg.t_applied_s - t0)
+        for (series, kind), spans in lines.items():
+            spans.sort()
+            t_w = np.array([[a, b, b + WINDOW_GAP_S] for a, b, _ in spans]).reshape(-1)
+            v_w = np.array([[v, v, np.nan] for _, _, v in spans]).reshape(-1)
+            viz.send_scalars(rec, f"identify/series/translation_mm/windows/{series}/{kind}", t_w,
+                             v_w, names=[f"{kind} windows, {series}"],
+                             colors=[(60, 140, 220, 255) if kind == "baseline" else (230, 120, 30, 255)])
         if texts:
             viz.send_text_log(rec, "identify/warnings", np.array(t_text), texts,
                               levels=["INFO" if s.usable else "WARN" for s in m.segments])
@@ -260,4 +267,5 @@ def save_identification(
                               list(result.warnings), levels=["WARN"] * len(result.warnings))
 
 
-__all__ = ["save_identification", "identify_blueprint", "history_q_f", "REPEATS_TIMELINE"]
+__all__ = ["save_identification", "identify_blueprint", "history_q_f", "REPEATS_TIMELINE",
+           "WINDOW_GAP_S"]

@@ -55,15 +55,22 @@ def test_windows_of_every_repeat_on_the_timeline(identified):
     m = result.measurement
     t0 = m.session["start_ns"] / NS
     assert len(m.segments) == 24
-    for seg in m.segments:
-        base = (f"/identify/series/translation_mm/windows/{seg.series}_"
-                f"{('fx', 'fy', 'fz', 'mx', 'my', 'mz')[seg.load_index]}_r{seg.repeat + 1}")
-        for kind, (a, b) in (("baseline", seg.baseline_s), ("read", seg.window_s)):
-            (rb,) = [rb for static, rb in ents[f"{base}/{kind}"] if not static]
-            t = rb.column("time").cast("int64").to_numpy() / NS
-            np.testing.assert_allclose(t, [a - t0, b - t0], atol=1e-6)
-        (rb,) = [rb for static, rb in ents[f"{base}/read"] if not static]
-        assert rb.column("Scalars:scalars").to_pylist()[0][0] == pytest.approx(seg.dq[0])
+    for series in m.series:
+        segs = sorted((seg for seg in m.segments if seg.series == series), key=lambda g: g.t_applied_s)
+        for kind in ("baseline", "read"):
+            rows = [rb for static, rb in ents[f"/identify/series/translation_mm/windows/{series}/{kind}"]
+                    if not static]
+            t = np.concatenate([rb.column("time").cast("int64").to_numpy() for rb in rows]) / NS
+            v = np.concatenate([np.ravel(rb.column("Scalars:scalars").to_pylist()) for rb in rows])
+            order = np.argsort(t, kind="stable")
+            t, v = t[order].reshape(-1, 3), v[order].reshape(-1, 3)  # (start, end, NaN) per window
+            assert t.shape[0] == len(segs)
+            for (ta, tb, tgap), (va, vb, vgap), seg in zip(t, v, segs):
+                a, b = seg.baseline_s if kind == "baseline" else seg.window_s
+                np.testing.assert_allclose([ta, tb], [a - t0, b - t0], atol=1e-6)
+                assert np.isnan(vgap) and tgap > tb  # the line ends with its window
+                level = seg.dq[0] if kind == "read" else 0.0
+                assert va == pytest.approx(level) and vb == pytest.approx(level)
 
 
 def test_warnings_logged(identified):
