@@ -86,6 +86,7 @@ def _registrars() -> list[Registrar]:
     """Each stage's registrar, in the order of ``kneerig --help``; a command's file is its
     registrar's module (``COMMAND_MODULES``)."""
     from knee_model import cli as knee_model_cli
+    from knee_model import report_cli
     from recordings import (calibration_cli, catalog_cli, cohort_cli, import_cli, integrity_cli)
     from recordings import cli as recordings_cli
     from reduction import cli as reduction_cli
@@ -93,7 +94,7 @@ def _registrars() -> list[Registrar]:
 
     return [recordings_cli.register, live_cli.register, reduction_cli.register,
             replay_cli.register, import_cli.register, laxity_cli.register, catalog_cli.register,
-            study_cli.register, knee_model_cli.register, integrity_cli.register,
+            study_cli.register, knee_model_cli.register, report_cli.register, integrity_cli.register,
             cohort_cli.register, calibration_cli.register, isl_calibration_cli.register]
 
 
@@ -107,6 +108,7 @@ COMMAND_MODULES = {
     "catalog": "recordings/catalog_cli.py",
     "batch identify, study": "reduction/study_cli.py",
     "model cases|predict|sweep": "knee_model/cli.py",
+    "report": "knee_model/report_cli.py",
     "recover, check": "recordings/integrity_cli.py",
     "simulate-cohort": "recordings/cohort_cli.py",
     "simulate-calibration": "recordings/calibration_cli.py",

@@ -149,7 +149,8 @@ def live_blueprint() -> Any:
 
     return replay_blueprint(extra=(
         rrb.Horizontal(rrb.TextDocumentView(origin="/live/cues", name="operator cues"),
-                       rrb.TimeSeriesView(origin="/timeseries/cues", name="creep rate")),))
+                       rrb.TimeSeriesView(origin="/timeseries/cues", name="creep rate")),),
+        whole_session=False)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -872,6 +873,9 @@ class LiveStream:
                      f"`rerun --connect {sink.uri}`")
             else:
                 self._pending = blueprint
+            from kneerig.viz import name_recording
+
+            name_recording(rec, "live view")  # the viewer's source list (a connect sink: buffered)
         self.rec = rec
         if attach:
             self.attach()

@@ -122,6 +122,11 @@ class Made:
         assert main(["import", "simvitro", *folders, "--out", str(path)]) == 0
         return path
 
+    def _result(self) -> Path:
+        path = self._dir("result") / "knee.json"
+        assert main(["identify", str(self("recording")), "--out", str(path)]) == 0
+        return path
+
     def _fixture(self) -> Path:
         import json
 
@@ -345,10 +350,12 @@ def test_a_successful_run_leaves_its_outputs_and_nothing_else(capsys, made, tmp_
     for name in flags:
         action = next(a for a in COMMANDS[words]._actions if flag(a) == name)
         suffix = {"--rerun": ".rrd", "--save": ".rrd", "--live": ".rrd", "--csv": ".csv",
-                  "--parquet": ".parquet"}.get(name, ".mcap" if "simulate" in words[0] or
+                  "--levels-csv": ".csv", "--parquet": ".parquet"}.get(name, ".mcap" if "simulate" in words[0] or
                                               words[0] in ("import", "recover") else ".json")
         if words == ("catalog",) and name == "--out":
             suffix = ".parquet"
+        if words == ("report",):
+            suffix = ".html"
         outs[name] = str(tmp_path / (name.strip("-") + ("" if path_role(action).kind ==
                                                           "directory" else suffix)))
     argv, given = command_line(words, made, outs)
