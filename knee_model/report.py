@@ -21,7 +21,7 @@ For an identification (an ``identify --out`` result, or a kneerig recording iden
   (:mod:`knee_model.draws`, seed :data:`SEED`): mean, SD and the 2.5/97.5 percentiles.
 
 For an imported simVITRO recording (``kneerig import simvitro``): the laxity reduction's result
-(:func:`reduction.laxity_cli.laxity_recording`): per flexion angle the tangent stiffness with its
+(:func:`reduction.entry.identify_any`): per flexion angle the tangent stiffness with its
 standard errors, the levels table (displacement per commanded load level, with SD) and the
 load-displacement curves of every loaded DOF (holds and the tangent line).
 
@@ -500,20 +500,17 @@ def report_html(path: str | os.PathLike[str], *, method: str | None = None) -> s
     if os.path.isdir(path):
         raise BadInputError(f"{path}: is a directory, not a result or recording")
     if _is_mcap(path):
-        from reduction.laxity_cli import is_imported_recording
-
-        if is_imported_recording(path):
-            if method is not None:
-                raise BadInputError("--method does not apply to an imported simVITRO recording "
-                                    "(its report is the laxity reduction)")
-            from reduction.laxity_cli import laxity_recording
-
-            return laxity_html(laxity_recording(path), source=path, sha256=_sha256(path))
-        from reduction.identify import identify_recording, result_to_dict
+        from reduction.entry import identify_any, recording_kind
         from reduction.options import IdentifyOptions
 
-        result = identify_recording(path, options=IdentifyOptions(method=method or "paper"))
-        return identification_html(result_to_dict(result), measurement=result.measurement,
+        if recording_kind(path) == "laxity" and method is not None:
+            raise BadInputError("--method does not apply to an imported simVITRO recording "
+                                "(its report is the laxity reduction)")
+        # the one entry of every door: the recording's kind decides the reduction
+        red = identify_any(path, options=IdentifyOptions(method=method or "paper"))
+        if red.kind == "laxity":
+            return laxity_html(red.laxity, source=path, sha256=_sha256(path))
+        return identification_html(red.document, measurement=red.identification.measurement,
                                    source=path)
     if method is not None:
         raise BadInputError("--method applies to a recording, not to a result file (it was "
