@@ -28,6 +28,8 @@ import os
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
+from kneerig.outputs import declares
+
 if TYPE_CHECKING:  # annotations only: the API stays import-light
     import numpy as np
     import pandas as pd
@@ -396,6 +398,7 @@ def _float_dtype(dtype: Any) -> np.dtype[Any]:
     return d
 
 
+@declares(inputs=("path",))
 def open_recording(path: str | os.PathLike[str]) -> Recording:
     """Open a kneerig recording (reads only its start; the data are streamed on demand).
 
@@ -511,6 +514,7 @@ class IdentifyResult:
             self._doc = result_to_dict(self.identification)
         return self._doc
 
+    @declares(outputs=("path",))
     def save(self, path: str | os.PathLike[str], *, force: bool = False) -> str:
         """Write :meth:`to_dict` as JSON, as ``identify --out`` does (loadable by the model).
 
@@ -522,7 +526,8 @@ class IdentifyResult:
         str
             The path written.
         """
-        return _save_document(self.to_dict(), path, force=force)
+        return _save_document(self.to_dict(), path, force=force,
+                              recording=self.identification.input_path)
 
     def frames(self) -> pd.DataFrame:
         """One row per series/load/repeat: where it was read and what was measured.
@@ -572,12 +577,16 @@ class IdentifyResult:
                 f"{len(self.identification.warnings)} warning(s)<ul>{warns}</ul>")
 
 
-def _save_document(doc: dict[str, Any], path: str | os.PathLike[str], *, force: bool) -> str:
-    """``doc`` as JSON at ``path`` through the output layer (what ``--out`` does)."""
+def _save_document(doc: dict[str, Any], path: str | os.PathLike[str], *, force: bool,
+                   recording: str | os.PathLike[str] | None = None) -> str:
+    """``doc`` as JSON at ``path`` through the output layer (what ``--out`` does); never over
+    the ``recording`` it was computed from."""
     from kneerig.outputs import transaction
 
     p = os.fspath(path)
-    with transaction(force=force) as tx:
+    if recording is None:
+        recording = (doc.get("provenance") or {}).get("input_file")
+    with transaction(inputs=[("recording", recording)], force=force) as tx:
         tx.path("path", p)
         tx.write_text("path", p, json.dumps(doc, indent=1) + "\n")
     return p
@@ -613,6 +622,7 @@ class LaxityIdentifyResult:
         """The result document: exactly what ``kneerig identify --json`` prints (a copy)."""
         return copy.deepcopy(self._reduction.document)
 
+    @declares(outputs=("path",))
     def save(self, path: str | os.PathLike[str], *, force: bool = False) -> str:
         """Write :meth:`to_dict` as JSON, as ``identify --out`` does; refuses an existing
         ``path`` unless ``force``. Returns the path written."""
@@ -680,6 +690,7 @@ def identify(recording: str | os.PathLike[str] | Recording, method: str | None =
     return IdentifyResult(reduction.identification, reduction.document)
 
 
+@declares(inputs=("session",), outputs=("out",))
 def calibrate_isl(session: str | os.PathLike[str], *, parameters: list[str] | None = None,
                   out: str | os.PathLike[str] | None = None, force: bool = False) -> dict[str, Any]:
     """``kneerig calibrate`` as a function: the ISL calibration document of a calibration session.
@@ -737,6 +748,7 @@ def _identify_options(method: str | None, options: dict[str, Any]) -> IdentifyOp
 # --------------------------------------------------------------------------------------------
 # simulation
 # --------------------------------------------------------------------------------------------
+@declares(outputs=("out",), inputs=("specimen", "calibration"))
 def simulate(out: str | os.PathLike[str], **options: Any) -> Recording:
     """``kneerig simulate`` as a function: simulate the paper's experiment into ``out``.
 
@@ -782,6 +794,7 @@ def simulate(out: str | os.PathLike[str], **options: Any) -> Recording:
     return Recording(out)
 
 
+@declares(directories=("out_dir",))
 def simulate_cohort(out_dir: str | os.PathLike[str], *, n: int, seed: int | None = None,
                     rate_hz: float | None = None, **options: Any) -> list[str]:
     """``kneerig simulate-cohort`` as a function: ``n`` specimens drawn around the paper's knee,
@@ -841,15 +854,18 @@ def catalog(*paths: str | os.PathLike[str], sha256: bool = True, check: bool = F
     return catalog_frame(_catalog(paths, sha256=sha256, check=check))
 
 
+@declares(inputs=("inputs",), directories=("out",))
 def batch_identify(inputs: str | os.PathLike[str] | pd.DataFrame | list[str | os.PathLike[str] | pd.DataFrame],
                    out: str | os.PathLike[str], *, executor: str = "processes",
                    workers: int | None = None, scheduler: str | None = None,
-                   progress: bool = False, method: str | None = None, **options: Any) -> dict[str, Any]:
+                   progress: bool = False, force: bool = False, method: str | None = None,
+                   **options: Any) -> dict[str, Any]:
     """``kneerig batch identify`` as a function: ``{"computed", "cached", "failed", "results"}``.
 
     ``inputs``: a path, a catalog DataFrame (:func:`catalog`: its ``path`` column), or a list
     of catalogs (files or DataFrames), directories and recordings, handed to
-    :func:`reduction.batch.batch_identify`; ``method`` and ``**options`` as :func:`identify`.
+    :func:`reduction.batch.batch_identify`; ``method`` and ``**options`` as :func:`identify`;
+    ``force`` replaces the result of another recording of the same name in ``out``.
 
     Examples
     --------
@@ -870,7 +886,7 @@ def batch_identify(inputs: str | os.PathLike[str] | pd.DataFrame | list[str | os
     else:  # one path, or one catalog DataFrame (the batch resolves its path column)
         items = [inputs if hasattr(inputs, "columns") else os.fspath(inputs)]
     return _batch(items, out, options=_identify_options(method, options), executor=executor,
-                  workers=workers, scheduler=scheduler, progress=progress).to_dict()
+                  workers=workers, scheduler=scheduler, progress=progress, force=force).to_dict()
 
 
 def study_recordings(directory: str | os.PathLike[str]) -> pd.DataFrame:
@@ -905,6 +921,7 @@ KneeLike = Any
 :class:`IdentifyResult`, a JSON path, or None (the paper's knee)."""
 
 
+@declares(inputs=("path",))
 def load_knee(path: str | os.PathLike[str] | None = None) -> Knee:
     """A :class:`knee_model.knee.Knee` from JSON (``None``: the paper's knee); see
     :func:`knee_model.knee.load_knee`."""

@@ -632,6 +632,23 @@ def signals_deferred() -> Iterator[None]:
             deliver(signum, frame)
 
 
+PATHS_ATTRIBUTE = "__kneerig_paths__"
+"""The attribute :func:`declares` sets on an API function."""
+
+
+def declares(*, inputs: tuple[str, ...] = (), outputs: tuple[str, ...] = (),
+             directories: tuple[str, ...] = ()):  # noqa: ANN201
+    """Declare which parameters of an API function are paths it reads (``inputs``), files it
+    writes (``outputs``) or directories it writes (``directories``): the API's counterpart of
+    :func:`kneerig.argtypes.input_path` / ``output_path``, so that the test suite can hold every
+    writer of the API to the output rules, as it does every command's outputs."""
+    def mark(function):  # noqa: ANN001, ANN202
+        setattr(function, PATHS_ATTRIBUTE, {"inputs": tuple(inputs), "outputs": tuple(outputs),
+                                            "directories": tuple(directories)})
+        return function
+    return mark
+
+
 _CURRENT: ContextVar["OutputTransaction | None"] = ContextVar("kneerig_output_transaction",
                                                                default=None)
 

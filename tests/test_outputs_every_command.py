@@ -376,3 +376,98 @@ def test_a_successful_run_leaves_its_outputs_and_nothing_else(capsys, made, tmp_
             assert stat.S_IMODE(f.stat().st_mode) == file_mode(), (name, f)
     assert sha_tree(given.values()) == before
     assert leftovers(tmp_path, *[p if p.is_dir() else p.parent for p in given.values()]) == []
+
+
+# --------------------------------------------------------------------------------------------
+# the API's writers (kneerig.outputs.declares), enumerated from the API itself
+# --------------------------------------------------------------------------------------------
+PATH_PARAMETERS = {"path", "out", "out_dir", "output", "session"}
+
+
+def api_callables():
+    """(name, function) of every public function of ``kneerig`` and method of its classes."""
+    import inspect
+
+    import kneerig
+
+    for name in kneerig.__all__:
+        obj = getattr(kneerig, name)
+        if inspect.isclass(obj):
+            for attr, f in vars(obj).items():
+                if not attr.startswith("_") and inspect.isfunction(f):
+                    yield f"{name}.{attr}", f
+        elif inspect.isfunction(obj):
+            yield name, obj
+
+
+def test_every_api_function_with_a_path_parameter_declares_it():
+    import inspect
+
+    from kneerig.outputs import PATHS_ATTRIBUTE
+
+    writers = set()
+    for name, f in api_callables():
+        declared = getattr(f, PATHS_ATTRIBUTE, None)
+        params = set(inspect.signature(f).parameters)
+        for p in params & PATH_PARAMETERS:
+            assert declared is not None and any(p in declared[k] for k in declared), \
+                f"kneerig.{name}: parameter {p!r} is not declared (kneerig.outputs.declares)"
+        if declared and (declared["outputs"] or declared["directories"]):
+            writers.add(name)
+    assert writers == set(API_WRITER_CALLS), "every API writer is held to the rules below"
+
+
+def _result(made):
+    import kneerig
+
+    return kneerig.identify(str(made("recording")))
+
+
+# how each writer is called with its output at OUT (inputs from made, the test's own files)
+API_WRITER_CALLS = {
+    "IdentifyResult.save": lambda made, out, **kw: _result(made).save(out, **kw),
+    "LaxityIdentifyResult.save": lambda made, out, **kw: __import__("kneerig").identify(
+        str(made("imported"))).save(out, **kw),
+    "calibrate_isl": lambda made, out, **kw: __import__("kneerig").calibrate_isl(
+        made("calibration_session"), out=out, **kw),
+    "simulate": lambda made, out, **kw: __import__("kneerig").simulate(
+        out, specimen=str(made("specimen")), **dict(zip(*[iter(
+            ["rate_hz", 20.0, "settle_s", 1.0, "repeats", 1, "series", "intact"])] * 2)), **kw),
+    "simulate_cohort": lambda made, out, **kw: __import__("kneerig").simulate_cohort(
+        out, n=1, seed=1, rate_hz=20.0, **kw),
+    "batch_identify": lambda made, out, **kw: __import__("kneerig").batch_identify(
+        [str(made("recordings"))], out, executor="serial", **kw),
+}
+API_INPUT = {"IdentifyResult.save": "recording", "LaxityIdentifyResult.save": "imported",
+             "calibrate_isl": "calibration_session", "simulate": "specimen",
+             "batch_identify": "recordings"}
+
+
+@pytest.mark.parametrize("name", sorted(API_WRITER_CALLS))
+def test_an_api_writer_keeps_its_inputs_and_existing_files(made, tmp_path, name):
+    from kneerig.errors import BadInputError, OutputExistsError
+
+    call = API_WRITER_CALLS[name]
+    content = API_INPUT.get(name)
+    if content is not None:
+        target = made(content)
+        if target.is_dir():
+            target = sorted(f for f in target.rglob("*") if f.is_file() and not f.name.startswith("."))[0]
+        before = hashlib.sha256(target.read_bytes()).hexdigest()
+        with pytest.raises(BadInputError, match="never writes over its input|not a directory"):
+            call(made, str(target), force=True)
+        assert hashlib.sha256(target.read_bytes()).hexdigest() == before
+    fifo = tmp_path / "fifo"
+    os.mkfifo(fifo)
+    with pytest.raises(BadInputError, match="FIFO"):
+        call(made, str(fifo), force=True)
+    old = tmp_path / "old.out"
+    old.write_bytes(b"an existing output\n")
+    if name in ("simulate_cohort", "batch_identify"):
+        with pytest.raises(BadInputError, match="not a directory"):
+            call(made, str(old))
+    else:
+        with pytest.raises(OutputExistsError, match="exists"):
+            call(made, str(old))
+    assert old.read_bytes() == b"an existing output\n"
+    assert leftovers(tmp_path) == []
