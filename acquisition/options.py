@@ -50,7 +50,7 @@ class SimulationOptions:
              "tolerances (the same S in simulate-calibration is the same linkage; the recording's "
              "calibration record keeps the drawing, or --calibration, never the truth; with "
              "--noise none: ideal sensors on linkage S); default: {default}: a linkage built exactly "
-             "to the drawing, a perfect instrument (recordings as before issue 13, byte for byte)")
+             "to the drawing, a perfect instrument (no linkage record in the recording)")
     plan: ProtocolPlan = field(default_factory=ProtocolPlan)
     isl_calibration: Any = None  # a loaded acquisition.isl_calibration_file.ISLCalibrationFile
     specimen: SpecimenProperties | None = None

@@ -351,7 +351,7 @@ class PreparedSimulation:
 
 def _linkage(opts: SimulationOptions) -> tuple[ISLCalibration | None, dict[str, Any] | None]:
     """The physical linkage (None: the drawing) and the lab's ``calibration["isl"]`` (None: the
-    drawing, without a linkage record, as before issue 13)."""
+    drawing, without a linkage record)."""
     if opts.isl_seed is None and opts.isl_calibration is None:
         return None, None
     from acquisition.isl_tolerance import believed_isl_record, true_calibration

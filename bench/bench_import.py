@@ -7,7 +7,7 @@ Usage::
 
 The trial set (the Open Knee(s) laxity layout: AP, VV, IE at 0, 30, 60, 90 degrees, 12 trial
 folders, holds of 17.5 s and ramps of 5 s at 1 kHz, realistic noise: 3.45 M samples, about
-57.5 min) is written once with the tests' writer (``tests/simvitro_fixture.py``, npTDMS) into
+57.5 min) is written once with the fixture writer the tests use (``bench/simvitro_fixture.py``, npTDMS) into
 ``--cache`` (default ``$XDG_CACHE_HOME/kneerig/bench_import`` or ``~/.cache/...``) and reused.
 
 ``--segments`` (default 1000, one TDMS segment per 0.29 s of a 5-minute trial): files written
@@ -57,8 +57,8 @@ def _cache_dir(given: str | None, segments: int) -> Path:
 
 def generate(root: Path, *, segments: int) -> list[Path]:
     """Write (once) the 12 trial folders; returns them in protocol order."""
-    sys.path.insert(0, str(REPO / "tests"))
-    import simvitro_fixture as fx
+    sys.path.insert(0, str(REPO))
+    from bench import simvitro_fixture as fx
 
     done = root / ".complete"
     knee = fx.FixtureKnee()

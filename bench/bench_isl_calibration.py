@@ -1,4 +1,4 @@
-"""Benchmark the ISL calibration end to end on the paper's full protocol (issue 13).
+"""Benchmark the ISL calibration end to end on the paper's full protocol.
 
 Usage::
 
@@ -35,7 +35,7 @@ sys.path.insert(0, str(REPO))
 
 
 def scale_balanced_error(K: np.ndarray, K_true: np.ndarray) -> float:
-    from tests.helpers import scale_balanced_error as sbe  # the one definition
+    from bench.common import scale_balanced_error as sbe  # the one definition
 
     return sbe(K, K_true)
 

@@ -191,7 +191,7 @@ def cue_errors(seeds: int, tmp: str, first: int = 1) -> list[tuple[int, int, flo
     noise floor from :func:`_crossing_time_se`) over ``seeds`` runs."""
     from kneerig.cli import main
     from recordings.reader import read_header
-    from tests.helpers import read_rrd, rrd_timed, true_creep_crossings
+    from bench.common import read_rrd, rrd_timed, true_creep_crossings
 
     rows = []
     for seed in range(first, first + seeds):

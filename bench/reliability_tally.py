@@ -11,9 +11,9 @@ acquisition at random moments (a shorter session, 6 s); a full disk (RLIMIT_FSIZ
 sizes. "lost beyond the fault" counts samples that reached the disk intact (complete, CRC-valid
 chunks; for SIGKILL: flushed per the flush log) but were not recovered -- it must be 0. "lost to
 the fault" counts the samples inside the damaged chunk or after the cut (the bound of the loss
-window). Prints a markdown table; then a second one for the commands a lab runs (issue 9): random
+window). Prints a markdown table; then a second one for the commands a lab runs: random
 single-bit flips of the reference recording through ``identify`` (``bench/bitflips.py``) and the
-user-mistakes and damage corpus of ``tests/trust_corpus.py`` (``bench/trust_tally.py``).
+user-mistakes and damage corpus of ``bench/trust_corpus.py`` (``bench/trust_tally.py``).
 """
 
 from __future__ import annotations
@@ -37,7 +37,7 @@ from recordings.check import check_recording  # noqa: E402
 from recordings.recover import recover_file  # noqa: E402
 from recordings.writer import flushlog_path  # noqa: E402
 from kneerig.cli import main  # noqa: E402
-from tests.helpers import DISK_OPTS, KILL_OPTS, SHORT, chunk_table, flush_points, log_lines as _log_lines  # noqa: E402
+from bench.common import DISK_OPTS, KILL_OPTS, SHORT, chunk_table, flush_points, log_lines as _log_lines  # noqa: E402
 
 ISL = rf.TOPIC_ISL
 
@@ -72,7 +72,7 @@ def main_() -> None:
                     help="random single-bit flips of the reference recording through identify "
                          "(0: skip; default 200)")
     ap.add_argument("--no-corpus", action="store_true",
-                    help="skip the user-mistakes and damage corpus (tests/trust_corpus.py)")
+                    help="skip the user-mistakes and damage corpus (bench/trust_corpus.py)")
     a = ap.parse_args()
     rng = random.Random(a.seed)
     work = Path(tempfile.mkdtemp(prefix="kneerig-tally-"))
@@ -199,7 +199,7 @@ def main_() -> None:
         print(f"| {r.kind} | {r.tried} | {r.detected} | {r.recovered_all} | {r.lost_beyond} | "
               f"{r.lost_fault} | {codes} |")
     if a.flips_identify or not a.no_corpus:
-        print("\nThe commands a lab runs, on damage and on user mistakes (issue 9): \"detected\" = "
+        print("\nThe commands a lab runs, on damage and on user mistakes: \"detected\" = "
               "refused in one line or warned by name; \"lost beyond the fault\" = inputs or "
               "pre-existing outputs changed or lost, or (bit flips) a K changed without a warning.\n")
         _command_faults(a, work)
@@ -207,7 +207,7 @@ def main_() -> None:
 
 
 def _command_faults(a: argparse.Namespace, work: Path) -> None:
-    """Random bit flips through identify, and the corpus of tests/trust_corpus.py, as one table."""
+    """Random bit flips through identify, and the corpus of bench/trust_corpus.py, as one table."""
     sys.path.insert(0, str(REPO / "bench"))
     from bitflips import tally as flip_tally
     from trust_tally import corpus_table, run_corpus

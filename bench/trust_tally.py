@@ -1,4 +1,4 @@
-"""Tally of issue 9's user-mistakes and damage corpus (``tests/trust_corpus.py``), by kind.
+"""Tally of the user-mistakes and damage corpus (``bench/trust_corpus.py``), by kind.
 
 Usage::
 
@@ -21,7 +21,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from tests.trust_corpus import CORPUS, run_entry  # noqa: E402
+from bench.trust_corpus import CORPUS, run_entry  # noqa: E402
 
 KIND_TITLES = {
     "damage": "damaged recording (flipped bit, garbage chunk, bad length, truncation, foreign MCAP)",

@@ -772,7 +772,7 @@ def identify(recording: Any, method: str | None = None, **options: Any) -> Ident
     from reduction.identify import identify_recording
 
     path = recording.path if isinstance(recording, Recording) else os.fspath(recording)
-    if "calibration" in options:  # the ISL calibration's keyword (issue 13)
+    if "calibration" in options:  # the ISL calibration's keyword
         if "calibration_file" in options:
             raise BadInputError("identify(): give calibration or calibration_file, not both")
         cal = options.pop("calibration")

@@ -95,7 +95,7 @@ def _registrars() -> list[Registrar]:
             __import__("reduction.laxity_cli", fromlist=["register"]).register,  # import, laxity
             __import__("reduction.study_cli", fromlist=["register"]).register,  # catalog, batch, study
             knee_model_cli.register, integrity_cli.register, cohort_cli.register,
-            __import__("recordings.calibration_cli", fromlist=["register"]).register,  # issue 13
+            __import__("recordings.calibration_cli", fromlist=["register"]).register,  # calibrate
             __import__("reduction.isl_calibration_cli", fromlist=["register"]).register]
 
 
@@ -130,8 +130,9 @@ def _flag_names(message: str, parser: argparse.ArgumentParser, args: argparse.Na
 
 @functools.cache
 def shared_parser() -> argparse.ArgumentParser:
-    """:func:`build_parser`, built once per process for :func:`main` (6-11 ms, most of it
-    argparse's own gettext look-ups: a notebook or a test suite calls ``main`` hundreds of times).
+    """:func:`build_parser`, built once per process for :func:`main` (most of its cost is
+    argparse's own gettext look-ups, and a notebook or a test suite calls ``main`` hundreds of
+    times).
     Parsing reads the parser and never changes it; every default that depends on the machine
     (memory, disk, cores) is looked up when the command runs, not when the parser is built."""
     return build_parser()

@@ -56,7 +56,8 @@ from kneerig.conventions import NS_PER_S
 from kneerig.errors import RecordingError
 
 # ndarray.min()/max() without the Python wrapper around the same ufunc reductions (the same
-# values, NaN propagated alike): asked of every sample block read (~3 us of ~5 saved per call)
+# values, NaN propagated alike): asked of every sample block read, where the wrapper's cost
+# is most of the call's
 _MIN_OF, _MAX_OF = np.minimum.reduce, np.maximum.reduce
 
 ERROR, WARNING = "error", "warning"

@@ -97,8 +97,8 @@ def _uniform_blocks(t_ns: Any, max_samples: int) -> list[tuple[int, int, int]]:
 
 
 IMPORT_ZSTD_LEVEL = 1
-"""zstd level of the import's chunks: level 1 compresses imported channels to the same size as
-the writer's default 3 (measured 0.627 vs 0.624 of the raw bytes) at about twice the speed."""
+"""zstd level of the import's chunks: level 1 compresses imported channels to about the size the
+writer's default 3 gives, in less time (``bench/bench_import.py`` prints both)."""
 
 
 def zstd_compressor(level: int) -> Any:

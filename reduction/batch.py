@@ -44,9 +44,9 @@ MAX_WORKERS_PER_CPU = 4
 # The LocalCluster kneerig starts itself (an existing --scheduler's workers keep their own
 # configuration; bench/bench_batch.py measures the effect):
 # - its Nannies start workers with MALLOC_TRIM_THRESHOLD_=65536; setting it at all turns off
-#   glibc's dynamic mmap threshold, so every large array is mmapped and faulted in afresh: one
-#   recording took 1.15 s instead of 1.01 s of CPU (the same in a process pool with the variable
-#   set). The single-thread BLAS settings stay;
+#   glibc's dynamic mmap threshold, so every large array is mmapped and faulted in afresh (more
+#   CPU per recording, in a process pool with the variable set too): this configuration leaves
+#   it unset and keeps the single-thread BLAS settings;
 # - the event loop's statistical profiler (a stack sample every 10 ms) and its 20 ms tick take
 #   the GIL from the reduction's thread that many times a second: off / slowed.
 LOCAL_CLUSTER_CONFIG = {

@@ -160,10 +160,9 @@ CREEP_TAUS_S = tuple(float(x) for x in np.geomspace(0.2, 30.0, 24))
 SETTLED_PROFILE_DELTA = 0.0
 """The settled marker waits until the rate is below the threshold for every pair of time
 constants whose chi-square (with the earlier windows' evidence) is within this of the best.
-0: the best pair alone. ``bench/bench_live.py --cues-seeds 12 --cues-only``, seeds 1-12
-(tuning), within one 0.5 s block of the true crossing: 100% of 72 markers with 0, 94% with 1,
-89% with 4 (the neighbouring grid pairs extrapolate later; all the misses late, at the
-session's first load)."""
+0: the best pair alone (the neighbouring grid pairs extrapolate the crossing later);
+``bench/bench_live.py --cues-only`` measures how often the marker lands within one block of
+the true crossing."""
 CUE_UPDATE_S = 0.5
 """The creep model is refitted this often (s of data); between fits the settled marker fires
 at the first row at or after the crossing the last fit predicts."""

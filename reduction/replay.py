@@ -35,7 +35,8 @@ Time series (columnar ``send_columns`` in slices of ~10k rows)
     ``timeseries/jcs/rotation_deg`` (flexion, valgus, internal rotation, deg): the absolute
     Grood–Suntay coordinates (:mod:`kneerig.jcs`, the session's ``knee_side``) of the pose
     ``T_eq pose(q)`` of the rows the 3D scene is drawn from (``--scene-rate-hz``, default 10 Hz:
-    six more series at the full row rate would cost replay ~10% more). An imported simVITRO recording is replayed by
+    six more series at the full row rate would make replay noticeably slower). An imported
+    simVITRO recording is replayed by
     :mod:`reduction.replay_simvitro` instead (JCS, measured vs commanded loads, holds, laxity).
 
     ``.../load_applied`` and ``.../load_removed`` children of the q and wrench plots are event
@@ -419,7 +420,7 @@ class _Replayer:
         self.styled = True
         rec = self.rec
         tc = viz.time_columns(t)  # the six entities' time column, built once (the live view
-        # logs a 20 ms piece at a time: building it was a third of each piece's rerun calls)
+        # logs a short piece at a time, and building it is a large part of each piece's calls)
         viz.send_scalars(rec, "timeseries/volts/isl", t, v_isl, names=self.isl_names, style=style,
                          time_columns=tc)
         viz.send_scalars(rec, "timeseries/volts/load_cell", t, v_lc, names=self.lc_names,

@@ -1,39 +1,29 @@
-"""Helpers shared by the test files and ``bench/reliability_tally.py`` (one copy of each).
+"""Helpers shared by the test files: a test imports them as ``from tests.helpers import ...``.
 
-Test files and the bench scripts import them one way only, ``from tests.helpers import ...``
-(and ``tests.simvitro_fixture``, ``tests.trust_corpus`` likewise): pytest's ``pythonpath = ["."]``
-puts the repository root on ``sys.path`` (``.ci/run`` runs pytest there too); a bench script puts
-the root on ``sys.path`` itself. Expected values still come from independent sources (the
-mcap library, the protobuf runtime, rerun's reader): these are readers and runners, never oracles
-of kneerig's own numbers.
+Commands run one of two ways, both imported from :mod:`kneerig.testing`: ``run`` (in this
+process) and ``start`` (a real process of the ``kneerig`` console script); the README's
+development section says which to use when. The rest are readers and process probes;
+expected values still come from independent sources (the mcap library, the protobuf runtime,
+rerun's reader, :mod:`bench.common`), never from kneerig's own numbers.
 """
 
 from __future__ import annotations
 
-import contextlib
-import io
 import json
 import os
-import shutil
 import signal
 import subprocess
-import sys
-import tempfile
 import time
-from collections import defaultdict
 from collections.abc import Callable
-from contextlib import redirect_stderr, redirect_stdout
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from bench.common import read_rrd, rrd_timed, true_creep_crossings
+from kneerig.testing import REPO, run
 from recordings import recording_format as rf
 from recordings.reader import RecordingReader, read_header
-from recordings.writer import flushlog_path
-from kneerig.cli import main
 
-REPO = Path(__file__).resolve().parents[1]
 REFERENCE_PATH = REPO.parent / "shared" / "reference" / "loch1992.json"  # the paper's numbers
 # the project's packages, in the order data flows (the foundation last)
 STAGES = ("acquisition", "recordings", "reduction", "knee_model")
@@ -58,213 +48,12 @@ def imports_in(path: Path) -> list[tuple[str, int, bool]]:
         found += [(name.split(".")[0], node.lineno, id(node) in module_level) for name in names]
     return found
 
-# a small session for the damage tests: 2 series x 6 loads x 2 repeats at 50 Hz
-SHORT = ["--rate", "50", "--settle-s", "1", "--baseline-s", "0.5", "--hold-s", "1.5",
-         "--recovery-s", "0.5", "--repeats", "2", "--seed", "7"]
-IDENTIFY = ["--window-s", "0.5", "1.5", "--baseline-s", "0.5"]
-# 1 + 2 * (0.5 + 1.5 + 0.5) = 6 s of acquisition, flushes every 2 s
-KILL_OPTS = ["--rate", "100", "--settle-s", "1", "--baseline-s", "0.5", "--hold-s", "1.5",
-             "--recovery-s", "0.5", "--repeats", "1", "--loads", "0,5", "--series", "intact"]
-DISK_OPTS = SHORT
-
-
-# --------------------------------------------------------------------------------------------
-# the command line: in-process and in a subprocess
-# --------------------------------------------------------------------------------------------
-def run(capsys, *argv: str) -> tuple[int, str, str]:
-    """``kneerig.cli.main(argv)`` in-process: (exit code, stdout, stderr)."""
-    code = main([str(a) for a in argv])
-    cap = capsys.readouterr()
-    return code, cap.out, cap.err
-
-
-def cli(*argv) -> tuple[int, str, str]:
-    """``kneerig.cli.main(argv)`` in-process without ``capsys`` (usable in session fixtures)."""
-    out, err = io.StringIO(), io.StringIO()
-    with redirect_stdout(out), redirect_stderr(err):
-        code = main([str(a) for a in argv])
-    return code, out.getvalue(), err.getvalue()
-
-
-def cli_result(*argv) -> subprocess.CompletedProcess:
-    """:func:`cli` shaped like :func:`kneerig`'s result (``returncode``, ``stdout``, ``stderr``)."""
-    code, out, err = cli(*argv)
-    return subprocess.CompletedProcess([str(a) for a in argv], code, out, err)
-
 
 def one_line_error(err: str) -> str:
     """The single line of ``err`` (fails on a traceback or more than one line)."""
     lines = err.strip().splitlines()
     assert len(lines) == 1 and "Traceback" not in err, err
     return lines[0]
-
-
-def kneerig(*args, timeout: float = 300, **kw) -> subprocess.CompletedProcess:
-    """``python -m kneerig.cli ARGS`` in a subprocess from the repository root (text output)."""
-    return subprocess.run([sys.executable, "-m", "kneerig.cli", *map(str, args)], capture_output=True,
-                          text=True, cwd=REPO, timeout=timeout, **kw)
-
-
-def spawn(*args, **kw) -> subprocess.Popen:
-    """``python -m kneerig.cli ARGS`` started in the background (pipes for stdout/stderr, text)."""
-    return subprocess.Popen([sys.executable, "-m", "kneerig.cli", *map(str, args)], cwd=REPO,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kw)
-
-
-# what a forked command finds imported: numpy, scipy, pandas, pyarrow, mcap, protobuf, kneerig's
-# stages and main's parser (tests/forkserver_warm.py; rerun is left to the commands: it starts
-# threads on import, and reads its log settings when it starts)
-FORK_PRELOAD = ["tests.forkserver_warm"]
-
-
-def _forkserver():
-    import multiprocessing
-
-    ctx = multiprocessing.get_context("forkserver")
-    ctx.set_forkserver_preload(FORK_PRELOAD)
-    return ctx
-
-
-def _console_child(argv: list[str], out_path: str, err_path: str, env: dict[str, str] | None,
-                   cwd: str, rlimits: dict[int, tuple[int, int]]) -> None:
-    """Body of a :class:`Forked` child: what ``python -m kneerig.cli ARGV`` does after its
-    imports -- ``kneerig.cli.run()`` with ``sys.argv``, stdin from /dev/null, stdout/stderr to
-    files, the interpreter's exit (threads joined, ``atexit`` handlers, streams flushed; an
-    uncaught exception prints its traceback and exits 1)."""
-    import resource
-    import threading
-    import traceback
-
-    for which, limits in rlimits.items():
-        resource.setrlimit(which, limits)
-    os.chdir(cwd)
-    if env is not None:
-        os.environ.clear()
-        os.environ.update(env)
-    fd = os.open(os.devnull, os.O_RDONLY)
-    os.dup2(fd, 0)
-    os.close(fd)
-    for num, path in ((1, out_path), (2, err_path)):
-        fd = os.open(path, os.O_WRONLY | os.O_APPEND)
-        os.dup2(fd, num)
-        os.close(fd)
-    enc = sys.stdout.encoding if sys.stdout else "utf-8"
-    # the interpreter's own streams, on the new fds (live until the child exits)
-    sys.stdin = open(0, encoding=enc, closefd=False)  # noqa: SIM115
-    sys.stdout = open(1, "w", encoding=enc, closefd=False)  # noqa: SIM115
-    sys.stderr = open(2, "w", encoding=enc, errors="backslashreplace", closefd=False,  # noqa: SIM115
-                      buffering=1)
-    sys.argv = [str(REPO / "kneerig" / "cli.py"), *argv]
-    from kneerig import cli as _cli
-
-    try:
-        _cli.run()
-        code = 0
-    except SystemExit as stop:
-        if stop.code is None or isinstance(stop.code, int):
-            code = stop.code or 0
-        else:
-            print(stop.code, file=sys.stderr)
-            code = 1
-    except BaseException:  # noqa: BLE001 -- what the interpreter does with an uncaught exception
-        traceback.print_exc()
-        code = 1
-    with contextlib.suppress(Exception):
-        threading._shutdown()  # type: ignore[attr-defined]  # join non-daemon threads
-    _cli.exit_now(code & 0xFF)
-
-
-class Forked:
-    """``python -m kneerig.cli ARGS`` as a real process forked from a ``multiprocessing``
-    forkserver that has numpy, scipy, mcap and kneerig imported: the interpreter start-up and
-    imports are paid once per test worker, not per command, and the test process (threads,
-    pytest's state) is never forked. Shaped like :class:`subprocess.Popen` with text output:
-    ``pid``, ``poll``, ``wait``, ``send_signal``, ``terminate``, ``kill``, ``communicate``,
-    ``returncode`` (negative: killed by that signal), and ``stdout``/``stderr`` readable while it
-    runs (files, not pipes: a full pipe never blocks the child). stdin is /dev/null; ``env`` is
-    the child's whole environment (default: this process's); ``rlimits`` maps a
-    ``resource.RLIMIT_*`` to the (soft, hard) limits the child sets before it runs (they apply
-    to its captured output too); ``capture=False`` sends the output to /dev/null.
-    """
-
-    def __init__(self, *args, env: dict[str, str] | None = None,
-                 rlimits: dict[int, tuple[int, int]] | None = None, capture: bool = True) -> None:
-        self.args = [str(a) for a in args]
-        self._dir = tempfile.mkdtemp(prefix="kneerig-forked-") if capture else None
-        if capture:
-            out, err = os.path.join(self._dir, "out"), os.path.join(self._dir, "err")
-            for path in (out, err):
-                open(path, "wb").close()
-            # read while the child runs, closed by communicate()
-            self.stdout = open(out, encoding="utf-8", errors="replace")  # noqa: SIM115
-            self.stderr = open(err, encoding="utf-8", errors="replace")  # noqa: SIM115
-        else:
-            out = err = os.devnull
-            self.stdout, self.stderr = io.StringIO(), io.StringIO()
-        self._proc = _forkserver().Process(
-            target=_console_child,
-            args=(self.args, out, err, dict(os.environ) if env is None else dict(env), str(REPO),
-                  dict(rlimits or {})),
-            daemon=True)
-        self._proc.start()
-        self.pid = self._proc.pid
-        self.returncode: int | None = None
-
-    @property
-    def process(self):
-        """The ``multiprocessing.Process`` (``.kill()``, ``.is_alive()``, ``.join()``,
-        ``.exitcode``)."""
-        return self._proc
-
-    def poll(self) -> int | None:
-        if self.returncode is None and not self._proc.is_alive():
-            self._proc.join()
-            self.returncode = self._proc.exitcode
-        return self.returncode
-
-    def wait(self, timeout: float | None = None) -> int:
-        self._proc.join(timeout)
-        if self.poll() is None:
-            raise subprocess.TimeoutExpired(self.args, timeout)
-        return self.returncode
-
-    def send_signal(self, sig: int) -> None:
-        if self.poll() is None:
-            os.kill(self.pid, sig)
-
-    def terminate(self) -> None:
-        self.send_signal(signal.SIGTERM)
-
-    def kill(self) -> None:
-        self.send_signal(signal.SIGKILL)
-
-    def communicate(self, timeout: float | None = None) -> tuple[str, str]:
-        """Wait (``subprocess.TimeoutExpired`` after ``timeout``, the process left running), then
-        the (stdout, stderr) text not read yet."""
-        self.wait(timeout)
-        texts = tuple(f.read() for f in (self.stdout, self.stderr))
-        self._cleanup()
-        return texts
-
-    def _cleanup(self) -> None:
-        for f in (getattr(self, "stdout", None), getattr(self, "stderr", None)):
-            if f is not None:
-                f.close()
-        if getattr(self, "_dir", None):
-            shutil.rmtree(self._dir, ignore_errors=True)
-            self._dir = None
-
-    def __del__(self) -> None:
-        self._cleanup()
-
-
-def mount_tmpfs(directory: Path, size: str) -> bool:
-    """Mount a ``size`` tmpfs (e.g. ``"64k"``) on ``directory`` (created): a disk that fills.
-    False where that is not allowed (not root); ``umount -l`` it when done."""
-    directory.mkdir(exist_ok=True)
-    r = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(directory)],
-                       capture_output=True, timeout=30)
-    return r.returncode == 0
 
 
 def stop_when(proc, ready: Callable[[], bool], *, timeout: float = 30.0,
@@ -324,6 +113,23 @@ def threads_of(pid: int | str) -> list[tuple[str, str]]:
     return threads
 
 
+def has_open(pid: int, directory: Path) -> bool:
+    """Whether ``pid`` has a file under ``directory`` open (``/proc/PID/fd``): a command that
+    started reading its inputs, past its interpreter's start-up."""
+    prefix = str(Path(directory).resolve()) + os.sep
+    try:
+        fds = os.listdir(f"/proc/{pid}/fd")
+    except OSError:
+        return False
+    for fd in fds:
+        try:
+            if os.readlink(f"/proc/{pid}/fd/{fd}").startswith(prefix):
+                return True
+        except OSError:  # closed meanwhile
+            pass
+    return False
+
+
 def wait_stopped(pid: int, *, timeout: float = 30.0) -> None:
     """Wait until a SIGSTOP sent to ``pid`` has taken effect in every thread (a signal is
     delivered when a thread next runs: on a loaded machine some milliseconds later) or the
@@ -350,70 +156,6 @@ def wait_idle(pid: int, *, quiet_s: float = 0.3, timeout: float = 10.0) -> bool:
         elif time.monotonic() - since >= quiet_s:
             return True
     return False
-
-
-def fork_run(*args, timeout: float = 300, env: dict[str, str] | None = None,
-             rlimits: dict[int, tuple[int, int]] | None = None) -> subprocess.CompletedProcess:
-    """:class:`Forked` run to the end, shaped like :func:`kneerig`'s result (``returncode``,
-    ``stdout``, ``stderr``); ``subprocess.TimeoutExpired`` (the child killed) after ``timeout``."""
-    proc = Forked(*args, env=env, rlimits=rlimits)
-    try:
-        out, err = proc.communicate(timeout=timeout)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        proc.communicate()
-        raise
-    return subprocess.CompletedProcess(proc.args, proc.returncode, out, err)
-
-
-def fork_cli(*args):
-    """``kneerig ARGS`` in a :class:`Forked` process, output discarded: its
-    ``multiprocessing.Process`` (``.kill()`` sends SIGKILL, ``.is_alive()``, ``.join()``,
-    ``.exitcode``)."""
-    return Forked(*args, capture=False).process
-
-
-# --------------------------------------------------------------------------------------------
-# recordings, read with the mcap library and kneerig's reader
-# --------------------------------------------------------------------------------------------
-@dataclass
-class ChunkInfo:
-    start: int  # offset of the chunk record
-    end: int  # offset just after it
-    t0_ns: int
-    t1_ns: int
-    blocks: dict[str, int]
-    samples: dict[str, int]
-
-
-def chunk_table(path: Path) -> list[ChunkInfo]:
-    """Per chunk of a complete file: offsets and sample/block counts, via the mcap library."""
-    from mcap.data_stream import ReadDataStream
-    from mcap.reader import make_reader
-    from mcap.records import Channel, Chunk, Message
-    from mcap.stream_reader import breakup_chunk
-
-    sample_block, _ = rf.message_classes()
-    data = path.read_bytes()
-    summary = make_reader(io.BytesIO(data)).get_summary()
-    topics = {cid: ch.topic for cid, ch in summary.channels.items()}
-    out = []
-    for ci in summary.chunk_indexes:
-        body = data[ci.chunk_start_offset + 9: ci.chunk_start_offset + ci.chunk_length]
-        chunk = Chunk.read(ReadDataStream(io.BytesIO(body)))
-        blocks = {t: 0 for t in rf.SAMPLE_TOPICS}
-        samples = {t: 0 for t in rf.SAMPLE_TOPICS}
-        for rec in breakup_chunk(chunk, validate_crc=True):
-            if isinstance(rec, Channel):
-                topics[rec.id] = rec.topic
-            if isinstance(rec, Message) and topics[rec.channel_id] in rf.SAMPLE_TOPICS:
-                msg = sample_block()
-                msg.ParseFromString(rec.data)
-                blocks[topics[rec.channel_id]] += 1
-                samples[topics[rec.channel_id]] += msg.n_samples
-        out.append(ChunkInfo(ci.chunk_start_offset, ci.chunk_start_offset + ci.chunk_length,
-                             ci.message_start_time, ci.message_end_time, blocks, samples))
-    return out
 
 
 def samples_of(path: Path) -> dict[str, np.ndarray]:
@@ -461,83 +203,6 @@ def write_modified(src: Path, dst: Path, *, edit=None, drop=lambda topic, block:
     w.close()
 
 
-def log_lines(path: Path) -> list[dict]:
-    """The flush log of a recording in progress (a line being written at a kill ends it)."""
-    log = flushlog_path(path)
-    if not log.exists():
-        return []
-    lines = []
-    for text in log.read_text().splitlines():
-        try:
-            lines.append(json.loads(text))
-        except json.JSONDecodeError:  # a line being written at the kill
-            break
-    return lines
-
-
-def flush_points(full: Path) -> list[int]:
-    """Cumulative ISL samples at each flush of the completed session (0 = the start flush)."""
-    pts, total = [0], 0
-    for c in chunk_table(full):
-        total += c.samples[rf.TOPIC_ISL]
-        pts.append(total)
-    return sorted(set(pts))
-
-
-# --------------------------------------------------------------------------------------------
-# knees and rerun files
-# --------------------------------------------------------------------------------------------
-def true_creep_crossings(path: Path, *, window_s: float, threshold: float = 0.01,
-                         series: str = "intact") -> list[tuple[float, int, float]]:
-    """``(t_load, dof, t_crossing)`` (s from the session start) for every applied load of
-    ``series``: when the loaded dof's TRUE creep rate first falls below ``threshold`` (mm/s or
-    deg/s) within ``window_s`` of the load. The rate comes from ``simulation_truth`` alone (the
-    creep model's steps: preload, each load and removal, K^-1 of the actual wrench times its
-    compliance scale), the oracle of the live view's settled marker."""
-    from kneerig.conventions import DEG_PER_RAD
-    from recordings.reader import scan_recording
-
-    h = read_header(path, include_simulation_truth=True)
-    tr, start = h.simulation_truth, h.session_start_ns
-    _rep, events = scan_recording(path)
-    K = np.array(tr["K_joint_rad"][series])
-    a = np.array(tr["noise"]["creep"]["amplitudes"])
-    tau = np.array(tr["noise"]["creep"]["time_constants_s"])
-    draws = {(x["series"], x["load_index"], x["repeat"]): x for x in tr["loads"]}
-    steps = [(0.0, np.linalg.solve(K, np.array(tr["preload_wrench_femoral"])))]  # q_unloaded -> 0
-    target, applied = np.zeros(6), []
-    for ev in events:
-        t = (ev.t_ns - start) / 1e9
-        if ev.kind == "load_applied" and ev.series == series:
-            x = draws[(ev.series, ev.load_index, ev.repeat)]
-            new = x["compliance_scale"] * np.linalg.solve(K, np.array(x["actual_wrench"]))
-            steps.append((t, new - target))
-            target = new
-            applied.append((t, ev.load_index))
-        elif ev.kind == "load_removed" and ev.series == series:
-            steps.append((t, -target))
-            target = np.zeros(6)
-    out = []
-    for t0, d in applied:
-        grid = np.arange(t0, t0 + window_s, 1e-3)
-        rate = np.zeros_like(grid)
-        for ts, dq in steps:
-            on = grid >= ts
-            rate[on] += sum(a[i] * dq[d] / tau[i] * np.exp(-(grid[on] - ts) / tau[i])
-                            for i in range(a.size))
-        rate *= DEG_PER_RAD if d >= 3 else 1.0
-        out.append((t0, d, float(grid[np.flatnonzero(np.abs(rate) < threshold)[0]])))
-    return out
-
-
-def scale_balanced_error(K: np.ndarray, K_true: np.ndarray) -> float:
-    """Relative Frobenius error after scaling each DOF to unit true diagonal stiffness:
-    ``||D (K - K_true) D||_F / ||D K_true D||_F`` with ``D = diag(K_true)^(-1/2)``, so that
-    N/mm and N mm/rad entries weigh alike."""
-    d = 1.0 / np.sqrt(np.diag(K_true))
-    return float(np.linalg.norm(d[:, None] * (K - K_true) * d) / np.linalg.norm(d[:, None] * K_true * d))
-
-
 def random_spd(seed: int) -> np.ndarray:
     """A random knee-like SPD stiffness in N, mm, rad (diagonal scales like the paper's)."""
     rng = np.random.default_rng(seed)
@@ -554,11 +219,11 @@ def settled_vs_truth(tmp_path: Path, loads: str, seed: int, *extra: str,
     deg/s) by the loaded dof's creep rate from simulation_truth (:func:`true_creep_crossings`).
     Returns ``[(dof, t_load, marker, crossing)]`` in load order."""
     out, rrd = tmp_path / "c.mcap", tmp_path / "c.rrd"
-    code, _o, err = cli("simulate", "--out", out, "--rate", "1000", "--settle-s", "5",
+    code, _o, err = run("simulate", "--out", out, "--rate", "1000", "--settle-s", "5",
                         "--baseline-s", "1", "--hold-s", hold_s, "--recovery-s", "2", "--repeats",
                         "1", "--series", "intact", "--loads", loads, "--seed", str(seed), *extra)
     assert code == 0, err
-    code, _o, err = cli("follow", out, "--save", rrd)
+    code, _o, err = run("follow", out, "--save", rrd)
     assert code == 0, err
     e = read_rrd(rrd)
     marks = []
@@ -571,32 +236,6 @@ def settled_vs_truth(tmp_path: Path, loads: str, seed: int, *extra: str,
         assert len(m) == 1, (d, m)
         rows.append((d, t0, m[0], crossing))
     return rows
-
-
-def rrd_timed(entities, entity, name="Scalars:scalars"):
-    """(times_s (n,), values list) of component ``name`` on ``entity`` of a :func:`read_rrd`
-    result, over the ``time`` timeline, sorted by time (static rows skipped)."""
-    import numpy as np
-
-    ts, vals = [], []
-    for static, rb in entities[entity]:
-        if static or name not in rb.schema.names or "time" not in rb.schema.names:
-            continue
-        ts.append(np.asarray(rb.column("time").cast("int64").to_numpy(zero_copy_only=False)))
-        vals += rb.column(name).to_pylist()
-    t = np.concatenate(ts) / 1e9
-    order = np.argsort(t, kind="stable")
-    return t[order], [vals[i] for i in order]
-
-
-def read_rrd(path):
-    """entity path -> list of (static, pyarrow.RecordBatch), via ``rerun.chunk.RrdReader``."""
-    from rerun.chunk import RrdReader
-
-    out = defaultdict(list)
-    for chunk in RrdReader(str(path)).stream():
-        out[chunk.entity_path].append((chunk.is_static, chunk.to_record_batch()))
-    return out
 
 
 def edit_bytes(data: bytes, edits) -> bytes:

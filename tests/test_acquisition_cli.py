@@ -1,10 +1,11 @@
-"""The simulate/info command line: signals and crash safety in their own processes (forked after
-kneerig's imports: ``tests.helpers.Forked``), bad input in-process."""
+"""The simulate/info command line: signals and crash safety in real processes of the console
+script (``kneerig.testing.start``), bad input in-process (``kneerig.testing.run``)."""
 
 from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import time
@@ -16,8 +17,9 @@ import pytest
 from recordings import recording_format as rf
 from recordings.reader import RecordingReader, read_all_samples
 from recordings.writer import flushlog_path
-from tests.helpers import KILL_OPTS, REFERENCE_PATH, Forked, fork_run
-from tests.helpers import cli_result as inproc  # in-process: no signal, rlimit or process boundary
+from bench.common import KILL_OPTS
+from kneerig.testing import run, start
+from tests.helpers import REFERENCE_PATH
 
 REF = REFERENCE_PATH
 # 1 + 2 * (0.5 + 1.5 + 0.5) = 6 s of acquisition
@@ -62,25 +64,25 @@ def test_speed_paces_a_realtime_session_and_changes_nothing_recorded(tmp_path, m
 
     clock = _VirtualClock()
     monkeypatch.setattr(engine, "time", clock)
-    start = ["--start", "2026-01-01T00:00:00"]
+    start_at = ["--start", "2026-01-01T00:00:00"]
     paced, plain = tmp_path / "paced.mcap", tmp_path / "plain.mcap"
-    res = inproc("simulate", "--out", str(paced), "--realtime", "--speed", f"{speed:g}", *start, *SHORT)
+    res = run("simulate", "--out", str(paced), "--realtime", "--speed", f"{speed:g}", *start_at, *SHORT)
     assert res.returncode == 0, res.stderr
     assert clock.now - 1000.0 == pytest.approx(6.0 / speed, rel=1e-9)
     monkeypatch.undo()
-    assert inproc("simulate", "--out", str(plain), *start, *SHORT).returncode == 0
+    assert run("simulate", "--out", str(plain), *start_at, *SHORT).returncode == 0
     digest = [hashlib.sha256(p.read_bytes()).hexdigest() for p in (paced, plain)]
     assert digest[0] == digest[1]
 
 
 def test_speed_without_realtime_or_out_of_range_is_one_line(tmp_path):
     """Without --realtime, or a pace so slow that its sleeps overflow the platform's clock
-    (1e-300 used to end in an OverflowError traceback mid-session): one line, exit 2, nothing
+    (1e-300: an OverflowError mid-session if it were let through): one line, exit 2, nothing
     written."""
-    bad = inproc("simulate", "--out", str(tmp_path / "x.mcap"), "--speed", "4", *SHORT)
+    bad = run("simulate", "--out", str(tmp_path / "x.mcap"), "--speed", "4", *SHORT)
     _one_line_exit2(bad, "--speed 4 paces a --realtime session")
     for value in ("1e-300", "0", "-1", "101", "nan"):
-        bad = inproc("simulate", "--out", str(tmp_path / "x.mcap"), "--realtime", "--speed", value,
+        bad = run("simulate", "--out", str(tmp_path / "x.mcap"), "--realtime", "--speed", value,
                      *SHORT)
         _one_line_exit2(bad, "--speed")
     assert list(tmp_path.iterdir()) == []
@@ -88,7 +90,7 @@ def test_speed_without_realtime_or_out_of_range_is_one_line(tmp_path):
 
 def test_sigkill_mid_session_recoverable_up_to_last_flush(tmp_path):
     out = tmp_path / "killed.mcap"
-    proc = Forked("simulate", "--out", str(out), "--realtime", "--speed", "4", *SHORT)
+    proc = start("simulate", "--out", str(out), "--realtime", "--speed", "4", *SHORT)
     try:
         wait_for_flushes(out, 2, proc)  # the start flush and the one at 2 s of acquisition
     finally:
@@ -108,20 +110,20 @@ def test_sigkill_mid_session_recoverable_up_to_last_flush(tmp_path):
         assert n >= last["topics"][topic][1] > 0
     # the recovered samples are exactly the start of the same session run to completion
     full = tmp_path / "full.mcap"
-    assert inproc("simulate", "--out", str(full), *SHORT).returncode == 0
+    assert run("simulate", "--out", str(full), *SHORT).returncode == 0
     _, ref = read_all_samples(full, rf.TOPIC_ISL)
     mine = np.concatenate(got[rf.TOPIC_ISL])
     np.testing.assert_array_equal(mine, ref[: len(mine)])
-    info = inproc("info", str(out))
+    info = run("info", str(out))
     assert info.returncode == 0
     assert "INCOMPLETE" in info.stdout
-    js = json.loads(inproc("info", str(out), "--json").stdout)
+    js = json.loads(run("info", str(out), "--json").stdout)
     assert js["complete"] is False and js["channels"][rf.TOPIC_ISL]["samples"] == len(mine)
 
 
 def test_sigterm_finishes_cleanly_with_aborted(tmp_path):
     out = tmp_path / "term.mcap"
-    proc = Forked("simulate", "--out", str(out), "--realtime", "--speed", "4", *SHORT)
+    proc = start("simulate", "--out", str(out), "--realtime", "--speed", "4", *SHORT)
     wait_for_flushes(out, 1, proc)
     time.sleep(0.25)  # 1 s into the 6 s session (paced at 4x)
     proc.send_signal(signal.SIGTERM)
@@ -132,7 +134,7 @@ def test_sigterm_finishes_cleanly_with_aborted(tmp_path):
     assert reader.report.has_footer and reader.report.has_summary
     assert events[-1].kind == "session_end" and events[-1].status == "aborted"
     assert not flushlog_path(out).exists()
-    js = json.loads(inproc("info", str(out), "--json").stdout)
+    js = json.loads(run("info", str(out), "--json").stdout)
     assert js["complete"] is True and js["session_end"]["status"] == "aborted"
 
 
@@ -145,31 +147,31 @@ def _one_line_exit2(res: subprocess.CompletedProcess, match: str) -> None:
 
 def test_bad_input_one_line_exit2_nothing_written(tmp_path):
     out = tmp_path / "x.mcap"
-    _one_line_exit2(inproc("simulate", "--out", str(out), "--specimen", str(tmp_path / "nope.json")),
+    _one_line_exit2(run("simulate", "--out", str(out), "--specimen", str(tmp_path / "nope.json")),
                     "--specimen")
     bad = json.loads(REF.read_text())
     bad["K_knee_rad"] = (-np.eye(6)).tolist()
     spec = tmp_path / "bad.json"
     spec.write_text(json.dumps(bad))
-    _one_line_exit2(inproc("simulate", "--out", str(out), "--specimen", str(spec)),
+    _one_line_exit2(run("simulate", "--out", str(out), "--specimen", str(spec)),
                     "not positive definite")
-    _one_line_exit2(inproc("simulate", "--out", str(tmp_path / "no" / "dir.mcap")), "does not exist")
-    _one_line_exit2(inproc("simulate", "--out", str(out), "--rate", "-5"), "--rate")
+    _one_line_exit2(run("simulate", "--out", str(tmp_path / "no" / "dir.mcap")), "does not exist")
+    _one_line_exit2(run("simulate", "--out", str(out), "--rate", "-5"), "--rate")
     assert not out.exists() and not flushlog_path(out).exists()
     assert list(tmp_path.iterdir()) == [spec]
     # unwritable output paths that stay unwritable for root: a file as the parent, a directory
     # as the output, a read-only file system
-    _one_line_exit2(inproc("simulate", "--out", str(spec / "x.mcap")), "is not a directory")
-    _one_line_exit2(inproc("simulate", "--out", str(tmp_path), "--force"), "is a directory")
+    _one_line_exit2(run("simulate", "--out", str(spec / "x.mcap")), "is not a directory")
+    _one_line_exit2(run("simulate", "--out", str(tmp_path), "--force"), "is a directory")
     if os.path.isdir("/proc/sys"):
-        _one_line_exit2(inproc("simulate", "--out", "/proc/sys/x.mcap"), "not writable")
+        _one_line_exit2(run("simulate", "--out", "/proc/sys/x.mcap"), "not writable")
     assert list(tmp_path.iterdir()) == [spec]
     ro = tmp_path / "ro"
     ro.mkdir()
     ro.chmod(0o500)
     try:
         if not os.access(ro, os.W_OK):  # root can write anyway
-            _one_line_exit2(inproc("simulate", "--out", str(ro / "x.mcap")), "not writable")
+            _one_line_exit2(run("simulate", "--out", str(ro / "x.mcap")), "not writable")
     finally:
         ro.chmod(0o700)
 
@@ -177,9 +179,9 @@ def test_bad_input_one_line_exit2_nothing_written(tmp_path):
 def test_existing_output_needs_force(tmp_path):
     out = tmp_path / "exists.mcap"
     out.write_bytes(b"keep me")
-    _one_line_exit2(inproc("simulate", "--out", str(out), *SHORT), "exists")
+    _one_line_exit2(run("simulate", "--out", str(out), *SHORT), "exists")
     assert out.read_bytes() == b"keep me"
-    assert inproc("simulate", "--out", str(out), "--force", *SHORT).returncode == 0
+    assert run("simulate", "--out", str(out), "--force", *SHORT).returncode == 0
     assert RecordingReader(out) is not None and out.read_bytes()[:8] == b"\x89MCAP0\r\n"
 
 
@@ -193,17 +195,57 @@ def _file_size_limit(limit: int):
 
 def test_failing_disk_is_fatal_one_line(tmp_path):
     out = tmp_path / "full.mcap"
-    res = fork_run("simulate", "--out", str(out), *SHORT, rlimits=_file_size_limit(20_000))
+    res = start("simulate", "--out", str(out), *SHORT, rlimits=_file_size_limit(20_000)).result()
     assert res.returncode == 1
     lines = res.stderr.strip().splitlines()
     assert len(lines) == 1 and f"cannot write {out}" in lines[0], res.stderr
     # a device node is refused before anything is written (it would be replaced as root)
     if os.path.exists("/dev/full"):
-        _one_line_exit2(inproc("simulate", "--out", "/dev/full", "--force", *SHORT),
+        _one_line_exit2(run("simulate", "--out", "/dev/full", "--force", *SHORT),
                         "is a character device, not a regular file")
 
 
 def test_info_on_garbage_exit2(tmp_path):
     bad = tmp_path / "g.mcap"
     bad.write_bytes(b"garbage" * 10)
-    _one_line_exit2(inproc("info", str(bad)), "not an MCAP file")
+    _one_line_exit2(run("info", str(bad)), "not an MCAP file")
+
+
+TINY_TWO_LOADS = ["--rate", "100", "--settle-s", "2", "--baseline-s", "1", "--hold-s", "3",
+        "--recovery-s", "1", "--repeats", "1", "--series", "intact", "--loads", "0,1"]
+
+
+def test_simulate_says_what_it_wrote(tmp_path):
+    from mcap.reader import make_reader
+
+    out = tmp_path / "knee.mcap"
+    code, stdout, stderr = run("simulate", "--out", out, *TINY_TWO_LOADS)
+    assert code == 0 and stdout == ""
+    lines = stderr.strip().splitlines()
+    assert len(lines) == 1, stderr
+    m = re.fullmatch(r"wrote (.+): ([\d.]+) s, ([\d.]+) MB, (\d+) samples per stream, (\d+) events",
+                     lines[0])
+    assert m, lines[0]
+    assert m.group(1) == str(out)
+    assert float(m.group(3)) == pytest.approx(out.stat().st_size / 1e6, abs=0.05)
+    # the file as mcap's own reader sees it
+    with open(out, "rb") as fh:
+        n_events = sum(1 for _, ch, _ in make_reader(fh).iter_messages() if ch.topic == rf.TOPIC_EVENTS)
+    assert int(m.group(5)) == n_events > 0
+    for topic in rf.SAMPLE_TOPICS:
+        t_ns, _ = read_all_samples(out, topic)
+        assert int(m.group(4)) == t_ns.shape[0]
+    assert float(m.group(2)) == pytest.approx(int(m.group(4)) / 100.0, abs=0.05)  # --rate 100
+
+
+@pytest.mark.parametrize("argv,flag", [
+    (["--loads", "0,0"], "--loads"),
+    (["--series", "intact,intact"], "--series"),
+])
+def test_simulate_messages_name_the_flag(tmp_path, argv, flag):
+    code, _out, err = run("simulate", "--out", tmp_path / "x.mcap", "--rate", "100", *argv)
+    assert code == 2
+    err = err.strip()
+    assert err.startswith("kneerig: error: ") and f"{flag} must be" in err and "_" not in err.split(":")[2]
+    assert not (tmp_path / "x.mcap").exists()
+

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tests.helpers import fork_run
+from kneerig.testing import start
 
 REPO = Path(__file__).resolve().parents[1]
 REC = REPO / "recordings" / "loch1992_reference.mcap"
@@ -124,7 +124,7 @@ def test_motion_series_filter_and_bad_input(rec):
 
 def test_identify_to_dict_is_the_cli_json_and_save_is_out(result, tmp_path):
     out = tmp_path / "cli.json"
-    cli = fork_run("identify", REC, "--json", "--out", out, timeout=120)  # its own process
+    cli = start("identify", REC, "--json", "--out", out).result(timeout=120)  # its own process
     assert cli.returncode == 0, cli.stderr
     assert json.loads(json.dumps(result.to_dict())) == json.loads(cli.stdout)
     mine = result.save(tmp_path / "api.json")
@@ -243,3 +243,15 @@ def test_readme_python_api_session_runs(monkeypatch):
     out: list[str] = []
     runner.run(test, out=out.append)
     assert runner.failures == 0, "".join(out)
+
+
+def test_the_python_api_names_its_keywords():
+    import kneerig
+    from kneerig.errors import BadInputError
+
+    with pytest.raises(BadInputError) as caught:
+        kneerig.identify(str(REC), baseline_s=0.0)
+    assert str(caught.value).startswith("baseline_s must be > 0") and "--" not in str(caught.value)
+    with pytest.raises(BadInputError, match=r"^window_s must be two numbers"):
+        kneerig.identify(str(REC), window_s=(30.0, 20.0))
+

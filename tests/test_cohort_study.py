@@ -1,4 +1,4 @@
-"""Issue 12's end-to-end claim on a simulated cohort of 12 specimens: ``simulate-cohort`` ->
+"""End to end on a simulated cohort of 12 specimens: ``simulate-cohort`` ->
 ``batch identify`` -> ``study``.
 
 The truth is read from each recording's ``simulation_truth`` record (the drawn knee and the

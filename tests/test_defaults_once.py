@@ -345,7 +345,7 @@ def test_parser_builds_without_numpy():
     assert proc.returncode == 0, proc.stdout + proc.stderr
 
 
-def test_main_parses_with_one_parser_whose_defaults_no_command_can_change(monkeypatch, capsys):
+def test_main_parses_with_one_parser_whose_defaults_no_command_can_change(monkeypatch):
     """``main`` reuses one parser per process (``shared_parser``): a command that edits the list
     it was given (``--at``'s default, ``--window-s``'s) edits its own copy, never the parser's
     default that the next command starts from."""

@@ -1,6 +1,6 @@
 """kneerig.inputs: the one opener of a user's input files (recordings, JSON inputs, TDMS trials).
 
-Adversarial inputs: a FIFO given as a recording used to block ``identify`` for ever (nothing
+Adversarial inputs: a FIFO given as a recording would block ``identify`` for ever (nothing
 writes to it); a device never ends; a directory, a missing file and an unreadable file each
 give one line. Each case runs through the commands a lab runs, not only the function."""
 

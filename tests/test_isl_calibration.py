@@ -1,4 +1,4 @@
-"""ISL calibration (issue 13): the fit's recovery on noise-free fixture data and its report of
+"""ISL calibration: the fit's recovery on noise-free fixture data and its report of
 dependent parameters. The expectations are independent of the fit: the DH theory of a 6R linkage
 with full-pose measurements (4 x 6 + 6 = 30 kinematic parameters + 6 potentiometer gains) and the
 closed form by which a potentiometer's offset and gain absorb a joint's zero offset."""

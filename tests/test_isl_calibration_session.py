@@ -1,4 +1,4 @@
-"""ISL calibration end to end (issue 13): an imperfect simulated linkage, its calibration session,
+"""ISL calibration end to end: an imperfect simulated linkage, its calibration session,
 ``kneerig calibrate``, and identify/simulate with the calibration file; bad sessions and files.
 
 The references are independent of the fit: the simulator's truth (``simulation_truth``, read
@@ -16,7 +16,9 @@ from acquisition.calibration_options import CalibrationSessionOptions
 from recordings.calibration_cli import write_calibration_session
 from acquisition.isl import ISLCalibration, Potentiometers
 from acquisition.isl_tolerance import nominal_calibration, true_calibration
-from tests.helpers import cli, one_line_error, read_truth, run, scale_balanced_error
+from bench.common import scale_balanced_error
+from kneerig.testing import run
+from tests.helpers import one_line_error, read_truth
 from kneerig.errors import CalibrationError
 from reduction.isl_calibration import (Stations, check_stations, pose_error_summary, pose_residuals,
                                        read_calibration_session, split_stations)
@@ -35,9 +37,9 @@ def calibrated(tmp_path_factory):
     """The calibration session of linkage 7 and its calibration file."""
     d = tmp_path_factory.mktemp("islcal")
     cal, out = d / "cal.mcap", d / "isl-calibration.json"
-    code, _, err = cli("simulate-calibration", "--out", cal, *SESSION)
+    code, _, err = run("simulate-calibration", "--out", cal, *SESSION)
     assert code == 0, err
-    code, report, err = cli("calibrate", cal, "--out", out)
+    code, report, err = run("calibrate", cal, "--out", out)
     assert code == 0, err
     return d, cal, out, json.loads(out.read_text()), report
 
@@ -53,7 +55,7 @@ def knee_recordings(calibrated, tmp_path_factory):
     spec.write_text(json.dumps(draw_cohort(1, seed=4242)[0]))
     plain, with_cal = d / "knee.mcap", d / "knee-cal.mcap"
     for out, extra in ((plain, []), (with_cal, ["--calibration", cal_file])):
-        code, _, err = cli("simulate", "--out", out, "--specimen", spec, "--isl-seed", str(ISL_SEED),
+        code, _, err = run("simulate", "--out", out, "--specimen", spec, "--isl-seed", str(ISL_SEED),
                            *PROTOCOL, *extra)
         assert code == 0, err
     truth = read_truth(plain)
@@ -161,22 +163,22 @@ def test_calibration_record_written_by_simulate(knee_recordings, calibrated):
 # --------------------------------------------------------------------------------------------
 # bad sessions and files: one line, exit 2
 # --------------------------------------------------------------------------------------------
-def test_too_few_poses(tmp_path, capsys):
+def test_too_few_poses(tmp_path):
     cal = tmp_path / "few.mcap"
-    assert run(capsys, "simulate-calibration", "--out", cal, "--poses", "10", "--rate", "20",
+    assert run("simulate-calibration", "--out", cal, "--poses", "10", "--rate", "20",
                "--isl-seed", "7")[0] == 0
-    code, _, err = run(capsys, "calibrate", cal)
+    code, _, err = run("calibrate", cal)
     assert code == 2 and "10 fixture poses" in one_line_error(err) and "at least 15" in err
 
 
-def test_a_session_that_names_no_linkage(tmp_path, capsys):
+def test_a_session_that_names_no_linkage(tmp_path):
     cal = tmp_path / "nominal.mcap"
-    assert run(capsys, "simulate-calibration", "--out", cal, "--poses", "15", "--rate", "10")[0] == 0
-    code, _, err = run(capsys, "calibrate", cal)
+    assert run("simulate-calibration", "--out", cal, "--poses", "15", "--rate", "10")[0] == 0
+    code, _, err = run("calibrate", cal)
     assert code == 2 and "names no linkage" in one_line_error(err)
 
 
-def test_a_pose_outside_the_workspace(tmp_path, capsys):
+def test_a_pose_outside_the_workspace(tmp_path):
     from acquisition.isl_tolerance import fixture_poses
 
     poses = fixture_poses(16)
@@ -184,7 +186,7 @@ def test_a_pose_outside_the_workspace(tmp_path, capsys):
     fixture = tmp_path / "fixture.json"
     fixture.write_text(json.dumps({"format": "kneerig.isl_fixture.v1", "name": "bad jig",
                                    "poses": poses.tolist()}))
-    code, _, err = run(capsys, "simulate-calibration", "--out", tmp_path / "c.mcap", "--fixture",
+    code, _, err = run("simulate-calibration", "--out", tmp_path / "c.mcap", "--fixture",
                        fixture, "--isl-seed", "7", "--rate", "20")
     assert code == 2 and "fixture station 3 is outside the ISL's workspace" in one_line_error(err)
     assert not (tmp_path / "c.mcap").exists()
@@ -197,7 +199,7 @@ def test_a_pose_outside_the_workspace(tmp_path, capsys):
         check_stations(st, nominal)
 
 
-def test_a_saturated_potentiometer(tmp_path, capsys):
+def test_a_saturated_potentiometer(tmp_path):
     """Pot 3 mis-wired (its offset at 9.9 V): it reads the ADC's top rail at some stations."""
     nominal = nominal_calibration()
     p = nominal.potentiometers
@@ -209,29 +211,29 @@ def test_a_saturated_potentiometer(tmp_path, capsys):
     cal = tmp_path / "sat.mcap"
     write_calibration_session(str(cal), CalibrationSessionOptions(poses=20, rate_hz=20, isl_seed=7),
                               true_isl=faulty)
-    code, _, err = run(capsys, "calibrate", cal)
+    code, _, err = run("calibrate", cal)
     line = one_line_error(err)
     assert code == 2 and "potentiometer pot_3 is saturated" in line
 
 
-def test_a_calibration_file_for_another_linkage(calibrated, knee_recordings, tmp_path, capsys):
+def test_a_calibration_file_for_another_linkage(calibrated, knee_recordings, tmp_path):
     plain = knee_recordings[0]
     doc = dict(calibrated[3])
     other = tmp_path / "other.json"
     other.write_text(json.dumps({**doc, "linkage": {**doc["linkage"], "serial": "SIM-ISL-8"}}))
-    code, _, err = run(capsys, "identify", plain, "--calibration", other, *IDENTIFY)
+    code, _, err = run("identify", plain, "--calibration", other, *IDENTIFY)
     assert code == 2 and "is for linkage SIM-ISL-8" in one_line_error(err) and "SIM-ISL-7" in err
     drawing = tmp_path / "drawing.json"
     drawing.write_text(json.dumps({**doc, "linkage": {**doc["linkage"], "drawing_sha256": "0" * 64}}))
-    code, _, err = run(capsys, "replay", plain, "--calibration", drawing, "--save", tmp_path / "r.rrd")
+    code, _, err = run("replay", plain, "--calibration", drawing, "--save", tmp_path / "r.rrd")
     assert code == 2 and "drawing 000000000000" in one_line_error(err)
     # simulate: the simulated linkage must be the file's
-    code, _, err = run(capsys, "simulate", "--out", tmp_path / "x.mcap", "--isl-seed", "8",
+    code, _, err = run("simulate", "--out", tmp_path / "x.mcap", "--isl-seed", "8",
                        "--calibration", calibrated[2], *PROTOCOL)
     assert code == 2 and "SIM-ISL-8" in one_line_error(err)
     assert not (tmp_path / "x.mcap").exists()
     # a recording that names no linkage (the reference recording's kind) refuses it too
-    code, _, err = run(capsys, "simulate", "--out", tmp_path / "y.mcap", "--calibration", calibrated[2],
+    code, _, err = run("simulate", "--out", tmp_path / "y.mcap", "--calibration", calibrated[2],
                        *PROTOCOL)
     assert code == 2 and "names no linkage" in one_line_error(err)
 
@@ -241,10 +243,10 @@ def test_a_calibration_file_for_another_linkage(calibrated, knee_recordings, tmp
     (lambda d: {k: v for k, v in d.items() if k != "linkage"}, "lacks its 'linkage'"),
     (lambda d: {**d, "isl": {**d["isl"], "dh": d["isl"]["dh"][:5]}}, "6 DH links"),
 ])
-def test_a_bad_calibration_file(calibrated, knee_recordings, tmp_path, capsys, edit, expect):
+def test_a_bad_calibration_file(calibrated, knee_recordings, tmp_path, edit, expect):
     bad = tmp_path / "bad.json"
     bad.write_text(json.dumps(edit(calibrated[3])))
-    code, _, err = run(capsys, "identify", knee_recordings[0], "--calibration", bad, *IDENTIFY)
+    code, _, err = run("identify", knee_recordings[0], "--calibration", bad, *IDENTIFY)
     assert code == 2 and expect in one_line_error(err)
 
 
@@ -259,12 +261,12 @@ def test_an_isl_calibration_file_replaces_only_the_isl_part(calibrated, knee_rec
     np.testing.assert_array_equal(cal.load_cell.matrix_wrench_per_V, rec.load_cell.matrix_wrench_per_V)
 
 
-def test_identify_and_calibrate_refuse_each_other_s_recordings(calibrated, knee_recordings, capsys):
-    code, _, err = run(capsys, "identify", calibrated[1])
+def test_identify_and_calibrate_refuse_each_other_s_recordings(calibrated, knee_recordings):
+    code, _, err = run("identify", calibrated[1])
     assert code == 2 and "is an ISL calibration session" in one_line_error(err)
-    code, _, err = run(capsys, "calibrate", knee_recordings[0])
+    code, _, err = run("calibrate", knee_recordings[0])
     assert code == 2 and "is not an ISL calibration session" in one_line_error(err)
-    code, _, err = run(capsys, "calibrate", calibrated[1], "--parameters", "link7.a_mm")
+    code, _, err = run("calibrate", calibrated[1], "--parameters", "link7.a_mm")
     assert code == 2 and "unknown ISL parameter(s) link7.a_mm" in one_line_error(err)
 
 
@@ -291,13 +293,13 @@ def test_a_wrong_station_is_refused_and_a_loose_one_warned_about():
     assert any("fixture station 2" in w and "reduced chi^2" in w for w in fit.warnings), fit.warnings
 
 
-def test_noise_free_session_through_the_recording(tmp_path, capsys):
+def test_noise_free_session_through_the_recording(tmp_path):
     """simulate-calibration --noise none, read back from the MCAP: the calibrated linkage reads
     the held-out stations as the true one does (the session's volts are the exact ones)."""
     cal, out = tmp_path / "exact.mcap", tmp_path / "exact.json"
-    assert run(capsys, "simulate-calibration", "--out", cal, "--noise", "none", "--isl-seed", "9",
+    assert run("simulate-calibration", "--out", cal, "--noise", "none", "--isl-seed", "9",
                "--poses", "20", "--rate", "10", "--station-s", "0.3", "--move-s", "0.2")[0] == 0
-    assert run(capsys, "calibrate", cal, "--out", out)[0] == 0
+    assert run("calibrate", cal, "--out", out)[0] == 0
     doc = json.loads(out.read_text())
     held = doc["fit"]["pose_error"]["held_out"]
     assert held["calibrated"]["max_mm"] < 1e-8 and held["calibrated"]["max_deg"] < 1e-8

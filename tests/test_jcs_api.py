@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from tests import simvitro_fixture as fx
+from bench import simvitro_fixture as fx
 from test_jcs import REPO_REC, _independent_right
 
 

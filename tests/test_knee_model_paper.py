@@ -16,7 +16,8 @@ from knee_model.cases import table1_cases
 from kneerig.elements import acl_stiffness, layer_stiffness
 from knee_model.knee import load_knee
 from knee_model.predict import generalized_force, predict
-from tests.helpers import REFERENCE_PATH, kneerig
+from kneerig.testing import start
+from tests.helpers import REFERENCE_PATH
 
 CASE_KEYS = ["1_intact", "2_acl_removed", "3_graft_4x_stiff", "4_cartilage_4x_stiff", "5_slack_graft"]
 
@@ -68,7 +69,7 @@ def test_table1_case_parameters_follow_the_reference(reference):
 
 
 def test_table1_through_the_console_script(reference):
-    out = kneerig("model", "cases", "--json")
+    out = start("model", "cases", "--json").result()
     assert out.returncode == 0, out.stderr
     cases = json.loads(out.stdout)["cases"]
     assert [c["id"] for c in cases] == [1, 2, 3, 4, 5]

@@ -1,4 +1,4 @@
-"""reduction.laxity on simVITRO trial sets written by tests/simvitro_fixture.py from a known knee."""
+"""reduction.laxity on simVITRO trial sets written by bench/simvitro_fixture.py from a known knee."""
 
 from __future__ import annotations
 
@@ -7,8 +7,8 @@ import json
 import numpy as np
 import pytest
 
-from tests import simvitro_fixture as fx
-from tests.helpers import scale_balanced_error
+from bench import simvitro_fixture as fx
+from bench.common import scale_balanced_error
 from recordings import simvitro as sv
 from kneerig import jcs
 from reduction import laxity

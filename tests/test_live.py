@@ -1,4 +1,4 @@
-"""The live view (issue 14): ``simulate --realtime --live``, ``follow``, the operator cues.
+"""The live view: ``simulate --realtime --live``, ``follow``, the operator cues.
 
 Every session here is a few seconds of realtime acquisition at 100 Hz (TINY: 6 s, 1 series,
 2 loads), run as processes of their own in parallel where they are independent (two of them,
@@ -23,7 +23,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tests.helpers import Forked, cli, one_line_error, read_rrd, rrd_timed, settled_vs_truth
+from bench.common import read_rrd, rrd_timed
+from kneerig.testing import Process, run, start
+from tests.helpers import one_line_error, settled_vs_truth
 
 TINY = ["--rate", "100", "--settle-s", "1", "--baseline-s", "0.5", "--hold-s", "1.5",
         "--recovery-s", "0.5", "--repeats", "1", "--loads", "0,5", "--series", "intact",
@@ -40,9 +42,9 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _popen(*args) -> Forked:
-    """``kneerig ARGS`` as its own process, forked with the imports done (tests.helpers.Forked)."""
-    return Forked(*args)
+def _popen(*args) -> Process:
+    """``kneerig ARGS`` as a real process of the console script."""
+    return start(*args)
 
 
 def _mcap_samples(path: Path) -> dict[str, np.ndarray]:
@@ -91,7 +93,7 @@ def test_live_save_shows_replays_scene(live_runs, tmp_path):
     """Same entity paths as replay; the volts rows are replay's; q is replay's from the first
     load on (before it, live shows q relative to the series' first block, and says so)."""
     d, results = live_runs
-    code, _out, err = cli("replay", results["plain"][0], "--save", tmp_path / "replay.rrd")
+    code, _out, err = run("replay", results["plain"][0], "--save", tmp_path / "replay.rrd")
     assert code == 0, err
     live, rep = read_rrd(d / "live.rrd"), read_rrd(tmp_path / "replay.rrd")
     assert set(rep) <= set(live)
@@ -113,20 +115,20 @@ def test_live_spawn_without_display_refused_before_recording(tmp_path, monkeypat
     monkeypatch.delenv("DISPLAY", raising=False)
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
     out = tmp_path / "s.mcap"
-    code, _o, err = cli("simulate", "--out", out, *TINY, "--live", "spawn")
+    code, _o, err = run("simulate", "--out", out, *TINY, "--live", "spawn")
     assert code == 2 and "display" in one_line_error(err)
     assert not out.exists() and os.listdir(tmp_path) == []
 
 
 def test_bad_start_one_line(tmp_path):
-    code, _o, err = cli("simulate", "--out", tmp_path / "x.mcap", *TINY[:-2], "--start", "noon")
+    code, _o, err = run("simulate", "--out", tmp_path / "x.mcap", *TINY[:-2], "--start", "noon")
     assert code == 2 and "ISO 8601" in one_line_error(err)
     assert not (tmp_path / "x.mcap").exists()
 
 
 @pytest.mark.parametrize("bad", ["viewer", "connect=nohost", "save=", "spawn=1"])
 def test_bad_live_mode_one_line(tmp_path, bad):
-    code, _o, err = cli("simulate", "--out", tmp_path / "x.mcap", *TINY, "--live", bad)
+    code, _o, err = run("simulate", "--out", tmp_path / "x.mcap", *TINY, "--live", bad)
     assert code == 2 and "--live" in one_line_error(err)
 
 
@@ -149,7 +151,7 @@ def sessions(tmp_path_factory):
     follows run, ``absent`` and ``killed`` (:func:`live_runs`; the headless server
     ``killed`` streams to is killed once 2 s of it are on disk), then ``save``.
 
-    ``grow``'s follow and the ``save`` session run in-process (:func:`tests.helpers.cli`, on
+    ``grow``'s follow and the ``save`` session run in-process (:func:`kneerig.testing.run`, on
     the main thread: both install signal handlers) while the stopping runs on a thread: no
     signal is sent to either, and a process of its own would import rerun and pandas again
     (~1 CPU s each; the test process has them). Returns the directory and ``sim_NAME`` /
@@ -179,7 +181,7 @@ def sessions(tmp_path_factory):
                      for k, extra in runs.items()})
 
     def in_process(*args) -> tuple[str, str, int]:
-        code, out, err = cli(*args)
+        code, out, err = run(*args)
         return out, err, code
 
     sims, fols, done = {}, {}, {}
@@ -473,11 +475,11 @@ def test_cue_panel_counts_down_and_compares_the_repeat_with_the_earlier_ones(tmp
     import re
 
     out, rrd = tmp_path / "w.mcap", tmp_path / "w.rrd"
-    code, _o, err = cli("simulate", "--out", out, "--rate", "100", "--settle-s", "1",
+    code, _o, err = run("simulate", "--out", out, "--rate", "100", "--settle-s", "1",
                         "--baseline-s", "0.5", "--hold-s", "31", "--recovery-s", "0.5",
                         "--repeats", "2", "--loads", "1", "--series", "intact", "--seed", "2")
     assert code == 0, err
-    code, _o, err = cli("follow", out, "--save", rrd)
+    code, _o, err = run("follow", out, "--save", rrd)
     assert code == 0, err
     e = read_rrd(rrd)
     tq, q = rrd_timed(e, "/timeseries/q/translation_mm")

@@ -1,4 +1,4 @@
-"""The live view's settled marker against the true creep crossing (issue 14's must-show).
+"""The live view's settled marker against the true creep crossing.
 
 A small session in-process (1 kHz, the paper's magnitudes and noise, two loads): ``simulate``,
 then ``follow --save``; the markers are read back from the .rrd and compared with the time the

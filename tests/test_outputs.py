@@ -3,9 +3,8 @@ ever written over; failing, interrupted and killed commands leave every old file
 
 Every case checks the exit code, the one stderr line, and the SHA-256 of every input and
 pre-existing output. Refusals run in-process (``kneerig.cli.main``); signals, kills, concurrent
-writers and file-size limits in processes of their own: forked after kneerig's imports
-(``tests.helpers.Forked``), or a fresh ``python -m kneerig.cli`` where the interpreter's own exit
-is the point (the stale-interrupt-flag case).
+writers and file-size limits in real processes of the console script (``kneerig.testing.start``;
+the interpreter's own exit is the point of the stale-interrupt-flag case).
 """
 
 from __future__ import annotations
@@ -16,7 +15,6 @@ import shutil
 import signal
 import stat
 import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -24,7 +22,8 @@ import pytest
 
 from kneerig.cli import Terminated, main
 from kneerig.outputs import OutputTransaction, partial_path
-from tests.helpers import Forked, fork_run, stop_when
+from kneerig.testing import start
+from tests.helpers import stop_when
 
 REPO = Path(__file__).resolve().parents[1]
 REFERENCE_REC = REPO / "recordings" / "loch1992_reference.mcap"
@@ -48,12 +47,6 @@ def refused(capsys, args, match: str, code: int = 2) -> None:
     rc, err = cli(capsys, *args)
     assert rc == code and len(err) == 1 and match in err[0], (rc, err)
     assert "Traceback" not in "".join(err)
-
-
-def spawn(*args: str, **kw) -> subprocess.Popen:
-    """A fresh ``python -m kneerig.cli`` (interpreter start-up included)."""
-    return subprocess.Popen([sys.executable, "-m", "kneerig.cli", *map(str, args)], cwd=REPO,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kw)
 
 
 def listing(directory: Path) -> set[str]:
@@ -225,7 +218,7 @@ def test_failing_second_output_leaves_first_untouched(tmp_path):
     exist = tmp_path / "exist.json"
     exist.write_text('{"kept": true}\n')
     hashes = {p: sha(p) for p in (rec, exist)}
-    proc = Forked("identify", rec, "--out", exist, "--force", "--rerun", tmp_path / "x.rrd",
+    proc = start("identify", rec, "--out", exist, "--force", "--rerun", tmp_path / "x.rrd",
                   rlimits=_fsize_limit(200_000))
     _out, err = proc.communicate(timeout=120)
     lines = err.strip().splitlines()
@@ -244,7 +237,7 @@ def _stop_when_staged(proc: subprocess.Popen, directory: Path, timeout: float = 
 @pytest.mark.parametrize("sig, code, line", [(signal.SIGTERM, 143, "kneerig: terminated"),
                                               (signal.SIGINT, 130, "kneerig: interrupted")])
 def test_signal_mid_write_leaves_no_temporary_file(tmp_path, sig, code, line):
-    _signal_mid_write(tmp_path, sig, code, line, start=Forked)
+    _signal_mid_write(tmp_path, sig, code, line, start=start)
 
 
 # registered first, so the last exit handler to run: the flag is set whatever ran before it
@@ -265,7 +258,7 @@ def test_sigint_exit_code_survives_cpythons_stale_interrupt_flag(tmp_path):
     (site / "sitecustomize.py").write_text(_STALE_FLAG)
     work = tmp_path / "work"
     work.mkdir()
-    _signal_mid_write(work, signal.SIGINT, 130, "kneerig: interrupted", start=spawn,
+    _signal_mid_write(work, signal.SIGINT, 130, "kneerig: interrupted", start=start,
                       env={**os.environ, "PYTHONPATH": str(site)})
 
 
@@ -292,7 +285,7 @@ def test_sigterm_mid_recover_and_identify_leaves_nothing(tmp_path):
     before = sha(rec)
     for args in (["recover", rec, "--out", tmp_path / "fixed.mcap"],
                  ["identify", rec, "--out", tmp_path / "k.json", "--rerun", tmp_path / "k.rrd"]):
-        proc = Forked(*args)
+        proc = start(*args)
         _stop_when_staged(proc, tmp_path)
         proc.send_signal(signal.SIGTERM)
         proc.send_signal(signal.SIGCONT)
@@ -321,7 +314,7 @@ def test_simulate_force_sigkill_keeps_old_and_partial_readable(tmp_path, tiny):
     before = sha(out)
     partial = Path(partial_path(out))
     assert partial.name == "session.partial.mcap"
-    proc = Forked("simulate", "--out", out, "--force", "--realtime", "--speed", "4", *TINY)
+    proc = start("simulate", "--out", out, "--force", "--realtime", "--speed", "4", *TINY)
     try:
         _wait_for(partial, proc, lines=2)  # the start flush and the one at 2 s (0.5 s paced)
     finally:
@@ -332,7 +325,7 @@ def test_simulate_force_sigkill_keeps_old_and_partial_readable(tmp_path, tiny):
     n = sum(1 for _ in reader)
     assert n > 0 and not reader.report.complete
     # the partial recording is never written over, not even with --force
-    rc = fork_run("simulate", "--out", out, "--force", *TINY, timeout=60)
+    rc = start("simulate", "--out", out, "--force", *TINY).result(timeout=60)
     lines = rc.stderr.strip().splitlines()
     assert rc.returncode == 2 and len(lines) == 1 and f"{partial} exists" in lines[0], rc.stderr
     assert sha(out) == before
@@ -347,10 +340,10 @@ def test_simulate_force_concurrent_and_aborted(tmp_path, tiny):
     shutil.copyfile(tiny, out)
     before = sha(out)
     partial = Path(partial_path(out))
-    first = Forked("simulate", "--out", out, "--force", "--realtime", *TINY)
+    first = start("simulate", "--out", out, "--force", "--realtime", *TINY)
     try:
         _wait_for(partial, first)
-        second = fork_run("simulate", "--out", out, "--force", *TINY, timeout=60)
+        second = start("simulate", "--out", out, "--force", *TINY).result(timeout=60)
         assert second.returncode == 2
         assert second.stderr.strip().splitlines() == [
             f"kneerig: error: --out {out} is being written by another kneerig process"]
@@ -477,7 +470,7 @@ def test_a_temporary_file_left_by_sigkill_is_removed_by_the_next_writer(tmp_path
     holds NAME's lock removes it. Files that only look similar are left alone, and so is
     another target's temporary file."""
     out = tmp_path / "w.csv"
-    victim = Forked("model", "sweep", "acl_stiffness", "0", "10", "200000", "--csv", out)
+    victim = start("model", "sweep", "acl_stiffness", "0", "10", "200000", "--csv", out)
     _stop_when_staged(victim, tmp_path)
     victim.kill()
     victim.communicate(timeout=60)

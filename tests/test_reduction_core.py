@@ -251,7 +251,7 @@ def test_calibration_against_readme_definitions() -> None:
                                       (float("nan"), "finite"), ([1.0], "finite number, got [1.0]")])
 def test_a_calibration_entry_that_is_not_a_number_is_refused(bad, why):
     """The calibration record's arrays go through the one validator (kneerig.validate): a string
-    such as "1.5" or a bool used to be read as a number by np.asarray(dtype=float)."""
+    such as "1.5" or a bool is not a number, although np.asarray(dtype=float) would read it as one."""
     from acquisition.devices import LoadCellModel
     from kneerig.errors import BadFileError
     from reduction.calibration import LoadCellCalibration

@@ -14,7 +14,8 @@ import numpy as np
 import pytest
 
 from recordings import recording_format as rf
-from tests.helpers import REFERENCE_PATH, cli, one_line_error, random_spd, read_truth
+from kneerig.testing import run
+from tests.helpers import REFERENCE_PATH, one_line_error, random_spd, read_truth
 
 REF = json.loads(REFERENCE_PATH.read_text())
 CUT = REF["acl_cut_series"]
@@ -25,13 +26,13 @@ OFF = ("--threshold-mm", "0", "--threshold-deg", "0", "--assume-diagonal-mm", "0
 
 
 def simulate(out: Path, *args: str) -> Path:
-    code, _, err = cli("simulate", "--out", out, "--force", *args)
+    code, _, err = run("simulate", "--out", out, "--force", *args)
     assert code == 0, err
     return out
 
 
 def identify(path: Path, *args: str) -> dict:
-    code, out, err = cli("identify", path, "--json", *args)
+    code, out, err = run("identify", path, "--json", *args)
     assert code == 0, err
     return json.loads(out)
 
@@ -200,6 +201,6 @@ def test_truncated_simulated_recording(paper_none: Path, tmp_path: Path) -> None
     data = paper_none.read_bytes()
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(data[: int(len(data) * 0.7)])  # inside the ACL-cut series
-    code, _, err = cli("identify", cut)
+    code, _, err = run("identify", cut)
     line = one_line_error(err)
     assert code == 2 and "acl_cut" in line and "truncated" in line

@@ -18,8 +18,8 @@ import pytest
 from acquisition import isl as isl_mod
 from recordings import recording_format as rf
 from acquisition.rigid import invert, move_wrench, pose_from_q
+from kneerig.testing import run
 from tests.helpers import REFERENCE_PATH, random_spd
-from tests.helpers import cli_result as run_cli  # in-process (the console script: test_acquisition_cli)
 
 REFERENCE = json.loads(REFERENCE_PATH.read_text())
 
@@ -171,7 +171,7 @@ def write_recording(
 
 
 def identify_json(path: Path, *extra: str) -> dict:
-    res = run_cli("identify", path, "--json", *extra)
+    res = run("identify", path, "--json", *extra)
     assert res.returncode == 0, res.stderr
     return json.loads(res.stdout)
 
@@ -260,7 +260,7 @@ def test_misaligned_loads_lsq_uses_measured_wrench(tmp_path: Path) -> None:
 
 def test_result_loads_in_model(paper_recording: Path, tmp_path: Path) -> None:
     out = tmp_path / "result.json"
-    res = run_cli("identify", paper_recording, *THRESHOLDS_OFF, "--out", out)
+    res = run("identify", paper_recording, *THRESHOLDS_OFF, "--out", out)
     assert res.returncode == 0, res.stderr
     assert "K_joint" in res.stdout and "validation" in res.stdout
     doc = json.loads(out.read_text())
@@ -277,13 +277,13 @@ def test_result_loads_in_model(paper_recording: Path, tmp_path: Path) -> None:
     knee = load_knee(out)
     assert np.allclose(knee.K_knee, doc["K_knee_rad"])
     # existing --out without --force is refused, one line, exit 2
-    res = run_cli("identify", paper_recording, "--out", out)
+    res = run("identify", paper_recording, "--out", out)
     assert res.returncode == 2 and "exists" in res.stderr and "Traceback" not in res.stderr
 
 
 # ---- bad inputs
 def _expect_error(*args: str, match: str) -> str:
-    res = run_cli(*args)
+    res = run(*args)
     assert res.returncode == 2, (res.returncode, res.stderr)
     assert "Traceback" not in res.stderr
     assert len(res.stderr.strip().splitlines()) == 1, res.stderr

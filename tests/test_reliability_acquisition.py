@@ -1,5 +1,5 @@
-"""Interrupted acquisition in separate processes (forked after kneerig's imports:
-``tests.helpers.Forked``): SIGKILL at random moments, and a full disk.
+"""Interrupted acquisition in real processes of the console script (``kneerig.testing.start``):
+SIGKILL at random moments, and a full disk.
 
 The flush points (cumulative samples per flush) are taken from the chunk table of the same
 session run to completion: the writer closes one chunk per flush, and flushes are triggered by
@@ -20,8 +20,9 @@ from recordings import recording_format as rf
 from recordings.recover import recover_file
 from recordings.writer import flushlog_path
 from kneerig.cli import main
-from tests.helpers import (DISK_OPTS, KILL_OPTS, Forked, chunk_table, flush_points, fork_cli,
-                           log_lines, samples_of)
+from bench.common import DISK_OPTS, KILL_OPTS, chunk_table, flush_points, log_lines
+from kneerig.testing import start
+from tests.helpers import samples_of
 
 N_KILLS = 22
 SPEED = 4.0
@@ -36,13 +37,12 @@ def test_sigkill_at_random_moments_loses_nothing_flushed(tmp_path):
     # paced at 4x: the 6 s session (flushes every 2 s of it) lasts 1.5 s of wall-clock time
     delays = [rng.uniform(0.0, 5.9) / SPEED for _ in range(N_KILLS)]
     outs = [tmp_path / f"k{i}.mcap" for i in range(N_KILLS)]
-    # forked from a server with kneerig imported: 22 interpreter start-ups saved
-    procs = [fork_cli("simulate", "--out", o, "--realtime", "--speed", f"{SPEED:g}", *KILL_OPTS)
-             for o in outs]
+    procs = [start("simulate", "--out", o, "--realtime", "--speed", f"{SPEED:g}", *KILL_OPTS,
+                   capture=False) for o in outs]
     ready: dict[int, float] = {}
     killed: set[int] = set()
     # on a loaded machine a session can run to its end before this loop first sees its flush
-    # log (forking the 22 takes a while): it finished, and is judged as the "finished" outcome
+    # log (starting the 22 takes a while): it finished, and is judged as the "finished" outcome
     # below (everything recovered); the kills that did land mid-session are counted there too
     finished: set[int] = set()
     t_end = time.monotonic() + 90
@@ -57,16 +57,15 @@ def test_sigkill_at_random_moments_loses_nothing_flushed(tmp_path):
                 if i in ready and now >= ready[i] + delays[i]:
                     p.kill()  # SIGKILL
                     killed.add(i)
-                elif p.exitcode is not None:  # ended by itself before its kill was due
+                elif p.poll() is not None:  # ended by itself before its kill was due
                     finished.add(i)
             time.sleep(0.01)
     finally:
         for p in procs:
-            if p.is_alive():
-                p.kill()
-            p.join(timeout=30)
-    assert all(p.exitcode in (0, -signal.SIGKILL) for p in procs), [p.exitcode for p in procs]
-    assert len(killed) + len(finished) == N_KILLS and all(procs[i].exitcode == 0 for i in finished)
+            p.kill()
+            p.wait(timeout=30)
+    assert all(p.returncode in (0, -signal.SIGKILL) for p in procs), [p.returncode for p in procs]
+    assert len(killed) + len(finished) == N_KILLS and all(procs[i].returncode == 0 for i in finished)
     outcomes = {"equal_to_log": 0, "one_flush_ahead_of_log": 0, "finished": 0, "killed_in_close": 0}
     for i, o in enumerate(outs):
         lines = log_lines(o)
@@ -115,7 +114,7 @@ def test_disk_full_during_acquisition(tmp_path, fraction):
     table = chunk_table(full)
     limit = int(table[0].start + fraction * (table[-1].end - table[0].start))
     out = tmp_path / "full_disk.mcap"
-    proc = Forked("simulate", "--out", str(out), *DISK_OPTS, rlimits=_limit_fsize(limit))
+    proc = start("simulate", "--out", str(out), *DISK_OPTS, rlimits=_limit_fsize(limit))
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 1, err
     lines = err.strip().splitlines()

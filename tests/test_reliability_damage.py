@@ -19,8 +19,9 @@ from recordings.check import check_recording
 from recordings.reader import RecordingReader, read_header
 from recordings.recover import NothingRecoverableError, recover_file
 from kneerig.cli import main
-from tests.helpers import (IDENTIFY, SHORT, ChunkInfo, chunk_table, one_line_error, run,
-                           samples_of, write_modified)
+from bench.common import IDENTIFY, SHORT, ChunkInfo, chunk_table
+from kneerig.testing import run
+from tests.helpers import one_line_error, samples_of, write_modified
 
 
 @pytest.fixture(scope="module")
@@ -86,13 +87,13 @@ def test_truncation_at_every_chunk_boundary_and_random_offsets(rec, table, tmp_p
             np.testing.assert_array_equal(mine, orig[t][: len(mine)])
 
 
-def test_identify_on_truncated_file_reports_what_is_missing(rec, table, tmp_path, capsys):
+def test_identify_on_truncated_file_reports_what_is_missing(rec, table, tmp_path):
     data = rec.read_bytes()
     for frac in (0.3, 0.6, 0.8):
         cut = table[int(frac * len(table))].start + 100
         f = tmp_path / f"t{frac}.mcap"
         f.write_bytes(data[:cut])
-        code, out, err = run(capsys, "identify", str(f), *IDENTIFY, "--json")
+        code, out, err = run("identify", str(f), *IDENTIFY, "--json")
         if code == 0:
             doc = json.loads(out)
             assert any("truncated" in w for w in doc["warnings"]), doc["warnings"]
@@ -105,7 +106,7 @@ def test_identify_on_truncated_file_reports_what_is_missing(rec, table, tmp_path
     cut = table[-4].start + 50
     f = tmp_path / "late.mcap"
     f.write_bytes(data[:cut])
-    code, out, err = run(capsys, "identify", str(f), *IDENTIFY)
+    code, out, err = run("identify", str(f), *IDENTIFY)
     assert code == 2
     line = one_line_error(err)
     assert "acl_cut" in line and "have no usable repeat" in line and "truncated" in line
@@ -114,7 +115,7 @@ def test_identify_on_truncated_file_reports_what_is_missing(rec, table, tmp_path
 # --------------------------------------------------------------------------------------------
 # flipped bytes, damaged summary, missing footer
 # --------------------------------------------------------------------------------------------
-def test_flipped_bytes_in_chunk_data(rec, table, tmp_path, capsys):
+def test_flipped_bytes_in_chunk_data(rec, table, tmp_path):
     data = bytearray(rec.read_bytes())
     k = len(table) // 2
     c = table[k]
@@ -128,7 +129,7 @@ def test_flipped_bytes_in_chunk_data(rec, table, tmp_path, capsys):
     start_ns = read_header(rec).session_start_ns
     assert hit.t_start_s == pytest.approx((c.t0_ns - start_ns) / 1e9)
     assert "sequence_gap" in kinds and rep.exit_code == 1
-    code, out, _ = run(capsys, "check", str(bad), "--json")
+    code, out, _ = run("check", str(bad), "--json")
     assert code == 1 and json.loads(out)["complete"] is False
     # recover keeps every other chunk, and says what was lost
     res = recover_file(bad, tmp_path / "flip_fixed.mcap")
@@ -154,7 +155,7 @@ def test_flipped_length_field_resynchronizes_on_next_intact_chunk(rec, table, tm
     assert got == total - c.samples[rf.TOPIC_ISL]  # only the damaged chunk is lost
 
 
-def test_damaged_summary_and_missing_footer(rec, table, tmp_path, capsys):
+def test_damaged_summary_and_missing_footer(rec, table, tmp_path):
     data = rec.read_bytes()
     total = {t: sum(x.samples[t] for x in table) for t in rf.SAMPLE_TOPICS}
     summ = bytearray(data)
@@ -170,17 +171,17 @@ def test_damaged_summary_and_missing_footer(rec, table, tmp_path, capsys):
     nofoot.write_bytes(data[: len(data) - 8 - 29])
     rep = check_recording(nofoot)
     assert "truncated" in {f.kind for f in rep.findings} and rep.exit_code == 1
-    code, out, _ = run(capsys, "check", str(nofoot))
+    code, out, _ = run("check", str(nofoot))
     assert code == 1 and "truncated" in out
     res = recover_file(nofoot, tmp_path / "nofooter_fixed.mcap")
     assert res.exit_code == 0 and {t: res.topics[t].samples for t in total} == total
     assert check_recording(tmp_path / "nofooter_fixed.mcap").exit_code == 0
 
 
-def test_clean_file_checks_clean_and_recovers_identically(rec, table, tmp_path, capsys):
-    code, out, err = run(capsys, "check", str(rec))
+def test_clean_file_checks_clean_and_recovers_identically(rec, table, tmp_path):
+    code, out, err = run("check", str(rec))
     assert code == 0 and "clean" in out, out + err
-    code, out, err = run(capsys, "recover", str(rec), "--out", str(tmp_path / "same.mcap"))
+    code, out, err = run("recover", str(rec), "--out", str(tmp_path / "same.mcap"))
     assert code == 0 and "nothing was lost" in out
     a, b = samples_of(rec), samples_of(tmp_path / "same.mcap")
     for t in rf.SAMPLE_TOPICS:
@@ -188,10 +189,10 @@ def test_clean_file_checks_clean_and_recovers_identically(rec, table, tmp_path, 
     assert read_header(tmp_path / "same.mcap").session == read_header(rec).session
 
 
-def test_recover_nothing_readable_exit_1(tmp_path, capsys):
+def test_recover_nothing_readable_exit_1(tmp_path):
     g = tmp_path / "garbage.mcap"
     g.write_bytes(b"\x00garbage" * 100)
-    code, out, err = run(capsys, "recover", str(g), "--out", str(tmp_path / "o.mcap"))
+    code, out, err = run("recover", str(g), "--out", str(tmp_path / "o.mcap"))
     assert code == 1 and "nothing could be read" in one_line_error(err)
     assert not (tmp_path / "o.mcap").exists()
     assert [p.name for p in tmp_path.iterdir()] == ["garbage.mcap"]  # no temp file left
@@ -222,7 +223,7 @@ def _saturate(windows: list[tuple[int, int]], channel: int = 2):
     return edit
 
 
-def test_saturated_repeat_excluded_and_named(rec, tmp_path, capsys):
+def test_saturated_repeat_excluded_and_named(rec, tmp_path):
     w = _window_ns(rec, "acl_cut", 0, 0)
     sat = tmp_path / "sat.mcap"
     write_modified(rec, sat, edit=_saturate([w]))
@@ -231,7 +232,7 @@ def test_saturated_repeat_excluded_and_named(rec, tmp_path, capsys):
     assert len(f) == 1 and f[0].topic == rf.TOPIC_ISL and "pot_3" in f[0].detail and rep.exit_code == 1
     start = read_header(rec).session_start_ns
     assert f[0].t_start_s == pytest.approx((w[0] - start) / 1e9, abs=0.03)
-    code, out, err = run(capsys, "identify", str(sat), *IDENTIFY, "--json")
+    code, out, err = run("identify", str(sat), *IDENTIFY, "--json")
     assert code == 0, err
     doc = json.loads(out)
     assert doc["n_repeats"]["acl_cut"][0] == 1 and doc["n_repeats"]["acl_cut"][1] == 2
@@ -239,13 +240,13 @@ def test_saturated_repeat_excluded_and_named(rec, tmp_path, capsys):
     # both repeats saturated: no quiet K, a clear one-line failure
     both = tmp_path / "sat2.mcap"
     write_modified(rec, both, edit=_saturate([w, _window_ns(rec, "acl_cut", 0, 1)]))
-    code, out, err = run(capsys, "identify", str(both), *IDENTIFY)
+    code, out, err = run("identify", str(both), *IDENTIFY)
     assert code == 2
     line = one_line_error(err)
     assert "fx" in line and "saturated" in line and "K cannot be identified" in line
 
 
-def test_gap_and_nan_found_and_excluded(rec, tmp_path, capsys):
+def test_gap_and_nan_found_and_excluded(rec, tmp_path):
     a, z = _window_ns(rec, "acl_cut", 3, 1)
     gap = tmp_path / "gap.mcap"
     nan_at = _window_ns(rec, "intact", 1, 0)
@@ -262,7 +263,7 @@ def test_gap_and_nan_found_and_excluded(rec, tmp_path, capsys):
     rep = check_recording(gap)
     kinds = [x.kind for x in rep.findings]
     assert kinds.count("sequence_gap") == 2 and "non_finite" in kinds
-    code, out, err = run(capsys, "identify", str(gap), *IDENTIFY, "--json")
+    code, out, err = run("identify", str(gap), *IDENTIFY, "--json")
     assert code == 0, err
     doc = json.loads(out)
     assert doc["n_repeats"]["acl_cut"][3] == 1
@@ -275,7 +276,7 @@ def test_gap_and_nan_found_and_excluded(rec, tmp_path, capsys):
 # --------------------------------------------------------------------------------------------
 # bad options and files: exit 2, one line, no traceback
 # --------------------------------------------------------------------------------------------
-def test_bad_options_and_files_every_command(rec, tmp_path, capsys):
+def test_bad_options_and_files_every_command(rec, tmp_path):
     missing = str(tmp_path / "missing.mcap")
     garbage = tmp_path / "garbage.mcap"
     garbage.write_bytes(b"not an mcap at all")
@@ -303,7 +304,7 @@ def test_bad_options_and_files_every_command(rec, tmp_path, capsys):
         ["model", "bogus"], ["bogus"],
     ]
     for argv in cases:
-        code, out, err = run(capsys, *argv)
+        code, out, err = run(*argv)
         assert code == 2, (argv, code, out, err)
         one_line_error(err)
     assert exists.read_bytes() == b"keep"

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from kneerig.cli import main
-from tests.helpers import read_rrd
+from bench.common import read_rrd
 from kneerig.errors import BadInputError
 
 

@@ -8,9 +8,9 @@ import math
 import numpy as np
 import pytest
 
-from tests import simvitro_fixture as fx
+from bench import simvitro_fixture as fx
 from kneerig.cli import main
-from tests.helpers import read_rrd, rrd_timed
+from bench.common import read_rrd, rrd_timed
 
 NS = 1_000_000_000
 

@@ -7,8 +7,8 @@ import json
 import numpy as np
 import pytest
 
-from tests import simvitro_fixture as fx
-from tests.helpers import fork_run
+from bench import simvitro_fixture as fx
+from kneerig.testing import start
 from recordings import simvitro as sv
 from kneerig.cli import main
 from reduction import laxity
@@ -128,9 +128,8 @@ def test_bad_input_exit_2_one_line_nothing_written(case, tmp_path, capsys):
     out = tmp_path / "out.mcap"
     argv = ["import", "simvitro", str(good), str(bad), "--out", str(out)]
     if case == "missing channel":  # once as a process: exit status and no traceback
-        # forked after kneerig's imports (tests.helpers.Forked: the console script's run() and
-        # the interpreter's exit), not a fresh interpreter's ~0.8 CPU s of imports
-        r = fork_run(*argv, timeout=120)
+        # the console script's run() and the interpreter's exit
+        r = start(*argv).result(timeout=120)
         code, err = r.returncode, r.stderr
     else:
         capsys.readouterr()
@@ -141,7 +140,7 @@ def test_bad_input_exit_2_one_line_nothing_written(case, tmp_path, capsys):
     assert not out.exists() and list(tmp_path.glob("*.mcap*")) == [] and list(tmp_path.glob(".*")) == []
 
 
-def test_existing_output_is_kept_without_force(imported, tmp_path, capsys):
+def test_existing_output_is_kept_without_force(imported, tmp_path):
     folders, _ = imported
     out = tmp_path / "x.mcap"
     out.write_bytes(b"precious")

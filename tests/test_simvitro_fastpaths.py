@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from tests import simvitro_fixture as fx
+from bench import simvitro_fixture as fx
 from recordings import simvitro as sv
 from recordings.import_cli import TIME_TOLERANCE_NS, _uniform_blocks, read_trials
 

@@ -1,4 +1,4 @@
-"""recordings.simvitro: trials written by tests/simvitro_fixture.py (npTDMS), read back."""
+"""recordings.simvitro: trials written by bench/simvitro_fixture.py (npTDMS), read back."""
 
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from nptdms import TdmsFile
 
-from tests import simvitro_fixture as fx
+from bench import simvitro_fixture as fx
 from recordings import simvitro as sv
 from kneerig.errors import BadFileError
 

@@ -12,8 +12,10 @@ from pathlib import Path
 
 import pytest
 
-from tests import simvitro_fixture as fx
-from tests.helpers import Forked, cpu_ticks, mount_tmpfs, stop_when
+from bench import simvitro_fixture as fx
+from bench.common import mount_tmpfs
+from kneerig.testing import Process, run, start
+from tests.helpers import cpu_ticks, has_open, stop_when
 from kneerig.cli import main
 
 SMALL = dict(hold_s=0.6, ramp_s=0.2)
@@ -23,10 +25,10 @@ def sha(path: Path) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
-def run(capsys, *argv) -> tuple[int, list[str]]:
-    capsys.readouterr()
-    code = main([str(a) for a in argv])
-    return code, capsys.readouterr().err.strip().splitlines()
+def run_lines(*argv) -> tuple[int, list[str]]:
+    """``kneerig ARGV`` in-process: (exit code, the lines of stderr)."""
+    code, _out, err = run(*argv)
+    return code, err.strip().splitlines()
 
 
 def leftovers(directory: Path) -> list[str]:
@@ -62,7 +64,7 @@ def tdms_of(folder: Path) -> Path:
 
 
 # -- outputs onto inputs -----------------------------------------------------------------------
-def test_out_onto_an_input_tdms_directly_by_symlink_or_hard_link(trials, tmp_path, capsys):
+def test_out_onto_an_input_tdms_directly_by_symlink_or_hard_link(trials, tmp_path):
     g0 = trials["good"][0]
     tdms = tdms_of(g0)
     before = sha(tdms)
@@ -71,37 +73,37 @@ def test_out_onto_an_input_tdms_directly_by_symlink_or_hard_link(trials, tmp_pat
     for out, force in ((tdms, True), (tdms, False), (tmp_path / "sym.mcap", True),
                        (tmp_path / "hard.mcap", True), (g0 / "Configuration" / "Project.sVprj", True)):
         argv = ["import", "simvitro", g0, *trials["good"][1:], "--out", out] + (["--force"] if force else [])
-        code, err = run(capsys, *argv)
+        code, err = run_lines(*argv)
         assert code == 2 and len(err) == 1, (out, err)
         assert ("input" in err[0] or "exists" in err[0] or "symbolic link" in err[0]), err
     assert sha(tdms) == before and leftovers(g0.parent) == [] and leftovers(tmp_path) == []
 
 
-def test_laxity_csv_onto_its_input_or_a_symlink_to_it(trials, tmp_path, capsys):
+def test_laxity_csv_onto_its_input_or_a_symlink_to_it(trials, tmp_path):
     rec = tmp_path / "r.mcap"
-    assert run(capsys, "import", "simvitro", *trials["good"], "--out", rec)[0] == 0
+    assert run_lines("import", "simvitro", *trials["good"], "--out", rec)[0] == 0
     before = sha(rec)
     (tmp_path / "link.csv").symlink_to(rec)
     for out in (rec, tmp_path / "link.csv"):
-        code, err = run(capsys, "laxity", rec, "--csv", out, "--force")
+        code, err = run_lines("laxity", rec, "--csv", out, "--force")
         assert code == 2 and len(err) == 1 and "input" in err[0], err
     assert sha(rec) == before and leftovers(tmp_path) == []
 
 
 # -- a mistake or bad trial found late -------------------------------------------------------
 @pytest.mark.parametrize("late", ["bad", "left", "missing"])
-def test_last_trial_bad_one_line_existing_output_untouched(trials, tmp_path, capsys, late):
+def test_last_trial_bad_one_line_existing_output_untouched(trials, tmp_path, late):
     out = tmp_path / "out.mcap"
     out.write_bytes(b"precious")
     last = tmp_path / "nope" if late == "missing" else trials[late]
     for extra in ([], [trials["nocmd"]]):  # the pipelined path and the whole-set fallback
-        code, err = run(capsys, "import", "simvitro", *trials["good"], *extra, last, "--out", out,
+        code, err = run_lines("import", "simvitro", *trials["good"], *extra, last, "--out", out,
                         "--force")
         assert code == 2 and len(err) == 1 and err[0].startswith("kneerig: error:"), err
         assert out.read_bytes() == b"precious" and leftovers(tmp_path) == []
 
 
-def test_the_same_trial_given_twice_is_one_line_nothing_written(trials, tmp_path, capsys):
+def test_the_same_trial_given_twice_is_one_line_nothing_written(trials, tmp_path):
     """A repeated folder, a folder and its own TDMS file, or a symlink to the folder would
     import that trial twice; each is refused before any reading."""
     g0, g1 = trials["good"][:2]
@@ -109,17 +111,17 @@ def test_the_same_trial_given_twice_is_one_line_nothing_written(trials, tmp_path
     out = tmp_path / "o.mcap"
     for twice in ([g0, g1, g0], [g0, tdms_of(g0)], [g0, tmp_path / "again"]):
         # (a bare TDMS file would also need --state-cfg: the repeat is named first)
-        code, err = run(capsys, "import", "simvitro", *twice, "--out", out)
+        code, err = run_lines("import", "simvitro", *twice, "--out", out)
         assert code == 2 and len(err) == 1 and "again" in err[0], (twice, err)
         assert not out.exists() and leftovers(tmp_path) == []
     # distinct trials still import
-    assert run(capsys, "import", "simvitro", g0, g1, "--out", out)[0] == 0
+    assert run_lines("import", "simvitro", g0, g1, "--out", out)[0] == 0
 
 
 # -- absurd options ----------------------------------------------------------------------------
 @pytest.mark.parametrize("value", ["nan", "inf", "-inf", "1e300", "-1e300", "", "1e-400x"])
-def test_absurd_shift_ms_one_line(trials, tmp_path, capsys, value):
-    code, err = run(capsys, "import", "simvitro", trials["good"][0], "--out", tmp_path / "o.mcap",
+def test_absurd_shift_ms_one_line(trials, tmp_path, value):
+    code, err = run_lines("import", "simvitro", trials["good"][0], "--out", tmp_path / "o.mcap",
                     f"--shift-ms={value}")
     assert code == 2 and len(err) == 1 and "--shift-ms" in err[0], err
     assert list(tmp_path.iterdir()) == []
@@ -130,26 +132,26 @@ GARBAGE_CONVENTIONS = [b"garbage", b"\xff\xfe\x00", b"[]", b"null", b'{"coordina
 
 
 @pytest.mark.parametrize("k", range(len(GARBAGE_CONVENTIONS)))
-def test_garbage_convention_one_line(trials, tmp_path, capsys, k):
+def test_garbage_convention_one_line(trials, tmp_path, k):
     conv = tmp_path / "conv.json"
     conv.write_bytes(GARBAGE_CONVENTIONS[k])
-    code, err = run(capsys, "import", "simvitro", trials["good"][0], "--out", tmp_path / "o.mcap",
+    code, err = run_lines("import", "simvitro", trials["good"][0], "--out", tmp_path / "o.mcap",
                     "--convention", conv)
     assert code == 2 and len(err) == 1 and "conv.json" in err[0], err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["conv.json"]
 
 
-def test_laxity_of_trials_without_holds_is_one_line(tmp_path, capsys):
+def test_laxity_of_trials_without_holds_is_one_line(tmp_path):
     folder, _ = fx.write_trial(tmp_path, "short", fx.FixtureKnee(), 0.0, "AP", hold_s=0.2, ramp_s=0.1)
     rec = tmp_path / "short.mcap"
-    assert run(capsys, "import", "simvitro", folder, "--out", rec)[0] == 0  # warns: no holds
-    code, err = run(capsys, "laxity", rec)
+    assert run_lines("import", "simvitro", folder, "--out", rec)[0] == 0  # warns: no holds
+    code, err = run_lines("laxity", rec)
     assert code == 2 and len(err) == 1 and "hold" in err[0], err
 
 
-def test_damaged_recording_laxity_one_line(trials, tmp_path, capsys):
+def test_damaged_recording_laxity_one_line(trials, tmp_path):
     rec = tmp_path / "r.mcap"
-    assert run(capsys, "import", "simvitro", *trials["good"], "--out", rec)[0] == 0
+    assert run_lines("import", "simvitro", *trials["good"], "--out", rec)[0] == 0
     data = bytearray(rec.read_bytes())
     flipped = tmp_path / "flip.mcap"
     data[len(data) // 2] ^= 0x10  # one bit inside a compressed chunk
@@ -159,21 +161,21 @@ def test_damaged_recording_laxity_one_line(trials, tmp_path, capsys):
     data[len(data) // 3: len(data) // 3 + 512] = os.urandom(512)
     chunk.write_bytes(bytes(data))
     for damaged in (flipped, chunk):
-        code, err = run(capsys, "laxity", damaged)
+        code, err = run_lines("laxity", damaged)
         assert code == 2 and len(err) == 1 and err[0].startswith("kneerig: error:"), err
 
 
-def test_laxity_of_a_recording_with_damaged_trial_metadata_one_line(trials, tmp_path, capsys):
+def test_laxity_of_a_recording_with_damaged_trial_metadata_one_line(trials, tmp_path):
     """Valid JSON, wrong numbers (a hold's end before its window): one line, not a ValueError."""
     import re
 
     rec = tmp_path / "r.mcap"
-    assert run(capsys, "import", "simvitro", *trials["good"], "--out", rec)[0] == 0
+    assert run_lines("import", "simvitro", *trials["good"], "--out", rec)[0] == 0
     data = rec.read_bytes()
     m = re.search(rb'"i1": (\d+)', data)
     data = data[:m.start(1)] + b"1".ljust(len(m.group(1))) + data[m.end(1):]  # same length
     rec.write_bytes(data)
-    code, err = run(capsys, "laxity", rec)
+    code, err = run_lines("laxity", rec)
     assert code == 2 and len(err) == 1 and "damaged" in err[0], err
 
 
@@ -196,14 +198,14 @@ def _flip_raw_data_offset(raw: bytearray) -> None:
 
 @pytest.mark.parametrize("damage, codes", [(_flip_dt_exponent, {2}), (_flip_path_length, {2}),
                                            (_flip_raw_data_offset, {0, 2})])
-def test_one_flipped_bit_in_a_tdms_short_lines(tmp_path, capsys, damage, codes):
+def test_one_flipped_bit_in_a_tdms_short_lines(tmp_path, damage, codes):
     folder, _ = fx.write_trial(tmp_path, "f", fx.FixtureKnee(), 0.0, "AP", **SMALL)
     tdms = tdms_of(folder)
     raw = bytearray(tdms.read_bytes())
     damage(raw)
     tdms.write_bytes(bytes(raw))
     out = tmp_path / "o.mcap"
-    code, err = run(capsys, "import", "simvitro", folder, "--out", out)
+    code, err = run_lines("import", "simvitro", folder, "--out", out)
     assert code in codes and err and all(len(e) < 400 and e.isprintable() for e in err), err
     assert all(e.startswith("kneerig: ") for e in err), err  # no npTDMS log lines, no traceback
     if code == 2:
@@ -214,14 +216,14 @@ def test_one_flipped_bit_in_a_tdms_short_lines(tmp_path, capsys, damage, codes):
 
 
 # -- signals, two at once, a full disk (real processes) --------------------------------------
-def _caught(argv, ready, reset=lambda: None, attempts: int = 5, confirm=None) -> Forked:
+def _caught(argv, ready, reset=lambda: None, attempts: int = 5, confirm=None) -> Process:
     """``kneerig ARGV`` started and stopped (SIGSTOP) once ``ready()``, and ``ready()`` (and
     ``confirm()``, a look that is safe only while the process is stopped) still true with the
     process alive after the stop. The write phase of a small import is short: under load the
     look and the stop can straddle its end; such a round is thrown away (``reset()`` restores
     the starting state) and tried again, so no test depends on the race."""
     for _ in range(attempts):
-        proc = Forked(*argv)
+        proc = start(*argv)
         try:
             stop_when(proc, ready)
             if proc.poll() is None and ready() and (confirm is None or confirm()):
@@ -257,8 +259,15 @@ def test_signal_mid_import_one_line_nothing_left(long_trials, tmp_path, sig, cod
     out.write_bytes(b"old")
     argv = ("import", "simvitro", *long_trials, "--out", out, "--force")
     if when == "reading":  # some CPU spent, nothing staged: reading (chunk threads running)
-        proc = Forked(*argv)
-        stop_when(proc, lambda: cpu_ticks(proc.pid) >= 5)
+        proc = start(*argv)
+        reading_since: list[int] = []  # the CPU ticks when its first input was seen open
+
+        def reading() -> bool:
+            if not reading_since and has_open(proc.pid, long_trials[0].parent):
+                reading_since.append(cpu_ticks(proc.pid))
+            return bool(reading_since) and cpu_ticks(proc.pid) >= reading_since[0] + 5
+
+        stop_when(proc, reading)
         assert leftovers(tmp_path) == []
     else:
         proc = _caught(argv, lambda: any(n.endswith(".part") for n in leftovers(tmp_path)),
@@ -310,13 +319,13 @@ def test_sigkill_mid_write_then_the_next_import_cleans_up(long_trials, tmp_path)
     proc.kill()
     proc.communicate(timeout=30)
     assert not out.exists()
-    again = Forked("import", "simvitro", long_trials[0], "--out", out)
+    again = start("import", "simvitro", long_trials[0], "--out", out)
     _o, err = again.communicate(timeout=60)
     assert again.returncode == 0, err
     assert leftovers(tmp_path) == [] and sorted(p.name for p in tmp_path.iterdir()) == ["o.mcap"]
 
 
-def test_two_imports_to_one_out_one_wins(long_trials, tmp_path, capsys):
+def test_two_imports_to_one_out_one_wins(long_trials, tmp_path):
     """The first import holds the output's lock only while it writes (after reading every
     trial); it is stopped (SIGSTOP) inside that window, and the second import, run meanwhile,
     is refused in one line. Under load the window can pass between the look and the stop: then
@@ -344,13 +353,13 @@ def test_two_imports_to_one_out_one_wins(long_trials, tmp_path, capsys):
     first = _caught(("import", "simvitro", *long_trials, "--out", out, "--force"), locked,
                     reset=_fresh(out), confirm=held)
     try:
-        code, err = run(capsys, "import", "simvitro", long_trials[0], "--out", out, "--force")
+        code, err = run_lines("import", "simvitro", long_trials[0], "--out", out, "--force")
     finally:
         first.send_signal(signal.SIGCONT)
     assert code == 2 and len(err) == 1 and "another kneerig process" in err[0], err
     _o, ferr = first.communicate(timeout=60)
     assert first.returncode == 0, ferr
-    code, info = run(capsys, "info", out, "--json")
+    code, info = run_lines("info", out, "--json")
     assert code == 0 and leftovers(tmp_path) == []
 
 
@@ -366,7 +375,7 @@ def full_disk(tmp_path):
 def test_full_disk_one_line_nothing_partial(long_trials, full_disk):
     old = full_disk / "o.mcap"
     old.write_bytes(b"old")
-    proc = Forked("import", "simvitro", *long_trials, "--out", old, "--force")
+    proc = start("import", "simvitro", *long_trials, "--out", old, "--force")
     _o, err = proc.communicate(timeout=60)
     lines = err.strip().splitlines()
     assert proc.returncode in (1, 2) and len(lines) == 1 and "space" in lines[0], err
@@ -376,6 +385,6 @@ def test_full_disk_one_line_nothing_partial(long_trials, full_disk):
     code = subprocess.run(["mount", "-o", "remount,ro", str(full_disk)], capture_output=True,
                           timeout=30).returncode
     if code == 0:
-        proc = Forked("import", "simvitro", long_trials[0], "--out", full_disk / "n.mcap")
+        proc = start("import", "simvitro", long_trials[0], "--out", full_disk / "n.mcap")
         _o, err = proc.communicate(timeout=60)
         assert proc.returncode in (1, 2) and len(err.strip().splitlines()) == 1, err

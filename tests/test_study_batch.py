@@ -25,9 +25,8 @@ import pandas as pd
 import pytest
 from scipy import stats
 
-from kneerig.cli import main as kneerig_main
 from kneerig.knee import paper_reference
-from tests.helpers import FORK_PRELOAD
+from kneerig.testing import run
 
 REPO = Path(__file__).resolve().parents[1]
 SIM = ["--rate", "20", "--settle-s", "1", "--baseline-s", "1", "--hold-s", "3", "--recovery-s", "1",
@@ -37,21 +36,8 @@ IDENTIFY = ["--window-s", "1", "2.5", "--baseline-s", "1"]
 SCALES = {"S1": 0.8, "S2": 0.95, "S3": 1.1, "S4": 1.25}
 
 
-def _cli(*args: str) -> subprocess.CompletedProcess:
-    """The command line in-process (``kneerig.cli.main``: its parser, handler and exit status),
-    stdout and stderr captured: a forked command would import pandas, pyarrow and scipy.stats
-    afresh each time (~0.7 CPU s per command), which this process has already imported."""
-    out, err = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-        code = kneerig_main(list(args))
-    return subprocess.CompletedProcess(list(args), code, out.getvalue(), err.getvalue())
-
-
 @pytest.fixture(scope="module")
 def cohort(tmp_path_factory) -> dict:
-    # the process pools' workers fork from the forkserver the tests' forked commands use (one per
-    # test process; its preload imports the reduction once), whichever test starts it first
-    multiprocessing.get_context("forkserver").set_forkserver_preload(FORK_PRELOAD)
     base = tmp_path_factory.mktemp("cohort")
     rec_dir = base / "recordings"
     (rec_dir / "nested").mkdir(parents=True)
@@ -64,8 +50,8 @@ def cohort(tmp_path_factory) -> dict:
         for seed in (1, 2):
             sub = rec_dir / "nested" if seed == 2 else rec_dir  # found recursively
             out = sub / f"{sid}_s{seed}.mcap"
-            assert kneerig_main(["simulate", "--out", str(out), "--specimen", str(spec),
-                                 "--seed", str(seed), *SIM]) == 0
+            assert run("simulate", "--out", out, "--specimen", spec, "--seed", seed,
+                       *SIM).returncode == 0
             specimen_of[out.stem] = sid
     good = sorted(rec_dir.rglob("*.mcap"))
     damaged = rec_dir / "damaged.mcap"
@@ -77,7 +63,7 @@ def cohort(tmp_path_factory) -> dict:
 @pytest.fixture(scope="module")
 def serial_run(cohort) -> dict:
     out = cohort["base"] / "serial"
-    proc = _cli("batch", "identify", str(cohort["dir"]), "--out", str(out), *IDENTIFY,
+    proc = run("batch", "identify", str(cohort["dir"]), "--out", str(out), *IDENTIFY,
                 "--executor", "serial", "--json")
     assert proc.returncode == 1, proc.stderr  # one recording failed
     return {"out": out, "report": json.loads(proc.stdout)}
@@ -94,7 +80,7 @@ def executor_runs(cohort, tmp_path_factory) -> dict:
 
     def worker_environment() -> tuple:
         # a local function: cloudpickle sends it by value, so the workers do not import this
-        # test module (pandas, scipy.stats, hypothesis: ~1 CPU s per worker) to run it
+        # test module (pandas, scipy.stats, hypothesis) to run it
         import os
 
         return os.environ.get("MALLOC_TRIM_THRESHOLD_"), os.environ.get("OMP_NUM_THREADS")
@@ -150,7 +136,7 @@ def test_batch_identical_across_executors_cached_rerun_and_damaged_file(cohort, 
     # the same document as `kneerig identify --out` (the CLI's own command, in-process)
     one = cohort["good"][0]
     alone = tmp_path / "alone.json"
-    assert kneerig_main(["identify", str(one), *IDENTIFY, "--out", str(alone)]) == 0
+    assert run("identify", str(one), *IDENTIFY, "--out", str(alone)).returncode == 0
     assert serial[f"{one.stem}.json"] == alone.read_bytes()
 
     opts = dict(window_s=(1.0, 2.5), baseline_s=1.0)
@@ -218,7 +204,7 @@ def test_batch_interrupted_keeps_finished_results(cohort, tmp_path, monkeypatch)
 
 def test_catalog_columns_parquet_and_cut_off_row(cohort, serial_run, tmp_path):
     parquet, csv = tmp_path / "cat.parquet", tmp_path / "cat.csv"
-    proc = _cli("catalog", str(cohort["dir"]), "--out", str(parquet), "--csv", str(csv), "--json")
+    proc = run("catalog", str(cohort["dir"]), "--out", str(parquet), "--csv", str(csv), "--json")
     assert proc.returncode == 0, proc.stderr
     rows = {r["stem"]: r for r in json.loads(proc.stdout)}
     frame = pd.read_parquet(parquet)
@@ -376,7 +362,7 @@ def test_study_mean_ci_and_paired_differences(cohort, serial_run, tmp_path):
     assert list(kxx.sort_values().index) == sorted(SCALES, key=SCALES.get)
     # the CLI writes the same statistics (summary + paired) as Parquet
     pq = tmp_path / "study.parquet"
-    proc = _cli("study", str(out), "--parquet", str(pq), "--json")
+    proc = run("study", str(out), "--parquet", str(pq), "--json")
     assert proc.returncode == 0, proc.stderr
     written = pd.read_parquet(pq)
     assert len(written) == len(summary) + len(paired)
@@ -391,12 +377,12 @@ def test_catalog_of_an_imported_simvitro_session(tmp_path):
 
     from recordings.catalog import catalog_recording
     from recordings.recording_format import message_classes
-    from tests import simvitro_fixture as fx
+    from bench import simvitro_fixture as fx
 
     folders = fx.write_trial_set(tmp_path / "trials", fx.FixtureKnee(), seed=3)
     chosen = [folders[0], folders[3]]  # 0 and 30 degrees
     rec = tmp_path / "imported.mcap"
-    assert kneerig_main(["import", "simvitro", *map(str, chosen), "--out", str(rec)]) == 0
+    assert run("import", "simvitro", *map(str, chosen), "--out", str(rec)).returncode == 0
     row = catalog_recording(rec)
     _, Event = message_classes()
     with open(rec, "rb") as fh:  # the events, decoded by the standard protobuf runtime
@@ -489,8 +475,8 @@ def test_a_fully_cached_batch_starts_no_executor(cohort, tmp_path, monkeypatch):
 
 
 @pytest.mark.parametrize("executor", ["processes", "dask"])
-def test_absurd_worker_counts_are_refused_before_any_process_starts(cohort, tmp_path, capsys,
-                                                                    monkeypatch, executor):
+def test_absurd_worker_counts_are_refused_before_any_process_starts(cohort, tmp_path, monkeypatch,
+                                                                    executor):
     """``--workers 100000`` started that many worker processes (it ran for minutes before it
     was killed): a pool or cluster kneerig starts itself takes at most MAX_WORKERS_PER_CPU per
     CPU available, refused in one line, exit 2, before the output directory or any process."""
@@ -507,16 +493,13 @@ def test_absurd_worker_counts_are_refused_before_any_process_starts(cohort, tmp_
     monkeypatch.setitem(batch._EXECUTORS, executor, Counted)
     out = tmp_path / "out"
     for workers in (limit + 1, 100_000):
-        code = kneerig_main(["batch", "identify", str(cohort["good"][0]), "--out", str(out),
-                             *IDENTIFY, "--executor", executor, "--workers", str(workers),
-                             "--no-progress"])
-        err = capsys.readouterr().err.strip().splitlines()
+        code, _out, err = run("batch", "identify", cohort["good"][0], "--out", out, *IDENTIFY,
+                              "--executor", executor, "--workers", workers, "--no-progress")
+        err = err.strip().splitlines()
         assert code == 2 and len(err) == 1, (code, err)
         assert f"--workers {workers}: at most {limit} worker processes" in err[0], err
     assert not out.exists() and started == []
     # the limit itself is allowed (the executor is stubbed: no process is started here)
-    code = kneerig_main(["batch", "identify", str(cohort["good"][0]), "--out", str(out),
-                         *IDENTIFY, "--executor", executor, "--workers", str(limit),
-                         "--no-progress"])
-    capsys.readouterr()
+    code = run("batch", "identify", cohort["good"][0], "--out", out, *IDENTIFY,
+               "--executor", executor, "--workers", limit, "--no-progress").returncode
     assert code == 0 and started == [limit]

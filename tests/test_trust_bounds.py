@@ -1,10 +1,10 @@
-"""Bounds, no hangs, no tracebacks (issue 9 items 7-9): refused before any work, in one line.
+"""Bounds, no hangs, no tracebacks: refused before any work, in one line.
 
 Most checks run ``kneerig.cli.main`` in-process (fast: they are refused before any work). The
 viewer tests run the CLI in a subprocess with a timeout as a hang guard (not a benchmark); a fake
 ``rerun`` executable on PATH stands in for a viewer that closes or never answers. (The CLI's
-processes are forked after kneerig's imports, ``tests.helpers.Forked``: a process of its own with
-its own environment, signals and exit code; rerun is imported in it, not before the fork.)
+processes are real processes of the console script, ``kneerig.testing.start``: each with its
+own environment, signals and exit code.)
 """
 
 from __future__ import annotations
@@ -22,7 +22,8 @@ from pathlib import Path
 import pytest
 
 from kneerig.cli import main
-from tests.helpers import Forked, fork_run, wait_idle
+from kneerig.testing import Process, start
+from tests.helpers import wait_idle
 
 REPO = Path(__file__).resolve().parents[1]
 SHORT = ["--rate", "100", "--series", "intact", "--loads", "0", "--repeats", "1", "--settle-s", "1",
@@ -88,7 +89,7 @@ def test_simulate_option_refused_before_any_file(capsys, tmp_path, extra, fragme
 
 
 def test_repeats_against_memory_refused_before_any_work(capsys, tmp_path, monkeypatch):
-    """--repeats 1000000 used to grow 7 MB/s before writing anything."""
+    """--repeats 1000000 is refused before the session is built in memory."""
     from kneerig import argtypes
 
     monkeypatch.setattr(argtypes, "available_memory_bytes", lambda default=0: 4 * 10**9)
@@ -265,7 +266,7 @@ def fake_viewer(tmp_path):
 
 def test_spawn_without_display_is_one_line_within_seconds(small_recording):
     env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
-    proc = fork_run("replay", small_recording, "--spawn", env=env, timeout=30)  # hang guard
+    proc = start("replay", small_recording, "--spawn", env=env).result(timeout=30)  # hang guard
     lines = proc.stderr.strip().splitlines()
     assert proc.returncode == 2, proc.stderr
     assert len(lines) == 1 and "needs a display" in lines[0] and "DISPLAY" in lines[0]
@@ -306,7 +307,7 @@ def test_viewer_command_binds_localhost_with_flags_of_the_installed_rerun():
 def test_closed_viewer_ends_the_command_in_one_line(fake_viewer, small_recording):
     env, pids = fake_viewer
     env = dict(env, FAKE_VIEWER_LIFE_S="1.5")
-    proc = fork_run("replay", small_recording, "--spawn", env=env, timeout=60)  # hang guard
+    proc = start("replay", small_recording, "--spawn", env=env).result(timeout=60)  # hang guard
     lines = proc.stderr.strip().splitlines()
     assert proc.returncode == 1, proc.stderr
     assert lines[-1].startswith("kneerig: error: the rerun viewer closed (exit code 3)"), proc.stderr
@@ -330,7 +331,7 @@ def _listeners(port: int) -> list[str]:
 
 
 def _interrupt_when_listening(argv: list[str], port: int, env: dict[str, str]):
-    proc = Forked(*argv, env=env)
+    proc = start(*argv, env=env)
     try:
         deadline = time.monotonic() + 60
         while not _listeners(port) and proc.poll() is None and time.monotonic() < deadline:
@@ -363,7 +364,7 @@ def test_serve_listens_on_localhost_only_and_ctrl_c_exits_130(small_recording):
 
 def test_ctrl_c_while_waiting_on_a_silent_viewer_exits_130(fake_viewer, small_recording):
     env, _ = fake_viewer
-    proc = Forked("replay", small_recording, "--spawn", env=env)
+    proc = start("replay", small_recording, "--spawn", env=env)
     try:
         deadline = time.monotonic() + 60
         while "streaming" not in _peek(proc) and proc.poll() is None and time.monotonic() < deadline:
@@ -371,7 +372,7 @@ def test_ctrl_c_while_waiting_on_a_silent_viewer_exits_130(fake_viewer, small_re
         # waiting on the viewer that never answers (asleep, no CPU), as a user who gives up sees it
         assert wait_idle(proc.pid), ("the command never settled into its wait", _peek(proc))
         proc.send_signal(signal.SIGINT)
-        _, err = proc.communicate(timeout=20)  # hang guard: it used to ignore SIGINT
+        _, err = proc.communicate(timeout=20)  # hang guard: SIGINT must not be ignored
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -381,7 +382,7 @@ def test_ctrl_c_while_waiting_on_a_silent_viewer_exits_130(fake_viewer, small_re
     assert err.strip().splitlines()[-1] == "kneerig: interrupted"
 
 
-def _peek(proc: Forked) -> str:
+def _peek(proc: Process) -> str:
     """Non-blocking read of what the process wrote to stderr so far."""
     import select
 
@@ -413,7 +414,7 @@ def test_real_viewer_under_xvfb_binds_localhost():  # pragma: no cover - needs X
 
 def test_real_viewer_that_cannot_open_a_window_is_one_line(small_recording):
     """The installed rerun viewer, started with our flags, on a display that does not exist:
-    it exits at once, and so does the command (one line; it used to hang > 10 minutes)."""
+    it exits at once, and so does the command (one line, no hang)."""
     from kneerig.viewer import find_viewer_executable
 
     if find_viewer_executable() is None:

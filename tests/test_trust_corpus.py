@@ -1,7 +1,7 @@
-"""Issue 9's user-mistakes and damage corpus, one test per entry (see ``tests/trust_corpus.py``).
+"""The user-mistakes and damage corpus, one test per entry (see ``bench/trust_corpus.py``).
 
-Each entry runs the console script's ``run()`` in a process of its own (forked after kneerig's
-imports, ``tests.helpers.Forked``; no display, stdin /dev/null) on a private copy of the
+Each entry runs in a real process of the console script (``kneerig.testing.start``; no display,
+stdin /dev/null) on a private copy of the
 reference recording and is judged by :func:`trust_corpus.judge`: the exit code and
 the one stderr line, every input's SHA-256 unchanged, every pre-existing output unchanged unless
 the command succeeded with ``--force``, no temporary file left behind, and for damaged
@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import pytest
 
-from tests.trust_corpus import CORPUS, run_entry
+from bench.trust_corpus import CORPUS, run_entry
 
 
 @pytest.mark.parametrize("entry", CORPUS, ids=[e.name for e in CORPUS])

@@ -1,4 +1,4 @@
-"""Options that cannot mislead (issue 9 item 6, 8) and one knee (issue 10 item 3).
+"""Options that cannot mislead, and one knee for specimen, reduction and model.
 
 Expected numbers come from the paper's reference file, the recording's own protocol plan and
 ``simulation_truth`` (read with mcap's reader, not kneerig's), or closed forms.

@@ -18,7 +18,7 @@ import pytest
 
 REFERENCE = Path(__file__).resolve().parents[1] / "recordings" / "loch1992_reference.mcap"
 
-FLIP_BYTE, FLIP_BIT = 1784129, 0x04  # issue 9: K_knee[fz,uz] 50.606 -> 52.562 without CRCs
+FLIP_BYTE, FLIP_BIT = 1784129, 0x04  # without CRC checks this flip changes K_knee[fz,uz] silently
 RANGE = re.compile(r"damaged data skipped at t=(-?\d+\.\d+)\.\.(-?\d+\.\d+) s")
 
 
@@ -205,7 +205,7 @@ def test_warnings_unique_on_gap_and_damage_corpus(gap_corpus, issue_flip, issue_
 
 
 def test_regression_soundness_measures_once(gap_corpus, monkeypatch):
-    """Issue 10: exclude_unsound re-ran _measure_series and appended its warnings again."""
+    """exclude_unsound measures each series once: its warnings are not appended twice."""
     import reduction.measure as measure
     from reduction.measure import MeasureOptions, scan_recording
     from reduction.soundness import exclude_unsound

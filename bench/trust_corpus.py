@@ -1,4 +1,4 @@
-"""The user-mistakes and damage corpus (issue 9): every entry is built from the bundled reference
+"""The user-mistakes and damage corpus: every entry is built from the bundled reference
 recording, run through the real command line, and judged by the same rules.
 
 An entry's :class:`Case` says what the command is, which files are its inputs and which outputs
@@ -31,7 +31,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from tests.helpers import Forked, mount_tmpfs
+from bench.common import mount_tmpfs
+from kneerig.testing import Process, start
 
 REPO = Path(__file__).resolve().parents[1]
 REFERENCE = REPO / "recordings" / "loch1992_reference.mcap"
@@ -116,10 +117,9 @@ def _environment(extra: dict[str, str] | None = None) -> dict[str, str]:
 
 
 def run_subprocess(case: Case) -> Result:
-    """The command in its own process (:class:`tests.helpers.Forked`: ``python -m kneerig.cli``
-    forked after its imports, stdin /dev/null, no display)."""
+    """The command in a real process of the console script (stdin /dev/null, no display)."""
     t = time.perf_counter()
-    proc = Forked(*case.argv, env=_environment(case.env))
+    proc = start(*case.argv, env=_environment(case.env))
     try:
         out, err = proc.communicate(timeout=case.timeout)
     except subprocess.TimeoutExpired:
@@ -454,10 +454,9 @@ def b_deep_stiffness(ws: Workspace) -> Case:
 
 
 # --- signals, concurrency, disk ---------------------------------------------------------------
-def _spawn(argv: list[str], env: dict[str, str] | None = None) -> Forked:
-    """The command started in its own process (Popen-like; signals reach it as they would reach
-    ``python -m kneerig.cli``: it is one, forked after its imports)."""
-    return Forked(*argv, env=_environment(env))
+def _spawn(argv: list[str], env: dict[str, str] | None = None) -> Process:
+    """The command started as a real process of the console script (Popen-like)."""
+    return start(*argv, env=_environment(env))
 
 
 def _signal_after(sig: int, delay_s: float, *, ready: tuple[Path, str] | None = None
@@ -538,7 +537,7 @@ def b_sigkill_simulate_force(ws: Workspace) -> Case:
         t = time.perf_counter()
         proc = _spawn(case.argv)
         # killed once the new session's first flush is on disk (its flush log says so): mid-way,
-        # with something to recover, however loaded the machine is (it used to be a 2.5 s sleep)
+        # with something to recover, however loaded the machine is (a fixed sleep would not be)
         logs = lambda: [p for p in ws.dir.iterdir() if p.name.endswith(".flushlog")  # noqa: E731
                         and p.stat().st_size > 0]
         t_end = time.monotonic() + 30
@@ -565,17 +564,27 @@ def b_sigkill_simulate_force(ws: Workspace) -> Case:
 
 def _two_at_once(case: Case) -> Result:
     """Start the command twice; the second once the first holds its output (its lock file
-    exists), so that the two really overlap however loaded the machine is."""
+    exists), with the first stopped (SIGSTOP) until the second has finished, so that the two
+    really overlap however long the second takes to start."""
     t = time.perf_counter()
     procs = [_spawn(case.argv)]
     ready = case.__dict__.get("_ready")
+    stopped = False
     if ready is not None:
         directory, pattern = ready
         t_end = time.monotonic() + 30
         while not list(directory.glob(pattern)) and procs[0].poll() is None and time.monotonic() < t_end:
             time.sleep(0.005)
+        if procs[0].poll() is None:
+            procs[0].send_signal(signal.SIGSTOP)
+            stopped = True
     procs.append(_spawn(case.argv))
-    outs = [p.communicate(timeout=case.timeout) for p in procs]
+    try:
+        second = procs[1].communicate(timeout=case.timeout)
+    finally:
+        if stopped:
+            procs[0].send_signal(signal.SIGCONT)
+    outs = [procs[0].communicate(timeout=case.timeout), second]
     codes = [p.returncode for p in procs]
     # report the loser (or the second) as the result; the winner's exit is checked in `check`
     i = 1 if codes[0] == 0 else 0
@@ -591,7 +600,7 @@ def b_two_simulates(ws: Workspace) -> Case:
         assert code == 0, f"neither writer succeeded: {e[:300]}"
         r = run_subprocess(Case(["check", out], {0}))
         assert r.code == 0, f"the surviving file does not check clean: {r.out[-300:]}"
-    # a realtime session of ~1.3 s: the second writer (forked, at once) starts while the first
+    # a realtime session of ~1.3 s: the second writer (started at once) starts while the first
     # holds the file (its lock exists)
     case = Case(["simulate", "--out", out, "--force", "--realtime", *SMALL_SIM,
                  "--series", "acl_cut", "--loads", "0", "--repeats", "1", "--settle-s", "0.5",

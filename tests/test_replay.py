@@ -4,13 +4,18 @@ from __future__ import annotations
 
 import functools
 import math
+import re
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from kneerig.cli import main
-from tests.helpers import read_rrd
-from tests.helpers import rrd_timed as _rrd_timed
+from bench.common import read_rrd
+from bench.common import rrd_timed as _rrd_timed
+from kneerig.testing import run
+
+REC = Path(__file__).resolve().parents[1] / "recordings" / "loch1992_reference.mcap"
 
 NS = 1_000_000_000
 _TIMED: dict[int, tuple[object, dict]] = {}
@@ -350,3 +355,21 @@ def test_bins_across_block_boundaries_are_bin_means(decimated, tmp_path, rate_hz
         assert t.shape[0] == len(rows)
         np.testing.assert_allclose(t, [r[0] for r in rows], rtol=0, atol=1e-9)
         np.testing.assert_allclose(np.array(vals), np.array([r[k] for r in rows]), rtol=1e-13, atol=1e-13)
+
+
+def test_replay_notes_are_one_short_line_each(tmp_path):
+    out = tmp_path / "r.rrd"
+    code, _out, err = run("replay", REC, "--save", out, "--series-rate-hz", "10")
+    assert code == 0
+    lines = err.strip().splitlines()
+    notes = [x for x in lines if x.startswith("note: ")]
+    assert any("10 Hz bin means of the 100 Hz recording" in n and "--full-rate" in n for n in notes), lines
+    reach = [n for n in notes if "ISL's reach" in n]
+    assert len(reach) == 1 and re.search(r"at x20, [\d.]+% of the drawn poses", reach[0]), notes
+    assert "--exaggerate 10" in reach[0]
+    assert all(len(n) <= 160 for n in notes), [len(n) for n in notes]
+    code, text, _err = run("replay", "--help")
+    assert code == 0
+    full = " ".join(text.split())
+    assert "beyond the ISL's reach" in full and "does not meet the drawn tibia" in full
+

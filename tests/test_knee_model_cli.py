@@ -1,14 +1,16 @@
-"""Every user mistake at `kneerig model ...` ends in one line on stderr and exit code 2."""
+"""``kneerig model ...`` (knee_model/cli.py): its help and tables; every user mistake ends in one
+line on stderr and exit code 2."""
 
 from __future__ import annotations
 
 import json
+import re
 
 import numpy as np
 import pytest
 
 from kneerig.cli import main
-from tests.helpers import kneerig
+from kneerig.testing import run, start
 
 
 def _knee_file(tmp_path, reference, **changes):
@@ -113,13 +115,13 @@ def test_bad_options(capsys, argv, fragment):
 
 def test_bad_input_through_the_console_script(tmp_path, reference):
     path = _knee_file(tmp_path, reference, K_knee_rad=_singular(reference))
-    out = kneerig("model", "cases", "--stiffness", path)
+    out = start("model", "cases", "--stiffness", path).result()
     assert out.returncode == 2
     assert out.stderr.count("\n") == 1 and "Traceback" not in out.stderr
     assert out.stdout == ""
 
 
-def test_sweep_csv_written(tmp_path, capsys):
+def test_sweep_csv_written(tmp_path):
     path = tmp_path / "sweep.csv"
     assert main(["model", "sweep", "acl-stiffness", "0", "800", "5", "--csv", str(path)]) == 0
     import pandas as pd
@@ -127,3 +129,51 @@ def test_sweep_csv_written(tmp_path, capsys):
     table = pd.read_csv(path)
     assert list(table["acl_stiffness"]) == [0.0, 200.0, 400.0, 600.0, 800.0]
     assert table["graft_force_N"].iloc[0] == 0.0
+
+
+def _help(argv: list[str]) -> str:
+    code, out, _err = run(*argv, "--help")
+    assert code == 0
+    return out
+
+
+def test_sweep_positionals_have_help():
+    from knee_model.cli import MAX_SWEEP_POINTS
+    from knee_model.sweep_parameters import SWEEP_LIMITS, SWEEP_PARAMETERS
+
+    text = " ".join(_help(["model", "sweep"]).split())
+    positional = text.split("positional arguments:")[1].split("options:")[0]
+    for name in ("PARAM", "START", "STOP", "N"):
+        assert re.search(rf"\b{name} \S", positional), name  # a help text follows the name
+    for key, what in SWEEP_PARAMETERS.items():
+        lo, hi = SWEEP_LIMITS[key]
+        assert f"{key}: {what}, {lo:g} to {hi:g}" in positional
+    assert f"1 to {MAX_SWEEP_POINTS}" in positional and "number of values" in positional
+
+
+def test_sweep_table_names_its_load_and_knee_and_has_no_negative_zero(tmp_path, reference):
+    from kneerig.knee import PAPER_SOURCE
+
+    code, out, _err = run("model", "sweep", "acl_stiffness", "0", "100", "3")
+    assert code == 0
+    header = out.splitlines()[0]
+    assert "fx = 55 N, fy = 0 N, fz = 0 N, mx = 0 N mm, my = 0 N mm, mz = 0 N mm" in header
+    assert header.endswith(f"knee: {PAPER_SOURCE}")
+    assert not re.search(r"-0\.0+(?!\d*[1-9])", out), out
+    knee = tmp_path / "knee.json"
+    knee.write_text(json.dumps({k: reference[k] for k in ("K_knee_rad", "acl", "cartilage")}))
+    code, out, _err = run("model", "sweep", "slack_mm", "0", "1", "2", "--stiffness", knee,
+                          "--fy", "-2.5e1")
+    assert code == 0
+    header = out.splitlines()[0]
+    assert "fx = 0 N, fy = -25 N" in header and str(knee) in header
+
+
+def test_stiffness_options_state_their_defaults(reference):
+    for sub in ("predict", "sweep"):
+        text = " ".join(_help(["model", sub]).split())
+        for option, key in (("--acl-stiffness", "acl"), ("--cartilage-stiffness", "cartilage")):
+            own = text.split(f"{option} N_per_mm ", 1)[1].split(" --", 1)[0]
+            assert "default: the knee's own" in own
+            assert f"the paper's knee: {reference[key]['stiffness_N_per_mm']:g} N/mm" in own, own
+

@@ -1,0 +1,55 @@
+"""kneerig.cli: the one parser of the command line -- usage without a command, negative numbers
+as values, library messages given with the commands' flag names.
+"""
+
+from __future__ import annotations
+
+import json
+
+from kneerig.cli import build_parser
+from kneerig.testing import run
+
+
+def test_a_missing_command_prints_the_usage_and_the_commands():
+    code, _out, err = run()
+    assert code == 2
+    lines = err.strip().splitlines()
+    assert lines[0].startswith("usage: kneerig") and "commands:" in lines
+    names = next(a for a in build_parser()._actions if a.dest == "command").choices
+    for name in names:
+        assert any(line.split()[:1] == [name] for line in lines), (name, err)
+    assert sum("error" in line for line in lines) == 1 and "error" in lines[-1]
+    assert "Traceback" not in err
+    # a subcommand's missing SUBCOMMAND stays the one line it was
+    code, _out, err = run("model")
+    assert code == 2 and len(err.strip().splitlines()) == 1
+
+
+def test_negative_numbers_in_exponent_form_are_values():
+    code, out, _err = run("model", "predict", "--fx", "-5.5e1", "--json")
+    assert code == 0
+    exponent = json.loads(out)
+    code, out, _err = run("model", "predict", "--fx", "-55", "--json")
+    assert code == 0
+    plain = json.loads(out)
+    assert exponent["load"]["force_N"] == [-55.0, 0.0, 0.0] and exponent == plain
+    code, out, _err = run("model", "predict", "--mz", "-1E+3", "--fy", "-.5", "--json")
+    assert code == 0
+    assert json.loads(out)["load"]["moment_Nmm"] == [0.0, 0.0, -1000.0]
+    # an option-looking word is still an error, in one line
+    code, _out, err = run("model", "predict", "--fx", "-e5")
+    assert code == 2 and len(err.strip().splitlines()) == 1
+
+
+def test_library_keywords_are_named_as_the_commands_flags():
+    from kneerig.cli import _flag_names
+
+    parser = build_parser()
+    args = parser.parse_args(["laxity", "r.mcap"])
+    assert _flag_names("max_force_N must be finite and > 0, got 0.0", parser, args) == \
+        "--max-force-N must be finite and > 0, got 0.0"
+    assert _flag_names("flexion_tolerance_deg must be finite", parser, args) == \
+        "--flexion-tolerance-deg must be finite"
+    # only a "NAME must be": other words stay
+    assert _flag_names("the knee has no max_force_N here", parser, args) == "the knee has no max_force_N here"
+
