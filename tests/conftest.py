@@ -1,6 +1,8 @@
 """Shared fixtures and the session's settings.
 
 - ``reference``: the paper's reference numbers, read from ../shared (never copied by hand).
+- ``small_recording``: a 6 s simulated session (``tests.helpers.SMALL_SESSION``), written once
+  per test process for the files that only read it.
 - Ctrl-C: a shell starts a background job (``pytest ... &``) with SIGINT ignored, and every
   command a test starts would inherit that; the tests of Ctrl-C test what a user at a terminal
   gets, so the default handler is restored for the session.
@@ -13,11 +15,13 @@ from __future__ import annotations
 import json
 import os
 import signal
+from pathlib import Path
 
 import pytest
 from hypothesis import settings
 
-from tests.helpers import REFERENCE_PATH
+from kneerig.testing import run
+from tests.helpers import REFERENCE_PATH, SMALL_SESSION
 
 if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
     signal.signal(signal.SIGINT, signal.default_int_handler)
@@ -33,3 +37,11 @@ def reference() -> dict:
         raise FileNotFoundError(
             f"the paper's reference file is expected at {REFERENCE_PATH} (shared/ beside the clone)")
     return json.loads(REFERENCE_PATH.read_text())
+
+
+@pytest.fixture(scope="session")
+def small_recording(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("small") / "small.mcap"
+    code, _out, err = run("simulate", "--out", out, *SMALL_SESSION)
+    assert code == 0, err
+    return out

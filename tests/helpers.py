@@ -28,6 +28,9 @@ REFERENCE_PATH = REPO.parent / "shared" / "reference" / "loch1992.json"  # the p
 # the project's packages, in the order data flows (the foundation last)
 STAGES = ("acquisition", "recordings", "reduction", "knee_model")
 SOURCE_PACKAGES = (*STAGES, "kneerig")
+# a 6 s session: one series, one load, at 100 Hz (the ``small_recording`` fixture)
+SMALL_SESSION = ["--rate", "100", "--series", "intact", "--loads", "0", "--repeats", "1",
+                 "--settle-s", "1", "--baseline-s", "1", "--hold-s", "2", "--recovery-s", "1"]
 
 
 def imports_in(path: Path) -> list[tuple[str, int, bool]]:
@@ -47,6 +50,19 @@ def imports_in(path: Path) -> list[tuple[str, int, bool]]:
             continue
         found += [(name.split(".")[0], node.lineno, id(node) in module_level) for name in names]
     return found
+
+
+def refused(argv: list, *fragments: str) -> str:
+    """``kneerig ARGV`` (in-process) ends with exit 2 and exactly one stderr line containing
+    every fragment (case-insensitive); that line."""
+    code, _out, err = run(*argv)
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert code == 2, (argv, code, err)
+    assert len(lines) == 1, err
+    assert "Traceback" not in err
+    for fragment in fragments:
+        assert fragment.lower() in lines[0].lower(), (fragment, lines[0])
+    return lines[0]
 
 
 def one_line_error(err: str) -> str:

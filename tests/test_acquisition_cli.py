@@ -3,8 +3,10 @@ script (``kneerig.testing.start``), bad input in-process (``kneerig.testing.run`
 
 from __future__ import annotations
 
+import inspect
 import json
 import os
+import shutil
 import re
 import signal
 import subprocess
@@ -19,7 +21,7 @@ from recordings.reader import RecordingReader, read_all_samples
 from recordings.writer import flushlog_path
 from bench.common import KILL_OPTS
 from kneerig.testing import run, start
-from tests.helpers import REFERENCE_PATH
+from tests.helpers import REFERENCE_PATH, SMALL_SESSION, refused
 
 REF = REFERENCE_PATH
 # 1 + 2 * (0.5 + 1.5 + 0.5) = 6 s of acquisition
@@ -249,3 +251,97 @@ def test_simulate_messages_name_the_flag(tmp_path, argv, flag):
     assert err.startswith("kneerig: error: ") and f"{flag} must be" in err and "_" not in err.split(":")[2]
     assert not (tmp_path / "x.mcap").exists()
 
+
+# ---------------------------------------------------------------------------- simulate bounds
+@pytest.mark.parametrize("extra,fragments", [
+    (["--block-s", "nan"], ["--block-s", "not a finite number"]),
+    (["--block-s", "inf"], ["--block-s", "not a finite number"]),
+    (["--block-s", "-1"], ["--block-s", "allowed > 0 s and <= 2 s"]),
+    (["--block-s", "1e6"], ["--block-s", "<= 2 s"]),
+    (["--block-s", "0.001"], ["--block-s 0.001", "one sample (0.01 s at 100 Hz)", "2 s"]),
+    (["--hold-s", "1e9"], ["--hold-s", "<= 86400 s"]),
+    (["--hold-s", "nan"], ["--hold-s", "not a finite number"]),
+    (["--hold-s", "1e-308"], ["--hold-s", "one sample"]),
+    (["--baseline-s", "-1"], ["--baseline-s", "allowed > 0 s"]),
+    (["--recovery-s", "0"], ["--recovery-s", "allowed > 0 s"]),
+    (["--settle-s", "inf"], ["--settle-s", "not a finite number"]),
+    (["--rate", "nan"], ["--rate", "not a finite number"]),
+    (["--rate", "0"], ["--rate", "allowed >= 1 Hz"]),
+    (["--rate", "1e308"], ["--rate", "<= 1e+06 Hz"]),
+    (["--nonlinearity", "inf"], ["--nonlinearity", "not a finite number"]),
+    (["--nonlinearity", "2"], ["--nonlinearity", "<= 1"]),
+    (["--seed", "-1"], ["--seed", "allowed 0 to"]),
+    (["--seed", "9" * 40], ["--seed", "allowed 0 to 9223372036854775807"]),
+    (["--seed", ""], ["--seed", "not a whole number"]),
+    (["--repeats", "0"], ["--repeats", "allowed 1 to"]),
+    (["--repeats", "x"], ["--repeats", "not a whole number"]),
+    (["--magnitudes-intact", "1e300,1,1,1,1,1"], ["--magnitudes-intact", "out of the ISL's reach"]),
+    (["--magnitudes-intact", "nan,1,1,1,1,1"], ["magnitudes", "positive"]),
+    (["--magnitudes-intact", ""], ["--magnitudes-intact", "numbers"]),
+    # a series that is not simulated still has its option checked (it was accepted silently)
+    (["--series", "acl_cut", "--magnitudes-intact", "nan"], ["--magnitudes-intact", "6 finite positive"]),
+    (["--magnitudes-acl-cut", "1,2,3"], ["--magnitudes-acl-cut", "6 finite positive"]),
+])
+def test_simulate_option_refused_before_any_file(tmp_path, extra, fragments):
+    out = tmp_path / "x.mcap"
+    argv = ["simulate", "--out", str(out), *SMALL_SESSION]
+    # the later option wins in argparse, so the bad value replaces SMALL_SESSION's
+    refused([*argv, *extra], *fragments)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_repeats_against_memory_refused_before_any_work(tmp_path, monkeypatch):
+    """--repeats 1000000 is refused before the session is built in memory."""
+    from kneerig import argtypes
+
+    monkeypatch.setattr(argtypes, "available_memory_bytes", lambda default=0: 4 * 10**9)
+    t0 = time.monotonic()
+    line = refused(["simulate", "--out", str(tmp_path / "x.mcap"), "--rate", "100",
+                             "--settle-s", "0.01", "--baseline-s", "0.01", "--hold-s", "0.01",
+                             "--recovery-s", "0.01", "--repeats", "1000000"],
+                    "--repeats 1000000", "memory", "allowed 1 GB", "at most 20345 repeats")
+    assert time.monotonic() - t0 < 20  # a hang guard, not a benchmark
+    assert "12000000 loads" in line
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_session_too_longrefused(tmp_path):
+    refused(["simulate", "--out", str(tmp_path / "x.mcap"), "--hold-s", "80000",
+                      "--repeats", "100"], "session lasts", "allowed at most 604800 s")
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_projected_size_against_free_disk(tmp_path, monkeypatch):
+    """A recording that would not fit is refused (free space as reported by disk_usage)."""
+    from collections import namedtuple
+
+    usage = namedtuple("usage", "total used free")
+    monkeypatch.setattr(shutil, "disk_usage", lambda path: usage(10**9, 10**9 - 10**6, 10**6))
+    line = refused(["simulate", "--out", str(tmp_path / "x.mcap"), "--rate", "1000"],
+                    "recording would take about", "allowed", "free in")
+    assert "16 bytes per sample" in line
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_projection_bounds_a_real_recording(small_recording, tmp_path):
+    """The projection is an upper estimate of a real file, within 3x (measured, not assumed)."""
+    from acquisition.protocol import ProtocolPlan
+    from acquisition.simulate import projected_recording_bytes
+
+    out = tmp_path / "k.mcap"
+    args = ["--rate", "1000", "--series", "intact", "--loads", "0,1", "--repeats", "1",
+            "--settle-s", "2", "--baseline-s", "2", "--hold-s", "5", "--recovery-s", "2"]
+    assert run("simulate", "--out", str(out), *args).returncode == 0
+    plan = ProtocolPlan(series=("intact",), load_order=(0, 1), repeats=1, settle_s=2,
+                        baseline_s=2, hold_s=5, recovery_s=2)
+    projected = projected_recording_bytes(plan, rate_hz=1000.0, block_s=0.5)
+    actual = out.stat().st_size
+    assert actual <= projected <= 3 * actual, (actual, projected)
+
+
+def test_block_bound_is_the_writers_flush_interval():
+    from acquisition import simulate
+    from recordings.writer import RecordingWriter
+
+    flush = inspect.signature(RecordingWriter.__init__).parameters["flush_interval_s"].default
+    assert simulate.MAX_BLOCK_S == flush == 2.0

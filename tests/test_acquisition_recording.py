@@ -16,8 +16,8 @@ from recordings.reader import (MetadataRecord, RecordingReader, read_all_samples
                                 scan_recording, times_s)
 from acquisition.rigid import invert, move_wrench, pose_from_q, q_from_pose
 from recordings.writer import RecordingWriter, flushlog_path
-from kneerig.cli import main
 from kneerig.errors import DamagedRecordingError, RecordingError
+from kneerig.testing import run
 
 TINY = ["--rate", "100", "--settle-s", "2", "--baseline-s", "1", "--hold-s", "3",
         "--recovery-s", "1", "--repeats", "1"]
@@ -187,7 +187,7 @@ def _pose_from_calibration(cal, v):
 @pytest.fixture(scope="module")
 def ideal_recording(tmp_path_factory):
     path = tmp_path_factory.mktemp("sim") / "ideal.mcap"
-    assert main(["simulate", "--out", str(path), "--noise", "none", *TINY]) == 0
+    assert run("simulate", "--out", str(path), "--noise", "none", *TINY).returncode == 0
     return path
 
 
@@ -258,9 +258,9 @@ def test_ideal_recording_layout(ideal_recording):
 def test_same_seed_identical_file(tmp_path):
     a, b, c = tmp_path / "a.mcap", tmp_path / "b.mcap", tmp_path / "c.mcap"
     args = [*TINY, "--series", "intact", "--loads", "0,3"]
-    assert main(["simulate", "--out", str(a), "--seed", "7", *args]) == 0
-    assert main(["simulate", "--out", str(b), "--seed", "7", *args]) == 0
-    assert main(["simulate", "--out", str(c), "--seed", "8", *args]) == 0
+    assert run("simulate", "--out", str(a), "--seed", "7", *args).returncode == 0
+    assert run("simulate", "--out", str(b), "--seed", "7", *args).returncode == 0
+    assert run("simulate", "--out", str(c), "--seed", "8", *args).returncode == 0
     assert a.read_bytes() == b.read_bytes()
     assert a.read_bytes() != c.read_bytes()
 
@@ -268,7 +268,7 @@ def test_same_seed_identical_file(tmp_path):
 def test_paper_noise_load_cell_sees_misalignment(tmp_path):
     """Paper noise: the measured wrench has off-axis components (the real, misaligned load)."""
     path = tmp_path / "p.mcap"
-    assert main(["simulate", "--out", str(path), *TINY, "--series", "intact", "--loads", "0"]) == 0
+    assert run("simulate", "--out", str(path), *TINY, "--series", "intact", "--loads", "0").returncode == 0
     reader = RecordingReader(path, include_simulation_truth=True)
     items = list(reader)
     truth = reader.metadata["simulation_truth"]

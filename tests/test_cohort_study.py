@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from tests.helpers import read_truth
-from kneerig.cli import main
+from kneerig.testing import run
 from kneerig.conventions import DOF_NAMES
 
 N = 12
@@ -60,10 +60,10 @@ def _cohort_study(root: Path):
     cohort, results = root / "cohort", root / "results"
     # 2 s blocks (the longest): the same samples as the default 0.5 s blocks, a quarter of the
     # per-block work in the writer and in identify's pass
-    assert main(["simulate-cohort", "--n", str(N), "--out", str(cohort), "--seed", "11",
-                 "--rate", "10", "--settle-s", "10", "--block-s", "2"]) == 0
-    assert main(["batch", "identify", str(cohort), "--out", str(results), "--method", "lsq",
-                 "--executor", "serial", "--no-progress"]) == 0
+    assert run("simulate-cohort", "--n", str(N), "--out", str(cohort), "--seed", "11",
+                 "--rate", "10", "--settle-s", "10", "--block-s", "2").returncode == 0
+    assert run("batch", "identify", str(cohort), "--out", str(results), "--method", "lsq",
+                 "--executor", "serial", "--no-progress").returncode == 0
     files = sorted(cohort.glob("specimen_*.mcap"))
     truths = [read_truth(p) for p in files]
     assert len(truths) == N
@@ -84,14 +84,11 @@ def _session(path) -> dict:
 
 
 @pytest.mark.parametrize("block_s", ["0.05", "5", "nan"])  # under one sample at 10 Hz; over 2 s
-def test_simulate_cohort_refuses_an_absurd_block_length(block_s, tmp_path, capsys):
+def test_simulate_cohort_refuses_an_absurd_block_length(block_s, tmp_path):
     out = tmp_path / "cohort"
-    try:
-        code = main(["simulate-cohort", "--n", "2", "--out", str(out), "--rate", "10",
-                     "--block-s", block_s])
-    except SystemExit as stop:  # refused by the parser
-        code = stop.code
-    err = capsys.readouterr().err.strip().splitlines()
+    code, _out, err = run("simulate-cohort", "--n", "2", "--out", out, "--rate", "10",
+                          "--block-s", block_s)
+    err = err.strip().splitlines()
     assert code == 2 and len(err) == 1 and "--block-s" in err[0], (code, err)
     assert not out.exists()  # refused before anything was written
 

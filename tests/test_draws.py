@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from kneerig.cli import main
+from kneerig.testing import run
 from knee_model import draws
 from knee_model.cases import table1_cases
 from knee_model.knee import load_knee, paper_reference
@@ -45,7 +45,7 @@ def _knee_file(tmp_path: Path, **extra) -> Path:
     return p
 
 
-def test_zero_covariance_collapses_onto_the_deterministic_prediction(tmp_path: Path, capsys) -> None:
+def test_zero_covariance_collapses_onto_the_deterministic_prediction(tmp_path: Path) -> None:
     knee = load_knee()
     cases = table1_cases(knee)
     K = draws.draw_stiffness(knee.K_knee, np.zeros((21, 21)), 50, seed=1)
@@ -60,8 +60,9 @@ def test_zero_covariance_collapses_onto_the_deterministic_prediction(tmp_path: P
                 assert st["sd"] <= 1e-12 * max(1.0, abs(v)), (case.name, name)
     # and through the CLI, on a knee file with a zero K_knee_cov
     path = _knee_file(tmp_path, K_knee_cov=np.zeros((21, 21)))
-    assert main(["model", "cases", "--stiffness", str(path), "--draws", "20", "--json"]) == 0
-    doc = json.loads(capsys.readouterr().out)
+    res = run("model", "cases", "--stiffness", str(path), "--draws", "20", "--json")
+    assert res.returncode == 0, res.stderr
+    doc = json.loads(res.stdout)
     for row in doc["cases"]:
         d = row["draws"]
         for name in ("ux_mm", "uy_mm", "uz_mm", "thx_deg", "thy_deg", "thz_deg", "graft_force_N",
@@ -112,33 +113,41 @@ def test_draws_stay_positive_definite_where_a_gaussian_would_not() -> None:
     assert np.mean(np.min(np.linalg.eigvalsh(G), axis=1) <= 0) > 0.05
 
 
-def test_cli_draws_need_a_covariance_and_are_bounded(tmp_path: Path, capsys) -> None:
+def test_cli_draws_need_a_covariance_and_are_bounded(tmp_path: Path) -> None:
     plain = _knee_file(tmp_path)
-    assert main(["model", "cases", "--stiffness", str(plain), "--draws", "10"]) == 2
-    err = capsys.readouterr().err.strip().splitlines()
+    res = run("model", "cases", "--stiffness", str(plain), "--draws", "10")
+    assert res.returncode == 2, res.stderr
+    err = res.stderr.strip().splitlines()
     assert len(err) == 1 and "K_knee_cov" in err[0]
-    assert main(["model", "predict", "--fx", "10", "--draws", "10"]) == 2  # the packaged knee: none
-    assert len(capsys.readouterr().err.strip().splitlines()) == 1
+    res = run("model", "predict", "--fx", "10", "--draws", "10")  # the packaged knee: none
+    assert res.returncode == 2, res.stderr
+    assert len(res.stderr.strip().splitlines()) == 1
     path = _knee_file(tmp_path, K_knee_cov=_cov(load_knee(), 0.02))
-    assert main(["model", "cases", "--stiffness", str(path), "--draws", str(draws.MAX_DRAWS + 1)]) == 2
-    assert "--draws" in capsys.readouterr().err
+    res = run("model", "cases", "--stiffness", str(path), "--draws", str(draws.MAX_DRAWS + 1))
+    assert res.returncode == 2, res.stderr
+    assert "--draws" in res.stderr
     bad = _knee_file(tmp_path, K_knee_cov=-np.eye(21))
-    assert main(["model", "cases", "--stiffness", str(bad), "--draws", "10"]) == 2
-    assert "positive semidefinite" in capsys.readouterr().err
+    res = run("model", "cases", "--stiffness", str(bad), "--draws", "10")
+    assert res.returncode == 2, res.stderr
+    assert "positive semidefinite" in res.stderr
     # spread + estimate add; predict and sweep carry draws per row; the seed reproduces
     both = _knee_file(tmp_path, K_knee_cov=_cov(load_knee(), 0.02), K_knee_spread_cov=_cov(load_knee(), 0.02))
     args = ["model", "predict", "--stiffness", str(both), "--fx", "30", "--draws", "2000", "--seed", "5", "--json"]
-    assert main(args) == 0
-    a = json.loads(capsys.readouterr().out)
-    assert main(args) == 0
-    assert json.loads(capsys.readouterr().out)["draws"] == a["draws"]
-    assert main(["model", "predict", "--stiffness", str(path), "--fx", "30", "--draws", "2000", "--seed", "5",
-                 "--json"]) == 0
-    single = json.loads(capsys.readouterr().out)
+    res = run(*args)
+    assert res.returncode == 0, res.stderr
+    a = json.loads(res.stdout)
+    res = run(*args)
+    assert res.returncode == 0, res.stderr
+    assert json.loads(res.stdout)["draws"] == a["draws"]
+    res = run("model", "predict", "--stiffness", str(path), "--fx", "30", "--draws", "2000", "--seed", "5",
+                 "--json")
+    assert res.returncode == 0, res.stderr
+    single = json.loads(res.stdout)
     assert a["draws"]["ux_mm"]["sd"] == pytest.approx(np.sqrt(2) * single["draws"]["ux_mm"]["sd"], rel=0.1)
-    assert main(["model", "sweep", "acl_stiffness", "100", "300", "3", "--stiffness", str(path),
-                 "--draws", "500", "--json"]) == 0
-    rows = json.loads(capsys.readouterr().out)["rows"]
+    res = run("model", "sweep", "acl_stiffness", "100", "300", "3", "--stiffness", str(path),
+                 "--draws", "500", "--json")
+    assert res.returncode == 0, res.stderr
+    rows = json.loads(res.stdout)["rows"]
     assert len(rows) == 3 and all("draws" in r for r in rows)
     for r in rows:
         assert r["draws"]["graft_force_N"]["p2_5"] < r["graft_force_N"] < r["draws"]["graft_force_N"]["p97_5"]

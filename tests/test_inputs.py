@@ -14,6 +14,7 @@ import pytest
 
 from kneerig.errors import BadFileError, BadInputError, RecordingError
 from kneerig.inputs import file_kind, open_input, sha256_file
+from kneerig.testing import run
 
 
 def test_sha256_file_equals_hashlib_on_the_whole_bytes(tmp_path):
@@ -66,14 +67,12 @@ def test_the_opened_file_reads_blocking_and_whole(tmp_path):
     lambda fifo, tmp: ["replay", fifo, "--save", tmp / "o.rrd"],
     lambda fifo, tmp: ["model", "predict", "--stiffness", fifo, "--fx", "10"],
 ])
-def test_a_fifo_as_input_is_refused_not_read(tmp_path, capsys, argv_of):
+def test_a_fifo_as_input_is_refused_not_read(tmp_path, argv_of):
     """Nothing writes to the FIFO: reading it would block for ever. Each command exits 2 at once."""
-    from kneerig.cli import main
-
     fifo = tmp_path / "pipe"
     os.mkfifo(fifo)
-    code = main([str(a) for a in argv_of(fifo, tmp_path)])
-    err = capsys.readouterr().err.strip().splitlines()
+    code, _out, err = run(*argv_of(fifo, tmp_path))
+    err = err.strip().splitlines()
     assert code == 2 and len(err) == 1 and "FIFO, not a regular file" in err[0], err
     assert stat.S_ISFIFO(os.lstat(fifo).st_mode) and sorted(os.listdir(tmp_path)) == ["pipe"]
 

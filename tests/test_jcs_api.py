@@ -74,7 +74,7 @@ def test_bad_arguments(ref):
 @pytest.mark.parametrize("side", ["right", "left"])
 def test_imported_recording_gives_the_absolute_jcs_as_written(tmp_path, side):
     import kneerig
-    from kneerig.cli import main
+    from kneerig.testing import run
 
     knee = fx.FixtureKnee()
     arrays, folders = [], []
@@ -84,7 +84,7 @@ def test_imported_recording_gives_the_absolute_jcs_as_written(tmp_path, side):
         folders.append(folder)
         arrays.append(a)
     out = tmp_path / "imp.mcap"
-    assert main(["import", "simvitro", *map(str, folders), "--out", str(out)]) == 0
+    assert run("import", "simvitro", *map(str, folders), "--out", str(out)).returncode == 0
     df = kneerig.open_recording(str(out)).jcs()
     assert list(df.series.unique()) == [f.name for f in folders]
     for folder, a in zip(folders, arrays):

@@ -5,12 +5,13 @@ from __future__ import annotations
 
 import json
 import re
+import shutil
 
 import numpy as np
 import pytest
 
-from kneerig.cli import main
 from kneerig.testing import run, start
+from tests.helpers import refused
 
 
 def _knee_file(tmp_path, reference, **changes):
@@ -21,13 +22,12 @@ def _knee_file(tmp_path, reference, **changes):
     return str(path)
 
 
-def _assert_one_line_error(capsys, argv, *, fragment: str):
-    code = main(argv)
-    captured = capsys.readouterr()
-    assert code == 2, captured
-    lines = captured.err.strip().splitlines()
-    assert len(lines) == 1, captured.err
-    assert "Traceback" not in captured.err
+def _assert_one_line_error(argv, *, fragment: str):
+    captured = run(*argv)
+    assert captured.returncode == 2, captured
+    lines = captured.stderr.strip().splitlines()
+    assert len(lines) == 1, captured.stderr
+    assert "Traceback" not in captured.stderr
     assert fragment.lower() in lines[0].lower(), lines[0]
 
 
@@ -57,7 +57,7 @@ def _asymmetric(reference):
     ("notjson", "not valid JSON"),
     ("absent", "does not exist"),
 ])
-def test_bad_stiffness_files(tmp_path, reference, capsys, command, kind, fragment):
+def test_bad_stiffness_files(tmp_path, reference, command, kind, fragment):
     if kind == "singular":
         path = _knee_file(tmp_path, reference, K_knee_rad=_singular(reference))
     elif kind == "asymmetric":
@@ -85,7 +85,7 @@ def test_bad_stiffness_files(tmp_path, reference, capsys, command, kind, fragmen
         path = str(path)
     else:
         path = str(tmp_path / "nowhere.json")
-    _assert_one_line_error(capsys, [*command, "--stiffness", path], fragment=fragment)
+    _assert_one_line_error([*command, "--stiffness", path], fragment=fragment)
 
 
 @pytest.mark.parametrize("argv,fragment", [
@@ -109,8 +109,8 @@ def test_bad_stiffness_files(tmp_path, reference, capsys, command, kind, fragmen
      "does not exist"),
     (["model"], "required"),
 ])
-def test_bad_options(capsys, argv, fragment):
-    _assert_one_line_error(capsys, argv, fragment=fragment)
+def test_bad_options(argv, fragment):
+    _assert_one_line_error(argv, fragment=fragment)
 
 
 def test_bad_input_through_the_console_script(tmp_path, reference):
@@ -123,7 +123,7 @@ def test_bad_input_through_the_console_script(tmp_path, reference):
 
 def test_sweep_csv_written(tmp_path):
     path = tmp_path / "sweep.csv"
-    assert main(["model", "sweep", "acl-stiffness", "0", "800", "5", "--csv", str(path)]) == 0
+    assert run("model", "sweep", "acl-stiffness", "0", "800", "5", "--csv", str(path)).returncode == 0
     import pandas as pd
 
     table = pd.read_csv(path)
@@ -177,3 +177,66 @@ def test_stiffness_options_state_their_defaults(reference):
             assert "default: the knee's own" in own
             assert f"the paper's knee: {reference[key]['stiffness_N_per_mm']:g} N/mm" in own, own
 
+
+# ---------------------------------------------------------------------------- model
+@pytest.mark.parametrize("argv,fragments", [
+    (["model", "predict", "--fx", "1e300"], ["load too large for a linear model"]),
+    (["model", "predict", "--fx", "1e308", "--fy", "1e308"], ["load too large for a linear model"]),
+    (["model", "predict", "--mx", "1e308"], ["load too large for a linear model"]),
+    (["model", "predict", "--fy", "1e10", "--at", "1e300", "0", "0"],
+     ["load too large for a linear model"]),
+    (["model", "predict", "--fx", "1e308", "--graft-engage-N", "1"],
+     ["load too large for a linear model"]),
+    (["model", "predict", "--cartilage-stiffness", "1e308"], ["--cartilage-stiffness", "<= 1e+09"]),
+    (["model", "predict", "--graft-slack-mm", "1e308"], ["--graft-slack-mm", "<= 1000 mm"]),
+    (["model", "sweep", "acl_stiffness", "0", "800", "10000000"], ["N", "allowed 1 to 1000000"]),
+    (["model", "sweep", "acl_stiffness", "0", "800", "9" * 30], ["N", "allowed 1 to 1000000"]),
+    (["model", "sweep", "slack_mm", "0", "1e308", "3"], ["slack_mm STOP", "allowed 0 to 1000"]),
+    (["model", "sweep", "tibia_x_mm", "--", "-1e308", "1e308", "3"], ["tibia_x_mm START"]),
+    (["model", "sweep", "cartilage_stiffness", "0", "1e308", "3"], ["allowed 0 to 1e+09"]),
+    (["model", "sweep", "acl_stiffness", "0", "800", "3", "--fx", "1e300"],
+     ["load too large for a linear model"]),
+])
+def test_model_overflow_and_bounds_one_line(recwarn, argv, fragments):
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # a numpy RuntimeWarning would fail here
+        refused(argv, *fragments)
+    assert not [w for w in recwarn if issubclass(w.category, RuntimeWarning)]
+
+
+def test_overflow_is_not_called_singular():
+    """Independent check: the same K solves a unit load finitely, so 1e308 overflow is the load."""
+    import numpy as np
+
+    from kneerig.errors import BadInputError
+    from knee_model.knee import load_knee
+    from knee_model.predict import predict
+
+    knee = load_knee(None)
+    assert np.all(np.isfinite(np.linalg.solve(knee.K_without_graft(), np.ones(6))))
+    with np.errstate(all="raise"), pytest.raises(BadInputError, match="load too large") as info:
+        predict(knee, np.full(6, 1e308))
+    assert "singular" not in str(info.value)
+
+
+def test_sweep_memory_rule(monkeypatch, tmp_path):
+    from kneerig import argtypes
+
+    monkeypatch.setattr(argtypes, "available_memory_bytes", lambda default=0: 4_000_000)
+    csv = tmp_path / "s.csv"
+    refused(["model", "sweep", "acl_stiffness", "0", "800", "1000", "--csv", str(csv)],
+             "sweep of 1000 values", "memory", "at most 250 values")
+    assert not csv.exists()
+
+
+def test_sweep_csv_against_free_disk(monkeypatch, tmp_path):
+    from collections import namedtuple
+
+    usage = namedtuple("usage", "total used free")
+    monkeypatch.setattr(shutil, "disk_usage", lambda path: usage(10**6, 10**6 - 1000, 1000))
+    csv = tmp_path / "s.csv"
+    refused(["model", "sweep", "acl_stiffness", "0", "800", "100", "--csv", str(csv)],
+             "--csv", "100 values would take about", "free disk space")
+    assert not csv.exists()

@@ -11,12 +11,11 @@ import json
 import numpy as np
 import pytest
 
-from kneerig.cli import main
 from knee_model.cases import table1_cases
 from kneerig.elements import acl_stiffness, layer_stiffness
 from knee_model.knee import load_knee
 from knee_model.predict import generalized_force, predict
-from kneerig.testing import start
+from kneerig.testing import run, start
 from tests.helpers import REFERENCE_PATH
 
 CASE_KEYS = ["1_intact", "2_acl_removed", "3_graft_4x_stiff", "4_cartilage_4x_stiff", "5_slack_graft"]
@@ -80,11 +79,12 @@ def test_table1_through_the_console_script(reference):
     _assert_table1([_row(c) for c in cases], reference, against="printed")
 
 
-def test_cases_with_stiffness_file_equal_to_default(tmp_path, reference, capsys):
+def test_cases_with_stiffness_file_equal_to_default(tmp_path, reference):
     path = tmp_path / "knee.json"
     path.write_text(json.dumps({k: reference[k] for k in ("K_knee_rad", "acl", "cartilage")}))
-    assert main(["model", "cases", "--stiffness", str(path), "--json"]) == 0
-    cases = json.loads(capsys.readouterr().out)["cases"]
+    res = run("model", "cases", "--stiffness", str(path), "--json")
+    assert res.returncode == 0, res.stderr
+    cases = json.loads(res.stdout)["cases"]
     _assert_table1([_row(c) for c in cases], reference, against="printed")
 
 
@@ -131,11 +131,13 @@ def test_eq19_is_the_joint_without_acl_with_layer(reference):
                                rtol=1e-9, atol=1e-6)
 
 
-def test_slack_given_as_length_equals_slack_given_as_engagement(reference, capsys):
-    assert main(["model", "predict", "--fx", "55", "--graft-slack-mm", "0.617", "--json"]) == 0
-    by_slack = json.loads(capsys.readouterr().out)
-    assert main(["model", "predict", "--fx", "55", "--graft-engage-N", "27.5", "--json"]) == 0
-    by_engage = json.loads(capsys.readouterr().out)
+def test_slack_given_as_length_equals_slack_given_as_engagement(reference):
+    res = run("model", "predict", "--fx", "55", "--graft-slack-mm", "0.617", "--json")
+    assert res.returncode == 0, res.stderr
+    by_slack = json.loads(res.stdout)
+    res = run("model", "predict", "--fx", "55", "--graft-engage-N", "27.5", "--json")
+    assert res.returncode == 0, res.stderr
+    by_engage = json.loads(res.stdout)
     for key in ("ux_mm", "thx_deg", "thz_deg"):
         assert by_slack[key] == pytest.approx(by_engage[key], abs=1e-3)
     assert by_slack["graft_force_N"] == pytest.approx(by_engage["graft_force_N"], abs=0.01)

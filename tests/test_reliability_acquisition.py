@@ -19,9 +19,8 @@ import pytest
 from recordings import recording_format as rf
 from recordings.recover import recover_file
 from recordings.writer import flushlog_path
-from kneerig.cli import main
 from bench.common import DISK_OPTS, KILL_OPTS, chunk_table, flush_points, log_lines
-from kneerig.testing import start
+from kneerig.testing import run, start
 from tests.helpers import samples_of
 
 N_KILLS = 22
@@ -30,7 +29,7 @@ SPEED = 4.0
 
 def test_sigkill_at_random_moments_loses_nothing_flushed(tmp_path):
     full = tmp_path / "full.mcap"
-    assert main(["simulate", "--out", str(full), *KILL_OPTS]) == 0
+    assert run("simulate", "--out", str(full), *KILL_OPTS).returncode == 0
     points = flush_points(full)
     ref = samples_of(full)
     rng = random.Random(20)
@@ -110,7 +109,7 @@ def _limit_fsize(limit: int) -> dict[int, tuple[int, int]]:
 @pytest.mark.parametrize("fraction", [0.35, 0.7])
 def test_disk_full_during_acquisition(tmp_path, fraction):
     full = tmp_path / "full.mcap"
-    assert main(["simulate", "--out", str(full), *DISK_OPTS]) == 0
+    assert run("simulate", "--out", str(full), *DISK_OPTS).returncode == 0
     table = chunk_table(full)
     limit = int(table[0].start + fraction * (table[-1].end - table[0].start))
     out = tmp_path / "full_disk.mcap"

@@ -18,7 +18,6 @@ from recordings import recording_format as rf
 from recordings.check import check_recording
 from recordings.reader import RecordingReader, read_header
 from recordings.recover import NothingRecoverableError, recover_file
-from kneerig.cli import main
 from bench.common import IDENTIFY, SHORT, ChunkInfo, chunk_table
 from kneerig.testing import run
 from tests.helpers import one_line_error, samples_of, write_modified
@@ -27,7 +26,7 @@ from tests.helpers import one_line_error, samples_of, write_modified
 @pytest.fixture(scope="module")
 def rec(tmp_path_factory) -> Path:
     path = tmp_path_factory.mktemp("rel") / "small.mcap"
-    assert main(["simulate", "--out", str(path), *SHORT]) == 0
+    assert run("simulate", "--out", str(path), *SHORT).returncode == 0
     return path
 
 

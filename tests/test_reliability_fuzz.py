@@ -1,7 +1,7 @@
 """Fuzzing: mutated recordings and random bytes never crash or hang the reader, ``info``,
 ``check``, ``recover`` or ``identify``; each ends in a result or a one-line error.
 
-Runs in-process through :func:`kneerig.cli.main`; a SIGALRM deadline per example turns a hang
+Runs in-process (``kneerig.testing.run``, i.e. :func:`kneerig.cli.main`); a SIGALRM deadline per example turns a hang
 into a failure. Any exception escaping ``main`` (a traceback for the user) fails the test.
 """
 
@@ -15,7 +15,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from recordings.reader import RecordingReader
-from kneerig.cli import main
+from kneerig.testing import run
 from kneerig.errors import KneerigError
 
 OPTS = ["--rate", "50", "--settle-s", "1", "--baseline-s", "0.5", "--hold-s", "1.5",
@@ -63,7 +63,7 @@ def one_parser(tmp_path_factory):
 @pytest.fixture(scope="module")
 def base(tmp_path_factory) -> Base:
     path = tmp_path_factory.mktemp("fuzz") / "base.mcap"
-    assert main(["simulate", "--out", str(path), *OPTS]) == 0
+    assert run("simulate", "--out", str(path), *OPTS).returncode == 0
     return Base(path.read_bytes())
 
 
@@ -75,7 +75,7 @@ def _alarm(_signum, _frame):
     raise Hang(f"no result within {DEADLINE_S} s")
 
 
-def exercise(data: bytes, work: Path, capsys) -> None:
+def exercise(data: bytes, work: Path) -> None:
     f = work / "m.mcap"
     f.write_bytes(data)
     old = signal.signal(signal.SIGALRM, _alarm)
@@ -87,8 +87,7 @@ def exercise(data: bytes, work: Path, capsys) -> None:
         except KneerigError as error:
             assert "\n" not in str(error)
         for cmd, argv in _commands(f, work):
-            code = main(argv)
-            err = capsys.readouterr().err
+            code, _out, err = run(*argv)
             assert code in ALLOWED[cmd], (cmd, code, err)
             assert "Traceback" not in err and len(err.strip().splitlines()) <= 1, (cmd, err)
             if code == 2 or (cmd == "recover" and code == 1):
@@ -128,16 +127,16 @@ def mutate(data: bytes, m) -> bytes:
 @settings(max_examples=150, deadline=None,
           suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
 @given(ms=st.lists(mutation, min_size=1, max_size=3))
-def test_mutated_recordings(base, tmp_path, capsys, ms):
+def test_mutated_recordings(base, tmp_path, ms):
     data = base.data
     for m in ms:
         data = mutate(data, m)
-    exercise(data, tmp_path, capsys)
+    exercise(data, tmp_path)
 
 
 @settings(max_examples=60, deadline=None,
           suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
 @given(data=st.one_of(st.binary(max_size=2048),
                       st.binary(max_size=2048).map(lambda x: b"\x89MCAP0\r\n" + x)))
-def test_random_bytes(tmp_path, capsys, data):
-    exercise(data, tmp_path, capsys)
+def test_random_bytes(tmp_path, data):
+    exercise(data, tmp_path)

@@ -10,10 +10,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from kneerig.cli import main
 from bench.common import read_rrd
 from bench.common import rrd_timed as _rrd_timed
 from kneerig.testing import run
+from tests.helpers import refused
 
 REC = Path(__file__).resolve().parents[1] / "recordings" / "loch1992_reference.mcap"
 
@@ -59,10 +59,10 @@ def replayed(tmp_path_factory):
     rec = d / "rec.mcap"
     # 2 s blocks (the samples of 0.5 s blocks, fewer messages); the block-boundary binning is
     # checked on the decimated fixture's 0.5 s blocks
-    assert main(["simulate", "--out", str(rec), "--rate", "50", "--noise", "none", "--repeats", "2",
-                 "--settle-s", "10", "--recovery-s", "5", "--block-s", "2"]) == 0
+    assert run("simulate", "--out", str(rec), "--rate", "50", "--noise", "none", "--repeats", "2",
+                 "--settle-s", "10", "--recovery-s", "5", "--block-s", "2").returncode == 0
     out = d / "rec.rrd"
-    assert main(["replay", str(rec), "--save", str(out), "--exaggerate", "15", "--full-rate"]) == 0
+    assert run("replay", str(rec), "--save", str(out), "--exaggerate", "15", "--full-rate").returncode == 0
     return rec, out, read_rrd(out)
 
 
@@ -74,11 +74,11 @@ def decimated(tmp_path_factory):
     """A noisy ("paper") 50 Hz recording replayed at the display rate DECIMATED_HZ (bin means)."""
     d = tmp_path_factory.mktemp("replay_dec")
     rec = d / "noisy.mcap"
-    assert main(["simulate", "--out", str(rec), "--rate", "50", "--noise", "paper", "--repeats", "2",
-                 "--settle-s", "10", "--recovery-s", "5", "--seed", "4"]) == 0
+    assert run("simulate", "--out", str(rec), "--rate", "50", "--noise", "paper", "--repeats", "2",
+                 "--settle-s", "10", "--recovery-s", "5", "--seed", "4").returncode == 0
     out = d / "dec.rrd"
-    assert main(["replay", str(rec), "--save", str(out), "--exaggerate", "15",
-                 "--series-rate-hz", f"{DECIMATED_HZ:g}"]) == 0
+    assert run("replay", str(rec), "--save", str(out), "--exaggerate", "15",
+                 "--series-rate-hz", f"{DECIMATED_HZ:g}").returncode == 0
     return rec, out, read_rrd(out)
 
 
@@ -217,15 +217,17 @@ def test_blueprint_embedded(replayed):
     assert kinds.count("3D") == 1 and "TextLog" in kinds and kinds.count("TimeSeries") >= 4
 
 
-def test_replay_errors_are_one_line(tmp_path, capsys):
+def test_replay_errors_are_one_line(tmp_path):
     bad = tmp_path / "bad.mcap"
     bad.write_bytes(b"not an mcap file at all")
-    assert main(["replay", str(bad), "--save", str(tmp_path / "x.rrd")]) == 2
-    assert main(["replay", str(tmp_path / "missing.mcap"), "--save", str(tmp_path / "x.rrd")]) == 2
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 2 and all(line.startswith("kneerig: error:") for line in err)
+    errors = []
+    for rec in (bad, tmp_path / "missing.mcap"):
+        res = run("replay", rec, "--save", tmp_path / "x.rrd")
+        assert res.returncode == 2, res.stderr
+        errors += res.stderr.strip().splitlines()
+    assert len(errors) == 2 and all(line.startswith("kneerig: error:") for line in errors), errors
     assert not (tmp_path / "x.rrd").exists()
-    assert main(["replay", str(bad)]) == 2  # no output chosen: argparse error
+    assert run("replay", str(bad)).returncode == 2  # no output chosen: argparse error
 
 
 def test_exaggeration_must_be_positive(replayed, tmp_path):
@@ -244,7 +246,7 @@ def test_default_rate_keeps_every_sample_below_100_hz(replayed, tmp_path):
     """The 50 Hz recording at the default 100 Hz display rate: one sample per bin, nothing averaged."""
     rec, _, ents = replayed
     out = tmp_path / "default.rrd"
-    assert main(["replay", str(rec), "--save", str(out)]) == 0
+    assert run("replay", str(rec), "--save", str(out)).returncode == 0
     default = read_rrd(out)
     for entity in ("/timeseries/volts/isl", "/timeseries/q/translation_mm", "/timeseries/wrench/force_N"):
         t_full, v_full = rrd_timed(ents, entity, "Scalars:scalars")
@@ -321,23 +323,26 @@ def test_full_rate_log_says_every_sample(replayed):
     assert not any("decimated to" in x for x in texts)
 
 
-def test_rate_options_errors(replayed, tmp_path, capsys):
+def test_rate_options_errors(replayed, tmp_path):
     rec, _, _ = replayed
     out = tmp_path / "x.rrd"
-    assert main(["replay", str(rec), "--save", str(out), "--series-rate-hz", "0"]) == 2
-    err = capsys.readouterr().err.strip().splitlines()
+    res = run("replay", str(rec), "--save", str(out), "--series-rate-hz", "0")
+    assert res.returncode == 2, res.stderr
+    err = res.stderr.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("kneerig replay: error:") and "--series-rate-hz" in err[0]
     for option, value in (("--series-rate-hz", "1e-300"), ("--scene-rate-hz", "1e-300"),
                           ("--series-rate-hz", "inf")):
-        assert main(["replay", str(rec), "--save", str(out), option, value]) == 2
-        err = capsys.readouterr().err.strip().splitlines()
+        res = run("replay", str(rec), "--save", str(out), option, value)
+        assert res.returncode == 2, res.stderr
+        err = res.stderr.strip().splitlines()
         # out of range: refused by replay; not finite or not > 0: by the option's type
         assert len(err) == 1 and err[0].startswith(("kneerig: error:", "kneerig replay: error:"))
         assert option in err[0]
     assert not out.exists()
     # argparse: the two are mutually exclusive
-    assert main(["replay", str(rec), "--save", str(out), "--full-rate", "--series-rate-hz", "50"]) == 2
-    assert "not allowed with argument" in capsys.readouterr().err
+    res = run("replay", str(rec), "--save", str(out), "--full-rate", "--series-rate-hz", "50")
+    assert res.returncode == 2, res.stderr
+    assert "not allowed with argument" in res.stderr
     assert not out.exists()
 
 
@@ -347,7 +352,7 @@ def test_bins_across_block_boundaries_are_bin_means(decimated, tmp_path, rate_hz
     the whole-block fast path) give the same independent bin means."""
     rec, _, _ = decimated
     out = tmp_path / f"dec{rate_hz:g}.rrd"
-    assert main(["replay", str(rec), "--save", str(out), "--series-rate-hz", f"{rate_hz:g}"]) == 0
+    assert run("replay", str(rec), "--save", str(out), "--series-rate-hz", f"{rate_hz:g}").returncode == 0
     ents = read_rrd(out)
     rows = bin_means(rec, rate_hz)
     for entity, k in (("/timeseries/volts/isl", 1), ("/timeseries/volts/load_cell", 2)):
@@ -373,3 +378,21 @@ def test_replay_notes_are_one_short_line_each(tmp_path):
     full = " ".join(text.split())
     assert "beyond the ISL's reach" in full and "does not meet the drawn tibia" in full
 
+
+# ---------------------------------------------------------------------------- replay options
+@pytest.mark.parametrize("extra,fragments", [
+    (["--exaggerate", "1e308"], ["--exaggerate", "<= 1000"]),
+    (["--baseline-s", "1e308"], ["--baseline-s", "<= 86400 s"]),
+    (["--series-rate-hz", "nan"], ["--series-rate-hz", "not a finite number"]),
+    (["--scene-rate-hz", "1e308"], ["--scene-rate-hz", "between"]),
+    (["--series-rate-hz", ""], ["--series-rate-hz", "not a number"]),
+])
+def test_replay_options_bounded(small_recording, tmp_path, extra, fragments):
+    out = tmp_path / "r.rrd"
+    refused(["replay", str(small_recording), "--save", str(out), *extra], *fragments)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_port_bounded(small_recording):
+    refused(["replay", str(small_recording), "--serve", "--port", "70000"],
+             "--port", "allowed 0 to 65535")

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from kneerig.cli import main
+from kneerig.testing import run
 from bench.common import read_rrd
 
 NS = 1_000_000_000
@@ -31,8 +31,8 @@ def identified(tmp_path_factory):
 
     d = tmp_path_factory.mktemp("ident")
     rec = d / "rec.mcap"
-    assert main(["simulate", "--out", str(rec), "--rate", "50", "--repeats", "2",
-                 "--settle-s", "10", "--recovery-s", "5", "--seed", "3"]) == 0
+    assert run("simulate", "--out", str(rec), "--rate", "50", "--repeats", "2",
+                 "--settle-s", "10", "--recovery-s", "5", "--seed", "3").returncode == 0
     result = identify_recording(rec, options=IdentifyOptions())
     out = d / "ident.rrd"
     save_identification(out, result)

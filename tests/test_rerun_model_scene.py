@@ -10,7 +10,7 @@ import os
 import numpy as np
 import pytest
 
-from kneerig.cli import main
+from kneerig.testing import run
 from bench.common import read_rrd
 from kneerig.errors import BadInputError
 
@@ -39,7 +39,7 @@ def rgba(packed: int) -> tuple[int, int, int, int]:
 @pytest.fixture(scope="module")
 def cases_rrd(tmp_path_factory):
     path = tmp_path_factory.mktemp("scene") / "cases.rrd"
-    assert main(["model", "cases", "--rerun", str(path)]) == 0
+    assert run("model", "cases", "--rerun", str(path)).returncode == 0
     return path
 
 
@@ -99,7 +99,7 @@ def test_tibia_pose_is_exaggerated_q_and_plots_are_true_values(cases_rrd):
 
 def test_sweep_scene_one_step_per_value(tmp_path):
     path = tmp_path / "sweep.rrd"
-    assert main(["model", "sweep", "acl_stiffness", "0", "800", "5", "--rerun", str(path)]) == 0
+    assert run("model", "sweep", "acl_stiffness", "0", "800", "5", "--rerun", str(path)).returncode == 0
     ents = read_rrd(path)
     steps, values = column(ents, "/plots/sweep/acl_stiffness", "Scalars:scalars",
                            index="sweep_step")
@@ -113,8 +113,8 @@ def test_sweep_scene_one_step_per_value(tmp_path):
 
 def test_predict_slack_graft_is_dashed_grey(tmp_path):
     path = tmp_path / "p.rrd"
-    assert main(["model", "predict", "--fx", "10", "--graft-slack-mm", "5",
-                 "--rerun", str(path)]) == 0
+    assert run("model", "predict", "--fx", "10", "--graft-slack-mm", "5",
+                 "--rerun", str(path)).returncode == 0
     ents = read_rrd(path)
     (colors,) = column(ents, "/knee/graft", "LineStrips3D:colors")
     assert len(colors) > 1 and len({rgba(c)[:3] for c in colors}) == 1
@@ -122,10 +122,10 @@ def test_predict_slack_graft_is_dashed_grey(tmp_path):
     assert r == g == b
 
 
-def test_bad_output_directory_is_one_line_error(tmp_path, capsys):
-    code = main(["model", "cases", "--rerun", str(tmp_path / "missing" / "x.rrd")])
+def test_bad_output_directory_is_one_line_error(tmp_path):
+    code, _out, err = run("model", "cases", "--rerun", tmp_path / "missing" / "x.rrd")
     assert code == 2
-    err = capsys.readouterr().err.strip()
+    err = err.strip()
     assert err.count("\n") == 0 and "does not exist" in err
 
 

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from bench import simvitro_fixture as fx
-from kneerig.cli import main
+from kneerig.testing import run
 from bench.common import read_rrd, rrd_timed
 
 NS = 1_000_000_000
@@ -38,9 +38,9 @@ def imported(tmp_path_factory):
         folders.append(folder)
         arrays.append(a)
     rec = d / "imp.mcap"
-    assert main(["import", "simvitro", *map(str, folders), "--out", str(rec)]) == 0
+    assert run("import", "simvitro", *map(str, folders), "--out", str(rec)).returncode == 0
     out = d / "imp.rrd"
-    assert main(["replay", str(rec), "--save", str(out), "--full-rate"]) == 0
+    assert run("replay", str(rec), "--save", str(out), "--full-rate").returncode == 0
     return knee, folders, arrays, rec, read_rrd(out)
 
 
@@ -99,11 +99,11 @@ def test_laxity_points_lie_on_the_true_compliance(imported):
                                knee.neutral(30.0)[5] + C[k, k] * pts_ie[:, 0] * 1000.0, rtol=1e-6, atol=1e-7)
 
 
-def test_imported_replay_refuses_calibration(imported, tmp_path, capsys):
+def test_imported_replay_refuses_calibration(imported, tmp_path):
     *_, rec, _ = imported
-    assert main(["replay", str(rec), "--save", str(tmp_path / "x.rrd"),
-                 "--calibration", str(rec)]) == 2
-    err = capsys.readouterr().err.strip().splitlines()
+    code, _out, err = run("replay", rec, "--save", tmp_path / "x.rrd", "--calibration", rec)
+    assert code == 2
+    err = err.strip().splitlines()
     assert len(err) == 1 and "--calibration" in err[0]
     assert not (tmp_path / "x.rrd").exists()
 
@@ -112,10 +112,10 @@ def test_our_replay_has_jcs_plots_equal_to_the_api(tmp_path):
     import kneerig
 
     rec = tmp_path / "ours.mcap"
-    assert main(["simulate", "--out", str(rec), "--rate", "20", "--noise", "none", "--repeats", "1",
-                 "--settle-s", "6", "--recovery-s", "3", "--hold-s", "8", "--loads", "0,3"]) == 0
+    assert run("simulate", "--out", str(rec), "--rate", "20", "--noise", "none", "--repeats", "1",
+                 "--settle-s", "6", "--recovery-s", "3", "--hold-s", "8", "--loads", "0,3").returncode == 0
     out = tmp_path / "ours.rrd"
-    assert main(["replay", str(rec), "--save", str(out), "--full-rate"]) == 0
+    assert run("replay", str(rec), "--save", str(out), "--full-rate").returncode == 0
     ents = read_rrd(out)
     t, tr = timed(ents, "/timeseries/jcs/translation_mm")
     _, rot = timed(ents, "/timeseries/jcs/rotation_deg")

@@ -16,7 +16,7 @@ import pytest
 from mcap.reader import make_reader
 from scipy.stats import t as student_t
 
-from kneerig.cli import main
+from kneerig.testing import run
 from reduction.identify import IdentifyOptions, identify_recording, result_to_dict
 from reduction.observations import series_observations
 from reduction.stiffness import identify_lsq
@@ -75,8 +75,8 @@ def recordings(tmp_path_factory: pytest.TempPathFactory) -> list[Path]:
     for seed in (11, 12, 13):
         path = d / f"s{seed}.mcap"
         # 2 s blocks: the samples, events and truth of the default 0.5 s blocks, fewer messages
-        assert main(["simulate", "--out", str(path), "--seed", str(seed), "--rate", "20", "--settle-s", "10",
-                     "--block-s", "2"]) == 0
+        assert run("simulate", "--out", str(path), "--seed", str(seed), "--rate", "20", "--settle-s", "10",
+                     "--block-s", "2").returncode == 0
         out.append(path)
     return out
 
@@ -136,7 +136,7 @@ def test_noise_free_recording_gives_exact_k_tiny_errors_and_no_drift_warning(tmp
     """Noise-free data: residuals are rounding, far above the (zero) measured noise; the noise
     floor factor absorbs that instead of inflating the scatter, and the baselines agree."""
     path = tmp_path / "none.mcap"
-    assert main(["simulate", "--out", str(path), "--noise", "none", "--rate", "10", "--settle-s", "5"]) == 0
+    assert run("simulate", "--out", str(path), "--noise", "none", "--rate", "10", "--settle-s", "5").returncode == 0
     r = identify_recording(path, options=IdentifyOptions(method="lsq"))
     truth = _truth(path)["K_joint_rad"]
     assert np.allclose(r.K_joint_acl_cut, truth["acl_cut"], rtol=1e-9, atol=1e-9 * np.abs(truth["acl_cut"]).max())

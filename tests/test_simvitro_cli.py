@@ -8,9 +8,8 @@ import numpy as np
 import pytest
 
 from bench import simvitro_fixture as fx
-from kneerig.testing import start
+from kneerig.testing import run, start
 from recordings import simvitro as sv
-from kneerig.cli import main
 from reduction import laxity
 from reduction.laxity_cli import read_simvitro_recording
 
@@ -23,7 +22,7 @@ def imported(tmp_path_factory):
     folders = fx.write_trial_set(root / "trials", fx.FixtureKnee(), noise=True, seed=7,
                                  hold_s=1.0, ramp_s=0.3)
     out = root / "knee.mcap"
-    assert main(["import", "simvitro", *map(str, folders), "--out", str(out)]) == 0
+    assert run("import", "simvitro", *map(str, folders), "--out", str(out)).returncode == 0
     return folders, out
 
 
@@ -43,11 +42,11 @@ def test_round_trip_through_the_recording(imported):
         np.testing.assert_array_equal(b.offset_m_rad, a.offset_m_rad)
 
 
-def test_laxity_json_equals_the_direct_identification(imported, capsys):
+def test_laxity_json_equals_the_direct_identification(imported):
     folders, out = imported
-    capsys.readouterr()
-    assert main(["laxity", str(out), "--json"]) == 0
-    doc = json.loads(capsys.readouterr().out)
+    res = run("laxity", str(out), "--json")
+    assert res.returncode == 0, res.stderr
+    doc = json.loads(res.stdout)
     want = laxity.identify_laxity([sv.read_trial(f) for f in folders])
     assert [e["flexion_deg"] for e in doc["flexion"]] == [f.flexion_deg for f in want.flexion]
     for e, f in zip(doc["flexion"], want.flexion):
@@ -56,70 +55,76 @@ def test_laxity_json_equals_the_direct_identification(imported, capsys):
         np.testing.assert_allclose(e["K_se"], f.K_se, rtol=1e-9)
 
 
-def test_csv_text_report_and_existing_output(imported, tmp_path, capsys):
+def test_csv_text_report_and_existing_output(imported, tmp_path):
     _, out = imported
     csv = tmp_path / "holds.csv"
-    assert main(["laxity", str(out), "--csv", str(csv)]) == 0
-    text = capsys.readouterr().out
+    res = run("laxity", str(out), "--csv", str(csv))
+    assert res.returncode == 0, res.stderr
+    text = res.stdout
     assert "flexion 30.0 deg" in text and "posterior" in text
     import pandas as pd
 
     table = pd.read_csv(csv)
     assert len(table) == 12 * 13 and "d_posterior_mm" in table.columns
-    assert main(["laxity", str(out), "--csv", str(csv)]) == 2  # exists, no --force
-    assert "exists" in capsys.readouterr().err
+    res = run("laxity", str(out), "--csv", str(csv))  # exists, no --force
+    assert res.returncode == 2, res.stderr
+    assert "exists" in res.stderr
 
 
-def test_imported_recording_checks_clean_and_identify_does_laxity(imported, capsys):
+def test_imported_recording_checks_clean_and_identify_does_laxity(imported):
     _, out = imported
-    assert main(["check", str(out)]) == 0
-    capsys.readouterr()
-    assert main(["info", str(out), "--json"]) == 0
-    info = json.loads(capsys.readouterr().out)
+    res = run("check", str(out))
+    assert res.returncode == 0, res.stderr
+    res = run("info", str(out), "--json")
+    assert res.returncode == 0, res.stderr
+    info = json.loads(res.stdout)
     assert info["complete"] and info["session"]["knee_side"] == "right"
     assert info["channels"]["/isl/potentiometers"]["device"] == "simvitro_jcs"
     assert info["events"]["load_applied"] == 12 * 13
     # identify recognises the import and does the laxity reduction, and says so
-    assert main(["laxity", str(out), "--json"]) == 0
-    want = json.loads(capsys.readouterr().out)
-    assert main(["identify", str(out), "--json"]) == 0
-    cap = capsys.readouterr()
-    got = json.loads(cap.out)
+    res = run("laxity", str(out), "--json")
+    assert res.returncode == 0, res.stderr
+    want = json.loads(res.stdout)
+    res = run("identify", str(out), "--json")
+    assert res.returncode == 0, res.stderr
+    got = json.loads(res.stdout)
     assert got["reduction"] == "laxity" and "laxity" in got["note"]
     assert {k: v for k, v in got.items() if k not in ("reduction", "note")} == want
-    assert "imported simVITRO recording: tangent stiffness per flexion angle (laxity)" in cap.err
-    assert main(["identify", str(out)]) == 0  # text report: the laxity table
-    cap = capsys.readouterr()
-    assert "flexion 30.0 deg" in cap.out and "K (N, mm, rad)" in cap.out and "laxity" in cap.err
+    assert "imported simVITRO recording: tangent stiffness per flexion angle (laxity)" in res.stderr
+    res = run("identify", str(out))  # text report: the laxity table
+    assert res.returncode == 0, res.stderr
+    assert "flexion 30.0 deg" in res.stdout and "K (N, mm, rad)" in res.stdout and "laxity" in res.stderr
     # volts-only options: --calibration/--rerun refused in one line, others ignored with a warning
-    assert main(["identify", str(out), "--rerun", str(out) + ".rrd"]) == 2
-    err = capsys.readouterr().err.strip().splitlines()
+    res = run("identify", str(out), "--rerun", str(out) + ".rrd")
+    assert res.returncode == 2, res.stderr
+    err = res.stderr.strip().splitlines()
     assert len(err) == 1 and "--rerun" in err[0] and not (out.parent / (out.name + ".rrd")).exists()
-    assert main(["identify", str(out), "--json", "--method", "lsq"]) == 0
-    cap = capsys.readouterr()
-    assert json.loads(cap.out)["flexion"] == want["flexion"] and "--method ignored" in cap.err
+    res = run("identify", str(out), "--json", "--method", "lsq")
+    assert res.returncode == 0, res.stderr
+    assert json.loads(res.stdout)["flexion"] == want["flexion"] and "--method ignored" in res.stderr
 
 
-def test_identify_out_writes_the_laxity_document(imported, tmp_path, capsys):
+def test_identify_out_writes_the_laxity_document(imported, tmp_path):
     _, out = imported
     dest = tmp_path / "lax.json"
-    assert main(["identify", str(out), "--out", str(dest)]) == 0
+    res = run("identify", str(out), "--out", str(dest))
+    assert res.returncode == 0, res.stderr
     doc = json.loads(dest.read_text())
     assert doc["reduction"] == "laxity" and len(doc["flexion"]) == 4
-    capsys.readouterr()
-    assert main(["identify", str(out), "--out", str(dest)]) == 2  # exists, no --force
-    assert "exists" in capsys.readouterr().err
+    res = run("identify", str(out), "--out", str(dest))  # exists, no --force
+    assert res.returncode == 2, res.stderr
+    assert "exists" in res.stderr
 
 
 def test_same_input_gives_a_byte_identical_recording(imported, tmp_path):
     folders, out = imported
     again = tmp_path / "again.mcap"
-    assert main(["import", "simvitro", *map(str, folders), "--out", str(again)]) == 0
+    assert run("import", "simvitro", *map(str, folders), "--out", str(again)).returncode == 0
     assert again.read_bytes() == out.read_bytes()
 
 
 @pytest.mark.parametrize("case", ["missing channel", "truncated TDMS", "zip without State.cfg"])
-def test_bad_input_exit_2_one_line_nothing_written(case, tmp_path, capsys):
+def test_bad_input_exit_2_one_line_nothing_written(case, tmp_path):
     kwargs, damage, _ = fx.BAD_TRIALS[case]
     good, _ = fx.write_trial(tmp_path, "good", fx.FixtureKnee(), 0.0, "AP", hold_s=0.6, ramp_s=0.2)
     bad, _ = fx.write_trial(tmp_path, "bad", fx.FixtureKnee(), 0.0, "AP", hold_s=0.6, ramp_s=0.2, **kwargs)
@@ -132,8 +137,7 @@ def test_bad_input_exit_2_one_line_nothing_written(case, tmp_path, capsys):
         r = start(*argv).result(timeout=120)
         code, err = r.returncode, r.stderr
     else:
-        capsys.readouterr()
-        code, err = main(argv), capsys.readouterr().err
+        code, _out, err = run(*argv)
     assert code == 2
     lines = err.strip().splitlines()
     assert len(lines) == 1 and "bad" in lines[0], err
@@ -144,28 +148,29 @@ def test_existing_output_is_kept_without_force(imported, tmp_path):
     folders, _ = imported
     out = tmp_path / "x.mcap"
     out.write_bytes(b"precious")
-    assert main(["import", "simvitro", str(folders[0]), "--out", str(out)]) == 2
+    assert run("import", "simvitro", str(folders[0]), "--out", str(out)).returncode == 2
     assert out.read_bytes() == b"precious"
-    assert main(["import", "simvitro", str(folders[0]), "--out", str(out), "--force"]) == 0
+    assert run("import", "simvitro", str(folders[0]), "--out", str(out), "--force").returncode == 0
     assert read_simvitro_recording(out)[0].name == folders[0].name
 
 
-def test_shift_ms_on_import(tmp_path, capsys):
+def test_shift_ms_on_import(tmp_path):
     folder, _ = fx.write_trial(tmp_path, "lagged", fx.FixtureKnee(), 60.0, "AP", noise=True, seed=1,
                                lag_ms=40.0, hold_s=1.0, ramp_s=0.3)
     out = tmp_path / "a.mcap"
-    assert main(["import", "simvitro", str(folder), "--out", str(out)]) == 0
-    assert "--shift-ms" in capsys.readouterr().err  # the lag is reported
-    assert main(["import", "simvitro", str(folder), "--out", str(out), "--force", "--shift-ms", "40",
-                 "--json"]) == 0
-    captured = capsys.readouterr()
-    assert json.loads(captured.out)["lag_ms"]["lagged"] == pytest.approx(0.0, abs=5.0)
-    assert "--shift-ms" not in captured.err
+    res = run("import", "simvitro", str(folder), "--out", str(out))
+    assert res.returncode == 0, res.stderr
+    assert "--shift-ms" in res.stderr  # the lag is reported
+    res = run("import", "simvitro", str(folder), "--out", str(out), "--force", "--shift-ms", "40",
+                 "--json")
+    assert res.returncode == 0, res.stderr
+    assert json.loads(res.stdout)["lag_ms"]["lagged"] == pytest.approx(0.0, abs=5.0)
+    assert "--shift-ms" not in res.stderr
     (trial,) = read_simvitro_recording(out)
     assert trial.shift_ms == 40.0 and trial.lag_ms == pytest.approx(0.0, abs=5.0)
 
 
-def test_cut_off_recording_gives_back_the_complete_trials(imported, tmp_path, capsys):
+def test_cut_off_recording_gives_back_the_complete_trials(imported, tmp_path):
     from recordings.import_cli import write_simvitro_recording
     from kneerig.errors import RecordingError
 
@@ -184,15 +189,14 @@ def test_cut_off_recording_gives_back_the_complete_trials(imported, tmp_path, ca
     assert [t.name for t in back] == [t.name for t in trials[: len(back)]]
     for a, b in zip(trials, back):
         np.testing.assert_array_equal(b.jcs, a.jcs)
-    capsys.readouterr()
-    assert main(["laxity", str(cut), "--json"]) == 0
-    captured = capsys.readouterr()
-    assert f"{skipped[0]!r} is incomplete" in captured.err
-    assert 1 <= len(json.loads(captured.out)["flexion"]) < 4
+    res = run("laxity", str(cut), "--json")
+    assert res.returncode == 0, res.stderr
+    assert f"{skipped[0]!r} is incomplete" in res.stderr
+    assert 1 <= len(json.loads(res.stdout)["flexion"]) < 4
 
 
-def test_laxity_refuses_a_recording_that_was_not_imported(capsys):
-    capsys.readouterr()
-    assert main(["laxity", str(REPO / "recordings" / "loch1992_reference.mcap")]) == 2
-    err = capsys.readouterr().err.strip().splitlines()
+def test_laxity_refuses_a_recording_that_was_not_imported():
+    res = run("laxity", str(REPO / "recordings" / "loch1992_reference.mcap"))
+    assert res.returncode == 2, res.stderr
+    err = res.stderr.strip().splitlines()
     assert len(err) == 1 and "kneerig import simvitro" in err[0]

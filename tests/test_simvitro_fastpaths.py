@@ -190,20 +190,20 @@ def test_streamed_import_writes_the_same_bytes(three_trials, tmp_path):
 
 
 @pytest.mark.parametrize("first_commanded", [True, False])
-def test_commanded_loads_in_some_trials_only(tmp_path, capsys, first_commanded):
+def test_commanded_loads_in_some_trials_only(tmp_path, first_commanded):
     """A set where only some trials have Kinetics.JCS.Desired: the CLI (streaming, or after the
     first trial's columns proved wrong, the whole set again) writes write_simvitro_recording's
     bytes: measured loads only, with its warning."""
-    from kneerig.cli import main
+    from kneerig.testing import run
     from recordings.import_cli import write_simvitro_recording
 
     knee = fx.FixtureKnee()
     folders = [fx.write_trial(tmp_path, f"t{k}", knee, 0.0, "AP", hold_s=0.6, ramp_s=0.2,
                               commanded=(k == 0) == first_commanded)[0] for k in range(3)]
     out, ref = tmp_path / "cli.mcap", tmp_path / "ref.mcap"
-    capsys.readouterr()
-    assert main(["import", "simvitro", *map(str, folders), "--out", str(out)]) == 0
-    assert "commanded loads not written for any" in capsys.readouterr().err
+    res = run("import", "simvitro", *map(str, folders), "--out", str(out))
+    assert res.returncode == 0, res.stderr
+    assert "commanded loads not written for any" in res.stderr
     write_simvitro_recording(read_trials([str(f) for f in folders], workers=1), ref, overwrite=True)
     assert out.read_bytes() == ref.read_bytes()
 
@@ -315,13 +315,13 @@ def test_a_non_finite_kinematic_sample_is_refused_with_or_without_shift(tmp_path
         sv.read_trial(folder, shift_ms=shift_ms)
 
 
-def test_a_failed_write_is_one_line_and_leaves_nothing(tmp_path, monkeypatch, capsys):
+def test_a_failed_write_is_one_line_and_leaves_nothing(tmp_path, monkeypatch):
     """The disk fills while the recording is written: one line naming the cause, no output and
     no temporary file left behind."""
     import errno
     import os
 
-    from kneerig.cli import main
+    from kneerig.testing import run
     from recordings import import_cli
 
     folder, _ = fx.write_trial(tmp_path, "t", fx.FixtureKnee(), 0.0, "AP", hold_s=0.6, ramp_s=0.2)
@@ -342,9 +342,9 @@ def test_a_failed_write_is_one_line_and_leaves_nothing(tmp_path, monkeypatch, ca
             return getattr(self.f, name)
 
     monkeypatch.setattr(import_cli, "open", lambda path, mode: FillsUp(open(path, mode)), raising=False)
-    capsys.readouterr()
-    code = main(["import", "simvitro", str(folder), "--out", str(out_dir / "x.mcap")])
-    err = capsys.readouterr().err.strip().splitlines()
+    res = run("import", "simvitro", str(folder), "--out", str(out_dir / "x.mcap"))
+    code = res.returncode
+    err = res.stderr.strip().splitlines()
     assert code not in (0, None) and len(err) == 1 and "no space left on device" in err[0], err
     assert os.listdir(out_dir) == []
 

@@ -1,4 +1,5 @@
-"""One reading of a recording: CRC-checked by default, resuming after damage, the same everywhere.
+"""recordings.reader, as every command uses it: one reading of a recording, CRC-checked by
+default, resuming after damage, the same everywhere.
 
 In-process ``identify``/``info``/``check`` on the 100 Hz reference recording (~2.6 MB) only.
 Independent references: ``identify`` on the undamaged file, and ``identify`` on ``recover``'s
@@ -7,8 +8,6 @@ rewrite of a damaged file (a different reading path: the recovered file has no d
 
 from __future__ import annotations
 
-import contextlib
-import io
 import json
 import re
 from pathlib import Path
@@ -16,19 +15,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from kneerig.testing import run
+
 REFERENCE = Path(__file__).resolve().parents[1] / "recordings" / "loch1992_reference.mcap"
 
 FLIP_BYTE, FLIP_BIT = 1784129, 0x04  # without CRC checks this flip changes K_knee[fz,uz] silently
 RANGE = re.compile(r"damaged data skipped at t=(-?\d+\.\d+)\.\.(-?\d+\.\d+) s")
-
-
-def run(*argv: str) -> tuple[int, str, str]:
-    from kneerig.cli import main
-
-    out, err = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-        code = main(list(argv))
-    return code, out.getvalue(), err.getvalue()
 
 
 def identify(path: Path, *options: str) -> tuple[int, dict | None, str]:

@@ -1,4 +1,6 @@
-"""Options that cannot mislead, and one knee for specimen, reduction and model.
+"""The options and option files of identify, simulate and model (reduction/options.py,
+kneerig.inputs, kneerig.validate): options that cannot mislead, one knee for specimen,
+reduction and model.
 
 Expected numbers come from the paper's reference file, the recording's own protocol plan and
 ``simulation_truth`` (read with mcap's reader, not kneerig's), or closed forms.
@@ -15,7 +17,7 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from kneerig.cli import main
+from kneerig.testing import run
 
 REPO = Path(__file__).resolve().parents[1]
 REC = REPO / "recordings" / "loch1992_reference.mcap"
@@ -31,9 +33,8 @@ def meta() -> dict:
     return _metadata()
 
 
-def _one_line_exit2(capsys, argv, *fragments: str) -> str:
-    code = main([str(a) for a in argv])
-    err = capsys.readouterr().err
+def _one_line_exit2(argv, *fragments: str) -> str:
+    code, _out, err = run(*argv)
     assert code == 2, err
     lines = err.strip().splitlines()
     assert len(lines) == 1 and "Traceback" not in err, err
@@ -112,32 +113,32 @@ def test_short_read_window_is_named_as_creeping_as_the_truth_says(meta, default_
 # --------------------------------------------------------------------------------------------
 # baselines and windows that overlap another action: one line naming the option and overlap
 # --------------------------------------------------------------------------------------------
-def test_baseline_reaching_into_the_previous_load_is_refused(capsys, meta):
+def test_baseline_reaching_into_the_previous_load_is_refused(meta):
     plan = meta["session"]["protocol"]
     removed = plan["settle_s"] + plan["baseline_s"] + plan["hold_s"]  # intact fx repeat 0
     applied_next = removed + plan["recovery_s"] + plan["baseline_s"]
     for baseline in (16, 20):
         before = baseline - (applied_next - removed)
-        _one_line_exit2(capsys, ["identify", REC, "--baseline-s", baseline],
+        _one_line_exit2(["identify", REC, "--baseline-s", baseline],
                         f"--baseline-s {baseline}: the baseline of intact fx repeat 1 starts "
                         f"{before:.1f} s before the load of intact fx repeat 0 was removed (at {removed:.1f} s)")
 
 
-def test_baseline_before_the_series_start_is_refused_not_switched_to_detection(capsys):
+def test_baseline_before_the_series_start_is_refused_not_switched_to_detection():
     # a baseline within the option's range (a day) that still reaches before the series start
-    line = _one_line_exit2(capsys, ["identify", REC, "--baseline-s", "80000"], "--baseline-s 80000",
+    line = _one_line_exit2(["identify", REC, "--baseline-s", "80000"], "--baseline-s 80000",
                            "the intact series started (at 0.0 s)")
     assert "detected" not in line and "damaged" not in line
     # beyond the range it is refused at the option, before the recording is read
-    line = _one_line_exit2(capsys, ["identify", REC, "--baseline-s", "1e9"], "--baseline-s",
+    line = _one_line_exit2(["identify", REC, "--baseline-s", "1e9"], "--baseline-s",
                            "<= 86400 s")
     assert "detected" not in line and "damaged" not in line
 
 
-def test_read_window_past_the_hold_is_refused(capsys, meta):
+def test_read_window_past_the_hold_is_refused(meta):
     plan = meta["session"]["protocol"]
     hold = plan["hold_s"]
-    _one_line_exit2(capsys, ["identify", REC, "--window-s", "20", hold + 1],
+    _one_line_exit2(["identify", REC, "--window-s", "20", hold + 1],
                     f"--window-s 20 {hold + 1:g}: the read window of intact fx repeat 0 ends 1.0 s after "
                     f"the load was removed (at {plan['settle_s'] + plan['baseline_s'] + hold:.1f} s, "
                     f"after a {hold:.1f} s hold)")
@@ -163,21 +164,21 @@ def _geometry(tmp_path, reference, name, *, acl=None, cartilage=None, raw: str |
     ({"cartilage": {"contact_normals": [[0, 0, 1], [0, 0, 0]]}}, "contact_normals[1] is the zero vector"),
     ({"acl": {"tibia_attachment_mm": [16, 11.5, True]}}, "must be a finite number, got True"),
 ])
-def test_bad_geometry_is_refused_by_identify_and_the_model_alike(tmp_path, reference, capsys, change, fragment):
+def test_bad_geometry_is_refused_by_identify_and_the_model_alike(tmp_path, reference, change, fragment):
     path = _geometry(tmp_path, reference, "g.json", **change)
-    _one_line_exit2(capsys, ["identify", REC, "--geometry", path], f"--geometry '{path}'", fragment)
+    _one_line_exit2(["identify", REC, "--geometry", path], f"--geometry '{path}'", fragment)
     knee = {**json.loads(path.read_text()), "K_knee_rad": reference["K_knee_rad"]}
     stiff = tmp_path / "knee.json"
     stiff.write_text(json.dumps(knee))
-    _one_line_exit2(capsys, ["model", "cases", "--stiffness", stiff], f"--stiffness '{stiff}'", fragment)
+    _one_line_exit2(["model", "cases", "--stiffness", stiff], f"--stiffness '{stiff}'", fragment)
 
 
-def test_stiffness_matrix_entries_must_be_numbers(tmp_path, reference, capsys):
+def test_stiffness_matrix_entries_must_be_numbers(tmp_path, reference):
     K = [list(row) for row in reference["K_knee_rad"]]
     K[1][1] = "33.2494"
     path = tmp_path / "knee.json"
     path.write_text(json.dumps({"K_knee_rad": K, "acl": reference["acl"], "cartilage": reference["cartilage"]}))
-    _one_line_exit2(capsys, ["model", "cases", "--stiffness", path], "K_knee[1][1] is '33.2494', not a number")
+    _one_line_exit2(["model", "cases", "--stiffness", path], "K_knee[1][1] is '33.2494', not a number")
 
 
 # --------------------------------------------------------------------------------------------
@@ -207,23 +208,23 @@ def _fault_file(tmp_path: Path, kind: str) -> Path:
 
 @pytest.mark.parametrize("kind", sorted(FAULTS))
 @pytest.mark.parametrize("option", ["--geometry", "--calibration", "--stiffness", "--specimen"])
-def test_every_json_option_refuses_every_bad_file_in_one_line(tmp_path, capsys, option, kind):
+def test_every_json_option_refuses_every_bad_file_in_one_line(tmp_path, option, kind):
     path = _fault_file(tmp_path, kind)
     argv = {"--geometry": ["identify", REC, "--geometry", path],
             "--calibration": ["identify", REC, "--calibration", path],
             "--stiffness": ["model", "cases", "--stiffness", path],
             "--specimen": ["simulate", "--out", tmp_path / "x.mcap", "--specimen", path]}[option]
-    _one_line_exit2(capsys, argv, f"{option} '{path}'", FAULTS[kind][1])
+    _one_line_exit2(argv, f"{option} '{path}'", FAULTS[kind][1])
     assert not (tmp_path / "x.mcap").exists()
 
 
-def test_json_larger_than_the_limit_is_refused_unread(tmp_path, capsys):
+def test_json_larger_than_the_limit_is_refused_unread(tmp_path):
     from kneerig.jsonio import MAX_JSON_BYTES
 
     path = tmp_path / "huge.json"
     with open(path, "wb") as fh:  # sparse: costs no disk
         fh.truncate(MAX_JSON_BYTES + 1)
-    _one_line_exit2(capsys, ["identify", REC, "--geometry", path], "at most 64 MiB")
+    _one_line_exit2(["identify", REC, "--geometry", path], "at most 64 MiB")
 
 
 # --------------------------------------------------------------------------------------------

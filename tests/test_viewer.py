@@ -1,15 +1,11 @@
-"""Bounds, no hangs, no tracebacks: refused before any work, in one line.
-
-Most checks run ``kneerig.cli.main`` in-process (fast: they are refused before any work). The
-viewer tests run the CLI in a subprocess with a timeout as a hang guard (not a benchmark); a fake
-``rerun`` executable on PATH stands in for a viewer that closes or never answers. (The CLI's
-processes are real processes of the console script, ``kneerig.testing.start``: each with its
-own environment, signals and exit code.)
+"""kneerig.viewer and the rerun viewer commands (``replay --spawn``, ``--serve``): no hangs,
+no tracebacks, localhost only. The commands run as real processes of the console script
+(``kneerig.testing.start``) with a timeout as a hang guard (not a benchmark); a fake ``rerun``
+executable on PATH stands in for a viewer that closes or never answers.
 """
 
 from __future__ import annotations
 
-import inspect
 import os
 import shutil
 import signal
@@ -21,211 +17,10 @@ from pathlib import Path
 
 import pytest
 
-from kneerig.cli import main
 from kneerig.testing import Process, start
-from tests.helpers import wait_idle
+from tests.helpers import refused, wait_idle
 
 REPO = Path(__file__).resolve().parents[1]
-SHORT = ["--rate", "100", "--series", "intact", "--loads", "0", "--repeats", "1", "--settle-s", "1",
-         "--baseline-s", "1", "--hold-s", "2", "--recovery-s", "1"]
-
-
-def _refused(capsys, argv: list[str], *fragments: str) -> str:
-    """``argv`` ends with exit 2 and exactly one stderr line containing every fragment."""
-    code = main(argv)
-    err = capsys.readouterr().err
-    lines = [ln for ln in err.splitlines() if ln.strip()]
-    assert code == 2, (argv, code, err)
-    assert len(lines) == 1, err
-    assert "Traceback" not in err
-    for fragment in fragments:
-        assert fragment.lower() in lines[0].lower(), (fragment, lines[0])
-    return lines[0]
-
-
-@pytest.fixture(scope="module")
-def small_recording(tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("trust") / "small.mcap"
-    assert main(["simulate", "--out", str(out), *SHORT]) == 0
-    return out
-
-
-# ---------------------------------------------------------------------------- simulate bounds
-@pytest.mark.parametrize("extra,fragments", [
-    (["--block-s", "nan"], ["--block-s", "not a finite number"]),
-    (["--block-s", "inf"], ["--block-s", "not a finite number"]),
-    (["--block-s", "-1"], ["--block-s", "allowed > 0 s and <= 2 s"]),
-    (["--block-s", "1e6"], ["--block-s", "<= 2 s"]),
-    (["--block-s", "0.001"], ["--block-s 0.001", "one sample (0.01 s at 100 Hz)", "2 s"]),
-    (["--hold-s", "1e9"], ["--hold-s", "<= 86400 s"]),
-    (["--hold-s", "nan"], ["--hold-s", "not a finite number"]),
-    (["--hold-s", "1e-308"], ["--hold-s", "one sample"]),
-    (["--baseline-s", "-1"], ["--baseline-s", "allowed > 0 s"]),
-    (["--recovery-s", "0"], ["--recovery-s", "allowed > 0 s"]),
-    (["--settle-s", "inf"], ["--settle-s", "not a finite number"]),
-    (["--rate", "nan"], ["--rate", "not a finite number"]),
-    (["--rate", "0"], ["--rate", "allowed >= 1 Hz"]),
-    (["--rate", "1e308"], ["--rate", "<= 1e+06 Hz"]),
-    (["--nonlinearity", "inf"], ["--nonlinearity", "not a finite number"]),
-    (["--nonlinearity", "2"], ["--nonlinearity", "<= 1"]),
-    (["--seed", "-1"], ["--seed", "allowed 0 to"]),
-    (["--seed", "9" * 40], ["--seed", "allowed 0 to 9223372036854775807"]),
-    (["--seed", ""], ["--seed", "not a whole number"]),
-    (["--repeats", "0"], ["--repeats", "allowed 1 to"]),
-    (["--repeats", "x"], ["--repeats", "not a whole number"]),
-    (["--magnitudes-intact", "1e300,1,1,1,1,1"], ["--magnitudes-intact", "out of the ISL's reach"]),
-    (["--magnitudes-intact", "nan,1,1,1,1,1"], ["magnitudes", "positive"]),
-    (["--magnitudes-intact", ""], ["--magnitudes-intact", "numbers"]),
-    # a series that is not simulated still has its option checked (it was accepted silently)
-    (["--series", "acl_cut", "--magnitudes-intact", "nan"], ["--magnitudes-intact", "6 finite positive"]),
-    (["--magnitudes-acl-cut", "1,2,3"], ["--magnitudes-acl-cut", "6 finite positive"]),
-])
-def test_simulate_option_refused_before_any_file(capsys, tmp_path, extra, fragments):
-    out = tmp_path / "x.mcap"
-    argv = ["simulate", "--out", str(out), *SHORT]
-    # the later option wins in argparse, so the bad value replaces SHORT's
-    _refused(capsys, [*argv, *extra], *fragments)
-    assert list(tmp_path.iterdir()) == []
-
-
-def test_repeats_against_memory_refused_before_any_work(capsys, tmp_path, monkeypatch):
-    """--repeats 1000000 is refused before the session is built in memory."""
-    from kneerig import argtypes
-
-    monkeypatch.setattr(argtypes, "available_memory_bytes", lambda default=0: 4 * 10**9)
-    t0 = time.monotonic()
-    line = _refused(capsys, ["simulate", "--out", str(tmp_path / "x.mcap"), "--rate", "100",
-                             "--settle-s", "0.01", "--baseline-s", "0.01", "--hold-s", "0.01",
-                             "--recovery-s", "0.01", "--repeats", "1000000"],
-                    "--repeats 1000000", "memory", "allowed 1 GB", "at most 20345 repeats")
-    assert time.monotonic() - t0 < 20  # a hang guard, not a benchmark
-    assert "12000000 loads" in line
-    assert list(tmp_path.iterdir()) == []
-
-
-def test_session_too_long_refused(capsys, tmp_path):
-    _refused(capsys, ["simulate", "--out", str(tmp_path / "x.mcap"), "--hold-s", "80000",
-                      "--repeats", "100"], "session lasts", "allowed at most 604800 s")
-    assert list(tmp_path.iterdir()) == []
-
-
-def test_projected_size_against_free_disk(capsys, tmp_path, monkeypatch):
-    """A recording that would not fit is refused (free space as reported by disk_usage)."""
-    from collections import namedtuple
-
-    usage = namedtuple("usage", "total used free")
-    monkeypatch.setattr(shutil, "disk_usage", lambda path: usage(10**9, 10**9 - 10**6, 10**6))
-    line = _refused(capsys, ["simulate", "--out", str(tmp_path / "x.mcap"), "--rate", "1000"],
-                    "recording would take about", "allowed", "free in")
-    assert "16 bytes per sample" in line
-    assert list(tmp_path.iterdir()) == []
-
-
-def test_projection_bounds_a_real_recording(small_recording, tmp_path):
-    """The projection is an upper estimate of a real file, within 3x (measured, not assumed)."""
-    from acquisition.protocol import ProtocolPlan
-    from acquisition.simulate import projected_recording_bytes
-
-    out = tmp_path / "k.mcap"
-    args = ["--rate", "1000", "--series", "intact", "--loads", "0,1", "--repeats", "1",
-            "--settle-s", "2", "--baseline-s", "2", "--hold-s", "5", "--recovery-s", "2"]
-    assert main(["simulate", "--out", str(out), *args]) == 0
-    plan = ProtocolPlan(series=("intact",), load_order=(0, 1), repeats=1, settle_s=2,
-                        baseline_s=2, hold_s=5, recovery_s=2)
-    projected = projected_recording_bytes(plan, rate_hz=1000.0, block_s=0.5)
-    actual = out.stat().st_size
-    assert actual <= projected <= 3 * actual, (actual, projected)
-
-
-def test_block_bound_is_the_writers_flush_interval():
-    from acquisition import simulate
-    from recordings.writer import RecordingWriter
-
-    flush = inspect.signature(RecordingWriter.__init__).parameters["flush_interval_s"].default
-    assert simulate.MAX_BLOCK_S == flush == 2.0
-
-
-# ---------------------------------------------------------------------------- model
-@pytest.mark.parametrize("argv,fragments", [
-    (["model", "predict", "--fx", "1e300"], ["load too large for a linear model"]),
-    (["model", "predict", "--fx", "1e308", "--fy", "1e308"], ["load too large for a linear model"]),
-    (["model", "predict", "--mx", "1e308"], ["load too large for a linear model"]),
-    (["model", "predict", "--fy", "1e10", "--at", "1e300", "0", "0"],
-     ["load too large for a linear model"]),
-    (["model", "predict", "--fx", "1e308", "--graft-engage-N", "1"],
-     ["load too large for a linear model"]),
-    (["model", "predict", "--cartilage-stiffness", "1e308"], ["--cartilage-stiffness", "<= 1e+09"]),
-    (["model", "predict", "--graft-slack-mm", "1e308"], ["--graft-slack-mm", "<= 1000 mm"]),
-    (["model", "sweep", "acl_stiffness", "0", "800", "10000000"], ["N", "allowed 1 to 1000000"]),
-    (["model", "sweep", "acl_stiffness", "0", "800", "9" * 30], ["N", "allowed 1 to 1000000"]),
-    (["model", "sweep", "slack_mm", "0", "1e308", "3"], ["slack_mm STOP", "allowed 0 to 1000"]),
-    (["model", "sweep", "tibia_x_mm", "--", "-1e308", "1e308", "3"], ["tibia_x_mm START"]),
-    (["model", "sweep", "cartilage_stiffness", "0", "1e308", "3"], ["allowed 0 to 1e+09"]),
-    (["model", "sweep", "acl_stiffness", "0", "800", "3", "--fx", "1e300"],
-     ["load too large for a linear model"]),
-])
-def test_model_overflow_and_bounds_one_line(capsys, recwarn, argv, fragments):
-    import warnings
-
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")  # a numpy RuntimeWarning would fail here
-        _refused(capsys, argv, *fragments)
-    assert not [w for w in recwarn if issubclass(w.category, RuntimeWarning)]
-
-
-def test_overflow_is_not_called_singular():
-    """Independent check: the same K solves a unit load finitely, so 1e308 overflow is the load."""
-    import numpy as np
-
-    from kneerig.errors import BadInputError
-    from knee_model.knee import load_knee
-    from knee_model.predict import predict
-
-    knee = load_knee(None)
-    assert np.all(np.isfinite(np.linalg.solve(knee.K_without_graft(), np.ones(6))))
-    with np.errstate(all="raise"), pytest.raises(BadInputError, match="load too large") as info:
-        predict(knee, np.full(6, 1e308))
-    assert "singular" not in str(info.value)
-
-
-def test_sweep_memory_rule(capsys, monkeypatch, tmp_path):
-    from kneerig import argtypes
-
-    monkeypatch.setattr(argtypes, "available_memory_bytes", lambda default=0: 4_000_000)
-    csv = tmp_path / "s.csv"
-    _refused(capsys, ["model", "sweep", "acl_stiffness", "0", "800", "1000", "--csv", str(csv)],
-             "sweep of 1000 values", "memory", "at most 250 values")
-    assert not csv.exists()
-
-
-def test_sweep_csv_against_free_disk(capsys, monkeypatch, tmp_path):
-    from collections import namedtuple
-
-    usage = namedtuple("usage", "total used free")
-    monkeypatch.setattr(shutil, "disk_usage", lambda path: usage(10**6, 10**6 - 1000, 1000))
-    csv = tmp_path / "s.csv"
-    _refused(capsys, ["model", "sweep", "acl_stiffness", "0", "800", "100", "--csv", str(csv)],
-             "--csv", "100 values would take about", "free disk space")
-    assert not csv.exists()
-
-
-# ---------------------------------------------------------------------------- replay options
-@pytest.mark.parametrize("extra,fragments", [
-    (["--exaggerate", "1e308"], ["--exaggerate", "<= 1000"]),
-    (["--baseline-s", "1e308"], ["--baseline-s", "<= 86400 s"]),
-    (["--series-rate-hz", "nan"], ["--series-rate-hz", "not a finite number"]),
-    (["--scene-rate-hz", "1e308"], ["--scene-rate-hz", "between"]),
-    (["--series-rate-hz", ""], ["--series-rate-hz", "not a number"]),
-])
-def test_replay_options_bounded(capsys, small_recording, tmp_path, extra, fragments):
-    out = tmp_path / "r.rrd"
-    _refused(capsys, ["replay", str(small_recording), "--save", str(out), *extra], *fragments)
-    assert list(tmp_path.iterdir()) == []
-
-
-def test_port_bounded(capsys, small_recording):
-    _refused(capsys, ["replay", str(small_recording), "--serve", "--port", "70000"],
-             "--port", "allowed 0 to 65535")
 
 
 # ---------------------------------------------------------------------------- viewer: no hangs
@@ -272,12 +67,12 @@ def test_spawn_without_display_is_one_line_within_seconds(small_recording):
     assert len(lines) == 1 and "needs a display" in lines[0] and "DISPLAY" in lines[0]
 
 
-def test_no_viewer_executable_is_one_line(monkeypatch, capsys, small_recording):
+def test_no_viewer_executable_is_one_line(monkeypatch, small_recording):
     from kneerig import viewer
 
     monkeypatch.setenv("DISPLAY", ":0")
     monkeypatch.setattr(viewer, "find_viewer_executable", lambda: None)
-    _refused(capsys, ["replay", str(small_recording), "--spawn"], "no rerun viewer executable")
+    refused(["replay", str(small_recording), "--spawn"], "no rerun viewer executable")
 
 
 def test_display_rule():
@@ -402,7 +197,7 @@ def test_real_viewer_under_xvfb_binds_localhost():  # pragma: no cover - needs X
               "v = spawn_viewer()\n"
               "print(v.port, flush=True)\n"
               "import time; time.sleep(1)\n"
-              "from tests.test_trust_bounds import _listeners\n"
+              "from tests.test_viewer import _listeners\n"
               "print(','.join(_listeners(v.port)), flush=True)\n"
               "_terminate(v.process)\n")
     proc = subprocess.run(["xvfb-run", "-a", sys.executable, "-c", script], cwd=REPO,
@@ -421,8 +216,7 @@ def test_real_viewer_that_cannot_open_a_window_is_one_line(small_recording):
         pytest.skip("no rerun executable")
     env = dict(os.environ, DISPLAY=":987")
     env.pop("WAYLAND_DISPLAY", None)
-    proc = subprocess.run([sys.executable, "-m", "kneerig.cli", "replay", str(small_recording), "--spawn"],
-                          cwd=REPO, env=env, capture_output=True, text=True, timeout=60)  # hang guard
+    proc = start("replay", small_recording, "--spawn", env=env).result(timeout=60)  # hang guard
     lines = proc.stderr.strip().splitlines()
     assert proc.returncode == 1, proc.stderr
     # it may die before or just after it listens: "exited at start", or (it listened first: seen

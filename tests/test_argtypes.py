@@ -1,4 +1,5 @@
-"""Every numeric option of every command refuses NaN and infinity at the option, in one line.
+"""kneerig.argtypes: every numeric option of every command refuses NaN and infinity at the
+option, in one line.
 
 The adversarial sweep behind this (every option of info, check, recover, replay, model,
 laxity and import with nan, inf, -1, 0, 1e308, 1e-308, '', 'abc' and a 23-digit number, run as
