@@ -1,5 +1,7 @@
 """The user-mistakes and damage corpus: every entry is built from the bundled reference
-recording, run through the real command line, and judged by the same rules.
+recording, run through kneerig's command line (in this process, or in real processes of the
+console script for the entries about signals, two commands at once and the interpreter's exit),
+and judged by the same rules.
 
 An entry's :class:`Case` says what the command is, which files are its inputs and which outputs
 existed before it ran, the exit codes allowed and the one line it must print. :func:`judge`
@@ -19,6 +21,7 @@ reference recording; everything else is made inside ``ws.dir``.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
@@ -32,7 +35,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from bench.common import mount_tmpfs
-from kneerig.testing import Process, start
+from kneerig.testing import Process, run, start
 
 REPO = Path(__file__).resolve().parents[1]
 REFERENCE = REPO / "recordings" / "loch1992_reference.mcap"
@@ -116,17 +119,44 @@ def _environment(extra: dict[str, str] | None = None) -> dict[str, str]:
     return env
 
 
-def run_subprocess(case: Case) -> Result:
-    """The command in a real process of the console script (stdin /dev/null, no display)."""
-    t = time.perf_counter()
-    proc = start(*case.argv, env=_environment(case.env))
+class _Hang(BaseException):
+    """Raised by the deadline's alarm inside a command (through its ``except Exception``)."""
+
+
+@contextlib.contextmanager
+def _environ(env: dict[str, str]):
+    saved = dict(os.environ)
+    os.environ.clear()
+    os.environ.update(env)
     try:
-        out, err = proc.communicate(timeout=case.timeout)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        out, _ = proc.communicate()
-        return Result(-999, out, f"HANG: no answer within {case.timeout} s", time.perf_counter() - t)
-    return Result(proc.returncode, out, err, time.perf_counter() - t)
+        yield
+    finally:
+        os.environ.clear()
+        os.environ.update(saved)
+
+
+def run_command(case: Case) -> Result:
+    """The command in this process (``kneerig.testing.run``: the parser, the handler, the exit
+    status), with the entry's environment (no display) and a deadline of ``case.timeout``
+    seconds (SIGALRM) that turns a hang into a result. Entries about signals, two commands at
+    once or the interpreter's exit have their own runners, with real processes."""
+    def alarm(_signum, _frame):
+        raise _Hang
+
+    t = time.perf_counter()
+    previous = signal.signal(signal.SIGALRM, alarm)
+    try:
+        with _environ(_environment(case.env)):
+            signal.setitimer(signal.ITIMER_REAL, case.timeout)
+            try:
+                code, out, err = run(*case.argv)
+            finally:
+                signal.setitimer(signal.ITIMER_REAL, 0)
+    except _Hang:
+        return Result(-999, "", f"HANG: no answer within {case.timeout} s", time.perf_counter() - t)
+    finally:
+        signal.signal(signal.SIGALRM, previous)
+    return Result(code, out, err, time.perf_counter() - t)
 
 
 def temp_leftovers(directory: Path) -> list[str]:
@@ -149,7 +179,7 @@ def _warnings(doc_text: str) -> list:
 
 
 def identify_K(path: Path, *extra: str) -> tuple[int, list[list[float]] | None, str]:
-    res = run_subprocess(Case(argv=["identify", str(path), "--json", *extra], codes={0}))
+    res = run_command(Case(argv=["identify", str(path), "--json", *extra], codes={0}))
     return res.code, (K_of(res.out) if res.code == 0 else None), res.err
 
 
@@ -202,7 +232,7 @@ def judge(case: Case, res: Result, work: Path, before: dict[Path, str | None]) -
     if case.damaged_input is not None and res.code == 0:
         got = K_of(res.out)
         fixed = work / "recovered-for-judge.mcap"
-        run_subprocess(Case(["recover", case.damaged_input, "--out", fixed, "--force"], {0, 1, 2}))
+        run_command(Case(["recover", case.damaged_input, "--out", fixed, "--force"], {0, 1, 2}))
         code_r, K_r, _ = identify_K(fixed)
         fixed.unlink(missing_ok=True)
         if got is not None:
@@ -236,7 +266,7 @@ def run_entry(entry: Entry, directory: Path) -> tuple[Case, Result, Verdict]:
     case = entry.build(ws)
     watched = [*case.inputs, *case.existing]
     before = {p: sha256(p) for p in watched}
-    res = (case.run or run_subprocess)(case)
+    res = (case.run or run_command)(case)
     return case, res, judge(case, res, ws.dir, before)
 
 
@@ -555,7 +585,7 @@ def b_sigkill_simulate_force(ws: Workspace) -> Case:
                    and p.suffix == ".mcap"] + [p for p in ws.dir.iterdir() if "partial" in p.name
                                                and p.suffix == ".mcap"]
         for p in partial:
-            r = run_subprocess(Case(["info", p], {0, 1}))
+            r = run_command(Case(["info", p], {0, 1}))
             assert r.code in (0, 1) and "Traceback" not in r.err, f"partial {p.name}: {r.err}"
     case = Case(["simulate", "--out", old, "--force", "--realtime", *SMALL_SIM], {-9, 0},
                 existing=[old], run=run, check=check)
@@ -598,7 +628,7 @@ def b_two_simulates(ws: Workspace) -> Case:
     def check(case: Case, res: Result) -> None:
         code, (o, e) = case.__dict__["_winner"]
         assert code == 0, f"neither writer succeeded: {e[:300]}"
-        r = run_subprocess(Case(["check", out], {0}))
+        r = run_command(Case(["check", out], {0}))
         assert r.code == 0, f"the surviving file does not check clean: {r.out[-300:]}"
     # a realtime session of ~1.3 s: the second writer (started at once) starts while the first
     # holds the file (its lock exists)
@@ -638,7 +668,7 @@ def _on_full_disk(argv_of: Callable[[Workspace, Path], list[str]], line: str, si
 
         def run(case: Case) -> Result:
             try:
-                return run_subprocess(case)
+                return run_command(case)
             finally:
                 leftovers = temp_leftovers(full)
                 case.__dict__["_leftovers"] = leftovers

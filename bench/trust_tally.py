@@ -4,7 +4,7 @@ Usage::
 
     python bench/trust_tally.py [--entries]
 
-Runs every corpus entry through the real command line (as ``tests/test_trust_corpus.py`` does)
+Runs every corpus entry through kneerig's command line (as ``tests/test_trust_corpus.py`` does)
 and prints a markdown table: per kind, entries tried, detected (refused with one line, or a
 warning that names the problem), and "lost beyond the fault": inputs or pre-existing outputs
 changed or lost against the rules (must be 0); with ``--entries`` also one row per entry (exit

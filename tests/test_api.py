@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from kneerig.testing import start
+from kneerig.testing import run
 
 REPO = Path(__file__).resolve().parents[1]
 REC = REPO / "recordings" / "loch1992_reference.mcap"
@@ -124,7 +124,7 @@ def test_motion_series_filter_and_bad_input(rec):
 
 def test_identify_to_dict_is_the_cli_json_and_save_is_out(result, tmp_path):
     out = tmp_path / "cli.json"
-    cli = start("identify", REC, "--json", "--out", out).result(timeout=120)  # its own process
+    cli = run("identify", REC, "--json", "--out", out)
     assert cli.returncode == 0, cli.stderr
     assert json.loads(json.dumps(result.to_dict())) == json.loads(cli.stdout)
     mine = result.save(tmp_path / "api.json")

@@ -10,7 +10,7 @@ from mcap.reader import make_reader
 
 from acquisition.cohort import SIGMA_DOF, SIGMA_ELEMENTS, draw_cohort, recording_seed
 from kneerig.knee import paper_reference
-from kneerig.testing import start
+from kneerig.testing import run
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -42,7 +42,7 @@ def test_spread_is_the_stated_congruence() -> None:
 def test_simulate_cohort_writes_one_recording_each_truth_hidden(tmp_path: Path) -> None:
     out = tmp_path / "cohort"
     cmd = ["simulate-cohort", "--n", "2", "--out", str(out), "--seed", "3", "--rate", "10", "--settle-s", "5"]
-    res = start(*cmd).result(timeout=300)  # a process of its own: exit status
+    res = run(*cmd)
     assert res.returncode == 0, res.stderr
     files = sorted(p.name for p in out.iterdir())
     assert files == ["specimen_000.mcap", "specimen_001.mcap"]
@@ -57,8 +57,8 @@ def test_simulate_cohort_writes_one_recording_each_truth_hidden(tmp_path: Path) 
             if name != "simulation_truth":
                 assert "K_knee_rad" not in json.dumps(rec), name
     before = (out / files[0]).read_bytes()
-    again = start(*cmd).result(timeout=300)
+    again = run(*cmd)
     assert again.returncode == 2 and len(again.stderr.strip().splitlines()) == 1 and "--force" in again.stderr
     assert (out / files[0]).read_bytes() == before
-    bad = start(*cmd[:2], "0", *cmd[3:]).result(timeout=60)
+    bad = run(*cmd[:2], "0", *cmd[3:])
     assert bad.returncode == 2 and "Traceback" not in bad.stderr

@@ -1,7 +1,8 @@
 """The user-mistakes and damage corpus, one test per entry (see ``bench/trust_corpus.py``).
 
-Each entry runs in a real process of the console script (``kneerig.testing.start``; no display,
-stdin /dev/null) on a private copy of the
+Each entry runs in this process (``kneerig.testing.run``, no display, a deadline), or in real
+processes of the console script where it is about signals or two commands at once, on a private
+copy of the
 reference recording and is judged by :func:`trust_corpus.judge`: the exit code and
 the one stderr line, every input's SHA-256 unchanged, every pre-existing output unchanged unless
 the command succeeded with ``--force``, no temporary file left behind, and for damaged
