@@ -1,10 +1,10 @@
-"""Tally of issue 9's user-mistakes and damage corpus (``tests/trust_corpus.py``), by kind.
+"""Tally of the user-mistakes and damage corpus (``bench/trust_corpus.py``), by kind.
 
 Usage::
 
     python bench/trust_tally.py [--entries]
 
-Runs every corpus entry through the real command line (as ``tests/test_trust_corpus.py`` does)
+Runs every corpus entry through kneerig's command line (as ``tests/test_trust_corpus.py`` does)
 and prints a markdown table: per kind, entries tried, detected (refused with one line, or a
 warning that names the problem), and "lost beyond the fault": inputs or pre-existing outputs
 changed or lost against the rules (must be 0); with ``--entries`` also one row per entry (exit
@@ -21,7 +21,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from tests.trust_corpus import CORPUS, run_entry  # noqa: E402
+from bench.trust_corpus import CORPUS, run_entry  # noqa: E402
 
 KIND_TITLES = {
     "damage": "damaged recording (flipped bit, garbage chunk, bad length, truncation, foreign MCAP)",

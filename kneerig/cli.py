@@ -188,8 +188,9 @@ def _shown(action: argparse.Action) -> str:
 
 @functools.cache
 def shared_parser() -> argparse.ArgumentParser:
-    """:func:`build_parser`, built once per process for :func:`main` (6-11 ms, most of it
-    argparse's own gettext look-ups: a notebook or a test suite calls ``main`` hundreds of times).
+    """:func:`build_parser`, built once per process for :func:`main` (most of its cost is
+    argparse's own gettext look-ups, and a notebook or a test suite calls ``main`` hundreds of
+    times).
     Parsing reads the parser and never changes it; every default that depends on the machine
     (memory, disk, cores) is looked up when the command runs, not when the parser is built."""
     return build_parser()

@@ -268,8 +268,8 @@ def test_batch_identify_takes_the_catalog_frame(tmp_path):
 
 def test_imported_recording_has_no_truth_and_laxity_kind(tmp_path):
     import kneerig
-    from tests import simvitro_fixture as fx
-    from tests.helpers import cli
+    from bench import simvitro_fixture as fx
+    from kneerig.testing import run as cli
 
     folders = fx.write_trial_set(tmp_path / "trials", fx.FixtureKnee(), hold_s=1.0, ramp_s=0.3)
     out = tmp_path / "imp.mcap"

@@ -14,8 +14,9 @@ from pathlib import Path
 
 import pytest
 
-from tests import simvitro_fixture as fx
-from tests.helpers import cli, one_line_error
+from bench import simvitro_fixture as fx
+from kneerig.testing import run as cli
+from tests.helpers import one_line_error
 
 REPO = Path(__file__).resolve().parents[1]
 REC = REPO / "recordings" / "loch1992_reference.mcap"

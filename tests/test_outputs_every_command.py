@@ -106,7 +106,7 @@ class Made:
         return d
 
     def _simvitro_set(self) -> Path:
-        from tests import simvitro_fixture as fx
+        from bench import simvitro_fixture as fx
 
         d = self._dir("simvitro")
         fx.write_trial_set(d, fx.FixtureKnee(), seed=3, hold_s=1.0, ramp_s=0.3)

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from kneerig.cli import main
-from tests import simvitro_fixture as fx
+from bench import simvitro_fixture as fx
 
 REC = Path(__file__).resolve().parents[1] / "recordings" / "loch1992_reference.mcap"
 RTOL = 1e-4  # five significant digits

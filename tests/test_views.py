@@ -236,7 +236,7 @@ def test_model_cases_plots_have_a_step_of_margin(tmp_path):
 
 # ------------------------------------------------------------------------- simVITRO replay
 def test_imported_replay_shows_one_laxity_figure_per_angle(tmp_path):
-    from tests import simvitro_fixture as fx
+    from bench import simvitro_fixture as fx
 
     knee = fx.FixtureKnee()
     folders = [fx.write_trial(tmp_path / "trials", f"{k:03d}_{prot}_{int(flex)}", knee, flex, prot,
