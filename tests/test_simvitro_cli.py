@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from bench import simvitro_fixture as fx
+from kneerig.cli import main
 from kneerig.testing import run, start
 from recordings import simvitro as sv
 from reduction import laxity
