@@ -85,8 +85,10 @@ class Made:
         return d
 
     def _recording(self) -> Path:
+        """The paper's protocol at 10 Hz, one repeat: identifiable with the default options, small
+        (the commands that show every sample, such as follow, take seconds, not tens)."""
         path = self._dir("recording") / "rec.mcap"
-        shutil.copyfile(REFERENCE_REC, path)
+        assert main(["simulate", "--out", str(path), "--rate", "10", "--repeats", "1"]) == 0
         return path
 
     def _specimen(self) -> Path:
