@@ -152,7 +152,8 @@ def time_floor(files: list[Path], payloads: list[bytes], recording: bytes,
     import hashlib
     import zlib
 
-    from recordings.import_cli import IMPORT_ZSTD_LEVEL, zstd_compressor
+    from recordings.import_cli import IMPORT_ZSTD_LEVEL
+    from recordings.writer import zstd_compressor
     from recordings.simvitro import ReadBuffer
 
     out = {}
@@ -184,7 +185,8 @@ def time_floor(files: list[Path], payloads: list[bytes], recording: bytes,
 
 def time_levels(folders: list[Path], levels: list[int], tmp: Path) -> list[tuple[int, float, float, int]]:
     """The write phase at each zstd level: (level, wall s, CPU s, recording bytes)."""
-    from recordings.import_cli import zstd_compressor, read_trials, write_simvitro_recording
+    from recordings.import_cli import read_trials, write_simvitro_recording
+    from recordings.writer import zstd_compressor
 
     trials = read_trials([str(f) for f in folders])
     rows = []

@@ -1,8 +1,8 @@
 """``kneerig import simvitro PATH... --out REC.mcap``: simVITRO trials -> one kneerig recording.
 
 The layout written is documented in ``recordings/SIMVITRO.md``. It is the layout of
-:class:`recordings.writer.RecordingWriter` (written by :class:`ParallelChunkWriter`, which
-compresses chunks on threads), so the two sample topics keep their names and carry
+:class:`recordings.writer.RecordingWriter` (written in its parallel mode, which compresses
+chunks on threads), so the two sample topics keep their names and carry
 the imported streams, told apart by their channel ``device`` metadata (``simvitro_jcs``,
 ``simvitro_loads``) and a ``calibration`` record of its own format (so the volts reduction refuses
 it with one line instead of computing from joint coordinates as if they were volts).
@@ -101,393 +101,6 @@ IMPORT_ZSTD_LEVEL = 1
 the writer's default 3 (measured 0.627 vs 0.624 of the raw bytes) at about twice the speed."""
 
 
-def zstd_compressor(level: int) -> Any:
-    """A thread-safe ``bytes -> zstd frame`` at ``level`` (one compressor per thread; the frame
-    records the content size, like ``zstandard.compress``)."""
-    import threading
-
-    import zstandard
-
-    local = threading.local()
-
-    def compress(data: bytes) -> bytes:
-        c = getattr(local, "c", None)
-        if c is None:
-            c = local.c = zstandard.ZstdCompressor(level=level)
-        return c.compress(data)
-
-    return compress
-
-
-_CRC32_POLY = 0xEDB88320  # zlib's CRC-32, reflected
-
-
-def _crc_multmodp(a: int, b: int) -> int:
-    """``a(x) b(x)`` modulo the CRC-32 polynomial (zlib's ``multmodp``; ``a`` nonzero)."""
-    m, p = 1 << 31, 0
-    while True:
-        if a & m:
-            p ^= b
-            if not a & (m - 1):
-                return p
-        m >>= 1
-        b = (b >> 1) ^ _CRC32_POLY if b & 1 else b >> 1
-
-
-_CRC_X2N = [1 << 30]  # x^(2^k) modulo the polynomial
-for _ in range(31):
-    _CRC_X2N.append(_crc_multmodp(_CRC_X2N[-1], _CRC_X2N[-1]))
-
-
-def crc32_combine(crc1: int, crc2: int, len2: int) -> int:
-    """The CRC-32 of ``A + B`` from ``crc1 = crc32(A)``, ``crc2 = crc32(B)`` and ``len(B)``
-    (zlib's ``crc32_combine``, which Python's zlib does not expose)."""
-    p, k, n = 1 << 31, 3, int(len2)  # x^(8 len2)
-    while n:
-        if n & 1:
-            p = _crc_multmodp(_CRC_X2N[k & 31], p)
-        n >>= 1
-        k += 1
-    return _crc_multmodp(p, crc1) ^ crc2
-
-
-def _join(pieces: list[Any], size: int) -> Any:
-    """``b"".join(pieces)`` as a uint8 array: the sample blocks (the bulk) are copied by numpy
-    without the GIL, so the reading thread is not held up while a worker joins a chunk."""
-    import numpy as np
-
-    out = np.empty(size, dtype=np.uint8)
-    at = 0
-    for piece in pieces:
-        n = len(piece)
-        if n >= 4096:
-            out[at:at + n] = np.frombuffer(piece, dtype=np.uint8)
-        else:
-            out.data[at:at + n] = piece
-        at += n
-    if at != size:
-        raise AssertionError(f"chunk pieces hold {at} bytes, expected {size}")
-    return out
-
-
-class ParallelChunkWriter:
-    """What :class:`recordings.writer.RecordingWriter` writes (the same MCAP records in the same
-    order; byte-identical for the same compressor, which a test checks), for a recording written
-    in one go: each closed chunk is joined, CRC'd and compressed on a thread pool (zlib and zstd
-    release the GIL) while the next ones are built, and the chunks are written in order. The
-    chunk and data-section CRCs are kept (each chunk's taken on its worker, combined with
-    :func:`crc32_combine`). No flush log (the import writes a temporary file and renames it
-    into place); ``close`` fsyncs. ``open`` ... ``close`` writes as it goes; ``begin`` ...
-    ``finish`` keeps the compressed chunks until the session's metadata are known.
-
-    ``compress``: ``bytes -> bytes`` zstd frames (default: level :data:`IMPORT_ZSTD_LEVEL`).
-    """
-
-    def __init__(self, path: str | os.PathLike[str], *,
-                 channels: dict[str, tuple[str, tuple[str, ...], tuple[str, ...]]], software: str,
-                 chunk_bytes: int | None = None, compress: Any = None,
-                 workers: int | None = None) -> None:
-        from recordings.writer import DEFAULT_CHUNK_BYTES
-
-        self.path = Path(path)
-        self.channels_spec = channels
-        self.software = software
-        self.chunk_bytes = DEFAULT_CHUNK_BYTES if chunk_bytes is None else int(chunk_bytes)
-        self._compress = compress if compress is not None else zstd_compressor(IMPORT_ZSTD_LEVEL)
-        self._workers = max(1, workers or min(os.cpu_count() or 1, 4))
-        self._file: Any = None
-        self._pool: Any = None
-        self._pos = 0
-        self._crc = 0
-        self._channel_ids: dict[str, int] = {}
-        self._schemas: list[Any] = []
-        self._channels: list[Any] = []
-        self._metadata_indexes: list[Any] = []
-        self._chunk_indexes: list[Any] = []
-        self._pending: Any = None
-        self._counts: dict[int, int] = {}
-        self._n_messages = 0
-        self._t_min = self._t_max = 0
-        self._n_events = 0
-        self._n_chunks = 0
-        self._new_chunk()
-
-    # -- records --------------------------------------------------------------------------
-    @staticmethod
-    def _record_bytes(*records: Any) -> bytes:
-        from mcap.data_stream import RecordBuilder
-
-        rb = RecordBuilder()
-        for r in records:
-            r.write(rb)
-        return rb.end()
-
-    def _failed(self, error: OSError) -> Exception:
-        from kneerig.outputs import staged_target, write_error
-
-        # a command's staged temporary file is named as the output it becomes (--out REC)
-        option, path = staged_target(self.path) or ("recording", str(self.path))
-        return write_error(option, path, error)
-
-    def _write(self, data: bytes | memoryview) -> None:
-        import zlib
-
-        try:
-            self._file.write(data)
-        except OSError as error:
-            raise self._failed(error) from None
-        self._crc = zlib.crc32(data, self._crc)
-        self._pos += len(data)
-
-    def _new_chunk(self) -> None:
-        self._pieces: list[Any] = []
-        self._size = 0
-        self._chunk_messages = 0
-        self._chunk_t0 = self._chunk_t1 = 0
-        self._indexes: dict[int, Any] = {}
-
-    def _add_record(self, data: Any) -> None:
-        self._pieces.append(data)
-        self._size += len(data)
-
-    def _add_message(self, channel_id: int, t_ns: int, sequence: int, head: bytes, data: Any) -> None:
-        import struct
-
-        from mcap.records import MessageIndex
-
-        if self._n_messages == 0:
-            self._t_min = t_ns
-        else:
-            self._t_min = min(t_ns, self._t_min)
-        self._t_max = max(t_ns, self._t_max)
-        self._counts[channel_id] = self._counts.get(channel_id, 0) + 1
-        self._n_messages += 1
-        if self._chunk_messages == 0:
-            self._chunk_t0 = t_ns
-        else:
-            self._chunk_t0 = min(self._chunk_t0, t_ns)
-        self._chunk_t1 = max(self._chunk_t1, t_ns)
-        index = self._indexes.get(channel_id)
-        if index is None:
-            index = self._indexes[channel_id] = MessageIndex(channel_id=channel_id, records=[])
-        index.records.append((t_ns, self._size))
-        self._chunk_messages += 1
-        n = len(head) + len(data)
-        self._add_record(struct.pack("<BQHIQQ", 0x05, 22 + n, channel_id, sequence, t_ns, t_ns))
-        if head:
-            self._add_record(head)
-        self._add_record(data)
-        if self._size > self.chunk_bytes:
-            self._close_chunk()
-
-    def _close_chunk(self) -> None:
-        if self._chunk_messages == 0:
-            return
-        pieces = self._pieces
-        meta = (self._chunk_t0, self._chunk_t1, self._size, list(self._indexes.values()))
-        self._n_chunks += 1
-        self._pending.append((self._pool.submit(self._pack, pieces, meta), meta))
-        self._new_chunk()
-        while self._file is not None and len(self._pending) > 2 * self._workers:
-            self._write_chunk(*self._pending.popleft())  # (after begin(): kept until finish())
-
-    def _pack(self, pieces: list[Any], meta: tuple[int, int, int, list[Any]]) -> tuple[Any, ...]:
-        """On a worker: the chunk record and its message indexes as written, with the CRC-32
-        of those bytes (combined into the data section's by :meth:`_write_chunk`)."""
-        import struct
-        import zlib
-
-        t0, t1, size, indexes = meta
-        data = _join(pieces, size)
-        compressed = self._compress(data)
-        head = struct.pack("<BQQQQIi4sQ", 0x06, 8 + 8 + 8 + 4 + 4 + 4 + 8 + len(compressed),
-                           t0, t1, size, zlib.crc32(data), 4, b"zstd", len(compressed))
-        del data
-        index_offsets, parts, at = [], [], 0
-        for index in indexes:
-            index_offsets.append((index.channel_id, at))
-            b = self._record_bytes(index)
-            parts.append(b)
-            at += len(b)
-        index_bytes = b"".join(parts)
-        crc = zlib.crc32(index_bytes, zlib.crc32(compressed, zlib.crc32(head)))
-        return head, compressed, index_bytes, index_offsets, crc
-
-    def _write_chunk(self, future: Any, meta: tuple[int, int, int, list[Any]]) -> None:
-        from mcap.records import ChunkIndex
-
-        t0, t1, size, _ = meta
-        head, compressed, index_bytes, index_offsets, crc = future.result()
-        start = self._pos
-        n = len(head) + len(compressed) + len(index_bytes)
-        for part in (head, compressed, index_bytes):
-            try:
-                self._file.write(part)
-            except OSError as error:
-                raise self._failed(error) from None
-        self._crc = crc32_combine(self._crc, crc, n)
-        self._pos += n
-        chunk_length = len(head) + len(compressed)
-        index_start = start + chunk_length
-        self._chunk_indexes.append(ChunkIndex(
-            message_start_time=t0, message_end_time=t1, chunk_start_offset=start,
-            chunk_length=chunk_length,
-            message_index_offsets={cid: index_start + at for cid, at in index_offsets},
-            message_index_length=len(index_bytes), compression="zstd",
-            compressed_size=len(compressed), uncompressed_size=size))
-
-    # -- RecordingWriter's interface -------------------------------------------------------
-    def open(self, *, session: dict[str, Any], calibration: dict[str, Any],
-             simulation_truth: dict[str, Any] | None, overwrite: bool) -> None:
-        """Create the file; header, metadata, schemas and channels as RecordingWriter does."""
-        self._create(session=session, calibration=calibration, simulation_truth=simulation_truth,
-                     overwrite=overwrite)
-        self.begin()
-
-    def begin(self) -> None:
-        """Start the records without a file (the schemas and channels open the first chunk):
-        blocks and events can be added and their chunks are compressed meanwhile, and
-        :meth:`finish` writes the file once the session's metadata are known. The bytes are
-        those of :meth:`open` ... :meth:`close` with the same metadata."""
-        from collections import deque
-        from concurrent.futures import ThreadPoolExecutor
-
-        from recordings import recording_format as rf
-
-        self._pool = ThreadPoolExecutor(max_workers=self._workers, thread_name_prefix="kneerig-chunk")
-        self._pending = deque()
-        self._add_schemas_and_channels(rf)
-
-    def finish(self, *, session: dict[str, Any], calibration: dict[str, Any],
-               simulation_truth: dict[str, Any] | None, overwrite: bool) -> None:
-        """After :meth:`begin`: create the file, write its header and metadata, then every
-        chunk, the summary and footer (as :meth:`close`)."""
-        self._create(session=session, calibration=calibration, simulation_truth=simulation_truth,
-                     overwrite=overwrite)
-        self.close()
-
-    def _create(self, *, session: dict[str, Any], calibration: dict[str, Any],
-                simulation_truth: dict[str, Any] | None, overwrite: bool) -> None:
-        import json
-
-        from mcap.records import Header, Metadata, MetadataIndex
-        from mcap.writer import MCAP0_MAGIC
-
-        from recordings import recording_format as rf
-        from recordings.writer import MCAP_PROFILE
-
-        try:
-            self._file = open(self.path, "wb" if overwrite else "xb")
-        except OSError as error:
-            raise self._failed(error) from None
-        self._write(MCAP0_MAGIC)
-        self._write(self._record_bytes(Header(MCAP_PROFILE, self.software)))
-        for name, doc in ((rf.METADATA_SESSION, session), (rf.METADATA_CALIBRATION, calibration),
-                          (rf.METADATA_SIMULATION_TRUTH, simulation_truth)):
-            if doc is not None:
-                b = self._record_bytes(Metadata(name=name, metadata={rf.METADATA_JSON_KEY: json.dumps(doc)}))
-                self._metadata_indexes.append(MetadataIndex(offset=self._pos, length=len(b), name=name))
-                self._write(b)
-
-    def _add_schemas_and_channels(self, rf: Any) -> None:
-        from mcap.records import Schema
-
-        data = rf.file_descriptor_set_bytes()
-        for name in (rf.SAMPLE_BLOCK_SCHEMA, rf.PROTOCOL_EVENT_SCHEMA):
-            schema = Schema(id=len(self._schemas) + 1, data=data, encoding="protobuf", name=name)
-            self._schemas.append(schema)
-            self._add_record(self._record_bytes(schema))
-        for topic in rf.SAMPLE_TOPICS:
-            device, names, units = self.channels_spec[topic]
-            self._add_channel(topic, 1, {rf.CHANNEL_DEVICE_KEY: device, rf.CHANNEL_NAMES_KEY: ",".join(names),
-                                         rf.CHANNEL_UNITS_KEY: ",".join(units)})
-        self._add_channel(rf.TOPIC_EVENTS, 2, {rf.CHANNEL_DEVICE_KEY: "protocol"})
-
-    def _add_channel(self, topic: str, schema_id: int, metadata: dict[str, str]) -> None:
-        from mcap.records import Channel
-
-        channel = Channel(id=len(self._channels) + 1, topic=topic, message_encoding="protobuf",
-                          schema_id=schema_id, metadata=metadata)
-        self._channels.append(channel)
-        self._channel_ids[topic] = channel.id
-        self._add_record(self._record_bytes(channel))
-
-    def write_block(self, topic: str, *, sequence: int, t0_ns: int, period_ns: int, volts: Any) -> None:
-        """One sample block (``volts`` ``(n, c)``), encoded as RecordingWriter.write_block does;
-        the samples are copied once, by the worker that joins the chunk."""
-        from recordings import recording_format as rf
-
-        head, samples = rf.encode_sample_block_parts(sequence=sequence, t0_ns=t0_ns,
-                                                     period_ns=period_ns, volts=volts)
-        self._add_message(self._channel_ids[topic], t0_ns, sequence, head, samples)
-
-    def write_event(self, event: Any) -> None:
-        from recordings import recording_format as rf
-
-        self._add_message(self._channel_ids[rf.TOPIC_EVENTS], event.t_ns, self._n_events, b"",
-                          rf.encode_event(event))
-        self._n_events += 1
-
-    def close(self) -> None:
-        """The last chunk, data end, summary and footer (as mcap's ``Writer.finish``); fsync."""
-        import struct
-        import zlib
-
-        from mcap.opcode import Opcode
-        from mcap.records import DataEnd, Footer, Statistics, SummaryOffset
-        from mcap.writer import MCAP0_MAGIC
-
-        self._close_chunk()
-        while self._pending:
-            self._write_chunk(*self._pending.popleft())
-        self._pool.shutdown()
-        self._write(self._record_bytes(DataEnd(self._crc)))
-        summary_start = self._pos
-        parts: list[bytes] = []
-        offsets = []
-        at = 0
-        stats = Statistics(message_count=self._n_messages, schema_count=len(self._schemas),
-                           channel_count=len(self._channels), attachment_count=0,
-                           metadata_count=len(self._metadata_indexes), chunk_count=self._n_chunks,
-                           message_start_time=self._t_min, message_end_time=self._t_max,
-                           channel_message_counts=dict(self._counts))
-        for opcode, records in ((Opcode.SCHEMA, self._schemas), (Opcode.CHANNEL, self._channels),
-                                (Opcode.STATISTICS, [stats]), (Opcode.CHUNK_INDEX, self._chunk_indexes),
-                                (Opcode.ATTACHMENT_INDEX, []), (Opcode.METADATA_INDEX, self._metadata_indexes)):
-            b = self._record_bytes(*records)
-            offsets.append(SummaryOffset(group_opcode=opcode, group_start=summary_start + at,
-                                         group_length=len(b)))
-            parts.append(b)
-            at += len(b)
-        summary_offset_start = summary_start + at
-        parts.append(self._record_bytes(*offsets))
-        summary = b"".join(parts)
-        crc = zlib.crc32(summary)
-        crc = zlib.crc32(struct.pack("<BQQQ", Opcode.FOOTER, 20, summary_start, summary_offset_start), crc)
-        self._write(summary)
-        self._write(self._record_bytes(Footer(summary_start=summary_start,
-                                              summary_offset_start=summary_offset_start, summary_crc=crc)))
-        self._write(MCAP0_MAGIC)
-        try:
-            self._file.flush()
-            os.fsync(self._file.fileno())
-            self._file.close()
-        except OSError as error:
-            raise self._failed(error) from None
-
-    def abandon(self) -> None:
-        """Stop the pool and close the file without finishing it."""
-        if self._pool is not None:
-            for future, _ in self._pending or ():
-                future.cancel()
-            self._pool.shutdown()
-        if self._file is not None:
-            try:
-                self._file.close()
-            except OSError:
-                pass
-
-
 def _load_columns(with_commanded: bool) -> tuple[tuple[str, ...], tuple[str, ...]]:
     """The load topic's column names and units (measured [+ commanded])."""
     cols = LOAD_COLUMNS + (tuple(f"commanded_{c}" for c in LOAD_COLUMNS) if with_commanded else ())
@@ -499,11 +112,14 @@ def _new_writer(path: str | os.PathLike[str], *, with_commanded: bool, chunk_byt
     from recordings import recording_format as rf
     from kneerig import __version__
 
+    from recordings.writer import RecordingWriter, zstd_compressor
+
     load_cols, load_units = _load_columns(with_commanded)
-    return ParallelChunkWriter(path, channels={
+    return RecordingWriter(path, channels={
         rf.TOPIC_ISL: (DEVICE_JCS, JCS_COLUMNS, JCS_UNITS),
         rf.TOPIC_LOADCELL: (DEVICE_LOADS, load_cols, load_units)},
-        software=f"kneerig {__version__}", chunk_bytes=chunk_bytes, compress=compress,
+        software=f"kneerig {__version__}", chunk_bytes=chunk_bytes, parallel=True,
+        compress=compress if compress is not None else zstd_compressor(IMPORT_ZSTD_LEVEL),
         workers=workers)
 
 
@@ -626,7 +242,8 @@ def write_simvitro_recording(trials: Sequence[Any], path: str | os.PathLike[str]
                              chunk_bytes: int | None = None, compress: Any = None,
                              workers: int | None = None) -> dict[str, Any]:
     """Write imported trials to one recording (atomically: a temporary file renamed into place)
-    with :class:`ParallelChunkWriter` (``compress``, ``workers``: its options).
+    with :class:`recordings.writer.RecordingWriter`'s parallel mode (``compress``, ``workers``:
+    its options; ``compress`` defaults to zstd level :data:`IMPORT_ZSTD_LEVEL`).
     :class:`SimVitroImport` writes the same bytes while it reads the trials.
 
     Returns a summary ``{"path", "trials", "samples", "holds", "warnings"}``.
@@ -920,6 +537,6 @@ def run_import_simvitro(args: argparse.Namespace) -> int:
     return 0
 
 
-__all__ = ["register", "write_simvitro_recording", "SimVitroImport", "read_trials", "ParallelChunkWriter", "zstd_compressor",
+__all__ = ["register", "write_simvitro_recording", "SimVitroImport", "read_trials",
            "IMPORT_ZSTD_LEVEL", "run_import_simvitro", "IMPORT_FORMAT",
            "CALIBRATION_FORMAT", "DEVICE_JCS", "DEVICE_LOADS", "JCS_COLUMNS", "LOAD_COLUMNS"]

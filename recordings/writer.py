@@ -13,6 +13,19 @@ each flush one JSON line is appended (and fsynced) to the sidecar ``PATH.flushlo
 
 Any ``OSError`` on the sink becomes :class:`~kneerig.errors.AcquisitionError` (a lost sink is
 fatal); the writer then refuses further writes.
+
+Two modes, the same records in the same order (byte-identical for the same compressor):
+
+* live (the default): mcap's ``Writer``; chunks compressed as they close, flushes, fsyncs and the
+  flush log above (acquisition, simulation);
+* ``parallel=True``: for a recording written in one go (an import). Each closed chunk is joined,
+  CRC'd and compressed on a thread pool (zlib and zstd release the GIL) while the next ones are
+  built, and the chunks are written in order (:class:`_ParallelChunks`). The chunk and
+  data-section CRCs are kept (each chunk's taken on its worker, combined with
+  :func:`crc32_combine`). No flush log and no :meth:`RecordingWriter.flush`; ``close`` fsyncs.
+  :meth:`RecordingWriter.begin` ... :meth:`RecordingWriter.finish` keeps the compressed chunks
+  until the session's metadata are known. An ``OSError`` names the output
+  (:func:`kneerig.outputs.write_error`).
 """
 
 from __future__ import annotations
@@ -55,11 +68,24 @@ class RecordingWriter:
         Maximum acquisition time between flushes (s).
     software
         Library string of the MCAP header.
+    parallel
+        The parallel mode (see the module docstring).
+    workers
+        Compression threads of the parallel mode (default: the CPUs, at most 4).
+    compress
+        ``bytes -> bytes`` zstd frames of the parallel mode (thread-safe; default
+        ``zstandard.compress``, the live mode's compressor; see :func:`zstd_compressor`).
     """
 
     def __init__(self, path: str | os.PathLike[str], *, channels: dict[str, tuple[str, tuple[str, ...], tuple[str, ...]]],
                  flush_interval_s: float = 2.0, software: str = "kneerig",
-                 chunk_bytes: int = DEFAULT_CHUNK_BYTES, keep_flushlog: bool = False) -> None:
+                 chunk_bytes: int | None = DEFAULT_CHUNK_BYTES, keep_flushlog: bool = False,
+                 parallel: bool = False, workers: int | None = None, compress: Any = None) -> None:
+        if chunk_bytes is None:
+            chunk_bytes = DEFAULT_CHUNK_BYTES
+        self.parallel = bool(parallel)
+        self.workers = max(1, workers or min(os.cpu_count() or 1, 4))
+        self._compress = compress
         self.path = Path(path)
         self.channels_spec = channels
         self.flush_interval_ns = int(round(flush_interval_s * 1e9))
@@ -84,8 +110,14 @@ class RecordingWriter:
         return self._broken is not None
 
     # ----------------------------------------------------------------------------------------
-    def _sink_failed(self, error: OSError, doing: str) -> AcquisitionError:
+    def _sink_failed(self, error: OSError, doing: str) -> Exception:
         self._broken = f"cannot write {self.path} ({doing}): {error.strerror or error}"
+        if self.parallel:
+            from kneerig.outputs import staged_target, write_error
+
+            # a command's staged temporary file is named as the output it becomes (--out REC)
+            option, path = staged_target(self.path) or ("recording", str(self.path))
+            return write_error(option, path, error)
         return AcquisitionError(self._broken + "; acquisition stopped")
 
     def _check(self) -> None:
@@ -97,45 +129,95 @@ class RecordingWriter:
     def open(self, *, session: dict[str, Any], calibration: dict[str, Any],
              simulation_truth: dict[str, Any] | None, overwrite: bool) -> None:
         """Create the file and write header, metadata, schemas and channels."""
-        from mcap.writer import CompressionType, Writer
+        self._create_file(overwrite)
+        try:
+            self._mcap = self._new_records(self._file)
+            self._start(session, calibration, simulation_truth)
+            self._register_channels()
+            if not self.parallel:
+                self._log = open(flushlog_path(self.path), "w", encoding="utf-8")
+        except OSError as error:
+            raise self._sink_failed(error, "header") from None
 
+    def begin(self) -> None:
+        """Parallel mode: start the records without a file (the schemas and channels open the
+        first chunk); blocks and events can be added and their chunks are compressed meanwhile,
+        and :meth:`finish` writes the file once the session's metadata are known. The bytes are
+        those of :meth:`open` ... :meth:`close` with the same metadata."""
+        if not self.parallel:
+            raise ValueError("begin/finish need the parallel mode")
+        self._mcap = self._new_records(None)
+        self._register_channels()
+
+    def finish(self, *, session: dict[str, Any], calibration: dict[str, Any],
+               simulation_truth: dict[str, Any] | None, overwrite: bool) -> None:
+        """After :meth:`begin`: create the file (at :attr:`path`), write its header and
+        metadata, then every chunk, the summary and footer (as :meth:`close`)."""
+        self._check()
+        self._create_file(overwrite)
+        try:
+            self._mcap.attach(self._file)
+            self._start(session, calibration, simulation_truth)
+        except OSError as error:
+            raise self._sink_failed(error, "header") from None
+        self.close()
+
+    def _create_file(self, overwrite: bool) -> None:
         try:
             self._file = open(self.path, "wb" if overwrite else "xb")
         except OSError as error:
             raise self._sink_failed(error, "open") from None
-        try:
-            self._mcap = Writer(self._file, chunk_size=self.chunk_bytes,
-                                compression=CompressionType.ZSTD, enable_crcs=True,
-                                enable_data_crcs=True)
-            self._mcap.start(profile=MCAP_PROFILE, library=self.software)
-            for name, doc in ((rf.METADATA_SESSION, session), (rf.METADATA_CALIBRATION, calibration),
-                              (rf.METADATA_SIMULATION_TRUTH, simulation_truth)):
-                if doc is not None:
-                    self._mcap.add_metadata(name, {rf.METADATA_JSON_KEY: json.dumps(doc)})
-            data = rf.file_descriptor_set_bytes()
-            sb = self._mcap.register_schema(rf.SAMPLE_BLOCK_SCHEMA, "protobuf", data)
-            ev = self._mcap.register_schema(rf.PROTOCOL_EVENT_SCHEMA, "protobuf", data)
-            for topic in rf.SAMPLE_TOPICS:
-                device, names, units = self.channels_spec[topic]
-                self._channel_ids[topic] = self._mcap.register_channel(
-                    topic, "protobuf", sb, {rf.CHANNEL_DEVICE_KEY: device,
-                                            rf.CHANNEL_NAMES_KEY: ",".join(names),
-                                            rf.CHANNEL_UNITS_KEY: ",".join(units)})
-            self._channel_ids[rf.TOPIC_EVENTS] = self._mcap.register_channel(
-                rf.TOPIC_EVENTS, "protobuf", ev, {rf.CHANNEL_DEVICE_KEY: "protocol"})
-            self._log = open(flushlog_path(self.path), "w", encoding="utf-8")
-        except OSError as error:
-            raise self._sink_failed(error, "header") from None
+
+    def _new_records(self, file: Any) -> Any:
+        """The MCAP record writer of this mode (both take mcap ``Writer``'s calls)."""
+        if self.parallel:
+            import zstandard
+
+            return _ParallelChunks(file, chunk_size=self.chunk_bytes, workers=self.workers,
+                                   compress=self._compress or zstandard.compress)
+        from mcap.writer import CompressionType, Writer
+
+        return Writer(file, chunk_size=self.chunk_bytes, compression=CompressionType.ZSTD,
+                      enable_crcs=True, enable_data_crcs=True)
+
+    def _start(self, session: dict[str, Any], calibration: dict[str, Any],
+               simulation_truth: dict[str, Any] | None) -> None:
+        """The header and the metadata records, first in the file."""
+        self._mcap.start(profile=MCAP_PROFILE, library=self.software)
+        for name, doc in ((rf.METADATA_SESSION, session), (rf.METADATA_CALIBRATION, calibration),
+                          (rf.METADATA_SIMULATION_TRUTH, simulation_truth)):
+            if doc is not None:
+                self._mcap.add_metadata(name, {rf.METADATA_JSON_KEY: json.dumps(doc)})
+
+    def _register_channels(self) -> None:
+        """The two schemas and the three channels (the first records of the first chunk)."""
+        data = rf.file_descriptor_set_bytes()
+        sb = self._mcap.register_schema(rf.SAMPLE_BLOCK_SCHEMA, "protobuf", data)
+        ev = self._mcap.register_schema(rf.PROTOCOL_EVENT_SCHEMA, "protobuf", data)
+        for topic in rf.SAMPLE_TOPICS:
+            device, names, units = self.channels_spec[topic]
+            self._channel_ids[topic] = self._mcap.register_channel(
+                topic, "protobuf", sb, {rf.CHANNEL_DEVICE_KEY: device,
+                                        rf.CHANNEL_NAMES_KEY: ",".join(names),
+                                        rf.CHANNEL_UNITS_KEY: ",".join(units)})
+        self._channel_ids[rf.TOPIC_EVENTS] = self._mcap.register_channel(
+            rf.TOPIC_EVENTS, "protobuf", ev, {rf.CHANNEL_DEVICE_KEY: "protocol"})
 
     def write_block(self, topic: str, *, sequence: int, t0_ns: int, period_ns: int,
                     volts: np.ndarray) -> None:
-        """One sample block (``volts`` ``(n, 6)`` V)."""
+        """One sample block (``volts`` ``(n, c)``; V for a rig). In the parallel mode the
+        samples are copied once, by the worker that joins the chunk."""
         self._check()
-        data = rf.encode_sample_block(sequence=sequence, t0_ns=t0_ns, period_ns=period_ns,
-                                      volts=volts)
         try:
-            self._mcap.add_message(self._channel_ids[topic], log_time=t0_ns, data=data,
-                                   publish_time=t0_ns, sequence=sequence)
+            if self.parallel:
+                head, samples = rf.encode_sample_block_parts(sequence=sequence, t0_ns=t0_ns,
+                                                             period_ns=period_ns, volts=volts)
+                self._mcap.add_message_parts(self._channel_ids[topic], t0_ns, sequence, head, samples)
+            else:
+                data = rf.encode_sample_block(sequence=sequence, t0_ns=t0_ns, period_ns=period_ns,
+                                              volts=volts)
+                self._mcap.add_message(self._channel_ids[topic], log_time=t0_ns, data=data,
+                                       publish_time=t0_ns, sequence=sequence)
         except OSError as error:
             raise self._sink_failed(error, "sample block") from None
         c = self._counts[topic]
@@ -173,6 +255,8 @@ class RecordingWriter:
         interval.
         """
         self._check()
+        if self.parallel:
+            raise ValueError("the parallel mode writes in one go: no flush")
         if self._syncer is None:
             self._syncer = _Syncer(self._file, self._log)
         self._raise_sync_failure()
@@ -226,11 +310,14 @@ class RecordingWriter:
                     pass
 
     def abandon(self) -> None:
-        """Close the file handles without finishing (after a fatal sink error)."""
+        """Close the file handles without finishing (after a fatal sink error); in the parallel
+        mode, stop the compression threads first."""
         try:
             self._stop_syncer()
         except AcquisitionError:
             pass
+        if isinstance(self._mcap, _ParallelChunks):
+            self._mcap.abandon()
         for handle in (self._file, self._log):
             try:
                 if handle is not None:
@@ -298,4 +385,307 @@ class _Syncer:
                 return
 
 
-__all__ = ["RecordingWriter", "flushlog_path", "rig_channels", "MCAP_PROFILE"]
+def zstd_compressor(level: int) -> Any:
+    """A thread-safe ``bytes -> zstd frame`` at ``level`` (one compressor per thread; the frame
+    records the content size, like ``zstandard.compress``)."""
+    import threading
+
+    import zstandard
+
+    local = threading.local()
+
+    def compress(data: bytes) -> bytes:
+        c = getattr(local, "c", None)
+        if c is None:
+            c = local.c = zstandard.ZstdCompressor(level=level)
+        return c.compress(data)
+
+    return compress
+
+
+_CRC32_POLY = 0xEDB88320  # zlib's CRC-32, reflected
+
+
+def _crc_multmodp(a: int, b: int) -> int:
+    """``a(x) b(x)`` modulo the CRC-32 polynomial (zlib's ``multmodp``; ``a`` nonzero)."""
+    m, p = 1 << 31, 0
+    while True:
+        if a & m:
+            p ^= b
+            if not a & (m - 1):
+                return p
+        m >>= 1
+        b = (b >> 1) ^ _CRC32_POLY if b & 1 else b >> 1
+
+
+_CRC_X2N = [1 << 30]  # x^(2^k) modulo the polynomial
+for _ in range(31):
+    _CRC_X2N.append(_crc_multmodp(_CRC_X2N[-1], _CRC_X2N[-1]))
+
+
+def crc32_combine(crc1: int, crc2: int, len2: int) -> int:
+    """The CRC-32 of ``A + B`` from ``crc1 = crc32(A)``, ``crc2 = crc32(B)`` and ``len(B)``
+    (zlib's ``crc32_combine``, which Python's zlib does not expose)."""
+    p, k, n = 1 << 31, 3, int(len2)  # x^(8 len2)
+    while n:
+        if n & 1:
+            p = _crc_multmodp(_CRC_X2N[k & 31], p)
+        n >>= 1
+        k += 1
+    return _crc_multmodp(p, crc1) ^ crc2
+
+
+def _join(pieces: list[Any], size: int) -> Any:
+    """``b"".join(pieces)`` as a uint8 array: the sample blocks (the bulk) are copied by numpy
+    without the GIL, so the reading thread is not held up while a worker joins a chunk."""
+    import numpy as np
+
+    out = np.empty(size, dtype=np.uint8)
+    at = 0
+    for piece in pieces:
+        n = len(piece)
+        if n >= 4096:
+            out[at:at + n] = np.frombuffer(piece, dtype=np.uint8)
+        else:
+            out.data[at:at + n] = piece
+        at += n
+    if at != size:
+        raise AssertionError(f"chunk pieces hold {at} bytes, expected {size}")
+    return out
+
+
+class _ParallelChunks:
+    """The parallel mode's MCAP records: the calls :class:`RecordingWriter` makes of mcap's
+    ``Writer`` (``start``, ``add_metadata``, ``register_schema``, ``register_channel``,
+    ``add_message``, ``finish``) writing the same records, with each closed chunk joined, CRC'd
+    and compressed on a thread pool and written in order. ``file`` may be ``None`` until
+    :meth:`attach` (the chunks are kept meanwhile)."""
+
+    def __init__(self, file: Any, *, chunk_size: int, workers: int, compress: Any) -> None:
+        from collections import deque
+        from concurrent.futures import ThreadPoolExecutor
+
+        self._file = file
+        self.chunk_size = int(chunk_size)
+        self._compress = compress
+        self._workers = workers
+        self._pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="kneerig-chunk")
+        self._pending: deque[tuple[Any, tuple[int, int, int, list[Any]]]] = deque()
+        self._pos = 0
+        self._crc = 0
+        self._schemas: list[Any] = []
+        self._channels: list[Any] = []
+        self._metadata_indexes: list[Any] = []
+        self._chunk_indexes: list[Any] = []
+        self._counts: dict[int, int] = {}
+        self._n_messages = 0
+        self._t_min = self._t_max = 0
+        self._n_chunks = 0
+        self._new_chunk()
+
+    # -- records --------------------------------------------------------------------------
+    @staticmethod
+    def _record_bytes(*records: Any) -> bytes:
+        from mcap.data_stream import RecordBuilder
+
+        rb = RecordBuilder()
+        for r in records:
+            r.write(rb)
+        return rb.end()
+
+    def _write(self, data: bytes | memoryview) -> None:
+        import zlib
+
+        self._file.write(data)
+        self._crc = zlib.crc32(data, self._crc)
+        self._pos += len(data)
+
+    def _new_chunk(self) -> None:
+        self._pieces: list[Any] = []
+        self._size = 0
+        self._chunk_messages = 0
+        self._chunk_t0 = self._chunk_t1 = 0
+        self._indexes: dict[int, Any] = {}
+
+    def _add_record(self, data: Any) -> None:
+        self._pieces.append(data)
+        self._size += len(data)
+
+    def _close_chunk(self) -> None:
+        if self._chunk_messages == 0:
+            return
+        pieces = self._pieces
+        meta = (self._chunk_t0, self._chunk_t1, self._size, list(self._indexes.values()))
+        self._n_chunks += 1
+        self._pending.append((self._pool.submit(self._pack, pieces, meta), meta))
+        self._new_chunk()
+        while self._file is not None and len(self._pending) > 2 * self._workers:
+            self._write_chunk(*self._pending.popleft())  # (without a file: kept until attach)
+
+    def _pack(self, pieces: list[Any], meta: tuple[int, int, int, list[Any]]) -> tuple[Any, ...]:
+        """On a worker: the chunk record and its message indexes as written, with the CRC-32
+        of those bytes (combined into the data section's by :meth:`_write_chunk`)."""
+        import struct
+        import zlib
+
+        t0, t1, size, indexes = meta
+        data = _join(pieces, size)
+        compressed = self._compress(data)
+        head = struct.pack("<BQQQQIi4sQ", 0x06, 8 + 8 + 8 + 4 + 4 + 4 + 8 + len(compressed),
+                           t0, t1, size, zlib.crc32(data), 4, b"zstd", len(compressed))
+        del data
+        index_offsets, parts, at = [], [], 0
+        for index in indexes:
+            index_offsets.append((index.channel_id, at))
+            b = self._record_bytes(index)
+            parts.append(b)
+            at += len(b)
+        index_bytes = b"".join(parts)
+        crc = zlib.crc32(index_bytes, zlib.crc32(compressed, zlib.crc32(head)))
+        return head, compressed, index_bytes, index_offsets, crc
+
+    def _write_chunk(self, future: Any, meta: tuple[int, int, int, list[Any]]) -> None:
+        from mcap.records import ChunkIndex
+
+        t0, t1, size, _ = meta
+        head, compressed, index_bytes, index_offsets, crc = future.result()
+        start = self._pos
+        n = len(head) + len(compressed) + len(index_bytes)
+        for part in (head, compressed, index_bytes):
+            self._file.write(part)
+        self._crc = crc32_combine(self._crc, crc, n)
+        self._pos += n
+        chunk_length = len(head) + len(compressed)
+        index_start = start + chunk_length
+        self._chunk_indexes.append(ChunkIndex(
+            message_start_time=t0, message_end_time=t1, chunk_start_offset=start,
+            chunk_length=chunk_length,
+            message_index_offsets={cid: index_start + at for cid, at in index_offsets},
+            message_index_length=len(index_bytes), compression="zstd",
+            compressed_size=len(compressed), uncompressed_size=size))
+
+    # -- mcap Writer's calls ----------------------------------------------------------------
+    def attach(self, file: Any) -> None:
+        """The file the records go to (after a start without one)."""
+        self._file = file
+
+    def start(self, *, profile: str, library: str) -> None:
+        from mcap.records import Header
+        from mcap.writer import MCAP0_MAGIC
+
+        self._write(MCAP0_MAGIC)
+        self._write(self._record_bytes(Header(profile, library)))
+
+    def add_metadata(self, name: str, data: dict[str, str]) -> None:
+        from mcap.records import Metadata, MetadataIndex
+
+        b = self._record_bytes(Metadata(name=name, metadata=data))
+        self._metadata_indexes.append(MetadataIndex(offset=self._pos, length=len(b), name=name))
+        self._write(b)
+
+    def register_schema(self, name: str, encoding: str, data: bytes) -> int:
+        from mcap.records import Schema
+
+        schema = Schema(id=len(self._schemas) + 1, data=data, encoding=encoding, name=name)
+        self._schemas.append(schema)
+        self._add_record(self._record_bytes(schema))
+        return schema.id
+
+    def register_channel(self, topic: str, message_encoding: str, schema_id: int,
+                         metadata: dict[str, str]) -> int:
+        from mcap.records import Channel
+
+        channel = Channel(id=len(self._channels) + 1, topic=topic, message_encoding=message_encoding,
+                          schema_id=schema_id, metadata=metadata)
+        self._channels.append(channel)
+        self._add_record(self._record_bytes(channel))
+        return channel.id
+
+    def add_message(self, channel_id: int, *, log_time: int, data: bytes, publish_time: int,
+                    sequence: int = 0) -> None:
+        if publish_time != log_time:
+            raise ValueError("the parallel mode writes publish_time = log_time")
+        self.add_message_parts(channel_id, log_time, sequence, b"", data)
+
+    def add_message_parts(self, channel_id: int, t_ns: int, sequence: int, head: bytes,
+                          data: Any) -> None:
+        """One message whose data are ``head + data`` (not joined here: by the worker)."""
+        import struct
+
+        from mcap.records import MessageIndex
+
+        if self._n_messages == 0:
+            self._t_min = t_ns
+        else:
+            self._t_min = min(t_ns, self._t_min)
+        self._t_max = max(t_ns, self._t_max)
+        self._counts[channel_id] = self._counts.get(channel_id, 0) + 1
+        self._n_messages += 1
+        if self._chunk_messages == 0:
+            self._chunk_t0 = t_ns
+        else:
+            self._chunk_t0 = min(self._chunk_t0, t_ns)
+        self._chunk_t1 = max(self._chunk_t1, t_ns)
+        index = self._indexes.get(channel_id)
+        if index is None:
+            index = self._indexes[channel_id] = MessageIndex(channel_id=channel_id, records=[])
+        index.records.append((t_ns, self._size))
+        self._chunk_messages += 1
+        n = len(head) + len(data)
+        self._add_record(struct.pack("<BQHIQQ", 0x05, 22 + n, channel_id, sequence, t_ns, t_ns))
+        if head:
+            self._add_record(head)
+        self._add_record(data)
+        if self._size > self.chunk_size:
+            self._close_chunk()
+
+    def finish(self) -> None:
+        """The last chunk, data end, summary and footer (as mcap's ``Writer.finish``)."""
+        import struct
+        import zlib
+
+        from mcap.opcode import Opcode
+        from mcap.records import DataEnd, Footer, Statistics, SummaryOffset
+        from mcap.writer import MCAP0_MAGIC
+
+        self._close_chunk()
+        while self._pending:
+            self._write_chunk(*self._pending.popleft())
+        self._pool.shutdown()
+        self._write(self._record_bytes(DataEnd(self._crc)))
+        summary_start = self._pos
+        parts: list[bytes] = []
+        offsets = []
+        at = 0
+        stats = Statistics(message_count=self._n_messages, schema_count=len(self._schemas),
+                           channel_count=len(self._channels), attachment_count=0,
+                           metadata_count=len(self._metadata_indexes), chunk_count=self._n_chunks,
+                           message_start_time=self._t_min, message_end_time=self._t_max,
+                           channel_message_counts=dict(self._counts))
+        for opcode, records in ((Opcode.SCHEMA, self._schemas), (Opcode.CHANNEL, self._channels),
+                                (Opcode.STATISTICS, [stats]), (Opcode.CHUNK_INDEX, self._chunk_indexes),
+                                (Opcode.ATTACHMENT_INDEX, []), (Opcode.METADATA_INDEX, self._metadata_indexes)):
+            b = self._record_bytes(*records)
+            offsets.append(SummaryOffset(group_opcode=opcode, group_start=summary_start + at,
+                                         group_length=len(b)))
+            parts.append(b)
+            at += len(b)
+        summary_offset_start = summary_start + at
+        parts.append(self._record_bytes(*offsets))
+        summary = b"".join(parts)
+        crc = zlib.crc32(summary)
+        crc = zlib.crc32(struct.pack("<BQQQ", Opcode.FOOTER, 20, summary_start, summary_offset_start), crc)
+        self._write(summary)
+        self._write(self._record_bytes(Footer(summary_start=summary_start,
+                                              summary_offset_start=summary_offset_start, summary_crc=crc)))
+        self._write(MCAP0_MAGIC)
+
+    def abandon(self) -> None:
+        """Stop the pool (queued chunks cancelled); the caller closes the file."""
+        for future, _ in self._pending:
+            future.cancel()
+        self._pool.shutdown()
+
+__all__ = ["RecordingWriter", "flushlog_path", "rig_channels", "MCAP_PROFILE", "zstd_compressor",
+           "crc32_combine"]
+

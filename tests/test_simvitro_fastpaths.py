@@ -112,23 +112,25 @@ def _chunks(path):
 
 
 def test_parallel_chunk_writer_writes_the_recording_writers_bytes(three_trials, tmp_path, monkeypatch):
-    """With RecordingWriter's compressor (zstandard.compress) ParallelChunkWriter writes the same
-    bytes as RecordingWriter given the same records: several chunks, two workers."""
+    """With the live mode's compressor (zstandard.compress) RecordingWriter's parallel mode writes
+    the same bytes as its live mode given the same records: several chunks, two workers."""
     import zstandard
 
-    from recordings import import_cli
-    from recordings.writer import RecordingWriter
+    from recordings import import_cli, writer
 
     kw = dict(overwrite=True, chunk_bytes=4096, block_samples=40)
     fast = tmp_path / "fast.mcap"
     import_cli.write_simvitro_recording(three_trials, fast, compress=zstandard.compress, workers=2, **kw)
 
-    def recording_writer(path, *, channels, software, chunk_bytes, compress, workers):
-        return RecordingWriter(path, channels=channels, software=software, chunk_bytes=chunk_bytes)
+    live = writer.RecordingWriter
+
+    def recording_writer(path, *, parallel, compress, workers, **options):
+        assert parallel  # the import writes in the parallel mode
+        return live(path, **options)
 
     ref = tmp_path / "ref.mcap"
     with monkeypatch.context() as m:
-        m.setattr(import_cli, "ParallelChunkWriter", recording_writer)
+        m.setattr(writer, "RecordingWriter", recording_writer)
         import_cli.write_simvitro_recording(three_trials, ref, **kw)
     assert len(_chunks(ref)) > 5
     assert fast.read_bytes() == ref.read_bytes()
@@ -165,7 +167,7 @@ def test_default_compression_changes_only_the_compressed_bytes(three_trials, tmp
 def test_crc32_combine_is_the_crc_of_the_concatenation(n1, n2):
     import zlib
 
-    from recordings.import_cli import crc32_combine
+    from recordings.writer import crc32_combine
 
     rng = np.random.default_rng(n1 + n2)
     a, b = rng.bytes(n1), rng.bytes(n2)
@@ -322,7 +324,7 @@ def test_a_failed_write_is_one_line_and_leaves_nothing(tmp_path, monkeypatch, ca
     import os
 
     from kneerig.cli import main
-    from recordings import import_cli
+    from recordings import writer
 
     folder, _ = fx.write_trial(tmp_path, "t", fx.FixtureKnee(), 0.0, "AP", hold_s=0.6, ramp_s=0.2)
     out_dir = tmp_path / "out"
@@ -341,7 +343,7 @@ def test_a_failed_write_is_one_line_and_leaves_nothing(tmp_path, monkeypatch, ca
         def __getattr__(self, name):
             return getattr(self.f, name)
 
-    monkeypatch.setattr(import_cli, "open", lambda path, mode: FillsUp(open(path, mode)), raising=False)
+    monkeypatch.setattr(writer, "open", lambda path, mode: FillsUp(open(path, mode)), raising=False)
     capsys.readouterr()
     code = main(["import", "simvitro", str(folder), "--out", str(out_dir / "x.mcap")])
     err = capsys.readouterr().err.strip().splitlines()
