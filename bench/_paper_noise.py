@@ -2,7 +2,7 @@
 
 Each seed: ``kneerig simulate`` in-process (the CLI's own handler, ``--noise paper``, a low
 ``--rate``: the measured windows average fewer samples than at 1 kHz, so the ISL noise per
-observation is larger than a 1 kHz recording's), then :func:`reduction.measure.scan_recording`
+observation is larger than a 1 kHz recording's), then :func:`reduction.measure.measure_recording`
 with the identify defaults. Cached as one ``.npz`` per (rate, seed) under ``--cache``.
 """
 
@@ -36,7 +36,7 @@ def observations(seed: int, *, rate: float, cache: Path) -> dict[str, np.ndarray
         return dict(np.load(f))
     from kneerig.cli import main
     from reduction.identify import IdentifyOptions
-    from reduction.measure import scan_recording
+    from reduction.measure import measure_recording
 
     with tempfile.TemporaryDirectory() as tmp:
         spec = os.path.join(tmp, "knee.json")
@@ -50,7 +50,7 @@ def observations(seed: int, *, rate: float, cache: Path) -> dict[str, np.ndarray
         with open(rec, "rb") as fh:
             truth = next(json.loads(m.metadata["json"]) for m in make_reader(fh).iter_metadata()
                          if m.name == "simulation_truth")
-        m = scan_recording(rec, options=IdentifyOptions(method="lsq").measure_options())
+        m = measure_recording(rec, options=IdentifyOptions(method="lsq").measure_options())
         from reduction.observations import series_observations
 
         out: dict[str, np.ndarray] = {}

@@ -15,7 +15,7 @@ import os
 import tempfile
 import time
 
-from recordings.reader import scan_recording
+from recordings.reader import read_events
 from kneerig.cli import main as kneerig_main
 
 
@@ -32,7 +32,7 @@ def run_bench(*, hold_s: float, rate: float, out: str | None) -> dict[str, float
     if code != 0:
         raise SystemExit(f"simulate failed with exit code {code}")
     size = os.path.getsize(out)
-    rep, _ = scan_recording(out)
+    rep, _ = read_events(out)
     recorded_s = rep.topics["/isl/potentiometers"].samples / rate
     result = {"wall_s": wall, "recorded_s": recorded_s, "ratio": recorded_s / wall,
               "file_MB": size / 1e6, "MB_per_hour": size / 1e6 * 3600 / recorded_s}

@@ -3,7 +3,7 @@
 A held-out knee (``bench/_paper_noise.py``: specimen 0 of ``draw_cohort(1, seed=4242)``, not the
 paper's knee) is recorded by ``kneerig simulate --noise paper --rate RATE --settle-s 10`` in
 process for each seed (the full protocol otherwise: two series x six loads x three repeats);
-each recording is scanned once (``reduction.measure.scan_recording``) and its observations
+each recording is scanned once (``reduction.measure.measure_recording``) and its observations
 cached, so the candidates below are compared on identical data.
 
 Candidates for the standard errors of K (the ACL-cut joint; K_knee = K_joint - K_layer with a

@@ -440,12 +440,17 @@ def read_header(path: str | os.PathLike[str], *, include_simulation_truth: bool 
     )
 
 
-def scan_recording(path: str | os.PathLike[str], *, validate_crcs: bool = True
-                   ) -> tuple[ReadReport, list[rf.ProtocolEvent]]:
+def read_events(path: str | os.PathLike[str], *, validate_crcs: bool = True
+                ) -> tuple[ReadReport, list[rf.ProtocolEvent]]:
     """One full pass: the :class:`ReadReport` and all protocol events (samples are not kept)."""
     reader = RecordingReader(path, validate_crcs=validate_crcs)
     events = [item for item in reader if isinstance(item, rf.ProtocolEvent)]
     return reader.report, events
+
+
+scan_recording = read_events
+"""The former name of :func:`read_events`, kept only while ``tests/helpers.py`` still imports it
+(not exported; :func:`reduction.measure.measure_recording` is the measuring pass)."""
 
 
 def times_s(block: rf.SampleBlock, session_start_ns: int) -> np.ndarray:
@@ -483,7 +488,7 @@ __all__ = [
     "RecordingHeader",
     "RecordingReader",
     "read_header",
-    "scan_recording",
+    "read_events",
     "times_s",
     "read_all_samples",
 ]

@@ -1,6 +1,6 @@
 """Identify the knee stiffness from a recording and build the hand-off result.
 
-Pipeline: :func:`reduction.measure.scan_recording` (read, calibrate, segment, measure) ->
+Pipeline: :func:`reduction.measure.measure_recording` (read, calibrate, segment, measure) ->
 :func:`reduction.stiffness.identify_paper` or :func:`reduction.stiffness.identify_lsq` on the
 ACL-cut series -> ``K_knee = K_joint(acl_cut) - K_layer`` -> validation on the intact series
 (``K_knee + K_layer + K_ACL`` vs measured) -> a JSON-ready result that ``knee_model`` loads
@@ -25,7 +25,7 @@ from kneerig.inputs import sha256_file  # noqa: F401  (re-exported in __all__)
 from kneerig.knee import cartilage_from_dict, graft_from_dict, paper_reference
 
 from reduction.calibration import Calibration, load_calibration_file
-from reduction.measure import LOAD_NAMES, Measurement, SeriesMeasurement, scan_recording
+from reduction.measure import LOAD_NAMES, Measurement, SeriesMeasurement, measure_recording
 from reduction.options import METHODS, IdentifyOptions  # noqa: F401  (re-exported: defined once there)
 from reduction.soundness import exclude_unsound
 from reduction.stiffness import (
@@ -156,7 +156,7 @@ def identify_recording(path: str | Path, *, options: IdentifyOptions) -> Identif
         calibration = load_calibration_file(options.calibration_file)
     # a bad --geometry is refused before the recording is read
     geometry = load_geometry_file(options.geometry_file) if options.geometry_file is not None else None
-    measurement = scan_recording(path, options=options.measure_options(),
+    measurement = measure_recording(path, options=options.measure_options(),
                                  calibration_override=calibration, validate_crcs=options.validate_crcs)
     # gaps, saturated and NaN spans found during the scan: drop the repeats they touch, name them
     exclude_unsound(measurement, options=options.measure_options())

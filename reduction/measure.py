@@ -36,7 +36,6 @@ history ``t_s`` (n_blocks,) block mid times, s; ``v_isl``/``v_lc`` (n_blocks, 6)
 from __future__ import annotations
 
 import math
-from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -52,6 +51,7 @@ from kneerig.errors import BadInputError, DamagedRecordingError, RecordingError
 
 from reduction.calibration import Calibration, compute_femur_tibia, compute_loadcell_wrench, compute_q_f
 from reduction.options import MeasureOptions  # noqa: F401  (re-exported: defined once there)
+from reduction.windows import RecentBlocks, WindowSum
 
 LOAD_NAMES = WRENCH_NAMES
 _add_reduce = np.add.reduce
@@ -60,47 +60,6 @@ _add_reduce = np.add.reduce
 # --------------------------------------------------------------------------------------------
 # records
 # --------------------------------------------------------------------------------------------
-@dataclass(slots=True)
-class _Accumulator:
-    """Exact mean of volts over ``[t_start_ns, t_end_ns)`` plus per-block pieces."""
-
-    t_start_ns: int
-    t_end_ns: int
-    sum_isl: np.ndarray = field(default_factory=lambda: np.zeros(6))
-    sum_lc: np.ndarray = field(default_factory=lambda: np.zeros(6))
-    n: int = 0
-    expected: int = 0
-    pieces: list[tuple[float, np.ndarray, np.ndarray, int]] = field(default_factory=list)
-    last_seq: int = -1
-
-    def feed(self, seq: int, t0_ns: int, period_ns: int, v_isl: np.ndarray, v_lc: np.ndarray) -> None:
-        if seq <= self.last_seq:
-            return
-        n = v_isl.shape[0]
-        i0 = max(0, -((t0_ns - self.t_start_ns) // period_ns))  # ceil((t_start - t0)/period)
-        i1 = min(n, -((t0_ns - self.t_end_ns) // period_ns))
-        if self.expected == 0:
-            self.expected = max(1, -((self.t_start_ns - self.t_end_ns) // period_ns))
-        if i1 <= i0:
-            return
-        self.last_seq = seq
-        si = _add_reduce(v_isl[i0:i1], 0)  # ndarray.sum(axis=0) without its Python wrapper
-        sl = _add_reduce(v_lc[i0:i1], 0)
-        k = i1 - i0
-        self.sum_isl += si
-        self.sum_lc += sl
-        self.n += k
-        t_mid = (t0_ns + period_ns * (i0 + i1 - 1) / 2.0) / NS_PER_S
-        self.pieces.append((t_mid, si / k, sl / k, k))
-
-    @property
-    def complete(self) -> bool:
-        return self.n > 0 and self.n >= self.expected - 1
-
-    def mean(self) -> tuple[np.ndarray, np.ndarray]:
-        return self.sum_isl / self.n, self.sum_lc / self.n
-
-
 @dataclass(slots=True)
 class Segment:
     """One load/repeat of one series: where it is and what was measured.
@@ -150,8 +109,8 @@ class Segment:
     creeping: bool = False
     usable: bool = False
     note: str = ""
-    _base: _Accumulator | None = None
-    _win: _Accumulator | None = None
+    _base: WindowSum | None = None
+    _win: WindowSum | None = None
 
     def __post_init__(self) -> None:
         if self.series not in rf.SERIES_NAMES:
@@ -303,7 +262,7 @@ class _History:
 # --------------------------------------------------------------------------------------------
 # the pass
 # --------------------------------------------------------------------------------------------
-def scan_recording(
+def measure_recording(
     path: str | Path,
     *,
     options: MeasureOptions,
@@ -312,6 +271,12 @@ def scan_recording(
     min_run: int = DEFAULT_MIN_RUN,
 ) -> Measurement:
     """One streaming pass: collect metadata and events, segment, and measure every load/repeat.
+
+    The steps: :class:`_Pass` reads the file (blocks, pairs, events, metadata, damage);
+    :func:`_refuse_unreadable` stops at what cannot be reduced; :func:`_pass_warnings` says what
+    the pass met; :func:`_segments_of` takes the loads from the events or detects them;
+    :func:`_drop_unsound` excludes the repeats that unsound spans touch; :func:`_measure_series`
+    averages each series.
 
     Parameters
     ----------
@@ -335,50 +300,129 @@ def scan_recording(
         The data-section CRC does not match although every chunk and index does: a record
         outside the chunks (e.g. the calibration metadata) is damaged and cannot be trusted.
     """
-    from reduction.soundness import select_sound
-
     reader = RecordingReader(path, validate_crcs=validate_crcs, skip_undecodable=True)
-    unsound = UnsoundTracker(min_run=min_run)
-    spans: list[UnsoundSpan] = []
-    warnings: list[str] = []
-    timed_warnings: list[tuple[int, int, str, str]] = []  # (index in warnings, t_ns, before, after)
-    session: dict[str, Any] | None = None
-    calibration_doc: Any = None
-    specimen_meta: dict[str, Any] = {}
-    events: list[rf.ProtocolEvent] = []
-    history = _History()
-    ring: deque[tuple[int, int, int, np.ndarray, np.ndarray]] = deque()
-    ring_span_ns = int((options.baseline_s + 10.0) * NS_PER_S)
-    pairer = BlockPairer((rf.TOPIC_ISL, rf.TOPIC_LOADCELL))
-    active: list[_Accumulator] = []
-    segments: list[Segment] = []
-    seen_keys: set[tuple[str, int, int]] = set()
-    by_key: dict[tuple[str, int, int], Segment] = {}
-    n_unpaired = 0
-    n_blocks = {rf.TOPIC_ISL: 0, rf.TOPIC_LOADCELL: 0}
-    w0_ns = int(options.window_s[0] * NS_PER_S)
-    w1_ns = int(options.window_s[1] * NS_PER_S)
-    base_ns = int(options.baseline_s * NS_PER_S)
-    pair_seq = SequenceTracker()  # the paired block sequence (the one tracker)
-    gaps = 0
-    ended = ""
-    last_t_ns = 0
+    scan = _Pass(path, options=options, calibration_override=calibration_override, min_run=min_run)
+    scan.read(reader)
+    report = reader.report
+    _refuse_unreadable(path, report, scan)
+    calibration, calibration_source = _calibration_of(path, scan.calibration_doc, calibration_override)
+    for topic, count in scan.n_blocks.items():
+        if count == 0:
+            raise RecordingError(f"recording {str(path)!r} has no {topic} sample blocks (missing channel)")
+    t_hist, v_isl_hist, v_lc_hist = scan.history.arrays()
+    if t_hist.size == 0:
+        raise RecordingError(f"recording {str(path)!r} has no paired ISL/load-cell blocks")
+    # every time a warning names is in s from the session start (start_ns, else the first block)
+    start_ns = _session_start_ns(scan.session, t_hist)
+    warnings = scan.named_warnings(start_ns) + _pass_warnings(report, scan, start_ns)
+    segments, segmentation = _segments_of(path, scan, (t_hist, v_isl_hist, v_lc_hist),
+                                          calibration=calibration, options=options,
+                                          warnings=warnings)
+    exclusions = _drop_unsound(segments, scan.spans, start_ns, warnings)
+    series: dict[str, SeriesMeasurement] = {}
+    for name in rf.SERIES_NAMES:
+        segs = [s for s in segments if s.series == name and s.usable]
+        if segs:
+            series[name] = _measure_series(name, segs, calibration, options, warnings)
+    for seg in segments:
+        if not seg.usable and seg.note:
+            warnings.append(f"{seg.series} {LOAD_NAMES[seg.load_index]} repeat {seg.repeat}: {seg.note}")
+    return Measurement(
+        session=scan.session, calibration=calibration, calibration_source=calibration_source,
+        report=report, segments=segments, series=series, segmentation=segmentation,
+        warnings=warnings, ended=scan.ended, history_t_s=t_hist, history_v_isl=v_isl_hist,
+        history_v_lc=v_lc_hist, specimen_metadata=scan.specimen_meta, unsound_spans=scan.spans,
+        exclusions=exclusions,
+    )
 
-    def process_pair(seq: int, b_isl: rf.SampleBlock, b_lc: rf.SampleBlock) -> None:
-        nonlocal gaps, last_t_ns
+
+class _Pass:
+    """The state of the one pass over a recording: what :meth:`read` found, item by item.
+
+    Sample blocks go to the unsound tracker and the pairer; each pair to the block-mean history
+    and to :class:`reduction.windows.RecentBlocks` (which feeds the baselines and read windows);
+    protocol events open those windows (:meth:`on_event`); metadata records give the session,
+    the calibration and the specimen; damage the walker skipped becomes ``damaged`` spans.
+    """
+
+    def __init__(self, path: str | Path, *, options: MeasureOptions,
+                 calibration_override: Calibration | None, min_run: int) -> None:
+        self.path = path
+        self.options = options
+        self.calibration_override = calibration_override
+        self.unsound = UnsoundTracker(min_run=min_run)
+        self.spans: list[UnsoundSpan] = []
+        self.warnings: list[str] = []
+        self.timed_warnings: list[tuple[int, int, str, str]] = []  # (index, t_ns, before, after)
+        self.session: dict[str, Any] | None = None
+        self.calibration_doc: Any = None
+        self.specimen_meta: dict[str, Any] = {}
+        self.events: list[rf.ProtocolEvent] = []
+        self.history = _History()
+        self.recent = RecentBlocks(keep_ns=int((options.baseline_s + 10.0) * NS_PER_S))
+        self.pairer = BlockPairer((rf.TOPIC_ISL, rf.TOPIC_LOADCELL))
+        self.pair_seq = SequenceTracker()  # the paired block sequence (the one tracker)
+        self.segments: list[Segment] = []
+        self.by_key: dict[tuple[str, int, int], Segment] = {}
+        self.n_unpaired = 0
+        self.n_blocks = {rf.TOPIC_ISL: 0, rf.TOPIC_LOADCELL: 0}
+        self.gaps = 0
+        self.ended = ""
+        self.last_t_ns = 0
+        self.damage: list[Any] = []
+
+    def read(self, reader: RecordingReader) -> None:
+        """Every item of the file, in file order; then the trackers' last spans and the damage."""
+        channels = reader.channels
+        damage = self.damage = reader.report.damage
+        n_damage = 0
+        data_end_ns = 0  # end of the last sample block read so far
+        open_damage: list[tuple[Any, int]] = []  # (Damage, data end before it): awaiting the next block
+        damage_spans: list[tuple[Any, int, int]] = []  # (Damage, t_before_ns, t_after_ns)
+        max_block_ns = 0
+        unsound, pairer, n_blocks = self.unsound, self.pairer, self.n_blocks
+        for item in reader:
+            if len(damage) != n_damage:  # the walker skipped something just before this item
+                open_damage += [(d, data_end_ns) for d in damage[n_damage:] if _skipped(d)]
+                n_damage = len(damage)
+            if type(item) is tuple:
+                topic, block = item
+                if open_damage:
+                    damage_spans += [(d, before, block.t0_ns) for d, before in open_damage]
+                    open_damage = []
+                info = channels.get(topic)
+                found = unsound.feed(topic, block, info.channel_names if info is not None else ())
+                if found:
+                    self.spans += found
+                n_blocks[topic] += 1
+                b_ns = len(block.volts) * block.period_ns  # n_samples
+                if block.t0_ns + b_ns > data_end_ns:
+                    data_end_ns = block.t0_ns + b_ns
+                    max_block_ns = max(max_block_ns, b_ns)
+                pair = pairer.feed(topic, block)
+                if pair is not None:
+                    self.on_pair(*pair)
+            elif isinstance(item, rf.ProtocolEvent):
+                self.on_event(item)
+            else:  # MetadataRecord (simulation_truth is never yielded)
+                self.on_metadata(item.name, item.data)
+        self.spans += unsound.close()
+        self.n_unpaired += pairer.close()
+        open_damage += [(d, data_end_ns) for d in damage[n_damage:] if _skipped(d)]
+        damage_spans += [(d, before, data_end_ns) for d, before in open_damage]
+        self.damage_spans = _damage_spans(damage_spans, max_block_ns)
+
+    def on_pair(self, seq: int, b_isl: rf.SampleBlock, b_lc: rf.SampleBlock) -> None:
+        """One ISL/load-cell pair: its block means into the history, its samples to the windows."""
         v_isl, v_lc = b_isl.volts, b_lc.volts
         (n, c_isl), (n_lc, c_lc) = v_isl.shape, v_lc.shape  # n_samples, n_channels
         t0 = b_isl.t0_ns
-        if n != n_lc or t0 != b_lc.t0_ns:
-            nonlocal n_unpaired
-            n_unpaired += 1
-            return
-        if c_isl != 6 or c_lc != 6 or n == 0:
-            n_unpaired += 1
+        if n != n_lc or t0 != b_lc.t0_ns or c_isl != 6 or c_lc != 6 or n == 0:
+            self.n_unpaired += 1
             return
         period = b_isl.period_ns
-        if pair_seq.feed("pairs", seq, t0, n, period) is not None:
-            gaps += 1
+        if self.pair_seq.feed("pairs", seq, t0, n, period) is not None:
+            self.gaps += 1
         row = np.empty(13)
         row[0] = (t0 + period * (n - 1) / 2.0) / NS_PER_S
         # block means: np.add.reduce / n is what ndarray.mean computes, without its overhead
@@ -387,215 +431,176 @@ def scan_recording(
         _add_reduce(v_lc, 0, None, row[7:13])
         tail = row[1:]
         tail /= n
-        history.append(row)
-        t_end = t0 + period * n
-        last_t_ns = t_end
-        ring.append((seq, t0, period, v_isl, v_lc))
-        while ring and ring[0][1] + ring[0][2] * ring[0][3].shape[0] < t_end - ring_span_ns:
-            ring.popleft()
-        if active:
-            still = []
-            for acc in active:
-                acc.feed(seq, t0, period, v_isl, v_lc)
-                if t_end < acc.t_end_ns:
-                    still.append(acc)
-            active[:] = still
+        self.history.append(row)
+        self.last_t_ns = t0 + period * n
+        self.recent.add(seq, t0, period, v_isl, v_lc)
 
-    def register(acc: _Accumulator) -> None:
-        for seq, t0, period, v_isl, v_lc in ring:
-            acc.feed(seq, t0, period, v_isl, v_lc)
-        if not ring or ring[-1][1] + ring[-1][2] * ring[-1][3].shape[0] < acc.t_end_ns:
-            active.append(acc)
-
-    def handle_event(ev: rf.ProtocolEvent) -> None:
-        nonlocal ended
-        check_load_windows(ev, events, options=options, session=session)
-        events.append(ev)
+    def on_event(self, ev: rf.ProtocolEvent) -> None:
+        """One protocol event: checked against the earlier ones; a load opens its two windows."""
+        check_load_windows(ev, self.events, options=self.options, session=self.session)
+        self.events.append(ev)
         if ev.kind == "session_end":
-            ended = ev.status or "completed"
+            self.ended = ev.status or "completed"
         if ev.kind == "load_applied":
-            if ev.series not in rf.SERIES_NAMES or not 0 <= ev.load_index <= 5 or ev.repeat < 0:
-                # its time is named from the session start, known only after the pass
-                after = f" s has series={ev.series!r}, load_index={ev.load_index}, repeat={ev.repeat}; ignored"
-                timed_warnings.append((len(warnings), ev.t_ns, "load_applied event at t=", after))
-                warnings.append("")
-                return
-            key = (ev.series, ev.load_index, ev.repeat)
-            if key in seen_keys:
-                warnings.append(f"duplicate load_applied event for {ev.series} {LOAD_NAMES[ev.load_index]} "
-                                f"repeat {ev.repeat}; the first one is used")
-                return
-            seen_keys.add(key)
-            t = ev.t_ns
-            seg = Segment(
-                series=ev.series,
-                load_index=ev.load_index,
-                repeat=ev.repeat,
-                t_applied_s=t / NS_PER_S,
-                source="events",
-                baseline_s=((t - base_ns) / NS_PER_S, t / NS_PER_S),
-                window_s=((t + w0_ns) / NS_PER_S, (t + w1_ns) / NS_PER_S),
-                nominal_wrench=tuple(ev.nominal_wrench),
-            )
-            seg._base = _Accumulator(t - base_ns, t)
-            seg._win = _Accumulator(t + w0_ns, t + w1_ns)
-            register(seg._base)
-            register(seg._win)
-            segments.append(seg)
-            by_key[key] = seg
+            self._open_segment(ev)
         elif ev.kind == "load_removed":
-            seg = by_key.get((ev.series, ev.load_index, ev.repeat))
+            seg = self.by_key.get((ev.series, ev.load_index, ev.repeat))
             if seg is not None:
                 seg.t_removed_s = ev.t_ns / NS_PER_S
 
-    channels = reader.channels
-    damage = reader.report.damage
-    n_damage = 0
-    data_end_ns = 0  # end of the last sample block read so far
-    open_damage: list[tuple[Any, int]] = []  # (Damage, data end before it): awaiting the next block
-    damage_spans: list[tuple[Any, int, int]] = []  # (Damage, t_before_ns, t_after_ns)
-    max_block_ns = 0
-    for item in reader:
-        if len(damage) != n_damage:  # the walker skipped something just before this item
-            open_damage += [(d, data_end_ns) for d in damage[n_damage:] if _skipped(d)]
-            n_damage = len(damage)
-        if type(item) is tuple:
-            topic, block = item
-            if open_damage:
-                damage_spans += [(d, before, block.t0_ns) for d, before in open_damage]
-                open_damage = []
-            info = channels.get(topic)
-            found = unsound.feed(topic, block, info.channel_names if info is not None else ())
-            if found:
-                spans += found
-            n_blocks[topic] += 1
-            b_ns = len(block.volts) * block.period_ns  # n_samples
-            if block.t0_ns + b_ns > data_end_ns:
-                data_end_ns = block.t0_ns + b_ns
-                max_block_ns = max(max_block_ns, b_ns)
-            pair = pairer.feed(topic, block)
-            if pair is not None:
-                process_pair(*pair)
-        elif isinstance(item, rf.ProtocolEvent):
-            handle_event(item)
-        else:  # MetadataRecord (simulation_truth is never yielded)
-            name, doc = item.name, item.data
-            if name == rf.METADATA_SESSION:
-                session = doc if isinstance(doc, dict) else None
-                if session is not None and session.get("kind") == "isl_calibration":
-                    raise RecordingError(f"{path} is an ISL calibration session (no knee, no "
-                                         "loads): kneerig calibrate fits the linkage to it")
-            elif name == rf.METADATA_CALIBRATION:
-                calibration_doc = doc
-                unsound.set_calibration(doc if isinstance(doc, dict) else None)
-                if calibration_override is not None and not isinstance(calibration_override, Calibration):
-                    from acquisition.isl_calibration_file import check_linkage, recording_linkage
+    def _open_segment(self, ev: rf.ProtocolEvent) -> None:
+        if not _valid_load_event(ev):
+            # its time is named from the session start, known only after the pass
+            after = f" s has series={ev.series!r}, load_index={ev.load_index}, repeat={ev.repeat}; ignored"
+            self.timed_warnings.append((len(self.warnings), ev.t_ns, "load_applied event at t=", after))
+            self.warnings.append("")
+            return
+        key = (ev.series, ev.load_index, ev.repeat)
+        if key in self.by_key:
+            self.warnings.append(f"duplicate load_applied event for {ev.series} {LOAD_NAMES[ev.load_index]} "
+                                 f"repeat {ev.repeat}; the first one is used")
+            return
+        t = ev.t_ns
+        base_ns = int(self.options.baseline_s * NS_PER_S)
+        w0_ns, w1_ns = (int(w * NS_PER_S) for w in self.options.window_s)
+        seg = Segment(
+            series=ev.series, load_index=ev.load_index, repeat=ev.repeat, t_applied_s=t / NS_PER_S,
+            source="events", baseline_s=((t - base_ns) / NS_PER_S, t / NS_PER_S),
+            window_s=((t + w0_ns) / NS_PER_S, (t + w1_ns) / NS_PER_S),
+            nominal_wrench=tuple(ev.nominal_wrench),
+        )
+        seg._base = self.recent.open(WindowSum(t - base_ns, t, keep_pieces=True))
+        seg._win = self.recent.open(WindowSum(t + w0_ns, t + w1_ns, keep_pieces=True))
+        self.segments.append(seg)
+        self.by_key[key] = seg
 
-                    # an ISL calibration file for another linkage: refused before the pass
-                    check_linkage(calibration_override, recording_linkage(doc),
-                                  where=f"recording {str(path)!r}")
-            elif isinstance(doc, dict):
-                specimen_meta[name] = doc  # e.g. a specimen record
-    spans += unsound.close()
-    n_unpaired += pairer.close()
-    report = reader.report
-    open_damage += [(d, data_end_ns) for d in damage[n_damage:] if _skipped(d)]
-    damage_spans += [(d, before, data_end_ns) for d, before in open_damage]
+    def on_metadata(self, name: str, doc: Any) -> None:
+        if name == rf.METADATA_SESSION:
+            self.session = doc if isinstance(doc, dict) else None
+            if self.session is not None and self.session.get("kind") == "isl_calibration":
+                raise RecordingError(f"{self.path} is an ISL calibration session (no knee, no "
+                                     "loads): kneerig calibrate fits the linkage to it")
+        elif name == rf.METADATA_CALIBRATION:
+            self.calibration_doc = doc
+            self.unsound.set_calibration(doc if isinstance(doc, dict) else None)
+            override = self.calibration_override
+            if override is not None and not isinstance(override, Calibration):
+                from acquisition.isl_calibration_file import check_linkage, recording_linkage
+
+                # an ISL calibration file for another linkage: refused before the pass
+                check_linkage(override, recording_linkage(doc), where=f"recording {str(self.path)!r}")
+        elif isinstance(doc, dict):
+            self.specimen_meta[name] = doc  # e.g. a specimen record
+
+    def named_warnings(self, start_ns: int) -> list[str]:
+        """The pass's warnings, with the times of those that name one filled in."""
+        out = list(self.warnings)
+        for i, t_ns, before, after in self.timed_warnings:
+            out[i] = f"{before}{(t_ns - start_ns) / NS_PER_S:.3f}{after}"
+        return out
+
+
+def _refuse_unreadable(path: str | Path, report: ReadReport, scan: _Pass) -> None:
+    """Refuse what cannot be reduced; add the skipped damage to the unsound spans."""
     if report.status == "not_kneerig":
         raise RecordingError(f"{path}: not a kneerig recording ({report.not_kneerig_reason()})")
-    unexplained = [d for d in damage if d.kind == "data_crc_mismatch" and d.data]
+    unexplained = [d for d in scan.damage if d.kind == "data_crc_mismatch" and d.data]
     if unexplained:
         raise DamagedRecordingError(
             f"{path}: {unexplained[0].detail}; identify cannot vouch for the session and calibration "
             "records (kneerig check lists the damage; --no-validate-crcs reduces anyway)")
-    spans += _damage_spans(damage_spans, max_block_ns)
+    scan.spans += scan.damage_spans
 
-    # ---- what the pass found
-    if calibration_override is not None:
+
+def _calibration_of(path: str | Path, doc: Any, override: Calibration | None) -> tuple[Calibration, str]:
+    """The calibration the series are measured with, and where it came from."""
+    if override is not None:
         from reduction.calibration import resolve_calibration
 
-        calibration = resolve_calibration(calibration_override, calibration_doc,
-                                          where=f"recording {str(path)!r}")
-        calibration_source = "file"
-    else:
-        if calibration_doc is None:
-            raise RecordingError(
-                f"recording {str(path)!r} has no 'calibration' metadata record; give --calibration FILE"
-            )
-        calibration = Calibration.from_dict(calibration_doc, source="the recording")
-        calibration_source = "recording"
-    for topic, count in n_blocks.items():
-        if count == 0:
-            raise RecordingError(f"recording {str(path)!r} has no {topic} sample blocks (missing channel)")
-    t_hist, v_isl_hist, v_lc_hist = history.arrays()
-    if t_hist.size == 0:
-        raise RecordingError(f"recording {str(path)!r} has no paired ISL/load-cell blocks")
-    # every time a warning names is in s from the session start (start_ns, else the first block)
-    start_ns = _session_start_ns(session, t_hist)
-    for i, t_ns, before, after in timed_warnings:
-        warnings[i] = f"{before}{(t_ns - start_ns) / NS_PER_S:.3f}{after}"
+        return resolve_calibration(override, doc, where=f"recording {str(path)!r}"), "file"
+    if doc is None:
+        raise RecordingError(
+            f"recording {str(path)!r} has no 'calibration' metadata record; give --calibration FILE"
+        )
+    return Calibration.from_dict(doc, source="the recording"), "recording"
+
+
+def _pass_warnings(report: ReadReport, scan: _Pass, start_ns: int) -> list[str]:
+    """What the pass met: truncation, damaged end or index, how the session ended, undecodable
+    blocks and events, unpaired blocks, sequence gaps."""
+    out: list[str] = []
+    damage = scan.damage
     cut = next((d for d in damage if d.kind == "truncated"), None)
     if report.truncated:
         why = cut.detail if cut is not None else report.problem
-        warnings.append(
-            f"the recording is truncated ({why}); reduced what is there "
-            f"(data end at t={(last_t_ns - start_ns) / NS_PER_S:.1f} s)"
-        )
+        out.append(f"the recording is truncated ({why}); reduced what is there "
+                   f"(data end at t={(scan.last_t_ns - start_ns) / NS_PER_S:.1f} s)")
     elif cut is not None:
-        warnings.append(f"the recording's end is damaged ({cut.detail}); the data are intact")
+        out.append(f"the recording's end is damaged ({cut.detail}); the data are intact")
     index_only = [d for d in damage if not d.data and d.kind not in ("truncated", "data_crc_mismatch")]
     if index_only:
-        warnings.append(f"the recording's index/summary is damaged ({index_only[0].detail}"
-                        + (f"; and {len(index_only) - 1} more" if len(index_only) > 1 else "")
-                        + "); the data are intact")
+        out.append(f"the recording's index/summary is damaged ({index_only[0].detail}"
+                   + (f"; and {len(index_only) - 1} more" if len(index_only) > 1 else "")
+                   + "); the data are intact")
     if report.truncated:
         pass  # the truncation warning above says it
-    elif not ended:
-        warnings.append("the recording has no session_end event (cut off?)")
-    elif ended != "completed":
-        reason = next((e.reason for e in events if e.kind == "session_end"), "")
-        warnings.append(f"the session ended with status {ended!r}" + (f": {reason}" if reason else ""))
+    elif not scan.ended:
+        out.append("the recording has no session_end event (cut off?)")
+    elif scan.ended != "completed":
+        reason = next((e.reason for e in scan.events if e.kind == "session_end"), "")
+        out.append(f"the session ended with status {scan.ended!r}" + (f": {reason}" if reason else ""))
     if report.bad_blocks:
-        warnings.append(f"{report.bad_blocks} sample block(s) could not be decoded and were skipped")
+        out.append(f"{report.bad_blocks} sample block(s) could not be decoded and were skipped")
     if report.bad_events:
-        warnings.append(f"{report.bad_events} protocol event(s) could not be decoded and were skipped")
-    if n_unpaired:
-        warnings.append(f"{n_unpaired} sample block(s) had no matching block on the other device; skipped")
-    if gaps:
-        warnings.append(f"{gaps} gap(s) in the block sequence")
+        out.append(f"{report.bad_events} protocol event(s) could not be decoded and were skipped")
+    if scan.n_unpaired:
+        out.append(f"{scan.n_unpaired} sample block(s) had no matching block on the other device; skipped")
+    if scan.gaps:
+        out.append(f"{scan.gaps} gap(s) in the block sequence")
+    return out
 
+
+def _segments_of(path: str | Path, scan: _Pass, history: tuple[np.ndarray, np.ndarray, np.ndarray], *,
+                 calibration: Calibration, options: MeasureOptions,
+                 warnings: list[str]) -> tuple[list[Segment], str]:
+    """The segments from the events; when they cover fewer than the 12 series/load
+    combinations, the load steps detected from the load-cell signal if those cover more."""
+    t_hist, v_isl_hist, v_lc_hist = history
+    segments = scan.segments
     for seg in segments:
         _finish_event_segment(seg)
-
-    segmentation = "events"
     complete_from_events = _coverage(segments)
-    if complete_from_events < 12:
-        detected = detect_segments(
-            t_hist, v_lc_hist, calibration=calibration, options=options, session=session,
-            events=events,
-        )
-        for seg in detected:
-            _measure_from_history(seg, t_hist, v_isl_hist, v_lc_hist, options)
-        if _coverage(detected) > complete_from_events:
-            if segments:
-                warnings.append(
-                    f"protocol events are incomplete or damaged ({complete_from_events} of 12 "
-                    "series/load combinations); load steps were detected from the load-cell signal"
-                )
-            else:
-                warnings.append(
-                    "the recording has no usable load events; load steps were detected from the "
-                    "load-cell signal"
-                )
-            segments = detected
-            segmentation = "detected"
-        elif not segments:
-            raise RecordingError(
-                f"recording {str(path)!r} has no load events and no load steps could be detected "
-                "in the load-cell signal"
+    if complete_from_events >= 12:
+        return segments, "events"
+    detected = detect_segments(t_hist, v_lc_hist, calibration=calibration, options=options,
+                               session=scan.session, events=scan.events)
+    for seg in detected:
+        _measure_from_history(seg, t_hist, v_isl_hist, v_lc_hist, options)
+    if _coverage(detected) > complete_from_events:
+        if segments:
+            warnings.append(
+                f"protocol events are incomplete or damaged ({complete_from_events} of 12 "
+                "series/load combinations); load steps were detected from the load-cell signal"
             )
+        else:
+            warnings.append(
+                "the recording has no usable load events; load steps were detected from the "
+                "load-cell signal"
+            )
+        return detected, "detected"
+    if not segments:
+        raise RecordingError(
+            f"recording {str(path)!r} has no load events and no load steps could be detected "
+            "in the load-cell signal"
+        )
+    return segments, "events"
 
-    # soundness decides which repeats count, before anything is measured (each warning once)
+
+def _drop_unsound(segments: list[Segment], spans: list[UnsoundSpan], start_ns: int,
+                  warnings: list[str]) -> list[Any]:
+    """Soundness decides which repeats count, before anything is measured (each warning once)."""
+    from reduction.soundness import select_sound
+
     exclusions, sound_warnings = select_sound(segments, spans, start_ns)
     warnings += sound_warnings
     for ex in exclusions:
@@ -605,33 +610,7 @@ def scan_recording(
         else:
             seg.usable = False
             seg.note = f"{ex.reason(start_ns)}; repeat dropped"
-
-    series: dict[str, SeriesMeasurement] = {}
-    for name in rf.SERIES_NAMES:
-        segs = [s for s in segments if s.series == name and s.usable]
-        if not segs:
-            continue
-        series[name] = _measure_series(name, segs, calibration, options, warnings)
-    for seg in segments:
-        if not seg.usable and seg.note:
-            warnings.append(f"{seg.series} {LOAD_NAMES[seg.load_index]} repeat {seg.repeat}: {seg.note}")
-    return Measurement(
-        session=session,
-        calibration=calibration,
-        calibration_source=calibration_source,
-        report=report,
-        segments=segments,
-        series=series,
-        segmentation=segmentation,
-        warnings=warnings,
-        ended=ended,
-        history_t_s=t_hist,
-        history_v_isl=v_isl_hist,
-        history_v_lc=v_lc_hist,
-        specimen_metadata=specimen_meta,
-        unsound_spans=spans,
-        exclusions=exclusions,
-    )
+    return exclusions
 
 
 # --------------------------------------------------------------------------------------------
@@ -783,10 +762,10 @@ def _measure_from_history(
     if b.sum() == 0 or w.sum() < 2:
         seg.note = "baseline or read window has no complete block; repeat dropped"
         return
-    base = _Accumulator(0, 1)
-    base.sum_isl, base.sum_lc, base.n, base.expected = v_isl[b].sum(0), v_lc[b].sum(0), int(b.sum()), 0
-    win = _Accumulator(0, 1)
-    win.sum_isl, win.sum_lc, win.n, win.expected = v_isl[w].sum(0), v_lc[w].sum(0), int(w.sum()), 0
+    base = WindowSum(0, 1)
+    base.sums, base.n = [v_isl[b].sum(0), v_lc[b].sum(0)], int(b.sum())
+    win = WindowSum(0, 1)
+    win.sums, win.n = [v_isl[w].sum(0), v_lc[w].sum(0)], int(w.sum())
     win.pieces = [(float(tt), vi, vl, 1) for tt, vi, vl in zip(t[w], v_isl[w], v_lc[w])]
     seg._base, seg._win = base, win
     seg.usable = True
@@ -1064,7 +1043,7 @@ __all__ = [
     "Segment",
     "SeriesMeasurement",
     "Measurement",
-    "scan_recording",
+    "measure_recording",
     "check_load_windows",
     "detect_segments",
 ]

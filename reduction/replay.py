@@ -65,6 +65,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from itertools import chain
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -75,6 +76,7 @@ from kneerig.conventions import DEG_PER_RAD, NS_PER_S, WRENCH_NAMES
 from kneerig.errors import BadInputError, RecordingError
 from kneerig.options import default_of
 from reduction.options import ReplayOptions
+from reduction.windows import RecentBlocks, WindowSum
 
 DEFAULT_EXAGGERATION = default_of(ReplayOptions, "exaggerate")
 DEFAULT_SCENE_RATE_HZ = default_of(ReplayOptions, "scene_rate_hz")
@@ -132,23 +134,6 @@ def _quat_xyzw(R: np.ndarray) -> np.ndarray:
     return Rotation.from_matrix(R).as_quat()
 
 
-def _window_mean(blocks: Any, t_start_ns: int, t_end_ns: int) -> tuple[np.ndarray, int]:
-    """Mean ISL volts of the samples with ``t_start <= t < t_end`` in ``blocks`` (exact ranges)."""
-    total = np.zeros(6)
-    n = 0
-    seen: set[int] = set()
-    for seq, t0, period, v_isl, _ in blocks:
-        if seq in seen:
-            continue
-        seen.add(seq)
-        i0 = max(0, -((t0 - t_start_ns) // period))
-        i1 = min(v_isl.shape[0], -((t0 - t_end_ns) // period))
-        if i1 > i0:
-            total += v_isl[i0:i1].sum(axis=0)
-            n += i1 - i0
-    return (total / n if n else total), n
-
-
 class _Replayer:
     def __init__(self, rec: Any, header: Any, calibration: Any, *, exaggerate: float,
                  scene_rate_Hz: float, baseline_s: float, series_rate_Hz: float | None) -> None:
@@ -166,7 +151,7 @@ class _Replayer:
         self.summary = ReplaySummary(series_rate_Hz=series_rate_Hz)
         self.slots: list[_Slot] = [_Slot(name="(before the first series)", start_ns=None)]
         self.pending: deque[tuple[int, int, int, np.ndarray, np.ndarray]] = deque()
-        self.ring: deque[tuple[int, int, int, np.ndarray, np.ndarray]] = deque()
+        self.recent = RecentBlocks(keep_ns=self.baseline_ns + NS_PER_S)  # for a late first load
         self.batch: list[tuple[np.ndarray, np.ndarray, np.ndarray, int]] = []
         self.batch_n = 0
         # fast path: bin means of whole, bin-aligned blocks, computed as the blocks arrive
@@ -212,9 +197,10 @@ class _Replayer:
         for slot in self.slots:
             if slot.T_eq is None and slot.first_load_ns is not None and self.last_end_ns >= slot.first_load_ns:
                 t = slot.first_load_ns
-                v, n = _window_mean(list(self.ring) + list(self.pending), t - self.baseline_ns, t)
-                if n == 0:
+                w = WindowSum.over(chain(self.recent.blocks, self.pending), t - self.baseline_ns, t)
+                if w.n == 0:
                     continue
+                v, n = w.mean()[0], w.n
                 slot.v_eq = v
                 slot.T_eq = compute_femur_tibia(v[None, :], self.cal.isl)[0]
                 self.summary.references.append(
@@ -225,11 +211,12 @@ class _Replayer:
         from reduction.calibration import compute_femur_tibia
 
         t0 = slot.start_ns if slot.start_ns is not None else self.start_ns
-        v, n = _window_mean(self.pending, t0, t0 + self.baseline_ns)
-        if n == 0:
-            v, n = _window_mean(self.pending, -(2**62), 2**62)
-        if n == 0:
+        w = WindowSum.over(self.pending, t0, t0 + self.baseline_ns)
+        if w.n == 0:
+            w = WindowSum.over(self.pending, -(2**62), 2**62)
+        if w.n == 0:
             return
+        v = w.mean()[0]
         slot.v_eq = v
         slot.T_eq = compute_femur_tibia(v[None, :], self.cal.isl)[0]
         note = (f"{slot.name}: no load event, so q is relative to the mean pose of its first "
@@ -244,10 +231,7 @@ class _Replayer:
         self.last_end_ns = max(self.last_end_ns, end)
         if self.scene_step is None:
             self.setup_rates(period)
-        self.ring.append(item)
-        while self.ring and (self.ring[0][1] + self.ring[0][2] * self.ring[0][3].shape[0]
-                             < end - self.baseline_ns - NS_PER_S):
-            self.ring.popleft()
+        self.recent.add(*item)
         self.pending.append(item)
         self.resolve()
         self.drain()

@@ -80,7 +80,7 @@ def replay_imported(path: str | Path, target: Any, *, header: Any,
     """
     import rerun as rr
 
-    from recordings.reader import scan_recording
+    from recordings.reader import read_events
     from kneerig import viz
     from kneerig.errors import KneerigError
     from reduction.jcs_series import _BinMeans
@@ -91,7 +91,7 @@ def replay_imported(path: str | Path, target: Any, *, header: Any,
 
     skipped: list[str] = []
     trials = read_simvitro_recording(path, skipped=skipped)
-    report, events = scan_recording(path)
+    report, events = read_events(path)
     session = header.session
     start_ns = rf.session_start_ns(session)
     docs = {str(d["name"]): d for d in session["simvitro"]["trials"]}

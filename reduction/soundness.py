@@ -1,6 +1,6 @@
 """Use only sound data: decide which repeats count before anything is measured.
 
-Unsound spans are recorded during the one streaming pass of :func:`reduction.measure.scan_recording`
+Unsound spans are recorded during the one streaming pass of :func:`reduction.measure.measure_recording`
 (``Measurement.unsound_spans``, by :class:`recordings.check.UnsoundTracker`, the rules of
 ``kneerig check``, plus the damage the record walker skipped):
 
@@ -14,7 +14,7 @@ Unsound spans are recorded during the one streaming pass of :func:`reduction.mea
   or garbage (from the end of the last block read before it to the start of the first after it,
   widened to the chunk header's time range).
 
-:func:`select_sound` (called by ``scan_recording`` once, before the series are measured) returns
+:func:`select_sound` (called by ``measure_recording`` once, before the series are measured) returns
 the repeats whose baseline or read window overlaps such a span, with the reason; the scan marks
 them unusable, measures each series once from the rest, and names every span once in the
 warnings. :func:`exclude_unsound` mutates nothing: it raises

@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 
 from recordings import recording_format as rf
 from recordings.reader import (MetadataRecord, RecordingReader, read_all_samples, read_header,
-                                scan_recording, times_s)
+                                read_events, times_s)
 from acquisition.rigid import invert, move_wrench, pose_from_q, q_from_pose
 from recordings.writer import RecordingWriter, flushlog_path
 from kneerig.cli import main
@@ -242,7 +242,7 @@ def test_ideal_recording_layout(ideal_recording):
     assert s["sample_rate_Hz"] == 100.0 and s["block_samples"] == 50
     assert s["date"] == "2024-01-15T09:00:00+00:00"
     assert hdr.simulation_truth is None
-    rep, events = scan_recording(ideal_recording, validate_crcs=True)
+    rep, events = read_events(ideal_recording, validate_crcs=True)
     assert rep.complete
     kinds = [e.kind for e in events]
     assert kinds[0] == "session_start" and kinds[-1] == "session_end"

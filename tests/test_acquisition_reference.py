@@ -6,7 +6,7 @@ import re
 import shlex
 from pathlib import Path
 
-from recordings.reader import scan_recording
+from recordings.reader import read_events
 from kneerig.cli import main
 
 REPO = Path(__file__).resolve().parents[1]
@@ -29,7 +29,7 @@ def test_reference_regenerates_byte_for_byte(tmp_path):
 
 
 def test_reference_is_a_complete_paper_session():
-    rep, events = scan_recording(REFERENCE, validate_crcs=True)
+    rep, events = read_events(REFERENCE, validate_crcs=True)
     assert rep.complete and rep.session_end.status == "completed"
     applied = [e for e in events if e.kind == "load_applied"]
     assert len(applied) == 2 * 6 * 3

@@ -174,12 +174,12 @@ def test_below_the_resolution_means_below_and_says_by_how_much():
 def test_truncation_warning_time_is_from_the_session_start(tmp_path):
     from recordings import recording_format as rf
     from recordings.reader import RecordingReader, read_header
-    from reduction.measure import MeasureOptions, scan_recording
+    from reduction.measure import MeasureOptions, measure_recording
 
     cut = tmp_path / "cut.mcap"
     data = REC.read_bytes()
     cut.write_bytes(data[: len(data) // 3])
-    m = scan_recording(cut, options=MeasureOptions())
+    m = measure_recording(cut, options=MeasureOptions())
     found = [re.search(r"data end at t=([\d.]+) s", w) for w in m.warnings]
     found = [f for f in found if f]
     assert len(found) == 1, m.warnings
@@ -201,7 +201,7 @@ def test_ignored_event_warning_time_is_from_the_session_start(tmp_path):
 
     from recordings import recording_format as rf
     from recordings.reader import read_header
-    from reduction.measure import MeasureOptions, scan_recording
+    from reduction.measure import MeasureOptions, measure_recording
 
     bad = tmp_path / "bad_event.mcap"
     changed = None
@@ -225,7 +225,7 @@ def test_ignored_event_warning_time_is_from_the_session_start(tmp_path):
             w.add_message(chans[c.id], m.log_time, data, m.publish_time)
         w.finish()
     assert changed is not None
-    m = scan_recording(bad, options=MeasureOptions())
+    m = measure_recording(bad, options=MeasureOptions())
     found = [re.search(r"load_applied event at t=([\d.]+) s has series='acl_cut', load_index=-1", w)
              for w in m.warnings]
     found = [x for x in found if x]

@@ -43,9 +43,9 @@ def samples(rec):
 @functools.lru_cache(maxsize=None)
 def measured(rec):
     """The reduction's measurement of a fixture's recording (default options), made once."""
-    from reduction.measure import MeasureOptions, scan_recording
+    from reduction.measure import MeasureOptions, measure_recording
 
-    return scan_recording(rec, options=MeasureOptions())
+    return measure_recording(rec, options=MeasureOptions())
 
 
 @pytest.fixture(scope="module")
@@ -85,7 +85,7 @@ def bin_means(rec, rate_hz):
     samples before the first series_start belong to the first series. Made once per
     (recording, rate); read-only.
     """
-    from recordings.reader import scan_recording as scan_events
+    from recordings.reader import read_events as scan_events
 
     start, t_ns, v_isl, v_lc = samples(rec)
     _, events = scan_events(rec)
@@ -159,10 +159,10 @@ def test_replayed_q_equals_the_reductions(replayed):
 
 
 def test_events_log_and_markers(replayed):
-    from recordings.reader import scan_recording
+    from recordings.reader import read_events
 
     rec, _, ents = replayed
-    _, events = scan_recording(rec)
+    _, events = read_events(rec)
     t, rows = rrd_timed(ents, "/events", "TextLog:text")
     texts = [x for row in rows for x in row]
     kinds = [e.kind for e in events]

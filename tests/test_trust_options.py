@@ -83,7 +83,7 @@ def _true_drift_share(creep: dict, *, window_s, rate_hz: float, block_samples: i
 
 
 def test_short_read_window_is_named_as_creeping_as_the_truth_says(meta, default_result):
-    from reduction.measure import MeasureOptions, scan_recording
+    from reduction.measure import MeasureOptions, measure_recording
 
     creep = meta["simulation_truth"]["noise"]["creep"]
     rate, block = meta["session"]["sample_rate_Hz"], meta["session"]["block_samples"]
@@ -91,7 +91,7 @@ def test_short_read_window_is_named_as_creeping_as_the_truth_says(meta, default_
     settled = _true_drift_share(creep, window_s=(20.0, 30.0), rate_hz=rate, block_samples=block)
     assert truth > 0.05 and abs(settled) < 1e-3  # the truth: 0-1 s creeps, 20-30 s has settled
 
-    m = scan_recording(REC, options=MeasureOptions(window_s=(0.0, 1.0)))
+    m = measure_recording(REC, options=MeasureOptions(window_s=(0.0, 1.0)))
     pooled = [w for w in m.warnings if "read windows 0-1 s are still creeping" in w]
     assert [w.split(":")[0] for w in pooled] == ["intact", "acl_cut"]
     for w in pooled:

@@ -90,7 +90,7 @@ def test_issue_flip_is_caught_and_named(issue_flip, issue_flip_identified, undam
 
 
 def test_info_check_identify_agree_damaged(issue_flip, issue_flip_identified):
-    from reduction.measure import MeasureOptions, scan_recording
+    from reduction.measure import MeasureOptions, measure_recording
 
     code, out, _ = run("info", str(issue_flip), "--json")
     assert code == 0 and json.loads(out)["status"] == "damaged"
@@ -98,7 +98,7 @@ def test_info_check_identify_agree_damaged(issue_flip, issue_flip_identified):
     assert "INCOMPLETE (damaged)" in out and "t=1170.000..1171.500 s" in out
     code, out, _ = run("check", str(issue_flip), "--json")
     assert code == 1 and json.loads(out)["status"] == "damaged"
-    assert scan_recording(issue_flip, options=MeasureOptions()).report.status == "damaged"
+    assert measure_recording(issue_flip, options=MeasureOptions()).report.status == "damaged"
     code, doc, _ = parsed(issue_flip_identified)
     assert code == 0 and doc["provenance"]["recording_status"] == "damaged"
     code, out, _ = run("info", str(REFERENCE), "--json")
@@ -207,7 +207,7 @@ def test_warnings_unique_on_gap_and_damage_corpus(gap_corpus, issue_flip, issue_
 def test_regression_soundness_measures_once(gap_corpus, monkeypatch):
     """Issue 10: exclude_unsound re-ran _measure_series and appended its warnings again."""
     import reduction.measure as measure
-    from reduction.measure import MeasureOptions, scan_recording
+    from reduction.measure import MeasureOptions, measure_recording
     from reduction.soundness import exclude_unsound
 
     calls: list[str] = []
@@ -219,7 +219,7 @@ def test_regression_soundness_measures_once(gap_corpus, monkeypatch):
 
     monkeypatch.setattr(measure, "_measure_series", counting)
     opts = MeasureOptions()
-    m = scan_recording(gap_corpus[0], options=opts)
+    m = measure_recording(gap_corpus[0], options=opts)
     assert sorted(calls) == ["acl_cut", "intact"]  # each series measured once
     assert any(s.kind == "gap" for s in m.unsound_spans) and m.exclusions
     before = list(m.warnings)
