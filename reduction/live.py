@@ -177,7 +177,7 @@ CREEP_MAX_STEPS = 4
 and series start, or before a step beyond this."""
 
 
-class _Window:
+class _CreepSums:
     """Sufficient statistics of the rows since ``W0``: base columns ``[1, E_tau(t - W0)`` for
     every grid ``tau``, and per step ``s``: ``H(t - t_s), H E_tau(t - t_s)]`` (``E_tau(u) =
     exp(-u / tau)``); Gram ``G``, cross products ``R`` ``(nb, 6)``, ``xx`` ``(6,)``."""
@@ -228,7 +228,7 @@ class SharedCreep:
     and so are an offset and the creep state at the start ``W0`` of the fitted span (free per
     dof and mode; at a series start, the preload step's ``-a w_d``). Given ``tau``, ``a`` is
     found by Newton steps on the chi-square (per-dof noise from first differences), the linear
-    parameters profiled out from the span's sums (:class:`_Window`).
+    parameters profiled out from the span's sums (:class:`_CreepSums`).
 
     Evidence windows run from one removal (or series start) to the next; the fitted span is
     the current window and the one before (so a load's span holds the previous load, its
@@ -250,8 +250,8 @@ class SharedCreep:
         self.pA = np.zeros((P, 2, 2))
         self.pb = np.zeros((P, 2))
         self.pc = np.zeros(P)
-        self.win: _Window | None = None  # the evidence window: rows since the last start
-        self.span: _Window | None = None  # the fitted span: since the start before (or = win)
+        self.win: _CreepSums | None = None  # the evidence window: rows since the last start
+        self.span: _CreepSums | None = None  # the fitted span: since the start before (or = win)
         self._pending: tuple[np.ndarray, ...] | None = None  # win's evidence, once closed
         self._from_step = False  # the next window starts with a preload step (a series start)
         self._pending_start: float | None = 0.0
@@ -303,7 +303,7 @@ class SharedCreep:
         self.quiet_until = float(t) + 2 * CREEP_SKIP_S
 
     def _open(self, t: float) -> None:
-        self.win = _Window(t, self.inv, 2 * self.max_steps + 1, from_step=self._from_step)
+        self.win = _CreepSums(t, self.inv, 2 * self.max_steps + 1, from_step=self._from_step)
         self._from_step = False
         if self.span is None:
             self.span = self.win
@@ -352,7 +352,7 @@ class SharedCreep:
         return np.maximum(self.ss / max(self.sn, 1) / 2.0, 1e-30)
 
     # -- the fit ---------------------------------------------------------------------------
-    def _sub(self, w: _Window) -> tuple[np.ndarray, np.ndarray, int]:
+    def _sub(self, w: _CreepSums) -> tuple[np.ndarray, np.ndarray, int]:
         m, S = self.inv.size, len(w.steps)
         ia, ib = self.ia, self.ib
         idx = [np.zeros_like(ia), 1 + ia, 1 + ib]
@@ -362,7 +362,7 @@ class SharedCreep:
         ix = np.stack(idx, axis=1)
         return w.G[ix[:, :, None], ix[:, None, :]], w.R[ix], S
 
-    def _L(self, w: _Window, a: np.ndarray, S: int) -> np.ndarray:
+    def _L(self, w: _CreepSums, a: np.ndarray, S: int) -> np.ndarray:
         """``(P, 3 + 3 S, p)``: the linear parameters -> the base columns' coefficients.
         Parameters: offset, the creep state at ``W0`` (two free amplitudes; one, ``w``, with
         amplitudes ``-a w`` when the window starts with a step whose jump is unseen: a series'
@@ -381,7 +381,7 @@ class SharedCreep:
             L[:, 5 + 3 * j, 1 + z + j] = -a[:, 1]
         return L
 
-    def _chi2(self, w: _Window, a: np.ndarray, sub: tuple, *, want: bool = False) -> Any:
+    def _chi2(self, w: _CreepSums, a: np.ndarray, sub: tuple, *, want: bool = False) -> Any:
         Gb, Rb, S = sub
         L = self._L(w, a, S)
         Lt = L.transpose(0, 2, 1)
@@ -402,7 +402,7 @@ class SharedCreep:
         return ((a[:, :, None] * self.pA * a[:, None, :]).sum(axis=(1, 2))
                 - 2 * (a * self.pb).sum(axis=1) + self.pc)
 
-    def _newton(self, w: _Window, a: np.ndarray, *, prior: bool, iters: int,
+    def _newton(self, w: _CreepSums, a: np.ndarray, *, prior: bool, iters: int,
                 h: float = 0.01) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Newton steps on ``a``: ``(a, f(a), Hessian, theta(a))`` (theta: the base columns'
         coefficients at the final ``a``, from the same evaluation as ``f(a)``)."""
@@ -433,7 +433,7 @@ class SharedCreep:
         c, theta = self._chi2(w, a, sub, want=True)
         return a, c + penalty(a), H, theta
 
-    def _evidence(self, w: _Window | None) -> tuple[np.ndarray, ...] | None:
+    def _evidence(self, w: _CreepSums | None) -> tuple[np.ndarray, ...] | None:
         """A window's chi-square in ``a`` per pair as a quadratic ``(A, a_hat, min)``."""
         if w is None or not w.steps or w.n < 20:
             return None

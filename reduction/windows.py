@@ -53,7 +53,7 @@ class WindowSum:
     n: int = 0
     expected: int = 0
     pieces: list[tuple[Any, ...]] = field(default_factory=list)
-    last_seq: int = -1
+    last_seq: int = -(1 << 63)  # below any sequence number (previews count down from -1)
 
     def feed(self, seq: int, t0_ns: int, period_ns: int, *volts: np.ndarray) -> None:
         """Add the samples of one block that fall inside the window."""
