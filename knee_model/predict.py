@@ -23,6 +23,7 @@ from typing import Any
 
 import numpy as np
 
+from kneerig import elements
 from kneerig.conventions import DEG_PER_RAD, DOF_REPORT_NAMES, to_deg
 from kneerig.errors import BadInputError, SingularDataError, StiffnessError
 from knee_model.knee import Knee
@@ -166,7 +167,7 @@ def _solve_batch(*, K0, f, graft_direction, graft_stiffness_N_per_mm, slack_mm,
     if np.any(engaged):
         idx = np.flatnonzero(engaged)
         gi, ki, si = g[idx], k[idx], s[idx]
-        K1 = K0b[idx] + ki[:, None, None] * gi[:, :, None] * gi[:, None, :]
+        K1 = K0b[idx] + elements.spring_stiffness(gi, ki)  # K_ACL of each engaged graft
         q[idx] = _solve(K1, f[idx] + (ki * si)[:, None] * gi)
     elong = np.einsum("ni,ni->n", g, q)
     graft_force = np.where(engaged, k * np.maximum(elong - s, 0.0), 0.0)

@@ -67,8 +67,10 @@ class Graft:
         return float(np.linalg.norm(self.tibia_attachment_mm - self.femur_attachment_mm))
 
     def stiffness(self) -> np.ndarray:
-        """K_ACL, ``(6, 6)`` (eq A5, A6)."""
-        return elements.spring_stiffness(self.direction, self.stiffness_N_per_mm)
+        """K_ACL, ``(6, 6)`` (eq A5, A6): :func:`kneerig.elements.acl_stiffness`."""
+        return elements.acl_stiffness(femur_attachment_mm=self.femur_attachment_mm,
+                                      tibia_attachment_mm=self.tibia_attachment_mm,
+                                      stiffness_N_per_mm=self.stiffness_N_per_mm)
 
     def replace(self, **changes: Any) -> "Graft":
         return dataclasses.replace(self, **changes)
@@ -115,8 +117,9 @@ class Cartilage:
         return elements.contact_directions(self.contact_points_mm, self.normals)
 
     def stiffness(self) -> np.ndarray:
-        """K_layer, ``(6, 6)`` (eq A10)."""
-        return elements.spring_stiffness(self.directions, self.stiffness_N_per_mm).sum(axis=0)
+        """K_layer, ``(6, 6)`` (eq A10): :func:`kneerig.elements.layer_stiffness`."""
+        return elements.layer_stiffness(contact_points_mm=self.contact_points_mm,
+                                        stiffness_N_per_mm=self.stiffness_N_per_mm, normals=self.normals)
 
     def replace(self, **changes: Any) -> "Cartilage":
         return dataclasses.replace(self, **changes)

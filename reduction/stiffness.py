@@ -19,7 +19,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from kneerig.knee import Cartilage, Graft
 from kneerig.conventions import DEG_PER_RAD, DOF_NAMES
 from kneerig.errors import BadInputError, SingularDataError
 from kneerig.options import default_of
@@ -61,24 +60,6 @@ def _as_load_matrix(F: np.ndarray) -> np.ndarray:
     if F.shape == (6,):
         F = np.diag(F)
     return _check_square6("F", F)
-
-
-# --------------------------------------------------------------------------------------------
-# element stiffness matrices (Appendix, eqs A4-A10)
-# --------------------------------------------------------------------------------------------
-def compute_acl_stiffness(
-    *, stiffness_N_per_mm: float, femur_attachment_mm: np.ndarray, tibia_attachment_mm: np.ndarray
-) -> np.ndarray:
-    """K_ACL = k g g^T with g = (e, t x e) (eq A5, A6), of a validated :class:`kneerig.knee.Graft`."""
-    return Graft(femur_attachment_mm=femur_attachment_mm, tibia_attachment_mm=tibia_attachment_mm,
-                 stiffness_N_per_mm=stiffness_N_per_mm).stiffness()
-
-
-def compute_layer_stiffness(
-    *, stiffness_N_per_mm: float, contact_points_tibia_mm: np.ndarray
-) -> np.ndarray:
-    """K_layer = sum_p k_c g g^T, g = (n, p x n), n = +z (eq A10), of a validated :class:`kneerig.knee.Cartilage`."""
-    return Cartilage(contact_points_mm=contact_points_tibia_mm, stiffness_N_per_mm=stiffness_N_per_mm).stiffness()
 
 
 # --------------------------------------------------------------------------------------------
@@ -682,8 +663,6 @@ def validate_prediction(
 __all__ = [
     "to_report_units",
     "from_report_units",
-    "compute_acl_stiffness",
-    "compute_layer_stiffness",
     "PaperSteps",
     "threshold_displacements",
     "adjust_symmetry",

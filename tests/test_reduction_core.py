@@ -37,10 +37,13 @@ def hand_paper(U_mm_deg: np.ndarray, F: np.ndarray, thr_mm: float = 0.5, thr_deg
 
 
 def test_element_matrices_match_reference() -> None:
-    K_acl = st.compute_acl_stiffness(**{k: np.asarray(v) if isinstance(v, list) else v for k, v in REF["acl"].items()})
+    from kneerig.knee import Cartilage, Graft
+
+    K_acl = Graft(**REF["acl"]).stiffness()  # the validated records reduction builds (--geometry)
     assert np.allclose(K_acl, REF["K_acl_rad"], rtol=1e-5, atol=1e-3)
-    K_layer = st.compute_layer_stiffness(**{k: np.asarray(v) if isinstance(v, list) else v
-                                            for k, v in REF["cartilage"].items()})
+    cart = REF["cartilage"]
+    K_layer = Cartilage(contact_points_mm=cart["contact_points_tibia_mm"],
+                        stiffness_N_per_mm=cart["stiffness_N_per_mm"]).stiffness()
     assert np.allclose(K_layer, REF["K_layer_rad"], atol=1e-9)
     # closed form: two points (0, +-26, 11), k = 25: K33 = 2k, K44 = 2k * 26^2, cross terms cancel
     assert K_layer[2, 2] == pytest.approx(50.0) and K_layer[3, 3] == pytest.approx(2 * 25 * 26**2)
