@@ -1,7 +1,6 @@
 """Grood–Suntay joint coordinate system (JCS) of the knee from kneerig's femoral/tibial frames.
 
-Foundation level: numpy (and scipy's ``Rotation`` inside :func:`rotation_from_rotvec`, imported
-when it runs).
+Foundation level: numpy only.
 
 Arrays and frames
 -----------------
@@ -159,13 +158,29 @@ def pose_from_jcs(jcs: np.ndarray, *, side: str = "right") -> np.ndarray:
 
 def rotation_from_rotvec(theta: np.ndarray) -> np.ndarray:
     """``expm([theta]x)`` ``(..., 3, 3)`` of rotation vectors ``theta`` ``(..., 3)`` rad: the
-    rotation part of :func:`pose_from_q`, for callers that need only it. scipy's
-    ``Rotation.from_rotvec``, imported when this runs (scipy.spatial takes ~0.3 s to import); the
-    committed recordings were made with it and are byte-identical only with it."""
-    from scipy.spatial.transform import Rotation
+    rotation part of :func:`pose_from_q`, for callers that need only it.
 
+    The unit quaternion ``(sin(a/2) theta/a, cos(a/2))``, ``a = |theta|`` (below 1e-3 rad the
+    scale ``sin(a/2)/a`` by its series ``1/2 - a^2/48 + a^4/3840``), then its rotation matrix:
+    scipy's ``Rotation.from_rotvec(theta).as_matrix()`` operation for operation, so the same
+    bits (the committed recordings were made with scipy's), without importing scipy.spatial
+    (most of a reduction's start-up).
+    """
     theta = np.asarray(theta, dtype=float)
-    return Rotation.from_rotvec(theta.reshape(-1, 3)).as_matrix().reshape(*theta.shape[:-1], 3, 3)
+    flat = theta.reshape(-1, 3)
+    x, y, z = flat[:, 0], flat[:, 1], flat[:, 2]
+    angle = np.sqrt(x * x + y * y + z * z)
+    small = angle <= 1e-3
+    a2 = angle * angle
+    with np.errstate(invalid="ignore", divide="ignore"):
+        scale = np.where(small, 0.5 - a2 / 48 + a2 * a2 / 3840, np.sin(angle / 2) / angle)
+    qx, qy, qz, qw = x * scale, y * scale, z * scale, np.cos(angle / 2)
+    x2, y2, z2, w2 = qx * qx, qy * qy, qz * qz, qw * qw
+    xy, zw, xz, yw, yz, xw = qx * qy, qz * qw, qx * qz, qy * qw, qy * qz, qx * qw
+    R = np.stack([x2 - y2 - z2 + w2, 2 * (xy - zw), 2 * (xz + yw),
+                  2 * (xy + zw), -x2 + y2 - z2 + w2, 2 * (yz - xw),
+                  2 * (xz - yw), 2 * (yz + xw), -x2 - y2 + z2 + w2], axis=-1)
+    return R.reshape(*theta.shape[:-1], 3, 3)
 
 
 def pose_from_q(q: np.ndarray) -> np.ndarray:

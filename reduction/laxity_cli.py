@@ -213,14 +213,14 @@ def identify_imported(args: argparse.Namespace) -> int | None:
     ``"note"``; ``--out`` writes it. ``--calibration`` and ``--rerun`` are refused (one line);
     other volts-only options are ignored with a warning.
     """
+    if not is_imported_recording(args.recording):
+        return None  # (before the laxity reduction is imported: a volts recording never needs it)
     import json
 
     from kneerig.errors import BadInputError
     from kneerig.outputs import OutputTransaction
     from reduction.laxity import identify_laxity
 
-    if not is_imported_recording(args.recording):
-        return None
     for option, value in (("--calibration", getattr(args, "calibration", None)),
                           ("--rerun", getattr(args, "rerun", None))):
         if value:

@@ -182,3 +182,17 @@ def test_trials_of_both_sides_are_refused_by_import_and_laxity(tmp_path):
     assert one_side(["left"] * 3, purpose="x") == "left"
     with pytest.raises(BadInputError, match="knee side must be 'right' or 'left'"):
         one_side(["sinister"], purpose="x")
+
+
+@pytest.mark.parametrize("scale", [0.0, 1e-9, 5e-4, 1e-3, 2e-3, 0.05, 0.5, 2.0, 7.0])
+def test_rotation_from_rotvec_has_scipys_bits(scale):
+    """The rotation of pose_from_q equals scipy's Rotation.from_rotvec(...).as_matrix() to the
+    bit (the committed recordings were made with scipy's), on both sides of the small-angle
+    series, and is a rotation within rounding."""
+    from kneerig.jcs import rotation_from_rotvec
+
+    theta = np.random.default_rng(int(scale * 1e9) % 2**32).normal(size=(5000, 3)) * scale
+    R = rotation_from_rotvec(theta)
+    assert np.array_equal(R, Rotation.from_rotvec(theta).as_matrix())
+    np.testing.assert_allclose(R @ np.swapaxes(R, -1, -2), np.broadcast_to(np.eye(3), R.shape), atol=1e-14)
+    assert rotation_from_rotvec(theta.reshape(50, 100, 3)).shape == (50, 100, 3, 3)
