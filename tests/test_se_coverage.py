@@ -106,7 +106,7 @@ def test_series_baseline_is_the_weighted_line_and_refuses_a_moved_equilibrium(re
     assert np.all(np.einsum("ikk->ik", ser.noise_cov) < np.einsum("ikk->ik", seg.noise_cov))
     # an equilibrium that jumped between loads (one baseline's pot volts shifted) is refused
     g = s.segments[7]
-    g._base.sum_isl = g._base.sum_isl + 0.02 * g._base.n
+    g._base.sums[0] = g._base.sums[0] + 0.02 * g._base.n  # the ISL stream's sum
     moved = series_observations(s, cal, baseline="series")
     assert moved.baseline == "segment" and "per-load baselines kept" in moved.warnings[0]
 
