@@ -351,6 +351,10 @@ def check_recording(path: str | os.PathLike[str], *, min_run: int = DEFAULT_MIN_
                     max_findings_per_kind: int = 200) -> CheckReport:
     """Check one recording (see the module docstring for the findings).
 
+    The steps: the magic is checked; :class:`_Checker` takes every record of one walk (metadata,
+    channels, sample blocks, events); :meth:`_Checker.file_findings` adds what the file as a
+    whole lacks or the walk found damaged; :meth:`_Checker.report` times and classifies them.
+
     Parameters
     ----------
     path
@@ -367,167 +371,214 @@ def check_recording(path: str | os.PathLike[str], *, min_run: int = DEFAULT_MIN_
     """
     from mcap.opcode import Opcode
 
-    from recordings import recording_format as rf
-    from recordings.reader import KNEERIG_TOPICS, open_recording_file
-    from recordings.walker import MCAP_MAGIC, WalkState, classify, walk_records
+    from recordings.reader import open_recording_file
+    from recordings.walker import MCAP_MAGIC, WalkState, walk_records
 
     p = Path(path)
     with open_recording_file(p) as fh:
         magic = fh.read(8)
     if magic != MCAP_MAGIC:
         raise RecordingError(f"{p} is not an MCAP file (bad magic {magic[:8]!r})")
-
     state = WalkState()
-    raw: list[tuple[str, str, int | None, int | None, str]] = []  # kind, topic, t0, t1 ns, detail
-    per_kind: dict[tuple[str, str], int] = {}
-
-    def add(kind: str, detail: str, *, topic: str = "", t0: int | None = None, t1: int | None = None) -> None:
-        key = (kind, topic)
-        per_kind[key] = per_kind.get(key, 0) + 1
-        if per_kind[key] <= max_findings_per_kind:
-            raw.append((kind, topic, t0, t1, detail))
-
-    channels: dict[int, str] = {}
-    metadata: dict[str, Any] = {}
-    unsound = UnsoundTracker(min_run=min_run)
-    seq = unsound.sequences
-    blocks: dict[str, int] = {t: 0 for t in rf.SAMPLE_TOPICS}
-    samples: dict[str, int] = {t: 0 for t in rf.SAMPLE_TOPICS}
-    names: dict[str, list[str]] = {}
-    first_t: int | None = None
-    last_event_t: int | None = None
-    session_end: Any = None
-    n_loads = 0
-    n_events = 0
-
-    def emit_run(span: UnsoundSpan) -> None:
-        what = "at an ADC rail" if span.kind == "saturated" else "NaN/Inf"
-        add(span.kind, f"{span.channel}: {span.n} samples {what}", topic=span.topic,
-            t0=span.t_start_ns, t1=span.t_end_ns)
-
+    checker = _Checker(min_run=min_run, max_findings_per_kind=max_findings_per_kind)
     for op, rec in walk_records(p, state, validate_crcs=True, policy="skip"):
         if op == Opcode.METADATA:
-            if rec.name in metadata:
-                continue
-            try:
-                metadata[rec.name] = json.loads(rec.metadata.get(rf.METADATA_JSON_KEY, ""))
-            except (json.JSONDecodeError, TypeError):
-                metadata[rec.name] = None
-                add("damaged", f"metadata record {rec.name!r} is not JSON")
-            if rec.name == rf.METADATA_CALIBRATION:
-                unsound.set_calibration(metadata[rec.name])
+            checker.on_metadata(rec)
         elif op == Opcode.CHANNEL:
-            channels.setdefault(rec.id, rec.topic)
-            if rec.topic in rf.SAMPLE_TOPICS:
-                text = dict(rec.metadata).get(rf.CHANNEL_NAMES_KEY, "")
-                names.setdefault(rec.topic, [x.strip() for x in text.split(",")] if text else [])
+            checker.on_channel(rec)
         elif op == Opcode.MESSAGE:
-            topic = channels.get(rec.channel_id)
-            if topic in rf.SAMPLE_TOPICS:
-                try:
-                    block = rf.decode_sample_block(rec.data)
-                except Exception as error:  # noqa: BLE001
-                    add("damaged", f"sample block does not decode: {error}", topic=topic, t0=rec.log_time)
-                    continue
-                blocks[topic] += 1
-                samples[topic] += block.n_samples
-                t0, per, n = block.t0_ns, block.period_ns, block.n_samples
-                end = t0 + n * per
-                first_t = t0 if first_t is None else min(first_t, t0)
-                found = unsound.feed(topic, block, names.get(topic, ()))
-                for span in found:
-                    if span.kind == "gap":  # forward jump: span.n blocks missing
-                        add("sequence_gap", f"blocks {block.sequence - span.n}..{block.sequence - 1} "
-                                            f"missing ({span.n} blocks)",
-                            topic=topic, t0=span.t_start_ns, t1=span.t_end_ns)
-                jump = unsound.last_jump
-                if jump is not None and jump.kind == "backward":
-                    add("sequence_gap", f"sequence goes back from {jump.n} to {block.sequence}",
-                        topic=topic, t0=t0, t1=end)
-                overlap = seq.topics[topic].overlap_ns
-                if overlap > 0:
-                    add("non_monotonic_time", f"block {block.sequence} starts "
-                                              f"{overlap / 1e9:.6g} s before the previous "
-                                              "block ended", topic=topic, t0=t0, t1=t0 + overlap)
-                for span in found:
-                    if span.kind != "gap":
-                        emit_run(span)
-            elif topic == rf.TOPIC_EVENTS:
-                try:
-                    ev = rf.decode_event(rec.data)
-                except Exception as error:  # noqa: BLE001
-                    add("damaged", f"protocol event does not decode: {error}", topic=topic,
-                        t0=rec.log_time)
-                    continue
-                n_events += 1
-                if last_event_t is not None and ev.t_ns < last_event_t:
-                    add("non_monotonic_time", f"event {ev.kind} is {(last_event_t - ev.t_ns) / 1e9:.6g} "
-                                              "s earlier than the previous event",
-                        topic=topic, t0=ev.t_ns, t1=last_event_t)
-                last_event_t = ev.t_ns if last_event_t is None else max(last_event_t, ev.t_ns)
-                n_loads += ev.kind == "load_applied"
-                if ev.kind == "session_end":
-                    session_end = ev
-    for span in unsound.close():
-        emit_run(span)
+            checker.on_message(rec)
+    for span in checker.unsound.close():
+        checker.emit_run(span)
+    checker.file_findings(state)
+    return checker.report(p, state)
 
-    # ---- file-level findings
-    for d in state.damage:
-        kind = {"crc_mismatch": "crc_mismatch", "truncated": "truncated",
-                "summary_damaged": "summary_damaged", "index_damaged": "summary_damaged",
-                "data_crc_mismatch": "data_crc_mismatch"}.get(d.kind, "damaged")
-        if kind == "truncated" and not d.data and state.has_data_end:
-            kind = "summary_damaged"
-        detail = d.detail
-        if d.lost_messages:
-            detail += f"; {sum(d.lost_messages.values())} message(s) skipped"
-        add(kind, detail, t0=d.t_start_ns, t1=d.t_end_ns)
-    if not state.has_footer and not any(d.kind == "truncated" for d in state.damage):
-        add("truncated", f"no footer: the file ends at byte {state.file_bytes} without a summary "
-                         "(cut off at a record boundary)")
-    if rf.METADATA_SESSION not in metadata:
-        add("missing_session", "no 'session' metadata record")
-    if rf.METADATA_CALIBRATION not in metadata:
-        add("missing_calibration", "no 'calibration' metadata record (identify needs --calibration)")
-    for topic in rf.SAMPLE_TOPICS:
-        if blocks[topic] == 0:
-            add("missing_channel", "no sample blocks", topic=topic)
-    end_ns = max((c.end_t_ns for c in seq.topics.values() if c.end_t_ns is not None), default=None)
-    if session_end is None:
-        add("cut_off", "no session_end event: the session was cut off"
-                       + (" (data end at the time shown)" if end_ns is not None else ""),
-            t0=end_ns, t1=end_ns)
-    elif session_end.status != "completed":
-        add("session_not_completed", f"session_end status {session_end.status!r}: "
-                                     f"{session_end.reason}", topic=rf.TOPIC_EVENTS,
-            t0=session_end.t_ns)
-    if n_loads == 0:
-        add("missing_events", f"no load_applied events ({n_events} events in all)", topic=rf.TOPIC_EVENTS)
-    for (kind, topic), n in per_kind.items():
-        if n > max_findings_per_kind:
-            raw.append((kind, topic, None, None, f"... and {n - max_findings_per_kind} more {kind} findings"))
 
-    session = metadata.get(rf.METADATA_SESSION)
-    start = rf.session_start_ns(session, first_t if first_t is not None else 0)
+class _Checker:
+    """The findings of one walk over a recording, record by record (:func:`check_recording`)."""
 
-    def sec(t: int | None) -> float | None:
-        if t is None:
-            return None
-        v = (int(t) - start) / 1e9
-        return v if math.isfinite(v) else None
+    def __init__(self, *, min_run: int, max_findings_per_kind: int) -> None:
+        from recordings import recording_format as rf
 
-    findings = [Finding(kind=k, detail=" ".join(d.split()), topic=t, t_start_s=sec(a), t_end_s=sec(b))
-                for k, t, a, b, d in raw]
-    kneerig = rf.METADATA_SESSION in metadata or any(t in KNEERIG_TOPICS for t in channels.values())
-    status = classify(state, kneerig=kneerig, session_end=session_end is not None,
-                      bad_content=any(f.kind == "damaged" for f in findings))
-    why = ""
-    if status == "not_kneerig":
-        topics = ", ".join(sorted(set(channels.values()))[:5]) or "none"
-        why = (f"a valid MCAP file without kneerig's 'session' metadata record and topics "
-               f"{', '.join(KNEERIG_TOPICS)}; its topics: {topics}")
-    return CheckReport(path=str(p), complete=status == "complete", findings=findings, blocks=blocks,
-                       samples=samples, status=status, not_kneerig_reason=why)
+        self.max_per_kind = max_findings_per_kind
+        self.raw: list[tuple[str, str, int | None, int | None, str]] = []  # kind, topic, t0, t1 ns, detail
+        self.per_kind: dict[tuple[str, str], int] = {}
+        self.channels: dict[int, str] = {}
+        self.metadata: dict[str, Any] = {}
+        self.unsound = UnsoundTracker(min_run=min_run)
+        self.blocks: dict[str, int] = {t: 0 for t in rf.SAMPLE_TOPICS}
+        self.samples: dict[str, int] = {t: 0 for t in rf.SAMPLE_TOPICS}
+        self.names: dict[str, list[str]] = {}
+        self.first_t: int | None = None
+        self.last_event_t: int | None = None
+        self.session_end: Any = None
+        self.n_loads = 0
+        self.n_events = 0
+
+    def add(self, kind: str, detail: str, *, topic: str = "", t0: int | None = None,
+            t1: int | None = None) -> None:
+        key = (kind, topic)
+        self.per_kind[key] = self.per_kind.get(key, 0) + 1
+        if self.per_kind[key] <= self.max_per_kind:
+            self.raw.append((kind, topic, t0, t1, detail))
+
+    def emit_run(self, span: UnsoundSpan) -> None:
+        what = "at an ADC rail" if span.kind == "saturated" else "NaN/Inf"
+        self.add(span.kind, f"{span.channel}: {span.n} samples {what}", topic=span.topic,
+                 t0=span.t_start_ns, t1=span.t_end_ns)
+
+    def on_metadata(self, rec: Any) -> None:
+        from recordings import recording_format as rf
+
+        if rec.name in self.metadata:
+            return
+        try:
+            self.metadata[rec.name] = json.loads(rec.metadata.get(rf.METADATA_JSON_KEY, ""))
+        except (json.JSONDecodeError, TypeError):
+            self.metadata[rec.name] = None
+            self.add("damaged", f"metadata record {rec.name!r} is not JSON")
+        if rec.name == rf.METADATA_CALIBRATION:
+            self.unsound.set_calibration(self.metadata[rec.name])
+
+    def on_channel(self, rec: Any) -> None:
+        from recordings import recording_format as rf
+
+        self.channels.setdefault(rec.id, rec.topic)
+        if rec.topic in rf.SAMPLE_TOPICS:
+            text = dict(rec.metadata).get(rf.CHANNEL_NAMES_KEY, "")
+            self.names.setdefault(rec.topic, [x.strip() for x in text.split(",")] if text else [])
+
+    def on_message(self, rec: Any) -> None:
+        from recordings import recording_format as rf
+
+        topic = self.channels.get(rec.channel_id)
+        if topic in rf.SAMPLE_TOPICS:
+            try:
+                block = rf.decode_sample_block(rec.data)
+            except Exception as error:  # noqa: BLE001
+                self.add("damaged", f"sample block does not decode: {error}", topic=topic, t0=rec.log_time)
+                return
+            self.on_block(topic, block)
+        elif topic == rf.TOPIC_EVENTS:
+            try:
+                ev = rf.decode_event(rec.data)
+            except Exception as error:  # noqa: BLE001
+                self.add("damaged", f"protocol event does not decode: {error}", topic=topic,
+                         t0=rec.log_time)
+                return
+            self.on_event(topic, ev)
+
+    def on_block(self, topic: str, block: Any) -> None:
+        """Counts, sequence gaps and jumps back, time overlaps, saturated and NaN/Inf runs."""
+        self.blocks[topic] += 1
+        self.samples[topic] += block.n_samples
+        t0, per, n = block.t0_ns, block.period_ns, block.n_samples
+        end = t0 + n * per
+        self.first_t = t0 if self.first_t is None else min(self.first_t, t0)
+        found = self.unsound.feed(topic, block, self.names.get(topic, ()))
+        for span in found:
+            if span.kind == "gap":  # forward jump: span.n blocks missing
+                self.add("sequence_gap", f"blocks {block.sequence - span.n}..{block.sequence - 1} "
+                                         f"missing ({span.n} blocks)",
+                         topic=topic, t0=span.t_start_ns, t1=span.t_end_ns)
+        jump = self.unsound.last_jump
+        if jump is not None and jump.kind == "backward":
+            self.add("sequence_gap", f"sequence goes back from {jump.n} to {block.sequence}",
+                     topic=topic, t0=t0, t1=end)
+        overlap = self.unsound.sequences.topics[topic].overlap_ns
+        if overlap > 0:
+            self.add("non_monotonic_time", f"block {block.sequence} starts "
+                                           f"{overlap / 1e9:.6g} s before the previous "
+                                           "block ended", topic=topic, t0=t0, t1=t0 + overlap)
+        for span in found:
+            if span.kind != "gap":
+                self.emit_run(span)
+
+    def on_event(self, topic: str, ev: Any) -> None:
+        self.n_events += 1
+        last = self.last_event_t
+        if last is not None and ev.t_ns < last:
+            self.add("non_monotonic_time", f"event {ev.kind} is {(last - ev.t_ns) / 1e9:.6g} "
+                                           "s earlier than the previous event",
+                     topic=topic, t0=ev.t_ns, t1=last)
+        self.last_event_t = ev.t_ns if last is None else max(last, ev.t_ns)
+        self.n_loads += ev.kind == "load_applied"
+        if ev.kind == "session_end":
+            self.session_end = ev
+
+    def file_findings(self, state: Any) -> None:
+        """Damage the walk found; what the file lacks (footer, metadata, channels, events)."""
+        from recordings import recording_format as rf
+
+        add = self.add
+        for d in state.damage:
+            kind = {"crc_mismatch": "crc_mismatch", "truncated": "truncated",
+                    "summary_damaged": "summary_damaged", "index_damaged": "summary_damaged",
+                    "data_crc_mismatch": "data_crc_mismatch"}.get(d.kind, "damaged")
+            if kind == "truncated" and not d.data and state.has_data_end:
+                kind = "summary_damaged"
+            detail = d.detail
+            if d.lost_messages:
+                detail += f"; {sum(d.lost_messages.values())} message(s) skipped"
+            add(kind, detail, t0=d.t_start_ns, t1=d.t_end_ns)
+        if not state.has_footer and not any(d.kind == "truncated" for d in state.damage):
+            add("truncated", f"no footer: the file ends at byte {state.file_bytes} without a summary "
+                             "(cut off at a record boundary)")
+        if rf.METADATA_SESSION not in self.metadata:
+            add("missing_session", "no 'session' metadata record")
+        if rf.METADATA_CALIBRATION not in self.metadata:
+            add("missing_calibration", "no 'calibration' metadata record (identify needs --calibration)")
+        for topic in rf.SAMPLE_TOPICS:
+            if self.blocks[topic] == 0:
+                add("missing_channel", "no sample blocks", topic=topic)
+        ends = self.unsound.sequences.topics.values()
+        end_ns = max((c.end_t_ns for c in ends if c.end_t_ns is not None), default=None)
+        session_end = self.session_end
+        if session_end is None:
+            add("cut_off", "no session_end event: the session was cut off"
+                           + (" (data end at the time shown)" if end_ns is not None else ""),
+                t0=end_ns, t1=end_ns)
+        elif session_end.status != "completed":
+            add("session_not_completed", f"session_end status {session_end.status!r}: "
+                                         f"{session_end.reason}", topic=rf.TOPIC_EVENTS,
+                t0=session_end.t_ns)
+        if self.n_loads == 0:
+            add("missing_events", f"no load_applied events ({self.n_events} events in all)",
+                topic=rf.TOPIC_EVENTS)
+        for (kind, topic), n in self.per_kind.items():
+            if n > self.max_per_kind:
+                self.raw.append((kind, topic, None, None,
+                                 f"... and {n - self.max_per_kind} more {kind} findings"))
+
+    def report(self, p: Path, state: Any) -> CheckReport:
+        """The findings timed from the session start, and the file's status."""
+        from recordings import recording_format as rf
+        from recordings.reader import KNEERIG_TOPICS
+        from recordings.walker import classify
+
+        session = self.metadata.get(rf.METADATA_SESSION)
+        start = rf.session_start_ns(session, self.first_t if self.first_t is not None else 0)
+
+        def sec(t: int | None) -> float | None:
+            if t is None:
+                return None
+            v = (int(t) - start) / 1e9
+            return v if math.isfinite(v) else None
+
+        findings = [Finding(kind=k, detail=" ".join(d.split()), topic=t, t_start_s=sec(a), t_end_s=sec(b))
+                    for k, t, a, b, d in self.raw]
+        channels = self.channels
+        kneerig = rf.METADATA_SESSION in self.metadata or any(t in KNEERIG_TOPICS for t in channels.values())
+        status = classify(state, kneerig=kneerig, session_end=self.session_end is not None,
+                          bad_content=any(f.kind == "damaged" for f in findings))
+        why = ""
+        if status == "not_kneerig":
+            topics = ", ".join(sorted(set(channels.values()))[:5]) or "none"
+            why = (f"a valid MCAP file without kneerig's 'session' metadata record and topics "
+                   f"{', '.join(KNEERIG_TOPICS)}; its topics: {topics}")
+        return CheckReport(path=str(p), complete=status == "complete", findings=findings,
+                           blocks=self.blocks, samples=self.samples, status=status,
+                           not_kneerig_reason=why)
 
 
 __all__ = ["Rails", "adc_rails", "RunTracker", "UnsoundSpan", "UnsoundTracker", "DEFAULT_MIN_RUN",
