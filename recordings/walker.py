@@ -182,9 +182,18 @@ def _zstd() -> Any:
     return dctx
 
 
-def _chunk_parts(body: bytes | memoryview) -> tuple[dict[str, Any], str, Any, int]:
-    """A chunk body's header fields, compression, compressed records and uncompressed size;
-    ``ValueError`` when the header cannot be a chunk's."""
+def parse_chunk(body: bytes | memoryview, *, validate_crc: bool = True, want_index: bool = False
+                ) -> tuple[list[tuple[int, Any]], dict[str, Any]]:
+    """Decompress and parse one chunk body; ``ValueError`` (one line) on any damage.
+
+    Returns the chunk's records ``[(opcode, record)]`` (schemas, channels, messages) and its
+    header fields (``start``, ``end``, ``crc``; with ``want_index`` also ``index``: channel id ->
+    ``[log_time, offset, log_time, offset, ...]`` as the writer's message index records list them, and
+    ``t_min``/``t_max`` of the messages).
+    """
+    from mcap.data_stream import ReadDataStream
+    from mcap.records import Channel, Message, Schema
+
     if len(body) < 8 + 8 + 8 + 4 + 4:
         raise ValueError("chunk header is incomplete")
     start, end, usize = struct.unpack_from("<QQQ", body, 0)
@@ -199,13 +208,10 @@ def _chunk_parts(body: bytes | memoryview) -> tuple[dict[str, Any], str, Any, in
     pos += 8
     if pos + rlen != len(body):
         raise ValueError(f"chunk records length {rlen} does not match the record ({len(body) - pos})")
+    head: dict[str, Any] = {"start": start, "end": end, "crc": crc}
     if usize > _MAX_CHUNK_UNCOMPRESSED:
         raise ValueError(f"chunk claims {usize} uncompressed bytes")
-    return {"start": start, "end": end, "crc": crc}, compression, body[pos:pos + rlen], usize
-
-
-def _inflate(compression: str, raw: Any, usize: int) -> bytes:
-    """The chunk's records decompressed; ``ValueError`` (one line) when they do not."""
+    raw = body[pos:pos + rlen]
     try:
         if compression == "zstd":
             data = _zstd().decompress(raw, max_output_size=max(int(usize), 1))
@@ -221,123 +227,6 @@ def _inflate(compression: str, raw: Any, usize: int) -> bytes:
         raise
     except Exception as error:  # noqa: BLE001 - any decompression failure is damage
         raise ValueError(f"chunk does not decompress ({type(error).__name__})") from None
-    if len(data) != usize:
-        raise ValueError(f"chunk inflates to {len(data)} bytes, header says {usize}")
-    return data
-
-
-class _Inflater:
-    """Decompresses the chunks ahead of the walker on one thread while the walker parses the
-    current one (zstd and lz4 release the GIL): a job is the next chunks found by hopping over
-    record headers from the last one scheduled, about :attr:`BATCH_BYTES` uncompressed; at most
-    :attr:`AHEAD` jobs wait. A chunk the walker reaches that no job holds (after damage, or the
-    first one) is decompressed by the walker itself, as without look-ahead; a job's results for
-    chunks the walker never reaches are dropped."""
-
-    BATCH_BYTES = 2 << 20
-    AHEAD = 2
-    MIN_FILE_BYTES = 4 << 20  # smaller files: no thread
-
-    def __init__(self, mm: Any, size: int) -> None:
-        self.mm, self.size = mm, size
-        self._pool: Any = None
-        self._jobs: list[tuple[int, Any]] = []  # (first chunk position of the job, future)
-        self._ready: dict[int, Any] = {}  # chunk position -> inflated bytes or ValueError
-        self._frontier = 0  # where the next job's hop starts (after the last chunk scheduled)
-
-    def take(self, pos: int, end: int) -> Any:
-        """The inflated records of the chunk at ``pos`` (ending at ``end``), its ValueError, or
-        None (not prefetched: the caller decompresses it)."""
-        if self.size < self.MIN_FILE_BYTES:
-            return None
-        while self._jobs and self._jobs[0][0] <= pos:  # the job holding it, and any before
-            self._ready.update(self._jobs.pop(0)[1].result())
-        got = self._ready.pop(pos, None)
-        if got is None and self._ready:  # off the hop's path (damage): drop what it passed
-            self._ready = {p: v for p, v in self._ready.items() if p > pos}
-        if self._frontier < end:
-            self._frontier = end  # from here on (the first chunk, or after damage)
-            self._cancel()
-        while len(self._jobs) < self.AHEAD and self._schedule():
-            pass
-        return got
-
-    def _schedule(self) -> bool:
-        """Submit the next job; False when there is no chunk left to find."""
-        mm, size, pos = self.mm, self.size, self._frontier
-        batch: list[tuple[int, str, Any, int]] = []
-        total = 0
-        while pos + 9 <= size and total < self.BATCH_BYTES:
-            op, length = _HEAD.unpack_from(mm, pos)
-            end = pos + 9 + length
-            if op not in KNOWN_OPS or end > size or op in (Opcode.DATA_END, Opcode.FOOTER):
-                break
-            if op == Opcode.CHUNK:
-                try:
-                    _head, compression, raw, usize = _chunk_parts(memoryview(mm)[pos + 9:end])
-                except ValueError:
-                    break  # the walker meets it and reports it
-                batch.append((pos, compression, raw, usize))
-                total += usize
-            pos = end
-        if not batch:
-            return False
-        self._frontier = pos
-        if self._pool is None:
-            from concurrent.futures import ThreadPoolExecutor
-
-            self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="kneerig-inflate")
-        self._jobs.append((batch[0][0], self._pool.submit(_inflate_all, batch)))
-        return True
-
-    def _cancel(self) -> None:
-        for _last, future in self._jobs:
-            future.cancel()
-        for _last, future in self._jobs:
-            if not future.cancelled():
-                future.result()
-        self._jobs = []
-        self._ready = {}
-
-    def close(self) -> None:
-        """Wait for the running job and stop the thread (no view of the file is left)."""
-        self._cancel()
-        if self._pool is not None:
-            self._pool.shutdown(wait=True)
-            self._pool = None
-
-
-def _inflate_all(batch: list[tuple[int, str, Any, int]]) -> dict[int, Any]:
-    out: dict[int, Any] = {}
-    for pos, compression, raw, usize in batch:
-        try:
-            out[pos] = _inflate(compression, raw, usize)
-        except ValueError as error:
-            out[pos] = error
-    return out
-
-
-def parse_chunk(body: bytes | memoryview, *, validate_crc: bool = True, want_index: bool = False,
-                inflated: Any = None) -> tuple[list[tuple[int, Any]], dict[str, Any]]:
-    """Decompress and parse one chunk body; ``ValueError`` (one line) on any damage.
-
-    Returns the chunk's records ``[(opcode, record)]`` (schemas, channels, messages) and its
-    header fields (``start``, ``end``, ``crc``; with ``want_index`` also ``index``: channel id ->
-    ``[log_time, offset, log_time, offset, ...]`` as the writer's message index records list them, and
-    ``t_min``/``t_max`` of the messages). ``inflated``: the body's records already decompressed
-    (by :class:`_Inflater`), or the ``ValueError`` that decompressing them raised.
-    """
-    from mcap.data_stream import ReadDataStream
-    from mcap.records import Channel, Message, Schema
-
-    head, compression, raw, usize = _chunk_parts(body)
-    crc = head["crc"]
-    if inflated is None:
-        data = _inflate(compression, raw, usize)
-    elif isinstance(inflated, ValueError):
-        raise inflated
-    else:
-        data = inflated
     if len(data) != usize:
         raise ValueError(f"chunk inflates to {len(data)} bytes, header says {usize}")
     if validate_crc and crc != 0:
@@ -538,16 +427,6 @@ def _police(path: Path, state: WalkState, policy: str) -> None:
 
 def _walk(mm: Any, size: int, state: WalkState, validate_crcs: bool, policy: str,
           start: int = 8) -> Iterator[tuple[int, Any]]:
-    """:func:`_walk_records` with the chunks ahead decompressed on a thread (:class:`_Inflater`)."""
-    inflater = _Inflater(mm, size)
-    try:
-        yield from _walk_records(mm, size, state, validate_crcs, policy, start, inflater)
-    finally:
-        inflater.close()
-
-
-def _walk_records(mm: Any, size: int, state: WalkState, validate_crcs: bool, policy: str,
-                  start: int, inflater: _Inflater) -> Iterator[tuple[int, Any]]:
     from mcap.data_stream import ReadDataStream
     from mcap.records import Channel, Header, Message, Metadata, MessageIndex, Schema
 
@@ -629,8 +508,7 @@ def _walk_records(mm: Any, size: int, state: WalkState, validate_crcs: bool, pol
                 last_chunk_damage = None
                 last_index = None
                 try:
-                    records, head = parse_chunk(body, validate_crc=per_chunk, want_index=per_chunk,
-                                                inflated=inflater.take(pos, end))
+                    records, head = parse_chunk(body, validate_crc=per_chunk, want_index=per_chunk)
                 except ValueError as error:
                     t0 = t1 = None
                     if len(body) >= 16:
