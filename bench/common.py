@@ -111,11 +111,11 @@ def true_creep_crossings(path: Path, *, window_s: float, threshold: float = 0.01
     creep model's steps: preload, each load and removal, K^-1 of the actual wrench times its
     compliance scale), the oracle of the live view's settled marker."""
     from kneerig.conventions import DEG_PER_RAD
-    from recordings.reader import scan_recording
+    from recordings.reader import read_events
 
     h = read_header(path, include_simulation_truth=True)
     tr, start = h.simulation_truth, h.session_start_ns
-    _rep, events = scan_recording(path)
+    _rep, events = read_events(path)
     K = np.array(tr["K_joint_rad"][series])
     a = np.array(tr["noise"]["creep"]["amplitudes"])
     tau = np.array(tr["noise"]["creep"]["time_constants_s"])

@@ -3,7 +3,7 @@
 What :class:`kneerig.api.Recording` shows; the reduction's definitions are used, not restated:
 the reference pose of a series is the pose at the mean potentiometer volts over the
 ``baseline_s`` before its first ``load_applied`` (the reduction's window,
-:class:`reduction.measure._Accumulator`, over blocks paired by :class:`recordings.walker.BlockPairer`),
+:class:`reduction.windows.WindowSum`, over blocks paired by :class:`recordings.walker.BlockPairer`),
 and q, f come from :func:`reduction.calibration.compute_q_f`. Every pass streams the file's
 blocks (:class:`recordings.reader.RecordingReader`); a full-rate result is written into arrays
 allocated once (:class:`recordings.reader.SampleBuffer`), so the peak memory is about the result's.
@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import math
 import warnings
-from collections import deque
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -79,7 +78,7 @@ def scan_references(path: str, *, baseline_s: float) -> ReferenceScan:
     A series without a usable load event is referred to the mean volts of its first
     ``baseline_s`` (a note says so).
     """
-    from reduction.measure import _Accumulator
+    from reduction.windows import RecentBlocks, WindowSum
 
     if not (isinstance(baseline_s, (int, float)) and not isinstance(baseline_s, bool)
             and math.isfinite(baseline_s) and baseline_s > 0):
@@ -89,15 +88,9 @@ def scan_references(path: str, *, baseline_s: float) -> ReferenceScan:
     pairer = BlockPairer((rf.TOPIC_ISL, rf.TOPIC_LOADCELL))
     events: list[rf.ProtocolEvent] = []
     starts: list[tuple[int, str]] = []
-    ring: deque[tuple[int, int, int, np.ndarray, np.ndarray]] = deque()
-    open_windows: list[Any] = []
+    recent = RecentBlocks(keep_ns=base_ns + RING_EXTRA_NS)  # windows opened after their start
     first_load: dict[str, Any] = {}
     first_span: dict[str, Any] = {}
-
-    def register(window: Any) -> None:
-        for pair in ring:
-            window.feed(*pair)
-        open_windows.append(window)
 
     for item in reader:
         if type(item) is tuple:
@@ -108,25 +101,15 @@ def scan_references(path: str, *, baseline_s: float) -> ReferenceScan:
             if (b_isl.n_channels != 6 or b_lc.n_channels != 6 or b_isl.t0_ns != b_lc.t0_ns
                     or b_isl.n_samples != b_lc.n_samples):
                 continue
-            t0, period = b_isl.t0_ns, b_isl.period_ns
-            end = t0 + period * b_isl.n_samples
-            ring.append((seq, t0, period, b_isl.volts, b_lc.volts))
-            while ring and ring[0][1] + ring[0][2] * ring[0][3].shape[0] < end - base_ns - RING_EXTRA_NS:
-                ring.popleft()
-            if open_windows:
-                for w in open_windows:
-                    w.feed(seq, t0, period, b_isl.volts, b_lc.volts)
-                open_windows[:] = [w for w in open_windows if end < w.t_end_ns]
+            recent.add(seq, b_isl.t0_ns, b_isl.period_ns, b_isl.volts, b_lc.volts)
         elif isinstance(item, rf.ProtocolEvent):
             events.append(item)
             if item.kind == "series_start" and item.series:
                 starts.append((item.t_ns, item.series))
                 if item.series not in first_span:
-                    first_span[item.series] = _Accumulator(item.t_ns, item.t_ns + base_ns)
-                    register(first_span[item.series])
+                    first_span[item.series] = recent.open(WindowSum(item.t_ns, item.t_ns + base_ns))
             elif item.kind == "load_applied" and item.series and item.series not in first_load:
-                first_load[item.series] = _Accumulator(item.t_ns - base_ns, item.t_ns)
-                register(first_load[item.series])
+                first_load[item.series] = recent.open(WindowSum(item.t_ns - base_ns, item.t_ns))
     v_eq: dict[str, np.ndarray] = {}
     references: dict[str, str] = {}
     notes: list[str] = []

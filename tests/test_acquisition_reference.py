@@ -15,7 +15,7 @@ import shlex
 from pathlib import Path
 from typing import Any
 
-from recordings.reader import scan_recording
+from recordings.reader import read_events
 from kneerig.cli import main
 
 REPO = Path(__file__).resolve().parents[1]
@@ -144,7 +144,7 @@ def _nudge(value: Any) -> Any:
 
 
 def test_reference_is_a_complete_paper_session():
-    rep, events = scan_recording(REFERENCE, validate_crcs=True)
+    rep, events = read_events(REFERENCE, validate_crcs=True)
     assert rep.complete and rep.session_end.status == "completed"
     applied = [e for e in events if e.kind == "load_applied"]
     assert len(applied) == 2 * 6 * 3

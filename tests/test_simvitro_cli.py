@@ -325,9 +325,9 @@ def test_laxity_levels_in_report_json_and_csv(tmp_path, capsys):
     assert main(["laxity", str(rec), "--levels-csv", str(csv)]) == 2  # exists, no --force
     # the recording's events: the preload loads nothing (a neutral hold is load_index -1); the
     # loaded holds name their DOF's q component (ux for posterior at small motion, right knee)
-    from recordings.reader import scan_recording
+    from recordings.reader import read_events
 
-    _, events = scan_recording(rec)
+    _, events = read_events(rec)
     applied = [e.load_index for e in events if e.kind == "load_applied"]
     assert len(applied) == 3 * 13 and applied.count(-1) == 3 * 7
     assert sorted(set(applied)) == [-1, 0, 3, 5]
