@@ -86,7 +86,8 @@ def check_serve_address(bind: str, port: int, *, port_option: str = "--port",
     import socket
 
     if port == 0:
-        return  # the system picks a free port
+        raise BadInputError(f"{port_option} 0: give the port to serve on (a viewer has to be told "
+                            "it; port 0 would be one the system picks and nobody knows)")
     family = socket.AF_INET6 if ":" in bind else socket.AF_INET
     try:
         with socket.socket(family, socket.SOCK_STREAM) as probe:
@@ -103,6 +104,12 @@ def check_serve_address(bind: str, port: int, *, port_option: str = "--port",
                                 "1024 need privileges)") from None
         raise BadInputError(f"{port_option} {port} on {bind}: cannot serve "
                             f"({error.strerror or error})") from None
+
+
+def serve_uri(bind: str, port: int) -> str:
+    """The address a viewer connects to (``rerun --connect URI``); IPv6 in brackets."""
+    host = f"[{bind}]" if ":" in bind else bind
+    return f"rerun+http://{host}:{port}/proxy"
 
 
 def grpc_server_sink(bind: str, port: int, *, port_option: str = "--port") -> Any:

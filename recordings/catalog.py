@@ -53,8 +53,9 @@ _MAX_METADATA_BYTES = 64 * 1024 * 1024
 
 
 def find_recordings(paths: Iterable[str | os.PathLike[str]]) -> list[str]:
-    """Every ``*.mcap`` under the given directories (recursively, sorted; hidden names skipped)
-    and the given files.
+    """Every ``*.mcap`` under the given directories (recursively, sorted; hidden files and
+    whatever is inside hidden folders skipped: a cohort's staging folder, for one) and the given
+    files.
 
     Raises
     ------
@@ -76,7 +77,7 @@ def find_recordings(paths: Iterable[str | os.PathLike[str]]) -> list[str]:
             raise BadInputError(f"{os.fspath(p)}: cannot be read ({error.strerror or error})") from None
         if stat.S_ISDIR(mode):
             found += sorted(str(f) for f in path.rglob("*.mcap") if f.is_file()
-                            and not f.name.startswith("."))
+                            and not any(part.startswith(".") for part in f.relative_to(path).parts))
         elif stat.S_ISREG(mode):
             found.append(str(path))
         else:

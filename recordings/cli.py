@@ -213,6 +213,9 @@ def run_simulate(args: argparse.Namespace) -> int:
             signal.signal(s, h)
         tx.close()
     if result.status == "aborted":
+        code = 130 if stop["signal"] == signal.SIGINT else 143
+        if not getattr(args, "announce", True):  # a cohort's member: the cohort says it
+            return code
         if write_path != args.out:
             print(f"kneerig: simulate aborted by signal {stop['signal']}; {args.out} was kept "
                   f"unchanged; the new recording ({result.n_samples} samples, finished cleanly) "
@@ -220,7 +223,7 @@ def run_simulate(args: argparse.Namespace) -> int:
         else:
             print(f"kneerig: simulate aborted by signal {stop['signal']}; {args.out} finished "
                   f"cleanly ({result.n_samples} samples)", file=sys.stderr)
-        return 130
+        return code
     if not getattr(args, "announce", True):  # a cohort's member: the cohort says what it wrote
         return 0
     # one line on success: what was written (stdout stays free for pipelines)

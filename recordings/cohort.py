@@ -46,6 +46,7 @@ def simulate_cohort(out_dir: str | os.PathLike[str], *, n: int, seed: int, rate_
     names = [f"{doc['specimen_id']}.mcap" for doc in docs]
     with outputs.transaction(force=force) as tx:
         tx.directory("--out", out)
+        _remove_abandoned_staging(out)  # the lock is ours: no live cohort is writing them
         for name in names:  # every name checked (exists without --force?) before any work
             tx.discard(tx.member("--out", name))
         _check_cohort_space(opts, out, len(docs), check_disk_space)
@@ -72,8 +73,9 @@ def simulate_cohort(out_dir: str | os.PathLike[str], *, n: int, seed: int, rate_
                     finally:
                         own.close()
                 if code:
-                    raise CohortStopped(f"simulate-cohort stopped at {name} ({i} of {len(docs)} "
-                                        f"recorded); {out} was left as it was", code)
+                    raise CohortStopped(f"simulate-cohort {'interrupted' if code == 130 else 'stopped'}"
+                                        f" at {name} ({i} of {len(docs)} recorded); {out} was "
+                                        "left as it was", code)
                 os.unlink(spec)
                 written.append(path)
                 if progress is not None:
@@ -84,6 +86,18 @@ def simulate_cohort(out_dir: str | os.PathLike[str], *, n: int, seed: int, rate_
         finally:
             shutil.rmtree(staging, ignore_errors=True)
     return [os.path.join(out, name) for name in names]
+
+
+def _remove_abandoned_staging(out: str) -> None:
+    """Remove the staging folders a killed cohort left in ``out`` (said on stderr)."""
+    import sys
+
+    for name in sorted(os.listdir(out)):
+        path = os.path.join(out, name)
+        if name.startswith(STAGING_PREFIX) and os.path.isdir(path) and not os.path.islink(path):
+            shutil.rmtree(path, ignore_errors=True)
+            print(f"kneerig: note: removed {path}, the unfinished recordings of a cohort that was "
+                  "killed", file=sys.stderr)
 
 
 class CohortStopped(KneerigError):

@@ -154,9 +154,23 @@ def _catalog_rows(item: str) -> list[BatchInput]:
     for given, sha in zip(frame["path"], shas):
         if not isinstance(given, str) or not given:
             continue
-        sha = sha if isinstance(sha, str) and len(sha) == 64 else None
-        out.append(BatchInput(os.path.normpath(os.path.join(base, given)), given, sha))
+        out.append(BatchInput(os.path.normpath(os.path.join(base, given)), given,
+                              _catalog_sha(item, given, sha)))
     return out
+
+
+def _catalog_sha(catalog: str, given: str, sha: Any) -> str | None:
+    """A catalog row's ``sha256``: None when absent (``catalog --no-sha256``), else 64 hex
+    digits; anything else is refused (it would silently check nothing)."""
+    import re
+
+    if sha is None or (isinstance(sha, float) and sha != sha) or sha is getattr(
+            __import__("pandas"), "NA", object()):
+        return None
+    if isinstance(sha, str) and re.fullmatch(r"[0-9a-f]{64}", sha):
+        return sha
+    raise BadInputError(f"catalog {catalog}: the sha256 of {given} is {sha!r}, not a SHA-256 "
+                        "(64 hex digits); catalog the recordings again")
 
 
 def resolve_inputs(items: Iterable[Any]) -> list[BatchInput]:
@@ -171,8 +185,7 @@ def resolve_inputs(items: Iterable[Any]) -> list[BatchInput]:
             if "path" not in item.columns:
                 raise BadInputError("the catalog DataFrame has no 'path' column")
             shas = item["sha256"] if "sha256" in item.columns else [None] * len(item)
-            found += [BatchInput(os.path.abspath(str(p)), str(p),
-                                 s if isinstance(s, str) and len(s) == 64 else None)
+            found += [BatchInput(os.path.abspath(str(p)), str(p), _catalog_sha("DataFrame", str(p), s))
                       for p, s in zip(item["path"], shas) if isinstance(p, str) and p]
             continue
         item = os.fspath(item)
@@ -443,16 +456,17 @@ def batch_identify(inputs: Iterable[Any], out_dir: str | os.PathLike[str], *, op
 
     if executor not in EXECUTORS:
         raise BadInputError(f"--executor must be one of {', '.join(EXECUTORS)}, got {executor!r}")
+    if scheduler is not None:
+        scheduler = check_scheduler(scheduler)  # '' too: not an address
     if scheduler and executor != "dask":
         raise BadInputError("--scheduler needs --executor dask")
-    if scheduler:
-        scheduler = check_scheduler(scheduler)
     if workers is not None and workers < 1:
         raise BadInputError(f"--workers must be >= 1, got {workers}")
     cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
     if workers is not None and not scheduler and workers > MAX_WORKERS_PER_CPU * cpus:
         raise BadInputError(f"--workers {workers}: at most {MAX_WORKERS_PER_CPU * cpus} worker "
                             f"processes here ({MAX_WORKERS_PER_CPU} per CPU, {cpus} CPUs available)")
+    _check_option_files(options)  # a typo is one line now, not one .error per recording
     items = resolve_inputs(list(inputs))
     if not items:
         raise BadInputError("no recording (*.mcap) found in the inputs")
@@ -480,6 +494,18 @@ def batch_identify(inputs: Iterable[Any], out_dir: str | os.PathLike[str], *, op
                           start=start, cache=cache, progress=progress)
         finally:
             start.close()
+
+
+def _check_option_files(options: Any) -> None:
+    """Read ``--calibration`` and ``--geometry`` once, as identify will: a file that is missing,
+    not a regular file or not what it must be is refused before any result is written."""
+    from reduction.calibration import load_calibration_file
+    from reduction.identify import load_geometry_file
+
+    if getattr(options, "calibration_file", None) is not None:
+        load_calibration_file(options.calibration_file)
+    if getattr(options, "geometry_file", None) is not None:
+        load_geometry_file(options.geometry_file)
 
 
 class _Start:
@@ -524,6 +550,7 @@ class _Plan:
     todo: list[BatchInput]
     keys: dict[str, tuple[str, str] | None]
     failed: list[tuple[BatchInput, str]]
+    stale: list[BatchInput] = field(default_factory=list)  # cached: an old .error to remove
 
 
 def _sha_or_error(b: BatchInput) -> tuple[str | None, str | None]:
@@ -547,6 +574,7 @@ def _plan(items: list[BatchInput], out: str, *, options: Any, cache: dict[str, A
     todo: list[BatchInput] = []
     keys: dict[str, tuple[str, str] | None] = {}
     failed: list[tuple[BatchInput, str]] = []
+    stale: list[BatchInput] = []
     for b in items:
         entries[b.path] = {"recording": b.path, "stem": b.stem}
         owner_path, owner_sha, exists = _result_owner(out, b.stem, cache)
@@ -582,9 +610,10 @@ def _plan(items: list[BatchInput], out: str, *, options: Any, cache: dict[str, A
         old = cache.get(b.stem, {})
         if old.get("key") == key and _file_sha(result) == old.get("result_sha256"):
             entries[b.path].update(status="cached", result=result)
+            stale.append(b)  # an older failure's .error would hide this result from study
         else:
             todo.append(b)
-    return _Plan(entries, todo, keys, failed)
+    return _Plan(entries, todo, keys, failed, stale)
 
 
 def _same_path(a: str, b: str) -> bool:
@@ -648,6 +677,8 @@ def _batch(items: list[BatchInput], out: str, *, tx: Any, plan: _Plan, options: 
     writer = _Writer(tx, out, cache)
     for b, error in plan.failed:
         _fail(writer, b, error, plan.entries[b.path], report)
+    for b in plan.stale:
+        _remove(os.path.join(out, f"{b.stem}.error"))
     report.cached = sum(1 for e in plan.entries.values() if e.get("status") == "cached")
     by_path = {b.path: b for b in plan.todo}
     bar = None

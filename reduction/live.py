@@ -26,6 +26,7 @@ start, ``q`` ``(m, 6)`` (mm, rad).
 from __future__ import annotations
 
 import math
+import os
 import sys
 import threading
 from collections import deque
@@ -833,6 +834,7 @@ _ABANDONED: list[Any] = []
 
 class LiveStream:
     """A ``rerun.RecordingStream`` to a :class:`LiveTarget` that never stops a recording:
+    (``failure``: why a saved file could not be finished, after :meth:`close`)
     :meth:`close` is bounded; a spawned viewer that exits is noticed (:attr:`viewer_gone`).
 
     ``connect`` attaches its sink in :meth:`attach` (rerun's gRPC client waits ~5 s for an
@@ -846,6 +848,7 @@ class LiveStream:
 
         from kneerig.viz import APPLICATION_ID
 
+        self.failure: str | None = None
         self.target = target
         self.viewer = None
         self._pending: Any = None
@@ -868,8 +871,11 @@ class LiveStream:
 
                 sink = grpc_server_sink(target.bind, target.port, port_option=target.port_option)
                 rec.set_sinks(sink, default_blueprint=blueprint)
-                note(f"live view: serving on {sink.uri} (bound to {target.bind}); connect with "
-                     f"`rerun --connect {sink.uri}`")
+                from kneerig.viz import serve_uri
+
+                uri = serve_uri(target.bind, target.port)
+                note(f"live view: serving on {uri} (bound to {target.bind}); connect with "
+                     f"`rerun --connect {uri}`")
             else:
                 self._pending = blueprint
             from kneerig.viz import name_recording
@@ -900,13 +906,25 @@ class LiveStream:
             timeout_s = 10.0 if self.target.mode == "save" else 1.0
         from kneerig.viewer import _in_background
 
+        failed: list[str] = []
+
         def finish() -> None:
             try:
                 self.rec.flush(timeout_sec=timeout_s)
+            except RuntimeError as error:  # the file sink stopped (a full disk, a timeout)
+                failed.append(" ".join(str(error).split())[:160])
             finally:  # a flush that timed out still disconnects
                 self.rec.disconnect()
 
         done = _in_background(finish, "kneerig-live-close").wait(timeout_s + 1.0)
+        if self.target.mode == "save" and self.target.path:
+            from kneerig.viz import _sink_failed
+
+            # rerun's file sink stops silently on a full disk: what is left is cut off
+            why = _sink_failed(os.path.dirname(os.path.abspath(self.target.path)))
+            if failed or why == "no space left on device":
+                self.failure = why if why == "no space left on device" else failed[0]
+                done = False
         if not done:
             # dropping a stream whose gRPC client still retries blocks for seconds (rerun's
             # __del__): it is kept until the process ends and its disconnect finishes alone

@@ -138,7 +138,9 @@ def _wrap(args: argparse.Namespace, writer: Any, *, session: dict[str, Any],
             tx.commit() if own else tx.commit(tmp)
         else:
             tx.close() if own else tx.discard(tmp)
-            note(f"--live save={args.live.path} was not written (the live view failed)")
+            print(f"kneerig: warning: --live save={args.live.path} was not written (the live "
+                  "view could not finish it: a full disk?); the recording is complete",
+                  file=sys.stderr)
 
     try:
         tee = make_live_tee(writer, session=session, calibration=calibration, target=target,
@@ -202,6 +204,11 @@ def run_follow(args: argparse.Namespace) -> int:
         if stream.viewer_gone:
             raise ViewerError("the rerun viewer was closed; follow ended")
         if not closed and args.save:
+            from kneerig.errors import OutputError
+
+            if stream.failure:
+                raise OutputError(f"--save {args.save}: cannot write ({stream.failure}); "
+                                  "nothing was replaced")
             raise ViewerError(f"--save {args.save}: rerun did not finish writing")
     if stop["signal"] is not None:  # one line; what was shown is kept (--save)
         print("kneerig: follow " + ("interrupted" if stop["signal"] == signal.SIGINT

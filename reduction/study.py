@@ -23,6 +23,7 @@ Tables (pandas DataFrames, tidy: one value per row):
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 from dataclasses import dataclass, field
@@ -207,6 +208,11 @@ def load_study(directory: str | os.PathLike[str]) -> tuple[Any, list[str]]:
             continue
         if not isinstance(doc, dict) or doc.get("format") != RESULT_FORMAT:
             warnings.append(f"{path.name}: skipped (not an identify result)")
+            continue
+        written = (cache.get(stem) or {}).get("result_sha256")
+        if isinstance(written, str) and written != hashlib.sha256(path.read_bytes()).hexdigest():
+            warnings.append(f"{path.name}: skipped (changed since the batch wrote it: its SHA-256 "
+                            "is not the one the batch's cache records)")
             continue
         s = _session(stem, doc, cache)
         seen.setdefault(str(s.get("specimen_id")), []).append(

@@ -333,3 +333,100 @@ def test_13_catalog_names_a_fifo_and_writes_csv_for_csv(capsys, recs, tmp_path):
     res = tmp_path / "res"
     assert main(["batch", "identify", str(out), "--out", str(res), *IDENTIFY]) == 0
     assert json.loads((res / "a.json").read_text())["provenance"]["input_sha256"] == sha(recs["a"])
+
+
+# --------------------------------------------------------------------------------------------
+# found by the adversarial run of the doors above
+# --------------------------------------------------------------------------------------------
+def test_follow_save_on_a_full_disk_is_one_line_and_leaves_nothing(capsys, recs, tmp_path):
+    from bench.common import mount_tmpfs
+
+    full = tmp_path / "full"
+    if not mount_tmpfs(full, "96k"):
+        pytest.skip("cannot mount a small tmpfs here (not root)")
+    try:
+        one_line(capsys, ["follow", recs["a"], "--save", full / "f.rrd"], "no space left on device")
+        assert list(full.iterdir()) == []
+    finally:
+        os.system(f"umount -l {full}")
+
+
+def test_batch_checks_its_option_files_before_writing_any_result(capsys, recs, tmp_path):
+    d = folder(tmp_path, "d", {"a": recs["a"]})
+    res = tmp_path / "res"
+    assert main(["batch", "identify", str(d), "--out", str(res), *IDENTIFY]) == 0
+    before = {p.name: sha(p) for p in res.iterdir()}
+    fifo = tmp_path / "cal.json"
+    os.mkfifo(fifo)
+    for bad in (tmp_path / "typo.json", fifo):
+        rc, err = run(capsys, "batch", "identify", d, "--out", res, "--calibration", bad, *IDENTIFY)
+        assert rc == 2 and len(err) == 1 and "--calibration" in err[0], err
+    assert {p.name: sha(p) for p in res.iterdir()} == before  # no .error hides the result
+
+
+def test_a_cached_result_clears_an_older_error(capsys, recs, tmp_path):
+    d = folder(tmp_path, "d", {"a": recs["a"]})
+    res = tmp_path / "res"
+    assert main(["batch", "identify", str(d), "--out", str(res), *IDENTIFY]) == 0
+    (res / "a.error").write_text("an older failure\n")
+    assert main(["batch", "identify", str(d), "--out", str(res), *IDENTIFY]) == 0
+    assert not (res / "a.error").exists()
+    rc, _err = run(capsys, "study", res)
+    assert rc == 0
+
+
+def test_study_skips_a_result_changed_since_the_batch_wrote_it(capsys, recs, tmp_path):
+    d = folder(tmp_path, "d", {"a": recs["a"], "b": recs["b"]})
+    res = tmp_path / "res"
+    assert main(["batch", "identify", str(d), "--out", str(res), *IDENTIFY]) == 0
+    doc = json.loads((res / "a.json").read_text())
+    doc["K_knee"][0][0] *= 10
+    (res / "a.json").write_text(json.dumps(doc, indent=1) + "\n")
+    capsys.readouterr()
+    assert main(["study", str(res), "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert {r["stem"] for r in out["recordings"]} == {"b"}
+    assert any("a.json: skipped (changed since the batch wrote it" in w for w in out["warnings"])
+
+
+def test_a_killed_cohorts_staging_is_never_a_recording_and_is_removed_by_the_next(capsys, recs, tmp_path):
+    from recordings.cohort import STAGING_PREFIX
+
+    out = tmp_path / "cohort"
+    stale = out / f"{STAGING_PREFIX}dead"
+    stale.mkdir(parents=True)
+    shutil.copyfile(recs["a"], stale / "seed1_specimen_000.mcap")
+    capsys.readouterr()
+    assert main(["catalog", str(out), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out) == []  # hidden: not a recording of the folder
+    assert main(["simulate-cohort", "--n", "1", "--out", str(out), "--rate", "20", "--settle-s", "1"]) == 0
+    assert sorted(p.name for p in out.iterdir()) == ["seed0_specimen_000.mcap"]
+    assert "removed" in capsys.readouterr().err
+
+
+def test_a_catalog_hash_that_is_not_a_sha256_is_refused(capsys, recs, tmp_path):
+    d = folder(tmp_path, "d", {"a": recs["a"]})
+    catalog = d / "catalog.csv"
+    assert main(["catalog", str(d), "--out", str(catalog)]) == 0
+    frame = pd.read_csv(catalog)
+    frame.loc[0, "sha256"] = "zz"
+    frame.to_csv(catalog, index=False)
+    one_line(capsys, ["batch", "identify", catalog, "--out", tmp_path / "res", *IDENTIFY],
+             "is 'zz', not a SHA-256")
+
+
+@pytest.mark.parametrize("argv, match", [
+    (["batch", "identify", "{rec}", "--out", "{tmp}/res", "--scheduler", ""], "--scheduler ''"),
+    (["follow", "{rec}", "--serve", "--port", "0"], "--port 0: give the port to serve on"),
+])
+def test_absurd_door_options_found_by_hand(capsys, recs, tmp_path, argv, match):
+    argv = [a.format(rec=recs["a"], tmp=tmp_path) for a in argv]
+    one_line(capsys, argv, match)
+    assert not (tmp_path / "res").exists()
+
+
+def test_serve_uri_brackets_ipv6():
+    from kneerig.viz import serve_uri
+
+    assert serve_uri("::1", 9876) == "rerun+http://[::1]:9876/proxy"
+    assert serve_uri("127.0.0.1", 9876) == "rerun+http://127.0.0.1:9876/proxy"
