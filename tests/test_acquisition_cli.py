@@ -130,7 +130,7 @@ def test_sigterm_finishes_cleanly_with_aborted(tmp_path):
     time.sleep(0.25)  # 1 s into the 6 s session (paced at 4x)
     proc.send_signal(signal.SIGTERM)
     _, err = proc.communicate(timeout=30)
-    assert proc.returncode == 130, err
+    assert proc.returncode == 143, err  # SIGTERM: 143, as for every command (SIGINT: 130)
     reader = RecordingReader(out, validate_crcs=True)
     events = [i for i in reader if isinstance(i, rf.ProtocolEvent)]
     assert reader.report.has_footer and reader.report.has_summary

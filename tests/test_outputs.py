@@ -358,7 +358,7 @@ def test_simulate_force_concurrent_and_aborted(tmp_path, tiny):
         first.send_signal(signal.SIGTERM)
         _o, err = first.communicate(timeout=30)
     lines = err.strip().splitlines()
-    assert first.returncode == 130 and len(lines) == 1, err
+    assert first.returncode == 143 and len(lines) == 1, err  # SIGTERM
     assert f"{out} was kept unchanged" in lines[0] and str(partial) in lines[0]
     assert sha(out) == before
     reader = RecordingReader(partial)
