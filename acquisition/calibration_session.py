@@ -121,7 +121,7 @@ def prepare_calibration_session(opts: CalibrationSessionOptions, *,
     """
     from acquisition.isl_tolerance import (FIXTURE_NAME, believed_isl_record, fixture_poses,
                                            station_angles, true_calibration, truth_record)
-    from kneerig import __version__
+    from kneerig.version import __version__
 
     rate = opts.rate_hz
     if not (isinstance(rate, (int, float)) and math.isfinite(rate) and 1.0 <= rate <= MAX_RATE_HZ):

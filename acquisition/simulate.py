@@ -406,7 +406,7 @@ def _linkage(opts: SimulationOptions) -> tuple[ISLCalibration | None, dict[str, 
 
 def prepare_simulation(opts: SimulationOptions) -> PreparedSimulation:
     """Validate the options and build the rig and the metadata (nothing is written)."""
-    from kneerig import __version__
+    from kneerig.version import __version__
 
     check_bounds(opts)
     period_ns = int(round(1e9 / opts.rate_hz))

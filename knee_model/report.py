@@ -475,7 +475,7 @@ def _levels_table(g: int, rows: Any) -> str:
 
 # --------------------------------------------------------------------------------------------
 def _page(title: str, body: list[str]) -> str:
-    from kneerig import __version__
+    from kneerig.version import __version__
 
     return ("<!DOCTYPE html>\n<html lang='en'><head><meta charset='utf-8'>"
             f"<title>{_esc(title)}</title><style>{_CSS}</style></head><body>\n"

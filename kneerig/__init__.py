@@ -7,12 +7,7 @@ exception hierarchy, the q/f conventions), the ``kneerig`` console script, and t
 ``import kneerig`` imports neither numpy, pandas nor rerun.
 """
 
-from importlib import metadata as _metadata
-
-try:
-    __version__ = _metadata.version("kneerig")
-except _metadata.PackageNotFoundError:  # running from a source tree without install
-    __version__ = "0.0.0+unknown"
+from kneerig.version import __version__
 
 _API = ("open_recording", "Recording", "Hold", "identify", "IdentifyResult", "LaxityIdentifyResult",
         "calibrate_isl", "load_knee", "predict", "cases", "table1", "sweep", "generalized_force",

@@ -20,7 +20,7 @@ import sys
 from collections.abc import Callable, Sequence
 from typing import Any
 
-from kneerig import __version__
+from kneerig.version import __version__
 from kneerig.errors import KneerigError, OptionError
 
 PROG = "kneerig"

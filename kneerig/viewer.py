@@ -25,7 +25,10 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from kneerig.errors import BadInputError, KneerigError, ViewerError  # noqa: F401
-from kneerig.viz import SERVE_BIND_IP as VIEWER_BIND_IP
+
+SERVE_BIND_IP = "127.0.0.1"
+"""The one address every server and viewer kneerig starts listens on (this machine only)."""
+VIEWER_BIND_IP = SERVE_BIND_IP
 
 STARTUP_TIMEOUT_S = 10.0
 """Longest wait for a started viewer to listen on its port."""

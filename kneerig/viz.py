@@ -36,8 +36,7 @@ if TYPE_CHECKING:  # numpy is imported inside the functions: `kneerig --help` st
 APPLICATION_ID = "kneerig"
 SLICE_ROWS = 10_000
 """Rows per ``send_columns`` call (columnar logging in slices of about 10k rows)."""
-SERVE_BIND_IP = "127.0.0.1"
-"""The one address every server and viewer kneerig starts listens on (this machine only)."""
+from kneerig.viewer import SERVE_BIND_IP  # noqa: E402 (the one definition: kneerig.viewer)
 RUST_LOG_DEFAULT = "off"
 """rerun's log level unless ``RUST_LOG`` is set: kneerig reports rerun's failures in one line."""
 DEFAULT_SERVE_PORT = 9876

@@ -372,7 +372,7 @@ def check_recording(path: str | os.PathLike[str], *, min_run: int = DEFAULT_MIN_
     """
     from mcap.opcode import Opcode
 
-    from recordings.reader import open_recording_file
+    from recordings.walker import open_recording_file
     from recordings.walker import MCAP_MAGIC, WalkState, walk_records
 
     p = Path(path)

@@ -20,7 +20,7 @@ import sys
 from pathlib import Path
 from typing import Any, Sequence
 
-IMPORT_FORMAT = "kneerig.simvitro_import.v1"
+from recordings.kinds import IMPORT_FORMAT  # noqa: E402 (re-exported)
 CALIBRATION_FORMAT = "kneerig.simvitro_calibration.v1"
 DEVICE_JCS = "simvitro_jcs"
 DEVICE_LOADS = "simvitro_loads"
@@ -115,7 +115,7 @@ def _load_columns(with_commanded: bool) -> tuple[tuple[str, ...], tuple[str, ...
 def _new_writer(path: str | os.PathLike[str], *, with_commanded: bool, chunk_bytes: int | None,
                 compress: Any, workers: int | None) -> Any:
     from recordings import recording_format as rf
-    from kneerig import __version__
+    from kneerig.version import __version__
 
     from recordings.writer import RecordingWriter, zstd_compressor
 
@@ -152,7 +152,7 @@ def _session_and_calibration(*, specimen_id: str, side: str, period_ns: int, blo
                              convention: Any, with_commanded: bool,
                              trial_docs: list[dict[str, Any]]) -> tuple[dict[str, Any], dict[str, Any]]:
     from recordings import recording_format as rf
-    from kneerig import __version__
+    from kneerig.version import __version__
 
     session = {
         "format": rf.FORMAT_VERSION, "specimen_id": specimen_id, "knee_side": side,

@@ -41,7 +41,7 @@ from mcap.opcode import Opcode
 
 from recordings import recording_format as rf
 from recordings.walker import (DAMAGE_POLICIES, Damage, SequenceTracker, TopicSequence, WalkState,
-                                classify, walk_records)
+                                classify, open_recording_file, walk_records)
 from kneerig.errors import DamagedRecordingError, RecordingError
 
 KNEERIG_TOPICS = (rf.TOPIC_ISL, rf.TOPIC_LOADCELL, rf.TOPIC_EVENTS)
@@ -195,17 +195,6 @@ def _parse_channel_metadata(ch: Any, schema_name: str) -> ChannelInfo:
         channel_names=split(rf.CHANNEL_NAMES_KEY), units=split(rf.CHANNEL_UNITS_KEY),
         metadata=meta,
     )
-
-
-def open_recording_file(path: str | os.PathLike[str]) -> Any:
-    """Open a recording for binary reading; one-line :class:`RecordingError` if it cannot be.
-
-    Every command (``info``, ``check``, ``recover``, ``identify``, ``replay``) opens its recording
-    here, through :func:`kneerig.inputs.open_input` (a FIFO or device is refused, not read).
-    """
-    from kneerig.inputs import open_input
-
-    return open_input(path, label=f"{os.fspath(path)}: cannot open recording", error=RecordingError)
 
 
 class RecordingReader:

@@ -349,6 +349,8 @@ def decode_event(data: bytes) -> ProtocolEvent:
         raise DamagedRecordingError(f"protocol event cannot be decoded: {error}") from None
 
 
+
+
 __all__ = [
     "session_start_ns",
     "FORMAT_VERSION",

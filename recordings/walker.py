@@ -130,6 +130,17 @@ class WalkState:
         return self.cut_off_at is not None or not self.has_footer
 
 
+
+def open_recording_file(path: str | os.PathLike[str]) -> Any:
+    """Open a recording for binary reading; one-line :class:`RecordingError` if it cannot be.
+
+    Every command (``info``, ``check``, ``recover``, ``identify``, ``replay``) opens its recording
+    here, through :func:`kneerig.inputs.open_input` (a FIFO or device is refused, not read).
+    """
+    from kneerig.inputs import open_input
+
+    return open_input(path, label=f"{os.fspath(path)}: cannot open recording", error=RecordingError)
+
 def classify(state: WalkState, *, kneerig: bool, session_end: bool, bad_content: bool = False) -> str:
     """The one classification of a recording: one of :data:`STATUSES`.
 
@@ -390,7 +401,6 @@ def walk_records(path: str | os.PathLike[str], state: WalkState, *, validate_crc
     """
     if policy not in DAMAGE_POLICIES:
         raise ValueError(f"policy must be one of {DAMAGE_POLICIES}, got {policy!r}")
-    from recordings.reader import open_recording_file
 
     p = Path(path)
     fh = open_recording_file(p)

@@ -210,7 +210,7 @@ def _file_sha(path: str | None) -> str | None:
 
 def cache_key(path: str, input_sha256: str, options: Any) -> str:
     """The key of a result: input hash and path, options, option files' contents, version."""
-    from kneerig import __version__
+    from kneerig.version import __version__
 
     doc = {"input": path, "input_sha256": input_sha256, "options": options.to_dict(),
            "calibration_sha256": _file_sha(options.calibration_file),

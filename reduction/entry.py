@@ -70,14 +70,11 @@ class Reduction:
 
 
 def kind_of_session(session: Any) -> Kind:
-    """The reduction a recording's ``session`` record declares: ``laxity`` for one written by
-    ``kneerig import simvitro`` (its ``simvitro.format``), else ``stiffness``."""
-    from recordings.import_cli import IMPORT_FORMAT
+    """The reduction a recording's ``session`` record declares
+    (:func:`recordings.kinds.session_kind`)."""
+    from recordings.kinds import session_kind
 
-    sv = session.get("simvitro") if isinstance(session, dict) else None
-    if isinstance(sv, dict) and sv.get("format") == IMPORT_FORMAT:
-        return "laxity"
-    return "stiffness"
+    return session_kind(session)  # type: ignore[return-value]
 
 
 def recording_kind(path: str | os.PathLike[str]) -> Kind:
@@ -136,7 +133,7 @@ def identify_any(path: str | os.PathLike[str], *, options: IdentifyOptions | Non
 
 
 def _identify_imported(path: str, options: IdentifyOptions) -> Reduction:
-    from kneerig import __version__
+    from kneerig.version import __version__
     from kneerig.inputs import sha256_file
     from reduction.laxity_cli import IDENTIFY_NOTE, laxity_recording
 

@@ -368,7 +368,7 @@ def result_to_dict(result: Identification) -> dict[str, Any]:
     out["warnings"] = list(result.warnings)
     out["segmentation"] = m.segmentation
     out["segments"] = m.segment_table()
-    from kneerig import __version__
+    from kneerig.version import __version__
 
     out["provenance"] = {
         "input_file": result.input_path,

@@ -561,7 +561,7 @@ def calibration_document(fit: ISLFit, cs: CalibrationSession) -> dict[str, Any]:
     import os
 
     from acquisition.isl_calibration_file import ISL_CALIBRATION_FORMAT
-    from kneerig import __version__
+    from kneerig.version import __version__
 
     ident = fit.identifiability
     return {

@@ -22,9 +22,11 @@ BATCH_SAMPLES = 20_000
 
 
 def is_imported_session(session: dict[str, Any]) -> bool:
-    """A session record written by ``kneerig import simvitro``."""
-    sv = session.get("simvitro") if isinstance(session, dict) else None
-    return session.get("source") == "simvitro" and isinstance(sv, dict)
+    """A session record written by ``kneerig import simvitro`` (the one rule:
+    :func:`recordings.kinds.session_kind`)."""
+    from recordings.kinds import session_kind
+
+    return session_kind(session) == "laxity"
 
 
 def jcs_from_isl_volts(v_isl: np.ndarray, calibration: Any, *, side: str) -> np.ndarray:

@@ -77,6 +77,7 @@ from kneerig.conventions import DEG_PER_RAD, NS_PER_S, WRENCH_NAMES
 from kneerig.errors import BadInputError, RecordingError
 from kneerig.options import default_of
 from reduction.options import ReplayOptions
+from reduction.replay_summary import ReplaySummary
 from reduction.windows import RecentBlocks, WindowSum
 
 DEFAULT_EXAGGERATION = default_of(ReplayOptions, "exaggerate")
@@ -99,22 +100,6 @@ LOAD_NAMES = WRENCH_NAMES
 
 _APPLIED = (40, 170, 60, 255)
 _REMOVED = (200, 60, 60, 255)
-
-
-@dataclass
-class ReplaySummary:
-    """What a replay logged."""
-
-    n_samples: int = 0
-    n_rows: int = 0
-    series_rate_Hz: float | None = None
-    decimation: str = ""
-    n_events: int = 0
-    duration_s: float = 0.0
-    scene_frames: int = 0
-    scene_unreached: int = 0
-    references: list[str] = field(default_factory=list)
-    notes: list[str] = field(default_factory=list)
 
 
 @dataclass
@@ -673,9 +658,9 @@ def replay_recording(
             raise BadInputError(f"{name} must be between {MIN_RATE_HZ:g} and {MAX_RATE_HZ:g} Hz, "
                                 f"got {value!r}")
     header = read_header(path)
-    from reduction.jcs_series import is_imported_session
+    from reduction.entry import kind_of_session
 
-    if is_imported_session(header.session):  # kneerig import simvitro: JCS, loads, holds, laxity
+    if kind_of_session(header.session) == "laxity":  # kneerig import simvitro: JCS, loads, holds
         if calibration_file is not None:
             raise BadInputError("--calibration does not apply to an imported simVITRO recording")
         from reduction.replay_simvitro import replay_imported

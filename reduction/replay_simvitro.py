@@ -97,7 +97,7 @@ def replay_imported(path: str | Path, target: Any, *, header: Any,
     from reduction.laxity import identify_laxity
     from recordings import recording_format as rf
     from reduction.laxity_cli import read_simvitro_recording, trial_start_ns
-    from reduction.replay import ReplaySummary
+    from reduction.replay_summary import ReplaySummary
 
     skipped: list[str] = []
     trials = read_simvitro_recording(path, skipped=skipped)

@@ -28,14 +28,11 @@ Spans are int ns since the epoch; messages give seconds from the session start.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 from recordings.check import UnsoundSpan
 from kneerig.conventions import NS_PER_S, WRENCH_NAMES
 from kneerig.errors import SingularDataError
-
-if TYPE_CHECKING:  # pragma: no cover
-    from reduction.measure import Measurement, MeasureOptions
 
 MAX_SPANS_NAMED = 20
 
@@ -92,7 +89,7 @@ def select_sound(segments: list[Any], spans: list[UnsoundSpan], start_ns: int
     return out, warnings
 
 
-def exclude_unsound(measurement: "Measurement", *, options: "MeasureOptions | None" = None
+def exclude_unsound(measurement: Any, *, options: Any = None
                     ) -> list[UnsoundSpan]:
     """Refuse a K that unsound data left without a usable repeat; see the module docstring.
 
