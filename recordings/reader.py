@@ -225,7 +225,7 @@ class RecordingReader:
 
     def __init__(self, path: str | os.PathLike[str], *, validate_crcs: bool = True,
                  strict: bool = False, damage: str = "skip", include_simulation_truth: bool = False,
-                 skip_undecodable: bool = False) -> None:
+                 skip_undecodable: bool = False, sha256: bool = False) -> None:
         if damage not in DAMAGE_POLICIES:
             raise ValueError(f"damage must be one of {DAMAGE_POLICIES}, got {damage!r}")
         self.path = Path(path)
@@ -234,6 +234,7 @@ class RecordingReader:
         self.damage_policy = "strict" if self.strict else damage
         self.include_simulation_truth = include_simulation_truth
         self.skip_undecodable = skip_undecodable
+        self.sha256 = sha256  # hash the file in the same pass (self.walk.sha256)
         self.report = ReadReport(path=str(self.path))
         self.walk = WalkState()
         self.report.walk = self.walk
@@ -255,7 +256,7 @@ class RecordingReader:
         self._used = True
         state = self.walk
         gen = walk_records(self.path, state, validate_crcs=self.validate_crcs,
-                           policy=self.damage_policy, require_magic=True)
+                           policy=self.damage_policy, require_magic=True, sha256=self.sha256)
         message, decode_message, decode_record = int(Opcode.MESSAGE), self._decode_message, self._decode_record
         try:
             for opcode, rec in gen:

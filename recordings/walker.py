@@ -119,6 +119,7 @@ class WalkState:
     damage: list[Damage] = field(default_factory=list)
     cut_off_at: int | None = None  # the file ends inside a record (or without a footer) here
     stopped: bool = False  # policy "stop" ended the walk at damage
+    sha256: str | None = None  # of the bytes walked (walk_records(sha256=True))
 
     @property
     def data_lost(self) -> bool:
@@ -372,7 +373,7 @@ def _resync(mm: Any, start: int, size: int) -> int | None:
 
 def walk_records(path: str | os.PathLike[str], state: WalkState, *, validate_crcs: bool = True,
                  policy: str = "skip", require_magic: bool = False,
-                 start: int = 8) -> Iterator[tuple[int, Any]]:
+                 start: int = 8, sha256: bool = False) -> Iterator[tuple[int, Any]]:
     """Yield ``(opcode, record)`` for every readable data record, in file order.
 
     Parameters
@@ -383,6 +384,8 @@ def walk_records(path: str | os.PathLike[str], state: WalkState, *, validate_crc
         Filled with what the walk found (damage, footer, summary, CRCs).
     validate_crcs
         Check chunk CRCs, the data-section CRC, message indexes and chunk-header times.
+    sha256
+        Also hash the whole file (on a thread, from the same mapping): ``state.sha256``.
     policy
         ``skip``, ``stop`` or ``strict`` (module docstring).
     require_magic
@@ -412,6 +415,7 @@ def walk_records(path: str | os.PathLike[str], state: WalkState, *, validate_crc
         if size == 0:
             return
         mm = mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ)
+        hasher = _hash_in_background(mm, state) if sha256 else None
         try:
             if require_magic and bytes(mm[:8]) != MCAP_MAGIC:
                 raise RecordingError(f"{p}: not an MCAP file (bad magic)")
@@ -424,10 +428,27 @@ def walk_records(path: str | os.PathLike[str], state: WalkState, *, validate_crc
                 yield from _walk(mm, size, state, validate_crcs, policy, start)
             _police(p, state, policy)
         finally:
+            if hasher is not None:
+                hasher.join()  # the mapping stays open until the hash has read it
             try:
                 mm.close()
             except BufferError:  # pragma: no cover - a caller still holds a view; GC closes it
                 pass
+
+
+def _hash_in_background(mm: Any, state: WalkState) -> Any:
+    """SHA-256 of the mapped file on a thread of its own (hashlib releases the GIL), into
+    ``state.sha256``: the provenance hash of exactly the bytes walked, from the one opening of
+    the file, while the walk parses on the other core."""
+    import hashlib
+    import threading
+
+    def run() -> None:
+        state.sha256 = hashlib.sha256(mm).hexdigest()
+
+    thread = threading.Thread(target=run, name="kneerig-sha256", daemon=True)
+    thread.start()
+    return thread
 
 
 def _police(path: Path, state: WalkState, policy: str) -> None:

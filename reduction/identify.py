@@ -233,7 +233,7 @@ def identify_recording(path: str | Path, *, options: IdentifyOptions) -> Identif
         validation=validation,
         comparison=comparison,
         warnings=warnings,
-        input_sha256=sha256_file(path),
+        input_sha256=measurement.report.walk.sha256 or sha256_file(path),
         input_path=str(path),
     )
 

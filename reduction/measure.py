@@ -300,7 +300,8 @@ def measure_recording(
         The data-section CRC does not match although every chunk and index does: a record
         outside the chunks (e.g. the calibration metadata) is damaged and cannot be trusted.
     """
-    reader = RecordingReader(path, validate_crcs=validate_crcs, skip_undecodable=True)
+    reader = RecordingReader(path, validate_crcs=validate_crcs, skip_undecodable=True,
+                             sha256=True)  # identify's provenance hash, in the same pass
     scan = _Pass(path, options=options, calibration_override=calibration_override, min_run=min_run)
     scan.read(reader)
     report = reader.report

@@ -69,3 +69,19 @@ def test_one_injected_gap_gives_each_warning_once(small, tmp_path, inject, metho
     assert len(warnings) == len(set(warnings)), (f"{len(warnings)} warnings, {len(set(warnings))} "
                                                  f"distinct; repeated: {duplicated}")
 
+
+
+def test_identify_hashes_the_file_in_the_pass_that_reads_it(monkeypatch):
+    """The provenance SHA-256 comes from the walk's own mapping of the file (no second reading
+    of it), and equals hashlib's of the file."""
+    import hashlib
+
+    from reduction import identify
+    from reduction.options import IdentifyOptions
+
+    path = Path(__file__).resolve().parents[1] / "recordings" / "loch1992_reference.mcap"
+    calls = []
+    monkeypatch.setattr(identify, "sha256_file", lambda p: calls.append(p) or "not this")
+    result = identify.identify_recording(path, options=IdentifyOptions())
+    assert calls == []
+    assert result.input_sha256 == hashlib.sha256(path.read_bytes()).hexdigest()
