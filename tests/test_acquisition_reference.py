@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from recordings.reader import read_events
-from kneerig.cli import main
+from kneerig.testing import run
 
 REPO = Path(__file__).resolve().parents[1]
 REFERENCE = REPO / "recordings" / "loch1992_reference.mcap"
@@ -92,7 +92,7 @@ def assert_close(a: Any, b: Any, where: str = "") -> None:
 def _regenerate(out: Path) -> None:
     args = documented_command()
     args[args.index("--out") + 1] = str(out)
-    assert main(args) == 0
+    assert run(*args).returncode == 0
 
 
 def test_reference_regenerates_to_the_same_decoded_content(tmp_path):

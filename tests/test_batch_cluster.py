@@ -18,7 +18,7 @@ from pathlib import Path
 
 import pytest
 
-from kneerig.cli import main
+from kneerig.testing import run
 
 distributed = pytest.importorskip("distributed")
 
@@ -77,24 +77,22 @@ def cluster(tmp_path_factory):
         _stop(scheduler)
 
 
-def test_a_cluster_of_other_processes_checks_each_file_where_it_opens_it(cluster, tmp_path, capsys):
+def test_a_cluster_of_other_processes_checks_each_file_where_it_opens_it(cluster, tmp_path):
     address, workers = cluster
     lab = tmp_path / "lab"
     lab.mkdir()
     for i, name in enumerate(("good", "gone", "changed")):
-        assert main(["simulate", "--out", str(lab / f"{name}.mcap"), "--seed", str(i), *SIM]) == 0
+        assert run("simulate", "--out", str(lab / f"{name}.mcap"), "--seed", str(i), *SIM).returncode == 0
     catalog = lab / "catalog.parquet"
-    assert main(["catalog", str(lab), "--out", str(catalog)]) == 0
+    assert run("catalog", str(lab), "--out", str(catalog)).returncode == 0
     cataloged = {name: sha(lab / f"{name}.mcap") for name in ("good", "gone", "changed")}
     (lab / "gone.mcap").unlink()  # the worker cannot see it
     os.replace(lab / "good.mcap", lab / "keep.mcap")
     (lab / "good.mcap").write_bytes((lab / "keep.mcap").read_bytes())
     (lab / "changed.mcap").write_bytes((lab / "keep.mcap").read_bytes())  # another file, its name
     res = tmp_path / "res"
-    capsys.readouterr()
-    code = main(["batch", "identify", str(catalog), "--out", str(res), "--scheduler", address, *IDENTIFY])
-    out = capsys.readouterr().out
-    assert code == 1, out
+    res_run = run("batch", "identify", catalog, "--out", res, "--scheduler", address, *IDENTIFY)
+    assert res_run.returncode == 1, res_run.stdout + res_run.stderr
     good = json.loads((res / "good.json").read_text())
     assert good["provenance"]["input_sha256"] == cataloged["good"]
     gone = (res / "gone.error").read_text().strip()

@@ -25,7 +25,8 @@ from pathlib import Path
 import pytest
 
 from kneerig.argtypes import example_of, path_role, path_text
-from kneerig.cli import build_parser, main
+from kneerig.cli import build_parser
+from kneerig.testing import run as kneerig_run
 from kneerig.outputs import DIRECTORY_LOCK, OutputTransaction, file_mode
 
 REPO = Path(__file__).resolve().parents[1]
@@ -88,7 +89,7 @@ class Made:
         """The paper's protocol at 10 Hz, one repeat: identifiable with the default options, small
         (the commands that show every sample, such as follow, take seconds, not tens)."""
         path = self._dir("recording") / "rec.mcap"
-        assert main(["simulate", "--out", str(path), "--rate", "10", "--repeats", "1"]) == 0
+        ok("simulate", "--out", str(path), "--rate", "10", "--repeats", "1")
         return path
 
     def _specimen(self) -> Path:
@@ -103,8 +104,8 @@ class Made:
 
     def _batch_results(self) -> Path:
         d = self.root / "batch_results"
-        assert main(["batch", "identify", str(self("recordings")), "--out", str(d),
-                     "--executor", "serial", "--no-progress"]) == 0
+        ok("batch", "identify", str(self("recordings")), "--out", str(d),
+                     "--executor", "serial", "--no-progress")
         return d
 
     def _simvitro_set(self) -> Path:
@@ -121,12 +122,12 @@ class Made:
     def _imported(self) -> Path:
         path = self._dir("imported") / "knee.mcap"
         folders = sorted(str(f) for f in self("simvitro_set").iterdir())
-        assert main(["import", "simvitro", *folders, "--out", str(path)]) == 0
+        ok("import", "simvitro", *folders, "--out", str(path))
         return path
 
     def _result(self) -> Path:
         path = self._dir("result") / "knee.json"
-        assert main(["identify", str(self("recording")), "--out", str(path)]) == 0
+        ok("identify", str(self("recording")), "--out", str(path))
         return path
 
     def _fixture(self) -> Path:
@@ -143,7 +144,7 @@ class Made:
         path = self._dir("calibration_session") / "cal.mcap"
         argv = ["simulate-calibration", "--out", str(path),
                 *example_of(COMMANDS[("simulate-calibration",)])]
-        assert main(argv) == 0
+        ok(*argv)
         return path
 
 
@@ -181,14 +182,19 @@ def command_line(words, made: Made, outputs: dict[str, str],
     return argv, given
 
 
-def run(capsys, argv) -> tuple[int, list[str]]:
-    capsys.readouterr()
-    code = main([str(a) for a in argv])
-    return code, capsys.readouterr().err.strip().splitlines()
+def run(argv) -> tuple[int, list[str]]:
+    """``kneerig ARGV`` in this process: exit code and stderr lines."""
+    res = kneerig_run(*argv)
+    return res.returncode, res.stderr.strip().splitlines()
 
 
-def refused(capsys, argv, match: str) -> None:
-    code, err = run(capsys, argv)
+def ok(*argv) -> None:
+    res = kneerig_run(*argv)
+    assert res.returncode == 0, res.stderr
+
+
+def refused(argv, match: str) -> None:
+    code, err = run(argv)
     assert code == 2 and len(err) == 1 and match in err[0], (argv, code, err)
 
 
@@ -246,7 +252,7 @@ def test_every_path_option_is_declared(words):
 
 
 @pytest.mark.parametrize("item", OUTPUTS, ids=output_id)
-def test_an_output_is_never_an_input(capsys, made, tmp_path, item):
+def test_an_output_is_never_an_input(made, tmp_path, item):
     words, action = item
     name = flag(action)
     _argv, given = command_line(words, made, {}, tmp_path)
@@ -266,13 +272,13 @@ def test_an_output_is_never_an_input(capsys, made, tmp_path, item):
             argv, _ = command_line(words, made, {name: str(path)}, tmp_path)
             if path_role(action).kind == "directory":
                 match = "not a directory" if path != link else "symbolic link"
-            refused(capsys, [*argv, "--force"], match)
+            refused([*argv, "--force"], match)
     assert sha_tree(given.values()) == before
     assert leftovers(tmp_path, *[p if p.is_dir() else p.parent for p in given.values()]) == []
 
 
 @pytest.mark.parametrize("item", OUTPUTS, ids=output_id)
-def test_an_output_that_is_not_a_regular_file_is_refused(capsys, made, tmp_path, item):
+def test_an_output_that_is_not_a_regular_file_is_refused(made, tmp_path, item):
     words, action = item
     name = flag(action)
     fifo = tmp_path / "fifo.out"
@@ -290,25 +296,25 @@ def test_an_output_that_is_not_a_regular_file_is_refused(capsys, made, tmp_path,
         cases += [(directory, "is a directory"), (tmp_path / "no" / "such" / "x.out", "does not exist")]
     for path, match in cases:
         argv, _ = command_line(words, made, {name: str(path)}, tmp_path)
-        refused(capsys, [*argv, "--force"], match)
+        refused([*argv, "--force"], match)
     assert stat.S_ISFIFO(os.lstat(fifo).st_mode)
     assert not device.exists() or stat.S_ISCHR(os.lstat(device).st_mode)
     assert leftovers(tmp_path) == []
 
 
 @pytest.mark.parametrize("item", OUTPUTS, ids=output_id)
-def test_an_existing_output_needs_force_and_a_busy_one_is_refused(capsys, made, tmp_path, item):
+def test_an_existing_output_needs_force_and_a_busy_one_is_refused(made, tmp_path, item):
     words, action = item
     name = flag(action)
     if path_role(action).kind == "file":
         old = tmp_path / "old.out"
         old.write_bytes(b"an existing output\n")
         argv, _ = command_line(words, made, {name: str(old)}, tmp_path)
-        refused(capsys, argv, f"{name} {old} exists (use --force to overwrite)")
+        refused(argv, f"{name} {old} exists (use --force to overwrite)")
         holder = OutputTransaction(force=True)
         holder.path(name, old)  # another writer (this test) holds its lock
         try:
-            refused(capsys, [*argv, "--force"], "is being written by another kneerig process")
+            refused([*argv, "--force"], "is being written by another kneerig process")
         finally:
             holder.close()
         assert old.read_bytes() == b"an existing output\n"
@@ -318,7 +324,7 @@ def test_an_existing_output_needs_force_and_a_busy_one_is_refused(capsys, made, 
         holder.directory(name, out)
         try:
             argv, _ = command_line(words, made, {name: str(out)}, tmp_path)
-            refused(capsys, [*argv, "--force"], "is being written by another kneerig process")
+            refused([*argv, "--force"], "is being written by another kneerig process")
         finally:
             holder.close()
         assert not out.exists()  # the holder created it, and removed it again: empty
@@ -347,7 +353,7 @@ def success_runs():
 
 @pytest.mark.parametrize("words, flags", success_runs(),
                          ids=lambda v: " ".join(v) if isinstance(v, tuple) else str(v))
-def test_a_successful_run_leaves_its_outputs_and_nothing_else(capsys, made, tmp_path, words, flags):
+def test_a_successful_run_leaves_its_outputs_and_nothing_else(made, tmp_path, words, flags):
     outs = {}
     for name in flags:
         action = next(a for a in COMMANDS[words]._actions if flag(a) == name)
@@ -362,7 +368,7 @@ def test_a_successful_run_leaves_its_outputs_and_nothing_else(capsys, made, tmp_
                                                           "directory" else suffix)))
     argv, given = command_line(words, made, outs)
     before = sha_tree(given.values())
-    code, err = run(capsys, argv)
+    code, err = run(argv)
     assert code == 0, (argv, err)
     for name, path in outs.items():
         p = Path(path)

@@ -15,12 +15,13 @@ import os
 import shutil
 import socket
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pandas as pd
 import pytest
 
-from kneerig.cli import main
+from kneerig.testing import run as kneerig_run
 from kneerig.outputs import OutputTransaction
 
 REPO = Path(__file__).resolve().parents[1]
@@ -34,14 +35,21 @@ def sha(path: Path) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
-def run(capsys, *argv) -> tuple[int, list[str]]:
-    capsys.readouterr()
-    code = main([str(a) for a in argv])
-    return code, capsys.readouterr().err.strip().splitlines()
+def run(*argv) -> tuple[int, list[str]]:
+    """``kneerig ARGV`` in this process: exit code and stderr lines."""
+    res = kneerig_run(*argv)
+    return res.returncode, res.stderr.strip().splitlines()
 
 
-def one_line(capsys, argv, match: str, code: int = 2) -> None:
-    rc, err = run(capsys, *argv)
+def ok(*argv) -> Any:
+    """``kneerig ARGV`` in this process, which must succeed; its result."""
+    res = kneerig_run(*argv)
+    assert res.returncode == 0, res.stderr
+    return res
+
+
+def one_line(argv, match: str, code: int = 2) -> None:
+    rc, err = run(*argv)
     assert rc == code and len(err) == 1 and match in err[0], (rc, err)
 
 
@@ -64,8 +72,8 @@ def recs(tmp_path_factory) -> dict[str, Path]:
     out = {}
     for name, scale, seed in (("a", 1.0, 1), ("b", 1.2, 2)):
         path = d / f"{name}.mcap"
-        assert main(["simulate", "--out", str(path), "--specimen", str(specimen(d, name, scale=scale)),
-                     "--seed", str(seed), *SIM]) == 0
+        ok("simulate", "--out", str(path), "--specimen", str(specimen(d, name, scale=scale)),
+                     "--seed", str(seed), *SIM)
         out[name] = path
     return out
 
@@ -81,35 +89,35 @@ def folder(tmp: Path, name: str, files: dict[str, Path]) -> Path:
 # --------------------------------------------------------------------------------------------
 # data lost
 # --------------------------------------------------------------------------------------------
-def test_1_catalog_never_writes_over_a_recording_it_catalogs(capsys, recs, tmp_path):
+def test_1_catalog_never_writes_over_a_recording_it_catalogs(recs, tmp_path):
     d = folder(tmp_path, "d", {"specimen_000": recs["a"]})
     rec = d / "specimen_000.mcap"
     before = sha(rec)
-    one_line(capsys, ["catalog", d, "--out", rec, "--force"], "kneerig never writes over its input")
-    one_line(capsys, ["catalog", d, "--csv", rec, "--force"], "kneerig never writes over its input")
+    one_line(["catalog", d, "--out", rec, "--force"], "kneerig never writes over its input")
+    one_line(["catalog", d, "--csv", rec, "--force"], "kneerig never writes over its input")
     link = tmp_path / "link.csv"
     link.symlink_to(rec)
-    one_line(capsys, ["catalog", d, "--csv", link, "--force"], "through a symbolic link")
+    one_line(["catalog", d, "--csv", link, "--force"], "through a symbolic link")
     assert sha(rec) == before
 
 
-def test_2_study_never_writes_over_a_result_or_the_cache(capsys, recs, tmp_path):
+def test_2_study_never_writes_over_a_result_or_the_cache(recs, tmp_path):
     d = folder(tmp_path, "d", {"a": recs["a"], "b": recs["b"]})
     res = tmp_path / "res"
-    assert main(["batch", "identify", str(d), "--out", str(res), *IDENTIFY]) == 0
+    ok("batch", "identify", str(d), "--out", str(res), *IDENTIFY)
     files = {p: sha(p) for p in res.iterdir()}
-    one_line(capsys, ["study", res, "--csv", res / "a.json", "--force"], "never writes over its input")
-    one_line(capsys, ["study", res, "--parquet", res / ".cache.json", "--force"], "never writes over its input")
+    one_line(["study", res, "--csv", res / "a.json", "--force"], "never writes over its input")
+    one_line(["study", res, "--parquet", res / ".cache.json", "--force"], "never writes over its input")
     assert {p: sha(p) for p in res.iterdir()} == files
 
 
-def test_3_a_batch_never_replaces_another_recordings_result_and_locks_its_directory(capsys, recs, tmp_path):
+def test_3_a_batch_never_replaces_another_recordings_result_and_locks_its_directory(recs, tmp_path):
     a = folder(tmp_path, "A", {"rec": recs["a"]})
     b = folder(tmp_path, "B", {"rec": recs["b"]})  # another recording under the same stem
     res = tmp_path / "res"
-    assert main(["batch", "identify", str(a), "--out", str(res), *IDENTIFY]) == 0
+    ok("batch", "identify", str(a), "--out", str(res), *IDENTIFY)
     before = {p.name: sha(p) for p in res.iterdir()}
-    one_line(capsys, ["batch", "identify", b, "--out", res, *IDENTIFY],
+    one_line(["batch", "identify", b, "--out", res, *IDENTIFY],
              "is the result of another recording")
     assert {p.name: sha(p) for p in res.iterdir()} == before
     # the same recording again (same path, new content) is recomputed: its own result
@@ -117,20 +125,20 @@ def test_3_a_batch_never_replaces_another_recordings_result_and_locks_its_direct
     holder = OutputTransaction()
     holder.directory("--out", res)
     try:
-        one_line(capsys, ["batch", "identify", a, "--out", res, *IDENTIFY],
+        one_line(["batch", "identify", a, "--out", res, *IDENTIFY],
                  "is being written by another kneerig process")
     finally:
         holder.close()
     assert {p.name: sha(p) for p in res.iterdir()} == before
     # with --force, B's result replaces A's, and the result records B's hash
-    assert main(["batch", "identify", str(b), "--out", str(res), "--force", *IDENTIFY]) == 0
+    ok("batch", "identify", str(b), "--out", str(res), "--force", *IDENTIFY)
     doc = json.loads((res / "rec.json").read_text())
     assert doc["provenance"]["input_sha256"] == sha(recs["b"])
     cache = json.loads((res / ".cache.json").read_text())["recordings"]
     assert cache["rec"]["input_sha256"] == sha(recs["b"])
 
 
-def test_4_a_cohort_is_refused_whole_when_the_disk_cannot_hold_it(capsys, tmp_path, monkeypatch):
+def test_4_a_cohort_is_refused_whole_when_the_disk_cannot_hold_it(tmp_path, monkeypatch):
     import shutil as sh
 
     from acquisition.options import SimulationOptions
@@ -143,12 +151,12 @@ def test_4_a_cohort_is_refused_whole_when_the_disk_cannot_hold_it(capsys, tmp_pa
     monkeypatch.setattr(sh, "disk_usage",  # room for 3 recordings of 10
                         lambda p: real(p)._replace(free=int(3.5 * one / DISK_FRACTION)))
     out = tmp_path / "cohort"
-    one_line(capsys, ["simulate-cohort", "--n", "10", "--out", out, "--rate", "20", "--settle-s", "1"],
+    one_line(["simulate-cohort", "--n", "10", "--out", out, "--rate", "20", "--settle-s", "1"],
              "the cohort's 10 recordings would take")
     assert not out.exists()
 
 
-def test_4_a_cohort_that_fails_midway_leaves_the_directory_as_it_was(capsys, tmp_path, monkeypatch):
+def test_4_a_cohort_that_fails_midway_leaves_the_directory_as_it_was(tmp_path, monkeypatch):
     from kneerig.errors import OutputError
     from recordings import cli as recordings_cli
 
@@ -165,7 +173,7 @@ def test_4_a_cohort_that_fails_midway_leaves_the_directory_as_it_was(capsys, tmp
     out = tmp_path / "cohort"
     out.mkdir()
     (out / "notes.txt").write_text("mine\n")
-    one_line(capsys, ["simulate-cohort", "--n", "3", "--out", out, "--rate", "20", "--settle-s", "1"],
+    one_line(["simulate-cohort", "--n", "3", "--out", out, "--rate", "20", "--settle-s", "1"],
              "no space left on device")
     assert len(calls) == 2
     assert sorted(p.name for p in out.iterdir()) == ["notes.txt"]  # no recording, no staging
@@ -174,10 +182,10 @@ def test_4_a_cohort_that_fails_midway_leaves_the_directory_as_it_was(capsys, tmp
 # --------------------------------------------------------------------------------------------
 # silently wrong
 # --------------------------------------------------------------------------------------------
-def test_5_a_catalog_resolves_against_its_folder_and_checks_each_hash(capsys, recs, tmp_path, monkeypatch):
+def test_5_a_catalog_resolves_against_its_folder_and_checks_each_hash(recs, tmp_path, monkeypatch):
     d = folder(tmp_path, "lab", {"a": recs["a"], "b": recs["b"]})
     catalog = d / "catalog.parquet"
-    assert main(["catalog", str(d), "--out", str(catalog)]) == 0
+    ok("catalog", str(d), "--out", str(catalog))
     frame = pd.read_parquet(catalog)
     assert sorted(frame["path"]) == ["a.mcap", "b.mcap"]  # relative to the catalog's folder
     assert dict(zip(frame["path"], frame["sha256"])) == {"a.mcap": sha(recs["a"]), "b.mcap": sha(recs["b"])}
@@ -186,7 +194,7 @@ def test_5_a_catalog_resolves_against_its_folder_and_checks_each_hash(capsys, re
     folder(tmp_path, "elsewhere", {"a": recs["b"], "b": recs["a"]})
     monkeypatch.chdir(other)
     res = tmp_path / "res"
-    assert main(["batch", "identify", str(catalog), "--out", str(res), *IDENTIFY]) == 0
+    ok("batch", "identify", str(catalog), "--out", str(res), *IDENTIFY)
     for stem in ("a", "b"):
         doc = json.loads((res / f"{stem}.json").read_text())
         assert doc["provenance"]["input_sha256"] == sha(recs[stem])
@@ -194,7 +202,7 @@ def test_5_a_catalog_resolves_against_its_folder_and_checks_each_hash(capsys, re
     # one recording changed since it was cataloged: its .error names both hashes, the other completes
     shutil.copyfile(recs["a"], d / "b.mcap")
     res2 = tmp_path / "res2"
-    code, _err = run(capsys, "batch", "identify", catalog, "--out", res2, *IDENTIFY)
+    code, _err = run("batch", "identify", catalog, "--out", res2, *IDENTIFY)
     assert code == 1
     error = (res2 / "b.error").read_text()
     assert sha(recs["a"]) in error and sha(recs["b"]) in error
@@ -209,21 +217,21 @@ def test_6_cohorts_of_different_seeds_have_different_specimen_ids():
     assert len(set(ids)) == 6
 
 
-def test_6_study_refuses_two_specimens_under_one_id(capsys, tmp_path):
+def test_6_study_refuses_two_specimens_under_one_id(tmp_path):
     d = tmp_path / "recs"
     d.mkdir()
     for name, scale in (("x", 1.0), ("y", 1.3)):  # one id, different specimens
         spec = specimen(d, name, scale=scale, side_id="specimen_000")
-        assert main(["simulate", "--out", str(d / f"{name}.mcap"), "--specimen", str(spec),
-                     "--seed", "5", *SIM]) == 0
+        ok("simulate", "--out", str(d / f"{name}.mcap"), "--specimen", str(spec),
+                     "--seed", "5", *SIM)
     res = tmp_path / "res"
-    assert main(["batch", "identify", str(d), "--out", str(res), *IDENTIFY]) == 0
-    one_line(capsys, ["study", res], "carry this id but are different specimens")
+    ok("batch", "identify", str(d), "--out", str(res), *IDENTIFY)
+    one_line(["study", res], "carry this id but are different specimens")
 
 
-def test_8_a_recording_named_like_the_cache_is_refused(capsys, recs, tmp_path):
+def test_8_a_recording_named_like_the_cache_is_refused(recs, tmp_path):
     d = folder(tmp_path, "d", {".cache": recs["a"]})
-    one_line(capsys, ["batch", "identify", d / ".cache.mcap", "--out", tmp_path / "res", *IDENTIFY],
+    one_line(["batch", "identify", d / ".cache.mcap", "--out", tmp_path / "res", *IDENTIFY],
              "a name starting with '.' cannot name a result")
     assert not (tmp_path / "res").exists()
 
@@ -231,29 +239,29 @@ def test_8_a_recording_named_like_the_cache_is_refused(capsys, recs, tmp_path):
 # --------------------------------------------------------------------------------------------
 # tracebacks and leftovers
 # --------------------------------------------------------------------------------------------
-def test_9_a_port_in_use_or_an_address_not_here_is_one_line(capsys, recs, tmp_path):
+def test_9_a_port_in_use_or_an_address_not_here_is_one_line(recs, tmp_path):
     with socket.socket() as busy:
         busy.bind(("127.0.0.1", 0))
         busy.listen()
         port = busy.getsockname()[1]
-        one_line(capsys, ["replay", recs["a"], "--serve", "--port", port], f"--port {port}: the port is in use")
-        one_line(capsys, ["follow", recs["a"], "--serve", "--port", port], f"--port {port}: the port is in use")
+        one_line(["replay", recs["a"], "--serve", "--port", port], f"--port {port}: the port is in use")
+        one_line(["follow", recs["a"], "--serve", "--port", port], f"--port {port}: the port is in use")
         out = tmp_path / "live.mcap"
-        one_line(capsys, ["simulate", "--out", out, *SIM, "--live", "serve", "--live-port", port],
+        one_line(["simulate", "--out", out, *SIM, "--live", "serve", "--live-port", port],
                  f"--live-port {port}: the port is in use")
         assert not out.exists()
-    rc, err = run(capsys, "follow", recs["a"], "--serve", "--bind", "192.0.2.1")  # TEST-NET-1
+    rc, err = run("follow", recs["a"], "--serve", "--bind", "192.0.2.1")  # TEST-NET-1
     assert rc == 2 and err[-1].endswith("--bind 192.0.2.1: not an address of this machine"), err
 
 
 @pytest.mark.parametrize("start", ["1900-01-01T00:00:00+00:00", "9999-12-31T23:59:59+00:00"])
-def test_10_a_start_off_the_mcap_clock_is_refused_before_any_file(capsys, tmp_path, start):
+def test_10_a_start_off_the_mcap_clock_is_refused_before_any_file(tmp_path, start):
     out = tmp_path / "s.mcap"
-    one_line(capsys, ["simulate", "--out", out, *SIM, "--start", start], "must lie on the MCAP clock")
+    one_line(["simulate", "--out", out, *SIM, "--start", start], "must lie on the MCAP clock")
     assert list(tmp_path.iterdir()) == []
 
 
-def test_10_a_failed_replacement_leaves_no_partial_to_block_the_next_force(capsys, recs, tmp_path,
+def test_10_a_failed_replacement_leaves_no_partial_to_block_the_next_force(recs, tmp_path,
                                                                            monkeypatch):
     from acquisition import engine
     from kneerig.errors import AcquisitionError
@@ -267,21 +275,21 @@ def test_10_a_failed_replacement_leaves_no_partial_to_block_the_next_force(capsy
 
     with monkeypatch.context() as m:
         m.setattr(engine.RunEngine, "run", broken)
-        one_line(capsys, ["simulate", "--out", out, *SIM, "--force"], "the rig stopped", code=1)
+        one_line(["simulate", "--out", out, *SIM, "--force"], "the rig stopped", code=1)
     assert sha(out) == before and sorted(p.name for p in tmp_path.iterdir()) == ["s.mcap"]
-    assert main(["simulate", "--out", str(out), *SIM, "--force"]) == 0  # not blocked
+    ok("simulate", "--out", str(out), *SIM, "--force")  # not blocked
 
 
-def test_11_a_scheduler_that_is_not_tcp_or_not_there_is_one_line_and_leaves_nothing(capsys, recs, tmp_path,
+def test_11_a_scheduler_that_is_not_tcp_or_not_there_is_one_line_and_leaves_nothing(recs, tmp_path,
                                                                                   monkeypatch):
     pytest.importorskip("distributed")
     from reduction import batch
 
     res = tmp_path / "res"
-    one_line(capsys, ["batch", "identify", recs["a"], "--out", res, "--scheduler", "http://127.0.0.1:1"],
+    one_line(["batch", "identify", recs["a"], "--out", res, "--scheduler", "http://127.0.0.1:1"],
              "give a Dask scheduler's address as tcp://HOST:PORT")
     monkeypatch.setattr(batch, "CONNECT_TIMEOUT", "1s")
-    one_line(capsys, ["batch", "identify", recs["a"], "--out", res, "--scheduler", "tcp://127.0.0.1:1",
+    one_line(["batch", "identify", recs["a"], "--out", res, "--scheduler", "tcp://127.0.0.1:1",
                       "--no-progress"], "--scheduler tcp://127.0.0.1:1: cannot connect")
     assert not res.exists()
 
@@ -289,129 +297,125 @@ def test_11_a_scheduler_that_is_not_tcp_or_not_there_is_one_line_and_leaves_noth
 # --------------------------------------------------------------------------------------------
 # smaller
 # --------------------------------------------------------------------------------------------
-def test_13_model_draws_one_is_refused(capsys, tmp_path):
-    one_line(capsys, ["model", "cases", "--stiffness", KNEE_JSON, "--draws", "1"],
+def test_13_model_draws_one_is_refused(tmp_path):
+    one_line(["model", "cases", "--stiffness", KNEE_JSON, "--draws", "1"],
              "--draws must be between 2 and")
 
 
-def test_13_a_covariance_wider_than_its_knee_is_warned_about(capsys, tmp_path):
+def test_13_a_covariance_wider_than_its_knee_is_warned_about(tmp_path):
     doc = json.loads(KNEE_JSON.read_text())
     doc["K_knee_cov"] = (np.eye(21) * 1e30).tolist()
     knee = tmp_path / "wide.json"
     knee.write_text(json.dumps(doc))
-    rc, err = run(capsys, "model", "cases", "--stiffness", knee, "--draws", "10")
+    rc, err = run("model", "cases", "--stiffness", knee, "--draws", "10")
     assert rc == 0 and any("the draws reflect the covariance, not the knee" in line for line in err), err
     doc["K_knee_cov"] = (np.eye(21) * 1e-6).tolist()  # a narrow one: no word
     knee.write_text(json.dumps(doc))
-    rc, err = run(capsys, "model", "cases", "--stiffness", knee, "--draws", "10")
+    rc, err = run("model", "cases", "--stiffness", knee, "--draws", "10")
     assert rc == 0 and not any("warning" in line for line in err), err
 
 
-def test_13_a_nonlinearity_without_noise_is_warned_about(capsys, tmp_path):
-    rc, err = run(capsys, "simulate", "--out", tmp_path / "s.mcap", *SIM, "--noise", "none",
+def test_13_a_nonlinearity_without_noise_is_warned_about(tmp_path):
+    rc, err = run("simulate", "--out", tmp_path / "s.mcap", *SIM, "--noise", "none",
                   "--nonlinearity", "0.5")
     assert rc == 0 and any("--nonlinearity 0.5 has no effect with --noise none" in line for line in err)
 
 
-def test_13_study_pair_with_an_absent_series_is_one_line(capsys, recs, tmp_path):
+def test_13_study_pair_with_an_absent_series_is_one_line(recs, tmp_path):
     d = folder(tmp_path, "d", {"a": recs["a"]})
     res = tmp_path / "res"
-    assert main(["batch", "identify", str(d), "--out", str(res), *IDENTIFY]) == 0
-    one_line(capsys, ["study", res, "--pair", "intact,foo"], "no result of series foo")
+    ok("batch", "identify", str(d), "--out", str(res), *IDENTIFY)
+    one_line(["study", res, "--pair", "intact,foo"], "no result of series foo")
 
 
-def test_13_catalog_names_a_fifo_and_writes_csv_for_csv(capsys, recs, tmp_path):
+def test_13_catalog_names_a_fifo_and_writes_csv_for_csv(recs, tmp_path):
     fifo = tmp_path / "f.mcap"
     os.mkfifo(fifo)
-    one_line(capsys, ["catalog", fifo], "is a FIFO")
+    one_line(["catalog", fifo], "is a FIFO")
     d = folder(tmp_path, "d", {"a": recs["a"]})
     out = d / "catalog.csv"
-    assert main(["catalog", str(d), "--out", str(out)]) == 0
+    ok("catalog", str(d), "--out", str(out))
     frame = pd.read_csv(out)  # pandas' own CSV reader: a CSV file, not Parquet
     assert list(frame["path"]) == ["a.mcap"] and frame["sha256"][0] == sha(recs["a"])
-    one_line(capsys, ["catalog", d, "--out", d / "catalog.dat"], "a catalog file ends in .parquet or .csv")
+    one_line(["catalog", d, "--out", d / "catalog.dat"], "a catalog file ends in .parquet or .csv")
     res = tmp_path / "res"
-    assert main(["batch", "identify", str(out), "--out", str(res), *IDENTIFY]) == 0
+    ok("batch", "identify", str(out), "--out", str(res), *IDENTIFY)
     assert json.loads((res / "a.json").read_text())["provenance"]["input_sha256"] == sha(recs["a"])
 
 
 # --------------------------------------------------------------------------------------------
 # found by the adversarial run of the doors above
 # --------------------------------------------------------------------------------------------
-def test_follow_save_on_a_full_disk_is_one_line_and_leaves_nothing(capsys, recs, tmp_path):
+def test_follow_save_on_a_full_disk_is_one_line_and_leaves_nothing(recs, tmp_path):
     from bench.common import mount_tmpfs
 
     full = tmp_path / "full"
     if not mount_tmpfs(full, "96k"):
         pytest.skip("cannot mount a small tmpfs here (not root)")
     try:
-        one_line(capsys, ["follow", recs["a"], "--save", full / "f.rrd"], "no space left on device")
+        one_line(["follow", recs["a"], "--save", full / "f.rrd"], "no space left on device")
         assert list(full.iterdir()) == []
     finally:
         os.system(f"umount -l {full}")
 
 
-def test_batch_checks_its_option_files_before_writing_any_result(capsys, recs, tmp_path):
+def test_batch_checks_its_option_files_before_writing_any_result(recs, tmp_path):
     d = folder(tmp_path, "d", {"a": recs["a"]})
     res = tmp_path / "res"
-    assert main(["batch", "identify", str(d), "--out", str(res), *IDENTIFY]) == 0
+    ok("batch", "identify", str(d), "--out", str(res), *IDENTIFY)
     before = {p.name: sha(p) for p in res.iterdir()}
     fifo = tmp_path / "cal.json"
     os.mkfifo(fifo)
     for bad in (tmp_path / "typo.json", fifo):
-        rc, err = run(capsys, "batch", "identify", d, "--out", res, "--calibration", bad, *IDENTIFY)
+        rc, err = run("batch", "identify", d, "--out", res, "--calibration", bad, *IDENTIFY)
         assert rc == 2 and len(err) == 1 and "--calibration" in err[0], err
     assert {p.name: sha(p) for p in res.iterdir()} == before  # no .error hides the result
 
 
-def test_a_cached_result_clears_an_older_error(capsys, recs, tmp_path):
+def test_a_cached_result_clears_an_older_error(recs, tmp_path):
     d = folder(tmp_path, "d", {"a": recs["a"]})
     res = tmp_path / "res"
-    assert main(["batch", "identify", str(d), "--out", str(res), *IDENTIFY]) == 0
+    ok("batch", "identify", str(d), "--out", str(res), *IDENTIFY)
     (res / "a.error").write_text("an older failure\n")
-    assert main(["batch", "identify", str(d), "--out", str(res), *IDENTIFY]) == 0
+    ok("batch", "identify", str(d), "--out", str(res), *IDENTIFY)
     assert not (res / "a.error").exists()
-    rc, _err = run(capsys, "study", res)
+    rc, _err = run("study", res)
     assert rc == 0
 
 
-def test_study_skips_a_result_changed_since_the_batch_wrote_it(capsys, recs, tmp_path):
+def test_study_skips_a_result_changed_since_the_batch_wrote_it(recs, tmp_path):
     d = folder(tmp_path, "d", {"a": recs["a"], "b": recs["b"]})
     res = tmp_path / "res"
-    assert main(["batch", "identify", str(d), "--out", str(res), *IDENTIFY]) == 0
+    ok("batch", "identify", str(d), "--out", str(res), *IDENTIFY)
     doc = json.loads((res / "a.json").read_text())
     doc["K_knee"][0][0] *= 10
     (res / "a.json").write_text(json.dumps(doc, indent=1) + "\n")
-    capsys.readouterr()
-    assert main(["study", str(res), "--json"]) == 0
-    out = json.loads(capsys.readouterr().out)
+    out = json.loads(ok("study", res, "--json").stdout)
     assert {r["stem"] for r in out["recordings"]} == {"b"}
     assert any("a.json: skipped (changed since the batch wrote it" in w for w in out["warnings"])
 
 
-def test_a_killed_cohorts_staging_is_never_a_recording_and_is_removed_by_the_next(capsys, recs, tmp_path):
+def test_a_killed_cohorts_staging_is_never_a_recording_and_is_removed_by_the_next(recs, tmp_path):
     from recordings.cohort import STAGING_PREFIX
 
     out = tmp_path / "cohort"
     stale = out / f"{STAGING_PREFIX}dead"
     stale.mkdir(parents=True)
     shutil.copyfile(recs["a"], stale / "seed1_specimen_000.mcap")
-    capsys.readouterr()
-    assert main(["catalog", str(out), "--json"]) == 0
-    assert json.loads(capsys.readouterr().out) == []  # hidden: not a recording of the folder
-    assert main(["simulate-cohort", "--n", "1", "--out", str(out), "--rate", "20", "--settle-s", "1"]) == 0
+    assert json.loads(ok("catalog", out, "--json").stdout) == []  # hidden: not a recording of it
+    res = ok("simulate-cohort", "--n", "1", "--out", out, "--rate", "20", "--settle-s", "1")
     assert sorted(p.name for p in out.iterdir()) == ["seed0_specimen_000.mcap"]
-    assert "removed" in capsys.readouterr().err
+    assert "removed" in res.stderr
 
 
-def test_a_catalog_hash_that_is_not_a_sha256_is_refused(capsys, recs, tmp_path):
+def test_a_catalog_hash_that_is_not_a_sha256_is_refused(recs, tmp_path):
     d = folder(tmp_path, "d", {"a": recs["a"]})
     catalog = d / "catalog.csv"
-    assert main(["catalog", str(d), "--out", str(catalog)]) == 0
+    ok("catalog", str(d), "--out", str(catalog))
     frame = pd.read_csv(catalog)
     frame.loc[0, "sha256"] = "zz"
     frame.to_csv(catalog, index=False)
-    one_line(capsys, ["batch", "identify", catalog, "--out", tmp_path / "res", *IDENTIFY],
+    one_line(["batch", "identify", catalog, "--out", tmp_path / "res", *IDENTIFY],
              "is 'zz', not a SHA-256")
 
 
@@ -419,9 +423,9 @@ def test_a_catalog_hash_that_is_not_a_sha256_is_refused(capsys, recs, tmp_path):
     (["batch", "identify", "{rec}", "--out", "{tmp}/res", "--scheduler", ""], "--scheduler ''"),
     (["follow", "{rec}", "--serve", "--port", "0"], "--port 0: give the port to serve on"),
 ])
-def test_absurd_door_options_found_by_hand(capsys, recs, tmp_path, argv, match):
+def test_absurd_door_options_found_by_hand(recs, tmp_path, argv, match):
     argv = [a.format(rec=recs["a"], tmp=tmp_path) for a in argv]
-    one_line(capsys, argv, match)
+    one_line(argv, match)
     assert not (tmp_path / "res").exists()
 
 
