@@ -277,6 +277,25 @@ def _warm() -> int:
     return os.getpid()
 
 
+def _end_with(pid: int) -> None:
+    """In a worker process: exit when the process ``pid`` (the batch) is gone, so that a batch
+    killed with SIGKILL leaves no worker computing on (their parent is the forkserver, not the
+    batch, so the kernel's parent-death signal would not reach them)."""
+    import threading
+
+    def watch() -> None:
+        while True:
+            time.sleep(1.0)
+            try:
+                os.kill(pid, 0)
+            except ProcessLookupError:
+                os._exit(1)
+            except PermissionError:  # pid reused by another user's process: ours is gone
+                os._exit(1)
+
+    threading.Thread(target=watch, name="kneerig-batch-parent", daemon=True).start()
+
+
 class _Executor:
     """``serial``: runs in the calling process. Subclasses start their workers in :meth:`start`
     (called in a background thread, so that start-up overlaps the input hashing) and
@@ -305,7 +324,8 @@ class _Processes(_Executor):
 
         method = "forkserver" if "forkserver" in multiprocessing.get_all_start_methods() else "spawn"
         self.pool = ProcessPoolExecutor(max_workers=self.workers,
-                                        mp_context=multiprocessing.get_context(method))
+                                        mp_context=multiprocessing.get_context(method),
+                                        initializer=_end_with, initargs=(os.getpid(),))
         wait([self.pool.submit(_warm) for _ in range(self.workers)])
 
     def run(self, items: list[BatchInput], options: Any) -> Iterator[tuple]:

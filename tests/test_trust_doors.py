@@ -434,3 +434,57 @@ def test_serve_uri_brackets_ipv6():
 
     assert serve_uri("::1", 9876) == "rerun+http://[::1]:9876/proxy"
     assert serve_uri("127.0.0.1", 9876) == "rerun+http://127.0.0.1:9876/proxy"
+
+
+def _descendants(pid: int) -> set[int]:
+    """The processes below ``pid`` (from /proc: children, their children, ...)."""
+    children: dict[int, list[int]] = {}
+    for stat_file in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat_file.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if fields[0] != "Z":
+            children.setdefault(int(fields[1]), []).append(int(stat_file.parent.name))
+    found, todo = set(), [pid]
+    while todo:
+        for child in children.get(todo.pop(), []):
+            if child not in found:
+                found.add(child)
+                todo.append(child)
+    return found
+
+
+def test_a_batch_killed_with_sigkill_leaves_no_worker_running(recs, tmp_path):
+    """Its pool's workers watch the batch and end when it is gone (their parent is the
+    forkserver, which the kernel's parent-death signal would not tie to the batch)."""
+    import signal
+    import time
+
+    from kneerig.testing import start
+
+    d = tmp_path / "many"
+    d.mkdir()
+    for i in range(80):
+        os.link(recs["a"], d / f"r{i:02d}.mcap")
+    proc = start("batch", "identify", d, "--out", tmp_path / "res", "--workers", "2", *IDENTIFY[:-3],
+                 "--no-progress")
+    deadline = time.monotonic() + 60
+    while len(_descendants(proc.pid)) < 4:  # forkserver, resource tracker, two workers
+        assert proc.poll() is None and time.monotonic() < deadline, "the pool did not start"
+        time.sleep(0.05)
+    below = _descendants(proc.pid)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(30)
+    deadline = time.monotonic() + 15
+    while [p for p in below if _running(p)]:
+        assert time.monotonic() < deadline, f"still running after the batch was killed: {below}"
+        time.sleep(0.2)
+
+
+def _running(pid: int) -> bool:
+    """``pid`` exists and is not a zombie (one that ended and waits to be reaped)."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
