@@ -15,6 +15,9 @@ import shlex
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+import pytest
+
 from recordings.reader import read_events
 from kneerig.cli import main
 
@@ -78,6 +81,11 @@ def assert_close(a: Any, b: Any, where: str = "") -> None:
             assert_close(a[k], b[k], f"{where}.{k}")
     elif isinstance(a, list):
         assert isinstance(b, list) and len(a) == len(b), where
+        if where.endswith(".body.volts") and all(type(x) is float for x in (*a, *b)):
+            # the same check as the element-wise one below, for a block's samples at once
+            off = np.flatnonzero(~(np.abs(np.subtract(a, b)) <= VOLTS_ATOL))
+            assert off.size == 0, (f"{where}[{off[0]}]", a[off[0]], b[off[0]]) if off.size else ""
+            return
         for i, (x, y) in enumerate(zip(a, b)):
             assert_close(x, y, f"{where}[{i}]")
     elif isinstance(a, float) or isinstance(b, float):
@@ -95,26 +103,38 @@ def _regenerate(out: Path) -> None:
     assert main(args) == 0
 
 
-def test_reference_regenerates_to_the_same_decoded_content(tmp_path):
-    out = tmp_path / "ref.mcap"
+@pytest.fixture(scope="module")
+def committed() -> dict[str, Any]:
+    """The committed reference, decoded once for the tests that only read it."""
+    return decoded(REFERENCE)
+
+
+@pytest.fixture(scope="module")
+def regenerated(tmp_path_factory) -> Path:
+    """The reference regenerated once by its documented command."""
+    out = tmp_path_factory.mktemp("reference") / "ref.mcap"
     _regenerate(out)
-    new, committed = decoded(out), decoded(REFERENCE)
+    return out
+
+
+def test_reference_regenerates_to_the_same_decoded_content(regenerated, committed):
+    new = decoded(regenerated)
     assert len(new["messages"]) == len(committed["messages"]) > 0
     assert_close(new, committed)
 
 
-def test_the_same_seed_twice_gives_identical_bytes_on_one_machine(tmp_path):
-    a, b = tmp_path / "a.mcap", tmp_path / "b.mcap"
-    _regenerate(a)
+def test_the_same_seed_twice_gives_identical_bytes_on_one_machine(regenerated, tmp_path):
+    b = tmp_path / "b.mcap"
     _regenerate(b)
-    assert a.read_bytes() == b.read_bytes()
+    assert regenerated.read_bytes() == b.read_bytes()
 
 
-def test_the_comparison_sees_a_changed_float(tmp_path):
+def test_the_comparison_sees_a_changed_float(committed):
     """The tolerance is not so loose that a real change passes: a calibration entry moved by
     1e-6 relative is found."""
-    doc = decoded(REFERENCE)
-    changed = json.loads(json.dumps(doc))
+    doc = committed
+    # an independent copy of what is changed (the metadata); the messages are only read
+    changed = {**doc, "metadata": json.loads(json.dumps(doc["metadata"]))}
     isl = changed["metadata"]["calibration"]
     key = next(iter(isl))
     assert_close(doc, changed)
