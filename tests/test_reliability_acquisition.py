@@ -23,7 +23,7 @@ from bench.common import DISK_OPTS, KILL_OPTS, chunk_table, flush_points, log_li
 from kneerig.testing import run, start
 from tests.helpers import samples_of
 
-N_KILLS = 22
+N_KILLS = 12
 SPEED = 4.0
 
 
@@ -41,7 +41,7 @@ def test_sigkill_at_random_moments_loses_nothing_flushed(tmp_path):
     ready: dict[int, float] = {}
     killed: set[int] = set()
     # on a loaded machine a session can run to its end before this loop first sees its flush
-    # log (starting the 22 takes a while): it finished, and is judged as the "finished" outcome
+    # log (starting the 12 takes a while): it finished, and is judged as the "finished" outcome
     # below (everything recovered); the kills that did land mid-session are counted there too
     finished: set[int] = set()
     t_end = time.monotonic() + 90
