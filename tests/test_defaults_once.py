@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import ast
 import dataclasses
+import functools
 import math
 import subprocess
 import sys
@@ -22,16 +23,17 @@ REPO = Path(__file__).resolve().parents[1]
 CONVENTIONS = "kneerig/conventions.py"
 
 
-def _sources() -> list[tuple[str, ast.AST]]:
+@functools.cache
+def _sources() -> tuple[tuple[str, ast.AST], ...]:
+    """Every production source file, parsed (once, when a test first needs it: not while the
+    test files are collected, which every worker does)."""
     out = []
     for pkg in PACKAGES:
         for path in sorted((REPO / pkg).rglob("*.py")):
             rel = path.relative_to(REPO).as_posix()
             out.append((rel, ast.parse(path.read_text(encoding="utf-8"), filename=rel)))
-    return out
+    return tuple(out)
 
-
-SOURCES = _sources()
 
 # option name -> today's default (the values the command lines have always had; replay's
 # exaggeration 10, not 20: at 20 4% of the bundled recording's drawn poses were out of reach)
@@ -77,8 +79,9 @@ def _norm(name: str) -> str:
     return name[len("default_"):] if name.startswith("default_") else name
 
 
-def _bindings() -> dict[str, list[str]]:
-    """Every place a numeric literal equal to an option's default is bound to that option's name."""
+def _bindings(sources=None) -> dict[str, list[str]]:
+    """Every place a numeric literal equal to an option's default is bound to that option's name
+    (in ``sources``, default: the production sources)."""
     found: dict[str, list[str]] = {}
 
     def hit(name: str, value: object, where: str) -> None:
@@ -86,7 +89,7 @@ def _bindings() -> dict[str, list[str]]:
         if key in DEFAULTS and value is not None and value == DEFAULTS[key]:
             found.setdefault(key, []).append(where)
 
-    for rel, tree in SOURCES:
+    for rel, tree in (_sources() if sources is None else sources):
         for node in ast.walk(tree):
             at = f"{rel}:{getattr(node, 'lineno', '?')}"
             if isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name):
@@ -130,15 +133,9 @@ def test_each_option_default_is_defined_once():
 
 def test_the_scan_sees_a_second_definition(tmp_path):
     """The scan is able to fail: a copy of a default in any of the forms it knows is found."""
-    global SOURCES
-    saved = SOURCES
     extra = ("def f(*, baseline_s=5.0): pass\nx = g(threshold_mm=0.5)\n"
              "p.add_argument('--creep-mm-per-s', default=0.01)\nDEFAULT_SCENE_RATE_HZ = 10.0\n")
-    SOURCES = saved + [("fake.py", ast.parse(extra))]
-    try:
-        found = _bindings()
-    finally:
-        SOURCES = saved
+    found = _bindings([*_sources(), ("fake.py", ast.parse(extra))])
     for key in ("baseline_s", "threshold_mm", "creep_mm_per_s", "scene_rate_hz"):
         assert any(p.startswith("fake.py") for p in found[key]), (key, found.get(key))
 
@@ -175,7 +172,7 @@ def _degree_conversions(sources) -> list[str]:
 
 
 def test_one_degree_conversion():
-    assert _degree_conversions(SOURCES) == []
+    assert _degree_conversions(_sources()) == []
     fake = [("fake.py", ast.parse("a = np.degrees(x)\nb = x * 180 / np.pi\nc = math.radians(y)\n"
                                   "d = np.pi / 180.0\ne = 57.29577951308232\n"))]
     assert len(_degree_conversions(fake)) == 5
@@ -197,7 +194,7 @@ def test_one_list_of_load_names():
 
     assert WRENCH_NAMES == ("fx", "fy", "fz", "mx", "my", "mz")
     copies = []
-    for rel, tree in SOURCES:
+    for rel, tree in _sources():
         for node in ast.walk(tree):
             if isinstance(node, (ast.Tuple, ast.List)) and len(node.elts) == 6 and all(
                     isinstance(e, ast.Constant) and isinstance(e.value, str) for e in node.elts):
@@ -216,7 +213,7 @@ def test_session_start_rule_is_written_once():
     (recover copies the record, laxity reads its own per-trial documents)."""
     allowed = {"kneerig/records.py", "recordings/recover.py", "reduction/laxity_cli.py"}
     readers = []
-    for rel, tree in SOURCES:
+    for rel, tree in _sources():
         for node in ast.walk(tree):
             key = None
             if isinstance(node, ast.Subscript) and isinstance(node.ctx, ast.Load):
