@@ -170,8 +170,9 @@ def sessions(tmp_path_factory):
     followed = {"grow": [], "kill": [], "live_term": ["--live", f"save={d / 'live_term.rrd'}"],
                 # 11 s: still written when its follow, set up under load, is interrupted
                 "sigint": ["--hold-s", "4"]}
-    # paced at 2x: what the live view shows does not depend on the pace
-    save = ["--live", f"save={d / 'live.rrd'}", "--speed", "2"]
+    # paced at 2x (save, which nothing interrupts: 6x): what the live view shows does not
+    # depend on the pace
+    save = ["--live", f"save={d / 'live.rrd'}", "--speed", "6"]
     live = {"absent": ["--live", f"connect=127.0.0.1:{nowhere}", "--speed", "2"]}
     if server is not None:
         live["killed"] = ["--live", f"connect=127.0.0.1:{port}", "--speed", "2"]
