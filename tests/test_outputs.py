@@ -22,7 +22,7 @@ import pytest
 
 from kneerig.cli import Terminated, main
 from kneerig.outputs import OutputTransaction, partial_path
-from kneerig.testing import start
+from kneerig.testing import run, start
 from tests.helpers import stop_when
 
 REPO = Path(__file__).resolve().parents[1]
@@ -331,8 +331,8 @@ def test_simulate_force_sigkill_keeps_old_and_partial_readable(tmp_path, tiny):
     reader = RecordingReader(partial)  # ... and the new one is readable up to its last flush
     n = sum(1 for _ in reader)
     assert n > 0 and not reader.report.complete
-    # the partial recording is never written over, not even with --force
-    rc = start("simulate", "--out", out, "--force", *TINY).result(timeout=60)
+    # the partial recording is never written over, not even with --force (a refusal: in-process)
+    rc = run("simulate", "--out", out, "--force", *TINY)
     lines = rc.stderr.strip().splitlines()
     assert rc.returncode == 2 and len(lines) == 1 and f"{partial} exists" in lines[0], rc.stderr
     assert sha(out) == before
@@ -350,7 +350,9 @@ def test_simulate_force_concurrent_and_aborted(tmp_path, tiny):
     first = start("simulate", "--out", out, "--force", "--realtime", *TINY)
     try:
         _wait_for(partial, first)
-        second = start("simulate", "--out", out, "--force", *TINY).result(timeout=60)
+        # the second writer is this process: another process than the first, as a second
+        # user's would be (the lock is the file system's, not the interpreter's)
+        second = run("simulate", "--out", out, "--force", *TINY)
         assert second.returncode == 2
         assert second.stderr.strip().splitlines() == [
             f"kneerig: error: --out {out} is being written by another kneerig process"]
