@@ -459,6 +459,8 @@ def test_a_signal_the_instant_a_file_is_created_leaves_nothing(tmp_path, monkeyp
             signal_now()
         return made
 
+    # what earlier tests of this process left open is not this transaction's to close
+    open_before = outputs.open_transactions()
     monkeypatch.setattr(os, "open", open_then_signal)
     monkeypatch.setattr(tempfile, "mkstemp", mkstemp_then_signal)
     old_term = signal.signal(signal.SIGTERM, cli_mod._on_sigterm)
@@ -471,7 +473,7 @@ def test_a_signal_the_instant_a_file_is_created_leaves_nothing(tmp_path, monkeyp
         assert signal.getsignal(signal.SIGTERM) in (cli_mod._on_sigterm, signal.SIG_IGN)
     finally:
         signal.signal(signal.SIGTERM, old_term)
-    assert listing(tmp_path) == set() and not outputs.open_transactions()
+    assert listing(tmp_path) == set() and outputs.open_transactions() == open_before
 
 
 def test_a_temporary_file_left_by_sigkill_is_removed_by_the_next_writer(tmp_path, capsys):
