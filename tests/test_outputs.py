@@ -22,7 +22,7 @@ import pytest
 
 from kneerig.cli import Terminated, main
 from kneerig.outputs import OutputTransaction, partial_path
-from kneerig.testing import start
+from kneerig.testing import run, start
 from tests.helpers import stop_when
 
 REPO = Path(__file__).resolve().parents[1]
@@ -331,8 +331,8 @@ def test_simulate_force_sigkill_keeps_old_and_partial_readable(tmp_path, tiny):
     reader = RecordingReader(partial)  # ... and the new one is readable up to its last flush
     n = sum(1 for _ in reader)
     assert n > 0 and not reader.report.complete
-    # the partial recording is never written over, not even with --force
-    rc = start("simulate", "--out", out, "--force", *TINY).result(timeout=60)
+    # the partial recording is never written over, not even with --force (a refusal: in-process)
+    rc = run("simulate", "--out", out, "--force", *TINY)
     lines = rc.stderr.strip().splitlines()
     assert rc.returncode == 2 and len(lines) == 1 and f"{partial} exists" in lines[0], rc.stderr
     assert sha(out) == before
@@ -350,7 +350,9 @@ def test_simulate_force_concurrent_and_aborted(tmp_path, tiny):
     first = start("simulate", "--out", out, "--force", "--realtime", *TINY)
     try:
         _wait_for(partial, first)
-        second = start("simulate", "--out", out, "--force", *TINY).result(timeout=60)
+        # the second writer is this process: another process than the first, as a second
+        # user's would be (the lock is the file system's, not the interpreter's)
+        second = run("simulate", "--out", out, "--force", *TINY)
         assert second.returncode == 2
         assert second.stderr.strip().splitlines() == [
             f"kneerig: error: --out {out} is being written by another kneerig process"]
@@ -457,6 +459,8 @@ def test_a_signal_the_instant_a_file_is_created_leaves_nothing(tmp_path, monkeyp
             signal_now()
         return made
 
+    # what earlier tests of this process left open is not this transaction's to close
+    open_before = outputs.open_transactions()
     monkeypatch.setattr(os, "open", open_then_signal)
     monkeypatch.setattr(tempfile, "mkstemp", mkstemp_then_signal)
     old_term = signal.signal(signal.SIGTERM, cli_mod._on_sigterm)
@@ -469,7 +473,7 @@ def test_a_signal_the_instant_a_file_is_created_leaves_nothing(tmp_path, monkeyp
         assert signal.getsignal(signal.SIGTERM) in (cli_mod._on_sigterm, signal.SIG_IGN)
     finally:
         signal.signal(signal.SIGTERM, old_term)
-    assert listing(tmp_path) == set() and not outputs.open_transactions()
+    assert listing(tmp_path) == set() and outputs.open_transactions() == open_before
 
 
 def test_a_temporary_file_left_by_sigkill_is_removed_by_the_next_writer(tmp_path, capsys):
