@@ -122,42 +122,50 @@ def run_simulate(args: argparse.Namespace) -> int:
     _check_output(args.out, args.force)
     tx = begin(inputs=[("--specimen", args.specimen), ("--calibration", args.calibration)],
                force=args.force)
-    tx.check("--out", args.out)  # not the specimen, not a device, FIFO or link
-    specimen = SpecimenProperties.from_file(args.specimen) if args.specimen else None
-    series = tuple(s.strip() for s in args.series.split(",") if s.strip())
+    from kneerig.outputs import current
+
+    own = tx is not current()  # the API's own transaction: closed here if the checks refuse
     try:
-        loads = tuple(int(x) for x in args.loads.split(","))
-    except ValueError:
-        raise BadInputError(f"--loads must be comma-separated indices 0..5, got {args.loads!r}") from None
-    if not loads or len(set(loads)) != len(loads) or any(not 0 <= i <= 5 for i in loads):
-        raise BadInputError(f"--loads must be distinct indices 0..5, got {args.loads!r}")
-    plan_kw: dict[str, Any] = {}
-    mags = ProtocolPlan().magnitudes
-    for key, text in (("intact", args.magnitudes_intact), ("acl_cut", args.magnitudes_acl_cut)):
-        values = _floats(text, f"--magnitudes-{key.replace('_', '-')}")
-        if values is not None:
-            mags[key] = values
-    plan = ProtocolPlan(series=series, magnitudes=mags, load_order=loads, repeats=args.repeats,
-                        settle_s=args.settle_s, baseline_s=args.baseline_s, hold_s=args.hold_s,
-                        recovery_s=args.recovery_s, **plan_kw)
-    isl_calibration = None
-    if args.calibration:
-        from acquisition.isl_calibration_file import load_isl_calibration_file
+        tx.check("--out", args.out)  # not the specimen, not a device, FIFO or link
+        specimen = SpecimenProperties.from_file(args.specimen) if args.specimen else None
+        series = tuple(s.strip() for s in args.series.split(",") if s.strip())
+        try:
+            loads = tuple(int(x) for x in args.loads.split(","))
+        except ValueError:
+            raise BadInputError(f"--loads must be comma-separated indices 0..5, got {args.loads!r}") from None
+        if not loads or len(set(loads)) != len(loads) or any(not 0 <= i <= 5 for i in loads):
+            raise BadInputError(f"--loads must be distinct indices 0..5, got {args.loads!r}")
+        plan_kw: dict[str, Any] = {}
+        mags = ProtocolPlan().magnitudes
+        for key, text in (("intact", args.magnitudes_intact), ("acl_cut", args.magnitudes_acl_cut)):
+            values = _floats(text, f"--magnitudes-{key.replace('_', '-')}")
+            if values is not None:
+                mags[key] = values
+        plan = ProtocolPlan(series=series, magnitudes=mags, load_order=loads, repeats=args.repeats,
+                            settle_s=args.settle_s, baseline_s=args.baseline_s, hold_s=args.hold_s,
+                            recovery_s=args.recovery_s, **plan_kw)
+        isl_calibration = None
+        if args.calibration:
+            from acquisition.isl_calibration_file import load_isl_calibration_file
 
-        isl_calibration = load_isl_calibration_file(args.calibration)
-    opts = options_from_args(SimulationOptions, args, realtime=args.realtime, plan=plan,
-                             specimen=specimen, isl_calibration=isl_calibration,
-                             start=getattr(args, "start", None))
-    check_simulate_bounds(opts, args.out)
-    from acquisition.simulate import option_warnings
+            isl_calibration = load_isl_calibration_file(args.calibration)
+        opts = options_from_args(SimulationOptions, args, realtime=args.realtime, plan=plan,
+                                 specimen=specimen, isl_calibration=isl_calibration,
+                                 start=getattr(args, "start", None))
+        check_simulate_bounds(opts, args.out)
+        from acquisition.simulate import option_warnings
 
-    for line in option_warnings(opts):
-        print(f"kneerig: warning: {line}", file=sys.stderr)
-    if opts.speed != 1.0 and not opts.realtime:
-        raise BadInputError(f"--speed {opts.speed:g} paces a --realtime session; without "
-                            "--realtime the session is written as fast as it is computed")
-    prep = prepare_simulation(opts)
-    rig = prep.rig
+        for line in option_warnings(opts):
+            print(f"kneerig: warning: {line}", file=sys.stderr)
+        if opts.speed != 1.0 and not opts.realtime:
+            raise BadInputError(f"--speed {opts.speed:g} paces a --realtime session; without "
+                                "--realtime the session is written as fast as it is computed")
+        prep = prepare_simulation(opts)
+        rig = prep.rig
+    except BaseException:
+        if own:
+            tx.close()
+        raise
 
     # lock --out; over an existing recording, record beside it (kneerig.outputs.partial_path)
     write_path = args.out

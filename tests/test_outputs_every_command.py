@@ -455,6 +455,9 @@ API_INPUT = {"IdentifyResult.save": "recording", "LaxityIdentifyResult.save": "i
 def test_an_api_writer_keeps_its_inputs_and_existing_files(made, tmp_path, name):
     from kneerig.errors import BadInputError, OutputExistsError
 
+    from kneerig.outputs import open_transactions
+
+    already_open = open_transactions()
     call = API_WRITER_CALLS[name]
     content = API_INPUT.get(name)
     if content is not None:
@@ -479,3 +482,4 @@ def test_an_api_writer_keeps_its_inputs_and_existing_files(made, tmp_path, name)
             call(made, str(old))
     assert old.read_bytes() == b"an existing output\n"
     assert leftovers(tmp_path) == []
+    assert open_transactions() <= already_open  # every refusal closed what it opened
