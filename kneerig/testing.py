@@ -83,6 +83,9 @@ class Process:
             sinks = [subprocess.DEVNULL, subprocess.DEVNULL]
             self.stdout, self.stderr = io.StringIO(), io.StringIO()
         child_env = dict(os.environ if env is None else env)
+        # as on a user's machine, the interpreter keeps its compiled bytecode (an environment
+        # that turns that off would recompile every module in every process the suite starts)
+        child_env.pop("PYTHONDONTWRITEBYTECODE", None)
         child_env["PYTHONPATH"] = os.pathsep.join(
             filter(None, (str(REPO), child_env.get("PYTHONPATH"))))
         limits = dict(rlimits or {})
