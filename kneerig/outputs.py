@@ -334,9 +334,8 @@ class OutputTransaction:
     # ----------------------------------------------------------------------------------------
     def check(self, option: str, path: str | os.PathLike[str]) -> bool:
         """Check ``path`` as ``option``'s output without locking it; True if it exists."""
-        if self._find(option, os.path.abspath(os.fspath(path))) is not None:
-            return self._find(option, os.path.abspath(os.fspath(path))).existed  # type: ignore[union-attr]
-        return self._check(option, os.fspath(path))[1]
+        out = self._find(option, os.path.abspath(os.fspath(path)))
+        return out.existed if out is not None else self._check(option, os.fspath(path))[1]
 
     def path(self, option: str, path: str | os.PathLike[str]) -> str:
         """Check and lock ``option``'s output ``path``; the temporary file to write instead.
@@ -433,37 +432,52 @@ class OutputTransaction:
         recomputes). Moved into place by :meth:`commit` (all, or this member: ``commit(path)``).
         """
         with signals_deferred():
-            owner = next((o for o in self.outputs if o.kind == "directory" and o.option == option),
-                         None)
-            if owner is None:
-                raise KeyError(f"{option} is not a claimed directory output")
-            if not name or os.sep in name or name in (".", "..") or name == DIRECTORY_LOCK:
-                raise BadInputError(f"{option}: {name!r} cannot name a file in it")
-            full = os.path.join(owner.target, name)
-            shown = os.path.join(owner.path, name)
-            for other in self.outputs:
-                if other.target == full and not other.done and other.tmp is not None:
-                    return other.tmp
-            target, existed = self._check(option, shown, replace=bool(replace))
-            out = _Output(option, shown, target, None, existed, -1, "", kind="member",
-                          replace=bool(replace))
-            self.outputs.append(out)
-            _remove_abandoned_parts(target)
-            self._stage(out)
+            out = self._member(option, name, replace=replace)
+            if out.tmp is None:
+                self._stage(out)
             return out.tmp  # type: ignore[return-value]
+
+    def check_member(self, option: str, name: str, *, replace: bool | None = None) -> bool:
+        """Check ``name`` as a member of ``option``'s claimed directory without staging it (a
+        command that writes its members later, all checked first); True if it exists."""
+        full, shown = self._member_path(option, name)
+        return self._check(option, shown, replace=bool(replace))[1]
+
+    def _member_path(self, option: str, name: str) -> tuple[str, str]:
+        """(absolute path, path as shown) of ``name`` inside ``option``'s claimed directory."""
+        owner = next((o for o in self.outputs if o.kind == "directory" and o.option == option),
+                     None)
+        if owner is None:
+            raise KeyError(f"{option} is not a claimed directory output")
+        if not name or os.sep in name or name in (".", "..") or name == DIRECTORY_LOCK:
+            raise BadInputError(f"{option}: {name!r} cannot name a file in it")
+        return os.path.join(owner.target, name), os.path.join(owner.path, name)
+
+    def _member(self, option: str, name: str, *, replace: bool | None) -> _Output:
+        """``name``'s output inside ``option``'s claimed directory, checked (an open one of the
+        same name is returned as it is)."""
+        full, shown = self._member_path(option, name)
+        for other in self.outputs:
+            if other.target == full and not other.done and other.tmp is not None:
+                return other
+        target, existed = self._check(option, shown, replace=bool(replace))
+        out = _Output(option, shown, target, None, existed, -1, "", kind="member",
+                      replace=bool(replace))
+        self.outputs.append(out)
+        _remove_abandoned_parts(target)
+        return out
 
     def adopt_member(self, option: str, name: str, finished: str | os.PathLike[str], *,
                      replace: bool | None = None) -> None:
         """At commit, move the finished file ``finished`` (made by the caller on the same file
         system) onto ``name`` inside ``option``'s claimed directory; checked like :meth:`member`."""
-        tmp = self.member(option, name, replace=replace)
-        for out in self.outputs:
-            if out.tmp == tmp:
-                _unlink(tmp)
-                _STAGED.pop(tmp, None)
-                out.tmp = os.path.abspath(os.fspath(finished))
-                out.adopted = True
-                return
+        with signals_deferred():
+            out = self._member(option, name, replace=replace)
+            if out.tmp is not None and not out.adopted:  # staged already: the finished file wins
+                _unlink(out.tmp)
+                _STAGED.pop(out.tmp, None)
+            out.tmp = os.path.abspath(os.fspath(finished))
+            out.adopted = True
 
     def discard(self, tmp: str) -> None:
         """Remove the staged temporary file ``tmp`` (a member the command will not write)."""
@@ -473,6 +487,7 @@ class OutputTransaction:
                 _STAGED.pop(tmp, None)
                 out.tmp = None
                 out.done = True
+        self._forget_finished_members()
 
     def adopt(self, option: str, finished: str | os.PathLike[str]) -> None:
         """At commit, move the finished file ``finished`` onto ``option``'s claimed target."""
@@ -558,6 +573,12 @@ class OutputTransaction:
                     owner.created.clear()
         for directory in {os.path.dirname(o.target) for o in chosen}:
             _fsync_dir(directory)
+        self._forget_finished_members()
+
+    def _forget_finished_members(self) -> None:
+        """Members committed or discarded hold no lock and need no cleanup: dropped, so that a
+        batch of many results does not scan all of them for each new one."""
+        self.outputs = [o for o in self.outputs if not (o.kind == "member" and o.done)]
 
     def close(self) -> None:
         """Abort what is not committed: remove staged files, release the locks. Idempotent."""
@@ -671,12 +692,12 @@ def transaction(*, inputs: Iterable[tuple[str, str | os.PathLike[str] | None]] =
     if tx is not None:
         for option, path in inputs:
             tx.add_input(option, path)
-        before = {id(o): o.tmp for o in tx.outputs}
+        before = {id(o): (o, o.tmp) for o in tx.outputs}  # (the object kept: its id stays its)
         yield tx
         # the files staged in the block are moved into place as it ends (as with a transaction
         # of its own: the code after it may read them); on an exception, the command aborts
         staged = [o.tmp for o in tx.outputs if o.tmp is not None and not o.done
-                  and before.get(id(o), None) != o.tmp]
+                  and before.get(id(o), (None, None))[1] != o.tmp]
         if staged:
             tx.commit(*staged)
         return
@@ -712,19 +733,14 @@ def running(tx: "OutputTransaction") -> Iterator["OutputTransaction"]:
 
 def write_file(tmp: str, data: str | bytes, *, option: str, path: str,
                newline: str | None = None) -> None:
-    """Write ``data`` (text as UTF-8, or bytes) to the staged file ``tmp`` and fsync it; a
-    failure is :func:`write_error`'s one line about ``option``'s ``path``."""
+    """Write ``data`` (text as UTF-8, or bytes) to the staged file ``tmp`` (:meth:`~
+    OutputTransaction.commit` fsyncs it before the move); a failure is :func:`write_error`'s one
+    line about ``option``'s ``path``."""
+    mode = {"mode": "wb"} if isinstance(data, bytes) else {"mode": "w", "encoding": "utf-8",
+                                                          "newline": newline}
     try:
-        if isinstance(data, bytes):
-            with open(tmp, "wb") as handle:
-                handle.write(data)
-                handle.flush()
-                os.fsync(handle.fileno())
-        else:
-            with open(tmp, "w", encoding="utf-8", newline=newline) as handle:
-                handle.write(data)
-                handle.flush()
-                os.fsync(handle.fileno())
+        with open(tmp, **mode) as handle:
+            handle.write(data)
     except OSError as error:
         raise write_error(option, path, error) from None
 

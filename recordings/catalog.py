@@ -107,13 +107,18 @@ def catalog_bytes(frame: Any, path: str | os.PathLike[str], *, fmt: str) -> byte
     """The catalog ``frame`` as the file ``path`` holds it: ``fmt`` (``parquet``/``csv``), each
     ``path`` relative to the folder of ``path`` (so the catalog and its recordings move together,
     and ``batch identify`` finds them from any working directory)."""
-    import io
-
     base = os.path.dirname(os.path.abspath(os.fspath(path)))
     frame = frame.copy()
     frame["path"] = [None if p is None or p != p else os.path.relpath(os.path.abspath(str(p)), base)
                      for p in frame["path"]]
     frame["path"] = frame["path"].astype("string")
+    return frame_bytes(frame, fmt)
+
+
+def frame_bytes(frame: Any, fmt: str) -> bytes:
+    """A table as the bytes of a ``parquet`` or ``csv`` file (what catalog and study write)."""
+    import io
+
     buf = io.BytesIO()
     if fmt == "parquet":
         frame.to_parquet(buf, index=False)

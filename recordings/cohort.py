@@ -34,7 +34,7 @@ def simulate_cohort(out_dir: str | os.PathLike[str], *, n: int, seed: int, rate_
     from acquisition.cohort import draw_cohort, recording_seed
     from acquisition.options import SimulationOptions
     from acquisition.protocol import ProtocolPlan
-    from acquisition.simulate import check_bounds, check_disk_space
+    from acquisition.simulate import check_bounds
     from kneerig import outputs
     from recordings import cli as recordings_cli
 
@@ -48,8 +48,8 @@ def simulate_cohort(out_dir: str | os.PathLike[str], *, n: int, seed: int, rate_
         tx.directory("--out", out)
         _remove_abandoned_staging(out)  # the lock is ours: no live cohort is writing them
         for name in names:  # every name checked (exists without --force?) before any work
-            tx.discard(tx.member("--out", name))
-        _check_cohort_space(opts, out, len(docs), check_disk_space)
+            tx.check_member("--out", name)
+        _check_cohort_space(opts, out, len(docs))
         parser = argparse.ArgumentParser(add_help=False)
         recordings_cli.register(parser.add_subparsers())
         staging = tempfile.mkdtemp(prefix=STAGING_PREFIX, dir=out)
@@ -108,9 +108,9 @@ class CohortStopped(KneerigError):
         self.code = code
 
 
-def _check_cohort_space(opts, out: str, n: int, check_disk_space) -> None:  # noqa: ANN001
+def _check_cohort_space(opts, out: str, n: int) -> None:  # noqa: ANN001
     """Free space for all ``n`` recordings at once (each projected like ``simulate``'s)."""
-    from acquisition.simulate import projected_recording_bytes
+    from acquisition.simulate import check_disk_space, projected_recording_bytes
 
     one = projected_recording_bytes(opts.plan, rate_hz=opts.rate_hz, block_s=opts.block_s)
     check_disk_space(opts, os.path.join(out, "x.mcap"), need_bytes=one * n,

@@ -164,8 +164,9 @@ def _catalog_sha(catalog: str, given: str, sha: Any) -> str | None:
     digits; anything else is refused (it would silently check nothing)."""
     import re
 
-    if sha is None or (isinstance(sha, float) and sha != sha) or sha is getattr(
-            __import__("pandas"), "NA", object()):
+    import pandas as pd
+
+    if sha is None or (not isinstance(sha, str) and pd.isna(sha)):
         return None
     if isinstance(sha, str) and re.fullmatch(r"[0-9a-f]{64}", sha):
         return sha
@@ -198,14 +199,8 @@ def resolve_inputs(items: Iterable[Any]) -> list[BatchInput]:
 
 
 def _file_sha(path: str | None) -> str | None:
-    if path is None:
-        return None
-    from kneerig.inputs import sha256_file
-
-    try:
-        return sha256_file(path)
-    except (OSError, KneerigError):  # a result file or option file that is gone: no match
-        return None
+    """SHA-256 of ``path``; None for no path, or a file that is gone (then nothing matches)."""
+    return None if path is None else _sha_or_error(path)[0]
 
 
 def cache_key(path: str, input_sha256: str, options: Any) -> str:
@@ -573,15 +568,16 @@ class _Plan:
     stale: list[BatchInput] = field(default_factory=list)  # cached: an old .error to remove
 
 
-def _sha_or_error(b: BatchInput) -> tuple[str | None, str | None]:
+def _sha_or_error(path: str) -> tuple[str | None, str | None]:
+    """``(SHA-256, None)`` of ``path``, or ``(None, one-line why)`` when it cannot be read."""
     from kneerig.inputs import sha256_file
 
     try:
-        return sha256_file(b.path), None
+        return sha256_file(path), None
     except KneerigError as error:  # missing, a directory, a FIFO: that recording's error
         return None, str(error)
     except OSError as error:
-        return None, f"{b.path}: cannot read ({error.strerror or error})"
+        return None, f"{path}: cannot read ({error.strerror or error})"
 
 
 def _plan(items: list[BatchInput], out: str, *, options: Any, cache: dict[str, Any],
@@ -600,7 +596,7 @@ def _plan(items: list[BatchInput], out: str, *, options: Any, cache: dict[str, A
         owner_path, owner_sha, exists = _result_owner(out, b.stem, cache)
         sha = error = None
         if b.stem in cache or exists:
-            sha, error = _sha_or_error(b)
+            sha, error = _sha_or_error(b.path)
         if exists and not force:
             same_path = bool(owner_path) and _same_path(owner_path, b.path)
             if owner_sha is None and owner_path is None:

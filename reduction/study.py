@@ -202,7 +202,8 @@ def load_study(directory: str | os.PathLike[str]) -> tuple[Any, list[str]]:
             warnings.append(f"{stem}: skipped ({stem}.error: its last batch failed)")
             continue
         try:
-            doc = json.loads(path.read_text(encoding="utf-8"))
+            data = path.read_bytes()  # read once: parsed, and hashed against the cache
+            doc = json.loads(data.decode("utf-8"))
         except (OSError, ValueError) as error:
             warnings.append(f"{path.name}: skipped (not readable JSON: {error})")
             continue
@@ -210,7 +211,7 @@ def load_study(directory: str | os.PathLike[str]) -> tuple[Any, list[str]]:
             warnings.append(f"{path.name}: skipped (not an identify result)")
             continue
         written = (cache.get(stem) or {}).get("result_sha256")
-        if isinstance(written, str) and written != hashlib.sha256(path.read_bytes()).hexdigest():
+        if isinstance(written, str) and written != hashlib.sha256(data).hexdigest():
             warnings.append(f"{path.name}: skipped (changed since the batch wrote it: its SHA-256 "
                             "is not the one the batch's cache records)")
             continue

@@ -77,17 +77,11 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def _write_frame(option: str, path: str, frame, kind: str) -> None:  # noqa: ANN001
     """Write ``frame`` to the command's declared output ``option`` (claimed before it ran)."""
-    import io
-
     from kneerig import outputs
+    from recordings.catalog import frame_bytes
 
-    buf = io.BytesIO()
-    if kind == "parquet":
-        frame.to_parquet(buf, index=False)
-    else:
-        buf.write(frame.to_csv(index=False).encode("utf-8"))
     with outputs.transaction() as tx:
-        outputs.write_file(tx.path(option, path), buf.getvalue(), option=option, path=path)
+        outputs.write_file(tx.path(option, path), frame_bytes(frame, kind), option=option, path=path)
 
 
 def run_batch_identify(args: argparse.Namespace) -> int:
