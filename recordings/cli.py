@@ -88,22 +88,6 @@ def check_simulate_bounds(opts: Any, out_path: str) -> None:
     check_disk_space(opts, out_path)
 
 
-def _check_output(path: str, force: bool) -> None:
-    from kneerig.errors import BadInputError, OutputExistsError
-
-    if os.path.isdir(path):
-        raise BadInputError(f"--out {path} is a directory")
-    if os.path.lexists(path) and not force:
-        raise OutputExistsError(f"--out {path} exists (use --force to overwrite)")
-    parent = os.path.dirname(os.path.abspath(path))
-    if os.path.exists(parent) and not os.path.isdir(parent):
-        raise BadInputError(f"output directory {parent} is not a directory")
-    if not os.path.isdir(parent):
-        raise BadInputError(f"output directory {parent} does not exist")
-    if not os.access(parent, os.W_OK) and not (os.path.exists(path) and os.access(path, os.W_OK)):
-        raise BadInputError(f"output directory {parent} is not writable")
-
-
 def run_simulate(args: argparse.Namespace) -> int:
     import signal
 
@@ -119,7 +103,6 @@ def run_simulate(args: argparse.Namespace) -> int:
     from kneerig.outputs import begin, partial_path
 
     # --- everything that can be wrong with the input is checked before the file exists ---
-    _check_output(args.out, args.force)
     tx = begin(inputs=[("--specimen", args.specimen), ("--calibration", args.calibration)],
                force=args.force)
     from kneerig.outputs import current
