@@ -300,22 +300,7 @@ def catalog_recording(path: str | os.PathLike[str], *, sha256: bool = True,
                    error=" ".join(str(getattr(error, "strerror", None) or error).split()))
         return row
     session = session or {}
-    protocol = session.get("protocol") if isinstance(session.get("protocol"), dict) else {}
-    series = protocol.get("series")
-    row.update(
-        source=session.get("source", "simulator" if session.get("simulated") else "kneerig")
-        if session else None,
-        flexion_angles_deg=_flexion_angles(session),
-        specimen_id=session.get("specimen_id"), specimen_sha256=specimen_sha256(session),
-        knee_side=session.get("knee_side"),
-        condition=session.get("condition", protocol.get("condition")),
-        series=",".join(map(str, series)) if isinstance(series, list) else None,
-        flexion_deg=_float(session.get("flexion_deg")), date=session.get("date"),
-        operator=session.get("operator"), simulated=session.get("simulated"),
-        sample_rate_Hz=_float(session.get("sample_rate_Hz")),
-        planned_duration_s=_float(protocol.get("duration_s")),
-        n_events_planned=planned_event_count(protocol, session),
-    )
+    row.update(session_columns(session))
     problems: list[str] = [] if session else ["no session record"]
     if summary is None:
         row.update(end_state="cut off")
@@ -351,6 +336,29 @@ def catalog_recording(path: str | os.PathLike[str], *, sha256: bool = True,
     if check:
         row.update(_full_check(p))
     return row
+
+
+def session_columns(session: dict[str, Any] | None) -> dict[str, Any]:
+    """The catalog columns a recording's ``session`` record gives (``source``, ``specimen_id``,
+    ``specimen_sha256``, ``knee_side``, ``condition``, ``series``, ``flexion_deg``, ...): the one
+    reading of a session record into a row, for the catalog and for a batch's report."""
+    session = session or {}
+    protocol = session.get("protocol") if isinstance(session.get("protocol"), dict) else {}
+    series = protocol.get("series")
+    return dict(
+        source=session.get("source", "simulator" if session.get("simulated") else "kneerig")
+        if session else None,
+        flexion_angles_deg=_flexion_angles(session),
+        specimen_id=session.get("specimen_id"), specimen_sha256=specimen_sha256(session),
+        knee_side=session.get("knee_side"),
+        condition=session.get("condition", protocol.get("condition")),
+        series=",".join(map(str, series)) if isinstance(series, list) else None,
+        flexion_deg=_float(session.get("flexion_deg")), date=session.get("date"),
+        operator=session.get("operator"), simulated=session.get("simulated"),
+        sample_rate_Hz=_float(session.get("sample_rate_Hz")),
+        planned_duration_s=_float(protocol.get("duration_s")),
+        n_events_planned=planned_event_count(protocol, session),
+    )
 
 
 def specimen_sha256(session: dict[str, Any] | None) -> str | None:

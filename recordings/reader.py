@@ -203,7 +203,8 @@ class RecordingReader:
     Parameters
     ----------
     path
-        The ``.mcap`` file.
+        The ``.mcap`` file, or a :class:`recordings.walker.OpenedRecording` of it (read through
+        its mapping, not opened again).
     validate_crcs
         Check chunk CRCs, the data-section CRC and the indexes (on by default; a mismatch is
         damage). False only for speed on files known to be intact.
@@ -229,6 +230,7 @@ class RecordingReader:
         if damage not in DAMAGE_POLICIES:
             raise ValueError(f"damage must be one of {DAMAGE_POLICIES}, got {damage!r}")
         self.path = Path(path)
+        self._source = path  # an OpenedRecording is read through its own mapping
         self.validate_crcs = validate_crcs
         self.strict = strict or damage == "strict"
         self.damage_policy = "strict" if self.strict else damage
@@ -255,7 +257,7 @@ class RecordingReader:
             raise RecordingError(f"{self.path}: a RecordingReader can be iterated only once")
         self._used = True
         state = self.walk
-        gen = walk_records(self.path, state, validate_crcs=self.validate_crcs,
+        gen = walk_records(self._source, state, validate_crcs=self.validate_crcs,
                            policy=self.damage_policy, require_magic=True, sha256=self.sha256)
         message, decode_message, decode_record = int(Opcode.MESSAGE), self._decode_message, self._decode_record
         try:

@@ -1,7 +1,8 @@
 """The one MCAP record walker under every reader (info, check, recover, identify, replay).
 
 :func:`walk_records` reads a file's top-level records in file order with bounded memory (the
-file is memory-mapped; one chunk is decompressed at a time) and yields ``(opcode, record)``
+file is memory-mapped; the next few chunks are decompressed ahead on a thread of their own) and
+yields ``(opcode, record)``
 (``mcap.opcode.Opcode`` values, ``mcap.records`` objects) for every readable data record:
 ``HEADER``, ``METADATA``, ``SCHEMA``, ``CHANNEL``, ``MESSAGE`` (from intact chunks or top level).
 What it finds besides the records goes into a :class:`WalkState`. Damage policy ``policy``:
@@ -203,9 +204,15 @@ def parse_chunk(body: bytes | memoryview, *, validate_crc: bool = True, want_ind
     ``[log_time, offset, log_time, offset, ...]`` as the writer's message index records list them, and
     ``t_min``/``t_max`` of the messages).
     """
-    from mcap.data_stream import ReadDataStream
-    from mcap.records import Channel, Message, Schema
+    data, head = inflate_chunk(body, validate_crc=validate_crc)
+    return chunk_records(data, head, want_index=want_index)
 
+
+def inflate_chunk(body: bytes | memoryview, *, validate_crc: bool = True
+                  ) -> tuple[bytes, dict[str, Any]]:
+    """The decompressed records of one chunk body and its header fields (``start``, ``end``,
+    ``crc``), its CRC checked (``validate_crc``); ``ValueError`` (one line) on any damage.
+    Only this half of :func:`parse_chunk` runs without the GIL (zstd, lz4, zlib.crc32)."""
     if len(body) < 8 + 8 + 8 + 4 + 4:
         raise ValueError("chunk header is incomplete")
     start, end, usize = struct.unpack_from("<QQQ", body, 0)
@@ -245,6 +252,16 @@ def parse_chunk(body: bytes | memoryview, *, validate_crc: bool = True, want_ind
         got = zlib.crc32(data)
         if got != crc:
             raise _CRCError(f"chunk CRC mismatch (stored {crc:#010x}, computed {got:#010x})")
+    return data, head
+
+
+def chunk_records(data: bytes, head: dict[str, Any], *, want_index: bool = False
+                  ) -> tuple[list[tuple[int, Any]], dict[str, Any]]:
+    """Parse the records of a chunk inflated by :func:`inflate_chunk` (the other half of
+    :func:`parse_chunk`)."""
+    from mcap.data_stream import ReadDataStream
+    from mcap.records import Channel, Message, Schema
+
     records: list[tuple[int, Any]] = []
     add = records.append
     index: dict[int, list[int]] = {}
@@ -286,6 +303,73 @@ def parse_chunk(body: bytes | memoryview, *, validate_crc: bool = True, want_ind
     if want_index:
         head["index"], head["t_min"], head["t_max"] = index, t_min, t_max
     return records, head
+
+
+class _Inflater:
+    """Chunks inflated ahead of the walk on a thread of its own.
+
+    zstd, lz4 and ``zlib.crc32`` release the GIL, so while the walk parses the records of one
+    chunk (Python, under the GIL) the next ones decompress on the other core. The look-ahead
+    follows record headers from where the walk is; a header it cannot follow (damage, a
+    cut-off end) stops it, and the walk inflates what it meets there itself. At most
+    ``ahead`` inflated chunks wait (bounded memory).
+    """
+
+    def __init__(self, mm: Any, size: int, *, ahead: int = 3) -> None:
+        from collections import deque
+
+        self._mm, self._size, self._ahead = mm, size, ahead
+        self.validate_crc = True  # set by the walk once it knows whether chunk CRCs are checked
+        self._pool: Any = None  # made for the first chunk ahead
+        self._queue: Any = deque()  # (chunk record offset, future of inflate_chunk)
+        self._scan: int | None = None  # next record offset the look-ahead reads; None: stopped
+
+    def take(self, pos: int, end: int, body: memoryview) -> tuple[bytes, dict[str, Any]]:
+        """:func:`inflate_chunk` of the chunk record at ``pos`` (its body ``body``, its end
+        ``end``); its ``ValueError`` is raised here, as the walk's own call would."""
+        queue = self._queue
+        while queue and queue[0][0] < pos:
+            queue.popleft()[1].cancel()  # passed over (the walk resynchronized beyond it)
+        if queue and queue[0][0] == pos:
+            future = queue.popleft()[1]
+            self._fill()
+            return future.result()
+        self._cancel()
+        self._scan = end
+        self._fill()
+        return inflate_chunk(body, validate_crc=self.validate_crc)
+
+    def _fill(self) -> None:
+        mm, size, queue = self._mm, self._size, self._queue
+        while self._scan is not None and len(queue) < self._ahead:
+            at = self._scan
+            if size - at < 9:
+                self._scan = None
+                break
+            op, length = _HEAD.unpack_from(mm, at)
+            end = at + 9 + length
+            if op not in KNOWN_OPS or end > size or op in (Opcode.DATA_END, Opcode.FOOTER):
+                self._scan = None
+                break
+            if op == Opcode.CHUNK:
+                if self._pool is None:
+                    from concurrent.futures import ThreadPoolExecutor
+
+                    self._pool = ThreadPoolExecutor(1, thread_name_prefix="kneerig-inflate")
+                queue.append((at, self._pool.submit(
+                    inflate_chunk, memoryview(mm)[at + 9:end], validate_crc=self.validate_crc)))
+            self._scan = end
+
+    def _cancel(self) -> None:
+        while self._queue:
+            self._queue.popleft()[1].cancel()
+
+    def close(self) -> None:
+        """Stop the look-ahead and wait for its thread (before the mapping closes)."""
+        self._cancel()
+        self._scan = None
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
 
 
 def _read_summary(mm: Any, size: int, state: WalkState) -> None:
@@ -371,15 +455,74 @@ def _resync(mm: Any, start: int, size: int) -> int | None:
     return min(best) if best else None
 
 
-def walk_records(path: str | os.PathLike[str], state: WalkState, *, validate_crcs: bool = True,
-                 policy: str = "skip", require_magic: bool = False,
+class OpenedRecording:
+    """A recording opened once (through :func:`open_recording_file`) and mapped read-only.
+
+    Every pass over it reads the one mapping: :func:`walk_records` and
+    :class:`recordings.reader.RecordingReader` take it wherever they take a path, and
+    :meth:`sha256` hashes the mapping (once; a walk with ``sha256=True`` fills it). ``str()`` and
+    ``os.fspath()`` give its path, so every message names the file as before. A context manager.
+
+    Raises
+    ------
+    RecordingError
+        The path cannot be opened (one line; a FIFO or a device is refused, not read).
+    """
+
+    def __init__(self, path: str | os.PathLike[str]) -> None:
+        self.path = os.fspath(path)
+        self._fh = open_recording_file(path)
+        try:
+            self.size = os.fstat(self._fh.fileno()).st_size
+            self.mm: Any = (mmap.mmap(self._fh.fileno(), 0, access=mmap.ACCESS_READ)
+                            if self.size else None)
+        except BaseException:
+            self._fh.close()
+            raise
+        self._sha256: str | None = None
+
+    def __fspath__(self) -> str:
+        return self.path
+
+    def __str__(self) -> str:
+        return self.path
+
+    def __repr__(self) -> str:
+        return f"OpenedRecording({self.path!r})"
+
+    def sha256(self) -> str:
+        """SHA-256 (hex) of the file's bytes, from the mapping."""
+        if self._sha256 is None:
+            import hashlib
+
+            self._sha256 = hashlib.sha256(self.mm if self.mm is not None else b"").hexdigest()
+        return self._sha256
+
+    def close(self) -> None:
+        if self.mm is not None:
+            try:
+                self.mm.close()
+            except BufferError:  # pragma: no cover - a caller still holds a view; GC closes it
+                pass
+        self._fh.close()
+
+    def __enter__(self) -> OpenedRecording:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def walk_records(path: str | os.PathLike[str] | OpenedRecording, state: WalkState, *,
+                 validate_crcs: bool = True, policy: str = "skip", require_magic: bool = False,
                  start: int = 8, sha256: bool = False) -> Iterator[tuple[int, Any]]:
     """Yield ``(opcode, record)`` for every readable data record, in file order.
 
     Parameters
     ----------
     path
-        The MCAP file.
+        The MCAP file, or an :class:`OpenedRecording` of it (read without opening it again;
+        left open).
     state
         Filled with what the walk found (damage, footer, summary, CRCs).
     validate_crcs
@@ -404,47 +547,50 @@ def walk_records(path: str | os.PathLike[str], state: WalkState, *, validate_crc
     """
     if policy not in DAMAGE_POLICIES:
         raise ValueError(f"policy must be one of {DAMAGE_POLICIES}, got {policy!r}")
+    if isinstance(path, OpenedRecording):
+        yield from _walk_opened(path, state, validate_crcs, policy, require_magic, start, sha256)
+        return
+    with OpenedRecording(path) as opened:
+        yield from _walk_opened(opened, state, validate_crcs, policy, require_magic, start, sha256)
 
-    p = Path(path)
-    fh = open_recording_file(p)
-    with fh:
-        size = os.fstat(fh.fileno()).st_size
-        state.file_bytes = size
-        if size < 8 and require_magic:
+
+def _walk_opened(opened: OpenedRecording, state: WalkState, validate_crcs: bool, policy: str,
+                 require_magic: bool, start: int, sha256: bool) -> Iterator[tuple[int, Any]]:
+    p, size, mm = Path(opened.path), opened.size, opened.mm
+    state.file_bytes = size
+    if size < 8 and require_magic:
+        raise RecordingError(f"{p}: not an MCAP file (bad magic)")
+    if size == 0:
+        if sha256:
+            state.sha256 = opened.sha256()
+        return
+    hasher = _hash_in_background(opened, state) if sha256 else None
+    inflater = _Inflater(mm, size)
+    try:
+        if require_magic and bytes(mm[:8]) != MCAP_MAGIC:
             raise RecordingError(f"{p}: not an MCAP file (bad magic)")
-        if size == 0:
-            return
-        mm = mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ)
-        hasher = _hash_in_background(mm, state) if sha256 else None
-        try:
-            if require_magic and bytes(mm[:8]) != MCAP_MAGIC:
-                raise RecordingError(f"{p}: not an MCAP file (bad magic)")
-            if policy == "strict":
-                for item in _walk(mm, size, state, validate_crcs, policy, start):
-                    if state.damage:
-                        break
-                    yield item
-            else:
-                yield from _walk(mm, size, state, validate_crcs, policy, start)
-            _police(p, state, policy)
-        finally:
-            if hasher is not None:
-                hasher.join()  # the mapping stays open until the hash has read it
-            try:
-                mm.close()
-            except BufferError:  # pragma: no cover - a caller still holds a view; GC closes it
-                pass
+        if policy == "strict":
+            for item in _walk(mm, size, state, validate_crcs, policy, start, inflater):
+                if state.damage:
+                    break
+                yield item
+        else:
+            yield from _walk(mm, size, state, validate_crcs, policy, start, inflater)
+        _police(p, state, policy)
+    finally:
+        inflater.close()
+        if hasher is not None:
+            hasher.join()  # the mapping stays open until the hash has read it
 
 
-def _hash_in_background(mm: Any, state: WalkState) -> Any:
-    """SHA-256 of the mapped file on a thread of its own (hashlib releases the GIL), into
+def _hash_in_background(opened: OpenedRecording, state: WalkState) -> Any:
+    """:meth:`OpenedRecording.sha256` on a thread of its own (hashlib releases the GIL), into
     ``state.sha256``: the provenance hash of exactly the bytes walked, from the one opening of
     the file, while the walk parses on the other core."""
-    import hashlib
     import threading
 
     def run() -> None:
-        state.sha256 = hashlib.sha256(mm).hexdigest()
+        state.sha256 = opened.sha256()
 
     thread = threading.Thread(target=run, name="kneerig-sha256", daemon=True)
     thread.start()
@@ -457,7 +603,7 @@ def _police(path: Path, state: WalkState, policy: str) -> None:
 
 
 def _walk(mm: Any, size: int, state: WalkState, validate_crcs: bool, policy: str,
-          start: int = 8) -> Iterator[tuple[int, Any]]:
+          start: int, inflater: _Inflater) -> Iterator[tuple[int, Any]]:
     from mcap.data_stream import ReadDataStream
     from mcap.records import Channel, Header, Message, Metadata, MessageIndex, Schema
 
@@ -491,6 +637,7 @@ def _walk(mm: Any, size: int, state: WalkState, validate_crcs: bool, policy: str
         if stored:
             pre_crc = zlib.crc32(memoryview(mm)[:pre_at])
     per_chunk = validate_crcs and not (pre_crc is not None and pre_crc == stored)
+    inflater.validate_crc = per_chunk
     last_chunk_damage: Damage | None = None
     last_index: dict[int, list[int]] | None = None  # of the last intact chunk
     data_damage_in_section = False
@@ -539,7 +686,7 @@ def _walk(mm: Any, size: int, state: WalkState, validate_crcs: bool, policy: str
                 last_chunk_damage = None
                 last_index = None
                 try:
-                    records, head = parse_chunk(body, validate_crc=per_chunk, want_index=per_chunk)
+                    records, head = chunk_records(*inflater.take(pos, end, body), want_index=per_chunk)
                 except ValueError as error:
                     t0 = t1 = None
                     if len(body) >= 16:
@@ -763,6 +910,6 @@ class BlockPairer:
         return self.unpaired
 
 
-__all__ = ["Damage", "WalkState", "walk_records", "parse_chunk", "classify", "STATUSES",
+__all__ = ["Damage", "WalkState", "OpenedRecording", "walk_records", "parse_chunk", "classify", "STATUSES",
            "DAMAGE_POLICIES", "SequenceJump", "SequenceTracker", "TopicSequence", "BlockPairer",
            "MCAP_MAGIC", "KNOWN_OPS", "DATA_OPS"]

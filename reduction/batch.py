@@ -1,7 +1,7 @@
 """Batch identification: every recording reduced by the CLI's own function, on a swappable executor.
 
-One pure function per recording, :func:`identify_text` (``identify_recording`` +
-``result_to_dict``, serialized exactly as ``kneerig identify --out`` writes it), run by
+One pure function per recording, :func:`identify_text` (:func:`reduction.entry.identify_any`'s
+document, serialized exactly as ``kneerig identify --out`` writes it), run by
 ``serial``, ``processes`` (``concurrent.futures.ProcessPoolExecutor``, forkserver/spawn context)
 or ``dask`` (``distributed``: an existing scheduler, or a ``LocalCluster`` on 127.0.0.1 with the
 dashboard off). Workers only compute; the calling process writes every file, one
@@ -78,11 +78,16 @@ class BatchInput:
         return Path(self.path).stem
 
 
-def identify_text(path: str, options: Any) -> str:
-    """The result document of ``kneerig identify --out`` for ``path``, as text."""
+def identify_text(path: str, options: Any) -> tuple[str, dict[str, Any]]:
+    """The result document of ``kneerig identify --out`` for ``path``, as text, and the report's
+    :data:`SESSION_KEYS` from the session record the same pass read."""
+    from recordings.catalog import session_columns
     from reduction.entry import identify_any
 
-    return json.dumps(identify_any(path, options=options).document, indent=1) + "\n"
+    reduction = identify_any(path, options=options)
+    columns = session_columns(reduction.session)
+    return (json.dumps(reduction.document, indent=1) + "\n",
+            {k: columns.get(k) for k in SESSION_KEYS})
 
 
 def _where() -> str:
@@ -105,14 +110,14 @@ def run_one(path: str, options: Any, expected_sha256: str | None = None,
     an error names the worker that met it."""
     try:
         try:
-            text = identify_text(path, options)
+            text, session = identify_text(path, options)
         except KneerigError:
             _check_sha(path, expected_sha256)  # another file than the catalog's: say that
             raise
         got = json.loads(text)["provenance"]["input_sha256"]
         if expected_sha256 is not None and got != expected_sha256:
             raise BadInputError(_hash_mismatch(path, got, expected_sha256))
-        return path, text, None, _session_of(path)
+        return path, text, None, session
     except KneerigError as error:
         line = str(error)
     except Exception as error:  # noqa: BLE001 - one failed recording must not stop the batch
@@ -425,13 +430,6 @@ class BatchReport:
     def to_dict(self) -> dict[str, Any]:
         return {"computed": self.computed, "cached": self.cached, "failed": self.failed,
                 "results": self.results}
-
-
-def _session_of(path: str) -> dict[str, Any]:
-    from recordings.catalog import catalog_recording
-
-    row = catalog_recording(path, sha256=False)
-    return {k: row.get(k) for k in SESSION_KEYS}
 
 
 def batch_identify(inputs: Iterable[Any], out_dir: str | os.PathLike[str], *, options: Any,

@@ -47,6 +47,8 @@ class Reduction:
         What to tell the user about the choice made (an imported recording).
     ignored : list of str
         :class:`IdentifyOptions` fields set away from their defaults that this kind ignores.
+    session : dict or None
+        The recording's ``session`` record, as the pass read it (None: none readable).
     """
 
     kind: str
@@ -55,6 +57,7 @@ class Reduction:
     laxity: Any = None
     note: str | None = None
     ignored: list[str] = field(default_factory=list)
+    session: dict[str, Any] | None = None
 
     def __post_init__(self) -> None:
         if self.kind not in KINDS:
@@ -77,32 +80,43 @@ def kind_of_session(session: Any) -> Kind:
     return session_kind(session)  # type: ignore[return-value]
 
 
-def recording_kind(path: str | os.PathLike[str]) -> Kind:
-    """:func:`kind_of_session` of the recording at ``path``, from its ``session`` record alone
-    (the first record of every kneerig recording; a cut-off file whose channels were never
-    written is still known by it). A file without a readable session record is a
-    ``stiffness`` one: its reader then refuses it with the reader's own message."""
+def read_session(path: str | os.PathLike[str]) -> dict[str, Any] | None:
+    """The ``session`` record of the recording at ``path`` (a path or an
+    :class:`recordings.walker.OpenedRecording`), read alone: it is the first record of every
+    kneerig recording, so a cut-off file whose channels were never written still has it. None
+    when the file has no readable session record (its reader then refuses it with the reader's
+    own message)."""
     from kneerig.errors import KneerigError
     from recordings import recording_format as rf
     from recordings.reader import RecordingReader
 
-    reader = RecordingReader(os.fspath(path), skip_undecodable=True)
+    reader = RecordingReader(path, skip_undecodable=True)
     it = iter(reader)
     try:
         for item in it:
             if rf.METADATA_SESSION in reader.metadata or type(item) is tuple:
                 break
     except (KneerigError, OSError, ValueError):
-        return "stiffness"
+        return None
     finally:
         close = getattr(it, "close", None)
         if close is not None:
             close()
-    return kind_of_session(reader.metadata.get(rf.METADATA_SESSION))
+    session = reader.metadata.get(rf.METADATA_SESSION)
+    return session if isinstance(session, dict) else None
+
+
+def recording_kind(path: str | os.PathLike[str]) -> Kind:
+    """:func:`kind_of_session` of :func:`read_session`: a file without a readable session record
+    is a ``stiffness`` one."""
+    return kind_of_session(read_session(path))
 
 
 def identify_any(path: str | os.PathLike[str], *, options: IdentifyOptions | None = None) -> Reduction:
     """Identify the recording at ``path`` by the reduction its kind declares.
+
+    The file is opened once (:class:`recordings.walker.OpenedRecording`): its kind, the
+    reduction and its SHA-256 all read that one mapping.
 
     Parameters
     ----------
@@ -120,21 +134,24 @@ def identify_any(path: str | os.PathLike[str], *, options: IdentifyOptions | Non
     kneerig.errors.KneerigError
         A user-caused failure (bad or damaged file, missing data, a singular U), one line.
     """
-    path = os.fspath(path)
+    from recordings.walker import OpenedRecording
+
     if options is None:
         options = IdentifyOptions()
-    if recording_kind(path) == "laxity":
-        return _identify_imported(path, options)
-    from reduction.identify import identify_recording, result_to_dict
+    with OpenedRecording(path) as recording:
+        session = read_session(recording)
+        if kind_of_session(session) == "laxity":
+            return _identify_imported(recording, options, session)
+        from reduction.identify import identify_recording, result_to_dict
 
-    identification = identify_recording(path, options=options)
+        identification = identify_recording(recording, options=options)
     return Reduction(kind="stiffness", document=result_to_dict(identification),
-                     identification=identification)
+                     identification=identification, session=session)
 
 
-def _identify_imported(path: str, options: IdentifyOptions) -> Reduction:
+def _identify_imported(recording: Any, options: IdentifyOptions,
+                       session: dict[str, Any] | None) -> Reduction:
     from kneerig.version import __version__
-    from kneerig.inputs import sha256_file
     from reduction.laxity_cli import IDENTIFY_NOTE, laxity_recording
 
     if options.calibration_file is not None:
@@ -143,16 +160,17 @@ def _identify_imported(path: str, options: IdentifyOptions) -> Reduction:
     default = IdentifyOptions()
     ignored = [name for name in VOLTS_ONLY_FIELDS
                if _plain(getattr(options, name)) != _plain(getattr(default, name))]
-    result = laxity_recording(path)  # a trial cut off in the file: left out, named in its warnings
+    result = laxity_recording(recording)  # a trial cut off in the file: left out, named in its warnings
     doc = {"reduction": "laxity", "note": IDENTIFY_NOTE, **result.to_dict()}
     # what the stiffness document's provenance records too (a batch keys its cache on the hash)
-    doc["provenance"] = {"input_file": path, "input_sha256": sha256_file(path), "reduction": "laxity",
-                         "software": "kneerig", "software_version": __version__}
-    return Reduction(kind="laxity", document=doc, laxity=result, note=IDENTIFY_NOTE, ignored=ignored)
+    doc["provenance"] = {"input_file": str(recording), "input_sha256": recording.sha256(),
+                         "reduction": "laxity", "software": "kneerig", "software_version": __version__}
+    return Reduction(kind="laxity", document=doc, laxity=result, note=IDENTIFY_NOTE, ignored=ignored,
+                     session=session)
 
 
 def _plain(value: Any) -> Any:
     return [float(v) for v in value] if isinstance(value, (list, tuple)) else value
 
 
-__all__ = ["identify_any", "Reduction", "recording_kind", "kind_of_session", "KINDS", "VOLTS_ONLY_FIELDS"]
+__all__ = ["identify_any", "Reduction", "read_session", "recording_kind", "kind_of_session", "KINDS", "VOLTS_ONLY_FIELDS"]

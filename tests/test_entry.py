@@ -125,3 +125,48 @@ def test_a_calibration_on_an_imported_recording_is_the_same_refusal(imported, tm
         kneerig.identify(imported, calibration=cal)
     assert code == 2 and line == f"kneerig: error: {api.value}"
     assert "does not apply to an imported simVITRO recording" in line
+
+
+# Run in a process of its own: an audit hook cannot be removed once added.
+_COUNT_OPENS = r"""
+import json, os, sys, warnings
+opened = []
+def hook(event, args):
+    if event == "open" and args and isinstance(args[0], (str, bytes, os.PathLike)):
+        opened.append(os.path.realpath(os.fsdecode(args[0])))
+sys.addaudithook(hook)
+import kneerig
+from kneerig.cli import main
+from kneerig.errors import KneerigError
+path, out = sys.argv[1], sys.argv[2]
+counts = {}
+def door(name, call):
+    del opened[:]
+    try:
+        call()
+    except KneerigError:
+        pass
+    counts[name] = opened.count(os.path.realpath(path))
+door("cli", lambda: main(["identify", path, "--json"]))
+warnings.simplefilter("ignore")
+door("api", lambda: kneerig.identify(path))
+door("batch", lambda: main(["batch", "identify", path, "--out", out, "--executor", "serial",
+                            "--no-progress"]))
+print(json.dumps(counts))
+"""
+
+
+@pytest.mark.parametrize("which", ["simulated", "imported", "cut_off"])
+def test_every_door_opens_the_recording_once(which, imported, tmp_path):
+    import subprocess
+    import sys
+
+    path = {"simulated": REC, "imported": imported}.get(which)
+    if path is None:
+        path = tmp_path / "cut.mcap"
+        path.write_bytes(REC.read_bytes()[: int(REC.stat().st_size * 0.7)])
+    proc = subprocess.run([sys.executable, "-c", _COUNT_OPENS, str(path), str(tmp_path / "batch")],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    counts = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert counts == {"cli": 1, "api": 1, "batch": 1}, counts
