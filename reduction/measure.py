@@ -51,10 +51,9 @@ from kneerig.errors import BadInputError, DamagedRecordingError, RecordingError
 
 from reduction.calibration import Calibration, compute_femur_tibia, compute_loadcell_wrench, compute_q_f
 from reduction.options import MeasureOptions  # noqa: F401  (re-exported: defined once there)
-from reduction.windows import RecentBlocks, WindowSum
+from reduction.windows import RecentBlocks, WindowSum, column_sums
 
 LOAD_NAMES = WRENCH_NAMES
-_add_reduce = np.add.reduce
 
 
 # --------------------------------------------------------------------------------------------
@@ -426,10 +425,8 @@ class _Pass:
             self.gaps += 1
         row = np.empty(13)
         row[0] = (t0 + period * (n - 1) / 2.0) / NS_PER_S
-        # block means: np.add.reduce / n is what ndarray.mean computes, without its overhead
-        # (the sums written in place, then one division of both: the same numbers)
-        _add_reduce(v_isl, 0, None, row[1:7])
-        _add_reduce(v_lc, 0, None, row[7:13])
+        column_sums(v_isl, row[1:7])  # the block means: sums written in place, then one division
+        column_sums(v_lc, row[7:13])
         tail = row[1:]
         tail /= n
         self.history.append(row)

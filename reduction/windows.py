@@ -26,7 +26,22 @@ import numpy as np
 
 from kneerig.conventions import NS_PER_S
 
-_add_reduce = np.add.reduce
+_ONES: dict[int, np.ndarray] = {}
+
+
+def column_sums(volts: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    """The sum of each channel of a ``(n_samples, n_channels)`` float64 block, into ``out`` if
+    given: one BLAS product with a vector of ones. numpy's axis-0 reduction of a block this
+    narrow adds it row by row and costs several times more; the sums agree to rounding."""
+    n = volts.shape[0]
+    ones = _ONES.get(n)
+    if ones is None:
+        ones = np.ones(n)
+        if n <= 4096:  # the block sizes a recording repeats; a rare long one is not kept
+            _ONES[n] = ones
+    if out is None:
+        return np.dot(ones, volts)
+    return np.dot(ones, volts, out=out)
 
 
 @dataclass(slots=True)
@@ -67,14 +82,13 @@ class WindowSum:
         if i1 <= i0:
             return
         self.last_seq = seq
-        # ndarray.sum(axis=0) without its Python wrapper
-        parts = [_add_reduce(v[i0:i1], 0) for v in volts]
+        parts = [column_sums(v[i0:i1]) for v in volts]
         k = i1 - i0
         if self.sums:
             for total, part in zip(self.sums, parts):
                 total += part
         else:
-            self.sums = [part.astype(float, copy=True) for part in parts]
+            self.sums = [part.copy() for part in parts]
         self.n += k
         if self.keep_pieces:
             t_mid = (t0_ns + period_ns * (i0 + i1 - 1) / 2.0) / NS_PER_S
@@ -142,4 +156,4 @@ class RecentBlocks:
         return window
 
 
-__all__ = ["WindowSum", "RecentBlocks"]
+__all__ = ["WindowSum", "RecentBlocks", "column_sums"]
