@@ -223,6 +223,7 @@ class UnsoundTracker:
     def __init__(self, *, min_run: int = DEFAULT_MIN_RUN, calibration: dict[str, Any] | None = None) -> None:
         self.min_run = min_run
         self.rails = adc_rails(calibration)
+        self._clear: dict[str, tuple[float, float]] = {}  # per topic: volts strictly between are off the rails
         from recordings.walker import SequenceTracker
 
         self._runs: dict[str, tuple[RunTracker, RunTracker]] = {}
@@ -233,11 +234,13 @@ class UnsoundTracker:
 
     def set_calibration(self, calibration: dict[str, Any] | None) -> None:
         self.rails = adc_rails(calibration)
+        self._clear = {}
 
     def feed(self, topic: str, block: Any, channel_names: Any = ()) -> list[UnsoundSpan]:
         """One ``SampleBlock`` of ``topic``; ``channel_names`` label the columns."""
         out: list[UnsoundSpan] = []
-        t0, per, n = block.t0_ns, block.period_ns, block.n_samples
+        t0, per, volts = block.t0_ns, block.period_ns, block.volts
+        n = volts.shape[0]
         self._period[topic] = per
         self._names[topic] = channel_names
         jump = self.last_jump = self.sequences.feed(topic, block.sequence, t0, n, per)
@@ -246,10 +249,11 @@ class UnsoundTracker:
         runs = self._runs.get(topic)
         if runs is None:
             runs = self._runs[topic] = (RunTracker(block.n_channels), RunTracker(block.n_channels))
-        volts = block.volts
-        rails = self.rails[topic]
-        if n and (_MIN_OF(volts, None) > rails.low_V + rails.tol_V
-                  and _MAX_OF(volts, None) < rails.high_V - rails.tol_V):
+        clear = self._clear.get(topic)
+        if clear is None:
+            rails = self.rails[topic]
+            clear = self._clear[topic] = (rails.low_V + rails.tol_V, rails.high_V - rails.tol_V)
+        if n and _MIN_OF(volts, None) > clear[0] and _MAX_OF(volts, None) < clear[1]:
             # the common case: every sample finite (NaN fails the comparisons) and off the rails
             sat, bad = runs
             end = t0 + n * per
@@ -261,7 +265,8 @@ class UnsoundTracker:
             return out
         finite = np.isfinite(volts)
         times = block.times_ns()
-        self._spans(topic, "saturated", runs[0].feed(rails.mask(volts) & finite, times, per), out)
+        self._spans(topic, "saturated", runs[0].feed(self.rails[topic].mask(volts) & finite, times, per),
+                    out)
         self._spans(topic, "non_finite", runs[1].feed(~finite, times, per), out)
         return out
 

@@ -269,6 +269,7 @@ def chunk_records(data: bytes, head: dict[str, Any], *, want_index: bool = False
     p = 0
     n = len(data)
     unpack_head, unpack_msg = _HEAD.unpack_from, _MSG_HEAD.unpack_from
+    view = memoryview(data)  # message data are views of the chunk's bytes, not copies
     while p < n:
         if p + 9 > n:
             raise ValueError("chunk ends inside a record header")
@@ -283,7 +284,7 @@ def chunk_records(data: bytes, head: dict[str, Any], *, want_index: bool = False
                     raise ValueError("message record shorter than its header")
                 cid, seq, log_time, pub = unpack_msg(data, p)
                 # positional: channel_id, log_time, data, publish_time, sequence
-                add((op, Message(cid, log_time, data[p + 22:p + length], pub, seq)))
+                add((op, Message(cid, log_time, view[p + 22:p + length], pub, seq)))
                 if want_index:
                     flat = index.get(cid)
                     if flat is None:
@@ -517,6 +518,9 @@ def walk_records(path: str | os.PathLike[str] | OpenedRecording, state: WalkStat
                  validate_crcs: bool = True, policy: str = "skip", require_magic: bool = False,
                  start: int = 8, sha256: bool = False) -> Iterator[tuple[int, Any]]:
     """Yield ``(opcode, record)`` for every readable data record, in file order.
+
+    The ``data`` of a message read from a chunk is a read-only ``memoryview`` of the chunk's
+    decompressed bytes (no copy per message; ``bytes(record.data)`` when bytes are needed).
 
     Parameters
     ----------

@@ -245,13 +245,15 @@ class _History:
         self._buf = np.empty((1024, 13))
         self._n = 0
 
-    def append(self, row: np.ndarray) -> None:
+    def new_row(self) -> np.ndarray:
+        """The next row, ``(13,)``, a view for the caller to fill."""
         if self._n == self._buf.shape[0]:
             new = np.empty((self._buf.shape[0] * 2, 13))
             new[: self._n] = self._buf[: self._n]
             self._buf = new
-        self._buf[self._n] = row
+        row = self._buf[self._n]
         self._n += 1
+        return row
 
     def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         b = self._buf[: self._n]
@@ -423,13 +425,12 @@ class _Pass:
         period = b_isl.period_ns
         if self.pair_seq.feed("pairs", seq, t0, n, period) is not None:
             self.gaps += 1
-        row = np.empty(13)
+        row = self.history.new_row()  # filled in place: the mid time, then the block means
         row[0] = (t0 + period * (n - 1) / 2.0) / NS_PER_S
-        column_sums(v_isl, row[1:7])  # the block means: sums written in place, then one division
+        column_sums(v_isl, row[1:7])
         column_sums(v_lc, row[7:13])
         tail = row[1:]
         tail /= n
-        self.history.append(row)
         self.last_t_ns = t0 + period * n
         self.recent.add(seq, t0, period, v_isl, v_lc)
 
