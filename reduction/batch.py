@@ -31,7 +31,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from kneerig.errors import BadInputError, KneerigError
+from kneerig.errors import BadInputError, KneerigError, OptionError
 
 EXECUTORS = ("serial", "processes", "dask")
 CACHE_NAME = ".cache.json"
@@ -350,8 +350,8 @@ def check_scheduler(address: str) -> str:
     text = address.strip()
     m = re.fullmatch(r"(?:(tcp|tls)://)?(\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9._-]+):(\d{1,5})", text)
     if m is None or not 1 <= int(m.group(3)) <= 65535:
-        raise BadInputError(f"--scheduler {address!r}: give a Dask scheduler's address as "
-                            "tcp://HOST:PORT (port 1 to 65535)")
+        raise OptionError("scheduler", f"{address!r}: give a Dask scheduler's address as "
+                          "tcp://HOST:PORT (port 1 to 65535)")
     return f"{m.group(1) or 'tcp'}://{m.group(2)}:{int(m.group(3))}"
 
 
@@ -373,7 +373,7 @@ class _Dask(_Executor):
                 self.client = Client(self.scheduler, timeout=CONNECT_TIMEOUT)
             except (OSError, TimeoutError, ValueError) as error:
                 why = " ".join(str(error).split())[:200] or type(error).__name__
-                raise BadInputError(f"--scheduler {self.scheduler}: cannot connect ({why})") from None
+                raise OptionError("scheduler", f"{self.scheduler}: cannot connect ({why})") from None
             return
         import dask
 
@@ -468,17 +468,17 @@ def batch_identify(inputs: Iterable[Any], out_dir: str | os.PathLike[str], *, op
     from kneerig import outputs
 
     if executor not in EXECUTORS:
-        raise BadInputError(f"--executor must be one of {', '.join(EXECUTORS)}, got {executor!r}")
+        raise OptionError("executor", f"must be one of {', '.join(EXECUTORS)}, got {executor!r}")
     if scheduler is not None:
         scheduler = check_scheduler(scheduler)  # '' too: not an address
     if scheduler and executor != "dask":
         raise BadInputError("--scheduler needs --executor dask")
     if workers is not None and workers < 1:
-        raise BadInputError(f"--workers must be >= 1, got {workers}")
+        raise OptionError("workers", f"must be >= 1, got {workers}")
     cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
     if workers is not None and not scheduler and workers > MAX_WORKERS_PER_CPU * cpus:
-        raise BadInputError(f"--workers {workers}: at most {MAX_WORKERS_PER_CPU * cpus} worker "
-                            f"processes here ({MAX_WORKERS_PER_CPU} per CPU, {cpus} CPUs available)")
+        raise OptionError("workers", f"{workers}: at most {MAX_WORKERS_PER_CPU * cpus} worker "
+                          f"processes here ({MAX_WORKERS_PER_CPU} per CPU, {cpus} CPUs available)")
     _check_option_files(options)  # a typo is one line now, not one .error per recording
     items = resolve_inputs(list(inputs))
     if not items:

@@ -47,7 +47,7 @@ from recordings.check import DEFAULT_MIN_RUN, UnsoundSpan, UnsoundTracker
 from recordings.reader import ReadReport, RecordingReader
 from recordings.walker import BlockPairer, SequenceTracker
 from kneerig.conventions import DEG_PER_RAD, DOF_NAMES, NS_PER_S, WRENCH_NAMES, to_rad
-from kneerig.errors import BadInputError, DamagedRecordingError, RecordingError
+from kneerig.errors import BadInputError, DamagedRecordingError, OptionError, RecordingError
 
 from reduction.calibration import Calibration, compute_femur_tibia, compute_loadcell_wrench, compute_q_f
 from reduction.options import MeasureOptions  # noqa: F401  (re-exported: defined once there)
@@ -657,9 +657,10 @@ def check_load_windows(
 
     Raises
     ------
-    BadInputError
-        One line naming the option and the overlap, e.g. ``--baseline-s 16: the baseline of intact
-        fx repeat 1 starts 1.0 s before the load of intact fx repeat 0 was removed (at 65.0 s)``.
+    OptionError
+        One line naming the option field and the overlap, e.g. ``baseline_s 16: the baseline of
+        intact fx repeat 1 starts 1.0 s before the load of intact fx repeat 0 was removed (at
+        65.0 s)`` (the command line names the flag: ``--baseline-s 16: ...``).
     """
     if ev.kind not in _ACTIONS:
         return
@@ -670,7 +671,6 @@ def check_load_windows(
 
     w0, w1 = options.window_s
     w1_ns = int(round(w1 * NS_PER_S))
-    window_opt = f"--window-s {w0:g} {w1:g}"
     # a read window of an earlier load still open when this action happened
     for prev in reversed(earlier):
         if prev.kind != "load_applied" or not _valid_load_event(prev):
@@ -683,8 +683,8 @@ def check_load_windows(
             own = ev.kind == "load_removed" and (ev.series, ev.load_index, ev.repeat) == (
                 prev.series, prev.load_index, prev.repeat)
             held = f", after a {(ev.t_ns - prev.t_ns) / NS_PER_S:.1f} s hold" if own else ""
-            raise BadInputError(
-                f"{window_opt}: the read window of {name} ends {late:.1f} s after "
+            raise OptionError(
+                "window_s", f"{w0:g} {w1:g}: the read window of {name} ends {late:.1f} s after "
                 f"{_describe_action(ev, own=prev)} (at {at(ev.t_ns)}{held}); the window must end "
                 "before the load is removed"
             )
@@ -698,14 +698,14 @@ def check_load_windows(
         if prev.t_ns <= start:
             break
         if prev.kind in _ACTIONS and prev.t_ns < ev.t_ns:
-            raise BadInputError(
-                f"--baseline-s {options.baseline_s:g}: the baseline of {name} starts "
+            raise OptionError(
+                "baseline_s", f"{options.baseline_s:g}: the baseline of {name} starts "
                 f"{(prev.t_ns - start) / NS_PER_S:.1f} s before {_describe_action(prev, own=ev)} "
                 f"(at {at(prev.t_ns)}); the baseline must hold no other action"
             )
     if t0_ns is not None and start < t0_ns:
-        raise BadInputError(
-            f"--baseline-s {options.baseline_s:g}: the baseline of {name} starts "
+        raise OptionError(
+            "baseline_s", f"{options.baseline_s:g}: the baseline of {name} starts "
             f"{(t0_ns - start) / NS_PER_S:.1f} s before the recording starts"
         )
 

@@ -266,3 +266,31 @@ def test_the_python_api_names_its_keywords():
     with pytest.raises(BadInputError, match=r"^window_s must be two numbers"):
         kneerig.identify(str(REC), window_s=(30.0, 20.0))
 
+
+
+def test_refusals_found_while_reading_name_the_keyword_and_the_command_its_flag(tmp_path):
+    # windows that reach past a hold, a baseline into the previous load, a batch's workers and
+    # executor: the library names the field (the API's keyword), the command line the flag
+    import kneerig
+    from kneerig.errors import OptionError
+
+    cases = [
+        (lambda: kneerig.identify(str(REC), window_s=(20.0, 70.0)), "window_s 20 70: the read window",
+         ["identify", REC, "--window-s", "20", "70"], "--window-s 20 70: the read window"),
+        (lambda: kneerig.identify(str(REC), baseline_s=20.0), "baseline_s 20: the baseline of",
+         ["identify", REC, "--baseline-s", "20"], "--baseline-s 20: the baseline of"),
+        (lambda: kneerig.batch_identify(str(REC), tmp_path / "a", workers=0), "workers must be >= 1",
+         None, None),
+        (lambda: kneerig.batch_identify(str(REC), tmp_path / "a", workers=100000), "workers 100000: at most",
+         ["batch", "identify", REC, "--out", tmp_path / "b", "--workers", "100000"], "--workers 100000: at most"),
+        (lambda: kneerig.batch_identify(str(REC), tmp_path / "c", executor="threads"),
+         "executor must be one of", None, None),
+    ]
+    for call, api_text, argv, cli_text in cases:
+        with pytest.raises(OptionError) as caught:
+            call()
+        assert str(caught.value).startswith(api_text) and "--" not in str(caught.value), caught.value
+        if argv is not None:
+            code, _out, err = run(*argv)
+            assert code == 2 and len(err.strip().splitlines()) == 1, err
+            assert err.startswith(f"kneerig: error: {cli_text}"), err
