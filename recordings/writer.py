@@ -128,7 +128,10 @@ class RecordingWriter:
 
     def open(self, *, session: dict[str, Any], calibration: dict[str, Any],
              simulation_truth: dict[str, Any] | None, overwrite: bool) -> None:
-        """Create the file and write header, metadata, schemas and channels."""
+        """Create the file and write header, metadata, schemas and channels.
+
+        If that fails, the file (and its flush log) is removed again: it holds at most part of
+        a header, nothing a reader or ``recover`` could use, and it would block the next run."""
         self._create_file(overwrite)
         try:
             self._mcap = self._new_records(self._file)
@@ -136,8 +139,28 @@ class RecordingWriter:
             self._register_channels()
             if not self.parallel:
                 self._log = open(flushlog_path(self.path), "w", encoding="utf-8")
-        except OSError as error:
-            raise self._sink_failed(error, "header") from None
+        except BaseException as error:
+            self._abandon()
+            if isinstance(error, OSError):
+                raise self._sink_failed(error, "header") from None
+            raise
+
+    def _abandon(self) -> None:
+        """Close and remove the file :meth:`open` created (and its flush log, if it made one)."""
+        paths = [self.path] + ([flushlog_path(self.path)] if self._log is not None else [])
+        for handle in (self._log, self._file):
+            if handle is not None:
+                try:
+                    handle.close()
+                except OSError:
+                    pass
+        self._log = self._file = self._mcap = None
+        self.closed = True
+        for path in paths:
+            try:
+                os.unlink(path)
+            except OSError:
+                pass
 
     def begin(self) -> None:
         """Parallel mode: start the records without a file (the schemas and channels open the

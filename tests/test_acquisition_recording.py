@@ -363,3 +363,27 @@ def test_missing_file_says_so(tmp_path):
         list(RecordingReader(tmp_path / "missing.mcap"))
     with pytest.raises(RecordingError, match="is a directory"):
         list(RecordingReader(tmp_path))
+
+
+@pytest.mark.parametrize("failure", [RuntimeError("an internal error"), OSError(28, "No space left on device")])
+def test_a_recording_that_never_got_its_header_is_removed(tmp_path, monkeypatch, failure):
+    # writing the header fails: the file holds nothing a reader or recover could use, so it is
+    # removed instead of blocking the next run without --force; a full disk is one line (exit 1,
+    # an acquisition that failed)
+    out = tmp_path / "x.mcap"
+
+    def fail(self):
+        raise failure
+
+    with monkeypatch.context() as patch:
+        patch.setattr(RecordingWriter, "_register_channels", fail)
+        if isinstance(failure, OSError):
+            code, _out, err = run("simulate", "--out", out, "--rate", "10", "--hold-s", "1")
+            assert code == 1 and len(err.strip().splitlines()) == 1 and "No space left" in err, err
+        else:
+            with pytest.raises(RuntimeError):
+                run("simulate", "--out", out, "--rate", "10", "--hold-s", "1")
+    assert sorted(p.name for p in tmp_path.iterdir()) == []
+    code, _out, err = run("simulate", "--out", out, "--rate", "10", "--hold-s", "1")
+    assert code == 0 and out.stat().st_size > 0, err
+    assert not flushlog_path(out).exists()
