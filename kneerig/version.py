@@ -1,10 +1,6 @@
-"""The installed kneerig version (the one definition: the package metadata), for provenance."""
+"""The kneerig version, for provenance: the one definition (``pyproject.toml`` reads it from here,
+so the package metadata says the same without being read at every start)."""
 
-from importlib import metadata as _metadata
-
-try:
-    __version__ = _metadata.version("kneerig")
-except _metadata.PackageNotFoundError:  # running from a source tree without install
-    __version__ = "0.0.0+unknown"
+__version__ = "0.1.0"
 
 __all__ = ["__version__"]

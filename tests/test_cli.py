@@ -55,3 +55,14 @@ def test_library_keywords_are_named_as_the_commands_flags():
     assert _flag_of("flexion_tolerance_deg", parser, args) == "--flexion-tolerance-deg"
     assert _flag_of("no_such_field", parser, args) == "no_such_field"  # not an option here
 
+
+
+def test_the_version_is_defined_once_and_the_package_metadata_says_the_same():
+    # kneerig/version.py holds it; pyproject.toml reads it from there at build time
+    from importlib.metadata import version
+
+    import kneerig
+
+    code, out, _err = run("--version")
+    assert code == 0 and out.split() == ["kneerig", version("kneerig")]
+    assert kneerig.__version__ == version("kneerig")
