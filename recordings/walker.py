@@ -208,11 +208,10 @@ def parse_chunk(body: bytes | memoryview, *, validate_crc: bool = True, want_ind
     return chunk_records(data, head, want_index=want_index)
 
 
-def inflate_chunk(body: bytes | memoryview, *, validate_crc: bool = True
-                  ) -> tuple[bytes, dict[str, Any]]:
-    """The decompressed records of one chunk body and its header fields (``start``, ``end``,
-    ``crc``), its CRC checked (``validate_crc``); ``ValueError`` (one line) on any damage.
-    Only this half of :func:`parse_chunk` runs without the GIL (zstd, lz4, zlib.crc32)."""
+def chunk_head(body: bytes | memoryview) -> tuple[dict[str, Any], str, Any, int]:
+    """The header of one chunk body: its fields (``start``, ``end``, ``crc``), its compression,
+    its compressed records (a view of ``body``) and their uncompressed size; ``ValueError``
+    (one line) when the header cannot be a chunk's."""
     if len(body) < 8 + 8 + 8 + 4 + 4:
         raise ValueError("chunk header is incomplete")
     start, end, usize = struct.unpack_from("<QQQ", body, 0)
@@ -227,10 +226,17 @@ def inflate_chunk(body: bytes | memoryview, *, validate_crc: bool = True
     pos += 8
     if pos + rlen != len(body):
         raise ValueError(f"chunk records length {rlen} does not match the record ({len(body) - pos})")
-    head: dict[str, Any] = {"start": start, "end": end, "crc": crc}
     if usize > _MAX_CHUNK_UNCOMPRESSED:
         raise ValueError(f"chunk claims {usize} uncompressed bytes")
-    raw = body[pos:pos + rlen]
+    return {"start": start, "end": end, "crc": crc}, compression, body[pos:pos + rlen], usize
+
+
+def inflate_chunk(body: bytes | memoryview, *, validate_crc: bool = True
+                  ) -> tuple[bytes, dict[str, Any]]:
+    """The decompressed records of one chunk body and its header fields (``start``, ``end``,
+    ``crc``), its CRC checked (``validate_crc``); ``ValueError`` (one line) on any damage.
+    Only this half of :func:`parse_chunk` runs without the GIL (zstd, lz4, zlib.crc32)."""
+    head, compression, raw, usize = chunk_head(body)
     try:
         if compression == "zstd":
             data = _zstd().decompress(raw, max_output_size=max(int(usize), 1))
@@ -246,13 +252,18 @@ def inflate_chunk(body: bytes | memoryview, *, validate_crc: bool = True
         raise
     except Exception as error:  # noqa: BLE001 - any decompression failure is damage
         raise ValueError(f"chunk does not decompress ({type(error).__name__})") from None
+    _check_inflated(data, head, usize, validate_crc)
+    return data, head
+
+
+def _check_inflated(data: bytes, head: dict[str, Any], usize: int, validate_crc: bool) -> None:
     if len(data) != usize:
         raise ValueError(f"chunk inflates to {len(data)} bytes, header says {usize}")
+    crc = head["crc"]
     if validate_crc and crc != 0:
         got = zlib.crc32(data)
         if got != crc:
             raise _CRCError(f"chunk CRC mismatch (stored {crc:#010x}, computed {got:#010x})")
-    return data, head
 
 
 def chunk_records(data: bytes, head: dict[str, Any], *, want_index: bool = False
@@ -307,42 +318,60 @@ def chunk_records(data: bytes, head: dict[str, Any], *, want_index: bool = False
 
 
 class _Inflater:
-    """Chunks inflated ahead of the walk on a thread of its own.
+    """Chunks decompressed ahead of the walk on a thread of its own.
 
-    zstd, lz4 and ``zlib.crc32`` release the GIL, so while the walk parses the records of one
-    chunk (Python, under the GIL) the next ones decompress on the other core. The look-ahead
-    follows record headers from where the walk is; a header it cannot follow (damage, a
-    cut-off end) stops it, and the walk inflates what it meets there itself. At most
-    ``ahead`` inflated chunks wait (bounded memory).
+    zstd and ``zlib.crc32`` release the GIL, so while the walk parses the records of one
+    chunk (Python, under the GIL) the next ones decompress on the other core. The walk reads the
+    chunk headers ahead (:func:`chunk_head`, cheap) and hands the thread only the compressed
+    bytes: between two chunks the thread needs the GIL once, to hand one over and take the
+    next, so it does not wait on the walk's Python. A header it cannot follow (damage, a
+    cut-off end) stops the look-ahead, and the walk inflates what it meets there itself, as
+    it does any chunk that is not zstd or that fails on the thread (its error is the walk's
+    own call's). At most ``ahead`` chunks are in flight (bounded memory).
     """
 
-    def __init__(self, mm: Any, size: int, *, ahead: int = 3) -> None:
+    def __init__(self, mm: Any, size: int, *, ahead: int = 4) -> None:
         from collections import deque
 
         self._mm, self._size, self._ahead = mm, size, ahead
         self.validate_crc = True  # set by the walk once it knows whether chunk CRCs are checked
-        self._pool: Any = None  # made for the first chunk ahead
-        self._queue: Any = deque()  # (chunk record offset, future of inflate_chunk)
+        self._jobs: Any = None  # queue.SimpleQueue of (raw, usize, crc); None stops the thread
+        self._done: Any = None  # queue.SimpleQueue of the results, in job order
+        self._thread: threading.Thread | None = None  # started for the first chunk ahead
+        self._pending: Any = deque()  # (chunk record offset, head, usize) of each job, in order
         self._scan: int | None = None  # next record offset the look-ahead reads; None: stopped
 
     def take(self, pos: int, end: int, body: memoryview) -> tuple[bytes, dict[str, Any]]:
         """:func:`inflate_chunk` of the chunk record at ``pos`` (its body ``body``, its end
         ``end``); its ``ValueError`` is raised here, as the walk's own call would."""
-        queue = self._queue
-        while queue and queue[0][0] < pos:
-            queue.popleft()[1].cancel()  # passed over (the walk resynchronized beyond it)
-        if queue and queue[0][0] == pos:
-            future = queue.popleft()[1]
+        pending = self._pending
+        while pending and pending[0][0] < pos:
+            pending.popleft()
+            self._done.get()  # passed over (the walk resynchronized beyond it)
+        if pending and pending[0][0] == pos:
+            _, head, usize = pending.popleft()
+            data = self._done.get()
             self._fill()
-            return future.result()
-        self._cancel()
+            ok = isinstance(data, tuple) and len(data[0]) == usize
+            if ok and self.validate_crc and head["crc"] != 0:  # (a primed job had no CRC asked)
+                ok = (data[1] if data[1] is not None else zlib.crc32(data[0])) == head["crc"]
+            if ok:
+                return data[0], head
+            return inflate_chunk(body, validate_crc=self.validate_crc)  # its own words for it
+        self._drain()
         self._scan = end
         self._fill()
         return inflate_chunk(body, validate_crc=self.validate_crc)
 
+    def prime(self, pos: int) -> None:
+        """Start decompressing the chunks from the record at ``pos`` before the walk gets there
+        (while it checks the data CRC); their CRCs are checked when taken, if still needed."""
+        self._scan = pos
+        self._fill()
+
     def _fill(self) -> None:
-        mm, size, queue = self._mm, self._size, self._queue
-        while self._scan is not None and len(queue) < self._ahead:
+        mm, size, pending = self._mm, self._size, self._pending
+        while self._scan is not None and len(pending) < self._ahead:
             at = self._scan
             if size - at < 9:
                 self._scan = None
@@ -353,24 +382,56 @@ class _Inflater:
                 self._scan = None
                 break
             if op == Opcode.CHUNK:
-                if self._pool is None:
-                    from concurrent.futures import ThreadPoolExecutor
-
-                    self._pool = ThreadPoolExecutor(1, thread_name_prefix="kneerig-inflate")
-                queue.append((at, self._pool.submit(
-                    inflate_chunk, memoryview(mm)[at + 9:end], validate_crc=self.validate_crc)))
+                try:
+                    head, compression, raw, usize = chunk_head(memoryview(mm)[at + 9:end])
+                except ValueError:
+                    self._scan = None  # the walk meets it and says what is wrong
+                    break
+                if compression != "zstd":
+                    self._scan = None
+                    break
+                if self._thread is None:
+                    self._start()
+                pending.append((at, head, usize))
+                self._jobs.put((raw, usize, self.validate_crc and head["crc"] != 0))
             self._scan = end
 
-    def _cancel(self) -> None:
-        while self._queue:
-            self._queue.popleft()[1].cancel()
+    def _start(self) -> None:
+        import queue
+
+        self._jobs, self._done = queue.SimpleQueue(), queue.SimpleQueue()
+        self._thread = threading.Thread(target=_inflate_jobs, args=(self._jobs, self._done),
+                                        name="kneerig-inflate", daemon=True)
+        self._thread.start()
+
+    def _drain(self) -> None:
+        while self._pending:
+            self._pending.popleft()
+            self._done.get()
 
     def close(self) -> None:
         """Stop the look-ahead and wait for its thread (before the mapping closes)."""
-        self._cancel()
         self._scan = None
-        if self._pool is not None:
-            self._pool.shutdown(wait=True)
+        if self._thread is not None:
+            self._drain()
+            self._jobs.put(None)
+            self._thread.join()
+
+
+def _inflate_jobs(jobs: Any, done: Any) -> None:
+    """The look-ahead thread: decompress each ``(raw, usize, crc)`` of ``jobs`` into ``done``:
+    ``(bytes, their CRC-32 if crc else None)``, or the exception; until ``None``."""
+    while True:
+        job = jobs.get()
+        if job is None:
+            return
+        raw, usize, crc = job
+        try:
+            data = _zstd().decompress(raw, max_output_size=max(int(usize), 1))
+            done.put((data, zlib.crc32(data) if crc else None))
+        except Exception as error:  # noqa: BLE001 - the walk inflates this chunk itself
+            done.put(error)
+        del raw, job  # no view of the mapping outlives the walk
 
 
 def _read_summary(mm: Any, size: int, state: WalkState) -> None:
@@ -637,6 +698,8 @@ def _walk(mm: Any, size: int, state: WalkState, validate_crcs: bool, policy: str
     pre_at = _data_end_offset(mm, size) if validate_crcs and crc_ok else None
     pre_crc = None
     if pre_at is not None:
+        inflater.validate_crc = False
+        inflater.prime(pos)  # the first chunks decompress while the data CRC is computed
         (stored,) = struct.unpack_from("<I", mm, pre_at + 9)
         if stored:
             pre_crc = zlib.crc32(memoryview(mm)[:pre_at])

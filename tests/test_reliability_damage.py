@@ -141,6 +141,29 @@ def test_flipped_bytes_in_chunk_data(rec, table, tmp_path):
     assert "LOST" in text and f"lost {c.blocks[rf.TOPIC_ISL]} blocks" in text
 
 
+def test_flipped_bytes_in_the_chunks_decompressed_ahead(rec, table, tmp_path):
+    # the walk decompresses the first chunks ahead while it checks the data CRC, and the next
+    # ones while it parses: a damaged chunk among them is lost alone, named at its offset, the
+    # rest read as the mcap library counts them (a flip in the middle of a chunk's compressed
+    # bytes: zstd fails, or inflates bytes that fail the chunk's CRC)
+    original = rec.read_bytes()
+    total = {t: sum(x.samples[t] for x in table) for t in rf.SAMPLE_TOPICS}
+    for k in (0, 1, 2, 3, 4, 5, len(table) - 1):
+        c = table[k]
+        data = bytearray(original)
+        data[(c.start + c.end) // 2] ^= 0x5A
+        bad = tmp_path / f"flip{k}.mcap"
+        bad.write_bytes(bytes(data))
+        reader = RecordingReader(bad)
+        got = {t: 0 for t in rf.SAMPLE_TOPICS}
+        for item in reader:
+            if isinstance(item, tuple):
+                got[item[0]] += item[1].volts.shape[0]
+        assert got == {t: total[t] - c.samples[t] for t in rf.SAMPLE_TOPICS}, k
+        chunk_damage = [d for d in reader.report.damage if d.kind in ("crc_mismatch", "chunk_undecodable")]
+        assert [d.offset for d in chunk_damage] == [c.start], (k, reader.report.damage)
+
+
 def test_flipped_length_field_resynchronizes_on_next_intact_chunk(rec, table, tmp_path):
     data = bytearray(rec.read_bytes())
     c = table[5]
