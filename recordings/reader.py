@@ -440,11 +440,6 @@ def read_events(path: str | os.PathLike[str], *, validate_crcs: bool = True
     return reader.report, events
 
 
-scan_recording = read_events
-"""The former name of :func:`read_events`, kept only while ``tests/helpers.py`` still imports it
-(not exported; :func:`reduction.measure.measure_recording` is the measuring pass)."""
-
-
 def times_s(block: rf.SampleBlock, session_start_ns: int) -> np.ndarray:
     """Sample times of ``block`` in float64 seconds relative to ``session_start_ns``, ``(n,)``.
 
