@@ -327,7 +327,8 @@ class _Inflater:
     next, so it does not wait on the walk's Python. A header it cannot follow (damage, a
     cut-off end) stops the look-ahead, and the walk inflates what it meets there itself, as
     it does any chunk that is not zstd or that fails on the thread (its error is the walk's
-    own call's). At most ``ahead`` chunks are in flight (bounded memory).
+    own call's). At most ``ahead`` chunks are in flight (bounded memory; more, once, while the
+    walk computes the data CRC: :meth:`prime`).
     """
 
     def __init__(self, mm: Any, size: int, *, ahead: int = 4) -> None:
@@ -363,11 +364,16 @@ class _Inflater:
         self._fill()
         return inflate_chunk(body, validate_crc=self.validate_crc)
 
-    def prime(self, pos: int) -> None:
-        """Start decompressing the chunks from the record at ``pos`` before the walk gets there
-        (while it checks the data CRC); their CRCs are checked when taken, if still needed."""
+    def prime(self, pos: int, *, ahead: int = 32) -> None:
+        """Start decompressing up to ``ahead`` chunks from the record at ``pos`` before the walk
+        gets there (while it computes the data CRC, on the same thread); their CRCs are
+        checked when taken, if still needed."""
         self._scan = pos
-        self._fill()
+        usual, self._ahead = self._ahead, max(ahead, self._ahead)
+        try:
+            self._fill()
+        finally:
+            self._ahead = usual
 
     def _fill(self) -> None:
         mm, size, pending = self._mm, self._size, self._pending
