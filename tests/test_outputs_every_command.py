@@ -92,6 +92,13 @@ class Made:
         ok("simulate", "--out", str(path), "--rate", "10", "--repeats", "1")
         return path
 
+    def _short_recording(self) -> Path:
+        """Two loads of one series at 10 Hz: what ``follow`` is given (:data:`GIVEN_INSTEAD`)."""
+        path = self._dir("short_recording") / "short.mcap"
+        ok("simulate", "--out", str(path), "--rate", "10", "--repeats", "1", "--series", "intact",
+           "--loads", "0,1")
+        return path
+
     def _specimen(self) -> Path:
         path = self._dir("specimen") / "knee.json"
         shutil.copyfile(KNEE_JSON, path)
@@ -155,6 +162,10 @@ def made(tmp_path_factory) -> Made:
 
 GIVEN_OPTIONAL = ("specimen", "stiffness", "fixture")
 """Optional inputs given anyway, so that a command with no required input has one to protect."""
+GIVEN_INSTEAD = {("follow",): {"recording": "short_recording"}}
+"""Inputs of another content for a command: ``follow`` shows every sample and refits its creep
+cues every half second of each hold, so it follows a session of two holds, not the paper's
+twelve (its outputs are held to the same rules; nothing it is given needs identifying)."""
 
 
 def command_line(words, made: Made, outputs: dict[str, str],
@@ -171,7 +182,7 @@ def command_line(words, made: Made, outputs: dict[str, str],
         name = flag(action)
         if role.role == "input":
             if action.required or not action.option_strings or role.content in GIVEN_OPTIONAL:
-                path = made(role.content)
+                path = made(GIVEN_INSTEAD.get(words, {}).get(role.content, role.content))
                 given[name] = path
                 argv += [str(path)] if not action.option_strings else [name, str(path)]
         elif name in outputs:
