@@ -41,7 +41,9 @@ last-digit difference before quantization may move a sample by one code."""
 
 def decoded(path: Path) -> dict[str, Any]:
     """The file's records decoded by the mcap library and the protobuf runtime (independent of
-    kneerig's reader): schemas, channels, metadata (JSON values parsed) and every message."""
+    kneerig's reader): schemas, channels, metadata (JSON values parsed) and every message (a
+    sample block's ``volts`` as the runtime's values in one float array, the rest of each body
+    as the runtime's JSON mapping)."""
     from google.protobuf.json_format import MessageToDict
     from mcap.reader import make_reader
 
@@ -57,9 +59,16 @@ def decoded(path: Path) -> dict[str, Any]:
         for schema, channel, message in reader.iter_messages(log_time_order=False):
             msg = classes[schema.name]()
             msg.ParseFromString(message.data)
+            volts = None
+            if schema.name == rf.SAMPLE_BLOCK_SCHEMA and len(msg.volts):
+                volts = np.array(msg.volts, dtype=float)
+                msg.ClearField("volts")
+            body = MessageToDict(msg)
+            if volts is not None:
+                body["volts"] = volts
             messages.append({"topic": channel.topic, "schema": schema.name,
                              "log_time": message.log_time, "publish_time": message.publish_time,
-                             "sequence": message.sequence, "body": MessageToDict(msg)})
+                             "sequence": message.sequence, "body": body})
         summary = reader.get_summary()
         channels = sorted([c.topic, c.message_encoding, json.dumps(c.metadata, sort_keys=True)]
                           for c in summary.channels.values())
@@ -79,20 +88,17 @@ def assert_close(a: Any, b: Any, where: str = "") -> None:
         assert isinstance(b, dict) and a.keys() == b.keys(), where
         for k in a:
             assert_close(a[k], b[k], f"{where}.{k}")
+    elif isinstance(a, np.ndarray) or isinstance(b, np.ndarray):  # a block's volts
+        assert where.endswith(".body.volts"), where
+        assert isinstance(a, np.ndarray) and isinstance(b, np.ndarray) and a.shape == b.shape, where
+        off = np.flatnonzero(~(np.abs(a - b) <= VOLTS_ATOL))
+        assert off.size == 0, (f"{where}[{off[0]}]", a[off[0]], b[off[0]]) if off.size else ""
     elif isinstance(a, list):
         assert isinstance(b, list) and len(a) == len(b), where
-        if where.endswith(".body.volts") and all(type(x) is float for x in (*a, *b)):
-            # the same check as the element-wise one below, for a block's samples at once
-            off = np.flatnonzero(~(np.abs(np.subtract(a, b)) <= VOLTS_ATOL))
-            assert off.size == 0, (f"{where}[{off[0]}]", a[off[0]], b[off[0]]) if off.size else ""
-            return
         for i, (x, y) in enumerate(zip(a, b)):
             assert_close(x, y, f"{where}[{i}]")
     elif isinstance(a, float) or isinstance(b, float):
-        if where.rsplit("[", 1)[0].endswith(".body.volts"):
-            assert abs(a - b) <= VOLTS_ATOL, (where, a, b)
-        else:
-            assert math.isclose(a, b, rel_tol=FLOAT_RTOL, abs_tol=1e-300), (where, a, b)
+        assert math.isclose(a, b, rel_tol=FLOAT_RTOL, abs_tol=1e-300), (where, a, b)
     else:
         assert a == b, (where, a, b)
 
