@@ -31,9 +31,7 @@ BASE = {
 }
 
 
-def _numeric_options():
-    parser = build_parser()
-
+def _numeric_options(parser: argparse.ArgumentParser):
     def walk(p, prefix):
         subs = [a for a in p._actions if isinstance(a, argparse._SubParsersAction)]
         if subs:
@@ -53,7 +51,9 @@ def _numeric_options():
     return list(walk(parser, ()))
 
 
-OPTIONS = _numeric_options()
+PARSER = build_parser()
+"""The command line, built once: parsing reads it and changes nothing in it."""
+OPTIONS = _numeric_options(PARSER)
 
 
 def test_the_sweep_sees_the_numeric_options():
@@ -76,7 +76,7 @@ def test_nan_and_inf_refused_at_the_option(command, action, value):
     argv = [*command, *BASE.get(command, []), action.option_strings[-1], *[value] * n]
     err = io.StringIO()
     with contextlib.redirect_stderr(err), pytest.raises(SystemExit) as stop:
-        build_parser().parse_args(argv)
+        PARSER.parse_args(argv)
     lines = err.getvalue().strip().splitlines()
     assert stop.value.code == 2 and len(lines) == 1, (argv, err.getvalue())
     assert action.option_strings[-1] in lines[0], lines[0]  # refused by name, not for a missing argument
