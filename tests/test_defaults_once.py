@@ -132,10 +132,11 @@ def test_each_option_default_is_defined_once():
 
 
 def test_the_scan_sees_a_second_definition(tmp_path):
-    """The scan is able to fail: a copy of a default in any of the forms it knows is found."""
+    """The scan is able to fail: a copy of a default in any of the forms it knows is found (the
+    scan judges each node on its own, so a file of copies alone shows what it finds)."""
     extra = ("def f(*, baseline_s=5.0): pass\nx = g(threshold_mm=0.5)\n"
              "p.add_argument('--creep-mm-per-s', default=0.01)\nDEFAULT_SCENE_RATE_HZ = 10.0\n")
-    found = _bindings([*_sources(), ("fake.py", ast.parse(extra))])
+    found = _bindings([("fake.py", ast.parse(extra))])
     for key in ("baseline_s", "threshold_mm", "creep_mm_per_s", "scene_rate_hz"):
         assert any(p.startswith("fake.py") for p in found[key]), (key, found.get(key))
 
