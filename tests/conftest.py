@@ -3,6 +3,9 @@
 - ``reference``: the paper's reference numbers, read from ../shared (never copied by hand).
 - ``small_recording``: a 6 s simulated session (``tests.helpers.SMALL_SESSION``), written once
   per test process for the files that only read it.
+- ``identified``: a simulated session at 50 Hz identified with the default options and saved as
+  ``identify --rerun`` saves it (:func:`reduction.inspect_identify.save_identification`), read
+  back with rerun's reader: what test_rerun_identify.py and test_views.py look at.
 - Ctrl-C: a shell starts a background job (``pytest ... &``) with SIGINT ignored, and every
   command a test starts would inherit that; the tests of Ctrl-C test what a user at a terminal
   gets, so the default handler is restored for the session.
@@ -45,3 +48,21 @@ def small_recording(tmp_path_factory) -> Path:
     code, _out, err = run("simulate", "--out", out, *SMALL_SESSION)
     assert code == 0, err
     return out
+
+
+@pytest.fixture(scope="session")
+def identified(tmp_path_factory):
+    """(IdentifyResult, its .rrd, the .rrd read by :func:`bench.common.read_rrd`); read only."""
+    from bench.common import read_rrd
+    from reduction.identify import IdentifyOptions, identify_recording
+    from reduction.inspect_identify import save_identification
+
+    d = tmp_path_factory.mktemp("ident")
+    rec = d / "rec.mcap"
+    code, _out, err = run("simulate", "--out", rec, "--rate", "50", "--repeats", "2",
+                          "--settle-s", "10", "--recovery-s", "5", "--seed", "3")
+    assert code == 0, err
+    result = identify_recording(rec, options=IdentifyOptions())
+    out = d / "ident.rrd"
+    save_identification(out, result)
+    return result, out, read_rrd(out)

@@ -1,4 +1,5 @@
-"""``save_identification`` (the ``identify --rerun`` output), read back with rerun's own reader."""
+"""``save_identification`` (the ``identify --rerun`` output), read back with rerun's own reader
+(the session-scoped ``identified`` of conftest.py, which test_views.py reads too)."""
 
 from __future__ import annotations
 
@@ -6,8 +7,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from kneerig.testing import run
-from bench.common import read_rrd
 
 NS = 1_000_000_000
 
@@ -22,21 +21,6 @@ def tensor(entities, entity):
             shape = [d for d in data["shape"]]
             return np.array(data["buffer"]).reshape(shape)
     raise KeyError(entity)
-
-
-@pytest.fixture(scope="module")
-def identified(tmp_path_factory):
-    from reduction.identify import IdentifyOptions, identify_recording
-    from reduction.inspect_identify import save_identification
-
-    d = tmp_path_factory.mktemp("ident")
-    rec = d / "rec.mcap"
-    assert run("simulate", "--out", str(rec), "--rate", "50", "--repeats", "2",
-                 "--settle-s", "10", "--recovery-s", "5", "--seed", "3").returncode == 0
-    result = identify_recording(rec, options=IdentifyOptions())
-    out = d / "ident.rrd"
-    save_identification(out, result)
-    return result, out, read_rrd(out)
 
 
 def test_u_and_k_tensors(identified):

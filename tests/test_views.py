@@ -62,21 +62,6 @@ def timelines_under(entities, origin):
     return found
 
 
-@pytest.fixture(scope="module")
-def identified(tmp_path_factory):
-    from reduction.identify import IdentifyOptions, identify_recording
-    from reduction.inspect_identify import save_identification
-
-    d = tmp_path_factory.mktemp("views_ident")
-    rec = d / "rec.mcap"
-    assert main(["simulate", "--out", str(rec), "--rate", "50", "--repeats", "2",
-                 "--settle-s", "10", "--recovery-s", "5", "--seed", "3"]) == 0
-    result = identify_recording(rec, options=IdentifyOptions())
-    out = d / "ident.rrd"
-    save_identification(out, result)
-    return result, out, read_rrd(out)
-
-
 # ------------------------------------------------------------------------- identification
 def test_repeats_are_on_the_time_panels_timeline(identified):
     _, out, ents = identified
