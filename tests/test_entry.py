@@ -127,9 +127,7 @@ def test_a_calibration_on_an_imported_recording_is_the_same_refusal(imported, tm
     assert "does not apply to an imported simVITRO recording" in line
 
 
-# Run in a process of its own: an audit hook cannot be removed once added. One process counts
-# the opens of every kind of recording (argv: a JSON {kind: [recording, batch output]}), each
-# door of each kind on its own list of opens; it starts its interpreter and imports once.
+# Run in a process of its own: an audit hook cannot be removed once added.
 _COUNT_OPENS = r"""
 import json, os, sys, warnings
 opened = []
@@ -140,44 +138,35 @@ sys.addaudithook(hook)
 import kneerig
 from kneerig.cli import main
 from kneerig.errors import KneerigError
+path, out = sys.argv[1], sys.argv[2]
 counts = {}
-def door(which, path, name, call):
+def door(name, call):
     del opened[:]
     try:
         call()
     except KneerigError:
         pass
-    counts.setdefault(which, {})[name] = opened.count(os.path.realpath(path))
-for which, (path, out) in json.loads(sys.argv[1]).items():
-    door(which, path, "cli", lambda: main(["identify", path, "--json"]))
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        door(which, path, "api", lambda: kneerig.identify(path))
-        door(which, path, "batch", lambda: main(["batch", "identify", path, "--out", out,
-                                                 "--executor", "serial", "--no-progress"]))
+    counts[name] = opened.count(os.path.realpath(path))
+door("cli", lambda: main(["identify", path, "--json"]))
+warnings.simplefilter("ignore")
+door("api", lambda: kneerig.identify(path))
+door("batch", lambda: main(["batch", "identify", path, "--out", out, "--executor", "serial",
+                            "--no-progress"]))
 print(json.dumps(counts))
 """
-DOOR_KINDS = ("simulated", "imported", "cut_off")
 
 
-@pytest.fixture(scope="module")
-def opens_per_door(imported, tmp_path_factory) -> dict[str, dict[str, int]]:
-    """kind -> door -> how many times that door opened the recording (one process for all)."""
+@pytest.mark.parametrize("which", ["simulated", "imported", "cut_off"])
+def test_every_door_opens_the_recording_once(which, imported, tmp_path):
     import subprocess
     import sys
 
-    d = tmp_path_factory.mktemp("opens")
-    cut = d / "cut.mcap"
-    cut.write_bytes(REC.read_bytes()[: int(REC.stat().st_size * 0.7)])
-    paths = {"simulated": REC, "imported": imported, "cut_off": cut}
-    argv = {which: [str(paths[which]), str(d / f"batch_{which}")] for which in DOOR_KINDS}
-    proc = subprocess.run([sys.executable, "-c", _COUNT_OPENS, json.dumps(argv)],
+    path = {"simulated": REC, "imported": imported}.get(which)
+    if path is None:
+        path = tmp_path / "cut.mcap"
+        path.write_bytes(REC.read_bytes()[: int(REC.stat().st_size * 0.7)])
+    proc = subprocess.run([sys.executable, "-c", _COUNT_OPENS, str(path), str(tmp_path / "batch")],
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
-    return json.loads(proc.stdout.strip().splitlines()[-1])
-
-
-@pytest.mark.parametrize("which", DOOR_KINDS)
-def test_every_door_opens_the_recording_once(which, opens_per_door):
-    counts = opens_per_door[which]
+    counts = json.loads(proc.stdout.strip().splitlines()[-1])
     assert counts == {"cli": 1, "api": 1, "batch": 1}, counts
