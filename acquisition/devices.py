@@ -115,13 +115,13 @@ class Misalignment:
 
     def perturb(self, points: list[tuple[np.ndarray, np.ndarray]], rng: np.random.Generator
                 ) -> list[tuple[np.ndarray, np.ndarray]]:
-        from scipy.spatial.transform import Rotation  # scipy.spatial: ~0.3 s to import
+        from kneerig.jcs import rotation_from_rotvec  # the one rotation vector -> matrix
 
         out = []
         for p, f in points:
-            rot = Rotation.from_rotvec(rng.normal(0.0, self.direction_rad, 3))
+            rot = rotation_from_rotvec(rng.normal(0.0, self.direction_rad, 3))
             scale = 1.0 + rng.normal(0.0, self.magnitude)
-            out.append((p + rng.normal(0.0, self.point_mm, 3), scale * rot.apply(f)))
+            out.append((p + rng.normal(0.0, self.point_mm, 3), scale * (rot @ f)))
         return out
 
 
@@ -141,10 +141,10 @@ def default_loadcell_matrix() -> np.ndarray:
 
 def default_T_tibia_loadcell() -> np.ndarray:
     """Load-cell pose in the tibial frame: 60 mm below the tibial origin on the rod, turned 30 deg about z."""
-    from scipy.spatial.transform import Rotation
+    from kneerig.jcs import rotation_from_rotvec
 
     T = np.eye(4)
-    T[:3, :3] = Rotation.from_euler("z", 30.0, degrees=True).as_matrix()
+    T[:3, :3] = rotation_from_rotvec(np.array([0.0, 0.0, to_rad(30.0)]))
     T[:3, 3] = [0.0, 0.0, -60.0]
     return T
 
