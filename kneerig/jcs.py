@@ -164,22 +164,23 @@ def rotation_from_rotvec(theta: np.ndarray) -> np.ndarray:
     scale ``sin(a/2)/a`` by its series ``1/2 - a^2/48 + a^4/3840``), then its rotation matrix:
     scipy's ``Rotation.from_rotvec(theta).as_matrix()`` operation for operation, so the same
     bits (the committed recordings were made with scipy's), without importing scipy.spatial
-    (most of a reduction's start-up).
+    (most of a reduction's start-up). A rotation vector that is not finite, or so large that
+    its norm overflows, gives a matrix of NaN (no warning): the caller's check refuses it.
     """
     theta = np.asarray(theta, dtype=float)
     flat = theta.reshape(-1, 3)
     x, y, z = flat[:, 0], flat[:, 1], flat[:, 2]
-    angle = np.sqrt(x * x + y * y + z * z)
-    small = angle <= 1e-3
-    a2 = angle * angle
-    with np.errstate(invalid="ignore", divide="ignore"):
+    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+        angle = np.sqrt(x * x + y * y + z * z)
+        small = angle <= 1e-3
+        a2 = angle * angle
         scale = np.where(small, 0.5 - a2 / 48 + a2 * a2 / 3840, np.sin(angle / 2) / angle)
-    qx, qy, qz, qw = x * scale, y * scale, z * scale, np.cos(angle / 2)
-    x2, y2, z2, w2 = qx * qx, qy * qy, qz * qz, qw * qw
-    xy, zw, xz, yw, yz, xw = qx * qy, qz * qw, qx * qz, qy * qw, qy * qz, qx * qw
-    R = np.stack([x2 - y2 - z2 + w2, 2 * (xy - zw), 2 * (xz + yw),
-                  2 * (xy + zw), -x2 + y2 - z2 + w2, 2 * (yz - xw),
-                  2 * (xz - yw), 2 * (yz + xw), -x2 - y2 + z2 + w2], axis=-1)
+        qx, qy, qz, qw = x * scale, y * scale, z * scale, np.cos(angle / 2)
+        x2, y2, z2, w2 = qx * qx, qy * qy, qz * qz, qw * qw
+        xy, zw, xz, yw, yz, xw = qx * qy, qz * qw, qx * qz, qy * qw, qy * qz, qx * qw
+        R = np.stack([x2 - y2 - z2 + w2, 2 * (xy - zw), 2 * (xz + yw),
+                      2 * (xy + zw), -x2 + y2 - z2 + w2, 2 * (yz - xw),
+                      2 * (xz - yw), 2 * (yz + xw), -x2 - y2 + z2 + w2], axis=-1)
     return R.reshape(*theta.shape[:-1], 3, 3)
 
 

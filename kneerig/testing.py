@@ -20,7 +20,8 @@ import signal
 import subprocess
 import sys
 import tempfile
-from contextlib import redirect_stderr, redirect_stdout
+from collections.abc import Iterator
+from contextlib import contextmanager, redirect_stderr, redirect_stdout
 from pathlib import Path
 from typing import NamedTuple
 
@@ -46,9 +47,27 @@ def run(*argv) -> Result:
 
     out, err = (io.TextIOWrapper(io.BytesIO(), encoding="utf-8", write_through=True)
                 for _ in range(2))
-    with redirect_stdout(out), redirect_stderr(err):
+    with redirect_stdout(out), redirect_stderr(err), _warnings_as_a_process_shows_them():
         code = main([str(a) for a in argv])
     return Result(code, *(s.buffer.getvalue().decode("utf-8", "replace") for s in (out, err)))
+
+
+@contextmanager
+def _warnings_as_a_process_shows_them() -> Iterator[None]:
+    """Python's own default warning filters, each warning written to ``sys.stderr``: what a
+    user of the console script would see (pytest would otherwise collect them apart)."""
+    import warnings
+
+    def show(message, category, filename, lineno, file=None, line=None) -> None:  # noqa: ANN001
+        sys.stderr.write(warnings.formatwarning(message, category, filename, lineno, line))
+
+    with warnings.catch_warnings():
+        warnings.resetwarnings()
+        warnings.filterwarnings("default", category=DeprecationWarning, module="__main__")
+        for category in (DeprecationWarning, PendingDeprecationWarning, ImportWarning, ResourceWarning):
+            warnings.filterwarnings("ignore", category=category, append=True)
+        warnings.showwarning = show
+        yield
 
 
 def console_script() -> str:
