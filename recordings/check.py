@@ -223,7 +223,7 @@ class UnsoundTracker:
     def __init__(self, *, min_run: int = DEFAULT_MIN_RUN, calibration: dict[str, Any] | None = None) -> None:
         self.min_run = min_run
         self.rails = adc_rails(calibration)
-        self._clear: dict[str, tuple[float, float]] = {}  # per topic: volts strictly between are off the rails
+        self._topic: dict[str, list[Any]] = {}  # per topic: the trackers, the rails' inner bounds, quiet
         from recordings.walker import SequenceTracker
 
         self._runs: dict[str, tuple[RunTracker, RunTracker]] = {}
@@ -233,8 +233,9 @@ class UnsoundTracker:
         self._names: dict[str, Any] = {}
 
     def set_calibration(self, calibration: dict[str, Any] | None) -> None:
-        self.rails = adc_rails(calibration)
-        self._clear = {}
+        self.rails = rails = adc_rails(calibration)
+        for topic, st in self._topic.items():  # the new rails' bounds
+            st[2], st[3] = rails[topic].low_V + rails[topic].tol_V, rails[topic].high_V - rails[topic].tol_V
 
     def feed(self, topic: str, block: Any, channel_names: Any = ()) -> list[UnsoundSpan]:
         """One ``SampleBlock`` of ``topic``; ``channel_names`` label the columns."""
@@ -246,28 +247,28 @@ class UnsoundTracker:
         jump = self.last_jump = self.sequences.feed(topic, block.sequence, t0, n, per)
         if jump is not None and jump.kind == "gap":
             out.append(UnsoundSpan("gap", topic, "", jump.t_from_ns, t0, jump.n))
-        runs = self._runs.get(topic)
-        if runs is None:
-            runs = self._runs[topic] = (RunTracker(block.n_channels), RunTracker(block.n_channels))
-        clear = self._clear.get(topic)
-        if clear is None:
+        st = self._topic.get(topic)
+        if st is None:
             rails = self.rails[topic]
-            clear = self._clear[topic] = (rails.low_V + rails.tol_V, rails.high_V - rails.tol_V)
-        if n and _MIN_OF(volts, None) > clear[0] and _MAX_OF(volts, None) < clear[1]:
+            sat, bad = self._runs[topic] = (RunTracker(block.n_channels), RunTracker(block.n_channels))
+            # the trackers, the volts strictly between which are off the rails, nothing open
+            st = self._topic[topic] = [sat, bad, rails.low_V + rails.tol_V, rails.high_V - rails.tol_V, True]
+        sat, bad, low, high, quiet = st
+        if n and _MIN_OF(volts, None) > low and _MAX_OF(volts, None) < high:
             # the common case: every sample finite (NaN fails the comparisons) and off the rails
-            sat, bad = runs
             end = t0 + n * per
-            if sat._end_ns == t0 and bad._end_ns == t0 and not sat._open and not bad._open:
+            if quiet and sat._end_ns == t0 and bad._end_ns == t0:
                 sat._end_ns = bad._end_ns = end  # continuing, nothing open: nothing can close
                 return out
             self._spans(topic, "saturated", sat.feed_clean(t0, end), out)
             self._spans(topic, "non_finite", bad.feed_clean(t0, end), out)
+            st[4] = True
             return out
         finite = np.isfinite(volts)
         times = block.times_ns()
-        self._spans(topic, "saturated", runs[0].feed(self.rails[topic].mask(volts) & finite, times, per),
-                    out)
-        self._spans(topic, "non_finite", runs[1].feed(~finite, times, per), out)
+        self._spans(topic, "saturated", sat.feed(self.rails[topic].mask(volts) & finite, times, per), out)
+        self._spans(topic, "non_finite", bad.feed(~finite, times, per), out)
+        st[4] = not sat._open and not bad._open
         return out
 
     def close(self) -> list[UnsoundSpan]:
