@@ -14,7 +14,9 @@ Usage::
    And identify against the floor of its own file: a fresh ``python -c`` that does, in one thread,
    only what no reader of the file can skip while it vouches for it: one CRC-32 over the data
    section (the check identify makes when the data CRC matches) and decompressing every chunk
-   (nothing parsed). Goal: ratio <= 1.5.
+   (nothing parsed). Goal: ratio <= 1.5. Printed as the best of each, and as the median of
+   each round's pair (the floor run just before identify): on a machine whose speed drifts
+   within seconds, the pairs compare the two at the same speed.
 3. Memory: peak RSS (``resource.getrusage(RUSAGE_CHILDREN)`` of one child process) of identify
    on the 1-hour recording and on a ~10-hour one (``--hold-s 1050``: 38460 s). Goal: ratio <= 1.2.
 
@@ -124,11 +126,12 @@ def main() -> int:
     iterate = [sys.executable, "-c", ITERATE, str(one)]
     floor = [sys.executable, "-c", FLOOR, str(one)]
     t_iter, t_ident, t_fast, t_floor = [], [], [], []
-    for _ in range(args.repeats):
-        t_iter.append(wall(iterate))
-        t_ident.append(wall(identify))
-        t_fast.append(wall(identify_fast))
+    for _ in range(args.repeats):  # the floor just before identify: a pair in each round
         t_floor.append(wall(floor))
+        t_ident.append(wall(identify))
+        t_iter.append(wall(iterate))
+        t_fast.append(wall(identify_fast))
+    paired = sorted(i / f for i, f in zip(t_ident, t_floor))
     result: dict[str, object] = {
         "rate_Hz": args.rate,
         "hold_s": args.hold_s,
@@ -141,6 +144,7 @@ def main() -> int:
         "goal_ratio": 2.5,
         "floor_decompress_crc_s": round(min(t_floor), 3),
         "ratio_identify_over_floor": round(min(t_ident) / min(t_floor), 2),
+        "ratio_identify_over_floor_median_of_pairs": round(paired[len(paired) // 2], 2),
         "goal_floor_ratio": 1.5,
         "identify_no_crc_s": round(min(t_fast), 3),
         "ratio_crc_over_no_crc": round(min(t_ident) / min(t_fast), 3),
