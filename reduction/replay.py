@@ -143,6 +143,8 @@ class _Replayer:
         # fast path: bin means of whole, bin-aligned blocks, computed as the blocks arrive
         self.binned: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
         self.binned_rows = 0
+        self._bin_edges: dict[int, np.ndarray] = {}  # bins per block -> each bin's start offset, ns
+        self._steps: dict[tuple[int, int], np.ndarray] = {}  # (period, n) -> sample offsets, ns
         self.binned_slot = -1
         self.row_counter = 0
         self.scene_step: int | None = None
@@ -267,7 +269,13 @@ class _Replayer:
         """Move pending blocks whose reference is known into the output batch, in time order."""
         while self.pending:
             seq, t0, period, v_isl, v_lc = self.pending[0]
-            t = t0 + period * np.arange(v_isl.shape[0], dtype=np.int64)
+            n = v_isl.shape[0]
+            steps = self._steps.get((period, n))
+            if steps is None:
+                steps = period * np.arange(n, dtype=np.int64)
+                if len(self._steps) < 16:  # the few block shapes a recording repeats
+                    self._steps[(period, n)] = steps
+            t = t0 + steps
             k_ends = self.slot_index(np.array([t[0], t[-1]]))
             if k_ends[0] == k_ends[1]:  # the usual case: the whole block in one series
                 slot = self._slot_for(int(k_ends[0]))
@@ -320,9 +328,15 @@ class _Replayer:
             return False
         m = n // per
         inv = 1.0 / per
-        t = (rel0 + period * (per - 1) / 2 + self.bin_ns * np.arange(m, dtype=np.float64)) / NS_PER_S
-        self.binned.append((t, v_isl.reshape(m, per, -1).sum(axis=1) * inv,
-                            v_lc.reshape(m, per, -1).sum(axis=1) * inv))
+        edges = self._bin_edges.get(m)
+        if edges is None:
+            edges = self.bin_ns * np.arange(m, dtype=np.float64)
+            if len(self._bin_edges) < 16:
+                self._bin_edges[m] = edges
+        t = (rel0 + period * (per - 1) / 2 + edges) / NS_PER_S
+        # each bin's sum over its samples (einsum: the same sums as .sum(axis=1), cheaper)
+        self.binned.append((t, np.einsum("ijk->ik", v_isl.reshape(m, per, -1)) * inv,
+                            np.einsum("ijk->ik", v_lc.reshape(m, per, -1)) * inv))
         self.binned_rows += m
         self.binned_slot = k
         self.summary.n_samples += n
