@@ -116,9 +116,9 @@ def _pose(q: np.ndarray, exaggerate: float) -> tuple[np.ndarray, np.ndarray]:
 def _log_scene(rec: Any, data: _Steps, *, timeline: str, exaggerate: float,
                sweep: tuple[str, np.ndarray] | None) -> None:
     import rerun as rr
-    from scipy.spatial.transform import Rotation
 
     from kneerig import viz
+    from kneerig.jcs import quaternion_from_rotation
 
     n = data.steps.shape[0]
     idx = [rr.TimeColumn(timeline, sequence=data.steps)]
@@ -148,7 +148,7 @@ def _log_scene(rec: Any, data: _Steps, *, timeline: str, exaggerate: float,
 
     # ---- per step: displaced tibia ---------------------------------------------------------
     R, t = _pose(data.q, exaggerate)
-    quat = Rotation.from_matrix(R).as_quat()  # (x, y, z, w)
+    quat = quaternion_from_rotation(R)  # (x, y, z, w)
     rec.send_columns("knee/tibia", indexes=idx,
                      columns=rr.Transform3D.columns(translation=t, quaternion=quat))
 

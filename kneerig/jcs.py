@@ -184,6 +184,35 @@ def rotation_from_rotvec(theta: np.ndarray) -> np.ndarray:
     return R.reshape(*theta.shape[:-1], 3, 3)
 
 
+def quaternion_from_rotation(R: np.ndarray) -> np.ndarray:
+    """Unit quaternions ``(..., 4)`` as ``(x, y, z, w)`` of rotation matrices ``R`` ``(..., 3, 3)``
+    (what rerun's transforms take): scipy's ``Rotation.from_matrix(R).as_quat()`` method for a
+    rotation matrix (from the largest of the trace and the diagonal, so no division by a small
+    number), without importing scipy.spatial. ``q`` and ``-q`` are the same rotation."""
+    R = np.asarray(R, dtype=float)
+    flat = R.reshape(-1, 3, 3)
+    diag = np.stack([flat[:, 0, 0], flat[:, 1, 1], flat[:, 2, 2]], axis=-1)
+    trace = diag.sum(axis=-1)
+    choice = np.argmax(np.concatenate([diag, trace[:, None]], axis=-1), axis=-1)
+    q = np.empty((flat.shape[0], 4))
+    by_trace = choice == 3
+    m = flat[by_trace]
+    q[by_trace] = np.stack([m[:, 2, 1] - m[:, 1, 2], m[:, 0, 2] - m[:, 2, 0],
+                            m[:, 1, 0] - m[:, 0, 1], 1.0 + trace[by_trace]], axis=-1)
+    for i in range(3):
+        rows = choice == i
+        if not rows.any():
+            continue
+        j, k = (i + 1) % 3, (i + 2) % 3
+        m = flat[rows]
+        q[rows, i] = 1.0 - trace[rows] + 2.0 * m[:, i, i]
+        q[rows, j] = m[:, j, i] + m[:, i, j]
+        q[rows, k] = m[:, k, i] + m[:, i, k]
+        q[rows, 3] = m[:, k, j] - m[:, j, k]
+    q /= np.linalg.norm(q, axis=-1, keepdims=True)
+    return q.reshape(*R.shape[:-2], 4)
+
+
 def pose_from_q(q: np.ndarray) -> np.ndarray:
     """The pose ``T = [[expm([theta]x), u], [0, 1]]`` ``(..., 4, 4)`` of kneerig's ``q``
     ``(..., 6)`` (mm, rotation vector in rad): the one conversion of every stage (the simulator,
@@ -221,6 +250,7 @@ def jcs_to_report(jcs: np.ndarray) -> np.ndarray:
 
 __all__ = [
     "one_side",
+    "quaternion_from_rotation",
     "JCS_NAMES",
     "JCS_UNITS_INTERNAL",
     "JCS_REPORT_NAMES",

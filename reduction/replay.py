@@ -75,6 +75,7 @@ import numpy as np
 
 from kneerig.conventions import DEG_PER_RAD, NS_PER_S, WRENCH_NAMES
 from kneerig.errors import BadInputError, RecordingError
+from kneerig.jcs import quaternion_from_rotation
 from kneerig.options import default_of
 from reduction.options import ReplayOptions
 from reduction.replay_summary import ReplaySummary
@@ -111,13 +112,6 @@ class _Slot:
     first_load_ns: int | None = None
     v_eq: np.ndarray | None = None
     T_eq: np.ndarray | None = None
-
-
-def _quat_xyzw(R: np.ndarray) -> np.ndarray:
-    """Unit quaternions ``(m, 4)`` (x, y, z, w) of rotation matrices ``(m, 3, 3)``."""
-    from scipy.spatial.transform import Rotation
-
-    return Rotation.from_matrix(R).as_quat()
 
 
 class _Replayer:
@@ -478,7 +472,7 @@ class _Replayer:
         rec = self.rec
         rec.send_columns("rig/tibia", indexes=index,
                          columns=rr.Transform3D.columns(translation=T[:, :3, 3],
-                                                        quaternion=_quat_xyzw(T[:, :3, :3])))
+                                                        quaternion=quaternion_from_rotation(T[:, :3, :3])))
         pts32 = pts.astype(np.float32)
         rec.send_columns("rig/isl/linkage", indexes=index,
                          columns=rr.LineStrips3D.columns(strips=pts32).partition(np.ones(m, dtype=np.int32)))

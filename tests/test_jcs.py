@@ -196,3 +196,19 @@ def test_rotation_from_rotvec_has_scipys_bits(scale):
     assert np.array_equal(R, Rotation.from_rotvec(theta).as_matrix())
     np.testing.assert_allclose(R @ np.swapaxes(R, -1, -2), np.broadcast_to(np.eye(3), R.shape), atol=1e-14)
     assert rotation_from_rotvec(theta.reshape(50, 100, 3)).shape == (50, 100, 3, 3)
+
+
+def test_quaternion_from_rotation_is_scipys_up_to_sign():
+    # scipy's Rotation (independent of kneerig) on random rotations and on each branch of the
+    # method: the trace largest (identity), and each diagonal entry largest (half turns)
+    from kneerig.jcs import quaternion_from_rotation
+
+    R = np.concatenate([Rotation.random(500, random_state=7).as_matrix(), np.eye(3)[None],
+                        np.diag([1.0, -1.0, -1.0])[None], np.diag([-1.0, 1.0, -1.0])[None],
+                        np.diag([-1.0, -1.0, 1.0])[None]])
+    q = quaternion_from_rotation(R)
+    want = Rotation.from_matrix(R).as_quat()
+    same = np.minimum(np.abs(q - want).max(axis=1), np.abs(q + want).max(axis=1))
+    assert same.max() < 1e-12
+    assert np.allclose(np.linalg.norm(q, axis=1), 1.0, atol=1e-12)
+    assert quaternion_from_rotation(R.reshape(2, 252, 3, 3)).shape == (2, 252, 4)
