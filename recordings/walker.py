@@ -52,6 +52,28 @@ _HEAD = struct.Struct("<BQ")
 _U64 = struct.Struct("<Q")
 _MSG_HEAD = struct.Struct("<HIQQ")  # channel_id, sequence, log_time, publish_time
 _MAX_CHUNK_UNCOMPRESSED = 1 << 30  # refuse to inflate a chunk claiming more (damage)
+_RELEASE_STEP = 1 << 22  # a pass over the mapping lets go of its pages behind it in these steps
+
+
+def _release(mm: Any, start: int, end: int) -> None:
+    """Unmap this process's pages of ``mm[start:end]`` (whole pages inside it): they stay in the
+    page cache, and a later read maps them again. A pass that releases what it has read keeps
+    its resident memory bounded instead of growing to the file's size."""
+    if mm is None or not hasattr(mm, "madvise") or not hasattr(mmap, "MADV_DONTNEED"):
+        return
+    page = mmap.PAGESIZE
+    a, b = -(-start // page) * page, end // page * page
+    if b > a:
+        mm.madvise(mmap.MADV_DONTNEED, a, b - a)
+
+
+def _crc_of(mm: Any, end: int) -> int:
+    """CRC-32 of ``mm[:end]``, letting go of the pages behind it."""
+    crc, view = 0, memoryview(mm)
+    for at in range(0, end, _RELEASE_STEP):
+        crc = zlib.crc32(view[at:min(end, at + _RELEASE_STEP)], crc)
+        _release(mm, at, min(end, at + _RELEASE_STEP))
+    return crc
 
 KNOWN_OPS = frozenset(int(o) for o in Opcode)
 DATA_OPS = frozenset({Opcode.SCHEMA, Opcode.CHANNEL, Opcode.MESSAGE, Opcode.CHUNK, Opcode.METADATA,
@@ -559,11 +581,17 @@ class OpenedRecording:
         return f"OpenedRecording({self.path!r})"
 
     def sha256(self) -> str:
-        """SHA-256 (hex) of the file's bytes, from the mapping."""
+        """SHA-256 (hex) of the file's bytes, from the mapping (its pages let go of behind it)."""
         if self._sha256 is None:
             import hashlib
 
-            self._sha256 = hashlib.sha256(self.mm if self.mm is not None else b"").hexdigest()
+            h = hashlib.sha256()
+            if self.mm is not None:
+                view = memoryview(self.mm)
+                for at in range(0, self.size, _RELEASE_STEP):
+                    h.update(view[at:at + _RELEASE_STEP])
+                    _release(self.mm, at, at + _RELEASE_STEP)
+            self._sha256 = h.hexdigest()
         return self._sha256
 
     def close(self) -> None:
@@ -708,9 +736,10 @@ def _walk(mm: Any, size: int, state: WalkState, validate_crcs: bool, policy: str
         inflater.prime(pos)  # the first chunks decompress while the data CRC is computed
         (stored,) = struct.unpack_from("<I", mm, pre_at + 9)
         if stored:
-            pre_crc = zlib.crc32(memoryview(mm)[:pre_at])
+            pre_crc = _crc_of(mm, pre_at)
     per_chunk = validate_crcs and not (pre_crc is not None and pre_crc == stored)
     inflater.validate_crc = per_chunk
+    released = 0  # the pages before this offset have been let go of (:func:`_release`)
     last_chunk_damage: Damage | None = None
     last_index: dict[int, list[int]] | None = None  # of the last intact chunk
     data_damage_in_section = False
@@ -803,7 +832,7 @@ def _walk(mm: Any, size: int, state: WalkState, validate_crcs: bool, policy: str
                     (state.data_crc_stored,) = struct.unpack_from("<I", body, 0)
                 crc = None
                 if crc_ok and validate_crcs:
-                    crc = pre_crc if pos == pre_at else zlib.crc32(memoryview(mm)[:pos])
+                    crc = pre_crc if pos == pre_at else _crc_of(mm, pos)
                 state.data_crc_computed = crc
                 if (validate_crcs and state.data_crc_stored and crc is not None
                         and crc != state.data_crc_stored):
@@ -851,6 +880,9 @@ def _walk(mm: Any, size: int, state: WalkState, validate_crcs: bool, policy: str
             if stop_here():
                 return
         pos = end
+        if pos - released >= _RELEASE_STEP:
+            _release(mm, released, pos)
+            released = pos
     if not state.has_footer and state.cut_off_at is None:
         state.cut_off_at = size  # ends at a record boundary: cut off, nothing partial
 
