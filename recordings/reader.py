@@ -283,6 +283,15 @@ class RecordingReader:
         if self.strict and self.report.truncated:
             raise DamagedRecordingError(f"{self.path}: {self.report.problem}")
 
+    def summary_counts(self) -> dict[str, int] | None:
+        """``{topic: messages}`` from the summary the walk read first (a valid one), else None:
+        a reader can size its arrays once it has been given its first item."""
+        stats, channels = self.walk.statistics, self.walk.summary_channels
+        if stats is None:
+            return None
+        return {channels[cid].topic: int(n) for cid, n in stats.channel_message_counts.items()
+                if cid in channels}
+
     def _content_failed(self, problem: str) -> None:
         self._sync()
         self.report.problem = problem

@@ -239,25 +239,30 @@ def _session_start_ns(session: dict[str, Any] | None, history_t_s: np.ndarray) -
 # growing history buffer
 # --------------------------------------------------------------------------------------------
 class _History:
-    """Append-only (n, 13) float64 rows: t_mid_s, v_isl (6), v_lc (6); amortized growth."""
+    """Append-only block means: ``t`` (n,) mid times in s, ``isl`` and ``lc`` (n, 6) volts;
+    amortized growth, each array its own (the result's arrays are views, not copies)."""
 
     def __init__(self) -> None:
-        self._buf = np.empty((1024, 13))
+        self.t, self.isl, self.lc = np.empty(1024), np.empty((1024, 6)), np.empty((1024, 6))
         self._n = 0
 
-    def new_row(self) -> np.ndarray:
-        """The next row, ``(13,)``, a view for the caller to fill."""
-        if self._n == self._buf.shape[0]:
-            new = np.empty((self._buf.shape[0] * 2, 13))
-            new[: self._n] = self._buf[: self._n]
-            self._buf = new
-        row = self._buf[self._n]
-        self._n += 1
-        return row
+    def reserve(self, rows: int) -> None:
+        """Room for ``rows`` rows in all (a count from the recording's summary), before any."""
+        if self._n == 0 and rows > self.t.shape[0]:
+            self.t, self.isl, self.lc = np.empty(rows), np.empty((rows, 6)), np.empty((rows, 6))
+
+    def next(self) -> int:
+        """The index of the next row (the caller fills ``t``, ``isl`` and ``lc`` there)."""
+        n = self._n
+        if n == self.t.shape[0]:
+            self.t, self.isl, self.lc = (np.concatenate([a, np.empty_like(a)])
+                                         for a in (self.t, self.isl, self.lc))
+        self._n = n + 1
+        return n
 
     def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        b = self._buf[: self._n]
-        return b[:, 0].copy(), b[:, 1:7].copy(), b[:, 7:13].copy()
+        n = self._n
+        return self.t[:n], self.isl[:n], self.lc[:n]
 
 
 # --------------------------------------------------------------------------------------------
@@ -383,12 +388,17 @@ class _Pass:
         damage_spans: list[tuple[Any, int, int]] = []  # (Damage, t_before_ns, t_after_ns)
         max_block_ns = 0
         unsound, pairer, n_blocks = self.unsound, self.pairer, self.n_blocks
+        sized = False
         for item in reader:
             if len(damage) != n_damage:  # the walker skipped something just before this item
                 open_damage += [(d, data_end_ns) for d in damage[n_damage:] if _skipped(d)]
                 n_damage = len(damage)
             if type(item) is tuple:
                 topic, block = item
+                if not sized:  # the summary was read before the first item: one pair per block
+                    sized = True
+                    counts = reader.summary_counts() or {}
+                    self.history.reserve(min(counts.get(rf.TOPIC_ISL, 0), counts.get(rf.TOPIC_LOADCELL, 0)))
                 if open_damage:
                     damage_spans += [(d, before, block.t0_ns) for d, before in open_damage]
                     open_damage = []
@@ -425,12 +435,14 @@ class _Pass:
         period = b_isl.period_ns
         if self.pair_seq.feed("pairs", seq, t0, n, period) is not None:
             self.gaps += 1
-        row = self.history.new_row()  # filled in place: the mid time, then the block means
-        row[0] = (t0 + period * (n - 1) / 2.0) / NS_PER_S
-        column_sums(v_isl, row[1:7])
-        column_sums(v_lc, row[7:13])
-        tail = row[1:]
-        tail /= n
+        h = self.history
+        i = h.next()  # filled in place: the mid time, then the block means
+        h.t[i] = (t0 + period * (n - 1) / 2.0) / NS_PER_S
+        mean_isl, mean_lc = h.isl[i], h.lc[i]
+        column_sums(v_isl, mean_isl)
+        column_sums(v_lc, mean_lc)
+        mean_isl /= n
+        mean_lc /= n
         self.last_t_ns = t0 + period * n
         self.recent.add(seq, t0, period, v_isl, v_lc)
 
