@@ -345,8 +345,8 @@ class _Inflater:
     zstd and ``zlib.crc32`` release the GIL, so while the walk parses the records of one
     chunk (Python, under the GIL) the next ones decompress on the other core. The walk reads the
     chunk headers ahead (:func:`chunk_head`, cheap) and hands the thread only the compressed
-    bytes: between two chunks the thread needs the GIL once, to hand one over and take the
-    next, so it does not wait on the walk's Python. A header it cannot follow (damage, a
+    bytes: between two chunks the thread needs the GIL once (to hand one over and take the
+    next), so it waits on the walk's Python at most once a chunk. A header it cannot follow (damage, a
     cut-off end) stops the look-ahead, and the walk inflates what it meets there itself, as
     it does any chunk that is not zstd or that fails on the thread (its error is the walk's
     own call's). At most ``ahead`` chunks are in flight (bounded memory; more, once, while the
@@ -388,8 +388,8 @@ class _Inflater:
 
     def prime(self, pos: int, *, ahead: int = 32) -> None:
         """Start decompressing up to ``ahead`` chunks from the record at ``pos`` before the walk
-        gets there (while it computes the data CRC, on the same thread); their CRCs are
-        checked when taken, if still needed."""
+        gets there (while the walk computes the data CRC on its own thread); their CRCs are
+        checked when taken, if the data CRC does not vouch for them."""
         self._scan = pos
         usual, self._ahead = self._ahead, max(ahead, self._ahead)
         try:
