@@ -198,17 +198,6 @@ def compute_q_f(
     return q, f
 
 
-def compute_mean_pose(v_isl: np.ndarray, isl: ISLCalibration) -> np.ndarray:
-    """Mean pose ``(4, 4)`` of samples ``(n_time, 6)``: mean translation, chordal-mean rotation."""
-    from scipy.spatial.transform import Rotation
-
-    T = compute_femur_tibia(v_isl, isl)
-    out = np.eye(4)
-    out[:3, :3] = Rotation.from_matrix(T[:, :3, :3]).mean().as_matrix()
-    out[:3, 3] = T[:, :3, 3].mean(axis=0)
-    return out
-
-
 __all__ = [
     "CALIBRATION_FORMAT",
     "LoadCellCalibration",
@@ -218,5 +207,4 @@ __all__ = [
     "compute_femur_tibia",
     "compute_loadcell_wrench",
     "compute_q_f",
-    "compute_mean_pose",
 ]
