@@ -97,11 +97,12 @@ def matrix_figure(M: Any, *, rows: Sequence[str], cols: Sequence[str], title: st
     ax.set_xticks(range(len(cols)), labels=list(cols), rotation=30, ha="right")
     ax.set_yticks(range(len(rows)), labels=list(rows))
     ax.set_title(title, fontsize=11)
+    # how far each cell's colour is from the scale's middle (one call of the norm for all)
+    shade = np.where(np.isfinite(M), np.abs(np.asarray(norm(np.where(np.isfinite(M), M, 0.0))) - 0.5), 0.0)
     for i in range(M.shape[0]):
         for j in range(M.shape[1]):
-            shade = abs(float(norm(M[i, j])) - 0.5) if np.isfinite(M[i, j]) else 0.0
             ax.text(j, i, _cell_text(M[i, j]), ha="center", va="center", fontsize=8,
-                    color="white" if shade > 0.35 else "black")
+                    color="white" if shade[i, j] > 0.35 else "black")
     ticks = None
     if log:  # a tick every second decade, and 0 (matplotlib's own ticks overlap near 0)
         top = int(np.floor(np.log10(vmax)))
