@@ -90,7 +90,9 @@ def read_session(path: str | os.PathLike[str]) -> dict[str, Any] | None:
     from recordings import recording_format as rf
     from recordings.reader import RecordingReader
 
-    reader = RecordingReader(path, skip_undecodable=True)
+    # CRCs unchecked: only the first records are read (checking would mean one CRC over the
+    # whole data section first), and the pass that reduces the file checks every byte
+    reader = RecordingReader(path, skip_undecodable=True, validate_crcs=False)
     it = iter(reader)
     try:
         for item in it:
