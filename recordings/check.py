@@ -226,7 +226,6 @@ class UnsoundTracker:
         self._topic: dict[str, list[Any]] = {}  # per topic: the trackers, the rails' inner bounds, quiet
         from recordings.walker import SequenceTracker
 
-        self._runs: dict[str, tuple[RunTracker, RunTracker]] = {}
         self.sequences = SequenceTracker()  # the one block-sequence tracker (gaps, order)
         self.last_jump: Any = None  # the SequenceJump of the last block fed (None: in order)
         self._period: dict[str, int] = {}
@@ -250,7 +249,7 @@ class UnsoundTracker:
         st = self._topic.get(topic)
         if st is None:
             rails = self.rails[topic]
-            sat, bad = self._runs[topic] = (RunTracker(block.n_channels), RunTracker(block.n_channels))
+            sat, bad = RunTracker(block.n_channels), RunTracker(block.n_channels)
             # the trackers, the volts strictly between which are off the rails, nothing open
             st = self._topic[topic] = [sat, bad, rails.low_V + rails.tol_V, rails.high_V - rails.tol_V, True]
         sat, bad, low, high, quiet = st
@@ -274,7 +273,7 @@ class UnsoundTracker:
     def close(self) -> list[UnsoundSpan]:
         """The runs still open at the end of the pass."""
         out: list[UnsoundSpan] = []
-        for topic, (sat, bad) in self._runs.items():
+        for topic, (sat, bad, *_bounds) in self._topic.items():
             self._spans(topic, "saturated", sat.close(), out)
             self._spans(topic, "non_finite", bad.close(), out)
         return out
