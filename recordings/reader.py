@@ -42,7 +42,7 @@ from mcap.opcode import Opcode
 from recordings import recording_format as rf
 from recordings.walker import (DAMAGE_POLICIES, Damage, SequenceTracker, TopicSequence, WalkState,
                                 classify, open_recording_file, walk_records)
-from kneerig.errors import DamagedRecordingError, RecordingError
+from kneerig.errors import DamagedRecordingError, KneerigError, RecordingError
 
 KNEERIG_TOPICS = (rf.TOPIC_ISL, rf.TOPIC_LOADCELL, rf.TOPIC_EVENTS)
 
@@ -283,14 +283,17 @@ class RecordingReader:
         if self.strict and self.report.truncated:
             raise DamagedRecordingError(f"{self.path}: {self.report.problem}")
 
-    def summary_counts(self) -> dict[str, int] | None:
-        """``{topic: messages}`` from the summary the walk read first (a valid one), else None:
-        a reader can size its arrays once it has been given its first item."""
+    def summary_counts(self) -> tuple[dict[str, int], int, int] | None:
+        """``({topic: messages}, first log time ns, last log time ns)`` from the summary the walk
+        reads first (a valid one), else None (cut off, damaged): known once the reader has given
+        its first item, so a reader of the file sizes its arrays from it without a second
+        reading of the file."""
         stats, channels = self.walk.statistics, self.walk.summary_channels
         if stats is None:
             return None
-        return {channels[cid].topic: int(n) for cid, n in stats.channel_message_counts.items()
-                if cid in channels}
+        counts = {channels[cid].topic: int(n) for cid, n in stats.channel_message_counts.items()
+                  if cid in channels}
+        return counts, int(stats.message_start_time), int(stats.message_end_time)
 
     def _content_failed(self, problem: str) -> None:
         self._sync()
@@ -479,22 +482,18 @@ def read_all_samples(path: str | os.PathLike[str], topic: str
 # filling preallocated arrays (bounded peak memory for whole-recording frames)
 # --------------------------------------------------------------------------------------------
 def sample_message_counts(path: str | os.PathLike[str]) -> tuple[dict[str, int], int, int] | None:
-    """``({topic: messages}, first log time ns, last log time ns)`` from the file's summary
-    (one seek to the footer), or None when the file has no valid summary (cut off, damaged):
-    callers then grow their arrays as they go."""
-    from mcap.reader import make_reader
-
+    """:meth:`RecordingReader.summary_counts` of the file at ``path``, read up to its first
+    record: ``({topic: messages}, first log time ns, last log time ns)``, or None when the file
+    has no valid summary (cut off, damaged): callers then grow their arrays as they go."""
+    reader = RecordingReader(path, validate_crcs=False, skip_undecodable=True)
+    it = iter(reader)
     try:
-        with open(path, "rb") as fh:
-            summary = make_reader(fh).get_summary()
-        if summary is None or summary.statistics is None:
-            return None
-        stats = summary.statistics
-        counts = {summary.channels[cid].topic: int(n) for cid, n in stats.channel_message_counts.items()
-                  if cid in summary.channels}
-        return counts, int(stats.message_start_time), int(stats.message_end_time)
-    except Exception:  # noqa: BLE001 - any summary that does not parse: no estimate
+        next(it, None)
+    except (KneerigError, OSError):
         return None
+    finally:
+        it.close()
+    return reader.summary_counts()
 
 
 class SampleBuffer:
@@ -565,7 +564,6 @@ def read_samples(path: str | os.PathLike[str], topic: str, *, start_ns: int, lo_
     stored as ``dtype`` in arrays filled in place (:class:`SampleBuffer`), so the peak memory is
     about the result's. Undecodable content is skipped and counted in ``report``.
     """
-    counts = sample_message_counts(path)
     reader = RecordingReader(path, validate_crcs=validate_crcs, skip_undecodable=True)
     buf: SampleBuffer | None = None
     it = iter(reader)
@@ -580,7 +578,7 @@ def read_samples(path: str | os.PathLike[str], topic: str, *, start_ns: int, lo_
             i0 = 0 if lo_ns is None else int(np.searchsorted(t, lo_ns, side="left"))
             i1 = t.shape[0] if hi_ns is None else int(np.searchsorted(t, hi_ns, side="left"))
             if buf is None:
-                buf = SampleBuffer(sample_capacity(counts, topic, block_samples=block.n_samples,
+                buf = SampleBuffer(sample_capacity(reader.summary_counts(), topic, block_samples=block.n_samples,
                                                    period_ns=max(1, block.period_ns), lo_ns=lo_ns,
                                                    hi_ns=hi_ns), block.volts.shape[1], dtype=dtype)
             if i1 <= i0:

@@ -29,7 +29,7 @@ import numpy as np
 from kneerig.conventions import DEG_PER_RAD, DOF_REPORT_NAMES, NS_PER_S, WRENCH_NAMES, WRENCH_REPORT_NAMES
 from kneerig.errors import BadInputError, RecordingError
 from recordings import recording_format as rf
-from recordings.reader import ReadReport, RecordingReader, SampleBuffer, sample_capacity, sample_message_counts
+from recordings.reader import ReadReport, RecordingReader, SampleBuffer, sample_capacity
 from recordings.walker import BlockPairer
 
 BATCH_SAMPLES = 20_000
@@ -294,7 +294,6 @@ def motion_frame(path: str, calibration_doc: dict[str, Any], scan: ReferenceScan
         if len(spans) == 1 and spans[0] is not None:
             hi = spans[0] if hi is None else min(hi, spans[0])
     scale = np.array([1.0, 1.0, 1.0, DEG_PER_RAD, DEG_PER_RAD, DEG_PER_RAD])
-    counts = sample_message_counts(path)
     buf: SampleBuffer | None = None
     bins = None if bin_ns is None else _Bins(bin_ns)
     batch: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
@@ -366,7 +365,8 @@ def motion_frame(path: str, calibration_doc: dict[str, Any], scan: ReferenceScan
                 if not sel.all():
                     t, kk, v_isl, v_lc = t[sel], kk[sel], v_isl[sel], v_lc[sel]
             if buf is None and bins is None:
-                buf = SampleBuffer(sample_capacity(counts, rf.TOPIC_ISL, block_samples=b_isl.n_samples,
+                buf = SampleBuffer(sample_capacity(reader.summary_counts(), rf.TOPIC_ISL,
+                                                   block_samples=b_isl.n_samples,
                                                    period_ns=max(1, b_isl.period_ns), lo_ns=lo, hi_ns=hi),
                                    12, dtype=dtype, codes=True)
             batch.append((t, v_isl, v_lc, kk))

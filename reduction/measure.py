@@ -397,7 +397,7 @@ class _Pass:
                 topic, block = item
                 if not sized:  # the summary was read before the first item: one pair per block
                     sized = True
-                    counts = reader.summary_counts() or {}
+                    counts = (reader.summary_counts() or ({},))[0]
                     self.history.reserve(min(counts.get(rf.TOPIC_ISL, 0), counts.get(rf.TOPIC_LOADCELL, 0)))
                 if open_damage:
                     damage_spans += [(d, before, block.t0_ns) for d, before in open_damage]
