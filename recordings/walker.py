@@ -278,12 +278,14 @@ def inflate_chunk(body: bytes | memoryview, *, validate_crc: bool = True
     return data, head
 
 
-def _check_inflated(data: bytes, head: dict[str, Any], usize: int, validate_crc: bool) -> None:
+def _check_inflated(data: bytes, head: dict[str, Any], usize: int, validate_crc: bool,
+                    computed: int | None = None) -> None:
+    """The inflated size, and the CRC (``computed``, if it was already) when it is checked."""
     if len(data) != usize:
         raise ValueError(f"chunk inflates to {len(data)} bytes, header says {usize}")
     crc = head["crc"]
     if validate_crc and crc != 0:
-        got = zlib.crc32(data)
+        got = computed if computed is not None else zlib.crc32(data)
         if got != crc:
             raise _CRCError(f"chunk CRC mismatch (stored {crc:#010x}, computed {got:#010x})")
 
@@ -375,10 +377,8 @@ class _Inflater:
             _, head, usize = pending.popleft()
             data = self._done.get()
             self._fill()
-            ok = isinstance(data, tuple) and len(data[0]) == usize
-            if ok and self.validate_crc and head["crc"] != 0:  # (a primed job had no CRC asked)
-                ok = (data[1] if data[1] is not None else zlib.crc32(data[0])) == head["crc"]
-            if ok:
+            if isinstance(data, tuple):  # (a primed job had no CRC asked: computed here if due)
+                _check_inflated(data[0], head, usize, self.validate_crc, data[1])
                 return data[0], head
             return inflate_chunk(body, validate_crc=self.validate_crc)  # its own words for it
         self._drain()
