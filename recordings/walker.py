@@ -67,12 +67,20 @@ def _release(mm: Any, start: int, end: int) -> None:
         mm.madvise(mmap.MADV_DONTNEED, a, b - a)
 
 
+def _pieces(mm: Any, end: int) -> Iterator[memoryview]:
+    """``mm[:end]`` in steps, each let go of (:func:`_release`) once the caller has read it."""
+    view = memoryview(mm)
+    for at in range(0, end, _RELEASE_STEP):
+        stop = min(end, at + _RELEASE_STEP)
+        yield view[at:stop]
+        _release(mm, at, stop)
+
+
 def _crc_of(mm: Any, end: int) -> int:
     """CRC-32 of ``mm[:end]``, letting go of the pages behind it."""
-    crc, view = 0, memoryview(mm)
-    for at in range(0, end, _RELEASE_STEP):
-        crc = zlib.crc32(view[at:min(end, at + _RELEASE_STEP)], crc)
-        _release(mm, at, min(end, at + _RELEASE_STEP))
+    crc = 0
+    for piece in _pieces(mm, end):
+        crc = zlib.crc32(piece, crc)
     return crc
 
 KNOWN_OPS = frozenset(int(o) for o in Opcode)
@@ -587,10 +595,8 @@ class OpenedRecording:
 
             h = hashlib.sha256()
             if self.mm is not None:
-                view = memoryview(self.mm)
-                for at in range(0, self.size, _RELEASE_STEP):
-                    h.update(view[at:at + _RELEASE_STEP])
-                    _release(self.mm, at, at + _RELEASE_STEP)
+                for piece in _pieces(self.mm, self.size):
+                    h.update(piece)
             self._sha256 = h.hexdigest()
         return self._sha256
 
