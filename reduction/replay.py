@@ -65,6 +65,7 @@ joint positions ``(m, 8, 3)`` mm (base, joints 1..6 frames, tibial origin).
 from __future__ import annotations
 
 import math
+from bisect import bisect_right
 from collections import deque
 from itertools import chain
 from dataclasses import dataclass, field
@@ -130,14 +131,16 @@ class _Replayer:
         self.batch_samples = BATCH_ROWS
         self.summary = ReplaySummary(series_rate_Hz=series_rate_Hz)
         self.slots: list[_Slot] = [_Slot(name="(before the first series)", start_ns=None)]
+        self._starts: list[int] = []  # start_ns of slots[1:] (:meth:`add_slot`), for bisect
         self.pending: deque[tuple[int, int, int, np.ndarray, np.ndarray]] = deque()
         self.recent = RecentBlocks(keep_ns=self.baseline_ns + NS_PER_S)  # for a late first load
         self.batch: list[tuple[np.ndarray, np.ndarray, np.ndarray, int]] = []
         self.batch_n = 0
-        # fast path: bin means of whole, bin-aligned blocks, computed as the blocks arrive
-        self.binned: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+        # fast path: whole, bin-aligned blocks of one sample period, kept as they arrive
+        # ((rel0 ns, bins, v_isl, v_lc) each) and binned together by :meth:`_flush_binned`
+        self.binned: list[tuple[int, int, np.ndarray, np.ndarray]] = []
         self.binned_rows = 0
-        self._bin_edges: dict[int, np.ndarray] = {}  # bins per block -> each bin's start offset, ns
+        self.binned_period = 0  # the sample period (ns) of every block in ``binned``
         self._steps: dict[tuple[int, int], np.ndarray] = {}  # (period, n) -> sample offsets, ns
         self.binned_slot = -1
         self.row_counter = 0
@@ -162,11 +165,16 @@ class _Replayer:
         self.lc_names = names(rf.TOPIC_LOADCELL, "bridge")
 
     # ---------------------------------------------------------------------------- reference
+    def add_slot(self, slot: _Slot) -> None:
+        """A series from its ``series_start`` on (series start in time order)."""
+        self.slots.append(slot)
+        self._starts.append(int(slot.start_ns))
+
     def slot_index(self, t_ns: np.ndarray) -> np.ndarray:
-        starts = [s.start_ns for s in self.slots[1:]]
-        if not starts:
+        """The slot of each time ``t_ns``: how many series have started by then."""
+        if not self._starts:
             return np.zeros(t_ns.shape, dtype=int)
-        return np.searchsorted(np.asarray(starts, dtype=np.int64), t_ns, side="right")
+        return np.searchsorted(np.asarray(self._starts, dtype=np.int64), t_ns, side="right")
 
     def _slot_for(self, k: int) -> _Slot:
         # samples before the first series_start belong to the first series
@@ -261,22 +269,19 @@ class _Replayer:
 
     def drain(self, *, final: bool = False) -> None:
         """Move pending blocks whose reference is known into the output batch, in time order."""
+        starts = self._starts
         while self.pending:
             seq, t0, period, v_isl, v_lc = self.pending[0]
             n = v_isl.shape[0]
-            steps = self._steps.get((period, n))
-            if steps is None:
-                steps = period * np.arange(n, dtype=np.int64)
-                if len(self._steps) < 16:  # the few block shapes a recording repeats
-                    self._steps[(period, n)] = steps
-            t = t0 + steps
-            k_ends = self.slot_index(np.array([t[0], t[-1]]))
-            if k_ends[0] == k_ends[1]:  # the usual case: the whole block in one series
-                slot = self._slot_for(int(k_ends[0]))
-                if slot.T_eq is not None:
+            k0 = bisect_right(starts, t0)
+            if n and k0 == bisect_right(starts, t0 + period * (n - 1)):
+                # the usual case: the whole block in one series
+                if self._slot_for(k0).T_eq is not None:
                     self.pending.popleft()
-                    self.append(t, v_isl, v_lc, int(k_ends[0]))
+                    if not self._append_aligned(t0, period, v_isl, v_lc, k0):
+                        self.append(self._times(t0, period, n), v_isl, v_lc, k0)
                     continue
+            t = self._times(t0, period, n)
             k = self.slot_index(t)
             slots = [self._slot_for(int(x)) for x in np.unique(k)]
             if any(s.T_eq is None for s in slots):
@@ -292,58 +297,73 @@ class _Replayer:
                 sel = k == kk
                 self.append(t[sel], v_isl[sel], v_lc[sel], int(kk))
 
+    def _times(self, t0: int, period: int, n: int) -> np.ndarray:
+        """Sample times (ns) of a block: ``t0 + period * arange(n)``."""
+        steps = self._steps.get((period, n))
+        if steps is None:
+            steps = period * np.arange(n, dtype=np.int64)
+            if len(self._steps) < 16:  # the few block shapes a recording repeats
+                self._steps[(period, n)] = steps
+        return t0 + steps
+
     def append(self, t_ns: np.ndarray, v_isl: np.ndarray, v_lc: np.ndarray, k: int) -> None:
+        n = t_ns.shape[0]
+        if (n >= 2 and int(t_ns[-1] - t_ns[0]) == int(t_ns[1] - t_ns[0]) * (n - 1)
+                and self._append_aligned(int(t_ns[0]), int(t_ns[1] - t_ns[0]), v_isl, v_lc, k)):
+            return
         if (self.batch and self.batch[-1][3] != k) or (self.binned and self.binned_slot != k):
             self.flush(complete=True)  # bins never span a series_start
-        if not self.batch and self._append_binned(t_ns, v_isl, v_lc, k):
-            return
         self._flush_binned()
         self.batch.append((t_ns, v_isl, v_lc, k))
         self.batch_n += t_ns.shape[0]
         if self.batch_n >= self.batch_samples:
             self.flush(complete=False)
 
-    def _append_binned(self, t_ns: np.ndarray, v_isl: np.ndarray, v_lc: np.ndarray, k: int) -> bool:
-        """Bin a block whose samples fill whole bins starting on a bin edge; False if it does not.
-
-        The usual case (0.5 s blocks, 10 ms bins): the block's bin means are a reshape-sum, and
-        the mean time of a bin's samples is its first sample plus half the samples' span. Same
-        rows as the general path of :meth:`flush` (to rounding), without concatenating samples.
-        """
-        n = t_ns.shape[0]
-        if self.bin_ns is None or n < 2:
+    def _append_aligned(self, t0: int, period: int, v_isl: np.ndarray, v_lc: np.ndarray,
+                        k: int) -> bool:
+        """Keep a block of evenly spaced samples (``t0 + period * arange(n)`` ns) that fills
+        whole bins starting on a bin edge, for :meth:`_flush_binned`; False if it does not (or
+        raw samples of an unfinished bin are waiting in the batch)."""
+        n = v_isl.shape[0]
+        bin_ns = self.bin_ns
+        if bin_ns is None or n < 2 or self.batch or period <= 0 or bin_ns % period:
             return False
-        period = int(t_ns[1] - t_ns[0])
-        rel0 = int(t_ns[0]) - int(self.start_ns)
-        if period <= 0 or self.bin_ns % period or rel0 % self.bin_ns:
+        rel0 = t0 - int(self.start_ns)
+        per = bin_ns // period
+        if rel0 % bin_ns or n % per:
             return False
-        per = self.bin_ns // period
-        if n % per or int(t_ns[-1] - t_ns[0]) != period * (n - 1):
-            return False
+        if self.binned and (self.binned_slot != k or self.binned_period != period):
+            self._flush_binned()  # bins never span a series_start
         m = n // per
-        inv = 1.0 / per
-        edges = self._bin_edges.get(m)
-        if edges is None:
-            edges = self.bin_ns * np.arange(m, dtype=np.float64)
-            if len(self._bin_edges) < 16:
-                self._bin_edges[m] = edges
-        t = (rel0 + period * (per - 1) / 2 + edges) / NS_PER_S
-        # each bin's sum over its samples (einsum: the same sums as .sum(axis=1), cheaper)
-        self.binned.append((t, np.einsum("ijk->ik", v_isl.reshape(m, per, -1)) * inv,
-                            np.einsum("ijk->ik", v_lc.reshape(m, per, -1)) * inv))
+        self.binned.append((rel0, m, v_isl, v_lc))
         self.binned_rows += m
         self.binned_slot = k
+        self.binned_period = period
         self.summary.n_samples += n
         if self.binned_rows >= BATCH_ROWS:
             self._flush_binned()
         return True
 
     def _flush_binned(self) -> None:
+        """Log the kept aligned blocks: the bin means are one reshape-sum over all of them (each
+        block starts on a bin edge and fills whole bins, so their concatenation does too), and
+        the mean time of a bin's samples is its first sample plus half the samples' span."""
         if not self.binned:
             return
         parts, self.binned = self.binned, []
-        self.binned_rows = 0
-        t, v_isl, v_lc = (np.concatenate([p[i] for p in parts]) for i in range(3))
+        rows, self.binned_rows = self.binned_rows, 0
+        period = self.binned_period
+        per = self.bin_ns // period
+        inv = 1.0 / per
+        v_isl, v_lc = (np.concatenate([p[i] for p in parts]) if len(parts) > 1 else parts[0][i]
+                       for i in (2, 3))
+        v_isl = np.einsum("ijk->ik", v_isl.reshape(rows, per, -1)) * inv
+        v_lc = np.einsum("ijk->ik", v_lc.reshape(rows, per, -1)) * inv
+        ms = np.fromiter((p[1] for p in parts), dtype=np.int64, count=len(parts))
+        first = np.fromiter((p[0] for p in parts), dtype=np.float64, count=len(parts))
+        # each row: its block's rel0 + half the bin's span, plus its bin's offset in the block
+        within = np.arange(rows, dtype=np.int64) - np.repeat(np.cumsum(ms) - ms, ms)
+        t = (np.repeat(first + period * (per - 1) / 2, ms) + (self.bin_ns * within)) / NS_PER_S
         self.emit(t, v_isl, v_lc, self._slot_for(self.binned_slot))
 
     # ---------------------------------------------------------------------------- output
@@ -513,7 +533,7 @@ class _Replayer:
         level = "WARN" if ev.kind == "session_end" and ev.status not in ("", "completed") else "INFO"
         rec.log("events", rr.TextLog(f"t = {t:.3f} s: " + ", ".join(parts), level=level))
         if ev.kind == "series_start":
-            self.slots.append(_Slot(name=ev.series or f"series {len(self.slots)}", start_ns=ev.t_ns))
+            self.add_slot(_Slot(name=ev.series or f"series {len(self.slots)}", start_ns=ev.t_ns))
         if ev.kind == "load_applied":
             k = int(self.slot_index(np.array([ev.t_ns]))[0])
             slot = self._slot_for(k)
