@@ -870,13 +870,11 @@ def batch_identify(inputs: str | os.PathLike[str] | pd.DataFrame | list[str | os
     Examples
     --------
     >>> import tempfile, kneerig
-    >>> study = tempfile.mkdtemp()
-    >>> paths = kneerig.simulate_cohort(study + "/recs", n=2, seed=2, rate_hz=10, settle_s=1)
-    >>> report = kneerig.batch_identify(kneerig.catalog(study + "/recs"), study + "/out",
-    ...                                 executor="serial")
+    >>> out = tempfile.mkdtemp() + "/out"
+    >>> report = kneerig.batch_identify(kneerig.catalog("recordings"), out, executor="serial")
     >>> report["computed"], report["failed"]
-    (2, 0)
-    >>> len(kneerig.study_recordings(study + "/out")) > 0
+    (1, 0)
+    >>> len(kneerig.study_recordings(out)) > 0
     True
     """
     from reduction.batch import batch_identify as _batch
