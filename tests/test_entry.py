@@ -127,7 +127,8 @@ def test_a_calibration_on_an_imported_recording_is_the_same_refusal(imported, tm
     assert "does not apply to an imported simVITRO recording" in line
 
 
-# Run in a process of its own: an audit hook cannot be removed once added.
+# Run in a process of its own: an audit hook cannot be removed once added. One process counts
+# the opens of every case (each case its own recording, so one case's opens are not another's).
 _COUNT_OPENS = r"""
 import json, os, sys, warnings
 opened = []
@@ -138,35 +139,47 @@ sys.addaudithook(hook)
 import kneerig
 from kneerig.cli import main
 from kneerig.errors import KneerigError
-path, out = sys.argv[1], sys.argv[2]
-counts = {}
-def door(name, call):
-    del opened[:]
-    try:
-        call()
-    except KneerigError:
-        pass
-    counts[name] = opened.count(os.path.realpath(path))
-door("cli", lambda: main(["identify", path, "--json"]))
 warnings.simplefilter("ignore")
-door("api", lambda: kneerig.identify(path))
-door("batch", lambda: main(["batch", "identify", path, "--out", out, "--executor", "serial",
-                            "--no-progress"]))
-print(json.dumps(counts))
+cases = json.loads(sys.argv[1])
+result = {}
+for which, (path, out) in cases.items():
+    counts = {}
+    def door(name, call):
+        del opened[:]
+        try:
+            call()
+        except KneerigError:
+            pass
+        counts[name] = opened.count(os.path.realpath(path))
+    door("cli", lambda: main(["identify", path, "--json"]))
+    door("api", lambda: kneerig.identify(path))
+    door("batch", lambda: main(["batch", "identify", path, "--out", out, "--executor", "serial",
+                                "--no-progress"]))
+    result[which] = counts
+print(json.dumps(result))
 """
 
+DOOR_CASES = ["simulated", "imported", "cut_off"]
 
-@pytest.mark.parametrize("which", ["simulated", "imported", "cut_off"])
-def test_every_door_opens_the_recording_once(which, imported, tmp_path):
+
+@pytest.fixture(scope="module")
+def opens_per_door(imported, tmp_path_factory) -> dict:
+    """{case: {door: times the case's recording was opened}}, counted in one fresh process."""
     import subprocess
     import sys
 
-    path = {"simulated": REC, "imported": imported}.get(which)
-    if path is None:
-        path = tmp_path / "cut.mcap"
-        path.write_bytes(REC.read_bytes()[: int(REC.stat().st_size * 0.7)])
-    proc = subprocess.run([sys.executable, "-c", _COUNT_OPENS, str(path), str(tmp_path / "batch")],
-                          capture_output=True, text=True, timeout=120)
+    d = tmp_path_factory.mktemp("opens")
+    cut = d / "cut.mcap"
+    cut.write_bytes(REC.read_bytes()[: int(REC.stat().st_size * 0.7)])
+    paths = {"simulated": REC, "imported": imported, "cut_off": cut}
+    cases = {which: (str(paths[which]), str(d / f"batch_{which}")) for which in DOOR_CASES}
+    proc = subprocess.run([sys.executable, "-c", _COUNT_OPENS, json.dumps(cases)],
+                          capture_output=True, text=True, timeout=240)
     assert proc.returncode == 0, proc.stderr
-    counts = json.loads(proc.stdout.strip().splitlines()[-1])
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+@pytest.mark.parametrize("which", DOOR_CASES)
+def test_every_door_opens_the_recording_once(which, opens_per_door):
+    counts = opens_per_door[which]
     assert counts == {"cli": 1, "api": 1, "batch": 1}, counts
