@@ -81,6 +81,13 @@ def recordings(tmp_path_factory: pytest.TempPathFactory) -> list[Path]:
     return out
 
 
+@pytest.fixture(scope="module")
+def lsq_results(recordings: list[Path]) -> list:
+    """``identify_recording(..., method="lsq")`` of each recording, made once for the module's
+    tests (a test that edits a result puts it back)."""
+    return [identify_recording(p, options=IdentifyOptions(method="lsq")) for p in recordings]
+
+
 def _truth(path: Path) -> dict:
     with open(path, "rb") as fh:
         for m in make_reader(fh).iter_metadata():
@@ -89,8 +96,8 @@ def _truth(path: Path) -> dict:
     raise AssertionError("no truth")
 
 
-def test_series_baseline_is_the_weighted_line_and_refuses_a_moved_equilibrium(recordings: list[Path]) -> None:
-    r = identify_recording(recordings[0], options=IdentifyOptions(method="lsq"))
+def test_series_baseline_is_the_weighted_line_and_refuses_a_moved_equilibrium(lsq_results: list) -> None:
+    r = lsq_results[0]
     s, cal = r.measurement.series["intact"], r.measurement.calibration
     seg = series_observations(s, cal, baseline="segment")
     ser = series_observations(s, cal, baseline="series")
@@ -106,16 +113,19 @@ def test_series_baseline_is_the_weighted_line_and_refuses_a_moved_equilibrium(re
     assert np.all(np.einsum("ikk->ik", ser.noise_cov) < np.einsum("ikk->ik", seg.noise_cov))
     # an equilibrium that jumped between loads (one baseline's pot volts shifted) is refused
     g = s.segments[7]
-    g._base.sums[0] = g._base.sums[0] + 0.02 * g._base.n  # the ISL stream's sum
-    moved = series_observations(s, cal, baseline="series")
+    kept = g._base.sums[0]
+    g._base.sums[0] = kept + 0.02 * g._base.n  # the ISL stream's sum
+    try:
+        moved = series_observations(s, cal, baseline="series")
+    finally:
+        g._base.sums[0] = kept  # the shared result as identify made it
     assert moved.baseline == "segment" and "per-load baselines kept" in moved.warnings[0]
 
 
-def test_intact_lsq_is_more_accurate_with_the_series_baseline(recordings: list[Path]) -> None:
+def test_intact_lsq_is_more_accurate_with_the_series_baseline(recordings: list[Path], lsq_results: list) -> None:
     new, old = [], []
-    for path in recordings:
+    for path, r in zip(recordings, lsq_results):
         truth = np.diag(np.array(_truth(path)["K_joint_rad"]["intact"]))
-        r = identify_recording(path, options=IdentifyOptions(method="lsq"))
         new.append(np.abs(np.diag(r.K_joint_intact_measured) / truth - 1))
         s = r.measurement.series["intact"]
         o = series_observations(s, r.measurement.calibration, baseline="segment")
