@@ -14,15 +14,18 @@ each flush one JSON line is appended (and fsynced) to the sidecar ``PATH.flushlo
 Any ``OSError`` on the sink becomes :class:`~kneerig.errors.AcquisitionError` (a lost sink is
 fatal); the writer then refuses further writes.
 
-Two modes, the same records in the same order (byte-identical for the same compressor):
+The MCAP records of both modes are written by :class:`_McapRecords` (the calls of mcap's
+``Writer``, the bytes mcap's ``Writer`` writes for them: ``tests/test_simvitro_fastpaths.py``
+compares the two, flushes included):
 
-* live (the default): mcap's ``Writer``; chunks compressed as they close, flushes, fsyncs and the
-  flush log above (acquisition, simulation);
+* live (the default): each chunk is joined, CRC'd and compressed (zstd level 3) on the calling
+  thread as it closes (at :meth:`RecordingWriter.flush` or when it is full); flushes, fsyncs and
+  the flush log above (acquisition, simulation);
 * ``parallel=True``: for a recording written in one go (an import). Each closed chunk is joined,
   CRC'd and compressed on a thread pool (zlib and zstd release the GIL) while the next ones are
-  built, and the chunks are written in order (:class:`_ParallelChunks`). The chunk and
-  data-section CRCs are kept (each chunk's taken on its worker, combined with
-  :func:`crc32_combine`). No flush log and no :meth:`RecordingWriter.flush`; ``close`` fsyncs.
+  built, and the chunks are written in order. The chunk and data-section CRCs are kept (each
+  chunk's taken on its worker, combined with :func:`crc32_combine`). No flush log and no
+  :meth:`RecordingWriter.flush`; ``close`` fsyncs.
   :meth:`RecordingWriter.begin` ... :meth:`RecordingWriter.finish` keeps the compressed chunks
   until the session's metadata are known. An ``OSError`` names the output
   (:func:`kneerig.outputs.write_error`).
@@ -73,8 +76,8 @@ class RecordingWriter:
     workers
         Compression threads of the parallel mode (default: the CPUs, at most 4).
     compress
-        ``bytes -> bytes`` zstd frames of the parallel mode (thread-safe; default
-        ``zstandard.compress``, the live mode's compressor; see :func:`zstd_compressor`).
+        ``bytes -> bytes`` zstd frames (thread-safe; default level 3, the frames
+        ``zstandard.compress`` and mcap's ``Writer`` make; see :func:`zstd_compressor`).
     """
 
     def __init__(self, path: str | os.PathLike[str], *, channels: dict[str, tuple[str, tuple[str, ...], tuple[str, ...]]],
@@ -191,17 +194,12 @@ class RecordingWriter:
         except OSError as error:
             raise self._sink_failed(error, "open") from None
 
-    def _new_records(self, file: Any) -> Any:
-        """The MCAP record writer of this mode (both take mcap ``Writer``'s calls)."""
-        if self.parallel:
-            import zstandard
-
-            return _ParallelChunks(file, chunk_size=self.chunk_bytes, workers=self.workers,
-                                   compress=self._compress or zstandard.compress)
-        from mcap.writer import CompressionType, Writer
-
-        return Writer(file, chunk_size=self.chunk_bytes, compression=CompressionType.ZSTD,
-                      enable_crcs=True, enable_data_crcs=True)
+    def _new_records(self, file: Any) -> _McapRecords:
+        """The MCAP record writer of this mode: chunks packed on a pool (parallel) or as they
+        close (live)."""
+        return _McapRecords(file, chunk_size=self.chunk_bytes,
+                            workers=self.workers if self.parallel else 0,
+                            compress=self._compress or zstd_compressor(3))
 
     def _start(self, session: dict[str, Any], calibration: dict[str, Any],
                simulation_truth: dict[str, Any] | None) -> None:
@@ -339,7 +337,7 @@ class RecordingWriter:
             self._stop_syncer()
         except AcquisitionError:
             pass
-        if isinstance(self._mcap, _ParallelChunks):
+        if self._mcap is not None:
             self._mcap.abandon()
         for handle in (self._file, self._log):
             try:
@@ -477,11 +475,12 @@ def _join(pieces: list[Any], size: int) -> Any:
     return out
 
 
-class _ParallelChunks:
-    """The parallel mode's MCAP records: the calls :class:`RecordingWriter` makes of mcap's
+class _McapRecords:
+    """The MCAP records of a recording: the calls :class:`RecordingWriter` makes of mcap's
     ``Writer`` (``start``, ``add_metadata``, ``register_schema``, ``register_channel``,
-    ``add_message``, ``finish``) writing the same records, with each closed chunk joined, CRC'd
-    and compressed on a thread pool and written in order. ``file`` may be ``None`` until
+    ``add_message``, ``flush``, ``finish``) writing the same records. Each closed chunk is
+    joined, CRC'd and compressed on a pool of ``workers`` threads and written in order, or with
+    ``workers=0`` on the calling thread as it closes. ``file`` may be ``None`` until
     :meth:`attach` (the chunks are kept meanwhile)."""
 
     def __init__(self, file: Any, *, chunk_size: int, workers: int, compress: Any) -> None:
@@ -492,7 +491,8 @@ class _ParallelChunks:
         self.chunk_size = int(chunk_size)
         self._compress = compress
         self._workers = workers
-        self._pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="kneerig-chunk")
+        self._pool = (ThreadPoolExecutor(max_workers=workers, thread_name_prefix="kneerig-chunk")
+                      if workers > 0 else None)
         self._pending: deque[tuple[Any, tuple[int, int, int, list[Any]]]] = deque()
         self._pos = 0
         self._crc = 0
@@ -540,7 +540,14 @@ class _ParallelChunks:
         pieces = self._pieces
         meta = (self._chunk_t0, self._chunk_t1, self._size, list(self._indexes.values()))
         self._n_chunks += 1
-        self._pending.append((self._pool.submit(self._pack, pieces, meta), meta))
+        if self._pool is not None:
+            packed = self._pool.submit(self._pack, pieces, meta)
+        else:
+            from concurrent.futures import Future
+
+            packed = Future()
+            packed.set_result(self._pack(pieces, meta))
+        self._pending.append((packed, meta))
         self._new_chunk()
         while self._file is not None and len(self._pending) > 2 * self._workers:
             self._write_chunk(*self._pending.popleft())  # (without a file: kept until attach)
@@ -627,7 +634,7 @@ class _ParallelChunks:
     def add_message(self, channel_id: int, *, log_time: int, data: bytes, publish_time: int,
                     sequence: int = 0) -> None:
         if publish_time != log_time:
-            raise ValueError("the parallel mode writes publish_time = log_time")
+            raise ValueError("a recording's messages have publish_time = log_time")
         self.add_message_parts(channel_id, log_time, sequence, b"", data)
 
     def add_message_parts(self, channel_id: int, t_ns: int, sequence: int, head: bytes,
@@ -662,6 +669,13 @@ class _ParallelChunks:
         if self._size > self.chunk_size:
             self._close_chunk()
 
+    def flush(self) -> None:
+        """Close the chunk in progress (if it holds a message) and write every closed chunk (as
+        mcap's ``Writer.flush``; the caller flushes and fsyncs the file)."""
+        self._close_chunk()
+        while self._pending:
+            self._write_chunk(*self._pending.popleft())
+
     def finish(self) -> None:
         """The last chunk, data end, summary and footer (as mcap's ``Writer.finish``)."""
         import struct
@@ -674,7 +688,8 @@ class _ParallelChunks:
         self._close_chunk()
         while self._pending:
             self._write_chunk(*self._pending.popleft())
-        self._pool.shutdown()
+        if self._pool is not None:
+            self._pool.shutdown()
         self._write(self._record_bytes(DataEnd(self._crc)))
         summary_start = self._pos
         parts: list[bytes] = []
@@ -707,7 +722,8 @@ class _ParallelChunks:
         """Stop the pool (queued chunks cancelled); the caller closes the file."""
         for future, _ in self._pending:
             future.cancel()
-        self._pool.shutdown()
+        if self._pool is not None:
+            self._pool.shutdown()
 
 __all__ = ["RecordingWriter", "flushlog_path", "rig_channels", "MCAP_PROFILE", "zstd_compressor",
            "crc32_combine"]

@@ -111,9 +111,21 @@ def _chunks(path):
         return [r for r in StreamReader(f, emit_chunks=True).records if isinstance(r, Chunk)]
 
 
-def test_parallel_chunk_writer_writes_the_recording_writers_bytes(three_trials, tmp_path, monkeypatch):
-    """With the live mode's compressor (zstandard.compress) RecordingWriter's parallel mode writes
-    the same bytes as its live mode given the same records: several chunks, two workers."""
+def _mcap_library_records(monkeypatch, RecordingWriter):
+    """``RecordingWriter`` with its records written by the mcap library's own ``Writer``
+    (level-3 zstd chunks, chunk and data CRCs): the reference for the bytes kneerig writes."""
+    from mcap.writer import CompressionType, Writer
+
+    def library_records(self, file):
+        return Writer(file, chunk_size=self.chunk_bytes, compression=CompressionType.ZSTD,
+                      enable_crcs=True, enable_data_crcs=True)
+
+    monkeypatch.setattr(RecordingWriter, "_new_records", library_records)
+
+
+def test_parallel_chunk_writer_writes_the_mcap_librarys_bytes(three_trials, tmp_path, monkeypatch):
+    """With level-3 zstd (zstandard.compress) the import's parallel mode writes the bytes mcap's
+    own ``Writer`` writes for the same records: several chunks, two workers."""
     import zstandard
 
     from recordings import import_cli, writer
@@ -130,10 +142,33 @@ def test_parallel_chunk_writer_writes_the_recording_writers_bytes(three_trials, 
 
     ref = tmp_path / "ref.mcap"
     with monkeypatch.context() as m:
+        _mcap_library_records(m, live)
         m.setattr(writer, "RecordingWriter", recording_writer)
         import_cli.write_simvitro_recording(three_trials, ref, **kw)
     assert len(_chunks(ref)) > 5
     assert fast.read_bytes() == ref.read_bytes()
+
+
+def test_live_writer_writes_the_mcap_librarys_bytes(tmp_path, monkeypatch):
+    """A simulated session, whose writer closes a chunk at every flush (each 2 s of the session)
+    and when a chunk is full (a small chunk size here), is byte for byte the file mcap's own
+    ``Writer`` makes of the same calls."""
+    from kneerig.testing import run
+
+    args = ["--rate", "200", "--repeats", "1", "--seed", "5", "--start", "2026-01-02T03:04:05Z"]
+    ours, ref = tmp_path / "ours.mcap", tmp_path / "ref.mcap"
+    from recordings import writer
+
+    real = writer.RecordingWriter
+    monkeypatch.setattr(writer, "RecordingWriter",
+                        lambda *a, **kw: real(*a, **{**kw, "chunk_bytes": 20_000}))
+    assert run("simulate", "--out", ours, *args).returncode == 0
+    with monkeypatch.context() as m:
+        _mcap_library_records(m, real)
+        assert run("simulate", "--out", ref, *args).returncode == 0
+    chunks = _chunks(ref)
+    assert len(chunks) > 100 and max(c.uncompressed_size for c in chunks) > 20_000
+    assert ours.read_bytes() == ref.read_bytes()
 
 
 def test_default_compression_changes_only_the_compressed_bytes(three_trials, tmp_path):
