@@ -142,6 +142,17 @@ def _wait_for_file(path: Path, timeout: float = 30.0) -> None:
         time.sleep(0.05)
 
 
+def _wait_listening(port: int, timeout: float = 30.0) -> None:
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            with socket.create_connection(("127.0.0.1", port), timeout=1.0):
+                return
+        except OSError:
+            assert time.monotonic() < deadline, f"nothing listens on port {port}"
+            time.sleep(0.05)
+
+
 @pytest.fixture(scope="session")
 def sessions(tmp_path_factory):
     """Every realtime session of this file, all running together (they mostly sleep). The
@@ -166,9 +177,11 @@ def sessions(tmp_path_factory):
         server = subprocess.Popen([exe, "--serve-grpc", "--bind", "127.0.0.1", "--port", str(port)],
                                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                                   start_new_session=True)
-        time.sleep(0.5)
-    followed = {"grow": [], "kill": [], "live_term": ["--live", f"save={d / 'live_term.rrd'}"],
-                # 11 s: still written when its follow, set up under load, is interrupted
+    # 11 s at 1x: still written when its follow, set up under load, is interrupted; the others
+    # at 2x (what a follow or the live view shows, and where a signal lands, are decided by
+    # the samples on disk, not by the pace)
+    followed = {"grow": ["--speed", "2"], "kill": ["--speed", "2"],
+                "live_term": ["--live", f"save={d / 'live_term.rrd'}", "--speed", "2"],
                 "sigint": ["--hold-s", "4"]}
     # paced at 2x (save, which nothing interrupts: 6x): what the live view shows does not
     # depend on the pace
@@ -178,6 +191,8 @@ def sessions(tmp_path_factory):
         live["killed"] = ["--live", f"connect=127.0.0.1:{port}", "--speed", "2"]
 
     def start(runs):
+        if "killed" in runs:  # the server it streams to accepts connections
+            _wait_listening(port)
         sims.update({k: _popen("simulate", "--out", d / f"{k}.mcap", "--realtime", *TINY, *extra)
                      for k, extra in runs.items()})
 
@@ -192,6 +207,10 @@ def sessions(tmp_path_factory):
         # its writer's 11 s end), the others start while it imports
         for k in ("sigint", "kill"):
             start({k: followed[k]})
+            if k == "sigint":  # the in-process follow's imports, while the main thread waits
+                import rerun  # noqa: F401
+                import reduction.follow  # noqa: F401
+                import reduction.live  # noqa: F401
             _wait_for_file(d / f"{k}.mcap")
             fols[k] = _popen("follow", d / f"{k}.mcap", "--save", d / f"{k}.rrd", "--full-rate")
         start({k: followed[k] for k in ("grow", "live_term")})
