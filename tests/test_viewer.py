@@ -26,14 +26,17 @@ REPO = Path(__file__).resolve().parents[1]
 # ---------------------------------------------------------------------------- viewer: no hangs
 FAKE_VIEWER = textwrap.dedent("""\
     #!{python}
-    # stands in for the rerun viewer: listens where told, never answers gRPC, may close
+    # stands in for the rerun viewer: listens where told, never answers gRPC, closes once the
+    # file FAKE_VIEWER_CLOSE names exists (or after 60 s)
     import os, socket, sys, time
     a = sys.argv
     port, bind = int(a[a.index("--port") + 1]), a[a.index("--bind") + 1]
     open(os.environ["FAKE_VIEWER_PIDS"], "a").write(f"{{os.getpid()}} {{bind}}\\n")
     s = socket.socket(); s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
     s.bind((bind, port)); s.listen(8)
-    time.sleep(float(os.environ.get("FAKE_VIEWER_LIFE_S", "60")))
+    close, end = os.environ.get("FAKE_VIEWER_CLOSE", ""), time.monotonic() + 60
+    while not (close and os.path.exists(close)) and time.monotonic() < end:
+        time.sleep(0.02)
     print("Error: the fake viewer was closed", file=sys.stderr)
     sys.exit(3)
 """)
@@ -101,12 +104,25 @@ def test_viewer_command_binds_localhost_with_flags_of_the_installed_rerun():
 
 def test_closed_viewer_ends_the_command_in_one_line(fake_viewer, small_recording):
     env, pids = fake_viewer
-    env = dict(env, FAKE_VIEWER_LIFE_S="1.5")
-    proc = start("replay", small_recording, "--spawn", env=env).result(timeout=60)  # hang guard
-    lines = proc.stderr.strip().splitlines()
-    assert proc.returncode == 1, proc.stderr
-    assert lines[-1].startswith("kneerig: error: the rerun viewer closed (exit code 3)"), proc.stderr
-    assert "Traceback" not in proc.stderr and "ERROR" not in proc.stderr, proc.stderr  # no rerun log
+    close = pids.with_name("close-the-viewer")
+    proc = start("replay", small_recording, "--spawn", env=dict(env, FAKE_VIEWER_CLOSE=str(close)))
+    try:
+        deadline = time.monotonic() + 60  # hang guard
+        # the viewer closes while the command streams to it (or waits for it to take the data)
+        while "streaming" not in _peek(proc) and proc.poll() is None:
+            assert time.monotonic() < deadline, _peek(proc)
+            time.sleep(0.02)
+        close.touch()
+        code, _out, err = proc.result(timeout=60)  # hang guard
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    err = proc._peeked + err
+    lines = err.strip().splitlines()
+    assert code == 1, err
+    assert lines[-1].startswith("kneerig: error: the rerun viewer closed (exit code 3)"), err
+    assert "Traceback" not in err and "ERROR" not in err, err  # no rerun log
     assert pids.read_text().split()[1] == "127.0.0.1"  # the viewer was told to bind localhost
 
 
