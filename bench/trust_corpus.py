@@ -592,18 +592,38 @@ def b_sigkill_simulate_force(ws: Workspace) -> Case:
     return case
 
 
+def _holds_flock(pid: int, path: Path) -> bool:
+    """Whether process ``pid`` holds an flock on ``path`` (``/proc/locks``; where that table is
+    missing: whether ``path`` exists). Read without touching the lock: a probing flock could
+    take it from the process being watched."""
+    try:
+        inode = os.stat(path).st_ino
+    except OSError:
+        return False
+    try:
+        with open("/proc/locks") as fh:
+            rows = [line.split() for line in fh]
+    except OSError:
+        return True
+    # "N: FLOCK ADVISORY WRITE PID MAJ:MIN:INODE START END"; a waiter's row has "->" after N:
+    return any(len(f) > 5 and f[1] == "FLOCK" and f[4] == str(pid)
+               and f[5].rsplit(":", 1)[-1] == str(inode) for f in rows)
+
+
 def _two_at_once(case: Case) -> Result:
-    """Start the command twice; the second once the first holds its output (its lock file
-    exists), with the first stopped (SIGSTOP) until the second has finished, so that the two
-    really overlap however long the second takes to start."""
+    """Start the command twice; the second once the first holds its output (it holds the flock
+    on its lock file: the file exists a moment before it is locked), with the first stopped
+    (SIGSTOP) until the second has finished, so that the two really overlap however long the
+    second takes to start."""
     t = time.perf_counter()
     procs = [_spawn(case.argv)]
     ready = case.__dict__.get("_ready")
     stopped = False
     if ready is not None:
-        directory, pattern = ready
+        directory, name = ready
         t_end = time.monotonic() + 30
-        while not list(directory.glob(pattern)) and procs[0].poll() is None and time.monotonic() < t_end:
+        while (not _holds_flock(procs[0].pid, directory / name) and procs[0].poll() is None
+               and time.monotonic() < t_end):
             time.sleep(0.005)
         if procs[0].poll() is None:
             procs[0].send_signal(signal.SIGSTOP)
