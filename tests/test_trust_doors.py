@@ -288,7 +288,7 @@ def test_11_a_scheduler_that_is_not_tcp_or_not_there_is_one_line_and_leaves_noth
     res = tmp_path / "res"
     one_line(["batch", "identify", recs["a"], "--out", res, "--scheduler", "http://127.0.0.1:1"],
              "give a Dask scheduler's address as tcp://HOST:PORT")
-    monkeypatch.setattr(batch, "CONNECT_TIMEOUT", "1s")
+    monkeypatch.setattr(batch, "CONNECT_TIMEOUT", "0.1s")  # nothing listens there: any wait fails
     one_line(["batch", "identify", recs["a"], "--out", res, "--scheduler", "tcp://127.0.0.1:1",
                       "--no-progress"], "--scheduler tcp://127.0.0.1:1: cannot connect")
     assert not res.exists()
