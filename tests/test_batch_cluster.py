@@ -48,33 +48,43 @@ def _stop(proc: subprocess.Popen) -> None:
             proc.wait()
 
 
+def _address(info: Path, scheduler: subprocess.Popen, log: Path) -> str:
+    """The scheduler's address, once its scheduler file is there and whole (valid JSON)."""
+    deadline = time.monotonic() + START_TIMEOUT_S
+    while True:
+        try:
+            return json.loads(info.read_text())["address"]
+        except (OSError, ValueError, KeyError):
+            assert scheduler.poll() is None, log.read_text()
+            assert time.monotonic() < deadline, "the scheduler did not start"
+            time.sleep(0.05)
+
+
 @pytest.fixture(scope="module")
 def cluster(tmp_path_factory):
-    """A scheduler and one worker, each its own process (and process group), on 127.0.0.1."""
+    """A scheduler and one worker, each its own process (and process group), on 127.0.0.1; both
+    start at once (the worker finds the scheduler through its scheduler file)."""
     d = tmp_path_factory.mktemp("cluster")
     info = d / "scheduler.json"
-    scheduler = _start(["distributed.cli.dask_scheduler", "--host", "127.0.0.1", "--port", "0",
-                        "--no-dashboard", "--scheduler-file", str(info)], d / "scheduler.log")
-    worker = None
+    procs = []
     try:
-        deadline = time.monotonic() + START_TIMEOUT_S
-        while not info.exists() or not info.read_text().strip():
-            assert scheduler.poll() is None, (d / "scheduler.log").read_text()
-            assert time.monotonic() < deadline, "the scheduler did not start"
-            time.sleep(0.2)
-        time.sleep(0.2)  # the file is written whole before it is read
-        address = json.loads(info.read_text())["address"]
-        worker = _start(["distributed.cli.dask_worker", address, "--nworkers", "1", "--nthreads", "1",
-                         "--no-dashboard", "--host", "127.0.0.1", "--name", "kneerig-test-worker",
-                         "--local-directory", str(d / "worker")], d / "worker.log")
+        procs.append(_start(["distributed.cli.dask_scheduler", "--host", "127.0.0.1", "--port", "0",
+                             "--no-dashboard", "--scheduler-file", str(info)], d / "scheduler.log"))
+        procs.append(_start(["distributed.cli.dask_worker", "--scheduler-file", str(info),
+                             "--nworkers", "1", "--nthreads", "1", "--no-dashboard", "--host",
+                             "127.0.0.1", "--name", "kneerig-test-worker", "--local-directory",
+                             str(d / "worker")], d / "worker.log"))
+        address = _address(info, procs[0], d / "scheduler.log")
         with distributed.Client(address, timeout="30s") as client:
             client.wait_for_workers(1, timeout=START_TIMEOUT_S)
             workers = list(client.scheduler_info()["workers"])
         yield address, workers
     finally:
-        if worker is not None:
-            _stop(worker)
-        _stop(scheduler)
+        for proc in reversed(procs):  # the worker first: it would wait for a scheduler gone
+            if proc.poll() is None:
+                os.killpg(proc.pid, signal.SIGTERM)
+        for proc in reversed(procs):
+            _stop(proc)
 
 
 def test_a_cluster_of_other_processes_checks_each_file_where_it_opens_it(cluster, tmp_path):
