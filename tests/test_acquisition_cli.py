@@ -9,6 +9,7 @@ import os
 import shutil
 import re
 import signal
+import stat
 import subprocess
 import time
 from pathlib import Path
@@ -203,10 +204,16 @@ def test_failing_disk_is_fatal_one_line(tmp_path):
     assert res.returncode == 1
     lines = res.stderr.strip().splitlines()
     assert len(lines) == 1 and f"cannot write {out}" in lines[0], res.stderr
-    # a device node is refused before anything is written (it would be replaced as root)
-    if os.path.exists("/dev/full"):
-        _one_line_exit2(run("simulate", "--out", "/dev/full", "--force", *SHORT),
-                        "is a character device, not a regular file")
+    # a device node is refused before anything is written (it would be replaced as root); one
+    # like /dev/full, made here: no test aims a write at a system path
+    device = tmp_path / "full"
+    try:
+        os.mknod(device, 0o600 | stat.S_IFCHR, os.makedev(1, 7))
+    except PermissionError:
+        return  # not root: test_outputs checks the refusal of what is not a regular file
+    _one_line_exit2(run("simulate", "--out", str(device), "--force", *SHORT),
+                    "is a character device, not a regular file")
+    assert stat.S_ISCHR(os.lstat(device).st_mode)
 
 
 def test_info_on_garbage_exit2(tmp_path):
