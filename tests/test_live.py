@@ -183,10 +183,10 @@ def sessions(tmp_path_factory):
     followed = {"grow": ["--speed", "2"], "kill": ["--speed", "2"],
                 "live_term": ["--live", f"save={d / 'live_term.rrd'}", "--speed", "2"],
                 "sigint": ["--hold-s", "4"]}
-    # paced at 2x (save, which nothing interrupts: 6x): what the live view shows does not
-    # depend on the pace
+    # paced at 2x (save and absent, which nothing interrupts: 6x): what the live view shows
+    # does not depend on the pace
     save = ["--live", f"save={d / 'live.rrd'}", "--speed", "6"]
-    live = {"absent": ["--live", f"connect=127.0.0.1:{nowhere}", "--speed", "2"]}
+    live = {"absent": ["--live", f"connect=127.0.0.1:{nowhere}", "--speed", "6"]}
     if server is not None:
         live["killed"] = ["--live", f"connect=127.0.0.1:{port}", "--speed", "2"]
 
