@@ -157,8 +157,9 @@ def _wait_listening(port: int, timeout: float = 30.0) -> None:
 def sessions(tmp_path_factory):
     """Every realtime session of this file, all running together (they mostly sleep). The
     sessions followed while they are written (:func:`follow_runs`): ``grow`` followed to its
-    end, ``sigint`` whose follow is interrupted (SIGINT), ``kill`` whose writer is killed
-    (SIGKILL) mid-session, and a --live session ``live_term`` stopped by SIGTERM; once their
+    end, ``sigint`` whose follow is interrupted (SIGINT; its writer is held, SIGSTOP, from 2 s
+    into the session until then, so that it is still writing however long the follow takes to
+    start, and goes on after), ``kill`` whose writer is killed (SIGKILL) mid-session, and a --live session ``live_term`` stopped by SIGTERM; once their
     follows run, ``absent`` and ``killed`` (:func:`live_runs`; the headless server
     ``killed`` streams to is killed once 2 s of it are on disk), then ``save``.
 
@@ -177,12 +178,12 @@ def sessions(tmp_path_factory):
         server = subprocess.Popen([exe, "--serve-grpc", "--bind", "127.0.0.1", "--port", str(port)],
                                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                                   start_new_session=True)
-    # 11 s at 1x: still written when its follow, set up under load, is interrupted; the others
-    # at 2x (what a follow or the live view shows, and where a signal lands, are decided by
-    # the samples on disk, not by the pace)
+    # sigint at 1x (its writer is to be held 2 s into the session: 4 s to spare), the others at
+    # 2x (what a follow or the live view shows, and where a signal lands, are decided by the
+    # samples on disk, not by the pace)
     followed = {"grow": ["--speed", "2"], "kill": ["--speed", "2"],
                 "live_term": ["--live", f"save={d / 'live_term.rrd'}", "--speed", "2"],
-                "sigint": ["--hold-s", "4"]}
+                "sigint": []}
     # paced at 2x (save and absent, which nothing interrupts: 6x): what the live view shows
     # does not depend on the pace
     save = ["--live", f"save={d / 'live.rrd'}", "--speed", "6"]
@@ -203,8 +204,8 @@ def sessions(tmp_path_factory):
     sims, fols, done = {}, {}, {}
     todo: set[str] = set()
     try:
-        # sigint's follow first: the one with a deadline (set up, i.e. rerun imported, before
-        # its writer's 11 s end), the others start while it imports
+        # sigint's follow first: the one the others wait for (set up, i.e. rerun imported,
+        # before the live sessions start), the others start while it imports
         for k in ("sigint", "kill"):
             start({k: followed[k]})
             if k == "sigint":  # the in-process follow's imports, while the main thread waits
@@ -267,7 +268,8 @@ def sessions(tmp_path_factory):
 class _Ended(dict):
     """``NAME`` -> (stdout, stderr, exit code) of a process, waited for when first asked: the
     sessions' tests run while the other sessions are still going (the SIGINT'd follow's writer
-    records 11 s, most of it after the last test that needs only the others)."""
+    is held until its follow is interrupted, and ``absent`` waits for a viewer after its last
+    sample)."""
 
     def __init__(self, procs: dict) -> None:
         super().__init__()
@@ -314,10 +316,17 @@ def _stop_each_once_flushed(sims, fols, server, todo, flushed, following, deadli
             todo.discard("live_term")
         if "sigint" in todo and fols["sigint"].poll() is not None:
             todo.discard("sigint")  # it ended first (the test says how): nothing to wait for
-        if "sigint" in todo and flushed("sigint") >= 200 and following():
+            todo.discard("sigint_held")
+            sims["sigint"].send_signal(signal.SIGCONT)
+        if "sigint" in todo and "sigint_held" not in todo and flushed("sigint") >= 200:
+            sims["sigint"].send_signal(signal.SIGSTOP)  # mid-session until the follow is stopped
+            todo.add("sigint_held")
+        if "sigint_held" in todo and following():
             time.sleep(1.0)  # the follower has had five looks at it
             fols["sigint"].send_signal(signal.SIGINT)
+            sims["sigint"].send_signal(signal.SIGCONT)
             todo.discard("sigint")
+            todo.discard("sigint_held")
         time.sleep(0.05)
 
 
@@ -624,8 +633,8 @@ def test_realtime_engine_previews_samples_only_once_due_and_writes_the_same_bloc
     np.testing.assert_array_equal(np.concatenate([p[3] for p in previewing.pieces]), isl)
 
 
-# last: it waits for the SIGINT'd follow's writer, which records 11 s (the tests above run
-# meanwhile)
+# last: it waits for the SIGINT'd follow's writer, held until its follow was interrupted (the
+# tests above run meanwhile)
 def test_sigint_during_follow_and_sigterm_during_live_one_line_recording_intact(follow_runs):
     from recordings.reader import RecordingReader
 
