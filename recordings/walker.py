@@ -438,7 +438,7 @@ class _Inflater:
         self._jobs, self._done = queue.SimpleQueue(), queue.SimpleQueue()
         self._thread = threading.Thread(target=_inflate_jobs, args=(self._jobs, self._done),
                                         name="kneerig-inflate", daemon=True)
-        self._thread.start()
+        start_thread(self._thread)
 
     def _drain(self) -> None:
         while self._pending:
@@ -446,12 +446,15 @@ class _Inflater:
             self._done.get()
 
     def close(self) -> None:
-        """Stop the look-ahead and wait for its thread (before the mapping closes)."""
+        """Stop the look-ahead and wait for its thread (before the mapping closes); a thread
+        that never started (an interrupt inside its start) has nothing to stop."""
         self._scan = None
-        if self._thread is not None:
+        thread, self._thread = self._thread, None
+        if thread is not None and thread.ident is not None:
             self._drain()
             self._jobs.put(None)
-            self._thread.join()
+            thread.join()
+        self._pending.clear()
 
 
 def _inflate_jobs(jobs: Any, done: Any) -> None:
@@ -672,6 +675,8 @@ def _walk_opened(opened: OpenedRecording, state: WalkState, validate_crcs: bool,
     hasher = _hash_in_background(opened, state) if sha256 else None
     inflater = _Inflater(mm, size)
     try:
+        if hasher is not None:
+            start_thread(hasher)
         if require_magic and bytes(mm[:8]) != MCAP_MAGIC:
             raise RecordingError(f"{p}: not an MCAP file (bad magic)")
         if policy == "strict":
@@ -684,22 +689,37 @@ def _walk_opened(opened: OpenedRecording, state: WalkState, validate_crcs: bool,
         _police(p, state, policy)
     finally:
         inflater.close()
-        if hasher is not None:
+        if hasher is not None and hasher.ident is not None:
             hasher.join()  # the mapping stays open until the hash has read it
 
 
-def _hash_in_background(opened: OpenedRecording, state: WalkState) -> Any:
-    """:meth:`OpenedRecording.sha256` on a thread of its own (hashlib releases the GIL), into
-    ``state.sha256``: the provenance hash of exactly the bytes walked, from the one opening of
-    the file, while the walk parses on the other core."""
-    import threading
+def _hash_in_background(opened: OpenedRecording, state: WalkState) -> threading.Thread:
+    """A thread (to start) that computes :meth:`OpenedRecording.sha256` into ``state.sha256``
+    (hashlib releases the GIL): the provenance hash of exactly the bytes walked, from the one
+    opening of the file, while the walk parses on the other core."""
 
     def run() -> None:
         state.sha256 = opened.sha256()
 
-    thread = threading.Thread(target=run, name="kneerig-sha256", daemon=True)
-    thread.start()
-    return thread
+    return threading.Thread(target=run, name="kneerig-sha256", daemon=True)
+
+
+def start_thread(thread: threading.Thread) -> None:
+    """``thread.start()`` with SIGINT and SIGTERM held back on the calling thread until it
+    returns: Ctrl-C then lands before or after the start, never inside it, so whoever stops the
+    thread knows whether it runs (``thread.ident``). The thread inherits the mask, so the
+    signals go to the main thread, whose handlers run them as before."""
+    import signal
+
+    held = {signal.SIGINT, signal.SIGTERM}
+    if not hasattr(signal, "pthread_sigmask"):
+        thread.start()
+        return
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, held)
+    try:
+        thread.start()
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
 
 
 def _police(path: Path, state: WalkState, policy: str) -> None:
