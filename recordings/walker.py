@@ -363,7 +363,7 @@ class _Inflater:
     walk computes the data CRC: :meth:`prime`).
     """
 
-    def __init__(self, mm: Any, size: int, *, ahead: int = 4) -> None:
+    def __init__(self, mm: Any, size: int, *, ahead: int = 32) -> None:
         from collections import deque
 
         self._mm, self._size, self._ahead = mm, size, ahead
@@ -406,7 +406,11 @@ class _Inflater:
             self._ahead = usual
 
     def _fill(self) -> None:
+        """Hand the thread the next chunks, once half of those in flight have been taken: the
+        thread then finds several at once and inflates them in one call (:func:`_inflate_jobs`)."""
         mm, size, pending = self._mm, self._size, self._pending
+        if len(pending) > self._ahead // 2:
+            return
         while self._scan is not None and len(pending) < self._ahead:
             at = self._scan
             if size - at < 9:
@@ -457,20 +461,54 @@ class _Inflater:
         self._pending.clear()
 
 
+INFLATE_BATCH = 16
+"""Chunks the look-ahead thread inflates in one call of zstd (GIL released once for all)."""
+
+
 def _inflate_jobs(jobs: Any, done: Any) -> None:
     """The look-ahead thread: decompress each ``(raw, usize, crc)`` of ``jobs`` into ``done``:
-    ``(bytes, their CRC-32 if crc else None)``, or the exception; until ``None``."""
-    while True:
+    ``(bytes, their CRC-32 if crc else None)``, or the exception; until ``None``.
+
+    The jobs waiting are taken together (up to :data:`INFLATE_BATCH`) and inflated by one
+    ``multi_decompress_to_buffer`` call: a thread that gives up the GIL for each chunk waits to
+    get it back for each one while the walk parses, and one wait per batch keeps it ahead. A
+    batch that fails is inflated chunk by chunk, so each chunk gets its own result or error."""
+    import queue
+
+    dctx = _zstd()
+    stopping = False
+    while not stopping:
         job = jobs.get()
         if job is None:
             return
-        raw, usize, crc = job
-        try:
-            data = _zstd().decompress(raw, max_output_size=max(int(usize), 1))
-            done.put((data, zlib.crc32(data) if crc else None))
-        except Exception as error:  # noqa: BLE001 - the walk inflates this chunk itself
-            done.put(error)
-        del raw, job  # no view of the mapping outlives the walk
+        batch = [job]
+        while len(batch) < INFLATE_BATCH:
+            try:
+                job = jobs.get_nowait()
+            except queue.Empty:
+                break
+            if job is None:
+                stopping = True
+                break
+            batch.append(job)
+        results: list[Any] | None = None
+        if len(batch) > 1:
+            try:
+                sizes = struct.pack(f"<{len(batch)}Q", *(max(int(u), 1) for _r, u, _c in batch))
+                out = dctx.multi_decompress_to_buffer([r for r, _u, _c in batch],
+                                                      decompressed_sizes=sizes)
+                results = [out[i].tobytes() for i in range(len(batch))]
+                del out
+            except Exception:  # noqa: BLE001 - one of them is damaged: each on its own below
+                results = None
+        for i, (raw, usize, crc) in enumerate(batch):
+            try:
+                data = (results[i] if results is not None
+                        else dctx.decompress(raw, max_output_size=max(int(usize), 1)))
+                done.put((data, zlib.crc32(data) if crc else None))
+            except Exception as error:  # noqa: BLE001 - the walk inflates this chunk itself
+                done.put(error)
+        del raw, job, batch, results  # no view of the mapping outlives the walk
 
 
 def _read_summary(mm: Any, size: int, state: WalkState) -> None:
