@@ -521,7 +521,7 @@ def b_sigterm_replay(ws: Workspace) -> Case:
             assert not out.exists(), "an interrupted replay left a partial output in place"
     return Case(["replay", ws.rec, "--save", out, "--full-rate"], {0, 143, 130, 2, 1},
                 line=r"terminat|interrupt|signal", inputs=[ws.rec],
-                run=_signal_after(signal.SIGTERM, 0.5, ready=(ws.dir, ".replay.rrd*")),
+                run=_signal_after(signal.SIGTERM, 0.1, ready=(ws.dir, ".replay.rrd*")),
                 check=check)
 
 
@@ -529,7 +529,7 @@ def b_sigint_identify(ws: Workspace) -> Case:
     out = ws.file("old.json", "{\"old\": true}\n")
     return Case(["identify", ws.rec, "--out", out, "--force", "--rerun", ws.dir / "id.rrd"],
                 {0, 130}, line=r"interrupt", inputs=[ws.rec], existing=[out],
-                run=_signal_after(signal.SIGINT, 0.3, ready=(ws.dir, ".old.json*")))
+                run=_signal_after(signal.SIGINT, 0.1, ready=(ws.dir, ".old.json*")))
 
 
 def b_sigterm_recover(ws: Workspace) -> Case:
