@@ -575,6 +575,8 @@ class _McapRecords:
         return head, compressed, index_bytes, index_offsets, crc
 
     def _write_chunk(self, future: Any, meta: tuple[int, int, int, list[Any]]) -> None:
+        import zlib
+
         from mcap.records import ChunkIndex
 
         t0, t1, size, _ = meta
@@ -583,7 +585,11 @@ class _McapRecords:
         n = len(head) + len(compressed) + len(index_bytes)
         for part in (head, compressed, index_bytes):
             self._file.write(part)
-        self._crc = crc32_combine(self._crc, crc, n)
+        if self._pool is None:  # packed on this thread: the running CRC goes on over the bytes
+            for part in (head, compressed, index_bytes):
+                self._crc = zlib.crc32(part, self._crc)
+        else:  # the worker's CRC of them, combined without reading them again
+            self._crc = crc32_combine(self._crc, crc, n)
         self._pos += n
         chunk_length = len(head) + len(compressed)
         index_start = start + chunk_length
