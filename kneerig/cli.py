@@ -72,11 +72,26 @@ class Terminated(KeyboardInterrupt):
     exit_code = 143
 
 
+_STOPS: list[KeyboardInterrupt] = []
+"""The interrupts raised in this command so far (by :func:`_on_sigint` and :func:`_on_sigterm`):
+one that an extension module's import turned into another error (numpy's ImportError when
+Ctrl-C lands inside it) still ends the command as the interrupt, not as a traceback."""
+
+
 def _on_sigterm(signum: int, _frame: object) -> None:
     import signal
 
     signal.signal(signal.SIGTERM, signal.SIG_IGN)  # a second SIGTERM must not cut the cleanup
-    raise Terminated(signum)
+    stop = Terminated(signum)
+    _STOPS.append(stop)
+    raise stop
+
+
+def _on_sigint(signum: int, _frame: object) -> None:
+    """Python's own Ctrl-C (KeyboardInterrupt), remembered in :data:`_STOPS`."""
+    stop = KeyboardInterrupt()
+    _STOPS.append(stop)
+    raise stop
 
 
 Registrar = Callable[[argparse._SubParsersAction], None]
@@ -215,10 +230,16 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     quiet_rerun_log()
 
+    _STOPS.clear()
     try:
         old_term = signal.signal(signal.SIGTERM, _on_sigterm)
     except ValueError:  # not the main thread (an embedding application): leave SIGTERM alone
         old_term = None
+    # Ctrl-C raises KeyboardInterrupt as before (remembered); an ignored SIGINT (a background
+    # job) stays ignored
+    old_int = signal.getsignal(signal.SIGINT) if old_term is not None else None
+    if old_int is signal.default_int_handler:
+        signal.signal(signal.SIGINT, _on_sigint)
     from kneerig import outputs
 
     open_before = outputs.open_transactions()
@@ -234,6 +255,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         return error.exit_code
     except KeyboardInterrupt as stop:  # Ctrl-C, or SIGTERM (Terminated)
         return _stopped(stop)
+    except Exception:
+        if _STOPS:  # an interrupt that surfaced as another error (inside an extension's import)
+            return _stopped(_STOPS[-1])
+        raise
     except BrokenPipeError:
         # the reader of our stdout went away (e.g. `| head`): not an error worth a traceback
         devnull = os.open(os.devnull, os.O_WRONLY)
@@ -245,6 +270,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         outputs.close_transactions(keep=open_before)
         if old_term is not None:
             signal.signal(signal.SIGTERM, old_term)
+        if old_int is signal.default_int_handler:
+            signal.signal(signal.SIGINT, old_int)
     return int(code or 0)
 
 
@@ -277,7 +304,16 @@ def run() -> None:
     ``PyRun_*`` call of an extension module's import, and ``python -m`` then kills itself with
     SIGINT (returncode -2) after main has already caught the interrupt and returned 130 (one run
     in three of ``tests/test_outputs.py``'s SIGINT case). ``atexit`` handlers still run.
+
+    The signal handlers are in place before the command's modules are imported, so Ctrl-C or
+    SIGTERM during start-up ends in the same one line (and an import that the interrupt broke
+    into another error, too).
     """
+    import signal
+
+    if signal.getsignal(signal.SIGINT) is signal.default_int_handler:
+        signal.signal(signal.SIGINT, _on_sigint)
+    signal.signal(signal.SIGTERM, _on_sigterm)
     try:
         code = main()
     except KeyboardInterrupt as stop:  # a signal landing after the command's own handling (in
@@ -285,6 +321,13 @@ def run() -> None:
 
         outputs.close_transactions()
         code = _stopped(stop)
+    except Exception:
+        if not _STOPS:
+            raise
+        from kneerig import outputs
+
+        outputs.close_transactions()
+        code = _stopped(_STOPS[-1])
     if code == 130:
         exit_now(code)
     sys.exit(code)

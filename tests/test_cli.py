@@ -66,3 +66,39 @@ def test_the_version_is_defined_once_and_the_package_metadata_says_the_same():
     code, out, _err = run("--version")
     assert code == 0 and out.split() == ["kneerig", version("kneerig")]
     assert kneerig.__version__ == version("kneerig")
+
+
+def test_ctrl_c_that_an_import_turns_into_another_error_is_still_the_interrupt(small_recording,
+                                                                               tmp_path,
+                                                                               monkeypatch):
+    """Ctrl-C inside an extension module's import surfaces as that import's error (numpy raises
+    ImportError): the command still ends in "interrupted", exit 130, and writes nothing; and an
+    error with no interrupt behind it is not taken for one."""
+    import signal
+
+    from reduction import entry
+
+    def interrupted_import(*_args, **_kwargs):
+        try:
+            signal.raise_signal(signal.SIGINT)  # the handler raises KeyboardInterrupt here
+        except KeyboardInterrupt:
+            raise ImportError("PyCapsule_Import could not import module \"datetime\"") from None
+
+    monkeypatch.setattr(entry, "identify_any", interrupted_import)
+    out = tmp_path / "out" / "r.json"
+    out.parent.mkdir()
+    code, _out, err = run("identify", small_recording, "--out", out)
+    assert (code, err.strip()) == (130, "kneerig: interrupted")
+    assert list(out.parent.iterdir()) == []
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # restored
+
+    def broken(*_args, **_kwargs):
+        raise ImportError("a real import failure")
+
+    monkeypatch.setattr(entry, "identify_any", broken)
+    try:
+        run("identify", small_recording, "--out", out)
+    except ImportError as error:
+        assert "a real import failure" in str(error)
+    else:
+        raise AssertionError("an ImportError without an interrupt was reported as something else")
