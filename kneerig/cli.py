@@ -311,7 +311,8 @@ def run() -> None:
     """
     import signal
 
-    if signal.getsignal(signal.SIGINT) is signal.default_int_handler:
+    old = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    if old[signal.SIGINT] is signal.default_int_handler:
         signal.signal(signal.SIGINT, _on_sigint)
     signal.signal(signal.SIGTERM, _on_sigterm)
     try:
@@ -328,6 +329,10 @@ def run() -> None:
 
         outputs.close_transactions()
         code = _stopped(_STOPS[-1])
+    finally:  # (a caller in this process, e.g. a test, gets its own handlers back)
+        for sig, handler in old.items():
+            if handler is not None:
+                signal.signal(sig, handler)
     if code == 130:
         exit_now(code)
     sys.exit(code)

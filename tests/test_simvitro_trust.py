@@ -308,6 +308,9 @@ def test_signal_in_the_commands_cleanup_is_one_line_no_traceback(trials, tmp_pat
         pytest.fail(f"{escaped!r} escaped the command line")
     assert code == 143 and len(calls) == 2
     assert capsys.readouterr().err.strip().splitlines() == ["kneerig: terminated"]
+    # the console script's handlers are its own: a caller in this process gets its own back
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    assert signal.getsignal(signal.SIGTERM) is not cli._on_sigterm
     assert leftovers(tmp_path) == []
 
 
