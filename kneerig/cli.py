@@ -255,15 +255,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         return error.exit_code
     except KeyboardInterrupt as stop:  # Ctrl-C, or SIGTERM (Terminated)
         return _stopped(stop)
-    except Exception:
-        if _STOPS:  # an interrupt that surfaced as another error (inside an extension's import)
-            return _stopped(_STOPS[-1])
-        raise
     except BrokenPipeError:
         # the reader of our stdout went away (e.g. `| head`): not an error worth a traceback
         devnull = os.open(os.devnull, os.O_WRONLY)
         os.dup2(devnull, sys.stdout.fileno())
         return 1
+    except Exception:
+        if _STOPS:  # an interrupt that surfaced as another error (inside an extension's import)
+            return _stopped(_STOPS[-1])
+        raise
     finally:
         # a signal can land between a temporary file's staging and the code that would remove
         # it: whatever this command left open is closed here (uncommitted files removed)

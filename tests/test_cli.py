@@ -102,3 +102,30 @@ def test_ctrl_c_that_an_import_turns_into_another_error_is_still_the_interrupt(s
         assert "a real import failure" in str(error)
     else:
         raise AssertionError("an ImportError without an interrupt was reported as something else")
+
+
+def test_a_reader_of_stdout_that_goes_away_ends_the_command_without_a_traceback(tmp_path,
+                                                                               monkeypatch,
+                                                                               capsys):
+    """``kneerig model cases | head -1``: the command's print meets a closed pipe; the command
+    ends with exit 1 and nothing on stderr (its stdout then goes nowhere)."""
+    import io
+
+    from kneerig.cli import main
+
+    sink = open(tmp_path / "stdout", "w")  # the descriptor the command points at /dev/null
+
+    class ClosedPipe(io.StringIO):
+        def write(self, _text):
+            raise BrokenPipeError(32, "Broken pipe")
+
+        def fileno(self):
+            return sink.fileno()
+
+    monkeypatch.setattr("sys.stdout", ClosedPipe())
+    try:
+        code = main(["model", "cases"])
+    finally:
+        sink.close()
+    assert code == 1
+    assert capsys.readouterr().err == ""
