@@ -231,9 +231,7 @@ def recover_file(source: str | os.PathLike[str], output: str | os.PathLike[str],
     BadInputError
         Bad paths (exit 2).
     """
-    from mcap.writer import CompressionType, Writer
-
-    from recordings.writer import DEFAULT_CHUNK_BYTES
+    from recordings.writer import mcap_records
 
     src, dst = Path(source), Path(output)
     tx, tmp = _check_paths(src, dst, force)
@@ -263,8 +261,7 @@ def recover_file(source: str | os.PathLike[str], output: str | os.PathLike[str],
 
     def start_writer(profile: str, library: str) -> None:
         nonlocal writer
-        writer = Writer(out, chunk_size=DEFAULT_CHUNK_BYTES, compression=CompressionType.ZSTD,
-                        enable_crcs=True, enable_data_crcs=True)
+        writer = mcap_records(out)
         writer.start(profile=profile, library=library)
 
     def out_channel(cid: int) -> int | None:
@@ -342,7 +339,7 @@ def recover_file(source: str | os.PathLike[str], output: str | os.PathLike[str],
                             continue
                         n_events += 1
                         session_end |= ev.kind == "session_end"
-                    writer.add_message(cid, log_time=rec.log_time, data=rec.data,
+                    writer.add_message(cid, log_time=rec.log_time, data=bytes(rec.data),
                                        publish_time=rec.publish_time, sequence=rec.sequence)
                     per_channel[rec.channel_id] = per_channel.get(rec.channel_id, 0) + 1
             if n_items == 0:

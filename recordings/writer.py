@@ -475,6 +475,14 @@ def _join(pieces: list[Any], size: int) -> Any:
     return out
 
 
+def mcap_records(file: Any, *, chunk_bytes: int = DEFAULT_CHUNK_BYTES) -> "_McapRecords":
+    """The record writer of :class:`RecordingWriter`'s live mode for a caller that writes MCAP
+    records itself (``recover`` copying what it salvaged): mcap ``Writer``'s calls, level-3 zstd
+    chunks, chunk and data-section CRCs, the summary and footer at ``finish``. Message data are
+    kept by reference until their chunk closes: pass bytes that stay as they are."""
+    return _McapRecords(file, chunk_size=chunk_bytes, workers=0, compress=zstd_compressor(3))
+
+
 class _McapRecords:
     """The MCAP records of a recording: the calls :class:`RecordingWriter` makes of mcap's
     ``Writer`` (``start``, ``add_metadata``, ``register_schema``, ``register_channel``,
@@ -639,13 +647,16 @@ class _McapRecords:
 
     def add_message(self, channel_id: int, *, log_time: int, data: bytes, publish_time: int,
                     sequence: int = 0) -> None:
-        if publish_time != log_time:
-            raise ValueError("a recording's messages have publish_time = log_time")
-        self.add_message_parts(channel_id, log_time, sequence, b"", data)
+        self._add_message(channel_id, log_time, publish_time, sequence, b"", data)
 
     def add_message_parts(self, channel_id: int, t_ns: int, sequence: int, head: bytes,
                           data: Any) -> None:
-        """One message whose data are ``head + data`` (not joined here: by the worker)."""
+        """One message at ``t_ns`` (log and publish time) whose data are ``head + data`` (not
+        joined here: by the worker)."""
+        self._add_message(channel_id, t_ns, t_ns, sequence, head, data)
+
+    def _add_message(self, channel_id: int, t_ns: int, publish_ns: int, sequence: int,
+                     head: bytes, data: Any) -> None:
         import struct
 
         from mcap.records import MessageIndex
@@ -668,7 +679,8 @@ class _McapRecords:
         index.records.append((t_ns, self._size))
         self._chunk_messages += 1
         n = len(head) + len(data)
-        self._add_record(struct.pack("<BQHIQQ", 0x05, 22 + n, channel_id, sequence, t_ns, t_ns))
+        self._add_record(struct.pack("<BQHIQQ", 0x05, 22 + n, channel_id, sequence, t_ns,
+                                     publish_ns))
         if head:
             self._add_record(head)
         self._add_record(data)
@@ -732,5 +744,5 @@ class _McapRecords:
             self._pool.shutdown()
 
 __all__ = ["RecordingWriter", "flushlog_path", "rig_channels", "MCAP_PROFILE", "zstd_compressor",
-           "crc32_combine"]
+           "crc32_combine", "mcap_records"]
 
