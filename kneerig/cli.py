@@ -212,6 +212,7 @@ def shared_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    _STOPS.clear()  # (an interrupt from here on is this command's)
     parser = shared_parser()
     try:
         args = parser.parse_args(argv)
@@ -230,7 +231,6 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     quiet_rerun_log()
 
-    _STOPS.clear()
     try:
         old_term = signal.signal(signal.SIGTERM, _on_sigterm)
     except ValueError:  # not the main thread (an embedding application): leave SIGTERM alone

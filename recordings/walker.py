@@ -359,14 +359,16 @@ class _Inflater:
     next), so it waits on the walk's Python at most once a chunk. A header it cannot follow (damage, a
     cut-off end) stops the look-ahead, and the walk inflates what it meets there itself, as
     it does any chunk that is not zstd or that fails on the thread (its error is the walk's
-    own call's). At most ``ahead`` chunks are in flight (bounded memory; more, once, while the
-    walk computes the data CRC: :meth:`prime`).
+    own call's). Bounded memory: at most ``ahead`` chunks and, beyond the first one, at most
+    ``budget`` bytes of decompressed data are in flight (a recording of large chunks has one
+    in flight at a time, as the walk parses the one before).
     """
 
-    def __init__(self, mm: Any, size: int, *, ahead: int = 32) -> None:
+    def __init__(self, mm: Any, size: int, *, ahead: int = 32, budget: int = 8 << 20) -> None:
         from collections import deque
 
-        self._mm, self._size, self._ahead = mm, size, ahead
+        self._mm, self._size, self._ahead, self._budget = mm, size, ahead, budget
+        self._inflight = 0  # decompressed bytes of the chunks in ``_pending``
         self.validate_crc = True  # set by the walk once it knows whether chunk CRCs are checked
         self._jobs: Any = None  # queue.SimpleQueue of (raw, usize, crc); None stops the thread
         self._done: Any = None  # queue.SimpleQueue of the results, in job order
@@ -379,10 +381,11 @@ class _Inflater:
         ``end``); its ``ValueError`` is raised here, as the walk's own call would."""
         pending = self._pending
         while pending and pending[0][0] < pos:
-            pending.popleft()
+            self._inflight -= pending.popleft()[2]
             self._done.get()  # passed over (the walk resynchronized beyond it)
         if pending and pending[0][0] == pos:
             _, head, usize = pending.popleft()
+            self._inflight -= usize
             data = self._done.get()
             self._fill()
             if isinstance(data, tuple):  # (a primed job had no CRC asked: computed here if due)
@@ -394,24 +397,22 @@ class _Inflater:
         self._fill()
         return inflate_chunk(body, validate_crc=self.validate_crc)
 
-    def prime(self, pos: int, *, ahead: int = 32) -> None:
-        """Start decompressing up to ``ahead`` chunks from the record at ``pos`` before the walk
-        gets there (while the walk computes the data CRC on its own thread); their CRCs are
-        checked when taken, if the data CRC does not vouch for them."""
+    def prime(self, pos: int) -> None:
+        """Start decompressing the chunks from the record at ``pos`` before the walk gets there
+        (while the walk computes the data CRC on its own thread); their CRCs are checked when
+        taken, if the data CRC does not vouch for them."""
         self._scan = pos
-        usual, self._ahead = self._ahead, max(ahead, self._ahead)
-        try:
-            self._fill()
-        finally:
-            self._ahead = usual
+        self._fill()
 
     def _fill(self) -> None:
-        """Hand the thread the next chunks, once half of those in flight have been taken: the
-        thread then finds several at once and inflates them in one call (:func:`_inflate_jobs`)."""
-        mm, size, pending = self._mm, self._size, self._pending
-        if len(pending) > self._ahead // 2:
+        """Hand the thread the next chunks, once half of those in flight (by count or by bytes)
+        have been taken: the thread then finds several at once and inflates them in one call
+        (:func:`_inflate_jobs`)."""
+        mm, size, pending, budget = self._mm, self._size, self._pending, self._budget
+        if len(pending) > self._ahead // 2 or self._inflight > budget // 2:
             return
-        while self._scan is not None and len(pending) < self._ahead:
+        while (self._scan is not None and len(pending) < self._ahead
+               and (not pending or self._inflight < budget)):
             at = self._scan
             if size - at < 9:
                 self._scan = None
@@ -432,8 +433,11 @@ class _Inflater:
                     break
                 if self._thread is None:
                     self._start()
-                pending.append((at, head, usize))
+                # the job first: an interrupt between the two leaves a result nobody waits for
+                # (harmless), never a wait for a result that will not come
                 self._jobs.put((raw, usize, self.validate_crc and head["crc"] != 0))
+                pending.append((at, head, usize))
+                self._inflight += usize
             self._scan = end
 
     def _start(self) -> None:
@@ -446,7 +450,7 @@ class _Inflater:
 
     def _drain(self) -> None:
         while self._pending:
-            self._pending.popleft()
+            self._inflight -= self._pending.popleft()[2]
             self._done.get()
 
     def close(self) -> None:
@@ -459,10 +463,13 @@ class _Inflater:
             self._jobs.put(None)
             thread.join()
         self._pending.clear()
+        self._inflight = 0
 
 
 INFLATE_BATCH = 16
-"""Chunks the look-ahead thread inflates in one call of zstd (GIL released once for all)."""
+INFLATE_BATCH_BYTES = 4 << 20
+"""Chunks (at most, and decompressed bytes beyond the first) the look-ahead thread inflates in
+one call of zstd (GIL released once for all); a larger chunk is inflated on its own."""
 
 
 def _inflate_jobs(jobs: Any, done: Any) -> None:
@@ -477,12 +484,13 @@ def _inflate_jobs(jobs: Any, done: Any) -> None:
 
     dctx = _zstd()
     stopping = False
+    carry: Any = None  # a job taken from the queue that did not fit the last batch
     while not stopping:
-        job = jobs.get()
+        job, carry = (carry, None) if carry is not None else (jobs.get(), None)
         if job is None:
             return
-        batch = [job]
-        while len(batch) < INFLATE_BATCH:
+        batch, nbytes = [job], int(job[1])
+        while len(batch) < INFLATE_BATCH and nbytes < INFLATE_BATCH_BYTES:
             try:
                 job = jobs.get_nowait()
             except queue.Empty:
@@ -490,7 +498,11 @@ def _inflate_jobs(jobs: Any, done: Any) -> None:
             if job is None:
                 stopping = True
                 break
+            if nbytes + int(job[1]) > INFLATE_BATCH_BYTES:
+                carry = job
+                break
             batch.append(job)
+            nbytes += int(job[1])
         results: list[Any] | None = None
         if len(batch) > 1:
             try:

@@ -60,3 +60,40 @@ def test_a_thread_starts_with_sigint_and_sigterm_held_back(monkeypatch):
     thread.join()
     assert {signal.SIGINT, signal.SIGTERM} <= masks[0]
     assert not {signal.SIGINT, signal.SIGTERM} & signal.pthread_sigmask(signal.SIG_BLOCK, [])
+
+
+@pytest.mark.parametrize("budget", [1, 100_000])
+def test_the_look_ahead_holds_at_most_its_budget_of_decompressed_bytes(small_recording,
+                                                                       monkeypatch, budget):
+    """With a budget below one chunk the walk keeps one chunk in flight at a time (a recording
+    of large chunks), with a larger one as many as fit; either way it reads what the walk with
+    the default look-ahead reads."""
+    from recordings import walker
+
+    def walk():
+        state = walker.WalkState()
+        return [(op, getattr(rec, "data", None) and bytes(rec.data))
+                for op, rec in walker.walk_records(small_recording, state)]
+
+    expected = walk()
+    seen = []
+    real_init, real_fill = walker._Inflater.__init__, walker._Inflater._fill
+
+    def init(self, mm, size, **kw):
+        real_init(self, mm, size, budget=budget)
+
+    def fill(self):
+        real_fill(self)
+        seen.append((len(self._pending), self._inflight,
+                     max((u for _a, _h, u in self._pending), default=0)))
+
+    monkeypatch.setattr(walker._Inflater, "__init__", init)
+    monkeypatch.setattr(walker._Inflater, "_fill", fill)
+    assert walk() == expected
+    assert max(n for n, _b, _u in seen) >= 1
+    for n, inflight, largest in seen:  # beyond the first chunk, no more than the budget
+        assert n <= 1 or inflight - largest < budget, (n, inflight, budget)
+    if budget == 1:
+        assert max(n for n, _b, _u in seen) == 1
+    else:
+        assert max(n for n, _b, _u in seen) > 1
