@@ -355,9 +355,9 @@ class _Inflater:
     zstd and ``zlib.crc32`` release the GIL, so while the walk parses the records of one
     chunk (Python, under the GIL) the next ones decompress on the other core. The walk reads the
     chunk headers ahead (:func:`chunk_head`, cheap) and hands the thread only the compressed
-    bytes: between two chunks the thread needs the GIL once (to hand one over and take the
-    next), so it waits on the walk's Python at most once a chunk. A header it cannot follow (damage, a
-    cut-off end) stops the look-ahead, and the walk inflates what it meets there itself, as
+    bytes, several at a time: the thread inflates those waiting in one call and needs the GIL
+    once per batch, so it waits on the walk's Python at most once a batch. A header it cannot
+    follow (damage, a cut-off end) stops the look-ahead, and the walk inflates what it meets there itself, as
     it does any chunk that is not zstd or that fails on the thread (its error is the walk's
     own call's). Bounded memory: at most ``ahead`` chunks and, beyond the first one, at most
     ``budget`` bytes of decompressed data are in flight (a recording of large chunks has one
@@ -476,7 +476,8 @@ def _inflate_jobs(jobs: Any, done: Any) -> None:
     """The look-ahead thread: decompress each ``(raw, usize, crc)`` of ``jobs`` into ``done``:
     ``(bytes, their CRC-32 if crc else None)``, or the exception; until ``None``.
 
-    The jobs waiting are taken together (up to :data:`INFLATE_BATCH`) and inflated by one
+    The jobs waiting are taken together (up to :data:`INFLATE_BATCH` chunks and
+    :data:`INFLATE_BATCH_BYTES` of decompressed data) and inflated by one
     ``multi_decompress_to_buffer`` call: a thread that gives up the GIL for each chunk waits to
     get it back for each one while the walk parses, and one wait per batch keeps it ahead. A
     batch that fails is inflated chunk by chunk, so each chunk gets its own result or error."""

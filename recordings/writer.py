@@ -45,6 +45,8 @@ from kneerig.errors import AcquisitionError
 
 MCAP_PROFILE = "kneerig"
 DEFAULT_CHUNK_BYTES = 8 * 1024 * 1024
+ZSTD_LEVEL = 3
+"""The chunks' zstd level by default: that of ``zstandard.compress`` and of mcap's ``Writer``."""
 
 
 def flushlog_path(path: str | os.PathLike[str]) -> Path:
@@ -199,7 +201,7 @@ class RecordingWriter:
         close (live)."""
         return _McapRecords(file, chunk_size=self.chunk_bytes,
                             workers=self.workers if self.parallel else 0,
-                            compress=self._compress or zstd_compressor(3))
+                            compress=self._compress or zstd_compressor(ZSTD_LEVEL))
 
     def _start(self, session: dict[str, Any], calibration: dict[str, Any],
                simulation_truth: dict[str, Any] | None) -> None:
@@ -480,7 +482,8 @@ def mcap_records(file: Any, *, chunk_bytes: int = DEFAULT_CHUNK_BYTES) -> "_Mcap
     records itself (``recover`` copying what it salvaged): mcap ``Writer``'s calls, level-3 zstd
     chunks, chunk and data-section CRCs, the summary and footer at ``finish``. Message data are
     kept by reference until their chunk closes: pass bytes that stay as they are."""
-    return _McapRecords(file, chunk_size=chunk_bytes, workers=0, compress=zstd_compressor(3))
+    return _McapRecords(file, chunk_size=chunk_bytes, workers=0,
+                        compress=zstd_compressor(ZSTD_LEVEL))
 
 
 class _McapRecords:
@@ -579,26 +582,25 @@ class _McapRecords:
             parts.append(b)
             at += len(b)
         index_bytes = b"".join(parts)
-        crc = zlib.crc32(index_bytes, zlib.crc32(compressed, zlib.crc32(head)))
+        crc = (zlib.crc32(index_bytes, zlib.crc32(compressed, zlib.crc32(head)))
+               if self._pool is not None else None)  # (packed on the writing thread: see there)
         return head, compressed, index_bytes, index_offsets, crc
 
     def _write_chunk(self, future: Any, meta: tuple[int, int, int, list[Any]]) -> None:
-        import zlib
-
         from mcap.records import ChunkIndex
 
         t0, t1, size, _ = meta
         head, compressed, index_bytes, index_offsets, crc = future.result()
         start = self._pos
-        n = len(head) + len(compressed) + len(index_bytes)
-        for part in (head, compressed, index_bytes):
-            self._file.write(part)
-        if self._pool is None:  # packed on this thread: the running CRC goes on over the bytes
+        if crc is None:  # packed on this thread: written and CRC'd as any record
             for part in (head, compressed, index_bytes):
-                self._crc = zlib.crc32(part, self._crc)
+                self._write(part)
         else:  # the worker's CRC of them, combined without reading them again
+            n = len(head) + len(compressed) + len(index_bytes)
+            for part in (head, compressed, index_bytes):
+                self._file.write(part)
             self._crc = crc32_combine(self._crc, crc, n)
-        self._pos += n
+            self._pos += n
         chunk_length = len(head) + len(compressed)
         index_start = start + chunk_length
         self._chunk_indexes.append(ChunkIndex(

@@ -279,7 +279,7 @@ class _Replayer:
                 if self._slot_for(k0).T_eq is not None:
                     self.pending.popleft()
                     if not self._append_aligned(t0, period, v_isl, v_lc, k0):
-                        self.append(self._times(t0, period, n), v_isl, v_lc, k0)
+                        self._append_samples(self._times(t0, period, n), v_isl, v_lc, k0)
                     continue
             t = self._times(t0, period, n)
             k = self.slot_index(t)
@@ -307,10 +307,17 @@ class _Replayer:
         return t0 + steps
 
     def append(self, t_ns: np.ndarray, v_isl: np.ndarray, v_lc: np.ndarray, k: int) -> None:
+        """Samples at ``t_ns`` of series ``k``: kept whole if they fill aligned bins
+        (:meth:`_append_aligned`), else into the batch (:meth:`_append_samples`)."""
         n = t_ns.shape[0]
         if (n >= 2 and int(t_ns[-1] - t_ns[0]) == int(t_ns[1] - t_ns[0]) * (n - 1)
                 and self._append_aligned(int(t_ns[0]), int(t_ns[1] - t_ns[0]), v_isl, v_lc, k)):
             return
+        self._append_samples(t_ns, v_isl, v_lc, k)
+
+    def _append_samples(self, t_ns: np.ndarray, v_isl: np.ndarray, v_lc: np.ndarray,
+                        k: int) -> None:
+        """Samples into the batch that :meth:`flush` bins (any spacing, any alignment)."""
         if (self.batch and self.batch[-1][3] != k) or (self.binned and self.binned_slot != k):
             self.flush(complete=True)  # bins never span a series_start
         self._flush_binned()
