@@ -152,10 +152,13 @@ def compute_loadcell_wrench(v_lc: np.ndarray, lc: LoadCellCalibration) -> np.nda
 
     ``w = A (V - zero_V)``: the load cell's wrench ``matrix_wrench_per_V @ (V - zero_V)`` moved
     to the tibial origin (:func:`acquisition.rigid.move_wrench`, linear in the wrench), as one
-    6x6 map whose column ``j`` is column ``j`` of ``matrix_wrench_per_V`` moved.
+    6x6 map whose column ``j`` is column ``j`` of ``matrix_wrench_per_V`` moved. The product is
+    an ``einsum`` rather than ``@``: for a long block, BLAS hands a product this narrow to its
+    worker threads, which then spin on another core for about 0.1 s after each call and take
+    it from the stream's own threads (decompression, the viewer's encoder).
     """
     A = move_wrench(lc.matrix_wrench_per_V.T, lc.T_tibia_loadcell).T
-    return (np.asarray(v_lc, dtype=float) - lc.zero_V) @ A.T
+    return np.einsum("ij,kj->ik", np.asarray(v_lc, dtype=float) - lc.zero_V, A)
 
 
 def compute_q_f(
