@@ -35,6 +35,14 @@ def _sources() -> tuple[tuple[str, ast.AST], ...]:
     return tuple(out)
 
 
+@pytest.fixture(scope="module", autouse=True)
+def _forget_the_sources():
+    """The parsed sources (some 2 x 10^5 syntax-tree nodes) go with this module, so that every
+    later garbage collection of the worker need not walk them."""
+    yield
+    _sources.cache_clear()
+
+
 # option name -> today's default (the values the command lines have always had; replay's
 # exaggeration 10, not 20: at 20 4% of the bundled recording's drawn poses were out of reach)
 DEFAULTS = {

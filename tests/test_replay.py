@@ -53,6 +53,16 @@ def measured(rec):
     return measure_recording(rec, options=MeasureOptions())
 
 
+@pytest.fixture(scope="module", autouse=True)
+def _forget_at_the_end():
+    """The caches above hold the fixtures' .rrd contents (some 10^5 Python lists): they go with
+    this module, so that every later garbage collection of the worker need not walk them."""
+    yield
+    _TIMED.clear()
+    samples.cache_clear()
+    measured.cache_clear()
+
+
 @pytest.fixture(scope="module")
 def replayed(tmp_path_factory):
     d = tmp_path_factory.mktemp("replay")
