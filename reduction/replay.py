@@ -115,12 +115,86 @@ class _Slot:
     T_eq: np.ndarray | None = None
 
 
+class _DrawThread:
+    """Calls ``draw(*args)`` on one worker thread, in the order submitted, with at most
+    ``depth`` calls waiting: computing q, f and the scene of a batch and handing it to rerun
+    overlaps reading and binning the next (numpy and rerun's encoder let go of the GIL for much
+    of that work). An error raised by ``draw`` is raised again in the submitting thread, at its
+    next :meth:`submit` or at :meth:`close`; the batches after it are not drawn."""
+
+    def __init__(self, draw: Any, *, depth: int = 2) -> None:
+        import queue
+        import threading
+
+        self._draw = draw
+        self._queue: Any = queue.Queue(maxsize=depth)
+        self._thread = threading.Thread(target=self._run, name="kneerig-replay-draw", daemon=True)
+        self._error: BaseException | None = None
+        self._stop = False
+        self._closed = False
+
+    def _run(self) -> None:
+        while True:
+            args = self._queue.get()
+            if args is None:
+                return
+            if self._error is None and not self._stop:
+                try:
+                    self._draw(*args)
+                except BaseException as exc:  # noqa: BLE001 - raised again by the submitter
+                    self._error = exc
+
+    def _raise(self) -> None:
+        if self._error is not None and not self._stop:
+            self._stop = True  # raised once; what waits is not drawn
+            raise self._error
+
+    def submit(self, *args: Any) -> None:
+        self._raise()
+        if self._thread.ident is None:
+            from recordings.walker import start_thread
+
+            start_thread(self._thread)
+        self._queue.put(args)
+
+    def close(self) -> None:
+        """Draw what waits, end the thread, raise its error (if any)."""
+        if not self._closed:
+            self._closed = True
+            if self._thread.ident is not None:
+                self._queue.put(None)
+                self._thread.join()
+        self._raise()
+
+    def abandon(self) -> None:
+        """End the thread once its current call returns, drawing nothing more."""
+        self._stop = True
+        if self._closed:
+            return
+        self._closed = True
+        if self._thread.ident is None:
+            return
+        import queue
+
+        while True:  # make room for the end marker
+            try:
+                self._queue.get_nowait()
+            except queue.Empty:
+                break
+        self._queue.put(None)
+        self._thread.join()
+
+
 class _Replayer:
     def __init__(self, rec: Any, header: Any, calibration: Any, *, exaggerate: float,
-                 scene_rate_Hz: float, baseline_s: float, series_rate_Hz: float | None) -> None:
+                 scene_rate_Hz: float, baseline_s: float, series_rate_Hz: float | None,
+                 pipelined: bool = False) -> None:
         from recordings import recording_format as rf
 
         self.rec = rec
+        # replay draws each batch on a thread of its own while the next one is read
+        # (:class:`_DrawThread`); the live view draws at once, in its own order with the cues
+        self._drawing = _DrawThread(self._draw) if pipelined else None
         self.cal = calibration
         self.start_ns = header.session_start_ns
         self.exaggerate = exaggerate
@@ -415,7 +489,27 @@ class _Replayer:
         self.emit(t, v_isl, v_lc, self._slot_for(k))
 
     def emit(self, t: np.ndarray, v_isl: np.ndarray, v_lc: np.ndarray, slot: _Slot) -> None:
-        """Log rows at ``t`` (s) of (bin-mean or raw) volts: the 24 series and the scene frames."""
+        """Log rows at ``t`` (s) of (bin-mean or raw) volts: on the drawing thread if there is one
+        (the arrays are not touched again here), else at once."""
+        if self._drawing is not None:
+            self._drawing.submit(t, v_isl, v_lc, slot)
+        else:
+            self._draw(t, v_isl, v_lc, slot)
+
+    def finish_drawing(self) -> None:
+        """Wait for every submitted batch to be drawn (and raise the drawing's error, if any):
+        the summary's row and frame counts are complete after it."""
+        if self._drawing is not None:
+            self._drawing.close()
+
+    def stop_drawing(self) -> None:
+        """Stop the drawing thread without drawing what waits (after an error or an interrupt);
+        idempotent."""
+        if self._drawing is not None:
+            self._drawing.abandon()
+
+    def _draw(self, t: np.ndarray, v_isl: np.ndarray, v_lc: np.ndarray, slot: _Slot) -> None:
+        """The 24 series and the scene frames of rows at ``t`` (s) of (bin-mean or raw) volts."""
         from kneerig import viz
         from reduction.calibration import compute_q_f
 
@@ -677,9 +771,7 @@ def replay_recording(
     -------
     ReplaySummary
     """
-    from recordings import recording_format as rf
-    from recordings.reader import RecordingReader, read_header
-    from recordings.walker import BlockPairer
+    from recordings.reader import read_header
     from kneerig import viz
     from reduction.calibration import Calibration, load_calibration_file
 
@@ -712,43 +804,58 @@ def replay_recording(
                          name=f"replay {viz.recording_label(path)}") as rec:
         rp = _Replayer(rec, header, cal, exaggerate=float(exaggerate),
                        scene_rate_Hz=float(scene_rate_Hz), baseline_s=float(baseline_s),
-                       series_rate_Hz=None if series_rate_Hz is None else float(series_rate_Hz))
+                       series_rate_Hz=None if series_rate_Hz is None else float(series_rate_Hz),
+                       pipelined=True)
         rp.static()
-        pairer = BlockPairer((rf.TOPIC_ISL, rf.TOPIC_LOADCELL))  # bounded: 64 sequences wait
-        reader = RecordingReader(path)  # CRCs checked; damaged chunks skipped and reported
-        for item in reader:
-            if isinstance(item, tuple):
-                pair = pairer.feed(*item)
-                if pair is not None:
-                    seq, b_isl, b_lc = pair
-                    if (b_isl.t0_ns != b_lc.t0_ns or b_isl.n_samples != b_lc.n_samples
-                            or b_isl.n_channels != 6 or b_lc.n_channels != 6):
-                        rp.summary.notes.append(f"block {seq}: devices disagree; skipped")
-                        continue
-                    rp.add_block((seq, b_isl.t0_ns, b_isl.period_ns, b_isl.volts, b_lc.volts))
-            elif isinstance(item, rf.ProtocolEvent):
-                rp.event(item)
-        if pairer.close():
-            rp.summary.notes.append(f"{pairer.unpaired} block(s) without a partner on the other device; "
-                                    "skipped")
-        rp.resolve()
-        rp.drain(final=True)
-        rp.flush()
-        report = reader.report
-        rec.set_time("time", duration=0.0)
-        if report.problem:
-            rp.summary.notes.append(f"recording: {report.problem}")
-            rec.log("events", rr_text_warn(f"recording: {report.problem}"))
-        if rp.summary.n_samples == 0:
-            raise RecordingError(f"{path}: no paired ISL/load-cell samples to replay")
-        if rp.summary.scene_unreached:
-            share = 100.0 * rp.summary.scene_unreached / max(rp.summary.scene_frames, 1)
-            rp.summary.notes.append(
-                f"at x{rp.exaggerate:g}, {share:.2g}% of the drawn poses are beyond the ISL's reach; "
-                f"the linkage there does not meet the tibia (try --exaggerate {max(rp.exaggerate / 2, 1):g})")
-        for note in rp.summary.references:
-            rec.log("events", rr_text_info(note))
+        try:
+            _replay_pass(rp, path)
+        finally:  # an error or an interrupt: the drawing thread ends before the stream closes
+            rp.stop_drawing()
     return rp.summary
+
+
+def _replay_pass(rp: _Replayer, path: str | Path) -> None:
+    """The one streaming pass of :func:`replay_recording` (blocks paired across the devices,
+    events in file order), then what is still held, and the closing notes."""
+    from recordings import recording_format as rf
+    from recordings.reader import RecordingReader
+    from recordings.walker import BlockPairer
+
+    pairer = BlockPairer((rf.TOPIC_ISL, rf.TOPIC_LOADCELL))  # bounded: 64 sequences wait
+    reader = RecordingReader(path)  # CRCs checked; damaged chunks skipped and reported
+    for item in reader:
+        if isinstance(item, tuple):
+            pair = pairer.feed(*item)
+            if pair is not None:
+                seq, b_isl, b_lc = pair
+                if (b_isl.t0_ns != b_lc.t0_ns or b_isl.n_samples != b_lc.n_samples
+                        or b_isl.n_channels != 6 or b_lc.n_channels != 6):
+                    rp.summary.notes.append(f"block {seq}: devices disagree; skipped")
+                    continue
+                rp.add_block((seq, b_isl.t0_ns, b_isl.period_ns, b_isl.volts, b_lc.volts))
+        elif isinstance(item, rf.ProtocolEvent):
+            rp.event(item)
+    if pairer.close():
+        rp.summary.notes.append(f"{pairer.unpaired} block(s) without a partner on the other device; "
+                                "skipped")
+    rp.resolve()
+    rp.drain(final=True)
+    rp.flush()
+    rp.finish_drawing()  # the counts below are complete from here on
+    report = reader.report
+    rp.rec.set_time("time", duration=0.0)
+    if report.problem:
+        rp.summary.notes.append(f"recording: {report.problem}")
+        rp.rec.log("events", rr_text_warn(f"recording: {report.problem}"))
+    if rp.summary.n_samples == 0:
+        raise RecordingError(f"{path}: no paired ISL/load-cell samples to replay")
+    if rp.summary.scene_unreached:
+        share = 100.0 * rp.summary.scene_unreached / max(rp.summary.scene_frames, 1)
+        rp.summary.notes.append(
+            f"at x{rp.exaggerate:g}, {share:.2g}% of the drawn poses are beyond the ISL's reach; "
+            f"the linkage there does not meet the tibia (try --exaggerate {max(rp.exaggerate / 2, 1):g})")
+    for note in rp.summary.references:
+        rp.rec.log("events", rr_text_info(note))
 
 
 def rr_text_warn(text: str) -> Any:

@@ -406,3 +406,79 @@ def test_replay_options_bounded(small_recording, tmp_path, extra, fragments):
 def test_port_bounded(small_recording):
     refused(["replay", str(small_recording), "--serve", "--port", "70000"],
              "--port", "allowed 0 to 65535")
+
+
+# ---------------------------------------------------------------------------- the drawing thread
+def _draw_threads():
+    import threading
+
+    return [t for t in threading.enumerate() if t.name == "kneerig-replay-draw"]
+
+
+def test_drawn_on_a_thread_the_same_rows_as_drawn_at_once(small_recording, tmp_path, monkeypatch):
+    """Replay draws each batch on a thread of its own; drawing at once (as the live view does)
+    logs the same rows: every scalar entity's times and values equal."""
+    from reduction import replay as rp
+
+    code, _o, err = run("replay", small_recording, "--save", tmp_path / "thread.rrd")
+    assert code == 0, err
+    monkeypatch.setattr(rp._Replayer, "emit", rp._Replayer._draw)
+    code, _o, err = run("replay", small_recording, "--save", tmp_path / "at_once.rrd")
+    assert code == 0, err
+    a, b = read_rrd(tmp_path / "thread.rrd"), read_rrd(tmp_path / "at_once.rrd")
+    scalars = sorted(e for e in a if e.startswith("/timeseries/") and any(
+        not s and "Scalars:scalars" in rb.schema.names for s, rb in a[e]))
+    assert len(scalars) >= 8 and set(scalars) <= set(b)
+    for e in scalars + ["/rig/tibia"]:
+        name = "Transform3D:translation" if e == "/rig/tibia" else "Scalars:scalars"
+        t_a, v_a = _rrd_timed(a, e, name)
+        t_b, v_b = _rrd_timed(b, e, name)
+        np.testing.assert_array_equal(t_a, t_b)
+        np.testing.assert_array_equal(np.array(v_a, dtype=float), np.array(v_b, dtype=float))
+    assert _draw_threads() == []
+
+
+def test_an_error_while_drawing_is_raised_by_replay_and_ends_the_thread(small_recording,
+                                                                        tmp_path, monkeypatch):
+    """An error in the drawing thread is raised by replay_recording itself, and the batches
+    waiting behind it are not drawn; no drawing thread is left running."""
+    from reduction import replay as rp
+
+    calls = []
+    original = rp._Replayer._draw
+
+    def failing(self, *args):
+        calls.append(1)
+        if len(calls) == 2:
+            raise RuntimeError("drawing failed")
+        return original(self, *args)
+
+    monkeypatch.setattr(rp._Replayer, "_draw", failing)
+    monkeypatch.setattr(rp, "BATCH_ROWS", 50)  # several batches from the small recording
+    with pytest.raises(RuntimeError, match="drawing failed"):
+        rp.replay_recording(small_recording, str(tmp_path / "r.rrd"))
+    assert len(calls) == 2
+    assert _draw_threads() == []
+
+
+def test_an_interrupt_while_reading_stops_the_drawing_thread(small_recording, tmp_path,
+                                                             monkeypatch):
+    """Ctrl-C in the reading thread while the drawing thread runs: the interrupt propagates and
+    the drawing thread has ended before the stream closes."""
+    from reduction import replay as rp
+
+    seen = []
+    original = rp._Replayer.event
+
+    def interrupted(self, ev):
+        if self._drawing is not None and self._drawing._thread.is_alive():
+            seen.append(ev.kind)
+            raise KeyboardInterrupt
+        return original(self, ev)
+
+    monkeypatch.setattr(rp._Replayer, "event", interrupted)
+    monkeypatch.setattr(rp, "BATCH_ROWS", 50)
+    with pytest.raises(KeyboardInterrupt):
+        rp.replay_recording(small_recording, str(tmp_path / "r.rrd"))
+    assert len(seen) == 1
+    assert _draw_threads() == []
