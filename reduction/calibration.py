@@ -158,7 +158,7 @@ def compute_loadcell_wrench(v_lc: np.ndarray, lc: LoadCellCalibration) -> np.nda
     it from the stream's own threads (decompression, the viewer's encoder).
     """
     A = move_wrench(lc.matrix_wrench_per_V.T, lc.T_tibia_loadcell).T
-    return np.einsum("ij,kj->ik", np.asarray(v_lc, dtype=float) - lc.zero_V, A)
+    return np.einsum("...j,kj->...k", np.asarray(v_lc, dtype=float) - lc.zero_V, A)
 
 
 def compute_q_f(

@@ -122,7 +122,10 @@ class _DrawThread:
     ``depth`` calls waiting: computing q, f and the scene of a batch and handing it to rerun
     overlaps reading and binning the next (numpy and rerun's encoder let go of the GIL for much
     of that work). An error raised by ``draw`` is raised again in the submitting thread, at its
-    next :meth:`submit` or at :meth:`close`; the batches after it are not drawn."""
+    next :meth:`submit` or at :meth:`close`; the batches after it are not drawn.
+
+    The thread's end is an event it sets on its way out, and the waits are on that event: a
+    ``Thread.join`` interrupted by Ctrl-C marks the thread as ended while it may still draw."""
 
     def __init__(self, draw: Any, *, depth: int = 2) -> None:
         import queue
@@ -131,25 +134,35 @@ class _DrawThread:
         self._draw = draw
         self._queue: Any = queue.Queue(maxsize=depth)
         self._thread = threading.Thread(target=self._run, name="kneerig-replay-draw", daemon=True)
+        self._ended = threading.Event()
         self._error: BaseException | None = None
         self._stop = False
-        self._closed = False
 
     def _run(self) -> None:
-        while True:
-            args = self._queue.get()
-            if args is None:
-                return
-            if self._error is None and not self._stop:
-                try:
-                    self._draw(*args)
-                except BaseException as exc:  # noqa: BLE001 - raised again by the submitter
-                    self._error = exc
+        try:
+            while True:
+                args = self._queue.get()
+                if args is None:
+                    return
+                if self._error is None and not self._stop:
+                    try:
+                        self._draw(*args)
+                    except BaseException as exc:  # noqa: BLE001 - raised again by the submitter
+                        self._error = exc
+        finally:
+            self._ended.set()
 
     def _raise(self) -> None:
         if self._error is not None and not self._stop:
             self._stop = True  # raised once; what waits is not drawn
             raise self._error
+
+    def _running(self) -> bool:
+        return self._thread.ident is not None and not self._ended.is_set()
+
+    def _wait_for_the_end(self) -> None:
+        self._ended.wait()
+        self._thread.join()  # it has left its loop: only its exit is left
 
     def submit(self, *args: Any) -> None:
         self._raise()
@@ -161,30 +174,31 @@ class _DrawThread:
 
     def close(self) -> None:
         """Draw what waits, end the thread, raise its error (if any)."""
-        if not self._closed:
-            self._closed = True
-            if self._thread.ident is not None:
-                self._queue.put(None)
-                self._thread.join()
+        if self._running():
+            self._queue.put(None)
+            self._wait_for_the_end()
         self._raise()
 
-    def abandon(self) -> None:
-        """End the thread once its current call returns, drawing nothing more."""
-        self._stop = True
-        if self._closed:
-            return
-        self._closed = True
-        if self._thread.ident is None:
-            return
+    def abandon(self) -> BaseException | None:
+        """End the thread once its current call returns, drawing nothing more (also after an
+        interrupted :meth:`close`). Returns the drawing's error if it was never raised."""
         import queue
 
-        while True:  # make room for the end marker
+        unraised = self._error if not self._stop else None
+        self._stop = True
+        if not self._running():
+            return unraised
+        while True:  # make room for the end marker (a second one does no harm)
             try:
                 self._queue.get_nowait()
             except queue.Empty:
                 break
-        self._queue.put(None)
-        self._thread.join()
+        try:
+            self._queue.put_nowait(None)
+        except queue.Full:  # pragma: no cover - only this thread puts, and it just emptied it
+            pass
+        self._wait_for_the_end()
+        return unraised
 
 
 class _Replayer:
@@ -504,11 +518,12 @@ class _Replayer:
         if self._drawing is not None:
             self._drawing.close()
 
-    def stop_drawing(self) -> None:
+    def stop_drawing(self) -> BaseException | None:
         """Stop the drawing thread without drawing what waits (after an error or an interrupt);
-        idempotent."""
+        idempotent. Returns the drawing's own error if it failed and that was never raised."""
         if self._drawing is not None:
-            self._drawing.abandon()
+            return self._drawing.abandon()
+        return None
 
     def _draw(self, t: np.ndarray, v_isl: np.ndarray, v_lc: np.ndarray, slot: _Slot) -> None:
         """The 24 series and the scene frames of rows at ``t`` (s) of (bin-mean or raw) volts."""
@@ -811,8 +826,11 @@ def replay_recording(
         rp.static()
         try:
             _replay_pass(rp, path)
-        finally:  # an error or an interrupt: the drawing thread ends before the stream closes
-            rp.stop_drawing()
+        except BaseException as exc:  # the drawing thread ends before the stream closes
+            unraised = rp.stop_drawing()
+            if unraised is not None:
+                exc.add_note(f"(drawing the rows had failed as well: {unraised!r})")
+            raise
     return rp.summary
 
 

@@ -420,8 +420,10 @@ def test_drawn_on_a_thread_the_same_rows_as_drawn_at_once(small_recording, tmp_p
     logs the same rows: every scalar entity's times and values equal."""
     from reduction import replay as rp
 
+    monkeypatch.setattr(rp, "BATCH_ROWS", 50)  # many batches, and scene rows across them
     code, _o, err = run("replay", small_recording, "--save", tmp_path / "thread.rrd")
     assert code == 0, err
+    assert _draw_threads() == []
     monkeypatch.setattr(rp._Replayer, "emit", rp._Replayer._draw)
     code, _o, err = run("replay", small_recording, "--save", tmp_path / "at_once.rrd")
     assert code == 0, err
@@ -481,4 +483,75 @@ def test_an_interrupt_while_reading_stops_the_drawing_thread(small_recording, tm
     with pytest.raises(KeyboardInterrupt):
         rp.replay_recording(small_recording, str(tmp_path / "r.rrd"))
     assert len(seen) == 1
+    assert _draw_threads() == []
+
+
+def test_ctrl_c_while_waiting_for_the_last_batches_ends_the_drawing_thread(small_recording,
+                                                                           tmp_path, monkeypatch):
+    """A real SIGINT while replay waits for the drawing thread to finish (slow batches queued
+    behind it): the interrupt propagates, nothing is drawn after replay_recording has returned,
+    and the thread has ended."""
+    import signal
+    import threading
+    import time
+
+    from reduction import replay as rp
+
+    drawn = []
+    original = rp._Replayer._draw
+
+    def slow(self, *args):
+        time.sleep(0.2)
+        original(self, *args)
+        drawn.append(time.monotonic())
+
+    def close_interrupted(self, _close=rp._DrawThread.close):
+        main = threading.main_thread().ident
+        threading.Timer(0.05, signal.pthread_kill, (main, signal.SIGINT)).start()
+        _close(self)
+
+    ended = []  # when the drawing thread's loop returned
+
+    def run(self, _run=rp._DrawThread._run):
+        try:
+            _run(self)
+        finally:
+            ended.append(time.monotonic())
+
+    monkeypatch.setattr(rp._Replayer, "_draw", slow)
+    monkeypatch.setattr(rp._DrawThread, "close", close_interrupted)
+    monkeypatch.setattr(rp._DrawThread, "_run", run)
+    monkeypatch.setattr(rp, "BATCH_ROWS", 50)
+    with pytest.raises(KeyboardInterrupt):
+        rp.replay_recording(small_recording, str(tmp_path / "r.rrd"))
+    returned = time.monotonic()
+    time.sleep(0.5)  # longer than two batches take to draw
+    assert drawn and all(t <= returned for t in drawn), (drawn, returned)
+    assert len(ended) == 1 and ended[0] <= returned, (ended, returned)
+    assert _draw_threads() == []
+
+
+def test_a_reading_error_after_a_drawing_error_names_both(small_recording, tmp_path,
+                                                          monkeypatch):
+    """The drawing thread fails, then the reading fails before it would have raised that: the
+    reading's error propagates and carries a note naming the drawing's."""
+    import time
+
+    from reduction import replay as rp
+
+    def failing_draw(self, *args):
+        raise ValueError("drawing failed")
+
+    def submit_then_fail(self, *args, _submit=rp._DrawThread.submit):
+        _submit(self, *args)
+        deadline = time.monotonic() + 10
+        while self._error is None and time.monotonic() < deadline:
+            time.sleep(0.005)
+        raise RuntimeError("reading failed")
+
+    monkeypatch.setattr(rp._Replayer, "_draw", failing_draw)
+    monkeypatch.setattr(rp._DrawThread, "submit", submit_then_fail)
+    with pytest.raises(RuntimeError, match="reading failed") as info:
+        rp.replay_recording(small_recording, str(tmp_path / "r.rrd"))
+    assert any("drawing failed" in n for n in getattr(info.value, "__notes__", [])), info.value
     assert _draw_threads() == []
