@@ -498,16 +498,20 @@ def test_ctrl_c_while_waiting_for_the_last_batches_ends_the_drawing_thread(small
     from reduction import replay as rp
 
     drawn = []
+    closing = threading.Event()
+    main = threading.main_thread().ident
     original = rp._Replayer._draw
 
-    def slow(self, *args):
-        time.sleep(0.2)
+    def slow(self, *args):  # slower than reading: batches wait when replay closes
+        if closing.is_set() and "signalled" not in drawn:
+            drawn.append("signalled")  # the first batch drawn while replay waits: Ctrl-C
+            signal.pthread_kill(main, signal.SIGINT)
+        time.sleep(0.03)
         original(self, *args)
         drawn.append(time.monotonic())
 
     def close_interrupted(self, _close=rp._DrawThread.close):
-        main = threading.main_thread().ident
-        threading.Timer(0.05, signal.pthread_kill, (main, signal.SIGINT)).start()
+        closing.set()
         _close(self)
 
     ended = []  # when the drawing thread's loop returned
@@ -525,8 +529,9 @@ def test_ctrl_c_while_waiting_for_the_last_batches_ends_the_drawing_thread(small
     with pytest.raises(KeyboardInterrupt):
         rp.replay_recording(small_recording, str(tmp_path / "r.rrd"))
     returned = time.monotonic()
-    time.sleep(0.5)  # longer than two batches take to draw
-    assert drawn and all(t <= returned for t in drawn), (drawn, returned)
+    time.sleep(0.2)  # longer than the batches that waited would take to draw
+    assert "signalled" in drawn
+    assert all(t <= returned for t in drawn if t != "signalled"), (drawn, returned)
     assert len(ended) == 1 and ended[0] <= returned, (ended, returned)
     assert _draw_threads() == []
 
