@@ -415,17 +415,20 @@ def _draw_threads():
     return [t for t in threading.enumerate() if t.name == "kneerig-replay-draw"]
 
 
-def test_drawn_on_a_thread_the_same_rows_as_drawn_at_once(small_recording, tmp_path, monkeypatch):
+@pytest.mark.parametrize("rate", [[], ["--series-rate-hz", "25"]], ids=["every sample", "bins"])
+def test_drawn_on_a_thread_the_same_rows_as_drawn_at_once(small_recording, tmp_path, monkeypatch,
+                                                          rate):
     """Replay draws each batch on a thread of its own; drawing at once (as the live view does)
-    logs the same rows: every scalar entity's times and values equal."""
+    logs the same rows: every scalar entity's times and values equal, for every sample and for
+    25 Hz bin means of the 100 Hz recording (the aligned blocks' path)."""
     from reduction import replay as rp
 
     monkeypatch.setattr(rp, "BATCH_ROWS", 50)  # many batches, and scene rows across them
-    code, _o, err = run("replay", small_recording, "--save", tmp_path / "thread.rrd")
+    code, _o, err = run("replay", small_recording, "--save", tmp_path / "thread.rrd", *rate)
     assert code == 0, err
     assert _draw_threads() == []
     monkeypatch.setattr(rp._Replayer, "emit", rp._Replayer._draw)
-    code, _o, err = run("replay", small_recording, "--save", tmp_path / "at_once.rrd")
+    code, _o, err = run("replay", small_recording, "--save", tmp_path / "at_once.rrd", *rate)
     assert code == 0, err
     a, b = read_rrd(tmp_path / "thread.rrd"), read_rrd(tmp_path / "at_once.rrd")
     scalars = sorted(e for e in a if e.startswith("/timeseries/") and any(
