@@ -415,12 +415,14 @@ def _draw_threads():
     return [t for t in threading.enumerate() if t.name == "kneerig-replay-draw"]
 
 
-@pytest.mark.parametrize("rate", [[], ["--series-rate-hz", "25"]], ids=["every sample", "bins"])
+@pytest.mark.parametrize("rate", [[], ["--series-rate-hz", "20"], ["--series-rate-hz", "30"]],
+                         ids=["every sample", "aligned bins", "bins across blocks"])
 def test_drawn_on_a_thread_the_same_rows_as_drawn_at_once(small_recording, tmp_path, monkeypatch,
                                                           rate):
     """Replay draws each batch on a thread of its own; drawing at once (as the live view does)
-    logs the same rows: every scalar entity's times and values equal, for every sample and for
-    25 Hz bin means of the 100 Hz recording (the aligned blocks' path)."""
+    logs the same rows: every scalar entity's times and values equal, for every sample, for
+    20 Hz bin means of the 100 Hz recording (5 samples a bin: whole blocks bin alone) and for
+    30 Hz ones (bins that span blocks)."""
     from reduction import replay as rp
 
     monkeypatch.setattr(rp, "BATCH_ROWS", 50)  # many batches, and scene rows across them
