@@ -20,8 +20,6 @@ import pytest
 
 from kneerig.testing import run
 
-distributed = pytest.importorskip("distributed")
-
 SIM = ["--rate", "20", "--settle-s", "1", "--baseline-s", "1", "--hold-s", "3", "--recovery-s", "1",
        "--repeats", "2"]
 IDENTIFY = ["--window-s", "1", "2.5", "--baseline-s", "1", "--no-progress"]
@@ -63,7 +61,10 @@ def _address(info: Path, scheduler: subprocess.Popen, log: Path) -> str:
 @pytest.fixture(scope="module")
 def cluster(tmp_path_factory):
     """A scheduler and one worker, each its own process (and process group), on 127.0.0.1; both
-    start at once (the worker finds the scheduler through its scheduler file)."""
+    start at once (the worker finds the scheduler through its scheduler file). distributed is
+    imported here, not when the file is collected: every worker collects every file, and only
+    the one that runs this module needs it (half a second of imports)."""
+    distributed = pytest.importorskip("distributed")
     d = tmp_path_factory.mktemp("cluster")
     info = d / "scheduler.json"
     procs = []
