@@ -705,9 +705,7 @@ class _McapRecords:
         from mcap.records import DataEnd, Footer, Statistics, SummaryOffset
         from mcap.writer import MCAP0_MAGIC
 
-        self._close_chunk()
-        while self._pending:
-            self._write_chunk(*self._pending.popleft())
+        self.flush()
         if self._pool is not None:
             self._pool.shutdown()
         self._write(self._record_bytes(DataEnd(self._crc)))
