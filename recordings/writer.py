@@ -5,9 +5,11 @@ Layout written (``recordings/README.md``): header; metadata records ``session``,
 chunks holding the schemas, channels, sample blocks and events; then the summary.
 
 Crash safety: :meth:`RecordingWriter.flush` closes the open chunk, writes it, flushes the stream
-and ``os.fsync``s the file (on a background thread, overlapping the next acquisition); :meth:`RecordingWriter.maybe_flush` does so whenever
-``flush_interval_s`` of acquisition time have passed since the last flush (2 s by default). After
-each flush one JSON line is appended (and fsynced) to the sidecar ``PATH.flushlog``:
+and ``os.fsync``s the file (on a background thread, overlapping the next acquisition; one fsync
+covers every flush before it, and they start at most every :data:`MIN_FSYNC_INTERVAL_S` of wall
+clock); :meth:`RecordingWriter.maybe_flush` does so whenever ``flush_interval_s`` of acquisition
+time have passed since the last flush (2 s by default). Once a flush's data are fsynced, its JSON
+line is appended to the sidecar ``PATH.flushlog``:
 ``{"flush": k, "t_ns": ..., "bytes": ..., "topics": {topic: [blocks, samples]}, "events": n}``
 — the counts that are on disk (the log itself is flushed, not fsynced). The sidecar is removed when the file is finished cleanly.
 
@@ -355,12 +357,19 @@ class RecordingWriter:
         return {t: (c[0], c[1]) for t, c in self._counts.items()}
 
 
+MIN_FSYNC_INTERVAL_S = 0.1
+"""The flush log's fsyncs start at least this far apart (wall clock, s): see :class:`_Syncer`."""
+
+
 class _Syncer:
     """One background thread that fsyncs the recording and then appends flush-log lines.
 
     :meth:`request` never blocks on the disk: lines queued while an fsync runs are written after
-    the next fsync, which covers their data (it starts after they were queued). The first
-    ``OSError`` stops the thread and is kept in :attr:`failure` as ``(error, doing)``.
+    the next fsync, which covers their data (it starts after they were queued). An fsync starts
+    at most every :data:`MIN_FSYNC_INTERVAL_S` (except the last, at :meth:`stop`): a simulation
+    faster than real time asks for a flush every few hundred microseconds, and syncing each one
+    would cost it a disk commit per flush; a rig at its 2 s flush interval never waits. The
+    first ``OSError`` stops the thread and is kept in :attr:`failure` as ``(error, doing)``.
     """
 
     def __init__(self, data_file: Any, log_file: Any) -> None:
@@ -378,7 +387,8 @@ class _Syncer:
     def request(self, line: str) -> None:
         with self._cond:
             self._lines.append(line)
-            self._cond.notify()
+            if len(self._lines) == 1:  # else the thread already has lines to wait for or sync
+                self._cond.notify()
 
     def stop(self) -> None:
         """Finish every queued request, then end the thread."""
@@ -388,13 +398,23 @@ class _Syncer:
         self._thread.join()
 
     def _run(self) -> None:
+        import time
+
+        due = 0.0  # monotonic time before which the next fsync does not start
         while True:
             with self._cond:
-                while not self._lines and not self._stopping:
-                    self._cond.wait()
+                while not self._stopping:
+                    if self._lines:
+                        wait = due - time.monotonic()
+                        if wait <= 0:
+                            break
+                        self._cond.wait(wait)
+                    else:
+                        self._cond.wait()
                 if not self._lines:
                     return
                 lines, self._lines = self._lines, []
+            due = time.monotonic() + MIN_FSYNC_INTERVAL_S
             doing = "fsync"
             try:
                 os.fsync(self._data.fileno())

@@ -387,3 +387,84 @@ def test_a_recording_that_never_got_its_header_is_removed(tmp_path, monkeypatch,
     code, _out, err = run("simulate", "--out", out, "--rate", "10", "--hold-s", "1")
     assert code == 0 and out.stat().st_size > 0, err
     assert not flushlog_path(out).exists()
+
+
+def _syncer_fsyncs(monkeypatch) -> list[tuple[float, int]]:
+    """Record ``(monotonic start, file size)`` of each fsync the writer's sync thread makes."""
+    import os
+    import threading
+    import time
+
+    real, calls = os.fsync, []
+
+    def fsync(fd):
+        if threading.current_thread().name == "kneerig-fsync":
+            calls.append((time.monotonic(), os.fstat(fd).st_size))
+        real(fd)
+
+    monkeypatch.setattr(os, "fsync", fsync)
+    return calls
+
+
+def _fast_flushes(w: RecordingWriter, until) -> int:
+    """Write a block pair and flush, as fast as possible, until ``until()``; the flushes made."""
+    rng = np.random.default_rng(0)
+    period, k = 10_000_000, 0
+    while not until():
+        t0 = 10**18 + k * 10 * period
+        for topic in rf.SAMPLE_TOPICS:
+            w.write_block(topic, sequence=k, t0_ns=t0, period_ns=period, volts=rng.normal(size=(10, 6)))
+        k += 1
+        w.flush(t0 + 10 * period)
+    return k
+
+
+def _open_writer(path: Path) -> RecordingWriter:
+    w = RecordingWriter(path, channels=_channels(), flush_interval_s=2.0, keep_flushlog=True)
+    w.open(session={"format": rf.FORMAT_VERSION, "start_ns": 10**18, "specimen_id": "x"},
+           calibration={"format": "kneerig.calibration.v1", "isl": {}, "load_cell": {}},
+           simulation_truth=None, overwrite=False)
+    return w
+
+
+def test_a_writer_flushing_faster_than_the_disk_syncs_at_most_every_interval(tmp_path, monkeypatch):
+    """A simulation faster than real time flushes every few hundred microseconds: the sync
+    thread's fsyncs start at least MIN_FSYNC_INTERVAL_S apart, and still every flush gets its
+    log line, in order, after an fsync that began once its data were in the file."""
+    from recordings import writer as W
+
+    monkeypatch.setattr(W, "MIN_FSYNC_INTERVAL_S", 0.2)
+    calls = _syncer_fsyncs(monkeypatch)
+    path = tmp_path / "fast.mcap"
+    w = _open_writer(path)
+    n = _fast_flushes(w, until=lambda: len(calls) >= 3)
+    w.close()
+    starts = [t for t, _ in calls]
+    # the last one is the close's (it does not wait out the interval)
+    assert all(b - a >= 0.2 for a, b in zip(starts[:-2], starts[1:-1])), np.diff(starts)
+    assert n > 4 * len(calls), (n, len(calls))  # many flushes per fsync
+    lines = [json.loads(x) for x in flushlog_path(path).read_text().splitlines()]
+    assert [x["flush"] for x in lines] == list(range(1, n + 1))
+    for x in lines:  # covered: some fsync started with at least the line's bytes in the file
+        assert any(size >= x["bytes"] for _t, size in calls), x
+
+
+def test_closing_a_writer_does_not_wait_out_the_sync_interval(tmp_path, monkeypatch):
+    """With an interval of an hour, the flushes after the first sync wait for the next one; close
+    syncs them at once and logs every flush."""
+    import threading
+
+    from recordings import writer as W
+
+    monkeypatch.setattr(W, "MIN_FSYNC_INTERVAL_S", 3600.0)
+    calls = _syncer_fsyncs(monkeypatch)
+    path = tmp_path / "held.mcap"
+    w = _open_writer(path)
+    first = _fast_flushes(w, until=lambda: len(calls) >= 1)
+    closer = threading.Thread(target=w.close)
+    closer.start()
+    closer.join(60)  # a hang guard, not a speed limit: waiting out the interval takes an hour
+    assert not closer.is_alive(), "close waited for the sync interval"
+    assert len(calls) == 2  # the first flushes' sync, then close's for the rest
+    lines = flushlog_path(path).read_text().splitlines()
+    assert [json.loads(x)["flush"] for x in lines] == list(range(1, first + 1))
