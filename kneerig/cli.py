@@ -94,6 +94,33 @@ def _on_sigint(signum: int, _frame: object) -> None:
     raise stop
 
 
+def _unraisable_hook(previous: Callable[[Any], object]) -> Callable[[Any], None]:
+    """``sys.unraisablehook`` while a command runs: one of its interrupts (:data:`_STOPS`) that
+    Python dropped, because the signal landed inside a weakref callback or a finalizer, is not
+    printed as "Exception ignored" but kept (:func:`kneerig.outputs.swallowed_stop`): the
+    command ends with it at its next commit or when its work returns, whichever comes first,
+    having moved nothing into place; a second SIGTERM (or Ctrl-C) ends it at once. Anything else
+    goes to ``previous``."""
+
+    def hook(unraisable: Any) -> None:
+        stop = unraisable.exc_value
+        if not any(stop is s for s in _STOPS):
+            previous(unraisable)
+            return
+        from kneerig import outputs
+
+        outputs.swallowed_stop(stop)
+        if isinstance(stop, Terminated):  # its handler ignores the next SIGTERM: not now
+            import signal
+
+            try:
+                signal.signal(signal.SIGTERM, _on_sigterm)
+            except ValueError:  # pragma: no cover - the handlers run in the main thread only
+                pass
+
+    return hook
+
+
 Registrar = Callable[[argparse._SubParsersAction], None]
 
 
@@ -243,10 +270,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     from kneerig import outputs
 
     open_before = outputs.open_transactions()
+    outputs.forget_swallowed_stops()
+    old_unraisable = sys.unraisablehook
+    sys.unraisablehook = _unraisable_hook(old_unraisable)
     try:
         tx = declared_transaction(parser, args)
         with outputs.running(tx):
             code = handler(args)
+        outputs.raise_swallowed_stop()  # (a command without outputs ends with it here)
         tx.commit()
     except KneerigError as error:
         text = error.shown(_flag_of(error.field, parser, args)) if isinstance(error, OptionError) \
@@ -268,6 +299,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         # a signal can land between a temporary file's staging and the code that would remove
         # it: whatever this command left open is closed here (uncommitted files removed)
         outputs.close_transactions(keep=open_before)
+        sys.unraisablehook = old_unraisable
+        outputs.forget_swallowed_stops()
         if old_term is not None:
             signal.signal(signal.SIGTERM, old_term)
         if old_int is signal.default_int_handler:

@@ -528,6 +528,7 @@ class OutputTransaction:
             self.close()
 
     def _move_into_place(self, chosen: list[_Output]) -> None:
+        raise_swallowed_stop()  # a command stopped where Python could not say so moves nothing
         for out in chosen:  # every target still what it was when checked, and not an input
             try:
                 st = os.lstat(out.target)
@@ -601,6 +602,31 @@ class OutputTransaction:
                 _remove_empty(out.created)
 
     abort = close
+
+
+_SWALLOWED: list[BaseException] = []
+"""The interrupts that Python dropped (:func:`swallowed_stop`), not yet raised again."""
+
+
+def swallowed_stop(stop: BaseException) -> None:
+    """Remember a Ctrl-C or SIGTERM whose exception Python dropped: its handler ran inside a
+    weakref callback or a finalizer (the signal landed while one ran), where an exception is
+    printed as "Exception ignored" and the code goes on. The next commit raises it instead of
+    moving anything into place (:func:`raise_swallowed_stop`): a stopped command leaves nothing."""
+    _SWALLOWED.append(stop)
+
+
+def forget_swallowed_stops() -> None:
+    """Drop what :func:`swallowed_stop` remembered (a command starts or has ended)."""
+    _SWALLOWED.clear()
+
+
+def raise_swallowed_stop() -> None:
+    """Raise the interrupt :func:`swallowed_stop` remembered, if any (once)."""
+    if _SWALLOWED:
+        stop = _SWALLOWED[-1]
+        _SWALLOWED.clear()
+        raise stop
 
 
 @contextlib.contextmanager

@@ -476,6 +476,49 @@ def test_a_signal_the_instant_a_file_is_created_leaves_nothing(tmp_path, monkeyp
     assert listing(tmp_path) == set() and outputs.open_transactions() == open_before
 
 
+@pytest.mark.parametrize("sig, code, line", [(signal.SIGTERM, 143, "kneerig: terminated"),
+                                              (signal.SIGINT, 130, "kneerig: interrupted")])
+def test_a_signal_inside_a_weakref_callback_still_stops_the_command(tmp_path, monkeypatch, capsys,
+                                                                    sig, code, line):
+    """A run saw SIGTERM mid-identify exit 0 with its outputs in place and "Exception ignored in:
+    <function _get_module_lock.<locals>.cb>" on stderr: the signal landed while importlib ran a
+    weakref callback, where Python prints an exception and goes on. Here the signal is raised
+    inside such a callback while the command works: it still ends as that signal (its one line,
+    its exit status), nothing is written, and the hooks are back in place afterwards."""
+    import sys
+    import weakref
+
+    import reduction.entry as entry
+
+    rec = tmp_path / "ref.mcap"
+    shutil.copyfile(REFERENCE_REC, rec)
+    real, raised = entry.identify_any, []
+
+    def callback(_ref):
+        raised.append(sig)
+        signal.raise_signal(sig)
+        for _ in range(3):  # a bytecode boundary inside the callback: the handler runs here
+            pass
+
+    class Thing:
+        pass
+
+    def identify_with_a_signal_in_a_callback(*args, **kwargs):
+        thing = Thing()
+        ref = weakref.ref(thing, callback)  # noqa: F841 - alive until the object goes
+        del thing
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(entry, "identify_any", identify_with_a_signal_in_a_callback)
+    hook = sys.unraisablehook
+    assert main(["identify", str(rec), "--out", str(tmp_path / "k.json")]) == code
+    assert raised == [sig]
+    assert capsys.readouterr().err.strip().splitlines() == [line]
+    assert listing(tmp_path) == {"ref.mcap"}
+    assert sys.unraisablehook is hook
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
 def test_a_temporary_file_left_by_sigkill_is_removed_by_the_next_writer(tmp_path, capsys):
     """SIGKILL leaves .NAME.XXXXXXXX.part (nothing can remove it then); the next command that
     holds NAME's lock removes it. Files that only look similar are left alone, and so is
