@@ -361,7 +361,9 @@ class _Inflater:
     it does any chunk that is not zstd or that fails on the thread (its error is the walk's
     own call's). Bounded memory: at most ``ahead`` chunks and, beyond the first one, at most
     ``budget`` bytes of decompressed data are in flight (a recording of large chunks has one
-    in flight at a time, as the walk parses the one before).
+    in flight at a time, as the walk parses the one before). A chunk smaller than
+    :data:`INFLATE_AHEAD_MIN_BYTES` is passed over by the look-ahead and inflated by the walk
+    itself: handing it to the thread and back costs more than inflating it.
     """
 
     def __init__(self, mm: Any, size: int, *, ahead: int = 32, budget: int = 8 << 20) -> None:
@@ -375,6 +377,7 @@ class _Inflater:
         self._thread: threading.Thread | None = None  # started for the first chunk ahead
         self._pending: Any = deque()  # (chunk record offset, head, usize) of each job, in order
         self._scan: int | None = None  # next record offset the look-ahead reads; None: stopped
+        self._seen = 0  # the look-ahead has read every record before this offset (since it began)
 
     def take(self, pos: int, end: int, body: memoryview) -> tuple[bytes, dict[str, Any]]:
         """:func:`inflate_chunk` of the chunk record at ``pos`` (its body ``body``, its end
@@ -392,6 +395,10 @@ class _Inflater:
                 _check_inflated(data[0], head, usize, self.validate_crc, data[1])
                 return data[0], head
             return inflate_chunk(body, validate_crc=self.validate_crc)  # its own words for it
+        if pending or pos < self._seen:
+            # a small chunk the look-ahead passed over: inflated here, the look-ahead goes on
+            self._fill()
+            return inflate_chunk(body, validate_crc=self.validate_crc)
         self._drain()
         self._scan = end
         self._fill()
@@ -411,8 +418,10 @@ class _Inflater:
         mm, size, pending, budget = self._mm, self._size, self._pending, self._budget
         if len(pending) > self._ahead // 2 or self._inflight > budget // 2:
             return
+        records = 0  # read ahead in this call: a recording of small chunks is read as it goes
         while (self._scan is not None and len(pending) < self._ahead
-               and (not pending or self._inflight < budget)):
+               and (not pending or self._inflight < budget) and records < 4 * self._ahead):
+            records += 1
             at = self._scan
             if size - at < 9:
                 self._scan = None
@@ -431,6 +440,9 @@ class _Inflater:
                 if compression != "zstd":
                     self._scan = None
                     break
+                if usize < INFLATE_AHEAD_MIN_BYTES:  # the walk inflates it (see the class)
+                    self._scan = self._seen = end
+                    continue
                 if self._thread is None:
                     self._start()
                 # the job first: an interrupt between the two leaves a result nobody waits for
@@ -438,7 +450,7 @@ class _Inflater:
                 self._jobs.put((raw, usize, self.validate_crc and head["crc"] != 0))
                 pending.append((at, head, usize))
                 self._inflight += usize
-            self._scan = end
+            self._scan = self._seen = end
 
     def _start(self) -> None:
         import queue
@@ -466,6 +478,10 @@ class _Inflater:
         self._inflight = 0
 
 
+INFLATE_AHEAD_MIN_BYTES = 32 << 10
+"""The smallest decompressed chunk the look-ahead thread inflates (:class:`_Inflater`): below
+it the walk's own call is cheaper (a 100 Hz recording's 2 s chunks, about 20 KiB, are read in
+about two thirds of the time that way; a 500 Hz one's, about 100 KiB, gain from the thread)."""
 INFLATE_BATCH = 16
 INFLATE_BATCH_BYTES = 4 << 20
 """Chunks (at most, and decompressed bytes beyond the first) the look-ahead thread inflates in

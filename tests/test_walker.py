@@ -30,6 +30,9 @@ def test_ctrl_c_inside_a_thread_start_is_one_line_and_leaves_no_thread(small_rec
             started.append(self)
         raise KeyboardInterrupt
 
+    from recordings import walker
+
+    monkeypatch.setattr(walker, "INFLATE_AHEAD_MIN_BYTES", 0)  # its small chunks on the thread too
     monkeypatch.setattr(threading.Thread, "start", start)
     out = tmp_path / "out" / "result.json"
     out.parent.mkdir()
@@ -87,6 +90,7 @@ def test_the_look_ahead_holds_at_most_its_budget_of_decompressed_bytes(small_rec
         seen.append((len(self._pending), self._inflight,
                      max((u for _a, _h, u in self._pending), default=0)))
 
+    monkeypatch.setattr(walker, "INFLATE_AHEAD_MIN_BYTES", 0)  # its small chunks on the thread too
     monkeypatch.setattr(walker._Inflater, "__init__", init)
     monkeypatch.setattr(walker._Inflater, "_fill", fill)
     assert walk() == expected
@@ -97,3 +101,83 @@ def test_the_look_ahead_holds_at_most_its_budget_of_decompressed_bytes(small_rec
         assert max(n for n, _b, _u in seen) == 1
     else:
         assert max(n for n, _b, _u in seen) > 1
+
+
+def _mixed_chunks(path) -> None:
+    """A recording whose chunks alternate between small (one 10-sample block pair, about 1 KiB)
+    and large (twenty 500-sample pairs, about 480 KiB), by where it is flushed."""
+    import numpy as np
+
+    from recordings import recording_format as rf
+    from recordings.writer import RecordingWriter
+
+    channels = {rf.TOPIC_ISL: ("isl", tuple(f"pot_{j}" for j in range(1, 7)), ("V",) * 6),
+                rf.TOPIC_LOADCELL: ("load_cell", tuple(f"bridge_{j}" for j in range(1, 7)),
+                                    ("V",) * 6)}
+    w = RecordingWriter(path, channels=channels, flush_interval_s=2.0)
+    w.open(session={"format": rf.FORMAT_VERSION, "start_ns": 10**18, "specimen_id": "x"},
+           calibration={"format": "kneerig.calibration.v1", "isl": {}, "load_cell": {}},
+           simulation_truth=None, overwrite=False)
+    rng = np.random.default_rng(1)
+    period, t, seq = 1_000_000, 10**18, 0
+    for part in range(8):
+        for _ in range(1 if part % 2 == 0 else 20):
+            n = 10 if part % 2 == 0 else 500
+            for topic in rf.SAMPLE_TOPICS:
+                w.write_block(topic, sequence=seq, t0_ns=t, period_ns=period,
+                              volts=rng.normal(size=(n, 6)))
+            seq += 1
+            t += n * period
+        w.flush(t)
+    w.close()
+
+
+@pytest.mark.parametrize("threshold", ["default", "every chunk on the thread", "none on it"])
+def test_small_chunks_are_inflated_by_the_walk_and_large_ones_ahead(tmp_path, monkeypatch,
+                                                                    threshold):
+    """A chunk below INFLATE_AHEAD_MIN_BYTES is passed over by the look-ahead and inflated by
+    the walk; the records are the same whichever thread inflates which chunk (the mcap
+    library's reader gives them), and the look-ahead thread starts only for a large one."""
+    from mcap.reader import make_reader
+
+    from recordings import walker
+
+    path = tmp_path / "mixed.mcap"
+    _mixed_chunks(path)
+    with open(path, "rb") as fh:
+        expected = [bytes(m.data) for _s, _c, m in make_reader(fh).iter_messages(log_time_order=False)]
+    sizes = {"default": walker.INFLATE_AHEAD_MIN_BYTES, "every chunk on the thread": 0,
+             "none on it": 1 << 40}
+    monkeypatch.setattr(walker, "INFLATE_AHEAD_MIN_BYTES", sizes[threshold])
+    started = []
+    real_start = threading.Thread.start
+
+    def start(self):
+        started.append(self.name)
+        real_start(self)
+
+    monkeypatch.setattr(threading.Thread, "start", start)
+    taken = []
+    real_take = walker._Inflater.take
+
+    def take(self, pos, end, body):
+        before = len(self._pending)
+        data, head = real_take(self, pos, end, body)
+        taken.append((head["usize"] if "usize" in head else len(data), before > len(self._pending)))
+        return data, head
+
+    monkeypatch.setattr(walker._Inflater, "take", take)
+    state = walker.WalkState()
+    got = [bytes(rec.data) for op, rec in walker.walk_records(path, state)
+           if op == walker.Opcode.MESSAGE]
+    assert got == expected and not state.damage
+    assert ("kneerig-inflate" in started) == (threshold != "none on it")
+    small = [ahead for size, ahead in taken if size < 32 << 10]
+    large = [ahead for size, ahead in taken if size >= 32 << 10]
+    assert len(small) == len(large) == 4, taken
+    if threshold == "default":
+        assert not any(small) and all(large)
+    elif threshold == "none on it":
+        assert not any(small + large)
+    else:  # (the walk's first chunk may come before the thread has it)
+        assert all(small[1:] + large)
