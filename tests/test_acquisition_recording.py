@@ -440,8 +440,9 @@ def test_a_writer_flushing_faster_than_the_disk_syncs_at_most_every_interval(tmp
     n = _fast_flushes(w, until=lambda: len(calls) >= 3)
     w.close()
     starts = [t for t, _ in calls]
-    # the last one is the close's (it does not wait out the interval)
-    assert all(b - a >= 0.2 for a, b in zip(starts[:-2], starts[1:-1])), np.diff(starts)
+    # the last one is the close's (it does not wait out the interval); the spy reads the clock
+    # a moment after the thread did (0.01 s of slack for that moment)
+    assert all(b - a >= 0.19 for a, b in zip(starts[:-2], starts[1:-1])), np.diff(starts)
     assert n > 4 * len(calls), (n, len(calls))  # many flushes per fsync
     lines = [json.loads(x) for x in flushlog_path(path).read_text().splitlines()]
     assert [x["flush"] for x in lines] == list(range(1, n + 1))
@@ -460,11 +461,12 @@ def test_closing_a_writer_does_not_wait_out_the_sync_interval(tmp_path, monkeypa
     calls = _syncer_fsyncs(monkeypatch)
     path = tmp_path / "held.mcap"
     w = _open_writer(path)
-    first = _fast_flushes(w, until=lambda: len(calls) >= 1)
+    n = _fast_flushes(w, until=lambda: len(calls) >= 1)
+    w.flush()  # after the first sync began: held for the next one, an hour away
     closer = threading.Thread(target=w.close)
     closer.start()
     closer.join(60)  # a hang guard, not a speed limit: waiting out the interval takes an hour
     assert not closer.is_alive(), "close waited for the sync interval"
     assert len(calls) == 2  # the first flushes' sync, then close's for the rest
     lines = flushlog_path(path).read_text().splitlines()
-    assert [json.loads(x)["flush"] for x in lines] == list(range(1, first + 1))
+    assert [json.loads(x)["flush"] for x in lines] == list(range(1, n + 2))
