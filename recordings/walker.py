@@ -480,8 +480,8 @@ class _Inflater:
 
 INFLATE_AHEAD_MIN_BYTES = 32 << 10
 """The smallest decompressed chunk the look-ahead thread inflates (:class:`_Inflater`): below
-it the walk's own call is cheaper (a 100 Hz recording's 2 s chunks, about 20 KiB, are read in
-about two thirds of the time that way; a 500 Hz one's, about 100 KiB, gain from the thread)."""
+it the walk's own call costs less than handing the chunk over and back (a 100 Hz recording's
+2 s chunks, about 20 KiB, are below it; a 500 Hz one's, about 100 KiB, above)."""
 INFLATE_BATCH = 16
 INFLATE_BATCH_BYTES = 4 << 20
 """Chunks (at most, and decompressed bytes beyond the first) the look-ahead thread inflates in
