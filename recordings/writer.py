@@ -403,14 +403,9 @@ class _Syncer:
         due = 0.0  # monotonic time before which the next fsync does not start
         while True:
             with self._cond:
-                while not self._stopping:
-                    if self._lines:
-                        wait = due - time.monotonic()
-                        if wait <= 0:
-                            break
-                        self._cond.wait(wait)
-                    else:
-                        self._cond.wait()
+                # until lines are queued and their fsync is due, or the writer stops
+                while not self._stopping and (not self._lines or time.monotonic() < due):
+                    self._cond.wait(due - time.monotonic() if self._lines else None)
                 if not self._lines:
                     return
                 lines, self._lines = self._lines, []
