@@ -395,7 +395,7 @@ class _Inflater:
                 _check_inflated(data[0], head, usize, self.validate_crc, data[1])
                 return data[0], head
             return inflate_chunk(body, validate_crc=self.validate_crc)  # its own words for it
-        if pending or pos < self._seen:
+        if pos < self._seen:  # (every chunk still pending lies beyond pos and before _seen)
             # a small chunk the look-ahead passed over: inflated here, the look-ahead goes on
             self._fill()
             return inflate_chunk(body, validate_crc=self.validate_crc)
