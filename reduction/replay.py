@@ -3,8 +3,8 @@
 One streaming pass with :class:`recordings.reader.RecordingReader` (bounded memory: blocks are
 held only until their series' reference pose is known, i.e. from a ``series_start`` until the
 series' first load, plus a short ring for the baseline). The rows are drawn (q and f, the scene,
-rerun's encoding) on a thread of their own, a batch of up to 20,000 rows at a time, while the
-next batch is read; at most two batches wait for it.
+rerun's encoding) on a thread of their own, a batch of up to :data:`BATCH_ROWS` rows at a time,
+while the next batch is read; at most two batches wait for it.
 
 Timeline ``time``: seconds from the session start (``session["start_ns"]``).
 
