@@ -480,11 +480,10 @@ def test_a_signal_the_instant_a_file_is_created_leaves_nothing(tmp_path, monkeyp
                                               (signal.SIGINT, 130, "kneerig: interrupted")])
 def test_a_signal_inside_a_weakref_callback_still_stops_the_command(tmp_path, monkeypatch, capsys,
                                                                     sig, code, line):
-    """A run saw SIGTERM mid-identify exit 0 with its outputs in place and "Exception ignored in:
-    <function _get_module_lock.<locals>.cb>" on stderr: the signal landed while importlib ran a
-    weakref callback, where Python prints an exception and goes on. Here the signal is raised
-    inside such a callback while the command works: it still ends as that signal (its one line,
-    its exit status), nothing is written, and the hooks are back in place afterwards."""
+    """A signal that lands while a weakref callback runs (importlib's module-lock callback, say)
+    raises its interrupt where Python prints "Exception ignored" and goes on. Here the signal is
+    raised inside such a callback while the command works: it still ends as that signal (its one
+    line, its exit status), nothing is written, and the hooks are back in place afterwards."""
     import sys
     import weakref
 
