@@ -4,7 +4,8 @@ One streaming pass with :class:`recordings.reader.RecordingReader` (bounded memo
 held only until their series' reference pose is known, i.e. from a ``series_start`` until the
 series' first load, plus a short ring for the baseline). The rows are drawn (q and f, the scene,
 rerun's encoding) on a thread of their own, a batch of up to :data:`BATCH_ROWS` rows at a time,
-while the next batch is read; at most two batches wait for it.
+while the next batch is read; at most two batches wait for it. The protocol events' rows go with
+the batch after them, a few columns for all of them.
 
 Timeline ``time``: seconds from the session start (``session["start_ns"]``).
 
@@ -117,6 +118,63 @@ class _Slot:
     T_eq: np.ndarray | None = None
 
 
+class _EventRows:
+    """Rows of protocol events for rerun, gathered and sent together: one ``send_columns`` per
+    entity instead of one ``log`` per row (an event logs up to seven rows).
+
+    ``events`` text rows (``TextLog``), scalar rows by entity (the event markers and
+    ``active_load``), and ``rig/tibia/applied_load``: the applied point forces (``Arrows3D``) at
+    a load and a non-recursive ``Clear`` at its removal. Times in s on the ``time`` timeline."""
+
+    def __init__(self) -> None:
+        self._text: list[tuple[float, str, str]] = []
+        self._scalars: dict[str, tuple[list[float], list[float]]] = {}
+        self._arrows: list[tuple[float, list, list, list[str]]] = []
+        self._clears: list[float] = []
+
+    def __bool__(self) -> bool:
+        return bool(self._text or self._scalars or self._arrows or self._clears)
+
+    def text(self, t: float, text: str, level: str) -> None:
+        self._text.append((t, text, level))
+
+    def scalar(self, entity: str, t: float, value: float) -> None:
+        times, values = self._scalars.setdefault(entity, ([], []))
+        times.append(t)
+        values.append(value)
+
+    def arrows(self, t: float, origins: list, vectors: list, labels: list[str]) -> None:
+        self._arrows.append((t, origins, vectors, labels))
+
+    def clear(self, t: float) -> None:
+        self._clears.append(t)
+
+    def send(self, rec: Any) -> None:
+        import rerun as rr
+
+        def at(times: Any) -> list[Any]:
+            return [rr.TimeColumn("time", duration=np.asarray(times, dtype=np.float64))]
+
+        if self._text:
+            t, text, level = zip(*self._text)
+            rec.send_columns("events", indexes=at(t),
+                             columns=rr.TextLog.columns(text=list(text), level=list(level)))
+        for entity, (t, values) in self._scalars.items():
+            rec.send_columns(entity, indexes=at(t), columns=rr.Scalars.columns(scalars=values))
+        if self._arrows:
+            lengths = np.array([len(a[1]) for a in self._arrows], dtype=np.int32)
+            rec.send_columns("rig/tibia/applied_load", indexes=at([a[0] for a in self._arrows]),
+                             columns=rr.Arrows3D.columns(
+                                 origins=np.concatenate([a[1] for a in self._arrows]),
+                                 vectors=np.concatenate([a[2] for a in self._arrows]),
+                                 colors=[_APPLIED] * int(lengths.sum()),
+                                 labels=[label for a in self._arrows for label in a[3]])
+                             .partition(lengths))
+        if self._clears:
+            rec.send_columns("rig/tibia/applied_load", indexes=at(self._clears),
+                             columns=rr.Clear.columns(is_recursive=[False] * len(self._clears)))
+
+
 class _DrawThread:
     """Calls ``draw(*args)`` on one worker thread, in the order submitted, with at most
     ``depth`` calls waiting: computing q, f and the scene of a batch and handing it to rerun
@@ -210,7 +268,8 @@ class _Replayer:
         self.rec = rec
         # replay draws each batch on a thread of its own while the next one is read
         # (:class:`_DrawThread`); the live view draws at once, in its own order with the cues
-        self._drawing = _DrawThread(self._draw) if pipelined else None
+        self._drawing = _DrawThread(self._draw_submitted) if pipelined else None
+        self.event_rows = _EventRows()  # the events' rows not yet sent (:meth:`event`)
         self.cal = calibration
         self.start_ns = header.session_start_ns
         self.exaggerate = exaggerate
@@ -507,15 +566,25 @@ class _Replayer:
     def emit(self, t: np.ndarray, v_isl: np.ndarray, v_lc: np.ndarray, slot: _Slot) -> None:
         """Log rows at ``t`` (s) of (bin-mean or raw) volts: on the drawing thread if there is one
         (the arrays are not touched again here), else at once."""
-        if self._drawing is not None:
-            self._drawing.submit(t, v_isl, v_lc, slot)
+        if self._drawing is not None:  # with the events' rows gathered since the last batch
+            rows, self.event_rows = self.event_rows, _EventRows()
+            self._drawing.submit(rows, t, v_isl, v_lc, slot)
         else:
             self._draw(t, v_isl, v_lc, slot)
+
+    def _draw_submitted(self, rows: _EventRows, *batch: Any) -> None:
+        """The drawing thread's work: the events' rows, then the batch of rows (if any)."""
+        rows.send(self.rec)
+        if batch:
+            self._draw(*batch)
 
     def finish_drawing(self) -> None:
         """Wait for every submitted batch to be drawn (and raise the drawing's error, if any):
         the summary's row and frame counts are complete after it."""
         if self._drawing is not None:
+            if self.event_rows:  # the events after the last batch
+                rows, self.event_rows = self.event_rows, _EventRows()
+                self._drawing.submit(rows)
             self._drawing.close()
 
     def stop_drawing(self) -> BaseException | None:
@@ -626,14 +695,13 @@ class _Replayer:
 
     # ---------------------------------------------------------------------------- events
     def event(self, ev: Any) -> None:
-        import rerun as rr
-
+        """A protocol event: the series and load state it changes, and its rows for rerun
+        (:class:`_EventRows`): sent with the next batch when drawing on a thread, else at once."""
         from acquisition.devices import nominal_point_forces
 
-        rec = self.rec
+        rows = self.event_rows
         t = (ev.t_ns - self.start_ns) / NS_PER_S
         self.summary.n_events += 1
-        rec.set_time("time", duration=t)
         parts = [ev.kind]
         if ev.series:
             parts.append(ev.series)
@@ -649,7 +717,7 @@ class _Replayer:
         if ev.reason:
             parts.append(ev.reason)
         level = "WARN" if ev.kind == "session_end" and ev.status not in ("", "completed") else "INFO"
-        rec.log("events", rr.TextLog(f"t = {t:.3f} s: " + ", ".join(parts), level=level))
+        rows.text(t, f"t = {t:.3f} s: " + ", ".join(parts), level)
         if ev.kind == "series_start":
             self.add_slot(_Slot(name=ev.series or f"series {len(self.slots)}", start_ns=ev.t_ns))
         if ev.kind == "load_applied":
@@ -661,20 +729,24 @@ class _Replayer:
                 magnitude = ev.nominal_wrench[ev.load_index] if ev.nominal_wrench else 0.0
                 points = nominal_point_forces(ev.load_index, magnitude) if magnitude else []
                 if points:
-                    rec.log("rig/tibia/applied_load", rr.Arrows3D(
-                        origins=[p for p, _ in points],
-                        vectors=[fv * FORCE_MM_PER_N for _, fv in points],
-                        colors=[_APPLIED] * len(points),
-                        labels=[f"{np.linalg.norm(fv):.1f} N" for _, fv in points]))
+                    rows.arrows(t, [p for p, _ in points], [fv * FORCE_MM_PER_N for _, fv in points],
+                                [f"{np.linalg.norm(fv):.1f} N" for _, fv in points])
                 self.active_load = ev.load_index + 1
         if ev.kind == "load_removed":
-            rec.log("rig/tibia/applied_load", rr.Clear(recursive=False))
+            rows.clear(t)
             self.active_load = 0
         if ev.kind in ("load_applied", "load_removed"):
             for group in ("q/translation_mm", "q/rotation_deg", "wrench/force_N", "wrench/moment_Nmm"):
-                rec.log(f"timeseries/{group}/{ev.kind}", rr.Scalars(0.0))
-            rec.log("timeseries/protocol/active_load", rr.Scalars(float(self.active_load)))
-        rec.reset_time()
+                rows.scalar(f"timeseries/{group}/{ev.kind}", t, 0.0)
+            rows.scalar("timeseries/protocol/active_load", t, float(self.active_load))
+        if self._drawing is None:
+            self.send_events()
+
+    def send_events(self) -> None:
+        """Send the event rows gathered so far (at once; see :meth:`event`)."""
+        if self.event_rows:
+            rows, self.event_rows = self.event_rows, _EventRows()
+            rows.send(self.rec)
 
     def static(self) -> None:
         import rerun as rr

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import json
 import math
 import re
 from pathlib import Path
@@ -187,6 +188,54 @@ def test_events_log_and_markers(replayed):
     assert t_mark.shape[0] == kinds.count("load_applied")
     _, active = rrd_timed(ents, "/timeseries/protocol/active_load", "Scalars:scalars")
     assert sorted({int(a[0]) for a in active}) == [0, 1, 2, 3, 4, 5, 6]
+
+
+def test_applied_loads_and_markers_at_the_events_times(replayed):
+    """Every load_applied event draws point forces whose wrench at the tibial origin (sum of
+    the forces, sum of r x F, computed here) is its nominal load, at its time; every
+    load_removed clears them (a non-recursive Clear) at its time; each marker entity and
+    active_load has a row at each of its events' times. Times from the recording's events
+    (the mcap library's reader)."""
+    from mcap.reader import make_reader
+
+    from recordings import recording_format as rf
+
+    rec, _, ents = replayed
+    with open(rec, "rb") as fh:
+        reader = make_reader(fh)
+        start = next(json.loads(m.metadata["json"]) for m in reader.iter_metadata()
+                     if m.name == rf.METADATA_SESSION)["start_ns"]
+        events = [rf.decode_event(m.data) for _s, ch, m in reader.iter_messages()
+                  if ch.topic == rf.TOPIC_EVENTS]
+    applied = [e for e in events if e.kind == "load_applied"]
+    removed = [e for e in events if e.kind == "load_removed"]
+    assert len(applied) >= 12 and len(removed) >= 12
+
+    def times(evs):
+        return np.array([(e.t_ns - start) / NS for e in evs])
+
+    t, origins = rrd_timed(ents, "/rig/tibia/applied_load", "Arrows3D:origins")
+    t_v, vectors = rrd_timed(ents, "/rig/tibia/applied_load", "Arrows3D:vectors")
+    np.testing.assert_array_equal(t, t_v)
+    np.testing.assert_allclose(t, times(applied), rtol=0, atol=1e-9)
+    for e, p, f in zip(applied, origins, vectors):
+        p, f = np.array(p, dtype=float), np.array(f, dtype=float)  # mm, 1 mm per N
+        wrench = np.r_[f.sum(axis=0), np.cross(p, f).sum(axis=0)]
+        expected = np.zeros(6)
+        expected[e.load_index] = e.nominal_wrench[e.load_index]
+        np.testing.assert_allclose(wrench, expected, rtol=1e-5, atol=1e-3 * max(1.0, abs(expected).max()))
+    t_clear, clears = rrd_timed(ents, "/rig/tibia/applied_load", "Clear:is_recursive")
+    np.testing.assert_allclose(t_clear, times(removed), rtol=0, atol=1e-9)
+    assert clears and not any(x for row in clears for x in row)
+    for kind, evs in (("load_applied", applied), ("load_removed", removed)):
+        for group in ("q/translation_mm", "q/rotation_deg", "wrench/force_N", "wrench/moment_Nmm"):
+            t_mark, _ = rrd_timed(ents, f"/timeseries/{group}/{kind}")
+            np.testing.assert_allclose(t_mark, times(evs), rtol=0, atol=1e-9)
+    t_active, active = rrd_timed(ents, "/timeseries/protocol/active_load")
+    np.testing.assert_allclose(t_active, np.sort(times(applied + removed)), rtol=0, atol=1e-9)
+    expected_active = [e.load_index + 1 if e.kind == "load_applied" else 0
+                       for e in sorted(applied + removed, key=lambda e: e.t_ns)]
+    assert [a[0] for a in active] == expected_active
 
 
 def test_rig_scene_decimated_and_exaggerated(replayed):
