@@ -81,6 +81,7 @@ def matrix_figure(M: Any, *, rows: Sequence[str], cols: Sequence[str], title: st
     """
     from matplotlib.colors import Normalize, SymLogNorm
     from matplotlib.figure import Figure
+    from matplotlib.ticker import FixedLocator
 
     M = np.asarray(M, dtype=float)
     if M.ndim != 2 or M.shape != (len(rows), len(cols)):
@@ -103,14 +104,20 @@ def matrix_figure(M: Any, *, rows: Sequence[str], cols: Sequence[str], title: st
         for j in range(M.shape[1]):
             ax.text(j, i, _cell_text(M[i, j]), ha="center", va="center", fontsize=8,
                     color="white" if shade[i, j] > 0.35 else "black")
-    ticks = None
+    ticks = minor = None
     if log:  # a tick every second decade, and 0 (matplotlib's own ticks overlap near 0)
         top = int(np.floor(np.log10(vmax)))
         decades = [10.0 ** k for k in range(top, top - LOG_DECADES, -2)]
+        between = [10.0 ** k for k in range(top, top - LOG_DECADES - 1, -1)
+                   if 10.0 ** k not in decades]
         ticks = sorted([-d for d in decades] + [0.0] + decades)
+        minor = sorted([-d for d in between] + between)
     bar = fig.colorbar(image, cax=cax, ticks=ticks)
     if ticks is not None:  # plain labels: matplotlib's default log labels are slow mathtext
         bar.set_ticklabels([f"{t:g}" for t in ticks])
+        # unlabelled ticks at the other decades down to the linear part (placed here: the
+        # symlog locator's own search costs a quarter of the figure)
+        bar.ax.yaxis.set_minor_locator(FixedLocator(minor))
     bar.set_label(colorbar_label, fontsize=8)
     bar.ax.tick_params(labelsize=7)
     return fig

@@ -136,6 +136,18 @@ def test_stiffness_heat_map_is_labelled_and_unit_balanced():
     cells = np.array([float(t.get_text()) for t in ax.texts]).reshape(6, 6)
     np.testing.assert_allclose(cells, expected, rtol=5e-3)  # three significant digits
     assert "log" in fig.axes[1].get_ylabel() and "unit-balanced" in fig.axes[1].get_ylabel()
+    # the colour bar: labelled ticks at 0 and every second decade from the largest entry's, down
+    # LOG_DECADES decades, unlabelled ones at each decade between and at the last
+    top = math.floor(math.log10(np.abs(expected).max()))
+    labelled = [10.0 ** (top - k) for k in range(0, figures.LOG_DECADES, 2)]
+    between = [10.0 ** (top - k) for k in range(1, figures.LOG_DECADES + 1, 2)] + [
+        10.0 ** (top - figures.LOG_DECADES)]
+    bar = fig.axes[1].yaxis
+    np.testing.assert_allclose(bar.get_majorticklocs(), sorted([-x for x in labelled] + [0.0] + labelled))
+    np.testing.assert_allclose(bar.get_minorticklocs(),
+                               sorted({-x for x in between} | set(between)), rtol=1e-12)
+    assert [t.get_text() for t in bar.get_majorticklabels()] == [
+        f"{x:g}" for x in sorted([-x for x in labelled] + [0.0] + labelled)]
     # the translational block is not washed out: its colours differ from the colour of 0
     image = ax.images[0]
     rgba = image.to_rgba(image.get_array())
