@@ -115,8 +115,8 @@ def matrix_figure(M: Any, *, rows: Sequence[str], cols: Sequence[str], title: st
     bar = fig.colorbar(image, cax=cax, ticks=ticks)
     if ticks is not None:  # plain labels: matplotlib's default log labels are slow mathtext
         bar.set_ticklabels([f"{t:g}" for t in ticks])
-        # unlabelled ticks at the other decades down to the linear part (placed here: the
-        # symlog locator's own search costs a quarter of the figure)
+        # unlabelled ticks at the other decades down to the linear part, placed here: the
+        # symlog locator would search for the same ones at every draw, a large part of it
         bar.ax.yaxis.set_minor_locator(FixedLocator(minor))
     bar.set_label(colorbar_label, fontsize=8)
     bar.ax.tick_params(labelsize=7)
