@@ -33,7 +33,8 @@ VIEWER_BIND_IP = SERVE_BIND_IP
 STARTUP_TIMEOUT_S = 10.0
 """Longest wait for a started viewer to listen on its port."""
 FLUSH_SLICE_S = 0.5
-"""Flushes wait in slices of this length so that Ctrl-C and a closed viewer are noticed."""
+"""Waits on the viewer (connecting, flushing) are in slices of this length, so that Ctrl-C and
+a closed viewer are noticed."""
 DISCONNECT_WAIT_S = 2.0
 """Longest wait for the stream to close after everything was sent."""
 STOPPED_DISCONNECT_WAIT_S = 0.5
@@ -145,6 +146,26 @@ class Viewer:
     def closed_early(self) -> bool:
         return self._closed_early.is_set() or self.process.poll() is not None
 
+    def connect(self, rec: Any, *, blueprint: Any = None) -> None:
+        """Send ``rec`` to the viewer (``rec.set_sinks(rr.GrpcSink(url))``), waited for in short
+        slices. The SDK's call hands the viewer what the stream already holds, and it blocks
+        for seconds if the viewer has gone meanwhile (one without a usable display can listen
+        and then exit): a viewer that exits raises :class:`ViewerError` at once (and rerun's
+        at-exit flush, which would wait for it too, is unregistered), and Ctrl-C works. An error
+        of the call itself is raised as it is."""
+        import rerun as rr
+
+        done = _in_background(
+            lambda: rec.set_sinks(rr.GrpcSink(self.url), default_blueprint=blueprint),
+            "kneerig-viewer-connect")
+        while not done.wait(FLUSH_SLICE_S):
+            if self.process.poll() is not None:
+                # nothing can reach it: rerun's at-exit flush would wait for it too
+                rr.unregister_shutdown()
+                raise self.closed_error()
+        if done.error is not None:
+            raise done.error
+
     def flush(self, rec: Any) -> None:
         """Wait until ``rec`` has sent everything; Ctrl-C works and a closed viewer raises
         :class:`ViewerError`. (The SDK's flush can block in native code regardless of its
@@ -172,15 +193,21 @@ class Viewer:
             rr.unregister_shutdown()
 
 
-def _in_background(call: Any, name: str) -> threading.Event:
+class _Call(threading.Event):
+    """Set when a background call returns or raises; ``error`` is what it raised (if anything)."""
+
+    error: Exception | None = None
+
+
+def _in_background(call: Any, name: str) -> _Call:
     """Run ``call()`` on a daemon thread; the event is set when it returns (or raises)."""
-    done = threading.Event()
+    done = _Call()
 
     def run() -> None:
         try:
             call()
-        except Exception:  # noqa: BLE001 - a failing flush is judged by the viewer's state
-            pass
+        except Exception as error:  # noqa: BLE001 - kept for the waiter (a flush is judged by the viewer's state)
+            done.error = error
         finally:
             done.set()
 

@@ -248,7 +248,7 @@ def open_stream(
                                         ) from None
             elif target.mode == "spawn":
                 # not rec.spawn(): its viewer listens on 0.0.0.0 and its flush can hang (kneerig.viewer)
-                rec.set_sinks(rr.GrpcSink(viewer.url), default_blueprint=blueprint)
+                viewer.connect(rec, blueprint=blueprint)
                 # the note before the watchdog: its interrupt (a viewer that died) landing between
                 # print's two writes ran the note and the error into one line (seen under load)
                 print(f"streaming to a rerun viewer on {viewer.url} ({SERVE_BIND_IP} only)", file=sys.stderr)

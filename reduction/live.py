@@ -864,7 +864,7 @@ class LiveStream:
             if target.mode == "save":
                 rec.save(target.path, default_blueprint=blueprint)
             elif target.mode == "spawn":
-                rec.set_sinks(rr.GrpcSink(self.viewer.url), default_blueprint=blueprint)
+                self.viewer.connect(rec, blueprint=blueprint)
                 note(f"live view: streaming to a rerun viewer on {self.viewer.url}")
             elif target.mode == "serve":
                 from kneerig.viz import grpc_server_sink

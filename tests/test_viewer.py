@@ -27,13 +27,18 @@ REPO = Path(__file__).resolve().parents[1]
 FAKE_VIEWER = textwrap.dedent("""\
     #!{python}
     # stands in for the rerun viewer: listens where told, never answers gRPC, closes once the
-    # file FAKE_VIEWER_CLOSE names exists (or after 60 s)
+    # file FAKE_VIEWER_CLOSE names exists (or after 60 s); with FAKE_VIEWER_EXIT_AFTER_PROBE, it
+    # exits as soon as the command has seen it listening (as a viewer without a usable display)
     import os, socket, sys, time
     a = sys.argv
     port, bind = int(a[a.index("--port") + 1]), a[a.index("--bind") + 1]
     open(os.environ["FAKE_VIEWER_PIDS"], "a").write(f"{{os.getpid()}} {{bind}}\\n")
     s = socket.socket(); s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
     s.bind((bind, port)); s.listen(8)
+    if os.environ.get("FAKE_VIEWER_EXIT_AFTER_PROBE"):
+        s.accept()[0].close(); s.close()
+        print("Error: the fake viewer could not open a window", file=sys.stderr)
+        sys.exit(3)
     close, end = os.environ.get("FAKE_VIEWER_CLOSE", ""), time.monotonic() + 60
     while not (close and os.path.exists(close)) and time.monotonic() < end:
         time.sleep(0.02)
@@ -124,6 +129,28 @@ def test_closed_viewer_ends_the_command_in_one_line(fake_viewer, small_recording
     assert lines[-1].startswith("kneerig: error: the rerun viewer closed (exit code 3)"), err
     assert "Traceback" not in err and "ERROR" not in err, err  # no rerun log
     assert pids.read_text().split()[1] == "127.0.0.1"  # the viewer was told to bind localhost
+
+
+@pytest.mark.parametrize("command", [["replay", "{rec}", "--spawn"],
+                                     ["simulate", "--out", "{out}", "--live", "spawn"]],
+                         ids=["replay --spawn", "simulate --live spawn"])
+def test_viewer_that_exits_once_listening_ends_the_command_before_it_streams(
+        fake_viewer, small_recording, tmp_path, command):
+    """The viewer listens and then exits before the command connects (a real one without a
+    usable display can): the command says so in one line, exit 1, before it says it streams.
+    (Without the connection waited for in slices, rerun's call blocks for seconds against the
+    dead port, the command prints "streaming ..." and only then fails.)"""
+    env, pids = fake_viewer
+    out = tmp_path / "live.mcap"
+    args = [a.format(rec=small_recording, out=out) for a in command]
+    proc = start(*args, env=dict(env, FAKE_VIEWER_EXIT_AFTER_PROBE="1")).result(timeout=60)  # hang guard
+    lines = proc.stderr.strip().splitlines()
+    assert proc.returncode == 1, proc.stderr
+    assert len(lines) == 1, proc.stderr
+    assert lines[0].startswith("kneerig: error: the rerun viewer closed (exit code 3)"), lines
+    assert "could not open a window" in lines[0]
+    assert not out.exists()  # the live session refused before recording
+    assert pids.read_text().split()[1] == "127.0.0.1"
 
 
 def _listeners(port: int) -> list[str]:
@@ -235,8 +262,9 @@ def test_real_viewer_that_cannot_open_a_window_is_one_line(small_recording):
     proc = start("replay", small_recording, "--spawn", env=env).result(timeout=60)  # hang guard
     lines = proc.stderr.strip().splitlines()
     assert proc.returncode == 1, proc.stderr
-    # it may die before or just after it listens: "exited at start", or (it listened first: seen
-    # under load, then the command said so, truthfully) "streaming to ..." and "closed ... before"
+    # it may die before it listens ("exited at start"), after it listens ("closed ... before",
+    # before the command streams: test_viewer_that_exits_once_listening_...), or after it took
+    # the connection ("streaming to ..." first, truthfully, then "closed ... before")
     if len(lines) == 2:
         assert lines[0].startswith("streaming to a rerun viewer on rerun+http://127.0.0.1:"), lines
         lines = lines[1:]
@@ -281,6 +309,9 @@ def test_viewer_closing_before_the_stream_starts_is_its_error_not_an_interrupt(m
     class Fired:
         url = "rerun+http://127.0.0.1:9/proxy"  # nothing listens (discard port)
         watchdog_fired = False
+
+        def connect(self, rec, *, blueprint=None):  # as the real one, without its waiting
+            rec.set_sinks(rr.GrpcSink(self.url), default_blueprint=blueprint)
 
         def start_watchdog(self):
             self.watchdog_fired = True
