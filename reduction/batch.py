@@ -280,10 +280,22 @@ def _warm() -> int:
 def _end_with(pid: int) -> None:
     """In a worker process: exit when the process ``pid`` (the batch) is gone, so that a batch
     killed with SIGKILL leaves no worker computing on (their parent is the forkserver, not the
-    batch, so the kernel's parent-death signal would not reach them)."""
+    batch, so the kernel's parent-death signal would not reach them). On Linux the worker waits
+    on a pidfd of the batch, which becomes readable the moment it ends (even before it is
+    reaped); elsewhere it looks once a second."""
+    import select
     import threading
 
     def watch() -> None:
+        try:
+            fd = os.pidfd_open(pid)
+        except ProcessLookupError:  # gone already
+            os._exit(1)
+        except (AttributeError, OSError):  # no pidfd here: look once a second
+            fd = None
+        if fd is not None:
+            select.select([fd], [], [])
+            os._exit(1)
         while True:
             time.sleep(1.0)
             try:

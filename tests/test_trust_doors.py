@@ -457,7 +457,8 @@ def _descendants(pid: int) -> set[int]:
 
 def test_a_batch_killed_with_sigkill_leaves_no_worker_running(recs, tmp_path):
     """Its pool's workers watch the batch and end when it is gone (their parent is the
-    forkserver, which the kernel's parent-death signal would not tie to the batch)."""
+    forkserver, which the kernel's parent-death signal would not tie to the batch): already
+    while the killed batch waits to be reaped (a zombie still answers ``kill(pid, 0)``)."""
     import signal
     import time
 
@@ -475,11 +476,11 @@ def test_a_batch_killed_with_sigkill_leaves_no_worker_running(recs, tmp_path):
         time.sleep(0.05)
     below = _descendants(proc.pid)
     proc.send_signal(signal.SIGKILL)
-    proc.wait(30)
     deadline = time.monotonic() + 15
-    while [p for p in below if _running(p)]:
+    while [p for p in below if _running(p)]:  # the batch is not reaped meanwhile
         assert time.monotonic() < deadline, f"still running after the batch was killed: {below}"
-        time.sleep(0.2)
+        time.sleep(0.05)
+    assert proc.wait(30) == -signal.SIGKILL
 
 
 def _running(pid: int) -> bool:
