@@ -150,21 +150,25 @@ class Viewer:
         """Send ``rec`` to the viewer (``rec.set_sinks(rr.GrpcSink(url))``), waited for in short
         slices. The SDK's call hands the viewer what the stream already holds, and it blocks
         for seconds if the viewer has gone meanwhile (one without a usable display can listen
-        and then exit): a viewer that exits raises :class:`ViewerError` at once (and rerun's
-        at-exit flush, which would wait for it too, is unregistered), and Ctrl-C works. An error
-        of the call itself is raised as it is."""
+        and then exit): a viewer that exits raises :class:`ViewerError` at once, and Ctrl-C
+        works. An error of the call itself is raised as it is. Whatever ends the wait early,
+        rerun's at-exit flush (which would wait for the viewer too) is unregistered."""
         import rerun as rr
 
         done = _in_background(
             lambda: rec.set_sinks(rr.GrpcSink(self.url), default_blueprint=blueprint),
             "kneerig-viewer-connect")
-        while not done.wait(FLUSH_SLICE_S):
-            if self.process.poll() is not None:
-                # nothing can reach it: rerun's at-exit flush would wait for it too
-                rr.unregister_shutdown()
-                raise self.closed_error()
-        if done.error is not None:
-            raise done.error
+        try:
+            while not done.wait(FLUSH_SLICE_S):
+                if self.process.poll() is not None:
+                    raise self.closed_error()
+            if done.error is not None:
+                raise done.error
+        except BaseException:
+            # the stream never reached the viewer (it exited, Ctrl-C, the call failed): rerun's
+            # at-exit flush would wait for it for seconds
+            rr.unregister_shutdown()
+            raise
 
     def flush(self, rec: Any) -> None:
         """Wait until ``rec`` has sent everything; Ctrl-C works and a closed viewer raises

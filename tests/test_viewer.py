@@ -341,3 +341,58 @@ def test_viewer_closing_before_the_stream_starts_is_its_error_not_an_interrupt(m
                     time.sleep(0.001)          # its turn: a busy loop could end before it)
     except KeyboardInterrupt:
         pytest.fail("the watchdog's interrupt escaped as Ctrl-C")
+
+
+@pytest.mark.parametrize("ending", ["viewer exits", "ctrl-c", "the call fails"])
+def test_a_connection_that_never_reaches_the_viewer_unregisters_reruns_exit_flush(monkeypatch,
+                                                                                   ending):
+    """Viewer.connect waits for rerun's set_sinks in slices: whatever ends that wait early (the
+    viewer exits, Ctrl-C, the call itself raises), the error propagates and rerun's at-exit
+    flush, which would wait for the viewer for seconds, is unregistered; the connection that
+    succeeds leaves it registered."""
+    import _thread
+    import tempfile
+    import threading
+
+    import rerun as rr
+
+    import kneerig.viewer as viewer_mod
+    from kneerig.errors import ViewerError
+
+    monkeypatch.setattr(viewer_mod, "FLUSH_SLICE_S", 0.01)
+    unregistered = []
+    monkeypatch.setattr(rr, "unregister_shutdown", lambda: unregistered.append(1))
+    release = threading.Event()
+
+    class Rec:
+        def set_sinks(self, *sinks, default_blueprint=None):
+            if ending == "the call fails":
+                raise RuntimeError("the sink refused")
+            if ending == "connects":
+                return
+            release.wait(30)  # blocks as against a dead port
+
+    alive = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"])
+    try:
+        viewer = viewer_mod.Viewer(process=alive, port=9, log=tempfile.TemporaryFile())
+        if ending == "viewer exits":
+            alive.kill()
+            alive.wait()
+            with pytest.raises(ViewerError, match="closed"):
+                viewer.connect(Rec())
+        elif ending == "ctrl-c":
+            threading.Timer(0.05, _thread.interrupt_main).start()
+            with pytest.raises(KeyboardInterrupt):
+                viewer.connect(Rec())
+        else:
+            with pytest.raises(RuntimeError, match="the sink refused"):
+                viewer.connect(Rec())
+        assert unregistered == [1]
+        ending = "connects"
+        unregistered.clear()
+        viewer.connect(Rec())
+        assert unregistered == []
+    finally:
+        release.set()
+        alive.kill()
+        alive.wait()
