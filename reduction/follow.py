@@ -24,6 +24,8 @@ POLL_S = 0.2
 """How often the file is looked at (s); the writer flushes at least every 2 s."""
 WAIT_FOR_FILE_S = 30.0
 """How long to wait for a recording that a live writer has claimed but not created yet."""
+STOP_CHECK_ITEMS = 64
+"""Within a look, Ctrl-C and a closed viewer are checked for after every this many records."""
 
 
 def writer_alive(path: str | os.PathLike[str]) -> bool:
@@ -192,6 +194,13 @@ def follow_recording(path: str | os.PathLike[str], rec: Any, *, poll_s: float = 
             summary.n_samples += b_isl.n_samples
             arrived.append((b_isl.t0_ns, b_isl.n_samples))
 
+    def stop_reason() -> str | None:
+        if should_stop():
+            return "stopped"
+        if viewer_gone():
+            return "the viewer was closed"
+        return None
+
     while True:
         items = [i for i in tail.poll() if not (isinstance(i, tuple) and i[0] == "meta")]
         if scene is None:
@@ -207,14 +216,24 @@ def follow_recording(path: str | os.PathLike[str], rec: Any, *, poll_s: float = 
                                    series_rate_Hz=series_rate_Hz, cues=cues)
                 scene.eager = False  # one batch per look (a backlog is shown at replay's pace)
                 items, waiting = waiting, []
-        for item in items:
+        stopped = None
+        for k, item in enumerate(items):
             feed(item)
-        if scene is not None and items:
+            # a look can bring a whole finished recording: Ctrl-C and a closed viewer are
+            # noticed within it too, not only between looks
+            if k % STOP_CHECK_ITEMS == STOP_CHECK_ITEMS - 1:
+                stopped = stop_reason()
+                if stopped is not None:
+                    break
+        if scene is not None and items and stopped is None:
             scene.flush(complete=False)
             if arrival is not None:
                 for t0_ns, n in arrived:
                     arrival(t0_ns, n)
             arrived.clear()
+        if stopped is not None:
+            summary.ended_by = stopped
+            break
         if ended or tail.complete:
             summary.ended_by = summary.ended_by or "the file's footer"
             break
@@ -222,11 +241,9 @@ def follow_recording(path: str | os.PathLike[str], rec: Any, *, poll_s: float = 
             summary.ended_by = "damage"
             summary.notes.append(f"{path}: {tail.problem}; followed up to there")
             break
-        if should_stop():
-            summary.ended_by = "stopped"
-            break
-        if viewer_gone():
-            summary.ended_by = "the viewer was closed"
+        stopped = stop_reason()
+        if stopped is not None:
+            summary.ended_by = stopped
             break
         if items:
             quiet_since = None

@@ -663,3 +663,33 @@ def test_live_to_nothing_records_the_same_file(sessions):
     assert code == 0, err
     assert _sha(d / "absent.mcap") == _sha(d / "grow.mcap")
     assert res["sim_grow"][2] == 0
+
+
+@pytest.mark.parametrize("stop", ["should_stop", "viewer_gone"])
+def test_follow_notices_ctrl_c_and_a_closed_viewer_within_a_look(stop):
+    """A look at a finished recording brings all of it at once; Ctrl-C (``should_stop``) and a
+    closed viewer (``viewer_gone``) are noticed within that look, after at most
+    STOP_CHECK_ITEMS records, not only once the whole backlog is drawn (the bundled recording
+    holds many times more: the mcap library counts them)."""
+    import rerun as rr
+    from mcap.reader import make_reader
+
+    from reduction import follow
+
+    rec_path = Path(__file__).resolve().parents[1] / "recordings" / "loch1992_reference.mcap"
+    with open(rec_path, "rb") as fh:
+        stats = make_reader(fh).get_summary().statistics
+    assert stats.message_count > 4 * follow.STOP_CHECK_ITEMS
+    asked = []
+
+    def now_true() -> bool:
+        asked.append(1)
+        return True
+
+    rec = rr.RecordingStream("kneerig-test-follow", send_properties=False)
+    rec.memory_recording()  # a sink of its own: nothing leaves the process
+    kwargs = {stop: now_true}
+    summary = follow.follow_recording(rec_path, rec, poll_s=0.01, **kwargs)
+    assert summary.ended_by == ("stopped" if stop == "should_stop" else "the viewer was closed")
+    assert asked == [1]
+    assert 0 < summary.n_blocks + summary.n_events <= follow.STOP_CHECK_ITEMS
