@@ -135,7 +135,8 @@ def follow_recording(path: str | os.PathLike[str], rec: Any, *, poll_s: float = 
     cues : bool
         Log the operator cues.
     should_stop, viewer_gone : callable
-        Polled between looks: end the follow early.
+        Polled between looks, and within a look every :data:`STOP_CHECK_ITEMS` records: end
+        the follow early.
     arrival : callable, optional
         ``arrival(t0_ns, n_samples)`` after each block was handed to rerun (the bench's probe).
 
