@@ -476,11 +476,22 @@ def test_a_batch_killed_with_sigkill_leaves_no_worker_running(recs, tmp_path):
         time.sleep(0.05)
     below = _descendants(proc.pid)
     proc.send_signal(signal.SIGKILL)
+    if not _pidfd_works():  # the workers' fallback look cannot tell a zombie: reap it first
+        assert proc.wait(30) == -signal.SIGKILL
     deadline = time.monotonic() + 15
-    while [p for p in below if _running(p)]:  # the batch is not reaped meanwhile
+    while [p for p in below if _running(p)]:  # (with pidfd: the batch is not reaped meanwhile)
         assert time.monotonic() < deadline, f"still running after the batch was killed: {below}"
         time.sleep(0.05)
     assert proc.wait(30) == -signal.SIGKILL
+
+
+def _pidfd_works() -> bool:
+    """This kernel and Python give a process descriptor (what the batch's workers wait on)."""
+    try:
+        os.close(os.pidfd_open(os.getpid()))
+    except (AttributeError, OSError):
+        return False
+    return True
 
 
 def _running(pid: int) -> bool:
