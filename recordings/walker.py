@@ -440,16 +440,14 @@ class _Inflater:
                 if compression != "zstd":
                     self._scan = None
                     break
-                if usize < INFLATE_AHEAD_MIN_BYTES:  # the walk inflates it (see the class)
-                    self._scan = self._seen = end
-                    continue
-                if self._thread is None:
-                    self._start()
-                # the job first: an interrupt between the two leaves a result nobody waits for
-                # (harmless), never a wait for a result that will not come
-                self._jobs.put((raw, usize, self.validate_crc and head["crc"] != 0))
-                pending.append((at, head, usize))
-                self._inflight += usize
+                if usize >= INFLATE_AHEAD_MIN_BYTES:  # else the walk inflates it (see the class)
+                    if self._thread is None:
+                        self._start()
+                    # the job first: an interrupt between the two leaves a result nobody waits
+                    # for (harmless), never a wait for a result that will not come
+                    self._jobs.put((raw, usize, self.validate_crc and head["crc"] != 0))
+                    pending.append((at, head, usize))
+                    self._inflight += usize
             self._scan = self._seen = end
 
     def _start(self) -> None:
