@@ -567,8 +567,7 @@ class _Replayer:
         """Log rows at ``t`` (s) of (bin-mean or raw) volts: on the drawing thread if there is one
         (the arrays are not touched again here), else at once."""
         if self._drawing is not None:  # with the events' rows gathered since the last batch
-            rows, self.event_rows = self.event_rows, _EventRows()
-            self._drawing.submit(rows, t, v_isl, v_lc, slot)
+            self._drawing.submit(self._take_events(), t, v_isl, v_lc, slot)
         else:
             self._draw(t, v_isl, v_lc, slot)
 
@@ -583,8 +582,7 @@ class _Replayer:
         the summary's row and frame counts are complete after it."""
         if self._drawing is not None:
             if self.event_rows:  # the events after the last batch
-                rows, self.event_rows = self.event_rows, _EventRows()
-                self._drawing.submit(rows)
+                self._drawing.submit(self._take_events())
             self._drawing.close()
 
     def stop_drawing(self) -> BaseException | None:
@@ -745,8 +743,12 @@ class _Replayer:
     def send_events(self) -> None:
         """Send the event rows gathered so far (at once; see :meth:`event`)."""
         if self.event_rows:
-            rows, self.event_rows = self.event_rows, _EventRows()
-            rows.send(self.rec)
+            self._take_events().send(self.rec)
+
+    def _take_events(self) -> _EventRows:
+        """The event rows gathered so far; gathering starts again empty."""
+        rows, self.event_rows = self.event_rows, _EventRows()
+        return rows
 
     def static(self) -> None:
         import rerun as rr
