@@ -159,9 +159,7 @@ class Viewer:
             lambda: rec.set_sinks(rr.GrpcSink(self.url), default_blueprint=blueprint),
             "kneerig-viewer-connect")
         try:
-            while not done.wait(FLUSH_SLICE_S):
-                if self.process.poll() is not None:
-                    raise self.closed_error()
+            self._wait_while_open(done)
             if done.error is not None:
                 raise done.error
         except BaseException:
@@ -170,14 +168,19 @@ class Viewer:
             rr.unregister_shutdown()
             raise
 
+    def _wait_while_open(self, done: threading.Event) -> None:
+        """Wait for ``done`` in slices of :data:`FLUSH_SLICE_S` (Ctrl-C works); a viewer that
+        exits meanwhile raises :class:`ViewerError`."""
+        while not done.wait(FLUSH_SLICE_S):
+            if self.process.poll() is not None:
+                raise self.closed_error()
+
     def flush(self, rec: Any) -> None:
         """Wait until ``rec`` has sent everything; Ctrl-C works and a closed viewer raises
         :class:`ViewerError`. (The SDK's flush can block in native code regardless of its
         timeout, so it runs on a daemon thread and is waited for in short slices.)"""
-        done = _in_background(lambda: rec.flush(timeout_sec=1e9), "kneerig-viewer-flush")
-        while not done.wait(FLUSH_SLICE_S):
-            if self.process.poll() is not None:
-                raise self.closed_error()
+        self._wait_while_open(_in_background(lambda: rec.flush(timeout_sec=1e9),
+                                             "kneerig-viewer-flush"))
         time.sleep(0.3)  # a flush also "completes" when the connection drops: did the viewer go?
         if self._closed_early.is_set() or self.process.poll() is not None:
             raise self.closed_error()
