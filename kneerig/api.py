@@ -782,15 +782,18 @@ def simulate(out: str | os.PathLike[str], **options: Any) -> Recording:
     from kneerig.errors import KneerigError
     from kneerig.keywords import command_parser, namespace_from_keywords
     from recordings import cli as recordings_cli
+    from recordings.session import record_simulation
 
     parser = command_parser(recordings_cli.register, "simulate")
     args = namespace_from_keywords(parser, ["--out", os.fspath(out)],
                                    {k: os.fspath(v) if isinstance(v, os.PathLike) else v
                                     for k, v in options.items()},
                                    exclude=("out", "realtime", "speed"), what="simulate")
-    code = recordings_cli.run_simulate(args)
-    if code:
-        raise KneerigError(f"simulate stopped (exit status {code}); {os.fspath(out)} is as the command left it")
+    done = record_simulation(args.out, recordings_cli.simulation_options(args), force=args.force,
+                             inputs=recordings_cli.simulation_inputs(args))
+    if done.exit_code:
+        raise KneerigError(f"simulate stopped (exit status {done.exit_code}); {os.fspath(out)} "
+                           "is as the command left it")
     return Recording(out)
 
 

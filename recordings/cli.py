@@ -62,178 +62,103 @@ def register(sub: argparse._SubParsersAction) -> None:
     q.set_defaults(handler=run_info)
 
 
-def _floats(text: str | None, what: str) -> tuple[float, ...] | None:
-    from kneerig.errors import BadInputError
+def _floats(text: str | None, field: str) -> tuple[float, ...] | None:
+    """Six comma-separated positive numbers (a load magnitude per axis), or None if not given."""
+    import math
+
+    from kneerig.errors import OptionError
 
     if text is None:
         return None
-    import math
-
     try:
         values = tuple(float(x) for x in text.split(","))
     except ValueError:
-        raise BadInputError(f"{what} must be comma-separated numbers, got {text[:80]!r}") from None
+        raise OptionError(field, f"must be comma-separated numbers, got {text[:80]!r}") from None
     if len(values) != 6 or not all(math.isfinite(v) and v > 0 for v in values):
-        raise BadInputError(f"{what} must be 6 finite positive numbers (N, N mm: fx fy fz mx my mz), "
-                            f"got {text[:80]!r}")
+        raise OptionError(field, f"must be 6 finite positive numbers (N, N mm: fx fy fz mx my mz), "
+                                 f"got {text[:80]!r}")
     return values
 
 
-def check_simulate_bounds(opts: Any, out_path: str) -> None:
-    """Sizes derived from simulate's options, checked before any work (one line, exit 2):
-    rate, phases, block length, loads against memory, projected size against free disk space."""
-    from acquisition.simulate import check_bounds, check_disk_space
+def simulation_options(args: argparse.Namespace) -> Any:
+    """The :class:`acquisition.options.SimulationOptions` of ``simulate``'s parsed arguments:
+    the protocol from ``--series``, ``--loads`` and the magnitudes, the specimen and the ISL
+    calibration read from their files."""
+    from acquisition.options import SimulationOptions
+    from acquisition.protocol import ProtocolPlan
+    from acquisition.specimen import SpecimenProperties
+    from kneerig.errors import BadInputError, OptionError
+    from kneerig.options import options_from_args
 
-    check_bounds(opts)
-    check_disk_space(opts, out_path)
+    specimen = SpecimenProperties.from_file(args.specimen) if args.specimen else None
+    series = tuple(s.strip() for s in args.series.split(",") if s.strip())
+    try:
+        loads = tuple(int(x) for x in args.loads.split(","))
+    except ValueError:
+        raise OptionError("loads", f"must be comma-separated indices 0..5, got {args.loads!r}") from None
+    if not loads or len(set(loads)) != len(loads) or any(not 0 <= i <= 5 for i in loads):
+        raise OptionError("loads", f"must be distinct indices 0..5, got {args.loads!r}")
+    mags = ProtocolPlan().magnitudes
+    for key, text in (("intact", args.magnitudes_intact), ("acl_cut", args.magnitudes_acl_cut)):
+        values = _floats(text, f"magnitudes_{key}")
+        if values is not None:
+            mags[key] = values
+    plan = ProtocolPlan(series=series, magnitudes=mags, load_order=loads, repeats=args.repeats,
+                        settle_s=args.settle_s, baseline_s=args.baseline_s, hold_s=args.hold_s,
+                        recovery_s=args.recovery_s)
+    isl_calibration = None
+    if args.calibration:
+        from acquisition.isl_calibration_file import load_isl_calibration_file
+
+        isl_calibration = load_isl_calibration_file(args.calibration)
+    opts = options_from_args(SimulationOptions, args, realtime=args.realtime, plan=plan,
+                             specimen=specimen, isl_calibration=isl_calibration,
+                             start=getattr(args, "start", None))
+    if opts.speed != 1.0 and not opts.realtime:
+        raise BadInputError(f"--speed {opts.speed:g} paces a --realtime session; without "
+                            "--realtime the session is written as fast as it is computed")
+    return opts
+
+
+def simulation_inputs(args: argparse.Namespace) -> list[tuple[str, str | None]]:
+    """The files ``simulate``'s options are read from, by flag (never its output)."""
+    return [("--specimen", args.specimen), ("--calibration", args.calibration)]
 
 
 def run_simulate(args: argparse.Namespace) -> int:
-    import signal
+    """Handler of ``kneerig simulate`` (:func:`recordings.session.record_simulation`): one line
+    on stderr for what was written, or for how it was stopped."""
+    from recordings.session import record_simulation
 
-    from acquisition.engine import RunEngine
-    from acquisition.protocol import ProtocolPlan, generate_plan
-    from acquisition.options import SimulationOptions
-    from acquisition.simulate import prepare_simulation
-    from kneerig.options import options_from_args
-    from acquisition.specimen import SpecimenProperties
-    from recordings.writer import RecordingWriter, rig_channels
-    from kneerig.errors import BadInputError
-
-    from kneerig.outputs import begin, partial_path
-
-    # --- everything that can be wrong with the input is checked before the file exists ---
-    tx = begin(inputs=[("--specimen", args.specimen), ("--calibration", args.calibration)],
-               force=args.force)
-    from kneerig.outputs import current
-
-    own = tx is not current()  # the API's own transaction: closed here if the checks refuse
-    try:
-        tx.check("--out", args.out)  # not the specimen, not a device, FIFO or link
-        specimen = SpecimenProperties.from_file(args.specimen) if args.specimen else None
-        series = tuple(s.strip() for s in args.series.split(",") if s.strip())
-        try:
-            loads = tuple(int(x) for x in args.loads.split(","))
-        except ValueError:
-            raise BadInputError(f"--loads must be comma-separated indices 0..5, got {args.loads!r}") from None
-        if not loads or len(set(loads)) != len(loads) or any(not 0 <= i <= 5 for i in loads):
-            raise BadInputError(f"--loads must be distinct indices 0..5, got {args.loads!r}")
-        plan_kw: dict[str, Any] = {}
-        mags = ProtocolPlan().magnitudes
-        for key, text in (("intact", args.magnitudes_intact), ("acl_cut", args.magnitudes_acl_cut)):
-            values = _floats(text, f"--magnitudes-{key.replace('_', '-')}")
-            if values is not None:
-                mags[key] = values
-        plan = ProtocolPlan(series=series, magnitudes=mags, load_order=loads, repeats=args.repeats,
-                            settle_s=args.settle_s, baseline_s=args.baseline_s, hold_s=args.hold_s,
-                            recovery_s=args.recovery_s, **plan_kw)
-        isl_calibration = None
-        if args.calibration:
-            from acquisition.isl_calibration_file import load_isl_calibration_file
-
-            isl_calibration = load_isl_calibration_file(args.calibration)
-        opts = options_from_args(SimulationOptions, args, realtime=args.realtime, plan=plan,
-                                 specimen=specimen, isl_calibration=isl_calibration,
-                                 start=getattr(args, "start", None))
-        check_simulate_bounds(opts, args.out)
-        from acquisition.simulate import option_warnings
-
-        for line in option_warnings(opts):
-            print(f"kneerig: warning: {line}", file=sys.stderr)
-        if opts.speed != 1.0 and not opts.realtime:
-            raise BadInputError(f"--speed {opts.speed:g} paces a --realtime session; without "
-                                "--realtime the session is written as fast as it is computed")
-        prep = prepare_simulation(opts)
-        rig = prep.rig
-    except BaseException:
-        if own:
-            tx.close()
-        raise
-
-    # lock --out; over an existing recording, record beside it (kneerig.outputs.partial_path)
-    write_path = args.out
-    try:
-        if tx.claim("--out", args.out):
-            write_path = partial_path(args.out)
-            tx.claim("--out (new recording)", write_path, new_only=True)
-    except BaseException:
-        tx.close()
-        raise
-    writer = RecordingWriter(
-        write_path,
-        channels=rig_channels(rig),
-        software=prep.session["software_version"],
-    )
-    stop = {"signal": None}
-
-    def on_signal(signum: int, _frame: Any) -> None:
-        stop["signal"] = signum
-
-    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-    total = int(round(plan.duration_s() * prep.rate_hz))
+    opts = simulation_options(args)
     bar = None
     if sys.stderr.isatty():
         from tqdm import tqdm
 
-        bar = tqdm(total=total, unit="sample", unit_scale=True, desc="simulate", file=sys.stderr)
-    sink: Any = writer
-    wrap = getattr(args, "wrap_sink", None)  # a later stage's tee (reduction.live_cli: --live)
+        bar = tqdm(total=int(round(opts.plan.duration_s() * opts.rate_hz)), unit="sample",
+                   unit_scale=True, desc="simulate", file=sys.stderr)
     try:
-        if wrap is not None:
-            sink = wrap(writer, session=prep.session, calibration=prep.calibration)
-        writer.open(session=prep.session, calibration=prep.calibration,
-                    simulation_truth=prep.truth, overwrite=False)
-        engine = RunEngine(rig, sink, rate_hz=prep.rate_hz, block_samples=prep.block_samples,
-                           start_ns=prep.start_ns, realtime=args.realtime, speed=opts.speed,
-                           should_stop=lambda: stop["signal"] is not None,
-                           progress=bar.update if bar is not None else None)
-        result = engine.run(generate_plan(plan))
-        if result.status == "completed" and write_path != args.out:
-            tx.adopt("--out", write_path)  # the new recording replaces the old one now
-        tx.commit()
-    except Exception:
-        if write_path != args.out:  # a failed replacement: the old recording stays, and the
-            _discard_partial(write_path)  # new one (reproducible from its seed) goes
-        raise
+        done = record_simulation(args.out, opts, force=args.force,
+                                 inputs=simulation_inputs(args),
+                                 wrap_sink=getattr(args, "wrap_sink", None),  # --live's tee
+                                 progress=bar.update if bar is not None else None)
     finally:
-        if sink is not writer:
-            sink.end()  # idempotent: the display is done (or given up) when the engine is
         if bar is not None:
             bar.close()
-        for s, h in old.items():
-            signal.signal(s, h)
-        tx.close()
-    if result.status == "aborted":
-        code = 130 if stop["signal"] == signal.SIGINT else 143
-        if not getattr(args, "announce", True):  # a cohort's member: the cohort says it
-            return code
-        if write_path != args.out:
-            print(f"kneerig: simulate aborted by signal {stop['signal']}; {args.out} was kept "
-                  f"unchanged; the new recording ({result.n_samples} samples, finished cleanly) "
-                  f"is {write_path}", file=sys.stderr)
+    if done.status == "aborted":
+        if done.path != done.out:
+            print(f"kneerig: simulate aborted by signal {done.signal}; {done.out} was kept "
+                  f"unchanged; the new recording ({done.n_samples} samples, finished cleanly) "
+                  f"is {done.path}", file=sys.stderr)
         else:
-            print(f"kneerig: simulate aborted by signal {stop['signal']}; {args.out} finished "
-                  f"cleanly ({result.n_samples} samples)", file=sys.stderr)
-        return code
-    if not getattr(args, "announce", True):  # a cohort's member: the cohort says what it wrote
-        return 0
+            print(f"kneerig: simulate aborted by signal {done.signal}; {done.out} finished "
+                  f"cleanly ({done.n_samples} samples)", file=sys.stderr)
+        return done.exit_code
     # one line on success: what was written (stdout stays free for pipelines)
-    size_mb = os.path.getsize(args.out) / 1e6
-    print(f"wrote {args.out}: {result.n_samples / prep.rate_hz:.1f} s, {size_mb:.1f} MB, "
-          f"{result.n_samples} samples per stream, {writer._n_events} events", file=sys.stderr)
+    size_mb = os.path.getsize(done.out) / 1e6
+    print(f"wrote {done.out}: {done.duration_s:.1f} s, {size_mb:.1f} MB, "
+          f"{done.n_samples} samples per stream, {done.n_events} events", file=sys.stderr)
     return 0
-
-
-def _discard_partial(path: str) -> None:
-    """Remove the recording that was to replace ``--out`` (and its flush log) after a failure,
-    so that it does not block the next ``--force`` (a recording cut off by SIGKILL stays)."""
-    from recordings.writer import flushlog_path
-
-    for p in (path, flushlog_path(path)):
-        try:
-            os.unlink(p)
-        except FileNotFoundError:
-            pass
 
 
 def run_info(args: argparse.Namespace) -> int:

@@ -1,7 +1,7 @@
 """A simulated cohort written as one output: ``DIR/<specimen_id>.mcap`` for each specimen.
 
-Each specimen (:mod:`acquisition.cohort`) is recorded by the ``simulate`` command's own handler
-(:func:`recordings.cli.run_simulate`: its checks and its writer) into a hidden staging folder
+Each specimen (:mod:`acquisition.cohort`) is recorded by the ``simulate`` command's library entry
+(:func:`recordings.session.record_simulation`: its checks and its writer) into a hidden staging folder
 inside ``DIR``; only when every recording is complete are they moved into place, together, as
 members of the output layer's one directory output (locked while the cohort is written). A
 cohort that fails or is stopped leaves ``DIR`` as it was. The free space for the whole cohort is
@@ -11,13 +11,12 @@ checked before the first recording starts. The drawn stiffness is only in each f
 
 from __future__ import annotations
 
-import argparse
-import json
+import dataclasses
 import os
 import shutil
 import tempfile
 
-from kneerig.errors import BadInputError, KneerigError
+from kneerig.errors import KneerigError
 
 STAGING_PREFIX = ".kneerig-cohort-"
 """The hidden folder in ``DIR`` where a cohort is recorded before it is moved into place."""
@@ -35,8 +34,9 @@ def simulate_cohort(out_dir: str | os.PathLike[str], *, n: int, seed: int, rate_
     from acquisition.options import SimulationOptions
     from acquisition.protocol import ProtocolPlan
     from acquisition.simulate import check_bounds
+    from acquisition.specimen import SpecimenProperties
     from kneerig import outputs
-    from recordings import cli as recordings_cli
+    from recordings.session import record_simulation
 
     docs = draw_cohort(n, seed=seed)  # validates n, seed
     opts = SimulationOptions(seed=seed, rate_hz=rate_hz, block_s=block_s, noise=noise,
@@ -50,25 +50,17 @@ def simulate_cohort(out_dir: str | os.PathLike[str], *, n: int, seed: int, rate_
         for name in names:  # every name checked (exists without --force?) before any work
             tx.check_member("--out", name)
         _check_cohort_space(opts, out, len(docs))
-        parser = argparse.ArgumentParser(add_help=False)
-        recordings_cli.register(parser.add_subparsers())
         staging = tempfile.mkdtemp(prefix=STAGING_PREFIX, dir=out)
         try:
             written = []
             for i, (doc, name) in enumerate(zip(docs, names)):
-                spec = os.path.join(staging, f".{doc['specimen_id']}.json")
-                with open(spec, "w", encoding="utf-8") as fh:
-                    json.dump(doc, fh)
                 path = os.path.join(staging, name)
-                argv = ["simulate", "--out", path, "--specimen", spec,
-                        "--seed", str(recording_seed(seed, i)), "--rate", repr(float(rate_hz)),
-                        "--noise", noise, "--settle-s", repr(float(settle_s)),
-                        "--block-s", repr(float(block_s))]
+                member = dataclasses.replace(
+                    opts, seed=recording_seed(seed, i),
+                    specimen=SpecimenProperties.from_dict(doc, source=f"the cohort's {name}"))
                 with outputs.running(outputs.OutputTransaction()) as own:  # simulate's own files
                     try:
-                        sim_args = parser.parse_args(argv)
-                        sim_args.announce = False
-                        code = recordings_cli.run_simulate(sim_args)
+                        code = record_simulation(path, member).exit_code
                         own.commit()
                     finally:
                         own.close()
@@ -76,7 +68,6 @@ def simulate_cohort(out_dir: str | os.PathLike[str], *, n: int, seed: int, rate_
                     raise CohortStopped(f"simulate-cohort {'interrupted' if code == 130 else 'stopped'}"
                                         f" at {name} ({i} of {len(docs)} recorded); {out} was "
                                         "left as it was", code)
-                os.unlink(spec)
                 written.append(path)
                 if progress is not None:
                     progress(i + 1, len(docs), os.path.join(out, name))

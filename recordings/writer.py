@@ -312,6 +312,11 @@ class RecordingWriter:
             self._raise_sync_failure()
             self._syncer = None
 
+    @property
+    def n_events(self) -> int:
+        """Protocol events written so far."""
+        return self._n_events
+
     def close(self) -> None:
         """Finish the file (summary, footer), fsync and close; remove the flush log."""
         if self.closed:

@@ -2,8 +2,9 @@
 ``kneerig follow REC --spawn|--serve|--save OUT.rrd`` (import-light).
 
 ``register`` adds ``--live``/``--bind``/``--live-port`` to the ``simulate`` command that the
-recordings stage registered (its ``run_simulate`` calls ``args.wrap_sink(writer, ...)``: the
-tee of :mod:`reduction.live`), and registers ``follow`` (:mod:`reduction.follow`).
+recordings stage registered (its handler passes ``args.wrap_sink`` to
+:func:`recordings.session.record_simulation`, which calls it with the writer: the tee of
+:mod:`reduction.live`), and registers ``follow`` (:mod:`reduction.follow`).
 """
 
 from __future__ import annotations
@@ -100,7 +101,7 @@ def _check_bind(bind: str, port: int, *, port_option: str = "--port") -> str:
 
 def _wrap(args: argparse.Namespace, writer: Any, *, session: dict[str, Any],
           calibration: dict[str, Any]) -> Any:
-    """The tee for ``simulate --live`` (called by recordings.cli.run_simulate)."""
+    """The tee for ``simulate --live`` (called by :func:`recordings.session.record_simulation`)."""
     import dataclasses
     import os
 

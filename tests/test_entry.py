@@ -16,7 +16,7 @@ import pytest
 
 from bench import simvitro_fixture as fx
 from kneerig.testing import run as cli
-from tests.helpers import one_line_error
+from tests.helpers import one_line_error, samples_of
 
 REPO = Path(__file__).resolve().parents[1]
 REC = REPO / "recordings" / "loch1992_reference.mcap"
@@ -183,3 +183,98 @@ def opens_per_door(imported, tmp_path_factory) -> dict:
 def test_every_door_opens_the_recording_once(which, opens_per_door):
     counts = opens_per_door[which]
     assert counts == {"cli": 1, "api": 1, "batch": 1}, counts
+
+
+# --------------------------------------------------------------------------------------------
+# simulate: the command, the API and a cohort's members record through one library entry
+# --------------------------------------------------------------------------------------------
+SIM = {"rate_hz": 20.0, "settle_s": 1.0, "baseline_s": 0.5, "hold_s": 1.0, "recovery_s": 0.5,
+       "repeats": 1, "seed": 7}
+SIM_ARGS = ["--rate", "20", "--settle-s", "1", "--baseline-s", "0.5", "--hold-s", "1",
+            "--recovery-s", "0.5", "--repeats", "1", "--seed", "7"]
+
+
+def _record_calls(monkeypatch) -> list[tuple[str, object]]:
+    """Every call of :func:`recordings.session.record_simulation` (its ``out`` and options)."""
+    from recordings import session
+
+    calls, real = [], session.record_simulation
+
+    def spy(out, opts, **kw):
+        calls.append((str(out), opts))
+        return real(out, opts, **kw)
+
+    monkeypatch.setattr(session, "record_simulation", spy)
+    return calls
+
+
+def test_simulate_command_and_api_record_through_one_entry_the_same_bytes(tmp_path, monkeypatch,
+                                                                          capsys):
+    import kneerig
+
+    calls = _record_calls(monkeypatch)
+    cli_out, api_out = tmp_path / "cli.mcap", tmp_path / "api.mcap"
+    code, _out, err = cli("simulate", "--out", cli_out, *SIM_ARGS)
+    assert code == 0, err
+    capsys.readouterr()
+    rec = kneerig.simulate(api_out, **SIM)
+    assert capsys.readouterr() == ("", "")
+    assert [out for out, _ in calls] == [str(cli_out), str(api_out)]
+    assert calls[0][1] == calls[1][1]  # the same SimulationOptions from both doors
+    assert cli_out.read_bytes() == api_out.read_bytes()
+    assert rec.truth is not None
+    # the command says what it wrote, in one line (samples counted by kneerig's reader, the
+    # duration at 20 Hz); the API says nothing and returns it
+    n = {t: v.shape[0] for t, v in samples_of(cli_out).items()}
+    assert len(set(n.values())) == 1, n
+    n = n.popitem()[1]
+    assert err.strip().splitlines() == [
+        f"wrote {cli_out}: {n / 20:.1f} s, {cli_out.stat().st_size / 1e6:.1f} MB, "
+        f"{n} samples per stream, {len(rec.events)} events"]
+
+
+def test_each_cohort_member_is_recorded_by_the_same_entry(tmp_path, monkeypatch):
+    from acquisition.cohort import draw_cohort, recording_seed
+
+    calls = _record_calls(monkeypatch)
+    code, _out, err = cli("simulate-cohort", "--n", "2", "--seed", "3", "--out", tmp_path / "c",
+                          "--rate", "20", "--settle-s", "1")
+    assert code == 0, err
+    assert len(calls) == 2
+    for i, ((out, opts), doc) in enumerate(zip(calls, draw_cohort(2, seed=3))):
+        assert Path(out).name == f"{doc['specimen_id']}.mcap"
+        assert opts.seed == recording_seed(3, i) and opts.rate_hz == 20.0
+        assert opts.specimen.specimen_id == doc["specimen_id"]
+    assert sorted(p.name for p in (tmp_path / "c").iterdir()) == sorted(
+        f"{doc['specimen_id']}.mcap" for doc in draw_cohort(2, seed=3))
+
+
+def test_no_library_module_calls_a_command_handler():
+    """A command's handler (``run_*`` of a ``*cli`` module) is a door: only the command line
+    calls it. The API and the stages call the library entries the handlers call."""
+    import ast
+
+    from tests.helpers import SOURCE_PACKAGES
+
+    found = []
+    for pkg in SOURCE_PACKAGES:
+        for path in sorted((REPO / pkg).rglob("*.py")):
+            if path.name.endswith("cli.py"):
+                continue
+            tree = ast.parse(path.read_text(encoding="utf-8"))
+            handlers = {alias.asname or alias.name for node in ast.walk(tree)
+                        if isinstance(node, ast.ImportFrom) and (node.module or "").endswith("cli")
+                        for alias in node.names if alias.name.startswith("run_")}
+            cli_modules = {alias.asname or alias.name.rsplit(".", 1)[-1]
+                           for node in ast.walk(tree) if isinstance(node, (ast.Import, ast.ImportFrom))
+                           for alias in node.names if alias.name.endswith("cli")}
+            for node in ast.walk(tree):
+                if not isinstance(node, ast.Call):
+                    continue
+                f = node.func
+                if isinstance(f, ast.Name) and f.id in handlers:
+                    found.append(f"{path.relative_to(REPO)}:{node.lineno} {f.id}")
+                elif (isinstance(f, ast.Attribute) and f.attr.startswith("run_")
+                      and isinstance(f.value, ast.Name) and f.value.id in cli_modules):
+                    found.append(f"{path.relative_to(REPO)}:{node.lineno} {f.value.id}.{f.attr}")
+    assert not found, found

@@ -158,18 +158,18 @@ def test_4_a_cohort_is_refused_whole_when_the_disk_cannot_hold_it(tmp_path, monk
 
 def test_4_a_cohort_that_fails_midway_leaves_the_directory_as_it_was(tmp_path, monkeypatch):
     from kneerig.errors import OutputError
-    from recordings import cli as recordings_cli
+    from recordings import session
 
-    real = recordings_cli.run_simulate
+    real = session.record_simulation
     calls = []
 
-    def second_fails(args):
-        calls.append(args.out)
+    def second_fails(out, opts, **kw):
+        calls.append(out)
         if len(calls) == 2:
-            raise OutputError(f"--out {args.out}: cannot write (no space left on device)")
-        return real(args)
+            raise OutputError(f"--out {out}: cannot write (no space left on device)")
+        return real(out, opts, **kw)
 
-    monkeypatch.setattr(recordings_cli, "run_simulate", second_fails)
+    monkeypatch.setattr(session, "record_simulation", second_fails)
     out = tmp_path / "cohort"
     out.mkdir()
     (out / "notes.txt").write_text("mine\n")

@@ -1,0 +1,183 @@
+"""A simulated session recorded to one MCAP file: the library entry of ``kneerig simulate``.
+
+:func:`record_simulation` runs the acquisition stage's engine (:mod:`acquisition.engine`) on the
+simulated rig of :func:`acquisition.simulate.prepare_simulation`, writing through
+:class:`recordings.writer.RecordingWriter`. The ``simulate`` command, :func:`kneerig.simulate`
+and each member of ``simulate-cohort`` (:mod:`recordings.cohort`) call it with their
+:class:`acquisition.options.SimulationOptions` and differ only in what they print.
+
+What it guarantees, whoever calls it:
+
+- Every check (``out`` against the inputs and an existing file, the options' bounds, the free
+  disk space) is made before the file exists.
+- A new ``out`` is written in place (a crash leaves a readable partial recording there). Over an
+  existing recording (``force``) the session is recorded beside it
+  (:func:`kneerig.outputs.partial_path`) and replaces it only when it completed.
+- SIGINT and SIGTERM stop the session cleanly (status ``aborted``; the recording is finished and
+  readable); an error removes a replacement that was not completed (it is reproducible from its
+  seed), while a new file stays as far as it got.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import sys
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
+from typing import Any
+
+
+@dataclass(frozen=True)
+class RecordedSession:
+    """How a :func:`record_simulation` ended.
+
+    ``path`` is where the new recording is: ``out``, or beside it when a replacement was stopped
+    (the old ``out`` kept). ``signal`` is the signal that stopped it (status ``aborted``)."""
+
+    out: str
+    path: str
+    status: str
+    signal: int | None
+    n_samples: int
+    rate_hz: float
+    n_events: int
+
+    def __post_init__(self) -> None:
+        if self.status not in ("completed", "aborted"):
+            raise ValueError(f"status must be 'completed' or 'aborted', got {self.status!r}")
+
+    @property
+    def exit_code(self) -> int:
+        """0 when completed; 130 (SIGINT) or 143 (SIGTERM) when stopped, as a shell shows it."""
+        if self.status == "completed":
+            return 0
+        return 130 if self.signal == signal.SIGINT else 143
+
+    @property
+    def duration_s(self) -> float:
+        return self.n_samples / self.rate_hz
+
+
+def check_simulation(opts: Any, out_path: str) -> None:
+    """Sizes derived from the options, checked before any work (one line, exit 2): rate, phases,
+    block length, loads against memory, projected size against free disk space."""
+    from acquisition.simulate import check_bounds, check_disk_space
+
+    check_bounds(opts)
+    check_disk_space(opts, out_path)
+
+
+def record_simulation(out: str, opts: Any, *, force: bool = False,
+                      inputs: Iterable[tuple[str, str | None]] = (),
+                      wrap_sink: Callable[..., Any] | None = None,
+                      progress: Callable[[int], Any] | None = None,
+                      warn: Callable[[str], None] | None = None) -> RecordedSession:
+    """Simulate the session ``opts`` describes into the recording ``out``.
+
+    Parameters
+    ----------
+    out : str
+        The recording to write; an existing one only with ``force`` (replaced when the new
+        session completed).
+    opts : acquisition.options.SimulationOptions
+    force : bool
+    inputs : iterable of (option, path)
+        The files ``opts`` was read from (a specimen, a calibration): ``out`` is never one of them.
+    wrap_sink : callable, optional
+        ``wrap_sink(writer, session=, calibration=)`` -> a sink that passes everything to
+        ``writer`` (a later stage's tee: ``simulate --live``); its ``end()`` is called at the end.
+    progress : callable, optional
+        ``progress(n)`` after every ``n`` samples acquired.
+    warn : callable, optional
+        Called with each option that is valid but changes nothing
+        (:func:`acquisition.simulate.option_warnings`); default: one ``kneerig: warning:`` line
+        on stderr each.
+
+    Returns
+    -------
+    RecordedSession
+    """
+    from acquisition.engine import RunEngine
+    from acquisition.protocol import generate_plan
+    from acquisition.simulate import option_warnings, prepare_simulation
+    from kneerig.outputs import begin, current, partial_path
+    from recordings.writer import RecordingWriter, rig_channels
+
+    out = os.fspath(out)
+    tx = begin(inputs=list(inputs), force=force)
+    own = tx is not current()  # a transaction of its own: closed here if the checks refuse
+    try:
+        tx.check("--out", out)  # not an input, not a device, FIFO or link
+        check_simulation(opts, out)
+        for line in option_warnings(opts):
+            (warn or _warn)(line)
+        prep = prepare_simulation(opts)
+    except BaseException:
+        if own:
+            tx.close()
+        raise
+
+    # lock out; over an existing recording, record beside it
+    write_path = out
+    try:
+        if tx.claim("--out", out):
+            write_path = partial_path(out)
+            tx.claim("--out (new recording)", write_path, new_only=True)
+    except BaseException:
+        tx.close()
+        raise
+    writer = RecordingWriter(write_path, channels=rig_channels(prep.rig),
+                             software=prep.session["software_version"])
+    stop: dict[str, int | None] = {"signal": None}
+
+    def on_signal(signum: int, _frame: Any) -> None:
+        stop["signal"] = signum
+
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    sink: Any = writer
+    try:
+        if wrap_sink is not None:
+            sink = wrap_sink(writer, session=prep.session, calibration=prep.calibration)
+        writer.open(session=prep.session, calibration=prep.calibration,
+                    simulation_truth=prep.truth, overwrite=False)
+        engine = RunEngine(prep.rig, sink, rate_hz=prep.rate_hz, block_samples=prep.block_samples,
+                           start_ns=prep.start_ns, realtime=opts.realtime, speed=opts.speed,
+                           should_stop=lambda: stop["signal"] is not None, progress=progress)
+        result = engine.run(generate_plan(opts.plan))
+        if result.status == "completed" and write_path != out:
+            tx.adopt("--out", write_path)  # the new recording replaces the old one now
+        tx.commit()
+    except Exception:
+        if write_path != out:  # a failed replacement: the old recording stays, and the new
+            _discard_partial(write_path)  # one (reproducible from its seed) goes
+        raise
+    finally:
+        if sink is not writer:
+            sink.end()  # idempotent: the display is done (or given up) when the engine is
+        for s, h in old.items():
+            signal.signal(s, h)
+        tx.close()
+    return RecordedSession(out=out, path=write_path if result.status == "aborted" else out,
+                           status=result.status, signal=stop["signal"],
+                           n_samples=result.n_samples, rate_hz=prep.rate_hz,
+                           n_events=writer.n_events)
+
+
+def _warn(line: str) -> None:
+    print(f"kneerig: warning: {line}", file=sys.stderr)
+
+
+def _discard_partial(path: str) -> None:
+    """Remove the recording that was to replace ``out`` (and its flush log) after a failure, so
+    that it does not block the next ``force`` (a recording cut off by SIGKILL stays)."""
+    from recordings.writer import flushlog_path
+
+    for p in (path, flushlog_path(path)):
+        try:
+            os.unlink(p)
+        except FileNotFoundError:
+            pass
+
+
+__all__ = ["RecordedSession", "check_simulation", "record_simulation"]
