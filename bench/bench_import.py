@@ -118,7 +118,7 @@ def time_phases(folders: list[Path], out: Path) -> dict[str, tuple[float, float]
     """One more import as the CLI runs it, in its two phases (wall, CPU s): reading + checking
     every trial while its chunks are built and compressed (``SimVitroImport.add``, the next
     file read ahead), and writing the file (``SimVitroImport.finish``)."""
-    from recordings.import_cli import SimVitroImport
+    from recordings.simvitro_import import SimVitroImport
     from recordings.simvitro import ReadAhead, read_trial
 
     t, c = time.perf_counter(), time.process_time()
@@ -152,7 +152,7 @@ def time_floor(files: list[Path], payloads: list[bytes], recording: bytes,
     import hashlib
     import zlib
 
-    from recordings.import_cli import IMPORT_ZSTD_LEVEL
+    from recordings.simvitro_import import IMPORT_ZSTD_LEVEL
     from recordings.writer import zstd_compressor
     from recordings.simvitro import ReadBuffer
 
@@ -185,7 +185,7 @@ def time_floor(files: list[Path], payloads: list[bytes], recording: bytes,
 
 def time_levels(folders: list[Path], levels: list[int], tmp: Path) -> list[tuple[int, float, float, int]]:
     """The write phase at each zstd level: (level, wall s, CPU s, recording bytes)."""
-    from recordings.import_cli import read_trials, write_simvitro_recording
+    from recordings.simvitro_import import read_trials, write_simvitro_recording
     from recordings.writer import zstd_compressor
 
     trials = read_trials([str(f) for f in folders])

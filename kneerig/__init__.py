@@ -11,7 +11,7 @@ from kneerig.version import __version__
 
 _API = ("open_recording", "Recording", "Hold", "identify", "IdentifyResult", "LaxityIdentifyResult",
         "calibrate_isl", "load_knee", "predict", "cases", "table1", "sweep", "generalized_force",
-        "simulate", "simulate_cohort",
+        "simulate", "simulate_cohort", "import_simvitro",
         "catalog", "batch_identify", "study_recordings", "study_summary", "study_paired")
 
 __all__ = ["__version__", *_API]

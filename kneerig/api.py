@@ -25,6 +25,7 @@ import copy
 import dataclasses
 import json
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -797,6 +798,50 @@ def simulate(out: str | os.PathLike[str], **options: Any) -> Recording:
     return Recording(out)
 
 
+@declares(outputs=("out",), inputs=("paths", "state_cfg", "setup_cfg", "convention"))
+def import_simvitro(paths: str | os.PathLike[str] | Sequence[str | os.PathLike[str]],
+                    out: str | os.PathLike[str], **options: Any) -> Recording:
+    """``kneerig import simvitro`` as a function: simVITRO trials into one kneerig recording.
+
+    Parameters
+    ----------
+    paths : path or sequence of paths
+        Trial folders (``Data/*_main_processed.tdms`` + ``Configuration/Project.sVprj``) or
+        TDMS files (with ``state_cfg``).
+    out : str or os.PathLike
+        The recording to write (an existing one only with ``force=True``).
+    **options
+        The command's options by their names (``kneerig import simvitro --help``): ``side``,
+        ``state_cfg``, ``setup_cfg``, ``convention`` (paths), ``shift_ms``, ``force``.
+
+    Returns
+    -------
+    Recording
+        The written recording (``kind`` ``"imported"``: :func:`identify` gives its laxity). The
+        import's warnings (a trial given twice under two names, a lag between loads and
+        kinematics) are Python warnings.
+    """
+    import warnings
+
+    from kneerig.keywords import command_parser, namespace_from_keywords
+    from recordings import import_cli
+    from recordings.simvitro_import import import_simvitro as _import_simvitro
+
+    paths = [paths] if isinstance(paths, (str, os.PathLike)) else list(paths)
+    parser = command_parser(import_cli.register, "import")._subparsers._group_actions[0].choices["simvitro"]
+    args = namespace_from_keywords(parser, [*map(os.fspath, paths), "--out", os.fspath(out)],
+                                   {k: os.fspath(v) if isinstance(v, os.PathLike) else v
+                                    for k, v in options.items()},
+                                   exclude=("out", "json"), what="import_simvitro")
+    summary = _import_simvitro(args.paths, args.out, state_cfg=args.state_cfg,
+                               setup_cfg=args.setup_cfg, side=args.side,
+                               convention=args.convention, shift_ms=args.shift_ms,
+                               force=args.force)
+    for line in summary["warnings"]:
+        warnings.warn(line, stacklevel=2)
+    return Recording(out)
+
+
 @declares(directories=("out_dir",))
 def simulate_cohort(out_dir: str | os.PathLike[str], *, n: int, seed: int | None = None,
                     rate_hz: float | None = None, **options: Any) -> list[str]:
@@ -1022,5 +1067,5 @@ def generalized_force(**kwargs: Any) -> np.ndarray:
 
 __all__ = ["Recording", "Hold", "open_recording", "IdentifyResult", "LaxityIdentifyResult", "identify",
            "calibrate_isl", "load_knee", "predict", "cases", "table1", "sweep", "generalized_force",
-           "simulate", "simulate_cohort"]
+           "simulate", "simulate_cohort", "import_simvitro"]
 __all__ += ["catalog", "batch_identify", "study_recordings", "study_summary", "study_paired"]

@@ -6,7 +6,7 @@
 What is done follows the recording's declared kind (:func:`recording_kind`, from its ``session``
 record): a voltage session is reduced to a stiffness (:func:`reduction.identify.identify_recording`);
 a recording written by ``kneerig import simvitro`` (``session.simvitro.format`` is
-:data:`recordings.import_cli.IMPORT_FORMAT`) to the tangent stiffness per flexion angle
+:data:`recordings.simvitro_import.IMPORT_FORMAT`) to the tangent stiffness per flexion angle
 (:func:`reduction.laxity.identify_laxity`). Damaged or cut-off files meet the same warnings and
 refusals whichever door they came through, since the doors share this code.
 """

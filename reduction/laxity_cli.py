@@ -1,7 +1,6 @@
 """``kneerig laxity REC [--json] [--csv FILE]`` on a recording written by ``kneerig import simvitro``.
 
-:func:`register` also registers ``kneerig import`` (``recordings.import_cli``), so the console
-script needs one registrar for both. :func:`read_simvitro_recording` turns the recording back into
+:func:`read_simvitro_recording` turns the recording back into
 :class:`recordings.simvitro.SimVitroTrial` records (layout: ``recordings/SIMVITRO.md``).
 """
 
@@ -61,7 +60,7 @@ def read_simvitro_recording(path: str | os.PathLike[str], *,
     import numpy as np
 
     from recordings import recording_format as rf
-    from recordings.import_cli import DEVICE_JCS, DEVICE_LOADS, IMPORT_FORMAT
+    from recordings.simvitro_import import DEVICE_JCS, DEVICE_LOADS, IMPORT_FORMAT
     from recordings.reader import RecordingReader
     from recordings.simvitro import Convention, Hold, SimVitroTrial
     from kneerig.errors import RecordingError

@@ -278,3 +278,31 @@ def test_no_library_module_calls_a_command_handler():
                       and isinstance(f.value, ast.Name) and f.value.id in cli_modules):
                     found.append(f"{path.relative_to(REPO)}:{node.lineno} {f.value.id}.{f.attr}")
     assert not found, found
+
+
+def test_import_command_and_api_write_the_same_recording_and_warnings(tmp_path):
+    """``kneerig import simvitro`` and :func:`kneerig.import_simvitro` call one library entry:
+    the same bytes, and the same warnings (a trial copied under another name, imported once)
+    on stderr from the command and as Python warnings from the API."""
+    import shutil
+    import warnings
+
+    import kneerig
+
+    knee = fx.FixtureKnee()
+    folders = [fx.write_trial(tmp_path / "trials", f"{k:03d}_{prot}_30", knee, 30.0, prot,
+                              hold_s=0.8, ramp_s=0.2)[0] for k, prot in enumerate(("AP", "IE"))]
+    copy = shutil.copytree(folders[0], tmp_path / "trials" / "copy_of_the_first")
+    given = [*map(str, folders), str(copy)]
+    code, out, err = cli("import", "simvitro", *given, "--out", tmp_path / "cli.mcap")
+    assert code == 0, err
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        rec = kneerig.import_simvitro(given, tmp_path / "api.mcap")
+    assert (tmp_path / "cli.mcap").read_bytes() == (tmp_path / "api.mcap").read_bytes()
+    lines = [line[len("kneerig: warning: "):] for line in err.splitlines()
+             if line.startswith("kneerig: warning: ")]
+    assert [str(w.message) for w in caught] == lines and len(lines) == 1
+    assert "has the same content as" in lines[0] and str(copy) in lines[0]
+    assert out.startswith(f"wrote {tmp_path / 'cli.mcap'}: 2 trial(s)")
+    assert rec.kind == kneerig.open_recording(tmp_path / "cli.mcap").kind

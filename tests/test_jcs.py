@@ -169,7 +169,7 @@ def test_trials_of_both_sides_are_refused_by_import_and_laxity(tmp_path):
 
     from kneerig.errors import BadInputError
     from kneerig.jcs import one_side
-    from recordings.import_cli import write_simvitro_recording
+    from recordings.simvitro_import import write_simvitro_recording
     from reduction.laxity import identify_laxity
 
     trials = [SimpleNamespace(side="right", warnings=[]), SimpleNamespace(side="left", warnings=[])]

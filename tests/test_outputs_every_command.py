@@ -456,10 +456,12 @@ API_WRITER_CALLS = {
         out, n=1, seed=1, rate_hz=20.0, **kw),
     "batch_identify": lambda made, out, **kw: __import__("kneerig").batch_identify(
         [str(made("recordings"))], out, executor="serial", **kw),
+    "import_simvitro": lambda made, out, **kw: __import__("kneerig").import_simvitro(
+        [str(made("simvitro"))], out, **kw),
 }
 API_INPUT = {"IdentifyResult.save": "recording", "LaxityIdentifyResult.save": "imported",
              "calibrate_isl": "calibration_session", "simulate": "specimen",
-             "batch_identify": "recordings"}
+             "batch_identify": "recordings", "import_simvitro": "simvitro"}
 
 
 @pytest.mark.parametrize("name", sorted(API_WRITER_CALLS))

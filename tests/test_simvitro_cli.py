@@ -175,7 +175,7 @@ def test_shift_ms_on_import(tmp_path):
 
 
 def test_cut_off_recording_gives_back_the_complete_trials(imported, tmp_path):
-    from recordings.import_cli import write_simvitro_recording
+    from recordings.simvitro_import import write_simvitro_recording
     from kneerig.errors import RecordingError
 
     folders, _ = imported

@@ -8,7 +8,7 @@ import pytest
 
 from bench import simvitro_fixture as fx
 from recordings import simvitro as sv
-from recordings.import_cli import TIME_TOLERANCE_NS, _uniform_blocks, read_trials
+from recordings.simvitro_import import TIME_TOLERANCE_NS, _uniform_blocks, read_trials
 
 
 def _blocks_by_definition(t_ns, max_samples):
@@ -128,11 +128,11 @@ def test_parallel_chunk_writer_writes_the_mcap_librarys_bytes(three_trials, tmp_
     own ``Writer`` writes for the same records: several chunks, two workers."""
     import zstandard
 
-    from recordings import import_cli, writer
+    from recordings import simvitro_import, writer
 
     kw = dict(overwrite=True, chunk_bytes=4096, block_samples=40)
     fast = tmp_path / "fast.mcap"
-    import_cli.write_simvitro_recording(three_trials, fast, compress=zstandard.compress, workers=2, **kw)
+    simvitro_import.write_simvitro_recording(three_trials, fast, compress=zstandard.compress, workers=2, **kw)
 
     live = writer.RecordingWriter
 
@@ -144,7 +144,7 @@ def test_parallel_chunk_writer_writes_the_mcap_librarys_bytes(three_trials, tmp_
     with monkeypatch.context() as m:
         _mcap_library_records(m, live)
         m.setattr(writer, "RecordingWriter", recording_writer)
-        import_cli.write_simvitro_recording(three_trials, ref, **kw)
+        simvitro_import.write_simvitro_recording(three_trials, ref, **kw)
     assert len(_chunks(ref)) > 5
     assert fast.read_bytes() == ref.read_bytes()
 
@@ -179,7 +179,7 @@ def test_default_compression_changes_only_the_compressed_bytes(three_trials, tmp
     import zstandard
     from mcap.reader import make_reader
 
-    from recordings.import_cli import write_simvitro_recording
+    from recordings.simvitro_import import write_simvitro_recording
 
     a, b = tmp_path / "default.mcap", tmp_path / "level3.mcap"
     write_simvitro_recording(three_trials, a, overwrite=True, chunk_bytes=8192, workers=2)
@@ -212,7 +212,7 @@ def test_crc32_combine_is_the_crc_of_the_concatenation(n1, n2):
 def test_streamed_import_writes_the_same_bytes(three_trials, tmp_path):
     """SimVitroImport (chunks built and compressed as each trial is given, the file written at
     the end) writes write_simvitro_recording's bytes and summary for the same trials."""
-    from recordings.import_cli import SimVitroImport, write_simvitro_recording
+    from recordings.simvitro_import import SimVitroImport, write_simvitro_recording
 
     kw = dict(chunk_bytes=4096, block_samples=40, workers=2)
     a, b = tmp_path / "whole.mcap", tmp_path / "streamed.mcap"
@@ -232,7 +232,7 @@ def test_commanded_loads_in_some_trials_only(tmp_path, first_commanded):
     first trial's columns proved wrong, the whole set again) writes write_simvitro_recording's
     bytes: measured loads only, with its warning."""
     from kneerig.testing import run
-    from recordings.import_cli import write_simvitro_recording
+    from recordings.simvitro_import import write_simvitro_recording
 
     knee = fx.FixtureKnee()
     folders = [fx.write_trial(tmp_path, f"t{k}", knee, 10.0 * k, "AP", hold_s=0.6, ramp_s=0.2,
