@@ -170,7 +170,6 @@ def run_info(args: argparse.Namespace) -> int:
 
     reader = RecordingReader(args.path, validate_crcs=args.validate_crcs)
     counts: dict[str, int] = {}
-    first_event: dict[str, Any] | None = None
     for item in reader:
         if isinstance(item, rf.ProtocolEvent):
             counts[item.kind] = counts.get(item.kind, 0) + 1
@@ -206,7 +205,6 @@ def run_info(args: argparse.Namespace) -> int:
         "readable_bytes": rep.readable_bytes,
         "file_bytes": rep.file_bytes,
     }
-    del first_event
     if args.json:
         print(json.dumps(out, indent=1))
         return 0
