@@ -769,7 +769,14 @@ def simulate(out: str | os.PathLike[str], **options: Any) -> Recording:
     Returns
     -------
     Recording
-        The written recording (its :attr:`Recording.truth` is the simulation's truth).
+        The written recording (its :attr:`Recording.truth` is the simulation's truth). An
+        option that is valid but changes nothing is a Python warning.
+
+    Raises
+    ------
+    KneerigError
+        The session was stopped (SIGINT, SIGTERM): the message says where its recording, finished
+        cleanly, is (beside ``out`` when it was to replace it).
 
     Examples
     --------
@@ -780,21 +787,23 @@ def simulate(out: str | os.PathLike[str], **options: Any) -> Recording:
     >>> sorted(rec.truth)[:3], rec.events.kind.value_counts()["load_applied"]
     (['K_acl_rad', 'K_joint_rad', 'K_layer_rad'], np.int64(2))
     """
+    import warnings
+
     from kneerig.errors import KneerigError
     from kneerig.keywords import command_parser, namespace_from_keywords
     from recordings import cli as recordings_cli
-    from recordings.session import record_simulation
+    from recordings.session import record_simulation, simulation_inputs, simulation_options
 
     parser = command_parser(recordings_cli.register, "simulate")
     args = namespace_from_keywords(parser, ["--out", os.fspath(out)],
                                    {k: os.fspath(v) if isinstance(v, os.PathLike) else v
                                     for k, v in options.items()},
                                    exclude=("out", "realtime", "speed"), what="simulate")
-    done = record_simulation(args.out, recordings_cli.simulation_options(args), force=args.force,
-                             inputs=recordings_cli.simulation_inputs(args))
-    if done.exit_code:
-        raise KneerigError(f"simulate stopped (exit status {done.exit_code}); {os.fspath(out)} "
-                           "is as the command left it")
+    done = record_simulation(args.out, lambda: simulation_options(args), force=args.force,
+                             inputs=simulation_inputs(args),
+                             warn=lambda line: warnings.warn(line, stacklevel=4))
+    if done.status != "completed":
+        raise KneerigError(done.stopped_text())
     return Recording(out)
 
 

@@ -62,97 +62,33 @@ def register(sub: argparse._SubParsersAction) -> None:
     q.set_defaults(handler=run_info)
 
 
-def _floats(text: str | None, field: str) -> tuple[float, ...] | None:
-    """Six comma-separated positive numbers (a load magnitude per axis), or None if not given."""
-    import math
-
-    from kneerig.errors import OptionError
-
-    if text is None:
-        return None
-    try:
-        values = tuple(float(x) for x in text.split(","))
-    except ValueError:
-        raise OptionError(field, f"must be comma-separated numbers, got {text[:80]!r}") from None
-    if len(values) != 6 or not all(math.isfinite(v) and v > 0 for v in values):
-        raise OptionError(field, f"must be 6 finite positive numbers (N, N mm: fx fy fz mx my mz), "
-                                 f"got {text[:80]!r}")
-    return values
-
-
-def simulation_options(args: argparse.Namespace) -> Any:
-    """The :class:`acquisition.options.SimulationOptions` of ``simulate``'s parsed arguments:
-    the protocol from ``--series``, ``--loads`` and the magnitudes, the specimen and the ISL
-    calibration read from their files."""
-    from acquisition.options import SimulationOptions
-    from acquisition.protocol import ProtocolPlan
-    from acquisition.specimen import SpecimenProperties
-    from kneerig.errors import BadInputError, OptionError
-    from kneerig.options import options_from_args
-
-    specimen = SpecimenProperties.from_file(args.specimen) if args.specimen else None
-    series = tuple(s.strip() for s in args.series.split(",") if s.strip())
-    try:
-        loads = tuple(int(x) for x in args.loads.split(","))
-    except ValueError:
-        raise OptionError("loads", f"must be comma-separated indices 0..5, got {args.loads!r}") from None
-    if not loads or len(set(loads)) != len(loads) or any(not 0 <= i <= 5 for i in loads):
-        raise OptionError("loads", f"must be distinct indices 0..5, got {args.loads!r}")
-    mags = ProtocolPlan().magnitudes
-    for key, text in (("intact", args.magnitudes_intact), ("acl_cut", args.magnitudes_acl_cut)):
-        values = _floats(text, f"magnitudes_{key}")
-        if values is not None:
-            mags[key] = values
-    plan = ProtocolPlan(series=series, magnitudes=mags, load_order=loads, repeats=args.repeats,
-                        settle_s=args.settle_s, baseline_s=args.baseline_s, hold_s=args.hold_s,
-                        recovery_s=args.recovery_s)
-    isl_calibration = None
-    if args.calibration:
-        from acquisition.isl_calibration_file import load_isl_calibration_file
-
-        isl_calibration = load_isl_calibration_file(args.calibration)
-    opts = options_from_args(SimulationOptions, args, realtime=args.realtime, plan=plan,
-                             specimen=specimen, isl_calibration=isl_calibration,
-                             start=getattr(args, "start", None))
-    if opts.speed != 1.0 and not opts.realtime:
-        raise BadInputError(f"--speed {opts.speed:g} paces a --realtime session; without "
-                            "--realtime the session is written as fast as it is computed")
-    return opts
-
-
-def simulation_inputs(args: argparse.Namespace) -> list[tuple[str, str | None]]:
-    """The files ``simulate``'s options are read from, by flag (never its output)."""
-    return [("--specimen", args.specimen), ("--calibration", args.calibration)]
-
-
 def run_simulate(args: argparse.Namespace) -> int:
-    """Handler of ``kneerig simulate`` (:func:`recordings.session.record_simulation`): one line
-    on stderr for what was written, or for how it was stopped."""
-    from recordings.session import record_simulation
+    """Handler of ``kneerig simulate`` (:func:`recordings.session.record_simulation`): a
+    progress bar on a terminal, then one line on stderr for what was written or how it was
+    stopped."""
+    from recordings.session import record_simulation, simulation_inputs, simulation_options
 
-    opts = simulation_options(args)
-    bar = None
-    if sys.stderr.isatty():
+    bars: list[Any] = []
+
+    def progress(total: int) -> Any:
+        if not sys.stderr.isatty():
+            return None
         from tqdm import tqdm
 
-        bar = tqdm(total=int(round(opts.plan.duration_s() * opts.rate_hz)), unit="sample",
-                   unit_scale=True, desc="simulate", file=sys.stderr)
+        bars.append(tqdm(total=total, unit="sample", unit_scale=True, desc="simulate",
+                         file=sys.stderr))
+        return bars[-1].update
+
     try:
-        done = record_simulation(args.out, opts, force=args.force,
+        done = record_simulation(args.out, lambda: simulation_options(args), force=args.force,
                                  inputs=simulation_inputs(args),
                                  wrap_sink=getattr(args, "wrap_sink", None),  # --live's tee
-                                 progress=bar.update if bar is not None else None)
+                                 progress=progress)
     finally:
-        if bar is not None:
+        for bar in bars:
             bar.close()
     if done.status == "aborted":
-        if done.path != done.out:
-            print(f"kneerig: simulate aborted by signal {done.signal}; {done.out} was kept "
-                  f"unchanged; the new recording ({done.n_samples} samples, finished cleanly) "
-                  f"is {done.path}", file=sys.stderr)
-        else:
-            print(f"kneerig: simulate aborted by signal {done.signal}; {done.out} finished "
-                  f"cleanly ({done.n_samples} samples)", file=sys.stderr)
+        print(f"kneerig: {done.stopped_text()}", file=sys.stderr)
         return done.exit_code
     # one line on success: what was written (stdout stays free for pipelines)
     size_mb = os.path.getsize(done.out) / 1e6

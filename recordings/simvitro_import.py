@@ -495,7 +495,7 @@ def import_simvitro(paths: Sequence[str], out: str, *, state_cfg: str | None,
     ``lag_ms``, ``warnings``, ...): what ``kneerig import simvitro --json`` prints.
     """
     from kneerig.outputs import transaction
-    from recordings.simvitro import ReadAhead, load_convention, read_trial
+    from recordings.simvitro import load_convention
 
     inputs = [("PATH", p) for p in paths] + [
         ("--state-cfg", state_cfg), ("--setup-cfg", setup_cfg), ("--convention", convention)]
@@ -503,32 +503,13 @@ def import_simvitro(paths: Sequence[str], out: str, *, state_cfg: str | None,
     kw = dict(state_cfg=state_cfg, setup_cfg=setup_cfg, side=side,
               convention=load_convention(convention), shift_ms=shift_ms)
     build = SimVitroImport()
-    trials = None
-    seen = _ContentSeen()
-    ahead = ReadAhead()  # the next trial's file is read and hashed meanwhile
-    try:
-        for i, p in enumerate(paths):
-            if i + 1 < len(paths):
-                ahead.prefetch(paths[i + 1], state_cfg=state_cfg)
-            tr = read_trial(p, scratch=ahead, **kw)
-            if not seen.first_time(tr, p):
-                continue
-            if not build.add(tr):
-                build.abandon()  # commanded loads in some trials only: the set as a whole
-                seen = _ContentSeen()
-                trials = [t for t, q in zip(read_trials(paths, **kw), paths)
-                          if seen.first_time(t, q)]
-                break
-    except BaseException:
-        build.abandon()
-        raise
-    finally:
-        ahead.close()
-    sources = build.sources if trials is None else [s for tr in trials for s in tr.sources]
-    sources += seen.sources
-    inputs += [("PATH", src) for src in sources]
     try:
         with transaction(inputs=inputs, force=force) as tx:
+            tx.check("--out", out)  # before any trial is read: not an input, nor there unforced
+            trials, seen = _read_once(paths, build, kw)
+            sources = build.sources if trials is None else [s for tr in trials for s in tr.sources]
+            for src in sources + seen.sources:  # (a trial's files are inputs too)
+                tx.add_input("PATH", src)
             staged = tx.path("--out", out)
             if trials is None:
                 summary = build.finish(staged, overwrite=True)
@@ -539,3 +520,32 @@ def import_simvitro(paths: Sequence[str], out: str, *, state_cfg: str | None,
     summary["path"] = str(out)
     summary["warnings"] = seen.warnings + summary["warnings"]
     return summary
+
+
+def _read_once(paths: Sequence[str], build: "SimVitroImport",
+               kw: dict[str, Any]) -> tuple[list[Any] | None, "_ContentSeen"]:
+    """Read every trial of ``paths`` once, each added to ``build`` as it comes (the next one's
+    file read and hashed meanwhile); (None, the contents seen), or, when some trials lack
+    commanded loads, (every trial read again, to be written as a set, the contents seen)."""
+    from recordings.simvitro import ReadAhead, read_trial
+
+    seen = _ContentSeen()
+    ahead = ReadAhead()
+    try:
+        for i, p in enumerate(paths):
+            if i + 1 < len(paths):
+                ahead.prefetch(paths[i + 1], state_cfg=kw["state_cfg"])
+            tr = read_trial(p, scratch=ahead, **kw)
+            if not seen.first_time(tr, p):
+                continue
+            if not build.add(tr):
+                build.abandon()  # commanded loads in some trials only: the set as a whole
+                seen = _ContentSeen()
+                return [t for t, q in zip(read_trials(paths, **kw), paths)
+                        if seen.first_time(t, q)], seen
+    except BaseException:
+        build.abandon()
+        raise
+    finally:
+        ahead.close()
+    return None, seen

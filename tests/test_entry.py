@@ -201,8 +201,16 @@ def _record_calls(monkeypatch) -> list[tuple[str, object]]:
     calls, real = [], session.record_simulation
 
     def spy(out, opts, **kw):
-        calls.append((str(out), opts))
-        return real(out, opts, **kw)
+        entry = [str(out), opts]
+        calls.append(entry)
+        if not callable(opts):
+            return real(out, opts, **kw)
+
+        def read():  # options read by the entry (after its check of out): recorded as read
+            entry[1] = opts()
+            return entry[1]
+
+        return real(out, read, **kw)
 
     monkeypatch.setattr(session, "record_simulation", spy)
     return calls
@@ -306,3 +314,101 @@ def test_import_command_and_api_write_the_same_recording_and_warnings(tmp_path):
     assert "has the same content as" in lines[0] and str(copy) in lines[0]
     assert out.startswith(f"wrote {tmp_path / 'cli.mcap'}: 2 trial(s)")
     assert rec.kind == kneerig.open_recording(tmp_path / "cli.mcap").kind
+
+
+def test_a_refused_session_shows_no_progress_and_a_recorded_one_plans_every_sample(tmp_path):
+    from acquisition.options import SimulationOptions
+    from acquisition.protocol import ProtocolPlan
+    from kneerig.errors import OutputExistsError
+    from recordings.session import record_simulation
+
+    opts = SimulationOptions(rate_hz=20.0, plan=ProtocolPlan(settle_s=1.0, baseline_s=0.5, hold_s=1.0,
+                                                             recovery_s=0.5, repeats=1))
+    totals, steps = [], []
+
+    def progress(total):
+        totals.append(total)
+        return steps.append
+
+    old = tmp_path / "old.mcap"
+    old.write_bytes(b"kept\n")
+    with pytest.raises(OutputExistsError):
+        record_simulation(str(old), opts, progress=progress)
+    assert totals == [] and old.read_bytes() == b"kept\n"
+    done = record_simulation(str(tmp_path / "new.mcap"), opts, progress=progress)
+    n = {t: v.shape[0] for t, v in samples_of(tmp_path / "new.mcap").items()}
+    assert totals == [done.n_samples] == [sum(steps)] == sorted(set(n.values()))
+
+
+def test_the_api_reads_no_option_file_that_is_its_output(tmp_path):
+    import kneerig
+    from kneerig.errors import BadInputError
+
+    rec = tmp_path / "a.mcap"
+    code, _out, err = cli("simulate", "--out", rec, *SIM_ARGS)
+    assert code == 0, err
+    before = rec.read_bytes()
+    for key in ("specimen", "calibration"):
+        with pytest.raises(BadInputError, match="never writes over its input"):
+            kneerig.simulate(rec, **{key: rec}, force=True, **SIM)
+    assert rec.read_bytes() == before
+
+
+def test_the_api_says_where_a_stopped_session_left_its_recording(tmp_path, monkeypatch):
+    import signal
+
+    import kneerig
+    from kneerig.errors import KneerigError
+    from recordings import session
+
+    out = tmp_path / "a.mcap"
+    stopped = session.RecordedSession(out=str(out), path=str(tmp_path / "a.partial.mcap"),
+                                      status="aborted", signal=signal.SIGINT, n_samples=40,
+                                      rate_hz=20.0, n_events=3)
+    monkeypatch.setattr(session, "record_simulation", lambda *a, **kw: stopped)
+    with pytest.raises(KneerigError) as caught:
+        kneerig.simulate(out, **SIM)
+    assert str(caught.value) == (f"simulate aborted by signal 2; {out} was kept unchanged; the new "
+                                 f"recording (40 samples, finished cleanly) is {tmp_path / 'a.partial.mcap'}")
+    assert stopped.exit_code == 130
+
+
+def test_the_api_warns_of_an_option_that_changes_nothing_and_runs_off_the_main_thread(tmp_path, capsys):
+    import threading
+    import warnings
+
+    import kneerig
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        kneerig.simulate(tmp_path / "w.mcap", noise="none", nonlinearity=0.1, **SIM)
+    assert [str(w.message) for w in caught if "nonlinearity" in str(w.message)] == [
+        "--nonlinearity 0.1 has no effect with --noise none (the noise-free linkage is linear); "
+        "use --noise paper to simulate it"]
+    assert capsys.readouterr().err == ""
+    # a notebook's worker thread: no signal handler there, and nothing left locked
+    got = []
+    t = threading.Thread(target=lambda: got.append(kneerig.simulate(tmp_path / "t.mcap", **SIM)))
+    t.start()
+    t.join(120)
+    assert len(got) == 1 and got[0].truth is not None
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["t.mcap", "w.mcap"]
+
+
+def test_the_import_api_refuses_an_existing_output_before_reading_a_trial(tmp_path, monkeypatch):
+    import kneerig
+    from kneerig.errors import OutputExistsError
+    from recordings import simvitro
+
+    folder = fx.write_trial(tmp_path / "trials", "000_AP_30", fx.FixtureKnee(), 30.0, "AP",
+                            hold_s=0.8, ramp_s=0.2)[0]
+    old = tmp_path / "old.mcap"
+    old.write_bytes(b"kept\n")
+
+    def no_reading(*a, **kw):
+        raise AssertionError("a trial was read before the output was checked")
+
+    monkeypatch.setattr(simvitro, "read_trial", no_reading)
+    with pytest.raises(OutputExistsError):
+        kneerig.import_simvitro([folder], old)
+    assert old.read_bytes() == b"kept\n"
