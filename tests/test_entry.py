@@ -261,6 +261,7 @@ def test_no_library_module_calls_a_command_handler():
     """A command's handler (``run_*`` of a ``*cli`` module) is a door: only the command line
     calls it. The API and the stages call the library entries the handlers call."""
     import ast
+    import re
 
     from tests.helpers import SOURCE_PACKAGES
 
@@ -269,7 +270,10 @@ def test_no_library_module_calls_a_command_handler():
         for path in sorted((REPO / pkg).rglob("*.py")):
             if path.name.endswith("cli.py"):
                 continue
-            tree = ast.parse(path.read_text(encoding="utf-8"))
+            text = path.read_text(encoding="utf-8")
+            if not re.search(r"\brun_\w+\(", text):  # calls nothing named run_*: nothing to parse
+                continue
+            tree = ast.parse(text)
             handlers = {alias.asname or alias.name for node in ast.walk(tree)
                         if isinstance(node, ast.ImportFrom) and (node.module or "").endswith("cli")
                         for alias in node.names if alias.name.startswith("run_")}
