@@ -795,9 +795,7 @@ def simulate(out: str | os.PathLike[str], **options: Any) -> Recording:
     from recordings.session import record_simulation, simulation_inputs, simulation_options
 
     parser = command_parser(recordings_cli.register, "simulate")
-    args = namespace_from_keywords(parser, ["--out", os.fspath(out)],
-                                   {k: os.fspath(v) if isinstance(v, os.PathLike) else v
-                                    for k, v in options.items()},
+    args = namespace_from_keywords(parser, ["--out", os.fspath(out)], options,
                                    exclude=("out", "realtime", "speed"), what="simulate")
     done = record_simulation(args.out, lambda: simulation_options(args), force=args.force,
                              inputs=simulation_inputs(args),
@@ -837,11 +835,9 @@ def import_simvitro(paths: str | os.PathLike[str] | Sequence[str | os.PathLike[s
     from recordings.simvitro_import import import_simvitro as _import_simvitro
 
     paths = [paths] if isinstance(paths, (str, os.PathLike)) else list(paths)
-    parser = command_parser(import_cli.register, "import")._subparsers._group_actions[0].choices["simvitro"]
+    parser = command_parser(import_cli.register, "import simvitro")
     args = namespace_from_keywords(parser, [*map(os.fspath, paths), "--out", os.fspath(out)],
-                                   {k: os.fspath(v) if isinstance(v, os.PathLike) else v
-                                    for k, v in options.items()},
-                                   exclude=("out", "json"), what="import_simvitro")
+                                   options, exclude=("out", "json"), what="import_simvitro")
     summary = _import_simvitro(args.paths, args.out, state_cfg=args.state_cfg,
                                setup_cfg=args.setup_cfg, side=args.side,
                                convention=args.convention, shift_ms=args.shift_ms,

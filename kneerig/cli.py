@@ -174,12 +174,14 @@ def build_parser() -> argparse.ArgumentParser:
 
 def command_parser(parser: argparse.ArgumentParser, args: argparse.Namespace) -> argparse.ArgumentParser:
     """The (sub)parser of the command that ``args`` runs."""
+    from kneerig.keywords import subcommands
+
     p = parser
     while True:
-        sub = next((a for a in p._actions if isinstance(a, argparse._SubParsersAction)), None)
-        if sub is None or getattr(args, sub.dest, None) not in sub.choices:
+        dest, choices = subcommands(p)
+        if dest is None or getattr(args, dest, None) not in choices:
             return p
-        p = sub.choices[getattr(args, sub.dest)]
+        p = choices[getattr(args, dest)]
 
 
 def _flag_of(field: str, parser: argparse.ArgumentParser, args: argparse.Namespace) -> str:

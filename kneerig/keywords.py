@@ -1,5 +1,5 @@
-"""A command's arguments from Python keywords: what lets an API function call the command's own
-handler (one core, thin doors) with the command line's options as keywords.
+"""A command's arguments from Python keywords: what lets an API function take the command line's
+options as keywords and call the library entry the command's handler calls (one core, thin doors).
 
 A keyword is an option's destination (``rate_hz`` for ``--rate``, ``hold_s`` for ``--hold-s``);
 its value is converted and checked by the option's own ``type`` and ``choices`` (the one
@@ -9,6 +9,7 @@ definition of its bounds), and the error names the keyword.
 from __future__ import annotations
 
 import argparse
+import os
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -22,14 +23,24 @@ class _Refusing(argparse.ArgumentParser):
         raise BadInputError(" ".join(message.split()))
 
 
+def subcommands(parser: argparse.ArgumentParser) -> tuple[str | None, dict[str, argparse.ArgumentParser]]:
+    """The destination and the parsers of ``parser``'s sub-commands ((None, {}) if it has none)."""
+    sub = next((a for a in parser._actions if isinstance(a, argparse._SubParsersAction)), None)
+    return (None, {}) if sub is None else (sub.dest, sub.choices)
+
+
 def command_parser(register: Callable[[Any], None], command: str) -> argparse.ArgumentParser:
-    """The sub-parser of ``command`` as ``register`` (a stage's registrar) declares it."""
+    """The sub-parser of ``command`` as ``register`` (a stage's registrar) declares it; a
+    command of two words (``"import simvitro"``) is the second's parser inside the first's."""
     root = _Refusing(prog="kneerig", add_help=False)
-    sub = root.add_subparsers(dest="command", parser_class=_Refusing)
-    register(sub)
-    if command not in sub.choices:
-        raise ValueError(f"{register!r} registers no {command!r} command")
-    return sub.choices[command]
+    register(root.add_subparsers(dest="command", parser_class=_Refusing))
+    parser: argparse.ArgumentParser = root
+    for name in command.split():
+        choices = subcommands(parser)[1]
+        if name not in choices:
+            raise ValueError(f"{register!r} registers no {command!r} command")
+        parser = choices[name]
+    return parser
 
 
 def keywords(parser: argparse.ArgumentParser, *, exclude: Sequence[str] = ()) -> list[str]:
@@ -71,6 +82,8 @@ def namespace_from_keywords(parser: argparse.ArgumentParser, argv: Sequence[str]
             values = [",".join(str(v) for v in value)]  # comma-separated options (--loads 0,1,2)
         converted = []
         for v in values:
+            if isinstance(v, os.PathLike):  # a path option given as a Path
+                v = os.fspath(v)
             text = v if isinstance(v, str) else repr(v) if isinstance(v, float) else str(v)
             try:
                 x = action.type(text) if action.type is not None else text
@@ -84,4 +97,4 @@ def namespace_from_keywords(parser: argparse.ArgumentParser, argv: Sequence[str]
     return args
 
 
-__all__ = ["command_parser", "keywords", "namespace_from_keywords"]
+__all__ = ["command_parser", "keywords", "namespace_from_keywords", "subcommands"]
