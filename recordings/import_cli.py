@@ -63,3 +63,6 @@ def run_import_simvitro(args: argparse.Namespace) -> int:
             print(f"  load/motion lag (kinematics behind loads, after --shift-ms {args.shift_ms:g}): "
                   f"{min(lags):.1f} .. {max(lags):.1f} ms over {len(lags)} trial(s)")
     return 0
+
+
+__all__ = ["register", "run_import_simvitro"]

@@ -14,8 +14,9 @@ What it guarantees, whoever calls it:
   existing recording (``force``) the session is recorded beside it
   (:func:`kneerig.outputs.partial_path`) and replaces it only when it completed.
 - SIGINT and SIGTERM stop the session cleanly (status ``aborted``; the recording is finished and
-  readable); an error removes a replacement that was not completed (it is reproducible from its
-  seed), while a new file stays as far as it got.
+  readable) when it runs on the main thread, the one where Python handles signals; an error
+  removes a replacement that was not completed (it is reproducible from its seed), while a new
+  file stays as far as it got.
 """
 
 from __future__ import annotations

@@ -526,7 +526,8 @@ def _read_once(paths: Sequence[str], build: "SimVitroImport",
                kw: dict[str, Any]) -> tuple[list[Any] | None, "_ContentSeen"]:
     """Read every trial of ``paths`` once, each added to ``build`` as it comes (the next one's
     file read and hashed meanwhile); (None, the contents seen), or, when some trials lack
-    commanded loads, (every trial read again, to be written as a set, the contents seen)."""
+    commanded loads, (every trial read again, to be written as a set, the contents seen).
+    On an error the caller abandons ``build`` (:func:`import_simvitro`'s ``finally``)."""
     from recordings.simvitro import ReadAhead, read_trial
 
     seen = _ContentSeen()
@@ -543,9 +544,11 @@ def _read_once(paths: Sequence[str], build: "SimVitroImport",
                 seen = _ContentSeen()
                 return [t for t, q in zip(read_trials(paths, **kw), paths)
                         if seen.first_time(t, q)], seen
-    except BaseException:
-        build.abandon()
-        raise
     finally:
         ahead.close()
     return None, seen
+
+
+__all__ = ["import_simvitro", "write_simvitro_recording", "SimVitroImport", "read_trials",
+           "IMPORT_ZSTD_LEVEL", "IMPORT_FORMAT", "CALIBRATION_FORMAT", "DEVICE_JCS",
+           "DEVICE_LOADS", "JCS_COLUMNS", "LOAD_COLUMNS"]
