@@ -792,183 +792,264 @@ def _police(path: Path, state: WalkState, policy: str) -> None:
         raise DamagedRecordingError(f"{path}: {state.damage[0].detail}")
 
 
-def _walk(mm: Any, size: int, state: WalkState, validate_crcs: bool, policy: str,
-          start: int, inflater: _Inflater) -> Iterator[tuple[int, Any]]:
-    from mcap.data_stream import ReadDataStream
-    from mcap.records import Channel, Header, Message, Metadata, MessageIndex, Schema
+class _Walk:
+    """The bookkeeping of one walk over a mapped file's records (:func:`_walk`), shared by its
+    steps: whether the data section can still be proven by its CRC, what the last chunk's index
+    must match, and whether the damage found so far explains a data CRC that does not match."""
 
-    def stop_here() -> bool:
-        if policy == "skip":
+    __slots__ = ("mm", "size", "state", "validate_crcs", "policy", "inflater", "crc_ok",
+                 "pre_at", "pre_crc", "per_chunk", "last_chunk_damage", "last_index",
+                 "damage_in_section", "in_summary")
+
+    def __init__(self, mm: Any, size: int, state: WalkState, validate_crcs: bool, policy: str,
+                 inflater: _Inflater) -> None:
+        self.mm, self.size, self.state = mm, size, state
+        self.validate_crcs, self.policy, self.inflater = validate_crcs, policy, inflater
+        self.crc_ok = True  # the data section can be checked (no garbage skipped)
+        self.pre_at: int | None = None  # DATA_END's offset, when its CRC was computed up front
+        self.pre_crc: int | None = None
+        self.per_chunk = validate_crcs  # each chunk's own CRC is checked
+        self.last_chunk_damage: Damage | None = None
+        self.last_index: dict[int, list[int]] | None = None  # of the last intact chunk
+        self.damage_in_section = False
+        self.in_summary = False
+
+    def stop_here(self) -> bool:
+        """After damage: True (and the walk marked stopped) unless the policy skips it."""
+        if self.policy == "skip":
             return False
-        state.stopped = True
+        self.state.stopped = True
         return True
 
-    _read_summary(mm, size, state)
-    if state.damage and policy == "strict":
+    def damaged(self, damage: Damage) -> bool:
+        """Note damage to the data section; True if the walk stops there."""
+        self.state.damage.append(damage)
+        self.damage_in_section = True
+        return self.stop_here()
+
+    def begin(self, start: int) -> int | None:
+        """Read the summary and the opening magic; the first record's offset (None: stop)."""
+        mm, size, state = self.mm, self.size, self.state
+        _read_summary(mm, size, state)
+        if state.damage and self.policy == "strict":
+            return None
+        state.magic_ok = bytes(mm[:8]) == MCAP_MAGIC
+        if state.magic_ok:
+            pos = max(8, int(start))
+        else:
+            nxt = _resync(mm, 0, size)
+            state.damage.append(Damage("garbage", 0, nxt if nxt is not None else size,
+                                       "the file does not start with the MCAP magic"))
+            if nxt is None or self.stop_here():
+                return None
+            pos = nxt
+            self.crc_ok = False
+        self.prove_data_section(pos)
+        return pos
+
+    def prove_data_section(self, pos: int) -> None:
+        """A complete file's data-section CRC covers every byte of every chunk: when it matches,
+        each chunk is proven intact by one CRC over the (compressed) file instead of one per
+        chunk over the uncompressed data (8x more bytes). Otherwise every chunk's own CRC is
+        checked."""
+        mm, inflater = self.mm, self.inflater
+        checkable = self.validate_crcs and self.crc_ok
+        self.pre_at = at = _data_end_offset(mm, self.size) if checkable else None
+        stored = None
+        if at is not None:
+            inflater.validate_crc = False
+            inflater.prime(pos)  # the first chunks decompress while the data CRC is computed
+            (stored,) = struct.unpack_from("<I", mm, at + 9)
+            if stored:
+                self.pre_crc = _crc_of(mm, at)
+        proven = self.pre_crc is not None and self.pre_crc == stored
+        self.per_chunk = inflater.validate_crc = self.validate_crcs and not proven
+
+    def cut_in_header(self, pos: int) -> None:
+        """Fewer than a record header's 9 bytes left at ``pos``."""
+        state = self.state
+        state.cut_off_at = pos
+        state.damage.append(Damage("truncated", pos, self.size,
+                                   f"cut off inside a record header at byte {pos}",
+                                   data=self.mm[pos] in DATA_OPS and not self.in_summary))
+
+    def unreadable(self, pos: int, op: int, length: int) -> int | None:
+        """No record at ``pos`` (an unknown opcode, or a length past the end): the file cut off
+        inside it, or garbage up to the next intact chunk; that chunk's offset (None: stop)."""
+        mm, size, state = self.mm, self.size, self.state
+        plausible_cut = op in KNOWN_OPS and length < (1 << 40)
+        if plausible_cut and op == Opcode.CHUNK and size - pos >= 9 + 24:
+            t0, t1 = struct.unpack_from("<QQ", mm, pos + 9)
+        else:
+            t0 = t1 = None
+        nxt = _resync(mm, pos + 1, size)
+        if nxt is None and plausible_cut:
+            state.cut_off_at = pos
+            state.damage.append(Damage(
+                "truncated", pos, size,
+                f"cut off inside a record (opcode 0x{op:02x}, {length} bytes) at byte {pos}; "
+                f"{size - pos} bytes remain", t_start_ns=t0, t_end_ns=t1,
+                data=op in DATA_OPS and not self.in_summary))
+            return None
+        state.damage.append(Damage(
+            "garbage", pos, nxt if nxt is not None else size,
+            f"unreadable bytes at {pos}" + (f" (opcode 0x{op:02x}, length {length})")
+            + (f"; resynchronized at the intact chunk at byte {nxt}" if nxt is not None else
+               "; no intact chunk after it"), data=not self.in_summary))
+        self.last_chunk_damage = None
+        self.last_index = None
+        self.damage_in_section = True
+        if nxt is None or self.stop_here():
+            return None
+        self.crc_ok = False  # the data CRC cannot be checked across garbage
+        return nxt
+
+    def chunk(self, pos: int, end: int, body: memoryview) -> list[tuple[int, Any]] | None:
+        """A chunk's records; a chunk that does not inflate or check is damage (None: stop)."""
+        state = self.state
+        self.last_chunk_damage = None
+        self.last_index = None
+        try:
+            records, head = chunk_records(*self.inflater.take(pos, end, body),
+                                          want_index=self.per_chunk)
+        except ValueError as error:
+            t0 = t1 = None
+            if len(body) >= 16:
+                t0, t1 = struct.unpack_from("<QQ", body, 0)
+            kind = "crc_mismatch" if isinstance(error, _CRCError) else "chunk_undecodable"
+            self.last_chunk_damage = Damage(kind, pos, end, f"chunk at byte {pos}: {error}",
+                                            t_start_ns=t0, t_end_ns=t1)
+            state.chunks_bad += 1
+            return None if self.damaged(self.last_chunk_damage) else []
+        state.chunks_ok += 1
+        if self.per_chunk:
+            self.last_index = head["index"]
+            if head["t_min"] is not None and (head["start"], head["end"]) != (
+                    head["t_min"], head["t_max"]):
+                self.damage_in_section = True
+                state.damage.append(Damage(
+                    "index_damaged", pos, end,
+                    f"chunk at byte {pos}: header times {head['start']}..{head['end']} "
+                    f"do not match its messages ({head['t_min']}..{head['t_max']}); "
+                    "the messages are intact", data=False))
+        return records
+
+    def message_index(self, pos: int, end: int, body: memoryview) -> None:
+        """A message index: the messages a damaged chunk lost, or a check of an intact one's."""
+        from mcap.data_stream import ReadDataStream
+        from mcap.records import MessageIndex
+
+        if self.last_chunk_damage is not None:
+            idx = MessageIndex.read(ReadDataStream(io.BytesIO(bytes(body))))
+            lost = self.last_chunk_damage.lost_messages
+            lost[idx.channel_id] = lost.get(idx.channel_id, 0) + len(idx.records)
+        elif self.last_index is not None and not _index_matches(body, self.last_index):
+            self.damage_in_section = True
+            self.state.damage.append(Damage(
+                "index_damaged", pos, end,
+                f"message index at byte {pos} does not match its chunk (the chunk is intact)",
+                data=False))
+
+    def data_end(self, pos: int, body: memoryview) -> bool:
+        """The end of the data section and its CRC; True if a mismatch stops the walk."""
+        state = self.state
+        state.has_data_end = True
+        self.in_summary = True
+        if len(body) >= 4:
+            (state.data_crc_stored,) = struct.unpack_from("<I", body, 0)
+        crc = None
+        if self.crc_ok and self.validate_crcs:
+            crc = self.pre_crc if pos == self.pre_at else _crc_of(self.mm, pos)
+        state.data_crc_computed = crc
+        if not (self.validate_crcs and state.data_crc_stored and crc is not None
+                and crc != state.data_crc_stored):
+            return False
+        explained = self.damage_in_section
+        state.damage.append(Damage(
+            "data_crc_mismatch", 8, pos,
+            f"data section CRC mismatch (stored {state.data_crc_stored:#010x}, computed "
+            f"{crc:#010x})" + ("; explained by the damage above" if explained else
+                               "; every chunk and index is intact, so a record outside "
+                               "the chunks (header, metadata such as the calibration) "
+                               "is damaged"), data=not explained))
+        return not explained and self.stop_here()
+
+    def footer(self, end: int) -> None:
+        """The footer, and the closing magic after it."""
+        state, size = self.state, self.size
+        state.has_footer = True
+        if end + 8 > size:
+            state.cut_off_at = end
+            state.damage.append(Damage("truncated", end, size,
+                                       "cut off inside the closing magic", data=False))
+        elif bytes(self.mm[end:end + 8]) != MCAP_MAGIC:
+            state.damage.append(Damage("truncated", end, size,
+                                       "footer not followed by the closing magic", data=False))
+
+
+def _data_record(op: int, body: memoryview, length: int) -> Any:
+    """A record outside the chunks (header, metadata, schema, channel, message), parsed."""
+    from mcap.data_stream import ReadDataStream
+    from mcap.records import Channel, Header, Message, Metadata, Schema
+
+    stream = ReadDataStream(io.BytesIO(bytes(body)))
+    if op == Opcode.MESSAGE:
+        return Message.read(stream, length)
+    return {Opcode.HEADER: Header, Opcode.METADATA: Metadata, Opcode.SCHEMA: Schema,
+            Opcode.CHANNEL: Channel}[op].read(stream)
+
+
+_OUTSIDE_CHUNKS = frozenset((Opcode.HEADER, Opcode.METADATA, Opcode.SCHEMA, Opcode.CHANNEL,
+                             Opcode.MESSAGE))
+
+
+def _walk(mm: Any, size: int, state: WalkState, validate_crcs: bool, policy: str,
+          start: int, inflater: _Inflater) -> Iterator[tuple[int, Any]]:
+    walk = _Walk(mm, size, state, validate_crcs, policy, inflater)
+    pos = walk.begin(start)
+    if pos is None:
         return
-    state.magic_ok = bytes(mm[:8]) == MCAP_MAGIC
-    pos = max(8, int(start)) if state.magic_ok else 8
-    crc_ok = True  # the data section can be checked (no garbage skipped)
-    if not state.magic_ok:
-        nxt = _resync(mm, 0, size)
-        state.damage.append(Damage("garbage", 0, nxt if nxt is not None else size,
-                                   "the file does not start with the MCAP magic"))
-        if nxt is None or stop_here():
-            return
-        pos = nxt
-        crc_ok = False
-    # A complete file's data-section CRC covers every byte of every chunk: when it matches, each
-    # chunk is proven intact by one CRC over the (compressed) file instead of one per chunk over
-    # the uncompressed data (8x more bytes). Otherwise every chunk's own CRC is checked.
-    pre_at = _data_end_offset(mm, size) if validate_crcs and crc_ok else None
-    pre_crc = None
-    if pre_at is not None:
-        inflater.validate_crc = False
-        inflater.prime(pos)  # the first chunks decompress while the data CRC is computed
-        (stored,) = struct.unpack_from("<I", mm, pre_at + 9)
-        if stored:
-            pre_crc = _crc_of(mm, pre_at)
-    per_chunk = validate_crcs and not (pre_crc is not None and pre_crc == stored)
-    inflater.validate_crc = per_chunk
     released = 0  # the pages before this offset have been let go of (:func:`_release`)
-    last_chunk_damage: Damage | None = None
-    last_index: dict[int, list[int]] | None = None  # of the last intact chunk
-    data_damage_in_section = False
-    in_summary = False
     while pos < size:
         if size - pos < 9:
-            state.cut_off_at = pos
-            op = mm[pos]
-            state.damage.append(Damage("truncated", pos, size,
-                                       f"cut off inside a record header at byte {pos}",
-                                       data=op in DATA_OPS and not in_summary))
+            walk.cut_in_header(pos)
             return
         op, length = _HEAD.unpack_from(mm, pos)
         end = pos + 9 + length
         if op not in KNOWN_OPS or end > size:
-            plausible_cut = op in KNOWN_OPS and length < (1 << 40)
-            if plausible_cut and op == Opcode.CHUNK and size - pos >= 9 + 24:
-                t0, t1 = struct.unpack_from("<QQ", mm, pos + 9)
-            else:
-                t0 = t1 = None
-            nxt = _resync(mm, pos + 1, size)
-            if nxt is None and plausible_cut:
-                state.cut_off_at = pos
-                state.damage.append(Damage(
-                    "truncated", pos, size,
-                    f"cut off inside a record (opcode 0x{op:02x}, {length} bytes) at byte {pos}; "
-                    f"{size - pos} bytes remain", t_start_ns=t0, t_end_ns=t1,
-                    data=op in DATA_OPS and not in_summary))
+            pos = walk.unreadable(pos, op, length)
+            if pos is None:
                 return
-            state.damage.append(Damage(
-                "garbage", pos, nxt if nxt is not None else size,
-                f"unreadable bytes at {pos}" + (f" (opcode 0x{op:02x}, length {length})")
-                + (f"; resynchronized at the intact chunk at byte {nxt}" if nxt is not None else
-                   "; no intact chunk after it"), data=not in_summary))
-            last_chunk_damage = None
-            last_index = None
-            data_damage_in_section = True
-            if nxt is None or stop_here():
-                return
-            pos = nxt
-            crc_ok = False  # the data CRC cannot be checked across garbage
             continue
         body = memoryview(mm)[pos + 9:end]
         try:
             if op == Opcode.CHUNK:
-                last_chunk_damage = None
-                last_index = None
-                try:
-                    records, head = chunk_records(*inflater.take(pos, end, body), want_index=per_chunk)
-                except ValueError as error:
-                    t0 = t1 = None
-                    if len(body) >= 16:
-                        t0, t1 = struct.unpack_from("<QQ", body, 0)
-                    kind = "crc_mismatch" if isinstance(error, _CRCError) else "chunk_undecodable"
-                    last_chunk_damage = Damage(kind, pos, end, f"chunk at byte {pos}: {error}",
-                                               t_start_ns=t0, t_end_ns=t1)
-                    state.damage.append(last_chunk_damage)
-                    state.chunks_bad += 1
-                    data_damage_in_section = True
-                    if stop_here():
-                        return
-                else:
-                    state.chunks_ok += 1
-                    if per_chunk:
-                        last_index = head["index"]
-                        if head["t_min"] is not None and (head["start"], head["end"]) != (
-                                head["t_min"], head["t_max"]):
-                            data_damage_in_section = True
-                            state.damage.append(Damage(
-                                "index_damaged", pos, end,
-                                f"chunk at byte {pos}: header times {head['start']}..{head['end']} "
-                                f"do not match its messages ({head['t_min']}..{head['t_max']}); "
-                                "the messages are intact", data=False))
-                    yield from records
+                records = walk.chunk(pos, end, body)
+                if records is None:
+                    return
+                yield from records
             elif op == Opcode.MESSAGE_INDEX:
-                if last_chunk_damage is not None:
-                    idx = MessageIndex.read(ReadDataStream(io.BytesIO(bytes(body))))
-                    lost = last_chunk_damage.lost_messages
-                    lost[idx.channel_id] = lost.get(idx.channel_id, 0) + len(idx.records)
-                elif last_index is not None and not _index_matches(body, last_index):
-                    data_damage_in_section = True
-                    state.damage.append(Damage(
-                        "index_damaged", pos, end,
-                        f"message index at byte {pos} does not match its chunk (the chunk is intact)",
-                        data=False))
+                walk.message_index(pos, end, body)
             elif op == Opcode.DATA_END:
-                state.has_data_end = True
-                in_summary = True
-                if len(body) >= 4:
-                    (state.data_crc_stored,) = struct.unpack_from("<I", body, 0)
-                crc = None
-                if crc_ok and validate_crcs:
-                    crc = pre_crc if pos == pre_at else _crc_of(mm, pos)
-                state.data_crc_computed = crc
-                if (validate_crcs and state.data_crc_stored and crc is not None
-                        and crc != state.data_crc_stored):
-                    explained = data_damage_in_section
-                    state.damage.append(Damage(
-                        "data_crc_mismatch", 8, pos,
-                        f"data section CRC mismatch (stored {state.data_crc_stored:#010x}, computed "
-                        f"{crc:#010x})" + ("; explained by the damage above" if explained else
-                                           "; every chunk and index is intact, so a record outside "
-                                           "the chunks (header, metadata such as the calibration) "
-                                           "is damaged"), data=not explained))
-                    if not explained and stop_here():
-                        return
+                if walk.data_end(pos, body):
+                    return
             elif op == Opcode.FOOTER:
-                state.has_footer = True
-                if end + 8 > size:
-                    state.cut_off_at = end
-                    state.damage.append(Damage("truncated", end, size,
-                                               "cut off inside the closing magic", data=False))
-                elif bytes(mm[end:end + 8]) != MCAP_MAGIC:
-                    state.damage.append(Damage("truncated", end, size,
-                                               "footer not followed by the closing magic", data=False))
+                walk.footer(end)
                 return
-            elif in_summary:
+            elif walk.in_summary:
                 pass  # summary records were read through the footer (when it is valid)
-            elif op == Opcode.HEADER:
-                state.header = Header.read(ReadDataStream(io.BytesIO(bytes(body))))
-                yield (op, state.header)
-            elif op == Opcode.METADATA:
-                yield (op, Metadata.read(ReadDataStream(io.BytesIO(bytes(body)))))
-            elif op == Opcode.SCHEMA:
-                yield (op, Schema.read(ReadDataStream(io.BytesIO(bytes(body)))))
-            elif op == Opcode.CHANNEL:
-                yield (op, Channel.read(ReadDataStream(io.BytesIO(bytes(body)))))
-            elif op == Opcode.MESSAGE:
-                yield (op, Message.read(ReadDataStream(io.BytesIO(bytes(body))), length))
+            elif op in _OUTSIDE_CHUNKS:
+                record = _data_record(op, body, length)
+                if op == Opcode.HEADER:
+                    state.header = record
+                yield (op, record)
         except Exception as error:  # noqa: BLE001 - a record that does not parse is damage
             if isinstance(error, GeneratorExit):  # pragma: no cover
                 raise
-            data_damage_in_section = True
-            state.damage.append(Damage("record_undecodable", pos, end,
-                                       f"record (opcode 0x{op:02x}) at byte {pos} does not parse "
-                                       f"({type(error).__name__})",
-                                       data=op in DATA_OPS and not in_summary))
-            if stop_here():
+            if walk.damaged(Damage("record_undecodable", pos, end,
+                                   f"record (opcode 0x{op:02x}) at byte {pos} does not parse "
+                                   f"({type(error).__name__})",
+                                   data=op in DATA_OPS and not walk.in_summary)):
                 return
         pos = end
         if pos - released >= _RELEASE_STEP:
