@@ -147,124 +147,169 @@ def follow_recording(path: str | os.PathLike[str], rec: Any, *, poll_s: float = 
     import math
 
     from kneerig.options import default_of
-    from recordings import recording_format as rf
-    from recordings.walker import BlockPairer
-    from reduction.live import header_from_session, make_scene
     from reduction.options import ReplayOptions
 
     if series_rate_Hz is None:
         series_rate_Hz = default_of(ReplayOptions, "series_rate_hz")
     elif math.isinf(series_rate_Hz):
         series_rate_Hz = None
-    summary = FollowSummary()
+    _wait_for_file(path, poll_s=poll_s)
+    follower = _Follower(path, rec, series_rate_Hz=series_rate_Hz, cues=cues,
+                         should_stop=should_stop, viewer_gone=viewer_gone, arrival=arrival,
+                         poll_s=poll_s)
+    while (pause := follower.look()) is not None:
+        time.sleep(pause)
+    return follower.finish()
+
+
+def _wait_for_file(path: str | os.PathLike[str], *, poll_s: float) -> None:
+    """Wait for a recording that its (live) writer has claimed but not created yet."""
     deadline = time.monotonic() + WAIT_FOR_FILE_S
     while not os.path.exists(path):
         if not writer_alive(path) or time.monotonic() > deadline:
             raise RecordingError(f"{os.fspath(path)}: cannot open recording: it does not exist")
         time.sleep(poll_s)
-    tail = Tail(path)
-    scene = None
-    waiting: list[Any] = []
-    pairer = BlockPairer((rf.TOPIC_ISL, rf.TOPIC_LOADCELL))
-    ended = False
-    quiet_since: float | None = None
-    arrived: list[tuple[int, int]] = []
 
-    def header_ready() -> bool:
+
+class _Follower:
+    """One follow between its looks at the file: the scene (made once the session and
+    calibration records and the three channels are on disk; what is read before that waits),
+    the pairing of the two devices' blocks, and the summary."""
+
+    def __init__(self, path: str | os.PathLike[str], rec: Any, *, series_rate_Hz: float | None,
+                 cues: bool, should_stop: Callable[[], bool], viewer_gone: Callable[[], bool],
+                 arrival: Callable[[int, int], None] | None, poll_s: float) -> None:
+        from recordings import recording_format as rf
+        from recordings.walker import BlockPairer
+
+        self.path, self.rec = path, rec
+        self.series_rate_Hz, self.cues, self.poll_s = series_rate_Hz, cues, poll_s
+        self.should_stop, self.viewer_gone, self.arrival = should_stop, viewer_gone, arrival
+        self.summary = FollowSummary()
+        self.tail = Tail(path)
+        self.scene: Any = None
+        self.waiting: list[Any] = []
+        self.pairer = BlockPairer((rf.TOPIC_ISL, rf.TOPIC_LOADCELL))
+        self.ended = False  # session_end was read
+        self.quiet_since: float | None = None  # when a look found nothing and no writer
+        self.arrived: list[tuple[int, int]] = []
+
+    def look(self) -> float | None:
+        """Read and show what was added; the seconds to wait before the next look, or None
+        when the follow ends (``summary.ended_by`` says why)."""
+        tail, summary = self.tail, self.summary
+        items = [i for i in tail.poll() if not (isinstance(i, tuple) and i[0] == "meta")]
+        if self.scene is None:
+            self.waiting.extend(items)
+            items = []
+            if self._header_ready():
+                self._make_scene()
+                items, self.waiting = self.waiting, []
+        stopped = self._show(items)
+        if stopped is None:
+            if self.ended or tail.complete:
+                summary.ended_by = summary.ended_by or "the file's footer"
+                return None
+            if tail.problem:
+                summary.ended_by = "damage"
+                summary.notes.append(f"{self.path}: {tail.problem}; followed up to there")
+                return None
+            stopped = self._stop_reason()
+        if stopped is not None:
+            summary.ended_by = stopped
+            return None
+        if items:
+            self.quiet_since = None
+        elif not writer_alive(self.path):
+            # no writer: one more look (a last flush may have landed), then it is cut off
+            if self.quiet_since is not None:
+                summary.ended_by = "cut off"
+                summary.notes.append(f"{self.path} is cut off (no session_end, and no process "
+                                     f"is writing it): shown up to byte {tail.pos}")
+                return None
+            self.quiet_since = time.monotonic()
+            return 0.0
+        return self.poll_s
+
+    def finish(self) -> FollowSummary:
+        """Show what is still held, and say where a cut-off file ends."""
+        if self.scene is None:
+            raise RecordingError(f"{os.fspath(self.path)}: no session and calibration records "
+                                 "to follow")
+        self.pairer.close()
+        self.scene.finish()
+        if self.summary.ended_by == "cut off":
+            self.scene.say(self.scene.summary.duration_s, self.summary.notes[-1])
+        return self.summary
+
+    def _header_ready(self) -> bool:
+        from recordings import recording_format as rf
+
+        tail = self.tail
         return (rf.METADATA_SESSION in tail.metadata and rf.METADATA_CALIBRATION in tail.metadata
                 and {rf.TOPIC_ISL, rf.TOPIC_LOADCELL, rf.TOPIC_EVENTS} <= set(tail.channels))
 
-    def feed(item: Any) -> None:
-        nonlocal ended
-        if isinstance(item, rf.ProtocolEvent):
-            summary.n_events += 1
-            scene.event(item)
-            if item.kind == "session_end":
-                ended = True
-                summary.ended_by = f"session_end ({item.status})"
-        else:
-            pair = pairer.feed(*item)
-            if pair is None:
-                return
-            seq, b_isl, b_lc = pair
-            if b_isl.t0_ns != b_lc.t0_ns or b_isl.n_samples != b_lc.n_samples:
-                summary.notes.append(f"block {seq}: devices disagree; skipped")
-                return
-            scene.add_block((seq, b_isl.t0_ns, b_isl.period_ns, b_isl.volts, b_lc.volts))
-            summary.n_blocks += 1
-            summary.n_samples += b_isl.n_samples
-            arrived.append((b_isl.t0_ns, b_isl.n_samples))
+    def _make_scene(self) -> None:
+        from recordings import recording_format as rf
+        from reduction.live import header_from_session, make_scene
 
-    def stop_reason() -> str | None:
-        if should_stop():
-            return "stopped"
-        if viewer_gone():
-            return "the viewer was closed"
-        return None
+        tail = self.tail
+        chans = {t: ("", tuple(_split(c.metadata.get(rf.CHANNEL_NAMES_KEY, ""))),
+                     tuple(_split(c.metadata.get(rf.CHANNEL_UNITS_KEY, ""))))
+                 for t, c in tail.channels.items()}
+        header = header_from_session(tail.metadata[rf.METADATA_SESSION], chans)
+        self.scene = make_scene(self.rec, header, tail.metadata[rf.METADATA_CALIBRATION],
+                                series_rate_Hz=self.series_rate_Hz, cues=self.cues)
+        self.scene.eager = False  # one batch per look (a backlog is shown at replay's pace)
 
-    while True:
-        items = [i for i in tail.poll() if not (isinstance(i, tuple) and i[0] == "meta")]
-        if scene is None:
-            waiting.extend(items)
-            items = []
-            if header_ready():
-                session = tail.metadata[rf.METADATA_SESSION]
-                chans = {t: ("", tuple(_split(c.metadata.get(rf.CHANNEL_NAMES_KEY, ""))),
-                             tuple(_split(c.metadata.get(rf.CHANNEL_UNITS_KEY, ""))))
-                         for t, c in tail.channels.items()}
-                scene = make_scene(rec, header_from_session(session, chans),
-                                   tail.metadata[rf.METADATA_CALIBRATION],
-                                   series_rate_Hz=series_rate_Hz, cues=cues)
-                scene.eager = False  # one batch per look (a backlog is shown at replay's pace)
-                items, waiting = waiting, []
-        stopped = None
+    def _show(self, items: list[Any]) -> str | None:
+        """Feed a look's records to the scene and hand its batch to rerun; why the follow
+        stopped within the look, if it did (then nothing more of the look is shown)."""
         for k, item in enumerate(items):
-            feed(item)
+            self._feed(item)
             # a look can bring a whole finished recording: Ctrl-C and a closed viewer are
             # noticed within it too, not only between looks
             if k % STOP_CHECK_ITEMS == STOP_CHECK_ITEMS - 1:
-                stopped = stop_reason()
+                stopped = self._stop_reason()
                 if stopped is not None:
-                    break
-        if scene is not None and items and stopped is None:
-            scene.flush(complete=False)
-            if arrival is not None:
-                for t0_ns, n in arrived:
-                    arrival(t0_ns, n)
-            arrived.clear()
-        if stopped is not None:
-            summary.ended_by = stopped
-            break
-        if ended or tail.complete:
-            summary.ended_by = summary.ended_by or "the file's footer"
-            break
-        if tail.problem:
-            summary.ended_by = "damage"
-            summary.notes.append(f"{path}: {tail.problem}; followed up to there")
-            break
-        stopped = stop_reason()
-        if stopped is not None:
-            summary.ended_by = stopped
-            break
-        if items:
-            quiet_since = None
-        elif not writer_alive(path):
-            # no writer: one more look (a last flush may have landed), then it is cut off
-            if quiet_since is not None:
-                summary.ended_by = "cut off"
-                summary.notes.append(f"{path} is cut off (no session_end, and no process is "
-                                     f"writing it): shown up to byte {tail.pos}")
-                break
-            quiet_since = time.monotonic()
-            continue
-        time.sleep(poll_s)
-    if scene is None:
-        raise RecordingError(f"{os.fspath(path)}: no session and calibration records to follow")
-    pairer.close()
-    scene.finish()
-    if summary.ended_by == "cut off" and scene is not None:
-        scene.say(scene.summary.duration_s, summary.notes[-1])
-    return summary
+                    return stopped
+        if self.scene is not None and items:
+            self.scene.flush(complete=False)
+            if self.arrival is not None:
+                for t0_ns, n in self.arrived:
+                    self.arrival(t0_ns, n)
+            self.arrived.clear()
+        return None
+
+    def _feed(self, item: Any) -> None:
+        from recordings import recording_format as rf
+
+        summary = self.summary
+        if isinstance(item, rf.ProtocolEvent):
+            summary.n_events += 1
+            self.scene.event(item)
+            if item.kind == "session_end":
+                self.ended = True
+                summary.ended_by = f"session_end ({item.status})"
+            return
+        pair = self.pairer.feed(*item)
+        if pair is None:
+            return
+        seq, b_isl, b_lc = pair
+        if b_isl.t0_ns != b_lc.t0_ns or b_isl.n_samples != b_lc.n_samples:
+            summary.notes.append(f"block {seq}: devices disagree; skipped")
+            return
+        self.scene.add_block((seq, b_isl.t0_ns, b_isl.period_ns, b_isl.volts, b_lc.volts))
+        summary.n_blocks += 1
+        summary.n_samples += b_isl.n_samples
+        self.arrived.append((b_isl.t0_ns, b_isl.n_samples))
+
+    def _stop_reason(self) -> str | None:
+        if self.should_stop():
+            return "stopped"
+        if self.viewer_gone():
+            return "the viewer was closed"
+        return None
 
 
 def _split(text: str) -> list[str]:
