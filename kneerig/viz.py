@@ -208,25 +208,9 @@ def open_stream(
     """
     import rerun as rr
 
-    from kneerig import outputs
-
     if isinstance(target, (str, os.PathLike)):
         target = Target("save", path=os.fspath(target))
-    tmp: str | None = None
-    tx: outputs.OutputTransaction | None = None
-    where, shown = "rerun output", str(target.path)
-    if target.mode == "save":
-        staged = outputs.staged_target(target.path)  # type: ignore[arg-type]
-        if staged is not None:
-            tmp = os.path.abspath(target.path)  # type: ignore[arg-type]
-            where, shown = staged
-        else:
-            tx = outputs.OutputTransaction(force=True)
-            try:
-                tmp = tx.path(where, target.path)  # type: ignore[arg-type]
-            except BaseException:
-                tx.close()
-                raise
+    tmp, tx, where, shown = _stage(target)
     viewer = None
     if target.mode == "spawn":  # refuses (no display, no executable) before anything starts
         from kneerig.viewer import spawn_viewer
@@ -239,37 +223,12 @@ def open_stream(
             name = application_id
         ok = False
         try:
-            if target.mode == "save":
-                try:
-                    rec.save(tmp, default_blueprint=blueprint)
-                except RuntimeError as error:  # e.g. "Failed to encode LogMsg: ... No space left"
-                    raise _save_failure(where, shown, _sink_failed(os.path.dirname(tmp))
-                                        if "space" not in str(error) else "no space left on device"
-                                        ) from None
-            elif target.mode == "spawn":
-                # not rec.spawn(): its viewer listens on 0.0.0.0 and its flush can hang (kneerig.viewer)
-                viewer.connect(rec, blueprint=blueprint)
-                # the note before the watchdog: its interrupt (a viewer that died) landing between
-                # print's two writes ran the note and the error into one line (seen under load)
-                print(f"streaming to a rerun viewer on {viewer.url} ({SERVE_BIND_IP} only)", file=sys.stderr)
-                viewer.start_watchdog()
-            else:
-                sink = grpc_server_sink(SERVE_BIND_IP, target.port)
-                rec.set_sinks(sink, default_blueprint=blueprint)
-                print(f"serving on {sink.uri} (127.0.0.1 only); connect with `rerun --connect "
-                      f"{sink.uri}`; Ctrl-C to stop", file=sys.stderr)
+            _attach(rec, target, blueprint=blueprint, tmp=tmp, viewer=viewer, where=where,
+                    shown=shown)
             name_recording(rec, name)  # after the sink: the viewer lists it by this name
             try:
                 yield rec
-                if target.mode == "save":
-                    try:
-                        rec.flush(timeout_sec=FLUSH_TIMEOUT_S)
-                    except RuntimeError:  # "File-writer thread shut down prematurely", or the timeout
-                        raise _save_failure(where, shown, _sink_failed(os.path.dirname(tmp))) from None
-                elif viewer is not None:
-                    viewer.flush(rec)  # in short slices: Ctrl-C and a closed viewer are noticed
-                else:
-                    rec.flush()
+                _flush(rec, target, tmp=tmp, viewer=viewer, where=where, shown=shown)
             finally:
                 if viewer is not None:
                     viewer.stop_watchdog()
@@ -285,15 +244,8 @@ def open_stream(
                     rec.disconnect()
             finally:
                 if target.mode == "save" and ok:
-                    # the footer is written at disconnect, and a failing sink only logs: a full
-                    # disk after it means the file may be cut short
-                    directory = os.path.dirname(tmp)  # type: ignore[arg-type]
-                    why = _sink_failed(directory)
-                    try:
-                        size = os.path.getsize(tmp)  # type: ignore[arg-type]
-                    except OSError:
-                        size, why = 0, "the temporary file vanished"
-                    if why == "no space left on device" or not size:
+                    why = _saved_file_problem(tmp)  # type: ignore[arg-type]
+                    if why is not None:
                         ok = False
                         if tx is not None:
                             tx.close()
@@ -309,6 +261,76 @@ def open_stream(
         if viewer is not None and viewer.closed_early:
             raise viewer.closed_error() from None
         raise
+
+
+def _stage(target: Target) -> tuple[str | None, Any, str, str]:
+    """Where ``save`` writes: the temporary file a command's transaction staged for this path,
+    or one of its own (``(tmp, transaction, where, shown)``; no file for the other modes)."""
+    from kneerig import outputs
+
+    where, shown = "rerun output", str(target.path)
+    if target.mode != "save":
+        return None, None, where, shown
+    staged = outputs.staged_target(target.path)  # type: ignore[arg-type]
+    if staged is not None:
+        return os.path.abspath(target.path), None, *staged  # type: ignore[arg-type]
+    tx = outputs.OutputTransaction(force=True)
+    try:
+        return tx.path(where, target.path), tx, where, shown  # type: ignore[arg-type]
+    except BaseException:
+        tx.close()
+        raise
+
+
+def _attach(rec: Any, target: Target, *, blueprint: Any, tmp: str | None, viewer: Any,
+            where: str, shown: str) -> None:
+    """Give ``rec`` its sink: the file, the spawned viewer, or a server on 127.0.0.1."""
+    if target.mode == "save":
+        try:
+            rec.save(tmp, default_blueprint=blueprint)
+        except RuntimeError as error:  # e.g. "Failed to encode LogMsg: ... No space left"
+            raise _save_failure(where, shown, _sink_failed(os.path.dirname(tmp))
+                                if "space" not in str(error) else "no space left on device"
+                                ) from None
+    elif target.mode == "spawn":
+        # not rec.spawn(): its viewer listens on 0.0.0.0 and its flush can hang (kneerig.viewer)
+        viewer.connect(rec, blueprint=blueprint)
+        # the note before the watchdog: its interrupt (a viewer that died) landing between
+        # print's two writes ran the note and the error into one line (seen under load)
+        print(f"streaming to a rerun viewer on {viewer.url} ({SERVE_BIND_IP} only)", file=sys.stderr)
+        viewer.start_watchdog()
+    else:
+        sink = grpc_server_sink(SERVE_BIND_IP, target.port)
+        rec.set_sinks(sink, default_blueprint=blueprint)
+        print(f"serving on {sink.uri} (127.0.0.1 only); connect with `rerun --connect "
+              f"{sink.uri}`; Ctrl-C to stop", file=sys.stderr)
+
+
+def _flush(rec: Any, target: Target, *, tmp: str | None, viewer: Any, where: str,
+           shown: str) -> None:
+    """Send what the body logged; a file sink that failed is an :class:`OutputError`."""
+    if target.mode == "save":
+        try:
+            rec.flush(timeout_sec=FLUSH_TIMEOUT_S)
+        except RuntimeError:  # "File-writer thread shut down prematurely", or the timeout
+            raise _save_failure(where, shown, _sink_failed(os.path.dirname(tmp))) from None
+    elif viewer is not None:
+        viewer.flush(rec)  # in short slices: Ctrl-C and a closed viewer are noticed
+    else:
+        rec.flush()
+
+
+def _saved_file_problem(tmp: str) -> str | None:
+    """Why the file written to ``tmp`` cannot be kept, if it cannot: the footer is written at
+    disconnect, and a failing sink only logs, so a full disk after it may cut the file short."""
+    why = _sink_failed(os.path.dirname(tmp))
+    try:
+        size = os.path.getsize(tmp)
+    except OSError:
+        size, why = 0, "the temporary file vanished"
+    if why == "no space left on device" or not size:
+        return why
+    return None
 
 
 # --------------------------------------------------------------------------------------------
