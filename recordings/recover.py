@@ -231,129 +231,28 @@ def recover_file(source: str | os.PathLike[str], output: str | os.PathLike[str],
     BadInputError
         Bad paths (exit 2).
     """
-    from recordings.writer import mcap_records
-
     src, dst = Path(source), Path(output)
     tx, tmp = _check_paths(src, dst, force)
-    state = WalkState()
-    topics: dict[str, TopicTally] = {}
-    sequences = SequenceTracker()  # the one gap tracker (recordings.walker)
-    schemas_src: dict[int, Any] = {}
-    channels_src: dict[int, Any] = {}
-    schema_map: dict[int, int] = {}
-    channel_map: dict[int, int] = {}
-    channel_topic: dict[int, str] = {}
-    metadata_names: list[str] = []
-    n_events = 0
-    session_end = False
-    session_start_ns: int | None = None
-    block_samples: int | None = None
-    lost_unknown = 0
-    undecodable = 0
-    n_items = 0
-    per_channel: dict[int, int] = {}
-    writer: Any = None
     try:
         out = open(tmp, "wb")
     except OSError as error:
         tx.close()
         raise BadInputError(f"cannot write {tmp}: {error.strerror}") from None
-
-    def start_writer(profile: str, library: str) -> None:
-        nonlocal writer
-        writer = mcap_records(out)
-        writer.start(profile=profile, library=library)
-
-    def out_channel(cid: int) -> int | None:
-        if cid in channel_map:
-            return channel_map[cid]
-        ch = channels_src.get(cid) or state.summary_channels.get(cid)
-        if ch is None:
-            return None
-        sid = 0
-        if ch.schema_id:
-            if ch.schema_id not in schema_map:
-                sc = schemas_src.get(ch.schema_id) or state.summary_schemas.get(ch.schema_id)
-                if sc is None:
-                    return None
-                schema_map[ch.schema_id] = writer.register_schema(sc.name, sc.encoding, sc.data)
-            sid = schema_map[ch.schema_id]
-        channel_map[cid] = writer.register_channel(ch.topic, ch.message_encoding, sid, dict(ch.metadata))
-        channel_topic[cid] = ch.topic
-        return channel_map[cid]
-
+    copy = _Salvage(out)
     try:
         with out:
-            for op, rec in salvage_walk(src, state):
-                if writer is None:
-                    if op == OP_HEADER:
-                        start_writer(rec.profile, rec.library)
-                        continue
-                    start_writer("kneerig", "kneerig recover")
-                if op == OP_HEADER:
-                    continue
-                n_items += 1
-                if op == OP_METADATA:
-                    if rec.name in metadata_names:
-                        continue
-                    metadata_names.append(rec.name)
-                    writer.add_metadata(rec.name, dict(rec.metadata))
-                    if rec.name == rf.METADATA_SESSION:
-                        try:
-                            import json
-
-                            doc = json.loads(rec.metadata.get(rf.METADATA_JSON_KEY, ""))
-                            session_start_ns = int(doc["start_ns"])
-                            block_samples = int(doc["block_samples"])
-                        except Exception:  # noqa: BLE001 - a session without these is still copied
-                            pass
-                elif op == OP_SCHEMA:
-                    schemas_src.setdefault(rec.id, rec)
-                elif op == OP_CHANNEL:
-                    channels_src.setdefault(rec.id, rec)
-                    out_channel(rec.id)  # keep the input's channel order
-                elif op == OP_MESSAGE:
-                    cid = out_channel(rec.channel_id)
-                    if cid is None:
-                        lost_unknown += 1
-                        continue
-                    topic = channel_topic[rec.channel_id]
-                    if topic in rf.SAMPLE_TOPICS:
-                        try:
-                            block = rf.decode_sample_block(rec.data)
-                        except Exception:  # noqa: BLE001
-                            undecodable += 1
-                            continue
-                        c = topics.setdefault(topic, TopicTally())
-                        jump = sequences.feed(topic, block.sequence, block.t0_ns, block.n_samples,
-                                              block.period_ns)
-                        if jump is not None and jump.kind == "gap":
-                            c.lost_blocks += jump.n
-                            c.gap_ranges.append((jump.t_from_ns, jump.t_to_ns, jump.n))
-                        c.seen = sequences.topics[topic]
-                    elif topic == rf.TOPIC_EVENTS:
-                        try:
-                            ev = rf.decode_event(rec.data)
-                        except Exception:  # noqa: BLE001
-                            undecodable += 1
-                            continue
-                        n_events += 1
-                        session_end |= ev.kind == "session_end"
-                    writer.add_message(cid, log_time=rec.log_time, data=bytes(rec.data),
-                                       publish_time=rec.publish_time, sequence=rec.sequence)
-                    per_channel[rec.channel_id] = per_channel.get(rec.channel_id, 0) + 1
-            if n_items == 0:
+            for op, rec in salvage_walk(src, copy.state):
+                copy.record(op, rec)
+            if copy.n_items == 0:
+                state = copy.state
                 raise NothingRecoverableError(
                     f"nothing could be read from {src}"
                     + (f" ({state.damage[0].detail})" if state.damage else " (empty file)"))
-            for topic in rf.SAMPLE_TOPICS:  # every sample channel keeps its definition
-                for cid, ch in {**state.summary_channels, **channels_src}.items():
-                    if ch.topic == topic and cid not in channel_map:
-                        out_channel(cid)
-            writer.finish()
+            copy.finish()
             out.flush()
             os.fsync(out.fileno())
-        _tally_lost(state, topics, channel_topic, channels_src, block_samples)
+        _tally_lost(copy.state, copy.topics, copy.channel_topic, copy.channels_src,
+                    copy.block_samples)
         tx.commit()
     except OSError as error:
         from kneerig.outputs import OUTPUT_ERRNOS, write_error
@@ -363,11 +262,146 @@ def recover_file(source: str | os.PathLike[str], output: str | os.PathLike[str],
         raise
     finally:
         tx.close()  # removes the temporary file unless committed
-    return RecoveryResult(source=str(src), output=str(dst), state=state, topics=topics,
-                          n_metadata=len(metadata_names), metadata_names=metadata_names,
-                          n_events=n_events, session_end=session_end,
-                          session_start_ns=session_start_ns, lost_unknown_channel=lost_unknown,
-                          undecodable_messages=undecodable, counts_by_channel=per_channel)
+    return RecoveryResult(source=str(src), output=str(dst), state=copy.state, topics=copy.topics,
+                          n_metadata=len(copy.metadata_names), metadata_names=copy.metadata_names,
+                          n_events=copy.n_events, session_end=copy.session_end,
+                          session_start_ns=copy.session_start_ns,
+                          lost_unknown_channel=copy.lost_unknown,
+                          undecodable_messages=copy.undecodable, counts_by_channel=copy.per_channel)
+
+
+class _Salvage:
+    """The copy :func:`recover_file` writes, record by record, and its tally: each input schema
+    and channel registered once (from the file, or from its summary when the file lost it),
+    metadata records by name, and the sample blocks' sequence gaps and the events."""
+
+    def __init__(self, out: Any) -> None:
+        self.out = out
+        self.writer: Any = None  # started at the header (or the first record, without one)
+        self.state = WalkState()
+        self.topics: dict[str, TopicTally] = {}
+        self.sequences = SequenceTracker()  # the one gap tracker (recordings.walker)
+        self.schemas_src: dict[int, Any] = {}
+        self.channels_src: dict[int, Any] = {}
+        self.schema_map: dict[int, int] = {}
+        self.channel_map: dict[int, int] = {}
+        self.channel_topic: dict[int, str] = {}
+        self.metadata_names: list[str] = []
+        self.per_channel: dict[int, int] = {}
+        self.n_items = self.n_events = self.lost_unknown = self.undecodable = 0
+        self.session_end = False
+        self.session_start_ns: int | None = None
+        self.block_samples: int | None = None
+
+    def record(self, op: int, rec: Any) -> None:
+        """One record of the walk."""
+        from recordings.writer import mcap_records
+
+        if self.writer is None:
+            self.writer = mcap_records(self.out)
+            if op == OP_HEADER:
+                self.writer.start(profile=rec.profile, library=rec.library)
+                return
+            self.writer.start(profile="kneerig", library="kneerig recover")
+        if op == OP_HEADER:
+            return
+        self.n_items += 1
+        if op == OP_METADATA:
+            self.metadata(rec)
+        elif op == OP_SCHEMA:
+            self.schemas_src.setdefault(rec.id, rec)
+        elif op == OP_CHANNEL:
+            self.channels_src.setdefault(rec.id, rec)
+            self.channel(rec.id)  # keep the input's channel order
+        elif op == OP_MESSAGE:
+            self.message(rec)
+
+    def metadata(self, rec: Any) -> None:
+        """A metadata record, copied once per name; the session's start and block size noted."""
+        if rec.name in self.metadata_names:
+            return
+        self.metadata_names.append(rec.name)
+        self.writer.add_metadata(rec.name, dict(rec.metadata))
+        if rec.name == rf.METADATA_SESSION:
+            try:
+                import json
+
+                doc = json.loads(rec.metadata.get(rf.METADATA_JSON_KEY, ""))
+                self.session_start_ns = int(doc["start_ns"])
+                self.block_samples = int(doc["block_samples"])
+            except Exception:  # noqa: BLE001 - a session without these is still copied
+                pass
+
+    def channel(self, cid: int) -> int | None:
+        """The output channel of input channel ``cid`` (registered with its schema on first
+        use), or None if neither the file nor its summary defines it."""
+        if cid in self.channel_map:
+            return self.channel_map[cid]
+        state = self.state
+        ch = self.channels_src.get(cid) or state.summary_channels.get(cid)
+        if ch is None:
+            return None
+        sid = 0
+        if ch.schema_id:
+            if ch.schema_id not in self.schema_map:
+                sc = self.schemas_src.get(ch.schema_id) or state.summary_schemas.get(ch.schema_id)
+                if sc is None:
+                    return None
+                self.schema_map[ch.schema_id] = self.writer.register_schema(sc.name, sc.encoding,
+                                                                            sc.data)
+            sid = self.schema_map[ch.schema_id]
+        self.channel_map[cid] = self.writer.register_channel(ch.topic, ch.message_encoding, sid,
+                                                             dict(ch.metadata))
+        self.channel_topic[cid] = ch.topic
+        return self.channel_map[cid]
+
+    def message(self, rec: Any) -> None:
+        """A message, copied if its channel is known and (for kneerig's topics) it decodes."""
+        cid = self.channel(rec.channel_id)
+        if cid is None:
+            self.lost_unknown += 1
+            return
+        topic = self.channel_topic[rec.channel_id]
+        if topic in rf.SAMPLE_TOPICS:
+            if not self.sample_block(topic, rec.data):
+                return
+        elif topic == rf.TOPIC_EVENTS:
+            try:
+                ev = rf.decode_event(rec.data)
+            except Exception:  # noqa: BLE001
+                self.undecodable += 1
+                return
+            self.n_events += 1
+            self.session_end |= ev.kind == "session_end"
+        self.writer.add_message(cid, log_time=rec.log_time, data=bytes(rec.data),
+                                publish_time=rec.publish_time, sequence=rec.sequence)
+        self.per_channel[rec.channel_id] = self.per_channel.get(rec.channel_id, 0) + 1
+
+    def sample_block(self, topic: str, data: Any) -> bool:
+        """A sample block's sequence, into the gap tally; False if it does not decode."""
+        try:
+            block = rf.decode_sample_block(data)
+        except Exception:  # noqa: BLE001
+            self.undecodable += 1
+            return False
+        c = self.topics.setdefault(topic, TopicTally())
+        jump = self.sequences.feed(topic, block.sequence, block.t0_ns, block.n_samples,
+                                   block.period_ns)
+        if jump is not None and jump.kind == "gap":
+            c.lost_blocks += jump.n
+            c.gap_ranges.append((jump.t_from_ns, jump.t_to_ns, jump.n))
+        c.seen = self.sequences.topics[topic]
+        return True
+
+    def finish(self) -> None:
+        """Every sample channel keeps its definition (also one whose messages were all lost);
+        then the summary and the footer."""
+        channels = {**self.state.summary_channels, **self.channels_src}
+        for topic in rf.SAMPLE_TOPICS:
+            for cid, ch in channels.items():
+                if ch.topic == topic and cid not in self.channel_map:
+                    self.channel(cid)
+        self.writer.finish()
 
 
 def _tally_lost(state: WalkState, topics: dict[str, TopicTally], channel_topic: dict[int, str],
