@@ -115,17 +115,26 @@ def _pose(q: np.ndarray, exaggerate: float) -> tuple[np.ndarray, np.ndarray]:
 
 def _log_scene(rec: Any, data: _Steps, *, timeline: str, exaggerate: float,
                sweep: tuple[str, np.ndarray] | None) -> None:
+    """The knee at each step (static parts, displaced tibia, contacts, graft, load), the plots
+    of the true values and the step log."""
     import rerun as rr
 
-    from kneerig import viz
-    from kneerig.jcs import quaternion_from_rotation
-
-    n = data.steps.shape[0]
     idx = [rr.TimeColumn(timeline, sequence=data.steps)]
+    _log_static(rec, data)
+    R, t = _pose(data.q, exaggerate)
+    _log_tibia(rec, data, idx, R, t)
+    vmax = _log_graft(rec, data, idx, R, t)
+    _log_load(rec, data, idx, t)
+    _log_plots(rec, data, timeline=timeline, sweep=sweep)
+    _log_steps_text(rec, data, timeline=timeline, exaggerate=exaggerate, vmax=vmax)
+
+
+def _log_static(rec: Any, data: _Steps) -> None:
+    """Femur, condyles, reference plateau, tibial axes and plateau (static)."""
+    import rerun as rr
+
     pts, normals = data.contact_points, data.normals
     n_pts = pts.shape[0]
-
-    # ---- static: femur, condyles, reference plateau, tibial axes and plateau ----------------
     rec.log("knee", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
     rec.log("knee/femur", rr.TransformAxes3D(AXIS_LENGTH_MM), static=True)
     centres = pts + (CONDYLE_RADIUS_MM + LAYER_THICKNESS_MM) * normals
@@ -146,12 +155,19 @@ def _log_scene(rec: Any, data: _Steps, *, timeline: str, exaggerate: float,
                        colors=[(120, 170, 120, 255)], fill_mode="solid",
                        labels=["tibial plateau"]), static=True)
 
-    # ---- per step: displaced tibia ---------------------------------------------------------
-    R, t = _pose(data.q, exaggerate)
+
+def _log_tibia(rec: Any, data: _Steps, idx: list[Any], R: np.ndarray, t: np.ndarray) -> None:
+    """Per step: the displaced tibia, its contact-force arrows and the graft's two attachments."""
+    import rerun as rr
+
+    from kneerig.jcs import quaternion_from_rotation
+
+    n = data.steps.shape[0]
+    pts, normals = data.contact_points, data.normals
+    n_pts = pts.shape[0]
     quat = quaternion_from_rotation(R)  # (x, y, z, w)
     rec.send_columns("knee/tibia", indexes=idx,
                      columns=rr.Transform3D.columns(translation=t, quaternion=quat))
-
     # contact-force arrows in the tibial frame
     origins = np.tile(pts, (n, 1))
     vectors = (data.contact_forces[:, :, None] * CONTACT_MM_PER_N * normals[None]).reshape(-1, 3)
@@ -166,10 +182,15 @@ def _log_scene(rec: Any, data: _Steps, *, timeline: str, exaggerate: float,
     rec.send_columns("knee/femur/graft_attachment", indexes=idx,
                      columns=rr.Points3D.columns(positions=data.femur_att, radii=[1.0] * n))
 
-    # graft line in the femoral (world) frame
+
+def _log_graft(rec: Any, data: _Steps, idx: list[Any], R: np.ndarray, t: np.ndarray) -> float:
+    """Per step: the graft line in the femoral (world) frame, solid when engaged, dashed when
+    slack or absent; returns the largest graft force (the top of its colour scale)."""
+    import rerun as rr
+
+    n = data.steps.shape[0]
     tib_world = np.einsum("nij,nj->ni", R, data.tibia_att) + t
     colors = graft_colors(data.graft_force, engaged=data.engaged)
-    vmax = float(np.max(data.graft_force, initial=0.0))
     strips: list[np.ndarray] = []
     strip_colors: list[np.ndarray] = []
     strip_radii: list[float] = []
@@ -200,13 +221,18 @@ def _log_scene(rec: Any, data: _Steps, *, timeline: str, exaggerate: float,
                      columns=rr.LineStrips3D.columns(strips=strips, colors=np.array(strip_colors),
                                                      radii=strip_radii, labels=graft_labels)
                      .partition(lengths))
+    return float(np.max(data.graft_force, initial=0.0))
 
-    # applied load at the displaced tibial origin
+
+def _log_load(rec: Any, data: _Steps, idx: list[Any], t: np.ndarray) -> None:
+    """Per step: the applied force (and moment, if any) at the displaced tibial origin."""
+    import rerun as rr
+
     force = data.f[:, :3]
     moment = data.f[:, 3:]
     has_m = np.linalg.norm(moment, axis=1) > 0
     a_orig, a_vec, a_col, a_lab, a_len = [], [], [], [], []
-    for i in range(n):
+    for i in range(data.steps.shape[0]):
         a_orig.append(t[i])
         a_vec.append(force[i] * LOAD_MM_PER_N)
         a_col.append(_LOAD_COLOR)
@@ -223,7 +249,12 @@ def _log_scene(rec: Any, data: _Steps, *, timeline: str, exaggerate: float,
                      columns=rr.Arrows3D.columns(origins=np.array(a_orig), vectors=np.array(a_vec),
                                                  colors=a_col, labels=a_lab).partition(a_len))
 
-    # ---- plots (true values): discrete cases as unjoined points, a sweep as lines -----------
+
+def _log_plots(rec: Any, data: _Steps, *, timeline: str,
+               sweep: tuple[str, np.ndarray] | None) -> None:
+    """The true values: discrete cases as unjoined points, a sweep as lines."""
+    from kneerig import viz
+
     points = sweep is None
     viz.send_sequence_scalars(rec, "plots/motion/translation_mm", data.steps, data.q[:, :3],
                               timeline=timeline, names=["ux (mm)", "uy (mm)", "uz (mm)"],
@@ -234,7 +265,8 @@ def _log_scene(rec: Any, data: _Steps, *, timeline: str, exaggerate: float,
     forces = np.column_stack([data.graft_force, data.contact_forces])
     viz.send_sequence_scalars(rec, "plots/forces_N", data.steps, forces, timeline=timeline,
                               names=["graft force (N)"]
-                              + [f"contact force {j + 1} (N)" for j in range(n_pts)],
+                              + [f"contact force {j + 1} (N)"
+                                 for j in range(data.contact_points.shape[0])],
                               points=points)
     if sweep is not None:
         key, values = sweep
@@ -242,12 +274,17 @@ def _log_scene(rec: Any, data: _Steps, *, timeline: str, exaggerate: float,
                                   np.asarray(values, dtype=float), timeline=timeline,
                                   names=[key])
 
-    # ---- log ---------------------------------------------------------------------------------
+
+def _log_steps_text(rec: Any, data: _Steps, *, timeline: str, exaggerate: float,
+                    vmax: float) -> None:
+    """The step log: the drawing's legend, then each step's motion and forces."""
+    from kneerig import viz
+
     legend = (f"tibial motion drawn x{exaggerate:g}; load {LOAD_MM_PER_N:g} mm/N, moment "
               f"{MOMENT_MM_PER_NMM:g} mm/(N mm), contact forces {CONTACT_MM_PER_N:g} mm/N; graft "
               f"colour grey at 0 N to red at {vmax:.1f} N (max of this set); dashed = slack/absent")
     texts = []
-    for i in range(n):
+    for i in range(data.steps.shape[0]):
         qd = data.q[i]
         text = (f"{data.labels[i]}: ux {qd[0]:.3f} mm, uy {qd[1]:.3f} mm, uz {qd[2]:.3f} mm, "
                 f"thx {qd[3] * DEG_PER_RAD:.3f} deg, thy {qd[4] * DEG_PER_RAD:.3f} deg, "
