@@ -485,12 +485,11 @@ def identify_lsq(
     "relative repeat scatter of the response + additive ISL noise", pooled over all repeats from
     leverage-corrected residuals. Given ``noise_cov`` (the ISL noise measured from each window's
     samples, :mod:`reduction.observations`) that noise is a floor and only the scatter and a
-    factor >= 1 on the noise are estimated (HC2); the nominal 95% intervals ``+-t975(dof) K_se``
-    then cover the truth at 94-97.5% per diagonal element (96.5% overall) over 120 paper-noise
-    seeds of a held-out knee (``bench/se_coverage.py``; the old residual-only model with z = 1.96:
-    85-96%, 92.6%). ``jackknife`` is the delete-one-repeat jackknife of K; ``model`` propagates
-    the weighted-LS parameter covariance by the delta
-    method ``dK = -K dC K`` (right for independent additive ISL noise only).
+    factor >= 1 on the noise are estimated (HC2), and the nominal 95% intervals
+    ``+-t975(dof) K_se`` are meant to cover the truth 95% of the time (``bench/se_coverage.py``
+    measures how often they do). ``jackknife`` is the delete-one-repeat jackknife of K;
+    ``model`` propagates the weighted-LS parameter covariance by the delta method
+    ``dK = -K dC K`` (right for independent additive ISL noise only).
 
     Parameters
     ----------
@@ -508,39 +507,18 @@ def identify_lsq(
     """
     if se_method not in SE_METHODS:
         raise BadInputError(f"se_method must be one of {SE_METHODS}, got {se_method!r}")
-    dq = np.asarray(dq, dtype=float)
-    df = np.asarray(df, dtype=float)
-    if dq.ndim != 2 or dq.shape[1] != 6 or df.shape != dq.shape:
-        raise BadInputError(f"dq and df must both be (n_obs, 6), got {dq.shape} and {df.shape}")
+    dq, df, noise_cov = _lsq_inputs(dq, df, noise_cov)
     n_obs = dq.shape[0]
-    if n_obs < 6:
-        raise SingularDataError(f"least squares needs at least 6 load observations, got {n_obs}")
-    if np.linalg.matrix_rank(df) < 6:
-        raise SingularDataError("the measured wrench increments do not span all six directions")
-    if noise_cov is not None:
-        noise_cov = np.asarray(noise_cov, dtype=float)
-        if noise_cov.shape != (n_obs, 6, 6) or not np.all(np.isfinite(noise_cov)):
-            raise BadInputError(f"noise_cov must be finite ({n_obs}, 6, 6), got {noise_cov.shape}")
     n_groups = 6 if groups is None else len(set(np.asarray(groups).tolist()))
     dof_se = float(max(n_obs - n_groups, 1))
     X = _design_matrix(df)
     y = dq.reshape(-1)
-    # initial weights: 1 deg weighs like 1 mm
-    sigma2 = np.array([1.0, 1.0, 1.0, 1.0 / DEG_PER_RAD**2, 1.0 / DEG_PER_RAD**2, 1.0 / DEG_PER_RAD**2])
-    warnings: list[str] = []
     # effective residual degrees of freedom per q component
     dof_row = max(n_obs - 21.0 / 6.0, 1.0)
-    for _ in range(max(n_iterations, 1)):
-        w = np.tile(1.0 / sigma2, n_obs)
-        c = _wls(X, y, w)
-        res = (y - X @ c).reshape(n_obs, 6)
-        rss = np.sum(res**2, axis=0)
-        scale = np.sqrt(rss / dof_row)
-        floor = np.array([1e-9] * 3 + [1e-9 / DEG_PER_RAD] * 3)
-        sigma2 = np.maximum(scale, floor) ** 2
-    w = np.tile(1.0 / sigma2, n_obs)
+    w = _gls_weights(X, y, n_obs, dof_row, n_iterations)
     c = _wls(X, y, w)
     C = _sym_from_params(c)
+    warnings: list[str] = []
     constrained = False
     if np.min(np.linalg.eigvalsh(C)) <= 0:
         C = _fit_pd(X, y, w, C)
@@ -567,24 +545,7 @@ def identify_lsq(
     elif se_method == "scatter":
         K_cov = _scatter_model_variance(X, y, C, n_obs, noise_cov, w)
     else:
-        # delete-one jackknife over observations (repeats): robust to errors that scale with
-        # the response or correlate across the six q components within a repeat
-        rows = np.arange(n_obs * 6).reshape(n_obs, 6)
-        K_jack = np.empty((n_obs, 6, 6))
-        for i in range(n_obs):
-            keep = np.delete(rows, i, axis=0).reshape(-1)
-            try:
-                Ci = _sym_from_params(_wls(X[keep], y[keep], w[keep]))
-                if np.min(np.linalg.eigvalsh(Ci)) <= 0:
-                    Ci = _fit_pd(X[keep], y[keep], w[keep], Ci)
-                K_jack[i] = np.linalg.inv(Ci)
-            except np.linalg.LinAlgError:
-                raise SingularDataError(
-                    f"the fit without observation {i} is singular (a load with a single repeat?)"
-                ) from None
-        Kt = K_jack.reshape(n_obs, 36)[:, _TRIU_FLAT]
-        Kt = Kt - Kt.mean(0)
-        K_cov = (n_obs - 1) / n_obs * (Kt.T @ Kt)
+        K_cov = _jackknife_cov(X, y, w, n_obs)
     K_cov = 0.5 * (K_cov + K_cov.T)
     K_se = np.sqrt(np.maximum(k_cov_to_var(K_cov), 0.0))
     return LsqFit(
@@ -599,6 +560,64 @@ def identify_lsq(
         K_cov=K_cov,
         dof=dof_se,
     )
+
+
+def _lsq_inputs(dq: np.ndarray, df: np.ndarray, noise_cov: np.ndarray | None
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """:func:`identify_lsq`'s observations as float arrays, refused unless they can identify
+    the 21 compliance parameters."""
+    dq = np.asarray(dq, dtype=float)
+    df = np.asarray(df, dtype=float)
+    if dq.ndim != 2 or dq.shape[1] != 6 or df.shape != dq.shape:
+        raise BadInputError(f"dq and df must both be (n_obs, 6), got {dq.shape} and {df.shape}")
+    n_obs = dq.shape[0]
+    if n_obs < 6:
+        raise SingularDataError(f"least squares needs at least 6 load observations, got {n_obs}")
+    if np.linalg.matrix_rank(df) < 6:
+        raise SingularDataError("the measured wrench increments do not span all six directions")
+    if noise_cov is not None:
+        noise_cov = np.asarray(noise_cov, dtype=float)
+        if noise_cov.shape != (n_obs, 6, 6) or not np.all(np.isfinite(noise_cov)):
+            raise BadInputError(f"noise_cov must be finite ({n_obs}, 6, 6), got {noise_cov.shape}")
+    return dq, df, noise_cov
+
+
+def _gls_weights(X: np.ndarray, y: np.ndarray, n_obs: int, dof_row: float,
+                 n_iterations: int) -> np.ndarray:
+    """Feasible GLS: each q component's weight ``1/sigma_k^2`` from the residuals of the fit
+    with the previous weights, ``n_iterations`` rounds from 1 deg weighing like 1 mm."""
+    sigma2 = np.array([1.0] * 3 + [1.0 / DEG_PER_RAD**2] * 3)
+    floor = np.array([1e-9] * 3 + [1e-9 / DEG_PER_RAD] * 3)
+    for _ in range(max(n_iterations, 1)):
+        w = np.tile(1.0 / sigma2, n_obs)
+        c = _wls(X, y, w)
+        res = (y - X @ c).reshape(n_obs, 6)
+        rss = np.sum(res**2, axis=0)
+        scale = np.sqrt(rss / dof_row)
+        sigma2 = np.maximum(scale, floor) ** 2
+    return np.tile(1.0 / sigma2, n_obs)
+
+
+def _jackknife_cov(X: np.ndarray, y: np.ndarray, w: np.ndarray, n_obs: int) -> np.ndarray:
+    """Delete-one jackknife covariance of K's 21 parameters over the observations (repeats):
+    robust to errors that scale with the response or correlate across the six q components
+    within a repeat."""
+    rows = np.arange(n_obs * 6).reshape(n_obs, 6)
+    K_jack = np.empty((n_obs, 6, 6))
+    for i in range(n_obs):
+        keep = np.delete(rows, i, axis=0).reshape(-1)
+        try:
+            Ci = _sym_from_params(_wls(X[keep], y[keep], w[keep]))
+            if np.min(np.linalg.eigvalsh(Ci)) <= 0:
+                Ci = _fit_pd(X[keep], y[keep], w[keep], Ci)
+            K_jack[i] = np.linalg.inv(Ci)
+        except np.linalg.LinAlgError:
+            raise SingularDataError(
+                f"the fit without observation {i} is singular (a load with a single repeat?)"
+            ) from None
+    Kt = K_jack.reshape(n_obs, 36)[:, _TRIU_FLAT]
+    Kt = Kt - Kt.mean(0)
+    return (n_obs - 1) / n_obs * (Kt.T @ Kt)
 
 
 # --------------------------------------------------------------------------------------------
