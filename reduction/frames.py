@@ -262,14 +262,9 @@ def motion_frame(path: str, calibration_doc: dict[str, Any], scan: ReferenceScan
     DataFrame; see :meth:`kneerig.api.Recording.motion`. ``scan`` gives the reference poses."""
     import pandas as pd
 
-    from reduction.calibration import Calibration, compute_femur_tibia, compute_q_f
+    from reduction.calibration import Calibration
 
-    bin_ns: int | None = None
-    if rate_hz is not None:
-        if not (isinstance(rate_hz, (int, float)) and not isinstance(rate_hz, bool)
-                and math.isfinite(rate_hz) and rate_hz > 0):
-            raise BadInputError(f"rate_hz must be a positive number, got {rate_hz!r}")
-        bin_ns = max(1, int(round(NS_PER_S / float(rate_hz))))
+    bin_ns = _bin_ns(rate_hz)
     lo_s, hi_s = time_range(lo_s, hi_s)
     names = list(dict.fromkeys(s for _, s in scan.series_starts))
     if not names:
@@ -277,59 +272,12 @@ def motion_frame(path: str, calibration_doc: dict[str, Any], scan: ReferenceScan
     if series is not None and series not in names:
         raise BadInputError(f"series {series!r} is not in this recording; it has {', '.join(names)}")
     cal = Calibration.from_dict(calibration_doc, source="the recording")
-    T_eq = []
-    for name in names:
-        if name not in scan.v_eq:
-            raise RecordingError(f"{path}: series {name} has no potentiometer samples to define its "
-                                 "reference pose")
-        T_eq.append(compute_femur_tibia(scan.v_eq[name][None, :], cal.isl)[0])
+    rows = _MotionRows(cal, _reference_poses(path, names, scan, cal), start_ns=start_ns,
+                       bin_ns=bin_ns, dtype=dtype)
     bounds = np.array([t for t, _ in scan.series_starts], dtype=np.int64)
     code_of_start = np.array([names.index(s) for _, s in scan.series_starts], dtype=np.int8)
     want = -1 if series is None else names.index(series)
-    lo = None if lo_s is None else start_ns + int(round(lo_s * NS_PER_S))
-    hi = None if hi_s is None else start_ns + int(round(hi_s * NS_PER_S))
-    if want >= 0:  # the end of the series' one span ends the pass too
-        spans = [int(bounds[i + 1]) if i + 1 < len(bounds) else None
-                 for i, (_, s) in enumerate(scan.series_starts) if s == series]
-        if len(spans) == 1 and spans[0] is not None:
-            hi = spans[0] if hi is None else min(hi, spans[0])
-    scale = np.array([1.0, 1.0, 1.0, DEG_PER_RAD, DEG_PER_RAD, DEG_PER_RAD])
-    buf: SampleBuffer | None = None
-    bins = None if bin_ns is None else _Bins(bin_ns)
-    batch: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
-    batch_n = 0
-
-    def process(final: bool) -> None:
-        nonlocal batch_n
-        if not batch:
-            return
-        t_ns = np.concatenate([b[0] for b in batch]) if len(batch) > 1 else batch[0][0]
-        v_isl = np.concatenate([b[1] for b in batch]) if len(batch) > 1 else batch[0][1]
-        v_lc = np.concatenate([b[2] for b in batch]) if len(batch) > 1 else batch[0][2]
-        k = np.concatenate([b[3] for b in batch]) if len(batch) > 1 else batch[0][3]
-        batch.clear()
-        batch_n = 0
-        rel = t_ns - np.int64(start_ns)
-        cuts = np.flatnonzero(np.diff(k)) + 1
-        if bins is None:
-            assert buf is not None
-            sl = buf.reserve(t_ns.shape[0])
-            np.divide(rel, NS_PER_S, out=buf.time_s[sl])
-            out = buf.values[sl]
-            for a, b in zip(np.r_[0, cuts], np.r_[cuts, k.shape[0]]):
-                q, f = compute_q_f(v_isl[a:b], v_lc[a:b], cal, T_eq[k[a]])
-                np.multiply(q, scale, out=out[a:b, :6], casting="unsafe")
-                out[a:b, 6:] = f
-            buf.codes[sl] = k
-            return
-        rows = np.empty((t_ns.shape[0], 13))
-        rows[:, 0] = rel / NS_PER_S
-        for a, b in zip(np.r_[0, cuts], np.r_[cuts, k.shape[0]]):
-            q, f = compute_q_f(v_isl[a:b], v_lc[a:b], cal, T_eq[k[a]])
-            rows[a:b, 1:7] = q * scale
-            rows[a:b, 7:13] = f
-        bins.add(rel, rows, k, final=final)
-
+    lo, hi = _window_ns(scan, series, bounds, start_ns=start_ns, lo_s=lo_s, hi_s=hi_s)
     pairer = BlockPairer((rf.TOPIC_ISL, rf.TOPIC_LOADCELL))
     reader = RecordingReader(path, skip_undecodable=True)
     it = iter(reader)
@@ -348,43 +296,23 @@ def motion_frame(path: str, calibration_doc: dict[str, Any], scan: ReferenceScan
                 break  # pairs come in time order
             t = b_isl.times_ns()
             kk = code_of_start[np.maximum(np.searchsorted(bounds, t, side="right") - 1, 0)]
-            v_isl, v_lc = b_isl.volts, b_lc.volts
-            sel = None
-            if want >= 0:
-                sel = kk == want
-            if lo is not None or hi is not None:
-                inside = np.ones(t.shape, dtype=bool)
-                if lo is not None:
-                    inside &= t >= lo
-                if hi is not None:
-                    inside &= t < hi
-                sel = inside if sel is None else sel & inside
-            if sel is not None:
-                if not sel.any():
-                    continue
-                if not sel.all():
-                    t, kk, v_isl, v_lc = t[sel], kk[sel], v_isl[sel], v_lc[sel]
-            if buf is None and bins is None:
-                buf = SampleBuffer(sample_capacity(reader.summary_counts(), rf.TOPIC_ISL,
-                                                   block_samples=b_isl.n_samples,
-                                                   period_ns=max(1, b_isl.period_ns), lo_ns=lo, hi_ns=hi),
-                                   12, dtype=dtype, codes=True)
-            batch.append((t, v_isl, v_lc, kk))
-            batch_n += t.shape[0]
-            if batch_n >= BATCH_SAMPLES:
-                process(final=False)
+            kept = _select(t, kk, b_isl.volts, b_lc.volts, want=want, lo=lo, hi=hi)
+            if kept is None:
+                continue
+            if rows.buf is None and rows.bins is None:
+                rows.buf = SampleBuffer(
+                    sample_capacity(reader.summary_counts(), rf.TOPIC_ISL,
+                                    block_samples=b_isl.n_samples,
+                                    period_ns=max(1, b_isl.period_ns), lo_ns=lo, hi_ns=hi),
+                    12, dtype=dtype, codes=True)
+            rows.add(*kept)
     finally:
         close = getattr(it, "close", None)
         if close is not None:
             close()
-    process(final=True)
+    rows.process(final=True)
     warn_damage(reader.report, path, stacklevel=4)
-    if bins is not None:
-        t_all, v_all, k_all = bins.arrays(dtype)
-    elif buf is not None:
-        t_all, v_all, k_all = buf.arrays()
-    else:
-        t_all, v_all, k_all = np.empty(0), np.empty((0, 12), dtype=dtype), np.empty(0, dtype=np.int8)
+    t_all, v_all, k_all = rows.arrays()
     df = pd.DataFrame(v_all, columns=list(MOTION_COLUMNS), index=pd.Index(t_all, name="time_s", copy=False),
                       copy=False)
     df["series"] = pd.Categorical.from_codes(k_all, categories=names)
@@ -392,6 +320,128 @@ def motion_frame(path: str, calibration_doc: dict[str, Any], scan: ReferenceScan
     df.attrs["references"] = {n: scan.references[n] for n in used}
     df.attrs["rate_hz"] = rate_hz
     return df
+
+
+def _bin_ns(rate_hz: Any) -> int | None:
+    """The bin width (ns) of ``rate_hz`` bins; None for every sample."""
+    if rate_hz is None:
+        return None
+    if not (isinstance(rate_hz, (int, float)) and not isinstance(rate_hz, bool)
+            and math.isfinite(rate_hz) and rate_hz > 0):
+        raise BadInputError(f"rate_hz must be a positive number, got {rate_hz!r}")
+    return max(1, int(round(NS_PER_S / float(rate_hz))))
+
+
+def _reference_poses(path: str, names: list[str], scan: ReferenceScan, cal: Any
+                     ) -> list[np.ndarray]:
+    """Each series' reference pose ``T_eq`` (4x4), from its reference volts."""
+    from reduction.calibration import compute_femur_tibia
+
+    T_eq = []
+    for name in names:
+        if name not in scan.v_eq:
+            raise RecordingError(f"{path}: series {name} has no potentiometer samples to define its "
+                                 "reference pose")
+        T_eq.append(compute_femur_tibia(scan.v_eq[name][None, :], cal.isl)[0])
+    return T_eq
+
+
+def _window_ns(scan: ReferenceScan, series: str | None, bounds: np.ndarray, *, start_ns: int,
+               lo_s: float | None, hi_s: float | None) -> tuple[int | None, int | None]:
+    """``[lo, hi)`` in file ns; with ``series`` of one span, the span's end ends it too."""
+    lo = None if lo_s is None else start_ns + int(round(lo_s * NS_PER_S))
+    hi = None if hi_s is None else start_ns + int(round(hi_s * NS_PER_S))
+    if series is not None:
+        spans = [int(bounds[i + 1]) if i + 1 < len(bounds) else None
+                 for i, (_, s) in enumerate(scan.series_starts) if s == series]
+        if len(spans) == 1 and spans[0] is not None:
+            hi = spans[0] if hi is None else min(hi, spans[0])
+    return lo, hi
+
+
+def _select(t: np.ndarray, kk: np.ndarray, v_isl: np.ndarray, v_lc: np.ndarray, *, want: int,
+            lo: int | None, hi: int | None) -> tuple[np.ndarray, ...] | None:
+    """A block's samples of series ``want`` (all if -1) within ``[lo, hi)``; None if none."""
+    sel = None
+    if want >= 0:
+        sel = kk == want
+    if lo is not None or hi is not None:
+        inside = np.ones(t.shape, dtype=bool)
+        if lo is not None:
+            inside &= t >= lo
+        if hi is not None:
+            inside &= t < hi
+        sel = inside if sel is None else sel & inside
+    if sel is not None:
+        if not sel.any():
+            return None
+        if not sel.all():
+            return t[sel], kk[sel], v_isl[sel], v_lc[sel]
+    return t, kk, v_isl, v_lc
+
+
+class _MotionRows:
+    """The rows of :func:`motion_frame`, a batch of blocks at a time: q (mm, deg) and f of every
+    sample into a :class:`SampleBuffer`, or of their bin means (:class:`_Bins`)."""
+
+    _SCALE = np.array([1.0, 1.0, 1.0, DEG_PER_RAD, DEG_PER_RAD, DEG_PER_RAD])
+
+    def __init__(self, cal: Any, T_eq: list[np.ndarray], *, start_ns: int, bin_ns: int | None,
+                 dtype: Any) -> None:
+        self.cal, self.T_eq, self.start_ns, self.dtype = cal, T_eq, start_ns, dtype
+        self.buf: SampleBuffer | None = None  # made at the first block (sized from the file)
+        self.bins = None if bin_ns is None else _Bins(bin_ns)
+        self.batch: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
+        self.batch_n = 0
+
+    def add(self, t: np.ndarray, kk: np.ndarray, v_isl: np.ndarray, v_lc: np.ndarray) -> None:
+        self.batch.append((t, v_isl, v_lc, kk))
+        self.batch_n += t.shape[0]
+        if self.batch_n >= BATCH_SAMPLES:
+            self.process(final=False)
+
+    def process(self, *, final: bool) -> None:
+        """q and f of the batch, per series run (each run against its series' reference)."""
+        from reduction.calibration import compute_q_f
+
+        batch = self.batch
+        if not batch:
+            return
+        t_ns, v_isl, v_lc, k = (np.concatenate([b[i] for b in batch]) if len(batch) > 1
+                                else batch[0][i] for i in range(4))
+        self.batch = []
+        self.batch_n = 0
+        rel = t_ns - np.int64(self.start_ns)
+        cuts = np.flatnonzero(np.diff(k)) + 1
+        runs = list(zip(np.r_[0, cuts], np.r_[cuts, k.shape[0]]))
+        cal, T_eq, scale = self.cal, self.T_eq, self._SCALE
+        if self.bins is None:
+            buf = self.buf
+            assert buf is not None
+            sl = buf.reserve(t_ns.shape[0])
+            np.divide(rel, NS_PER_S, out=buf.time_s[sl])
+            out = buf.values[sl]
+            for a, b in runs:
+                q, f = compute_q_f(v_isl[a:b], v_lc[a:b], cal, T_eq[k[a]])
+                np.multiply(q, scale, out=out[a:b, :6], casting="unsafe")
+                out[a:b, 6:] = f
+            buf.codes[sl] = k
+            return
+        rows = np.empty((t_ns.shape[0], 13))
+        rows[:, 0] = rel / NS_PER_S
+        for a, b in runs:
+            q, f = compute_q_f(v_isl[a:b], v_lc[a:b], cal, T_eq[k[a]])
+            rows[a:b, 1:7] = q * scale
+            rows[a:b, 7:13] = f
+        self.bins.add(rel, rows, k, final=final)
+
+    def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Times (s), the 12 values and the series codes of every row."""
+        if self.bins is not None:
+            return self.bins.arrays(self.dtype)
+        if self.buf is not None:
+            return self.buf.arrays()
+        return (np.empty(0), np.empty((0, 12), dtype=self.dtype), np.empty(0, dtype=np.int8))
 
 
 def jcs_frame(path: str, *, session: dict[str, Any], calibration: dict[str, Any], start_ns: int,
