@@ -910,49 +910,10 @@ def _parse_trial(raw: memoryview, tdms_path: Path, path: Path, *, conv: Conventi
                  shift_ms: float, min_hold_s: float, end_window_s: float,
                  lag_warn_ms: float, work: Any) -> SimVitroTrial:
     """The rest of :func:`read_trial`: check and parse the TDMS bytes into the trial record."""
-    from nptdms import TdmsFile
-
     where = str(tdms_path)
-    check_tdms_segments(raw, where)
-    from nptdms.log import log_manager
-
-    if _tdms_log_filter not in log_manager.console_handler.filters:
-        log_manager.console_handler.addFilter(_tdms_log_filter)
-    _TDMS_LOG.notes = notes = []
-    try:
-        tdms = TdmsFile.read(_buffer_file(raw))
-    except Exception as error:  # npTDMS raises many kinds on garbage
-        raise SimVitroError(f"{where}: not a readable TDMS file "
-                            f"({type(error).__name__}: {_short(str(error))})") from None
-    finally:
-        _TDMS_LOG.notes = None
-    for note in dict.fromkeys(notes):  # (a damaged file: the checks below may refuse it)
-        warnings.append(f"{where}: npTDMS: {note}")
-
-    # every channel checked (group, name, unit, length) before any array is built
-    from_description: list[str] = []
-
-    def channels(group: str, names: tuple[str, ...], units: tuple[str, ...]) -> list[np.ndarray]:
-        _same_lengths(tdms, group, names, where)
-        return [_channel(tdms, group, c, u, where, from_description) for c, u in zip(names, units)]
-
-    kin = channels(GROUP_KINEMATICS, KINEMATIC_CHANNELS, KINEMATIC_UNITS)
-    loads = channels(GROUP_LOADS, LOAD_CHANNELS, LOAD_UNITS)
-    commanded = None
-    if GROUP_DESIRED in [g.name for g in tdms.groups()]:
-        commanded = channels(GROUP_DESIRED, LOAD_CHANNELS, LOAD_UNITS)
-    flexion_deg_ch = _channel(tdms, GROUP_FLEXION, CHANNEL_FLEXION, "deg", where, from_description)
-    dt_ms = _channel(tdms, GROUP_TIMING, CHANNEL_DT, "ms", where, from_description)
-    if from_description:
-        warnings.append(f"{where}: the units of {len(from_description)} channel(s) read from "
-                        f"NI_UnitDescription (no unit_string), e.g. {from_description[0]}")
+    tdms = _read_tdms(raw, where, warnings)
+    kin, loads, commanded, flexion_deg_ch, dt_ms = _trial_channels(tdms, where, warnings)
     n = kin[0].shape[0]
-    for label, arr in (("State.JCS Load", loads[0]), ("Kinetics.JCS.Desired", commanded and commanded[0]),
-                       ("Flexion Angle", flexion_deg_ch), ("Actual dt", dt_ms)):
-        if arr is not None and arr.shape[0] != n:
-            raise SimVitroError(f"{where}: {label} has {arr.shape[0]} samples, State.Knee JCS {n}")
-    if n < 2:
-        raise SimVitroError(f"{where}: only {n} sample(s)")
     _check_dt(dt_ms, where, warnings)
     cmd_start = 0  # the first sample with every commanded load (the controller running)
     if commanded is not None:
@@ -1033,18 +994,9 @@ def _parse_trial(raw: memoryview, tdms_path: Path, path: Path, *, conv: Conventi
         _warn_shifted_edge(time_s, holds, shift_ms, where, warnings)
     q_gen = conv.coordinates(jcs_abs)
     lag = estimate_lag(time_s, f_gen, q_gen, holds=holds, dt_s=dt_s)
-    if lag is not None and abs(lag.lag_ms) >= 0.99 * DEFAULT_MAX_LAG_MS:
-        warnings.append(f"{where}: the kinematics and the loads are out of step by "
-                        f"{DEFAULT_MAX_LAG_MS:g} ms or more (the lag estimate is at the edge of "
-                        f"its search{f', after --shift-ms {shift_ms:g}' if shift_ms else ''}): "
-                        "a stiffness from them means nothing")
-    elif lag is not None and lag.significant(min_ms=lag_warn_ms):
-        se = "" if lag.se_ms is None else f" +- {lag.se_ms:.1f}"
-        why = (f"{abs(lag.lag_ms) / lag.se_ms:.0f} standard errors" if lag.se_ms
-               else "no standard error: too few ramps")
-        warnings.append(f"{where}: the kinematics lag the loads by {lag.lag_ms:.1f}{se} ms "
-                        f"(estimated; above {lag_warn_ms:g} ms, {why}): correct with "
-                        f"--shift-ms {shift_ms + lag.lag_ms:.0f}")
+    lag_note = _lag_warning(lag, shift_ms=shift_ms, lag_warn_ms=lag_warn_ms)
+    if lag_note:
+        warnings.append(f"{where}: {lag_note}")
     name = path.name if path.is_dir() else tdms_path.stem.removesuffix("_main_processed")
     return SimVitroTrial(
         name=name, side=side, time_s=time_s, jcs=jcs_abs, offset=offset, offset_m_rad=offset_m_rad, loads=loads_i, commanded=commanded_i,
@@ -1054,6 +1006,77 @@ def _parse_trial(raw: memoryview, tdms_path: Path, path: Path, *, conv: Conventi
         lag_ms=None if lag is None else lag.lag_ms, shift_ms=float(shift_ms),
         lag_se_ms=None if lag is None else lag.se_ms, tdms_source=str(tdms_path),
         record_blocks=(jcs7, load_block))
+
+
+def _read_tdms(raw: memoryview, where: str, warnings: list[str]) -> Any:
+    """The TDMS file in ``raw`` (its segments checked first); npTDMS's own complaints about it
+    become warnings."""
+    from nptdms import TdmsFile
+    from nptdms.log import log_manager
+
+    check_tdms_segments(raw, where)
+    if _tdms_log_filter not in log_manager.console_handler.filters:
+        log_manager.console_handler.addFilter(_tdms_log_filter)
+    _TDMS_LOG.notes = notes = []
+    try:
+        tdms = TdmsFile.read(_buffer_file(raw))
+    except Exception as error:  # npTDMS raises many kinds on garbage
+        raise SimVitroError(f"{where}: not a readable TDMS file "
+                            f"({type(error).__name__}: {_short(str(error))})") from None
+    finally:
+        _TDMS_LOG.notes = None
+    for note in dict.fromkeys(notes):  # (a damaged file: the checks below may refuse it)
+        warnings.append(f"{where}: npTDMS: {note}")
+    return tdms
+
+
+def _trial_channels(tdms: Any, where: str, warnings: list[str]
+                    ) -> tuple[list[np.ndarray], list[np.ndarray], list[np.ndarray] | None,
+                               np.ndarray, np.ndarray]:
+    """The kinematic, load, commanded-load (if any), flexion and dt channels, every one checked
+    (group, name, unit, length) before any array is built."""
+    from_description: list[str] = []
+
+    def channels(group: str, names: tuple[str, ...], units: tuple[str, ...]) -> list[np.ndarray]:
+        _same_lengths(tdms, group, names, where)
+        return [_channel(tdms, group, c, u, where, from_description) for c, u in zip(names, units)]
+
+    kin = channels(GROUP_KINEMATICS, KINEMATIC_CHANNELS, KINEMATIC_UNITS)
+    loads = channels(GROUP_LOADS, LOAD_CHANNELS, LOAD_UNITS)
+    commanded = None
+    if GROUP_DESIRED in [g.name for g in tdms.groups()]:
+        commanded = channels(GROUP_DESIRED, LOAD_CHANNELS, LOAD_UNITS)
+    flexion_deg_ch = _channel(tdms, GROUP_FLEXION, CHANNEL_FLEXION, "deg", where, from_description)
+    dt_ms = _channel(tdms, GROUP_TIMING, CHANNEL_DT, "ms", where, from_description)
+    if from_description:
+        warnings.append(f"{where}: the units of {len(from_description)} channel(s) read from "
+                        f"NI_UnitDescription (no unit_string), e.g. {from_description[0]}")
+    n = kin[0].shape[0]
+    for label, arr in (("State.JCS Load", loads[0]), ("Kinetics.JCS.Desired", commanded and commanded[0]),
+                       ("Flexion Angle", flexion_deg_ch), ("Actual dt", dt_ms)):
+        if arr is not None and arr.shape[0] != n:
+            raise SimVitroError(f"{where}: {label} has {arr.shape[0]} samples, State.Knee JCS {n}")
+    if n < 2:
+        raise SimVitroError(f"{where}: only {n} sample(s)")
+    return kin, loads, commanded, flexion_deg_ch, dt_ms
+
+
+def _lag_warning(lag: Any, *, shift_ms: float, lag_warn_ms: float) -> str | None:
+    """What to say of the estimated lag of the kinematics behind the loads, if anything."""
+    if lag is None:
+        return None
+    if abs(lag.lag_ms) >= 0.99 * DEFAULT_MAX_LAG_MS:
+        return (f"the kinematics and the loads are out of step by {DEFAULT_MAX_LAG_MS:g} ms or "
+                f"more (the lag estimate is at the edge of its search"
+                f"{f', after --shift-ms {shift_ms:g}' if shift_ms else ''}): a stiffness from "
+                "them means nothing")
+    if lag.significant(min_ms=lag_warn_ms):
+        se = "" if lag.se_ms is None else f" +- {lag.se_ms:.1f}"
+        why = (f"{abs(lag.lag_ms) / lag.se_ms:.0f} standard errors" if lag.se_ms
+               else "no standard error: too few ramps")
+        return (f"the kinematics lag the loads by {lag.lag_ms:.1f}{se} ms (estimated; above "
+                f"{lag_warn_ms:g} ms, {why}): correct with --shift-ms {shift_ms + lag.lag_ms:.0f}")
+    return None
 
 
 def _check_dt(dt_ms: np.ndarray, where: str, warnings: list[str]) -> None:
