@@ -160,8 +160,6 @@ def save_identification(
         ``(n, 6)`` mm/rad and N/N mm). Without them the block-mean history of the measurement is
         drawn (every 0.5 s block).
     """
-    import rerun as rr
-
     from kneerig import viz
 
     m = result.measurement
@@ -169,102 +167,129 @@ def save_identification(
     source = getattr(result, "input_path", "")
     label = f"identification {viz.recording_label(source)}" if source else "identification"
     with viz.open_stream(path, blueprint=identify_blueprint(), name=label) as rec:
-        # ---- series: block-mean history calibrated with each series' T_eq ------------------
-        if times_s is not None and q is not None:
-            t_plot = np.asarray(times_s, dtype=float)
-            q_plot = np.asarray(q, dtype=float)
-            f_plot = np.asarray(f, dtype=float) if f is not None else None
-        else:
-            t_plot, q_plot, f_plot = history_q_f(m)
-        if t_plot is not None:
-            viz.send_scalars(rec, "identify/series/translation_mm", t_plot, q_plot[:, :3],
-                             names=["ux (mm)", "uy (mm)", "uz (mm)"])
-            viz.send_scalars(rec, "identify/series/rotation_deg", t_plot, q_plot[:, 3:] * DEG_PER_RAD,
-                             names=["thx (deg)", "thy (deg)", "thz (deg)"])
-            if f_plot is not None:
-                viz.send_scalars(rec, "identify/series/force_N", t_plot, f_plot[:, :3],
-                                 names=["fx (N)", "fy (N)", "fz (N)"])
-
-        # ---- windows of every load/repeat --------------------------------------------------
-        texts, t_text = [], []
-        lines: dict[tuple[str, str], list[tuple[float, float]]] = {}
-        for seg in m.segments:
-            for kind, (a, b) in (("baseline", seg.baseline_s), ("read", seg.window_s)):
-                level = 0.0
-                if seg.dq is not None and kind == "read":
-                    level = float(seg.dq[0])
-                lines.setdefault((seg.series, kind), []).append((a - t0, b - t0, level))
-            msg = (f"{seg.series} {_LOADS[seg.load_index]} repeat {seg.repeat + 1} ({seg.source}): "
-                   f"baseline {seg.baseline_s[0] - t0:.2f}-{seg.baseline_s[1] - t0:.2f} s, read "
-                   f"{seg.window_s[0] - t0:.2f}-{seg.window_s[1] - t0:.2f} s")
-            if seg.dq is not None:
-                msg += "; dq = " + ", ".join(f"{v:.4g}" for v in seg.dq * _SCALE) + " (mm, deg)"
-            if not seg.usable:
-                msg += f"; dropped: {seg.note}"
-            texts.append(msg)
-            t_text.append(seg.t_applied_s - t0)
-        for (series, kind), spans in lines.items():
-            spans.sort()
-            t_w = np.array([[a, b, b + WINDOW_GAP_S] for a, b, _ in spans]).reshape(-1)
-            v_w = np.array([[v, v, np.nan] for _, _, v in spans]).reshape(-1)
-            viz.send_scalars(rec, f"identify/series/translation_mm/windows/{series}/{kind}", t_w,
-                             v_w, names=[f"{kind} windows, {series}"],
-                             colors=[(60, 140, 220, 255) if kind == "baseline" else (230, 120, 30, 255)])
-        if texts:
-            viz.send_text_log(rec, "identify/warnings", np.array(t_text), texts,
-                              levels=["INFO" if s.usable else "WARN" for s in m.segments])
-
-        # ---- U, SD, repeats ------------------------------------------------------------------
-        from kneerig import figures
-
+        _log_series(rec, m, times_s=times_s, q=q, f=f)
+        _log_windows(rec, m, t0)
         for name, s in m.series.items():
-            U = s.U * _SCALE[:, None]
-            U_sd = np.nan_to_num(s.U_sd * _SCALE[:, None])
-            rec.log(f"identify/U/{name}", rr.Tensor(U, dim_names=["dof", "load"]), static=True)
-            rec.log(f"identify/U_sd/{name}", rr.Tensor(U_sd, dim_names=["dof", "load"]), static=True)
-            _log_heatmap(rec, _heatmap_path("U", name),
-                         figures.displacement_figure(U, title=f"U {name}: mean increment per load"))
-            _log_heatmap(rec, _heatmap_path("U", f"{name}_sd"),
-                         figures.displacement_figure(U_sd, title=f"U {name}: repeat SD"))
-            segs = [seg for seg in s.segments if seg.dq is not None]
-            if not segs:
-                continue
-            t_read = np.array([0.5 * (seg.window_s[0] + seg.window_s[1]) - t0 for seg in segs])
-            order = np.argsort(t_read, kind="stable")
-            segs = [segs[k] for k in order]
-            t_read = t_read[order]
-            dq = np.array([seg.dq * _SCALE for seg in segs])
-            for group, cols, unit in (("translation_mm", slice(0, 3), "mm"),
-                                      ("rotation_deg", slice(3, 6), "deg")):
-                dofs = _DOFS[cols]
-                viz.send_scalars(rec, f"identify/repeats/{group}/{name}", t_read, dq[:, cols],
-                                 names=[f"{name} {d} repeat ({unit})" for d in dofs],
-                                 timeline=REPEATS_TIMELINE, points=True)
-                loads = sorted({seg.load_index for seg in segs})
-                t_mean = np.array([t_read[[seg.load_index == j for seg in segs]].mean()
-                                   for j in loads])
-                path = f"identify/repeats/{group}/mean/{name}"
-                rec.log(path, rr.SeriesPoints(names=[f"{name} {d} mean ({unit})" for d in dofs],
-                                              markers=["cross"] * 3, marker_sizes=[7.0] * 3),
-                        static=True)
-                viz.send_scalars(rec, path, t_mean, U[cols][:, loads].T, timeline=REPEATS_TIMELINE,
-                                 style=False)
-        # ---- stiffness matrices --------------------------------------------------------------
-        mats = {"K_joint_acl_cut": result.K_joint_acl_cut, "K_knee": result.K_knee,
-                "K_joint_intact_predicted": result.K_joint_intact_predicted,
-                "K_layer": result.K_layer, "K_acl": result.K_acl}
-        if result.K_joint_intact_measured is not None:
-            mats["K_joint_intact_measured"] = result.K_joint_intact_measured
-        for key, K in mats.items():
-            rec.log(f"identify/K/{key}", rr.Tensor(np.asarray(K, dtype=float), dim_names=["f", "q"]),
-                    static=True)
-            if key in dict(_K_VIEWS):
-                _log_heatmap(rec, _heatmap_path("K", key),
-                             figures.stiffness_figure(K, title=f"{dict(_K_VIEWS)[key]}"))
-        # ---- warnings --------------------------------------------------------------------------
+            _log_displacements(rec, name, s, t0)
+        _log_stiffness(rec, result)
         if result.warnings:
             viz.send_text_log(rec, "identify/warnings", np.zeros(len(result.warnings)),
                               list(result.warnings), levels=["WARN"] * len(result.warnings))
+
+
+def _log_series(rec: Any, m: Any, *, times_s: np.ndarray | None, q: np.ndarray | None,
+                f: np.ndarray | None) -> None:
+    """q (and f) over the session: the full-rate series given, else the block-mean history
+    calibrated with each series' T_eq."""
+    from kneerig import viz
+
+    if times_s is not None and q is not None:
+        t_plot = np.asarray(times_s, dtype=float)
+        q_plot = np.asarray(q, dtype=float)
+        f_plot = np.asarray(f, dtype=float) if f is not None else None
+    else:
+        t_plot, q_plot, f_plot = history_q_f(m)
+    if t_plot is None:
+        return
+    viz.send_scalars(rec, "identify/series/translation_mm", t_plot, q_plot[:, :3],
+                     names=["ux (mm)", "uy (mm)", "uz (mm)"])
+    viz.send_scalars(rec, "identify/series/rotation_deg", t_plot, q_plot[:, 3:] * DEG_PER_RAD,
+                     names=["thx (deg)", "thy (deg)", "thz (deg)"])
+    if f_plot is not None:
+        viz.send_scalars(rec, "identify/series/force_N", t_plot, f_plot[:, :3],
+                         names=["fx (N)", "fy (N)", "fz (N)"])
+
+
+def _log_windows(rec: Any, m: Any, t0: float) -> None:
+    """The baseline and read windows of every load and repeat, and a line on each."""
+    from kneerig import viz
+
+    texts, t_text = [], []
+    lines: dict[tuple[str, str], list[tuple[float, float, float]]] = {}
+    for seg in m.segments:
+        for kind, (a, b) in (("baseline", seg.baseline_s), ("read", seg.window_s)):
+            level = 0.0
+            if seg.dq is not None and kind == "read":
+                level = float(seg.dq[0])
+            lines.setdefault((seg.series, kind), []).append((a - t0, b - t0, level))
+        msg = (f"{seg.series} {_LOADS[seg.load_index]} repeat {seg.repeat + 1} ({seg.source}): "
+               f"baseline {seg.baseline_s[0] - t0:.2f}-{seg.baseline_s[1] - t0:.2f} s, read "
+               f"{seg.window_s[0] - t0:.2f}-{seg.window_s[1] - t0:.2f} s")
+        if seg.dq is not None:
+            msg += "; dq = " + ", ".join(f"{v:.4g}" for v in seg.dq * _SCALE) + " (mm, deg)"
+        if not seg.usable:
+            msg += f"; dropped: {seg.note}"
+        texts.append(msg)
+        t_text.append(seg.t_applied_s - t0)
+    for (series, kind), spans in lines.items():
+        spans.sort()
+        t_w = np.array([[a, b, b + WINDOW_GAP_S] for a, b, _ in spans]).reshape(-1)
+        v_w = np.array([[v, v, np.nan] for _, _, v in spans]).reshape(-1)
+        viz.send_scalars(rec, f"identify/series/translation_mm/windows/{series}/{kind}", t_w,
+                         v_w, names=[f"{kind} windows, {series}"],
+                         colors=[(60, 140, 220, 255) if kind == "baseline" else (230, 120, 30, 255)])
+    if texts:
+        viz.send_text_log(rec, "identify/warnings", np.array(t_text), texts,
+                          levels=["INFO" if s.usable else "WARN" for s in m.segments])
+
+
+def _log_displacements(rec: Any, name: str, s: Any, t0: float) -> None:
+    """One series' U and its repeat SD (tensors and heat maps), and every repeat's increment
+    beside the mean on the repeats' timeline."""
+    import rerun as rr
+
+    from kneerig import figures, viz
+
+    U = s.U * _SCALE[:, None]
+    U_sd = np.nan_to_num(s.U_sd * _SCALE[:, None])
+    rec.log(f"identify/U/{name}", rr.Tensor(U, dim_names=["dof", "load"]), static=True)
+    rec.log(f"identify/U_sd/{name}", rr.Tensor(U_sd, dim_names=["dof", "load"]), static=True)
+    _log_heatmap(rec, _heatmap_path("U", name),
+                 figures.displacement_figure(U, title=f"U {name}: mean increment per load"))
+    _log_heatmap(rec, _heatmap_path("U", f"{name}_sd"),
+                 figures.displacement_figure(U_sd, title=f"U {name}: repeat SD"))
+    segs = [seg for seg in s.segments if seg.dq is not None]
+    if not segs:
+        return
+    t_read = np.array([0.5 * (seg.window_s[0] + seg.window_s[1]) - t0 for seg in segs])
+    order = np.argsort(t_read, kind="stable")
+    segs = [segs[k] for k in order]
+    t_read = t_read[order]
+    dq = np.array([seg.dq * _SCALE for seg in segs])
+    for group, cols, unit in (("translation_mm", slice(0, 3), "mm"),
+                              ("rotation_deg", slice(3, 6), "deg")):
+        dofs = _DOFS[cols]
+        viz.send_scalars(rec, f"identify/repeats/{group}/{name}", t_read, dq[:, cols],
+                         names=[f"{name} {d} repeat ({unit})" for d in dofs],
+                         timeline=REPEATS_TIMELINE, points=True)
+        loads = sorted({seg.load_index for seg in segs})
+        t_mean = np.array([t_read[[seg.load_index == j for seg in segs]].mean() for j in loads])
+        path = f"identify/repeats/{group}/mean/{name}"
+        rec.log(path, rr.SeriesPoints(names=[f"{name} {d} mean ({unit})" for d in dofs],
+                                      markers=["cross"] * 3, marker_sizes=[7.0] * 3),
+                static=True)
+        viz.send_scalars(rec, path, t_mean, U[cols][:, loads].T, timeline=REPEATS_TIMELINE,
+                         style=False)
+
+
+def _log_stiffness(rec: Any, result: Any) -> None:
+    """The stiffness matrices (tensors, and heat maps of the ones the views show)."""
+    import rerun as rr
+
+    from kneerig import figures
+
+    mats = {"K_joint_acl_cut": result.K_joint_acl_cut, "K_knee": result.K_knee,
+            "K_joint_intact_predicted": result.K_joint_intact_predicted,
+            "K_layer": result.K_layer, "K_acl": result.K_acl}
+    if result.K_joint_intact_measured is not None:
+        mats["K_joint_intact_measured"] = result.K_joint_intact_measured
+    views = dict(_K_VIEWS)
+    for key, K in mats.items():
+        rec.log(f"identify/K/{key}", rr.Tensor(np.asarray(K, dtype=float), dim_names=["f", "q"]),
+                static=True)
+        if key in views:
+            _log_heatmap(rec, _heatmap_path("K", key),
+                         figures.stiffness_figure(K, title=f"{views[key]}"))
 
 
 __all__ = ["save_identification", "identify_blueprint", "history_q_f", "REPEATS_TIMELINE",
