@@ -93,10 +93,9 @@ def replay_imported(path: str | Path, target: Any, *, header: Any,
     from recordings.reader import read_events
     from kneerig import viz
     from kneerig.errors import KneerigError
-    from reduction.jcs_series import _BinMeans
     from reduction.laxity import identify_laxity
     from recordings import recording_format as rf
-    from reduction.laxity_cli import read_simvitro_recording, trial_start_ns
+    from reduction.laxity_cli import read_simvitro_recording
     from reduction.replay_summary import ReplaySummary
 
     skipped: list[str] = []
@@ -120,65 +119,10 @@ def replay_imported(path: str | Path, target: Any, *, header: Any,
         rec.log("laxity", rr.ViewCoordinates.RIGHT_HAND_Y_UP, static=True)
         # ---- time series, one trial at a time (bins never span two trials)
         with_cmd = all(t.commanded is not None for t in trials)
-        styled = False
         for k, tr in enumerate(trials):
-            t_ns = trial_start_ns(docs[tr.name]) + np.rint((tr.time_s - tr.time_s[0]) * 1e9).astype(np.int64)
-            cols = [tr.jcs, tr.flexion_angle[:, None], tr.loads]
-            if with_cmd:
-                cols.append(tr.commanded)
-            values = np.column_stack(cols)
-            acc = _BinMeans(start_ns, bin_ns if bin_ns is not None and bin_ns > _period(t_ns) else None)
-            acc.feed(t_ns, values, np.full(t_ns.size, k))
-            t, v, _ = acc.result(values.shape[1])
-            summary.n_samples += tr.n_samples
-            summary.n_rows += t.size
-            summary.duration_s = max(summary.duration_s, float(t[-1]) if t.size else 0.0)
-            style = not styled
-            styled = True
-            viz.send_scalars(rec, "timeseries/jcs/translation_mm", t, v[:, 0:3],
-                             names=list(JCS_TRANSLATION_NAMES), style=style)
-            viz.send_scalars(rec, "timeseries/jcs/rotation_deg", t, v[:, 3:6] * DEG_PER_RAD,
-                             names=list(JCS_ROTATION_NAMES), style=style)
-            viz.send_scalars(rec, "timeseries/flexion_angle_deg", t, v[:, 6] * DEG_PER_RAD,
-                             names=["Flexion Angle (deg)"], style=style)
-            viz.send_scalars(rec, "timeseries/loads/force_N/measured", t, v[:, 7:10],
-                             names=[f"measured {n}" for n in FORCE_NAMES], style=style)
-            viz.send_scalars(rec, "timeseries/loads/moment_Nm/measured", t, v[:, 10:13] / NMM_PER_NM,
-                             names=[f"measured {n}" for n in MOMENT_NAMES], style=style)
-            if with_cmd:
-                viz.send_scalars(rec, "timeseries/loads/force_N/commanded", t, v[:, 13:16],
-                                 names=[f"commanded {n}" for n in FORCE_NAMES], style=style)
-                viz.send_scalars(rec, "timeseries/loads/moment_Nm/commanded", t, v[:, 16:19] / NMM_PER_NM,
-                                 names=[f"commanded {n}" for n in MOMENT_NAMES], style=style)
-            # hold windows: a step signal at the transitions
-            ht, hv = [], []
-            rel = (t_ns - start_ns) / NS_PER_S
-            for h in tr.holds:
-                for i, before, after in ((h.i0, 0.0, 1.0), (h.window_i0, 1.0, 2.0), (h.i1 - 1, 2.0, 0.0)):
-                    ht += [rel[i], rel[i]]
-                    hv += [before, after]
-            if ht:
-                viz.send_scalars(rec, "timeseries/holds/state", np.array(ht), np.array(hv),
-                                 names=["hold state (0 none, 1 hold, 2 end-of-hold window)"],
-                                 style=k == 0)
-            rec.set_time("time", duration=float(rel[0]))
-            doc = docs[tr.name]
-            lag = doc.get("lag_ms")
-            rec.log("events", rr.TextLog(
-                f"trial {tr.name}: flexion {tr.flexion_deg:.1f} deg, {tr.n_samples} samples, "
-                f"{len(tr.holds)} holds, load/motion lag "
-                + ("n/a" if lag is None else f"{lag:.1f} ms") + f" (shift {tr.shift_ms:g} ms)"))
-            rec.reset_time()
-        # ---- protocol events
-        for ev in events:
-            t = (ev.t_ns - start_ns) / NS_PER_S
-            rec.set_time("time", duration=t)
-            parts = [ev.kind] + ([f"hold {ev.repeat}"] if ev.repeat >= 0 else [])
-            if ev.kind in ("load_applied", "load_removed") and 0 <= ev.load_index <= 5:
-                parts.append(f"q component {ev.load_index}")
-            rec.log("events", rr.TextLog(f"t = {t:.3f} s: " + ", ".join(parts)))
-            summary.n_events += 1
-        rec.reset_time()
+            _log_trial(rec, k, tr, doc=docs[tr.name], start_ns=start_ns, bin_ns=bin_ns,
+                       with_cmd=with_cmd, summary=summary)
+        _log_events(rec, events, start_ns=start_ns, summary=summary)
         # ---- laxity curves
         if result is not None:
             _log_laxity(rec, result)
@@ -195,6 +139,78 @@ def replay_imported(path: str | Path, target: Any, *, header: Any,
             rec.log("events", rr.TextLog(note, level="WARN"))
     summary.notes = notes
     return summary
+
+
+def _log_trial(rec: Any, k: int, tr: Any, *, doc: dict[str, Any], start_ns: int,
+               bin_ns: int | None, with_cmd: bool, summary: Any) -> None:
+    """Trial ``k``'s time series (bin means if ``bin_ns`` is coarser than its samples), its
+    hold windows as a step signal, and its line in the event log."""
+    import rerun as rr
+
+    from kneerig import viz
+    from reduction.jcs_series import _BinMeans
+    from reduction.laxity_cli import trial_start_ns
+
+    t_ns = trial_start_ns(doc) + np.rint((tr.time_s - tr.time_s[0]) * 1e9).astype(np.int64)
+    cols = [tr.jcs, tr.flexion_angle[:, None], tr.loads]
+    if with_cmd:
+        cols.append(tr.commanded)
+    values = np.column_stack(cols)
+    acc = _BinMeans(start_ns, bin_ns if bin_ns is not None and bin_ns > _period(t_ns) else None)
+    acc.feed(t_ns, values, np.full(t_ns.size, k))
+    t, v, _ = acc.result(values.shape[1])
+    summary.n_samples += tr.n_samples
+    summary.n_rows += t.size
+    summary.duration_s = max(summary.duration_s, float(t[-1]) if t.size else 0.0)
+    style = k == 0
+    viz.send_scalars(rec, "timeseries/jcs/translation_mm", t, v[:, 0:3],
+                     names=list(JCS_TRANSLATION_NAMES), style=style)
+    viz.send_scalars(rec, "timeseries/jcs/rotation_deg", t, v[:, 3:6] * DEG_PER_RAD,
+                     names=list(JCS_ROTATION_NAMES), style=style)
+    viz.send_scalars(rec, "timeseries/flexion_angle_deg", t, v[:, 6] * DEG_PER_RAD,
+                     names=["Flexion Angle (deg)"], style=style)
+    viz.send_scalars(rec, "timeseries/loads/force_N/measured", t, v[:, 7:10],
+                     names=[f"measured {n}" for n in FORCE_NAMES], style=style)
+    viz.send_scalars(rec, "timeseries/loads/moment_Nm/measured", t, v[:, 10:13] / NMM_PER_NM,
+                     names=[f"measured {n}" for n in MOMENT_NAMES], style=style)
+    if with_cmd:
+        viz.send_scalars(rec, "timeseries/loads/force_N/commanded", t, v[:, 13:16],
+                         names=[f"commanded {n}" for n in FORCE_NAMES], style=style)
+        viz.send_scalars(rec, "timeseries/loads/moment_Nm/commanded", t, v[:, 16:19] / NMM_PER_NM,
+                         names=[f"commanded {n}" for n in MOMENT_NAMES], style=style)
+    # hold windows: a step signal at the transitions
+    ht, hv = [], []
+    rel = (t_ns - start_ns) / NS_PER_S
+    for h in tr.holds:
+        for i, before, after in ((h.i0, 0.0, 1.0), (h.window_i0, 1.0, 2.0), (h.i1 - 1, 2.0, 0.0)):
+            ht += [rel[i], rel[i]]
+            hv += [before, after]
+    if ht:
+        viz.send_scalars(rec, "timeseries/holds/state", np.array(ht), np.array(hv),
+                         names=["hold state (0 none, 1 hold, 2 end-of-hold window)"],
+                         style=k == 0)
+    rec.set_time("time", duration=float(rel[0]))
+    lag = doc.get("lag_ms")
+    rec.log("events", rr.TextLog(
+        f"trial {tr.name}: flexion {tr.flexion_deg:.1f} deg, {tr.n_samples} samples, "
+        f"{len(tr.holds)} holds, load/motion lag "
+        + ("n/a" if lag is None else f"{lag:.1f} ms") + f" (shift {tr.shift_ms:g} ms)"))
+    rec.reset_time()
+
+
+def _log_events(rec: Any, events: list[Any], *, start_ns: int, summary: Any) -> None:
+    """The import's protocol events (holds and their loads) in the event log."""
+    import rerun as rr
+
+    for ev in events:
+        t = (ev.t_ns - start_ns) / NS_PER_S
+        rec.set_time("time", duration=t)
+        parts = [ev.kind] + ([f"hold {ev.repeat}"] if ev.repeat >= 0 else [])
+        if ev.kind in ("load_applied", "load_removed") and 0 <= ev.load_index <= 5:
+            parts.append(f"q component {ev.load_index}")
+        rec.log("events", rr.TextLog(f"t = {t:.3f} s: " + ", ".join(parts)))
+        summary.n_events += 1
+    rec.reset_time()
 
 
 def _period(t_ns: np.ndarray) -> int:
