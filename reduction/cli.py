@@ -104,7 +104,7 @@ def run_identify(args: argparse.Namespace) -> int:
         print(f"kneerig: warning: {flags} ignored: they set the volts reduction, not the laxity one "
               "(see `kneerig laxity --help`)", file=sys.stderr)
     if reduction.kind == "laxity":
-        from reduction.laxity_cli import format_laxity_report
+        from reduction.laxity_recording import format_laxity_report
 
         print(json.dumps(doc) if args.json else format_laxity_report(reduction.laxity))
         for w in doc["warnings"]:

@@ -154,7 +154,7 @@ def identify_any(path: str | os.PathLike[str], *, options: IdentifyOptions | Non
 def _identify_imported(recording: Any, options: IdentifyOptions,
                        session: dict[str, Any] | None) -> Reduction:
     from kneerig.version import __version__
-    from reduction.laxity_cli import IDENTIFY_NOTE, laxity_recording
+    from reduction.laxity_recording import IDENTIFY_NOTE, laxity_recording
 
     if options.calibration_file is not None:
         raise BadInputError("a calibration file does not apply to an imported simVITRO recording (its "

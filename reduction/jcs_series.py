@@ -106,7 +106,7 @@ def recording_jcs(reader: Iterable[Any], *, session: dict[str, Any], calibration
     imported = is_imported_session(session)
     if imported:
         trials = session["simvitro"].get("trials", [])
-        from reduction.laxity_cli import trial_start_ns
+        from reduction.laxity_recording import trial_start_ns
 
         bounds = np.array([trial_start_ns(t) for t in trials], dtype=np.int64)
         names = [str(t["name"]) for t in trials]

@@ -95,7 +95,7 @@ def replay_imported(path: str | Path, target: Any, *, header: Any,
     from kneerig.errors import KneerigError
     from reduction.laxity import identify_laxity
     from recordings import recording_format as rf
-    from reduction.laxity_cli import read_simvitro_recording
+    from reduction.laxity_recording import read_simvitro_recording
     from reduction.replay_summary import ReplaySummary
 
     skipped: list[str] = []
@@ -149,7 +149,7 @@ def _log_trial(rec: Any, k: int, tr: Any, *, doc: dict[str, Any], start_ns: int,
 
     from kneerig import viz
     from reduction.jcs_series import _BinMeans
-    from reduction.laxity_cli import trial_start_ns
+    from reduction.laxity_recording import trial_start_ns
 
     t_ns = trial_start_ns(doc) + np.rint((tr.time_s - tr.time_s[0]) * 1e9).astype(np.int64)
     cols = [tr.jcs, tr.flexion_angle[:, None], tr.loads]

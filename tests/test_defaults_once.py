@@ -220,7 +220,7 @@ def test_one_list_of_load_names():
 def test_session_start_rule_is_written_once():
     """``session["start_ns"]`` is read only by kneerig.records.session_start_ns
     (recover copies the record, laxity reads its own per-trial documents)."""
-    allowed = {"kneerig/records.py", "recordings/recover.py", "reduction/laxity_cli.py"}
+    allowed = {"kneerig/records.py", "recordings/recover.py", "reduction/laxity_recording.py"}
     readers = []
     for rel, tree in _sources():
         for node in ast.walk(tree):

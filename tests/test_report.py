@@ -183,7 +183,7 @@ def test_input_as_output_is_refused(lsq_report, capsys):
 
 
 def test_laxity_report_of_an_imported_recording(tmp_path):
-    from reduction.laxity_cli import laxity_recording
+    from reduction.laxity_recording import laxity_recording
 
     knee = fx.FixtureKnee()
     folders = [fx.write_trial(tmp_path / "trials", f"{k:03d}_{prot}_{int(flex)}", knee, flex, prot,

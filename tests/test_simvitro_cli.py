@@ -12,7 +12,7 @@ from kneerig.cli import main
 from kneerig.testing import run, start
 from recordings import simvitro as sv
 from reduction import laxity
-from reduction.laxity_cli import read_simvitro_recording
+from reduction.laxity_recording import read_simvitro_recording
 
 REPO = __import__("pathlib").Path(__file__).resolve().parents[1]
 
@@ -334,9 +334,9 @@ def test_laxity_levels_in_report_json_and_csv(tmp_path, capsys):
 
 
 def test_laxity_recording_is_the_api_door(imported):
-    """reduction.laxity_cli.laxity_recording: the result `kneerig laxity` prints, its levels
+    """reduction.laxity_recording.laxity_recording: the result `kneerig laxity` prints, its levels
     table as a DataFrame (the JSON's levels, row for row)."""
-    from reduction.laxity_cli import laxity_recording
+    from reduction.laxity_recording import laxity_recording
 
     _, out = imported
     res = laxity_recording(out)
