@@ -292,6 +292,33 @@ def test_no_library_module_calls_a_command_handler():
     assert not found, found
 
 
+def test_stage_modules_import_nothing_from_a_command_line_module():
+    """A stage's library modules (``acquisition/``, ``recordings/``, ``reduction/``,
+    ``knee_model/``) take nothing from a command-line module (``*cli.py``): what a command and
+    another door share is library code, in a module named after what it does. (The front door,
+    ``kneerig/``, builds the API's options from the commands' parsers.)"""
+    import ast
+
+    found = []
+    for pkg in ("acquisition", "recordings", "reduction", "knee_model"):
+        for path in sorted((REPO / pkg).rglob("*.py")):
+            if path.name.endswith("cli.py"):
+                continue
+            for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+                if isinstance(node, ast.ImportFrom):
+                    names = [node.module or ""] + [f"{node.module}.{a.name}" for a in node.names]
+                elif isinstance(node, ast.Import):
+                    names = [a.name for a in node.names]
+                else:
+                    continue
+                hits = [n for n in names if n.rsplit(".", 1)[-1].endswith("cli")
+                        and n.split(".", 1)[0] in ("acquisition", "recordings", "reduction",
+                                                   "knee_model", "kneerig")]
+                if hits:
+                    found.append(f"{path.relative_to(REPO)}:{node.lineno} {hits[0]}")
+    assert not found, found
+
+
 def test_import_command_and_api_write_the_same_recording_and_warnings(tmp_path):
     """``kneerig import simvitro`` and :func:`kneerig.import_simvitro` call one library entry:
     the same bytes, and the same warnings (a trial copied under another name, imported once)
