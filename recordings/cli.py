@@ -100,47 +100,13 @@ def run_simulate(args: argparse.Namespace) -> int:
 def run_info(args: argparse.Namespace) -> int:
     import json
 
-    from recordings import recording_format as rf
-    from recordings.reader import RecordingReader
     from kneerig.conventions import NS_PER_S
+    from recordings import recording_format as rf
+    from recordings.info import recording_info
 
-    reader = RecordingReader(args.path, validate_crcs=args.validate_crcs)
-    counts: dict[str, int] = {}
-    for item in reader:
-        if isinstance(item, rf.ProtocolEvent):
-            counts[item.kind] = counts.get(item.kind, 0) + 1
-    rep = reader.report
-    status = rep.status
-    if status == "not_kneerig":
-        from kneerig.errors import RecordingError
-
-        raise RecordingError(f"{args.path}: not a kneerig recording ({rep.not_kneerig_reason()})")
-    session = reader.metadata.get(rf.METADATA_SESSION, {})
-    start_ns = rf.session_start_ns(session)
-    ends = [c.end_t_ns for c in rep.topics.values() if c.end_t_ns is not None]
-    duration = (max(ends) - start_ns) / NS_PER_S if ends and start_ns is not None else 0.0
-    out = {
-        "path": args.path,
-        "complete": rep.complete,
-        "status": status,
-        "damage": rep.to_dict()["damage"],
-        "session": {k: v for k, v in session.items() if k != "protocol"},
-        "channels": {t: {"device": c.device, "channel_names": list(c.channel_names),
-                         "units": list(c.units),
-                         "blocks": rep.topics.get(t).blocks if t in rep.topics else 0,
-                         "samples": rep.topics.get(t).samples if t in rep.topics else 0,
-                         "gaps": rep.topics.get(t).gaps if t in rep.topics else 0}
-                     for t, c in reader.channels.items()},
-        "duration_s": duration,
-        "events": counts,
-        "session_end": rep.to_dict()["session_end"],
-        "metadata_records": rep.metadata_names,
-        "has_footer": rep.has_footer,
-        "has_summary": rep.has_summary,
-        "problem": rep.problem,
-        "readable_bytes": rep.readable_bytes,
-        "file_bytes": rep.file_bytes,
-    }
+    info = recording_info(args.path, validate_crcs=args.validate_crcs)
+    out, rep, session = info.doc, info.report, info.session
+    status, duration, counts = out["status"], out["duration_s"], out["events"]
     if args.json:
         print(json.dumps(out, indent=1))
         return 0
