@@ -439,14 +439,10 @@ def run_sweep(args: argparse.Namespace) -> int:
     table = sweep(knee, key, values, f, slack_mm=slack)
     draw_rows = None
     if args.draws:
-        from knee_model.draws import knee_with_parameter, predict_draws, summarize
+        from knee_model.draws import sweep_draws
 
-        K_draws = _k_draws(args, knee, n_values=len(values))
-        draw_rows = []
-        for v in values:
-            knee_v, slack_v = knee_with_parameter(knee, key, float(v))
-            draw_rows.append(summarize(predict_draws(knee_v, K_draws, f,
-                                                     slack_mm=slack if slack_v is None else slack_v)))
+        draw_rows = sweep_draws(knee, key, values, _k_draws(args, knee, n_values=len(values)), f,
+                                slack_mm=slack)
     with _outputs(args) as tx:  # both outputs or neither
         if args.csv:
             tx.path("--csv", args.csv)

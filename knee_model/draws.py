@@ -294,6 +294,18 @@ def knee_with_parameter(knee: Knee, key: str, value: float) -> tuple[Knee, float
     return knee.replace(graft=graft.replace(**{attach: point})), None
 
 
+def sweep_draws(knee: Knee, key: str, values: np.ndarray, K_knee_draws: np.ndarray,
+                f: np.ndarray, *, slack_mm: float | None = None) -> list[dict[str, Any]]:
+    """Summaries over the same draws of K_knee at each value of sweep parameter ``key``
+    (:func:`knee_model.sweep.sweep`'s knees: :func:`knee_with_parameter`), one per value."""
+    rows = []
+    for v in values:
+        knee_v, slack_v = knee_with_parameter(knee, key, float(v))
+        rows.append(summarize(predict_draws(knee_v, K_knee_draws, f,
+                                            slack_mm=slack_mm if slack_v is None else slack_v)))
+    return rows
+
+
 def stats_text(summary: dict[str, Any], *, n: int) -> str:
     """A short text table of a summary (for the CLI without --json)."""
     lines = [f"  over {n} draws of K_knee: mean, SD, [2.5%, 97.5%]"]
@@ -310,4 +322,4 @@ def stats_text(summary: dict[str, Any], *, n: int) -> str:
 
 __all__ = ["MAX_DRAWS", "MAX_SWEEP_DRAW_SOLVES", "COV_KEYS", "check_draws", "covariance_from_doc",
            "load_covariance", "spread_covariance", "draw_stiffness", "predict_draws", "case_predictions", "knee_with_parameter", "quantities", "summarize", "case_draws",
-           "stats_text"]
+           "sweep_draws", "stats_text"]
