@@ -222,11 +222,16 @@ class RecordingReader:
         Skip (and count in :attr:`report`: ``bad_blocks``, ``bad_events``, ``bad_metadata``,
         ``unknown_channel_messages``) messages and metadata records whose content does not
         decode inside intact chunks, instead of stopping there.
+    whole_file
+        False for a pass that stops early (:func:`read_header`): the chunks it reads are checked
+        by their own CRCs instead of proving the whole data section up front
+        (:func:`recordings.walker.walk_records`).
     """
 
     def __init__(self, path: str | os.PathLike[str], *, validate_crcs: bool = True,
                  strict: bool = False, damage: str = "skip", include_simulation_truth: bool = False,
-                 skip_undecodable: bool = False, sha256: bool = False) -> None:
+                 skip_undecodable: bool = False, sha256: bool = False,
+                 whole_file: bool = True) -> None:
         if damage not in DAMAGE_POLICIES:
             raise ValueError(f"damage must be one of {DAMAGE_POLICIES}, got {damage!r}")
         self.path = Path(path)
@@ -237,6 +242,7 @@ class RecordingReader:
         self.include_simulation_truth = include_simulation_truth
         self.skip_undecodable = skip_undecodable
         self.sha256 = sha256  # hash the file in the same pass (self.walk.sha256)
+        self.whole_file = whole_file
         self.report = ReadReport(path=str(self.path))
         self.walk = WalkState()
         self.report.walk = self.walk
@@ -258,7 +264,8 @@ class RecordingReader:
         self._used = True
         state = self.walk
         gen = walk_records(self._source, state, validate_crcs=self.validate_crcs,
-                           policy=self.damage_policy, require_magic=True, sha256=self.sha256)
+                           policy=self.damage_policy, require_magic=True, sha256=self.sha256,
+                           whole_file=self.whole_file)
         message, decode_message, decode_record = int(Opcode.MESSAGE), self._decode_message, self._decode_record
         try:
             for opcode, rec in gen:
@@ -416,7 +423,8 @@ def read_header(path: str | os.PathLike[str], *, include_simulation_truth: bool 
     RecordingError
         Not a kneerig recording, or the start of the file lacks a required record.
     """
-    reader = RecordingReader(path, include_simulation_truth=include_simulation_truth)
+    reader = RecordingReader(path, include_simulation_truth=include_simulation_truth,
+                             whole_file=False)  # the first records only: their own CRCs
     wanted = {rf.TOPIC_ISL, rf.TOPIC_LOADCELL, rf.TOPIC_EVENTS}
     for _ in reader:
         if (rf.METADATA_SESSION in reader.metadata and rf.METADATA_CALIBRATION in reader.metadata

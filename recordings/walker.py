@@ -685,7 +685,8 @@ class OpenedRecording:
 
 def walk_records(path: str | os.PathLike[str] | OpenedRecording, state: WalkState, *,
                  validate_crcs: bool = True, policy: str = "skip", require_magic: bool = False,
-                 start: int = 8, sha256: bool = False) -> Iterator[tuple[int, Any]]:
+                 start: int = 8, sha256: bool = False,
+                 whole_file: bool = True) -> Iterator[tuple[int, Any]]:
     """Yield ``(opcode, record)`` for every readable data record, in file order.
 
     The ``data`` of a message read from a chunk is a read-only ``memoryview`` of the chunk's
@@ -700,6 +701,11 @@ def walk_records(path: str | os.PathLike[str] | OpenedRecording, state: WalkStat
         Filled with what the walk found (damage, footer, summary, CRCs).
     validate_crcs
         Check chunk CRCs, the data-section CRC, message indexes and chunk-header times.
+    whole_file
+        The walk is meant to read the whole file: when the data-section CRC can prove every
+        chunk at once it is computed up front, and the chunks' own CRCs are skipped if it
+        matches. False for a walk that stops early (a header read): each chunk it reads is
+        inflated when reached and checked by its own CRC, and the rest of the file is not read.
     sha256
         Also hash the whole file (on a thread, from the same mapping): ``state.sha256``.
     policy
@@ -721,14 +727,17 @@ def walk_records(path: str | os.PathLike[str] | OpenedRecording, state: WalkStat
     if policy not in DAMAGE_POLICIES:
         raise ValueError(f"policy must be one of {DAMAGE_POLICIES}, got {policy!r}")
     if isinstance(path, OpenedRecording):
-        yield from _walk_opened(path, state, validate_crcs, policy, require_magic, start, sha256)
+        yield from _walk_opened(path, state, validate_crcs, policy, require_magic, start, sha256,
+                                whole_file)
         return
     with OpenedRecording(path) as opened:
-        yield from _walk_opened(opened, state, validate_crcs, policy, require_magic, start, sha256)
+        yield from _walk_opened(opened, state, validate_crcs, policy, require_magic, start, sha256,
+                                whole_file)
 
 
 def _walk_opened(opened: OpenedRecording, state: WalkState, validate_crcs: bool, policy: str,
-                 require_magic: bool, start: int, sha256: bool) -> Iterator[tuple[int, Any]]:
+                 require_magic: bool, start: int, sha256: bool,
+                 whole_file: bool = True) -> Iterator[tuple[int, Any]]:
     p, size, mm = Path(opened.path), opened.size, opened.mm
     state.file_bytes = size
     if size < 8 and require_magic:
@@ -738,19 +747,20 @@ def _walk_opened(opened: OpenedRecording, state: WalkState, validate_crcs: bool,
             state.sha256 = opened.sha256()
         return
     hasher = _hash_in_background(opened, state) if sha256 else None
-    inflater = _Inflater(mm, size)
+    # a walk that stops early reads a chunk or two: no look-ahead thread to start and wait for
+    inflater = _Inflater(mm, size) if whole_file else _Inflater(mm, size, ahead=0)
     try:
         if hasher is not None:
             start_thread(hasher)
         if require_magic and bytes(mm[:8]) != MCAP_MAGIC:
             raise RecordingError(f"{p}: not an MCAP file (bad magic)")
         if policy == "strict":
-            for item in _walk(mm, size, state, validate_crcs, policy, start, inflater):
+            for item in _walk(mm, size, state, validate_crcs, policy, start, inflater, whole_file):
                 if state.damage:
                     break
                 yield item
         else:
-            yield from _walk(mm, size, state, validate_crcs, policy, start, inflater)
+            yield from _walk(mm, size, state, validate_crcs, policy, start, inflater, whole_file)
         _police(p, state, policy)
     finally:
         inflater.close()
@@ -827,8 +837,9 @@ class _Walk:
         self.damage_in_section = True
         return self.stop_here()
 
-    def begin(self, start: int) -> int | None:
-        """Read the summary and the opening magic; the first record's offset (None: stop)."""
+    def begin(self, start: int, *, whole_file: bool = True) -> int | None:
+        """Read the summary and the opening magic; the first record's offset (None: stop).
+        ``whole_file``: see :func:`walk_records`."""
         mm, size, state = self.mm, self.size, self.state
         _read_summary(mm, size, state)
         if state.damage and self.policy == "strict":
@@ -844,7 +855,8 @@ class _Walk:
                 return None
             pos = nxt
             self.crc_ok = False
-        self.prove_data_section(pos)
+        if whole_file:
+            self.prove_data_section(pos)
         return pos
 
     def prove_data_section(self, pos: int) -> None:
@@ -1004,9 +1016,9 @@ _OUTSIDE_CHUNKS = frozenset((Opcode.HEADER, Opcode.METADATA, Opcode.SCHEMA, Opco
 
 
 def _walk(mm: Any, size: int, state: WalkState, validate_crcs: bool, policy: str,
-          start: int, inflater: _Inflater) -> Iterator[tuple[int, Any]]:
+          start: int, inflater: _Inflater, whole_file: bool = True) -> Iterator[tuple[int, Any]]:
     walk = _Walk(mm, size, state, validate_crcs, policy, inflater)
-    pos = walk.begin(start)
+    pos = walk.begin(start, whole_file=whole_file)
     if pos is None:
         return
     released = 0  # the pages before this offset have been let go of (:func:`_release`)

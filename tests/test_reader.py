@@ -301,3 +301,39 @@ def test_damage_policies(issue_flip):
     assert skip.report.session_end is not None and skip.report.status == "damaged"
     with pytest.raises(DamagedRecordingError, match="CRC mismatch"):
         blocks(RecordingReader(issue_flip, strict=True))
+
+
+def test_read_header_checks_only_what_it_reads(monkeypatch, tmp_path, ref_bytes):
+    """A header read (session, calibration, channels: the file's first records) checks the
+    chunks it reads by their own CRCs instead of one CRC over the whole data section, so its
+    cost does not grow with the recording; a damaged first chunk is still caught (skipped, the
+    channels taken from the next one) and the same header comes back."""
+    import zlib
+
+    from mcap.reader import make_reader
+
+    from recordings.reader import read_header
+
+    crc_bytes: list[int] = []
+    real = zlib.crc32
+
+    def counting(data, *start):
+        crc_bytes.append(len(memoryview(data).cast("B")))
+        return real(data, *start)
+
+    monkeypatch.setattr(zlib, "crc32", counting)
+    header = read_header(REFERENCE)
+    monkeypatch.setattr(zlib, "crc32", real)
+    assert 0 < sum(crc_bytes) < len(ref_bytes) / 4, (sum(crc_bytes), len(ref_bytes))
+    # the header is the file's, as the mcap library reads it
+    with open(REFERENCE, "rb") as f:
+        records = {m.name: json.loads(m.metadata["json"]) for m in make_reader(f).iter_metadata()}
+    assert header.session == records["session"] and header.calibration == records["calibration"]
+    # a bit flipped in the first chunk's compressed bytes: the same header, read past it
+    with open(REFERENCE, "rb") as f:
+        first_chunk = next(i for i in make_reader(f).get_summary().chunk_indexes)
+    at = first_chunk.chunk_start_offset + first_chunk.chunk_length - 100
+    damaged = flipped(tmp_path, ref_bytes, at, 4)
+    again = read_header(damaged)
+    assert (again.session, again.calibration, sorted(again.channels)) == (
+        header.session, header.calibration, sorted(header.channels))
