@@ -436,7 +436,9 @@ def read_header(path: str | os.PathLike[str], *, include_simulation_truth: bool 
         raise RecordingError(f"{path}: not a kneerig recording ({reader.report.not_kneerig_reason()})")
     for name in (rf.METADATA_SESSION, rf.METADATA_CALIBRATION):
         if name not in reader.metadata:
-            raise RecordingError(f"{path}: no {name!r} metadata record at the start of the file")
+            why = reader.report.problem  # e.g. the record is there, but damaged
+            raise RecordingError(f"{path}: no readable {name!r} metadata record at the start of the "
+                                 "file" + (f" ({why}; `kneerig check` lists the damage)" if why else ""))
     session = reader.metadata[rf.METADATA_SESSION]
     if session.get("format") != rf.FORMAT_VERSION:
         raise RecordingError(

@@ -337,3 +337,17 @@ def test_read_header_checks_only_what_it_reads(monkeypatch, tmp_path, ref_bytes)
     again = read_header(damaged)
     assert (again.session, again.calibration, sorted(again.channels)) == (
         header.session, header.calibration, sorted(header.channels))
+
+
+def test_a_damaged_calibration_record_is_named_by_the_commands_that_read_the_header(tmp_path, ref_bytes):
+    """A bit flipped inside the calibration record's JSON (outside the chunks, so no chunk CRC
+    covers it): replay, which reads the header first, says that record is not JSON, in one
+    line with exit 2, instead of calling it missing."""
+    start = ref_bytes.index(b'"kneerig.calibration.v1"')
+    comma = ref_bytes.index(b",", start + 200)  # a delimiter inside the document
+    damaged = flipped(tmp_path, ref_bytes, comma, 0x01)  # "," -> "-"
+    code, _out, err = run("replay", str(damaged), "--save", str(tmp_path / "r.rrd"))
+    lines = err.strip().splitlines()
+    assert code == 2 and len(lines) == 1, err
+    assert "'calibration'" in lines[0] and "is not JSON" in lines[0], lines[0]
+    assert not (tmp_path / "r.rrd").exists()
