@@ -50,7 +50,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from kneerig.conventions import RAD_PER_DEG, to_deg
-from kneerig.errors import BadFileError, BadInputError
+from kneerig.errors import BadFileError, BadInputError, OptionError
 from kneerig.jcs import JCS_NAMES, SIDES, pose_from_jcs
 
 
@@ -801,13 +801,13 @@ def read_trial(
     """
 
     if side is not None and side not in SIDES:
-        raise BadInputError(f"--side must be 'right' or 'left', got {side!r}")
+        raise OptionError("side", f"must be 'right' or 'left', got {side!r}")
     for name, value in (("min_hold_s", min_hold_s), ("end_window_s", end_window_s),
                         ("lag_warn_ms", lag_warn_ms)):
         if not math.isfinite(value) or value <= 0:
-            raise BadInputError(f"{name} must be finite and > 0, got {value}")
+            raise OptionError(name, f"must be finite and > 0, got {value}")
     if not math.isfinite(shift_ms):
-        raise BadInputError(f"--shift-ms must be finite, got {shift_ms}")
+        raise OptionError("shift_ms", f"must be finite, got {shift_ms}")
     conv = convention if convention is not None else load_convention(None)
     path = Path(path)
     tdms_path, project, state_path = _resolve_trial_paths(path, None if state_cfg is None else Path(state_cfg))
@@ -839,8 +839,8 @@ def read_trial(
         file_side = parse_specimen_side(_parse_cfg(setup_text, setup_where), setup_where)
     if side is None:
         if file_side is None:
-            raise BadInputError(f"{path}: the specimen side is not recorded (no Setup.cfg "
-                                "RecordSpecimenInfo.Specimen_Side); give --side left|right")
+            raise OptionError("side", f"is needed (left or right): {path} does not record the "
+                              "specimen side (no Setup.cfg RecordSpecimenInfo.Specimen_Side)")
         side = file_side
     elif file_side is not None and file_side != side:
         warnings.append(f"side {side!r} given overrides Setup.cfg's {file_side!r}")
@@ -923,8 +923,8 @@ def _parse_trial(raw: memoryview, tdms_path: Path, path: Path, *, conv: Conventi
     offset = offset_m_rad * np.array([M_TO_MM] * 3 + [1.0] * 3)
     duration_s = float(time_s[-1] - time_s[0])
     if shift_ms and abs(shift_ms) * MS_TO_S >= duration_s:
-        raise SimVitroError(f"{where}: --shift-ms {shift_ms:g} is not shorter than the trial "
-                            f"({duration_s:.3g} s): every kinematic sample would be its edge value")
+        raise OptionError("shift_ms", f"{shift_ms:g} is not shorter than the trial {where} "
+                          f"({duration_s:.3g} s): every kinematic sample would be its edge value")
     # The recording's blocks are built here, once, column by column from the TDMS arrays (no
     # intermediate (n, 6) copies): jcs7 = absolute JCS (mm, rad) + Flexion Angle (rad);
     # load_block = measured loads (N, N mm) [+ commanded]. The trial's arrays are views of them.

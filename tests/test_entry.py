@@ -443,3 +443,31 @@ def test_the_import_api_refuses_an_existing_output_before_reading_a_trial(tmp_pa
     with pytest.raises(OutputExistsError):
         kneerig.import_simvitro([folder], old)
     assert old.read_bytes() == b"kept\n"
+
+
+@pytest.mark.parametrize("case", ["side not recorded", "shift longer than the trial"])
+def test_import_option_errors_name_the_field_in_the_api_and_the_flag_on_the_command_line(
+        tmp_path, case):
+    """The import's library raises :class:`kneerig.errors.OptionError` with the option's field
+    (``side``, ``shift_ms``): the API's message names the keyword, the command's the flag, and
+    nothing is written by either."""
+    import kneerig
+    from kneerig.errors import OptionError
+
+    if case == "side not recorded":  # no Setup.cfg: the side must be given
+        folder, _ = fx.write_trial(tmp_path / "trials", "t", fx.FixtureKnee(), 30.0, "AP",
+                                   setup=None)
+        options, field, flag = {}, "side", "--side"
+    else:  # a short trial: 6 holds of 0.5 s
+        folder, _ = fx.write_trial(tmp_path / "trials", "t", fx.FixtureKnee(), 30.0, "AP",
+                                   hold_s=0.5, ramp_s=0.2)
+        options, field, flag = {"shift_ms": 9999.0}, "shift_ms", "--shift-ms"
+    with pytest.raises(OptionError) as raised:
+        kneerig.import_simvitro([folder], tmp_path / "api.mcap", **options)
+    assert raised.value.field == field and str(raised.value).startswith(f"{field} ")
+    argv = [f"--{k.replace('_', '-')}={v:g}" for k, v in options.items()]
+    code, _out, err = cli("import", "simvitro", str(folder), "--out", str(tmp_path / "cli.mcap"),
+                          *argv)
+    line = one_line_error(err)
+    assert code == 2 and f"error: {flag} {raised.value.problem}" in line, err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["trials"]
