@@ -737,7 +737,7 @@ def walk_records(path: str | os.PathLike[str] | OpenedRecording, state: WalkStat
 
 def _walk_opened(opened: OpenedRecording, state: WalkState, validate_crcs: bool, policy: str,
                  require_magic: bool, start: int, sha256: bool,
-                 whole_file: bool = True) -> Iterator[tuple[int, Any]]:
+                 whole_file: bool) -> Iterator[tuple[int, Any]]:
     p, size, mm = Path(opened.path), opened.size, opened.mm
     state.file_bytes = size
     if size < 8 and require_magic:
@@ -831,10 +831,14 @@ class _Walk:
         self.state.stopped = True
         return True
 
-    def damaged(self, damage: Damage) -> bool:
-        """Note damage to the data section; True if the walk stops there."""
+    def note(self, damage: Damage) -> None:
+        """Damage in the data section (it explains a data CRC that does not match)."""
         self.state.damage.append(damage)
         self.damage_in_section = True
+
+    def damaged(self, damage: Damage) -> bool:
+        """:meth:`note` the damage; True if the walk stops there."""
+        self.note(damage)
         return self.stop_here()
 
     def begin(self, start: int, *, whole_file: bool = True) -> int | None:
@@ -903,14 +907,13 @@ class _Walk:
                 f"{size - pos} bytes remain", t_start_ns=t0, t_end_ns=t1,
                 data=op in DATA_OPS and not self.in_summary))
             return None
-        state.damage.append(Damage(
+        self.note(Damage(
             "garbage", pos, nxt if nxt is not None else size,
             f"unreadable bytes at {pos}" + (f" (opcode 0x{op:02x}, length {length})")
             + (f"; resynchronized at the intact chunk at byte {nxt}" if nxt is not None else
                "; no intact chunk after it"), data=not self.in_summary))
         self.last_chunk_damage = None
         self.last_index = None
-        self.damage_in_section = True
         if nxt is None or self.stop_here():
             return None
         self.crc_ok = False  # the data CRC cannot be checked across garbage
@@ -938,8 +941,7 @@ class _Walk:
             self.last_index = head["index"]
             if head["t_min"] is not None and (head["start"], head["end"]) != (
                     head["t_min"], head["t_max"]):
-                self.damage_in_section = True
-                state.damage.append(Damage(
+                self.note(Damage(
                     "index_damaged", pos, end,
                     f"chunk at byte {pos}: header times {head['start']}..{head['end']} "
                     f"do not match its messages ({head['t_min']}..{head['t_max']}); "
@@ -956,8 +958,7 @@ class _Walk:
             lost = self.last_chunk_damage.lost_messages
             lost[idx.channel_id] = lost.get(idx.channel_id, 0) + len(idx.records)
         elif self.last_index is not None and not _index_matches(body, self.last_index):
-            self.damage_in_section = True
-            self.state.damage.append(Damage(
+            self.note(Damage(
                 "index_damaged", pos, end,
                 f"message index at byte {pos} does not match its chunk (the chunk is intact)",
                 data=False))
@@ -1016,7 +1017,7 @@ _OUTSIDE_CHUNKS = frozenset((Opcode.HEADER, Opcode.METADATA, Opcode.SCHEMA, Opco
 
 
 def _walk(mm: Any, size: int, state: WalkState, validate_crcs: bool, policy: str,
-          start: int, inflater: _Inflater, whole_file: bool = True) -> Iterator[tuple[int, Any]]:
+          start: int, inflater: _Inflater, whole_file: bool) -> Iterator[tuple[int, Any]]:
     walk = _Walk(mm, size, state, validate_crcs, policy, inflater)
     pos = walk.begin(start, whole_file=whole_file)
     if pos is None:
