@@ -90,9 +90,10 @@ def read_session(path: str | os.PathLike[str]) -> dict[str, Any] | None:
     from recordings import recording_format as rf
     from recordings.reader import RecordingReader
 
-    # CRCs unchecked: only the first records are read (checking would mean one CRC over the
-    # whole data section first), and the pass that reduces the file checks every byte
-    reader = RecordingReader(path, skip_undecodable=True, validate_crcs=False)
+    # only the first records are read (whole_file=False: a chunk reached is checked by its own
+    # CRC, the data section is not proven up front); the pass that reduces the file checks
+    # every byte
+    reader = RecordingReader(path, skip_undecodable=True, whole_file=False)
     it = iter(reader)
     try:
         for item in it:
