@@ -792,14 +792,12 @@ def simulate(out: str | os.PathLike[str], **options: Any) -> Recording:
     from kneerig.errors import KneerigError
     from kneerig.keywords import command_parser, namespace_from_keywords
     from recordings import cli as recordings_cli
-    from recordings.session import record_simulation, simulation_inputs, simulation_options
+    from recordings.session import record_from_arguments
 
     parser = command_parser(recordings_cli.register, "simulate")
     args = namespace_from_keywords(parser, ["--out", os.fspath(out)], options,
                                    exclude=("out", "realtime", "speed"), what="simulate")
-    done = record_simulation(args.out, lambda: simulation_options(args), force=args.force,
-                             inputs=simulation_inputs(args),
-                             warn=lambda line: warnings.warn(line, stacklevel=4))
+    done = record_from_arguments(args, warn=lambda line: warnings.warn(line, stacklevel=5))
     if done.status != "completed":
         raise KneerigError(done.stopped_text())
     return Recording(out)
@@ -832,16 +830,13 @@ def import_simvitro(paths: str | os.PathLike[str] | Sequence[str | os.PathLike[s
 
     from kneerig.keywords import command_parser, namespace_from_keywords
     from recordings import import_cli
-    from recordings.simvitro_import import import_simvitro as _import_simvitro
+    from recordings.simvitro_import import import_from_arguments
 
     paths = [paths] if isinstance(paths, (str, os.PathLike)) else list(paths)
     parser = command_parser(import_cli.register, "import simvitro")
     args = namespace_from_keywords(parser, [*map(os.fspath, paths), "--out", os.fspath(out)],
                                    options, exclude=("out", "json"), what="import_simvitro")
-    summary = _import_simvitro(args.paths, args.out, state_cfg=args.state_cfg,
-                               setup_cfg=args.setup_cfg, side=args.side,
-                               convention=args.convention, shift_ms=args.shift_ms,
-                               force=args.force)
+    summary = import_from_arguments(args)
     for line in summary["warnings"]:
         warnings.warn(line, stacklevel=2)
     return Recording(out)

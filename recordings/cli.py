@@ -63,10 +63,10 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run_simulate(args: argparse.Namespace) -> int:
-    """Handler of ``kneerig simulate`` (:func:`recordings.session.record_simulation`): a
+    """Handler of ``kneerig simulate`` (:func:`recordings.session.record_from_arguments`): a
     progress bar on a terminal, then one line on stderr for what was written or how it was
     stopped."""
-    from recordings.session import record_simulation, simulation_inputs, simulation_options
+    from recordings.session import record_from_arguments
 
     bars: list[Any] = []
 
@@ -80,10 +80,8 @@ def run_simulate(args: argparse.Namespace) -> int:
         return bars[-1].update
 
     try:
-        done = record_simulation(args.out, lambda: simulation_options(args), force=args.force,
-                                 inputs=simulation_inputs(args),
-                                 wrap_sink=getattr(args, "wrap_sink", None),  # --live's tee
-                                 progress=progress)
+        done = record_from_arguments(args, progress=progress,
+                                     wrap_sink=getattr(args, "wrap_sink", None))  # --live's tee
     finally:
         for bar in bars:
             bar.close()

@@ -46,11 +46,9 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run_import_simvitro(args: argparse.Namespace) -> int:
     """Handler of ``kneerig import simvitro``: the warnings on stderr, the summary on stdout."""
-    from recordings.simvitro_import import import_simvitro
+    from recordings.simvitro_import import import_from_arguments
 
-    summary = import_simvitro(args.paths, args.out, state_cfg=args.state_cfg,
-                              setup_cfg=args.setup_cfg, side=args.side, convention=args.convention,
-                              shift_ms=args.shift_ms, force=args.force)
+    summary = import_from_arguments(args)
     for w in summary["warnings"]:
         print(f"kneerig: warning: {w}", file=sys.stderr)
     if args.json:

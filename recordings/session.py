@@ -133,6 +133,15 @@ def simulation_inputs(args: Any) -> list[tuple[str, str | None]]:
     return [("--specimen", args.specimen), ("--calibration", args.calibration)]
 
 
+def record_from_arguments(args: Any, **door: Any) -> RecordedSession:
+    """:func:`record_simulation` of ``simulate``'s parsed arguments (the command's, or the API's
+    keywords set on its parser's namespace): its output, its options (read once ``out`` is
+    checked against the files they come from) and ``--force``. ``door``: what the caller adds
+    (``progress``, ``wrap_sink``, ``warn``)."""
+    return record_simulation(args.out, lambda: simulation_options(args), force=args.force,
+                             inputs=simulation_inputs(args), **door)
+
+
 def check_simulation(opts: Any, out_path: str) -> None:
     """Sizes derived from the options, checked before any work (one line, exit 2): rate, phases,
     block length, loads against memory, projected size against free disk space."""
@@ -267,5 +276,5 @@ def _discard_partial(path: str) -> None:
             pass
 
 
-__all__ = ["RecordedSession", "check_simulation", "record_simulation", "simulation_inputs",
-           "simulation_options"]
+__all__ = ["RecordedSession", "check_simulation", "record_simulation", "record_from_arguments",
+           "simulation_inputs", "simulation_options"]

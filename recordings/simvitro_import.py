@@ -549,6 +549,14 @@ def _read_once(paths: Sequence[str], build: "SimVitroImport",
     return None, seen
 
 
-__all__ = ["import_simvitro", "write_simvitro_recording", "SimVitroImport", "read_trials",
+def import_from_arguments(args: Any) -> dict[str, Any]:
+    """:func:`import_simvitro` of ``import simvitro``'s parsed arguments (the command's, or the
+    API's keywords set on its parser's namespace)."""
+    return import_simvitro(args.paths, args.out, state_cfg=args.state_cfg,
+                           setup_cfg=args.setup_cfg, side=args.side, convention=args.convention,
+                           shift_ms=args.shift_ms, force=args.force)
+
+
+__all__ = ["import_simvitro", "import_from_arguments", "write_simvitro_recording", "SimVitroImport", "read_trials",
            "IMPORT_ZSTD_LEVEL", "IMPORT_FORMAT", "CALIBRATION_FORMAT", "DEVICE_JCS",
            "DEVICE_LOADS", "JCS_COLUMNS", "LOAD_COLUMNS"]
